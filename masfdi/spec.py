@@ -1,0 +1,410 @@
+"""Network specification: a TOML file of heterogeneous agents, their graph and a scenario.
+
+``load_spec(path)`` reads and validates a file, ``default_spec()`` returns the
+paper's example that ships with the package, and ``Spec.for_scenario`` applies
+one of the fault presets of Section IV:
+
+``actuator``  B_f = B_u, D_f = 0, D_d = 0 (faults enter like the control input)
+``sensor``    B_f = 0, D_f = I (one additive fault per output channel)
+``as-given``  the matrices as written in the file
+
+Every problem is reported as a :class:`SpecError` that names the file, the
+field and what is wrong, so that the CLI can print one line and exit.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+SCENARIOS = ("actuator", "sensor", "as-given")
+FAULT_KINDS = ("actuator", "sensor")
+EMBEDDED_NAME = "<embedded paper example>"
+
+
+class SpecError(ValueError):
+    """A problem with a network specification: which file, which field, what."""
+
+    def __init__(self, source: str, field: str, problem: str):
+        self.source, self.field, self.problem = str(source), field, problem
+        super().__init__(f"{self.source}: {field}: {problem}")
+
+
+@dataclass(frozen=True)
+class Agent:
+    """One agent: x' = A x + B u + Bf f + Bd d,  y = C x + Df f + Dd d."""
+
+    id: int
+    neighbors: tuple[int, ...]
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    Bf: np.ndarray
+    Bd: np.ndarray
+    Df: np.ndarray
+    Dd: np.ndarray
+    x0: np.ndarray
+    u: np.ndarray  # step amplitude of each control input
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def nu(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def ny(self) -> int:
+        return self.C.shape[0]
+
+    @property
+    def nf(self) -> int:
+        return self.Bf.shape[1]
+
+    @property
+    def nd(self) -> int:
+        return self.Bd.shape[1]
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A rectangular fault pulse of agent ``agent`` on [start, stop)."""
+
+    agent: int
+    kind: str
+    amplitude: tuple[float, ...]  # one value for every fault channel, or one per channel
+    start: float
+    stop: float
+
+    def vector(self, nf: int) -> np.ndarray:
+        if len(self.amplitude) == 1:
+            return np.full(nf, self.amplitude[0])
+        return np.array(self.amplitude, dtype=float)
+
+
+@dataclass(frozen=True)
+class Simulation:
+    step: float = 0.01
+    stop_time: float = 80.0
+    seed: int = 1
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    power: float = 0.001
+    correlation_time: float = 0.1
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    window: float = 1.0
+    t_skip: float = 5.0
+
+
+@dataclass(frozen=True)
+class DesignWeights:
+    beta1: float = 1.0
+    beta2: float = 1.0
+    omega_bar: float = 1.0
+    noise_weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class Spec:
+    """A validated network. ``scenario`` is None until a preset is applied."""
+
+    name: str
+    source: str
+    agents: tuple[Agent, ...]
+    faults: tuple[Fault, ...]
+    simulation: Simulation = field(default_factory=Simulation)
+    disturbance: Disturbance = field(default_factory=Disturbance)
+    evaluation: Evaluation = field(default_factory=Evaluation)
+    design: DesignWeights = field(default_factory=DesignWeights)
+    scenario: str | None = None
+
+    def agent(self, agent_id: int) -> Agent:
+        for a in self.agents:
+            if a.id == agent_id:
+                return a
+        raise KeyError(agent_id)
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return tuple(a.id for a in self.agents)
+
+    def for_scenario(self, scenario: str) -> "Spec":
+        """The network with the fault matrices of a preset and the faults of that kind."""
+        if scenario not in SCENARIOS:
+            raise SpecError(self.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
+        agents = tuple(_apply_preset(a, scenario) for a in self.agents)
+        faults = tuple(f for f in self.faults if scenario == "as-given" or f.kind == scenario)
+        spec = replace(self, agents=agents, faults=faults, scenario=scenario)
+        for k, f in enumerate(self.faults):
+            if f in faults and len(f.amplitude) not in (1, spec.agent(f.agent).nf):
+                raise SpecError(self.source, f"faults[{k}].amplitude",
+                                f"has {len(f.amplitude)} entries but agent {f.agent} has "
+                                f"{spec.agent(f.agent).nf} fault channels in scenario {scenario!r}")
+        return spec
+
+
+def _apply_preset(a: Agent, scenario: str) -> Agent:
+    if scenario == "actuator":
+        return replace(a, Bf=a.B.copy(), Df=np.zeros((a.ny, a.nu)), Dd=np.zeros((a.ny, a.nd)))
+    if scenario == "sensor":
+        return replace(a, Bf=np.zeros((a.n, a.ny)), Df=np.eye(a.ny))
+    return a
+
+
+# --------------------------------------------------------------------------- reading
+
+def default_spec() -> Spec:
+    """The paper's example network (Section IV), shipped inside the package."""
+    text = resources.files("masfdi").joinpath("data/paper.toml").read_text(encoding="utf-8")
+    return parse_spec(tomllib.loads(text), EMBEDDED_NAME)
+
+
+def load_spec(path: str | Path | None) -> Spec:
+    """Read and validate a spec file; ``None`` gives the embedded default."""
+    if path is None:
+        return default_spec()
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SpecError(path, "(file)", "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecError(path, "(file)", f"cannot be read: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(path, "(file)", f"is not valid TOML: {exc}") from None
+    return parse_spec(data, str(path))
+
+
+_TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
+_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u"}
+_FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
+
+
+class _Reader:
+    """Typed access to one TOML table, with errors that name the field."""
+
+    def __init__(self, source: str, table: dict, where: str, allowed: set[str]):
+        self.source, self.table, self.where = source, table, where
+        if not isinstance(table, dict):
+            raise SpecError(source, where or "(top level)", "must be a table")
+        unknown = sorted(set(table) - allowed)
+        if unknown:
+            raise SpecError(source, self.name(unknown[0]),
+                            f"unknown field; expected one of {', '.join(sorted(allowed))}")
+
+    def name(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def error(self, key: str, problem: str) -> SpecError:
+        return SpecError(self.source, self.name(key), problem)
+
+    def has(self, key: str) -> bool:
+        return key in self.table
+
+    def raw(self, key: str):
+        if key not in self.table:
+            raise self.error(key, "missing")
+        return self.table[key]
+
+    def number(self, key: str, default: float | None = None, *, positive: bool = False,
+               nonnegative: bool = False) -> float:
+        if default is not None and key not in self.table:
+            return float(default)
+        value = self.raw(key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(key, f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.error(key, f"must be finite, got {value}")
+        if positive and value <= 0:
+            raise self.error(key, f"must be > 0, got {value:g}")
+        if nonnegative and value < 0:
+            raise self.error(key, f"must be >= 0, got {value:g}")
+        return value
+
+    def integer(self, key: str, default: int | None = None) -> int:
+        if default is not None and key not in self.table:
+            return default
+        value = self.raw(key)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(key, f"must be an integer, got {value!r}")
+        return value
+
+    def matrix(self, key: str, rows: int | None = None, cols: int | None = None) -> np.ndarray:
+        value = self.raw(key)
+        if not isinstance(value, list) or not value or not all(isinstance(r, list) for r in value):
+            raise self.error(key, "must be a non-empty list of rows, e.g. [[1.0, 0.0], [0.0, 1.0]]")
+        widths = {len(r) for r in value}
+        if len(widths) != 1 or 0 in widths:
+            raise self.error(key, f"rows have different or zero lengths {sorted(widths)}")
+        m = np.array([[self._entry(key, x) for x in r] for r in value], dtype=float)
+        expected = (rows if rows is not None else m.shape[0], cols if cols is not None else m.shape[1])
+        if m.shape != expected:
+            raise self.error(key, f"expected shape {expected[0]}x{expected[1]} but found {m.shape[0]}x{m.shape[1]}")
+        return m
+
+    def vector(self, key: str, length: int) -> np.ndarray:
+        value = self.raw(key)
+        if not isinstance(value, list):
+            raise self.error(key, f"must be a list of {length} numbers")
+        v = np.array([self._entry(key, x) for x in value], dtype=float)
+        if v.shape != (length,):
+            raise self.error(key, f"expected {length} entries but found {v.shape[0]}")
+        return v
+
+    def _entry(self, key: str, x) -> float:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise self.error(key, f"entries must be finite numbers, got {x!r}")
+        return float(x)
+
+
+def parse_spec(data: dict, source: str) -> Spec:
+    """Validate the parsed TOML ``data`` of a spec read from ``source``."""
+    top = _Reader(source, data, "", _TOP_LEVEL)
+    name = top.table.get("name", Path(source).stem)
+    if not isinstance(name, str):
+        raise top.error("name", "must be a string")
+
+    sim_r = _Reader(source, data.get("simulation", {}), "simulation", {"step", "stop_time", "seed"})
+    sim = Simulation(step=sim_r.number("step", 0.01, positive=True),
+                     stop_time=sim_r.number("stop_time", 80.0, positive=True),
+                     seed=sim_r.integer("seed", 1))
+    if sim.stop_time < sim.step:
+        raise sim_r.error("stop_time", f"must be at least one step ({sim.step:g} s)")
+
+    dist_r = _Reader(source, data.get("disturbance", {}), "disturbance", {"power", "correlation_time"})
+    dist = Disturbance(power=dist_r.number("power", 0.001, nonnegative=True),
+                       correlation_time=dist_r.number("correlation_time", 0.1, positive=True))
+    ratio = dist.correlation_time / sim.step
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+        raise dist_r.error("correlation_time", f"must be a whole multiple of simulation.step ({sim.step:g} s), "
+                                               f"got {dist.correlation_time:g} s")
+
+    ev_r = _Reader(source, data.get("evaluation", {}), "evaluation", {"window", "t_skip"})
+    ev = Evaluation(window=ev_r.number("window", 1.0, positive=True),
+                    t_skip=ev_r.number("t_skip", 5.0, nonnegative=True))
+    if ev.window < sim.step:
+        raise ev_r.error("window", f"must be at least one step ({sim.step:g} s)")
+    if ev.t_skip >= sim.stop_time:
+        raise ev_r.error("t_skip", f"must be shorter than simulation.stop_time ({sim.stop_time:g} s)")
+
+    des_r = _Reader(source, data.get("design", {}), "design", {"beta1", "beta2", "omega_bar", "noise_weight"})
+    des = DesignWeights(beta1=des_r.number("beta1", 1.0, nonnegative=True),
+                        beta2=des_r.number("beta2", 1.0, nonnegative=True),
+                        omega_bar=des_r.number("omega_bar", 1.0, positive=True),
+                        noise_weight=des_r.number("noise_weight", 1.0, positive=True))
+
+    raw_agents = top.raw("agents")
+    if not isinstance(raw_agents, list) or not raw_agents:
+        raise top.error("agents", "must be a non-empty array of tables ([[agents]])")
+    agents = tuple(_parse_agent(source, a, k) for k, a in enumerate(raw_agents))
+    _check_graph(source, agents)
+
+    raw_faults = data.get("faults", [])
+    if not isinstance(raw_faults, list):
+        raise top.error("faults", "must be an array of tables ([[faults]])")
+    ids = {a.id for a in agents}
+    faults = tuple(_parse_fault(source, f, k, ids, sim.stop_time) for k, f in enumerate(raw_faults))
+    return Spec(name=name, source=source, agents=agents, faults=faults, simulation=sim,
+                disturbance=dist, evaluation=ev, design=des)
+
+
+def _parse_agent(source: str, table, k: int) -> Agent:
+    r = _Reader(source, table, f"agents[{k}]", _AGENT_KEYS)
+    agent_id = r.integer("id")
+    if agent_id < 1:
+        raise r.error("id", f"must be a positive integer, got {agent_id}")
+    nbrs = r.raw("neighbors")
+    if not isinstance(nbrs, list) or not all(isinstance(j, int) and not isinstance(j, bool) for j in nbrs):
+        raise r.error("neighbors", "must be a list of agent ids")
+    if not nbrs:
+        raise r.error("neighbors", f"agent {agent_id} is isolated: it needs at least one neighbour")
+    if len(set(nbrs)) != len(nbrs):
+        raise r.error("neighbors", f"lists a neighbour twice: {nbrs}")
+    if agent_id in nbrs:
+        raise r.error("neighbors", f"agent {agent_id} lists itself (self-loop)")
+    A = r.matrix("A")
+    if A.shape[0] != A.shape[1]:
+        raise r.error("A", f"must be square, found {A.shape[0]}x{A.shape[1]}")
+    n = A.shape[0]
+    B = r.matrix("B", rows=n)
+    C = r.matrix("C", cols=n)
+    ny = C.shape[0]
+    Bf = r.matrix("Bf", rows=n)
+    Bd = r.matrix("Bd", rows=n)
+    Df = r.matrix("Df", rows=ny, cols=Bf.shape[1])
+    Dd = r.matrix("Dd", rows=ny, cols=Bd.shape[1])
+    x0 = r.vector("x0", n) if r.has("x0") else np.zeros(n)
+    u = r.vector("u", B.shape[1]) if r.has("u") else np.zeros(B.shape[1])
+    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u)
+
+
+def _check_graph(source: str, agents: tuple[Agent, ...]) -> None:
+    index = {}
+    for k, a in enumerate(agents):
+        if a.id in index:
+            raise SpecError(source, f"agents[{k}].id", f"agent id {a.id} is used twice")
+        index[a.id] = k
+    ny = {a.ny for a in agents}
+    if len(ny) != 1:
+        raise SpecError(source, "agents", f"all agents need the same number of outputs (rows of C) "
+                                          f"for z_ij = y_i - y_j, found {sorted(ny)}")
+    for k, a in enumerate(agents):
+        for j in a.neighbors:
+            if j not in index:
+                raise SpecError(source, f"agents[{k}].neighbors", f"neighbour {j} is not an agent")
+            if a.id not in agents[index[j]].neighbors:
+                raise SpecError(source, f"agents[{k}].neighbors",
+                                f"graph is not symmetric: agent {a.id} lists {j} but agent {j} does not list {a.id}")
+
+
+def _parse_fault(source: str, table, k: int, ids: set[int], stop_time: float) -> Fault:
+    r = _Reader(source, table, f"faults[{k}]", _FAULT_KEYS)
+    agent = r.integer("agent")
+    if agent not in ids:
+        raise r.error("agent", f"agent {agent} is not in the network")
+    kind = r.raw("kind")
+    if kind not in FAULT_KINDS:
+        raise r.error("kind", f"must be one of {', '.join(FAULT_KINDS)}, got {kind!r}")
+    raw_amp = r.raw("amplitude")
+    if isinstance(raw_amp, list):
+        amp = tuple(r.vector("amplitude", len(raw_amp)))
+        if not amp:
+            raise r.error("amplitude", "must not be empty")
+    else:
+        amp = (r.number("amplitude"),)
+    start = r.number("start", nonnegative=True)
+    stop = r.number("stop", positive=True)
+    if stop <= start:
+        raise r.error("stop", f"must be after start ({start:g} s), got {stop:g} s")
+    if start >= stop_time:
+        raise r.error("start", f"is after simulation.stop_time ({stop_time:g} s)")
+    return Fault(agent, kind, amp, start, stop)
+
+
+def spec_to_dict(spec: Spec) -> dict:
+    """The TOML-shaped dict of ``spec`` (``parse_spec`` reads it back to an equal spec)."""
+    return {
+        "name": spec.name,
+        "simulation": vars(spec.simulation).copy(),
+        "disturbance": vars(spec.disturbance).copy(),
+        "evaluation": vars(spec.evaluation).copy(),
+        "design": vars(spec.design).copy(),
+        "agents": [{"id": a.id, "neighbors": list(a.neighbors),
+                    **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")}}
+                   for a in spec.agents],
+        "faults": [{"agent": f.agent, "kind": f.kind, "amplitude": list(f.amplitude),
+                    "start": f.start, "stop": f.stop} for f in spec.faults],
+    }
