@@ -1,0 +1,127 @@
+"""Numerics shared by the FMUs and the in-process reference simulation.
+
+This file is copied verbatim into the resources of every FMU, where it runs in
+whatever Python the importing tool provides: it may use numpy only (no scipy,
+no masfdi, no relative imports). Keeping one copy of these few functions is
+what makes the FMUs and the reference agree to rounding.
+"""
+import numpy as np
+
+_PADE6 = (1.0, 1.0 / 2, 5.0 / 44, 1.0 / 66, 1.0 / 792, 1.0 / 15840, 1.0 / 665280)
+
+
+def expm(M):
+    """Matrix exponential by scaling and squaring with a [6/6] Padé approximant.
+
+    With ||M/2^s||_1 <= 1/2 the Padé truncation error is below 1e-18, so the
+    result agrees with scipy.linalg.expm to rounding for the well-scaled
+    matrices of a communication step.
+    """
+    M = np.asarray(M, dtype=float)
+    norm = np.linalg.norm(M, 1) if M.size else 0.0
+    s = max(0, int(np.ceil(np.log2(norm / 0.5)))) if norm > 0.5 else 0
+    X = M / 2.0 ** s
+    eye = np.eye(M.shape[0])
+    power, num, den = eye, _PADE6[0] * eye, _PADE6[0] * eye
+    for k, c in enumerate(_PADE6[1:], start=1):
+        power = power @ X
+        num = num + c * power
+        den = den + ((-1) ** k) * c * power
+    E = np.linalg.solve(den, num)
+    for _ in range(s):
+        E = E @ E
+    return E
+
+
+def zoh(A, B, h):
+    """Exact discretisation with inputs held over [t, t+h): x+ = Phi x + Gamma u."""
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    n, m = A.shape[0], B.shape[1]
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A, B
+    E = expm(M * h)
+    return E[:n, :n].copy(), E[:n, n:].copy()
+
+
+def steps_per(duration, h, what):
+    """Whole number of steps of size h in duration; ValueError if it is not one."""
+    ratio = duration / h
+    k = int(round(ratio))
+    if k < 1 or abs(ratio - k) > 1e-9 * max(1.0, ratio):
+        raise ValueError(f"{what} ({duration:g} s) is not a whole multiple of the step size ({h:g} s)")
+    return k
+
+
+class BandLimitedNoise:
+    """Band-limited white noise as Simulink defines it: each sample is held for one
+    correlation time t_c and has variance power / t_c. Sample n covers
+    [n t_c, (n+1) t_c); samples are drawn in order, so the sequence depends only
+    on (seed, agent), never on the step size."""
+
+    def __init__(self, power, correlation_time, seed, agent, size):
+        self.scale = float(np.sqrt(power / correlation_time))
+        self.correlation_time = float(correlation_time)
+        self.size = int(size)
+        self._rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), int(agent)])))
+        self._index = -1
+        self._value = np.zeros(self.size)
+
+    def sample(self, n):
+        """Sample n (n never decreases between calls)."""
+        if n < self._index:
+            raise ValueError("noise samples are drawn forward in time only")
+        while self._index < n:
+            self._value = self.scale * self._rng.standard_normal(self.size)
+            self._index += 1
+        return self._value
+
+
+class WindowedRMS:
+    """J(t) = sqrt(1/L * sum over the last L seconds of r^2), per component (eq. 17a).
+
+    The window holds ``samples`` = L/h values; before it is full the missing
+    samples count as zero, as the sum of (17a) over an empty past does.
+    """
+
+    def __init__(self, samples, size):
+        self.samples = int(samples)
+        self._squares = np.zeros((self.samples, int(size)))
+        self._next = 0
+
+    def push(self, r):
+        self._squares[self._next] = np.square(r)
+        self._next = (self._next + 1) % self.samples
+        return np.sqrt(self._squares.sum(axis=0) / self.samples)
+
+
+def block_pattern(flags, ny):
+    """Per residual block: has any channel of the block fired?"""
+    return np.asarray(flags, dtype=float).reshape(-1, ny).max(axis=1) > 0.5
+
+
+def predicted_pattern(members, faulty):
+    """Blocks of agent members[0] that a fault of agent ``faulty`` lights: all of them if it
+    is the agent itself, the neighbour's own block if it is a neighbour, none otherwise."""
+    own, neighbors = members[0], members[1:]
+    return np.array([faulty == own or faulty == j for j in neighbors], dtype=bool)
+
+
+def decide(patterns):
+    """Algorithm 1, distributed: the agent named faulty from the patterns one agent sees.
+
+    ``patterns`` maps the agents whose fault pattern this agent has (itself and
+    its neighbours) to ``(members, fired_blocks)``. Each agent k that appears in
+    them is a single-fault hypothesis; it is kept if it predicts every pattern
+    exactly. The rules of Algorithm 1 are cases of this test: all blocks of the
+    own pattern fired names the agent itself, one block names that neighbour,
+    and with a single neighbour (where both read alike) the neighbour's pattern
+    decides. Returns the agent id, or 0 when nothing fired or the hypotheses do
+    not single one out.
+    """
+    if not any(np.any(fired) for _, fired in patterns.values()):
+        return 0
+    candidates = sorted({k for members, _ in patterns.values() for k in members})
+    consistent = [k for k in candidates
+                  if all(np.array_equal(predicted_pattern(members, k), np.asarray(fired, dtype=bool))
+                         for members, fired in patterns.values())]
+    return consistent[0] if len(consistent) == 1 else 0
