@@ -1,0 +1,341 @@
+"""Design -> FMUs: ``build_network(design, out_dir)`` writes ``agent{i}_{role}.fmu`` and ``network.json``.
+
+Each FMU is a pythonfmu 0.7 co-simulation FMU assembled here from pythonfmu's pieces (its wrapper
+binaries, its Python package, the ``modelDescription.xml`` its ``Fmi2Slave.to_xml`` produces) rather
+than through ``FmuBuilder.build_FMU``, because that is both faster (no temp copies per FMU) and needed for
+byte-identical output:
+
+* zip members in a fixed order with a fixed timestamp and permissions;
+* the GUID is a hash of the FMU's script, ``masfdi_runtime.py`` and its JSON data;
+* ``generationDateAndTime`` is dropped; Real start values are written with ``repr`` (exact round trip);
+* ``unit`` attributes and ``<UnitDefinitions>`` are added (pythonfmu writes neither); ``<InitialUnknowns>``
+  is added for outputs whose ``initial`` is not ``exact`` (none in these scripts).
+
+The whole set is first written into a temporary directory beside ``out_dir`` and moved in only when every
+file is complete, so an error never leaves a half-written network behind.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import tempfile
+import uuid
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import pythonfmu
+
+from fmus import FMU_DIR, ROLES, SCRIPTS
+from masfdi import runtime as _runtime
+from masfdi.relative import relative_model
+
+NETWORK_FORMAT = "masfdi-network/1"
+NETWORK_FILE = "network.json"
+RUNTIME_FILE = Path(_runtime.__file__).resolve()
+RUNTIME_NAME = "masfdi_runtime.py"
+PYTHONFMU_DIR = Path(pythonfmu.__file__).resolve().parent
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+STANDALONE_STEPS = 1000
+DEFAULT_J_TH = 1.0e30  # "no threshold yet": no alarm until a J_th is given or set
+_FMU_NAME = re.compile(r"^agent\d+_(stimulus|plant|observer)\.fmu$")
+
+
+class BuildError(ValueError):
+    """The design, the thresholds or the output directory cannot give a network of FMUs."""
+
+
+# --------------------------------------------------------------------------- the data of each FMU
+
+def _matrix(a) -> list:
+    return np.asarray(a, dtype=float).tolist()
+
+
+def _check_design(design) -> None:
+    spec = getattr(design, "spec", None)
+    agents = getattr(design, "agents", None)
+    if spec is None or agents is None:
+        raise BuildError(f"expected a masfdi Design (with .spec and .agents), got {type(design).__name__}")
+    if spec.scenario is None:
+        raise BuildError("the design's spec has no scenario applied (spec.for_scenario(...))")
+    ids = [a.model.agent for a in agents]
+    if sorted(ids) != sorted(spec.ids) or len(set(ids)) != len(ids):
+        raise BuildError(f"design mismatch: the design has agents {sorted(ids)} but the spec has {sorted(spec.ids)}")
+    for a in agents:
+        i, m = a.model.agent, a.model
+        expected = relative_model(spec, i)
+        if m.members != expected.members:
+            raise BuildError(f"design mismatch: agent {i}'s relative model is over agents {m.members}, "
+                             f"but the spec's graph gives {expected.members}")
+        for name in ("A", "Bu", "C"):
+            got, want = getattr(m, name), getattr(expected, name)
+            if got.shape != want.shape or not np.allclose(got, want, rtol=1e-12, atol=1e-12):
+                raise BuildError(f"design mismatch: agent {i}'s relative-model {name} does not match the spec "
+                                 f"(was the design made for another spec or scenario?)")
+        L = np.asarray(a.L, dtype=float)
+        if L.shape != (m.n, m.nz):
+            raise BuildError(f"design mismatch: agent {i}'s gain L is {L.shape[0]}x{L.shape[1]}, "
+                             f"expected {m.n}x{m.nz}")
+        if not np.all(np.isfinite(L)):
+            raise BuildError(f"agent {i}'s gain L has NaN or infinite entries")
+
+
+def _check_thresholds(thresholds, ids) -> dict[int, float]:
+    if thresholds is None:
+        return {}
+    if not isinstance(thresholds, Mapping):
+        raise BuildError(f"thresholds must map agent id -> J_th, got {type(thresholds).__name__}")
+    out = {}
+    for key, value in thresholds.items():
+        if isinstance(key, bool) or not isinstance(key, (int, np.integer)) or int(key) not in ids:
+            raise BuildError(f"thresholds: {key!r} is not an agent of the network (agents {sorted(ids)})")
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise BuildError(f"thresholds[{key}] must be a number, got {value!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise BuildError(f"thresholds[{key}] must be finite and > 0, got {value!r}")
+        out[int(key)] = v
+    return out
+
+
+def component_data(design, thresholds: Mapping[int, float] | None = None) -> dict[str, tuple[str, dict]]:
+    """``{component name: (role, resource data)}`` for every FMU of the network, in network order."""
+    _check_design(design)
+    spec = design.spec
+    th = _check_thresholds(thresholds, set(spec.ids))
+    # The DefaultExperiment of a single FMU: the network's step, at most STANDALONE_STEPS steps (fmpy's
+    # simulate_fmu coarsens the communication step beyond 1000 steps, which the plant and observer refuse).
+    # The network's own experiment (stop_time) is in network.json.
+    step = float(spec.simulation.step)
+    exp = {"start_time": 0.0, "stop_time": min(float(spec.simulation.stop_time), STANDALONE_STEPS * step), "step": step}
+    out = {}
+    for i in spec.ids:
+        a = spec.agent(i)
+        episodes = [{"start": float(f.start), "stop": float(f.stop), "amplitude": _matrix(f.vector(a.nf))}
+                    for f in spec.faults if f.agent == i]
+        out[f"agent{i}_stimulus"] = ("stimulus", {
+            "agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf, "u_amplitude": _matrix(a.u),
+            "episodes": episodes})
+    for i in spec.ids:
+        a = spec.agent(i)
+        out[f"agent{i}_plant"] = ("plant", {
+            "agent": i, "experiment": exp,
+            **{k: _matrix(getattr(a, k)) for k in ("A", "B", "Bf", "Bd", "C", "Df", "Dd")},
+            "x0": _matrix(a.x0), "internal_noise": True, "noise_power": float(spec.disturbance.power),
+            "noise_correlation_time": float(spec.disturbance.correlation_time),
+            "noise_seed": int(spec.simulation.seed)})
+    for i in spec.ids:
+        ad = design.agent(i)
+        m = ad.model
+        out[f"agent{i}_observer"] = ("observer", {
+            "agent": i, "experiment": exp, "members": list(m.members), "ny": int(m.ny),
+            "input_sizes": [int(s) for s in m.input_sizes],
+            "neighbor_members": {str(j): list(design.agent(j).model.members) for j in m.neighbors},
+            "A": _matrix(m.A), "Bu": _matrix(m.Bu), "C": _matrix(m.C), "L": _matrix(ad.L),
+            "J_th": th.get(i, DEFAULT_J_TH), "window": float(spec.evaluation.window),
+            "t_skip": float(spec.evaluation.t_skip), "xhat0": [0.0] * m.n})
+    return out
+
+
+def network_description(design, components: dict[str, tuple[str, dict]],
+                        thresholds: Mapping[int, float] | None) -> dict:
+    """The ``network.json`` of the contract (docs/architecture.md)."""
+    spec = design.spec
+    th = _check_thresholds(thresholds, set(spec.ids))
+    conns = []
+
+    def connect(src, out, dst, inp):
+        conns.append({"from": [src, out], "to": [dst, inp]})
+
+    for i in spec.ids:
+        a = spec.agent(i)
+        for k in range(a.nu):
+            connect(f"agent{i}_stimulus", f"u[{k + 1}]", f"agent{i}_plant", f"u[{k + 1}]")
+        for k in range(a.nf):
+            connect(f"agent{i}_stimulus", f"f[{k + 1}]", f"agent{i}_plant", f"f[{k + 1}]")
+    for i in spec.ids:
+        m = design.agent(i).model
+        for j in m.members:
+            for k in range(spec.agent(j).ny):
+                connect(f"agent{j}_plant", f"y[{k + 1}]", f"agent{i}_observer", f"y{j}[{k + 1}]")
+        for j in m.members:
+            for k in range(spec.agent(j).nu):
+                connect(f"agent{j}_stimulus", f"u[{k + 1}]", f"agent{i}_observer", f"u{j}[{k + 1}]")
+        for j in m.neighbors:
+            for k in range(design.agent(j).model.nz):
+                connect(f"agent{j}_observer", f"flag[{k + 1}]", f"agent{i}_observer", f"flags{j}[{k + 1}]")
+    params = {}
+    for name, (role, data) in components.items():
+        if role == "plant":
+            params[name] = {"internal_noise": data["internal_noise"], "noise_power": data["noise_power"],
+                            "noise_correlation_time": data["noise_correlation_time"],
+                            "noise_seed": data["noise_seed"]}
+        elif role == "observer":
+            p = {"window": data["window"], "t_skip": data["t_skip"]}
+            if data["agent"] in th:
+                p = {"J_th": th[data["agent"]], **p}
+            params[name] = p
+    return {
+        "format": NETWORK_FORMAT, "scenario": spec.scenario, "step": float(spec.simulation.step),
+        "stop_time": float(spec.simulation.stop_time),
+        "components": [{"name": name, "fmu": f"{name}.fmu", "role": role, "agent": data["agent"]}
+                       for name, (role, data) in components.items()],
+        "connections": conns, "parameters": params,
+    }
+
+
+# --------------------------------------------------------------------------- one FMU
+
+def _dumps(data) -> bytes:
+    return (json.dumps(data, indent=1, sort_keys=True) + "\n").encode("utf-8")
+
+
+class _Kit:
+    """Everything shared by the FMUs of one build: file contents and the loaded slave classes."""
+
+    def __init__(self):
+        self.runtime = RUNTIME_FILE.read_bytes()
+        self.scripts = {role: (FMU_DIR / script).read_bytes() for role, (script, _, _) in SCRIPTS.items()}
+        self.pythonfmu = sorted((f"resources/pythonfmu/{p.name}", p.read_bytes()) for p in PYTHONFMU_DIR.glob("*.py"))
+        binaries = PYTHONFMU_DIR / "resources" / "binaries"
+        self.binaries = sorted((p.relative_to(binaries).parent.as_posix(), p.suffix, p.read_bytes())
+                               for ext in ("*.so", "*.dll", "*.dylib") for p in binaries.rglob(ext))
+        self._classes = {}
+
+    def slave_class(self, role):
+        """The slave class of ``role``, loaded under a private module name with this build's runtime."""
+        if role not in self._classes:
+            script, cls_name, _ = SCRIPTS[role]
+            saved = sys.modules.get("masfdi_runtime")
+            try:
+                rt_spec = importlib.util.spec_from_file_location("masfdi_runtime", RUNTIME_FILE)
+                rt = importlib.util.module_from_spec(rt_spec)
+                rt_spec.loader.exec_module(rt)
+                sys.modules["masfdi_runtime"] = rt
+                spec = importlib.util.spec_from_file_location(f"_masfdi_build_{role}", FMU_DIR / script)
+                module = importlib.util.module_from_spec(spec)
+                spec.loader.exec_module(module)
+            finally:
+                if saved is None:
+                    sys.modules.pop("masfdi_runtime", None)
+                else:
+                    sys.modules["masfdi_runtime"] = saved
+            self._classes[role] = getattr(module, cls_name)
+        return self._classes[role]
+
+
+def _guid(kit: _Kit, role: str, data: dict) -> str:
+    h = hashlib.sha256()
+    for part in (pythonfmu.__version__.encode(), kit.scripts[role], kit.runtime, _dumps(data)):
+        h.update(hashlib.sha256(part).digest())
+    return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=5)) + "}"
+
+
+def _model_description(instance) -> bytes:
+    root = instance.to_xml(model_options=getattr(instance, "fmi_options", {}))
+    root.attrib.pop("generationDateAndTime", None)
+    units = getattr(instance, "units", {})
+    by_name = {v.name: v for v in instance.vars.values()}
+    variables = root.find("ModelVariables")
+    for sv in variables:
+        var = by_name[sv.get("name")]
+        real = sv.find("Real")
+        if real is not None and real.get("start") is not None:
+            real.set("start", repr(float(var.getter())))
+        if real is not None and var.name in units:
+            real.set("unit", units[var.name])
+    if units:
+        defs = ET.Element("UnitDefinitions")
+        for unit in sorted(set(units.values())):
+            u = ET.SubElement(defs, "Unit", name=unit)
+            if unit == "s":
+                ET.SubElement(u, "BaseUnit", s="1")
+        root.insert(list(root).index(root.find("CoSimulation")) + 1, defs)
+    structure = root.find("ModelStructure")
+    calculated = [str(k + 1) for k, v in enumerate(instance.vars.values())
+                  if v.causality == pythonfmu.Fmi2Causality.output and v.initial != pythonfmu.Fmi2Initial.exact]
+    if calculated:
+        init = ET.SubElement(structure, "InitialUnknowns")
+        for index in calculated:
+            ET.SubElement(init, "Unknown", index=index)
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n"
+
+
+def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> None:
+    script, _, resource_name = SCRIPTS[role]
+    data = dict(data, guid=_guid(kit, role, data))
+    payload = _dumps(data)
+    staging.mkdir(parents=True, exist_ok=True)
+    (staging / resource_name).write_bytes(payload)
+    instance = kit.slave_class(role)(instance_name="masfdi-builder", resources=str(staging))
+    model_identifier = instance.modelName
+    members = [("modelDescription.xml", _model_description(instance))]
+    for platform, suffix, blob in kit.binaries:
+        members.append((f"binaries/{platform}/{model_identifier}{suffix}", blob))
+    members += [(f"resources/{RUNTIME_NAME}", kit.runtime), (f"resources/{resource_name}", payload),
+                (f"resources/{script}", kit.scripts[role]),
+                ("resources/slavemodule.txt", Path(script).stem.encode())]
+    members += kit.pythonfmu
+    with zipfile.ZipFile(dest, "w") as zf:
+        for arcname, blob in sorted(members):
+            info = zipfile.ZipInfo(arcname, date_time=ZIP_DATE)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            info.create_system = 3
+            zf.writestr(info, blob, compresslevel=6)
+
+
+# --------------------------------------------------------------------------- the network
+
+def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None) -> Path:
+    """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
+
+    ``thresholds`` maps agent id -> J_th (baked in as the observers' default and listed in network.json).
+    Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
+    bad thresholds or an unusable output directory; nothing is left half-written.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise BuildError(f"output directory {out} exists and is not a directory")
+    components = component_data(design, thresholds)
+    network = network_description(design, components, thresholds)
+    parent = out.resolve().parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
+    except OSError as exc:
+        raise BuildError(f"cannot create the output directory {out}: {exc}") from None
+    try:
+        kit = _Kit()
+        staging = tmp / ".staging"
+        for name, (role, data) in components.items():
+            _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
+        shutil.rmtree(staging)
+        (tmp / NETWORK_FILE).write_text(json.dumps(network, indent=1) + "\n", encoding="utf-8")
+        if not out.exists():
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o777 & ~umask)
+            os.rename(tmp, out)
+        else:
+            new = {f"{name}.fmu" for name in components}
+            for f in sorted(tmp.iterdir()):
+                os.replace(f, out / f.name)
+            for old in out.iterdir():  # FMUs of a previous, larger network
+                if _FMU_NAME.match(old.name) and old.name not in new:
+                    old.unlink()
+            tmp.rmdir()
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out

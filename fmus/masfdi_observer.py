@@ -1,0 +1,222 @@
+"""Observer / residual-evaluator FMU of one agent i (Luenberger observer of the relative model (2)).
+
+Data: ``resources/observer.json`` (written by build_fmus.builder: members (i, N_i), A, B_u, C̄, the designed
+gain L, and the members of every neighbour for the isolation decision); numerics: ``masfdi_runtime``.
+
+The input stage forms the relative measurements ``z[b*ny + k + 1] = y{i}[k+1] - y{j_b}[k+1]``.
+In ``doStep(t_k, h)`` with the inputs held at ``t_k``: ``r_k = z_k - C̄ x̂_k``; windowed RMS ``J_k``
+(``W = round(window/h)`` samples); ``flag_k = J_k > J_th`` (0 before ``t_skip``); ``decision_k`` from
+Algorithm 1 (masfdi_runtime.decide) with the own flags and the neighbours' ``flags{j}`` inputs; then
+``x̂_{k+1} = Φ x̂_k + Γ [u_k; z_k]``, the exact ZOH of ``x̂' = (A - L C̄) x̂ + B_u u + L z``.
+Outputs after the step: ``xhat = x̂_{k+1}``; ``r, J, flag, decision`` at ``t_k``.
+Errors return fmi2Discard with an fmi2Error message on the FMI logger (see masfdi_plant.py).
+"""
+import json
+import math
+import os
+
+import numpy as np
+from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu.enums import Fmi2Status
+
+import masfdi_runtime
+
+
+class MasfdiObserver(Fmi2Slave):
+    """Observer, residual evaluator, flags and isolation decision of one agent."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        with open(os.path.join(self.resources, "observer.json"), encoding="utf-8") as fh:
+            data = json.load(fh)
+        self.guid = data["guid"]
+        self.agent = int(data["agent"])
+        self.modelName = f"agent{self.agent}_observer"
+        self.description = (f"Observer, residual evaluator and fault isolation of agent {self.agent} "
+                            f"(relative model over agents {tuple(data['members'])}) (masfdi)")
+        exp = data["experiment"]
+        self.default_experiment = DefaultExperiment(start_time=exp["start_time"], stop_time=exp["stop_time"],
+                                                    step_size=exp["step"])
+        self.fmi_options = {"canHandleVariableCommunicationStepSize": False}
+        self.units = {}
+        self.members = tuple(int(j) for j in data["members"])
+        self.neighbors = self.members[1:]
+        self.ny = int(data["ny"])
+        self.input_sizes = [int(s) for s in data["input_sizes"]]
+        self.neighbor_members = {int(j): tuple(int(m) for m in ms) for j, ms in data["neighbor_members"].items()}
+        A, Bu, C, L = (np.array(data[k], dtype=float) for k in ("A", "Bu", "C", "L"))
+        self.C = C
+        self._Aobs = A - L @ C
+        self._Bobs = np.hstack([Bu, L])
+        self.n, self.nz = A.shape[0], C.shape[0]
+        self.nu = Bu.shape[1]
+
+        self.J_th = float(data["J_th"])
+        self.window = float(data["window"])
+        self.t_skip = float(data["t_skip"])
+        self.xhat0 = [float(v) for v in data["xhat0"]]
+
+        self.y_in = {j: np.zeros(self.ny) for j in self.members}
+        self.u_in = {j: np.zeros(s) for j, s in zip(self.members, self.input_sizes)}
+        self.flags_in = {j: np.zeros((len(self.neighbor_members[j]) - 1) * self.ny) for j in self.neighbors}
+        self.xhat = np.array(self.xhat0)
+        self.r = np.zeros(self.nz)
+        self.J = np.zeros(self.nz)
+        self.flag = np.zeros(self.nz)
+        self.decision = 0
+
+        self._phase = "instantiated"
+        self._error = None
+        self._t0 = 0.0
+        self._h = None
+        self._k = 0
+        self._Phi = self._Gamma = None
+        self._rms = None
+
+        self._param("J_th", "threshold of the residual evaluation J (flag = J > J_th), the same for every component",
+                    lambda: self.J_th, lambda v: setattr(self, "J_th", float(v)), tunable=True)
+        self._param("window", "length L of the RMS window of eq. (17a) (a whole number of steps)",
+                    lambda: self.window, lambda v: setattr(self, "window", float(v)), unit="s")
+        self._param("t_skip", "initial transient: flags and decision are held at 0 while t < t_skip",
+                    lambda: self.t_skip, lambda v: setattr(self, "t_skip", float(v)), unit="s")
+        for k in range(self.n):
+            self._param(f"xhat0[{k + 1}]", f"initial estimate of the relative-model state {k + 1}",
+                        lambda k=k: self.xhat0[k], lambda v, k=k: self.xhat0.__setitem__(k, float(v)))
+        for j in self.members:
+            who = "own" if j == self.agent else f"neighbour {j}'s"
+            for k in range(self.ny):
+                self._input(f"y{j}[{k + 1}]", self.y_in[j], k, f"{who} absolute output y{k + 1} (agent {j})")
+        for j, s in zip(self.members, self.input_sizes):
+            who = "own" if j == self.agent else f"neighbour {j}'s"
+            for k in range(s):
+                self._input(f"u{j}[{k + 1}]", self.u_in[j], k, f"{who} control input u{k + 1} (agent {j})")
+        for j in self.neighbors:
+            for m in range(len(self.flags_in[j])):
+                self._input(f"flags{j}[{m + 1}]", self.flags_in[j], m,
+                            f"flag {m + 1} of neighbour {j}'s observer (0/1)", discrete=True)
+        for k in range(self.n):
+            self._output(Real, f"xhat[{k + 1}]", f"estimate of the relative-model state {k + 1} (x_Ni)",
+                         lambda k=k: self.xhat[k])
+        for m in range(self.nz):
+            b, c = divmod(m, self.ny)
+            what = f"block of neighbour {self.neighbors[b]}, channel {c + 1}"
+            self._output(Real, f"r[{m + 1}]", f"residual {m + 1} ({what})", lambda m=m: self.r[m])
+        for m in range(self.nz):
+            self._output(Real, f"J[{m + 1}]", f"windowed RMS evaluation of residual {m + 1}", lambda m=m: self.J[m])
+        for m in range(self.nz):
+            self._output(Real, f"flag[{m + 1}]", f"alarm of residual {m + 1}: 1 if J > J_th (and t >= t_skip)",
+                         lambda m=m: self.flag[m], discrete=True)
+        self._output(Integer, "decision", "agent named faulty by Algorithm 1 (0 = none)",
+                     lambda: self.decision, discrete=True)
+
+    # ------------------------------------------------------------------ helpers
+    def _param(self, name, description, getter, setter, unit=None, tunable=False):
+        def guarded(v, name=name, setter=setter):
+            if self._phase == "running" and not tunable:
+                self._fail(f"fixed parameter {name} set after initialisation")
+                return
+            setter(v)
+        self.register_variable(Real(name, causality=Fmi2Causality.parameter,
+                                    variability=Fmi2Variability.tunable if tunable else Fmi2Variability.fixed,
+                                    description=description, getter=getter, setter=guarded))
+        if unit:
+            self.units[name] = unit
+
+    def _input(self, name, store, k, description, discrete=False):
+        self.register_variable(Real(name, causality=Fmi2Causality.input, start=0.0, description=description,
+                                    variability=Fmi2Variability.discrete if discrete else Fmi2Variability.continuous,
+                                    getter=lambda s=store, k=k: s[k],
+                                    setter=lambda v, s=store, k=k: s.__setitem__(k, v)))
+
+    def _output(self, cls, name, description, getter, discrete=False):
+        self.register_variable(cls(name, causality=Fmi2Causality.output, initial=Fmi2Initial.exact,
+                                   variability=Fmi2Variability.discrete if discrete else Fmi2Variability.continuous,
+                                   description=description, getter=getter))
+
+    def _fail(self, message):
+        if self._error is None:
+            self._error = message
+        self.log(f"{self.instance_name}: {message}", Fmi2Status.error, "logStatusError")
+        return False
+
+    def _check_inputs(self):
+        for prefix, stores in (("y", self.y_in), ("u", self.u_in), ("flags", self.flags_in)):
+            for j, store in stores.items():
+                for k in range(len(store)):
+                    if not math.isfinite(store[k]):
+                        return f"input {prefix}{j}[{k + 1}] is {store[k]!r} (NaN or infinite)"
+        if not math.isfinite(self.J_th):
+            return f"J_th must be finite, got {self.J_th!r}"
+        return None
+
+    def z(self):
+        """The relative measurements z_i = (y_i - y_j) stacked over the neighbours."""
+        own = self.y_in[self.agent]
+        return np.concatenate([own - self.y_in[j] for j in self.neighbors])
+
+    # ------------------------------------------------------------------ FMI
+    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        self._t0 = float(start_time)
+
+    def enter_initialization_mode(self):
+        if self._phase != "instantiated":
+            self._fail("enterInitializationMode called twice (reset the instance first)")
+            return
+        self._phase = "initializing"
+
+    def exit_initialization_mode(self):
+        if self._phase != "initializing":
+            self._fail("exitInitializationMode called without enterInitializationMode")
+            return
+        self._phase = "running"
+        values = [self.window, self.t_skip, self._t0] + list(self.xhat0)
+        if not all(math.isfinite(v) for v in values):
+            self._fail("a parameter (window, t_skip, xhat0) or the start time is NaN or infinite")
+            return
+        if not self.window > 0:
+            self._fail(f"window must be > 0, got {self.window!r}")
+            return
+        self.xhat = np.array(self.xhat0, dtype=float)
+        self.r, self.J, self.flag, self.decision = np.zeros(self.nz), np.zeros(self.nz), np.zeros(self.nz), 0
+        self._h, self._k = None, 0
+
+    def do_step(self, current_time, step_size):
+        try:
+            if self._error is not None:
+                return self._fail(f"instance is in an error state ({self._error}); fmi2Reset it")
+            if self._phase != "running":
+                return self._fail("doStep called before exitInitializationMode")
+            if not (math.isfinite(step_size) and step_size > 0):
+                return self._fail(f"communication step size must be positive and finite, got {step_size!r}")
+            if self._h is None:
+                samples = int(round(self.window / step_size))
+                if samples < 1:
+                    return self._fail(f"window ({self.window:g} s) is shorter than one step ({step_size:g} s)")
+                self._h = float(step_size)
+                self._Phi, self._Gamma = masfdi_runtime.zoh(self._Aobs, self._Bobs, self._h)
+                self._rms = masfdi_runtime.WindowedRMS(samples, self.nz)
+            elif abs(step_size - self._h) > 1e-9 * self._h:
+                return self._fail(f"step size changed from {self._h!r} to {step_size!r}; "
+                                  "the observer needs a constant communication step")
+            t = self._t0 + self._k * self._h
+            if not (abs(current_time - t) <= 1e-6 * self._h + 1e-12 * max(1.0, abs(t))):
+                return self._fail(f"doStep at t = {current_time!r}, expected t = {t!r} (step {self._k})")
+            problem = self._check_inputs()
+            if problem:
+                return self._fail(problem)
+            z = self.z()
+            u = np.concatenate([self.u_in[j] for j in self.members])
+            r = z - self.C @ self.xhat
+            J = self._rms.push(r)
+            armed = t >= self.t_skip - 1e-9 * self._h
+            flag = (J > self.J_th).astype(float) if armed else np.zeros(self.nz)
+            patterns = {self.agent: (self.members, masfdi_runtime.block_pattern(flag, self.ny))}
+            for j in self.neighbors:
+                patterns[j] = (self.neighbor_members[j], masfdi_runtime.block_pattern(self.flags_in[j], self.ny))
+            decision = int(masfdi_runtime.decide(patterns)) if armed else 0
+            self.xhat = self._Phi @ self.xhat + self._Gamma @ np.concatenate([u, z])
+            self.r, self.J, self.flag, self.decision = r, J, flag, decision
+            self._k += 1
+            return True
+        except Exception as exc:  # never let an exception become fmi2Fatal
+            return self._fail(f"internal error in doStep: {exc!r}")

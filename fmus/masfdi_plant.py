@@ -1,0 +1,208 @@
+"""Plant FMU of one agent: x' = A x + B u + Bf f + Bd d,  y = C x + Df f + Dd d.
+
+Data: ``resources/plant.json`` (written by build_fmus.builder); numerics: ``masfdi_runtime`` (a copy of
+masfdi/runtime.py in the resources). Exact zero-order-hold discretisation per step, cached per step size.
+After ``doStep(t_k, h)``: ``x = x(t_{k+1})`` and ``y = C x(t_{k+1}) + Df f_k + Dd d_k``; at initialisation
+``y = C x0 + Df f + Dd d_0``. With ``internal_noise`` the disturbance is band-limited white noise, sample
+``n = k // (t_c / h)`` of ``Generator(PCG64(SeedSequence([noise_seed, agent])))``; otherwise the input ``d``.
+Errors (NaN/inf inputs or parameters, bad or changing step size, calls out of order) return fmi2Discard
+with an fmi2Error message on the FMI logger; the instance then stays in error until fmi2Reset.
+"""
+import json
+import math
+import os
+
+import numpy as np
+from pythonfmu import (Boolean, DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability,
+                       Integer, Real)
+from pythonfmu.enums import Fmi2Status
+
+import masfdi_runtime
+
+
+class MasfdiPlant(Fmi2Slave):
+    """One agent's linear plant with optional internal band-limited noise."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        with open(os.path.join(self.resources, "plant.json"), encoding="utf-8") as fh:
+            data = json.load(fh)
+        self.guid = data["guid"]
+        self.agent = int(data["agent"])
+        self.modelName = f"agent{self.agent}_plant"
+        self.description = f"Plant of agent {self.agent}, exact ZOH per communication step (masfdi)"
+        exp = data["experiment"]
+        self.default_experiment = DefaultExperiment(start_time=exp["start_time"], stop_time=exp["stop_time"],
+                                                    step_size=exp["step"])
+        self.fmi_options = {"canHandleVariableCommunicationStepSize": False}
+        self.units = {}
+        m = {k: np.array(data[k], dtype=float) for k in ("A", "B", "Bf", "Bd", "C", "Df", "Dd")}
+        self.A, self.B, self.Bf, self.Bd = m["A"], m["B"], m["Bf"], m["Bd"]
+        self.C, self.Df, self.Dd = m["C"], m["Df"], m["Dd"]
+        self.n, self.nu, self.nf, self.nd = self.A.shape[0], self.B.shape[1], self.Bf.shape[1], self.Bd.shape[1]
+        self.ny = self.C.shape[0]
+        self._Ball = np.hstack([self.B, self.Bf, self.Bd])
+
+        # parameters (python lists so that setters and getters stay plain)
+        self.x0 = [float(v) for v in data["x0"]]
+        self.internal_noise = bool(data["internal_noise"])
+        self.noise_power = float(data["noise_power"])
+        self.noise_correlation_time = float(data["noise_correlation_time"])
+        self.noise_seed = int(data["noise_seed"])
+        # inputs and outputs
+        self.u_in = np.zeros(self.nu)
+        self.f_in = np.zeros(self.nf)
+        self.d_in = np.zeros(self.nd)
+        self.x = np.array(self.x0)
+        self.y = np.zeros(self.ny)
+
+        self._phase = "instantiated"
+        self._error = None
+        self._t0 = 0.0
+        self._h = None
+        self._k = 0
+        self._zoh = {}
+        self._noise = None
+        self._noise_steps = None
+
+        for k in range(self.n):
+            self._param(Real, f"x0[{k + 1}]", f"initial state x{k + 1}",
+                        lambda k=k: self.x0[k], lambda v, k=k: self.x0.__setitem__(k, float(v)))
+        self._param(Boolean, "internal_noise",
+                    "true: the disturbance d is the internal band-limited white noise; false: the input d",
+                    lambda: self.internal_noise, lambda v: setattr(self, "internal_noise", bool(v)))
+        self._param(Real, "noise_power", "noise power (PSD height); sample variance = power / correlation time",
+                    lambda: self.noise_power, lambda v: setattr(self, "noise_power", float(v)))
+        self._param(Real, "noise_correlation_time",
+                    "noise correlation time t_c: one sample is held for t_c (a whole multiple of the step)",
+                    lambda: self.noise_correlation_time, lambda v: setattr(self, "noise_correlation_time", float(v)),
+                    unit="s")
+        self._param(Integer, "noise_seed", "base seed of the noise generator (the agent id is the second key)",
+                    lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)))
+        for name, store, size, what in (("u", self.u_in, self.nu, "control input"),
+                                        ("f", self.f_in, self.nf, "fault input"),
+                                        ("d", self.d_in, self.nd, "disturbance input (used when internal_noise = false)")):
+            for k in range(size):
+                self.register_variable(Real(f"{name}[{k + 1}]", causality=Fmi2Causality.input,
+                                            variability=Fmi2Variability.continuous, start=0.0,
+                                            description=f"{what} {k + 1}",
+                                            getter=lambda s=store, k=k: s[k],
+                                            setter=lambda v, s=store, k=k: s.__setitem__(k, v)))
+        for name, store, size, what in (("y", "y", self.ny, "measured output"),
+                                        ("x", "x", self.n, "state (for plots only; no observer reads it)")):
+            for k in range(size):
+                self.register_variable(Real(f"{name}[{k + 1}]", causality=Fmi2Causality.output,
+                                            variability=Fmi2Variability.continuous, initial=Fmi2Initial.exact,
+                                            description=f"{what} {k + 1} of agent {self.agent}",
+                                            getter=lambda s=store, k=k: getattr(self, s)[k]))
+        try:
+            self._initialise()
+        except ValueError:
+            pass  # start values with inconsistent defaults: reported at exitInitializationMode
+
+    # ------------------------------------------------------------------ helpers
+    def _param(self, cls, name, description, getter, setter, unit=None):
+        def guarded(v, name=name, setter=setter):
+            if self._phase == "running":
+                self._fail(f"fixed parameter {name} set after initialisation")
+                return
+            setter(v)
+        self.register_variable(cls(name, causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed,
+                                   description=description, getter=getter, setter=guarded))
+        if unit:
+            self.units[name] = unit
+
+    def _fail(self, message):
+        if self._error is None:
+            self._error = message
+        self.log(f"{self.instance_name}: {message}", Fmi2Status.error, "logStatusError")
+        return False
+
+    def _disturbance(self, k):
+        if not self.internal_noise:
+            return self.d_in
+        if self._noise_steps is None:  # before the first step: sample 0 (held on [0, t_c))
+            return self._noise.sample(0)
+        return self._noise.sample(k // self._noise_steps)
+
+    def _initialise(self):
+        x0 = np.array(self.x0, dtype=float)
+        if not np.all(np.isfinite(x0)):
+            raise ValueError("initial state x0 is NaN or infinite")
+        if self.internal_noise:
+            if not (math.isfinite(self.noise_power) and self.noise_power >= 0):
+                raise ValueError(f"noise_power must be finite and >= 0, got {self.noise_power!r}")
+            if not (math.isfinite(self.noise_correlation_time) and self.noise_correlation_time > 0):
+                raise ValueError(f"noise_correlation_time must be finite and > 0, got {self.noise_correlation_time!r}")
+            self._noise = masfdi_runtime.BandLimitedNoise(self.noise_power, self.noise_correlation_time,
+                                                          self.noise_seed, self.agent, self.nd)
+        self._h, self._k, self._noise_steps = None, 0, None
+        self.x = x0
+        d = self._disturbance(0)
+        self.y = self.C @ self.x + self.Df @ self.f_in + self.Dd @ d
+
+    def _check_inputs(self):
+        for name, store in (("u", self.u_in), ("f", self.f_in)) + ((("d", self.d_in),) if not self.internal_noise else ()):
+            bad = [k + 1 for k in range(len(store)) if not math.isfinite(store[k])]
+            if bad:
+                return f"input {name}[{bad[0]}] is {store[bad[0] - 1]!r} (NaN or infinite)"
+        return None
+
+    # ------------------------------------------------------------------ FMI
+    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        self._t0 = float(start_time)
+
+    def enter_initialization_mode(self):
+        if self._phase != "instantiated":
+            self._fail("enterInitializationMode called twice (reset the instance first)")
+            return
+        self._phase = "initializing"
+
+    def exit_initialization_mode(self):
+        if self._phase != "initializing":
+            self._fail("exitInitializationMode called without enterInitializationMode")
+            return
+        self._phase = "running"
+        try:
+            if not math.isfinite(self._t0):
+                raise ValueError(f"start time must be finite, got {self._t0!r}")
+            problem = self._check_inputs()
+            if problem:
+                raise ValueError(problem)
+            self._initialise()
+        except ValueError as exc:
+            self._fail(str(exc))
+
+    def do_step(self, current_time, step_size):
+        try:
+            if self._error is not None:
+                return self._fail(f"instance is in an error state ({self._error}); fmi2Reset it")
+            if self._phase != "running":
+                return self._fail("doStep called before exitInitializationMode")
+            if not (math.isfinite(step_size) and step_size > 0):
+                return self._fail(f"communication step size must be positive and finite, got {step_size!r}")
+            if self._h is None:
+                if self.internal_noise:
+                    try:
+                        self._noise_steps = masfdi_runtime.steps_per(self.noise_correlation_time, step_size,
+                                                                     "noise_correlation_time")
+                    except ValueError as exc:
+                        return self._fail(str(exc))
+                self._h = float(step_size)
+            elif abs(step_size - self._h) > 1e-9 * self._h:
+                return self._fail(f"step size changed from {self._h!r} to {step_size!r}; "
+                                  "this FMU needs a constant communication step")
+            expected = self._t0 + self._k * self._h
+            if not (abs(current_time - expected) <= 1e-6 * self._h + 1e-12 * max(1.0, abs(expected))):
+                return self._fail(f"doStep at t = {current_time!r}, expected t = {expected!r} (step {self._k})")
+            problem = self._check_inputs()
+            if problem:
+                return self._fail(problem)
+            Phi, Gamma = self._zoh.get(self._h) or self._zoh.setdefault(self._h, masfdi_runtime.zoh(self.A, self._Ball, self._h))
+            d = np.array(self._disturbance(self._k), dtype=float)
+            self.x = Phi @ self.x + Gamma @ np.concatenate([self.u_in, self.f_in, d])
+            self.y = self.C @ self.x + self.Df @ self.f_in + self.Dd @ d
+            self._k += 1
+            return True
+        except Exception as exc:  # never let an exception become fmi2Fatal
+            return self._fail(f"internal error in doStep: {exc!r}")
