@@ -125,3 +125,30 @@ def decide(patterns):
                   if all(np.array_equal(predicted_pattern(members, k), np.asarray(fired, dtype=bool))
                          for members, fired in patterns.values())]
     return consistent[0] if len(consistent) == 1 else 0
+
+
+class Confirmation:
+    """Holds a decision until a new one has persisted for ``steps`` consecutive steps.
+
+    At the onset and the end of a fault, the flags of different blocks cross
+    their threshold a few steps apart; for those few steps a pattern can single
+    out the wrong agent. Requiring persistence filters such transients at the
+    cost of ``steps`` steps of isolation delay.
+    """
+
+    def __init__(self, steps):
+        self.steps = max(1, int(steps))
+        self.value = 0
+        self._candidate = 0
+        self._count = 0
+
+    def update(self, candidate):
+        if candidate == self.value:
+            self._count = 0
+            return self.value
+        if candidate != self._candidate:
+            self._candidate, self._count = candidate, 0
+        self._count += 1
+        if self._count >= self.steps:
+            self.value, self._count = candidate, 0
+        return self.value

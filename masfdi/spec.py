@@ -102,8 +102,10 @@ class Disturbance:
 
 @dataclass(frozen=True)
 class Evaluation:
-    window: float = 1.0
-    t_skip: float = 5.0
+    window: float = 1.0        # s, L of eq. (17a)
+    t_skip: float = 5.0        # s, initial transient: no thresholds calibrated, no alarms raised before
+    confirm_time: float = 0.2  # s, a new isolation decision must persist this long
+    tail: float = 5.0          # s, after a fault stops, alarms still belong to it while J_r decays
 
 
 @dataclass(frozen=True)
@@ -292,11 +294,16 @@ def parse_spec(data: dict, source: str) -> Spec:
         raise dist_r.error("correlation_time", f"must be a whole multiple of simulation.step ({sim.step:g} s), "
                                                f"got {dist.correlation_time:g} s")
 
-    ev_r = _Reader(source, data.get("evaluation", {}), "evaluation", {"window", "t_skip"})
+    ev_r = _Reader(source, data.get("evaluation", {}), "evaluation", {"window", "t_skip", "confirm_time", "tail"})
     ev = Evaluation(window=ev_r.number("window", 1.0, positive=True),
-                    t_skip=ev_r.number("t_skip", 5.0, nonnegative=True))
-    if ev.window < sim.step:
-        raise ev_r.error("window", f"must be at least one step ({sim.step:g} s)")
+                    t_skip=ev_r.number("t_skip", 5.0, nonnegative=True),
+                    confirm_time=ev_r.number("confirm_time", 0.2, positive=True),
+                    tail=ev_r.number("tail", 5.0, nonnegative=True))
+    for key in ("window", "confirm_time"):
+        ratio = getattr(ev, key) / sim.step
+        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+            raise ev_r.error(key, f"must be a whole multiple of simulation.step ({sim.step:g} s), "
+                                  f"got {getattr(ev, key):g} s")
     if ev.t_skip >= sim.stop_time:
         raise ev_r.error("t_skip", f"must be shorter than simulation.stop_time ({sim.stop_time:g} s)")
 

@@ -1,0 +1,129 @@
+"""In-process numpy reference of the co-simulated network.
+
+It follows the FMUs' conventions (docs/architecture.md) under Jacobi coupling:
+in step k every component advances [t_k, t_{k+1}) with the values that were
+on the connections at t_k. So it is both the floor for the co-simulation
+benchmark and an independent check of the orchestrator's results.
+
+Signals are named like the co-simulation's records, ``agent1_observer.J[2]``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .design import Design
+from .runtime import BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, steps_per, zoh
+
+
+@dataclass
+class Results:
+    """Sampled signals: ``time[k]`` and ``signals[name][k]``."""
+
+    time: np.ndarray
+    signals: dict[str, np.ndarray]
+
+    def block(self, instance: str, variable: str, size: int) -> np.ndarray:
+        """Columns ``instance.variable[1..size]`` as a (len(time), size) array."""
+        return np.column_stack([self.signals[f"{instance}.{variable}[{m + 1}]"] for m in range(size)])
+
+
+def stimulus(design: Design, agent_id: int, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """u(t) and f(t) of one agent: steps from t = 0 and the fault pulses on [start, stop)."""
+    a = design.spec.agent(agent_id)
+    f = np.zeros(a.nf)
+    for fault in design.spec.faults:
+        if fault.agent == agent_id and fault.start <= t < fault.stop:
+            f = f + fault.vector(a.nf)
+    return a.u.copy(), f
+
+
+def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed: int | None = None,
+             stop_time: float | None = None, faults: bool = True) -> Results:
+    """Simulate the whole network with exact discretisation at the spec's step."""
+    spec = design.spec
+    h = spec.simulation.step
+    stop = spec.simulation.stop_time if stop_time is None else stop_time
+    seed = spec.simulation.seed if seed is None else seed
+    steps = int(round(stop / h))
+    per_sample = steps_per(spec.disturbance.correlation_time, h, "disturbance.correlation_time")
+    window = steps_per(spec.evaluation.window, h, "evaluation.window")
+    confirm = steps_per(spec.evaluation.confirm_time, h, "evaluation.confirm_time")
+    thresholds = thresholds or {}
+    ids = spec.ids
+    time = np.arange(steps + 1) * h
+
+    plants, observers = {}, {}
+    for a in spec.agents:
+        Phi, Gam = zoh(a.A, np.hstack([a.B, a.Bf, a.Bd]), h)
+        plants[a.id] = dict(agent=a, Phi=Phi, Gam=Gam, x=a.x0.copy(),
+                            noise=BandLimitedNoise(spec.disturbance.power, spec.disturbance.correlation_time,
+                                                   seed, a.id, a.nd))
+    for ad in design.agents:
+        m = ad.model
+        Phi, Gam = zoh(m.A - ad.L @ m.C, np.hstack([m.Bu, ad.L]), h)
+        observers[m.agent] = dict(model=m, Phi=Phi, Gam=Gam, xhat=np.zeros(m.n),
+                                  rms=WindowedRMS(window, m.nz), flag=np.zeros(m.nz),
+                                  confirmation=Confirmation(confirm),
+                                  J_th=thresholds.get(m.agent, np.inf))
+
+    def inputs(i, t):
+        u, f = stimulus(design, i, t)
+        return u, (f if faults else np.zeros_like(f))
+
+    y = {}
+    for i, p in plants.items():
+        a = p["agent"]
+        _, f0 = inputs(i, 0.0)
+        y[i] = a.C @ p["x"] + a.Df @ f0 + a.Dd @ p["noise"].sample(0)
+
+    rec: dict[str, list] = {}
+
+    def record(name, values):
+        for k, v in enumerate(np.atleast_1d(values), start=1):
+            rec.setdefault(f"{name}[{k}]", []).append(float(v))
+
+    out = {i: dict(r=np.zeros(o["model"].nz), J=np.zeros(o["model"].nz), decision=0) for i, o in observers.items()}
+    for k in range(steps + 1):
+        t = k * h
+        for i in ids:
+            u, f = inputs(i, t)
+            record(f"agent{i}_stimulus.u", u)
+            record(f"agent{i}_stimulus.f", f)
+            record(f"agent{i}_plant.y", y[i])
+            record(f"agent{i}_plant.x", plants[i]["x"])
+            o = observers[i]
+            record(f"agent{i}_observer.xhat", o["xhat"])
+            record(f"agent{i}_observer.r", out[i]["r"])
+            record(f"agent{i}_observer.J", out[i]["J"])
+            record(f"agent{i}_observer.flag", o["flag"])
+            rec.setdefault(f"agent{i}_observer.decision", []).append(out[i]["decision"])
+        if k == steps:
+            break
+        # Jacobi: everything below reads the values at t_k only.
+        flags_now = {i: observers[i]["flag"].copy() for i in ids}
+        u_now = {i: inputs(i, t)[0] for i in ids}
+        y_next = {}
+        for i in ids:
+            p, a = plants[i], plants[i]["agent"]
+            u, f = inputs(i, t)
+            d = p["noise"].sample(k // per_sample)
+            p["x"] = p["Phi"] @ p["x"] + p["Gam"] @ np.concatenate([u, f, d])
+            y_next[i] = a.C @ p["x"] + a.Df @ f + a.Dd @ d
+        for i in ids:
+            o = observers[i]
+            m = o["model"]
+            z = np.concatenate([y[i] - y[j] for j in m.neighbors])
+            r = z - m.C @ o["xhat"]
+            J = o["rms"].push(r)
+            flag = (J > o["J_th"]).astype(float) if t >= spec.evaluation.t_skip else np.zeros(m.nz)
+            patterns = {i: (m.members, block_pattern(flag, m.ny))}
+            for j in m.neighbors:
+                patterns[j] = (observers[j]["model"].members, block_pattern(flags_now[j], m.ny))
+            out[i] = dict(r=r, J=J, decision=o["confirmation"].update(decide(patterns)))
+            o["flag"] = flag
+            uN = np.concatenate([u_now[j] for j in m.members])
+            o["xhat"] = o["Phi"] @ o["xhat"] + o["Gam"] @ np.concatenate([uN, z])
+        y = y_next
+    return Results(time, {name: np.asarray(v) for name, v in rec.items()})
