@@ -142,7 +142,9 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
             "neighbor_members": {str(j): list(design.agent(j).model.members) for j in m.neighbors},
             "A": _matrix(m.A), "Bu": _matrix(m.Bu), "C": _matrix(m.C), "L": _matrix(ad.L),
             "J_th": th.get(i, DEFAULT_J_TH), "window": float(spec.evaluation.window),
-            "t_skip": float(spec.evaluation.t_skip), "xhat0": [0.0] * m.n})
+            "t_skip": float(spec.evaluation.t_skip),
+            "confirm_time": float(getattr(spec.evaluation, "confirm_time", spec.simulation.step)),
+            "xhat0": [0.0] * m.n})
     return out
 
 
@@ -180,7 +182,7 @@ def network_description(design, components: dict[str, tuple[str, dict]],
                             "noise_correlation_time": data["noise_correlation_time"],
                             "noise_seed": data["noise_seed"]}
         elif role == "observer":
-            p = {"window": data["window"], "t_skip": data["t_skip"]}
+            p = {"window": data["window"], "t_skip": data["t_skip"], "confirm_time": data["confirm_time"]}
             if data["agent"] in th:
                 p = {"J_th": th[data["agent"]], **p}
             params[name] = p

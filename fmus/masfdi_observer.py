@@ -6,7 +6,8 @@ gain L, and the members of every neighbour for the isolation decision); numerics
 The input stage forms the relative measurements ``z[b*ny + k + 1] = y{i}[k+1] - y{j_b}[k+1]``.
 In ``doStep(t_k, h)`` with the inputs held at ``t_k``: ``r_k = z_k - C̄ x̂_k``; windowed RMS ``J_k``
 (``W = round(window/h)`` samples); ``flag_k = J_k > J_th`` (0 before ``t_skip``); ``decision_k`` from
-Algorithm 1 (masfdi_runtime.decide) with the own flags and the neighbours' ``flags{j}`` inputs; then
+Algorithm 1 (masfdi_runtime.decide) with the own flags and the neighbours' ``flags{j}`` inputs, held by
+masfdi_runtime.Confirmation until a new decision has persisted for ``confirm_time``; then
 ``x̂_{k+1} = Φ x̂_k + Γ [u_k; z_k]``, the exact ZOH of ``x̂' = (A - L C̄) x̂ + B_u u + L z``.
 Outputs after the step: ``xhat = x̂_{k+1}``; ``r, J, flag, decision`` at ``t_k``.
 Errors return fmi2Discard with an fmi2Error message on the FMI logger (see masfdi_plant.py).
@@ -54,6 +55,7 @@ class MasfdiObserver(Fmi2Slave):
         self.J_th = float(data["J_th"])
         self.window = float(data["window"])
         self.t_skip = float(data["t_skip"])
+        self.confirm_time = float(data["confirm_time"])
         self.xhat0 = [float(v) for v in data["xhat0"]]
 
         self.y_in = {j: np.zeros(self.ny) for j in self.members}
@@ -72,6 +74,7 @@ class MasfdiObserver(Fmi2Slave):
         self._k = 0
         self._Phi = self._Gamma = None
         self._rms = None
+        self._confirmation = None
 
         self._param("J_th", "threshold of the residual evaluation J (flag = J > J_th), the same for every component",
                     lambda: self.J_th, lambda v: setattr(self, "J_th", float(v)), tunable=True)
@@ -79,6 +82,9 @@ class MasfdiObserver(Fmi2Slave):
                     lambda: self.window, lambda v: setattr(self, "window", float(v)), unit="s")
         self._param("t_skip", "initial transient: flags and decision are held at 0 while t < t_skip",
                     lambda: self.t_skip, lambda v: setattr(self, "t_skip", float(v)), unit="s")
+        self._param("confirm_time", "a new isolation decision is announced once it has persisted this long "
+                    "(a whole number of steps)",
+                    lambda: self.confirm_time, lambda v: setattr(self, "confirm_time", float(v)), unit="s")
         for k in range(self.n):
             self._param(f"xhat0[{k + 1}]", f"initial estimate of the relative-model state {k + 1}",
                         lambda k=k: self.xhat0[k], lambda v, k=k: self.xhat0.__setitem__(k, float(v)))
@@ -169,9 +175,9 @@ class MasfdiObserver(Fmi2Slave):
             self._fail("exitInitializationMode called without enterInitializationMode")
             return
         self._phase = "running"
-        values = [self.window, self.t_skip, self._t0] + list(self.xhat0)
+        values = [self.window, self.t_skip, self.confirm_time, self._t0] + list(self.xhat0)
         if not all(math.isfinite(v) for v in values):
-            self._fail("a parameter (window, t_skip, xhat0) or the start time is NaN or infinite")
+            self._fail("a parameter (window, t_skip, confirm_time, xhat0) or the start time is NaN or infinite")
             return
         if not self.window > 0:
             self._fail(f"window must be > 0, got {self.window!r}")
@@ -192,6 +198,11 @@ class MasfdiObserver(Fmi2Slave):
                 samples = int(round(self.window / step_size))
                 if samples < 1:
                     return self._fail(f"window ({self.window:g} s) is shorter than one step ({step_size:g} s)")
+                try:
+                    confirm = masfdi_runtime.steps_per(self.confirm_time, step_size, "confirm_time")
+                except ValueError as exc:
+                    return self._fail(str(exc))
+                self._confirmation = masfdi_runtime.Confirmation(confirm)
                 self._h = float(step_size)
                 self._Phi, self._Gamma = masfdi_runtime.zoh(self._Aobs, self._Bobs, self._h)
                 self._rms = masfdi_runtime.WindowedRMS(samples, self.nz)
@@ -213,7 +224,7 @@ class MasfdiObserver(Fmi2Slave):
             patterns = {self.agent: (self.members, masfdi_runtime.block_pattern(flag, self.ny))}
             for j in self.neighbors:
                 patterns[j] = (self.neighbor_members[j], masfdi_runtime.block_pattern(self.flags_in[j], self.ny))
-            decision = int(masfdi_runtime.decide(patterns)) if armed else 0
+            decision = int(self._confirmation.update(masfdi_runtime.decide(patterns)))
             self.xhat = self._Phi @ self.xhat + self._Gamma @ np.concatenate([u, z])
             self.r, self.J, self.flag, self.decision = r, J, flag, decision
             self._k += 1
