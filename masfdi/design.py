@@ -1,23 +1,62 @@
-"""Observer gains: L0 from the H2 filter Riccati equation (Lemma 1).
+"""Observer gains L = L0 + ΔL: L0 from the H2 filter Riccati equation (Lemma 1), ΔL from H2/H-.
 
-SKELETON: the H2/H- correction ΔL and the certification are being written;
-until then ``design_network`` returns L = L0.
+The printed Theorem 1 is infeasible (see ``docs`` and :func:`theorem1_literal`);
+ΔL comes instead from a sound local iteration that never leaves a certified,
+feasible gain:
+
+1. *Analysis* at the current gain L_c: the GKYP analysis LMI (Iwasaki & Hara)
+   gives multipliers (P, Q) and β_c² with M(L_c, β_c²) <= 0; Lyapunov solves
+   give h2(L_c) and its gradient; the DC fault-to-residual gain T0 = T_rf(0)
+   and its derivative dT0 = C̄ A_c⁻¹ ΔL T0.
+2. *Synthesis* (convex, cvxpy + Clarabel) over ΔL and t = γ2²::
+
+       maximise   β2 √t - β1 (h2_c + <∇h2, ΔL>)
+       subject to M_lin(ΔL, t) <= 0                       (H- >= √t, inner approximation)
+                  (A_c - ΔL C̄)ᵀ X_s + X_s (A_c - ΔL C̄) <= -δ I   (stable)
+                  ||T0_lin[b, j]|| <= s  off the signature,
+                  u_bjᵀ T0_lin[b, j] v_bj >= τ s  on the signature,
+                  ||ΔL||_F <= ρ                          (trust region)
+
+   M(L, t) contains -[A_L B_L]ᵀ Q [A_L B_L] (and -[C D]ᵀ[C D] in the dual form),
+   concave in L; M_lin replaces it by its tangent at L_c, which lies above it,
+   so M_lin <= 0 implies M <= 0: with the multipliers frozen every feasible ΔL
+   keeps an H- index >= √t. L_c itself (ΔL = 0, t = β_c²) is feasible.
+3. *Certification*: the candidate is certified by :mod:`masfdi.norms`
+   (independently of the LMIs above) and accepted only if it is stable, its
+   objective β2·H- - β1·H2 improves on the current one, and its signature
+   margin stays >= τ = SIGNATURE_KEEP × baseline margin (and > 1 wherever the
+   baseline's is). Otherwise the step is halved, then the trust region shrinks.
+
+So the design is never worse than L0 in the certified objective: at worst it is L0.
 """
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import cvxpy as cp
 import numpy as np
-from scipy.linalg import solve_continuous_are
+from scipy.linalg import solve_continuous_are, solve_continuous_lyapunov
 
-from .relative import RelativeModel, relative_model
+from . import norms
+from .norms import Certificate, CertificationError
+from .relative import RelativeModel, relative_model, undetectable_modes
 from .spec import Spec, SpecError, parse_spec, spec_to_dict
 
 DESIGN_FORMAT = "masfdi-design/1"
+
+SIGNATURE_KEEP = 0.9   # the designed signature margin stays >= this fraction of the baseline's
+MAX_ITERATIONS = 8     # synthesis steps per agent
+TRUST_RADIUS = 0.5     # initial ||ΔL||_F per step, relative to max(||L0||_F, 1)
+STABILITY_MARGIN = 1e-3  # δ of the Lyapunov stability constraint (relative to X_s normalisation)
+
+
+class DesignError(RuntimeError):
+    """The design could not be carried out (wrapped into a SpecError by design_network)."""
 
 
 @dataclass(frozen=True)
@@ -25,6 +64,8 @@ class AgentDesign:
     model: RelativeModel
     L: np.ndarray   # designed gain, rows = states of x_Ni, columns = entries of z_i
     L0: np.ndarray  # H2 (Kalman) gain of Lemma 1, the baseline
+    certificate: Certificate | None = None  # of L
+    baseline: Certificate | None = None     # of L0
 
 
 @dataclass(frozen=True)
@@ -36,6 +77,8 @@ class Design:
         return next(a for a in self.agents if a.model.agent == agent_id)
 
 
+# --------------------------------------------------------------------------- L0
+
 def noise_covariance(model: RelativeModel, noise_weight: float) -> np.ndarray:
     """R = D̄_d D̄_dᵀ, plus noise_weight·I where it is singular (D̄_d = 0 in the actuator scenario)."""
     R = model.Dd @ model.Dd.T
@@ -44,33 +87,311 @@ def noise_covariance(model: RelativeModel, noise_weight: float) -> np.ndarray:
     return R
 
 
-def h2_gain(model: RelativeModel, noise_weight: float = 1.0) -> np.ndarray:
-    """L0 = (Y C̄ᵀ + B_d D̄_dᵀ) R⁻¹ with Y the stabilising solution of the filter Riccati equation."""
+def filter_riccati(model: RelativeModel, noise_weight: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Stabilising Y >= 0 of the filter Riccati equation and L0 (Lemma 1 for any R).
+
+        A Y + Y Aᵀ - (Y C̄ᵀ + S) R⁻¹ (C̄ Y + Sᵀ) + B_d B_dᵀ = 0,   S = B_d D̄_dᵀ,
+        L0 = (Y C̄ᵀ + S) R⁻¹,   R = :func:`noise_covariance`.
+    """
     R = noise_covariance(model, noise_weight)
     S = model.Bd @ model.Dd.T
     Y = solve_continuous_are(model.A.T, model.C.T, model.Bd @ model.Bd.T, R, s=S)
-    return np.linalg.solve(R, (Y @ model.C.T + S).T).T
+    return Y, np.linalg.solve(R, (Y @ model.C.T + S).T).T
 
 
-def design_network(spec: Spec) -> Design:
+def h2_gain(model: RelativeModel, noise_weight: float = 1.0) -> np.ndarray:
+    """L0 = (Y C̄ᵀ + B_d D̄_dᵀ) R⁻¹ with Y the stabilising solution of the filter Riccati equation."""
+    return filter_riccati(model, noise_weight)[1]
+
+
+# --------------------------------------------------------------------------- ΔL
+
+def _signature_target(baseline_margin: float) -> float:
+    if math.isinf(baseline_margin):
+        return math.inf
+    target = SIGNATURE_KEEP * baseline_margin
+    if baseline_margin > 1.0:
+        target = max(target, min(baseline_margin, 1.0 + 1e-6))
+    return target
+
+
+def _margin_ok(margin: float, target: float) -> bool:
+    return margin >= target if not math.isinf(target) else math.isinf(margin)
+
+
+def _synthesis_step(model: RelativeModel, Lc: np.ndarray, h2c: float, omega_bar: float,
+                    beta1: float, beta2: float, target: float, radius: float) -> np.ndarray | None:
+    """One convex synthesis step around Lc (see the module docstring); None if it fails.
+
+    Every constraint is affine in the unknowns (vec ΔL, t, s) and is handed to
+    cvxpy as one matrix map (:func:`masfdi.norms.affine_lmi`).
+    """
+    n, nz = model.n, model.nz
+    cl = norms.closed_loop(model, Lc)
+    try:
+        _, (P, Q, _) = norms.hminus_lmi(model, Lc, omega_bar, return_multipliers=True)
+    except CertificationError:
+        return None
+    _, grad = norms.h2_gradient(model, Lc)
+    g_h2 = grad / (2.0 * h2c) if h2c > 1e-12 else np.zeros_like(grad)
+
+    nd = n * nz
+    basis = np.eye(nd).reshape(nd, n, nz)  # ΔL = Σ d_k basis_k (row-major vec)
+    zero = np.zeros((1, n, nz))
+    if model.C.shape[0] >= model.Bf.shape[1]:
+        m = model.Bf.shape[1]
+        Psi0 = np.hstack([model.C, model.Df])
+        Phi_c, Psi_c = np.hstack([cl.A, cl.Bf]), Psi0
+
+        def phi_psi(D):
+            return Phi_c - D @ Psi0, np.broadcast_to(Psi0, D.shape[:1] + Psi0.shape)
+    else:  # wide T_rf: the dual system (A_Lᵀ, C̄ᵀ, B_fLᵀ, D̄_fᵀ)
+        m = nz
+        J = np.hstack([np.eye(n), np.zeros((n, nz))])
+        Phi_c = np.hstack([cl.A.T, model.C.T])
+        Psi_c = np.hstack([cl.Bf.T, model.Df.T])
+
+        def phi_psi(D):
+            Dt = np.swapaxes(D, -1, -2)
+            return Phi_c - model.C.T @ Dt @ J, Psi_c - model.Df.T @ Dt @ J
+
+    E = np.vstack([np.eye(n), np.zeros((m, n))])
+    W = np.zeros((n + m, n + m))
+    W[:n, :n] = omega_bar ** 2 * Q
+    const = Phi_c.T @ Q @ Phi_c + Psi_c.T @ Psi_c + W
+
+    def m_lin(D):
+        # Tangents of the concave -ΦᵀQΦ and -ΨᵀΨ at ΔL = 0 lie above them: M_lin <= 0 ⇒ M <= 0.
+        Phi, Psi = phi_psi(D)
+        Phit, Psit = np.swapaxes(Phi, -1, -2), np.swapaxes(Psi, -1, -2)
+        return (-Phi_c.T @ Q @ Phi - Phit @ Q @ Phi_c - Psi_c.T @ Psi - Psit @ Psi_c
+                + E @ P @ Phi + Phit @ P @ E.T + const)
+
+    M0 = m_lin(zero)[0]
+    Et = np.zeros((1, n + m, n + m))
+    Et[0, n:, n:] = np.eye(m)
+    nvar = nd + 2  # (vec ΔL, t, s)
+    x = cp.Variable(nvar)
+    d, t, s = x[:nd], x[nd], x[nd + 1]
+    M = norms.affine_lmi(np.concatenate([m_lin(basis), M0 + Et, M0[None]]), M0, x)
+
+    Xs = solve_continuous_lyapunov(cl.A.T, -np.eye(n))
+
+    def lyap(D):
+        AL = cl.A - D @ model.C
+        return np.swapaxes(AL, -1, -2) @ Xs + Xs @ AL
+
+    L0v = lyap(zero)[0]
+    lyap_expr = norms.affine_lmi(np.concatenate([lyap(basis), L0v[None], L0v[None]]), L0v, x)
+    cons = [M << 0, lyap_expr << -STABILITY_MARGIN * np.eye(n), cp.norm(d, 2) <= radius, t >= 0, s >= 0]
+
+    if not math.isinf(target):
+        # Tangent model of the DC gain: T0(L_c + ΔL) ≈ T0 + C̄ A_c⁻¹ ΔL T0.
+        T0 = norms.dc_gain(model, Lc)
+        K = np.linalg.solve(cl.A.T, model.C.T).T
+        dT = K @ basis @ T0  # (nd, nz, nf)
+        sig = model.signature()
+        for b, nb in enumerate(model.neighbors):
+            rows = model.block_slice(nb)
+            for j, member in enumerate(model.members):
+                cols = model.fault_slice(member)
+                G = dT[:, rows, cols].reshape(nd, -1).T
+                g0 = T0[rows, cols].reshape(-1)
+                if sig[b, j]:
+                    U, _, Vt = np.linalg.svd(T0[rows, cols])
+                    w = np.outer(U[:, 0], Vt[0]).reshape(-1)  # ||X||_2 >= u1ᵀ X v1
+                    cons.append(w @ g0 + (w @ G) @ d >= target * s)
+                else:
+                    cons.append(cp.norm(g0 + G @ d, 2) <= s)
+
+    objective = beta2 * cp.sqrt(t) - beta1 * (h2c + g_h2.reshape(-1) @ d)
+    problem = cp.Problem(cp.Maximize(objective), cons)
+    try:
+        problem.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError:
+        return None
+    # An inaccurate step is only a proposal: the certification decides.
+    if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or x.value is None:
+        return None
+    return np.asarray(x.value[:nd]).reshape(n, nz)
+
+
+def improve_gain(model: RelativeModel, L0: np.ndarray, *, beta1: float, beta2: float,
+                 omega_bar: float, max_iterations: int = MAX_ITERATIONS) -> np.ndarray:
+    """ΔL iteration of the module docstring; returns the best certified gain (L0 if nothing beats it)."""
+    cert0 = norms.certify(model, L0, beta1=beta1, beta2=beta2, omega_bar=omega_bar, lmi=False)
+    target = _signature_target(cert0.signature_margin)
+    L, cert = L0, cert0
+    radius = TRUST_RADIUS * max(float(np.linalg.norm(L0)), 1.0)
+    min_radius = 1e-6 * max(float(np.linalg.norm(L0)), 1.0)
+    for _ in range(max_iterations):
+        if radius < min_radius:
+            break
+        D = _synthesis_step(model, L, cert.h2_norm, omega_bar, beta1, beta2, target, radius)
+        if D is None or not np.all(np.isfinite(D)):
+            break
+        accepted = None
+        for alpha in (1.0, 0.5, 0.25):
+            cand = L + alpha * D
+            c = norms.certify(model, cand, beta1=beta1, beta2=beta2, omega_bar=omega_bar, lmi=False)
+            if c.stable and c.objective > cert.objective + 1e-9 * (1.0 + abs(cert.objective)) \
+                    and _margin_ok(c.signature_margin, target):
+                accepted = (cand, c, alpha)
+                break
+        if accepted is None:
+            radius /= 4.0
+            continue
+        gain = accepted[1].objective - cert.objective
+        L, cert, alpha = accepted
+        step = alpha * float(np.linalg.norm(D))
+        radius = 2.0 * radius if alpha == 1.0 and step > 0.9 * radius else max(step, min_radius)
+        if gain < 1e-6 * (1.0 + abs(cert.objective)):
+            break
+    return L
+
+
+def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS) -> Design:
+    """L0 and the certified H2/H- gain of every agent; bad input raises :class:`SpecError`."""
     if spec.scenario is None:
         raise ValueError("apply a scenario first: spec.for_scenario(...)")
+    w = spec.design
     agents = []
-    for i in spec.ids:
+    for k, i in enumerate(spec.ids):
+        field = f"agents[{k}]"
         m = relative_model(spec, i)
-        L0 = h2_gain(m, spec.design.noise_weight)
-        agents.append(AgentDesign(m, L0, L0))
+        bad = undetectable_modes(m)
+        if bad:
+            modes = ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" for z in bad)
+            raise SpecError(spec.source, field, f"relative model of agent {i} is not detectable "
+                                                f"(modes not seen by z_{i}: {modes})")
+        try:
+            _, L0 = filter_riccati(m, w.noise_weight)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise SpecError(spec.source, field, f"agent {i}: filter Riccati equation has no "
+                                                f"stabilising solution ({exc})") from None
+        try:
+            L = improve_gain(m, L0, beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar,
+                             max_iterations=max_iterations)
+            kw = dict(beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar)
+            baseline = norms.certify(m, L0, **kw)
+            cert = baseline if L is L0 else norms.certify(m, L, **kw)
+        except CertificationError as exc:
+            raise SpecError(spec.source, field, f"agent {i}: {exc}") from None
+        except np.linalg.LinAlgError as exc:
+            raise SpecError(spec.source, field, f"agent {i}: numerical failure in the design ({exc})") from None
+        if not baseline.stable:
+            raise SpecError(spec.source, field, f"agent {i}: the Riccati gain L0 is not stabilising")
+        agents.append(AgentDesign(m, L, L0, cert, baseline))
     return Design(spec, tuple(agents))
 
 
+# --------------------------------------------------------------------------- literal Theorem 1
+
+@dataclass(frozen=True)
+class LiteralResult:
+    """Outcome of the printed Theorem 1: a solver status, never a gain."""
+
+    status: str
+    feasible: bool
+    detail: str
+
+
+def theorem1_literal(model: RelativeModel, *, noise_weight: float = 1.0, beta1: float = 1.0,
+                     beta2: float = 1.0, margin: float = 1e-6) -> LiteralResult:
+    """The LMIs of Theorem 1 as printed, strict inequalities with ``margin``.
+
+    Transcribed with the paper's symbols (𝐀 = A - L0 C̄, 𝐁_f = B_f - L0 D̄_f:
+    the printed L0 C̄ has the wrong size), the (1,2) block of (5b) transposed
+    to fit, and γ1², γ2² as decision variables g1, g2::
+
+        maximise β2 g2 - β1 g1
+        [Q Nᵀ; N P] >= 0,  trace(Q) - g1 + trace(C̄ Y C̄ᵀ) <= 0,
+        F = 𝐀P - N C̄ + P𝐀ᵀ - C̄ᵀNᵀ + C̄ᵀC̄ < 0,
+        [D̄_fᵀD̄_f - g2 I, (P𝐁_f - N D̄_f + C̄ᵀD̄_f)ᵀ; *, F] > 0,   P > 0.
+
+    F < 0 and F > 0 (the (2,2) block of the last inequality) exclude each
+    other, so the problem is infeasible; the function reports the solver's
+    status and never returns a gain.
+    """
+    n, nz = model.n, model.nz
+    Y, L0 = filter_riccati(model, noise_weight)
+    A = model.A - L0 @ model.C
+    Bf = model.Bf - L0 @ model.Df
+    C, Df = model.C, model.Df
+    nf = Bf.shape[1]
+    P = cp.Variable((n, n), symmetric=True)
+    Q = cp.Variable((nz, nz), symmetric=True)
+    N = cp.Variable((n, nz))
+    g1, g2 = cp.Variable(), cp.Variable()
+    F = A @ P - N @ C + P @ A.T - C.T @ N.T + C.T @ C
+    F = 0.5 * (F + F.T)
+    off = (P @ Bf - N @ Df + C.T @ Df).T
+    H = cp.bmat([[Df.T @ Df - g2 * np.eye(nf), off], [off.T, F]])
+    QN = cp.bmat([[Q, N.T], [N, P]])
+    cons = [0.5 * (QN + QN.T) >> 0, cp.trace(Q) - g1 + float(np.trace(C @ Y @ C.T)) <= 0,
+            F << -margin * np.eye(n), 0.5 * (H + H.T) >> margin * np.eye(n + nf),
+            P >> margin * np.eye(n)]
+    problem = cp.Problem(cp.Maximize(beta2 * g2 - beta1 * g1), cons)
+    try:
+        problem.solve(solver=cp.CLARABEL)
+        status, note = str(problem.status), ""
+    except cp.error.SolverError as exc:
+        status, note = "solver_error", f" (Clarabel: {exc})"
+    feasible = status == cp.OPTIMAL
+    detail = ("the printed Theorem 1 has no solution: (12) needs F < 0, the (2,2) block of (5b) needs F > 0"
+              if not feasible else "solver reports a solution although F < 0 and F > 0 exclude each other")
+    return LiteralResult(status, feasible, detail + note)
+
+
+# --------------------------------------------------------------------------- output
+
+def _num(x: float | None) -> float | None:
+    """JSON has no inf/NaN: an infinite signature margin (no off-signature entry) is written as null."""
+    if x is None or not math.isfinite(x):
+        return None
+    return float(x)
+
+
+def certificate_summary(cert: Certificate) -> dict:
+    return {"stable": bool(cert.stable), "spectral_abscissa": _num(cert.spectral_abscissa),
+            "h2_norm": _num(cert.h2_norm), "hminus_index": _num(cert.hminus_index),
+            "hminus_lmi": _num(cert.hminus_lmi), "hminus_band": [float(b) for b in cert.hminus_band],
+            "objective": _num(cert.objective), "signature_margin": _num(cert.signature_margin)}
+
+
+def _certificates(design: Design, a: AgentDesign) -> tuple[Certificate, Certificate]:
+    if a.certificate is not None and a.baseline is not None:
+        return a.certificate, a.baseline
+    w = design.spec.design
+    kw = dict(beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar)
+    return norms.certify(a.model, a.L, **kw), norms.certify(a.model, a.L0, **kw)
+
+
+def design_summary(design: Design) -> dict:
+    """The JSON object of ``masfdi design --json``.
+
+    ``signature_margin`` is null when it is infinite (the structure matrix has no
+    off-signature entry, e.g. an agent with one neighbour); every other number
+    is finite. ``hminus_index`` is the grid value, ``hminus_lmi`` the GKYP one.
+    """
+    agents = []
+    for a in design.agents:
+        cert, base = _certificates(design, a)
+        entry = {"agent": a.model.agent, "neighbors": list(a.model.neighbors), **certificate_summary(cert),
+                 "gain": a.L.tolist(), "baseline": certificate_summary(base)}
+        agents.append(entry)
+    return {"scenario": design.spec.scenario, "agents": agents}
+
+
 def design_to_dict(design: Design) -> dict:
-    return {
-        "format": DESIGN_FORMAT,
-        "scenario": design.spec.scenario,
-        "spec": spec_to_dict(design.spec),
-        "agents": [{"agent": a.model.agent, "neighbors": list(a.model.neighbors),
-                    "gain": a.L.tolist(), "L0": a.L0.tolist()} for a in design.agents],
-    }
+    agents = []
+    for a in design.agents:
+        cert, base = _certificates(design, a)
+        agents.append({"agent": a.model.agent, "neighbors": list(a.model.neighbors),
+                       "gain": a.L.tolist(), "L0": a.L0.tolist(),
+                       "certificate": certificate_summary(cert), "baseline": certificate_summary(base)})
+    return {"format": DESIGN_FORMAT, "scenario": design.spec.scenario,
+            "spec": spec_to_dict(design.spec), "agents": agents}
 
 
 def save_design(design: Design, path: str | Path) -> Path:
@@ -86,6 +407,16 @@ def save_design(design: Design, path: str | Path) -> Path:
         os.unlink(tmp)
         raise
     return path
+
+
+def _certificate_from_dict(d: dict) -> Certificate:
+    def num(key, missing):
+        v = d.get(key)
+        return missing if v is None else float(v)
+    return Certificate(stable=bool(d["stable"]), spectral_abscissa=float(d["spectral_abscissa"]),
+                       h2_norm=num("h2_norm", math.inf), hminus_index=float(d["hminus_index"]),
+                       hminus_lmi=num("hminus_lmi", None), hminus_band=tuple(float(b) for b in d["hminus_band"]),
+                       objective=num("objective", -math.inf), signature_margin=num("signature_margin", math.inf))
 
 
 def load_design(path: str | Path) -> Design:
@@ -105,5 +436,10 @@ def load_design(path: str | Path) -> Design:
         L, L0 = np.array(entry["gain"], dtype=float), np.array(entry["L0"], dtype=float)
         if L.shape != (m.n, m.nz) or L0.shape != (m.n, m.nz):
             raise SpecError(path, f"agents[{k}].gain", f"expected shape {m.n}x{m.nz}, found {L.shape}")
-        agents.append(AgentDesign(m, L, L0))
+        try:
+            cert = _certificate_from_dict(entry["certificate"]) if "certificate" in entry else None
+            base = _certificate_from_dict(entry["baseline"]) if "baseline" in entry else None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SpecError(path, f"agents[{k}].certificate", f"is malformed: {exc}") from None
+        agents.append(AgentDesign(m, L, L0, cert, base))
     return Design(spec, tuple(agents))
