@@ -1,0 +1,49 @@
+"""Shared fixtures: the paper network's designs and its FMUs, built once per test session.
+
+``paper_design(scenario)`` -> masfdi Design of the embedded paper example (cached).
+``built_network(scenario, thresholds=None)`` -> directory with ``agent{i}_{role}.fmu`` and
+``network.json`` written by ``build_fmus.builder.build_network`` (cached per scenario and thresholds;
+treat the directory as read-only, copy it if a test must change it).
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # plain `pytest` from anywhere: make the repo's packages importable
+    sys.path.insert(0, str(ROOT))
+
+
+@pytest.fixture(scope="session")
+def paper_design():
+    from masfdi.design import design_network
+    from masfdi.spec import default_spec
+
+    cache = {}
+
+    def get(scenario: str = "actuator"):
+        if scenario not in cache:
+            cache[scenario] = design_network(default_spec().for_scenario(scenario))
+        return cache[scenario]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def built_network(tmp_path_factory, paper_design):
+    pytest.importorskip("pythonfmu")
+    from build_fmus.builder import build_network
+
+    cache = {}
+
+    def build(scenario: str = "actuator", thresholds: dict[int, float] | None = None) -> Path:
+        key = (scenario, tuple(sorted(thresholds.items())) if thresholds else None)
+        if key not in cache:
+            out = tmp_path_factory.mktemp(f"built_{scenario}") / "net"
+            cache[key] = build_network(paper_design(scenario), out, thresholds=thresholds)
+        return cache[key]
+
+    return build
