@@ -1,0 +1,500 @@
+"""SSP 1.0 export of a built network, and a reader-side check of an SSP archive.
+
+``export_ssp(network_dir, out_file)`` reads ``network_dir/network.json`` (written by
+``build_fmus.builder.build_network``) and writes one ``.ssp`` archive:
+
+* ``SystemStructure.ssd`` at the root of the zip, every FMU under ``resources/``;
+* one ``ssd:Component`` per FMU with its connectors typed (``<ssc:Real/>`` ...):
+  every input and output of the FMU plus the parameters that are bound;
+* every connection of ``network.json`` as a plain output-to-input ``ssd:Connection``;
+* ``ssd:ParameterBindings`` with an inline ``ssv:ParameterSet`` per component holding
+  the values a run needs (``network.json`` "parameters", overridden by ``parameters=``);
+* ``ssd:DefaultExperiment`` (startTime, stopTime) with the Open Simulation Platform
+  annotation ``osp:FixedStepAlgorithm baseStepSize``.
+
+The namespace prefixes are exactly ``ssd:``, ``ssc:``, ``ssv:`` and ``osp:``, because
+libcosim's parser matches the prefixed tag names literally. The bytes are deterministic
+(fixed zip timestamps and permissions, fixed member order) and the file is written
+atomically (temporary file in the same folder, then ``os.replace``).
+
+``check_ssp(path)`` returns a list of one-line problems (empty when the archive is
+fine): schema validation with ``fmpy.ssp`` plus the cross references a simulator
+needs (components, connectors, sources, parameter names, connection kinds and types).
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import re
+import tempfile
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+NS = {
+    "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
+    "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
+    "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
+    "osp": "http://opensimulationplatform.com/SSP/OSPAnnotations",
+}
+OSP_ANNOTATION_TYPE = "com.opensimulationplatform"
+FMU_MIME = "application/x-fmu-sharedlibrary"
+PARAMETER_SET_MIME = "application/x-ssp-parameter-set"
+SSD_NAME = "SystemStructure.ssd"
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+NETWORK_FORMAT = "masfdi-network/1"
+
+_TYPES = ("Real", "Integer", "Boolean", "String", "Enumeration")
+
+
+class SSPError(ValueError):
+    """An SSP archive or a network folder cannot be exported or used.
+
+    ``problems`` holds the one-line messages; ``str()`` joins them.
+    """
+
+    def __init__(self, problems: list[str] | str):
+        self.problems = [problems] if isinstance(problems, str) else list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+def _q(prefix: str, tag: str) -> str:
+    return f"{{{NS[prefix]}}}{tag}"
+
+
+# --------------------------------------------------------------------------- values
+
+def _format_real(value) -> str:
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"not a finite number: {value!r}")
+    return repr(v)  # shortest round-trip representation: the exact double comes back
+
+
+def _format_value(vtype: str, value) -> str:
+    if vtype == "Real":
+        return _format_real(value)
+    if vtype in ("Integer", "Enumeration"):
+        if isinstance(value, bool) or float(value) != int(value):
+            raise ValueError(f"not an integer: {value!r}")
+        return str(int(value))
+    if vtype == "Boolean":
+        if isinstance(value, str):
+            low = value.strip().lower()
+            if low in ("true", "1"):
+                return "true"
+            if low in ("false", "0"):
+                return "false"
+            raise ValueError(f"not a Boolean: {value!r}")
+        if value in (0, 1, True, False):
+            return "true" if value else "false"
+        raise ValueError(f"not a Boolean: {value!r}")
+    if vtype == "String":
+        return str(value)
+    raise ValueError(f"unsupported type {vtype}")
+
+
+def _flatten(name: str, value, variables: dict) -> dict:
+    """Expand a list value onto FMI structured names: x0=[a, b] -> x0[1], x0[2];
+    fault_amplitude=[[a], [b]] -> fault_amplitude[1,1], fault_amplitude[2,1]."""
+    if not isinstance(value, (list, tuple)):
+        return {name: value}
+    try:
+        import numpy as np
+
+        arr = np.asarray(value, dtype=object)
+    except Exception:  # pragma: no cover - ragged lists
+        arr = None
+    out = {}
+    if arr is None or arr.ndim == 0:
+        return {name: value}
+    for idx in np.ndindex(arr.shape):
+        out[f"{name}[{','.join(str(i + 1) for i in idx)}]"] = arr[idx]
+    if not all(k in variables for k in out) and arr.ndim == 1:
+        # a vector stored against 2-D names with one column, e.g. fault_amplitude[e,1]
+        alt = {f"{name}[{i + 1},1]": arr[i] for i in range(arr.shape[0])}
+        if all(k in variables for k in alt):
+            return alt
+    return out
+
+
+def merge_parameters(base: dict | None, override: dict | None) -> dict[str, dict]:
+    """{instance: {variable: value}} from network.json merged with an override.
+
+    The override may be nested ({"agent1_observer": {"J_th": 0.1}}) or flat
+    ({"agent1_observer.J_th": 0.1}); later values win."""
+    merged: dict[str, dict] = {k: dict(v) for k, v in (base or {}).items()}
+    for key, value in (override or {}).items():
+        if isinstance(value, dict):
+            merged.setdefault(key, {}).update(value)
+        else:
+            if "." not in key:
+                raise SSPError(f"parameters: '{key}': expected 'instance.variable' or a dict per instance")
+            inst, var = key.split(".", 1)
+            merged.setdefault(inst, {})[var] = value
+    return merged
+
+
+# --------------------------------------------------------------------------- network
+
+def load_network(network_dir: Path) -> dict:
+    """Read and sanity-check ``network_dir/network.json``; raise SSPError with the file name."""
+    network_dir = Path(network_dir)
+    path = network_dir / "network.json"
+    if not path.is_file():
+        raise SSPError(f"{path}: not found (build the network first)")
+    try:
+        net = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SSPError(f"{path}: cannot read JSON: {exc}") from exc
+    problems = []
+    fmt = net.get("format")
+    if fmt is not None and fmt != NETWORK_FORMAT:
+        problems.append(f"{path}: format: expected '{NETWORK_FORMAT}', found '{fmt}'")
+    comps = net.get("components")
+    if not isinstance(comps, list) or not comps:
+        problems.append(f"{path}: components: missing or empty")
+        raise SSPError(problems)
+    names = set()
+    for k, c in enumerate(comps):
+        if not isinstance(c, dict) or "name" not in c or "fmu" not in c:
+            problems.append(f"{path}: components[{k}]: needs 'name' and 'fmu'")
+            continue
+        if c["name"] in names:
+            problems.append(f"{path}: components[{k}]: duplicate name '{c['name']}'")
+        names.add(c["name"])
+        if not (network_dir / c["fmu"]).is_file():
+            problems.append(f"{path}: components[{k}] '{c['name']}': FMU file '{c['fmu']}' not found in {network_dir}")
+    for k, c in enumerate(net.get("connections", [])):
+        try:
+            (a, av), (b, bv) = c["from"], c["to"]
+        except Exception:
+            problems.append(f"{path}: connections[{k}]: expected {{'from': [instance, variable], 'to': [instance, variable]}}")
+            continue
+        for inst in (a, b):
+            if inst not in names:
+                problems.append(f"{path}: connections[{k}] {a}.{av} -> {b}.{bv}: no component named '{inst}'")
+    for inst in (net.get("parameters") or {}):
+        if inst not in names:
+            problems.append(f"{path}: parameters: no component named '{inst}'")
+    if problems:
+        raise SSPError(problems)
+    return net
+
+
+def _variables(md) -> dict:
+    """name -> (causality, type, variability) from an fmpy ModelDescription."""
+    return {v.name: (v.causality, v.type, v.variability) for v in md.modelVariables}
+
+
+# --------------------------------------------------------------------------- export
+
+def _build_ssd(net: dict, mds: dict, params: dict, start: float, stop: float | None, step: float | None,
+               name: str, worker_threads: int | None = None) -> bytes:
+    for p, uri in NS.items():
+        ET.register_namespace(p, uri)
+    root = ET.Element(_q("ssd", "SystemStructureDescription"),
+                      {"name": name, "version": "1.0", "generationTool": "masfdi build_fmus.ssp"})
+    system = ET.SubElement(root, _q("ssd", "System"), {"name": name})
+    elements = ET.SubElement(system, _q("ssd", "Elements"))
+    kinds = {}
+    for comp in net["components"]:
+        inst = comp["name"]
+        variables = _variables(mds[inst])
+        bound = params.get(inst, {})
+        el = ET.SubElement(elements, _q("ssd", "Component"),
+                           {"name": inst, "type": FMU_MIME, "source": f"resources/{Path(comp['fmu']).name}"})
+        conns = ET.SubElement(el, _q("ssd", "Connectors"))
+        for vname, (caus, vtype, _var) in variables.items():
+            if caus in ("input", "output") or (caus == "parameter" and vname in bound):
+                c = ET.SubElement(conns, _q("ssd", "Connector"), {"name": vname, "kind": caus})
+                ET.SubElement(c, _q("ssc", vtype))
+                kinds[(inst, vname)] = (caus, vtype)
+        if bound:
+            pbs = ET.SubElement(el, _q("ssd", "ParameterBindings"))
+            pb = ET.SubElement(pbs, _q("ssd", "ParameterBinding"), {"type": PARAMETER_SET_MIME})
+            pv = ET.SubElement(pb, _q("ssd", "ParameterValues"))
+            ps = ET.SubElement(pv, _q("ssv", "ParameterSet"), {"version": "1.0", "name": f"{inst}_parameters"})
+            plist = ET.SubElement(ps, _q("ssv", "Parameters"))
+            for vname, value in bound.items():  # already validated and in FMU order
+                vtype = variables[vname][1]
+                p = ET.SubElement(plist, _q("ssv", "Parameter"), {"name": vname})
+                ET.SubElement(p, _q("ssv", vtype), {"value": _format_value(vtype, value)})
+    connections = ET.SubElement(system, _q("ssd", "Connections"))
+    for c in net.get("connections", []):
+        (a, av), (b, bv) = c["from"], c["to"]
+        ET.SubElement(connections, _q("ssd", "Connection"),
+                      {"startElement": a, "startConnector": av, "endElement": b, "endConnector": bv})
+    if not len(connections):
+        system.remove(connections)
+    exp_attrs = {"startTime": _format_real(start)}
+    if stop is not None:
+        exp_attrs["stopTime"] = _format_real(stop)
+    exp = ET.SubElement(root, _q("ssd", "DefaultExperiment"), exp_attrs)
+    if step is not None:
+        anns = ET.SubElement(exp, _q("ssd", "Annotations"))
+        ann = ET.SubElement(anns, _q("ssc", "Annotation"), {"type": OSP_ANNOTATION_TYPE})
+        alg = ET.SubElement(ann, _q("osp", "Algorithm"))
+        attrs = {"baseStepSize": _format_real(step)}
+        if worker_threads is not None:
+            attrs["numWorkerThreads"] = str(int(worker_threads))
+        ET.SubElement(alg, _q("osp", "FixedStepAlgorithm"), attrs)
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n"
+
+
+def _check_export(net: dict, mds: dict, params: dict, where: str) -> dict:
+    """Validate connections and parameters against the FMUs; return parameters expanded
+    onto FMU variable names, in the FMU's variable order."""
+    problems = []
+    for k, c in enumerate(net.get("connections", [])):
+        (a, av), (b, bv) = c["from"], c["to"]
+        va, vb = _variables(mds[a]), _variables(mds[b])
+        label = f"{where}: connections[{k}] {a}.{av} -> {b}.{bv}"
+        if av not in va:
+            problems.append(f"{label}: '{a}' has no variable '{av}'")
+        elif va[av][0] != "output":
+            problems.append(f"{label}: '{a}.{av}' is a {va[av][0]}, not an output")
+        if bv not in vb:
+            problems.append(f"{label}: '{b}' has no variable '{bv}'")
+        elif vb[bv][0] != "input":
+            problems.append(f"{label}: '{b}.{bv}' is a {vb[bv][0]}, not an input")
+        if av in va and bv in vb and va[av][1] != vb[bv][1]:
+            problems.append(f"{label}: type mismatch {va[av][1]} -> {vb[bv][1]}")
+    out = {}
+    for inst, values in params.items():
+        if inst not in mds:
+            problems.append(f"{where}: parameters: no component named '{inst}'")
+            continue
+        variables = _variables(mds[inst])
+        flat = {}
+        for name, value in values.items():
+            flat.update(_flatten(name, value, variables))
+        for name, value in flat.items():
+            if name not in variables:
+                problems.append(f"{where}: parameters: '{inst}' has no variable '{name}'")
+                continue
+            caus, vtype, variability = variables[name]
+            if caus not in ("parameter", "input") or variability == "constant":
+                problems.append(f"{where}: parameters: '{inst}.{name}' is a {variability} {caus}, cannot be bound")
+                continue
+            if vtype not in _TYPES[:4]:
+                problems.append(f"{where}: parameters: '{inst}.{name}' has unsupported type {vtype}")
+                continue
+            try:
+                _format_value(vtype, value)
+            except (TypeError, ValueError) as exc:
+                problems.append(f"{where}: parameters: '{inst}.{name}' ({vtype}): {exc}")
+        order = list(variables)
+        out[inst] = {n: flat[n] for n in sorted((n for n in flat if n in variables), key=order.index)}
+    if problems:
+        raise SSPError(problems)
+    return {k: v for k, v in out.items() if v}
+
+
+def _zip_bytes(members: list[tuple[str, bytes]]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for name, data in members:
+            info = zipfile.ZipInfo(name, date_time=ZIP_DATE)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            info.create_system = 3
+            zf.writestr(info, data, compress_type=zipfile.ZIP_DEFLATED, compresslevel=6)
+    return buf.getvalue()
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = None, start: float = 0.0,
+               stop: float | None = None, step: float | None = None, worker_threads: int | None = 1) -> Path:
+    """Write ``out_file`` (an SSP 1.0 archive) for the network in ``network_dir``.
+
+    ``parameters`` ({instance: {variable: value}} or {"instance.variable": value}) override
+    ``network.json`` "parameters"; list values are expanded onto FMI structured names.
+    ``stop`` and ``step`` default to ``network.json`` "stop_time" and "step".
+    ``worker_threads`` goes into the OSP annotation (``numWorkerThreads``, an OSP extension
+    that other tools ignore): pythonfmu FMUs serialise on the host's GIL, so more worker
+    threads cannot step them in parallel (libcosim's default is one per core); None
+    leaves it out.
+    Raises :class:`SSPError` naming the file, the element and the problem.
+    """
+    from fmpy import read_model_description
+
+    network_dir, out_file = Path(network_dir), Path(out_file)
+    net = load_network(network_dir)
+    where = str(network_dir / "network.json")
+    stop = net.get("stop_time") if stop is None else stop
+    step = net.get("step") if step is None else step
+    if step is not None and not float(step) > 0:
+        raise SSPError(f"{where}: step: must be > 0, got {step}")
+    if stop is not None and not float(stop) > float(start):
+        raise SSPError(f"{where}: stop_time: must be > start ({start}), got {stop}")
+    mds, blobs = {}, {}
+    for comp in net["components"]:
+        fmu = network_dir / comp["fmu"]
+        try:
+            mds[comp["name"]] = read_model_description(str(fmu), validate=False)
+        except Exception as exc:
+            raise SSPError(f"{fmu}: cannot read modelDescription.xml: {exc}") from exc
+        arc = f"resources/{fmu.name}"
+        if arc in blobs and blobs[arc][0] != fmu.resolve():
+            raise SSPError(f"{where}: components: two different FMUs share the file name '{fmu.name}'")
+        blobs[arc] = (fmu.resolve(), fmu.read_bytes())
+    params = _check_export(net, mds, merge_parameters(net.get("parameters"), parameters), where)
+    name = re.sub(r"[^A-Za-z0-9_]", "_", f"masfdi_{net.get('scenario', 'network')}")
+    if worker_threads is not None and int(worker_threads) < 1:
+        raise SSPError(f"{where}: worker_threads: must be >= 1, got {worker_threads}")
+    ssd = _build_ssd(net, mds, params, float(start), None if stop is None else float(stop),
+                     None if step is None else float(step), name, worker_threads)
+    members = [(SSD_NAME, ssd)] + [(arc, blobs[arc][1]) for arc in sorted(blobs)]
+    _atomic_write(out_file, _zip_bytes(members))
+    return out_file
+
+
+# --------------------------------------------------------------------------- check
+
+def _schema_problems(path: Path) -> list[str]:
+    from fmpy.ssp.ssd import read_ssd
+
+    try:
+        read_ssd(str(path), validate=True)
+    except Exception as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        if lines and lines[0].startswith("Failed to validate"):
+            lines = lines[1:] or lines
+        return [f"{path}: {SSD_NAME}: schema: {ln}" for ln in lines] or [f"{path}: {SSD_NAME}: {exc!r}"]
+    return []
+
+
+def check_ssp(path) -> list[str]:
+    """Problems with an SSP archive (empty list = fine), one line each, naming the file,
+    the element and the problem: SSP 1.0 schema validity (via ``fmpy.ssp``), namespace
+    prefixes libcosim needs, component sources present in the archive, connectors typed
+    and present in the FMU, connections between existing output and input connectors of
+    equal type, and bound parameters that exist in the FMU."""
+    from lxml import etree
+    from fmpy import read_model_description
+
+    path = Path(path)
+    if not path.is_file():
+        return [f"{path}: not found"]
+    if not zipfile.is_zipfile(path):
+        return [f"{path}: not a zip archive (an .ssp file is a zip with {SSD_NAME} at its root)"]
+    with zipfile.ZipFile(path) as zf:
+        names = set(zf.namelist())
+        if SSD_NAME not in names:
+            return [f"{path}: {SSD_NAME} missing at the root of the archive"]
+        try:
+            root = etree.fromstring(zf.read(SSD_NAME))
+        except etree.XMLSyntaxError as exc:
+            return [f"{path}: {SSD_NAME}: not well-formed XML: {exc}"]
+        problems = _schema_problems(path)
+
+        # prefixes: libcosim matches 'ssd:Component' etc. literally
+        for el in root.iter():
+            if not isinstance(el.tag, str):
+                continue
+            for p, uri in NS.items():
+                if el.tag.startswith(f"{{{uri}}}") and el.prefix != p:
+                    problems.append(f"{path}: {SSD_NAME}: line {el.sourceline}: element "
+                                    f"'{etree.QName(el).localname}' uses prefix '{el.prefix}', expected '{p}:'")
+                    break
+
+        ssd = f"{{{NS['ssd']}}}"
+        system = root.find(f"{ssd}System")
+        if system is None:
+            return problems + [f"{path}: {SSD_NAME}: ssd:System missing"]
+        connectors: dict[str, dict[str, tuple[str, str]]] = {}
+        for comp in system.iterfind(f"{ssd}Elements/{ssd}Component"):
+            cname = comp.get("name")
+            label = f"{path}: {SSD_NAME}: ssd:Component '{cname}'"
+            if cname in connectors:
+                problems.append(f"{label}: duplicate component name")
+            cons = {}
+            for con in comp.iterfind(f"{ssd}Connectors/{ssd}Connector"):
+                types = [etree.QName(ch).localname for ch in con
+                         if isinstance(ch.tag, str) and ch.tag.startswith(f"{{{NS['ssc']}}}")
+                         and etree.QName(ch).localname in _TYPES]
+                if not types:
+                    problems.append(f"{label}: ssd:Connector '{con.get('name')}': no type element (<ssc:Real/> ...)")
+                cons[con.get("name")] = (con.get("kind"), types[0] if types else None)
+            connectors[cname] = cons
+            src = comp.get("source")
+            ctype = comp.get("type")
+            if ctype not in (None, FMU_MIME):
+                problems.append(f"{label}: type '{ctype}' is not '{FMU_MIME}'")
+            if not src:
+                problems.append(f"{label}: no source attribute")
+                continue
+            member = src[len("file:"):] if src.startswith("file:") else src
+            member = member[2:] if member.startswith("./") else member
+            if member not in names:
+                problems.append(f"{label}: source '{src}' not found in the archive")
+                continue
+            try:
+                md = read_model_description(io.BytesIO(zf.read(member)), validate=False)
+            except Exception as exc:
+                problems.append(f"{label}: source '{src}': cannot read modelDescription.xml: {exc}")
+                continue
+            variables = _variables(md)
+            for cn, (kind, vtype) in cons.items():
+                if cn not in variables:
+                    problems.append(f"{label}: ssd:Connector '{cn}': no such variable in {src}")
+                elif vtype and variables[cn][1] != vtype:
+                    problems.append(f"{label}: ssd:Connector '{cn}': typed {vtype}, the FMU says {variables[cn][1]}")
+                elif kind and kind != variables[cn][0] and kind in ("input", "output", "parameter"):
+                    problems.append(f"{label}: ssd:Connector '{cn}': kind '{kind}', the FMU says '{variables[cn][0]}'")
+            for par in comp.iterfind(f"{ssd}ParameterBindings/{ssd}ParameterBinding/{ssd}ParameterValues/"
+                                     f"{{{NS['ssv']}}}ParameterSet/{{{NS['ssv']}}}Parameters/{{{NS['ssv']}}}Parameter"):
+                pn = par.get("name")
+                if pn not in variables:
+                    problems.append(f"{label}: ssv:Parameter '{pn}': no such variable in {src}")
+                    continue
+                kinds = [etree.QName(ch).localname for ch in par if isinstance(ch.tag, str)]
+                if kinds and kinds[0] != variables[pn][1]:
+                    problems.append(f"{label}: ssv:Parameter '{pn}': typed {kinds[0]}, the FMU says {variables[pn][1]}")
+            for pb in comp.iterfind(f"{ssd}ParameterBindings/{ssd}ParameterBinding"):
+                if pb.get("source") and pb.get("source") not in names:
+                    problems.append(f"{label}: ssd:ParameterBinding source '{pb.get('source')}' not found in the archive")
+
+        for k, con in enumerate(system.iterfind(f"{ssd}Connections/{ssd}Connection")):
+            a, av, b, bv = (con.get(x) for x in ("startElement", "startConnector", "endElement", "endConnector"))
+            label = f"{path}: {SSD_NAME}: ssd:Connection[{k}] {a}.{av} -> {b}.{bv}"
+            ends = []
+            for el, cn, want in ((a, av, "output"), (b, bv, "input")):
+                if el is None:
+                    problems.append(f"{label}: connections to the system boundary are not supported")
+                    ends.append(None)
+                elif el not in connectors:
+                    problems.append(f"{label}: no component named '{el}'")
+                    ends.append(None)
+                elif cn not in connectors[el]:
+                    problems.append(f"{label}: component '{el}' has no connector '{cn}'")
+                    ends.append(None)
+                else:
+                    kind, vtype = connectors[el][cn]
+                    if kind != want and not (want == "output" and kind == "parameter"):
+                        problems.append(f"{label}: '{el}.{cn}' is kind '{kind}', expected '{want}'")
+                    ends.append(vtype)
+            if ends[0] and ends[1] and ends[0] != ends[1]:
+                problems.append(f"{label}: type mismatch {ends[0]} -> {ends[1]}")
+    return problems
