@@ -164,16 +164,14 @@ def _orchestrator_kwargs(run_network, stop: float, step: float, parameters: dict
 
 @pytest.fixture(scope="module", params=["actuator", "sensor"])
 def paper_runs(request, tmp_path_factory):
-    builder = pytest.importorskip("build_fmus.builder", reason="build_fmus/builder.py not available yet")
+    pytest.importorskip("build_fmus.builder", reason="build_fmus/builder.py not available yet")
     master = pytest.importorskip("orchestrator.master", reason="orchestrator/master.py not available yet")
-    from masfdi.design import design_network
     from masfdi.spec import default_spec
 
     scenario = request.param
     spec = default_spec().for_scenario(scenario)
-    design = design_network(spec)
-    net_dir = tmp_path_factory.mktemp(f"paper_{scenario}") / "net"
-    builder.build_network(design, net_dir)
+    design = request.getfixturevalue("paper_design")(scenario)  # shared fixtures of tests/conftest.py
+    net_dir = request.getfixturevalue("built_network")(scenario)  # read-only: nothing is written there
     net = json.loads((net_dir / "network.json").read_text())
     step = float(net["step"])
     stop = min(STOP_EQUIV, float(net["stop_time"]))
@@ -181,7 +179,7 @@ def paper_runs(request, tmp_path_factory):
 
     t0 = time.perf_counter()
     lc = run_network_libcosim(net_dir, stop_time=stop, step=step, parameters=params,
-                              ssp_out=net_dir.parent / "paper.ssp")
+                              ssp_out=tmp_path_factory.mktemp(f"ssp_{scenario}") / "paper.ssp")
     t_lc = time.perf_counter() - t0
     t0 = time.perf_counter()
     orch = master.run_network(net_dir, **_orchestrator_kwargs(master.run_network, stop, step, params))

@@ -291,19 +291,20 @@ def test_check_not_an_archive(tmp_path):
 
 # --------------------------------------------------------------------------- paper network
 
-def test_paper_network_exports_valid_ssp(tmp_path):
-    builder = pytest.importorskip("build_fmus.builder", reason="build_fmus/builder.py not available yet")
-    from masfdi.design import design_network
-    from masfdi.spec import default_spec
-
-    spec = default_spec().for_scenario("actuator")
-    net_dir = tmp_path / "net"
-    builder.build_network(design_network(spec), net_dir)
-    ssp = export_ssp(net_dir, tmp_path / "paper.ssp")
-    assert check_ssp(ssp) == []
-    net = json.loads((net_dir / "network.json").read_text())
+def test_paper_network_exports_valid_ssp(tmp_path, built_network):
+    pytest.importorskip("build_fmus.builder", reason="build_fmus/builder.py not available yet")
     from fmpy.ssp.ssd import read_ssd
 
-    ssd = read_ssd(str(ssp))
-    assert [c.name for c in ssd.system.elements] == [c["name"] for c in net["components"]]
-    assert len(ssd.system.connections) == len(net["connections"])
+    for scenario in ("actuator", "sensor"):
+        net_dir = built_network(scenario)
+        ssp = export_ssp(net_dir, tmp_path / f"{scenario}.ssp")
+        assert check_ssp(ssp) == []
+        net = json.loads((net_dir / "network.json").read_text())
+        ssd = read_ssd(str(ssp))
+        assert [c.name for c in ssd.system.elements] == [c["name"] for c in net["components"]]
+        assert [(c.startElement, c.startConnector, c.endElement, c.endConnector) for c in ssd.system.connections] \
+            == [(*c["from"], *c["to"]) for c in net["connections"]]
+        bound = {c.name: {p.name for b in c.parameterBindings for ps in b.parameterValues for p in ps.parameters}
+                 for c in ssd.system.elements}
+        for inst, values in net.get("parameters", {}).items():
+            assert set(values) <= bound[inst], inst
