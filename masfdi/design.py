@@ -1,6 +1,6 @@
 """Observer gains L = L0 + ΔL: L0 from the H2 filter Riccati equation (Lemma 1), ΔL from H2/H-.
 
-The printed Theorem 1 is infeasible (see ``docs`` and :func:`theorem1_literal`);
+The printed Theorem 1 is infeasible (design-math note §3, :func:`theorem1_literal`);
 ΔL comes instead from a sound local iteration that never leaves a certified,
 feasible gain:
 
@@ -206,12 +206,9 @@ def _synthesis_step(model: RelativeModel, Lc: np.ndarray, h2c: float, omega_bar:
 
     objective = beta2 * cp.sqrt(t) - beta1 * (h2c + g_h2.reshape(-1) @ d)
     problem = cp.Problem(cp.Maximize(objective), cons)
-    try:
-        problem.solve(solver=cp.CLARABEL)
-    except cp.error.SolverError:
-        return None
     # An inaccurate step is only a proposal: the certification decides.
-    if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or x.value is None:
+    status = norms.solve(problem, accept_inaccurate=True)
+    if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or x.value is None:
         return None
     return np.asarray(x.value[:nd]).reshape(n, nz)
 
@@ -332,15 +329,11 @@ def theorem1_literal(model: RelativeModel, *, noise_weight: float = 1.0, beta1: 
             F << -margin * np.eye(n), 0.5 * (H + H.T) >> margin * np.eye(n + nf),
             P >> margin * np.eye(n)]
     problem = cp.Problem(cp.Maximize(beta2 * g2 - beta1 * g1), cons)
-    try:
-        problem.solve(solver=cp.CLARABEL)
-        status, note = str(problem.status), ""
-    except cp.error.SolverError as exc:
-        status, note = "solver_error", f" (Clarabel: {exc})"
+    status = str(norms.solve(problem))
     feasible = status == cp.OPTIMAL
     detail = ("the printed Theorem 1 has no solution: (12) needs F < 0, the (2,2) block of (5b) needs F > 0"
               if not feasible else "solver reports a solution although F < 0 and F > 0 exclude each other")
-    return LiteralResult(status, feasible, detail + note)
+    return LiteralResult(status, feasible, detail)
 
 
 # --------------------------------------------------------------------------- output
@@ -353,10 +346,16 @@ def _num(x: float | None) -> float | None:
 
 
 def certificate_summary(cert: Certificate) -> dict:
+    """The certificate keys of the ``design --json`` object (inf margin -> null)."""
     return {"stable": bool(cert.stable), "spectral_abscissa": _num(cert.spectral_abscissa),
             "h2_norm": _num(cert.h2_norm), "hminus_index": _num(cert.hminus_index),
-            "hminus_lmi": _num(cert.hminus_lmi), "hminus_band": [float(b) for b in cert.hminus_band],
+            "hminus_band": [float(b) for b in cert.hminus_band],
             "objective": _num(cert.objective), "signature_margin": _num(cert.signature_margin)}
+
+
+def _certificate_record(cert: Certificate) -> dict:
+    """What the design file stores: the summary plus the LMI value of the H- index."""
+    return {**certificate_summary(cert), "hminus_lmi": _num(cert.hminus_lmi)}
 
 
 def _certificates(design: Design, a: AgentDesign) -> tuple[Certificate, Certificate]:
@@ -372,14 +371,15 @@ def design_summary(design: Design) -> dict:
 
     ``signature_margin`` is null when it is infinite (the structure matrix has no
     off-signature entry, e.g. an agent with one neighbour); every other number
-    is finite. ``hminus_index`` is the grid value, ``hminus_lmi`` the GKYP one.
+    is finite. ``hminus_index`` is the grid value (the GKYP LMI value is in the
+    design file). ``baseline`` has the keys of the agent entry except ``gain``.
     """
     agents = []
     for a in design.agents:
         cert, base = _certificates(design, a)
-        entry = {"agent": a.model.agent, "neighbors": list(a.model.neighbors), **certificate_summary(cert),
-                 "gain": a.L.tolist(), "baseline": certificate_summary(base)}
-        agents.append(entry)
+        head = {"agent": a.model.agent, "neighbors": list(a.model.neighbors)}
+        agents.append({**head, **certificate_summary(cert), "gain": a.L.tolist(),
+                       "baseline": {**head, **certificate_summary(base)}})
     return {"scenario": design.spec.scenario, "agents": agents}
 
 
@@ -389,7 +389,7 @@ def design_to_dict(design: Design) -> dict:
         cert, base = _certificates(design, a)
         agents.append({"agent": a.model.agent, "neighbors": list(a.model.neighbors),
                        "gain": a.L.tolist(), "L0": a.L0.tolist(),
-                       "certificate": certificate_summary(cert), "baseline": certificate_summary(base)})
+                       "certificate": _certificate_record(cert), "baseline": _certificate_record(base)})
     return {"format": DESIGN_FORMAT, "scenario": design.spec.scenario,
             "spec": spec_to_dict(design.spec), "agents": agents}
 

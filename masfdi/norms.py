@@ -31,6 +31,7 @@ For a gain L of a :class:`~masfdi.relative.RelativeModel` the error dynamics (4)
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import cvxpy as cp
@@ -200,16 +201,63 @@ def affine_lmi(values: np.ndarray, at_zero: np.ndarray, x: cp.Expression) -> cp.
     return cp.reshape(F0.T.reshape(-1) + Fmat @ x, (k, k), order="F")
 
 
-def solve_status_ok(problem: cp.Problem) -> bool:
-    return problem.status == cp.OPTIMAL
+# One thread: faer's parallel factorisation is not guaranteed to be bit-reproducible.
+SOLVER_SETTINGS = ({"max_threads": 1}, {"max_threads": 1, "direct_solve_method": "qdldl"})
+
+
+def solve(problem: cp.Problem, accept_inaccurate: bool = False) -> str:
+    """Solve with Clarabel, retrying with the QDLDL factorisation unless the status is optimal."""
+    status = "solver_error"
+    for settings in SOLVER_SETTINGS:
+        try:
+            with warnings.catch_warnings():
+                # The status carries the same information; callers decide what to do with it.
+                warnings.simplefilter("ignore", UserWarning)
+                problem.solve(solver=cp.CLARABEL, **settings)
+            status = problem.status
+        except cp.error.SolverError:
+            status = "solver_error"
+        if status == cp.OPTIMAL or (accept_inaccurate and status == cp.OPTIMAL_INACCURATE):
+            break
+    return status
+
+
+def _verified_t(A, B, C, D, P, Q, t, omega_bar: float) -> float | None:
+    """Largest t' <= t with M(P, Q⁺, t') <= 0 (Q⁺ = Q projected on the PSD cone), or None.
+
+    Turns an inaccurate solver answer into a checked certificate: (P, Q⁺, t')
+    satisfy the GKYP inequality up to round-off (1e-11 relative), so √t' is a valid lower
+    bound of the H- index whatever the solver's status said.
+    """
+    lam, V = np.linalg.eigh(0.5 * (Q + Q.T))
+    Qp = (V * np.maximum(lam, 0.0)) @ V.T
+    P = 0.5 * (P + P.T)
+
+    # Exact null directions of M (e.g. states no fault reaches) sit at ±1e-16: allow round-off.
+    tol = 1e-11 * max(1.0, np.abs(gkyp_matrix(A, B, C, D, P, Qp, t, omega_bar)).max())
+
+    def lam_max(s):
+        return np.linalg.eigvalsh(gkyp_matrix(A, B, C, D, P, Qp, s, omega_bar)).max() - tol
+
+    if lam_max(0.0) > 0:
+        return None
+    if lam_max(t) <= 0:
+        return t
+    lo, hi = 0.0, t
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if lam_max(mid) <= 0 else (lo, mid)
+    return lo
 
 
 def hminus_lmi(model: RelativeModel, L: np.ndarray, omega_bar: float,
                return_multipliers: bool = False):
     """H- index over |ω| <= ω̄ from the GKYP analysis LMI: max β² s.t. M(P, Q, β²) <= 0, Q >= 0.
 
-    P is symmetric and sign-indefinite, Q >= 0. Raises :class:`CertificationError`
-    when Clarabel does not report an accurate optimum. With
+    P is symmetric and sign-indefinite, Q >= 0. An ``optimal_inaccurate`` answer
+    of Clarabel (after a retry with another factorisation) is accepted only if
+    its multipliers pass the check of :func:`_verified_t` and lose less than
+    0.1 % of β²; otherwise :class:`CertificationError`. With
     ``return_multipliers`` also returns (P, Q, β²) for the synthesis step.
     """
     A, B, C, D = hminus_system(closed_loop(model, L))
@@ -226,18 +274,21 @@ def hminus_lmi(model: RelativeModel, L: np.ndarray, omega_bar: float,
     M = affine_lmi(basis, at_zero, x)
     Qexpr = affine_lmi(S, np.zeros((n, n)), x[ns:2 * ns])
     problem = cp.Problem(cp.Maximize(x[-1]), [M << 0, Qexpr >> 0])
-    try:
-        problem.solve(solver=cp.CLARABEL)
-    except cp.error.SolverError as exc:
-        raise CertificationError(f"Clarabel failed on the GKYP analysis LMI: {exc}") from None
-    if not solve_status_ok(problem):
-        raise CertificationError(f"Clarabel reports {problem.status!r} on the GKYP analysis LMI")
-    beta2 = max(float(x.value[-1]), 0.0)
+    status = solve(problem, accept_inaccurate=True)
+    if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or x.value is None:
+        raise CertificationError(f"Clarabel reports {status!r} on the GKYP analysis LMI")
+    t = max(float(x.value[-1]), 0.0)
+    P = np.tensordot(x.value[:ns], S, axes=1)
+    Q = np.tensordot(x.value[ns:2 * ns], S, axes=1)
+    if status != cp.OPTIMAL:
+        checked = _verified_t(A, B, C, D, P, Q, t, omega_bar)
+        if checked is None or checked < (1 - 1e-3) * t:
+            raise CertificationError(f"Clarabel reports {status!r} on the GKYP analysis LMI "
+                                     "and its multipliers do not verify")
+        t = checked
     if return_multipliers:
-        P = np.tensordot(x.value[:ns], S, axes=1)
-        Q = np.tensordot(x.value[ns:2 * ns], S, axes=1)
-        return math.sqrt(beta2), (P, Q, beta2)
-    return math.sqrt(beta2)
+        return math.sqrt(t), (P, Q, t)
+    return math.sqrt(t)
 
 
 def dc_gain(model: RelativeModel, L: np.ndarray) -> np.ndarray:

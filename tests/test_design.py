@@ -133,10 +133,10 @@ def test_summary_json(designs):
     text = json.dumps(s, allow_nan=False)
     back = json.loads(text)
     assert back["scenario"] == "actuator"
-    keys = {"stable", "spectral_abscissa", "h2_norm", "hminus_index", "hminus_lmi", "hminus_band",
+    keys = {"agent", "neighbors", "stable", "spectral_abscissa", "h2_norm", "hminus_index", "hminus_band",
             "objective", "signature_margin"}
     for entry, a in zip(back["agents"], designs["actuator"].agents):
-        assert set(entry) == keys | {"agent", "neighbors", "gain", "baseline"}
+        assert set(entry) == keys | {"gain", "baseline"}
         assert set(entry["baseline"]) == keys
         assert entry["agent"] == a.model.agent and entry["neighbors"] == list(a.model.neighbors)
         assert np.array(entry["gain"]).shape == (a.model.n, a.model.nz)

@@ -127,3 +127,15 @@ def test_certificate_fields():
     assert c.objective == pytest.approx(3.0 * c.hminus_index - 2.0 * c.h2_norm)
     assert c.hminus_lmi == pytest.approx(c.hminus_index, rel=1e-3)
     assert norms.certify(m, L0, beta1=1, beta2=1, omega_bar=1, lmi=False).hminus_lmi is None
+
+
+def test_verification_of_inaccurate_multipliers():
+    m, L0 = _models("actuator")[0]
+    beta, (P, Q, t) = norms.hminus_lmi(m, L0, 1.0, return_multipliers=True)
+    A, B, C, D = norms.hminus_system(norms.closed_loop(m, L0))
+    checked = norms._verified_t(A, B, C, D, P, Q, t, 1.0)
+    assert checked is not None and checked <= t and checked == pytest.approx(t, rel=1e-6)
+    M = norms.gkyp_matrix(A, B, C, D, P, Q, checked, 1.0)
+    assert np.linalg.eigvalsh(M).max() <= 1e-10 * np.abs(M).max()
+    # Multipliers that do not certify anything are refused.
+    assert norms._verified_t(A, B, C, D, P, -Q - np.eye(len(Q)), t, 1.0) is None
