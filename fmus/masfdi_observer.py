@@ -58,9 +58,20 @@ class MasfdiObserver(Fmi2Slave):
         self.confirm_time = float(data["confirm_time"])
         self.xhat0 = [float(v) for v in data["xhat0"]]
 
-        self.y_in = {j: np.zeros(self.ny) for j in self.members}
-        self.u_in = {j: np.zeros(s) for j, s in zip(self.members, self.input_sizes)}
-        self.flags_in = {j: np.zeros((len(self.neighbor_members[j]) - 1) * self.ny) for j in self.neighbors}
+        # all inputs live in one flat buffer [y of the members | u of the members | flags of the neighbours];
+        # y_in[j], u_in[j], flags_in[j] are views into it (one finiteness check per step)
+        flag_sizes = [(len(self.neighbor_members[j]) - 1) * self.ny for j in self.neighbors]
+        ny_all, nu_all = len(self.members) * self.ny, sum(self.input_sizes)
+        self._in = np.zeros(ny_all + nu_all + sum(flag_sizes))
+        self._in_names = []
+        self._y_all = self._in[:ny_all].reshape(len(self.members), self.ny)
+        self._u_all = self._in[ny_all:ny_all + nu_all]
+        self._flags_all = self._in[ny_all + nu_all:]
+        self.y_in = {j: self._y_all[b] for b, j in enumerate(self.members)}
+        offsets = np.cumsum([0] + self.input_sizes)
+        self.u_in = {j: self._u_all[offsets[b]:offsets[b + 1]] for b, j in enumerate(self.members)}
+        offsets = np.cumsum([0] + flag_sizes)
+        self.flags_in = {j: self._flags_all[offsets[b]:offsets[b + 1]] for b, j in enumerate(self.neighbors)}
         self.xhat = np.array(self.xhat0)
         self.r = np.zeros(self.nz)
         self.J = np.zeros(self.nz)
@@ -129,6 +140,7 @@ class MasfdiObserver(Fmi2Slave):
             self.units[name] = unit
 
     def _input(self, name, store, k, description, discrete=False):
+        self._in_names.append(name)
         self.register_variable(Real(name, causality=Fmi2Causality.input, start=0.0, description=description,
                                     variability=Fmi2Variability.discrete if discrete else Fmi2Variability.continuous,
                                     getter=lambda s=store, k=k: s[k],
@@ -146,19 +158,16 @@ class MasfdiObserver(Fmi2Slave):
         return False
 
     def _check_inputs(self):
-        for prefix, stores in (("y", self.y_in), ("u", self.u_in), ("flags", self.flags_in)):
-            for j, store in stores.items():
-                for k in range(len(store)):
-                    if not math.isfinite(store[k]):
-                        return f"input {prefix}{j}[{k + 1}] is {store[k]!r} (NaN or infinite)"
+        if not np.isfinite(self._in).all():
+            k = int(np.flatnonzero(~np.isfinite(self._in))[0])
+            return f"input {self._in_names[k]} is {float(self._in[k])!r} (NaN or infinite)"
         if not math.isfinite(self.J_th):
             return f"J_th must be finite, got {self.J_th!r}"
         return None
 
     def z(self):
         """The relative measurements z_i = (y_i - y_j) stacked over the neighbours."""
-        own = self.y_in[self.agent]
-        return np.concatenate([own - self.y_in[j] for j in self.neighbors])
+        return (self._y_all[0] - self._y_all[1:]).ravel()
 
     # ------------------------------------------------------------------ FMI
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
@@ -186,10 +195,15 @@ class MasfdiObserver(Fmi2Slave):
         self.r, self.J, self.flag, self.decision = np.zeros(self.nz), np.zeros(self.nz), np.zeros(self.nz), 0
         self._h, self._k = None, 0
 
+    def terminate(self):
+        self._phase = "terminated"
+
     def do_step(self, current_time, step_size):
         try:
             if self._error is not None:
                 return self._fail(f"instance is in an error state ({self._error}); fmi2Reset it")
+            if self._phase == "terminated":
+                return self._fail("doStep called after fmi2Terminate")
             if self._phase != "running":
                 return self._fail("doStep called before exitInitializationMode")
             if not (math.isfinite(step_size) and step_size > 0):
@@ -216,15 +230,19 @@ class MasfdiObserver(Fmi2Slave):
             if problem:
                 return self._fail(problem)
             z = self.z()
-            u = np.concatenate([self.u_in[j] for j in self.members])
+            u = self._u_all
             r = z - self.C @ self.xhat
             J = self._rms.push(r)
             armed = t >= self.t_skip - 1e-9 * self._h
             flag = (J > self.J_th).astype(float) if armed else np.zeros(self.nz)
-            patterns = {self.agent: (self.members, masfdi_runtime.block_pattern(flag, self.ny))}
-            for j in self.neighbors:
-                patterns[j] = (self.neighbor_members[j], masfdi_runtime.block_pattern(self.flags_in[j], self.ny))
-            decision = int(self._confirmation.update(masfdi_runtime.decide(patterns)))
+            if (flag > 0.5).any() or (self._flags_all > 0.5).any():
+                patterns = {self.agent: (self.members, masfdi_runtime.block_pattern(flag, self.ny))}
+                for j in self.neighbors:
+                    patterns[j] = (self.neighbor_members[j], masfdi_runtime.block_pattern(self.flags_in[j], self.ny))
+                candidate = int(masfdi_runtime.decide(patterns))
+            else:
+                candidate = 0  # what decide() returns when no block has fired, without building the patterns
+            decision = int(self._confirmation.update(candidate))
             self.xhat = self._Phi @ self.xhat + self._Gamma @ np.concatenate([u, z])
             self.r, self.J, self.flag, self.decision = r, J, flag, decision
             self._k += 1

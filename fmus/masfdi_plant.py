@@ -145,7 +145,7 @@ class MasfdiPlant(Fmi2Slave):
         for name, store in (("u", self.u_in), ("f", self.f_in)) + ((("d", self.d_in),) if not self.internal_noise else ()):
             bad = [k + 1 for k in range(len(store)) if not math.isfinite(store[k])]
             if bad:
-                return f"input {name}[{bad[0]}] is {store[bad[0] - 1]!r} (NaN or infinite)"
+                return f"input {name}[{bad[0]}] is {float(store[bad[0] - 1])!r} (NaN or infinite)"
         return None
 
     # ------------------------------------------------------------------ FMI
@@ -172,11 +172,18 @@ class MasfdiPlant(Fmi2Slave):
             self._initialise()
         except ValueError as exc:
             self._fail(str(exc))
+        except Exception as exc:  # never let an exception become fmi2Fatal
+            self._fail(f"internal error in exitInitializationMode: {exc!r}")
+
+    def terminate(self):
+        self._phase = "terminated"
 
     def do_step(self, current_time, step_size):
         try:
             if self._error is not None:
                 return self._fail(f"instance is in an error state ({self._error}); fmi2Reset it")
+            if self._phase == "terminated":
+                return self._fail("doStep called after fmi2Terminate")
             if self._phase != "running":
                 return self._fail("doStep called before exitInitializationMode")
             if not (math.isfinite(step_size) and step_size > 0):

@@ -105,10 +105,15 @@ class MasfdiStimulus(Fmi2Slave):
         self._base, self._h, self._k = self._t0, None, 0
         self._evaluate(self._t0)
 
+    def terminate(self):
+        self._phase = "terminated"
+
     def do_step(self, current_time, step_size):
         try:
             if self._error is not None:
                 return self._fail(f"instance is in an error state ({self._error}); fmi2Reset it")
+            if self._phase == "terminated":
+                return self._fail("doStep called after fmi2Terminate")
             if self._phase != "running":
                 return self._fail("doStep called before exitInitializationMode")
             if not (math.isfinite(step_size) and step_size > 0):

@@ -464,3 +464,13 @@ def test_reset_restarts_from_the_parameters(built_network, open_slave):
     np.testing.assert_array_equal(y1, y2)
     np.testing.assert_array_equal(r1, r2)
     assert np.ptp(y1) > 0 and r1.max() > 0
+
+
+def test_do_step_after_terminate_gives_error(built_network, open_slave):
+    p = open_slave(built_network("actuator") / "agent4_plant.fmu").init()
+    p.fmu.doStep(0.0, 0.01)
+    p.fmu.terminate()
+    expect_error(p, lambda: p.fmu.doStep(0.01, 0.01), "after fmi2Terminate")
+    p.fmu.reset()
+    p.init()
+    p.fmu.doStep(0.0, 0.01)
