@@ -307,14 +307,15 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
 
 def write_csv(path, result: dict[str, np.ndarray]) -> Path:
     """Write a run as CSV: a ``time`` column and one column per ``instance.variable``,
-    every value with ``repr`` (exact round trip), like the fmpy master's ``csv_path``."""
+    every value as a float with ``repr`` (exact round trip), byte for byte the format of
+    the fmpy master's ``csv_path`` (which records Integer outputs as floats too)."""
     path = Path(path)
     names = [k for k in result if k != "time"]
     cols = [result["time"]] + [result[k] for k in names]
     with open(path, "w", newline="", encoding="utf-8") as handle:
         writer = csv.writer(handle)
         writer.writerow(["time", *names])
-        for row in zip(*(c.tolist() for c in cols)):
+        for row in zip(*(np.asarray(c, dtype=float).tolist() for c in cols)):
             writer.writerow([repr(v) for v in row])
     return path
 

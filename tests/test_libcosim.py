@@ -4,6 +4,7 @@ orchestrator in Jacobi mode (both scenarios)."""
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import json
 import math
 import re
@@ -149,8 +150,6 @@ def _signal_class(key: str) -> str | None:
 def _orchestrator_kwargs(run_network, stop: float, step: float, parameters: dict) -> dict:
     """The lead's run_network: Jacobi coupling, every communication point recorded.
     Adapts to the keyword names it has (coupling=/record_interval= or record_every=)."""
-    import inspect
-
     sig = inspect.signature(run_network).parameters
     kw = dict(stop_time=stop, step=step, parameters=parameters)
     if "coupling" in sig:
@@ -177,14 +176,18 @@ def paper_runs(request, tmp_path_factory):
     stop = min(STOP_EQUIV, float(net["stop_time"]))
     params = _run_parameters(design, spec, stop)
 
+    out = tmp_path_factory.mktemp(f"runs_{scenario}")
     t0 = time.perf_counter()
     lc = run_network_libcosim(net_dir, stop_time=stop, step=step, parameters=params,
-                              ssp_out=tmp_path_factory.mktemp(f"ssp_{scenario}") / "paper.ssp")
+                              ssp_out=out / "paper.ssp", csv_path=out / "libcosim.csv")
     t_lc = time.perf_counter() - t0
+    kw = _orchestrator_kwargs(master.run_network, stop, step, params)
+    if "csv_path" in inspect.signature(master.run_network).parameters:
+        kw["csv_path"] = out / "fmpy.csv"
     t0 = time.perf_counter()
-    orch = master.run_network(net_dir, **_orchestrator_kwargs(master.run_network, stop, step, params))
+    orch = master.run_network(net_dir, **kw)
     t_orch = time.perf_counter() - t0
-    return dict(scenario=scenario, lc=lc, orch=orch, step=step, stop=stop, t_lc=t_lc, t_orch=t_orch)
+    return dict(scenario=scenario, lc=lc, orch=orch, step=step, stop=stop, t_lc=t_lc, t_orch=t_orch, out=out)
 
 
 def _run_parameters(design, spec, stop: float) -> dict:
@@ -257,3 +260,10 @@ def test_libcosim_isolation_outcome_matches(paper_runs):
         assert np.array_equal(a, b), key
     # the faulty agent is named by somebody during the run (the first fault is before STOP_EQUIV)
     assert any(np.any(np.asarray(lc.signals[k]) != 0) for k in dec)
+
+
+def test_libcosim_csv_is_byte_identical(paper_runs):
+    fmpy_csv = paper_runs["out"] / "fmpy.csv"
+    if not fmpy_csv.exists():
+        pytest.skip("orchestrator.master.run_network has no csv_path")
+    assert (paper_runs["out"] / "libcosim.csv").read_bytes() == fmpy_csv.read_bytes()
