@@ -4,13 +4,17 @@ them per ``network.json``, step them, record every output.
 Coupling is Jacobi, the algorithm libcosim uses too: in step k every FMU
 advances [t_k, t_k + h) with the inputs that were on its connections at t_k;
 then every output is read and every connection transferred. So each
-connection carries exactly one communication step of delay, and because all
-outputs are read before any input is written, results do not depend on the
-order of components or connections. With the masfdi FMUs, whose outputs at
-t_k depend only on their state and the inputs held during the last step, a
-Jacobi step is the exact sampled-data system (see docs/architecture.md).
+connection carries one communication step of delay, and because all outputs
+are read before any input is written, results do not depend on the order of
+components or connections. With the masfdi FMUs, whose outputs at t_k depend
+only on their state and the inputs held during the last step, a Jacobi step
+is the exact sampled-data system (see docs/architecture.md).
 
-Time is ``t0 + k*h`` with an integer k, never an accumulated sum.
+Time is ``k*h`` with an integer k, never an accumulated sum.
+
+The stepping loop calls the FMI functions through the ctypes functions that
+fmpy loaded, with preallocated buffers, and checks each status itself: fmpy's
+Python wrappers cost more than the FMUs' own work at these model sizes.
 """
 from __future__ import annotations
 
@@ -19,28 +23,33 @@ import json
 import math
 import shutil
 import tempfile
-from ctypes import byref
+from ctypes import POINTER, byref, c_double, c_int, c_uint
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 from fmpy import extract, read_model_description
-from fmpy.fmi1 import calloc, free
+from fmpy.fmi1 import FMICallException, calloc, free
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+from fmpy.logging import addLoggerProxy
 
 NETWORK_FORMAT = "masfdi-network/1"
 STATUS = ("ok", "warning", "discard", "error", "fatal", "pending")
+_CSV_CHUNK = 500  # rows kept in memory before they are appended to the CSV file
 
 
 class CosimError(RuntimeError):
-    """An FMU failed during a run: which instance, at what time, with which status."""
+    """An FMU failed during a run: which instance, at what time, with which status.
+
+    ``results`` holds what was recorded before the failure.
+    """
 
     def __init__(self, instance: str, time: float, function: str, status: str, messages: list[str],
                  results: "Results | None" = None):
         self.instance, self.time, self.function, self.status = instance, time, function, status
-        self.results = results  # what was recorded before the failure
+        self.results = results
         said = f"; it said: {messages[-1]}" if messages else ""
         super().__init__(f"{instance}: {function} at t = {time:.6g} s returned {status}{said}")
 
@@ -53,8 +62,8 @@ class NetworkError(ValueError):
 class Results:
     """Recorded outputs: ``time[k]`` and ``signals["instance.variable"][k]``.
 
-    ``complete`` is False when the run stopped early (an FMU failed or the run
-    was interrupted); what was recorded until then is kept.
+    ``complete`` is False when the run stopped early (interrupted); what was
+    recorded until then is kept.
     """
 
     time: np.ndarray
@@ -66,24 +75,6 @@ class Results:
         return np.column_stack([self.signals[f"{instance}.{variable}[{m + 1}]"] for m in range(size)])
 
 
-@dataclass
-class _Port:
-    name: str
-    vr: int
-    type: str  # Real, Integer, Boolean
-    causality: str
-
-
-@dataclass
-class _Instance:
-    name: str
-    fmu: FMU2Slave
-    outputs: list[_Port]
-    inputs: dict[str, _Port]
-    variables: dict[str, _Port]
-    messages: list[str] = field(default_factory=list)
-
-
 def read_network(network_dir: str | Path) -> dict:
     path = Path(network_dir) / "network.json"
     try:
@@ -92,62 +83,161 @@ def read_network(network_dir: str | Path) -> dict:
         raise NetworkError(f"{path}: (file): no such file; build the FMUs first (masfdi build)") from None
     except (OSError, json.JSONDecodeError) as exc:
         raise NetworkError(f"{path}: (file): cannot be read: {exc}") from None
-    if network.get("format") != NETWORK_FORMAT:
-        raise NetworkError(f"{path}: format: expected {NETWORK_FORMAT!r}, got {network.get('format')!r}")
+    if not isinstance(network, dict) or network.get("format") != NETWORK_FORMAT:
+        raise NetworkError(f"{path}: format: expected {NETWORK_FORMAT!r}")
     for key in ("components", "connections", "step", "stop_time"):
         if key not in network:
             raise NetworkError(f"{path}: {key}: missing")
     return network
 
 
-class _Unpacked:
-    """FMUs extracted once per run into one temporary folder."""
-
-    def __init__(self):
-        self.root = Path(tempfile.mkdtemp(prefix="masfdi_run_"))
-        self._dirs: dict[Path, tuple[str, object]] = {}
-
-    def get(self, fmu: Path):
-        if fmu not in self._dirs:
-            target = self.root / fmu.stem
-            self._dirs[fmu] = (extract(str(fmu), unzipdir=str(target)), read_model_description(str(fmu)))
-        return self._dirs[fmu]
-
-    def close(self):
-        shutil.rmtree(self.root, ignore_errors=True)
+@dataclass
+class _Var:
+    name: str
+    vr: int
+    type: str       # Real, Integer, Boolean
+    causality: str
 
 
-def _ports(md) -> dict[str, _Port]:
-    return {v.name: _Port(v.name, v.valueReference, v.type, v.causality) for v in md.modelVariables}
+_TYPES = ("Real", "Integer", "Boolean")
 
 
-def _get(fmu: FMU2Slave, ports: list[_Port]) -> list[float]:
-    real = [p.vr for p in ports if p.type == "Real"]
-    ints = [p.vr for p in ports if p.type == "Integer"]
-    bools = [p.vr for p in ports if p.type == "Boolean"]
-    values = dict(zip(real, fmu.getReal(real))) if real else {}
-    if ints:
-        values.update(zip(ints, fmu.getInteger(ints)))
-    if bools:
-        values.update(zip(bools, fmu.getBoolean(bools)))
-    return [float(values[p.vr]) for p in ports]
+class _Instance:
+    """One FMU instance with its buffers for the hot loop."""
 
+    def __init__(self, name: str, fmu_path: Path, unzipdir: str, md):
+        self.name = name
+        self.messages: list[str] = []
+        self.variables = {v.name: _Var(v.name, v.valueReference, v.type, v.causality) for v in md.modelVariables}
+        # Outputs grouped by type; the record columns follow this order.
+        self.outputs = [v for t in _TYPES for v in self.variables.values()
+                        if v.causality == "output" and v.type == t]
+        self.inputs = {v.name: v for v in self.variables.values() if v.causality == "input"}
+        self.callbacks = _callbacks(self.messages)
+        self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir,
+                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
 
-def _set(fmu: FMU2Slave, ports: list[_Port], values: list[float]) -> None:
-    by_type: dict[str, tuple[list, list]] = {}
-    for p, v in zip(ports, values):
-        vrs, vals = by_type.setdefault(p.type, ([], []))
-        vrs.append(p.vr)
-        vals.append(v)
-    for kind, (vrs, vals) in by_type.items():
-        if kind == "Real":
-            fmu.setReal(vrs, vals)
-        elif kind == "Integer":
-            fmu.setInteger(vrs, [int(v) for v in vals])
-        elif kind == "Boolean":
-            fmu.setBoolean(vrs, [bool(v) for v in vals])
+    def bind(self, out_vector: np.ndarray, offset: int) -> int:
+        """Point the output buffers at ``out_vector[offset:...]``; return the next offset."""
+        f = self.fmu._functions
+        self.c = self.fmu.component
+        self.do_step = f["fmi2DoStep"]
+        self.reads = []
+        for t, getter, ctype in (("Real", "fmi2GetReal", c_double), ("Integer", "fmi2GetInteger", c_int),
+                                 ("Boolean", "fmi2GetBoolean", c_int)):
+            vrs = np.array([v.vr for v in self.outputs if v.type == t], dtype=np.uint32)
+            if not vrs.size:
+                continue
+            if t == "Real":
+                buf = out_vector[offset:offset + vrs.size]  # the FMU writes straight into the record vector
+            else:
+                buf = np.zeros(vrs.size, dtype=np.int32)
+            self.reads.append((getter, f[getter], vrs, vrs.ctypes.data_as(POINTER(c_uint)), vrs.size, buf,
+                               buf.ctypes.data_as(POINTER(ctype)), offset))
+            offset += vrs.size
+        return offset
+
+    def read(self, out_vector: np.ndarray) -> None:
+        for name, fn, _vrs, vr_ptr, n, buf, buf_ptr, offset in self.reads:
+            status = fn(self.c, vr_ptr, n, buf_ptr)
+            if status > 1:
+                raise FMICallException(name, status)
+            if buf.dtype != np.float64:
+                out_vector[offset:offset + n] = buf
+
+    def wire(self, ports: list[_Var], sources: list[int]) -> None:
+        f = self.fmu._functions
+        self.writes = []
+        for t, setter, ctype, dtype in (("Real", "fmi2SetReal", c_double, np.float64),
+                                        ("Integer", "fmi2SetInteger", c_int, np.int32),
+                                        ("Boolean", "fmi2SetBoolean", c_int, np.int32)):
+            pick = [k for k, p in enumerate(ports) if p.type == t]
+            if not pick:
+                continue
+            vrs = np.array([ports[k].vr for k in pick], dtype=np.uint32)
+            src = np.array([sources[k] for k in pick], dtype=np.intp)
+            buf = np.zeros(vrs.size, dtype=dtype)
+            self.writes.append((setter, f[setter], vrs, vrs.ctypes.data_as(POINTER(c_uint)), vrs.size, src, buf,
+                                buf.ctypes.data_as(POINTER(ctype))))
+
+    def write(self, out_vector: np.ndarray) -> None:
+        for name, fn, _vrs, vr_ptr, n, src, buf, buf_ptr in self.writes:
+            if buf.dtype == np.float64:
+                np.take(out_vector, src, out=buf)
+            else:
+                buf[:] = np.rint(out_vector[src])
+            status = fn(self.c, vr_ptr, n, buf_ptr)
+            if status > 1:
+                raise FMICallException(name, status)
+
+    def set_parameter(self, var: str, value) -> None:
+        v = self.variables.get(var)
+        if v is None:
+            raise NetworkError(f"parameters: {self.name} has no variable {var!r}")
+        if v.type == "Real":
+            self.fmu.setReal([v.vr], [float(value)])
+        elif v.type == "Integer":
+            self.fmu.setInteger([v.vr], [int(value)])
+        elif v.type == "Boolean":
+            self.fmu.setBoolean([v.vr], [bool(value)])
         else:
-            raise NetworkError(f"variable type {kind} cannot be set")
+            raise NetworkError(f"parameters: {self.name}.{var} has type {v.type}, which cannot be set")
+
+
+def _callbacks(messages: list[str]):
+    def log(component, instance, status, category, message):
+        text = message.decode("utf-8", "replace") if message else ""
+        messages.append(f"[{STATUS[status] if 0 <= status < 6 else status}] {text}")
+
+    callbacks = fmi2CallbackFunctions()
+    callbacks.logger = fmi2CallbackLoggerTYPE(log)
+    callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+    callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+    addLoggerProxy(byref(callbacks))
+    callbacks._log = log  # keep the Python callback alive as long as the FMU may call it
+    return callbacks
+
+
+class _Recorder:
+    """Rows in memory, appended to a CSV file in chunks so an interrupted run keeps them."""
+
+    def __init__(self, names: list[str], rows: int, csv_path: Path | None):
+        self.names = names
+        self.time = np.empty(rows)
+        self.data = np.empty((rows, len(names)))
+        self.count = 0
+        self.flushed = 0
+        self.handle = None
+        if csv_path is not None:
+            self.handle = open(csv_path, "w", newline="", encoding="utf-8")
+            self.writer = csv.writer(self.handle)
+            self.writer.writerow(["time", *names])
+
+    def add(self, t: float, row: np.ndarray) -> None:
+        self.time[self.count] = t
+        self.data[self.count] = row
+        self.count += 1
+        if self.handle is not None and self.count - self.flushed >= _CSV_CHUNK:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.handle is None:
+            return
+        for k in range(self.flushed, self.count):
+            self.writer.writerow([repr(float(self.time[k])), *map(repr, self.data[k].tolist())])
+        self.flushed = self.count
+        self.handle.flush()
+
+    def close(self) -> None:
+        self.flush()
+        if self.handle is not None:
+            self.handle.close()
+            self.handle = None
+
+    def results(self, complete: bool, error: str | None = None) -> Results:
+        n = self.count
+        return Results(self.time[:n].copy(), {name: self.data[:n, k].copy() for k, name in enumerate(self.names)},
+                       complete, error)
 
 
 def run_network(network_dir: str | Path, *, stop_time: float | None = None, step: float | None = None,
@@ -166,10 +256,18 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
     record_every
         Record every n-th communication point (1: all of them).
     csv_path
-        If given, rows are written as they are recorded (one column per
-        ``instance.variable``), so an interrupted run leaves what it had.
+        If given, one column per ``instance.variable``, rows appended as the
+        run goes, so an interrupted or failed run leaves what it had.
     progress
         Called as ``progress(t, stop_time)`` about a hundred times a run.
+
+    Raises
+    ------
+    NetworkError
+        network.json, a connection or a parameter does not match the FMUs.
+    CosimError
+        An FMU returned an error status; names the instance, the time and
+        the status, and carries the results recorded until then.
     """
     network_dir = Path(network_dir)
     network = read_network(network_dir)
@@ -177,149 +275,127 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
     stop = float(network["stop_time"] if stop_time is None else stop_time)
     if not (math.isfinite(h) and h > 0):
         raise NetworkError(f"step: must be a positive number of seconds, got {h}")
+    if not math.isfinite(stop):
+        raise NetworkError(f"stop_time: must be finite, got {stop}")
     steps = int(round(stop / h))
     if steps < 1:
         raise NetworkError(f"stop_time: {stop:g} s is shorter than one step ({h:g} s)")
+    if record_every < 1:
+        raise NetworkError(f"record_every: must be >= 1, got {record_every}")
     params: dict[str, dict] = {name: dict(values) for name, values in network.get("parameters", {}).items()}
     for name, values in (parameters or {}).items():
         params.setdefault(name, {}).update(values)
 
-    unpacked = _Unpacked()
+    workdir = Path(tempfile.mkdtemp(prefix="masfdi_run_"))
     instances: list[_Instance] = []
-    logger_refs = []
+    recorder: _Recorder | None = None
+    current: _Instance | None = None
     t = 0.0
-    current = None
-    writer, handle = None, None
-    rows: list[list[float]] = []
-    times: list[float] = []
-    names: list[str] = []
     try:
+        descriptions = {}
         for comp in network["components"]:
             fmu_path = network_dir / comp["fmu"]
             if not fmu_path.is_file():
                 raise NetworkError(f"{network_dir / 'network.json'}: components: FMU {comp['fmu']} of "
                                    f"{comp['name']} does not exist")
-            unzipdir, md = unpacked.get(fmu_path)
-            ports = _ports(md)
-            inst = _Instance(comp["name"], None, [p for p in ports.values() if p.causality == "output"],
-                             {p.name: p for p in ports.values() if p.causality == "input"}, ports)
-            callbacks, ref = _callbacks(inst.messages)
-            logger_refs.append(ref)
-            inst.fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir,
-                                 modelIdentifier=md.coSimulation.modelIdentifier, instanceName=comp["name"])
-            current = inst
-            inst.fmu.instantiate(callbacks=callbacks)
-            instances.append(inst)
+            if fmu_path not in descriptions:
+                unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem))
+                descriptions[fmu_path] = (unzipdir, read_model_description(str(fmu_path)))
+            current = _Instance(comp["name"], fmu_path, *descriptions[fmu_path])
+            current.fmu.instantiate(callbacks=current.callbacks)
+            instances.append(current)
         by_name = {inst.name: inst for inst in instances}
         unknown = sorted(set(params) - set(by_name))
         if unknown:
             raise NetworkError(f"parameters: no component named {unknown[0]!r}")
 
-        # Each connection: (source instance, source port) -> (target instance, target port).
-        wiring: dict[str, tuple[list[_Port], list[tuple[int, int]]]] = {}
-        sources = {inst.name: {p.name: k for k, p in enumerate(inst.outputs)} for inst in instances}
+        names = [f"{inst.name}.{v.name}" for inst in instances for v in inst.outputs]
+        out_vector = np.zeros(len(names))
+        offset = 0
+        column = {}
+        for inst in instances:
+            for v in inst.outputs:
+                column[(inst.name, v.name)] = offset + len([c for c in column if c[0] == inst.name])
+            offset = inst.bind(out_vector, offset)
+
+        wiring: dict[str, tuple[list[_Var], list[int]]] = {inst.name: ([], []) for inst in instances}
         for c in network["connections"]:
             (src, out), (dst, inp) = c["from"], c["to"]
             if src not in by_name or dst not in by_name:
                 raise NetworkError(f"connections: {src}.{out} -> {dst}.{inp} names an unknown component")
-            if out not in sources[src]:
+            if (src, out) not in column:
                 raise NetworkError(f"connections: {src} has no output {out!r}")
             if inp not in by_name[dst].inputs:
                 raise NetworkError(f"connections: {dst} has no input {inp!r}")
-            ports_, links = wiring.setdefault(dst, ([], []))
-            ports_.append(by_name[dst].inputs[inp])
-            links.append((instances.index(by_name[src]), sources[src][out]))
+            wiring[dst][0].append(by_name[dst].inputs[inp])
+            wiring[dst][1].append(column[(src, out)])
+        for inst in instances:
+            inst.wire(*wiring[inst.name])
 
         for inst in instances:
             current = inst
             for var, value in params.get(inst.name, {}).items():
-                if var not in inst.variables:
-                    raise NetworkError(f"parameters: {inst.name} has no variable {var!r}")
-                _set(inst.fmu, [inst.variables[var]], [value])
+                inst.set_parameter(var, value)
             inst.fmu.setupExperiment(startTime=0.0, stopTime=stop)
             inst.fmu.enterInitializationMode()
             inst.fmu.exitInitializationMode()
 
-        names = [f"{inst.name}.{p.name}" for inst in instances for p in inst.outputs]
-        if csv_path is not None:
-            handle = open(csv_path, "w", newline="", encoding="utf-8")
-            writer = csv.writer(handle)
-            writer.writerow(["time", *names])
+        recorder = _Recorder(names, steps // record_every + 2, Path(csv_path) if csv_path else None)
 
-        def read_all() -> list[list[float]]:
+        def exchange():
             nonlocal current
-            values = []
             for inst in instances:
                 current = inst
-                values.append(_get(inst.fmu, inst.outputs))
-            return values
+                inst.read(out_vector)
+            for inst in instances:
+                current = inst
+                inst.write(out_vector)
 
-        def transfer(outputs: list[list[float]]) -> None:
-            nonlocal current
-            for dst, (ports_, links) in wiring.items():
-                current = by_name[dst]
-                _set(current.fmu, ports_, [outputs[i][k] for i, k in links])
-
-        def record(k: int, outputs: list[list[float]]) -> None:
-            row = [v for vals in outputs for v in vals]
-            rows.append(row)
-            times.append(k * h)
-            if writer is not None:
-                writer.writerow([repr(k * h), *map(repr, row)])
-
-        outputs = read_all()
-        transfer(outputs)
-        record(0, outputs)
+        exchange()
+        recorder.add(0.0, out_vector)
         report_every = max(1, steps // 100)
         for k in range(steps):
             t = k * h
             for inst in instances:
                 current = inst
-                inst.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=h)
-            outputs = read_all()
-            transfer(outputs)
+                status = inst.do_step(inst.c, t, h, 1)
+                if status > 1:
+                    raise FMICallException("fmi2DoStep", status)
+            exchange()
             if (k + 1) % record_every == 0 or k + 1 == steps:
-                record(k + 1, outputs)
+                recorder.add((k + 1) * h, out_vector)
             if progress is not None and (k + 1) % report_every == 0:
                 progress((k + 1) * h, stop)
         for inst in instances:
             current = inst
             inst.fmu.terminate()
-        return _results(times, names, rows, complete=True)
+        recorder.close()
+        return recorder.results(complete=True)
     except KeyboardInterrupt:
-        return _results(times, names, rows, complete=False, error=f"interrupted at t = {t:.6g} s")
-    except Exception as exc:  # an FMI call failed: keep what was recorded, say who and when
-        from fmpy.fmi1 import FMICallException
-        if isinstance(exc, FMICallException) and current is not None:
-            partial = _results(times, names, rows, complete=False, error=str(exc))
-            raise CosimError(current.name, t, exc.function, STATUS[exc.status] if exc.status < 6 else str(exc.status),
-                             current.messages, partial) from None
-        raise
+        if recorder is None:
+            raise
+        recorder.close()
+        return recorder.results(complete=False, error=f"interrupted at t = {t:.6g} s")
+    except FMICallException as exc:
+        partial = None
+        if recorder is not None:
+            recorder.close()
+            partial = recorder.results(complete=False, error=str(exc))
+        status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
+        raise CosimError(current.name if current else "?", t, exc.function, status,
+                         current.messages if current else [], partial) from None
+    except Exception as exc:
+        if recorder is not None:
+            recorder.close()
+        if isinstance(exc, NetworkError) or current is None:
+            raise
+        raise CosimError(current.name, t, "instantiate/initialise", f"failure ({exc})", current.messages) from None
     finally:
-        if handle is not None:
-            handle.close()
+        if recorder is not None:
+            recorder.close()
         for inst in instances:
             try:
                 inst.fmu.freeInstance()
             except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly; the run is over anyway
                 pass
-        unpacked.close()
-
-
-def _results(times, names, rows, *, complete, error=None) -> Results:
-    data = np.array(rows, dtype=float).reshape(len(rows), len(names))
-    return Results(np.array(times), {n: data[:, k] for k, n in enumerate(names)}, complete, error)
-
-
-def _callbacks(messages: list[str]):
-    def log(component, instance, status, category, message):
-        text = message.decode("utf-8", "replace") if message else ""
-        messages.append(f"[{STATUS[status] if 0 <= status < 6 else status}] {text}")
-
-    callbacks = fmi2CallbackFunctions()
-    callbacks.logger = fmi2CallbackLoggerTYPE(log)
-    callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-    callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-    from fmpy.logging import addLoggerProxy
-    addLoggerProxy(byref(callbacks))
-    return callbacks, (callbacks, log)
+        shutil.rmtree(workdir, ignore_errors=True)
