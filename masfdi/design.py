@@ -27,7 +27,8 @@ feasible gain:
    margin stays >= τ = SIGNATURE_KEEP × baseline margin (and > 1 wherever the
    baseline's is). Otherwise the step is halved, then the trust region shrinks.
 
-So the design is never worse than L0 in the certified objective: at worst it is L0.
+So the design is never worse than L0 in the certified objective: at worst it is L0
+(also when the GKYP certificate of the improved gain cannot be obtained).
 """
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ import json
 import math
 import os
 import tempfile
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cvxpy as cp
@@ -53,10 +54,6 @@ SIGNATURE_KEEP = 0.9   # the designed signature margin stays >= this fraction of
 MAX_ITERATIONS = 8     # synthesis steps per agent
 TRUST_RADIUS = 0.5     # initial ||ΔL||_F per step, relative to max(||L0||_F, 1)
 STABILITY_MARGIN = 1e-3  # δ of the Lyapunov stability constraint (relative to X_s normalisation)
-
-
-class DesignError(RuntimeError):
-    """The design could not be carried out (wrapped into a SpecError by design_network)."""
 
 
 @dataclass(frozen=True)
@@ -266,12 +263,15 @@ def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS) -> Desig
         except (np.linalg.LinAlgError, ValueError) as exc:
             raise SpecError(spec.source, field, f"agent {i}: filter Riccati equation has no "
                                                 f"stabilising solution ({exc})") from None
+        kw = dict(beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar)
         try:
-            L = improve_gain(m, L0, beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar,
-                             max_iterations=max_iterations)
-            kw = dict(beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar)
+            L = improve_gain(m, L0, max_iterations=max_iterations, **kw)
             baseline = norms.certify(m, L0, **kw)
-            cert = baseline if L is L0 else norms.certify(m, L, **kw)
+            try:
+                cert = baseline if L is L0 else norms.certify(m, L, **kw)
+            except CertificationError:
+                # Without its LMI certificate the improved gain is not delivered; L0's is.
+                L, cert = L0, baseline
         except CertificationError as exc:
             raise SpecError(spec.source, field, f"agent {i}: {exc}") from None
         except np.linalg.LinAlgError as exc:
