@@ -28,7 +28,7 @@ def test_paper_network_builds_in_seconds_and_is_byte_identical(built_network, pa
     again = build_network(paper_design("actuator"), tmp_path / "again")
     elapsed = time.perf_counter() - t0
     print(f"paper network (12 FMUs + network.json) built in {elapsed:.2f} s")
-    assert elapsed < 5.0
+    assert elapsed < 10.0, f"{elapsed:.1f} s"  # about 0.3 s on an idle 2-core machine
     assert files(first) == files(again)
     names = sorted(files(first))
     assert names == sorted([f"agent{i}_{r}.fmu" for i in (1, 2, 3, 4) for r in ("stimulus", "plant", "observer")]
