@@ -113,8 +113,9 @@ def cmd_ssp(args) -> int:
 def _print_summary(report: dict) -> None:
     print(f"\n== scenario {report['scenario']} (engine {report['engine']}) ==")
     th = report["thresholds"]
-    print("thresholds J_th: " + ", ".join(f"agent {i}: {v:.4g}" for i, v in th.items()))
     cal = report["calibration"]
+    print(f"thresholds J_th = {cal['threshold_margin']:g} x sup of J over {len(cal['seeds'])} fault-free runs "
+          f"(t >= {cal['t_skip']:g} s): " + ", ".join(f"agent {i}: {v:.4g}" for i, v in th.items()))
     print(f"false alarms on {len(cal['validation_seeds'])} fault-free validation runs: "
           f"{100 * report['false_alarm_rate']:.1f}% of (run, agent) pairs")
     for ep in report["episodes"]:
@@ -128,8 +129,9 @@ def _print_summary(report: dict) -> None:
             det, iso = ep["detection_delay"][i], ep["isolation_delay"][i]
             print(f"  {i:>5}  {got:<36} {want:<28} {dec if dec is not None else '-':>5} "
                   f"{(f'{det:.2f} s' if det is not None else '-'):>14} {(f'{iso:.2f} s' if iso is not None else '-'):>14}")
-        if ep["differences_from_paper"]:
-            print("  differs from the paper in: " + "; ".join(ep["differences_from_paper"]))
+        for d in ep["differences_from_paper"]:
+            print(f"  unlike the paper, r_{d['agent']}{d['neighbor']} channel {d['channel']} "
+                  f"{'fired' if d['observed'] else 'stayed silent'}: {d['reason']}")
     outside = report["outside_episodes"]
     named = {i: v for i, v in outside["decision_time"].items() if v > 0}
     alarms = {i: v for i, v in outside["alarm_time"].items() if v > 0}
@@ -230,5 +232,22 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def console_main() -> None:
+    """Entry point of the ``masfdi`` command: ``main``, then a hard exit.
+
+    pythonfmu 0.7's export library tears down its Python state in C++ static
+    destructors after the interpreter has finalised, which now and then aborts
+    the process with a corrupted heap at exit (the work is done and written by
+    then; PythonFMU#228). A process that has loaded its FMUs therefore leaves
+    through os._exit once everything is flushed, so the exit code is the
+    command's and not that abort.
+    """
+    import os
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console_main()

@@ -53,16 +53,7 @@ class Episode:
     isolation_delay: dict[int, float | None]  # first time the agent named the right agent
     wrong_decision_time: dict[int, float]     # seconds an agent named someone else during the episode
 
-    def differences(self) -> list[str]:
-        """Channels whose flag differs from the expected pattern, as readable lines."""
-        out = []
-        for i, blocks in self.patterns.items():
-            for b, (got, want) in enumerate(zip(blocks, self.expected[i])):
-                for k, (g, w) in enumerate(zip(got, want)):
-                    if g != w:
-                        out.append(f"agent {i}, block {b + 1}, channel {k + 1}: {'fired' if g else 'silent'} "
-                                   f"(paper: {'fired' if w else 'silent'})")
-        return out
+    differences: list[dict] = field(default_factory=list)   # channels unlike the paper's, and why
 
 
 @dataclass
@@ -72,8 +63,39 @@ class Evaluation:
     outside_decision_time: dict[int, float] = field(default_factory=dict)  # s of naming anyone outside episodes
 
 
-def evaluate(results, spec: Spec, models: list[RelativeModel]) -> Evaluation:
-    """Fault patterns, decisions and delays of every fault episode of ``spec`` in one run."""
+def steady_state_effect(model: RelativeModel, L: np.ndarray, fault: Fault, nf: int) -> np.ndarray:
+    """|r_ss| per residual component for a constant fault: r_ss = T_rf(0) f, with
+    T_rf(0) = D̄_f - C̄ (A - L C̄)⁻¹ (B̄_f - L D̄_f). Zero if the faulty agent is not in the model."""
+    if fault.agent not in model.members:
+        return np.zeros(model.nz)
+    f = np.zeros(sum(model.fault_sizes))
+    f[model.fault_slice(fault.agent)] = fault.vector(nf)
+    A_L = model.A - L @ model.C
+    G0 = model.Df - model.C @ np.linalg.solve(A_L, model.Bf - L @ model.Df)
+    return np.abs(G0 @ f)
+
+
+def _explain(i: int, neighbor: int, channel: int, fired: bool, peak: float, effect: float, threshold: float) -> dict:
+    if fired:
+        why = (f"J peaked at {peak:.3g} > J_th = {threshold:.3g} although the fault's steady-state effect on "
+               f"this residual is {effect:.2g}: a noise peak during the episode, or the fault's transient "
+               f"spread through the observer")
+    elif effect < threshold:
+        why = (f"the fault's steady-state effect on this residual, |T_rf(0) f| = {effect:.2g}, is below "
+               f"J_th = {threshold:.3g} (J peaked at {peak:.3g})")
+    else:
+        why = f"J peaked at {peak:.3g}, just below J_th = {threshold:.3g} (steady-state effect {effect:.2g})"
+    return {"agent": i, "neighbor": neighbor, "channel": channel, "observed": int(fired), "paper": int(not fired),
+            "reason": why}
+
+
+def evaluate(results, spec: Spec, models: list[RelativeModel], gains: dict[int, np.ndarray],
+             thresholds: dict[int, float]) -> Evaluation:
+    """Fault patterns, decisions and delays of every fault episode of ``spec`` in one run.
+
+    ``gains`` are the observer gains by agent, used to explain channels whose
+    flag differs from the paper's pattern.
+    """
     t = results.time
     h = float(t[1] - t[0]) if len(t) > 1 else spec.simulation.step
     tail, t_skip = spec.evaluation.tail, spec.evaluation.t_skip
@@ -82,7 +104,8 @@ def evaluate(results, spec: Spec, models: list[RelativeModel]) -> Evaluation:
     for fault in spec.faults:
         span = (t >= fault.start) & (t < fault.stop + tail)
         in_any |= span
-        patterns, expected, decisions, det, iso, wrong = {}, {}, {}, {}, {}, {}
+        patterns, expected, decisions, det, iso, wrong, diffs = {}, {}, {}, {}, {}, {}, []
+        nf = spec.agent(fault.agent).nf
         for m in models:
             i = m.agent
             flags = _columns(results, i, "flag", m.nz)[span] > 0.5
@@ -98,7 +121,15 @@ def evaluate(results, spec: Spec, models: list[RelativeModel]) -> Evaluation:
             right = np.flatnonzero(named == fault.agent)
             iso[i] = round(float(t[span][right[0]] - fault.start), 10) if right.size else None
             wrong[i] = round(float(np.count_nonzero((named > 0) & (named != fault.agent)) * h), 10)
-        episodes.append(Episode(fault, patterns, expected, decisions, det, iso, wrong))
+            if patterns[i] != expected[i]:
+                peak = _columns(results, i, "J", m.nz)[span].max(axis=0)
+                effect = steady_state_effect(m, gains[i], fault, nf)
+                for c in range(m.nz):
+                    b, k = divmod(c, m.ny)
+                    if patterns[i][b][k] != expected[i][b][k]:
+                        diffs.append(_explain(i, m.neighbors[b], k + 1, bool(patterns[i][b][k]), float(peak[c]),
+                                              float(effect[c]), thresholds[i]))
+        episodes.append(Episode(fault, patterns, expected, decisions, det, iso, wrong, diffs))
     outside = ~in_any & (t >= t_skip)
     alarm_time, decision_time = {}, {}
     for m in models:

@@ -106,6 +106,7 @@ class Evaluation:
     t_skip: float = 5.0        # s, initial transient: no thresholds calibrated, no alarms raised before
     confirm_time: float = 0.2  # s, a new isolation decision must persist this long
     tail: float = 5.0          # s, after a fault stops, alarms still belong to it while J_r decays
+    threshold_margin: float = 1.2  # J_th = margin * sup over the calibration runs (1 = eq. 17 as printed)
 
 
 @dataclass(frozen=True)
@@ -294,11 +295,13 @@ def parse_spec(data: dict, source: str) -> Spec:
         raise dist_r.error("correlation_time", f"must be a whole multiple of simulation.step ({sim.step:g} s), "
                                                f"got {dist.correlation_time:g} s")
 
-    ev_r = _Reader(source, data.get("evaluation", {}), "evaluation", {"window", "t_skip", "confirm_time", "tail"})
+    ev_r = _Reader(source, data.get("evaluation", {}), "evaluation", {"window", "t_skip", "confirm_time", "tail",
+                                                                        "threshold_margin"})
     ev = Evaluation(window=ev_r.number("window", 1.0, positive=True),
                     t_skip=ev_r.number("t_skip", 5.0, nonnegative=True),
                     confirm_time=ev_r.number("confirm_time", 0.2, positive=True),
-                    tail=ev_r.number("tail", 5.0, nonnegative=True))
+                    tail=ev_r.number("tail", 5.0, nonnegative=True),
+                    threshold_margin=ev_r.number("threshold_margin", 1.2, positive=True))
     for key in ("window", "confirm_time"):
         ratio = getattr(ev, key) / sim.step
         if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):

@@ -8,7 +8,10 @@
 
 Threshold calibration and the false-alarm rate use fault-free co-simulations
 that differ only in the noise seed: seeds ``1000*seed + 1 .. 1000*seed + K``
-calibrate (J_th,i = sup over them of max_m J_r_i[m](t), t >= t_skip) and seeds
+calibrate (J_th,i = margin * sup over them of max_m J_r_i[m](t), t >= t_skip,
+margin = ``evaluation.threshold_margin``, 1.2 by default because a handful of
+runs under-estimates a sup: over 30 fault-free runs of the paper network the
+largest per-run sup was up to 1.15 times the largest of the first five) and seeds
 ``1000*seed + K + 1 .. 1000*seed + 2K`` measure the false-alarm rate. Those
 runs are made with the flags disabled (J_th = inf); a flag is exactly
 ``J > J_th`` once t >= t_skip, so the validation flags are recomputed from the
@@ -107,7 +110,8 @@ def false_alarms(runs, design: Design, thresholds: dict[int, float]) -> tuple[fl
     return sum(per_agent.values()) / (len(runs) * len(design.agents)), per_agent
 
 
-def report_dict(design: Design, thresholds: dict[int, float], fa_rate: float, fa_per_agent: dict[int, int],
+def report_dict(design: Design, thresholds: dict[int, float], sups: dict[int, float], fa_rate: float,
+                fa_per_agent: dict[int, int],
                 evaluation: Evaluation, seeds: tuple[list[int], list[int]], engine: str) -> dict:
     spec = design.spec
     episodes = []
@@ -116,7 +120,7 @@ def report_dict(design: Design, thresholds: dict[int, float], fa_rate: float, fa
             "fault_agent": ep.fault.agent, "kind": ep.fault.kind, "start": ep.fault.start, "stop": ep.fault.stop,
             "patterns": {str(i): p for i, p in ep.patterns.items()},
             "paper_patterns": {str(i): p for i, p in ep.expected.items()},
-            "differences_from_paper": ep.differences(),
+            "differences_from_paper": ep.differences,
             "decisions": {str(i): d for i, d in ep.decisions.items()},
             "detection_delay": {str(i): d for i, d in ep.detection_delay.items()},
             "isolation_delay": {str(i): d for i, d in ep.isolation_delay.items()},
@@ -129,6 +133,8 @@ def report_dict(design: Design, thresholds: dict[int, float], fa_rate: float, fa
         "false_alarm_rate": fa_rate,
         "false_alarm_runs": {str(i): n for i, n in fa_per_agent.items()},
         "calibration": {"seeds": seeds[0], "validation_seeds": seeds[1], "t_skip": spec.evaluation.t_skip,
+                        "sup_J": {str(i): sups[i] for i in spec.ids},
+                        "threshold_margin": spec.evaluation.threshold_margin,
                         "window": spec.evaluation.window, "fault_run_seed": spec.simulation.seed},
         "episodes": episodes,
         "outside_episodes": {"tail": spec.evaluation.tail,
@@ -185,14 +191,16 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
                            progress=(lambda n, total: progress(f"{scenario}: calibration", n / total))
                            if progress else None)
     models = [a.model for a in design.agents]
-    thresholds = calibrate(runs[:seeds], models, design.spec.evaluation.t_skip)
+    sups = calibrate(runs[:seeds], models, design.spec.evaluation.t_skip)
+    margin = design.spec.evaluation.threshold_margin
+    thresholds = {i: margin * v for i, v in sups.items()}
     fa_rate, fa_per_agent = false_alarms(runs[seeds:], design, thresholds)
 
     params = run_parameters(design, seed=design.spec.simulation.seed, thresholds=thresholds)
     results = _cosimulate(engine, network_dir, params, csv_path=out_dir / "results.csv",
                           progress=(lambda t, stop: progress(f"{scenario}: fault run", t / stop)) if progress else None)
-    evaluation = evaluate(results, design.spec, models)
-    report = report_dict(design, thresholds, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
+    evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
+    report = report_dict(design, thresholds, sups, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
     write_json(out_dir / "report.json", report)
     if plots:
         from .plots import plot_all

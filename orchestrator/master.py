@@ -19,6 +19,7 @@ Python wrappers cost more than the FMUs' own work at these model sizes.
 from __future__ import annotations
 
 import csv
+from collections import deque
 import json
 import math
 import shutil
@@ -46,7 +47,7 @@ class CosimError(RuntimeError):
     ``results`` holds what was recorded before the failure.
     """
 
-    def __init__(self, instance: str, time: float, function: str, status: str, messages: list[str],
+    def __init__(self, instance: str, time: float, function: str, status: str, messages,
                  results: "Results | None" = None):
         self.instance, self.time, self.function, self.status = instance, time, function, status
         self.results = results
@@ -107,7 +108,7 @@ class _Instance:
 
     def __init__(self, name: str, fmu_path: Path, unzipdir: str, md):
         self.name = name
-        self.messages: list[str] = []
+        self.messages: deque[str] = deque(maxlen=20)
         self.variables = {v.name: _Var(v.name, v.valueReference, v.type, v.causality) for v in md.modelVariables}
         # Outputs grouped by type; the record columns follow this order.
         self.outputs = [v for t in _TYPES for v in self.variables.values()
@@ -184,7 +185,7 @@ class _Instance:
             raise NetworkError(f"parameters: {self.name}.{var} has type {v.type}, which cannot be set")
 
 
-def _callbacks(messages: list[str]):
+def _callbacks(messages: deque):
     def log(component, instance, status, category, message):
         text = message.decode("utf-8", "replace") if message else ""
         messages.append(f"[{STATUS[status] if 0 <= status < 6 else status}] {text}")
@@ -302,7 +303,9 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
                 unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem))
                 descriptions[fmu_path] = (unzipdir, read_model_description(str(fmu_path)))
             current = _Instance(comp["name"], fmu_path, *descriptions[fmu_path])
-            current.fmu.instantiate(callbacks=current.callbacks)
+            current.fmu.instantiate(callbacks=current.callbacks, loggingOn=True)
+            # Only what explains a failure: pythonfmu forwards nothing unless logging is on.
+            current.fmu.setDebugLogging(True, ["logStatusWarning", "logStatusError", "logStatusFatal"])
             instances.append(current)
         by_name = {inst.name: inst for inst in instances}
         unknown = sorted(set(params) - set(by_name))
@@ -383,19 +386,22 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
             partial = recorder.results(complete=False, error=str(exc))
         status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
         raise CosimError(current.name if current else "?", t, exc.function, status,
-                         current.messages if current else [], partial) from None
+                         list(current.messages) if current else [], partial) from None
     except Exception as exc:
         if recorder is not None:
             recorder.close()
         if isinstance(exc, NetworkError) or current is None:
             raise
-        raise CosimError(current.name, t, "instantiate/initialise", f"failure ({exc})", current.messages) from None
+        raise CosimError(current.name, t, "instantiate/initialise", f"failure ({exc})", list(current.messages)) from None
     finally:
         if recorder is not None:
             recorder.close()
         for inst in instances:
+            # fmi2FreeInstance, but no dlclose of the FMU's library: unloading pythonfmu's
+            # export library inside a Python host corrupts the heap now and then
+            # (PythonFMU#228, FMPy#147 suggests the same workaround).
             try:
-                inst.fmu.freeInstance()
+                inst.fmu.fmi2FreeInstance(inst.fmu.component)
             except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly; the run is over anyway
                 pass
         shutil.rmtree(workdir, ignore_errors=True)

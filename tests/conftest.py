@@ -17,6 +17,25 @@ if str(ROOT) not in sys.path:  # plain `pytest` from anywhere: make the repo's p
     sys.path.insert(0, str(ROOT))
 
 
+_EXIT_STATUS = {}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT_STATUS["code"] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """Leave without native teardown once pytest has reported (see masfdi.cli.console_main):
+    pythonfmu's export library can abort the process in its static destructors at exit,
+    which would turn a green run red after the summary."""
+    import os
+    if "code" in _EXIT_STATUS:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT_STATUS["code"])
+
+
 @pytest.fixture(scope="session")
 def paper_design():
     from masfdi.design import design_network

@@ -1,0 +1,118 @@
+"""Wall time of the paper co-simulation through the FMUs against in-process numpy.
+
+    python benchmarks/cosim_throughput.py [--scenario actuator] [--repeat 3] [--stop 80]
+
+Rows (all the same network, the same exact discretisation, the same step and
+seed, thresholds set, every output recorded each step):
+
+* numpy floor: the per-step arithmetic of every plant and observer in one
+  Python loop, nothing recorded; what any Python implementation has to pay;
+* numpy reference: ``masfdi.simulate.simulate``, which also records every
+  signal and makes the isolation decisions;
+* fmpy master: the FMUs through ``orchestrator.master.run_network``;
+* libcosim: the same FMUs through libcosim (if libcosimpy is installed).
+
+Ratios are against the floor, all measured in this one run (the machines are
+noisy); the best of ``--repeat`` runs is reported.
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from masfdi.design import design_network
+from masfdi.runtime import BandLimitedNoise, WindowedRMS, steps_per, zoh
+from masfdi.simulate import simulate
+from masfdi.spec import default_spec
+from masfdi.workflow import run_parameters
+
+
+def numpy_floor(design, stop: float, seed: int) -> None:
+    spec = design.spec
+    h = spec.simulation.step
+    per_sample = steps_per(spec.disturbance.correlation_time, h, "correlation time")
+    window = steps_per(spec.evaluation.window, h, "window")
+    plants, observers = [], []
+    for a in spec.agents:
+        Phi, Gam = zoh(a.A, np.hstack([a.B, a.Bf, a.Bd]), h)
+        plants.append((a, Phi, Gam, BandLimitedNoise(spec.disturbance.power, spec.disturbance.correlation_time,
+                                                     seed, a.id, a.nd)))
+    for ad in design.agents:
+        m = ad.model
+        Phi, Gam = zoh(m.A - ad.L @ m.C, np.hstack([m.Bu, ad.L]), h)
+        observers.append((m, Phi, Gam, WindowedRMS(window, m.nz)))
+    index = {a.id: k for k, a in enumerate(spec.agents)}
+    x = [a.x0.copy() for a in spec.agents]
+    y = [a.C @ a.x0 for a in spec.agents]
+    xhat = [np.zeros(m.n) for m, *_ in observers]
+    zero_f = [np.zeros(a.nf) for a in spec.agents]
+    for k in range(int(round(stop / h))):
+        y_next = []
+        for p, (a, Phi, Gam, noise) in enumerate(plants):
+            d = noise.sample(k // per_sample)
+            x[p] = Phi @ x[p] + Gam @ np.concatenate([a.u, zero_f[p], d])
+            y_next.append(a.C @ x[p] + a.Dd @ d)
+        for o, (m, Phi, Gam, rms) in enumerate(observers):
+            z = np.concatenate([y[index[m.agent]] - y[index[j]] for j in m.neighbors])
+            rms.push(z - m.C @ xhat[o])
+            u = np.concatenate([spec.agents[index[j]].u for j in m.members])
+            xhat[o] = Phi @ xhat[o] + Gam @ np.concatenate([u, z])
+        y = y_next
+
+
+def best_of(repeat: int, fn) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", default="actuator", choices=("actuator", "sensor"))
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--stop", type=float, default=80.0)
+    args = p.parse_args(argv)
+
+    from build_fmus.builder import build_network
+    from orchestrator.master import run_network
+
+    design = design_network(default_spec().for_scenario(args.scenario))
+    seed = design.spec.simulation.seed
+    thresholds = {i: 0.1 for i in design.spec.ids}
+    params = run_parameters(design, seed=seed, thresholds=thresholds)
+    steps = int(round(args.stop / design.spec.simulation.step))
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="masfdi_bench_") as tmp:
+        network_dir = build_network(design, Path(tmp) / "fmus")
+        rows.append(("numpy floor (arithmetic only)", best_of(args.repeat, lambda: numpy_floor(design, args.stop, seed))))
+        rows.append(("numpy reference (masfdi.simulate)",
+                     best_of(args.repeat, lambda: simulate(design, thresholds=thresholds, seed=seed,
+                                                            stop_time=args.stop))))
+        rows.append(("FMUs, fmpy master (Jacobi)",
+                     best_of(args.repeat, lambda: run_network(network_dir, stop_time=args.stop, parameters=params))))
+        try:
+            from orchestrator.libcosim_engine import run_network_libcosim
+            rows.append(("FMUs, libcosim (Jacobi)",
+                         best_of(args.repeat, lambda: run_network_libcosim(network_dir, stop_time=args.stop,
+                                                                           parameters=params))))
+        except ImportError:
+            pass
+    floor = rows[0][1]
+    n_fmus = 3 * len(design.agents)
+    print(f"paper network, {args.scenario} scenario: {len(design.agents)} agents, {n_fmus} FMUs, "
+          f"{steps} steps of {design.spec.simulation.step:g} s, best of {args.repeat}\n")
+    print("| engine | wall time [s] | per step [us] | ratio to floor |")
+    print("|---|---:|---:|---:|")
+    for name, t in rows:
+        print(f"| {name} | {t:.2f} | {1e6 * t / steps:.0f} | {t / floor:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,113 @@
+"""The fmpy master: wiring, Jacobi semantics against the numpy reference, recording, failures."""
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from masfdi.simulate import simulate
+from masfdi.workflow import run_parameters
+from orchestrator.master import CosimError, NetworkError, run_network
+
+
+def test_master_equals_numpy_reference_of_the_same_sampled_network(built_network, paper_design):
+    """Jacobi coupling of the FMUs is the exact sampled-data system the reference computes."""
+    design = paper_design("sensor")
+    thresholds = {1: 0.1, 2: 0.11, 3: 0.11, 4: 0.075}
+    params = run_parameters(design, seed=7, thresholds=thresholds)
+    res = run_network(built_network("sensor"), stop_time=22.0, parameters=params)
+    ref = simulate(design, thresholds=thresholds, seed=7, stop_time=22.0)
+    np.testing.assert_array_equal(res.time, ref.time)
+    for name, values in ref.signals.items():
+        assert name in res.signals, name
+        np.testing.assert_allclose(res.signals[name], values, rtol=0, atol=1e-10, err_msg=name)
+    # The fault of agent 1 starts at 10 s: the observers flag it and agree on who it is.
+    at_15s = int(np.searchsorted(res.time, 15.0))
+    assert [res.signals[f"agent{i}_observer.decision"][at_15s] for i in (1, 2, 3, 4)] == [1, 1, 1, 1]
+
+
+def test_csv_has_one_column_per_output_and_round_trips(built_network, tmp_path):
+    path = tmp_path / "results.csv"
+    res = run_network(built_network("actuator"), stop_time=1.0, csv_path=path)
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0][0] == "time" and rows[0][1:] == list(res.signals)
+    assert "agent4_observer.J[2]" in rows[0] and "agent3_plant.x[4]" in rows[0]
+    assert len(rows) == len(res.time) + 1 == 101 + 1
+    col = rows[0].index("agent2_plant.y[1]")
+    assert [float(r[col]) for r in rows[1:]] == res.signals["agent2_plant.y[1]"].tolist()  # repr is exact
+
+
+def test_results_do_not_depend_on_the_order_of_components_or_connections(built_network, tmp_path):
+    net = tmp_path / "net"
+    shutil.copytree(built_network("actuator"), net)
+    original = run_network(net, stop_time=2.0)
+    spec = json.loads((net / "network.json").read_text())
+    spec["components"].reverse()
+    spec["connections"].reverse()
+    (net / "network.json").write_text(json.dumps(spec))
+    shuffled = run_network(net, stop_time=2.0)
+    for name, values in original.signals.items():
+        np.testing.assert_array_equal(shuffled.signals[name], values, err_msg=name)
+
+
+FAILING_SLAVE = """
+from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Real
+from pythonfmu.enums import Fmi2Status
+
+
+class MasfdiTestFailing(Fmi2Slave):
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.y = 0.0
+        self.register_variable(Real("y", causality=Fmi2Causality.output, variability=Fmi2Variability.continuous,
+                                    initial=Fmi2Initial.exact, description="time"))
+
+    def do_step(self, current_time, step_size):
+        if current_time >= 0.5 - 1e-9:
+            self.log("sensor saturated", Fmi2Status.error, "logStatusError")
+            return False
+        self.y = current_time + step_size
+        return True
+"""
+
+
+def test_fmu_failure_names_instance_time_status_and_keeps_results(built_network, tmp_path):
+    from pythonfmu.builder import FmuBuilder
+    script = tmp_path / "masfdi_test_failing.py"
+    script.write_text(FAILING_SLAVE)
+    net = tmp_path / "net"
+    shutil.copytree(built_network("actuator"), net)
+    FmuBuilder.build_FMU(script, dest=net / "failing.fmu")
+    spec = json.loads((net / "network.json").read_text())
+    spec["components"].append({"name": "watchdog", "fmu": "failing.fmu", "role": "test", "agent": 0})
+    (net / "network.json").write_text(json.dumps(spec))
+    path = tmp_path / "partial.csv"
+    with pytest.raises(CosimError) as err:
+        run_network(net, stop_time=2.0, csv_path=path)
+    e = err.value
+    assert (e.instance, e.function, e.status) == ("watchdog", "fmi2DoStep", "discard")
+    assert e.time == pytest.approx(0.5)
+    assert "sensor saturated" in str(e) and "watchdog" in str(e) and "0.5" in str(e)
+    assert e.results is not None and not e.results.complete
+    assert e.results.time[-1] == pytest.approx(0.5)  # everything up to the failure is kept ...
+    assert len(path.read_text().splitlines()) == len(e.results.time) + 1  # ... in memory and on disk
+
+
+def test_bad_network_inputs(built_network, tmp_path):
+    with pytest.raises(NetworkError, match="network.json: \\(file\\): no such file"):
+        run_network(tmp_path)
+    net = tmp_path / "net"
+    shutil.copytree(built_network("actuator"), net)
+    with pytest.raises(NetworkError, match="no component named 'agent9_plant'"):
+        run_network(net, stop_time=0.1, parameters={"agent9_plant": {"noise_seed": 1}})
+    with pytest.raises(NetworkError, match="agent1_plant has no variable 'gain'"):
+        run_network(net, stop_time=0.1, parameters={"agent1_plant": {"gain": 1}})
+    with pytest.raises(NetworkError, match="step: must be a positive"):
+        run_network(net, step=0.0)
+    spec = json.loads((net / "network.json").read_text())
+    spec["connections"][0]["to"][1] = "nope[1]"
+    (net / "network.json").write_text(json.dumps(spec))
+    with pytest.raises(NetworkError, match="has no input 'nope\\[1\\]'"):
+        run_network(net, stop_time=0.1)
