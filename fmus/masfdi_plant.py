@@ -148,6 +148,41 @@ class MasfdiPlant(Fmi2Slave):
                 return f"input {name}[{bad[0]}] is {float(store[bad[0] - 1])!r} (NaN or infinite)"
         return None
 
+    # ------------------------------------------------------------------ guarded accessors
+    # A Python exception in a pythonfmu 0.7 callback is fmi2Fatal and, worse, the wrapper then releases the
+    # slave objects twice (handle_py_exception and the destructor both run cleanPyObject), which corrupts the
+    # host interpreter. So a bad value reference or type is logged as an error instead of raised.
+    def _guard(self, what, call, *args, fallback=None):
+        try:
+            return call(*args)
+        except Exception as exc:
+            self._fail(f"{what}: {exc!r}")
+            return None if fallback is None else [fallback] * len(args[0])
+
+    def get_real(self, vrs):
+        return self._guard("fmi2GetReal", super().get_real, vrs, fallback=float("nan"))
+
+    def get_integer(self, vrs):
+        return self._guard("fmi2GetInteger", super().get_integer, vrs, fallback=0)
+
+    def get_boolean(self, vrs):
+        return self._guard("fmi2GetBoolean", super().get_boolean, vrs, fallback=False)
+
+    def get_string(self, vrs):
+        return self._guard("fmi2GetString", super().get_string, vrs, fallback="")
+
+    def set_real(self, vrs, values):
+        self._guard("fmi2SetReal", super().set_real, vrs, values)
+
+    def set_integer(self, vrs, values):
+        self._guard("fmi2SetInteger", super().set_integer, vrs, values)
+
+    def set_boolean(self, vrs, values):
+        self._guard("fmi2SetBoolean", super().set_boolean, vrs, values)
+
+    def set_string(self, vrs, values):
+        self._guard("fmi2SetString", super().set_string, vrs, values)
+
     # ------------------------------------------------------------------ FMI
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self._t0 = float(start_time)

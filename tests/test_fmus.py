@@ -474,3 +474,17 @@ def test_do_step_after_terminate_gives_error(built_network, open_slave):
     p.fmu.reset()
     p.init()
     p.fmu.doStep(0.0, 0.01)
+
+
+def test_bad_value_reference_or_type_is_an_error_not_a_fatal(built_network, open_slave):
+    """A raising pythonfmu slave is fmi2Fatal and corrupts the host (pythonfmu 0.7 releases the slave twice),
+    so the FMUs turn a wrong value reference or type into a logged error and a failing next doStep."""
+    net = built_network("actuator")
+    p = open_slave(net / "agent1_plant.fmu").init()
+    p.fmu.setInteger([p.vr["u[1]"]], [3])  # an Integer setter on a Real variable
+    assert math.isnan(p.fmu.getReal([99999])[0])  # an unknown value reference
+    assert "fmi2SetInteger" in " ".join(p.errors())
+    expect_error(p, lambda: p.fmu.doStep(0.0, 0.01), "error state")
+    o = open_slave(net / "agent1_observer.fmu").init()
+    o.fmu.getBoolean([o.vr["decision"]])
+    expect_error(o, lambda: o.fmu.doStep(0.0, 0.01), "fmi2GetBoolean")
