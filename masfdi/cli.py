@@ -96,15 +96,28 @@ def cmd_build(args) -> int:
     return 0
 
 
+def _thresholds_from(report_path: str, scenario: str) -> dict[int, float]:
+    from .workflow import read_report
+    try:
+        data = read_report(report_path)
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{report_path}: (file): cannot be read as a report: {exc}") from None
+    for report in data if isinstance(data, list) else [data]:
+        if isinstance(report, dict) and report.get("scenario") == scenario:
+            return {int(i): float(v) for i, v in report["thresholds"].items()}
+    raise UserError(f"{report_path}: scenario: no report for scenario {scenario!r}")
+
+
 def cmd_ssp(args) -> int:
     import tempfile
     from build_fmus.builder import build_network
     from build_fmus.ssp import export_ssp
     design = _design_for(args)
+    thresholds = _thresholds_from(args.thresholds_from, design.spec.scenario) if args.thresholds_from else None
     with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
-        network_dir = build_network(design, Path(tmp) / "fmus")
+        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds)
         path = export_ssp(Path(network_dir), Path(args.out))
-    print(f"wrote {path}")
+    print(f"wrote {path}" + (" with the thresholds of " + args.thresholds_from if thresholds else ""))
     return 0
 
 
@@ -157,7 +170,8 @@ def cmd_run(args) -> int:
         from .workflow import combine_results, write_json
         write_json(out / "report.json", reports)
         combine_results([out / sc / "results.csv" for sc in scenarios], scenarios, out / "results.csv")
-    print(f"\nwrote {out / 'report.json'}, {out / 'results.csv'} and plots in {time.monotonic() - started:.1f} s")
+    print(f"\nwrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and the "
+          f"SSP archive of each scenario in {time.monotonic() - started:.1f} s")
     return 0
 
 
@@ -205,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_arg(q)
     q.add_argument("--design", help="use a saved design file instead of designing")
     q.add_argument("--out", required=True, help="the .ssp file to write")
+    q.add_argument("--thresholds-from", metavar="REPORT", help="bind the thresholds calibrated in a report.json")
     q.set_defaults(func=cmd_ssp)
     return p
 
@@ -243,9 +258,12 @@ def console_main() -> None:
     command's and not that abort.
     """
     import os
-    code = main()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    try:
+        code = main()
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except BrokenPipeError:  # e.g. `masfdi build ... | head`: the reader has gone, nothing to say
+        code = 0
     os._exit(code)
 
 

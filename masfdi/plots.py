@@ -40,10 +40,17 @@ def plot_evaluations(design: Design, results, thresholds: dict[int, float], path
                         label=f"J r{m.agent}{j}[{k + 1}]")
         ax.axhline(thresholds[m.agent], color="k", ls="--", lw=1, label="J_th")
         _shade_faults(ax, design)
+        # The initial transient (x̂0 = 0 while x0 != 0) would set the scale; it is excluded from
+        # calibration and alarms anyway, so the axis shows what comes after t_skip.
+        t_skip = design.spec.evaluation.t_skip
+        after = results.time >= t_skip
+        peak = max(float(results.block(f"agent{m.agent}_observer", "J", m.nz)[after].max()), thresholds[m.agent])
+        ax.set_ylim(0, 1.15 * peak)
+        ax.axvspan(0, t_skip, color="0.85", lw=0)
         ax.set_ylabel(f"agent {m.agent}")
         ax.legend(fontsize=6, ncol=4, loc="upper right")
     axes[-1, 0].set_xlabel("time [s]")
-    fig.suptitle(f"Residual evaluation, {design.spec.scenario} faults (shaded: fault intervals)")
+    fig.suptitle(f"Residual evaluation J_r, {design.spec.scenario} faults (red: fault intervals, grey: t < t_skip)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

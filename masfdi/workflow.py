@@ -200,6 +200,8 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
     results = _cosimulate(engine, network_dir, params, csv_path=out_dir / "results.csv",
                           progress=(lambda t, stop: progress(f"{scenario}: fault run", t / stop)) if progress else None)
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
+    from build_fmus.ssp import export_ssp
+    export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
     report = report_dict(design, thresholds, sups, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
     write_json(out_dir / "report.json", report)
     if plots:
