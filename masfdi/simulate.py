@@ -9,24 +9,11 @@ Signals are named like the co-simulation's records, ``agent1_observer.J[2]``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from .design import Design
+from .results import Results
 from .runtime import BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, steps_per, zoh
-
-
-@dataclass
-class Results:
-    """Sampled signals: ``time[k]`` and ``signals[name][k]``."""
-
-    time: np.ndarray
-    signals: dict[str, np.ndarray]
-
-    def block(self, instance: str, variable: str, size: int) -> np.ndarray:
-        """Columns ``instance.variable[1..size]`` as a (len(time), size) array."""
-        return np.column_stack([self.signals[f"{instance}.{variable}[{m + 1}]"] for m in range(size)])
 
 
 def stimulus(design: Design, agent_id: int, t: float) -> tuple[np.ndarray, np.ndarray]:

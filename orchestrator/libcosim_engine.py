@@ -22,13 +22,13 @@ from __future__ import annotations
 import csv
 import ctypes
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
 
 from build_fmus.ssp import SSPError, check_ssp, merge_parameters
+from masfdi.results import Results
 
 _NS = 1_000_000_000
 
@@ -37,18 +37,8 @@ class LibcosimError(RuntimeError):
     """libcosim could not load or run a system; the message names what failed."""
 
 
-@dataclass
-class LibcosimResults:
-    """What :func:`run_network_libcosim` returns: the same shape as the fmpy master's
-    ``orchestrator.master.Results`` (``time[k]``, ``signals["instance.variable"][k]``)."""
-
-    time: np.ndarray
-    signals: dict[str, np.ndarray]
-    complete: bool = True
-    error: str | None = None
-
-    def block(self, instance: str, variable: str, size: int) -> np.ndarray:
-        return np.column_stack([self.signals[f"{instance}.{variable}[{m + 1}]"] for m in range(size)])
+# The same results object as the fmpy master's.
+LibcosimResults = Results
 
 
 def _lib():

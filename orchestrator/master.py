@@ -25,7 +25,7 @@ import math
 import shutil
 import tempfile
 from ctypes import POINTER, byref, c_double, c_int, c_uint
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -35,6 +35,8 @@ from fmpy.fmi1 import FMICallException, calloc, free
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
 from fmpy.logging import addLoggerProxy
+
+from masfdi.results import Results
 
 NETWORK_FORMAT = "masfdi-network/1"
 STATUS = ("ok", "warning", "discard", "error", "fatal", "pending")
@@ -57,23 +59,6 @@ class CosimError(RuntimeError):
 
 class NetworkError(ValueError):
     """network.json is missing or inconsistent with its FMUs."""
-
-
-@dataclass
-class Results:
-    """Recorded outputs: ``time[k]`` and ``signals["instance.variable"][k]``.
-
-    ``complete`` is False when the run stopped early (interrupted); what was
-    recorded until then is kept.
-    """
-
-    time: np.ndarray
-    signals: dict[str, np.ndarray]
-    complete: bool = True
-    error: str | None = None
-
-    def block(self, instance: str, variable: str, size: int) -> np.ndarray:
-        return np.column_stack([self.signals[f"{instance}.{variable}[{m + 1}]"] for m in range(size)])
 
 
 def read_network(network_dir: str | Path) -> dict:

@@ -121,15 +121,15 @@ def test_bad_requests_give_clear_errors(toy_ssp, tmp_path):
 
 
 def test_model_error_names_the_failing_slave(toy_ssp):
-    # the toy gain raises when its input is exactly 13: drop the connection and give the
-    # unconnected input that start value
+    # the toy gain fails its step (fmi2Discard) when its input is exactly 13: drop the
+    # connection and give the unconnected input that start value
     bad = toy_ssp.with_name("raise.ssp")
     helpers.rewrite_archive(toy_ssp, bad, replace=lambda s: re.sub(
         r"\s*<ssd:Connections>.*?</ssd:Connections>", "", s, flags=re.S))
     with pytest.raises(LibcosimError) as err:
         run_libcosim(bad, step=0.01, stop=0.1, parameters={"toy_gain": {"u": 13.0}})
     msg = str(err.value)
-    assert "raise.ssp" in msg and "toy_gain: Model error" in msg and "toy gain: u == 13" in msg and "t = 0 s" in msg
+    assert "raise.ssp" in msg and "toy_gain: Step not complete" in msg and "t = 0 s" in msg
 
 
 # --------------------------------------------------------------------------- paper network

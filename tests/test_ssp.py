@@ -43,7 +43,7 @@ class SspToySource(Fmi2Slave):
 
 TOY_GAIN = '''
 from pythonfmu import Fmi2Slave, Fmi2Causality, Fmi2Variability, Real, Integer, Boolean
-from pythonfmu.enums import Fmi2Initial
+from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
 
 class SspToyGain(Fmi2Slave):
@@ -73,7 +73,9 @@ class SspToyGain(Fmi2Slave):
 
     def do_step(self, t, h):
         if self.u == 13.0:
-            raise RuntimeError("toy gain: u == 13")
+            # Fail the FMI way: an exception raised in a pythonfmu slave corrupts the host's heap.
+            self.log("toy gain: u == 13", Fmi2Status.error, "logStatusError")
+            return False
         self.count += 1.0
         self.y = (self.k * self.u + self.count + self.seed + (100.0 if self.flagp else 0.0)
                   + self.x0[0] + 10.0 * self.x0[1])
