@@ -242,8 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     except CosimError as exc:
         print(f"masfdi: co-simulation failed: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("masfdi: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        print(f"masfdi: interrupted{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
         return 130
 
 

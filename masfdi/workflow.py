@@ -199,6 +199,8 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
     params = run_parameters(design, seed=design.spec.simulation.seed, thresholds=thresholds)
     results = _cosimulate(engine, network_dir, params, csv_path=out_dir / "results.csv",
                           progress=(lambda t, stop: progress(f"{scenario}: fault run", t / stop)) if progress else None)
+    if not results.complete:  # interrupted: what was recorded is in results.csv; no report from half a run
+        raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
     from build_fmus.ssp import export_ssp
     export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
