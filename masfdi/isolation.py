@@ -36,13 +36,6 @@ def calibrate(runs, models: list[RelativeModel], t_skip: float) -> dict[int, flo
     return thresholds
 
 
-def alarm_fraction(runs, models: list[RelativeModel], t_skip: float) -> float:
-    """Share of (run, agent) pairs of fault-free runs with any flag raised after t_skip."""
-    raised = [bool(_columns(res, m.agent, "flag", m.nz)[res.time >= t_skip].max() > 0.5)
-              for res in runs for m in models]
-    return sum(raised) / len(raised)
-
-
 @dataclass
 class Episode:
     fault: Fault

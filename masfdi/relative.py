@@ -114,10 +114,6 @@ def relative_model(spec: Spec, agent_id: int) -> RelativeModel:
     )
 
 
-def relative_models(spec: Spec) -> list[RelativeModel]:
-    return [relative_model(spec, i) for i in spec.ids]
-
-
 def undetectable_modes(model: RelativeModel, tol: float = 1e-9) -> list[complex]:
     """Eigenvalues of A with Re >= 0 that C cannot see (PBH test); empty when detectable."""
     bad = []

@@ -32,6 +32,7 @@ import numpy as np
 
 from .design import Design, design_network, load_design, save_design
 from .isolation import Evaluation, calibrate, evaluate
+from .results import Results
 from .spec import SCENARIOS, Spec, SpecError, load_spec
 
 ENGINES = ("fmpy", "libcosim")
@@ -73,11 +74,6 @@ def _fault_free_job(args):
     return res.time, {k: v for k, v in res.signals.items() if ".J[" in k}
 
 
-class _Run:
-    def __init__(self, time, signals):
-        self.time, self.signals = time, signals
-
-
 def fault_free_runs(design: Design, network_dir: Path, seeds: list[int], *, engine: str = "fmpy",
                     workers: int | None = None, progress: Callable[[int, int], None] | None = None) -> list:
     """Fault-free co-simulations, one per seed, in parallel processes (results in seed order)."""
@@ -86,13 +82,13 @@ def fault_free_runs(design: Design, network_dir: Path, seeds: list[int], *, engi
     out = []
     if workers <= 1:
         for n, job in enumerate(jobs):
-            out.append(_Run(*_fault_free_job(job)))
+            out.append(Results(*_fault_free_job(job)))
             if progress:
                 progress(n + 1, len(jobs))
         return out
     with ProcessPoolExecutor(max_workers=workers) as pool:
         for n, result in enumerate(pool.map(_fault_free_job, jobs)):
-            out.append(_Run(*result))
+            out.append(Results(*result))
             if progress:
                 progress(n + 1, len(jobs))
     return out

@@ -302,8 +302,8 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
         offset = 0
         column = {}
         for inst in instances:
-            for v in inst.outputs:
-                column[(inst.name, v.name)] = offset + len([c for c in column if c[0] == inst.name])
+            for k, v in enumerate(inst.outputs):  # bind() lays the outputs out in this order
+                column[(inst.name, v.name)] = offset + k
             offset = inst.bind(out_vector, offset)
 
         wiring: dict[str, tuple[list[_Var], list[int]]] = {inst.name: ([], []) for inst in instances}
