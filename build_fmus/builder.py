@@ -34,10 +34,17 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import pythonfmu
 
-from fmus import FMU_DIR, ROLES, SCRIPTS
 from masfdi import runtime as _runtime
 from masfdi.relative import relative_model
 
+FMU_DIR = Path(__file__).resolve().parents[1] / "fmus"
+# role -> (script file, class name, resource file read by the class)
+SCRIPTS = {
+    "stimulus": ("masfdi_stimulus.py", "MasfdiStimulus", "stimulus.json"),
+    "plant": ("masfdi_plant.py", "MasfdiPlant", "plant.json"),
+    "observer": ("masfdi_observer.py", "MasfdiObserver", "observer.json"),
+}
+ROLES = tuple(SCRIPTS)
 NETWORK_FORMAT = "masfdi-network/1"
 NETWORK_FILE = "network.json"
 RUNTIME_FILE = Path(_runtime.__file__).resolve()

@@ -133,7 +133,7 @@ def _print_summary(report: dict) -> None:
           f"{100 * report['false_alarm_rate']:.1f}% of (run, agent) pairs")
     for ep in report["episodes"]:
         print(f"\nfault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s")
-        print(f"  {'agent':>5}  {'pattern (blocks in neighbour order)':<36} {'paper':<28} {'names':>5} "
+        print(f"  {'agent':>5}  {'pattern (blocks in neighbour order)':<36} {'signature (paper)':<28} {'names':>5} "
               f"{'detected after':>14} {'isolated after':>14}")
         for i, pattern in ep["patterns"].items():
             got = " ".join("".join(map(str, b)) for b in pattern)

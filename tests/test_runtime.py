@@ -91,3 +91,18 @@ def test_confirmation_filters_short_transients():
     c = Confirmation(3)
     seq = [0, 4, 4, 1, 1, 1, 1, 0, 0, 0]
     assert [c.update(x) for x in seq] == [0, 0, 0, 0, 0, 1, 1, 1, 1, 0]
+
+
+# Section IV of the paper, scenario 1, as printed: Υ_i per fault, blocks in neighbour order.
+PRINTED = {
+    4: {1: [[0, 0], [0, 0], [1, 1]], 2: [[0, 0], [0, 0]], 3: [[0, 0], [0, 0]], 4: [[1, 1]]},
+    1: {1: [[1, 1], [1, 1], [1, 1]], 2: [[1, 1], [0, 0]], 3: [[1, 1], [0, 0]], 4: [[1, 1]]},
+    3: {1: [[0, 0], [1, 1], [0, 0]], 2: [[0, 0], [1, 1]], 3: [[1, 1], [1, 1]], 4: [[0, 0]]},
+}
+
+
+@pytest.mark.parametrize("faulty", [4, 1, 3])
+def test_signature_is_the_pattern_the_paper_prints(faulty):
+    for i, members in PAPER.items():
+        expected = [[int(s)] * 2 for s in predicted_pattern(members, faulty)]
+        assert expected == PRINTED[faulty][i]
