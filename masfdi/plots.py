@@ -66,10 +66,12 @@ def plot_estimation_errors(design: Design, results, path: Path, agents: tuple[in
         m = ad.model
         xhat = results.block(f"agent{m.agent}_observer", "xhat", m.n)
         x = np.hstack([results.block(f"agent{j}_plant", "x", size) for j, size in zip(m.members, m.state_sizes)])
+        labels = [f"x{j}[{k + 1}]" for j, size in zip(m.members, m.state_sizes) for k in range(size)]
         for c in range(m.n):
-            ax.plot(results.time, x[:, c] - xhat[:, c], lw=0.8)
+            ax.plot(results.time, x[:, c] - xhat[:, c], lw=0.8, label=f"e {labels[c]}")
         _shade_faults(ax, design)
         ax.set_ylabel(f"e_N{m.agent}")
+        ax.legend(fontsize=6, ncol=6, loc="upper right")
     axes[-1, 0].set_xlabel("time [s]")
     fig.suptitle(f"Estimation errors x_Ni - x̂_Ni, {design.spec.scenario} faults")
     fig.tight_layout()
