@@ -6,7 +6,7 @@ than through ``FmuBuilder.build_FMU``, because that is both faster (no temp copi
 byte-identical output:
 
 * zip members in a fixed order with a fixed timestamp and permissions;
-* the GUID is a hash of the FMU's script, ``masfdi_runtime.py`` and its JSON data;
+* the GUID is a hash of the FMU's script, its support modules (``masfdi_runtime.py``, ``masfdi_slave.py``) and its JSON data;
 * ``generationDateAndTime`` is dropped; Real start values are written with ``repr`` (exact round trip);
 * ``unit`` attributes and ``<UnitDefinitions>`` are added (pythonfmu writes neither); ``<InitialUnknowns>``
   is added for outputs whose ``initial`` is not ``exact`` (none in these scripts).
@@ -47,8 +47,8 @@ SCRIPTS = {
 ROLES = tuple(SCRIPTS)
 NETWORK_FORMAT = "masfdi-network/1"
 NETWORK_FILE = "network.json"
-RUNTIME_FILE = Path(_runtime.__file__).resolve()
-RUNTIME_NAME = "masfdi_runtime.py"
+# Modules every FMU carries beside its script: resource name -> source file.
+SUPPORT = {"masfdi_runtime.py": Path(_runtime.__file__).resolve(), "masfdi_slave.py": FMU_DIR / "masfdi_slave.py"}
 PYTHONFMU_DIR = Path(pythonfmu.__file__).resolve().parent
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 STANDALONE_STEPS = 1000
@@ -212,7 +212,7 @@ class _Kit:
     """Everything shared by the FMUs of one build: file contents and the loaded slave classes."""
 
     def __init__(self):
-        self.runtime = RUNTIME_FILE.read_bytes()
+        self.support = {name: path.read_bytes() for name, path in SUPPORT.items()}
         self.scripts = {role: (FMU_DIR / script).read_bytes() for role, (script, _, _) in SCRIPTS.items()}
         self.pythonfmu = sorted((f"resources/pythonfmu/{p.name}", p.read_bytes()) for p in PYTHONFMU_DIR.glob("*.py"))
         binaries = PYTHONFMU_DIR / "resources" / "binaries"
@@ -224,27 +224,31 @@ class _Kit:
         """The slave class of ``role``, loaded under a private module name with this build's runtime."""
         if role not in self._classes:
             script, cls_name, _ = SCRIPTS[role]
-            saved = sys.modules.get("masfdi_runtime")
+            # The script imports its support modules by name: load this build's copies under
+            # those names for the moment of the import, then put back whatever was there.
+            saved = {name[:-3]: sys.modules.get(name[:-3]) for name in SUPPORT}
             try:
-                rt_spec = importlib.util.spec_from_file_location("masfdi_runtime", RUNTIME_FILE)
-                rt = importlib.util.module_from_spec(rt_spec)
-                rt_spec.loader.exec_module(rt)
-                sys.modules["masfdi_runtime"] = rt
+                for name, path in SUPPORT.items():
+                    spec = importlib.util.spec_from_file_location(name[:-3], path)
+                    support = importlib.util.module_from_spec(spec)
+                    spec.loader.exec_module(support)
+                    sys.modules[name[:-3]] = support
                 spec = importlib.util.spec_from_file_location(f"_masfdi_build_{role}", FMU_DIR / script)
                 module = importlib.util.module_from_spec(spec)
                 spec.loader.exec_module(module)
             finally:
-                if saved is None:
-                    sys.modules.pop("masfdi_runtime", None)
-                else:
-                    sys.modules["masfdi_runtime"] = saved
+                for mod, previous in saved.items():
+                    if previous is None:
+                        sys.modules.pop(mod, None)
+                    else:
+                        sys.modules[mod] = previous
             self._classes[role] = getattr(module, cls_name)
         return self._classes[role]
 
 
 def _guid(kit: _Kit, role: str, data: dict) -> str:
     h = hashlib.sha256()
-    for part in (pythonfmu.__version__.encode(), kit.scripts[role], kit.runtime, _dumps(data)):
+    for part in (pythonfmu.__version__.encode(), kit.scripts[role], *kit.support.values(), _dumps(data)):
         h.update(hashlib.sha256(part).digest())
     return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=5)) + "}"
 
@@ -291,7 +295,8 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
     members = [("modelDescription.xml", _model_description(instance))]
     for platform, suffix, blob in kit.binaries:
         members.append((f"binaries/{platform}/{model_identifier}{suffix}", blob))
-    members += [(f"resources/{RUNTIME_NAME}", kit.runtime), (f"resources/{resource_name}", payload),
+    members += [(f"resources/{name}", blob) for name, blob in kit.support.items()]
+    members += [(f"resources/{resource_name}", payload),
                 (f"resources/{script}", kit.scripts[role]),
                 ("resources/slavemodule.txt", Path(script).stem.encode())]
     members += kit.pythonfmu

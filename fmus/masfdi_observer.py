@@ -12,34 +12,25 @@ masfdi_runtime.Confirmation until a new decision has persisted for ``confirm_tim
 Outputs after the step: ``xhat = x̂_{k+1}``; ``r, J, flag, decision`` at ``t_k``.
 Errors return fmi2Discard with an fmi2Error message on the FMI logger (see masfdi_plant.py).
 """
-import json
 import math
-import os
 
 import numpy as np
-from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
-from pythonfmu.enums import Fmi2Status
+from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
 
 import masfdi_runtime
+from masfdi_slave import fmi_guarded, load_resource
 
 
+@fmi_guarded
 class MasfdiObserver(Fmi2Slave):
     """Observer, residual evaluator, flags and isolation decision of one agent."""
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        with open(os.path.join(self.resources, "observer.json"), encoding="utf-8") as fh:
-            data = json.load(fh)
-        self.guid = data["guid"]
-        self.agent = int(data["agent"])
-        self.modelName = f"agent{self.agent}_observer"
+        data = load_resource(self, "observer")
         self.description = (f"Observer, residual evaluator and fault isolation of agent {self.agent} "
                             f"(relative model over agents {tuple(data['members'])}) (masfdi)")
-        exp = data["experiment"]
-        self.default_experiment = DefaultExperiment(start_time=exp["start_time"], stop_time=exp["stop_time"],
-                                                    step_size=exp["step"])
         self.fmi_options = {"canHandleVariableCommunicationStepSize": False}
-        self.units = {}
         self.members = tuple(int(j) for j in data["members"])
         self.neighbors = self.members[1:]
         self.ny = int(data["ny"])
@@ -151,12 +142,6 @@ class MasfdiObserver(Fmi2Slave):
                                    variability=Fmi2Variability.discrete if discrete else Fmi2Variability.continuous,
                                    description=description, getter=getter))
 
-    def _fail(self, message):
-        if self._error is None:
-            self._error = message
-        self.log(f"{self.instance_name}: {message}", Fmi2Status.error, "logStatusError")
-        return False
-
     def _check_inputs(self):
         if not np.isfinite(self._in).all():
             k = int(np.flatnonzero(~np.isfinite(self._in))[0])
@@ -168,51 +153,6 @@ class MasfdiObserver(Fmi2Slave):
     def z(self):
         """The relative measurements z_i = (y_i - y_j) stacked over the neighbours."""
         return (self._y_all[0] - self._y_all[1:]).ravel()
-
-    # ------------------------------------------------------------------ guarded accessors
-    # A Python exception in a pythonfmu 0.7 callback is fmi2Fatal and, worse, the wrapper then releases the
-    # slave objects twice (handle_py_exception and the destructor both run cleanPyObject), which corrupts the
-    # host interpreter. So a bad value reference or type is logged as an error instead of raised.
-    def _guard(self, what, call, *args, fallback=None):
-        try:
-            return call(*args)
-        except Exception as exc:
-            self._fail(f"{what}: {exc!r}")
-            return None if fallback is None else [fallback] * len(args[0])
-
-    def get_real(self, vrs):
-        return self._guard("fmi2GetReal", super().get_real, vrs, fallback=float("nan"))
-
-    def get_integer(self, vrs):
-        return self._guard("fmi2GetInteger", super().get_integer, vrs, fallback=0)
-
-    def get_boolean(self, vrs):
-        return self._guard("fmi2GetBoolean", super().get_boolean, vrs, fallback=False)
-
-    def get_string(self, vrs):
-        return self._guard("fmi2GetString", super().get_string, vrs, fallback="")
-
-    def set_real(self, vrs, values):
-        self._guard("fmi2SetReal", super().set_real, vrs, values)
-
-    def set_integer(self, vrs, values):
-        self._guard("fmi2SetInteger", super().set_integer, vrs, values)
-
-    def set_boolean(self, vrs, values):
-        self._guard("fmi2SetBoolean", super().set_boolean, vrs, values)
-
-    def set_string(self, vrs, values):
-        self._guard("fmi2SetString", super().set_string, vrs, values)
-
-    # ------------------------------------------------------------------ FMI
-    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
-        self._t0 = float(start_time)
-
-    def enter_initialization_mode(self):
-        if self._phase != "instantiated":
-            self._fail("enterInitializationMode called twice (reset the instance first)")
-            return
-        self._phase = "initializing"
 
     def exit_initialization_mode(self):
         if self._phase != "initializing":
@@ -229,9 +169,6 @@ class MasfdiObserver(Fmi2Slave):
         self.xhat = np.array(self.xhat0, dtype=float)
         self.r, self.J, self.flag, self.decision = np.zeros(self.nz), np.zeros(self.nz), np.zeros(self.nz), 0
         self._h, self._k = None, 0
-
-    def terminate(self):
-        self._phase = "terminated"
 
     def do_step(self, current_time, step_size):
         try:

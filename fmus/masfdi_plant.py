@@ -8,34 +8,25 @@ After ``doStep(t_k, h)``: ``x = x(t_{k+1})`` and ``y = C x(t_{k+1}) + Df f_k + D
 Errors (NaN/inf inputs or parameters, bad or changing step size, calls out of order) return fmi2Discard
 with an fmi2Error message on the FMI logger; the instance then stays in error until fmi2Reset.
 """
-import json
 import math
-import os
 
 import numpy as np
-from pythonfmu import (Boolean, DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability,
+from pythonfmu import (Boolean, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability,
                        Integer, Real)
-from pythonfmu.enums import Fmi2Status
 
 import masfdi_runtime
+from masfdi_slave import fmi_guarded, load_resource
 
 
+@fmi_guarded
 class MasfdiPlant(Fmi2Slave):
     """One agent's linear plant with optional internal band-limited noise."""
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        with open(os.path.join(self.resources, "plant.json"), encoding="utf-8") as fh:
-            data = json.load(fh)
-        self.guid = data["guid"]
-        self.agent = int(data["agent"])
-        self.modelName = f"agent{self.agent}_plant"
+        data = load_resource(self, "plant")
         self.description = f"Plant of agent {self.agent}, exact ZOH per communication step (masfdi)"
-        exp = data["experiment"]
-        self.default_experiment = DefaultExperiment(start_time=exp["start_time"], stop_time=exp["stop_time"],
-                                                    step_size=exp["step"])
         self.fmi_options = {"canHandleVariableCommunicationStepSize": False}
-        self.units = {}
         m = {k: np.array(data[k], dtype=float) for k in ("A", "B", "Bf", "Bd", "C", "Df", "Dd")}
         self.A, self.B, self.Bf, self.Bd = m["A"], m["B"], m["Bf"], m["Bd"]
         self.C, self.Df, self.Dd = m["C"], m["Df"], m["Dd"]
@@ -112,12 +103,6 @@ class MasfdiPlant(Fmi2Slave):
         if unit:
             self.units[name] = unit
 
-    def _fail(self, message):
-        if self._error is None:
-            self._error = message
-        self.log(f"{self.instance_name}: {message}", Fmi2Status.error, "logStatusError")
-        return False
-
     def _disturbance(self, k):
         if not self.internal_noise:
             return self.d_in
@@ -148,51 +133,6 @@ class MasfdiPlant(Fmi2Slave):
                 return f"input {name}[{bad[0]}] is {float(store[bad[0] - 1])!r} (NaN or infinite)"
         return None
 
-    # ------------------------------------------------------------------ guarded accessors
-    # A Python exception in a pythonfmu 0.7 callback is fmi2Fatal and, worse, the wrapper then releases the
-    # slave objects twice (handle_py_exception and the destructor both run cleanPyObject), which corrupts the
-    # host interpreter. So a bad value reference or type is logged as an error instead of raised.
-    def _guard(self, what, call, *args, fallback=None):
-        try:
-            return call(*args)
-        except Exception as exc:
-            self._fail(f"{what}: {exc!r}")
-            return None if fallback is None else [fallback] * len(args[0])
-
-    def get_real(self, vrs):
-        return self._guard("fmi2GetReal", super().get_real, vrs, fallback=float("nan"))
-
-    def get_integer(self, vrs):
-        return self._guard("fmi2GetInteger", super().get_integer, vrs, fallback=0)
-
-    def get_boolean(self, vrs):
-        return self._guard("fmi2GetBoolean", super().get_boolean, vrs, fallback=False)
-
-    def get_string(self, vrs):
-        return self._guard("fmi2GetString", super().get_string, vrs, fallback="")
-
-    def set_real(self, vrs, values):
-        self._guard("fmi2SetReal", super().set_real, vrs, values)
-
-    def set_integer(self, vrs, values):
-        self._guard("fmi2SetInteger", super().set_integer, vrs, values)
-
-    def set_boolean(self, vrs, values):
-        self._guard("fmi2SetBoolean", super().set_boolean, vrs, values)
-
-    def set_string(self, vrs, values):
-        self._guard("fmi2SetString", super().set_string, vrs, values)
-
-    # ------------------------------------------------------------------ FMI
-    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
-        self._t0 = float(start_time)
-
-    def enter_initialization_mode(self):
-        if self._phase != "instantiated":
-            self._fail("enterInitializationMode called twice (reset the instance first)")
-            return
-        self._phase = "initializing"
-
     def exit_initialization_mode(self):
         if self._phase != "initializing":
             self._fail("exitInitializationMode called without enterInitializationMode")
@@ -209,9 +149,6 @@ class MasfdiPlant(Fmi2Slave):
             self._fail(str(exc))
         except Exception as exc:  # never let an exception become fmi2Fatal
             self._fail(f"internal error in exitInitializationMode: {exc!r}")
-
-    def terminate(self):
-        self._phase = "terminated"
 
     def do_step(self, current_time, step_size):
         try:

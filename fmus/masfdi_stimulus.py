@@ -6,32 +6,24 @@ Time is ``t_k = t0 + k h`` from the step counter while the step size stays the s
 Errors (NaN parameters, bad step size, calls out of order) return fmi2Discard (the strongest status a
 pythonfmu 0.7 slave can return without fmi2Fatal) with an fmi2Error message on the FMI logger.
 """
-import json
 import math
-import os
 
-from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Real
-from pythonfmu.enums import Fmi2Status
+from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Real
+
+from masfdi_slave import fmi_guarded, load_resource
 
 _TIME_EPS = 1e-9  # relative: times within this of an episode edge count as on the edge
 
 
+@fmi_guarded
 class MasfdiStimulus(Fmi2Slave):
     """Control inputs and fault pulses of one agent."""
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        with open(os.path.join(self.resources, "stimulus.json"), encoding="utf-8") as fh:
-            data = json.load(fh)
-        self.guid = data["guid"]
-        self.agent = int(data["agent"])
-        self.modelName = f"agent{self.agent}_stimulus"
+        data = load_resource(self, "stimulus")
         self.description = f"Control inputs and fault pulses of agent {self.agent} (masfdi)"
-        exp = data["experiment"]
-        self.default_experiment = DefaultExperiment(start_time=exp["start_time"], stop_time=exp["stop_time"],
-                                                    step_size=exp["step"])
         self.fmi_options = {"canHandleVariableCommunicationStepSize": True}
-        self.units = {}
         self.nu, self.nf = int(data["nu"]), int(data["nf"])
         self.u_amplitude = [float(v) for v in data["u_amplitude"]]
         episodes = data["episodes"]
@@ -76,58 +68,6 @@ class MasfdiStimulus(Fmi2Slave):
                                     initial=Fmi2Initial.exact, description=description,
                                     getter=lambda store=store, k=k: store[k]))
 
-    # ------------------------------------------------------------------ errors
-    def _fail(self, message):
-        if self._error is None:
-            self._error = message
-        self.log(f"{self.instance_name}: {message}", Fmi2Status.error, "logStatusError")
-        return False
-
-    # ------------------------------------------------------------------ guarded accessors
-    # A Python exception in a pythonfmu 0.7 callback is fmi2Fatal and, worse, the wrapper then releases the
-    # slave objects twice (handle_py_exception and the destructor both run cleanPyObject), which corrupts the
-    # host interpreter. So a bad value reference or type is logged as an error instead of raised.
-    def _guard(self, what, call, *args, fallback=None):
-        try:
-            return call(*args)
-        except Exception as exc:
-            self._fail(f"{what}: {exc!r}")
-            return None if fallback is None else [fallback] * len(args[0])
-
-    def get_real(self, vrs):
-        return self._guard("fmi2GetReal", super().get_real, vrs, fallback=float("nan"))
-
-    def get_integer(self, vrs):
-        return self._guard("fmi2GetInteger", super().get_integer, vrs, fallback=0)
-
-    def get_boolean(self, vrs):
-        return self._guard("fmi2GetBoolean", super().get_boolean, vrs, fallback=False)
-
-    def get_string(self, vrs):
-        return self._guard("fmi2GetString", super().get_string, vrs, fallback="")
-
-    def set_real(self, vrs, values):
-        self._guard("fmi2SetReal", super().set_real, vrs, values)
-
-    def set_integer(self, vrs, values):
-        self._guard("fmi2SetInteger", super().set_integer, vrs, values)
-
-    def set_boolean(self, vrs, values):
-        self._guard("fmi2SetBoolean", super().set_boolean, vrs, values)
-
-    def set_string(self, vrs, values):
-        self._guard("fmi2SetString", super().set_string, vrs, values)
-
-    # ------------------------------------------------------------------ FMI
-    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
-        self._t0 = float(start_time)
-
-    def enter_initialization_mode(self):
-        if self._phase != "instantiated":
-            self._fail("enterInitializationMode called twice (reset the instance first)")
-            return
-        self._phase = "initializing"
-
     def exit_initialization_mode(self):
         if self._phase != "initializing":
             self._fail("exitInitializationMode called without enterInitializationMode")
@@ -139,9 +79,6 @@ class MasfdiStimulus(Fmi2Slave):
             return
         self._base, self._h, self._k = self._t0, None, 0
         self._evaluate(self._t0)
-
-    def terminate(self):
-        self._phase = "terminated"
 
     def do_step(self, current_time, step_size):
         try:

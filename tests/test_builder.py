@@ -43,12 +43,14 @@ def test_zip_members_have_fixed_metadata(built_network):
         assert {i.date_time for i in infos} == {builder.ZIP_DATE}
         assert "modelDescription.xml" in names
         assert "binaries/linux64/agent1_observer.so" in names
-        for member in ("masfdi_runtime.py", "masfdi_observer.py", "observer.json", "slavemodule.txt"):
+        for member in ("masfdi_runtime.py", "masfdi_slave.py", "masfdi_observer.py", "observer.json",
+                       "slavemodule.txt"):
             assert f"resources/{member}" in names
         xml = zf.read("modelDescription.xml").decode()
         assert "generationDateAndTime" not in xml
-        # the runtime is masfdi/runtime.py verbatim
-        assert zf.read("resources/masfdi_runtime.py") == builder.RUNTIME_FILE.read_bytes()
+        # the support modules are masfdi/runtime.py and fmus/masfdi_slave.py verbatim
+        for name, source in builder.SUPPORT.items():
+            assert zf.read(f"resources/{name}") == source.read_bytes()
 
 
 def test_guid_is_a_hash_of_the_content(built_network, paper_design, tmp_path):
