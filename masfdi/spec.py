@@ -146,7 +146,14 @@ class Spec:
         if scenario not in SCENARIOS:
             raise SpecError(self.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
         agents = tuple(_apply_preset(a, scenario) for a in self.agents)
-        faults = tuple(f for f in self.faults if scenario == "as-given" or f.kind == scenario)
+        if scenario == "as-given":
+            # The printed matrices carry every kind of fault at once: a fault listed for both
+            # kinds (same agent, amplitude and interval) is one fault here.
+            faults = tuple(f for k, f in enumerate(self.faults)
+                           if all((g.agent, g.amplitude, g.start, g.stop) != (f.agent, f.amplitude, f.start, f.stop)
+                                  for g in self.faults[:k]))
+        else:
+            faults = tuple(f for f in self.faults if f.kind == scenario)
         spec = replace(self, agents=agents, faults=faults, scenario=scenario)
         for k, f in enumerate(self.faults):
             if f in faults and len(f.amplitude) not in (1, spec.agent(f.agent).nf):

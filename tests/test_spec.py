@@ -67,7 +67,9 @@ def test_presets():
         np.testing.assert_array_equal(b.Df, np.eye(orig.ny))
         np.testing.assert_array_equal(b.Dd, orig.Dd)
         np.testing.assert_array_equal(c.Df, orig.Df)
-    assert len(given.faults) == 6 and {f.kind for f in sen.faults} == {"sensor"}
+    assert {f.kind for f in sen.faults} == {"sensor"}
+    # as-given: the paper's faults once each, not once per kind
+    assert [(f.agent, f.start) for f in given.faults] == [(1, 10.0), (4, 30.0), (3, 60.0)]
 
 
 def test_round_trip_through_dict():
