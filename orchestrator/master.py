@@ -53,8 +53,12 @@ class CosimError(RuntimeError):
                  results: "Results | None" = None):
         self.instance, self.time, self.function, self.status = instance, time, function, status
         self.results = results
+        self.messages = list(messages)
         said = f"; it said: {messages[-1]}" if messages else ""
         super().__init__(f"{instance}: {function} at t = {time:.6g} s returned {status}{said}")
+
+    def __reduce__(self):  # calibration runs fail in worker processes: the error must cross back
+        return (CosimError, (self.instance, self.time, self.function, self.status, self.messages, self.results))
 
 
 class NetworkError(ValueError):

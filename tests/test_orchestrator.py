@@ -111,3 +111,10 @@ def test_bad_network_inputs(built_network, tmp_path):
     (net / "network.json").write_text(json.dumps(spec))
     with pytest.raises(NetworkError, match="has no input 'nope\\[1\\]'"):
         run_network(net, stop_time=0.1)
+
+
+def test_cosim_error_survives_the_trip_back_from_a_worker_process():
+    import pickle
+    e = CosimError("agent1_plant", 1.5, "fmi2DoStep", "discard", ["[error] input u[1] is nan"])
+    back = pickle.loads(pickle.dumps(e))
+    assert (back.instance, back.time, back.status, str(back)) == ("agent1_plant", 1.5, "discard", str(e))
