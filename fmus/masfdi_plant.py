@@ -152,14 +152,9 @@ class MasfdiPlant(Fmi2Slave):
 
     def do_step(self, current_time, step_size):
         try:
-            if self._error is not None:
-                return self._fail(f"instance is in an error state ({self._error}); fmi2Reset it")
-            if self._phase == "terminated":
-                return self._fail("doStep called after fmi2Terminate")
-            if self._phase != "running":
-                return self._fail("doStep called before exitInitializationMode")
-            if not (math.isfinite(step_size) and step_size > 0):
-                return self._fail(f"communication step size must be positive and finite, got {step_size!r}")
+            refusal = self._step_refusal(step_size)
+            if refusal:
+                return self._fail(refusal)
             if self._h is None:
                 if self.internal_noise:
                     try:

@@ -11,6 +11,7 @@ value reference or type in get/set is logged the same way instead of raised.
 still declares exactly one ``class X(Fmi2Slave)``, the form pythonfmu looks for.
 """
 import json
+import math
 import os
 
 from pythonfmu import DefaultExperiment, Fmi2Slave
@@ -59,6 +60,19 @@ def _setter(fmi_name, base):
     return set_
 
 
+def _step_refusal(self, step_size):
+    """Why a doStep must be refused before the model is touched, or None."""
+    if self._error is not None:
+        return f"instance is in an error state ({self._error}); fmi2Reset it"
+    if self._phase == "terminated":
+        return "doStep called after fmi2Terminate"
+    if self._phase != "running":
+        return "doStep called before exitInitializationMode"
+    if not (math.isfinite(step_size) and step_size > 0):
+        return f"communication step size must be positive and finite, got {step_size!r}"
+    return None
+
+
 def setup_experiment(self, start_time, stop_time=None, tolerance=None):
     self._t0 = float(start_time)
 
@@ -75,11 +89,11 @@ def terminate(self):
 
 
 def fmi_guarded(cls):
-    """Give ``cls`` the guarded accessors, ``_fail``, ``_guard``, ``setup_experiment``,
+    """Give ``cls`` the guarded accessors, ``_fail``, ``_guard``, ``_step_refusal``, ``setup_experiment``,
     ``enter_initialization_mode`` and ``terminate``. The class keeps ``_error`` (first
     error, None while healthy), ``_phase`` and ``_t0``."""
     members = {
-        "_fail": _fail, "_guard": _guard,
+        "_fail": _fail, "_guard": _guard, "_step_refusal": _step_refusal,
         "get_real": _getter("fmi2GetReal", Fmi2Slave.get_real, float("nan")),
         "get_integer": _getter("fmi2GetInteger", Fmi2Slave.get_integer, 0),
         "get_boolean": _getter("fmi2GetBoolean", Fmi2Slave.get_boolean, False),
