@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -86,11 +87,17 @@ def fault_free_runs(design: Design, network_dir: Path, seeds: list[int], *, engi
             if progress:
                 progress(n + 1, len(jobs))
         return out
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    # Workers ignore Ctrl-C (it would land inside an FMU's Python code, see orchestrator.master);
+    # the main process takes it, drops the queued runs and lets the running ones finish.
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=signal.signal,
+                               initargs=(signal.SIGINT, signal.SIG_IGN))
+    try:
         for n, result in enumerate(pool.map(_fault_free_job, jobs)):
             out.append(Results(*result))
             if progress:
                 progress(n + 1, len(jobs))
+    finally:
+        pool.shutdown(cancel_futures=True)
     return out
 
 

@@ -19,7 +19,11 @@ Python wrappers cost more than the FMUs' own work at these model sizes.
 from __future__ import annotations
 
 import csv
+import io
+import signal
+import threading
 from collections import deque
+from contextlib import contextmanager
 import json
 import math
 import shutil
@@ -188,6 +192,29 @@ def _callbacks(messages: deque):
     return callbacks
 
 
+@contextmanager
+def _interrupt_flag():
+    """While stepping, Ctrl-C sets a flag instead of raising KeyboardInterrupt.
+
+    The FMUs run Python code inside this interpreter; an exception raised in a
+    pythonfmu slave is fmi2Fatal and corrupts the host's heap (docs/architecture.md).
+    The loop checks the flag between steps and stops cleanly there.
+    """
+    hit = {"sigint": False}
+    if threading.current_thread() is not threading.main_thread():
+        yield hit
+        return
+
+    def handler(signum, frame):
+        hit["sigint"] = True
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield hit
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 class _Recorder:
     """Rows in memory, appended to a CSV file in chunks so an interrupted run keeps them."""
 
@@ -200,8 +227,7 @@ class _Recorder:
         self.handle = None
         if csv_path is not None:
             self.handle = open(csv_path, "w", newline="", encoding="utf-8")
-            self.writer = csv.writer(self.handle)
-            self.writer.writerow(["time", *names])
+            csv.writer(self.handle).writerow(["time", *names])
 
     def add(self, t: float, row: np.ndarray) -> None:
         self.time[self.count] = t
@@ -211,11 +237,15 @@ class _Recorder:
             self.flush()
 
     def flush(self) -> None:
-        if self.handle is None:
+        if self.handle is None or self.flushed == self.count:
             return
-        for k in range(self.flushed, self.count):
-            self.writer.writerow([repr(float(self.time[k])), *map(repr, self.data[k].tolist())])
-        self.flushed = self.count
+        end = self.count
+        text = io.StringIO()
+        writer = csv.writer(text)
+        for k in range(self.flushed, end):
+            writer.writerow([repr(float(self.time[k])), *map(repr, self.data[k].tolist())])
+        self.handle.write(text.getvalue())
+        self.flushed = end
         self.handle.flush()
 
     def close(self) -> None:
@@ -276,6 +306,12 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
     for name, values in (parameters or {}).items():
         params.setdefault(name, {}).update(values)
 
+    with _interrupt_flag() as interrupt:
+        return _run(network, network_dir, h, stop, steps, params, record_every, csv_path, progress, interrupt)
+
+
+def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: dict, record_every: int,
+         csv_path, progress, interrupt: dict) -> Results:
     workdir = Path(tempfile.mkdtemp(prefix="masfdi_run_"))
     instances: list[_Instance] = []
     recorder: _Recorder | None = None
@@ -347,6 +383,8 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
         recorder.add(0.0, out_vector)
         report_every = max(1, steps // 100)
         for k in range(steps):
+            if interrupt["sigint"]:
+                raise KeyboardInterrupt
             t = k * h
             for inst in instances:
                 current = inst

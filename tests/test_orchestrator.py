@@ -118,3 +118,20 @@ def test_cosim_error_survives_the_trip_back_from_a_worker_process():
     e = CosimError("agent1_plant", 1.5, "fmi2DoStep", "discard", ["[error] input u[1] is nan"])
     back = pickle.loads(pickle.dumps(e))
     assert (back.instance, back.time, back.status, str(back)) == ("agent1_plant", 1.5, "discard", str(e))
+
+
+def test_ctrl_c_stops_between_steps_and_keeps_the_results(built_network, tmp_path):
+    import os
+    import signal
+
+    def press_ctrl_c(t, stop):
+        if t >= 1.0:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    path = tmp_path / "cut.csv"
+    res = run_network(built_network("actuator"), stop_time=5.0, csv_path=path, progress=press_ctrl_c)
+    assert not res.complete and "interrupted" in res.error
+    assert 1.0 <= res.time[-1] < 1.2
+    times = [float(line.split(",")[0]) for line in path.read_text().splitlines()[1:]]
+    assert times == res.time.tolist()  # every recorded row once, none lost
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
