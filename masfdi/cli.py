@@ -178,7 +178,9 @@ def cmd_run(args) -> int:
 # ---------------------------------------------------------------------------- main
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="masfdi", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="masfdi", description="H2/H- distributed fault detection and isolation "
+                                "for heterogeneous multi-agent systems, as FMI 2.0 co-simulation components. "
+                                "Without a SPEC, every command uses the paper's example.")
     sub = p.add_subparsers(dest="command", required=True)
 
     def spec_arg(q):
