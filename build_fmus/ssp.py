@@ -120,6 +120,21 @@ def _flatten(name: str, value, variables: dict) -> dict:
     return out
 
 
+def known_parameters(where: str, inst: str, values: dict, variables: dict, problems: list[str]) -> dict:
+    """``values`` of component ``inst`` expanded onto structured names (``_flatten``), keeping
+    the names ``variables`` has and reporting the others into ``problems``."""
+    flat = {}
+    for name, value in values.items():
+        flat.update(_flatten(name, value, variables))
+    known = {}
+    for name, value in flat.items():
+        if name in variables:
+            known[name] = value
+        else:
+            problems.append(f"{where}: parameters: '{inst}' has no variable '{name}'")
+    return known
+
+
 def merge_parameters(base: dict | None, override: dict | None) -> dict[str, dict]:
     """{instance: {variable: value}} from network.json merged with an override.
 
@@ -269,13 +284,8 @@ def _check_export(net: dict, mds: dict, params: dict, where: str) -> dict:
             problems.append(f"{where}: parameters: no component named '{inst}'")
             continue
         variables = _variables(mds[inst])
-        flat = {}
-        for name, value in values.items():
-            flat.update(_flatten(name, value, variables))
+        flat = known_parameters(where, inst, values, variables, problems)
         for name, value in flat.items():
-            if name not in variables:
-                problems.append(f"{where}: parameters: '{inst}' has no variable '{name}'")
-                continue
             caus, vtype, variability = variables[name]
             if caus not in ("parameter", "input") or variability == "constant":
                 problems.append(f"{where}: parameters: '{inst}.{name}' is a {variability} {caus}, cannot be bound")
@@ -288,7 +298,7 @@ def _check_export(net: dict, mds: dict, params: dict, where: str) -> dict:
             except (TypeError, ValueError) as exc:
                 problems.append(f"{where}: parameters: '{inst}.{name}' ({vtype}): {exc}")
         order = list(variables)
-        out[inst] = {n: flat[n] for n in sorted((n for n in flat if n in variables), key=order.index)}
+        out[inst] = {n: flat[n] for n in sorted(flat, key=order.index)}
     if problems:
         raise SSPError(problems)
     return {k: v for k, v in out.items() if v}

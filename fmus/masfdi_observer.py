@@ -187,12 +187,10 @@ class MasfdiObserver(Fmi2Slave):
                 self._h = float(step_size)
                 self._Phi, self._Gamma = masfdi_runtime.zoh(self._Aobs, self._Bobs, self._h)
                 self._rms = masfdi_runtime.WindowedRMS(samples, self.nz)
-            elif abs(step_size - self._h) > 1e-9 * self._h:
-                return self._fail(f"step size changed from {self._h!r} to {step_size!r}; "
-                                  "the observer needs a constant communication step")
+            refusal = self._clock_refusal(current_time, step_size)
+            if refusal:
+                return self._fail(refusal)
             t = self._t0 + self._k * self._h
-            if not (abs(current_time - t) <= 1e-6 * self._h + 1e-12 * max(1.0, abs(t))):
-                return self._fail(f"doStep at t = {current_time!r}, expected t = {t!r} (step {self._k})")
             problem = self._check_inputs()
             if problem:
                 return self._fail(problem)

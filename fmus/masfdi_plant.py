@@ -163,12 +163,9 @@ class MasfdiPlant(Fmi2Slave):
                     except ValueError as exc:
                         return self._fail(str(exc))
                 self._h = float(step_size)
-            elif abs(step_size - self._h) > 1e-9 * self._h:
-                return self._fail(f"step size changed from {self._h!r} to {step_size!r}; "
-                                  "this FMU needs a constant communication step")
-            expected = self._t0 + self._k * self._h
-            if not (abs(current_time - expected) <= 1e-6 * self._h + 1e-12 * max(1.0, abs(expected))):
-                return self._fail(f"doStep at t = {current_time!r}, expected t = {expected!r} (step {self._k})")
+            refusal = self._clock_refusal(current_time, step_size)
+            if refusal:
+                return self._fail(refusal)
             problem = self._check_inputs()
             if problem:
                 return self._fail(problem)

@@ -73,6 +73,18 @@ def _step_refusal(self, step_size):
     return None
 
 
+def _clock_refusal(self, current_time, step_size):
+    """For an FMU that needs a constant step ``self._h``: why this doStep does not continue
+    t = t0 + k h (``self._k`` steps done), or None."""
+    if abs(step_size - self._h) > 1e-9 * self._h:
+        return (f"step size changed from {self._h!r} to {step_size!r}; "
+                "this FMU needs a constant communication step")
+    expected = self._t0 + self._k * self._h
+    if not (abs(current_time - expected) <= 1e-6 * self._h + 1e-12 * max(1.0, abs(expected))):
+        return f"doStep at t = {current_time!r}, expected t = {expected!r} (step {self._k})"
+    return None
+
+
 def setup_experiment(self, start_time, stop_time=None, tolerance=None):
     self._t0 = float(start_time)
 
@@ -89,11 +101,13 @@ def terminate(self):
 
 
 def fmi_guarded(cls):
-    """Give ``cls`` the guarded accessors, ``_fail``, ``_guard``, ``_step_refusal``, ``setup_experiment``,
+    """Give ``cls`` the guarded accessors, ``_fail``, ``_guard``, ``_step_refusal``, ``_clock_refusal``,
+    ``setup_experiment``,
     ``enter_initialization_mode`` and ``terminate``. The class keeps ``_error`` (first
     error, None while healthy), ``_phase`` and ``_t0``."""
     members = {
         "_fail": _fail, "_guard": _guard, "_step_refusal": _step_refusal,
+        "_clock_refusal": _clock_refusal,
         "get_real": _getter("fmi2GetReal", Fmi2Slave.get_real, float("nan")),
         "get_integer": _getter("fmi2GetInteger", Fmi2Slave.get_integer, 0),
         "get_boolean": _getter("fmi2GetBoolean", Fmi2Slave.get_boolean, False),

@@ -139,7 +139,7 @@ def _annotated_step_ns(root) -> int | None:
 
 
 def _apply_parameters(ex, slaves: dict, parameters: dict, where: str) -> None:
-    from build_fmus.ssp import _flatten, _format_value  # same expansion and typing as the exporter
+    from build_fmus.ssp import _format_value, known_parameters  # same expansion and typing as the exporter
 
     problems = []
     calls = []
@@ -148,13 +148,7 @@ def _apply_parameters(ex, slaves: dict, parameters: dict, where: str) -> None:
             problems.append(f"{where}: parameters: no component named '{inst}' (have: {', '.join(sorted(slaves))})")
             continue
         index, variables = slaves[inst]
-        flat = {}
-        for name, value in values.items():
-            flat.update(_flatten(name, value, variables))
-        for name, value in flat.items():
-            if name not in variables:
-                problems.append(f"{where}: parameters: '{inst}' has no variable '{name}'")
-                continue
+        for name, value in known_parameters(where, inst, values, variables, problems).items():
             ref, vtype, _caus = variables[name]
             try:
                 text = _format_value(vtype, value)
