@@ -21,6 +21,15 @@ def plot_all(design: Design, results, thresholds: dict[int, float], out_dir: Pat
             plot_topology(design, out_dir / "topology.png")]
 
 
+def _save(plt, fig, axes, title: str, path: Path) -> Path:
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _shade_faults(ax, design: Design):
     for f in design.spec.faults:
         ax.axvspan(f.start, f.stop, color="tab:red", alpha=0.12, lw=0)
@@ -49,12 +58,8 @@ def plot_evaluations(design: Design, results, thresholds: dict[int, float], path
         ax.axvspan(0, t_skip, color="0.85", lw=0)
         ax.set_ylabel(f"agent {m.agent}")
         ax.legend(fontsize=6, ncol=4, loc="upper right")
-    axes[-1, 0].set_xlabel("time [s]")
-    fig.suptitle(f"Residual evaluation J_r, {design.spec.scenario} faults (red: fault intervals, grey: t < t_skip)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, axes, f"Residual evaluation J_r, {design.spec.scenario} faults "
+                                 f"(red: fault intervals, grey: t < t_skip)", path)
 
 
 def plot_estimation_errors(design: Design, results, path: Path, agents: tuple[int, ...] = (1, 4)) -> Path:
@@ -72,12 +77,7 @@ def plot_estimation_errors(design: Design, results, path: Path, agents: tuple[in
         _shade_faults(ax, design)
         ax.set_ylabel(f"e_N{m.agent}")
         ax.legend(fontsize=6, ncol=6, loc="upper right")
-    axes[-1, 0].set_xlabel("time [s]")
-    fig.suptitle(f"Estimation errors x_Ni - x̂_Ni, {design.spec.scenario} faults")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, axes, f"Estimation errors x_Ni - x̂_Ni, {design.spec.scenario} faults", path)
 
 
 def plot_topology(design: Design, path: Path) -> Path:

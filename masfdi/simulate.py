@@ -74,8 +74,9 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
     out = {i: dict(r=np.zeros(o["model"].nz), J=np.zeros(o["model"].nz), decision=0) for i, o in observers.items()}
     for k in range(steps + 1):
         t = k * h
+        now = {i: inputs(i, t) for i in ids}  # (u, f) at t_k, read by the record and the step alike
         for i in ids:
-            u, f = inputs(i, t)
+            u, f = now[i]
             record(f"agent{i}_stimulus.u", u)
             record(f"agent{i}_stimulus.f", f)
             record(f"agent{i}_plant.y", y[i])
@@ -90,11 +91,10 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
             break
         # Jacobi: everything below reads the values at t_k only.
         flags_now = {i: observers[i]["flag"].copy() for i in ids}
-        u_now = {i: inputs(i, t)[0] for i in ids}
         y_next = {}
         for i in ids:
             p, a = plants[i], plants[i]["agent"]
-            u, f = inputs(i, t)
+            u, f = now[i]
             d = p["noise"].sample(k // per_sample)
             p["x"] = p["Phi"] @ p["x"] + p["Gam"] @ np.concatenate([u, f, d])
             y_next[i] = a.C @ p["x"] + a.Df @ f + a.Dd @ d
@@ -110,7 +110,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
                 patterns[j] = (observers[j]["model"].members, block_pattern(flags_now[j], m.ny))
             out[i] = dict(r=r, J=J, decision=o["confirmation"].update(decide(patterns)))
             o["flag"] = flag
-            uN = np.concatenate([u_now[j] for j in m.members])
+            uN = np.concatenate([now[j][0] for j in m.members])
             o["xhat"] = o["Phi"] @ o["xhat"] + o["Gam"] @ np.concatenate([uN, z])
         y = y_next
     return Results(time, {name: np.asarray(v) for name, v in rec.items()})

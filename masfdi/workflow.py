@@ -37,7 +37,6 @@ from .results import Results
 from .spec import SCENARIOS, Spec, SpecError, load_spec
 
 ENGINES = ("fmpy", "libcosim")
-DISABLED = 1e300  # J_th that no J reaches: flags off
 
 
 def calibration_seeds(spec: Spec, k: int) -> tuple[list[int], list[int]]:
@@ -48,10 +47,11 @@ def calibration_seeds(spec: Spec, k: int) -> tuple[list[int], list[int]]:
 def run_parameters(design: Design, *, seed: int, thresholds: dict[int, float] | None,
                    faults: bool = True) -> dict[str, dict[str, float]]:
     """FMU parameters of one run: noise seeds, thresholds and, if ``faults`` is False, zero fault pulses."""
+    from build_fmus.builder import DEFAULT_J_TH  # the FMUs' own "no threshold yet": flags off
     params: dict[str, dict[str, float]] = {}
     for a in design.spec.agents:
         params[f"agent{a.id}_plant"] = {"noise_seed": seed}
-        params[f"agent{a.id}_observer"] = {"J_th": DISABLED if thresholds is None else thresholds[a.id]}
+        params[f"agent{a.id}_observer"] = {"J_th": DEFAULT_J_TH if thresholds is None else thresholds[a.id]}
         if not faults:
             episodes = [f for f in design.spec.faults if f.agent == a.id]
             params[f"agent{a.id}_stimulus"] = {f"fault_amplitude[{e + 1},{k + 1}]": 0.0
