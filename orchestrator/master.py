@@ -99,7 +99,7 @@ _TYPES = ("Real", "Integer", "Boolean")
 class _Instance:
     """One FMU instance with its buffers for the hot loop."""
 
-    def __init__(self, name: str, fmu_path: Path, unzipdir: str, md):
+    def __init__(self, name: str, unzipdir: str, md):
         self.name = name
         self.messages: deque[str] = deque(maxlen=20)
         self.variables = {v.name: _Var(v.name, v.valueReference, v.type, v.causality) for v in md.modelVariables}
@@ -327,7 +327,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
             if fmu_path not in descriptions:
                 unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem))
                 descriptions[fmu_path] = (unzipdir, read_model_description(str(fmu_path)))
-            current = _Instance(comp["name"], fmu_path, *descriptions[fmu_path])
+            current = _Instance(comp["name"], *descriptions[fmu_path])
             current.fmu.instantiate(callbacks=current.callbacks, loggingOn=True)
             # Only what explains a failure: pythonfmu forwards nothing unless logging is on.
             current.fmu.setDebugLogging(True, ["logStatusWarning", "logStatusError", "logStatusFatal"])
