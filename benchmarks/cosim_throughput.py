@@ -80,8 +80,8 @@ def main(argv=None) -> None:
     p.add_argument("--stop", type=float, default=80.0)
     args = p.parse_args(argv)
 
-    from build_fmus.builder import build_network
-    from orchestrator.master import run_network
+    from masfdi.build_fmus.builder import build_network
+    from masfdi.orchestrator.master import run_network
 
     design = design_network(default_spec().for_scenario(args.scenario))
     seed = design.spec.simulation.seed
@@ -98,7 +98,7 @@ def main(argv=None) -> None:
         rows.append(("FMUs, fmpy master (Jacobi)",
                      best_of(args.repeat, lambda: run_network(network_dir, stop_time=args.stop, parameters=params))))
         try:
-            from orchestrator.libcosim_engine import run_network_libcosim
+            from masfdi.orchestrator.libcosim_engine import run_network_libcosim
             rows.append(("FMUs, libcosim (Jacobi)",
                          best_of(args.repeat, lambda: run_network_libcosim(network_dir, stop_time=args.stop,
                                                                            parameters=params))))

@@ -1,4 +1,1 @@
-"""Design -> FMUs (+ network.json): ``build_network(design, out_dir, thresholds=...)``; SSP export."""
-from .builder import BuildError, build_network
-
-__all__ = ["BuildError", "build_network"]
+"""Design -> FMUs and network.json (``builder.build_network``); network -> SSP 1.0 archive (``ssp.export_ssp``)."""

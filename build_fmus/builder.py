@@ -17,47 +17,43 @@ file is complete, so an error never leaves a half-written network behind.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import math
 import os
-import re
 import shutil
 import sys
 import tempfile
+import types
 import uuid
-import zipfile
 from collections.abc import Mapping
+from importlib import resources
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
 import numpy as np
 import pythonfmu
 
-from masfdi import runtime as _runtime
-from masfdi.relative import relative_model
+from .. import runtime as _runtime
+from ..errors import BuildError
+from ..files import zip_bytes
+from ..network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, dumps_network
+from ..relative import relative_model
 
-FMU_DIR = Path(__file__).resolve().parents[1] / "fmus"
+# The slave scripts are package data of masfdi.fmus, found through the package (never by a path
+# relative to this file, and never by importing a top-level ``fmus`` that a user's folder could shadow).
+FMU_SCRIPTS = resources.files("masfdi.fmus")
 # role -> (script file, class name, resource file read by the class)
 SCRIPTS = {
     "stimulus": ("masfdi_stimulus.py", "MasfdiStimulus", "stimulus.json"),
     "plant": ("masfdi_plant.py", "MasfdiPlant", "plant.json"),
     "observer": ("masfdi_observer.py", "MasfdiObserver", "observer.json"),
 }
-ROLES = tuple(SCRIPTS)
-NETWORK_FORMAT = "masfdi-network/1"
-NETWORK_FILE = "network.json"
-# Modules every FMU carries beside its script: resource name -> source file.
-SUPPORT = {"masfdi_runtime.py": Path(_runtime.__file__).resolve(), "masfdi_slave.py": FMU_DIR / "masfdi_slave.py"}
+assert tuple(SCRIPTS) == ROLES
+# Modules every FMU carries beside its script: resource name -> source.
+SUPPORT = {"masfdi_runtime.py": resources.files("masfdi").joinpath("runtime.py"),
+           "masfdi_slave.py": FMU_SCRIPTS.joinpath("masfdi_slave.py")}
 PYTHONFMU_DIR = Path(pythonfmu.__file__).resolve().parent
-ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 STANDALONE_STEPS = 1000
-DEFAULT_J_TH = 1.0e30  # "no threshold yet": no alarm until a J_th is given or set
-_FMU_NAME = re.compile(r"^agent\d+_(stimulus|plant|observer)\.fmu$")
-
-
-class BuildError(ValueError):
-    """The design, the thresholds or the output directory cannot give a network of FMUs."""
 
 
 # --------------------------------------------------------------------------- the data of each FMU
@@ -70,46 +66,46 @@ def _check_design(design) -> None:
     spec = getattr(design, "spec", None)
     agents = getattr(design, "agents", None)
     if spec is None or agents is None:
-        raise BuildError(f"expected a masfdi Design (with .spec and .agents), got {type(design).__name__}")
+        raise BuildError("design", "(object)", f"expected a masfdi Design (with .spec and .agents), got {type(design).__name__}")
     if spec.scenario is None:
-        raise BuildError("the design's spec has no scenario applied (spec.for_scenario(...))")
+        raise BuildError("design", "spec.scenario", "no scenario applied (spec.for_scenario(...))")
     ids = [a.model.agent for a in agents]
     if sorted(ids) != sorted(spec.ids) or len(set(ids)) != len(ids):
-        raise BuildError(f"design mismatch: the design has agents {sorted(ids)} but the spec has {sorted(spec.ids)}")
+        raise BuildError("design", "agents", f"the design has agents {sorted(ids)} but the spec has {sorted(spec.ids)}")
     for a in agents:
         i, m = a.model.agent, a.model
         expected = relative_model(spec, i)
         if m.members != expected.members:
-            raise BuildError(f"design mismatch: agent {i}'s relative model is over agents {m.members}, "
+            raise BuildError("design", f"agent {i}", f"the relative model is over agents {m.members}, "
                              f"but the spec's graph gives {expected.members}")
         for name in ("A", "Bu", "C"):
             got, want = getattr(m, name), getattr(expected, name)
             if got.shape != want.shape or not np.allclose(got, want, rtol=1e-12, atol=1e-12):
-                raise BuildError(f"design mismatch: agent {i}'s relative-model {name} does not match the spec "
+                raise BuildError("design", f"agent {i}.{name}", "the relative model does not match the spec "
                                  f"(was the design made for another spec or scenario?)")
         L = np.asarray(a.L, dtype=float)
         if L.shape != (m.n, m.nz):
-            raise BuildError(f"design mismatch: agent {i}'s gain L is {L.shape[0]}x{L.shape[1]}, "
+            raise BuildError("design", f"agent {i}.gain", f"L is {L.shape[0]}x{L.shape[1]}, "
                              f"expected {m.n}x{m.nz}")
         if not np.all(np.isfinite(L)):
-            raise BuildError(f"agent {i}'s gain L has NaN or infinite entries")
+            raise BuildError("design", f"agent {i}.gain", "L has NaN or infinite entries")
 
 
 def _check_thresholds(thresholds, ids) -> dict[int, float]:
     if thresholds is None:
         return {}
     if not isinstance(thresholds, Mapping):
-        raise BuildError(f"thresholds must map agent id -> J_th, got {type(thresholds).__name__}")
+        raise BuildError("thresholds", "(object)", f"must map agent id -> J_th, got {type(thresholds).__name__}")
     out = {}
     for key, value in thresholds.items():
         if isinstance(key, bool) or not isinstance(key, (int, np.integer)) or int(key) not in ids:
-            raise BuildError(f"thresholds: {key!r} is not an agent of the network (agents {sorted(ids)})")
+            raise BuildError("thresholds", f"[{key!r}]", f"is not an agent of the network (agents {sorted(ids)})")
         try:
             v = float(value)
         except (TypeError, ValueError):
-            raise BuildError(f"thresholds[{key}] must be a number, got {value!r}") from None
+            raise BuildError("thresholds", f"[{key}]", f"must be a number, got {value!r}") from None
         if not (math.isfinite(v) and v > 0):
-            raise BuildError(f"thresholds[{key}] must be finite and > 0, got {value!r}")
+            raise BuildError("thresholds", f"[{key}]", f"must be finite and > 0, got {value!r}")
         out[int(key)] = v
     return out
 
@@ -129,12 +125,12 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
         a = spec.agent(i)
         episodes = [{"start": float(f.start), "stop": float(f.stop), "amplitude": _matrix(f.vector(a.nf))}
                     for f in spec.faults if f.agent == i]
-        out[f"agent{i}_stimulus"] = ("stimulus", {
+        out[component_name(i, "stimulus")] = ("stimulus", {
             "agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf, "u_amplitude": _matrix(a.u),
             "episodes": episodes})
     for i in spec.ids:
         a = spec.agent(i)
-        out[f"agent{i}_plant"] = ("plant", {
+        out[component_name(i, "plant")] = ("plant", {
             "agent": i, "experiment": exp,
             **{k: _matrix(getattr(a, k)) for k in ("A", "B", "Bf", "Bd", "C", "Df", "Dd")},
             "x0": _matrix(a.x0), "internal_noise": True, "noise_power": float(spec.disturbance.power),
@@ -143,12 +139,12 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
     for i in spec.ids:
         ad = design.agent(i)
         m = ad.model
-        out[f"agent{i}_observer"] = ("observer", {
+        out[component_name(i, "observer")] = ("observer", {
             "agent": i, "experiment": exp, "members": list(m.members), "ny": int(m.ny),
             "input_sizes": [int(s) for s in m.input_sizes],
             "neighbor_members": {str(j): list(design.agent(j).model.members) for j in m.neighbors},
             "A": _matrix(m.A), "Bu": _matrix(m.Bu), "C": _matrix(m.C), "L": _matrix(ad.L),
-            "J_th": th.get(i, DEFAULT_J_TH), "window": float(spec.evaluation.window),
+            "J_th": th.get(i, NO_THRESHOLD), "window": float(spec.evaluation.window),
             "t_skip": float(spec.evaluation.t_skip),
             "confirm_time": float(getattr(spec.evaluation, "confirm_time", spec.simulation.step)),
             "xhat0": [0.0] * m.n})
@@ -168,20 +164,20 @@ def network_description(design, components: dict[str, tuple[str, dict]],
     for i in spec.ids:
         a = spec.agent(i)
         for k in range(a.nu):
-            connect(f"agent{i}_stimulus", f"u[{k + 1}]", f"agent{i}_plant", f"u[{k + 1}]")
+            connect(component_name(i, "stimulus"), f"u[{k + 1}]", component_name(i, "plant"), f"u[{k + 1}]")
         for k in range(a.nf):
-            connect(f"agent{i}_stimulus", f"f[{k + 1}]", f"agent{i}_plant", f"f[{k + 1}]")
+            connect(component_name(i, "stimulus"), f"f[{k + 1}]", component_name(i, "plant"), f"f[{k + 1}]")
     for i in spec.ids:
         m = design.agent(i).model
         for j in m.members:
             for k in range(spec.agent(j).ny):
-                connect(f"agent{j}_plant", f"y[{k + 1}]", f"agent{i}_observer", f"y{j}[{k + 1}]")
+                connect(component_name(j, "plant"), f"y[{k + 1}]", component_name(i, "observer"), f"y{j}[{k + 1}]")
         for j in m.members:
             for k in range(spec.agent(j).nu):
-                connect(f"agent{j}_stimulus", f"u[{k + 1}]", f"agent{i}_observer", f"u{j}[{k + 1}]")
+                connect(component_name(j, "stimulus"), f"u[{k + 1}]", component_name(i, "observer"), f"u{j}[{k + 1}]")
         for j in m.neighbors:
             for k in range(design.agent(j).model.nz):
-                connect(f"agent{j}_observer", f"flag[{k + 1}]", f"agent{i}_observer", f"flags{j}[{k + 1}]")
+                connect(component_name(j, "observer"), f"flag[{k + 1}]", component_name(i, "observer"), f"flags{j}[{k + 1}]")
     params = {}
     for name, (role, data) in components.items():
         if role == "plant":
@@ -213,7 +209,7 @@ class _Kit:
 
     def __init__(self):
         self.support = {name: path.read_bytes() for name, path in SUPPORT.items()}
-        self.scripts = {role: (FMU_DIR / script).read_bytes() for role, (script, _, _) in SCRIPTS.items()}
+        self.scripts = {role: FMU_SCRIPTS.joinpath(script).read_bytes() for role, (script, _, _) in SCRIPTS.items()}
         self.pythonfmu = sorted((f"resources/pythonfmu/{p.name}", p.read_bytes()) for p in PYTHONFMU_DIR.glob("*.py"))
         binaries = PYTHONFMU_DIR / "resources" / "binaries"
         self.binaries = sorted((p.relative_to(binaries).parent.as_posix(), p.suffix, p.read_bytes())
@@ -228,14 +224,9 @@ class _Kit:
             # those names for the moment of the import, then put back whatever was there.
             saved = {name[:-3]: sys.modules.get(name[:-3]) for name in SUPPORT}
             try:
-                for name, path in SUPPORT.items():
-                    spec = importlib.util.spec_from_file_location(name[:-3], path)
-                    support = importlib.util.module_from_spec(spec)
-                    spec.loader.exec_module(support)
-                    sys.modules[name[:-3]] = support
-                spec = importlib.util.spec_from_file_location(f"_masfdi_build_{role}", FMU_DIR / script)
-                module = importlib.util.module_from_spec(spec)
-                spec.loader.exec_module(module)
+                for name in SUPPORT:
+                    sys.modules[name[:-3]] = _module_from_source(name[:-3], name, self.support[name])
+                module = _module_from_source(f"_masfdi_build_{role}", script, self.scripts[role])
             finally:
                 for mod, previous in saved.items():
                     if previous is None:
@@ -244,6 +235,13 @@ class _Kit:
                         sys.modules[mod] = previous
             self._classes[role] = getattr(module, cls_name)
         return self._classes[role]
+
+
+def _module_from_source(name: str, filename: str, source: bytes) -> types.ModuleType:
+    module = types.ModuleType(name)
+    module.__file__ = filename
+    exec(compile(source, filename, "exec"), module.__dict__)
+    return module
 
 
 def _guid(kit: _Kit, role: str, data: dict) -> str:
@@ -300,13 +298,7 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
                 (f"resources/{script}", kit.scripts[role]),
                 ("resources/slavemodule.txt", Path(script).stem.encode())]
     members += kit.pythonfmu
-    with zipfile.ZipFile(dest, "w") as zf:
-        for arcname, blob in sorted(members):
-            info = zipfile.ZipInfo(arcname, date_time=ZIP_DATE)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            info.create_system = 3
-            zf.writestr(info, blob, compresslevel=6)
+    dest.write_bytes(zip_bytes(sorted(members)))
 
 
 # --------------------------------------------------------------------------- the network
@@ -320,7 +312,7 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
-        raise BuildError(f"output directory {out} exists and is not a directory")
+        raise BuildError(out, "(folder)", "exists and is not a directory")
     components = component_data(design, thresholds)
     network = network_description(design, components, thresholds)
     parent = out.resolve().parent
@@ -328,14 +320,14 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
         parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
     except OSError as exc:
-        raise BuildError(f"cannot create the output directory {out}: {exc}") from None
+        raise BuildError(out, "(folder)", f"cannot be created: {exc}") from None
     try:
         kit = _Kit()
         staging = tmp / ".staging"
         for name, (role, data) in components.items():
             _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
         shutil.rmtree(staging)
-        (tmp / NETWORK_FILE).write_text(json.dumps(network, indent=1) + "\n", encoding="utf-8")
+        (tmp / NETWORK_FILE).write_text(dumps_network(network), encoding="utf-8")
         if not out.exists():
             umask = os.umask(0)
             os.umask(umask)
@@ -346,7 +338,7 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
             for f in sorted(tmp.iterdir()):
                 os.replace(f, out / f.name)
             for old in out.iterdir():  # FMUs of a previous, larger network
-                if _FMU_NAME.match(old.name) and old.name not in new:
+                if FMU_NAME.match(old.name) and old.name not in new:
                     old.unlink()
             tmp.rmdir()
     except BaseException:

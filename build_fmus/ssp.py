@@ -24,14 +24,15 @@ needs (components, connectors, sources, parameter names, connection kinds and ty
 from __future__ import annotations
 
 import io
-import json
 import math
-import os
 import re
-import tempfile
 import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
+
+from ..errors import SSPError
+from ..files import atomic_write, zip_bytes
+from ..network import read_network
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -43,21 +44,8 @@ OSP_ANNOTATION_TYPE = "com.opensimulationplatform"
 FMU_MIME = "application/x-fmu-sharedlibrary"
 PARAMETER_SET_MIME = "application/x-ssp-parameter-set"
 SSD_NAME = "SystemStructure.ssd"
-ZIP_DATE = (1980, 1, 1, 0, 0, 0)
-NETWORK_FORMAT = "masfdi-network/1"
 
 _TYPES = ("Real", "Integer", "Boolean", "String", "Enumeration")
-
-
-class SSPError(ValueError):
-    """An SSP archive or a network folder cannot be exported or used.
-
-    ``problems`` holds the one-line messages; ``str()`` joins them.
-    """
-
-    def __init__(self, problems: list[str] | str):
-        self.problems = [problems] if isinstance(problems, str) else list(problems)
-        super().__init__("\n".join(self.problems))
 
 
 def _q(prefix: str, tag: str) -> str:
@@ -146,58 +134,13 @@ def merge_parameters(base: dict | None, override: dict | None) -> dict[str, dict
             merged.setdefault(key, {}).update(value)
         else:
             if "." not in key:
-                raise SSPError(f"parameters: '{key}': expected 'instance.variable' or a dict per instance")
+                raise SSPError.collected([f"parameters: '{key}': expected 'instance.variable' or a dict per instance"])
             inst, var = key.split(".", 1)
             merged.setdefault(inst, {})[var] = value
     return merged
 
 
 # --------------------------------------------------------------------------- network
-
-def load_network(network_dir: Path) -> dict:
-    """Read and sanity-check ``network_dir/network.json``; raise SSPError with the file name."""
-    network_dir = Path(network_dir)
-    path = network_dir / "network.json"
-    if not path.is_file():
-        raise SSPError(f"{path}: not found (build the network first)")
-    try:
-        net = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise SSPError(f"{path}: cannot read JSON: {exc}") from exc
-    problems = []
-    fmt = net.get("format")
-    if fmt is not None and fmt != NETWORK_FORMAT:
-        problems.append(f"{path}: format: expected '{NETWORK_FORMAT}', found '{fmt}'")
-    comps = net.get("components")
-    if not isinstance(comps, list) or not comps:
-        problems.append(f"{path}: components: missing or empty")
-        raise SSPError(problems)
-    names = set()
-    for k, c in enumerate(comps):
-        if not isinstance(c, dict) or "name" not in c or "fmu" not in c:
-            problems.append(f"{path}: components[{k}]: needs 'name' and 'fmu'")
-            continue
-        if c["name"] in names:
-            problems.append(f"{path}: components[{k}]: duplicate name '{c['name']}'")
-        names.add(c["name"])
-        if not (network_dir / c["fmu"]).is_file():
-            problems.append(f"{path}: components[{k}] '{c['name']}': FMU file '{c['fmu']}' not found in {network_dir}")
-    for k, c in enumerate(net.get("connections", [])):
-        try:
-            (a, av), (b, bv) = c["from"], c["to"]
-        except Exception:
-            problems.append(f"{path}: connections[{k}]: expected {{'from': [instance, variable], 'to': [instance, variable]}}")
-            continue
-        for inst in (a, b):
-            if inst not in names:
-                problems.append(f"{path}: connections[{k}] {a}.{av} -> {b}.{bv}: no component named '{inst}'")
-    for inst in (net.get("parameters") or {}):
-        if inst not in names:
-            problems.append(f"{path}: parameters: no component named '{inst}'")
-    if problems:
-        raise SSPError(problems)
-    return net
-
 
 def _variables(md) -> dict:
     """name -> (causality, type, variability) from an fmpy ModelDescription."""
@@ -300,38 +243,8 @@ def _check_export(net: dict, mds: dict, params: dict, where: str) -> dict:
         order = list(variables)
         out[inst] = {n: flat[n] for n in sorted(flat, key=order.index)}
     if problems:
-        raise SSPError(problems)
+        raise SSPError.collected(problems)
     return {k: v for k, v in out.items() if v}
-
-
-def _zip_bytes(members: list[tuple[str, bytes]]) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as zf:
-        for name, data in members:
-            info = zipfile.ZipInfo(name, date_time=ZIP_DATE)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            info.create_system = 3
-            zf.writestr(info, data, compress_type=zipfile.ZIP_DEFLATED, compresslevel=6)
-    return buf.getvalue()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = None, start: float = 0.0,
@@ -350,33 +263,33 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
     from fmpy import read_model_description
 
     network_dir, out_file = Path(network_dir), Path(out_file)
-    net = load_network(network_dir)
+    net = read_network(network_dir)
     where = str(network_dir / "network.json")
     stop = net.get("stop_time") if stop is None else stop
     step = net.get("step") if step is None else step
     if step is not None and not float(step) > 0:
-        raise SSPError(f"{where}: step: must be > 0, got {step}")
+        raise SSPError.collected([f"{where}: step: must be > 0, got {step}"])
     if stop is not None and not float(stop) > float(start):
-        raise SSPError(f"{where}: stop_time: must be > start ({start}), got {stop}")
+        raise SSPError.collected([f"{where}: stop_time: must be > start ({start}), got {stop}"])
     mds, blobs = {}, {}
     for comp in net["components"]:
         fmu = network_dir / comp["fmu"]
         try:
             mds[comp["name"]] = read_model_description(str(fmu), validate=False)
         except Exception as exc:
-            raise SSPError(f"{fmu}: cannot read modelDescription.xml: {exc}") from exc
+            raise SSPError.collected([f"{fmu}: cannot read modelDescription.xml: {exc}"]) from exc
         arc = f"resources/{fmu.name}"
         if arc in blobs and blobs[arc][0] != fmu.resolve():
-            raise SSPError(f"{where}: components: two different FMUs share the file name '{fmu.name}'")
+            raise SSPError.collected([f"{where}: components: two different FMUs share the file name '{fmu.name}'"])
         blobs[arc] = (fmu.resolve(), fmu.read_bytes())
     params = _check_export(net, mds, merge_parameters(net.get("parameters"), parameters), where)
     name = re.sub(r"[^A-Za-z0-9_]", "_", f"masfdi_{net.get('scenario', 'network')}")
     if worker_threads is not None and int(worker_threads) < 1:
-        raise SSPError(f"{where}: worker_threads: must be >= 1, got {worker_threads}")
+        raise SSPError.collected([f"{where}: worker_threads: must be >= 1, got {worker_threads}"])
     ssd = _build_ssd(net, mds, params, float(start), None if stop is None else float(stop),
                      None if step is None else float(step), name, worker_threads)
     members = [(SSD_NAME, ssd)] + [(arc, blobs[arc][1]) for arc in sorted(blobs)]
-    _atomic_write(out_file, _zip_bytes(members))
+    atomic_write(out_file, zip_bytes(members))
     return out_file
 
 

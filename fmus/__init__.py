@@ -1,8 +1,7 @@
 """pythonfmu slave scripts of the masfdi FMUs (one script and class per FMU kind).
 
-Nothing imports them from here: ``build_fmus.builder`` finds this folder next to its own
-package and copies the scripts into each FMU's ``resources/`` together with
-``masfdi/runtime.py`` (as ``masfdi_runtime.py``) and the FMU's JSON data. (Looking the
-folder up by path, not by importing ``fmus``, keeps a user's own folder named ``fmus`` in
-the working directory from shadowing it.)
+They are package data, not modules to import: ``masfdi.build_fmus.builder`` reads them through
+``importlib.resources`` and copies each into its FMU's ``resources/`` with ``masfdi_slave.py``
+(the base class), ``masfdi/runtime.py`` (as ``masfdi_runtime.py``) and the FMU's JSON data,
+where the FMU's Python host imports them by those top-level names.
 """

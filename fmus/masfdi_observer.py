@@ -1,6 +1,6 @@
 """Observer / residual-evaluator FMU of one agent i (Luenberger observer of the relative model (2)).
 
-Data: ``resources/observer.json`` (written by build_fmus.builder: members (i, N_i), A, B_u, C̄, the designed
+Data: ``resources/observer.json`` (written by masfdi.build_fmus.builder: members (i, N_i), A, B_u, C̄, the designed
 gain L, and the members of every neighbour for the isolation decision); numerics: ``masfdi_runtime``.
 
 The input stage forms the relative measurements ``z[b*ny + k + 1] = y{i}[k+1] - y{j_b}[k+1]``.
@@ -15,22 +15,22 @@ Errors return fmi2Discard with an fmi2Error message on the FMI logger (see masfd
 import math
 
 import numpy as np
-from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu import Fmi2Causality, Integer, Real
 
 import masfdi_runtime
-from masfdi_slave import fmi_guarded, load_resource
+from masfdi_slave import MasfdiSlave
 
 
-@fmi_guarded
-class MasfdiObserver(Fmi2Slave):
+class MasfdiObserver(MasfdiSlave):
     """Observer, residual evaluator, flags and isolation decision of one agent."""
+
+    role = "observer"
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        data = load_resource(self, "observer")
+        data = self.data
         self.description = (f"Observer, residual evaluator and fault isolation of agent {self.agent} "
                             f"(relative model over agents {tuple(data['members'])}) (masfdi)")
-        self.fmi_options = {"canHandleVariableCommunicationStepSize": False}
         self.members = tuple(int(j) for j in data["members"])
         self.neighbors = self.members[1:]
         self.ny = int(data["ny"])
@@ -69,78 +69,43 @@ class MasfdiObserver(Fmi2Slave):
         self.flag = np.zeros(self.nz)
         self.decision = 0
 
-        self._phase = "instantiated"
-        self._error = None
-        self._t0 = 0.0
-        self._h = None
-        self._k = 0
         self._Phi = self._Gamma = None
         self._rms = None
         self._confirmation = None
 
-        self._param("J_th", "threshold of the residual evaluation J (flag = J > J_th), the same for every component",
-                    lambda: self.J_th, lambda v: setattr(self, "J_th", float(v)), tunable=True)
-        self._param("window", "length L of the RMS window of eq. (17a) (a whole number of steps)",
-                    lambda: self.window, lambda v: setattr(self, "window", float(v)), unit="s")
-        self._param("t_skip", "initial transient: flags and decision are held at 0 while t < t_skip",
-                    lambda: self.t_skip, lambda v: setattr(self, "t_skip", float(v)), unit="s")
-        self._param("confirm_time", "a new isolation decision is announced once it has persisted this long "
-                    "(a whole number of steps)",
-                    lambda: self.confirm_time, lambda v: setattr(self, "confirm_time", float(v)), unit="s")
+        self._parameter(Real, "J_th", "threshold of the residual evaluation J (flag = J > J_th), the same for every component",
+                        lambda: self.J_th, lambda v: setattr(self, "J_th", float(v)), tunable=True)
+        self._parameter(Real, "window", "length L of the RMS window of eq. (17a) (a whole number of steps)",
+                        lambda: self.window, lambda v: setattr(self, "window", float(v)), unit="s")
+        self._parameter(Real, "t_skip", "initial transient: flags and decision are held at 0 while t < t_skip",
+                        lambda: self.t_skip, lambda v: setattr(self, "t_skip", float(v)), unit="s")
+        self._parameter(Real, "confirm_time", "a new isolation decision is announced once it has persisted this long "
+                        "(a whole number of steps)",
+                        lambda: self.confirm_time, lambda v: setattr(self, "confirm_time", float(v)), unit="s")
         for k in range(self.n):
-            self._param(f"xhat0[{k + 1}]", f"initial estimate of the relative-model state {k + 1}",
-                        lambda k=k: self.xhat0[k], lambda v, k=k: self.xhat0.__setitem__(k, float(v)))
+            self._parameter(Real, f"xhat0[{k + 1}]", f"initial estimate of the relative-model state {k + 1}",
+                            lambda k=k: self.xhat0[k], lambda v, k=k: self.xhat0.__setitem__(k, float(v)))
         for j in self.members:
             who = "own" if j == self.agent else f"neighbour {j}'s"
-            for k in range(self.ny):
-                self._input(f"y{j}[{k + 1}]", self.y_in[j], k, f"{who} absolute output y{k + 1} (agent {j})")
-        for j, s in zip(self.members, self.input_sizes):
+            self._inputs(f"y{j}", self.y_in[j], lambda k, who=who, j=j: f"{who} absolute output y{k + 1} (agent {j})")
+        for j in self.members:
             who = "own" if j == self.agent else f"neighbour {j}'s"
-            for k in range(s):
-                self._input(f"u{j}[{k + 1}]", self.u_in[j], k, f"{who} control input u{k + 1} (agent {j})")
+            self._inputs(f"u{j}", self.u_in[j], lambda k, who=who, j=j: f"{who} control input u{k + 1} (agent {j})")
         for j in self.neighbors:
-            for m in range(len(self.flags_in[j])):
-                self._input(f"flags{j}[{m + 1}]", self.flags_in[j], m,
-                            f"flag {m + 1} of neighbour {j}'s observer (0/1)", discrete=True)
-        for k in range(self.n):
-            self._output(Real, f"xhat[{k + 1}]", f"estimate of the relative-model state {k + 1} (x_Ni)",
-                         lambda k=k: self.xhat[k])
-        for m in range(self.nz):
-            b, c = divmod(m, self.ny)
-            what = f"block of neighbour {self.neighbors[b]}, channel {c + 1}"
-            self._output(Real, f"r[{m + 1}]", f"residual {m + 1} ({what})", lambda m=m: self.r[m])
-        for m in range(self.nz):
-            self._output(Real, f"J[{m + 1}]", f"windowed RMS evaluation of residual {m + 1}", lambda m=m: self.J[m])
-        for m in range(self.nz):
-            self._output(Real, f"flag[{m + 1}]", f"alarm of residual {m + 1}: 1 if J > J_th (and t >= t_skip)",
-                         lambda m=m: self.flag[m], discrete=True)
-        self._output(Integer, "decision", "agent named faulty by Algorithm 1 (0 = none)",
-                     lambda: self.decision, discrete=True)
-
-    # ------------------------------------------------------------------ helpers
-    def _param(self, name, description, getter, setter, unit=None, tunable=False):
-        def guarded(v, name=name, setter=setter):
-            if self._phase == "running" and not tunable:
-                self._fail(f"fixed parameter {name} set after initialisation")
-                return
-            setter(v)
-        self.register_variable(Real(name, causality=Fmi2Causality.parameter,
-                                    variability=Fmi2Variability.tunable if tunable else Fmi2Variability.fixed,
-                                    description=description, getter=getter, setter=guarded))
-        if unit:
-            self.units[name] = unit
-
-    def _input(self, name, store, k, description, discrete=False):
-        self._in_names.append(name)
-        self.register_variable(Real(name, causality=Fmi2Causality.input, start=0.0, description=description,
-                                    variability=Fmi2Variability.discrete if discrete else Fmi2Variability.continuous,
-                                    getter=lambda s=store, k=k: s[k],
-                                    setter=lambda v, s=store, k=k: s.__setitem__(k, v)))
-
-    def _output(self, cls, name, description, getter, discrete=False):
-        self.register_variable(cls(name, causality=Fmi2Causality.output, initial=Fmi2Initial.exact,
-                                   variability=Fmi2Variability.discrete if discrete else Fmi2Variability.continuous,
-                                   description=description, getter=getter))
+            self._inputs(f"flags{j}", self.flags_in[j], lambda m, j=j: f"flag {m + 1} of neighbour {j}'s observer (0/1)",
+                         discrete=True)
+        # registered in the order of the input buffer, so entry k of self._in is input k
+        self._in_names = [v.name for v in self.vars.values() if v.causality == Fmi2Causality.input]
+        self._outputs(Real, "xhat", self.n, lambda k: self.xhat[k],
+                      lambda k: f"estimate of the relative-model state {k + 1} (x_Ni)")
+        self._outputs(Real, "r", self.nz, lambda m: self.r[m],
+                      lambda m: f"residual {m + 1} (block of neighbour {self.neighbors[m // self.ny]}, "
+                                f"channel {m % self.ny + 1})")
+        self._outputs(Real, "J", self.nz, lambda m: self.J[m], lambda m: f"windowed RMS evaluation of residual {m + 1}")
+        self._outputs(Real, "flag", self.nz, lambda m: self.flag[m],
+                      lambda m: f"alarm of residual {m + 1}: 1 if J > J_th (and t >= t_skip)", discrete=True)
+        self._outputs(Integer, "decision", None, lambda _: self.decision,
+                      lambda _: "agent named faulty by Algorithm 1 (0 = none)", discrete=True)
 
     def _check_inputs(self):
         if not np.isfinite(self._in).all():
@@ -154,63 +119,47 @@ class MasfdiObserver(Fmi2Slave):
         """The relative measurements z_i = (y_i - y_j) stacked over the neighbours."""
         return (self._y_all[0] - self._y_all[1:]).ravel()
 
-    def exit_initialization_mode(self):
-        if self._phase != "initializing":
-            self._fail("exitInitializationMode called without enterInitializationMode")
-            return
-        self._phase = "running"
-        values = [self.window, self.t_skip, self.confirm_time, self._t0] + list(self.xhat0)
+    def _initialise(self):
+        values = [self.window, self.t_skip, self.confirm_time] + list(self.xhat0)
         if not all(math.isfinite(v) for v in values):
-            self._fail("a parameter (window, t_skip, confirm_time, xhat0) or the start time is NaN or infinite")
-            return
+            raise ValueError("a parameter (window, t_skip, confirm_time, xhat0) is NaN or infinite")
         if not self.window > 0:
-            self._fail(f"window must be > 0, got {self.window!r}")
-            return
+            raise ValueError(f"window must be > 0, got {self.window!r}")
         self.xhat = np.array(self.xhat0, dtype=float)
         self.r, self.J, self.flag, self.decision = np.zeros(self.nz), np.zeros(self.nz), np.zeros(self.nz), 0
-        self._h, self._k = None, 0
 
-    def do_step(self, current_time, step_size):
+    def _start_stepping(self, h):
+        samples = int(round(self.window / h))
+        if samples < 1:
+            return f"window ({self.window:g} s) is shorter than one step ({h:g} s)"
         try:
-            refusal = self._step_refusal(step_size)
-            if refusal:
-                return self._fail(refusal)
-            if self._h is None:
-                samples = int(round(self.window / step_size))
-                if samples < 1:
-                    return self._fail(f"window ({self.window:g} s) is shorter than one step ({step_size:g} s)")
-                try:
-                    confirm = masfdi_runtime.steps_per(self.confirm_time, step_size, "confirm_time")
-                except ValueError as exc:
-                    return self._fail(str(exc))
-                self._confirmation = masfdi_runtime.Confirmation(confirm)
-                self._h = float(step_size)
-                self._Phi, self._Gamma = masfdi_runtime.zoh(self._Aobs, self._Bobs, self._h)
-                self._rms = masfdi_runtime.WindowedRMS(samples, self.nz)
-            refusal = self._clock_refusal(current_time, step_size)
-            if refusal:
-                return self._fail(refusal)
-            t = self._t0 + self._k * self._h
-            problem = self._check_inputs()
-            if problem:
-                return self._fail(problem)
-            z = self.z()
-            u = self._u_all
-            r = z - self.C @ self.xhat
-            J = self._rms.push(r)
-            armed = t >= self.t_skip - 1e-9 * self._h
-            flag = (J > self.J_th).astype(float) if armed else np.zeros(self.nz)
-            if (flag > 0.5).any() or (self._flags_all > 0.5).any():
-                patterns = {self.agent: (self.members, masfdi_runtime.block_pattern(flag, self.ny))}
-                for j in self.neighbors:
-                    patterns[j] = (self.neighbor_members[j], masfdi_runtime.block_pattern(self.flags_in[j], self.ny))
-                candidate = int(masfdi_runtime.decide(patterns))
-            else:
-                candidate = 0  # what decide() returns when no block has fired, without building the patterns
-            decision = int(self._confirmation.update(candidate))
-            self.xhat = self._Phi @ self.xhat + self._Gamma @ np.concatenate([u, z])
-            self.r, self.J, self.flag, self.decision = r, J, flag, decision
-            self._k += 1
-            return True
-        except Exception as exc:  # never let an exception become fmi2Fatal
-            return self._fail(f"internal error in doStep: {exc!r}")
+            confirm = masfdi_runtime.steps_per(self.confirm_time, h, "confirm_time")
+        except ValueError as exc:
+            return str(exc)
+        self._confirmation = masfdi_runtime.Confirmation(confirm)
+        self._Phi, self._Gamma = masfdi_runtime.zoh(self._Aobs, self._Bobs, h)
+        self._rms = masfdi_runtime.WindowedRMS(samples, self.nz)
+        return None
+
+    def _step(self, t, h):
+        t = self._t0 + self._k * self._h
+        problem = self._check_inputs()
+        if problem:
+            return problem
+        z = self.z()
+        u = self._u_all
+        r = z - self.C @ self.xhat
+        J = self._rms.push(r)
+        armed = t >= self.t_skip - 1e-9 * self._h
+        flag = (J > self.J_th).astype(float) if armed else np.zeros(self.nz)
+        if (flag > 0.5).any() or (self._flags_all > 0.5).any():
+            patterns = {self.agent: (self.members, masfdi_runtime.block_pattern(flag, self.ny))}
+            for j in self.neighbors:
+                patterns[j] = (self.neighbor_members[j], masfdi_runtime.block_pattern(self.flags_in[j], self.ny))
+            candidate = int(masfdi_runtime.decide(patterns))
+        else:
+            candidate = 0  # what decide() returns when no block has fired, without building the patterns
+        decision = int(self._confirmation.update(candidate))
+        self.xhat = self._Phi @ self.xhat + self._Gamma @ np.concatenate([u, z])
+        self.r, self.J, self.flag, self.decision = r, J, flag, decision
+        return None

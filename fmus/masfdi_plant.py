@@ -1,6 +1,6 @@
 """Plant FMU of one agent: x' = A x + B u + Bf f + Bd d,  y = C x + Df f + Dd d.
 
-Data: ``resources/plant.json`` (written by build_fmus.builder); numerics: ``masfdi_runtime`` (a copy of
+Data: ``resources/plant.json`` (written by masfdi.build_fmus.builder); numerics: ``masfdi_runtime`` (a copy of
 masfdi/runtime.py in the resources). Exact zero-order-hold discretisation per step, cached per step size.
 After ``doStep(t_k, h)``: ``x = x(t_{k+1})`` and ``y = C x(t_{k+1}) + Df f_k + Dd d_k``; at initialisation
 ``y = C x0 + Df f + Dd d_0``. With ``internal_noise`` the disturbance is band-limited white noise, sample
@@ -11,22 +11,21 @@ with an fmi2Error message on the FMI logger; the instance then stays in error un
 import math
 
 import numpy as np
-from pythonfmu import (Boolean, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability,
-                       Integer, Real)
+from pythonfmu import Boolean, Integer, Real
 
 import masfdi_runtime
-from masfdi_slave import fmi_guarded, load_resource
+from masfdi_slave import MasfdiSlave
 
 
-@fmi_guarded
-class MasfdiPlant(Fmi2Slave):
+class MasfdiPlant(MasfdiSlave):
     """One agent's linear plant with optional internal band-limited noise."""
+
+    role = "plant"
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        data = load_resource(self, "plant")
+        data = self.data
         self.description = f"Plant of agent {self.agent}, exact ZOH per communication step (masfdi)"
-        self.fmi_options = {"canHandleVariableCommunicationStepSize": False}
         m = {k: np.array(data[k], dtype=float) for k in ("A", "B", "Bf", "Bd", "C", "Df", "Dd")}
         self.A, self.B, self.Bf, self.Bd = m["A"], m["B"], m["Bf"], m["Bd"]
         self.C, self.Df, self.Dd = m["C"], m["Df"], m["Dd"]
@@ -47,61 +46,34 @@ class MasfdiPlant(Fmi2Slave):
         self.x = np.array(self.x0)
         self.y = np.zeros(self.ny)
 
-        self._phase = "instantiated"
-        self._error = None
-        self._t0 = 0.0
-        self._h = None
-        self._k = 0
         self._zoh = {}
         self._noise = None
         self._noise_steps = None
 
         for k in range(self.n):
-            self._param(Real, f"x0[{k + 1}]", f"initial state x{k + 1}",
-                        lambda k=k: self.x0[k], lambda v, k=k: self.x0.__setitem__(k, float(v)))
-        self._param(Boolean, "internal_noise",
-                    "true: the disturbance d is the internal band-limited white noise; false: the input d",
-                    lambda: self.internal_noise, lambda v: setattr(self, "internal_noise", bool(v)))
-        self._param(Real, "noise_power", "noise power (PSD height); sample variance = power / correlation time",
-                    lambda: self.noise_power, lambda v: setattr(self, "noise_power", float(v)))
-        self._param(Real, "noise_correlation_time",
-                    "noise correlation time t_c: one sample is held for t_c (a whole multiple of the step)",
-                    lambda: self.noise_correlation_time, lambda v: setattr(self, "noise_correlation_time", float(v)),
-                    unit="s")
-        self._param(Integer, "noise_seed", "base seed of the noise generator (the agent id is the second key)",
-                    lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)))
-        for name, store, size, what in (("u", self.u_in, self.nu, "control input"),
-                                        ("f", self.f_in, self.nf, "fault input"),
-                                        ("d", self.d_in, self.nd, "disturbance input (used when internal_noise = false)")):
-            for k in range(size):
-                self.register_variable(Real(f"{name}[{k + 1}]", causality=Fmi2Causality.input,
-                                            variability=Fmi2Variability.continuous, start=0.0,
-                                            description=f"{what} {k + 1}",
-                                            getter=lambda s=store, k=k: s[k],
-                                            setter=lambda v, s=store, k=k: s.__setitem__(k, v)))
-        for name, store, size, what in (("y", "y", self.ny, "measured output"),
-                                        ("x", "x", self.n, "state (for plots only; no observer reads it)")):
-            for k in range(size):
-                self.register_variable(Real(f"{name}[{k + 1}]", causality=Fmi2Causality.output,
-                                            variability=Fmi2Variability.continuous, initial=Fmi2Initial.exact,
-                                            description=f"{what} {k + 1} of agent {self.agent}",
-                                            getter=lambda s=store, k=k: getattr(self, s)[k]))
+            self._parameter(Real, f"x0[{k + 1}]", f"initial state x{k + 1}",
+                            lambda k=k: self.x0[k], lambda v, k=k: self.x0.__setitem__(k, float(v)))
+        self._parameter(Boolean, "internal_noise",
+                        "true: the disturbance d is the internal band-limited white noise; false: the input d",
+                        lambda: self.internal_noise, lambda v: setattr(self, "internal_noise", bool(v)))
+        self._parameter(Real, "noise_power", "noise power (PSD height); sample variance = power / correlation time",
+                        lambda: self.noise_power, lambda v: setattr(self, "noise_power", float(v)))
+        self._parameter(Real, "noise_correlation_time",
+                        "noise correlation time t_c: one sample is held for t_c (a whole multiple of the step)",
+                        lambda: self.noise_correlation_time,
+                        lambda v: setattr(self, "noise_correlation_time", float(v)), unit="s")
+        self._parameter(Integer, "noise_seed", "base seed of the noise generator (the agent id is the second key)",
+                        lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)))
+        self._inputs("u", self.u_in, lambda k: f"control input {k + 1}")
+        self._inputs("f", self.f_in, lambda k: f"fault input {k + 1}")
+        self._inputs("d", self.d_in, lambda k: f"disturbance input (used when internal_noise = false) {k + 1}")
+        self._outputs(Real, "y", self.ny, lambda k: self.y[k], lambda k: f"measured output {k + 1} of agent {self.agent}")
+        self._outputs(Real, "x", self.n, lambda k: self.x[k],
+                      lambda k: f"state (for plots only; no observer reads it) {k + 1} of agent {self.agent}")
         try:
             self._initialise()
         except ValueError:
             pass  # start values with inconsistent defaults: reported at exitInitializationMode
-
-    # ------------------------------------------------------------------ helpers
-    def _param(self, cls, name, description, getter, setter, unit=None):
-        def guarded(v, name=name, setter=setter):
-            if self._phase == "running":
-                self._fail(f"fixed parameter {name} set after initialisation")
-                return
-            setter(v)
-        self.register_variable(cls(name, causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed,
-                                   description=description, getter=getter, setter=guarded))
-        if unit:
-            self.units[name] = unit
 
     def _disturbance(self, k):
         if not self.internal_noise:
@@ -110,7 +82,17 @@ class MasfdiPlant(Fmi2Slave):
             return self._noise.sample(0)
         return self._noise.sample(k // self._noise_steps)
 
+    def _check_inputs(self):
+        for name, store in (("u", self.u_in), ("f", self.f_in)) + ((("d", self.d_in),) if not self.internal_noise else ()):
+            bad = [k + 1 for k in range(len(store)) if not math.isfinite(store[k])]
+            if bad:
+                return f"input {name}[{bad[0]}] is {float(store[bad[0] - 1])!r} (NaN or infinite)"
+        return None
+
     def _initialise(self):
+        problem = self._check_inputs()
+        if problem:
+            raise ValueError(problem)
         x0 = np.array(self.x0, dtype=float)
         if not np.all(np.isfinite(x0)):
             raise ValueError("initial state x0 is NaN or infinite")
@@ -121,59 +103,25 @@ class MasfdiPlant(Fmi2Slave):
                 raise ValueError(f"noise_correlation_time must be finite and > 0, got {self.noise_correlation_time!r}")
             self._noise = masfdi_runtime.BandLimitedNoise(self.noise_power, self.noise_correlation_time,
                                                           self.noise_seed, self.agent, self.nd)
-        self._h, self._k, self._noise_steps = None, 0, None
+        self._noise_steps = None
         self.x = x0
         d = self._disturbance(0)
         self.y = self.C @ self.x + self.Df @ self.f_in + self.Dd @ d
 
-    def _check_inputs(self):
-        for name, store in (("u", self.u_in), ("f", self.f_in)) + ((("d", self.d_in),) if not self.internal_noise else ()):
-            bad = [k + 1 for k in range(len(store)) if not math.isfinite(store[k])]
-            if bad:
-                return f"input {name}[{bad[0]}] is {float(store[bad[0] - 1])!r} (NaN or infinite)"
+    def _start_stepping(self, h):
+        if self.internal_noise:
+            try:
+                self._noise_steps = masfdi_runtime.steps_per(self.noise_correlation_time, h, "noise_correlation_time")
+            except ValueError as exc:
+                return str(exc)
         return None
 
-    def exit_initialization_mode(self):
-        if self._phase != "initializing":
-            self._fail("exitInitializationMode called without enterInitializationMode")
-            return
-        self._phase = "running"
-        try:
-            if not math.isfinite(self._t0):
-                raise ValueError(f"start time must be finite, got {self._t0!r}")
-            problem = self._check_inputs()
-            if problem:
-                raise ValueError(problem)
-            self._initialise()
-        except ValueError as exc:
-            self._fail(str(exc))
-        except Exception as exc:  # never let an exception become fmi2Fatal
-            self._fail(f"internal error in exitInitializationMode: {exc!r}")
-
-    def do_step(self, current_time, step_size):
-        try:
-            refusal = self._step_refusal(step_size)
-            if refusal:
-                return self._fail(refusal)
-            if self._h is None:
-                if self.internal_noise:
-                    try:
-                        self._noise_steps = masfdi_runtime.steps_per(self.noise_correlation_time, step_size,
-                                                                     "noise_correlation_time")
-                    except ValueError as exc:
-                        return self._fail(str(exc))
-                self._h = float(step_size)
-            refusal = self._clock_refusal(current_time, step_size)
-            if refusal:
-                return self._fail(refusal)
-            problem = self._check_inputs()
-            if problem:
-                return self._fail(problem)
-            Phi, Gamma = self._zoh.get(self._h) or self._zoh.setdefault(self._h, masfdi_runtime.zoh(self.A, self._Ball, self._h))
-            d = np.array(self._disturbance(self._k), dtype=float)
-            self.x = Phi @ self.x + Gamma @ np.concatenate([self.u_in, self.f_in, d])
-            self.y = self.C @ self.x + self.Df @ self.f_in + self.Dd @ d
-            self._k += 1
-            return True
-        except Exception as exc:  # never let an exception become fmi2Fatal
-            return self._fail(f"internal error in doStep: {exc!r}")
+    def _step(self, t, h):
+        problem = self._check_inputs()
+        if problem:
+            return problem
+        Phi, Gamma = self._zoh.get(self._h) or self._zoh.setdefault(self._h, masfdi_runtime.zoh(self.A, self._Ball, self._h))
+        d = np.array(self._disturbance(self._k), dtype=float)
+        self.x = Phi @ self.x + Gamma @ np.concatenate([self.u_in, self.f_in, d])
+        self.y = self.C @ self.x + self.Df @ self.f_in + self.Dd @ d
+        return None

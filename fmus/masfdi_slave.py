@@ -1,125 +1,212 @@
-"""What every masfdi slave does alike: report FMI errors without raising, and the first
-steps of the FMI 2 call sequence. Copied into every FMU's resources next to the script.
+"""``MasfdiSlave``: what every masfdi FMU does alike. Copied into every FMU's resources next to its script.
 
-A Python exception in a pythonfmu 0.7 callback is fmi2Fatal and, worse, the wrapper then
-releases the slave objects twice (handle_py_exception and the destructor both run
-cleanPyObject), which corrupts the host interpreter. So errors are logged with status
-fmi2Error and the call returns as a failure (``do_step`` -> False, fmi2Discard), and a bad
-value reference or type in get/set is logged the same way instead of raised.
+A subclass (one per FMU kind, ``class MasfdiPlant(MasfdiSlave)``; pythonfmu >= 0.6.9 instantiates the
+most derived ``Fmi2Slave`` subclass of the script) sets ``role`` and ``constant_step``, registers its
+variables in ``__init__`` with ``_parameter`` / ``_inputs`` / ``_outputs``, and implements
 
-``fmi_guarded`` is a class decorator rather than a base class so that each slave script
-still declares exactly one ``class X(Fmi2Slave)``, the form pythonfmu looks for.
+* ``_initialise()``: check the parameters and inputs, set the initial state and outputs; raise
+  ``ValueError`` with the reason if they cannot be used;
+* ``_start_stepping(h)`` (constant-step kinds): the first step size is known; return a reason to
+  refuse it, or None;
+* ``_step(t, h)``: advance [t, t + h); return a reason to refuse the step, or None.
+
+The base class owns the FMI call sequence (phases), the clock check t = t0 + k h for constant-step
+kinds, resource loading and error handling. A Python exception in a pythonfmu 0.7 callback is
+fmi2Fatal and, worse, the wrapper then releases the slave objects twice (``handle_py_exception`` and
+the destructor both run ``cleanPyObject``), which corrupts the host interpreter. So every failure is
+logged with status fmi2Error (category ``logStatusError``) and the call returns as a failure: doStep
+gives fmi2Discard (the strongest status a pythonfmu slave can return without raising), get/set with a
+bad value reference or type return fmi2OK with the reason logged, and the instance stays in error
+(every later doStep is refused) until fmi2Reset.
+
+What the builder reads from an instance: ``modelName``, ``guid``, ``description``,
+``default_experiment``, ``fmi_options`` (capability flags for the XML), ``units`` (variable name ->
+unit, added to the XML) and pythonfmu's ``vars`` / ``to_xml()``.
 """
 import json
 import math
 import os
 
-from pythonfmu import DefaultExperiment, Fmi2Slave
+from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Real
 from pythonfmu.enums import Fmi2Status
 
 
-def load_resource(slave, role):
-    """Read ``resources/<role>.json`` (written by the builder) and set what every masfdi FMU
-    takes from it: GUID, agent, model name and default experiment. Returns the data."""
-    with open(os.path.join(slave.resources, f"{role}.json"), encoding="utf-8") as fh:
-        data = json.load(fh)
-    slave.guid = data["guid"]
-    slave.agent = int(data["agent"])
-    slave.modelName = f"agent{slave.agent}_{role}"
-    exp = data["experiment"]
-    slave.default_experiment = DefaultExperiment(start_time=exp["start_time"], stop_time=exp["stop_time"],
-                                                 step_size=exp["step"])
-    slave.units = {}
-    return data
+class MasfdiSlave(Fmi2Slave):
+    role = None             # "stimulus", "plant" or "observer": names the resource file and the model
+    constant_step = True    # the model is discretised for one step size: refuse another one
 
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._phase = "instantiated"
+        self._error = None  # the first failure; None while healthy
+        self._t0 = 0.0
+        self._h = None      # the step size, once the first doStep has fixed it
+        self._k = 0         # steps done
+        self.units = {}
+        self.fmi_options = {"canHandleVariableCommunicationStepSize": not self.constant_step}
+        self.data = self._load_resource()
 
-def _fail(self, message):
-    if self._error is None:
-        self._error = message
-    self.log(f"{self.instance_name}: {message}", Fmi2Status.error, "logStatusError")
-    return False
+    def _load_resource(self):
+        """``resources/<role>.json`` (written by the builder): GUID, agent, default experiment, model data."""
+        with open(os.path.join(self.resources, f"{self.role}.json"), encoding="utf-8") as fh:
+            data = json.load(fh)
+        self.guid = data["guid"]
+        self.agent = int(data["agent"])
+        self.modelName = f"agent{self.agent}_{self.role}"
+        exp = data["experiment"]
+        self.default_experiment = DefaultExperiment(start_time=exp["start_time"], stop_time=exp["stop_time"],
+                                                    step_size=exp["step"])
+        return data
 
+    # ------------------------------------------------------------------ variables
+    def _parameter(self, cls, name, description, getter, setter, unit=None, tunable=False):
+        """A parameter; a fixed one refuses (and logs) a new value once the instance runs."""
+        def guarded(v):
+            if self._phase == "running" and not tunable:
+                self._fail(f"fixed parameter {name} set after initialisation")
+                return
+            setter(v)
+        self.register_variable(cls(name, causality=Fmi2Causality.parameter,
+                                   variability=Fmi2Variability.tunable if tunable else Fmi2Variability.fixed,
+                                   description=description, getter=getter, setter=guarded))
+        if unit:
+            self.units[name] = unit
 
-def _guard(self, what, call, *args, fallback=None):
-    try:
-        return call(self, *args)
-    except Exception as exc:
-        self._fail(f"{what}: {exc!r}")
-        return None if fallback is None else [fallback] * len(args[0])
+    def _inputs(self, name, store, description, discrete=False):
+        """Real inputs ``name[1..len(store)]`` read into ``store`` (a list or array, indexed in place);
+        ``description(k)`` describes entry k (0-based)."""
+        for k in range(len(store)):
+            self.register_variable(Real(f"{name}[{k + 1}]", causality=Fmi2Causality.input, start=0.0,
+                                        description=description(k),
+                                        variability=Fmi2Variability.discrete if discrete
+                                        else Fmi2Variability.continuous,
+                                        getter=lambda k=k: store[k],
+                                        setter=lambda v, k=k: store.__setitem__(k, v)))
 
+    def _outputs(self, cls, name, size, value, description, discrete=False):
+        """Outputs ``name[1..size]`` (or the scalar ``name`` when size is None) with ``initial="exact"``;
+        ``value(k)`` is entry k now, ``description(k)`` its description."""
+        for k in ([None] if size is None else range(size)):
+            self.register_variable(cls(name if k is None else f"{name}[{k + 1}]", causality=Fmi2Causality.output,
+                                       initial=Fmi2Initial.exact,
+                                       variability=Fmi2Variability.discrete if discrete
+                                       else Fmi2Variability.continuous,
+                                       description=description(k), getter=lambda k=k: value(k)))
 
-def _getter(fmi_name, base, fallback):
-    def get(self, vrs):
-        return self._guard(fmi_name, base, vrs, fallback=fallback)
-    return get
+    # ------------------------------------------------------------------ errors
+    def _fail(self, message):
+        if self._error is None:
+            self._error = message
+        self.log(f"{self.instance_name}: {message}", Fmi2Status.error, "logStatusError")
+        return False
 
+    def _guard(self, what, call, vrs, *args, fallback=None):
+        try:
+            return call(vrs, *args)
+        except Exception as exc:
+            self._fail(f"{what}: {exc!r}")
+            return None if fallback is None else [fallback] * len(vrs)
 
-def _setter(fmi_name, base):
-    def set_(self, vrs, values):
-        self._guard(fmi_name, base, vrs, values)
-    return set_
+    def get_real(self, vrs):
+        return self._guard("fmi2GetReal", super().get_real, vrs, fallback=float("nan"))
 
+    def get_integer(self, vrs):
+        return self._guard("fmi2GetInteger", super().get_integer, vrs, fallback=0)
 
-def _step_refusal(self, step_size):
-    """Why a doStep must be refused before the model is touched, or None."""
-    if self._error is not None:
-        return f"instance is in an error state ({self._error}); fmi2Reset it"
-    if self._phase == "terminated":
-        return "doStep called after fmi2Terminate"
-    if self._phase != "running":
-        return "doStep called before exitInitializationMode"
-    if not (math.isfinite(step_size) and step_size > 0):
-        return f"communication step size must be positive and finite, got {step_size!r}"
-    return None
+    def get_boolean(self, vrs):
+        return self._guard("fmi2GetBoolean", super().get_boolean, vrs, fallback=False)
 
+    def get_string(self, vrs):
+        return self._guard("fmi2GetString", super().get_string, vrs, fallback="")
 
-def _clock_refusal(self, current_time, step_size):
-    """For an FMU that needs a constant step ``self._h``: why this doStep does not continue
-    t = t0 + k h (``self._k`` steps done), or None."""
-    if abs(step_size - self._h) > 1e-9 * self._h:
-        return (f"step size changed from {self._h!r} to {step_size!r}; "
-                "this FMU needs a constant communication step")
-    expected = self._t0 + self._k * self._h
-    if not (abs(current_time - expected) <= 1e-6 * self._h + 1e-12 * max(1.0, abs(expected))):
-        return f"doStep at t = {current_time!r}, expected t = {expected!r} (step {self._k})"
-    return None
+    def set_real(self, vrs, values):
+        self._guard("fmi2SetReal", super().set_real, vrs, values)
 
+    def set_integer(self, vrs, values):
+        self._guard("fmi2SetInteger", super().set_integer, vrs, values)
 
-def setup_experiment(self, start_time, stop_time=None, tolerance=None):
-    self._t0 = float(start_time)
+    def set_boolean(self, vrs, values):
+        self._guard("fmi2SetBoolean", super().set_boolean, vrs, values)
 
+    def set_string(self, vrs, values):
+        self._guard("fmi2SetString", super().set_string, vrs, values)
 
-def enter_initialization_mode(self):
-    if self._phase != "instantiated":
-        self._fail("enterInitializationMode called twice (reset the instance first)")
-        return
-    self._phase = "initializing"
+    # ------------------------------------------------------------------ the call sequence
+    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        self._t0 = float(start_time)
 
+    def enter_initialization_mode(self):
+        if self._phase != "instantiated":
+            self._fail("enterInitializationMode called twice (reset the instance first)")
+            return
+        self._phase = "initializing"
 
-def terminate(self):
-    self._phase = "terminated"
+    def exit_initialization_mode(self):
+        if self._phase != "initializing":
+            self._fail("exitInitializationMode called without enterInitializationMode")
+            return
+        self._phase = "running"
+        try:
+            if not math.isfinite(self._t0):
+                raise ValueError(f"the start time is NaN or infinite ({self._t0!r})")
+            self._h, self._k = None, 0
+            self._initialise()
+        except ValueError as exc:
+            self._fail(str(exc))
+        except Exception as exc:  # never let an exception become fmi2Fatal
+            self._fail(f"internal error in exitInitializationMode: {exc!r}")
 
+    def terminate(self):
+        self._phase = "terminated"
 
-def fmi_guarded(cls):
-    """Give ``cls`` the guarded accessors, ``_fail``, ``_guard``, ``_step_refusal``, ``_clock_refusal``,
-    ``setup_experiment``,
-    ``enter_initialization_mode`` and ``terminate``. The class keeps ``_error`` (first
-    error, None while healthy), ``_phase`` and ``_t0``."""
-    members = {
-        "_fail": _fail, "_guard": _guard, "_step_refusal": _step_refusal,
-        "_clock_refusal": _clock_refusal,
-        "get_real": _getter("fmi2GetReal", Fmi2Slave.get_real, float("nan")),
-        "get_integer": _getter("fmi2GetInteger", Fmi2Slave.get_integer, 0),
-        "get_boolean": _getter("fmi2GetBoolean", Fmi2Slave.get_boolean, False),
-        "get_string": _getter("fmi2GetString", Fmi2Slave.get_string, ""),
-        "set_real": _setter("fmi2SetReal", Fmi2Slave.set_real),
-        "set_integer": _setter("fmi2SetInteger", Fmi2Slave.set_integer),
-        "set_boolean": _setter("fmi2SetBoolean", Fmi2Slave.set_boolean),
-        "set_string": _setter("fmi2SetString", Fmi2Slave.set_string),
-        "setup_experiment": setup_experiment,
-        "enter_initialization_mode": enter_initialization_mode,
-        "terminate": terminate,
-    }
-    for name, fn in members.items():
-        setattr(cls, name, fn)
-    return cls
+    def do_step(self, current_time, step_size):
+        try:
+            refusal = self._step_refusal(step_size)
+            if refusal is None and self.constant_step:
+                if self._h is None:
+                    refusal = self._start_stepping(float(step_size))
+                    if refusal is None:
+                        self._h = float(step_size)
+                if refusal is None:
+                    refusal = self._clock_refusal(current_time, step_size)
+            if refusal is None:
+                refusal = self._step(current_time, step_size)
+            if refusal is not None:
+                return self._fail(refusal)
+            if self.constant_step:
+                self._k += 1
+            return True
+        except Exception as exc:  # never let an exception become fmi2Fatal
+            return self._fail(f"internal error in doStep: {exc!r}")
+
+    def _step_refusal(self, step_size):
+        """Why a doStep must be refused before the model is touched, or None."""
+        if self._error is not None:
+            return f"instance is in an error state ({self._error}); fmi2Reset it"
+        if self._phase == "terminated":
+            return "doStep called after fmi2Terminate"
+        if self._phase != "running":
+            return "doStep called before exitInitializationMode"
+        if not (math.isfinite(step_size) and step_size > 0):
+            return f"communication step size must be positive and finite, got {step_size!r}"
+        return None
+
+    def _clock_refusal(self, current_time, step_size):
+        """Why this doStep does not continue t = t0 + k h with the constant step h, or None."""
+        if abs(step_size - self._h) > 1e-9 * self._h:
+            return (f"step size changed from {self._h!r} to {step_size!r}; "
+                    "this FMU needs a constant communication step")
+        expected = self._t0 + self._k * self._h
+        if not (abs(current_time - expected) <= 1e-6 * self._h + 1e-12 * max(1.0, abs(expected))):
+            return f"doStep at t = {current_time!r}, expected t = {expected!r} (step {self._k})"
+        return None
+
+    # ------------------------------------------------------------------ what a kind implements
+    def _initialise(self):
+        raise NotImplementedError
+
+    def _start_stepping(self, h):
+        return None
+
+    def _step(self, t, h):
+        raise NotImplementedError

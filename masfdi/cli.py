@@ -1,5 +1,7 @@
 """Command line: ``masfdi design | build | run | ssp``. Parsing and printing only;
-the work is done by the library functions each branch imports."""
+the work is done by the library functions each branch imports. The imports are per
+branch (as fmpy's CLI does) so that ``--help`` and argument errors answer at once
+instead of after loading cvxpy, fmpy and pythonfmu."""
 from __future__ import annotations
 
 import argparse
@@ -8,17 +10,14 @@ import sys
 import time
 from pathlib import Path
 
-from .spec import SCENARIOS
+from . import __version__
+from .errors import CosimError, InputError, MasfdiError, ReportError
+from .spec import SCENARIOS, load_spec
 
 PAPER_SCENARIOS = ("actuator", "sensor")
 
 
-class UserError(Exception):
-    """Anything the user can fix: printed as one line, exit code 2."""
-
-
 def _spec(path):
-    from .spec import load_spec
     return load_spec(path)
 
 
@@ -79,14 +78,14 @@ def _design_for(args):
     if getattr(args, "design", None):
         design = load_design(args.design)
         if args.scenario != design.spec.scenario and args.scenario_given:
-            raise UserError(f"{args.design}: scenario: the design is for {design.spec.scenario!r}, "
-                            f"not {args.scenario!r}")
+            raise InputError(args.design, "scenario", f"the design is for {design.spec.scenario!r}, "
+                             f"not {args.scenario!r}")
         return design
     return design_network(_spec(args.spec).for_scenario(args.scenario))
 
 
 def cmd_build(args) -> int:
-    from build_fmus.builder import build_network
+    from .build_fmus.builder import build_network
     design = _design_for(args)
     out = build_network(design, Path(args.out))
     network = json.loads((Path(out) / "network.json").read_text())
@@ -101,17 +100,17 @@ def _thresholds_from(report_path: str, scenario: str) -> dict[int, float]:
     try:
         data = read_report(report_path)
     except (OSError, ValueError) as exc:
-        raise UserError(f"{report_path}: (file): cannot be read as a report: {exc}") from None
+        raise ReportError(report_path, "(file)", f"cannot be read as a report: {exc}") from None
     for report in data if isinstance(data, list) else [data]:
         if isinstance(report, dict) and report.get("scenario") == scenario:
             return {int(i): float(v) for i, v in report["thresholds"].items()}
-    raise UserError(f"{report_path}: scenario: no report for scenario {scenario!r}")
+    raise ReportError(report_path, "scenario", f"no report for scenario {scenario!r}")
 
 
 def cmd_ssp(args) -> int:
     import tempfile
-    from build_fmus.builder import build_network
-    from build_fmus.ssp import export_ssp
+    from .build_fmus.builder import build_network
+    from .build_fmus.ssp import export_ssp
     design = _design_for(args)
     thresholds = _thresholds_from(args.thresholds_from, design.spec.scenario) if args.thresholds_from else None
     with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
@@ -167,7 +166,8 @@ def cmd_run(args) -> int:
         reports.append(report)
         _print_summary(report)
     if len(scenarios) > 1:
-        from .workflow import combine_results, write_json
+        from .files import write_json
+        from .workflow import combine_results
         write_json(out / "report.json", reports)
         combine_results([out / sc / "results.csv" for sc in scenarios], scenarios, out / "results.csv")
     print(f"\nwrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and the "
@@ -181,6 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="masfdi", description="H2/H- distributed fault detection and isolation "
                                 "for heterogeneous multi-agent systems, as FMI 2.0 co-simulation components. "
                                 "Without a SPEC, every command uses the paper's example.")
+    p.add_argument("--version", action="version", version=f"masfdi {__version__}")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)
 
     def spec_arg(q):
@@ -231,18 +233,19 @@ def main(argv: list[str] | None = None) -> int:
     args.scenario_given = args.scenario is not None
     if args.scenario is None:
         args.scenario = args.scenario_default
-    from .spec import SpecError
-    try:
-        from orchestrator.master import CosimError, NetworkError
-    except ImportError:  # pragma: no cover - the orchestrator ships with the package
-        CosimError = NetworkError = SpecError
     try:
         return args.func(args)
-    except (SpecError, NetworkError, UserError) as exc:
-        print(f"masfdi: error: {exc}", file=sys.stderr)
+    except InputError as exc:
+        if args.debug:
+            raise
+        for line in exc.problems:
+            print(f"masfdi: error: {line}", file=sys.stderr)
         return 2
-    except CosimError as exc:
-        print(f"masfdi: co-simulation failed: {exc}", file=sys.stderr)
+    except (MasfdiError, OSError) as exc:
+        if args.debug:
+            raise
+        what = "co-simulation failed" if isinstance(exc, CosimError) else "error"
+        print(f"masfdi: {what}: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:
         print(f"masfdi: interrupted{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)

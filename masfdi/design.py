@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -44,9 +42,12 @@ import numpy as np
 from scipy.linalg import solve_continuous_are, solve_continuous_lyapunov
 
 from . import norms
-from .norms import Certificate, CertificationError
+from .errors import CertificationError
+from .norms import Certificate
 from .relative import RelativeModel, relative_model, undetectable_modes
-from .spec import Spec, SpecError, parse_spec, spec_to_dict
+from .errors import DesignFileError, SpecError
+from .files import write_json
+from .spec import Spec, parse_spec, spec_to_dict
 
 DESIGN_FORMAT = "masfdi-design/1"
 
@@ -247,7 +248,7 @@ def improve_gain(model: RelativeModel, L0: np.ndarray, *, beta1: float, beta2: f
 def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS) -> Design:
     """L0 and the certified H2/H- gain of every agent; bad input raises :class:`SpecError`."""
     if spec.scenario is None:
-        raise ValueError("apply a scenario first: spec.for_scenario(...)")
+        raise SpecError(spec.source, "scenario", "no scenario applied; apply one first: spec.for_scenario(...)")
     w = spec.design
     agents = []
     for k, i in enumerate(spec.ids):
@@ -396,17 +397,7 @@ def design_to_dict(design: Design) -> dict:
 
 def save_design(design: Design, path: str | Path) -> Path:
     """Write the design atomically: a reader never sees a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(design_to_dict(design), fh, indent=1)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return path
+    return write_json(path, design_to_dict(design))
 
 
 def _certificate_from_dict(d: dict) -> Certificate:
@@ -424,22 +415,22 @@ def load_design(path: str | Path) -> Design:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise SpecError(path, "(file)", "no such file") from None
+        raise DesignFileError(path, "(file)", "no such file") from None
     except (OSError, json.JSONDecodeError) as exc:
-        raise SpecError(path, "(file)", f"is not a readable design file: {exc}") from None
+        raise DesignFileError(path, "(file)", f"is not a readable design file: {exc}") from None
     if not isinstance(data, dict) or data.get("format") != DESIGN_FORMAT:
-        raise SpecError(path, "format", f"expected {DESIGN_FORMAT!r}")
+        raise DesignFileError(path, "format", f"expected {DESIGN_FORMAT!r}")
     spec = replace(parse_spec(data["spec"], str(path)), scenario=data["scenario"])
     agents = []
     for k, entry in enumerate(data["agents"]):
         m = relative_model(spec, entry["agent"])
         L, L0 = np.array(entry["gain"], dtype=float), np.array(entry["L0"], dtype=float)
         if L.shape != (m.n, m.nz) or L0.shape != (m.n, m.nz):
-            raise SpecError(path, f"agents[{k}].gain", f"expected shape {m.n}x{m.nz}, found {L.shape}")
+            raise DesignFileError(path, f"agents[{k}].gain", f"expected shape {m.n}x{m.nz}, found {L.shape}")
         try:
             cert = _certificate_from_dict(entry["certificate"]) if "certificate" in entry else None
             base = _certificate_from_dict(entry["baseline"]) if "baseline" in entry else None
         except (KeyError, TypeError, ValueError) as exc:
-            raise SpecError(path, f"agents[{k}].certificate", f"is malformed: {exc}") from None
+            raise DesignFileError(path, f"agents[{k}].certificate", f"is malformed: {exc}") from None
         agents.append(AgentDesign(m, L, L0, cert, base))
     return Design(spec, tuple(agents))

@@ -39,13 +39,10 @@ import numpy as np
 from scipy.linalg import solve_continuous_lyapunov
 from scipy.optimize import minimize_scalar
 
+from .errors import CertificationError
 from .relative import RelativeModel
 
 GRID_POINTS = 201  # uniform grid on [0, ω̄]; the local refinement does the rest
-
-
-class CertificationError(RuntimeError):
-    """The analysis LMI could not be solved to an accurate optimum."""
 
 
 @dataclass(frozen=True)

@@ -21,17 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import SpecError
+
 SCENARIOS = ("actuator", "sensor", "as-given")
 FAULT_KINDS = ("actuator", "sensor")
 EMBEDDED_NAME = "<embedded paper example>"
-
-
-class SpecError(ValueError):
-    """A problem with a network specification: which file, which field, what."""
-
-    def __init__(self, source: str, field: str, problem: str):
-        self.source, self.field, self.problem = str(source), field, problem
-        super().__init__(f"{self.source}: {field}: {problem}")
 
 
 @dataclass(frozen=True)

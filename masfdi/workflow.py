@@ -21,20 +21,29 @@ flag and decision comes from the observers themselves.
 """
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
 import signal
-import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from .build_fmus.builder import build_network
+from .build_fmus.ssp import export_ssp
 from .design import Design, design_network, load_design, save_design
+from .errors import SpecError
+from .files import atomic_write, write_json
 from .isolation import Evaluation, calibrate, evaluate
+from .network import NO_THRESHOLD, component_name
+from .orchestrator.libcosim_engine import run_network_libcosim
+from .orchestrator.master import run_network
+from .plots import plot_all
 from .results import Results
-from .spec import SCENARIOS, Spec, SpecError, load_spec
+from .spec import SCENARIOS, Spec, load_spec
 
 ENGINES = ("fmpy", "libcosim")
 
@@ -47,14 +56,13 @@ def calibration_seeds(spec: Spec, k: int) -> tuple[list[int], list[int]]:
 def run_parameters(design: Design, *, seed: int, thresholds: dict[int, float] | None,
                    faults: bool = True) -> dict[str, dict[str, float]]:
     """FMU parameters of one run: noise seeds, thresholds and, if ``faults`` is False, zero fault pulses."""
-    from build_fmus.builder import DEFAULT_J_TH  # the FMUs' own "no threshold yet": flags off
     params: dict[str, dict[str, float]] = {}
     for a in design.spec.agents:
-        params[f"agent{a.id}_plant"] = {"noise_seed": seed}
-        params[f"agent{a.id}_observer"] = {"J_th": DEFAULT_J_TH if thresholds is None else thresholds[a.id]}
+        params[component_name(a.id, "plant")] = {"noise_seed": seed}
+        params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None else thresholds[a.id]}
         if not faults:
             episodes = [f for f in design.spec.faults if f.agent == a.id]
-            params[f"agent{a.id}_stimulus"] = {f"fault_amplitude[{e + 1},{k + 1}]": 0.0
+            params[component_name(a.id, "stimulus")] = {f"fault_amplitude[{e + 1},{k + 1}]": 0.0
                                                 for e in range(len(episodes)) for k in range(a.nf)}
     return params
 
@@ -62,9 +70,7 @@ def run_parameters(design: Design, *, seed: int, thresholds: dict[int, float] | 
 def _cosimulate(engine: str, network_dir: Path, parameters: dict, csv_path: Path | None = None,
                 progress: Callable | None = None):
     if engine == "fmpy":
-        from orchestrator.master import run_network
         return run_network(network_dir, parameters=parameters, csv_path=csv_path, progress=progress)
-    from orchestrator.libcosim_engine import run_network_libcosim
     return run_network_libcosim(network_dir, parameters=parameters, csv_path=csv_path)
 
 
@@ -146,23 +152,8 @@ def report_dict(design: Design, thresholds: dict[int, float], sups: dict[int, fl
     }
 
 
-def write_json(path: Path, data) -> Path:
-    """Atomic write: a reader never sees half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=1, allow_nan=False)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return path
-
-
 def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | None = None) -> tuple[Design, Path]:
     """Design (or read a saved design) and build the FMUs into ``out_dir/fmus``."""
-    from build_fmus.builder import build_network
     if design_file is not None:
         design = load_design(design_file)
         if design.spec.scenario != scenario:
@@ -205,19 +196,16 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
     if not results.complete:  # interrupted: what was recorded is in results.csv; no report from half a run
         raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
-    from build_fmus.ssp import export_ssp
     export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
     report = report_dict(design, thresholds, sups, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
     write_json(out_dir / "report.json", report)
     if plots:
-        from .plots import plot_all
         plot_all(design, results, thresholds, out_dir)
     return report
 
 
 def combine_results(paths: list[Path], scenarios: tuple[str, ...], target: Path) -> Path:
     """Stack per-scenario results.csv files under one header, with a leading ``scenario`` column."""
-    import csv
     tables = []
     for path in paths:
         with open(path, newline="", encoding="utf-8") as fh:
@@ -226,16 +214,14 @@ def combine_results(paths: list[Path], scenarios: tuple[str, ...], target: Path)
     header = ["time"]
     for head, _ in tables:
         header += [h for h in head[1:] if h not in header]
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
-    with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["scenario", *header])
-        for scenario, (head, rows) in zip(scenarios, tables):
-            where = [head.index(h) if h in head else None for h in header]
-            for row in rows:
-                writer.writerow([scenario, *(row[k] if k is not None else "" for k in where)])
-    os.replace(tmp, target)
-    return target
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(["scenario", *header])
+    for scenario, (head, rows) in zip(scenarios, tables):
+        where = [head.index(h) if h in head else None for h in header]
+        for row in rows:
+            writer.writerow([scenario, *(row[k] if k is not None else "" for k in where)])
+    return atomic_write(target, text.getvalue())
 
 
 def read_report(path: str | Path) -> dict | list:

@@ -8,11 +8,11 @@ with one sample per communication step, ``t_k = start + k*step`` for k = 0..n
 (k = 0 is the state after initialisation).
 
 ``run_network_libcosim(network_dir, ...)`` exports the network's SSP first
-(:func:`build_fmus.ssp.export_ssp`) and runs it.
+(:func:`masfdi.build_fmus.ssp.export_ssp`) and runs it.
 
 Everything that goes wrong is raised as :class:`LibcosimError` (engine failures, with
-libcosim's own last error message) or :class:`build_fmus.ssp.SSPError` (the archive is
-broken, found by :func:`build_fmus.ssp.check_ssp` before libcosim sees it).
+libcosim's own last error message) or :class:`masfdi.errors.SSPError` (the archive is
+broken, found by :func:`masfdi.build_fmus.ssp.check_ssp` before libcosim sees it).
 
 libcosim runs the pythonfmu FMUs inside this interpreter; in a Python host no
 ``LD_PRELOAD`` of libpython is needed (see docs/libcosim-notes.md).
@@ -27,14 +27,13 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from build_fmus.ssp import SSPError, check_ssp, merge_parameters
-from masfdi.results import Results
+# The SSP exporter is the reader's reference: the same value expansion and typing both ways.
+from ..build_fmus.ssp import NS, SSD_NAME, _format_value, check_ssp, export_ssp, known_parameters, merge_parameters
+from ..errors import LibcosimError, SSPError
+from ..network import read_network
+from ..results import Results
 
 _NS = 1_000_000_000
-
-
-class LibcosimError(RuntimeError):
-    """libcosim could not load or run a system; the message names what failed."""
 
 
 # The same results object as the fmpy master's.
@@ -44,8 +43,10 @@ LibcosimResults = Results
 def _lib():
     try:
         from libcosimpy._internal import libcosimc, get_last_error_message, wrap_function
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise LibcosimError("libcosimpy is not installed (pip install 'masfdi[libcosim]')") from exc
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.split(".")[0] == "libcosimpy":
+            raise LibcosimError("libcosimpy is not installed: pip install 'masfdi[libcosim]'") from None
+        raise
     return libcosimc, get_last_error_message, wrap_function
 
 
@@ -99,7 +100,6 @@ def _ssd_root(ssp_path: Path):
 
     from lxml import etree
 
-    from build_fmus.ssp import SSD_NAME
 
     try:
         if ssp_path.is_dir():
@@ -116,7 +116,6 @@ def _ssd_root(ssp_path: Path):
 
 def _component_order(root) -> list[str]:
     """Component names in the order of the SSD (libcosim's own slave order is arbitrary)."""
-    from build_fmus.ssp import NS
 
     if root is None:
         return []
@@ -126,7 +125,6 @@ def _component_order(root) -> list[str]:
 
 def _annotated_step_ns(root) -> int | None:
     """baseStepSize of the OSP fixed-step annotation of the default experiment, in ns."""
-    from build_fmus.ssp import NS
 
     if root is None:
         return None
@@ -139,7 +137,6 @@ def _annotated_step_ns(root) -> int | None:
 
 
 def _apply_parameters(ex, slaves: dict, parameters: dict, where: str) -> None:
-    from build_fmus.ssp import _format_value, known_parameters  # same expansion and typing as the exporter
 
     problems = []
     calls = []
@@ -157,7 +154,7 @@ def _apply_parameters(ex, slaves: dict, parameters: dict, where: str) -> None:
                 continue
             calls.append((inst, name, index, ref, vtype, text))
     if problems:
-        raise SSPError(problems)
+        raise SSPError.collected(problems)
     for inst, name, index, ref, vtype, text in calls:
         if vtype == "Real":
             ok = ex.real_initial_value(index, ref, float(text))
@@ -185,9 +182,14 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
     Returns {"time": (n+1,), "instance.variable": (n+1,)...}: Real as float64, Integer
     as int64.
     """
-    from libcosimpy.CosimEnums import CosimVariableCausality, CosimVariableType
-    from libcosimpy.CosimExecution import CosimExecution
-    from libcosimpy.CosimObserver import CosimObserver
+    try:  # an optional dependency: without it, this engine says what to install
+        from libcosimpy.CosimEnums import CosimVariableCausality, CosimVariableType
+        from libcosimpy.CosimExecution import CosimExecution
+        from libcosimpy.CosimObserver import CosimObserver
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.split(".")[0] == "libcosimpy":
+            raise LibcosimError("libcosimpy is not installed: pip install 'masfdi[libcosim]'") from None
+        raise
 
     ssp_path = Path(ssp_path)
     where = str(ssp_path)
@@ -196,7 +198,7 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
     if check and ssp_path.is_file() and ssp_path.suffix.lower() == ".ssp":
         problems = check_ssp(ssp_path)
         if problems:
-            raise SSPError([f"run_libcosim: {where} is not a usable SSP archive:"] + problems)
+            raise SSPError.collected(problems)
     step_ns = _to_ns(step, "step")
     start_ns = _to_ns(start, "start")
     if step_ns <= 0:
@@ -309,14 +311,13 @@ def run_network_libcosim(network_dir, *, stop_time: float | None = None, step: f
                          csv_path=None, progress: Callable[[float, float], None] | None = None,
                          log_level: str = "error") -> LibcosimResults:
     """Export ``network_dir`` (a builder output with network.json) to SSP and run it in
-    libcosim, as a drop-in for ``orchestrator.master.run_network``: returns
+    libcosim, as a drop-in for ``masfdi.orchestrator.master.run_network``: returns
     :class:`LibcosimResults` (``.time``, ``.signals``). ``parameters`` go into the
     archive's parameter bindings; ``ssp_out`` keeps the archive (otherwise it lives in a
     temporary folder); ``csv_path`` writes the recorded signals as CSV."""
-    from build_fmus.ssp import export_ssp, load_network
 
     network_dir = Path(network_dir)
-    net = load_network(network_dir)
+    net = read_network(network_dir)
     step = float(net["step"] if step is None else step)
     stop_time = float(net["stop_time"] if stop_time is None else stop_time)
 

@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import csv
 import io
+import math
+import shutil
 import signal
+import tempfile
 import threading
 from collections import deque
 from contextlib import contextmanager
-import json
-import math
-import shutil
-import tempfile
 from ctypes import POINTER, byref, c_double, c_int, c_uint
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,49 +39,12 @@ from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFr
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
 from fmpy.logging import addLoggerProxy
 
-from masfdi.results import Results
+from ..errors import CosimError, NetworkError
+from ..network import NETWORK_FILE, read_network
+from ..results import Results
 
-NETWORK_FORMAT = "masfdi-network/1"
 STATUS = ("ok", "warning", "discard", "error", "fatal", "pending")
 _CSV_CHUNK = 500  # rows kept in memory before they are appended to the CSV file
-
-
-class CosimError(RuntimeError):
-    """An FMU failed during a run: which instance, at what time, with which status.
-
-    ``results`` holds what was recorded before the failure.
-    """
-
-    def __init__(self, instance: str, time: float, function: str, status: str, messages,
-                 results: "Results | None" = None):
-        self.instance, self.time, self.function, self.status = instance, time, function, status
-        self.results = results
-        self.messages = list(messages)
-        said = f"; it said: {messages[-1]}" if messages else ""
-        super().__init__(f"{instance}: {function} at t = {time:.6g} s returned {status}{said}")
-
-    def __reduce__(self):  # calibration runs fail in worker processes: the error must cross back
-        return (CosimError, (self.instance, self.time, self.function, self.status, self.messages, self.results))
-
-
-class NetworkError(ValueError):
-    """network.json is missing or inconsistent with its FMUs."""
-
-
-def read_network(network_dir: str | Path) -> dict:
-    path = Path(network_dir) / "network.json"
-    try:
-        network = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise NetworkError(f"{path}: (file): no such file; build the FMUs first (masfdi build)") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise NetworkError(f"{path}: (file): cannot be read: {exc}") from None
-    if not isinstance(network, dict) or network.get("format") != NETWORK_FORMAT:
-        raise NetworkError(f"{path}: format: expected {NETWORK_FORMAT!r}")
-    for key in ("components", "connections", "step", "stop_time"):
-        if key not in network:
-            raise NetworkError(f"{path}: {key}: missing")
-    return network
 
 
 @dataclass
@@ -99,15 +61,15 @@ _TYPES = ("Real", "Integer", "Boolean")
 class _Instance:
     """One FMU instance with its buffers for the hot loop."""
 
-    def __init__(self, name: str, unzipdir: str, md):
+    def __init__(self, name: str, unzipdir: str, md, log: "_LogRouter"):
         self.name = name
-        self.messages: deque[str] = deque(maxlen=20)
+        self.messages = log.register(name)
         self.variables = {v.name: _Var(v.name, v.valueReference, v.type, v.causality) for v in md.modelVariables}
         # Outputs grouped by type; the record columns follow this order.
         self.outputs = [v for t in _TYPES for v in self.variables.values()
                         if v.causality == "output" and v.type == t]
         self.inputs = {v.name: v for v in self.variables.values() if v.causality == "input"}
-        self.callbacks = _callbacks(self.messages)
+        self.callbacks = log.callbacks
         self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir,
                              modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
 
@@ -167,7 +129,7 @@ class _Instance:
     def set_parameter(self, var: str, value) -> None:
         v = self.variables.get(var)
         if v is None:
-            raise NetworkError(f"parameters: {self.name} has no variable {var!r}")
+            raise NetworkError("parameters", f"{self.name}.{var}", "no such variable")
         if v.type == "Real":
             self.fmu.setReal([v.vr], [float(value)])
         elif v.type == "Integer":
@@ -175,21 +137,33 @@ class _Instance:
         elif v.type == "Boolean":
             self.fmu.setBoolean([v.vr], [bool(value)])
         else:
-            raise NetworkError(f"parameters: {self.name}.{var} has type {v.type}, which cannot be set")
+            raise NetworkError("parameters", f"{self.name}.{var}", f"has type {v.type}, which cannot be set")
 
 
-def _callbacks(messages: deque):
-    def log(component, instance, status, category, message):
-        text = message.decode("utf-8", "replace") if message else ""
-        messages.append(f"[{STATUS[status] if 0 <= status < 6 else status}] {text}")
+class _LogRouter:
+    """The FMI logger of one run: each message goes to the instance that logged it.
 
-    callbacks = fmi2CallbackFunctions()
-    callbacks.logger = fmi2CallbackLoggerTYPE(log)
-    callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-    callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-    addLoggerProxy(byref(callbacks))
-    callbacks._log = log  # keep the Python callback alive as long as the FMU may call it
-    return callbacks
+    fmpy's native logger proxy is one per process (every ``addLoggerProxy`` replaces the Python
+    function behind it), so all instances share one callback, which routes by instance name.
+    """
+
+    def __init__(self):
+        self.by_instance: dict[str, deque[str]] = {}
+
+        def log(component, instance, status, category, message):
+            name = instance.decode("utf-8", "replace") if instance else ""
+            text = message.decode("utf-8", "replace") if message else ""
+            self.register(name).append(f"[{STATUS[status] if 0 <= status < 6 else status}] {text}")
+
+        self.callbacks = fmi2CallbackFunctions()
+        self.callbacks.logger = fmi2CallbackLoggerTYPE(log)
+        self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(byref(self.callbacks))
+        self._log = log  # keep the Python callback alive as long as an FMU may call it
+
+    def register(self, name: str) -> deque[str]:
+        return self.by_instance.setdefault(name, deque(maxlen=20))
 
 
 @contextmanager
@@ -294,14 +268,14 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
     h = float(network["step"] if step is None else step)
     stop = float(network["stop_time"] if stop_time is None else stop_time)
     if not (math.isfinite(h) and h > 0):
-        raise NetworkError(f"step: must be a positive number of seconds, got {h}")
+        raise NetworkError("run_network", "step", f"must be a positive number of seconds, got {h}")
     if not math.isfinite(stop):
-        raise NetworkError(f"stop_time: must be finite, got {stop}")
+        raise NetworkError("run_network", "stop_time", f"must be finite, got {stop}")
     steps = int(round(stop / h))
     if steps < 1:
-        raise NetworkError(f"stop_time: {stop:g} s is shorter than one step ({h:g} s)")
+        raise NetworkError("run_network", "stop_time", f"{stop:g} s is shorter than one step ({h:g} s)")
     if record_every < 1:
-        raise NetworkError(f"record_every: must be >= 1, got {record_every}")
+        raise NetworkError("run_network", "record_every", f"must be >= 1, got {record_every}")
     params: dict[str, dict] = {name: dict(values) for name, values in network.get("parameters", {}).items()}
     for name, values in (parameters or {}).items():
         params.setdefault(name, {}).update(values)
@@ -313,6 +287,7 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
 def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: dict, record_every: int,
          csv_path, progress, interrupt: dict) -> Results:
     workdir = Path(tempfile.mkdtemp(prefix="masfdi_run_"))
+    log = _LogRouter()
     instances: list[_Instance] = []
     recorder: _Recorder | None = None
     current: _Instance | None = None
@@ -321,21 +296,19 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         descriptions = {}
         for comp in network["components"]:
             fmu_path = network_dir / comp["fmu"]
-            if not fmu_path.is_file():
-                raise NetworkError(f"{network_dir / 'network.json'}: components: FMU {comp['fmu']} of "
-                                   f"{comp['name']} does not exist")
             if fmu_path not in descriptions:
                 unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem))
                 descriptions[fmu_path] = (unzipdir, read_model_description(str(fmu_path)))
-            current = _Instance(comp["name"], *descriptions[fmu_path])
+            current = _Instance(comp["name"], *descriptions[fmu_path], log)
             current.fmu.instantiate(callbacks=current.callbacks, loggingOn=True)
             # Only what explains a failure: pythonfmu forwards nothing unless logging is on.
             current.fmu.setDebugLogging(True, ["logStatusWarning", "logStatusError", "logStatusFatal"])
             instances.append(current)
         by_name = {inst.name: inst for inst in instances}
+        where = network_dir / NETWORK_FILE
         unknown = sorted(set(params) - set(by_name))
         if unknown:
-            raise NetworkError(f"parameters: no component named {unknown[0]!r}")
+            raise NetworkError("parameters", unknown[0], "no component of that name in the network")
 
         names = [f"{inst.name}.{v.name}" for inst in instances for v in inst.outputs]
         out_vector = np.zeros(len(names))
@@ -350,11 +323,11 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         for c in network["connections"]:
             (src, out), (dst, inp) = c["from"], c["to"]
             if src not in by_name or dst not in by_name:
-                raise NetworkError(f"connections: {src}.{out} -> {dst}.{inp} names an unknown component")
+                raise NetworkError(where, "connections", f"{src}.{out} -> {dst}.{inp} names an unknown component")
             if (src, out) not in column:
-                raise NetworkError(f"connections: {src} has no output {out!r}")
+                raise NetworkError(where, "connections", f"{src} has no output {out!r}")
             if inp not in by_name[dst].inputs:
-                raise NetworkError(f"connections: {dst} has no input {inp!r}")
+                raise NetworkError(where, "connections", f"{dst} has no input {inp!r}")
             wiring[dst][0].append(by_name[dst].inputs[inp])
             wiring[dst][1].append(column[(src, out)])
         for inst in instances:

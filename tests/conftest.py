@@ -2,7 +2,7 @@
 
 ``paper_design(scenario)`` -> masfdi Design of the embedded paper example (cached).
 ``built_network(scenario, thresholds=None)`` -> directory with ``agent{i}_{role}.fmu`` and
-``network.json`` written by ``build_fmus.builder.build_network`` (cached per scenario and thresholds;
+``network.json`` written by ``masfdi.build_fmus.builder.build_network`` (cached per scenario and thresholds;
 treat the directory as read-only, copy it if a test must change it).
 """
 from __future__ import annotations
@@ -11,11 +11,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # plain `pytest` from anywhere: make the repo's packages importable
-    sys.path.insert(0, str(ROOT))
-
 
 _EXIT_STATUS = {}
 
@@ -53,8 +48,7 @@ def paper_design():
 
 @pytest.fixture(scope="session")
 def built_network(tmp_path_factory, paper_design):
-    pytest.importorskip("pythonfmu")
-    from build_fmus.builder import build_network
+    from masfdi.build_fmus.builder import build_network
 
     cache = {}
 

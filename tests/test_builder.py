@@ -10,12 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-pytest.importorskip("pythonfmu")
 from fmpy import read_model_description  # noqa: E402
 
-from build_fmus import builder  # noqa: E402
-from build_fmus.builder import BuildError, build_network  # noqa: E402
+from masfdi.build_fmus import builder  # noqa: E402
+from masfdi.build_fmus.builder import build_network  # noqa: E402
+from masfdi.errors import BuildError  # noqa: E402
 
 
 def files(d: Path) -> dict[str, bytes]:
@@ -40,7 +39,7 @@ def test_zip_members_have_fixed_metadata(built_network):
         infos = zf.infolist()
         names = [i.filename for i in infos]
         assert names == sorted(names)
-        assert {i.date_time for i in infos} == {builder.ZIP_DATE}
+        assert {i.date_time for i in infos} == {(1980, 1, 1, 0, 0, 0)}
         assert "modelDescription.xml" in names
         assert "binaries/linux64/agent1_observer.so" in names
         for member in ("masfdi_runtime.py", "masfdi_slave.py", "masfdi_observer.py", "observer.json",
@@ -49,8 +48,9 @@ def test_zip_members_have_fixed_metadata(built_network):
         xml = zf.read("modelDescription.xml").decode()
         assert "generationDateAndTime" not in xml
         # the support modules are masfdi/runtime.py and fmus/masfdi_slave.py verbatim
-        for name, source in builder.SUPPORT.items():
-            assert zf.read(f"resources/{name}") == source.read_bytes()
+        root = Path(__file__).resolve().parents[1]
+        for name, source in (("masfdi_runtime.py", "masfdi/runtime.py"), ("masfdi_slave.py", "fmus/masfdi_slave.py")):
+            assert zf.read(f"resources/{name}") == (root / source).read_bytes()
 
 
 def test_guid_is_a_hash_of_the_content(built_network, paper_design, tmp_path):
@@ -136,11 +136,11 @@ def test_out_dir_that_is_a_file(paper_design, tmp_path):
 
 def test_design_mismatch(paper_design, tmp_path):
     act, sen = paper_design("actuator"), paper_design("sensor")
-    with pytest.raises(BuildError, match="design mismatch"):  # designs of another graph/scenario
+    with pytest.raises(BuildError, match="design: agents: the design has agents"):  # designs of another graph/scenario
         build_network(dataclasses.replace(act, agents=act.agents[:3]), tmp_path / "a")
     ad = act.agents[0]
     bad_L = dataclasses.replace(ad, L=ad.L[:, :-1])
-    with pytest.raises(BuildError, match="gain L"):
+    with pytest.raises(BuildError, match=r"design: agent 1\.gain: L is 11x5, expected 11x6"):
         build_network(dataclasses.replace(act, agents=(bad_L,) + act.agents[1:]), tmp_path / "b")
     other = dataclasses.replace(act.spec, agents=tuple(dataclasses.replace(a, A=a.A * 2) for a in act.spec.agents))
     with pytest.raises(BuildError, match="does not match the spec"):

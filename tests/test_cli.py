@@ -51,3 +51,13 @@ def test_bad_inputs_are_one_line_and_exit_2(tmp_path):
         assert proc.returncode == 2, (args, proc.stderr)
         assert words in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (tmp_path / "x").exists() and not (tmp_path / "x.ssp").exists()
+
+
+def test_debug_shows_the_traceback_and_version_prints(tmp_path):
+    proc = masfdi("--debug", "design", "missing.toml", cwd=tmp_path)
+    assert proc.returncode != 0 and "Traceback" in proc.stderr and "SpecError" in proc.stderr
+    proc = masfdi("design", "missing.toml", cwd=tmp_path)
+    assert "Traceback" not in proc.stderr
+    from masfdi import __version__
+    proc = masfdi("--version", cwd=tmp_path)
+    assert proc.returncode == 0 and proc.stdout.strip() == f"masfdi {__version__}"

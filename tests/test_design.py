@@ -3,6 +3,7 @@ import json
 import math
 from dataclasses import replace
 
+import cvxpy as cp
 import numpy as np
 import pytest
 from scipy.linalg import block_diag
@@ -189,7 +190,7 @@ def test_solver_failure_is_a_spec_error(monkeypatch):
 
 
 def test_scenario_required():
-    with pytest.raises(ValueError):
+    with pytest.raises(SpecError, match=r"scenario: no scenario applied"):
         D.design_network(default_spec())
 
 
@@ -202,4 +203,4 @@ def test_literal_theorem1_reports_infeasible(scenario):
         result = D.theorem1_literal(relative_model(spec, i))
         assert not result.feasible
         assert result.status != "optimal"
-        assert not hasattr(result, "L")
+        assert result.status not in cp.settings.SOLUTION_PRESENT and result.detail

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-fmpy = pytest.importorskip("fmpy")
+import fmpy  # noqa: E402
 from fmpy import extract, read_model_description  # noqa: E402
 from fmpy.fmi1 import FMICallException, calloc, free  # noqa: E402
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,  # noqa: E402

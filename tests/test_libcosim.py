@@ -14,11 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("libcosimpy")
-pytest.importorskip("pythonfmu")
-
-from build_fmus.ssp import SSPError, export_ssp  # noqa: E402
-from orchestrator.libcosim_engine import LibcosimError, run_libcosim, run_network_libcosim  # noqa: E402
+from masfdi.build_fmus.ssp import export_ssp  # noqa: E402
+from masfdi.errors import LibcosimError, SSPError  # noqa: E402
+from masfdi.orchestrator.libcosim_engine import run_libcosim, run_network_libcosim  # noqa: E402
 
 
 def _ssp_helpers():
@@ -163,8 +161,7 @@ def _orchestrator_kwargs(run_network, stop: float, step: float, parameters: dict
 
 @pytest.fixture(scope="module", params=["actuator", "sensor"])
 def paper_runs(request, tmp_path_factory):
-    pytest.importorskip("build_fmus.builder", reason="build_fmus/builder.py not available yet")
-    master = pytest.importorskip("orchestrator.master", reason="orchestrator/master.py not available yet")
+    from masfdi.orchestrator import master
     from masfdi.spec import default_spec
 
     scenario = request.param

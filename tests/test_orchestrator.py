@@ -8,7 +8,8 @@ import pytest
 
 from masfdi.simulate import simulate
 from masfdi.workflow import run_parameters
-from orchestrator.master import CosimError, NetworkError, run_network
+from masfdi.errors import CosimError, NetworkError
+from masfdi.orchestrator.master import run_network
 
 
 def test_master_equals_numpy_reference_of_the_same_sampled_network(built_network, paper_design):
@@ -100,9 +101,9 @@ def test_bad_network_inputs(built_network, tmp_path):
         run_network(tmp_path)
     net = tmp_path / "net"
     shutil.copytree(built_network("actuator"), net)
-    with pytest.raises(NetworkError, match="no component named 'agent9_plant'"):
+    with pytest.raises(NetworkError, match="parameters: agent9_plant: no component of that name"):
         run_network(net, stop_time=0.1, parameters={"agent9_plant": {"noise_seed": 1}})
-    with pytest.raises(NetworkError, match="agent1_plant has no variable 'gain'"):
+    with pytest.raises(NetworkError, match=r"parameters: agent1_plant\.gain: no such variable"):
         run_network(net, stop_time=0.1, parameters={"agent1_plant": {"gain": 1}})
     with pytest.raises(NetworkError, match="step: must be a positive"):
         run_network(net, step=0.0)
@@ -135,3 +136,14 @@ def test_ctrl_c_stops_between_steps_and_keeps_the_results(built_network, tmp_pat
     times = [float(line.split(",")[0]) for line in path.read_text().splitlines()[1:]]
     assert times == res.time.tolist()  # every recorded row once, none lost
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+
+
+def test_an_fmus_own_words_reach_the_error_of_the_instance_that_failed(built_network):
+    # fmpy's logger proxy is one per process: messages must still go to the instance that logged them,
+    # here the first of twelve instances, not the last one created.
+    with pytest.raises(CosimError) as err:
+        run_network(built_network("actuator"), stop_time=0.1, parameters={"agent1_plant": {"noise_seed": -1}})
+    e = err.value
+    assert e.instance == "agent1_plant" and e.function == "fmi2DoStep" and e.time == 0.0
+    assert any("agent1_plant" in m and "negative" in m.lower() for m in e.messages), e.messages
+    assert "it said:" in str(e)

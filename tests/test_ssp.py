@@ -12,10 +12,8 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("fmpy")
-pytest.importorskip("pythonfmu")
-
-from build_fmus.ssp import SSD_NAME, SSPError, check_ssp, export_ssp  # noqa: E402
+from masfdi.build_fmus.ssp import SSD_NAME, check_ssp, export_ssp  # noqa: E402
+from masfdi.errors import NetworkError, SSPError  # noqa: E402
 
 # Module and class names are unique in the whole project: FMUs run in the host's
 # interpreter and share sys.modules (see shared notes on PythonFMU#228).
@@ -222,9 +220,9 @@ def test_export_rejects_bad_network(toy_net, tmp_path):
     assert "connections[1] toy_gain.y -> toy_source.y: 'toy_source.y' is a output, not an input" in msg
     assert "connections[2] toy_source.y -> toy_gain.w: 'toy_gain' has no variable 'w'" in msg
     (bad / "toy_gain.fmu").unlink()
-    with pytest.raises(SSPError, match=r"components\[1\] 'toy_gain': FMU file 'toy_gain.fmu' not found"):
+    with pytest.raises(NetworkError, match=r"components\[1\]: FMU file 'toy_gain.fmu' of 'toy_gain' not found"):
         export_ssp(bad, tmp_path / "x.ssp")
-    with pytest.raises(SSPError, match="network.json: not found"):
+    with pytest.raises(NetworkError, match=r"network.json: \(file\): no such file"):
         export_ssp(tmp_path / "nowhere", tmp_path / "x.ssp")
 
 
@@ -294,7 +292,6 @@ def test_check_not_an_archive(tmp_path):
 # --------------------------------------------------------------------------- paper network
 
 def test_paper_network_exports_valid_ssp(tmp_path, built_network):
-    pytest.importorskip("build_fmus.builder", reason="build_fmus/builder.py not available yet")
     from fmpy.ssp.ssd import read_ssd
 
     for scenario in ("actuator", "sensor"):

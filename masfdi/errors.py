@@ -1,0 +1,116 @@
+"""Every error masfdi raises, in one hierarchy.
+
+* :class:`MasfdiError` is the root: ``except MasfdiError`` catches anything masfdi
+  raises on purpose.
+* :class:`InputError` (also a ``ValueError``) is a problem the user can fix in a file or
+  an argument. It names the source (a file or an argument), the field and the problem;
+  ``str()`` is the one line the command line prints. Validators that collect several
+  problems (like fmpy's) carry them all in ``problems``.
+* :class:`DesignError`: the design could not be computed or certified.
+* :class:`CosimError`: a co-simulation failed (which instance, when, with which status).
+"""
+from __future__ import annotations
+
+
+class MasfdiError(Exception):
+    """Root of the errors masfdi raises."""
+
+
+class InputError(MasfdiError, ValueError):
+    """A problem with a file or an argument: which source, which field, what.
+
+    ``problems`` holds every one-line message (``source: field: problem``);
+    ``source``, ``field`` and ``problem`` are those of the first.
+    """
+
+    def __init__(self, source, field: str, problem: str):
+        self.source, self.field, self.problem = str(source), field, problem
+        self.problems = [f"{self.source}: {field}: {problem}"]
+        super().__init__(self.problems[0])
+
+    @classmethod
+    def collected(cls, problems: list[str]):
+        """One error for several ``source: field: problem`` lines found by a validator."""
+        first = problems[0].split(": ", 2)
+        source, field, problem = (first + ["", ""])[:3]
+        err = cls(source, field, problem)
+        err.problems = list(problems)
+        err.args = ("\n".join(problems),)
+        return err
+
+    def __str__(self) -> str:
+        return "\n".join(self.problems)
+
+    def __reduce__(self):  # raised in worker processes too: must cross back whole
+        return (_rebuild_input_error, (type(self), self.problems))
+
+
+def _rebuild_input_error(cls, problems):
+    return cls.collected(problems)
+
+
+class SpecError(InputError):
+    """A problem with a network specification (TOML)."""
+
+
+class DesignFileError(InputError):
+    """A saved design file that cannot be used."""
+
+
+class ReportError(InputError):
+    """A report.json that cannot be used (e.g. for its thresholds)."""
+
+
+class BuildError(InputError):
+    """The design, the thresholds or the output folder cannot give a network of FMUs."""
+
+
+class NetworkError(InputError):
+    """A network folder (network.json and its FMUs) that is missing or inconsistent."""
+
+
+class SSPError(InputError):
+    """An SSP archive, or a network to export as one, that cannot be used."""
+
+
+class DesignError(MasfdiError):
+    """The design could not be computed."""
+
+
+class CertificationError(DesignError):
+    """A norm or index could not be certified (the solver gave no verified answer)."""
+
+
+class CosimError(MasfdiError, RuntimeError):
+    """A co-simulation failed: which instance, at what time, in which call, with which status.
+
+    ``messages`` are what the FMU logged (its own words); ``results`` holds what
+    was recorded before the failure, if anything.
+    """
+
+    def __init__(self, instance: str, time: float, function: str, status: str, messages=(),
+                 results=None):
+        self.instance, self.time, self.function, self.status = instance, time, function, status
+        self.results = results
+        self.messages = list(messages)
+        said = f"; it said: {self.messages[-1]}" if self.messages else ""
+        super().__init__(f"{instance}: {function} at t = {time:.6g} s returned {status}{said}")
+
+    def __reduce__(self):  # calibration runs fail in worker processes: the error must cross back
+        return (type(self), (self.instance, self.time, self.function, self.status, self.messages, self.results))
+
+
+class LibcosimError(CosimError):
+    """libcosim failed or is not available; the message is libcosim's last error."""
+
+    def __init__(self, message: str):
+        self.instance, self.time, self.function, self.status = None, None, None, None
+        self.results, self.messages = None, []
+        RuntimeError.__init__(self, message)
+
+    def __reduce__(self):
+        return (type(self), (str(self),))
+
+
+__all__ = ["MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
+           "NetworkError", "SSPError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

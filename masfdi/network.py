@@ -1,0 +1,107 @@
+"""The network contract: what the builder writes next to the FMUs (``network.json``) and what the
+master, the SSP exporter and the libcosim engine read.
+
+``network.json``::
+
+    {"format": "masfdi-network/1", "scenario": "actuator", "step": 0.01, "stop_time": 80.0,
+     "components": [{"name": "agent1_plant", "fmu": "agent1_plant.fmu", "role": "plant", "agent": 1}, ...],
+     "connections": [{"from": ["agent1_stimulus", "u[1]"], "to": ["agent1_plant", "u[1]"]}, ...],
+     "parameters": {"agent1_observer": {"J_th": 0.03, "window": 1.0}, ...}}
+
+Components are named ``agent{i}_{role}`` and live in ``agent{i}_{role}.fmu``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+from .errors import NetworkError
+
+NETWORK_FORMAT = "masfdi-network/1"
+NETWORK_FILE = "network.json"
+ROLES = ("stimulus", "plant", "observer")
+# An observer's J_th when none has been calibrated: J never exceeds it, so the observer never alarms.
+NO_THRESHOLD = 1.0e30
+FMU_NAME = re.compile(r"^agent(\d+)_(stimulus|plant|observer)\.fmu$")
+
+
+def component_name(agent: int, role: str) -> str:
+    return f"agent{agent}_{role}"
+
+
+def observer_name(agent: int) -> str:
+    return component_name(agent, "observer")
+
+
+def read_network(network_dir: str | Path) -> dict:
+    """``network_dir/network.json``, checked against the contract and the FMUs in the folder.
+
+    Every problem found is reported (``file: field: problem``, one per line) in one
+    :class:`NetworkError`.
+    """
+    network_dir = Path(network_dir)
+    path = network_dir / NETWORK_FILE
+    try:
+        net = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise NetworkError(path, "(file)", "no such file; build the FMUs first (masfdi build)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise NetworkError(path, "(file)", f"cannot be read as JSON: {exc}") from None
+    if not isinstance(net, dict):
+        raise NetworkError(path, "(top level)", "must be a JSON object")
+    problems = []
+
+    def problem(field, text):
+        problems.append(f"{path}: {field}: {text}")
+
+    if net.get("format") != NETWORK_FORMAT:
+        problem("format", f"expected {NETWORK_FORMAT!r}, found {net.get('format')!r}")
+    for key in ("step", "stop_time"):
+        value = net.get(key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            problem(key, f"must be a positive number of seconds, found {value!r}")
+    comps = net.get("components")
+    names: set[str] = set()
+    if not isinstance(comps, list) or not comps:
+        problem("components", "missing or empty")
+        comps = []
+    for k, c in enumerate(comps):
+        if not isinstance(c, dict) or not isinstance(c.get("name"), str) or not isinstance(c.get("fmu"), str):
+            problem(f"components[{k}]", "needs a 'name' and an 'fmu' (strings)")
+            continue
+        if c["name"] in names:
+            problem(f"components[{k}]", f"duplicate name {c['name']!r}")
+        names.add(c["name"])
+        if not (network_dir / c["fmu"]).is_file():
+            problem(f"components[{k}]", f"FMU file {c['fmu']!r} of {c['name']!r} not found in {network_dir}")
+    connections = net.get("connections")
+    if not isinstance(connections, list):
+        problem("connections", "missing (a list of {'from': [instance, variable], 'to': [instance, variable]})")
+        connections = []
+    for k, c in enumerate(connections):
+        try:
+            (a, av), (b, bv) = c["from"], c["to"]
+        except (TypeError, KeyError, ValueError):
+            problem(f"connections[{k}]", "expected {'from': [instance, variable], 'to': [instance, variable]}")
+            continue
+        for inst in (a, b):
+            if inst not in names:
+                problem(f"connections[{k}]", f"{a}.{av} -> {b}.{bv}: no component named {inst!r}")
+    parameters = net.get("parameters", {})
+    if not isinstance(parameters, dict):
+        problem("parameters", "must be an object {instance: {variable: value}}")
+    else:
+        for inst, values in parameters.items():
+            if inst not in names:
+                problem("parameters", f"no component named {inst!r}")
+            elif not isinstance(values, dict):
+                problem(f"parameters.{inst}", "must be an object {variable: value}")
+    if problems:
+        raise NetworkError.collected(problems)
+    return net
+
+
+def dumps_network(network: dict) -> str:
+    return json.dumps(network, indent=1) + "\n"
