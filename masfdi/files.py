@@ -9,6 +9,8 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+from .errors import InputError
+
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # the earliest date a zip entry can hold: no build time in the archive
 
 
@@ -60,3 +62,49 @@ def zip_bytes(members: list[tuple[str, bytes]]) -> bytes:
             info.create_system = 3
             zf.writestr(info, blob, compresslevel=6)
     return buf.getvalue()
+
+
+def _probe(folder: Path) -> str | None:
+    """Why nothing can be created in the existing ``folder``, or None."""
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".masfdi-probe.", dir=folder))
+    except OSError as exc:
+        return f"cannot create anything in {folder} ({exc.strerror or exc})"
+    return None
+
+
+def _nearest_existing(path: Path) -> Path:
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
+def check_output_folder(path: str | Path, option: str) -> Path:
+    """``path`` as a folder to write results into, checked before any work is done: it is a folder,
+    or can be made one. Raises :class:`~masfdi.errors.InputError` (``path: option: problem``)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(path, option, "exists and is not a folder")
+    base = _nearest_existing(path.absolute())
+    if not base.is_dir():
+        raise InputError(path, option, f"cannot be a folder: {base} is a file")
+    problem = _probe(base)
+    if problem:
+        raise InputError(path, option, problem)
+    return path
+
+
+def check_output_file(path: str | Path, option: str) -> Path:
+    """``path`` as a file to write, checked before any work is done (see :func:`check_output_folder`)."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(path, option, "is a folder; give a file name")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise InputError(path, option, "exists and cannot be overwritten (no write permission)")
+    base = _nearest_existing(path.absolute().parent)
+    if not base.is_dir():
+        raise InputError(path, option, f"cannot be written: {base} is a file")
+    problem = _probe(base)
+    if problem:
+        raise InputError(path, option, problem)
+    return path

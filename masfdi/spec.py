@@ -328,8 +328,46 @@ def parse_spec(data: dict, source: str) -> Spec:
         raise top.error("faults", "must be an array of tables ([[faults]])")
     ids = {a.id for a in agents}
     faults = tuple(_parse_fault(source, f, k, ids, sim.stop_time) for k, f in enumerate(raw_faults))
-    return Spec(name=name, source=source, agents=agents, faults=faults, simulation=sim,
+    spec = Spec(name=name, source=source, agents=agents, faults=faults, simulation=sim,
                 disturbance=dist, evaluation=ev, design=des)
+    _check_meaningful(spec)
+    return spec
+
+
+MAX_SEEDS = 10_000  # calibration seeds per run (`masfdi run --seeds`), and as many validation seeds
+# The FMUs take noise seeds as 32-bit FMI Integers, and the calibration seeds derive from the spec's
+# seed as 1000 * seed + n, n <= 2 * MAX_SEEDS: the largest spec seed for which they all fit.
+MAX_SEED = (2**31 - 1 - 2 * MAX_SEEDS) // 1000
+MAX_MAGNITUDE = 1e12  # larger entries overflow the squares of the windowed RMS within a run or two
+MAX_GROWTH = 1e12     # an unstable plant may grow this much over the run before its outputs are noise
+
+
+def _check_meaningful(spec: Spec) -> None:
+    """Refuse what parses but makes the results meaningless (or silently wrong)."""
+    src, sim, ev = spec.source, spec.simulation, spec.evaluation
+    if not 0 <= sim.seed <= MAX_SEED:
+        raise SpecError(src, "simulation.seed", f"must be in [0, {MAX_SEED}] (the calibration seeds "
+                                                f"1000*seed + n must fit the FMUs' 32-bit Integer), got {sim.seed}")
+    if ev.window >= sim.stop_time:
+        raise SpecError(src, "evaluation.window", f"{ev.window:g} s is not shorter than the run "
+                                                  f"(simulation.stop_time = {sim.stop_time:g} s)")
+    for k, f in enumerate(spec.faults):
+        if f.start < ev.t_skip:
+            raise SpecError(src, f"faults[{k}].start", f"{f.start:g} s is before evaluation.t_skip "
+                                                       f"({ev.t_skip:g} s), when no alarm can be raised yet")
+        if max(abs(a) for a in f.amplitude) > MAX_MAGNITUDE:
+            raise SpecError(src, f"faults[{k}].amplitude", f"must be at most {MAX_MAGNITUDE:g} in magnitude "
+                                                           "(larger values overflow the residual evaluation)")
+    for k, a in enumerate(spec.agents):
+        for key in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u"):
+            if np.abs(getattr(a, key)).max(initial=0.0) > MAX_MAGNITUDE:
+                raise SpecError(src, f"agents[{k}].{key}", f"entries must be at most {MAX_MAGNITUDE:g} in magnitude "
+                                                           "(larger values overflow the residual evaluation)")
+        growth = float(np.max(np.linalg.eigvals(a.A).real)) * sim.stop_time
+        if growth > math.log(MAX_GROWTH):
+            raise SpecError(src, f"agents[{k}].A", f"agent {a.id}'s plant is unstable and grows by "
+                                                   f"e^{growth:.3g} over the run (simulation.stop_time = "
+                                                   f"{sim.stop_time:g} s): its outputs would be rounding noise")
 
 
 def _parse_agent(source: str, table, k: int) -> Agent:

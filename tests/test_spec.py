@@ -34,8 +34,8 @@ GOOD = textwrap.dedent("""
     agent = 1
     kind = "actuator"
     amplitude = 0.5
-    start = 1.0
-    stop = 2.0
+    start = 6.0
+    stop = 7.0
 """)
 
 
@@ -102,7 +102,18 @@ BAD = [
     ("duplicate id", GOOD.replace("id = 2\nneighbors = [1]", "id = 1\nneighbors = [2]"), r"agents\[1\]\.id: agent id 1 is used twice"),
     ("fault of unknown agent", GOOD.replace("agent = 1", "agent = 9"), r"faults\[0\]\.agent: agent 9 is not in the network"),
     ("fault kind", GOOD.replace('kind = "actuator"', 'kind = "process"'), r"faults\[0\]\.kind: must be one of"),
-    ("fault stop before start", GOOD.replace("stop = 2.0", "stop = 0.5"), r"faults\[0\]\.stop: must be after start"),
+    ("fault stop before start", GOOD.replace("stop = 7.0", "stop = 5.5"), r"faults\[0\]\.stop: must be after start"),
+    ("negative seed", GOOD + "[simulation]\nseed = -1\n", r"simulation\.seed: must be in \[0, 2147463\]"),
+    ("seed whose calibration seeds overflow int32", GOOD + "[simulation]\nseed = 2147484\n",
+     r"simulation\.seed: must be in \[0, 2147463\].*32-bit"),
+    ("window longer than the run", GOOD + "[simulation]\nstop_time = 10.0\n[evaluation]\nwindow = 10.0\n",
+     r"evaluation\.window: 10 s is not shorter than the run"),
+    ("fault before t_skip", GOOD.replace("start = 6.0", "start = 1.0"),
+     r"faults\[0\]\.start: 1 s is before evaluation\.t_skip \(5 s\)"),
+    ("huge fault amplitude", GOOD.replace("amplitude = 0.5", "amplitude = 1e200"), r"faults\[0\]\.amplitude: must be at most 1e\+12"),
+    ("huge initial state", GOOD.replace("Dd = [[0.1]]\n", "Dd = [[0.1]]\nx0 = [1e300]\n", 1), r"agents\[0\]\.x0: entries must be at most"),
+    ("violently unstable plant", GOOD.replace("A = [[-1.0]]", "A = [[5.0]]", 1),
+     r"agents\[0\]\.A: agent 1's plant is unstable and grows by e\^400"),
     ("negative step", GOOD + "[simulation]\nstep = -0.1\n", r"simulation\.step: must be > 0"),
     ("window not a multiple of the step", GOOD + "[evaluation]\nwindow = 0.015\n", r"evaluation\.window: must be a whole multiple"),
     ("not TOML", "agents = [[[", r"\(file\): is not valid TOML"),
