@@ -11,6 +11,10 @@ byte-identical output:
 * ``unit`` attributes and ``<UnitDefinitions>`` are added (pythonfmu writes neither); ``<InitialUnknowns>``
   is added for outputs whose ``initial`` is not ``exact`` (none in these scripts).
 
+The linux64 binary is pythonfmu's export library compiled from its source without its abort at process
+exit (``export_library.py``, cached per machine), or pythonfmu's prebuilt one, with a warning, where it cannot
+be compiled.
+
 The whole set is first written into a temporary directory beside ``out_dir`` and moved in only when every
 file is complete, so an error never leaves a half-written network behind.
 """
@@ -36,6 +40,8 @@ import pythonfmu
 
 from masfdi import runtime as _runtime
 from masfdi.relative import relative_model
+
+from . import export_library
 
 FMU_DIR = Path(__file__).resolve().parents[1] / "fmus"
 # role -> (script file, class name, resource file read by the class)
@@ -218,6 +224,10 @@ class _Kit:
         binaries = PYTHONFMU_DIR / "resources" / "binaries"
         self.binaries = sorted((p.relative_to(binaries).parent.as_posix(), p.suffix, p.read_bytes())
                                for ext in ("*.so", "*.dll", "*.dylib") for p in binaries.rglob(ext))
+        fixed = export_library.linux64_binary()  # pythonfmu's own, rebuilt without its abort at exit
+        if fixed is not None:
+            self.binaries = [(platform, suffix, fixed if (platform, suffix) == ("linux64", ".so") else blob)
+                             for platform, suffix, blob in self.binaries]
         self._classes = {}
 
     def slave_class(self, role):
