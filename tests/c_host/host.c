@@ -155,8 +155,8 @@ static int read_plan(const char *path)
     if (!(step_size > 0) || !(stop_time > 0) || n_fmus == 0)
         return fail("%s: needs step > 0, stop > 0 and at least one fmu", path);
     for (int i = 0; i < n_settings; i++)
-        if (settings[i].fmu < 0 || settings[i].fmu >= n_fmus)
-            return fail("%s: set names FMU %d of %d", path, settings[i].fmu, n_fmus);
+        if (settings[i].fmu < 0 || settings[i].fmu >= n_fmus || !strchr("RIB", settings[i].type))
+            return fail("%s: set %d has an unknown FMU or type", path, i);
     for (int i = 0; i < n_links; i++)
         if (links[i].src < 0 || links[i].src >= n_fmus || links[i].dst < 0 || links[i].dst >= n_fmus
             || !strchr("RIB", links[i].type))
