@@ -11,6 +11,10 @@ byte-identical output:
 * ``unit`` attributes and ``<UnitDefinitions>`` are added (pythonfmu writes neither); ``<InitialUnknowns>``
   is added for outputs whose ``initial`` is not ``exact`` (none in these scripts).
 
+The linux64 binary is pythonfmu's export library compiled from its source without its abort at process
+exit (``export_library.py``, cached per machine), or pythonfmu's prebuilt one, with a warning, where it cannot
+be compiled.
+
 The whole set is first written into a temporary directory beside ``out_dir`` and moved in only when every
 file is complete, so an error never leaves a half-written network behind.
 """
@@ -38,6 +42,8 @@ from ..errors import BuildError
 from ..files import zip_bytes
 from ..network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, dumps_network
 from ..relative import relative_model
+
+from . import export_library
 
 # The slave scripts are package data of masfdi.fmus, found through the package (never by a path
 # relative to this file, and never by importing a top-level ``fmus`` that a user's folder could shadow).
@@ -214,6 +220,10 @@ class _Kit:
         binaries = PYTHONFMU_DIR / "resources" / "binaries"
         self.binaries = sorted((p.relative_to(binaries).parent.as_posix(), p.suffix, p.read_bytes())
                                for ext in ("*.so", "*.dll", "*.dylib") for p in binaries.rglob(ext))
+        fixed = export_library.linux64_binary()  # pythonfmu's own, rebuilt without its abort at exit
+        if fixed is not None:
+            self.binaries = [(platform, suffix, fixed if (platform, suffix) == ("linux64", ".so") else blob)
+                             for platform, suffix, blob in self.binaries]
         self._classes = {}
 
     def slave_class(self, role):
