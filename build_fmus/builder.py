@@ -150,7 +150,7 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
             "input_sizes": [int(s) for s in m.input_sizes],
             "neighbor_members": {str(j): list(design.agent(j).model.members) for j in m.neighbors},
             "A": _matrix(m.A), "Bu": _matrix(m.Bu), "C": _matrix(m.C), "L": _matrix(ad.L),
-            "J_th": th.get(i, NO_THRESHOLD), "window": float(spec.evaluation.window),
+            "J_th": th.get(i, NO_THRESHOLD), "no_threshold": NO_THRESHOLD, "window": float(spec.evaluation.window),
             "t_skip": float(spec.evaluation.t_skip),
             "confirm_time": float(getattr(spec.evaluation, "confirm_time", spec.simulation.step)),
             "xhat0": [0.0] * m.n})

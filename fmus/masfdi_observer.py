@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 from pythonfmu import Fmi2Causality, Integer, Real
+from pythonfmu.enums import Fmi2Status
 
 import masfdi_runtime
 from masfdi_slave import MasfdiSlave
@@ -31,6 +32,9 @@ class MasfdiObserver(MasfdiSlave):
         data = self.data
         self.description = (f"Observer, residual evaluator and fault isolation of agent {self.agent} "
                             f"(relative model over agents {tuple(data['members'])}) (masfdi)")
+        self._no_threshold = float(data["no_threshold"])
+        if float(data["J_th"]) >= self._no_threshold:
+            self.description += f"; no threshold built in (J_th = {data['J_th']:g}): it never alarms until J_th is set"
         self.members = tuple(int(j) for j in data["members"])
         self.neighbors = self.members[1:]
         self.ny = int(data["ny"])
@@ -127,6 +131,9 @@ class MasfdiObserver(MasfdiSlave):
             raise ValueError(f"window must be > 0, got {self.window!r}")
         self.xhat = np.array(self.xhat0, dtype=float)
         self.r, self.J, self.flag, self.decision = np.zeros(self.nz), np.zeros(self.nz), np.zeros(self.nz), 0
+        if self.J_th >= self._no_threshold and self._phase == "running":
+            self.log(f"{self.instance_name}: no threshold set (J_th = {self.J_th:g}): this observer never alarms",
+                     Fmi2Status.warning, "logStatusWarning")
 
     def _start_stepping(self, h):
         samples = int(round(self.window / h))

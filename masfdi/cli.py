@@ -6,13 +6,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
 
 from . import __version__
-from .errors import CosimError, InputError, MasfdiError, ReportError
-from .spec import SCENARIOS, load_spec
+from .errors import CosimError, InputError, MasfdiError
+from .files import check_output_file, check_output_folder
+from .network import NO_THRESHOLD
+from .plots import FORMATS
+from .spec import MAX_SEEDS, SCENARIOS, load_spec
 
 PAPER_SCENARIOS = ("actuator", "sensor")
 
@@ -49,11 +53,18 @@ def _fmt(x) -> str:
     return f"{x:.4g}"
 
 
+def default_design_file(spec, scenario: str) -> str:
+    """``design_<spec name>_<scenario>.json``: designs of different specs do not overwrite each other."""
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "_", spec.name).strip("._") or "spec"
+    return f"design_{name}_{scenario}.json"
+
+
 def cmd_design(args) -> int:
     from .design import design_network, design_summary, save_design
     spec = _spec(args.spec).for_scenario(args.scenario)
+    target = check_output_file(args.save or default_design_file(spec, args.scenario), "--save")
     design = design_network(spec)
-    path = save_design(design, args.save or f"design_{args.scenario}.json")
+    path = save_design(design, target)
     summary = design_summary(design)
     if args.json:
         print(json.dumps(summary, indent=1))
@@ -84,39 +95,50 @@ def _design_for(args):
     return design_network(_spec(args.spec).for_scenario(args.scenario))
 
 
+def _thresholds(args, design) -> dict[int, float] | None:
+    from .workflow import thresholds_from_report
+    if not args.thresholds_from:
+        return None
+    return thresholds_from_report(args.thresholds_from, design.spec.scenario, design.spec.ids)
+
+
+def _no_threshold_warning(what: str) -> None:
+    print(f"masfdi: warning: {what} no thresholds (J_th = {NO_THRESHOLD:g}), so the observers never alarm; "
+          "give --thresholds-from REPORT (a report.json of masfdi run) to detect faults", file=sys.stderr)
+
+
 def cmd_build(args) -> int:
     from .build_fmus.builder import build_network
+    check_output_folder(args.out, "--out")
     design = _design_for(args)
-    out = build_network(design, Path(args.out))
+    thresholds = _thresholds(args, design)
+    out = build_network(design, Path(args.out), thresholds=thresholds)
     network = json.loads((Path(out) / "network.json").read_text())
-    print(f"wrote {len(network['components'])} FMUs and network.json to {out}")
+    print(f"wrote {len(network['components'])} FMUs and network.json to {out}"
+          + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
     for c in network["components"]:
         print(f"  {c['fmu']}")
+    if thresholds is None:
+        _no_threshold_warning("the FMUs have")
     return 0
-
-
-def _thresholds_from(report_path: str, scenario: str) -> dict[int, float]:
-    from .workflow import read_report
-    try:
-        data = read_report(report_path)
-    except (OSError, ValueError) as exc:
-        raise ReportError(report_path, "(file)", f"cannot be read as a report: {exc}") from None
-    for report in data if isinstance(data, list) else [data]:
-        if isinstance(report, dict) and report.get("scenario") == scenario:
-            return {int(i): float(v) for i, v in report["thresholds"].items()}
-    raise ReportError(report_path, "scenario", f"no report for scenario {scenario!r}")
 
 
 def cmd_ssp(args) -> int:
     import tempfile
     from .build_fmus.builder import build_network
     from .build_fmus.ssp import export_ssp
+    check_output_file(args.out, "--out")
+    if not (args.thresholds_from or args.no_thresholds):
+        raise InputError("--thresholds-from", "(missing)", "an archive without thresholds never alarms; give "
+                         "--thresholds-from REPORT, or --no-thresholds to export it anyway")
     design = _design_for(args)
-    thresholds = _thresholds_from(args.thresholds_from, design.spec.scenario) if args.thresholds_from else None
+    thresholds = _thresholds(args, design)
     with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
         network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds)
         path = export_ssp(Path(network_dir), Path(args.out))
-    print(f"wrote {path}" + (" with the thresholds of " + args.thresholds_from if thresholds else ""))
+    print(f"wrote {path}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+    if thresholds is None:
+        _no_threshold_warning("the archive has")
     return 0
 
 
@@ -152,38 +174,79 @@ def _print_summary(report: dict) -> None:
 
 
 def cmd_run(args) -> int:
-    from .workflow import run_scenario
+    from .files import write_json
+    from .workflow import check_run, combine_results, run_folder, run_scenario
     spec = _spec(args.spec)
     scenarios = PAPER_SCENARIOS if args.scenario == "all" else (args.scenario,)
     out = Path(args.out)
+    for sc in scenarios:  # every scenario that will run is checked before any of them starts
+        check_run(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, out_option="--out")
     bar = _progress_bar() if sys.stderr.isatty() or args.progress else None
     reports = []
     started = time.monotonic()
-    for sc in scenarios:
-        target = out if len(scenarios) == 1 else out / sc
-        report = run_scenario(spec, sc, target, seeds=args.seeds, engine=args.engine, plots=not args.no_plots,
-                              log=lambda msg: print(msg, file=sys.stderr), progress=bar)
-        reports.append(report)
-        _print_summary(report)
-    if len(scenarios) > 1:
-        from .files import write_json
-        from .workflow import combine_results
+    with run_folder(out, ("report.json", "results.csv")):
+        for sc in scenarios:
+            report = run_scenario(spec, sc, out / sc, seeds=args.seeds, engine=args.engine,
+                                  plots=False if args.no_plots else args.format, log=lambda msg: print(msg, file=sys.stderr), progress=bar)
+            reports.append(report)
+            _print_summary(report)
         write_json(out / "report.json", reports)
         combine_results([out / sc / "results.csv" for sc in scenarios], scenarios, out / "results.csv")
-    print(f"\nwrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and the "
-          f"SSP archive of each scenario in {time.monotonic() - started:.1f} s")
+    print(f"\nwrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and, per "
+          f"scenario, the FMUs and SSP archive with the calibrated thresholds in {time.monotonic() - started:.1f} s")
     return 0
 
 
 # ---------------------------------------------------------------------------- main
 
+class _Help(argparse.HelpFormatter):
+    """Every option's help says its default, where it has one."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        return text + " (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """Argument errors in one line, like every other input error (argparse prints the usage too)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _Help)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message):
+        self.exit(2, f"masfdi: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _count(lo: int, hi: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be between {lo} and {hi}, got {value}")
+        return value
+    return parse
+
+
+def _formats(text: str) -> tuple[str, ...]:
+    chosen = tuple(dict.fromkeys(f.strip().lower() for f in text.split(",") if f.strip()))
+    unknown = [f for f in chosen if f not in FORMATS]
+    if unknown or not chosen:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of {', '.join(FORMATS)}, got {text!r}")
+    return chosen
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="masfdi", description="H2/H- distributed fault detection and isolation "
+    p = _Parser(prog="masfdi", description="H2/H- distributed fault detection and isolation "
                                 "for heterogeneous multi-agent systems, as FMI 2.0 co-simulation components. "
                                 "Without a SPEC, every command uses the paper's example.")
     p.add_argument("--version", action="version", version=f"masfdi {__version__}")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def spec_arg(q):
         q.add_argument("spec", nargs="?", default=None,
@@ -198,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     spec_arg(q)
     scenario_arg(q)
     q.add_argument("--json", action="store_true", help="print the design as JSON")
-    q.add_argument("--save", help="design file to write (default: design_<scenario>.json)")
+    q.add_argument("--save", help="design file to write (default: design_<spec name>_<scenario>.json)")
     q.set_defaults(func=cmd_design)
 
     q = sub.add_parser("build", help="write one plant, stimulus and observer FMU per agent")
@@ -206,15 +269,21 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_arg(q)
     q.add_argument("--design", help="use a saved design file instead of designing")
     q.add_argument("--out", required=True, help="output folder")
+    q.add_argument("--thresholds-from", metavar="REPORT",
+                   help="bake in the thresholds calibrated in a report.json (without: the observers never alarm)")
     q.set_defaults(func=cmd_build)
 
     q = sub.add_parser("run", help="calibrate thresholds, co-simulate the faults, detect and isolate them")
     spec_arg(q)
     scenario_arg(q, SCENARIOS + ("all",), "all")
-    q.add_argument("--out", default="masfdi-out", help="output folder (default: masfdi-out)")
-    q.add_argument("--seeds", type=int, default=5, help="calibration seeds, and as many validation seeds (default: 5)")
+    q.add_argument("--out", default="masfdi-out", help="output folder: <scenario>/ per scenario, report.json, "
+                   "results.csv and status.json")
+    q.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=5,
+                   help="calibration seeds, and as many validation seeds")
     q.add_argument("--engine", choices=("fmpy", "libcosim"), default="fmpy", help="co-simulation engine")
-    q.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    q.add_argument("--no-plots", action="store_true", help="skip the figures")
+    q.add_argument("--format", type=_formats, default=("png",), metavar="FORMATS",
+                   help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png)")
     q.add_argument("--progress", action="store_true", help="show progress bars even when stderr is not a terminal")
     q.set_defaults(func=cmd_run)
 
@@ -224,6 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--design", help="use a saved design file instead of designing")
     q.add_argument("--out", required=True, help="the .ssp file to write")
     q.add_argument("--thresholds-from", metavar="REPORT", help="bind the thresholds calibrated in a report.json")
+    q.add_argument("--no-thresholds", action="store_true",
+                   help="export without thresholds (the observers never alarm)")
     q.set_defaults(func=cmd_ssp)
     return p
 
@@ -248,21 +319,33 @@ def main(argv: list[str] | None = None) -> int:
         print(f"masfdi: {what}: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:
-        print(f"masfdi: interrupted{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
-        return 130
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        print(f"masfdi: {what}{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C: work stops, ``finally`` blocks clean up, results so far stay."""
+
+
+def _terminate(signum, frame):
+    raise Terminated()
 
 
 def console_main() -> None:
     """Entry point of the ``masfdi`` command: ``main``, then a hard exit.
 
-    pythonfmu 0.7's export library tears down its Python state in C++ static
-    destructors after the interpreter has finalised, which now and then aborts
-    the process with a corrupted heap at exit (the work is done and written by
-    then; PythonFMU#228). A process that has loaded its FMUs therefore leaves
-    through os._exit once everything is flushed, so the exit code is the
-    command's and not that abort.
+    pythonfmu 0.7's prebuilt export library tears its Python state down twice at
+    exit, which can abort the process with a corrupted heap after the work is
+    done (PythonFMU#228). masfdi's FMUs carry a rebuilt library without that bug
+    (masfdi.build_fmus.export_library), but FMUs built where it could not be
+    compiled still have it; so a process that has loaded FMUs leaves through
+    os._exit once everything is flushed, and the exit code is the command's.
+    SIGTERM stops the command like Ctrl-C (:class:`Terminated`).
     """
     import os
+    import signal
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         code = main()
         sys.stdout.flush()

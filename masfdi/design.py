@@ -410,23 +410,64 @@ def _certificate_from_dict(d: dict) -> Certificate:
                        objective=num("objective", -math.inf), signature_margin=num("signature_margin", math.inf))
 
 
+def _gain(path, field: str, value, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        L = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise DesignFileError(path, field, "must be a matrix of numbers") from None
+    if L.shape != shape:
+        raise DesignFileError(path, field, f"expected shape {shape[0]}x{shape[1]}, found "
+                                           f"{'x'.join(map(str, L.shape)) or 'a scalar'}")
+    if not np.all(np.isfinite(L)):
+        raise DesignFileError(path, field, "has NaN or infinite entries")
+    return L
+
+
 def load_design(path: str | Path) -> Design:
+    """A design saved by :func:`save_design`, checked before it is trusted.
+
+    The spec inside it is validated like a spec file, the file must hold one gain and one L0 per
+    agent of that spec, and each gain is re-certified for what a wrong number would break
+    silently: the observer A - L C̄ must be stable (the file's own certificate is reported, not
+    believed).
+    """
     path = Path(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise DesignFileError(path, "(file)", "no such file") from None
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DesignFileError(path, "(file)", f"is not a readable design file: {exc}") from None
     if not isinstance(data, dict) or data.get("format") != DESIGN_FORMAT:
         raise DesignFileError(path, "format", f"expected {DESIGN_FORMAT!r}")
-    spec = replace(parse_spec(data["spec"], str(path)), scenario=data["scenario"])
+    for key in ("scenario", "spec", "agents"):
+        if key not in data:
+            raise DesignFileError(path, key, "missing")
+    if not isinstance(data["spec"], dict):
+        raise DesignFileError(path, "spec", "must be an object (a spec as TOML-shaped JSON)")
+    try:
+        spec = parse_spec(data["spec"], str(path)).for_scenario(data["scenario"])
+    except SpecError as exc:
+        raise DesignFileError(path, f"spec.{exc.field}" if exc.field != "scenario" else "scenario", exc.problem) from None
+    entries = data["agents"]
+    if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+        raise DesignFileError(path, "agents", "must be a list of objects, one per agent")
+    listed = [e.get("agent") for e in entries]
+    if not all(isinstance(a, int) and not isinstance(a, bool) for a in listed) or sorted(listed) != sorted(spec.ids):
+        raise DesignFileError(path, "agents", f"has designs for agents {listed}, but its spec has agents {list(spec.ids)}")
     agents = []
-    for k, entry in enumerate(data["agents"]):
+    for k, entry in enumerate(entries):
         m = relative_model(spec, entry["agent"])
-        L, L0 = np.array(entry["gain"], dtype=float), np.array(entry["L0"], dtype=float)
-        if L.shape != (m.n, m.nz) or L0.shape != (m.n, m.nz):
-            raise DesignFileError(path, f"agents[{k}].gain", f"expected shape {m.n}x{m.nz}, found {L.shape}")
+        for key in ("gain", "L0"):
+            if key not in entry:
+                raise DesignFileError(path, f"agents[{k}].{key}", "missing")
+        L = _gain(path, f"agents[{k}].gain", entry["gain"], (m.n, m.nz))
+        L0 = _gain(path, f"agents[{k}].L0", entry["L0"], (m.n, m.nz))
+        for key, gain in (("gain", L), ("L0", L0)):
+            abscissa = norms.spectral_abscissa(m, gain)
+            if not abscissa < 0:
+                raise DesignFileError(path, f"agents[{k}].{key}", f"the observer of agent {m.agent} with this gain "
+                                                                  f"is unstable (spectral abscissa {abscissa:.3g})")
         try:
             cert = _certificate_from_dict(entry["certificate"]) if "certificate" in entry else None
             base = _certificate_from_dict(entry["baseline"]) if "baseline" in entry else None

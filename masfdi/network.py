@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 from pathlib import Path
 
@@ -105,3 +106,31 @@ def read_network(network_dir: str | Path) -> dict:
 
 def dumps_network(network: dict) -> str:
     return json.dumps(network, indent=1) + "\n"
+
+
+def recorded_outputs(spec) -> int:
+    """How many outputs a co-simulation of ``spec`` (with its scenario applied) records per step:
+    stimulus u, f; plant y, x; observer xhat, r, J, flag and decision (the FMUs' outputs)."""
+    n = {a.id: a.n for a in spec.agents}
+    total = 0
+    for a in spec.agents:
+        nz = a.ny * len(a.neighbors)
+        total += a.nu + a.nf + a.ny + a.n + n[a.id] + sum(n[j] for j in a.neighbors) + 3 * nz + 1
+    return total
+
+
+def record_size_problem(steps: int, columns: int) -> str | None:
+    """Why recording ``steps`` rows of ``columns`` outputs would not fit this machine, or None.
+
+    A run holds its record twice (the recorder's table and the results' columns), and calibration
+    runs go side by side in worker processes: a run may take a quarter of the physical memory.
+    """
+    need = 2 * 8 * (steps + 2) * (columns + 1)
+    try:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+    if need <= memory / 4:
+        return None
+    return (f"{steps} steps x {columns} outputs need {need / 2**30:.3g} GiB to record, more than a quarter of "
+            f"this machine's memory ({memory / 2**30:.3g} GiB)")

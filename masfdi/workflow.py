@@ -24,9 +24,11 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
 import signal
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -35,15 +37,15 @@ import numpy as np
 from .build_fmus.builder import build_network
 from .build_fmus.ssp import export_ssp
 from .design import Design, design_network, load_design, save_design
-from .errors import SpecError
-from .files import atomic_write, write_json
+from .errors import InputError, ReportError, SpecError
+from .files import atomic_write, check_output_folder, write_json
 from .isolation import Evaluation, calibrate, evaluate
-from .network import NO_THRESHOLD, component_name
+from .network import NO_THRESHOLD, component_name, record_size_problem, recorded_outputs
 from .orchestrator.libcosim_engine import run_network_libcosim
 from .orchestrator.master import run_network
-from .plots import plot_all
+from .plots import FIGURES, FORMATS, plot_all
 from .results import Results
-from .spec import SCENARIOS, Spec, load_spec
+from .spec import MAX_SEEDS, SCENARIOS, Spec, load_spec
 
 ENGINES = ("fmpy", "libcosim")
 
@@ -165,17 +167,74 @@ def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | Non
     return design, Path(network_dir)
 
 
-def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int = 5, engine: str = "fmpy",
-                 plots: bool = True, log: Callable[[str], None] | None = None,
-                 progress: Callable[[str, float], None] | None = None) -> dict:
-    """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots."""
+def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, engine: str,
+              out_option: str = "out_dir") -> Spec:
+    """Everything about a run that can be checked before any work: the scenario applied to the spec,
+    the engine, the number of seeds, the memory the records need and the output folder."""
     if scenario not in SCENARIOS:
         raise SpecError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
     if engine not in ENGINES:
         raise SpecError(spec.source, "engine", f"unknown engine {engine!r}; expected one of {', '.join(ENGINES)}")
-    if seeds < 1:
-        raise SpecError(spec.source, "seeds", f"need at least one calibration seed, got {seeds}")
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
+        raise SpecError(spec.source, "seeds", f"need between 1 and {MAX_SEEDS} calibration seeds, got {seeds!r}")
+    if engine == "libcosim":
+        try:
+            import libcosimpy  # noqa: F401 - only whether it is there
+        except ImportError:
+            raise InputError("--engine", "libcosim", "libcosimpy is not installed: pip install 'masfdi[libcosim]'") \
+                from None
+    scenario_spec = spec.for_scenario(scenario)
+    sim = scenario_spec.simulation
+    problem = record_size_problem(int(round(sim.stop_time / sim.step)), recorded_outputs(scenario_spec))
+    if problem:
+        raise SpecError(spec.source, "simulation.stop_time", f"{problem}; shorten the run or raise simulation.step")
+    check_output_folder(out_dir, out_option)
+    return scenario_spec
+
+
+STATUS_FILE = "status.json"
+# What a run leaves in its folder besides fmus/ (which the builder keeps consistent itself).
+RUN_OUTPUTS = ("report.json", "results.csv", "design.json", "network.ssp",
+               *(f"{figure}.{fmt}" for figure in FIGURES for fmt in FORMATS))
+
+
+@contextmanager
+def run_folder(out_dir: Path, outputs: tuple[str, ...] = RUN_OUTPUTS):
+    """A folder whose ``status.json`` says what is in it: the previous run's outputs are removed
+    first, ``state`` is "running" while the work goes on, then "complete", "interrupted" or
+    "failed" (with the reason). A folder without "complete" never passes for a finished run."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in outputs:
+        (out_dir / name).unlink(missing_ok=True)
+    write_json(out_dir / STATUS_FILE, {"state": "running"})
+    try:
+        yield
+    except KeyboardInterrupt as exc:
+        write_json(out_dir / STATUS_FILE, {"state": "interrupted", "detail": str(exc)})
+        raise
+    except BaseException as exc:
+        write_json(out_dir / STATUS_FILE, {"state": "failed", "detail": f"{type(exc).__name__}: {exc}"})
+        raise
+    write_json(out_dir / STATUS_FILE, {"state": "complete"})
+
+
+def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int = 5, engine: str = "fmpy",
+                 plots: bool | tuple[str, ...] = True, log: Callable[[str], None] | None = None,
+                 progress: Callable[[str, float], None] | None = None) -> dict:
+    """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots.
+
+    Everything that can be checked is checked first (:func:`check_run`); the folder's
+    ``status.json`` says whether the run completed (:func:`run_folder`).
+    """
     out_dir = Path(out_dir)
+    check_run(spec, scenario, out_dir, seeds=seeds, engine=engine)
+    with run_folder(out_dir):
+        return _run_scenario(spec, scenario, out_dir, seeds=seeds, engine=engine, plots=plots, log=log,
+                             progress=progress)
+
+
+def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engine: str, plots: bool | tuple[str, ...],
+                  log: Callable[[str], None] | None, progress: Callable[[str, float], None] | None) -> dict:
     say = log or (lambda _msg: None)
     design, network_dir = prepare(spec, scenario, out_dir)
     say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}")
@@ -190,6 +249,8 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
     thresholds = {i: margin * v for i, v in sups.items()}
     fa_rate, fa_per_agent = false_alarms(runs[seeds:], design, thresholds)
 
+    # The folder's FMUs carry the calibrated thresholds, so they detect faults as they are.
+    build_network(design, network_dir, thresholds=thresholds)
     params = run_parameters(design, seed=design.spec.simulation.seed, thresholds=thresholds)
     results = _cosimulate(engine, network_dir, params, csv_path=out_dir / "results.csv",
                           progress=(lambda t, stop: progress(f"{scenario}: fault run", t / stop)) if progress else None)
@@ -200,7 +261,7 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
     report = report_dict(design, thresholds, sups, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
     write_json(out_dir / "report.json", report)
     if plots:
-        plot_all(design, results, thresholds, out_dir)
+        plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))
     return report
 
 
@@ -222,6 +283,46 @@ def combine_results(paths: list[Path], scenarios: tuple[str, ...], target: Path)
         for row in rows:
             writer.writerow([scenario, *(row[k] if k is not None else "" for k in where)])
     return atomic_write(target, text.getvalue())
+
+
+def thresholds_from_report(path: str | Path, scenario: str, ids) -> dict[int, float]:
+    """The calibrated thresholds of ``scenario`` in a report.json of ``masfdi run``, checked: one
+    finite number > 0 for every agent in ``ids`` and for no other agent (a missing one would leave
+    an observer that never alarms)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ReportError(path, "(file)", "no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReportError(path, "(file)", f"cannot be read as a report (JSON): {exc}") from None
+    reports = data if isinstance(data, list) else [data]
+    for k, report in enumerate(reports):
+        where = f"[{k}]" if isinstance(data, list) else ""
+        if not isinstance(report, dict):
+            raise ReportError(path, where or "(top level)", "must be a report object (or a list of them)")
+        if report.get("scenario") != scenario:
+            continue
+        field = f"{where}.thresholds" if where else "thresholds"
+        table = report.get("thresholds")
+        if not isinstance(table, dict):
+            raise ReportError(path, field, "missing, or not an object {agent: J_th}")
+        out = {}
+        for key, value in table.items():
+            try:
+                agent = int(key)
+            except ValueError:
+                raise ReportError(path, f"{field}.{key}", "is not an agent id") from None
+            if agent not in ids:
+                raise ReportError(path, f"{field}.{key}", f"agent {agent} is not in the network (agents {sorted(ids)})")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ReportError(path, f"{field}.{key}", f"must be a finite number > 0, got {value!r}")
+            out[agent] = float(value)
+        missing = sorted(set(ids) - set(out))
+        if missing:
+            raise ReportError(path, field, f"no threshold for agents {missing}: their observers would never alarm")
+        return out
+    raise ReportError(path, "scenario", f"no report for scenario {scenario!r}")
 
 
 def read_report(path: str | Path) -> dict | list:

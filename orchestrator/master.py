@@ -168,7 +168,7 @@ class _LogRouter:
 
 @contextmanager
 def _interrupt_flag():
-    """While stepping, Ctrl-C sets a flag instead of raising KeyboardInterrupt.
+    """While stepping, Ctrl-C (and SIGTERM) sets a flag instead of raising KeyboardInterrupt.
 
     The FMUs run Python code inside this interpreter; an exception raised in a
     pythonfmu slave is fmi2Fatal and corrupts the host's heap (docs/architecture.md).
@@ -182,11 +182,13 @@ def _interrupt_flag():
     def handler(signum, frame):
         hit["sigint"] = True
 
-    previous = signal.signal(signal.SIGINT, handler)
+    # SIGTERM (a kill, a CI timeout) stops a run as cleanly as Ctrl-C: the rows so far are flushed.
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield hit
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler_before in previous.items():
+            signal.signal(sig, handler_before)
 
 
 class _Recorder:

@@ -187,3 +187,18 @@ def test_failure_midway_leaves_nothing_half_written(paper_design, tmp_path, monk
         build_network(paper_design("actuator"), old)
     assert files(old) == {"network.json": b"previous"}
     assert [p.name for p in tmp_path.iterdir()] == ["old"]
+
+
+@pytest.mark.parametrize("scenario", ["actuator", "sensor"])
+def test_recorded_outputs_counts_what_the_master_records(built_network, paper_design, scenario):
+    from masfdi.network import recorded_outputs
+    from masfdi.orchestrator.master import run_network
+    res = run_network(built_network(scenario), stop_time=0.02)
+    assert recorded_outputs(paper_design(scenario).spec) == len(res.signals)
+
+
+def test_observers_without_threshold_say_so_in_their_description(built_network, paper_design, tmp_path):
+    bare = read_model_description(str(built_network("actuator") / "agent1_observer.fmu")).description
+    assert "no threshold built in (J_th = 1e+30): it never alarms until J_th is set" in bare
+    net = build_network(paper_design("actuator"), tmp_path / "th", thresholds={1: 0.1, 2: 0.1, 3: 0.1, 4: 0.1})
+    assert "no threshold" not in read_model_description(str(net / "agent1_observer.fmu")).description

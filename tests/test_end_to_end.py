@@ -47,7 +47,7 @@ def test_sensor_scenario_through_the_api(tmp_path):
     assert report == read_report(tmp_path / "report.json")
     header = (tmp_path / "results.csv").read_text().splitlines()[0].split(",")
     assert header[0] == "time" and "agent1_observer.decision" in header and "agent4_plant.x[3]" in header
-    for png in ("residual_evaluation.png", "estimation_errors.png", "topology.png"):
+    for png in ("residual_evaluation.png", "decisions.png", "estimation_errors.png", "topology.png"):
         assert (tmp_path / png).stat().st_size > 10_000
 
 
@@ -56,9 +56,16 @@ def test_actuator_scenario_through_the_cli(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "masfdi", "run", "--scenario", "actuator", "--seeds", "2",
                            "--out", str(out), "--no-plots"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    report = json.loads((out / "report.json").read_text())
+    report = json.loads((out / "actuator" / "report.json").read_text())
     check_acceptance(report)
+    assert json.loads((out / "report.json").read_text()) == [report]   # the same layout as a run of all scenarios
     assert "thresholds J_th =" in proc.stdout and "fault of agent 4" in proc.stdout
+    assert json.loads((out / "status.json").read_text()) == {"state": "complete"}
+    assert json.loads((out / "actuator" / "status.json").read_text()) == {"state": "complete"}
+    # the folder's FMUs carry the calibrated thresholds (and say nothing of a missing one)
+    network = json.loads((out / "actuator" / "fmus" / "network.json").read_text())
+    assert {i: network["parameters"][f"agent{i}_observer"]["J_th"] for i in (1, 2, 3, 4)} == \
+        {int(i): v for i, v in report["thresholds"].items()}
 
 
 def test_same_spec_and_seed_give_bit_identical_results(tmp_path):
