@@ -37,7 +37,6 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import pythonfmu
 
-from .. import runtime as _runtime
 from ..errors import BuildError
 from ..files import zip_bytes
 from ..network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, dumps_network
@@ -88,7 +87,7 @@ def _check_design(design) -> None:
             got, want = getattr(m, name), getattr(expected, name)
             if got.shape != want.shape or not np.allclose(got, want, rtol=1e-12, atol=1e-12):
                 raise BuildError("design", f"agent {i}.{name}", "the relative model does not match the spec "
-                                 f"(was the design made for another spec or scenario?)")
+                                 "(was the design made for another spec or scenario?)")
         L = np.asarray(a.L, dtype=float)
         if L.shape != (m.n, m.nz):
             raise BuildError("design", f"agent {i}.gain", f"L is {L.shape[0]}x{L.shape[1]}, "

@@ -32,9 +32,8 @@ So the design is never worse than L0 in the certified objective: at worst it is 
 """
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import cvxpy as cp
@@ -46,7 +45,7 @@ from .errors import CertificationError
 from .norms import Certificate
 from .relative import RelativeModel, relative_model, undetectable_modes
 from .errors import DesignFileError, SpecError
-from .files import write_json
+from .files import read_json, write_json
 from .spec import Spec, parse_spec, spec_to_dict
 
 DESIGN_FORMAT = "masfdi-design/1"
@@ -432,12 +431,7 @@ def load_design(path: str | Path) -> Design:
     believed).
     """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DesignFileError(path, "(file)", "no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DesignFileError(path, "(file)", f"is not a readable design file: {exc}") from None
+    data = read_json(path, DesignFileError, "design file")
     if not isinstance(data, dict) or data.get("format") != DESIGN_FORMAT:
         raise DesignFileError(path, "format", f"expected {DESIGN_FORMAT!r}")
     for key in ("scenario", "spec", "agents"):

@@ -108,3 +108,15 @@ def check_output_file(path: str | Path, option: str) -> Path:
     if problem:
         raise InputError(path, option, problem)
     return path
+
+
+def read_json(path: str | Path, error: type[InputError], what: str, missing_hint: str = ""):
+    """The JSON content of ``path``; a missing or unreadable file raises ``error`` naming it (``what``
+    says what the file should have been, ``missing_hint`` what to do when it does not exist)."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error(path, "(file)", "no such file" + (f"; {missing_hint}" if missing_hint else "")) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise error(path, "(file)", f"is not a readable {what}: {exc}") from None

@@ -19,6 +19,7 @@ import re
 from pathlib import Path
 
 from .errors import NetworkError
+from .files import read_json
 
 NETWORK_FORMAT = "masfdi-network/1"
 NETWORK_FILE = "network.json"
@@ -44,12 +45,7 @@ def read_network(network_dir: str | Path) -> dict:
     """
     network_dir = Path(network_dir)
     path = network_dir / NETWORK_FILE
-    try:
-        net = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise NetworkError(path, "(file)", "no such file; build the FMUs first (masfdi build)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise NetworkError(path, "(file)", f"cannot be read as JSON: {exc}") from None
+    net = read_json(path, NetworkError, "network description (JSON)", "build the FMUs first (masfdi build)")
     if not isinstance(net, dict):
         raise NetworkError(path, "(top level)", "must be a JSON object")
     problems = []

@@ -38,7 +38,7 @@ from .build_fmus.builder import build_network
 from .build_fmus.ssp import export_ssp
 from .design import Design, design_network, load_design, save_design
 from .errors import InputError, ReportError, SpecError
-from .files import atomic_write, check_output_folder, write_json
+from .files import atomic_write, check_output_folder, read_json, write_json
 from .isolation import Evaluation, calibrate, evaluate
 from .network import NO_THRESHOLD, component_name, record_size_problem, recorded_outputs
 from .orchestrator.libcosim_engine import run_network_libcosim
@@ -290,12 +290,7 @@ def thresholds_from_report(path: str | Path, scenario: str, ids) -> dict[int, fl
     finite number > 0 for every agent in ``ids`` and for no other agent (a missing one would leave
     an observer that never alarms)."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ReportError(path, "(file)", "no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ReportError(path, "(file)", f"cannot be read as a report (JSON): {exc}") from None
+    data = read_json(path, ReportError, "report (JSON)")
     reports = data if isinstance(data, list) else [data]
     for k, report in enumerate(reports):
         where = f"[{k}]" if isinstance(data, list) else ""

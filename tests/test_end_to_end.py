@@ -10,7 +10,6 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from masfdi.spec import default_spec
 from masfdi.workflow import read_report, run_scenario

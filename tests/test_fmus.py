@@ -11,7 +11,6 @@ or raise (fmi2Fatal), so the FMUs return False and log the reason with status fm
 """
 from __future__ import annotations
 
-import json
 import math
 from ctypes import byref
 from pathlib import Path
