@@ -32,7 +32,7 @@ from xml.etree import ElementTree as ET
 
 from ..errors import SSPError
 from ..files import atomic_write, zip_bytes
-from ..network import read_network
+from ..network import NETWORK_FILE, NETWORK_FORMAT, dumps_network, read_network
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -421,3 +421,56 @@ def check_ssp(path) -> list[str]:
             if ends[0] and ends[1] and ends[0] != ends[1]:
                 problems.append(f"{label}: type mismatch {ends[0]} -> {ends[1]}")
     return problems
+
+
+def _parse_value(vtype: str, text: str):
+    if vtype == "Real":
+        return float(text)
+    if vtype == "Integer":
+        return int(text)
+    if vtype == "Boolean":
+        return text.strip().lower() in ("true", "1")
+    return text
+
+
+def network_from_ssp(ssp_path, folder, *, step: float | None = None, stop_time: float | None = None) -> Path:
+    """Unpack an SSP archive into ``folder`` as a network the fmpy master runs: its FMUs and a
+    ``network.json`` with the archive's components, connections, inline parameter bindings and
+    default experiment (stop time; step from the OSP fixed-step annotation, when present), unless
+    ``step`` or ``stop_time`` are given.
+
+    The archive is checked first (:func:`check_ssp`); raises :class:`SSPError` naming what is wrong.
+    """
+    ssp_path, folder = Path(ssp_path), Path(folder)
+    problems = check_ssp(ssp_path)
+    if problems:
+        raise SSPError.collected(problems)
+    folder.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(ssp_path) as zf:
+        root = ET.fromstring(zf.read(SSD_NAME))
+        components, parameters = [], {}
+        for comp in root.iterfind(f"{_q('ssd', 'System')}/{_q('ssd', 'Elements')}/{_q('ssd', 'Component')}"):
+            name, source = comp.get("name"), comp.get("source")
+            target = folder / Path(source).name
+            target.write_bytes(zf.read(source))
+            components.append({"name": name, "fmu": target.name})
+            for p in comp.iter(_q("ssv", "Parameter")):
+                typed = next(iter(p), None)
+                if typed is not None:
+                    vtype = typed.tag.rsplit("}", 1)[-1]
+                    parameters.setdefault(name, {})[p.get("name")] = _parse_value(vtype, typed.get("value"))
+    connections = [{"from": [c.get("startElement"), c.get("startConnector")],
+                    "to": [c.get("endElement"), c.get("endConnector")]}
+                   for c in root.iter(_q("ssd", "Connection"))]
+    exp = root.find(_q("ssd", "DefaultExperiment"))
+    alg = None if exp is None else exp.find(f".//{_q('osp', 'FixedStepAlgorithm')}")
+    if step is None and alg is None:
+        raise SSPError(ssp_path, "DefaultExperiment", "has no osp:FixedStepAlgorithm baseStepSize; give the step")
+    if stop_time is None and (exp is None or not exp.get("stopTime")):
+        raise SSPError(ssp_path, "DefaultExperiment", "has no stopTime; give the stop time")
+    network = {"format": NETWORK_FORMAT, "source": str(ssp_path),
+               "step": float(alg.get("baseStepSize")) if step is None else float(step),
+               "stop_time": float(exp.get("stopTime")) if stop_time is None else float(stop_time),
+               "components": components, "connections": connections, "parameters": parameters}
+    (folder / NETWORK_FILE).write_text(dumps_network(network), encoding="utf-8")
+    return folder

@@ -197,6 +197,30 @@ def cmd_run(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- cosim
+
+def cmd_cosim(args) -> int:
+    from .cosim import cosimulate, parse_assignment
+    parameters: dict[str, dict] = {}
+    for text in args.set or []:
+        instance, variable, value = parse_assignment(text)
+        parameters.setdefault(instance, {})[variable] = value
+    record = [r.strip() for r in args.record.split(",") if r.strip()] if args.record else None
+    bar = _progress_bar() if sys.stderr.isatty() or args.progress else None
+    run = cosimulate(args.source, args.out, stop_time=args.stop, step=args.step, parameters=parameters or None,
+                     record=record, engine=args.engine, progress=(lambda t, stop: bar("co-simulation", t / stop))
+                     if bar else None, out_option="--out")
+    res = run.results
+    print(f"co-simulated {run.source} with {run.engine}: {len(res.time) - 1} steps to t = {res.time[-1]:g} s, "
+          f"{len(res.signals)} outputs recorded in {Path(args.out) / 'results.csv'}")
+    for observer, spans in run.decisions.items():
+        text = ", ".join(f"agent {s['names']} on [{s['start']:g}, {s['stop']:g}) s" for s in spans) or "nobody"
+        print(f"  {observer} named {text}")
+    if not run.decisions:
+        print("  (no observer decisions were recorded)")
+    return 0
+
+
 # ---------------------------------------------------------------------------- main
 
 class _Help(argparse.HelpFormatter):
@@ -296,6 +320,18 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-thresholds", action="store_true",
                    help="export without thresholds (the observers never alarm)")
     q.set_defaults(func=cmd_ssp)
+
+    q = sub.add_parser("cosim", help="co-simulate a built network or an SSP archive as it is (no design, no calibration)")
+    q.add_argument("source", help="a network folder (with network.json) or an .ssp archive")
+    q.add_argument("--stop", type=float, help="stop time in s (default: the network's or archive's)")
+    q.add_argument("--step", type=float, help="communication step in s (default: the network's or archive's)")
+    q.add_argument("--set", action="append", metavar="INSTANCE.VAR=VALUE",
+                   help="set a parameter before initialisation (repeatable), e.g. agent1_observer.J_th=0.05")
+    q.add_argument("--record", metavar="VARS", help="comma-separated instance.variable outputs to record (default: all)")
+    q.add_argument("--engine", choices=("fmpy", "libcosim"), default="fmpy", help="co-simulation engine")
+    q.add_argument("--progress", action="store_true", help="show a progress bar even when stderr is not a terminal")
+    q.add_argument("--out", required=True, help="output folder: results.csv, decisions.json, status.json")
+    q.set_defaults(func=cmd_cosim, scenario=None, scenario_default=None)
     return p
 
 

@@ -100,7 +100,6 @@ def _ssd_root(ssp_path: Path):
 
     from lxml import etree
 
-
     try:
         if ssp_path.is_dir():
             data = (ssp_path / SSD_NAME).read_bytes()
@@ -116,7 +115,6 @@ def _ssd_root(ssp_path: Path):
 
 def _component_order(root) -> list[str]:
     """Component names in the order of the SSD (libcosim's own slave order is arbitrary)."""
-
     if root is None:
         return []
     ssd = f"{{{NS['ssd']}}}"
@@ -125,7 +123,6 @@ def _component_order(root) -> list[str]:
 
 def _annotated_step_ns(root) -> int | None:
     """baseStepSize of the OSP fixed-step annotation of the default experiment, in ns."""
-
     if root is None:
         return None
     el = root.find(f"{{{NS['ssd']}}}DefaultExperiment/{{{NS['ssd']}}}Annotations/{{{NS['ssc']}}}Annotation/"

@@ -40,7 +40,7 @@ from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFr
 from fmpy.logging import addLoggerProxy
 
 from ..errors import CosimError, NetworkError
-from ..network import NETWORK_FILE, read_network
+from ..network import NETWORK_FILE, read_network, record_size_problem
 from ..results import Results
 
 STATUS = ("ok", "warning", "discard", "error", "fatal", "pending")
@@ -238,7 +238,7 @@ class _Recorder:
 
 def run_network(network_dir: str | Path, *, stop_time: float | None = None, step: float | None = None,
                 parameters: dict[str, dict[str, float]] | None = None, record_every: int = 1,
-                csv_path: str | Path | None = None,
+                csv_path: str | Path | None = None, record: list[str] | None = None,
                 progress: Callable[[float, float], None] | None = None) -> Results:
     """Co-simulate the network in ``network_dir`` and record all outputs.
 
@@ -251,6 +251,8 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
         parameters before initialisation (thresholds, seeds, fault amplitudes).
     record_every
         Record every n-th communication point (1: all of them).
+    record
+        The ``instance.variable`` outputs to record (default: every output).
     csv_path
         If given, one column per ``instance.variable``, rows appended as the
         run goes, so an interrupted or failed run leaves what it had.
@@ -283,11 +285,12 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
         params.setdefault(name, {}).update(values)
 
     with _interrupt_flag() as interrupt:
-        return _run(network, network_dir, h, stop, steps, params, record_every, csv_path, progress, interrupt)
+        return _run(network, network_dir, h, stop, steps, params, record_every, csv_path, progress, interrupt,
+                    record)
 
 
 def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: dict, record_every: int,
-         csv_path, progress, interrupt: dict) -> Results:
+         csv_path, progress, interrupt: dict, record: list[str] | None = None) -> Results:
     workdir = Path(tempfile.mkdtemp(prefix="masfdi_run_"))
     log = _LogRouter()
     instances: list[_Instance] = []
@@ -343,7 +346,24 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
             inst.fmu.enterInitializationMode()
             inst.fmu.exitInitializationMode()
 
-        recorder = _Recorder(names, steps // record_every + 2, Path(csv_path) if csv_path else None)
+        if record is None:
+            kept, row = names, out_vector
+        else:
+            unknown = sorted(set(record) - set(names))
+            if unknown:
+                raise NetworkError("record", unknown[0], "no output of that name in the network")
+            pick = np.array([k for k, name in enumerate(names) if name in set(record)], dtype=np.intp)
+            kept = [names[k] for k in pick]
+            row = np.empty(len(pick))
+        problem = record_size_problem(steps // record_every, len(kept))
+        if problem:
+            raise NetworkError("run_network", "stop_time", problem)
+        recorder = _Recorder(kept, steps // record_every + 2, Path(csv_path) if csv_path else None)
+
+        def record_row(t):
+            if row is not out_vector:
+                np.take(out_vector, pick, out=row)
+            recorder.add(t, row)
 
         def exchange():
             nonlocal current
@@ -355,7 +375,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
                 inst.write(out_vector)
 
         exchange()
-        recorder.add(0.0, out_vector)
+        record_row(0.0)
         report_every = max(1, steps // 100)
         for k in range(steps):
             if interrupt["sigint"]:
@@ -368,7 +388,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
                     raise FMICallException("fmi2DoStep", status)
             exchange()
             if (k + 1) % record_every == 0 or k + 1 == steps:
-                recorder.add((k + 1) * h, out_vector)
+                record_row((k + 1) * h)
             if progress is not None and (k + 1) % report_every == 0:
                 progress((k + 1) * h, stop)
         for inst in instances:
