@@ -311,13 +311,25 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
 
 # --------------------------------------------------------------------------- the network
 
-def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None) -> Path:
+BACKENDS = ("pythonfmu", "native")
+
+
+def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
+                  backend: str = "pythonfmu") -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
 
     ``thresholds`` maps agent id -> J_th (baked in as the observers' default and listed in network.json).
+    ``backend``: ``"pythonfmu"`` (Python slaves) or ``"native"`` (generated C compiled with the system C
+    compiler, see build_fmus/native.py); both give the same variables and, bit for bit, the same noise.
     Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
     bad thresholds or an unusable output directory; nothing is left half-written.
     """
+    if backend not in BACKENDS:
+        raise BuildError(f"backend: unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    compiler = None
+    if backend == "native":
+        from build_fmus import native
+        compiler = native.find_compiler()
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise BuildError(f"output directory {out} exists and is not a directory")
@@ -333,7 +345,11 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
         kit = _Kit()
         staging = tmp / ".staging"
         for name, (role, data) in components.items():
-            _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
+            if compiler is None:
+                _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
+            else:
+                native.write_native_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name,
+                                        float(design.spec.simulation.step), compiler, _model_description)
         shutil.rmtree(staging)
         (tmp / NETWORK_FILE).write_text(json.dumps(network, indent=1) + "\n", encoding="utf-8")
         if not out.exists():

@@ -88,7 +88,7 @@ def _design_for(args):
 def cmd_build(args) -> int:
     from build_fmus.builder import build_network
     design = _design_for(args)
-    out = build_network(design, Path(args.out))
+    out = build_network(design, Path(args.out), backend=args.backend)
     network = json.loads((Path(out) / "network.json").read_text())
     print(f"wrote {len(network['components'])} FMUs and network.json to {out}")
     for c in network["components"]:
@@ -115,7 +115,7 @@ def cmd_ssp(args) -> int:
     design = _design_for(args)
     thresholds = _thresholds_from(args.thresholds_from, design.spec.scenario) if args.thresholds_from else None
     with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
-        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds)
+        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend)
         path = export_ssp(Path(network_dir), Path(args.out))
     print(f"wrote {path}" + (" with the thresholds of " + args.thresholds_from if thresholds else ""))
     return 0
@@ -162,7 +162,8 @@ def cmd_run(args) -> int:
     started = time.monotonic()
     for sc in scenarios:
         target = out if len(scenarios) == 1 else out / sc
-        report = run_scenario(spec, sc, target, seeds=args.seeds, engine=args.engine, plots=not args.no_plots,
+        report = run_scenario(spec, sc, target, seeds=args.seeds, engine=args.engine, backend=args.backend,
+                              plots=not args.no_plots,
                               log=lambda msg: print(msg, file=sys.stderr), progress=bar)
         reports.append(report)
         _print_summary(report)
@@ -187,6 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("spec", nargs="?", default=None,
                        help="network spec (TOML); default: the paper's example embedded in the package")
 
+    def backend_arg(q):
+        q.add_argument("--backend", choices=("pythonfmu", "native"), default="pythonfmu",
+                       help="FMU implementation: pythonfmu (Python slaves, the default) or native "
+                            "(generated C compiled with the system C compiler)")
+
     def scenario_arg(q, choices=SCENARIOS, default="actuator"):
         q.add_argument("--scenario", choices=choices, default=None,
                        help=f"fault preset (default: {default})")
@@ -204,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_arg(q)
     q.add_argument("--design", help="use a saved design file instead of designing")
     q.add_argument("--out", required=True, help="output folder")
+    backend_arg(q)
     q.set_defaults(func=cmd_build)
 
     q = sub.add_parser("run", help="calibrate thresholds, co-simulate the faults, detect and isolate them")
@@ -212,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", default="masfdi-out", help="output folder (default: masfdi-out)")
     q.add_argument("--seeds", type=int, default=5, help="calibration seeds, and as many validation seeds (default: 5)")
     q.add_argument("--engine", choices=("fmpy", "libcosim"), default="fmpy", help="co-simulation engine")
+    backend_arg(q)
     q.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     q.add_argument("--progress", action="store_true", help="show progress bars even when stderr is not a terminal")
     q.set_defaults(func=cmd_run)
@@ -222,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--design", help="use a saved design file instead of designing")
     q.add_argument("--out", required=True, help="the .ssp file to write")
     q.add_argument("--thresholds-from", metavar="REPORT", help="bind the thresholds calibrated in a report.json")
+    backend_arg(q)
     q.set_defaults(func=cmd_ssp)
     return p
 
@@ -236,9 +245,10 @@ def main(argv: list[str] | None = None) -> int:
         from orchestrator.master import CosimError, NetworkError
     except ImportError:  # pragma: no cover - the orchestrator ships with the package
         CosimError = NetworkError = SpecError
+    from build_fmus.builder import BuildError
     try:
         return args.func(args)
-    except (SpecError, NetworkError, UserError) as exc:
+    except (SpecError, NetworkError, BuildError, UserError) as exc:
         print(f"masfdi: error: {exc}", file=sys.stderr)
         return 2
     except CosimError as exc:

@@ -160,8 +160,9 @@ def write_json(path: Path, data) -> Path:
     return path
 
 
-def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | None = None) -> tuple[Design, Path]:
-    """Design (or read a saved design) and build the FMUs into ``out_dir/fmus``."""
+def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | None = None,
+            backend: str = "pythonfmu") -> tuple[Design, Path]:
+    """Design (or read a saved design) and build the FMUs (``backend``: pythonfmu or native) into ``out_dir/fmus``."""
     from build_fmus.builder import build_network
     if design_file is not None:
         design = load_design(design_file)
@@ -170,12 +171,12 @@ def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | Non
     else:
         design = design_network(spec.for_scenario(scenario))
     save_design(design, out_dir / "design.json")
-    network_dir = build_network(design, out_dir / "fmus")
+    network_dir = build_network(design, out_dir / "fmus", backend=backend)
     return design, Path(network_dir)
 
 
 def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int = 5, engine: str = "fmpy",
-                 plots: bool = True, log: Callable[[str], None] | None = None,
+                 backend: str = "pythonfmu", plots: bool = True, log: Callable[[str], None] | None = None,
                  progress: Callable[[str, float], None] | None = None) -> dict:
     """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots."""
     if scenario not in SCENARIOS:
@@ -186,7 +187,7 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
         raise SpecError(spec.source, "seeds", f"need at least one calibration seed, got {seeds}")
     out_dir = Path(out_dir)
     say = log or (lambda _msg: None)
-    design, network_dir = prepare(spec, scenario, out_dir)
+    design, network_dir = prepare(spec, scenario, out_dir, backend=backend)
     say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}")
 
     cal_seeds, val_seeds = calibration_seeds(design.spec, seeds)

@@ -1,0 +1,294 @@
+"""Native backend: the same stimulus, plant and observer FMUs with generated C instead of Python.
+
+``write_native_fmu(kit, role, data, dest, staging, step)`` writes one FMI 2.0 Co-Simulation FMU whose
+``binaries/linux64/<id>.so`` is compiled here with the system C compiler from the sources it carries
+under ``sources/``:
+
+* ``masfdi_fmi2.c`` (FMI life cycle, get/set, refusals as fmi2Error with the reason on the logger),
+  ``masfdi_<role>.c`` (the model, a transcription of ``fmus/masfdi_<role>.py``), ``masfdi_rng.c``
+  (numpy's SeedSequence, PCG64 and double ziggurat, so the noise is numpy's stream bit for bit), the
+  FMI 2.0 headers and ``model.h``, generated per FMU.
+* ``model.h`` holds everything data-dependent as constants: the variables (value reference -> type,
+  causality, start value, name) and the matrices. Baking them in rather than reading
+  ``resources/*.json`` keeps the C free of a JSON parser and of file I/O (the FMU needs no resource
+  location), and the sources under ``sources/`` build the same binary anywhere.
+* Φ and Γ (plant and observer) are ``masfdi.runtime.zoh`` of the same matrices, computed here for the
+  network's step and written with ``repr`` (exact), the values the pythonfmu FMU computes at its first
+  step; so a native plant or observer accepts only that step (the pythonfmu plant takes any constant
+  step dividing the noise correlation time).
+
+The model description is the pythonfmu FMU's of the same role and data (same variables, value
+references, descriptions, start values, causality, units, default experiment) with its CoSimulation
+element replaced (no execution tool needed, ``<SourceFiles>``) and its own GUID.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import subprocess
+import uuid
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import pythonfmu
+
+from build_fmus.builder import SCRIPTS, ZIP_DATE, BuildError, _dumps
+from masfdi import runtime as _runtime
+
+C_DIR = Path(__file__).resolve().parent / "native_c"
+COMMON_SOURCES = ("masfdi_fmi2.c", "masfdi_rng.c")
+HEADERS = ("masfdi_fmu.h", "masfdi_rng.h", "ziggurat_constants.h", "fmi2Functions.h", "fmi2FunctionTypes.h",
+           "fmi2TypesPlatform.h")
+EXTRA = ("LICENSE-numpy-random.md",)
+# -ffile-prefix-map and no -g: nothing of the build directory ends up in the binary.
+CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wl,-Bsymbolic", "-ffile-prefix-map=.=.",
+          "-Wl,--build-id=none", "-Wl,-soname,{soname}")
+GENERATION_TOOL = f"masfdi native backend (generated C; variables as PythonFMU {pythonfmu.__version__})"
+
+
+def find_compiler() -> str:
+    """The C compiler to use: $CC, else cc, else gcc."""
+    for candidate in (os.environ.get("CC"), "cc", "gcc"):
+        if candidate and shutil.which(candidate):
+            return shutil.which(candidate)
+    raise BuildError("native backend: no C compiler found (looked for $CC, cc and gcc); "
+                           "install one (e.g. apt-get install gcc) or build with --backend pythonfmu")
+
+
+def sources(role: str) -> list[str]:
+    return [*COMMON_SOURCES, f"masfdi_{role}.c"]
+
+
+# --------------------------------------------------------------------------- model.h
+
+def _c_double(x: float) -> str:
+    x = float(x)
+    if not np.isfinite(x):
+        raise BuildError(f"native backend: a constant is {x!r}; only finite numbers can be baked in")
+    return repr(x)
+
+
+def _array(ctype: str, name: str, values) -> str:
+    values = list(values)
+    body = ", ".join(values) if values else "0"
+    return f"static const {ctype} {name}[{max(1, len(values))}] = {{{body}}};\n"
+
+
+def _matrix(name: str, M) -> str:
+    M = np.atleast_2d(np.asarray(M, dtype=float))
+    rows, cols = M.shape
+    body = ",\n    ".join("{" + (", ".join(_c_double(v) for v in row) if cols else "0") + "}" for row in M) or "{0}"
+    return f"static const double {name}[{max(1, rows)}][{max(1, cols)}] = {{\n    {body}}};\n"
+
+
+_GROUP = re.compile(r"^([A-Za-z_][A-Za-z_0-9]*)(\[[0-9,]+\])?$")
+
+
+def _variables(instance) -> list[dict]:
+    out = []
+    for vr, var in sorted(instance.vars.items()):
+        if var.causality == pythonfmu.Fmi2Causality.output:
+            caus = "o"
+        elif var.causality == pythonfmu.Fmi2Causality.input:
+            caus = "i"
+        elif var.variability == pythonfmu.Fmi2Variability.tunable:
+            caus = "t"
+        else:
+            caus = "f"
+        kind = {"Real": "R", "Integer": "I", "Boolean": "B"}[type(var).__name__]
+        out.append({"vr": vr, "name": var.name, "type": kind, "caus": caus, "start": float(var.getter())})
+    if [v["vr"] for v in out] != list(range(len(out))):
+        raise BuildError("native backend: pythonfmu's value references are not 0..n-1")
+    return out
+
+
+def _groups(variables) -> dict[str, list[int]]:
+    groups: dict[str, list[int]] = {}
+    for v in variables:
+        match = _GROUP.match(v["name"])
+        if not match:
+            raise BuildError(f"native backend: variable name {v['name']!r} is not of the form name[i]")
+        groups.setdefault(match.group(1), []).append(v["vr"])
+    return groups
+
+
+def _plant_constants(data, step, groups) -> str:
+    A, B, Bf, Bd = (np.array(data[k], dtype=float) for k in ("A", "B", "Bf", "Bd"))
+    Phi, Gamma = _runtime.zoh(A, np.hstack([B, Bf, Bd]), step)
+    C, Df, Dd = (np.array(data[k], dtype=float) for k in ("C", "Df", "Dd"))
+    n, ny = A.shape[0], C.shape[0]
+    return (f"#define NX {n}\n#define NU {B.shape[1]}\n#define NF {Bf.shape[1]}\n#define ND {Bd.shape[1]}\n"
+            f"#define NY {ny}\n"
+            + _matrix("PLANT_PHI", Phi) + _matrix("PLANT_GAMMA", Gamma.reshape(n, -1))
+            + _matrix("PLANT_C", C) + _matrix("PLANT_DF", Df.reshape(ny, -1)) + _matrix("PLANT_DD", Dd.reshape(ny, -1)))
+
+
+def _stimulus_constants(data, step, groups) -> str:
+    return f"#define NU {int(data['nu'])}\n#define NF {int(data['nf'])}\n#define NE {len(data['episodes'])}\n"
+
+
+def _observer_constants(data, step, groups) -> str:
+    A, Bu, C, L = (np.array(data[k], dtype=float) for k in ("A", "Bu", "C", "L"))
+    Phi, Gamma = _runtime.zoh(A - L @ C, np.hstack([Bu, L]), step)
+    members = [int(j) for j in data["members"]]
+    own, neighbors = members[0], members[1:]
+    nb_members = [[int(m) for m in data["neighbor_members"][str(j)]] for j in neighbors]
+    width = max(len(m) for m in nb_members)
+    block0 = np.cumsum([0] + [len(m) - 1 for m in nb_members])[:-1]
+    candidates = sorted({own, *neighbors, *(k for ms in nb_members for k in ms)})
+    y_nb = [vr for j in neighbors for vr in groups[f"y{j}"]]
+    u_all = [vr for j in members for vr in groups.get(f"u{j}", [])]
+    flags = [vr for j in neighbors for vr in groups.get(f"flags{j}", [])]
+    inputs = [vr for j in members for vr in groups[f"y{j}"]] + u_all + flags
+    nz = C.shape[0]
+    text = (f"#define NX {A.shape[0]}\n#define NZ {nz}\n#define NY {int(data['ny'])}\n#define NUALL {len(u_all)}\n"
+            f"#define NFLAGS {len(flags)}\n#define NMEMBERS {len(members)}\n#define NCANDIDATES {len(candidates)}\n"
+            f"#define NINPUTS {len(inputs)}\n"
+            + _array("int", "MEMBERS", map(str, members))
+            + _array("int", "NB_NMEMBERS", (str(len(m)) for m in nb_members))
+            + _array("int", "NB_BLOCK0", map(str, block0))
+            + f"static const int NB_MEMBERS[{len(nb_members)}][{width}] = {{"
+            + ", ".join("{" + ", ".join(str(k) for k in m + [0] * (width - len(m))) + "}" for m in nb_members) + "};\n"
+            + _array("int", "CANDIDATES", map(str, candidates))
+            + _array("unsigned", "VR_Y_OWN", map(str, groups[f"y{own}"]))
+            + _array("unsigned", "VR_Y_NB", map(str, y_nb))
+            + _array("unsigned", "VR_U_ALL", map(str, u_all))
+            + _array("unsigned", "VR_FLAGS", map(str, flags))
+            + _array("unsigned", "VR_INPUTS", map(str, inputs))
+            + _matrix("OBS_PHI", Phi) + _matrix("OBS_GAMMA", Gamma) + _matrix("OBS_C", C))
+    if len(y_nb) != nz:
+        raise BuildError(f"native backend: observer of agent {own} has {len(y_nb)} neighbour outputs "
+                               f"for {nz} residuals")
+    return text
+
+
+# Variable groups the C of each role uses: declared (possibly empty) even when the FMU has none.
+ROLE_GROUPS = {
+    "stimulus": ("u_amplitude", "fault_start", "fault_stop", "fault_amplitude", "u", "f"),
+    "plant": ("x0", "internal_noise", "noise_power", "noise_correlation_time", "noise_seed", "u", "f", "d", "y", "x"),
+    "observer": ("J_th", "window", "t_skip", "confirm_time", "xhat0", "xhat", "r", "J", "flag", "decision"),
+}
+ROLE_CONSTANTS = {"stimulus": _stimulus_constants, "plant": _plant_constants, "observer": _observer_constants}
+
+
+def model_header(role: str, data: dict, step: float, variables: list[dict], guid: str) -> str:
+    groups = _groups(variables)
+    name = f"agent{int(data['agent'])}_{role}"
+    lines = [f"/* Generated by build_fmus/native.py for {name}: the variables of the FMU (by value",
+             " * reference, as in modelDescription.xml) and the model's constants. Do not edit. */",
+             "#ifndef MASFDI_MODEL_H", "#define MASFDI_MODEL_H",
+             f'#define MODEL_IDENTIFIER "{name}"', f'#define MODEL_GUID "{guid}"',
+             f"#define AGENT {int(data['agent'])}", f"#define STEP {_c_double(step)}",
+             f"#define NVARS {len(variables)}", ""]
+    text = "\n".join(lines)
+    text += _array("char", "VAR_TYPE", (f"'{v['type']}'" for v in variables))
+    text += _array("char", "VAR_CAUSALITY", (f"'{v['caus']}'" for v in variables))
+    text += _array("double", "VAR_START", (_c_double(v["start"]) for v in variables))
+    text += _array("char *const", "VAR_NAME", (f'"{v["name"]}"' for v in variables))
+    for group in ROLE_GROUPS[role]:
+        groups.setdefault(group, [])
+    for group, vrs in groups.items():
+        text += _array("unsigned", f"VR_{group}", map(str, vrs))
+    text += ROLE_CONSTANTS[role](data, step, groups)
+    return text + "#endif\n"
+
+
+# --------------------------------------------------------------------------- the FMU
+
+def _guid(role: str, data_bytes: bytes, step: float) -> str:
+    h = hashlib.sha256(b"masfdi-native/1")
+    for name in (*sources(role), *HEADERS):
+        h.update(hashlib.sha256((C_DIR / name).read_bytes()).digest())
+    h.update(hashlib.sha256(data_bytes).digest())
+    h.update(repr(float(step)).encode())
+    return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=5)) + "}"
+
+
+def _build_description(model_identifier: str, role: str) -> bytes:
+    root = ET.Element("fmiBuildDescription", fmiVersion="3.0")
+    config = ET.SubElement(root, "BuildConfiguration", modelIdentifier=model_identifier)
+    files = ET.SubElement(config, "SourceFileSet", language="C99")
+    for name in sources(role):
+        ET.SubElement(files, "SourceFile", name=name)
+    ET.SubElement(config, "Library", name="m")
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n"
+
+
+def _native_description(xml: bytes, role: str, guid: str) -> bytes:
+    root = ET.fromstring(xml)
+    root.set("guid", guid)
+    root.set("generationTool", GENERATION_TOOL)
+    old = root.find("CoSimulation")
+    cs = ET.Element("CoSimulation", {
+        "modelIdentifier": old.get("modelIdentifier"),
+        "needsExecutionTool": "false",
+        "canHandleVariableCommunicationStepSize": old.get("canHandleVariableCommunicationStepSize"),
+        "canInterpolateInputs": "false",
+        "canBeInstantiatedOnlyOncePerProcess": "false",
+        "canNotUseMemoryManagementFunctions": "false",
+        "canGetAndSetFMUstate": "false",
+        "canSerializeFMUstate": "false",
+        "providesDirectionalDerivative": "false",
+    })
+    files = ET.SubElement(cs, "SourceFiles")
+    for name in sources(role):
+        ET.SubElement(files, "File", name=name)
+    root.insert(list(root).index(old), cs)
+    root.remove(old)
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n"
+
+
+def compile_binary(source_dir: Path, role: str, model_identifier: str, compiler: str) -> bytes:
+    out = source_dir / f"{model_identifier}.so"
+    flags = [f.format(soname=f"{model_identifier}.so") for f in CFLAGS]
+    cmd = [compiler, *flags, "-I.", "-o", out.name, *sources(role), "-lm"]
+    # A fixed locale and relative paths: the same sources give the same binary.
+    env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "315532800"}
+    proc = subprocess.run(cmd, cwd=source_dir, capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        lines = proc.stderr.strip().splitlines() or ["(no message)"]
+        first = next((line for line in lines if "error" in line), lines[0])
+        raise BuildError(f"native backend: {Path(compiler).name} failed on {model_identifier}: {first}")
+    blob = out.read_bytes()
+    out.unlink()
+    return blob
+
+
+def write_native_fmu(kit, role: str, data: dict, dest: Path, staging: Path, step: float, compiler: str,
+                     describe) -> None:
+    """One native FMU at ``dest``. ``kit`` and ``describe`` are the builder's (the pythonfmu slave class
+    of the role and its model description), so the variables are the pythonfmu FMU's."""
+    _, _, resource_name = SCRIPTS[role]
+    guid = _guid(role, _dumps(data), step)
+    data = dict(data, guid=guid)
+    staging.mkdir(parents=True, exist_ok=True)
+    (staging / resource_name).write_bytes(_dumps(data))
+    instance = kit.slave_class(role)(instance_name="masfdi-builder", resources=str(staging))
+    model_identifier = instance.modelName
+    description = _native_description(describe(instance), role, guid)
+    header = model_header(role, data, step, _variables(instance), guid).encode()
+
+    src = staging / "sources"
+    src.mkdir(exist_ok=True)
+    files = {name: (C_DIR / name).read_bytes() for name in (*sources(role), *HEADERS, *EXTRA)}
+    files["model.h"] = header
+    for name, blob in files.items():
+        (src / name).write_bytes(blob)
+    binary = compile_binary(src, role, model_identifier, compiler)
+
+    members = [("modelDescription.xml", description), (f"binaries/linux64/{model_identifier}.so", binary),
+               ("sources/buildDescription.xml", _build_description(model_identifier, role))]
+    members += [(f"sources/{name}", blob) for name, blob in files.items()]
+    with zipfile.ZipFile(dest, "w") as zf:
+        for arcname, blob in sorted(members):
+            info = zipfile.ZipInfo(arcname, date_time=ZIP_DATE)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = (0o755 if arcname.endswith(".so") else 0o644) << 16
+            info.create_system = 3
+            zf.writestr(info, blob, compresslevel=6)

@@ -1,0 +1,80 @@
+/* Stimulus of one agent (as fmus/masfdi_stimulus.py): u = u_amplitude from t = 0, f = the sum
+ * of the amplitudes of the fault episodes active at t (start <= t < stop, edges within 1e-9).
+ * Outputs after doStep(t, h) are the values at t + h; time is base + k h from a step counter
+ * while the step size stays the same (any step size is accepted). */
+#include <math.h>
+#include "masfdi_fmu.h"
+
+#define TIME_EPS 1e-9
+
+struct Model {
+    double base, h;
+    int have_h;
+    long k;
+};
+
+
+static void evaluate(Instance *inst, double t) {
+    double *v = inst->v, f[NF > 0 ? NF : 1];
+    int k, e;
+    for (k = 0; k < NU; k++) v[VR_u[k]] = t >= -TIME_EPS ? v[VR_u_amplitude[k]] : 0.0;
+    for (k = 0; k < NF; k++) f[k] = 0.0;
+    for (e = 0; e < NE; e++) {
+        double eps = TIME_EPS * (fabs(t) > 1.0 ? fabs(t) : 1.0);
+        if (v[VR_fault_start[e]] - eps <= t && t < v[VR_fault_stop[e]] - eps)
+            for (k = 0; k < NF; k++) f[k] += v[VR_fault_amplitude[e * NF + k]];
+    }
+    for (k = 0; k < NF; k++) v[VR_f[k]] = f[k];
+}
+
+int model_create(Instance *inst) {
+    inst->model = masfdi_calloc(inst, 1, sizeof(Model));
+    if (!inst->model) return 0;
+    evaluate(inst, 0.0);
+    return 1;
+}
+
+void model_destroy(Instance *inst) {
+    masfdi_free(inst, inst->model);
+    inst->model = NULL;
+}
+
+fmi2Status model_exit_initialization(Instance *inst) {
+    Model *m = inst->model;
+    int k, e;
+    for (k = 0; k < NU; k++)
+        if (!isfinite(inst->v[VR_u_amplitude[k]])) goto bad;
+    for (e = 0; e < NE; e++) {
+        if (!isfinite(inst->v[VR_fault_start[e]]) || !isfinite(inst->v[VR_fault_stop[e]])) goto bad;
+        for (k = 0; k < NF; k++)
+            if (!isfinite(inst->v[VR_fault_amplitude[e * NF + k]])) goto bad;
+    }
+    if (!isfinite(inst->t0)) goto bad;
+    m->base = inst->t0;
+    m->have_h = 0;
+    m->k = 0;
+    evaluate(inst, inst->t0);
+    return fmi2OK;
+bad:
+    return masfdi_fail(inst, "a parameter or the start time is NaN or infinite");
+}
+
+fmi2Status model_do_step(Instance *inst, double t, double h) {
+    Model *m = inst->model;
+    double expected = m->have_h ? m->base + m->k * m->h : m->base;
+    char b1[32], b2[32];
+    if (!isfinite(t)) return masfdi_fail(inst, "current time must be finite, got %s", masfdi_repr(t, b1, sizeof b1));
+    if (fabs(t - expected) > 1e-6 * h + 1e-12 * (fabs(expected) > 1.0 ? fabs(expected) : 1.0))
+        return masfdi_fail(inst, "doStep at t = %s, but the previous step ended at %s", masfdi_repr(t, b1, sizeof b1),
+                           masfdi_repr(expected, b2, sizeof b2));
+    if (!m->have_h || fabs(h - m->h) > TIME_EPS * m->h) {
+        /* a new (or the first) step size: a new time base t = base + k h */
+        m->base = expected;
+        m->h = h;
+        m->have_h = 1;
+        m->k = 0;
+    }
+    m->k += 1;
+    evaluate(inst, m->base + m->k * m->h);
+    return fmi2OK;
+}
