@@ -10,7 +10,8 @@
 #include "masfdi_fmu.h"
 
 fmi2Status masfdi_fail(Instance *inst, const char *fmt, ...) {
-    char msg[512];
+    char msg[512], line[1100];
+    size_t i, j = 0;
     va_list ap;
     va_start(ap, fmt);
     vsnprintf(msg, sizeof msg, fmt, ap);
@@ -19,9 +20,21 @@ fmi2Status masfdi_fail(Instance *inst, const char *fmt, ...) {
         inst->failed = 1;
         snprintf(inst->reason, sizeof inst->reason, "%s", msg);
     }
+    /* The message is the logger's format string: pre-formatted with every % doubled, so that a
+     * host which prints the format without formatting it still shows the reason. */
+    for (i = 0; inst->name[i] && j < sizeof line - 4; i++) {
+        if (inst->name[i] == '%') line[j++] = '%';
+        line[j++] = inst->name[i];
+    }
+    line[j++] = ':';
+    line[j++] = ' ';
+    for (i = 0; msg[i] && j < sizeof line - 3; i++) {
+        if (msg[i] == '%') line[j++] = '%';
+        line[j++] = msg[i];
+    }
+    line[j] = 0;
     if (inst->cb.logger)
-        inst->cb.logger(inst->cb.componentEnvironment, inst->name, fmi2Error, "logStatusError", "%s: %s",
-                        inst->name, msg);
+        inst->cb.logger(inst->cb.componentEnvironment, inst->name, fmi2Error, "logStatusError", line);
     return fmi2Error;
 }
 

@@ -1,0 +1,335 @@
+"""The native backend (build_fmus/native.py, issue 13): generated-C FMUs equal to the pythonfmu ones.
+
+* numpy's SeedSequence -> PCG64 -> standard_normal, transcribed in C, draws numpy's numbers bit for bit;
+* the native network's every output equals the pythonfmu network's (same spec, seed, step, thresholds)
+  to 1e-12 of the signal's peak, and every isolation decision is identical: both paper scenarios and a
+  generated three-agent network;
+* the model description has the pythonfmu FMU's variables; fmpy validates each FMU and runs it alone;
+* refusals are fmi2Error with the reason on the logger; the binary needs no Python (readelf, and a plain
+  C host that dlopens it); builds are byte-identical; no compiler gives one BuildError line.
+"""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import pytest
+
+fmpy = pytest.importorskip("fmpy")
+from fmpy import simulate_fmu  # noqa: E402
+from fmpy.validation import validate_fmu  # noqa: E402
+from test_fmus import ERROR, Slave  # noqa: E402
+
+from build_fmus import native  # noqa: E402
+from build_fmus.builder import BuildError, build_network  # noqa: E402
+
+pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
+                                reason="no C compiler")
+C_DIR = Path(native.__file__).resolve().parent / "native_c"
+STOP = 25.0  # s: covers the paper's first fault episode, [10, 20), and its decay
+# thresholds near the calibrated ones of the README, so that flags and decisions happen
+PAPER_THRESHOLDS = {"actuator": {1: 0.0147, 2: 0.0084, 3: 0.0092, 4: 0.0094},
+                    "sensor": {1: 0.115, 2: 0.128, 3: 0.129, 4: 0.086}}
+
+
+# --------------------------------------------------------------------------- fixtures
+
+@pytest.fixture(scope="module")
+def native_network(tmp_path_factory, paper_design):
+    cache = {}
+
+    def build(scenario="actuator"):
+        if scenario not in cache:
+            design = paper_design(scenario) if isinstance(scenario, str) else scenario
+            out = tmp_path_factory.mktemp("native") / "net"
+            cache[scenario] = build_network(design, out, backend="native")
+        return cache[scenario]
+
+    return build
+
+
+def generated_design():
+    """Three heterogeneous agents (orders 1, 2, 3) on a triangle; agent 2 faulty on [8, 16) s."""
+    from masfdi.design import design_network
+    from masfdi.spec import parse_spec
+    rng = np.random.default_rng(4)
+
+    def agent(i, n, neighbors):
+        M = rng.standard_normal((n, n))
+        A = M - (max(np.linalg.eigvals(M).real.max(), 0.0) + 1.0) * np.eye(n)
+        return {"id": i, "neighbors": neighbors, "A": A.tolist(), "B": rng.standard_normal((n, 1)).tolist(),
+                "C": rng.standard_normal((2, n)).tolist(), "Bf": rng.standard_normal((n, 1)).tolist(),
+                "Bd": (0.3 * rng.standard_normal((n, 1))).tolist(), "Df": [[0.0], [0.0]],
+                "Dd": (0.3 * rng.standard_normal((2, 1))).tolist(), "x0": [0.1] * n, "u": [0.5]}
+
+    data = {"name": "gen3", "simulation": {"step": 0.01, "stop_time": 20.0, "seed": 7},
+            "agents": [agent(1, 1, [2, 3]), agent(2, 2, [1, 3]), agent(3, 3, [1, 2])],
+            "faults": [{"agent": 2, "kind": "actuator", "amplitude": 1.0, "start": 8.0, "stop": 16.0}]}
+    return design_network(parse_spec(data, "gen3.toml").for_scenario("actuator"))
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    design = generated_design()
+    root = tmp_path_factory.mktemp("generated")
+    return design, build_network(design, root / "py"), build_network(design, root / "native", backend="native")
+
+
+def compare(py_dir, native_dir, design, thresholds, stop, seed):
+    from masfdi.workflow import run_parameters
+    from orchestrator.master import run_network
+    params = run_parameters(design, seed=seed, thresholds=thresholds)
+    a = run_network(py_dir, stop_time=stop, parameters=params)
+    b = run_network(native_dir, stop_time=stop, parameters=params)
+    assert list(a.signals) == list(b.signals)
+    assert np.array_equal(a.time, b.time)
+    for name in a.signals:
+        x, y = np.asarray(a.signals[name]), np.asarray(b.signals[name])
+        scale = max(float(np.abs(x).max()), 1e-300)
+        assert np.abs(x - y).max() <= 1e-12 * scale, f"{name}: differs by {np.abs(x - y).max():.3g} (peak {scale:.3g})"
+    for name in a.signals:  # flags and decisions: identical, not just close
+        if ".flag[" in name or name.endswith(".decision"):
+            assert np.array_equal(a.signals[name], b.signals[name]), name
+    return a, b
+
+
+# --------------------------------------------------------------------------- the noise stream
+
+def test_c_generator_draws_numpys_normals_bit_for_bit(tmp_path):
+    driver = tmp_path / "draw.c"
+    driver.write_text(r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "masfdi_rng.h"
+int main(int argc, char **argv) {
+    uint32_t words[8];
+    masfdi_pcg64 rng;
+    int n = atoi(argv[3]), k, i;
+    (void)argc;
+    k = masfdi_int_words(strtoull(argv[1], 0, 10), words);
+    k += masfdi_int_words(strtoull(argv[2], 0, 10), words + k);
+    masfdi_pcg64_seed(&rng, words, k);
+    for (i = 0; i < n; i++) { double x = masfdi_standard_normal(&rng); fwrite(&x, sizeof x, 1, stdout); }
+    return 0;
+}
+""")
+    exe = tmp_path / "draw"
+    subprocess.run([native.find_compiler(), "-O2", f"-I{C_DIR}", str(driver), str(C_DIR / "masfdi_rng.c"),
+                    "-lm", "-o", str(exe)], check=True)
+    pairs = [(0, 0), (1, 1), (1001, 4), (2**32 - 1, 7), (2**32 + 5, 3), (2**63 + 11, 2**40 + 1)]
+    pairs += [(int(s), a) for s in np.random.default_rng(0).integers(0, 2**31, 40) for a in (1, 4)]
+    n, tail = 4000, 0
+    for seed, agent in pairs:
+        out = np.frombuffer(subprocess.run([str(exe), str(seed), str(agent), str(n)], capture_output=True,
+                                           check=True).stdout, dtype=np.float64)
+        ref = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, agent]))).standard_normal(n)
+        assert np.array_equal(out.view(np.uint64), ref.view(np.uint64)), (seed, agent)
+        tail += int((np.abs(ref) > 3.6541528853610088).sum())
+    assert tail > 0  # the ziggurat's tail branch (idx 0, log1p) was exercised too
+
+
+# --------------------------------------------------------------------------- equivalence
+
+@pytest.mark.parametrize("scenario", ["actuator", "sensor"])
+def test_native_network_equals_pythonfmu_network(built_network, native_network, paper_design, scenario):
+    design = paper_design(scenario)
+    a, _ = compare(built_network(scenario), native_network(scenario), design, PAPER_THRESHOLDS[scenario], STOP,
+                   seed=3)
+    decisions = {int(np.max(a.signals[f"agent{i}_observer.decision"])) for i in design.spec.ids}
+    assert decisions == {1}, decisions  # f1 on [10, 20) was isolated: the comparison covers decisions
+
+
+def test_generated_network_native_equals_pythonfmu(generated):
+    from masfdi.simulate import simulate
+    design, py_dir, native_dir = generated
+    # thresholds: 1.5 x the fault-free sup of J after the transient (numpy reference)
+    ref = simulate(design, seed=7, stop_time=8.0)
+    after = ref.time >= 5.0
+    thresholds = {i: 1.5 * max(float(np.max(ref.signals[name][after])) for name in ref.signals
+                                if name.startswith(f"agent{i}_observer.J["))
+                  for i in design.spec.ids}
+    a, _ = compare(py_dir, native_dir, design, thresholds, 20.0, seed=7)
+    assert any(np.any(a.signals[f"agent{i}_observer.decision"] == 2) for i in design.spec.ids)
+
+
+# --------------------------------------------------------------------------- the FMU as a file
+
+def _description(fmu: Path) -> ET.Element:
+    with zipfile.ZipFile(fmu) as zf:
+        return ET.fromstring(zf.read("modelDescription.xml"))
+
+
+def test_model_description_has_the_pythonfmu_variables(built_network, native_network):
+    py, nat = built_network("actuator"), native_network("actuator")
+    for fmu in sorted(py.glob("*.fmu")):
+        a, b = _description(fmu), _description(nat / fmu.name)
+        for tag in ("ModelVariables", "ModelStructure", "DefaultExperiment", "UnitDefinitions", "LogCategories"):
+            if a.find(tag) is None:
+                assert b.find(tag) is None
+                continue
+            assert ET.tostring(a.find(tag)) == ET.tostring(b.find(tag)), (fmu.name, tag)
+        cs = b.find("CoSimulation")
+        assert cs.get("needsExecutionTool") == "false"
+        assert cs.get("modelIdentifier") == fmu.stem
+        assert b.get("guid") != a.get("guid")
+        role = fmu.stem.split("_")[1]
+        listed = [f.get("name") for f in cs.find("SourceFiles")]
+        assert listed == native.sources(role)
+        with zipfile.ZipFile(nat / fmu.name) as zf:
+            names = set(zf.namelist())
+        assert {f"sources/{n}" for n in listed + ["model.h", "buildDescription.xml"]} <= names
+        assert f"binaries/linux64/{fmu.stem}.so" in names
+        assert not any(n.endswith(".py") for n in names)
+
+
+@pytest.mark.parametrize("scenario", ["actuator", "sensor"])
+def test_every_native_fmu_validates_and_runs_alone(native_network, scenario):
+    for fmu in sorted(native_network(scenario).glob("*.fmu")):
+        assert validate_fmu(str(fmu)) == [], fmu.name
+        result = simulate_fmu(str(fmu))
+        assert len(result) > 100 and np.all(np.isfinite(result[list(result.dtype.names)[1]])), fmu.name
+
+
+def test_binary_needs_no_python_and_runs_from_a_plain_c_host(native_network, tmp_path):
+    with zipfile.ZipFile(native_network("actuator") / "agent1_plant.fmu") as zf:
+        zf.extractall(tmp_path / "plant")
+    so = tmp_path / "plant" / "binaries" / "linux64" / "agent1_plant.so"
+    needed = subprocess.run(["readelf", "-d", str(so)], capture_output=True, text=True, check=True).stdout
+    libs = sorted(line.split("[")[1].rstrip("]") for line in needed.splitlines() if "(NEEDED)" in line)
+    assert libs == ["libc.so.6", "libm.so.6"]
+    host = tmp_path / "host.c"
+    host.write_text(r"""
+#include <dlfcn.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include "fmi2Functions.h"
+static void logger(fmi2ComponentEnvironment e, fmi2String n, fmi2Status s, fmi2String c, fmi2String m, ...) {
+    (void)e; (void)n; (void)c; fprintf(stderr, "[%d] %s\n", (int)s, m);
+}
+int main(int argc, char **argv) {
+    void *lib = dlopen(argv[1], RTLD_NOW | RTLD_LOCAL);
+    fmi2CallbackFunctions cb = {logger, calloc, free, NULL, NULL};
+    fmi2ValueReference y = (fmi2ValueReference)atoi(argv[3]);
+    fmi2Real value;
+    fmi2Component c;
+    int k;
+    (void)argc;
+    if (!lib) { fprintf(stderr, "%s\n", dlerror()); return 2; }
+    c = ((fmi2InstantiateTYPE *)dlsym(lib, "fmi2Instantiate"))("p", fmi2CoSimulation, argv[2], "", &cb, 0, 0);
+    if (!c) return 3;
+    ((fmi2SetupExperimentTYPE *)dlsym(lib, "fmi2SetupExperiment"))(c, 0, 0, 0.0, 0, 0);
+    ((fmi2EnterInitializationModeTYPE *)dlsym(lib, "fmi2EnterInitializationMode"))(c);
+    ((fmi2ExitInitializationModeTYPE *)dlsym(lib, "fmi2ExitInitializationMode"))(c);
+    for (k = 0; k < 500; k++)
+        if (((fmi2DoStepTYPE *)dlsym(lib, "fmi2DoStep"))(c, k * 0.01, 0.01, 1) != fmi2OK) return 4;
+    ((fmi2GetRealTYPE *)dlsym(lib, "fmi2GetReal"))(c, &y, 1, &value);
+    printf("%.17g\n", value);
+    if (((fmi2DoStepTYPE *)dlsym(lib, "fmi2DoStep"))(c, 0.0, 0.01, 1) != fmi2Error) return 5;
+    ((fmi2FreeInstanceTYPE *)dlsym(lib, "fmi2FreeInstance"))(c);
+    return 0;
+}
+""")
+    exe = tmp_path / "host"
+    subprocess.run([native.find_compiler(), "-std=c99", f"-I{C_DIR}", str(host), "-ldl", "-o", str(exe)], check=True)
+    md = fmpy.read_model_description(str(native_network("actuator") / "agent1_plant.fmu"))
+    vr = next(v.valueReference for v in md.modelVariables if v.name == "y[1]")
+    proc = subprocess.run([str(exe), str(so), md.guid, str(vr)], capture_output=True, text=True,
+                          env={"PATH": "/usr/bin:/bin"})
+    assert proc.returncode == 0, proc.stderr
+    assert "expected t" in proc.stderr  # the refused out-of-order step was logged
+    ref = simulate_fmu(str(native_network("actuator") / "agent1_plant.fmu"), stop_time=5.0, step_size=0.01,
+                       output_interval=0.01, output=["y[1]"])
+    assert float(proc.stdout) == ref["y[1]"][-1]
+
+
+def test_native_build_is_byte_identical(generated, tmp_path):
+    design, _, first = generated
+    again = build_network(design, tmp_path / "again", backend="native")
+    for f in sorted(first.iterdir()):
+        assert (again / f.name).read_bytes() == f.read_bytes(), f.name
+
+
+def test_no_compiler_is_one_build_error(generated, tmp_path, monkeypatch):
+    design = generated[0]
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    monkeypatch.delenv("CC", raising=False)
+    with pytest.raises(BuildError, match="no C compiler found"):
+        build_network(design, tmp_path / "out", backend="native")
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(BuildError, match="unknown backend"):
+        build_network(design, tmp_path / "out", backend="fortran")
+
+
+# --------------------------------------------------------------------------- refusals: fmi2Error
+
+@pytest.fixture()
+def open_native(native_network, tmp_path):
+    opened = []
+
+    def open_(name, tag=None):
+        s = Slave(native_network("actuator") / f"{name}.fmu", tmp_path, tag)
+        opened.append(s)
+        return s
+
+    yield open_
+    for s in reversed(opened):
+        s.close()
+
+
+def expect_fmi2_error(slave, call, *words):
+    from fmpy.fmi1 import FMICallException
+    with pytest.raises(FMICallException) as info:
+        call()
+    assert info.value.status == ERROR, f"status {info.value.status}, expected fmi2Error"
+    text = " ".join(slave.errors()).lower()
+    for w in words:
+        assert w.lower() in text, f"{w!r} not in the logged messages {slave.errors()}"
+
+
+def test_refusals_are_fmi2_error_with_a_reason(open_native):
+    p = open_native("agent1_plant").init()
+    p.fmu.doStep(0.0, 0.01)
+    p.set({"u[1]": float("nan")})
+    expect_fmi2_error(p, lambda: p.fmu.doStep(0.01, 0.01), "u[1]", "nan")
+    expect_fmi2_error(p, lambda: p.fmu.doStep(0.01, 0.01), "error state")
+    p.fmu.reset()
+    p.init()
+    p.fmu.doStep(0.0, 0.01)  # reset: healthy again
+
+    o = open_native("agent2_observer").init()
+    o.set({"y3[2]": float("inf")})
+    expect_fmi2_error(o, lambda: o.fmu.doStep(0.0, 0.01), "y3[2]", "inf")
+    o = open_native("agent2_observer", "jth").init(J_th=float("nan"))
+    expect_fmi2_error(o, lambda: o.fmu.doStep(0.0, 0.01), "J_th")
+    s = open_native("agent1_stimulus", "inf")
+    s.fmu.setupExperiment(startTime=0.0)
+    s.fmu.enterInitializationMode()
+    s.set({"fault_start[1]": float("inf")})
+    expect_fmi2_error(s, s.fmu.exitInitializationMode, "nan or infinite")
+
+    for h in (0.0, -0.01, float("nan")):
+        s = open_native("agent1_stimulus", f"h{h}").init()
+        expect_fmi2_error(s, lambda: s.fmu.doStep(0.0, h), "step size")
+    p = open_native("agent1_plant", "other step").init()
+    expect_fmi2_error(p, lambda: p.fmu.doStep(0.0, 0.02), "built for the communication step 0.01")
+    p = open_native("agent1_plant", "changing").init()
+    p.fmu.doStep(0.0, 0.01)
+    expect_fmi2_error(p, lambda: p.fmu.doStep(0.01, 0.02), "step size changed")
+    p = open_native("agent3_plant", "gap").init()
+    p.fmu.doStep(0.0, 0.01)
+    expect_fmi2_error(p, lambda: p.fmu.doStep(0.05, 0.01), "expected t")
+    s = open_native("agent3_stimulus", "order")
+    expect_fmi2_error(s, lambda: s.fmu.doStep(0.0, 0.01), "before exitInitializationMode")
+    o = open_native("agent3_observer", "fixed").init()
+    expect_fmi2_error(o, lambda: o.set({"window": 2.0}), "fixed parameter window")
+    o = open_native("agent3_observer", "tunable").init()
+    o.set({"J_th": 0.5})
+    o.fmu.doStep(0.0, 0.01)
+    assert not o.errors()
+    o = open_native("agent3_observer", "output").init()
+    expect_fmi2_error(o, lambda: o.set({"J[1]": 0.5}), "output")
+    expect_fmi2_error(o, lambda: o.fmu.getReal([10_000]), "unknown value reference")
