@@ -10,7 +10,10 @@ seed, thresholds set, every output recorded each step):
 * numpy reference: ``masfdi.simulate.simulate``, which also records every
   signal and makes the isolation decisions;
 * fmpy master: the FMUs through ``orchestrator.master.run_network``;
-* libcosim: the same FMUs through libcosim (if libcosimpy is installed).
+* libcosim: the same FMUs through libcosim (if libcosimpy is installed);
+* the same two with the native FMUs (``build_network(..., backend="native")``, generated C), and a
+  breakdown of the master's time with native FMUs: the same loop of ctypes calls with nothing else
+  (``fmi2DoStep`` only, and the gets/sets only), to show where the time goes.
 
 Ratios are against the floor, all measured in this one run (the machines are
 noisy); the best of ``--repeat`` runs is reported.
@@ -64,6 +67,69 @@ def numpy_floor(design, stop: float, seed: int) -> None:
         y = y_next
 
 
+def master_breakdown(network_dir: Path, params: dict, stop: float, repeat: int) -> list[tuple[str, float]]:
+    """The master's per-step FMI calls alone, on initialised and wired instances of orchestrator.master:
+    every fmi2DoStep of a step, then the exchange (every output read, every input written), each
+    timed over all steps with nothing else in the loop."""
+    import json
+
+    from fmpy import extract, read_model_description
+
+    import orchestrator.master as master
+    network = json.loads((network_dir / "network.json").read_text())
+    h = float(network["step"])
+    steps = int(round(stop / h))
+    with tempfile.TemporaryDirectory(prefix="masfdi_bench_inst_") as work:
+        instances = []
+        for comp in network["components"]:
+            fmu = network_dir / comp["fmu"]
+            inst = master._Instance(comp["name"], extract(str(fmu), unzipdir=str(Path(work) / fmu.stem)),
+                                    read_model_description(str(fmu)))
+            inst.fmu.instantiate(callbacks=inst.callbacks, loggingOn=True)
+            instances.append(inst)
+        out = np.zeros(sum(len(i.outputs) for i in instances))
+        offset, column = 0, {}
+        for inst in instances:
+            for k, v in enumerate(inst.outputs):
+                column[(inst.name, v.name)] = offset + k
+            offset = inst.bind(out, offset)
+        by_name = {i.name: i for i in instances}
+        wiring = {i.name: ([], []) for i in instances}
+        for c in network["connections"]:
+            (src, o), (dst, i) = c["from"], c["to"]
+            wiring[dst][0].append(by_name[dst].inputs[i])
+            wiring[dst][1].append(column[(src, o)])
+        for inst in instances:
+            inst.wire(*wiring[inst.name])
+            for var, value in {**network.get("parameters", {}).get(inst.name, {}),
+                               **params.get(inst.name, {})}.items():
+                inst.set_parameter(var, value)
+            inst.fmu.setupExperiment(startTime=0.0, stopTime=10 * stop * repeat)
+            inst.fmu.enterInitializationMode()
+            inst.fmu.exitInitializationMode()
+        clock = {"k": 0}
+
+        def do_steps():  # continues the instances' clocks across repeats
+            for _ in range(steps):
+                t = clock["k"] * h
+                for inst in instances:
+                    inst.do_step(inst.c, t, h, 1)
+                clock["k"] += 1
+
+        def exchanges():
+            for _ in range(steps):
+                for inst in instances:
+                    inst.read(out)
+                for inst in instances:
+                    inst.write(out)
+
+        rows = [("fmi2DoStep calls only", best_of(repeat, do_steps)),
+                ("exchange only (fmi2Get*/fmi2Set* calls and np.take)", best_of(repeat, exchanges))]
+        for inst in instances:
+            inst.fmu.fmi2FreeInstance(inst.fmu.component)
+    return rows
+
+
 def best_of(repeat: int, fn) -> float:
     times = []
     for _ in range(repeat):
@@ -97,10 +163,17 @@ def main(argv=None) -> None:
                                                             stop_time=args.stop))))
         rows.append(("FMUs, fmpy master (Jacobi)",
                      best_of(args.repeat, lambda: run_network(network_dir, stop_time=args.stop, parameters=params))))
+        native_dir = build_network(design, Path(tmp) / "native", backend="native")
+        rows.append(("native FMUs, fmpy master (Jacobi)",
+                     best_of(args.repeat, lambda: run_network(native_dir, stop_time=args.stop, parameters=params))))
+        breakdown = master_breakdown(native_dir, params, args.stop, args.repeat)
         try:
             from orchestrator.libcosim_engine import run_network_libcosim
             rows.append(("FMUs, libcosim (Jacobi)",
                          best_of(args.repeat, lambda: run_network_libcosim(network_dir, stop_time=args.stop,
+                                                                           parameters=params))))
+            rows.append(("native FMUs, libcosim (Jacobi)",
+                         best_of(args.repeat, lambda: run_network_libcosim(native_dir, stop_time=args.stop,
                                                                            parameters=params))))
         except ImportError:
             pass
@@ -111,7 +184,12 @@ def main(argv=None) -> None:
     print("| engine | wall time [s] | per step [us] | ratio to floor |")
     print("|---|---:|---:|---:|")
     for name, t in rows:
-        print(f"| {name} | {t:.2f} | {1e6 * t / steps:.0f} | {t / floor:.1f} |")
+        print(f"| {name} | {t:.2f} | {1e6 * t / steps:.0f} | {t / floor:.2f} |")
+    print("\nwhere the fmpy master's time goes with native FMUs (the same ctypes calls, nothing else):\n")
+    print("| part | wall time [s] | per step [us] | ratio to floor |")
+    print("|---|---:|---:|---:|")
+    for name, t in breakdown:
+        print(f"| {name} | {t:.2f} | {1e6 * t / steps:.0f} | {t / floor:.2f} |")
 
 
 if __name__ == "__main__":
