@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import io
 import shutil
 import subprocess
 import zipfile
@@ -333,3 +334,63 @@ def test_refusals_are_fmi2_error_with_a_reason(open_native):
     o = open_native("agent3_observer", "output").init()
     expect_fmi2_error(o, lambda: o.set({"J[1]": 0.5}), "output")
     expect_fmi2_error(o, lambda: o.fmu.getReal([10_000]), "unknown value reference")
+
+
+def test_reset_restarts_a_native_plant_and_observer(open_native):
+    p, o = open_native("agent2_plant"), open_native("agent2_observer")
+
+    def run():
+        p.init(noise_seed=4)
+        o.init(J_th=0.01, t_skip=0.0)
+        ys, js = [], []
+        for k in range(120):
+            y = p.get_vector("y", 2)
+            for j in (2, 1, 3):
+                o.set_vector(f"y{j}", y * (1.0 + 0.1 * j))
+            p.fmu.doStep(k * 0.01, 0.01)
+            o.fmu.doStep(k * 0.01, 0.01)
+            ys.append(p.get_vector("y", 2))
+            js.append(o.get_vector("J", 4))
+        return np.array(ys), np.array(js)
+
+    y1, j1 = run()
+    p.fmu.reset()
+    o.fmu.reset()
+    y2, j2 = run()
+    np.testing.assert_array_equal(y1, y2)
+    np.testing.assert_array_equal(j1, j2)
+    assert np.ptp(y1) > 0 and j1.max() > 0
+
+
+# --------------------------------------------------------------------------- other hosts, the CLI
+
+def test_libcosim_runs_the_native_network_as_fmpy_does(native_network, paper_design):
+    pytest.importorskip("libcosimpy")
+    from masfdi.workflow import run_parameters
+    from orchestrator.libcosim_engine import run_network_libcosim
+    from orchestrator.master import run_network
+    design = paper_design("actuator")
+    params = run_parameters(design, seed=5, thresholds=PAPER_THRESHOLDS["actuator"])
+    a = run_network(native_network("actuator"), stop_time=12.0, parameters=params)
+    b = run_network_libcosim(native_network("actuator"), stop_time=12.0, parameters=params)
+    for name in a.signals:
+        np.testing.assert_array_equal(np.asarray(a.signals[name]), np.asarray(b.signals[name]), err_msg=name)
+    assert np.max(a.signals["agent1_observer.decision"]) == 1
+
+
+def test_cli_builds_native_fmus_and_an_ssp_of_them(generated, tmp_path, monkeypatch):
+    from build_fmus.ssp import check_ssp
+    from masfdi.cli import main
+    from masfdi.design import save_design
+    design = generated[0]
+    save_design(design, tmp_path / "d.json")
+    monkeypatch.chdir(tmp_path)
+    assert main(["build", "--design", "d.json", "--out", "fmus", "--backend", "native"]) == 0
+    for fmu in sorted((tmp_path / "fmus").glob("*.fmu")):
+        assert (tmp_path / "fmus" / fmu.name).read_bytes() == (generated[2] / fmu.name).read_bytes()
+    assert main(["ssp", "--design", "d.json", "--out", "net.ssp", "--backend", "native"]) == 0
+    check_ssp(tmp_path / "net.ssp")
+    with zipfile.ZipFile(tmp_path / "net.ssp") as zf:
+        inner = [n for n in zf.namelist() if n.endswith("agent1_plant.fmu")]
+        assert inner and "binaries/linux64/agent1_plant.so" in zipfile.ZipFile(
+            io.BytesIO(zf.read(inner[0]))).namelist()
