@@ -45,8 +45,10 @@ HEADERS = ("masfdi_fmu.h", "masfdi_rng.h", "ziggurat_constants.h", "fmi2Function
            "fmi2TypesPlatform.h")
 EXTRA = ("LICENSE-numpy-random.md",)
 # -ffile-prefix-map and no -g: nothing of the build directory ends up in the binary.
-CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wl,-Bsymbolic", "-ffile-prefix-map=.=.",
-          "-Wl,--build-id=none", "-Wl,-soname,{soname}")
+# Only the fmi2* functions are exported (FMI2_Export) and bound inside the library (-Bsymbolic), so two
+# native FMUs in one process never resolve each other's model_do_step.
+CFLAGS = ("-std=c99", "-O2", "-Werror=implicit-function-declaration", "-fPIC", "-shared", "-fvisibility=hidden",
+          "-Wl,-Bsymbolic", "-ffile-prefix-map=.=.", "-Wl,--build-id=none", "-Wl,-soname,{soname}")
 GENERATION_TOOL = f"masfdi native backend (generated C; variables as PythonFMU {pythonfmu.__version__})"
 
 

@@ -202,6 +202,10 @@ def test_binary_needs_no_python_and_runs_from_a_plain_c_host(native_network, tmp
     needed = subprocess.run(["readelf", "-d", str(so)], capture_output=True, text=True, check=True).stdout
     libs = sorted(line.split("[")[1].rstrip("]") for line in needed.splitlines() if "(NEEDED)" in line)
     assert libs == ["libc.so.6", "libm.so.6"]
+    symbols = subprocess.run(["nm", "-D", "--defined-only", str(so)], capture_output=True, text=True,
+                             check=True).stdout
+    exported = {line.split()[-1] for line in symbols.splitlines() if " T " in line}  # FMI 2.0 CS has 34
+    assert len(exported) == 34 and all(name.startswith("fmi2") for name in exported), sorted(exported)
     host = tmp_path / "host.c"
     host.write_text(r"""
 #include <dlfcn.h>

@@ -5,6 +5,7 @@
  * Generator(PCG64(SeedSequence([noise_seed, agent]))).standard_normal(ND), scaled by
  * sqrt(power / t_c): the same numbers as the pythonfmu plant, bit for bit. */
 #include <math.h>
+#include <stdio.h>
 #include <string.h>
 #include "masfdi_fmu.h"
 #include "masfdi_rng.h"
