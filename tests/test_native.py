@@ -398,3 +398,29 @@ def test_cli_builds_native_fmus_and_an_ssp_of_them(generated, tmp_path, monkeypa
         inner = [n for n in zf.namelist() if n.endswith("agent1_plant.fmu")]
         assert inner and "binaries/linux64/agent1_plant.so" in zipfile.ZipFile(
             io.BytesIO(zf.read(inner[0]))).namelist()
+
+
+def test_sources_build_a_working_binary_on_their_own(native_network, tmp_path):
+    """What PROPOSED_README tells another platform to do: compile the files of sources/buildDescription.xml."""
+    from fmpy.model_description import read_build_description
+    fmu = native_network("actuator") / "agent1_observer.fmu"
+    config, = read_build_description(str(fmu), validate=True)  # against the FMI 3.0 schema
+    files = [f for s in config.sourceFileSets for f in s.sourceFiles]
+    assert files == native.sources("observer")
+    with zipfile.ZipFile(fmu) as zf:
+        zf.extractall(tmp_path / "fmu")
+    so = tmp_path / "fmu" / "binaries" / "linux64" / "agent1_observer.so"
+    so.unlink()
+    subprocess.run([native.find_compiler(), "-std=c99", "-O2", "-fPIC", "-shared", "-I.", "-o", str(so), *files, "-lm"],
+                   cwd=tmp_path / "fmu" / "sources", check=True)
+    inputs = np.zeros(300, dtype=[("time", float), ("y1[1]", float), ("y2[1]", float)])
+    inputs["time"] = np.arange(300) * 0.01
+    inputs["y1[1]"] = np.sin(inputs["time"])
+    inputs["y2[1]"] = 0.3
+    kwargs = dict(stop_time=2.9, step_size=0.01, output_interval=0.01, input=inputs, output=["J[1]", "xhat[1]"],
+                  start_values={"t_skip": 0.0})
+    rebuilt = simulate_fmu(str(tmp_path / "fmu"), **kwargs)
+    shipped = simulate_fmu(str(fmu), **kwargs)
+    assert np.ptp(shipped["J[1]"]) > 0
+    np.testing.assert_array_equal(rebuilt["J[1]"], shipped["J[1]"])
+    np.testing.assert_array_equal(rebuilt["xhat[1]"], shipped["xhat[1]"])
