@@ -130,6 +130,19 @@ def master_breakdown(network_dir: Path, params: dict, stop: float, repeat: int) 
     return rows
 
 
+def paired_ratios(repeat: int, fn, floor_fn) -> list[float]:
+    """time(fn) / time(floor_fn) of back-to-back runs, ``repeat`` pairs, sorted: on a shared machine the load
+    changes between the rows of the table, far less within one pair."""
+    ratios = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        floor_fn()
+        t1 = time.perf_counter()
+        fn()
+        ratios.append((time.perf_counter() - t1) / (t1 - t0))
+    return sorted(ratios)
+
+
 def best_of(repeat: int, fn) -> float:
     times = []
     for _ in range(repeat):
@@ -167,6 +180,9 @@ def main(argv=None) -> None:
         rows.append(("native FMUs, fmpy master (Jacobi)",
                      best_of(args.repeat, lambda: run_network(native_dir, stop_time=args.stop, parameters=params))))
         breakdown = master_breakdown(native_dir, params, args.stop, args.repeat)
+        paired = paired_ratios(max(args.repeat, 5),
+                               lambda: run_network(native_dir, stop_time=args.stop, parameters=params),
+                               lambda: numpy_floor(design, args.stop, seed))
         try:
             from orchestrator.libcosim_engine import run_network_libcosim
             rows.append(("FMUs, libcosim (Jacobi)",
@@ -185,6 +201,8 @@ def main(argv=None) -> None:
     print("|---|---:|---:|---:|")
     for name, t in rows:
         print(f"| {name} | {t:.2f} | {1e6 * t / steps:.0f} | {t / floor:.2f} |")
+    print(f"\nnative FMUs, fmpy master / numpy floor, {len(paired)} back-to-back pairs: median "
+          f"{paired[len(paired) // 2]:.2f}, range {paired[0]:.2f}-{paired[-1]:.2f}")
     print("\nwhere the fmpy master's time goes with native FMUs (the same ctypes calls, nothing else):\n")
     print("| part | wall time [s] | per step [us] | ratio to floor |")
     print("|---|---:|---:|---:|")
