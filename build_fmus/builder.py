@@ -344,12 +344,12 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     try:
         kit = _Kit()
         staging = tmp / ".staging"
-        for name, (role, data) in components.items():
-            if compiler is None:
+        if compiler is None:
+            for name, (role, data) in components.items():
                 _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
-            else:
-                native.write_native_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name,
-                                        float(design.spec.simulation.step), compiler, _model_description)
+        else:
+            native.write_native_fmus(kit, components, tmp, staging, float(design.spec.simulation.step), compiler,
+                                     _model_description)
         shutil.rmtree(staging)
         (tmp / NETWORK_FILE).write_text(json.dumps(network, indent=1) + "\n", encoding="utf-8")
         if not out.exists():

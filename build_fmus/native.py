@@ -1,8 +1,8 @@
 """Native backend: the same stimulus, plant and observer FMUs with generated C instead of Python.
 
-``write_native_fmu(kit, role, data, dest, staging, step)`` writes one FMI 2.0 Co-Simulation FMU whose
-``binaries/linux64/<id>.so`` is compiled here with the system C compiler from the sources it carries
-under ``sources/``:
+``write_native_fmus(kit, components, out_dir, staging, step, compiler, describe)`` writes one FMI 2.0
+Co-Simulation FMU per component whose ``binaries/linux64/<id>.so`` is compiled here with the system C
+compiler (one compiler per CPU at a time) from the sources it carries under ``sources/``:
 
 * ``masfdi_fmi2.c`` (FMI life cycle, get/set, refusals as fmi2Error with the reason on the logger),
   ``masfdi_<role>.c`` (the model, a transcription of ``fmus/masfdi_<role>.py``), ``masfdi_rng.c``
@@ -40,10 +40,9 @@ from build_fmus.builder import SCRIPTS, ZIP_DATE, BuildError, _dumps
 from masfdi import runtime as _runtime
 
 C_DIR = Path(__file__).resolve().parent / "native_c"
-COMMON_SOURCES = ("masfdi_fmi2.c", "masfdi_rng.c")
-HEADERS = ("masfdi_fmu.h", "masfdi_rng.h", "ziggurat_constants.h", "fmi2Functions.h", "fmi2FunctionTypes.h",
-           "fmi2TypesPlatform.h")
-EXTRA = ("LICENSE-numpy-random.md",)
+HEADERS = ("masfdi_fmu.h", "fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
+# Only the plant draws noise: numpy's generator and its tables (and their licence) go into plants only.
+NOISE_FILES = ("masfdi_rng.h", "ziggurat_constants.h", "LICENSE-numpy-random.md")
 # -ffile-prefix-map and no -g: nothing of the build directory ends up in the binary.
 # Only the fmi2* functions are exported (FMI2_Export) and bound inside the library (-Bsymbolic), so two
 # native FMUs in one process never resolve each other's model_do_step.
@@ -62,7 +61,13 @@ def find_compiler() -> str:
 
 
 def sources(role: str) -> list[str]:
-    return [*COMMON_SOURCES, f"masfdi_{role}.c"]
+    """The C files of a role's FMU, in compile order."""
+    return ["masfdi_fmi2.c", *(["masfdi_rng.c"] if role == "plant" else []), f"masfdi_{role}.c"]
+
+
+def _files(role: str) -> tuple[str, ...]:
+    """Every file copied from native_c/ into the FMU's sources/."""
+    return (*sources(role), *HEADERS, *(NOISE_FILES if role == "plant" else ()))
 
 
 # --------------------------------------------------------------------------- model.h
@@ -203,7 +208,7 @@ def model_header(role: str, data: dict, step: float, variables: list[dict], guid
 
 def _guid(role: str, data_bytes: bytes, step: float) -> str:
     h = hashlib.sha256(b"masfdi-native/1")
-    for name in (*sources(role), *HEADERS):
+    for name in _files(role):
         h.update(hashlib.sha256((C_DIR / name).read_bytes()).digest())
     h.update(hashlib.sha256(data_bytes).digest())
     h.update(repr(float(step)).encode())
@@ -246,51 +251,71 @@ def _native_description(xml: bytes, role: str, guid: str) -> bytes:
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n"
 
 
-def compile_binary(source_dir: Path, role: str, model_identifier: str, compiler: str) -> bytes:
-    out = source_dir / f"{model_identifier}.so"
+def _compile_command(role: str, model_identifier: str, compiler: str) -> list[str]:
     flags = [f.format(soname=f"{model_identifier}.so") for f in CFLAGS]
-    cmd = [compiler, *flags, "-I.", "-o", out.name, *sources(role), "-lm"]
+    return [compiler, *flags, "-I.", "-o", f"{model_identifier}.so", *sources(role), "-lm"]
+
+
+def _compile_all(jobs: list[dict], compiler: str) -> list[bytes]:
+    """Compile every job's sources (at most one compiler per CPU at a time); the binaries in job order."""
     # A fixed locale and relative paths: the same sources give the same binary.
     env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "315532800"}
-    proc = subprocess.run(cmd, cwd=source_dir, capture_output=True, text=True, env=env)
-    if proc.returncode != 0:
-        lines = proc.stderr.strip().splitlines() or ["(no message)"]
-        first = next((line for line in lines if "error" in line), lines[0])
-        raise BuildError(f"native backend: {Path(compiler).name} failed on {model_identifier}: {first}")
-    blob = out.read_bytes()
-    out.unlink()
-    return blob
+    width = max(1, min(len(jobs), os.cpu_count() or 1))
+    pending, running = list(jobs), []
+    try:
+        while pending or running:
+            while pending and len(running) < width:
+                job = pending.pop(0)
+                running.append((job, subprocess.Popen(
+                    _compile_command(job["role"], job["id"], compiler), cwd=job["src"], env=env,
+                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)))
+            job, proc = running.pop(0)
+            _, err = proc.communicate()
+            if proc.returncode != 0:
+                lines = err.strip().splitlines() or ["(no message)"]
+                first = next((line for line in lines if "error" in line), lines[0])
+                raise BuildError(f"native backend: {Path(compiler).name} failed on {job['id']}: {first}")
+    finally:
+        for _, proc in running:  # after a failure: stop the others
+            proc.kill()
+            proc.wait()
+    return [(job["src"] / f"{job['id']}.so").read_bytes() for job in jobs]
 
 
-def write_native_fmu(kit, role: str, data: dict, dest: Path, staging: Path, step: float, compiler: str,
-                     describe) -> None:
-    """One native FMU at ``dest``. ``kit`` and ``describe`` are the builder's (the pythonfmu slave class
-    of the role and its model description), so the variables are the pythonfmu FMU's."""
+def _prepare(kit, role: str, data: dict, staging: Path, step: float, describe) -> dict:
+    """Model description and sources of one FMU, written under ``staging/sources``."""
     _, _, resource_name = SCRIPTS[role]
     guid = _guid(role, _dumps(data), step)
     data = dict(data, guid=guid)
     staging.mkdir(parents=True, exist_ok=True)
     (staging / resource_name).write_bytes(_dumps(data))
     instance = kit.slave_class(role)(instance_name="masfdi-builder", resources=str(staging))
-    model_identifier = instance.modelName
-    description = _native_description(describe(instance), role, guid)
-    header = model_header(role, data, step, _variables(instance), guid).encode()
-
+    files = {name: (C_DIR / name).read_bytes() for name in _files(role)}
+    files["model.h"] = model_header(role, data, step, _variables(instance), guid).encode()
     src = staging / "sources"
     src.mkdir(exist_ok=True)
-    files = {name: (C_DIR / name).read_bytes() for name in (*sources(role), *HEADERS, *EXTRA)}
-    files["model.h"] = header
     for name, blob in files.items():
         (src / name).write_bytes(blob)
-    binary = compile_binary(src, role, model_identifier, compiler)
+    return {"role": role, "id": instance.modelName, "src": src, "files": files,
+            "description": _native_description(describe(instance), role, guid)}
 
-    members = [("modelDescription.xml", description), (f"binaries/linux64/{model_identifier}.so", binary),
-               ("sources/buildDescription.xml", _build_description(model_identifier, role))]
-    members += [(f"sources/{name}", blob) for name, blob in files.items()]
-    with zipfile.ZipFile(dest, "w") as zf:
-        for arcname, blob in sorted(members):
-            info = zipfile.ZipInfo(arcname, date_time=ZIP_DATE)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = (0o755 if arcname.endswith(".so") else 0o644) << 16
-            info.create_system = 3
-            zf.writestr(info, blob, compresslevel=6)
+
+def write_native_fmus(kit, components: dict, out_dir: Path, staging: Path, step: float, compiler: str,
+                      describe) -> None:
+    """``out_dir/<name>.fmu`` for every component ``{name: (role, data)}``. ``kit`` and ``describe`` are the
+    builder's (the pythonfmu slave class of a role and its model description), so the variables are the
+    pythonfmu FMU's."""
+    jobs = [(name, _prepare(kit, role, data, staging / name, step, describe))
+            for name, (role, data) in components.items()]
+    binaries = _compile_all([job for _, job in jobs], compiler)
+    for (name, job), binary in zip(jobs, binaries):
+        members = [("modelDescription.xml", job["description"]), (f"binaries/linux64/{job['id']}.so", binary),
+                   ("sources/buildDescription.xml", _build_description(job["id"], job["role"]))]
+        members += [(f"sources/{file}", blob) for file, blob in job["files"].items()]
+        with zipfile.ZipFile(out_dir / f"{name}.fmu", "w") as zf:
+            for arcname, blob in sorted(members):
+                info = zipfile.ZipInfo(arcname, date_time=ZIP_DATE)
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = (0o755 if arcname.endswith(".so") else 0o644) << 16
+                info.create_system = 3
+                zf.writestr(info, blob, compresslevel=6)
