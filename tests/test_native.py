@@ -45,9 +45,8 @@ def native_network(tmp_path_factory, paper_design):
 
     def build(scenario="actuator"):
         if scenario not in cache:
-            design = paper_design(scenario) if isinstance(scenario, str) else scenario
             out = tmp_path_factory.mktemp("native") / "net"
-            cache[scenario] = build_network(design, out, backend="native")
+            cache[scenario] = build_network(paper_design(scenario), out, backend="native")
         return cache[scenario]
 
     return build
