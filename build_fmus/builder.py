@@ -21,7 +21,6 @@ file is complete, so an error never leaves a half-written network behind.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 import shutil
@@ -38,11 +37,11 @@ import numpy as np
 import pythonfmu
 
 from ..errors import BuildError
-from ..files import zip_bytes
+from ..files import json_bytes, zip_bytes
 from ..network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, dumps_network
 from ..relative import relative_model
 
-from . import export_library
+from . import export_library, native
 
 # The slave scripts are package data of masfdi.fmus, found through the package (never by a path
 # relative to this file, and never by importing a top-level ``fmus`` that a user's folder could shadow).
@@ -205,10 +204,6 @@ def network_description(design, components: dict[str, tuple[str, dict]],
 
 # --------------------------------------------------------------------------- one FMU
 
-def _dumps(data) -> bytes:
-    return (json.dumps(data, indent=1, sort_keys=True) + "\n").encode("utf-8")
-
-
 class _Kit:
     """Everything shared by the FMUs of one build: file contents and the loaded slave classes."""
 
@@ -223,6 +218,7 @@ class _Kit:
         if fixed is not None:
             self.binaries = [(platform, suffix, fixed if (platform, suffix) == ("linux64", ".so") else blob)
                              for platform, suffix, blob in self.binaries]
+        self.resource_names = {role: resource for role, (_, _, resource) in SCRIPTS.items()}
         self._classes = {}
 
     def slave_class(self, role):
@@ -255,7 +251,7 @@ def _module_from_source(name: str, filename: str, source: bytes) -> types.Module
 
 def _guid(kit: _Kit, role: str, data: dict) -> str:
     h = hashlib.sha256()
-    for part in (pythonfmu.__version__.encode(), kit.scripts[role], *kit.support.values(), _dumps(data)):
+    for part in (pythonfmu.__version__.encode(), kit.scripts[role], *kit.support.values(), json_bytes(data)):
         h.update(hashlib.sha256(part).digest())
     return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=5)) + "}"
 
@@ -294,7 +290,7 @@ def _model_description(instance) -> bytes:
 def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> None:
     script, _, resource_name = SCRIPTS[role]
     data = dict(data, guid=_guid(kit, role, data))
-    payload = _dumps(data)
+    payload = json_bytes(data)
     staging.mkdir(parents=True, exist_ok=True)
     (staging / resource_name).write_bytes(payload)
     instance = kit.slave_class(role)(instance_name="masfdi-builder", resources=str(staging))
@@ -312,13 +308,24 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
 
 # --------------------------------------------------------------------------- the network
 
-def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None) -> Path:
+BACKENDS = ("pythonfmu", "native")
+
+
+def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
+                  backend: str = "pythonfmu") -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
 
     ``thresholds`` maps agent id -> J_th (baked in as the observers' default and listed in network.json).
+    ``backend``: ``"pythonfmu"`` (Python slaves) or ``"native"`` (generated C compiled with the system C
+    compiler, see build_fmus/native.py); both give the same variables and, bit for bit, the same noise.
     Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
     bad thresholds or an unusable output directory; nothing is left half-written.
     """
+    if backend not in BACKENDS:
+        raise BuildError("backend", repr(backend), f"unknown backend; expected one of {', '.join(BACKENDS)}")
+    compiler = None
+    if backend == "native":
+        compiler = native.find_compiler()
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise BuildError(out, "(folder)", "exists and is not a directory")
@@ -333,8 +340,12 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     try:
         kit = _Kit()
         staging = tmp / ".staging"
-        for name, (role, data) in components.items():
-            _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
+        if compiler is None:
+            for name, (role, data) in components.items():
+                _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
+        else:
+            native.write_native_fmus(kit, components, tmp, staging, float(design.spec.simulation.step), compiler,
+                                     _model_description)
         shutil.rmtree(staging)
         (tmp / NETWORK_FILE).write_text(dumps_network(network), encoding="utf-8")
         if not out.exists():

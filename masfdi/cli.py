@@ -112,7 +112,7 @@ def cmd_build(args) -> int:
     check_output_folder(args.out, "--out")
     design = _design_for(args)
     thresholds = _thresholds(args, design)
-    out = build_network(design, Path(args.out), thresholds=thresholds)
+    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend)
     network = json.loads((Path(out) / "network.json").read_text())
     print(f"wrote {len(network['components'])} FMUs and network.json to {out}"
           + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
@@ -134,7 +134,7 @@ def cmd_ssp(args) -> int:
     design = _design_for(args)
     thresholds = _thresholds(args, design)
     with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
-        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds)
+        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend)
         path = export_ssp(Path(network_dir), Path(args.out))
     print(f"wrote {path}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
     if thresholds is None:
@@ -186,8 +186,9 @@ def cmd_run(args) -> int:
     started = time.monotonic()
     with run_folder(out, ("report.json", "results.csv")):
         for sc in scenarios:
-            report = run_scenario(spec, sc, out / sc, seeds=args.seeds, engine=args.engine,
-                                  plots=False if args.no_plots else args.format, log=lambda msg: print(msg, file=sys.stderr), progress=bar)
+            report = run_scenario(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, backend=args.backend,
+                                  plots=False if args.no_plots else args.format,
+                                  log=lambda msg: print(msg, file=sys.stderr), progress=bar)
             reports.append(report)
             _print_summary(report)
         write_json(out / "report.json", reports)
@@ -276,6 +277,11 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("spec", nargs="?", default=None,
                        help="network spec (TOML); default: the paper's example embedded in the package")
 
+    def backend_arg(q):
+        q.add_argument("--backend", choices=("pythonfmu", "native"), default="pythonfmu",
+                       help="FMU implementation: pythonfmu (Python slaves, the default) or native "
+                            "(generated C compiled with the system C compiler)")
+
     def scenario_arg(q, choices=SCENARIOS, default="actuator"):
         q.add_argument("--scenario", choices=choices, default=None,
                        help=f"fault preset (default: {default})")
@@ -295,6 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--thresholds-from", metavar="REPORT",
                    help="bake in the thresholds calibrated in a report.json (without: the observers never alarm)")
+    backend_arg(q)
     q.set_defaults(func=cmd_build)
 
     q = sub.add_parser("run", help="calibrate thresholds, co-simulate the faults, detect and isolate them")
@@ -305,6 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=5,
                    help="calibration seeds, and as many validation seeds")
     q.add_argument("--engine", choices=("fmpy", "libcosim"), default="fmpy", help="co-simulation engine")
+    backend_arg(q)
     q.add_argument("--no-plots", action="store_true", help="skip the figures")
     q.add_argument("--format", type=_formats, default=("png",), metavar="FORMATS",
                    help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png)")
@@ -319,6 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--thresholds-from", metavar="REPORT", help="bind the thresholds calibrated in a report.json")
     q.add_argument("--no-thresholds", action="store_true",
                    help="export without thresholds (the observers never alarm)")
+    backend_arg(q)
     q.set_defaults(func=cmd_ssp)
 
     q = sub.add_parser("cosim", help="co-simulate a built network or an SSP archive as it is (no design, no calibration)")

@@ -50,6 +50,11 @@ def write_json(path: str | Path, data) -> Path:
     return atomic_write(path, json.dumps(data, indent=1, allow_nan=False))
 
 
+def json_bytes(data) -> bytes:
+    """``data`` as JSON with sorted keys: the same data gives the same bytes (hashed into GUIDs)."""
+    return (json.dumps(data, indent=1, sort_keys=True) + "\n").encode("utf-8")
+
+
 def zip_bytes(members: list[tuple[str, bytes]]) -> bytes:
     """A zip archive of ``(name, content)`` in the given order, with fixed dates and permissions,
     so equal content gives equal bytes."""

@@ -154,8 +154,9 @@ def report_dict(design: Design, thresholds: dict[int, float], sups: dict[int, fl
     }
 
 
-def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | None = None) -> tuple[Design, Path]:
-    """Design (or read a saved design) and build the FMUs into ``out_dir/fmus``."""
+def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | None = None,
+            backend: str = "pythonfmu") -> tuple[Design, Path]:
+    """Design (or read a saved design) and build the FMUs (``backend``: pythonfmu or native) into ``out_dir/fmus``."""
     if design_file is not None:
         design = load_design(design_file)
         if design.spec.scenario != scenario:
@@ -163,7 +164,7 @@ def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | Non
     else:
         design = design_network(spec.for_scenario(scenario))
     save_design(design, out_dir / "design.json")
-    network_dir = build_network(design, out_dir / "fmus")
+    network_dir = build_network(design, out_dir / "fmus", backend=backend)
     return design, Path(network_dir)
 
 
@@ -219,7 +220,8 @@ def run_folder(out_dir: Path, outputs: tuple[str, ...] = RUN_OUTPUTS):
 
 
 def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int = 5, engine: str = "fmpy",
-                 plots: bool | tuple[str, ...] = True, log: Callable[[str], None] | None = None,
+                 backend: str = "pythonfmu", plots: bool | tuple[str, ...] = True,
+                 log: Callable[[str], None] | None = None,
                  progress: Callable[[str, float], None] | None = None) -> dict:
     """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots.
 
@@ -229,14 +231,15 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
     out_dir = Path(out_dir)
     check_run(spec, scenario, out_dir, seeds=seeds, engine=engine)
     with run_folder(out_dir):
-        return _run_scenario(spec, scenario, out_dir, seeds=seeds, engine=engine, plots=plots, log=log,
-                             progress=progress)
+        return _run_scenario(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend, plots=plots,
+                             log=log, progress=progress)
 
 
-def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engine: str, plots: bool | tuple[str, ...],
+def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engine: str, backend: str,
+                  plots: bool | tuple[str, ...],
                   log: Callable[[str], None] | None, progress: Callable[[str, float], None] | None) -> dict:
     say = log or (lambda _msg: None)
-    design, network_dir = prepare(spec, scenario, out_dir)
+    design, network_dir = prepare(spec, scenario, out_dir, backend=backend)
     say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}")
 
     cal_seeds, val_seeds = calibration_seeds(design.spec, seeds)
@@ -250,7 +253,7 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     fa_rate, fa_per_agent = false_alarms(runs[seeds:], design, thresholds)
 
     # The folder's FMUs carry the calibrated thresholds, so they detect faults as they are.
-    build_network(design, network_dir, thresholds=thresholds)
+    build_network(design, network_dir, thresholds=thresholds, backend=backend)
     params = run_parameters(design, seed=design.spec.simulation.seed, thresholds=thresholds)
     results = _cosimulate(engine, network_dir, params, csv_path=out_dir / "results.csv",
                           progress=(lambda t, stop: progress(f"{scenario}: fault run", t / stop)) if progress else None)
