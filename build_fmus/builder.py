@@ -57,8 +57,6 @@ assert tuple(SCRIPTS) == ROLES
 SUPPORT = {"masfdi_runtime.py": resources.files("masfdi").joinpath("runtime.py"),
            "masfdi_slave.py": FMU_SCRIPTS.joinpath("masfdi_slave.py")}
 PYTHONFMU_DIR = Path(pythonfmu.__file__).resolve().parent
-STANDALONE_STEPS = 1000
-
 
 # --------------------------------------------------------------------------- the data of each FMU
 
@@ -119,11 +117,11 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
     _check_design(design)
     spec = design.spec
     th = _check_thresholds(thresholds, set(spec.ids))
-    # The DefaultExperiment of a single FMU: the network's step, at most STANDALONE_STEPS steps (fmpy's
-    # simulate_fmu coarsens the communication step beyond 1000 steps, which the plant and observer refuse).
-    # The network's own experiment (stop_time) is in network.json.
+    # Every FMU's DefaultExperiment is the network's (step and stop time), so a tool that takes an FMU's
+    # default runs it as the network runs. (fmpy's simulate_fmu coarsens its output interval, and with
+    # it the communication step, beyond 1000 steps unless output_interval is given.)
     step = float(spec.simulation.step)
-    exp = {"start_time": 0.0, "stop_time": min(float(spec.simulation.stop_time), STANDALONE_STEPS * step), "step": step}
+    exp = {"start_time": 0.0, "stop_time": float(spec.simulation.stop_time), "step": step}
     out = {}
     for i in spec.ids:
         a = spec.agent(i)

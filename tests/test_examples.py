@@ -24,3 +24,14 @@ def test_replaying_recorded_measurements_reproduces_the_observer(built_network, 
     for name in ("J[1]", "J[2]", "r[1]", "xhat[3]", "decision"):
         np.testing.assert_array_equal(out[name], cosim.signals[f"agent4_observer.{name}"], err_msg=name)
     assert set(np.unique(out["decision"])) >= {1, 4}  # it isolated f1 and f4 on its own inputs
+
+
+def test_replay_refuses_the_combined_results_file(tmp_path):
+    import subprocess
+    combined = tmp_path / "results.csv"
+    combined.write_text("scenario,time,agent4_plant.y[1]\nactuator,0.0,1.0\n")
+    script = Path(__file__).resolve().parents[1] / "examples" / "replay_observer.py"
+    proc = subprocess.run([sys.executable, str(script), str(combined), str(tmp_path)], capture_output=True, text=True)
+    assert proc.returncode == 1 and "not 'time'" in proc.stderr and "Traceback" not in proc.stderr
+    proc = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True)
+    assert proc.returncode == 0 and "results.csv of one scenario" in proc.stdout

@@ -167,7 +167,9 @@ def test_every_fmu_runs_its_default_experiment(built_network, scenario):
     for f in sorted(built_network(scenario).glob("*.fmu")):
         md = read_model_description(str(f))
         ex = md.defaultExperiment
-        result = fmpy.simulate_fmu(str(f))
+        assert float(ex.stopTime) == 80.0 and float(ex.stepSize) == 0.01   # the network's experiment
+        # fmpy coarsens the communication step beyond 1000 output points unless told the interval
+        result = fmpy.simulate_fmu(str(f), output_interval=float(ex.stepSize))
         steps = int(round((float(ex.stopTime) - float(ex.startTime)) / float(ex.stepSize)))
         assert len(result) == steps + 1, f.name
         assert result["time"][-1] == pytest.approx(float(ex.stopTime)), f.name
