@@ -1,4 +1,4 @@
-"""Command line: ``masfdi design | build | run | ssp``. Parsing and printing only;
+"""Command line: ``masfdi design | build | run | ssp | conformance``. Parsing and printing only;
 the work is done by the library functions each branch imports. The imports are per
 branch (as fmpy's CLI does) so that ``--help`` and argument errors answer at once
 instead of after loading cvxpy, fmpy and pythonfmu."""
@@ -175,6 +175,87 @@ def cmd_run(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- conformance
+
+def _agent_list(text: str) -> list[int]:
+    try:
+        return [int(a) for a in text.split(",") if a.strip()]
+    except ValueError:
+        raise InputError("--agents", text, "must be agent ids separated by commas, e.g. 1,4") from None
+
+
+def cmd_conformance_export(args) -> int:
+    from .conformance import export_kit
+    agents = _agent_list(args.agents) if args.agents else None
+    design = _design_for(args)
+    kit = export_kit(design, Path(args.out), agents=agents, stop_time=args.stop_time, seeds=args.seeds)
+    print(f"wrote the conformance kit of scenario {kit.scenario} to {kit.root} (0 to {kit.stop_time:g} s, "
+          f"step {kit.step:g} s)")
+    print("thresholds " + ", ".join(f"J_th,{i} = {v:.6g}" for i, v in kit.thresholds.items())
+          + f" ({kit.threshold_source})")
+    print(f"references from the numpy reference; the fmpy co-simulation equalled it to {kit.proof_deviation:.2g}")
+    for m in kit.models:
+        extra = ""
+        if m.role == "observer":
+            named = ", ".join(map(str, m.decisions)) or "nobody"
+            extra = f"; first flag at {m.first_alarm:g} s, names {named}"
+        print(f"  {m.directory}: {len(m.inputs)} inputs, compare {len(m.outputs)} variables{extra}")
+    print(f"  {kit.network_dir}: network.ssp and results.csv (Jacobi)")
+    return 0
+
+
+def cmd_conformance_check(args) -> int:
+    from .conformance import check_result
+    report = check_result(args.result, args.reference, rtol=args.rtol, atol=args.atol)
+    print(f"{report.result} against {report.reference} "
+          f"(pass: |result - reference| <= {report.atol:g} + {report.rtol:g} * |reference|)")
+    width = max([len("variable")] + [len(v.name) for v in report.variables])
+    print(f"{'variable':<{width}}  {'largest deviation':>17}  {'at t [s]':>9}  {'first exceeds at':>16}  status")
+    for v in report.variables:
+        if v.missing:
+            print(f"{v.name:<{width}}  {'-':>17}  {'-':>9}  {'-':>16}  FAIL (missing in the result)")
+            continue
+        at = f"{v.at_time:g}" if v.at_time is not None else "-"
+        first = f"{v.first_exceeded:g} s" if v.first_exceeded is not None else "-"
+        print(f"{v.name:<{width}}  {v.max_deviation:>17.3g}  {at:>9}  {first:>16}  {'pass' if v.passed else 'FAIL'}")
+    for p in report.problems:
+        print(f"FAIL: {p}")
+    band = "passed" if report.band_problem is None else f"FAIL: {report.band_problem}"
+    print(f"Cross-Check epsilon band (fmpy validate_result): {band}")
+    failed = [v.name for v in report.variables if not v.passed]
+    if report.passed:
+        print(f"PASSED: all {len(report.variables)} variables within the tolerance")
+        return 0
+    print(f"FAILED: {len(failed)} of {len(report.variables)} variables outside the tolerance"
+          + (f" ({', '.join(failed[:8])}{', ...' if len(failed) > 8 else ''})" if failed else "")
+          + ("" if not report.problems else f"; {len(report.problems)} other problem(s)"))
+    return 1
+
+
+def _conformance_parser(sub, spec_arg, scenario_arg) -> None:
+    q = sub.add_parser("conformance", help="FMUs with reference results in the FMI Cross-Check layout, "
+                       "and a check of an importer's result against them")
+    csub = q.add_subparsers(dest="conformance_command", required=True)
+    e = csub.add_parser("export", help="write the kit: fmus/2.0/cs/linux64/masfdi/<version>/<model>/ and "
+                        "ssp/masfdi/<version>/network/")
+    spec_arg(e)
+    scenario_arg(e)
+    e.add_argument("--design", help="use a saved design file instead of designing")
+    e.add_argument("--agents", help="agents whose stimulus, plant and observer to export, e.g. 1,4 (default: all)")
+    e.add_argument("--stop-time", type=float, default=None,
+                   help="seconds (default: the first fault's start + 2 s; the rules cap each CSV at 1 MB)")
+    e.add_argument("--seeds", type=int, default=5, help="fault-free runs to calibrate the thresholds on (default: 5)")
+    e.add_argument("--out", required=True, help="root folder of the kit")
+    e.set_defaults(func=cmd_conformance_export)
+    c = csub.add_parser("check", help="compare an importer's result CSV with a reference of the kit; "
+                        "exit 0 if every variable passes, 1 if any fails, 2 for unusable input")
+    c.add_argument("result", help="the importer's result (CSV: time, then one column per variable)")
+    c.add_argument("--reference", required=True, help="a model folder of the kit, or its network folder")
+    c.add_argument("--rtol", type=float, default=None, help="relative tolerance (default: RelTol of the _ref.opt)")
+    c.add_argument("--atol", type=float, default=None, help="absolute tolerance (default: AbsTol of the _ref.opt)")
+    c.set_defaults(func=cmd_conformance_check, scenario=None, scenario_default=None)
+
+
 # ---------------------------------------------------------------------------- main
 
 def build_parser() -> argparse.ArgumentParser:
@@ -225,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, help="the .ssp file to write")
     q.add_argument("--thresholds-from", metavar="REPORT", help="bind the thresholds calibrated in a report.json")
     q.set_defaults(func=cmd_ssp)
+
+    _conformance_parser(sub, spec_arg, scenario_arg)
     return p
 
 

@@ -73,6 +73,10 @@ class SSPError(InputError):
     """An SSP archive, or a network to export as one, that cannot be used."""
 
 
+class ConformanceError(InputError):
+    """A conformance kit that cannot be exported as asked, or a result or reference that cannot be compared."""
+
+
 class DesignError(MasfdiError):
     """The design could not be computed."""
 
@@ -113,4 +117,4 @@ class LibcosimError(CosimError):
 
 
 __all__ = ["MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
-           "NetworkError", "SSPError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]
+           "NetworkError", "SSPError", "ConformanceError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

@@ -1,0 +1,647 @@
+"""A conformance kit in the FMI Cross-Check layout, and a checker for an importer's results.
+
+``export_kit(design, out)`` writes, for the FMUs of the chosen agents,
+
+    out/fmus/2.0/cs/linux64/masfdi/<version>/<model>/
+        <model>.fmu        the FMU, its parameters' defaults being the reference run's
+        <model>_in.csv     its inputs, recorded in a co-simulation of the whole network
+        <model>_ref.csv    its outputs, from the numpy reference (masfdi.simulate)
+        <model>_ref.opt    StartTime, StopTime, StepSize, RelTol, AbsTol, OutputIntervalLength
+        ReadMe.txt, LICENSE.txt
+
+and the whole network as ``out/ssp/masfdi/<version>/network/`` (``network.ssp`` with every
+parameter bound, ``results.csv`` of every connected output, ``network_ref.opt``, ``ReadMe.txt``
+with the coupling semantics). The network entry is outside ``fmus/`` because the Cross-Check
+layout (and fmpy's ``validate_vendor_repo``) expects one FMU per model folder there.
+
+Why the references come from the numpy reference and not from the co-simulation: it is an
+independent implementation of the same sampled-data system (exact zero-order-hold discretisation,
+no FMI involved), so a kit built from it does not certify the FMUs with their own output. Before
+anything is written, the co-simulation of the same run (fmpy master, Jacobi) is required to equal it
+to ``PROOF_ATOL`` in every signal; the inputs (``_in.csv``) are the co-simulation's, as an importer
+would see them on the connections.
+
+``check_result(result_csv, reference_dir)`` compares an importer's CSV with a reference, variable
+by variable at every reference time: pass where |result - reference| <= AbsTol + RelTol * |reference|.
+It also runs fmpy's ``validate_result`` (the Cross-Check rules' epsilon band), which is far looser.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .build_fmus.builder import build_network
+from .build_fmus.ssp import export_ssp
+from .design import Design
+from .errors import ConformanceError, MasfdiError
+from .files import atomic_write
+from .isolation import calibrate
+from .network import component_name, read_network
+from .orchestrator.master import run_network
+from .simulate import simulate
+from .workflow import calibration_seeds, run_parameters
+
+TOOL = "masfdi"
+FMI_DIR = ("fmus", "2.0", "cs", "linux64")
+NETWORK_MODEL = "network"
+# Tolerances an importer is held to. The FMUs are deterministic and need no solver: an importer that
+# honours FMI 2.0 co-simulation with a fixed step reproduces the reference to rounding (measured: the
+# fmpy master and libcosim to <= 1e-12 of it). 1e-6 relative leaves room for another BLAS or numpy;
+# a one-step shift of any input moves the compared outputs by orders of magnitude more.
+DEFAULT_RTOL = 1e-6
+DEFAULT_ATOL = 1e-9
+PROOF_ATOL = 1e-10  # co-simulation vs numpy reference, required before export
+MAX_FMU_BYTES = 10e6  # the Cross-Check rules' limits (fmpy's validate_test_fmu checks the same)
+MAX_FILE_BYTES = 1e6
+MAX_REF_VARIABLES = 10  # the rules recommend at most 10 important variables per _ref.csv
+FIRST_FAULT_MARGIN = 2.0  # s after the first fault's start: the default stop time
+
+MIT_LICENSE = """MIT License
+
+Copyright (c) the masfdi authors
+
+Permission is hereby granted, free of charge, to any person obtaining a copy
+of this software and associated documentation files (the "Software"), to deal
+in the Software without restriction, including without limitation the rights
+to use, copy, modify, merge, publish, distribute, sublicense, and/or sell
+copies of the Software, and to permit persons to whom the Software is
+furnished to do so, subject to the following conditions:
+
+The above copyright notice and this permission notice shall be included in all
+copies or substantial portions of the Software.
+
+THE SOFTWARE IS PROVIDED "AS IS", WITHOUT WARRANTY OF ANY KIND, EXPRESS OR
+IMPLIED, INCLUDING BUT NOT LIMITED TO THE WARRANTIES OF MERCHANTABILITY,
+FITNESS FOR A PARTICULAR PURPOSE AND NONINFRINGEMENT. IN NO EVENT SHALL THE
+AUTHORS OR COPYRIGHT HOLDERS BE LIABLE FOR ANY CLAIM, DAMAGES OR OTHER
+LIABILITY, WHETHER IN AN ACTION OF CONTRACT, TORT OR OTHERWISE, ARISING FROM,
+OUT OF OR IN CONNECTION WITH THE SOFTWARE OR THE USE OR OTHER DEALINGS IN THE
+SOFTWARE.
+"""
+
+HOST_NOTE = """The FMU contains Python code (pythonfmu 0.7): the importing process must provide
+CPython 3.11 with numpy importable, on Linux x86_64 (the linux64 binary; a win64
+binary is inside too). A Python host (fmpy, libcosimpy) needs nothing else; a
+non-Python host must load libpython first, e.g.
+LD_PRELOAD=/usr/lib/x86_64-linux-gnu/libpython3.11.so.1.0 (PythonFMU#202)."""
+
+
+# --------------------------------------------------------------------------- results of an export
+
+@dataclass
+class ModelEntry:
+    """One exported model folder."""
+
+    name: str
+    role: str
+    agent: int
+    directory: Path
+    inputs: list[str]
+    outputs: list[str]  # the variables of <model>_ref.csv
+    first_alarm: float | None = None  # observers: first t with a flag in the reference
+    decisions: list[int] = field(default_factory=list)  # observers: agents named in the reference
+
+
+@dataclass
+class ExportSummary:
+    root: Path
+    scenario: str
+    version: str
+    step: float
+    stop_time: float
+    thresholds: dict[int, float]
+    threshold_source: str
+    models: list[ModelEntry]
+    network_dir: Path
+    proof_deviation: float  # max |co-simulation - numpy reference| over every signal
+
+
+# --------------------------------------------------------------------------- CSV writing
+
+def _csv_text(header: list[str], columns: list[np.ndarray], integer: set[str] = frozenset()) -> str:
+    """The Cross-Check CSV dialect: quoted names in line 1, unquoted C float literals, no trailing comma."""
+    out = io.StringIO()
+    out.write(",".join(f'"{h}"' for h in header) + "\n")
+    cells = []
+    for name, col in zip(header, columns):
+        if name in integer:
+            cells.append([str(int(v)) for v in col])
+        else:
+            cells.append([repr(float(v)) for v in col])
+    for row in zip(*cells):
+        out.write(",".join(row) + "\n")
+    return out.getvalue()
+
+
+def _opt_text(start: float, stop: float, step: float, rtol: float, atol: float) -> str:
+    # Only "Key, number" lines: fmpy's read_ref_opt_file reads every two-field line as a float.
+    return (f"StartTime, {start!r}\nStopTime, {stop!r}\nStepSize, {step!r}\nRelTol, {rtol!r}\n"
+            f"AbsTol, {atol!r}\nOutputIntervalLength, {step!r}\n")
+
+
+# --------------------------------------------------------------------------- choosing what to export
+
+def _parse_agents(agents, ids: list[int]) -> list[int]:
+    if agents is None:
+        return list(ids)
+    chosen = []
+    for a in agents:
+        if isinstance(a, bool) or not isinstance(a, (int, np.integer)) or int(a) not in ids:
+            raise ConformanceError("--agents", str(a), f"is not an agent of the network (agents {', '.join(map(str, ids))})")
+        if int(a) not in chosen:
+            chosen.append(int(a))
+    if not chosen:
+        raise ConformanceError("--agents", "(list)", "is empty")
+    return chosen
+
+
+def _stop_time(design: Design, stop_time: float | None) -> float:
+    spec = design.spec
+    h = spec.simulation.step
+    if stop_time is None:
+        if not spec.faults:
+            raise ConformanceError(spec.source, "faults", f"scenario {spec.scenario!r} has no fault, so no observer "
+                                   "can alarm; give a scenario with faults")
+        stop_time = min(f.start for f in spec.faults) + FIRST_FAULT_MARGIN
+    stop_time = float(stop_time)
+    n = stop_time / h
+    if not (math.isfinite(stop_time) and stop_time > spec.evaluation.t_skip) or abs(n - round(n)) > 1e-9 * max(1.0, n):
+        raise ConformanceError("--stop-time", str(stop_time), f"must be a whole number of steps of {h:g} s and "
+                               f"later than t_skip = {spec.evaluation.t_skip:g} s")
+    return round(n) * h
+
+
+def calibrated_thresholds(design: Design, seeds: int) -> dict[int, float]:
+    """J_th = margin * sup of J over ``seeds`` fault-free runs (the seeds ``masfdi run`` calibrates with).
+
+    The runs are made with the numpy reference, which equals the FMU co-simulation to 1e-10
+    (tests/test_orchestrator.py) and needs no FMU processes."""
+    if seeds < 1:
+        raise ConformanceError("--seeds", str(seeds), "need at least one calibration seed")
+    spec = design.spec
+    runs = [simulate(design, seed=s, faults=False) for s in calibration_seeds(spec, seeds)[0]]
+    sups = calibrate(runs, [a.model for a in design.agents], spec.evaluation.t_skip)
+    return {i: spec.evaluation.threshold_margin * v for i, v in sups.items()}
+
+
+def _reference_outputs(role: str, names: list[str]) -> list[str]:
+    """The compared variables: all outputs of stimulus and plant; J, flag (when they fit) and decision of an observer."""
+    if role != "observer":
+        return names
+    J = [n for n in names if n.startswith("J[")]
+    flags = [n for n in names if n.startswith("flag[")]
+    keep = J + (flags if len(J) + len(flags) + 1 <= MAX_REF_VARIABLES else []) + ["decision"]
+    return [n for n in names if n in keep]
+
+
+# --------------------------------------------------------------------------- the kit
+
+def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None = None, seeds: int = 5,
+               thresholds: dict[int, float] | None = None) -> ExportSummary:
+    """Write the conformance kit of ``design`` (one scenario) into ``out_dir``; see the module docstring.
+
+    ``thresholds`` (agent -> J_th) default to a calibration on ``seeds`` fault-free runs. The kit is
+    assembled in a temporary folder and moved into ``out_dir`` only once every file is written and
+    within the Cross-Check size limits.
+    """
+    from fmpy import read_model_description
+
+    spec = design.spec
+    h = float(spec.simulation.step)
+    chosen = _parse_agents(agents, list(spec.ids))
+    stop = _stop_time(design, stop_time)
+    if thresholds is None:
+        thresholds = calibrated_thresholds(design, seeds)
+        source = (f"{spec.evaluation.threshold_margin:g} x the sup of J over {seeds} fault-free runs "
+                  f"(noise seeds {', '.join(map(str, calibration_seeds(spec, seeds)[0]))}, t >= t_skip)")
+    else:
+        thresholds = {int(k): float(v) for k, v in thresholds.items()}
+        source = "given"
+    seed = spec.simulation.seed
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".masfdi_conformance.", dir=out))
+    try:
+        # The FMUs carry the reference's parameters as defaults: J_th, noise seed, faults.
+        net_dir = build_network(design, staging / "build", thresholds=thresholds)
+        net = read_network(net_dir)
+        cosim = run_network(net_dir, stop_time=stop)
+        ref = simulate(design, thresholds=thresholds, seed=seed, stop_time=stop)
+        deviation = _prove_equal(cosim, ref)
+
+        version_dir = Path(*FMI_DIR, TOOL, __version__)
+        sources = {(c["to"][0], c["to"][1]): f"{c['from'][0]}.{c['from'][1]}" for c in net["connections"]}
+        models = []
+        for i in chosen:
+            for role in ("stimulus", "plant", "observer"):
+                name = component_name(i, role)
+                md = read_model_description(str(net_dir / f"{name}.fmu"))
+                d = staging / version_dir / name
+                d.mkdir(parents=True)
+                shutil.copyfile(net_dir / f"{name}.fmu", d / f"{name}.fmu")
+                inputs = [v for v in md.modelVariables if v.causality == "input"]
+                if inputs:
+                    cols = [sources_value(cosim, sources, name, v) for v in inputs]
+                    atomic_write(d / f"{name}_in.csv", _csv_text(["time"] + [v.name for v in inputs],
+                                                                 [cosim.time] + cols))
+                outputs = _reference_outputs(role, [v.name for v in md.modelVariables if v.causality == "output"])
+                integer = {v.name for v in md.modelVariables if v.type in ("Integer", "Boolean")}
+                atomic_write(d / f"{name}_ref.csv", _csv_text(["time"] + outputs,
+                                                              [ref.time] + [ref.signals[f"{name}.{o}"] for o in outputs],
+                                                              integer))
+                atomic_write(d / f"{name}_ref.opt", _opt_text(0.0, stop, h, DEFAULT_RTOL, DEFAULT_ATOL))
+                entry = ModelEntry(name, role, i, out / version_dir / name, [v.name for v in inputs], outputs)
+                if role == "observer":
+                    flags = ref.block(name, "flag", design.agent(i).model.nz).any(axis=1)
+                    entry.first_alarm = float(ref.time[np.argmax(flags)]) if flags.any() else None
+                    entry.decisions = sorted(set(int(x) for x in ref.signals[f"{name}.decision"]) - {0})
+                    if entry.first_alarm is None:
+                        raise ConformanceError("--stop-time", f"{stop:g}", f"{name} raises no flag by {stop:g} s with "
+                                               f"J_th = {thresholds[i]:.6g}: a conformance reference must show it "
+                                               "alarm; stop later (after a fault it sees) or lower its threshold")
+                atomic_write(d / "ReadMe.txt", _model_readme(design, entry, md, stop, thresholds, source, deviation))
+                atomic_write(d / "LICENSE.txt", MIT_LICENSE)
+                models.append(entry)
+
+        net_rel = Path("ssp", TOOL, __version__, NETWORK_MODEL)
+        nd = staging / net_rel
+        nd.mkdir(parents=True)
+        params = run_parameters(design, seed=seed, thresholds=thresholds)
+        export_ssp(net_dir, nd / "network.ssp", parameters=params, stop=stop, step=h)
+        connected = list(dict.fromkeys(f"{c['from'][0]}.{c['from'][1]}" for c in net["connections"]))
+        integer = _integer_outputs(net_dir, net)
+        atomic_write(nd / "results.csv", _csv_text(["time"] + connected, [ref.time] + [ref.signals[n] for n in connected],
+                                                   integer))
+        atomic_write(nd / f"{NETWORK_MODEL}_ref.opt", _opt_text(0.0, stop, h, DEFAULT_RTOL, DEFAULT_ATOL))
+        atomic_write(nd / "ReadMe.txt", _network_readme(design, net, stop, thresholds, source, deviation, len(connected)))
+        atomic_write(nd / "LICENSE.txt", MIT_LICENSE)
+        shutil.rmtree(staging / "build")
+
+        too_big = [f"{p}: size: {p.stat().st_size / 1e6:.2f} MB, over the Cross-Check limit of "
+                   f"{(MAX_FMU_BYTES if p.suffix in ('.fmu', '.ssp') else MAX_FILE_BYTES) / 1e6:g} MB"
+                   for p in sorted(staging.rglob("*")) if p.is_file()
+                   and p.stat().st_size > (MAX_FMU_BYTES if p.suffix in ('.fmu', '.ssp') else MAX_FILE_BYTES)]
+        if too_big:
+            raise ConformanceError.collected([line.replace(str(staging), str(out)) + " (shorten --stop-time)"
+                                              for line in too_big])
+        for rel in (version_dir, net_rel):  # replace a previous export of this version
+            target = out / rel
+            if target.exists():
+                shutil.rmtree(target)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(staging / rel, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return ExportSummary(out, spec.scenario, __version__, h, stop, thresholds, source, models, out / net_rel, deviation)
+
+
+def sources_value(cosim, sources: dict, name: str, var) -> np.ndarray:
+    """What the co-simulation put on input ``var`` of ``name`` at every communication point
+    (an unconnected input keeps its start value)."""
+    src = sources.get((name, var.name))
+    if src is not None:
+        return cosim.signals[src]
+    return np.full(len(cosim.time), float(var.start or 0.0))
+
+
+def _integer_outputs(net_dir: Path, net: dict) -> set[str]:
+    from fmpy import read_model_description
+    names = set()
+    for c in net["components"]:
+        md = read_model_description(str(net_dir / c["fmu"]))
+        names |= {f"{c['name']}.{v.name}" for v in md.modelVariables if v.type in ("Integer", "Boolean")}
+    return names
+
+
+def _prove_equal(cosim, ref) -> float:
+    if not np.array_equal(cosim.time, ref.time):
+        raise MasfdiError("conformance: the co-simulation and the numpy reference have different time grids")
+    worst, where = 0.0, None
+    for name, values in ref.signals.items():
+        if name not in cosim.signals:
+            raise MasfdiError(f"conformance: the co-simulation did not record {name}")
+        dev = float(np.max(np.abs(cosim.signals[name] - values)))
+        if not dev <= worst:
+            worst, where = dev, name
+    if not worst <= PROOF_ATOL:
+        raise MasfdiError(f"conformance: the co-simulation differs from the numpy reference by {worst:.3g} in {where} "
+                          f"(more than {PROOF_ATOL:g}); no reference is written from an inconsistent pair")
+    return worst
+
+
+# --------------------------------------------------------------------------- ReadMe texts
+
+_ROLE_TEXT = {
+    "stimulus": "the stimulus of agent {i}: its control input u (steps from t = 0) and its fault "
+                "signal f (the scenario's rectangular fault pulses). No inputs.",
+    "plant": "the plant of agent {i}: x' = A x + B u + B_f f + B_d d, y = C x + D_f f + D_d d, "
+             "integrated exactly under zero-order hold over each communication step, with its "
+             "band-limited disturbance d generated inside (internal_noise = true, noise_seed = {seed}).",
+    "observer": "the observer of agent {i} over its neighbourhood {members}: the Luenberger observer "
+                "of the relative outputs z_ij = y_i - y_j with the H2/H- gain, the residual r, its "
+                "windowed RMS evaluation J (window {window:g} s), the flags J > J_th (J_th = {th!r}, "
+                "none before t_skip = {t_skip:g} s) and the isolation decision of Algorithm 1 from its own "
+                "and its neighbours' flags (0: nobody named).",
+}
+
+
+def _model_readme(design: Design, e: ModelEntry, md, stop: float, thresholds, source: str, deviation: float) -> str:
+    spec = design.spec
+    m = design.agent(e.agent).model
+    what = _ROLE_TEXT[e.role].format(i=e.agent, seed=spec.simulation.seed, members=list(m.members),
+                                     window=spec.evaluation.window, th=thresholds[e.agent],
+                                     t_skip=spec.evaluation.t_skip)
+    lines = [
+        f"{e.name}: a masfdi {__version__} FMI 2.0 co-simulation FMU",
+        "",
+        f"What it is: {what}",
+        f"It belongs to the network '{spec.name}' (agents {', '.join(map(str, spec.ids))}), scenario "
+        f"'{spec.scenario}' (faults: " + "; ".join(f"agent {f.agent} on [{f.start:g}, {f.stop:g}) s"
+                                                    for f in spec.faults) + ").",
+        "masfdi implements Pham & Nguyen, 'H2/H- Distributed Fault Detection and Isolation for",
+        "Heterogeneous Multi-Agent Systems'.",
+        "",
+        "How to run it: fixed communication step StepSize from StartTime to StopTime (see",
+        f"{e.name}_ref.opt), every parameter at its default (the defaults are the reference's).",
+    ]
+    if e.inputs:
+        lines += [
+            f"Inputs: {e.name}_in.csv has a row at every communication point t_k. Set the inputs",
+            "to that row's values before doStep(t_k, StepSize); the FMU holds them over the step",
+            "(zero-order hold), so no interpolation between rows is needed or meant. The values",
+            "were recorded on the connections of a co-simulation of the whole network (Jacobi",
+            "coupling: what each source output at t_k).",
+        ]
+        if e.role == "plant":
+            lines += ["The disturbance inputs d[k] are listed at their start value 0: they are ignored",
+                      "while internal_noise = true (the default)."]
+    lines += [
+        "",
+        f"Compare: the variables of {e.name}_ref.csv ({', '.join(e.outputs)}) at every",
+        "communication point t_k. The FMU's outputs at t_k are read after doStep(t_{k-1}, h)",
+        "(and after initialisation for t = 0).",
+    ]
+    if e.role == "observer" and not any(o.startswith("flag[") for o in e.outputs):
+        lines += [f"The flags are left out to keep the file at most {MAX_REF_VARIABLES} variables (as the rules",
+                  "recommend): flag[m] is exactly J[m] > J_th for t >= t_skip, 0 before."]
+    lines += [
+        f"Tolerance: pass where |result - reference| <= AbsTol + RelTol * |reference| at every",
+        f"reference time (AbsTol = {DEFAULT_ATOL:g}, RelTol = {DEFAULT_RTOL:g}, as in {e.name}_ref.opt);",
+        "decision (an integer) must be equal. The FMU is deterministic and needs no solver, so a",
+        "conforming importer reproduces the reference to rounding. Check with",
+        f"    masfdi conformance check YOUR_RESULT.csv --reference {e.name}/",
+        "which also applies the Cross-Check rules' much looser epsilon band (fmpy's validate_result).",
+        "",
+        "Where the reference comes from: masfdi.simulate, masfdi's numpy implementation of the same",
+        "sampled-data network (exact discretisation, no FMI involved), with the same parameters and",
+        f"noise seed. The co-simulation of the whole network (fmpy master) equalled it to {deviation:.2g}",
+        f"(required: <= {PROOF_ATOL:g}) in every signal before this kit was written.",
+    ]
+    if e.role == "observer":
+        alarm = f"first flag at t = {e.first_alarm:g} s"
+        named = f"names agent(s) {', '.join(map(str, e.decisions))}" if e.decisions else "names nobody before StopTime"
+        lines += ["", f"In the reference this observer alarms ({alarm}) and {named}.",
+                  f"Thresholds of the network: " + ", ".join(f"J_th,{k} = {v:.6g}" for k, v in thresholds.items())
+                  + f" ({source})."]
+    lines += ["", HOST_NOTE, "", "Licence: MIT (LICENSE.txt).", ""]
+    return "\n".join(lines)
+
+
+def _gauss_seidel_text(net: dict) -> list[str]:
+    order = [c["name"] for c in net["components"]]
+    pos = {n: k for k, n in enumerate(order)}
+    lose, keep = [], []
+    for c in net["connections"]:
+        src, dst = c["from"][0], c["to"][0]
+        pair = f"{src} -> {dst}"
+        (lose if pos[src] < pos[dst] else keep).append(pair)
+    lose, keep = list(dict.fromkeys(lose)), list(dict.fromkeys(keep))
+    flag_lose = [p for p in lose if p.split(" -> ")[0].endswith("_observer")]
+    flag_keep = [p for p in keep if p.split(" -> ")[0].endswith("_observer")]
+    return [
+        "What a Gauss-Seidel master would give instead: a Gauss-Seidel (sequential) master steps the",
+        "components one after another and passes each one's new outputs on before the next one steps.",
+        "Then every connection whose source is stepped before its destination loses its one-step delay,",
+        "and the result is a different discrete-time system. In the component order of the archive",
+        f"({', '.join(order)}):",
+        "  * stimulus -> plant (u, f): the plant integrates [t_k, t_k+1) with u(t_k+1), f(t_k+1), so a",
+        "    fault pulse acts one step early (a pulse starting at 10 s already drives [9.99, 10) s);",
+        "  * plant -> observer (y) and stimulus -> observer (u): every observer updates with y(t_k+1)",
+        "    instead of y(t_k), which changes r and J from the first step on;",
+        "  * observer -> observer (flags): the delay is lost on " + (", ".join(flag_lose) or "none") + ";",
+        "    it is kept on " + (", ".join(flag_keep) or "none") + " (their source steps later).",
+        "No connection of this network has a direct feedthrough loop, so a Gauss-Seidel master runs,",
+        "but its results do not match this reference: this kit tests Jacobi coupling only.",
+    ]
+
+
+def _network_readme(design: Design, net: dict, stop: float, thresholds, source: str, deviation: float,
+                    n_outputs: int) -> str:
+    spec = design.spec
+    lines = [
+        f"network: the whole masfdi {__version__} network '{spec.name}' as an SSP 1.0 archive",
+        "",
+        f"network.ssp holds {len(net['components'])} FMI 2.0 co-simulation FMUs (stimulus, plant and observer of",
+        f"agents {', '.join(map(str, spec.ids))}), their {len(net['connections'])} connections and every parameter bound",
+        f"(thresholds, noise seeds, window, t_skip), scenario '{spec.scenario}'. results.csv is the",
+        f"reference: every connected output ({n_outputs} variables) at every communication point, from",
+        f"masfdi.simulate (numpy, no FMI); the fmpy co-simulation equalled it to {deviation:.2g}.",
+        f"Thresholds: " + ", ".join(f"J_th,{k} = {v:.6g}" for k, v in thresholds.items()) + f" ({source}).",
+        "",
+        "How to run it: fixed communication step StepSize from 0 to StopTime (network_ref.opt), the",
+        "archive's parameter bindings applied, every output recorded at every communication point.",
+        "",
+        "Coupling semantics the reference assumes: Jacobi. In step k every FMU advances [t_k, t_k+1)",
+        "with the inputs that were on its connections at t_k; then all outputs are read and all",
+        "connections transferred. Every connection therefore carries exactly one step of delay, and",
+        "the result depends neither on the order of the components nor of the connections.",
+        "libcosim's fixed-step algorithm (OSP) is Jacobi and reproduces results.csv.",
+        "",
+        *_gauss_seidel_text(net),
+        "",
+        f"Tolerance: as for the single FMUs, |result - reference| <= AbsTol + RelTol * |reference| with",
+        f"AbsTol = {DEFAULT_ATOL:g}, RelTol = {DEFAULT_RTOL:g}; check with",
+        "    masfdi conformance check YOUR_RESULT.csv --reference network/",
+        "",
+        HOST_NOTE.replace("The FMU contains", "The FMUs contain"),
+        "",
+        "Licence: MIT (LICENSE.txt).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- checking a result
+
+@dataclass
+class VariableCheck:
+    name: str
+    max_deviation: float  # max |result - reference| over the compared times (inf if a value is not finite)
+    at_time: float | None
+    first_exceeded: float | None  # first reference time where the tolerance is exceeded
+    passed: bool
+    missing: bool = False
+
+
+@dataclass
+class CheckReport:
+    result: Path
+    reference: Path
+    rtol: float
+    atol: float
+    variables: list[VariableCheck]
+    problems: list[str]  # failures that are not one variable's (e.g. the result stops early)
+    band_problem: str | None  # fmpy's validate_result with the Cross-Check epsilon band; None: passed
+
+    @property
+    def passed(self) -> bool:
+        return not self.problems and self.band_problem is None and all(v.passed for v in self.variables)
+
+
+def read_csv_table(path) -> tuple[list[str], np.ndarray]:
+    """A Cross-Check CSV: header of names (time first), then numbers; time never decreasing.
+    Returns (names, array of shape (rows, columns)). Raises ConformanceError naming file, field, problem."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConformanceError(path, "(file)", f"cannot be read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConformanceError(path, "(file)", "is not UTF-8 text") from None
+    rows = [r for r in csv.reader(io.StringIO(text)) if r]
+    if not rows:
+        raise ConformanceError(path, "(file)", "is empty")
+    names = [n.strip() for n in rows[0]]
+    if len(names) < 2:
+        raise ConformanceError(path, "header", "needs a time column and at least one variable")
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise ConformanceError(path, "header", f"repeats the column(s) {', '.join(dupes)}")
+    if len(rows) < 2:
+        raise ConformanceError(path, "(file)", "has no data rows")
+    data = np.empty((len(rows) - 1, len(names)))
+    for k, row in enumerate(rows[1:], start=2):
+        if len(row) != len(names):
+            raise ConformanceError(path, f"line {k}", f"has {len(row)} fields, the header has {len(names)}")
+        for c, cell in enumerate(row):
+            try:
+                data[k - 2, c] = float(cell)
+            except ValueError:
+                raise ConformanceError(path, f"line {k}", f"column {names[c]!r}: {cell!r} is not a number") from None
+    t = data[:, 0]
+    if not np.all(np.isfinite(t)):
+        raise ConformanceError(path, names[0], "has a time that is not a finite number")
+    back = np.flatnonzero(np.diff(t) < 0)
+    if back.size:
+        k = int(back[0])
+        raise ConformanceError(path, names[0], f"decreases at line {k + 3} ({t[k + 1]!r} after {t[k]!r})")
+    return names, data
+
+
+def _read_opt(path: Path) -> dict[str, float]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConformanceError(path, "(file)", f"cannot be read: {exc.strerror or exc}") from None
+    opts = {}
+    for n, line in enumerate(text.splitlines(), start=1):
+        parts = [p.strip() for p in line.split(",")]
+        if len(parts) == 2 and parts[0]:
+            try:
+                opts[parts[0]] = float(parts[1])
+            except ValueError:
+                raise ConformanceError(path, parts[0], f"{parts[1]!r} is not a number (line {n})") from None
+    for key in ("StartTime", "StopTime", "StepSize"):
+        if key not in opts:
+            raise ConformanceError(path, key, "is missing")
+    if not opts["StopTime"] > opts["StartTime"]:
+        raise ConformanceError(path, "StopTime", "must be later than StartTime")
+    return opts
+
+
+def find_reference(reference) -> tuple[Path, Path]:
+    """(reference CSV, options file) of a kit folder: ``<model>_ref.csv`` or the network's ``results.csv``,
+    beside exactly one ``*_ref.opt``."""
+    d = Path(reference)
+    if not d.is_dir():
+        raise ConformanceError(d, "--reference", "is not a folder of the kit (a model folder or the network folder)")
+    opts = sorted(d.glob("*_ref.opt"))
+    if len(opts) != 1:
+        raise ConformanceError(d, "--reference", f"needs exactly one *_ref.opt file, found {len(opts)}")
+    model = opts[0].name[:-len("_ref.opt")]
+    for candidate in (d / f"{model}_ref.csv", d / "results.csv"):
+        if candidate.is_file():
+            return candidate, opts[0]
+    raise ConformanceError(d, "--reference", f"has neither {model}_ref.csv nor results.csv")
+
+
+def check_result(result_csv, reference, *, rtol: float | None = None, atol: float | None = None) -> CheckReport:
+    """Compare an importer's result CSV with the reference in the kit folder ``reference``."""
+    from fmpy.cross_check import validate_result
+
+    ref_csv, opt_path = find_reference(reference)
+    opts = _read_opt(opt_path)
+    rtol = float(opts.get("RelTol", DEFAULT_RTOL) if rtol is None else rtol)
+    atol = float(opts.get("AbsTol", DEFAULT_ATOL) if atol is None else atol)
+    for label, v in (("--rtol", rtol), ("--atol", atol)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ConformanceError(label, str(v), "must be a finite number >= 0")
+    ref_names, ref = read_csv_table(ref_csv)
+    res_names, res = read_csv_table(result_csv)
+    start, stop, step = opts["StartTime"], opts["StopTime"], opts["StepSize"]
+    t_ref, t_res = ref[:, 0], res[:, 0]
+    keep = (t_ref >= start - 1e-9 * step) & (t_ref <= stop + 1e-9 * step)
+    t_ref, ref = t_ref[keep], ref[keep]
+
+    # Match every reference time with the result's sample at that time (the last one, if the result
+    # repeats a time); no interpolation, because flags and decisions are discrete.
+    tol = 1e-6 * step if step > 0 else 1e-9
+    idx = np.searchsorted(t_res, t_ref + tol, side="right") - 1
+    found = (idx >= 0) & (np.abs(t_res[np.clip(idx, 0, None)] - t_ref) <= tol)
+    problems = []
+    if not found.all():
+        missing_t = t_ref[~found]
+        problems.append(f"{result_csv}: time: no sample at {missing_t.size} of the {t_ref.size} reference times "
+                        f"(first t = {missing_t[0]:g} s; the result covers {t_res[0]:g} to {t_res[-1]:g} s)")
+    rows = []
+    for c, name in enumerate(ref_names[1:], start=1):
+        if name not in res_names:
+            rows.append(VariableCheck(name, math.inf, None, None, False, missing=True))
+            continue
+        y_ref = ref[found, c]
+        y_res = res[idx[found], res_names.index(name)]
+        tt = t_ref[found]
+        dev = np.abs(y_res - y_ref)
+        dev[~np.isfinite(dev)] = np.inf
+        bad = dev > atol + rtol * np.abs(y_ref)
+        k = int(np.argmax(dev)) if dev.size else 0
+        rows.append(VariableCheck(name, float(dev[k]) if dev.size else 0.0, float(tt[k]) if dev.size else None,
+                                  float(tt[np.argmax(bad)]) if bad.any() else None, not bad.any()))
+    band = None
+    if not any(r.missing for r in rows) and found.any():
+        sel = [0] + [res_names.index(n) for n in ref_names[1:]]
+        with warnings.catch_warnings():  # fmpy imports a deprecated scipy namespace there
+            warnings.simplefilter("ignore", DeprecationWarning)
+            band = validate_result(result=_structured(ref_names, res[:, sel]), reference=_structured(ref_names, ref),
+                                   t_start=start, t_stop=stop)
+    elif any(r.missing for r in rows):
+        band = "not applied: variables are missing"
+    return CheckReport(Path(result_csv), ref_csv, rtol, atol, rows, problems, band)
+
+
+def _structured(names: list[str], a: np.ndarray) -> np.ndarray:
+    """The structured array fmpy's validate_result takes (first field: time)."""
+    out = np.zeros(a.shape[0], dtype=[(n, float) for n in names])
+    for k, n in enumerate(names):
+        out[n] = a[:, k]
+    return out
