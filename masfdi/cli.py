@@ -215,7 +215,7 @@ def cmd_conformance_check(args) -> int:
         if v.missing:
             print(f"{v.name:<{width}}  {'-':>17}  {'-':>9}  {'-':>16}  FAIL (missing in the result)")
             continue
-        at = f"{v.at_time:g}" if v.at_time is not None else "-"
+        at = f"{v.at_time:g}" if v.at_time is not None and v.max_deviation > 0 else "-"
         first = f"{v.first_exceeded:g} s" if v.first_exceeded is not None else "-"
         print(f"{v.name:<{width}}  {v.max_deviation:>17.3g}  {at:>9}  {first:>16}  {'pass' if v.passed else 'FAIL'}")
     for p in report.problems:

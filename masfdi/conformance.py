@@ -55,9 +55,9 @@ TOOL = "masfdi"
 FMI_DIR = ("fmus", "2.0", "cs", "linux64")
 NETWORK_MODEL = "network"
 # Tolerances an importer is held to. The FMUs are deterministic and need no solver: an importer that
-# honours FMI 2.0 co-simulation with a fixed step reproduces the reference to rounding (measured: the
-# fmpy master and libcosim to <= 1e-12 of it). 1e-6 relative leaves room for another BLAS or numpy;
-# a one-step shift of any input moves the compared outputs by orders of magnitude more.
+# honours FMI 2.0 co-simulation with a fixed step reproduces the reference to rounding (the fmpy master,
+# libcosim and fmpy's simulate_fmu reproduce it bit for bit on the paper network). 1e-6 relative leaves
+# room for another BLAS or numpy; a one-step shift of any input moves the outputs by far more.
 DEFAULT_RTOL = 1e-6
 DEFAULT_ATOL = 1e-9
 PROOF_ATOL = 1e-10  # co-simulation vs numpy reference, required before export
@@ -417,7 +417,9 @@ def _model_readme(design: Design, e: ModelEntry, md, stop: float, thresholds, so
     return "\n".join(lines)
 
 
-def _gauss_seidel_text(net: dict) -> list[str]:
+def _gauss_seidel_text(net: dict, design: Design) -> list[str]:
+    h = design.spec.simulation.step
+    t_f = min((f.start for f in design.spec.faults), default=0.0)
     order = [c["name"] for c in net["components"]]
     pos = {n: k for k, n in enumerate(order)}
     lose, keep = [], []
@@ -435,13 +437,15 @@ def _gauss_seidel_text(net: dict) -> list[str]:
         "and the result is a different discrete-time system. In the component order of the archive",
         f"({', '.join(order)}):",
         "  * stimulus -> plant (u, f): the plant integrates [t_k, t_k+1) with u(t_k+1), f(t_k+1), so a",
-        "    fault pulse acts one step early (a pulse starting at 10 s already drives [9.99, 10) s);",
+        f"    fault pulse acts one step early (the pulse starting at {t_f:g} s already drives",
+        f"    [{t_f - h:g}, {t_f:g}) s);",
         "  * plant -> observer (y) and stimulus -> observer (u): every observer updates with y(t_k+1)",
         "    instead of y(t_k), which changes r and J from the first step on;",
         "  * observer -> observer (flags): the delay is lost on " + (", ".join(flag_lose) or "none") + ";",
         "    it is kept on " + (", ".join(flag_keep) or "none") + " (their source steps later).",
-        "No connection of this network has a direct feedthrough loop, so a Gauss-Seidel master runs,",
-        "but its results do not match this reference: this kit tests Jacobi coupling only.",
+        "No masfdi FMU has direct feedthrough (its outputs at t_k depend on its state and on the",
+        "inputs it held over the previous step), so a Gauss-Seidel master needs no iteration and",
+        "runs; but its results are not this reference's: the kit tests Jacobi coupling only.",
     ]
 
 
@@ -467,7 +471,7 @@ def _network_readme(design: Design, net: dict, stop: float, thresholds, source: 
         "the result depends neither on the order of the components nor of the connections.",
         "libcosim's fixed-step algorithm (OSP) is Jacobi and reproduces results.csv.",
         "",
-        *_gauss_seidel_text(net),
+        *_gauss_seidel_text(net, design),
         "",
         f"Tolerance: as for the single FMUs, |result - reference| <= AbsTol + RelTol * |reference| with",
         f"AbsTol = {DEFAULT_ATOL:g}, RelTol = {DEFAULT_RTOL:g}; check with",

@@ -270,3 +270,63 @@ def test_cli_export_of_a_spec_calibrates_thresholds_that_the_fmus_carry(tmp_path
     assert "first flag at 10.0" in printed and "names nobody" in printed  # one neighbour each: ambiguous
     assert sorted(p.name for p in d.parent.iterdir()) == ["agent2_observer", "agent2_plant", "agent2_stimulus"]
     assert (out / "ssp" / "masfdi" / __version__ / "network" / "network.ssp").is_file()
+
+
+def _gauss_seidel(kit, design, stop):
+    """A sequential master over the kit's FMUs: each component steps with what the ones before it
+    (in network.json's order) have just produced."""
+    from fmpy import extract
+    from fmpy.fmi2 import FMU2Slave
+
+    from masfdi.build_fmus.builder import component_data, network_description
+
+    net = network_description(design, component_data(design, THRESHOLDS), THRESHOLDS)
+    comps = {}
+    for c in net["components"]:
+        path = str(_model_dir(kit, c["name"]) / c["fmu"])
+        md = read_model_description(path)
+        fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier,
+                        instanceName=c["name"])
+        fmu.instantiate()
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        comps[c["name"]] = (fmu, {v.name: v.valueReference for v in md.modelVariables})
+    into = {}
+    for c in net["connections"]:
+        into.setdefault(c["to"][0], []).append((comps[c["to"][0]][1][c["to"][1]],
+                                                comps[c["from"][0]][0], comps[c["from"][0]][1][c["from"][1]]))
+    with open(kit.network_dir / "results.csv") as fh:
+        cols = next(csv.reader(fh))[1:]
+    where = [(comps[k.split(".", 1)[0]][0], comps[k.split(".", 1)[0]][1][k.split(".", 1)[1]]) for k in cols]
+    n = int(round(stop / kit.step))
+    rows = np.zeros(n + 1, dtype=[("time", float)] + [(k, float) for k in cols])
+    rows["time"] = np.arange(n + 1) * kit.step
+    for k in range(n + 1):
+        for col, (fmu, vr) in zip(cols, where):
+            rows[col][k] = fmu.getReal([vr])[0]
+        if k == n:
+            break
+        for name, (fmu, _) in comps.items():
+            for vr, src, src_vr in into.get(name, []):
+                fmu.setReal([vr], src.getReal([src_vr]))
+            fmu.doStep(currentCommunicationPoint=k * kit.step, communicationStepSize=kit.step)
+    for fmu, _ in comps.values():
+        fmu.terminate()
+        fmu.freeInstance()
+    return rows
+
+
+def test_a_gauss_seidel_master_fails_the_network_check_where_the_readme_says(kit, paper_design, tmp_path):
+    rows = _gauss_seidel(kit, paper_design("actuator"), kit.stop_time)
+    report = check_result(_write(tmp_path / "gs.csv", rows), kit.network_dir)
+    assert not report.passed and not report.problems
+    first = {v.name: v.first_exceeded for v in report.variables if not v.passed}
+    # stimulus -> plant loses its delay: f1's pulse (from 10 s) reaches y of agent 1 one step early.
+    assert first["agent1_plant.y[1]"] == pytest.approx(10.0)
+    assert "agent2_plant.y[1]" not in first  # no fault there, constant u: nothing changes
+    # The observers see it earlier, and with other J: their flags switch at other times.
+    assert {"agent2_observer.flag[1]", "agent4_observer.flag[1]", "agent1_observer.flag[1]"} <= set(first)
+    assert min(first.values()) == pytest.approx(10.0)
+    # The Cross-Check rules' epsilon band does not notice; the pointwise tolerance does.
+    assert report.band_problem is None
