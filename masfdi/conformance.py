@@ -251,7 +251,7 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
                 shutil.copyfile(net_dir / f"{name}.fmu", d / f"{name}.fmu")
                 inputs = [v for v in md.modelVariables if v.causality == "input"]
                 if inputs:
-                    cols = [sources_value(cosim, sources, name, v) for v in inputs]
+                    cols = [_source_values(cosim, sources, name, v) for v in inputs]
                     atomic_write(d / f"{name}_in.csv", _csv_text(["time"] + [v.name for v in inputs],
                                                                  [cosim.time] + cols))
                 outputs = _reference_outputs(role, [v.name for v in md.modelVariables if v.causality == "output"])
@@ -305,7 +305,7 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
     return ExportSummary(out, spec.scenario, __version__, h, stop, thresholds, source, models, out / net_rel, deviation)
 
 
-def sources_value(cosim, sources: dict, name: str, var) -> np.ndarray:
+def _source_values(cosim, sources: dict, name: str, var) -> np.ndarray:
     """What the co-simulation put on input ``var`` of ``name`` at every communication point
     (an unconnected input keeps its start value)."""
     src = sources.get((name, var.name))
@@ -396,9 +396,10 @@ def _model_readme(design: Design, e: ModelEntry, md, stop: float, thresholds, so
                   "recommend): flag[m] is exactly J[m] > J_th for t >= t_skip, 0 before."]
     lines += [
         f"Tolerance: pass where |result - reference| <= AbsTol + RelTol * |reference| at every",
-        f"reference time (AbsTol = {DEFAULT_ATOL:g}, RelTol = {DEFAULT_RTOL:g}, as in {e.name}_ref.opt);",
-        "decision (an integer) must be equal. The FMU is deterministic and needs no solver, so a",
-        "conforming importer reproduces the reference to rounding. Check with",
+        f"reference time (AbsTol = {DEFAULT_ATOL:g}, RelTol = {DEFAULT_RTOL:g}, as in {e.name}_ref.opt)"
+        + ("; decision (an integer) and the flags (0/1) must be equal." if e.role == "observer" else "."),
+        "The FMU is deterministic and needs no solver, so a conforming importer reproduces the",
+        "reference to rounding. Check with",
         f"    masfdi conformance check YOUR_RESULT.csv --reference {e.name}/",
         "which also applies the Cross-Check rules' much looser epsilon band (fmpy's validate_result).",
         "",

@@ -125,6 +125,7 @@ def test_an_input_shifted_by_one_step_fails_and_names_the_variables(kit, tmp_pat
     failed = {v.name for v in report.variables if not v.passed}
     assert "J[1]" in failed  # the evaluation of the block with agent 1
     assert all(v.first_exceeded > 0 for v in report.variables if not v.passed)
+    assert report.band_problem is None  # the Cross-Check rules' epsilon band lets it through
 
 
 def test_libcosims_run_of_the_ssp_passes_the_check_and_a_shifted_column_fails(kit, tmp_path, capsys):
@@ -330,3 +331,12 @@ def test_a_gauss_seidel_master_fails_the_network_check_where_the_readme_says(kit
     assert min(first.values()) == pytest.approx(10.0)
     # The Cross-Check rules' epsilon band does not notice; the pointwise tolerance does.
     assert report.band_problem is None
+
+
+def test_the_same_design_gives_a_byte_identical_kit(kit, paper_design, tmp_path):
+    again = export_kit(paper_design("actuator"), tmp_path, agents=[4], thresholds=THRESHOLDS)
+    files = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
+    assert len(files) == 3 * 6 - 1 + 5  # three models (the stimulus has no _in.csv), the network folder
+    for rel in files:
+        assert (tmp_path / rel).read_bytes() == (kit.root / rel).read_bytes(), rel
+    assert again.proof_deviation == kit.proof_deviation
