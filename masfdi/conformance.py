@@ -226,11 +226,17 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
                   f"(noise seeds {', '.join(map(str, calibration_seeds(spec, seeds)[0]))}, t >= t_skip)")
     else:
         thresholds = {int(k): float(v) for k, v in thresholds.items()}
+        missing = [i for i in spec.ids if i not in thresholds]
+        if missing:
+            raise ConformanceError("thresholds", "(agents)", f"no threshold for agent(s) {', '.join(map(str, missing))}")
         source = "given"
     seed = spec.simulation.seed
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".masfdi_conformance.", dir=out))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".masfdi_conformance.", dir=out))
+    except OSError as exc:
+        raise ConformanceError(out, "--out", f"cannot be used as the kit's folder: {exc.strerror or exc}") from None
     try:
         # The FMUs carry the reference's parameters as defaults: J_th, noise seed, faults.
         net_dir = build_network(design, staging / "build", thresholds=thresholds)

@@ -208,6 +208,11 @@ def test_export_refuses_what_cannot_give_a_kit(paper_design, tmp_path):
     with pytest.raises(ConformanceError, match=r"agent4_observer raises no flag by 8 s"):
         export_kit(design, tmp_path, agents=[4], stop_time=8.0, thresholds=THRESHOLDS)
     assert not any(tmp_path.iterdir())  # nothing half-written
+    with pytest.raises(ConformanceError, match=r"thresholds: \(agents\): no threshold for agent\(s\) 3"):
+        export_kit(design, tmp_path, thresholds={1: 0.01, 2: 0.01, 4: 0.01})
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ConformanceError, match=r"file: --out: cannot be used as the kit's folder"):
+        export_kit(design, tmp_path / "file", thresholds=THRESHOLDS)
 
 
 PAIR = """
@@ -340,3 +345,9 @@ def test_the_same_design_gives_a_byte_identical_kit(kit, paper_design, tmp_path)
     for rel in files:
         assert (tmp_path / rel).read_bytes() == (kit.root / rel).read_bytes(), rel
     assert again.proof_deviation == kit.proof_deviation
+
+
+def test_cli_refuses_a_bad_agent_list_before_designing(tmp_path, capsys):
+    assert main(["conformance", "export", "--agents", "1,x", "--out", str(tmp_path / "kit")]) == 2
+    assert capsys.readouterr().err.strip() == "masfdi: error: --agents: 1,x: must be agent ids separated by commas, e.g. 1,4"
+    assert not (tmp_path / "kit").exists()
