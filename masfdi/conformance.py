@@ -401,7 +401,7 @@ def _model_readme(design: Design, e: ModelEntry, md, stop: float, thresholds, so
         lines += [f"The flags are left out to keep the file at most {MAX_REF_VARIABLES} variables (as the rules",
                   "recommend): flag[m] is exactly J[m] > J_th for t >= t_skip, 0 before."]
     lines += [
-        f"Tolerance: pass where |result - reference| <= AbsTol + RelTol * |reference| at every",
+        "Tolerance: pass where |result - reference| <= AbsTol + RelTol * |reference| at every",
         f"reference time (AbsTol = {DEFAULT_ATOL:g}, RelTol = {DEFAULT_RTOL:g}, as in {e.name}_ref.opt)"
         + ("; decision (an integer) and the flags (0/1) must be equal." if e.role == "observer" else "."),
         "The FMU is deterministic and needs no solver, so a conforming importer reproduces the",
@@ -418,7 +418,7 @@ def _model_readme(design: Design, e: ModelEntry, md, stop: float, thresholds, so
         alarm = f"first flag at t = {e.first_alarm:g} s"
         named = f"names agent(s) {', '.join(map(str, e.decisions))}" if e.decisions else "names nobody before StopTime"
         lines += ["", f"In the reference this observer alarms ({alarm}) and {named}.",
-                  f"Thresholds of the network: " + ", ".join(f"J_th,{k} = {v:.6g}" for k, v in thresholds.items())
+                  "Thresholds of the network: " + ", ".join(f"J_th,{k} = {v:.6g}" for k, v in thresholds.items())
                   + f" ({source})."]
     lines += ["", HOST_NOTE, "", "Licence: MIT (LICENSE.txt).", ""]
     return "\n".join(lines)
@@ -467,7 +467,7 @@ def _network_readme(design: Design, net: dict, stop: float, thresholds, source: 
         f"(thresholds, noise seeds, window, t_skip), scenario '{spec.scenario}'. results.csv is the",
         f"reference: every connected output ({n_outputs} variables) at every communication point, from",
         f"masfdi.simulate (numpy, no FMI); the fmpy co-simulation equalled it to {deviation:.2g}.",
-        f"Thresholds: " + ", ".join(f"J_th,{k} = {v:.6g}" for k, v in thresholds.items()) + f" ({source}).",
+        "Thresholds: " + ", ".join(f"J_th,{k} = {v:.6g}" for k, v in thresholds.items()) + f" ({source}).",
         "",
         "How to run it: fixed communication step StepSize from 0 to StopTime (network_ref.opt), the",
         "archive's parameter bindings applied, every output recorded at every communication point.",
@@ -480,7 +480,7 @@ def _network_readme(design: Design, net: dict, stop: float, thresholds, source: 
         "",
         *_gauss_seidel_text(net, design),
         "",
-        f"Tolerance: as for the single FMUs, |result - reference| <= AbsTol + RelTol * |reference| with",
+        "Tolerance: as for the single FMUs, |result - reference| <= AbsTol + RelTol * |reference| with",
         f"AbsTol = {DEFAULT_ATOL:g}, RelTol = {DEFAULT_RTOL:g}; check with",
         "    masfdi conformance check YOUR_RESULT.csv --reference network/",
         "",

@@ -1,7 +1,6 @@
 """The conformance kit (FMI Cross-Check layout) and the checker of an importer's results."""
 import csv
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
