@@ -332,6 +332,10 @@ def _integer_outputs(net_dir: Path, net: dict) -> set[str]:
 def _prove_equal(cosim, ref) -> float:
     if not np.array_equal(cosim.time, ref.time):
         raise MasfdiError("conformance: the co-simulation and the numpy reference have different time grids")
+    uncovered = sorted(set(cosim.signals) - set(ref.signals))
+    if uncovered:  # every compared output must come from the independent reference
+        raise MasfdiError(f"conformance: the numpy reference does not compute {', '.join(uncovered[:5])}; "
+                          "no kit is written with references taken from the FMUs themselves")
     worst, where = 0.0, None
     for name, values in ref.signals.items():
         if name not in cosim.signals:

@@ -350,3 +350,17 @@ def test_cli_refuses_a_bad_agent_list_before_designing(tmp_path, capsys):
     assert main(["conformance", "export", "--agents", "1,x", "--out", str(tmp_path / "kit")]) == 2
     assert capsys.readouterr().err.strip() == "masfdi: error: --agents: 1,x: must be agent ids separated by commas, e.g. 1,4"
     assert not (tmp_path / "kit").exists()
+
+
+def test_no_kit_from_a_co_simulation_that_differs_from_the_reference():
+    from masfdi.conformance import _prove_equal
+    from masfdi.errors import MasfdiError
+    from masfdi.results import Results
+
+    t = np.arange(3) * 0.01
+    ref = Results(t, {"a.y[1]": np.array([0.0, 1.0, 2.0])})
+    assert _prove_equal(Results(t, {"a.y[1]": np.array([0.0, 1.0, 2.0 + 5e-11])}), ref) == pytest.approx(5e-11)
+    with pytest.raises(MasfdiError, match=r"differs from the numpy reference by 2e-10 in a\.y\[1\]"):
+        _prove_equal(Results(t, {"a.y[1]": np.array([0.0, 1.0, 2.0 + 2e-10])}), ref)
+    with pytest.raises(MasfdiError, match=r"the numpy reference does not compute a\.x\[1\]"):
+        _prove_equal(Results(t, {"a.y[1]": ref.signals["a.y[1]"], "a.x[1]": t}), ref)
