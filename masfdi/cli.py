@@ -26,16 +26,28 @@ def _spec(path):
 
 
 def _progress_bar(stream=sys.stderr):
-    """A one-line progress bar, drawn only once a task has run for more than two seconds."""
+    """Progress of long tasks: on a terminal a one-line bar (drawn once a task has run two seconds);
+    otherwise (a log, a CI job) a plain line at every quarter. A task's clock starts at its first
+    report, which the library makes at fraction 0 when the work starts."""
     started: dict[str, float] = {}
+    quarters: dict[str, int] = {}
+    tty = stream.isatty()
 
     def show(task: str, fraction: float):
         now = time.monotonic()
         t0 = started.setdefault(task, now)
+        fraction = min(max(fraction, 0.0), 1.0)
+        if not tty:
+            quarter = int(fraction * 4)
+            if quarter > quarters.get(task, 0):
+                quarters[task] = quarter
+                stream.write(f"{task}: {100 * fraction:.0f}% after {now - t0:.1f} s\n")
+                stream.flush()
+            return
         if now - t0 < 2.0 and fraction < 1.0:
             return
         width = 30
-        filled = int(round(width * min(max(fraction, 0.0), 1.0)))
+        filled = int(round(width * fraction))
         stream.write(f"\r{task:<26} [{'#' * filled}{'.' * (width - filled)}] {100 * fraction:5.1f}% {now - t0:6.1f} s")
         if fraction >= 1.0:
             stream.write("\n")
@@ -181,7 +193,7 @@ def cmd_run(args) -> int:
     out = Path(args.out)
     for sc in scenarios:  # every scenario that will run is checked before any of them starts
         check_run(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, out_option="--out")
-    bar = _progress_bar() if sys.stderr.isatty() or args.progress else None
+    bar = _progress_bar()
     reports = []
     started = time.monotonic()
     with run_folder(out, ("report.json", "results.csv")):
@@ -207,7 +219,7 @@ def cmd_cosim(args) -> int:
         instance, variable, value = parse_assignment(text)
         parameters.setdefault(instance, {})[variable] = value
     record = [r.strip() for r in args.record.split(",") if r.strip()] if args.record else None
-    bar = _progress_bar() if sys.stderr.isatty() or args.progress else None
+    bar = _progress_bar()
     run = cosimulate(args.source, args.out, stop_time=args.stop, step=args.step, parameters=parameters or None,
                      record=record, engine=args.engine, progress=(lambda t, stop: bar("co-simulation", t / stop))
                      if bar else None, out_option="--out")
@@ -397,7 +409,6 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-plots", action="store_true", help="skip the figures")
     q.add_argument("--format", type=_formats, default=("png",), metavar="FORMATS",
                    help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png)")
-    q.add_argument("--progress", action="store_true", help="show progress bars even when stderr is not a terminal")
     q.set_defaults(func=cmd_run)
 
     q = sub.add_parser("ssp", help="export the network as an SSP 1.0 archive")
@@ -419,7 +430,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="set a parameter before initialisation (repeatable), e.g. agent1_observer.J_th=0.05")
     q.add_argument("--record", metavar="VARS", help="comma-separated instance.variable outputs to record (default: all)")
     q.add_argument("--engine", choices=("fmpy", "libcosim"), default="fmpy", help="co-simulation engine")
-    q.add_argument("--progress", action="store_true", help="show a progress bar even when stderr is not a terminal")
     q.add_argument("--out", required=True, help="output folder: results.csv, decisions.json, status.json")
     q.set_defaults(func=cmd_cosim, scenario=None, scenario_default=None)
 

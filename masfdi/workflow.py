@@ -243,6 +243,8 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}")
 
     cal_seeds, val_seeds = calibration_seeds(design.spec, seeds)
+    if progress:
+        progress(f"{scenario}: calibration", 0.0)
     runs = fault_free_runs(design, network_dir, cal_seeds + val_seeds, engine=engine,
                            progress=(lambda n, total: progress(f"{scenario}: calibration", n / total))
                            if progress else None)
@@ -255,6 +257,8 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     # The folder's FMUs carry the calibrated thresholds, so they detect faults as they are.
     build_network(design, network_dir, thresholds=thresholds, backend=backend)
     params = run_parameters(design, seed=design.spec.simulation.seed, thresholds=thresholds)
+    if progress:
+        progress(f"{scenario}: fault run", 0.0)
     results = _cosimulate(engine, network_dir, params, csv_path=out_dir / "results.csv",
                           progress=(lambda t, stop: progress(f"{scenario}: fault run", t / stop)) if progress else None)
     if not results.complete:  # interrupted: what was recorded is in results.csv; no report from half a run
