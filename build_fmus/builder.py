@@ -20,6 +20,7 @@ file is complete, so an error never leaves a half-written network behind.
 """
 from __future__ import annotations
 
+import glob
 import hashlib
 import math
 import os
@@ -332,6 +333,10 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     parent = out.resolve().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
+        # A build killed outright (SIGKILL) leaves its staging folder behind: the next build of the
+        # same folder removes it.
+        for stale in parent.glob(f".{glob.escape(out.name)}.*.tmp"):
+            shutil.rmtree(stale, ignore_errors=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
     except OSError as exc:
         raise BuildError(out, "(folder)", f"cannot be created: {exc}") from None

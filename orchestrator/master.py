@@ -204,6 +204,7 @@ class _Recorder:
         if csv_path is not None:
             self.handle = open(csv_path, "w", newline="", encoding="utf-8")
             csv.writer(self.handle).writerow(["time", *names])
+            self.handle.flush()  # a run killed before its first rows still leaves a file that says what it is
 
     def add(self, t: float, row: np.ndarray) -> None:
         self.time[self.count] = t

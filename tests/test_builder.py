@@ -202,3 +202,14 @@ def test_observers_without_threshold_say_so_in_their_description(built_network, 
     assert "no threshold built in (J_th = 1e+30): it never alarms until J_th is set" in bare
     net = build_network(paper_design("actuator"), tmp_path / "th", thresholds={1: 0.1, 2: 0.1, 3: 0.1, 4: 0.1})
     assert "no threshold" not in read_model_description(str(net / "agent1_observer.fmu")).description
+
+
+def test_a_killed_builds_staging_folder_is_removed_by_the_next_build(paper_design, tmp_path):
+    stale = tmp_path / ".net.abc123.tmp"
+    (stale / ".staging").mkdir(parents=True)
+    (stale / "agent1_plant.fmu").write_bytes(b"half")
+    other = tmp_path / ".other.abc123.tmp"   # another folder's staging is not touched
+    other.mkdir()
+    build_network(paper_design("actuator"), tmp_path / "net")
+    assert not stale.exists() and other.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.abc123.tmp", "net"]
