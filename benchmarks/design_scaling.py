@@ -22,46 +22,13 @@ import numpy as np
 from scipy.linalg import block_diag, solve_continuous_are
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from masfdi.design import design_network, noise_covariance  # noqa: E402
 from masfdi.relative import RelativeModel  # noqa: E402
-from masfdi.spec import Spec, default_spec, parse_spec  # noqa: E402
+from masfdi.spec import Spec, default_spec  # noqa: E402
 
-
-def random_graph(n_agents: int, rng: np.random.Generator, max_degree: int = 4) -> list[list[int]]:
-    """Ring 1-2-...-N-1 (connected, degree 2) plus random chords while the degrees allow."""
-    nbrs = [set() for _ in range(n_agents)]
-    for k in range(n_agents):
-        j = (k + 1) % n_agents
-        if j != k:
-            nbrs[k].add(j)
-            nbrs[j].add(k)
-    for _ in range(n_agents):
-        a, b = (int(v) for v in rng.integers(0, n_agents, 2))
-        if a != b and b not in nbrs[a] and len(nbrs[a]) < max_degree and len(nbrs[b]) < max_degree:
-            nbrs[a].add(b)
-            nbrs[b].add(a)
-    return [sorted(s) for s in nbrs]
-
-
-def random_agent(order: int, rng: np.random.Generator) -> dict:
-    M = rng.standard_normal((order, order))
-    shift = max(np.linalg.eigvals(M).real.max(), 0.0) + rng.uniform(0.5, 3.0)
-    A = M - shift * np.eye(order)
-    return {"A": A.tolist(), "B": rng.standard_normal((order, 1)).tolist(),
-            "C": rng.standard_normal((2, order)).tolist(),
-            "Bf": rng.standard_normal((order, 1)).tolist(), "Bd": (0.3 * rng.standard_normal((order, 1))).tolist(),
-            "Df": (0.3 * rng.standard_normal((2, 1))).tolist(), "Dd": (0.3 * rng.standard_normal((2, 1))).tolist()}
-
-
-def random_spec(n_agents: int, seed: int) -> Spec:
-    rng = np.random.default_rng(seed)
-    graph = random_graph(n_agents, rng)
-    agents = []
-    for k in range(n_agents):
-        a = random_agent(int(rng.integers(1, 5)), rng)
-        agents.append({"id": k + 1, "neighbors": [j + 1 for j in graph[k]], **a})
-    return parse_spec({"name": f"random{n_agents}", "agents": agents}, f"<random N={n_agents} seed={seed}>")
+from networks import random_spec  # noqa: E402  (benchmarks/networks.py, shared with isolation_quality.py)
 
 
 def central_model(spec: Spec) -> RelativeModel:

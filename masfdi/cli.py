@@ -69,6 +69,12 @@ def cmd_design(args) -> int:
             nb = ",".join(map(str, a["neighbors"])) if label == "designed" else ""
             ag = str(a["agent"]) if label == "designed" else ""
             print(f"{ag:>5} {nb:<10} {label:<8} " + " ".join(f"{_fmt(row[c]):>11}" for c in cols))
+    print("isolation (off-signature transfers of the designed gain, recomputed):")
+    for a in summary["agents"]:
+        iso = a["isolation"]
+        zero = "zero by structure, " if iso["structural_zero"] else ""
+        print(f"  agent {a['agent']}: {iso['mode']}, {zero}largest off-signature gain "
+              f"{iso['max_off_signature_dc']:.3g} at DC, {iso['max_off_signature_band']:.3g} over the band")
     return 0
 
 

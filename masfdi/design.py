@@ -47,6 +47,8 @@ from . import norms
 from .norms import Certificate, CertificationError
 from .relative import RelativeModel, relative_model, undetectable_modes
 from .spec import Spec, SpecError, parse_spec, spec_to_dict
+from .structure import (IsolationCertificate, certify_isolation, choose_start, isolation_from_dict,
+                        isolation_summary)
 
 DESIGN_FORMAT = "masfdi-design/1"
 
@@ -63,6 +65,7 @@ class AgentDesign:
     L0: np.ndarray  # H2 (Kalman) gain of Lemma 1, the baseline
     certificate: Certificate | None = None  # of L
     baseline: Certificate | None = None     # of L0
+    isolation: IsolationCertificate | None = None  # off-signature transfers of L (masfdi.structure)
 
 
 @dataclass(frozen=True)
@@ -117,11 +120,16 @@ def _margin_ok(margin: float, target: float) -> bool:
 
 
 def _synthesis_step(model: RelativeModel, Lc: np.ndarray, h2c: float, omega_bar: float,
-                    beta1: float, beta2: float, target: float, radius: float) -> np.ndarray | None:
+                    beta1: float, beta2: float, target: float | None, radius: float,
+                    mask: np.ndarray | None = None, leak: np.ndarray | None = None) -> np.ndarray | None:
     """One convex synthesis step around Lc (see the module docstring); None if it fails.
 
     Every constraint is affine in the unknowns (vec ΔL, t, s) and is handed to
-    cvxpy as one matrix map (:func:`masfdi.norms.affine_lmi`).
+    cvxpy as one matrix map (:func:`masfdi.norms.affine_lmi`). ``mask`` (n x nz
+    bool) restricts ΔL to a sparsity pattern (the unknowns are its free
+    entries only, so the pattern holds exactly); ``target`` None drops the
+    signature-ratio constraints; ``leak`` bounds the (linearised) DC gain of
+    each off-signature entry (b, j) by leak[b, j].
     """
     n, nz = model.n, model.nz
     cl = norms.closed_loop(model, Lc)
@@ -132,8 +140,11 @@ def _synthesis_step(model: RelativeModel, Lc: np.ndarray, h2c: float, omega_bar:
     _, grad = norms.h2_gradient(model, Lc)
     g_h2 = grad / (2.0 * h2c) if h2c > 1e-12 else np.zeros_like(grad)
 
-    nd = n * nz
-    basis = np.eye(nd).reshape(nd, n, nz)  # ΔL = Σ d_k basis_k (row-major vec)
+    free = np.flatnonzero(np.ones((n, nz), dtype=bool) if mask is None else mask)
+    nd = len(free)
+    if nd == 0:
+        return None
+    basis = np.eye(n * nz)[free].reshape(nd, n, nz)  # ΔL = Σ d_k basis_k over the free entries
     zero = np.zeros((1, n, nz))
     if model.C.shape[0] >= model.Bf.shape[1]:
         m = model.Bf.shape[1]
@@ -182,7 +193,7 @@ def _synthesis_step(model: RelativeModel, Lc: np.ndarray, h2c: float, omega_bar:
     lyap_expr = norms.affine_lmi(np.concatenate([lyap(basis), L0v[None], L0v[None]]), L0v, x)
     cons = [M << 0, lyap_expr << -STABILITY_MARGIN * np.eye(n), cp.norm(d, 2) <= radius, t >= 0, s >= 0]
 
-    if not math.isinf(target):
+    if target is not None and not math.isinf(target):
         # Tangent model of the DC gain: T0(L_c + ΔL) ≈ T0 + C̄ A_c⁻¹ ΔL T0.
         T0 = norms.dc_gain(model, Lc)
         K = np.linalg.solve(cl.A.T, model.C.T).T
@@ -201,27 +212,56 @@ def _synthesis_step(model: RelativeModel, Lc: np.ndarray, h2c: float, omega_bar:
                 else:
                     cons.append(cp.norm(g0 + G @ d, 2) <= s)
 
-    objective = beta2 * cp.sqrt(t) - beta1 * (h2c + g_h2.reshape(-1) @ d)
+    if leak is not None:
+        T0 = norms.dc_gain(model, Lc)
+        K = np.linalg.solve(cl.A.T, model.C.T).T
+        dT = K @ basis @ T0
+        for b, j in zip(*np.nonzero(np.isfinite(leak))):
+            rows, cols = model.block_slice(model.neighbors[b]), model.fault_slice(model.members[j])
+            G = dT[:, rows, cols].reshape(nd, -1).T
+            # Frobenius >= spectral norm: the bound on the tangent model errs on the safe side.
+            cons.append(cp.norm(T0[rows, cols].reshape(-1) + G @ d, 2) <= leak[b, j])
+
+    objective = beta2 * cp.sqrt(t) - beta1 * (h2c + g_h2.reshape(-1)[free] @ d)
     problem = cp.Problem(cp.Maximize(objective), cons)
     # An inaccurate step is only a proposal: the certification decides.
     status = norms.solve(problem, accept_inaccurate=True)
     if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or x.value is None:
         return None
-    return np.asarray(x.value[:nd]).reshape(n, nz)
+    D = np.zeros(n * nz)
+    D[free] = x.value[:nd]
+    return D.reshape(n, nz)
+
+
+def _leak_ok(model: RelativeModel, L: np.ndarray, leak: np.ndarray) -> bool:
+    g = norms.signature_gains(model, L)
+    return bool(np.all(g[np.isfinite(leak)] <= leak[np.isfinite(leak)] * (1 + 1e-9)))
 
 
 def improve_gain(model: RelativeModel, L0: np.ndarray, *, beta1: float, beta2: float,
-                 omega_bar: float, max_iterations: int = MAX_ITERATIONS) -> np.ndarray:
-    """ΔL iteration of the module docstring; returns the best certified gain (L0 if nothing beats it)."""
+                 omega_bar: float, max_iterations: int = MAX_ITERATIONS,
+                 mask: np.ndarray | None = None, leak_bound: np.ndarray | None = None) -> np.ndarray:
+    """ΔL iteration of the module docstring; returns the best certified gain (L0 if nothing beats it).
+
+    Without ``mask`` and ``leak_bound`` the signature ratio is kept (mode
+    dc-ratio). With ``mask`` every step keeps L0's sparsity outside it; with
+    ``leak_bound`` the off-signature DC gains of the accepted gains stay below
+    max(leak_bound, the start's gain) entry by entry (a violated entry never
+    grows), and the ratio constraint is dropped.
+    """
     cert0 = norms.certify(model, L0, beta1=beta1, beta2=beta2, omega_bar=omega_bar, lmi=False)
-    target = _signature_target(cert0.signature_margin)
+    structured = mask is not None or leak_bound is not None
+    target = None if structured else _signature_target(cert0.signature_margin)
+    leak = None
+    if leak_bound is not None:
+        leak = np.where(np.isfinite(leak_bound), np.maximum(leak_bound, norms.signature_gains(model, L0)), np.inf)
     L, cert = L0, cert0
     radius = TRUST_RADIUS * max(float(np.linalg.norm(L0)), 1.0)
     min_radius = 1e-6 * max(float(np.linalg.norm(L0)), 1.0)
     for _ in range(max_iterations):
         if radius < min_radius:
             break
-        D = _synthesis_step(model, L, cert.h2_norm, omega_bar, beta1, beta2, target, radius)
+        D = _synthesis_step(model, L, cert.h2_norm, omega_bar, beta1, beta2, target, radius, mask, leak)
         if D is None or not np.all(np.isfinite(D)):
             break
         accepted = None
@@ -229,7 +269,8 @@ def improve_gain(model: RelativeModel, L0: np.ndarray, *, beta1: float, beta2: f
             cand = L + alpha * D
             c = norms.certify(model, cand, beta1=beta1, beta2=beta2, omega_bar=omega_bar, lmi=False)
             if c.stable and c.objective > cert.objective + 1e-9 * (1.0 + abs(cert.objective)) \
-                    and _margin_ok(c.signature_margin, target):
+                    and (target is None or _margin_ok(c.signature_margin, target)) \
+                    and (leak is None or _leak_ok(model, cand, leak)):
                 accepted = (cand, c, alpha)
                 break
         if accepted is None:
@@ -265,20 +306,34 @@ def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS) -> Desig
                                                 f"stabilising solution ({exc})") from None
         kw = dict(beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar)
         try:
-            L = improve_gain(m, L0, max_iterations=max_iterations, **kw)
+            if w.isolation == "dc-ratio":
+                start = None
+                L = improve_gain(m, L0, max_iterations=max_iterations, **kw)
+            else:
+                start = choose_start(m, L0, spec.faults, mode=w.isolation, headroom=w.headroom,
+                                     open_loop_rate=w.open_loop_rate, noise_weight=w.noise_weight,
+                                     power=spec.disturbance.power,
+                                     correlation_time=spec.disturbance.correlation_time, **kw)
+                L = improve_gain(m, start.L, max_iterations=max_iterations, mask=start.mask,
+                                 leak_bound=start.leak_bound, **kw)
             baseline = norms.certify(m, L0, **kw)
             try:
                 cert = baseline if L is L0 else norms.certify(m, L, **kw)
             except CertificationError:
-                # Without its LMI certificate the improved gain is not delivered; L0's is.
-                L, cert = L0, baseline
+                # Without its LMI certificate the improved gain is not delivered: the certified
+                # start is (L0 for dc-ratio; the structured start keeps the isolation structure).
+                L = L0 if start is None else start.L
+                cert = baseline if L is L0 else norms.certify(m, L, **kw)
         except CertificationError as exc:
             raise SpecError(spec.source, field, f"agent {i}: {exc}") from None
         except np.linalg.LinAlgError as exc:
             raise SpecError(spec.source, field, f"agent {i}: numerical failure in the design ({exc})") from None
         if not baseline.stable:
             raise SpecError(spec.source, field, f"agent {i}: the Riccati gain L0 is not stabilising")
-        agents.append(AgentDesign(m, L, L0, cert, baseline))
+        iso = certify_isolation(m, L, w.omega_bar, "dc-ratio" if start is None else start.mode,
+                                None if start is None else start.leak_bound,
+                                None if start is None else start.noise_estimate)
+        agents.append(AgentDesign(m, L, L0, cert, baseline, iso))
     return Design(spec, tuple(agents))
 
 
@@ -366,12 +421,20 @@ def _certificates(design: Design, a: AgentDesign) -> tuple[Certificate, Certific
     return norms.certify(a.model, a.L, **kw), norms.certify(a.model, a.L0, **kw)
 
 
+def _isolation(design: Design, a: AgentDesign) -> IsolationCertificate:
+    if a.isolation is not None:
+        return a.isolation
+    # A design file of an earlier version: the mode is unknown, the transfers are recomputed.
+    return certify_isolation(a.model, a.L, design.spec.design.omega_bar, "unknown")
+
+
 def design_summary(design: Design) -> dict:
     """The JSON object of ``masfdi design --json``.
 
     ``signature_margin`` is null when it is infinite (the structure matrix has no
     off-signature entry, e.g. an agent with one neighbour); every other number
-    is finite. ``hminus_index`` is the grid value (the GKYP LMI value is in the
+    is finite. ``isolation`` holds the recomputed off-signature transfers of
+    the gain (:func:`masfdi.structure.isolation_summary`). ``hminus_index`` is the grid value (the GKYP LMI value is in the
     design file). ``baseline`` has the keys of the agent entry except ``gain``.
     """
     agents = []
@@ -379,6 +442,7 @@ def design_summary(design: Design) -> dict:
         cert, base = _certificates(design, a)
         head = {"agent": a.model.agent, "neighbors": list(a.model.neighbors)}
         agents.append({**head, **certificate_summary(cert), "gain": a.L.tolist(),
+                       "isolation": isolation_summary(_isolation(design, a)),
                        "baseline": {**head, **certificate_summary(base)}})
     return {"scenario": design.spec.scenario, "agents": agents}
 
@@ -389,7 +453,8 @@ def design_to_dict(design: Design) -> dict:
         cert, base = _certificates(design, a)
         agents.append({"agent": a.model.agent, "neighbors": list(a.model.neighbors),
                        "gain": a.L.tolist(), "L0": a.L0.tolist(),
-                       "certificate": _certificate_record(cert), "baseline": _certificate_record(base)})
+                       "certificate": _certificate_record(cert), "baseline": _certificate_record(base),
+                       "isolation": isolation_summary(_isolation(design, a))})
     return {"format": DESIGN_FORMAT, "scenario": design.spec.scenario,
             "spec": spec_to_dict(design.spec), "agents": agents}
 
@@ -441,5 +506,9 @@ def load_design(path: str | Path) -> Design:
             base = _certificate_from_dict(entry["baseline"]) if "baseline" in entry else None
         except (KeyError, TypeError, ValueError) as exc:
             raise SpecError(path, f"agents[{k}].certificate", f"is malformed: {exc}") from None
-        agents.append(AgentDesign(m, L, L0, cert, base))
+        try:
+            iso = isolation_from_dict(entry["isolation"], m) if "isolation" in entry else None
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise SpecError(path, f"agents[{k}].isolation", f"is malformed: {exc}") from None
+        agents.append(AgentDesign(m, L, L0, cert, base, iso))
     return Design(spec, tuple(agents))

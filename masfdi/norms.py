@@ -25,7 +25,8 @@ For a gain L of a :class:`~masfdi.relative.RelativeModel` the error dynamics (4)
 * the signature margin (see :func:`signature_gains`): the smallest on-signature
   DC gain over the largest off-signature DC gain of the fault-to-residual-block
   transfer. ``inf`` when the structure matrix has no off-signature entry
-  (an agent with a single neighbour);
+  (an agent with a single neighbour) or when every off-signature gain is
+  zero up to round-off (1e-12 of the largest gain; a structured gain);
 * objective = β2 · hminus_index - β1 · h2_norm (with the grid value of the H- index).
 """
 from __future__ import annotations
@@ -262,6 +263,14 @@ def hminus_lmi(model: RelativeModel, L: np.ndarray, omega_bar: float,
     """
     A, B, C, D = hminus_system(closed_loop(model, L))
     n = A.shape[0]
+    if not B.any() or not C.any():
+        # No fault reaches the output through the states (e.g. a structured gain that leaves every
+        # state open loop in the sensor scenario): G = D at every frequency, and P = Q = 0 with
+        # t = λ_min(DᵀD) satisfy M <= 0 exactly. The LMI solver struggles with this degenerate case.
+        t = max(float(np.linalg.eigvalsh(D.T @ D).min()), 0.0)
+        if return_multipliers:
+            return math.sqrt(t), (np.zeros((n, n)), np.zeros((n, n)), t)
+        return math.sqrt(t)
     S = sym_basis(n)
     ns = S.shape[0]
     Z = np.zeros((1, n, n))
@@ -325,7 +334,8 @@ def signature_margin(model: RelativeModel, L: np.ndarray) -> float:
         return math.inf
     off = float(g[~sig].max())
     on = float(g[sig].min())
-    return math.inf if off == 0.0 else on / off
+    # A structured gain makes the off-signature gains zero up to round-off (~1e-17): that is inf, not 1e15.
+    return math.inf if off <= 1e-12 * max(float(g.max()), 1e-300) else on / off
 
 
 def certify(model: RelativeModel, L: np.ndarray, *, beta1: float, beta2: float, omega_bar: float,

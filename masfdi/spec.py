@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 SCENARIOS = ("actuator", "sensor", "as-given")
+ISOLATION_MODES = ("structured", "threshold", "dc-ratio")  # see masfdi.structure
 FAULT_KINDS = ("actuator", "sensor")
 EMBEDDED_NAME = "<embedded paper example>"
 
@@ -115,6 +116,9 @@ class DesignWeights:
     beta2: float = 1.0
     omega_bar: float = 1.0
     noise_weight: float = 1.0
+    isolation: str = "structured"  # how the design keeps faults out of off-signature blocks (masfdi.structure)
+    headroom: float = 2.0          # amplitudes of interest = headroom x the listed faults' amplitudes
+    open_loop_rate: float = math.log(100.0) / 5.0  # 1/s; default ln(100)/t_skip: own state may run open loop
 
 
 @dataclass(frozen=True)
@@ -317,11 +321,22 @@ def parse_spec(data: dict, source: str) -> Spec:
     if ev.t_skip >= sim.stop_time:
         raise ev_r.error("t_skip", f"must be shorter than simulation.stop_time ({sim.stop_time:g} s)")
 
-    des_r = _Reader(source, data.get("design", {}), "design", {"beta1", "beta2", "omega_bar", "noise_weight"})
+    des_r = _Reader(source, data.get("design", {}), "design", {"beta1", "beta2", "omega_bar", "noise_weight",
+                                                                "isolation", "headroom", "open_loop_rate"})
+    isolation = des_r.table.get("isolation", "structured")
+    if isolation not in ISOLATION_MODES:
+        raise des_r.error("isolation", f"must be one of {', '.join(ISOLATION_MODES)}, got {isolation!r}")
+    headroom = des_r.number("headroom", 2.0, positive=True)
+    if headroom < 1.0:
+        raise des_r.error("headroom", f"must be >= 1 (a factor over the listed amplitudes), got {headroom:g}")
+    # An initial estimation error of the own state must have decayed to 1 % when alarms start.
+    default_rate = math.log(100.0) / max(ev.t_skip, ev.window)
     des = DesignWeights(beta1=des_r.number("beta1", 1.0, nonnegative=True),
                         beta2=des_r.number("beta2", 1.0, nonnegative=True),
                         omega_bar=des_r.number("omega_bar", 1.0, positive=True),
-                        noise_weight=des_r.number("noise_weight", 1.0, positive=True))
+                        noise_weight=des_r.number("noise_weight", 1.0, positive=True),
+                        isolation=isolation, headroom=headroom,
+                        open_loop_rate=des_r.number("open_loop_rate", default_rate, nonnegative=True))
 
     raw_agents = top.raw("agents")
     if not isinstance(raw_agents, list) or not raw_agents:

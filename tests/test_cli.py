@@ -16,11 +16,11 @@ def test_design_json_has_the_documented_keys(tmp_path):
     out = json.loads(proc.stdout)
     assert out["scenario"] == "sensor" and [a["agent"] for a in out["agents"]] == [1, 2, 3, 4]
     keys = {"agent", "neighbors", "stable", "spectral_abscissa", "h2_norm", "hminus_index", "hminus_band",
-            "objective", "signature_margin", "gain", "baseline"}
+            "objective", "signature_margin", "gain", "baseline", "isolation"}
     for a in out["agents"]:
         assert keys <= set(a)
         assert set(a["baseline"]) >= keys - {"agent", "neighbors", "gain", "baseline"}
-        assert a["objective"] >= a["baseline"]["objective"]
+        assert a["isolation"]["structural_zero"] is True and a["isolation"]["max_off_signature_dc"] < 1e-9
     a1 = out["agents"][0]
     assert a1["neighbors"] == [2, 3, 4] and len(a1["gain"]) == 11 and len(a1["gain"][0]) == 6
     assert a1["hminus_band"] == [0.0, 1.0]

@@ -14,8 +14,18 @@ from masfdi.spec import SpecError, default_spec
 
 
 @pytest.fixture(scope="module")
-def designs():
-    return {sc: D.design_network(default_spec().for_scenario(sc)) for sc in ("actuator", "sensor")}
+def designs(paper_design):
+    return {sc: paper_design(sc) for sc in ("actuator", "sensor")}
+
+
+@pytest.fixture(scope="module")
+def dc_ratio_designs():
+    """Today's unstructured ΔL (isolation = "dc-ratio")."""
+    out = {}
+    for sc in ("actuator", "sensor"):
+        spec = default_spec().for_scenario(sc)
+        out[sc] = D.design_network(replace(spec, design=replace(spec.design, isolation="dc-ratio")))
+    return out
 
 
 # --------------------------------------------------------------------------- relative model
@@ -84,8 +94,8 @@ def test_noise_weight_only_where_singular():
 # --------------------------------------------------------------------------- design
 
 @pytest.mark.parametrize("scenario", ["actuator", "sensor"])
-def test_design_never_worse_than_baseline(designs, scenario):
-    d = designs[scenario]
+def test_dc_ratio_design_never_worse_than_baseline(dc_ratio_designs, scenario):
+    d = dc_ratio_designs[scenario]
     assert [a.model.agent for a in d.agents] == [1, 2, 3, 4]
     for a in d.agents:
         c, b = a.certificate, a.baseline
@@ -101,8 +111,29 @@ def test_design_never_worse_than_baseline(designs, scenario):
 
 
 @pytest.mark.parametrize("scenario", ["actuator", "sensor"])
-def test_signature_kept(designs, scenario):
-    for a in designs[scenario].agents:
+def test_structured_design_never_worse_than_its_start(designs, scenario):
+    # The structure costs objective against the unstructured L0 (sensor scenario); the
+    # iteration never loses against the structured gain it starts from.
+    from masfdi.structure import choose_start
+    d = designs[scenario]
+    w, dist = d.spec.design, d.spec.disturbance
+    for a in d.agents:
+        start = choose_start(a.model, a.L0, d.spec.faults, mode=w.isolation, headroom=w.headroom,
+                             open_loop_rate=w.open_loop_rate, noise_weight=w.noise_weight, power=dist.power,
+                             correlation_time=dist.correlation_time, beta1=w.beta1, beta2=w.beta2,
+                             omega_bar=w.omega_bar)
+        c0 = norms.certify(a.model, start.L, beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar)
+        c = a.certificate
+        assert c.stable and c.objective >= c0.objective
+        assert norms.certify(a.model, a.L, beta1=1.0, beta2=1.0, omega_bar=1.0) == c
+        assert c.hminus_lmi == pytest.approx(c.hminus_index, rel=1e-3)
+    if scenario == "actuator":  # here the structured gain beats L0 in every agent
+        assert all(a.certificate.objective > a.baseline.objective for a in d.agents)
+
+
+@pytest.mark.parametrize("scenario", ["actuator", "sensor"])
+def test_signature_kept(dc_ratio_designs, scenario):
+    for a in dc_ratio_designs[scenario].agents:
         c, b = a.certificate, a.baseline
         if b.signature_margin > 1:
             assert c.signature_margin > 1
@@ -136,7 +167,8 @@ def test_summary_json(designs):
     keys = {"agent", "neighbors", "stable", "spectral_abscissa", "h2_norm", "hminus_index", "hminus_band",
             "objective", "signature_margin"}
     for entry, a in zip(back["agents"], designs["actuator"].agents):
-        assert set(entry) == keys | {"gain", "baseline"}
+        assert set(entry) == keys | {"gain", "baseline", "isolation"}
+        assert entry["isolation"]["mode"] == "structured" and entry["isolation"]["structural_zero"] is True
         assert set(entry["baseline"]) == keys
         assert entry["agent"] == a.model.agent and entry["neighbors"] == list(a.model.neighbors)
         assert np.array(entry["gain"]).shape == (a.model.n, a.model.nz)
@@ -144,7 +176,8 @@ def test_summary_json(designs):
         assert entry["stable"] is True
     # Agent 4 has a single neighbour: nothing off the signature, the margin is infinite -> null.
     assert back["agents"][3]["signature_margin"] is None
-    assert back["agents"][0]["signature_margin"] > 1
+    # Structured gains: the off-signature gains are zero up to round-off, so the margin is infinite too.
+    assert all(e["signature_margin"] is None for e in back["agents"])
 
 
 def test_save_load_roundtrip(designs, tmp_path):

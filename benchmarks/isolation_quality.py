@@ -1,0 +1,197 @@
+"""Isolation quality of L0, today's ΔL (dc-ratio) and the isolation-aware design on generated networks.
+
+    python benchmarks/isolation_quality.py [--networks 10] [--quick] [--workers 2]
+
+Networks from benchmarks/networks.py (N = 6..12 agents, seeds 0..networks-1,
+3 faults on distinct agents, amplitudes log-uniform in [0.02, 1]), each in the
+actuator and the sensor scenario, co-simulated with the numpy reference
+(masfdi.simulate; the FMU path is proven equal to it). Per design the same
+rule sets the thresholds: J_th,i = threshold_margin (1.2) x sup of J_i over
+``--cal-seeds`` fault-free runs after t_skip; the false-alarm rate is measured
+on as many other fault-free seeds (share of (run, agent) pairs with any
+J > J_th after t_skip).
+
+A case is (network, fault, agent within two hops of the faulty agent).
+*Isolated*: the agent names the faulty agent at some time in the fault
+interval (isolation delay finite) and for >= 90 % of the rest of the interval.
+*In range*: the fault's amplitude lies inside the certified isolation range
+(masfdi.structure.isolation_range, with that design's calibrated thresholds)
+of every agent whose pattern the case's agent reads (itself and its
+neighbours) and that sees the fault in its residual; the table also counts the
+cases at least 1.5x inside (amplitude >= 1.5 a_detect and <= a_leak / 1.5),
+since J adds the noise to the steady-state effect that the range compares.
+Prints a markdown table (rows = metrics, columns = designs).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from masfdi.design import AgentDesign, Design, design_network  # noqa: E402
+from masfdi.isolation import calibrate  # noqa: E402
+from masfdi.simulate import simulate  # noqa: E402
+from masfdi.structure import network_ranges  # noqa: E402
+
+from networks import random_fault_spec  # noqa: E402
+
+DESIGNS = ("L0", "dL", "new")
+LABELS = {"L0": "L0", "dL": "ΔL (dc-ratio)", "new": "isolation-aware"}
+ISOLATED_SHARE = 0.9
+DEEP = 1.5  # J adds noise to |r_ss|: a case this far inside the noise-free range has room for it
+
+
+def isolation_verdict(named: np.ndarray, faulty: int, h: float) -> tuple[float | None, float, bool]:
+    """(isolation delay, share of the interval naming ``faulty``, isolated) of one decision trace.
+
+    ``named`` is the agent's decision over the fault interval. Isolated: the
+    delay is finite and ``faulty`` is named for >= 90 % of the interval after it.
+    """
+    right = named == faulty
+    share = float(right.mean()) if named.size else 0.0
+    first = np.flatnonzero(right)
+    if not first.size:
+        return None, share, False
+    return float(first[0] * h), share, bool(right[first[0]:].mean() >= ISOLATED_SHARE)
+
+
+def two_hop(spec, j: int) -> list[int]:
+    near = {j} | set(spec.agent(j).neighbors)
+    for k in list(near):
+        near |= set(spec.agent(k).neighbors)
+    return sorted(near)
+
+
+def l0_design(d: Design) -> Design:
+    return Design(d.spec, tuple(AgentDesign(a.model, a.L0, a.L0) for a in d.agents))
+
+
+def evaluate_design(d: Design, cal_seeds, val_seeds, cal_stop: float) -> dict:
+    spec = d.spec
+    ev = spec.evaluation
+    models = [a.model for a in d.agents]
+    cal = [simulate(d, seed=s, stop_time=cal_stop, faults=False) for s in cal_seeds]
+    thresholds = {i: ev.threshold_margin * v for i, v in calibrate(cal, models, ev.t_skip).items()}
+    alarms = 0
+    for s in val_seeds:
+        r = simulate(d, seed=s, stop_time=cal_stop, faults=False)
+        keep = r.time >= ev.t_skip
+        for m in models:
+            J = np.column_stack([r.signals[f"agent{m.agent}_observer.J[{c + 1}]"] for c in range(m.nz)])
+            alarms += bool((J[keep] > thresholds[m.agent]).any())
+    fa = alarms / (len(val_seeds) * len(models))
+    res = simulate(d, thresholds=thresholds)
+    t, h = res.time, spec.simulation.step
+    ranges = {(r.fault_agent, r.agent): r for r in network_ranges(d, thresholds)}
+    cases, detected_amps = [], []
+    for f in spec.faults:
+        j, amp = f.agent, abs(f.amplitude[0])
+        span = (t >= f.start) & (t < f.stop)
+        any_flag = False
+        for i in two_hop(spec, j):
+            m = d.agent(i).model
+            named = res.signals[f"agent{i}_observer.decision"][span].astype(int)
+            delay, share, isolated = isolation_verdict(named, j, h)
+            flags = np.column_stack([res.signals[f"agent{i}_observer.flag[{c + 1}]"] for c in range(m.nz)])[span]
+            fired = np.flatnonzero(flags.any(axis=1))
+            det = float(fired[0] * h) if fired.size and j in m.members else None
+            any_flag |= bool(fired.size)
+            readers = [k for k in (i, *m.neighbors) if (j, k) in ranges]
+            # How far inside the range: min over the readers of amp/a_detect and a_leak/amp (> 1: in range).
+            depth = min((min(amp / ranges[(j, k)].a_detect, ranges[(j, k)].a_leak / amp) for k in readers),
+                        default=0.0)
+            cases.append(dict(isolated=isolated, share=share, delay=delay, detect=det, in_range=depth > 1,
+                              depth=depth))
+        if any_flag:
+            detected_amps.append(amp)
+    return dict(cases=cases, fa=fa, detected=detected_amps, thresholds=thresholds)
+
+
+def run_network(job) -> dict:
+    seed, scenario, n_cal, cal_stop = job
+    n = 6 + seed % 7
+    spec = random_fault_spec(n, seed).for_scenario(scenario)
+    t0 = time.perf_counter()
+    new = design_network(spec)
+    dl = design_network(replace(spec, design=replace(spec.design, isolation="dc-ratio")))
+    designs = {"L0": l0_design(new), "dL": dl, "new": new}
+    cal_seeds = [1000 + k for k in range(n_cal)]
+    val_seeds = [2000 + k for k in range(n_cal)]
+    out = {name: evaluate_design(d, cal_seeds, val_seeds, cal_stop) for name, d in designs.items()}
+    modes = [a.isolation.mode for a in new.agents]
+    return dict(seed=seed, n=n, scenario=scenario, results=out, modes=modes, seconds=time.perf_counter() - t0)
+
+
+def _median(xs) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return float(np.median(xs)) if xs else None
+
+
+def table(rows: list[dict]) -> str:
+    def fmt(x, pct=False, unit=""):
+        if x is None:
+            return "–"
+        return f"{100 * x:.1f} %" if pct else f"{x:.3g}{unit}"
+
+    stats = {}
+    for name in DESIGNS:
+        cases = [c for r in rows for c in r["results"][name]["cases"]]
+        inr = [c for c in cases if c["in_range"]]
+        deep = [c for c in cases if c["depth"] >= DEEP]
+        dets = [a for r in rows for a in r["results"][name]["detected"]]
+        stats[name] = {
+            "cases isolated": fmt(np.mean([c["isolated"] for c in cases]), pct=True),
+            "in-range cases (own certified range)": f"{len(inr)} of {len(cases)}",
+            "in-range cases isolated": fmt(np.mean([c["isolated"] for c in inr]) if inr else None, pct=True),
+            f"cases >= {DEEP:g}x inside the range": f"{len(deep)} of {len(cases)}",
+            f"cases >= {DEEP:g}x inside the range isolated": fmt(np.mean([c["isolated"] for c in deep])
+                                                              if deep else None, pct=True),
+            "median isolation-time share": fmt(_median([c["share"] for c in cases]), pct=True),
+            "median detection delay": fmt(_median([c["detect"] for c in cases]), unit=" s"),
+            "false-alarm rate": fmt(np.mean([r["results"][name]["fa"] for r in rows]), pct=True),
+            "smallest detected amplitude": fmt(min(dets) if dets else None),
+        }
+    lines = ["| metric | " + " | ".join(LABELS[n] for n in DESIGNS) + " |", "|---|" + "---|" * len(DESIGNS)]
+    for key in stats["L0"]:
+        lines.append(f"| {key} | " + " | ".join(stats[n][key] for n in DESIGNS) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--networks", type=int, default=10)
+    p.add_argument("--cal-seeds", type=int, default=3)
+    p.add_argument("--cal-stop", type=float, default=20.0, help="length of a fault-free run (s)")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--quick", action="store_true", help="4 networks, 2 calibration seeds")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.networks, args.cal_seeds = 4, 2
+    jobs = [(seed, sc, args.cal_seeds, args.cal_stop) for seed in range(args.networks)
+            for sc in ("actuator", "sensor")]
+    t0 = time.perf_counter()
+    if args.workers > 1:
+        with ProcessPoolExecutor(max_workers=args.workers) as pool:
+            rows = list(pool.map(run_network, jobs))
+    else:
+        rows = [run_network(j) for j in jobs]
+    for r in rows:
+        modes = {m: r["modes"].count(m) for m in sorted(set(r["modes"]))}
+        print(f"seed {r['seed']} N={r['n']} {r['scenario']}: modes {modes}, {r['seconds']:.1f} s", file=sys.stderr)
+    for sc in ("actuator", "sensor"):
+        print(f"\n{sc} scenario ({sum(r['scenario'] == sc for r in rows)} networks)\n")
+        print(table([r for r in rows if r["scenario"] == sc]))
+    print(f"\nboth scenarios\n\n{table(rows)}\n\ntotal {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
