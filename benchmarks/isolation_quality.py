@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from masfdi.design import AgentDesign, Design, design_network  # noqa: E402
 from masfdi.isolation import calibrate  # noqa: E402
 from masfdi.simulate import simulate  # noqa: E402
+from masfdi.spec import SpecError  # noqa: E402
 from masfdi.structure import network_ranges  # noqa: E402
 
 from networks import random_fault_spec  # noqa: E402
@@ -121,8 +122,11 @@ def run_network(job) -> dict:
     n = 6 + seed % 7
     spec = random_fault_spec(n, seed).for_scenario(scenario)
     t0 = time.perf_counter()
-    new = design_network(spec)
-    dl = design_network(replace(spec, design=replace(spec.design, isolation="dc-ratio")))
+    try:
+        new = design_network(spec)
+        dl = design_network(replace(spec, design=replace(spec.design, isolation="dc-ratio")))
+    except SpecError as exc:  # a design that cannot be certified: reported, not counted
+        return dict(seed=seed, n=n, scenario=scenario, error=str(exc), seconds=time.perf_counter() - t0)
     designs = {"L0": l0_design(new), "dL": dl, "new": new}
     cal_seeds = [1000 + k for k in range(n_cal)]
     val_seeds = [2000 + k for k in range(n_cal)]
@@ -184,6 +188,9 @@ def main(argv=None) -> None:
             rows = list(pool.map(run_network, jobs))
     else:
         rows = [run_network(j) for j in jobs]
+    for r in [r for r in rows if "error" in r]:
+        print(f"seed {r['seed']} N={r['n']} {r['scenario']}: not counted: {r['error']}", file=sys.stderr)
+    rows = [r for r in rows if "error" not in r]
     for r in rows:
         modes = {m: r["modes"].count(m) for m in sorted(set(r["modes"]))}
         print(f"seed {r['seed']} N={r['n']} {r['scenario']}: modes {modes}, {r['seconds']:.1f} s", file=sys.stderr)

@@ -27,8 +27,17 @@ feasible gain:
    margin stays >= τ = SIGNATURE_KEEP × baseline margin (and > 1 wherever the
    baseline's is). Otherwise the step is halved, then the trust region shrinks.
 
-So the design is never worse than L0 in the certified objective: at worst it is L0
-(also when the GKYP certificate of the improved gain cannot be obtained).
+So the design is never worse than its start in the certified objective: at worst
+it is the start (also when the GKYP certificate of the improved gain cannot be
+obtained). The start depends on ``design.isolation``:
+
+* ``dc-ratio``: L0, with the signature-ratio constraints above;
+* ``structured`` (default) / ``threshold``: the isolation-aware start of
+  :func:`masfdi.structure.choose_start`; every step keeps its sparsity
+  pattern exactly (the unknowns are the free entries only) and, for agents
+  that correct their own state, bounds on the off-signature DC gains instead
+  of the ratio. A structured gain can have a lower objective than L0 (the
+  structure costs noise attenuation); its off-signature transfers are zero.
 """
 from __future__ import annotations
 
@@ -435,7 +444,8 @@ def design_summary(design: Design) -> dict:
     off-signature entry, e.g. an agent with one neighbour); every other number
     is finite. ``isolation`` holds the recomputed off-signature transfers of
     the gain (:func:`masfdi.structure.isolation_summary`). ``hminus_index`` is the grid value (the GKYP LMI value is in the
-    design file). ``baseline`` has the keys of the agent entry except ``gain``.
+    design file). ``baseline`` has the keys of the agent entry except ``gain`` (its
+    ``isolation`` is L0's, mode ``L0``).
     """
     agents = []
     for a in design.agents:
@@ -443,7 +453,9 @@ def design_summary(design: Design) -> dict:
         head = {"agent": a.model.agent, "neighbors": list(a.model.neighbors)}
         agents.append({**head, **certificate_summary(cert), "gain": a.L.tolist(),
                        "isolation": isolation_summary(_isolation(design, a)),
-                       "baseline": {**head, **certificate_summary(base)}})
+                       "baseline": {**head, **certificate_summary(base),
+                                    "isolation": isolation_summary(certify_isolation(
+                                        a.model, a.L0, design.spec.design.omega_bar, "L0"))}})
     return {"scenario": design.spec.scenario, "agents": agents}
 
 

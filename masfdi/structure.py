@@ -352,6 +352,17 @@ def ranges_to_json(ranges: list[IsolationRange]) -> list[dict]:
              "in_range": bool(r.in_range)} for r in ranges]
 
 
+RANGE_STATEMENT = ("for a constant fault a·v of the listed direction v, a in (a_detect, a_leak): at steady state and "
+                   "without noise, every residual block that should fire has a channel with |r_ss| > J_th and "
+                   "every other block of the agent stays below J_th; J adds the noise on top of |r_ss|")
+
+
+def range_report(design, thresholds: dict[int, float]) -> dict:
+    """The ``isolation_ranges`` object for report.json: what is certified, the ranges, the warnings."""
+    ranges = network_ranges(design, thresholds)
+    return {"certifies": RANGE_STATEMENT, "ranges": ranges_to_json(ranges), "warnings": range_warnings(ranges)}
+
+
 def range_warnings(ranges: list[IsolationRange]) -> list[str]:
     """One line per (fault, agent) whose listed amplitude is outside the certified range."""
     lines = []

@@ -169,7 +169,9 @@ def test_summary_json(designs):
     for entry, a in zip(back["agents"], designs["actuator"].agents):
         assert set(entry) == keys | {"gain", "baseline", "isolation"}
         assert entry["isolation"]["mode"] == "structured" and entry["isolation"]["structural_zero"] is True
-        assert set(entry["baseline"]) == keys
+        assert set(entry["baseline"]) == keys | {"isolation"}
+        if a.model.agent != 4:  # L0 leaks off the signature; the structured gain does not
+            assert entry["baseline"]["isolation"]["max_off_signature_dc"] > 1e-6
         assert entry["agent"] == a.model.agent and entry["neighbors"] == list(a.model.neighbors)
         assert np.array(entry["gain"]).shape == (a.model.n, a.model.nz)
         assert entry["hminus_band"] == [0.0, 1.0]

@@ -128,6 +128,9 @@ def test_network_ranges_json_and_warnings(paper_design):
     json.dumps(js, allow_nan=False)
     assert all(e["a_leak"] is None for e in js)  # structured: nothing leaks at any amplitude
     assert range_warnings(ranges) == []
+    from masfdi.structure import range_report
+    rep = range_report(d, th)
+    assert rep["ranges"] == js and rep["warnings"] == [] and "steady state" in rep["certifies"]
     # A threshold far above the fault's effect: the listed amplitude is below a_detect.
     low = network_ranges(d, {i: 10.0 for i in d.spec.ids})
     warn = range_warnings(low)
