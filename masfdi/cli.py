@@ -123,33 +123,93 @@ def cmd_ssp(args) -> int:
 
 # ---------------------------------------------------------------------------- run
 
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.0f}%"
+
+
+def _rate(x) -> str:
+    return "-" if x is None else f"{x:.2g}"
+
+
+def _print_thresholds(report: dict) -> None:
+    cal = report["calibration"]
+    rule, target = cal["threshold_rule"], report.get("false_alarm_target")
+    K, n_val = len(cal["seeds"]), len(cal["validation_seeds"])
+    if rule == "margin":
+        print(f"thresholds J_th = {cal['threshold_margin']:g} x sup of J over {K} fault-free runs "
+              f"(t >= {cal['t_skip']:g} s), rule 'margin' (no false-alarm target set)")
+    else:
+        print(f"false-alarm target: {target['rate']:g} per agent per {target['period']:g} s at confidence "
+              f"{target['confidence']:g} (= {target['per_run']:.3g} per {target['run_length']:g} s run); "
+              f"thresholds by rule {rule!r} from {K} fault-free runs (t >= {cal['t_skip']:g} s); the "
+              f"distribution-free order-statistic bound needs {target['runs_needed_order_statistic']} runs")
+    print(f"  {'agent':>5} {'J_th':>9} {'model':<28} {'predicted per run [interval]':<30} "
+          f"measured on {n_val} validation runs [Clopper-Pearson]")
+    for i, c in report["threshold_calibration"].items():
+        model = c["model"] or {}
+        if model.get("distribution") == "gumbel_r":
+            desc = f"Gumbel loc {model['loc']:.3g} scale {model['scale']:.2g}"
+        elif model.get("distribution") == "genextreme":
+            desc = f"GEV shape {model['shape']:.2f} loc {model['loc']:.3g}"
+        elif model:
+            desc = f"order statistic {model['order']} of {model['runs']}"
+        else:
+            desc = "-"
+        pred = (f"{_rate(c['predicted_per_run'])} [{_rate(c['predicted_interval_per_run'][0])}, "
+                f"{_rate(c['predicted_interval_per_run'][1])}]") if c["predicted_interval_per_run"] else "-"
+        meas = (f"{c['validation_runs_with_alarm']} of {c['validation_runs']} "
+                f"[{_rate(c['measured_interval_per_run'][0])}, {_rate(c['measured_interval_per_run'][1])}]")
+        print(f"  {i:>5} {c['threshold']:>9.4g} {desc:<28} {pred:<30} {meas}")
+    print(f"false alarms on {n_val} fault-free validation runs: "
+          f"{100 * report['false_alarm_rate']:.1f}% of (run, agent) pairs")
+
+
+def _seconds(per_agent: dict) -> str:
+    return ", ".join(f"agent {i} {v:g} s" for i, v in per_agent.items()) or "none"
+
+
+def _episode_name(ep: dict) -> str:
+    return f"f{ep['fault_agent']} on [{ep['start']:g}, {ep['stop']:g}) s"
+
+
 def _print_summary(report: dict) -> None:
     print(f"\n== scenario {report['scenario']} (engine {report['engine']}) ==")
-    th = report["thresholds"]
-    cal = report["calibration"]
-    print(f"thresholds J_th = {cal['threshold_margin']:g} x sup of J over {len(cal['seeds'])} fault-free runs "
-          f"(t >= {cal['t_skip']:g} s): " + ", ".join(f"agent {i}: {v:.4g}" for i, v in th.items()))
-    print(f"false alarms on {len(cal['validation_seeds'])} fault-free validation runs: "
-          f"{100 * report['false_alarm_rate']:.1f}% of (run, agent) pairs")
+    _print_thresholds(report)
     for ep in report["episodes"]:
-        print(f"\nfault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s")
-        print(f"  {'agent':>5}  {'pattern (blocks in neighbour order)':<36} {'signature (paper)':<28} {'names':>5} "
-              f"{'detected after':>14} {'isolated after':>14}")
+        print(f"\nfault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s; "
+              f"shares of the fault interval")
+        print(f"  {'agent':>5}  {'pattern (blocks in neighbour order)':<36} {'signature (paper)':<20} "
+              f"{'named f':>7} {'nobody':>6} {'other':>6} {'detected after':>14} {'isolated after':>14}  isolated")
         for i, pattern in ep["patterns"].items():
             got = " ".join("".join(map(str, b)) for b in pattern)
             want = " ".join("".join(map(str, b)) for b in ep["paper_patterns"][i])
-            dec = ep["decisions"][i]
             det, iso = ep["detection_delay"][i], ep["isolation_delay"][i]
-            print(f"  {i:>5}  {got:<36} {want:<28} {dec if dec is not None else '-':>5} "
-                  f"{(f'{det:.2f} s' if det is not None else '-'):>14} {(f'{iso:.2f} s' if iso is not None else '-'):>14}")
+            print(f"  {i:>5}  {got:<36} {want:<20} {_pct(ep['named_faulty_share'][i]):>7} "
+                  f"{_pct(ep['named_nobody_share'][i]):>6} {_pct(ep['named_other_share'][i]):>6} "
+                  f"{(f'{det:.2f} s' if det is not None else 'never'):>14} "
+                  f"{(f'{iso:.2f} s' if iso is not None else 'never'):>14}  "
+                  f"{'yes' if ep['isolated'][i] else 'NO'}")
         for d in ep["differences_from_paper"]:
             print(f"  unlike the paper, r_{d['agent']}{d['neighbor']} channel {d['channel']} "
                   f"{'fired' if d['observed'] else 'stayed silent'}: {d['reason']}")
     outside = report["outside_episodes"]
-    named = {i: v for i, v in outside["decision_time"].items() if v > 0}
-    alarms = {i: v for i, v in outside["alarm_time"].items() if v > 0}
+    named = {i: v for i, v in outside["wrong_naming_time"].items() if v > 0}
+    alarms = {i: v for i, v in outside["false_alarm_time"].items() if v > 0}
     print(f"\noutside the fault episodes (after t_skip, with a {outside['tail']:g} s tail): "
-          f"alarms {alarms or 'none'}, agents named {named or 'none'}")
+          f"false alarm time {_seconds(alarms)}, wrong naming time {_seconds(named)}")
+    pairs = sum(len(ep["isolated"]) for ep in report["episodes"])
+    print(f"rule: {report['isolation_rule']}")
+    if report["all_isolated"]:
+        print(f"isolated: {pairs} of {pairs} (agent, episode) pairs")
+        return
+    print(f"NOT isolated: {len(report['not_isolated'])} of {pairs} (agent, episode) pairs:")
+    by_start = {(ep["fault_agent"], ep["start"]): ep for ep in report["episodes"]}
+    for miss in report["not_isolated"]:
+        ep = by_start[(miss["fault_agent"], miss["start"])]
+        i = str(miss["agent"])
+        print(f"  NOT isolated: agent {i} in episode {_episode_name(ep)} (named nobody "
+              f"{_pct(miss['named_nobody_share'])}, another agent {_pct(miss['named_other_share'])}, "
+              f"agent {miss['fault_agent']} {_pct(miss['named_faulty_share'])} of the time)")
 
 
 def cmd_run(args) -> int:

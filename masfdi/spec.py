@@ -107,6 +107,14 @@ class Evaluation:
     confirm_time: float = 0.2  # s, a new isolation decision must persist this long
     tail: float = 5.0          # s, after a fault stops, alarms still belong to it while J_r decays
     threshold_margin: float = 1.2  # J_th = margin * sup over the calibration runs (1 = eq. 17 as printed)
+    threshold_rule: str = "margin"  # or a rule that meets false_alarm_rate (masfdi.thresholds.RULES)
+    false_alarm_rate: float | None = None    # target P(an agent raises any false alarm in false_alarm_period)
+    false_alarm_period: float | None = None  # s; None: one run (simulation.stop_time - t_skip)
+    false_alarm_confidence: float = 0.95     # the target holds with this confidence
+
+    def period(self, stop_time: float) -> float:
+        """The target's period in seconds."""
+        return self.false_alarm_period if self.false_alarm_period is not None else stop_time - self.t_skip
 
 
 @dataclass(frozen=True)
@@ -280,6 +288,35 @@ class _Reader:
         return float(x)
 
 
+def _false_alarm_target(r: _Reader) -> dict:
+    from .thresholds import RULES
+    out = {}
+    for key in ("false_alarm_rate", "false_alarm_confidence"):
+        if r.has(key):
+            value = r.number(key)
+            if not 0.0 < value < 1.0:
+                raise r.error(key, f"must be a probability strictly between 0 and 1, got {value:g}")
+            out[key] = value
+    if r.has("false_alarm_period"):
+        out["false_alarm_period"] = r.number("false_alarm_period", positive=True)
+    rule = r.raw("threshold_rule") if r.has("threshold_rule") else ("gumbel" if "false_alarm_rate" in out else "margin")
+    if not isinstance(rule, str) or rule not in RULES:
+        raise r.error("threshold_rule", f"unknown rule {rule!r}; expected one of {', '.join(RULES)}")
+    if rule == "margin" and "false_alarm_rate" in out:
+        raise r.error("false_alarm_rate", "a target needs threshold_rule 'gumbel', 'gev' or 'order-statistic'; "
+                                          "the margin rule states no rate")
+    if rule != "margin" and "false_alarm_rate" not in out:
+        raise r.error("false_alarm_rate", f"missing: threshold_rule {rule!r} needs a target rate")
+    if rule == "margin":
+        for key in ("false_alarm_period", "false_alarm_confidence"):
+            if key in out:
+                raise r.error(key, "only meaningful with false_alarm_rate")
+    if rule != "margin" and r.has("threshold_margin"):
+        raise r.error("threshold_margin", f"not used by threshold_rule {rule!r}; remove it or the target")
+    out["threshold_rule"] = rule
+    return out
+
+
 def parse_spec(data: dict, source: str) -> Spec:
     """Validate the parsed TOML ``data`` of a spec read from ``source``."""
     top = _Reader(source, data, "", _TOP_LEVEL)
@@ -302,13 +339,15 @@ def parse_spec(data: dict, source: str) -> Spec:
         raise dist_r.error("correlation_time", f"must be a whole multiple of simulation.step ({sim.step:g} s), "
                                                f"got {dist.correlation_time:g} s")
 
-    ev_r = _Reader(source, data.get("evaluation", {}), "evaluation", {"window", "t_skip", "confirm_time", "tail",
-                                                                        "threshold_margin"})
+    ev_r = _Reader(source, data.get("evaluation", {}), "evaluation",
+                   {"window", "t_skip", "confirm_time", "tail", "threshold_margin", "threshold_rule",
+                    "false_alarm_rate", "false_alarm_period", "false_alarm_confidence"})
     ev = Evaluation(window=ev_r.number("window", 1.0, positive=True),
                     t_skip=ev_r.number("t_skip", 5.0, nonnegative=True),
                     confirm_time=ev_r.number("confirm_time", 0.2, positive=True),
                     tail=ev_r.number("tail", 5.0, nonnegative=True),
-                    threshold_margin=ev_r.number("threshold_margin", 1.2, positive=True))
+                    threshold_margin=ev_r.number("threshold_margin", 1.2, positive=True),
+                    **_false_alarm_target(ev_r))
     for key in ("window", "confirm_time"):
         ratio = getattr(ev, key) / sim.step
         if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
@@ -411,13 +450,23 @@ def _parse_fault(source: str, table, k: int, ids: set[int], stop_time: float) ->
     return Fault(agent, kind, amp, start, stop)
 
 
+def _evaluation_dict(ev: Evaluation) -> dict:
+    """The [evaluation] fields a file would state: those of the other rule are left out."""
+    out = {k: v for k, v in vars(ev).items() if v is not None}
+    if ev.threshold_rule == "margin":
+        out.pop("false_alarm_confidence")
+    else:
+        out.pop("threshold_margin")
+    return out
+
+
 def spec_to_dict(spec: Spec) -> dict:
     """The TOML-shaped dict of ``spec`` (``parse_spec`` reads it back to an equal spec)."""
     return {
         "name": spec.name,
         "simulation": vars(spec.simulation).copy(),
         "disturbance": vars(spec.disturbance).copy(),
-        "evaluation": vars(spec.evaluation).copy(),
+        "evaluation": _evaluation_dict(spec.evaluation),
         "design": vars(spec.design).copy(),
         "agents": [{"id": a.id, "neighbors": list(a.neighbors),
                     **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")}}

@@ -4,14 +4,16 @@
 
     from masfdi import workflow
     report = workflow.run_scenario(workflow.load_spec(None), "actuator", "out", seeds=5)
-    report["episodes"][0]["decisions"]
+    report["episodes"][0]["isolated"]
 
 Threshold calibration and the false-alarm rate use fault-free co-simulations
 that differ only in the noise seed: seeds ``1000*seed + 1 .. 1000*seed + K``
-calibrate (J_th,i = margin * sup over them of max_m J_r_i[m](t), t >= t_skip,
-margin = ``evaluation.threshold_margin``, 1.2 by default because a handful of
-runs under-estimates a sup: over 30 fault-free runs of the paper network the
-largest per-run sup was up to 1.15 times the largest of the first five) and seeds
+calibrate (the per-run maxima of max_m J_r_i[m](t), t >= t_skip, go to
+masfdi.thresholds: by default J_th,i = margin * their largest, margin =
+``evaluation.threshold_margin``, 1.2 because a handful of runs under-estimates
+a sup: over 30 fault-free runs of the paper network the largest per-run sup was
+up to 1.15 times the largest of the first five; with a false-alarm target, a
+rule that meets it) and seeds
 ``1000*seed + K + 1 .. 1000*seed + 2K`` measure the false-alarm rate. Those
 runs are made with the flags disabled (J_th = inf); a flag is exactly
 ``J > J_th`` once t >= t_skip, so the validation flags are recomputed from the
@@ -32,7 +34,8 @@ from typing import Callable
 import numpy as np
 
 from .design import Design, design_network, load_design, save_design
-from .isolation import Evaluation, calibrate, evaluate
+from . import thresholds as th
+from .isolation import ISOLATION_RULE, Evaluation, evaluate, run_maxima
 from .results import Results
 from .spec import SCENARIOS, Spec, SpecError, load_spec
 
@@ -113,36 +116,104 @@ def false_alarms(runs, design: Design, thresholds: dict[int, float]) -> tuple[fl
     return sum(per_agent.values()) / (len(runs) * len(design.agents)), per_agent
 
 
-def report_dict(design: Design, thresholds: dict[int, float], sups: dict[int, float], fa_rate: float,
+def run_length(spec: Spec) -> float:
+    """Seconds of a run in which false alarms count: stop_time - t_skip."""
+    return spec.simulation.stop_time - spec.evaluation.t_skip
+
+
+def per_run_target(spec: Spec) -> float | None:
+    ev = spec.evaluation
+    if ev.false_alarm_rate is None:
+        return None
+    return th.per_run_rate(ev.false_alarm_rate, run_length(spec), ev.period(spec.simulation.stop_time))
+
+
+def runs_required(spec: Spec) -> int:
+    """Calibration runs the spec's threshold rule needs (1 for the margin rule)."""
+    p_run = per_run_target(spec)
+    if p_run is None:
+        return 1
+    return th.runs_required(spec.evaluation.threshold_rule, p_run, spec.evaluation.false_alarm_confidence)
+
+
+def choose_thresholds(spec: Spec, maxima: dict[int, np.ndarray]) -> dict[int, th.Choice]:
+    """Each agent's J_th from its per-run maxima, by the spec's rule (masfdi.thresholds)."""
+    ev = spec.evaluation
+    return {i: th.choose(m, ev.threshold_rule, margin=ev.threshold_margin, p_run=per_run_target(spec),
+                         confidence=ev.false_alarm_confidence) for i, m in maxima.items()}
+
+
+def _rate_entry(spec: Spec, choice: th.Choice, fa_runs: int, n_val: int) -> dict:
+    ev = spec.evaluation
+    T, period = run_length(spec), ev.period(spec.simulation.stop_time)
+    lo, hi = th.clopper_pearson(fa_runs, n_val, ev.false_alarm_confidence) if n_val else (None, None)
+    out = {"threshold": choice.threshold, "rule": choice.rule, "model": choice.model,
+           "predicted_per_run": choice.predicted,
+           "predicted_interval_per_run": list(choice.interval) if choice.interval else None,
+           "validation_runs": n_val, "validation_runs_with_alarm": fa_runs,
+           "measured_per_run": fa_runs / n_val if n_val else None,
+           "measured_interval_per_run": [lo, hi] if n_val else None}
+    if period != T and choice.interval:
+        out["predicted_per_period"] = th.per_period_rate(choice.predicted, T, period)
+        out["predicted_interval_per_period"] = [th.per_period_rate(x, T, period) for x in choice.interval]
+    return out
+
+
+def report_dict(design: Design, choices: dict[int, th.Choice], maxima: dict[int, np.ndarray], fa_rate: float,
                 fa_per_agent: dict[int, int],
                 evaluation: Evaluation, seeds: tuple[list[int], list[int]], engine: str) -> dict:
     spec = design.spec
+    ev = spec.evaluation
     episodes = []
     for ep in evaluation.episodes:
+        def per_agent(key):
+            return {str(i): getattr(a, key) for i, a in ep.agents.items()}
         episodes.append({
             "fault_agent": ep.fault.agent, "kind": ep.fault.kind, "start": ep.fault.start, "stop": ep.fault.stop,
             "patterns": {str(i): p for i, p in ep.patterns.items()},
             "paper_patterns": {str(i): p for i, p in ep.expected.items()},
             "differences_from_paper": ep.differences,
-            "decisions": {str(i): d for i, d in ep.decisions.items()},
-            "detection_delay": {str(i): d for i, d in ep.detection_delay.items()},
-            "isolation_delay": {str(i): d for i, d in ep.isolation_delay.items()},
-            "wrong_decision_time": {str(i): d for i, d in ep.wrong_decision_time.items()},
+            "isolated": per_agent("isolated"),
+            "named_faulty_share": per_agent("named_faulty"),
+            "named_nobody_share": per_agent("named_nobody"),
+            "named_other_share": per_agent("named_other"),
+            "share_after_isolation": per_agent("share_after_isolation"),
+            "detection_delay": per_agent("detection_delay"),
+            "isolation_delay": per_agent("isolation_delay"),
+            "most_named": per_agent("most_named"),
         })
+    missed = evaluation.not_isolated()
+    n_val = len(seeds[1])
+    target = None
+    if ev.false_alarm_rate is not None:
+        target = {"rate": ev.false_alarm_rate, "period": ev.period(spec.simulation.stop_time),
+                  "confidence": ev.false_alarm_confidence, "per_run": per_run_target(spec),
+                  "run_length": run_length(spec),
+                  "runs_needed_order_statistic": th.runs_needed(per_run_target(spec), ev.false_alarm_confidence)}
     return {
         "scenario": spec.scenario,
         "engine": engine,
-        "thresholds": {str(i): thresholds[i] for i in spec.ids},
+        "thresholds": {str(i): choices[i].threshold for i in spec.ids},
         "false_alarm_rate": fa_rate,
         "false_alarm_runs": {str(i): n for i, n in fa_per_agent.items()},
-        "calibration": {"seeds": seeds[0], "validation_seeds": seeds[1], "t_skip": spec.evaluation.t_skip,
-                        "sup_J": {str(i): sups[i] for i in spec.ids},
-                        "threshold_margin": spec.evaluation.threshold_margin,
-                        "window": spec.evaluation.window, "fault_run_seed": spec.simulation.seed},
+        "false_alarm_target": target,
+        "threshold_calibration": {str(i): _rate_entry(spec, choices[i], fa_per_agent[i], n_val) for i in spec.ids},
+        "calibration": {"seeds": seeds[0], "validation_seeds": seeds[1], "t_skip": ev.t_skip,
+                        "sup_J": {str(i): float(maxima[i].max()) for i in spec.ids},
+                        "run_maxima": {str(i): maxima[i].tolist() for i in spec.ids},
+                        "threshold_rule": ev.threshold_rule,
+                        "threshold_margin": ev.threshold_margin if ev.threshold_rule == "margin" else None,
+                        "window": ev.window, "fault_run_seed": spec.simulation.seed},
+        "isolation_rule": ISOLATION_RULE,
+        "all_isolated": not missed,
+        "not_isolated": [{"fault_agent": ep.fault.agent, "start": ep.fault.start, "agent": i,
+                          "named_nobody_share": ep.agents[i].named_nobody,
+                          "named_other_share": ep.agents[i].named_other,
+                          "named_faulty_share": ep.agents[i].named_faulty} for ep, i in missed],
         "episodes": episodes,
-        "outside_episodes": {"tail": spec.evaluation.tail,
-                             "alarm_time": {str(i): v for i, v in evaluation.outside_alarm_time.items()},
-                             "decision_time": {str(i): v for i, v in evaluation.outside_decision_time.items()}},
+        "outside_episodes": {"tail": ev.tail,
+                             "false_alarm_time": {str(i): v for i, v in evaluation.false_alarm_time.items()},
+                             "wrong_naming_time": {str(i): v for i, v in evaluation.wrong_naming_time.items()}},
     }
 
 
@@ -184,6 +255,13 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
         raise SpecError(spec.source, "engine", f"unknown engine {engine!r}; expected one of {', '.join(ENGINES)}")
     if seeds < 1:
         raise SpecError(spec.source, "seeds", f"need at least one calibration seed, got {seeds}")
+    required = runs_required(spec)
+    if seeds < required:
+        ev = spec.evaluation
+        raise SpecError(spec.source, "evaluation.false_alarm_rate",
+                        f"threshold_rule {ev.threshold_rule!r} needs at least {required} calibration runs for "
+                        f"{ev.false_alarm_rate:g} per {ev.period(spec.simulation.stop_time):g} s at confidence "
+                        f"{ev.false_alarm_confidence:g}; got {seeds} (use --seeds {required})")
     out_dir = Path(out_dir)
     say = log or (lambda _msg: None)
     design, network_dir = prepare(spec, scenario, out_dir)
@@ -194,9 +272,9 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
                            progress=(lambda n, total: progress(f"{scenario}: calibration", n / total))
                            if progress else None)
     models = [a.model for a in design.agents]
-    sups = calibrate(runs[:seeds], models, design.spec.evaluation.t_skip)
-    margin = design.spec.evaluation.threshold_margin
-    thresholds = {i: margin * v for i, v in sups.items()}
+    maxima = run_maxima(runs[:seeds], models, design.spec.evaluation.t_skip)
+    choices = choose_thresholds(design.spec, maxima)
+    thresholds = {i: c.threshold for i, c in choices.items()}
     fa_rate, fa_per_agent = false_alarms(runs[seeds:], design, thresholds)
 
     params = run_parameters(design, seed=design.spec.simulation.seed, thresholds=thresholds)
@@ -207,7 +285,7 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
     from build_fmus.ssp import export_ssp
     export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
-    report = report_dict(design, thresholds, sups, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
+    report = report_dict(design, choices, maxima, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
     write_json(out_dir / "report.json", report)
     if plots:
         from .plots import plot_all
@@ -244,4 +322,4 @@ def read_report(path: str | Path) -> dict | list:
 
 
 __all__ = ["load_spec", "design_network", "prepare", "run_scenario", "read_report", "calibration_seeds",
-           "run_parameters", "fault_free_runs", "false_alarms"]
+           "run_parameters", "fault_free_runs", "false_alarms", "choose_thresholds", "runs_required"]

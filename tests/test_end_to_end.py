@@ -24,7 +24,8 @@ def check_acceptance(report: dict):
     assert [(e["fault_agent"], e["start"], e["stop"]) for e in report["episodes"]] == [
         (1, 10.0, 20.0), (4, 30.0, 40.0), (3, 60.0, 70.0)]
     for ep in report["episodes"]:
-        assert ep["decisions"] == {str(i): ep["fault_agent"] for i in (1, 2, 3, 4)}, ep
+        assert ep["isolated"] == {str(i): True for i in (1, 2, 3, 4)}, ep
+        assert all(v >= 0.9 for v in ep["share_after_isolation"].values()), ep
         for i, pattern in ep["patterns"].items():
             blocks = [int(any(b)) for b in pattern]
             paper = [int(any(b)) for b in ep["paper_patterns"][i]]
@@ -38,7 +39,7 @@ def check_acceptance(report: dict):
                   for b, j in enumerate(default_spec().agent(int(i)).neighbors)
                   for k in range(2) if p[b][k] != ep["paper_patterns"][i][b][k]}
         assert listed == unlike and all(d["reason"] for d in ep["differences_from_paper"])
-    assert all(v == 0.0 for v in report["outside_episodes"]["decision_time"].values())
+    assert all(v == 0.0 for v in report["outside_episodes"]["wrong_naming_time"].values())
 
 
 def test_sensor_scenario_through_the_api(tmp_path):
