@@ -67,7 +67,11 @@ def main(argv=None) -> int:
     p.add_argument("--confidence", type=float, default=0.9)
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--scenarios", nargs="+", default=["actuator", "sensor"])
+    p.add_argument("--rules", nargs="+", default=["gumbel", "gev", "order-statistic", "margin"])
+    p.add_argument("--cache", type=Path, default=None,
+                   help="an .npz of the runs' maxima: read if it exists (same arguments), else written")
     args = p.parse_args(argv)
+    cache = dict(np.load(args.cache)) if args.cache and args.cache.exists() else {}
 
     rows = []
     started = time.monotonic()
@@ -78,11 +82,20 @@ def main(argv=None) -> int:
         cal = [50_000 + k for k in range(1, args.calibration + 1)]
         val = [60_000 + k for k in range(1, args.validation + 1)]
         t0 = time.monotonic()
-        m_cal = maxima_over(design, cal, args.stop_time, args.workers)
-        m_val = maxima_over(design, val, args.stop_time, args.workers)
+        key = f"{scenario}_{args.stop_time:g}_{args.calibration}_{args.validation}"
+        if f"{key}_cal" in cache:
+            m_cal = {i + 1: row for i, row in enumerate(cache[f"{key}_cal"])}
+            m_val = {i + 1: row for i, row in enumerate(cache[f"{key}_val"])}
+        else:
+            m_cal = maxima_over(design, cal, args.stop_time, args.workers)
+            m_val = maxima_over(design, val, args.stop_time, args.workers)
+            cache[f"{key}_cal"] = np.array([m_cal[i] for i in sorted(m_cal)])
+            cache[f"{key}_val"] = np.array([m_val[i] for i in sorted(m_val)])
+            if args.cache:
+                np.savez(args.cache, **cache)
         sim_time = time.monotonic() - t0
         run_len = args.stop_time - spec.evaluation.t_skip
-        for rule in ("gumbel", "order-statistic", "margin"):
+        for rule in args.rules:
             ev = replace(spec.evaluation, threshold_rule=rule,
                          false_alarm_rate=None if rule == "margin" else args.rate,
                          false_alarm_period=None if rule == "margin" else args.period,
@@ -101,7 +114,8 @@ def main(argv=None) -> int:
                 n = m_val[i].size
                 lo, hi = th.clopper_pearson(k, n, args.confidence)
                 inside = None if c.interval is None else c.interval[0] <= k / n <= c.interval[1]
-                rows.append((scenario, rule, len(next(iter(used.values()))), i, c, k, n, (lo, hi), inside,
+                overlap = None if c.interval is None else lo <= c.interval[1] and c.interval[0] <= hi
+                rows.append((scenario, rule, len(next(iter(used.values()))), i, c, k, n, (lo, hi), inside, overlap,
                              None if target is None else k / n <= target))
         print(f"[{scenario}] {args.calibration + args.validation} runs of {args.stop_time:g} s in {sim_time:.0f} s",
               file=sys.stderr)
@@ -112,15 +126,18 @@ def main(argv=None) -> int:
           f"order-statistic bound needs {th.runs_needed(target_run, args.confidence)} runs; "
           f"{args.validation} validation runs per scenario; {time.monotonic() - started:.0f} s in all\n")
     print("| scenario | rule | K | agent | J_th | model | predicted per run [interval] | measured | "
-          "Clopper-Pearson | inside predicted | <= target |")
-    print("|---|---|---:|---:|---:|---|---|---:|---|---|---|")
-    for sc, rule, K, i, c, k, n, (lo, hi), inside, ok in rows:
+          "Clopper-Pearson | measured inside predicted | intervals overlap | <= target |")
+    print("|---|---|---:|---:|---:|---|---|---:|---|---|---|---|")
+    for sc, rule, K, i, c, k, n, (lo, hi), inside, overlap, ok in rows:
         model = c.model or {}
         desc = (f"Gumbel({model['loc']:.4g}, {model['scale']:.3g})" if model.get("distribution") == "gumbel_r"
+                else f"GEV(c={model['shape']:.2f}, {model['loc']:.4g}, {model['scale']:.3g})"
+                if model.get("distribution") == "genextreme"
                 else f"order {model['order']} of {model['runs']}" if "order" in model else "-")
         pred = f"{c.predicted:.3g} [{c.interval[0]:.3g}, {c.interval[1]:.3g}]" if c.interval else "-"
         print(f"| {sc} | {rule} | {K} | {i} | {c.threshold:.4g} | {desc} | {pred} | {k}/{n} = {k / n:.3f} | "
-              f"[{lo:.3f}, {hi:.3f}] | {'-' if inside is None else 'yes' if inside else 'NO'} | {'-' if ok is None else 'yes' if ok else 'NO'} |")
+              f"[{lo:.3f}, {hi:.3f}] | {'-' if inside is None else 'yes' if inside else 'NO'} | "
+              f"{'-' if overlap is None else 'yes' if overlap else 'NO'} | {'-' if ok is None else 'yes' if ok else 'NO'} |")
     return 0
 
 

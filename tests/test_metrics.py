@@ -135,3 +135,38 @@ def test_summary_of_a_fully_isolated_run(paper_design, capsys):
     _print_summary(report_dict(design, choices, maxima, 0.0, {i: 0 for i in maxima}, ev, ([1], [2]), "hand"))
     out = capsys.readouterr().out
     assert "isolated: 12 of 12 (agent, episode) pairs" in out and "NOT" not in out
+
+
+def test_report_and_summary_with_a_false_alarm_target(paper_design, capsys):
+    from dataclasses import replace
+    design = paper_design("sensor")
+    spec = design.spec
+    spec = replace(spec, evaluation=replace(spec.evaluation, threshold_rule="gumbel", false_alarm_rate=0.01,
+                                            false_alarm_period=3600.0, false_alarm_confidence=0.9))
+    design = replace(design, spec=spec)
+    res = _hand_results(design, lambda agent, t: np.zeros(t.size))
+    models = [a.model for a in design.agents]
+    ev = evaluate(res, spec, models, {a.model.agent: a.L for a in design.agents},
+                  {a.model.agent: 1.0 for a in design.agents})
+    rng = np.random.default_rng(0)
+    maxima = {a.model.agent: 0.1 + 0.01 * rng.gumbel(size=12) for a in design.agents}
+    from masfdi.workflow import choose_thresholds
+    choices = choose_thresholds(spec, maxima)
+    report = report_dict(design, choices, maxima, 0.25, {1: 1, 2: 0, 3: 0, 4: 0}, ev, (list(range(12)), [0, 1, 2, 3]),
+                         "hand")
+    p_run = th.per_run_rate(0.01, 75.0, 3600.0)
+    assert report["false_alarm_target"] == {"rate": 0.01, "period": 3600.0, "confidence": 0.9, "per_run": p_run,
+                                            "run_length": 75.0,
+                                            "runs_needed_order_statistic": th.runs_needed(p_run, 0.9)}
+    one = report["threshold_calibration"]["1"]
+    assert one["rule"] == "gumbel" and one["threshold"] == report["thresholds"]["1"] > maxima[1].max() * 0.9
+    assert one["predicted_interval_per_run"][1] == pytest.approx(p_run, rel=1e-6)
+    assert one["predicted_interval_per_period"][1] == pytest.approx(0.01, rel=1e-5)
+    assert (one["validation_runs_with_alarm"], one["validation_runs"], one["measured_per_run"]) == (1, 4, 0.25)
+    assert one["measured_interval_per_run"] == pytest.approx(list(th.clopper_pearson(1, 4, 0.9)))
+    assert report["calibration"]["threshold_margin"] is None and report["calibration"]["threshold_rule"] == "gumbel"
+    _print_summary(report)
+    out = capsys.readouterr().out
+    assert "false-alarm target: 0.01 per agent per 3600 s at confidence 0.9" in out
+    assert f"order-statistic bound needs {th.runs_needed(p_run, 0.9)} runs" in out
+    assert "1 of 4 [" in out
