@@ -144,7 +144,10 @@ def bootstrap_models(model: dict, size: int, *, draws: int | None = None, seed: 
 
 def predicted_rate(model: dict, boot: list[dict], threshold: float, confidence: float) -> tuple[float, tuple]:
     """Point estimate of P(M > threshold) and its (1 - confidence, confidence) bootstrap quantile interval."""
-    p = np.array([exceedance(b, threshold) for b in boot], dtype=float)
+    if all(b["distribution"] == "gumbel_r" for b in boot):  # one vectorised call instead of one per refit
+        p = stats.gumbel_r.sf(threshold, np.array([b["loc"] for b in boot]), np.array([b["scale"] for b in boot]))
+    else:
+        p = np.array([exceedance(b, threshold) for b in boot], dtype=float)
     return float(exceedance(model, threshold)), (float(np.quantile(p, 1.0 - confidence)),
                                                  float(np.quantile(p, confidence)))
 
