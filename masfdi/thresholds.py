@@ -110,13 +110,19 @@ def fit(maxima: np.ndarray, family: str = "gumbel") -> dict:
     """Maximum-likelihood fit of the maxima: {"distribution", "loc", "scale"[, "shape"]} (scipy's conventions;
     GEV shape c > 0 is a bounded upper tail)."""
     m = _maxima(maxima, 3)
+    if family not in ("gumbel", "gev"):
+        raise ValueError(f"unknown family {family!r}; expected 'gumbel' or 'gev'")
+    # Fit standardised maxima: scipy's optimiser starts from loc 0, scale 1 and, on maxima of
+    # order 0.01, stops at GEV fits less likely than the Gumbel one it contains.
+    mu, sd = float(m.mean()), float(m.std()) or 1.0
+    z = (m - mu) / sd
+    g_loc, g_scale = stats.gumbel_r.fit(z)
     if family == "gumbel":
-        loc, scale = stats.gumbel_r.fit(m)
-        return {"distribution": "gumbel_r", "loc": float(loc), "scale": float(scale)}
-    if family == "gev":
-        c, loc, scale = stats.genextreme.fit(m)
-        return {"distribution": "genextreme", "shape": float(c), "loc": float(loc), "scale": float(scale)}
-    raise ValueError(f"unknown family {family!r}; expected 'gumbel' or 'gev'")
+        return {"distribution": "gumbel_r", "loc": mu + sd * float(g_loc), "scale": sd * float(g_scale)}
+    c, loc, scale = stats.genextreme.fit(z, 0.0, loc=g_loc, scale=g_scale)
+    if stats.genextreme.logpdf(z, c, loc, scale).sum() < stats.gumbel_r.logpdf(z, g_loc, g_scale).sum():
+        c, loc, scale = 0.0, g_loc, g_scale  # the Gumbel fit is a GEV fit, and a likelier one
+    return {"distribution": "genextreme", "shape": float(c), "loc": mu + sd * float(loc), "scale": sd * float(scale)}
 
 
 def exceedance(model: dict, threshold: float | np.ndarray) -> np.ndarray:

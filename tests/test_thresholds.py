@@ -21,6 +21,17 @@ def test_gumbel_fit_recovers_the_parameters():
     assert abs(gev["shape"]) < 0.1 and gev["loc"] == pytest.approx(2.0, abs=0.05)
 
 
+def test_gev_fit_of_small_maxima_is_at_least_as_likely_as_the_gumbel_fit():
+    # Maxima of order 0.01, like J's: scipy's optimiser left alone stopped at shape -0.77 here.
+    rng = np.random.default_rng(11)
+    sample = stats.gumbel_r.rvs(loc=0.009, scale=0.0009, size=50, random_state=rng)
+    gev, gum = th.fit(sample, "gev"), th.fit(sample)
+    ll_gev = stats.genextreme.logpdf(sample, gev["shape"], gev["loc"], gev["scale"]).sum()
+    ll_gum = stats.gumbel_r.logpdf(sample, gum["loc"], gum["scale"]).sum()
+    assert ll_gev >= ll_gum - 1e-9 and abs(gev["shape"]) < 0.3
+    assert (gum["loc"], gum["scale"]) == pytest.approx(stats.gumbel_r.fit(sample), rel=1e-3)
+
+
 def test_threshold_for_a_requested_rate_against_a_direct_quantile():
     rng = np.random.default_rng(3)
     maxima = stats.gumbel_r.rvs(loc=1.0, scale=0.2, size=400, random_state=rng)
