@@ -272,7 +272,7 @@ def test_cli_export_of_a_spec_calibrates_thresholds_that_the_fmus_carry(tmp_path
     assert stored == pytest.approx(1.2 * sup, rel=1e-12)
     ref = _read(d / "agent2_observer_ref.csv")
     assert max(ref["J[1]"].max(), ref["J[2]"].max()) > stored  # it alarms on f1
-    assert "first flag at 10.0" in printed and "names nobody" in printed  # one neighbour each: ambiguous
+    assert re.search(r"first flag at 10\.\d+ s, names nobody", printed)  # f1 at 10 s; one neighbour: ambiguous
     assert sorted(p.name for p in d.parent.iterdir()) == ["agent2_observer", "agent2_plant", "agent2_stimulus"]
     assert (out / "ssp" / "masfdi" / __version__ / "network" / "network.ssp").is_file()
 
