@@ -34,7 +34,7 @@ from typing import Callable
 
 import numpy as np
 from fmpy import extract, read_model_description
-from fmpy.fmi1 import FMICallException, calloc, free
+from fmpy.fmi1 import FMICallException, calloc, free, printLogMessage
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
 from fmpy.logging import addLoggerProxy
@@ -141,29 +141,51 @@ class _Instance:
 
 
 class _LogRouter:
-    """The FMI logger of one run: each message goes to the instance that logged it.
+    """The FMI logger: each message goes to the run's record of the instance that logged it.
 
-    fmpy's native logger proxy is one per process (every ``addLoggerProxy`` replaces the Python
-    function behind it), so all instances share one callback, which routes by instance name.
+    fmpy's native logger proxy is one per process: every ``addLoggerProxy`` replaces the Python
+    function behind it, also for fmpy's own default callbacks, and an FMU that logs after that
+    function has been garbage-collected jumps into freed memory. So there is exactly one router per
+    process, created on first use and never freed; runs register their instances with it, and a
+    message of an instance no run has registered (an FMU simulated by fmpy itself, later in the same
+    process) goes to fmpy's own printer, as it would without masfdi.
     """
+
+    _process_router = None
+
+    @classmethod
+    def get(cls) -> "_LogRouter":
+        if cls._process_router is None:
+            cls._process_router = cls()
+        return cls._process_router
 
     def __init__(self):
         self.by_instance: dict[str, deque[str]] = {}
 
         def log(component, instance, status, category, message):
             name = instance.decode("utf-8", "replace") if instance else ""
+            record = self.by_instance.get(name)
+            if record is None:
+                printLogMessage(component, instance, status, category, message)
+                return
             text = message.decode("utf-8", "replace") if message else ""
-            self.register(name).append(f"[{STATUS[status] if 0 <= status < 6 else status}] {text}")
+            record.append(f"[{STATUS[status] if 0 <= status < 6 else status}] {text}")
 
         self.callbacks = fmi2CallbackFunctions()
         self.callbacks.logger = fmi2CallbackLoggerTYPE(log)
         self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
         addLoggerProxy(byref(self.callbacks))
-        self._log = log  # keep the Python callback alive as long as an FMU may call it
+        self._log = log  # the Python function the proxy calls: alive as long as the process
 
     def register(self, name: str) -> deque[str]:
-        return self.by_instance.setdefault(name, deque(maxlen=20))
+        """A fresh record for instance ``name`` of the run that starts now."""
+        self.by_instance[name] = deque(maxlen=20)
+        return self.by_instance[name]
+
+    def release(self, names) -> None:
+        for name in names:
+            self.by_instance.pop(name, None)
 
 
 @contextmanager
@@ -293,7 +315,7 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
 def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: dict, record_every: int,
          csv_path, progress, interrupt: dict, record: list[str] | None = None) -> Results:
     workdir = Path(tempfile.mkdtemp(prefix="masfdi_run_"))
-    log = _LogRouter()
+    log = _LogRouter.get()
     instances: list[_Instance] = []
     recorder: _Recorder | None = None
     current: _Instance | None = None
@@ -427,4 +449,5 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
                 inst.fmu.fmi2FreeInstance(inst.fmu.component)
             except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly; the run is over anyway
                 pass
+        log.release(inst.name for inst in instances)
         shutil.rmtree(workdir, ignore_errors=True)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import shutil
 import subprocess
+import sys
 import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
@@ -191,7 +192,9 @@ def test_model_description_has_the_pythonfmu_variables(built_network, native_net
 def test_every_native_fmu_validates_and_runs_alone(native_network, scenario):
     for fmu in sorted(native_network(scenario).glob("*.fmu")):
         assert validate_fmu(str(fmu)) == [], fmu.name
-        result = simulate_fmu(str(fmu))
+        ex = fmpy.read_model_description(str(fmu)).defaultExperiment
+        # fmpy coarsens the output interval, and with it the step, beyond 1000 points unless told
+        result = simulate_fmu(str(fmu), output_interval=float(ex.stepSize))
         assert len(result) > 100 and np.all(np.isfinite(result[list(result.dtype.names)[1]])), fmu.name
 
 
@@ -423,3 +426,21 @@ def test_sources_build_a_working_binary_on_their_own(native_network, tmp_path):
     assert np.ptp(shipped["J[1]"]) > 0
     np.testing.assert_array_equal(rebuilt["J[1]"], shipped["J[1]"])
     np.testing.assert_array_equal(rebuilt["xhat[1]"], shipped["xhat[1]"])
+
+
+def test_fmus_simulated_by_fmpy_after_a_run_log_safely(native_network):
+    # fmpy's logger proxy is process-wide: after a masfdi run, an FMU that fmpy simulates on its own and
+    # that logs (a native FMU logs whatever loggingOn, here a refused step) must reach fmpy's printer,
+    # not the run's freed callback (which crashed the process with an illegal instruction).
+    net = native_network("actuator")
+    code = (f"import os\nfrom masfdi.orchestrator.master import run_network\n"
+            f"run_network({str(net)!r}, stop_time=0.05)\n"
+            "from fmpy import simulate_fmu\n"
+            "try:\n"
+            f"    simulate_fmu({str(net / 'agent1_plant.fmu')!r}, stop_time=1.0, output_interval=0.03)\n"
+            "except Exception as exc:\n"
+            "    print('refused:', exc, flush=True)\n"
+            "os._exit(0)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "refused:" in proc.stdout and "built for the communication step 0.01 s" in proc.stdout, proc.stdout

@@ -147,3 +147,4 @@ def test_an_fmus_own_words_reach_the_error_of_the_instance_that_failed(built_net
     assert e.instance == "agent1_plant" and e.function == "fmi2DoStep" and e.time == 0.0
     assert any("agent1_plant" in m and "negative" in m.lower() for m in e.messages), e.messages
     assert "it said:" in str(e)
+
