@@ -155,8 +155,11 @@ class _LogRouter:
 
     @classmethod
     def get(cls) -> "_LogRouter":
+        """The process's router, (re)installed behind fmpy's proxy: any other ``addLoggerProxy``
+        since the last run (fmpy's ``simulate_fmu`` with a logger makes one) has replaced it."""
         if cls._process_router is None:
             cls._process_router = cls()
+        cls._process_router._install()
         return cls._process_router
 
     def __init__(self):
@@ -171,12 +174,16 @@ class _LogRouter:
             text = message.decode("utf-8", "replace") if message else ""
             record.append(f"[{STATUS[status] if 0 <= status < 6 else status}] {text}")
 
+        # The C function the proxy calls: alive as long as the process, like the proxy's pointer to it.
+        self._function = fmi2CallbackLoggerTYPE(log)
         self.callbacks = fmi2CallbackFunctions()
-        self.callbacks.logger = fmi2CallbackLoggerTYPE(log)
         self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+
+    def _install(self) -> None:
+        # addLoggerProxy keeps callbacks.logger as its target and puts the proxy in its place.
+        self.callbacks.logger = self._function
         addLoggerProxy(byref(self.callbacks))
-        self._log = log  # the Python function the proxy calls: alive as long as the process
 
     def register(self, name: str) -> deque[str]:
         """A fresh record for instance ``name`` of the run that starts now."""
