@@ -25,8 +25,6 @@ import csv
 import io
 import json
 import os
-import signal
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Callable
 
@@ -36,6 +34,7 @@ from .build_fmus.builder import build_network
 from .build_fmus.ssp import export_ssp
 from .design import Design, design_network, load_design, save_design
 from .errors import SpecError
+from .executor import Executor, run_jobs
 from .files import atomic_write, write_json
 from .isolation import Evaluation, calibrate, evaluate
 from .network import NO_THRESHOLD, component_name
@@ -82,29 +81,14 @@ def _fault_free_job(args):
 
 
 def fault_free_runs(design: Design, network_dir: Path, seeds: list[int], *, engine: str = "fmpy",
-                    workers: int | None = None, progress: Callable[[int, int], None] | None = None) -> list:
-    """Fault-free co-simulations, one per seed, in parallel processes (results in seed order)."""
+                    workers: int | None = None, progress: Callable[[int, int], None] | None = None,
+                    executor: Executor | None = None) -> list:
+    """Fault-free co-simulations, one per seed, through ``executor`` (default: a local cluster of
+    ``workers`` processes, as many as cores and runs); results in seed order."""
     jobs = [(engine, str(network_dir), run_parameters(design, seed=s, thresholds=None, faults=False)) for s in seeds]
     workers = workers or min(len(jobs), os.cpu_count() or 1)
-    out = []
-    if workers <= 1:
-        for n, job in enumerate(jobs):
-            out.append(Results(*_fault_free_job(job)))
-            if progress:
-                progress(n + 1, len(jobs))
-        return out
-    # Workers ignore Ctrl-C (it would land inside an FMU's Python code, see orchestrator.master);
-    # the main process takes it, drops the queued runs and lets the running ones finish.
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=signal.signal,
-                               initargs=(signal.SIGINT, signal.SIG_IGN))
-    try:
-        for n, result in enumerate(pool.map(_fault_free_job, jobs)):
-            out.append(Results(*result))
-            if progress:
-                progress(n + 1, len(jobs))
-    finally:
-        pool.shutdown(cancel_futures=True)
-    return out
+    done = run_jobs(_fault_free_job, jobs, executor=executor, workers=workers, progress=progress, name="calibration")
+    return [Results(*r) for r in done]
 
 
 def false_alarms(runs, design: Design, thresholds: dict[int, float]) -> tuple[float, dict[int, int]]:

@@ -1,0 +1,153 @@
+"""One way to run many independent jobs: in this process, on a local Dask cluster, or on a remote one.
+
+``Executor(workers=1)`` runs the jobs in a plain loop in this process (no Dask at all);
+``Executor(workers=N)`` starts a Dask ``LocalCluster`` of N single-threaded worker
+processes (``processes=True``, each behind a nanny that restarts it if it dies);
+``Executor(scheduler="tcp://host:8786")`` connects to an existing Dask scheduler.
+``map`` returns the results in job order whatever order they finish in, and hands each
+one to ``on_result`` as soon as it arrives (campaigns write it to disk there).
+
+Why it is safe with the masfdi FMUs:
+
+* A worker runs its tasks in a thread of its own, never in the process's main thread,
+  and Python delivers signals (Ctrl-C) to the main thread only: a KeyboardInterrupt can
+  never be raised inside a pythonfmu slave's Python code, which would be fatal to the
+  worker's heap (see orchestrator.master).
+* A worker process that dies (killed, crashed in native code) is restarted by its nanny
+  and the scheduler gives its unfinished task to another worker, up to
+  ``distributed.scheduler.allowed-failures`` times (default 3) before the task fails
+  with ``KilledWorker``. Jobs must therefore be pure functions of their arguments:
+  a re-run gives the same result.
+* Worker processes of a LocalCluster watch a pipe from this process and exit at once
+  when it goes away, so they die with the parent even if it is killed.
+* On Ctrl-C in this process, ``map`` cancels the jobs not yet finished and the cluster
+  is closed; what ``on_result`` already received stays received.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import time
+from typing import Any, Callable, Iterable, Sequence
+
+Progress = Callable[[int, int], None]
+
+
+class Executor:
+    """Runs ``fn(job)`` for many jobs; a context manager (the cluster lives until ``close``).
+
+    workers
+        1: a plain loop in this process. N > 1: a LocalCluster of N worker processes.
+        None: as many as this machine has cores (a remote scheduler decides for itself).
+    scheduler
+        Address of an existing Dask scheduler (``tcp://host:8786``); ``workers`` is then
+        ignored. The jobs' files (FMUs) must be reachable at the same paths on its workers.
+    """
+
+    def __init__(self, workers: int | None = None, scheduler: str | None = None):
+        if workers is not None and workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.scheduler = scheduler
+        self.workers = workers if workers is not None else (os.cpu_count() or 1)
+        self._client = None
+        self._cluster = None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    @property
+    def serial(self) -> bool:
+        return self.scheduler is None and self.workers <= 1
+
+    @property
+    def client(self):
+        """The Dask client, started on first use (None for the in-process loop)."""
+        if self.serial:
+            return None
+        if self._client is None:
+            from distributed import Client, LocalCluster
+            if self.scheduler is not None:
+                self._client = Client(self.scheduler, timeout="30s")
+            else:
+                self._cluster = LocalCluster(
+                    n_workers=self.workers, threads_per_worker=1, processes=True,
+                    dashboard_address=None, worker_dashboard_address=None,
+                    # The co-simulations are small; Dask's memory manager would only pause
+                    # workers on a machine whose memory other programs fill.
+                    memory_limit=0, silence_logs=logging.ERROR,
+                    local_directory=tempfile.gettempdir())
+                self._client = Client(self._cluster)
+        return self._client
+
+    def worker_pids(self) -> dict[str, int]:
+        """Worker address -> process id (for tests that kill a worker)."""
+        client = self.client
+        return {} if client is None else client.run(os.getpid)
+
+    def close(self) -> None:
+        client, cluster = self._client, self._cluster
+        self._client = self._cluster = None
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ work
+
+    def map(self, fn: Callable[[Any], Any], jobs: Sequence, *, progress: Progress | None = None,
+            on_result: Callable[[int, Any], None] | None = None, name: str = "job") -> list:
+        """``[fn(job) for job in jobs]``, in job order; an exception in a job is raised here.
+
+        ``on_result(index, result)`` is called in this process as each job finishes,
+        ``progress(done, total)`` after it.
+        """
+        jobs = list(jobs)
+        out: list = [None] * len(jobs)
+        total = len(jobs)
+        if not jobs:
+            return out
+
+        def received(index, result, done):
+            out[index] = result
+            if on_result is not None:
+                on_result(index, result)
+            if progress is not None:
+                progress(done, total)
+
+        if self.serial:
+            for n, job in enumerate(jobs):
+                received(n, fn(job), n + 1)
+            return out
+
+        from distributed import as_completed
+        client = self.client
+        # pure=False: two equal jobs are still two runs; the key prefix names them in Dask's logs.
+        futures = client.map(fn, jobs, pure=False, key=[f"{name}-{n}-{time.monotonic_ns()}" for n in range(total)])
+        index = {f.key: n for n, f in enumerate(futures)}
+        try:
+            for done, future in enumerate(as_completed(futures), start=1):
+                received(index[future.key], future.result(), done)
+        except BaseException:
+            # Ctrl-C or a failed job: nothing more is wanted from the jobs still queued.
+            client.cancel(futures)
+            raise
+        return out
+
+
+def run_jobs(fn: Callable[[Any], Any], jobs: Iterable, *, executor: Executor | None = None,
+             workers: int | None = None, scheduler: str | None = None, progress: Progress | None = None,
+             on_result: Callable[[int, Any], None] | None = None, name: str = "job") -> list:
+    """``Executor.map`` on ``executor``, or on a new one (closed afterwards) made from ``workers``/``scheduler``."""
+    if executor is not None:
+        return executor.map(fn, list(jobs), progress=progress, on_result=on_result, name=name)
+    with Executor(workers=workers, scheduler=scheduler) as ex:
+        return ex.map(fn, list(jobs), progress=progress, on_result=on_result, name=name)
+
+
+__all__ = ["Executor", "run_jobs"]
