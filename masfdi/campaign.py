@@ -460,7 +460,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             ex.close()
 
     summary = {"format": CAMPAIGN_FORMAT, "spec": design.spec.name, "scenario": scenario, "engine": engine,
-               "seeds": seeds, "amplitude_factors": list(amplitudes),
+               "seeds": seeds, "amplitude_factors": [a if math.isfinite(a) else repr(a) for a in amplitudes],
                "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,
                "t_skip": design.spec.evaluation.t_skip, "tail": design.spec.evaluation.tail,
                **aggregate(design, cases, results)}

@@ -1,4 +1,4 @@
-"""Command line: ``masfdi design | build | run | ssp``. Parsing and printing only;
+"""Command line: ``masfdi design | build | run | ssp | campaign``. Parsing and printing only;
 the work is done by the library functions each branch imports. The imports are per
 branch (as fmpy's CLI does) so that ``--help`` and argument errors answer at once
 instead of after loading cvxpy, fmpy and pythonfmu."""
@@ -175,6 +175,39 @@ def cmd_run(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- campaign
+
+def cmd_campaign(args) -> int:
+    from .campaign import CampaignError, format_tables, parse_amplitudes, run_campaign
+    amplitudes = parse_amplitudes(args.amplitudes)
+    for name, value in (("seeds", args.seeds), ("workers", args.workers)):
+        if value is not None and value < 1:
+            raise CampaignError(f"--{name}", name, f"must be >= 1, got {value}")
+    spec = _spec(args.spec)
+    thresholds = _thresholds_from(args.thresholds_from, args.scenario) if args.thresholds_from else None
+    if sys.stderr.isatty():
+        bar = _progress_bar()
+
+        def progress(done, total, failed):
+            bar(f"campaign ({failed} failed)", done / total)
+    else:
+        step = {"next": 0.0}
+
+        def progress(done, total, failed):  # a plain line every 10 % for logs
+            if done / total >= step["next"] or done == total:
+                step["next"] = done / total + 0.1
+                print(f"campaign: {done}/{total} cases done, {failed} failed", file=sys.stderr, flush=True)
+    started = time.monotonic()
+    result = run_campaign(spec, args.out, scenario=args.scenario, seeds=args.seeds, amplitudes=amplitudes,
+                          engine=args.engine, workers=args.workers, scheduler=args.scheduler,
+                          thresholds=thresholds, thresholds_source=args.thresholds_from, plots=not args.no_plots,
+                          progress=progress, log=lambda msg: print(msg, file=sys.stderr))
+    print(format_tables(result.summary))
+    print(f"\nwrote {Path(args.out) / 'campaign.json'}{'' if args.no_plots else ' and plots'} "
+          f"in {time.monotonic() - started:.1f} s")
+    return 0
+
+
 # ---------------------------------------------------------------------------- main
 
 def build_parser() -> argparse.ArgumentParser:
@@ -225,6 +258,26 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, help="the .ssp file to write")
     q.add_argument("--thresholds-from", metavar="REPORT", help="bind the thresholds calibrated in a report.json")
     q.set_defaults(func=cmd_ssp)
+
+    q = sub.add_parser("campaign", help="statistics over many runs: false alarms, missed detections, delays, "
+                       "isolation confusion (on Dask)")
+    spec_arg(q)
+    scenario_arg(q)
+    q.add_argument("--seeds", type=int, default=5, help="noise seeds per fault and amplitude, and fault-free runs; "
+                   "also the calibration seeds (default: 5)")
+    q.add_argument("--amplitudes", default="0.5,1,2", help="fault amplitude factors relative to the spec's "
+                   "(default: 0.5,1,2)")
+    q.add_argument("--engine", choices=("fmpy", "libcosim", "numpy"), default="fmpy",
+                   help="FMUs through the fmpy master (default), libcosim, or the in-process numpy reference")
+    q.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (tcp://host:8786); "
+                   "default: a local cluster of worker processes")
+    q.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core; "
+                   "1: no Dask, a plain loop in this process)")
+    q.add_argument("--thresholds-from", metavar="REPORT", help="take the thresholds of a report.json "
+                   "instead of calibrating")
+    q.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    q.add_argument("--out", required=True, help="output folder (a campaign restarted on it resumes)")
+    q.set_defaults(func=cmd_campaign)
     return p
 
 

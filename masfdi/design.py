@@ -245,42 +245,52 @@ def improve_gain(model: RelativeModel, L0: np.ndarray, *, beta1: float, beta2: f
     return L
 
 
-def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS) -> Design:
-    """L0 and the certified H2/H- gain of every agent; bad input raises :class:`SpecError`."""
+def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS, executor=None) -> Design:
+    """L0 and the certified H2/H- gain of every agent; bad input raises :class:`SpecError`.
+
+    The agents' designs are independent: with an ``executor`` (masfdi.executor.Executor) they
+    run through it, otherwise one after the other here; the result is the same, in agent order.
+    """
     if spec.scenario is None:
         raise SpecError(spec.source, "scenario", "no scenario applied; apply one first: spec.for_scenario(...)")
-    w = spec.design
-    agents = []
-    for k, i in enumerate(spec.ids):
-        field = f"agents[{k}]"
-        m = relative_model(spec, i)
-        bad = undetectable_modes(m)
-        if bad:
-            modes = ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" for z in bad)
-            raise SpecError(spec.source, field, f"relative model of agent {i} is not detectable "
-                                                f"(modes not seen by z_{i}: {modes})")
-        try:
-            _, L0 = filter_riccati(m, w.noise_weight)
-        except (np.linalg.LinAlgError, ValueError) as exc:
-            raise SpecError(spec.source, field, f"agent {i}: filter Riccati equation has no "
-                                                f"stabilising solution ({exc})") from None
-        kw = dict(beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar)
-        try:
-            L = improve_gain(m, L0, max_iterations=max_iterations, **kw)
-            baseline = norms.certify(m, L0, **kw)
-            try:
-                cert = baseline if L is L0 else norms.certify(m, L, **kw)
-            except CertificationError:
-                # Without its LMI certificate the improved gain is not delivered; L0's is.
-                L, cert = L0, baseline
-        except CertificationError as exc:
-            raise SpecError(spec.source, field, f"agent {i}: {exc}") from None
-        except np.linalg.LinAlgError as exc:
-            raise SpecError(spec.source, field, f"agent {i}: numerical failure in the design ({exc})") from None
-        if not baseline.stable:
-            raise SpecError(spec.source, field, f"agent {i}: the Riccati gain L0 is not stabilising")
-        agents.append(AgentDesign(m, L, L0, cert, baseline))
+    jobs = [(spec, k, max_iterations) for k in range(len(spec.ids))]
+    agents = executor.map(_design_agent, jobs, name="design") if executor is not None else map(_design_agent, jobs)
     return Design(spec, tuple(agents))
+
+
+def _design_agent(job: tuple[Spec, int, int]) -> AgentDesign:
+    """The design of agent ``spec.agents[k]`` (its relative model, L0, L and both certificates)."""
+    spec, k, max_iterations = job
+    w = spec.design
+    i = spec.ids[k]
+    field = f"agents[{k}]"
+    m = relative_model(spec, i)
+    bad = undetectable_modes(m)
+    if bad:
+        modes = ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" for z in bad)
+        raise SpecError(spec.source, field, f"relative model of agent {i} is not detectable "
+                                            f"(modes not seen by z_{i}: {modes})")
+    try:
+        _, L0 = filter_riccati(m, w.noise_weight)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise SpecError(spec.source, field, f"agent {i}: filter Riccati equation has no "
+                                            f"stabilising solution ({exc})") from None
+    kw = dict(beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar)
+    try:
+        L = improve_gain(m, L0, max_iterations=max_iterations, **kw)
+        baseline = norms.certify(m, L0, **kw)
+        try:
+            cert = baseline if L is L0 else norms.certify(m, L, **kw)
+        except CertificationError:
+            # Without its LMI certificate the improved gain is not delivered; L0's is.
+            L, cert = L0, baseline
+    except CertificationError as exc:
+        raise SpecError(spec.source, field, f"agent {i}: {exc}") from None
+    except np.linalg.LinAlgError as exc:
+        raise SpecError(spec.source, field, f"agent {i}: numerical failure in the design ({exc})") from None
+    if not baseline.stable:
+        raise SpecError(spec.source, field, f"agent {i}: the Riccati gain L0 is not stabilising")
+    return AgentDesign(m, L, L0, cert, baseline)
 
 
 # --------------------------------------------------------------------------- literal Theorem 1

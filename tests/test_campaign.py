@@ -1,0 +1,308 @@
+"""Campaigns: per-case metrics and statistics against hand counts, engines agreeing, and the
+reliability of the Dask execution (a killed worker, a failed case, Ctrl-C, resume after a kill)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from masfdi.campaign import (Case, aggregate, case_metrics, clopper_pearson, isolated, make_cases, run_campaign)
+from masfdi.executor import Executor
+from masfdi.spec import load_spec
+
+PAPER_TOML = Path(__file__).resolve().parents[1] / "masfdi" / "data" / "paper.toml"
+THRESHOLDS = {1: 0.012, 2: 0.0058, 3: 0.0059, 4: 0.0067}   # inputs, near the calibrated ones of the short spec
+
+
+def short_toml(path: Path) -> Path:
+    """The paper's network with 10 s runs: every fault on [6, 8) s, a 2 s tail."""
+    text = PAPER_TOML.read_text()
+    for old, new in (("stop_time = 80.0", "stop_time = 10.0"), ("tail = 5.0 ", "tail = 2.0 "),
+                     ("start = 10.0\nstop = 20.0", "start = 6.0\nstop = 8.0"),
+                     ("start = 30.0\nstop = 40.0", "start = 6.0\nstop = 8.0"),
+                     ("start = 60.0\nstop = 70.0", "start = 6.0\nstop = 8.0")):
+        assert old in text
+        text = text.replace(old, new)
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def short(tmp_path_factory, paper_design):
+    """(spec, design) of the short network; the gains are the paper design's (they do not depend on
+    the run length or the fault times)."""
+    spec = load_spec(short_toml(tmp_path_factory.mktemp("spec") / "short.toml"))
+    return spec, replace(paper_design("actuator"), spec=spec.for_scenario("actuator"))
+
+
+@pytest.fixture(scope="module")
+def serial_fmpy(tmp_path_factory, short):
+    """The undisturbed reference: fmpy engine, in-process loop."""
+    spec, design = short
+    out = tmp_path_factory.mktemp("serial_fmpy")
+    return run_campaign(spec, out, seeds=1, amplitudes=(1.0, 2.0), engine="fmpy", workers=1,
+                        thresholds=THRESHOLDS, thresholds_source="test", design=design, plots=False)
+
+
+@pytest.fixture(scope="module")
+def dask2():
+    with Executor(workers=2) as ex:
+        yield ex
+
+
+def _without_engine(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if k != "engine"}
+
+
+# ---------------------------------------------------------------------------- metrics by hand
+
+def test_case_metrics_and_isolated_verdict_by_hand():
+    from masfdi.spec import Fault
+    t = np.round(np.arange(0, 1000) * 0.01, 10)            # 0 .. 9.99 s
+    fault = Fault(agent=2, kind="actuator", amplitude=(1.0,), start=5.0, stop=7.0)
+    alarms = {1: (t >= 5.20) & (t < 7.5), 2: np.zeros_like(t, dtype=bool)}
+    # agent 1 names nobody until 5.5 s, agent 2 from 5.5 s to the end except 6.5-6.7 s (agent 3)
+    named1 = np.where(t >= 5.5, 2, 0)
+    named1[(t >= 6.5) & (t < 6.7)] = 3
+    # agent 2 names agent 2 only on [6.9, 7.0): a finite delay, but not isolated
+    named2 = np.where((t >= 6.9) & (t < 7.0), 2, 0)
+    m = case_metrics(t, alarms, {1: named1, 2: named2}, fault, t_skip=1.0, tail=1.0)
+    a1, a2 = m["1"], m["2"]
+    assert a1["alarm"] and a1["detection_delay"] == pytest.approx(0.2)
+    assert a1["isolation_delay"] == pytest.approx(0.5)
+    # [5, 7): 200 steps; 50 nobody, 20 agent 3, 130 agent 2
+    assert (a1["named_right"], a1["named_nobody"], a1["named_other"]) == (0.65, 0.25, 0.1)
+    # after the delay, [5.5, 7): 150 steps, 130 right = 86.7 % < 90 %: not isolated
+    assert a1["isolated"] is False
+    assert a1["decision"] == 2
+    assert not a2["alarm"] and a2["detection_delay"] is None
+    assert a2["isolation_delay"] == pytest.approx(1.9) and a2["isolated"] is True  # 100 % of [6.9, 7)
+    # the rule itself: 90 % is enough, a missing delay is never isolated
+    named = np.where(t >= 5.0, 2, 0)
+    named[(t >= 5.0) & (t < 5.2)] = 1                         # 20 of 200 steps wrong: exactly 90 %
+    assert isolated(named, t, 2, 5.0, 7.0, 0.0)
+    named[(t >= 5.2) & (t < 5.21)] = 1                        # one step more: 89.5 %
+    assert not isolated(named, t, 2, 5.0, 7.0, 0.0)
+    assert not isolated(named, t, 2, 5.0, 7.0, None)
+    free = case_metrics(t, {1: t >= 0.5, 2: t >= 3.0}, {1: np.zeros_like(t), 2: np.where(t > 4, 1, 0)},
+                        None, t_skip=1.0, tail=1.0)
+    assert free["1"] == {"alarm": True, "decision": None} and free["2"] == {"alarm": True, "decision": 1}
+
+
+def test_clopper_pearson_matches_closed_forms():
+    n = 8
+    assert clopper_pearson(0, n)[0] == 0.0
+    assert clopper_pearson(0, n)[1] == pytest.approx(1 - 0.025 ** (1 / n))
+    assert clopper_pearson(n, n) == pytest.approx([0.025 ** (1 / n), 1.0])
+    lo, hi = clopper_pearson(3, 10)
+    assert lo < 0.3 < hi and clopper_pearson(0, 0) is None
+
+
+def test_aggregate_rates_and_confusion_on_a_synthetic_campaign(paper_design):
+    design = paper_design("actuator")          # faults f1: agent 1, f2: agent 4, f3: agent 3
+    cases = make_cases(design.spec, seeds=2, amplitudes=(1.0,))
+    assert [c.id for c in cases][:2] == ["nofault_s1", "nofault_s2"] and len(cases) == 8
+    assert len({c.noise_seed for c in cases}) == 8   # seeds differ per fault and seed index
+
+    def agent(alarm, decision, det=None, iso=None, ok=False):
+        return {"alarm": alarm, "detection_delay": det, "decision": decision, "isolation_delay": iso,
+                "named_right": 1.0 if ok else 0.0, "named_nobody": 0.0 if ok else 1.0, "named_other": 0.0,
+                "isolated": ok}
+    res = {}
+    # fault-free: seed 1 agent 2 alarms and names 3; seed 2 quiet
+    res["nofault_s1"] = {"status": "ok", "agents": {"1": {"alarm": False, "decision": None},
+                                                    "2": {"alarm": True, "decision": 3},
+                                                    "3": {"alarm": False, "decision": None},
+                                                    "4": {"alarm": False, "decision": None}}}
+    res["nofault_s2"] = {"status": "ok", "agents": {str(i): {"alarm": False, "decision": None} for i in (1, 2, 3, 4)}}
+    c = {c.id.split("_x")[0] + c.id[-3:]: c.id for c in cases if c.fault_index is not None}
+    # f1 (agent 1): seed 1 all right; seed 2 missed by everyone
+    res[c["f1-agent1_s1"]] = {"status": "ok", "agents": {str(i): agent(True, 1, 0.1 * i, 0.5 * i, True) for i in (1, 2, 3, 4)}}
+    res[c["f1-agent1_s2"]] = {"status": "ok", "agents": {str(i): agent(False, None) for i in (1, 2, 3, 4)}}
+    # f2 (agent 4): seed 1 agents 1, 4 name 4, agents 2, 3 name 1; seed 2 failed
+    res[c["f2-agent4_s1"]] = {"status": "ok", "agents": {"1": agent(True, 4, 0.2, 0.4, True), "2": agent(False, 1),
+                                                          "3": agent(False, 1), "4": agent(True, 4, 0.3, 0.6, True)}}
+    res[c["f2-agent4_s2"]] = {"status": "failed", "reason": "agent4_stimulus: fmi2SetReal returned discard"}
+    # f3 (agent 3): both seeds: everybody names 3
+    for k in (1, 2):
+        res[c[f"f3-agent3_s{k}"]] = {"status": "ok", "agents": {str(i): agent(True, 3, 0.1, 0.2, True) for i in (1, 2, 3, 4)}}
+    s = aggregate(design, cases, res)
+    assert s["cases"] == {"total": 8, "fault_free": 2, "with_fault": 6, "ok": 7, "failed": 1}
+    assert s["failed_cases"] == [{"case": c["f2-agent4_s2"], "reason": "agent4_stimulus: fmi2SetReal returned discard"}]
+    assert (s["false_alarm"]["overall"]["count"], s["false_alarm"]["overall"]["of"]) == (1, 8)
+    assert s["false_alarm"]["per_agent"]["2"]["rate"] == 0.5 and s["false_alarm"]["per_agent"]["1"]["rate"] == 0.0
+    f1 = s["missed_detection"]["f1"]["by_factor"]["1.0"]
+    assert (f1["network"]["count"], f1["network"]["of"]) == (1, 2)
+    assert f1["isolated_all_agents"]["rate"] == 0.5
+    assert s["missed_detection"]["f2"]["seen_by"] == [1, 4]        # only agents 1 and 4 have agent 4 in their model
+    assert s["missed_detection"]["f2"]["by_factor"]["1.0"]["network"] == {"count": 0, "of": 1, "rate": 0.0,
+                                                                       "ci95": clopper_pearson(0, 1)}
+    assert s["detection_delay"]["f1"]["network"]["n"] == 1 and s["detection_delay"]["f1"]["network"]["never"] == 1
+    assert s["detection_delay"]["f1"]["network"]["p50"] == pytest.approx(0.1)   # first of agents: agent 1
+    assert s["isolation_delay"]["f1"]["all_agents"]["max"] == pytest.approx(2.0)  # last agent, 0.5 * 4
+    assert s["isolation_delay"]["f2"]["all_agents"]["n"] == 0
+    conf = s["confusion"]["counts"]
+    assert conf["no fault"] == {"1": 0, "2": 0, "3": 1, "4": 0, "nobody": 7}
+    assert conf["1"] == {"1": 4, "2": 0, "3": 0, "4": 0, "nobody": 4}
+    assert conf["4"] == {"1": 2, "2": 0, "3": 0, "4": 2, "nobody": 0}
+    assert conf["3"] == {"1": 0, "2": 0, "3": 8, "4": 0, "nobody": 0}
+    # isolated pairs: f1 s1 4, f2 s1 2, f3 8 of 4 * 5 ok fault cases
+    assert (s["isolated"]["overall"]["count"], s["isolated"]["overall"]["of"]) == (14, 20)
+
+
+# ---------------------------------------------------------------------------- engines and failures
+
+def test_numpy_and_fmpy_engines_give_identical_campaigns(tmp_path, short, serial_fmpy):
+    spec, design = short
+    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="numpy", workers=1,
+                     thresholds=THRESHOLDS, thresholds_source="test", design=design, plots=True)
+    assert r.summary["cases"]["ok"] == 7 and serial_fmpy.summary["cases"]["ok"] == 7
+    assert _without_engine(r.summary) == _without_engine(serial_fmpy.summary)
+    # the campaign saw something: every fault detected, and someone isolated it
+    assert all(m["by_factor"]["1.0"]["network"]["count"] == 0 for m in r.summary["missed_detection"].values())
+    assert r.summary["isolated"]["overall"]["count"] > 0
+    assert all(p.exists() and p.stat().st_size > 0 for p in r.files)
+
+
+def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path, short, serial_fmpy):
+    spec, design = short
+    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, math.nan), engine="fmpy", workers=1,
+                     thresholds=THRESHOLDS, thresholds_source="test", design=design, plots=False)
+    assert r.summary["cases"]["failed"] == 3 and r.summary["cases"]["ok"] == 4
+    reasons = {f["case"]: f["reason"] for f in r.summary["failed_cases"]}
+    assert set(reasons) == {c.id for c in r.cases if c.factor is not None and math.isnan(c.factor)}
+    assert all("stimulus" in why and "discard" in why for why in reasons.values())
+    on_disk = json.loads((tmp_path / "cases" / f"{next(iter(reasons))}.json").read_text())
+    assert on_disk["result"]["status"] == "failed"
+    # the good cases are those of the undisturbed run
+    assert r.summary["missed_detection"]["f1"]["by_factor"]["1.0"] == \
+        serial_fmpy.summary["missed_detection"]["f1"]["by_factor"]["1.0"]
+
+
+# ---------------------------------------------------------------------------- Dask
+
+def test_dask_executor_keeps_job_order_and_designs_as_serial(dask2, paper_design):
+    from masfdi.design import design_network
+    from masfdi.spec import default_spec
+    assert dask2.map(abs, [-3, 2, -1]) == [3, 2, 1]
+    with pytest.raises(ValueError, match="math domain error"):
+        dask2.map(math.sqrt, [1.0, -1.0])
+    d = design_network(default_spec().for_scenario("actuator"), executor=dask2)
+    ref = paper_design("actuator")
+    assert [a.model.agent for a in d.agents] == [1, 2, 3, 4]
+    for a, b in zip(d.agents, ref.agents):
+        assert np.array_equal(a.L, b.L) and np.array_equal(a.L0, b.L0)
+        assert a.certificate.hminus_index == b.certificate.hminus_index
+
+
+def test_killing_a_worker_mid_campaign_changes_nothing(tmp_path, short, serial_fmpy, dask2):
+    spec, design = short
+    before = dask2.worker_pids()
+    assert len(before) == 2
+    killed = []
+
+    def progress(done, total, failed):
+        if not killed:   # the first case is back: the other worker is busy with a case; kill it
+            victim = sorted(before.values())[0]
+            os.kill(victim, signal.SIGKILL)
+            killed.append(victim)
+
+    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="fmpy", executor=dask2,
+                     thresholds=THRESHOLDS, thresholds_source="test", design=design, plots=False, progress=progress)
+    assert killed
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and len(dask2.worker_pids()) < 2:
+        time.sleep(0.5)
+    after = dask2.worker_pids()
+    assert killed[0] not in after.values() and len(after) == 2   # the nanny started a new worker
+    assert _without_engine(r.summary) == _without_engine(serial_fmpy.summary)
+
+
+def _cli(args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "masfdi", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _children(pid: int) -> set[int]:
+    out = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out |= {int(p) for p in (task / "children").read_text().split()}
+    return out
+
+
+def _wait_for_cases(out: Path, n: int, proc, timeout=240.0) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        have = len(list((out / "cases").glob("*.json"))) if (out / "cases").exists() else 0
+        if have >= n:
+            return have
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.2)
+    raise AssertionError("no cases appeared")
+
+
+def _gone(pids, timeout=20.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not any(Path(f"/proc/{p}").exists() and "zombie" not in Path(f"/proc/{p}/status").read_text().lower()
+                   for p in pids):
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def test_ctrl_c_keeps_finished_cases_and_a_killed_campaign_resumes_identically(tmp_path, short):
+    spec_file = short_toml(tmp_path / "short.toml")
+    args = [str(spec_file), "--engine", "numpy", "--seeds", "3", "--amplitudes", "1", "--workers", "2", "--no-plots"]
+    total = 3 + 3 * 3
+    out = tmp_path / "run"
+    # Ctrl-C: exit 130, finished cases kept, no campaign.json, the workers gone
+    proc = _cli([*args, "--out", str(out)])
+    have = _wait_for_cases(out, 2, proc)
+    workers = _children(proc.pid)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr and "run the same command again" in stderr
+    kept = len(list((out / "cases").glob("*.json")))
+    assert have <= kept < total and not (out / "campaign.json").exists()
+    assert workers and _gone(workers)
+    # SIGKILL: the workers die with it
+    proc = _cli([*args, "--out", str(out)])
+    _wait_for_cases(out, kept + 2, proc)
+    workers = _children(proc.pid)
+    proc.kill()
+    proc.communicate(timeout=30)
+    assert len(list((out / "cases").glob("*.json"))) < total
+    assert workers and _gone(workers)
+    # resume: the same campaign.json as an undisturbed run (in-process loop)
+    proc = _cli([*args, "--out", str(out)])
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr
+    assert "already in" in stderr
+    ref = tmp_path / "ref"
+    proc = _cli([*args[:-3], "--workers", "1", "--no-plots", "--out", str(ref)])
+    proc.communicate(timeout=300)
+    assert proc.returncode == 0
+    assert (out / "campaign.json").read_bytes() == (ref / "campaign.json").read_bytes()
+    assert "false alarms" in stdout and "confusion" in stdout
+
+
+def test_a_campaign_folder_of_other_settings_is_refused(tmp_path, short, serial_fmpy):
+    spec, design = short
+    other = {i: 2 * v for i, v in THRESHOLDS.items()}
+    import shutil
+    shutil.copytree(serial_fmpy.out_dir / "cases", tmp_path / "cases")
+    from masfdi.campaign import CampaignError
+    with pytest.raises(CampaignError, match="other settings"):
+        run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0,), engine="fmpy", workers=1, thresholds=other,
+                     design=design, plots=False)
