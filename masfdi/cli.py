@@ -183,8 +183,10 @@ def cmd_campaign(args) -> int:
     for name, value in (("seeds", args.seeds), ("workers", args.workers)):
         if value is not None and value < 1:
             raise CampaignError(f"--{name}", name, f"must be >= 1, got {value}")
-    spec = _spec(args.spec)
-    thresholds = _thresholds_from(args.thresholds_from, args.scenario) if args.thresholds_from else None
+    design = _design_for(args) if args.design else None
+    spec = design.spec if design is not None else _spec(args.spec)
+    scenario = design.spec.scenario if design is not None else args.scenario
+    thresholds = _thresholds_from(args.thresholds_from, scenario) if args.thresholds_from else None
     if sys.stderr.isatty():
         bar = _progress_bar()
 
@@ -198,9 +200,10 @@ def cmd_campaign(args) -> int:
                 step["next"] = done / total + 0.1
                 print(f"campaign: {done}/{total} cases done, {failed} failed", file=sys.stderr, flush=True)
     started = time.monotonic()
-    result = run_campaign(spec, args.out, scenario=args.scenario, seeds=args.seeds, amplitudes=amplitudes,
+    result = run_campaign(spec, args.out, scenario=scenario, seeds=args.seeds, amplitudes=amplitudes,
                           engine=args.engine, workers=args.workers, scheduler=args.scheduler,
-                          thresholds=thresholds, thresholds_source=args.thresholds_from, plots=not args.no_plots,
+                          thresholds=thresholds, thresholds_source=args.thresholds_from, design=design,
+                          plots=not args.no_plots,
                           progress=progress, log=lambda msg: print(msg, file=sys.stderr))
     print(format_tables(result.summary))
     print(f"\nwrote {Path(args.out) / 'campaign.json'}{'' if args.no_plots else ' and plots'} "
@@ -273,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "default: a local cluster of worker processes")
     q.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core; "
                    "1: no Dask, a plain loop in this process)")
+    q.add_argument("--design", help="use a saved design file instead of designing")
     q.add_argument("--thresholds-from", metavar="REPORT", help="take the thresholds of a report.json "
                    "instead of calibrating")
     q.add_argument("--no-plots", action="store_true", help="skip the PNG figures")

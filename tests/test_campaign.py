@@ -261,8 +261,11 @@ def _gone(pids, timeout=20.0) -> bool:
 
 
 def test_ctrl_c_keeps_finished_cases_and_a_killed_campaign_resumes_identically(tmp_path, short):
-    spec_file = short_toml(tmp_path / "short.toml")
-    args = [str(spec_file), "--engine", "numpy", "--seeds", "3", "--amplitudes", "1", "--workers", "2", "--no-plots"]
+    from masfdi.design import save_design
+    spec, design = short
+    design_file = save_design(design, tmp_path / "design.json")
+    args = ["campaign", "--design", str(design_file), "--engine", "numpy", "--seeds", "3", "--amplitudes", "1",
+            "--workers", "2", "--no-plots"]
     total = 3 + 3 * 3
     out = tmp_path / "run"
     # Ctrl-C: exit 130, finished cases kept, no campaign.json, the workers gone
@@ -284,17 +287,15 @@ def test_ctrl_c_keeps_finished_cases_and_a_killed_campaign_resumes_identically(t
     proc.communicate(timeout=30)
     assert len(list((out / "cases").glob("*.json"))) < total
     assert workers and _gone(workers)
-    # resume: the same campaign.json as an undisturbed run (in-process loop)
+    # resume: the same campaign.json as an undisturbed run (here, in-process loop)
     proc = _cli([*args, "--out", str(out)])
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stderr
     assert "already in" in stderr
-    ref = tmp_path / "ref"
-    proc = _cli([*args[:-3], "--workers", "1", "--no-plots", "--out", str(ref)])
-    proc.communicate(timeout=300)
-    assert proc.returncode == 0
-    assert (out / "campaign.json").read_bytes() == (ref / "campaign.json").read_bytes()
     assert "false alarms" in stdout and "confusion" in stdout
+    ref = run_campaign(spec, tmp_path / "ref", seeds=3, amplitudes=(1.0,), engine="numpy", workers=1,
+                       design=design, plots=False)
+    assert (out / "campaign.json").read_bytes() == ref.files[0].read_bytes()
 
 
 def test_a_campaign_folder_of_other_settings_is_refused(tmp_path, short, serial_fmpy):

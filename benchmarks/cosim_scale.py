@@ -1,0 +1,73 @@
+"""Co-simulation cost versus network size: generated networks through the FMUs.
+
+    python benchmarks/cosim_scale.py [--sizes 4 16 64 128] [--stop 10] [--workers 2] [--seed 0]
+
+For each N: a generated network (benchmarks/design_scaling.py's generator: random stable
+agents of order 1-4, 2 outputs, a ring plus random chords, degree <= 4; actuator preset),
+designed through masfdi.executor (per-agent designs in parallel), built into 3N FMUs, and
+co-simulated for ``--stop`` simulated seconds by the fmpy master (every output recorded
+every step, thresholds off); the numpy reference of the same network beside it. The cost
+per agent-step is the co-simulation wall time / (N x steps). Prints a markdown table.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from design_scaling import random_spec  # noqa: E402
+
+from masfdi.build_fmus.builder import build_network  # noqa: E402
+from masfdi.design import design_network  # noqa: E402
+from masfdi.executor import Executor  # noqa: E402
+from masfdi.orchestrator.master import run_network  # noqa: E402
+from masfdi.simulate import simulate  # noqa: E402
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", type=int, nargs="+", default=[4, 16, 64, 128])
+    p.add_argument("--stop", type=float, default=10.0, help="simulated seconds (default 10)")
+    p.add_argument("--workers", type=int, default=2, help="design workers (default 2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-numpy", action="store_true", help="skip the numpy reference")
+    args = p.parse_args()
+    rows = []
+    with Executor(workers=args.workers) as ex, tempfile.TemporaryDirectory(prefix="masfdi_scale_") as tmp:
+        for n in args.sizes:
+            spec = random_spec(n, args.seed).for_scenario("actuator")
+            t0 = time.perf_counter()
+            design = design_network(spec, executor=ex)
+            t1 = time.perf_counter()
+            net = build_network(design, Path(tmp) / f"n{n}")
+            t2 = time.perf_counter()
+            res = run_network(net, stop_time=args.stop)
+            t3 = time.perf_counter()
+            steps = len(res.time) - 1
+            ref = None
+            if not args.no_numpy:
+                s = time.perf_counter()
+                simulate(design, stop_time=args.stop)
+                ref = time.perf_counter() - s
+            rows.append((n, 3 * n, t1 - t0, t2 - t1, t3 - t2, 1e6 * (t3 - t2) / (n * steps),
+                         None if ref is None else 1e6 * ref / (n * steps)))
+            print(f"N={n}: design {t1 - t0:.1f} s, build {t2 - t1:.1f} s, co-simulation {t3 - t2:.1f} s",
+                  file=sys.stderr, flush=True)
+    base = rows[0][5]
+    print(f"\n{args.stop:g} s simulated, step {spec.simulation.step:g} s; design on {args.workers} workers\n")
+    print("| N | FMUs | design [s] | build [s] | co-simulation [s] | us per agent-step | ratio to first | numpy reference us per agent-step |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for n, fmus, d, b, c, per, ref in rows:
+        print(f"| {n} | {fmus} | {d:.1f} | {b:.1f} | {c:.2f} | {per:.0f} | {per / base:.2f} | "
+              f"{'-' if ref is None else f'{ref:.0f}'} |")
+
+
+if __name__ == "__main__":
+    main()
+    sys.stdout.flush()
+    import os
+    os._exit(0)  # pythonfmu's export library may abort at interpreter exit (PythonFMU#228)
