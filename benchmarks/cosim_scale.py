@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from design_scaling import random_spec  # noqa: E402
 
 from masfdi.build_fmus.builder import build_network  # noqa: E402
-from masfdi.design import design_network  # noqa: E402
+from masfdi.design import design_network, load_design, save_design  # noqa: E402
 from masfdi.executor import Executor  # noqa: E402
 from masfdi.orchestrator.master import run_network  # noqa: E402
 from masfdi.simulate import simulate  # noqa: E402
@@ -35,13 +35,22 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2, help="design workers (default 2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-numpy", action="store_true", help="skip the numpy reference")
+    p.add_argument("--design-cache", type=Path, help="folder to keep the designs in and reuse them from "
+                   "(the design column is then the time of reading them)")
     args = p.parse_args()
     rows = []
     with Executor(workers=args.workers) as ex, tempfile.TemporaryDirectory(prefix="masfdi_scale_") as tmp:
         for n in args.sizes:
             spec = random_spec(n, args.seed).for_scenario("actuator")
             t0 = time.perf_counter()
-            design = design_network(spec, executor=ex)
+            cached = args.design_cache / f"design_random{n}_seed{args.seed}.json" if args.design_cache else None
+            if cached is not None and cached.exists():
+                design = load_design(cached)
+            else:
+                design = design_network(spec, executor=ex)
+                if cached is not None:
+                    cached.parent.mkdir(parents=True, exist_ok=True)
+                    save_design(design, cached)
             t1 = time.perf_counter()
             net = build_network(design, Path(tmp) / f"n{n}")
             t2 = time.perf_counter()
@@ -53,16 +62,19 @@ def main() -> None:
                 s = time.perf_counter()
                 simulate(design, stop_time=args.stop)
                 ref = time.perf_counter() - s
-            rows.append((n, 3 * n, t1 - t0, t2 - t1, t3 - t2, 1e6 * (t3 - t2) / (n * steps),
+            degree = sum(len(a.neighbors) for a in spec.agents) / n
+            outputs = sum(1 for k in res.signals) / n
+            rows.append((n, 3 * n, degree, outputs, t1 - t0, t2 - t1, t3 - t2, 1e6 * (t3 - t2) / (n * steps),
                          None if ref is None else 1e6 * ref / (n * steps)))
             print(f"N={n}: design {t1 - t0:.1f} s, build {t2 - t1:.1f} s, co-simulation {t3 - t2:.1f} s",
                   file=sys.stderr, flush=True)
-    base = rows[0][5]
+    base = rows[0][7]
     print(f"\n{args.stop:g} s simulated, step {spec.simulation.step:g} s; design on {args.workers} workers\n")
-    print("| N | FMUs | design [s] | build [s] | co-simulation [s] | us per agent-step | ratio to first | numpy reference us per agent-step |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for n, fmus, d, b, c, per, ref in rows:
-        print(f"| {n} | {fmus} | {d:.1f} | {b:.1f} | {c:.2f} | {per:.0f} | {per / base:.2f} | "
+    print("| N | FMUs | mean degree | outputs per agent | design [s] | build [s] | co-simulation [s] | "
+          "us per agent-step | ratio to first | numpy reference us per agent-step |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for n, fmus, deg, outs, d, b, c, per, ref in rows:
+        print(f"| {n} | {fmus} | {deg:.2f} | {outs:.0f} | {d:.1f} | {b:.1f} | {c:.2f} | {per:.0f} | {per / base:.2f} | "
               f"{'-' if ref is None else f'{ref:.0f}'} |")
 
 

@@ -159,9 +159,11 @@ def _simulate(job: dict, thresholds: dict[int, float] | None):
                         stop_time=job["stop_time"])
     if engine == "fmpy":
         from .orchestrator.master import run_network
-        return run_network(job["network_dir"], stop_time=job["stop_time"], parameters=job["parameters"])
+        return run_network(job["network_dir"], stop_time=job["stop_time"], parameters=job["parameters"],
+                           record=job["record"])
     from .orchestrator.libcosim_engine import run_network_libcosim
-    return run_network_libcosim(job["network_dir"], stop_time=job["stop_time"], parameters=job["parameters"])
+    return run_network_libcosim(job["network_dir"], stop_time=job["stop_time"], parameters=job["parameters"],
+                                record=job["record"])
 
 
 def run_case(job: dict) -> dict:
@@ -322,14 +324,18 @@ def parse_amplitudes(text: str, source: str = "--amplitudes") -> tuple[float, ..
     return check_amplitudes(values, source)
 
 
-def check_amplitudes(values, source: str = "run_campaign") -> tuple[float, ...]:
+def check_amplitudes(values, source: str = "run_campaign", *, finite: bool = True) -> tuple[float, ...]:
+    """Amplitude factors: at least one, none twice, and (``finite``) each finite and > 0.
+
+    The Python API passes ``finite=False``: a NaN factor is a way to make cases fail (tests use it).
+    """
     values = tuple(float(v) for v in values)
     if not values:
         raise CampaignError(source, "amplitudes", "need at least one amplitude factor")
     bad = [v for v in values if not (math.isfinite(v) and v > 0)]
-    if bad:
+    if finite and bad:
         raise CampaignError(source, "amplitudes", f"factors must be finite and > 0, got {bad[0]!r}")
-    if len(set(values)) != len(values):
+    if len({repr(v) for v in values}) != len(values):
         raise CampaignError(source, "amplitudes", "a factor is listed twice")
     return values
 
@@ -363,6 +369,10 @@ def _job(design: Design, network_dir: Path, engine: str, case: Case, thresholds)
         job["design_case"] = replace(design, spec=replace(spec, faults=() if fault is None else (job["fault"],)))
     else:
         job["parameters"] = case_parameters(design, case, thresholds)
+        # Only what the metrics read: J, flags and decisions (the master then skips the other outputs).
+        job["record"] = [(component_name(a.model.agent, "observer"), f"{v}[{m + 1}]")
+                         for a in design.agents for v in ("J", "flag") for m in range(a.model.nz)] + \
+                        [(component_name(a.model.agent, "observer"), "decision") for a in design.agents]
     return job
 
 
@@ -387,7 +397,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         raise CampaignError("--seeds", "seeds", f"need at least one seed, got {seeds}")
     if workers is not None and workers < 1:
         raise CampaignError("--workers", "workers", f"need at least one worker, got {workers}")
-    amplitudes = check_amplitudes_any(amplitudes)
+    amplitudes = check_amplitudes(amplitudes, finite=False)
     say = log or (lambda _m: None)
     out = Path(out_dir)
     if design is None:
@@ -469,16 +479,6 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         from .campaign_plots import plot_campaign
         files += plot_campaign(summary, out)
     return CampaignResult(summary, cases, results, out, files)
-
-
-def check_amplitudes_any(values) -> tuple[float, ...]:
-    """The API takes any numbers (a NaN factor makes its cases fail, which tests use); no duplicates."""
-    values = tuple(float(v) for v in values)
-    if not values:
-        raise CampaignError("run_campaign", "amplitudes", "need at least one amplitude factor")
-    if len({repr(v) for v in values}) != len(values):
-        raise CampaignError("run_campaign", "amplitudes", "a factor is listed twice")
-    return values
 
 
 def _spec_key(design: Design) -> str:

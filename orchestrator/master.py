@@ -34,6 +34,7 @@ from typing import Callable
 
 import numpy as np
 from fmpy import extract, read_model_description
+from fmpy import platform as fmpy_platform
 from fmpy.fmi1 import FMICallException, calloc, free
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
@@ -140,6 +141,12 @@ class _Instance:
             raise NetworkError("parameters", f"{self.name}.{var}", f"has type {v.type}, which cannot be set")
 
 
+def _this_platform(name: str) -> bool:
+    """What to unpack of an FMU: all but the binaries of other platforms (a third of a pythonfmu
+    FMU's bytes), because every instance's FMU is unpacked anew in every run."""
+    return not name.startswith("binaries/") or name.startswith(f"binaries/{fmpy_platform}/")
+
+
 class _LogRouter:
     """The FMI logger of one run: each message goes to the instance that logged it.
 
@@ -236,7 +243,7 @@ class _Recorder:
 
 def run_network(network_dir: str | Path, *, stop_time: float | None = None, step: float | None = None,
                 parameters: dict[str, dict[str, float]] | None = None, record_every: int = 1,
-                csv_path: str | Path | None = None,
+                record: list[tuple[str, str]] | None = None, csv_path: str | Path | None = None,
                 progress: Callable[[float, float], None] | None = None) -> Results:
     """Co-simulate the network in ``network_dir`` and record all outputs.
 
@@ -249,6 +256,10 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
         parameters before initialisation (thresholds, seeds, fault amplitudes).
     record_every
         Record every n-th communication point (1: all of them).
+    record
+        ``[(instance, variable), ...]``: the outputs to record (as libcosim's ``record``);
+        None: every output. Outputs that are neither recorded nor connected are not even
+        read, which is what a campaign that needs only J, flags and decisions saves.
     csv_path
         If given, one column per ``instance.variable``, rows appended as the
         run goes, so an interrupted or failed run leaves what it had.
@@ -281,11 +292,12 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
         params.setdefault(name, {}).update(values)
 
     with _interrupt_flag() as interrupt:
-        return _run(network, network_dir, h, stop, steps, params, record_every, csv_path, progress, interrupt)
+        return _run(network, network_dir, h, stop, steps, params, record_every, record, csv_path, progress,
+                    interrupt)
 
 
 def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: dict, record_every: int,
-         csv_path, progress, interrupt: dict) -> Results:
+         record, csv_path, progress, interrupt: dict) -> Results:
     workdir = Path(tempfile.mkdtemp(prefix="masfdi_run_"))
     log = _LogRouter()
     instances: list[_Instance] = []
@@ -297,7 +309,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         for comp in network["components"]:
             fmu_path = network_dir / comp["fmu"]
             if fmu_path not in descriptions:
-                unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem))
+                unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
                 descriptions[fmu_path] = (unzipdir, read_model_description(str(fmu_path)))
             current = _Instance(comp["name"], *descriptions[fmu_path], log)
             current.fmu.instantiate(callbacks=current.callbacks, loggingOn=True)
@@ -310,6 +322,16 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         if unknown:
             raise NetworkError("parameters", unknown[0], "no component of that name in the network")
 
+        if record is not None:
+            wanted = {(str(i), str(v)) for i, v in record}
+            for i, v in sorted(wanted):
+                if i not in by_name:
+                    raise NetworkError("run_network", "record", f"no component named {i!r}")
+                if v not in {o.name for o in by_name[i].outputs}:
+                    raise NetworkError("run_network", "record", f"{i} has no output {v!r}")
+            connected = {tuple(c["from"]) for c in network["connections"]}
+            for inst in instances:
+                inst.outputs = [o for o in inst.outputs if (inst.name, o.name) in wanted | connected]
         names = [f"{inst.name}.{v.name}" for inst in instances for v in inst.outputs]
         out_vector = np.zeros(len(names))
         offset = 0
@@ -341,7 +363,10 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
             inst.fmu.enterInitializationMode()
             inst.fmu.exitInitializationMode()
 
-        recorder = _Recorder(names, steps // record_every + 2, Path(csv_path) if csv_path else None)
+        pick = None if record is None else np.array([k for k, n in enumerate(names) if tuple(n.split(".", 1)) in wanted],
+                                                    dtype=np.intp)
+        recorder = _Recorder(names if pick is None else [names[k] for k in pick], steps // record_every + 2,
+                             Path(csv_path) if csv_path else None)
 
         def exchange():
             nonlocal current
@@ -353,7 +378,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
                 inst.write(out_vector)
 
         exchange()
-        recorder.add(0.0, out_vector)
+        recorder.add(0.0, out_vector if pick is None else out_vector[pick])
         report_every = max(1, steps // 100)
         for k in range(steps):
             if interrupt["sigint"]:
@@ -366,7 +391,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
                     raise FMICallException("fmi2DoStep", status)
             exchange()
             if (k + 1) % record_every == 0 or k + 1 == steps:
-                recorder.add((k + 1) * h, out_vector)
+                recorder.add((k + 1) * h, out_vector if pick is None else out_vector[pick])
             if progress is not None and (k + 1) % report_every == 0:
                 progress((k + 1) * h, stop)
         for inst in instances:

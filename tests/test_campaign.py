@@ -194,6 +194,8 @@ def test_dask_executor_keeps_job_order_and_designs_as_serial(dask2, paper_design
     from masfdi.design import design_network
     from masfdi.spec import default_spec
     assert dask2.map(abs, [-3, 2, -1]) == [3, 2, 1]
+    with Executor(scheduler=dask2.client.scheduler.address) as remote:   # --scheduler ADDRESS
+        assert remote.map(abs, [-5, 4]) == [5, 4] and set(remote.worker_pids()) == set(dask2.worker_pids())
     with pytest.raises(ValueError, match="math domain error"):
         dask2.map(math.sqrt, [1.0, -1.0])
     d = design_network(default_spec().for_scenario("actuator"), executor=dask2)
@@ -307,3 +309,17 @@ def test_a_campaign_folder_of_other_settings_is_refused(tmp_path, short, serial_
     with pytest.raises(CampaignError, match="other settings"):
         run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0,), engine="fmpy", workers=1, thresholds=other,
                      design=design, plots=False)
+
+
+def test_recording_a_subset_gives_the_same_signals(built_network):
+    from masfdi.errors import NetworkError
+    from masfdi.orchestrator.master import run_network
+    net = built_network("actuator")
+    full = run_network(net, stop_time=1.0)
+    pick = [("agent1_observer", "J[2]"), ("agent4_observer", "decision"), ("agent3_plant", "y[1]")]
+    part = run_network(net, stop_time=1.0, record=pick)
+    assert sorted(part.signals) == sorted(f"{i}.{v}" for i, v in pick)
+    assert all(np.array_equal(part.signals[k], full.signals[k]) for k in part.signals)
+    assert np.array_equal(part.time, full.time)
+    with pytest.raises(NetworkError, match="agent1_observer has no output 'nope'"):
+        run_network(net, stop_time=0.1, record=[("agent1_observer", "nope")])
