@@ -23,7 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from masfdi.build_fmus.builder import build_network
-from masfdi.campaign import Case, _job, case_seed, run_case
+from masfdi.campaign import Case, case_job, case_seed, run_case
 from masfdi.design import design_network
 from masfdi.executor import Executor
 from masfdi.spec import default_spec
@@ -53,7 +53,7 @@ def main() -> None:
             fault = None if k % 3 == 0 else 0
             factor = None if fault is None else float(1 + k % 2)
             cases.append(Case(f"c{k}", fault, factor, k, case_seed(spec, fault, k)))
-        jobs = [_job(design, net, args.engine, c, THRESHOLDS) for c in cases]
+        jobs = [case_job(design, net, args.engine, c, THRESHOLDS) for c in cases]
         rows = []
         reference = None
         for label, workers in (("plain loop (in process)", 1), ("Dask, 1 worker", "dask1"), ("Dask, 2 workers", 2)):

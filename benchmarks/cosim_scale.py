@@ -7,7 +7,9 @@ agents of order 1-4, 2 outputs, a ring plus random chords, degree <= 4; actuator
 designed through masfdi.executor (per-agent designs in parallel), built into 3N FMUs, and
 co-simulated for ``--stop`` simulated seconds by the fmpy master (every output recorded
 every step, thresholds off); the numpy reference of the same network beside it. The cost
-per agent-step is the co-simulation wall time / (N x steps). Prints a markdown table.
+per agent-step is the co-simulation wall time / (N x steps); "stepping only" leaves out
+loading and unpacking the FMUs (timed between the first and the last progress report).
+Prints a markdown table.
 """
 from __future__ import annotations
 
@@ -54,9 +56,12 @@ def main() -> None:
             t1 = time.perf_counter()
             net = build_network(design, Path(tmp) / f"n{n}")
             t2 = time.perf_counter()
-            res = run_network(net, stop_time=args.stop)
+            stamps = []   # (simulated t, wall time) about a hundred times a run: the stepping alone
+            res = run_network(net, stop_time=args.stop, progress=lambda t, _stop: stamps.append((t, time.perf_counter())))
             t3 = time.perf_counter()
             steps = len(res.time) - 1
+            h = spec.simulation.step
+            stepping = 1e6 * (stamps[-1][1] - stamps[0][1]) / (n * round((stamps[-1][0] - stamps[0][0]) / h))
             ref = None
             if not args.no_numpy:
                 s = time.perf_counter()
@@ -64,17 +69,19 @@ def main() -> None:
                 ref = time.perf_counter() - s
             degree = sum(len(a.neighbors) for a in spec.agents) / n
             outputs = sum(1 for k in res.signals) / n
-            rows.append((n, 3 * n, degree, outputs, t1 - t0, t2 - t1, t3 - t2, 1e6 * (t3 - t2) / (n * steps),
+            rows.append((n, 3 * n, degree, outputs, t1 - t0, t2 - t1, t3 - t2, 1e6 * (t3 - t2) / (n * steps), stepping,
                          None if ref is None else 1e6 * ref / (n * steps)))
             print(f"N={n}: design {t1 - t0:.1f} s, build {t2 - t1:.1f} s, co-simulation {t3 - t2:.1f} s",
                   file=sys.stderr, flush=True)
-    base = rows[0][7]
+    base, base_step = rows[0][7], rows[0][8]
     print(f"\n{args.stop:g} s simulated, step {spec.simulation.step:g} s; design on {args.workers} workers\n")
     print("| N | FMUs | mean degree | outputs per agent | design [s] | build [s] | co-simulation [s] | "
-          "us per agent-step | ratio to first | numpy reference us per agent-step |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for n, fmus, deg, outs, d, b, c, per, ref in rows:
+          "us per agent-step | ratio to first | stepping only, us per agent-step | ratio to first | "
+          "numpy reference us per agent-step |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for n, fmus, deg, outs, d, b, c, per, stepping, ref in rows:
         print(f"| {n} | {fmus} | {deg:.2f} | {outs:.0f} | {d:.1f} | {b:.1f} | {c:.2f} | {per:.0f} | {per / base:.2f} | "
+              f"{stepping:.0f} | {stepping / base_step:.2f} | "
               f"{'-' if ref is None else f'{ref:.0f}'} |")
 
 

@@ -346,7 +346,7 @@ def _calibrate(design: Design, network_dir: Path, engine: str, seeds: int, execu
     cal, _ = calibration_seeds(design.spec, seeds)
     models = [a.model for a in design.agents]
     if engine == "numpy":
-        jobs = [_job(design, network_dir, engine, Case("calibration", None, None, 0, s), None) for s in cal]
+        jobs = [case_job(design, network_dir, engine, Case("calibration", None, None, 0, s), None) for s in cal]
         sups_runs = executor.map(_calibration_job, jobs, name="calibration")
         sups = {m.agent: max(r[m.agent] for r in sups_runs) for m in models}
     else:
@@ -356,7 +356,8 @@ def _calibrate(design: Design, network_dir: Path, engine: str, seeds: int, execu
     return {"thresholds": {i: margin * v for i, v in sups.items()}, "seeds": cal, "margin": margin}
 
 
-def _job(design: Design, network_dir: Path, engine: str, case: Case, thresholds) -> dict:
+def case_job(design: Design, network_dir: Path, engine: str, case: Case, thresholds) -> dict:
+    """What a worker needs to run ``case`` (:func:`run_case`): small, picklable, no signals."""
     spec = design.spec
     fault = None if case.fault_index is None else spec.faults[case.fault_index]
     job = {"engine": engine, "network_dir": str(network_dir), "noise_seed": case.noise_seed,
@@ -411,7 +412,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         if missing:
             raise CampaignError(thresholds_source or "thresholds", "thresholds", f"no threshold for agent {missing[0]}")
     from .build_fmus.builder import build_network
-    network_dir = Path(build_network(design, out / "fmus")) if engine != "numpy" else out / "fmus"
+    # Absolute: workers (of a remote cluster too) need not share this process's working directory.
+    network_dir = (Path(build_network(design, out / "fmus")) if engine != "numpy" else out / "fmus").resolve()
     cases = make_cases(design.spec, seeds, amplitudes)
     case_dir = out / "cases"
     case_dir.mkdir(parents=True, exist_ok=True)
@@ -459,7 +461,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                                                   "result": result})
 
         done0 = len(cases) - len(todo)
-        ex.map(run_case, [_job(design, network_dir, engine, c, thresholds) for c in todo], name="case",
+        ex.map(run_case, [case_job(design, network_dir, engine, c, thresholds) for c in todo], name="case",
                on_result=keep,
                progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
     except KeyboardInterrupt:
@@ -532,5 +534,6 @@ def format_tables(summary: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["Case", "CampaignResult", "CampaignError", "run_campaign", "make_cases", "case_seed", "case_metrics",
+__all__ = ["Case", "CampaignResult", "CampaignError", "run_campaign", "make_cases", "case_seed", "case_job",
+           "run_case", "case_metrics",
            "isolated", "aggregate", "clopper_pearson", "format_tables", "parse_amplitudes", "ENGINES"]
