@@ -27,11 +27,30 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import tempfile
+import threading
 import time
+from contextlib import contextmanager
 from typing import Any, Callable, Iterable, Sequence
 
 Progress = Callable[[int, int], None]
+
+
+@contextmanager
+def _sigint_ignored():
+    """SIGINT ignored while the local workers are spawned: they inherit it, so a terminal's Ctrl-C
+    (sent to the whole process group) reaches only this process, which stops them itself, and
+    the workers print no KeyboardInterrupt tracebacks. (A worker restarted later by its nanny
+    has the default handler again.)"""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 class Executor:
@@ -69,13 +88,14 @@ class Executor:
             if self.scheduler is not None:
                 self._client = Client(self.scheduler, timeout="30s")
             else:
-                self._cluster = LocalCluster(
-                    n_workers=self.workers, threads_per_worker=1, processes=True,
-                    dashboard_address=None, worker_dashboard_address=None,
-                    # The co-simulations are small; Dask's memory manager would only pause
-                    # workers on a machine whose memory other programs fill.
-                    memory_limit=0, silence_logs=logging.ERROR,
-                    local_directory=tempfile.gettempdir())
+                with _sigint_ignored():
+                    self._cluster = LocalCluster(
+                        n_workers=self.workers, threads_per_worker=1, processes=True,
+                        dashboard_address=None, worker_dashboard_address=None,
+                        # The co-simulations are small; Dask's memory manager would only pause
+                        # workers on a machine whose memory other programs fill.
+                        memory_limit=0, silence_logs=logging.ERROR,
+                        local_directory=tempfile.gettempdir())
                 self._client = Client(self._cluster)
         return self._client
 
