@@ -77,6 +77,10 @@ class ConformanceError(InputError):
     """A conformance kit that cannot be exported as asked, or a result or reference that cannot be compared."""
 
 
+class CampaignError(InputError):
+    """Campaign arguments, or a campaign folder, that cannot be used."""
+
+
 class DesignError(MasfdiError):
     """The design could not be computed."""
 
@@ -117,4 +121,4 @@ class LibcosimError(CosimError):
 
 
 __all__ = ["MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
-           "NetworkError", "SSPError", "ConformanceError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]
+           "NetworkError", "SSPError", "CampaignError", "ConformanceError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

@@ -34,6 +34,7 @@ from typing import Callable
 
 import numpy as np
 from fmpy import extract, read_model_description
+from fmpy import platform as fmpy_platform
 from fmpy.fmi1 import FMICallException, calloc, free, printLogMessage
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
@@ -138,6 +139,12 @@ class _Instance:
             self.fmu.setBoolean([v.vr], [bool(value)])
         else:
             raise NetworkError("parameters", f"{self.name}.{var}", f"has type {v.type}, which cannot be set")
+
+
+def _this_platform(name: str) -> bool:
+    """What to unpack of an FMU: all but the binaries of other platforms (a third of a pythonfmu
+    FMU's bytes), because every instance's FMU is unpacked anew in every run."""
+    return not name.startswith("binaries/") or name.startswith(f"binaries/{fmpy_platform}/")
 
 
 class _LogRouter:
@@ -268,7 +275,7 @@ class _Recorder:
 
 def run_network(network_dir: str | Path, *, stop_time: float | None = None, step: float | None = None,
                 parameters: dict[str, dict[str, float]] | None = None, record_every: int = 1,
-                csv_path: str | Path | None = None, record: list[str] | None = None,
+                csv_path: str | Path | None = None, record: list[str] | list[tuple[str, str]] | None = None,
                 progress: Callable[[float, float], None] | None = None) -> Results:
     """Co-simulate the network in ``network_dir`` and record all outputs.
 
@@ -282,7 +289,9 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
     record_every
         Record every n-th communication point (1: all of them).
     record
-        The ``instance.variable`` outputs to record (default: every output).
+        ``[(instance, variable), ...]`` or ``["instance.variable", ...]``: the outputs to record (as libcosim's ``record``);
+        None: every output. Outputs that are neither recorded nor connected are not even
+        read, which is what a campaign that needs only J, flags and decisions saves.
     csv_path
         If given, one column per ``instance.variable``, rows appended as the
         run goes, so an interrupted or failed run leaves what it had.
@@ -314,13 +323,15 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
     for name, values in (parameters or {}).items():
         params.setdefault(name, {}).update(values)
 
+    if record is not None:
+        record = [tuple(r.split(".", 1)) if isinstance(r, str) else tuple(r) for r in record]
     with _interrupt_flag() as interrupt:
-        return _run(network, network_dir, h, stop, steps, params, record_every, csv_path, progress, interrupt,
-                    record)
+        return _run(network, network_dir, h, stop, steps, params, record_every, record, csv_path, progress,
+                    interrupt)
 
 
 def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: dict, record_every: int,
-         csv_path, progress, interrupt: dict, record: list[str] | None = None) -> Results:
+         record, csv_path, progress, interrupt: dict) -> Results:
     workdir = Path(tempfile.mkdtemp(prefix="masfdi_run_"))
     log = _LogRouter.get()
     instances: list[_Instance] = []
@@ -332,7 +343,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         for comp in network["components"]:
             fmu_path = network_dir / comp["fmu"]
             if fmu_path not in descriptions:
-                unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem))
+                unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
                 descriptions[fmu_path] = (unzipdir, read_model_description(str(fmu_path)))
             current = _Instance(comp["name"], *descriptions[fmu_path], log)
             current.fmu.instantiate(callbacks=current.callbacks, loggingOn=True)
@@ -345,6 +356,16 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         if unknown:
             raise NetworkError("parameters", unknown[0], "no component of that name in the network")
 
+        if record is not None:
+            wanted = {(str(i), str(v)) for i, v in record}
+            for i, v in sorted(wanted):
+                if i not in by_name:
+                    raise NetworkError("run_network", "record", f"no component named {i!r}")
+                if v not in {o.name for o in by_name[i].outputs}:
+                    raise NetworkError("run_network", "record", f"{i} has no output {v!r}")
+            connected = {tuple(c["from"]) for c in network["connections"]}
+            for inst in instances:
+                inst.outputs = [o for o in inst.outputs if (inst.name, o.name) in wanted | connected]
         names = [f"{inst.name}.{v.name}" for inst in instances for v in inst.outputs]
         out_vector = np.zeros(len(names))
         offset = 0
@@ -376,22 +397,17 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
             inst.fmu.enterInitializationMode()
             inst.fmu.exitInitializationMode()
 
-        if record is None:
-            kept, row = names, out_vector
-        else:
-            unknown = sorted(set(record) - set(names))
-            if unknown:
-                raise NetworkError("record", unknown[0], "no output of that name in the network")
-            pick = np.array([k for k, name in enumerate(names) if name in set(record)], dtype=np.intp)
-            kept = [names[k] for k in pick]
-            row = np.empty(len(pick))
+        pick = None if record is None else np.array([k for k, n in enumerate(names) if tuple(n.split(".", 1)) in wanted],
+                                                    dtype=np.intp)
+        kept = names if pick is None else [names[k] for k in pick]
         problem = record_size_problem(steps // record_every, len(kept))
         if problem:
             raise NetworkError("run_network", "stop_time", problem)
         recorder = _Recorder(kept, steps // record_every + 2, Path(csv_path) if csv_path else None)
+        row = out_vector if pick is None else np.empty(len(pick))
 
         def record_row(t):
-            if row is not out_vector:
+            if pick is not None:
                 np.take(out_vector, pick, out=row)
             recorder.add(t, row)
 
