@@ -1,4 +1,4 @@
-"""Isolation quality of L0, today's ΔL (dc-ratio) and the isolation-aware design on generated networks.
+"""Isolation quality of L0, ΔL (dc-ratio), the structured and the auto design on generated networks.
 
     python benchmarks/isolation_quality.py [--networks 10] [--quick] [--workers 2]
 
@@ -44,8 +44,8 @@ from masfdi.structure import network_ranges  # noqa: E402
 
 from networks import random_fault_spec  # noqa: E402
 
-DESIGNS = ("L0", "dL", "new")
-LABELS = {"L0": "L0", "dL": "ΔL (dc-ratio)", "new": "isolation-aware"}
+DESIGNS = ("L0", "dL", "structured", "auto")
+LABELS = {"L0": "L0", "dL": "ΔL (dc-ratio)", "structured": "structured", "auto": "auto"}
 ISOLATED_SHARE = 0.9
 DEEP = 1.5  # J adds noise to |r_ss|: a case this far inside the noise-free range has room for it
 
@@ -122,15 +122,20 @@ def run_network(job) -> dict:
     spec = random_fault_spec(n, seed).for_scenario(scenario)
     t0 = time.perf_counter()
     try:
-        new = design_network(spec)
-        dl = design_network(replace(spec, design=replace(spec.design, isolation="dc-ratio")))
+        designs = {name: design_network(replace(spec, design=replace(spec.design, isolation=mode)))
+                   for name, mode in (("dL", "dc-ratio"), ("structured", "structured"), ("auto", "auto"))}
     except SpecError as exc:  # a design that cannot be certified: reported, not counted
         return dict(seed=seed, n=n, scenario=scenario, error=str(exc), seconds=time.perf_counter() - t0)
-    designs = {"L0": l0_design(new), "dL": dl, "new": new}
+    designs = {"L0": l0_design(designs["dL"]), **designs}
     cal_seeds = [1000 + k for k in range(n_cal)]
     val_seeds = [2000 + k for k in range(n_cal)]
-    out = {name: evaluate_design(d, cal_seeds, val_seeds, cal_stop) for name, d in designs.items()}
-    modes = [a.isolation.mode for a in new.agents]
+    out = {}
+    for name, d in designs.items():
+        # Equal gains give equal runs (the simulation is deterministic per seed): reuse them.
+        same = next((o for o in out if all(np.array_equal(a.L, b.L) for a, b in zip(d.agents, designs[o].agents))),
+                    None)
+        out[name] = out[same] if same else evaluate_design(d, cal_seeds, val_seeds, cal_stop)
+    modes = {name: [a.isolation.mode for a in designs[name].agents] for name in ("structured", "auto")}
     return dict(seed=seed, n=n, scenario=scenario, results=out, modes=modes, seconds=time.perf_counter() - t0)
 
 
@@ -191,7 +196,7 @@ def main(argv=None) -> None:
         print(f"seed {r['seed']} N={r['n']} {r['scenario']}: not counted: {r['error']}", file=sys.stderr)
     rows = [r for r in rows if "error" not in r]
     for r in rows:
-        modes = {m: r["modes"].count(m) for m in sorted(set(r["modes"]))}
+        modes = {name: {m: ms.count(m) for m in sorted(set(ms))} for name, ms in r["modes"].items()}
         print(f"seed {r['seed']} N={r['n']} {r['scenario']}: modes {modes}, {r['seconds']:.1f} s", file=sys.stderr)
     for sc in ("actuator", "sensor"):
         print(f"\n{sc} scenario ({sum(r['scenario'] == sc for r in rows)} networks)\n")

@@ -97,6 +97,8 @@ def cmd_design(args) -> int:
         zero = "zero by structure, " if iso["structural_zero"] else ""
         print(f"  agent {a['agent']}: {iso['mode']}, {zero}largest off-signature gain "
               f"{iso['max_off_signature_dc']:.3g} at DC, {iso['max_off_signature_band']:.3g} over the band")
+        if "auto" in iso:
+            print(f"    auto chose {iso['auto']['reason']}")
     return 0
 
 

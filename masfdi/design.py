@@ -56,8 +56,8 @@ from .relative import RelativeModel, relative_model, undetectable_modes
 from .errors import DesignFileError, SpecError
 from .files import read_json, write_json
 from .spec import Spec, parse_spec, spec_to_dict
-from .structure import (IsolationCertificate, certify_isolation, choose_start, isolation_from_dict,
-                        isolation_summary)
+from .structure import (AUTO_ORDER, AutoChoice, IsolationCertificate, certify_isolation, choose_auto,
+                        choose_start, isolation_from_dict, isolation_summary, listed_faults, score_candidate)
 
 DESIGN_FORMAT = "masfdi-design/1"
 
@@ -294,6 +294,75 @@ def improve_gain(model: RelativeModel, L0: np.ndarray, *, beta1: float, beta2: f
     return L
 
 
+def _start(spec: Spec, m: RelativeModel, L0: np.ndarray, mode: str, kw: dict):
+    w = spec.design
+    return choose_start(m, L0, spec.faults, mode=mode, headroom=w.headroom, open_loop_rate=w.open_loop_rate,
+                        noise_weight=w.noise_weight, power=spec.disturbance.power,
+                        correlation_time=spec.disturbance.correlation_time, **kw)
+
+
+def _improved(spec: Spec, m: RelativeModel, L0: np.ndarray, mode: str, max_iterations: int, kw: dict):
+    """(gain, start) of one mode before the LMI certificate; start None for dc-ratio."""
+    if mode == "dc-ratio":
+        return improve_gain(m, L0, max_iterations=max_iterations, **kw), None
+    start = _start(spec, m, L0, mode, kw)
+    return improve_gain(m, start.L, max_iterations=max_iterations, mask=start.mask,
+                        leak_bound=start.leak_bound, **kw), start
+
+
+def _certified(m: RelativeModel, L: np.ndarray, L0: np.ndarray, baseline: Certificate, start, kw: dict):
+    """(gain, certificate): without its LMI certificate the improved gain is not delivered, the
+    certified start is (L0 for dc-ratio; the structured start keeps the isolation structure)."""
+    try:
+        return L, (baseline if L is L0 else norms.certify(m, L, **kw))
+    except CertificationError:
+        L = L0 if start is None else start.L
+        return L, (baseline if L is L0 else norms.certify(m, L, **kw))
+
+
+def _mode_gain(spec: Spec, m: RelativeModel, L0: np.ndarray, baseline: Certificate, mode: str,
+               max_iterations: int, kw: dict):
+    L, start = _improved(spec, m, L0, mode, max_iterations, kw)
+    L, cert = _certified(m, L, L0, baseline, start, kw)
+    return L, cert, start
+
+
+def _auto_agent(spec: Spec, m: RelativeModel, L0: np.ndarray, baseline: Certificate, max_iterations: int,
+                kw: dict):
+    """design.isolation = "auto": the structured, dc-ratio and L0 gains, the one :func:`choose_auto` picks.
+
+    Without a listed fault of the agent or its neighbours there is nothing to
+    judge the candidates by: the structured gain (zero leak at any amplitude).
+    The chosen gain is certified like any other; if its LMI certificate fails
+    the candidate is replaced by its certified start and the choice is redone.
+    """
+    w = spec.design
+    listed = listed_faults(m, spec.faults)
+    s_L, s_start = _improved(spec, m, L0, "structured", max_iterations, kw)
+    if not listed:
+        L, cert = _certified(m, s_L, L0, baseline, s_start, kw)
+        iso = certify_isolation(m, L, w.omega_bar, s_start.mode, s_start.leak_bound, s_start.noise_estimate,
+                                AutoChoice("structured", "structured: no listed fault of the agent or its "
+                                           "neighbours to judge the candidates by", ()))
+        return L, cert, iso
+    d_L, _ = _improved(spec, m, L0, "dc-ratio", max_iterations, kw)
+    cands = {"structured": [s_L, s_start, s_start.mode], "dc-ratio": [d_L, None, "dc-ratio"],
+             "L0": [L0, None, "L0"]}
+    score_kw = dict(headroom=w.headroom, power=spec.disturbance.power,
+                    correlation_time=spec.disturbance.correlation_time, omega_bar=w.omega_bar)
+    while True:
+        scores = [score_candidate(m, cands[k][0], k, cands[k][2], listed, **score_kw) for k in AUTO_ORDER]
+        choice = choose_auto(scores)
+        L, start, gain_mode = cands[choice.chosen]
+        Lc, cert = _certified(m, L, L0, baseline, start, kw)
+        if Lc is L:
+            break
+        cands[choice.chosen][0] = Lc  # the certified fallback: judge it again
+    leak = start.leak_bound if start is not None else None
+    noise = start.noise_estimate if start is not None else None
+    return L, cert, certify_isolation(m, L, w.omega_bar, gain_mode, leak, noise, choice)
+
+
 def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS) -> Design:
     """L0 and the certified H2/H- gain of every agent; bad input raises :class:`SpecError`."""
     if spec.scenario is None:
@@ -315,33 +384,20 @@ def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS) -> Desig
                                                 f"stabilising solution ({exc})") from None
         kw = dict(beta1=w.beta1, beta2=w.beta2, omega_bar=w.omega_bar)
         try:
-            if w.isolation == "dc-ratio":
-                start = None
-                L = improve_gain(m, L0, max_iterations=max_iterations, **kw)
-            else:
-                start = choose_start(m, L0, spec.faults, mode=w.isolation, headroom=w.headroom,
-                                     open_loop_rate=w.open_loop_rate, noise_weight=w.noise_weight,
-                                     power=spec.disturbance.power,
-                                     correlation_time=spec.disturbance.correlation_time, **kw)
-                L = improve_gain(m, start.L, max_iterations=max_iterations, mask=start.mask,
-                                 leak_bound=start.leak_bound, **kw)
             baseline = norms.certify(m, L0, **kw)
-            try:
-                cert = baseline if L is L0 else norms.certify(m, L, **kw)
-            except CertificationError:
-                # Without its LMI certificate the improved gain is not delivered: the certified
-                # start is (L0 for dc-ratio; the structured start keeps the isolation structure).
-                L = L0 if start is None else start.L
-                cert = baseline if L is L0 else norms.certify(m, L, **kw)
+            if not baseline.stable:
+                raise SpecError(spec.source, field, f"agent {i}: the Riccati gain L0 is not stabilising")
+            if w.isolation == "auto":
+                L, cert, iso = _auto_agent(spec, m, L0, baseline, max_iterations, kw)
+            else:
+                L, cert, start = _mode_gain(spec, m, L0, baseline, w.isolation, max_iterations, kw)
+                iso = certify_isolation(m, L, w.omega_bar, "dc-ratio" if start is None else start.mode,
+                                        None if start is None else start.leak_bound,
+                                        None if start is None else start.noise_estimate)
         except CertificationError as exc:
             raise SpecError(spec.source, field, f"agent {i}: {exc}") from None
         except np.linalg.LinAlgError as exc:
             raise SpecError(spec.source, field, f"agent {i}: numerical failure in the design ({exc})") from None
-        if not baseline.stable:
-            raise SpecError(spec.source, field, f"agent {i}: the Riccati gain L0 is not stabilising")
-        iso = certify_isolation(m, L, w.omega_bar, "dc-ratio" if start is None else start.mode,
-                                None if start is None else start.leak_bound,
-                                None if start is None else start.noise_estimate)
         agents.append(AgentDesign(m, L, L0, cert, baseline, iso))
     return Design(spec, tuple(agents))
 

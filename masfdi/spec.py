@@ -24,7 +24,7 @@ import numpy as np
 from .errors import SpecError
 
 SCENARIOS = ("actuator", "sensor", "as-given")
-ISOLATION_MODES = ("structured", "threshold", "dc-ratio")  # see masfdi.structure
+ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.structure
 FAULT_KINDS = ("actuator", "sensor")
 EMBEDDED_NAME = "<embedded paper example>"
 

@@ -174,8 +174,10 @@ class IsolationCertificate:
     ``mode``: ``structured`` (own state open loop: off-signature transfers zero
     by structure), ``mixed`` (own rows corrected, off-signature DC gains bounded
     by ``leak_bound``), ``threshold`` (full gain with those bounds) or
-    ``dc-ratio`` (full gain, DC signature ratio kept). ``dc`` and ``band`` are
-    the block gains of :func:`block_gains` for every (block, member).
+    ``dc-ratio`` (full gain, DC signature ratio kept) or ``L0`` (the Riccati
+    gain, chosen by ``auto``). ``dc`` and ``band`` are the block gains of
+    :func:`block_gains` for every (block, member); ``choice`` the candidates
+    and the rule's reason when the spec asked for ``auto``.
     """
 
     mode: str
@@ -185,6 +187,7 @@ class IsolationCertificate:
     structural_zero: bool       # the gain's sparsity makes every off-signature transfer zero
     leak_bound: np.ndarray | None = None  # design-time bound on the off-signature DC gains
     noise_estimate: float | None = None   # J_est used for leak_bound
+    choice: "AutoChoice | None" = None    # design.isolation = "auto": why this gain (see choose_auto)
 
     def __post_init__(self):
         for name in ("dc", "band"):
@@ -209,11 +212,11 @@ def is_structural(model: RelativeModel, L: np.ndarray) -> bool:
 
 
 def certify_isolation(model: RelativeModel, L: np.ndarray, omega_bar: float, mode: str,
-                      leak_bound: np.ndarray | None = None, noise_estimate: float | None = None
-                      ) -> IsolationCertificate:
+                      leak_bound: np.ndarray | None = None, noise_estimate: float | None = None,
+                      choice: "AutoChoice | None" = None) -> IsolationCertificate:
     dc, band = block_gains(model, L, omega_bar)
     return IsolationCertificate(mode, model.signature(), dc, band, is_structural(model, L),
-                                leak_bound, noise_estimate)
+                                leak_bound, noise_estimate, choice)
 
 
 def _num(x):
@@ -231,6 +234,8 @@ def isolation_summary(cert: IsolationCertificate) -> dict:
         lb = cert.leak_bound[~cert.signature]
         out["leak_bound_dc"] = _num(float(lb.min())) if lb.size else None
         out["noise_estimate"] = _num(cert.noise_estimate)
+    if cert.choice is not None:
+        out["auto"] = choice_summary(cert.choice)
     return out
 
 
@@ -245,7 +250,8 @@ def isolation_from_dict(d: dict, model: RelativeModel) -> IsolationCertificate:
         bound = np.full(sig.shape, math.inf)
         bound[~sig] = math.inf if d["leak_bound_dc"] is None else float(d["leak_bound_dc"])
     return IsolationCertificate(str(d["mode"]), sig, dc, band, bool(d["structural_zero"]), bound,
-                                None if d.get("noise_estimate") is None else float(d["noise_estimate"]))
+                                None if d.get("noise_estimate") is None else float(d["noise_estimate"]),
+                                choice_from_dict(d["auto"]) if "auto" in d else None)
 
 
 # --------------------------------------------------------------------------- isolation range
@@ -464,3 +470,128 @@ def choose_start(model: RelativeModel, L0: np.ndarray, faults, *, mode: str, hea
         if best_key is None or key > best_key:
             best, best_key = cand, key
     return best if best is not None else bounded(L0, "threshold", None)
+
+
+# --------------------------------------------------------------------------- auto: the best of the candidates
+
+AUTO_ORDER = ("structured", "dc-ratio", "L0")  # candidates of design.isolation = "auto", safest first
+SENSITIVITY_STEP = 0.9  # a later candidate of AUTO_ORDER must cut max a_detect/a to below this fraction
+
+
+@dataclass(frozen=True)
+class CandidateScore:
+    """One candidate gain of an agent, judged by its isolation ranges at its own threshold estimate.
+
+    ``detect_ratio`` = max over the listed faults of (i, N_i) of a_detect / a
+    (< 1: every listed fault is detected; smaller = more sensitive);
+    ``leak_ratio`` = min over them of a_leak / (headroom·a) (> 1: no listed
+    fault leaks, even ``headroom`` times larger; inf where nothing leaks).
+    ``mode`` is the candidate's family (structured, dc-ratio, L0); ``gain_mode``
+    what the family's design produced (``mixed`` for a structured agent whose
+    own state needs correction).
+    """
+
+    mode: str
+    gain_mode: str
+    noise_estimate: float
+    detect_ratio: float
+    leak_ratio: float
+
+    @property
+    def leak_safe(self) -> bool:
+        return self.leak_ratio > 1.0
+
+
+@dataclass(frozen=True)
+class AutoChoice:
+    chosen: str                               # a mode of AUTO_ORDER
+    reason: str
+    candidates: tuple[CandidateScore, ...]
+
+
+AUTO_RULE = ("leak-safe = every listed fault of the agent and its neighbours has a_leak > headroom x a; "
+             "among leak-safe candidates the most sensitive (smallest max a_detect/a; a candidate after another "
+             "in the order structured, dc-ratio, L0 must be below 0.9 x its value) is chosen; if none is "
+             "leak-safe, the least leaking (largest min a_leak/(headroom a)); ranges at J_est of each candidate")
+
+
+def listed_faults(model: RelativeModel, faults) -> list[tuple[int, np.ndarray, float]]:
+    """(member, direction v with max |v| = 1, amplitude a) of every listed fault of (i, N_i) with a > 0."""
+    out = []
+    for f in faults:
+        if f.agent not in model.members:
+            continue
+        cols = model.fault_slice(f.agent)
+        vec = f.vector(cols.stop - cols.start)
+        amp = float(np.max(np.abs(vec))) if vec.size else 0.0
+        if amp > 0.0:
+            out.append((f.agent, vec / amp, amp))
+    return out
+
+
+def score_candidate(model: RelativeModel, L: np.ndarray, mode: str, gain_mode: str, listed, *, headroom: float,
+                    power: float, correlation_time: float, omega_bar: float) -> CandidateScore:
+    """:class:`CandidateScore` of gain L from the DC isolation ranges (:func:`isolation_range`) at J_est(L).
+
+    J_est (:func:`noise_level`) lies below the calibrated threshold, so the
+    leak test errs on the safe side (the true a_leak is larger); a_detect is
+    compared between candidates at their own J_est, which is the same
+    estimate for each.
+    """
+    noise = noise_level(model, L, power, correlation_time)
+    det, leak = 0.0, math.inf
+    for member, v, amp in listed:
+        r = isolation_range(model, L, noise, member, v, omega_bar, amp, points=2)
+        det = max(det, r.a_detect / amp)
+        leak = min(leak, r.a_leak / (headroom * amp))
+    return CandidateScore(mode, gain_mode, noise, det, leak)
+
+
+def choose_auto(scores: list[CandidateScore]) -> AutoChoice:
+    """The rule of :data:`AUTO_RULE`; ``scores`` in the order of :data:`AUTO_ORDER`.
+
+    Why leak safety first and sensitivity second: a leak lifts a block that
+    must stay quiet for the whole fault, so the agent's pattern fits no single
+    fault and every reader names nobody; below a_leak/headroom a leak is
+    certified harmless for the amplitudes of interest, and beyond that point
+    more leak margin buys nothing, while a smaller a_detect isolates smaller
+    faults and faster. A later (leakier) candidate must be clearly more
+    sensitive (:data:`SENSITIVITY_STEP`): J_est is an estimate of the
+    threshold, and a gain of a few per cent in a_detect does not pay for
+    giving up a zero leak.
+    """
+    safe = [s for s in scores if s.leak_safe]
+    if safe:
+        best = safe[0]
+        for s in safe[1:]:
+            if s.detect_ratio < SENSITIVITY_STEP * best.detect_ratio:
+                best = s
+        others = "; ".join(f"{s.mode} {_describe(s)}" for s in scores if s is not best)
+        reason = (f"{best.mode}: leak-safe, the most sensitive leak-safe candidate by the {SENSITIVITY_STEP:g} step "
+                  f"({_describe(best)}); {others}")
+    else:
+        best = max(scores, key=lambda s: s.leak_ratio)
+        others = "; ".join(f"{s.mode} {_describe(s)}" for s in scores if s is not best)
+        reason = f"{best.mode}: no candidate is leak-safe, this one leaks least ({_describe(best)}); {others}"
+    return AutoChoice(best.mode, reason, tuple(scores))
+
+
+def _describe(s: CandidateScore) -> str:
+    leak = "inf" if math.isinf(s.leak_ratio) else f"{s.leak_ratio:.3g}"
+    return f"max a_detect/a = {s.detect_ratio:.3g}, min a_leak/(headroom a) = {leak}"
+
+
+def choice_summary(c: AutoChoice) -> dict:
+    return {"chosen": c.chosen, "reason": c.reason, "rule": AUTO_RULE,
+            "candidates": [{"mode": s.mode, "gain_mode": s.gain_mode, "noise_estimate": float(s.noise_estimate),
+                            "max_detect_ratio": _num(s.detect_ratio), "min_leak_ratio": _num(s.leak_ratio),
+                            "leak_safe": bool(s.leak_safe)} for s in c.candidates]}
+
+
+def choice_from_dict(d: dict) -> AutoChoice:
+    def num(x, missing):
+        return missing if x is None else float(x)
+    return AutoChoice(str(d["chosen"]), str(d["reason"]), tuple(
+        CandidateScore(str(c["mode"]), str(c["gain_mode"]), float(c["noise_estimate"]),
+                       num(c["max_detect_ratio"], math.inf), num(c["min_leak_ratio"], math.inf))
+        for c in d["candidates"]))
