@@ -37,7 +37,11 @@ obtained). The start depends on ``design.isolation``:
   pattern exactly (the unknowns are the free entries only) and, for agents
   that correct their own state, bounds on the off-signature DC gains instead
   of the ratio. A structured gain can have a lower objective than L0 (the
-  structure costs noise attenuation); its off-signature transfers are zero.
+  structure costs noise attenuation); its off-signature transfers are zero;
+* ``auto``: per agent the structured, the dc-ratio and the L0 gain, the one
+  :func:`masfdi.structure.choose_auto` picks by their isolation ranges for the
+  listed faults (leak-safe with the headroom first, then the most sensitive);
+  the isolation certificate records the candidates' numbers and the reason.
 """
 from __future__ import annotations
 

@@ -110,7 +110,8 @@ class DesignWeights:
     beta2: float = 1.0
     omega_bar: float = 1.0
     noise_weight: float = 1.0
-    isolation: str = "structured"  # how the design keeps faults out of off-signature blocks (masfdi.structure)
+    isolation: str = "structured"  # how the design keeps faults out of off-signature blocks (masfdi.structure);
+    #                                "auto" chooses per agent among structured, dc-ratio and L0
     headroom: float = 2.0          # amplitudes of interest = headroom x the listed faults' amplitudes
     open_loop_rate: float = math.log(100.0) / 5.0  # 1/s; default ln(100)/t_skip: own state may run open loop
 

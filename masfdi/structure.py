@@ -567,7 +567,8 @@ def choose_auto(scores: list[CandidateScore]) -> AutoChoice:
             if s.detect_ratio < SENSITIVITY_STEP * best.detect_ratio:
                 best = s
         others = "; ".join(f"{s.mode} {_describe(s)}" for s in scores if s is not best)
-        reason = (f"{best.mode}: leak-safe, the most sensitive leak-safe candidate by the {SENSITIVITY_STEP:g} step "
+        reason = (f"{best.mode}: leak-safe and the most sensitive leak-safe candidate (a leakier one must cut "
+                  f"max a_detect/a below {SENSITIVITY_STEP:g}x) "
                   f"({_describe(best)}); {others}")
     else:
         best = max(scores, key=lambda s: s.leak_ratio)
