@@ -30,6 +30,11 @@ Both are linear in the gain, so they enter the H2/H- iteration of
 amplitudes of a constant fault for which agent i's own pattern equals the
 signature at steady state, noise-free: see its docstring for what exactly it
 certifies.
+
+:func:`choose_auto` (``design.isolation = "auto"``) picks per agent among the
+structured, the dc-ratio and the L0 gain by those ranges for the listed
+faults, at each candidate's J_est: leak-safe with the headroom first, then the
+most sensitive.
 """
 from __future__ import annotations
 
