@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import tempfile
 import threading
@@ -71,6 +72,7 @@ class Executor:
         self.workers = workers if workers is not None else (os.cpu_count() or 1)
         self._client = None
         self._cluster = None
+        self._scratch = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -88,8 +90,11 @@ class Executor:
             if self.scheduler is not None:
                 self._client = Client(self.scheduler, timeout="30s")
             else:
+                # The workers' temporary files (unpacked FMUs) go into one folder of this process's,
+                # removed at close: a worker killed mid-run (Ctrl-C, SIGTERM, a crash) leaves nothing.
+                self._scratch = tempfile.mkdtemp(prefix="masfdi_workers_")
                 with _sigint_ignored():
-                    self._cluster = LocalCluster(
+                    self._cluster = LocalCluster(env={"TMPDIR": self._scratch},
                         n_workers=self.workers, threads_per_worker=1, processes=True,
                         dashboard_address=None, worker_dashboard_address=None,
                         # The co-simulations are small; Dask's memory manager would only pause
@@ -111,6 +116,9 @@ class Executor:
             client.close()
         if cluster is not None:
             cluster.close()
+        if self._scratch is not None:
+            shutil.rmtree(self._scratch, ignore_errors=True)
+            self._scratch = None
 
     def __enter__(self) -> "Executor":
         return self

@@ -24,7 +24,7 @@ import numpy as np
 from .errors import SpecError
 
 SCENARIOS = ("actuator", "sensor", "as-given")
-ISOLATION_MODES = ("structured", "threshold", "dc-ratio")  # see masfdi.structure
+ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.structure
 FAULT_KINDS = ("actuator", "sensor")
 EMBEDDED_NAME = "<embedded paper example>"
 
@@ -118,7 +118,8 @@ class DesignWeights:
     beta2: float = 1.0
     omega_bar: float = 1.0
     noise_weight: float = 1.0
-    isolation: str = "structured"  # how the design keeps faults out of off-signature blocks (masfdi.structure)
+    isolation: str = "auto"  # how the design keeps faults out of off-signature blocks (masfdi.structure);
+    #                                "auto" chooses per agent among structured, dc-ratio and L0
     headroom: float = 2.0          # amplitudes of interest = headroom x the listed faults' amplitudes
     open_loop_rate: float = math.log(100.0) / 5.0  # 1/s; default ln(100)/t_skip: own state may run open loop
 
@@ -356,7 +357,7 @@ def parse_spec(data: dict, source: str) -> Spec:
 
     des_r = _Reader(source, data.get("design", {}), "design", {"beta1", "beta2", "omega_bar", "noise_weight",
                                                                 "isolation", "headroom", "open_loop_rate"})
-    isolation = des_r.table.get("isolation", "structured")
+    isolation = des_r.table.get("isolation", "auto")
     if isolation not in ISOLATION_MODES:
         raise des_r.error("isolation", f"must be one of {', '.join(ISOLATION_MODES)}, got {isolation!r}")
     headroom = des_r.number("headroom", 2.0, positive=True)

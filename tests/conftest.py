@@ -60,3 +60,24 @@ def built_network(tmp_path_factory, paper_design):
         return cache[key]
 
     return build
+
+
+@pytest.fixture(scope="session")
+def structured_design():
+    """Designs of the paper example with ``[design] isolation = "structured"`` (cached), for the
+    tests of that mode; the default ``auto`` mixes it with dc-ratio and L0 gains."""
+    from dataclasses import replace
+
+    from masfdi.design import design_network
+    from masfdi.spec import default_spec
+
+    cache = {}
+
+    def get(scenario: str = "actuator"):
+        if scenario not in cache:
+            spec = default_spec()
+            spec = replace(spec, design=replace(spec.design, isolation="structured"))
+            cache[scenario] = design_network(spec.for_scenario(scenario))
+        return cache[scenario]
+
+    return get

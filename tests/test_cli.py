@@ -20,7 +20,12 @@ def test_design_json_has_the_documented_keys(tmp_path):
     for a in out["agents"]:
         assert keys <= set(a)
         assert set(a["baseline"]) >= keys - {"agent", "neighbors", "gain", "baseline"}
-        assert a["isolation"]["structural_zero"] is True and a["isolation"]["max_off_signature_dc"] < 1e-9
+        iso = a["isolation"]
+        assert iso["auto"]["chosen"] in ("structured", "dc-ratio", "L0") and iso["auto"]["reason"]
+        if iso["structural_zero"]:
+            assert iso["max_off_signature_dc"] < 1e-9
+    # the per-agent choice the README documents for the paper's sensor scenario
+    assert [a["isolation"]["auto"]["chosen"] for a in out["agents"]] == ["structured"] * 3 + ["dc-ratio"]
     a1 = out["agents"][0]
     assert a1["neighbors"] == [2, 3, 4] and len(a1["gain"]) == 11 and len(a1["gain"][0]) == 6
     assert a1["hminus_band"] == [0.0, 1.0]

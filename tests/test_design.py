@@ -15,8 +15,8 @@ from masfdi.spec import SpecError, default_spec
 
 
 @pytest.fixture(scope="module")
-def designs(paper_design):
-    return {sc: paper_design(sc) for sc in ("actuator", "sensor")}
+def designs(structured_design):
+    return {sc: structured_design(sc) for sc in ("actuator", "sensor")}
 
 
 @pytest.fixture(scope="module")
@@ -144,9 +144,9 @@ def test_signature_kept(dc_ratio_designs, scenario):
             assert c.signature_margin >= D.SIGNATURE_KEEP * b.signature_margin * (1 - 1e-12)
 
 
-def test_design_is_deterministic(designs):
-    again = D.design_network(default_spec().for_scenario("sensor"))
-    for a, b in zip(designs["sensor"].agents, again.agents):
+def test_design_is_deterministic(paper_design):
+    again = D.design_network(default_spec().for_scenario("sensor"))   # the default (auto) design, twice
+    for a, b in zip(paper_design("sensor").agents, again.agents):
         assert a.L.tobytes() == b.L.tobytes()
         assert a.certificate == b.certificate
 

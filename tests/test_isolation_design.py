@@ -28,8 +28,8 @@ def _independent_transfers(model, L, omegas):
 
 
 @pytest.mark.parametrize("scenario", ["actuator", "sensor"])
-def test_structured_design_has_zero_off_signature_transfers(paper_design, scenario):
-    design = paper_design(scenario)
+def test_structured_design_has_zero_off_signature_transfers(structured_design, scenario):
+    design = structured_design(scenario)
     omegas = np.linspace(0.0, design.spec.design.omega_bar, 57)
     for a in design.agents:
         m = a.model
@@ -118,8 +118,8 @@ def test_isolation_range_matches_a_brute_force_amplitude_sweep(paper_design):
     assert r.a_detect_band >= r.a_detect and r.a_leak_band <= r.a_leak
 
 
-def test_network_ranges_json_and_warnings(paper_design):
-    d = paper_design("actuator")
+def test_network_ranges_json_and_warnings(structured_design):
+    d = structured_design("actuator")
     th = {i: 0.01 for i in d.spec.ids}
     ranges = network_ranges(d, th)
     assert {(r.fault_agent, r.agent) for r in ranges} == {(1, 1), (1, 2), (1, 3), (1, 4), (4, 1), (4, 4),
@@ -165,15 +165,16 @@ def test_design_file_keeps_the_isolation_certificate(paper_design, tmp_path):
 
 def test_spec_isolation_fields_are_validated():
     base = spec_to_dict(default_spec())
-    assert default_spec().design.isolation == "structured"
+    assert default_spec().design.isolation == "auto"
     assert default_spec().design.open_loop_rate == pytest.approx(math.log(100) / 5.0)
 
     def parse(**design):
         return parse_spec({**base, "design": {**base["design"], **design}}, "net.toml")
 
     assert parse(isolation="threshold", headroom=3.0).design.headroom == 3.0
+    assert parse(isolation="auto").design.isolation == "auto"
     with pytest.raises(SpecError, match=r"^net\.toml: design\.isolation: must be one of structured, threshold, "
-                                         r"dc-ratio, got 'exact'$"):
+                                         r"dc-ratio, auto, got 'exact'$"):
         parse(isolation="exact")
     with pytest.raises(SpecError, match=r"^net\.toml: design\.headroom: must be >= 1 .*got 0\.5$"):
         parse(headroom=0.5)
