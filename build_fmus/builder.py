@@ -310,6 +310,18 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
 BACKENDS = ("pythonfmu", "native")
 
 
+def _process_alive(pid_text: str) -> bool:
+    if not pid_text.isdigit():
+        return True  # not a name this builder made: leave it alone
+    try:
+        os.kill(int(pid_text), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
                   backend: str = "pythonfmu") -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
@@ -334,10 +346,11 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     try:
         parent.mkdir(parents=True, exist_ok=True)
         # A build killed outright (SIGKILL) leaves its staging folder behind: the next build of the
-        # same folder removes it.
-        for stale in parent.glob(f".{glob.escape(out.name)}.*.tmp"):
-            shutil.rmtree(stale, ignore_errors=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
+        # same folder removes it, unless the process that made it (its pid is in the name) still runs.
+        for stale in parent.glob(f".{glob.escape(out.name)}.*.*.tmp"):
+            if not _process_alive(stale.name[len(out.name) + 2:].split(".", 1)[0]):
+                shutil.rmtree(stale, ignore_errors=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.{os.getpid()}.", suffix=".tmp", dir=parent))
     except OSError as exc:
         raise BuildError(out, "(folder)", f"cannot be created: {exc}") from None
     try:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import json
 import re
 import time
@@ -205,11 +206,17 @@ def test_observers_without_threshold_say_so_in_their_description(built_network, 
 
 
 def test_a_killed_builds_staging_folder_is_removed_by_the_next_build(paper_design, tmp_path):
-    stale = tmp_path / ".net.abc123.tmp"
+    import subprocess
+    import sys
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()          # a pid that no longer runs
+    stale = tmp_path / f".net.{dead}.abc123.tmp"
     (stale / ".staging").mkdir(parents=True)
     (stale / "agent1_plant.fmu").write_bytes(b"half")
-    other = tmp_path / ".other.abc123.tmp"   # another folder's staging is not touched
+    running = tmp_path / f".net.{os.getpid()}.xyz789.tmp"   # a build still running (here: this process)
+    running.mkdir()
+    other = tmp_path / f".other.{dead}.abc123.tmp"            # another folder's staging is not touched
     other.mkdir()
     build_network(paper_design("actuator"), tmp_path / "net")
-    assert not stale.exists() and other.exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.abc123.tmp", "net"]
+    assert not stale.exists() and running.exists() and other.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([running.name, other.name, "net"])
