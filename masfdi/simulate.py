@@ -16,16 +16,6 @@ from .results import Results
 from .runtime import BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, steps_per, zoh
 
 
-def stimulus(design: Design, agent_id: int, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """u(t) and f(t) of one agent: steps from t = 0 and the fault pulses on [start, stop)."""
-    a = design.spec.agent(agent_id)
-    f = np.zeros(a.nf)
-    for fault in design.spec.faults:
-        if fault.agent == agent_id and fault.start <= t < fault.stop:
-            f = f + fault.vector(a.nf)
-    return a.u.copy(), f
-
-
 def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed: int | None = None,
              stop_time: float | None = None, faults: bool = True) -> Results:
     """Simulate the whole network with exact discretisation at the spec's step."""
@@ -55,9 +45,18 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
                                   confirmation=Confirmation(confirm),
                                   J_th=thresholds.get(m.agent, np.inf))
 
+    # Each agent's input and its own fault pulses, looked up once: per step the cost stays linear in N.
+    pulses = {a.id: (a, [(fl.start, fl.stop, fl.vector(a.nf)) for fl in spec.faults if fl.agent == a.id])
+              for a in spec.agents}
+
     def inputs(i, t):
-        u, f = stimulus(design, i, t)
-        return u, (f if faults else np.zeros_like(f))
+        a, own = pulses[i]
+        f = np.zeros(a.nf)
+        if faults:
+            for start, stop, vector in own:
+                if start <= t < stop:
+                    f = f + vector
+        return a.u.copy(), f
 
     y = {}
     for i, p in plants.items():
