@@ -323,3 +323,11 @@ def test_recording_a_subset_gives_the_same_signals(built_network):
     assert np.array_equal(part.time, full.time)
     with pytest.raises(NetworkError, match="agent1_observer has no output 'nope'"):
         run_network(net, stop_time=0.1, record=[("agent1_observer", "nope")])
+
+
+def test_the_libcosim_engine_gives_the_same_campaign(tmp_path, short, serial_fmpy):
+    spec, design = short
+    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="libcosim", workers=1,
+                     thresholds=THRESHOLDS, thresholds_source="test", design=design, plots=False)
+    assert r.summary["cases"]["ok"] == 7 and r.summary["engine"] == "libcosim"
+    assert _without_engine(r.summary) == _without_engine(serial_fmpy.summary)
