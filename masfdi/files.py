@@ -90,13 +90,7 @@ def check_output_folder(path: str | Path, option: str) -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(path, option, "exists and is not a folder")
-    base = _nearest_existing(path.absolute())
-    if not base.is_dir():
-        raise InputError(path, option, f"cannot be a folder: {base} is a file")
-    problem = _probe(base)
-    if problem:
-        raise InputError(path, option, problem)
-    return path
+    return _creatable_under(path, option, path.absolute(), "cannot be a folder")
 
 
 def check_output_file(path: str | Path, option: str) -> Path:
@@ -106,9 +100,14 @@ def check_output_file(path: str | Path, option: str) -> Path:
         raise InputError(path, option, "is a folder; give a file name")
     if path.exists() and not os.access(path, os.W_OK):
         raise InputError(path, option, "exists and cannot be overwritten (no write permission)")
-    base = _nearest_existing(path.absolute().parent)
+    return _creatable_under(path, option, path.absolute().parent, "cannot be written")
+
+
+def _creatable_under(path: Path, option: str, start: Path, what: str) -> Path:
+    """``path`` if something can be created where ``start`` is (or would be made), else InputError."""
+    base = _nearest_existing(start)
     if not base.is_dir():
-        raise InputError(path, option, f"cannot be written: {base} is a file")
+        raise InputError(path, option, f"{what}: {base} is a file")
     problem = _probe(base)
     if problem:
         raise InputError(path, option, problem)
