@@ -239,7 +239,7 @@ def _print_summary(report: dict) -> None:
     for ep in report["episodes"]:
         print(f"\nfault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s; "
               f"shares of the fault interval")
-        print(f"  {'agent':>5}  {'pattern (blocks in neighbour order)':<36} {'signature (paper)':<20} "
+        print(f"  {'agent':>5}  {'pattern (blocks in neighbour order)':<36} {'expected signature':<20} "
               f"{'named f':>7} {'nobody':>6} {'other':>6} {'detected after':>14} {'isolated after':>14}  isolated")
         for i, pattern in ep["patterns"].items():
             got = " ".join("".join(map(str, b)) for b in pattern)

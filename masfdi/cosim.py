@@ -71,6 +71,8 @@ def decision_intervals(results: Results) -> dict[str, list[dict]]:
 
 
 def _kind(source: Path) -> str:
+    if not source.exists():
+        raise InputError(source, "(source)", "no such file or folder")
     if source.is_dir() and (source / NETWORK_FILE).is_file():
         return "network"
     if source.is_file() and zipfile.is_zipfile(source):

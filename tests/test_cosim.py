@@ -59,6 +59,7 @@ def test_cli_cosim_errors_are_one_line(network_with_thresholds, tmp_path, capsys
     monkeypatch.chdir(tmp_path)
     (tmp_path / "notes.txt").write_text("x")
     for argv, words in [(["cosim", "notes.txt", "--out", "o"], "notes.txt: (source): is neither a network folder"),
+                        (["cosim", "missing", "--out", "o"], "missing: (source): no such file or folder"),
                         (["cosim", str(network_with_thresholds), "--record", "agent1_observer.nope", "--out", "o"],
                          "record: agent1_observer has no output 'nope'"),
                         (["cosim", str(network_with_thresholds), "--set", "agent9_plant.noise_seed=1", "--out", "o"],
