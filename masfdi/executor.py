@@ -99,7 +99,9 @@ class Executor:
                         dashboard_address=None, worker_dashboard_address=None,
                         # The co-simulations are small; Dask's memory manager would only pause
                         # workers on a machine whose memory other programs fill.
-                        memory_limit=0, silence_logs=logging.ERROR,
+                        # CRITICAL: a worker torn down mid-run (Ctrl-C, SIGTERM) logs its lost heartbeat
+                        # with a traceback at ERROR; the jobs report their own failures.
+                        memory_limit=0, silence_logs=logging.CRITICAL,
                         local_directory=tempfile.gettempdir())
                 self._client = Client(self._cluster)
         return self._client
