@@ -217,16 +217,23 @@ def _bound(x) -> str:
     return "inf" if x is None else f"{x:.3g}"
 
 
+def _upper(r: dict) -> float | None:
+    """min(a_leak, a_leak_pulse) of a report.json range entry (None = inf); older reports lack the pulse."""
+    ends = [x for x in (r["a_leak"], r.get("a_leak_pulse")) if x is not None]
+    return min(ends) if ends else None
+
+
 def _print_ranges(ranges: dict | None) -> None:
     """The certified isolation range of every (fault, agent), and a warning for each amplitude outside it."""
     if not ranges:
         return
-    print(f"certified isolation ranges [a_detect, a_leak) of the fault amplitude ({ranges['certifies']}):")
+    print(f"certified isolation ranges [a_detect, min(a_leak, a_leak_pulse)) of the fault amplitude "
+          f"({ranges['certifies']}):")
     by_fault: dict = {}
     for r in ranges["ranges"]:
         by_fault.setdefault((r["fault_agent"], r["amplitude"]), []).append(r)
     for (fault, amplitude), rows in by_fault.items():
-        cells = ", ".join(f"agent {r['agent']} [{_bound(r['a_detect'])}, {_bound(r['a_leak'])})" for r in rows)
+        cells = ", ".join(f"agent {r['agent']} [{_bound(r['a_detect'])}, {_bound(_upper(r))})" for r in rows)
         print(f"  f{fault} (amplitude {amplitude:g}): {cells}")
     for line in ranges["warnings"]:
         print(f"  WARNING: {line}")

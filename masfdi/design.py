@@ -32,16 +32,17 @@ it is the start (also when the GKYP certificate of the improved gain cannot be
 obtained). The start depends on ``design.isolation``:
 
 * ``dc-ratio``: L0, with the signature-ratio constraints above;
-* ``structured`` (default) / ``threshold``: the isolation-aware start of
+* ``structured`` / ``threshold``: the isolation-aware start of
   :func:`masfdi.structure.choose_start`; every step keeps its sparsity
   pattern exactly (the unknowns are the free entries only) and, for agents
   that correct their own state, bounds on the off-signature DC gains instead
   of the ratio. A structured gain can have a lower objective than L0 (the
   structure costs noise attenuation); its off-signature transfers are zero;
-* ``auto``: per agent the structured, the dc-ratio and the L0 gain, the one
-  :func:`masfdi.structure.choose_auto` picks by their isolation ranges for the
-  listed faults (leak-safe with the headroom first, then the most sensitive);
-  the isolation certificate records the candidates' numbers and the reason.
+* ``auto`` (default): per agent the structured, the dc-ratio and the L0 gain,
+  the one :func:`masfdi.structure.choose_auto` picks by their isolation ranges
+  for the listed faults at each one's predicted threshold (how far inside its
+  range each listed fault lies, summed over the faults); the isolation
+  certificate records the candidates' numbers and the reason.
 """
 from __future__ import annotations
 
@@ -352,8 +353,10 @@ def _auto_agent(spec: Spec, m: RelativeModel, L0: np.ndarray, baseline: Certific
     d_L, _ = _improved(spec, m, L0, "dc-ratio", max_iterations, kw)
     cands = {"structured": [s_L, s_start, s_start.mode], "dc-ratio": [d_L, None, "dc-ratio"],
              "L0": [L0, None, "L0"]}
-    score_kw = dict(headroom=w.headroom, power=spec.disturbance.power,
-                    correlation_time=spec.disturbance.correlation_time, omega_bar=w.omega_bar)
+    ev, sim = spec.evaluation, spec.simulation
+    score_kw = dict(headroom=w.headroom, omega_bar=w.omega_bar, step=sim.step, window=ev.window,
+                    t_skip=ev.t_skip, run_length=sim.stop_time - ev.t_skip, power=spec.disturbance.power,
+                    correlation_time=spec.disturbance.correlation_time, margin=ev.threshold_margin)
     while True:
         scores = [score_candidate(m, cands[k][0], k, cands[k][2], listed, **score_kw) for k in AUTO_ORDER]
         choice = choose_auto(scores)

@@ -33,8 +33,9 @@ certifies.
 
 :func:`choose_auto` (``design.isolation = "auto"``) picks per agent among the
 structured, the dc-ratio and the L0 gain by those ranges for the listed
-faults, at each candidate's J_est: leak-safe with the headroom first, then the
-most sensitive.
+faults, at each candidate's predicted threshold (margin x :func:`noise_sup`, a
+local simulation of the calibration): the candidate whose listed faults lie
+deepest inside their ranges, counted per fault (:data:`AUTO_RULE`).
 """
 from __future__ import annotations
 
@@ -269,8 +270,13 @@ class IsolationRange:
     on-signature block of r_agent has a channel with |r_ss| > J_th, and every
     channel of every off-signature block has |r_ss| < J_th. ``*_band``: the same
     for the peak of the steady-state response to a·v·cos(ωt), for every
-    |ω| <= ω̄ at once. a_leak is inf where the off-signature transfer is zero,
-    a_detect inf where an on-signature block does not see the fault.
+    |ω| <= ω̄ at once. ``a_leak_pulse``: below it, the windowed RMS J of every
+    off-signature channel stays under J_th for the whole listed pulse, its
+    transient included (noise-free; inf when no pulse length was given).
+    a_leak is inf where the off-signature transfer is zero, a_detect inf where
+    an on-signature block does not see the fault. :attr:`in_range` needs both
+    leak ends: a block lit during the transient spoils the pattern as a steady
+    one does.
     """
 
     fault_agent: int
@@ -280,10 +286,16 @@ class IsolationRange:
     a_leak: float
     a_detect_band: float
     a_leak_band: float
+    a_leak_pulse: float = math.inf
+
+    @property
+    def upper(self) -> float:
+        """The range's upper end: the smaller of the steady-state and the pulse leak limits."""
+        return min(self.a_leak, self.a_leak_pulse)
 
     @property
     def in_range(self) -> bool:
-        return self.a_detect < self.amplitude < self.a_leak
+        return self.a_detect < self.amplitude < self.upper
 
     @property
     def nonempty(self) -> bool:
@@ -310,7 +322,8 @@ def _range_at(G: np.ndarray, v: np.ndarray, model: RelativeModel, member: int, t
 
 def isolation_range(model: RelativeModel, L: np.ndarray, threshold: float, fault_agent: int,
                     direction: np.ndarray, omega_bar: float, amplitude: float = math.nan,
-                    points: int = norms.GRID_POINTS) -> IsolationRange:
+                    points: int = norms.GRID_POINTS, pulse: tuple[float, float, float] | None = None
+                    ) -> IsolationRange:
     """Certified isolation range of agent ``model.agent`` for faults ``a·v`` of ``fault_agent``.
 
     ``direction`` v is the fault vector (one entry per fault channel of that
@@ -322,7 +335,8 @@ def isolation_range(model: RelativeModel, L: np.ndarray, threshold: float, fault
     to a_leak can still cross J_th, and an on-signature one just above a_detect
     fires only once the window has filled. The band values use the grid of
     ``points`` frequencies on [0, ω̄] (no refinement: they are reported, the
-    DC values decide).
+    DC values decide). ``pulse`` = (duration, step, window) of the listed
+    pulse and the evaluation adds a_leak_pulse (:func:`pulse_leak`).
     """
     if fault_agent not in model.members:
         raise ValueError(f"agent {fault_agent} is not agent {model.agent} or one of its neighbours")
@@ -335,8 +349,13 @@ def isolation_range(model: RelativeModel, L: np.ndarray, threshold: float, fault
     per = [_range_at(G, v, model, fault_agent, threshold) for G in T]
     T0 = norms.dc_gain(model, L)[:, cols]
     a_det, a_leak = _range_at(T0, v, model, fault_agent, threshold)
+    a_pulse = math.inf
+    if pulse is not None:
+        duration, step, window = pulse
+        peak = pulse_leak(model, L, fault_agent, v, duration=duration, step=step, window=window)
+        a_pulse = threshold / peak if peak > 0 else math.inf
     return IsolationRange(fault_agent, model.agent, float(amplitude), a_det, a_leak,
-                          max(max(p[0] for p in per), a_det), min(min(p[1] for p in per), a_leak))
+                          max(max(p[0] for p in per), a_det), min(min(p[1] for p in per), a_leak), a_pulse)
 
 
 def network_ranges(design, thresholds: dict[int, float]) -> list[IsolationRange]:
@@ -351,7 +370,8 @@ def network_ranges(design, thresholds: dict[int, float]) -> list[IsolationRange]
         for ad in design.agents:
             if f.agent in ad.model.members:
                 out.append(isolation_range(ad.model, ad.L, thresholds[ad.model.agent], f.agent, vec / amp,
-                                           w.omega_bar, amp))
+                                           w.omega_bar, amp, pulse=(f.stop - f.start, spec.simulation.step,
+                                                                    spec.evaluation.window)))
     return out
 
 
@@ -360,12 +380,13 @@ def ranges_to_json(ranges: list[IsolationRange]) -> list[dict]:
     return [{"fault_agent": r.fault_agent, "agent": r.agent, "amplitude": r.amplitude,
              "a_detect": _num(r.a_detect), "a_leak": _num(r.a_leak),
              "a_detect_band": _num(r.a_detect_band), "a_leak_band": _num(r.a_leak_band),
-             "in_range": bool(r.in_range)} for r in ranges]
+             "a_leak_pulse": _num(r.a_leak_pulse), "in_range": bool(r.in_range)} for r in ranges]
 
 
-RANGE_STATEMENT = ("for a constant fault a·v of the listed direction v, a in (a_detect, a_leak): at steady state and "
-                   "without noise, every residual block that should fire has a channel with |r_ss| > J_th and "
-                   "every other block of the agent stays below J_th; J adds the noise on top of |r_ss|")
+RANGE_STATEMENT = ("for a constant fault a·v of the listed direction v, a in (a_detect, min(a_leak, a_leak_pulse)): "
+                   "at steady state and without noise, every residual block that should fire has a channel with "
+                   "|r_ss| > J_th and every other block of the agent stays below J_th, at steady state (a_leak) "
+                   "and through the whole listed pulse, transient included (a_leak_pulse); J adds the noise on top")
 
 
 def range_report(design, thresholds: dict[int, float]) -> dict:
@@ -380,12 +401,15 @@ def range_warnings(ranges: list[IsolationRange]) -> list[str]:
     for r in ranges:
         if r.in_range:
             continue
-        where = f"[{r.a_detect:.3g}, {'inf' if math.isinf(r.a_leak) else f'{r.a_leak:.3g}'})"
+        where = f"[{r.a_detect:.3g}, {'inf' if math.isinf(r.upper) else f'{r.upper:.3g}'})"
         if r.amplitude <= r.a_detect:
             why = ("below a_detect: some block that should fire stays under J_th at steady state"
                    if math.isfinite(r.a_detect) else "an on-signature block does not see this fault at all")
-        else:
+        elif r.amplitude >= r.a_leak:
             why = "above a_leak: a block that should stay quiet exceeds J_th at steady state"
+        else:
+            why = ("above a_leak_pulse: a block that should stay quiet exceeds J_th during the pulse's transient "
+                   "(below it at steady state)")
         lines.append(f"fault of agent {r.fault_agent} (amplitude {r.amplitude:g}): agent {r.agent} "
                      f"certifies isolation for amplitudes in {where} only; {why}")
     return lines
@@ -480,31 +504,141 @@ def choose_start(model: RelativeModel, L0: np.ndarray, faults, *, mode: str, hea
 # --------------------------------------------------------------------------- auto: the best of the candidates
 
 AUTO_ORDER = ("structured", "dc-ratio", "L0")  # candidates of design.isolation = "auto", safest first
-SENSITIVITY_STEP = 0.9  # a later candidate of AUTO_ORDER must cut max a_detect/a to below this fraction
+LOCAL_RUNS = 4  # fault-free runs of the neighbourhood behind one threshold prediction (calibration uses 3-10)
+
+
+def noise_sup(model: RelativeModel, L: np.ndarray, *, step: float, window: float, t_skip: float,
+              run_length: float, power: float, correlation_time: float, runs: int = LOCAL_RUNS) -> float:
+    """Prediction of the sup that agent i's threshold calibration takes (the threshold is a margin times
+    it): the sup, over ``runs`` fault-free runs of ``run_length`` seconds after t_skip, of the largest
+    windowed RMS of any residual component, as ``masfdi.isolation.calibrate`` takes it from the
+    co-simulations.
+
+    Why simulate instead of a formula: the calibrated threshold is a sup of windowed RMS values,
+    whose excursion above the stationary RMS depends on how slowly the residual varies against the
+    window, so it differs between gains by more than the candidates' sensitivities do (the
+    stationary RMS J_est of :func:`noise_level` lay 1.6-2.5x below the calibrated thresholds of
+    generated networks). The neighbourhood (i, N_i) alone determines r_i: its plants and agent i's
+    observer are simulated exactly as the network's reference does (zero-order hold at ``step``,
+    band-limited noise held for ``correlation_time``), vectorised over the runs, with seeds from
+    the agent id, so the prediction is deterministic.
+    """
+    from .runtime import zoh  # numpy-only numerics shared with the reference simulation
+
+    h = step
+    per = max(int(round(correlation_time / h)), 1)
+    w = max(int(round(window / h)), 1)
+    skip = int(round(t_skip / h))
+    steps = skip + max(int(round(run_length / h)), 1)
+    Phi, Gam = zoh(model.A, model.Bd, h)
+    PhiL, GamL = zoh(model.A - L @ model.C, L, h)
+    nd = model.Bd.shape[1]
+    rng = np.random.default_rng([model.agent, 0x6d617366])
+    noise = math.sqrt(power / correlation_time) * rng.standard_normal((steps // per + 1, nd, runs))
+    x = np.zeros((model.n, runs))
+    xh = np.zeros((model.n, runs))
+    sq = np.empty((steps, model.nz, runs))
+    C, Dd = model.C, model.Dd
+    for k in range(steps):
+        d = noise[k // per]
+        z = C @ x + Dd @ d
+        sq[k] = np.square(z - C @ xh)
+        x = Phi @ x + Gam @ d
+        xh = PhiL @ xh + GamL @ z
+    csum = np.concatenate([np.zeros((1, model.nz, runs)), np.cumsum(sq, axis=0)])
+    k = np.arange(skip, steps) + 1
+    J = np.sqrt(np.maximum(csum[k] - csum[np.maximum(k - w, 0)], 0.0) / w)
+    return float(J.max())
+
+
+def pulse_leak(model: RelativeModel, L: np.ndarray, member: int, direction: np.ndarray, *, duration: float,
+               step: float, window: float) -> float:
+    """Largest windowed RMS, over the pulse [0, duration) and every off-signature channel of agent i, of the
+    noise-free residual of a unit fault pulse ``direction`` of ``member`` (per unit amplitude).
+
+    Why not the DC gain alone: a fault of a slow agent, or one that agent i's own-state correction
+    spreads, can lift an off-signature block far above its steady-state value for seconds while the
+    observer settles; J_r sees that transient. Sampled as the reference simulation samples it (zero-order
+    hold at ``step``, window of ``window`` seconds); 0 where the structure makes the transfer zero.
+    """
+    from .runtime import zoh
+
+    cols = model.fault_slice(member)
+    col = model.members.index(member)
+    off = np.repeat(~model.signature()[:, col], model.ny)
+    if not off.any():
+        return 0.0
+    cl = norms.closed_loop(model, L)
+    Phi, Gam = zoh(cl.A, cl.Bf[:, cols] @ direction[:, None], step)
+    Cc, Dc = cl.C[off], cl.Df[off][:, cols] @ direction
+    w = max(int(round(window / step)), 1)
+    steps = max(int(round(duration / step)), 1)
+    e = np.zeros(model.n)
+    sq = np.empty((steps, int(off.sum())))
+    for k in range(steps):
+        sq[k] = np.square(Cc @ e + Dc)
+        e = Phi @ e + Gam[:, 0]
+    csum = np.concatenate([np.zeros((1, sq.shape[1])), np.cumsum(sq, axis=0)])
+    k = np.arange(1, steps + 1)
+    J = np.sqrt(np.maximum(csum[k] - csum[np.maximum(k - w, 0)], 0.0) / w)
+    peak = float(J.max())
+    scale = float(np.abs(cl.C @ np.linalg.solve(-cl.A, cl.Bf[:, cols] @ direction)).max()) + abs(Dc).max()
+    return 0.0 if peak <= ZERO_GAIN * max(scale, 1e-300) else peak
+
+
+def fault_margins(model: RelativeModel, L: np.ndarray, noise_sup: float, margin: float, listed,
+                  omega_bar: float, *, step: float, window: float) -> tuple[float, ...]:
+    """Per listed fault (member j, direction v, amplitude a, duration): how far inside its range agent i
+    keeps the fault, as a factor (> 1: inside), at the threshold J_th = margin x noise_sup.
+
+    min(a / a_detect, ℓ_free / (a · pulse leak)): a_detect of the DC range at J_th; on the leak side
+    the windowed-RMS peak of the pulse response (:func:`pulse_leak`) against the part of J_th the noise
+    leaves free, ℓ_free = sqrt(J_th² − noise_sup²) (a leak ℓ and the noise add in J as sqrt(ℓ² + n²)
+    for uncorrelated signals, and the noise reaches noise_sup).
+    """
+    threshold = margin * noise_sup
+    free = math.sqrt(max(threshold ** 2 - noise_sup ** 2, 0.0))
+    out = []
+    for member, v, amp, duration in listed:
+        r = isolation_range(model, L, threshold, member, v, omega_bar, amp, points=2)
+        leak = pulse_leak(model, L, member, v, duration=duration, step=step, window=window)
+        q_leak = math.inf if leak == 0.0 else free / (leak * amp)
+        out.append(min(amp / r.a_detect if r.a_detect > 0 else math.inf, q_leak))
+    return tuple(float(q) for q in out)
+
+
+def margin_utility(q: float, headroom: float) -> float:
+    """tanh(log(q) / log(headroom)): 0 at the range's edge, 0.76 a headroom inside, -0.76 a headroom
+    outside, saturating both ways (a fault far outside is lost by a little or by much alike; far
+    inside, more margin still buys robustness against the threshold and the noise, but less and less)."""
+    if q <= 0.0:
+        return -1.0
+    if math.isinf(q):
+        return 1.0
+    return math.tanh(math.log(q) / math.log(headroom))
 
 
 @dataclass(frozen=True)
 class CandidateScore:
-    """One candidate gain of an agent, judged by its isolation ranges at its own threshold estimate.
+    """One candidate gain of an agent, judged by its isolation ranges at its own predicted threshold.
 
-    ``detect_ratio`` = max over the listed faults of (i, N_i) of a_detect / a
-    (< 1: every listed fault is detected; smaller = more sensitive);
-    ``leak_ratio`` = min over them of a_leak / (headroom·a) (> 1: no listed
-    fault leaks, even ``headroom`` times larger; inf where nothing leaks).
-    ``mode`` is the candidate's family (structured, dc-ratio, L0); ``gain_mode``
-    what the family's design produced (``mixed`` for a structured agent whose
-    own state needs correction).
+    ``margins`` has one entry per listed fault of (i, N_i) (:func:`fault_margins`);
+    ``score`` is the mean of their :func:`margin_utility`. ``mode`` is the
+    candidate's family (structured, dc-ratio, L0); ``gain_mode`` what the family's
+    design produced (``mixed`` for a structured agent whose own state needs
+    correction); ``threshold_estimate`` the predicted threshold, margin x :func:`noise_sup`.
     """
 
     mode: str
     gain_mode: str
-    noise_estimate: float
-    detect_ratio: float
-    leak_ratio: float
+    threshold_estimate: float
+    margins: tuple[float, ...]
+    score: float
 
     @property
-    def leak_safe(self) -> bool:
-        return self.leak_ratio > 1.0
+    def in_range(self) -> int:
+        """Listed faults inside the candidate's range."""
+        return sum(q > 1.0 for q in self.margins)
 
 
 @dataclass(frozen=True)
@@ -514,14 +648,16 @@ class AutoChoice:
     candidates: tuple[CandidateScore, ...]
 
 
-AUTO_RULE = ("leak-safe = every listed fault of the agent and its neighbours has a_leak > headroom x a; "
-             "among leak-safe candidates the most sensitive (smallest max a_detect/a; a candidate after another "
-             "in the order structured, dc-ratio, L0 must be below 0.9 x its value) is chosen; if none is "
-             "leak-safe, the least leaking (largest min a_leak/(headroom a)); ranges at J_est of each candidate")
+SCORE_TIE = 1e-9  # scores closer than this are equal: the earlier candidate of AUTO_ORDER wins
+AUTO_RULE = ("per listed fault of the agent and its neighbours, q = min(a / a_detect at DC, free part of the "
+             "threshold / (a x windowed-RMS peak of the pulse's off-signature response)) at the candidate's "
+             "predicted threshold; score = mean of tanh(log q / log headroom); the highest score wins, "
+             "ties going to the earlier of structured, dc-ratio, L0")
 
 
-def listed_faults(model: RelativeModel, faults) -> list[tuple[int, np.ndarray, float]]:
-    """(member, direction v with max |v| = 1, amplitude a) of every listed fault of (i, N_i) with a > 0."""
+def listed_faults(model: RelativeModel, faults) -> list[tuple[int, np.ndarray, float, float]]:
+    """(member, direction v with max |v| = 1, amplitude a, duration) of every listed fault of (i, N_i)
+    with a > 0."""
     out = []
     for f in faults:
         if f.agent not in model.members:
@@ -530,74 +666,61 @@ def listed_faults(model: RelativeModel, faults) -> list[tuple[int, np.ndarray, f
         vec = f.vector(cols.stop - cols.start)
         amp = float(np.max(np.abs(vec))) if vec.size else 0.0
         if amp > 0.0:
-            out.append((f.agent, vec / amp, amp))
+            out.append((f.agent, vec / amp, amp, f.stop - f.start))
     return out
 
 
 def score_candidate(model: RelativeModel, L: np.ndarray, mode: str, gain_mode: str, listed, *, headroom: float,
-                    power: float, correlation_time: float, omega_bar: float) -> CandidateScore:
-    """:class:`CandidateScore` of gain L from the DC isolation ranges (:func:`isolation_range`) at J_est(L).
-
-    J_est (:func:`noise_level`) lies below the calibrated threshold, so the
-    leak test errs on the safe side (the true a_leak is larger); a_detect is
-    compared between candidates at their own J_est, which is the same
-    estimate for each.
-    """
-    noise = noise_level(model, L, power, correlation_time)
-    det, leak = 0.0, math.inf
-    for member, v, amp in listed:
-        r = isolation_range(model, L, noise, member, v, omega_bar, amp, points=2)
-        det = max(det, r.a_detect / amp)
-        leak = min(leak, r.a_leak / (headroom * amp))
-    return CandidateScore(mode, gain_mode, noise, det, leak)
+                    omega_bar: float, margin: float, **estimate) -> CandidateScore:
+    """:class:`CandidateScore` of gain L; ``estimate`` are the keyword arguments of :func:`noise_sup`."""
+    sup = noise_sup(model, L, **estimate)
+    margins = fault_margins(model, L, sup, margin, listed, omega_bar, step=estimate["step"],
+                            window=estimate["window"])
+    score = float(np.mean([margin_utility(q, headroom) for q in margins]))
+    return CandidateScore(mode, gain_mode, margin * sup, margins, score)
 
 
 def choose_auto(scores: list[CandidateScore]) -> AutoChoice:
     """The rule of :data:`AUTO_RULE`; ``scores`` in the order of :data:`AUTO_ORDER`.
 
-    Why leak safety first and sensitivity second: a leak lifts a block that
-    must stay quiet for the whole fault, so the agent's pattern fits no single
-    fault and every reader names nobody; below a_leak/headroom a leak is
-    certified harmless for the amplitudes of interest, and beyond that point
-    more leak margin buys nothing, while a smaller a_detect isolates smaller
-    faults and faster. A later (leakier) candidate must be clearly more
-    sensitive (:data:`SENSITIVITY_STEP`): J_est is an estimate of the
-    threshold, and a gain of a few per cent in a_detect does not pay for
-    giving up a zero leak.
+    Why one score over all listed faults and not the worst one: a fault that no
+    candidate can isolate (too small for every threshold) would decide the
+    choice alone and hide the differences on every other fault. Why a saturating
+    logarithm: a fault far outside is lost by a little or by much alike, and far
+    inside more margin buys less and less. A leak and a missed detection cost
+    the same: either way the pattern is wrong.
+    Ties go to the structured gain, whose zero leak also covers amplitudes
+    nobody listed.
     """
-    safe = [s for s in scores if s.leak_safe]
-    if safe:
-        best = safe[0]
-        for s in safe[1:]:
-            if s.detect_ratio < SENSITIVITY_STEP * best.detect_ratio:
-                best = s
-        others = "; ".join(f"{s.mode} {_describe(s)}" for s in scores if s is not best)
-        reason = (f"{best.mode}: leak-safe and the most sensitive leak-safe candidate (a leakier one must cut "
-                  f"max a_detect/a below {SENSITIVITY_STEP:g}x) "
-                  f"({_describe(best)}); {others}")
-    else:
-        best = max(scores, key=lambda s: s.leak_ratio)
-        others = "; ".join(f"{s.mode} {_describe(s)}" for s in scores if s is not best)
-        reason = f"{best.mode}: no candidate is leak-safe, this one leaks least ({_describe(best)}); {others}"
+    best = scores[0]
+    for s in scores[1:]:
+        if s.score > best.score + SCORE_TIE:
+            best = s
+    others = "; ".join(f"{s.mode} {_describe(s)}" for s in scores if s is not best)
+    reason = f"{best.mode}: the highest score ({_describe(best)}); {others}"
     return AutoChoice(best.mode, reason, tuple(scores))
 
 
 def _describe(s: CandidateScore) -> str:
-    leak = "inf" if math.isinf(s.leak_ratio) else f"{s.leak_ratio:.3g}"
-    return f"max a_detect/a = {s.detect_ratio:.3g}, min a_leak/(headroom a) = {leak}"
+    qs = ", ".join("inf" if math.isinf(q) else f"{q:.3g}" for q in s.margins)
+    return f"score {s.score:.3g}, {s.in_range} of {len(s.margins)} listed faults in range, q = [{qs}]"
 
 
 def choice_summary(c: AutoChoice) -> dict:
     return {"chosen": c.chosen, "reason": c.reason, "rule": AUTO_RULE,
-            "candidates": [{"mode": s.mode, "gain_mode": s.gain_mode, "noise_estimate": float(s.noise_estimate),
-                            "max_detect_ratio": _num(s.detect_ratio), "min_leak_ratio": _num(s.leak_ratio),
-                            "leak_safe": bool(s.leak_safe)} for s in c.candidates]}
+            "candidates": [{"mode": s.mode, "gain_mode": s.gain_mode,
+                            "threshold_estimate": float(s.threshold_estimate),
+                            "margins": [_num(q) for q in s.margins], "score": float(s.score),
+                            "listed_in_range": s.in_range} for s in c.candidates]}
 
 
 def choice_from_dict(d: dict) -> AutoChoice:
-    def num(x, missing):
-        return missing if x is None else float(x)
+    """Inverse of :func:`choice_summary`. A record of the earlier rule (candidates judged by
+    max_detect_ratio/min_leak_ratio at J_est) keeps its choice and reason; its numbers are not comparable
+    with today's scores and are dropped."""
+    if any("score" not in c for c in d["candidates"]):
+        return AutoChoice(str(d["chosen"]), str(d["reason"]), ())
     return AutoChoice(str(d["chosen"]), str(d["reason"]), tuple(
-        CandidateScore(str(c["mode"]), str(c["gain_mode"]), float(c["noise_estimate"]),
-                       num(c["max_detect_ratio"], math.inf), num(c["min_leak_ratio"], math.inf))
+        CandidateScore(str(c["mode"]), str(c["gain_mode"]), float(c["threshold_estimate"]),
+                       tuple(math.inf if q is None else float(q) for q in c["margins"]), float(c["score"]))
         for c in d["candidates"]))

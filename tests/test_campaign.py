@@ -229,9 +229,15 @@ def test_killing_a_worker_mid_campaign_changes_nothing(tmp_path, short, serial_f
     assert _without_engine(r.summary) == _without_engine(serial_fmpy.summary)
 
 
+def _sigint_default():
+    # A suite started in the background (nohup, `&`) has SIGINT ignored, and children inherit that;
+    # the Ctrl-C test needs the child to get Python's own handler, as it does from a terminal.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _cli(args, **kw):
     return subprocess.Popen([sys.executable, "-m", "masfdi", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_sigint_default, **kw)
 
 
 def _children(pid: int) -> set[int]:

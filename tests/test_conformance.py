@@ -16,7 +16,7 @@ from masfdi.orchestrator.libcosim_engine import run_libcosim, write_csv
 
 # The thresholds of README's actuator run (calibrated on 5 fault-free runs); the calibration itself
 # is exercised through the command line below, on one agent.
-THRESHOLDS = {1: 0.0221, 2: 0.0200, 3: 0.0094, 4: 0.0194}  # calibrated by masfdi run (README)
+THRESHOLDS = {1: 0.0221, 2: 0.0200, 3: 0.0223, 4: 0.0104}  # calibrated by masfdi run (README)
 ROLES = ("stimulus", "plant", "observer")
 
 

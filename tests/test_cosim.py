@@ -9,7 +9,7 @@ from masfdi.cli import main
 from masfdi.cosim import cosimulate, parse_assignment
 from masfdi.errors import InputError, NetworkError
 
-THRESHOLDS = {1: 0.0221, 2: 0.0200, 3: 0.0094, 4: 0.0194}  # calibrated by masfdi run (README)
+THRESHOLDS = {1: 0.0221, 2: 0.0200, 3: 0.0223, 4: 0.0104}  # calibrated by masfdi run (README)
 
 
 @pytest.fixture(scope="module")
