@@ -505,6 +505,7 @@ def choose_start(model: RelativeModel, L0: np.ndarray, faults, *, mode: str, hea
 
 AUTO_ORDER = ("structured", "dc-ratio", "L0")  # candidates of design.isolation = "auto", safest first
 LOCAL_RUNS = 4  # fault-free runs of the neighbourhood behind one threshold prediction (calibration uses 3-10)
+LOCAL_SECONDS = 600.0  # at most this much of each run is simulated: the sup grows only slowly beyond it
 
 
 def noise_sup(model: RelativeModel, L: np.ndarray, *, step: float, window: float, t_skip: float,
@@ -521,7 +522,9 @@ def noise_sup(model: RelativeModel, L: np.ndarray, *, step: float, window: float
     generated networks). The neighbourhood (i, N_i) alone determines r_i: its plants and agent i's
     observer are simulated exactly as the network's reference does (zero-order hold at ``step``,
     band-limited noise held for ``correlation_time``), vectorised over the runs, with seeds from
-    the agent id, so the prediction is deterministic.
+    the agent id, so the prediction is deterministic. Runs longer than :data:`LOCAL_SECONDS` after
+    t_skip are simulated for that long only (the sup over a longer run is then slightly underestimated;
+    it bounds the design's time and memory).
     """
     from .runtime import zoh  # numpy-only numerics shared with the reference simulation
 
@@ -529,7 +532,7 @@ def noise_sup(model: RelativeModel, L: np.ndarray, *, step: float, window: float
     per = max(int(round(correlation_time / h)), 1)
     w = max(int(round(window / h)), 1)
     skip = int(round(t_skip / h))
-    steps = skip + max(int(round(run_length / h)), 1)
+    steps = skip + max(int(round(min(run_length, LOCAL_SECONDS) / h)), 1)
     Phi, Gam = zoh(model.A, model.Bd, h)
     PhiL, GamL = zoh(model.A - L @ model.C, L, h)
     nd = model.Bd.shape[1]
@@ -560,6 +563,8 @@ def pulse_leak(model: RelativeModel, L: np.ndarray, member: int, direction: np.n
     spreads, can lift an off-signature block far above its steady-state value for seconds while the
     observer settles; J_r sees that transient. Sampled as the reference simulation samples it (zero-order
     hold at ``step``, window of ``window`` seconds); 0 where the structure makes the transfer zero.
+    A pulse longer than :data:`LOCAL_SECONDS` is followed for that long (the steady state beyond it is
+    a_leak's, at DC).
     """
     from .runtime import zoh
 
@@ -572,7 +577,7 @@ def pulse_leak(model: RelativeModel, L: np.ndarray, member: int, direction: np.n
     Phi, Gam = zoh(cl.A, cl.Bf[:, cols] @ direction[:, None], step)
     Cc, Dc = cl.C[off], cl.Df[off][:, cols] @ direction
     w = max(int(round(window / step)), 1)
-    steps = max(int(round(duration / step)), 1)
+    steps = max(int(round(min(duration, LOCAL_SECONDS) / step)), 1)
     e = np.zeros(model.n)
     sq = np.empty((steps, int(off.sum())))
     for k in range(steps):
