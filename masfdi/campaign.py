@@ -27,7 +27,7 @@ import numpy as np
 
 from .design import Design, design_network
 from .errors import CampaignError, CosimError
-from .executor import Executor
+from .executor import Executor, local_folder
 from .isolation import isolated as shared_isolated
 from .thresholds import clopper_pearson as exact_interval
 from .files import write_json
@@ -149,12 +149,13 @@ def _simulate(job: dict, thresholds: dict[int, float] | None):
         from .simulate import simulate
         return simulate(job["design_case"], thresholds=thresholds, seed=job["noise_seed"],
                         stop_time=job["stop_time"])
+    network_dir = local_folder(job["network_dir"])
     if engine == "fmpy":
         from .orchestrator.master import run_network
-        return run_network(job["network_dir"], stop_time=job["stop_time"], parameters=job["parameters"],
+        return run_network(network_dir, stop_time=job["stop_time"], parameters=job["parameters"],
                            record=job["record"])
     from .orchestrator.libcosim_engine import run_network_libcosim
-    return run_network_libcosim(job["network_dir"], stop_time=job["stop_time"], parameters=job["parameters"],
+    return run_network_libcosim(network_dir, stop_time=job["stop_time"], parameters=job["parameters"],
                                 record=job["record"])
 
 
@@ -326,13 +327,13 @@ def check_amplitudes(values, source: str = "run_campaign", *, finite: bool = Tru
     return values
 
 
-def _calibrate(design: Design, network_dir: Path, engine: str, seeds: int, executor: Executor) -> dict:
+def _calibrate(design: Design, network_dir: Path, network, engine: str, seeds: int, executor: Executor) -> dict:
     from .isolation import calibrate
     from .workflow import calibration_seeds, fault_free_runs
     cal, _ = calibration_seeds(design.spec, seeds)
     models = [a.model for a in design.agents]
     if engine == "numpy":
-        jobs = [case_job(design, network_dir, engine, Case("calibration", None, None, 0, s), None) for s in cal]
+        jobs = [case_job(design, network, engine, Case("calibration", None, None, 0, s), None) for s in cal]
         sups_runs = executor.map(_calibration_job, jobs, name="calibration")
         sups = {m.agent: max(r[m.agent] for r in sups_runs) for m in models}
     else:
@@ -342,11 +343,13 @@ def _calibrate(design: Design, network_dir: Path, engine: str, seeds: int, execu
     return {"thresholds": {i: margin * v for i, v in sups.items()}, "seeds": cal, "margin": margin}
 
 
-def case_job(design: Design, network_dir: Path, engine: str, case: Case, thresholds) -> dict:
-    """What a worker needs to run ``case`` (:func:`run_case`): small, picklable, no signals."""
+def case_job(design: Design, network, engine: str, case: Case, thresholds) -> dict:
+    """What a worker needs to run ``case`` (:func:`run_case`): small, picklable, no signals.
+    ``network``: the FMU folder, or its :meth:`Executor.folder` handle."""
     spec = design.spec
     fault = None if case.fault_index is None else spec.faults[case.fault_index]
-    job = {"engine": engine, "network_dir": str(network_dir), "noise_seed": case.noise_seed,
+    job = {"engine": engine, "network_dir": network if not isinstance(network, Path) else str(network),
+           "noise_seed": case.noise_seed,
            "stop_time": case_stop_time(spec, case), "thresholds": thresholds,
            "t_skip": spec.evaluation.t_skip, "tail": spec.evaluation.tail,
            "models": {a.model.agent: a.model.nz for a in design.agents},
@@ -407,6 +410,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     own_executor = executor is None
     ex = executor or Executor(workers=workers, scheduler=scheduler)
     try:
+        network = ex.folder(network_dir) if engine != "numpy" else str(network_dir)
         if thresholds is None:
             cal_file = out / "calibration.json"
             cal = None
@@ -417,7 +421,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                     cal = None
             if cal is None:
                 say(f"calibrating the thresholds on {seeds} fault-free runs")
-                c = _calibrate(design, network_dir, engine, seeds, ex)
+                c = _calibrate(design, network_dir, network, engine, seeds, ex)
                 cal = {"engine": engine, "calibration_seeds": seeds, "spec": _spec_key(design),
                        "seeds": c["seeds"], "margin": c["margin"],
                        "thresholds": {str(i): v for i, v in c["thresholds"].items()}}
@@ -447,7 +451,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                                                   "result": result})
 
         done0 = len(cases) - len(todo)
-        ex.map(run_case, [case_job(design, network_dir, engine, c, thresholds) for c in todo], name="case",
+        ex.map(run_case, [case_job(design, network, engine, c, thresholds) for c in todo], name="case",
                on_result=keep,
                progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
     except KeyboardInterrupt:

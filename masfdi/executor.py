@@ -25,6 +25,8 @@ Why it is safe with the masfdi FMUs:
 """
 from __future__ import annotations
 
+import hashlib
+import io
 import logging
 import os
 import shutil
@@ -32,7 +34,10 @@ import signal
 import tempfile
 import threading
 import time
+import zipfile
 from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 Progress = Callable[[int, int], None]
@@ -62,7 +67,8 @@ class Executor:
         None: as many as this machine has cores (a remote scheduler decides for itself).
     scheduler
         Address of an existing Dask scheduler (``tcp://host:8786``); ``workers`` is then
-        ignored. The jobs' files (FMUs) must be reachable at the same paths on its workers.
+        ignored. Its workers need not share this machine's files: a folder the jobs read
+        (the FMUs) goes to them through :meth:`folder`.
     """
 
     def __init__(self, workers: int | None = None, scheduler: str | None = None):
@@ -105,6 +111,18 @@ class Executor:
                         local_directory=tempfile.gettempdir())
                 self._client = Client(self._cluster)
         return self._client
+
+    def folder(self, path: str | Path):
+        """A handle on the folder ``path`` for jobs to open with :func:`local_folder`.
+
+        In this process and on a LocalCluster, the path itself (the workers share this machine's
+        files). For a remote scheduler, its files zipped and sent to every worker once (Dask's
+        scatter with broadcast); each worker unpacks them into its temporary folder, under the
+        content's hash, the first time a job opens them.
+        """
+        if self.scheduler is None:
+            return str(path)
+        return self.client.scatter(FolderPayload.of(path), broadcast=True)
 
     def worker_pids(self) -> dict[str, int]:
         """Worker address -> process id (for tests that kill a worker)."""
@@ -170,6 +188,42 @@ class Executor:
         return out
 
 
+@dataclass(frozen=True)
+class FolderPayload:
+    """A folder's files as one zip (deterministic, :func:`masfdi.files.zip_bytes`) and its sha256."""
+
+    digest: str
+    data: bytes
+
+    @classmethod
+    def of(cls, path: str | Path) -> "FolderPayload":
+        from .files import zip_bytes
+        root = Path(path)
+        data = zip_bytes([(f.relative_to(root).as_posix(), f.read_bytes())
+                          for f in sorted(root.rglob("*")) if f.is_file()])
+        return cls(hashlib.sha256(data).hexdigest(), data)
+
+
+def local_folder(handle) -> Path:
+    """The folder behind a handle of :meth:`Executor.folder`, on this machine (unpacked here once)."""
+    if not isinstance(handle, FolderPayload):
+        return Path(handle)
+    target = Path(tempfile.gettempdir()) / "masfdi-folders" / handle.digest
+    if target.is_dir():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{handle.digest[:12]}-", dir=target.parent))
+    with zipfile.ZipFile(io.BytesIO(handle.data)) as z:
+        z.extractall(staging)
+    try:
+        staging.rename(target)  # atomic: two jobs of one worker host unpacking at once keep one copy
+    except OSError:
+        shutil.rmtree(staging, ignore_errors=True)
+        if not target.is_dir():
+            raise
+    return target
+
+
 def run_jobs(fn: Callable[[Any], Any], jobs: Iterable, *, executor: Executor | None = None,
              workers: int | None = None, scheduler: str | None = None, progress: Progress | None = None,
              on_result: Callable[[int, Any], None] | None = None, name: str = "job") -> list:
@@ -180,4 +234,4 @@ def run_jobs(fn: Callable[[Any], Any], jobs: Iterable, *, executor: Executor | N
         return ex.map(fn, list(jobs), progress=progress, on_result=on_result, name=name)
 
 
-__all__ = ["Executor", "run_jobs"]
+__all__ = ["Executor", "FolderPayload", "local_folder", "run_jobs"]

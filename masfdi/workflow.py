@@ -42,7 +42,7 @@ from .errors import InputError, ReportError, SpecError
 from .files import atomic_write, check_output_folder, read_json, write_json
 from .isolation import ISOLATION_RULE, Evaluation, evaluate, run_maxima
 from .network import NO_THRESHOLD, component_name, record_size_problem, recorded_outputs
-from .executor import Executor, run_jobs
+from .executor import Executor, local_folder, run_jobs
 from .orchestrator.libcosim_engine import run_network_libcosim
 from .orchestrator.master import run_network
 from .plots import FIGURES, FORMATS, plot_all
@@ -80,8 +80,8 @@ def _cosimulate(engine: str, network_dir: Path, parameters: dict, csv_path: Path
 
 
 def _fault_free_job(args):
-    engine, network_dir, params = args
-    res = _cosimulate(engine, Path(network_dir), params)
+    engine, network, params = args
+    res = _cosimulate(engine, local_folder(network), params)
     # Only the evaluations are needed; keep the transfer between processes small.
     return res.time, {k: v for k, v in res.signals.items() if ".J[" in k}
 
@@ -91,7 +91,9 @@ def fault_free_runs(design: Design, network_dir: Path, seeds: list[int], *, engi
                     executor: Executor | None = None) -> list:
     """Fault-free co-simulations, one per seed, through ``executor`` (default: a local cluster of
     ``workers`` processes, as many as cores and runs); results in seed order."""
-    jobs = [(engine, str(network_dir), run_parameters(design, seed=s, thresholds=None, faults=False)) for s in seeds]
+    # A remote scheduler's workers get the FMUs sent; local ones read the folder.
+    network = executor.folder(network_dir) if executor is not None else str(network_dir)
+    jobs = [(engine, network, run_parameters(design, seed=s, thresholds=None, faults=False)) for s in seeds]
     workers = workers or min(len(jobs), os.cpu_count() or 1)
     done = run_jobs(_fault_free_job, jobs, executor=executor, workers=workers, progress=progress, name="calibration")
     return [Results(*r) for r in done]

@@ -206,6 +206,39 @@ def test_dask_executor_keeps_job_order_and_designs_as_serial(dask2, paper_design
         assert a.certificate.hminus_index == b.certificate.hminus_index
 
 
+def _read_tree(handle) -> dict:
+    from masfdi.executor import local_folder
+    root = local_folder(handle)
+    return {"root": str(root), "files": {f.relative_to(root).as_posix(): f.read_bytes()
+                                         for f in sorted(root.rglob("*")) if f.is_file()}}
+
+
+def test_a_remote_scheduler_gets_the_fmus_sent(dask2, tmp_path):
+    """Workers of --scheduler need not see this machine's files: the folder is shipped, unpacked once."""
+    from masfdi.executor import FolderPayload
+    src = tmp_path / "net"
+    (src / "sub").mkdir(parents=True)
+    (src / "network.json").write_text("{}")
+    (src / "sub" / "a.fmu").write_bytes(bytes(range(256)) * 100)
+    assert dask2.folder(src) == str(src)   # a LocalCluster shares this machine's files
+    with Executor(scheduler=dask2.client.scheduler.address) as remote:
+        handle = remote.folder(src)
+        payload = FolderPayload.of(src)
+        got = remote.map(_read_tree, [handle] * 3)
+        for g in got:   # unpacked under the content's hash, not at the source path; the same bytes
+            assert g["root"] != str(src) and g["root"].endswith(payload.digest)
+            assert g["files"] == {"network.json": b"{}", "sub/a.fmu": bytes(range(256)) * 100}
+    assert FolderPayload.of(src) == payload   # deterministic: equal content, equal digest
+
+
+def test_a_campaign_through_a_scheduler_equals_the_local_one(tmp_path, short, serial_fmpy, dask2):
+    spec, design = short
+    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="fmpy",
+                     scheduler=dask2.client.scheduler.address, thresholds=THRESHOLDS, thresholds_source="test",
+                     design=design, plots=False)
+    assert _without_engine(r.summary) == _without_engine(serial_fmpy.summary)
+
+
 def test_killing_a_worker_mid_campaign_changes_nothing(tmp_path, short, serial_fmpy, dask2):
     spec, design = short
     before = dask2.worker_pids()
