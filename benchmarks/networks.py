@@ -38,8 +38,8 @@ def random_agent(order: int, rng: np.random.Generator) -> dict:
             "Df": (0.3 * rng.standard_normal((2, 1))).tolist(), "Dd": (0.3 * rng.standard_normal((2, 1))).tolist()}
 
 
-def _agents(n_agents: int, rng: np.random.Generator) -> list[dict]:
-    graph = random_graph(n_agents, rng)
+def _agents(n_agents: int, rng: np.random.Generator, max_degree: int = 4) -> list[dict]:
+    graph = random_graph(n_agents, rng, max_degree)
     agents = []
     for k in range(n_agents):
         a = random_agent(int(rng.integers(1, 5)), rng)
@@ -47,10 +47,12 @@ def _agents(n_agents: int, rng: np.random.Generator) -> list[dict]:
     return agents
 
 
-def random_spec(n_agents: int, seed: int) -> Spec:
+def random_spec(n_agents: int, seed: int, max_degree: int = 4) -> Spec:
+    """``max_degree=2`` leaves the ring alone: the same agents (the chords' draws are still made, and all
+    refused), every agent with two neighbours whatever N."""
     rng = np.random.default_rng(seed)
-    return parse_spec({"name": f"random{n_agents}", "agents": _agents(n_agents, rng)},
-                      f"<random N={n_agents} seed={seed}>")
+    return parse_spec({"name": f"random{n_agents}", "agents": _agents(n_agents, rng, max_degree)},
+                      f"<random N={n_agents} seed={seed} max_degree={max_degree}>")
 
 
 def random_fault_spec(n_agents: int, seed: int, *, n_faults: int = 3, duration: float = 6.0, gap: float = 6.0,

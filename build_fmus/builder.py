@@ -38,7 +38,7 @@ import numpy as np
 import pythonfmu
 
 from ..errors import BuildError
-from ..files import json_bytes, zip_bytes
+from ..files import json_bytes, process_alive, zip_bytes
 from ..network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, dumps_network
 from ..relative import relative_model
 
@@ -310,18 +310,6 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
 BACKENDS = ("pythonfmu", "native")
 
 
-def _process_alive(pid_text: str) -> bool:
-    if not pid_text.isdigit():
-        return True  # not a name this builder made: leave it alone
-    try:
-        os.kill(int(pid_text), 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
                   backend: str = "pythonfmu") -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
@@ -348,7 +336,7 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
         # A build killed outright (SIGKILL) leaves its staging folder behind: the next build of the
         # same folder removes it, unless the process that made it (its pid is in the name) still runs.
         for stale in parent.glob(f".{glob.escape(out.name)}.*.*.tmp"):
-            if not _process_alive(stale.name[len(out.name) + 2:].split(".", 1)[0]):
+            if not process_alive(stale.name[len(out.name) + 2:].split(".", 1)[0]):
                 shutil.rmtree(stale, ignore_errors=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.{os.getpid()}.", suffix=".tmp", dir=parent))
     except OSError as exc:

@@ -91,24 +91,26 @@ class MasfdiObserver(MasfdiSlave):
                             lambda k=k: self.xhat0[k], lambda v, k=k: self.xhat0.__setitem__(k, float(v)))
         for j in self.members:
             who = "own" if j == self.agent else f"neighbour {j}'s"
-            self._inputs(f"y{j}", self.y_in[j], lambda k, who=who, j=j: f"{who} absolute output y{k + 1} (agent {j})")
+            self._inputs(f"y{j}", self.y_in[j], lambda k, who=who, j=j: f"{who} absolute output y{k + 1} (agent {j})",
+                         buffer=self._in)
         for j in self.members:
             who = "own" if j == self.agent else f"neighbour {j}'s"
-            self._inputs(f"u{j}", self.u_in[j], lambda k, who=who, j=j: f"{who} control input u{k + 1} (agent {j})")
+            self._inputs(f"u{j}", self.u_in[j], lambda k, who=who, j=j: f"{who} control input u{k + 1} (agent {j})",
+                         buffer=self._in)
         for j in self.neighbors:
             self._inputs(f"flags{j}", self.flags_in[j], lambda m, j=j: f"flag {m + 1} of neighbour {j}'s observer (0/1)",
-                         discrete=True)
+                         discrete=True, buffer=self._in)
         # registered in the order of the input buffer, so entry k of self._in is input k
         self._in_names = [v.name for v in self.vars.values() if v.causality == Fmi2Causality.input]
-        self._outputs(Real, "xhat", self.n, lambda k: self.xhat[k],
+        self._outputs(Real, "xhat", self.n, lambda: self.xhat,
                       lambda k: f"estimate of the relative-model state {k + 1} (x_Ni)")
-        self._outputs(Real, "r", self.nz, lambda m: self.r[m],
+        self._outputs(Real, "r", self.nz, lambda: self.r,
                       lambda m: f"residual {m + 1} (block of neighbour {self.neighbors[m // self.ny]}, "
                                 f"channel {m % self.ny + 1})")
-        self._outputs(Real, "J", self.nz, lambda m: self.J[m], lambda m: f"windowed RMS evaluation of residual {m + 1}")
-        self._outputs(Real, "flag", self.nz, lambda m: self.flag[m],
+        self._outputs(Real, "J", self.nz, lambda: self.J, lambda m: f"windowed RMS evaluation of residual {m + 1}")
+        self._outputs(Real, "flag", self.nz, lambda: self.flag,
                       lambda m: f"alarm of residual {m + 1}: 1 if J > J_th (and t >= t_skip)", discrete=True)
-        self._outputs(Integer, "decision", None, lambda _: self.decision,
+        self._outputs(Integer, "decision", None, lambda: self.decision,
                       lambda _: "agent named faulty by Algorithm 1 (0 = none)", discrete=True)
 
     def _check_inputs(self):

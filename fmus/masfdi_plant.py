@@ -39,10 +39,11 @@ class MasfdiPlant(MasfdiSlave):
         self.noise_power = float(data["noise_power"])
         self.noise_correlation_time = float(data["noise_correlation_time"])
         self.noise_seed = int(data["noise_seed"])
-        # inputs and outputs
-        self.u_in = np.zeros(self.nu)
-        self.f_in = np.zeros(self.nf)
-        self.d_in = np.zeros(self.nd)
+        # inputs in one buffer [u | f | d] (one batched set writes u and f at once); u_in, f_in, d_in view it
+        self._in = np.zeros(self.nu + self.nf + self.nd)
+        self.u_in = self._in[:self.nu]
+        self.f_in = self._in[self.nu:self.nu + self.nf]
+        self.d_in = self._in[self.nu + self.nf:]
         self.x = np.array(self.x0)
         self.y = np.zeros(self.ny)
 
@@ -64,11 +65,12 @@ class MasfdiPlant(MasfdiSlave):
                         lambda v: setattr(self, "noise_correlation_time", float(v)), unit="s")
         self._parameter(Integer, "noise_seed", "base seed of the noise generator (the agent id is the second key)",
                         lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)))
-        self._inputs("u", self.u_in, lambda k: f"control input {k + 1}")
-        self._inputs("f", self.f_in, lambda k: f"fault input {k + 1}")
-        self._inputs("d", self.d_in, lambda k: f"disturbance input (used when internal_noise = false) {k + 1}")
-        self._outputs(Real, "y", self.ny, lambda k: self.y[k], lambda k: f"measured output {k + 1} of agent {self.agent}")
-        self._outputs(Real, "x", self.n, lambda k: self.x[k],
+        self._inputs("u", self.u_in, lambda k: f"control input {k + 1}", buffer=self._in)
+        self._inputs("f", self.f_in, lambda k: f"fault input {k + 1}", buffer=self._in)
+        self._inputs("d", self.d_in, lambda k: f"disturbance input (used when internal_noise = false) {k + 1}",
+                     buffer=self._in)
+        self._outputs(Real, "y", self.ny, lambda: self.y, lambda k: f"measured output {k + 1} of agent {self.agent}")
+        self._outputs(Real, "x", self.n, lambda: self.x,
                       lambda k: f"state (for plots only; no observer reads it) {k + 1} of agent {self.agent}")
         try:
             self._initialise()

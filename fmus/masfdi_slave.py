@@ -27,7 +27,8 @@ import json
 import math
 import os
 
-from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Real
+import numpy as np
+from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Status
 
 
@@ -43,6 +44,10 @@ class MasfdiSlave(Fmi2Slave):
         self._h = None      # the step size, once the first doStep has fixed it
         self._k = 0         # steps done
         self.units = {}
+        self._input_at = {}    # value reference -> (array, index): where a set writes the input
+        self._output_at = {}   # value reference -> (type, current, index): what a get reads
+        self._read_plans = {}  # (type, value references) of a get -> its runs, () for pythonfmu's path
+        self._write_plans = {}  # value references of a set -> its runs, () for pythonfmu's path
         self.fmi_options = {"canHandleVariableCommunicationStepSize": not self.constant_step}
         self.data = self._load_resource()
 
@@ -72,26 +77,94 @@ class MasfdiSlave(Fmi2Slave):
         if unit:
             self.units[name] = unit
 
-    def _inputs(self, name, store, description, discrete=False):
+    def _inputs(self, name, store, description, discrete=False, buffer=None):
         """Real inputs ``name[1..len(store)]`` read into ``store`` (a list or array, indexed in place);
-        ``description(k)`` describes entry k (0-based)."""
+        ``description(k)`` describes entry k (0-based). When ``store`` is a slice of the 1-d array ``buffer``
+        that holds other inputs too, say so: a batched fmi2SetReal then writes ``buffer`` in one go."""
+        start = 0
+        if buffer is not None:
+            start, rest = divmod(store.ctypes.data - buffer.ctypes.data, buffer.itemsize)
+            assert rest == 0 and 0 <= start <= buffer.size - len(store) and store.strides == buffer.strides
         for k in range(len(store)):
-            self.register_variable(Real(f"{name}[{k + 1}]", causality=Fmi2Causality.input, start=0.0,
-                                        description=description(k),
-                                        variability=Fmi2Variability.discrete if discrete
-                                        else Fmi2Variability.continuous,
-                                        getter=lambda k=k: store[k],
-                                        setter=lambda v, k=k: store.__setitem__(k, v)))
+            var = Real(f"{name}[{k + 1}]", causality=Fmi2Causality.input, start=0.0, description=description(k),
+                       variability=Fmi2Variability.discrete if discrete else Fmi2Variability.continuous,
+                       getter=lambda k=k: store[k], setter=lambda v, k=k: store.__setitem__(k, v))
+            self.register_variable(var)
+            self._input_at[var.value_reference] = (store, k) if buffer is None else (buffer, start + k)
 
-    def _outputs(self, cls, name, size, value, description, discrete=False):
+    def _outputs(self, cls, name, size, current, description, discrete=False):
         """Outputs ``name[1..size]`` (or the scalar ``name`` when size is None) with ``initial="exact"``;
-        ``value(k)`` is entry k now, ``description(k)`` its description."""
+        ``current()`` is the output now (a sequence of ``size`` entries, or the scalar), ``description(k)``
+        describes entry k."""
         for k in ([None] if size is None else range(size)):
-            self.register_variable(cls(name if k is None else f"{name}[{k + 1}]", causality=Fmi2Causality.output,
-                                       initial=Fmi2Initial.exact,
-                                       variability=Fmi2Variability.discrete if discrete
-                                       else Fmi2Variability.continuous,
-                                       description=description(k), getter=lambda k=k: value(k)))
+            var = cls(name if k is None else f"{name}[{k + 1}]", causality=Fmi2Causality.output,
+                      initial=Fmi2Initial.exact,
+                      variability=Fmi2Variability.discrete if discrete else Fmi2Variability.continuous,
+                      description=description(k), getter=current if k is None else lambda k=k: current()[k])
+            self.register_variable(var)
+            self._output_at[var.value_reference] = (cls, current, k)
+
+    # ------------------------------------------------------------------ batched get/set
+    # pythonfmu's get_real/set_real walk the value references one by one (a dict lookup, a type check
+    # and a getter or setter closure each); a master asks for the same value references every step.
+    # So a request of inputs or outputs only is turned, once per distinct request, into a plan of
+    # runs (one slice of one array each) and served with a slice per run. A request the plan does not
+    # cover (parameters, a bad value reference or type) goes to pythonfmu's own path, which says what
+    # is wrong. The values are the same Python floats and ints either way.
+    def _read_plan(self, vrs, cls):
+        runs = []   # [current, first, last + 1, scalar]
+        for vr in vrs:
+            at = self._output_at.get(vr)
+            if at is None or at[0] is not cls:
+                return None
+            _, current, k = at
+            if runs and runs[-1][0] is current and k is not None and runs[-1][2] == k:
+                runs[-1][2] = k + 1
+            else:
+                runs.append([current, k or 0, (k or 0) + 1, k is None])
+        return tuple((current, None if scalar else slice(a, b)) for current, a, b, scalar in runs)
+
+    def _write_plan(self, vrs):
+        runs = []   # [store, first, last + 1, first entry of values, last + 1]
+        for n, vr in enumerate(vrs):
+            at = self._input_at.get(vr)
+            if at is None:
+                return None
+            store, k = at
+            if runs and runs[-1][0] is store and runs[-1][2] == k:
+                runs[-1][2], runs[-1][4] = k + 1, n + 1
+            else:
+                runs.append([store, k, k + 1, n, n + 1])
+        return tuple((store, slice(a, b), slice(m, e)) for store, a, b, m, e in runs)
+
+    def _batched_get(self, vrs, cls, convert, fallback):
+        key = (cls, tuple(vrs))
+        plan = self._read_plans.get(key)
+        if plan is None:
+            plan = self._read_plans[key] = self._read_plan(key[1], cls) or ()
+        if not plan:
+            return fallback(vrs)
+        values = []
+        for current, index in plan:
+            value = current()
+            if index is None:
+                values.append(convert(value))
+            elif isinstance(value, np.ndarray):
+                values += value[index].tolist()
+            else:
+                values += map(convert, value[index])
+        return values
+
+    def _batched_set(self, vrs, values, fallback):
+        key = tuple(vrs)
+        plan = self._write_plans.get(key)
+        if plan is None:
+            plan = self._write_plans[key] = self._write_plan(key) or ()
+        if not plan:
+            return fallback(vrs, values)
+        for store, index, part in plan:
+            store[index] = values[part]
+        return None
 
     # ------------------------------------------------------------------ errors
     def _fail(self, message):
@@ -108,10 +181,11 @@ class MasfdiSlave(Fmi2Slave):
             return None if fallback is None else [fallback] * len(vrs)
 
     def get_real(self, vrs):
-        return self._guard("fmi2GetReal", super().get_real, vrs, fallback=float("nan"))
+        return self._guard("fmi2GetReal", self._batched_get, vrs, Real, float, super().get_real,
+                           fallback=float("nan"))
 
     def get_integer(self, vrs):
-        return self._guard("fmi2GetInteger", super().get_integer, vrs, fallback=0)
+        return self._guard("fmi2GetInteger", self._batched_get, vrs, Integer, int, super().get_integer, fallback=0)
 
     def get_boolean(self, vrs):
         return self._guard("fmi2GetBoolean", super().get_boolean, vrs, fallback=False)
@@ -120,7 +194,7 @@ class MasfdiSlave(Fmi2Slave):
         return self._guard("fmi2GetString", super().get_string, vrs, fallback="")
 
     def set_real(self, vrs, values):
-        self._guard("fmi2SetReal", super().set_real, vrs, values)
+        self._guard("fmi2SetReal", self._batched_set, vrs, values, super().set_real)
 
     def set_integer(self, vrs, values):
         self._guard("fmi2SetInteger", super().set_integer, vrs, values)

@@ -45,8 +45,8 @@ class MasfdiStimulus(MasfdiSlave):
             for k in range(self.nf):
                 self._stored_parameter(f"fault_amplitude[{e + 1},{k + 1}]", self.fault_amplitude[e], k,
                                        f"amplitude of fault channel {k + 1} during episode {e + 1}")
-        self._outputs(Real, "u", self.nu, lambda k: self.u[k], lambda k: f"control input {k + 1} of agent {self.agent}")
-        self._outputs(Real, "f", self.nf, lambda k: self.f[k], lambda k: f"fault signal {k + 1} of agent {self.agent}")
+        self._outputs(Real, "u", self.nu, lambda: self.u, lambda k: f"control input {k + 1} of agent {self.agent}")
+        self._outputs(Real, "f", self.nf, lambda: self.f, lambda k: f"fault signal {k + 1} of agent {self.agent}")
         self._evaluate(0.0)
 
     def _stored_parameter(self, name, store, k, description, unit=None):

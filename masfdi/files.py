@@ -69,6 +69,20 @@ def zip_bytes(members: list[tuple[str, bytes]]) -> bytes:
     return buf.getvalue()
 
 
+def process_alive(pid_text: str) -> bool:
+    """Whether the process of this pid (as written in a file name) may still run: a leftover of a
+    dead one can be removed. A text that is no pid is never called dead."""
+    if not pid_text.isdigit():
+        return True
+    try:
+        os.kill(int(pid_text), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _probe(folder: Path) -> str | None:
     """Why nothing can be created in the existing ``folder``, or None."""
     try:

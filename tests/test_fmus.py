@@ -336,6 +336,40 @@ def test_two_observers_of_different_agents_side_by_side(built_network, paper_des
         np.testing.assert_array_equal(np.array(got[id(obs)]["flag"]), want["flag"])
 
 
+def test_batched_gets_and_sets_equal_one_variable_at_a_time(built_network, paper_design, open_slave):
+    """A slave serves a request of many inputs or outputs (what a master sends every step) from slices of
+    its arrays; in any order, with repeats, or mixed with parameters (pythonfmu's own path) the values are
+    the ones a call per variable gives, bit for bit."""
+    h = paper_design("actuator").spec.simulation.step
+    net = built_network("actuator")
+    a = open_slave(net / "agent1_observer.fmu", name="batched").init(J_th=0.2, t_skip=0.0)
+    b = open_slave(net / "agent1_observer.fmu", name="single").init(J_th=0.2, t_skip=0.0)
+    inputs = [v.name for v in a.md.modelVariables if v.causality == "input"]
+    outputs = [v.name for v in a.md.modelVariables if v.causality == "output" and v.type == "Real"]
+    parameters = [v.name for v in a.md.modelVariables if v.causality == "parameter" and v.type == "Real"]
+    rng = np.random.default_rng(5)
+    fired = 0
+    for k in range(60):
+        values = rng.standard_normal(len(inputs))  # neighbours' flags above 0.5 too: the isolation logic runs
+        order = rng.permutation(len(inputs))
+        a.fmu.setReal([a.vr[inputs[i]] for i in order], [float(values[i]) for i in order])
+        for name, v in zip(inputs, values):
+            b.fmu.setReal([b.vr[name]], [float(v)])
+        a.fmu.doStep(k * h, h)
+        b.fmu.doStep(k * h, h)
+        for ask in ([outputs[i] for i in rng.permutation(len(outputs))] + outputs[:3],
+                    outputs[::-1] + parameters, inputs):
+            assert a.fmu.getReal([a.vr[n] for n in ask]) == [b.fmu.getReal([b.vr[n]])[0] for n in ask]
+        assert a.fmu.getInteger([a.vr["decision"]]) == b.fmu.getInteger([b.vr["decision"]])
+        fired += sum(a.get_vector("flag", a.size("flag")))
+    assert fired > 0, "the test should exercise the flags"
+    assert a.errors() == [] and b.errors() == []
+    # a request with a variable of another type goes to pythonfmu's path, which names the problem (in the
+    # record of the slave opened last: fmpy has one logger proxy per process)
+    assert all(math.isnan(v) for v in a.fmu.getReal([a.vr["r[1]"], a.vr["decision"]]))
+    assert "batched: fmi2GetReal: TypeError" in " ".join(b.errors())
+
+
 # --------------------------------------------------------------------------- stimulus
 
 def test_stimulus_outputs_steps_and_fault_pulses(built_network, paper_design, open_slave):

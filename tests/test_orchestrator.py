@@ -1,7 +1,9 @@
 """The fmpy master: wiring, Jacobi semantics against the numpy reference, recording, failures."""
 import csv
 import json
+import os
 import shutil
+import tempfile
 
 import numpy as np
 import pytest
@@ -9,7 +11,8 @@ import pytest
 from masfdi.simulate import simulate
 from masfdi.workflow import run_parameters
 from masfdi.errors import CosimError, NetworkError
-from masfdi.orchestrator.master import run_network
+from masfdi.orchestrator.master import _Libraries, run_network
+from masfdi.orchestrator.unpack import unpack_dir
 
 
 def test_master_equals_numpy_reference_of_the_same_sampled_network(built_network, paper_design):
@@ -51,6 +54,43 @@ def test_results_do_not_depend_on_the_order_of_components_or_connections(built_n
     shuffled = run_network(net, stop_time=2.0)
     for name, values in original.signals.items():
         np.testing.assert_array_equal(shuffled.signals[name], values, err_msg=name)
+
+
+def test_fmus_with_the_same_binary_share_one_loaded_library(tmp_path):
+    from fmpy import platform, sharedLibraryExtension
+
+    def unpacked(name, content):
+        lib = tmp_path / name / "binaries" / platform / f"{name}{sharedLibraryExtension}"
+        lib.parent.mkdir(parents=True)
+        lib.write_bytes(content)
+        return str(tmp_path / name), str(lib.resolve())
+
+    libraries = _Libraries()
+    (a, lib_a), (b, _), (c, lib_c) = unpacked("a", b"same"), unpacked("b", b"same"), unpacked("c", b"other")
+    assert [libraries.path(d, n) for d, n in ((a, "a"), (b, "b"), (c, "c"))] == [lib_a, lib_a, lib_c]
+    first, second = {"fmi2DoStep": "first"}, {"fmi2DoStep": "second"}
+    assert libraries.functions(lib_a, first) is first and libraries.functions(lib_a, second) is first
+    missing = str((tmp_path / "d" / "binaries" / platform / f"d{sharedLibraryExtension}").resolve())
+    assert libraries.path(str(tmp_path / "d"), "d") == missing  # fmpy then says it is missing
+
+
+def test_fmus_are_unpacked_into_memory_unless_tmpdir_says_otherwise(tmp_path, monkeypatch):
+    memory = tmp_path / "shm"
+    memory.mkdir()
+    dead, alive = memory / "masfdi_run_999999999_x", memory / f"masfdi_run_{os.getpid()}_y"
+    dead.mkdir()
+    alive.mkdir()
+    monkeypatch.delenv("TMPDIR", raising=False)
+    made = unpack_dir(1000, memory)
+    assert made.parent == memory and made.name.startswith(f"masfdi_run_{os.getpid()}_")
+    assert not dead.exists() and alive.exists()  # a killed run's folder goes, a running one's stays
+    elsewhere = unpack_dir(10 ** 18, memory)  # no room in memory
+    assert elsewhere.parent != memory
+    elsewhere.rmdir()
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "t"))
+    (tmp_path / "t").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", None)  # tempfile reads TMPDIR once and caches it
+    assert unpack_dir(1000, memory).parent == tmp_path / "t"
 
 
 FAILING_SLAVE = """
