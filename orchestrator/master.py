@@ -150,7 +150,7 @@ class _Libraries:
 
     Every pythonfmu FMU carries the same export library under its own name. Loaded once per FMU,
     a network of N agents has 3N copies of its code, and every step runs through all of them: at
-    N = 128 that was a fifth of the step's cache misses (callgrind's cache simulation). So an FMU
+    N = 128 they caused 40 % of a step's cache misses (callgrind's cache simulation). So an FMU
     whose binary is byte for byte one loaded before gets that one, and its ctypes functions, which
     call the same code. A library tells its instances apart by what fmi2Instantiate gives each
     (GUID, resource location, instance name), as pythonfmu's does; one that found its resources
@@ -457,9 +457,9 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
             t = k * h
             held[:] = out_vector
             # Each FMU in turn: its inputs, its step, its outputs. Touching an FMU once per step rather
-            # than in three sweeps over all of them keeps its state in the cache (the cost per
-            # agent-step at N = 128 fell by a third); the inputs come from ``held``, so an FMU never
-            # sees an output of this step.
+            # than in three sweeps over all of them finds its state still in the cache (at N = 128 a
+            # step had a quarter fewer cache misses, callgrind); the inputs come from ``held``, so an
+            # FMU never sees an output of this step.
             for inst in instances:
                 current = inst
                 inst.write(held)
