@@ -200,6 +200,10 @@ def _print_thresholds(report: dict) -> None:
                 f"{_rate(c['predicted_interval_per_run'][1])}]") if c["predicted_interval_per_run"] else "-"
         meas = (f"{c['validation_runs_with_alarm']} of {c['validation_runs']} "
                 f"[{_rate(c['measured_interval_per_run'][0])}, {_rate(c['measured_interval_per_run'][1])}]")
+        counts = c.get("predicted_validation_count_interval")
+        if counts:
+            meas += (f", predicted {counts[0]} to {counts[1]} ({100 * c['predicted_validation_count_level']:.0f} %"
+                     f"{'' if c['measured_inside_predicted_count_interval'] else ', NOT inside'})")
         print(f"  {i:>5} {c['threshold']:>9.4g} {desc:<28} {pred:<30} {meas}")
     print(f"false alarms on {n_val} fault-free validation runs: "
           f"{100 * report['false_alarm_rate']:.1f}% of (run, agent) pairs")

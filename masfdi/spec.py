@@ -298,11 +298,11 @@ def _false_alarm_target(r: _Reader) -> dict:
             out[key] = value
     if r.has("false_alarm_period"):
         out["false_alarm_period"] = r.number("false_alarm_period", positive=True)
-    rule = r.raw("threshold_rule") if r.has("threshold_rule") else ("gumbel" if "false_alarm_rate" in out else "margin")
+    rule = r.raw("threshold_rule") if r.has("threshold_rule") else ("gev" if "false_alarm_rate" in out else "margin")
     if not isinstance(rule, str) or rule not in RULES:
         raise r.error("threshold_rule", f"unknown rule {rule!r}; expected one of {', '.join(RULES)}")
     if rule == "margin" and "false_alarm_rate" in out:
-        raise r.error("false_alarm_rate", "a target needs threshold_rule 'gumbel', 'gev' or 'order-statistic'; "
+        raise r.error("false_alarm_rate", "a target needs threshold_rule 'gev', 'gumbel' or 'order-statistic'; "
                                           "the margin rule states no rate")
     if rule != "margin" and "false_alarm_rate" not in out:
         raise r.error("false_alarm_rate", f"missing: threshold_rule {rule!r} needs a target rate")

@@ -19,31 +19,44 @@ Rules:
                     P(Binomial(K, p_target) < r) <= 1 - confidence: distribution-free.
                     The exceedance probability of the r-th largest of K is
                     Beta(r, K - r + 1) distributed, which gives its interval.
-``gumbel``/``gev``  fit the maxima by maximum likelihood (scipy.stats), then choose
-                    J_th so that the one-sided upper confidence bound on p, from a
-                    parametric bootstrap of the fit, equals the per-run target.
+``gev``/``gumbel``  fit the maxima by maximum likelihood, then choose J_th so that
+                    the one-sided upper confidence bound on p (quantile ``confidence``
+                    of its bootstrap confidence distribution, :func:`rate_draws`) is
+                    the per-run target. GEV is the default: a run's maximum of a
+                    windowed RMS of Gaussian residuals has a Gaussian-like tail, in
+                    Gumbel's domain of attraction but, at a run's length, fitted by a
+                    GEV with a bounded-looking tail (shape c > 0); a Gumbel fit then
+                    over-states p and its thresholds are conservative.
+
+Every rule with a stated rate also gives the distribution of p it rests on,
+from which :func:`count_distribution` predicts how many of n further runs
+will have a false alarm: that, not the interval of p, is what a measured
+count is to be compared with.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import optimize, stats
 
 RULES = ("margin", "order-statistic", "gumbel", "gev")
 MIN_RUNS_FIT = {"gumbel": 10, "gev": 20}  # fewer maxima cannot pin down a 2- (3-) parameter tail
-BOOTSTRAP = {"gumbel": 500, "gev": 200}  # refits; a GEV refit is ~20 times slower
+BOOTSTRAP = {"gumbel": 500, "gev": 500}  # refits: the 0.9 quantile of 500 draws is the 0.9 +- 0.013 one
 
 
 @dataclass(frozen=True)
 class Choice:
     """One agent's threshold and what it promises, per run of ``run_length`` seconds after t_skip.
 
-    ``predicted`` is the point estimate of the per-run false-alarm probability
-    at ``threshold`` and ``interval`` its (1 - confidence, confidence) quantile
-    interval (None for the margin rule without a fit). ``model`` names the
-    fitted distribution and its parameters.
+    ``predicted`` is the expected per-run false-alarm probability p at
+    ``threshold`` (the mean of its distribution, so the long-run share of runs
+    with a false alarm) and ``interval`` its (1 - confidence, confidence)
+    quantile interval (None for the margin rule without a fit). ``model`` names
+    the fitted distribution and its parameters. ``draws`` is the distribution
+    of p they come from, for the fitted rules and the margin rule with a fit
+    (:func:`rate_draws`); the order-statistic rule's is exact, Beta(r, K - r + 1).
     """
 
     threshold: float
@@ -51,6 +64,7 @@ class Choice:
     predicted: float | None
     interval: tuple[float, float] | None
     model: dict | None
+    draws: tuple[float, ...] | None = field(default=None, repr=False, compare=False)
 
 
 def per_run_rate(rate: float, run_length: float, period: float) -> float:
@@ -84,6 +98,48 @@ def clopper_pearson(k: int, n: int, confidence: float) -> tuple[float, float]:
     return lo, hi
 
 
+def count_distribution(choice: Choice, n: int) -> np.ndarray | None:
+    """P(k of n further independent runs have a false alarm), k = 0..n, as ``choice`` predicts it.
+
+    A measured k/n has the binomial noise of n runs on top of the uncertainty of
+    p that ``interval`` states, so a measurement is judged against this
+    distribution: Binomial(n, p) mixed over the distribution of p. For the
+    order-statistic rule that is exact and distribution-free: p ~ Beta(r, K - r + 1)
+    over calibration sets, so k is Beta-binomial. For the fitted rules p is
+    spread as the parametric bootstrap spreads it (``draws``), the same
+    approximation the interval rests on. None when the choice states no rate.
+    """
+    if n < 1:
+        raise ValueError(f"need n >= 1 runs, got {n}")
+    k = np.arange(n + 1)
+    if choice.rule == "order-statistic":
+        r, runs = choice.model["order"], choice.model["runs"]
+        return stats.betabinom.pmf(k, n, r, runs - r + 1)
+    if choice.draws is None:
+        return None
+    p = np.asarray(choice.draws, dtype=float)
+    return stats.binom.pmf(k[:, None], n, p[None, :]).mean(axis=1)
+
+
+def count_interval(pmf: np.ndarray, level: float) -> tuple[int, int]:
+    """Central interval [lo, hi] of a distribution on 0..n with P(k < lo) <= (1 - level)/2 and
+    P(k > hi) <= (1 - level)/2, the narrowest such: so P(lo <= k <= hi) >= level."""
+    _check_probability("level", level)
+    tail = (1.0 - level) / 2.0
+    cdf = np.cumsum(pmf)
+    # 1e-12: a sum of rounded probabilities must not shift an end by one (0.05 + ... vs 1 - 0.95).
+    lo = int(np.searchsorted(cdf, tail + 1e-12, side="right"))  # first k with P(<= k) > tail
+    hi = int(np.searchsorted(cdf, 1.0 - tail - 1e-12, side="left"))  # first k with P(<= k) >= 1 - tail
+    return lo, min(hi, len(pmf) - 1)
+
+
+def predicted_count_interval(choice: Choice, n: int, level: float) -> tuple[int, int] | None:
+    """The interval of :func:`count_distribution` at ``level``: where k of n validation runs with a false
+    alarm should fall (None if the choice states no rate)."""
+    pmf = count_distribution(choice, n)
+    return None if pmf is None else count_interval(pmf, level)
+
+
 def margin_threshold(maxima: np.ndarray, margin: float) -> Choice:
     m = _maxima(maxima, 1)
     return Choice(margin * float(m.max()), "margin", None, None, None)
@@ -112,17 +168,31 @@ def fit(maxima: np.ndarray, family: str = "gumbel") -> dict:
     m = _maxima(maxima, 3)
     if family not in ("gumbel", "gev"):
         raise ValueError(f"unknown family {family!r}; expected 'gumbel' or 'gev'")
-    # Fit standardised maxima: scipy's optimiser starts from loc 0, scale 1 and, on maxima of
-    # order 0.01, stops at GEV fits less likely than the Gumbel one it contains.
+    # Fit standardised maxima, the GEV from the Gumbel fit: scipy's own GEV fit starts from loc 0,
+    # scale 1 and, on maxima of order 0.01, stopped at fits less likely than the Gumbel one it
+    # contains; it is also ~15 times slower than this direct minimisation, which a bootstrap of
+    # hundreds of refits feels.
     mu, sd = float(m.mean()), float(m.std()) or 1.0
     z = (m - mu) / sd
     g_loc, g_scale = stats.gumbel_r.fit(z)
     if family == "gumbel":
         return {"distribution": "gumbel_r", "loc": mu + sd * float(g_loc), "scale": sd * float(g_scale)}
-    c, loc, scale = stats.genextreme.fit(z, 0.0, loc=g_loc, scale=g_scale)
-    if stats.genextreme.logpdf(z, c, loc, scale).sum() < stats.gumbel_r.logpdf(z, g_loc, g_scale).sum():
-        c, loc, scale = 0.0, g_loc, g_scale  # the Gumbel fit is a GEV fit, and a likelier one
-    return {"distribution": "genextreme", "shape": float(c), "loc": mu + sd * float(loc), "scale": sd * float(scale)}
+    gumbel = np.array([0.0, g_loc, math.log(g_scale)])
+    best = optimize.minimize(_gev_nll, gumbel, args=(z,), method="Nelder-Mead",
+                             options={"xatol": 1e-8, "fatol": 1e-10, "maxiter": 4000})
+    c, loc, log_scale = best.x if best.fun <= _gev_nll(gumbel, z) else gumbel  # Gumbel is a GEV fit too
+    return {"distribution": "genextreme", "shape": float(c), "loc": mu + sd * float(loc),
+            "scale": sd * math.exp(float(log_scale))}
+
+
+def _gev_nll(params, z):
+    """-log L of GEV(c, loc, e^log_scale) in scipy's convention; inf outside the support."""
+    c, loc, log_scale = params
+    u = (z - loc) / math.exp(log_scale)
+    if np.any(c * u >= 1.0):
+        return np.inf
+    y = u if abs(c) < 1e-9 else -np.log1p(-c * u) / c  # (1 - c u)^(1/c) = e^-y; y -> u as c -> 0
+    return float(z.size * log_scale + ((1.0 - c) * y + np.exp(-y)).sum())
 
 
 def exceedance(model: dict, threshold: float | np.ndarray) -> np.ndarray:
@@ -148,19 +218,43 @@ def bootstrap_models(model: dict, size: int, *, draws: int | None = None, seed: 
     return out
 
 
+def rate_draws(model: dict, boot: list[dict], threshold: float) -> np.ndarray:
+    """The per-run false-alarm probability at ``threshold``, one value per bootstrap refit: its
+    confidence distribution, which the interval and the count prediction are read from.
+
+    A refit errs from ``model`` as ``model`` errs from the truth, so the truth's exceedance at
+    ``threshold`` is read as ``model``'s exceedance at the refit's quantile of the level ``model``
+    gives the threshold: p_b = S_model(S_b^-1(S_model(threshold))). For the Gumbel family this is
+    exact: with the pivot (U, V) = ((loc_hat - loc) / scale, scale_hat / scale), whose law is free
+    of the parameters and is what the refits sample, the true exceedance at loc_hat + scale_hat z
+    is S_0(U + V z) and p_b = S_0(U_b + V_b z). For the GEV it is the same map with the shape's
+    sampling error taken at the fitted shape (approximate). Reading p off the refits at the
+    threshold instead (S_b(threshold), the percentile bootstrap) inverts the pivot the wrong way
+    round: on true Gumbel maxima (K = 50) its 0.9 bound held in only ~80 % of calibration sets.
+    """
+    p_hat = float(exceedance(model, threshold))
+    loc = np.array([b["loc"] for b in boot])
+    scale = np.array([b["scale"] for b in boot])
+    shape = np.array([b.get("shape", 0.0) for b in boot])  # a Gumbel refit is the GEV of shape 0
+    if p_hat <= 0.0:
+        return np.zeros(len(boot))
+    at = (stats.gumbel_r.isf(p_hat, loc, scale) if not shape.any()
+          else stats.genextreme.isf(p_hat, shape, loc, scale))
+    return np.asarray(exceedance(model, at), dtype=float)
+
+
 def predicted_rate(model: dict, boot: list[dict], threshold: float, confidence: float) -> tuple[float, tuple]:
-    """Point estimate of P(M > threshold) and its (1 - confidence, confidence) bootstrap quantile interval."""
-    if all(b["distribution"] == "gumbel_r" for b in boot):  # one vectorised call instead of one per refit
-        p = stats.gumbel_r.sf(threshold, np.array([b["loc"] for b in boot]), np.array([b["scale"] for b in boot]))
-    else:
-        p = np.array([exceedance(b, threshold) for b in boot], dtype=float)
-    return float(exceedance(model, threshold)), (float(np.quantile(p, 1.0 - confidence)),
-                                                 float(np.quantile(p, confidence)))
+    """Expected per-run false-alarm probability at ``threshold`` and its (1 - confidence, confidence)
+    interval, both from :func:`rate_draws`."""
+    p = rate_draws(model, boot, threshold)
+    return float(p.mean()), (float(np.quantile(p, 1.0 - confidence)), float(np.quantile(p, confidence)))
 
 
 def fitted_threshold(maxima: np.ndarray, p_run: float, confidence: float, family: str = "gumbel", *,
                      draws: int | None = None, seed: int = 0) -> Choice:
-    """J_th at which the bootstrap's one-sided upper bound (quantile ``confidence``) on P(M > J_th) is p_run."""
+    """J_th at which the one-sided upper bound (quantile ``confidence`` of :func:`rate_draws`) on P(M > J_th)
+    is p_run. With the model right the bound holds in a share ``confidence`` of calibration sets (exactly
+    for Gumbel up to the bootstrap's Monte Carlo error, approximately for the GEV)."""
     m = _maxima(maxima, MIN_RUNS_FIT.get(family, 3))
     _check_probability("p_run", p_run)
     model = fit(m, family)
@@ -178,18 +272,18 @@ def fitted_threshold(maxima: np.ndarray, p_run: float, confidence: float, family
         step *= 2.0
     x = optimize.brentq(gap, lo, hi, xtol=1e-12 * max(abs(hi), 1.0), rtol=1e-12)
     point, interval = predicted_rate(model, boot, x, confidence)
-    return Choice(float(x), family, point, interval, model)
+    return Choice(float(x), family, point, interval, model, tuple(rate_draws(model, boot, x).tolist()))
 
 
 def predict_for(maxima: np.ndarray, threshold: float, confidence: float, *, draws: int | None = None,
-                seed: int = 0) -> tuple[dict, float, tuple]:
+                seed: int = 0) -> tuple[dict, float, tuple, np.ndarray]:
     """A Gumbel fit of the maxima and the per-run false-alarm probability it predicts at a given threshold
-    (used to state what the margin rule promises)."""
+    (used to state what the margin rule promises): model, point, interval, bootstrap draws."""
     m = _maxima(maxima, 3)
     model = fit(m, "gumbel")
-    point, interval = predicted_rate(model, bootstrap_models(model, m.size, draws=draws, seed=seed),
-                                     threshold, confidence)
-    return model, point, interval
+    boot = bootstrap_models(model, m.size, draws=draws, seed=seed)
+    point, interval = predicted_rate(model, boot, threshold, confidence)
+    return model, point, interval, rate_draws(model, boot, threshold)
 
 
 def _maxima(maxima, at_least: int) -> np.ndarray:
@@ -214,8 +308,8 @@ def choose(maxima: np.ndarray, rule: str, *, margin: float = 1.2, p_run: float |
         choice = margin_threshold(maxima, margin)
         if np.asarray(maxima).size < MIN_RUNS_FIT["gumbel"]:
             return choice
-        model, point, interval = predict_for(maxima, choice.threshold, confidence)
-        return Choice(choice.threshold, "margin", point, interval, model)
+        model, point, interval, draws = predict_for(maxima, choice.threshold, confidence)
+        return Choice(choice.threshold, "margin", point, interval, model, tuple(draws.tolist()))
     if p_run is None:
         raise ValueError(f"rule {rule!r} needs a target per-run false-alarm probability")
     if rule == "order-statistic":

@@ -140,12 +140,19 @@ def _rate_entry(spec: Spec, choice: th.Choice, fa_runs: int, n_val: int) -> dict
     ev = spec.evaluation
     T, period = run_length(spec), ev.period(spec.simulation.stop_time)
     lo, hi = th.clopper_pearson(fa_runs, n_val, ev.false_alarm_confidence) if n_val else (None, None)
+    # The predicted interval is the (1 - c, c) quantile interval of p; the count interval has the same level
+    # and adds the binomial noise of n_val runs, so it is what the measured count is to fall in.
+    level = 2.0 * ev.false_alarm_confidence - 1.0
+    counts = th.predicted_count_interval(choice, n_val, level) if n_val and level > 0 else None
     out = {"threshold": choice.threshold, "rule": choice.rule, "model": choice.model,
            "predicted_per_run": choice.predicted,
            "predicted_interval_per_run": list(choice.interval) if choice.interval else None,
            "validation_runs": n_val, "validation_runs_with_alarm": fa_runs,
            "measured_per_run": fa_runs / n_val if n_val else None,
-           "measured_interval_per_run": [lo, hi] if n_val else None}
+           "measured_interval_per_run": [lo, hi] if n_val else None,
+           "predicted_validation_count_interval": list(counts) if counts else None,
+           "predicted_validation_count_level": level if counts else None,
+           "measured_inside_predicted_count_interval": counts[0] <= fa_runs <= counts[1] if counts else None}
     if period != T and choice.interval:
         out["predicted_per_period"] = th.per_period_rate(choice.predicted, T, period)
         out["predicted_interval_per_period"] = [th.per_period_rate(x, T, period) for x in choice.interval]

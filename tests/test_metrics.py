@@ -164,6 +164,11 @@ def test_report_and_summary_with_a_false_alarm_target(paper_design, capsys):
     assert one["predicted_interval_per_period"][1] == pytest.approx(0.01, rel=1e-5)
     assert (one["validation_runs_with_alarm"], one["validation_runs"], one["measured_per_run"]) == (1, 4, 0.25)
     assert one["measured_interval_per_run"] == pytest.approx(list(th.clopper_pearson(1, 4, 0.9)))
+    # The count the 4 validation runs should show, at the level of the (0.1, 0.9) interval of p.
+    assert one["predicted_validation_count_level"] == pytest.approx(0.8)
+    lo, hi = one["predicted_validation_count_interval"]
+    assert [lo, hi] == list(th.predicted_count_interval(choices[1], 4, 0.8)) and 0 <= lo <= hi <= 4
+    assert one["measured_inside_predicted_count_interval"] == (lo <= 1 <= hi)
     assert report["calibration"]["threshold_margin"] is None and report["calibration"]["threshold_rule"] == "gumbel"
     _print_summary(report)
     out = capsys.readouterr().out

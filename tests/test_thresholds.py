@@ -50,6 +50,23 @@ def test_threshold_for_a_requested_rate_against_a_direct_quantile():
     assert th.fitted_threshold(maxima, p, 0.9, draws=200).threshold == choice.threshold
 
 
+def test_gumbel_bound_holds_in_the_stated_share_of_calibration_sets():
+    # On true Gumbel maxima the rule's bound is exact (a location-scale pivot), up to the bootstrap's Monte
+    # Carlo error: P(true p <= target) over calibration sets is the confidence, and the true p lies in the
+    # (0.1, 0.9) interval in 80 % of them. Reading p off the refits at J_th instead (the percentile
+    # bootstrap) held the bound in 74 % of these sets.
+    rng = np.random.default_rng(23)
+    true_p, inside = [], []
+    for j in range(200):
+        c = th.fitted_threshold(rng.gumbel(size=20), 0.05, 0.9, "gumbel", draws=100, seed=j)
+        p = stats.gumbel_r.sf(c.threshold)
+        true_p.append(p)
+        inside.append(c.interval[0] <= p <= c.interval[1])
+    # 200 sets: binomial sd 0.021 at 0.9, 0.028 at 0.8.
+    assert 0.84 <= np.mean(np.array(true_p) <= 0.05) <= 0.96
+    assert 0.72 <= np.mean(inside) <= 0.88
+
+
 def test_order_statistic_threshold_and_its_interval():
     maxima = np.arange(1.0, 60.0)  # 59 distinct maxima, largest 59
     choice = th.order_statistic_threshold(maxima, 0.05, 0.9)
@@ -108,7 +125,7 @@ def test_spec_with_a_target_loads_and_round_trips(tmp_path):
     spec = load_spec(write(tmp_path, TARGET))
     ev = spec.evaluation
     assert (ev.threshold_rule, ev.false_alarm_rate, ev.false_alarm_period, ev.false_alarm_confidence) == \
-        ("gumbel", 0.01, 3600.0, 0.9)
+        ("gev", 0.01, 3600.0, 0.9)
     assert parse_spec(spec_to_dict(spec), "again").evaluation == ev
     plain = load_spec(write(tmp_path, GOOD))
     assert plain.evaluation.threshold_rule == "margin" and plain.evaluation.false_alarm_rate is None
@@ -149,3 +166,53 @@ def test_run_needs_enough_calibration_seeds_for_the_rule(tmp_path):
     with pytest.raises(SpecError, match=r"evaluation\.false_alarm_rate: threshold_rule 'order-statistic' needs "
                                         r"at least 45 calibration runs .* got 5 \(use --seeds 45\)"):
         run_scenario(spec, "as-given", tmp_path / "out", seeds=5)
+
+
+def test_count_interval_on_a_hand_made_distribution():
+    pmf = np.array([0.05, 0.1, 0.7, 0.1, 0.05])
+    # level 0.8: tails of 0.1 each; P(k < 1) = 0.05 <= 0.1 < P(k < 2), P(k > 3) = 0.05 <= 0.1 < P(k > 2).
+    assert th.count_interval(pmf, 0.8) == (1, 3)
+    assert th.count_interval(pmf, 0.9) == (1, 3)      # P(k < 1) = 0.05 is still <= 0.05
+    assert th.count_interval(pmf, 0.5) == (2, 2)
+    assert th.count_interval(np.array([1.0, 0.0, 0.0]), 0.8) == (0, 0)
+
+
+def test_count_distribution_is_the_binomial_mixture_over_the_draws():
+    # Draws of p from a known Beta: the mixture must approach the Beta-binomial, and contain more than the
+    # binomial noise at the mean p or the spread of p alone.
+    draws = stats.beta.rvs(3, 120, size=5000, random_state=np.random.default_rng(5))
+    choice = th.Choice(1.0, "gumbel", float(draws.mean()), tuple(np.quantile(draws, [0.1, 0.9])), None,
+                       tuple(draws.tolist()))
+    pmf = th.count_distribution(choice, 200)
+    exact = stats.betabinom.pmf(np.arange(201), 200, 3, 120)
+    assert pmf.sum() == pytest.approx(1.0) and 0.5 * np.abs(pmf - exact).sum() < 0.01
+    lo, hi = th.predicted_count_interval(choice, 200, 0.8)
+    assert (lo, hi) == th.count_interval(exact, 0.8)
+    # The 80 % interval of n * p alone, and of Binomial(n, mean p) alone, are both narrower.
+    p_lo, p_hi = choice.interval
+    assert lo <= 200 * p_lo and hi >= 200 * p_hi
+    assert hi - lo > np.diff(stats.binom.ppf([0.1, 0.9], 200, draws.mean()))[0]
+    assert th.count_distribution(th.Choice(2.0, "margin", None, None, None), 200) is None
+
+
+def test_order_statistic_count_distribution_against_a_monte_carlo_of_the_whole_procedure():
+    # K maxima from a known continuous distribution, J_th by the order-statistic rule, then n validation
+    # runs: over calibration sets the count of validation runs above J_th is Beta-binomial exactly.
+    rng = np.random.default_rng(17)
+    K, n, reps = 60, 200, 2000
+    counts = np.empty(reps, dtype=int)
+    for j in range(reps):
+        c = th.order_statistic_threshold(rng.exponential(size=K), 0.05, 0.9)
+        counts[j] = rng.binomial(n, np.exp(-c.threshold))  # P(M > J_th) for a unit exponential
+    pmf = th.count_distribution(c, n)
+    assert c.model["order"] == 1  # the same r on every set: it depends on K, p and the confidence only
+    observed = np.bincount(counts, minlength=n + 1)
+    # Chi-square of the observed counts against the Beta-binomial, on bins with >= 5 expected.
+    expected = reps * pmf
+    keep = expected >= 5
+    obs = np.append(observed[keep], observed[~keep].sum())
+    exp = np.append(expected[keep], expected[~keep].sum())
+    chi2 = ((obs - exp) ** 2 / exp).sum()
+    assert stats.chi2.sf(chi2, obs.size - 1) > 1e-3
+    lo, hi = th.predicted_count_interval(c, n, 0.8)
+    assert np.mean((counts >= lo) & (counts <= hi)) >= 0.8 - 3 * np.sqrt(0.16 / reps)
