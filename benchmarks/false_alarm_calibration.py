@@ -9,12 +9,21 @@ fault-free validation runs (other noise seeds) of the numpy reference
 ``--stop-time`` seconds long, so ``stop-time - t_skip`` seconds count. The
 thresholds come from ``masfdi.workflow.choose_thresholds`` for the target
 (``--rate`` false alarms per agent per ``--period`` seconds, at
-``--confidence``) by the Gumbel and the order-statistic rules on the K runs,
-and by today's default (margin 1.2 on the first 5 runs). A validation run has a
-false alarm of agent i when its J exceeds J_th,i after t_skip. Prints a
-markdown table: predicted per-run rate with its interval, measured rate on the
-N runs with its Clopper-Pearson interval (at the same confidence), whether the
-measured rate lies inside the predicted interval and is at most the target.
+``--confidence``) by the GEV, Gumbel and order-statistic rules on the K runs,
+and by the margin rule (1.2 on the first 5 runs, `masfdi run`'s default
+without a target). A validation run has a false alarm of agent i when its J
+exceeds J_th,i after t_skip.
+
+Prints a markdown table per agent: the predicted per-run rate with its
+(1 - c, c) interval, the measured k of N with its Clopper-Pearson interval (at
+the same confidence), and four checks: k/N inside the predicted interval of p
+(which leaves out the binomial noise of N runs), the Clopper-Pearson interval
+meeting it, k inside the predicted count interval (Binomial(N, p) mixed over
+the prediction's distribution of p, same level 2c - 1), and k inside the
+count interval at level 1 - (2 - 2c)/m, m the number of agents a rule is
+checked on (Bonferroni: then all m are inside together with probability >=
+2c - 1 if the predictions are right), and k/N <= target. Then one line per
+rule with the counts.
 """
 from __future__ import annotations
 
@@ -67,7 +76,7 @@ def main(argv=None) -> int:
     p.add_argument("--confidence", type=float, default=0.9)
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--scenarios", nargs="+", default=["actuator", "sensor"])
-    p.add_argument("--rules", nargs="+", default=["gumbel", "gev", "order-statistic", "margin"])
+    p.add_argument("--rules", nargs="+", default=["gev", "gumbel", "order-statistic", "margin"])
     p.add_argument("--cache", type=Path, default=None,
                    help="an .npz of the runs' maxima: read if it exists (same arguments), else written")
     args = p.parse_args(argv)
@@ -108,33 +117,69 @@ def main(argv=None) -> int:
             target = per_run_target(s)
             for i, c in choices.items():
                 k = int(np.count_nonzero(m_val[i] > c.threshold))
-                n = m_val[i].size
-                lo, hi = th.clopper_pearson(k, n, args.confidence)
-                inside = None if c.interval is None else c.interval[0] <= k / n <= c.interval[1]
-                overlap = None if c.interval is None else lo <= c.interval[1] and c.interval[0] <= hi
-                rows.append((scenario, rule, len(next(iter(used.values()))), i, c, k, n, (lo, hi), inside, overlap,
-                             None if target is None else k / n <= target))
+                rows.append((scenario, rule, len(next(iter(used.values()))), i, c, k, m_val[i].size, target))
         print(f"[{scenario}] {args.calibration + args.validation} runs of {args.stop_time:g} s in {sim_time:.0f} s",
               file=sys.stderr)
 
+    level = 2.0 * args.confidence - 1.0
+    # Bonferroni: a rule's predictions are checked on this many agents together.
+    agents = {rule: sum(1 for r in rows if r[1] == rule and r[4].interval is not None) for rule in args.rules}
     target_run = th.per_run_rate(args.rate, args.stop_time - 5.0, args.period or args.stop_time - 5.0)
     print(f"\ntarget: {args.rate:g} false alarms per agent per {args.period or args.stop_time - 5.0:g} s "
           f"(= {target_run:.3g} per run of {args.stop_time - 5.0:g} s after t_skip), confidence {args.confidence:g}; "
           f"order-statistic bound needs {th.runs_needed(target_run, args.confidence)} runs; "
-          f"{args.validation} validation runs per scenario; {time.monotonic() - started:.0f} s in all\n")
+          f"{args.validation} validation runs per scenario; {time.monotonic() - started:.0f} s in all; "
+          f"interval levels: p and count {100 * level:g} %, Bonferroni count "
+          + ", ".join(f"{rule} {100 * (1 - (1 - level) / m):g} %" for rule, m in agents.items() if m) + "\n")
     print("| scenario | rule | K | agent | J_th | model | predicted per run [interval] | measured | "
-          "Clopper-Pearson | measured inside predicted | intervals overlap | <= target |")
-    print("|---|---|---:|---:|---:|---|---|---:|---|---|---|---|")
-    for sc, rule, K, i, c, k, n, (lo, hi), inside, overlap, ok in rows:
+          "Clopper-Pearson | measured inside predicted | intervals overlap | predicted count | inside | "
+          "Bonferroni count | inside | <= target |")
+    print("|---|---|---:|---:|---:|---|---|---:|---|---|---|---|---|---|---|---|")
+    tally = {}
+    for sc, rule, K, i, c, k, n, target in rows:
+        lo, hi = th.clopper_pearson(k, n, args.confidence)
+        pmf = th.count_distribution(c, n)
+        counts = None if pmf is None else th.count_interval(pmf, level)
+        family = None if pmf is None else th.count_interval(pmf, 1.0 - (1.0 - level) / agents[rule])
+        checks = {"p interval": None if c.interval is None else c.interval[0] <= k / n <= c.interval[1],
+                  "overlap": None if c.interval is None else lo <= c.interval[1] and c.interval[0] <= hi,
+                  "count": None if counts is None else counts[0] <= k <= counts[1],
+                  "Bonferroni": None if family is None else family[0] <= k <= family[1],
+                  "target": None if target is None else k / n <= target}
+        t = tally.setdefault(rule, {"n": 0, "expected": 0.0, "k": 0, "runs": 0, "mean": 0.0, **{x: 0 for x in checks}})
+        t["n"] += 1
+        t["k"] += k
+        t["runs"] += n
+        for x, ok in checks.items():
+            t[x] += bool(ok)
+        if pmf is not None:
+            t["expected"] += float(pmf[counts[0]:counts[1] + 1].sum())
+            t["mean"] += float(np.dot(np.arange(n + 1), pmf)) / n
         model = c.model or {}
         desc = (f"Gumbel({model['loc']:.4g}, {model['scale']:.3g})" if model.get("distribution") == "gumbel_r"
                 else f"GEV(c={model['shape']:.2f}, {model['loc']:.4g}, {model['scale']:.3g})"
                 if model.get("distribution") == "genextreme"
                 else f"order {model['order']} of {model['runs']}" if "order" in model else "-")
         pred = f"{c.predicted:.3g} [{c.interval[0]:.3g}, {c.interval[1]:.3g}]" if c.interval else "-"
+
+        def yes(ok):
+            return "-" if ok is None else "yes" if ok else "NO"
         print(f"| {sc} | {rule} | {K} | {i} | {c.threshold:.4g} | {desc} | {pred} | {k}/{n} = {k / n:.3f} | "
-              f"[{lo:.3f}, {hi:.3f}] | {'-' if inside is None else 'yes' if inside else 'NO'} | "
-              f"{'-' if overlap is None else 'yes' if overlap else 'NO'} | {'-' if ok is None else 'yes' if ok else 'NO'} |")
+              f"[{lo:.3f}, {hi:.3f}] | {yes(checks['p interval'])} | {yes(checks['overlap'])} | "
+              f"{'-' if counts is None else f'[{counts[0]}, {counts[1]}]'} | {yes(checks['count'])} | "
+              f"{'-' if family is None else f'[{family[0]}, {family[1]}]'} | {yes(checks['Bonferroni'])} | "
+              f"{yes(checks['target'])} |")
+    print()
+    for rule, t in tally.items():
+        if rule == "margin":
+            print(f"{rule}: states no rate; measured {t['k']}/{t['runs']} = {t['k'] / t['runs']:.4f} pooled")
+            continue
+        print(f"{rule}: of {t['n']} agents, <= target {t['target']}, inside the predicted interval of p "
+              f"{t['p interval']}, intervals overlap {t['overlap']}, inside the {100 * level:g} % count interval "
+              f"{t['count']} (expected {t['expected']:.1f} if the predictions are right), all inside the "
+              f"Bonferroni count intervals: {'yes' if t['Bonferroni'] == t['n'] else 'NO'} ({t['Bonferroni']}); "
+              f"pooled measured {t['k']}/{t['runs']} = {t['k'] / t['runs']:.4f}, predicted mean "
+              f"{t['mean'] / t['n']:.4f}")
     return 0
 
 
