@@ -185,11 +185,18 @@ def table(rows: list[dict], names) -> str:
             "in the steady-state range only: cases isolated": count(c["isolated"] for c in cases if c["in_range_dc"]),
             f"cases >= {DEEP:g}x inside the range isolated": count(c["isolated"] for c in deep),
             "median isolation-time share": fmt(_median([c["share"] for c in cases]), pct=True),
-            "median detection delay": fmt(_median([c["detect"] for c in cases]), unit=" s"),
+            "cases detected": str(sum(c["detect"] is not None for c in cases)),
+            "median detection delay (of the cases this design detects)": fmt(_median([c["detect"] for c in cases]),
+                                                                            unit=" s"),
             "false-alarm rate [90 % interval]": f"{fmt(alarms / pairs, pct=True)} [{100 * lo:.1f}, {100 * hi:.1f}]",
             "smallest detected amplitude": fmt(min(dets) if dets else None),
         }
         if base is not None:  # the same cases in the same order: paired against L0
+            both = [c["detect"] - b["detect"] for b, c in zip(base, cases)
+                    if b["detect"] is not None and c["detect"] is not None]
+            stats[name]["detection delay minus L0's, cases both detect: median / mean"] = (
+                f"{fmt(_median(both), unit=' s')} / {fmt(float(np.mean(both)) if both else None, unit=' s')}"
+                f" ({len(both)} cases)")
             stats[name]["isolated by L0, not by this design"] = str(sum(b["isolated"] and not c["isolated"]
                                                                          for b, c in zip(base, cases)))
             stats[name]["isolated by this design, not by L0"] = str(sum(c["isolated"] and not b["isolated"]
@@ -210,6 +217,7 @@ def main(argv=None) -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--quick", action="store_true", help="4 networks, 2 calibration seeds")
     p.add_argument("--json", type=Path, help="write every case of every design to this file")
+    p.add_argument("--from-json", type=Path, help="tabulate a --json file of an earlier run (no simulation)")
     args = p.parse_args(argv)
     names = tuple(args.designs.split(","))
     if not names or any(n not in DESIGNS for n in names):
@@ -219,7 +227,9 @@ def main(argv=None) -> None:
     jobs = [(seed, sc, args.cal_seeds, args.cal_stop, names) for seed in range(args.networks)
             for sc in ("actuator", "sensor")]
     t0 = time.perf_counter()
-    if args.workers > 1:
+    if args.from_json:
+        rows = json.loads(args.from_json.read_text())
+    elif args.workers > 1:
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             rows = list(pool.map(run_network, jobs))
     else:
