@@ -327,13 +327,14 @@ def check_amplitudes(values, source: str = "run_campaign", *, finite: bool = Tru
     return values
 
 
-def _calibrate(design: Design, network_dir: Path, network, engine: str, seeds: int, executor: Executor) -> dict:
+def _calibrate(design: Design, network_dir: Path, engine: str, seeds: int, executor: Executor) -> dict:
     from .isolation import calibrate
     from .workflow import calibration_seeds, fault_free_runs
     cal, _ = calibration_seeds(design.spec, seeds)
     models = [a.model for a in design.agents]
     if engine == "numpy":
-        jobs = [case_job(design, network, engine, Case("calibration", None, None, 0, s), None) for s in cal]
+        # The numpy reference reads no FMUs.
+        jobs = [case_job(design, str(network_dir), engine, Case("calibration", None, None, 0, s), None) for s in cal]
         sups_runs = executor.map(_calibration_job, jobs, name="calibration")
         sups = {m.agent: max(r[m.agent] for r in sups_runs) for m in models}
     else:
@@ -348,8 +349,7 @@ def case_job(design: Design, network, engine: str, case: Case, thresholds) -> di
     ``network``: the FMU folder, or its :meth:`Executor.folder` handle."""
     spec = design.spec
     fault = None if case.fault_index is None else spec.faults[case.fault_index]
-    job = {"engine": engine, "network_dir": network if not isinstance(network, Path) else str(network),
-           "noise_seed": case.noise_seed,
+    job = {"engine": engine, "network_dir": network, "noise_seed": case.noise_seed,
            "stop_time": case_stop_time(spec, case), "thresholds": thresholds,
            "t_skip": spec.evaluation.t_skip, "tail": spec.evaluation.tail,
            "models": {a.model.agent: a.model.nz for a in design.agents},
@@ -421,7 +421,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                     cal = None
             if cal is None:
                 say(f"calibrating the thresholds on {seeds} fault-free runs")
-                c = _calibrate(design, network_dir, network, engine, seeds, ex)
+                c = _calibrate(design, network_dir, engine, seeds, ex)
                 cal = {"engine": engine, "calibration_seeds": seeds, "spec": _spec_key(design),
                        "seeds": c["seeds"], "margin": c["margin"],
                        "thresholds": {str(i): v for i, v in c["thresholds"].items()}}

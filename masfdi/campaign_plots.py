@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .plots import _pyplot
+from .plots import _pyplot, _write
 
 
 def plot_campaign(summary: dict, out_dir: Path) -> list[Path]:
@@ -34,10 +34,7 @@ def plot_missed_detection(summary: dict, path: Path) -> Path:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"missed detections, scenario {summary['scenario']}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _write(plt, fig, path)
 
 
 def plot_delays(summary: dict, path: Path) -> Path:
@@ -59,10 +56,7 @@ def plot_delays(summary: dict, path: Path) -> Path:
         ax.set_title(title + ": p10-p90, median o, max x", fontsize=9)
         ax.grid(True, alpha=0.3)
     fig.suptitle(f"delays, scenario {summary['scenario']}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _write(plt, fig, path)
 
 
 def plot_confusion(summary: dict, path: Path) -> Path:
@@ -84,7 +78,4 @@ def plot_confusion(summary: dict, path: Path) -> Path:
     ax.set_xlabel("agent named")
     ax.set_ylabel("true faulty agent")
     ax.set_title("isolation confusion, (case, agent) pairs", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _write(plt, fig, path)

@@ -79,6 +79,7 @@ class Executor:
         self._client = None
         self._cluster = None
         self._scratch = None
+        self._sent: dict[str, Any] = {}  # sha256 of a folder's zip -> its scattered future
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -118,11 +119,15 @@ class Executor:
         In this process and on a LocalCluster, the path itself (the workers share this machine's
         files). For a remote scheduler, its files zipped and sent to every worker once (Dask's
         scatter with broadcast); each worker unpacks them into its temporary folder, under the
-        content's hash, the first time a job opens them.
+        content's hash, the first time a job opens them. The same content is sent once per executor
+        (a campaign's calibration and its cases share one transfer).
         """
         if self.scheduler is None:
             return str(path)
-        return self.client.scatter(FolderPayload.of(path), broadcast=True)
+        payload = FolderPayload.of(path)
+        if payload.digest not in self._sent:
+            self._sent[payload.digest] = self.client.scatter(payload, broadcast=True)
+        return self._sent[payload.digest]
 
     def worker_pids(self) -> dict[str, int]:
         """Worker address -> process id (for tests that kill a worker)."""
@@ -132,6 +137,7 @@ class Executor:
     def close(self) -> None:
         client, cluster = self._client, self._cluster
         self._client = self._cluster = None
+        self._sent.clear()  # futures of the closed client
         if client is not None:
             client.close()
         if cluster is not None:

@@ -34,13 +34,18 @@ def plot_all(design: Design, results, thresholds: dict[int, float], out_dir: Pat
     return paths
 
 
-def _save(plt, fig, axes, title: str, path: Path) -> Path:
-    axes[-1, 0].set_xlabel("time [s]")
-    fig.suptitle(title, fontsize=_FONT + 2)
+def _write(plt, fig, path: Path) -> Path:
+    """Lay out, save and close a figure (every masfdi figure goes through here)."""
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _save(plt, fig, axes, title: str, path: Path) -> Path:
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.suptitle(title, fontsize=_FONT + 2)
+    return _write(plt, fig, path)
 
 
 def _shade_faults(ax, design: Design, label: bool = True):
@@ -149,7 +154,4 @@ def plot_topology(design: Design, path: Path) -> Path:
                  fontsize=_FONT + 1)
     ax.set_aspect("equal")
     ax.axis("off")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _write(plt, fig, path)

@@ -48,6 +48,7 @@ from scipy.optimize import minimize_scalar
 
 from . import norms
 from .relative import RelativeModel
+from .runtime import zoh
 
 ZERO_GAIN = 1e-12  # relative to the largest block gain: below it a transfer counts as zero (round-off)
 
@@ -508,6 +509,14 @@ LOCAL_RUNS = 4  # fault-free runs of the neighbourhood behind one threshold pred
 LOCAL_SECONDS = 600.0  # at most this much of each run is simulated: the sup grows only slowly beyond it
 
 
+def _windowed_rms(sq: np.ndarray, w: int, first: int) -> np.ndarray:
+    """J after each sample k >= ``first`` of squared residuals ``sq`` (time on axis 0): the RMS of the
+    last ``w`` samples, missing ones counting as zero, as :class:`masfdi.runtime.WindowedRMS` keeps it."""
+    csum = np.concatenate([np.zeros((1,) + sq.shape[1:]), np.cumsum(sq, axis=0)])
+    k = np.arange(first, sq.shape[0]) + 1
+    return np.sqrt(np.maximum(csum[k] - csum[np.maximum(k - w, 0)], 0.0) / w)
+
+
 def noise_sup(model: RelativeModel, L: np.ndarray, *, step: float, window: float, t_skip: float,
               run_length: float, power: float, correlation_time: float, runs: int = LOCAL_RUNS) -> float:
     """Prediction of the sup that agent i's threshold calibration takes (the threshold is a margin times
@@ -526,8 +535,6 @@ def noise_sup(model: RelativeModel, L: np.ndarray, *, step: float, window: float
     t_skip are simulated for that long only (the sup over a longer run is then slightly underestimated;
     it bounds the design's time and memory).
     """
-    from .runtime import zoh  # numpy-only numerics shared with the reference simulation
-
     h = step
     per = max(int(round(correlation_time / h)), 1)
     w = max(int(round(window / h)), 1)
@@ -548,9 +555,7 @@ def noise_sup(model: RelativeModel, L: np.ndarray, *, step: float, window: float
         sq[k] = np.square(z - C @ xh)
         x = Phi @ x + Gam @ d
         xh = PhiL @ xh + GamL @ z
-    csum = np.concatenate([np.zeros((1, model.nz, runs)), np.cumsum(sq, axis=0)])
-    k = np.arange(skip, steps) + 1
-    J = np.sqrt(np.maximum(csum[k] - csum[np.maximum(k - w, 0)], 0.0) / w)
+    J = _windowed_rms(sq, w, skip)
     return float(J.max())
 
 
@@ -566,8 +571,6 @@ def pulse_leak(model: RelativeModel, L: np.ndarray, member: int, direction: np.n
     A pulse longer than :data:`LOCAL_SECONDS` is followed for that long (the steady state beyond it is
     a_leak's, at DC).
     """
-    from .runtime import zoh
-
     cols = model.fault_slice(member)
     col = model.members.index(member)
     off = np.repeat(~model.signature()[:, col], model.ny)
@@ -583,9 +586,7 @@ def pulse_leak(model: RelativeModel, L: np.ndarray, member: int, direction: np.n
     for k in range(steps):
         sq[k] = np.square(Cc @ e + Dc)
         e = Phi @ e + Gam[:, 0]
-    csum = np.concatenate([np.zeros((1, sq.shape[1])), np.cumsum(sq, axis=0)])
-    k = np.arange(1, steps + 1)
-    J = np.sqrt(np.maximum(csum[k] - csum[np.maximum(k - w, 0)], 0.0) / w)
+    J = _windowed_rms(sq, w, 0)
     peak = float(J.max())
     scale = float(np.abs(cl.C @ np.linalg.solve(-cl.A, cl.Bf[:, cols] @ direction)).max()) + abs(Dc).max()
     return 0.0 if peak <= ZERO_GAIN * max(scale, 1e-300) else peak

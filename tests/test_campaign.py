@@ -223,6 +223,7 @@ def test_a_remote_scheduler_gets_the_fmus_sent(dask2, tmp_path):
     assert dask2.folder(src) == str(src)   # a LocalCluster shares this machine's files
     with Executor(scheduler=dask2.client.scheduler.address) as remote:
         handle = remote.folder(src)
+        assert remote.folder(src) is handle   # the same content is sent once
         payload = FolderPayload.of(src)
         got = remote.map(_read_tree, [handle] * 3)
         for g in got:   # unpacked under the content's hash, not at the source path; the same bytes
