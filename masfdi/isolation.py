@@ -138,13 +138,20 @@ def steady_state_effect(model: RelativeModel, L: np.ndarray, fault: Fault, nf: i
     return np.abs(G0 @ f)
 
 
-def _explain(i: int, neighbor: int, channel: int, fired: bool, peak: float, effect: float, threshold: float) -> dict:
+def _explain(i: int, neighbor: int, channel: int, fired: bool, peak: float, effect: float, threshold: float,
+             concurrent: tuple[int, ...] = ()) -> dict:
+    """Why channel ``channel`` of r_{i,neighbor} differs from the signature; ``concurrent``: the agents
+    whose listed faults act in the same episode (then neither this fault's effect nor noise is the story)."""
     # The steady-state effect decides which story is true: a constant fault that moves the residual
     # above J_th at steady state is a leak, not noise; below J_th, a flag came from noise or a transient.
     if fired and effect > threshold:
         why = (f"the fault's steady-state effect on this residual, |T_rf(0) f| = {effect:.2g}, is above "
                f"J_th = {threshold:.3g} (J peaked at {peak:.3g}): the fault leaks into a residual the "
                f"signature keeps quiet")
+    elif fired and concurrent:
+        why = (f"J peaked at {peak:.3g} > J_th = {threshold:.3g} although this fault's steady-state effect on this "
+               f"residual, {effect:.2g}, is below J_th: the fault of agent "
+               f"{', '.join(map(str, concurrent))} acts in the same interval (Algorithm 1 isolates one fault at a time)")
     elif fired:
         why = (f"J peaked at {peak:.3g} > J_th = {threshold:.3g} although the fault's steady-state effect on "
                f"this residual, {effect:.2g}, is below J_th: a noise peak during the episode, or the fault's "
@@ -179,6 +186,8 @@ def evaluate(results, spec: Spec, models: list[RelativeModel], gains: dict[int, 
         in_any |= span
         patterns, expected, agents, diffs = {}, {}, {}, []
         nf = spec.agent(fault.agent).nf
+        concurrent = tuple(g.agent for g in spec.faults
+                           if g is not fault and g.start < fault.stop + tail and fault.start < g.stop + tail)
         for m in models:
             i = m.agent
             flags = _columns(results, i, "flag", m.nz) > 0.5
@@ -195,7 +204,7 @@ def evaluate(results, spec: Spec, models: list[RelativeModel], gains: dict[int, 
                     b, k = divmod(c, m.ny)
                     if patterns[i][b][k] != expected[i][b][k]:
                         diffs.append(_explain(i, m.neighbors[b], k + 1, bool(patterns[i][b][k]), float(peak[c]),
-                                              float(effect[c]), thresholds[i]))
+                                              float(effect[c]), thresholds[i], concurrent))
         episodes.append(Episode(fault, patterns, expected, agents, diffs))
     outside = ~in_any & (t >= t_skip)
     alarm_time, naming_time = {}, {}

@@ -58,6 +58,8 @@ def test_explanation_compares_the_steady_state_effect_with_the_threshold():
     assert "leaks" in leak and "noise" not in leak
     noise = _explain(1, 2, 1, True, peak=0.08, effect=0.01, threshold=0.074)["reason"]
     assert "noise peak" in noise
+    both = _explain(1, 2, 1, True, peak=0.08, effect=0.01, threshold=0.074, concurrent=(3,))["reason"]
+    assert "the fault of agent 3 acts in the same interval" in both and "noise peak" not in both
     assert "below J_th" in _explain(1, 2, 1, False, peak=0.01, effect=0.005, threshold=0.074)["reason"]
     assert "too short" in _explain(1, 2, 1, False, peak=0.07, effect=0.1, threshold=0.074)["reason"]
 
