@@ -81,3 +81,49 @@ def structured_design():
         return cache[scenario]
 
     return get
+
+
+# Plant FMUs that masfdi did not build: the vendored Reference FMUs (tests/reference_fmus/, BSD-2-Clause)
+# and test plants written on their framework (tests/plant_models/), compiled once per source content.
+PLANT_FMUS = {
+    # name: (model folder, FMI version, patches)
+    "StateSpace": ("reference_fmus/StateSpace", 3, ("StateSpace-set-structural-parameters.patch",)),
+    "StateSpace-upstream": ("reference_fmus/StateSpace", 3, ()),
+    "VanDerPol2": ("reference_fmus/VanDerPol", 2, ()),
+    "VanDerPol3": ("reference_fmus/VanDerPol", 3, ()),
+    "SatPlant": ("plant_models/SatPlant", 2, ()),
+}
+
+
+@pytest.fixture(scope="session")
+def plant_fmu(request):
+    """``plant_fmu(name)`` -> path of the FMU ``name`` of :data:`PLANT_FMUS`, built with the system C
+    compiler into the pytest cache (rebuilt when a source, a patch or the build script changes).
+    Without a C compiler the test is skipped, and says why."""
+    import hashlib
+
+    here = Path(__file__).resolve().parent
+    sys.path.insert(0, str(here / "reference_fmus"))
+    try:
+        import build as refbuild
+    finally:
+        sys.path.pop(0)
+    cc = refbuild.compiler()
+    cache = Path(request.config.cache.mkdir("masfdi-plant-fmus"))
+
+    def get(name: str) -> Path:
+        if cc is None:
+            pytest.skip(f"SKIPPED LOUDLY: no C compiler ($CC, cc or gcc) to build the plant FMU {name} from "
+                        "tests/reference_fmus; install gcc to run the external-plant tests")
+        folder, version, patches = PLANT_FMUS[name]
+        digest = hashlib.sha256(cc.encode())
+        sources = sorted((here / "reference_fmus").rglob("*.[ch]")) + sorted((here / folder).iterdir()) + \
+            [here / "reference_fmus" / "build.py"] + [here / "reference_fmus" / "patches" / p for p in patches]
+        for f in sources:
+            digest.update(f.name.encode() + f.read_bytes())
+        out = cache / f"{name}-{digest.hexdigest()[:16]}.fmu"
+        if not out.is_file():
+            refbuild.build_fmu(here / folder, version, out, patches, framework=here / "reference_fmus")
+        return out
+
+    return get
