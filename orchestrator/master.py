@@ -13,6 +13,14 @@ step, a Jacobi step is the exact sampled-data system (see docs/architecture.md).
 
 Time is ``k*h`` with an integer k, never an accumulated sum.
 
+FMI 2.0 and FMI 3.0 co-simulation FMUs run side by side. An FMI 3.0 FMU's arrays appear element by
+element under the names of :mod:`masfdi.orchestrator.fmi` (``y[1]``, ``A[1,2]``, 1-based, row-major),
+in connections and records alike; its structural parameters (in ``parameters``) are set in
+configuration mode, before the others, and fix the array sizes. A parameter that is an array takes a
+list (nested lists row-major). An input array with some elements unconnected gets those from its start
+value (or its parameter value) at every step: FMI 3.0 sets arrays whole. Model-exchange-only FMUs are
+refused (no integrator here: see docs/own-plants.md).
+
 The stepping loop calls the FMI functions through the ctypes functions that
 fmpy loaded, with preallocated buffers, and checks each status itself: fmpy's
 Python wrappers cost more than the FMUs' own work at these model sizes.
@@ -28,7 +36,9 @@ import signal
 import threading
 from collections import deque
 from contextlib import contextmanager
-from ctypes import POINTER, byref, c_double, c_int, c_uint
+from ctypes import POINTER, byref, c_bool, c_double, c_float, c_int, c_int8, c_int16, c_int32, c_int64, c_uint, \
+    c_uint8, c_uint16, c_uint32, c_uint64
+from math import prod
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -39,11 +49,13 @@ from fmpy import platform as fmpy_platform
 from fmpy.fmi1 import FMICallException, calloc, free, printLogMessage
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
 from ..errors import CosimError, NetworkError
 from ..network import NETWORK_FILE, read_network, record_size_problem
 from ..results import Results
+from .fmi import FMI3_PLATFORM, DescriptionError, describe, parse_value
 from .unpack import unpack_dir, unpacked_size
 
 STATUS = ("ok", "warning", "discard", "error", "fatal", "pending")
@@ -77,6 +89,23 @@ class _Instance:
         self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir, libraryPath=library,
                              modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
         self.functions = libraries.functions(library, self.fmu._functions)
+        self.fmu.instantiate(callbacks=self.callbacks, loggingOn=True)
+        # Only what explains a failure: pythonfmu forwards nothing unless logging is on. Categories an FMU
+        # does not declare are an error for some (the Reference FMUs'), so only declared ones are asked for.
+        declared = {c.name for c in md.logCategories}
+        wanted = [c for c in ("logStatusWarning", "logStatusError", "logStatusFatal") if c in declared]
+        if wanted:
+            self.fmu.setDebugLogging(True, wanted)
+
+    def initialise(self, parameters: dict, stop: float) -> None:
+        for var, value in parameters.items():
+            self.set_parameter(var, value)
+        self.fmu.setupExperiment(startTime=0.0, stopTime=stop)
+        self.fmu.enterInitializationMode()
+        self.fmu.exitInitializationMode()
+
+    def free(self) -> None:
+        self.fmu.fmi2FreeInstance(self.fmu.component)
 
     def bind(self, out_vector: np.ndarray, offset: int) -> int:
         """Point the output buffers at ``out_vector[offset:...]``; return the next offset."""
@@ -145,6 +174,188 @@ class _Instance:
             raise NetworkError("parameters", f"{self.name}.{var}", f"has type {v.type}, which cannot be set")
 
 
+# FMI 3.0 type -> (ctypes element type, numpy dtype, fmpy setter) for the types the master moves.
+_FMI3_TYPES = {"Float64": (c_double, np.float64), "Float32": (c_float, np.float32),
+               "Int8": (c_int8, np.int8), "UInt8": (c_uint8, np.uint8), "Int16": (c_int16, np.int16),
+               "UInt16": (c_uint16, np.uint16), "Int32": (c_int32, np.int32), "UInt32": (c_uint32, np.uint32),
+               "Int64": (c_int64, np.int64), "UInt64": (c_uint64, np.uint64), "Enumeration": (c_int64, np.int64),
+               "Boolean": (c_bool, np.bool_)}
+
+
+def _fmi3_function(type_: str) -> str:
+    return "Int64" if type_ == "Enumeration" else type_
+
+
+@dataclass
+class _Element:
+    """One scalar of an FMI 3.0 FMU: a scalar variable or one element of an array."""
+    name: str
+    vr: int
+    type: str
+    causality: str
+    index: int      # flat (row-major) index in the variable; 0 for a scalar
+    size: int       # elements of the variable
+
+
+class _Instance3:
+    """One FMI 3.0 co-simulation instance, with the same hot-loop interface as :class:`_Instance`.
+
+    Arrays are read and set whole (FMI 3.0 has no per-element access): a read fills a buffer per
+    type and scatters the wanted elements into the record vector; a write keeps a full buffer per
+    input array (start values where nothing is connected) and overwrites the connected elements.
+    """
+
+    def __init__(self, name: str, unzipdir: str, md, description, log: "_LogRouter", parameters: dict):
+        self.name = name
+        self.messages = log.register(name)
+        self.description = description
+        self.sizes = description.sizes(parameters)
+        self.variables: dict[str, _Element] = {}
+        self._start: dict[int, np.ndarray] = {}
+        for v in description.variables.values():
+            if v.type not in _FMI3_TYPES:
+                continue
+            size = prod(description.shape(v, self.sizes)) if v.is_array else 1
+            for k, element in enumerate(description.elements(v, self.sizes)):
+                self.variables[element] = _Element(element, v.vr, v.type, v.causality, k, size)
+            if v.causality == "input":
+                start = np.zeros(size, dtype=_FMI3_TYPES[v.type][1])
+                tokens = [parse_value(v, t) for t in v.start]
+                if len(tokens) == 1:
+                    start[:] = tokens[0]
+                elif tokens:
+                    start[:min(size, len(tokens))] = tokens[:size]
+                if v.name in parameters:
+                    start[:] = np.asarray(parameters[v.name], dtype=start.dtype).ravel()[:size]
+                self._start[v.vr] = start
+        self._size = {e.vr: e.size for e in self.variables.values()}
+        self.outputs = [e for t in _FMI3_TYPES for e in self.variables.values() if e.causality == "output" and e.type == t]
+        self.inputs = {e.name: e for e in self.variables.values() if e.causality == "input"}
+
+        def logger(environment, status, category, message):
+            text = message.decode("utf-8", "replace") if message else ""
+            self.messages.append(f"[{STATUS[status] if 0 <= status < 6 else status}] {text}")
+
+        self.fmu = FMU3Slave(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=md.coSimulation.modelIdentifier,
+                             instanceName=name)
+        self.functions = self.fmu._functions
+        self.fmu.instantiate(loggingOn=True, logMessage=logger)
+        self.c = self.fmu.component
+        flags = [c_bool() for _ in range(3)]
+        last = c_double()
+        refs = [byref(f) for f in flags] + [byref(last)]
+        raw_step = self.functions["fmi3DoStep"]
+        terminate = flags[1]
+
+        def do_step(c, t, h, _no_prior_state):
+            status = raw_step(c, t, h, True, *refs)
+            if status <= 1 and terminate.value:
+                self.messages.append(f"[error] the FMU asked to terminate the simulation at t = {last.value:.6g} s")
+                return 3
+            return status
+
+        self.do_step = do_step
+
+    def initialise(self, parameters: dict, stop: float) -> None:
+        structural = {k: v for k, v in parameters.items() if k in self.description.structural()}
+        if structural:
+            self.fmu.enterConfigurationMode()
+            for var, value in structural.items():
+                self.set_parameter(var, value)
+            self.fmu.exitConfigurationMode()
+        for var, value in parameters.items():
+            if var not in structural:
+                self.set_parameter(var, value)
+        self.fmu.enterInitializationMode(startTime=0.0, stopTime=stop)
+        self.fmu.exitInitializationMode()
+
+    def free(self) -> None:
+        self.fmu.fmi3FreeInstance(self.fmu.component)
+
+    def set_parameter(self, var: str, value) -> None:
+        v = self.description.variables.get(var)
+        if v is None or v.type not in _FMI3_TYPES:
+            problem = "no such variable" if v is None else f"has type {v.type}, which cannot be set"
+            if v is None and var in self.variables:
+                problem = "is one element of an FMI 3.0 array: give the whole array (a list)"
+            raise NetworkError("parameters", f"{self.name}.{var}", problem)
+        size = prod(self.description.shape(v, self.sizes)) if v.is_array else 1
+        values = np.asarray(value, dtype=_FMI3_TYPES[v.type][1]).ravel()
+        if values.size != size:
+            raise NetworkError("parameters", f"{self.name}.{var}", f"needs {size} value(s), got {values.size}")
+        getattr(self.fmu, f"set{_fmi3_function(v.type)}")([v.vr], values.tolist())
+
+    def _groups(self, elements: list[_Element]):
+        """Per type: the distinct variables of ``elements`` in order, and where each element sits in
+        the concatenation of those variables' values."""
+        for t in _FMI3_TYPES:
+            mine = [e for e in elements if e.type == t]
+            if not mine:
+                continue
+            vrs, base = [], {}
+            for e in mine:
+                if e.vr not in base:
+                    base[e.vr] = sum(self._size[vr] for vr in vrs)
+                    vrs.append(e.vr)
+            total = sum(self._size[vr] for vr in vrs)
+            yield t, np.array(vrs, dtype=np.uint32), total, np.array([base[e.vr] + e.index for e in mine], dtype=np.intp)
+
+    def bind(self, out_vector: np.ndarray, offset: int) -> int:
+        self.reads = []
+        for t, vrs, total, picks in self._groups(self.outputs):
+            ctype, dtype = _FMI3_TYPES[t]
+            buf = np.zeros(total, dtype=dtype)
+            name = f"fmi3Get{_fmi3_function(t)}"
+            self.reads.append((name, self.functions[name], vrs, vrs.ctypes.data_as(POINTER(c_uint)), vrs.size, buf,
+                               buf.ctypes.data_as(POINTER(ctype)), total, picks, offset))
+            offset += picks.size
+        return offset
+
+    def read(self, out_vector: np.ndarray) -> None:
+        for name, fn, _vrs, vr_ptr, nvr, buf, buf_ptr, total, picks, offset in self.reads:
+            status = fn(self.c, vr_ptr, nvr, buf_ptr, total)
+            if status > 1:
+                raise FMICallException(name, status)
+            out_vector[offset:offset + picks.size] = buf[picks]
+
+    def wire(self, ports: list[_Element], sources: list[int]) -> None:
+        self.writes = []
+        for t, vrs, total, picks in self._groups(ports):
+            ctype, dtype = _FMI3_TYPES[t]
+            buf = np.concatenate([self._start[int(vr)] for vr in vrs]).astype(dtype)
+            src = np.array([sources[k] for k, p in enumerate(ports) if p.type == t], dtype=np.intp)
+            name = f"fmi3Set{_fmi3_function(t)}"
+            self.writes.append((name, self.functions[name], vrs, vrs.ctypes.data_as(POINTER(c_uint)), vrs.size, src,
+                                picks, buf, buf.ctypes.data_as(POINTER(ctype)), total))
+
+    def write(self, out_vector: np.ndarray) -> None:
+        for name, fn, _vrs, vr_ptr, nvr, src, picks, buf, buf_ptr, total in self.writes:
+            if buf.dtype.kind == "f":
+                buf[picks] = out_vector[src]
+            else:
+                buf[picks] = np.rint(out_vector[src])
+            status = fn(self.c, vr_ptr, nvr, buf_ptr, total)
+            if status > 1:
+                raise FMICallException(name, status)
+
+
+def _instance(name: str, unzipdir: str, md, fmu_path: Path, log: "_LogRouter", libraries: "_Libraries",
+              parameters: dict):
+    """The instance class of the FMU's FMI version; a model-exchange-only FMU is refused here."""
+    if md.coSimulation is None:
+        raise NetworkError(fmu_path, "(FMU)", f"{name} is a model-exchange-only FMU (FMI {md.fmiVersion}); "
+                           "the master runs co-simulation FMUs: export it with a co-simulation interface")
+    if md.fmiVersion.startswith("3"):
+        try:
+            description = describe(fmu_path)
+        except DescriptionError as exc:
+            raise NetworkError(fmu_path, "(FMU)", str(exc)) from None
+        return _Instance3(name, unzipdir, md, description, log, parameters)
+    if not md.fmiVersion.startswith("2"):
+        raise NetworkError(fmu_path, "(FMU)", f"{name} is an FMI {md.fmiVersion} FMU; the master runs FMI 2.0 and 3.0")
+    return _Instance(name, unzipdir, md, log, libraries)
+
+
 class _Libraries:
     """One loaded copy of each distinct FMU binary of a run.
 
@@ -177,7 +388,8 @@ class _Libraries:
 def _this_platform(name: str) -> bool:
     """What to unpack of an FMU: all but the binaries of other platforms (a third of a pythonfmu
     FMU's bytes), because every instance's FMU is unpacked anew in every run."""
-    return not name.startswith("binaries/") or name.startswith(f"binaries/{fmpy_platform}/")
+    return not name.startswith("binaries/") or name.startswith((f"binaries/{fmpy_platform}/",
+                                                                 f"binaries/{FMI3_PLATFORM}/"))
 
 
 class _LogRouter:
@@ -371,6 +583,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
     instances: list[_Instance] = []
     recorder: _Recorder | None = None
     current: _Instance | None = None
+    pending: str | None = None  # a component whose instance is being created
     t = 0.0
     try:
         descriptions = {}
@@ -379,11 +592,11 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
             if fmu_path not in descriptions:
                 unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
                 descriptions[fmu_path] = (unzipdir, read_model_description(str(fmu_path)))
-            current = _Instance(comp["name"], *descriptions[fmu_path], log, libraries)
-            current.fmu.instantiate(callbacks=current.callbacks, loggingOn=True)
-            # Only what explains a failure: pythonfmu forwards nothing unless logging is on.
-            current.fmu.setDebugLogging(True, ["logStatusWarning", "logStatusError", "logStatusFatal"])
+            unzipdir, md = descriptions[fmu_path]
+            current, pending = None, comp["name"]
+            current = _instance(pending, unzipdir, md, fmu_path, log, libraries, params.get(pending, {}))
             instances.append(current)
+        pending = None
         by_name = {inst.name: inst for inst in instances}
         where = network_dir / NETWORK_FILE
         unknown = sorted(set(params) - set(by_name))
@@ -425,11 +638,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
 
         for inst in instances:
             current = inst
-            for var, value in params.get(inst.name, {}).items():
-                inst.set_parameter(var, value)
-            inst.fmu.setupExperiment(startTime=0.0, stopTime=stop)
-            inst.fmu.enterInitializationMode()
-            inst.fmu.exitInitializationMode()
+            inst.initialise(params.get(inst.name, {}), stop)
 
         pick = None if record is None else np.array([k for k, n in enumerate(names) if tuple(n.split(".", 1)) in wanted],
                                                     dtype=np.intp)
@@ -487,14 +696,16 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
             recorder.close()
             partial = recorder.results(complete=False, error=str(exc))
         status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
-        raise CosimError(current.name if current else "?", t, exc.function, status,
-                         list(current.messages) if current else [], partial) from None
+        name = current.name if current is not None else (pending or "?")
+        raise CosimError(name, t, exc.function, status, list(log.by_instance.get(name, ())), partial) from None
     except Exception as exc:
         if recorder is not None:
             recorder.close()
-        if isinstance(exc, NetworkError) or current is None:
+        if isinstance(exc, NetworkError) or (current is None and pending is None):
             raise
-        raise CosimError(current.name, t, "instantiate/initialise", f"failure ({exc})", list(current.messages)) from None
+        name = current.name if current is not None else pending
+        raise CosimError(name, t, "instantiate/initialise", f"failure ({exc})",
+                         list(log.by_instance.get(name, ()))) from None
     finally:
         if recorder is not None:
             recorder.close()
@@ -503,7 +714,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
             # export library inside a Python host corrupts the heap now and then
             # (PythonFMU#228, FMPy#147 suggests the same workaround).
             try:
-                inst.fmu.fmi2FreeInstance(inst.fmu.component)
+                inst.free()
             except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly; the run is over anyway
                 pass
         log.release(inst.name for inst in instances)
