@@ -282,6 +282,11 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
         if arc in blobs and blobs[arc][0] != fmu.resolve():
             raise SSPError.collected([f"{where}: components: two different FMUs share the file name '{fmu.name}'"])
         blobs[arc] = (fmu.resolve(), fmu.read_bytes())
+    newer = [f"{network_dir / c['fmu']}: (FMU): {c['name']} is an FMI {mds[c['name']].fmiVersion} FMU; the SSP export "
+             "and the libcosim engine (which runs the export) take FMI 2.0 FMUs only: run it with the fmpy engine"
+             for c in net["components"] if not str(mds[c["name"]].fmiVersion).startswith("2")]
+    if newer:
+        raise SSPError.collected(newer)
     params = _check_export(net, mds, merge_parameters(net.get("parameters"), parameters), where)
     name = re.sub(r"[^A-Za-z0-9_]", "_", f"masfdi_{net.get('scenario', 'network')}")
     if worker_threads is not None and int(worker_threads) < 1:

@@ -115,3 +115,16 @@ def test_model_exchange_only_fmu_is_refused_in_one_line(plant_fmu, tmp_path):
         run_network(net)
     assert len(err.value.problems) == 1
     assert "model-exchange-only FMU (FMI 3.0)" in str(err.value) and "co-simulation" in str(err.value)
+
+
+def test_ssp_export_and_libcosim_refuse_an_fmi3_fmu_in_one_line(plant_fmu, tmp_path):
+    from masfdi.build_fmus.ssp import export_ssp
+    from masfdi.errors import SSPError
+    from masfdi.orchestrator.libcosim_engine import run_network_libcosim
+    net = _network(tmp_path / "net", {"ss": plant_fmu("StateSpace")}, [], {"ss": _ss(A, B, C, D, [0, 0])})
+    for call in (lambda: export_ssp(net, tmp_path / "x.ssp"), lambda: run_network_libcosim(net)):
+        with pytest.raises(SSPError) as err:
+            call()
+        assert len(err.value.problems) == 1
+        assert "ss is an FMI 3.0 FMU" in str(err.value) and "FMI 2.0 FMUs only" in str(err.value)
+    assert not (tmp_path / "x.ssp").exists()
