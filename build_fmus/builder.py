@@ -15,6 +15,12 @@ The linux64 binary is pythonfmu's export library compiled from its source withou
 exit (``export_library.py``, cached per machine), or pythonfmu's prebuilt one, with a warning, where it cannot
 be compiled.
 
+An agent whose plant is an FMU of the user's (``[agents.plant]``) gets that FMU, copied byte for byte, as
+``agent{i}_plant.fmu`` (marked ``"external": true`` in network.json, with its start values as parameters);
+its stimulus then also makes the disturbance (outputs ``d[k]``, the plant's noise generator and
+conventions) and feeds each mapped FMU input the sum of the channels mapped to it (``plant_input[m]``).
+The resolved mappings come in as ``plants`` (:func:`masfdi.plants.mapping.resolve_plants`).
+
 The whole set is first written into a temporary directory beside ``out_dir`` and moved in only when every
 file is complete, so an error never leaves a half-written network behind.
 """
@@ -113,10 +119,21 @@ def _check_thresholds(thresholds, ids) -> dict[int, float]:
     return out
 
 
-def component_data(design, thresholds: Mapping[int, float] | None = None) -> dict[str, tuple[str, dict]]:
+def _check_plants(spec, plants) -> dict:
+    plants = dict(plants or {})
+    missing = [i for i in spec.external if i not in plants]
+    if missing:
+        raise BuildError("plants", f"agent {missing[0]}", "the plant is an FMU of the user's: pass its resolved "
+                         "mapping, plants=masfdi.plants.mapping.resolve_plants(spec)")
+    return plants
+
+
+def component_data(design, thresholds: Mapping[int, float] | None = None,
+                   plants: Mapping | None = None) -> dict[str, tuple[str, dict]]:
     """``{component name: (role, resource data)}`` for every FMU of the network, in network order."""
     _check_design(design)
     spec = design.spec
+    plants = _check_plants(spec, plants)
     th = _check_thresholds(thresholds, set(spec.ids))
     # Every FMU's DefaultExperiment is the network's (step and stop time), so a tool that takes an FMU's
     # default runs it as the network runs. (fmpy's simulate_fmu coarsens its output interval, and with
@@ -128,11 +145,23 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
         a = spec.agent(i)
         episodes = [{"start": float(f.start), "stop": float(f.stop), "amplitude": _matrix(f.vector(a.nf))}
                     for f in spec.faults if f.agent == i]
-        out[component_name(i, "stimulus")] = ("stimulus", {
-            "agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf, "u_amplitude": _matrix(a.u),
-            "episodes": episodes})
+        stimulus = {"agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf, "u_amplitude": _matrix(a.u),
+                    "episodes": episodes}
+        if i in plants:
+            stimulus["plant_inputs"] = [{"name": name, "channels": [[g, k] for g, k in feed]}
+                                        for name, feed in zip(plants[i].inputs, plants[i].feeds)]
+            if "d" in plants[i].channels:
+                stimulus["noise"] = {"nd": a.nd, "power": float(spec.disturbance.power),
+                                     "correlation_time": float(spec.disturbance.correlation_time),
+                                     "seed": int(spec.simulation.seed)}
+        out[component_name(i, "stimulus")] = ("stimulus", stimulus)
     for i in spec.ids:
         a = spec.agent(i)
+        if i in plants:
+            out[component_name(i, "plant")] = ("plant", {"agent": i, "external": str(plants[i].path),
+                                                         "inputs": plants[i].inputs, "outputs": plants[i].outputs,
+                                                         "start": plants[i].start})
+            continue
         out[component_name(i, "plant")] = ("plant", {
             "agent": i, "experiment": exp,
             **{k: _matrix(getattr(a, k)) for k in ("A", "B", "Bf", "Bd", "C", "Df", "Dd")},
@@ -164,8 +193,17 @@ def network_description(design, components: dict[str, tuple[str, dict]],
     def connect(src, out, dst, inp):
         conns.append({"from": [src, out], "to": [dst, inp]})
 
+    def plant_output(j, k):  # the plant FMU's output of y channel k of agent j
+        data = components[component_name(j, "plant")][1]
+        return data["outputs"][k] if "external" in data else f"y[{k + 1}]"
+
     for i in spec.ids:
         a = spec.agent(i)
+        plant = components[component_name(i, "plant")][1]
+        if "external" in plant:
+            for m, name in enumerate(plant["inputs"]):
+                connect(component_name(i, "stimulus"), f"plant_input[{m + 1}]", component_name(i, "plant"), name)
+            continue
         for k in range(a.nu):
             connect(component_name(i, "stimulus"), f"u[{k + 1}]", component_name(i, "plant"), f"u[{k + 1}]")
         for k in range(a.nf):
@@ -174,7 +212,7 @@ def network_description(design, components: dict[str, tuple[str, dict]],
         m = design.agent(i).model
         for j in m.members:
             for k in range(spec.agent(j).ny):
-                connect(component_name(j, "plant"), f"y[{k + 1}]", component_name(i, "observer"), f"y{j}[{k + 1}]")
+                connect(component_name(j, "plant"), plant_output(j, k), component_name(i, "observer"), f"y{j}[{k + 1}]")
         for j in m.members:
             for k in range(spec.agent(j).nu):
                 connect(component_name(j, "stimulus"), f"u[{k + 1}]", component_name(i, "observer"), f"u{j}[{k + 1}]")
@@ -183,7 +221,14 @@ def network_description(design, components: dict[str, tuple[str, dict]],
                 connect(component_name(j, "observer"), f"flag[{k + 1}]", component_name(i, "observer"), f"flags{j}[{k + 1}]")
     params = {}
     for name, (role, data) in components.items():
-        if role == "plant":
+        if role == "plant" and "external" in data:
+            if data["start"]:
+                params[name] = dict(data["start"])
+        elif role == "stimulus" and "noise" in data:
+            noise = data["noise"]
+            params[name] = {"noise_power": noise["power"], "noise_correlation_time": noise["correlation_time"],
+                            "noise_seed": noise["seed"]}
+        elif role == "plant":
             params[name] = {"internal_noise": data["internal_noise"], "noise_power": data["noise_power"],
                             "noise_correlation_time": data["noise_correlation_time"],
                             "noise_seed": data["noise_seed"]}
@@ -195,7 +240,8 @@ def network_description(design, components: dict[str, tuple[str, dict]],
     return {
         "format": NETWORK_FORMAT, "scenario": spec.scenario, "step": float(spec.simulation.step),
         "stop_time": float(spec.simulation.stop_time),
-        "components": [{"name": name, "fmu": f"{name}.fmu", "role": role, "agent": data["agent"]}
+        "components": [{"name": name, "fmu": f"{name}.fmu", "role": role, "agent": data["agent"],
+                        **({"external": True, "source": data["external"]} if "external" in data else {})}
                        for name, (role, data) in components.items()],
         "connections": conns, "parameters": params,
     }
@@ -287,6 +333,9 @@ def _model_description(instance) -> bytes:
 
 
 def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> None:
+    if "external" in data:  # the user's FMU, as it is
+        shutil.copyfile(data["external"], dest)
+        return
     script, _, resource_name = SCRIPTS[role]
     data = dict(data, guid=_guid(kit, role, data))
     payload = json_bytes(data)
@@ -311,24 +360,30 @@ BACKENDS = ("pythonfmu", "native")
 
 
 def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
-                  backend: str = "pythonfmu") -> Path:
+                  backend: str = "pythonfmu", plants: Mapping | None = None) -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
 
     ``thresholds`` maps agent id -> J_th (baked in as the observers' default and listed in network.json).
     ``backend``: ``"pythonfmu"`` (Python slaves) or ``"native"`` (generated C compiled with the system C
     compiler, see build_fmus/native.py); both give the same variables and, bit for bit, the same noise.
-    Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
+    ``plants``: the resolved mappings of the agents whose plant is an FMU of the user's
+    (:func:`masfdi.plants.mapping.resolve_plants`). Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
     bad thresholds or an unusable output directory; nothing is left half-written.
     """
     if backend not in BACKENDS:
         raise BuildError("backend", repr(backend), f"unknown backend; expected one of {', '.join(BACKENDS)}")
     compiler = None
     if backend == "native":
+        external = getattr(getattr(design, "spec", None), "external", ())
+        if external:
+            raise BuildError("backend", "native", f"agents {list(external)} run on plant FMUs of the user's, whose "
+                             "stimulus makes their disturbance: the native stimulus has no noise generator yet; "
+                             "build with --backend pythonfmu")
         compiler = native.find_compiler()
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise BuildError(out, "(folder)", "exists and is not a directory")
-    components = component_data(design, thresholds)
+    components = component_data(design, thresholds, plants)
     network = network_description(design, components, thresholds)
     parent = out.resolve().parent
     try:

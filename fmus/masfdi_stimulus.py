@@ -1,6 +1,14 @@
 """Stimulus FMU of one agent: the control inputs u (steps from t = 0) and the fault pulses f.
 
-Data: ``resources/stimulus.json`` (written by masfdi.build_fmus.builder). Numerics: none.
+For an agent whose plant is an FMU of the user's, also the disturbance d (outputs ``d[k]``, with
+``noise`` in the data) and the value of every mapped plant input (outputs ``plant_input[m]``, the sum
+of the u, f and d channels mapped to it). The disturbance is the masfdi plant's internal noise:
+sample ``n`` of ``Generator(PCG64(SeedSequence([noise_seed, agent])))`` held on [n t_c, (n+1) t_c);
+the output at time t is sample floor((t - t0) / t_c), so a plant stepping [t_k, t_k + h) with the
+value at t_k sees the sample a masfdi plant draws for step k.
+
+Data: ``resources/stimulus.json`` (written by masfdi.build_fmus.builder). Numerics: the noise of
+``masfdi_runtime``.
 Outputs after ``doStep(t, h)`` are the values at ``t + h``; at initialisation the values at the start time.
 Time is ``t_k = t0 + k h`` from the step counter while the step size stays the same.
 Errors (NaN parameters, bad step size, calls out of order) return fmi2Discard (the strongest status a
@@ -8,8 +16,9 @@ pythonfmu 0.7 slave can return without fmi2Fatal) with an fmi2Error message on t
 """
 import math
 
-from pythonfmu import Real
+from pythonfmu import Integer, Real
 
+import masfdi_runtime
 from masfdi_slave import MasfdiSlave
 
 _TIME_EPS = 1e-9  # relative: times within this of an episode edge count as on the edge
@@ -34,6 +43,15 @@ class MasfdiStimulus(MasfdiSlave):
         self.u = [0.0] * self.nu
         self.f = [0.0] * self.nf
         self._base = 0.0
+        noise = data.get("noise")
+        self.nd = int(noise["nd"]) if noise else 0
+        self.d = [0.0] * self.nd
+        self.noise_power = float(noise["power"]) if noise else 0.0
+        self.noise_correlation_time = float(noise["correlation_time"]) if noise else 1.0
+        self.noise_seed = int(noise["seed"]) if noise else 0
+        self._noise = None
+        self.plant_inputs = [[(g, int(k)) for g, k in p["channels"]] for p in data.get("plant_inputs", [])]
+        self.plant_input = [0.0] * len(self.plant_inputs)
 
         for k in range(self.nu):
             self._stored_parameter(f"u_amplitude[{k + 1}]", self.u_amplitude, k,
@@ -45,8 +63,23 @@ class MasfdiStimulus(MasfdiSlave):
             for k in range(self.nf):
                 self._stored_parameter(f"fault_amplitude[{e + 1},{k + 1}]", self.fault_amplitude[e], k,
                                        f"amplitude of fault channel {k + 1} during episode {e + 1}")
+        if noise:
+            self._parameter(Real, "noise_power", "noise power (PSD height); sample variance = power / correlation time",
+                            lambda: self.noise_power, lambda v: setattr(self, "noise_power", float(v)))
+            self._parameter(Real, "noise_correlation_time", "noise correlation time t_c: one sample is held for t_c",
+                            lambda: self.noise_correlation_time,
+                            lambda v: setattr(self, "noise_correlation_time", float(v)), unit="s")
+            self._parameter(Integer, "noise_seed", "base seed of the noise generator (the agent id is the second key)",
+                            lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)))
         self._outputs(Real, "u", self.nu, lambda: self.u, lambda k: f"control input {k + 1} of agent {self.agent}")
         self._outputs(Real, "f", self.nf, lambda: self.f, lambda k: f"fault signal {k + 1} of agent {self.agent}")
+        if noise:
+            self._outputs(Real, "d", self.nd, lambda: self.d, lambda k: f"disturbance {k + 1} of agent {self.agent}")
+        if self.plant_inputs:
+            names = [p["name"] for p in data["plant_inputs"]]
+            self._outputs(Real, "plant_input", len(self.plant_inputs), lambda: self.plant_input,
+                          lambda k: f"the plant FMU's input {names[k]} (sum of "
+                                    f"{' + '.join(f'{g}[{c + 1}]' for g, c in self.plant_inputs[k])})")
         self._evaluate(0.0)
 
     def _stored_parameter(self, name, store, k, description, unit=None):
@@ -56,6 +89,13 @@ class MasfdiStimulus(MasfdiSlave):
         values = self.u_amplitude + self.fault_start + self.fault_stop + [v for a in self.fault_amplitude for v in a]
         if not all(math.isfinite(v) for v in values):
             raise ValueError("a parameter is NaN or infinite")
+        if self.nd:
+            if not (math.isfinite(self.noise_power) and self.noise_power >= 0):
+                raise ValueError(f"noise_power must be finite and >= 0, got {self.noise_power!r}")
+            if not (math.isfinite(self.noise_correlation_time) and self.noise_correlation_time > 0):
+                raise ValueError(f"noise_correlation_time must be finite and > 0, got {self.noise_correlation_time!r}")
+            self._noise = masfdi_runtime.BandLimitedNoise(self.noise_power, self.noise_correlation_time,
+                                                          self.noise_seed, self.agent, self.nd)
         self._base = self._t0
         self._evaluate(self._t0)
 
@@ -82,3 +122,10 @@ class MasfdiStimulus(MasfdiSlave):
                 for k in range(self.nf):
                     f[k] += amp[k]
         self.f[:] = f
+        if self._noise is not None:
+            n = int(math.floor((t - self._t0) / self.noise_correlation_time + _TIME_EPS))
+            self.d[:] = self._noise.sample(max(n, 0)).tolist()
+        if self.plant_inputs:
+            values = {"u": self.u, "f": self.f, "d": self.d}
+            for m, channels in enumerate(self.plant_inputs):
+                self.plant_input[m] = sum(values[g][k] for g, k in channels)

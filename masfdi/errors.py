@@ -81,6 +81,20 @@ class CampaignError(InputError):
     """Campaign arguments, or a campaign folder, that cannot be used."""
 
 
+class PlantCheckError(SpecError):
+    """A plant FMU that its agent's linear model does not describe (the plant check refused it).
+
+    ``checks`` holds every agent's figures (:class:`masfdi.plants.check.AgentCheck`) where known."""
+
+    checks: dict = {}
+
+    @classmethod
+    def collected(cls, problems: list[str], checks: dict | None = None):
+        err = super().collected(problems)
+        err.checks = dict(checks or {})
+        return err
+
+
 class DesignError(MasfdiError):
     """The design could not be computed."""
 
@@ -121,4 +135,4 @@ class LibcosimError(CosimError):
 
 
 __all__ = ["MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
-           "NetworkError", "SSPError", "CampaignError", "ConformanceError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]
+           "NetworkError", "SSPError", "PlantCheckError", "CampaignError", "ConformanceError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

@@ -31,7 +31,7 @@ def plot_all(design: Design, results, thresholds: dict[int, float], out_dir: Pat
                   plot_decisions(design, results, out_dir / f"decisions.{fmt}"),
                   plot_estimation_errors(design, results, out_dir / f"estimation_errors.{fmt}"),
                   plot_topology(design, out_dir / f"topology.{fmt}")]
-    return paths
+    return [p for p in paths if p is not None]
 
 
 def _write(plt, fig, path: Path) -> Path:
@@ -107,9 +107,14 @@ def plot_decisions(design: Design, results, path: Path) -> Path:
 
 
 def plot_estimation_errors(design: Design, results, path: Path, agents: tuple[int, ...] = (1, 4)) -> Path:
-    """e_Ni = x_Ni - x̂_Ni of the chosen agents (Fig. 2)."""
+    """e_Ni = x_Ni - x̂_Ni of the chosen agents (Fig. 2); None when every agent's neighbourhood has a plant
+    FMU of the user's (their states are not outputs)."""
+    external = set(design.spec.external)
+    candidates = [a for a in design.agents if not external & set(a.model.members)]
+    chosen = [a for a in candidates if a.model.agent in agents] or candidates[:2]
+    if not chosen:
+        return None
     plt = _pyplot()
-    chosen = [a for a in design.agents if a.model.agent in agents] or list(design.agents[:2])
     fig, axes = plt.subplots(len(chosen), 1, figsize=(9, 2.6 * len(chosen)), sharex=True, squeeze=False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     styles = ("-", "--", ":", "-.")  # once the colours repeat, the line style tells the states apart

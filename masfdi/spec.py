@@ -8,6 +8,10 @@ one of the fault presets of Section IV:
 ``sensor``    B_f = 0, D_f = I (one additive fault per output channel)
 ``as-given``  the matrices as written in the file
 
+An agent may name a plant FMU that masfdi did not build (``[agents.plant]``, :class:`PlantFMU`): the
+matrices are then the *design model* of that plant. This module reads the table as data (names and
+values); whether the FMU has those variables is checked against the FMU by :mod:`masfdi.plants`.
+
 Every problem is reported as a :class:`SpecError` that names the file, the
 field and what is wrong, so that the CLI can print one line and exit.
 """
@@ -29,6 +33,52 @@ FAULT_KINDS = ("actuator", "sensor")
 EMBEDDED_NAME = "<embedded paper example>"
 
 
+PLANT_CHECK_TOLERANCE = 0.1   # plant check: a relative mismatch above this refuses the plant
+PLANT_CHECK_WARN = 0.01       # ... above this, a warning
+
+
+@dataclass(frozen=True)
+class PlantFMU:
+    """An agent's plant as an FMU of the user's: where it is and how its variables map onto the agent.
+
+    ``u``, ``f``, ``d``: per channel group, the FMU inputs that receive it (each entry an input, an
+    element ``name[i]`` of an FMI 3.0 array, or a whole array standing for as many channels as it has
+    elements); channels mapped to the same input are added. ``f`` None: the scenario's default (the
+    actuator preset adds the faults to the control inputs, f = u; elsewhere no fault can be injected).
+    ``d`` None: the FMU makes its own disturbance (masfdi feeds none). ``y``: the FMU outputs that are
+    the agent's outputs. ``start``: values set before initialisation (structural parameters of
+    FMI 3.0 included, in configuration mode). ``scenarios``: per scenario, ``f`` and ``start``
+    entries that replace the general ones (:meth:`for_scenario` applies them). ``tolerance`` and
+    ``warn``: the plant check's relative mismatch that refuses the plant and the one that warns.
+    """
+
+    fmu: str
+    where: str                                  # the spec field, e.g. "agents[0].plant", for messages
+    u: tuple[str, ...]
+    y: tuple[str, ...]
+    f: tuple[str, ...] | None = None
+    d: tuple[str, ...] | None = None
+    start: tuple[tuple[str, object], ...] = ()
+    scenarios: tuple[tuple[str, tuple[str, ...] | None, tuple[tuple[str, object], ...]], ...] = ()
+    tolerance: float = PLANT_CHECK_TOLERANCE
+    warn: float = PLANT_CHECK_WARN
+    resolved: bool = False                      # for_scenario applied
+
+    @property
+    def start_values(self) -> dict:
+        return dict(self.start)
+
+    def for_scenario(self, scenario: str) -> "PlantFMU":
+        f, start = self.f, dict(self.start)
+        for name, sf, sstart in self.scenarios:
+            if name == scenario:
+                f = sf if sf is not None else f
+                start.update(dict(sstart))
+        if f is None and scenario == "actuator":
+            f = self.u
+        return replace(self, f=f, start=tuple(start.items()), scenarios=(), resolved=True)
+
+
 @dataclass(frozen=True)
 class Agent:
     """One agent: x' = A x + B u + Bf f + Bd d,  y = C x + Df f + Dd d."""
@@ -44,6 +94,7 @@ class Agent:
     Dd: np.ndarray
     x0: np.ndarray
     u: np.ndarray  # step amplitude of each control input
+    plant: PlantFMU | None = None  # the user's plant FMU; None: masfdi builds the plant from the matrices
 
     @property
     def n(self) -> int:
@@ -148,11 +199,17 @@ class Spec:
     def ids(self) -> tuple[int, ...]:
         return tuple(a.id for a in self.agents)
 
+    @property
+    def external(self) -> tuple[int, ...]:
+        """The agents whose plant is an FMU of the user's."""
+        return tuple(a.id for a in self.agents if a.plant is not None)
+
     def for_scenario(self, scenario: str) -> "Spec":
         """The network with the fault matrices of a preset and the faults of that kind."""
         if scenario not in SCENARIOS:
             raise SpecError(self.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
         agents = tuple(_apply_preset(a, scenario) for a in self.agents)
+        agents = tuple(replace(a, plant=a.plant.for_scenario(scenario)) if a.plant is not None else a for a in agents)
         if scenario == "as-given":
             # The printed matrices carry every kind of fault at once: a fault listed for both
             # kinds (same agent, amplitude and interval) is one fault here.
@@ -205,7 +262,8 @@ def load_spec(path: str | Path | None) -> Spec:
 
 
 _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
-_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u"}
+_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant"}
+_PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
 
 
@@ -452,7 +510,76 @@ def _parse_agent(source: str, table, k: int) -> Agent:
     Dd = r.matrix("Dd", rows=ny, cols=Bd.shape[1])
     x0 = r.vector("x0", n) if r.has("x0") else np.zeros(n)
     u = r.vector("u", B.shape[1]) if r.has("u") else np.zeros(B.shape[1])
-    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u)
+    plant = _parse_plant(source, r.raw("plant"), f"agents[{k}].plant") if r.has("plant") else None
+    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant)
+
+
+def _names(r: _Reader, key: str) -> tuple[str, ...]:
+    """A mapping entry: one FMU variable name, or a list of them."""
+    value = r.raw(key)
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) and v.strip() for v in value):
+        raise r.error(key, "must be an FMU variable name or a non-empty list of them, e.g. [\"u[1]\", \"u[2]\"]")
+    return tuple(v.strip() for v in value)
+
+
+def _start_table(r: _Reader, key: str) -> tuple[tuple[str, object], ...]:
+    table = r.raw(key)
+    if not isinstance(table, dict):
+        raise r.error(key, "must be a table of FMU variable = value")
+    out = []
+    for name, value in table.items():
+        ok = isinstance(value, (bool, int, float)) or (isinstance(value, list) and value and _numbers(value))
+        if not ok or (isinstance(value, float) and not math.isfinite(value)):
+            raise SpecError(r.source, f"{r.name(key)}.{name}",
+                            f"must be a finite number, true/false or a (nested) list of numbers, got {value!r}")
+        out.append((name, value))
+    return tuple(out)
+
+
+def _numbers(value) -> bool:
+    if isinstance(value, list):
+        return bool(value) and all(_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _parse_plant(source: str, table, where: str) -> PlantFMU:
+    r = _Reader(source, table, where, _PLANT_KEYS)
+    fmu = r.raw("fmu")
+    if not isinstance(fmu, str) or not fmu.strip():
+        raise r.error("fmu", "must be the path of an FMU file (relative to the spec)")
+    base = Path(source).parent if source != EMBEDDED_NAME else Path.cwd()
+    path = Path(fmu).expanduser()
+    path = path if path.is_absolute() else (base / path)
+    tolerance = r.number("tolerance", PLANT_CHECK_TOLERANCE, positive=True)
+    warn = r.number("warn", PLANT_CHECK_WARN, positive=True)
+    if warn > tolerance:
+        raise r.error("warn", f"must not exceed tolerance ({tolerance:g}), got {warn:g}")
+    scenarios = []
+    for scenario in SCENARIOS:
+        if r.has(scenario):
+            sr = _Reader(source, r.raw(scenario), r.name(scenario), {"f", "start"})
+            scenarios.append((scenario, _names(sr, "f") if sr.has("f") else None,
+                              _start_table(sr, "start") if sr.has("start") else ()))
+    return PlantFMU(fmu=str(path.resolve()), where=where, u=_names(r, "u"), y=_names(r, "y"),
+                    f=_names(r, "f") if r.has("f") else None, d=_names(r, "d") if r.has("d") else None,
+                    start=_start_table(r, "start") if r.has("start") else (), scenarios=tuple(scenarios),
+                    tolerance=tolerance, warn=warn)
+
+
+def plant_to_dict(p: PlantFMU) -> dict:
+    """The TOML-shaped table of a plant (``_parse_plant`` reads it back to an equal one)."""
+    out = {"fmu": p.fmu, "u": list(p.u), "y": list(p.y), "tolerance": p.tolerance, "warn": p.warn}
+    if p.f is not None:
+        out["f"] = list(p.f)
+    if p.d is not None:
+        out["d"] = list(p.d)
+    if p.start:
+        out["start"] = dict(p.start)
+    for scenario, f, start in p.scenarios:
+        out[scenario] = {**({"f": list(f)} if f is not None else {}), **({"start": dict(start)} if start else {})}
+    return out
 
 
 def _check_graph(source: str, agents: tuple[Agent, ...]) -> None:
@@ -517,8 +644,61 @@ def spec_to_dict(spec: Spec) -> dict:
         "evaluation": _evaluation_dict(spec.evaluation),
         "design": vars(spec.design).copy(),
         "agents": [{"id": a.id, "neighbors": list(a.neighbors),
-                    **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")}}
+                    **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")},
+                    **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {})}
                    for a in spec.agents],
         "faults": [{"agent": f.agent, "kind": f.kind, "amplitude": list(f.amplitude),
                     "start": f.start, "stop": f.stop} for f in spec.faults],
     }
+
+
+# --------------------------------------------------------------------------- writing
+
+_BARE_KEY = set("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
+
+
+def _toml_key(key: str) -> str:
+    import json
+    return key if key and set(key) <= _BARE_KEY else json.dumps(key)
+
+
+def _toml_value(value) -> str:
+    import json
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        if not math.isfinite(value):
+            raise ValueError(f"TOML cannot hold {value!r} here")
+        return repr(float(value))
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} as TOML")
+
+
+def dumps_toml(data: dict) -> str:
+    """``data`` (tables, arrays of tables, numbers, strings, lists) as TOML that ``tomllib`` reads back equal."""
+    lines: list[str] = []
+
+    def is_tables(v):
+        return isinstance(v, list) and v and all(isinstance(x, dict) for x in v)
+
+    def table(d: dict, prefix: str):
+        for k, v in d.items():
+            if not isinstance(v, dict) and not is_tables(v):
+                lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        for k, v in d.items():
+            if isinstance(v, dict):
+                lines.extend(["", f"[{prefix}{_toml_key(k)}]"])
+                table(v, f"{prefix}{_toml_key(k)}.")
+        for k, v in d.items():
+            if is_tables(v):
+                for item in v:
+                    lines.extend(["", f"[[{prefix}{_toml_key(k)}]]"])
+                    table(item, f"{prefix}{_toml_key(k)}.")
+
+    table(data, "")
+    return "\n".join(lines).lstrip("\n") + "\n"

@@ -20,6 +20,14 @@ runs are made with the flags disabled (J_th = inf); a flag is exactly
 recorded J with the calibrated thresholds. The fault run (noise seed =
 ``simulation.seed``) then has the thresholds set as FMU parameters and every
 flag and decision comes from the observers themselves.
+
+Agents whose plant is an FMU of the user's (``[agents.plant]``) run on that FMU: its mapping is
+checked against the FMU and the plant check (:mod:`masfdi.plants.check`) compares it with the
+agent's design model before anything else, so a plant the model does not describe is refused
+before any design, build or calibration. Calibration then runs on the FMUs, so the thresholds
+cover what the observers really see, model error included; the report says which agents ran on
+external plants, the plant check's figures, and how far the fault-free maxima of J sit from the
+design model's prediction (the isolation range is certified for the design model only).
 """
 from __future__ import annotations
 
@@ -45,6 +53,8 @@ from .network import NO_THRESHOLD, component_name, record_size_problem, recorded
 from .executor import Executor, local_folder, run_jobs
 from .orchestrator.libcosim_engine import run_network_libcosim
 from .orchestrator.master import run_network
+from .plants.check import plant_check
+from .plants.mapping import resolve_plants
 from .plots import FIGURES, FORMATS, plot_all
 from .results import Results
 from .structure import range_report
@@ -63,12 +73,15 @@ def run_parameters(design: Design, *, seed: int, thresholds: dict[int, float] | 
     """FMU parameters of one run: noise seeds, thresholds and, if ``faults`` is False, zero fault pulses."""
     params: dict[str, dict[str, float]] = {}
     for a in design.spec.agents:
-        params[component_name(a.id, "plant")] = {"noise_seed": seed}
+        if a.plant is None:
+            params[component_name(a.id, "plant")] = {"noise_seed": seed}
+        elif a.plant.d is not None:  # the stimulus makes the disturbance of a plant FMU of the user's
+            params[component_name(a.id, "stimulus")] = {"noise_seed": seed}
         params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None else thresholds[a.id]}
         if not faults:
             episodes = [f for f in design.spec.faults if f.agent == a.id]
-            params[component_name(a.id, "stimulus")] = {f"fault_amplitude[{e + 1},{k + 1}]": 0.0
-                                                for e in range(len(episodes)) for k in range(a.nf)}
+            params.setdefault(component_name(a.id, "stimulus"), {}).update(
+                {f"fault_amplitude[{e + 1},{k + 1}]": 0.0 for e in range(len(episodes)) for k in range(a.nf)})
     return params
 
 
@@ -220,8 +233,10 @@ def report_dict(design: Design, choices: dict[int, th.Choice], maxima: dict[int,
 
 
 def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | None = None,
-            backend: str = "pythonfmu") -> tuple[Design, Path]:
-    """Design (or read a saved design) and build the FMUs (``backend``: pythonfmu or native) into ``out_dir/fmus``."""
+            backend: str = "pythonfmu", plants: dict | None = None) -> tuple[Design, Path]:
+    """Design (or read a saved design) and build the FMUs (``backend``: pythonfmu or native; ``plants``: the
+    resolved mappings of plant FMUs of the user's, :func:`masfdi.plants.mapping.resolve_plants`) into
+    ``out_dir/fmus``."""
     if design_file is not None:
         design = load_design(design_file)
         if design.spec.scenario != scenario:
@@ -229,14 +244,38 @@ def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | Non
     else:
         design = design_network(spec.for_scenario(scenario))
     save_design(design, out_dir / "design.json")
-    network_dir = build_network(design, out_dir / "fmus", backend=backend)
+    if plants is None:
+        plants = resolve_plants(design.spec)
+    network_dir = build_network(design, out_dir / "fmus", backend=backend, plants=plants)
     return design, Path(network_dir)
 
 
+def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pythonfmu", ssp: bool = False) -> None:
+    """One line before any work where an engine, a backend or an export cannot take a plant FMU of the user's."""
+    if not plants:
+        return
+    first = min(plants)
+    where = f"{plants[first].where}.fmu"
+    newer = [i for i, p in plants.items() if p.fmi != 2]
+    if engine == "numpy":
+        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs, which the numpy reference "
+                        "engine cannot run (it simulates the spec's matrices): use --engine fmpy or libcosim")
+    if newer and (engine == "libcosim" or ssp):
+        what = "the libcosim engine" if engine == "libcosim" else "the SSP export"
+        raise SpecError(spec.source, f"{plants[newer[0]].where}.fmu",
+                        f"agent {newer[0]}'s plant is an FMI {plants[newer[0]].fmi}.0 FMU; {what} takes FMI 2.0 FMUs "
+                        "only: use --engine fmpy" + (" (masfdi run then writes no network.ssp)" if ssp else ""))
+    if backend == "native":
+        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs of the user's, whose "
+                        "stimulus makes their disturbance: the native stimulus has no noise generator yet; "
+                        "use --backend pythonfmu")
+
+
 def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, engine: str,
-              out_option: str = "out_dir") -> Spec:
+              out_option: str = "out_dir", backend: str = "pythonfmu") -> Spec:
     """Everything about a run that can be checked before any work: the scenario applied to the spec,
-    the engine, the number of seeds, the memory the records need and the output folder."""
+    the plant FMUs' mappings and the engine and backend against them, the number of seeds, the memory
+    the records need and the output folder."""
     if scenario not in SCENARIOS:
         raise SpecError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
     if engine not in ENGINES:
@@ -257,6 +296,7 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
             raise InputError("--engine", "libcosim", "libcosimpy is not installed: pip install 'masfdi[libcosim]'") \
                 from None
     scenario_spec = spec.for_scenario(scenario)
+    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine, backend=backend)
     sim = scenario_spec.simulation
     problem = record_size_problem(int(round(sim.stop_time / sim.step)), recorded_outputs(scenario_spec))
     if problem:
@@ -301,18 +341,25 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
     ``status.json`` says whether the run completed (:func:`run_folder`).
     """
     out_dir = Path(out_dir)
-    check_run(spec, scenario, out_dir, seeds=seeds, engine=engine)
+    scenario_spec = check_run(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend)
+    plants = resolve_plants(scenario_spec)
+    checks = plant_check(scenario_spec, plants)  # refuses a plant its model does not describe, before any work
+    for i, c in checks.items():
+        for line in c.warnings:
+            (log or (lambda _msg: None))(f"[{scenario}] warning: {c.where}: plant check: agent {i}: {line}")
     with run_folder(out_dir):
         return _run_scenario(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend, plots=plots,
-                             log=log, progress=progress)
+                             log=log, progress=progress, plants=plants, checks=checks)
 
 
 def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engine: str, backend: str,
                   plots: bool | tuple[str, ...],
-                  log: Callable[[str], None] | None, progress: Callable[[str, float], None] | None) -> dict:
+                  log: Callable[[str], None] | None, progress: Callable[[str, float], None] | None,
+                  plants: dict, checks: dict) -> dict:
     say = log or (lambda _msg: None)
-    design, network_dir = prepare(spec, scenario, out_dir, backend=backend)
-    say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}")
+    design, network_dir = prepare(spec, scenario, out_dir, backend=backend, plants=plants)
+    say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}"
+        + (f"; agents {sorted(plants)} on plant FMUs of the user's" if plants else ""))
 
     cal_seeds, val_seeds = calibration_seeds(design.spec, seeds)
     if progress:
@@ -327,7 +374,7 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     fa_rate, fa_per_agent = false_alarms(runs[seeds:], design, thresholds)
 
     # The folder's FMUs carry the calibrated thresholds, so they detect faults as they are.
-    build_network(design, network_dir, thresholds=thresholds, backend=backend)
+    build_network(design, network_dir, thresholds=thresholds, backend=backend, plants=plants)
     params = run_parameters(design, seed=design.spec.simulation.seed, thresholds=thresholds)
     if progress:
         progress(f"{scenario}: fault run", 0.0)
@@ -336,14 +383,46 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     if not results.complete:  # interrupted: what was recorded is in results.csv; no report from half a run
         raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
-    export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
+    if all(p.fmi == 2 for p in plants.values()):  # SSP export (and libcosim) take FMI 2.0 FMUs only
+        export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
     report = report_dict(design, choices, maxima, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
     report["isolation_ranges"] = range_report(design, thresholds)
+    if plants:
+        report.update(external_plant_report(design, plants, checks, maxima))
+        report["isolation_ranges"]["certified_for"] = (
+            "the design model (the spec's matrices); agents " + ", ".join(map(str, sorted(plants))) + " ran on "
+            "plant FMUs, which the plant check compared with it (plant_check), not on that model")
     write_json(out_dir / "report.json", report)
     if plots:
         plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))
     return report
+
+
+def external_plant_report(design: Design, plants: dict, checks: dict, maxima: dict[int, np.ndarray]) -> dict:
+    """The report's account of plant FMUs of the user's: which agents, the plant check's figures, and per
+    agent the fault-free sup of J measured (calibration runs, on the real plants) against the design
+    model's prediction of it (:func:`masfdi.structure.noise_sup`, the same number of runs and length)."""
+    from .structure import noise_sup
+    spec = design.spec
+    ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
+    compared = {}
+    for ad in design.agents:
+        i = ad.model.agent
+        predicted = noise_sup(ad.model, ad.L, step=sim.step, window=ev.window, t_skip=ev.t_skip,
+                              run_length=run_length(spec), power=dist.power, correlation_time=dist.correlation_time,
+                              runs=len(maxima[i]))
+        measured = float(maxima[i].max())
+        compared[str(i)] = {"predicted_sup_J": predicted, "measured_sup_J": measured,
+                            "ratio": measured / predicted if predicted > 0 else None,
+                            "neighbourhood_on_plant_fmus": sorted(set(ad.model.members) & set(plants))}
+    return {"external_plants": {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0"} for i, p in sorted(plants.items())},
+            "plant_check": {str(i): c.to_json() for i, c in sorted(checks.items())},
+            "fault_free_J_vs_design_model": {
+                "what": "sup of J over the fault-free calibration runs (t >= t_skip): measured on the network as run, "
+                        "and predicted from the design model alone (masfdi.structure.noise_sup, the same runs and length, "
+                        "its own noise draws); the ratio shows how much model error the thresholds absorb",
+                "agents": compared}}
 
 
 def combine_results(paths: list[Path], scenarios: tuple[str, ...], target: Path) -> Path:

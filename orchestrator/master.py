@@ -719,3 +719,74 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
                 pass
         log.release(inst.name for inst in instances)
         shutil.rmtree(workdir, ignore_errors=True)
+
+
+def drive_fmu(fmu_path: str | Path, runs: list[dict[str, np.ndarray]], outputs: list[str], *, step: float,
+              parameters: dict | None = None, name: str = "plant") -> list[np.ndarray]:
+    """Co-simulate one FMU on its own, once per entry of ``runs``: before step k (of [t_k, t_k + h)) each
+    input ``v`` of the run is set to ``run[v][k]``; the ``outputs`` are read after initialisation and after
+    every step. Returns per run an array (steps + 1, len(outputs)). A fresh instance per run, from one
+    unpacked copy; ``parameters`` as in network.json. Raises CosimError (named ``name``) like
+    :func:`run_network`."""
+    fmu_path = Path(fmu_path)
+    workdir = unpack_dir(unpacked_size({fmu_path}, _this_platform))
+    log = _LogRouter.get()
+    libraries = _Libraries()
+    current = None
+    k, h = 0, float(step)
+    out = []
+    try:
+        unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
+        md = read_model_description(str(fmu_path))
+        for run in runs:
+            steps = min(len(v) for v in run.values()) if run else 0
+            current = None
+            current = _instance(name, unzipdir, md, fmu_path, log, libraries, dict(parameters or {}))
+            missing = [o for o in outputs if o not in {v.name for v in current.outputs}]
+            if missing:
+                raise NetworkError(fmu_path, "outputs", f"no output {missing[0]!r}")
+            by_name = {v.name: v for v in current.outputs}
+            current.outputs = [by_name[o] for o in outputs]
+            values = np.zeros(len(outputs))
+            current.bind(values, 0)
+            names = list(run)
+            unknown = [v for v in names if v not in current.inputs]
+            if unknown:
+                raise NetworkError(fmu_path, "inputs", f"no input {unknown[0]!r}")
+            source = np.zeros(len(names))
+            current.wire([current.inputs[v] for v in names], list(range(len(names))))
+            table = np.column_stack([np.asarray(run[v], dtype=float)[:steps] for v in names]) if names else None
+            current.initialise(dict(parameters or {}), steps * h)
+            rows = np.empty((steps + 1, len(outputs)))
+            current.read(values)
+            rows[0] = values
+            for k in range(steps):
+                if table is not None:
+                    source[:] = table[k]
+                    current.write(source)
+                status = current.do_step(current.c, k * h, h, 1)
+                if status > 1:
+                    raise FMICallException(f"fmi{md.fmiVersion[0]}DoStep", status)
+                current.read(values)
+                rows[k + 1] = values
+            current.fmu.terminate()
+            current.free()
+            current = None
+            out.append(rows)
+        return out
+    except FMICallException as exc:
+        status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
+        raise CosimError(name, k * h, exc.function, status, list(log.by_instance.get(name, ()))) from None
+    except NetworkError:
+        raise
+    except Exception as exc:
+        raise CosimError(name, k * h, "instantiate/initialise", f"failure ({exc})",
+                         list(log.by_instance.get(name, ()))) from None
+    finally:
+        if current is not None:
+            try:
+                current.free()
+            except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly
+                pass
+        log.release([name])
+        shutil.rmtree(workdir, ignore_errors=True)

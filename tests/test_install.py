@@ -3,7 +3,7 @@
 A wheel of the repository goes into a fresh virtual environment (its dependencies are borrowed
 from this test's environment through a path file, so nothing is downloaded), and ``masfdi build``
 runs there under ``python -m`` from a folder that holds its own ``fmus/``, ``orchestrator/`` and
-``build_fmus/`` packages: the current folder comes first on ``sys.path`` then, so any import of
+``build_fmus/``, ``plants/`` packages: the current folder comes first on ``sys.path`` then, so any import of
 those generic names would pick up the user's folders instead of masfdi's.
 """
 from __future__ import annotations
@@ -16,7 +16,7 @@ import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = ("pyproject.toml", "README.md", "masfdi", "fmus", "build_fmus", "orchestrator")
+SOURCES = ("pyproject.toml", "README.md", "masfdi", "fmus", "build_fmus", "orchestrator", "plants")
 
 
 def _wheel(tmp_path: Path) -> Path:
@@ -36,7 +36,8 @@ def test_wheel_installs_one_top_level_package(tmp_path):
         names = set(zf.namelist())
     assert tops == {"masfdi"}
     for member in ("masfdi/fmus/masfdi_plant.py", "masfdi/fmus/masfdi_slave.py", "masfdi/build_fmus/builder.py",
-                   "masfdi/orchestrator/master.py", "masfdi/data/paper.toml", "masfdi/network.py"):
+                   "masfdi/orchestrator/master.py", "masfdi/plants/check.py", "masfdi/data/paper.toml",
+                   "masfdi/network.py"):
         assert member in names
 
 
@@ -54,7 +55,7 @@ def test_build_in_fresh_venv_ignores_users_folders(tmp_path):
     (purelib / "borrowed-dependencies.pth").write_text("\n".join(site.getsitepackages()) + "\n")
 
     work = tmp_path / "user"
-    for decoy in ("fmus", "orchestrator", "build_fmus"):
+    for decoy in ("fmus", "orchestrator", "build_fmus", "plants"):
         (work / decoy).mkdir(parents=True)
         (work / decoy / "__init__.py").write_text(f"raise ImportError('the user\\'s own {decoy} was imported')\n")
         (work / decoy / "masfdi_plant.py").write_text("raise ImportError('a user script was imported')\n")

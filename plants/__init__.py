@@ -1,0 +1,9 @@
+"""Plants that masfdi did not build: the user's FMUs standing in for agents' plants.
+
+* :mod:`.mapping`: an agent's ``[agents.plant]`` table checked against the FMU (every problem one
+  ``file: field: problem`` line, before any work) and resolved to FMU variables;
+* :mod:`.check`: the plant check, the FMU against the agent's linear model under the same inputs;
+* :mod:`.linearize`: the agent's matrices from a model-exchange FMU at an operating point.
+
+Layering: above the orchestrator (it drives FMUs through it) and the math core, below the workflow.
+"""

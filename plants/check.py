@@ -1,0 +1,209 @@
+"""The plant check: does the agent's linear model describe the plant FMU it stands for?
+
+Before design and calibration, every external plant and its model (the spec's A, B, C, B_f, B_d, D_f,
+D_d, zero-order hold at the spec's step, masfdi's output convention) are driven with the same inputs:
+
+* the **operating point**: x0 and the control inputs at their step amplitudes, no fault, no noise;
+* per mapped channel (every u, f and d channel): the operating point plus a test signal on that
+  channel alone, ``a * s(t)``: a unit step over the first half of the horizon, then a random
+  ±1 sequence held for one noise correlation time (deterministic: seeded by agent and channel).
+  ``a`` is the channel's own scale: the control input's step amplitude (1 where it is 0), the largest
+  listed fault amplitude of the agent (1 where none), the noise's standard deviation sqrt(power / t_c)
+  (1 where the power is 0).
+
+The horizon is 10 times the model's slowest time constant, at least 200 steps and 20 correlation
+times, at most the run (``simulation.stop_time``). For each (channel, output) pair the responses are
+the differences to the operating-point run, and the **relative mismatch** is
+``|Δy_FMU - Δy_model| / |Δy_model|`` (2-norms over the horizon); where the model says the output
+does not react (|Δy_model| below 1e-9 of the output's scale, the largest model response of that
+output), it is ``|Δy_FMU|`` over that scale. The operating-point row compares the two runs
+themselves, over the same scale. A pair is refused above the plant's ``tolerance``, and also when
+the model reacts and the FMU does not (|Δy_FMU| < 1e-3 |Δy_model|): an ignored input, or a mapping
+to the wrong variable; it warns above ``warn``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import CosimError, PlantCheckError
+from ..orchestrator.master import drive_fmu
+from ..runtime import zoh
+from ..spec import Agent, Spec
+
+NO_REACTION = 1e-3     # |Δy_FMU| below this share of |Δy_model|: the FMU does not react
+MODEL_SILENT = 1e-9    # |Δy_model| below this share of the output's scale: the model says no reaction
+HORIZON_TIME_CONSTANTS = 10.0
+MIN_STEPS = 200
+
+
+@dataclass
+class Pair:
+    input: str           # the agent's channel, e.g. "u[1]"
+    fmu_input: str
+    amplitude: float
+    output: str          # "y[1]"
+    fmu_output: str
+    model_response: float
+    fmu_response: float
+    mismatch: float
+    verdict: str         # "ok", "warn", "refuse"
+    reason: str
+
+
+@dataclass
+class AgentCheck:
+    agent: int
+    fmu: str
+    fmi: int
+    where: str
+    horizon: float
+    step: float
+    tolerance: float
+    warn: float
+    operating_point: dict
+    pairs: list[Pair] = field(default_factory=list)
+    unchecked: list[str] = field(default_factory=list)
+
+    @property
+    def largest_mismatch(self) -> float:
+        values = [p.mismatch for p in self.pairs] + list(self.operating_point["mismatch"].values())
+        return max(values) if values else 0.0
+
+    @property
+    def refused(self) -> list[str]:
+        out = [f"operating point: {o} differs by {m:.3g} (relative; tolerance {self.tolerance:g})"
+               for o, m in self.operating_point["mismatch"].items() if m > self.tolerance]
+        return out + [p.reason for p in self.pairs if p.verdict == "refuse"]
+
+    @property
+    def warnings(self) -> list[str]:
+        out = [f"operating point: {o} differs by {m:.3g} (relative; above {self.warn:g})"
+               for o, m in self.operating_point["mismatch"].items() if self.warn < m <= self.tolerance]
+        return out + [p.reason for p in self.pairs if p.verdict == "warn"]
+
+    @property
+    def verdict(self) -> str:
+        return "refused" if self.refused else ("warn" if self.warnings else "ok")
+
+    def to_json(self) -> dict:
+        return {"fmu": self.fmu, "fmi": f"{self.fmi}.0", "horizon": self.horizon, "step": self.step,
+                "tolerance": self.tolerance, "warn": self.warn, "operating_point": self.operating_point,
+                "pairs": [vars(p) for p in self.pairs], "unchecked": self.unchecked,
+                "largest_mismatch": self.largest_mismatch, "verdict": self.verdict,
+                "refused": self.refused, "warnings": self.warnings}
+
+
+def horizon(spec: Spec, agent: Agent) -> float:
+    h = spec.simulation.step
+    real = np.linalg.eigvals(agent.A).real
+    stable = -real[real < 0]
+    slowest = 1.0 / stable.min() if stable.size else spec.simulation.stop_time
+    t = max(HORIZON_TIME_CONSTANTS * slowest, MIN_STEPS * h, 20 * spec.disturbance.correlation_time)
+    return min(t, spec.simulation.stop_time)
+
+
+def _amplitudes(spec: Spec, agent: Agent) -> dict[str, np.ndarray]:
+    faults = [f.vector(agent.nf) for f in spec.faults if f.agent == agent.id]
+    fa = np.max(np.abs(faults), axis=0) if faults else np.zeros(agent.nf)
+    noise = math.sqrt(spec.disturbance.power / spec.disturbance.correlation_time)
+    return {"u": np.where(agent.u != 0, np.abs(agent.u), 1.0), "f": np.where(fa != 0, fa, 1.0),
+            "d": np.full(agent.nd, noise if noise > 0 else 1.0)}
+
+
+def _signal(steps: int, per: int, seed: list[int]) -> np.ndarray:
+    s = np.ones(steps)
+    half = steps // 2
+    rng = np.random.default_rng(seed)
+    signs = rng.choice([-1.0, 1.0], size=(steps - half) // per + 1)
+    s[half:] = np.repeat(signs, per)[:steps - half]
+    return s
+
+
+def _model(agent: Agent, h: float, inputs: dict[str, np.ndarray]) -> np.ndarray:
+    """Outputs after each step (rows 1..N) of the agent's model under held inputs (each (N, n_group))."""
+    Ball = np.hstack([agent.B, agent.Bf, agent.Bd])
+    Phi, Gam = zoh(agent.A, Ball, h)
+    w = np.hstack([inputs["u"], inputs["f"], inputs["d"]])
+    x = agent.x0.astype(float).copy()
+    ys = np.empty((w.shape[0], agent.ny))
+    for k in range(w.shape[0]):
+        x = Phi @ x + Gam @ w[k]
+        ys[k] = agent.C @ x + agent.Df @ inputs["f"][k] + agent.Dd @ inputs["d"][k]
+    return ys
+
+
+def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
+    """The plant check of one agent against its resolved plant mapping ``plant``
+    (:class:`masfdi.plants.mapping.PlantMap`)."""
+    h = spec.simulation.step
+    T = horizon(spec, agent)
+    N = int(round(T / h))
+    per = max(int(round(spec.disturbance.correlation_time / h)), 1)
+    amps = _amplitudes(spec, agent)
+    sizes = {"u": agent.nu, "f": agent.nf, "d": agent.nd}
+    base = {"u": np.tile(agent.u, (N, 1)), "f": np.zeros((N, agent.nf)), "d": np.zeros((N, agent.nd))}
+    cases = [("operating point", None, None)]
+    for g in ("u", "f", "d"):
+        if g in plant.channels:
+            cases += [(f"{g}[{k + 1}]", g, k) for k in range(sizes[g])]
+    unchecked = [f"{g}: no FMU input mapped" + (" (the FMU makes its own disturbance)" if g == "d" else "")
+                 for g in ("f", "d") if g not in plant.channels and sizes[g]]
+
+    model_runs, fmu_runs = [], []
+    for label, g, k in cases:
+        inputs = {key: value.copy() for key, value in base.items()}
+        if g is not None:
+            inputs[g][:, k] += amps[g][k] * _signal(N, per, [agent.id, "ufd".index(g), k, 0x706C6E74])
+        model_runs.append(_model(agent, h, inputs))
+        fmu_in = {}
+        for name, feed in zip(plant.inputs, plant.feeds):
+            fmu_in[name] = sum(inputs[gg][:, kk] for gg, kk in feed)
+        fmu_runs.append(fmu_in)
+    try:
+        driven = drive_fmu(plant.path, fmu_runs, plant.outputs, step=h, parameters=plant.start,
+                           name=f"agent{agent.id}_plant")
+    except CosimError as exc:
+        raise PlantCheckError(spec.source, plant.where, f"plant check: the FMU failed: {exc}") from None
+    fmu_y = [r[1:] for r in driven]
+    ym0, yf0 = model_runs[0], fmu_y[0]
+    dm = [m - ym0 for m in model_runs[1:]]
+    df = [f - yf0 for f in fmu_y[1:]]
+    scale = np.array([max([np.linalg.norm(ym0[:, o])] + [np.linalg.norm(d[:, o]) for d in dm]) for o in range(agent.ny)])
+    scale = np.where(scale > 0, scale, 1.0)
+    op = {f"y[{o + 1}]": float(np.linalg.norm(yf0[:, o] - ym0[:, o]) / scale[o]) for o in range(agent.ny)}
+    check = AgentCheck(agent.id, str(plant.path), plant.fmi, plant.where, N * h, h, plant.tolerance, plant.warn,
+                       {"x0": agent.x0.tolist(), "u": agent.u.tolist(), "mismatch": op}, unchecked=unchecked)
+    for (label, g, k), m, f in zip(cases[1:], dm, df):
+        fmu_input = plant.channels[g][k]
+        for o in range(agent.ny):
+            nm, nf, ne = (float(np.linalg.norm(v)) for v in (m[:, o], f[:, o], f[:, o] - m[:, o]))
+            silent = nm < MODEL_SILENT * scale[o]
+            mismatch = (nf / scale[o]) if silent else ne / nm
+            pair = f"{label} (FMU input {fmu_input}) -> y[{o + 1}] (FMU output {plant.outputs[o]})"
+            if not silent and nf < NO_REACTION * nm:
+                verdict, reason = "refuse", (f"{pair}: the FMU does not react (response {nf:.3g}, the model's "
+                                             f"{nm:.3g}): an input the FMU ignores, or a mapping to the wrong variable")
+            elif mismatch > plant.tolerance:
+                verdict, reason = "refuse", (f"{pair}: relative mismatch {mismatch:.3g} > tolerance {plant.tolerance:g} "
+                                             f"(FMU response {nf:.3g}, model {nm:.3g}"
+                                             f"{', which says it does not react' if silent else ''})")
+            elif mismatch > plant.warn:
+                verdict, reason = "warn", f"{pair}: relative mismatch {mismatch:.3g} (above {plant.warn:g})"
+            else:
+                verdict, reason = "ok", ""
+            check.pairs.append(Pair(label, fmu_input, float(amps[g][k]), f"y[{o + 1}]", plant.outputs[o], nm, nf,
+                                    float(mismatch), verdict, reason))
+    return check
+
+
+def plant_check(spec: Spec, plants: dict) -> dict[int, AgentCheck]:
+    """Every external plant's check; raises :class:`PlantCheckError` listing every refused pair
+    (``file: agents[k].plant: plant check: agent i: ...``)."""
+    checks = {i: check_agent(spec, spec.agent(i), plants[i]) for i in sorted(plants)}
+    lines = [f"{spec.source}: {c.where}: plant check: agent {i}: {why}" for i, c in checks.items() for why in c.refused]
+    if lines:
+        raise PlantCheckError.collected(lines, checks)
+    return checks
