@@ -75,9 +75,12 @@ def case_parameters(design: Design, case: Case, thresholds: dict[int, float] | N
     spec = design.spec
     params: dict[str, dict] = {}
     for a in spec.agents:
-        params[component_name(a.id, "plant")] = {"noise_seed": case.noise_seed}
-        params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None else thresholds[a.id]}
         stim = {}
+        if a.plant is None:
+            params[component_name(a.id, "plant")] = {"noise_seed": case.noise_seed}
+        elif a.plant.d is not None:  # the stimulus makes the disturbance of a plant FMU of the user's
+            stim["noise_seed"] = case.noise_seed
+        params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None else thresholds[a.id]}
         for e, (n, f) in enumerate((n, f) for n, f in enumerate(spec.faults) if f.agent == a.id):
             vec = scaled_fault(f, case.factor, a.nf).vector(a.nf) if n == case.fault_index else np.zeros(a.nf)
             stim.update({f"fault_amplitude[{e + 1},{k + 1}]": float(vec[k]) for k in range(a.nf)})
@@ -297,9 +300,17 @@ class CampaignResult:
     files: list[Path] = field(default_factory=list)
 
 
+def _plant_fmus(design: Design) -> dict[str, str]:
+    """The content of every plant FMU of the user's (a rebuilt FMU at the same path is another campaign)."""
+    return {str(a.id): hashlib.sha256(Path(a.plant.fmu).read_bytes()).hexdigest() for a in design.spec.agents
+            if a.plant is not None}
+
+
 def _fingerprint(design: Design, engine: str, thresholds: dict[int, float]) -> str:
     key = {"spec": spec_to_dict(design.spec), "scenario": design.spec.scenario, "engine": engine,
            "thresholds": {str(i): repr(v) for i, v in thresholds.items()}}
+    if design.spec.external:
+        key["plant_fmus"] = _plant_fmus(design)
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 
@@ -390,6 +401,11 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     amplitudes = check_amplitudes(amplitudes, finite=False)
     say = log or (lambda _m: None)
     out = Path(out_dir)
+    from .workflow import check_engines, check_plants
+    from .plants.mapping import resolve_plants
+    scenario_spec = design.spec if design is not None else spec.for_scenario(scenario)
+    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine)
+    plants, checks = check_plants(scenario_spec, say)  # a plant its design model does not describe: refused here
     if design is None:
         design = design_network(spec.for_scenario(scenario))
     elif design.spec.scenario != scenario:
@@ -402,7 +418,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             raise CampaignError(thresholds_source or "thresholds", "thresholds", f"no threshold for agent {missing[0]}")
     from .build_fmus.builder import build_network
     # Absolute: workers (of a remote cluster too) need not share this process's working directory.
-    network_dir = (Path(build_network(design, out / "fmus")) if engine != "numpy" else out / "fmus").resolve()
+    network_dir = (Path(build_network(design, out / "fmus", plants=plants)) if engine != "numpy"
+                   else out / "fmus").resolve()
     cases = make_cases(design.spec, seeds, amplitudes)
     case_dir = out / "cases"
     case_dir.mkdir(parents=True, exist_ok=True)
@@ -466,6 +483,9 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,
                "t_skip": design.spec.evaluation.t_skip, "tail": design.spec.evaluation.tail,
                **aggregate(design, cases, results)}
+    if plants:
+        summary["external_plants"] = {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0"} for i, p in sorted(plants.items())}
+        summary["plant_check"] = {str(i): c.to_json() for i, c in sorted(checks.items())}
     files = [write_json(out / "campaign.json", summary)]
     if plots:
         from .campaign_plots import plot_campaign
@@ -474,7 +494,10 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
 
 
 def _spec_key(design: Design) -> str:
-    return hashlib.sha256(json.dumps(spec_to_dict(design.spec), sort_keys=True, default=repr).encode()).hexdigest()[:16]
+    key = spec_to_dict(design.spec)
+    if design.spec.external:
+        key["plant_fmus"] = _plant_fmus(design)
+    return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 
 # ---------------------------------------------------------------------------- tables

@@ -1,4 +1,4 @@
-"""Command line: ``masfdi design | build | run | ssp | cosim | campaign | conformance``. Parsing and printing only;
+"""Command line: ``masfdi design | build | run | ssp | cosim | campaign | conformance | linearize``. Parsing and printing only;
 the work is done by the library functions each branch imports. The imports are per
 branch (as fmpy's CLI does) so that ``--help`` and argument errors answer at once
 instead of after loading cvxpy, fmpy and pythonfmu."""
@@ -127,12 +127,22 @@ def _no_threshold_warning(what: str) -> None:
           "give --thresholds-from REPORT (a report.json of masfdi run) to detect faults", file=sys.stderr)
 
 
+def _plants(design, *, backend: str, ssp: bool = False) -> dict:
+    """The resolved plant FMUs of the user's of a design's spec, checked against the backend and export."""
+    from .plants.mapping import resolve_plants
+    from .workflow import check_engines
+    plants = resolve_plants(design.spec)
+    check_engines(design.spec, plants, engine="fmpy", backend=backend, ssp=ssp)
+    return plants
+
+
 def cmd_build(args) -> int:
     from .build_fmus.builder import build_network
     check_output_folder(args.out, "--out")
     design = _design_for(args)
     thresholds = _thresholds(args, design)
-    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend)
+    plants = _plants(design, backend=args.backend)
+    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend, plants=plants)
     network = json.loads((Path(out) / "network.json").read_text())
     print(f"wrote {len(network['components'])} FMUs and network.json to {out}"
           + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
@@ -153,8 +163,10 @@ def cmd_ssp(args) -> int:
                          "--thresholds-from REPORT, or --no-thresholds to export it anyway")
     design = _design_for(args)
     thresholds = _thresholds(args, design)
+    plants = _plants(design, backend=args.backend, ssp=True)
     with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
-        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend)
+        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend,
+                                    plants=plants)
         path = export_ssp(Path(network_dir), Path(args.out))
     print(f"wrote {path}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
     if thresholds is None:
@@ -243,9 +255,35 @@ def _print_ranges(ranges: dict | None) -> None:
         print(f"  WARNING: {line}")
 
 
+def _print_plants(report: dict) -> None:
+    """Agents on plant FMUs of the user's: the plant check's figures, and fault-free J against the design model."""
+    plants = report.get("external_plants")
+    if not plants:
+        return
+    print("plant FMUs of the user's (the design model is the spec's matrices; the plant check drove both "
+          "with the same inputs and compares the responses):")
+    for i, p in plants.items():
+        c = report["plant_check"][i]
+        pairs = ", ".join(f"{q['input']}->{q['output']} {q['mismatch']:.2g}" for q in c["pairs"])
+        op = ", ".join(f"{o} {m:.2g}" for o, m in c["operating_point"]["mismatch"].items())
+        print(f"  agent {i}: {Path(p['fmu']).name} (FMI {p['fmi']}), relative mismatch over {c['horizon']:g} s: "
+              f"largest {c['largest_mismatch']:.3g} ({c['verdict']}; warn above {c['warn']:g}, refused above "
+              f"{c['tolerance']:g}); operating point {op}; {pairs}")
+        for line in c["warnings"]:
+            print(f"    WARNING: {line}")
+        for line in c["unchecked"]:
+            print(f"    not checked: {line}")
+    compared = report["fault_free_J_vs_design_model"]["agents"]
+    print("  fault-free sup of J, measured on the calibration runs / predicted from the design model: " + ", ".join(
+        f"agent {i} {c['measured_sup_J']:.3g} / {c['predicted_sup_J']:.3g}"
+        + (f" (x{c['ratio']:.2f})" if c["ratio"] is not None else "") for i, c in compared.items()))
+    print(f"  the isolation ranges below are certified for {report['isolation_ranges']['certified_for']}")
+
+
 def _print_summary(report: dict) -> None:
     print(f"\n== scenario {report['scenario']} (engine {report['engine']}) ==")
     _print_thresholds(report)
+    _print_plants(report)
     _print_ranges(report.get("isolation_ranges"))
     for ep in report["episodes"]:
         print(f"\nfault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s; "
@@ -286,12 +324,15 @@ def _print_summary(report: dict) -> None:
 
 def cmd_run(args) -> int:
     from .files import write_json
-    from .workflow import check_run, combine_results, run_folder, run_scenario
+    from .workflow import check_plants, check_run, combine_results, run_folder, run_scenario
     spec = _spec(args.spec)
     scenarios = PAPER_SCENARIOS if args.scenario == "all" else (args.scenario,)
     out = Path(args.out)
+    checked = {}
     for sc in scenarios:  # every scenario that will run is checked before any of them starts
-        check_run(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, out_option="--out")
+        check_run(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, out_option="--out", backend=args.backend)
+    for sc in scenarios:  # the plant FMUs of the user's against their design models, before any work
+        checked[sc] = check_plants(spec.for_scenario(sc), log=lambda msg: print(msg, file=sys.stderr))
     bar = _progress_bar()
     reports = []
     started = time.monotonic()
@@ -299,7 +340,7 @@ def cmd_run(args) -> int:
         for sc in scenarios:
             report = run_scenario(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, backend=args.backend,
                                   plots=False if args.no_plots else args.format,
-                                  log=lambda msg: print(msg, file=sys.stderr), progress=bar)
+                                  log=lambda msg: print(msg, file=sys.stderr), progress=bar, checked=checked[sc])
             reports.append(report)
             _print_summary(report)
         write_json(out / "report.json", reports)
@@ -412,6 +453,76 @@ def _conformance_parser(sub, spec_arg, scenario_arg) -> None:
     c.add_argument("--rtol", type=float, default=None, help="relative tolerance (default: RelTol of the _ref.opt)")
     c.add_argument("--atol", type=float, default=None, help="absolute tolerance (default: AbsTol of the _ref.opt)")
     c.set_defaults(func=cmd_conformance_check, scenario=None, scenario_default=None)
+
+
+# ---------------------------------------------------------------------------- linearize
+
+def _assignments(items, option: str) -> dict:
+    """``NAME=VALUE`` pairs; VALUE is read as TOML (a number, true/false or a list such as [[1, 0], [0, 1]])."""
+    import tomllib
+    out = {}
+    for text in items or []:
+        name, sep, raw = text.partition("=")
+        if not (sep and name.strip() and raw.strip()):
+            raise InputError(option, text, "expected NAME=VALUE, e.g. m=2 or 'A=[[-1, 0], [0, -2]]'")
+        try:
+            out[name.strip()] = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise InputError(option, text, f"the value {raw.strip()!r} is not a number, true/false or a list") from None
+    return out
+
+
+def _list(text):
+    return None if text is None else [v.strip() for v in text.split(",") if v.strip()]
+
+
+def cmd_linearize(args) -> int:
+    from .files import atomic_write
+    from .plants.linearize import linearize
+    target = check_output_file(args.out, "--out") if args.out else None
+    source = Path(args.source)
+    start = _assignments(args.set, "--set")
+    mapping = {"u": _list(args.u), "f": _list(args.f) or [], "d": _list(args.d) or [], "y": _list(args.y)}
+    if source.suffix.lower() == ".toml":
+        spec = _spec(source)
+        if args.agent is None:
+            raise InputError("--agent", "(missing)", f"{source} is a spec: say which agent's plant FMU to linearize")
+        try:
+            agent = spec.agent(args.agent)
+        except KeyError:
+            raise InputError("--agent", str(args.agent), f"no agent {args.agent} in {source}") from None
+        if agent.plant is None:
+            raise InputError(source, f"agent {args.agent}", "has no [agents.plant] table naming a plant FMU")
+        plant = agent.plant.for_scenario(args.scenario)
+        fmu = plant.fmu
+        start = {**plant.start_values, **start}
+        mapping = {"u": list(plant.u), "f": list(plant.f or []), "d": list(plant.d or []), "y": list(plant.y)}
+    else:
+        fmu = source
+    states = None
+    if args.states:
+        try:
+            states = [float(v) for v in args.states.split(",")]
+        except ValueError:
+            raise InputError("--states", args.states, "expected comma-separated numbers") from None
+    inputs = {k: float(v) for k, v in _assignments(args.input, "--input").items()}
+    lin = linearize(fmu, u=mapping["u"], f=mapping["f"], d=mapping["d"], y=mapping["y"], start=start,
+                    inputs=inputs, states=states, time=args.time, eps=args.eps,
+                    finite_differences=args.finite_differences)
+    text = lin.toml(start)
+    if target is None:
+        sys.stdout.write(text)
+    else:
+        atomic_write(target, text)
+    print(f"linearized {Path(fmu).name} (FMI {lin.fmi}.0): {lin.matrices['A'].shape[0]} states, "
+          f"{len(lin.mapping['u'])} u, {len(lin.mapping['f'])} f, {len(lin.mapping['d'])} d, "
+          f"{len(lin.mapping['y'])} y; {lin.method}" + (f"; wrote {target}" if target else ""), file=sys.stderr)
+    for key, off in lin.offsets.items():
+        if off.size and abs(off).max() > 0:
+            print(f"masfdi: warning: the operating point has a constant term in {key} ({off.tolist()}), which masfdi's "
+                  "agent model x' = A x + B u + ..., y = C x + ... cannot hold: linearize at an equilibrium with the "
+                  "variables shifted to it", file=sys.stderr)
+    return 0
 
 
 # ---------------------------------------------------------------------------- campaign
@@ -570,6 +681,31 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=cmd_cosim, scenario=None, scenario_default=None)
 
     _conformance_parser(sub, spec_arg, scenario_arg)
+
+    q = sub.add_parser("linearize", help="the agent's A, B, C, Bf, Bd, Df, Dd from a model-exchange FMU at an "
+                       "operating point, as a spec's [[agents]] table")
+    q.add_argument("source", help="the FMU (FMI 2.0 or 3.0 with model exchange), or a spec whose --agent names one "
+                   "in its [agents.plant] table (its mapping and start values are used)")
+    q.add_argument("--agent", type=int, help="with a spec: the agent whose plant FMU to linearize")
+    q.add_argument("--scenario", choices=SCENARIOS, default="as-given",
+                   help="with a spec: the scenario whose fault mapping to use (default: as-given)")
+    q.add_argument("--u", metavar="NAMES", help="FMU inputs of the control channels, comma-separated "
+                   "(default: every real input)")
+    q.add_argument("--f", metavar="NAMES", help="FMU inputs of the fault channels (default: none)")
+    q.add_argument("--d", metavar="NAMES", help="FMU inputs of the disturbance channels (default: none)")
+    q.add_argument("--y", metavar="NAMES", help="FMU outputs taken as y (default: every real output)")
+    q.add_argument("--set", action="append", metavar="NAME=VALUE", help="a start value or parameter, set before "
+                   "initialisation (repeatable; structural parameters of FMI 3.0 too), e.g. m=2 or 'A=[[-1, 0], [0, -2]]'")
+    q.add_argument("--input", action="append", metavar="NAME=VALUE", help="an input's value at the operating point "
+                   "(repeatable; default: its start value)")
+    q.add_argument("--states", metavar="VALUES", help="the states at the operating point, comma-separated "
+                   "(default: the FMU's after initialisation)")
+    q.add_argument("--time", type=float, default=0.0, help="the time of the operating point in s")
+    q.add_argument("--eps", type=float, default=1e-6, help="relative step of the finite differences")
+    q.add_argument("--finite-differences", action="store_true",
+                   help="finite differences even where the FMU provides directional derivatives")
+    q.add_argument("--out", help="the TOML file to write (default: print it)")
+    q.set_defaults(func=cmd_linearize, scenario_default="as-given")
 
     q = sub.add_parser("campaign", help="statistics over many runs: false alarms, missed detections, delays, "
                        "isolation confusion (on Dask)")

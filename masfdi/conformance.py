@@ -217,6 +217,10 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
     from fmpy import read_model_description
 
     spec = design.spec
+    if spec.external:
+        first = next(a for a in spec.agents if a.plant is not None)
+        raise ConformanceError(spec.source, first.plant.where, f"agents {list(spec.external)} run on plant FMUs of "
+                               "the user's; the kit's references come from the numpy reference of masfdi's own plants")
     h = float(spec.simulation.step)
     chosen = _parse_agents(agents, list(spec.ids))
     stop = _stop_time(design, stop_time)

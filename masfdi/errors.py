@@ -81,6 +81,10 @@ class CampaignError(InputError):
     """Campaign arguments, or a campaign folder, that cannot be used."""
 
 
+class LinearizeError(InputError):
+    """An FMU that cannot be linearized as asked (no model exchange, no states, a bad mapping, a failure)."""
+
+
 class PlantCheckError(SpecError):
     """A plant FMU that its agent's linear model does not describe (the plant check refused it).
 
@@ -135,4 +139,4 @@ class LibcosimError(CosimError):
 
 
 __all__ = ["MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
-           "NetworkError", "SSPError", "PlantCheckError", "CampaignError", "ConformanceError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]
+           "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "CampaignError", "ConformanceError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

@@ -334,22 +334,33 @@ def run_folder(out_dir: Path, outputs: tuple[str, ...] = RUN_OUTPUTS):
 def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int = 5, engine: str = "fmpy",
                  backend: str = "pythonfmu", plots: bool | tuple[str, ...] = True,
                  log: Callable[[str], None] | None = None,
-                 progress: Callable[[str, float], None] | None = None) -> dict:
+                 progress: Callable[[str, float], None] | None = None,
+                 checked: tuple[dict, dict] | None = None) -> dict:
     """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots.
 
-    Everything that can be checked is checked first (:func:`check_run`); the folder's
+    Everything that can be checked is checked first (:func:`check_run`, then the plant check of plant
+    FMUs of the user's, :func:`check_plants`, unless ``checked`` brings its result); the folder's
     ``status.json`` says whether the run completed (:func:`run_folder`).
     """
     out_dir = Path(out_dir)
     scenario_spec = check_run(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend)
-    plants = resolve_plants(scenario_spec)
-    checks = plant_check(scenario_spec, plants)  # refuses a plant its model does not describe, before any work
-    for i, c in checks.items():
-        for line in c.warnings:
-            (log or (lambda _msg: None))(f"[{scenario}] warning: {c.where}: plant check: agent {i}: {line}")
+    plants, checks = checked if checked is not None else check_plants(scenario_spec, log)
     with run_folder(out_dir):
         return _run_scenario(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend, plots=plots,
                              log=log, progress=progress, plants=plants, checks=checks)
+
+
+def check_plants(scenario_spec: Spec, log: Callable[[str], None] | None = None) -> tuple[dict, dict]:
+    """The resolved plant FMUs of the user's and their plant checks (:mod:`masfdi.plants.check`): raises
+    :class:`masfdi.errors.PlantCheckError` for a plant its design model does not describe; says the
+    warnings through ``log``."""
+    plants = resolve_plants(scenario_spec)
+    checks = plant_check(scenario_spec, plants)
+    for i, c in checks.items():
+        for line in c.warnings:
+            (log or (lambda _msg: None))(f"masfdi: warning: {scenario_spec.source}: {c.where}: plant check "
+                                         f"({scenario_spec.scenario}): agent {i}: {line}")
+    return plants, checks
 
 
 def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engine: str, backend: str,

@@ -7,7 +7,7 @@
   guid="{6f0b8a3e-4b7a-4c55-9a51-5a7b1c0d2e11}"
   numberOfEventIndicators="0">
 
-  <ModelExchange modelIdentifier="SatPlant" canNotUseMemoryManagementFunctions="true" canGetAndSetFMUstate="true" canSerializeFMUstate="true"/>
+  <ModelExchange modelIdentifier="SatPlant" canNotUseMemoryManagementFunctions="true" canGetAndSetFMUstate="true" canSerializeFMUstate="true" providesDirectionalDerivative="true"/>
 
   <CoSimulation modelIdentifier="SatPlant" canHandleVariableCommunicationStepSize="true" canNotUseMemoryManagementFunctions="true" canGetAndSetFMUstate="true" canSerializeFMUstate="true"/>
 

@@ -128,6 +128,27 @@ Status getDerivatives(ModelInstance *comp, double dx[], size_t nx) {
     return OK;
 }
 
+/* Exact partial derivatives (the sensitivity of the saturation is 1 inside the limits, 0 outside). */
+Status getPartialDerivative(ModelInstance *comp, ValueReference unknown, ValueReference known, double *partialDerivative) {
+    ASSERT_NOT_NULL2(comp);
+    ASSERT_NOT_NULL2(partialDerivative);
+    const double slope = (M(u) > M(u_max) || M(u) < -M(u_max)) ? 0.0 : 1.0;
+    double p = 0;
+    if (unknown >= vr_der_x && unknown < vr_der_x + N_X) {
+        const int i = (int)(unknown - vr_der_x);
+        if (known >= vr_x && known < vr_x + N_X) p = M(A)[i][known - vr_x];
+        else if (known == vr_u) p = M(B)[i] * slope;
+        else if (known == vr_d) p = M(Bd)[i];
+    } else if (unknown >= vr_y && unknown < vr_y + N_Y) {
+        const int i = (int)(unknown - vr_y);
+        if (known >= vr_x && known < vr_x + N_X) p = M(C)[i][known - vr_x];
+        else if (known == vr_d) p = M(Dd)[i];
+        else if (known >= vr_fs && known < vr_fs + N_Y) p = (known - vr_fs) == (ValueReference)i ? 1.0 : 0.0;
+    }
+    *partialDerivative = p;
+    return OK;
+}
+
 Status eventUpdate(ModelInstance *comp) {
     ASSERT_NOT_NULL2(comp);
     comp->valuesOfContinuousStatesChanged   = false;

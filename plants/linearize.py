@@ -1,0 +1,385 @@
+"""An agent's linear model from a model-exchange FMU (FMI 2.0 or 3.0) at an operating point.
+
+With the FMU's states x, the inputs it gets from masfdi's channels (u, f, d) and the outputs taken as
+y, the model exchange interface gives x' = F(x, w) and y = G(x, w). :func:`linearize` returns
+
+    A = dF/dx,  B = dF/du,  B_f = dF/df,  B_d = dF/dd,  C = dG/dx,  D_f = dG/df,  D_d = dG/dd
+
+at the operating point (x_op, w_op): the states after initialisation (or the ones given) and the
+inputs at their start values (or the ones given). Central finite differences with the step
+``eps * max(1, |v|)`` per variable are always taken; where the FMU provides directional derivatives
+(FMI 2.0 ``providesDirectionalDerivative``, FMI 3.0 ``providesDirectionalDerivatives``) they are used
+instead if the two agree to 1e-5 (relative), and refused, saying where, if not: the Reference FMUs'
+VanDerPol returns 0 for the derivative of its outputs (its states) with respect to its states. masfdi's agent
+model has no feedthrough of u into y and no constant term, so dG/du ≠ 0 is refused, and an operating
+point where F(x_op, w_op) ≠ A x_op + B w_op (or G ≠ C x_op + D w_op) is stated (the offsets), not hidden.
+An FMU without model exchange, or without states, exposes nothing to differentiate: the matrices
+must then be given by hand (the plant check compares them with the FMU).
+"""
+from __future__ import annotations
+
+import ctypes
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from math import prod
+from pathlib import Path
+
+import numpy as np
+from fmpy import extract
+
+from ..errors import LinearizeError
+from ..orchestrator.fmi import Description, DescriptionError, describe, parse_value
+from ..orchestrator.master import _LogRouter
+from ..spec import dumps_toml
+
+GROUPS = ("u", "f", "d")
+EPS = 1e-6
+SIMPLE = 1e-9   # relative: feedthrough or offset entries below this of the largest entry count as zero
+DIRECTIONAL_AGREEMENT = 1e-5  # relative: an FMU's directional derivatives are used where finite differences agree
+
+
+@dataclass
+class Linearization:
+    fmu: Path
+    fmi: int
+    mapping: dict[str, list[str]]          # "u", "f", "d", "y" -> FMU element names
+    states: list[str]
+    time: float
+    x: np.ndarray
+    inputs: dict[str, float]               # every FMU input element mapped, at the operating point
+    matrices: dict[str, np.ndarray]        # A, B, C, Bf, Bd, Df, Dd
+    Du: np.ndarray
+    offsets: dict[str, np.ndarray]         # "x'": F - (A x + B w), "y": G - (C x + D w)
+    method: str
+    eps: float | None
+    notes: list[str] = field(default_factory=list)
+
+    def toml(self, start: dict | None = None) -> str:
+        """The agent's matrices as a spec's ``[[agents]]`` table (id and neighbours left to the user), with a
+        ``[agents.plant]`` table mapping the FMU, and the operating point and method as comments."""
+        def fmt(values):
+            return "[" + ", ".join(f"{v:.6g}" for v in values) + "]"
+        head = [f"# masfdi linearize: the linear model of {self.fmu.name} (FMI {self.fmi}.0, model exchange)",
+                f"# operating point: t = {self.time:g} s, states {', '.join(self.states)} = {fmt(self.x)}",
+                "# inputs: " + (", ".join(f"{k} = {v:.6g}" for k, v in self.inputs.items()) or "none"),
+                f"# method: {self.method}"]
+        for key, off in self.offsets.items():
+            if off.size and np.max(np.abs(off)) > 0:
+                head.append(f"# constant term at this point (not in masfdi's model): {key} offset {fmt(off)}")
+        head += [f"# note: {n}" for n in self.notes]
+        if self.eps is not None:
+            head.append("# values rounded to 10 significant digits")
+        head.append("# add id and neighbors, and paste this table into the spec")
+        def rounded(m):
+            return np.vectorize(lambda v: float(f"{v:.10g}"))(m).tolist() if self.eps is not None else m.tolist()
+        agent = {k: rounded(self.matrices[k]) for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd")}
+        agent["x0"] = self.x.tolist()
+        plant = {"fmu": str(self.fmu), **({"u": self.mapping["u"]} if self.mapping["u"] else {}), "y": self.mapping["y"]}
+        for g in ("f", "d"):
+            if self.mapping[g]:
+                plant[g] = self.mapping[g]
+        if start:
+            plant["start"] = dict(start)
+        agent["plant"] = plant
+        return "\n".join(head) + "\n" + dumps_toml({"agents": [agent]})
+
+
+def _elements(desc: Description, refs, causality: str, sizes, where: str) -> list[str]:
+    out = []
+    for ref in refs:
+        try:
+            pairs = desc.resolve(ref, sizes)
+        except KeyError as exc:
+            raise LinearizeError(desc.path, where, f"{exc.args[0]} in {desc.path.name}") from None
+        var = pairs[0][0]
+        if var.causality != causality or var.kind != "float":
+            raise LinearizeError(desc.path, where, f"{ref!r} is a {var.type} {var.causality}, not a real {causality}")
+        names = desc.elements(var, sizes)
+        out += [names[k] if k is not None else var.name for _, k in pairs]
+    return out
+
+
+class _Model:
+    """A model-exchange instance in continuous-time mode, evaluated at given states and inputs."""
+
+    def __init__(self, desc: Description, unzipdir: str, start: dict, time: float, log):
+        self.desc, self.time = desc, time
+        self.sizes = desc.sizes(start)
+        md = desc.model
+        if desc.fmi == 2:
+            from fmpy.fmi2 import FMU2Model
+            self.fmu = FMU2Model(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=desc.me, instanceName="linearize")
+            self.fmu.instantiate(callbacks=log.callbacks, loggingOn=True)
+            for name, value in start.items():
+                self._set(name, value)
+            self.fmu.setupExperiment(startTime=time)
+            self.fmu.enterInitializationMode()
+            self.fmu.exitInitializationMode()
+            while True:
+                if not self.fmu.newDiscreteStates()[0]:
+                    break
+        else:
+            from fmpy.fmi3 import FMU3Model
+            self.fmu = FMU3Model(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=desc.me, instanceName="linearize")
+            messages = log.register("linearize")
+            self.fmu.instantiate(loggingOn=True, logMessage=lambda env, status, cat, msg: messages.append(
+                f"[{status}] {msg.decode('utf-8', 'replace')}"))
+            structural = {k: v for k, v in start.items() if k in desc.structural()}
+            if structural:
+                self.fmu.enterConfigurationMode()
+                for name, value in structural.items():
+                    self._set(name, value)
+                self.fmu.exitConfigurationMode()
+            for name, value in start.items():
+                if name not in structural:
+                    self._set(name, value)
+            self.fmu.enterInitializationMode(startTime=time)
+            self.fmu.exitInitializationMode()
+            while True:
+                if not self.fmu.updateDiscreteStates()[0]:
+                    break
+        self.fmu.enterContinuousTimeMode()
+        self.fmu.setTime(time)
+        self.nx = sum(prod(desc.shape(desc.variables[s], self.sizes)) if desc.variables[s].is_array else 1
+                      for s, _ in desc.states)
+        self._values: dict[int, np.ndarray] = {}
+
+    def _set(self, name: str, value) -> None:
+        var = self.desc.variables[name]
+        values = np.asarray(value).ravel().tolist() if isinstance(value, (list, tuple, np.ndarray)) else [value]
+        kind = {"float": float, "int": int, "bool": bool}.get(var.kind, str)
+        values = [kind(v) for v in values]
+        if self.desc.fmi == 2:
+            setter = {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger, "Enumeration": self.fmu.setInteger,
+                      "Boolean": self.fmu.setBoolean, "String": self.fmu.setString}[var.type]
+        else:
+            setter = getattr(self.fmu, f"set{'Int64' if var.type == 'Enumeration' else var.type}")
+        setter([var.vr], values)
+
+    def states(self) -> np.ndarray:
+        x = (ctypes.c_double * self.nx)()
+        self.fmu.getContinuousStates(x, self.nx)
+        return np.array(x[:])
+
+    def _array(self, var) -> np.ndarray:
+        """The current values of ``var`` (an input array is set whole, so its other elements are kept)."""
+        if var.vr not in self._values:
+            size = prod(self.desc.shape(var, self.sizes)) if var.is_array else 1
+            start = [parse_value(var, t) for t in var.start]
+            buf = np.zeros(size)
+            if len(start) == 1:
+                buf[:] = start[0]
+            elif start:
+                buf[:min(size, len(start))] = start[:size]
+            self._values[var.vr] = buf
+        return self._values[var.vr]
+
+    def set_inputs(self, values: dict[str, float]) -> None:
+        touched = {}
+        for name, value in values.items():
+            (var, k), = self.desc.resolve(name, self.sizes)
+            buf = self._array(var)
+            buf[0 if k is None else k] = value
+            touched[var.vr] = (var, buf)
+        for var, buf in touched.values():
+            if self.desc.fmi == 2:
+                self.fmu.setReal([var.vr], buf.tolist())
+            else:
+                getattr(self.fmu, f"set{var.type}")([var.vr], buf.tolist())
+
+    def evaluate(self, x: np.ndarray, inputs: dict[str, float], outputs: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        xs = (ctypes.c_double * self.nx)(*x)
+        self.fmu.setContinuousStates(xs, self.nx)
+        self.set_inputs(inputs)
+        dx = (ctypes.c_double * self.nx)()
+        if self.desc.fmi == 2:
+            self.fmu.getDerivatives(dx, self.nx)
+        else:
+            self.fmu.getContinuousStateDerivatives(dx, self.nx)
+        return np.array(dx[:]), self.read(outputs)
+
+    def read(self, names: list[str]) -> np.ndarray:
+        out = []
+        for name in names:
+            (var, k), = self.desc.resolve(name, self.sizes)
+            if self.desc.fmi == 2:
+                out.append(self.fmu.getReal([var.vr])[0])
+            else:
+                size = prod(self.desc.shape(var, self.sizes)) if var.is_array else 1
+                out.append(getattr(self.fmu, f"get{var.type}")([var.vr], size)[0 if k is None else k])
+        return np.array(out)
+
+    def directional(self, unknowns: list[str], knowns: list[str]) -> np.ndarray:
+        """d(unknowns)/d(knowns) from the FMU's directional derivatives (element names, scalars or arrays)."""
+        def layout(names):
+            vrs, base, total = [], {}, 0
+            for name in names:
+                (var, _k), = self.desc.resolve(name, self.sizes)
+                if var.vr not in base:
+                    base[var.vr] = total
+                    vrs.append(var.vr)
+                    total += prod(self.desc.shape(var, self.sizes)) if var.is_array else 1
+            pos = []
+            for name in names:
+                (var, k), = self.desc.resolve(name, self.sizes)
+                pos.append(base[var.vr] + (0 if k is None else k))
+            return vrs, total, pos
+        uvrs, utotal, upos = layout(unknowns)
+        kvrs, ktotal, kpos = layout(knowns)
+        J = np.zeros((len(unknowns), len(knowns)))
+        for j, p in enumerate(kpos):
+            seed = np.zeros(ktotal)
+            seed[p] = 1.0
+            if self.desc.fmi == 2:
+                sens = self.fmu.getDirectionalDerivative(uvrs, kvrs, seed.tolist())
+            else:
+                sens = self.fmu.getDirectionalDerivative(uvrs, kvrs, seed.tolist(), utotal)
+            J[:, j] = np.asarray(sens)[upos]
+        return J
+
+    def free(self) -> None:
+        try:
+            self.fmu.terminate()
+        finally:
+            self.fmu.freeInstance()
+
+
+def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None = None,
+              inputs: dict[str, float] | None = None, states=None, time: float = 0.0, eps: float = EPS,
+              finite_differences: bool = False) -> Linearization:
+    """The agent's matrices from the model-exchange FMU ``fmu`` (see the module docstring).
+
+    ``u``, ``f``, ``d``: FMU inputs per channel group (names as in a spec's ``[agents.plant]``; ``u``
+    default: every real input); ``y``: FMU outputs (default: every real output); ``start``: values set
+    before initialisation; ``inputs``: input values at the operating point (default: start values);
+    ``states``: the state vector at the operating point (default: after initialisation);
+    ``finite_differences``: even where the FMU provides directional derivatives.
+    """
+    start = dict(start or {})
+    try:
+        desc = describe(fmu)
+    except DescriptionError as exc:
+        raise LinearizeError(fmu, "(FMU)", str(exc)) from None
+    if desc.me is None:
+        raise LinearizeError(desc.path, "(FMU)", f"{desc.path.name} has no model-exchange interface (co-simulation only): "
+                             "it exposes no states to differentiate; give the agent's matrices by hand (A, B, C, Bf, Bd, "
+                             "Df, Dd in the spec) and let the plant check compare them with the FMU")
+    if not desc.runs_here:
+        raise LinearizeError(desc.path, "(FMU)", f"no binary for this platform ({desc.platform}); it has: "
+                             f"{', '.join(desc.platforms) or 'none'}")
+    if not desc.states:
+        raise LinearizeError(desc.path, "(FMU)", f"{desc.path.name} exposes no continuous states: give the agent's "
+                             "matrices by hand (the plant check compares them with the FMU)")
+    unknown = sorted(set(start) - set(desc.variables))
+    if unknown:
+        raise LinearizeError(desc.path, f"start.{unknown[0]}", f"no variable {unknown[0]!r} in {desc.path.name}")
+    sizes = desc.sizes(start)
+    if u is None:
+        u = [v.name for v in desc.variables.values() if v.causality == "input" and v.kind == "float"]
+    if y is None:
+        y = [v.name for v in desc.variables.values() if v.causality == "output" and v.kind == "float"]
+    mapping = {"u": _elements(desc, u, "input", sizes, "u"), "f": _elements(desc, f, "input", sizes, "f"),
+               "d": _elements(desc, d, "input", sizes, "d"), "y": _elements(desc, y, "output", sizes, "y")}
+    if not mapping["y"]:
+        raise LinearizeError(desc.path, "y", "no FMU output to take as y")
+    state_names = [e for s, _ in desc.states for e in desc.elements(desc.variables[s], sizes)]
+    deriv_names = [e for _, dv in desc.states for e in desc.elements(desc.variables[dv], sizes)]
+    w_names = list(dict.fromkeys(mapping["u"] + mapping["f"] + mapping["d"]))
+    log = _LogRouter.get()
+    messages = log.register("linearize")
+    tmp = Path(tempfile.mkdtemp(prefix="masfdi_linearize_"))
+    model = None
+    try:
+        unzipdir = extract(str(desc.path), unzipdir=str(tmp / "fmu"))
+        try:
+            model = _Model(desc, unzipdir, start, time, log)
+        except Exception as exc:  # noqa: BLE001 - fmpy raises plain exceptions for failed calls
+            said = f"; it said: {messages[-1]}" if messages else ""
+            raise LinearizeError(desc.path, "(FMU)", f"cannot be instantiated and initialised ({exc}){said}") from None
+        x0 = model.states() if states is None else np.asarray(states, dtype=float)
+        if x0.shape != (model.nx,):
+            raise LinearizeError(desc.path, "states", f"the FMU has {model.nx} states ({', '.join(state_names)}), "
+                                 f"got {x0.size} values")
+        w0 = {}
+        for name in w_names:
+            (var, k), = desc.resolve(name, sizes)
+            w0[name] = float(model._array(var)[0 if k is None else k])
+        for name, value in (inputs or {}).items():
+            if name not in w0:
+                raise LinearizeError(desc.path, f"inputs.{name}", "is not one of the mapped FMU inputs "
+                                     f"({', '.join(w_names)})")
+            w0[name] = float(value)
+        F0, G0 = model.evaluate(x0, w0, mapping["y"])
+        n, nw = model.nx, len(w_names)
+        J = np.zeros((n + len(mapping["y"]), n + nw))
+        base = np.concatenate([x0, [w0[k] for k in w_names]])
+        for j in range(n + nw):
+            delta = eps * max(1.0, abs(base[j]))
+            cols = []
+            for sign in (1.0, -1.0):
+                v = base.copy()
+                v[j] += sign * delta
+                Fv, Gv = model.evaluate(v[:n], dict(zip(w_names, v[n:])), mapping["y"])
+                cols.append(np.concatenate([Fv, Gv]))
+            J[:, j] = (cols[0] - cols[1]) / (2 * delta)
+        model.evaluate(x0, w0, mapping["y"])
+        method = f"central finite differences, step {eps:g} x max(1, |value|) per variable"
+        step = eps
+        if not desc.directional_derivatives:
+            method += " (the FMU provides no directional derivatives)"
+        elif not finite_differences:
+            # The FMU's own derivatives, trusted only where finite differences confirm them.
+            Jd = model.directional(deriv_names + mapping["y"], state_names + w_names)
+            gap = np.abs(Jd - J) / np.maximum(1.0, np.abs(J))
+            rows, cols_ = deriv_names + mapping["y"], state_names + w_names
+            r, c = np.unravel_index(int(np.argmax(gap)), gap.shape)
+            if gap[r, c] <= DIRECTIONAL_AGREEMENT:
+                J, step = Jd, None
+                method = (f"the FMU's directional derivatives (central finite differences agree to "
+                          f"{gap[r, c]:.1e}, relative)")
+            else:
+                method += (f"; the FMU's directional derivatives disagree with them (d {rows[r]} / d {cols_[c]}: "
+                           f"{Jd[r, c]:.6g} against {J[r, c]:.6g}), so they were not used")
+    except LinearizeError:
+        raise
+    except Exception as exc:  # noqa: BLE001
+        said = f"; it said: {messages[-1]}" if messages else ""
+        raise LinearizeError(desc.path, "(FMU)", f"failed while evaluating the model ({exc}){said}") from None
+    finally:
+        if model is not None:
+            try:
+                model.free()
+            except Exception:  # noqa: BLE001 - nothing more to learn from a failing free
+                pass
+        log.release(["linearize"])
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    col = {name: n + k for k, name in enumerate(w_names)}
+
+    def cols(group, rows):
+        idx = [col[name] for name in mapping[group]]
+        return J[rows][:, idx] if idx else np.zeros((len(range(*rows.indices(J.shape[0]))), 1))
+
+    fx, gy = slice(0, n), slice(n, n + len(mapping["y"]))
+    m = {"A": J[fx][:, :n], "B": cols("u", fx), "C": J[gy][:, :n], "Bf": cols("f", fx), "Bd": cols("d", fx),
+         "Df": cols("f", gy), "Dd": cols("d", gy)}
+    Du = cols("u", gy)
+    notes = []
+    if not mapping["u"]:
+        notes.append("no FMU input mapped to u: B is written as zeros")
+    for g in ("f", "d"):
+        if not mapping[g]:
+            notes.append(f"no FMU input mapped to {g}: B_{g} and D_{g} are written as zeros"
+                         + (" (the scenario presets replace the fault matrices)" if g == "f" else ""))
+    scale = max(1.0, float(np.max(np.abs(J))) if J.size else 1.0)
+    if np.max(np.abs(Du)) > SIMPLE * scale:
+        raise LinearizeError(desc.path, "y", "the outputs depend directly on u (dG/du = "
+                             f"{np.array2string(Du, precision=4)}): masfdi's agent model y = C x + D_f f + D_d d has no "
+                             "feedthrough of u; take other outputs, or give the matrices by hand")
+    W = np.array([w0[k] for k in w_names])
+    Jw = J[:, n:]
+    offsets = {"x'": F0 - (m["A"] @ x0 + Jw[fx] @ W), "y": G0 - (m["C"] @ x0 + Jw[gy] @ W)}
+    for key, off in offsets.items():
+        off[np.abs(off) <= SIMPLE * max(1.0, float(np.max(np.abs(np.concatenate([F0, G0]))))) ] = 0.0
+    return Linearization(desc.path, desc.fmi, mapping, state_names, time, x0, w0, m, Du, offsets, method, step, notes)
