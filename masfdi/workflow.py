@@ -265,6 +265,15 @@ def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pyth
         raise SpecError(spec.source, f"{plants[newer[0]].where}.fmu",
                         f"agent {newer[0]}'s plant is an FMI {plants[newer[0]].fmi}.0 FMU; {what} takes FMI 2.0 FMUs "
                         "only: use --engine fmpy" + (" (masfdi run then writes no network.ssp)" if ssp else ""))
+    if engine == "libcosim" or ssp:
+        for i, p in sorted(plants.items()):
+            for name in p.start:
+                var = p.description.variables[name]
+                if var.causality not in ("parameter", "input"):
+                    what = "the libcosim engine" if engine == "libcosim" else "the SSP export"
+                    raise SpecError(spec.source, f"{p.where}.start.{name}",
+                                    f"is a {var.causality} of the FMU; {what} binds parameters and inputs only "
+                                    "(SSP parameter bindings): use --engine fmpy")
     if backend == "native":
         raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs of the user's, whose "
                         "stimulus makes their disturbance: the native stimulus has no noise generator yet; "

@@ -160,7 +160,7 @@ def resolve_agent(spec: Spec, agent: Agent, problems: list[str]) -> PlantMap | N
     channels = {}
     for key in GROUPS:
         refs = getattr(p, key)
-        if refs is None:
+        if refs is None or (key == "f" and refs == p.u and "u" not in channels):  # f = u: said once, for u
             continue
         got = _map_group(desc, where, key, refs, counts[key], "input", sizes, problem)
         if got is not None:

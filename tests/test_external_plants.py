@@ -1,0 +1,438 @@
+"""Plants that masfdi did not build: the spec's [agents.plant] mapping, its one-line errors, the plant
+check, linearize, and runs on third-party FMUs (the Reference FMUs' StateSpace, the SatPlant test plant,
+masfdi's own plant FMU taken as a foreign one).
+
+The expected numbers come from elsewhere: the matrices an FMU was configured with (linearize), the
+analytic Jacobian of the Van der Pol oscillator, the generated network's own run (bit for bit), the
+paper's block patterns.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from masfdi.errors import LinearizeError, PlantCheckError, SpecError
+from masfdi.spec import default_spec, dumps_toml, load_spec, parse_spec, spec_to_dict
+
+PAPER = spec_to_dict(default_spec())
+
+
+def statespace_agent(a: dict, fmu: str, *, zero_x0: bool = True) -> dict:
+    """Agent ``a`` of the paper with its plant replaced by the Reference StateSpace FMU.
+
+    FMU inputs [u, d] in the actuator scenario (the fault adds to u), [u, d, fs1, fs2] in the sensor
+    scenario (D = [0, Dd, I]): the inputs with a non-zero B column come first and m = r there, which
+    keeps clear of StateSpace's j < r defect (tests/reference_fmus/README.md). x0 = 0: StateSpace
+    ignores x0."""
+    a = json.loads(json.dumps(a))
+    A, B, C, Bd, Dd = (np.array(a[k]) for k in ("A", "B", "C", "Bd", "Dd"))
+    n = A.shape[0]
+    if zero_x0:
+        a["x0"] = [0.0] * n
+    a["plant"] = {"fmu": fmu, "u": ["u[1]"], "d": ["u[2]"], "y": "y",
+                  "start": {"m": 2, "n": n, "r": 2, "A": A.tolist(), "B": np.hstack([B, Bd]).tolist(), "C": C.tolist(),
+                            "D": np.zeros((2, 2)).tolist()},
+                  "sensor": {"f": ["u[3]", "u[4]"],
+                             "start": {"m": 4, "B": np.hstack([B, Bd, np.zeros((n, 2))]).tolist(),
+                                       "D": np.hstack([np.zeros((2, 1)), Dd, np.eye(2)]).tolist()}}}
+    return a
+
+
+def write_spec(folder: Path, data: dict, name: str = "net.toml") -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    data = {k: v for k, v in data.items() if k != "name"}
+    (folder / name).write_text(dumps_toml(data), encoding="utf-8")
+    return folder / name
+
+
+def statespace_network(folder: Path, fmu: Path, agents=(1, 2, 3, 4), **kw) -> Path:
+    (folder / "plants").mkdir(parents=True, exist_ok=True)
+    shutil.copy(fmu, folder / "plants" / "StateSpace.fmu")
+    data = json.loads(json.dumps(PAPER))
+    data["agents"] = [statespace_agent(a, "plants/StateSpace.fmu", **kw) if a["id"] in agents else a
+                      for a in data["agents"]]
+    return write_spec(folder, data)
+
+
+def one_agent(folder: Path, fmu: Path, plant: dict, agent: int = 1, **changes) -> Path:
+    """The paper network with agent ``agent``'s plant table ``plant`` (fmu relative to the spec)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    name = fmu.stem.split("-")[0] + ".fmu"   # the cached build's name without its content hash
+    shutil.copy(fmu, folder / name)
+    data = json.loads(json.dumps(PAPER))
+    for a in data["agents"]:
+        if a["id"] == agent:
+            a.update(changes)
+            a["plant"] = {"fmu": name, **plant}
+    return write_spec(folder, data)
+
+
+def masfdi(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "masfdi", *map(str, args)], capture_output=True, text=True, cwd=cwd)
+
+
+# ---------------------------------------------------------------------------- the spec and its mapping
+
+def test_plant_table_round_trips_and_resolves_per_scenario(plant_fmu, tmp_path):
+    from masfdi.plants.mapping import resolve_plants
+    spec = load_spec(statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(1,)))
+    a = spec.agent(1)
+    assert a.plant.fmu == str((tmp_path / "plants" / "StateSpace.fmu").resolve())
+    back = parse_spec(spec_to_dict(spec), spec.source)
+    assert back.agent(1).plant == a.plant
+    act = resolve_plants(spec.for_scenario("actuator"))[1]
+    assert act.channels == {"u": ["u[1]"], "f": ["u[1]"], "d": ["u[2]"]}   # the actuator fault adds to u
+    assert act.inputs == ["u[1]", "u[2]"] and act.feeds == [[("u", 0), ("f", 0)], [("d", 0)]]
+    assert act.outputs == ["y[1]", "y[2]"] and act.start["m"] == 2
+    sen = resolve_plants(spec.for_scenario("sensor"))[1]
+    assert sen.channels["f"] == ["u[3]", "u[4]"] and sen.start["m"] == 4 and sen.start["n"] == 2
+    assert spec.for_scenario("sensor").external == (1,)
+
+
+def _problems(spec_path, scenario="actuator"):
+    from masfdi.plants.mapping import resolve_plants
+    with pytest.raises(SpecError) as err:
+        resolve_plants(load_spec(spec_path).for_scenario(scenario))
+    return err.value.problems
+
+
+def test_every_mapping_problem_is_one_line_naming_file_and_field(plant_fmu, tmp_path):
+    ss = plant_fmu("StateSpace")
+    base = statespace_agent(PAPER["agents"][0], "StateSpace.fmu")["plant"]
+    plant = {**base, "u": ["x"], "d": ["u[7]"], "y": ["y[1]", "u[1]"],
+             "start": {**base["start"], "m": 2.5, "A": [1.0], "zz": 1, "x0": 3.0}}
+    plant.pop("fmu")
+    path = one_agent(tmp_path, ss, plant)
+    problems = _problems(path)
+    src = str(path)
+    assert problems == [
+        f"{src}: agents[0].plant.start.m: is of type UInt64: give whole numbers",
+        f"{src}: agents[0].plant.start.A: needs 4 value(s) (shape 2x2 with the structural parameters given), got 1",
+        f"{src}: agents[0].plant.start.zz: no variable 'zz' in StateSpace.fmu",
+        f"{src}: agents[0].plant.start.x0: is an array of 2 (2): give a list",
+        f"{src}: agents[0].plant.u: 'x' is a local of the FMU, not an input",
+        f"{src}: agents[0].plant.d: 'u[7]' is outside u, which has shape 2 in StateSpace.fmu",
+        f"{src}: agents[0].plant.y: 'u[1]' is an input of the FMU, not an output",
+    ]
+
+
+def test_size_and_fault_mapping_problems(plant_fmu, tmp_path):
+    base = statespace_agent(PAPER["agents"][0], "StateSpace.fmu")["plant"]
+    plant = {k: v for k, v in base.items() if k not in ("fmu", "sensor")}
+    path = one_agent(tmp_path, plant_fmu("StateSpace"), {**plant, "u": "u", "y": ["y[1]", "y[1]"]})
+    problems = _problems(path)
+    assert problems[0].endswith("agents[0].plant.u: maps 2 FMU input(s) (u[1], u[2]) but the agent's model has 1 u "
+                                "channel(s)")
+    assert problems[1].endswith("agents[0].plant.y: maps the FMU output y[1] to more than one output channel")
+    # the sensor scenario's faults have no FMU input when no f is mapped
+    path = one_agent(tmp_path / "s", plant_fmu("StateSpace"), plant)
+    assert _problems(path, "sensor") == [f"{path}: agents[0].plant.f: missing: the fault of agent 1 on [10, 20) s "
+                                         "(scenario sensor) needs FMU inputs to enter the plant"]
+
+
+def test_wrong_type_missing_file_other_platform_and_model_exchange_only(plant_fmu, built_network, tmp_path):
+    observer = built_network("actuator") / "agent1_observer.fmu"   # a co-simulation FMU with an Integer output
+    path = one_agent(tmp_path / "a", observer, {"u": ["y1[1]"], "y": ["decision", "J[1]"]})
+    assert _problems(path)[0].endswith("agents[0].plant.y: 'decision' has type Integer; masfdi exchanges real values "
+                                       "(Real)")
+    path = one_agent(tmp_path / "b", observer, {"u": ["y1[1]"], "y": ["J[1]", "J[2]"]})
+    (tmp_path / "b" / observer.name).unlink()
+    assert _problems(path) == [f"{path}: agents[0].plant.fmu: {(tmp_path / 'b' / observer.name).resolve()}: "
+                               "no such file"]
+    # the same FMU with its binaries for another platform only; and one with model exchange only
+    ss = plant_fmu("StateSpace")
+    other, me_only = tmp_path / "c" / "Other.fmu", tmp_path / "c" / "MEOnly.fmu"
+    other.parent.mkdir()
+    with zipfile.ZipFile(ss) as zin, zipfile.ZipFile(other, "w") as zo, zipfile.ZipFile(me_only, "w") as zm:
+        for item in zin.namelist():
+            data = zin.read(item)
+            zo.writestr(item.replace("x86_64-linux", "aarch64-darwin"), data)
+            if item == "modelDescription.xml":
+                text = data.decode()
+                start = text.index("<CoSimulation")
+                data = (text[:start] + text[text.index("/>", start) + 2:]).encode()
+            zm.writestr(item, data)
+    plant = {k: v for k, v in statespace_agent(PAPER["agents"][0], "x")["plant"].items() if k != "fmu"}
+    path = one_agent(tmp_path / "d", other, plant)
+    assert _problems(path) == [f"{path}: agents[0].plant.fmu: Other.fmu has no binary for this platform "
+                               "(x86_64-linux); it has: aarch64-darwin"]
+    path = one_agent(tmp_path / "e", me_only, plant)
+    assert _problems(path) == [f"{path}: agents[0].plant.fmu: MEOnly.fmu is a model-exchange-only FMU (FMI 3.0); "
+                               "masfdi co-simulates plants: export it with a co-simulation interface, or take its "
+                               "matrices with masfdi linearize"]
+
+
+def test_cli_says_mapping_problems_in_one_line_each_exit_2_nothing_written(plant_fmu, tmp_path):
+    plant = {k: v for k, v in statespace_agent(PAPER["agents"][0], "x")["plant"].items() if k != "fmu"}
+    path = one_agent(tmp_path, plant_fmu("StateSpace"), {**plant, "u": ["nope"]})
+    done = masfdi("run", path, "--out", tmp_path / "out", "--no-plots")
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [f"masfdi: error: {path}: agents[0].plant.u: no variable 'nope' in "
+                                                "StateSpace.fmu"]
+    assert not (tmp_path / "out").exists()
+
+
+def test_engines_and_backends_that_cannot_take_the_plant_say_so_before_any_work(plant_fmu, tmp_path):
+    path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(2,))
+    for args, text in (
+            (("run", path, "--engine", "libcosim"), "agents[1].plant.fmu: agent 2's plant is an FMI 3.0 FMU; the libcosim "
+                                                    "engine takes FMI 2.0 FMUs only: use --engine fmpy"),
+            (("run", path, "--backend", "native"), "agents[1].plant.fmu: agents [2] run on plant FMUs of the user's, whose "
+                                                   "stimulus makes their disturbance: the native stimulus has no noise "
+                                                   "generator yet; use --backend pythonfmu"),
+            (("campaign", path, "--engine", "numpy"), "agents[1].plant.fmu: agents [2] run on plant FMUs, which the numpy "
+                                                      "reference engine cannot run (it simulates the spec's matrices): "
+                                                      "use --engine fmpy or libcosim"),
+            (("ssp", path, "--no-thresholds"), "agents[1].plant.fmu: agent 2's plant is an FMI 3.0 FMU; the SSP export "
+                                               "takes FMI 2.0 FMUs only: use --engine fmpy (masfdi run then writes no "
+                                               "network.ssp)")):
+        out = tmp_path / f"out_{args[0]}"
+        target = [out / "x.ssp"] if args[0] == "ssp" else [out]
+        done = masfdi(*args, "--out", *target)
+        assert done.returncode == 2, done.stderr
+        assert done.stderr.strip().splitlines() == [f"masfdi: error: {path}: {text}"]
+        assert not out.exists()
+
+
+# ---------------------------------------------------------------------------- the plant check
+
+def _check(path, scenario="actuator"):
+    from masfdi.plants.check import plant_check
+    from masfdi.plants.mapping import resolve_plants
+    spec = load_spec(path).for_scenario(scenario)
+    return plant_check(spec, resolve_plants(spec))
+
+
+def test_plant_check_passes_the_reference_statespace_and_measures_its_euler_error(plant_fmu, tmp_path):
+    checks = _check(statespace_network(tmp_path, plant_fmu("StateSpace")))
+    assert sorted(checks) == [1, 2, 3, 4]
+    for c in checks.values():
+        assert c.verdict == "ok" and len(c.pairs) == 3 * 2 and not c.unchecked
+        # forward Euler at 1 ms against the exact ZOH: small, but not zero
+        assert 1e-5 < c.largest_mismatch < c.warn
+
+
+def test_plant_check_refuses_an_fmu_that_ignores_a_mapped_input(plant_fmu, tmp_path):
+    """StateSpace with m = 3 inputs and r = 2 outputs ignores u[3] in der(x): mapped to d, refused."""
+    a = PAPER["agents"][0]
+    A, B, C, Bd = (np.array(a[k]) for k in ("A", "B", "C", "Bd"))
+    plant = {"u": ["u[1]"], "d": ["u[3]"], "y": "y",
+             "start": {"m": 3, "n": 2, "r": 2, "A": A.tolist(), "B": np.hstack([B, np.zeros((2, 1)), Bd]).tolist(),
+                       "C": C.tolist(), "D": np.zeros((2, 3)).tolist()}}
+    path = one_agent(tmp_path, plant_fmu("StateSpace"), plant, x0=[0.0, 0.0])
+    with pytest.raises(PlantCheckError) as err:
+        _check(path)
+    assert err.value.problems == [
+        f"{path}: agents[0].plant: plant check: agent 1: d[1] (FMU input u[3]) -> y[{o}] (FMU output y[{o}]): the FMU "
+        f"does not react (response 0, the model's {err.value.checks[1].pairs[4 + o - 1].model_response:.3g}): an input "
+        "the FMU ignores, or a mapping to the wrong variable" for o in (1, 2)]
+    assert err.value.checks[1].pairs[4].fmu_response == 0.0
+
+
+def test_plant_check_refuses_a_mapping_to_the_wrong_output(plant_fmu, tmp_path):
+    plant = statespace_agent(PAPER["agents"][0], "x")["plant"]
+    plant = {**{k: v for k, v in plant.items() if k != "fmu"}, "y": ["y[2]", "y[1]"]}
+    path = one_agent(tmp_path, plant_fmu("StateSpace"), plant, x0=[0.0, 0.0])
+    with pytest.raises(PlantCheckError) as err:
+        _check(path)
+    check = err.value.checks[1]
+    assert check.verdict == "refused"
+    bad = [p for p in check.pairs if p.verdict == "refuse"]
+    assert {p.output for p in bad} == {"y[1]", "y[2]"} and all(p.mismatch > 0.5 for p in bad)
+    pairs = [line for line in err.value.problems if "->" in line]
+    assert len(pairs) == 6 and all("relative mismatch" in line and "> tolerance 0.1" in line for line in pairs)
+    assert "u[1] (FMU input u[1]) -> y[1] (FMU output y[2]): relative mismatch 0.997" in pairs[0]
+
+
+def test_plant_check_refuses_the_statespace_that_ignores_x0(plant_fmu, tmp_path):
+    path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(1,), zero_x0=False)
+    with pytest.raises(PlantCheckError) as err:
+        _check(path)
+    assert err.value.problems[0] == (f"{path}: agents[0].plant: plant check: agent 1: operating point: y[1] differs by "
+                                     f"{err.value.checks[1].operating_point['mismatch']['y[1]']:.3g} (relative; "
+                                     "tolerance 0.1)")
+
+
+def test_plant_check_says_when_the_fmu_refuses_its_structural_parameters(plant_fmu, tmp_path):
+    path = statespace_network(tmp_path, plant_fmu("StateSpace-upstream"), agents=(1,))
+    with pytest.raises(PlantCheckError) as err:
+        _check(path)
+    assert len(err.value.problems) == 1
+    assert err.value.problems[0].startswith(f"{path}: agents[0].plant: plant check: the FMU failed: agent1_plant: "
+                                            "fmi3SetUInt64 at t = 0 s returned error; it said: ")
+    assert err.value.problems[0].endswith("Expected nValues >= 2 but was 1.")
+
+
+# ---------------------------------------------------------------------------- linearize
+
+def test_linearize_statespace_model_exchange_returns_its_matrices(plant_fmu):
+    from masfdi.plants.linearize import linearize
+    a = PAPER["agents"][2]   # four states
+    A, B, C, Bd, Dd = (np.array(a[k]) for k in ("A", "B", "C", "Bd", "Dd"))
+    start = {"m": 4, "n": 4, "r": 2, "A": A.tolist(), "B": np.hstack([B, Bd, np.zeros((4, 2))]).tolist(),
+             "C": C.tolist(), "D": np.hstack([np.zeros((2, 1)), Dd, np.eye(2)]).tolist()}
+    lin = linearize(plant_fmu("StateSpace"), u=["u[1]"], d=["u[2]"], f=["u[3]", "u[4]"], y=["y"], start=start,
+                    inputs={"u[1]": 0.3})
+    want = {"A": A, "B": B, "C": C, "Bf": np.zeros((4, 2)), "Bd": Bd, "Df": np.eye(2), "Dd": Dd}
+    for key, value in want.items():
+        np.testing.assert_allclose(lin.matrices[key], value, rtol=0, atol=1e-6, err_msg=key)
+    assert "finite differences" in lin.method and "no directional derivatives" in lin.method
+    assert lin.inputs["u[1]"] == 0.3 and lin.states == ["x[1]", "x[2]", "x[3]", "x[4]"]
+    # the TOML it writes is a spec's agent table with the same numbers
+    table = tomllib.loads(lin.toml(start))["agents"][0]
+    for key, value in want.items():
+        np.testing.assert_allclose(table[key], value, rtol=0, atol=1e-6)
+    assert table["plant"]["start"]["m"] == 4 and table["plant"]["f"] == ["u[3]", "u[4]"]
+
+
+def test_linearize_fmi2_van_der_pol_at_a_point_against_its_jacobian(plant_fmu):
+    """The FMU's directional derivatives of its outputs (its states) with respect to its states are 0 where
+    they should be 1: masfdi does not use them, says so, and finite differences give the true Jacobian."""
+    from masfdi.plants.linearize import linearize
+    mu, x = 1.5, (0.5, -0.8)
+    lin = linearize(plant_fmu("VanDerPol2"), start={"mu": mu}, states=list(x))
+    J = np.array([[0.0, 1.0], [-2 * mu * x[0] * x[1] - 1, mu * (1 - x[0] ** 2)]])
+    np.testing.assert_allclose(lin.matrices["A"], J, atol=1e-6)
+    np.testing.assert_allclose(lin.matrices["C"], np.eye(2), atol=1e-6)
+    assert "directional derivatives disagree with them (d x0 / d x0: 0 against 1)" in lin.method
+    assert lin.offsets["x'"] == pytest.approx([0.0, mu * (1 - x[0] ** 2) * x[1] - x[0] - J[1] @ x])
+
+
+def test_linearize_uses_directional_derivatives_that_agree(plant_fmu):
+    from masfdi.plants.linearize import linearize
+    start = {"A[1,1]": -5.0, "A[1,2]": 0.05, "A[2,2]": -13.0, "B[1]": 1.0, "Bd[1]": 0.2, "C[1,1]": 3.0, "C[2,2]": 0.1,
+             "Dd[2]": 0.2}
+    lin = linearize(plant_fmu("SatPlant"), u=["u"], d=["d"], f=["fs[1]", "fs[2]"], y=["y[1]", "y[2]"], start=start)
+    assert lin.method.startswith("the FMU's directional derivatives (central finite differences agree")
+    assert lin.matrices["A"][0, 1] == 0.05 and lin.matrices["B"][0, 0] == 1.0 and lin.matrices["Dd"][1, 0] == 0.2
+    np.testing.assert_array_equal(lin.matrices["Df"], np.eye(2))
+
+
+def test_linearize_refuses_cs_only_and_feedthrough_in_one_line(plant_fmu, tmp_path):
+    from masfdi.plants.linearize import linearize
+    cs_only = tmp_path / "CSOnly.fmu"
+    with zipfile.ZipFile(plant_fmu("SatPlant")) as zin, zipfile.ZipFile(cs_only, "w") as zo:
+        for item in zin.namelist():
+            data = zin.read(item)
+            if item == "modelDescription.xml":
+                text = data.decode()
+                start = text.index("<ModelExchange")
+                data = (text[:start] + text[text.index("/>", start) + 2:]).encode()
+            zo.writestr(item, data)
+    with pytest.raises(LinearizeError) as err:
+        linearize(cs_only)
+    assert str(err.value) == (f"{cs_only}: (FMU): CSOnly.fmu has no model-exchange interface (co-simulation only): it "
+                              "exposes no states to differentiate; give the agent's matrices by hand (A, B, C, Bf, Bd, "
+                              "Df, Dd in the spec) and let the plant check compare them with the FMU")
+    with pytest.raises(LinearizeError, match=r"y: the outputs depend directly on u"):
+        linearize(plant_fmu("StateSpace"), u=["u"], y=["y"], start={"m": 1, "n": 1, "r": 1, "A": [[-1.0]],
+                                                                    "B": [[1.0]], "C": [[1.0]], "D": [[0.5]]})
+
+
+def test_linearize_cli_writes_the_toml_the_spec_reads(plant_fmu, tmp_path):
+    path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(4,))
+    done = masfdi("linearize", path, "--agent", "4", "--scenario", "sensor", "--out", tmp_path / "agent4.toml")
+    assert done.returncode == 0, done.stderr
+    assert "linearized StateSpace.fmu (FMI 3.0): 3 states, 1 u, 2 f, 1 d, 2 y; central finite differences" in done.stderr
+    table = tomllib.loads((tmp_path / "agent4.toml").read_text())["agents"][0]
+    a = PAPER["agents"][3]
+    for key in ("A", "B", "C", "Bd", "Dd"):
+        np.testing.assert_allclose(table[key], a[key], atol=1e-6)
+    np.testing.assert_allclose(table["Df"], np.eye(2), atol=1e-6)
+    done = masfdi("linearize", plant_fmu("StateSpace"), "--set", "nope=1")
+    assert done.returncode == 2 and done.stderr.strip().endswith("start.nope: no variable 'nope' in "
+                                                                 f"{plant_fmu('StateSpace').name}")
+
+
+# ---------------------------------------------------------------------------- runs on foreign plants
+
+def test_masfdi_plant_fmu_taken_as_a_foreign_fmu_gives_the_same_run_bit_for_bit(paper_design, built_network, tmp_path):
+    """The generated plant FMU of agent 1, mapped as a user's FMU (internal noise off, d from the stimulus):
+    the observers' J, flags and decisions equal those of the generated network exactly."""
+    from masfdi.build_fmus.builder import build_network
+    from masfdi.design import design_network
+    from masfdi.orchestrator.master import run_network
+    from masfdi.plants.mapping import resolve_plants
+    from masfdi.workflow import run_parameters
+    own = built_network("actuator")
+    path = one_agent(tmp_path, own / "agent1_plant.fmu", {"u": ["u[1]"], "f": ["f[1]"], "d": ["d[1]"],
+                                                          "y": ["y[1]", "y[2]"], "start": {"internal_noise": False}})
+    spec = load_spec(path).for_scenario("actuator")
+    design = paper_design("actuator")
+    ext = design_network(spec)
+    np.testing.assert_array_equal(ext.agent(1).L, design.agent(1).L)
+    net = build_network(ext, tmp_path / "fmus", plants=resolve_plants(spec))
+    network = json.loads((net / "network.json").read_text())
+    assert network["components"][4] == {"name": "agent1_plant", "fmu": "agent1_plant.fmu", "role": "plant", "agent": 1,
+                                        "external": True, "source": str((tmp_path / "agent1_plant.fmu").resolve())}
+    thresholds = {1: 0.022, 2: 0.02, 3: 0.022, 4: 0.0104}
+    a = run_network(own, stop_time=25.0, parameters=run_parameters(design, seed=7, thresholds=thresholds))
+    b = run_network(net, stop_time=25.0, parameters=run_parameters(ext, seed=7, thresholds=thresholds))
+    observed = [k for k in a.signals if "_observer." in k]
+    assert len(observed) > 40
+    for k in observed:
+        np.testing.assert_array_equal(a.signals[k], b.signals[k], err_msg=k)
+    assert (a.signals["agent1_observer.decision"] == 1).any()   # f1 on [10, 20) s is isolated in both
+    np.testing.assert_array_equal(b.signals["agent1_stimulus.plant_input[1]"], a.signals["agent1_stimulus.u[1]"])
+
+
+def test_fmi2_plant_fmu_runs_in_libcosim_as_in_fmpy(plant_fmu, paper_design, tmp_path):
+    """SatPlant (FMI 2.0, C) as agent 2's plant: the same network through libcosim and the fmpy master."""
+    pytest.importorskip("libcosimpy")
+    from masfdi.build_fmus.builder import build_network
+    from masfdi.design import design_network
+    from masfdi.orchestrator.libcosim_engine import run_network_libcosim
+    from masfdi.orchestrator.master import run_network
+    from masfdi.plants.mapping import resolve_plants
+    from masfdi.workflow import run_parameters
+    a = PAPER["agents"][1]
+    start = {"A[1,1]": a["A"][0][0], "A[2,2]": a["A"][1][1], "B[1]": a["B"][0][0], "B[2]": a["B"][1][0],
+             "Bd[1]": a["Bd"][0][0], "Bd[2]": a["Bd"][1][0], "C[1,1]": a["C"][0][0], "C[2,2]": a["C"][1][1]}
+    plant = {"u": "u", "d": "d", "y": ["y[1]", "y[2]"], "start": start}
+    # the state's start values are FMI 2.0 locals, which SSP parameter bindings (libcosim) cannot set: refused first
+    path = one_agent(tmp_path / "x0", plant_fmu("SatPlant"), {**plant, "start": {**start, "x[1]": 0.2}}, agent=2)
+    done = masfdi("run", path, "--engine", "libcosim", "--out", tmp_path / "x0" / "out")
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"masfdi: error: {path}: agents[1].plant.start.x[1]: is a local of the FMU; the libcosim engine binds parameters "
+        "and inputs only (SSP parameter bindings): use --engine fmpy"]
+    path = one_agent(tmp_path, plant_fmu("SatPlant"), plant, agent=2, x0=[0.0, 0.0])
+    spec = load_spec(path).for_scenario("actuator")
+    design = design_network(spec)
+    net = build_network(design, tmp_path / "fmus", plants=resolve_plants(spec))
+    params = run_parameters(design, seed=3, thresholds={1: 0.022, 2: 0.02, 3: 0.022, 4: 0.0104})
+    f = run_network(net, stop_time=12.0, parameters=params)
+    g = run_network_libcosim(net, stop_time=12.0, parameters=params)
+    for k in ("agent2_plant.y[1]", "agent2_plant.y[2]", "agent2_observer.J[1]", "agent1_observer.decision"):
+        np.testing.assert_allclose(g.signals[k], f.signals[k], rtol=0, atol=1e-12, err_msg=k)
+    assert np.ptp(f.signals["agent2_plant.y[2]"]) > 0   # the plant moves: the noise reaches it through d
+
+
+def test_paper_network_on_reference_statespace_plants_isolates_every_fault_in_both_scenarios(plant_fmu, tmp_path):
+    path = statespace_network(tmp_path, plant_fmu("StateSpace"))
+    out = tmp_path / "out"
+    done = masfdi("run", path, "--seeds", "2", "--no-plots", "--out", out)
+    assert done.returncode == 0, done.stderr[-3000:]
+    reports = json.loads((out / "report.json").read_text())
+    assert [r["scenario"] for r in reports] == ["actuator", "sensor"]
+    for r in reports:
+        assert r["all_isolated"], r["not_isolated"]
+        assert sorted(r["external_plants"]) == ["1", "2", "3", "4"]
+        assert all(c["verdict"] == "ok" for c in r["plant_check"].values())
+        assert r["isolation_ranges"]["certified_for"].startswith("the design model (the spec's matrices); agents 1, 2, "
+                                                                  "3, 4 ran on plant FMUs")
+        for ep in r["episodes"]:
+            for i, pattern in ep["patterns"].items():   # the paper's block patterns: a block fires or stays quiet
+                assert [int(any(b)) for b in pattern] == [int(any(b)) for b in ep["paper_patterns"][i]], (ep, i)
+        compared = r["fault_free_J_vs_design_model"]["agents"]
+        assert all(0.5 < c["ratio"] < 2.0 for c in compared.values())
+    assert not (out / "actuator" / "network.ssp").exists()   # FMI 3.0 plants: no SSP archive
+    assert "plant FMUs of the user's" in done.stdout and "StateSpace.fmu (FMI 3.0)" in done.stdout
+    assert done.stdout.count("isolated: 12 of 12 (agent, episode) pairs") == 2
