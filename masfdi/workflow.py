@@ -250,30 +250,33 @@ def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | Non
     return design, Path(network_dir)
 
 
+def ssp_problem(plants: dict, what: str = "the SSP export") -> tuple[str, str] | None:
+    """(field, problem) where an SSP archive (and libcosim, which runs one) cannot hold the plant FMUs of
+    the user's: FMI 3.0 FMUs, or start values of variables SSP parameter bindings cannot set. None: it can."""
+    for i, p in sorted(plants.items()):
+        if p.fmi != 2:
+            return (f"{p.where}.fmu", f"agent {i}'s plant is an FMI {p.fmi}.0 FMU; {what} takes FMI 2.0 FMUs only")
+        for name in p.start:
+            var = p.description.variables[name]
+            if var.causality not in ("parameter", "input"):
+                return (f"{p.where}.start.{name}", f"is a {var.causality} of the FMU; {what} binds parameters and "
+                                                   "inputs only (SSP parameter bindings)")
+    return None
+
+
 def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pythonfmu", ssp: bool = False) -> None:
     """One line before any work where an engine, a backend or an export cannot take a plant FMU of the user's."""
     if not plants:
         return
-    first = min(plants)
-    where = f"{plants[first].where}.fmu"
-    newer = [i for i, p in plants.items() if p.fmi != 2]
+    where = f"{plants[min(plants)].where}.fmu"
     if engine == "numpy":
         raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs, which the numpy reference "
                         "engine cannot run (it simulates the spec's matrices): use --engine fmpy or libcosim")
-    if newer and (engine == "libcosim" or ssp):
-        what = "the libcosim engine" if engine == "libcosim" else "the SSP export"
-        raise SpecError(spec.source, f"{plants[newer[0]].where}.fmu",
-                        f"agent {newer[0]}'s plant is an FMI {plants[newer[0]].fmi}.0 FMU; {what} takes FMI 2.0 FMUs "
-                        "only: use --engine fmpy" + (" (masfdi run then writes no network.ssp)" if ssp else ""))
     if engine == "libcosim" or ssp:
-        for i, p in sorted(plants.items()):
-            for name in p.start:
-                var = p.description.variables[name]
-                if var.causality not in ("parameter", "input"):
-                    what = "the libcosim engine" if engine == "libcosim" else "the SSP export"
-                    raise SpecError(spec.source, f"{p.where}.start.{name}",
-                                    f"is a {var.causality} of the FMU; {what} binds parameters and inputs only "
-                                    "(SSP parameter bindings): use --engine fmpy")
+        problem = ssp_problem(plants, "the libcosim engine" if engine == "libcosim" else "the SSP export")
+        if problem:
+            raise SpecError(spec.source, problem[0], problem[1] + ": use --engine fmpy"
+                            + (" (masfdi run then writes no network.ssp)" if ssp else ""))
     if backend == "native":
         raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs of the user's, whose "
                         "stimulus makes their disturbance: the native stimulus has no noise generator yet; "
@@ -403,13 +406,15 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     if not results.complete:  # interrupted: what was recorded is in results.csv; no report from half a run
         raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
-    if all(p.fmi == 2 for p in plants.values()):  # SSP export (and libcosim) take FMI 2.0 FMUs only
+    no_ssp = ssp_problem(plants)
+    if no_ssp is None:
         export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
     report = report_dict(design, choices, maxima, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
     report["isolation_ranges"] = range_report(design, thresholds)
     if plants:
         report.update(external_plant_report(design, plants, checks, maxima))
+        report["network_ssp"] = "written" if no_ssp is None else f"not written: {no_ssp[0]}: {no_ssp[1]}"
         report["isolation_ranges"]["certified_for"] = (
             "the design model (the spec's matrices); agents " + ", ".join(map(str, sorted(plants))) + " ran on "
             "plant FMUs, which the plant check compared with it (plant_check), not on that model")

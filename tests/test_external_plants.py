@@ -436,3 +436,40 @@ def test_paper_network_on_reference_statespace_plants_isolates_every_fault_in_bo
     assert not (out / "actuator" / "network.ssp").exists()   # FMI 3.0 plants: no SSP archive
     assert "plant FMUs of the user's" in done.stdout and "StateSpace.fmu (FMI 3.0)" in done.stdout
     assert done.stdout.count("isolated: 12 of 12 (agent, episode) pairs") == 2
+
+
+def sat_plant(a: dict, u_max: float, tolerance: float) -> dict:
+    """The SatPlant table standing for a two-state paper agent ``a``, its actuator saturating at ``u_max``."""
+    A, B, C, Bd = a["A"], a["B"], a["C"], a["Bd"]
+    start = {f"A[{i + 1},{j + 1}]": A[i][j] for i in range(2) for j in range(2)}
+    start.update({f"B[{i + 1}]": B[i][0] for i in range(2)})
+    start.update({f"Bd[{i + 1}]": Bd[i][0] for i in range(2)})
+    start.update({f"C[{i + 1},{j + 1}]": C[i][j] for i in range(2) for j in range(2)})
+    start.update({f"x[{i + 1}]": a["x0"][i] for i in range(2)})
+    start["u_max"] = u_max
+    return {"u": "u", "d": "d", "y": ["y[1]", "y[2]"], "start": start, "tolerance": tolerance}
+
+
+def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_fmu, tmp_path):
+    """Agent 1's actuator saturates at 0.08 while its control input is 0.1: a static error the linear design
+    model does not have. The plant check measures it (a warning, with the tolerance raised to accept it);
+    calibrated on the real plant, the thresholds cover the residuals it causes, which the design model's
+    prediction does not: the fault-free sup of J exceeds margin x the prediction, yet no validation run
+    alarms."""
+    from masfdi.workflow import run_scenario
+    path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 0.08, tolerance=5.0))
+    r = run_scenario(load_spec(path), "actuator", tmp_path / "out", seeds=3, plots=False)
+    c = r["plant_check"]["1"]
+    assert c["verdict"] == "warn" and c["refused"] == []
+    assert c["operating_point"]["mismatch"]["y[1]"] > c["warn"]          # the static error of the saturation
+    by_pair = {(q["input"], q["output"]): q for q in c["pairs"]}
+    assert by_pair[("u[1]", "y[1]")]["mismatch"] > 0.5                  # the saturated actuator hardly reacts
+    assert by_pair[("d[1]", "y[1]")]["mismatch"] < c["warn"]            # the disturbance path is linear
+    assert any("u[1] (FMU input u) -> y[1]" in w for w in c["warnings"])
+    compared = r["fault_free_J_vs_design_model"]["agents"]
+    margin = r["calibration"]["threshold_margin"]
+    assert compared["1"]["measured_sup_J"] > margin * compared["1"]["predicted_sup_J"]
+    assert r["thresholds"]["1"] == pytest.approx(margin * compared["1"]["measured_sup_J"], rel=1e-12)
+    assert r["false_alarm_runs"] == {"1": 0, "2": 0, "3": 0, "4": 0}
+    assert r["network_ssp"].startswith("not written: agents[0].plant.start.x[1]: is a local of the FMU")
+    assert sorted(r["external_plants"]) == ["1"]
