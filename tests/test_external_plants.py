@@ -473,3 +473,28 @@ def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_f
     assert r["false_alarm_runs"] == {"1": 0, "2": 0, "3": 0, "4": 0}
     assert r["network_ssp"].startswith("not written: agents[0].plant.start.x[1]: is a local of the FMU")
     assert sorted(r["external_plants"]) == ["1"]
+
+
+def test_campaign_runs_on_the_plant_fmu_and_resumes(plant_fmu, tmp_path):
+    from masfdi.campaign import run_campaign
+    from masfdi.errors import CampaignError
+    path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 1e300, tolerance=0.1))
+    spec = load_spec(path)
+    result = run_campaign(spec, tmp_path / "camp", scenario="actuator", seeds=1, amplitudes=(1.0,), workers=1,
+                          plots=False)
+    s = result.summary
+    assert sorted(s["external_plants"]) == ["1"] and s["plant_check"]["1"]["verdict"] == "ok"
+    assert all(r["status"] == "ok" for r in result.results.values())
+    assert len(result.results) == 4
+    # a case's agent-1 plant is the FMU: its stimulus carries the case's noise seed
+    case = json.loads(next((tmp_path / "camp" / "cases").glob("nofault_s1.json")).read_text())
+    assert case["result"]["status"] == "ok"
+    again = run_campaign(spec, tmp_path / "camp", scenario="actuator", seeds=1, amplitudes=(1.0,), workers=1,
+                         plots=False)
+    assert again.summary == s
+    # another FMU at the same path (here: the same one with a file more) is another campaign
+    with zipfile.ZipFile(tmp_path / "SatPlant.fmu", "a") as zf:
+        zf.writestr("documentation/note.txt", "rebuilt")
+    with pytest.raises(CampaignError, match="belongs to a campaign with other settings"):
+        run_campaign(load_spec(path), tmp_path / "camp", scenario="actuator", seeds=1, amplitudes=(1.0,), workers=1,
+                     plots=False)
