@@ -1,0 +1,188 @@
+"""Detection and isolation when the plants are not the design model: plant FMUs with parameter errors and
+actuator saturation, against the exact-model case, side by side.
+
+    python benchmarks/model_error.py [--seeds 5] [--scenarios actuator,sensor] [--rows exact,ss,2,10,30,sat120,sat90]
+                                     [--workers 2] [--json rows.json]
+
+The paper network; the observers are always designed for the spec's matrices (the design model).
+What runs as each agent's plant differs per row:
+
+* ``exact``: masfdi's own generated plant FMUs (the design model, exact zero-order hold);
+* ``ss``: the Modelica Reference FMUs' StateSpace (FMI 3.0, built from tests/reference_fmus with its
+  one patch) with the same matrices: the design model up to the FMU's forward Euler at 1 ms;
+* ``2``, ``10``, ``30``: StateSpace with every non-zero entry of A, B (with B_d) and C multiplied by
+  1 + e s, e = 2 %, 10 %, 30 %, s = ±1 drawn per entry (seeded per agent; a draw that makes A
+  unstable is redrawn), and D as the scenario's design model;
+* ``sat120``, ``sat90``: the SatPlant test plant (FMI 2.0, tests/plant_models) with the exact matrices
+  and its actuator saturating at 1.2 or 0.9 times |u_i| (the control input's step amplitude): at 1.2
+  the operating point is inside the limit and only an actuator fault that pushes beyond it is clipped
+  (agent 1's -0.25 on u = 0.1); at 0.9 the operating point itself is clipped, a static 10 % actuator
+  error at all times.
+
+Every row is a ``masfdi campaign`` (fmpy engine): thresholds calibrated by the spec's rule (1.2 x sup of J
+over ``--seeds`` fault-free runs after t_skip, on the plants of that row), then ``--seeds`` fault-free
+runs (false-alarm rate: share of (run, agent) pairs with any alarm after t_skip) and every fault at its
+listed amplitude x ``--seeds`` seeds (isolated: share of (case, agent) pairs isolating the fault by the
+report's rule), each with its 95 % Clopper-Pearson interval. The plant check runs first (its tolerance
+raised to accept every row; its largest relative mismatch over the agents is a column), and the last
+column is the largest ratio over the agents of the measured fault-free sup of J to the design model's
+prediction of it (masfdi.structure.noise_sup). Prints one markdown table per scenario.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "reference_fmus"))
+
+import build as refbuild  # noqa: E402  (tests/reference_fmus/build.py)
+
+from masfdi.campaign import run_campaign  # noqa: E402
+from masfdi.design import design_network  # noqa: E402
+from masfdi.spec import default_spec, dumps_toml, load_spec, spec_to_dict  # noqa: E402
+from masfdi.structure import noise_sup  # noqa: E402
+
+ROWS = {"exact": "exact model (masfdi's plant FMUs)", "ss": "Reference StateSpace, exact matrices",
+        "2": "StateSpace, 2 % parameter error", "10": "StateSpace, 10 % parameter error",
+        "30": "StateSpace, 30 % parameter error",
+        "sat120": "SatPlant, actuator limit 1.2 x the control input", "sat90": "SatPlant, actuator limit 0.9 x the control input"}
+TOLERANCE = 100.0   # the plant check refuses nothing here: the rows are model error on purpose
+
+
+def perturbed(matrix: np.ndarray, error: float, rng) -> np.ndarray:
+    return matrix * (1.0 + error * rng.choice([-1.0, 1.0], size=matrix.shape))
+
+
+def statespace_plant(a: dict, fmu: str, error: float, agent: int) -> dict:
+    A, B, C, Bd, Dd = (np.array(a[k]) for k in ("A", "B", "C", "Bd", "Dd"))
+    rng = np.random.default_rng([agent, int(round(1000 * error))])
+    while True:
+        Ap = perturbed(A, error, rng)
+        if np.linalg.eigvals(Ap).real.max() < 0:
+            break
+    Bp, Bdp, Cp = perturbed(B, error, rng), perturbed(Bd, error, rng), perturbed(C, error, rng)
+    n = A.shape[0]
+    return {"fmu": fmu, "u": ["u[1]"], "d": ["u[2]"], "y": "y", "tolerance": TOLERANCE, "warn": TOLERANCE,
+            "start": {"m": 2, "n": n, "r": 2, "A": Ap.tolist(), "B": np.hstack([Bp, Bdp]).tolist(), "C": Cp.tolist(),
+                      "D": np.zeros((2, 2)).tolist()},
+            "sensor": {"f": ["u[3]", "u[4]"],
+                       "start": {"m": 4, "B": np.hstack([Bp, Bdp, np.zeros((n, 2))]).tolist(),
+                                 "D": np.hstack([np.zeros((2, 1)), Dd, np.eye(2)]).tolist()}}}
+
+
+def sat_plant(a: dict, fmu: str, limit: float) -> dict:
+    A, B, C, Bd, Dd = (np.array(a[k]) for k in ("A", "B", "C", "Bd", "Dd"))
+    n = A.shape[0]
+    start = {f"A[{i + 1},{j + 1}]": float(A[i, j]) for i in range(n) for j in range(n)}
+    start.update({f"B[{i + 1}]": float(B[i, 0]) for i in range(n)})
+    start.update({f"Bd[{i + 1}]": float(Bd[i, 0]) for i in range(n)})
+    start.update({f"C[{i + 1},{j + 1}]": float(C[i, j]) for i in range(2) for j in range(n)})
+    start.update({f"x[{i + 1}]": float(a["x0"][i]) for i in range(n)})
+    start["u_max"] = limit * abs(a["u"][0])
+    return {"fmu": fmu, "u": "u", "d": "d", "y": ["y[1]", "y[2]"], "tolerance": TOLERANCE, "warn": TOLERANCE,
+            "start": start, "sensor": {"f": ["fs[1]", "fs[2]"], "start": {f"Dd[{i + 1}]": float(Dd[i, 0]) for i in range(2)}}}
+
+
+def row_spec(row: str, folder: Path, fmus: dict[str, Path]) -> Path:
+    data = spec_to_dict(default_spec())
+    data.pop("name")
+    for a in data["agents"]:
+        # StateSpace ignores x0 (tests/reference_fmus/README.md): every row starts at rest, so they compare alike
+        a["x0"] = [0.0] * len(a["x0"])
+        if row in ("ss", "2", "10", "30"):
+            a["plant"] = statespace_plant(a, str(fmus["StateSpace"]), 0.0 if row == "ss" else float(row) / 100, a["id"])
+        elif row.startswith("sat"):
+            a["plant"] = sat_plant(a, str(fmus["SatPlant"]), float(row[3:]) / 100)
+    path = folder / f"{row}.toml"
+    path.write_text(dumps_toml(data), encoding="utf-8")
+    return path
+
+
+def ratio_to_prediction(design, campaign_dir: Path, seeds: int) -> float:
+    """Largest (measured fault-free sup J) / (design model's prediction) over the agents."""
+    spec = design.spec
+    cal = json.loads((campaign_dir / "calibration.json").read_text())
+    ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
+    out = 0.0
+    for ad in design.agents:
+        i = ad.model.agent
+        measured = cal["thresholds"][str(i)] / cal["margin"]
+        predicted = noise_sup(ad.model, ad.L, step=sim.step, window=ev.window, t_skip=ev.t_skip,
+                              run_length=sim.stop_time - ev.t_skip, power=dist.power,
+                              correlation_time=dist.correlation_time, runs=seeds)
+        out = max(out, measured / predicted)
+    return out
+
+
+def _ci(rate: dict) -> str:
+    lo, hi = rate["ci95"]
+    return f"{100 * rate['rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] ({rate['count']}/{rate['of']})"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--scenarios", default="actuator,sensor")
+    p.add_argument("--rows", default=",".join(ROWS))
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--json", help="write the rows as JSON")
+    args = p.parse_args()
+    rows = [r for r in args.rows.split(",") if r]
+    unknown = [r for r in rows if r not in ROWS]
+    if unknown:
+        p.error(f"unknown rows {unknown}; expected some of {', '.join(ROWS)}")
+    if refbuild.compiler() is None:
+        sys.exit("model_error.py: no C compiler ($CC, cc or gcc) to build the plant FMUs")
+    results = []
+    with tempfile.TemporaryDirectory(prefix="masfdi_model_error_") as tmp:
+        tmp = Path(tmp)
+        fmus = {"StateSpace": refbuild.build_fmu(ROOT / "tests/reference_fmus/StateSpace", 3, tmp / "StateSpace.fmu",
+                                                 ("StateSpace-set-structural-parameters.patch",)),
+                "SatPlant": refbuild.build_fmu(ROOT / "tests/plant_models/SatPlant", 2, tmp / "SatPlant.fmu",
+                                               framework=ROOT / "tests/reference_fmus")}
+        for scenario in args.scenarios.split(","):
+            # One design per scenario: the design model is the same in every row, only the plants differ.
+            base = design_network(load_spec(row_spec("exact", tmp, fmus)).for_scenario(scenario))
+            for row in rows:
+                started = time.monotonic()
+                spec = load_spec(row_spec(row, tmp, fmus))
+                design = replace(base, spec=spec.for_scenario(scenario))
+                out = tmp / f"{scenario}_{row}"
+                res = run_campaign(spec, out, scenario=scenario, seeds=args.seeds, amplitudes=(1.0,),
+                                   workers=args.workers, plots=False, design=design)
+                s = res.summary
+                largest = max((c["largest_mismatch"] for c in s.get("plant_check", {}).values()), default=0.0)
+                results.append({"scenario": scenario, "row": row, "label": ROWS[row],
+                                "plant_check_largest_mismatch": largest if s.get("plant_check") else None,
+                                "thresholds": s["thresholds"], "false_alarm": s["false_alarm"]["overall"],
+                                "isolated": s["isolated"]["overall"],
+                                "sup_J_over_prediction": ratio_to_prediction(design, out, args.seeds),
+                                "failed_cases": s["cases"]["failed"], "seconds": time.monotonic() - started})
+                print(f"{scenario} {row}: {time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
+    for scenario in args.scenarios.split(","):
+        mine = [r for r in results if r["scenario"] == scenario]
+        exact = next((r for r in mine if r["row"] == "exact"), None)
+        print(f"\n{scenario} scenario, {args.seeds} seeds (calibration, fault-free validation, and per fault)\n")
+        print("| plants | plant check: largest mismatch | J_th / exact-model J_th (mean) | fault-free sup J / "
+              "prediction (largest) | false-alarm rate [95 % CI] | isolated [95 % CI] |")
+        print("|---|---|---|---|---|---|")
+        for r in mine:
+            ratio = (np.mean([r["thresholds"][i] / exact["thresholds"][i] for i in r["thresholds"]])
+                     if exact else float("nan"))
+            pc = "-" if r["plant_check_largest_mismatch"] is None else f"{r['plant_check_largest_mismatch']:.3g}"
+            print(f"| {r['label']} | {pc} | {ratio:.2f} | {r['sup_J_over_prediction']:.2f} | {_ci(r['false_alarm'])} | "
+                  f"{_ci(r['isolated'])} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
