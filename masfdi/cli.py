@@ -22,7 +22,10 @@ PAPER_SCENARIOS = ("actuator", "sensor")
 
 
 def _spec(path):
-    return load_spec(path)
+    if path is None:
+        return load_spec(None)
+    from .plants import load_spec as load_with_plants   # can take matrices from a plant FMU (linearize = true)
+    return load_with_plants(path)
 
 
 def _progress_bar(stream=sys.stderr):

@@ -50,6 +50,8 @@ class PlantFMU:
     FMI 3.0 included, in configuration mode). ``scenarios``: per scenario, ``f`` and ``start``
     entries that replace the general ones (:meth:`for_scenario` applies them). ``tolerance`` and
     ``warn``: the plant check's relative mismatch that refuses the plant and the one that warns.
+    ``linearize``: the agent's A, B, C, B_f, B_d, D_f, D_d are not in the spec but taken from the FMU's
+    model exchange interface when the spec is read (at x0, or the FMU's initial states, and u).
     """
 
     fmu: str
@@ -62,6 +64,8 @@ class PlantFMU:
     scenarios: tuple[tuple[str, tuple[str, ...] | None, tuple[tuple[str, object], ...]], ...] = ()
     tolerance: float = PLANT_CHECK_TOLERANCE
     warn: float = PLANT_CHECK_WARN
+    linearize: bool = False                     # the agent's matrices come from the FMU (masfdi.plants.linearize)
+    linearized: str | None = None               # how they were taken: the operating point and the method
     resolved: bool = False                      # for_scenario applied
 
     @property
@@ -243,8 +247,8 @@ def default_spec() -> Spec:
     return parse_spec(tomllib.loads(text), EMBEDDED_NAME)
 
 
-def load_spec(path: str | Path | None) -> Spec:
-    """Read and validate a spec file; ``None`` gives the embedded default."""
+def load_spec(path: str | Path | None, *, linearizer=None) -> Spec:
+    """Read and validate a spec file; ``None`` gives the embedded default. ``linearizer``: see :func:`parse_spec`."""
     if path is None:
         return default_spec()
     path = Path(path)
@@ -258,12 +262,12 @@ def load_spec(path: str | Path | None) -> Spec:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(path, "(file)", f"is not valid TOML: {exc}") from None
-    return parse_spec(data, str(path))
+    return parse_spec(data, str(path), linearizer=linearizer)
 
 
 _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
 _AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant"}
-_PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", *SCENARIOS}
+_PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
 
 
@@ -374,8 +378,12 @@ def _false_alarm_target(r: _Reader) -> dict:
     return out
 
 
-def parse_spec(data: dict, source: str) -> Spec:
-    """Validate the parsed TOML ``data`` of a spec read from ``source``."""
+def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
+    """Validate the parsed TOML ``data`` of a spec read from ``source``.
+
+    ``linearizer(source, plant, x0, u)``: the matrices of an agent whose plant table says
+    ``linearize = true`` (:func:`masfdi.plants.load_spec` gives the one that runs the FMU); without it such
+    a spec is refused."""
     top = _Reader(source, data, "", _TOP_LEVEL)
     name = top.table.get("name", Path(source).stem)
     if not isinstance(name, str):
@@ -433,7 +441,7 @@ def parse_spec(data: dict, source: str) -> Spec:
     raw_agents = top.raw("agents")
     if not isinstance(raw_agents, list) or not raw_agents:
         raise top.error("agents", "must be a non-empty array of tables ([[agents]])")
-    agents = tuple(_parse_agent(source, a, k) for k, a in enumerate(raw_agents))
+    agents = tuple(_parse_agent(source, a, k, linearizer) for k, a in enumerate(raw_agents))
     _check_graph(source, agents)
 
     raw_faults = data.get("faults", [])
@@ -483,7 +491,10 @@ def _check_meaningful(spec: Spec) -> None:
                                                    f"{sim.stop_time:g} s): its outputs would be rounding noise")
 
 
-def _parse_agent(source: str, table, k: int) -> Agent:
+_MATRICES = ("A", "B", "C", "Bf", "Bd", "Df", "Dd")
+
+
+def _parse_agent(source: str, table, k: int, linearizer=None) -> Agent:
     r = _Reader(source, table, f"agents[{k}]", _AGENT_KEYS)
     agent_id = r.integer("id")
     if agent_id < 1:
@@ -497,6 +508,20 @@ def _parse_agent(source: str, table, k: int) -> Agent:
         raise r.error("neighbors", f"lists a neighbour twice: {nbrs}")
     if agent_id in nbrs:
         raise r.error("neighbors", f"agent {agent_id} lists itself (self-loop)")
+    plant = _parse_plant(source, r.raw("plant"), f"agents[{k}].plant") if r.has("plant") else None
+    if plant is not None and plant.linearize:
+        given = [key for key in _MATRICES if r.has(key)]
+        if given:
+            raise r.error(given[0], "given, but plant.linearize = true takes the matrices from the FMU: give one or the other")
+        if linearizer is None:
+            raise SpecError(source, f"{plant.where}.linearize", "needs the FMU: read the spec with "
+                                                                "masfdi.plants.load_spec (the command line does)")
+        x0, u = (r.vector(key, len(table[key]) if isinstance(table[key], list) else 0) if r.has(key) else None
+                 for key in ("x0", "u"))
+        lin = linearizer(source, plant, x0, u)   # {A, ..., Dd, x0, u, note}: raises SpecError naming the field
+        r = _Reader(source, {**table, **{key: lin[key] for key in (*_MATRICES, "x0", "u")}}, f"agents[{k}]",
+                    _AGENT_KEYS)
+        plant = replace(plant, linearized=lin["note"])
     A = r.matrix("A")
     if A.shape[0] != A.shape[1]:
         raise r.error("A", f"must be square, found {A.shape[0]}x{A.shape[1]}")
@@ -510,7 +535,6 @@ def _parse_agent(source: str, table, k: int) -> Agent:
     Dd = r.matrix("Dd", rows=ny, cols=Bd.shape[1])
     x0 = r.vector("x0", n) if r.has("x0") else np.zeros(n)
     u = r.vector("u", B.shape[1]) if r.has("u") else np.zeros(B.shape[1])
-    plant = _parse_plant(source, r.raw("plant"), f"agents[{k}].plant") if r.has("plant") else None
     return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant)
 
 
@@ -562,14 +586,18 @@ def _parse_plant(source: str, table, where: str) -> PlantFMU:
             sr = _Reader(source, r.raw(scenario), r.name(scenario), {"f", "start"})
             scenarios.append((scenario, _names(sr, "f") if sr.has("f") else None,
                               _start_table(sr, "start") if sr.has("start") else ()))
+    linearize = r.raw("linearize") if r.has("linearize") else False
+    if not isinstance(linearize, bool):
+        raise r.error("linearize", f"must be true or false, got {linearize!r}")
     return PlantFMU(fmu=str(path.resolve()), where=where, u=_names(r, "u"), y=_names(r, "y"),
                     f=_names(r, "f") if r.has("f") else None, d=_names(r, "d") if r.has("d") else None,
                     start=_start_table(r, "start") if r.has("start") else (), scenarios=tuple(scenarios),
-                    tolerance=tolerance, warn=warn)
+                    tolerance=tolerance, warn=warn, linearize=linearize)
 
 
 def plant_to_dict(p: PlantFMU) -> dict:
-    """The TOML-shaped table of a plant (``_parse_plant`` reads it back to an equal one)."""
+    """The TOML-shaped table of a plant (``_parse_plant`` reads it back to an equal one, except that a
+    linearized plant comes back as one whose matrices are the agent's own: ``linearize`` is not written)."""
     out = {"fmu": p.fmu, "u": list(p.u), "y": list(p.y), "tolerance": p.tolerance, "warn": p.warn}
     if p.f is not None:
         out["f"] = list(p.f)

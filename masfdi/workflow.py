@@ -441,7 +441,9 @@ def external_plant_report(design: Design, plants: dict, checks: dict, maxima: di
         compared[str(i)] = {"predicted_sup_J": predicted, "measured_sup_J": measured,
                             "ratio": measured / predicted if predicted > 0 else None,
                             "neighbourhood_on_plant_fmus": sorted(set(ad.model.members) & set(plants))}
-    return {"external_plants": {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0"} for i, p in sorted(plants.items())},
+    return {"external_plants": {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0",
+                                         "design_model": spec.agent(i).plant.linearized or "the spec's matrices"}
+                                for i, p in sorted(plants.items())},
             "plant_check": {str(i): c.to_json() for i, c in sorted(checks.items())},
             "fault_free_J_vs_design_model": {
                 "what": "sup of J over the fault-free calibration runs (t >= t_skip): measured on the network as run, "

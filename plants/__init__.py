@@ -7,3 +7,12 @@
 
 Layering: above the orchestrator (it drives FMUs through it) and the math core, below the workflow.
 """
+from __future__ import annotations
+
+
+def load_spec(path):
+    """:func:`masfdi.spec.load_spec` that can also take an agent's matrices from its plant FMU
+    (``[agents.plant] linearize = true``)."""
+    from ..spec import load_spec as read
+    from .linearize import spec_linearizer
+    return read(path, linearizer=spec_linearizer)

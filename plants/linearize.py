@@ -383,3 +383,40 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
     for key, off in offsets.items():
         off[np.abs(off) <= SIMPLE * max(1.0, float(np.max(np.abs(np.concatenate([F0, G0]))))) ] = 0.0
     return Linearization(desc.path, desc.fmi, mapping, state_names, time, x0, w0, m, Du, offsets, method, step, notes)
+
+
+def spec_linearizer(source: str, plant, x0, u) -> dict:
+    """The matrices of an agent whose plant table says ``linearize = true``, for
+    :func:`masfdi.spec.parse_spec`: at the states ``x0`` (default: the FMU's after initialisation) and the
+    control inputs ``u`` on the u channels (default: their start values), f and d at their start values;
+    the plant's general start values (the scenario tables' are not used: the matrices are the
+    as-given ones, which the scenario presets then change like any spec's)."""
+    from ..errors import SpecError
+    where = f"{plant.where}.linearize"
+    try:
+        desc = describe(plant.fmu)
+        sizes = desc.sizes(plant.start_values)
+        u_elements = _elements(desc, plant.u, "input", sizes, "u")
+    except (DescriptionError, LinearizeError, KeyError) as exc:
+        raise SpecError(source, where, f"cannot linearize {Path(plant.fmu).name}: {exc}") from None
+    try:
+        zero = _elements(desc, plant.f or (), "input", sizes, "f") + _elements(desc, plant.d or (), "input", sizes, "d")
+    except LinearizeError as exc:
+        raise SpecError(source, where, f"cannot linearize {Path(plant.fmu).name}: {exc}") from None
+    inputs = {e: 0.0 for e in zero if e not in u_elements}   # no fault, no disturbance at the operating point
+    if u is not None:
+        if len(u) != len(u_elements):
+            raise SpecError(source, where.replace(".plant.linearize", ".u"),
+                            f"has {len(u)} entries but the plant maps {len(u_elements)} u channels")
+        inputs.update(zip(u_elements, map(float, u)))
+    try:
+        lin = linearize(plant.fmu, u=plant.u, f=plant.f or (), d=plant.d or (), y=plant.y, start=plant.start_values,
+                        inputs=inputs, states=None if x0 is None else list(x0))
+    except LinearizeError as exc:
+        raise SpecError(source, where, f"cannot linearize {Path(plant.fmu).name}: {exc.problem}") from None
+    offsets = "; ".join(f"{k} offset {v.tolist()}" for k, v in lin.offsets.items() if v.size and abs(v).max() > 0)
+    note = (f"linearized at t = 0, states {', '.join(lin.states)} = {lin.x.tolist()}, inputs "
+            f"{', '.join(f'{k} = {v:g}' for k, v in lin.inputs.items()) or 'none'}; {lin.method}"
+            + (f"; constant terms masfdi's model does not have: {offsets}" if offsets else ""))
+    return {**{k: v.tolist() for k, v in lin.matrices.items()}, "x0": lin.x.tolist(),
+            "u": [lin.inputs[e] for e in lin.mapping["u"]] if lin.mapping["u"] else [0.0], "note": note}

@@ -498,3 +498,36 @@ def test_campaign_runs_on_the_plant_fmu_and_resumes(plant_fmu, tmp_path):
     with pytest.raises(CampaignError, match="belongs to a campaign with other settings"):
         run_campaign(load_spec(path), tmp_path / "camp", scenario="actuator", seeds=1, amplitudes=(1.0,), workers=1,
                      plots=False)
+
+
+def test_spec_option_linearize_takes_the_matrices_from_the_fmu(plant_fmu, tmp_path):
+    from masfdi.plants import load_spec as load_with_plants
+    shutil.copy(plant_fmu("StateSpace"), tmp_path / "StateSpace.fmu")
+    data = json.loads(json.dumps(PAPER))
+    a = data["agents"][2]
+    want = {k: np.array(a[k]) for k in ("A", "B", "C", "Bd", "Dd")}
+    plant = statespace_agent(a, "StateSpace.fmu")["plant"]
+    plant["start"]["D"] = np.hstack([np.zeros((2, 1)), want["Dd"]]).tolist()   # as given: D_d in the FMU
+    plant.pop("sensor")
+    for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0"):
+        a.pop(k)
+    a["plant"] = {**plant, "linearize": True}
+    path = write_spec(tmp_path, data)
+    spec = load_with_plants(path)
+    agent = spec.agent(3)
+    for k, v in want.items():
+        np.testing.assert_allclose(getattr(agent, k), v, atol=1e-6, err_msg=k)
+    np.testing.assert_array_equal(agent.x0, np.zeros(4))      # the FMU's initial state
+    assert agent.u.tolist() == [1.0]                          # the spec's control input
+    assert agent.plant.linearized.startswith("linearized at t = 0, states x[1], x[2], x[3], x[4] = [0.0, 0.0, 0.0, "
+                                             "0.0], inputs u[1] = 1, u[2] = 0; central finite differences")
+    # the design file keeps the matrices: it reads back without the FMU's help
+    back = parse_spec(spec_to_dict(spec), spec.source)
+    np.testing.assert_array_equal(back.agent(3).A, agent.A)
+    with pytest.raises(SpecError) as err:
+        load_spec(path)
+    assert str(err.value) == (f"{path}: agents[2].plant.linearize: needs the FMU: read the spec with "
+                              "masfdi.plants.load_spec (the command line does)")
+    data["agents"][2]["A"] = want["A"].tolist()
+    with pytest.raises(SpecError, match=r"agents\[2\]\.A: given, but plant.linearize = true takes the matrices"):
+        load_with_plants(write_spec(tmp_path, data, "both.toml"))
