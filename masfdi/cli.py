@@ -348,8 +348,10 @@ def cmd_run(args) -> int:
             _print_summary(report)
         write_json(out / "report.json", reports)
         combine_results([out / sc / "results.csv" for sc in scenarios], scenarios, out / "results.csv")
+    no_ssp = [r["network_ssp"] for r in reports if r.get("network_ssp", "written") != "written"]
     print(f"\nwrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and, per "
-          f"scenario, the FMUs and SSP archive with the calibrated thresholds in {time.monotonic() - started:.1f} s")
+          f"scenario, the FMUs{'' if no_ssp else ' and SSP archive'} with the calibrated thresholds in "
+          f"{time.monotonic() - started:.1f} s" + (f"; network.ssp {no_ssp[0]}" if no_ssp else ""))
     return 0
 
 
@@ -496,19 +498,22 @@ def cmd_linearize(args) -> int:
             raise InputError("--agent", str(args.agent), f"no agent {args.agent} in {source}") from None
         if agent.plant is None:
             raise InputError(source, f"agent {args.agent}", "has no [agents.plant] table naming a plant FMU")
+        from .plants.linearize import operating_inputs
         plant = agent.plant.for_scenario(args.scenario)
         fmu = plant.fmu
         start = {**plant.start_values, **start}
         mapping = {"u": list(plant.u), "f": list(plant.f or []), "d": list(plant.d or []), "y": list(plant.y)}
+        operating = operating_inputs(plant, agent.u)   # the spec's operating point: u as given, no f, no d
     else:
         fmu = source
+        operating = {}
     states = None
     if args.states:
         try:
             states = [float(v) for v in args.states.split(",")]
         except ValueError:
             raise InputError("--states", args.states, "expected comma-separated numbers") from None
-    inputs = {k: float(v) for k, v in _assignments(args.input, "--input").items()}
+    inputs = {**operating, **{k: float(v) for k, v in _assignments(args.input, "--input").items()}}
     lin = linearize(fmu, u=mapping["u"], f=mapping["f"], d=mapping["d"], y=mapping["y"], start=start,
                     inputs=inputs, states=states, time=args.time, eps=args.eps,
                     finite_differences=args.finite_differences)
@@ -688,7 +693,8 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("linearize", help="the agent's A, B, C, Bf, Bd, Df, Dd from a model-exchange FMU at an "
                        "operating point, as a spec's [[agents]] table")
     q.add_argument("source", help="the FMU (FMI 2.0 or 3.0 with model exchange), or a spec whose --agent names one "
-                   "in its [agents.plant] table (its mapping and start values are used)")
+                   "in its [agents.plant] table (its mapping and start values are used, and the operating point's inputs are "
+                   "the agent's: u as given, f and d at 0)")
     q.add_argument("--agent", type=int, help="with a spec: the agent whose plant FMU to linearize")
     q.add_argument("--scenario", choices=SCENARIOS, default="as-given",
                    help="with a spec: the scenario whose fault mapping to use (default: as-given)")

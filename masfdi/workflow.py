@@ -415,9 +415,11 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     if plants:
         report.update(external_plant_report(design, plants, checks, maxima))
         report["network_ssp"] = "written" if no_ssp is None else f"not written: {no_ssp[0]}: {no_ssp[1]}"
+        who = (f"agent {min(plants)} ran on a plant FMU" if len(plants) == 1 else
+               "agents " + ", ".join(map(str, sorted(plants))) + " ran on plant FMUs")
         report["isolation_ranges"]["certified_for"] = (
-            "the design model (the spec's matrices); agents " + ", ".join(map(str, sorted(plants))) + " ran on "
-            "plant FMUs, which the plant check compared with it (plant_check), not on that model")
+            f"the design model (the spec's matrices); {who}, which the plant check compared with it (plant_check), "
+            "not on that model")
     write_json(out_dir / "report.json", report)
     if plots:
         plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))

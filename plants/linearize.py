@@ -385,6 +385,19 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
     return Linearization(desc.path, desc.fmi, mapping, state_names, time, x0, w0, m, Du, offsets, method, step, notes)
 
 
+def operating_inputs(plant, u) -> dict[str, float]:
+    """The FMU inputs of an agent's operating point: f and d at 0, the u channels at ``u`` (None: their
+    start values), for a plant table of a spec (:class:`masfdi.spec.PlantFMU`)."""
+    desc = describe(plant.fmu)
+    sizes = desc.sizes(plant.start_values)
+    u_elements = _elements(desc, plant.u, "input", sizes, "u")
+    zero = _elements(desc, plant.f or (), "input", sizes, "f") + _elements(desc, plant.d or (), "input", sizes, "d")
+    inputs = {e: 0.0 for e in zero if e not in u_elements}   # no fault, no disturbance
+    if u is not None:
+        inputs.update(zip(u_elements, map(float, u)))
+    return inputs
+
+
 def spec_linearizer(source: str, plant, x0, u) -> dict:
     """The matrices of an agent whose plant table says ``linearize = true``, for
     :func:`masfdi.spec.parse_spec`: at the states ``x0`` (default: the FMU's after initialisation) and the
@@ -399,16 +412,13 @@ def spec_linearizer(source: str, plant, x0, u) -> dict:
         u_elements = _elements(desc, plant.u, "input", sizes, "u")
     except (DescriptionError, LinearizeError, KeyError) as exc:
         raise SpecError(source, where, f"cannot linearize {Path(plant.fmu).name}: {exc}") from None
+    if u is not None and len(u) != len(u_elements):
+        raise SpecError(source, where.replace(".plant.linearize", ".u"),
+                        f"has {len(u)} entries but the plant maps {len(u_elements)} u channels")
     try:
-        zero = _elements(desc, plant.f or (), "input", sizes, "f") + _elements(desc, plant.d or (), "input", sizes, "d")
+        inputs = operating_inputs(plant, u)
     except LinearizeError as exc:
         raise SpecError(source, where, f"cannot linearize {Path(plant.fmu).name}: {exc}") from None
-    inputs = {e: 0.0 for e in zero if e not in u_elements}   # no fault, no disturbance at the operating point
-    if u is not None:
-        if len(u) != len(u_elements):
-            raise SpecError(source, where.replace(".plant.linearize", ".u"),
-                            f"has {len(u)} entries but the plant maps {len(u_elements)} u channels")
-        inputs.update(zip(u_elements, map(float, u)))
     try:
         lin = linearize(plant.fmu, u=plant.u, f=plant.f or (), d=plant.d or (), y=plant.y, start=plant.start_values,
                         inputs=inputs, states=None if x0 is None else list(x0))
