@@ -12,14 +12,23 @@ from __future__ import annotations
 import numpy as np
 
 from .design import Design
+from .errors import SpecError
 from .results import Results
 from .runtime import BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, steps_per, zoh
 
 
 def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed: int | None = None,
              stop_time: float | None = None, faults: bool = True) -> Results:
-    """Simulate the whole network with exact discretisation at the spec's step."""
+    """Simulate the whole network with exact discretisation at the spec's step.
+
+    It simulates the spec's matrices: a network with plant FMUs of the user's (``[agents.plant]``) is
+    refused, since their plants are not those matrices (run it through the fmpy master)."""
     spec = design.spec
+    if spec.external:
+        first = next(a for a in spec.agents if a.plant is not None)
+        raise SpecError(spec.source, f"{first.plant.where}.fmu", f"agents {list(spec.external)} run on plant FMUs, "
+                        "which the numpy reference cannot run (it simulates the spec's matrices): co-simulate them "
+                        "with the fmpy master (or libcosim)")
     h = spec.simulation.step
     stop = spec.simulation.stop_time if stop_time is None else stop_time
     seed = spec.simulation.seed if seed is None else seed

@@ -531,3 +531,15 @@ def test_spec_option_linearize_takes_the_matrices_from_the_fmu(plant_fmu, tmp_pa
     data["agents"][2]["A"] = want["A"].tolist()
     with pytest.raises(SpecError, match=r"agents\[2\]\.A: given, but plant.linearize = true takes the matrices"):
         load_with_plants(write_spec(tmp_path, data, "both.toml"))
+
+
+def test_numpy_reference_refuses_a_network_with_plant_fmus(plant_fmu, tmp_path):
+    from masfdi.design import design_network
+    from masfdi.simulate import simulate
+    path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(3,))
+    design = design_network(load_spec(path).for_scenario("actuator"))
+    with pytest.raises(SpecError) as err:
+        simulate(design, stop_time=1.0)
+    assert str(err.value) == (f"{path}: agents[2].plant.fmu: agents [3] run on plant FMUs, which the numpy reference "
+                              "cannot run (it simulates the spec's matrices): co-simulate them with the fmpy master "
+                              "(or libcosim)")

@@ -128,3 +128,15 @@ def test_ssp_export_and_libcosim_refuse_an_fmi3_fmu_in_one_line(plant_fmu, tmp_p
         assert len(err.value.problems) == 1
         assert "ss is an FMI 3.0 FMU" in str(err.value) and "FMI 2.0 FMUs only" in str(err.value)
     assert not (tmp_path / "x.ssp").exists()
+
+
+def test_any_fmi3_cosimulation_fmu_loads_van_der_pol_3_equals_its_fmi2_twin(plant_fmu, tmp_path):
+    """Scalar FMI 3.0 variables (not only StateSpace's arrays): the Van der Pol oscillator's FMI 3.0 build
+    runs exactly as its FMI 2.0 build of the same sources."""
+    net = _network(tmp_path / "net", {"v3": plant_fmu("VanDerPol3"), "v2": plant_fmu("VanDerPol2")}, [],
+                   {"v3": {"mu": 1.5}, "v2": {"mu": 1.5}}, stop=3.0)
+    res = run_network(net)
+    assert set(res.signals) == {"v3.x0", "v3.x1", "v2.x0", "v2.x1"}
+    for k in ("x0", "x1"):
+        np.testing.assert_array_equal(res.signals[f"v3.{k}"], res.signals[f"v2.{k}"])
+    assert res.signals["v3.x0"][0] == 2.0 and np.ptp(res.signals["v3.x0"]) > 1.0   # it oscillates
