@@ -543,3 +543,14 @@ def test_numpy_reference_refuses_a_network_with_plant_fmus(plant_fmu, tmp_path):
     assert str(err.value) == (f"{path}: agents[2].plant.fmu: agents [3] run on plant FMUs, which the numpy reference "
                               "cannot run (it simulates the spec's matrices): co-simulate them with the fmpy master "
                               "(or libcosim)")
+
+
+def test_cli_plant_check_refusal_exits_2_before_any_work(plant_fmu, tmp_path):
+    path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(1,), zero_x0=False)
+    done = masfdi("run", path, "--out", tmp_path / "out")
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert lines and all(line.startswith(f"masfdi: error: {path}: agents[0].plant: plant check: agent 1: ")
+                         for line in lines)
+    assert any("operating point: y[1] differs by" in line for line in lines)
+    assert not (tmp_path / "out").exists()
