@@ -164,6 +164,8 @@ def main() -> None:
                                 "plant_check_largest_mismatch": largest if s.get("plant_check") else None,
                                 "thresholds": s["thresholds"], "false_alarm": s["false_alarm"]["overall"],
                                 "isolated": s["isolated"]["overall"],
+                                "isolated_per_fault": {f: {i: v for i, v in d.items() if not i.startswith("mean")}
+                                                       for f, d in s["isolated"]["per_fault"].items()},
                                 "sup_J_over_prediction": ratio_to_prediction(design, out, args.seeds),
                                 "failed_cases": s["cases"]["failed"], "seconds": time.monotonic() - started})
                 print(f"{scenario} {row}: {time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
