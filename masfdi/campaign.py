@@ -519,6 +519,10 @@ def format_tables(summary: dict) -> str:
                  + f" ({summary['thresholds_from']})")
     for f in summary["failed_cases"]:
         lines.append(f"  failed: {f['case']}: {f['reason']}")
+    for i, p in summary.get("external_plants", {}).items():
+        c = summary["plant_check"][i]
+        lines.append(f"agent {i} runs on the plant FMU {Path(p['fmu']).name} (FMI {p['fmi']}): plant check {c['verdict']}, "
+                     f"largest relative mismatch {c['largest_mismatch']:.3g} against the design model")
     fa = summary["false_alarm"]
     lines.append("\nfalse alarms (fault-free runs, after t_skip; 95% Clopper-Pearson interval)")
     lines.append(f"  overall: {_pct(fa['overall'])}")

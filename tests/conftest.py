@@ -113,8 +113,8 @@ def plant_fmu(request):
 
     def get(name: str) -> Path:
         if cc is None:
-            pytest.skip(f"SKIPPED LOUDLY: no C compiler ($CC, cc or gcc) to build the plant FMU {name} from "
-                        "tests/reference_fmus; install gcc to run the external-plant tests")
+            pytest.skip(f"cannot build the third-party plant FMU {name} (tests/reference_fmus): no C compiler "
+                        "($CC, cc or gcc); install gcc to run the external-plant tests")
         folder, version, patches = PLANT_FMUS[name]
         digest = hashlib.sha256(cc.encode())
         sources = sorted((here / "reference_fmus").rglob("*.[ch]")) + sorted((here / folder).iterdir()) + \
