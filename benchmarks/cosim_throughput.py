@@ -31,7 +31,7 @@ from masfdi.design import design_network
 from masfdi.runtime import BandLimitedNoise, WindowedRMS, steps_per, zoh
 from masfdi.simulate import simulate
 from masfdi.spec import default_spec
-from masfdi.workflow import run_parameters
+from masfdi.network import run_parameters
 
 
 def numpy_floor(design, stop: float, seed: int) -> None:
@@ -67,66 +67,64 @@ def numpy_floor(design, stop: float, seed: int) -> None:
         y = y_next
 
 
-def master_breakdown(network_dir: Path, params: dict, stop: float, repeat: int) -> list[tuple[str, float]]:
-    """The master's per-step FMI calls alone, on initialised and wired instances of masfdi.orchestrator.master:
-    every fmi2DoStep of a step, then the exchange (every output read, every input written), each
-    timed over all steps with nothing else in the loop."""
+def fmi_call_breakdown(network_dir: Path, params: dict, stop: float, repeat: int) -> list[tuple[str, float]]:
+    """The FMI calls of a co-simulation step alone, made through fmpy's FMU2Slave on instances set up as
+    the master sets them up: every fmi2DoStep of a step, then the exchange (one fmi2GetReal of all Real
+    outputs and one fmi2SetReal of all connected Real inputs per FMU), each timed over all steps with
+    nothing else in the loop. What the master's own loop adds on top is the difference to its row."""
+    import ctypes
     import json
 
     from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
 
-    import masfdi.orchestrator.master as master
     network = json.loads((network_dir / "network.json").read_text())
     h = float(network["step"])
     steps = int(round(stop / h))
+    connected = {tuple(c["to"]) for c in network["connections"]}
     with tempfile.TemporaryDirectory(prefix="masfdi_bench_inst_") as work:
         instances = []
         for comp in network["components"]:
             fmu = network_dir / comp["fmu"]
-            inst = master._Instance(comp["name"], extract(str(fmu), unzipdir=str(Path(work) / fmu.stem)),
-                                    read_model_description(str(fmu)))
-            inst.fmu.instantiate(callbacks=inst.callbacks, loggingOn=True)
-            instances.append(inst)
-        out = np.zeros(sum(len(i.outputs) for i in instances))
-        offset, column = 0, {}
-        for inst in instances:
-            for k, v in enumerate(inst.outputs):
-                column[(inst.name, v.name)] = offset + k
-            offset = inst.bind(out, offset)
-        by_name = {i.name: i for i in instances}
-        wiring = {i.name: ([], []) for i in instances}
-        for c in network["connections"]:
-            (src, o), (dst, i) = c["from"], c["to"]
-            wiring[dst][0].append(by_name[dst].inputs[i])
-            wiring[dst][1].append(column[(src, o)])
-        for inst in instances:
-            inst.wire(*wiring[inst.name])
-            for var, value in {**network.get("parameters", {}).get(inst.name, {}),
-                               **params.get(inst.name, {})}.items():
-                inst.set_parameter(var, value)
-            inst.fmu.setupExperiment(startTime=0.0, stopTime=10 * stop * repeat)
-            inst.fmu.enterInitializationMode()
-            inst.fmu.exitInitializationMode()
+            md = read_model_description(str(fmu))
+            slave = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(fmu), unzipdir=str(Path(work) / comp["name"])),
+                              modelIdentifier=md.coSimulation.modelIdentifier, instanceName=comp["name"])
+            slave.instantiate()
+            by_name = {v.name: v for v in md.modelVariables}
+            for var, value in {**network.get("parameters", {}).get(comp["name"], {}),
+                               **params.get(comp["name"], {})}.items():
+                v = by_name[var]
+                {"Real": slave.setReal, "Integer": slave.setInteger,
+                 "Boolean": slave.setBoolean}[v.type]([v.valueReference], [value])
+            slave.setupExperiment(startTime=0.0, stopTime=10 * stop * repeat)
+            slave.enterInitializationMode()
+            slave.exitInitializationMode()
+            outs = np.array([v.valueReference for v in md.modelVariables if v.causality == "output"
+                             and v.type == "Real"], dtype=np.uint32)
+            ins = np.array([v.valueReference for v in md.modelVariables if v.causality == "input"
+                            and v.type == "Real" and (comp["name"], v.name) in connected], dtype=np.uint32)
+            instances.append((slave, outs, np.zeros(outs.size), ins, np.zeros(ins.size)))
         clock = {"k": 0}
 
         def do_steps():  # continues the instances' clocks across repeats
             for _ in range(steps):
                 t = clock["k"] * h
-                for inst in instances:
-                    inst.do_step(inst.c, t, h, 1)
+                for slave, *_ in instances:
+                    slave.fmi2DoStep(slave.component, t, h, 1)
                 clock["k"] += 1
 
         def exchanges():
             for _ in range(steps):
-                for inst in instances:
-                    inst.read(out)
-                for inst in instances:
-                    inst.write(out)
+                for slave, outs, out_buf, ins, in_buf in instances:
+                    slave.fmi2GetReal(slave.component, outs.ctypes.data_as(ctypes.POINTER(ctypes.c_uint)), outs.size,
+                                      out_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+                    slave.fmi2SetReal(slave.component, ins.ctypes.data_as(ctypes.POINTER(ctypes.c_uint)), ins.size,
+                                      in_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
 
         rows = [("fmi2DoStep calls only", best_of(repeat, do_steps)),
-                ("exchange only (fmi2Get*/fmi2Set* calls and np.take)", best_of(repeat, exchanges))]
-        for inst in instances:
-            inst.fmu.fmi2FreeInstance(inst.fmu.component)
+                ("exchange only (one fmi2GetReal and one fmi2SetReal per FMU)", best_of(repeat, exchanges))]
+        for slave, *_ in instances:
+            slave.fmi2FreeInstance(slave.component)
     return rows
 
 
@@ -179,7 +177,7 @@ def main(argv=None) -> None:
         native_dir = build_network(design, Path(tmp) / "native", backend="native")
         rows.append(("native FMUs, fmpy master (Jacobi)",
                      best_of(args.repeat, lambda: run_network(native_dir, stop_time=args.stop, parameters=params))))
-        breakdown = master_breakdown(native_dir, params, args.stop, args.repeat)
+        breakdown = fmi_call_breakdown(native_dir, params, args.stop, args.repeat)
         paired = paired_ratios(max(args.repeat, 5),
                                lambda: run_network(native_dir, stop_time=args.stop, parameters=params),
                                lambda: numpy_floor(design, args.stop, seed))

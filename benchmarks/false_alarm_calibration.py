@@ -7,7 +7,7 @@ For each paper scenario: K fault-free calibration runs and N held-out
 fault-free validation runs (other noise seeds) of the numpy reference
 ``masfdi.simulate.simulate`` (equal to the FMU co-simulation, tested), each
 ``--stop-time`` seconds long, so ``stop-time - t_skip`` seconds count. The
-thresholds come from ``masfdi.workflow.choose_thresholds`` for the target
+thresholds come from ``masfdi.calibration.choose_thresholds`` for the target
 (``--rate`` false alarms per agent per ``--period`` seconds, at
 ``--confidence``) by the GEV, Gumbel and order-statistic rules on the K runs,
 and by the margin rule (1.2 on the first 5 runs, `masfdi run`'s default
@@ -31,7 +31,6 @@ import argparse
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -41,29 +40,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from masfdi import thresholds as th  # noqa: E402
 from masfdi.design import design_network  # noqa: E402
-from masfdi.isolation import run_maxima  # noqa: E402
-from masfdi.simulate import simulate  # noqa: E402
+from masfdi.calibration import choose_thresholds, fault_free_maxima, per_run_target  # noqa: E402
 from masfdi.spec import default_spec  # noqa: E402
-from masfdi.workflow import choose_thresholds, per_run_target  # noqa: E402
-
-_DESIGN = {}
-
-
-def _init(design):
-    _DESIGN["d"] = design
-
-
-def _maxima_of_run(args):
-    seed, stop_time = args
-    d = _DESIGN["d"]
-    res = simulate(d, seed=seed, stop_time=stop_time, faults=False)
-    return {i: float(v[0]) for i, v in run_maxima([res], [a.model for a in d.agents], d.spec.evaluation.t_skip).items()}
-
 
 def maxima_over(design, seeds, stop_time, workers) -> dict[int, np.ndarray]:
-    with ProcessPoolExecutor(max_workers=workers, initializer=_init, initargs=(design,)) as pool:
-        rows = list(pool.map(_maxima_of_run, [(s, stop_time) for s in seeds], chunksize=4))
-    return {i: np.array([r[i] for r in rows]) for i in rows[0]}
+    """masfdi.calibration's own fault-free maxima (numpy reference) of runs of ``stop_time`` seconds."""
+    spec = design.spec
+    short = replace(design, spec=replace(spec, simulation=replace(spec.simulation, stop_time=stop_time)))
+    return fault_free_maxima(short, seeds, engine="numpy", workers=workers)
 
 
 def main(argv=None) -> int:

@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from masfdi.design import AgentDesign, Design, design_network  # noqa: E402
-from masfdi.isolation import calibrate  # noqa: E402
+from masfdi.calibration import choose_thresholds, fault_free_maxima  # noqa: E402
 from masfdi.simulate import simulate  # noqa: E402
 from masfdi.spec import SpecError  # noqa: E402
 from masfdi.structure import network_ranges  # noqa: E402
@@ -85,15 +85,11 @@ def evaluate_design(d: Design, cal_seeds, val_seeds, cal_stop: float) -> dict:
     spec = d.spec
     ev = spec.evaluation
     models = [a.model for a in d.agents]
-    cal = [simulate(d, seed=s, stop_time=cal_stop, faults=False) for s in cal_seeds]
-    thresholds = {i: ev.threshold_margin * v for i, v in calibrate(cal, models, ev.t_skip).items()}
-    alarms = 0
-    for s in val_seeds:
-        r = simulate(d, seed=s, stop_time=cal_stop, faults=False)
-        keep = r.time >= ev.t_skip
-        for m in models:
-            J = np.column_stack([r.signals[f"agent{m.agent}_observer.J[{c + 1}]"] for c in range(m.nz)])
-            alarms += bool((J[keep] > thresholds[m.agent]).any())
+    short = replace(d, spec=replace(spec, simulation=replace(spec.simulation, stop_time=cal_stop)))
+    maxima = fault_free_maxima(short, list(cal_seeds) + list(val_seeds), engine="numpy", workers=1)
+    k = len(cal_seeds)
+    thresholds = {i: c.threshold for i, c in choose_thresholds(spec, {i: m[:k] for i, m in maxima.items()}).items()}
+    alarms = sum(int(np.count_nonzero(maxima[m.agent][k:] > thresholds[m.agent])) for m in models)
     fa = alarms / (len(val_seeds) * len(models))
     res = simulate(d, thresholds=thresholds)
     t, h = res.time, spec.simulation.step

@@ -6,7 +6,8 @@ than through ``FmuBuilder.build_FMU``, because that is both faster (no temp copi
 byte-identical output:
 
 * zip members in a fixed order with a fixed timestamp and permissions;
-* the GUID is a hash of the FMU's script, its support modules (``masfdi_runtime.py``, ``masfdi_slave.py``) and its JSON data;
+* the GUID is a hash of the FMU's script, its support modules (``masfdi_runtime.py``, ``masfdi_contract.py``,
+  ``masfdi_slave.py``) and its JSON data;
 * ``generationDateAndTime`` is dropped; Real start values are written with ``repr`` (exact round trip);
 * ``unit`` attributes and ``<UnitDefinitions>`` are added (pythonfmu writes neither); ``<InitialUnknowns>``
   is added for outputs whose ``initial`` is not ``exact`` (none in these scripts).
@@ -29,6 +30,7 @@ import sys
 import tempfile
 import types
 import uuid
+import zipfile
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
@@ -37,9 +39,11 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import pythonfmu
 
-from ..errors import BuildError
+from ..errors import BuildError, ContractError
 from ..files import json_bytes, process_alive, zip_bytes
-from ..network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, dumps_network
+from ..contract import RESOURCE_FORMAT, member
+from ..network import (FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, contract_problems,
+                       dumps_network, element)
 from ..relative import relative_model
 
 from . import export_library, native
@@ -56,6 +60,7 @@ SCRIPTS = {
 assert tuple(SCRIPTS) == ROLES
 # Modules every FMU carries beside its script: resource name -> source.
 SUPPORT = {"masfdi_runtime.py": resources.files("masfdi").joinpath("runtime.py"),
+           "masfdi_contract.py": resources.files("masfdi").joinpath("contract.py"),
            "masfdi_slave.py": FMU_SCRIPTS.joinpath("masfdi_slave.py")}
 PYTHONFMU_DIR = Path(pythonfmu.__file__).resolve().parent
 
@@ -129,12 +134,12 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
         episodes = [{"start": float(f.start), "stop": float(f.stop), "amplitude": _matrix(f.vector(a.nf))}
                     for f in spec.faults if f.agent == i]
         out[component_name(i, "stimulus")] = ("stimulus", {
-            "agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf, "u_amplitude": _matrix(a.u),
+            "format": RESOURCE_FORMAT, "agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf, "u_amplitude": _matrix(a.u),
             "episodes": episodes})
     for i in spec.ids:
         a = spec.agent(i)
         out[component_name(i, "plant")] = ("plant", {
-            "agent": i, "experiment": exp,
+            "format": RESOURCE_FORMAT, "agent": i, "experiment": exp,
             **{k: _matrix(getattr(a, k)) for k in ("A", "B", "Bf", "Bd", "C", "Df", "Dd")},
             "x0": _matrix(a.x0), "internal_noise": True, "noise_power": float(spec.disturbance.power),
             "noise_correlation_time": float(spec.disturbance.correlation_time),
@@ -143,7 +148,7 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
         ad = design.agent(i)
         m = ad.model
         out[component_name(i, "observer")] = ("observer", {
-            "agent": i, "experiment": exp, "members": list(m.members), "ny": int(m.ny),
+            "format": RESOURCE_FORMAT, "agent": i, "experiment": exp, "members": list(m.members), "ny": int(m.ny),
             "input_sizes": [int(s) for s in m.input_sizes],
             "neighbor_members": {str(j): list(design.agent(j).model.members) for j in m.neighbors},
             "A": _matrix(m.A), "Bu": _matrix(m.Bu), "C": _matrix(m.C), "L": _matrix(ad.L),
@@ -166,21 +171,21 @@ def network_description(design, components: dict[str, tuple[str, dict]],
 
     for i in spec.ids:
         a = spec.agent(i)
-        for k in range(a.nu):
-            connect(component_name(i, "stimulus"), f"u[{k + 1}]", component_name(i, "plant"), f"u[{k + 1}]")
-        for k in range(a.nf):
-            connect(component_name(i, "stimulus"), f"f[{k + 1}]", component_name(i, "plant"), f"f[{k + 1}]")
+        for name, size in (("u", a.nu), ("f", a.nf)):
+            for k in range(1, size + 1):
+                connect(component_name(i, "stimulus"), element(name, k), component_name(i, "plant"), element(name, k))
     for i in spec.ids:
         m = design.agent(i).model
+        observer = component_name(i, "observer")
         for j in m.members:
-            for k in range(spec.agent(j).ny):
-                connect(component_name(j, "plant"), f"y[{k + 1}]", component_name(i, "observer"), f"y{j}[{k + 1}]")
+            for k in range(1, spec.agent(j).ny + 1):
+                connect(component_name(j, "plant"), element("y", k), observer, element(member("y", j), k))
         for j in m.members:
-            for k in range(spec.agent(j).nu):
-                connect(component_name(j, "stimulus"), f"u[{k + 1}]", component_name(i, "observer"), f"u{j}[{k + 1}]")
+            for k in range(1, spec.agent(j).nu + 1):
+                connect(component_name(j, "stimulus"), element("u", k), observer, element(member("u", j), k))
         for j in m.neighbors:
-            for k in range(design.agent(j).model.nz):
-                connect(component_name(j, "observer"), f"flag[{k + 1}]", component_name(i, "observer"), f"flags{j}[{k + 1}]")
+            for k in range(1, design.agent(j).model.nz + 1):
+                connect(component_name(j, "observer"), element("flag", k), observer, element(member("flags", j), k))
     params = {}
     for name, (role, data) in components.items():
         if role == "plant":
@@ -307,6 +312,17 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
 
 # --------------------------------------------------------------------------- the network
 
+def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
+    """variable -> (causality, type) of the FMU just written, from its modelDescription.xml."""
+    with zipfile.ZipFile(fmu) as zf:
+        root = ET.fromstring(zf.read("modelDescription.xml"))
+    out = {}
+    for sv in root.find("ModelVariables"):
+        kind = next(child.tag for child in sv if child.tag in ("Real", "Integer", "Boolean", "String", "Enumeration"))
+        out[sv.get("name")] = (sv.get("causality", "local"), kind)
+    return out
+
+
 BACKENDS = ("pythonfmu", "native")
 
 
@@ -351,6 +367,9 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
             native.write_native_fmus(kit, components, tmp, staging, float(design.spec.simulation.step), compiler,
                                      _model_description)
         shutil.rmtree(staging)
+        problems = contract_problems(network, {name: _declared(tmp / f"{name}.fmu") for name in components})
+        if problems:  # a bug of masfdi's, not of the input: say so and write nothing
+            raise ContractError.collected(problems)
         (tmp / NETWORK_FILE).write_text(dumps_network(network), encoding="utf-8")
         if not out.exists():
             umask = os.umask(0)

@@ -18,6 +18,7 @@ import numpy as np
 from pythonfmu import Fmi2Causality, Integer, Real
 from pythonfmu.enums import Fmi2Status
 
+import masfdi_contract
 import masfdi_runtime
 from masfdi_slave import MasfdiSlave
 
@@ -87,18 +88,18 @@ class MasfdiObserver(MasfdiSlave):
                         "(a whole number of steps)",
                         lambda: self.confirm_time, lambda v: setattr(self, "confirm_time", float(v)), unit="s")
         for k in range(self.n):
-            self._parameter(Real, f"xhat0[{k + 1}]", f"initial estimate of the relative-model state {k + 1}",
+            self._parameter(Real, masfdi_contract.element("xhat0", k + 1), f"initial estimate of the relative-model state {k + 1}",
                             lambda k=k: self.xhat0[k], lambda v, k=k: self.xhat0.__setitem__(k, float(v)))
         for j in self.members:
             who = "own" if j == self.agent else f"neighbour {j}'s"
-            self._inputs(f"y{j}", self.y_in[j], lambda k, who=who, j=j: f"{who} absolute output y{k + 1} (agent {j})",
+            self._inputs(masfdi_contract.member("y", j), self.y_in[j], lambda k, who=who, j=j: f"{who} absolute output y{k + 1} (agent {j})",
                          buffer=self._in)
         for j in self.members:
             who = "own" if j == self.agent else f"neighbour {j}'s"
-            self._inputs(f"u{j}", self.u_in[j], lambda k, who=who, j=j: f"{who} control input u{k + 1} (agent {j})",
+            self._inputs(masfdi_contract.member("u", j), self.u_in[j], lambda k, who=who, j=j: f"{who} control input u{k + 1} (agent {j})",
                          buffer=self._in)
         for j in self.neighbors:
-            self._inputs(f"flags{j}", self.flags_in[j], lambda m, j=j: f"flag {m + 1} of neighbour {j}'s observer (0/1)",
+            self._inputs(masfdi_contract.member("flags", j), self.flags_in[j], lambda m, j=j: f"flag {m + 1} of neighbour {j}'s observer (0/1)",
                          discrete=True, buffer=self._in)
         # registered in the order of the input buffer, so entry k of self._in is input k
         self._in_names = [v.name for v in self.vars.values() if v.causality == Fmi2Causality.input]
@@ -138,7 +139,7 @@ class MasfdiObserver(MasfdiSlave):
                      Fmi2Status.warning, "logStatusWarning")
 
     def _start_stepping(self, h):
-        samples = int(round(self.window / h))
+        samples = masfdi_runtime.window_samples(self.window, h)
         if samples < 1:
             return f"window ({self.window:g} s) is shorter than one step ({h:g} s)"
         try:
@@ -148,10 +149,10 @@ class MasfdiObserver(MasfdiSlave):
         self._confirmation = masfdi_runtime.Confirmation(confirm)
         self._Phi, self._Gamma = masfdi_runtime.zoh(self._Aobs, self._Bobs, h)
         self._rms = masfdi_runtime.WindowedRMS(samples, self.nz)
+        self._armed_from = masfdi_runtime.first_step(self.t_skip - self._t0, h)
         return None
 
     def _step(self, t, h):
-        t = self._t0 + self._k * self._h
         problem = self._check_inputs()
         if problem:
             return problem
@@ -159,7 +160,7 @@ class MasfdiObserver(MasfdiSlave):
         u = self._u_all
         r = z - self.C @ self.xhat
         J = self._rms.push(r)
-        armed = t >= self.t_skip - 1e-9 * self._h
+        armed = self._k >= self._armed_from
         flag = (J > self.J_th).astype(float) if armed else np.zeros(self.nz)
         if (flag > 0.5).any() or (self._flags_all > 0.5).any():
             patterns = {self.agent: (self.members, masfdi_runtime.block_pattern(flag, self.ny))}

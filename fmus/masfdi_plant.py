@@ -13,6 +13,7 @@ import math
 import numpy as np
 from pythonfmu import Boolean, Integer, Real
 
+import masfdi_contract
 import masfdi_runtime
 from masfdi_slave import MasfdiSlave
 
@@ -52,7 +53,7 @@ class MasfdiPlant(MasfdiSlave):
         self._noise_steps = None
 
         for k in range(self.n):
-            self._parameter(Real, f"x0[{k + 1}]", f"initial state x{k + 1}",
+            self._parameter(Real, masfdi_contract.element("x0", k + 1), f"initial state x{k + 1}",
                             lambda k=k: self.x0[k], lambda v, k=k: self.x0.__setitem__(k, float(v)))
         self._parameter(Boolean, "internal_noise",
                         "true: the disturbance d is the internal band-limited white noise; false: the input d",

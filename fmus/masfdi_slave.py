@@ -27,6 +27,7 @@ import json
 import math
 import os
 
+import masfdi_contract
 import numpy as np
 from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Status
@@ -53,11 +54,15 @@ class MasfdiSlave(Fmi2Slave):
 
     def _load_resource(self):
         """``resources/<role>.json`` (written by the builder): GUID, agent, default experiment, model data."""
-        with open(os.path.join(self.resources, f"{self.role}.json"), encoding="utf-8") as fh:
+        path = os.path.join(self.resources, f"{self.role}.json")
+        with open(path, encoding="utf-8") as fh:
             data = json.load(fh)
+        if data.get("format") != masfdi_contract.RESOURCE_FORMAT:
+            raise ValueError(f"{path}: format: expected {masfdi_contract.RESOURCE_FORMAT!r} (this FMU's slave), "
+                             f"found {data.get('format')!r}")
         self.guid = data["guid"]
         self.agent = int(data["agent"])
-        self.modelName = f"agent{self.agent}_{self.role}"
+        self.modelName = masfdi_contract.component(self.agent, self.role)
         exp = data["experiment"]
         self.default_experiment = DefaultExperiment(start_time=exp["start_time"], stop_time=exp["stop_time"],
                                                     step_size=exp["step"])
@@ -86,7 +91,7 @@ class MasfdiSlave(Fmi2Slave):
             start, rest = divmod(store.ctypes.data - buffer.ctypes.data, buffer.itemsize)
             assert rest == 0 and 0 <= start <= buffer.size - len(store) and store.strides == buffer.strides
         for k in range(len(store)):
-            var = Real(f"{name}[{k + 1}]", causality=Fmi2Causality.input, start=0.0, description=description(k),
+            var = Real(masfdi_contract.element(name, k + 1), causality=Fmi2Causality.input, start=0.0, description=description(k),
                        variability=Fmi2Variability.discrete if discrete else Fmi2Variability.continuous,
                        getter=lambda k=k: store[k], setter=lambda v, k=k: store.__setitem__(k, v))
             self.register_variable(var)
@@ -97,7 +102,7 @@ class MasfdiSlave(Fmi2Slave):
         ``current()`` is the output now (a sequence of ``size`` entries, or the scalar), ``description(k)``
         describes entry k."""
         for k in ([None] if size is None else range(size)):
-            var = cls(name if k is None else f"{name}[{k + 1}]", causality=Fmi2Causality.output,
+            var = cls(name if k is None else masfdi_contract.element(name, k + 1), causality=Fmi2Causality.output,
                       initial=Fmi2Initial.exact,
                       variability=Fmi2Variability.discrete if discrete else Fmi2Variability.continuous,
                       description=description(k), getter=current if k is None else lambda k=k: current()[k])

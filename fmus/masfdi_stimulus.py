@@ -8,11 +8,11 @@ pythonfmu 0.7 slave can return without fmi2Fatal) with an fmi2Error message on t
 """
 import math
 
+import masfdi_contract
+import masfdi_runtime
 from pythonfmu import Real
 
 from masfdi_slave import MasfdiSlave
-
-_TIME_EPS = 1e-9  # relative: times within this of an episode edge count as on the edge
 
 
 class MasfdiStimulus(MasfdiSlave):
@@ -36,18 +36,18 @@ class MasfdiStimulus(MasfdiSlave):
         self._base = 0.0
 
         for k in range(self.nu):
-            self._stored_parameter(f"u_amplitude[{k + 1}]", self.u_amplitude, k,
+            self._stored_parameter(masfdi_contract.element("u_amplitude", k + 1), self.u_amplitude, k,
                                    f"step amplitude of control input {k + 1}")
         for e in range(len(episodes)):
-            self._stored_parameter(f"fault_start[{e + 1}]", self.fault_start, e, f"start of fault episode {e + 1}", "s")
-            self._stored_parameter(f"fault_stop[{e + 1}]", self.fault_stop, e,
+            self._stored_parameter(masfdi_contract.element("fault_start", e + 1), self.fault_start, e, f"start of fault episode {e + 1}", "s")
+            self._stored_parameter(masfdi_contract.element("fault_stop", e + 1), self.fault_stop, e,
                                    f"end of fault episode {e + 1} (excluded)", "s")
             for k in range(self.nf):
-                self._stored_parameter(f"fault_amplitude[{e + 1},{k + 1}]", self.fault_amplitude[e], k,
+                self._stored_parameter(masfdi_contract.element("fault_amplitude", e + 1, k + 1), self.fault_amplitude[e], k,
                                        f"amplitude of fault channel {k + 1} during episode {e + 1}")
         self._outputs(Real, "u", self.nu, lambda: self.u, lambda k: f"control input {k + 1} of agent {self.agent}")
         self._outputs(Real, "f", self.nf, lambda: self.f, lambda k: f"fault signal {k + 1} of agent {self.agent}")
-        self._evaluate(0.0)
+        self._evaluate()
 
     def _stored_parameter(self, name, store, k, description, unit=None):
         self._parameter(Real, name, description, lambda: store[k], lambda v: store.__setitem__(k, float(v)), unit)
@@ -57,7 +57,7 @@ class MasfdiStimulus(MasfdiSlave):
         if not all(math.isfinite(v) for v in values):
             raise ValueError("a parameter is NaN or infinite")
         self._base = self._t0
-        self._evaluate(self._t0)
+        self._evaluate()
 
     def _step(self, current_time, step_size):
         if not math.isfinite(current_time):
@@ -65,20 +65,22 @@ class MasfdiStimulus(MasfdiSlave):
         expected = self._base + self._k * self._h if self._h is not None else self._base
         if abs(current_time - expected) > 1e-6 * step_size + 1e-12 * max(1.0, abs(expected)):
             return f"doStep at t = {current_time!r}, but the previous step ended at {expected!r}"
-        if self._h is None or abs(step_size - self._h) > _TIME_EPS * self._h:
+        if self._h is None or abs(step_size - self._h) > masfdi_runtime.GRID_TOLERANCE * self._h:
             # a new (or the first) step size: a new time base t = base + k h
             self._base, self._h, self._k = expected, float(step_size), 0
         self._k += 1
-        self._evaluate(self._base + self._k * self._h)
+        self._evaluate()
         return None
 
-    def _evaluate(self, t):
-        for k in range(self.nu):
-            self.u[k] = self.u_amplitude[k] if t >= -_TIME_EPS else 0.0
+    def _evaluate(self):
+        """The outputs at t = base + k h: an edge at t0 is passed from step first_step(t0 - base, h) on
+        (before the first step, whose size is not known yet, with h = 1 s: only at or before base)."""
+        h, k = (self._h, self._k) if self._h is not None else (1.0, 0)
+        for n in range(self.nu):
+            self.u[n] = self.u_amplitude[n] if k >= masfdi_runtime.first_step(-self._base, h) else 0.0
         f = [0.0] * self.nf
         for start, stop, amp in zip(self.fault_start, self.fault_stop, self.fault_amplitude):
-            eps = _TIME_EPS * max(1.0, abs(t))
-            if start - eps <= t < stop - eps:
-                for k in range(self.nf):
-                    f[k] += amp[k]
+            if masfdi_runtime.first_step(start - self._base, h) <= k < masfdi_runtime.first_step(stop - self._base, h):
+                for n in range(self.nf):
+                    f[n] += amp[n]
         self.f[:] = f

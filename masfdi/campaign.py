@@ -4,8 +4,10 @@ Cases are every fault of the scenario x every amplitude factor (relative to the
 spec's amplitude) x K noise seeds, plus K fault-free runs. In a fault case only
 that fault is on (the other pulses have amplitude 0) and the run stops at the
 fault's end plus the tail; a fault-free case runs the spec's whole stop time.
-Thresholds are calibrated once on the seeds ``masfdi run`` uses, or read from
-a report. Each case's noise seed derives from the case itself (the spec's seed,
+Thresholds are calibrated once by masfdi.calibration, on the seeds and by the
+rule ``masfdi run`` uses (so a campaign measures the thresholds ``run`` would
+set), or read from a report. Each case is scored by masfdi.isolation's
+episode metrics, the report's own. Each case's noise seed derives from the case itself (the spec's seed,
 the fault and the seed index; the same for every amplitude of a fault, so the
 amplitude curves compare like with like), never from the scheduling order.
 
@@ -25,18 +27,19 @@ from typing import Callable
 
 import numpy as np
 
-from .design import Design, design_network
+from .calibration import calibrate
+from .design import Design, design_network, require_scenario
+from .engines import check_engine, cosimulate
 from .errors import CampaignError, CosimError
 from .executor import Executor, local_folder
-from .isolation import isolated as shared_isolated
+from .isolation import ISOLATION_RULE, agent_episode, in_reach, output_rows
 from .thresholds import clopper_pearson as exact_interval
 from .files import write_json
-from .network import NO_THRESHOLD, component_name
+from .network import component_name, element, run_parameters, signal_key
 from .spec import SCENARIOS, Fault, Spec, spec_to_dict
 
 ENGINES = ("fmpy", "numpy", "libcosim")
-CAMPAIGN_FORMAT = "masfdi-campaign/1"
-ISOLATED_SHARE = 0.9   # the faulty agent named this share of the fault interval after the isolation delay
+CAMPAIGN_FORMAT = "masfdi-campaign/2"
 CONFIDENCE = 0.95
 
 
@@ -73,17 +76,11 @@ def scaled_fault(fault: Fault, factor: float, nf: int) -> Fault:
 def case_parameters(design: Design, case: Case, thresholds: dict[int, float] | None) -> dict:
     """FMU parameters of a case: its noise seed, the thresholds, only its own fault pulse switched on."""
     spec = design.spec
-    params: dict[str, dict] = {}
-    for a in spec.agents:
-        params[component_name(a.id, "plant")] = {"noise_seed": case.noise_seed}
-        params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None else thresholds[a.id]}
-        stim = {}
-        for e, (n, f) in enumerate((n, f) for n, f in enumerate(spec.faults) if f.agent == a.id):
-            vec = scaled_fault(f, case.factor, a.nf).vector(a.nf) if n == case.fault_index else np.zeros(a.nf)
-            stim.update({f"fault_amplitude[{e + 1},{k + 1}]": float(vec[k]) for k in range(a.nf)})
-        if stim:
-            params[component_name(a.id, "stimulus")] = stim
-    return params
+    amplitudes = {}
+    if case.fault_index is not None:
+        f = spec.faults[case.fault_index]
+        amplitudes[case.fault_index] = scaled_fault(f, case.factor, spec.agent(f.agent).nf).vector(spec.agent(f.agent).nf)
+    return run_parameters(design, seed=case.noise_seed, thresholds=thresholds, fault_amplitudes=amplitudes)
 
 
 def case_stop_time(spec: Spec, case: Case) -> float:
@@ -95,69 +92,43 @@ def case_stop_time(spec: Spec, case: Case) -> float:
 
 # ---------------------------------------------------------------------------- per-case metrics
 
-def isolated(named: np.ndarray, t: np.ndarray, fault_agent: int, start: float, stop: float) -> bool:
-    """The episode verdict of the report (:func:`masfdi.isolation.isolated`) on the samples of [start, stop)."""
-    on = (t >= start - 1e-9) & (t < stop)
-    return shared_isolated(named[on], fault_agent)
-
-
 def _held_longest(named: np.ndarray) -> int | None:
     values, counts = np.unique(named[named > 0], return_counts=True)
     return int(values[np.argmax(counts)]) if values.size else None
 
 
-def case_metrics(t: np.ndarray, alarms: dict[int, np.ndarray], named: dict[int, np.ndarray],
-                 fault: Fault | None, t_skip: float, tail: float) -> dict:
+def case_metrics(t: np.ndarray, h: float, alarms: dict[int, np.ndarray], named: dict[int, np.ndarray],
+                 fault: Fault | None, t_skip: float, tail: float, reach: dict[int, bool] | None = None) -> dict:
     """What a case contributes to the statistics, per agent, from its flags and decisions.
 
-    ``alarms[i][k]``: any flag of agent i at t[k]; ``named[i][k]``: the agent i names (0: nobody).
-    Fault-free: any alarm / any naming after t_skip. With a fault: alarms, decision and
-    delays over [start, stop + tail); the shares of naming the faulty agent, nobody or
-    another agent over [start, stop); the isolated verdict.
+    ``alarms[i][k]``: any flag of agent i in row k; ``named[i][k]``: the agent i names (0: nobody).
+    Fault-free: any alarm / the agent named longest in the rows after t_skip. With a fault: the
+    report's episode metrics (masfdi.isolation.agent_episode); ``reach[i]``: whether agent i can
+    name the faulty agent at all (masfdi.isolation.in_reach).
     """
     out = {}
     for i in alarms:
         a, d = alarms[i], named[i].astype(int)
         if fault is None:
-            keep = t >= t_skip
+            keep = output_rows(t, h, t_skip)
             out[str(i)] = {"alarm": bool(a[keep].any()), "decision": _held_longest(d[keep])}
             continue
-        span = (t >= fault.start) & (t < fault.stop + tail)
-        first = np.flatnonzero(a[span])
-        right = np.flatnonzero(d[span] == fault.agent)
-        delay = round(float(t[span][right[0]] - fault.start), 10) if right.size else None
-        on = (t >= fault.start) & (t < fault.stop)
-        n_on = max(int(np.count_nonzero(on)), 1)
+        m = agent_episode(t, h, d, a, fault, tail, reachable=True if reach is None else reach[i])
         out[str(i)] = {
-            "alarm": bool(first.size),
-            "detection_delay": round(float(t[span][first[0]] - fault.start), 10) if first.size else None,
-            "decision": _held_longest(d[span]),
-            "isolation_delay": delay,
-            "named_right": round(np.count_nonzero(d[on] == fault.agent) / n_on, 10),
-            "named_nobody": round(np.count_nonzero(d[on] == 0) / n_on, 10),
-            "named_other": round(np.count_nonzero((d[on] > 0) & (d[on] != fault.agent)) / n_on, 10),
-            "isolated": isolated(d, t, fault.agent, fault.start, fault.stop),
+            "alarm": m.alarm,
+            "detection_delay": m.detection_delay,
+            "decision": m.most_named,
+            "isolation_delay": m.isolation_delay,
+            "named_right": round(m.named_faulty, 10),
+            "named_nobody": round(m.named_nobody, 10),
+            "named_other": round(m.named_other, 10),
+            "verdict": m.verdict,
+            "isolated": m.isolated,
         }
     return out
 
 
 # ---------------------------------------------------------------------------- the job a worker runs
-
-def _simulate(job: dict, thresholds: dict[int, float] | None):
-    engine = job["engine"]
-    if engine == "numpy":
-        from .simulate import simulate
-        return simulate(job["design_case"], thresholds=thresholds, seed=job["noise_seed"],
-                        stop_time=job["stop_time"])
-    network_dir = local_folder(job["network_dir"])
-    if engine == "fmpy":
-        from .orchestrator.master import run_network
-        return run_network(network_dir, stop_time=job["stop_time"], parameters=job["parameters"],
-                           record=job["record"])
-    from .orchestrator.libcosim_engine import run_network_libcosim
-    return run_network_libcosim(network_dir, stop_time=job["stop_time"], parameters=job["parameters"],
-                                record=job["record"])
-
 
 def run_case(job: dict) -> dict:
     """One case, in a worker: co-simulate and return its small summary (never the signals).
@@ -165,29 +136,26 @@ def run_case(job: dict) -> dict:
     A failed co-simulation is a result too: ``{"status": "failed", "reason": ...}``.
     """
     models = job["models"]   # agent -> (nz,)
+    where = {"design": job["design"]} if job["engine"] == "numpy" else {"network_dir": local_folder(job["network_dir"])}
     try:
-        res = _simulate(job, job["thresholds"])
+        res = cosimulate(job["engine"], parameters=job["parameters"], stop_time=job["stop_time"],
+                         record=job["record"], **where)
     except CosimError as exc:
         return {"status": "failed", "reason": str(exc)}
     if not res.complete:  # Ctrl-C in the in-process loop: not a result
         raise KeyboardInterrupt(res.error or "interrupted")
     alarms, named = {}, {}
     for i, nz in models.items():
-        J = res.block(f"agent{i}_observer", "J", nz)
+        observer = component_name(i, "observer")
+        J = res.block(observer, "J", nz)
         bad = ~np.isfinite(J).all(axis=1)
         if bad.any():
             return {"status": "failed",
-                    "reason": f"agent{i}_observer: J is not finite from t = {float(res.time[bad][0]):.6g} s"}
-        alarms[i] = (res.block(f"agent{i}_observer", "flag", nz) > 0.5).any(axis=1)
-        named[i] = res.signals[f"agent{i}_observer.decision"]
-    return {"status": "ok", "agents": case_metrics(res.time, alarms, named, job["fault"], job["t_skip"], job["tail"])}
-
-
-def _calibration_job(job: dict):
-    """A fault-free run with the flags off, for the numpy engine; returns sup of J after t_skip per agent."""
-    res = _simulate(job, None)
-    keep = res.time >= job["t_skip"]
-    return {i: float(res.block(f"agent{i}_observer", "J", nz)[keep].max()) for i, nz in job["models"].items()}
+                    "reason": f"{observer}: J is not finite from t = {float(res.time[bad][0]):.6g} s"}
+        alarms[i] = (res.block(observer, "flag", nz) > 0.5).any(axis=1)
+        named[i] = res.signals[signal_key(observer, "decision")]
+    return {"status": "ok", "agents": case_metrics(res.time, job["step"], alarms, named, job["fault"], job["t_skip"],
+                                                   job["tail"], job["reach"])}
 
 
 # ---------------------------------------------------------------------------- statistics
@@ -216,6 +184,7 @@ def aggregate(design: Design, cases: list[Case], results: dict[str, dict]) -> di
     spec = design.spec
     ids = list(spec.ids)
     members = {a.model.agent: set(a.model.members) for a in design.agents}
+    models = {a.model.agent: a.model for a in design.agents}
     ok = {c.id: results[c.id] for c in cases if results[c.id]["status"] == "ok"}
     failed = [{"case": c.id, "reason": results[c.id]["reason"]} for c in cases if results[c.id]["status"] != "ok"]
     free = [c for c in cases if c.fault_index is None and c.id in ok]
@@ -230,6 +199,8 @@ def aggregate(design: Design, cases: list[Case], results: dict[str, dict]) -> di
         label = f"f{n + 1}"
         mine = [c for c in faulty if c.fault_index == n]
         seers = [i for i in ids if f.agent in members[i]]   # agents whose residuals the fault enters
+        reach = [i for i in ids if in_reach(models, i, f.agent)]   # agents that can name it (Algorithm 1)
+        unreachable = [i for i in ids if i not in reach]
         per_factor = {}
         for a in factors:
             at = [c for c in mine if c.factor == a]
@@ -237,26 +208,30 @@ def aggregate(design: Design, cases: list[Case], results: dict[str, dict]) -> di
             per_factor[repr(a)] = {
                 "network": _rate(sum(not any(ag[c.id][str(i)]["alarm"] for i in ids) for c in at), len(at)),
                 "per_agent": {str(i): _rate(sum(not ag[c.id][str(i)]["alarm"] for c in at), len(at)) for i in seers},
-                "isolated_all_agents": _rate(sum(all(ag[c.id][str(i)]["isolated"] for i in ids) for c in at), len(at)),
+                "isolated_all_agents": _rate(sum(all(ag[c.id][str(i)]["isolated"] for i in reach) for c in at), len(at)),
             }
         missed[label] = {"agent": f.agent, "start": f.start, "stop": f.stop, "amplitude": list(f.amplitude),
-                         "seen_by": seers, "by_factor": per_factor}
+                         "seen_by": seers, "in_reach": reach, "by_factor": per_factor}
         first = [min(d for d in (ok[c.id]["agents"][str(i)]["detection_delay"] for i in ids) if d is not None)
                  for c in mine if any(ok[c.id]["agents"][str(i)]["alarm"] for i in ids)]
         det_delay[label] = {"network": _quantiles(first, len(mine)),
                             "per_agent": {str(i): _quantiles([ok[c.id]["agents"][str(i)]["detection_delay"] for c in mine
                                                               if ok[c.id]["agents"][str(i)]["alarm"]], len(mine))
                                           for i in seers}}
-        all_iso = [max(ok[c.id]["agents"][str(i)]["isolation_delay"] for i in ids) for c in mine
-                   if all(ok[c.id]["agents"][str(i)]["isolation_delay"] is not None for i in ids)]
+        all_iso = [max(ok[c.id]["agents"][str(i)]["isolation_delay"] for i in reach) for c in mine
+                   if reach and all(ok[c.id]["agents"][str(i)]["isolation_delay"] is not None for i in reach)]
         iso_delay[label] = {"all_agents": _quantiles(all_iso, len(mine)),
                             "per_agent": {str(i): _quantiles([ok[c.id]["agents"][str(i)]["isolation_delay"] for c in mine
                                                               if ok[c.id]["agents"][str(i)]["isolation_delay"] is not None],
                                                              len(mine)) for i in ids}}
         iso_share[label] = {str(i): _rate(sum(ok[c.id]["agents"][str(i)]["isolated"] for c in mine), len(mine))
-                            for i in ids}
+                            for i in reach}
+        # Out of reach, naming nobody for the whole fault is the right answer; count who did.
+        iso_share[label]["out_of_reach_named_nobody"] = {
+            str(i): _rate(sum(ok[c.id]["agents"][str(i)]["named_nobody"] == 1.0 for c in mine), len(mine))
+            for i in unreachable}
         for key in ("named_right", "named_nobody", "named_other"):
-            vals = [ok[c.id]["agents"][str(i)][key] for c in mine for i in ids]
+            vals = [ok[c.id]["agents"][str(i)][key] for c in mine for i in reach]
             iso_share[label][f"mean_{key}"] = round(float(np.mean(vals)), 10) if vals else None
 
     columns = [str(i) for i in ids] + ["nobody"]
@@ -267,8 +242,9 @@ def aggregate(design: Design, cases: list[Case], results: dict[str, dict]) -> di
         for i in ids:
             d = ok[c.id]["agents"][str(i)]["decision"]
             counts[row]["nobody" if d is None else str(d)] += 1
-    overall_iso = _rate(sum(ok[c.id]["agents"][str(i)]["isolated"] for c in faulty for i in ids),
-                        len(faulty) * len(ids))
+    reachable = {n: [i for i in ids if in_reach(models, i, f.agent)] for n, f in enumerate(spec.faults)}
+    overall_iso = _rate(sum(ok[c.id]["agents"][str(i)]["isolated"] for c in faulty for i in reachable[c.fault_index]),
+                        sum(len(reachable[c.fault_index]) for c in faulty))
     return {
         "cases": {"total": len(cases), "fault_free": sum(c.fault_index is None for c in cases),
                   "with_fault": sum(c.fault_index is not None for c in cases), "ok": len(ok), "failed": len(failed)},
@@ -277,11 +253,10 @@ def aggregate(design: Design, cases: list[Case], results: dict[str, dict]) -> di
         "missed_detection": missed,
         "detection_delay": det_delay,
         "isolation_delay": iso_delay,
-        "isolated": {"overall": overall_iso, "per_fault": iso_share, "rule": (
-            f"isolation delay finite and the faulty agent named >= {ISOLATED_SHARE:.0%} of "
-            "[start + isolation delay, stop)")},
+        "isolated": {"overall": overall_iso, "per_fault": iso_share,
+                     "counts": "(case, agent) pairs of the agents in reach of the fault", "rule": ISOLATION_RULE},
         "confusion": {"rows": "true faulty agent ('no fault': fault-free cases, after t_skip)",
-                      "columns": "agent named (the decision held longest in the episode)",
+                      "columns": "agent named (the decision held longest in the fault interval)",
                       "counts": counts},
     }
 
@@ -298,7 +273,7 @@ class CampaignResult:
 
 
 def _fingerprint(design: Design, engine: str, thresholds: dict[int, float]) -> str:
-    key = {"spec": spec_to_dict(design.spec), "scenario": design.spec.scenario, "engine": engine,
+    key = {"format": CAMPAIGN_FORMAT, "spec": spec_to_dict(design.spec), "scenario": design.spec.scenario, "engine": engine,
            "thresholds": {str(i): repr(v) for i, v in thresholds.items()}}
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
@@ -327,42 +302,24 @@ def check_amplitudes(values, source: str = "run_campaign", *, finite: bool = Tru
     return values
 
 
-def _calibrate(design: Design, network_dir: Path, engine: str, seeds: int, executor: Executor) -> dict:
-    from .isolation import calibrate
-    from .workflow import calibration_seeds, fault_free_runs
-    cal, _ = calibration_seeds(design.spec, seeds)
-    models = [a.model for a in design.agents]
-    if engine == "numpy":
-        # The numpy reference reads no FMUs.
-        jobs = [case_job(design, str(network_dir), engine, Case("calibration", None, None, 0, s), None) for s in cal]
-        sups_runs = executor.map(_calibration_job, jobs, name="calibration")
-        sups = {m.agent: max(r[m.agent] for r in sups_runs) for m in models}
-    else:
-        runs = fault_free_runs(design, network_dir, cal, engine=engine, executor=executor)
-        sups = calibrate(runs, models, design.spec.evaluation.t_skip)
-    margin = design.spec.evaluation.threshold_margin
-    return {"thresholds": {i: margin * v for i, v in sups.items()}, "seeds": cal, "margin": margin}
-
-
 def case_job(design: Design, network, engine: str, case: Case, thresholds) -> dict:
     """What a worker needs to run ``case`` (:func:`run_case`): small, picklable, no signals.
-    ``network``: the FMU folder, or its :meth:`Executor.folder` handle."""
+    ``network``: the FMU folder, or its :meth:`Executor.folder` handle (unused by the numpy engine)."""
     spec = design.spec
     fault = None if case.fault_index is None else spec.faults[case.fault_index]
+    models = {a.model.agent: a.model for a in design.agents}
     job = {"engine": engine, "network_dir": network, "noise_seed": case.noise_seed,
-           "stop_time": case_stop_time(spec, case), "thresholds": thresholds,
+           "stop_time": case_stop_time(spec, case), "step": spec.simulation.step,
            "t_skip": spec.evaluation.t_skip, "tail": spec.evaluation.tail,
-           "models": {a.model.agent: a.model.nz for a in design.agents},
-           "fault": None if fault is None else scaled_fault(fault, case.factor, spec.agent(fault.agent).nf)}
-    if engine == "numpy":
-        # The reference simulates the spec's faults: give it only this case's, scaled.
-        job["design_case"] = replace(design, spec=replace(spec, faults=() if fault is None else (job["fault"],)))
-    else:
-        job["parameters"] = case_parameters(design, case, thresholds)
-        # Only what the metrics read: J, flags and decisions (the master then skips the other outputs).
-        job["record"] = [(component_name(a.model.agent, "observer"), f"{v}[{m + 1}]")
-                         for a in design.agents for v in ("J", "flag") for m in range(a.model.nz)] + \
-                        [(component_name(a.model.agent, "observer"), "decision") for a in design.agents]
+           "models": {i: m.nz for i, m in models.items()},
+           "fault": None if fault is None else scaled_fault(fault, case.factor, spec.agent(fault.agent).nf),
+           "reach": None if fault is None else {i: in_reach(models, i, fault.agent) for i in models},
+           "parameters": case_parameters(design, case, thresholds),
+           # Only what the metrics read: J, flags and decisions (the master then skips the other outputs).
+           "record": [(component_name(i, "observer"), element(v, c + 1))
+                      for i, m in models.items() for v in ("J", "flag") for c in range(m.nz)] +
+                     [(component_name(i, "observer"), "decision") for i in models],
+           "design": design if engine == "numpy" else None}
     return job
 
 
@@ -381,8 +338,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     """
     if scenario not in SCENARIOS:
         raise CampaignError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-    if engine not in ENGINES:
-        raise CampaignError("--engine", "engine", f"unknown engine {engine!r}; expected one of {', '.join(ENGINES)}")
+    check_engine(engine, allowed=ENGINES)
     if seeds < 1:
         raise CampaignError("--seeds", "seeds", f"need at least one seed, got {seeds}")
     if workers is not None and workers < 1:
@@ -390,10 +346,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     amplitudes = check_amplitudes(amplitudes, finite=False)
     say = log or (lambda _m: None)
     out = Path(out_dir)
-    if design is None:
-        design = design_network(spec.for_scenario(scenario))
-    elif design.spec.scenario != scenario:
-        raise CampaignError(spec.source, "scenario", f"the design is for {design.spec.scenario!r}, not {scenario!r}")
+    design = design_network(spec.for_scenario(scenario)) if design is None \
+        else require_scenario(design, scenario, spec.source)
     if not design.spec.faults:
         raise CampaignError(design.spec.source, "faults", f"scenario {scenario!r} has no faults to run")
     if thresholds is not None:
@@ -417,18 +371,17 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             if cal_file.exists():
                 cal = json.loads(cal_file.read_text())
                 if cal.get("engine") != engine or cal.get("calibration_seeds") != seeds \
-                        or cal.get("spec") != _spec_key(design):
+                        or cal.get("spec") != _spec_key(design) or "described" not in cal:
                     cal = None
             if cal is None:
                 say(f"calibrating the thresholds on {seeds} fault-free runs")
-                c = _calibrate(design, network_dir, engine, seeds, ex)
+                c = calibrate(design, seeds, engine=engine, network_dir=network_dir, executor=ex)
                 cal = {"engine": engine, "calibration_seeds": seeds, "spec": _spec_key(design),
-                       "seeds": c["seeds"], "margin": c["margin"],
-                       "thresholds": {str(i): v for i, v in c["thresholds"].items()}}
+                       "seeds": c.seeds, "described": c.describe(design.spec),
+                       "thresholds": {str(i): v for i, v in c.thresholds.items()}}
                 write_json(cal_file, cal)
             thresholds = {int(i): float(v) for i, v in cal["thresholds"].items()}
-            thresholds_source = (f"calibrated: {cal['margin']:g} x sup of J over the fault-free seeds "
-                                 f"{cal['seeds'][0]}..{cal['seeds'][-1]} after t_skip")
+            thresholds_source = cal["described"]
         fp = _fingerprint(design, engine, thresholds)
         results: dict[str, dict] = {}
         for c in cases:

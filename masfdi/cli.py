@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from . import __version__
-from .errors import CosimError, InputError, MasfdiError
+from .errors import CosimError, InputError, MasfdiError, Terminated
 from .files import check_output_file, check_output_folder
 from .network import NO_THRESHOLD
 from .plots import FORMATS
@@ -107,11 +107,7 @@ def cmd_design(args) -> int:
 def _design_for(args):
     from .design import design_network, load_design
     if getattr(args, "design", None):
-        design = load_design(args.design)
-        if args.scenario != design.spec.scenario and args.scenario_given:
-            raise InputError(args.design, "scenario", f"the design is for {design.spec.scenario!r}, "
-                             f"not {args.scenario!r}")
-        return design
+        return load_design(args.design, args.scenario if args.scenario_given else None)
     return design_network(_spec(args.spec).for_scenario(args.scenario))
 
 
@@ -260,7 +256,7 @@ def _print_summary(report: dict) -> None:
                   f"{_pct(ep['named_nobody_share'][i]):>6} {_pct(ep['named_other_share'][i]):>6} "
                   f"{(f'{det:.2f} s' if det is not None else 'never'):>14} "
                   f"{(f'{iso:.2f} s' if iso is not None else 'never'):>14}  "
-                  f"{'yes' if ep['isolated'][i] else 'NO'}")
+                  f"{_VERDICT[ep['verdict'][i]]}")
         for d in ep["differences_from_paper"]:
             print(f"  unlike the paper, r_{d['agent']}{d['neighbor']} channel {d['channel']} "
                   f"{'fired' if d['observed'] else 'stayed silent'}: {d['reason']}")
@@ -269,19 +265,31 @@ def _print_summary(report: dict) -> None:
     alarms = {i: v for i, v in outside["false_alarm_time"].items() if v > 0}
     print(f"\noutside the fault episodes (after t_skip, with a {outside['tail']:g} s tail): "
           f"false alarm time {_seconds(alarms)}, wrong naming time {_seconds(named)}")
-    pairs = sum(len(ep["isolated"]) for ep in report["episodes"])
     print(f"rule: {report['isolation_rule']}")
-    if report["all_isolated"]:
-        print(f"isolated: {pairs} of {pairs} (agent, episode) pairs")
-        return
-    print(f"NOT isolated: {len(report['not_isolated'])} of {pairs} (agent, episode) pairs:")
+    pairs = report["pairs"]
     by_start = {(ep["fault_agent"], ep["start"]): ep for ep in report["episodes"]}
+    reach = (f"; {pairs['out_of_reach']} out of reach" if pairs["out_of_reach"] else "")
+    if pairs["out_of_reach"]:
+        wrong = pairs["out_of_reach_named_someone"]
+        reach += (", all named nobody, as Algorithm 1 must there" if not wrong
+                  else f", {wrong} of them NAMED SOMEONE although they cannot tell who is faulty")
+    head = "isolated" if report["all_isolated"] else "NOT isolated"
+    count = pairs["isolated"] if report["all_isolated"] else len(report["not_isolated"])
+    print(f"{head}: {count} of {pairs['in_reach']} (agent, episode) pairs in reach{reach}")
     for miss in report["not_isolated"]:
         ep = by_start[(miss["fault_agent"], miss["start"])]
         i = str(miss["agent"])
         print(f"  NOT isolated: agent {i} in episode {_episode_name(ep)} (named nobody "
               f"{_pct(miss['named_nobody_share'])}, another agent {_pct(miss['named_other_share'])}, "
               f"agent {miss['fault_agent']} {_pct(miss['named_faulty_share'])} of the time)")
+    for far in report["out_of_reach"]:
+        if not far["named_nobody"]:
+            ep = by_start[(far["fault_agent"], far["start"])]
+            print(f"  NAMED SOMEONE out of reach: agent {far['agent']} in episode {_episode_name(ep)} named another "
+                  f"agent {_pct(far['named_other_share'])} of the time")
+
+
+_VERDICT = {"isolated": "yes", "not isolated": "NO", "out of reach": "out of reach"}
 
 
 def cmd_run(args) -> int:
@@ -617,10 +625,6 @@ def main(argv: list[str] | None = None) -> int:
         what = "terminated" if isinstance(exc, Terminated) else "interrupted"
         print(f"masfdi: {what}{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
         return 143 if isinstance(exc, Terminated) else 130
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, handled like Ctrl-C: work stops, ``finally`` blocks clean up, results so far stay."""
 
 
 def _terminate(signum, frame):

@@ -45,11 +45,10 @@ from .build_fmus.ssp import export_ssp
 from .design import Design
 from .errors import ConformanceError, MasfdiError
 from .files import atomic_write
-from .isolation import calibrate
-from .network import component_name, read_network
+from .calibration import Calibration, calibrate
+from .network import component_name, read_network, run_parameters
 from .orchestrator.master import run_network
 from .simulate import simulate
-from .workflow import calibration_seeds, run_parameters
 
 TOOL = "masfdi"
 FMI_DIR = ("fmus", "2.0", "cs", "linux64")
@@ -181,17 +180,13 @@ def _stop_time(design: Design, stop_time: float | None) -> float:
     return round(n) * h
 
 
-def calibrated_thresholds(design: Design, seeds: int) -> dict[int, float]:
-    """J_th = margin * sup of J over ``seeds`` fault-free runs (the seeds ``masfdi run`` calibrates with).
-
-    The runs are made with the numpy reference, which equals the FMU co-simulation to 1e-10
+def calibrated_thresholds(design: Design, seeds: int) -> Calibration:
+    """The thresholds ``masfdi run`` would calibrate on ``seeds`` runs (masfdi.calibration, the spec's
+    rule), made with the numpy reference, which equals the FMU co-simulation to 1e-10
     (tests/test_orchestrator.py) and needs no FMU processes."""
     if seeds < 1:
         raise ConformanceError("--seeds", str(seeds), "need at least one calibration seed")
-    spec = design.spec
-    runs = [simulate(design, seed=s, faults=False) for s in calibration_seeds(spec, seeds)[0]]
-    sups = calibrate(runs, [a.model for a in design.agents], spec.evaluation.t_skip)
-    return {i: spec.evaluation.threshold_margin * v for i, v in sups.items()}
+    return calibrate(design, seeds, engine="numpy", workers=1)
 
 
 def _reference_outputs(role: str, names: list[str]) -> list[str]:
@@ -221,9 +216,8 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
     chosen = _parse_agents(agents, list(spec.ids))
     stop = _stop_time(design, stop_time)
     if thresholds is None:
-        thresholds = calibrated_thresholds(design, seeds)
-        source = (f"{spec.evaluation.threshold_margin:g} x the sup of J over {seeds} fault-free runs "
-                  f"(noise seeds {', '.join(map(str, calibration_seeds(spec, seeds)[0]))}, t >= t_skip)")
+        calibration = calibrated_thresholds(design, seeds)
+        thresholds, source = calibration.thresholds, calibration.describe(spec)
     else:
         thresholds = {int(k): float(v) for k, v in thresholds.items()}
         missing = [i for i in spec.ids if i not in thresholds]

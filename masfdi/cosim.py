@@ -18,12 +18,11 @@ from .build_fmus.ssp import network_from_ssp
 from .errors import InputError
 from .files import check_output_folder, write_json
 from .network import NETWORK_FILE
-from .orchestrator.libcosim_engine import run_network_libcosim
-from .orchestrator.master import run_network
+from .engines import check_engine, cosimulate as run_engine
 from .results import Results
 from .workflow import run_folder
 
-ENGINES = ("fmpy", "libcosim")
+ENGINES = ("fmpy", "libcosim")  # the engines that run FMUs (masfdi.engines)
 
 
 @dataclass
@@ -85,8 +84,7 @@ def cosimulate(source: str | Path, out_dir: str | Path, *, stop_time: float | No
                progress: Callable[[float, float], None] | None = None, out_option: str = "out_dir") -> CosimRun:
     """Co-simulate ``source`` and write ``out_dir/results.csv``, ``decisions.json`` and ``status.json``."""
     source, out_dir = Path(source), Path(out_dir)
-    if engine not in ENGINES:
-        raise InputError("--engine", engine, f"unknown engine; expected one of {', '.join(ENGINES)}")
+    check_engine(engine, allowed=ENGINES)
     kind = _kind(source)
     check_output_folder(out_dir, out_option)
     with run_folder(out_dir, ("results.csv", "decisions.json")), tempfile.TemporaryDirectory(prefix="masfdi_cosim_") as tmp:
@@ -94,13 +92,8 @@ def cosimulate(source: str | Path, out_dir: str | Path, *, stop_time: float | No
         if kind == "ssp":
             # One way to run an archive in both engines: unpacked into a network folder with its bindings.
             network_dir = network_from_ssp(source, Path(tmp) / "network", step=step, stop_time=stop_time)
-        if engine == "fmpy":
-            results = run_network(network_dir, stop_time=stop_time, step=step, parameters=parameters, record=record,
-                                  csv_path=out_dir / "results.csv", progress=progress)
-        else:
-            pairs = None if record is None else [tuple(r.split(".", 1)) for r in record]
-            results = run_network_libcosim(network_dir, stop_time=stop_time, step=step, parameters=parameters,
-                                           record=pairs, csv_path=out_dir / "results.csv", progress=progress)
+        results = run_engine(engine, network_dir=network_dir, stop_time=stop_time, step=step, parameters=parameters,
+                             record=record, csv_path=out_dir / "results.csv", progress=progress)
         if not results.complete:
             raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
         decisions = decision_intervals(results)

@@ -573,7 +573,14 @@ def _gain(path, field: str, value, shape: tuple[int, int]) -> np.ndarray:
     return L
 
 
-def load_design(path: str | Path) -> Design:
+def require_scenario(design: "Design", scenario: str, source) -> "Design":
+    """``design`` if it is for ``scenario``; else the one line that says it is not."""
+    if design.spec.scenario != scenario:
+        raise DesignFileError(source, "scenario", f"the design is for {design.spec.scenario!r}, not {scenario!r}")
+    return design
+
+
+def load_design(path: str | Path, scenario: str | None = None) -> Design:
     """A design saved by :func:`save_design`, checked before it is trusted.
 
     The spec inside it is validated like a spec file, the file must hold one gain and one L0 per
@@ -623,4 +630,5 @@ def load_design(path: str | Path) -> Design:
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise DesignFileError(path, f"agents[{k}].isolation", f"is malformed: {exc}") from None
         agents.append(AgentDesign(m, L, L0, cert, base, iso))
-    return Design(spec, tuple(agents))
+    design = Design(spec, tuple(agents))
+    return design if scenario is None else require_scenario(design, scenario, path)

@@ -81,6 +81,24 @@ class CampaignError(InputError):
     """Campaign arguments, or a campaign folder, that cannot be used."""
 
 
+class ContractError(MasfdiError):
+    """FMUs that masfdi wrote do not honour the network contract (masfdi/contract.py): a bug of masfdi's.
+
+    ``problems`` holds every finding, one line each."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = list(problems)
+        super().__init__("the FMUs written break the network contract (please report this):\n  "
+                         + "\n  ".join(self.problems))
+
+    @classmethod
+    def collected(cls, problems: list[str]):
+        return cls(problems)
+
+    def __reduce__(self):
+        return (type(self), (self.problems,))
+
+
 class DesignError(MasfdiError):
     """The design could not be computed."""
 
@@ -120,5 +138,10 @@ class LibcosimError(CosimError):
         return (type(self), (str(self),))
 
 
-__all__ = ["MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
-           "NetworkError", "SSPError", "CampaignError", "ConformanceError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C: work stops, ``finally`` blocks clean up, results so far stay.
+    Not a MasfdiError: like KeyboardInterrupt, it is no failure of masfdi's."""
+
+
+__all__ = ["Terminated", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
+           "NetworkError", "SSPError", "CampaignError", "ConformanceError", "ContractError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

@@ -18,23 +18,86 @@ import os
 import re
 from pathlib import Path
 
+import numpy as np
+
+from . import contract
+from .contract import ROLES, element  # noqa: F401 - the contract's names, re-exported
 from .errors import NetworkError
 from .files import read_json
 
 NETWORK_FORMAT = "masfdi-network/1"
 NETWORK_FILE = "network.json"
-ROLES = ("stimulus", "plant", "observer")
 # An observer's J_th when none has been calibrated: J never exceeds it, so the observer never alarms.
 NO_THRESHOLD = 1.0e30
 FMU_NAME = re.compile(r"^agent(\d+)_(stimulus|plant|observer)\.fmu$")
 
 
-def component_name(agent: int, role: str) -> str:
-    return f"agent{agent}_{role}"
+component_name = contract.component
+signal_key = contract.key
 
 
 def observer_name(agent: int) -> str:
     return component_name(agent, "observer")
+
+
+def contract_problems(network: dict, variables: dict[str, dict[str, tuple[str, str]]]) -> list[str]:
+    """Where the FMUs of ``network`` (``variables``: instance -> variable -> (causality, type), read from
+    their model descriptions) break the contract: a variable the role does not declare, or with another
+    causality or type; a connection that does not join an output to an input of the same type; an input
+    of an observer that nothing feeds (it would silently keep its start value)."""
+    problems = []
+    roles = {c["name"]: c.get("role") for c in network["components"]}
+    for instance, declared in variables.items():
+        allowed = contract.VARIABLES.get(roles.get(instance), {})
+        for name, (causality, kind) in declared.items():
+            want = allowed.get(contract.base_name(name))
+            if want is None:
+                problems.append(f"{instance}: {name}: not a variable of the {roles.get(instance)} contract")
+            elif want != (causality, kind):
+                problems.append(f"{instance}: {name}: is {causality} {kind}, the contract says {want[0]} {want[1]}")
+    fed = set()
+    for c in network["connections"]:
+        (src, out), (dst, inp) = c["from"], c["to"]
+        a, b = variables.get(src, {}).get(out), variables.get(dst, {}).get(inp)
+        if a is None or a[0] != "output":
+            problems.append(f"connection {src}.{out} -> {dst}.{inp}: {src} has no output {out}")
+        if b is None or b[0] != "input":
+            problems.append(f"connection {src}.{out} -> {dst}.{inp}: {dst} has no input {inp}")
+        elif a is not None and a[1] != b[1]:
+            problems.append(f"connection {src}.{out} -> {dst}.{inp}: joins {a[1]} to {b[1]}")
+        if (dst, inp) in fed:
+            problems.append(f"connection {src}.{out} -> {dst}.{inp}: {dst}.{inp} is fed twice")
+        fed.add((dst, inp))
+    for instance, declared in variables.items():
+        if roles.get(instance) == "observer":
+            problems += [f"{instance}: {name}: an input no connection feeds"
+                         for name, (causality, _) in declared.items() if causality == "input" and (instance, name) not in fed]
+    return problems
+
+
+def run_parameters(design, *, seed: int, thresholds: dict[int, float] | None, faults: bool = True,
+                   fault_amplitudes: dict[int, np.ndarray] | None = None) -> dict[str, dict[str, float]]:
+    """FMU parameters of one run of ``design``'s network: every plant's noise seed, every observer's
+    J_th (NO_THRESHOLD where ``thresholds`` is None), and the fault pulses: as built (``faults``), all
+    off (not ``faults``), or ``fault_amplitudes`` (index into spec.faults -> amplitude vector; the
+    faults not listed are off). Every engine takes these, the numpy reference included."""
+    spec = design.spec
+    if not faults:
+        fault_amplitudes = {}
+    params: dict[str, dict[str, float]] = {}
+    for a in spec.agents:
+        params[component_name(a.id, "plant")] = {"noise_seed": int(seed)}
+        params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None else thresholds[a.id]}
+        if fault_amplitudes is None:
+            continue
+        own = [n for n, f in enumerate(spec.faults) if f.agent == a.id]
+        stim = {}
+        for e, n in enumerate(own):
+            vector = fault_amplitudes.get(n, np.zeros(a.nf))
+            stim.update({element("fault_amplitude", e + 1, k + 1): float(vector[k]) for k in range(a.nf)})
+        if stim:
+            params[component_name(a.id, "stimulus")] = stim
+    return params
 
 
 def read_network(network_dir: str | Path) -> dict:

@@ -5,6 +5,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .network import element, signal_key
+
 
 @dataclass
 class Results:
@@ -21,4 +23,4 @@ class Results:
 
     def block(self, instance: str, variable: str, size: int) -> np.ndarray:
         """Columns ``instance.variable[1..size]`` as a (len(time), size) array."""
-        return np.column_stack([self.signals[f"{instance}.{variable}[{m + 1}]"] for m in range(size)])
+        return np.column_stack([self.signals[signal_key(instance, element(variable, m + 1))] for m in range(size)])

@@ -5,6 +5,8 @@ whatever Python the importing tool provides: it may use numpy only (no scipy,
 no masfdi, no relative imports). Keeping one copy of these few functions is
 what makes the FMUs and the reference agree to rounding.
 """
+import math
+
 import numpy as np
 
 _PADE6 = (1.0, 1.0 / 2, 5.0 / 44, 1.0 / 66, 1.0 / 792, 1.0 / 15840, 1.0 / 665280)
@@ -50,6 +52,26 @@ def steps_per(duration, h, what):
     if k < 1 or abs(ratio - k) > 1e-9 * max(1.0, ratio):
         raise ValueError(f"{what} ({duration:g} s) is not a whole multiple of the step size ({h:g} s)")
     return k
+
+
+GRID_TOLERANCE = 1e-9  # relative: a time this close to a grid point k*h is on it
+
+
+def first_step(t0, h):
+    """The first step k >= 0 whose time k*h has reached t0 (k*h >= t0, a time within
+    GRID_TOLERANCE of k*h counting as k*h). The one rule for every "from t0 on" of a run
+    (t_skip, a fault's start and stop, an episode's window), so that the reference, the
+    pythonfmu FMUs and the native FMUs switch at the same step whether or not t0 is on the
+    grid; the native C (masfdi_first_step) does the same operations in the same order."""
+    ratio = t0 / h
+    k = math.ceil(ratio - GRID_TOLERANCE * max(1.0, abs(ratio)))
+    return max(0, int(k))
+
+
+def window_samples(window, h):
+    """Samples of the windowed RMS for a window of ``window`` seconds: the nearest whole number of
+    steps (round half to even, as C's nearbyint), 0 if the window is shorter than half a step."""
+    return int(round(window / h))
 
 
 class BandLimitedNoise:

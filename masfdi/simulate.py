@@ -13,19 +13,28 @@ import numpy as np
 
 from .design import Design
 from .results import Results
-from .runtime import BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, steps_per, zoh
+from .runtime import (BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, first_step, steps_per,
+                      window_samples, zoh)
 
 
 def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed: int | None = None,
-             stop_time: float | None = None, faults: bool = True) -> Results:
-    """Simulate the whole network with exact discretisation at the spec's step."""
+             stop_time: float | None = None, faults: bool = True,
+             fault_amplitudes: dict[int, np.ndarray] | None = None) -> Results:
+    """Simulate the whole network with exact discretisation at the spec's step.
+
+    The faults of the spec act as specified (``faults``), not at all (not ``faults``), or with
+    ``fault_amplitudes`` (index into spec.faults -> amplitude vector; faults not listed are off), as
+    masfdi.network.run_parameters sets them in the FMUs."""
     spec = design.spec
     h = spec.simulation.step
     stop = spec.simulation.stop_time if stop_time is None else stop_time
     seed = spec.simulation.seed if seed is None else seed
     steps = int(round(stop / h))
     per_sample = steps_per(spec.disturbance.correlation_time, h, "disturbance.correlation_time")
-    window = steps_per(spec.evaluation.window, h, "evaluation.window")
+    window = window_samples(spec.evaluation.window, h)
+    if window < 1:
+        raise ValueError(f"evaluation.window ({spec.evaluation.window:g} s) is shorter than one step ({h:g} s)")
+    armed_from = first_step(spec.evaluation.t_skip, h)
     confirm = steps_per(spec.evaluation.confirm_time, h, "evaluation.confirm_time")
     thresholds = thresholds or {}
     ids = spec.ids
@@ -46,22 +55,27 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
                                   J_th=thresholds.get(m.agent, np.inf))
 
     # Each agent's input and its own fault pulses, looked up once: per step the cost stays linear in N.
-    pulses = {a.id: (a, [(fl.start, fl.stop, fl.vector(a.nf)) for fl in spec.faults if fl.agent == a.id])
+    if not faults:
+        fault_amplitudes = {}
+    vectors = {n: (fl.vector(spec.agent(fl.agent).nf) if fault_amplitudes is None
+                   else np.asarray(fault_amplitudes.get(n, np.zeros(spec.agent(fl.agent).nf)), dtype=float))
+               for n, fl in enumerate(spec.faults)}
+    pulses = {a.id: (a, [(first_step(fl.start, h), first_step(fl.stop, h), vectors[n])
+                         for n, fl in enumerate(spec.faults) if fl.agent == a.id])
               for a in spec.agents}
 
-    def inputs(i, t):
+    def inputs(i, k):
         a, own = pulses[i]
         f = np.zeros(a.nf)
-        if faults:
-            for start, stop, vector in own:
-                if start <= t < stop:
-                    f = f + vector
+        for on, off, vector in own:
+            if on <= k < off:
+                f = f + vector
         return a.u.copy(), f
 
     y = {}
     for i, p in plants.items():
         a = p["agent"]
-        _, f0 = inputs(i, 0.0)
+        _, f0 = inputs(i, 0)
         y[i] = a.C @ p["x"] + a.Df @ f0 + a.Dd @ p["noise"].sample(0)
 
     rec: dict[str, list] = {}
@@ -73,7 +87,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
     out = {i: dict(r=np.zeros(o["model"].nz), J=np.zeros(o["model"].nz), decision=0) for i, o in observers.items()}
     for k in range(steps + 1):
         t = k * h
-        now = {i: inputs(i, t) for i in ids}  # (u, f) at t_k, read by the record and the step alike
+        now = {i: inputs(i, k) for i in ids}  # (u, f) at t_k, read by the record and the step alike
         for i in ids:
             u, f = now[i]
             record(f"agent{i}_stimulus.u", u)
@@ -103,7 +117,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
             z = np.concatenate([y[i] - y[j] for j in m.neighbors])
             r = z - m.C @ o["xhat"]
             J = o["rms"].push(r)
-            flag = (J > o["J_th"]).astype(float) if t >= spec.evaluation.t_skip else np.zeros(m.nz)
+            flag = (J > o["J_th"]).astype(float) if k >= armed_from else np.zeros(m.nz)
             patterns = {i: (m.members, block_pattern(flag, m.ny))}
             for j in m.neighbors:
                 patterns[j] = (observers[j]["model"].members, block_pattern(flags_now[j], m.ny))

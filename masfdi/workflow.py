@@ -4,22 +4,14 @@
 
     from masfdi import workflow
     report = workflow.run_scenario(workflow.load_spec(None), "actuator", "out", seeds=5)
-    report["episodes"][0]["isolated"]
+    report["episodes"][0]["verdict"]
 
-Threshold calibration and the false-alarm rate use fault-free co-simulations
-that differ only in the noise seed: seeds ``1000*seed + 1 .. 1000*seed + K``
-calibrate (the per-run maxima of max_m J_r_i[m](t), t >= t_skip, go to
-masfdi.thresholds: by default J_th,i = margin * their largest, margin =
-``evaluation.threshold_margin``, 1.2 because a handful of runs under-estimates
-a sup: over 30 fault-free runs of the paper network the largest per-run sup was
-up to 1.15 times the largest of the first five; with a false-alarm target, a
-rule that meets it) and seeds
-``1000*seed + K + 1 .. 1000*seed + 2K`` measure the false-alarm rate. Those
-runs are made with the flags disabled (J_th = inf); a flag is exactly
-``J > J_th`` once t >= t_skip, so the validation flags are recomputed from the
-recorded J with the calibrated thresholds. The fault run (noise seed =
-``simulation.seed``) then has the thresholds set as FMU parameters and every
-flag and decision comes from the observers themselves.
+The thresholds come from masfdi.calibration (K fault-free runs calibrate, K more validate; by
+default J_th,i = margin * the largest maximum, margin = ``evaluation.threshold_margin``, 1.2 because
+a handful of runs under-estimates a sup: over 30 fault-free runs of the paper network the largest
+per-run sup was up to 1.15 times the largest of the first five; with a false-alarm target, a rule
+that meets it). The fault run (noise seed = ``simulation.seed``) then has the thresholds set as FMU
+parameters and every flag and decision comes from the observers themselves.
 """
 from __future__ import annotations
 
@@ -38,104 +30,17 @@ from .build_fmus.builder import build_network
 from .build_fmus.ssp import export_ssp
 from .design import Design, design_network, load_design, save_design
 from . import thresholds as th
-from .errors import InputError, ReportError, SpecError
+from .calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
+from .engines import check_engine, cosimulate
+from .errors import ReportError, SpecError
 from .files import atomic_write, check_output_folder, read_json, write_json
-from .isolation import ISOLATION_RULE, Evaluation, evaluate, run_maxima
-from .network import NO_THRESHOLD, component_name, record_size_problem, recorded_outputs
-from .executor import Executor, local_folder, run_jobs
-from .orchestrator.libcosim_engine import run_network_libcosim
-from .orchestrator.master import run_network
+from .isolation import ISOLATION_RULE, Evaluation, evaluate
+from .network import record_size_problem, recorded_outputs, run_parameters
 from .plots import FIGURES, FORMATS, plot_all
-from .results import Results
 from .structure import range_report
 from .spec import MAX_SEEDS, SCENARIOS, Spec, load_spec
 
-ENGINES = ("fmpy", "libcosim")
-
-
-def calibration_seeds(spec: Spec, k: int) -> tuple[list[int], list[int]]:
-    base = 1000 * spec.simulation.seed
-    return [base + n for n in range(1, k + 1)], [base + n for n in range(k + 1, 2 * k + 1)]
-
-
-def run_parameters(design: Design, *, seed: int, thresholds: dict[int, float] | None,
-                   faults: bool = True) -> dict[str, dict[str, float]]:
-    """FMU parameters of one run: noise seeds, thresholds and, if ``faults`` is False, zero fault pulses."""
-    params: dict[str, dict[str, float]] = {}
-    for a in design.spec.agents:
-        params[component_name(a.id, "plant")] = {"noise_seed": seed}
-        params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None else thresholds[a.id]}
-        if not faults:
-            episodes = [f for f in design.spec.faults if f.agent == a.id]
-            params[component_name(a.id, "stimulus")] = {f"fault_amplitude[{e + 1},{k + 1}]": 0.0
-                                                for e in range(len(episodes)) for k in range(a.nf)}
-    return params
-
-
-def _cosimulate(engine: str, network_dir: Path, parameters: dict, csv_path: Path | None = None,
-                progress: Callable | None = None):
-    if engine == "fmpy":
-        return run_network(network_dir, parameters=parameters, csv_path=csv_path, progress=progress)
-    return run_network_libcosim(network_dir, parameters=parameters, csv_path=csv_path)
-
-
-def _fault_free_job(args):
-    engine, network, params = args
-    res = _cosimulate(engine, local_folder(network), params)
-    # Only the evaluations are needed; keep the transfer between processes small.
-    return res.time, {k: v for k, v in res.signals.items() if ".J[" in k}
-
-
-def fault_free_runs(design: Design, network_dir: Path, seeds: list[int], *, engine: str = "fmpy",
-                    workers: int | None = None, progress: Callable[[int, int], None] | None = None,
-                    executor: Executor | None = None) -> list:
-    """Fault-free co-simulations, one per seed, through ``executor`` (default: a local cluster of
-    ``workers`` processes, as many as cores and runs); results in seed order."""
-    # A remote scheduler's workers get the FMUs sent; local ones read the folder.
-    network = executor.folder(network_dir) if executor is not None else str(network_dir)
-    jobs = [(engine, network, run_parameters(design, seed=s, thresholds=None, faults=False)) for s in seeds]
-    workers = workers or min(len(jobs), os.cpu_count() or 1)
-    done = run_jobs(_fault_free_job, jobs, executor=executor, workers=workers, progress=progress, name="calibration")
-    return [Results(*r) for r in done]
-
-
-def false_alarms(runs, design: Design, thresholds: dict[int, float]) -> tuple[float, dict[int, int]]:
-    """Share of (run, agent) pairs with any J > J_th after t_skip, and the count of such runs per agent."""
-    t_skip = design.spec.evaluation.t_skip
-    per_agent = {}
-    for ad in design.agents:
-        m = ad.model
-        per_agent[m.agent] = sum(
-            bool((np.column_stack([r.signals[f"agent{m.agent}_observer.J[{c + 1}]"] for c in range(m.nz)])
-                  [r.time >= t_skip] > thresholds[m.agent]).any()) for r in runs)
-    return sum(per_agent.values()) / (len(runs) * len(design.agents)), per_agent
-
-
-def run_length(spec: Spec) -> float:
-    """Seconds of a run in which false alarms count: stop_time - t_skip."""
-    return spec.simulation.stop_time - spec.evaluation.t_skip
-
-
-def per_run_target(spec: Spec) -> float | None:
-    ev = spec.evaluation
-    if ev.false_alarm_rate is None:
-        return None
-    return th.per_run_rate(ev.false_alarm_rate, run_length(spec), ev.period(spec.simulation.stop_time))
-
-
-def runs_required(spec: Spec) -> int:
-    """Calibration runs the spec's threshold rule needs (1 for the margin rule)."""
-    p_run = per_run_target(spec)
-    if p_run is None:
-        return 1
-    return th.runs_required(spec.evaluation.threshold_rule, p_run, spec.evaluation.false_alarm_confidence)
-
-
-def choose_thresholds(spec: Spec, maxima: dict[int, np.ndarray]) -> dict[int, th.Choice]:
-    """Each agent's J_th from its per-run maxima, by the spec's rule (masfdi.thresholds)."""
-    ev = spec.evaluation
-    return {i: th.choose(m, ev.threshold_rule, margin=ev.threshold_margin, p_run=per_run_target(spec),
-                         confidence=ev.false_alarm_confidence) for i, m in maxima.items()}
+ENGINES = ("fmpy", "libcosim")   # the engines that write results.csv (masfdi.engines has them all)
 
 
 def _rate_entry(spec: Spec, choice: th.Choice, fa_runs: int, n_val: int) -> dict:
@@ -161,11 +66,32 @@ def _rate_entry(spec: Spec, choice: th.Choice, fa_runs: int, n_val: int) -> dict
     return out
 
 
-def report_dict(design: Design, choices: dict[int, th.Choice], maxima: dict[int, np.ndarray], fa_rate: float,
-                fa_per_agent: dict[int, int],
-                evaluation: Evaluation, seeds: tuple[list[int], list[int]], engine: str) -> dict:
+def _verdicts(evaluation: Evaluation) -> dict:
+    """The verdict fields of report.json: who could isolate and did not, who was out of reach."""
+    missed = evaluation.not_isolated()
+    unreachable = evaluation.out_of_reach()
+    return {
+        "all_isolated": not missed,
+        "not_isolated": [{"fault_agent": ep.fault.agent, "start": ep.fault.start, "agent": i,
+                          "named_nobody_share": ep.agents[i].named_nobody,
+                          "named_other_share": ep.agents[i].named_other,
+                          "named_faulty_share": ep.agents[i].named_faulty} for ep, i in missed],
+        "out_of_reach": [{"fault_agent": ep.fault.agent, "start": ep.fault.start, "agent": i,
+                          "named_nobody": ep.agents[i].named_nobody == 1.0,
+                          "named_other_share": ep.agents[i].named_other} for ep, i in unreachable],
+        "pairs": {"total": sum(len(ep.agents) for ep in evaluation.episodes),
+                  "in_reach": sum(a.reachable for ep in evaluation.episodes for a in ep.agents.values()),
+                  "isolated": sum(a.isolated for ep in evaluation.episodes for a in ep.agents.values()),
+                  "out_of_reach": len(unreachable),
+                  "out_of_reach_named_someone": sum(ep.agents[i].named_nobody < 1.0 for ep, i in unreachable)},
+    }
+
+
+def report_dict(design: Design, calibration: Calibration, evaluation: Evaluation) -> dict:
     spec = design.spec
     ev = spec.evaluation
+    choices, maxima = calibration.choices, calibration.maxima
+    fa_per_agent = calibration.false_alarm_runs
     episodes = []
     for ep in evaluation.episodes:
         def per_agent(key):
@@ -175,7 +101,9 @@ def report_dict(design: Design, choices: dict[int, th.Choice], maxima: dict[int,
             "patterns": {str(i): p for i, p in ep.patterns.items()},
             "paper_patterns": {str(i): p for i, p in ep.expected.items()},
             "differences_from_paper": ep.differences,
+            "verdict": per_agent("verdict"),
             "isolated": per_agent("isolated"),
+            "in_reach": per_agent("reachable"),
             "named_faulty_share": per_agent("named_faulty"),
             "named_nobody_share": per_agent("named_nobody"),
             "named_other_share": per_agent("named_other"),
@@ -184,8 +112,7 @@ def report_dict(design: Design, choices: dict[int, th.Choice], maxima: dict[int,
             "isolation_delay": per_agent("isolation_delay"),
             "most_named": per_agent("most_named"),
         })
-    missed = evaluation.not_isolated()
-    n_val = len(seeds[1])
+    n_val = len(calibration.validation_seeds)
     target = None
     if ev.false_alarm_rate is not None:
         target = {"rate": ev.false_alarm_rate, "period": ev.period(spec.simulation.stop_time),
@@ -194,24 +121,21 @@ def report_dict(design: Design, choices: dict[int, th.Choice], maxima: dict[int,
                   "runs_needed_order_statistic": th.runs_needed(per_run_target(spec), ev.false_alarm_confidence)}
     return {
         "scenario": spec.scenario,
-        "engine": engine,
+        "engine": calibration.engine,
         "thresholds": {str(i): choices[i].threshold for i in spec.ids},
-        "false_alarm_rate": fa_rate,
+        "false_alarm_rate": calibration.false_alarm_rate,
         "false_alarm_runs": {str(i): n for i, n in fa_per_agent.items()},
         "false_alarm_target": target,
         "threshold_calibration": {str(i): _rate_entry(spec, choices[i], fa_per_agent[i], n_val) for i in spec.ids},
-        "calibration": {"seeds": seeds[0], "validation_seeds": seeds[1], "t_skip": ev.t_skip,
+        "calibration": {"seeds": calibration.seeds, "validation_seeds": calibration.validation_seeds,
+                        "t_skip": ev.t_skip,
                         "sup_J": {str(i): float(maxima[i].max()) for i in spec.ids},
                         "run_maxima": {str(i): maxima[i].tolist() for i in spec.ids},
                         "threshold_rule": ev.threshold_rule,
                         "threshold_margin": ev.threshold_margin if ev.threshold_rule == "margin" else None,
                         "window": ev.window, "fault_run_seed": spec.simulation.seed},
         "isolation_rule": ISOLATION_RULE,
-        "all_isolated": not missed,
-        "not_isolated": [{"fault_agent": ep.fault.agent, "start": ep.fault.start, "agent": i,
-                          "named_nobody_share": ep.agents[i].named_nobody,
-                          "named_other_share": ep.agents[i].named_other,
-                          "named_faulty_share": ep.agents[i].named_faulty} for ep, i in missed],
+        **_verdicts(evaluation),
         "episodes": episodes,
         "outside_episodes": {"tail": ev.tail,
                              "false_alarm_time": {str(i): v for i, v in evaluation.false_alarm_time.items()},
@@ -223,9 +147,7 @@ def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | Non
             backend: str = "pythonfmu") -> tuple[Design, Path]:
     """Design (or read a saved design) and build the FMUs (``backend``: pythonfmu or native) into ``out_dir/fmus``."""
     if design_file is not None:
-        design = load_design(design_file)
-        if design.spec.scenario != scenario:
-            raise SpecError(design_file, "scenario", f"the design is for {design.spec.scenario!r}, not {scenario!r}")
+        design = load_design(design_file, scenario)
     else:
         design = design_network(spec.for_scenario(scenario))
     save_design(design, out_dir / "design.json")
@@ -239,23 +161,10 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
     the engine, the number of seeds, the memory the records need and the output folder."""
     if scenario not in SCENARIOS:
         raise SpecError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-    if engine not in ENGINES:
-        raise SpecError(spec.source, "engine", f"unknown engine {engine!r}; expected one of {', '.join(ENGINES)}")
+    check_engine(engine, allowed=ENGINES)
     if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
         raise SpecError(spec.source, "seeds", f"need between 1 and {MAX_SEEDS} calibration seeds, got {seeds!r}")
-    required = runs_required(spec)
-    if seeds < required:
-        ev = spec.evaluation
-        raise SpecError(spec.source, "evaluation.false_alarm_rate",
-                        f"threshold_rule {ev.threshold_rule!r} needs at least {required} calibration runs for "
-                        f"{ev.false_alarm_rate:g} per {ev.period(spec.simulation.stop_time):g} s at confidence "
-                        f"{ev.false_alarm_confidence:g}; got {seeds} (use --seeds {required})")
-    if engine == "libcosim":
-        try:
-            import libcosimpy  # noqa: F401 - only whether it is there
-        except ImportError:
-            raise InputError("--engine", "libcosim", "libcosimpy is not installed: pip install 'masfdi[libcosim]'") \
-                from None
+    check_seeds(spec, seeds)
     scenario_spec = spec.for_scenario(scenario)
     sim = scenario_spec.simulation
     problem = record_size_problem(int(round(sim.stop_time / sim.step)), recorded_outputs(scenario_spec))
@@ -314,30 +223,26 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     design, network_dir = prepare(spec, scenario, out_dir, backend=backend)
     say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}")
 
-    cal_seeds, val_seeds = calibration_seeds(design.spec, seeds)
     if progress:
         progress(f"{scenario}: calibration", 0.0)
-    runs = fault_free_runs(design, network_dir, cal_seeds + val_seeds, engine=engine,
-                           progress=(lambda n, total: progress(f"{scenario}: calibration", n / total))
-                           if progress else None)
+    calibration = calibrate(design, seeds, engine=engine, network_dir=network_dir, validate=True,
+                            progress=(lambda n, total: progress(f"{scenario}: calibration", n / total))
+                            if progress else None)
     models = [a.model for a in design.agents]
-    maxima = run_maxima(runs[:seeds], models, design.spec.evaluation.t_skip)
-    choices = choose_thresholds(design.spec, maxima)
-    thresholds = {i: c.threshold for i, c in choices.items()}
-    fa_rate, fa_per_agent = false_alarms(runs[seeds:], design, thresholds)
+    thresholds = calibration.thresholds
 
     # The folder's FMUs carry the calibrated thresholds, so they detect faults as they are.
     build_network(design, network_dir, thresholds=thresholds, backend=backend)
     params = run_parameters(design, seed=design.spec.simulation.seed, thresholds=thresholds)
     if progress:
         progress(f"{scenario}: fault run", 0.0)
-    results = _cosimulate(engine, network_dir, params, csv_path=out_dir / "results.csv",
-                          progress=(lambda t, stop: progress(f"{scenario}: fault run", t / stop)) if progress else None)
+    results = cosimulate(engine, network_dir=network_dir, parameters=params, csv_path=out_dir / "results.csv",
+                         progress=(lambda t, stop: progress(f"{scenario}: fault run", t / stop)) if progress else None)
     if not results.complete:  # interrupted: what was recorded is in results.csv; no report from half a run
         raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
     export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
-    report = report_dict(design, choices, maxima, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
+    report = report_dict(design, calibration, evaluation)
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
     report["isolation_ranges"] = range_report(design, thresholds)
     write_json(out_dir / "report.json", report)
@@ -406,5 +311,5 @@ def read_report(path: str | Path) -> dict | list:
     return json.loads(Path(path).read_text(encoding="utf-8"))
 
 
-__all__ = ["load_spec", "design_network", "prepare", "run_scenario", "read_report", "calibration_seeds",
-           "run_parameters", "fault_free_runs", "false_alarms", "choose_thresholds", "runs_required"]
+__all__ = ["load_spec", "design_network", "prepare", "run_scenario", "read_report", "check_run", "report_dict",
+           "thresholds_from_report"]

@@ -29,7 +29,7 @@ import numpy as np
 
 # The SSP exporter is the reader's reference: the same value expansion and typing both ways.
 from ..build_fmus.ssp import NS, SSD_NAME, _format_value, check_ssp, export_ssp, known_parameters, merge_parameters
-from ..errors import LibcosimError, SSPError
+from ..errors import LibcosimError, NetworkError, SSPError
 from ..network import read_network
 from ..results import Results
 
@@ -62,7 +62,7 @@ def _last_error() -> str:
 def _to_ns(value: float, what: str) -> int:
     ns = round(float(value) * _NS)
     if abs(float(value) * _NS - ns) > 1e-3:
-        raise ValueError(f"{what}={value!r} s is not a whole number of nanoseconds (libcosim's time unit)")
+        raise NetworkError("libcosim", what, f"{value!r} s is not a whole number of nanoseconds (libcosim's time unit)")
     return ns
 
 
@@ -199,15 +199,16 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
     step_ns = _to_ns(step, "step")
     start_ns = _to_ns(start, "start")
     if step_ns <= 0:
-        raise ValueError(f"step must be > 0, got {step}")
+        raise NetworkError("libcosim", "step", f"must be > 0, got {step!r}")
     n_float = (float(stop) - float(start)) / float(step)
     nsteps = round(n_float)
     if nsteps < 1 or abs(n_float - nsteps) > 1e-9 * max(1.0, n_float):
-        raise ValueError(f"stop - start = {float(stop) - float(start)} s is not a positive whole number of steps of {step} s")
+        raise NetworkError("libcosim", "stop_time", f"stop - start = {float(stop) - float(start):g} s is not a positive "
+                                                    f"whole number of steps of {step:g} s")
 
     if start_ns != 0:
-        raise ValueError("run_libcosim: start != 0 is not supported by CosimExecution.from_ssp_file "
-                            "(it always starts at 0); export with start=0")
+        raise NetworkError("libcosim", "start", "a start time other than 0 is not supported by libcosim's "
+                                                "CosimExecution.from_ssp_file (it always starts at 0)")
     _set_log_level(log_level)
     root = _ssd_root(ssp_path)
     try:

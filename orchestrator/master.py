@@ -26,10 +26,12 @@ import math
 import shutil
 import signal
 import threading
+import zipfile
 from collections import deque
 from contextlib import contextmanager
 from ctypes import POINTER, byref, c_double, c_int, c_uint
 from dataclasses import dataclass
+from xml.etree import ElementTree as ET
 from pathlib import Path
 from typing import Callable
 
@@ -306,6 +308,31 @@ class _Recorder:
                        complete, error)
 
 
+class _InstantiateFailed(Exception):
+    """fmi2Instantiate gave no instance (fmpy raises a bare Exception for it)."""
+
+
+def _load(name: str, fmu_path: Path, workdir: Path):
+    """Unpack one FMU and read its model description; an FMU that cannot be read is the input's problem,
+    named by the component it is for."""
+    try:
+        unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
+        return unzipdir, read_model_description(str(fmu_path))
+    except (OSError, zipfile.BadZipFile, ET.ParseError, KeyError) as exc:
+        raise NetworkError(fmu_path, name, f"is not a readable FMU ({exc})") from None
+    except Exception as exc:  # fmpy's model description checks raise plain Exception with its own words
+        raise NetworkError(fmu_path, name, f"is not a usable FMU: {exc}") from None
+
+
+def _instantiate(inst: "_Instance") -> None:
+    try:
+        inst.fmu.instantiate(callbacks=inst.callbacks, loggingOn=True)
+    except FMICallException:
+        raise
+    except Exception as exc:
+        raise _InstantiateFailed() from exc
+
+
 def run_network(network_dir: str | Path, *, stop_time: float | None = None, step: float | None = None,
                 parameters: dict[str, dict[str, float]] | None = None, record_every: int = 1,
                 csv_path: str | Path | None = None, record: list[str] | list[tuple[str, str]] | None = None,
@@ -377,10 +404,12 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         for comp in network["components"]:
             fmu_path = network_dir / comp["fmu"]
             if fmu_path not in descriptions:
-                unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
-                descriptions[fmu_path] = (unzipdir, read_model_description(str(fmu_path)))
-            current = _Instance(comp["name"], *descriptions[fmu_path], log, libraries)
-            current.fmu.instantiate(callbacks=current.callbacks, loggingOn=True)
+                descriptions[fmu_path] = _load(comp["name"], fmu_path, workdir)
+            try:
+                current = _Instance(comp["name"], *descriptions[fmu_path], log, libraries)
+            except Exception as exc:  # fmpy: no binary for this platform, or one that does not load
+                raise NetworkError(fmu_path, comp["name"], f"cannot be loaded: {exc}") from None
+            _instantiate(current)
             # Only what explains a failure: pythonfmu forwards nothing unless logging is on.
             current.fmu.setDebugLogging(True, ["logStatusWarning", "logStatusError", "logStatusFatal"])
             instances.append(current)
@@ -489,12 +518,9 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
         raise CosimError(current.name if current else "?", t, exc.function, status,
                          list(current.messages) if current else [], partial) from None
-    except Exception as exc:
-        if recorder is not None:
-            recorder.close()
-        if isinstance(exc, NetworkError) or current is None:
-            raise
-        raise CosimError(current.name, t, "instantiate/initialise", f"failure ({exc})", list(current.messages)) from None
+    except _InstantiateFailed as exc:
+        raise CosimError(current.name, t, "fmi2Instantiate", "failure (no instance)", list(current.messages)) \
+            from exc.__cause__
     finally:
         if recorder is not None:
             recorder.close()

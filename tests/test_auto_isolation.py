@@ -13,7 +13,7 @@ from masfdi.design import design_network, design_summary, load_design, save_desi
 from masfdi.spec import default_spec
 from scipy.signal import cont2discrete, dlsim
 
-from masfdi.isolation import calibrate
+from masfdi.isolation import run_maxima
 from masfdi.simulate import simulate
 from masfdi.structure import CandidateScore, choose_auto, margin_utility, noise_level, noise_sup, pulse_leak
 
@@ -95,7 +95,7 @@ def test_noise_sup_predicts_the_calibration():
     spec = d.spec
     ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
     runs = [simulate(d, seed=s, faults=False) for s in (101, 102, 103, 104)]
-    calibrated = calibrate(runs, [a.model for a in d.agents], ev.t_skip)
+    calibrated = {i: v.max() for i, v in run_maxima(runs, [a.model for a in d.agents], ev.t_skip, sim.step).items()}
     for a in d.agents:
         kw = dict(step=sim.step, window=ev.window, t_skip=ev.t_skip, run_length=sim.stop_time - ev.t_skip,
                   power=dist.power, correlation_time=dist.correlation_time)

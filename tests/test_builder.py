@@ -43,14 +43,15 @@ def test_zip_members_have_fixed_metadata(built_network):
         assert {i.date_time for i in infos} == {(1980, 1, 1, 0, 0, 0)}
         assert "modelDescription.xml" in names
         assert "binaries/linux64/agent1_observer.so" in names
-        for member in ("masfdi_runtime.py", "masfdi_slave.py", "masfdi_observer.py", "observer.json",
+        for member in ("masfdi_runtime.py", "masfdi_contract.py", "masfdi_slave.py", "masfdi_observer.py", "observer.json",
                        "slavemodule.txt"):
             assert f"resources/{member}" in names
         xml = zf.read("modelDescription.xml").decode()
         assert "generationDateAndTime" not in xml
         # the support modules are masfdi/runtime.py and fmus/masfdi_slave.py verbatim
         root = Path(__file__).resolve().parents[1]
-        for name, source in (("masfdi_runtime.py", "masfdi/runtime.py"), ("masfdi_slave.py", "fmus/masfdi_slave.py")):
+        for name, source in (("masfdi_runtime.py", "masfdi/runtime.py"), ("masfdi_contract.py", "masfdi/contract.py"),
+                             ("masfdi_slave.py", "fmus/masfdi_slave.py")):
             assert zf.read(f"resources/{name}") == (root / source).read_bytes()
 
 
@@ -220,3 +221,34 @@ def test_a_killed_builds_staging_folder_is_removed_by_the_next_build(paper_desig
     build_network(paper_design("actuator"), tmp_path / "net")
     assert not stale.exists() and running.exists() and other.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([running.name, other.name, "net"])
+
+
+def test_the_builder_checks_the_fmus_it_wrote_against_the_contract(built_network):
+    """contract_problems is what build_network runs on every network before it lets it out: clean on a
+    real build, and it finds each kind of break."""
+    import copy
+    import json
+
+    from masfdi.build_fmus.builder import _declared
+    from masfdi.network import contract_problems
+
+    net_dir = built_network("actuator")
+    network = json.loads((net_dir / "network.json").read_text())
+    declared = {c["name"]: _declared(net_dir / c["fmu"]) for c in network["components"]}
+    assert contract_problems(network, declared) == []
+
+    wrong_input = copy.deepcopy(network)
+    wrong_input["connections"][0]["to"][1] = "u[9]"
+    assert any("agent1_plant has no input u[9]" in p for p in contract_problems(wrong_input, declared))
+    unfed = copy.deepcopy(network)
+    unfed["connections"] = [c for c in network["connections"] if c["to"] != ["agent2_observer", "flags1[1]"]]
+    assert contract_problems(unfed, declared) == ["agent2_observer: flags1[1]: an input no connection feeds"]
+    twice = copy.deepcopy(network)
+    twice["connections"].append(copy.deepcopy(network["connections"][0]))
+    assert any("is fed twice" in p for p in contract_problems(twice, declared))
+    odd = copy.deepcopy(declared)
+    odd["agent1_plant"]["gain"] = ("parameter", "Real")
+    odd["agent1_observer"]["decision"] = ("output", "Real")
+    assert contract_problems(network, odd) == [
+        "agent1_plant: gain: not a variable of the plant contract",
+        "agent1_observer: decision: is output Real, the contract says output Integer"]

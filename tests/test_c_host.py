@@ -16,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from native_support import need_compiler
 
 import fmpy
-from masfdi.workflow import run_parameters
+from masfdi.network import run_parameters
 from masfdi.orchestrator.master import run_network
 
 C_HOST = Path(__file__).resolve().parent / "c_host"
@@ -46,9 +47,7 @@ def host_environment() -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def host(tmp_path_factory) -> Path:
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not cc:
-        pytest.skip("no C compiler (cc or gcc on PATH, or CC): the C host cannot be compiled")
+    cc = need_compiler()
     exe = tmp_path_factory.mktemp("c_host") / "host"
     headers = Path(fmpy.__file__).resolve().parent / "c-code"
     done = subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", f"-I{headers}", str(HOST_SOURCE),

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from masfdi.campaign import (aggregate, case_metrics, clopper_pearson, isolated, make_cases, run_campaign)
+from masfdi.campaign import aggregate, case_metrics, clopper_pearson, make_cases, run_campaign
+from masfdi.isolation import isolated
 from masfdi.executor import Executor
 from masfdi.spec import load_spec
 
@@ -75,25 +76,25 @@ def test_case_metrics_and_isolated_verdict_by_hand():
     named1[(t >= 6.5) & (t < 6.7)] = 3
     # agent 2 names agent 2 only on [6.9, 7.0): a finite delay, but not isolated
     named2 = np.where((t >= 6.9) & (t < 7.0), 2, 0)
-    m = case_metrics(t, alarms, {1: named1, 2: named2}, fault, t_skip=1.0, tail=1.0)
+    m = case_metrics(t, 0.01, alarms, {1: named1, 2: named2}, fault, t_skip=1.0, tail=1.0)
     a1, a2 = m["1"], m["2"]
     assert a1["alarm"] and a1["detection_delay"] == pytest.approx(0.2)
     assert a1["isolation_delay"] == pytest.approx(0.5)
-    # [5, 7): 200 steps; 50 nobody, 20 agent 3, 130 agent 2
-    assert (a1["named_right"], a1["named_nobody"], a1["named_other"]) == (0.65, 0.25, 0.1)
-    # after the delay, [5.5, 7): 150 steps, 130 right = 86.7 % < 90 %: not isolated
-    assert a1["isolated"] is False
+    # the decisions of the steps in [5, 7) are in the rows at 5.01 .. 7.00: 49 nobody, 20 agent 3, 131 agent 2
+    assert (a1["named_right"], a1["named_nobody"], a1["named_other"]) == (0.655, 0.245, 0.1)
+    # after the delay, rows 5.5 .. 7.0: 151 steps, 131 right = 86.8 % < 90 %: not isolated
+    assert a1["isolated"] is False and a1["verdict"] == "not isolated"
     assert a1["decision"] == 2
     assert not a2["alarm"] and a2["detection_delay"] is None
     assert a2["isolation_delay"] == pytest.approx(1.9) and a2["isolated"] is True  # 100 % of [6.9, 7)
     # the rule itself (the report's): from the first naming, 90 % of the steps is enough
-    named = np.where(t >= 5.0, 2, 0)
-    named[(t >= 6.0) & (t < 6.2)] = 1                         # 20 of 200 steps wrong: exactly 90 %
-    assert isolated(named, t, 2, 5.0, 7.0)
-    named[(t >= 6.2) & (t < 6.21)] = 1                        # one step more: 89.5 %
-    assert not isolated(named, t, 2, 5.0, 7.0)
-    assert not isolated(np.where(t >= 5.0, 1, 0), t, 2, 5.0, 7.0)   # never named: never isolated
-    free = case_metrics(t, {1: t >= 0.5, 2: t >= 3.0}, {1: np.zeros_like(t), 2: np.where(t > 4, 1, 0)},
+    named = np.full(200, 2)
+    named[100:120] = 1                                        # 20 of 200 steps wrong: exactly 90 %
+    assert isolated(named, 2)
+    named[120] = 1                                            # one step more: 89.5 %
+    assert not isolated(named, 2)
+    assert not isolated(np.ones(200), 2)                      # never named: never isolated
+    free = case_metrics(t, 0.01, {1: t >= 0.5, 2: t >= 3.0}, {1: np.zeros_like(t), 2: np.where(t > 4, 1, 0)},
                         None, t_skip=1.0, tail=1.0)
     assert free["1"] == {"alarm": True, "decision": None} and free["2"] == {"alarm": True, "decision": 1}
 

@@ -71,7 +71,7 @@ def test_actuator_scenario_through_the_cli(tmp_path):
 def test_same_spec_and_seed_give_bit_identical_results(tmp_path):
     from masfdi.design import design_network
     from masfdi.build_fmus.builder import build_network
-    from masfdi.workflow import run_parameters
+    from masfdi.network import run_parameters
     from masfdi.orchestrator.master import run_network
     design = design_network(default_spec().for_scenario("actuator"))
     net = build_network(design, tmp_path / "fmus")

@@ -7,9 +7,37 @@ from masfdi import errors
 from masfdi.cli import main
 
 
+def _package_modules():
+    """Every module of the installed package, fmus/, build_fmus/ and orchestrator/ included."""
+    import importlib
+    import pkgutil
+
+    import masfdi
+    for info in pkgutil.walk_packages(masfdi.__path__, "masfdi."):
+        if info.name.startswith("masfdi.fmus.masfdi_") or info.name == "masfdi.__main__":  # run, not imported
+            continue
+        yield importlib.import_module(info.name)
+
+
+def test_every_exception_class_of_the_package_lives_in_errors():
+    """Found by walking every module: an exception class defined anywhere but errors.py is one the CLI's
+    error mapping and the one hierarchy do not know."""
+    found = {}
+    for module in _package_modules():
+        for name, obj in vars(module).items():
+            if isinstance(obj, type) and issubclass(obj, BaseException) and obj.__module__ == module.__name__:
+                found[f"{module.__name__}.{name}"] = obj
+    assert found, "no exception class found at all: the walk is broken"
+    outside = sorted(name for name in found if not name.startswith("masfdi.errors."))
+    assert outside == []
+    assert sorted(cls.__name__ for cls in found.values()) == sorted(errors.__all__)
+
+
 def test_every_error_is_a_masfdi_error_and_input_errors_are_value_errors():
     for name in errors.__all__:
-        assert issubclass(getattr(errors, name), errors.MasfdiError), name
+        if name != "Terminated":  # SIGTERM: an interruption like Ctrl-C, not a failure
+            assert issubclass(getattr(errors, name), errors.MasfdiError), name
+    assert issubclass(errors.Terminated, KeyboardInterrupt)
     for cls in (errors.SpecError, errors.DesignFileError, errors.ReportError, errors.BuildError,
                 errors.NetworkError, errors.SSPError):
         assert issubclass(cls, errors.InputError) and issubclass(cls, ValueError)

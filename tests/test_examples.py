@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from masfdi.workflow import run_parameters
+from masfdi.network import run_parameters
 from masfdi.orchestrator.master import run_network
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))

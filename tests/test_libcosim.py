@@ -4,11 +4,9 @@ orchestrator in Jacobi mode (both scenarios)."""
 from __future__ import annotations
 
 import importlib.util
-import inspect
 import json
 import math
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -145,20 +143,6 @@ def _signal_class(key: str) -> str | None:
     return None
 
 
-def _orchestrator_kwargs(run_network, stop: float, step: float, parameters: dict) -> dict:
-    """The lead's run_network: Jacobi coupling, every communication point recorded.
-    Adapts to the keyword names it has (coupling=/record_interval= or record_every=)."""
-    sig = inspect.signature(run_network).parameters
-    kw = dict(stop_time=stop, step=step, parameters=parameters)
-    if "coupling" in sig:
-        kw["coupling"] = "jacobi"
-    if "record_interval" in sig:
-        kw["record_interval"] = step
-    elif "record_every" in sig:
-        kw["record_every"] = 1
-    return kw
-
-
 @pytest.fixture(scope="module", params=["actuator", "sensor"])
 def paper_runs(request, tmp_path_factory):
     from masfdi.orchestrator import master
@@ -174,35 +158,22 @@ def paper_runs(request, tmp_path_factory):
     params = _run_parameters(design, spec, stop)
 
     out = tmp_path_factory.mktemp(f"runs_{scenario}")
-    t0 = time.perf_counter()
     lc = run_network_libcosim(net_dir, stop_time=stop, step=step, parameters=params,
                               ssp_out=out / "paper.ssp", csv_path=out / "libcosim.csv")
-    t_lc = time.perf_counter() - t0
-    kw = _orchestrator_kwargs(master.run_network, stop, step, params)
-    if "csv_path" in inspect.signature(master.run_network).parameters:
-        kw["csv_path"] = out / "fmpy.csv"
-    t0 = time.perf_counter()
-    orch = master.run_network(net_dir, **kw)
-    t_orch = time.perf_counter() - t0
-    return dict(scenario=scenario, lc=lc, orch=orch, step=step, stop=stop, t_lc=t_lc, t_orch=t_orch, out=out)
+    orch = master.run_network(net_dir, stop_time=stop, step=step, parameters=params, csv_path=out / "fmpy.csv")
+    return dict(scenario=scenario, lc=lc, orch=orch, step=step, stop=stop, out=out)
 
 
 def _run_parameters(design, spec, stop: float) -> dict:
     """Same seed and thresholds for both engines. Thresholds make the flags and decisions
-    non-trivial: J_th from a fault-free run of the numpy reference (another seed) when
-    masfdi.simulate/isolation are there, else only the seed."""
+    non-trivial: the largest J of a fault-free run of the numpy reference (another seed)."""
+    from masfdi.isolation import run_maxima
+    from masfdi.network import run_parameters
+    from masfdi.simulate import simulate
     seed = spec.simulation.seed
-    params = {f"agent{a.id}_plant": {"noise_seed": seed} for a in spec.agents}
-    try:
-        from masfdi.isolation import calibrate
-        from masfdi.simulate import simulate
-    except ImportError:
-        return params
     ref = simulate(design, faults=False, seed=1000 * seed + 1, stop_time=stop)
-    thresholds = calibrate([ref], [a.model for a in design.agents], spec.evaluation.t_skip)
-    for a in spec.agents:
-        params[f"agent{a.id}_observer"] = {"J_th": thresholds[a.id]}
-    return params
+    sups = run_maxima([ref], [a.model for a in design.agents], spec.evaluation.t_skip, spec.simulation.step)
+    return run_parameters(design, seed=seed, thresholds={i: float(v[0]) for i, v in sups.items()})
 
 
 def _aligned(paper_runs):
@@ -241,7 +212,6 @@ def test_libcosim_matches_orchestrator_jacobi(paper_runs):
                 mismatched.append(f"{key}: max |libcosim - orchestrator| = {diff:.3e}")
         worst[cls] = max(worst.get(cls, 0.0), diff)
     print(f"\n[{paper_runs['scenario']}] {paper_runs['stop']} s at h = {paper_runs['step']} s: "
-          f"libcosim {paper_runs['t_lc']:.2f} s, orchestrator {paper_runs['t_orch']:.2f} s; "
           + ", ".join(f"max|diff| {c} = {d:.3e}" for c, d in sorted(worst.items())))
     assert not mismatched, "\n".join(mismatched)
 
@@ -261,6 +231,4 @@ def test_libcosim_isolation_outcome_matches(paper_runs):
 
 def test_libcosim_csv_is_byte_identical(paper_runs):
     fmpy_csv = paper_runs["out"] / "fmpy.csv"
-    if not fmpy_csv.exists():
-        pytest.skip("orchestrator.master.run_network has no csv_path")
     assert (paper_runs["out"] / "libcosim.csv").read_bytes() == fmpy_csv.read_bytes()

@@ -24,14 +24,14 @@ import pytest
 import fmpy  # noqa: E402
 from fmpy import simulate_fmu  # noqa: E402
 from fmpy.validation import validate_fmu  # noqa: E402
+from native_support import skip_without_compiler  # noqa: E402
 from test_fmus import ERROR, Slave  # noqa: E402
 
 from masfdi.build_fmus import native  # noqa: E402
 from masfdi.build_fmus.builder import build_network  # noqa: E402
 from masfdi.errors import BuildError  # noqa: E402
 
-pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
-                                reason="no C compiler")
+pytestmark = skip_without_compiler
 C_DIR = Path(native.__file__).resolve().parent / "native_c"
 STOP = 25.0  # s: covers the paper's first fault episode, [10, 20), and its decay
 # thresholds near the calibrated ones of the README, so that flags and decisions happen
@@ -82,7 +82,7 @@ def generated(tmp_path_factory):
 
 
 def compare(py_dir, native_dir, design, thresholds, stop, seed):
-    from masfdi.workflow import run_parameters
+    from masfdi.network import run_parameters
     from masfdi.orchestrator.master import run_network
     params = run_parameters(design, seed=seed, thresholds=thresholds)
     a = run_network(py_dir, stop_time=stop, parameters=params)
@@ -372,7 +372,7 @@ def test_reset_restarts_a_native_plant_and_observer(open_native):
 # --------------------------------------------------------------------------- other hosts, the CLI
 
 def test_libcosim_runs_the_native_network_as_fmpy_does(native_network, paper_design):
-    from masfdi.workflow import run_parameters
+    from masfdi.network import run_parameters
     from masfdi.orchestrator.libcosim_engine import run_network_libcosim
     from masfdi.orchestrator.master import run_network
     design = paper_design("actuator")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from masfdi.simulate import simulate
-from masfdi.workflow import run_parameters
+from masfdi.network import run_parameters
 from masfdi.errors import CosimError, NetworkError
 from masfdi.orchestrator.master import _Libraries, run_network
 from masfdi.orchestrator.unpack import unpack_dir
@@ -152,6 +152,29 @@ def test_bad_network_inputs(built_network, tmp_path):
     (net / "network.json").write_text(json.dumps(spec))
     with pytest.raises(NetworkError, match="has no input 'nope\\[1\\]'"):
         run_network(net, stop_time=0.1)
+
+
+def test_an_unreadable_fmu_is_named_for_its_own_component(built_network, tmp_path):
+    net = tmp_path / "net"
+    shutil.copytree(built_network("actuator"), net)
+    blob = (net / "agent2_observer.fmu").read_bytes()
+    (net / "agent2_observer.fmu").write_bytes(blob[: len(blob) // 3])   # truncated
+    with pytest.raises(NetworkError) as err:
+        run_network(net, stop_time=0.1)
+    assert str(err.value).startswith(f"{net / 'agent2_observer.fmu'}: agent2_observer: is not a readable FMU")
+
+
+def test_a_failure_that_is_not_the_fmus_keeps_its_type_and_cause(built_network):
+    """A bug in the loop or a failing progress callback is not an FMU failure: it is not turned into a
+    CosimError, and nothing of it is lost."""
+    class Boom(RuntimeError):
+        pass
+
+    def progress(t, stop):
+        raise Boom(f"progress callback failed at {t:g}")
+
+    with pytest.raises(Boom, match="progress callback failed"):
+        run_network(built_network("actuator"), stop_time=1.0, progress=progress)
 
 
 def test_cosim_error_survives_the_trip_back_from_a_worker_process():

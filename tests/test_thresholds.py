@@ -158,7 +158,8 @@ def test_bad_target_is_one_line_naming_the_field(tmp_path, label, text, message)
 
 
 def test_run_needs_enough_calibration_seeds_for_the_rule(tmp_path):
-    from masfdi.workflow import run_scenario, runs_required
+    from masfdi.calibration import runs_required
+    from masfdi.workflow import run_scenario
     spec = load_spec(write(tmp_path, GOOD + '[evaluation]\nthreshold_rule = "order-statistic"\n'
                                             "false_alarm_rate = 0.05\nfalse_alarm_confidence = 0.9\n"))
     run_len = spec.simulation.stop_time - spec.evaluation.t_skip

@@ -66,6 +66,11 @@ long masfdi_steps_per(double duration, double h) {
     return (long)k;
 }
 
+long masfdi_first_step(double t0, double h) {
+    double ratio = t0 / h, k = ceil(ratio - 1e-9 * (fabs(ratio) > 1.0 ? fabs(ratio) : 1.0));
+    return k > 0 ? (long)k : 0;
+}
+
 int masfdi_step_refused(Instance *inst, double h) {
     char b[32];
     if (inst->failed) return masfdi_fail(inst, "instance is in an error state (%s); fmi2Reset it", inst->reason), 1;

@@ -34,6 +34,8 @@ void *masfdi_calloc(Instance *inst, size_t n, size_t size);
 void masfdi_free(Instance *inst, void *p);
 /* Whole number of steps of size h in duration (masfdi.runtime.steps_per), or 0 if it is not one. */
 long masfdi_steps_per(double duration, double h);
+/* The first step k >= 0 whose time k h has reached t0 (masfdi.runtime.first_step, the same operations). */
+long masfdi_first_step(double t0, double h);
 /* doStep refusals every role shares (error state, phase, step size); 0 if none. */
 int masfdi_step_refused(Instance *inst, double h);
 

@@ -154,7 +154,7 @@ fmi2Status model_do_step(Instance *inst, double t, double h) {
         J[i] = sqrt(s / (double)m->window_samples);
     }
     {
-        int armed = tk >= v[VR_t_skip[0]] - 1e-9 * STEP;
+        int armed = m->k >= masfdi_first_step(v[VR_t_skip[0]] - inst->t0, STEP);
         for (i = 0; i < NZ; i++) {
             flag[i] = armed && J[i] > J_th ? 1.0 : 0.0;
             any |= flag[i] > 0.5;

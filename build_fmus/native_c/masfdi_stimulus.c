@@ -1,5 +1,6 @@
 /* Stimulus of one agent (as fmus/masfdi_stimulus.py): u = u_amplitude from t = 0, f = the sum
- * of the amplitudes of the fault episodes active at t (start <= t < stop, edges within 1e-9).
+ * of the amplitudes of the fault episodes active at t (from the first step at or after start to
+ * the first at or after stop, excluded; masfdi_first_step).
  * Outputs after doStep(t, h) are the values at t + h; time is base + k h from a step counter
  * while the step size stays the same (any step size is accepted). */
 #include <math.h>
@@ -14,14 +15,18 @@ struct Model {
 };
 
 
-static void evaluate(Instance *inst, double t) {
-    double *v = inst->v, f[NF > 0 ? NF : 1];
+/* The outputs at t = base + k h: an edge at t0 is passed from step masfdi_first_step(t0 - base, h) on
+ * (before the first step, whose size is not known yet, with h = 1 s), as the pythonfmu stimulus. */
+static void evaluate(Instance *inst) {
+    Model *m = inst->model;
+    double *v = inst->v, f[NF > 0 ? NF : 1], h = m->have_h ? m->h : 1.0;
+    long step = m->have_h ? m->k : 0;
     int k, e;
-    for (k = 0; k < NU; k++) v[VR_u[k]] = t >= -TIME_EPS ? v[VR_u_amplitude[k]] : 0.0;
+    for (k = 0; k < NU; k++) v[VR_u[k]] = step >= masfdi_first_step(-m->base, h) ? v[VR_u_amplitude[k]] : 0.0;
     for (k = 0; k < NF; k++) f[k] = 0.0;
     for (e = 0; e < NE; e++) {
-        double eps = TIME_EPS * (fabs(t) > 1.0 ? fabs(t) : 1.0);
-        if (v[VR_fault_start[e]] - eps <= t && t < v[VR_fault_stop[e]] - eps)
+        if (masfdi_first_step(v[VR_fault_start[e]] - m->base, h) <= step &&
+            step < masfdi_first_step(v[VR_fault_stop[e]] - m->base, h))
             for (k = 0; k < NF; k++) f[k] += v[VR_fault_amplitude[e * NF + k]];
     }
     for (k = 0; k < NF; k++) v[VR_f[k]] = f[k];
@@ -30,7 +35,7 @@ static void evaluate(Instance *inst, double t) {
 int model_create(Instance *inst) {
     inst->model = masfdi_calloc(inst, 1, sizeof(Model));
     if (!inst->model) return 0;
-    evaluate(inst, 0.0);
+    evaluate(inst);
     return 1;
 }
 
@@ -53,7 +58,7 @@ fmi2Status model_exit_initialization(Instance *inst) {
     m->base = inst->t0;
     m->have_h = 0;
     m->k = 0;
-    evaluate(inst, inst->t0);
+    evaluate(inst);
     return fmi2OK;
 bad:
     return masfdi_fail(inst, "a parameter or the start time is NaN or infinite");
@@ -75,6 +80,6 @@ fmi2Status model_do_step(Instance *inst, double t, double h) {
         m->k = 0;
     }
     m->k += 1;
-    evaluate(inst, m->base + m->k * m->h);
+    evaluate(inst);
     return fmi2OK;
 }

@@ -1,0 +1,66 @@
+"""The network contract every piece names things by: roles, variable names and their grammar, record keys,
+and the version of the FMUs' resource files.
+
+Plain Python without imports: the builder copies this file into every pythonfmu FMU (as
+``masfdi_contract.py``), where the slave scripts declare their variables with these functions, and
+masfdi.network, the builder, the engines and the evaluation name them with the same functions. So a
+name is written once; the builder checks the FMUs it wrote against ``VARIABLES``
+(masfdi.network.check_fmu_variables, check_connections).
+"""
+
+# The resource files (resources/<role>.json) a slave reads; a slave refuses another version.
+RESOURCE_FORMAT = "masfdi-resource/1"
+ROLES = ("stimulus", "plant", "observer")
+
+
+def component(agent, role):
+    """The instance (and FMU file stem) of one agent's role: ``agent3_observer``."""
+    return f"agent{int(agent)}_{role}"
+
+
+def element(variable, *index):
+    """The FMI structured name of a vector (or matrix) element, 1-based: ``y[2]``, ``fault_amplitude[1,3]``."""
+    return f"{variable}[{','.join(str(int(k)) for k in index)}]"
+
+
+def member(variable, agent):
+    """An observer's input vector that comes from one member of its neighbourhood: ``y2``, ``u2``, ``flags2``."""
+    return f"{variable}{int(agent)}"
+
+
+def key(instance, variable):
+    """The key of a recorded output (a Results signal, a results.csv column): ``agent1_observer.J[2]``."""
+    return f"{instance}.{variable}"
+
+
+def base_name(name):
+    """The vector a variable belongs to, with a member's id replaced by ``{j}``: ``y2[1]`` -> ``y{j}``."""
+    stem = name.split("[", 1)[0]
+    digits = len(stem) - len(stem.rstrip("0123456789"))
+    return stem[:-digits] + "{j}" if digits and stem[:-digits] in MEMBER_INPUTS else stem
+
+
+MEMBER_INPUTS = ("y", "u", "flags")
+
+# What each role declares, by vector: its causality and FMI type.
+VARIABLES = {
+    "stimulus": {
+        "u": ("output", "Real"), "f": ("output", "Real"),
+        "u_amplitude": ("parameter", "Real"), "fault_start": ("parameter", "Real"),
+        "fault_stop": ("parameter", "Real"), "fault_amplitude": ("parameter", "Real"),
+    },
+    "plant": {
+        "u": ("input", "Real"), "f": ("input", "Real"), "d": ("input", "Real"),
+        "y": ("output", "Real"), "x": ("output", "Real"),
+        "x0": ("parameter", "Real"), "internal_noise": ("parameter", "Boolean"),
+        "noise_power": ("parameter", "Real"), "noise_correlation_time": ("parameter", "Real"),
+        "noise_seed": ("parameter", "Integer"),
+    },
+    "observer": {
+        "y{j}": ("input", "Real"), "u{j}": ("input", "Real"), "flags{j}": ("input", "Real"),
+        "xhat": ("output", "Real"), "r": ("output", "Real"), "J": ("output", "Real"), "flag": ("output", "Real"),
+        "decision": ("output", "Integer"),
+        "J_th": ("parameter", "Real"), "window": ("parameter", "Real"), "t_skip": ("parameter", "Real"),
+        "confirm_time": ("parameter", "Real"), "xhat0": ("parameter", "Real"),
+    },
+}
