@@ -40,6 +40,7 @@ import pythonfmu
 from ..errors import BuildError
 from ..files import json_bytes, process_alive, zip_bytes
 from ..network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, dumps_network
+from ..network import observers_only as observers_only_network
 from ..relative import relative_model
 
 from . import export_library, native
@@ -311,12 +312,14 @@ BACKENDS = ("pythonfmu", "native")
 
 
 def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
-                  backend: str = "pythonfmu") -> Path:
+                  backend: str = "pythonfmu", observers_only: bool = False) -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
 
     ``thresholds`` maps agent id -> J_th (baked in as the observers' default and listed in network.json).
     ``backend``: ``"pythonfmu"`` (Python slaves) or ``"native"`` (generated C compiled with the system C
     compiler, see build_fmus/native.py); both give the same variables and, bit for bit, the same noise.
+    ``observers_only``: the observer FMUs only, and a network.json without stimuli and plants, whose
+    observers get each agent's y and u from the plant side (the system's inputs, build_fmus/interface.py).
     Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
     bad thresholds or an unusable output directory; nothing is left half-written.
     """
@@ -330,6 +333,9 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
         raise BuildError(out, "(folder)", "exists and is not a directory")
     components = component_data(design, thresholds)
     network = network_description(design, components, thresholds)
+    if observers_only:
+        network = observers_only_network(network)
+        components = {name: rc for name, rc in components.items() if rc[0] == "observer"}
     parent = out.resolve().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)

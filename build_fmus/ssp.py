@@ -30,9 +30,11 @@ import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
-from ..errors import SSPError
+from ..errors import NetworkError, SSPError
 from ..files import atomic_write, zip_bytes
 from ..network import NETWORK_FILE, NETWORK_FORMAT, dumps_network, read_network
+from ..network import observers_only as network_observers_only
+from .interface import system_interface
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -150,12 +152,18 @@ def _variables(md) -> dict:
 # --------------------------------------------------------------------------- export
 
 def _build_ssd(net: dict, mds: dict, params: dict, start: float, stop: float | None, step: float | None,
-               name: str, worker_threads: int | None = None) -> bytes:
+               name: str, worker_threads: int | None = None, ports=()) -> bytes:
     for p, uri in NS.items():
         ET.register_namespace(p, uri)
     root = ET.Element(_q("ssd", "SystemStructureDescription"),
                       {"name": name, "version": "1.0", "generationTool": "masfdi build_fmus.ssp"})
     system = ET.SubElement(root, _q("ssd", "System"), {"name": name})
+    if ports:
+        # The system's own connectors (build_fmus/interface.py): what an importer embedding it sees.
+        sys_conns = ET.SubElement(system, _q("ssd", "Connectors"))
+        for port in ports:
+            c = ET.SubElement(sys_conns, _q("ssd", "Connector"), {"name": port.name, "kind": port.kind})
+            ET.SubElement(c, _q("ssc", port.type))
     elements = ET.SubElement(system, _q("ssd", "Elements"))
     kinds = {}
     for comp in net["components"]:
@@ -185,6 +193,12 @@ def _build_ssd(net: dict, mds: dict, params: dict, start: float, stop: float | N
         (a, av), (b, bv) = c["from"], c["to"]
         ET.SubElement(connections, _q("ssd", "Connection"),
                       {"startElement": a, "startConnector": av, "endElement": b, "endConnector": bv})
+    # A connection without startElement (endElement) starts (ends) at a connector of the system itself.
+    for port in ports:
+        for comp, var in port.ends:
+            attrs = ({"startConnector": port.name, "endElement": comp, "endConnector": var} if port.kind == "input"
+                     else {"startElement": comp, "startConnector": var, "endConnector": port.name})
+            ET.SubElement(connections, _q("ssd", "Connection"), attrs)
     if not len(connections):
         system.remove(connections)
     exp_attrs = {"startTime": _format_real(start)}
@@ -248,7 +262,8 @@ def _check_export(net: dict, mds: dict, params: dict, where: str) -> dict:
 
 
 def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = None, start: float = 0.0,
-               stop: float | None = None, step: float | None = None, worker_threads: int | None = 1) -> Path:
+               stop: float | None = None, step: float | None = None, worker_threads: int | None = 1,
+               observers_only: bool = False) -> Path:
     """Write ``out_file`` (an SSP 1.0 archive) for the network in ``network_dir``.
 
     ``parameters`` ({instance: {variable: value}} or {"instance.variable": value}) override
@@ -258,6 +273,11 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
     that other tools ignore): pythonfmu FMUs serialise on the host's GIL, so more worker
     threads cannot step them in parallel (libcosim's default is one per core); None
     leaves it out.
+    ``observers_only``: only the observers (their FMUs and the connections between them); the system's
+    inputs are what the plant side gives them (each agent's y and u).
+    The system's own connectors are those of :func:`masfdi.build_fmus.interface.system_interface`
+    (each observer's decision, J and flags; the plant-side inputs of an observers-only network), each
+    connected to its components.
     Raises :class:`SSPError` naming the file, the element and the problem.
     """
     from fmpy import read_model_description
@@ -265,6 +285,13 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
     network_dir, out_file = Path(network_dir), Path(out_file)
     net = read_network(network_dir)
     where = str(network_dir / "network.json")
+    if observers_only:
+        full, net = net, network_observers_only(net)
+        dropped = {c["name"] for c in full["components"]} - {c["name"] for c in net["components"]}
+        asked = sorted({key.split(".", 1)[0] for key in (parameters or {})} & dropped)
+        if asked:
+            raise SSPError.collected([f"{where}: parameters: '{name}': an observers-only archive carries no plants "
+                                      "or stimuli (their signals are its inputs)" for name in asked])
     stop = net.get("stop_time") if stop is None else stop
     step = net.get("step") if step is None else step
     if step is not None and not float(step) > 0:
@@ -283,11 +310,15 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
             raise SSPError.collected([f"{where}: components: two different FMUs share the file name '{fmu.name}'"])
         blobs[arc] = (fmu.resolve(), fmu.read_bytes())
     params = _check_export(net, mds, merge_parameters(net.get("parameters"), parameters), where)
+    try:
+        ports = system_interface(net, mds, where)
+    except NetworkError as exc:
+        raise SSPError.collected(exc.problems) from None
     name = re.sub(r"[^A-Za-z0-9_]", "_", f"masfdi_{net.get('scenario', 'network')}")
     if worker_threads is not None and int(worker_threads) < 1:
         raise SSPError.collected([f"{where}: worker_threads: must be >= 1, got {worker_threads}"])
     ssd = _build_ssd(net, mds, params, float(start), None if stop is None else float(stop),
-                     None if step is None else float(step), name, worker_threads)
+                     None if step is None else float(step), name, worker_threads, ports)
     members = [(SSD_NAME, ssd)] + [(arc, blobs[arc][1]) for arc in sorted(blobs)]
     atomic_write(out_file, zip_bytes(members))
     return out_file
@@ -399,14 +430,38 @@ def check_ssp(path) -> list[str]:
                 if pb.get("source") and pb.get("source") not in names:
                     problems.append(f"{label}: ssd:ParameterBinding source '{pb.get('source')}' not found in the archive")
 
+        # The system's own connectors: a system input is a source inside, a system output a sink.
+        boundary: dict[str, tuple[str, str]] = {}
+        for con in system.iterfind(f"{ssd}Connectors/{ssd}Connector"):
+            types = [etree.QName(ch).localname for ch in con
+                     if isinstance(ch.tag, str) and ch.tag.startswith(f"{{{NS['ssc']}}}")
+                     and etree.QName(ch).localname in _TYPES]
+            label = f"{path}: {SSD_NAME}: ssd:System connector '{con.get('name')}'"
+            if not types:
+                problems.append(f"{label}: no type element (<ssc:Real/> ...)")
+            if con.get("kind") not in ("input", "output"):
+                problems.append(f"{label}: kind '{con.get('kind')}' (a system connector here is an input or an output)")
+            if con.get("name") in boundary:
+                problems.append(f"{label}: duplicate system connector")
+            boundary[con.get("name")] = (con.get("kind"), types[0] if types else None)
+        uses = {name: 0 for name in boundary}
         for k, con in enumerate(system.iterfind(f"{ssd}Connections/{ssd}Connection")):
             a, av, b, bv = (con.get(x) for x in ("startElement", "startConnector", "endElement", "endConnector"))
-            label = f"{path}: {SSD_NAME}: ssd:Connection[{k}] {a}.{av} -> {b}.{bv}"
+            label = (f"{path}: {SSD_NAME}: ssd:Connection[{k}] {a + '.' if a else '(system).'}{av} -> "
+                     f"{b + '.' if b else '(system).'}{bv}")
             ends = []
             for el, cn, want in ((a, av, "output"), (b, bv, "input")):
                 if el is None:
-                    problems.append(f"{label}: connections to the system boundary are not supported")
-                    ends.append(None)
+                    sys_kind = "input" if want == "output" else "output"
+                    if cn not in boundary:
+                        problems.append(f"{label}: the system has no connector '{cn}'")
+                        ends.append(None)
+                        continue
+                    uses[cn] += 1
+                    kind, vtype = boundary[cn]
+                    if kind != sys_kind:
+                        problems.append(f"{label}: system connector '{cn}' is kind '{kind}', expected '{sys_kind}'")
+                    ends.append(vtype)
                 elif el not in connectors:
                     problems.append(f"{label}: no component named '{el}'")
                     ends.append(None)
@@ -418,8 +473,17 @@ def check_ssp(path) -> list[str]:
                     if kind != want and not (want == "output" and kind == "parameter"):
                         problems.append(f"{label}: '{el}.{cn}' is kind '{kind}', expected '{want}'")
                     ends.append(vtype)
+            if a is None and b is None:
+                problems.append(f"{label}: connects the system to itself")
             if ends[0] and ends[1] and ends[0] != ends[1]:
                 problems.append(f"{label}: type mismatch {ends[0]} -> {ends[1]}")
+        for name, count in uses.items():
+            kind = boundary[name][0]
+            if count == 0:
+                problems.append(f"{path}: {SSD_NAME}: ssd:System connector '{name}': connected to nothing")
+            elif kind == "output" and count > 1:
+                problems.append(f"{path}: {SSD_NAME}: ssd:System connector '{name}': an output fed by {count} "
+                                "connections")
     return problems
 
 
@@ -459,9 +523,10 @@ def network_from_ssp(ssp_path, folder, *, step: float | None = None, stop_time: 
                 if typed is not None:
                     vtype = typed.tag.rsplit("}", 1)[-1]
                     parameters.setdefault(name, {})[p.get("name")] = _parse_value(vtype, typed.get("value"))
+    # Connections to the system's own connectors are the boundary, not wires between components.
     connections = [{"from": [c.get("startElement"), c.get("startConnector")],
                     "to": [c.get("endElement"), c.get("endConnector")]}
-                   for c in root.iter(_q("ssd", "Connection"))]
+                   for c in root.iter(_q("ssd", "Connection")) if c.get("startElement") and c.get("endElement")]
     exp = root.find(_q("ssd", "DefaultExperiment"))
     alg = None if exp is None else exp.find(f".//{_q('osp', 'FixedStepAlgorithm')}")
     if step is None and alg is None:

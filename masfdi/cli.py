@@ -132,15 +132,28 @@ def cmd_build(args) -> int:
     check_output_folder(args.out, "--out")
     design = _design_for(args)
     thresholds = _thresholds(args, design)
-    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend)
+    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend,
+                        observers_only=args.observers_only)
     network = json.loads((Path(out) / "network.json").read_text())
-    print(f"wrote {len(network['components'])} FMUs and network.json to {out}"
-          + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+    print(f"wrote {len(network['components'])} {'observer ' if args.observers_only else ''}FMUs and network.json "
+          f"to {out}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
     for c in network["components"]:
         print(f"  {c['fmu']}")
+    if args.observers_only:
+        _print_interface(out)
     if thresholds is None:
         _no_threshold_warning("the FMUs have")
     return 0
+
+
+def _print_interface(network_dir) -> None:
+    from .build_fmus.interface import read_interface
+    ports = read_interface(network_dir)
+    for kind, what in (("input", "inputs (from the plant side)"), ("output", "outputs")):
+        names = [p.name for p in ports if p.kind == kind]
+        if names:
+            shown = ", ".join(names[:4]) + (f", ... ({len(names)} in all)" if len(names) > 4 else "")
+            print(f"  system {what}: {shown}")
 
 
 def cmd_ssp(args) -> int:
@@ -154,9 +167,12 @@ def cmd_ssp(args) -> int:
     design = _design_for(args)
     thresholds = _thresholds(args, design)
     with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
-        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend)
+        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend,
+                                    observers_only=args.observers_only)
         path = export_ssp(Path(network_dir), Path(args.out))
-    print(f"wrote {path}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+        print(f"wrote {path}" + (" (observers only)" if args.observers_only else "")
+              + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+        _print_interface(network_dir)
     if thresholds is None:
         _no_threshold_warning("the archive has")
     return 0
@@ -511,6 +527,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="FMU implementation: pythonfmu (Python slaves, the default) or native "
                             "(generated C compiled with the system C compiler)")
 
+    def observers_arg(q):
+        q.add_argument("--observers-only", action="store_true",
+                       help="the observers only: each agent's y and u are the system's inputs, for your own plants")
+
     def scenario_arg(q, choices=SCENARIOS, default="actuator"):
         q.add_argument("--scenario", choices=choices, default=None,
                        help=f"fault preset (default: {default})")
@@ -531,6 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--thresholds-from", metavar="REPORT",
                    help="bake in the thresholds calibrated in a report.json (without: the observers never alarm)")
     backend_arg(q)
+    observers_arg(q)
     q.set_defaults(func=cmd_build)
 
     q = sub.add_parser("run", help="calibrate thresholds, co-simulate the faults, detect and isolate them")
@@ -556,6 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-thresholds", action="store_true",
                    help="export without thresholds (the observers never alarm)")
     backend_arg(q)
+    observers_arg(q)
     q.set_defaults(func=cmd_ssp)
 
     q = sub.add_parser("cosim", help="co-simulate a built network or an SSP archive as it is (no design, no calibration)")

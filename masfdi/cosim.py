@@ -14,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 
+from .build_fmus.interface import read_interface
 from .build_fmus.ssp import network_from_ssp
 from .errors import InputError
 from .files import check_output_folder, write_json
@@ -89,20 +90,33 @@ def cosimulate(source: str | Path, out_dir: str | Path, *, stop_time: float | No
         raise InputError("--engine", engine, f"unknown engine; expected one of {', '.join(ENGINES)}")
     kind = _kind(source)
     check_output_folder(out_dir, out_option)
-    with run_folder(out_dir, ("results.csv", "decisions.json")), tempfile.TemporaryDirectory(prefix="masfdi_cosim_") as tmp:
+    with tempfile.TemporaryDirectory(prefix="masfdi_cosim_") as tmp:
         network_dir = source
         if kind == "ssp":
             # One way to run an archive in both engines: unpacked into a network folder with its bindings.
             network_dir = network_from_ssp(source, Path(tmp) / "network", step=step, stop_time=stop_time)
-        if engine == "fmpy":
-            results = run_network(network_dir, stop_time=stop_time, step=step, parameters=parameters, record=record,
-                                  csv_path=out_dir / "results.csv", progress=progress)
-        else:
-            pairs = None if record is None else [tuple(r.split(".", 1)) for r in record]
-            results = run_network_libcosim(network_dir, stop_time=stop_time, step=step, parameters=parameters,
-                                           record=pairs, csv_path=out_dir / "results.csv", progress=progress)
-        if not results.complete:
-            raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
-        decisions = decision_intervals(results)
-        write_json(out_dir / "decisions.json", decisions)
+        inputs = [p.name for p in read_interface(network_dir) if p.kind == "input"]
+        if inputs:
+            # Run alone, the observers would read 0 for every plant signal and report nothing, silently.
+            raise InputError(source, "components", f"an observers-only network: its inputs {', '.join(inputs[:3])}"
+                             f"{', ...' if len(inputs) > 3 else ''} come from the plant side, which it does not "
+                             "carry; wire it into a system that has the plants (docs/embedding.md)")
+        with run_folder(out_dir, ("results.csv", "decisions.json")):
+            results, decisions = _cosimulate(network_dir, out_dir, stop_time, step, parameters, record, engine,
+                                             progress)
     return CosimRun(results, decisions, str(source), engine)
+
+
+def _cosimulate(network_dir, out_dir, stop_time, step, parameters, record, engine, progress):
+    if engine == "fmpy":
+        results = run_network(network_dir, stop_time=stop_time, step=step, parameters=parameters, record=record,
+                              csv_path=out_dir / "results.csv", progress=progress)
+    else:
+        pairs = None if record is None else [tuple(r.split(".", 1)) for r in record]
+        results = run_network_libcosim(network_dir, stop_time=stop_time, step=step, parameters=parameters,
+                                       record=pairs, csv_path=out_dir / "results.csv", progress=progress)
+    if not results.complete:
+        raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
+    decisions = decision_intervals(results)
+    write_json(out_dir / "decisions.json", decisions)
+    return results, decisions

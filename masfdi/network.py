@@ -130,3 +130,19 @@ def record_size_problem(steps: int, columns: int) -> str | None:
         return None
     return (f"{steps} steps x {columns} outputs need {need / 2**30:.3g} GiB to record, more than a quarter of "
             f"this machine's memory ({memory / 2**30:.3g} GiB)")
+
+
+def observers_only(network: dict) -> dict:
+    """``network`` with its observers only: the stimuli and plants, their connections and parameters
+    dropped. What the plants and stimuli fed the observers (each agent's y and u) becomes the
+    system's inputs (build_fmus/interface.py)."""
+    kept = [c for c in network["components"] if c.get("role", _role_of(c["name"])) == "observer"]
+    names = {c["name"] for c in kept}
+    return {**network, "components": kept,
+            "connections": [c for c in network["connections"] if c["from"][0] in names and c["to"][0] in names],
+            "parameters": {k: v for k, v in network.get("parameters", {}).items() if k in names}}
+
+
+def _role_of(name: str) -> str | None:
+    match = re.match(r"^agent\d+_(stimulus|plant|observer)$", name)
+    return match.group(1) if match else None

@@ -133,6 +133,32 @@ def _annotated_step_ns(root) -> int | None:
         return None
 
 
+def _without_boundary(ssp_path: Path, root, tmp: Path) -> Path:
+    """``ssp_path``, or where it has connections to the system's own connectors (masfdi's system
+    interface, build_fmus/interface.py), a copy in ``tmp`` without them: libcosim's parser (0.0.6)
+    wants a startElement and an endElement on every connection. The top-level system of a libcosim
+    run has nothing outside it, so those connections carry nothing there."""
+    import zipfile
+
+    from lxml import etree
+
+    ssd = f"{{{NS['ssd']}}}"
+    boundary = [] if root is None else [c for c in root.iterfind(f"{ssd}System/{ssd}Connections/{ssd}Connection")
+                                        if c.get("startElement") is None or c.get("endElement") is None]
+    if not boundary or not (ssp_path.is_file() and zipfile.is_zipfile(ssp_path)):
+        return ssp_path
+    for con in boundary:
+        con.getparent().remove(con)
+    target = tmp / ssp_path.name
+    with zipfile.ZipFile(ssp_path) as zin, zipfile.ZipFile(target, "w") as zout:
+        for info in zin.infolist():
+            data = zin.read(info)
+            if info.filename == SSD_NAME:
+                data = etree.tostring(root, xml_declaration=True, encoding="UTF-8")
+            zout.writestr(info, data)
+    return target
+
+
 def _apply_parameters(ex, slaves: dict, parameters: dict, where: str) -> None:
 
     problems = []
@@ -210,14 +236,16 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
                             "(it always starts at 0); export with start=0")
     _set_log_level(log_level)
     root = _ssd_root(ssp_path)
-    try:
-        if _annotated_step_ns(root) == step_ns:
-            # use the archive's own algorithm annotation (it may set numWorkerThreads)
-            ex = CosimExecution.from_ssp_file(str(ssp_path))
-        else:
-            ex = CosimExecution.from_ssp_file(str(ssp_path), step_ns)
-    except AssertionError:
-        raise LibcosimError(f"libcosim cannot load {where}: {_last_error()}") from None
+    with tempfile.TemporaryDirectory(prefix="masfdi-libcosim-") as tmp:
+        loadable = _without_boundary(ssp_path, root, Path(tmp))
+        try:
+            if _annotated_step_ns(root) == step_ns:
+                # use the archive's own algorithm annotation (it may set numWorkerThreads)
+                ex = CosimExecution.from_ssp_file(str(loadable))
+            else:
+                ex = CosimExecution.from_ssp_file(str(loadable), step_ns)
+        except AssertionError:
+            raise LibcosimError(f"libcosim cannot load {where}: {_last_error()}") from None
     if not getattr(ex, "_CosimExecution__ptr", True):  # under python -O the wrapper's assert is gone
         raise LibcosimError(f"libcosim cannot load {where}: {_last_error()}")
 

@@ -301,8 +301,10 @@ def test_paper_network_exports_valid_ssp(tmp_path, built_network):
         net = json.loads((net_dir / "network.json").read_text())
         ssd = read_ssd(str(ssp))
         assert [c.name for c in ssd.system.elements] == [c["name"] for c in net["components"]]
-        assert [(c.startElement, c.startConnector, c.endElement, c.endConnector) for c in ssd.system.connections] \
-            == [(*c["from"], *c["to"]) for c in net["connections"]]
+        # the network's wires first, then those to the system's own connectors (tests/test_embedding.py)
+        wires = [(c.startElement, c.startConnector, c.endElement, c.endConnector) for c in ssd.system.connections]
+        assert wires[:len(net["connections"])] == [(*c["from"], *c["to"]) for c in net["connections"]]
+        assert len(wires) > len(net["connections"]) and all(None in (a, b) for a, _, b, _ in wires[len(net["connections"]):])
         bound = {c.name: {p.name for b in c.parameterBindings for ps in b.parameterValues for p in ps.parameters}
                  for c in ssd.system.elements}
         for inst, values in net.get("parameters", {}).items():

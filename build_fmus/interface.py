@@ -1,0 +1,132 @@
+"""The network's interface to a system around it: what an SSP importer or a one-FMU container
+shows at its boundary.
+
+Outputs, per observer of agent i (``m = b*ny + k`` as in the observer FMU, block b = the b-th
+neighbour j_b, channel k, 1-based):
+
+* ``agent{i}.decision`` (Integer): the agent observer i names faulty, 0 = none;
+* ``agent{i}.neighbor{j_b}.J[k]`` (Real): the evaluation J[m] of the residual ``y{i}[k] - y{j_b}[k]``;
+* ``agent{i}.neighbor{j_b}.flag[k]`` (Real 0/1): its flag.
+
+Inputs: every observer input that no component of the network feeds, which is what the plant
+side gives an observers-only network: ``agent{j}.y[k]`` and ``agent{j}.u[k]``, each feeding the
+``y{j}[k]`` / ``u{j}[k]`` inputs of every observer that reads agent j. A full network has none.
+
+No network-level summary (e.g. "agents currently named") is offered: an SSP connection carries a
+value and computes nothing, so a summary would need one more FMU, and under Jacobi coupling it would
+lag the decisions by one step; the decisions are the summary.
+
+Everything is derived from network.json and the observers' model descriptions (their variable
+names), so a network unpacked from an SSP archive has the same interface as the one built.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from ..errors import NetworkError
+
+_OBSERVER = re.compile(r"^agent(\d+)_observer$")
+_SIGNAL = re.compile(r"^(y|u)(\d+)\[(\d+)\]$")
+_FLAGS = re.compile(r"^flags(\d+)\[(\d+)\]$")
+_CHANNEL = re.compile(r"^(J|flag)\[(\d+)\]$")
+
+
+@dataclass(frozen=True)
+class Port:
+    """One connector of the system: ``kind`` "input" feeds every (component, variable) in ``ends``;
+    "output" is fed by its single end."""
+    name: str
+    kind: str
+    type: str
+    ends: tuple[tuple[str, str], ...]
+
+
+def observer_agent(component: dict) -> int | None:
+    """The agent of an observer component of network.json, None for other roles."""
+    if "role" in component:
+        return int(component["agent"]) if component["role"] == "observer" else None
+    match = _OBSERVER.match(component["name"])  # a network unpacked from an SSP has names only
+    return int(match.group(1)) if match else None
+
+
+def system_interface(net: dict, descriptions: dict, where: str = "network.json") -> list[Port]:
+    """The system's inputs (first) and outputs of network ``net``; ``descriptions`` maps component name ->
+    fmpy ModelDescription. Raises :class:`NetworkError` for an observer input that neither a component
+    nor the plant side can feed (a neighbour's flags without that neighbour's observer)."""
+    fed = {tuple(c["to"]) for c in net["connections"]}
+    inputs: dict[str, list] = {}
+    input_types: dict[str, str] = {}
+    outputs: list[Port] = []
+    problems = []
+    for comp in net["components"]:
+        agent = observer_agent(comp)
+        if agent is None:
+            continue
+        name = comp["name"]
+        variables = [v for v in descriptions[name].modelVariables]
+        members: list[int] = []
+        ny = 0
+        for v in variables:
+            match = _SIGNAL.match(v.name) if v.causality == "input" else None
+            if match and match.group(1) == "y":
+                j = int(match.group(2))
+                if j not in members:
+                    members.append(j)
+                ny += j == agent
+            if v.causality != "input" or (name, v.name) in fed:
+                continue
+            if match:
+                signal = f"agent{match.group(2)}.{match.group(1)}[{match.group(3)}]"
+                inputs.setdefault(signal, []).append((name, v.name))
+                input_types[signal] = v.type
+            elif _FLAGS.match(v.name):
+                problems.append(f"{where}: connections: {name}.{v.name} is fed by nothing (the observer of agent "
+                                f"{_FLAGS.match(v.name).group(1)} is not in the network)")
+        if not members or members[0] != agent or ny == 0:
+            problems.append(f"{where}: components: {name} has no inputs y{agent}[k] of its own agent")
+            continue
+        first = len(outputs)
+        for v in variables:
+            if v.causality != "output":
+                continue
+            if v.name == "decision":  # first: the one output most users read
+                outputs.insert(first, Port(f"agent{agent}.decision", "output", v.type, ((name, v.name),)))
+                continue
+            match = _CHANNEL.match(v.name)
+            if not match:
+                continue
+            m = int(match.group(2)) - 1
+            block, k = divmod(m, ny)
+            if block + 1 >= len(members):
+                problems.append(f"{where}: components: {name}.{v.name} has no neighbour block "
+                                f"({len(members) - 1} neighbours of {ny} channels)")
+                continue
+            outputs.append(Port(f"agent{agent}.neighbor{members[block + 1]}.{match.group(1)}[{k + 1}]", "output",
+                                v.type, ((name, v.name),)))
+    if problems:
+        raise NetworkError.collected(problems)
+    ins = [Port(n, "input", input_types[n], tuple(ends)) for n, ends in sorted(inputs.items(), key=_input_order)]
+    return ins + outputs
+
+
+def _input_order(item) -> tuple:
+    """agent, then y before u, then channel."""
+    match = re.match(r"^agent(\d+)\.(y|u)\[(\d+)\]$", item[0])
+    return int(match.group(1)), match.group(2) == "u", int(match.group(3))
+
+
+def read_interface(network_dir, net: dict | None = None) -> list[Port]:
+    """:func:`system_interface` of the network folder ``network_dir`` (its network.json unless ``net``
+    is given), reading the observers' model descriptions."""
+    from pathlib import Path
+
+    from fmpy import read_model_description
+
+    from ..network import read_network
+
+    network_dir = Path(network_dir)
+    net = read_network(network_dir) if net is None else net
+    descriptions = {c["name"]: read_model_description(str(network_dir / c["fmu"]), validate=False)
+                    for c in net["components"] if observer_agent(c) is not None}
+    return system_interface(net, descriptions, str(network_dir / "network.json"))
