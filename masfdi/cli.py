@@ -1,4 +1,4 @@
-"""Command line: ``masfdi design | build | run | ssp | cosim | campaign | conformance``. Parsing and printing only;
+"""Command line: ``masfdi design | build | run | ssp | fmu | cosim | campaign | conformance``. Parsing and printing only;
 the work is done by the library functions each branch imports. The imports are per
 branch (as fmpy's CLI does) so that ``--help`` and argument errors answer at once
 instead of after loading cvxpy, fmpy and pythonfmu."""
@@ -176,6 +176,39 @@ def cmd_ssp(args) -> int:
     if thresholds is None:
         _no_threshold_warning("the archive has")
     return 0
+
+
+def cmd_fmu(args) -> int:
+    import tempfile
+    from .build_fmus.container import export_fmu
+    from .build_fmus.ssp import network_from_ssp
+    check_output_file(args.out, "--out")
+    source = Path(args.network)
+    with tempfile.TemporaryDirectory(prefix="masfdi_fmu_") as tmp:
+        network_dir = source
+        if source.is_file():
+            network_dir = network_from_ssp(source, Path(tmp) / "network")
+        path = export_fmu(network_dir, Path(args.out), observers_only=args.observers_only,
+                          allow_no_thresholds=args.no_thresholds)
+        print(f"wrote {path}: one FMI 2.0 co-simulation FMU of {source}"
+              + (" (observers only)" if args.observers_only else ""))
+        _print_interface(network_dir if not args.observers_only else _observers_view(network_dir, Path(tmp)))
+    if args.no_thresholds:
+        _no_threshold_warning("the FMU may have")
+    return 0
+
+
+def _observers_view(network_dir: Path, tmp: Path) -> Path:
+    """A network folder of ``network_dir``'s observers only (network.json rewritten, FMUs linked), to print its
+    interface."""
+    from .network import dumps_network, observers_only, read_network
+    view = tmp / "observers"
+    view.mkdir()
+    net = observers_only(read_network(network_dir))
+    for c in net["components"]:
+        (view / c["fmu"]).symlink_to((network_dir / c["fmu"]).resolve())
+    (view / "network.json").write_text(dumps_network(net), encoding="utf-8")
+    return view
 
 
 # ---------------------------------------------------------------------------- run
@@ -579,6 +612,15 @@ def build_parser() -> argparse.ArgumentParser:
     backend_arg(q)
     observers_arg(q)
     q.set_defaults(func=cmd_ssp)
+
+    q = sub.add_parser("fmu", help="pack a built network (or an SSP archive) into one FMI 2.0 co-simulation FMU "
+                       "whose inputs and outputs are the network's system interface")
+    q.add_argument("network", help="a network folder (masfdi build --thresholds-from REPORT) or an .ssp archive")
+    q.add_argument("--out", required=True, help="the .fmu file to write")
+    observers_arg(q)
+    q.add_argument("--no-thresholds", action="store_true",
+                   help="pack a network without thresholds anyway (its observers never alarm)")
+    q.set_defaults(func=cmd_fmu, scenario=None, scenario_default=None)
 
     q = sub.add_parser("cosim", help="co-simulate a built network or an SSP archive as it is (no design, no calibration)")
     q.add_argument("source", help="a network folder (with network.json) or an .ssp archive")

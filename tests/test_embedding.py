@@ -320,3 +320,107 @@ def test_observers_only_build_with_an_unknown_agent_in_the_thresholds(tmp_path, 
         assert code == 2
         assert err == [f"masfdi: error: {report}: thresholds.9: agent 9 is not in the network (agents [1, 2, 3, 4])"]
     assert _nothing_written(tmp_path / "obs") and _nothing_written(tmp_path / "obs.ssp")
+
+
+# --------------------------------------------------------------------------- one FMU
+
+def _simulate_one_fmu(fmu: Path, stop: float, inputs=None):
+    from fmpy import read_model_description, simulate_fmu
+
+    md = read_model_description(str(fmu))
+    outputs = [v.name for v in md.modelVariables if v.causality == "output"]
+    return simulate_fmu(str(fmu), step_size=0.01, output_interval=0.01, stop_time=stop, output=outputs,
+                        input=inputs), md
+
+
+def _assert_equal_to_the_run(result, md, network: Path, run):
+    columns = _observer_columns(network)
+    assert [v.name for v in md.modelVariables if v.causality == "output"] == list(columns)
+    assert np.array_equal(result["time"], run.time)
+    named = set()
+    for name, (comp, var) in columns.items():
+        # The container's Jacobi step is the master's: the same doubles, every step.
+        assert np.array_equal(result[name], run.signals[f"{comp}.{var}"]), name
+        if name.endswith(".decision"):
+            named |= set(np.unique(result[name]).astype(int)) - {0}
+    assert named, "no observer named anybody in the run: the comparison would prove little"
+
+
+@pytest.fixture(scope="module")
+def native_network(paper_design, tmp_path_factory):
+    from masfdi.build_fmus.builder import build_network
+
+    return build_network(paper_design("actuator"), tmp_path_factory.mktemp("native") / "net",
+                         thresholds=THRESHOLDS, backend="native")
+
+
+@pytest.mark.parametrize("backend", ["pythonfmu", "native"])
+def test_one_fmu_equals_the_cosimulation_step_for_step(backend, network, run, native_network, tmp_path):
+    from fmpy.validation import validate_fmu
+
+    from masfdi.build_fmus.container import export_fmu
+
+    net = network if backend == "pythonfmu" else native_network
+    reference = run if backend == "pythonfmu" else run_network(net, stop_time=STOP)
+    fmu = export_fmu(net, tmp_path / "network.fmu")
+    assert validate_fmu(str(fmu)) == []
+    result, md = _simulate_one_fmu(fmu, STOP)
+    assert md.fmiVersion == "2.0" and md.coSimulation is not None
+    assert not [v for v in md.modelVariables if v.causality == "input"]
+    _assert_equal_to_the_run(result, md, net, reference)
+    # the same network gives the same bytes
+    assert export_fmu(net, tmp_path / "again.fmu").read_bytes() == fmu.read_bytes()
+
+
+@pytest.mark.parametrize("backend", ["pythonfmu", "native"])
+def test_observers_only_one_fmu_driven_with_the_recorded_plant_signals(backend, network, run, native_network,
+                                                                       tmp_path):
+    from fmpy.validation import validate_fmu
+
+    from masfdi.build_fmus.container import export_fmu
+
+    net = network if backend == "pythonfmu" else native_network
+    reference = run if backend == "pythonfmu" else run_network(net, stop_time=STOP)
+    fmu = export_fmu(net, tmp_path / "observers.fmu", observers_only=True)
+    assert validate_fmu(str(fmu)) == []
+    from fmpy import read_model_description
+
+    inputs = [v.name for v in read_model_description(str(fmu)).modelVariables if v.causality == "input"]
+    assert inputs == [f"agent{i}.{s}" for i in (1, 2, 3, 4) for s in ("y[1]", "y[2]", "u[1]")]
+    signals = np.zeros(len(reference.time), dtype=[("time", float)] + [(n, float) for n in inputs])
+    signals["time"] = reference.time
+    for name in inputs:
+        agent, signal = name.split(".")
+        signals[name] = reference.signals[f"{agent}_{'plant' if signal[0] == 'y' else 'stimulus'}.{signal}"]
+    result, md = _simulate_one_fmu(fmu, STOP, signals)
+    _assert_equal_to_the_run(result, md, net, reference)
+
+
+def test_one_fmu_binds_network_parameters(network, run, tmp_path):
+    """A threshold changed in network.json reaches the observer inside the FMU (start values, exact)."""
+    from masfdi.build_fmus.container import export_fmu
+
+    changed = tmp_path / "net"
+    shutil.copytree(network, changed)
+    net = json.loads((changed / "network.json").read_text())
+    net["parameters"]["agent4_observer"]["J_th"] = 1e6  # agent 4 never alarms
+    (changed / "network.json").write_text(json.dumps(net))
+    result, _ = _simulate_one_fmu(export_fmu(changed, tmp_path / "n.fmu"), STOP)
+    assert np.any(run.signals["agent4_observer.flag[1]"] != 0)
+    assert not np.any([result[n] for n in result.dtype.names if n.startswith("agent4.") and ".flag[" in n])
+    assert np.array_equal(result["agent1.neighbor2.J[1]"], run.signals["agent1_observer.J[1]"])
+
+
+def test_fmu_export_without_thresholds_is_refused(paper_design, tmp_path, capsys):
+    from masfdi.build_fmus.builder import build_network
+
+    bare = build_network(paper_design("actuator"), tmp_path / "bare")
+    capsys.readouterr()
+    assert main(["fmu", str(bare), "--out", str(tmp_path / "n.fmu")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"masfdi: error: {bare / 'network.json'}: parameters: no threshold J_th for agent1_observer, "
+                   "agent2_observer, agent3_observer, agent4_observer, so the one FMU would never alarm; build the "
+                   "network with --thresholds-from REPORT (a report.json of masfdi run)"]
+    assert _nothing_written(tmp_path / "n.fmu")
+    assert main(["fmu", str(bare), "--out", str(tmp_path / "n.fmu"), "--no-thresholds"]) == 0
+    assert (tmp_path / "n.fmu").is_file()

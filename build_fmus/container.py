@@ -1,0 +1,171 @@
+"""One FMI 2.0 co-simulation FMU holding a whole network: ``export_fmu(network_dir, out_file)``.
+
+The FMU is an FMU container made by FMU Manipulation Toolbox (Renault, BSD-2-Clause, on PyPI as
+``fmu_manipulation_toolbox``, pinned in pyproject.toml): a prebuilt C runtime (linux64, win64,
+darwin64) that loads the network's FMUs from its ``resources/`` and steps them, behind the FMI 2.0
+interface of one FMU. It is used rather than generating a container here because it is a
+maintained importer in C that runs both backends' FMUs (pythonfmu and native) in any FMI 2.0 host;
+the native backend could only have merged its own C models.
+
+What masfdi decides and the tool does not:
+
+* the wiring is network.json's (not the tool's SSP reader, which ignores parameter bindings and the
+  step annotation), the interface is :func:`masfdi.build_fmus.interface.system_interface` (each
+  observer's decision, J and flags; an observers-only network's y and u inputs), nothing else is
+  exposed;
+* the parameters of network.json (thresholds, windows, noise seeds...) are bound as the container's
+  start values of the embedded FMUs, written with ``repr`` (exact);
+* the runtime's parallel mode, without threads: every FMU's inputs set from the values held at t_k,
+  every FMU stepped [t_k, t_k + h), then every output read. That is Jacobi coupling, the masfdi
+  master's, on the container's clock t_k = t_0 + k h; the tool's sequential mode (Gauss-Seidel)
+  would not be;
+* the archive is made deterministic: the tool's random GUID, build date and user name are replaced
+  (a GUID hashed from the content; the runtime compares it with nothing), members sorted, fixed
+  dates. The same network gives the same bytes.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import re
+import shutil
+import tempfile
+import uuid
+import zipfile
+from contextlib import contextmanager
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+from ..errors import BuildError, NetworkError
+from ..files import atomic_write, zip_bytes
+from ..network import NETWORK_FILE, NO_THRESHOLD, read_network
+from ..network import observers_only as network_observers_only
+from .interface import observer_agent, system_interface
+from .ssp import _format_value, _variables, known_parameters
+
+TOOL = "fmu_manipulation_toolbox"
+
+
+def _tool():
+    try:
+        from fmu_manipulation_toolbox.container import FMUContainer, FMUContainerError
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.split(".")[0] == TOOL:
+            raise BuildError("masfdi fmu", "(tool)", f"{TOOL} is not installed: pip install 'masfdi[fmu]'") from None
+        raise
+    return FMUContainer, FMUContainerError
+
+
+@contextmanager
+def _quiet():
+    """The tool logs a warning per unexposed output (hundreds); masfdi reports what it exposes itself."""
+    log = logging.getLogger(TOOL)
+    level, propagate = log.level, log.propagate
+    log.setLevel(logging.ERROR + 1)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
+        log.propagate = propagate
+
+
+def threshold_problem(net: dict, where: str) -> str | None:
+    """The one line saying which observers of ``net`` have no calibrated threshold in network.json, or None."""
+    missing = []
+    for comp in net["components"]:
+        th = net.get("parameters", {}).get(comp["name"], {}).get("J_th")
+        if observer_agent(comp) is not None and (th is None or float(th) >= NO_THRESHOLD):
+            missing.append(comp["name"])
+    if not missing:
+        return None
+    return (f"{where}: parameters: no threshold J_th for {', '.join(missing)}, so the one FMU would never alarm; "
+            "build the network with --thresholds-from REPORT (a report.json of masfdi run)")
+
+
+def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_thresholds: bool = False) -> Path:
+    """Write ``out_file``: one FMI 2.0 co-simulation FMU of the network in ``network_dir`` (full, or its
+    observers only), with the system interface of build_fmus/interface.py as its inputs and outputs and
+    network.json's parameters bound. Refuses a network whose observers have no threshold unless
+    ``allow_no_thresholds``. Raises :class:`BuildError` / :class:`NetworkError`; nothing is written then."""
+    from fmpy import read_model_description
+
+    FMUContainer, FMUContainerError = _tool()
+    network_dir, out_file = Path(network_dir), Path(out_file)
+    net = read_network(network_dir)
+    where = str(network_dir / NETWORK_FILE)
+    if observers_only:
+        net = network_observers_only(net)
+    problem = None if allow_no_thresholds else threshold_problem(net, where)
+    if problem:
+        raise NetworkError.collected([problem])
+    descriptions = {c["name"]: read_model_description(str(network_dir / c["fmu"]), validate=False)
+                    for c in net["components"]}
+    ports = system_interface(net, descriptions, where)
+    problems: list[str] = []
+    start_values = {}
+    for inst, values in net.get("parameters", {}).items():
+        variables = _variables(descriptions[inst])
+        for name, value in known_parameters(where, inst, values, variables, problems).items():
+            start_values[(inst, name)] = _format_value(variables[name][1], value)
+    if problems:
+        raise NetworkError.collected(problems)
+    observers = any(p.kind == "input" for p in ports)
+    identifier = re.sub(r"[^A-Za-z0-9_]", "_", f"masfdi_{net.get('scenario', 'network')}"
+                        f"{'_observers' if observers else ''}")
+    with tempfile.TemporaryDirectory(prefix="masfdi_fmu_") as tmp, _quiet():
+        work = Path(tmp)
+        for comp in net["components"]:
+            shutil.copyfile(network_dir / comp["fmu"], work / f"{comp['name']}.fmu")
+        try:
+            container = FMUContainer(identifier, work)
+            container.start_time, container.stop_time = 0.0, float(net["stop_time"])
+            for comp in net["components"]:
+                container.get_fmu(f"{comp['name']}.fmu")
+            for c in net["connections"]:
+                (a, av), (b, bv) = c["from"], c["to"]
+                container.add_link(f"{a}.fmu", av, f"{b}.fmu", bv)
+            for port in ports:
+                for comp, var in port.ends:
+                    if port.kind == "input":
+                        container.add_input(port.name, f"{comp}.fmu", var)
+                    else:
+                        container.add_output(f"{comp}.fmu", var, port.name)
+            for (inst, name), text in start_values.items():
+                container.add_start_value(f"{inst}.fmu", name, text)
+            container.make_fmu(f"{identifier}.fmu", float(net["step"]), mt=False, profiling=False, sequential=False)
+        except FMUContainerError as exc:
+            raise BuildError(where, "(one FMU)", f"{TOOL} refused the network: {exc}") from None
+        blob = _deterministic(work / f"{identifier}.fmu")
+    atomic_write(out_file, blob)
+    return out_file
+
+
+def _deterministic(fmu: Path) -> bytes:
+    """The container's bytes without its build date, user name and random GUID (the GUID becomes a hash
+    of everything else), members sorted, fixed dates."""
+    with zipfile.ZipFile(fmu) as zf:
+        members = {name: zf.read(name) for name in zf.namelist() if not name.endswith("/")}
+    root = ET.fromstring(members["modelDescription.xml"])
+    root.attrib.pop("generationDateAndTime", None)
+    # The tool lists every output among the InitialUnknowns; FMI 2.0 wants only those not initial="exact"
+    # (the masfdi outputs all are), or fmpy's validation fails.
+    variables = list(root.find("ModelVariables"))
+    structure = root.find("ModelStructure")
+    unknowns = structure.find("InitialUnknowns") if structure is not None else None
+    if unknowns is not None:
+        for u in list(unknowns):
+            if variables[int(u.get("index")) - 1].get("initial") == "exact":
+                unknowns.remove(u)
+        if not len(unknowns):
+            structure.remove(unknowns)
+    root.set("author", "masfdi")
+    root.set("license", "see the embedded FMUs")
+    root.set("guid", "")
+    h = hashlib.sha256()
+    for name in sorted(members):
+        h.update(name.encode())
+        h.update(hashlib.sha256(ET.tostring(root) if name == "modelDescription.xml" else members[name]).digest())
+    root.set("guid", "{" + str(uuid.UUID(bytes=h.digest()[:16], version=5)) + "}")
+    ET.indent(root, space="  ")
+    members["modelDescription.xml"] = ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n"
+    return zip_bytes(sorted(members.items()))
