@@ -179,7 +179,22 @@ def main(argv=None) -> None:
         native_dir = build_network(design, Path(tmp) / "native", backend="native")
         rows.append(("native FMUs, fmpy master (Jacobi)",
                      best_of(args.repeat, lambda: run_network(native_dir, stop_time=args.stop, parameters=params))))
-        breakdown = master_breakdown(native_dir, params, args.stop, args.repeat)
+        # One FMU holding the network (masfdi fmu), run by fmpy's own simulate_fmu: its runtime's Jacobi step
+        # in C instead of the master's Python loop. The same parameters are bound inside it.
+        from fmpy import read_model_description, simulate_fmu
+
+        from masfdi.build_fmus.container import export_fmu
+        for label, source in (("FMUs", network_dir), ("native FMUs", native_dir)):
+            one = export_fmu(source, Path(tmp) / f"one_{source.name}.fmu", parameters=params)
+            outputs = [v.name for v in read_model_description(str(one)).modelVariables if v.causality == "output"]
+            rows.append((f"{label}, one FMU (masfdi fmu) in fmpy simulate_fmu",
+                         best_of(args.repeat, lambda: simulate_fmu(
+                             str(one), step_size=design.spec.simulation.step,
+                             output_interval=design.spec.simulation.step, stop_time=args.stop, output=outputs))))
+        try:
+            breakdown = master_breakdown(native_dir, params, args.stop, args.repeat)
+        except (TypeError, AttributeError) as exc:  # it builds master internals by hand
+            breakdown, broken = [], f"{type(exc).__name__}: {exc}"
         paired = paired_ratios(max(args.repeat, 5),
                                lambda: run_network(native_dir, stop_time=args.stop, parameters=params),
                                lambda: numpy_floor(design, args.stop, seed))
@@ -203,6 +218,9 @@ def main(argv=None) -> None:
         print(f"| {name} | {t:.2f} | {1e6 * t / steps:.0f} | {t / floor:.2f} |")
     print(f"\nnative FMUs, fmpy master / numpy floor, {len(paired)} back-to-back pairs: median "
           f"{paired[len(paired) // 2]:.2f}, range {paired[0]:.2f}-{paired[-1]:.2f}")
+    if not breakdown:
+        print(f"\n(the breakdown of the master's time failed: {broken})")
+        return
     print("\nwhere the fmpy master's time goes with native FMUs (the same ctypes calls, nothing else):\n")
     print("| part | wall time [s] | per step [us] | ratio to floor |")
     print("|---|---:|---:|---:|")

@@ -41,7 +41,7 @@ from ..files import atomic_write, zip_bytes
 from ..network import NETWORK_FILE, NO_THRESHOLD, read_network
 from ..network import observers_only as network_observers_only
 from .interface import observer_agent, system_interface
-from .ssp import _format_value, _variables, known_parameters
+from .ssp import _format_value, _variables, known_parameters, merge_parameters
 
 TOOL = "fmu_manipulation_toolbox"
 
@@ -82,10 +82,12 @@ def threshold_problem(net: dict, where: str) -> str | None:
             "build the network with --thresholds-from REPORT (a report.json of masfdi run)")
 
 
-def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_thresholds: bool = False) -> Path:
+def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_thresholds: bool = False,
+               parameters: dict | None = None) -> Path:
     """Write ``out_file``: one FMI 2.0 co-simulation FMU of the network in ``network_dir`` (full, or its
     observers only), with the system interface of build_fmus/interface.py as its inputs and outputs and
-    network.json's parameters bound. Refuses a network whose observers have no threshold unless
+    network.json's parameters bound (``parameters``, as :func:`masfdi.build_fmus.ssp.export_ssp`'s, override
+    them). Refuses a network whose observers have no threshold unless
     ``allow_no_thresholds``. Raises :class:`BuildError` / :class:`NetworkError`; nothing is written then."""
     from fmpy import read_model_description
 
@@ -95,6 +97,10 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
     where = str(network_dir / NETWORK_FILE)
     if observers_only:
         net = network_observers_only(net)
+    net = {**net, "parameters": merge_parameters(net.get("parameters"), parameters)}
+    unknown = sorted(set(net["parameters"]) - {c["name"] for c in net["components"]})
+    if unknown:
+        raise NetworkError.collected([f"{where}: parameters: no component named '{name}'" for name in unknown])
     problem = None if allow_no_thresholds else threshold_problem(net, where)
     if problem:
         raise NetworkError.collected([problem])
