@@ -312,12 +312,14 @@ BACKENDS = ("pythonfmu", "native")
 
 
 def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
-                  backend: str = "pythonfmu", observers_only: bool = False) -> Path:
+                  backend: str = "pythonfmu", observers_only: bool = False, fmi: int = 2) -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
 
     ``thresholds`` maps agent id -> J_th (baked in as the observers' default and listed in network.json).
     ``backend``: ``"pythonfmu"`` (Python slaves) or ``"native"`` (generated C compiled with the system C
     compiler, see build_fmus/native.py); both give the same variables and, bit for bit, the same noise.
+    ``fmi``: 2, or 3 for FMI 3.0 co-simulation FMUs with array variables (native backend only; the same
+    model and C code behind another interface layer, build_fmus/native_c/masfdi_fmi3.c).
     ``observers_only``: the observer FMUs only, and a network.json without stimuli and plants, whose
     observers get each agent's y and u from the plant side (the system's inputs, build_fmus/interface.py).
     Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
@@ -325,6 +327,11 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     """
     if backend not in BACKENDS:
         raise BuildError("backend", repr(backend), f"unknown backend; expected one of {', '.join(BACKENDS)}")
+    if fmi not in native.FMI_VERSIONS or isinstance(fmi, bool):
+        raise BuildError("fmi", repr(fmi), f"unknown FMI version; expected one of {', '.join(map(str, native.FMI_VERSIONS))}")
+    if fmi == 3 and backend != "native":
+        raise BuildError("fmi", "3", "FMI 3.0 FMUs come from the native backend only (pythonfmu 0.7 writes FMI 2.0); "
+                         "give --backend native")
     compiler = None
     if backend == "native":
         compiler = native.find_compiler()
@@ -355,7 +362,7 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
                 _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
         else:
             native.write_native_fmus(kit, components, tmp, staging, float(design.spec.simulation.step), compiler,
-                                     _model_description)
+                                     _model_description, fmi)
         shutil.rmtree(staging)
         (tmp / NETWORK_FILE).write_text(dumps_network(network), encoding="utf-8")
         if not out.exists():

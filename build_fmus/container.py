@@ -106,6 +106,11 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
         raise NetworkError.collected([problem])
     descriptions = {c["name"]: read_model_description(str(network_dir / c["fmu"]), validate=False)
                     for c in net["components"]}
+    newer = [f"{network_dir / c['fmu']}: (FMU): {c['name']} is an FMI {descriptions[c['name']].fmiVersion} FMU; "
+             "masfdi fmu packs FMI 2.0 FMUs only (build the network with --fmi 2)"
+             for c in net["components"] if not str(descriptions[c["name"]].fmiVersion).startswith("2")]
+    if newer:
+        raise NetworkError.collected(newer[:1])
     ports = system_interface(net, descriptions, where)
     problems: list[str] = []
     start_values = {}

@@ -24,6 +24,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+import numpy as np
+
 from ..errors import NetworkError
 
 _OBSERVER = re.compile(r"^agent(\d+)_observer$")
@@ -64,7 +66,7 @@ def system_interface(net: dict, descriptions: dict, where: str = "network.json")
         if agent is None:
             continue
         name = comp["name"]
-        variables = [v for v in descriptions[name].modelVariables]
+        variables = _scalars(descriptions[name])
         members: list[int] = []
         ny = 0
         for v in variables:
@@ -108,6 +110,31 @@ def system_interface(net: dict, descriptions: dict, where: str = "network.json")
         raise NetworkError.collected(problems)
     ins = [Port(n, "input", input_types[n], tuple(ends)) for n, ends in sorted(inputs.items(), key=_input_order)]
     return ins + outputs
+
+
+@dataclass(frozen=True)
+class _Scalar:
+    name: str
+    causality: str
+    type: str
+
+
+_FMI2_TYPE = {"Float64": "Real", "Float32": "Real", "Int32": "Integer", "Boolean": "Boolean"}
+
+
+def _scalars(md) -> list[_Scalar]:
+    """The variables of an fmpy ModelDescription as FMI 2.0 scalars: an FMI 3.0 array ``y`` of fixed size
+    n becomes ``y[1]`` ... ``y[n]`` (the names the master and network.json use), its type FMI 2.0's."""
+    out = []
+    for v in md.modelVariables:
+        dims = [int(d.start) for d in getattr(v, "dimensions", None) or [] if d.start is not None]
+        vtype = _FMI2_TYPE.get(v.type, v.type)
+        if not dims:
+            out.append(_Scalar(v.name, v.causality, vtype))
+            continue
+        for index in np.ndindex(*dims):
+            out.append(_Scalar(f"{v.name}[{','.join(str(i + 1) for i in index)}]", v.causality, vtype))
+    return out
 
 
 def _input_order(item) -> tuple:

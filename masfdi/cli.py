@@ -133,7 +133,7 @@ def cmd_build(args) -> int:
     design = _design_for(args)
     thresholds = _thresholds(args, design)
     out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend,
-                        observers_only=args.observers_only)
+                        observers_only=args.observers_only, fmi=args.fmi)
     network = json.loads((Path(out) / "network.json").read_text())
     print(f"wrote {len(network['components'])} {'observer ' if args.observers_only else ''}FMUs and network.json "
           f"to {out}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
@@ -560,6 +560,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="FMU implementation: pythonfmu (Python slaves, the default) or native "
                             "(generated C compiled with the system C compiler)")
 
+    def fmi_arg(q):
+        q.add_argument("--fmi", type=int, choices=(2, 3), default=2,
+                       help="FMI version of the FMUs: 2, or 3 (co-simulation with array variables; native backend only)")
+
     def observers_arg(q):
         q.add_argument("--observers-only", action="store_true",
                        help="the observers only: each agent's y and u are the system's inputs, for your own plants")
@@ -584,6 +588,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--thresholds-from", metavar="REPORT",
                    help="bake in the thresholds calibrated in a report.json (without: the observers never alarm)")
     backend_arg(q)
+    fmi_arg(q)
     observers_arg(q)
     q.set_defaults(func=cmd_build)
 

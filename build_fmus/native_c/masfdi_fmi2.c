@@ -1,6 +1,6 @@
 /* The FMI 2.0 Co-Simulation interface of a native masfdi FMU: instance life cycle, call
- * order, get/set by value reference with the causality rules, error reporting. The model
- * (stimulus, plant or observer) is in masfdi_<role>.c. Every refusal is fmi2Error with the
+ * order, get/set by value reference with the causality rules. The model (stimulus, plant or
+ * observer) is in masfdi_<role>.c, the helpers both FMI layers share in masfdi_instance.c. Every refusal is fmi2Error with the
  * reason on the logger; the instance then stays failed until fmi2Reset. */
 #include <math.h>
 #include <stdarg.h>
@@ -9,72 +9,10 @@
 #include <string.h>
 #include "masfdi_fmu.h"
 
-fmi2Status masfdi_fail(Instance *inst, const char *fmt, ...) {
-    char msg[512], line[1100];
-    size_t i, j = 0;
-    va_list ap;
-    va_start(ap, fmt);
-    vsnprintf(msg, sizeof msg, fmt, ap);
-    va_end(ap);
-    if (!inst->failed) {
-        inst->failed = 1;
-        snprintf(inst->reason, sizeof inst->reason, "%s", msg);
-    }
-    /* The message is the logger's format string: pre-formatted with every % doubled, so that a
-     * host which prints the format without formatting it still shows the reason. */
-    for (i = 0; inst->name[i] && j < sizeof line - 4; i++) {
-        if (inst->name[i] == '%') line[j++] = '%';
-        line[j++] = inst->name[i];
-    }
-    line[j++] = ':';
-    line[j++] = ' ';
-    for (i = 0; msg[i] && j < sizeof line - 3; i++) {
-        if (msg[i] == '%') line[j++] = '%';
-        line[j++] = msg[i];
-    }
-    line[j] = 0;
+/* The logger of an FMI 2.0 host: every error, whatever loggingOn says. */
+static void log_error(Instance *inst, const char *line) {
     if (inst->cb.logger)
         inst->cb.logger(inst->cb.componentEnvironment, inst->name, fmi2Error, "logStatusError", line);
-    return fmi2Error;
-}
-
-const char *masfdi_repr(double x, char *buf, int size) {
-    int p;
-    if (isnan(x)) return snprintf(buf, size, "nan"), buf;
-    if (isinf(x)) return snprintf(buf, size, x > 0 ? "inf" : "-inf"), buf;
-    for (p = 1; p <= 17; p++) {
-        snprintf(buf, size, "%.*g", p, x);
-        if (strtod(buf, NULL) == x) break;
-    }
-    return buf;
-}
-
-void *masfdi_calloc(Instance *inst, size_t n, size_t size) {
-    if (inst->cb.allocateMemory) return inst->cb.allocateMemory(n ? n : 1, size);
-    return calloc(n ? n : 1, size);
-}
-
-void masfdi_free(Instance *inst, void *p) {
-    if (!p) return;
-    if (inst->cb.freeMemory) inst->cb.freeMemory(p);
-    else free(p);
-}
-
-long masfdi_steps_per(double duration, double h) {
-    double ratio = duration / h, k = nearbyint(ratio); /* round half to even, as Python's round */
-    if (!(k >= 1) || fabs(ratio - k) > 1e-9 * (ratio > 1.0 ? ratio : 1.0)) return 0;
-    return (long)k;
-}
-
-int masfdi_step_refused(Instance *inst, double h) {
-    char b[32];
-    if (inst->failed) return masfdi_fail(inst, "instance is in an error state (%s); fmi2Reset it", inst->reason), 1;
-    if (inst->phase == PHASE_TERMINATED) return masfdi_fail(inst, "doStep called after fmi2Terminate"), 1;
-    if (inst->phase != PHASE_RUNNING) return masfdi_fail(inst, "doStep called before exitInitializationMode"), 1;
-    if (!(isfinite(h) && h > 0))
-        return masfdi_fail(inst, "communication step size must be positive and finite, got %s",
-                           masfdi_repr(h, b, sizeof b)), 1;
-    return 0;
 }
 
 /* ------------------------------------------------------------------ life cycle */
@@ -102,6 +40,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     (void)fmuResourceLocation; (void)visible; (void)loggingOn;
     memset(&tmp, 0, sizeof tmp);
     if (functions) tmp.cb = *functions;
+    tmp.log_error = log_error;
     tmp.name = (char *)(instanceName ? instanceName : "?");
     if (fmuType != fmi2CoSimulation) {
         masfdi_fail(&tmp, "this FMU supports Co-Simulation only");
@@ -114,6 +53,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     inst = masfdi_calloc(&tmp, 1, sizeof *inst);
     if (!inst) return NULL;
     inst->cb = tmp.cb;
+    inst->log_error = log_error;
     inst->name = masfdi_calloc(&tmp, strlen(tmp.name) + 1, 1);
     if (!inst->name) { masfdi_free(&tmp, inst); return NULL; }
     strcpy(inst->name, tmp.name);

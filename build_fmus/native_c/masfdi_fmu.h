@@ -1,4 +1,4 @@
-/* What the FMI 2.0 layer (masfdi_fmi2.c) and one role's model (masfdi_<role>.c) share.
+/* What the FMI layer (masfdi_fmi2.c or masfdi_fmi3.c, with masfdi_instance.c) and one role's model (masfdi_<role>.c) share.
  * model.h, generated per FMU by build_fmus/native.py, holds the variables (value reference ->
  * type, causality, start value, name) and the role's constants (matrices baked in). */
 #ifndef MASFDI_FMU_H
@@ -10,13 +10,17 @@ enum { PHASE_INSTANTIATED, PHASE_INITIALIZING, PHASE_RUNNING, PHASE_TERMINATED }
 
 typedef struct Model Model;
 
-typedef struct {
-    fmi2CallbackFunctions cb;
+typedef struct Instance {
+    fmi2CallbackFunctions cb;  /* FMI 2.0 only; an FMI 3.0 instance has host/log3 and no memory callbacks */
+    void (*log_error)(struct Instance *inst, const char *line);  /* the layer's logger */
+    void *host;               /* FMI 3.0: the instanceEnvironment */
+    void *log3;               /* FMI 3.0: the fmi3LogMessageCallback */
     char *name;
     int phase;
     int failed;               /* an error was reported; only fmi2Reset or fmi2FreeInstance help */
     char reason[512];         /* the first error */
     double t0;
+    double time;              /* FMI 3.0: the independent variable after the last step */
     double v[NVARS];          /* every variable by value reference; Integer and Boolean as whole doubles */
     Model *model;
 } Instance;
