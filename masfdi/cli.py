@@ -146,9 +146,10 @@ def cmd_build(args) -> int:
     return 0
 
 
-def _print_interface(network_dir) -> None:
+def _print_interface(network_dir, observers_only: bool = False) -> None:
     from .build_fmus.interface import read_interface
-    ports = read_interface(network_dir)
+    from .network import observers_only as observers_of, read_network
+    ports = read_interface(network_dir, observers_of(read_network(network_dir)) if observers_only else None)
     for kind, what in (("input", "inputs (from the plant side)"), ("output", "outputs")):
         names = [p.name for p in ports if p.kind == kind]
         if names:
@@ -192,23 +193,10 @@ def cmd_fmu(args) -> int:
                           allow_no_thresholds=args.no_thresholds)
         print(f"wrote {path}: one FMI 2.0 co-simulation FMU of {source}"
               + (" (observers only)" if args.observers_only else ""))
-        _print_interface(network_dir if not args.observers_only else _observers_view(network_dir, Path(tmp)))
+        _print_interface(network_dir, observers_only=args.observers_only)
     if args.no_thresholds:
         _no_threshold_warning("the FMU may have")
     return 0
-
-
-def _observers_view(network_dir: Path, tmp: Path) -> Path:
-    """A network folder of ``network_dir``'s observers only (network.json rewritten, FMUs linked), to print its
-    interface."""
-    from .network import dumps_network, observers_only, read_network
-    view = tmp / "observers"
-    view.mkdir()
-    net = observers_only(read_network(network_dir))
-    for c in net["components"]:
-        (view / c["fmu"]).symlink_to((network_dir / c["fmu"]).resolve())
-    (view / "network.json").write_text(dumps_network(net), encoding="utf-8")
-    return view
 
 
 # ---------------------------------------------------------------------------- run
