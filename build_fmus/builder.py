@@ -44,6 +44,7 @@ from ..files import json_bytes, process_alive, zip_bytes
 from ..contract import RESOURCE_FORMAT, member
 from ..network import (FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, contract_problems,
                        dumps_network, element)
+from ..network import observers_only as observers_only_network
 from ..relative import relative_model
 
 from . import export_library, native
@@ -312,14 +313,28 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
 
 # --------------------------------------------------------------------------- the network
 
+# FMI 3.0 types by the FMI 2.0 type the contract names them with
+_FMI3_TYPES = {"Float64": "Real", "Float32": "Real", "Int32": "Integer", "Int64": "Integer", "Boolean": "Boolean"}
+
+
 def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
-    """variable -> (causality, type) of the FMU just written, from its modelDescription.xml."""
+    """variable -> (causality, type) of the FMU just written, from its modelDescription.xml; an FMI 3.0
+    array variable is listed by its elements (``y[1]``, ``y[2]``, as the network names them)."""
     with zipfile.ZipFile(fmu) as zf:
         root = ET.fromstring(zf.read("modelDescription.xml"))
     out = {}
     for sv in root.find("ModelVariables"):
-        kind = next(child.tag for child in sv if child.tag in ("Real", "Integer", "Boolean", "String", "Enumeration"))
-        out[sv.get("name")] = (sv.get("causality", "local"), kind)
+        if sv.tag == "ScalarVariable":  # FMI 2.0
+            kind = next(child.tag for child in sv if child.tag in ("Real", "Integer", "Boolean", "String", "Enumeration"))
+            out[sv.get("name")] = (sv.get("causality", "local"), kind)
+            continue
+        kind, causality = _FMI3_TYPES.get(sv.tag, sv.tag), sv.get("causality", "local")
+        dims = [int(d.get("start")) for d in sv.findall("Dimension") if d.get("start") is not None]
+        if not dims:
+            out[sv.get("name")] = (causality, kind)
+            continue
+        for index in np.ndindex(*dims):
+            out[element(sv.get("name"), *(k + 1 for k in index))] = (causality, kind)
     return out
 
 
@@ -327,17 +342,26 @@ BACKENDS = ("pythonfmu", "native")
 
 
 def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
-                  backend: str = "pythonfmu") -> Path:
+                  backend: str = "pythonfmu", observers_only: bool = False, fmi: int = 2) -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
 
     ``thresholds`` maps agent id -> J_th (baked in as the observers' default and listed in network.json).
     ``backend``: ``"pythonfmu"`` (Python slaves) or ``"native"`` (generated C compiled with the system C
     compiler, see build_fmus/native.py); both give the same variables and, bit for bit, the same noise.
+    ``fmi``: 2, or 3 for FMI 3.0 co-simulation FMUs with array variables (native backend only; the same
+    model and C code behind another interface layer, build_fmus/native_c/masfdi_fmi3.c).
+    ``observers_only``: the observer FMUs only, and a network.json without stimuli and plants, whose
+    observers get each agent's y and u from the plant side (the system's inputs, build_fmus/interface.py).
     Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
     bad thresholds or an unusable output directory; nothing is left half-written.
     """
     if backend not in BACKENDS:
         raise BuildError("backend", repr(backend), f"unknown backend; expected one of {', '.join(BACKENDS)}")
+    if fmi not in native.FMI_VERSIONS or isinstance(fmi, bool):
+        raise BuildError("fmi", repr(fmi), f"unknown FMI version; expected one of {', '.join(map(str, native.FMI_VERSIONS))}")
+    if fmi == 3 and backend != "native":
+        raise BuildError("fmi", "3", "FMI 3.0 FMUs come from the native backend only (pythonfmu 0.7 writes FMI 2.0); "
+                         "give --backend native")
     compiler = None
     if backend == "native":
         compiler = native.find_compiler()
@@ -346,6 +370,9 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
         raise BuildError(out, "(folder)", "exists and is not a directory")
     components = component_data(design, thresholds)
     network = network_description(design, components, thresholds)
+    if observers_only:
+        network = observers_only_network(network)
+        components = {name: rc for name, rc in components.items() if rc[0] == "observer"}
     parent = out.resolve().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -365,7 +392,7 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
                 _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
         else:
             native.write_native_fmus(kit, components, tmp, staging, float(design.spec.simulation.step), compiler,
-                                     _model_description)
+                                     _model_description, fmi)
         shutil.rmtree(staging)
         problems = contract_problems(network, {name: _declared(tmp / f"{name}.fmu") for name in components})
         if problems:  # a bug of masfdi's, not of the input: say so and write nothing

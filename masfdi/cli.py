@@ -1,4 +1,4 @@
-"""Command line: ``masfdi design | build | run | ssp | cosim | campaign | conformance``. Parsing and printing only;
+"""Command line: ``masfdi design | build | run | ssp | fmu | cosim | campaign | conformance``. Parsing and printing only;
 the work is done by the library functions each branch imports. The imports are per
 branch (as fmpy's CLI does) so that ``--help`` and argument errors answer at once
 instead of after loading cvxpy, fmpy and pythonfmu."""
@@ -128,15 +128,29 @@ def cmd_build(args) -> int:
     check_output_folder(args.out, "--out")
     design = _design_for(args)
     thresholds = _thresholds(args, design)
-    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend)
+    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend,
+                        observers_only=args.observers_only, fmi=args.fmi)
     network = json.loads((Path(out) / "network.json").read_text())
-    print(f"wrote {len(network['components'])} FMUs and network.json to {out}"
-          + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+    print(f"wrote {len(network['components'])} {'observer ' if args.observers_only else ''}FMUs and network.json "
+          f"to {out}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
     for c in network["components"]:
         print(f"  {c['fmu']}")
+    if args.observers_only:
+        _print_interface(out)
     if thresholds is None:
         _no_threshold_warning("the FMUs have")
     return 0
+
+
+def _print_interface(network_dir, observers_only: bool = False) -> None:
+    from .build_fmus.interface import read_interface
+    from .network import observers_only as observers_of, read_network
+    ports = read_interface(network_dir, observers_of(read_network(network_dir)) if observers_only else None)
+    for kind, what in (("input", "inputs (from the plant side)"), ("output", "outputs")):
+        names = [p.name for p in ports if p.kind == kind]
+        if names:
+            shown = ", ".join(names[:4]) + (f", ... ({len(names)} in all)" if len(names) > 4 else "")
+            print(f"  system {what}: {shown}")
 
 
 def cmd_ssp(args) -> int:
@@ -150,11 +164,34 @@ def cmd_ssp(args) -> int:
     design = _design_for(args)
     thresholds = _thresholds(args, design)
     with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
-        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend)
+        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend,
+                                    observers_only=args.observers_only)
         path = export_ssp(Path(network_dir), Path(args.out))
-    print(f"wrote {path}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+        print(f"wrote {path}" + (" (observers only)" if args.observers_only else "")
+              + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+        _print_interface(network_dir)
     if thresholds is None:
         _no_threshold_warning("the archive has")
+    return 0
+
+
+def cmd_fmu(args) -> int:
+    import tempfile
+    from .build_fmus.container import export_fmu
+    from .build_fmus.ssp import network_from_ssp
+    check_output_file(args.out, "--out")
+    source = Path(args.network)
+    with tempfile.TemporaryDirectory(prefix="masfdi_fmu_") as tmp:
+        network_dir = source
+        if source.is_file():
+            network_dir = network_from_ssp(source, Path(tmp) / "network")
+        path = export_fmu(network_dir, Path(args.out), observers_only=args.observers_only,
+                          allow_no_thresholds=args.no_thresholds)
+        print(f"wrote {path}: one FMI 2.0 co-simulation FMU of {source}"
+              + (" (observers only)" if args.observers_only else ""))
+        _print_interface(network_dir, observers_only=args.observers_only)
+    if args.no_thresholds:
+        _no_threshold_warning("the FMU may have")
     return 0
 
 
@@ -519,6 +556,14 @@ def build_parser() -> argparse.ArgumentParser:
                        help="FMU implementation: pythonfmu (Python slaves, the default) or native "
                             "(generated C compiled with the system C compiler)")
 
+    def fmi_arg(q):
+        q.add_argument("--fmi", type=int, choices=(2, 3), default=2,
+                       help="FMI version of the FMUs: 2, or 3 (co-simulation with array variables; native backend only)")
+
+    def observers_arg(q):
+        q.add_argument("--observers-only", action="store_true",
+                       help="the observers only: each agent's y and u are the system's inputs, for your own plants")
+
     def scenario_arg(q, choices=SCENARIOS, default="actuator"):
         q.add_argument("--scenario", choices=choices, default=None,
                        help=f"fault preset (default: {default})")
@@ -539,6 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--thresholds-from", metavar="REPORT",
                    help="bake in the thresholds calibrated in a report.json (without: the observers never alarm)")
     backend_arg(q)
+    fmi_arg(q)
+    observers_arg(q)
     q.set_defaults(func=cmd_build)
 
     q = sub.add_parser("run", help="calibrate thresholds, co-simulate the faults, detect and isolate them")
@@ -564,7 +611,17 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-thresholds", action="store_true",
                    help="export without thresholds (the observers never alarm)")
     backend_arg(q)
+    observers_arg(q)
     q.set_defaults(func=cmd_ssp)
+
+    q = sub.add_parser("fmu", help="pack a built network (or an SSP archive) into one FMI 2.0 co-simulation FMU "
+                       "whose inputs and outputs are the network's system interface")
+    q.add_argument("network", help="a network folder (masfdi build --thresholds-from REPORT) or an .ssp archive")
+    q.add_argument("--out", required=True, help="the .fmu file to write")
+    observers_arg(q)
+    q.add_argument("--no-thresholds", action="store_true",
+                   help="pack a network without thresholds anyway (its observers never alarm)")
+    q.set_defaults(func=cmd_fmu, scenario=None, scenario_default=None)
 
     q = sub.add_parser("cosim", help="co-simulate a built network or an SSP archive as it is (no design, no calibration)")
     q.add_argument("source", help="a network folder (with network.json) or an .ssp archive")

@@ -68,10 +68,19 @@ def contract_problems(network: dict, variables: dict[str, dict[str, tuple[str, s
         if (dst, inp) in fed:
             problems.append(f"connection {src}.{out} -> {dst}.{inp}: {dst}.{inp} is fed twice")
         fed.add((dst, inp))
+    # An observer input whose source is in the network and feeds nothing would silently keep its start
+    # value; one whose source is not (an observers-only network) is the system's input.
+    present = set(roles)
+    source = {"y{j}": "plant", "u{j}": "stimulus", "flags{j}": "observer"}
     for instance, declared in variables.items():
-        if roles.get(instance) == "observer":
-            problems += [f"{instance}: {name}: an input no connection feeds"
-                         for name, (causality, _) in declared.items() if causality == "input" and (instance, name) not in fed]
+        if roles.get(instance) != "observer":
+            continue
+        for name, (causality, _) in declared.items():
+            if causality != "input" or (instance, name) in fed:
+                continue
+            agent = name.split("[", 1)[0].lstrip("yufags")
+            if component_name(int(agent), source[contract.base_name(name)]) in present:
+                problems.append(f"{instance}: {name}: an input no connection feeds")
     return problems
 
 
@@ -193,3 +202,19 @@ def record_size_problem(steps: int, columns: int) -> str | None:
         return None
     return (f"{steps} steps x {columns} outputs need {need / 2**30:.3g} GiB to record, more than a quarter of "
             f"this machine's memory ({memory / 2**30:.3g} GiB)")
+
+
+def observers_only(network: dict) -> dict:
+    """``network`` with its observers only: the stimuli and plants, their connections and parameters
+    dropped. What the plants and stimuli fed the observers (each agent's y and u) becomes the
+    system's inputs (build_fmus/interface.py)."""
+    kept = [c for c in network["components"] if c.get("role", _role_of(c["name"])) == "observer"]
+    names = {c["name"] for c in kept}
+    return {**network, "components": kept,
+            "connections": [c for c in network["connections"] if c["from"][0] in names and c["to"][0] in names],
+            "parameters": {k: v for k, v in network.get("parameters", {}).items() if k in names}}
+
+
+def _role_of(name: str) -> str | None:
+    match = re.match(r"^agent\d+_(stimulus|plant|observer)$", name)
+    return match.group(1) if match else None
