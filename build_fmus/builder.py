@@ -329,6 +329,8 @@ def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
             out[sv.get("name")] = (sv.get("causality", "local"), kind)
             continue
         kind, causality = _FMI3_TYPES.get(sv.tag, sv.tag), sv.get("causality", "local")
+        if causality == "independent":  # FMI 3.0's time variable: every FMU has one
+            continue
         dims = [int(d.get("start")) for d in sv.findall("Dimension") if d.get("start") is not None]
         if not dims:
             out[sv.get("name")] = (causality, kind)

@@ -33,11 +33,20 @@ def key(instance, variable):
     return f"{instance}.{variable}"
 
 
-def base_name(name):
-    """The vector a variable belongs to, with a member's id replaced by ``{j}``: ``y2[1]`` -> ``y{j}``."""
+def split_member(name):
+    """``(vector, agent)`` of an observer's per-member input (``flags2[1]`` -> ``("flags", 2)``), else
+    ``(vector, None)``."""
     stem = name.split("[", 1)[0]
     digits = len(stem) - len(stem.rstrip("0123456789"))
-    return stem[:-digits] + "{j}" if digits and stem[:-digits] in MEMBER_INPUTS else stem
+    if digits and stem[:-digits] in MEMBER_INPUTS:
+        return stem[:-digits], int(stem[-digits:])
+    return stem, None
+
+
+def base_name(name):
+    """The vector a variable belongs to, with a member's id replaced by ``{j}``: ``y2[1]`` -> ``y{j}``."""
+    vector, agent = split_member(name)
+    return vector if agent is None else vector + "{j}"
 
 
 MEMBER_INPUTS = ("y", "u", "flags")

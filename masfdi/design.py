@@ -1,6 +1,9 @@
 """Observer gains L = L0 + ΔL: L0 from the H2 filter Riccati equation (Lemma 1), ΔL from H2/H-.
 
-The printed Theorem 1 is infeasible (design-math note §3, :func:`theorem1_literal`);
+The printed Theorem 1 is infeasible: its Lyapunov inequality (12)/(15d) needs
+F = P(A - ΔL C̄) + (A - ΔL C̄)ᵀ P + C̄ᵀ C̄ < 0 while the H- inequality (5b)/(16f), after
+the Schur complement, needs F > 0, and with X = P, as the proof sets, both cannot hold
+(:func:`theorem1_literal` solves the LMIs as printed: no solver returns a usable gain).
 ΔL comes instead from a sound local iteration that never leaves a certified,
 feasible gain:
 

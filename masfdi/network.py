@@ -78,8 +78,8 @@ def contract_problems(network: dict, variables: dict[str, dict[str, tuple[str, s
         for name, (causality, _) in declared.items():
             if causality != "input" or (instance, name) in fed:
                 continue
-            agent = name.split("[", 1)[0].lstrip("yufags")
-            if component_name(int(agent), source[contract.base_name(name)]) in present:
+            vector, agent = contract.split_member(name)
+            if agent is not None and component_name(agent, source[vector + "{j}"]) in present:
                 problems.append(f"{instance}: {name}: an input no connection feeds")
     return problems
 

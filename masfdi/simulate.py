@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from .design import Design
+from .network import NO_THRESHOLD
 from .results import Results
 from .runtime import (BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, first_step, steps_per,
                       window_samples, zoh)
@@ -52,7 +53,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
         observers[m.agent] = dict(model=m, Phi=Phi, Gam=Gam, xhat=np.zeros(m.n),
                                   rms=WindowedRMS(window, m.nz), flag=np.zeros(m.nz),
                                   confirmation=Confirmation(confirm),
-                                  J_th=thresholds.get(m.agent, np.inf))
+                                  J_th=thresholds.get(m.agent, NO_THRESHOLD))
 
     # Each agent's input and its own fault pulses, looked up once: per step the cost stays linear in N.
     if not faults:
