@@ -11,13 +11,13 @@ import pytest
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 SMOKE = {
-    "campaign_throughput.py": ["--cases", "2", "--stop", "6"],
+    "campaign_throughput.py": ["--cases", "2", "--stop", "9"],
     "cosim_scale.py": ["--sizes", "4", "--stop", "0.5", "--workers", "1", "--repeat", "1"],
     "cosim_throughput.py": ["--repeat", "1", "--stop", "0.5"],
     "design_scaling.py": ["--sizes", "4", "--central-max-states", "0"],
     "false_alarm_calibration.py": ["--calibration", "2", "--validation", "2", "--stop-time", "6", "--workers", "1",
                                    "--rules", "margin", "--scenarios", "actuator"],
-    "isolation_quality.py": ["--networks", "1", "--designs", "L0", "--cal-seeds", "1", "--cal-stop", "6",
+    "isolation_quality.py": ["--networks", "1", "--designs", "L0,dL", "--cal-seeds", "1", "--cal-stop", "6",
                              "--workers", "1"],
 }
 LIBRARIES = {"networks.py"}  # imported by the scripts, not run
