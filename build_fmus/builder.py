@@ -6,7 +6,8 @@ than through ``FmuBuilder.build_FMU``, because that is both faster (no temp copi
 byte-identical output:
 
 * zip members in a fixed order with a fixed timestamp and permissions;
-* the GUID is a hash of the FMU's script, its support modules (``masfdi_runtime.py``, ``masfdi_slave.py``) and its JSON data;
+* the GUID is a hash of the FMU's script, its support modules (``masfdi_runtime.py``, ``masfdi_contract.py``,
+  ``masfdi_slave.py``) and its JSON data;
 * ``generationDateAndTime`` is dropped; Real start values are written with ``repr`` (exact round trip);
 * ``unit`` attributes and ``<UnitDefinitions>`` are added (pythonfmu writes neither); ``<InitialUnknowns>``
   is added for outputs whose ``initial`` is not ``exact`` (none in these scripts).
@@ -35,6 +36,7 @@ import sys
 import tempfile
 import types
 import uuid
+import zipfile
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
@@ -43,9 +45,12 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import pythonfmu
 
-from ..errors import BuildError
+from ..errors import BuildError, ContractError
 from ..files import json_bytes, process_alive, zip_bytes
-from ..network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, dumps_network
+from ..contract import RESOURCE_FORMAT, member
+from ..network import (FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, contract_problems,
+                       dumps_network, element)
+from ..network import observers_only as observers_only_network
 from ..relative import relative_model
 
 from . import export_library, native
@@ -62,6 +67,7 @@ SCRIPTS = {
 assert tuple(SCRIPTS) == ROLES
 # Modules every FMU carries beside its script: resource name -> source.
 SUPPORT = {"masfdi_runtime.py": resources.files("masfdi").joinpath("runtime.py"),
+           "masfdi_contract.py": resources.files("masfdi").joinpath("contract.py"),
            "masfdi_slave.py": FMU_SCRIPTS.joinpath("masfdi_slave.py")}
 PYTHONFMU_DIR = Path(pythonfmu.__file__).resolve().parent
 
@@ -145,8 +151,8 @@ def component_data(design, thresholds: Mapping[int, float] | None = None,
         a = spec.agent(i)
         episodes = [{"start": float(f.start), "stop": float(f.stop), "amplitude": _matrix(f.vector(a.nf))}
                     for f in spec.faults if f.agent == i]
-        stimulus = {"agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf, "u_amplitude": _matrix(a.u),
-                    "episodes": episodes}
+        stimulus = {"format": RESOURCE_FORMAT, "agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf,
+                    "u_amplitude": _matrix(a.u), "episodes": episodes}
         if i in plants:
             stimulus["plant_inputs"] = [{"name": name, "channels": [[g, k] for g, k in feed]}
                                         for name, feed in zip(plants[i].inputs, plants[i].feeds)]
@@ -163,7 +169,7 @@ def component_data(design, thresholds: Mapping[int, float] | None = None,
                                                          "start": plants[i].start})
             continue
         out[component_name(i, "plant")] = ("plant", {
-            "agent": i, "experiment": exp,
+            "format": RESOURCE_FORMAT, "agent": i, "experiment": exp,
             **{k: _matrix(getattr(a, k)) for k in ("A", "B", "Bf", "Bd", "C", "Df", "Dd")},
             "x0": _matrix(a.x0), "internal_noise": True, "noise_power": float(spec.disturbance.power),
             "noise_correlation_time": float(spec.disturbance.correlation_time),
@@ -172,7 +178,7 @@ def component_data(design, thresholds: Mapping[int, float] | None = None,
         ad = design.agent(i)
         m = ad.model
         out[component_name(i, "observer")] = ("observer", {
-            "agent": i, "experiment": exp, "members": list(m.members), "ny": int(m.ny),
+            "format": RESOURCE_FORMAT, "agent": i, "experiment": exp, "members": list(m.members), "ny": int(m.ny),
             "input_sizes": [int(s) for s in m.input_sizes],
             "neighbor_members": {str(j): list(design.agent(j).model.members) for j in m.neighbors},
             "A": _matrix(m.A), "Bu": _matrix(m.Bu), "C": _matrix(m.C), "L": _matrix(ad.L),
@@ -193,32 +199,32 @@ def network_description(design, components: dict[str, tuple[str, dict]],
     def connect(src, out, dst, inp):
         conns.append({"from": [src, out], "to": [dst, inp]})
 
-    def plant_output(j, k):  # the plant FMU's output of y channel k of agent j
+    def plant_output(j, k):  # the plant FMU's output of y channel k (1-based) of agent j
         data = components[component_name(j, "plant")][1]
-        return data["outputs"][k] if "external" in data else f"y[{k + 1}]"
+        return data["outputs"][k - 1] if "external" in data else element("y", k)
 
     for i in spec.ids:
         a = spec.agent(i)
         plant = components[component_name(i, "plant")][1]
         if "external" in plant:
-            for m, name in enumerate(plant["inputs"]):
-                connect(component_name(i, "stimulus"), f"plant_input[{m + 1}]", component_name(i, "plant"), name)
+            for m, name in enumerate(plant["inputs"], start=1):
+                connect(component_name(i, "stimulus"), element("plant_input", m), component_name(i, "plant"), name)
             continue
-        for k in range(a.nu):
-            connect(component_name(i, "stimulus"), f"u[{k + 1}]", component_name(i, "plant"), f"u[{k + 1}]")
-        for k in range(a.nf):
-            connect(component_name(i, "stimulus"), f"f[{k + 1}]", component_name(i, "plant"), f"f[{k + 1}]")
+        for name, size in (("u", a.nu), ("f", a.nf)):
+            for k in range(1, size + 1):
+                connect(component_name(i, "stimulus"), element(name, k), component_name(i, "plant"), element(name, k))
     for i in spec.ids:
         m = design.agent(i).model
+        observer = component_name(i, "observer")
         for j in m.members:
-            for k in range(spec.agent(j).ny):
-                connect(component_name(j, "plant"), plant_output(j, k), component_name(i, "observer"), f"y{j}[{k + 1}]")
+            for k in range(1, spec.agent(j).ny + 1):
+                connect(component_name(j, "plant"), plant_output(j, k), observer, element(member("y", j), k))
         for j in m.members:
-            for k in range(spec.agent(j).nu):
-                connect(component_name(j, "stimulus"), f"u[{k + 1}]", component_name(i, "observer"), f"u{j}[{k + 1}]")
+            for k in range(1, spec.agent(j).nu + 1):
+                connect(component_name(j, "stimulus"), element("u", k), observer, element(member("u", j), k))
         for j in m.neighbors:
-            for k in range(design.agent(j).model.nz):
-                connect(component_name(j, "observer"), f"flag[{k + 1}]", component_name(i, "observer"), f"flags{j}[{k + 1}]")
+            for k in range(1, design.agent(j).model.nz + 1):
+                connect(component_name(j, "observer"), element("flag", k), observer, element(member("flags", j), k))
     params = {}
     for name, (role, data) in components.items():
         if role == "plant" and "external" in data:
@@ -356,22 +362,69 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
 
 # --------------------------------------------------------------------------- the network
 
+# FMI 3.0 types by the FMI 2.0 type the contract names them with
+_FMI3_TYPES = {"Float64": "Real", "Float32": "Real", "Int32": "Integer", "Int64": "Integer", "Boolean": "Boolean"}
+
+
+def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
+    """variable -> (causality, type) of the FMU just written, from its modelDescription.xml; an FMI 3.0
+    array variable is listed by its elements (``y[1]``, ``y[2]``, as the network names them)."""
+    with zipfile.ZipFile(fmu) as zf:
+        root = ET.fromstring(zf.read("modelDescription.xml"))
+    out = {}
+    for sv in root.find("ModelVariables"):
+        if sv.tag == "ScalarVariable":  # FMI 2.0
+            kind = next(child.tag for child in sv if child.tag in ("Real", "Integer", "Boolean", "String", "Enumeration"))
+            out[sv.get("name")] = (sv.get("causality", "local"), kind)
+            continue
+        kind, causality = _FMI3_TYPES.get(sv.tag, sv.tag), sv.get("causality", "local")
+        if causality == "independent":  # FMI 3.0's time variable: every FMU has one
+            continue
+        dims = [int(d.get("start")) for d in sv.findall("Dimension") if d.get("start") is not None]
+        if not dims:
+            out[sv.get("name")] = (causality, kind)
+            continue
+        for index in np.ndindex(*dims):
+            out[element(sv.get("name"), *(k + 1 for k in index))] = (causality, kind)
+    return out
+
+
+def _declared_external(plant) -> dict[str, tuple[str, str]]:
+    """variable -> (causality, FMI 2.0 type name) of a plant FMU of the user's, its FMI 3.0 arrays by element
+    at the sizes its structural parameters are given (:class:`masfdi.plants.mapping.PlantMap`)."""
+    kinds = {"float": "Real", "int": "Integer", "bool": "Boolean"}
+    desc = plant.description
+    return {name: (v.causality, kinds.get(v.kind, v.type)) for v in desc.variables.values()
+            if v.causality != "independent" for name in desc.elements(v, plant.sizes)}
+
+
 BACKENDS = ("pythonfmu", "native")
 
 
 def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
-                  backend: str = "pythonfmu", plants: Mapping | None = None) -> Path:
+                  backend: str = "pythonfmu", observers_only: bool = False, fmi: int = 2,
+                  plants: Mapping | None = None) -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
 
     ``thresholds`` maps agent id -> J_th (baked in as the observers' default and listed in network.json).
     ``backend``: ``"pythonfmu"`` (Python slaves) or ``"native"`` (generated C compiled with the system C
     compiler, see build_fmus/native.py); both give the same variables and, bit for bit, the same noise.
+    ``fmi``: 2, or 3 for FMI 3.0 co-simulation FMUs with array variables (native backend only; the same
+    model and C code behind another interface layer, build_fmus/native_c/masfdi_fmi3.c).
+    ``observers_only``: the observer FMUs only, and a network.json without stimuli and plants, whose
+    observers get each agent's y and u from the plant side (the system's inputs, build_fmus/interface.py).
     ``plants``: the resolved mappings of the agents whose plant is an FMU of the user's
-    (:func:`masfdi.plants.mapping.resolve_plants`). Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
+    (:func:`masfdi.plants.mapping.resolve_plants`).
+    Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
     bad thresholds or an unusable output directory; nothing is left half-written.
     """
     if backend not in BACKENDS:
         raise BuildError("backend", repr(backend), f"unknown backend; expected one of {', '.join(BACKENDS)}")
+    if fmi not in native.FMI_VERSIONS or isinstance(fmi, bool):
+        raise BuildError("fmi", repr(fmi), f"unknown FMI version; expected one of {', '.join(map(str, native.FMI_VERSIONS))}")
+    if fmi == 3 and backend != "native":
+        raise BuildError("fmi", "3", "FMI 3.0 FMUs come from the native backend only (pythonfmu 0.7 writes FMI 2.0); "
+                         "give --backend native")
     compiler = None
     if backend == "native":
         external = getattr(getattr(design, "spec", None), "external", ())
@@ -385,6 +438,9 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
         raise BuildError(out, "(folder)", "exists and is not a directory")
     components = component_data(design, thresholds, plants)
     network = network_description(design, components, thresholds)
+    if observers_only:
+        network = observers_only_network(network)
+        components = {name: rc for name, rc in components.items() if rc[0] == "observer"}
     parent = out.resolve().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -404,8 +460,14 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
                 _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
         else:
             native.write_native_fmus(kit, components, tmp, staging, float(design.spec.simulation.step), compiler,
-                                     _model_description)
+                                     _model_description, fmi)
         shutil.rmtree(staging)
+        by_agent = dict(plants or {})
+        problems = contract_problems(network, {
+            name: _declared_external(by_agent[data["agent"]]) if "external" in data else _declared(tmp / f"{name}.fmu")
+            for name, (role, data) in components.items()})
+        if problems:  # a bug of masfdi's, not of the input: say so and write nothing
+            raise ContractError.collected(problems)
         (tmp / NETWORK_FILE).write_text(dumps_network(network), encoding="utf-8")
         if not out.exists():
             umask = os.umask(0)

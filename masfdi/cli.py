@@ -1,4 +1,4 @@
-"""Command line: ``masfdi design | build | run | ssp | cosim | campaign | conformance | linearize``. Parsing and printing only;
+"""Command line: ``masfdi design | build | run | ssp | fmu | cosim | campaign | conformance | linearize``. Parsing and printing only;
 the work is done by the library functions each branch imports. The imports are per
 branch (as fmpy's CLI does) so that ``--help`` and argument errors answer at once
 instead of after loading cvxpy, fmpy and pythonfmu."""
@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from . import __version__
-from .errors import CosimError, InputError, MasfdiError
+from .errors import CosimError, InputError, MasfdiError, Terminated
 from .files import check_output_file, check_output_folder
 from .network import NO_THRESHOLD
 from .plots import FORMATS
@@ -110,11 +110,7 @@ def cmd_design(args) -> int:
 def _design_for(args):
     from .design import design_network, load_design
     if getattr(args, "design", None):
-        design = load_design(args.design)
-        if args.scenario != design.spec.scenario and args.scenario_given:
-            raise InputError(args.design, "scenario", f"the design is for {design.spec.scenario!r}, "
-                             f"not {args.scenario!r}")
-        return design
+        return load_design(args.design, args.scenario if args.scenario_given else None)
     return design_network(_spec(args.spec).for_scenario(args.scenario))
 
 
@@ -145,15 +141,29 @@ def cmd_build(args) -> int:
     design = _design_for(args)
     thresholds = _thresholds(args, design)
     plants = _plants(design, backend=args.backend)
-    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend, plants=plants)
+    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend,
+                        observers_only=args.observers_only, fmi=args.fmi, plants=plants)
     network = json.loads((Path(out) / "network.json").read_text())
-    print(f"wrote {len(network['components'])} FMUs and network.json to {out}"
-          + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+    print(f"wrote {len(network['components'])} {'observer ' if args.observers_only else ''}FMUs and network.json "
+          f"to {out}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
     for c in network["components"]:
         print(f"  {c['fmu']}")
+    if args.observers_only:
+        _print_interface(out)
     if thresholds is None:
         _no_threshold_warning("the FMUs have")
     return 0
+
+
+def _print_interface(network_dir, observers_only: bool = False) -> None:
+    from .build_fmus.interface import read_interface
+    from .network import observers_only as observers_of, read_network
+    ports = read_interface(network_dir, observers_of(read_network(network_dir)) if observers_only else None)
+    for kind, what in (("input", "inputs (from the plant side)"), ("output", "outputs")):
+        names = [p.name for p in ports if p.kind == kind]
+        if names:
+            shown = ", ".join(names[:4]) + (f", ... ({len(names)} in all)" if len(names) > 4 else "")
+            print(f"  system {what}: {shown}")
 
 
 def cmd_ssp(args) -> int:
@@ -169,11 +179,33 @@ def cmd_ssp(args) -> int:
     plants = _plants(design, backend=args.backend, ssp=True)
     with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
         network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend,
-                                    plants=plants)
+                                    observers_only=args.observers_only, plants=plants)
         path = export_ssp(Path(network_dir), Path(args.out))
-    print(f"wrote {path}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+        print(f"wrote {path}" + (" (observers only)" if args.observers_only else "")
+              + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+        _print_interface(network_dir)
     if thresholds is None:
         _no_threshold_warning("the archive has")
+    return 0
+
+
+def cmd_fmu(args) -> int:
+    import tempfile
+    from .build_fmus.container import export_fmu
+    from .build_fmus.ssp import network_from_ssp
+    check_output_file(args.out, "--out")
+    source = Path(args.network)
+    with tempfile.TemporaryDirectory(prefix="masfdi_fmu_") as tmp:
+        network_dir = source
+        if source.is_file():
+            network_dir = network_from_ssp(source, Path(tmp) / "network")
+        path = export_fmu(network_dir, Path(args.out), observers_only=args.observers_only,
+                          allow_no_thresholds=args.no_thresholds)
+        print(f"wrote {path}: one FMI 2.0 co-simulation FMU of {source}"
+              + (" (observers only)" if args.observers_only else ""))
+        _print_interface(network_dir, observers_only=args.observers_only)
+    if args.no_thresholds:
+        _no_threshold_warning("the FMU may have")
     return 0
 
 
@@ -301,7 +333,7 @@ def _print_summary(report: dict) -> None:
                   f"{_pct(ep['named_nobody_share'][i]):>6} {_pct(ep['named_other_share'][i]):>6} "
                   f"{(f'{det:.2f} s' if det is not None else 'never'):>14} "
                   f"{(f'{iso:.2f} s' if iso is not None else 'never'):>14}  "
-                  f"{'yes' if ep['isolated'][i] else 'NO'}")
+                  f"{_VERDICT[ep['verdict'][i]]}")
         for d in ep["differences_from_paper"]:
             print(f"  unlike the paper, r_{d['agent']}{d['neighbor']} channel {d['channel']} "
                   f"{'fired' if d['observed'] else 'stayed silent'}: {d['reason']}")
@@ -310,19 +342,31 @@ def _print_summary(report: dict) -> None:
     alarms = {i: v for i, v in outside["false_alarm_time"].items() if v > 0}
     print(f"\noutside the fault episodes (after t_skip, with a {outside['tail']:g} s tail): "
           f"false alarm time {_seconds(alarms)}, wrong naming time {_seconds(named)}")
-    pairs = sum(len(ep["isolated"]) for ep in report["episodes"])
     print(f"rule: {report['isolation_rule']}")
-    if report["all_isolated"]:
-        print(f"isolated: {pairs} of {pairs} (agent, episode) pairs")
-        return
-    print(f"NOT isolated: {len(report['not_isolated'])} of {pairs} (agent, episode) pairs:")
+    pairs = report["pairs"]
     by_start = {(ep["fault_agent"], ep["start"]): ep for ep in report["episodes"]}
+    reach = (f"; {pairs['out_of_reach']} out of reach" if pairs["out_of_reach"] else "")
+    if pairs["out_of_reach"]:
+        wrong = pairs["out_of_reach_named_someone"]
+        reach += (", all named nobody, as Algorithm 1 must there" if not wrong
+                  else f", {wrong} of them NAMED SOMEONE although they cannot tell who is faulty")
+    head = "isolated" if report["all_isolated"] else "NOT isolated"
+    count = pairs["isolated"] if report["all_isolated"] else len(report["not_isolated"])
+    print(f"{head}: {count} of {pairs['in_reach']} (agent, episode) pairs in reach{reach}")
     for miss in report["not_isolated"]:
         ep = by_start[(miss["fault_agent"], miss["start"])]
         i = str(miss["agent"])
         print(f"  NOT isolated: agent {i} in episode {_episode_name(ep)} (named nobody "
               f"{_pct(miss['named_nobody_share'])}, another agent {_pct(miss['named_other_share'])}, "
               f"agent {miss['fault_agent']} {_pct(miss['named_faulty_share'])} of the time)")
+    for far in report["out_of_reach"]:
+        if not far["named_nobody"]:
+            ep = by_start[(far["fault_agent"], far["start"])]
+            print(f"  NAMED SOMEONE out of reach: agent {far['agent']} in episode {_episode_name(ep)} named another "
+                  f"agent {_pct(far['named_other_share'])} of the time")
+
+
+_VERDICT = {"isolated": "yes", "not isolated": "NO", "out of reach": "out of reach"}
 
 
 def cmd_run(args) -> int:
@@ -630,6 +674,14 @@ def build_parser() -> argparse.ArgumentParser:
                        help="FMU implementation: pythonfmu (Python slaves, the default) or native "
                             "(generated C compiled with the system C compiler)")
 
+    def fmi_arg(q):
+        q.add_argument("--fmi", type=int, choices=(2, 3), default=2,
+                       help="FMI version of the FMUs: 2, or 3 (co-simulation with array variables; native backend only)")
+
+    def observers_arg(q):
+        q.add_argument("--observers-only", action="store_true",
+                       help="the observers only: each agent's y and u are the system's inputs, for your own plants")
+
     def scenario_arg(q, choices=SCENARIOS, default="actuator"):
         q.add_argument("--scenario", choices=choices, default=None,
                        help=f"fault preset (default: {default})")
@@ -650,6 +702,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--thresholds-from", metavar="REPORT",
                    help="bake in the thresholds calibrated in a report.json (without: the observers never alarm)")
     backend_arg(q)
+    fmi_arg(q)
+    observers_arg(q)
     q.set_defaults(func=cmd_build)
 
     q = sub.add_parser("run", help="calibrate thresholds, co-simulate the faults, detect and isolate them")
@@ -675,7 +729,17 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-thresholds", action="store_true",
                    help="export without thresholds (the observers never alarm)")
     backend_arg(q)
+    observers_arg(q)
     q.set_defaults(func=cmd_ssp)
+
+    q = sub.add_parser("fmu", help="pack a built network (or an SSP archive) into one FMI 2.0 co-simulation FMU "
+                       "whose inputs and outputs are the network's system interface")
+    q.add_argument("network", help="a network folder (masfdi build --thresholds-from REPORT) or an .ssp archive")
+    q.add_argument("--out", required=True, help="the .fmu file to write")
+    observers_arg(q)
+    q.add_argument("--no-thresholds", action="store_true",
+                   help="pack a network without thresholds anyway (its observers never alarm)")
+    q.set_defaults(func=cmd_fmu, scenario=None, scenario_default=None)
 
     q = sub.add_parser("cosim", help="co-simulate a built network or an SSP archive as it is (no design, no calibration)")
     q.add_argument("source", help="a network folder (with network.json) or an .ssp archive")
@@ -762,10 +826,6 @@ def main(argv: list[str] | None = None) -> int:
         what = "terminated" if isinstance(exc, Terminated) else "interrupted"
         print(f"masfdi: {what}{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
         return 143 if isinstance(exc, Terminated) else 130
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, handled like Ctrl-C: work stops, ``finally`` blocks clean up, results so far stay."""
 
 
 def _terminate(signum, frame):

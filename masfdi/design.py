@@ -1,6 +1,9 @@
 """Observer gains L = L0 + ΔL: L0 from the H2 filter Riccati equation (Lemma 1), ΔL from H2/H-.
 
-The printed Theorem 1 is infeasible (design-math note §3, :func:`theorem1_literal`);
+The printed Theorem 1 is infeasible: its Lyapunov inequality (12)/(15d) needs
+F = P(A - ΔL C̄) + (A - ΔL C̄)ᵀ P + C̄ᵀ C̄ < 0 while the H- inequality (5b)/(16f), after
+the Schur complement, needs F > 0, and with X = P, as the proof sets, both cannot hold
+(:func:`theorem1_literal` solves the LMIs as printed: no solver returns a usable gain).
 ΔL comes instead from a sound local iteration that never leaves a certified,
 feasible gain:
 
@@ -573,7 +576,14 @@ def _gain(path, field: str, value, shape: tuple[int, int]) -> np.ndarray:
     return L
 
 
-def load_design(path: str | Path) -> Design:
+def require_scenario(design: "Design", scenario: str, source) -> "Design":
+    """``design`` if it is for ``scenario``; else the one line that says it is not."""
+    if design.spec.scenario != scenario:
+        raise DesignFileError(source, "scenario", f"the design is for {design.spec.scenario!r}, not {scenario!r}")
+    return design
+
+
+def load_design(path: str | Path, scenario: str | None = None) -> Design:
     """A design saved by :func:`save_design`, checked before it is trusted.
 
     The spec inside it is validated like a spec file, the file must hold one gain and one L0 per
@@ -623,4 +633,5 @@ def load_design(path: str | Path) -> Design:
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise DesignFileError(path, f"agents[{k}].isolation", f"is malformed: {exc}") from None
         agents.append(AgentDesign(m, L, L0, cert, base, iso))
-    return Design(spec, tuple(agents))
+    design = Design(spec, tuple(agents))
+    return design if scenario is None else require_scenario(design, scenario, path)

@@ -34,12 +34,14 @@ import math
 import shutil
 import signal
 import threading
+import zipfile
 from collections import deque
 from contextlib import contextmanager
 from ctypes import POINTER, byref, c_bool, c_double, c_float, c_int, c_int8, c_int16, c_int32, c_int64, c_uint, \
     c_uint8, c_uint16, c_uint32, c_uint64
 from math import prod
 from dataclasses import dataclass
+from xml.etree import ElementTree as ET
 from pathlib import Path
 from typing import Callable
 
@@ -518,6 +520,32 @@ class _Recorder:
                        complete, error)
 
 
+def _load(name: str, fmu_path: Path, workdir: Path):
+    """Unpack one FMU and read its model description; an FMU that cannot be read is the input's problem,
+    named by the component it is for."""
+    try:
+        unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
+        return unzipdir, read_model_description(str(fmu_path))
+    except (OSError, zipfile.BadZipFile, ET.ParseError, KeyError) as exc:
+        raise NetworkError(fmu_path, name, f"is not a readable FMU ({exc})") from None
+    except Exception as exc:  # fmpy's model description checks raise plain Exception with its own words
+        raise NetworkError(fmu_path, name, f"is not a usable FMU: {exc}") from None
+
+
+def _create(name: str, unzipdir: str, md, fmu_path: Path, log: "_LogRouter", libraries: "_Libraries",
+            parameters: dict):
+    """:func:`_instance`, with fmpy's bare Exceptions told apart: a binary that is missing or does not load
+    (an FMU for another platform) is the input's problem; an fmi2Instantiate without an instance the FMU's."""
+    try:
+        return _instance(name, unzipdir, md, fmu_path, log, libraries, parameters)
+    except (NetworkError, FMICallException):
+        raise
+    except Exception as exc:
+        if "shared library" in str(exc):
+            raise NetworkError(fmu_path, name, f"cannot be loaded: {exc}") from None
+        raise CosimError(name, 0.0, "instantiate", f"failure ({exc})", list(log.by_instance.get(name, ()))) from exc
+
+
 def run_network(network_dir: str | Path, *, stop_time: float | None = None, step: float | None = None,
                 parameters: dict[str, dict[str, float]] | None = None, record_every: int = 1,
                 csv_path: str | Path | None = None, record: list[str] | list[tuple[str, str]] | None = None,
@@ -590,11 +618,10 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         for comp in network["components"]:
             fmu_path = network_dir / comp["fmu"]
             if fmu_path not in descriptions:
-                unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
-                descriptions[fmu_path] = (unzipdir, read_model_description(str(fmu_path)))
+                descriptions[fmu_path] = _load(comp["name"], fmu_path, workdir)
             unzipdir, md = descriptions[fmu_path]
             current, pending = None, comp["name"]
-            current = _instance(pending, unzipdir, md, fmu_path, log, libraries, params.get(pending, {}))
+            current = _create(pending, unzipdir, md, fmu_path, log, libraries, params.get(pending, {}))
             instances.append(current)
         pending = None
         by_name = {inst.name: inst for inst in instances}
@@ -698,14 +725,6 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
         name = current.name if current is not None else (pending or "?")
         raise CosimError(name, t, exc.function, status, list(log.by_instance.get(name, ())), partial) from None
-    except Exception as exc:
-        if recorder is not None:
-            recorder.close()
-        if isinstance(exc, NetworkError) or (current is None and pending is None):
-            raise
-        name = current.name if current is not None else pending
-        raise CosimError(name, t, "instantiate/initialise", f"failure ({exc})",
-                         list(log.by_instance.get(name, ()))) from None
     finally:
         if recorder is not None:
             recorder.close()
@@ -736,12 +755,11 @@ def drive_fmu(fmu_path: str | Path, runs: list[dict[str, np.ndarray]], outputs: 
     k, h = 0, float(step)
     out = []
     try:
-        unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
-        md = read_model_description(str(fmu_path))
+        unzipdir, md = _load(name, fmu_path, workdir)
         for run in runs:
             steps = min(len(v) for v in run.values()) if run else 0
             current = None
-            current = _instance(name, unzipdir, md, fmu_path, log, libraries, dict(parameters or {}))
+            current = _create(name, unzipdir, md, fmu_path, log, libraries, dict(parameters or {}))
             missing = [o for o in outputs if o not in {v.name for v in current.outputs}]
             if missing:
                 raise NetworkError(fmu_path, "outputs", f"no output {missing[0]!r}")
@@ -777,11 +795,6 @@ def drive_fmu(fmu_path: str | Path, runs: list[dict[str, np.ndarray]], outputs: 
     except FMICallException as exc:
         status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
         raise CosimError(name, k * h, exc.function, status, list(log.by_instance.get(name, ()))) from None
-    except NetworkError:
-        raise
-    except Exception as exc:
-        raise CosimError(name, k * h, "instantiate/initialise", f"failure ({exc})",
-                         list(log.by_instance.get(name, ()))) from None
     finally:
         if current is not None:
             try:
