@@ -2,7 +2,7 @@
 actuator saturation, against the exact-model case, side by side.
 
     python benchmarks/model_error.py [--seeds 5] [--scenarios actuator,sensor] [--rows exact,ss,2,10,30,sat120,sat90]
-                                     [--workers 2] [--json rows.json]
+                                     [--workers 2] [--stop T] [--json rows.json]
 
 The paper network; the observers are always designed for the spec's matrices (the design model).
 What runs as each agent's plant differs per row:
@@ -26,7 +26,8 @@ listed amplitude x ``--seeds`` seeds (isolated: share of (case, agent) pairs iso
 report's rule), each with its 95 % Clopper-Pearson interval. The plant check runs first (its tolerance
 raised to accept every row; its largest relative mismatch over the agents is a column), and the last
 column is the largest ratio over the agents of the measured fault-free sup of J to the design model's
-prediction of it (masfdi.structure.noise_sup). Prints one markdown table per scenario.
+prediction of it (masfdi.structure.noise_sup). Prints one markdown table per scenario. ``--stop T``
+shortens the runs to T seconds and keeps only the faults that end before T (a smoke run).
 """
 from __future__ import annotations
 
@@ -91,9 +92,12 @@ def sat_plant(a: dict, fmu: str, limit: float) -> dict:
             "start": start, "sensor": {"f": ["fs[1]", "fs[2]"], "start": {f"Dd[{i + 1}]": float(Dd[i, 0]) for i in range(2)}}}
 
 
-def row_spec(row: str, folder: Path, fmus: dict[str, Path]) -> Path:
+def row_spec(row: str, folder: Path, fmus: dict[str, Path], stop: float | None = None) -> Path:
     data = spec_to_dict(default_spec())
     data.pop("name")
+    if stop is not None:
+        data["simulation"]["stop_time"] = stop
+        data["faults"] = [f for f in data["faults"] if f["stop"] < stop]
     for a in data["agents"]:
         # StateSpace ignores x0 (tests/reference_fmus/README.md): every row starts at rest, so they compare alike
         a["x0"] = [0.0] * len(a["x0"])
@@ -114,7 +118,7 @@ def ratio_to_prediction(design, campaign_dir: Path, seeds: int) -> float:
     out = 0.0
     for ad in design.agents:
         i = ad.model.agent
-        measured = cal["thresholds"][str(i)] / cal["margin"]
+        measured = cal["thresholds"][str(i)] / ev.threshold_margin   # the margin rule: J_th = margin x sup J
         predicted = noise_sup(ad.model, ad.L, step=sim.step, window=ev.window, t_skip=ev.t_skip,
                               run_length=sim.stop_time - ev.t_skip, power=dist.power,
                               correlation_time=dist.correlation_time, runs=seeds)
@@ -133,6 +137,7 @@ def main() -> None:
     p.add_argument("--scenarios", default="actuator,sensor")
     p.add_argument("--rows", default=",".join(ROWS))
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--stop", type=float, help="seconds per run (default: the paper's 80 s)")
     p.add_argument("--json", help="write the rows as JSON")
     args = p.parse_args()
     rows = [r for r in args.rows.split(",") if r]
@@ -150,10 +155,10 @@ def main() -> None:
                                                framework=ROOT / "tests/reference_fmus")}
         for scenario in args.scenarios.split(","):
             # One design per scenario: the design model is the same in every row, only the plants differ.
-            base = design_network(load_spec(row_spec("exact", tmp, fmus)).for_scenario(scenario))
+            base = design_network(load_spec(row_spec("exact", tmp, fmus, args.stop)).for_scenario(scenario))
             for row in rows:
                 started = time.monotonic()
-                spec = load_spec(row_spec(row, tmp, fmus))
+                spec = load_spec(row_spec(row, tmp, fmus, args.stop))
                 design = replace(base, spec=spec.for_scenario(scenario))
                 out = tmp / f"{scenario}_{row}"
                 res = run_campaign(spec, out, scenario=scenario, seeds=args.seeds, amplitudes=(1.0,),

@@ -19,6 +19,8 @@ SMOKE = {
                                    "--rules", "margin", "--scenarios", "actuator"],
     "isolation_quality.py": ["--networks", "1", "--designs", "L0,dL", "--cal-seeds", "1", "--cal-stop", "6",
                              "--workers", "1"],
+    "model_error.py": ["--seeds", "1", "--scenarios", "actuator", "--rows", "exact,ss,sat90", "--workers", "1",
+                       "--stop", "22"],
 }
 LIBRARIES = {"networks.py"}  # imported by the scripts, not run
 
