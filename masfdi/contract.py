@@ -55,8 +55,12 @@ MEMBER_INPUTS = ("y", "u", "flags")
 VARIABLES = {
     "stimulus": {
         "u": ("output", "Real"), "f": ("output", "Real"),
+        # for a plant FMU of the user's: the disturbance it gets, and the sum of channels each of its inputs gets
+        "d": ("output", "Real"), "plant_input": ("output", "Real"),
         "u_amplitude": ("parameter", "Real"), "fault_start": ("parameter", "Real"),
         "fault_stop": ("parameter", "Real"), "fault_amplitude": ("parameter", "Real"),
+        "noise_power": ("parameter", "Real"), "noise_correlation_time": ("parameter", "Real"),
+        "noise_seed": ("parameter", "Integer"),
     },
     "plant": {
         "u": ("input", "Real"), "f": ("input", "Real"), "d": ("input", "Real"),

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from .design import Design
+from .errors import SpecError
 from .network import NO_THRESHOLD
 from .results import Results
 from .runtime import (BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, first_step, steps_per,
@@ -25,8 +26,15 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
 
     The faults of the spec act as specified (``faults``), not at all (not ``faults``), or with
     ``fault_amplitudes`` (index into spec.faults -> amplitude vector; faults not listed are off), as
-    masfdi.network.run_parameters sets them in the FMUs."""
+    masfdi.network.run_parameters sets them in the FMUs. It simulates the spec's matrices: a network
+    with plant FMUs of the user's (``[agents.plant]``) is refused, since their plants are not those
+    matrices (run it through the fmpy master)."""
     spec = design.spec
+    if spec.external:
+        first = next(a for a in spec.agents if a.plant is not None)
+        raise SpecError(spec.source, f"{first.plant.where}.fmu", f"agents {list(spec.external)} run on plant FMUs, "
+                        "which the numpy reference cannot run (it simulates the spec's matrices): co-simulate them "
+                        "with the fmpy master (or libcosim)")
     h = spec.simulation.step
     stop = spec.simulation.stop_time if stop_time is None else stop_time
     seed = spec.simulation.seed if seed is None else seed

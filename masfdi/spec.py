@@ -8,6 +8,10 @@ one of the fault presets of Section IV:
 ``sensor``    B_f = 0, D_f = I (one additive fault per output channel)
 ``as-given``  the matrices as written in the file
 
+An agent may name a plant FMU that masfdi did not build (``[agents.plant]``, :class:`PlantFMU`): the
+matrices are then the *design model* of that plant. This module reads the table as data (names and
+values); whether the FMU has those variables is checked against the FMU by :mod:`masfdi.plants`.
+
 Every problem is reported as a :class:`SpecError` that names the file, the
 field and what is wrong, so that the CLI can print one line and exit.
 """
@@ -29,6 +33,56 @@ FAULT_KINDS = ("actuator", "sensor")
 EMBEDDED_NAME = "<embedded paper example>"
 
 
+PLANT_CHECK_TOLERANCE = 0.1   # plant check: a relative mismatch above this refuses the plant
+PLANT_CHECK_WARN = 0.01       # ... above this, a warning
+
+
+@dataclass(frozen=True)
+class PlantFMU:
+    """An agent's plant as an FMU of the user's: where it is and how its variables map onto the agent.
+
+    ``u``, ``f``, ``d``: per channel group, the FMU inputs that receive it (each entry an input, an
+    element ``name[i]`` of an FMI 3.0 array, or a whole array standing for as many channels as it has
+    elements); channels mapped to the same input are added. ``f`` None: the scenario's default (the
+    actuator preset adds the faults to the control inputs, f = u; elsewhere no fault can be injected).
+    ``d`` None: the FMU makes its own disturbance (masfdi feeds none). ``y``: the FMU outputs that are
+    the agent's outputs. ``start``: values set before initialisation (structural parameters of
+    FMI 3.0 included, in configuration mode). ``scenarios``: per scenario, ``f`` and ``start``
+    entries that replace the general ones (:meth:`for_scenario` applies them). ``tolerance`` and
+    ``warn``: the plant check's relative mismatch that refuses the plant and the one that warns.
+    ``linearize``: the agent's A, B, C, B_f, B_d, D_f, D_d are not in the spec but taken from the FMU's
+    model exchange interface when the spec is read (at x0, or the FMU's initial states, and u).
+    """
+
+    fmu: str
+    where: str                                  # the spec field, e.g. "agents[0].plant", for messages
+    u: tuple[str, ...]
+    y: tuple[str, ...]
+    f: tuple[str, ...] | None = None
+    d: tuple[str, ...] | None = None
+    start: tuple[tuple[str, object], ...] = ()
+    scenarios: tuple[tuple[str, tuple[str, ...] | None, tuple[tuple[str, object], ...]], ...] = ()
+    tolerance: float = PLANT_CHECK_TOLERANCE
+    warn: float = PLANT_CHECK_WARN
+    linearize: bool = False                     # the agent's matrices come from the FMU (masfdi.plants.linearize)
+    linearized: str | None = None               # how they were taken: the operating point and the method
+    resolved: bool = False                      # for_scenario applied
+
+    @property
+    def start_values(self) -> dict:
+        return dict(self.start)
+
+    def for_scenario(self, scenario: str) -> "PlantFMU":
+        f, start = self.f, dict(self.start)
+        for name, sf, sstart in self.scenarios:
+            if name == scenario:
+                f = sf if sf is not None else f
+                start.update(dict(sstart))
+        if f is None and scenario == "actuator":
+            f = self.u
+        return replace(self, f=f, start=tuple(start.items()), scenarios=(), resolved=True)
+
+
 @dataclass(frozen=True)
 class Agent:
     """One agent: x' = A x + B u + Bf f + Bd d,  y = C x + Df f + Dd d."""
@@ -44,6 +98,7 @@ class Agent:
     Dd: np.ndarray
     x0: np.ndarray
     u: np.ndarray  # step amplitude of each control input
+    plant: PlantFMU | None = None  # the user's plant FMU; None: masfdi builds the plant from the matrices
 
     @property
     def n(self) -> int:
@@ -148,11 +203,17 @@ class Spec:
     def ids(self) -> tuple[int, ...]:
         return tuple(a.id for a in self.agents)
 
+    @property
+    def external(self) -> tuple[int, ...]:
+        """The agents whose plant is an FMU of the user's."""
+        return tuple(a.id for a in self.agents if a.plant is not None)
+
     def for_scenario(self, scenario: str) -> "Spec":
         """The network with the fault matrices of a preset and the faults of that kind."""
         if scenario not in SCENARIOS:
             raise SpecError(self.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
         agents = tuple(_apply_preset(a, scenario) for a in self.agents)
+        agents = tuple(replace(a, plant=a.plant.for_scenario(scenario)) if a.plant is not None else a for a in agents)
         if scenario == "as-given":
             # The printed matrices carry every kind of fault at once: a fault listed for both
             # kinds (same agent, amplitude and interval) is one fault here.
@@ -186,8 +247,8 @@ def default_spec() -> Spec:
     return parse_spec(tomllib.loads(text), EMBEDDED_NAME)
 
 
-def load_spec(path: str | Path | None) -> Spec:
-    """Read and validate a spec file; ``None`` gives the embedded default."""
+def load_spec(path: str | Path | None, *, linearizer=None) -> Spec:
+    """Read and validate a spec file; ``None`` gives the embedded default. ``linearizer``: see :func:`parse_spec`."""
     if path is None:
         return default_spec()
     path = Path(path)
@@ -201,11 +262,12 @@ def load_spec(path: str | Path | None) -> Spec:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(path, "(file)", f"is not valid TOML: {exc}") from None
-    return parse_spec(data, str(path))
+    return parse_spec(data, str(path), linearizer=linearizer)
 
 
 _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
-_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u"}
+_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant"}
+_PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
 
 
@@ -316,8 +378,12 @@ def _false_alarm_target(r: _Reader) -> dict:
     return out
 
 
-def parse_spec(data: dict, source: str) -> Spec:
-    """Validate the parsed TOML ``data`` of a spec read from ``source``."""
+def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
+    """Validate the parsed TOML ``data`` of a spec read from ``source``.
+
+    ``linearizer(source, plant, x0, u)``: the matrices of an agent whose plant table says
+    ``linearize = true`` (:func:`masfdi.plants.load_spec` gives the one that runs the FMU); without it such
+    a spec is refused."""
     top = _Reader(source, data, "", _TOP_LEVEL)
     name = top.table.get("name", Path(source).stem)
     if not isinstance(name, str):
@@ -375,7 +441,7 @@ def parse_spec(data: dict, source: str) -> Spec:
     raw_agents = top.raw("agents")
     if not isinstance(raw_agents, list) or not raw_agents:
         raise top.error("agents", "must be a non-empty array of tables ([[agents]])")
-    agents = tuple(_parse_agent(source, a, k) for k, a in enumerate(raw_agents))
+    agents = tuple(_parse_agent(source, a, k, linearizer) for k, a in enumerate(raw_agents))
     _check_graph(source, agents)
 
     raw_faults = data.get("faults", [])
@@ -425,7 +491,10 @@ def _check_meaningful(spec: Spec) -> None:
                                                    f"{sim.stop_time:g} s): its outputs would be rounding noise")
 
 
-def _parse_agent(source: str, table, k: int) -> Agent:
+_MATRICES = ("A", "B", "C", "Bf", "Bd", "Df", "Dd")
+
+
+def _parse_agent(source: str, table, k: int, linearizer=None) -> Agent:
     r = _Reader(source, table, f"agents[{k}]", _AGENT_KEYS)
     agent_id = r.integer("id")
     if agent_id < 1:
@@ -439,6 +508,20 @@ def _parse_agent(source: str, table, k: int) -> Agent:
         raise r.error("neighbors", f"lists a neighbour twice: {nbrs}")
     if agent_id in nbrs:
         raise r.error("neighbors", f"agent {agent_id} lists itself (self-loop)")
+    plant = _parse_plant(source, r.raw("plant"), f"agents[{k}].plant") if r.has("plant") else None
+    if plant is not None and plant.linearize:
+        given = [key for key in _MATRICES if r.has(key)]
+        if given:
+            raise r.error(given[0], "given, but plant.linearize = true takes the matrices from the FMU: give one or the other")
+        if linearizer is None:
+            raise SpecError(source, f"{plant.where}.linearize", "needs the FMU: read the spec with "
+                                                                "masfdi.plants.load_spec (the command line does)")
+        x0, u = (r.vector(key, len(table[key]) if isinstance(table[key], list) else 0) if r.has(key) else None
+                 for key in ("x0", "u"))
+        lin = linearizer(source, plant, x0, u)   # {A, ..., Dd, x0, u, note}: raises SpecError naming the field
+        r = _Reader(source, {**table, **{key: lin[key] for key in (*_MATRICES, "x0", "u")}}, f"agents[{k}]",
+                    _AGENT_KEYS)
+        plant = replace(plant, linearized=lin["note"])
     A = r.matrix("A")
     if A.shape[0] != A.shape[1]:
         raise r.error("A", f"must be square, found {A.shape[0]}x{A.shape[1]}")
@@ -452,7 +535,79 @@ def _parse_agent(source: str, table, k: int) -> Agent:
     Dd = r.matrix("Dd", rows=ny, cols=Bd.shape[1])
     x0 = r.vector("x0", n) if r.has("x0") else np.zeros(n)
     u = r.vector("u", B.shape[1]) if r.has("u") else np.zeros(B.shape[1])
-    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u)
+    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant)
+
+
+def _names(r: _Reader, key: str) -> tuple[str, ...]:
+    """A mapping entry: one FMU variable name, or a list of them."""
+    value = r.raw(key)
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) and v.strip() for v in value):
+        raise r.error(key, "must be an FMU variable name or a non-empty list of them, e.g. [\"u[1]\", \"u[2]\"]")
+    return tuple(v.strip() for v in value)
+
+
+def _start_table(r: _Reader, key: str) -> tuple[tuple[str, object], ...]:
+    table = r.raw(key)
+    if not isinstance(table, dict):
+        raise r.error(key, "must be a table of FMU variable = value")
+    out = []
+    for name, value in table.items():
+        ok = isinstance(value, (bool, int, float)) or (isinstance(value, list) and value and _numbers(value))
+        if not ok or (isinstance(value, float) and not math.isfinite(value)):
+            raise SpecError(r.source, f"{r.name(key)}.{name}",
+                            f"must be a finite number, true/false or a (nested) list of numbers, got {value!r}")
+        out.append((name, value))
+    return tuple(out)
+
+
+def _numbers(value) -> bool:
+    if isinstance(value, list):
+        return bool(value) and all(_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _parse_plant(source: str, table, where: str) -> PlantFMU:
+    r = _Reader(source, table, where, _PLANT_KEYS)
+    fmu = r.raw("fmu")
+    if not isinstance(fmu, str) or not fmu.strip():
+        raise r.error("fmu", "must be the path of an FMU file (relative to the spec)")
+    base = Path(source).parent if source != EMBEDDED_NAME else Path.cwd()
+    path = Path(fmu).expanduser()
+    path = path if path.is_absolute() else (base / path)
+    tolerance = r.number("tolerance", PLANT_CHECK_TOLERANCE, positive=True)
+    warn = r.number("warn", PLANT_CHECK_WARN, positive=True)
+    if warn > tolerance:
+        raise r.error("warn", f"must not exceed tolerance ({tolerance:g}), got {warn:g}")
+    scenarios = []
+    for scenario in SCENARIOS:
+        if r.has(scenario):
+            sr = _Reader(source, r.raw(scenario), r.name(scenario), {"f", "start"})
+            scenarios.append((scenario, _names(sr, "f") if sr.has("f") else None,
+                              _start_table(sr, "start") if sr.has("start") else ()))
+    linearize = r.raw("linearize") if r.has("linearize") else False
+    if not isinstance(linearize, bool):
+        raise r.error("linearize", f"must be true or false, got {linearize!r}")
+    return PlantFMU(fmu=str(path.resolve()), where=where, u=_names(r, "u"), y=_names(r, "y"),
+                    f=_names(r, "f") if r.has("f") else None, d=_names(r, "d") if r.has("d") else None,
+                    start=_start_table(r, "start") if r.has("start") else (), scenarios=tuple(scenarios),
+                    tolerance=tolerance, warn=warn, linearize=linearize)
+
+
+def plant_to_dict(p: PlantFMU) -> dict:
+    """The TOML-shaped table of a plant (``_parse_plant`` reads it back to an equal one, except that a
+    linearized plant comes back as one whose matrices are the agent's own: ``linearize`` is not written)."""
+    out = {"fmu": p.fmu, "u": list(p.u), "y": list(p.y), "tolerance": p.tolerance, "warn": p.warn}
+    if p.f is not None:
+        out["f"] = list(p.f)
+    if p.d is not None:
+        out["d"] = list(p.d)
+    if p.start:
+        out["start"] = dict(p.start)
+    for scenario, f, start in p.scenarios:
+        out[scenario] = {**({"f": list(f)} if f is not None else {}), **({"start": dict(start)} if start else {})}
+    return out
 
 
 def _check_graph(source: str, agents: tuple[Agent, ...]) -> None:
@@ -517,8 +672,61 @@ def spec_to_dict(spec: Spec) -> dict:
         "evaluation": _evaluation_dict(spec.evaluation),
         "design": vars(spec.design).copy(),
         "agents": [{"id": a.id, "neighbors": list(a.neighbors),
-                    **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")}}
+                    **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")},
+                    **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {})}
                    for a in spec.agents],
         "faults": [{"agent": f.agent, "kind": f.kind, "amplitude": list(f.amplitude),
                     "start": f.start, "stop": f.stop} for f in spec.faults],
     }
+
+
+# --------------------------------------------------------------------------- writing
+
+_BARE_KEY = set("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
+
+
+def _toml_key(key: str) -> str:
+    import json
+    return key if key and set(key) <= _BARE_KEY else json.dumps(key)
+
+
+def _toml_value(value) -> str:
+    import json
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        if not math.isfinite(value):
+            raise ValueError(f"TOML cannot hold {value!r} here")
+        return repr(float(value))
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} as TOML")
+
+
+def dumps_toml(data: dict) -> str:
+    """``data`` (tables, arrays of tables, numbers, strings, lists) as TOML that ``tomllib`` reads back equal."""
+    lines: list[str] = []
+
+    def is_tables(v):
+        return isinstance(v, list) and v and all(isinstance(x, dict) for x in v)
+
+    def table(d: dict, prefix: str):
+        for k, v in d.items():
+            if not isinstance(v, dict) and not is_tables(v):
+                lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        for k, v in d.items():
+            if isinstance(v, dict):
+                lines.extend(["", f"[{prefix}{_toml_key(k)}]"])
+                table(v, f"{prefix}{_toml_key(k)}.")
+        for k, v in d.items():
+            if is_tables(v):
+                for item in v:
+                    lines.extend(["", f"[[{prefix}{_toml_key(k)}]]"])
+                    table(item, f"{prefix}{_toml_key(k)}.")
+
+    table(data, "")
+    return "\n".join(lines).lstrip("\n") + "\n"
