@@ -81,3 +81,30 @@ def random_fault_spec(n_agents: int, seed: int, *, n_faults: int = 3, duration: 
     data = {"name": f"random{n_agents}", "agents": agents, "faults": faults,
             "simulation": {"stop_time": stop}, **(extra or {})}
     return parse_spec(data, f"<random N={n_agents} seed={seed} with faults>")
+
+
+def grid_fault_spec(rows: int, cols: int, seed: int, faults: dict[int, float], *, duration: float = 10.0,
+                    gap: float = 10.0, t_first: float = 10.0, extra: dict | None = None) -> Spec:
+    """A rows x cols grid (4-neighbourhood), agents numbered row by row from 1, of random order 1-4 as in
+    ``random_agent``; ``faults`` maps agent -> amplitude, one pulse each in that order, listed for both
+    scenarios. A corner has 2 neighbours, an edge agent 3, an inner one 4. ``extra`` adds or replaces
+    top-level tables (``simulation`` included)."""
+    rng = np.random.default_rng(seed)
+    agents = []
+    for r in range(rows):
+        for c in range(cols):
+            near = [(r + dr, c + dc) for dr, dc in ((-1, 0), (0, -1), (0, 1), (1, 0))
+                    if 0 <= r + dr < rows and 0 <= c + dc < cols]
+            a = random_agent(int(rng.integers(1, 5)), rng)
+            agents.append({"id": r * cols + c + 1, "neighbors": [rr * cols + cc + 1 for rr, cc in near], **a})
+    pulses = []
+    for k, (agent, amp) in enumerate(faults.items()):
+        start = t_first + k * (duration + gap)
+        for kind in ("actuator", "sensor"):
+            pulses.append({"agent": int(agent), "kind": kind, "amplitude": float(amp), "start": start,
+                           "stop": start + duration})
+    stop = t_first + len(faults) * (duration + gap)
+    data = {"name": f"grid{rows}x{cols}", "agents": agents, "faults": pulses, "simulation": {"stop_time": stop}}
+    for key, table in (extra or {}).items():
+        data[key] = {**data[key], **table} if isinstance(data.get(key), dict) else table
+    return parse_spec(data, f"<grid {rows}x{cols} seed={seed}>")

@@ -150,7 +150,7 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
             "J_th": th.get(i, NO_THRESHOLD), "no_threshold": NO_THRESHOLD, "window": float(spec.evaluation.window),
             "t_skip": float(spec.evaluation.t_skip),
             "confirm_time": float(getattr(spec.evaluation, "confirm_time", spec.simulation.step)),
-            "xhat0": [0.0] * m.n})
+            "max_mismatched_blocks": int(spec.evaluation.block_budget), "xhat0": [0.0] * m.n})
     return out
 
 
@@ -188,7 +188,8 @@ def network_description(design, components: dict[str, tuple[str, dict]],
                             "noise_correlation_time": data["noise_correlation_time"],
                             "noise_seed": data["noise_seed"]}
         elif role == "observer":
-            p = {"window": data["window"], "t_skip": data["t_skip"], "confirm_time": data["confirm_time"]}
+            p = {"window": data["window"], "t_skip": data["t_skip"], "confirm_time": data["confirm_time"],
+                 "max_mismatched_blocks": data["max_mismatched_blocks"]}
             if data["agent"] in th:
                 p = {"J_th": th[data["agent"]], **p}
             params[name] = p

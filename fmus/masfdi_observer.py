@@ -6,7 +6,9 @@ gain L, and the members of every neighbour for the isolation decision); numerics
 The input stage forms the relative measurements ``z[b*ny + k + 1] = y{i}[k+1] - y{j_b}[k+1]``.
 In ``doStep(t_k, h)`` with the inputs held at ``t_k``: ``r_k = z_k - C̄ x̂_k``; windowed RMS ``J_k``
 (``W = round(window/h)`` samples); ``flag_k = J_k > J_th`` (0 before ``t_skip``); ``decision_k`` from
-Algorithm 1 (masfdi_runtime.decide) with the own flags and the neighbours' ``flags{j}`` inputs, held by
+Algorithm 1 (masfdi_runtime.decide, naming the nearest single-fault hypothesis within
+``max_mismatched_blocks`` blocks; 0 is the paper's exact rule) with the own flags and the neighbours'
+``flags{j}`` inputs, held by
 masfdi_runtime.Confirmation until a new decision has persisted for ``confirm_time``; then
 ``x̂_{k+1} = Φ x̂_k + Γ [u_k; z_k]``, the exact ZOH of ``x̂' = (A - L C̄) x̂ + B_u u + L z``.
 Outputs after the step: ``xhat = x̂_{k+1}``; ``r, J, flag, decision`` at ``t_k``.
@@ -51,6 +53,7 @@ class MasfdiObserver(MasfdiSlave):
         self.window = float(data["window"])
         self.t_skip = float(data["t_skip"])
         self.confirm_time = float(data["confirm_time"])
+        self.max_mismatched_blocks = int(data["max_mismatched_blocks"])
         self.xhat0 = [float(v) for v in data["xhat0"]]
 
         # all inputs live in one flat buffer [y of the members | u of the members | flags of the neighbours];
@@ -86,6 +89,11 @@ class MasfdiObserver(MasfdiSlave):
         self._parameter(Real, "confirm_time", "a new isolation decision is announced once it has persisted this long "
                         "(a whole number of steps)",
                         lambda: self.confirm_time, lambda v: setattr(self, "confirm_time", float(v)), unit="s")
+        self._parameter(Integer, "max_mismatched_blocks", "isolation rule: the agent named is the single-fault "
+                        "hypothesis nearest to the patterns read, if unique and off in at most this many residual "
+                        "blocks (0: every pattern exactly, the paper's Algorithm 1)",
+                        lambda: self.max_mismatched_blocks,
+                        lambda v: setattr(self, "max_mismatched_blocks", int(v)))
         for k in range(self.n):
             self._parameter(Real, f"xhat0[{k + 1}]", f"initial estimate of the relative-model state {k + 1}",
                             lambda k=k: self.xhat0[k], lambda v, k=k: self.xhat0.__setitem__(k, float(v)))
@@ -131,6 +139,8 @@ class MasfdiObserver(MasfdiSlave):
             raise ValueError("a parameter (window, t_skip, confirm_time, xhat0) is NaN or infinite")
         if not self.window > 0:
             raise ValueError(f"window must be > 0, got {self.window!r}")
+        if self.max_mismatched_blocks < 0:
+            raise ValueError(f"max_mismatched_blocks must be >= 0, got {self.max_mismatched_blocks}")
         self.xhat = np.array(self.xhat0, dtype=float)
         self.r, self.J, self.flag, self.decision = np.zeros(self.nz), np.zeros(self.nz), np.zeros(self.nz), 0
         if self.J_th >= self._no_threshold and self._phase == "running":
@@ -165,7 +175,7 @@ class MasfdiObserver(MasfdiSlave):
             patterns = {self.agent: (self.members, masfdi_runtime.block_pattern(flag, self.ny))}
             for j in self.neighbors:
                 patterns[j] = (self.neighbor_members[j], masfdi_runtime.block_pattern(self.flags_in[j], self.ny))
-            candidate = int(masfdi_runtime.decide(patterns))
+            candidate = int(masfdi_runtime.decide(patterns, self.max_mismatched_blocks))
         else:
             candidate = 0  # what decide() returns when no block has fired, without building the patterns
         decision = int(self._confirmation.update(candidate))

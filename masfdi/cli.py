@@ -227,26 +227,52 @@ def _upper(r: dict) -> float | None:
     return min(ends) if ends else None
 
 
-def _print_ranges(ranges: dict | None) -> None:
-    """The certified isolation range of every (fault, agent), and a warning for each amplitude outside it."""
+def _intervals(intervals: list) -> str:
+    return " u ".join(f"[{_bound(lo)}, {_bound(hi)})" for lo, hi in intervals) or "empty"
+
+
+def _print_ranges(ranges: dict | None, decisions: dict | None = None) -> None:
+    """Per (fault, agent): the certified range of its own pattern and of its decision, then a warning for each
+    amplitude outside a pattern range, and for each inside the agent's pattern range but outside its decision
+    range. Reports from before the decision ranges print the pattern ranges alone."""
     if not ranges:
         return
-    print(f"certified isolation ranges [a_detect, min(a_leak, a_leak_pulse)) of the fault amplitude "
-          f"({ranges['certifies']}):")
-    by_fault: dict = {}
+    print(f"certified isolation ranges of the fault amplitude: pattern [a_detect, min(a_leak, a_leak_pulse)) "
+          f"({ranges['certifies']})")
+    if decisions:
+        rule = decisions["rule"] + (f", max_mismatched_blocks = {decisions['max_mismatched_blocks']}"
+                                    if decisions["rule"] != "exact" else "")
+        print(f"  and decision ({rule} rule: {decisions['certifies']}):")
+    patterns: dict = {}
     for r in ranges["ranges"]:
-        by_fault.setdefault((r["fault_agent"], r["amplitude"]), []).append(r)
-    for (fault, amplitude), rows in by_fault.items():
-        cells = ", ".join(f"agent {r['agent']} [{_bound(r['a_detect'])}, {_bound(_upper(r))})" for r in rows)
-        print(f"  f{fault} (amplitude {amplitude:g}): {cells}")
-    for line in ranges["warnings"]:
+        patterns.setdefault((r["fault_agent"], r["amplitude"]), {})[r["agent"]] = r
+    rows: dict = {key: {} for key in patterns}
+    for r in (decisions or {}).get("ranges", []):
+        rows.setdefault((r["fault_agent"], r["amplitude"]), {})[r["agent"]] = r
+    for (fault, amplitude), by_agent in rows.items():
+        if not decisions:
+            cells = ", ".join(f"agent {i} [{_bound(r['a_detect'])}, {_bound(_upper(r))})"
+                              for i, r in patterns[(fault, amplitude)].items())
+            print(f"  f{fault} (amplitude {amplitude:g}): {cells}")
+            continue
+        print(f"  f{fault} (amplitude {amplitude:g})\n    {'agent':>5}  {'pattern':<20} {'decision':<24} "
+              f"at the listed amplitude")
+        for i in sorted(by_agent):
+            d = by_agent[i]
+            p = patterns.get((fault, amplitude), {}).get(i)
+            pat = f"[{_bound(p['a_detect'])}, {_bound(_upper(p))})" if p else "- (not in r_i)"
+            named = "nobody" if d["decision"] == 0 else f"agent {d['decision']}"
+            if d["decision"] == fault and d["tolerance_blocks"]:
+                named += f" ({d['tolerance_blocks']} more wrong block(s) tolerated)"
+            print(f"    {i:>5}  {pat:<20} {_intervals(d['intervals']):<24} {named}")
+    for line in ranges["warnings"] + (decisions or {}).get("warnings", []):
         print(f"  WARNING: {line}")
 
 
 def _print_summary(report: dict) -> None:
     print(f"\n== scenario {report['scenario']} (engine {report['engine']}) ==")
     _print_thresholds(report)
-    _print_ranges(report.get("isolation_ranges"))
+    _print_ranges(report.get("isolation_ranges"), report.get("decision_ranges"))
     for ep in report["episodes"]:
         print(f"\nfault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s; "
               f"shares of the fault interval")

@@ -106,25 +106,42 @@ def predicted_pattern(members, faulty):
     return np.array([faulty == own or faulty == j for j in neighbors], dtype=bool)
 
 
-def decide(patterns):
+def mismatches(patterns):
+    """(candidates, counts): every agent that appears in ``patterns`` (sorted) as a single-fault
+    hypothesis, and for each the number of blocks, over all the patterns, whose fired state differs
+    from what that hypothesis predicts. ``patterns`` as in :func:`decide`."""
+    candidates = np.array(sorted({k for members, _ in patterns.values() for k in members}))
+    counts = np.zeros(candidates.size, dtype=int)
+    for members, fired in patterns.values():
+        own, neighbors = members[0], np.asarray(members[1:])
+        predicted = (candidates[:, None] == own) | (candidates[:, None] == neighbors[None, :])
+        counts += np.count_nonzero(predicted != np.asarray(fired, dtype=bool)[None, :], axis=1)
+    return candidates, counts
+
+
+def decide(patterns, max_mismatched_blocks=0):
     """Algorithm 1, distributed: the agent named faulty from the patterns one agent sees.
 
     ``patterns`` maps the agents whose fault pattern this agent has (itself and
     its neighbours) to ``(members, fired_blocks)``. Each agent k that appears in
-    them is a single-fault hypothesis; it is kept if it predicts every pattern
-    exactly. The rules of Algorithm 1 are cases of this test: all blocks of the
-    own pattern fired names the agent itself, one block names that neighbour,
-    and with a single neighbour (where both read alike) the neighbour's pattern
-    decides. Returns the agent id, or 0 when nothing fired or the hypotheses do
-    not single one out.
+    them is a single-fault hypothesis; the one whose predictions differ from the
+    fired blocks in the fewest blocks is named, if no other hypothesis is as near
+    and it differs in at most ``max_mismatched_blocks`` blocks. With 0 (the
+    paper's rule, "exact") a hypothesis must predict every pattern exactly; the
+    rules of Algorithm 1 are cases of that test: all blocks of the own pattern
+    fired names the agent itself, one block names that neighbour, and with a
+    single neighbour (where both read alike) the neighbour's pattern decides.
+    With 1 or more ("nearest"), one neighbour whose pattern is partly wrong (a
+    block missed or leaked) no longer silences the decision. Returns the agent
+    id, or 0 when nothing fired or the hypotheses do not single one out.
     """
     if not any(np.any(fired) for _, fired in patterns.values()):
         return 0
-    candidates = sorted({k for members, _ in patterns.values() for k in members})
-    consistent = [k for k in candidates
-                  if all(np.array_equal(predicted_pattern(members, k), np.asarray(fired, dtype=bool))
-                         for members, fired in patterns.values())]
-    return consistent[0] if len(consistent) == 1 else 0
+    candidates, counts = mismatches(patterns)
+    best = int(counts.min())
+    if best > max_mismatched_blocks or np.count_nonzero(counts == best) != 1:
+        return 0
+    return int(candidates[int(np.argmin(counts))])
 
 
 class Confirmation:

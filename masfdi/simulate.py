@@ -28,6 +28,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
     window = steps_per(spec.evaluation.window, h, "evaluation.window")
     confirm = steps_per(spec.evaluation.confirm_time, h, "evaluation.confirm_time")
     thresholds = thresholds or {}
+    budget = spec.evaluation.block_budget
     ids = spec.ids
     time = np.arange(steps + 1) * h
 
@@ -107,7 +108,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
             patterns = {i: (m.members, block_pattern(flag, m.ny))}
             for j in m.neighbors:
                 patterns[j] = (observers[j]["model"].members, block_pattern(flags_now[j], m.ny))
-            out[i] = dict(r=r, J=J, decision=o["confirmation"].update(decide(patterns)))
+            out[i] = dict(r=r, J=J, decision=o["confirmation"].update(decide(patterns, budget)))
             o["flag"] = flag
             uN = np.concatenate([now[j][0] for j in m.members])
             o["xhat"] = o["Phi"] @ o["xhat"] + o["Gam"] @ np.concatenate([uN, z])

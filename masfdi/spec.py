@@ -26,6 +26,7 @@ from .errors import SpecError
 SCENARIOS = ("actuator", "sensor", "as-given")
 ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.structure
 FAULT_KINDS = ("actuator", "sensor")
+DECISION_RULES = ("exact", "nearest")  # see masfdi.runtime.decide
 EMBEDDED_NAME = "<embedded paper example>"
 
 
@@ -106,6 +107,13 @@ class Evaluation:
     false_alarm_rate: float | None = None    # target P(an agent raises any false alarm in false_alarm_period)
     false_alarm_period: float | None = None  # s; None: one run (simulation.stop_time - t_skip)
     false_alarm_confidence: float = 0.95     # the target holds with this confidence
+    decision_rule: str = "exact"   # Algorithm 1 as printed, or "nearest" (masfdi.runtime.decide)
+    max_mismatched_blocks: int = 1  # "nearest": the named hypothesis may miss this many blocks
+
+    @property
+    def block_budget(self) -> int:
+        """Blocks the named hypothesis may mismatch: 0 under the exact rule."""
+        return 0 if self.decision_rule == "exact" else self.max_mismatched_blocks
 
     def period(self, stop_time: float) -> float:
         """The target's period in seconds."""
@@ -316,6 +324,22 @@ def _false_alarm_target(r: _Reader) -> dict:
     return out
 
 
+def _decision_rule(r: _Reader) -> dict:
+    rule = r.raw("decision_rule") if r.has("decision_rule") else "exact"
+    if not isinstance(rule, str) or rule not in DECISION_RULES:
+        raise r.error("decision_rule", f"unknown rule {rule!r}; expected one of {', '.join(DECISION_RULES)}")
+    out = {"decision_rule": rule}
+    if r.has("max_mismatched_blocks"):
+        if rule == "exact":
+            raise r.error("max_mismatched_blocks", "only meaningful with decision_rule 'nearest' "
+                                                   "(the exact rule allows no mismatched block)")
+        budget = r.integer("max_mismatched_blocks")
+        if budget < 0:
+            raise r.error("max_mismatched_blocks", f"must be >= 0, got {budget}")
+        out["max_mismatched_blocks"] = budget
+    return out
+
+
 def parse_spec(data: dict, source: str) -> Spec:
     """Validate the parsed TOML ``data`` of a spec read from ``source``."""
     top = _Reader(source, data, "", _TOP_LEVEL)
@@ -340,13 +364,14 @@ def parse_spec(data: dict, source: str) -> Spec:
 
     ev_r = _Reader(source, data.get("evaluation", {}), "evaluation",
                    {"window", "t_skip", "confirm_time", "tail", "threshold_margin", "threshold_rule",
-                    "false_alarm_rate", "false_alarm_period", "false_alarm_confidence"})
+                    "false_alarm_rate", "false_alarm_period", "false_alarm_confidence", "decision_rule",
+                    "max_mismatched_blocks"})
     ev = Evaluation(window=ev_r.number("window", 1.0, positive=True),
                     t_skip=ev_r.number("t_skip", 5.0, nonnegative=True),
                     confirm_time=ev_r.number("confirm_time", 0.2, positive=True),
                     tail=ev_r.number("tail", 5.0, nonnegative=True),
                     threshold_margin=ev_r.number("threshold_margin", 1.2, positive=True),
-                    **_false_alarm_target(ev_r))
+                    **_false_alarm_target(ev_r), **_decision_rule(ev_r))
     for key in ("window", "confirm_time"):
         ratio = getattr(ev, key) / sim.step
         if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
@@ -501,6 +526,9 @@ def _parse_fault(source: str, table, k: int, ids: set[int], stop_time: float) ->
 def _evaluation_dict(ev: Evaluation) -> dict:
     """The [evaluation] fields a file would state: those of the other rule are left out."""
     out = {k: v for k, v in vars(ev).items() if v is not None}
+    if ev.decision_rule == "exact":  # the default: left out, so specs from before the option keep their keys
+        out.pop("decision_rule")
+        out.pop("max_mismatched_blocks")
     if ev.threshold_rule == "margin":
         out.pop("false_alarm_confidence")
     else:

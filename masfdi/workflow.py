@@ -38,6 +38,7 @@ from .build_fmus.builder import build_network
 from .build_fmus.ssp import export_ssp
 from .design import Design, design_network, load_design, save_design
 from . import thresholds as th
+from .decision_range import decision_report
 from .errors import InputError, ReportError, SpecError
 from .files import atomic_write, check_output_folder, read_json, write_json
 from .isolation import ISOLATION_RULE, Evaluation, evaluate, run_maxima
@@ -340,6 +341,8 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     report = report_dict(design, choices, maxima, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
     report["isolation_ranges"] = range_report(design, thresholds)
+    # ... and the amplitudes for which each agent's decision, reading its neighbours' patterns too, names it.
+    report["decision_ranges"] = decision_report(design, thresholds)
     write_json(out_dir / "report.json", report)
     if plots:
         plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))

@@ -81,10 +81,12 @@ def generated(tmp_path_factory):
     return design, build_network(design, root / "py"), build_network(design, root / "native", backend="native")
 
 
-def compare(py_dir, native_dir, design, thresholds, stop, seed):
+def compare(py_dir, native_dir, design, thresholds, stop, seed, extra=None):
     from masfdi.workflow import run_parameters
     from masfdi.orchestrator.master import run_network
     params = run_parameters(design, seed=seed, thresholds=thresholds)
+    for name, values in (extra or {}).items():
+        params[name] = {**params.get(name, {}), **values}
     a = run_network(py_dir, stop_time=stop, parameters=params)
     b = run_network(native_dir, stop_time=stop, parameters=params)
     assert list(a.signals) == list(b.signals)
@@ -156,6 +158,52 @@ def test_generated_network_native_equals_pythonfmu(generated):
                   for i in design.spec.ids}
     a, _ = compare(py_dir, native_dir, design, thresholds, 20.0, seed=7)
     assert any(np.any(a.signals[f"agent{i}_observer.decision"] == 2) for i in design.spec.ids)
+
+
+def _nearest(design, budget=1):
+    from dataclasses import replace
+
+    from masfdi.design import Design
+    ev = replace(design.spec.evaluation, decision_rule="nearest", max_mismatched_blocks=budget)
+    return Design(replace(design.spec, evaluation=ev), design.agents)
+
+
+def _rule_everywhere_equal(py_dir, native_dir, design, thresholds, stop, seed, faulty):
+    """Under the nearest rule (set through the FMU parameter max_mismatched_blocks): pythonfmu, native and
+    the numpy reference decide alike, and the rule matters here (it names ``faulty`` where the exact one
+    names nobody)."""
+    from masfdi.simulate import simulate
+    extra = {f"agent{i}_observer": {"max_mismatched_blocks": 1} for i in design.spec.ids}
+    a, _ = compare(py_dir, native_dir, design, thresholds, stop, seed, extra)
+    ref = simulate(_nearest(design), thresholds=thresholds, seed=seed, stop_time=stop)
+    exact = simulate(design, thresholds=thresholds, seed=seed, stop_time=stop)
+    gained = 0
+    for i in design.spec.ids:
+        name = f"agent{i}_observer.decision"
+        assert np.array_equal(a.signals[name], ref.signals[name]), name
+        gained += int(np.count_nonzero((ref.signals[name] == faulty) & (exact.signals[name] != faulty)))
+        assert not np.any((ref.signals[name] != faulty) & (ref.signals[name] != 0)), name  # no one else named
+    assert gained > 0
+
+
+def test_nearest_rule_is_the_same_in_every_backend_paper(built_network, native_network, paper_design):
+    # Agent 4's threshold so high that it misses agent 1's fault (0.25 on [10, 20) s): agents 1 and 4, which
+    # read agent 4's pattern, name nobody under the exact rule and agent 1 under the nearest one.
+    thresholds = {**PAPER_THRESHOLDS["actuator"], 4: 0.1}
+    _rule_everywhere_equal(built_network("actuator"), native_network("actuator"), paper_design("actuator"),
+                           thresholds, STOP, seed=3, faulty=1)
+
+
+def test_nearest_rule_is_the_same_in_every_backend_generated(generated):
+    from masfdi.simulate import simulate
+    design, py_dir, native_dir = generated
+    ref = simulate(design, seed=7, stop_time=8.0)
+    after = ref.time >= 5.0
+    thresholds = {i: 1.5 * max(float(np.max(ref.signals[name][after])) for name in ref.signals
+                                if name.startswith(f"agent{i}_observer.J["))
+                  for i in design.spec.ids}
+    thresholds[3] *= 1e3  # agent 3 never fires: every agent reads its silent pattern
+    _rule_everywhere_equal(py_dir, native_dir, design, thresholds, 20.0, seed=7, faulty=2)
 
 
 # --------------------------------------------------------------------------- the FMU as a file

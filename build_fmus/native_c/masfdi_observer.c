@@ -2,7 +2,8 @@
  * fmus/masfdi_observer.py). In doStep(t_k, h) with the inputs held at t_k:
  * z = (y_i - y_j) stacked over the neighbours; r = z - C xhat; J = windowed RMS of r over
  * W = round(window / h) samples; flag = J > J_th (0 before t_skip); decision = Algorithm 1
- * from the own flags and the neighbours' flags{j}, held until a new one has persisted
+ * from the own flags and the neighbours' flags{j} (the nearest single-fault hypothesis within
+ * max_mismatched_blocks blocks; 0 is the paper's exact rule), held until a new one has persisted
  * confirm_time; xhat+ = Phi xhat + Gamma [u; z], the exact ZOH of
  * xhat' = (A - L C) xhat + B_u u + L z for the step STEP (baked into model.h). */
 #include <math.h>
@@ -23,29 +24,33 @@ static int fired(const double *flags, int block) {
     return mx > 0.5;
 }
 
-/* masfdi.runtime.decide: the single agent whose single-fault hypothesis predicts every
- * pattern this agent sees (its own blocks and each neighbour's), or 0. */
-static int decide(const double *own_flags, const double *nb_flags) {
+/* masfdi.runtime.decide: the single-fault hypothesis whose predictions differ from the patterns this
+ * agent sees (its own blocks and each neighbour's) in the fewest blocks, if no other is as near and
+ * it differs in at most `budget` blocks (0: it predicts every pattern exactly); else 0. */
+static int decide(const double *own_flags, const double *nb_flags, long budget) {
     int own_fired[NMEMBERS], nb_fired[NFLAGS / NY > 0 ? NFLAGS / NY : 1];
-    int any = 0, b, p, q, result = 0, count = 0;
+    int any = 0, b, p, q, result = 0, best = -1, ties = 0;
     for (b = 0; b < NMEMBERS - 1; b++) any |= own_fired[b] = fired(own_flags, b);
     for (b = 0; b < NFLAGS / NY; b++) any |= nb_fired[b] = fired(nb_flags, b);
     if (!any) return 0;
     for (q = 0; q < NCANDIDATES; q++) {
-        int k = CANDIDATES[q], ok = 1;
+        int k = CANDIDATES[q], wrong = 0;
         /* pattern of the agent itself: members MEMBERS */
-        for (b = 0; b < NMEMBERS - 1 && ok; b++)
-            ok = ((k == MEMBERS[0] || k == MEMBERS[b + 1]) == own_fired[b]);
+        for (b = 0; b < NMEMBERS - 1; b++)
+            wrong += ((k == MEMBERS[0] || k == MEMBERS[b + 1]) != own_fired[b]);
         /* pattern of each neighbour p: its members NB_MEMBERS[p], blocks from NB_BLOCK0[p] */
-        for (p = 0; p < NMEMBERS - 1 && ok; p++)
-            for (b = 0; b < NB_NMEMBERS[p] - 1 && ok; b++)
-                ok = ((k == NB_MEMBERS[p][0] || k == NB_MEMBERS[p][b + 1]) == nb_fired[NB_BLOCK0[p] + b]);
-        if (ok) {
+        for (p = 0; p < NMEMBERS - 1; p++)
+            for (b = 0; b < NB_NMEMBERS[p] - 1; b++)
+                wrong += ((k == NB_MEMBERS[p][0] || k == NB_MEMBERS[p][b + 1]) != nb_fired[NB_BLOCK0[p] + b]);
+        if (best < 0 || wrong < best) {
+            best = wrong;
             result = k;
-            count += 1;
+            ties = 0;
+        } else if (wrong == best) {
+            ties += 1;
         }
     }
-    return count == 1 ? result : 0;
+    return best <= budget && !ties ? result : 0;
 }
 
 /* masfdi.runtime.Confirmation.update */
@@ -92,6 +97,8 @@ fmi2Status model_exit_initialization(Instance *inst) {
         return masfdi_fail(inst, "a parameter (window, t_skip, confirm_time, xhat0) or the start time is NaN or infinite");
     if (!(v[VR_window[0]] > 0))
         return masfdi_fail(inst, "window must be > 0, got %s", masfdi_repr(v[VR_window[0]], b, sizeof b));
+    if (v[VR_max_mismatched_blocks[0]] < 0)
+        return masfdi_fail(inst, "max_mismatched_blocks must be >= 0, got %.0f", v[VR_max_mismatched_blocks[0]]);
     for (k = 0; k < NX; k++) v[VR_xhat[k]] = v[VR_xhat0[k]];
     for (k = 0; k < NZ; k++) v[VR_r[k]] = v[VR_J[k]] = v[VR_flag[k]] = 0.0;
     v[VR_decision[0]] = 0.0;
@@ -164,7 +171,7 @@ fmi2Status model_do_step(Instance *inst, double t, double h) {
         nb[i] = v[VR_FLAGS[i]];
         any |= nb[i] > 0.5;
     }
-    candidate = any ? decide(flag, nb) : 0;
+    candidate = any ? decide(flag, nb, (long)v[VR_max_mismatched_blocks[0]]) : 0;
     v[VR_decision[0]] = (double)confirm(m, candidate);
     for (i = 0; i < NUALL; i++) w[i] = v[VR_U_ALL[i]];
     for (i = 0; i < NZ; i++) w[NUALL + i] = z[i];

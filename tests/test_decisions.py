@@ -1,0 +1,338 @@
+"""Decision rules (issue 25): Algorithm 1's exact rule and the nearest-hypothesis rule, and the decision-level
+isolation range.
+
+* ``decide`` under both rules on synthetic patterns (one partial neighbour, two, a tie), and against a direct
+  reading of each rule's definition on every pattern one agent of the paper network can see;
+* the spec's ``decision_rule`` / ``max_mismatched_blocks`` and their errors (one line through the CLI, exit 2);
+* the decision range under the exact rule is the intersection of the pattern ranges (masfdi.structure) of the
+  agent and the neighbours it reads; block by block it agrees with structure's a_detect, a_leak, a_leak_pulse;
+* the decision range of both rules against a brute-force amplitude sweep: noise-free simulations (the numpy
+  reference) of a 3x3 grid of agents of order 1-4 with one weak agent, read at the end of each pulse.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from masfdi.decision_range import (decision_report, network_decision_ranges, network_onsets, pattern_onsets,
+                                   _pulse_block_peaks)
+from masfdi.runtime import decide, mismatches, predicted_pattern
+from masfdi.spec import Fault, SpecError, load_spec, parse_spec, spec_to_dict
+from masfdi.structure import network_ranges, pulse_leak
+from test_spec import GOOD, write
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from networks import grid_fault_spec  # noqa: E402
+
+PAPER = {1: (1, 2, 3, 4), 2: (2, 1, 3), 3: (3, 1, 2), 4: (4, 1)}
+
+
+def seen_by(i, fired):
+    """The patterns agent i of the paper network reads, ``fired`` = {agent: blocks}."""
+    return {j: (PAPER[j], np.array(fired[j], dtype=bool)) for j in PAPER[i]}
+
+
+def signature(fault):
+    return {j: predicted_pattern(m, fault).astype(int).tolist() for j, m in PAPER.items()}
+
+
+# --------------------------------------------------------------------------- decide
+
+def test_one_partial_neighbour_silences_the_exact_rule_not_the_nearest():
+    fired = signature(1)
+    fired[4] = [0]  # agent 4 misses agent 1's fault: its only block stays quiet
+    pats = seen_by(1, fired)
+    assert decide(pats) == 0
+    assert decide(pats, 1) == 1
+    cand, counts = mismatches(pats)
+    assert dict(zip(cand.tolist(), counts.tolist()))[1] == 1
+
+
+def test_two_partial_neighbours_need_a_budget_of_two():
+    fired = signature(1)
+    fired[1], fired[3] = [1, 1, 0], [0, 0]  # agent 1 misses its block for agent 4, agent 3 its block for 1
+    pats = seen_by(2, fired)
+    assert decide(pats) == 0
+    assert decide(pats, 1) == 0
+    assert decide(pats, 2) == 1
+    cand, counts = mismatches(pats)
+    assert dict(zip(cand.tolist(), counts.tolist())) == {1: 2, 2: 3, 3: 5, 4: 4}
+
+
+def test_two_partial_neighbours_can_make_another_hypothesis_as_near():
+    # At agent 1: agents 2 and 3 both miss agent 1's fault; agent 1's pattern with every block lit is then
+    # agent 4's fault with two leaking blocks, as near as agent 1's (2 blocks each): nobody, whatever the budget.
+    fired = signature(1)
+    fired[2], fired[3] = [0, 0], [0, 0]
+    pats = seen_by(1, fired)
+    cand, counts = mismatches(pats)
+    assert dict(zip(cand.tolist(), counts.tolist()))[1] == dict(zip(cand.tolist(), counts.tolist()))[4] == 2
+    assert [decide(pats, b) for b in (0, 1, 2, 3)] == [0, 0, 0, 0]
+
+
+def test_a_tie_names_nobody():
+    # Agent 1's own pattern alone with blocks 2 and 3 lit: agents 1 (block 4 missed), 2 (block 3 lit) and
+    # 3 (block 2 lit) are each one block off.
+    pats = {1: (PAPER[1], np.array([1, 1, 0], bool))}
+    cand, counts = mismatches(pats)
+    assert dict(zip(cand.tolist(), counts.tolist())) == {1: 1, 2: 1, 3: 1, 4: 3}
+    assert decide(pats, 1) == 0 and decide(pats, 5) == 0
+    assert decide({1: (PAPER[1], np.array([1, 1, 1], bool))}, 1) == 1
+
+
+def test_nothing_fired_names_nobody_whatever_the_budget():
+    # Agent 2 of a chain 1-2-3 reading its neighbours: agent 3's fault lights one block only of what agent 2
+    # reads from agent 1... here nobody fired at all, and a hypothesis one block away must not be named.
+    pats = {2: ((2, 1, 3), np.array([0, 0], bool)), 3: ((3, 2, 4), np.array([0, 0], bool))}
+    cand, counts = mismatches(pats)
+    assert counts.min() == 1  # agent 4 predicts one block (agent 3's block 4)
+    assert decide(pats, 1) == 0
+
+
+def _direct(patterns, budget):
+    """Each rule read off its definition: Hamming distance of every hypothesis's predicted patterns."""
+    if not any(np.any(f) for _, f in patterns.values()):
+        return 0
+    hyps = sorted({k for m, _ in patterns.values() for k in m})
+    dist = {k: sum(int(np.sum(predicted_pattern(m, k) != np.asarray(f, bool))) for m, f in patterns.values())
+            for k in hyps}
+    best = min(dist.values())
+    nearest = [k for k in hyps if dist[k] == best]
+    return nearest[0] if len(nearest) == 1 and best <= budget else 0
+
+
+def _exact_as_printed(patterns):
+    """The rule before issue 25: the single hypothesis that predicts every pattern exactly."""
+    if not any(np.any(f) for _, f in patterns.values()):
+        return 0
+    hyps = sorted({k for m, _ in patterns.values() for k in m})
+    ok = [k for k in hyps if all(np.array_equal(predicted_pattern(m, k), np.asarray(f, bool))
+                                 for m, f in patterns.values())]
+    return ok[0] if len(ok) == 1 else 0
+
+
+@pytest.mark.parametrize("agent", [1, 2, 4])
+def test_both_rules_on_every_pattern_an_agent_can_see(agent):
+    sizes = [len(PAPER[j]) - 1 for j in PAPER[agent]]
+    named = {0: set(), 1: set(), 2: set()}
+    for bits in itertools.product((0, 1), repeat=sum(sizes)):
+        cut = np.cumsum([0] + sizes)
+        pats = {j: (PAPER[j], np.array(bits[cut[n]:cut[n + 1]], bool)) for n, j in enumerate(PAPER[agent])}
+        assert decide(pats) == _exact_as_printed(pats) == _direct(pats, 0), bits
+        for budget in (1, 2):
+            got = decide(pats, budget)
+            assert got == _direct(pats, budget), (bits, budget)
+            named[budget].add(got)
+        named[0].add(decide(pats))
+    # a larger budget names somebody on more patterns; every agent is named by some pattern
+    assert named[0] == named[1] == named[2] == {0, 1, 2, 3, 4}
+
+
+# --------------------------------------------------------------------------- the spec
+
+def test_the_rule_is_read_and_round_trips(tmp_path):
+    spec = load_spec(write(tmp_path, GOOD + '[evaluation]\ndecision_rule = "nearest"\nmax_mismatched_blocks = 2\n'))
+    assert (spec.evaluation.decision_rule, spec.evaluation.block_budget) == ("nearest", 2)
+    assert parse_spec(spec_to_dict(spec), "x").evaluation == spec.evaluation
+    near = load_spec(write(tmp_path, GOOD + '[evaluation]\ndecision_rule = "nearest"\n', "n.toml"))
+    assert near.evaluation.block_budget == 1  # the default budget
+    exact = load_spec(write(tmp_path, GOOD, "e.toml"))
+    assert exact.evaluation.decision_rule == "exact" and exact.evaluation.block_budget == 0
+    # the default rule is left out of the dict: the keys of specs written before the option stay the same
+    assert not {"decision_rule", "max_mismatched_blocks"} & set(spec_to_dict(exact)["evaluation"])
+
+
+BAD_RULES = [
+    ('decision_rule = "closest"\n', r"evaluation\.decision_rule: unknown rule 'closest'; expected one of exact, nearest"),
+    ("decision_rule = 1\n", r"evaluation\.decision_rule: unknown rule 1"),
+    ('decision_rule = "nearest"\nmax_mismatched_blocks = -1\n', r"evaluation\.max_mismatched_blocks: must be >= 0, got -1"),
+    ('decision_rule = "nearest"\nmax_mismatched_blocks = 1.5\n', r"evaluation\.max_mismatched_blocks: must be an integer"),
+    ("max_mismatched_blocks = 1\n", r"evaluation\.max_mismatched_blocks: only meaningful with decision_rule 'nearest'"),
+]
+
+
+@pytest.mark.parametrize("text,message", BAD_RULES)
+def test_bad_rules_name_the_field(tmp_path, text, message):
+    with pytest.raises(SpecError, match=message):
+        load_spec(write(tmp_path, GOOD + "[evaluation]\n" + text))
+
+
+@pytest.mark.parametrize("text,field", [('decision_rule = "closest"\n', "evaluation.decision_rule"),
+                                        ('decision_rule = "nearest"\nmax_mismatched_blocks = -2\n',
+                                         "evaluation.max_mismatched_blocks")])
+def test_cli_bad_rule_is_one_line_exit_2(tmp_path, text, field):
+    path = write(tmp_path, GOOD + "[evaluation]\n" + text)
+    proc = subprocess.run([sys.executable, "-m", "masfdi", "run", str(path), "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"masfdi: error: {path}: {field}: "), proc.stderr
+    assert not (tmp_path / "out").exists()
+
+
+# --------------------------------------------------------------------------- against the pattern ranges
+
+@pytest.mark.parametrize("scenario", ["actuator", "sensor"])
+def test_exact_decision_range_is_the_intersection_of_the_pattern_ranges(paper_design, scenario):
+    design = paper_design(scenario)
+    rng = np.random.default_rng(5)
+    for trial in range(3):  # a few threshold sets, so that different readers limit the range
+        th = {i: float(x) for i, x in zip(design.spec.ids, rng.uniform(0.005, 0.1, 4))}
+        pattern = {(r.fault_agent, r.agent): r for r in network_ranges(design, th)}
+        decisions = network_decision_ranges(design, th, (0,))[0]
+        assert decisions
+        for d in decisions:
+            readers = [pattern[(d.fault_agent, k)] for k in d.readers if (d.fault_agent, k) in pattern]
+            lo, hi = max(r.a_detect for r in readers), min(r.upper for r in readers)
+            want = ((lo, hi),) if lo < hi else ()
+            assert d.unique
+            assert len(d.intervals) == len(want)
+            for (a, b), (c, e) in zip(d.intervals, want):
+                assert a == pytest.approx(c, rel=1e-12) and (b == e or b == pytest.approx(e, rel=1e-12))
+
+
+def test_block_onsets_agree_with_the_pattern_range(paper_design):
+    design = paper_design("actuator")
+    th = {1: 0.0147, 2: 0.0084, 3: 0.0092, 4: 0.0094}
+    spec = design.spec
+    for r in network_ranges(design, th):
+        f = next(f for f in spec.faults if f.agent == r.fault_agent)
+        o = network_onsets(design, th, f)[r.agent]
+        assert r.a_detect == pytest.approx(o.steady[o.signature].max(), rel=1e-12)
+        quiet = ~o.signature
+        if quiet.any():
+            assert r.a_leak == pytest.approx(o.steady[quiet].min(), rel=1e-12) or r.a_leak == o.steady[quiet].min()
+            assert r.a_leak_pulse == pytest.approx(o.transient[quiet].min(), rel=1e-9) or \
+                r.a_leak_pulse == o.transient[quiet].min()
+        ad = design.agent(r.agent)
+        vec = f.vector(spec.agent(f.agent).nf)
+        v = vec / np.abs(vec).max()
+        peaks = _pulse_block_peaks(ad.model, ad.L, f.agent, v, duration=f.stop - f.start, step=spec.simulation.step,
+                                   window=spec.evaluation.window)
+        assert peaks.max() == pytest.approx(pulse_leak(ad.model, ad.L, f.agent, v, duration=f.stop - f.start,
+                                                       step=spec.simulation.step, window=spec.evaluation.window),
+                                            rel=1e-12, abs=1e-300)
+
+
+def test_a_fault_outside_the_neighbourhood_lights_nothing(paper_design):
+    design = paper_design("actuator")
+    o = pattern_onsets(design.agent(4).model, design.agent(4).L, 0.01, 2, np.ones(1))
+    assert not o.signature.any() and np.isinf(o.steady).all() and not o.fired(1e9).any()
+
+
+# --------------------------------------------------------------------------- brute force on a grid
+
+GRID_TH = 0.05
+WEAK = 2        # the faulty edge agent: a high threshold makes its own pattern partial
+WEAK_TH = 0.15
+PULSE, GAP = 14.0, 8.0
+
+
+@pytest.fixture(scope="module")
+def grid():
+    """3x3 grid, agents of order 1-4, actuator faults, no noise, step 0.05 s; the structured gain
+    (zero leak: the lower ends are exercised) and L0 (leaking: the upper ends too)."""
+    from masfdi.design import AgentDesign, Design, design_network
+    spec = grid_fault_spec(3, 3, 0, {WEAK: 0.4}, extra={"simulation": {"step": 0.05},
+                                                       "disturbance": {"power": 0.0},
+                                                       "design": {"isolation": "structured"}})
+    d = design_network(spec.for_scenario("actuator"))
+    assert sorted(a.n for a in d.spec.agents) != [d.spec.agents[0].n] * 9  # heterogeneous orders
+    l0 = Design(d.spec, tuple(AgentDesign(a.model, a.L0, a.L0) for a in d.agents))
+    th = {i: GRID_TH for i in d.spec.ids}
+    th[WEAK] = WEAK_TH
+    return {"structured": d, "L0": l0}, th
+
+
+def _sweep(design, th, amplitudes, budget):
+    """Noise-free run with one pulse per amplitude; per amplitude, every agent's decision and flag pattern
+    at the pulse's last step."""
+    from masfdi.design import Design
+    from masfdi.simulate import simulate
+    spec = design.spec
+    faults = tuple(Fault(WEAK, "actuator", (float(a),), 10.0 + k * (PULSE + GAP), 10.0 + k * (PULSE + GAP) + PULSE)
+                   for k, a in enumerate(amplitudes))
+    ev = spec.evaluation
+    ev = replace(ev, decision_rule="nearest", max_mismatched_blocks=budget) if budget else ev
+    run = Design(replace(spec, faults=faults, evaluation=ev,
+                         simulation=replace(spec.simulation, stop_time=faults[-1].stop + 1.0)), design.agents)
+    res = simulate(run, thresholds=th)
+    out = []
+    for f in faults:
+        k = int(np.searchsorted(res.time, f.stop - 0.5 * spec.simulation.step)) - 1
+        decisions = {i: int(res.signals[f"agent{i}_observer.decision"][k]) for i in spec.ids}
+        flags = {}
+        for a in design.agents:
+            m = a.model
+            fl = np.array([res.signals[f"agent{m.agent}_observer.flag[{c + 1}]"][k] for c in range(m.nz)])
+            flags[m.agent] = fl.reshape(-1, m.ny).max(axis=1) > 0.5
+        out.append((decisions, flags))
+    return out
+
+
+def _amplitudes(onsets):
+    """Geometric midpoints between consecutive steady-state breakpoints that are >= 4 % apart, and one
+    point beyond each end: amplitudes safely inside each piece on which the patterns are constant."""
+    points = sorted({float(x) for o in onsets.values() for x in o.steady if math.isfinite(x)})
+    amps = [0.5 * points[0]] + [math.sqrt(a * b) for a, b in zip(points, points[1:]) if b > 1.04 * a]
+    return amps + [2.0 * points[-1]]
+
+
+@pytest.mark.parametrize("gain", ["structured", "L0"])
+def test_decision_range_against_a_brute_force_amplitude_sweep(grid, gain):
+    designs, th = grid
+    design = designs[gain]
+    fault = design.spec.faults[0]
+    onsets = network_onsets(design, th, fault)
+    amps = _amplitudes(onsets)
+    assert len(amps) >= 6
+    ranges = network_decision_ranges(design, th, (0, 1))
+    pattern = {(r.fault_agent, r.agent): r for r in network_ranges(design, th)}
+    shown, named = 0, {}
+    for budget in (0, 1):
+        sweep = _sweep(design, th, amps, budget)
+        named[budget] = [d for d, _ in sweep]
+        for a, (decisions, flags) in zip(amps, sweep):
+            for i, o in onsets.items():  # the simulated steady state lights exactly the predicted blocks
+                assert np.array_equal(flags[i], o.fired(a, transient=False)), (gain, a, i)
+            for r in ranges[budget]:
+                certified = any(lo < a < hi for lo, hi in r.steady_intervals)
+                assert (decisions[r.agent] == WEAK) == certified, (gain, budget, a, r.agent, r.steady_intervals)
+                p = pattern.get((WEAK, r.agent))
+                if budget == 0 and p is not None and p.a_detect < a < p.a_leak and not certified:
+                    shown += 1  # own pattern certified, decision not: the weak neighbour at work
+    if gain == "structured":
+        assert shown > 0
+    # the sweep tells the rules apart: some agent names the fault under the nearest rule only
+    assert any(n[i] == WEAK and e[i] != WEAK for e, n in zip(named[0], named[1]) for i in e)
+
+
+def test_the_weak_agent_silences_the_centre_and_the_warning_names_it(grid):
+    from masfdi.design import Design
+    designs, th = grid
+    design = designs["structured"]
+    exact, near = (next(r for r in network_decision_ranges(design, th, (b,))[b] if r.agent == 5) for b in (0, 1))
+    own = next(r for r in network_ranges(design, th) if (r.fault_agent, r.agent) == (WEAK, 5))
+    # agent 5's own pattern is certified from a lower amplitude than its decision under the exact rule; the
+    # nearest rule closes part of the gap (agent 2's own pattern one block short)
+    assert own.a_detect < near.intervals[0][0] < exact.intervals[0][0]
+    a = math.sqrt(near.intervals[0][0] * exact.intervals[0][0])
+    f = design.spec.faults[0]
+    at = Design(replace(design.spec, faults=(replace(f, amplitude=(a,)),)), design.agents)
+    report = decision_report(at, th)
+    row = next(r for r in report["ranges"] if r["agent"] == 5)
+    assert (row["rule"], row["in_range"], row["decision"]) == ("exact", False, 0)
+    assert list(row["wrong_blocks"]) == [str(WEAK)] and len(row["wrong_blocks"][str(WEAK)]) == 1
+    line = next(w for w in report["warnings"] if "agent 5's own pattern is certified" in w)
+    assert f"neighbour {WEAK}'s pattern" in line and "names nobody" in line
+    assert "the nearest rule with max_mismatched_blocks = 1 names agent 2 here" in line
+    nearest = Design(replace(at.spec, evaluation=replace(at.spec.evaluation, decision_rule="nearest")), at.agents)
+    row = next(r for r in decision_report(nearest, th)["ranges"] if r["agent"] == 5)
+    assert (row["rule"], row["in_range"], row["decision"], row["tolerance_blocks"]) == ("nearest", True, WEAK, 0)
