@@ -25,6 +25,16 @@ cases in range by the steady-state ends alone (a_leak, not a_leak_pulse); the ta
 cases at least 1.5x inside (amplitude >= 1.5 a_detect and <= a_leak / 1.5),
 since J adds the noise to the steady-state effect that the range compares.
 Prints a markdown table (rows = metrics, columns = designs).
+
+``--rules`` compares the decision rules (masfdi.runtime.decide; ``--budget`` blocks for the
+nearest rule) on the same runs: flags do not depend on the rule, so each rule's decisions are replayed
+from the recorded flags, as the observers make them (checked against the recorded decisions of the
+spec's exact rule). Paired per case: isolated share, named-another-agent share (of the fault interval,
+mean over the cases), delays; false-alarm naming outside the faults (fault run after t_skip outside every
+[start, stop + tail), and the fault-free validation runs). The target cases: the agents whose readers
+include exactly one agent outside its pattern range, other than themselves (a weak neighbour), and at
+least one inside; a line lists each such case the nearest rule leaves unisolated, with what its decision
+range says.
 """
 from __future__ import annotations
 
@@ -41,8 +51,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from masfdi.decision_range import network_decision_ranges  # noqa: E402
 from masfdi.design import AgentDesign, Design, design_network  # noqa: E402
 from masfdi.isolation import calibrate  # noqa: E402
+from masfdi.runtime import Confirmation, decide, predicted_pattern, steps_per  # noqa: E402
 from masfdi.simulate import simulate  # noqa: E402
 from masfdi.spec import SpecError  # noqa: E402
 from masfdi.structure import network_ranges  # noqa: E402
@@ -77,27 +89,108 @@ def two_hop(spec, j: int) -> list[int]:
     return sorted(near)
 
 
+RULES = ("exact", "nearest")
+
+
+def decide_by_pattern(patterns, budget: int) -> int:
+    """An experiment, not a masfdi rule: the nearest hypothesis counted in whole patterns (an agent whose
+    pattern differs from the prediction in any number of blocks costs 1), if unique and <= ``budget``."""
+    if not any(np.any(f) for _, f in patterns.values()):
+        return 0
+    hyps = sorted({k for m, _ in patterns.values() for k in m})
+    off = [sum(not np.array_equal(predicted_pattern(m, k), np.asarray(f, bool)) for m, f in patterns.values())
+           for k in hyps]
+    best = min(off)
+    return hyps[off.index(best)] if off.count(best) == 1 and best <= budget else 0
+
+
+def rule_functions(budget: int, extra: tuple[int, ...]) -> dict:
+    """name -> (decide(patterns), blocks it may mismatch or None): the exact and the nearest rule, the nearest
+    with the ``extra`` budgets (sensitivity), and the whole-pattern experiment."""
+    rules = {"exact": (lambda p: decide(p, 0), 0), "nearest": (lambda p: decide(p, budget), budget)}
+    for b in extra:
+        rules[f"nearest, {b} blocks"] = (lambda p, b=b: decide(p, b), b)
+    rules["nearest, 1 pattern (experiment)"] = (lambda p: decide_by_pattern(p, 1), None)
+    return rules
+
+
+def replay_decisions(d: Design, res, rule) -> dict[int, np.ndarray]:
+    """Every agent's decision over the run ``res`` under ``rule`` (patterns -> agent), from the recorded
+    flags. As in masfdi.simulate, the decision recorded at row n is made from the agent's own flags
+    recorded at row n and its neighbours' flags recorded at row n - 1, then confirmed."""
+    spec = d.spec
+    confirm = steps_per(spec.evaluation.confirm_time, spec.simulation.step, "confirm_time")
+    rows = res.time.size
+    blocks = {}
+    for a in d.agents:
+        m = a.model
+        flags = np.column_stack([res.signals[f"agent{m.agent}_observer.flag[{c + 1}]"] for c in range(m.nz)])
+        blocks[m.agent] = flags.reshape(rows, -1, m.ny).max(axis=2) > 0.5
+    out = {}
+    for a in d.agents:
+        m = a.model
+        readers = [(j, d.agent(j).model.members) for j in m.neighbors]
+        lit = blocks[m.agent].any(axis=1)
+        for j, _ in readers:
+            lit[1:] |= blocks[j][:-1].any(axis=1)
+        conf, named = Confirmation(confirm), np.zeros(rows, dtype=int)
+        for n in range(1, rows):
+            cand = 0
+            if lit[n]:
+                pats = {m.agent: (m.members, blocks[m.agent][n])}
+                pats.update({j: (ms, blocks[j][n - 1]) for j, ms in readers})
+                cand = rule(pats)
+            named[n] = conf.update(cand)
+        out[m.agent] = named
+    return out
+
+
+def outside_faults(spec, t: np.ndarray) -> np.ndarray:
+    """After t_skip and outside every [start, stop + tail): where any naming is a false-alarm naming."""
+    keep = t >= spec.evaluation.t_skip
+    for f in spec.faults:
+        keep &= ~((t >= f.start) & (t < f.stop + spec.evaluation.tail))
+    return keep
+
+
 def l0_design(d: Design) -> Design:
     return Design(d.spec, tuple(AgentDesign(a.model, a.L0, a.L0) for a in d.agents))
 
 
-def evaluate_design(d: Design, cal_seeds, val_seeds, cal_stop: float) -> dict:
+def evaluate_design(d: Design, cal_seeds, val_seeds, cal_stop: float, budget: int = 1,
+                    extra: tuple[int, ...] = ()) -> dict:
     spec = d.spec
     ev = spec.evaluation
     models = [a.model for a in d.agents]
+    rules = rule_functions(budget, extra)
     cal = [simulate(d, seed=s, stop_time=cal_stop, faults=False) for s in cal_seeds]
     thresholds = {i: ev.threshold_margin * v for i, v in calibrate(cal, models, ev.t_skip).items()}
     alarms = 0
+    val_named = {rule: 0 for rule in rules}
     for s in val_seeds:
         r = simulate(d, seed=s, stop_time=cal_stop, faults=False)
         keep = r.time >= ev.t_skip
         for m in models:
             J = np.column_stack([r.signals[f"agent{m.agent}_observer.J[{c + 1}]"] for c in range(m.nz)])
             alarms += bool((J[keep] > thresholds[m.agent]).any())
+        for rule, (fn, _) in rules.items():
+            named = replay_decisions(d, r, fn)
+            val_named[rule] += sum(bool((v[keep] != 0).any()) for v in named.values())
     fa = alarms / (len(val_seeds) * len(models))
     res = simulate(d, thresholds=thresholds)
     t, h = res.time, spec.simulation.step
+    replayed = {rule: replay_decisions(d, res, fn) for rule, (fn, _) in rules.items()}
+    for i, v in replayed["exact"].items():  # the replay decides as the observers do
+        if not np.array_equal(v, res.signals[f"agent{i}_observer.decision"].astype(int)):
+            raise AssertionError(f"replayed decisions of agent {i} differ from the simulated ones")
+    quiet = outside_faults(spec, t)
+    naming = {rule: {i: float(np.count_nonzero(v[quiet] != 0) * h) for i, v in named.items()}
+              for rule, named in replayed.items()}
     ranges = {(r.fault_agent, r.agent): r for r in network_ranges(d, thresholds)}
+    budgets = tuple(sorted({b for _, b in rules.values() if b is not None}))
+    dranges = network_decision_ranges(d, thresholds, budgets)
+    drange = {rule: {(r.fault_agent, r.agent): r for r in dranges[b]} if b is not None else {}
+              for rule, (_, b) in rules.items()}
     cases, detected_amps = [], []
     for f in spec.faults:
         j, amp = f.agent, abs(f.amplitude[0])
@@ -117,19 +210,32 @@ def evaluate_design(d: Design, cal_seeds, val_seeds, cal_stop: float) -> dict:
                         default=0.0)
             depth_dc = min((min(amp / ranges[(j, k)].a_detect, ranges[(j, k)].a_leak / amp) for k in readers),
                            default=0.0)
+            per_rule = {}
+            for rule in rules:
+                v = replayed[rule][i][span]
+                r_delay, r_share, r_isolated = isolation_verdict(v, j, h)
+                dr = drange[rule].get((j, i))
+                per_rule[rule] = dict(isolated=r_isolated, share=r_share, delay=r_delay,
+                                   other=float(np.mean((v != 0) & (v != j))), certified=bool(dr and dr.in_range),
+                                   wrong=sum(len(w) for w in dr.wrong.values()) if dr else None,
+                                   steady=dr.decision if dr else None,
+                                   runner_up=list(dr.runner_up) if dr and dr.runner_up else None)
             cases.append(dict(fault=j, agent=i, amplitude=amp, isolated=isolated, share=share, delay=delay,
-                              detect=det, in_range=depth > 1, depth=depth, in_range_dc=depth_dc > 1))
+                              detect=det, in_range=depth > 1, depth=depth, in_range_dc=depth_dc > 1,
+                              readers=readers, outside=[k for k in readers if not ranges[(j, k)].in_range],
+                              rules=per_rule))
         if any_flag:
             detected_amps.append(amp)
     return dict(cases=cases, fa=fa, alarms=alarms, pairs=len(val_seeds) * len(models), detected=detected_amps,
-                thresholds=thresholds)
+                thresholds=thresholds, naming=naming, quiet_seconds=float(np.count_nonzero(quiet) * h),
+                val_named=val_named)
 
 
 MODES = {"dL": "dc-ratio", "structured": "structured", "auto": "auto"}
 
 
 def run_network(job) -> dict:
-    seed, scenario, n_cal, cal_stop, names = job
+    seed, scenario, n_cal, cal_stop, names, budget, extra = job
     n = 6 + seed % 7
     spec = random_fault_spec(n, seed).for_scenario(scenario)
     t0 = time.perf_counter()
@@ -147,7 +253,7 @@ def run_network(job) -> dict:
         # Equal gains give equal runs (the simulation is deterministic per seed): reuse them.
         same = next((o for o in out if all(np.array_equal(a.L, b.L) for a, b in zip(d.agents, designs[o].agents))),
                     None)
-        out[name] = out[same] if same else evaluate_design(d, cal_seeds, val_seeds, cal_stop)
+        out[name] = out[same] if same else evaluate_design(d, cal_seeds, val_seeds, cal_stop, budget, extra)
     modes = {name: [a.isolation.mode for a in designs[name].agents] for name in ("structured", "auto")
              if name in designs}
     return dict(seed=seed, n=n, scenario=scenario, results=out, modes=modes, seconds=time.perf_counter() - t0)
@@ -207,6 +313,141 @@ def table(rows: list[dict], names) -> str:
     return "\n".join(lines)
 
 
+TARGET_ISOLATED = 0.9     # of the weak-neighbour cases, with the nearest rule
+TARGET_OTHER_RISE = 0.005  # the named-another-agent share may rise by at most 0.5 percentage points
+
+
+def weak_neighbour(c: dict) -> bool:
+    """Of the agents whose pattern the case's agent reads and that see the fault, exactly one is outside its
+    pattern range, it is not the case's agent itself, and at least one other is inside (an agent whose only
+    view of the fault is the weak pattern has nothing else to isolate it by)."""
+    return len(c["outside"]) == 1 and c["outside"][0] != c["agent"] and len(c["readers"]) > 1
+
+
+def rule_stats(rows: list[dict], name: str) -> dict[str, dict[str, str]]:
+    """Per rule, the paired comparison's rows over the cases of design ``name`` in ``rows``."""
+    def fmt(x, pct=False, unit=""):
+        if x is None:
+            return "–"
+        return f"{100 * x:.1f} %" if pct else f"{x:.3g}{unit}"
+
+    def count(xs):
+        xs = list(xs)
+        return f"{fmt(np.mean(xs), pct=True)} ({sum(xs)} of {len(xs)})" if xs else "–"
+
+    res = [r["results"][name] for r in rows]
+    cases = [c for r in res for c in r["cases"]]
+    out = {}
+    for rule in RULES:
+        rc = [c["rules"][rule] for c in cases]
+        named_s = sum(v for r in res for v in r["naming"][rule].values())
+        agents_quiet = sum(r["quiet_seconds"] * len(r["naming"][rule]) for r in res)
+        val_named, pairs = sum(r["val_named"][rule] for r in res), sum(r["pairs"] for r in res)
+        both = [(c["rules"]["exact"]["delay"], c["rules"]["nearest"]["delay"]) for c in cases
+                if c["rules"]["exact"]["isolated"] and c["rules"]["nearest"]["isolated"]]
+        out[rule] = {
+            "cases isolated": count(x["isolated"] for x in rc),
+            "weak-neighbour cases isolated (one reader outside its pattern range, not the agent, others inside)":
+                count(c["rules"][rule]["isolated"] for c in cases if weak_neighbour(c)),
+            "the weak agent's own cases isolated (it alone is outside)":
+                count(c["rules"][rule]["isolated"] for c in cases if c["outside"] == [c["agent"]]),
+            "cases with every reader in its pattern range isolated":
+                count(c["rules"][rule]["isolated"] for c in cases if not c["outside"]),
+            "cases in this rule's decision range": f"{sum(x['certified'] for x in rc)} of {len(rc)}",
+            "cases in this rule's decision range isolated": count(x["isolated"] for x in rc if x["certified"]),
+            "named another agent: mean share of the fault interval": fmt(float(np.mean([x["other"] for x in rc]))
+                                                                         if rc else None, pct=True),
+            "cases naming another agent at some time": str(sum(x["other"] > 0 for x in rc)),
+            "false-alarm naming in the fault run (agent time outside faults)":
+                f"{fmt(named_s / agents_quiet if agents_quiet else None, pct=True)} ({named_s:.1f} s)",
+            "validation runs: (run, agent) pairs naming anyone": f"{val_named} of {pairs}",
+            "median isolation delay, cases both rules isolate": fmt(_median([d[RULES.index(rule)] for d in both]),
+                                                                   unit=" s") + f" ({len(both)} cases)",
+        }
+    ex, ne = ([c["rules"][r] for c in cases] for r in RULES)
+    rise = float(np.mean([b["other"] - a["other"] for a, b in zip(ex, ne)])) if cases else 0.0
+    out["nearest"]["paired: isolated by exact, not by nearest"] = str(sum(a["isolated"] and not b["isolated"]
+                                                                          for a, b in zip(ex, ne)))
+    out["nearest"]["paired: isolated by nearest, not by exact"] = str(sum(b["isolated"] and not a["isolated"]
+                                                                          for a, b in zip(ex, ne)))
+    out["nearest"]["paired: named-another-agent share minus exact's"] = f"{100 * rise:+.2f} pp"
+    for key in ("paired: isolated by exact, not by nearest", "paired: isolated by nearest, not by exact",
+                "paired: named-another-agent share minus exact's"):
+        out["exact"][key] = ""
+    return out
+
+
+def rule_table(rows: list[dict], name: str) -> str:
+    """Columns: each rule per scenario and over both (rows = metrics)."""
+    groups = [(sc, [r for r in rows if r["scenario"] == sc]) for sc in ("actuator", "sensor")] + [("both", rows)]
+    stats = [(sc, rule_stats(rs, name)) for sc, rs in groups if rs]
+    head = [f"{sc} {rule}" for sc, _ in stats for rule in RULES]
+    lines = ["| metric | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+    for key in stats[0][1]["nearest"]:
+        lines.append(f"| {key} | " + " | ".join(st[rule].get(key, "") for _, st in stats for rule in RULES) + " |")
+    return "\n".join(lines)
+
+
+def rule_verdict(rows: list[dict], name: str, budget: int) -> str:
+    """The issue's targets on the nearest rule, and every weak-neighbour case it leaves unisolated, with the
+    reason its decision range gives."""
+    lines = []
+    weak, rise = [], []
+    for r in rows:
+        for c in r["results"][name]["cases"]:
+            rise.append(c["rules"]["nearest"]["other"] - c["rules"]["exact"]["other"])
+            if weak_neighbour(c):
+                weak.append((r, c))
+    got = [c["rules"]["nearest"]["isolated"] for _, c in weak]
+    share = float(np.mean(got)) if got else None
+    up = float(np.mean(rise)) if rise else 0.0
+    lines.append(f"target: >= {100 * TARGET_ISOLATED:.0f} % of the weak-neighbour cases isolated with the nearest rule "
+                 f"(max_mismatched_blocks = {budget}): "
+                 + (f"{100 * share:.1f} % ({sum(got)} of {len(got)}): {'met' if share >= TARGET_ISOLATED else 'NOT met'}"
+                    if got else "no such case"))
+    lines.append(f"target: named-another-agent share rises by <= {100 * TARGET_OTHER_RISE:.1f} pp over all cases: "
+                 f"{100 * up:+.2f} pp ({len(rise)} cases): {'met' if up <= TARGET_OTHER_RISE else 'NOT met'}")
+    for r, c in weak:
+        x = c["rules"]["nearest"]
+        if x["isolated"]:
+            continue
+        if x["certified"]:
+            why = (f"inside its nearest-rule decision range (noise-free steady state) yet not isolated: "
+                   f"depth {c['depth']:.2g}, named faulty {100 * x['share']:.0f} %, another agent {100 * x['other']:.0f} %")
+        elif x["wrong"] is not None and x["wrong"] > budget:
+            why = f"the patterns it reads are {x['wrong']} blocks off the signature (> {budget})"
+        elif x["runner_up"] and x["runner_up"][1] <= (x["wrong"] or 0):
+            why = (f"agent {x['runner_up'][0]}'s hypothesis is as near ({x['runner_up'][1]} blocks) as the fault's "
+                   f"({x['wrong']})")
+        else:
+            why = f"outside its decision range (steady-state decision {x['steady']})"
+        lines.append(f"  not isolated: seed {r['seed']} N={r['n']} {r['scenario']}, fault of agent {c['fault']} "
+                     f"(amplitude {c['amplitude']:.3g}) at agent {c['agent']}, weak reader {c['outside'][0]}: {why}")
+    return "\n".join(lines)
+
+
+def sensitivity_table(rows: list[dict], name: str) -> str:
+    """One row per rule replayed: the weak-neighbour cases, the cases, wrong naming and false-alarm naming."""
+    cases = [c for r in rows for c in r["results"][name]["cases"]]
+    res = [r["results"][name] for r in rows]
+    lines = ["| rule | weak-neighbour cases isolated | cases isolated | named another agent, minus exact's | "
+             "cases naming another agent | false-alarm naming, fault run | validation pairs naming anyone |",
+             "|---|---|---|---|---|---|---|"]
+    weak = [c for c in cases if weak_neighbour(c)]
+    for rule in cases[0]["rules"] if cases else ():
+        iso = [c["rules"][rule]["isolated"] for c in weak]
+        named_s = sum(v for r in res for v in r["naming"][rule].values())
+        agents_quiet = sum(r["quiet_seconds"] * len(r["naming"][rule]) for r in res)
+        rise = float(np.mean([c["rules"][rule]["other"] - c["rules"]["exact"]["other"] for c in cases]))
+        share = f"{100 * np.mean(iso):.1f} %" if iso else "–"
+        lines.append(f"| {rule} | {share} ({sum(iso)} of {len(iso)}) | "
+                     f"{100 * np.mean([c['rules'][rule]['isolated'] for c in cases]):.1f} % | {100 * rise:+.2f} pp | "
+                     f"{sum(c['rules'][rule]['other'] > 0 for c in cases)} | "
+                     f"{100 * named_s / agents_quiet:.2f} % ({named_s:.1f} s) | "
+                     f"{sum(r['val_named'][rule] for r in res)} of {sum(r['pairs'] for r in res)} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--networks", type=int, default=10)
@@ -216,6 +457,11 @@ def main(argv=None) -> None:
     p.add_argument("--cal-stop", type=float, default=20.0, help="length of a fault-free run (s)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--quick", action="store_true", help="4 networks, 2 calibration seeds")
+    p.add_argument("--budget", type=int, default=1, help="max_mismatched_blocks of the nearest rule (default 1)")
+    p.add_argument("--also-budgets", default="2,3",
+                   help="further budgets of the nearest rule, for the sensitivity table (default 2,3)")
+    p.add_argument("--rules", action="store_true",
+                   help="also compare the exact and the nearest decision rule on every design (paired)")
     p.add_argument("--json", type=Path, help="write every case of every design to this file")
     p.add_argument("--from-json", type=Path, help="tabulate a --json file of an earlier run (no simulation)")
     args = p.parse_args(argv)
@@ -224,7 +470,8 @@ def main(argv=None) -> None:
         p.error(f"--designs: expected names of {', '.join(DESIGNS)}, got {args.designs!r}")
     if args.quick:
         args.networks, args.cal_seeds = 4, 2
-    jobs = [(seed, sc, args.cal_seeds, args.cal_stop, names) for seed in range(args.networks)
+    extra = tuple(int(b) for b in args.also_budgets.split(",") if b) if args.also_budgets else ()
+    jobs = [(seed, sc, args.cal_seeds, args.cal_stop, names, args.budget, extra) for seed in range(args.networks)
             for sc in ("actuator", "sensor")]
     t0 = time.perf_counter()
     if args.from_json:
@@ -245,7 +492,14 @@ def main(argv=None) -> None:
     for sc in ("actuator", "sensor"):
         print(f"\n{sc} scenario ({sum(r['scenario'] == sc for r in rows)} networks)\n")
         print(table([r for r in rows if r["scenario"] == sc], names))
-    print(f"\nboth scenarios\n\n{table(rows, names)}\n\ntotal {time.perf_counter() - t0:.0f} s")
+    print(f"\nboth scenarios\n\n{table(rows, names)}")
+    if args.rules:
+        for name in names:
+            print(f"\ndecision rules on the {LABELS[name]} design (paired, the same runs)\n")
+            print(rule_table(rows, name))
+            print(f"\n{rule_verdict(rows, name, args.budget)}")
+            print(f"\nsensitivity (both scenarios, paired against the exact rule)\n\n{sensitivity_table(rows, name)}")
+    print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":
