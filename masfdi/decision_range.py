@@ -20,8 +20,9 @@ that set is one interval, the intersection of the pattern ranges; under the near
 *Tolerance* at the listed amplitude: how many more blocks, chosen adversarially, may flip before the
 decision changes. With d_f blocks off the named hypothesis f and d_g off another one g, flipping the
 blocks where the observation agrees with f but not g closes their gap by 2 per block, so the decision
-survives min(budget - d_f + 1, min over g of ceil((d_g - d_f) / 2)) - 1 flips: 0 under the exact rule,
-1 under the nearest rule with budget 1 at the signature if no other hypothesis is within 2 blocks.
+survives min(budget - d_f + 1, min over g of ceil((d_g - d_f) / 2), blocks fired) - 1 flips (the last:
+with every fired block turned off nobody is named): 0 under the exact rule, 1 under the nearest rule with
+budget 1 at the signature if no other hypothesis is within 2 blocks and 2 or more blocks fire.
 """
 from __future__ import annotations
 
@@ -34,8 +35,6 @@ from . import norms
 from .relative import RelativeModel
 from .runtime import decide, mismatches, predicted_pattern, zoh
 from .structure import LOCAL_SECONDS, ZERO_GAIN, _windowed_rms, network_ranges
-
-RULE_NAMES = {True: "exact", False: "nearest"}  # keyed by budget == 0
 
 
 @dataclass(frozen=True)
@@ -155,7 +154,7 @@ class DecisionRange:
 
     @property
     def rule(self) -> str:
-        return RULE_NAMES[self.budget == 0]
+        return "exact" if self.budget == 0 else "nearest"
 
     @property
     def in_range(self) -> bool:
@@ -180,11 +179,12 @@ def _intervals(onsets: list[PatternOnsets], fault_agent: int, budget: int, trans
     return tuple((float(lo), float(hi)) for lo, hi in out)
 
 
-def _tolerance(candidates: np.ndarray, counts: np.ndarray, named: int, budget: int) -> int:
+def _tolerance(candidates: np.ndarray, counts: np.ndarray, named: int, budget: int, fired: int) -> int:
+    """Block flips the decision ``named`` survives (module docstring); ``fired``: blocks fired now (turning them
+    all off leaves nothing fired, and nobody named)."""
     d_f = int(counts[candidates == named][0])
-    others = counts[candidates != named]
-    gap = min((int(math.ceil((int(d) - d_f) / 2)) for d in others), default=budget - d_f + 1)
-    return min(budget - d_f + 1, gap) - 1
+    gaps = [int(math.ceil((int(d) - d_f) / 2)) for d in counts[candidates != named]]
+    return min([budget - d_f + 1, fired, *gaps]) - 1
 
 
 def decision_range(onsets: list[PatternOnsets], fault_agent: int, amplitude: float, budget: int) -> DecisionRange:
@@ -213,7 +213,9 @@ def decision_range(onsets: list[PatternOnsets], fault_agent: int, amplitude: flo
         fault_agent, agent, float(amplitude), int(budget), tuple(o.agent for o in onsets),
         _intervals(onsets, fault_agent, budget, True) if unique else (),
         _intervals(onsets, fault_agent, budget, False) if unique else (),
-        int(named), wrong, _tolerance(candidates, counts, named, budget) if named == fault_agent else None,
+        int(named), wrong,
+        _tolerance(candidates, counts, named, budget, sum(int(np.count_nonzero(f)) for _, f in at.values()))
+        if named == fault_agent else None,
         runner_up, bool(unique))
 
 
@@ -296,14 +298,15 @@ DECISION_STATEMENT = ("for a constant fault a·v of the listed direction v, the 
                       "intersection of the pattern ranges of the agent and the neighbours it reads")
 
 
-def decision_warnings(ranges: list[DecisionRange], pattern_ranges, alternative: list[DecisionRange] | None = None
+def decision_warnings(ranges: list[DecisionRange], pattern_ranges, nearest: list[DecisionRange] | None = None
                       ) -> list[str]:
     """One line per (fault, agent) whose listed amplitude is inside the agent's own pattern range
     (``pattern_ranges``: :class:`masfdi.structure.IsolationRange` list) but outside its decision range,
-    naming the patterns that break it. ``alternative``: the same ranges under the other rule, to say
-    whether it would name the fault."""
+    naming the patterns that break it. ``nearest``: the same ranges under the nearest rule, to say whether
+    it would name the fault (given when the exact rule is in use; the nearest names every fault the exact
+    names)."""
     own = {(p.fault_agent, p.agent): p for p in pattern_ranges}
-    other = {(r.fault_agent, r.agent): r for r in alternative or ()}
+    other = {(r.fault_agent, r.agent): r for r in nearest or ()}
     lines = []
     for r in ranges:
         p = own.get((r.fault_agent, r.agent))
@@ -314,8 +317,7 @@ def decision_warnings(ranges: list[DecisionRange], pattern_ranges, alternative: 
                 f"{_fmt_intervals(r.intervals)}: {_why(r)}")
         alt = other.get((r.fault_agent, r.agent))
         if alt is not None and alt.in_range:
-            line += (f" (the {alt.rule} rule with max_mismatched_blocks = {alt.budget} names agent "
-                     f"{r.fault_agent} here)" if alt.budget else f" (the exact rule names agent {r.fault_agent} here)")
+            line += f" (the nearest rule with max_mismatched_blocks = {alt.budget} names agent {r.fault_agent} here)"
         lines.append(line)
     return lines
 
@@ -327,11 +329,11 @@ def decision_report(design, thresholds: dict[int, float], pattern_ranges=None) -
     if pattern_ranges is None:
         pattern_ranges = network_ranges(design, thresholds)
     budget = ev.block_budget
-    other = 1 if budget == 0 else 0  # the warnings say whether the other rule would name the fault
-    ranges = network_decision_ranges(design, thresholds, (budget, other))
+    budgets = (budget,) if budget else (0, 1)  # under the exact rule the warnings say what the nearest would do
+    ranges = network_decision_ranges(design, thresholds, budgets)
     return {"rule": ev.decision_rule, "max_mismatched_blocks": budget, "certifies": DECISION_STATEMENT,
             "ranges": ranges_to_json(ranges[budget]),
-            "warnings": decision_warnings(ranges[budget], pattern_ranges, ranges[other])}
+            "warnings": decision_warnings(ranges[budget], pattern_ranges, ranges.get(1) if not budget else None)}
 
 
 __all__ = ["PatternOnsets", "DecisionRange", "pattern_onsets", "decision_range", "network_onsets",

@@ -221,6 +221,33 @@ def test_block_onsets_agree_with_the_pattern_range(paper_design):
                                             rel=1e-12, abs=1e-300)
 
 
+@pytest.mark.parametrize("budget", [0, 1, 2])
+def test_tolerance_is_the_number_of_block_flips_the_decision_survives(paper_design, budget):
+    """Flip every set of up to tolerance + 1 blocks of the patterns read at the listed amplitude: the decision
+    survives every set of ``tolerance`` flips, and some set of one more changes it."""
+    design = paper_design("actuator")
+    th = {1: 0.0147, 2: 0.0084, 3: 0.0092, 4: 0.0094}
+    checked = set()
+    for r in network_decision_ranges(design, th, (budget,))[budget]:
+        assert r.decision == r.fault_agent and r.tolerance is not None
+        f = next(f for f in design.spec.faults if f.agent == r.fault_agent)
+        onsets = network_onsets(design, th, f)
+        base = {k: onsets[k].fired(r.amplitude) for k in r.readers}
+        slots = [(k, b) for k in r.readers for b in range(base[k].size)]
+
+        def flipped(which):
+            pats = {k: (onsets[k].members, base[k].copy()) for k in r.readers}
+            for k, b in which:
+                pats[k][1][b] = not pats[k][1][b]
+            return decide(pats, budget)
+
+        for n in range(r.tolerance + 1):
+            assert all(flipped(w) == r.fault_agent for w in itertools.combinations(slots, n)), (r, n)
+        assert any(flipped(w) != r.fault_agent for w in itertools.combinations(slots, r.tolerance + 1)), r
+        checked.add(r.tolerance)
+    assert checked == ({0} if budget == 0 else {0, 1})  # both kinds of agent occur for the nearest rule
+
+
 def test_a_fault_outside_the_neighbourhood_lights_nothing(paper_design):
     design = paper_design("actuator")
     o = pattern_onsets(design.agent(4).model, design.agent(4).L, 0.01, 2, np.ones(1))

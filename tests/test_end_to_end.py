@@ -39,6 +39,12 @@ def check_acceptance(report: dict):
                   for k in range(2) if p[b][k] != ep["paper_patterns"][i][b][k]}
         assert listed == unlike and all(d["reason"] for d in ep["differences_from_paper"])
     assert all(v == 0.0 for v in report["outside_episodes"]["wrong_naming_time"].values())
+    # every agent's decision is certified for every listed fault, and every agent isolated it
+    decisions = report["decision_ranges"]
+    assert decisions["rule"] == "exact" and decisions["warnings"] == []
+    assert {(r["fault_agent"], r["agent"]) for r in decisions["ranges"]} == {
+        (e["fault_agent"], int(i)) for e in report["episodes"] for i in e["isolated"]}
+    assert all(r["in_range"] and r["decision"] == r["fault_agent"] for r in decisions["ranges"])
 
 
 def test_sensor_scenario_through_the_api(tmp_path):
@@ -60,6 +66,7 @@ def test_actuator_scenario_through_the_cli(tmp_path):
     check_acceptance(report)
     assert json.loads((out / "report.json").read_text()) == [report]   # the same layout as a run of all scenarios
     assert "thresholds J_th =" in proc.stdout and "fault of agent 4" in proc.stdout
+    assert "and decision (exact rule" in proc.stdout and "at the listed amplitude" in proc.stdout
     assert json.loads((out / "status.json").read_text()) == {"state": "complete"}
     assert json.loads((out / "actuator" / "status.json").read_text()) == {"state": "complete"}
     # the folder's FMUs carry the calibrated thresholds (and say nothing of a missing one)
