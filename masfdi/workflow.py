@@ -39,6 +39,7 @@ from .build_fmus.ssp import export_ssp
 from .design import Design, design_network, load_design, save_design
 from . import thresholds as th
 from .calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
+from .decision_range import decision_report
 from .engines import check_engine, cosimulate
 from .errors import ReportError, SpecError
 from .files import atomic_write, check_output_folder, read_json, write_json
@@ -314,6 +315,8 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     report = report_dict(design, calibration, evaluation)
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
     report["isolation_ranges"] = range_report(design, thresholds)
+    # ... and the amplitudes for which each agent's decision, reading its neighbours' patterns too, names it.
+    report["decision_ranges"] = decision_report(design, thresholds)
     if plants:
         report.update(external_plant_report(design, plants, checks, calibration.maxima))
         report["network_ssp"] = "written" if no_ssp is None else f"not written: {no_ssp[0]}: {no_ssp[1]}"
