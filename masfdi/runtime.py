@@ -75,6 +75,15 @@ class BandLimitedNoise:
             self._index += 1
         return self._value
 
+    def take(self, count):
+        """The next ``count`` samples as a (count, size) array, in one draw: the same values as ``count``
+        successive calls of :meth:`sample` (PCG64 fills an array in order, one normal after another)."""
+        block = self.scale * self._rng.standard_normal((int(count), self.size))
+        if count:
+            self._index += int(count)
+            self._value = block[-1].copy()
+        return block
+
 
 class WindowedRMS:
     """J(t) = sqrt(1/L * sum over the last L seconds of r^2), per component (eq. 17a).
