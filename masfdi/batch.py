@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .design import Design
-from .runtime import BandLimitedNoise, predicted_pattern, steps_per, zoh
+from .runtime import BandLimitedNoise, decide, steps_per, zoh
 from .spec import Fault
 
 BLOCK = 100          # steps per lifted block (rounded to a multiple or divisor of the noise's hold)
@@ -155,32 +155,64 @@ def _lift_plant(a, Phi, Gam, T: int, q: int, per_sample: int):
     return ys, np.vstack([X, Y])
 
 
-def _decision_table(models: dict, i: int) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
-    """Algorithm 1 for observer i as a lookup: the bits of its code are its own fired blocks, then each
-    neighbour's; returns the bit layout [(agent, blocks)], and the sorted codes that exactly one
-    single-fault hypothesis predicts with that hypothesis (any other nonzero code decides 0)."""
-    m = models[i]
-    layout = [(i, len(m.neighbors))] + [(j, len(models[j].neighbors)) for j in m.neighbors]
-    candidates = sorted({k for agent, _ in layout for k in models[agent].members})
-    owners: dict[int, list[int]] = {}
-    for k in candidates:
-        bits = np.concatenate([predicted_pattern(models[agent].members, k) for agent, _ in layout])
-        code = int(sum(1 << b for b in np.flatnonzero(bits)))
-        owners.setdefault(code, []).append(k)
-    keys = sorted(c for c, ks in owners.items() if c and len(ks) == 1)
-    return layout, np.array(keys, dtype=np.int64), np.array([owners[c][0] for c in keys], dtype=np.int64)
+class Decider:
+    """Algorithm 1 of observer i for arrays of flag patterns: :func:`masfdi.runtime.decide` itself, once per
+    distinct pattern (a run's patterns repeat: few distinct ones occur), looked up for the rest.
 
+    A pattern is coded as an integer whose bits are i's own fired blocks, then each neighbour's
+    (``layout``: [(agent, blocks)]), at most 62 bits.
+    """
 
-def decide_codes(codes: np.ndarray, keys: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Candidates of Algorithm 1 for an array of codes (0 where nothing fired or no single hypothesis)."""
-    out = np.zeros(codes.shape, dtype=np.int64)
-    where = np.flatnonzero(codes)
-    if where.size and keys.size:
+    BITS = 62
+
+    def __init__(self, models: dict, i: int):
+        m = models[i]
+        self.models = models
+        self.layout = [(i, len(m.neighbors))] + [(j, len(models[j].neighbors)) for j in m.neighbors]
+        self.bits = sum(nb for _, nb in self.layout)
+        if self.bits > self.BITS:
+            raise ValueError(f"agent {i} reads {self.bits} pattern blocks (its own and its neighbours'); "
+                             f"the batched engine codes at most {self.BITS}")
+        self.keys = np.zeros(0, np.int64)
+        self.values = np.zeros(0, np.int64)
+
+    def patterns(self, code: int) -> dict:
+        """The argument of :func:`masfdi.runtime.decide` that ``code`` stands for."""
+        out, pos = {}, 0
+        for agent, nb in self.layout:
+            out[agent] = (self.models[agent].members, np.array([(code >> (pos + b)) & 1 for b in range(nb)], bool))
+            pos += nb
+        return out
+
+    def codes(self, fired: dict, fired_last: dict) -> np.ndarray:
+        """Codes of a block from the agents' fired blocks (T, blocks, R): i's own at each step, its
+        neighbours' one step earlier (``fired_last``: their last step of the block before)."""
+        i = self.layout[0][0]
+        T, _, R = fired[i].shape
+        codes = np.zeros((T, R), np.int64)
+        bit = 0
+        for agent, nb in self.layout:
+            B = fired[agent] if agent == i else np.concatenate([fired_last[agent][None], fired[agent][:-1]], axis=0)
+            for blk in range(nb):
+                codes |= B[:, blk].astype(np.int64) << bit
+                bit += 1
+        return codes
+
+    def __call__(self, codes: np.ndarray) -> np.ndarray:
+        """The agent decide names for each code (0 for code 0: nothing fired)."""
+        out = np.zeros(codes.shape, dtype=np.int64)
+        where = np.flatnonzero(codes)
+        if not where.size:
+            return out
         c = codes.ravel()[where]
-        pos = np.minimum(np.searchsorted(keys, c), keys.size - 1)
-        hit = keys[pos] == c
-        out.ravel()[where[hit]] = values[pos[hit]]
-    return out
+        new = np.setdiff1d(np.unique(c), self.keys)
+        if new.size:
+            keys = np.concatenate([self.keys, new])
+            values = np.concatenate([self.values, [decide(self.patterns(int(v))) for v in new]])
+            order = np.argsort(keys)
+            self.keys, self.values = keys[order], values[order].astype(np.int64)
+        out.ravel()[where] = self.values[np.searchsorted(self.keys, c)]
+        return out
 
 
 class _Confirm:
@@ -335,9 +367,8 @@ class Network:
                 rows.append(z - m.C @ Xh)
                 Xh = Phi @ Xh + np.outer(Gam[:, :nu] @ uN, one) + Gam[:, nu:] @ z
             O = np.vstack([Xh] + rows)  # xhat first: out[:, :n] is the next state, out[:, n:] the residuals
-            layout, keys, values = _decision_table(self.models, m.agent)
-            self.observers[m.agent] = {"model": m, "cols": cols, "fmap": O, "layout": layout,
-                                       "keys": keys, "values": values}
+            self.observers[m.agent] = {"model": m, "cols": cols, "fmap": O}
+        self.deciders = {i: Decider(self.models, i) for i in self.observers}
 
         # Runs without fault columns: drop them from the maps (the faults enter by superposition).
         fcols = np.concatenate([lay.f[a.id] for a in spec.agents])
@@ -455,6 +486,7 @@ class Network:
         xhat = {i: np.zeros((o["model"].n, R)) for i, o in obs.items()}
         windows = {i: _Window(R, self.window, o["model"].nz) for i, o in obs.items()}
         confirm = {i: _Confirm(R, self.confirm) for i in obs}
+        deciders = self.deciders
         fired_last = {i: np.zeros((len(o["model"].neighbors), R), bool) for i, o in obs.items()}
         alarm_last = {i: np.zeros(R, bool) for i in obs}
         decision_last = {i: np.zeros(R, np.int64) for i in obs}
@@ -513,16 +545,9 @@ class Network:
                     rec[i]["flag"][k0 + 1:k0 + T + 1] = F
             for i, o in obs.items():
                 c = zero_c
-                if fired[i].any() or any(fired_last[j].any() or fired[j].any() for j, _ in o["layout"][1:]):
-                    codes = np.zeros((T, R), np.int64)
-                    bit = 0
-                    for agent, nb in o["layout"]:
-                        B = fired[agent] if agent == i else \
-                            np.concatenate([fired_last[agent][None], fired[agent][:-1]], axis=0)
-                        for blk in range(nb):
-                            codes |= B[:, blk].astype(np.int64) << bit
-                            bit += 1
-                    c = decide_codes(codes, o["keys"], o["values"])
+                dec = deciders[i]
+                if fired[i].any() or any(fired_last[j].any() or fired[j].any() for j, _ in dec.layout[1:]):
+                    c = dec(dec.codes(fired, fired_last))
                 d = confirm[i].update(c)
                 _changes(events[i]["alarm"], alarm_last[i], alarms[i], k0 + 1)
                 _changes(events[i]["decision"], decision_last[i], d, k0 + 1)
@@ -641,4 +666,4 @@ def simulate_batch(design: Design, runs, *, thresholds: dict[int, float] | None 
     return Network(design, thresholds, block=block).run(runs, trace=trace)
 
 
-__all__ = ["Run", "Network", "BatchResult", "simulate_batch", "squared_threshold", "decide_codes", "BLOCK"]
+__all__ = ["Run", "Network", "BatchResult", "simulate_batch", "squared_threshold", "Decider", "BLOCK"]

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from masfdi.batch import Network, Run, _Confirm, _Window, decide_codes, simulate_batch, squared_threshold
+from masfdi.batch import Network, Run, _Confirm, _Window, simulate_batch, squared_threshold
 from masfdi.campaign import case_metrics
 from masfdi.design import AgentDesign, Design, h2_gain
 from masfdi.isolation import run_maxima
@@ -139,22 +139,26 @@ def test_noise_drawn_in_blocks_is_the_sample_stream():
 
 
 @pytest.mark.parametrize("which", ["paper", "generated"])
-def test_decision_table_is_algorithm_1(paper_design, which):
+def test_decisions_are_algorithm_1_on_the_flags(paper_design, which):
+    # Each agent's own fired blocks at step t and its neighbours' at t - 1, coded and decided by the
+    # engine, against runtime.decide on the same blocks.
     design = paper_design("actuator") if which == "paper" else _generated("actuator")
     net = Network(design)
-    models = net.models
     rng = np.random.default_rng(0)
-    for i, o in net.observers.items():
-        bits = sum(nb for _, nb in o["layout"])
-        codes = np.arange(1 << bits) if bits <= 12 else rng.integers(0, 1 << bits, 4000)
-        got = decide_codes(codes, o["keys"], o["values"])
-        for code, d in zip(codes, got):
-            patterns, pos = {}, 0
-            for agent, nb in o["layout"]:
-                patterns[agent] = (models[agent].members, [(int(code) >> (pos + b)) & 1 for b in range(nb)])
-                pos += nb
-            assert d == decide(patterns), (i, code)
-        assert got.any()
+    T, R = 30, 16
+    fired = {i: rng.random((T, len(m.neighbors), R)) < 0.15 for i, m in net.models.items()}
+    last = {i: rng.random((len(m.neighbors), R)) < 0.15 for i, m in net.models.items()}
+    named = set()
+    for i, dec in net.deciders.items():
+        got = dec(dec.codes(fired, last))
+        for t in range(T):
+            for r in range(R):
+                patterns = {i: (net.models[i].members, fired[i][t, :, r])}
+                for j in net.models[i].neighbors:
+                    patterns[j] = (net.models[j].members, fired[j][t - 1, :, r] if t else last[j][:, r])
+                assert got[t, r] == decide(patterns), (i, t, r)
+        named |= set(np.unique(got).tolist())
+    assert len(named) >= 3  # the patterns were varied enough to name agents, not only nobody
 
 
 def test_confirmation_equals_the_runtime_rule():
