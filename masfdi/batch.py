@@ -666,4 +666,35 @@ def simulate_batch(design: Design, runs, *, thresholds: dict[int, float] | None 
     return Network(design, thresholds, block=block).run(runs, trace=trace)
 
 
-__all__ = ["Run", "Network", "BatchResult", "simulate_batch", "squared_threshold", "Decider", "BLOCK"]
+CHUNK = 500  # runs per batch where many are run: ~50 MB of arrays for the paper network
+
+
+def chunks(items: list, size: int = CHUNK) -> list[list]:
+    """``items`` cut into consecutive pieces of at most ``size``, as evenly as that allows (a fixed function of
+    the list: which runs share a chunk must not depend on how many workers there are)."""
+    if size < 1:
+        raise ValueError(f"chunk size must be >= 1, got {size}")
+    count = -(-len(items) // size)
+    bounds = np.linspace(0, len(items), count + 1).round().astype(int) if count else [0]
+    return [items[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def _maxima_job(job) -> dict[int, np.ndarray]:
+    design, seeds, stop_time = job
+    return simulate_batch(design, [Run(s, (), stop_time) for s in seeds]).maxima
+
+
+def fault_free_maxima(design: Design, seeds, *, stop_time: float | None = None, executor=None,
+                      chunk: int = CHUNK) -> dict[int, np.ndarray]:
+    """Per agent, one value per seed: the sup over recorded t >= t_skip of max_m J_i[m](t) of a fault-free run
+    (what :func:`masfdi.isolation.run_maxima` reads off a co-simulation), in chunks of ``chunk`` runs through
+    ``executor`` (:class:`masfdi.executor.Executor`; None: in this process)."""
+    seeds = [int(s) for s in seeds]
+    jobs = [(design, part, stop_time) for part in chunks(seeds, chunk)]
+    parts = executor.map(_maxima_job, jobs, name="batch-maxima") if executor is not None else \
+        [_maxima_job(j) for j in jobs]
+    return {i: np.concatenate([p[i] for p in parts]) for i in design.spec.ids}
+
+
+__all__ = ["Run", "Network", "BatchResult", "simulate_batch", "fault_free_maxima", "chunks", "squared_threshold",
+           "Decider", "BLOCK", "CHUNK"]

@@ -34,7 +34,8 @@ from .files import write_json
 from .network import NO_THRESHOLD, component_name
 from .spec import SCENARIOS, Fault, Spec, spec_to_dict
 
-ENGINES = ("fmpy", "numpy", "libcosim")
+ENGINES = ("fmpy", "numpy", "libcosim", "batch")
+SPEC_ENGINES = ("numpy", "batch")   # simulate the spec's matrices in process: no FMUs
 CAMPAIGN_FORMAT = "masfdi-campaign/1"
 ISOLATED_SHARE = 0.9   # the faulty agent named this share of the fault interval after the isolation delay
 CONFIDENCE = 0.95
@@ -297,9 +298,11 @@ class CampaignResult:
     files: list[Path] = field(default_factory=list)
 
 
-def _fingerprint(design: Design, engine: str, thresholds: dict[int, float]) -> str:
+def _fingerprint(design: Design, engine: str, thresholds: dict[int, float], backend: str = "pythonfmu") -> str:
     key = {"spec": spec_to_dict(design.spec), "scenario": design.spec.scenario, "engine": engine,
            "thresholds": {str(i): repr(v) for i, v in thresholds.items()}}
+    if backend != "pythonfmu":  # (absent for pythonfmu: the fingerprints of earlier campaigns stay valid)
+        key["backend"] = backend
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 
@@ -337,6 +340,9 @@ def _calibrate(design: Design, network_dir: Path, engine: str, seeds: int, execu
         jobs = [case_job(design, str(network_dir), engine, Case("calibration", None, None, 0, s), None) for s in cal]
         sups_runs = executor.map(_calibration_job, jobs, name="calibration")
         sups = {m.agent: max(r[m.agent] for r in sups_runs) for m in models}
+    elif engine == "batch":
+        from .batch import fault_free_maxima
+        sups = {i: float(v.max()) for i, v in fault_free_maxima(design, cal, executor=executor).items()}
     else:
         runs = fault_free_runs(design, network_dir, cal, engine=engine, executor=executor)
         sups = calibrate(runs, models, design.spec.evaluation.t_skip)
@@ -367,13 +373,17 @@ def case_job(design: Design, network, engine: str, case: Case, thresholds) -> di
 
 
 def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator", seeds: int = 5,
-                 amplitudes=(0.5, 1.0, 2.0), engine: str = "fmpy", workers: int | None = None,
+                 amplitudes=(0.5, 1.0, 2.0), engine: str = "batch", backend: str = "pythonfmu",
+                 workers: int | None = None,
                  scheduler: str | None = None, thresholds: dict[int, float] | None = None,
                  thresholds_source: str | None = None, design: Design | None = None, plots: bool = True,
                  progress: Callable[[int, int, int], None] | None = None,
                  log: Callable[[str], None] | None = None, executor: Executor | None = None) -> CampaignResult:
     """Run (or resume) a campaign in ``out_dir`` and write campaign.json and its plots.
 
+    ``engine``: an FMU engine (fmpy, libcosim; FMUs of ``backend``, pythonfmu or native), or one that
+    simulates the spec's matrices in process (numpy: the per-run reference; batch: many runs at once,
+    :mod:`masfdi.campaign_batch`).
     ``thresholds``: use these instead of calibrating (``thresholds_source`` says where from).
     ``design``: a design of ``spec`` for ``scenario`` already at hand (skips designing).
     ``progress(done, total, failed)`` after every case. Ctrl-C raises KeyboardInterrupt
@@ -383,6 +393,12 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         raise CampaignError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
     if engine not in ENGINES:
         raise CampaignError("--engine", "engine", f"unknown engine {engine!r}; expected one of {', '.join(ENGINES)}")
+    from .build_fmus.builder import BACKENDS
+    if backend not in BACKENDS:
+        raise CampaignError("--backend", "backend", f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    if backend != "pythonfmu" and engine in SPEC_ENGINES:
+        raise CampaignError("--backend", "backend", f"the {engine} engine builds no FMUs; --backend {backend} "
+                            "needs an FMU engine (fmpy or libcosim)")
     if seeds < 1:
         raise CampaignError("--seeds", "seeds", f"need at least one seed, got {seeds}")
     if workers is not None and workers < 1:
@@ -402,7 +418,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             raise CampaignError(thresholds_source or "thresholds", "thresholds", f"no threshold for agent {missing[0]}")
     from .build_fmus.builder import build_network
     # Absolute: workers (of a remote cluster too) need not share this process's working directory.
-    network_dir = (Path(build_network(design, out / "fmus")) if engine != "numpy" else out / "fmus").resolve()
+    network_dir = (Path(build_network(design, out / "fmus", backend=backend)) if engine not in SPEC_ENGINES
+                   else out / "fmus").resolve()
     cases = make_cases(design.spec, seeds, amplitudes)
     case_dir = out / "cases"
     case_dir.mkdir(parents=True, exist_ok=True)
@@ -410,26 +427,27 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     own_executor = executor is None
     ex = executor or Executor(workers=workers, scheduler=scheduler)
     try:
-        network = ex.folder(network_dir) if engine != "numpy" else str(network_dir)
+        network = ex.folder(network_dir) if engine not in SPEC_ENGINES else str(network_dir)
         if thresholds is None:
             cal_file = out / "calibration.json"
             cal = None
             if cal_file.exists():
                 cal = json.loads(cal_file.read_text())
                 if cal.get("engine") != engine or cal.get("calibration_seeds") != seeds \
-                        or cal.get("spec") != _spec_key(design):
+                        or cal.get("spec") != _spec_key(design) or cal.get("backend", "pythonfmu") != backend:
                     cal = None
             if cal is None:
                 say(f"calibrating the thresholds on {seeds} fault-free runs")
                 c = _calibrate(design, network_dir, engine, seeds, ex)
-                cal = {"engine": engine, "calibration_seeds": seeds, "spec": _spec_key(design),
+                cal = {"engine": engine, **({"backend": backend} if backend != "pythonfmu" else {}),
+                       "calibration_seeds": seeds, "spec": _spec_key(design),
                        "seeds": c["seeds"], "margin": c["margin"],
                        "thresholds": {str(i): v for i, v in c["thresholds"].items()}}
                 write_json(cal_file, cal)
             thresholds = {int(i): float(v) for i, v in cal["thresholds"].items()}
             thresholds_source = (f"calibrated: {cal['margin']:g} x sup of J over the fault-free seeds "
                                  f"{cal['seeds'][0]}..{cal['seeds'][-1]} after t_skip")
-        fp = _fingerprint(design, engine, thresholds)
+        fp = _fingerprint(design, engine, thresholds, backend)
         results: dict[str, dict] = {}
         for c in cases:
             path = case_dir / f"{c.id}.json"
@@ -443,17 +461,31 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         say(f"{len(cases)} cases: {len(cases) - len(todo)} already in {case_dir}, {len(todo)} to run")
         failed = [sum(r["status"] != "ok" for r in results.values())]
 
-        def keep(n: int, result: dict) -> None:
-            c = todo[n]
+        def keep(c: Case, result: dict) -> None:
             results[c.id] = result
             failed[0] += result["status"] != "ok"
             write_json(case_dir / f"{c.id}.json", {"case": c.id, "fingerprint": fp, "noise_seed": c.noise_seed,
                                                   "result": result})
 
         done0 = len(cases) - len(todo)
-        ex.map(run_case, [case_job(design, network, engine, c, thresholds) for c in todo], name="case",
-               on_result=keep,
-               progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
+        if engine == "batch":
+            from .campaign_batch import case_chunks, chunk_job, run_chunk
+            missing = {c.id for c in todo}
+            parts = [part for part in case_chunks(cases) if any(c.id in missing for c in part)]
+
+            def keep_chunk(n: int, chunk_results: list) -> None:
+                for c, result in zip(parts[n], chunk_results):
+                    if c.id in missing:   # the others are on disk already, with the same result
+                        keep(c, result)
+                if progress:
+                    progress(len(results), len(cases), failed[0])
+
+            ex.map(run_chunk, [chunk_job(design, part, thresholds) for part in parts], name="chunk",
+                   on_result=keep_chunk)
+        else:
+            ex.map(run_case, [case_job(design, network, engine, c, thresholds) for c in todo], name="case",
+                   on_result=lambda n, result: keep(todo[n], result),
+                   progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
     except KeyboardInterrupt:
         raise KeyboardInterrupt(f"{len(results)} of {len(cases)} cases are in {case_dir}; "
                                 "run the same command again to finish") from None
@@ -462,6 +494,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             ex.close()
 
     summary = {"format": CAMPAIGN_FORMAT, "spec": design.spec.name, "scenario": scenario, "engine": engine,
+               **({"backend": backend} if backend != "pythonfmu" else {}),
                "seeds": seeds, "amplitude_factors": [a if math.isfinite(a) else repr(a) for a in amplitudes],
                "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,
                "t_skip": design.spec.evaluation.t_skip, "tail": design.spec.evaluation.tail,
@@ -490,7 +523,8 @@ def format_tables(summary: dict) -> str:
     """campaign.json as plain-text tables."""
     lines = []
     c = summary["cases"]
-    lines.append(f"campaign: scenario {summary['scenario']}, engine {summary['engine']}, {c['total']} cases "
+    engine = summary["engine"] + (f" ({summary['backend']} FMUs)" if "backend" in summary else "")
+    lines.append(f"campaign: scenario {summary['scenario']}, engine {engine}, {c['total']} cases "
                  f"({c['fault_free']} fault-free, {c['with_fault']} with a fault), {c['ok']} ran, {c['failed']} failed")
     lines.append("thresholds " + ", ".join(f"agent {i}: {v:.4g}" for i, v in summary["thresholds"].items())
                  + f" ({summary['thresholds_from']})")
@@ -525,5 +559,6 @@ def format_tables(summary: dict) -> str:
 
 
 __all__ = ["Case", "CampaignResult", "CampaignError", "run_campaign", "make_cases", "case_seed", "case_job",
+           "SPEC_ENGINES",
            "run_case", "case_metrics",
            "isolated", "aggregate", "clopper_pearson", "format_tables", "parse_amplitudes", "ENGINES"]

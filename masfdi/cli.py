@@ -441,7 +441,7 @@ def cmd_campaign(args) -> int:
                 print(f"campaign: {done}/{total} cases done, {failed} failed", file=sys.stderr, flush=True)
     started = time.monotonic()
     result = run_campaign(spec, args.out, scenario=scenario, seeds=args.seeds, amplitudes=amplitudes,
-                          engine=args.engine, workers=args.workers, scheduler=args.scheduler,
+                          engine=args.engine, backend=args.backend, workers=args.workers, scheduler=args.scheduler,
                           thresholds=thresholds, thresholds_source=args.thresholds_from, design=design,
                           plots=not args.no_plots,
                           progress=progress, log=lambda msg: print(msg, file=sys.stderr))
@@ -579,8 +579,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "fault-free runs; also the calibration seeds (default: 5)")
     q.add_argument("--amplitudes", default="0.5,1,2", help="fault amplitude factors relative to the spec's "
                    "(default: 0.5,1,2)")
-    q.add_argument("--engine", choices=("fmpy", "libcosim", "numpy"), default="fmpy",
-                   help="FMUs through the fmpy master (default), libcosim, or the in-process numpy reference")
+    q.add_argument("--engine", choices=("batch", "fmpy", "libcosim", "numpy"), default="batch",
+                   help="batch: many runs at once in process, the spec's matrices (the default); fmpy or "
+                        "libcosim: the FMUs (of --backend); numpy: the per-run in-process reference")
+    backend_arg(q)
     q.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (tcp://host:8786); "
                    "default: a local cluster of worker processes")
     q.add_argument("--workers", type=_count(1, 1024), default=None, help="local worker processes (default: one per core; "
