@@ -1,32 +1,48 @@
-"""Campaign throughput: cases per second on 1 and 2 Dask workers, and Dask's overhead per case.
+"""Campaign throughput per engine: cases per second on 1 and 2 Dask workers, and Dask's overhead per case.
 
-    python benchmarks/campaign_throughput.py [--cases 12] [--stop 10] [--engine fmpy]
+    python benchmarks/campaign_throughput.py [--cases 12] [--batch-cases 2000] [--stop 10]
+        [--engines batch,numpy,fmpy,fmpy-native]
 
 The cases are campaign cases of the paper network (actuator scenario, fault f1 at the
 amplitude factors 1 and 2 and fault-free runs, ``--stop`` simulated seconds each,
-thresholds fixed so nothing is calibrated), run through ``masfdi.campaign.run_case``:
+thresholds fixed so nothing is calibrated). Engines:
 
-* plain loop: ``Executor(workers=1)``, the cases one after the other in this process;
+* batch: ``masfdi.campaign_batch.run_chunk`` on the cases' chunks (``--batch-cases`` of them, so
+  that there is something to batch; chunks of ``masfdi.batch.CHUNK``);
+* numpy: ``masfdi.campaign.run_case`` with the per-run numpy reference;
+* fmpy: ``run_case`` through the fmpy master on pythonfmu FMUs; fmpy-native: on native FMUs.
+
+Each on three executors:
+
+* plain loop: ``Executor(workers=1)``, the jobs one after the other in this process;
 * Dask, 1 worker: a LocalCluster of one worker process;
 * Dask, 2 workers: a LocalCluster of two worker processes (the default on this machine).
 
+BLAS runs one thread per process (as in Dask's workers), so a worker is one core.
 The Dask overhead per case is (Dask 1 worker - plain loop) / cases; the cluster's
 start-up is timed apart and not counted in the rates. Also a no-op task's round trip.
+Every executor's results are checked equal to the plain loop's.
 """
 from __future__ import annotations
 
-import argparse
-import sys
-import tempfile
-import time
-from dataclasses import replace
-from pathlib import Path
+import os
 
-from masfdi.build_fmus.builder import build_network
-from masfdi.campaign import Case, case_job, case_seed, run_case
-from masfdi.design import design_network
-from masfdi.executor import Executor
-from masfdi.spec import default_spec
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # one core per process, as Dask's workers have it: before numpy loads its BLAS
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from masfdi.build_fmus.builder import build_network  # noqa: E402
+from masfdi.campaign import Case, case_job, case_seed, run_case  # noqa: E402
+from masfdi.campaign_batch import case_chunks, chunk_job, run_chunk  # noqa: E402
+from masfdi.design import design_network  # noqa: E402
+from masfdi.executor import Executor  # noqa: E402
+from masfdi.spec import default_spec  # noqa: E402
 
 THRESHOLDS = {1: 0.0147, 2: 0.0084, 3: 0.0092, 4: 0.0094}   # the paper run's (README), fixed inputs
 
@@ -35,71 +51,105 @@ def _noop(x):
     return x
 
 
+def _cases(spec, count: int) -> list[Case]:
+    out = []
+    for k in range(count):
+        fault = None if k % 3 == 0 else 0
+        factor = None if fault is None else float(1 + k % 2)
+        out.append(Case(f"c{k}", fault, factor, k, case_seed(spec, fault, k)))
+    return out
+
+
+def _measure(label: str, fn, jobs, cases: int, first) -> list[tuple]:
+    rows, reference = [], None
+    for where, workers in (("plain loop (in process)", 1), ("Dask, 1 worker", "dask1"), ("Dask, 2 workers", 2)):
+        cluster = None
+        t0 = time.perf_counter()
+        if workers == "dask1":
+            from distributed import LocalCluster
+            cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   memory_limit=0)
+            ex = Executor(scheduler=cluster.scheduler_address)
+        else:
+            ex = Executor(workers=workers)
+        ex.client
+        startup = time.perf_counter() - t0
+        ex.map(fn, [first])   # warm the workers (imports, first FMU load)
+        t = time.perf_counter()
+        out = ex.map(fn, jobs)
+        wall = time.perf_counter() - t
+        noop = None
+        if not ex.serial:
+            ex.map(_noop, range(50))
+            t = time.perf_counter()
+            ex.map(_noop, range(200))
+            noop = (time.perf_counter() - t) / 200
+        ex.close()
+        if cluster is not None:
+            cluster.close()
+        if reference is None:
+            reference = out
+        assert out == reference, f"{label}, {where}: results differ from the plain loop"
+        rows.append((label, where, startup, wall, cases, cases / wall, noop))
+        print(f"{label}, {where}: {wall:.1f} s", file=sys.stderr, flush=True)
+    return rows
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cases", type=int, default=12)
+    p.add_argument("--cases", type=int, default=12, help="cases for the per-case engines (default 12)")
+    p.add_argument("--batch-cases", type=int, default=2000, help="cases for the batch engine (default 2000)")
     p.add_argument("--stop", type=float, default=10.0, help="simulated seconds per case (default 10)")
-    p.add_argument("--engine", default="fmpy", choices=("fmpy", "numpy"))
+    p.add_argument("--engines", default="batch,numpy,fmpy,fmpy-native")
     args = p.parse_args()
+    engines = [e for e in args.engines.split(",") if e]
+    load0 = os.getloadavg()
     spec = default_spec().for_scenario("actuator")
     f1 = replace(spec.faults[0], start=6.0, stop=8.0)
     spec = replace(spec, faults=(f1,), simulation=replace(spec.simulation, stop_time=args.stop),
                    evaluation=replace(spec.evaluation, tail=min(2.0, args.stop - 8.0)))
     design = design_network(spec)
+    rows = []
     with tempfile.TemporaryDirectory(prefix="masfdi_tp_") as tmp:
-        net = build_network(design, Path(tmp) / "fmus")
-        cases = []
-        for k in range(args.cases):
-            fault = None if k % 3 == 0 else 0
-            factor = None if fault is None else float(1 + k % 2)
-            cases.append(Case(f"c{k}", fault, factor, k, case_seed(spec, fault, k)))
-        jobs = [case_job(design, net, args.engine, c, THRESHOLDS) for c in cases]
-        rows = []
-        reference = None
-        for label, workers in (("plain loop (in process)", 1), ("Dask, 1 worker", "dask1"), ("Dask, 2 workers", 2)):
-            if workers == "dask1":
-                from distributed import LocalCluster
-                t0 = time.perf_counter()
-                cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
-                                       memory_limit=0)
-                ex = Executor(scheduler=cluster.scheduler_address)
-                ex.client
-            else:
-                cluster = None
-                t0 = time.perf_counter()
-                ex = Executor(workers=workers)
-                ex.client
-            startup = time.perf_counter() - t0
-            ex.map(run_case, jobs[:1])   # warm the workers (imports, first FMU load)
-            t = time.perf_counter()
-            out = ex.map(run_case, jobs)
-            wall = time.perf_counter() - t
-            noop = None
-            if not ex.serial:
-                ex.map(_noop, range(50))
-                t = time.perf_counter()
-                ex.map(_noop, range(200))
-                noop = (time.perf_counter() - t) / 200
-            ex.close()
-            if cluster is not None:
-                cluster.close()
-            if reference is None:
-                reference = out
-            assert out == reference, f"{label}: results differ from the plain loop"
-            rows.append((label, startup, wall, len(jobs) / wall, noop))
-            print(f"{label}: {wall:.1f} s", file=sys.stderr, flush=True)
-    loop, one, two = rows
-    print(f"\n{len(jobs)} cases of {args.stop:g} s simulated, engine {args.engine}; results identical on all three\n")
-    print("| executor | start-up [s] | wall [s] | cases/s | ratio to Dask 1 worker | no-op task round trip [ms] |")
-    print("|---|---:|---:|---:|---:|---:|")
-    for label, startup, wall, rate, noop in rows:
-        print(f"| {label} | {startup:.1f} | {wall:.1f} | {rate:.2f} | {rate / one[3]:.2f} | "
+        for engine in engines:
+            if engine == "batch":
+                cases = _cases(spec, args.batch_cases)
+                jobs = [chunk_job(design, part, THRESHOLDS) for part in case_chunks(cases)]
+                first = chunk_job(design, cases[:1], THRESHOLDS)
+                rows += _measure(f"batch (chunks of <= {max(len(j['runs']) for j in jobs)})", run_chunk, jobs,
+                                 len(cases), first)
+                continue
+            backend = "native" if engine == "fmpy-native" else "pythonfmu"
+            net = None if engine == "numpy" else build_network(design, Path(tmp) / backend, backend=backend)
+            cases = _cases(spec, args.cases)
+            kind = "numpy" if engine == "numpy" else "fmpy"
+            jobs = [case_job(design, net, kind, c, THRESHOLDS) for c in cases]
+            label = {"numpy": "numpy reference", "fmpy": "fmpy, pythonfmu FMUs", "fmpy-native": "fmpy, native FMUs"}
+            rows += _measure(label[engine], run_case, jobs, len(cases), jobs[0])
+    load1 = os.getloadavg()
+    print(f"\ncases of {args.stop:g} s simulated (1/3 fault-free, 2/3 fault f1 at factors 1 and 2), paper network; "
+          f"results identical on all three executors per engine; load average {load0[0]:.1f} at the start, "
+          f"{load1[0]:.1f} at the end ({os.cpu_count()} cores)\n")
+    print("| engine | executor | cases | start-up [s] | wall [s] | cases/s | ratio to Dask 1 worker | "
+          "no-op task round trip [ms] |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    one = {r[0]: r[5] for r in rows if r[1] == "Dask, 1 worker"}
+    for label, where, startup, wall, n, rate, noop in rows:
+        print(f"| {label} | {where} | {n} | {startup:.1f} | {wall:.1f} | {rate:.2f} | {rate / one[label]:.2f} | "
               f"{'-' if noop is None else f'{1e3 * noop:.1f}'} |")
-    print(f"\nDask overhead per case (1 worker - plain loop): {1e3 * (one[2] - loop[2]) / len(jobs):.0f} ms")
+    print()
+    for label in one:
+        loop, d1, d2 = [r for r in rows if r[0] == label]
+        print(f"{label}: Dask overhead per case (1 worker - plain loop) {1e3 * (d1[3] - loop[3]) / d1[4]:.1f} ms; "
+              f"2 workers / 1 worker = {d2[5] / d1[5]:.2f}")
+    fastest = {r[0]: max(x[5] for x in rows if x[0] == r[0]) for r in rows}
+    batch = next((v for k, v in fastest.items() if k.startswith("batch")), None)
+    if batch is not None:
+        print("batch engine against the others (best executor each): " +
+              ", ".join(f"{batch / v:.0f}x {k}" for k, v in fastest.items() if not k.startswith("batch")))
 
 
 if __name__ == "__main__":
     main()
     sys.stdout.flush()
-    import os
     os._exit(0)  # pythonfmu's export library may abort at interpreter exit (PythonFMU#228)
