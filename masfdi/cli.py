@@ -184,6 +184,8 @@ def _print_thresholds(report: dict) -> None:
               f"{target['confidence']:g} (= {target['per_run']:.3g} per {target['run_length']:g} s run); "
               f"thresholds by rule {rule!r} from {K} fault-free runs (t >= {cal['t_skip']:g} s); the "
               f"distribution-free order-statistic bound needs {target['runs_needed_order_statistic']} runs")
+    if cal.get("engine") == "batch":
+        print(f"  (the {K} calibration and {n_val} validation runs on the batched engine, not the FMUs)")
     print(f"  {'agent':>5} {'J_th':>9} {'model':<28} {'predicted per run [interval]':<30} "
           f"measured on {n_val} validation runs [Clopper-Pearson]")
     for i, c in report["threshold_calibration"].items():
@@ -298,6 +300,7 @@ def cmd_run(args) -> int:
     with run_folder(out, ("report.json", "results.csv")):
         for sc in scenarios:
             report = run_scenario(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, backend=args.backend,
+                                  calibration_engine=args.calibration_engine,
                                   plots=False if args.no_plots else args.format,
                                   log=lambda msg: print(msg, file=sys.stderr), progress=bar)
             reports.append(report)
@@ -542,6 +545,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="calibration seeds, and as many validation seeds")
     q.add_argument("--engine", choices=("fmpy", "libcosim"), default="fmpy", help="co-simulation engine")
     backend_arg(q)
+    q.add_argument("--calibration-engine", choices=("fmus", "batch"), default="fmus",
+                   help="the fault-free calibration and validation runs: through the FMUs (--engine), or the "
+                        "batched engine (the same maxima to rounding; thousands of runs in seconds, as the "
+                        "false-alarm targets' rules need)")
     q.add_argument("--no-plots", action="store_true", help="skip the figures")
     q.add_argument("--format", type=_formats, default=("png",), metavar="FORMATS",
                    help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png)")

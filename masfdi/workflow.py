@@ -291,25 +291,34 @@ def run_folder(out_dir: Path, outputs: tuple[str, ...] = RUN_OUTPUTS):
     write_json(out_dir / STATUS_FILE, {"state": "complete"})
 
 
+CALIBRATION_ENGINES = ("fmus", "batch")
+
+
 def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int = 5, engine: str = "fmpy",
-                 backend: str = "pythonfmu", plots: bool | tuple[str, ...] = True,
+                 backend: str = "pythonfmu", calibration_engine: str = "fmus", plots: bool | tuple[str, ...] = True,
                  log: Callable[[str], None] | None = None,
                  progress: Callable[[str, float], None] | None = None) -> dict:
     """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots.
 
-    Everything that can be checked is checked first (:func:`check_run`); the folder's
-    ``status.json`` says whether the run completed (:func:`run_folder`).
+    ``calibration_engine``: the fault-free calibration and validation runs through the FMUs (``engine``), or
+    through the batched engine (:func:`masfdi.batch.fault_free_maxima`: the same maxima to rounding, thousands
+    of runs in seconds, which the false-alarm targets' rules need). Everything that can be checked is checked
+    first (:func:`check_run`); the folder's ``status.json`` says whether the run completed (:func:`run_folder`).
     """
     out_dir = Path(out_dir)
     check_run(spec, scenario, out_dir, seeds=seeds, engine=engine)
+    if calibration_engine not in CALIBRATION_ENGINES:
+        raise SpecError(spec.source, "calibration_engine", f"unknown calibration engine {calibration_engine!r}; "
+                        f"expected one of {', '.join(CALIBRATION_ENGINES)}")
     with run_folder(out_dir):
         return _run_scenario(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend, plots=plots,
-                             log=log, progress=progress)
+                             log=log, progress=progress, calibration_engine=calibration_engine)
 
 
 def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engine: str, backend: str,
                   plots: bool | tuple[str, ...],
-                  log: Callable[[str], None] | None, progress: Callable[[str, float], None] | None) -> dict:
+                  log: Callable[[str], None] | None, progress: Callable[[str, float], None] | None,
+                  calibration_engine: str = "fmus") -> dict:
     say = log or (lambda _msg: None)
     design, network_dir = prepare(spec, scenario, out_dir, backend=backend)
     say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}")
@@ -317,14 +326,25 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     cal_seeds, val_seeds = calibration_seeds(design.spec, seeds)
     if progress:
         progress(f"{scenario}: calibration", 0.0)
-    runs = fault_free_runs(design, network_dir, cal_seeds + val_seeds, engine=engine,
-                           progress=(lambda n, total: progress(f"{scenario}: calibration", n / total))
-                           if progress else None)
     models = [a.model for a in design.agents]
-    maxima = run_maxima(runs[:seeds], models, design.spec.evaluation.t_skip)
-    choices = choose_thresholds(design.spec, maxima)
-    thresholds = {i: c.threshold for i, c in choices.items()}
-    fa_rate, fa_per_agent = false_alarms(runs[seeds:], design, thresholds)
+    if calibration_engine == "batch":
+        from .batch import CHUNK, fault_free_maxima
+        with Executor(workers=min(os.cpu_count() or 1, -(-2 * seeds // CHUNK))) as ex:
+            both = fault_free_maxima(design, cal_seeds + val_seeds, executor=ex)
+        maxima = {i: v[:seeds] for i, v in both.items()}
+        choices = choose_thresholds(design.spec, maxima)
+        thresholds = {i: c.threshold for i, c in choices.items()}
+        # A validation run has a false alarm of agent i where some J > J_th after t_skip: where its sup is.
+        fa_per_agent = {i: int(np.count_nonzero(v[seeds:] > thresholds[i])) for i, v in both.items()}
+        fa_rate = sum(fa_per_agent.values()) / (len(val_seeds) * len(design.agents))
+    else:
+        runs = fault_free_runs(design, network_dir, cal_seeds + val_seeds, engine=engine,
+                               progress=(lambda n, total: progress(f"{scenario}: calibration", n / total))
+                               if progress else None)
+        maxima = run_maxima(runs[:seeds], models, design.spec.evaluation.t_skip)
+        choices = choose_thresholds(design.spec, maxima)
+        thresholds = {i: c.threshold for i, c in choices.items()}
+        fa_rate, fa_per_agent = false_alarms(runs[seeds:], design, thresholds)
 
     # The folder's FMUs carry the calibrated thresholds, so they detect faults as they are.
     build_network(design, network_dir, thresholds=thresholds, backend=backend)
@@ -338,6 +358,7 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
     export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
     report = report_dict(design, choices, maxima, fa_rate, fa_per_agent, evaluation, (cal_seeds, val_seeds), engine)
+    report["calibration"]["engine"] = engine if calibration_engine == "fmus" else "batch"
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
     report["isolation_ranges"] = range_report(design, thresholds)
     write_json(out_dir / "report.json", report)

@@ -83,3 +83,18 @@ def test_backend_without_fmus_is_refused(tmp_path, short):
     with pytest.raises(CampaignError, match="unknown backend 'c'"):
         run_campaign(spec, tmp_path, engine="fmpy", backend="c", design=design)
     assert not any(tmp_path.iterdir())  # refused before anything was written
+
+
+def test_run_calibrates_on_the_batched_engine_as_on_the_fmus(tmp_path, short):
+    from masfdi.workflow import run_scenario
+    spec, _ = short
+    b = run_scenario(spec, "actuator", tmp_path / "b", seeds=3, calibration_engine="batch", plots=False)
+    f = run_scenario(spec, "actuator", tmp_path / "f", seeds=3, plots=False)
+    assert b["calibration"]["engine"] == "batch" and f["calibration"]["engine"] == "fmpy"
+    for i, v in f["thresholds"].items():
+        assert abs(b["thresholds"][i] - v) <= 1e-12 * v
+        assert b["calibration"]["run_maxima"][i] == pytest.approx(f["calibration"]["run_maxima"][i], rel=1e-12)
+    assert b["false_alarm_runs"] == f["false_alarm_runs"] and b["episodes"] == f["episodes"]
+    with pytest.raises(Exception, match="unknown calibration engine 'gpu'"):
+        run_scenario(spec, "actuator", tmp_path / "x", seeds=3, calibration_engine="gpu", plots=False)
+    assert not (tmp_path / "x").exists()
