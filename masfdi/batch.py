@@ -41,6 +41,7 @@ from .spec import Fault
 
 BLOCK = 100          # steps per lifted block (rounded to a multiple or divisor of the noise's hold)
 NOISE_BYTES = 1 << 21  # noise samples drawn ahead per agent: at most this many bytes for all runs
+GROUPS = 16          # pulse timings up to which each timing's response is formed once (else gathered per pulse)
 
 
 @dataclass(frozen=True)
@@ -463,8 +464,7 @@ class Network:
                 pulses.setdefault(a.id, []).append((r, k1, k2, v))
                 if k1 == 0:
                     f0[a.id][:, r] = f0[a.id][:, r] + v
-        pulses = {a: (np.array([p[0] for p in ps]), np.array([p[1] for p in ps]), np.array([p[2] for p in ps]),
-                      np.array([p[3] for p in ps]).reshape(len(ps), -1)) for a, ps in pulses.items()}
+        pulses = {a: _Pulses(ps) for a, ps in pulses.items()}
         G = self.fault_responses(blocks * T) if pulses else {}
 
         g = np.zeros((lay.size, R))
@@ -524,7 +524,7 @@ class Network:
                 r = out[m.n:].reshape(T, m.nz, R)
                 for a in m.members:
                     if a in pulses:
-                        _superpose(r, G[(i, a)], pulses[a], k)
+                        pulses[a].add(r, G[(i, a)], k)
                 S = windows[i].push(np.square(r, out=r))
                 Smax = S.max(axis=1)                                 # (T, R)
                 if same_length:
@@ -573,26 +573,52 @@ class Network:
                            {i: v for i, v in bad.items()}, trace_out)
 
 
-def _superpose(r: np.ndarray, G: np.ndarray, pulses, k: np.ndarray) -> None:
-    """Add the pulses' effect on one observer's residuals r (T, nz, R) of a block: v (G[k - k1] - G[k - k2]),
-    from the step after the pulse starts (before it the reference's fault input is 0, not 0 x v)."""
-    rows, k1, k2, v = pulses
-    live = k1 < k[-1]
-    if not live.any():
-        return
-    rows, k1, k2, v = rows[live], k1[live], k2[live], v[live]
-    L = G.shape[0] - 1
-    lag1 = k[:, None] - k1[None, :]                         # (T, P)
-    lag2 = k[:, None] - k2[None, :]
-    resp = G[np.clip(lag1, 0, L)] - G[np.clip(lag2, 0, L)]   # (T, P, nz, nf); G[0] = 0: nothing reached r yet
-    add = np.einsum("tpzf,pf->tzp", resp, v)
-    before_t, before_p = np.nonzero(lag1 <= 0)
-    add[before_t, :, before_p] = 0.0
-    if np.unique(rows).size == rows.size:
-        r[:, :, rows] += add
-    else:
-        for n, row in enumerate(rows):
-            r[:, :, row] += add[:, :, n]
+class _Pulses:
+    """The fault pulses of one agent in a batch, and their effect on an observer's residuals by superposition."""
+
+    def __init__(self, pulses: list[tuple[int, int, int, np.ndarray]]):
+        self.rows = np.array([p[0] for p in pulses])
+        self.k1 = np.array([p[1] for p in pulses])
+        self.k2 = np.array([p[2] for p in pulses])
+        self.v = np.array([p[3] for p in pulses]).reshape(len(pulses), -1)
+        timing, self.group = np.unique(np.column_stack([self.k1, self.k2]), axis=0, return_inverse=True)
+        self.group = self.group.ravel()
+        self.timings = [tuple(int(x) for x in t) for t in timing]
+        self.unique_rows = np.unique(self.rows).size == self.rows.size
+
+    def add(self, r: np.ndarray, G: np.ndarray, k: np.ndarray) -> None:
+        """Add v (G[k - k1] - G[k - k2]) to the residuals r (T, nz, R) of the block of steps k, from the step
+        after each pulse starts (before it the reference's fault input is 0, not 0 x v, which a NaN
+        amplitude would tell apart). G[0] = 0 exactly: at lag 0 no input has reached r yet."""
+        L = G.shape[0] - 1
+        if len(self.timings) <= GROUPS:  # pulses that share their timing share the response: one product each
+            for g, (k1, k2) in enumerate(self.timings):
+                if k1 >= k[-1]:
+                    continue
+                members = np.flatnonzero(self.group == g)
+                resp = G[np.clip(k - k1, 0, L)] - G[np.clip(k - k2, 0, L)]            # (T, nz, nf)
+                T, nz, nf = resp.shape
+                add = (resp.reshape(T * nz, nf) @ self.v[members].T).reshape(T, nz, members.size)
+                add[:max(0, k1 + 1 - k[0])] = 0.0
+                self._into(r, self.rows[members], add)
+            return
+        live = self.k1 < k[-1]
+        if not live.any():
+            return
+        rows, k1, k2, v = self.rows[live], self.k1[live], self.k2[live], self.v[live]
+        lag1 = k[:, None] - k1[None, :]                         # (T, P)
+        resp = G[np.clip(lag1, 0, L)] - G[np.clip(k[:, None] - k2[None, :], 0, L)]   # (T, P, nz, nf)
+        add = np.einsum("tpzf,pf->tzp", resp, v)
+        before_t, before_p = np.nonzero(lag1 <= 0)
+        add[before_t, :, before_p] = 0.0
+        self._into(r, rows, add)
+
+    def _into(self, r, rows, add):
+        if self.unique_rows:
+            r[:, :, rows] += add
+        else:  # a run with two pulses of this agent
+            for n, row in enumerate(rows):
+                r[:, :, row] += add[:, :, n]
 
 
 def _changes(store: list, last: np.ndarray, values: np.ndarray, start: int) -> None:
@@ -637,12 +663,11 @@ class BatchResult:
 
     def _signal(self, n: int, agent: int, key: str) -> np.ndarray:
         offsets, steps, values = self.events[agent][key]
-        out = np.zeros(int(self.steps[n]) + 1, np.int64)
-        for s, v in zip(steps[offsets[n]:offsets[n + 1]], values[offsets[n]:offsets[n + 1]]):
-            if s > self.steps[n]:
-                break
-            out[s:] = v
-        return out
+        at, to = steps[offsets[n]:offsets[n + 1]], values[offsets[n]:offsets[n + 1]]
+        last = int(self.steps[n]) + 1
+        keep = at < last
+        edges = np.concatenate([[0], at[keep], [last]])
+        return np.repeat(np.concatenate([[0], to[keep]]), np.diff(edges))
 
     def alarms(self, n: int, agent: int) -> np.ndarray:
         """Any flag of ``agent`` at every recorded step of run n."""

@@ -228,3 +228,16 @@ def test_bad_runs_are_refused(paper_design):
         simulate_batch(design, [])
     with pytest.raises(ValueError, match="agent 9"):
         simulate_batch(design, [Run(1, (replace(design.spec.faults[0], agent=9),))])
+
+
+@pytest.mark.parametrize("groups", [0, 16])
+def test_pulses_one_by_one_and_by_timing_equal_the_reference(paper_design, monkeypatch, groups):
+    # GROUPS = 0: every pulse's response gathered on its own; 16: one product per shared timing.
+    from masfdi import batch
+    monkeypatch.setattr(batch, "GROUPS", groups)
+    design = paper_design("sensor")
+    f = design.spec.faults
+    runs = [Run(21, (_scaled(f[0], 1.0, 1.234, 6.0), _scaled(f[0], 0.5, 4.0, 9.0)), 14.0),   # two of one agent
+            Run(22, (_scaled(f[0], 1.0, 1.234, 6.0),), 14.0),                                  # shares a timing
+            Run(23, (_scaled(f[2], -2.0, 7.77, 30.0),), 14.0)]                                 # beyond the stop
+    _compare(design, runs, {1: 0.09, 2: 0.1, 3: 0.1, 4: 0.06})
