@@ -118,6 +118,9 @@ def count_distribution(choice: Choice, n: int) -> np.ndarray | None:
     if choice.draws is None:
         return None
     p = np.asarray(choice.draws, dtype=float)
+    # scipy's binomial pmf overflows (boost's ibeta_derivative) for p near the smallest normal double, which
+    # a fitted tail gives far beyond its maxima; below 1e-300 a run's rate is 0 for any count of runs.
+    p = np.where(p < 1e-300, 0.0, p)
     return stats.binom.pmf(k[:, None], n, p[None, :]).mean(axis=1)
 
 

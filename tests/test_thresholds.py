@@ -195,6 +195,16 @@ def test_count_distribution_is_the_binomial_mixture_over_the_draws():
     assert th.count_distribution(th.Choice(2.0, "margin", None, None, None), 200) is None
 
 
+def test_count_distribution_of_rates_near_the_smallest_double():
+    # A fitted tail far beyond its maxima gives draws of p near 1e-307, where scipy's binomial pmf overflowed;
+    # such a p is 0 for any count: the mixture is the binomial mixture over the other draws.
+    draws = (1e-307, 6.2e-308, 0.0, 0.002, 0.004)
+    pmf = th.count_distribution(th.Choice(1.0, "gev", 0.0012, (0.0, 0.004), None, draws), 5000)
+    k = np.arange(5001)
+    expect = (3 * (k == 0) + stats.binom.pmf(k, 5000, 0.002) + stats.binom.pmf(k, 5000, 0.004)) / 5
+    assert pmf.sum() == pytest.approx(1.0) and np.abs(pmf - expect).max() < 1e-15
+
+
 def test_order_statistic_count_distribution_against_a_monte_carlo_of_the_whole_procedure():
     # K maxima from a known continuous distribution, J_th by the order-statistic rule, then n validation
     # runs: over calibration sets the count of validation runs above J_th is Beta-binomial exactly.
