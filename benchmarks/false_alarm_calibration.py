@@ -26,7 +26,10 @@ interval (Binomial(N, p) mixed over the prediction's distribution of p, same
 level 2c - 1), and k inside the count interval at level 1 - (2 - 2c)/m, m
 the number of agents a rule is checked on at that target (Bonferroni: then
 all m are inside together with probability >= 2c - 1 if the predictions are
-right), and k/N <= target. Then one line per rule and target with the counts.
+right), k/N <= target, and whether the rule's own upper bound on p at its
+threshold is the target or below (a fitted rule whose bound cannot come down
+to the target returns a threshold anyway). Then one line per rule and target
+with the counts.
 """
 from __future__ import annotations
 
@@ -183,8 +186,8 @@ def main(argv=None) -> int:
     print()
     print("| scenario | target per run | rule | K | agent | J_th | model | predicted per run [interval] | measured | "
           "Clopper-Pearson | measured inside predicted | intervals overlap | predicted count | inside | "
-          "Bonferroni count | inside | <= target |")
-    print("|---|---:|---|---:|---:|---:|---|---|---:|---|---|---|---|---|---|---|---|")
+          "Bonferroni count | inside | <= target | stated bound <= target |")
+    print("|---|---:|---|---:|---:|---:|---|---|---:|---|---|---|---|---|---|---|---|---|")
     tally = {}
     for sc, rule, rate, K, i, c, k, n, target in rows:
         lo, hi = th.clopper_pearson(k, n, args.confidence)
@@ -195,7 +198,9 @@ def main(argv=None) -> int:
                   "overlap": None if c.interval is None else lo <= c.interval[1] and c.interval[0] <= hi,
                   "count": None if counts is None else counts[0] <= k <= counts[1],
                   "Bonferroni": None if family is None else family[0] <= k <= family[1],
-                  "target": None if target is None else k / n <= target}
+                  "target": None if target is None else k / n <= target,
+                  # The rule's own statement: its upper bound on p at the threshold is the target or below.
+                  "stated": None if c.interval is None or target is None else c.interval[1] <= target * (1 + 1e-6)}
         t = tally.setdefault((rule, rate), {"n": 0, "expected": 0.0, "k": 0, "runs": 0, "mean": 0.0,
                                             **{x: 0 for x in checks}})
         t["n"] += 1
@@ -219,13 +224,14 @@ def main(argv=None) -> int:
               f"{desc} | {pred} | {k}/{n} = {k / n:.4f} | [{lo:.4f}, {hi:.4f}] | {yes(checks['p interval'])} | "
               f"{yes(checks['overlap'])} | {'-' if counts is None else f'[{counts[0]}, {counts[1]}]'} | "
               f"{yes(checks['count'])} | {'-' if family is None else f'[{family[0]}, {family[1]}]'} | "
-              f"{yes(checks['Bonferroni'])} | {yes(checks['target'])} |")
+              f"{yes(checks['Bonferroni'])} | {yes(checks['target'])} | {yes(checks['stated'])} |")
     print()
     for (rule, rate), t in tally.items():
         if rule == "margin":
             print(f"{rule}: states no rate; measured {t['k']}/{t['runs']} = {t['k'] / t['runs']:.4f} pooled")
             continue
-        print(f"{rule} at {rate:g}: of {t['n']} agents, <= target {t['target']}, inside the predicted interval of p "
+        print(f"{rule} at {rate:g}: of {t['n']} agents, <= target {t['target']}, stated bound <= target "
+              f"{t['stated']}, inside the predicted interval of p "
               f"{t['p interval']}, intervals overlap {t['overlap']}, inside the {100 * level:g} % count interval "
               f"{t['count']} (expected {t['expected']:.1f} if the predictions are right), all inside the "
               f"Bonferroni count intervals: {'yes' if t['Bonferroni'] == t['n'] else 'NO'} ({t['Bonferroni']}); "

@@ -1,11 +1,11 @@
 """Many runs of one network at once: the numpy reference (masfdi.simulate) with a run axis.
 
 R runs of one design that differ by noise seed, fault pulses and stop time are stepped together:
-every state is an (R, n) array, the noise of each run comes from the generator the FMUs use
-(:class:`masfdi.runtime.BandLimitedNoise`, numpy's PCG64 seeded with (seed, agent), drawn many
-samples per call, which gives the same stream), and the windowed RMS, the flags and Algorithm 1's
-decisions (:func:`masfdi.runtime.decide` through a table, :class:`masfdi.runtime.Confirmation`'s
-rule on arrays) are evaluated per run. What is kept is what statistics read: per run and agent the
+every state is an (n, R) array (a column per run), the noise of each run comes from the generator
+the FMUs use (:class:`masfdi.runtime.BandLimitedNoise`, numpy's PCG64 seeded with (seed, agent),
+drawn many samples per call, which gives the same stream), and the windowed RMS, the flags and
+Algorithm 1's decisions (:func:`masfdi.runtime.decide` once per distinct pattern,
+:class:`masfdi.runtime.Confirmation`'s rule on arrays) are evaluated per run. What is kept is what statistics read: per run and agent the
 sup of J after t_skip, and the steps at which the any-flag alarm and the decision change (from
 which :meth:`BatchResult.alarms` and :meth:`BatchResult.decisions` rebuild the recorded signals);
 with ``trace=True`` also J, flags and decisions at every step (for tests: O(R · steps) memory).
@@ -92,6 +92,17 @@ def squared_threshold(J_th: float, samples: int) -> float:
     return np.array(lo, dtype=np.int64).view(np.float64).item()
 
 
+def unsupported(design: Design) -> str | None:
+    """Why the batched engine cannot run ``design``'s network, or None if it can."""
+    models = {ad.model.agent: ad.model for ad in design.agents}
+    for i in models:
+        try:
+            Decider(models, i)
+        except ValueError as exc:
+            return str(exc)
+    return None
+
+
 def _block_length(per_sample: int, window: int, steps: int, requested: int | None) -> tuple[int, int]:
     """(T, q): T steps per block, a multiple or a divisor of the noise hold ``per_sample`` so that every
     block uses the same pattern of q noise samples; by default about :data:`BLOCK`, the window's length
@@ -117,7 +128,6 @@ class _Layout:
         for a in agents:
             self.y[a.id] = np.arange(pos, pos + a.ny)
             pos += a.ny
-        self.states = pos  # x and y: what a block updates
         for a in agents:  # per agent q samples of nd, sample-major: one contiguous slice per agent
             self.d[a.id] = np.arange(pos, pos + q * a.nd)
             pos += q * a.nd
@@ -367,7 +377,7 @@ class Network:
                 z = np.vstack([own - embed(nb, j) for nb in m.neighbors])
                 rows.append(z - m.C @ Xh)
                 Xh = Phi @ Xh + np.outer(Gam[:, :nu] @ uN, one) + Gam[:, nu:] @ z
-            O = np.vstack([Xh] + rows)  # xhat first: out[:, :n] is the next state, out[:, n:] the residuals
+            O = np.vstack([Xh] + rows)  # xhat first: out[:n] is the next state, out[n:] the residuals
             self.observers[m.agent] = {"model": m, "cols": cols, "fmap": O}
         self.deciders = {i: Decider(self.models, i) for i in self.observers}
 
@@ -722,4 +732,4 @@ def fault_free_maxima(design: Design, seeds, *, stop_time: float | None = None, 
 
 
 __all__ = ["Run", "Network", "BatchResult", "simulate_batch", "fault_free_maxima", "chunks", "squared_threshold",
-           "Decider", "BLOCK", "CHUNK"]
+           "unsupported", "Decider", "BLOCK", "CHUNK"]

@@ -412,6 +412,11 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         raise CampaignError(spec.source, "scenario", f"the design is for {design.spec.scenario!r}, not {scenario!r}")
     if not design.spec.faults:
         raise CampaignError(design.spec.source, "faults", f"scenario {scenario!r} has no faults to run")
+    if engine == "batch":
+        from .batch import unsupported
+        why = unsupported(design)
+        if why:
+            raise CampaignError("--engine", "engine", f"batch: {why}; use --engine numpy or fmpy")
     if thresholds is not None:
         missing = [i for i in design.spec.ids if i not in thresholds]
         if missing:

@@ -328,7 +328,10 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
         progress(f"{scenario}: calibration", 0.0)
     models = [a.model for a in design.agents]
     if calibration_engine == "batch":
-        from .batch import CHUNK, fault_free_maxima
+        from .batch import CHUNK, fault_free_maxima, unsupported
+        why = unsupported(design)
+        if why:
+            raise SpecError(spec.source, "calibration_engine", f"batch: {why}; calibrate on the FMUs")
         with Executor(workers=min(os.cpu_count() or 1, -(-2 * seeds // CHUNK))) as ex:
             both = fault_free_maxima(design, cal_seeds + val_seeds, executor=ex)
         maxima = {i: v[:seeds] for i, v in both.items()}

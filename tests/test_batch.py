@@ -241,3 +241,23 @@ def test_pulses_one_by_one_and_by_timing_equal_the_reference(paper_design, monke
             Run(22, (_scaled(f[0], 1.0, 1.234, 6.0),), 14.0),                                  # shares a timing
             Run(23, (_scaled(f[2], -2.0, 7.77, 30.0),), 14.0)]                                 # beyond the stop
     _compare(design, runs, {1: 0.09, 2: 0.1, 3: 0.1, 4: 0.06})
+
+
+def test_a_network_whose_patterns_exceed_the_code_is_refused_in_one_line(tmp_path):
+    from masfdi.batch import unsupported
+    from masfdi.campaign import CampaignError, run_campaign
+    from masfdi.spec import parse_spec
+    ids = range(1, 10)   # the complete graph on 9 agents: each reads 8 own and 8 x 8 neighbour blocks
+    agents = [{"id": i, "neighbors": [j for j in ids if j != i], "A": [[-1.0 - 0.1 * i]], "B": [[1.0]], "C": [[1.0]],
+               "Bf": [[1.0]], "Bd": [[0.3]], "Df": [[0.0]], "Dd": [[0.1]]} for i in ids]
+    spec = parse_spec({"name": "k9", "agents": agents, "simulation": {"stop_time": 10.0},
+                       "faults": [{"agent": 1, "kind": "actuator", "amplitude": 0.5, "start": 6.0, "stop": 8.0}],
+                       "evaluation": {"tail": 1.0}}, "<k9>").for_scenario("actuator")
+    design = Design(spec, tuple(AgentDesign(m, h2_gain(m), h2_gain(m)) for m in
+                                (relative_model(spec, i) for i in ids)))
+    assert unsupported(design) == ("agent 1 reads 72 pattern blocks (its own and its neighbours'); the batched "
+                                   "engine codes at most 62")
+    with pytest.raises(CampaignError, match="batch: agent 1 reads 72 .* use --engine numpy or fmpy"):
+        run_campaign(spec, tmp_path, design=design, engine="batch", seeds=1, amplitudes=(1.0,))
+    with pytest.raises(ValueError, match="72 pattern blocks"):
+        Network(design)
