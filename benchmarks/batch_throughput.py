@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from masfdi.batch import Network, Run  # noqa: E402
 from masfdi.design import design_network  # noqa: E402
 from masfdi.isolation import run_maxima  # noqa: E402
-from masfdi.runtime import steps_per, zoh  # noqa: E402
+from masfdi.runtime import first_step, steps_per, window_samples, zoh  # noqa: E402
 from masfdi.simulate import simulate  # noqa: E402
 from masfdi.spec import default_spec  # noqa: E402
 
@@ -65,9 +65,9 @@ def c_program(design, thresholds: dict[int, float], stop: float) -> str:
     spec = design.spec
     h = spec.simulation.step
     ps = steps_per(spec.disturbance.correlation_time, h, "correlation time")
-    W = steps_per(spec.evaluation.window, h, "window")
+    W = window_samples(spec.evaluation.window, h)
     steps = int(round(stop / h))
-    skip = next(k for k in range(steps + 2) if k * h >= spec.evaluation.t_skip)  # first flagged iteration
+    skip = first_step(spec.evaluation.t_skip, h)  # the first step whose flags count (and its J the maxima)
     ids = list(spec.ids)
     idx = {a.id: k for k, a in enumerate(spec.agents)}
     src = ['#include <math.h>\n#include <stdio.h>\n#include <stdlib.h>\n#include <string.h>\n#include "masfdi_rng.h"\n']
@@ -110,7 +110,7 @@ def c_program(design, thresholds: dict[int, float], stop: float) -> str:
       for (int i = 0; i < {m.nz}; i++) {{ double r = z{k}[i];
         for (int j = 0; j < {m.n}; j++) r -= Cb{k}[i*{m.n}+j]*xh{k}[j];
         double q = r*r; sum{k}[i] += q - buf{k}[pos][i]; buf{k}[pos][i] = q;
-        if (k + 1 >= {skip} && sum{k}[i] > mx{k}) mx{k} = sum{k}[i];
+        if (k >= {skip} && sum{k}[i] > mx{k}) mx{k} = sum{k}[i];
         if (k >= {skip} && sum{k}[i] > {th2!r}) flags{k}++; }}
       for (int i = 0; i < {m.n}; i++) {{ double s = oc{k}[i];
         for (int j = 0; j < {m.n}; j++) s += O{k}[i*{m.n}+j]*xh{k}[j];
@@ -180,7 +180,8 @@ def main() -> None:
         rows.append((f"batch, R = {R}", R, dw, dc))
         print(f"batch R={R}: {dw:.2f} s", file=sys.stderr, flush=True)
     big = batch[max(batch)]
-    ref_max = run_maxima(refs, [a.model for a in design.agents], design.spec.evaluation.t_skip)
+    ref_max = run_maxima(refs, [a.model for a in design.agents], design.spec.evaluation.t_skip,
+                         design.spec.simulation.step)
     err_ref = max(float(np.max(np.abs(big.maxima[i][:n_ref] - ref_max[i]))) for i in ref_max)
 
     # compiled C

@@ -81,11 +81,12 @@ def main() -> None:
     if proc.returncode != 0:
         raise SystemExit(f"campaign failed ({proc.returncode}):\n{stderr}")
     cases = len(list((out / "cases").glob("*.json")))
-    print(f"`{' '.join(['masfdi', *cmd[3:-2]])}`: {cases} cases (+ {args.seeds} calibration runs) in {wall:.0f} s; "
-          f"load average {load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end\n")
-    print(f"peak PSS of the process tree (sum, sampled every 0.1 s): {peak[0] / 1024:.0f} MiB")
-    print("peak PSS per process [MiB]: " + ", ".join(f"{v / 1024:.0f}" for v in sorted(per.values(), reverse=True)
-                                                      if v > 1024))
+    print(f"`{' '.join(['masfdi', *cmd[3:-2]])}`, paper network; load average {load0[0]:.1f} at the start, "
+          f"{os.getloadavg()[0]:.1f} at the end ({os.cpu_count()} cores); PSS sampled every 0.1 s\n")
+    print("| cases | calibration runs | workers | wall [s] | peak PSS, process tree [MiB] | peak PSS per process [MiB] |")
+    print("|---:|---:|---:|---:|---:|---|")
+    print(f"| {cases} | {args.seeds} | {args.workers} | {wall:.0f} | {peak[0] / 1024:.0f} | "
+          f"{', '.join(f'{v / 1024:.0f}' for v in sorted(per.values(), reverse=True) if v > 1024)} |")
     print("\n" + "\n".join(line for line in stdout.splitlines() if line.startswith(("campaign:", "wrote"))))
     if args.out is None:
         shutil.rmtree(out.parent, ignore_errors=True)

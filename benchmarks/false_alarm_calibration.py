@@ -5,13 +5,14 @@
 
 For each paper scenario: K fault-free calibration runs and N held-out
 fault-free validation runs (other noise seeds), each ``--stop-time`` seconds
-long, so ``stop-time - t_skip`` seconds count, simulated by the batched engine
-``masfdi.batch`` (``--engine batch``, the default; equal to the per-run numpy
-reference to 1e-12, tested) or by the per-run numpy reference
-``masfdi.simulate.simulate`` (``--engine numpy``, equal to the FMU
-co-simulation, tested). For every target of ``--rates`` (false alarms per
-agent per ``--period`` seconds, at ``--confidence``) the thresholds come from
-``masfdi.workflow.choose_thresholds`` by the GEV, Gumbel and order-statistic
+long, so ``stop-time - t_skip`` seconds count, their maxima by
+``masfdi.calibration.fault_free_maxima`` on the batched engine ``masfdi.batch``
+(``--engine batch``, the default; equal to the per-run numpy reference to
+1e-12, tested) or on the per-run numpy reference ``masfdi.simulate.simulate``
+(``--engine numpy``, equal to the FMU co-simulation, tested). For every target
+of ``--rates`` (false alarms per agent per ``--period`` seconds, at
+``--confidence``) the thresholds come from
+``masfdi.calibration.choose_thresholds`` by the GEV, Gumbel and order-statistic
 rules on the K runs (the order statistic only where K is enough for the
 target); the margin rule (1.2 on the first 5 runs, `masfdi run`'s default
 without a target) states no rate and is measured once. A validation run has
@@ -46,34 +47,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from masfdi import thresholds as th  # noqa: E402
-from masfdi.batch import fault_free_maxima  # noqa: E402
+from masfdi.calibration import choose_thresholds, fault_free_maxima, per_run_target  # noqa: E402
 from masfdi.design import design_network  # noqa: E402
 from masfdi.executor import Executor  # noqa: E402
-from masfdi.isolation import run_maxima  # noqa: E402
-from masfdi.simulate import simulate  # noqa: E402
 from masfdi.spec import default_spec  # noqa: E402
-from masfdi.workflow import choose_thresholds, per_run_target  # noqa: E402
-
-_DESIGN = {}
 
 
-def _init(design):
-    _DESIGN["d"] = design
-
-
-def _maxima_of_run(args):
-    seed, stop_time = args
-    d = _DESIGN["d"]
-    res = simulate(d, seed=seed, stop_time=stop_time, faults=False)
-    return {i: float(v[0]) for i, v in run_maxima([res], [a.model for a in d.agents], d.spec.evaluation.t_skip).items()}
-
-
-def maxima_over(design, seeds, stop_time, workers, engine="batch", executor=None) -> dict[int, np.ndarray]:
-    if engine == "batch":
-        return fault_free_maxima(design, seeds, stop_time=stop_time, executor=executor)
-    with ProcessPoolExecutor(max_workers=workers, initializer=_init, initargs=(design,)) as pool:
-        rows = list(pool.map(_maxima_of_run, [(s, stop_time) for s in seeds], chunksize=4))
-    return {i: np.array([r[i] for r in rows]) for i in rows[0]}
+def maxima_over(design, seeds, stop_time, engine, executor) -> dict[int, np.ndarray]:
+    """masfdi.calibration's own fault-free maxima of runs of ``stop_time`` seconds."""
+    spec = design.spec
+    short = replace(design, spec=replace(spec, simulation=replace(spec.simulation, stop_time=stop_time)))
+    return fault_free_maxima(short, seeds, engine=engine, executor=executor)
 
 
 def _choose(job):
@@ -106,7 +90,7 @@ def main(argv=None) -> int:
     rows, timings = [], []
     started = time.monotonic()
     load = os.getloadavg()
-    executor = Executor(workers=args.workers) if args.engine == "batch" else None
+    executor = Executor(workers=args.workers)
     try:
         for scenario in args.scenarios:
             design = design_network(default_spec().for_scenario(scenario))
@@ -120,12 +104,11 @@ def main(argv=None) -> int:
                 m_val = {i + 1: row for i, row in enumerate(cache[f"{key}_val"])}
                 timings.append((scenario, None, None))
             else:
-                if executor is not None:
-                    executor.map(abs, [0] * args.workers)  # the cluster started before the clock
+                executor.map(abs, [0] * args.workers)  # the cluster started before the clock
                 t0 = time.monotonic()
-                m_cal = maxima_over(design, cal, args.stop_time, args.workers, args.engine, executor)
+                m_cal = maxima_over(design, cal, args.stop_time, args.engine, executor)
                 t1 = time.monotonic()
-                m_val = maxima_over(design, val, args.stop_time, args.workers, args.engine, executor)
+                m_val = maxima_over(design, val, args.stop_time, args.engine, executor)
                 timings.append((scenario, t1 - t0, time.monotonic() - t1))
                 cache[f"{key}_cal"] = np.array([m_cal[i] for i in sorted(m_cal)])
                 cache[f"{key}_val"] = np.array([m_val[i] for i in sorted(m_val)])
@@ -159,8 +142,7 @@ def main(argv=None) -> int:
                     k = int(np.count_nonzero(m_val[i] > c.threshold))
                     rows.append((scenario, rule, rate, K, i, c, k, m_val[i].size, target))
     finally:
-        if executor is not None:
-            executor.close()
+        executor.close()
 
     level = 2.0 * args.confidence - 1.0
     # Bonferroni: a rule's predictions at one target are checked on this many agents together.

@@ -6,7 +6,7 @@ the FMUs use (:class:`masfdi.runtime.BandLimitedNoise`, numpy's PCG64 seeded wit
 drawn many samples per call, which gives the same stream), and the windowed RMS, the flags and
 Algorithm 1's decisions (:func:`masfdi.runtime.decide` once per distinct pattern,
 :class:`masfdi.runtime.Confirmation`'s rule on arrays) are evaluated per run. What is kept is what statistics read: per run and agent the
-sup of J after t_skip, and the steps at which the any-flag alarm and the decision change (from
+largest J in the steps in which a flag can be raised (masfdi.isolation.armed_maxima), and the steps at which the any-flag alarm and the decision change (from
 which :meth:`BatchResult.alarms` and :meth:`BatchResult.decisions` rebuild the recorded signals);
 with ``trace=True`` also J, flags and decisions at every step (for tests: O(R · steps) memory).
 
@@ -31,12 +31,13 @@ another order when the chunk has another size, so across chunkings runs agree to
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .design import Design
-from .runtime import BandLimitedNoise, decide, steps_per, zoh
+from .runtime import BandLimitedNoise, decide, first_step, steps_per, window_samples, zoh
 from .spec import Fault
 
 BLOCK = 100          # steps per lifted block (rounded to a multiple or divisor of the noise's hold)
@@ -58,16 +59,6 @@ class Run:
 
 
 # ---------------------------------------------------------------------------- building blocks
-
-def _first_step(t: float, h: float) -> int:
-    """Smallest k >= 0 with k * h >= t (the float products the reference compares)."""
-    k = max(0, int(math.ceil(t / h)))
-    while k > 0 and (k - 1) * h >= t:
-        k -= 1
-    while k * h < t:
-        k += 1
-    return k
-
 
 def squared_threshold(J_th: float, samples: int) -> float:
     """The largest S with sqrt(S / samples) <= J_th in floating point: J > J_th exactly when S > it.
@@ -326,9 +317,11 @@ class Network:
         self.design = design
         self.h = h = spec.simulation.step
         self.per_sample = steps_per(spec.disturbance.correlation_time, h, "disturbance.correlation_time")
-        self.window = steps_per(spec.evaluation.window, h, "evaluation.window")
+        self.window = window_samples(spec.evaluation.window, h)
+        if self.window < 1:
+            raise ValueError(f"evaluation.window ({spec.evaluation.window:g} s) is shorter than one step ({h:g} s)")
         self.confirm = steps_per(spec.evaluation.confirm_time, h, "evaluation.confirm_time")
-        self.t_skip = spec.evaluation.t_skip
+        self.armed_from = first_step(spec.evaluation.t_skip, h)  # the first step whose flags count
         self.T, self.q = _block_length(self.per_sample, self.window, int(round(spec.simulation.stop_time / h)),
                                        block)
         self.agents = spec.agents
@@ -467,7 +460,7 @@ class Network:
         for r, run in enumerate(runs):
             for f in run.faults:
                 a = spec.agent(f.agent)
-                k1, k2 = _first_step(f.start, h), _first_step(f.stop, h)
+                k1, k2 = first_step(f.start, h), first_step(f.stop, h)
                 if k2 <= k1:
                     continue
                 v = f.vector(a.nf)
@@ -519,8 +512,8 @@ class Network:
             o0 = s0 - first["at"]
             for a in self.agents:
                 g[dcol[a.id]] = buf[a.id][o0:o0 + q].reshape(-1, R)
-            flag_on = k * h >= self.t_skip                          # flags count from t_skip (iteration time)
-            counted = (k + 1) * h >= self.t_skip                    # maxima: recorded times t_{k+1} >= t_skip
+            flag_on = k >= self.armed_from   # the steps whose flags count; the maxima are over them too
+            counted = flag_on.copy()
             if same_length:
                 counted &= k < steps
             else:
@@ -655,7 +648,8 @@ def _collect(store: list, R: int):
 class BatchResult:
     """What a batch keeps per run (index n of ``runs``); recorded samples 0..``steps[n]`` as in the reference.
 
-    ``maxima[i][n]``: sup over recorded t >= t_skip of max_m J_i[m](t) (NaN if J was not finite).
+    ``maxima[i][n]``: max_m J_i[m] over the steps in which a flag can be raised (those from
+    runtime.first_step(t_skip)), NaN if J was not finite there.
     ``nonfinite[i][n]``: the first recorded index with a non-finite J of agent i, -1 if none.
     """
 
@@ -687,11 +681,12 @@ class BatchResult:
         """The agent ``agent`` names at every recorded step of run n (0: nobody)."""
         return self._signal(n, agent, "decision")
 
-    def failure(self, n: int) -> str | None:
-        """Why run n is not a result (a J that is not finite), as the campaign reports it; None if it is."""
+    def failure(self, n: int, from_row: int = 0) -> str | None:
+        """Why run n is not a result (a J that is not finite in its recorded rows from ``from_row`` on), as the
+        campaign and the calibration report it; None if it is. (A non-finite J stays so: it feeds back.)"""
         for i, first in self.nonfinite.items():
             if first[n] >= 0:
-                return f"agent{i}_observer: J is not finite from t = {float(first[n] * self.step):.6g} s"
+                return f"agent{i}_observer: J is not finite from t = {float(max(first[n], from_row) * self.step):.6g} s"
         return None
 
 
@@ -716,18 +711,29 @@ def chunks(items: list, size: int = CHUNK) -> list[list]:
 
 def _maxima_job(job) -> dict[int, np.ndarray]:
     design, seeds, stop_time = job
-    return simulate_batch(design, [Run(s, (), stop_time) for s in seeds]).maxima
+    res = simulate_batch(design, [Run(s, (), stop_time) for s in seeds])
+    armed_row = first_step(design.spec.evaluation.t_skip, design.spec.simulation.step) + 1
+    for n in range(len(seeds)):
+        why = res.failure(n, armed_row)
+        if why:
+            raise ValueError(why)
+    return res.maxima
 
 
 def fault_free_maxima(design: Design, seeds, *, stop_time: float | None = None, executor=None,
-                      chunk: int = CHUNK) -> dict[int, np.ndarray]:
-    """Per agent, one value per seed: the sup over recorded t >= t_skip of max_m J_i[m](t) of a fault-free run
-    (what :func:`masfdi.isolation.run_maxima` reads off a co-simulation), in chunks of ``chunk`` runs through
-    ``executor`` (:class:`masfdi.executor.Executor`; None: in this process)."""
+                      workers: int | None = None, progress=None, chunk: int | None = None) -> dict[int, np.ndarray]:
+    """Per agent, one value per seed: the largest J of a fault-free run in the steps in which a flag can be
+    raised (what :func:`masfdi.isolation.armed_maxima` reads off a co-simulation; ValueError if it is not
+    finite, as there), in chunks of ``chunk`` (default :data:`CHUNK`) runs through ``executor`` or
+    ``workers`` processes (:func:`masfdi.executor.run_jobs`; default: one per core and chunk, so a single
+    chunk runs in this process)."""
+    from .executor import run_jobs
     seeds = [int(s) for s in seeds]
-    jobs = [(design, part, stop_time) for part in chunks(seeds, chunk)]
-    parts = executor.map(_maxima_job, jobs, name="batch-maxima") if executor is not None else \
-        [_maxima_job(j) for j in jobs]
+    if not seeds:
+        return {i: np.zeros(0) for i in design.spec.ids}
+    jobs = [(design, part, stop_time) for part in chunks(seeds, chunk or CHUNK)]
+    parts = run_jobs(_maxima_job, jobs, executor=executor, workers=workers or min(len(jobs), os.cpu_count() or 1),
+                     progress=progress, name="batch-maxima")
     return {i: np.concatenate([p[i] for p in parts]) for i in design.spec.ids}
 
 

@@ -14,6 +14,7 @@ from . import batch
 from .batch import Run, chunks, simulate_batch
 from .campaign import Case, case_metrics, case_stop_time, scaled_fault
 from .design import Design
+from .isolation import in_reach
 
 
 def case_chunks(cases: list[Case], size: int | None = None) -> list[list[Case]]:
@@ -39,7 +40,9 @@ def chunk_job(design: Design, cases: list[Case], thresholds: dict[int, float] | 
 def run_chunk(job: dict) -> list[dict]:
     """A chunk's cases in a worker, as :func:`masfdi.campaign.run_case` summarises one case."""
     design, runs = job["design"], job["runs"]
-    ev = design.spec.evaluation
+    spec = design.spec
+    ev = spec.evaluation
+    models = {a.model.agent: a.model for a in design.agents}
     res = simulate_batch(design, runs, thresholds=job["thresholds"])
     out = []
     for n, run in enumerate(runs):
@@ -47,11 +50,12 @@ def run_chunk(job: dict) -> list[dict]:
         if reason is not None:
             out.append({"status": "failed", "reason": reason})
             continue
-        agents = [a.model.agent for a in design.agents]
-        alarms = {i: res.alarms(n, i) for i in agents}
-        named = {i: res.decisions(n, i) for i in agents}
+        alarms = {i: res.alarms(n, i) for i in models}
+        named = {i: res.decisions(n, i) for i in models}
         fault = run.faults[0] if run.faults else None
-        out.append({"status": "ok", "agents": case_metrics(res.time(n), alarms, named, fault, ev.t_skip, ev.tail)})
+        reach = None if fault is None else {i: in_reach(models, i, fault.agent) for i in models}
+        out.append({"status": "ok", "agents": case_metrics(res.time(n), spec.simulation.step, alarms, named, fault,
+                                                           ev.t_skip, ev.tail, reach)})
     return out
 
 

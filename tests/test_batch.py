@@ -13,7 +13,7 @@ import pytest
 from masfdi.batch import Network, Run, _Confirm, _Window, simulate_batch, squared_threshold
 from masfdi.campaign import case_metrics
 from masfdi.design import AgentDesign, Design, h2_gain
-from masfdi.isolation import run_maxima
+from masfdi.isolation import in_reach, run_maxima
 from masfdi.relative import relative_model
 from masfdi.runtime import BandLimitedNoise, Confirmation, decide
 from masfdi.simulate import simulate
@@ -52,7 +52,8 @@ def _compare(design: Design, runs: list[Run], thresholds, **kw) -> dict:
     """Every recorded J, flag and decision of every run against the reference; returns what was seen."""
     res = simulate_batch(design, runs, thresholds=thresholds, trace=True, **kw)
     seen = {"flags": 0, "named": set(), "worst": 0.0}
-    t_skip = design.spec.evaluation.t_skip
+    t_skip, h = design.spec.evaluation.t_skip, design.spec.simulation.step
+    models = {a.model.agent: a.model for a in design.agents}
     for n, run in enumerate(runs):
         ref = _reference(design, run, thresholds)
         assert res.steps[n] + 1 == ref.time.size
@@ -72,14 +73,17 @@ def _compare(design: Design, runs: list[Run], thresholds, **kw) -> dict:
             # What the batch keeps without the trace rebuilds the same signals.
             np.testing.assert_array_equal(res.decisions(n, i), decision)
             np.testing.assert_array_equal(res.alarms(n, i), flags.any(axis=1))
-            assert abs(res.maxima[i][n] - run_maxima([ref], [a.model], t_skip)[i][0]) <= TOL
+            assert abs(res.maxima[i][n] - run_maxima([ref], [a.model], t_skip, h)[i][0]) <= TOL
             seen["flags"] += int(flags.sum())
             seen["named"] |= set(np.unique(decision).tolist())
             alarms[i], named[i] = flags.any(axis=1), decision
             alarms_b[i], named_b[i] = res.alarms(n, i), res.decisions(n, i)
-        fault = run.faults[0] if len(run.faults) == 1 else None
-        assert case_metrics(ref.time, alarms, named, fault, t_skip, design.spec.evaluation.tail) == \
-            case_metrics(res.time(n), alarms_b, named_b, fault, t_skip, design.spec.evaluation.tail)
+        if len(run.faults) <= 1 and (not run.faults or run.faults[0].start < run.stop_time):
+            fault = run.faults[0] if run.faults else None
+            reach = None if fault is None else {i: in_reach(models, i, fault.agent) for i in models}
+            tail = design.spec.evaluation.tail
+            assert case_metrics(ref.time, h, alarms, named, fault, t_skip, tail, reach) == \
+                case_metrics(res.time(n), h, alarms_b, named_b, fault, t_skip, tail, reach)
     return seen
 
 
@@ -210,16 +214,16 @@ def test_results_depend_on_the_runs_only_through_the_chunk(paper_design):
 
 
 def test_a_nan_amplitude_fails_the_run_as_the_campaign_reports_it(paper_design):
-    from masfdi.campaign import run_case
+    from masfdi.campaign import Case, case_job, case_seed, run_case
+    from masfdi.campaign_batch import chunk_job, run_chunk
     design = paper_design("actuator")
-    f = _scaled(design.spec.faults[0], float("nan"))
-    res = simulate_batch(design, [Run(3, (f,), 22.0), Run(4, (), 22.0)])
-    job = {"engine": "numpy", "design_case": replace(design, spec=replace(design.spec, faults=(f,))),
-           "noise_seed": 3, "stop_time": 22.0, "thresholds": None, "models": {a.model.agent: a.model.nz
-                                                                            for a in design.agents},
-           "fault": f, "t_skip": 5.0, "tail": 5.0}
-    assert res.failure(0) == run_case(job)["reason"]
-    assert res.failure(1) is None and np.isnan(res.maxima[1][0]) and np.isfinite(res.maxima[1][1])
+    cases = [Case("nan", 0, float("nan"), 1, case_seed(design.spec, 0, 1)), Case("free", None, None, 1, 77)]
+    batch = run_chunk(chunk_job(design, cases, None))
+    assert batch[0] == run_case(case_job(design, None, "numpy", cases[0], None))
+    assert batch[0]["status"] == "failed" and "J is not finite from t = " in batch[0]["reason"]
+    assert batch[1]["status"] == "ok"
+    res = simulate_batch(design, chunk_job(design, cases, None)["runs"])
+    assert np.isnan(res.maxima[1][0]) and np.isfinite(res.maxima[1][1])
 
 
 def test_bad_runs_are_refused(paper_design):

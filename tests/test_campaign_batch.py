@@ -44,7 +44,8 @@ def test_batch_calibration_is_the_numpy_calibration(tmp_path, short):
     n = run_campaign(spec, tmp_path / "n", engine="numpy", **kw).summary
     for i, v in n["thresholds"].items():
         assert abs(b["thresholds"][i] - v) <= 1e-12 * v
-    strip = {"engine", "thresholds"}
+    assert b["thresholds_from"] == n["thresholds_from"].replace("(numpy)", "(batch)") != n["thresholds_from"]
+    strip = {"engine", "thresholds", "thresholds_from"}
     assert {k: v for k, v in b.items() if k not in strip} == {k: v for k, v in n.items() if k not in strip}
 
 
@@ -91,6 +92,7 @@ def test_run_calibrates_on_the_batched_engine_as_on_the_fmus(tmp_path, short):
     b = run_scenario(spec, "actuator", tmp_path / "b", seeds=3, calibration_engine="batch", plots=False)
     f = run_scenario(spec, "actuator", tmp_path / "f", seeds=3, plots=False)
     assert b["calibration"]["engine"] == "batch" and f["calibration"]["engine"] == "fmpy"
+    assert b["engine"] == f["engine"] == "fmpy"  # the fault run's, through the FMUs in both
     for i, v in f["thresholds"].items():
         assert abs(b["thresholds"][i] - v) <= 1e-12 * v
         assert b["calibration"]["run_maxima"][i] == pytest.approx(f["calibration"]["run_maxima"][i], rel=1e-12)
