@@ -231,6 +231,8 @@ def _print_thresholds(report: dict) -> None:
               f"{target['confidence']:g} (= {target['per_run']:.3g} per {target['run_length']:g} s run); "
               f"thresholds by rule {rule!r} from {K} fault-free runs (t >= {cal['t_skip']:g} s); the "
               f"distribution-free order-statistic bound needs {target['runs_needed_order_statistic']} runs")
+    if cal.get("engine") == "batch":
+        print(f"  (the {K} calibration and {n_val} validation runs on the batched engine, not the FMUs)")
     print(f"  {'agent':>5} {'J_th':>9} {'model':<28} {'predicted per run [interval]':<30} "
           f"measured on {n_val} validation runs [Clopper-Pearson]")
     for i, c in report["threshold_calibration"].items():
@@ -412,6 +414,7 @@ def cmd_run(args) -> int:
     with run_folder(out, ("report.json", "results.csv")):
         for sc in scenarios:
             report = run_scenario(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, backend=args.backend,
+                                  calibration_engine=args.calibration_engine,
                                   plots=False if args.no_plots else args.format,
                                   log=lambda msg: print(msg, file=sys.stderr), progress=bar, checked=checked[sc])
             reports.append(report)
@@ -630,7 +633,8 @@ def cmd_campaign(args) -> int:
                 print(f"campaign: {done}/{total} cases done, {failed} failed", file=sys.stderr, flush=True)
     started = time.monotonic()
     result = run_campaign(spec, args.out, scenario=scenario, seeds=args.seeds, amplitudes=amplitudes,
-                          engine=args.engine, workers=args.workers, scheduler=args.scheduler,
+                          engine=args.engine or ("fmpy" if spec.external else "batch"), backend=args.backend,
+                          workers=args.workers, scheduler=args.scheduler,
                           thresholds=thresholds, thresholds_source=args.thresholds_from, design=design,
                           plots=not args.no_plots,
                           progress=progress, log=lambda msg: print(msg, file=sys.stderr))
@@ -741,6 +745,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="calibration seeds, and as many validation seeds")
     q.add_argument("--engine", choices=("fmpy", "libcosim"), default="fmpy", help="co-simulation engine")
     backend_arg(q)
+    q.add_argument("--calibration-engine", choices=("fmus", "batch"), default="fmus",
+                   help="the fault-free calibration and validation runs: through the FMUs (--engine), or the "
+                        "batched engine (the same maxima to rounding; thousands of runs in seconds, as the "
+                        "false-alarm targets' rules need)")
     q.add_argument("--no-plots", action="store_true", help="skip the figures")
     q.add_argument("--format", type=_formats, default=("png",), metavar="FORMATS",
                    help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png)")
@@ -814,8 +822,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "fault-free runs; also the calibration seeds (default: 5)")
     q.add_argument("--amplitudes", default="0.5,1,2", help="fault amplitude factors relative to the spec's "
                    "(default: 0.5,1,2)")
-    q.add_argument("--engine", choices=("fmpy", "libcosim", "numpy"), default="fmpy",
-                   help="FMUs through the fmpy master (default), libcosim, or the in-process numpy reference")
+    q.add_argument("--engine", choices=("batch", "fmpy", "libcosim", "numpy"), default=None,
+                   help="batch: many runs at once in process, the spec's matrices (the default for a spec without "
+                        "plant FMUs); fmpy or libcosim: the FMUs (of --backend; fmpy is the default where agents run "
+                        "on plant FMUs of the user's); numpy: the per-run in-process reference")
+    backend_arg(q)
     q.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (tcp://host:8786); "
                    "default: a local cluster of worker processes")
     q.add_argument("--workers", type=_count(1, 1024), default=None, help="local worker processes (default: one per core; "

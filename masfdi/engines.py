@@ -35,6 +35,8 @@ ENGINES = {
     "libcosim": Engine("libcosim", True, "libcosim of the Open Simulation Platform, through libcosimpy",
                        "libcosimpy", "pip install 'masfdi[libcosim]'"),
     "numpy": Engine("numpy", False, "the in-process numpy reference of the spec's network (masfdi/simulate.py)"),
+    "batch": Engine("batch", False, "the batched engine: many runs of the spec's network at once, in process "
+                                    "(masfdi/batch.py); campaigns and calibrations, not one run"),
 }
 
 
@@ -67,6 +69,9 @@ def cosimulate(engine: str, *, network_dir: str | Path | None = None, design=Non
         from .orchestrator.libcosim_engine import run_network_libcosim
         return run_network_libcosim(network_dir, stop_time=stop_time, step=step, parameters=parameters,
                                     record=record, csv_path=csv_path, progress=progress)
+    if engine == "batch":
+        raise InputError("--engine", engine, "the batched engine runs many runs at once (campaigns, calibrations); "
+                         "for one run use numpy, fmpy or libcosim")
     if design is None:
         raise ValueError("the numpy engine runs the design's network: give design")
     if csv_path is not None:

@@ -189,9 +189,9 @@ def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pyth
     if not plants:
         return
     where = f"{plants[min(plants)].where}.fmu"
-    if engine == "numpy":
-        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs, which the numpy reference "
-                        "engine cannot run (it simulates the spec's matrices): use --engine fmpy or libcosim")
+    if engine in ("numpy", "batch"):
+        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs, which the {engine} engine "
+                        "cannot run (it simulates the spec's matrices): use --engine fmpy or libcosim")
     if engine == "libcosim" or ssp:
         problem = ssp_problem(plants, "the libcosim engine" if engine == "libcosim" else "the SSP export")
         if problem:
@@ -250,23 +250,36 @@ def run_folder(out_dir: Path, outputs: tuple[str, ...] = RUN_OUTPUTS):
     write_json(out_dir / STATUS_FILE, {"state": "complete"})
 
 
+CALIBRATION_ENGINES = ("fmus", "batch")
+
+
 def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int = 5, engine: str = "fmpy",
-                 backend: str = "pythonfmu", plots: bool | tuple[str, ...] = True,
+                 backend: str = "pythonfmu", calibration_engine: str = "fmus", plots: bool | tuple[str, ...] = True,
                  log: Callable[[str], None] | None = None,
                  progress: Callable[[str, float], None] | None = None,
                  checked: tuple[dict, dict] | None = None) -> dict:
     """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots.
 
-    Everything that can be checked is checked first (:func:`check_run`, then the plant check of plant
-    FMUs of the user's, :func:`check_plants`, unless ``checked`` brings its result); the folder's
-    ``status.json`` says whether the run completed (:func:`run_folder`).
+    ``calibration_engine``: the fault-free calibration and validation runs through the FMUs (``engine``), or
+    through the batched engine (masfdi.batch: the same maxima to rounding, thousands of runs in seconds,
+    which the false-alarm targets' rules need). Everything that can be checked is checked first
+    (:func:`check_run`, then the plant check of plant FMUs of the user's, :func:`check_plants`, unless
+    ``checked`` brings its result); the folder's ``status.json`` says whether the run completed
+    (:func:`run_folder`).
     """
     out_dir = Path(out_dir)
     scenario_spec = check_run(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend)
+    if calibration_engine not in CALIBRATION_ENGINES:
+        raise SpecError(spec.source, "calibration_engine", f"unknown calibration engine {calibration_engine!r}; "
+                        f"expected one of {', '.join(CALIBRATION_ENGINES)}")
     plants, checks = checked if checked is not None else check_plants(scenario_spec, log)
+    if plants and calibration_engine != "fmus":
+        raise SpecError(spec.source, "calibration_engine", f"agents {sorted(plants)} run on plant FMUs, which the "
+                        "batched engine cannot run (it simulates the spec's matrices): calibrate on the FMUs")
     with run_folder(out_dir):
         return _run_scenario(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend, plots=plots,
-                             log=log, progress=progress, plants=plants, checks=checks)
+                             log=log, progress=progress, plants=plants, checks=checks,
+                             calibration_engine=calibration_engine)
 
 
 def check_plants(scenario_spec: Spec, log: Callable[[str], None] | None = None) -> tuple[dict, dict]:
@@ -285,7 +298,7 @@ def check_plants(scenario_spec: Spec, log: Callable[[str], None] | None = None) 
 def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engine: str, backend: str,
                   plots: bool | tuple[str, ...],
                   log: Callable[[str], None] | None, progress: Callable[[str, float], None] | None,
-                  plants: dict, checks: dict) -> dict:
+                  plants: dict, checks: dict, calibration_engine: str = "fmus") -> dict:
     say = log or (lambda _msg: None)
     design, network_dir = prepare(spec, scenario, out_dir, backend=backend, plants=plants)
     say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}"
@@ -293,7 +306,13 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
 
     if progress:
         progress(f"{scenario}: calibration", 0.0)
-    calibration = calibrate(design, seeds, engine=engine, network_dir=network_dir, validate=True,
+    if calibration_engine == "batch":
+        from .batch import unsupported
+        why = unsupported(design)
+        if why:
+            raise SpecError(spec.source, "calibration_engine", f"batch: {why}; calibrate on the FMUs")
+    calibration = calibrate(design, seeds, engine=engine if calibration_engine == "fmus" else "batch",
+                            network_dir=network_dir, validate=True,
                             progress=(lambda n, total: progress(f"{scenario}: calibration", n / total))
                             if progress else None)
     models = [a.model for a in design.agents]
@@ -313,6 +332,8 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     if no_ssp is None:
         export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
     report = report_dict(design, calibration, evaluation)
+    report["engine"] = engine  # of the fault run; the calibration's may be the batched engine
+    report["calibration"]["engine"] = calibration.engine
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
     report["isolation_ranges"] = range_report(design, thresholds)
     # ... and the amplitudes for which each agent's decision, reading its neighbours' patterns too, names it.
