@@ -31,6 +31,7 @@ from .executor import Executor, local_folder
 from .isolation import isolated as shared_isolated
 from .thresholds import clopper_pearson as exact_interval
 from .files import write_json
+from .report_html import PAGE, write_campaign_page
 from .network import NO_THRESHOLD, component_name
 from .spec import SCENARIOS, Fault, Spec, spec_to_dict
 
@@ -372,7 +373,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                  thresholds_source: str | None = None, design: Design | None = None, plots: bool = True,
                  progress: Callable[[int, int, int], None] | None = None,
                  log: Callable[[str], None] | None = None, executor: Executor | None = None) -> CampaignResult:
-    """Run (or resume) a campaign in ``out_dir`` and write campaign.json and its plots.
+    """Run (or resume) a campaign in ``out_dir`` and write campaign.json, its plots and report.html.
 
     ``thresholds``: use these instead of calibrating (``thresholds_source`` says where from).
     ``design``: a design of ``spec`` for ``scenario`` already at hand (skips designing).
@@ -470,6 +471,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     if plots:
         from .campaign_plots import plot_campaign
         files += plot_campaign(summary, out)
+    # Without plots, figures left in the folder by an earlier campaign are not this one's: none on the page.
+    files.append(write_campaign_page(out / PAGE, summary, out if plots else None))
     return CampaignResult(summary, cases, results, out, files)
 
 

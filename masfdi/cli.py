@@ -284,8 +284,47 @@ def _print_summary(report: dict) -> None:
               f"agent {miss['fault_agent']} {_pct(miss['named_faulty_share'])} of the time)")
 
 
+def _print_brief(report: dict, page: Path) -> None:
+    """The console form of a scenario's result: the verdict and where its page is first, then the
+    thresholds in one line and one table per episode. The calibration details, the isolation ranges
+    and the per-channel explanations are in report.html (and ``masfdi run --verbose`` prints them)."""
+    from .report_html import agent_verdict, false_alarm_line, isolation_line, verdict
+    v = verdict(report)
+    print(f"\n== scenario {report['scenario']} (engine {report['engine']}): {isolation_line(v)} ==")
+    print(f"report: {page}")
+    print(false_alarm_line(v))
+    by_start = {(ep["fault_agent"], ep["start"]): ep for ep in report["episodes"]}
+    for miss in report["not_isolated"]:
+        ep = by_start[(miss["fault_agent"], miss["start"])]
+        print(f"  NOT isolated: agent {miss['agent']} in episode {_episode_name(ep)} (named nobody "
+              f"{_pct(miss['named_nobody_share'])}, another agent {_pct(miss['named_other_share'])}, "
+              f"agent {miss['fault_agent']} {_pct(miss['named_faulty_share'])} of the time)")
+    for line in v["warnings"]:
+        print(f"  WARNING: {line}")
+    cal = report["calibration"]
+    print("thresholds J_th = " + ", ".join(f"{_fmt(x)}" for x in report["thresholds"].values())
+          + f" (agents {', '.join(report['thresholds'])}; rule {cal['threshold_rule']!r} on "
+          f"{len(cal['seeds'])} fault-free runs)")
+    for ep in report["episodes"]:
+        print(f"fault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s")
+        print(f"  {'agent':>5}  {'pattern':<20} {'expected':<20} {'named f':>7} {'nobody':>6} {'other':>6} "
+              f"{'detected':>9} {'isolated':>9}  verdict")
+        for i, pattern in ep["patterns"].items():
+            got = " ".join("".join(map(str, b)) for b in pattern)
+            want = " ".join("".join(map(str, b)) for b in ep["paper_patterns"][i])
+            det, iso = ep["detection_delay"][i], ep["isolation_delay"][i]
+            print(f"  {i:>5}  {got:<20} {want:<20} {_pct(ep['named_faulty_share'][i]):>7} "
+                  f"{_pct(ep['named_nobody_share'][i]):>6} {_pct(ep['named_other_share'][i]):>6} "
+                  f"{(f'{det:.2f} s' if det is not None else 'never'):>9} "
+                  f"{(f'{iso:.2f} s' if iso is not None else 'never'):>9}  {agent_verdict(ep, i)}")
+        n = len(ep["differences_from_paper"])
+        if n:
+            print(f"  {n} channel{'' if n == 1 else 's'} unlike the expected signature: why, in the report")
+
+
 def cmd_run(args) -> int:
     from .files import write_json
+    from .report_html import PAGE, write_run_page
     from .workflow import check_run, combine_results, run_folder, run_scenario
     spec = _spec(args.spec)
     scenarios = PAPER_SCENARIOS if args.scenario == "all" else (args.scenario,)
@@ -295,16 +334,25 @@ def cmd_run(args) -> int:
     bar = _progress_bar()
     reports = []
     started = time.monotonic()
-    with run_folder(out, ("report.json", "results.csv")):
+    with run_folder(out, ("report.json", "results.csv", PAGE)):
         for sc in scenarios:
             report = run_scenario(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, backend=args.backend,
                                   plots=False if args.no_plots else args.format,
                                   log=lambda msg: print(msg, file=sys.stderr), progress=bar)
             reports.append(report)
-            _print_summary(report)
+            if args.verbose:
+                print(f"\nreport: {out / sc / PAGE}")
+                _print_summary(report)
+            else:
+                _print_brief(report, out / sc / PAGE)
         write_json(out / "report.json", reports)
+        write_run_page(out / PAGE, reports, [out / sc for sc in scenarios], spec_name=spec.name)
         combine_results([out / sc / "results.csv" for sc in scenarios], scenarios, out / "results.csv")
-    print(f"\nwrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and, per "
+    if len(reports) > 1:
+        from .report_html import isolation_line, verdict
+        print("\n" + "; ".join(f"{r['scenario']}: {isolation_line(verdict(r))}" for r in reports))
+    print(f"\nreport: {out / PAGE} (every scenario: verdict, thresholds, isolation ranges, episodes, figures)")
+    print(f"wrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and, per "
           f"scenario, the FMUs and SSP archive with the calibrated thresholds in {time.monotonic() - started:.1f} s")
     return 0
 
@@ -446,7 +494,8 @@ def cmd_campaign(args) -> int:
                           plots=not args.no_plots,
                           progress=progress, log=lambda msg: print(msg, file=sys.stderr))
     print(format_tables(result.summary))
-    print(f"\nwrote {Path(args.out) / 'campaign.json'}{'' if args.no_plots else ' and plots'} "
+    print(f"\nreport: {Path(args.out) / 'report.html'}")
+    print(f"wrote {Path(args.out) / 'campaign.json'}{'' if args.no_plots else ', plots'} and report.html "
           f"in {time.monotonic() - started:.1f} s")
     return 0
 
@@ -544,7 +593,11 @@ def build_parser() -> argparse.ArgumentParser:
     backend_arg(q)
     q.add_argument("--no-plots", action="store_true", help="skip the figures")
     q.add_argument("--format", type=_formats, default=("png",), metavar="FORMATS",
-                   help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png)")
+                   help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png; report.html "
+                        "embeds the PNG figures)")
+    q.add_argument("--verbose", action="store_true", help="print the full summary: the threshold calibration, "
+                   "the isolation ranges and why each channel unlike the expected signature differs (all of "
+                   "which report.html has)")
     q.set_defaults(func=cmd_run)
 
     q = sub.add_parser("ssp", help="export the network as an SSP 1.0 archive")

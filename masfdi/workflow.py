@@ -46,6 +46,7 @@ from .executor import Executor, local_folder, run_jobs
 from .orchestrator.libcosim_engine import run_network_libcosim
 from .orchestrator.master import run_network
 from .plots import FIGURES, FORMATS, plot_all
+from .report_html import PAGE, write_run_page
 from .results import Results
 from .structure import range_report
 from .spec import MAX_SEEDS, SCENARIOS, Spec, load_spec
@@ -267,7 +268,7 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
 
 STATUS_FILE = "status.json"
 # What a run leaves in its folder besides fmus/ (which the builder keeps consistent itself).
-RUN_OUTPUTS = ("report.json", "results.csv", "design.json", "network.ssp",
+RUN_OUTPUTS = ("report.json", PAGE, "results.csv", "design.json", "network.ssp",
                *(f"{figure}.{fmt}" for figure in FIGURES for fmt in FORMATS))
 
 
@@ -295,7 +296,7 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
                  backend: str = "pythonfmu", plots: bool | tuple[str, ...] = True,
                  log: Callable[[str], None] | None = None,
                  progress: Callable[[str, float], None] | None = None) -> dict:
-    """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots.
+    """Design, build, calibrate, run the fault scenario and write report.json, report.html, results.csv and plots.
 
     Everything that can be checked is checked first (:func:`check_run`); the folder's
     ``status.json`` says whether the run completed (:func:`run_folder`).
@@ -343,6 +344,7 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     write_json(out_dir / "report.json", report)
     if plots:
         plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))
+    write_run_page(out_dir / PAGE, [report], [out_dir], spec_name=design.spec.name)
     return report
 
 

@@ -12,6 +12,7 @@ import sys
 import numpy as np
 
 from masfdi.spec import default_spec
+from test_report_html import check_run_page
 from masfdi.workflow import read_report, run_scenario
 
 
@@ -49,6 +50,10 @@ def test_sensor_scenario_through_the_api(tmp_path):
     assert header[0] == "time" and "agent1_observer.decision" in header and "agent4_plant.x[3]" in header
     for png in ("residual_evaluation.png", "decisions.png", "estimation_errors.png", "topology.png"):
         assert (tmp_path / png).stat().st_size > 10_000
+    # report.html: the report's numbers, and every figure embedded as the PNG file it is
+    check_run_page(tmp_path / "report.html", [report],
+                   [{n: (tmp_path / f"{n}.png").read_bytes() for n in ("residual_evaluation", "decisions",
+                                                                      "estimation_errors", "topology")}])
 
 
 def test_actuator_scenario_through_the_cli(tmp_path):
@@ -60,6 +65,13 @@ def test_actuator_scenario_through_the_cli(tmp_path):
     check_acceptance(report)
     assert json.loads((out / "report.json").read_text()) == [report]   # the same layout as a run of all scenarios
     assert "thresholds J_th =" in proc.stdout and "fault of agent 4" in proc.stdout
+    # the console starts with the verdict and the page; the per-channel explanations are in the page only
+    first = proc.stdout.lstrip().splitlines()[:2]
+    assert first == ["== scenario actuator (engine fmpy): isolated: 12 of 12 (agent, episode) pairs in reach ==",
+                     f"report: {out / 'actuator' / 'report.html'}"]
+    assert "unlike the paper" not in proc.stdout and f"report: {out / 'report.html'}" in proc.stdout
+    for page in (out / "report.html", out / "actuator" / "report.html"):
+        check_run_page(page, [report], [{}])
     assert json.loads((out / "status.json").read_text()) == {"state": "complete"}
     assert json.loads((out / "actuator" / "status.json").read_text()) == {"state": "complete"}
     # the folder's FMUs carry the calibrated thresholds (and say nothing of a missing one)
