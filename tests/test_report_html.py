@@ -14,6 +14,7 @@ import pytest
 
 from html_check import close, decode_png, delay, embedded_pngs, read_page, share
 from masfdi import thresholds as th
+from masfdi.calibration import Calibration
 from masfdi.cli import _print_brief, _print_summary, main
 from masfdi.isolation import evaluate, observer, run_maxima
 from masfdi.report_html import (CAMPAIGN_FIGURES, RUN_FIGURES, agent_verdict, pairs, write_campaign_page,
@@ -49,9 +50,11 @@ def _hand_report(design, *, miss: bool = True) -> dict:
     models = [a.model for a in design.agents]
     thresholds = {a.model.agent: 0.012 + 0.001 * a.model.agent for a in design.agents}
     ev = evaluate(res, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
-    maxima = run_maxima([res], models, design.spec.evaluation.t_skip)
+    maxima = run_maxima([res], models, design.spec.evaluation.t_skip, H)
     choices = {i: th.margin_threshold(m, 1.2) for i, m in maxima.items()}
-    report = report_dict(design, choices, maxima, 0.25, {1: 1, 2: 0, 3: 0, 4: 0}, ev, ([1], [2]), "hand")
+    # one validation run, in which agent 1 alone has a false alarm
+    validation = {i: np.array([c.threshold * (2.0 if i == 1 else 0.5)]) for i, c in choices.items()}
+    report = report_dict(design, Calibration("hand", [1], [2], maxima, validation, choices), ev)
     report["isolation_ranges"] = range_report(design, thresholds)
     return json.loads(json.dumps(report))   # exactly what report.json holds
 
