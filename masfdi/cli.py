@@ -294,12 +294,8 @@ def _print_brief(report: dict, page: Path) -> None:
     print(f"\n== scenario {report['scenario']} (engine {report['engine']}): {isolation_line(v)} ==")
     print(f"report: {page}")
     print(false_alarm_line(v))
-    by_start = {(ep["fault_agent"], ep["start"]): ep for ep in report["episodes"]}
-    for miss in report["not_isolated"]:
-        ep = by_start[(miss["fault_agent"], miss["start"])]
-        print(f"  NOT isolated: agent {miss['agent']} in episode {_episode_name(ep)} (named nobody "
-              f"{_pct(miss['named_nobody_share'])}, another agent {_pct(miss['named_other_share'])}, "
-              f"agent {miss['fault_agent']} {_pct(miss['named_faulty_share'])} of the time)")
+    for line in v["missed"]:
+        print(f"  {line}")
     for line in v["warnings"]:
         print(f"  WARNING: {line}")
     cal = report["calibration"]

@@ -136,7 +136,7 @@ def agent_verdict(ep: dict, agent: str) -> str:
 def verdict(report: dict) -> dict:
     """What a scenario's report says first: the isolation count, the false alarms, the warnings.
 
-    ``warnings`` are the lines a reader must not miss: listed amplitudes outside the certified range,
+    ``missed`` says which pairs in reach did not isolate; ``warnings`` are the other lines a reader must not miss: listed amplitudes outside the certified range,
     validation counts outside the predicted interval, pairs out of reach that named someone anyway.
     """
     p = pairs(report)
@@ -156,9 +156,13 @@ def verdict(report: dict) -> dict:
             warnings.append(f"agent {far['agent']} cannot tell who is faulty in episode "
                             f"{_episode_name(by_start[(far['fault_agent'], far['start'])])} but named another agent "
                             f"{pct(far['named_other_share'])} of the time")
+    missed = [f"NOT isolated: agent {m['agent']} in episode {_episode_name(by_start[(m['fault_agent'], m['start'])])} "
+              f"(named nobody {pct(m['named_nobody_share'])}, another agent {pct(m['named_other_share'])}, "
+              f"agent {m['fault_agent']} {pct(m['named_faulty_share'])} of the time)" for m in report["not_isolated"]]
     outside = report["outside_episodes"]
     return {
         "scenario": report["scenario"],
+        "missed": missed,
         "all_isolated": report["all_isolated"],
         "pairs": p,
         "not_isolated": report["not_isolated"],
@@ -207,11 +211,7 @@ def _verdict_box(verdicts: list[dict]) -> str:
     items = []
     for v in verdicts:
         items.append(f"<li><b>{esc(v['scenario'])}</b>: {esc(isolation_line(v))}; {esc(false_alarm_line(v))}</li>")
-        for miss in v["not_isolated"]:
-            items.append(f'<li class="warn">NOT isolated: agent {esc(miss["agent"])} in the episode of agent '
-                         f'{esc(miss["fault_agent"])} from {miss["start"]:g} s (named nobody '
-                         f'{pct(miss["named_nobody_share"])}, another agent {pct(miss["named_other_share"])}, agent '
-                         f'{esc(miss["fault_agent"])} {pct(miss["named_faulty_share"])} of the time)</li>')
+        items += [f'<li class="warn">{esc(line)}</li>' for line in v["missed"]]
         for w in v["warnings"]:
             items.append(f'<li class="warn">WARNING ({esc(v["scenario"])}): {esc(w)}</li>')
     return (f'<section class="verdict {"good" if good else "bad"}" id="verdict"><p class="head">{esc(head)}</p>'

@@ -141,7 +141,8 @@ def test_a_run_page_holds_the_numbers_of_its_report(hand, tmp_path):
     page = read_page(path)
     # the verdict says who did not isolate, and the page tells the miss and the wrong naming apart
     assert "NOT all isolated: 11 of 12 (agent, episode) pairs in reach" in page.text
-    assert "NOT isolated: agent 3 in the episode of agent 4 from 30 s" in page.text
+    assert ("NOT isolated: agent 3 in episode f4 on [30, 40) s (named nobody 90 %, another agent 0 %, "
+            "agent 4 10 % of the time)") in page.text
     assert "wrong naming time agent 2 0.5 s" in page.text
     assert "false alarms in 1 of 4 fault-free validation (run, agent) pairs" in page.text
     assert hand["episodes"][0]["differences_from_paper"], "the hand report should differ from the signature"
