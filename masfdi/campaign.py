@@ -36,6 +36,7 @@ from .executor import Executor, local_folder
 from .isolation import ISOLATION_RULE, agent_episode, in_reach, output_rows
 from .thresholds import clopper_pearson as exact_interval
 from .files import write_json
+from .report_html import PAGE, write_campaign_page
 from .network import component_name, element, run_parameters, signal_key
 from .spec import SCENARIOS, Fault, Spec, spec_to_dict
 
@@ -339,7 +340,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                  thresholds_source: str | None = None, design: Design | None = None, plots: bool = True,
                  progress: Callable[[int, int, int], None] | None = None,
                  log: Callable[[str], None] | None = None, executor: Executor | None = None) -> CampaignResult:
-    """Run (or resume) a campaign in ``out_dir`` and write campaign.json and its plots.
+    """Run (or resume) a campaign in ``out_dir`` and write campaign.json, its plots and report.html.
 
     ``engine``: batch (many runs at once in process, :mod:`masfdi.campaign_batch`), numpy (the per-run
     reference), or an FMU engine (fmpy, libcosim) on FMUs of ``backend`` (pythonfmu or native).
@@ -472,6 +473,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     if plots:
         from .campaign_plots import plot_campaign
         files += plot_campaign(summary, out)
+    # Without plots, figures left in the folder by an earlier campaign are not this one's: none on the page.
+    files.append(write_campaign_page(out / PAGE, summary, out if plots else None))
     return CampaignResult(summary, cases, results, out, files)
 
 

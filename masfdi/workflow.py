@@ -48,6 +48,7 @@ from .network import record_size_problem, recorded_outputs, run_parameters
 from .plants.check import plant_check
 from .plants.mapping import resolve_plants
 from .plots import FIGURES, FORMATS, plot_all
+from .report_html import PAGE, write_run_page
 from .structure import range_report
 from .spec import MAX_SEEDS, SCENARIOS, Spec, load_spec
 
@@ -226,7 +227,7 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
 
 STATUS_FILE = "status.json"
 # What a run leaves in its folder besides fmus/ (which the builder keeps consistent itself).
-RUN_OUTPUTS = ("report.json", "results.csv", "design.json", "network.ssp",
+RUN_OUTPUTS = ("report.json", PAGE, "results.csv", "design.json", "network.ssp",
                *(f"{figure}.{fmt}" for figure in FIGURES for fmt in FORMATS))
 
 
@@ -258,7 +259,7 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
                  log: Callable[[str], None] | None = None,
                  progress: Callable[[str, float], None] | None = None,
                  checked: tuple[dict, dict] | None = None) -> dict:
-    """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots.
+    """Design, build, calibrate, run the fault scenario and write report.json, report.html, results.csv and plots.
 
     ``calibration_engine``: the fault-free calibration and validation runs through the FMUs (``engine``), or
     through the batched engine (masfdi.batch: the same maxima to rounding, thousands of runs in seconds,
@@ -349,6 +350,7 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     write_json(out_dir / "report.json", report)
     if plots:
         plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))
+    write_run_page(out_dir / PAGE, [report], [out_dir], spec_name=design.spec.name)
     return report
 
 
