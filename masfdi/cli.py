@@ -240,9 +240,9 @@ def _print_ranges(ranges: dict | None, decisions: dict | None = None) -> None:
     print(f"certified isolation ranges of the fault amplitude: pattern [a_detect, min(a_leak, a_leak_pulse)) "
           f"({ranges['certifies']})")
     if decisions:
-        rule = decisions["rule"] + (f", max_mismatched_blocks = {decisions['max_mismatched_blocks']}"
-                                    if decisions["rule"] != "exact" else "")
-        print(f"  and decision ({rule} rule: {decisions['certifies']}):")
+        rule = f"{decisions['rule']} rule" + (f", max_mismatched_blocks = {decisions['max_mismatched_blocks']}"
+                                              if decisions["rule"] != "exact" else "")
+        print(f"  and decision ({rule}: {decisions['certifies']}):")
     patterns: dict = {}
     for r in ranges["ranges"]:
         patterns.setdefault((r["fault_agent"], r["amplitude"]), {})[r["agent"]] = r

@@ -363,3 +363,30 @@ def test_the_weak_agent_silences_the_centre_and_the_warning_names_it(grid):
     nearest = Design(replace(at.spec, evaluation=replace(at.spec.evaluation, decision_rule="nearest")), at.agents)
     row = next(r for r in decision_report(nearest, th)["ranges"] if r["agent"] == 5)
     assert (row["rule"], row["in_range"], row["decision"], row["tolerance_blocks"]) == ("nearest", True, WEAK, 0)
+
+
+def test_the_summary_prints_both_ranges_and_the_warning(grid, capsys):
+    import json
+
+    from masfdi.cli import _print_ranges
+    from masfdi.design import Design
+    from masfdi.structure import range_report
+    designs, th = grid
+    design = designs["structured"]
+    f = design.spec.faults[0]
+    exact = next(r for r in network_decision_ranges(design, th, (0,))[0] if r.agent == 5)
+    a = 0.9 * exact.intervals[0][0]
+    at = Design(replace(design.spec, faults=(replace(f, amplitude=(a,)),)), design.agents)
+    for rule, head in (("exact", "and decision (exact rule:"),
+                       ("nearest", "and decision (nearest rule, max_mismatched_blocks = 1:")):
+        run = Design(replace(at.spec, evaluation=replace(at.spec.evaluation, decision_rule=rule)), at.agents) \
+            if rule == "nearest" else at
+        # what the CLI prints is read back from report.json
+        _print_ranges(json.loads(json.dumps(range_report(run, th))), json.loads(json.dumps(decision_report(run, th))))
+        out = capsys.readouterr().out
+        assert head in out
+        row = next(line for line in out.splitlines() if line.split()[:1] == ["5"])
+        own = next(r for r in network_ranges(run, th) if r.agent == 5)
+        assert row.split()[1] == f"[{own.a_detect:.3g}," and ("nobody" in row) == (rule == "exact")
+        warned = [line for line in out.splitlines() if "agent 5's own pattern is certified" in line]
+        assert len(warned) == (rule == "exact")
