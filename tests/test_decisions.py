@@ -198,6 +198,17 @@ def test_exact_decision_range_is_the_intersection_of_the_pattern_ranges(paper_de
                 assert a == pytest.approx(c, rel=1e-12) and (b == e or b == pytest.approx(e, rel=1e-12))
 
 
+def test_unique_is_in_reach(grid):
+    """A decision range is non-empty only where masfdi.isolation.in_reach says Algorithm 1 can name the fault."""
+    from masfdi.isolation import in_reach
+    designs, th = grid
+    design = designs["structured"]
+    models = {a.model.agent: a.model for a in design.agents}
+    ranges = network_decision_ranges(design, th, (0,))[0]
+    assert {(r.fault_agent, r.agent) for r in ranges} == {(WEAK, i) for i in design.spec.ids if in_reach(models, i, WEAK)}
+    assert all(r.unique for r in ranges)
+
+
 def test_block_onsets_agree_with_the_pattern_range(paper_design):
     design = paper_design("actuator")
     th = {1: 0.0147, 2: 0.0084, 3: 0.0092, 4: 0.0094}
