@@ -24,14 +24,14 @@ import pytest
 import fmpy  # noqa: E402
 from fmpy import simulate_fmu  # noqa: E402
 from fmpy.validation import validate_fmu  # noqa: E402
+from native_support import skip_without_compiler  # noqa: E402
 from test_fmus import ERROR, Slave  # noqa: E402
 
 from masfdi.build_fmus import native  # noqa: E402
 from masfdi.build_fmus.builder import build_network  # noqa: E402
 from masfdi.errors import BuildError  # noqa: E402
 
-pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
-                                reason="no C compiler")
+pytestmark = skip_without_compiler
 C_DIR = Path(native.__file__).resolve().parent / "native_c"
 STOP = 25.0  # s: covers the paper's first fault episode, [10, 20), and its decay
 # thresholds near the calibrated ones of the README, so that flags and decisions happen
@@ -82,7 +82,7 @@ def generated(tmp_path_factory):
 
 
 def compare(py_dir, native_dir, design, thresholds, stop, seed, extra=None):
-    from masfdi.workflow import run_parameters
+    from masfdi.network import run_parameters
     from masfdi.orchestrator.master import run_network
     params = run_parameters(design, seed=seed, thresholds=thresholds)
     for name, values in (extra or {}).items():
@@ -160,23 +160,20 @@ def test_generated_network_native_equals_pythonfmu(generated):
     assert any(np.any(a.signals[f"agent{i}_observer.decision"] == 2) for i in design.spec.ids)
 
 
-def _nearest(design, budget=1):
-    from dataclasses import replace
-
-    from masfdi.design import Design
-    ev = replace(design.spec.evaluation, decision_rule="nearest", max_mismatched_blocks=budget)
-    return Design(replace(design.spec, evaluation=ev), design.agents)
-
-
 def _rule_everywhere_equal(py_dir, native_dir, design, thresholds, stop, seed, faulty):
-    """Under the nearest rule (set through the FMU parameter max_mismatched_blocks): pythonfmu, native and
-    the numpy reference decide alike, and the rule matters here (it names ``faulty`` where the exact one
-    names nobody)."""
-    from masfdi.simulate import simulate
+    """Under the nearest rule, set through the observers' parameter max_mismatched_blocks in the same run
+    parameters for every engine: pythonfmu, native and the numpy reference decide alike, and the rule
+    matters here (it names ``faulty`` where the exact one names nobody)."""
+    from masfdi.engines import cosimulate
+    from masfdi.network import run_parameters
     extra = {f"agent{i}_observer": {"max_mismatched_blocks": 1} for i in design.spec.ids}
     a, _ = compare(py_dir, native_dir, design, thresholds, stop, seed, extra)
-    ref = simulate(_nearest(design), thresholds=thresholds, seed=seed, stop_time=stop)
-    exact = simulate(design, thresholds=thresholds, seed=seed, stop_time=stop)
+    params = run_parameters(design, seed=seed, thresholds=thresholds)
+    for name, values in extra.items():
+        params[name] = {**params[name], **values}
+    ref = cosimulate("numpy", design=design, parameters=params, stop_time=stop)
+    exact = cosimulate("numpy", design=design, parameters=run_parameters(design, seed=seed, thresholds=thresholds),
+                       stop_time=stop)
     gained = 0
     for i in design.spec.ids:
         name = f"agent{i}_observer.decision"
@@ -425,7 +422,7 @@ def test_reset_restarts_a_native_plant_and_observer(open_native):
 # --------------------------------------------------------------------------- other hosts, the CLI
 
 def test_libcosim_runs_the_native_network_as_fmpy_does(native_network, paper_design):
-    from masfdi.workflow import run_parameters
+    from masfdi.network import run_parameters
     from masfdi.orchestrator.libcosim_engine import run_network_libcosim
     from masfdi.orchestrator.master import run_network
     design = paper_design("actuator")
