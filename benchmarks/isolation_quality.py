@@ -51,10 +51,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from masfdi.calibration import choose_thresholds, fault_free_maxima  # noqa: E402
 from masfdi.decision_range import network_decision_ranges  # noqa: E402
 from masfdi.design import AgentDesign, Design, design_network  # noqa: E402
-from masfdi.calibration import choose_thresholds  # noqa: E402
-from masfdi.isolation import output_rows, run_maxima  # noqa: E402
 from masfdi.runtime import Confirmation, decide, predicted_pattern, steps_per  # noqa: E402
 from masfdi.simulate import simulate  # noqa: E402
 from masfdi.spec import SpecError  # noqa: E402
@@ -164,17 +163,17 @@ def evaluate_design(d: Design, cal_seeds, val_seeds, cal_stop: float, budget: in
     ev = spec.evaluation
     models = [a.model for a in d.agents]
     rules = rule_functions(budget, extra)
-    cal = [simulate(d, seed=s, stop_time=cal_stop, faults=False) for s in cal_seeds]
-    h = spec.simulation.step
-    thresholds = {i: c.threshold for i, c in choose_thresholds(spec, run_maxima(cal, models, ev.t_skip, h)).items()}
-    alarms = 0
+    short = replace(d, spec=replace(spec, simulation=replace(spec.simulation, stop_time=cal_stop)))
+    maxima = fault_free_maxima(short, list(cal_seeds) + list(val_seeds), engine="numpy", workers=1)
+    k = len(cal_seeds)
+    thresholds = {i: c.threshold for i, c in choose_thresholds(spec, {i: m[:k] for i, m in maxima.items()}).items()}
+    alarms = sum(int(np.count_nonzero(maxima[m.agent][k:] > thresholds[m.agent])) for m in models)
+    # The validation runs again, with the thresholds set, for what each rule names on them (flags, hence
+    # every rule's decisions, need the thresholds).
     val_named = {rule: 0 for rule in rules}
     for s in val_seeds:
-        r = simulate(d, seed=s, stop_time=cal_stop, faults=False)
-        keep = output_rows(r.time, h, ev.t_skip)
-        for m in models:
-            J = np.column_stack([r.signals[f"agent{m.agent}_observer.J[{c + 1}]"] for c in range(m.nz)])
-            alarms += bool((J[keep] > thresholds[m.agent]).any())
+        r = simulate(d, seed=s, stop_time=cal_stop, faults=False, thresholds=thresholds)
+        keep = r.time >= ev.t_skip
         for rule, (fn, _) in rules.items():
             named = replay_decisions(d, r, fn)
             val_named[rule] += sum(bool((v[keep] != 0).any()) for v in named.values())
@@ -247,7 +246,9 @@ def run_network(job) -> dict:
     except SpecError as exc:  # a design that cannot be certified: reported, not counted
         return dict(seed=seed, n=n, scenario=scenario, error=str(exc), seconds=time.perf_counter() - t0)
     if "L0" in names:
-        designs = {"L0": l0_design(next(iter(designs.values()))), **designs}
+        # L0 needs only the relative models: those of any design, or of one without the ΔL iterations
+        base = next(iter(designs.values())) if designs else design_network(spec, max_iterations=0)
+        designs = {"L0": l0_design(base), **designs}
     cal_seeds = [1000 + k for k in range(n_cal)]
     val_seeds = [2000 + k for k in range(n_cal)]
     out = {}

@@ -74,6 +74,7 @@ VARIABLES = {
         "xhat": ("output", "Real"), "r": ("output", "Real"), "J": ("output", "Real"), "flag": ("output", "Real"),
         "decision": ("output", "Integer"),
         "J_th": ("parameter", "Real"), "window": ("parameter", "Real"), "t_skip": ("parameter", "Real"),
-        "confirm_time": ("parameter", "Real"), "xhat0": ("parameter", "Real"),
+        "confirm_time": ("parameter", "Real"), "max_mismatched_blocks": ("parameter", "Integer"),
+        "xhat0": ("parameter", "Real"),
     },
 }

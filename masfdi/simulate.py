@@ -21,14 +21,17 @@ from .runtime import (BandLimitedNoise, Confirmation, WindowedRMS, block_pattern
 
 def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed: int | None = None,
              stop_time: float | None = None, faults: bool = True,
-             fault_amplitudes: dict[int, np.ndarray] | None = None) -> Results:
+             fault_amplitudes: dict[int, np.ndarray] | None = None,
+             max_mismatched_blocks: dict[int, int] | None = None) -> Results:
     """Simulate the whole network with exact discretisation at the spec's step.
 
     The faults of the spec act as specified (``faults``), not at all (not ``faults``), or with
     ``fault_amplitudes`` (index into spec.faults -> amplitude vector; faults not listed are off), as
-    masfdi.network.run_parameters sets them in the FMUs. It simulates the spec's matrices: a network
-    with plant FMUs of the user's (``[agents.plant]``) is refused, since their plants are not those
-    matrices (run it through the fmpy master)."""
+    masfdi.network.run_parameters sets them in the FMUs. ``max_mismatched_blocks``: agent -> the
+    decision rule's block budget, as the observer FMUs' parameter of that name (default: the spec's
+    rule for every agent). It simulates the spec's matrices: a network with plant FMUs of the user's
+    (``[agents.plant]``) is refused, since their plants are not those matrices (run it through the
+    fmpy master)."""
     spec = design.spec
     if spec.external:
         first = next(a for a in spec.agents if a.plant is not None)
@@ -46,7 +49,8 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
     armed_from = first_step(spec.evaluation.t_skip, h)
     confirm = steps_per(spec.evaluation.confirm_time, h, "evaluation.confirm_time")
     thresholds = thresholds or {}
-    budget = spec.evaluation.block_budget
+    budget = {i: spec.evaluation.block_budget for i in spec.ids}
+    budget.update(max_mismatched_blocks or {})
     ids = spec.ids
     time = np.arange(steps + 1) * h
 
@@ -131,7 +135,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
             patterns = {i: (m.members, block_pattern(flag, m.ny))}
             for j in m.neighbors:
                 patterns[j] = (observers[j]["model"].members, block_pattern(flags_now[j], m.ny))
-            out[i] = dict(r=r, J=J, decision=o["confirmation"].update(decide(patterns, budget)))
+            out[i] = dict(r=r, J=J, decision=o["confirmation"].update(decide(patterns, budget[i])))
             o["flag"] = flag
             uN = np.concatenate([now[j][0] for j in m.members])
             o["xhat"] = o["Phi"] @ o["xhat"] + o["Gam"] @ np.concatenate([uN, z])

@@ -198,6 +198,17 @@ def test_exact_decision_range_is_the_intersection_of_the_pattern_ranges(paper_de
                 assert a == pytest.approx(c, rel=1e-12) and (b == e or b == pytest.approx(e, rel=1e-12))
 
 
+def test_unique_is_in_reach(grid):
+    """A decision range is non-empty only where masfdi.isolation.in_reach says Algorithm 1 can name the fault."""
+    from masfdi.isolation import in_reach
+    designs, th = grid
+    design = designs["structured"]
+    models = {a.model.agent: a.model for a in design.agents}
+    ranges = network_decision_ranges(design, th, (0,))[0]
+    assert {(r.fault_agent, r.agent) for r in ranges} == {(WEAK, i) for i in design.spec.ids if in_reach(models, i, WEAK)}
+    assert all(r.unique for r in ranges)
+
+
 def test_block_onsets_agree_with_the_pattern_range(paper_design):
     design = paper_design("actuator")
     th = {1: 0.0147, 2: 0.0084, 3: 0.0092, 4: 0.0094}
@@ -363,3 +374,30 @@ def test_the_weak_agent_silences_the_centre_and_the_warning_names_it(grid):
     nearest = Design(replace(at.spec, evaluation=replace(at.spec.evaluation, decision_rule="nearest")), at.agents)
     row = next(r for r in decision_report(nearest, th)["ranges"] if r["agent"] == 5)
     assert (row["rule"], row["in_range"], row["decision"], row["tolerance_blocks"]) == ("nearest", True, WEAK, 0)
+
+
+def test_the_summary_prints_both_ranges_and_the_warning(grid, capsys):
+    import json
+
+    from masfdi.cli import _print_ranges
+    from masfdi.design import Design
+    from masfdi.structure import range_report
+    designs, th = grid
+    design = designs["structured"]
+    f = design.spec.faults[0]
+    exact = next(r for r in network_decision_ranges(design, th, (0,))[0] if r.agent == 5)
+    a = 0.9 * exact.intervals[0][0]
+    at = Design(replace(design.spec, faults=(replace(f, amplitude=(a,)),)), design.agents)
+    for rule, head in (("exact", "and decision (exact rule:"),
+                       ("nearest", "and decision (nearest rule, max_mismatched_blocks = 1:")):
+        run = Design(replace(at.spec, evaluation=replace(at.spec.evaluation, decision_rule=rule)), at.agents) \
+            if rule == "nearest" else at
+        # what the CLI prints is read back from report.json
+        _print_ranges(json.loads(json.dumps(range_report(run, th))), json.loads(json.dumps(decision_report(run, th))))
+        out = capsys.readouterr().out
+        assert head in out
+        row = next(line for line in out.splitlines() if line.split()[:1] == ["5"])
+        own = next(r for r in network_ranges(run, th) if r.agent == 5)
+        assert row.split()[1] == f"[{own.a_detect:.3g}," and ("nobody" in row) == (rule == "exact")
+        warned = [line for line in out.splitlines() if "agent 5's own pattern is certified" in line]
+        assert len(warned) == (rule == "exact")

@@ -160,23 +160,20 @@ def test_generated_network_native_equals_pythonfmu(generated):
     assert any(np.any(a.signals[f"agent{i}_observer.decision"] == 2) for i in design.spec.ids)
 
 
-def _nearest(design, budget=1):
-    from dataclasses import replace
-
-    from masfdi.design import Design
-    ev = replace(design.spec.evaluation, decision_rule="nearest", max_mismatched_blocks=budget)
-    return Design(replace(design.spec, evaluation=ev), design.agents)
-
-
 def _rule_everywhere_equal(py_dir, native_dir, design, thresholds, stop, seed, faulty):
-    """Under the nearest rule (set through the FMU parameter max_mismatched_blocks): pythonfmu, native and
-    the numpy reference decide alike, and the rule matters here (it names ``faulty`` where the exact one
-    names nobody)."""
-    from masfdi.simulate import simulate
+    """Under the nearest rule, set through the observers' parameter max_mismatched_blocks in the same run
+    parameters for every engine: pythonfmu, native and the numpy reference decide alike, and the rule
+    matters here (it names ``faulty`` where the exact one names nobody)."""
+    from masfdi.engines import cosimulate
+    from masfdi.network import run_parameters
     extra = {f"agent{i}_observer": {"max_mismatched_blocks": 1} for i in design.spec.ids}
     a, _ = compare(py_dir, native_dir, design, thresholds, stop, seed, extra)
-    ref = simulate(_nearest(design), thresholds=thresholds, seed=seed, stop_time=stop)
-    exact = simulate(design, thresholds=thresholds, seed=seed, stop_time=stop)
+    params = run_parameters(design, seed=seed, thresholds=thresholds)
+    for name, values in extra.items():
+        params[name] = {**params[name], **values}
+    ref = cosimulate("numpy", design=design, parameters=params, stop_time=stop)
+    exact = cosimulate("numpy", design=design, parameters=run_parameters(design, seed=seed, thresholds=thresholds),
+                       stop_time=stop)
     gained = 0
     for i in design.spec.ids:
         name = f"agent{i}_observer.decision"
