@@ -214,10 +214,14 @@ def main() -> None:
           f"{load1[0]:.1f} at the end ({os.cpu_count()} cores)\n")
     print("| engine | runs | wall [s] | CPU [s] | ms per run (CPU) | runs/s (CPU) | x numpy reference | x C |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    ref_rate = rows[0][1] / rows[0][3]
-    c_rate = next((r[1] / r[3] for r in rows if r[0].startswith("C ")), None)
+    # CPU time is counted in clock ticks: a smoke run's can be 0, and its rate is then not measured
+    def per_cpu_second(n, dc):
+        return n / dc if dc > 0 else float("nan")
+
+    ref_rate = per_cpu_second(rows[0][1], rows[0][3])
+    c_rate = next((per_cpu_second(r[1], r[3]) for r in rows if r[0].startswith("C ")), None)
     for label, n, dw, dc in rows:
-        rate = n / dc
+        rate = per_cpu_second(n, dc)
         print(f"| {label} | {n} | {dw:.2f} | {dc:.2f} | {1e3 * dc / n:.2f} | {rate:.1f} | {rate / ref_rate:.0f} | "
               f"{'-' if c_rate is None else f'{rate / c_rate:.2f}'} |")
     print(f"\nbatch R = {max(batch)} maxima of J against the reference's (first {n_ref} runs): max |difference| "

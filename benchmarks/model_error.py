@@ -114,7 +114,7 @@ def ratio_to_prediction(design, campaign_dir: Path, seeds: int) -> float:
     out = 0.0
     for ad in design.agents:
         i = ad.model.agent
-        measured = cal["thresholds"][str(i)] / cal["margin"]
+        measured = cal["thresholds"][str(i)] / ev.threshold_margin  # the margin rule: J_th = margin x sup
         predicted = noise_sup(ad.model, ad.L, step=sim.step, window=ev.window, t_skip=ev.t_skip,
                               run_length=sim.stop_time - ev.t_skip, power=dist.power,
                               correlation_time=dist.correlation_time, runs=seeds)

@@ -334,7 +334,7 @@ def case_job(design: Design, network, engine: str, case: Case, thresholds) -> di
 
 
 def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator", seeds: int = 5,
-                 amplitudes=(0.5, 1.0, 2.0), engine: str = "batch", backend: str = "pythonfmu",
+                 amplitudes=(0.5, 1.0, 2.0), engine: str | None = None, backend: str = "pythonfmu",
                  workers: int | None = None,
                  scheduler: str | None = None, thresholds: dict[int, float] | None = None,
                  thresholds_source: str | None = None, design: Design | None = None, plots: bool = True,
@@ -342,7 +342,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                  log: Callable[[str], None] | None = None, executor: Executor | None = None) -> CampaignResult:
     """Run (or resume) a campaign in ``out_dir`` and write campaign.json, its plots and report.html.
 
-    ``engine``: batch (many runs at once in process, :mod:`masfdi.campaign_batch`), numpy (the per-run
+    ``engine``: batch (many runs at once in process, :mod:`masfdi.campaign_batch`; the default unless
+    agents run on plant FMUs of the user's, then fmpy), numpy (the per-run
     reference), or an FMU engine (fmpy, libcosim) on FMUs of ``backend`` (pythonfmu or native).
     ``thresholds``: use these instead of calibrating (``thresholds_source`` says where from).
     ``design``: a design of ``spec`` for ``scenario`` already at hand (skips designing).
@@ -351,6 +352,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     """
     if scenario not in SCENARIOS:
         raise CampaignError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
+    if engine is None:  # the batched engine where it can run the network: it simulates the spec's matrices
+        engine = "fmpy" if (design.spec if design is not None else spec).external else "batch"
     fmus = check_engine(engine, allowed=ENGINES).needs_fmus
     from .build_fmus.builder import BACKENDS
     if backend not in BACKENDS:

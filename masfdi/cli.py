@@ -670,7 +670,7 @@ def cmd_campaign(args) -> int:
                 print(f"campaign: {done}/{total} cases done, {failed} failed", file=sys.stderr, flush=True)
     started = time.monotonic()
     result = run_campaign(spec, args.out, scenario=scenario, seeds=args.seeds, amplitudes=amplitudes,
-                          engine=args.engine or ("fmpy" if spec.external else "batch"), backend=args.backend,
+                          engine=args.engine, backend=args.backend,
                           workers=args.workers, scheduler=args.scheduler,
                           thresholds=thresholds, thresholds_source=args.thresholds_from, design=design,
                           plots=not args.no_plots,
