@@ -185,7 +185,7 @@ def component_data(design, thresholds: Mapping[int, float] | None = None,
             "J_th": th.get(i, NO_THRESHOLD), "no_threshold": NO_THRESHOLD, "window": float(spec.evaluation.window),
             "t_skip": float(spec.evaluation.t_skip),
             "confirm_time": float(getattr(spec.evaluation, "confirm_time", spec.simulation.step)),
-            "xhat0": [0.0] * m.n})
+            "max_mismatched_blocks": int(spec.evaluation.block_budget), "xhat0": [0.0] * m.n})
     return out
 
 
@@ -199,16 +199,16 @@ def network_description(design, components: dict[str, tuple[str, dict]],
     def connect(src, out, dst, inp):
         conns.append({"from": [src, out], "to": [dst, inp]})
 
-    def plant_output(j, k):  # the plant FMU's output of y channel k (1-based) of agent j
+    def plant_output(j, k):  # the plant FMU's output of y channel k of agent j
         data = components[component_name(j, "plant")][1]
-        return data["outputs"][k - 1] if "external" in data else element("y", k)
+        return data["outputs"][k] if "external" in data else f"y[{k + 1}]"
 
     for i in spec.ids:
         a = spec.agent(i)
         plant = components[component_name(i, "plant")][1]
         if "external" in plant:
-            for m, name in enumerate(plant["inputs"], start=1):
-                connect(component_name(i, "stimulus"), element("plant_input", m), component_name(i, "plant"), name)
+            for m, name in enumerate(plant["inputs"]):
+                connect(component_name(i, "stimulus"), element("plant_input", m + 1), component_name(i, "plant"), name)
             continue
         for name, size in (("u", a.nu), ("f", a.nf)):
             for k in range(1, size + 1):
@@ -217,8 +217,8 @@ def network_description(design, components: dict[str, tuple[str, dict]],
         m = design.agent(i).model
         observer = component_name(i, "observer")
         for j in m.members:
-            for k in range(1, spec.agent(j).ny + 1):
-                connect(component_name(j, "plant"), plant_output(j, k), observer, element(member("y", j), k))
+            for k in range(spec.agent(j).ny):
+                connect(component_name(j, "plant"), plant_output(j, k), observer, element(member("y", j), k + 1))
         for j in m.members:
             for k in range(1, spec.agent(j).nu + 1):
                 connect(component_name(j, "stimulus"), element("u", k), observer, element(member("u", j), k))
@@ -239,7 +239,8 @@ def network_description(design, components: dict[str, tuple[str, dict]],
                             "noise_correlation_time": data["noise_correlation_time"],
                             "noise_seed": data["noise_seed"]}
         elif role == "observer":
-            p = {"window": data["window"], "t_skip": data["t_skip"], "confirm_time": data["confirm_time"]}
+            p = {"window": data["window"], "t_skip": data["t_skip"], "confirm_time": data["confirm_time"],
+                 "max_mismatched_blocks": data["max_mismatched_blocks"]}
             if data["agent"] in th:
                 p = {"J_th": th[data["agent"]], **p}
             params[name] = p
@@ -389,15 +390,6 @@ def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
     return out
 
 
-def _declared_external(plant) -> dict[str, tuple[str, str]]:
-    """variable -> (causality, FMI 2.0 type name) of a plant FMU of the user's, its FMI 3.0 arrays by element
-    at the sizes its structural parameters are given (:class:`masfdi.plants.mapping.PlantMap`)."""
-    kinds = {"float": "Real", "int": "Integer", "bool": "Boolean"}
-    desc = plant.description
-    return {name: (v.causality, kinds.get(v.kind, v.type)) for v in desc.variables.values()
-            if v.causality != "independent" for name in desc.elements(v, plant.sizes)}
-
-
 BACKENDS = ("pythonfmu", "native")
 
 
@@ -462,10 +454,8 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
             native.write_native_fmus(kit, components, tmp, staging, float(design.spec.simulation.step), compiler,
                                      _model_description, fmi)
         shutil.rmtree(staging)
-        by_agent = dict(plants or {})
-        problems = contract_problems(network, {
-            name: _declared_external(by_agent[data["agent"]]) if "external" in data else _declared(tmp / f"{name}.fmu")
-            for name, (role, data) in components.items()})
+        problems = contract_problems(network, {name: _declared(tmp / f"{name}.fmu")
+                                               for name, (_, data) in components.items() if "external" not in data})
         if problems:  # a bug of masfdi's, not of the input: say so and write nothing
             raise ContractError.collected(problems)
         (tmp / NETWORK_FILE).write_text(dumps_network(network), encoding="utf-8")

@@ -5,7 +5,7 @@ For an agent whose plant is an FMU of the user's, also the disturbance d (output
 of the u, f and d channels mapped to it). The disturbance is the masfdi plant's internal noise:
 sample ``n`` of ``Generator(PCG64(SeedSequence([noise_seed, agent])))`` held on [n t_c, (n+1) t_c);
 the output at time t is sample floor((t - t0) / t_c), so a plant stepping [t_k, t_k + h) with the
-value at t_k sees the sample a masfdi plant draws for step k (k // (t_c / h)).
+value at t_k sees the sample a masfdi plant draws for step k.
 
 Data: ``resources/stimulus.json`` (written by masfdi.build_fmus.builder). Numerics: the noise of
 ``masfdi_runtime``.
@@ -124,10 +124,10 @@ class MasfdiStimulus(MasfdiSlave):
                     f[n] += amp[n]
         self.f[:] = f
         if self._noise is not None:
-            ratio = (self._base - self._t0 + k * h) / self.noise_correlation_time if self._h is not None else 0.0
-            sample = max(0, math.floor(ratio + masfdi_runtime.GRID_TOLERANCE * max(1.0, abs(ratio))))
-            self.d[:] = self._noise.sample(sample).tolist()
+            t = self._base + k * h if self._h is not None else self._base
+            n = int(math.floor((t - self._t0) / self.noise_correlation_time + masfdi_runtime.GRID_TOLERANCE))
+            self.d[:] = self._noise.sample(max(n, 0)).tolist()
         if self.plant_inputs:
             values = {"u": self.u, "f": self.f, "d": self.d}
             for m, channels in enumerate(self.plant_inputs):
-                self.plant_input[m] = sum(values[g][c] for g, c in channels)
+                self.plant_input[m] = sum(values[g][k] for g, k in channels)

@@ -231,6 +231,8 @@ def _print_thresholds(report: dict) -> None:
               f"{target['confidence']:g} (= {target['per_run']:.3g} per {target['run_length']:g} s run); "
               f"thresholds by rule {rule!r} from {K} fault-free runs (t >= {cal['t_skip']:g} s); the "
               f"distribution-free order-statistic bound needs {target['runs_needed_order_statistic']} runs")
+    if cal.get("engine") == "batch":
+        print(f"  (the {K} calibration and {n_val} validation runs on the batched engine, not the FMUs)")
     print(f"  {'agent':>5} {'J_th':>9} {'model':<28} {'predicted per run [interval]':<30} "
           f"measured on {n_val} validation runs [Clopper-Pearson]")
     for i, c in report["threshold_calibration"].items():
@@ -274,19 +276,45 @@ def _upper(r: dict) -> float | None:
     return min(ends) if ends else None
 
 
-def _print_ranges(ranges: dict | None) -> None:
-    """The certified isolation range of every (fault, agent), and a warning for each amplitude outside it."""
+def _intervals(intervals: list) -> str:
+    return " u ".join(f"[{_bound(lo)}, {_bound(hi)})" for lo, hi in intervals) or "empty"
+
+
+def _print_ranges(ranges: dict | None, decisions: dict | None = None) -> None:
+    """Per (fault, agent): the certified range of its own pattern and of its decision, then a warning for each
+    amplitude outside a pattern range, and for each inside the agent's pattern range but outside its decision
+    range. Reports from before the decision ranges print the pattern ranges alone."""
     if not ranges:
         return
-    print(f"certified isolation ranges [a_detect, min(a_leak, a_leak_pulse)) of the fault amplitude "
-          f"({ranges['certifies']}):")
-    by_fault: dict = {}
+    print(f"certified isolation ranges of the fault amplitude: pattern [a_detect, min(a_leak, a_leak_pulse)) "
+          f"({ranges['certifies']})")
+    if decisions:
+        rule = f"{decisions['rule']} rule" + (f", max_mismatched_blocks = {decisions['max_mismatched_blocks']}"
+                                              if decisions["rule"] != "exact" else "")
+        print(f"  and decision ({rule}: {decisions['certifies']}):")
+    patterns: dict = {}
     for r in ranges["ranges"]:
-        by_fault.setdefault((r["fault_agent"], r["amplitude"]), []).append(r)
-    for (fault, amplitude), rows in by_fault.items():
-        cells = ", ".join(f"agent {r['agent']} [{_bound(r['a_detect'])}, {_bound(_upper(r))})" for r in rows)
-        print(f"  f{fault} (amplitude {amplitude:g}): {cells}")
-    for line in ranges["warnings"]:
+        patterns.setdefault((r["fault_agent"], r["amplitude"]), {})[r["agent"]] = r
+    rows: dict = {key: {} for key in patterns}
+    for r in (decisions or {}).get("ranges", []):
+        rows.setdefault((r["fault_agent"], r["amplitude"]), {})[r["agent"]] = r
+    for (fault, amplitude), by_agent in rows.items():
+        if not decisions:
+            cells = ", ".join(f"agent {i} [{_bound(r['a_detect'])}, {_bound(_upper(r))})"
+                              for i, r in patterns[(fault, amplitude)].items())
+            print(f"  f{fault} (amplitude {amplitude:g}): {cells}")
+            continue
+        print(f"  f{fault} (amplitude {amplitude:g})\n    {'agent':>5}  {'pattern':<20} {'decision':<24} "
+              f"at the listed amplitude")
+        for i in sorted(by_agent):
+            d = by_agent[i]
+            p = patterns.get((fault, amplitude), {}).get(i)
+            pat = f"[{_bound(p['a_detect'])}, {_bound(_upper(p))})" if p else "- (not in r_i)"
+            named = "nobody" if d["decision"] == 0 else f"agent {d['decision']}"
+            if d["decision"] == fault and d["tolerance_blocks"]:
+                named += f" ({d['tolerance_blocks']} more wrong block(s) tolerated)"
+            print(f"    {i:>5}  {pat:<20} {_intervals(d['intervals']):<24} {named}")
+    for line in ranges["warnings"] + (decisions or {}).get("warnings", []):
         print(f"  WARNING: {line}")
 
 
@@ -319,7 +347,7 @@ def _print_summary(report: dict) -> None:
     print(f"\n== scenario {report['scenario']} (engine {report['engine']}) ==")
     _print_thresholds(report)
     _print_plants(report)
-    _print_ranges(report.get("isolation_ranges"))
+    _print_ranges(report.get("isolation_ranges"), report.get("decision_ranges"))
     for ep in report["episodes"]:
         print(f"\nfault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s; "
               f"shares of the fault interval")
@@ -343,16 +371,9 @@ def _print_summary(report: dict) -> None:
     print(f"\noutside the fault episodes (after t_skip, with a {outside['tail']:g} s tail): "
           f"false alarm time {_seconds(alarms)}, wrong naming time {_seconds(named)}")
     print(f"rule: {report['isolation_rule']}")
-    pairs = report["pairs"]
+    from .report_html import isolation_line, verdict
     by_start = {(ep["fault_agent"], ep["start"]): ep for ep in report["episodes"]}
-    reach = (f"; {pairs['out_of_reach']} out of reach" if pairs["out_of_reach"] else "")
-    if pairs["out_of_reach"]:
-        wrong = pairs["out_of_reach_named_someone"]
-        reach += (", all named nobody, as Algorithm 1 must there" if not wrong
-                  else f", {wrong} of them NAMED SOMEONE although they cannot tell who is faulty")
-    head = "isolated" if report["all_isolated"] else "NOT isolated"
-    count = pairs["isolated"] if report["all_isolated"] else len(report["not_isolated"])
-    print(f"{head}: {count} of {pairs['in_reach']} (agent, episode) pairs in reach{reach}")
+    print(isolation_line(verdict(report)))
     for miss in report["not_isolated"]:
         ep = by_start[(miss["fault_agent"], miss["start"])]
         i = str(miss["agent"])
@@ -369,8 +390,43 @@ def _print_summary(report: dict) -> None:
 _VERDICT = {"isolated": "yes", "not isolated": "NO", "out of reach": "out of reach"}
 
 
+def _print_brief(report: dict, page: Path) -> None:
+    """The console form of a scenario's result: the verdict and where its page is first, then the
+    thresholds in one line and one table per episode. The calibration details, the isolation ranges
+    and the per-channel explanations are in report.html (and ``masfdi run --verbose`` prints them)."""
+    from .report_html import agent_verdict, false_alarm_line, isolation_line, verdict
+    v = verdict(report)
+    print(f"\n== scenario {report['scenario']} (engine {report['engine']}): {isolation_line(v)} ==")
+    print(f"report: {page}")
+    print(false_alarm_line(v))
+    for line in v["missed"]:
+        print(f"  {line}")
+    for line in v["warnings"]:
+        print(f"  WARNING: {line}")
+    cal = report["calibration"]
+    print("thresholds J_th = " + ", ".join(f"{_fmt(x)}" for x in report["thresholds"].values())
+          + f" (agents {', '.join(report['thresholds'])}; rule {cal['threshold_rule']!r} on "
+          f"{len(cal['seeds'])} fault-free runs)")
+    for ep in report["episodes"]:
+        print(f"fault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s")
+        print(f"  {'agent':>5}  {'pattern':<20} {'expected':<20} {'named f':>7} {'nobody':>6} {'other':>6} "
+              f"{'detected':>9} {'isolated':>9}  verdict")
+        for i, pattern in ep["patterns"].items():
+            got = " ".join("".join(map(str, b)) for b in pattern)
+            want = " ".join("".join(map(str, b)) for b in ep["paper_patterns"][i])
+            det, iso = ep["detection_delay"][i], ep["isolation_delay"][i]
+            print(f"  {i:>5}  {got:<20} {want:<20} {_pct(ep['named_faulty_share'][i]):>7} "
+                  f"{_pct(ep['named_nobody_share'][i]):>6} {_pct(ep['named_other_share'][i]):>6} "
+                  f"{(f'{det:.2f} s' if det is not None else 'never'):>9} "
+                  f"{(f'{iso:.2f} s' if iso is not None else 'never'):>9}  {agent_verdict(ep, i)}")
+        n = len(ep["differences_from_paper"])
+        if n:
+            print(f"  {n} channel{'' if n == 1 else 's'} unlike the expected signature: why, in the report")
+
+
 def cmd_run(args) -> int:
     from .files import write_json
+    from .report_html import PAGE, write_run_page
     from .workflow import check_plants, check_run, combine_results, run_folder, run_scenario
     spec = _spec(args.spec)
     scenarios = PAPER_SCENARIOS if args.scenario == "all" else (args.scenario,)
@@ -383,17 +439,27 @@ def cmd_run(args) -> int:
     bar = _progress_bar()
     reports = []
     started = time.monotonic()
-    with run_folder(out, ("report.json", "results.csv")):
+    with run_folder(out, ("report.json", "results.csv", PAGE)):
         for sc in scenarios:
             report = run_scenario(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, backend=args.backend,
+                                  calibration_engine=args.calibration_engine,
                                   plots=False if args.no_plots else args.format,
                                   log=lambda msg: print(msg, file=sys.stderr), progress=bar, checked=checked[sc])
             reports.append(report)
-            _print_summary(report)
+            if args.verbose:
+                print(f"\nreport: {out / sc / PAGE}")
+                _print_summary(report)
+            else:
+                _print_brief(report, out / sc / PAGE)
         write_json(out / "report.json", reports)
+        write_run_page(out / PAGE, reports, [out / sc for sc in scenarios], spec_name=spec.name)
         combine_results([out / sc / "results.csv" for sc in scenarios], scenarios, out / "results.csv")
+    if len(reports) > 1:
+        from .report_html import isolation_line, verdict
+        print("\n" + "; ".join(f"{r['scenario']}: {isolation_line(verdict(r))}" for r in reports))
+    print(f"\nreport: {out / PAGE} (every scenario: verdict, thresholds, isolation ranges, episodes, figures)")
     no_ssp = [r["network_ssp"] for r in reports if r.get("network_ssp", "written") != "written"]
-    print(f"\nwrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and, per "
+    print(f"wrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and, per "
           f"scenario, the FMUs{'' if no_ssp else ' and SSP archive'} with the calibrated thresholds in "
           f"{time.monotonic() - started:.1f} s" + (f"; network.ssp {no_ssp[0]}" if no_ssp else ""))
     return 0
@@ -604,12 +670,14 @@ def cmd_campaign(args) -> int:
                 print(f"campaign: {done}/{total} cases done, {failed} failed", file=sys.stderr, flush=True)
     started = time.monotonic()
     result = run_campaign(spec, args.out, scenario=scenario, seeds=args.seeds, amplitudes=amplitudes,
-                          engine=args.engine, workers=args.workers, scheduler=args.scheduler,
+                          engine=args.engine, backend=args.backend,
+                          workers=args.workers, scheduler=args.scheduler,
                           thresholds=thresholds, thresholds_source=args.thresholds_from, design=design,
                           plots=not args.no_plots,
                           progress=progress, log=lambda msg: print(msg, file=sys.stderr))
     print(format_tables(result.summary))
-    print(f"\nwrote {Path(args.out) / 'campaign.json'}{'' if args.no_plots else ' and plots'} "
+    print(f"\nreport: {Path(args.out) / 'report.html'}")
+    print(f"wrote {Path(args.out) / 'campaign.json'}{'' if args.no_plots else ', plots'} and report.html "
           f"in {time.monotonic() - started:.1f} s")
     return 0
 
@@ -715,9 +783,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="calibration seeds, and as many validation seeds")
     q.add_argument("--engine", choices=("fmpy", "libcosim"), default="fmpy", help="co-simulation engine")
     backend_arg(q)
+    q.add_argument("--calibration-engine", choices=("fmus", "batch"), default="fmus",
+                   help="the fault-free calibration and validation runs: through the FMUs (--engine), or the "
+                        "batched engine (the same maxima to rounding; thousands of runs in seconds, as the "
+                        "false-alarm targets' rules need)")
     q.add_argument("--no-plots", action="store_true", help="skip the figures")
     q.add_argument("--format", type=_formats, default=("png",), metavar="FORMATS",
-                   help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png)")
+                   help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png; report.html "
+                        "embeds the PNG figures)")
+    q.add_argument("--verbose", action="store_true", help="print the full summary: the threshold calibration, "
+                   "the isolation ranges and why each channel unlike the expected signature differs (all of "
+                   "which report.html has)")
     q.set_defaults(func=cmd_run)
 
     q = sub.add_parser("ssp", help="export the network as an SSP 1.0 archive")
@@ -788,8 +864,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "fault-free runs; also the calibration seeds (default: 5)")
     q.add_argument("--amplitudes", default="0.5,1,2", help="fault amplitude factors relative to the spec's "
                    "(default: 0.5,1,2)")
-    q.add_argument("--engine", choices=("fmpy", "libcosim", "numpy"), default="fmpy",
-                   help="FMUs through the fmpy master (default), libcosim, or the in-process numpy reference")
+    q.add_argument("--engine", choices=("batch", "fmpy", "libcosim", "numpy"), default=None,
+                   help="batch: many runs at once in process, the spec's matrices (the default for a spec without "
+                        "plant FMUs); fmpy or libcosim: the FMUs (of --backend; fmpy is the default where agents run "
+                        "on plant FMUs of the user's); numpy: the per-run in-process reference")
+    backend_arg(q)
     q.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (tcp://host:8786); "
                    "default: a local cluster of worker processes")
     q.add_argument("--workers", type=_count(1, 1024), default=None, help="local worker processes (default: one per core; "

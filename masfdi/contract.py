@@ -55,10 +55,10 @@ MEMBER_INPUTS = ("y", "u", "flags")
 VARIABLES = {
     "stimulus": {
         "u": ("output", "Real"), "f": ("output", "Real"),
+        # for a plant FMU of the user's: the disturbance it gets, and the sum of channels each of its inputs gets
+        "d": ("output", "Real"), "plant_input": ("output", "Real"),
         "u_amplitude": ("parameter", "Real"), "fault_start": ("parameter", "Real"),
         "fault_stop": ("parameter", "Real"), "fault_amplitude": ("parameter", "Real"),
-        # the stimulus of an agent whose plant is an FMU of the user's (docs/own-plants.md)
-        "d": ("output", "Real"), "plant_input": ("output", "Real"),
         "noise_power": ("parameter", "Real"), "noise_correlation_time": ("parameter", "Real"),
         "noise_seed": ("parameter", "Integer"),
     },
@@ -74,6 +74,7 @@ VARIABLES = {
         "xhat": ("output", "Real"), "r": ("output", "Real"), "J": ("output", "Real"), "flag": ("output", "Real"),
         "decision": ("output", "Integer"),
         "J_th": ("parameter", "Real"), "window": ("parameter", "Real"), "t_skip": ("parameter", "Real"),
-        "confirm_time": ("parameter", "Real"), "xhat0": ("parameter", "Real"),
+        "confirm_time": ("parameter", "Real"), "max_mismatched_blocks": ("parameter", "Integer"),
+        "xhat0": ("parameter", "Real"),
     },
 }

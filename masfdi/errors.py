@@ -81,24 +81,6 @@ class CampaignError(InputError):
     """Campaign arguments, or a campaign folder, that cannot be used."""
 
 
-class LinearizeError(InputError):
-    """An FMU that cannot be linearized as asked (no model exchange, no states, a bad mapping, a failure)."""
-
-
-class PlantCheckError(SpecError):
-    """A plant FMU that its agent's linear model does not describe (the plant check refused it).
-
-    ``checks`` holds every agent's figures (:class:`masfdi.plants.check.AgentCheck`) where known."""
-
-    checks: dict = {}
-
-    @classmethod
-    def collected(cls, problems: list[str], checks: dict | None = None):
-        err = super().collected(problems)
-        err.checks = dict(checks or {})
-        return err
-
-
 class ContractError(MasfdiError):
     """FMUs that masfdi wrote do not honour the network contract (masfdi/contract.py): a bug of masfdi's.
 
@@ -115,6 +97,24 @@ class ContractError(MasfdiError):
 
     def __reduce__(self):
         return (type(self), (self.problems,))
+
+
+class LinearizeError(InputError):
+    """An FMU that cannot be linearized as asked (no model exchange, no states, a bad mapping, a failure)."""
+
+
+class PlantCheckError(SpecError):
+    """A plant FMU that its agent's linear model does not describe (the plant check refused it).
+
+    ``checks`` holds every agent's figures (:class:`masfdi.plants.check.AgentCheck`) where known."""
+
+    checks: dict = {}
+
+    @classmethod
+    def collected(cls, problems: list[str], checks: dict | None = None):
+        err = super().collected(problems)
+        err.checks = dict(checks or {})
+        return err
 
 
 class DesignError(MasfdiError):
@@ -162,4 +162,5 @@ class Terminated(KeyboardInterrupt):
 
 
 __all__ = ["Terminated", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
-           "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "CampaignError", "ConformanceError", "ContractError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]
+           "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "CampaignError", "ConformanceError",
+           "ContractError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

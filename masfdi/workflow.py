@@ -39,6 +39,7 @@ from .build_fmus.ssp import export_ssp
 from .design import Design, design_network, load_design, save_design
 from . import thresholds as th
 from .calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
+from .decision_range import decision_report
 from .engines import check_engine, cosimulate
 from .errors import ReportError, SpecError
 from .files import atomic_write, check_output_folder, read_json, write_json
@@ -47,6 +48,7 @@ from .network import record_size_problem, recorded_outputs, run_parameters
 from .plants.check import plant_check
 from .plants.mapping import resolve_plants
 from .plots import FIGURES, FORMATS, plot_all
+from .report_html import PAGE, write_run_page
 from .structure import range_report
 from .spec import MAX_SEEDS, SCENARIOS, Spec, load_spec
 
@@ -188,9 +190,9 @@ def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pyth
     if not plants:
         return
     where = f"{plants[min(plants)].where}.fmu"
-    if engine == "numpy":
-        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs, which the numpy reference "
-                        "engine cannot run (it simulates the spec's matrices): use --engine fmpy or libcosim")
+    if engine in ("numpy", "batch"):
+        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs, which the {engine} engine "
+                        "cannot run (it simulates the spec's matrices): use --engine fmpy or libcosim")
     if engine == "libcosim" or ssp:
         problem = ssp_problem(plants, "the libcosim engine" if engine == "libcosim" else "the SSP export")
         if problem:
@@ -225,7 +227,7 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
 
 STATUS_FILE = "status.json"
 # What a run leaves in its folder besides fmus/ (which the builder keeps consistent itself).
-RUN_OUTPUTS = ("report.json", "results.csv", "design.json", "network.ssp",
+RUN_OUTPUTS = ("report.json", PAGE, "results.csv", "design.json", "network.ssp",
                *(f"{figure}.{fmt}" for figure in FIGURES for fmt in FORMATS))
 
 
@@ -249,23 +251,36 @@ def run_folder(out_dir: Path, outputs: tuple[str, ...] = RUN_OUTPUTS):
     write_json(out_dir / STATUS_FILE, {"state": "complete"})
 
 
+CALIBRATION_ENGINES = ("fmus", "batch")
+
+
 def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int = 5, engine: str = "fmpy",
-                 backend: str = "pythonfmu", plots: bool | tuple[str, ...] = True,
+                 backend: str = "pythonfmu", calibration_engine: str = "fmus", plots: bool | tuple[str, ...] = True,
                  log: Callable[[str], None] | None = None,
                  progress: Callable[[str, float], None] | None = None,
                  checked: tuple[dict, dict] | None = None) -> dict:
-    """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots.
+    """Design, build, calibrate, run the fault scenario and write report.json, report.html, results.csv and plots.
 
-    Everything that can be checked is checked first (:func:`check_run`, then the plant check of plant
-    FMUs of the user's, :func:`check_plants`, unless ``checked`` brings its result); the folder's
-    ``status.json`` says whether the run completed (:func:`run_folder`).
+    ``calibration_engine``: the fault-free calibration and validation runs through the FMUs (``engine``), or
+    through the batched engine (masfdi.batch: the same maxima to rounding, thousands of runs in seconds,
+    which the false-alarm targets' rules need). Everything that can be checked is checked first
+    (:func:`check_run`, then the plant check of plant FMUs of the user's, :func:`check_plants`, unless
+    ``checked`` brings its result); the folder's ``status.json`` says whether the run completed
+    (:func:`run_folder`).
     """
     out_dir = Path(out_dir)
     scenario_spec = check_run(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend)
+    if calibration_engine not in CALIBRATION_ENGINES:
+        raise SpecError(spec.source, "calibration_engine", f"unknown calibration engine {calibration_engine!r}; "
+                        f"expected one of {', '.join(CALIBRATION_ENGINES)}")
     plants, checks = checked if checked is not None else check_plants(scenario_spec, log)
+    if plants and calibration_engine != "fmus":
+        raise SpecError(spec.source, "calibration_engine", f"agents {sorted(plants)} run on plant FMUs, which the "
+                        "batched engine cannot run (it simulates the spec's matrices): calibrate on the FMUs")
     with run_folder(out_dir):
         return _run_scenario(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend, plots=plots,
-                             log=log, progress=progress, plants=plants, checks=checks)
+                             log=log, progress=progress, plants=plants, checks=checks,
+                             calibration_engine=calibration_engine)
 
 
 def check_plants(scenario_spec: Spec, log: Callable[[str], None] | None = None) -> tuple[dict, dict]:
@@ -284,7 +299,7 @@ def check_plants(scenario_spec: Spec, log: Callable[[str], None] | None = None) 
 def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engine: str, backend: str,
                   plots: bool | tuple[str, ...],
                   log: Callable[[str], None] | None, progress: Callable[[str, float], None] | None,
-                  plants: dict, checks: dict) -> dict:
+                  plants: dict, checks: dict, calibration_engine: str = "fmus") -> dict:
     say = log or (lambda _msg: None)
     design, network_dir = prepare(spec, scenario, out_dir, backend=backend, plants=plants)
     say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}"
@@ -292,7 +307,13 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
 
     if progress:
         progress(f"{scenario}: calibration", 0.0)
-    calibration = calibrate(design, seeds, engine=engine, network_dir=network_dir, validate=True,
+    if calibration_engine == "batch":
+        from .batch import unsupported
+        why = unsupported(design)
+        if why:
+            raise SpecError(spec.source, "calibration_engine", f"batch: {why}; calibrate on the FMUs")
+    calibration = calibrate(design, seeds, engine=engine if calibration_engine == "fmus" else "batch",
+                            network_dir=network_dir, validate=True,
                             progress=(lambda n, total: progress(f"{scenario}: calibration", n / total))
                             if progress else None)
     models = [a.model for a in design.agents]
@@ -309,11 +330,15 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
         raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
     no_ssp = ssp_problem(plants)
-    if no_ssp is None:  # SSP export (and libcosim) take FMI 2.0 FMUs only
+    if no_ssp is None:
         export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
     report = report_dict(design, calibration, evaluation)
+    report["engine"] = engine  # of the fault run; the calibration's may be the batched engine
+    report["calibration"]["engine"] = calibration.engine
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
     report["isolation_ranges"] = range_report(design, thresholds)
+    # ... and the amplitudes for which each agent's decision, reading its neighbours' patterns too, names it.
+    report["decision_ranges"] = decision_report(design, thresholds)
     if plants:
         report.update(external_plant_report(design, plants, checks, calibration.maxima))
         report["network_ssp"] = "written" if no_ssp is None else f"not written: {no_ssp[0]}: {no_ssp[1]}"
@@ -325,6 +350,7 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     write_json(out_dir / "report.json", report)
     if plots:
         plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))
+    write_run_page(out_dir / PAGE, [report], [out_dir], spec_name=design.spec.name)
     return report
 
 
@@ -341,7 +367,7 @@ def external_plant_report(design: Design, plants: dict, checks: dict, maxima: di
         predicted = noise_sup(ad.model, ad.L, step=sim.step, window=ev.window, t_skip=ev.t_skip,
                               run_length=run_length(spec), power=dist.power, correlation_time=dist.correlation_time,
                               runs=len(maxima[i]))
-        measured = float(np.max(maxima[i]))
+        measured = float(maxima[i].max())
         compared[str(i)] = {"predicted_sup_J": predicted, "measured_sup_J": measured,
                             "ratio": measured / predicted if predicted > 0 else None,
                             "neighbourhood_on_plant_fmus": sorted(set(ad.model.members) & set(plants))}

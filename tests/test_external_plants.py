@@ -361,7 +361,7 @@ def test_masfdi_plant_fmu_taken_as_a_foreign_fmu_gives_the_same_run_bit_for_bit(
     from masfdi.design import design_network
     from masfdi.orchestrator.master import run_network
     from masfdi.plants.mapping import resolve_plants
-    from masfdi.workflow import run_parameters
+    from masfdi.network import run_parameters
     own = built_network("actuator")
     path = one_agent(tmp_path, own / "agent1_plant.fmu", {"u": ["u[1]"], "f": ["f[1]"], "d": ["d[1]"],
                                                           "y": ["y[1]", "y[2]"], "start": {"internal_noise": False}})
@@ -392,7 +392,7 @@ def test_fmi2_plant_fmu_runs_in_libcosim_as_in_fmpy(plant_fmu, paper_design, tmp
     from masfdi.orchestrator.libcosim_engine import run_network_libcosim
     from masfdi.orchestrator.master import run_network
     from masfdi.plants.mapping import resolve_plants
-    from masfdi.workflow import run_parameters
+    from masfdi.network import run_parameters
     a = PAPER["agents"][1]
     start = {"A[1,1]": a["A"][0][0], "A[2,2]": a["A"][1][1], "B[1]": a["B"][0][0], "B[2]": a["B"][1][0],
              "Bd[1]": a["Bd"][0][0], "Bd[2]": a["Bd"][1][0], "C[1,1]": a["C"][0][0], "C[2,2]": a["C"][1][1]}
