@@ -407,6 +407,14 @@ def _print_brief(report: dict, page: Path) -> None:
     print("thresholds J_th = " + ", ".join(f"{_fmt(x)}" for x in report["thresholds"].values())
           + f" (agents {', '.join(report['thresholds'])}; rule {cal['threshold_rule']!r} on "
           f"{len(cal['seeds'])} fault-free runs)")
+    if report.get("external_plants"):   # the plant FMUs of the user's: the plant check and the model error absorbed
+        checks = report["plant_check"]
+        ratios = [c["ratio"] for c in report["fault_free_J_vs_design_model"]["agents"].values() if c["ratio"]]
+        print("plant FMUs of the user's: " + "; ".join(
+            f"agent {i} {Path(p['fmu']).name} (FMI {p['fmi']}), plant check {checks[i]['verdict']}, largest mismatch "
+            f"{checks[i]['largest_mismatch']:.2g}" for i, p in report["external_plants"].items())
+            + (f"; fault-free sup J up to {max(ratios):.2f}x the design model's prediction" if ratios else "")
+            + "; the isolation ranges are certified for the design model")
     for ep in report["episodes"]:
         print(f"fault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s")
         print(f"  {'agent':>5}  {'pattern':<20} {'expected':<20} {'named f':>7} {'nobody':>6} {'other':>6} "

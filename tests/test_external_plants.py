@@ -189,7 +189,7 @@ def test_engines_and_backends_that_cannot_take_the_plant_say_so_before_any_work(
                                                    "stimulus makes their disturbance: the native stimulus has no noise "
                                                    "generator yet; use --backend pythonfmu"),
             (("campaign", path, "--engine", "numpy"), "agents[1].plant.fmu: agents [2] run on plant FMUs, which the numpy "
-                                                      "reference engine cannot run (it simulates the spec's matrices): "
+                                                      "engine cannot run (it simulates the spec's matrices): "
                                                       "use --engine fmpy or libcosim"),
             (("ssp", path, "--no-thresholds"), "agents[1].plant.fmu: agent 2's plant is an FMI 3.0 FMU; the SSP export "
                                                "takes FMI 2.0 FMUs only: use --engine fmpy (masfdi run then writes no "
@@ -435,7 +435,8 @@ def test_paper_network_on_reference_statespace_plants_isolates_every_fault_in_bo
         assert all(0.5 < c["ratio"] < 2.0 for c in compared.values())
     assert not (out / "actuator" / "network.ssp").exists()   # FMI 3.0 plants: no SSP archive
     assert "plant FMUs of the user's" in done.stdout and "StateSpace.fmu (FMI 3.0)" in done.stdout
-    assert done.stdout.count("isolated: 12 of 12 (agent, episode) pairs") == 2
+    for scenario in ("actuator", "sensor"):
+        assert f"== scenario {scenario} (engine fmpy): isolated: 12 of 12 (agent, episode) pairs" in done.stdout
 
 
 def sat_plant(a: dict, u_max: float, tolerance: float) -> dict:
