@@ -156,7 +156,7 @@ def main() -> None:
                 spec = load_spec(row_spec(row, tmp, fmus))
                 design = replace(base, spec=spec.for_scenario(scenario))
                 out = tmp / f"{scenario}_{row}"
-                res = run_campaign(spec, out, scenario=scenario, seeds=args.seeds, amplitudes=(1.0,),
+                res = run_campaign(spec, out, scenario=scenario, seeds=args.seeds, amplitudes=(1.0,), engine="fmpy",
                                    workers=args.workers, plots=False, design=design)
                 s = res.summary
                 largest = max((c["largest_mismatch"] for c in s.get("plant_check", {}).values()), default=0.0)
