@@ -243,10 +243,12 @@ def run_network(job) -> dict:
     try:
         designs = {name: design_network(replace(spec, design=replace(spec.design, isolation=MODES[name])))
                    for name in names if name != "L0"}
+        if "L0" in names:  # every design carries L0; with L0 alone, the cheapest one (structured) is designed for it
+            base = next(iter(designs.values()), None) or design_network(
+                replace(spec, design=replace(spec.design, isolation="structured")))
+            designs = {"L0": l0_design(base), **designs}
     except SpecError as exc:  # a design that cannot be certified: reported, not counted
         return dict(seed=seed, n=n, scenario=scenario, error=str(exc), seconds=time.perf_counter() - t0)
-    if "L0" in names:
-        designs = {"L0": l0_design(next(iter(designs.values()))), **designs}
     cal_seeds = [1000 + k for k in range(n_cal)]
     val_seeds = [2000 + k for k in range(n_cal)]
     out = {}
