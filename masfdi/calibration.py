@@ -122,6 +122,9 @@ def fault_free_maxima(design, seeds: list[int], *, engine: str = "fmpy", network
     """Per agent, the armed maximum of J of each fault-free run (flags off), one run per seed, in seed order."""
     spec = design.spec
     check_engine(engine)
+    if engine == "batch":  # many runs at once, in chunks: masfdi.batch
+        from .batch import fault_free_maxima as batch_maxima
+        return batch_maxima(design, seeds, executor=executor, workers=workers, progress=progress)
     models = [a.model for a in design.agents]
     record = [(component_name(m.agent, "observer"), element("J", c + 1)) for m in models for c in range(m.nz)]
     base = {"engine": engine, "t_skip": spec.evaluation.t_skip, "step": spec.simulation.step, "models": models,
