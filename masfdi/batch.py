@@ -162,14 +162,16 @@ class Decider:
     distinct pattern (a run's patterns repeat: few distinct ones occur), looked up for the rest.
 
     A pattern is coded as an integer whose bits are i's own fired blocks, then each neighbour's
-    (``layout``: [(agent, blocks)]), at most 62 bits.
+    (``layout``: [(agent, blocks)]), at most 62 bits. ``budget``: the decision rule's
+    max_mismatched_blocks (0: the exact rule), as the spec's ``[evaluation]`` sets it.
     """
 
     BITS = 62
 
-    def __init__(self, models: dict, i: int):
+    def __init__(self, models: dict, i: int, budget: int = 0):
         m = models[i]
         self.models = models
+        self.budget = int(budget)
         self.layout = [(i, len(m.neighbors))] + [(j, len(models[j].neighbors)) for j in m.neighbors]
         self.bits = sum(nb for _, nb in self.layout)
         if self.bits > self.BITS:
@@ -210,7 +212,7 @@ class Decider:
         new = np.setdiff1d(np.unique(c), self.keys)
         if new.size:
             keys = np.concatenate([self.keys, new])
-            values = np.concatenate([self.values, [decide(self.patterns(int(v))) for v in new]])
+            values = np.concatenate([self.values, [decide(self.patterns(int(v)), self.budget) for v in new]])
             order = np.argsort(keys)
             self.keys, self.values = keys[order], values[order].astype(np.int64)
         out.ravel()[where] = self.values[np.searchsorted(self.keys, c)]
@@ -372,7 +374,7 @@ class Network:
                 Xh = Phi @ Xh + np.outer(Gam[:, :nu] @ uN, one) + Gam[:, nu:] @ z
             O = np.vstack([Xh] + rows)  # xhat first: out[:n] is the next state, out[n:] the residuals
             self.observers[m.agent] = {"model": m, "cols": cols, "fmap": O}
-        self.deciders = {i: Decider(self.models, i) for i in self.observers}
+        self.deciders = {i: Decider(self.models, i, spec.evaluation.block_budget) for i in self.observers}
 
         # Runs without fault columns: drop them from the maps (the faults enter by superposition).
         fcols = np.concatenate([lay.f[a.id] for a in spec.agents])

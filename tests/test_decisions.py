@@ -401,3 +401,23 @@ def test_the_summary_prints_both_ranges_and_the_warning(grid, capsys):
         assert row.split()[1] == f"[{own.a_detect:.3g}," and ("nobody" in row) == (rule == "exact")
         warned = [line for line in out.splitlines() if "agent 5's own pattern is certified" in line]
         assert len(warned) == (rule == "exact")
+
+
+def test_the_batched_engine_decides_by_the_spec_rule(paper_design):
+    """masfdi.batch (the campaigns' engine) decides under the spec's rule, as the reference does; with agent
+    4's threshold so high that it misses agent 1's fault, the nearest rule names agent 1 where the exact
+    rule names nobody."""
+    from masfdi.batch import Run
+    from masfdi.design import Design
+    from masfdi.simulate import simulate
+    from test_batch import _compare
+    exact = paper_design("actuator")
+    near = Design(replace(exact.spec, evaluation=replace(exact.spec.evaluation, decision_rule="nearest")),
+                  exact.agents)
+    th = {1: 0.0147, 2: 0.0084, 3: 0.0092, 4: 0.1}
+    runs = [Run(3, near.spec.faults, 25.0), Run(4, (), 25.0)]
+    seen = _compare(near, runs, th)
+    assert 1 in seen["named"]
+    a = simulate(exact, thresholds=th, seed=3, stop_time=25.0).signals["agent1_observer.decision"]
+    b = simulate(near, thresholds=th, seed=3, stop_time=25.0).signals["agent1_observer.decision"]
+    assert np.count_nonzero((b == 1) & (a != 1)) > 100  # the rule matters in these runs
