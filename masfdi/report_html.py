@@ -144,6 +144,7 @@ def verdict(report: dict) -> dict:
     n_val = len(report["calibration"]["validation_seeds"])
     fa_runs = sum(c["validation_runs_with_alarm"] for c in cal.values())
     warnings = list((report.get("isolation_ranges") or {}).get("warnings", []))
+    warnings += (report.get("decision_ranges") or {}).get("warnings", [])
     for i, c in cal.items():
         if c.get("measured_inside_predicted_count_interval") is False:
             lo, hi = c["predicted_validation_count_interval"]
@@ -295,7 +296,38 @@ def _ranges(report: dict) -> str:
             f"{esc(ranges['certifies'].rstrip('.'))}.</p>"
             + _table(f"ranges-{sc}", ["fault", "listed amplitude", "agent", "a_detect", "a_leak", "a_leak_pulse",
                                       "upper end", "listed amplitude inside"], rows)
-            + (f"<ul>{warn}</ul>" if warn else "<p>No listed amplitude lies outside its range.</p>"))
+            + (f"<ul>{warn}</ul>" if warn else "<p>No listed amplitude lies outside its range.</p>")
+            + _decision_ranges(report))
+
+
+def _intervals(intervals: list) -> str:
+    return " ∪ ".join(f"[{num(lo, 3)}, {num(hi, 3)})" for lo, hi in intervals) or "empty"
+
+
+def _decision_ranges(report: dict) -> str:
+    """The decision-level ranges (masfdi.decision_range): per fault and agent whose decision reads a pattern
+    that sees it. Reports from before them have none."""
+    d = report.get("decision_ranges")
+    if not d:
+        return ""
+    sc = report["scenario"]
+    rule = d["rule"] + (f", max_mismatched_blocks = {d['max_mismatched_blocks']}" if d["rule"] != "exact" else "")
+    rows = [[_cell(f"f{esc(r['fault_agent'])}", "l"), _cell(num(r["amplitude"])), _cell(esc(r["agent"])),
+             _cell(esc(_intervals(r["intervals"]))),
+             _cell("yes" if r["in_range"] else "NO", "yes" if r["in_range"] else "no"),
+             _cell(esc("nobody" if r["decision"] == 0 else f"agent {r['decision']}")),
+             _cell("–" if r["tolerance_blocks"] is None else esc(r["tolerance_blocks"]))]
+            for r in d["ranges"]]
+    warn = "".join(f'<li class="warn">WARNING: {esc(w)}</li>' for w in d["warnings"])
+    return (f'<h3 id="decisions-{esc(sc)}-h">Certified decision ranges ({esc(rule)} rule)</h3>'
+            f"<p>Per fault and agent, the amplitudes for which the agent's decision, which reads its neighbours' "
+            f"patterns too, names the faulty agent: {esc(d['certifies'].rstrip('.'))}. "
+            f"Tolerance: how many more blocks may be wrong before the decision changes.</p>"
+            + _table(f"decisions-{sc}", ["fault", "listed amplitude", "agent", "decision range",
+                                         "listed amplitude inside", "names at the listed amplitude", "tolerance"],
+                     rows)
+            + (f"<ul>{warn}</ul>" if warn else
+               "<p>No listed amplitude lies inside an agent's pattern range and outside its decision range.</p>"))
 
 
 _VERDICT_CLASS = {"isolated": "yes", "not isolated": "no", "out of reach": "far"}

@@ -12,6 +12,7 @@ isolation range.
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import subprocess
 import sys
@@ -421,3 +422,31 @@ def test_the_batched_engine_decides_by_the_spec_rule(paper_design):
     a = simulate(exact, thresholds=th, seed=3, stop_time=25.0).signals["agent1_observer.decision"]
     b = simulate(near, thresholds=th, seed=3, stop_time=25.0).signals["agent1_observer.decision"]
     assert np.count_nonzero((b == 1) & (a != 1)) > 100  # the rule matters in these runs
+
+
+def test_the_page_and_the_console_show_the_decision_ranges(paper_design, tmp_path, capsys):
+    """report.html has a table of the decision ranges and lists their warnings; the console's brief summary
+    (masfdi run without --verbose) prints the warnings too."""
+    from html_check import close, read_page
+    from masfdi.cli import _print_brief
+    from masfdi.report_html import verdict, write_run_page
+    from test_report_html import _hand_report
+    design = paper_design("actuator")
+    report = _hand_report(design)
+    th = {1: 0.0147, 2: 0.0084, 3: 0.0092, 4: 0.1}  # agent 4 misses f1: agent 1's decision is not certified
+    report["decision_ranges"] = json.loads(json.dumps(decision_report(design, th)))
+    warned = report["decision_ranges"]["warnings"]
+    assert any("agent 1's own pattern is certified" in w and "neighbour 4's pattern" in w for w in warned)
+    assert set(warned) <= set(verdict(report)["warnings"])
+    _print_brief(report, Path("out/actuator/report.html"))
+    assert all(f"WARNING: {w}" in capsys.readouterr().out for w in warned)
+    page = read_page(write_run_page(tmp_path / "report.html", [report], [None], spec_name="paper"))
+    rows = page.table("decisions-actuator")
+    assert len(rows) == len(report["decision_ranges"]["ranges"])
+    for row, r in zip(rows, report["decision_ranges"]["ranges"]):
+        assert (row["fault"], row["agent"]) == (f"f{r['fault_agent']}", str(r["agent"]))
+        assert row["listed amplitude inside"] == ("yes" if r["in_range"] else "NO")
+        assert row["names at the listed amplitude"] == ("nobody" if r["decision"] == 0 else f"agent {r['decision']}")
+        lo = row["decision range"].split(",")[0].strip("[")
+        assert (lo == "empty") == (not r["intervals"]) and (lo == "empty" or close(lo, r["intervals"][0][0], 3))
+    assert all(w in page.text for w in warned)
