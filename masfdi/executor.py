@@ -100,7 +100,12 @@ class Executor:
                 # The workers' temporary files (unpacked FMUs) go into one folder of this process's,
                 # removed at close: a worker killed mid-run (Ctrl-C, SIGTERM, a crash) leaves nothing.
                 self._scratch = tempfile.mkdtemp(prefix="masfdi_workers_")
-                with _sigint_ignored():
+                import dask
+                # Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536, which also fixes glibc's mmap
+                # threshold at 128 KiB: every array above it is mapped and unmapped at each allocation.
+                # Measured on a chunk of batched runs (masfdi.batch): +40 % CPU, all in the kernel.
+                unset_trim = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+                with _sigint_ignored(), dask.config.set(unset_trim):
                     self._cluster = LocalCluster(env={"TMPDIR": self._scratch},
                         n_workers=self.workers, threads_per_worker=1, processes=True,
                         dashboard_address=None, worker_dashboard_address=None,
