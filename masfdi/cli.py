@@ -1,4 +1,4 @@
-"""Command line: ``masfdi design | build | run | ssp | cosim | campaign | conformance``. Parsing and printing only;
+"""Command line: ``masfdi design | build | run | ssp | fmu | cosim | campaign | conformance | linearize``. Parsing and printing only;
 the work is done by the library functions each branch imports. The imports are per
 branch (as fmpy's CLI does) so that ``--help`` and argument errors answer at once
 instead of after loading cvxpy, fmpy and pythonfmu."""
@@ -22,7 +22,10 @@ PAPER_SCENARIOS = ("actuator", "sensor")
 
 
 def _spec(path):
-    return load_spec(path)
+    if path is None:
+        return load_spec(None)
+    from .plants import load_spec as load_with_plants   # can take matrices from a plant FMU (linearize = true)
+    return load_with_plants(path)
 
 
 def _progress_bar(stream=sys.stderr):
@@ -123,20 +126,44 @@ def _no_threshold_warning(what: str) -> None:
           "give --thresholds-from REPORT (a report.json of masfdi run) to detect faults", file=sys.stderr)
 
 
+def _plants(design, *, backend: str, ssp: bool = False) -> dict:
+    """The resolved plant FMUs of the user's of a design's spec, checked against the backend and export."""
+    from .plants.mapping import resolve_plants
+    from .workflow import check_engines
+    plants = resolve_plants(design.spec)
+    check_engines(design.spec, plants, engine="fmpy", backend=backend, ssp=ssp)
+    return plants
+
+
 def cmd_build(args) -> int:
     from .build_fmus.builder import build_network
     check_output_folder(args.out, "--out")
     design = _design_for(args)
     thresholds = _thresholds(args, design)
-    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend)
+    plants = _plants(design, backend=args.backend)
+    out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend,
+                        observers_only=args.observers_only, fmi=args.fmi, plants=plants)
     network = json.loads((Path(out) / "network.json").read_text())
-    print(f"wrote {len(network['components'])} FMUs and network.json to {out}"
-          + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+    print(f"wrote {len(network['components'])} {'observer ' if args.observers_only else ''}FMUs and network.json "
+          f"to {out}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
     for c in network["components"]:
         print(f"  {c['fmu']}")
+    if args.observers_only:
+        _print_interface(out)
     if thresholds is None:
         _no_threshold_warning("the FMUs have")
     return 0
+
+
+def _print_interface(network_dir, observers_only: bool = False) -> None:
+    from .build_fmus.interface import read_interface
+    from .network import observers_only as observers_of, read_network
+    ports = read_interface(network_dir, observers_of(read_network(network_dir)) if observers_only else None)
+    for kind, what in (("input", "inputs (from the plant side)"), ("output", "outputs")):
+        names = [p.name for p in ports if p.kind == kind]
+        if names:
+            shown = ", ".join(names[:4]) + (f", ... ({len(names)} in all)" if len(names) > 4 else "")
+            print(f"  system {what}: {shown}")
 
 
 def cmd_ssp(args) -> int:
@@ -149,12 +176,36 @@ def cmd_ssp(args) -> int:
                          "--thresholds-from REPORT, or --no-thresholds to export it anyway")
     design = _design_for(args)
     thresholds = _thresholds(args, design)
+    plants = _plants(design, backend=args.backend, ssp=True)
     with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
-        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend)
+        network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend,
+                                    observers_only=args.observers_only, plants=plants)
         path = export_ssp(Path(network_dir), Path(args.out))
-    print(f"wrote {path}" + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+        print(f"wrote {path}" + (" (observers only)" if args.observers_only else "")
+              + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
+        _print_interface(network_dir)
     if thresholds is None:
         _no_threshold_warning("the archive has")
+    return 0
+
+
+def cmd_fmu(args) -> int:
+    import tempfile
+    from .build_fmus.container import export_fmu
+    from .build_fmus.ssp import network_from_ssp
+    check_output_file(args.out, "--out")
+    source = Path(args.network)
+    with tempfile.TemporaryDirectory(prefix="masfdi_fmu_") as tmp:
+        network_dir = source
+        if source.is_file():
+            network_dir = network_from_ssp(source, Path(tmp) / "network")
+        path = export_fmu(network_dir, Path(args.out), observers_only=args.observers_only,
+                          allow_no_thresholds=args.no_thresholds)
+        print(f"wrote {path}: one FMI 2.0 co-simulation FMU of {source}"
+              + (" (observers only)" if args.observers_only else ""))
+        _print_interface(network_dir, observers_only=args.observers_only)
+    if args.no_thresholds:
+        _no_threshold_warning("the FMU may have")
     return 0
 
 
@@ -225,26 +276,78 @@ def _upper(r: dict) -> float | None:
     return min(ends) if ends else None
 
 
-def _print_ranges(ranges: dict | None) -> None:
-    """The certified isolation range of every (fault, agent), and a warning for each amplitude outside it."""
+def _intervals(intervals: list) -> str:
+    return " u ".join(f"[{_bound(lo)}, {_bound(hi)})" for lo, hi in intervals) or "empty"
+
+
+def _print_ranges(ranges: dict | None, decisions: dict | None = None) -> None:
+    """Per (fault, agent): the certified range of its own pattern and of its decision, then a warning for each
+    amplitude outside a pattern range, and for each inside the agent's pattern range but outside its decision
+    range. Reports from before the decision ranges print the pattern ranges alone."""
     if not ranges:
         return
-    print(f"certified isolation ranges [a_detect, min(a_leak, a_leak_pulse)) of the fault amplitude "
-          f"({ranges['certifies']}):")
-    by_fault: dict = {}
+    print(f"certified isolation ranges of the fault amplitude: pattern [a_detect, min(a_leak, a_leak_pulse)) "
+          f"({ranges['certifies']})")
+    if decisions:
+        rule = f"{decisions['rule']} rule" + (f", max_mismatched_blocks = {decisions['max_mismatched_blocks']}"
+                                              if decisions["rule"] != "exact" else "")
+        print(f"  and decision ({rule}: {decisions['certifies']}):")
+    patterns: dict = {}
     for r in ranges["ranges"]:
-        by_fault.setdefault((r["fault_agent"], r["amplitude"]), []).append(r)
-    for (fault, amplitude), rows in by_fault.items():
-        cells = ", ".join(f"agent {r['agent']} [{_bound(r['a_detect'])}, {_bound(_upper(r))})" for r in rows)
-        print(f"  f{fault} (amplitude {amplitude:g}): {cells}")
-    for line in ranges["warnings"]:
+        patterns.setdefault((r["fault_agent"], r["amplitude"]), {})[r["agent"]] = r
+    rows: dict = {key: {} for key in patterns}
+    for r in (decisions or {}).get("ranges", []):
+        rows.setdefault((r["fault_agent"], r["amplitude"]), {})[r["agent"]] = r
+    for (fault, amplitude), by_agent in rows.items():
+        if not decisions:
+            cells = ", ".join(f"agent {i} [{_bound(r['a_detect'])}, {_bound(_upper(r))})"
+                              for i, r in patterns[(fault, amplitude)].items())
+            print(f"  f{fault} (amplitude {amplitude:g}): {cells}")
+            continue
+        print(f"  f{fault} (amplitude {amplitude:g})\n    {'agent':>5}  {'pattern':<20} {'decision':<24} "
+              f"at the listed amplitude")
+        for i in sorted(by_agent):
+            d = by_agent[i]
+            p = patterns.get((fault, amplitude), {}).get(i)
+            pat = f"[{_bound(p['a_detect'])}, {_bound(_upper(p))})" if p else "- (not in r_i)"
+            named = "nobody" if d["decision"] == 0 else f"agent {d['decision']}"
+            if d["decision"] == fault and d["tolerance_blocks"]:
+                named += f" ({d['tolerance_blocks']} more wrong block(s) tolerated)"
+            print(f"    {i:>5}  {pat:<20} {_intervals(d['intervals']):<24} {named}")
+    for line in ranges["warnings"] + (decisions or {}).get("warnings", []):
         print(f"  WARNING: {line}")
+
+
+def _print_plants(report: dict) -> None:
+    """Agents on plant FMUs of the user's: the plant check's figures, and fault-free J against the design model."""
+    plants = report.get("external_plants")
+    if not plants:
+        return
+    print("plant FMUs of the user's (the design model is the spec's matrices; the plant check drove both "
+          "with the same inputs and compares the responses):")
+    for i, p in plants.items():
+        c = report["plant_check"][i]
+        pairs = ", ".join(f"{q['input']}->{q['output']} {q['mismatch']:.2g}" for q in c["pairs"])
+        op = ", ".join(f"{o} {m:.2g}" for o, m in c["operating_point"]["mismatch"].items())
+        print(f"  agent {i}: {Path(p['fmu']).name} (FMI {p['fmi']}), relative mismatch over {c['horizon']:g} s: "
+              f"largest {c['largest_mismatch']:.3g} ({c['verdict']}; warn above {c['warn']:g}, refused above "
+              f"{c['tolerance']:g}); operating point {op}; {pairs}")
+        for line in c["warnings"]:
+            print(f"    WARNING: {line}")
+        for line in c["unchecked"]:
+            print(f"    not checked: {line}")
+    compared = report["fault_free_J_vs_design_model"]["agents"]
+    print("  fault-free sup of J, measured on the calibration runs / predicted from the design model: " + ", ".join(
+        f"agent {i} {c['measured_sup_J']:.3g} / {c['predicted_sup_J']:.3g}"
+        + (f" (x{c['ratio']:.2f})" if c["ratio"] is not None else "") for i, c in compared.items()))
+    print(f"  the isolation ranges below are certified for {report['isolation_ranges']['certified_for']}")
 
 
 def _print_summary(report: dict) -> None:
     print(f"\n== scenario {report['scenario']} (engine {report['engine']}) ==")
     _print_thresholds(report)
-    _print_ranges(report.get("isolation_ranges"))
+    _print_plants(report)
+    _print_ranges(report.get("isolation_ranges"), report.get("decision_ranges"))
     for ep in report["episodes"]:
         print(f"\nfault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s; "
               f"shares of the fault interval")
@@ -268,16 +371,9 @@ def _print_summary(report: dict) -> None:
     print(f"\noutside the fault episodes (after t_skip, with a {outside['tail']:g} s tail): "
           f"false alarm time {_seconds(alarms)}, wrong naming time {_seconds(named)}")
     print(f"rule: {report['isolation_rule']}")
-    pairs = report["pairs"]
+    from .report_html import isolation_line, verdict
     by_start = {(ep["fault_agent"], ep["start"]): ep for ep in report["episodes"]}
-    reach = (f"; {pairs['out_of_reach']} out of reach" if pairs["out_of_reach"] else "")
-    if pairs["out_of_reach"]:
-        wrong = pairs["out_of_reach_named_someone"]
-        reach += (", all named nobody, as Algorithm 1 must there" if not wrong
-                  else f", {wrong} of them NAMED SOMEONE although they cannot tell who is faulty")
-    head = "isolated" if report["all_isolated"] else "NOT isolated"
-    count = pairs["isolated"] if report["all_isolated"] else len(report["not_isolated"])
-    print(f"{head}: {count} of {pairs['in_reach']} (agent, episode) pairs in reach{reach}")
+    print(isolation_line(verdict(report)))
     for miss in report["not_isolated"]:
         ep = by_start[(miss["fault_agent"], miss["start"])]
         i = str(miss["agent"])
@@ -294,29 +390,78 @@ def _print_summary(report: dict) -> None:
 _VERDICT = {"isolated": "yes", "not isolated": "NO", "out of reach": "out of reach"}
 
 
+def _print_brief(report: dict, page: Path) -> None:
+    """The console form of a scenario's result: the verdict and where its page is first, then the
+    thresholds in one line and one table per episode. The calibration details, the isolation ranges
+    and the per-channel explanations are in report.html (and ``masfdi run --verbose`` prints them)."""
+    from .report_html import agent_verdict, false_alarm_line, isolation_line, verdict
+    v = verdict(report)
+    print(f"\n== scenario {report['scenario']} (engine {report['engine']}): {isolation_line(v)} ==")
+    print(f"report: {page}")
+    print(false_alarm_line(v))
+    for line in v["missed"]:
+        print(f"  {line}")
+    for line in v["warnings"]:
+        print(f"  WARNING: {line}")
+    cal = report["calibration"]
+    print("thresholds J_th = " + ", ".join(f"{_fmt(x)}" for x in report["thresholds"].values())
+          + f" (agents {', '.join(report['thresholds'])}; rule {cal['threshold_rule']!r} on "
+          f"{len(cal['seeds'])} fault-free runs)")
+    for ep in report["episodes"]:
+        print(f"fault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s")
+        print(f"  {'agent':>5}  {'pattern':<20} {'expected':<20} {'named f':>7} {'nobody':>6} {'other':>6} "
+              f"{'detected':>9} {'isolated':>9}  verdict")
+        for i, pattern in ep["patterns"].items():
+            got = " ".join("".join(map(str, b)) for b in pattern)
+            want = " ".join("".join(map(str, b)) for b in ep["paper_patterns"][i])
+            det, iso = ep["detection_delay"][i], ep["isolation_delay"][i]
+            print(f"  {i:>5}  {got:<20} {want:<20} {_pct(ep['named_faulty_share'][i]):>7} "
+                  f"{_pct(ep['named_nobody_share'][i]):>6} {_pct(ep['named_other_share'][i]):>6} "
+                  f"{(f'{det:.2f} s' if det is not None else 'never'):>9} "
+                  f"{(f'{iso:.2f} s' if iso is not None else 'never'):>9}  {agent_verdict(ep, i)}")
+        n = len(ep["differences_from_paper"])
+        if n:
+            print(f"  {n} channel{'' if n == 1 else 's'} unlike the expected signature: why, in the report")
+
+
 def cmd_run(args) -> int:
     from .files import write_json
-    from .workflow import check_run, combine_results, run_folder, run_scenario
+    from .report_html import PAGE, write_run_page
+    from .workflow import check_plants, check_run, combine_results, run_folder, run_scenario
     spec = _spec(args.spec)
     scenarios = PAPER_SCENARIOS if args.scenario == "all" else (args.scenario,)
     out = Path(args.out)
+    checked = {}
     for sc in scenarios:  # every scenario that will run is checked before any of them starts
-        check_run(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, out_option="--out")
+        check_run(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, out_option="--out", backend=args.backend)
+    for sc in scenarios:  # the plant FMUs of the user's against their design models, before any work
+        checked[sc] = check_plants(spec.for_scenario(sc), log=lambda msg: print(msg, file=sys.stderr))
     bar = _progress_bar()
     reports = []
     started = time.monotonic()
-    with run_folder(out, ("report.json", "results.csv")):
+    with run_folder(out, ("report.json", "results.csv", PAGE)):
         for sc in scenarios:
             report = run_scenario(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, backend=args.backend,
                                   calibration_engine=args.calibration_engine,
                                   plots=False if args.no_plots else args.format,
-                                  log=lambda msg: print(msg, file=sys.stderr), progress=bar)
+                                  log=lambda msg: print(msg, file=sys.stderr), progress=bar, checked=checked[sc])
             reports.append(report)
-            _print_summary(report)
+            if args.verbose:
+                print(f"\nreport: {out / sc / PAGE}")
+                _print_summary(report)
+            else:
+                _print_brief(report, out / sc / PAGE)
         write_json(out / "report.json", reports)
+        write_run_page(out / PAGE, reports, [out / sc for sc in scenarios], spec_name=spec.name)
         combine_results([out / sc / "results.csv" for sc in scenarios], scenarios, out / "results.csv")
-    print(f"\nwrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and, per "
-          f"scenario, the FMUs and SSP archive with the calibrated thresholds in {time.monotonic() - started:.1f} s")
+    if len(reports) > 1:
+        from .report_html import isolation_line, verdict
+        print("\n" + "; ".join(f"{r['scenario']}: {isolation_line(verdict(r))}" for r in reports))
+    print(f"\nreport: {out / PAGE} (every scenario: verdict, thresholds, isolation ranges, episodes, figures)")
+    no_ssp = [r["network_ssp"] for r in reports if r.get("network_ssp", "written") != "written"]
+    print(f"wrote {out / 'report.json'}, {out / 'results.csv'}{'' if args.no_plots else ', plots'} and, per "
+          f"scenario, the FMUs{'' if no_ssp else ' and SSP archive'} with the calibrated thresholds in "
+          f"{time.monotonic() - started:.1f} s" + (f"; network.ssp {no_ssp[0]}" if no_ssp else ""))
     return 0
 
 
@@ -425,6 +570,79 @@ def _conformance_parser(sub, spec_arg, scenario_arg) -> None:
     c.set_defaults(func=cmd_conformance_check, scenario=None, scenario_default=None)
 
 
+# ---------------------------------------------------------------------------- linearize
+
+def _assignments(items, option: str) -> dict:
+    """``NAME=VALUE`` pairs; VALUE is read as TOML (a number, true/false or a list such as [[1, 0], [0, 1]])."""
+    import tomllib
+    out = {}
+    for text in items or []:
+        name, sep, raw = text.partition("=")
+        if not (sep and name.strip() and raw.strip()):
+            raise InputError(option, text, "expected NAME=VALUE, e.g. m=2 or 'A=[[-1, 0], [0, -2]]'")
+        try:
+            out[name.strip()] = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise InputError(option, text, f"the value {raw.strip()!r} is not a number, true/false or a list") from None
+    return out
+
+
+def _list(text):
+    return None if text is None else [v.strip() for v in text.split(",") if v.strip()]
+
+
+def cmd_linearize(args) -> int:
+    from .files import atomic_write
+    from .plants.linearize import linearize
+    target = check_output_file(args.out, "--out") if args.out else None
+    source = Path(args.source)
+    start = _assignments(args.set, "--set")
+    mapping = {"u": _list(args.u), "f": _list(args.f) or [], "d": _list(args.d) or [], "y": _list(args.y)}
+    if source.suffix.lower() == ".toml":
+        spec = _spec(source)
+        if args.agent is None:
+            raise InputError("--agent", "(missing)", f"{source} is a spec: say which agent's plant FMU to linearize")
+        try:
+            agent = spec.agent(args.agent)
+        except KeyError:
+            raise InputError("--agent", str(args.agent), f"no agent {args.agent} in {source}") from None
+        if agent.plant is None:
+            raise InputError(source, f"agent {args.agent}", "has no [agents.plant] table naming a plant FMU")
+        from .plants.linearize import operating_inputs
+        plant = agent.plant.for_scenario(args.scenario)
+        fmu = plant.fmu
+        start = {**plant.start_values, **start}
+        mapping = {"u": list(plant.u), "f": list(plant.f or []), "d": list(plant.d or []), "y": list(plant.y)}
+        operating = operating_inputs(plant, agent.u)   # the spec's operating point: u as given, no f, no d
+    else:
+        fmu = source
+        operating = {}
+    states = None
+    if args.states:
+        try:
+            states = [float(v) for v in args.states.split(",")]
+        except ValueError:
+            raise InputError("--states", args.states, "expected comma-separated numbers") from None
+    inputs = {**operating, **{k: float(v) for k, v in _assignments(args.input, "--input").items()}}
+    lin = linearize(fmu, u=mapping["u"], f=mapping["f"], d=mapping["d"], y=mapping["y"], start=start,
+                    inputs=inputs, states=states, time=args.time, eps=args.eps,
+                    finite_differences=args.finite_differences)
+    text = lin.toml(start)
+    if target is None:
+        sys.stdout.write(text)
+    else:
+        atomic_write(target, text)
+    print(f"linearized {Path(fmu).name} (FMI {lin.fmi}.0): {lin.matrices['A'].shape[0]} states, "
+          f"{len(lin.mapping['u'])} u, {len(lin.mapping['f'])} f, {len(lin.mapping['d'])} d, "
+          f"{len(lin.mapping['y'])} y; {lin.method}" + (f"; wrote {target}" if target else ""), file=sys.stderr)
+    for key, off in lin.offsets.items():
+        if off.size and abs(off).max() > 0:
+            print(f"masfdi: warning: the operating point has a constant term in {key} ({off.tolist()}), which masfdi's "
+                  "agent model x' = A x + B u + ..., y = C x + ... cannot hold: linearize at an equilibrium with the "
+                  "variables shifted to it", file=sys.stderr)
+    return 0
+
+
 # ---------------------------------------------------------------------------- campaign
 
 def cmd_campaign(args) -> int:
@@ -452,12 +670,14 @@ def cmd_campaign(args) -> int:
                 print(f"campaign: {done}/{total} cases done, {failed} failed", file=sys.stderr, flush=True)
     started = time.monotonic()
     result = run_campaign(spec, args.out, scenario=scenario, seeds=args.seeds, amplitudes=amplitudes,
-                          engine=args.engine, backend=args.backend, workers=args.workers, scheduler=args.scheduler,
+                          engine=args.engine or ("fmpy" if spec.external else "batch"), backend=args.backend,
+                          workers=args.workers, scheduler=args.scheduler,
                           thresholds=thresholds, thresholds_source=args.thresholds_from, design=design,
                           plots=not args.no_plots,
                           progress=progress, log=lambda msg: print(msg, file=sys.stderr))
     print(format_tables(result.summary))
-    print(f"\nwrote {Path(args.out) / 'campaign.json'}{'' if args.no_plots else ' and plots'} "
+    print(f"\nreport: {Path(args.out) / 'report.html'}")
+    print(f"wrote {Path(args.out) / 'campaign.json'}{'' if args.no_plots else ', plots'} and report.html "
           f"in {time.monotonic() - started:.1f} s")
     return 0
 
@@ -522,6 +742,14 @@ def build_parser() -> argparse.ArgumentParser:
                        help="FMU implementation: pythonfmu (Python slaves, the default) or native "
                             "(generated C compiled with the system C compiler)")
 
+    def fmi_arg(q):
+        q.add_argument("--fmi", type=int, choices=(2, 3), default=2,
+                       help="FMI version of the FMUs: 2, or 3 (co-simulation with array variables; native backend only)")
+
+    def observers_arg(q):
+        q.add_argument("--observers-only", action="store_true",
+                       help="the observers only: each agent's y and u are the system's inputs, for your own plants")
+
     def scenario_arg(q, choices=SCENARIOS, default="actuator"):
         q.add_argument("--scenario", choices=choices, default=None,
                        help=f"fault preset (default: {default})")
@@ -542,6 +770,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--thresholds-from", metavar="REPORT",
                    help="bake in the thresholds calibrated in a report.json (without: the observers never alarm)")
     backend_arg(q)
+    fmi_arg(q)
+    observers_arg(q)
     q.set_defaults(func=cmd_build)
 
     q = sub.add_parser("run", help="calibrate thresholds, co-simulate the faults, detect and isolate them")
@@ -559,7 +789,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "false-alarm targets' rules need)")
     q.add_argument("--no-plots", action="store_true", help="skip the figures")
     q.add_argument("--format", type=_formats, default=("png",), metavar="FORMATS",
-                   help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png)")
+                   help=f"figure formats, comma-separated, of {', '.join(FORMATS)} (default: png; report.html "
+                        "embeds the PNG figures)")
+    q.add_argument("--verbose", action="store_true", help="print the full summary: the threshold calibration, "
+                   "the isolation ranges and why each channel unlike the expected signature differs (all of "
+                   "which report.html has)")
     q.set_defaults(func=cmd_run)
 
     q = sub.add_parser("ssp", help="export the network as an SSP 1.0 archive")
@@ -571,7 +805,17 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-thresholds", action="store_true",
                    help="export without thresholds (the observers never alarm)")
     backend_arg(q)
+    observers_arg(q)
     q.set_defaults(func=cmd_ssp)
+
+    q = sub.add_parser("fmu", help="pack a built network (or an SSP archive) into one FMI 2.0 co-simulation FMU "
+                       "whose inputs and outputs are the network's system interface")
+    q.add_argument("network", help="a network folder (masfdi build --thresholds-from REPORT) or an .ssp archive")
+    q.add_argument("--out", required=True, help="the .fmu file to write")
+    observers_arg(q)
+    q.add_argument("--no-thresholds", action="store_true",
+                   help="pack a network without thresholds anyway (its observers never alarm)")
+    q.set_defaults(func=cmd_fmu, scenario=None, scenario_default=None)
 
     q = sub.add_parser("cosim", help="co-simulate a built network or an SSP archive as it is (no design, no calibration)")
     q.add_argument("source", help="a network folder (with network.json) or an .ssp archive")
@@ -586,6 +830,32 @@ def build_parser() -> argparse.ArgumentParser:
 
     _conformance_parser(sub, spec_arg, scenario_arg)
 
+    q = sub.add_parser("linearize", help="the agent's A, B, C, Bf, Bd, Df, Dd from a model-exchange FMU at an "
+                       "operating point, as a spec's [[agents]] table")
+    q.add_argument("source", help="the FMU (FMI 2.0 or 3.0 with model exchange), or a spec whose --agent names one "
+                   "in its [agents.plant] table (its mapping and start values are used, and the operating point's inputs are "
+                   "the agent's: u as given, f and d at 0)")
+    q.add_argument("--agent", type=int, help="with a spec: the agent whose plant FMU to linearize")
+    q.add_argument("--scenario", choices=SCENARIOS, default="as-given",
+                   help="with a spec: the scenario whose fault mapping to use (default: as-given)")
+    q.add_argument("--u", metavar="NAMES", help="FMU inputs of the control channels, comma-separated "
+                   "(default: every real input)")
+    q.add_argument("--f", metavar="NAMES", help="FMU inputs of the fault channels (default: none)")
+    q.add_argument("--d", metavar="NAMES", help="FMU inputs of the disturbance channels (default: none)")
+    q.add_argument("--y", metavar="NAMES", help="FMU outputs taken as y (default: every real output)")
+    q.add_argument("--set", action="append", metavar="NAME=VALUE", help="a start value or parameter, set before "
+                   "initialisation (repeatable; structural parameters of FMI 3.0 too), e.g. m=2 or 'A=[[-1, 0], [0, -2]]'")
+    q.add_argument("--input", action="append", metavar="NAME=VALUE", help="an input's value at the operating point "
+                   "(repeatable; default: its start value)")
+    q.add_argument("--states", metavar="VALUES", help="the states at the operating point, comma-separated "
+                   "(default: the FMU's after initialisation)")
+    q.add_argument("--time", type=float, default=0.0, help="the time of the operating point in s")
+    q.add_argument("--eps", type=float, default=1e-6, help="relative step of the finite differences")
+    q.add_argument("--finite-differences", action="store_true",
+                   help="finite differences even where the FMU provides directional derivatives")
+    q.add_argument("--out", help="the TOML file to write (default: print it)")
+    q.set_defaults(func=cmd_linearize, scenario_default="as-given")
+
     q = sub.add_parser("campaign", help="statistics over many runs: false alarms, missed detections, delays, "
                        "isolation confusion (on Dask)")
     spec_arg(q)
@@ -594,9 +864,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "fault-free runs; also the calibration seeds (default: 5)")
     q.add_argument("--amplitudes", default="0.5,1,2", help="fault amplitude factors relative to the spec's "
                    "(default: 0.5,1,2)")
-    q.add_argument("--engine", choices=("batch", "fmpy", "libcosim", "numpy"), default="batch",
-                   help="batch: many runs at once in process, the spec's matrices (the default); fmpy or "
-                        "libcosim: the FMUs (of --backend); numpy: the per-run in-process reference")
+    q.add_argument("--engine", choices=("batch", "fmpy", "libcosim", "numpy"), default=None,
+                   help="batch: many runs at once in process, the spec's matrices (the default for a spec without "
+                        "plant FMUs); fmpy or libcosim: the FMUs (of --backend; fmpy is the default where agents run "
+                        "on plant FMUs of the user's); numpy: the per-run in-process reference")
     backend_arg(q)
     q.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (tcp://host:8786); "
                    "default: a local cluster of worker processes")

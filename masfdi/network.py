@@ -47,7 +47,10 @@ def contract_problems(network: dict, variables: dict[str, dict[str, tuple[str, s
     of an observer that nothing feeds (it would silently keep its start value)."""
     problems = []
     roles = {c["name"]: c.get("role") for c in network["components"]}
+    theirs = {c["name"] for c in network["components"] if c.get("external")}  # a user's plant FMU: its own names
     for instance, declared in variables.items():
+        if instance in theirs:
+            continue
         allowed = contract.VARIABLES.get(roles.get(instance), {})
         for name, (causality, kind) in declared.items():
             want = allowed.get(contract.base_name(name))
@@ -58,6 +61,11 @@ def contract_problems(network: dict, variables: dict[str, dict[str, tuple[str, s
     fed = set()
     for c in network["connections"]:
         (src, out), (dst, inp) = c["from"], c["to"]
+        if (dst, inp) in fed:
+            problems.append(f"connection {src}.{out} -> {dst}.{inp}: {dst}.{inp} is fed twice")
+        fed.add((dst, inp))
+        if src in theirs or dst in theirs:  # a user's FMU: its mapping was checked against it (masfdi.plants)
+            continue
         a, b = variables.get(src, {}).get(out), variables.get(dst, {}).get(inp)
         if a is None or a[0] != "output":
             problems.append(f"connection {src}.{out} -> {dst}.{inp}: {src} has no output {out}")
@@ -65,13 +73,19 @@ def contract_problems(network: dict, variables: dict[str, dict[str, tuple[str, s
             problems.append(f"connection {src}.{out} -> {dst}.{inp}: {dst} has no input {inp}")
         elif a is not None and a[1] != b[1]:
             problems.append(f"connection {src}.{out} -> {dst}.{inp}: joins {a[1]} to {b[1]}")
-        if (dst, inp) in fed:
-            problems.append(f"connection {src}.{out} -> {dst}.{inp}: {dst}.{inp} is fed twice")
-        fed.add((dst, inp))
+    # An observer input whose source is in the network and feeds nothing would silently keep its start
+    # value; one whose source is not (an observers-only network) is the system's input.
+    present = set(roles)
+    source = {"y{j}": "plant", "u{j}": "stimulus", "flags{j}": "observer"}
     for instance, declared in variables.items():
-        if roles.get(instance) == "observer":
-            problems += [f"{instance}: {name}: an input no connection feeds"
-                         for name, (causality, _) in declared.items() if causality == "input" and (instance, name) not in fed]
+        if roles.get(instance) != "observer":
+            continue
+        for name, (causality, _) in declared.items():
+            if causality != "input" or (instance, name) in fed:
+                continue
+            vector, agent = contract.split_member(name)
+            if agent is not None and component_name(agent, source[vector + "{j}"]) in present:
+                problems.append(f"{instance}: {name}: an input no connection feeds")
     return problems
 
 
@@ -86,12 +100,13 @@ def run_parameters(design, *, seed: int, thresholds: dict[int, float] | None, fa
         fault_amplitudes = {}
     params: dict[str, dict[str, float]] = {}
     for a in spec.agents:
-        params[component_name(a.id, "plant")] = {"noise_seed": int(seed)}
-        params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None else thresholds[a.id]}
-        if fault_amplitudes is None:
-            continue
-        own = [n for n, f in enumerate(spec.faults) if f.agent == a.id]
         stim = {}
+        if getattr(a, "plant", None) is None:
+            params[component_name(a.id, "plant")] = {"noise_seed": int(seed)}
+        elif a.plant.d is not None:  # the stimulus makes the disturbance of a plant FMU of the user's
+            stim["noise_seed"] = int(seed)
+        params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None else thresholds[a.id]}
+        own = [n for n, f in enumerate(spec.faults) if f.agent == a.id] if fault_amplitudes is not None else []
         for e, n in enumerate(own):
             vector = fault_amplitudes.get(n, np.zeros(a.nf))
             stim.update({element("fault_amplitude", e + 1, k + 1): float(vector[k]) for k in range(a.nf)})
@@ -193,3 +208,19 @@ def record_size_problem(steps: int, columns: int) -> str | None:
         return None
     return (f"{steps} steps x {columns} outputs need {need / 2**30:.3g} GiB to record, more than a quarter of "
             f"this machine's memory ({memory / 2**30:.3g} GiB)")
+
+
+def observers_only(network: dict) -> dict:
+    """``network`` with its observers only: the stimuli and plants, their connections and parameters
+    dropped. What the plants and stimuli fed the observers (each agent's y and u) becomes the
+    system's inputs (build_fmus/interface.py)."""
+    kept = [c for c in network["components"] if c.get("role", _role_of(c["name"])) == "observer"]
+    names = {c["name"] for c in kept}
+    return {**network, "components": kept,
+            "connections": [c for c in network["connections"] if c["from"][0] in names and c["to"][0] in names],
+            "parameters": {k: v for k, v in network.get("parameters", {}).items() if k in names}}
+
+
+def _role_of(name: str) -> str | None:
+    match = re.match(r"^agent\d+_(stimulus|plant|observer)$", name)
+    return match.group(1) if match else None

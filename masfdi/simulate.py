@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from .design import Design
+from .errors import SpecError
+from .network import NO_THRESHOLD
 from .results import Results
 from .runtime import (BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, first_step, steps_per,
                       window_samples, zoh)
@@ -19,13 +21,23 @@ from .runtime import (BandLimitedNoise, Confirmation, WindowedRMS, block_pattern
 
 def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed: int | None = None,
              stop_time: float | None = None, faults: bool = True,
-             fault_amplitudes: dict[int, np.ndarray] | None = None) -> Results:
+             fault_amplitudes: dict[int, np.ndarray] | None = None,
+             max_mismatched_blocks: dict[int, int] | None = None) -> Results:
     """Simulate the whole network with exact discretisation at the spec's step.
 
     The faults of the spec act as specified (``faults``), not at all (not ``faults``), or with
     ``fault_amplitudes`` (index into spec.faults -> amplitude vector; faults not listed are off), as
-    masfdi.network.run_parameters sets them in the FMUs."""
+    masfdi.network.run_parameters sets them in the FMUs. ``max_mismatched_blocks``: agent -> the
+    decision rule's block budget, as the observer FMUs' parameter of that name (default: the spec's
+    rule for every agent). It simulates the spec's matrices: a network with plant FMUs of the user's
+    (``[agents.plant]``) is refused, since their plants are not those matrices (run it through the
+    fmpy master)."""
     spec = design.spec
+    if spec.external:
+        first = next(a for a in spec.agents if a.plant is not None)
+        raise SpecError(spec.source, f"{first.plant.where}.fmu", f"agents {list(spec.external)} run on plant FMUs, "
+                        "which the numpy reference cannot run (it simulates the spec's matrices): co-simulate them "
+                        "with the fmpy master (or libcosim)")
     h = spec.simulation.step
     stop = spec.simulation.stop_time if stop_time is None else stop_time
     seed = spec.simulation.seed if seed is None else seed
@@ -37,6 +49,8 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
     armed_from = first_step(spec.evaluation.t_skip, h)
     confirm = steps_per(spec.evaluation.confirm_time, h, "evaluation.confirm_time")
     thresholds = thresholds or {}
+    budget = {i: spec.evaluation.block_budget for i in spec.ids}
+    budget.update(max_mismatched_blocks or {})
     ids = spec.ids
     time = np.arange(steps + 1) * h
 
@@ -52,7 +66,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
         observers[m.agent] = dict(model=m, Phi=Phi, Gam=Gam, xhat=np.zeros(m.n),
                                   rms=WindowedRMS(window, m.nz), flag=np.zeros(m.nz),
                                   confirmation=Confirmation(confirm),
-                                  J_th=thresholds.get(m.agent, np.inf))
+                                  J_th=thresholds.get(m.agent, NO_THRESHOLD))
 
     # Each agent's input and its own fault pulses, looked up once: per step the cost stays linear in N.
     if not faults:
@@ -121,7 +135,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
             patterns = {i: (m.members, block_pattern(flag, m.ny))}
             for j in m.neighbors:
                 patterns[j] = (observers[j]["model"].members, block_pattern(flags_now[j], m.ny))
-            out[i] = dict(r=r, J=J, decision=o["confirmation"].update(decide(patterns)))
+            out[i] = dict(r=r, J=J, decision=o["confirmation"].update(decide(patterns, budget[i])))
             o["flag"] = flag
             uN = np.concatenate([now[j][0] for j in m.members])
             o["xhat"] = o["Phi"] @ o["xhat"] + o["Gam"] @ np.concatenate([uN, z])

@@ -12,6 +12,14 @@ a handful of runs under-estimates a sup: over 30 fault-free runs of the paper ne
 per-run sup was up to 1.15 times the largest of the first five; with a false-alarm target, a rule
 that meets it). The fault run (noise seed = ``simulation.seed``) then has the thresholds set as FMU
 parameters and every flag and decision comes from the observers themselves.
+
+Agents whose plant is an FMU of the user's (``[agents.plant]``) run on that FMU: its mapping is
+checked against the FMU and the plant check (:mod:`masfdi.plants.check`) compares it with the
+agent's design model before anything else, so a plant the model does not describe is refused
+before any design, build or calibration. Calibration then runs on the FMUs, so the thresholds
+cover what the observers really see, model error included; the report says which agents ran on
+external plants, the plant check's figures, and how far the fault-free maxima of J sit from the
+design model's prediction (the isolation range is certified for the design model only).
 """
 from __future__ import annotations
 
@@ -31,12 +39,16 @@ from .build_fmus.ssp import export_ssp
 from .design import Design, design_network, load_design, save_design
 from . import thresholds as th
 from .calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
+from .decision_range import decision_report
 from .engines import check_engine, cosimulate
 from .errors import ReportError, SpecError
 from .files import atomic_write, check_output_folder, read_json, write_json
 from .isolation import ISOLATION_RULE, Evaluation, evaluate
 from .network import record_size_problem, recorded_outputs, run_parameters
+from .plants.check import plant_check
+from .plants.mapping import resolve_plants
 from .plots import FIGURES, FORMATS, plot_all
+from .report_html import PAGE, write_run_page
 from .structure import range_report
 from .spec import MAX_SEEDS, SCENARIOS, Spec, load_spec
 
@@ -144,21 +156,59 @@ def report_dict(design: Design, calibration: Calibration, evaluation: Evaluation
 
 
 def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | None = None,
-            backend: str = "pythonfmu") -> tuple[Design, Path]:
-    """Design (or read a saved design) and build the FMUs (``backend``: pythonfmu or native) into ``out_dir/fmus``."""
+            backend: str = "pythonfmu", plants: dict | None = None) -> tuple[Design, Path]:
+    """Design (or read a saved design) and build the FMUs (``backend``: pythonfmu or native; ``plants``: the
+    resolved mappings of plant FMUs of the user's, :func:`masfdi.plants.mapping.resolve_plants`) into
+    ``out_dir/fmus``."""
     if design_file is not None:
         design = load_design(design_file, scenario)
     else:
         design = design_network(spec.for_scenario(scenario))
     save_design(design, out_dir / "design.json")
-    network_dir = build_network(design, out_dir / "fmus", backend=backend)
+    if plants is None:
+        plants = resolve_plants(design.spec)
+    network_dir = build_network(design, out_dir / "fmus", backend=backend, plants=plants)
     return design, Path(network_dir)
 
 
+def ssp_problem(plants: dict, what: str = "the SSP export") -> tuple[str, str] | None:
+    """(field, problem) where an SSP archive (and libcosim, which runs one) cannot hold the plant FMUs of
+    the user's: FMI 3.0 FMUs, or start values of variables SSP parameter bindings cannot set. None: it can."""
+    for i, p in sorted(plants.items()):
+        if p.fmi != 2:
+            return (f"{p.where}.fmu", f"agent {i}'s plant is an FMI {p.fmi}.0 FMU; {what} takes FMI 2.0 FMUs only")
+        for name in p.start:
+            var = p.description.variables[name]
+            if var.causality not in ("parameter", "input"):
+                return (f"{p.where}.start.{name}", f"is a {var.causality} of the FMU; {what} binds parameters and "
+                                                   "inputs only (SSP parameter bindings)")
+    return None
+
+
+def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pythonfmu", ssp: bool = False) -> None:
+    """One line before any work where an engine, a backend or an export cannot take a plant FMU of the user's."""
+    if not plants:
+        return
+    where = f"{plants[min(plants)].where}.fmu"
+    if engine in ("numpy", "batch"):
+        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs, which the {engine} engine "
+                        "cannot run (it simulates the spec's matrices): use --engine fmpy or libcosim")
+    if engine == "libcosim" or ssp:
+        problem = ssp_problem(plants, "the libcosim engine" if engine == "libcosim" else "the SSP export")
+        if problem:
+            raise SpecError(spec.source, problem[0], problem[1] + ": use --engine fmpy"
+                            + (" (masfdi run then writes no network.ssp)" if ssp else ""))
+    if backend == "native":
+        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs of the user's, whose "
+                        "stimulus makes their disturbance: the native stimulus has no noise generator yet; "
+                        "use --backend pythonfmu")
+
+
 def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, engine: str,
-              out_option: str = "out_dir") -> Spec:
+              out_option: str = "out_dir", backend: str = "pythonfmu") -> Spec:
     """Everything about a run that can be checked before any work: the scenario applied to the spec,
-    the engine, the number of seeds, the memory the records need and the output folder."""
+    the plant FMUs' mappings and the engine and backend against them, the number of seeds, the memory
+    the records need and the output folder."""
     if scenario not in SCENARIOS:
         raise SpecError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
     check_engine(engine, allowed=ENGINES)
@@ -166,6 +216,7 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
         raise SpecError(spec.source, "seeds", f"need between 1 and {MAX_SEEDS} calibration seeds, got {seeds!r}")
     check_seeds(spec, seeds)
     scenario_spec = spec.for_scenario(scenario)
+    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine, backend=backend)
     sim = scenario_spec.simulation
     problem = record_size_problem(int(round(sim.stop_time / sim.step)), recorded_outputs(scenario_spec))
     if problem:
@@ -176,7 +227,7 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
 
 STATUS_FILE = "status.json"
 # What a run leaves in its folder besides fmus/ (which the builder keeps consistent itself).
-RUN_OUTPUTS = ("report.json", "results.csv", "design.json", "network.ssp",
+RUN_OUTPUTS = ("report.json", PAGE, "results.csv", "design.json", "network.ssp",
                *(f"{figure}.{fmt}" for figure in FIGURES for fmt in FORMATS))
 
 
@@ -206,31 +257,53 @@ CALIBRATION_ENGINES = ("fmus", "batch")
 def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int = 5, engine: str = "fmpy",
                  backend: str = "pythonfmu", calibration_engine: str = "fmus", plots: bool | tuple[str, ...] = True,
                  log: Callable[[str], None] | None = None,
-                 progress: Callable[[str, float], None] | None = None) -> dict:
-    """Design, build, calibrate, run the fault scenario and write report.json, results.csv and plots.
+                 progress: Callable[[str, float], None] | None = None,
+                 checked: tuple[dict, dict] | None = None) -> dict:
+    """Design, build, calibrate, run the fault scenario and write report.json, report.html, results.csv and plots.
 
     ``calibration_engine``: the fault-free calibration and validation runs through the FMUs (``engine``), or
     through the batched engine (masfdi.batch: the same maxima to rounding, thousands of runs in seconds,
     which the false-alarm targets' rules need). Everything that can be checked is checked first
-    (:func:`check_run`); the folder's ``status.json`` says whether the run completed (:func:`run_folder`).
+    (:func:`check_run`, then the plant check of plant FMUs of the user's, :func:`check_plants`, unless
+    ``checked`` brings its result); the folder's ``status.json`` says whether the run completed
+    (:func:`run_folder`).
     """
     out_dir = Path(out_dir)
-    check_run(spec, scenario, out_dir, seeds=seeds, engine=engine)
+    scenario_spec = check_run(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend)
     if calibration_engine not in CALIBRATION_ENGINES:
         raise SpecError(spec.source, "calibration_engine", f"unknown calibration engine {calibration_engine!r}; "
                         f"expected one of {', '.join(CALIBRATION_ENGINES)}")
+    plants, checks = checked if checked is not None else check_plants(scenario_spec, log)
+    if plants and calibration_engine != "fmus":
+        raise SpecError(spec.source, "calibration_engine", f"agents {sorted(plants)} run on plant FMUs, which the "
+                        "batched engine cannot run (it simulates the spec's matrices): calibrate on the FMUs")
     with run_folder(out_dir):
         return _run_scenario(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend, plots=plots,
-                             log=log, progress=progress, calibration_engine=calibration_engine)
+                             log=log, progress=progress, plants=plants, checks=checks,
+                             calibration_engine=calibration_engine)
+
+
+def check_plants(scenario_spec: Spec, log: Callable[[str], None] | None = None) -> tuple[dict, dict]:
+    """The resolved plant FMUs of the user's and their plant checks (:mod:`masfdi.plants.check`): raises
+    :class:`masfdi.errors.PlantCheckError` for a plant its design model does not describe; says the
+    warnings through ``log``."""
+    plants = resolve_plants(scenario_spec)
+    checks = plant_check(scenario_spec, plants)
+    for i, c in checks.items():
+        for line in c.warnings:
+            (log or (lambda _msg: None))(f"masfdi: warning: {scenario_spec.source}: {c.where}: plant check "
+                                         f"({scenario_spec.scenario}): agent {i}: {line}")
+    return plants, checks
 
 
 def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engine: str, backend: str,
                   plots: bool | tuple[str, ...],
                   log: Callable[[str], None] | None, progress: Callable[[str, float], None] | None,
-                  calibration_engine: str = "fmus") -> dict:
+                  plants: dict, checks: dict, calibration_engine: str = "fmus") -> dict:
     say = log or (lambda _msg: None)
-    design, network_dir = prepare(spec, scenario, out_dir, backend=backend)
-    say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}")
+    design, network_dir = prepare(spec, scenario, out_dir, backend=backend, plants=plants)
+    say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}"
+        + (f"; agents {sorted(plants)} on plant FMUs of the user's" if plants else ""))
 
     if progress:
         progress(f"{scenario}: calibration", 0.0)
@@ -247,7 +320,7 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     thresholds = calibration.thresholds
 
     # The folder's FMUs carry the calibrated thresholds, so they detect faults as they are.
-    build_network(design, network_dir, thresholds=thresholds, backend=backend)
+    build_network(design, network_dir, thresholds=thresholds, backend=backend, plants=plants)
     params = run_parameters(design, seed=design.spec.simulation.seed, thresholds=thresholds)
     if progress:
         progress(f"{scenario}: fault run", 0.0)
@@ -256,16 +329,57 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     if not results.complete:  # interrupted: what was recorded is in results.csv; no report from half a run
         raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
-    export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
+    no_ssp = ssp_problem(plants)
+    if no_ssp is None:
+        export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
     report = report_dict(design, calibration, evaluation)
     report["engine"] = engine  # of the fault run; the calibration's may be the batched engine
     report["calibration"]["engine"] = calibration.engine
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
     report["isolation_ranges"] = range_report(design, thresholds)
+    # ... and the amplitudes for which each agent's decision, reading its neighbours' patterns too, names it.
+    report["decision_ranges"] = decision_report(design, thresholds)
+    if plants:
+        report.update(external_plant_report(design, plants, checks, calibration.maxima))
+        report["network_ssp"] = "written" if no_ssp is None else f"not written: {no_ssp[0]}: {no_ssp[1]}"
+        who = (f"agent {min(plants)} ran on a plant FMU" if len(plants) == 1 else
+               "agents " + ", ".join(map(str, sorted(plants))) + " ran on plant FMUs")
+        report["isolation_ranges"]["certified_for"] = (
+            f"the design model (the spec's matrices); {who}, which the plant check compared with it (plant_check), "
+            "not on that model")
     write_json(out_dir / "report.json", report)
     if plots:
         plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))
+    write_run_page(out_dir / PAGE, [report], [out_dir], spec_name=design.spec.name)
     return report
+
+
+def external_plant_report(design: Design, plants: dict, checks: dict, maxima: dict[int, np.ndarray]) -> dict:
+    """The report's account of plant FMUs of the user's: which agents, the plant check's figures, and per
+    agent the fault-free sup of J measured (calibration runs, on the real plants) against the design
+    model's prediction of it (:func:`masfdi.structure.noise_sup`, the same number of runs and length)."""
+    from .structure import noise_sup
+    spec = design.spec
+    ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
+    compared = {}
+    for ad in design.agents:
+        i = ad.model.agent
+        predicted = noise_sup(ad.model, ad.L, step=sim.step, window=ev.window, t_skip=ev.t_skip,
+                              run_length=run_length(spec), power=dist.power, correlation_time=dist.correlation_time,
+                              runs=len(maxima[i]))
+        measured = float(maxima[i].max())
+        compared[str(i)] = {"predicted_sup_J": predicted, "measured_sup_J": measured,
+                            "ratio": measured / predicted if predicted > 0 else None,
+                            "neighbourhood_on_plant_fmus": sorted(set(ad.model.members) & set(plants))}
+    return {"external_plants": {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0",
+                                         "design_model": spec.agent(i).plant.linearized or "the spec's matrices"}
+                                for i, p in sorted(plants.items())},
+            "plant_check": {str(i): c.to_json() for i, c in sorted(checks.items())},
+            "fault_free_J_vs_design_model": {
+                "what": "sup of J over the fault-free calibration runs (t >= t_skip): measured on the network as run, "
+                        "and predicted from the design model alone (masfdi.structure.noise_sup, the same runs and length, "
+                        "its own noise draws); the ratio shows how much model error the thresholds absorb",
+                "agents": compared}}
 
 
 def combine_results(paths: list[Path], scenarios: tuple[str, ...], target: Path) -> Path:
