@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .design import Design
+from .errors import SpecError
 from .runtime import BandLimitedNoise, decide, first_step, steps_per, window_samples, zoh
 from .spec import Fault
 
@@ -85,6 +86,9 @@ def squared_threshold(J_th: float, samples: int) -> float:
 
 def unsupported(design: Design) -> str | None:
     """Why the batched engine cannot run ``design``'s network, or None if it can."""
+    if design.spec.external:
+        return (f"agents {list(design.spec.external)} run on plant FMUs, which the batched engine cannot run "
+                "(it simulates the spec's matrices)")
     models = {ad.model.agent: ad.model for ad in design.agents}
     for i in models:
         try:
@@ -167,9 +171,10 @@ class Decider:
 
     BITS = 62
 
-    def __init__(self, models: dict, i: int):
+    def __init__(self, models: dict, i: int, budget: int = 0):
         m = models[i]
         self.models = models
+        self.budget = int(budget)  # decide's max_mismatched_blocks: 0 is the paper's exact rule
         self.layout = [(i, len(m.neighbors))] + [(j, len(models[j].neighbors)) for j in m.neighbors]
         self.bits = sum(nb for _, nb in self.layout)
         if self.bits > self.BITS:
@@ -210,7 +215,7 @@ class Decider:
         new = np.setdiff1d(np.unique(c), self.keys)
         if new.size:
             keys = np.concatenate([self.keys, new])
-            values = np.concatenate([self.values, [decide(self.patterns(int(v))) for v in new]])
+            values = np.concatenate([self.values, [decide(self.patterns(int(v)), self.budget) for v in new]])
             order = np.argsort(keys)
             self.keys, self.values = keys[order], values[order].astype(np.int64)
         out.ravel()[where] = self.values[np.searchsorted(self.keys, c)]
@@ -309,11 +314,19 @@ class Network:
     """A design's network prepared for batches: the lifted block matrices, thresholds and decision tables.
 
     ``thresholds`` maps agent -> J_th (missing agents never flag, as in the reference).
-    ``block``: steps per block (default :data:`BLOCK`, rounded to the noise hold).
+    ``max_mismatched_blocks``: agent -> the decision rule's block budget (default: the spec's rule, as in
+    :func:`masfdi.simulate.simulate`). ``block``: steps per block (default :data:`BLOCK`, rounded to the
+    noise hold). A network with plant FMUs of the user's is refused (SpecError): its plants are not the
+    spec's matrices.
     """
 
-    def __init__(self, design: Design, thresholds: dict[int, float] | None = None, *, block: int | None = None):
+    def __init__(self, design: Design, thresholds: dict[int, float] | None = None, *, block: int | None = None,
+                 max_mismatched_blocks: dict[int, int] | None = None):
         spec = design.spec
+        if spec.external:
+            first = next(a for a in spec.agents if a.plant is not None)
+            raise SpecError(spec.source, f"{first.plant.where}.fmu", unsupported(design) + ": co-simulate them "
+                            "with the fmpy master (or libcosim)")
         self.design = design
         self.h = h = spec.simulation.step
         self.per_sample = steps_per(spec.disturbance.correlation_time, h, "disturbance.correlation_time")
@@ -372,7 +385,9 @@ class Network:
                 Xh = Phi @ Xh + np.outer(Gam[:, :nu] @ uN, one) + Gam[:, nu:] @ z
             O = np.vstack([Xh] + rows)  # xhat first: out[:n] is the next state, out[n:] the residuals
             self.observers[m.agent] = {"model": m, "cols": cols, "fmap": O}
-        self.deciders = {i: Decider(self.models, i) for i in self.observers}
+        budget = {i: spec.evaluation.block_budget for i in spec.ids}
+        budget.update(max_mismatched_blocks or {})
+        self.deciders = {i: Decider(self.models, i, budget[i]) for i in self.observers}
 
         # Runs without fault columns: drop them from the maps (the faults enter by superposition).
         fcols = np.concatenate([lay.f[a.id] for a in spec.agents])
@@ -691,9 +706,9 @@ class BatchResult:
 
 
 def simulate_batch(design: Design, runs, *, thresholds: dict[int, float] | None = None, trace: bool = False,
-                   block: int | None = None) -> BatchResult:
-    """:class:`Network` (design, thresholds) run on ``runs``."""
-    return Network(design, thresholds, block=block).run(runs, trace=trace)
+                   block: int | None = None, max_mismatched_blocks: dict[int, int] | None = None) -> BatchResult:
+    """:class:`Network` (design, thresholds, ...) run on ``runs``."""
+    return Network(design, thresholds, block=block, max_mismatched_blocks=max_mismatched_blocks).run(runs, trace=trace)
 
 
 CHUNK = 500  # runs per batch where many are run: ~50 MB of arrays for the paper network

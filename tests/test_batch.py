@@ -265,3 +265,33 @@ def test_a_network_whose_patterns_exceed_the_code_is_refused_in_one_line(tmp_pat
         run_campaign(spec, tmp_path, design=design, engine="batch", seeds=1, amplitudes=(1.0,))
     with pytest.raises(ValueError, match="72 pattern blocks"):
         Network(design)
+
+
+def test_the_nearest_rule_equals_the_reference(paper_design):
+    # evaluation.decision_rule = "nearest": decide's block budget reaches the batched decisions too.
+    design = paper_design("sensor")
+    ev = replace(design.spec.evaluation, decision_rule="nearest", max_mismatched_blocks=1)
+    nearest = replace(design, spec=replace(design.spec, evaluation=ev))
+    f = design.spec.faults
+    runs = [Run(41, f, 45.0), Run(42, (_scaled(f[0], 0.3),), 26.0)]
+    th = _thresholds(design, 0.9, 45.0)
+    _compare(nearest, runs, th)
+    near, exact = (simulate_batch(d, runs, thresholds=th) for d in (nearest, design))
+    assert any(not np.array_equal(near.decisions(n, i), exact.decisions(n, i)) for n in range(2) for i in near.maxima)
+    budget = simulate_batch(nearest, runs, thresholds=th, max_mismatched_blocks={i: 0 for i in near.maxima})
+    assert all(np.array_equal(budget.decisions(n, i), exact.decisions(n, i)) for n in range(2) for i in near.maxima)
+
+
+def test_the_batched_engine_refuses_a_network_with_plant_fmus(plant_fmu, tmp_path):
+    from masfdi.batch import unsupported
+    from masfdi.design import design_network
+    from masfdi.errors import SpecError
+    from masfdi.spec import load_spec
+    from test_external_plants import statespace_network
+    path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(3,))
+    design = design_network(load_spec(path).for_scenario("actuator"))
+    why = "agents [3] run on plant FMUs, which the batched engine cannot run (it simulates the spec's matrices)"
+    assert unsupported(design) == why
+    with pytest.raises(SpecError) as err:
+        Network(design)
+    assert str(err.value) == f"{path}: agents[2].plant.fmu: {why}: co-simulate them with the fmpy master (or libcosim)"
