@@ -1,7 +1,7 @@
 """The FMUs in a non-Python host: tests/c_host/host.c (plain C99, dlopen + the fmi2 calls) runs the
 paper network with Jacobi coupling and must give the fmpy master's J and exit 0.
 
-The host runs in exactly the environment the README's "What a non-Python host needs" states:
+The host runs in exactly the environment docs/non-python-hosts.md ("What a non-Python host needs") states:
 LD_PRELOAD of libpython and PYTHONPATH with numpy, nothing else of Python's.
 """
 from __future__ import annotations

@@ -24,7 +24,7 @@ def test_design_json_has_the_documented_keys(tmp_path):
         assert iso["auto"]["chosen"] in ("structured", "dc-ratio", "L0") and iso["auto"]["reason"]
         if iso["structural_zero"]:
             assert iso["max_off_signature_dc"] < 1e-9
-    # the per-agent choice the README documents for the paper's sensor scenario
+    # the per-agent choice docs/method.md documents for the paper's sensor scenario
     assert [a["isolation"]["auto"]["chosen"] for a in out["agents"]] == ["structured", "dc-ratio", "structured", "dc-ratio"]
     a1 = out["agents"][0]
     assert a1["neighbors"] == [2, 3, 4] and len(a1["gain"]) == 11 and len(a1["gain"][0]) == 6

@@ -1,4 +1,4 @@
-"""The README's worked example: one observer FMU driven by fmpy.simulate_fmu from a results CSV
+"""The worked example of docs/fmi-tools.md: one observer FMU driven by fmpy.simulate_fmu from a results CSV
 reproduces the co-simulation exactly."""
 import sys
 from pathlib import Path
