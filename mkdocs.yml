@@ -30,8 +30,11 @@ nav:
       - Outputs: outputs.md
       - Python API: python-api.md
       - Campaigns: campaigns.md
+      - The batched engine: batch.md
   - Your network:
       - The network spec: spec.md
+      - Bring your own plant FMU: own-plants.md
+      - Embedding the FDI network in your system: embedding.md
   - How it works:
       - The method: method.md
       - Thresholds, detection and isolation: detection.md

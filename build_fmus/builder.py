@@ -16,6 +16,12 @@ The linux64 binary is pythonfmu's export library compiled from its source withou
 exit (``export_library.py``, cached per machine), or pythonfmu's prebuilt one, with a warning, where it cannot
 be compiled.
 
+An agent whose plant is an FMU of the user's (``[agents.plant]``) gets that FMU, copied byte for byte, as
+``agent{i}_plant.fmu`` (marked ``"external": true`` in network.json, with its start values as parameters);
+its stimulus then also makes the disturbance (outputs ``d[k]``, the plant's noise generator and
+conventions) and feeds each mapped FMU input the sum of the channels mapped to it (``plant_input[m]``).
+The resolved mappings come in as ``plants`` (:func:`masfdi.plants.mapping.resolve_plants`).
+
 The whole set is first written into a temporary directory beside ``out_dir`` and moved in only when every
 file is complete, so an error never leaves a half-written network behind.
 """
@@ -44,6 +50,7 @@ from ..files import json_bytes, process_alive, zip_bytes
 from ..contract import RESOURCE_FORMAT, member
 from ..network import (FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, contract_problems,
                        dumps_network, element)
+from ..network import observers_only as observers_only_network
 from ..relative import relative_model
 
 from . import export_library, native
@@ -118,10 +125,21 @@ def _check_thresholds(thresholds, ids) -> dict[int, float]:
     return out
 
 
-def component_data(design, thresholds: Mapping[int, float] | None = None) -> dict[str, tuple[str, dict]]:
+def _check_plants(spec, plants) -> dict:
+    plants = dict(plants or {})
+    missing = [i for i in spec.external if i not in plants]
+    if missing:
+        raise BuildError("plants", f"agent {missing[0]}", "the plant is an FMU of the user's: pass its resolved "
+                         "mapping, plants=masfdi.plants.mapping.resolve_plants(spec)")
+    return plants
+
+
+def component_data(design, thresholds: Mapping[int, float] | None = None,
+                   plants: Mapping | None = None) -> dict[str, tuple[str, dict]]:
     """``{component name: (role, resource data)}`` for every FMU of the network, in network order."""
     _check_design(design)
     spec = design.spec
+    plants = _check_plants(spec, plants)
     th = _check_thresholds(thresholds, set(spec.ids))
     # Every FMU's DefaultExperiment is the network's (step and stop time), so a tool that takes an FMU's
     # default runs it as the network runs. (fmpy's simulate_fmu coarsens its output interval, and with
@@ -133,11 +151,23 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
         a = spec.agent(i)
         episodes = [{"start": float(f.start), "stop": float(f.stop), "amplitude": _matrix(f.vector(a.nf))}
                     for f in spec.faults if f.agent == i]
-        out[component_name(i, "stimulus")] = ("stimulus", {
-            "format": RESOURCE_FORMAT, "agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf, "u_amplitude": _matrix(a.u),
-            "episodes": episodes})
+        stimulus = {"format": RESOURCE_FORMAT, "agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf,
+                    "u_amplitude": _matrix(a.u), "episodes": episodes}
+        if i in plants:
+            stimulus["plant_inputs"] = [{"name": name, "channels": [[g, k] for g, k in feed]}
+                                        for name, feed in zip(plants[i].inputs, plants[i].feeds)]
+            if "d" in plants[i].channels:
+                stimulus["noise"] = {"nd": a.nd, "power": float(spec.disturbance.power),
+                                     "correlation_time": float(spec.disturbance.correlation_time),
+                                     "seed": int(spec.simulation.seed)}
+        out[component_name(i, "stimulus")] = ("stimulus", stimulus)
     for i in spec.ids:
         a = spec.agent(i)
+        if i in plants:
+            out[component_name(i, "plant")] = ("plant", {"agent": i, "external": str(plants[i].path),
+                                                         "inputs": plants[i].inputs, "outputs": plants[i].outputs,
+                                                         "start": plants[i].start})
+            continue
         out[component_name(i, "plant")] = ("plant", {
             "format": RESOURCE_FORMAT, "agent": i, "experiment": exp,
             **{k: _matrix(getattr(a, k)) for k in ("A", "B", "Bf", "Bd", "C", "Df", "Dd")},
@@ -155,7 +185,7 @@ def component_data(design, thresholds: Mapping[int, float] | None = None) -> dic
             "J_th": th.get(i, NO_THRESHOLD), "no_threshold": NO_THRESHOLD, "window": float(spec.evaluation.window),
             "t_skip": float(spec.evaluation.t_skip),
             "confirm_time": float(getattr(spec.evaluation, "confirm_time", spec.simulation.step)),
-            "xhat0": [0.0] * m.n})
+            "max_mismatched_blocks": int(spec.evaluation.block_budget), "xhat0": [0.0] * m.n})
     return out
 
 
@@ -169,8 +199,17 @@ def network_description(design, components: dict[str, tuple[str, dict]],
     def connect(src, out, dst, inp):
         conns.append({"from": [src, out], "to": [dst, inp]})
 
+    def plant_output(j, k):  # the plant FMU's output of y channel k of agent j
+        data = components[component_name(j, "plant")][1]
+        return data["outputs"][k] if "external" in data else f"y[{k + 1}]"
+
     for i in spec.ids:
         a = spec.agent(i)
+        plant = components[component_name(i, "plant")][1]
+        if "external" in plant:
+            for m, name in enumerate(plant["inputs"]):
+                connect(component_name(i, "stimulus"), element("plant_input", m + 1), component_name(i, "plant"), name)
+            continue
         for name, size in (("u", a.nu), ("f", a.nf)):
             for k in range(1, size + 1):
                 connect(component_name(i, "stimulus"), element(name, k), component_name(i, "plant"), element(name, k))
@@ -178,8 +217,8 @@ def network_description(design, components: dict[str, tuple[str, dict]],
         m = design.agent(i).model
         observer = component_name(i, "observer")
         for j in m.members:
-            for k in range(1, spec.agent(j).ny + 1):
-                connect(component_name(j, "plant"), element("y", k), observer, element(member("y", j), k))
+            for k in range(spec.agent(j).ny):
+                connect(component_name(j, "plant"), plant_output(j, k), observer, element(member("y", j), k + 1))
         for j in m.members:
             for k in range(1, spec.agent(j).nu + 1):
                 connect(component_name(j, "stimulus"), element("u", k), observer, element(member("u", j), k))
@@ -188,19 +227,28 @@ def network_description(design, components: dict[str, tuple[str, dict]],
                 connect(component_name(j, "observer"), element("flag", k), observer, element(member("flags", j), k))
     params = {}
     for name, (role, data) in components.items():
-        if role == "plant":
+        if role == "plant" and "external" in data:
+            if data["start"]:
+                params[name] = dict(data["start"])
+        elif role == "stimulus" and "noise" in data:
+            noise = data["noise"]
+            params[name] = {"noise_power": noise["power"], "noise_correlation_time": noise["correlation_time"],
+                            "noise_seed": noise["seed"]}
+        elif role == "plant":
             params[name] = {"internal_noise": data["internal_noise"], "noise_power": data["noise_power"],
                             "noise_correlation_time": data["noise_correlation_time"],
                             "noise_seed": data["noise_seed"]}
         elif role == "observer":
-            p = {"window": data["window"], "t_skip": data["t_skip"], "confirm_time": data["confirm_time"]}
+            p = {"window": data["window"], "t_skip": data["t_skip"], "confirm_time": data["confirm_time"],
+                 "max_mismatched_blocks": data["max_mismatched_blocks"]}
             if data["agent"] in th:
                 p = {"J_th": th[data["agent"]], **p}
             params[name] = p
     return {
         "format": NETWORK_FORMAT, "scenario": spec.scenario, "step": float(spec.simulation.step),
         "stop_time": float(spec.simulation.stop_time),
-        "components": [{"name": name, "fmu": f"{name}.fmu", "role": role, "agent": data["agent"]}
+        "components": [{"name": name, "fmu": f"{name}.fmu", "role": role, "agent": data["agent"],
+                        **({"external": True, "source": data["external"]} if "external" in data else {})}
                        for name, (role, data) in components.items()],
         "connections": conns, "parameters": params,
     }
@@ -292,6 +340,9 @@ def _model_description(instance) -> bytes:
 
 
 def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> None:
+    if "external" in data:  # the user's FMU, as it is
+        shutil.copyfile(data["external"], dest)
+        return
     script, _, resource_name = SCRIPTS[role]
     data = dict(data, guid=_guid(kit, role, data))
     payload = json_bytes(data)
@@ -312,14 +363,30 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
 
 # --------------------------------------------------------------------------- the network
 
+# FMI 3.0 types by the FMI 2.0 type the contract names them with
+_FMI3_TYPES = {"Float64": "Real", "Float32": "Real", "Int32": "Integer", "Int64": "Integer", "Boolean": "Boolean"}
+
+
 def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
-    """variable -> (causality, type) of the FMU just written, from its modelDescription.xml."""
+    """variable -> (causality, type) of the FMU just written, from its modelDescription.xml; an FMI 3.0
+    array variable is listed by its elements (``y[1]``, ``y[2]``, as the network names them)."""
     with zipfile.ZipFile(fmu) as zf:
         root = ET.fromstring(zf.read("modelDescription.xml"))
     out = {}
     for sv in root.find("ModelVariables"):
-        kind = next(child.tag for child in sv if child.tag in ("Real", "Integer", "Boolean", "String", "Enumeration"))
-        out[sv.get("name")] = (sv.get("causality", "local"), kind)
+        if sv.tag == "ScalarVariable":  # FMI 2.0
+            kind = next(child.tag for child in sv if child.tag in ("Real", "Integer", "Boolean", "String", "Enumeration"))
+            out[sv.get("name")] = (sv.get("causality", "local"), kind)
+            continue
+        kind, causality = _FMI3_TYPES.get(sv.tag, sv.tag), sv.get("causality", "local")
+        if causality == "independent":  # FMI 3.0's time variable: every FMU has one
+            continue
+        dims = [int(d.get("start")) for d in sv.findall("Dimension") if d.get("start") is not None]
+        if not dims:
+            out[sv.get("name")] = (causality, kind)
+            continue
+        for index in np.ndindex(*dims):
+            out[element(sv.get("name"), *(k + 1 for k in index))] = (causality, kind)
     return out
 
 
@@ -327,25 +394,45 @@ BACKENDS = ("pythonfmu", "native")
 
 
 def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
-                  backend: str = "pythonfmu") -> Path:
+                  backend: str = "pythonfmu", observers_only: bool = False, fmi: int = 2,
+                  plants: Mapping | None = None) -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
 
     ``thresholds`` maps agent id -> J_th (baked in as the observers' default and listed in network.json).
     ``backend``: ``"pythonfmu"`` (Python slaves) or ``"native"`` (generated C compiled with the system C
     compiler, see build_fmus/native.py); both give the same variables and, bit for bit, the same noise.
+    ``fmi``: 2, or 3 for FMI 3.0 co-simulation FMUs with array variables (native backend only; the same
+    model and C code behind another interface layer, build_fmus/native_c/masfdi_fmi3.c).
+    ``observers_only``: the observer FMUs only, and a network.json without stimuli and plants, whose
+    observers get each agent's y and u from the plant side (the system's inputs, build_fmus/interface.py).
+    ``plants``: the resolved mappings of the agents whose plant is an FMU of the user's
+    (:func:`masfdi.plants.mapping.resolve_plants`).
     Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
     bad thresholds or an unusable output directory; nothing is left half-written.
     """
     if backend not in BACKENDS:
         raise BuildError("backend", repr(backend), f"unknown backend; expected one of {', '.join(BACKENDS)}")
+    if fmi not in native.FMI_VERSIONS or isinstance(fmi, bool):
+        raise BuildError("fmi", repr(fmi), f"unknown FMI version; expected one of {', '.join(map(str, native.FMI_VERSIONS))}")
+    if fmi == 3 and backend != "native":
+        raise BuildError("fmi", "3", "FMI 3.0 FMUs come from the native backend only (pythonfmu 0.7 writes FMI 2.0); "
+                         "give --backend native")
     compiler = None
     if backend == "native":
+        external = getattr(getattr(design, "spec", None), "external", ())
+        if external:
+            raise BuildError("backend", "native", f"agents {list(external)} run on plant FMUs of the user's, whose "
+                             "stimulus makes their disturbance: the native stimulus has no noise generator yet; "
+                             "build with --backend pythonfmu")
         compiler = native.find_compiler()
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise BuildError(out, "(folder)", "exists and is not a directory")
-    components = component_data(design, thresholds)
+    components = component_data(design, thresholds, plants)
     network = network_description(design, components, thresholds)
+    if observers_only:
+        network = observers_only_network(network)
+        components = {name: rc for name, rc in components.items() if rc[0] == "observer"}
     parent = out.resolve().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -365,9 +452,10 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
                 _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
         else:
             native.write_native_fmus(kit, components, tmp, staging, float(design.spec.simulation.step), compiler,
-                                     _model_description)
+                                     _model_description, fmi)
         shutil.rmtree(staging)
-        problems = contract_problems(network, {name: _declared(tmp / f"{name}.fmu") for name in components})
+        problems = contract_problems(network, {name: _declared(tmp / f"{name}.fmu")
+                                               for name, (_, data) in components.items() if "external" not in data})
         if problems:  # a bug of masfdi's, not of the input: say so and write nothing
             raise ContractError.collected(problems)
         (tmp / NETWORK_FILE).write_text(dumps_network(network), encoding="utf-8")

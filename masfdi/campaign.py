@@ -14,7 +14,8 @@ amplitude curves compare like with like), never from the scheduling order.
 Every finished case is written at once to ``DIR/cases/<case>.json``; a campaign
 restarted with the same arguments reads those back and runs only the others,
 so an interrupted campaign finishes with the same ``campaign.json`` as an
-uninterrupted one. The cases run through :class:`masfdi.executor.Executor`.
+uninterrupted one. The cases run through :class:`masfdi.executor.Executor`, one job per case, or, on the
+batched engine (the default), one job per chunk of cases (masfdi.campaign_batch).
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ from .report_html import PAGE, write_campaign_page
 from .network import component_name, element, run_parameters, signal_key
 from .spec import SCENARIOS, Fault, Spec, spec_to_dict
 
-ENGINES = ("fmpy", "numpy", "libcosim")
+ENGINES = ("batch", "fmpy", "numpy", "libcosim")
 CAMPAIGN_FORMAT = "masfdi-campaign/2"
 CONFIDENCE = 0.95
 
@@ -273,9 +274,17 @@ class CampaignResult:
     files: list[Path] = field(default_factory=list)
 
 
-def _fingerprint(design: Design, engine: str, thresholds: dict[int, float]) -> str:
+def _plant_fmus(design: Design) -> dict[str, str]:
+    """The content of every plant FMU of the user's (a rebuilt FMU at the same path is another campaign)."""
+    return {str(a.id): hashlib.sha256(Path(a.plant.fmu).read_bytes()).hexdigest() for a in design.spec.agents
+            if a.plant is not None}
+
+
+def _fingerprint(design: Design, engine: str, thresholds: dict[int, float], backend: str = "pythonfmu") -> str:
     key = {"format": CAMPAIGN_FORMAT, "spec": spec_to_dict(design.spec), "scenario": design.spec.scenario, "engine": engine,
-           "thresholds": {str(i): repr(v) for i, v in thresholds.items()}}
+           "backend": backend, "thresholds": {str(i): repr(v) for i, v in thresholds.items()}}
+    if design.spec.external:
+        key["plant_fmus"] = _plant_fmus(design)
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 
@@ -325,13 +334,16 @@ def case_job(design: Design, network, engine: str, case: Case, thresholds) -> di
 
 
 def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator", seeds: int = 5,
-                 amplitudes=(0.5, 1.0, 2.0), engine: str = "fmpy", workers: int | None = None,
+                 amplitudes=(0.5, 1.0, 2.0), engine: str = "batch", backend: str = "pythonfmu",
+                 workers: int | None = None,
                  scheduler: str | None = None, thresholds: dict[int, float] | None = None,
                  thresholds_source: str | None = None, design: Design | None = None, plots: bool = True,
                  progress: Callable[[int, int, int], None] | None = None,
                  log: Callable[[str], None] | None = None, executor: Executor | None = None) -> CampaignResult:
     """Run (or resume) a campaign in ``out_dir`` and write campaign.json, its plots and report.html.
 
+    ``engine``: batch (many runs at once in process, :mod:`masfdi.campaign_batch`), numpy (the per-run
+    reference), or an FMU engine (fmpy, libcosim) on FMUs of ``backend`` (pythonfmu or native).
     ``thresholds``: use these instead of calibrating (``thresholds_source`` says where from).
     ``design``: a design of ``spec`` for ``scenario`` already at hand (skips designing).
     ``progress(done, total, failed)`` after every case. Ctrl-C raises KeyboardInterrupt
@@ -339,7 +351,13 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     """
     if scenario not in SCENARIOS:
         raise CampaignError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-    check_engine(engine, allowed=ENGINES)
+    fmus = check_engine(engine, allowed=ENGINES).needs_fmus
+    from .build_fmus.builder import BACKENDS
+    if backend not in BACKENDS:
+        raise CampaignError("--backend", "backend", f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    if backend != "pythonfmu" and not fmus:
+        raise CampaignError("--backend", "backend", f"the {engine} engine builds no FMUs; --backend {backend} "
+                            "needs an FMU engine (fmpy or libcosim)")
     if seeds < 1:
         raise CampaignError("--seeds", "seeds", f"need at least one seed, got {seeds}")
     if workers is not None and workers < 1:
@@ -347,17 +365,28 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     amplitudes = check_amplitudes(amplitudes, finite=False)
     say = log or (lambda _m: None)
     out = Path(out_dir)
+    from .workflow import check_engines, check_plants
+    from .plants.mapping import resolve_plants
+    scenario_spec = design.spec if design is not None else spec.for_scenario(scenario)
+    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine)
+    plants, checks = check_plants(scenario_spec, say)  # a plant its design model does not describe: refused here
     design = design_network(spec.for_scenario(scenario)) if design is None \
         else require_scenario(design, scenario, spec.source)
     if not design.spec.faults:
         raise CampaignError(design.spec.source, "faults", f"scenario {scenario!r} has no faults to run")
+    if engine == "batch":
+        from .batch import unsupported
+        why = unsupported(design)
+        if why:
+            raise CampaignError("--engine", "engine", f"batch: {why}; use --engine numpy or fmpy")
     if thresholds is not None:
         missing = [i for i in design.spec.ids if i not in thresholds]
         if missing:
             raise CampaignError(thresholds_source or "thresholds", "thresholds", f"no threshold for agent {missing[0]}")
     from .build_fmus.builder import build_network
     # Absolute: workers (of a remote cluster too) need not share this process's working directory.
-    network_dir = (Path(build_network(design, out / "fmus")) if engine != "numpy" else out / "fmus").resolve()
+    network_dir = (Path(build_network(design, out / "fmus", backend=backend, plants=plants)) if fmus
+                   else out / "fmus").resolve()
     cases = make_cases(design.spec, seeds, amplitudes)
     case_dir = out / "cases"
     case_dir.mkdir(parents=True, exist_ok=True)
@@ -365,25 +394,27 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     own_executor = executor is None
     ex = executor or Executor(workers=workers, scheduler=scheduler)
     try:
-        network = ex.folder(network_dir) if engine != "numpy" else str(network_dir)
+        network = ex.folder(network_dir) if fmus else str(network_dir)
         if thresholds is None:
             cal_file = out / "calibration.json"
             cal = None
             if cal_file.exists():
                 cal = json.loads(cal_file.read_text())
                 if cal.get("engine") != engine or cal.get("calibration_seeds") != seeds \
-                        or cal.get("spec") != _spec_key(design) or "described" not in cal:
+                        or cal.get("spec") != _spec_key(design) or "described" not in cal \
+                        or cal.get("backend", "pythonfmu") != backend:
                     cal = None
             if cal is None:
                 say(f"calibrating the thresholds on {seeds} fault-free runs")
                 c = calibrate(design, seeds, engine=engine, network_dir=network_dir, executor=ex)
-                cal = {"engine": engine, "calibration_seeds": seeds, "spec": _spec_key(design),
+                cal = {"engine": engine, **({"backend": backend} if backend != "pythonfmu" else {}),
+                       "calibration_seeds": seeds, "spec": _spec_key(design),
                        "seeds": c.seeds, "described": c.describe(design.spec),
                        "thresholds": {str(i): v for i, v in c.thresholds.items()}}
                 write_json(cal_file, cal)
             thresholds = {int(i): float(v) for i, v in cal["thresholds"].items()}
             thresholds_source = cal["described"]
-        fp = _fingerprint(design, engine, thresholds)
+        fp = _fingerprint(design, engine, thresholds, backend)
         results: dict[str, dict] = {}
         for c in cases:
             path = case_dir / f"{c.id}.json"
@@ -397,17 +428,31 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         say(f"{len(cases)} cases: {len(cases) - len(todo)} already in {case_dir}, {len(todo)} to run")
         failed = [sum(r["status"] != "ok" for r in results.values())]
 
-        def keep(n: int, result: dict) -> None:
-            c = todo[n]
+        def keep(c: Case, result: dict) -> None:
             results[c.id] = result
             failed[0] += result["status"] != "ok"
             write_json(case_dir / f"{c.id}.json", {"case": c.id, "fingerprint": fp, "noise_seed": c.noise_seed,
                                                   "result": result})
 
         done0 = len(cases) - len(todo)
-        ex.map(run_case, [case_job(design, network, engine, c, thresholds) for c in todo], name="case",
-               on_result=keep,
-               progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
+        if engine == "batch":
+            from .campaign_batch import case_chunks, chunk_job, run_chunk
+            missing = {c.id for c in todo}
+            parts = [part for part in case_chunks(cases) if any(c.id in missing for c in part)]
+
+            def keep_chunk(n: int, chunk_results: list) -> None:
+                for c, result in zip(parts[n], chunk_results):
+                    if c.id in missing:   # the others are on disk already, with the same result
+                        keep(c, result)
+                if progress:
+                    progress(len(results), len(cases), failed[0])
+
+            ex.map(run_chunk, [chunk_job(design, part, thresholds) for part in parts], name="chunk",
+                   on_result=keep_chunk)
+        else:
+            ex.map(run_case, [case_job(design, network, engine, c, thresholds) for c in todo], name="case",
+                   on_result=lambda n, result: keep(todo[n], result),
+                   progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
     except KeyboardInterrupt:
         raise KeyboardInterrupt(f"{len(results)} of {len(cases)} cases are in {case_dir}; "
                                 "run the same command again to finish") from None
@@ -416,10 +461,14 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             ex.close()
 
     summary = {"format": CAMPAIGN_FORMAT, "spec": design.spec.name, "scenario": scenario, "engine": engine,
+               **({"backend": backend} if backend != "pythonfmu" else {}),
                "seeds": seeds, "amplitude_factors": [a if math.isfinite(a) else repr(a) for a in amplitudes],
                "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,
                "t_skip": design.spec.evaluation.t_skip, "tail": design.spec.evaluation.tail,
                **aggregate(design, cases, results)}
+    if plants:
+        summary["external_plants"] = {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0"} for i, p in sorted(plants.items())}
+        summary["plant_check"] = {str(i): c.to_json() for i, c in sorted(checks.items())}
     files = [write_json(out / "campaign.json", summary)]
     if plots:
         from .campaign_plots import plot_campaign
@@ -430,7 +479,10 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
 
 
 def _spec_key(design: Design) -> str:
-    return hashlib.sha256(json.dumps(spec_to_dict(design.spec), sort_keys=True, default=repr).encode()).hexdigest()[:16]
+    key = spec_to_dict(design.spec)
+    if design.spec.external:
+        key["plant_fmus"] = _plant_fmus(design)
+    return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 
 # ---------------------------------------------------------------------------- tables
@@ -446,7 +498,8 @@ def format_tables(summary: dict) -> str:
     """campaign.json as plain-text tables."""
     lines = []
     c = summary["cases"]
-    lines.append(f"campaign: scenario {summary['scenario']}, engine {summary['engine']}, {c['total']} cases "
+    engine = summary["engine"] + (f" ({summary['backend']} FMUs)" if "backend" in summary else "")
+    lines.append(f"campaign: scenario {summary['scenario']}, engine {engine}, {c['total']} cases "
                  f"({c['fault_free']} fault-free, {c['with_fault']} with a fault), {c['ok']} ran, {c['failed']} failed")
     lines.append("thresholds " + ", ".join(f"agent {i}: {v:.4g}" for i, v in summary["thresholds"].items())
                  + f" ({summary['thresholds_from']})")

@@ -33,11 +33,20 @@ def key(instance, variable):
     return f"{instance}.{variable}"
 
 
-def base_name(name):
-    """The vector a variable belongs to, with a member's id replaced by ``{j}``: ``y2[1]`` -> ``y{j}``."""
+def split_member(name):
+    """``(vector, agent)`` of an observer's per-member input (``flags2[1]`` -> ``("flags", 2)``), else
+    ``(vector, None)``."""
     stem = name.split("[", 1)[0]
     digits = len(stem) - len(stem.rstrip("0123456789"))
-    return stem[:-digits] + "{j}" if digits and stem[:-digits] in MEMBER_INPUTS else stem
+    if digits and stem[:-digits] in MEMBER_INPUTS:
+        return stem[:-digits], int(stem[-digits:])
+    return stem, None
+
+
+def base_name(name):
+    """The vector a variable belongs to, with a member's id replaced by ``{j}``: ``y2[1]`` -> ``y{j}``."""
+    vector, agent = split_member(name)
+    return vector if agent is None else vector + "{j}"
 
 
 MEMBER_INPUTS = ("y", "u", "flags")
@@ -46,8 +55,12 @@ MEMBER_INPUTS = ("y", "u", "flags")
 VARIABLES = {
     "stimulus": {
         "u": ("output", "Real"), "f": ("output", "Real"),
+        # for a plant FMU of the user's: the disturbance it gets, and the sum of channels each of its inputs gets
+        "d": ("output", "Real"), "plant_input": ("output", "Real"),
         "u_amplitude": ("parameter", "Real"), "fault_start": ("parameter", "Real"),
         "fault_stop": ("parameter", "Real"), "fault_amplitude": ("parameter", "Real"),
+        "noise_power": ("parameter", "Real"), "noise_correlation_time": ("parameter", "Real"),
+        "noise_seed": ("parameter", "Integer"),
     },
     "plant": {
         "u": ("input", "Real"), "f": ("input", "Real"), "d": ("input", "Real"),
@@ -61,6 +74,7 @@ VARIABLES = {
         "xhat": ("output", "Real"), "r": ("output", "Real"), "J": ("output", "Real"), "flag": ("output", "Real"),
         "decision": ("output", "Integer"),
         "J_th": ("parameter", "Real"), "window": ("parameter", "Real"), "t_skip": ("parameter", "Real"),
-        "confirm_time": ("parameter", "Real"), "xhat0": ("parameter", "Real"),
+        "confirm_time": ("parameter", "Real"), "max_mismatched_blocks": ("parameter", "Integer"),
+        "xhat0": ("parameter", "Real"),
     },
 }

@@ -35,6 +35,8 @@ ENGINES = {
     "libcosim": Engine("libcosim", True, "libcosim of the Open Simulation Platform, through libcosimpy",
                        "libcosimpy", "pip install 'masfdi[libcosim]'"),
     "numpy": Engine("numpy", False, "the in-process numpy reference of the spec's network (masfdi/simulate.py)"),
+    "batch": Engine("batch", False, "the batched engine: many runs of the spec's network at once, in process "
+                                    "(masfdi/batch.py); campaigns and calibrations, not one run"),
 }
 
 
@@ -67,6 +69,9 @@ def cosimulate(engine: str, *, network_dir: str | Path | None = None, design=Non
         from .orchestrator.libcosim_engine import run_network_libcosim
         return run_network_libcosim(network_dir, stop_time=stop_time, step=step, parameters=parameters,
                                     record=record, csv_path=csv_path, progress=progress)
+    if engine == "batch":
+        raise InputError("--engine", engine, "the batched engine runs many runs at once (campaigns, calibrations); "
+                         "for one run use numpy, fmpy or libcosim")
     if design is None:
         raise ValueError("the numpy engine runs the design's network: give design")
     if csv_path is not None:
@@ -88,9 +93,10 @@ _AMPLITUDE = re.compile(r"^fault_amplitude\[(\d+),(\d+)\]$")
 
 def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
     """masfdi.network.run_parameters read back as the numpy reference's arguments (seed, thresholds,
-    fault_amplitudes); a parameter it cannot honour is an InputError, never silently dropped."""
+    fault_amplitudes, the observers' max_mismatched_blocks); a parameter it cannot honour is an
+    InputError, never silently dropped."""
     spec = design.spec
-    seeds, thresholds, amplitudes = set(), {}, None
+    seeds, thresholds, amplitudes, budgets = set(), {}, None, {}
     own = {a.id: [n for n, f in enumerate(spec.faults) if f.agent == a.id] for a in spec.agents}
     known = {component_name(a.id, role): (a, role) for a in spec.agents for role in ("plant", "observer", "stimulus")}
     for instance, values in parameters.items():
@@ -104,6 +110,10 @@ def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
             elif role == "observer" and variable == "J_th":
                 if value < NO_THRESHOLD:
                     thresholds[agent.id] = float(value)
+            elif role == "observer" and variable == "max_mismatched_blocks":
+                if isinstance(value, bool) or int(value) != value or value < 0:
+                    raise InputError("parameters", f"{instance}.{variable}", f"must be an integer >= 0, got {value!r}")
+                budgets[agent.id] = int(value)
             elif role == "stimulus" and match and int(match[1]) <= len(own[agent.id]) \
                     and int(match[2]) <= agent.nf:
                 if amplitudes is None:
@@ -117,6 +127,8 @@ def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
         raise InputError("parameters", "noise_seed", f"the numpy reference draws every agent's noise from one seed, "
                                                      f"got {sorted(seeds)}")
     out: dict = {"thresholds": thresholds}
+    if budgets:
+        out["max_mismatched_blocks"] = budgets
     if seeds:
         out["seed"] = seeds.pop()
     if amplitudes is not None:

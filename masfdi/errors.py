@@ -99,6 +99,24 @@ class ContractError(MasfdiError):
         return (type(self), (self.problems,))
 
 
+class LinearizeError(InputError):
+    """An FMU that cannot be linearized as asked (no model exchange, no states, a bad mapping, a failure)."""
+
+
+class PlantCheckError(SpecError):
+    """A plant FMU that its agent's linear model does not describe (the plant check refused it).
+
+    ``checks`` holds every agent's figures (:class:`masfdi.plants.check.AgentCheck`) where known."""
+
+    checks: dict = {}
+
+    @classmethod
+    def collected(cls, problems: list[str], checks: dict | None = None):
+        err = super().collected(problems)
+        err.checks = dict(checks or {})
+        return err
+
+
 class DesignError(MasfdiError):
     """The design could not be computed."""
 
@@ -144,4 +162,5 @@ class Terminated(KeyboardInterrupt):
 
 
 __all__ = ["Terminated", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
-           "NetworkError", "SSPError", "CampaignError", "ConformanceError", "ContractError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]
+           "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "CampaignError", "ConformanceError",
+           "ContractError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

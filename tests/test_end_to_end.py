@@ -40,6 +40,12 @@ def check_acceptance(report: dict):
                   for k in range(2) if p[b][k] != ep["paper_patterns"][i][b][k]}
         assert listed == unlike and all(d["reason"] for d in ep["differences_from_paper"])
     assert all(v == 0.0 for v in report["outside_episodes"]["wrong_naming_time"].values())
+    # every agent's decision is certified for every listed fault, and every agent isolated it
+    decisions = report["decision_ranges"]
+    assert decisions["rule"] == "exact" and decisions["warnings"] == []
+    assert {(r["fault_agent"], r["agent"]) for r in decisions["ranges"]} == {
+        (e["fault_agent"], int(i)) for e in report["episodes"] for i in e["isolated"]}
+    assert all(r["in_range"] and r["decision"] == r["fault_agent"] for r in decisions["ranges"])
 
 
 def test_sensor_scenario_through_the_api(tmp_path):
