@@ -38,6 +38,7 @@ nav:
   - How it works:
       - The method: method.md
       - Thresholds, detection and isolation: detection.md
+      - Decision rules: decisions.md
       - The FMUs and the co-simulation: fmus.md
       - Architecture: architecture.md
   - Other FMI tools:
