@@ -136,14 +136,18 @@ def agent_verdict(ep: dict, agent: str) -> str:
 def verdict(report: dict) -> dict:
     """What a scenario's report says first: the isolation count, the false alarms, the warnings.
 
-    ``missed`` says which pairs in reach did not isolate; ``warnings`` are the other lines a reader must not miss: listed amplitudes outside the certified range,
-    validation counts outside the predicted interval, pairs out of reach that named someone anyway.
+    ``missed`` says which pairs in reach did not isolate; ``warnings`` are the other lines a reader must
+    not miss: listed amplitudes outside a certified pattern or decision range, validation counts outside
+    the predicted interval, pairs out of reach that named someone anyway, the plant check's warnings.
     """
     p = pairs(report)
     cal = report["threshold_calibration"]
     n_val = len(report["calibration"]["validation_seeds"])
     fa_runs = sum(c["validation_runs_with_alarm"] for c in cal.values())
     warnings = list((report.get("isolation_ranges") or {}).get("warnings", []))
+    warnings += (report.get("decision_ranges") or {}).get("warnings", [])
+    for i, c in (report.get("plant_check") or {}).items():
+        warnings += [f"agent {i}'s plant FMU {Path(c['fmu']).name}: {w}" for w in c["warnings"]]
     for i, c in cal.items():
         if c.get("measured_inside_predicted_count_interval") is False:
             lo, hi = c["predicted_validation_count_interval"]
@@ -298,6 +302,57 @@ def _ranges(report: dict) -> str:
             + (f"<ul>{warn}</ul>" if warn else "<p>No listed amplitude lies outside its range.</p>"))
 
 
+def _intervals(intervals: list) -> str:
+    """Amplitude intervals [lo, hi) joined by ∪ (None = inf); "empty" for none."""
+    return " ∪ ".join(f"[{num(lo, 3)}, {num(hi, 3)})" for lo, hi in intervals) or "empty"
+
+
+def _decision_ranges(report: dict) -> str:
+    ranges = report.get("decision_ranges")
+    sc = report["scenario"]
+    if not ranges:
+        return ""
+    rule = ranges["rule"] + (f", max_mismatched_blocks = {ranges['max_mismatched_blocks']}"
+                             if ranges["rule"] != "exact" else "")
+    rows = [[_cell(f"f{esc(r['fault_agent'])}", "l"), _cell(num(r["amplitude"])), _cell(esc(r["agent"])),
+             _cell(esc(_intervals(r["intervals"])), "l"),
+             _cell("nobody" if r["decision"] == 0 else f"agent {esc(r['decision'])}", "l"),
+             _cell("yes" if r["in_range"] else "NO", "yes" if r["in_range"] else "no")]
+            for r in ranges["ranges"]]
+    warn = "".join(f'<li class="warn">WARNING: {esc(w)}</li>' for w in ranges["warnings"])
+    return (f'<h3 id="decisions-{esc(sc)}-h">Certified decision ranges</h3>'
+            f"<p>Per fault and agent, the amplitudes for which the agent's decision ({esc(rule)} rule), which reads "
+            f"its neighbours' patterns too, names the faulty agent: {esc(ranges['certifies'].rstrip('.'))}.</p>"
+            + _table(f"decisions-{sc}", ["fault", "listed amplitude", "agent", "decision names the faulty agent for",
+                                         "at the listed amplitude it names", "listed amplitude inside"], rows)
+            + (f"<ul>{warn}</ul>" if warn else "<p>Every listed amplitude inside an agent's pattern range is inside "
+                                               "its decision range too.</p>"))
+
+
+def _plants(report: dict) -> str:
+    plants = report.get("external_plants")
+    sc = report["scenario"]
+    if not plants:
+        return ""
+    compared = report["fault_free_J_vs_design_model"]["agents"]
+    rows = []
+    for i, plant in plants.items():
+        c = report["plant_check"][i]
+        j = compared.get(i, {})
+        rows.append([_cell(esc(i), "l"), _cell(esc(Path(plant["fmu"]).name), "l"), _cell(esc(plant["fmi"])),
+                     _cell(esc(plant["design_model"]), "l"),
+                     _cell(num(c["largest_mismatch"], 3)), _cell(esc(c["verdict"]), "l"),
+                     *(_cell("–" if j.get(k) is None else num(j[k], 3)) for k in ("measured_sup_J", "predicted_sup_J"))])
+    certified = report["isolation_ranges"].get("certified_for")
+    return (f'<h3 id="plants-{esc(sc)}-h">Plant FMUs</h3><p>These agents ran on plant FMUs of the user\'s.'
+            + (f" The isolation ranges are certified for {esc(certified)}." if certified else "") +
+            f" The plant check drove the FMU and the design model with the same inputs (largest relative mismatch of the "
+            f"responses); the fault-free sup of J is measured on the calibration runs and predicted from the design "
+            f"model alone.</p>"
+            + _table(f"plants-{sc}", ["agent", "FMU", "FMI", "design model", "largest mismatch", "plant check",
+                                      "fault-free sup of J measured", "predicted"], rows, left=2))
+
+
 _VERDICT_CLASS = {"isolated": "yes", "not isolated": "no", "out of reach": "far"}
 
 
@@ -368,7 +423,7 @@ def _scenario(report: dict, figures: dict[str, Path]) -> str:
     return (f'<h2 id="scenario-{esc(sc)}">Scenario {esc(sc)} <span class="sub">(engine {esc(report["engine"])}, '
             f"fault run seed {esc(report['calibration']['fault_run_seed'])})</span></h2>"
             f"<p><b>{esc(isolation_line(v))}</b>; {esc(false_alarm_line(v))}.</p>"
-            + _thresholds(report) + _ranges(report) + _episodes(report)
+            + _thresholds(report) + _plants(report) + _ranges(report) + _decision_ranges(report) + _episodes(report)
             + f'<h3 id="figures-{esc(sc)}-h">Figures</h3>'
             + _figures(figures, RUN_FIGURES, "No PNG figures in this run's folder (run without --no-plots, "
                                              "with png among --format, to draw them).", sc))

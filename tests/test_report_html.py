@@ -20,6 +20,7 @@ from masfdi.isolation import evaluate, observer, run_maxima
 from masfdi.report_html import (CAMPAIGN_FIGURES, RUN_FIGURES, agent_verdict, pairs, write_campaign_page,
                                 write_run_page)
 from masfdi.results import Results
+from masfdi.decision_range import decision_report
 from masfdi.structure import range_report
 from masfdi.workflow import report_dict
 
@@ -56,6 +57,7 @@ def _hand_report(design, *, miss: bool = True) -> dict:
     validation = {i: np.array([c.threshold * (2.0 if i == 1 else 0.5)]) for i, c in choices.items()}
     report = report_dict(design, Calibration("hand", [1], [2], maxima, validation, choices), ev)
     report["isolation_ranges"] = range_report(design, thresholds)
+    report["decision_ranges"] = decision_report(design, thresholds)
     return json.loads(json.dumps(report))   # exactly what report.json holds
 
 
@@ -107,6 +109,32 @@ def check_run_page(path: Path, reports: list[dict], figures: list[dict[str, byte
             assert close(r["listed amplitude"], want["amplitude"]) and close(r["a_detect"], want["a_detect"], 3)
             assert close(r["a_leak"], want["a_leak"], 3) and close(r["a_leak_pulse"], want["a_leak_pulse"], 3)
             assert r["listed amplitude inside"] == ("yes" if want["in_range"] else "NO")
+        if "decision_ranges" in report:
+            want_rows = report["decision_ranges"]["ranges"]
+            rows = page.table(f"decisions-{sc}")
+            assert len(rows) == len(want_rows) and want_rows
+            for r, want in zip(rows, want_rows):
+                assert (r["fault"], r["agent"]) == (f"f{want['fault_agent']}", str(want["agent"]))
+                assert close(r["listed amplitude"], want["amplitude"])
+                spans = [] if r["decision names the faulty agent for"] == "empty" else \
+                    [x.strip("[)").split(", ") for x in r["decision names the faulty agent for"].split(" ∪ ")]
+                assert len(spans) == len(want["intervals"])
+                for (lo, hi), (wlo, whi) in zip(spans, want["intervals"]):
+                    assert close(lo, wlo, 3) and close(hi, whi, 3)
+                assert r["at the listed amplitude it names"] == ("nobody" if want["decision"] == 0
+                                                                 else f"agent {want['decision']}")
+                assert r["listed amplitude inside"] == ("yes" if want["in_range"] else "NO")
+            for w in report["decision_ranges"]["warnings"]:
+                assert w in page.text
+        for i, plant in (report.get("external_plants") or {}).items():
+            row = next(r for r in page.table(f"plants-{sc}") if r["agent"] == i)
+            c, j = report["plant_check"][i], report["fault_free_J_vs_design_model"]["agents"][i]
+            assert row["FMU"] == Path(plant["fmu"]).name and row["plant check"] == c["verdict"]
+            assert close(row["largest mismatch"], c["largest_mismatch"], 3)
+            assert close(row["fault-free sup of J measured"], j["measured_sup_J"], 3)
+            assert close(row["predicted"], j["predicted_sup_J"], 3)
+            for w in c["warnings"]:
+                assert w in page.text
         for n, ep in enumerate(report["episodes"]):
             rows = page.table(f"episode-{sc}-{n + 1}")
             assert [r["agent"] for r in rows] == list(ep["patterns"])
@@ -156,6 +184,26 @@ def test_a_run_without_figures_says_so_and_an_isolated_run_says_isolated(paper_d
     page = read_page(path)
     assert page.images == [] and "No PNG figures in this run's folder" in page.text
     assert "Isolated: 12 of 12 (agent, episode) pairs in reach" in page.text and 'verdict good' in path.read_text()
+
+
+def test_plant_fmus_and_their_warnings_are_on_the_page_and_in_the_verdict(hand, tmp_path, capsys):
+    """A report whose agent 2 ran on a plant FMU (the plant fields as the run writes them, values by hand):
+    the page has the plant check's figures, and its warning reaches the verdict and the console."""
+    warning = "input u[1] -> y[2]: the FMU's response is 4.2 % off the design model's"
+    report = dict(hand, external_plants={"2": {"fmu": "/x/Plant2.fmu", "fmi": "2.0", "design_model": "the spec's matrices"}},
+                  plant_check={"2": {"fmu": "/x/Plant2.fmu", "fmi": "2.0", "horizon": 12.0, "step": 0.01,
+                                     "tolerance": 0.1, "warn": 0.02, "operating_point": {"mismatch": {}},
+                                     "pairs": [], "unchecked": [], "largest_mismatch": 0.0421, "verdict": "warn",
+                                     "refused": False, "warnings": [warning]}},
+                  fault_free_J_vs_design_model={"what": "...", "agents": {
+                      "2": {"predicted_sup_J": 0.0171, "measured_sup_J": 0.0188, "ratio": 0.0188 / 0.0171,
+                            "neighbourhood_on_plant_fmus": [2]}}})
+    path = write_run_page(tmp_path / "report.html", [report], [None])
+    check_run_page(path, [report], [{}])
+    page = read_page(path)
+    assert f"WARNING (actuator): agent 2's plant FMU Plant2.fmu: {warning}" in page.text
+    _print_brief(report, Path("o/report.html"))
+    assert f"WARNING: agent 2's plant FMU Plant2.fmu: {warning}" in capsys.readouterr().out
 
 
 def test_text_from_the_spec_is_escaped(hand, tmp_path):
