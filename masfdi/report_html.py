@@ -136,8 +136,9 @@ def agent_verdict(ep: dict, agent: str) -> str:
 def verdict(report: dict) -> dict:
     """What a scenario's report says first: the isolation count, the false alarms, the warnings.
 
-    ``missed`` says which pairs in reach did not isolate; ``warnings`` are the other lines a reader must not miss: listed amplitudes outside the certified range,
-    validation counts outside the predicted interval, pairs out of reach that named someone anyway.
+    ``missed`` says which pairs in reach did not isolate; ``warnings`` are the other lines a reader must
+    not miss: listed amplitudes outside a certified pattern or decision range, validation counts outside
+    the predicted interval, pairs out of reach that named someone anyway, the plant check's warnings.
     """
     p = pairs(report)
     cal = report["threshold_calibration"]
@@ -145,6 +146,8 @@ def verdict(report: dict) -> dict:
     fa_runs = sum(c["validation_runs_with_alarm"] for c in cal.values())
     warnings = list((report.get("isolation_ranges") or {}).get("warnings", []))
     warnings += (report.get("decision_ranges") or {}).get("warnings", [])
+    for i, c in (report.get("plant_check") or {}).items():
+        warnings += [f"agent {i}'s plant FMU {Path(c['fmu']).name}: {w}" for w in c["warnings"]]
     for i, c in cal.items():
         if c.get("measured_inside_predicted_count_interval") is False:
             lo, hi = c["predicted_validation_count_interval"]
@@ -296,11 +299,11 @@ def _ranges(report: dict) -> str:
             f"{esc(ranges['certifies'].rstrip('.'))}.</p>"
             + _table(f"ranges-{sc}", ["fault", "listed amplitude", "agent", "a_detect", "a_leak", "a_leak_pulse",
                                       "upper end", "listed amplitude inside"], rows)
-            + (f"<ul>{warn}</ul>" if warn else "<p>No listed amplitude lies outside its range.</p>")
-            + _decision_ranges(report))
+            + (f"<ul>{warn}</ul>" if warn else "<p>No listed amplitude lies outside its range.</p>"))
 
 
 def _intervals(intervals: list) -> str:
+    """Amplitude intervals [lo, hi) joined by ∪ (None = inf); "empty" for none."""
     return " ∪ ".join(f"[{num(lo, 3)}, {num(hi, 3)})" for lo, hi in intervals) or "empty"
 
 
@@ -313,9 +316,9 @@ def _decision_ranges(report: dict) -> str:
     sc = report["scenario"]
     rule = d["rule"] + (f", max_mismatched_blocks = {d['max_mismatched_blocks']}" if d["rule"] != "exact" else "")
     rows = [[_cell(f"f{esc(r['fault_agent'])}", "l"), _cell(num(r["amplitude"])), _cell(esc(r["agent"])),
-             _cell(esc(_intervals(r["intervals"]))),
+             _cell(esc(_intervals(r["intervals"])), "l"),
+             _cell(esc("nobody" if r["decision"] == 0 else f"agent {r['decision']}"), "l"),
              _cell("yes" if r["in_range"] else "NO", "yes" if r["in_range"] else "no"),
-             _cell(esc("nobody" if r["decision"] == 0 else f"agent {r['decision']}")),
              _cell("–" if r["tolerance_blocks"] is None else esc(r["tolerance_blocks"]))]
             for r in d["ranges"]]
     warn = "".join(f'<li class="warn">WARNING: {esc(w)}</li>' for w in d["warnings"])
@@ -323,11 +326,35 @@ def _decision_ranges(report: dict) -> str:
             f"<p>Per fault and agent, the amplitudes for which the agent's decision, which reads its neighbours' "
             f"patterns too, names the faulty agent: {esc(d['certifies'].rstrip('.'))}. "
             f"Tolerance: how many more blocks may be wrong before the decision changes.</p>"
-            + _table(f"decisions-{sc}", ["fault", "listed amplitude", "agent", "decision range",
-                                         "listed amplitude inside", "names at the listed amplitude", "tolerance"],
+            + _table(f"decisions-{sc}", ["fault", "listed amplitude", "agent", "decision names the faulty agent for",
+                                         "at the listed amplitude it names", "listed amplitude inside", "tolerance"],
                      rows)
             + (f"<ul>{warn}</ul>" if warn else
                "<p>No listed amplitude lies inside an agent's pattern range and outside its decision range.</p>"))
+
+
+def _plants(report: dict) -> str:
+    plants = report.get("external_plants")
+    sc = report["scenario"]
+    if not plants:
+        return ""
+    compared = report["fault_free_J_vs_design_model"]["agents"]
+    rows = []
+    for i, plant in plants.items():
+        c = report["plant_check"][i]
+        j = compared.get(i, {})
+        rows.append([_cell(esc(i), "l"), _cell(esc(Path(plant["fmu"]).name), "l"), _cell(esc(plant["fmi"])),
+                     _cell(esc(plant["design_model"]), "l"),
+                     _cell(num(c["largest_mismatch"], 3)), _cell(esc(c["verdict"]), "l"),
+                     *(_cell("–" if j.get(k) is None else num(j[k], 3)) for k in ("measured_sup_J", "predicted_sup_J"))])
+    certified = report["isolation_ranges"].get("certified_for")
+    return (f'<h3 id="plants-{esc(sc)}-h">Plant FMUs</h3><p>These agents ran on plant FMUs of the user\'s.'
+            + (f" The isolation ranges are certified for {esc(certified)}." if certified else "") +
+            f" The plant check drove the FMU and the design model with the same inputs (largest relative mismatch of the "
+            f"responses); the fault-free sup of J is measured on the calibration runs and predicted from the design "
+            f"model alone.</p>"
+            + _table(f"plants-{sc}", ["agent", "FMU", "FMI", "design model", "largest mismatch", "plant check",
+                                      "fault-free sup of J measured", "predicted"], rows, left=2))
 
 
 _VERDICT_CLASS = {"isolated": "yes", "not isolated": "no", "out of reach": "far"}
@@ -400,7 +427,7 @@ def _scenario(report: dict, figures: dict[str, Path]) -> str:
     return (f'<h2 id="scenario-{esc(sc)}">Scenario {esc(sc)} <span class="sub">(engine {esc(report["engine"])}, '
             f"fault run seed {esc(report['calibration']['fault_run_seed'])})</span></h2>"
             f"<p><b>{esc(isolation_line(v))}</b>; {esc(false_alarm_line(v))}.</p>"
-            + _thresholds(report) + _ranges(report) + _episodes(report)
+            + _thresholds(report) + _plants(report) + _ranges(report) + _decision_ranges(report) + _episodes(report)
             + f'<h3 id="figures-{esc(sc)}-h">Figures</h3>'
             + _figures(figures, RUN_FIGURES, "No PNG figures in this run's folder (run without --no-plots, "
                                              "with png among --format, to draw them).", sc))

@@ -446,7 +446,7 @@ def test_the_page_and_the_console_show_the_decision_ranges(paper_design, tmp_pat
     for row, r in zip(rows, report["decision_ranges"]["ranges"]):
         assert (row["fault"], row["agent"]) == (f"f{r['fault_agent']}", str(r["agent"]))
         assert row["listed amplitude inside"] == ("yes" if r["in_range"] else "NO")
-        assert row["names at the listed amplitude"] == ("nobody" if r["decision"] == 0 else f"agent {r['decision']}")
-        lo = row["decision range"].split(",")[0].strip("[")
+        assert row["at the listed amplitude it names"] == ("nobody" if r["decision"] == 0 else f"agent {r['decision']}")
+        lo = row["decision names the faulty agent for"].split(",")[0].strip("[")
         assert (lo == "empty") == (not r["intervals"]) and (lo == "empty" or close(lo, r["intervals"][0][0], 3))
     assert all(w in page.text for w in warned)
