@@ -27,10 +27,10 @@ file is complete, so an error never leaves a half-written network behind.
 """
 from __future__ import annotations
 
-import glob
 import hashlib
 import math
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -46,7 +46,7 @@ import numpy as np
 import pythonfmu
 
 from ..errors import BuildError, ContractError
-from ..files import json_bytes, process_alive, zip_bytes
+from ..files import json_bytes, remove_dead, zip_bytes
 from ..contract import RESOURCE_FORMAT, member
 from ..network import (FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, contract_problems,
                        dumps_network, element)
@@ -438,9 +438,7 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
         parent.mkdir(parents=True, exist_ok=True)
         # A build killed outright (SIGKILL) leaves its staging folder behind: the next build of the
         # same folder removes it, unless the process that made it (its pid is in the name) still runs.
-        for stale in parent.glob(f".{glob.escape(out.name)}.*.*.tmp"):
-            if not process_alive(stale.name[len(out.name) + 2:].split(".", 1)[0]):
-                shutil.rmtree(stale, ignore_errors=True)
+        remove_dead(parent, re.compile(rf"^\.{re.escape(out.name)}\.(\d+)\..*\.tmp$"))
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.{os.getpid()}.", suffix=".tmp", dir=parent))
     except OSError as exc:
         raise BuildError(out, "(folder)", f"cannot be created: {exc}") from None

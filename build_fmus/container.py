@@ -29,7 +29,6 @@ import hashlib
 import logging
 import re
 import shutil
-import tempfile
 import uuid
 import zipfile
 from contextlib import contextmanager
@@ -37,7 +36,7 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from ..errors import BuildError, NetworkError
-from ..files import atomic_write, zip_bytes
+from ..files import atomic_write, scratch, zip_bytes
 from ..network import NETWORK_FILE, NO_THRESHOLD, read_network
 from ..network import observers_only as network_observers_only
 from .interface import observer_agent, system_interface
@@ -123,7 +122,7 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
     observers = any(p.kind == "input" for p in ports)
     identifier = re.sub(r"[^A-Za-z0-9_]", "_", f"masfdi_{net.get('scenario', 'network')}"
                         f"{'_observers' if observers else ''}")
-    with tempfile.TemporaryDirectory(prefix="masfdi_fmu_") as tmp, _quiet():
+    with scratch("container") as tmp, _quiet():
         work = Path(tmp)
         for comp in net["components"]:
             shutil.copyfile(network_dir / comp["fmu"], work / f"{comp['name']}.fmu")

@@ -26,9 +26,10 @@ import shutil
 import subprocess
 import sys
 import sysconfig
-import tempfile
 import warnings
 from pathlib import Path
+
+from ..files import scratch
 
 SOURCE_DIR = Path(__file__).resolve().parent / "pythonfmu_export"
 LIBRARY_NAME = "libpythonfmu-export.so"
@@ -101,7 +102,7 @@ def _key(files: dict[str, bytes], cxx: str, include: Path) -> str:
 
 
 def _compile(files: dict[str, bytes], cxx: str, include: Path, dest: Path) -> None:
-    with tempfile.TemporaryDirectory(prefix="masfdi-pythonfmu-export-") as tmp:
+    with scratch("export") as tmp:
         for name, blob in files.items():
             (Path(tmp) / name).parent.mkdir(parents=True, exist_ok=True)
             (Path(tmp) / name).write_bytes(blob)

@@ -113,6 +113,7 @@ def _maxima_job(job: dict) -> dict[int, float]:
     else:
         res = cosimulate(engine, network_dir=local_folder(job["network"]), parameters=job["parameters"],
                          record=job["record"])
+    res.raise_if_interrupted()   # a signal in the in-process loop: half a run has no maximum
     return armed_maxima(res, models, t_skip, h)
 
 

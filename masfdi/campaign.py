@@ -31,7 +31,7 @@ import numpy as np
 from .calibration import calibrate
 from .design import Design, design_network, require_scenario
 from .engines import check_engine, cosimulate
-from .errors import CampaignError, CosimError
+from .errors import CampaignError, CosimError, interruption, signal_of
 from .executor import Executor, local_folder
 from .isolation import ISOLATION_RULE, agent_episode, in_reach, output_rows
 from .thresholds import clopper_pearson as exact_interval
@@ -144,8 +144,7 @@ def run_case(job: dict) -> dict:
                          record=job["record"], **where)
     except CosimError as exc:
         return {"status": "failed", "reason": str(exc)}
-    if not res.complete:  # Ctrl-C in the in-process loop: not a result
-        raise KeyboardInterrupt(res.error or "interrupted")
+    res.raise_if_interrupted()  # a signal in the in-process loop: not a result
     alarms, named = {}, {}
     for i, nz in models.items():
         observer = component_name(i, "observer")
@@ -456,9 +455,9 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             ex.map(run_case, [case_job(design, network, engine, c, thresholds) for c in todo], name="case",
                    on_result=lambda n, result: keep(todo[n], result),
                    progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
-    except KeyboardInterrupt:
-        raise KeyboardInterrupt(f"{len(results)} of {len(cases)} cases are in {case_dir}; "
-                                "run the same command again to finish") from None
+    except KeyboardInterrupt as exc:
+        raise interruption(signal_of(exc), f"{len(results)} of {len(cases)} cases are in {case_dir}; "
+                           "run the same command again to finish") from None
     finally:
         if own_executor:
             ex.close()

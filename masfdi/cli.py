@@ -12,8 +12,9 @@ import time
 from pathlib import Path
 
 from . import __version__
-from .errors import CosimError, InputError, MasfdiError, Terminated
-from .files import check_output_file, check_output_folder
+from .errors import (STOP_SIGNALS, CosimError, InputError, MasfdiError, Terminated, interruption, signal_name,
+                     signal_of)
+from .files import check_output_file, check_output_folder, scratch
 from .network import NO_THRESHOLD
 from .plots import FORMATS
 from .spec import MAX_SEEDS, SCENARIOS, load_spec
@@ -167,7 +168,6 @@ def _print_interface(network_dir, observers_only: bool = False) -> None:
 
 
 def cmd_ssp(args) -> int:
-    import tempfile
     from .build_fmus.builder import build_network
     from .build_fmus.ssp import export_ssp
     check_output_file(args.out, "--out")
@@ -177,7 +177,7 @@ def cmd_ssp(args) -> int:
     design = _design_for(args)
     thresholds = _thresholds(args, design)
     plants = _plants(design, backend=args.backend, ssp=True)
-    with tempfile.TemporaryDirectory(prefix="masfdi_ssp_") as tmp:
+    with scratch("ssp") as tmp:
         network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend,
                                     observers_only=args.observers_only, plants=plants)
         path = export_ssp(Path(network_dir), Path(args.out))
@@ -190,12 +190,11 @@ def cmd_ssp(args) -> int:
 
 
 def cmd_fmu(args) -> int:
-    import tempfile
     from .build_fmus.container import export_fmu
     from .build_fmus.ssp import network_from_ssp
     check_output_file(args.out, "--out")
     source = Path(args.network)
-    with tempfile.TemporaryDirectory(prefix="masfdi_fmu_") as tmp:
+    with scratch("fmu") as tmp:
         network_dir = source
         if source.is_file():
             network_dir = network_from_ssp(source, Path(tmp) / "network")
@@ -909,14 +908,15 @@ def main(argv: list[str] | None = None) -> int:
         what = "co-simulation failed" if isinstance(exc, CosimError) else "error"
         print(f"masfdi: {what}: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt as exc:
+    except KeyboardInterrupt as exc:   # one exit code per signal, whichever part of the work it stopped
+        signum = signal_of(exc)
         what = "terminated" if isinstance(exc, Terminated) else "interrupted"
-        print(f"masfdi: {what}{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
-        return 143 if isinstance(exc, Terminated) else 130
+        print(f"masfdi: {what} ({signal_name(signum)}){': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
+        return 128 + signum
 
 
 def _terminate(signum, frame):
-    raise Terminated()
+    raise interruption(signum)
 
 
 def console_main() -> None:
@@ -928,11 +928,13 @@ def console_main() -> None:
     (masfdi.build_fmus.export_library), but FMUs built where it could not be
     compiled still have it; so a process that has loaded FMUs leaves through
     os._exit once everything is flushed, and the exit code is the command's.
-    SIGTERM stops the command like Ctrl-C (:class:`Terminated`).
+    SIGTERM and SIGHUP stop the command like Ctrl-C (:class:`Terminated`).
     """
     import os
     import signal
-    signal.signal(signal.SIGTERM, _terminate)
+    for signum in STOP_SIGNALS:   # SIGINT is Python's KeyboardInterrupt already; an ignored one (nohup) stays so
+        if signum != signal.SIGINT and signal.getsignal(signum) is not signal.SIG_IGN:
+            signal.signal(signum, _terminate)
     try:
         code = main()
         sys.stdout.flush()

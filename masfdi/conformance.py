@@ -32,7 +32,6 @@ import io
 import math
 import os
 import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +43,7 @@ from .build_fmus.builder import build_network
 from .build_fmus.ssp import export_ssp
 from .design import Design
 from .errors import ConformanceError, MasfdiError
-from .files import atomic_write
+from .files import atomic_write, scratch_folder
 from .calibration import Calibration, calibrate
 from .network import component_name, read_network, run_parameters
 from .orchestrator.master import run_network
@@ -232,7 +231,7 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=".masfdi_conformance.", dir=out))
+        staging = scratch_folder("conformance", out, hidden=True)
     except OSError as exc:
         raise ConformanceError(out, "--out", f"cannot be used as the kit's folder: {exc.strerror or exc}") from None
     try:

@@ -6,7 +6,6 @@ observers in an SSP, runs: ``masfdi cosim NETWORK_DIR|ARCHIVE.ssp --out DIR``.
 """
 from __future__ import annotations
 
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +16,7 @@ import numpy as np
 from .build_fmus.interface import read_interface
 from .build_fmus.ssp import network_from_ssp
 from .errors import InputError
-from .files import check_output_folder, write_json
+from .files import check_output_folder, scratch, write_json
 from .network import NETWORK_FILE
 from .engines import check_engine, cosimulate as run_engine
 from .results import Results
@@ -88,7 +87,7 @@ def cosimulate(source: str | Path, out_dir: str | Path, *, stop_time: float | No
     check_engine(engine, allowed=ENGINES)
     kind = _kind(source)
     check_output_folder(out_dir, out_option)
-    with tempfile.TemporaryDirectory(prefix="masfdi_cosim_") as tmp:
+    with scratch("cosim") as tmp:
         network_dir = source
         if kind == "ssp":
             # One way to run an archive in both engines: unpacked into a network folder with its bindings.
@@ -108,8 +107,7 @@ def cosimulate(source: str | Path, out_dir: str | Path, *, stop_time: float | No
 def _cosimulate(network_dir, out_dir, stop_time, step, parameters, record, engine, progress):
     results = run_engine(engine, network_dir=network_dir, stop_time=stop_time, step=step, parameters=parameters,
                          record=record, csv_path=out_dir / "results.csv", progress=progress)
-    if not results.complete:
-        raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
+    results.raise_if_interrupted(f"the results so far are in {out_dir / 'results.csv'}")
     decisions = decision_intervals(results)
     write_json(out_dir / "decisions.json", decisions)
     return results, decisions

@@ -8,6 +8,7 @@ them back into its own arguments and refuses any it does not know.
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import re
 from dataclasses import dataclass
@@ -84,7 +85,7 @@ def cosimulate(engine: str, *, network_dir: str | Path | None = None, design=Non
         progress(res.time[-1], res.time[-1])
     if record is not None:
         keep = {f"{i}.{v}" for i, v in record}
-        res = Results(res.time, {k: v for k, v in res.signals.items() if k in keep}, res.complete, res.error)
+        res = dataclasses.replace(res, signals={k: v for k, v in res.signals.items() if k in keep})
     return res
 
 

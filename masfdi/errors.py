@@ -11,6 +11,8 @@
 """
 from __future__ import annotations
 
+import signal as _signal
+
 
 class MasfdiError(Exception):
     """Root of the errors masfdi raises."""
@@ -157,10 +159,35 @@ class LibcosimError(CosimError):
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM, handled like Ctrl-C: work stops, ``finally`` blocks clean up, results so far stay.
-    Not a MasfdiError: like KeyboardInterrupt, it is no failure of masfdi's."""
+    """SIGTERM or SIGHUP, handled like Ctrl-C: work stops, ``finally`` blocks clean up, results so far stay.
+    Not a MasfdiError: like KeyboardInterrupt, it is no failure of masfdi's. ``signum`` is the signal."""
+
+    signum: int = _signal.SIGTERM
 
 
-__all__ = ["Terminated", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
+# The signals that stop a command cleanly (a terminal's Ctrl-C, a kill or a CI timeout, a closed terminal).
+STOP_SIGNALS = (_signal.SIGINT, _signal.SIGTERM, _signal.SIGHUP)
+
+
+def interruption(signum: int, detail: str = "") -> KeyboardInterrupt:
+    """The exception that stops the work on signal ``signum``: KeyboardInterrupt for SIGINT (as Python's
+    own), :class:`Terminated` for the others; :func:`signal_of` gives the signal back."""
+    if signum == _signal.SIGINT:
+        return KeyboardInterrupt(detail)
+    exc = Terminated(detail)
+    exc.signum = signum
+    return exc
+
+
+def signal_of(exc: KeyboardInterrupt) -> int:
+    """The signal that raised ``exc`` (SIGINT for a plain KeyboardInterrupt)."""
+    return exc.signum if isinstance(exc, Terminated) else _signal.SIGINT
+
+
+def signal_name(signum: int) -> str:
+    return _signal.Signals(signum).name
+
+
+__all__ = ["Terminated", "STOP_SIGNALS", "interruption", "signal_of", "signal_name", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
            "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "CampaignError", "ConformanceError",
            "ContractError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

@@ -40,23 +40,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
+from .files import scratch_folder
+
 Progress = Callable[[int, int], None]
 
 
 @contextmanager
 def _sigint_ignored():
-    """SIGINT ignored while the local workers are spawned: they inherit it, so a terminal's Ctrl-C
-    (sent to the whole process group) reaches only this process, which stops them itself, and
-    the workers print no KeyboardInterrupt tracebacks. (A worker restarted later by its nanny
-    has the default handler again.)"""
+    """SIGINT and SIGHUP ignored while the local workers are spawned: they inherit it, so a terminal's
+    Ctrl-C or hangup (sent to the whole process group) reaches only this process, which stops them
+    itself, and the workers print no KeyboardInterrupt tracebacks. (A worker restarted later by its
+    nanny has the default handlers again.)"""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGHUP)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 class Executor:
@@ -98,14 +101,17 @@ class Executor:
                 self._client = Client(self.scheduler, timeout="30s")
             else:
                 # The workers' temporary files (unpacked FMUs) go into one folder of this process's,
-                # removed at close: a worker killed mid-run (Ctrl-C, SIGTERM, a crash) leaves nothing.
-                self._scratch = tempfile.mkdtemp(prefix="masfdi_workers_")
+                # removed at close: a worker killed mid-run (Ctrl-C, SIGTERM, SIGHUP, a crash) leaves nothing,
+                # and the folder of a process killed outright goes at the next one (masfdi.files.scratch_folder).
+                self._scratch = scratch_folder("workers")
                 import dask
                 # Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536, which also fixes glibc's mmap
                 # threshold at 128 KiB: every array above it is mapped and unmapped at each allocation.
                 # Measured on a chunk of batched runs (masfdi.batch): +40 % CPU, all in the kernel.
                 unset_trim = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
-                with _sigint_ignored(), dask.config.set(unset_trim):
+                # The scheduler's and the workers' own folders (dask-scratch-space, lock files) in it too.
+                settings = {**unset_trim, "temporary-directory": self._scratch}
+                with _sigint_ignored(), dask.config.set(settings):
                     self._cluster = LocalCluster(env={"TMPDIR": self._scratch},
                         n_workers=self.workers, threads_per_worker=1, processes=True,
                         dashboard_address=None, worker_dashboard_address=None,
@@ -114,7 +120,7 @@ class Executor:
                         # CRITICAL: a worker torn down mid-run (Ctrl-C, SIGTERM) logs its lost heartbeat
                         # with a traceback at ERROR; the jobs report their own failures.
                         memory_limit=0, silence_logs=logging.CRITICAL,
-                        local_directory=tempfile.gettempdir())
+                        local_directory=self._scratch)
                 self._client = Client(self._cluster)
         return self._client
 
@@ -223,7 +229,7 @@ def local_folder(handle) -> Path:
     if target.is_dir():
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{handle.digest[:12]}-", dir=target.parent))
+    staging = scratch_folder("unpack", target.parent, hidden=True)
     with zipfile.ZipFile(io.BytesIO(handle.data)) as z:
         z.extractall(staging)
     try:

@@ -5,8 +5,11 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
+import shutil
 import tempfile
 import zipfile
+from contextlib import contextmanager
 from pathlib import Path
 
 from .errors import InputError
@@ -81,6 +84,42 @@ def process_alive(pid_text: str) -> bool:
     except PermissionError:
         return True
     return True
+
+
+# A scratch folder's name: masfdi_<kind>_<pid of the process that made it>_<random> (hidden in an output folder).
+_SCRATCH = re.compile(r"^\.?masfdi_[a-z0-9]+_(\d+)_")
+
+
+def remove_dead(folder: str | Path, names: re.Pattern = _SCRATCH) -> None:
+    """Remove the folders in ``folder`` whose name matches ``names`` (group 1: a pid) and whose process no
+    longer runs: a process killed outright (SIGKILL) cannot remove its own temporary folders, so the next
+    one that makes any removes them."""
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return
+    for path in entries:
+        match = names.match(path.name)
+        if match and not process_alive(match.group(1)) and path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def scratch_folder(kind: str, folder: str | Path | None = None, hidden: bool = False) -> Path:
+    """A new temporary folder in ``folder`` (default: the temporary folder, TMPDIR) that the caller
+    removes; the leftovers of dead processes there are removed first (:func:`remove_dead`)."""
+    base = Path(folder) if folder is not None else Path(tempfile.gettempdir())
+    remove_dead(base)
+    return Path(tempfile.mkdtemp(prefix=f"{'.' if hidden else ''}masfdi_{kind}_{os.getpid()}_", dir=base))
+
+
+@contextmanager
+def scratch(kind: str, folder: str | Path | None = None):
+    """:func:`scratch_folder` as a context manager (like tempfile.TemporaryDirectory) that removes it at exit."""
+    path = scratch_folder(kind, folder)
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def _probe(folder: Path) -> str | None:

@@ -41,7 +41,7 @@ from . import thresholds as th
 from .calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
 from .decision_range import decision_report
 from .engines import check_engine, cosimulate
-from .errors import ReportError, SpecError
+from .errors import ReportError, SpecError, signal_name, signal_of
 from .files import atomic_write, check_output_folder, read_json, write_json
 from .isolation import ISOLATION_RULE, Evaluation, evaluate
 from .network import record_size_problem, recorded_outputs, run_parameters
@@ -243,7 +243,8 @@ def run_folder(out_dir: Path, outputs: tuple[str, ...] = RUN_OUTPUTS):
     try:
         yield
     except KeyboardInterrupt as exc:
-        write_json(out_dir / STATUS_FILE, {"state": "interrupted", "detail": str(exc)})
+        write_json(out_dir / STATUS_FILE, {"state": "interrupted", "signal": signal_name(signal_of(exc)),
+                                           "detail": str(exc)})
         raise
     except BaseException as exc:
         write_json(out_dir / STATUS_FILE, {"state": "failed", "detail": f"{type(exc).__name__}: {exc}"})
@@ -326,8 +327,8 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
         progress(f"{scenario}: fault run", 0.0)
     results = cosimulate(engine, network_dir=network_dir, parameters=params, csv_path=out_dir / "results.csv",
                          progress=(lambda t, stop: progress(f"{scenario}: fault run", t / stop)) if progress else None)
-    if not results.complete:  # interrupted: what was recorded is in results.csv; no report from half a run
-        raise KeyboardInterrupt(f"{results.error}; the results so far are in {out_dir / 'results.csv'}")
+    # interrupted: what was recorded is in results.csv; no report from half a run
+    results.raise_if_interrupted(f"the results so far are in {out_dir / 'results.csv'}")
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
     no_ssp = ssp_problem(plants)
     if no_ssp is None:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import csv
 import ctypes
-import tempfile
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -30,6 +29,7 @@ import numpy as np
 # The SSP exporter is the reader's reference: the same value expansion and typing both ways.
 from ..build_fmus.ssp import NS, SSD_NAME, _format_value, check_ssp, export_ssp, known_parameters, merge_parameters
 from ..errors import LibcosimError, NetworkError, SSPError
+from ..files import scratch
 from ..network import read_network
 from ..results import Results
 
@@ -237,7 +237,7 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
                                                 "CosimExecution.from_ssp_file (it always starts at 0)")
     _set_log_level(log_level)
     root = _ssd_root(ssp_path)
-    with tempfile.TemporaryDirectory(prefix="masfdi-libcosim-") as tmp:
+    with scratch("libcosim") as tmp:
         loadable = _without_boundary(ssp_path, root, Path(tmp))
         try:
             if _annotated_step_ns(root) == step_ns:
@@ -355,7 +355,7 @@ def run_network_libcosim(network_dir, *, stop_time: float | None = None, step: f
     if ssp_out is not None:
         out = run(Path(ssp_out))
     else:
-        with tempfile.TemporaryDirectory(prefix="masfdi-ssp-") as tmp:
+        with scratch("libcosimssp") as tmp:
             out = run(Path(tmp) / "network.ssp")
     if csv_path is not None:
         write_csv(csv_path, out)

@@ -54,7 +54,7 @@ from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFr
 from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
-from ..errors import CosimError, NetworkError
+from ..errors import STOP_SIGNALS, CosimError, NetworkError
 from ..network import NETWORK_FILE, read_network, record_size_problem
 from ..results import Results
 from .fmi import FMI3_PLATFORM, DescriptionError, describe, parse_value
@@ -451,22 +451,23 @@ class _LogRouter:
 
 @contextmanager
 def _interrupt_flag():
-    """While stepping, Ctrl-C (and SIGTERM) sets a flag instead of raising KeyboardInterrupt.
+    """While stepping, Ctrl-C (and SIGTERM, SIGHUP) records the signal instead of raising KeyboardInterrupt.
 
     The FMUs run Python code inside this interpreter; an exception raised in a
     pythonfmu slave is fmi2Fatal and corrupts the host's heap (docs/architecture.md).
-    The loop checks the flag between steps and stops cleanly there.
+    The loop checks the flag between steps and stops cleanly there; the results say which
+    signal stopped them (``Results.stopped_by``), so the caller stops as that signal does.
     """
-    hit = {"sigint": False}
+    hit = {"signum": None}
     if threading.current_thread() is not threading.main_thread():
         yield hit
         return
 
     def handler(signum, frame):
-        hit["sigint"] = True
+        hit["signum"] = signum
 
-    # SIGTERM (a kill, a CI timeout) stops a run as cleanly as Ctrl-C: the rows so far are flushed.
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # A signal the process ignores (nohup's SIGHUP) stays ignored.
+    previous = {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS if signal.getsignal(sig) is not signal.SIG_IGN}
     try:
         yield hit
     finally:
@@ -514,10 +515,10 @@ class _Recorder:
             self.handle.close()
             self.handle = None
 
-    def results(self, complete: bool, error: str | None = None) -> Results:
+    def results(self, complete: bool, error: str | None = None, stopped_by: int | None = None) -> Results:
         n = self.count
         return Results(self.time[:n].copy(), {name: self.data[:n, k].copy() for k, name in enumerate(self.names)},
-                       complete, error)
+                       complete, error, stopped_by)
 
 
 def _load(name: str, fmu_path: Path, workdir: Path):
@@ -688,7 +689,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         record_row(0.0)
         report_every = max(1, steps // 100)
         for k in range(steps):
-            if interrupt["sigint"]:
+            if interrupt["signum"] is not None:
                 raise KeyboardInterrupt
             t = k * h
             held[:] = out_vector
@@ -716,7 +717,8 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         if recorder is None:
             raise
         recorder.close()
-        return recorder.results(complete=False, error=f"interrupted at t = {t:.6g} s")
+        return recorder.results(complete=False, error=f"interrupted at t = {t:.6g} s",
+                                stopped_by=interrupt["signum"] or signal.SIGINT)
     except FMICallException as exc:
         partial = None
         if recorder is not None:

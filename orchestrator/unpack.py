@@ -12,15 +12,14 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Callable, Iterable
 
-from ..files import process_alive
+from ..files import remove_dead, scratch_folder
 
 MEMORY_DIR = Path("/dev/shm")
-PREFIX = "masfdi_run_"
+KIND = "run"   # the folders are masfdi_run_<pid>_... (masfdi.files.scratch_folder)
 
 
 def unpacked_size(fmu_paths: Iterable[Path], include: Callable[[str], bool]) -> int:
@@ -36,20 +35,13 @@ def unpacked_size(fmu_paths: Iterable[Path], include: Callable[[str], bool]) -> 
     return total
 
 
-def _remove_stale(folder: Path) -> None:
-    for stale in folder.glob(f"{PREFIX}*_*"):
-        if not process_alive(stale.name[len(PREFIX):].split("_", 1)[0]):
-            shutil.rmtree(stale, ignore_errors=True)
-
-
 def unpack_dir(size: int, memory_dir: Path = MEMORY_DIR) -> Path:
     """A new folder for ``size`` bytes of unpacked FMUs; the caller removes it."""
-    prefix = f"{PREFIX}{os.getpid()}_"
     if "TMPDIR" not in os.environ and memory_dir.is_dir() and os.access(memory_dir, os.W_OK):
         try:
-            _remove_stale(memory_dir)
+            remove_dead(memory_dir)
             if shutil.disk_usage(memory_dir).free > 2 * size:
-                return Path(tempfile.mkdtemp(prefix=prefix, dir=memory_dir))
+                return scratch_folder(KIND, memory_dir)
         except OSError:
             pass  # the usual temporary folder then
-    return Path(tempfile.mkdtemp(prefix=prefix))
+    return scratch_folder(KIND)

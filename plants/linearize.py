@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import ctypes
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from math import prod
 from pathlib import Path
@@ -29,6 +28,7 @@ import numpy as np
 from fmpy import extract
 
 from ..errors import LinearizeError
+from ..files import scratch_folder
 from ..orchestrator.fmi import Description, DescriptionError, describe, parse_value
 from ..orchestrator.master import _LogRouter
 from ..spec import dumps_toml
@@ -288,7 +288,7 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
     w_names = list(dict.fromkeys(mapping["u"] + mapping["f"] + mapping["d"]))
     log = _LogRouter.get()
     messages = log.register("linearize")
-    tmp = Path(tempfile.mkdtemp(prefix="masfdi_linearize_"))
+    tmp = scratch_folder("linearize")
     model = None
     try:
         unzipdir = extract(str(desc.path), unzipdir=str(tmp / "fmu"))
