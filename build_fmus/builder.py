@@ -45,7 +45,7 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import pythonfmu
 
-from ..errors import BuildError, ContractError
+from ..errors import BuildError, ContractError, shown
 from ..files import json_bytes, remove_dead, zip_bytes
 from ..contract import RESOURCE_FORMAT, member
 from ..network import (FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, contract_problems,
@@ -118,9 +118,9 @@ def _check_thresholds(thresholds, ids) -> dict[int, float]:
         try:
             v = float(value)
         except (TypeError, ValueError):
-            raise BuildError("thresholds", f"[{key}]", f"must be a number, got {value!r}") from None
+            raise BuildError("thresholds", f"[{key}]", f"must be a number, got {shown(value)}") from None
         if not (math.isfinite(v) and v > 0):
-            raise BuildError("thresholds", f"[{key}]", f"must be finite and > 0, got {value!r}")
+            raise BuildError("thresholds", f"[{key}]", f"must be finite and > 0, got {shown(value)}")
         out[int(key)] = v
     return out
 

@@ -37,7 +37,7 @@ import numpy as np
 import pythonfmu
 
 from .. import runtime as _runtime
-from ..errors import BuildError
+from ..errors import BuildError, shown
 from ..files import ZIP_DATE, json_bytes
 
 C_DIR = Path(__file__).resolve().parent / "native_c"
@@ -81,7 +81,7 @@ def _files(role: str, fmi: int = 2) -> tuple[str, ...]:
 def _c_double(x: float) -> str:
     x = float(x)
     if not np.isfinite(x):
-        raise BuildError("native backend", "constants", f"a constant is {x!r}; only finite numbers can be baked in")
+        raise BuildError("native backend", "constants", f"a constant is {shown(x)}; only finite numbers can be baked in")
     return repr(x)
 
 

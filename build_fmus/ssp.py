@@ -30,7 +30,7 @@ import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
-from ..errors import NetworkError, SSPError
+from ..errors import NetworkError, SSPError, shown
 from ..files import atomic_write, zip_bytes
 from ..network import NETWORK_FILE, NETWORK_FORMAT, dumps_network, read_network
 from ..network import observers_only as network_observers_only
@@ -59,7 +59,7 @@ def _q(prefix: str, tag: str) -> str:
 def _format_real(value) -> str:
     v = float(value)
     if not math.isfinite(v):
-        raise ValueError(f"not a finite number: {value!r}")
+        raise ValueError(f"not a finite number: {shown(value)}")
     return repr(v)  # shortest round-trip representation: the exact double comes back
 
 
@@ -68,7 +68,7 @@ def _format_value(vtype: str, value) -> str:
         return _format_real(value)
     if vtype in ("Integer", "Enumeration"):
         if isinstance(value, bool) or float(value) != int(value):
-            raise ValueError(f"not an integer: {value!r}")
+            raise ValueError(f"not an integer: {shown(value)}")
         return str(int(value))
     if vtype == "Boolean":
         if isinstance(value, str):
@@ -77,10 +77,10 @@ def _format_value(vtype: str, value) -> str:
                 return "true"
             if low in ("false", "0"):
                 return "false"
-            raise ValueError(f"not a Boolean: {value!r}")
+            raise ValueError(f"not a Boolean: {shown(value)}")
         if value in (0, 1, True, False):
             return "true" if value else "false"
-        raise ValueError(f"not a Boolean: {value!r}")
+        raise ValueError(f"not a Boolean: {shown(value)}")
     if vtype == "String":
         return str(value)
     raise ValueError(f"unsupported type {vtype}")

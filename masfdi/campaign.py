@@ -31,11 +31,11 @@ import numpy as np
 from .calibration import calibrate
 from .design import Design, design_network, require_scenario
 from .engines import check_engine, cosimulate
-from .errors import CampaignError, CosimError, interruption, signal_of
+from .errors import CampaignError, CosimError, interruption, shown, signal_of
 from .executor import Executor, local_folder
 from .isolation import ISOLATION_RULE, agent_episode, in_reach, output_rows
 from .thresholds import clopper_pearson as exact_interval
-from .files import write_json
+from .files import check_output_folder, write_json
 from .report_html import PAGE, write_campaign_page
 from .network import component_name, element, run_parameters, signal_key
 from .spec import SCENARIOS, Fault, Spec, spec_to_dict
@@ -305,7 +305,7 @@ def check_amplitudes(values, source: str = "run_campaign", *, finite: bool = Tru
         raise CampaignError(source, "amplitudes", "need at least one amplitude factor")
     bad = [v for v in values if not (math.isfinite(v) and v > 0)]
     if finite and bad:
-        raise CampaignError(source, "amplitudes", f"factors must be finite and > 0, got {bad[0]!r}")
+        raise CampaignError(source, "amplitudes", f"factors must be finite and > 0, got {shown(bad[0])}")
     if len({repr(v) for v in values}) != len(values):
         raise CampaignError(source, "amplitudes", "a factor is listed twice")
     return values
@@ -366,7 +366,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         raise CampaignError("--workers", "workers", f"need at least one worker, got {workers}")
     amplitudes = check_amplitudes(amplitudes, finite=False)
     say = log or (lambda _m: None)
-    out = Path(out_dir)
+    out = check_output_folder(out_dir, "--out")
     from .workflow import check_engines, check_plants
     from .plants.mapping import resolve_plants
     scenario_spec = design.spec if design is not None else spec.for_scenario(scenario)

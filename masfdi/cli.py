@@ -565,7 +565,7 @@ def _conformance_parser(sub, spec_arg, scenario_arg) -> None:
     e.add_argument("--agents", help="agents whose stimulus, plant and observer to export, e.g. 1,4 (default: all)")
     e.add_argument("--stop-time", type=float, default=None,
                    help="seconds (default: the first fault's start + 2 s; the rules cap each CSV at 1 MB)")
-    e.add_argument("--seeds", type=int, default=5, help="fault-free runs to calibrate the thresholds on (default: 5)")
+    e.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=5, help="fault-free runs to calibrate the thresholds on (default: 5)")
     e.add_argument("--out", required=True, help="root folder of the kit")
     e.set_defaults(func=cmd_conformance_export)
     c = csub.add_parser("check", help="compare an importer's result CSV with a reference of the kit; "

@@ -42,12 +42,13 @@ from . import __version__
 from .build_fmus.builder import build_network
 from .build_fmus.ssp import export_ssp
 from .design import Design
-from .errors import ConformanceError, MasfdiError
-from .files import atomic_write, scratch_folder
+from .errors import ConformanceError, MasfdiError, shown
+from .files import atomic_write, check_output_folder, nearest_existing, read_text, scratch_folder
 from .calibration import Calibration, calibrate
 from .network import component_name, read_network, run_parameters
 from .orchestrator.master import run_network
 from .simulate import simulate
+from .spec import MAX_SEEDS
 
 TOOL = "masfdi"
 FMI_DIR = ("fmus", "2.0", "cs", "linux64")
@@ -183,8 +184,8 @@ def calibrated_thresholds(design: Design, seeds: int) -> Calibration:
     """The thresholds ``masfdi run`` would calibrate on ``seeds`` runs (masfdi.calibration, the spec's
     rule), made with the numpy reference, which equals the FMU co-simulation to 1e-10
     (tests/test_orchestrator.py) and needs no FMU processes."""
-    if seeds < 1:
-        raise ConformanceError("--seeds", str(seeds), "need at least one calibration seed")
+    if not 1 <= seeds <= MAX_SEEDS:
+        raise ConformanceError("--seeds", str(seeds), f"need between 1 and {MAX_SEEDS} calibration seeds")
     return calibrate(design, seeds, engine="numpy", workers=1)
 
 
@@ -215,6 +216,7 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
         first = next(a for a in spec.agents if a.plant is not None)
         raise ConformanceError(spec.source, first.plant.where, f"agents {list(spec.external)} run on plant FMUs of "
                                "the user's; the kit's references come from the numpy reference of masfdi's own plants")
+    check_output_folder(out_dir, "--out")
     h = float(spec.simulation.step)
     chosen = _parse_agents(agents, list(spec.ids))
     stop = _stop_time(design, stop_time)
@@ -230,16 +232,24 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
     seed = spec.simulation.seed
     out = Path(out_dir)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        staging = scratch_folder("conformance", out, hidden=True)
+        # Assembled beside where the kit goes (the same file system, for os.replace), and ``out`` made only
+        # when the kit is complete: a refused export leaves no folder behind.
+        staging = scratch_folder("conformance", nearest_existing(out.absolute()), hidden=True)
     except OSError as exc:
         raise ConformanceError(out, "--out", f"cannot be used as the kit's folder: {exc.strerror or exc}") from None
     try:
+        # The reference first: an observer without a flag is refused before the FMUs are built and run.
+        ref = simulate(design, thresholds=thresholds, seed=seed, stop_time=stop)
+        for i in chosen:
+            name = component_name(i, "observer")
+            if not ref.block(name, "flag", design.agent(i).model.nz).any():
+                raise ConformanceError("--stop-time", f"{stop:g}", f"{name} raises no flag by {stop:g} s with "
+                                       f"J_th = {thresholds[i]:.6g}: a conformance reference must show it "
+                                       "alarm; stop later (after a fault it sees) or lower its threshold")
         # The FMUs carry the reference's parameters as defaults: J_th, noise seed, faults.
         net_dir = build_network(design, staging / "build", thresholds=thresholds)
         net = read_network(net_dir)
         cosim = run_network(net_dir, stop_time=stop)
-        ref = simulate(design, thresholds=thresholds, seed=seed, stop_time=stop)
         deviation = _prove_equal(cosim, ref)
 
         version_dir = Path(*FMI_DIR, TOOL, __version__)
@@ -268,10 +278,6 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
                     flags = ref.block(name, "flag", design.agent(i).model.nz).any(axis=1)
                     entry.first_alarm = float(ref.time[np.argmax(flags)]) if flags.any() else None
                     entry.decisions = sorted(set(int(x) for x in ref.signals[f"{name}.decision"]) - {0})
-                    if entry.first_alarm is None:
-                        raise ConformanceError("--stop-time", f"{stop:g}", f"{name} raises no flag by {stop:g} s with "
-                                               f"J_th = {thresholds[i]:.6g}: a conformance reference must show it "
-                                               "alarm; stop later (after a fault it sees) or lower its threshold")
                 atomic_write(d / "ReadMe.txt", _model_readme(design, entry, md, stop, thresholds, source, deviation))
                 atomic_write(d / "LICENSE.txt", MIT_LICENSE)
                 models.append(entry)
@@ -297,6 +303,7 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
         if too_big:
             raise ConformanceError.collected([line.replace(str(staging), str(out)) + " (shorten --stop-time)"
                                               for line in too_big])
+        out.mkdir(parents=True, exist_ok=True)
         for rel in (version_dir, net_rel):  # replace a previous export of this version
             target = out / rel
             if target.exists():
@@ -524,12 +531,7 @@ def read_csv_table(path) -> tuple[list[str], np.ndarray]:
     """A Cross-Check CSV: header of names (time first), then numbers; time never decreasing.
     Returns (names, array of shape (rows, columns)). Raises ConformanceError naming file, field, problem."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConformanceError(path, "(file)", f"cannot be read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ConformanceError(path, "(file)", "is not UTF-8 text") from None
+    text = read_text(path, ConformanceError)
     rows = [r for r in csv.reader(io.StringIO(text)) if r]
     if not rows:
         raise ConformanceError(path, "(file)", "is empty")
@@ -556,15 +558,12 @@ def read_csv_table(path) -> tuple[list[str], np.ndarray]:
     back = np.flatnonzero(np.diff(t) < 0)
     if back.size:
         k = int(back[0])
-        raise ConformanceError(path, names[0], f"decreases at line {k + 3} ({t[k + 1]!r} after {t[k]!r})")
+        raise ConformanceError(path, names[0], f"decreases at line {k + 3} ({shown(t[k + 1])} after {shown(t[k])})")
     return names, data
 
 
 def _read_opt(path: Path) -> dict[str, float]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConformanceError(path, "(file)", f"cannot be read: {exc.strerror or exc}") from None
+    text = read_text(path, ConformanceError)
     opts = {}
     for n, line in enumerate(text.splitlines(), start=1):
         parts = [p.strip() for p in line.split(",")]

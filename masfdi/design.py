@@ -63,6 +63,7 @@ from .norms import Certificate
 from .relative import RelativeModel, relative_model, undetectable_modes
 from .errors import DesignFileError, SpecError
 from .files import read_json, write_json
+from .network import check_run_size
 from .spec import Spec, parse_spec, spec_to_dict
 from .structure import (AUTO_ORDER, AutoChoice, IsolationCertificate, certify_isolation, choose_auto,
                         choose_start, isolation_from_dict, isolation_summary, listed_faults, score_candidate)
@@ -381,6 +382,7 @@ def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS, executor
     """
     if spec.scenario is None:
         raise SpecError(spec.source, "scenario", "no scenario applied; apply one first: spec.for_scenario(...)")
+    check_run_size(spec)   # the certificates simulate the run's length: one too long to run is refused here
     jobs = [(spec, k, max_iterations) for k in range(len(spec.ids))]
     agents = executor.map(_design_agent, jobs, name="design") if executor is not None else map(_design_agent, jobs)
     return Design(spec, tuple(agents))

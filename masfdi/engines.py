@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, shown
 from .network import NO_THRESHOLD, component_name
 from .results import Results
 
@@ -113,7 +113,7 @@ def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
                     thresholds[agent.id] = float(value)
             elif role == "observer" and variable == "max_mismatched_blocks":
                 if isinstance(value, bool) or int(value) != value or value < 0:
-                    raise InputError("parameters", f"{instance}.{variable}", f"must be an integer >= 0, got {value!r}")
+                    raise InputError("parameters", f"{instance}.{variable}", f"must be an integer >= 0, got {shown(value)}")
                 budgets[agent.id] = int(value)
             elif role == "stimulus" and match and int(match[1]) <= len(own[agent.id]) \
                     and int(match[2]) <= agent.nf:

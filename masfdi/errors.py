@@ -14,6 +14,18 @@ from __future__ import annotations
 import signal as _signal
 
 
+def shown(value) -> str:
+    """A value in a message as the user would write it: numbers plainly (numpy's too: ``5.99``, not
+    ``np.float64(5.99)``), true/false, text quoted."""
+    if hasattr(value, "item") and getattr(value, "shape", None) == ():   # a numpy scalar
+        value = value.item()
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)   # the shortest text that reads back as the same number
+    return repr(value) if isinstance(value, str) else str(value)
+
+
 class MasfdiError(Exception):
     """Root of the errors masfdi raises."""
 
@@ -188,6 +200,6 @@ def signal_name(signum: int) -> str:
     return _signal.Signals(signum).name
 
 
-__all__ = ["Terminated", "STOP_SIGNALS", "interruption", "signal_of", "signal_name", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
+__all__ = ["shown", "Terminated", "STOP_SIGNALS", "interruption", "signal_of", "signal_name", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
            "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "CampaignError", "ConformanceError",
            "ContractError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

@@ -131,7 +131,7 @@ def _probe(folder: Path) -> str | None:
     return None
 
 
-def _nearest_existing(path: Path) -> Path:
+def nearest_existing(path: Path) -> Path:
     while not path.exists() and path != path.parent:
         path = path.parent
     return path
@@ -158,7 +158,7 @@ def check_output_file(path: str | Path, option: str) -> Path:
 
 def _creatable_under(path: Path, option: str, start: Path, what: str) -> Path:
     """``path`` if something can be created where ``start`` is (or would be made), else InputError."""
-    base = _nearest_existing(start)
+    base = nearest_existing(start)
     if not base.is_dir():
         raise InputError(path, option, f"{what}: {base} is a file")
     problem = _probe(base)
@@ -167,13 +167,35 @@ def _creatable_under(path: Path, option: str, start: Path, what: str) -> Path:
     return path
 
 
-def read_json(path: str | Path, error: type[InputError], what: str, missing_hint: str = ""):
-    """The JSON content of ``path``; a missing or unreadable file raises ``error`` naming it (``what``
-    says what the file should have been, ``missing_hint`` what to do when it does not exist)."""
+def read_text(path: str | Path, error: type[InputError], missing_hint: str = "") -> str:
+    """The text of a file the user gives: UTF-8, with or without the byte-order mark some editors write
+    first. A missing, unreadable or not UTF-8 file raises ``error`` naming it (``missing_hint``: what to do
+    when it does not exist)."""
     path = Path(path)
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        blob = path.read_bytes()
     except FileNotFoundError:
         raise error(path, "(file)", "no such file" + (f"; {missing_hint}" if missing_hint else "")) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except IsADirectoryError:
+        raise error(path, "(file)", "is a folder, not a file") from None
+    except OSError as exc:
+        raise error(path, "(file)", f"cannot be read: {exc.strerror or exc}") from None
+    if blob.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise error(path, "(file)", "is UTF-16 text; save it as UTF-8")
+    try:
+        return blob.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = blob[:exc.start].count(b"\n") + 1
+        raise error(path, "(file)", f"is not UTF-8 text (byte 0x{blob[exc.start]:02x} on line {line}); "
+                                    "save it as UTF-8") from None
+
+
+def read_json(path: str | Path, error: type[InputError], what: str, missing_hint: str = ""):
+    """The JSON content of ``path`` (:func:`read_text`); a missing or unreadable file raises ``error``
+    naming it (``what`` says what the file should have been, ``missing_hint`` what to do when it does
+    not exist)."""
+    text = read_text(path, error, missing_hint)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
         raise error(path, "(file)", f"is not a readable {what}: {exc}") from None

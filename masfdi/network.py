@@ -22,7 +22,7 @@ import numpy as np
 
 from . import contract
 from .contract import ROLES, element  # noqa: F401 - the contract's names, re-exported
-from .errors import NetworkError
+from .errors import NetworkError, SpecError, shown
 from .files import read_json
 
 NETWORK_FORMAT = "masfdi-network/1"
@@ -136,7 +136,7 @@ def read_network(network_dir: str | Path) -> dict:
     for key in ("step", "stop_time"):
         value = net.get(key)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-            problem(key, f"must be a positive number of seconds, found {value!r}")
+            problem(key, f"must be a positive number of seconds, found {shown(value)}")
     comps = net.get("components")
     names: set[str] = set()
     if not isinstance(comps, list) or not comps:
@@ -208,6 +208,16 @@ def record_size_problem(steps: int, columns: int) -> str | None:
         return None
     return (f"{steps} steps x {columns} outputs need {need / 2**30:.3g} GiB to record, more than a quarter of "
             f"this machine's memory ({memory / 2**30:.3g} GiB)")
+
+
+def check_run_size(spec) -> None:
+    """Refuse a spec (its scenario applied) whose run is too long to record on this machine (stop_time /
+    step steps of every output, :func:`record_size_problem`), before any work: ``run`` checks it, and so
+    does every design, whose certificates simulate the same run length."""
+    sim = spec.simulation
+    problem = record_size_problem(int(round(sim.stop_time / sim.step)), recorded_outputs(spec))
+    if problem:
+        raise SpecError(spec.source, "simulation.stop_time", f"{problem}; shorten the run or raise simulation.step")
 
 
 def observers_only(network: dict) -> dict:

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SpecError
+from .errors import SpecError, shown
+from .files import read_text
 
 SCENARIOS = ("actuator", "sensor", "as-given")
 ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.structure
@@ -260,12 +261,7 @@ def load_spec(path: str | Path | None, *, linearizer=None) -> Spec:
     if path is None:
         return default_spec()
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SpecError(path, "(file)", "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(path, "(file)", f"cannot be read: {exc}") from None
+    text = read_text(path, SpecError)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -311,7 +307,7 @@ class _Reader:
             return float(default)
         value = self.raw(key)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.error(key, f"must be a number, got {value!r}")
+            raise self.error(key, f"must be a number, got {shown(value)}")
         value = float(value)
         if not math.isfinite(value):
             raise self.error(key, f"must be finite, got {value}")
@@ -326,7 +322,7 @@ class _Reader:
             return default
         value = self.raw(key)
         if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(key, f"must be an integer, got {value!r}")
+            raise self.error(key, f"must be an integer, got {shown(value)}")
         return value
 
     def matrix(self, key: str, rows: int | None = None, cols: int | None = None) -> np.ndarray:
@@ -353,7 +349,7 @@ class _Reader:
 
     def _entry(self, key: str, x) -> float:
         if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-            raise self.error(key, f"entries must be finite numbers, got {x!r}")
+            raise self.error(key, f"entries must be finite numbers, got {shown(x)}")
         return float(x)
 
 
@@ -582,7 +578,7 @@ def _start_table(r: _Reader, key: str) -> tuple[tuple[str, object], ...]:
         ok = isinstance(value, (bool, int, float)) or (isinstance(value, list) and value and _numbers(value))
         if not ok or (isinstance(value, float) and not math.isfinite(value)):
             raise SpecError(r.source, f"{r.name(key)}.{name}",
-                            f"must be a finite number, true/false or a (nested) list of numbers, got {value!r}")
+                            f"must be a finite number, true/false or a (nested) list of numbers, got {shown(value)}")
         out.append((name, value))
     return tuple(out)
 

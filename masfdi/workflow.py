@@ -41,10 +41,10 @@ from . import thresholds as th
 from .calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
 from .decision_range import decision_report
 from .engines import check_engine, cosimulate
-from .errors import ReportError, SpecError, signal_name, signal_of
+from .errors import ReportError, SpecError, shown, signal_name, signal_of
 from .files import atomic_write, check_output_folder, read_json, write_json
 from .isolation import ISOLATION_RULE, Evaluation, evaluate
-from .network import record_size_problem, recorded_outputs, run_parameters
+from .network import check_run_size, run_parameters
 from .plants.check import plant_check
 from .plants.mapping import resolve_plants
 from .plots import FIGURES, FORMATS, plot_all
@@ -213,14 +213,11 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
         raise SpecError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
     check_engine(engine, allowed=ENGINES)
     if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
-        raise SpecError(spec.source, "seeds", f"need between 1 and {MAX_SEEDS} calibration seeds, got {seeds!r}")
+        raise SpecError(spec.source, "seeds", f"need between 1 and {MAX_SEEDS} calibration seeds, got {shown(seeds)}")
     check_seeds(spec, seeds)
     scenario_spec = spec.for_scenario(scenario)
     check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine, backend=backend)
-    sim = scenario_spec.simulation
-    problem = record_size_problem(int(round(sim.stop_time / sim.step)), recorded_outputs(scenario_spec))
-    if problem:
-        raise SpecError(spec.source, "simulation.stop_time", f"{problem}; shorten the run or raise simulation.step")
+    check_run_size(scenario_spec)
     check_output_folder(out_dir, out_option)
     return scenario_spec
 
@@ -429,7 +426,7 @@ def thresholds_from_report(path: str | Path, scenario: str, ids) -> dict[int, fl
             if agent not in ids:
                 raise ReportError(path, f"{field}.{key}", f"agent {agent} is not in the network (agents {sorted(ids)})")
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ReportError(path, f"{field}.{key}", f"must be a finite number > 0, got {value!r}")
+                raise ReportError(path, f"{field}.{key}", f"must be a finite number > 0, got {shown(value)}")
             out[agent] = float(value)
         missing = sorted(set(ids) - set(out))
         if missing:

@@ -28,7 +28,7 @@ import numpy as np
 
 # The SSP exporter is the reader's reference: the same value expansion and typing both ways.
 from ..build_fmus.ssp import NS, SSD_NAME, _format_value, check_ssp, export_ssp, known_parameters, merge_parameters
-from ..errors import LibcosimError, NetworkError, SSPError
+from ..errors import LibcosimError, NetworkError, SSPError, shown
 from ..files import scratch
 from ..network import read_network
 from ..results import Results
@@ -62,7 +62,7 @@ def _last_error() -> str:
 def _to_ns(value: float, what: str) -> int:
     ns = round(float(value) * _NS)
     if abs(float(value) * _NS - ns) > 1e-3:
-        raise NetworkError("libcosim", what, f"{value!r} s is not a whole number of nanoseconds (libcosim's time unit)")
+        raise NetworkError("libcosim", what, f"{shown(value)} s is not a whole number of nanoseconds (libcosim's time unit)")
     return ns
 
 
@@ -225,7 +225,7 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
     step_ns = _to_ns(step, "step")
     start_ns = _to_ns(start, "start")
     if step_ns <= 0:
-        raise NetworkError("libcosim", "step", f"must be > 0, got {step!r}")
+        raise NetworkError("libcosim", "step", f"must be > 0, got {shown(step)}")
     n_float = (float(stop) - float(start)) / float(step)
     nsteps = round(n_float)
     if nsteps < 1 or abs(n_float - nsteps) > 1e-9 * max(1.0, n_float):
