@@ -35,10 +35,10 @@ from .errors import CampaignError, CosimError
 from .executor import Executor, local_folder
 from .isolation import ISOLATION_RULE, agent_episode, in_reach, output_rows
 from .thresholds import clopper_pearson as exact_interval
-from .files import write_json
+from .files import OutputFolders, write_json
 from .report_html import PAGE, write_campaign_page
 from .network import component_name, element, run_parameters, signal_key
-from .spec import SCENARIOS, Fault, Spec, spec_to_dict
+from .spec import MAX_MAGNITUDE, SCENARIOS, Fault, Spec, purpose_warnings, spec_to_dict
 
 ENGINES = ("batch", "fmpy", "numpy", "libcosim")
 CAMPAIGN_FORMAT = "masfdi-campaign/2"
@@ -372,6 +372,12 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     from .plants.mapping import resolve_plants
     scenario_spec = design.spec if design is not None else spec.for_scenario(scenario)
     check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine)
+    largest = max((abs(a) for f in scenario_spec.faults for a in f.amplitude), default=0.0)
+    too_big = [a for a in amplitudes if math.isfinite(a) and largest * a > MAX_MAGNITUDE]
+    if too_big:
+        raise CampaignError("--amplitudes", "amplitudes", f"factor {too_big[0]:g} makes a fault of amplitude "
+                            f"{largest * too_big[0]:.3g} (the spec's largest is {largest:g}); fault amplitudes must be "
+                            f"at most {MAX_MAGNITUDE:g} (larger values overflow the residual evaluation)")
     plants, checks = check_plants(scenario_spec, say)  # a plant its design model does not describe: refused here
     design = design_network(spec.for_scenario(scenario)) if design is None \
         else require_scenario(design, scenario, spec.source)
@@ -387,22 +393,27 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         if missing:
             raise CampaignError(thresholds_source or "thresholds", "thresholds", f"no threshold for agent {missing[0]}")
     from .build_fmus.builder import build_network
-    # Absolute: workers (of a remote cluster too) need not share this process's working directory.
-    network_dir = (Path(build_network(design, out / "fmus", backend=backend, plants=plants)) if fmus
-                   else out / "fmus").resolve()
     cases = make_cases(design.spec, seeds, amplitudes)
     case_dir = out / "cases"
-    case_dir.mkdir(parents=True, exist_ok=True)
-
+    cal_file = out / "calibration.json"
+    cal = _previous_calibration(cal_file) if thresholds is None else None
+    # Until the finished cases are known to belong to this campaign, a refusal leaves the folder as it was.
+    folder = OutputFolders([(out, ("fmus",) + (("calibration.json",) if thresholds is None else ()))])
+    results: dict[str, dict] = {}
+    folder.__enter__()
     own_executor = executor is None
-    ex = executor or Executor(workers=workers, scheduler=scheduler)
+    try:
+        # Absolute: workers (of a remote cluster too) need not share this process's working directory.
+        network_dir = (Path(build_network(design, out / "fmus", backend=backend, plants=plants)) if fmus
+                       else out / "fmus").resolve()
+        ex = executor or Executor(workers=workers, scheduler=scheduler)
+    except BaseException as exc:
+        folder.__exit__(type(exc), exc, exc.__traceback__)
+        raise
     try:
         network = ex.folder(network_dir) if fmus else str(network_dir)
         if thresholds is None:
-            cal_file = out / "calibration.json"
-            cal = None
-            if cal_file.exists():
-                cal = json.loads(cal_file.read_text())
+            if cal is not None:
                 if cal.get("engine") != engine or cal.get("calibration_seeds") != seeds \
                         or cal.get("spec") != _spec_key(design) or "described" not in cal \
                         or cal.get("backend", "pythonfmu") != backend:
@@ -414,11 +425,10 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                        "calibration_seeds": seeds, "spec": _spec_key(design),
                        "seeds": c.seeds, "described": c.describe(design.spec),
                        "thresholds": {str(i): v for i, v in c.thresholds.items()}}
-                write_json(cal_file, cal)
+            write_json(cal_file, cal)   # the previous one, when it still holds, is aside until the cases check
             thresholds = {int(i): float(v) for i, v in cal["thresholds"].items()}
             thresholds_source = cal["described"]
         fp = _fingerprint(design, engine, thresholds, backend)
-        results: dict[str, dict] = {}
         for c in cases:
             path = case_dir / f"{c.id}.json"
             if path.exists():
@@ -427,6 +437,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                     raise CampaignError(out, "cases", f"{path.name} belongs to a campaign with other settings "
                                         "(spec, scenario, engine or thresholds); use another --out")
                 results[c.id] = rec["result"]
+        folder.commit()
+        case_dir.mkdir(parents=True, exist_ok=True)
         todo = [c for c in cases if c.id not in results]
         say(f"{len(cases)} cases: {len(cases) - len(todo)} already in {case_dir}, {len(todo)} to run")
         failed = [sum(r["status"] != "ok" for r in results.values())]
@@ -456,14 +468,19 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             ex.map(run_case, [case_job(design, network, engine, c, thresholds) for c in todo], name="case",
                    on_result=lambda n, result: keep(todo[n], result),
                    progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        folder.__exit__(type(exc), exc, exc.__traceback__)
         raise KeyboardInterrupt(f"{len(results)} of {len(cases)} cases are in {case_dir}; "
                                 "run the same command again to finish") from None
+    except BaseException as exc:
+        folder.__exit__(type(exc), exc, exc.__traceback__)   # a refusal puts the previous FMUs back
+        raise
     finally:
         if own_executor:
             ex.close()
 
     summary = {"format": CAMPAIGN_FORMAT, "spec": design.spec.name, "scenario": scenario, "engine": engine,
+               "spec_warnings": purpose_warnings(design.spec),
                **({"backend": backend} if backend != "pythonfmu" else {}),
                "seeds": seeds, "amplitude_factors": [a if math.isfinite(a) else repr(a) for a in amplitudes],
                "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,
@@ -479,6 +496,15 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     # Without plots, figures left in the folder by an earlier campaign are not this one's: none on the page.
     files.append(write_campaign_page(out / PAGE, summary, out if plots else None))
     return CampaignResult(summary, cases, results, out, files)
+
+
+def _previous_calibration(path: Path) -> dict | None:
+    """calibration.json of an earlier run of the campaign, or None (none, or unreadable: calibrate again)."""
+    try:
+        cal = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return cal if isinstance(cal, dict) and isinstance(cal.get("thresholds"), dict) else None
 
 
 def _spec_key(design: Design) -> str:
@@ -506,6 +532,8 @@ def format_tables(summary: dict) -> str:
                  f"({c['fault_free']} fault-free, {c['with_fault']} with a fault), {c['ok']} ran, {c['failed']} failed")
     lines.append("thresholds " + ", ".join(f"agent {i}: {v:.4g}" for i, v in summary["thresholds"].items())
                  + f" ({summary['thresholds_from']})")
+    for w in summary.get("spec_warnings", []):
+        lines.append(f"  WARNING: {w}")
     for f in summary["failed_cases"]:
         lines.append(f"  failed: {f['case']}: {f['reason']}")
     for i, p in summary.get("external_plants", {}).items():

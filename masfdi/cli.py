@@ -68,6 +68,13 @@ def _fmt(x) -> str:
     return f"{x:.4g}"
 
 
+def _inputs(args) -> dict:
+    """The files a command reads, by the user's name for them: an output must not be one of them."""
+    named = {"the spec": "spec", "--design": "design", "--thresholds-from": "thresholds_from",
+             "the network": "network", "the source": "source"}
+    return {what: getattr(args, attr) for what, attr in named.items() if getattr(args, attr, None)}
+
+
 def default_design_file(spec, scenario: str) -> str:
     """``design_<spec name>_<scenario>.json``: designs of different specs do not overwrite each other."""
     name = re.sub(r"[^A-Za-z0-9_.-]+", "_", spec.name).strip("._") or "spec"
@@ -77,7 +84,7 @@ def default_design_file(spec, scenario: str) -> str:
 def cmd_design(args) -> int:
     from .design import design_network, design_summary, save_design
     spec = _spec(args.spec).for_scenario(args.scenario)
-    target = check_output_file(args.save or default_design_file(spec, args.scenario), "--save")
+    target = check_output_file(args.save or default_design_file(spec, args.scenario), "--save", _inputs(args))
     design = design_network(spec)
     path = save_design(design, target)
     summary = design_summary(design)
@@ -110,6 +117,9 @@ def cmd_design(args) -> int:
 def _design_for(args):
     from .design import design_network, load_design
     if getattr(args, "design", None):
+        if args.spec is not None:
+            raise InputError(args.spec, "SPEC", f"given with --design {args.design}, whose file holds the spec it "
+                             "was designed for: give one of them")
         return load_design(args.design, args.scenario if args.scenario_given else None)
     return design_network(_spec(args.spec).for_scenario(args.scenario))
 
@@ -137,7 +147,7 @@ def _plants(design, *, backend: str, ssp: bool = False) -> dict:
 
 def cmd_build(args) -> int:
     from .build_fmus.builder import build_network
-    check_output_folder(args.out, "--out")
+    check_output_folder(args.out, "--out", _inputs(args), ("network.json",))
     design = _design_for(args)
     thresholds = _thresholds(args, design)
     plants = _plants(design, backend=args.backend)
@@ -170,7 +180,10 @@ def cmd_ssp(args) -> int:
     import tempfile
     from .build_fmus.builder import build_network
     from .build_fmus.ssp import export_ssp
-    check_output_file(args.out, "--out")
+    check_output_file(args.out, "--out", _inputs(args))
+    if args.thresholds_from and args.no_thresholds:
+        raise InputError("--no-thresholds", "(option)", f"contradicts --thresholds-from {args.thresholds_from}: "
+                         "give one of them")
     if not (args.thresholds_from or args.no_thresholds):
         raise InputError("--thresholds-from", "(missing)", "an archive without thresholds never alarms; give "
                          "--thresholds-from REPORT, or --no-thresholds to export it anyway")
@@ -193,7 +206,7 @@ def cmd_fmu(args) -> int:
     import tempfile
     from .build_fmus.container import export_fmu
     from .build_fmus.ssp import network_from_ssp
-    check_output_file(args.out, "--out")
+    check_output_file(args.out, "--out", _inputs(args))
     source = Path(args.network)
     with tempfile.TemporaryDirectory(prefix="masfdi_fmu_") as tmp:
         network_dir = source
@@ -433,35 +446,24 @@ def _print_brief(report: dict, page: Path) -> None:
 
 
 def cmd_run(args) -> int:
-    from .files import write_json
-    from .report_html import PAGE, write_run_page
-    from .workflow import check_plants, check_run, combine_results, run_folder, run_scenario
+    from .report_html import PAGE
+    from .workflow import run_scenarios
     spec = _spec(args.spec)
     scenarios = PAPER_SCENARIOS if args.scenario == "all" else (args.scenario,)
     out = Path(args.out)
-    checked = {}
-    for sc in scenarios:  # every scenario that will run is checked before any of them starts
-        check_run(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, out_option="--out", backend=args.backend)
-    for sc in scenarios:  # the plant FMUs of the user's against their design models, before any work
-        checked[sc] = check_plants(spec.for_scenario(sc), log=lambda msg: print(msg, file=sys.stderr))
-    bar = _progress_bar()
-    reports = []
+
+    def show(report: dict, folder: Path) -> None:
+        if args.verbose:
+            print(f"\nreport: {folder / PAGE}")
+            _print_summary(report)
+        else:
+            _print_brief(report, folder / PAGE)
+
     started = time.monotonic()
-    with run_folder(out, ("report.json", "results.csv", PAGE)):
-        for sc in scenarios:
-            report = run_scenario(spec, sc, out / sc, seeds=args.seeds, engine=args.engine, backend=args.backend,
-                                  calibration_engine=args.calibration_engine,
-                                  plots=False if args.no_plots else args.format,
-                                  log=lambda msg: print(msg, file=sys.stderr), progress=bar, checked=checked[sc])
-            reports.append(report)
-            if args.verbose:
-                print(f"\nreport: {out / sc / PAGE}")
-                _print_summary(report)
-            else:
-                _print_brief(report, out / sc / PAGE)
-        write_json(out / "report.json", reports)
-        write_run_page(out / PAGE, reports, [out / sc for sc in scenarios], spec_name=spec.name)
-        combine_results([out / sc / "results.csv" for sc in scenarios], scenarios, out / "results.csv")
+    reports = run_scenarios(spec, scenarios, out, seeds=args.seeds, engine=args.engine, backend=args.backend,
+                            calibration_engine=args.calibration_engine,
+                            plots=False if args.no_plots else args.format,
+                            log=lambda msg: print(msg, file=sys.stderr), progress=_progress_bar(), on_report=show)
     if len(reports) > 1:
         from .report_html import isolation_line, verdict
         print("\n" + "; ".join(f"{r['scenario']}: {isolation_line(verdict(r))}" for r in reports))
@@ -602,7 +604,7 @@ def _list(text):
 def cmd_linearize(args) -> int:
     from .files import atomic_write
     from .plants.linearize import linearize
-    target = check_output_file(args.out, "--out") if args.out else None
+    target = check_output_file(args.out, "--out", _inputs(args)) if args.out else None
     source = Path(args.source)
     start = _assignments(args.set, "--set")
     mapping = {"u": _list(args.u), "f": _list(args.f) or [], "d": _list(args.d) or [], "y": _list(args.y)}

@@ -2,9 +2,11 @@
 for the same content."""
 from __future__ import annotations
 
+import glob
 import io
 import json
 import os
+import shutil
 import tempfile
 import zipfile
 from pathlib import Path
@@ -98,18 +100,22 @@ def _nearest_existing(path: Path) -> Path:
     return path
 
 
-def check_output_folder(path: str | Path, option: str) -> Path:
+def check_output_folder(path: str | Path, option: str, inputs: dict | None = None,
+                        outputs: tuple[str, ...] = ()) -> Path:
     """``path`` as a folder to write results into, checked before any work is done: it is a folder,
-    or can be made one. Raises :class:`~masfdi.errors.InputError` (``path: option: problem``)."""
+    or can be made one, and none of the ``outputs`` it will hold is one of the command's ``inputs``
+    (:func:`check_not_input`). Raises :class:`~masfdi.errors.InputError` (``path: option: problem``)."""
     path = Path(path)
+    check_not_input(path, option, inputs or {}, outputs)
     if path.exists() and not path.is_dir():
         raise InputError(path, option, "exists and is not a folder")
     return _creatable_under(path, option, path.absolute(), "cannot be a folder")
 
 
-def check_output_file(path: str | Path, option: str) -> Path:
+def check_output_file(path: str | Path, option: str, inputs: dict | None = None) -> Path:
     """``path`` as a file to write, checked before any work is done (see :func:`check_output_folder`)."""
     path = Path(path)
+    check_not_input(path, option, inputs or {})
     if path.is_dir():
         raise InputError(path, option, "is a folder; give a file name")
     if path.exists() and not os.access(path, os.W_OK):
@@ -138,3 +144,126 @@ def read_json(path: str | Path, error: type[InputError], what: str, missing_hint
         raise error(path, "(file)", "no such file" + (f"; {missing_hint}" if missing_hint else "")) from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise error(path, "(file)", f"is not a readable {what}: {exc}") from None
+
+
+def same_path(a: str | Path, b: str | Path) -> bool:
+    """Whether ``a`` and ``b`` name the same file or folder (by any path, links included)."""
+    a, b = Path(a), Path(b)
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet): compare where they would be
+        return a.resolve() == b.resolve()
+
+
+def check_not_input(path: str | Path, option: str, inputs: dict[str, str | Path | None],
+                    outputs: tuple[str, ...] = ()) -> None:
+    """Refuse an output that would overwrite one of the command's inputs: ``path`` itself, or (for an output
+    folder) one of the ``outputs`` it replaces in it, or anything inside those. ``inputs`` maps the user's
+    name for each input (an option or field) to its path; None entries are ignored."""
+    path = Path(path)
+    targets = [path] + [path / name for name in outputs]
+    for what, given in inputs.items():
+        if given is None:
+            continue
+        for target in targets:
+            inside = Path(given).resolve().is_relative_to(target.resolve()) and target != path
+            if same_path(given, target) or inside:
+                where = "is" if target == path else f"would replace {target}, which holds"
+                raise InputError(path, option, f"{where} {what} ({given}), an input of this command; "
+                                 "choose another output")
+
+
+def _dead_leftovers(folder: Path, prefix: str) -> None:
+    """Remove ``prefix<pid>`` entries in ``folder`` whose process no longer runs (a command killed outright)."""
+    for old in folder.glob(glob.escape(prefix) + "*"):
+        if not process_alive(old.name[len(prefix):]):
+            shutil.rmtree(old, ignore_errors=True)
+
+
+class OutputFolders:
+    """The folders a command writes into, as one transaction.
+
+    ``entries``: (folder, names of the outputs the command writes there, files or folders). On entry
+    the previous outputs are moved aside into a hidden ``.masfdi-previous.<pid>`` folder, nothing else is
+    touched. A refusal (:class:`~masfdi.errors.InputError`, raised by the command however late) removes
+    what the command wrote and puts the previous outputs back, so every folder is exactly as it was
+    (folders the command made are removed again). Any other end (success, failure, interruption)
+    drops the previous outputs: a failed or interrupted rerun leaves its own status, never an earlier
+    run's report beside it. A command killed outright (SIGKILL) leaves the hidden folder; the next
+    command on the same folder removes it.
+    """
+
+    PREFIX = ".masfdi-previous."
+
+    def __init__(self, entries: list[tuple[str | Path, tuple[str, ...]]]):
+        self.entries = [(Path(folder), tuple(dict.fromkeys(names))) for folder, names in entries]
+        self._made: list[Path] = []
+        self._aside: list[tuple[Path, Path]] = []   # (folder, its hidden folder of previous outputs)
+
+    def __enter__(self) -> "OutputFolders":
+        try:
+            for folder, names in self.entries:
+                self._make(folder)
+                _dead_leftovers(folder, self.PREFIX)
+                aside = folder / f"{self.PREFIX}{os.getpid()}"
+                present = [n for n in names if (folder / n).exists() or (folder / n).is_symlink()]
+                if present:
+                    aside.mkdir()
+                    self._aside.append((folder, aside))
+                    for name in present:
+                        os.rename(folder / name, aside / name)
+        except BaseException:
+            self._restore()
+            raise
+        return self
+
+    def _make(self, folder: Path) -> None:
+        missing = []
+        probe = folder
+        while not probe.exists() and probe != probe.parent:
+            missing.append(probe)
+            probe = probe.parent
+        for f in reversed(missing):
+            f.mkdir()
+            self._made.append(f)
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None and issubclass(exc_type, InputError):
+            self.refuse()
+        else:
+            self.commit()
+        return False
+
+    def commit(self) -> None:
+        """The command's outputs stand: drop the previous ones."""
+        for _folder, aside in self._aside:
+            shutil.rmtree(aside, ignore_errors=True)
+        self._aside = []
+
+    def refuse(self) -> None:
+        """The command was refused: remove what it wrote, put the previous outputs back."""
+        self._restore()
+
+    def _restore(self) -> None:
+        for folder, names in self.entries:
+            if folder.is_dir():
+                for name in names:
+                    _remove(folder / name)
+        for folder, aside in self._aside:
+            for old in aside.iterdir():
+                os.rename(old, folder / old.name)
+            aside.rmdir()
+        self._aside = []
+        for made in reversed(self._made):
+            try:
+                made.rmdir()   # only when empty: anything else in it is not the command's to remove
+            except OSError:
+                pass
+        self._made = []
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)

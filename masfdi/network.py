@@ -155,6 +155,7 @@ def read_network(network_dir: str | Path) -> dict:
     if not isinstance(connections, list):
         problem("connections", "missing (a list of {'from': [instance, variable], 'to': [instance, variable]})")
         connections = []
+    fed: dict[tuple, int] = {}   # input -> the connection that feeds it: an input takes one value per step
     for k, c in enumerate(connections):
         try:
             (a, av), (b, bv) = c["from"], c["to"]
@@ -164,6 +165,10 @@ def read_network(network_dir: str | Path) -> dict:
         for inst in (a, b):
             if inst not in names:
                 problem(f"connections[{k}]", f"{a}.{av} -> {b}.{bv}: no component named {inst!r}")
+        first = fed.setdefault((str(b), str(bv)), k)
+        if first != k:
+            problem(f"connections[{k}]", f"{a}.{av} -> {b}.{bv}: {b}.{bv} is fed by connections[{first}] already; "
+                                         "an input takes one connection")
     parameters = net.get("parameters", {})
     if not isinstance(parameters, dict):
         problem("parameters", "must be an object {instance: {variable: value}}")

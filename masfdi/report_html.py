@@ -144,7 +144,8 @@ def verdict(report: dict) -> dict:
     cal = report["threshold_calibration"]
     n_val = len(report["calibration"]["validation_seeds"])
     fa_runs = sum(c["validation_runs_with_alarm"] for c in cal.values())
-    warnings = list((report.get("isolation_ranges") or {}).get("warnings", []))
+    warnings = list(report.get("spec_warnings", []))
+    warnings += (report.get("isolation_ranges") or {}).get("warnings", [])
     warnings += (report.get("decision_ranges") or {}).get("warnings", [])
     for i, c in (report.get("plant_check") or {}).items():
         warnings += [f"agent {i}'s plant FMU {Path(c['fmu']).name}: {w}" for w in c["warnings"]]

@@ -497,6 +497,15 @@ def _check_meaningful(spec: Spec) -> None:
     if ev.window >= sim.stop_time:
         raise SpecError(src, "evaluation.window", f"{ev.window:g} s is not shorter than the run "
                                                   f"(simulation.stop_time = {sim.stop_time:g} s)")
+    scale = math.sqrt(spec.disturbance.power / spec.disturbance.correlation_time)
+    if scale > MAX_MAGNITUDE:
+        raise SpecError(src, "disturbance.power", f"{spec.disturbance.power:g} gives a disturbance of standard "
+                        f"deviation {scale:.3g} (sqrt(power / correlation_time)); it must be at most "
+                        f"{MAX_MAGNITUDE:g} (larger values overflow the residual evaluation)")
+    if ev.threshold_rule == "margin" and ev.threshold_margin < 1:
+        raise SpecError(src, "evaluation.threshold_margin", f"{ev.threshold_margin:g} puts J_th below the largest "
+                        "fault-free maximum of J: that calibration run, and runs like it, are false alarms by "
+                        "construction; it must be at least 1")
     for k, f in enumerate(spec.faults):
         if f.start < ev.t_skip:
             raise SpecError(src, f"faults[{k}].start", f"{f.start:g} s is before evaluation.t_skip "
@@ -514,6 +523,18 @@ def _check_meaningful(spec: Spec) -> None:
             raise SpecError(src, f"agents[{k}].A", f"agent {a.id}'s plant is unstable and grows by "
                                                    f"e^{growth:.3g} over the run (simulation.stop_time = "
                                                    f"{sim.stop_time:g} s): its outputs would be rounding noise")
+
+
+def purpose_warnings(spec: Spec) -> list[str]:
+    """What is legal in ``spec`` but defeats the purpose of a run: said in the summary and the report."""
+    ev = spec.evaluation
+    lines = []
+    for k, f in enumerate(spec.faults):
+        if ev.confirm_time >= f.stop - f.start:
+            lines.append(f"{spec.source}: evaluation.confirm_time: {ev.confirm_time:g} s is not shorter than "
+                         f"faults[{k}] (agent {f.agent}, {f.stop - f.start:g} s long): a decision must persist "
+                         "that long, so no agent can name this fault while it lasts")
+    return lines
 
 
 _MATRICES = ("A", "B", "C", "Bf", "Bd", "Df", "Dd")

@@ -28,7 +28,7 @@ import io
 import json
 import math
 import os
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Callable
 
@@ -41,8 +41,8 @@ from . import thresholds as th
 from .calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
 from .decision_range import decision_report
 from .engines import check_engine, cosimulate
-from .errors import ReportError, SpecError
-from .files import atomic_write, check_output_folder, read_json, write_json
+from .errors import InputError, ReportError, SpecError
+from .files import OutputFolders, atomic_write, check_not_input, check_output_folder, read_json, write_json
 from .isolation import ISOLATION_RULE, Evaluation, evaluate
 from .network import record_size_problem, recorded_outputs, run_parameters
 from .plants.check import plant_check
@@ -50,7 +50,7 @@ from .plants.mapping import resolve_plants
 from .plots import FIGURES, FORMATS, plot_all
 from .report_html import PAGE, write_run_page
 from .structure import range_report
-from .spec import MAX_SEEDS, SCENARIOS, Spec, load_spec
+from .spec import MAX_SEEDS, SCENARIOS, Spec, load_spec, purpose_warnings
 
 ENGINES = ("fmpy", "libcosim")   # the engines that write results.csv (masfdi.engines has them all)
 
@@ -155,22 +155,6 @@ def report_dict(design: Design, calibration: Calibration, evaluation: Evaluation
     }
 
 
-def prepare(spec: Spec, scenario: str, out_dir: Path, *, design_file: Path | None = None,
-            backend: str = "pythonfmu", plants: dict | None = None) -> tuple[Design, Path]:
-    """Design (or read a saved design) and build the FMUs (``backend``: pythonfmu or native; ``plants``: the
-    resolved mappings of plant FMUs of the user's, :func:`masfdi.plants.mapping.resolve_plants`) into
-    ``out_dir/fmus``."""
-    if design_file is not None:
-        design = load_design(design_file, scenario)
-    else:
-        design = design_network(spec.for_scenario(scenario))
-    save_design(design, out_dir / "design.json")
-    if plants is None:
-        plants = resolve_plants(design.spec)
-    network_dir = build_network(design, out_dir / "fmus", backend=backend, plants=plants)
-    return design, Path(network_dir)
-
-
 def ssp_problem(plants: dict, what: str = "the SSP export") -> tuple[str, str] | None:
     """(field, problem) where an SSP archive (and libcosim, which runs one) cannot hold the plant FMUs of
     the user's: FMI 3.0 FMUs, or start values of variables SSP parameter bindings cannot set. None: it can."""
@@ -226,29 +210,37 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
 
 
 STATUS_FILE = "status.json"
-# What a run leaves in its folder besides fmus/ (which the builder keeps consistent itself).
-RUN_OUTPUTS = ("report.json", PAGE, "results.csv", "design.json", "network.ssp",
+# What a run leaves in its folder: a rerun replaces all of it (OutputFolders keeps it aside until then).
+RUN_OUTPUTS = ("report.json", PAGE, "results.csv", "design.json", "network.ssp", "fmus",
                *(f"{figure}.{fmt}" for figure in FIGURES for fmt in FORMATS))
+TOP_OUTPUTS = ("report.json", "results.csv", PAGE)   # what `masfdi run` writes beside its scenario folders
 
 
 @contextmanager
-def run_folder(out_dir: Path, outputs: tuple[str, ...] = RUN_OUTPUTS):
-    """A folder whose ``status.json`` says what is in it: the previous run's outputs are removed
-    first, ``state`` is "running" while the work goes on, then "complete", "interrupted" or
-    "failed" (with the reason). A folder without "complete" never passes for a finished run."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for name in outputs:
-        (out_dir / name).unlink(missing_ok=True)
-    write_json(out_dir / STATUS_FILE, {"state": "running"})
-    try:
-        yield
-    except KeyboardInterrupt as exc:
-        write_json(out_dir / STATUS_FILE, {"state": "interrupted", "detail": str(exc)})
-        raise
-    except BaseException as exc:
-        write_json(out_dir / STATUS_FILE, {"state": "failed", "detail": f"{type(exc).__name__}: {exc}"})
-        raise
-    write_json(out_dir / STATUS_FILE, {"state": "complete"})
+def run_folder(out_dir: Path, outputs: tuple[str, ...] = RUN_OUTPUTS, *, transaction: bool = True):
+    """A folder whose ``status.json`` says what is in it: "running" while the work goes on, then
+    "complete", "interrupted" or "failed" (with the reason). A folder without "complete" never passes
+    for a finished run.
+
+    ``transaction``: the folder's previous outputs are kept aside (:class:`masfdi.files.OutputFolders`):
+    a refusal, however late, leaves the folder exactly as it was; any other end drops them. False when
+    the caller holds one transaction over several folders already (``masfdi run`` over its scenarios).
+    """
+    out_dir = Path(out_dir)
+    with OutputFolders([(out_dir, (*outputs, STATUS_FILE))]) if transaction else nullcontext():
+        out_dir.mkdir(parents=True, exist_ok=True)
+        write_json(out_dir / STATUS_FILE, {"state": "running"})
+        try:
+            yield
+        except InputError:
+            raise   # a refusal: the transaction puts the previous outputs back
+        except KeyboardInterrupt as exc:
+            write_json(out_dir / STATUS_FILE, {"state": "interrupted", "detail": str(exc)})
+            raise
+        except BaseException as exc:
+            write_json(out_dir / STATUS_FILE, {"state": "failed", "detail": f"{type(exc).__name__}: {exc}"})
+            raise
+        write_json(out_dir / STATUS_FILE, {"state": "complete"})
 
 
 CALIBRATION_ENGINES = ("fmus", "batch")
@@ -257,30 +249,82 @@ CALIBRATION_ENGINES = ("fmus", "batch")
 def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int = 5, engine: str = "fmpy",
                  backend: str = "pythonfmu", calibration_engine: str = "fmus", plots: bool | tuple[str, ...] = True,
                  log: Callable[[str], None] | None = None,
-                 progress: Callable[[str, float], None] | None = None,
-                 checked: tuple[dict, dict] | None = None) -> dict:
+                 progress: Callable[[str, float], None] | None = None) -> dict:
     """Design, build, calibrate, run the fault scenario and write report.json, report.html, results.csv and plots.
 
     ``calibration_engine``: the fault-free calibration and validation runs through the FMUs (``engine``), or
     through the batched engine (masfdi.batch: the same maxima to rounding, thousands of runs in seconds,
-    which the false-alarm targets' rules need). Everything that can be checked is checked first
-    (:func:`check_run`, then the plant check of plant FMUs of the user's, :func:`check_plants`, unless
-    ``checked`` brings its result); the folder's ``status.json`` says whether the run completed
-    (:func:`run_folder`).
+    which the false-alarm targets' rules need). :func:`run_scenarios` for one scenario, whose report
+    goes in ``out_dir`` itself.
     """
-    out_dir = Path(out_dir)
-    scenario_spec = check_run(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend)
+    return run_scenarios(spec, (scenario,), out_dir, seeds=seeds, engine=engine, backend=backend,
+                         calibration_engine=calibration_engine, plots=plots, log=log, progress=progress,
+                         folders={scenario: Path(out_dir)})[0]
+
+
+def run_scenarios(spec: Spec, scenarios: tuple[str, ...], out_dir: str | Path, *, seeds: int = 5,
+                  engine: str = "fmpy", backend: str = "pythonfmu", calibration_engine: str = "fmus",
+                  plots: bool | tuple[str, ...] = True, log: Callable[[str], None] | None = None,
+                  progress: Callable[[str, float], None] | None = None,
+                  on_report: Callable[[dict, Path], None] | None = None,
+                  folders: dict[str, Path] | None = None) -> list[dict]:
+    """``masfdi run``: every scenario in ``out_dir/<scenario>`` (or ``folders``), and, for more than one
+    folder, report.json, report.html and results.csv of all of them in ``out_dir``.
+
+    Everything that can be checked is checked before any folder is touched: the run's settings
+    (:func:`check_run`), the plant FMUs of the user's against their design models (:func:`check_plants`),
+    the designs themselves. The folders are then one transaction (:class:`masfdi.files.OutputFolders`): a
+    refusal found later still leaves every folder exactly as it was; ``status.json`` says whether each
+    run completed (:func:`run_folder`). ``on_report(report, folder)`` after each scenario.
+    """
+    out = Path(out_dir)
+    folders = folders or {sc: out / sc for sc in scenarios}
     if calibration_engine not in CALIBRATION_ENGINES:
         raise SpecError(spec.source, "calibration_engine", f"unknown calibration engine {calibration_engine!r}; "
                         f"expected one of {', '.join(CALIBRATION_ENGINES)}")
-    plants, checks = checked if checked is not None else check_plants(scenario_spec, log)
-    if plants and calibration_engine != "fmus":
-        raise SpecError(spec.source, "calibration_engine", f"agents {sorted(plants)} run on plant FMUs, which the "
-                        "batched engine cannot run (it simulates the spec's matrices): calibrate on the FMUs")
-    with run_folder(out_dir):
-        return _run_scenario(spec, scenario, out_dir, seeds=seeds, engine=engine, backend=backend, plots=plots,
-                             log=log, progress=progress, plants=plants, checks=checks,
-                             calibration_engine=calibration_engine)
+    for sc in scenarios:  # every scenario that will run is checked before any of them starts
+        check_run(spec, sc, folders[sc], seeds=seeds, engine=engine, backend=backend, out_option="--out")
+    checked = {sc: check_plants(spec.for_scenario(sc), log) for sc in scenarios}
+    inputs = {"the spec": spec.source if Path(str(spec.source)).is_file() else None}
+    for sc in scenarios:
+        for i, p in checked[sc][0].items():
+            inputs[f"agent {i}'s plant FMU"] = p.path
+    for sc in scenarios:
+        check_not_input(folders[sc], "--out", inputs, RUN_OUTPUTS)
+    top = len(folders) > 1 or out not in folders.values()
+    if top:
+        check_not_input(out, "--out", inputs, TOP_OUTPUTS)
+    designs = {}
+    for sc in scenarios:
+        plants = checked[sc][0]
+        if plants and calibration_engine != "fmus":
+            raise SpecError(spec.source, "calibration_engine", f"agents {sorted(plants)} run on plant FMUs, which "
+                            "the batched engine cannot run (it simulates the spec's matrices): calibrate on the FMUs")
+        designs[sc] = design_network(spec.for_scenario(sc))
+        if calibration_engine == "batch":
+            from .batch import unsupported
+            why = unsupported(designs[sc])
+            if why:
+                raise SpecError(spec.source, "calibration_engine", f"batch: {why}; calibrate on the FMUs")
+    entries = [(folders[sc], (*RUN_OUTPUTS, STATUS_FILE)) for sc in scenarios]
+    if top:
+        entries.append((out, (*TOP_OUTPUTS, STATUS_FILE)))
+    reports = []
+    with OutputFolders(entries), (run_folder(out, TOP_OUTPUTS, transaction=False) if top else nullcontext()):
+        for sc in scenarios:
+            with run_folder(folders[sc], transaction=False):
+                plants, checks = checked[sc]
+                report = _run_scenario(designs[sc], folders[sc], seeds=seeds, engine=engine, backend=backend,
+                                       plots=plots, log=log, progress=progress, plants=plants, checks=checks,
+                                       calibration_engine=calibration_engine)
+            reports.append(report)
+            if on_report:
+                on_report(report, folders[sc])
+        if top:
+            write_json(out / "report.json", reports)
+            write_run_page(out / PAGE, reports, [folders[sc] for sc in scenarios], spec_name=spec.name)
+            combine_results([folders[sc] / "results.csv" for sc in scenarios], scenarios, out / "results.csv")
+    return reports
 
 
 def check_plants(scenario_spec: Spec, log: Callable[[str], None] | None = None) -> tuple[dict, dict]:
@@ -296,22 +340,19 @@ def check_plants(scenario_spec: Spec, log: Callable[[str], None] | None = None) 
     return plants, checks
 
 
-def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engine: str, backend: str,
+def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, backend: str,
                   plots: bool | tuple[str, ...],
                   log: Callable[[str], None] | None, progress: Callable[[str, float], None] | None,
                   plants: dict, checks: dict, calibration_engine: str = "fmus") -> dict:
     say = log or (lambda _msg: None)
-    design, network_dir = prepare(spec, scenario, out_dir, backend=backend, plants=plants)
+    scenario = design.spec.scenario
+    save_design(design, out_dir / "design.json")
+    network_dir = Path(build_network(design, out_dir / "fmus", backend=backend, plants=plants))
     say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}"
         + (f"; agents {sorted(plants)} on plant FMUs of the user's" if plants else ""))
 
     if progress:
         progress(f"{scenario}: calibration", 0.0)
-    if calibration_engine == "batch":
-        from .batch import unsupported
-        why = unsupported(design)
-        if why:
-            raise SpecError(spec.source, "calibration_engine", f"batch: {why}; calibrate on the FMUs")
     calibration = calibrate(design, seeds, engine=engine if calibration_engine == "fmus" else "batch",
                             network_dir=network_dir, validate=True,
                             progress=(lambda n, total: progress(f"{scenario}: calibration", n / total))
@@ -333,6 +374,7 @@ def _run_scenario(spec: Spec, scenario: str, out_dir: Path, *, seeds: int, engin
     if no_ssp is None:
         export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
     report = report_dict(design, calibration, evaluation)
+    report["spec_warnings"] = purpose_warnings(design.spec)
     report["engine"] = engine  # of the fault run; the calibration's may be the batched engine
     report["calibration"]["engine"] = calibration.engine
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
@@ -442,5 +484,5 @@ def read_report(path: str | Path) -> dict | list:
     return json.loads(Path(path).read_text(encoding="utf-8"))
 
 
-__all__ = ["load_spec", "design_network", "prepare", "run_scenario", "read_report", "check_run", "report_dict",
+__all__ = ["load_spec", "design_network", "run_scenario", "run_scenarios", "read_report", "check_run", "report_dict",
            "thresholds_from_report"]

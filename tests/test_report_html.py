@@ -315,3 +315,15 @@ def test_a_campaign_page_holds_the_numbers_of_campaign_json(tmp_path, paper_desi
     # without plots, stale figures in the folder are not this campaign's: the page shows none
     write_campaign_page(tmp_path / "camp" / "again.html", s, None)
     assert read_page(tmp_path / "camp" / "again.html").images == []
+
+
+def test_spec_warnings_lead_the_verdict_the_page_and_the_summary(hand, tmp_path, capsys):
+    """What is legal but defeats the purpose (masfdi.spec.purpose_warnings) is in the verdict's warnings,
+    on the page and in the console's brief summary."""
+    from masfdi.report_html import verdict
+    report = dict(hand, spec_warnings=["spec.toml: evaluation.confirm_time: no agent can name this fault"])
+    assert verdict(report)["warnings"][0] == report["spec_warnings"][0]
+    page = read_page(write_run_page(tmp_path / "report.html", [report], [None], spec_name="paper"))
+    assert report["spec_warnings"][0] in page.text
+    _print_brief(report, tmp_path / "report.html")
+    assert f"WARNING: {report['spec_warnings'][0]}" in capsys.readouterr().out
