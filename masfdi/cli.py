@@ -85,7 +85,8 @@ def default_design_file(spec, scenario: str) -> str:
 def cmd_design(args) -> int:
     from .design import design_network, design_summary, save_design
     spec = _spec(args.spec).for_scenario(args.scenario)
-    target = check_output_file(args.save or default_design_file(spec, args.scenario), "--save", _inputs(args))
+    save = args.save if args.save is not None else default_design_file(spec, args.scenario)
+    target = check_output_file(save, "--save", _inputs(args))
     design = design_network(spec)
     path = save_design(design, target)
     summary = design_summary(design)
@@ -459,7 +460,7 @@ def cmd_run(args) -> int:
             _print_brief(report, folder / PAGE)
 
     started = time.monotonic()
-    reports = run_scenarios(spec, scenarios, out, seeds=args.seeds, engine=args.engine, backend=args.backend,
+    reports = run_scenarios(spec, scenarios, args.out, seeds=args.seeds, engine=args.engine, backend=args.backend,
                             calibration_engine=args.calibration_engine,
                             plots=False if args.no_plots else args.format,
                             log=lambda msg: print(msg, file=sys.stderr), progress=_progress_bar(), on_report=show)
@@ -511,7 +512,7 @@ def cmd_conformance_export(args) -> int:
     from .conformance import export_kit
     agents = _agent_list(args.agents) if args.agents else None
     design = _design_for(args)
-    kit = export_kit(design, Path(args.out), agents=agents, stop_time=args.stop_time, seeds=args.seeds)
+    kit = export_kit(design, args.out, agents=agents, stop_time=args.stop_time, seeds=args.seeds)
     print(f"wrote the conformance kit of scenario {kit.scenario} to {kit.root} (0 to {kit.stop_time:g} s, "
           f"step {kit.step:g} s)")
     print("thresholds " + ", ".join(f"J_th,{i} = {v:.6g}" for i, v in kit.thresholds.items())
@@ -603,7 +604,7 @@ def _list(text):
 def cmd_linearize(args) -> int:
     from .files import atomic_write
     from .plants.linearize import linearize
-    target = check_output_file(args.out, "--out", _inputs(args)) if args.out else None
+    target = check_output_file(args.out, "--out", _inputs(args)) if args.out is not None else None
     source = Path(args.source)
     start = _assignments(args.set, "--set")
     mapping = {"u": _list(args.u), "f": _list(args.f) or [], "d": _list(args.d) or [], "y": _list(args.y)}
@@ -891,8 +892,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _empty_argument(argv: list[str]) -> str | None:
+    """The first option (or argument) given an empty value: no masfdi option means anything by one, and a
+    path made of it would be the current folder, or an input silently left out."""
+    for k, token in enumerate(argv):
+        if token.startswith("--") and token.endswith("=") and "=" not in token[:-1]:
+            return token[:-1]
+        if not token.strip():
+            before = argv[k - 1] if k else ""
+            return before if before.startswith("-") and "=" not in before else "an argument"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    empty = _empty_argument(sys.argv[1:] if argv is None else argv)
+    if empty:
+        parser.exit(2, f"masfdi: error: {empty}: is empty; give a value or leave it out\n")
     args.scenario_given = args.scenario is not None
     if args.scenario is None:
         args.scenario = args.scenario_default

@@ -83,10 +83,10 @@ def cosimulate(source: str | Path, out_dir: str | Path, *, stop_time: float | No
                parameters: dict[str, dict] | None = None, record: list[str] | None = None, engine: str = "fmpy",
                progress: Callable[[float, float], None] | None = None, out_option: str = "out_dir") -> CosimRun:
     """Co-simulate ``source`` and write ``out_dir/results.csv``, ``decisions.json`` and ``status.json``."""
-    source, out_dir = Path(source), Path(out_dir)
+    source = Path(source)
     check_engine(engine, allowed=ENGINES)
     kind = _kind(source)
-    check_output_folder(out_dir, out_option)
+    out_dir = check_output_folder(out_dir, out_option)
     with scratch("cosim") as tmp:
         network_dir = source
         if kind == "ssp":

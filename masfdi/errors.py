@@ -200,6 +200,6 @@ def signal_name(signum: int) -> str:
     return _signal.Signals(signum).name
 
 
-__all__ = ["shown", "Terminated", "STOP_SIGNALS", "interruption", "signal_of", "signal_name", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
+__all__ = ["Terminated", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
            "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "CampaignError", "ConformanceError",
            "ContractError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

@@ -137,12 +137,19 @@ def nearest_existing(path: Path) -> Path:
     return path
 
 
+def _given(path: str | Path, option: str, what: str) -> Path:
+    """``path`` as a Path; an empty one (``--out ""``), which Path would read as the current folder, refused."""
+    if not str(path).strip():
+        raise InputError(repr(str(path)), option, f"is empty; give a {what} name")
+    return Path(path)
+
+
 def check_output_folder(path: str | Path, option: str, inputs: dict | None = None,
                         outputs: tuple[str, ...] = ()) -> Path:
     """``path`` as a folder to write results into, checked before any work is done: it is a folder,
     or can be made one, and none of the ``outputs`` it will hold is one of the command's ``inputs``
     (:func:`check_not_input`). Raises :class:`~masfdi.errors.InputError` (``path: option: problem``)."""
-    path = Path(path)
+    path = _given(path, option, "folder")
     check_not_input(path, option, inputs or {}, outputs)
     if path.exists() and not path.is_dir():
         raise InputError(path, option, "exists and is not a folder")
@@ -151,7 +158,7 @@ def check_output_folder(path: str | Path, option: str, inputs: dict | None = Non
 
 def check_output_file(path: str | Path, option: str, inputs: dict | None = None) -> Path:
     """``path`` as a file to write, checked before any work is done (see :func:`check_output_folder`)."""
-    path = Path(path)
+    path = _given(path, option, "file")
     check_not_input(path, option, inputs or {})
     if path.is_dir():
         raise InputError(path, option, "is a folder; give a file name")
@@ -171,10 +178,10 @@ def _creatable_under(path: Path, option: str, start: Path, what: str) -> Path:
     return path
 
 
-def read_text(path: str | Path, error: type[InputError], missing_hint: str = "") -> str:
+def read_text(path: str | Path, error: type[InputError], missing_hint: str = "", what: str = "") -> str:
     """The text of a file the user gives: UTF-8, with or without the byte-order mark some editors write
     first. A missing, unreadable or not UTF-8 file raises ``error`` naming it (``missing_hint``: what to do
-    when it does not exist)."""
+    when it does not exist; ``what``: what the file should have been)."""
     path = Path(path)
     try:
         blob = path.read_bytes()
@@ -184,13 +191,14 @@ def read_text(path: str | Path, error: type[InputError], missing_hint: str = "")
         raise error(path, "(file)", "is a folder, not a file") from None
     except OSError as exc:
         raise error(path, "(file)", f"cannot be read: {exc.strerror or exc}") from None
+    not_a = f"is not a readable {what}: " if what else "is "
     if blob.startswith((b"\xff\xfe", b"\xfe\xff")):
-        raise error(path, "(file)", "is UTF-16 text; save it as UTF-8")
+        raise error(path, "(file)", f"{not_a}UTF-16 text; save it as UTF-8")
     try:
         return blob.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         line = blob[:exc.start].count(b"\n") + 1
-        raise error(path, "(file)", f"is not UTF-8 text (byte 0x{blob[exc.start]:02x} on line {line}); "
+        raise error(path, "(file)", f"{not_a}not UTF-8 text (byte 0x{blob[exc.start]:02x} on line {line}); "
                                     "save it as UTF-8") from None
 
 
@@ -198,7 +206,7 @@ def read_json(path: str | Path, error: type[InputError], what: str, missing_hint
     """The JSON content of ``path`` (:func:`read_text`); a missing or unreadable file raises ``error``
     naming it (``what`` says what the file should have been, ``missing_hint`` what to do when it does
     not exist)."""
-    text = read_text(path, error, missing_hint)
+    text = read_text(path, error, missing_hint, what)
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:

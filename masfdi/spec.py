@@ -17,6 +17,7 @@ field and what is wrong, so that the CLI can print one line and exit.
 """
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field, replace
@@ -265,14 +266,33 @@ def load_spec(path: str | Path | None, *, linearizer=None) -> Spec:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise SpecError(path, "(file)", f"is not valid TOML: {exc}") from None
+        raise SpecError(path, "(file)", _not_toml(text, exc)) from None
     return parse_spec(data, str(path), linearizer=linearizer)
+
+
+def _not_toml(text: str, exc: Exception) -> str:
+    """Why ``text`` is no spec, in the user's terms: a JSON file (a design, a report) given where the
+    spec goes is named as such rather than by the TOML parser's first complaint."""
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return f"is not valid TOML: {exc}"
+    what = "a design file (give it with --design)" if isinstance(data, dict) and \
+        str(data.get("format", "")).startswith("masfdi-design/") else "a JSON file"
+    return f"is {what}, not a network spec (TOML)"
 
 
 _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
 _AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant"}
 _PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
+
+
+def _whole_steps(reader: "_Reader", key: str, seconds: float, step: float) -> None:
+    """``seconds`` is one or more whole steps (to rounding), or ``reader.error`` names ``key``."""
+    ratio = seconds / step
+    if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+        raise reader.error(key, f"must be a whole multiple of simulation.step ({step:g} s), got {seconds:g} s")
 
 
 class _Reader:
@@ -415,14 +435,12 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
                      seed=sim_r.integer("seed", 1))
     if sim.stop_time < sim.step:
         raise sim_r.error("stop_time", f"must be at least one step ({sim.step:g} s)")
+    _whole_steps(sim_r, "stop_time", sim.stop_time, sim.step)   # otherwise every engine stops at a step before it
 
     dist_r = _Reader(source, data.get("disturbance", {}), "disturbance", {"power", "correlation_time"})
     dist = Disturbance(power=dist_r.number("power", 0.001, nonnegative=True),
                        correlation_time=dist_r.number("correlation_time", 0.1, positive=True))
-    ratio = dist.correlation_time / sim.step
-    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
-        raise dist_r.error("correlation_time", f"must be a whole multiple of simulation.step ({sim.step:g} s), "
-                                               f"got {dist.correlation_time:g} s")
+    _whole_steps(dist_r, "correlation_time", dist.correlation_time, sim.step)
 
     ev_r = _Reader(source, data.get("evaluation", {}), "evaluation",
                    {"window", "t_skip", "confirm_time", "tail", "threshold_margin", "threshold_rule",
@@ -435,10 +453,7 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
                     threshold_margin=ev_r.number("threshold_margin", 1.2, positive=True),
                     **_false_alarm_target(ev_r), **_decision_rule(ev_r))
     for key in ("window", "confirm_time"):
-        ratio = getattr(ev, key) / sim.step
-        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
-            raise ev_r.error(key, f"must be a whole multiple of simulation.step ({sim.step:g} s), "
-                                  f"got {getattr(ev, key):g} s")
+        _whole_steps(ev_r, key, getattr(ev, key), sim.step)
     if ev.t_skip >= sim.stop_time:
         raise ev_r.error("t_skip", f"must be shorter than simulation.stop_time ({sim.stop_time:g} s)")
 

@@ -275,7 +275,7 @@ def run_scenarios(spec: Spec, scenarios: tuple[str, ...], out_dir: str | Path, *
     refusal found later still leaves every folder exactly as it was; ``status.json`` says whether each
     run completed (:func:`run_folder`). ``on_report(report, folder)`` after each scenario.
     """
-    out = Path(out_dir)
+    out = check_output_folder(out_dir, "--out")
     folders = folders or {sc: out / sc for sc in scenarios}
     if calibration_engine not in CALIBRATION_ENGINES:
         raise SpecError(spec.source, "calibration_engine", f"unknown calibration engine {calibration_engine!r}; "

@@ -28,7 +28,7 @@ def _thresholds(**change):
 
 # (label, argv, files to create {name: content}, words in the one line)
 CASES = [
-    ("run --out an existing file", ["run", "--out", "afile"], {"afile": "x"}, "afile/actuator: --out: cannot be a folder"),
+    ("run --out an existing file", ["run", "--out", "afile"], {"afile": "x"}, "afile: --out: exists and is not a folder"),
     ("run --out under /proc", ["run", "--out", "/proc/masfdi-x"], {}, "--out: cannot create anything in /proc"),
     ("run --out file/sub", ["run", "--out", "afile/sub"], {"afile": "x"}, "--out: cannot be a folder: "),
     ("build --out an existing file", ["build", "--out", "afile"], {"afile": "x"}, "afile: --out: exists and is not a folder"),
