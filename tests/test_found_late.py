@@ -1,0 +1,147 @@
+"""Wrong inputs through the command line (``python -m masfdi``, as a user runs it): refused before any work,
+in one line in the user's terms, exit 2, no traceback, and the folder exactly as it was. The classes of
+issue 24 covered here: found late or half-written, messages in the code's words, and the wrong inputs
+found by trying (empty values, a design given as the spec, a stop time between steps)."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+PAPER_TOML = Path(__file__).resolve().parents[1] / "masfdi" / "data" / "paper.toml"
+PAPER = PAPER_TOML.read_text()
+
+
+def _spec(**change) -> str:
+    """The paper's spec with ``key = value`` lines replaced (the first line of each key)."""
+    text = PAPER
+    for key, value in change.items():
+        text, n = re.subn(rf"^{key} = .*$", f"{key} = {value}", text, count=1, flags=re.M)
+        assert n == 1, key
+    return text
+
+
+SHORT = PAPER
+for _old, _new in (("stop_time = 80.0", "stop_time = 10.0"), ("tail = 5.0 ", "tail = 2.0 "),
+                   ("start = 10.0\nstop = 20.0", "start = 6.0\nstop = 8.0"),
+                   ("start = 30.0\nstop = 40.0", "start = 6.0\nstop = 8.0"),
+                   ("start = 60.0\nstop = 70.0", "start = 6.0\nstop = 8.0")):
+    assert _old in SHORT
+    SHORT = SHORT.replace(_old, _new)
+
+TIME_DECREASES = "time,a\n0,1\n0.1,2\n0.05,3\n"
+REFERENCE = {"ref/m_ref.csv": "time,a\n0,1\n0.1,2\n0.2,3\n",
+             "ref/m_ref.opt": "StartTime, 0.0\nStopTime, 0.2\nStepSize, 0.1\nRelTol, 1e-06\nAbsTol, 1e-09\n"}
+
+
+def _tree(root: Path) -> dict:
+    """Every file and folder under ``root`` with its bytes: the folder "exactly as it was"."""
+    return {str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None) for p in sorted(root.rglob("*"))}
+
+
+def _masfdi(args, cwd: Path, timeout=600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "masfdi", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "TMPDIR": str(cwd)})
+
+
+def _write(tmp_path: Path, files: dict) -> None:
+    for name, content in files.items():
+        path = tmp_path / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(content, bytes):
+            path.write_bytes(content)
+        else:
+            path.write_text(content)
+
+
+# (label, argv, files {name: text or bytes}, the words of the one line)
+CASES = [
+    # found late: each refused before any work (the issue's example, then one of the same kind)
+    ("campaign --out a file", ["campaign", "--out", "afile"], {"afile": "x"}, "afile: --out: exists and is not a folder"),
+    ("conformance export --out a file", ["conformance", "export", "--out", "afile"], {"afile": "x"},
+     "afile: --out: exists and is not a folder"),
+    ("conformance export --seeds 100000", ["conformance", "export", "--seeds", "100000", "--out", "kit"], {},
+     "argument --seeds: must be between 1 and 10000, got 100000"),
+    ("design: 10^8 steps", ["design", "tiny.toml", "--save", "d.json"], {"tiny.toml": _spec(step="1e-6")},
+     "tiny.toml: simulation.stop_time: 80000000 steps x 111 outputs need"),
+    ("build: 10^8 steps", ["build", "tiny.toml", "--out", "o"], {"tiny.toml": _spec(step="1e-6")},
+     "tiny.toml: simulation.stop_time: 80000000 steps x 111 outputs need"),
+    # messages in the user's words
+    ("conformance check: time decreases", ["conformance", "check", "r.csv", "--reference", "ref"],
+     {"r.csv": TIME_DECREASES, **REFERENCE}, "r.csv: time: decreases at line 4 (0.05 after 0.1)"),
+    ("spec not UTF-8", ["design", "latin.toml"], {"latin.toml": PAPER.encode() + "# café\n".encode("latin-1")},
+     f"latin.toml: (file): is not UTF-8 text (byte 0xe9 on line {PAPER.count(chr(10)) + 1}); save it as UTF-8"),
+    ("spec in UTF-16", ["design", "u16.toml"], {"u16.toml": PAPER.encode("utf-16")},
+     "u16.toml: (file): is UTF-16 text; save it as UTF-8"),
+    # tried: wrong inputs found and fixed
+    ("a design file as the spec", ["build", "d.json", "--out", "o"], {"d.json": json.dumps({"format": "masfdi-design/1"})},
+     "d.json: (file): is a design file (give it with --design), not a network spec (TOML)"),
+    ("build --out ''", ["build", "--out", ""], {}, "--out: is empty"),
+    ("run --out ''", ["run", "--out", ""], {}, "--out: is empty"),
+    ("conformance export --out ''", ["conformance", "export", "--out", ""], {}, "--out: is empty"),
+    ("build --design ''", ["build", "--out", "o", "--design", ""], {}, "--design: is empty"),
+    ("build --thresholds-from ''", ["build", "--out", "o", "--thresholds-from", ""], {}, "--thresholds-from: is empty"),
+    ("design ''", ["design", ""], {}, "an argument: is empty"),
+    ("stop_time between steps", ["design", "s.toml"], {"s.toml": _spec(stop_time="80.005")},
+     "s.toml: simulation.stop_time: must be a whole multiple of simulation.step (0.01 s), got 80.005 s"),
+]
+
+
+@pytest.mark.parametrize("label, argv, files, words", CASES, ids=[c[0] for c in CASES])
+def test_a_wrong_input_is_one_line_exit_2_and_leaves_the_folder_as_it_was(tmp_path, label, argv, files, words):
+    _write(tmp_path, files)
+    before = _tree(tmp_path)
+    done = _masfdi(argv, tmp_path)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2, done.stderr
+    assert len(lines) == 1 and lines[0].startswith("masfdi: error: ") and words in lines[0], done.stderr
+    assert "np.float64" not in lines[0] and "Traceback" not in done.stderr
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("out", ["kit", "new/deeper/kit"])
+def test_conformance_export_refused_for_its_stop_time_creates_no_kit_folder(tmp_path, out):
+    """The issue's example (a stop time before any flag) left an empty kit folder; a nested one left them all."""
+    _write(tmp_path, {"short.toml": SHORT})
+    before = _tree(tmp_path)
+    done = _masfdi(["conformance", "export", "short.toml", "--agents", "1", "--seeds", "1", "--stop-time", "5.5",
+                    "--out", out], tmp_path)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2, done.stderr
+    assert len(lines) == 1 and lines[0].startswith("masfdi: error: --stop-time: 5.5: agent1_observer raises no "
+                                                   "flag by 5.5 s"), done.stderr
+    assert _tree(tmp_path) == before
+
+
+def test_a_spec_with_a_byte_order_mark_is_read_as_without(tmp_path):
+    """The issue's example: "Invalid statement (line 1, col 1)" for a spec an editor saved with a UTF-8 BOM."""
+    from masfdi.spec import load_spec
+    (tmp_path / "bom.toml").write_bytes(b"\xef\xbb\xbf" + SHORT.encode())
+    (tmp_path / "plain.toml").write_text(SHORT)
+    done = _masfdi(["design", "bom.toml", "--save", "d.json"], tmp_path)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert "design saved to d.json" in done.stdout
+    from masfdi.design import load_design
+    from masfdi.spec import spec_to_dict
+    assert spec_to_dict(load_design(tmp_path / "d.json").spec) == \
+        spec_to_dict(load_spec(tmp_path / "plain.toml").for_scenario("actuator"))
+
+
+def test_a_result_csv_with_a_byte_order_mark_is_checked_as_without(tmp_path):
+    _write(tmp_path, REFERENCE)
+    (tmp_path / "r.csv").write_bytes(b"\xef\xbb\xbf" + REFERENCE["ref/m_ref.csv"].encode())
+    done = _masfdi(["conformance", "check", "r.csv", "--reference", "ref"], tmp_path)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "PASSED: all 1 variables within the tolerance" in done.stdout
+
+
+def test_messages_show_numbers_as_the_user_writes_them():
+    import numpy as np
+    from masfdi.errors import shown
+    assert [shown(x) for x in (np.float64(5.99), np.int64(3), np.bool_(False), 0.1, "x")] == \
+        ["5.99", "3", "false", "0.1", "'x'"]
