@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import sys
 import time
@@ -591,10 +592,19 @@ def _assignments(items, option: str) -> dict:
         if not (sep and name.strip() and raw.strip()):
             raise InputError(option, text, "expected NAME=VALUE, e.g. m=2 or 'A=[[-1, 0], [0, -2]]'")
         try:
-            out[name.strip()] = tomllib.loads(f"v = {raw.strip()}")["v"]
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
         except tomllib.TOMLDecodeError:
             raise InputError(option, text, f"the value {raw.strip()!r} is not a number, true/false or a list") from None
+        if not _finite(value):   # nan, inf, or a number beyond the doubles (1e400)
+            raise InputError(option, text, f"the value {raw.strip()!r} is not finite")
+        out[name.strip()] = value
     return out
+
+
+def _finite(value) -> bool:
+    if isinstance(value, list):
+        return all(map(_finite, value))
+    return not isinstance(value, float) or math.isfinite(value)
 
 
 def _list(text):

@@ -19,6 +19,7 @@ must then be given by hand (the plant check compares them with the FMU).
 from __future__ import annotations
 
 import ctypes
+import math
 import shutil
 from dataclasses import dataclass, field
 from math import prod
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from fmpy import extract
 
-from ..errors import LinearizeError
+from ..errors import LinearizeError, shown
 from ..files import scratch_folder
 from ..orchestrator.fmi import Description, DescriptionError, describe, parse_value
 from ..orchestrator.master import _LogRouter
@@ -257,6 +258,12 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
     ``finite_differences``: even where the FMU provides directional derivatives.
     """
     start = dict(start or {})
+    if not (math.isfinite(eps) and 0 < eps < 1):
+        raise LinearizeError("--eps", shown(eps), "must be a relative step between 0 and 1, e.g. 1e-6")
+    if not math.isfinite(time):
+        raise LinearizeError("--time", shown(time), "must be a finite number of seconds")
+    if states is not None and not np.all(np.isfinite(np.asarray(states, dtype=float))):
+        raise LinearizeError("--states", ",".join(map(shown, states)), "must be finite numbers")
     try:
         desc = describe(fmu)
     except DescriptionError as exc:
@@ -283,6 +290,9 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
                "d": _elements(desc, d, "input", sizes, "d"), "y": _elements(desc, y, "output", sizes, "y")}
     if not mapping["y"]:
         raise LinearizeError(desc.path, "y", "no FMU output to take as y")
+    twice = sorted({e for e in mapping["y"] if mapping["y"].count(e) > 1})
+    if twice:
+        raise LinearizeError(desc.path, "y", f"{twice[0]} is taken twice: each output of the FMU is one entry of y")
     state_names = [e for s, _ in desc.states for e in desc.elements(desc.variables[s], sizes)]
     deriv_names = [e for _, dv in desc.states for e in desc.elements(desc.variables[dv], sizes)]
     w_names = list(dict.fromkeys(mapping["u"] + mapping["f"] + mapping["d"]))
@@ -322,7 +332,8 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
                 v[j] += sign * delta
                 Fv, Gv = model.evaluate(v[:n], dict(zip(w_names, v[n:])), mapping["y"])
                 cols.append(np.concatenate([Fv, Gv]))
-            J[:, j] = (cols[0] - cols[1]) / (2 * delta)
+            with np.errstate(all="ignore"):   # a model undefined there: refused below, by name
+                J[:, j] = (cols[0] - cols[1]) / (2 * delta)
         model.evaluate(x0, w0, mapping["y"])
         method = f"central finite differences, step {eps:g} x max(1, |value|) per variable"
         step = eps
@@ -355,6 +366,12 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
         log.release(["linearize"])
         shutil.rmtree(tmp, ignore_errors=True)
 
+    if not np.all(np.isfinite(J)):
+        rows, cols_ = deriv_names + mapping["y"], state_names + w_names
+        r, c = np.argwhere(~np.isfinite(J))[0]
+        raise LinearizeError(desc.path, "(FMU)", f"its derivatives at the operating point are not finite (d {rows[r]} / "
+                             f"d {cols_[c]} = {shown(J[r, c])}): linearize at an operating point where the model is "
+                             "defined (--states, --input, --set)")
     col = {name: n + k for k, name in enumerate(w_names)}
 
     def cols(group, rows):

@@ -145,3 +145,25 @@ def test_messages_show_numbers_as_the_user_writes_them():
     from masfdi.errors import shown
     assert [shown(x) for x in (np.float64(5.99), np.int64(3), np.bool_(False), 0.1, "x")] == \
         ["5.99", "3", "false", "0.1", "'x'"]
+
+
+LINEARIZE = [  # tried: each was a traceback (exit 1) or a meaningless model (exit 0)
+    ("--eps 0", ["--eps", "0"], "--eps: 0.0: must be a relative step between 0 and 1"),
+    ("--eps -1", ["--eps", "-1"], "--eps: -1.0: must be a relative step between 0 and 1"),
+    ("--time nan", ["--time", "nan"], "--time: nan: must be a finite number of seconds"),
+    ("--states nan", ["--states", "nan,1"], "--states: nan,1.0: must be finite numbers"),
+    ("--set beyond the doubles", ["--set", "mu=1e400"], "--set: mu=1e400: the value '1e400' is not finite"),
+    ("y twice", ["--y", "x0,x0"], "y: x0 is taken twice"),
+    ("model not finite there", ["--states", "1e300,1e300"],
+     "(FMU): its derivatives at the operating point are not finite (d der(x1) / d x0 = nan)"),
+]
+
+
+@pytest.mark.parametrize("label, extra, words", LINEARIZE, ids=[c[0] for c in LINEARIZE])
+def test_linearize_refuses_an_operating_point_or_step_that_means_nothing(tmp_path, plant_fmu, label, extra, words):
+    fmu = plant_fmu("VanDerPol2")
+    done = _masfdi(["linearize", str(fmu), "--out", "lin.toml", *extra], tmp_path)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2, done.stderr
+    assert len(lines) == 1 and lines[0].startswith("masfdi: error: ") and words in lines[0], done.stderr
+    assert not (tmp_path / "lin.toml").exists()
