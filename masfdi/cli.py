@@ -117,21 +117,30 @@ def cmd_design(args) -> int:
 
 # ---------------------------------------------------------------------------- build / ssp
 
-def _design_for(args):
-    from .design import design_network, load_design
+def _design_source(args):
+    """(the saved design of --design or None, its spec or the spec to design): read and checked, so that the
+    other inputs can be checked against the spec before designing, which takes seconds."""
+    from .design import load_design
     if getattr(args, "design", None):
         if args.spec is not None:
             raise InputError(args.spec, "SPEC", f"given with --design {args.design}, whose file holds the spec it "
                              "was designed for: give one of them")
-        return load_design(args.design, args.scenario if args.scenario_given else None)
-    return design_network(_spec(args.spec).for_scenario(args.scenario))
+        design = load_design(args.design, args.scenario if args.scenario_given else None)
+        return design, design.spec
+    return None, _spec(args.spec).for_scenario(args.scenario)
 
 
-def _thresholds(args, design) -> dict[int, float] | None:
+def _design_for(args):
+    from .design import design_network
+    design, spec = _design_source(args)
+    return design or design_network(spec)
+
+
+def _thresholds(args, spec) -> dict[int, float] | None:
     from .workflow import thresholds_from_report
     if not args.thresholds_from:
         return None
-    return thresholds_from_report(args.thresholds_from, design.spec.scenario, design.spec.ids)
+    return thresholds_from_report(args.thresholds_from, spec.scenario, spec.ids)
 
 
 def _no_threshold_warning(what: str) -> None:
@@ -139,21 +148,23 @@ def _no_threshold_warning(what: str) -> None:
           "give --thresholds-from REPORT (a report.json of masfdi run) to detect faults", file=sys.stderr)
 
 
-def _plants(design, *, backend: str, ssp: bool = False) -> dict:
-    """The resolved plant FMUs of the user's of a design's spec, checked against the backend and export."""
+def _plants(spec, *, backend: str, ssp: bool = False) -> dict:
+    """The resolved plant FMUs of the user's of a spec, checked against the backend and export."""
     from .plants.mapping import resolve_plants
     from .workflow import check_engines
-    plants = resolve_plants(design.spec)
-    check_engines(design.spec, plants, engine="fmpy", backend=backend, ssp=ssp)
+    plants = resolve_plants(spec)
+    check_engines(spec, plants, engine="fmpy", backend=backend, ssp=ssp)
     return plants
 
 
 def cmd_build(args) -> int:
     from .build_fmus.builder import build_network
+    from .design import design_network
     check_output_folder(args.out, "--out", _inputs(args), ("network.json",))
-    design = _design_for(args)
-    thresholds = _thresholds(args, design)
-    plants = _plants(design, backend=args.backend)
+    design, spec = _design_source(args)   # the report and the plant FMUs checked before designing
+    thresholds = _thresholds(args, spec)
+    plants = _plants(spec, backend=args.backend)
+    design = design or design_network(spec)
     out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend,
                         observers_only=args.observers_only, fmi=args.fmi, plants=plants)
     network = json.loads((Path(out) / "network.json").read_text())
@@ -181,6 +192,7 @@ def _print_interface(network_dir, observers_only: bool = False) -> None:
 
 def cmd_ssp(args) -> int:
     from .build_fmus.builder import build_network
+    from .design import design_network
     from .build_fmus.ssp import export_ssp
     check_output_file(args.out, "--out", _inputs(args))
     if args.thresholds_from and args.no_thresholds:
@@ -189,9 +201,10 @@ def cmd_ssp(args) -> int:
     if not (args.thresholds_from or args.no_thresholds):
         raise InputError("--thresholds-from", "(missing)", "an archive without thresholds never alarms; give "
                          "--thresholds-from REPORT, or --no-thresholds to export it anyway")
-    design = _design_for(args)
-    thresholds = _thresholds(args, design)
-    plants = _plants(design, backend=args.backend, ssp=True)
+    design, spec = _design_source(args)   # the report and the plant FMUs checked before designing
+    thresholds = _thresholds(args, spec)
+    plants = _plants(spec, backend=args.backend, ssp=True)
+    design = design or design_network(spec)
     with scratch("ssp") as tmp:
         network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend,
                                     observers_only=args.observers_only, plants=plants)
@@ -510,9 +523,12 @@ def _agent_list(text: str) -> list[int]:
 
 
 def cmd_conformance_export(args) -> int:
-    from .conformance import export_kit
+    from .conformance import check_export, export_kit
+    from .design import design_network
     agents = _agent_list(args.agents) if args.agents else None
-    design = _design_for(args)
+    design, spec = _design_source(args)   # the agents, stop time and folder checked before designing
+    check_export(spec, args.out, agents=agents, stop_time=args.stop_time, seeds=args.seeds)
+    design = design or design_network(spec)
     kit = export_kit(design, args.out, agents=agents, stop_time=args.stop_time, seeds=args.seeds)
     print(f"wrote the conformance kit of scenario {kit.scenario} to {kit.root} (0 to {kit.stop_time:g} s, "
           f"step {kit.step:g} s)")

@@ -48,7 +48,7 @@ from .calibration import Calibration, calibrate
 from .network import component_name, read_network, run_parameters
 from .orchestrator.master import run_network
 from .simulate import simulate
-from .spec import MAX_SEEDS
+from .spec import MAX_SEEDS, Spec
 
 TOOL = "masfdi"
 FMI_DIR = ("fmus", "2.0", "cs", "linux64")
@@ -164,8 +164,7 @@ def _parse_agents(agents, ids: list[int]) -> list[int]:
     return chosen
 
 
-def _stop_time(design: Design, stop_time: float | None) -> float:
-    spec = design.spec
+def _stop_time(spec: Spec, stop_time: float | None) -> float:
     h = spec.simulation.step
     if stop_time is None:
         if not spec.faults:
@@ -184,9 +183,13 @@ def calibrated_thresholds(design: Design, seeds: int) -> Calibration:
     """The thresholds ``masfdi run`` would calibrate on ``seeds`` runs (masfdi.calibration, the spec's
     rule), made with the numpy reference, which equals the FMU co-simulation to 1e-10
     (tests/test_orchestrator.py) and needs no FMU processes."""
-    if not 1 <= seeds <= MAX_SEEDS:
-        raise ConformanceError("--seeds", str(seeds), f"need between 1 and {MAX_SEEDS} calibration seeds")
+    _check_seeds(seeds)
     return calibrate(design, seeds, engine="numpy", workers=1)
+
+
+def _check_seeds(seeds: int) -> None:
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
+        raise ConformanceError("--seeds", shown(seeds), f"need between 1 and {MAX_SEEDS} calibration seeds")
 
 
 def _reference_outputs(role: str, names: list[str]) -> list[str]:
@@ -201,6 +204,21 @@ def _reference_outputs(role: str, names: list[str]) -> list[str]:
 
 # --------------------------------------------------------------------------- the kit
 
+def check_export(spec: Spec, out_dir, *, agents=None, stop_time: float | None = None,
+                 seeds: int = 5) -> tuple[list[int], float]:
+    """Everything about an export of ``spec`` (its scenario applied) that can be checked before designing:
+    its plants, the output folder, the agents, the stop time and the seeds. Returns (agents, stop time)."""
+    if spec.external:
+        first = next(a for a in spec.agents if a.plant is not None)
+        raise ConformanceError(spec.source, first.plant.where, f"agents {list(spec.external)} run on plant FMUs of "
+                               "the user's; the kit's references come from the numpy reference of masfdi's own plants")
+    check_output_folder(out_dir, "--out")
+    chosen = _parse_agents(agents, list(spec.ids))
+    stop = _stop_time(spec, stop_time)
+    _check_seeds(seeds)
+    return chosen, stop
+
+
 def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None = None, seeds: int = 5,
                thresholds: dict[int, float] | None = None) -> ExportSummary:
     """Write the conformance kit of ``design`` (one scenario) into ``out_dir``; see the module docstring.
@@ -212,14 +230,8 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
     from fmpy import read_model_description
 
     spec = design.spec
-    if spec.external:
-        first = next(a for a in spec.agents if a.plant is not None)
-        raise ConformanceError(spec.source, first.plant.where, f"agents {list(spec.external)} run on plant FMUs of "
-                               "the user's; the kit's references come from the numpy reference of masfdi's own plants")
-    check_output_folder(out_dir, "--out")
+    chosen, stop = check_export(spec, out_dir, agents=agents, stop_time=stop_time, seeds=seeds)
     h = float(spec.simulation.step)
-    chosen = _parse_agents(agents, list(spec.ids))
-    stop = _stop_time(design, stop_time)
     if thresholds is None:
         calibration = calibrated_thresholds(design, seeds)
         thresholds, source = calibration.thresholds, calibration.describe(spec)
