@@ -42,7 +42,7 @@ from . import __version__
 from .build_fmus.builder import build_network
 from .build_fmus.ssp import export_ssp
 from .design import Design
-from .errors import ConformanceError, MasfdiError, shown
+from .errors import ConformanceError, InputError, MasfdiError, shown
 from .files import atomic_write, check_output_folder, nearest_existing, read_text, scratch_folder
 from .calibration import Calibration, calibrate
 from .network import component_name, read_network, run_parameters
@@ -212,7 +212,10 @@ def check_export(spec: Spec, out_dir, *, agents=None, stop_time: float | None = 
         first = next(a for a in spec.agents if a.plant is not None)
         raise ConformanceError(spec.source, first.plant.where, f"agents {list(spec.external)} run on plant FMUs of "
                                "the user's; the kit's references come from the numpy reference of masfdi's own plants")
-    check_output_folder(out_dir, "--out")
+    try:
+        check_output_folder(out_dir, "--out")
+    except InputError as exc:
+        raise ConformanceError.collected(exc.problems) from None
     chosen = _parse_agents(agents, list(spec.ids))
     stop = _stop_time(spec, stop_time)
     _check_seeds(seeds)

@@ -173,7 +173,7 @@ def test_check_reports_what_is_missing(kit, tmp_path):
 
 
 @pytest.mark.parametrize("content, message", [
-    (None, r"bad\.csv: \(file\): cannot be read"),
+    (None, r"bad\.csv: \(file\): no such file"),
     ('"time","y[1]"\n0.0,1\n0.01,abc\n', r"bad\.csv: line 3: column 'y\[1\]': 'abc' is not a number"),
     ('"time","y[1]"\n0.0,1\n0.02,1\n0.01,1\n', r"bad\.csv: time: decreases at line 4"),
     ('"time","y[1]"\n0.0,1,2\n', r"bad\.csv: line 2: has 3 fields, the header has 2"),
@@ -210,7 +210,7 @@ def test_export_refuses_what_cannot_give_a_kit(paper_design, tmp_path):
     with pytest.raises(ConformanceError, match=r"thresholds: \(agents\): no threshold for agent\(s\) 3"):
         export_kit(design, tmp_path, thresholds={1: 0.01, 2: 0.01, 4: 0.01})
     (tmp_path / "file").write_text("")
-    with pytest.raises(ConformanceError, match=r"file: --out: cannot be used as the kit's folder"):
+    with pytest.raises(ConformanceError, match=r"file: --out: exists and is not a folder"):
         export_kit(design, tmp_path / "file", thresholds=THRESHOLDS)
 
 

@@ -167,3 +167,35 @@ def test_linearize_refuses_an_operating_point_or_step_that_means_nothing(tmp_pat
     assert done.returncode == 2, done.stderr
     assert len(lines) == 1 and lines[0].startswith("masfdi: error: ") and words in lines[0], done.stderr
     assert not (tmp_path / "lin.toml").exists()
+
+
+BEFORE_DESIGN = [  # tried: each was refused only after the design (13 s; 26 s for the sensor scenario)
+    ("build: a partial report", ["build", "--out", "o", "--thresholds-from", "r.json"],
+     "r.json: [0].thresholds: no threshold for agents [2, 3, 4]"),
+    ("ssp: a partial report", ["ssp", "--out", "n.ssp", "--thresholds-from", "r.json"],
+     "r.json: [0].thresholds: no threshold for agents [2, 3, 4]"),
+    ("build: a report of another scenario", ["build", "--scenario", "sensor", "--out", "o", "--thresholds-from", "r.json"],
+     "r.json: scenario: no report for scenario 'sensor'"),
+    ("conformance export: no such agent", ["conformance", "export", "--agents", "1,9", "--out", "kit"],
+     "--agents: 9: is not an agent of the network"),
+    ("conformance export: stop before t_skip", ["conformance", "export", "--stop-time", "3", "--out", "kit"],
+     "--stop-time: 3.0: must be a whole number of steps of 0.01 s and later than t_skip = 5 s"),
+]
+
+
+@pytest.mark.parametrize("label, argv, words", BEFORE_DESIGN, ids=[c[0] for c in BEFORE_DESIGN])
+def test_inputs_are_checked_before_the_design(tmp_path, monkeypatch, capsys, label, argv, words):
+    import masfdi.design
+    from masfdi.cli import main
+
+    def no_design(*args, **kwargs):
+        raise AssertionError("designed before the inputs were checked")
+
+    monkeypatch.setattr(masfdi.design, "design_network", no_design)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "r.json").write_text(json.dumps([{"scenario": "actuator", "thresholds": {"1": 0.1}}]))
+    before = _tree(tmp_path)
+    assert main(argv) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("masfdi: error: ") and words in lines[0], lines
+    assert _tree(tmp_path) == before
