@@ -115,6 +115,9 @@ class Executor:
                     self._cluster = LocalCluster(env={"TMPDIR": self._scratch},
                         n_workers=self.workers, threads_per_worker=1, processes=True,
                         dashboard_address=None, worker_dashboard_address=None,
+                        # The scheduler serves its health routes over HTTP even without a dashboard, by default
+                        # on port 8787: on any free port, so another cluster there brings no warning.
+                        scheduler_kwargs={"dashboard_address": ":0"},
                         # The co-simulations are small; Dask's memory manager would only pause
                         # workers on a machine whose memory other programs fill.
                         # CRITICAL: a worker torn down mid-run (Ctrl-C, SIGTERM) logs its lost heartbeat

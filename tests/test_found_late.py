@@ -199,3 +199,24 @@ def test_inputs_are_checked_before_the_design(tmp_path, monkeypatch, capsys, lab
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("masfdi: error: ") and words in lines[0], lines
     assert _tree(tmp_path) == before
+
+
+def test_a_local_cluster_says_nothing_when_port_8787_is_taken():
+    """Tried: a campaign beside another Dask cluster printed "UserWarning: Port 8787 is already in use" (the
+    scheduler's HTTP routes, served even without a dashboard) among its lines."""
+    import socket
+    import warnings
+    from masfdi.executor import Executor
+    holder = socket.socket()
+    try:
+        holder.bind(("127.0.0.1", 8787))
+        holder.listen()
+    except OSError:
+        pass   # taken already, by another cluster: the case in question all the same
+    try:
+        with warnings.catch_warnings(record=True) as caught, Executor(workers=2) as ex:
+            warnings.simplefilter("always")
+            assert ex.map(abs, [-1, -2]) == [1, 2]
+        assert not [w for w in caught if "8787" in str(w.message)], [str(w.message) for w in caught]
+    finally:
+        holder.close()
