@@ -570,4 +570,4 @@ def format_tables(summary: dict) -> str:
 
 __all__ = ["Case", "CampaignResult", "CampaignError", "run_campaign", "make_cases", "case_seed", "case_job",
            "run_case", "case_metrics",
-           "isolated", "aggregate", "clopper_pearson", "format_tables", "parse_amplitudes", "ENGINES"]
+           "aggregate", "clopper_pearson", "format_tables", "parse_amplitudes", "ENGINES"]

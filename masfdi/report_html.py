@@ -351,9 +351,9 @@ def _plants(report: dict) -> str:
     certified = report["isolation_ranges"].get("certified_for")
     return (f'<h3 id="plants-{esc(sc)}-h">Plant FMUs</h3><p>These agents ran on plant FMUs of the user\'s.'
             + (f" The isolation ranges are certified for {esc(certified)}." if certified else "") +
-            f" The plant check drove the FMU and the design model with the same inputs (largest relative mismatch of the "
-            f"responses); the fault-free sup of J is measured on the calibration runs and predicted from the design "
-            f"model alone.</p>"
+            " The plant check drove the FMU and the design model with the same inputs (largest relative mismatch of the "
+            "responses); the fault-free sup of J is measured on the calibration runs and predicted from the design "
+            "model alone.</p>"
             + _table(f"plants-{sc}", ["agent", "FMU", "FMI", "design model", "largest mismatch", "plant check",
                                       "fault-free sup of J measured", "predicted"], rows, left=2))
 

@@ -100,7 +100,6 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
 
     out = {i: dict(r=np.zeros(o["model"].nz), J=np.zeros(o["model"].nz), decision=0) for i, o in observers.items()}
     for k in range(steps + 1):
-        t = k * h
         now = {i: inputs(i, k) for i in ids}  # (u, f) at t_k, read by the record and the step alike
         for i in ids:
             u, f = now[i]

@@ -27,7 +27,6 @@ import csv
 import io
 import json
 import math
-import os
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Callable
@@ -36,7 +35,7 @@ import numpy as np
 
 from .build_fmus.builder import build_network
 from .build_fmus.ssp import export_ssp
-from .design import Design, design_network, load_design, save_design
+from .design import Design, design_network, save_design
 from . import thresholds as th
 from .calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
 from .decision_range import decision_report

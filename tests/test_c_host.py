@@ -9,7 +9,6 @@ from __future__ import annotations
 import csv
 import importlib.util
 import os
-import shutil
 import subprocess
 import sysconfig
 from pathlib import Path
