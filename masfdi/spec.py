@@ -529,11 +529,23 @@ def purpose_warnings(spec: Spec) -> list[str]:
     """What is legal in ``spec`` but defeats the purpose of a run: said in the summary and the report."""
     ev = spec.evaluation
     lines = []
+    stop_time = spec.simulation.stop_time
     for k, f in enumerate(spec.faults):
         if ev.confirm_time >= f.stop - f.start:
             lines.append(f"{spec.source}: evaluation.confirm_time: {ev.confirm_time:g} s is not shorter than "
                          f"faults[{k}] (agent {f.agent}, {f.stop - f.start:g} s long): a decision must persist "
                          "that long, so no agent can name this fault while it lasts")
+        if f.stop > stop_time:
+            lines.append(f"{spec.source}: faults[{k}].stop: {f.stop:g} s is after simulation.stop_time "
+                         f"({stop_time:g} s): the run ends while the fault lasts, so it is judged on "
+                         f"[{f.start:g}, {stop_time:g}) s only")
+        for j in range(k):
+            g = spec.faults[j]
+            lo, hi = max(f.start, g.start), min(f.stop, g.stop, stop_time)
+            if lo < hi:
+                lines.append(f"{spec.source}: faults[{k}]: overlaps faults[{j}] on [{lo:g}, {hi:g}) s (agents "
+                             f"{g.agent} and {f.agent}): Algorithm 1 isolates one fault at a time, so there a "
+                             "decision for either agent counts as naming another agent in the other's episode")
     return lines
 
 

@@ -224,10 +224,20 @@ def test_a_confirm_time_no_fault_outlasts_is_warned(tmp_path):
     """Legal (a detection-only study) but no fault can be isolated: warned per fault it outlasts (the report
     and the summary carry these lines: tests/test_report_html.py)."""
     from masfdi.spec import load_spec, purpose_warnings
-    assert purpose_warnings(load_spec(None)) == []
+    assert purpose_warnings(load_spec(None).for_scenario("actuator")) == purpose_warnings(load_spec(None).for_scenario("sensor")) == []
     spec = load_spec(spec_with(tmp_path, "confirm_time = 0.2", "confirm_time = 10.0")).for_scenario("actuator")
     lines = purpose_warnings(spec)
     assert len(lines) == len(spec.faults) == 3
     assert all("evaluation.confirm_time" in w and "no agent can name this fault" in w for w in lines)
     spec = load_spec(spec_with(tmp_path, "confirm_time = 0.2", "confirm_time = 9.99", "b.toml"))
     assert purpose_warnings(spec) == []
+
+
+def test_overlapping_faults_and_a_fault_past_the_run_are_warned(tmp_path):
+    from masfdi.spec import load_spec, purpose_warnings
+    spec = load_spec(spec_with(tmp_path, "stop = 20.0", "stop = 35.0")).for_scenario("actuator")
+    (line,) = purpose_warnings(spec)
+    assert "faults[1]: overlaps faults[0] on [30, 35) s" in line
+    spec = load_spec(spec_with(tmp_path, "stop = 70.0", "stop = 95.0", "b.toml")).for_scenario("actuator")
+    (line,) = purpose_warnings(spec)
+    assert "faults[2].stop: 95 s is after simulation.stop_time (80 s)" in line and "[60, 80) s only" in line
