@@ -229,7 +229,7 @@ def test_a_confirm_time_no_fault_outlasts_is_warned(tmp_path):
     lines = purpose_warnings(spec)
     assert len(lines) == len(spec.faults) == 3
     assert all("evaluation.confirm_time" in w and "no agent can name this fault" in w for w in lines)
-    spec = load_spec(spec_with(tmp_path, "confirm_time = 0.2", "confirm_time = 9.99", "b.toml"))
+    spec = load_spec(spec_with(tmp_path, "confirm_time = 0.2", "confirm_time = 9.99", "b.toml")).for_scenario("sensor")
     assert purpose_warnings(spec) == []
 
 
