@@ -380,7 +380,7 @@ def test_the_weak_agent_silences_the_centre_and_the_warning_names_it(grid):
 def test_the_summary_prints_both_ranges_and_the_warning(grid, capsys):
     import json
 
-    from masfdi.cli import _print_ranges
+    from masfdi.summary import print_ranges
     from masfdi.design import Design
     from masfdi.structure import range_report
     designs, th = grid
@@ -394,7 +394,7 @@ def test_the_summary_prints_both_ranges_and_the_warning(grid, capsys):
         run = Design(replace(at.spec, evaluation=replace(at.spec.evaluation, decision_rule=rule)), at.agents) \
             if rule == "nearest" else at
         # what the CLI prints is read back from report.json
-        _print_ranges(json.loads(json.dumps(range_report(run, th))), json.loads(json.dumps(decision_report(run, th))))
+        print_ranges(json.loads(json.dumps(range_report(run, th))), json.loads(json.dumps(decision_report(run, th))))
         out = capsys.readouterr().out
         assert head in out
         row = next(line for line in out.splitlines() if line.split()[:1] == ["5"])
@@ -428,7 +428,7 @@ def test_the_page_and_the_console_show_the_decision_ranges(paper_design, tmp_pat
     """report.html has a table of the decision ranges and lists their warnings; the console's brief summary
     (masfdi run without --verbose) prints the warnings too."""
     from html_check import close, read_page
-    from masfdi.cli import _print_brief
+    from masfdi.summary import print_brief
     from masfdi.report_html import verdict, write_run_page
     from test_report_html import _hand_report
     design = paper_design("actuator")
@@ -438,7 +438,7 @@ def test_the_page_and_the_console_show_the_decision_ranges(paper_design, tmp_pat
     warned = report["decision_ranges"]["warnings"]
     assert any("agent 1's own pattern is certified" in w and "neighbour 4's pattern" in w for w in warned)
     assert set(warned) <= set(verdict(report)["warnings"])
-    _print_brief(report, Path("out/actuator/report.html"))
+    print_brief(report, Path("out/actuator/report.html"))
     assert all(f"WARNING: {w}" in capsys.readouterr().out for w in warned)
     page = read_page(write_run_page(tmp_path / "report.html", [report], [None], spec_name="paper"))
     rows = page.table("decisions-actuator")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from masfdi import thresholds as th
-from masfdi.cli import _print_summary
+from masfdi.summary import print_summary
 from masfdi.calibration import Calibration, choose_thresholds
 from masfdi.isolation import (_explain, agent_episode, evaluate, in_reach, isolated, observer, output_rows,
                               run_maxima, share_after_isolation)
@@ -168,7 +168,7 @@ def test_evaluate_report_and_summary_say_plainly_who_did_not_isolate(paper_desig
     assert report["pairs"] == {"total": 12, "in_reach": 12, "isolated": 11, "out_of_reach": 0,
                                "out_of_reach_named_someone": 0}
     assert "decisions" not in report["episodes"][0]
-    _print_summary(report)
+    print_summary(report)
     out = capsys.readouterr().out
     assert "NOT isolated: 1 of 12 (agent, episode) pairs in reach" in out
     assert ("NOT isolated: agent 3 in episode f4 on [30, 40) s (named nobody 90%, another agent 0%, "
@@ -190,7 +190,7 @@ def test_summary_of_a_fully_isolated_run(paper_design, capsys):
     ev = evaluate(res, design.spec, models, {a.model.agent: a.L for a in design.agents},
                   {a.model.agent: 1.0 for a in design.agents})
     maxima = run_maxima([res], models, design.spec.evaluation.t_skip, H)
-    _print_summary(report_dict(design, hand_calibration(design, maxima), ev))
+    print_summary(report_dict(design, hand_calibration(design, maxima), ev))
     out = capsys.readouterr().out
     assert "isolated: 12 of 12 (agent, episode) pairs in reach" in out and "NOT" not in out
 
@@ -230,7 +230,7 @@ def test_report_and_summary_with_a_false_alarm_target(paper_design, capsys):
     assert [lo, hi] == list(th.predicted_count_interval(choices[1], 4, 0.8)) and 0 <= lo <= hi <= 4
     assert one["measured_inside_predicted_count_interval"] == (lo <= 1 <= hi)
     assert report["calibration"]["threshold_margin"] is None and report["calibration"]["threshold_rule"] == "gumbel"
-    _print_summary(report)
+    print_summary(report)
     out = capsys.readouterr().out
     assert "false-alarm target: 0.01 per agent per 3600 s at confidence 0.9" in out
     assert f"order-statistic bound needs {th.runs_needed(p_run, 0.9)} runs" in out

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,7 +16,8 @@ import pytest
 from html_check import close, decode_png, delay, embedded_pngs, read_page, share
 from masfdi import thresholds as th
 from masfdi.calibration import Calibration
-from masfdi.cli import _print_brief, _print_summary, main
+from masfdi.cli import main
+from masfdi.summary import print_brief, print_summary
 from masfdi.isolation import evaluate, observer, run_maxima
 from masfdi.report_html import (CAMPAIGN_FIGURES, RUN_FIGURES, agent_verdict, pairs, write_campaign_page,
                                 write_run_page)
@@ -202,7 +204,7 @@ def test_plant_fmus_and_their_warnings_are_on_the_page_and_in_the_verdict(hand, 
     check_run_page(path, [report], [{}])
     page = read_page(path)
     assert f"WARNING (actuator): agent 2's plant FMU Plant2.fmu: {warning}" in page.text
-    _print_brief(report, Path("o/report.html"))
+    print_brief(report, Path("o/report.html"))
     assert f"WARNING: agent 2's plant FMU Plant2.fmu: {warning}" in capsys.readouterr().out
 
 
@@ -213,7 +215,7 @@ def test_text_from_the_spec_is_escaped(hand, tmp_path):
 
 
 def test_the_console_summary_starts_with_the_verdict_and_the_page(hand, capsys):
-    _print_brief(hand, Path("out/actuator/report.html"))
+    print_brief(hand, Path("out/actuator/report.html"))
     lines = [x for x in capsys.readouterr().out.splitlines() if x.strip()]
     assert lines[0] == ("== scenario actuator (engine hand): NOT isolated: 1 of 12 (agent, episode) pairs in reach "
                         "(11 isolated) ==")
@@ -224,7 +226,7 @@ def test_the_console_summary_starts_with_the_verdict_and_the_page(hand, capsys):
     assert "unlike the paper" not in brief and "certified isolation ranges" not in brief
     n = len(hand["episodes"][0]["differences_from_paper"])
     assert f"{n} channels unlike the expected signature: why, in the report" in brief
-    _print_summary(hand)   # the --verbose form keeps every explanation
+    print_summary(hand)   # the --verbose form keeps every explanation
     full = capsys.readouterr().out
     assert full.count("unlike the paper") == sum(len(ep["differences_from_paper"]) for ep in hand["episodes"])
     assert "certified isolation ranges" in full and len(full.splitlines()) > len(lines)
@@ -232,18 +234,19 @@ def test_the_console_summary_starts_with_the_verdict_and_the_page(hand, capsys):
 
 @pytest.mark.parametrize("verbose", [False, True])
 def test_masfdi_run_writes_the_pages_and_prints_the_chosen_form(hand, tmp_path, monkeypatch, capsys, verbose):
-    """``masfdi run`` around its scenarios (the scenario runs themselves replaced by the hand report, the
+    """``masfdi run`` around its scenarios (the designs and scenario runs replaced by the hand report, the
     sensor one a relabelled copy): the top-level report.html covers both, the console form follows --verbose."""
     import masfdi.workflow as wf
     figures = {}
 
-    def fake_run(spec, scenario, out_dir, **kwargs):
-        out_dir.mkdir(parents=True, exist_ok=True)
+    def fake_run(design, out_dir, **kwargs):
+        scenario = design.spec.scenario
         (out_dir / "results.csv").write_text("time,agent1_observer.decision\n0,0\n")
         figures[scenario] = _figures(out_dir, RUN_FIGURES)
         return dict(hand, scenario=scenario)
 
-    monkeypatch.setattr(wf, "run_scenario", fake_run)
+    monkeypatch.setattr(wf, "design_network", lambda spec: SimpleNamespace(spec=spec))
+    monkeypatch.setattr(wf, "_run_scenario", fake_run)
     out = tmp_path / "o"
     assert main(["run", "--out", str(out)] + (["--verbose"] if verbose else [])) == 0
     text = capsys.readouterr().out
@@ -325,5 +328,5 @@ def test_spec_warnings_lead_the_verdict_the_page_and_the_summary(hand, tmp_path,
     assert verdict(report)["warnings"][0] == report["spec_warnings"][0]
     page = read_page(write_run_page(tmp_path / "report.html", [report], [None], spec_name="paper"))
     assert report["spec_warnings"][0] in page.text
-    _print_brief(report, tmp_path / "report.html")
+    print_brief(report, tmp_path / "report.html")
     assert f"WARNING: {report['spec_warnings'][0]}" in capsys.readouterr().out
