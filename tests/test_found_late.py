@@ -185,7 +185,10 @@ BEFORE_DESIGN = [  # tried: each was refused only after the design (13 s; 26 s f
 
 @pytest.mark.parametrize("label, argv, words", BEFORE_DESIGN, ids=[c[0] for c in BEFORE_DESIGN])
 def test_inputs_are_checked_before_the_design(tmp_path, monkeypatch, capsys, label, argv, words):
+    import masfdi.campaign   # noqa: F401 - modules that bind design_network at import: bound to the real one
+    import masfdi.conformance  # noqa: F401
     import masfdi.design
+    import masfdi.workflow  # noqa: F401
     from masfdi.cli import main
 
     def no_design(*args, **kwargs):
