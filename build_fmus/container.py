@@ -40,8 +40,9 @@ from ..errors import BuildError, NetworkError
 from ..files import atomic_write, zip_bytes
 from ..network import NETWORK_FILE, NO_THRESHOLD, read_network
 from ..network import observers_only as network_observers_only
-from .interface import observer_agent, system_interface
+from .interface import observer_agent, read_descriptions, system_interface
 from .ssp import _format_value, _variables, known_parameters, merge_parameters
+from .values import setting
 
 TOOL = "fmu_manipulation_toolbox"
 
@@ -89,8 +90,6 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
     network.json's parameters bound (``parameters``, as :func:`masfdi.build_fmus.ssp.export_ssp`'s, override
     them). Refuses a network whose observers have no threshold unless
     ``allow_no_thresholds``. Raises :class:`BuildError` / :class:`NetworkError`; nothing is written then."""
-    from fmpy import read_model_description
-
     FMUContainer, FMUContainerError = _tool()
     network_dir, out_file = Path(network_dir), Path(out_file)
     net = read_network(network_dir)
@@ -104,8 +103,7 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
     problem = None if allow_no_thresholds else threshold_problem(net, where)
     if problem:
         raise NetworkError.collected([problem])
-    descriptions = {c["name"]: read_model_description(str(network_dir / c["fmu"]), validate=False)
-                    for c in net["components"]}
+    descriptions = read_descriptions(network_dir, net)
     newer = [f"{network_dir / c['fmu']}: (FMU): {c['name']} is an FMI {descriptions[c['name']].fmiVersion} FMU; "
              "masfdi fmu packs FMI 2.0 FMUs only (build the network with --fmi 2)"
              for c in net["components"] if not str(descriptions[c["name"]].fmiVersion).startswith("2")]
@@ -116,8 +114,14 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
     start_values = {}
     for inst, values in net.get("parameters", {}).items():
         variables = _variables(descriptions[inst])
+        described = {v.name: v for v in descriptions[inst].modelVariables}
         for name, value in known_parameters(where, inst, values, variables, problems).items():
-            start_values[(inst, name)] = _format_value(variables[name][1], value)
+            try:
+                if variables[name][1] != "String":
+                    value = setting(described[name], value)
+                start_values[(inst, name)] = _format_value(variables[name][1], value)
+            except ValueError as exc:
+                problems.append(f"{where}: parameters: '{inst}.{name}' {exc}")
     if problems:
         raise NetworkError.collected(problems)
     observers = any(p.kind == "input" for p in ports)

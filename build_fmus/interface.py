@@ -22,7 +22,10 @@ names), so a network unpacked from an SSP archive has the same interface as the 
 from __future__ import annotations
 
 import re
+import zipfile
+import zlib
 from dataclasses import dataclass
+from xml.etree import ElementTree as ET
 
 import numpy as np
 
@@ -143,17 +146,40 @@ def _input_order(item) -> tuple:
     return int(match.group(1)), match.group(2) == "u", int(match.group(3))
 
 
+def read_description(fmu_path, component: str, *, validate: bool = False, error=NetworkError):
+    """The model description of ``component``'s FMU at ``fmu_path``. The one place that says which FMU
+    of a network cannot be read: a truncated or damaged archive, a missing or malformed
+    modelDescription.xml is the input's problem (``error``, an InputError), named by the component
+    and its file, never by the component read before it."""
+    from fmpy import read_model_description
+
+    try:
+        return read_model_description(str(fmu_path), validate=validate)
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, ET.ParseError, KeyError) as exc:
+        raise error(fmu_path, component, f"is not a readable FMU ({exc})") from None
+    except Exception as exc:  # fmpy's and lxml's checks of the XML raise plain Exceptions in their own words
+        raise error(fmu_path, component, f"is not a usable FMU: {exc}") from None
+
+
+def read_descriptions(network_dir, net: dict, components=None) -> dict:
+    """``{component: model description}`` of ``net``'s ``components`` (default: all), read from
+    ``network_dir`` by :func:`read_description`."""
+    from pathlib import Path
+
+    network_dir = Path(network_dir)
+    return {c["name"]: read_description(network_dir / c["fmu"], c["name"]) for c in net["components"]
+            if components is None or c["name"] in components}
+
+
 def read_interface(network_dir, net: dict | None = None) -> list[Port]:
     """:func:`system_interface` of the network folder ``network_dir`` (its network.json unless ``net``
     is given), reading the observers' model descriptions."""
     from pathlib import Path
 
-    from fmpy import read_model_description
-
     from ..network import read_network
 
     network_dir = Path(network_dir)
     net = read_network(network_dir) if net is None else net
-    descriptions = {c["name"]: read_model_description(str(network_dir / c["fmu"]), validate=False)
-                    for c in net["components"] if observer_agent(c) is not None}
+    descriptions = read_descriptions(network_dir, net, {c["name"] for c in net["components"]
+                                                        if observer_agent(c) is not None})
     return system_interface(net, descriptions, str(network_dir / "network.json"))

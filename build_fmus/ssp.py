@@ -31,10 +31,11 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from ..errors import NetworkError, SSPError
-from ..files import atomic_write, zip_bytes
+from ..files import atomic_write, zip_bytes, zip_damage
 from ..network import NETWORK_FILE, NETWORK_FORMAT, dumps_network, read_network
 from ..network import observers_only as network_observers_only
-from .interface import system_interface
+from .interface import read_description, system_interface
+from .values import coerce, setting
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -56,34 +57,15 @@ def _q(prefix: str, tag: str) -> str:
 
 # --------------------------------------------------------------------------- values
 
-def _format_real(value) -> str:
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"not a finite number: {value!r}")
-    return repr(v)  # shortest round-trip representation: the exact double comes back
-
-
 def _format_value(vtype: str, value) -> str:
-    if vtype == "Real":
-        return _format_real(value)
-    if vtype in ("Integer", "Enumeration"):
-        if isinstance(value, bool) or float(value) != int(value):
-            raise ValueError(f"not an integer: {value!r}")
-        return str(int(value))
-    if vtype == "Boolean":
-        if isinstance(value, str):
-            low = value.strip().lower()
-            if low in ("true", "1"):
-                return "true"
-            if low in ("false", "0"):
-                return "false"
-            raise ValueError(f"not a Boolean: {value!r}")
-        if value in (0, 1, True, False):
-            return "true" if value else "false"
-        raise ValueError(f"not a Boolean: {value!r}")
+    """``value`` as an SSP binding of a ``vtype`` variable, checked by the one parser of set values
+    (:func:`masfdi.build_fmus.values.coerce`)."""
     if vtype == "String":
         return str(value)
-    raise ValueError(f"unsupported type {vtype}")
+    value = coerce(vtype, value)
+    if vtype == "Boolean":
+        return "true" if value else "false"
+    return repr(value) if isinstance(value, float) else str(value)  # repr: the exact double comes back
 
 
 def _flatten(name: str, value, variables: dict) -> dict:
@@ -201,15 +183,15 @@ def _build_ssd(net: dict, mds: dict, params: dict, start: float, stop: float | N
             ET.SubElement(connections, _q("ssd", "Connection"), attrs)
     if not len(connections):
         system.remove(connections)
-    exp_attrs = {"startTime": _format_real(start)}
+    exp_attrs = {"startTime": _format_value("Real", start)}
     if stop is not None:
-        exp_attrs["stopTime"] = _format_real(stop)
+        exp_attrs["stopTime"] = _format_value("Real", stop)
     exp = ET.SubElement(root, _q("ssd", "DefaultExperiment"), exp_attrs)
     if step is not None:
         anns = ET.SubElement(exp, _q("ssd", "Annotations"))
         ann = ET.SubElement(anns, _q("ssc", "Annotation"), {"type": OSP_ANNOTATION_TYPE})
         alg = ET.SubElement(ann, _q("osp", "Algorithm"))
-        attrs = {"baseStepSize": _format_real(step)}
+        attrs = {"baseStepSize": _format_value("Real", step)}
         if worker_threads is not None:
             attrs["numWorkerThreads"] = str(int(worker_threads))
         ET.SubElement(alg, _q("osp", "FixedStepAlgorithm"), attrs)
@@ -241,6 +223,7 @@ def _check_export(net: dict, mds: dict, params: dict, where: str) -> dict:
             problems.append(f"{where}: parameters: no component named '{inst}'")
             continue
         variables = _variables(mds[inst])
+        described = {v.name: v for v in mds[inst].modelVariables}
         flat = known_parameters(where, inst, values, variables, problems)
         for name, value in flat.items():
             caus, vtype, variability = variables[name]
@@ -251,9 +234,9 @@ def _check_export(net: dict, mds: dict, params: dict, where: str) -> dict:
                 problems.append(f"{where}: parameters: '{inst}.{name}' has unsupported type {vtype}")
                 continue
             try:
-                _format_value(vtype, value)
-            except (TypeError, ValueError) as exc:
-                problems.append(f"{where}: parameters: '{inst}.{name}' ({vtype}): {exc}")
+                flat[name] = setting(described[name], value) if vtype != "String" else value
+            except ValueError as exc:
+                problems.append(f"{where}: parameters: '{inst}.{name}' {exc}")
         order = list(variables)
         out[inst] = {n: flat[n] for n in sorted(flat, key=order.index)}
     if problems:
@@ -280,7 +263,6 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
     connected to its components.
     Raises :class:`SSPError` naming the file, the element and the problem.
     """
-    from fmpy import read_model_description
 
     network_dir, out_file = Path(network_dir), Path(out_file)
     net = read_network(network_dir)
@@ -301,10 +283,7 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
     mds, blobs = {}, {}
     for comp in net["components"]:
         fmu = network_dir / comp["fmu"]
-        try:
-            mds[comp["name"]] = read_model_description(str(fmu), validate=False)
-        except Exception as exc:
-            raise SSPError.collected([f"{fmu}: cannot read modelDescription.xml: {exc}"]) from exc
+        mds[comp["name"]] = read_description(fmu, comp["name"], error=SSPError)
         arc = f"resources/{fmu.name}"
         if arc in blobs and blobs[arc][0] != fmu.resolve():
             raise SSPError.collected([f"{where}: components: two different FMUs share the file name '{fmu.name}'"])
@@ -358,6 +337,9 @@ def check_ssp(path) -> list[str]:
         return [f"{path}: not found"]
     if not zipfile.is_zipfile(path):
         return [f"{path}: not a zip archive (an .ssp file is a zip with {SSD_NAME} at its root)"]
+    damage = zip_damage(path)
+    if damage:
+        return [f"{path}: {damage}"]
     with zipfile.ZipFile(path) as zf:
         names = set(zf.namelist())
         if SSD_NAME not in names:

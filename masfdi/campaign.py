@@ -32,7 +32,7 @@ from .calibration import calibrate
 from .design import Design, design_network, require_scenario
 from .engines import check_engine, cosimulate
 from .errors import CampaignError, CosimError
-from .executor import Executor, local_folder
+from .executor import Executor, check_scheduler, local_folder
 from .isolation import ISOLATION_RULE, agent_episode, in_reach, output_rows
 from .thresholds import clopper_pearson as exact_interval
 from .files import write_json
@@ -365,6 +365,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         raise CampaignError("--seeds", "seeds", f"need at least one seed, got {seeds}")
     if workers is not None and workers < 1:
         raise CampaignError("--workers", "workers", f"need at least one worker, got {workers}")
+    check_scheduler(scheduler)
     amplitudes = check_amplitudes(amplitudes, finite=False)
     say = log or (lambda _m: None)
     out = Path(out_dir)

@@ -43,6 +43,25 @@ from typing import Any, Callable, Iterable, Sequence
 Progress = Callable[[int, int], None]
 
 
+def check_scheduler(address: str | None, option: str = "--scheduler") -> str | None:
+    """``address`` if it can be the address of a Dask scheduler (``tcp://host:8786``), checked before any
+    work: Dask itself finds a malformed one only when the client starts, after the design and the build."""
+    if address is None:
+        return None
+    from distributed.comm.addressing import get_address_host_port
+
+    from .errors import InputError
+    try:
+        host, port = get_address_host_port(str(address))
+    except ValueError as exc:
+        raise InputError(option, address, f"not a Dask scheduler address ({exc}); expected e.g. tcp://host:8786") \
+            from None
+    if not host or not 0 < port < 65536:
+        raise InputError(option, address, "not a Dask scheduler address (needs a host and a port 1..65535); "
+                                          "expected e.g. tcp://host:8786")
+    return address
+
+
 @contextmanager
 def _sigint_ignored():
     """SIGINT ignored while the local workers are spawned: they inherit it, so a terminal's Ctrl-C
@@ -74,7 +93,7 @@ class Executor:
     def __init__(self, workers: int | None = None, scheduler: str | None = None):
         if workers is not None and workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
-        self.scheduler = scheduler
+        self.scheduler = check_scheduler(scheduler)
         self.workers = workers if workers is not None else (os.cpu_count() or 1)
         self._client = None
         self._cluster = None

@@ -7,6 +7,7 @@ import json
 import os
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 
 from .errors import InputError
@@ -67,6 +68,20 @@ def zip_bytes(members: list[tuple[str, bytes]]) -> bytes:
             info.create_system = 3
             zf.writestr(info, blob, compresslevel=6)
     return buf.getvalue()
+
+
+def zip_damage(path: str | Path) -> str | None:
+    """Why the zip archive at ``path`` cannot be read whole (a truncated or damaged file: no
+    directory, a member whose data is cut short or fails its CRC), or None. Every member is read,
+    so a damaged one is found here and not halfway through the work that needs it."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        return f"is a damaged or truncated zip archive ({exc.strerror if isinstance(exc, OSError) and exc.strerror else exc})"
+    if bad is not None:
+        return f"is a damaged zip archive (member {bad} fails its CRC check)"
+    return None
 
 
 def process_alive(pid_text: str) -> bool:

@@ -172,8 +172,8 @@ def _apply_parameters(ex, slaves: dict, parameters: dict, where: str) -> None:
             ref, vtype, _caus = variables[name]
             try:
                 text = _format_value(vtype, value)
-            except (TypeError, ValueError) as exc:
-                problems.append(f"{where}: parameters: '{inst}.{name}' ({vtype}): {exc}")
+            except ValueError as exc:
+                problems.append(f"{where}: parameters: '{inst}.{name}' {exc}")
                 continue
             calls.append((inst, name, index, ref, vtype, text))
     if problems:

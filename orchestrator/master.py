@@ -54,6 +54,7 @@ from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFr
 from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
+from ..build_fmus.values import setting
 from ..errors import CosimError, NetworkError
 from ..network import NETWORK_FILE, read_network, record_size_problem
 from ..results import Results
@@ -82,6 +83,7 @@ class _Instance:
         self.name = name
         self.messages = log.register(name)
         self.variables = {v.name: _Var(v.name, v.valueReference, v.type, v.causality) for v in md.modelVariables}
+        self.described = {v.name: v for v in md.modelVariables}
         # Outputs grouped by type; the record columns follow this order.
         self.outputs = [v for t in _TYPES for v in self.variables.values()
                         if v.causality == "output" and v.type == t]
@@ -166,14 +168,12 @@ class _Instance:
         v = self.variables.get(var)
         if v is None:
             raise NetworkError("parameters", f"{self.name}.{var}", "no such variable")
-        if v.type == "Real":
-            self.fmu.setReal([v.vr], [float(value)])
-        elif v.type == "Integer":
-            self.fmu.setInteger([v.vr], [int(value)])
-        elif v.type == "Boolean":
-            self.fmu.setBoolean([v.vr], [bool(value)])
-        else:
-            raise NetworkError("parameters", f"{self.name}.{var}", f"has type {v.type}, which cannot be set")
+        try:  # the one parser of set values: never a value ctypes would wrap or int() truncate
+            value = setting(self.described[var], value)
+        except ValueError as exc:
+            raise NetworkError("parameters", f"{self.name}.{var}", str(exc)) from None
+        setter = {"Real": self.fmu.setReal, "Boolean": self.fmu.setBoolean}.get(v.type, self.fmu.setInteger)
+        setter([v.vr], [value])
 
 
 # FMI 3.0 type -> (ctypes element type, numpy dtype, fmpy setter) for the types the master moves.
@@ -211,6 +211,7 @@ class _Instance3:
         self.name = name
         self.messages = log.register(name)
         self.description = description
+        self.described = {v.name: v for v in md.modelVariables}
         self.sizes = description.sizes(parameters)
         self.variables: dict[str, _Element] = {}
         self._start: dict[int, np.ndarray] = {}
@@ -282,6 +283,10 @@ class _Instance3:
                 problem = "is one element of an FMI 3.0 array: give the whole array (a list)"
             raise NetworkError("parameters", f"{self.name}.{var}", problem)
         size = prod(self.description.shape(v, self.sizes)) if v.is_array else 1
+        try:
+            value = setting(self.described[var], value)
+        except ValueError as exc:
+            raise NetworkError("parameters", f"{self.name}.{var}", str(exc)) from None
         values = np.asarray(value, dtype=_FMI3_TYPES[v.type][1]).ravel()
         if values.size != size:
             raise NetworkError("parameters", f"{self.name}.{var}", f"needs {size} value(s), got {values.size}")
