@@ -37,7 +37,8 @@ from .isolation import ISOLATION_RULE, agent_episode, in_reach, output_rows
 from .thresholds import clopper_pearson as exact_interval
 from .files import write_json
 from .report_html import PAGE, write_campaign_page
-from .network import component_name, element, run_parameters, signal_key
+from .network import component_name, element, grid_problem, run_parameters, signal_key
+from .runtime import first_step
 from .spec import SCENARIOS, Fault, Spec, spec_to_dict
 
 ENGINES = ("batch", "fmpy", "numpy", "libcosim")
@@ -89,7 +90,10 @@ def case_stop_time(spec: Spec, case: Case) -> float:
     if case.fault_index is None:
         return spec.simulation.stop_time
     f = spec.faults[case.fault_index]
-    return min(spec.simulation.stop_time, f.stop + spec.evaluation.tail)
+    end, h = f.stop + spec.evaluation.tail, spec.simulation.step
+    if grid_problem(end, h):  # every engine runs whole steps: the first one at or after the fault's end + tail
+        end = first_step(end, h) * h
+    return min(spec.simulation.stop_time, end)
 
 
 # ---------------------------------------------------------------------------- per-case metrics

@@ -485,7 +485,8 @@ def cmd_cosim(args) -> int:
     bar = _progress_bar()
     run = cosimulate(args.source, args.out, stop_time=args.stop, step=args.step, parameters=parameters or None,
                      record=record, engine=args.engine, progress=(lambda t, stop: bar("co-simulation", t / stop))
-                     if bar else None, out_option="--out")
+                     if bar else None, out_option="--out",
+                     options={"stop_time": "--stop", "step": "--step", "parameters": "--set", "record": "--record"})
     res = run.results
     print(f"co-simulated {run.source} with {run.engine}: {len(res.time) - 1} steps to t = {res.time[-1]:g} s, "
           f"{len(res.signals)} outputs recorded in {Path(args.out) / 'results.csv'}")

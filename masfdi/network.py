@@ -24,6 +24,7 @@ from . import contract
 from .contract import ROLES, element  # noqa: F401 - the contract's names, re-exported
 from .errors import NetworkError
 from .files import read_json
+from .runtime import GRID_TOLERANCE, steps_per, window_samples
 
 NETWORK_FORMAT = "masfdi-network/1"
 NETWORK_FILE = "network.json"
@@ -191,6 +192,58 @@ def recorded_outputs(spec) -> int:
         nz = a.ny * len(a.neighbors)
         total += a.nu + a.nf + a.ny + a.n + n[a.id] + sum(n[j] for j in a.neighbors) + 3 * nz + 1
     return total
+
+
+def grid_problem(stop: float, h: float) -> str | None:
+    """Why a run of steps ``h`` cannot end at ``stop`` (not a positive whole number of steps, the rule
+    of masfdi.runtime.steps_per and of libcosim), naming the nearest stop times that are; or None."""
+    if not (math.isfinite(h) and h > 0):
+        return f"the step must be a positive number of seconds, got {h!r}"
+    if not math.isfinite(stop):
+        return f"must be finite, got {stop!r}"
+    ratio = stop / h
+    k = round(ratio)
+    if k >= 1 and abs(ratio - k) <= GRID_TOLERANCE * max(1.0, ratio):
+        return None
+    if ratio < 1:
+        return f"{stop:g} s is shorter than one step ({h:g} s)"
+    low = math.floor(ratio)
+    return (f"{stop:.12g} s is not a whole number of steps of {h:g} s; the nearest that are: "
+            f"{low * h:.12g} s and {(low + 1) * h:.12g} s")
+
+
+def run_steps(stop: float, h: float) -> int:
+    """The number of steps of a run to ``stop`` (on the grid: see :func:`grid_problem`)."""
+    return int(round(stop / h))
+
+
+# What a masfdi FMU of each role needs of the communication step h, by parameter (the slaves' and the
+# native FMUs' own rules, masfdi.runtime): a duration that must be a whole number of steps, and the
+# RMS window that must hold at least one sample. Checked before a run, so that a step the FMUs would
+# refuse at their first doStep is refused first, in the user's terms.
+_WHOLE_STEPS = {"observer": ("confirm_time",), "plant": ("noise_correlation_time",)}
+
+
+def step_problems(network: dict, values: dict[str, dict], h: float) -> list[str]:
+    """``field: problem`` for every parameter of a masfdi component (not a user's FMU) that the step
+    ``h`` cannot serve; ``values``: instance -> variable -> value (the FMU's start values with the
+    network's and the user's parameters over them)."""
+    problems = []
+    for comp in network["components"]:
+        role = comp.get("role", _role_of(comp["name"]))
+        if comp.get("external") or role not in ROLES:
+            continue
+        mine = values.get(comp["name"], {})
+        for name in _WHOLE_STEPS.get(role, ()):
+            if name not in mine or (role == "plant" and not mine.get("internal_noise", True)):
+                continue
+            try:
+                steps_per(float(mine[name]), h, name)
+            except ValueError as exc:
+                problems.append(f"{comp['name']}.{name}: {exc}")
+        if role == "observer" and "window" in mine and window_samples(float(mine["window"]), h) < 1:
+            problems.append(f"{comp['name']}.window: {float(mine['window']):g} s is shorter than one step ({h:g} s)")
+    return problems
 
 
 def record_size_problem(steps: int, columns: int) -> str | None:

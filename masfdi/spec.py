@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SpecError
+from .network import grid_problem
 
 SCENARIOS = ("actuator", "sensor", "as-given")
 ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.structure
@@ -419,6 +420,9 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
                      seed=sim_r.integer("seed", 1))
     if sim.stop_time < sim.step:
         raise sim_r.error("stop_time", f"must be at least one step ({sim.step:g} s)")
+    off_grid = grid_problem(sim.stop_time, sim.step)
+    if off_grid:  # every engine runs whole steps: 12.005 s in steps of 0.01 s would silently end at 12 s
+        raise sim_r.error("stop_time", off_grid)
 
     dist_r = _Reader(source, data.get("disturbance", {}), "disturbance", {"power", "correlation_time"})
     dist = Disturbance(power=dist_r.number("power", 0.001, nonnegative=True),

@@ -56,7 +56,7 @@ from fmpy.logging import addLoggerProxy
 
 from ..build_fmus.values import setting
 from ..errors import CosimError, NetworkError
-from ..network import NETWORK_FILE, read_network, record_size_problem
+from ..network import NETWORK_FILE, grid_problem, read_network, record_size_problem, run_steps
 from ..results import Results
 from .fmi import FMI3_PLATFORM, DescriptionError, describe, parse_value
 from .unpack import unpack_dir, unpacked_size
@@ -589,12 +589,12 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
     h = float(network["step"] if step is None else step)
     stop = float(network["stop_time"] if stop_time is None else stop_time)
     if not (math.isfinite(h) and h > 0):
-        raise NetworkError("run_network", "step", f"must be a positive number of seconds, got {h}")
-    if not math.isfinite(stop):
-        raise NetworkError("run_network", "stop_time", f"must be finite, got {stop}")
-    steps = int(round(stop / h))
-    if steps < 1:
-        raise NetworkError("run_network", "stop_time", f"{stop:g} s is shorter than one step ({h:g} s)")
+        raise NetworkError(network_dir / NETWORK_FILE if step is None else "run_network", "step",
+                           f"must be a positive number of seconds, got {h}")
+    off_grid = grid_problem(stop, h)
+    if off_grid:  # never a run that silently ends elsewhere than asked
+        raise NetworkError(network_dir / NETWORK_FILE if stop_time is None else "run_network", "stop_time", off_grid)
+    steps = run_steps(stop, h)
     if record_every < 1:
         raise NetworkError("run_network", "record_every", f"must be >= 1, got {record_every}")
     params: dict[str, dict] = {name: dict(values) for name, values in network.get("parameters", {}).items()}
