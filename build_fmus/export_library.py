@@ -12,6 +12,12 @@ The fix drops the ELF destructor on Linux, which leaves one teardown, the static
 (The library is never unloaded before exit anyway: its STB_GNU_UNIQUE symbols make it
 RTLD_NODELETE, so dlclose does not run its destructors.)
 
+Two more patches make the FMI surface say what the FMUs do: a set the slave refused (it returns False,
+having logged why) returns fmi2Error from that call instead of fmi2OK, and the FMU-state functions,
+which every masfdi FMU declares unsupported (canGetAndSetFMUstate=false), return fmi2Error instead of
+fmi2OK with a copy of the Python variables. Where this library cannot be compiled, pythonfmu's own
+answers fmi2OK there, and the slaves still log the refusal at the call.
+
 The sources under ``pythonfmu_export/`` are PythonFMU's native sources (MIT licence, see
 ``pythonfmu_export/LICENSE``) as of NTNU-IHB/PythonFMU commit 6e6f489 (2025-07-03, version 0.7.0),
 unmodified; :data:`PATCHES` is applied at build time. The result is cached by a hash of sources,
@@ -37,6 +43,16 @@ SOURCES = ("pythonfmu/fmi2.cpp", "pythonfmu/PySlaveInstance.cpp")
 # directory leaves no trace in the binary and the same inputs give the same bytes.
 FLAGS = ("-std=c++17", "-O2", "-fPIC", "-shared", "-pthread", "-DPy_LIMITED_API", "-I.")
 
+# The end of every pythonfmu FMI function after its one call into the slave.
+_HANDLERS = ("        return fmi2OK;\n"
+             "    } catch (const pythonfmu::fatal_error& e) {\n"
+             "        component->logger->log(fmi2Fatal, e.what());\n"
+             "        return fmi2Fatal;\n"
+             "    } catch (const std::exception& e) {\n"
+             "        component->logger->log(fmi2Error, e.what());\n"
+             "        return fmi2Error;\n"
+             "    }\n")
+
 # (file, exact upstream text, replacement): each must match exactly once.
 PATCHES = (
     ("pythonfmu/PySlaveInstance.cpp",
@@ -50,6 +66,112 @@ PATCHES = (
      "// already finalizes Python and frees the shared_ptr's control block; onLibraryUnload ran after\n"
      "// it, from _dl_fini, and its `pyState = nullptr` decremented the use count inside that freed\n"
      "// block, corrupting the heap (\"free(): corrupted unsorted chunks\" at exit, PythonFMU#228).\n"),
+) + (
+    # _REFUSED_SET: pythonfmu ignores what a slave's set_real/... returns and answers fmi2OK unless it
+    # raises, and a raised exception is fmi2Fatal and corrupts the host (fmus/masfdi_slave.py). A masfdi
+    # slave returns False from a set it refused (having logged why, naming the variable and the value):
+    # the patched wrapper forwards that message and returns fmi2Error from that very call.
+    ("pythonfmu/PySlaveInstance.cpp",
+     "                handle_py_exception(\"[setReal] PyObject_CallMethod\", gilState);\n"
+     "            }\n"
+     "            Py_DECREF(f);\n"
+     "            clearLogBuffer();\n",
+     "                handle_py_exception(\"[setReal] PyObject_CallMethod\", gilState);\n"
+     "            }\n"
+     "            const bool refused = f == Py_False;  // masfdi patch: see _REFUSED_SET\n"
+     "            Py_DECREF(f);\n"
+     "            clearLogBuffer();\n"
+     "            if (refused) {\n"
+     "                PyGILState_Release(gilState);\n"
+     "                throw std::runtime_error(\"fmi2SetReal refused\");\n"
+     "            }\n"),
+    ("pythonfmu/PySlaveInstance.cpp",
+     "                handle_py_exception(\"[setInteger] PyObject_CallMethod\", gilState);\n"
+     "            }\n"
+     "            Py_DECREF(f);\n"
+     "            clearLogBuffer();\n",
+     "                handle_py_exception(\"[setInteger] PyObject_CallMethod\", gilState);\n"
+     "            }\n"
+     "            const bool refused = f == Py_False;  // masfdi patch: see _REFUSED_SET\n"
+     "            Py_DECREF(f);\n"
+     "            clearLogBuffer();\n"
+     "            if (refused) {\n"
+     "                PyGILState_Release(gilState);\n"
+     "                throw std::runtime_error(\"fmi2SetInteger refused\");\n"
+     "            }\n"),
+    ("pythonfmu/PySlaveInstance.cpp",
+     "                handle_py_exception(\"[setBoolean] PyObject_CallMethod\", gilState);\n"
+     "            }\n"
+     "            Py_DECREF(f);\n"
+     "            clearLogBuffer();\n",
+     "                handle_py_exception(\"[setBoolean] PyObject_CallMethod\", gilState);\n"
+     "            }\n"
+     "            const bool refused = f == Py_False;  // masfdi patch: see _REFUSED_SET\n"
+     "            Py_DECREF(f);\n"
+     "            clearLogBuffer();\n"
+     "            if (refused) {\n"
+     "                PyGILState_Release(gilState);\n"
+     "                throw std::runtime_error(\"fmi2SetBoolean refused\");\n"
+     "            }\n"),
+    ("pythonfmu/PySlaveInstance.cpp",
+     "                handle_py_exception(\"[setString] PyObject_CallMethod\", gilState);\n"
+     "            }\n"
+     "            Py_DECREF(f);\n"
+     "            clearLogBuffer();\n",
+     "                handle_py_exception(\"[setString] PyObject_CallMethod\", gilState);\n"
+     "            }\n"
+     "            const bool refused = f == Py_False;  // masfdi patch: see _REFUSED_SET\n"
+     "            Py_DECREF(f);\n"
+     "            clearLogBuffer();\n"
+     "            if (refused) {\n"
+     "                PyGILState_Release(gilState);\n"
+     "                throw std::runtime_error(\"fmi2SetString refused\");\n"
+     "            }\n"),
+    # _NO_STATE: pythonfmu's state functions answer fmi2OK with a copy of the Python variables although
+    # every masfdi FMU declares canGetAndSetFMUstate=false (and could not restore its model state from
+    # them): a host must get fmi2Error, as from the native FMUs (native_c/masfdi_fmi2.c).
+    ("pythonfmu/fmi2.cpp",
+     "    try {\n"
+     "        component->slave->GetFMUstate(*state);\n" + _HANDLERS,
+     "    // masfdi patch: see _NO_STATE\n"
+     "    component->logger->log(fmi2Error, \"logStatusError\", \"fmi2GetFMUstate is not supported by this FMU \"\n"
+     "        \"(its model description says canGetAndSetFMUstate=false)\");\n"
+     "    return fmi2Error;\n"),
+    ("pythonfmu/fmi2.cpp",
+     "    try {\n"
+     "        component->slave->SetFMUstate(state);\n" + _HANDLERS,
+     "    // masfdi patch: see _NO_STATE\n"
+     "    component->logger->log(fmi2Error, \"logStatusError\", \"fmi2SetFMUstate is not supported by this FMU \"\n"
+     "        \"(its model description says canGetAndSetFMUstate=false)\");\n"
+     "    return fmi2Error;\n"),
+    ("pythonfmu/fmi2.cpp",
+     "    try {\n"
+     "        component->slave->FreeFMUstate(*state);\n" + _HANDLERS,
+     "    // masfdi patch: see _NO_STATE\n"
+     "    component->logger->log(fmi2Error, \"logStatusError\", \"fmi2FreeFMUstate is not supported by this FMU \"\n"
+     "        \"(its model description says canGetAndSetFMUstate=false)\");\n"
+     "    return fmi2Error;\n"),
+    ("pythonfmu/fmi2.cpp",
+     "    try {\n"
+     "        *size = component->slave->SerializedFMUstateSize(state);\n" + _HANDLERS,
+     "    // masfdi patch: see _NO_STATE\n"
+     "    component->logger->log(fmi2Error, \"logStatusError\", \"fmi2SerializedFMUstateSize is not supported by this FMU \"\n"
+     "        \"(its model description says canGetAndSetFMUstate=false)\");\n"
+     "    return fmi2Error;\n"),
+    ("pythonfmu/fmi2.cpp",
+     "    try {\n"
+     "        component->slave->SerializeFMUstate(state, bytes, size);\n" + _HANDLERS,
+     "    // masfdi patch: see _NO_STATE\n"
+     "    component->logger->log(fmi2Error, \"logStatusError\", \"fmi2SerializeFMUstate is not supported by this FMU \"\n"
+     "        \"(its model description says canGetAndSetFMUstate=false)\");\n"
+     "    return fmi2Error;\n"),
+    ("pythonfmu/fmi2.cpp",
+     "    try {\n"
+     "        component->slave->DeSerializeFMUstate(bytes, size, *state);\n" + _HANDLERS,
+     "    // masfdi patch: see _NO_STATE\n"
+     "    component->logger->log(fmi2Error, \"logStatusError\", \"fmi2DeSerializeFMUstate is not supported by this FMU \"\n"
+     "        \"(its model description says canGetAndSetFMUstate=false)\");\n"
+     "    return fmi2Error;\n"),
 )
 
 

@@ -15,8 +15,11 @@ kinds, resource loading and error handling. A Python exception in a pythonfmu 0.
 fmi2Fatal and, worse, the wrapper then releases the slave objects twice (``handle_py_exception`` and
 the destructor both run ``cleanPyObject``), which corrupts the host interpreter. So every failure is
 logged with status fmi2Error (category ``logStatusError``) and the call returns as a failure: doStep
-gives fmi2Discard (the strongest status a pythonfmu slave can return without raising), get/set with a
-bad value reference or type return fmi2OK with the reason logged, and the instance stays in error
+gives fmi2Discard (the strongest status a pythonfmu slave can return without raising), a refused set
+(a bad value reference or type, a fixed parameter after initialisation, a parameter that is NaN or
+infinite) is logged at that call, naming the variable and the value, and returns False, which masfdi's
+build of the wrapper turns into fmi2Error from that call (pythonfmu's own answers fmi2OK); a get with
+a bad value reference or type returns fmi2OK with the reason logged. The instance stays in error
 (every later doStep is refused) until fmi2Reset.
 
 What the builder reads from an instance: ``modelName``, ``guid``, ``description``,
@@ -41,6 +44,7 @@ class MasfdiSlave(Fmi2Slave):
         super().__init__(**kwargs)
         self._phase = "instantiated"
         self._error = None  # the first failure; None while healthy
+        self._refused = False  # whether the set being served was refused
         self._t0 = 0.0
         self._h = None      # the step size, once the first doStep has fixed it
         self._k = 0         # steps done
@@ -74,6 +78,9 @@ class MasfdiSlave(Fmi2Slave):
         def guarded(v):
             if self._phase == "running" and not tunable:
                 self._fail(f"fixed parameter {name} set after initialisation")
+                return
+            if cls is Real and not math.isfinite(v):  # no model can use it: refused at this call, not at doStep
+                self._fail(f"{name} = {v!r} refused: not a finite number")
                 return
             setter(v)
         self.register_variable(cls(name, causality=Fmi2Causality.parameter,
@@ -173,6 +180,7 @@ class MasfdiSlave(Fmi2Slave):
 
     # ------------------------------------------------------------------ errors
     def _fail(self, message):
+        self._refused = True
         if self._error is None:
             self._error = message
         self.log(f"{self.instance_name}: {message}", Fmi2Status.error, "logStatusError")
@@ -198,17 +206,38 @@ class MasfdiSlave(Fmi2Slave):
     def get_string(self, vrs):
         return self._guard("fmi2GetString", super().get_string, vrs, fallback="")
 
+    # A set returns False when it was refused (and logged why): masfdi's build of pythonfmu's wrapper
+    # (build_fmus/export_library.py) then returns fmi2Error from that call; pythonfmu's own ignores it.
     def set_real(self, vrs, values):
+        self._refused = False
         self._guard("fmi2SetReal", self._batched_set, vrs, values, super().set_real)
+        return not self._refused
 
     def set_integer(self, vrs, values):
+        self._refused = False
         self._guard("fmi2SetInteger", super().set_integer, vrs, values)
+        return not self._refused
 
     def set_boolean(self, vrs, values):
+        self._refused = False
         self._guard("fmi2SetBoolean", super().set_boolean, vrs, values)
+        return not self._refused
 
     def set_string(self, vrs, values):
+        self._refused = False
         self._guard("fmi2SetString", super().set_string, vrs, values)
+        return not self._refused
+
+    # canGetAndSetFMUstate is false: pythonfmu's copy of the variables is no state of these models. masfdi's
+    # wrapper answers fmi2Error without calling these; under pythonfmu's own they say so in the log.
+    def _get_fmu_state(self):
+        self.log(f"{self.instance_name}: fmi2GetFMUstate is not supported by this FMU (canGetAndSetFMUstate "
+                 "is false): the state it returns restores nothing", Fmi2Status.error, "logStatusError")
+        return {}
+
+    def _set_fmu_state(self, state):
+        self.log(f"{self.instance_name}: fmi2SetFMUstate is not supported by this FMU (canGetAndSetFMUstate "
+                 "is false): nothing was restored", Fmi2Status.error, "logStatusError")
 
     # ------------------------------------------------------------------ the call sequence
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):

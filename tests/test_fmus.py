@@ -409,14 +409,61 @@ def test_nan_input_gives_error_not_crash(built_network, open_slave):
     expect_error(o2, lambda: o2.fmu.doStep(0.0, 0.01), "flags1[1]")
 
 
-def test_nan_parameter_gives_error(built_network, open_slave):
+def expect_refused_call(slave: Slave, call, category, *words):
+    """``call()`` itself returns fmi2Error (not OK, not fatal), and the message logged during that very
+    call has ``category`` and names ``words`` (the variable and the value): a host that checks each call
+    knows which one was wrong."""
+    before = len(slave.messages)
+    with pytest.raises(FMICallException) as info:
+        call()
+    assert info.value.status == ERROR, f"status {info.value.status}, expected fmi2Error"
+    said = [(s, c, m) for s, c, m in slave.messages[before:] if s == ERROR]
+    assert said, "nothing logged at the refused call"
+    assert any(c == category and all(w in m for w in words) for _, c, m in said), said
+
+
+def initialising(slave: Slave) -> Slave:
+    slave.fmu.setupExperiment(startTime=0.0)
+    slave.fmu.enterInitializationMode()
+    return slave
+
+
+def test_a_nan_parameter_is_refused_at_its_own_set(built_network, open_slave):
     net = built_network("actuator")
-    p = open_slave(net / "agent2_plant.fmu").init(**{"x0[1]": float("nan")})
-    expect_error(p, lambda: p.fmu.doStep(0.0, 0.01), "x0")
-    o = open_slave(net / "agent2_observer.fmu").init(J_th=float("nan"))
-    expect_error(o, lambda: o.fmu.doStep(0.0, 0.01), "J_th")
-    s = open_slave(net / "agent1_stimulus.fmu").init(**{"fault_start[1]": float("inf")})
-    expect_error(s, lambda: s.fmu.doStep(0.0, 0.01), "nan or infinite")
+    p = initialising(open_slave(net / "agent2_plant.fmu"))
+    expect_refused_call(p, lambda: p.set({"x0[1]": float("nan")}), "logStatusError", "x0[1] = nan refused")
+    o = initialising(open_slave(net / "agent2_observer.fmu"))
+    expect_refused_call(o, lambda: o.set({"J_th": float("nan")}), "logStatusError", "J_th = nan refused")
+    s = initialising(open_slave(net / "agent1_stimulus.fmu"))
+    expect_refused_call(s, lambda: s.set({"fault_start[1]": float("inf")}), "logStatusError",
+                        "fault_start[1] = inf refused")
+    # the value was not taken, and the instance stays in error until reset
+    s.fmu.exitInitializationMode()
+    expect_error(s, lambda: s.fmu.doStep(0.0, 0.01), "error state")
+    # a finite value is taken, with fmi2OK
+    o2 = initialising(open_slave(net / "agent2_observer.fmu", name="ok"))
+    o2.set({"J_th": 0.25})
+    assert o2.fmu.getReal([o2.vr["J_th"]]) == [0.25] and not o2.errors()
+
+
+def test_fmu_state_is_refused_as_declared(built_network, open_slave):
+    """canGetAndSetFMUstate is false: fmi2GetFMUstate (and the other state functions) return fmi2Error
+    with the reason logged, as pythonfmu's own wrapper did not (fmi2OK and a copy of the variables)."""
+    from ctypes import c_size_t, c_void_p
+    net = built_network("actuator")
+    for role in ("stimulus", "plant", "observer"):
+        s = open_slave(net / f"agent1_{role}.fmu").init()
+        flags = s.md.coSimulation
+        assert not flags.canGetAndSetFMUstate and not flags.canSerializeFMUstate
+        state = c_void_p()
+        expect_refused_call(s, lambda: s.fmu.fmi2GetFMUstate(s.fmu.component, byref(state)), "logStatusError",
+                            "fmi2GetFMUstate is not supported", "canGetAndSetFMUstate=false")
+        expect_refused_call(s, lambda: s.fmu.fmi2SetFMUstate(s.fmu.component, state), "logStatusError",
+                            "fmi2SetFMUstate is not supported")
+        size = c_size_t()
+        expect_refused_call(s, lambda: s.fmu.fmi2SerializedFMUstateSize(s.fmu.component, state, byref(size)),
+                            "logStatusError", "fmi2SerializedFMUstateSize is not supported")
+        s.fmu.doStep(0.0, 0.01)  # refusing a state call is no failure of the model: it still steps
 
 
 @pytest.mark.parametrize("h", [0.0, -0.01, float("nan")])
@@ -458,7 +505,7 @@ def test_calls_out_of_order_give_error(built_network, open_slave):
     expect_error(s, lambda: s.fmu.doStep(0.0, 0.01), "previous step ended")
     # a fixed parameter changed while running
     o = open_slave(net / "agent3_observer.fmu", name="fixed").init()
-    o.set({"window": 2.0})
+    expect_refused_call(o, lambda: o.set({"window": 2.0}), "logStatusError", "fixed parameter window")
     expect_error(o, lambda: o.fmu.doStep(0.0, 0.01), "fixed parameter window")
     # J_th is tunable: changing it while running is fine
     o2 = open_slave(net / "agent3_observer.fmu", name="tunable").init()
@@ -515,12 +562,13 @@ def test_do_step_after_terminate_gives_error(built_network, open_slave):
 
 def test_bad_value_reference_or_type_is_an_error_not_a_fatal(built_network, open_slave):
     """A raising pythonfmu slave is fmi2Fatal and corrupts the host (pythonfmu 0.7 releases the slave twice),
-    so the FMUs turn a wrong value reference or type into a logged error and a failing next doStep."""
+    so the FMUs turn a wrong value reference or type into a logged error (fmi2Error from a set) and a
+    failing next doStep."""
     net = built_network("actuator")
     p = open_slave(net / "agent1_plant.fmu").init()
-    p.fmu.setInteger([p.vr["u[1]"]], [3])  # an Integer setter on a Real variable
+    expect_refused_call(p, lambda: p.fmu.setInteger([p.vr["u[1]"]], [3]), "logStatusError",  # Integer on a Real
+                        "fmi2SetInteger")
     assert math.isnan(p.fmu.getReal([99999])[0])  # an unknown value reference
-    assert "fmi2SetInteger" in " ".join(p.errors())
     expect_error(p, lambda: p.fmu.doStep(0.0, 0.01), "error state")
     o = open_slave(net / "agent1_observer.fmu").init()
     o.fmu.getBoolean([o.vr["decision"]])

@@ -356,8 +356,10 @@ def test_refusals_are_fmi2_error_with_a_reason(open_native):
     o = open_native("agent2_observer").init()
     o.set({"y3[2]": float("inf")})
     expect_fmi2_error(o, lambda: o.fmu.doStep(0.0, 0.01), "y3[2]", "inf")
-    o = open_native("agent2_observer", "jth").init(J_th=float("nan"))
-    expect_fmi2_error(o, lambda: o.fmu.doStep(0.0, 0.01), "J_th")
+    o = open_native("agent2_observer", "jth")   # a parameter no model can use: refused at its own set
+    o.fmu.setupExperiment(startTime=0.0)
+    o.fmu.enterInitializationMode()
+    expect_fmi2_error(o, lambda: o.set({"J_th": float("nan")}), "fmi2SetReal: J_th = nan refused")
     o = open_native("agent2_observer", "budget")
     o.fmu.setupExperiment(startTime=0.0)
     o.fmu.enterInitializationMode()
@@ -366,8 +368,7 @@ def test_refusals_are_fmi2_error_with_a_reason(open_native):
     s = open_native("agent1_stimulus", "inf")
     s.fmu.setupExperiment(startTime=0.0)
     s.fmu.enterInitializationMode()
-    s.set({"fault_start[1]": float("inf")})
-    expect_fmi2_error(s, s.fmu.exitInitializationMode, "nan or infinite")
+    expect_fmi2_error(s, lambda: s.set({"fault_start[1]": float("inf")}), "fault_start[1] = inf refused")
 
     for h in (0.0, -0.01, float("nan")):
         s = open_native("agent1_stimulus", f"h{h}").init()

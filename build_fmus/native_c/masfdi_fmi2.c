@@ -154,6 +154,10 @@ static fmi2Status set(Instance *inst, const char *fn, const fmi2ValueReference v
         if (caus == 'o') return masfdi_fail(inst, "%s: %s is an output and cannot be set", fn, VAR_NAME[vr[k]]);
         if (caus == 'f' && inst->phase >= PHASE_RUNNING)
             return masfdi_fail(inst, "fixed parameter %s set after initialisation", VAR_NAME[vr[k]]);
+        /* a parameter no model can use, refused at the call that sets it, not at a later doStep */
+        if (type == 'R' && caus != 'i' && !isfinite(((const fmi2Real *)in)[k]))
+            return masfdi_fail(inst, "%s: %s = %g refused: not a finite number", fn, VAR_NAME[vr[k]],
+                               ((const fmi2Real *)in)[k]);
     }
     for (k = 0; k < n; k++) {
         double x;
