@@ -312,6 +312,7 @@ def _model_description(instance) -> bytes:
     root = instance.to_xml(model_options=getattr(instance, "fmi_options", {}))
     root.attrib.pop("generationDateAndTime", None)
     units = getattr(instance, "units", {})
+    minimum = getattr(instance, "minimum", {})
     by_name = {v.name: v for v in instance.vars.values()}
     variables = root.find("ModelVariables")
     for sv in variables:
@@ -321,6 +322,8 @@ def _model_description(instance) -> bytes:
             real.set("start", repr(float(var.getter())))
         if real is not None and var.name in units:
             real.set("unit", units[var.name])
+        if var.name in minimum:  # the one parser of set values (build_fmus/values.py) reads it from here
+            next(child for child in sv if child.tag in ("Real", "Integer")).set("min", repr(minimum[var.name]))
     if units:
         defs = ET.Element("UnitDefinitions")
         for unit in sorted(set(units.values())):

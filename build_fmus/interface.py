@@ -161,6 +161,47 @@ def read_description(fmu_path, component: str, *, validate: bool = False, error=
         raise error(fmu_path, component, f"is not a usable FMU: {exc}") from None
 
 
+def loadable_problem(fmu_path, md) -> str | None:
+    """Why the co-simulation binary of the FMU at ``fmu_path`` (model description ``md``) would crash the
+    process that loads it rather than fail, or None: a shared library cut short (loading a truncated
+    ELF file dies of SIGBUS) or, in a pythonfmu FMU, a slave module its resources do not hold (its
+    wrapper then crashes); and a binary for this platform that is missing."""
+    import struct
+
+    from fmpy import platform, platform_tuple, sharedLibraryExtension
+
+    if md.coSimulation is None:
+        return None
+    here = platform_tuple if str(md.fmiVersion).startswith("3") else platform
+    binary = f"binaries/{here}/{md.coSimulation.modelIdentifier}{sharedLibraryExtension}"
+    try:
+        with zipfile.ZipFile(fmu_path) as zf:
+            names = set(zf.namelist())
+            blob = zf.read(binary) if binary in names else None
+            module = zf.read("resources/slavemodule.txt").decode("utf-8", "replace").strip() \
+                if "resources/slavemodule.txt" in names else None
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        return f"is not a readable FMU ({exc})"
+    if blob is None:
+        return f"has no binary for this platform ({binary} is missing)"
+    if module is not None and f"resources/{module}" not in names and f"resources/{module}.py" not in names:
+        return f"is a pythonfmu FMU without its slave module (resources/{module} is missing)"
+    if blob[:4] == b"\x7fELF" and blob[4:6] == b"\x02\x01":  # 64-bit little-endian ELF
+        size = len(blob)
+        cut = size < 64
+        if not cut:
+            phoff, shoff = struct.unpack_from("<QQ", blob, 0x20)
+            phentsize, phnum, shentsize, shnum = struct.unpack_from("<HHHH", blob, 0x36)
+            cut = phoff + phnum * phentsize > size or shoff + shnum * shentsize > size
+            for k in range(0 if cut else phnum):
+                offset, filesz = struct.unpack_from("<QQ", blob, phoff + k * phentsize + 8)[0], \
+                    struct.unpack_from("<Q", blob, phoff + k * phentsize + 32)[0]
+                cut = cut or offset + filesz > size
+        if cut:
+            return f"has a truncated binary ({binary}, {size} bytes)"
+    return None
+
+
 def read_descriptions(network_dir, net: dict, components=None) -> dict:
     """``{component: model description}`` of ``net``'s ``components`` (default: all), read from
     ``network_dir`` by :func:`read_description`."""

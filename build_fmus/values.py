@@ -22,11 +22,12 @@ _FLOAT32_MAX = 3.4028234663852886e38
 
 
 def settable_problem(causality: str | None, variability: str | None) -> str | None:
-    """Why a variable of this causality and variability cannot be given a value, or None (FMI 2.0
-    3.2.3: parameters and inputs can; a constant, an output, a calculated parameter cannot)."""
+    """Why a variable of this causality and variability cannot be given a value, or None (FMI 2.0 and
+    3.0: parameters, structural parameters and inputs can; a constant, an output, a calculated
+    parameter cannot)."""
     if variability == "constant":
         return "is a constant of the FMU, which cannot be set"
-    if causality not in ("parameter", "input", "local", None):
+    if causality not in ("parameter", "structuralParameter", "input", "local", None):
         article = "an" if causality[0] in "aeiou" else "a"
         return f"is {article} {causality}, which the FMU computes: it cannot be set"
     return None

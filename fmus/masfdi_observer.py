@@ -94,7 +94,7 @@ class MasfdiObserver(MasfdiSlave):
                         "hypothesis nearest to the patterns read, if unique and off in at most this many residual "
                         "blocks (0: every pattern exactly, the paper's Algorithm 1)",
                         lambda: self.max_mismatched_blocks,
-                        lambda v: setattr(self, "max_mismatched_blocks", int(v)))
+                        lambda v: setattr(self, "max_mismatched_blocks", int(v)), minimum=0)
         for k in range(self.n):
             self._parameter(Real, masfdi_contract.element("xhat0", k + 1), f"initial estimate of the relative-model state {k + 1}",
                             lambda k=k: self.xhat0[k], lambda v, k=k: self.xhat0.__setitem__(k, float(v)))

@@ -59,13 +59,13 @@ class MasfdiPlant(MasfdiSlave):
                         "true: the disturbance d is the internal band-limited white noise; false: the input d",
                         lambda: self.internal_noise, lambda v: setattr(self, "internal_noise", bool(v)))
         self._parameter(Real, "noise_power", "noise power (PSD height); sample variance = power / correlation time",
-                        lambda: self.noise_power, lambda v: setattr(self, "noise_power", float(v)))
+                        lambda: self.noise_power, lambda v: setattr(self, "noise_power", float(v)), minimum=0)
         self._parameter(Real, "noise_correlation_time",
                         "noise correlation time t_c: one sample is held for t_c (a whole multiple of the step)",
                         lambda: self.noise_correlation_time,
                         lambda v: setattr(self, "noise_correlation_time", float(v)), unit="s")
         self._parameter(Integer, "noise_seed", "base seed of the noise generator (the agent id is the second key)",
-                        lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)))
+                        lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)), minimum=0)
         self._inputs("u", self.u_in, lambda k: f"control input {k + 1}", buffer=self._in)
         self._inputs("f", self.f_in, lambda k: f"fault input {k + 1}", buffer=self._in)
         self._inputs("d", self.d_in, lambda k: f"disturbance input (used when internal_noise = false) {k + 1}",

@@ -24,7 +24,7 @@ a bad value reference or type returns fmi2OK with the reason logged. The instanc
 
 What the builder reads from an instance: ``modelName``, ``guid``, ``description``,
 ``default_experiment``, ``fmi_options`` (capability flags for the XML), ``units`` (variable name ->
-unit, added to the XML) and pythonfmu's ``vars`` / ``to_xml()``.
+unit, added to the XML), ``minimum`` (variable name -> its declared min, added to the XML) and pythonfmu's ``vars`` / ``to_xml()``.
 """
 import json
 import math
@@ -49,6 +49,7 @@ class MasfdiSlave(Fmi2Slave):
         self._h = None      # the step size, once the first doStep has fixed it
         self._k = 0         # steps done
         self.units = {}
+        self.minimum = {}  # variable name -> the min its model description declares
         self._input_at = {}    # value reference -> (array, index): where a set writes the input
         self._output_at = {}   # value reference -> (type, current, index): what a get reads
         self._read_plans = {}  # (type, value references) of a get -> its runs, () for pythonfmu's path
@@ -73,14 +74,19 @@ class MasfdiSlave(Fmi2Slave):
         return data
 
     # ------------------------------------------------------------------ variables
-    def _parameter(self, cls, name, description, getter, setter, unit=None, tunable=False):
-        """A parameter; a fixed one refuses (and logs) a new value once the instance runs."""
+    def _parameter(self, cls, name, description, getter, setter, unit=None, tunable=False, minimum=None):
+        """A parameter; a fixed one refuses (and logs) a new value once the instance runs. ``minimum`` is
+        declared in the model description (``min``) and refused at the set, as a NaN or infinite Real is:
+        no model can use them, and a host learns it from the call that was wrong, not from a later doStep."""
         def guarded(v):
             if self._phase == "running" and not tunable:
                 self._fail(f"fixed parameter {name} set after initialisation")
                 return
-            if cls is Real and not math.isfinite(v):  # no model can use it: refused at this call, not at doStep
+            if cls is Real and not math.isfinite(v):
                 self._fail(f"{name} = {v!r} refused: not a finite number")
+                return
+            if minimum is not None and v < minimum:
+                self._fail(f"{name} = {v!r} refused: below its minimum {minimum}")
                 return
             setter(v)
         self.register_variable(cls(name, causality=Fmi2Causality.parameter,
@@ -88,6 +94,8 @@ class MasfdiSlave(Fmi2Slave):
                                    description=description, getter=getter, setter=guarded))
         if unit:
             self.units[name] = unit
+        if minimum is not None:
+            self.minimum[name] = minimum
 
     def _inputs(self, name, store, description, discrete=False, buffer=None):
         """Real inputs ``name[1..len(store)]`` read into ``store`` (a list or array, indexed in place);

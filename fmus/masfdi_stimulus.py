@@ -64,12 +64,12 @@ class MasfdiStimulus(MasfdiSlave):
                                        f"amplitude of fault channel {k + 1} during episode {e + 1}")
         if noise:
             self._parameter(Real, "noise_power", "noise power (PSD height); sample variance = power / correlation time",
-                            lambda: self.noise_power, lambda v: setattr(self, "noise_power", float(v)))
+                            lambda: self.noise_power, lambda v: setattr(self, "noise_power", float(v)), minimum=0)
             self._parameter(Real, "noise_correlation_time", "noise correlation time t_c: one sample is held for t_c",
                             lambda: self.noise_correlation_time,
                             lambda v: setattr(self, "noise_correlation_time", float(v)), unit="s")
             self._parameter(Integer, "noise_seed", "base seed of the noise generator (the agent id is the second key)",
-                            lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)))
+                            lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)), minimum=0)
         self._outputs(Real, "u", self.nu, lambda: self.u, lambda k: f"control input {k + 1} of agent {self.agent}")
         self._outputs(Real, "f", self.nf, lambda: self.f, lambda k: f"fault signal {k + 1} of agent {self.agent}")
         if noise:

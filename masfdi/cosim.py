@@ -15,12 +15,12 @@ from typing import Callable
 
 import numpy as np
 
-from .build_fmus.interface import observer_agent, read_descriptions, system_interface
+from .build_fmus.interface import loadable_problem, observer_agent, read_descriptions, system_interface
 from .build_fmus.ssp import network_from_ssp
 from .build_fmus.values import coerce, setting
 from .errors import InputError
 from .files import check_output_folder, write_json
-from .network import NETWORK_FILE, grid_problem, read_network, step_problems
+from .network import NETWORK_FILE, grid_problem, read_network, record_size_problem, run_steps, step_problems
 from .engines import check_engine, cosimulate as run_engine
 from .results import Results
 from .workflow import run_folder
@@ -105,11 +105,16 @@ def cosimulate(source: str | Path, out_dir: str | Path, *, stop_time: float | No
         # the network's own file, or the archive it came from (its unpacked network.json is ours, not the user's)
         where = str(network_dir / NETWORK_FILE) if kind == "network" else str(source)
         descriptions = read_descriptions(network_dir, net)
+        for comp in net["components"]:  # what would crash this process (either engine) rather than fail
+            problem = loadable_problem(network_dir / comp["fmu"], descriptions[comp["name"]])
+            if problem:
+                raise InputError(Path(source) / comp["fmu"] if kind == "network" else f"{source}: {comp['fmu']}",
+                                 comp["name"], problem)
         _refuse_observers_only(source, net, descriptions, where)
         h, stop = _check_time(net, step, stop_time, where, words)
         values = check_parameters(net, descriptions, parameters, where, words["parameters"])
-        _check_step(net, descriptions, values, parameters, h, step, where, words)
-        _check_record(record, descriptions, words["record"])
+        _check_step(net, values, parameters, h, stop, step, where, words)
+        _check_record(record, descriptions, run_steps(stop, h), stop_time, words)
         with run_folder(out_dir, ("results.csv", "decisions.json")):
             results, decisions = _cosimulate(network_dir, out_dir, stop, h, values["given"], record, engine,
                                              progress)
@@ -191,10 +196,10 @@ def _some(names: list[str], n: int = 8) -> str:
     return ", ".join(names[:n]) + (f", ... ({len(names)} in all)" if len(names) > n else "") if names else "none"
 
 
-def _check_step(net, descriptions, values, parameters, h, step, where, words) -> None:
+def _check_step(net, values, parameters, h, stop, step, where, words) -> None:
     """A step that a masfdi FMU would refuse at its first doStep (a confirm_time or a noise correlation
     time that is not a whole number of steps, an RMS window shorter than a step), refused now."""
-    for problem in step_problems(net, values["all"], h):
+    for problem in step_problems(net, values["all"], h, stop):
         field, _, text = problem.partition(": ")
         inst, var = field.split(".", 1)
         if var in (parameters or {}).get(inst, {}):
@@ -204,9 +209,11 @@ def _check_step(net, descriptions, values, parameters, h, step, where, words) ->
         raise InputError(where, "step", f"{field}: {text}")
 
 
-def _check_record(record, descriptions, option) -> None:
+def _check_record(record, descriptions, steps, stop_time, words) -> None:
     """Every ``instance.variable`` to record is an output of an FMI 2.0 component (the master checks an
-    FMI 3.0 one's array elements itself)."""
+    FMI 3.0 one's array elements itself), and the record fits in memory."""
+    option = words["record"]
+    columns = 0
     for item in record or []:
         inst, dot, var = str(item).partition(".")
         if inst not in descriptions:
@@ -217,6 +224,15 @@ def _check_record(record, descriptions, option) -> None:
         outputs = [v.name for v in md.modelVariables if v.causality == "output"]
         if var not in outputs:
             raise InputError(option, item, f"{inst} has no output {var!r} (its outputs: {_some(outputs)})")
+    if record is None:
+        columns = sum(1 for md in descriptions.values() for v in md.modelVariables if v.causality == "output")
+    else:
+        columns = len(set(record))
+    problem = record_size_problem(steps, columns)
+    if problem:
+        raise InputError(words["stop_time"] if stop_time is not None else "(the network's stop time)",
+                         f"{stop_time:.12g}" if stop_time is not None else "stop_time",
+                         f"{problem}; record fewer outputs ({option}) or run shorter")
 
 
 def _cosimulate(network_dir, out_dir, stop_time, step, parameters, record, engine, progress):

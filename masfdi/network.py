@@ -221,13 +221,14 @@ def run_steps(stop: float, h: float) -> int:
 # native FMUs' own rules, masfdi.runtime): a duration that must be a whole number of steps, and the
 # RMS window that must hold at least one sample. Checked before a run, so that a step the FMUs would
 # refuse at their first doStep is refused first, in the user's terms.
+_WINDOW_SAMPLES = 10 ** 6  # a window longer than the run is refused above this many samples
 _WHOLE_STEPS = {"observer": ("confirm_time",), "plant": ("noise_correlation_time",)}
 
 
-def step_problems(network: dict, values: dict[str, dict], h: float) -> list[str]:
+def step_problems(network: dict, values: dict[str, dict], h: float, stop: float | None = None) -> list[str]:
     """``field: problem`` for every parameter of a masfdi component (not a user's FMU) that the step
-    ``h`` cannot serve; ``values``: instance -> variable -> value (the FMU's start values with the
-    network's and the user's parameters over them)."""
+    ``h`` (and a run to ``stop``) cannot serve; ``values``: instance -> variable -> value (the FMU's start
+    values with the network's and the user's parameters over them)."""
     problems = []
     for comp in network["components"]:
         role = comp.get("role", _role_of(comp["name"]))
@@ -241,8 +242,14 @@ def step_problems(network: dict, values: dict[str, dict], h: float) -> list[str]
                 steps_per(float(mine[name]), h, name)
             except ValueError as exc:
                 problems.append(f"{comp['name']}.{name}: {exc}")
-        if role == "observer" and "window" in mine and window_samples(float(mine["window"]), h) < 1:
-            problems.append(f"{comp['name']}.window: {float(mine['window']):g} s is shorter than one step ({h:g} s)")
+        if role == "observer" and "window" in mine:
+            window = float(mine["window"])
+            if window_samples(window, h) < 1:
+                problems.append(f"{comp['name']}.window: {window:g} s is shorter than one step ({h:g} s)")
+            elif stop is not None and window > stop and window_samples(window, h) > _WINDOW_SAMPLES:
+                # the FMU holds every sample of the window: memory for samples the run never reaches
+                problems.append(f"{comp['name']}.window: {window:g} s is longer than the run ({stop:g} s) and its "
+                                f"{window_samples(window, h):.3g} samples would be held for nothing")
     return problems
 
 

@@ -35,18 +35,18 @@ import shutil
 import signal
 import threading
 import zipfile
+import zlib
 from collections import deque
 from contextlib import contextmanager
 from ctypes import POINTER, byref, c_bool, c_double, c_float, c_int, c_int8, c_int16, c_int32, c_int64, c_uint, \
     c_uint8, c_uint16, c_uint32, c_uint64
 from math import prod
 from dataclasses import dataclass
-from xml.etree import ElementTree as ET
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from fmpy import extract, read_model_description, sharedLibraryExtension
+from fmpy import extract, sharedLibraryExtension
 from fmpy import platform as fmpy_platform
 from fmpy.fmi1 import FMICallException, calloc, free, printLogMessage
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
@@ -54,6 +54,7 @@ from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFr
 from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
+from ..build_fmus.interface import loadable_problem, read_description
 from ..build_fmus.values import setting
 from ..errors import CosimError, NetworkError
 from ..network import NETWORK_FILE, grid_problem, read_network, record_size_problem, run_steps
@@ -528,13 +529,14 @@ class _Recorder:
 def _load(name: str, fmu_path: Path, workdir: Path):
     """Unpack one FMU and read its model description; an FMU that cannot be read is the input's problem,
     named by the component it is for."""
+    md = read_description(fmu_path, name, validate=True)
+    problem = loadable_problem(fmu_path, md)
+    if problem:
+        raise NetworkError(fmu_path, name, problem)
     try:
-        unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
-        return unzipdir, read_model_description(str(fmu_path))
-    except (OSError, zipfile.BadZipFile, ET.ParseError, KeyError) as exc:
+        return extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform), md
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise NetworkError(fmu_path, name, f"is not a readable FMU ({exc})") from None
-    except Exception as exc:  # fmpy's model description checks raise plain Exception with its own words
-        raise NetworkError(fmu_path, name, f"is not a usable FMU: {exc}") from None
 
 
 def _create(name: str, unzipdir: str, md, fmu_path: Path, log: "_LogRouter", libraries: "_Libraries",

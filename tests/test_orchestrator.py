@@ -145,6 +145,13 @@ def test_bad_network_inputs(built_network, tmp_path):
         run_network(net, stop_time=0.1, parameters={"agent9_plant": {"noise_seed": 1}})
     with pytest.raises(NetworkError, match=r"parameters: agent1_plant\.gain: no such variable"):
         run_network(net, stop_time=0.1, parameters={"agent1_plant": {"gain": 1}})
+    # a value the FMI call would wrap (fmi2Integer is 32 bits) or truncate is refused, not passed on
+    with pytest.raises(NetworkError, match=r"agent1_plant\.noise_seed: is an Integer \(32-bit\): 4294967297"):
+        run_network(net, stop_time=0.1, parameters={"agent1_plant": {"noise_seed": 2 ** 32 + 1}})
+    with pytest.raises(NetworkError, match=r"agent1_plant\.noise_seed: is an Integer: 1.5 is not a whole number"):
+        run_network(net, stop_time=0.1, parameters={"agent1_plant": {"noise_seed": 1.5}})
+    with pytest.raises(NetworkError, match="stop_time: 12.005 s is not a whole number of steps of 0.01 s"):
+        run_network(net, stop_time=12.005)
     with pytest.raises(NetworkError, match="step: must be a positive"):
         run_network(net, step=0.0)
     spec = json.loads((net / "network.json").read_text())
@@ -206,9 +213,10 @@ def test_an_fmus_own_words_reach_the_error_of_the_instance_that_failed(built_net
     # fmpy's logger proxy is one per process: messages must still go to the instance that logged them,
     # here the first of twelve instances, not the last one created.
     with pytest.raises(CosimError) as err:
-        run_network(built_network("actuator"), stop_time=0.1, parameters={"agent1_plant": {"noise_seed": -1}})
+        run_network(built_network("actuator"), stop_time=0.1,
+                    parameters={"agent1_plant": {"noise_correlation_time": 0.015}})  # not a whole number of steps
     e = err.value
     assert e.instance == "agent1_plant" and e.function == "fmi2DoStep" and e.time == 0.0
-    assert any("agent1_plant" in m and "negative" in m.lower() for m in e.messages), e.messages
+    assert any("agent1_plant" in m and "whole multiple" in m.lower() for m in e.messages), e.messages
     assert "it said:" in str(e)
 

@@ -196,7 +196,8 @@ def test_export_parameter_overrides_and_experiment(toy_net, tmp_path):
 @pytest.mark.parametrize("override, needle", [
     ({"toy_gain": {"nope": 1.0}}, "'toy_gain' has no variable 'nope'"),
     ({"toy_gainx": {"k": 1.0}}, "no component named 'toy_gainx'"),
-    ({"toy_gain": {"seed": 1.5}}, "'toy_gain.seed' (Integer): not an integer"),
+    ({"toy_gain": {"seed": 1.5}}, "'toy_gain.seed' is an Integer: 1.5 is not a whole number"),
+    ({"toy_gain": {"seed": 2 ** 31}}, "'toy_gain.seed' is an Integer (32-bit): 2147483648 is outside"),
     ({"toy_gain": {"y": 1.0}}, "'toy_gain.y' is a continuous output, cannot be bound"),
 ])
 def test_export_rejects_bad_parameters(toy_net, tmp_path, override, needle):
