@@ -150,6 +150,8 @@ def test_a_truncated_or_damaged_archive_is_refused_in_one_line(network_with_thre
     ("agent1_plant.internal_noise=maybe", ["--set: agent1_plant.internal_noise: is a Boolean: maybe is not true"]),
     ("agent1_observer.bogus=1", ["--set: agent1_observer.bogus: no such variable in agent1_observer", "J_th"]),
     ("agent1_observer.decision=1", ["--set: agent1_observer.decision: is an output"]),
+    ("agent1_plant.noise_seed=-1", ["--set: agent1_plant.noise_seed: -1 is below its declared min = 0"]),
+    ("agent1_observer.window=1e9", ["--set: agent1_observer.window: 1e+09 s is longer than the run"]),
     ("agent1_observer.confirm_time=0.123", ["--set: agent1_observer.confirm_time: confirm_time (0.123 s) is not "
                                             "a whole multiple of the step size (0.01 s)"]),
 ])
@@ -209,3 +211,36 @@ def test_a_bad_binding_in_network_json_is_refused_before_anything_runs(network_w
     (net / "network.json").write_text(json.dumps(spec))
     _refused(["cosim", str(net), "--out", str(earlier_run)], earlier_run, capsys,
              [f"{net / 'network.json'}: parameters.agent2_plant.noise_seed: is an Integer (32-bit): 4294967297"])
+
+
+def _rezipped(network, tmp_path, name, edit):
+    """A copy of ``network`` whose ``name``.fmu is rewritten member by member: ``edit(member, data)``
+    gives the new data, or None to leave the member out."""
+    import zipfile
+    net = tmp_path / "net"
+    shutil.copytree(network, net)
+    fmu = net / f"{name}.fmu"
+    with zipfile.ZipFile(fmu) as zin:
+        members = [(i, zin.read(i.filename)) for i in zin.infolist()]
+    with zipfile.ZipFile(fmu, "w") as zout:
+        for info, data in members:
+            data = edit(info.filename, data)
+            if data is not None:
+                zout.writestr(info, data)
+    return net
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda m, d: d[: len(d) // 3] if m.startswith("binaries/linux64/") else d,   # loading it dies of SIGBUS
+     "agent2_observer: has a truncated binary (binaries/linux64/agent2_observer.so"),
+    (lambda m, d: None if m == "resources/masfdi_observer.py" else d,             # pythonfmu then segfaults
+     "agent2_observer: is a pythonfmu FMU without its slave module"),
+    (lambda m, d: None if m.startswith("binaries/linux64/") else d,
+     "agent2_observer: has no binary for this platform"),
+])
+def test_an_fmu_that_would_crash_the_process_is_refused_first(network_with_thresholds, tmp_path, capsys,
+                                                               earlier_run, edit, words):
+    net = _rezipped(network_with_thresholds, tmp_path, "agent2_observer", edit)
+    for engine in ("fmpy", "libcosim"):
+        _refused(["cosim", str(net), "--engine", engine, "--out", str(earlier_run)], earlier_run, capsys,
+                 [f"{net / 'agent2_observer.fmu'}: {words}"])

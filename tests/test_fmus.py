@@ -444,6 +444,10 @@ def test_a_nan_parameter_is_refused_at_its_own_set(built_network, open_slave):
     o2 = initialising(open_slave(net / "agent2_observer.fmu", name="ok"))
     o2.set({"J_th": 0.25})
     assert o2.fmu.getReal([o2.vr["J_th"]]) == [0.25] and not o2.errors()
+    # (opened last: fmpy's logger proxy, one per process, goes to the instance opened last)
+    p2 = initialising(open_slave(net / "agent2_plant.fmu", name="seed"))   # below the declared min="0"
+    assert {v.name: v.min for v in p2.md.modelVariables}["noise_seed"] == "0"
+    expect_refused_call(p2, lambda: p2.set({"noise_seed": -1}), "logStatusError", "noise_seed = -1 refused: below")
 
 
 def test_fmu_state_is_refused_as_declared(built_network, open_slave):
