@@ -144,7 +144,8 @@ def verdict(report: dict) -> dict:
     cal = report["threshold_calibration"]
     n_val = len(report["calibration"]["validation_seeds"])
     fa_runs = sum(c["validation_runs_with_alarm"] for c in cal.values())
-    warnings = list((report.get("isolation_ranges") or {}).get("warnings", []))
+    warnings = list(report.get("spec_warnings", []))
+    warnings += (report.get("isolation_ranges") or {}).get("warnings", [])
     warnings += (report.get("decision_ranges") or {}).get("warnings", [])
     for i, c in (report.get("plant_check") or {}).items():
         warnings += [f"agent {i}'s plant FMU {Path(c['fmu']).name}: {w}" for w in c["warnings"]]
@@ -350,9 +351,9 @@ def _plants(report: dict) -> str:
     certified = report["isolation_ranges"].get("certified_for")
     return (f'<h3 id="plants-{esc(sc)}-h">Plant FMUs</h3><p>These agents ran on plant FMUs of the user\'s.'
             + (f" The isolation ranges are certified for {esc(certified)}." if certified else "") +
-            f" The plant check drove the FMU and the design model with the same inputs (largest relative mismatch of the "
-            f"responses); the fault-free sup of J is measured on the calibration runs and predicted from the design "
-            f"model alone.</p>"
+            " The plant check drove the FMU and the design model with the same inputs (largest relative mismatch of the "
+            "responses); the fault-free sup of J is measured on the calibration runs and predicted from the design "
+            "model alone.</p>"
             + _table(f"plants-{sc}", ["agent", "FMU", "FMI", "design model", "largest mismatch", "plant check",
                                       "fault-free sup of J measured", "predicted"], rows, left=2))
 
