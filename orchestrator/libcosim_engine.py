@@ -194,7 +194,7 @@ def _apply_parameters(ex, slaves: dict, parameters: dict, where: str) -> None:
 def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[str, str]] | None = None,
                  parameters: dict | None = None, start: float = 0.0, check: bool = True,
                  log_level: str = "error",
-                 progress: Callable[[float, float], None] | None = None) -> dict[str, np.ndarray]:
+                 progress: Callable[[float, float], None] | None = None, label: str | None = None) -> dict[str, np.ndarray]:
     """Run ``ssp_path`` (an ``.ssp`` archive, an unpacked folder or a ``.ssd``) in libcosim.
 
     step, stop, start: seconds (whole nanoseconds); the run has n = round((stop-start)/step)
@@ -202,6 +202,7 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
     component (Real and Integer only). parameters: {instance: {variable: value}} or {"instance.variable": value},
     applied as initial values on top of the archive's parameter bindings.
     progress: called as ``progress(t, stop)`` about a hundred times a run.
+    label: what messages call the run (default: ``ssp_path``; the network folder an archive was made from).
     Returns {"time": (n+1,), "instance.variable": (n+1,)...}: Real as float64, Integer
     as int64.
     """
@@ -215,7 +216,7 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
         raise
 
     ssp_path = Path(ssp_path)
-    where = str(ssp_path)
+    where = label or str(ssp_path)
     if not ssp_path.exists():
         raise LibcosimError(f"run_libcosim: {where}: not found")
     if check and ssp_path.is_file() and ssp_path.suffix.lower() == ".ssp":
@@ -350,7 +351,7 @@ def run_network_libcosim(network_dir, *, stop_time: float | None = None, step: f
     def run(target: Path) -> dict[str, np.ndarray]:
         ssp = export_ssp(network_dir, target, parameters=parameters, stop=stop_time, step=step)
         return run_libcosim(ssp, step=step, stop=stop_time, record=record, log_level=log_level,
-                            progress=progress)
+                            progress=progress, label=None if ssp_out is not None else str(network_dir))
 
     if ssp_out is not None:
         out = run(Path(ssp_out))
