@@ -31,7 +31,7 @@ import numpy as np
 from .calibration import calibrate
 from .design import Design, design_network, require_scenario
 from .engines import check_engine, cosimulate
-from .errors import CampaignError, CosimError
+from .errors import CampaignError, CosimError, NetworkError
 from .executor import Executor, check_scheduler, local_folder
 from .isolation import ISOLATION_RULE, agent_episode, in_reach, output_rows
 from .thresholds import clopper_pearson as exact_interval
@@ -147,6 +147,12 @@ def run_case(job: dict) -> dict:
         res = cosimulate(job["engine"], parameters=job["parameters"], stop_time=job["stop_time"],
                          record=job["record"], **where)
     except CosimError as exc:
+        return {"status": "failed", "reason": str(exc)}
+    except NetworkError as exc:
+        if exc.source != "parameters":
+            raise
+        # this case's own FMU parameters, refused before they reach an FMU (a NaN amplitude factor, which
+        # the Python API lets through on purpose): a failure of this case, as the FMU's refusal would be
         return {"status": "failed", "reason": str(exc)}
     if not res.complete:  # Ctrl-C in the in-process loop: not a result
         raise KeyboardInterrupt(res.error or "interrupted")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -181,7 +182,8 @@ def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path, short, se
     assert r.summary["cases"]["failed"] == 3 and r.summary["cases"]["ok"] == 4
     reasons = {f["case"]: f["reason"] for f in r.summary["failed_cases"]}
     assert set(reasons) == {c.id for c in r.cases if c.factor is not None and math.isnan(c.factor)}
-    assert all("stimulus" in why and "discard" in why for why in reasons.values())
+    assert all(re.search(r"agent\d+_stimulus\.fault_amplitude\[\d+,\d+\]: is a Real: nan is not a finite number", why)
+               for why in reasons.values()), reasons
     on_disk = json.loads((tmp_path / "cases" / f"{next(iter(reasons))}.json").read_text())
     assert on_disk["result"]["status"] == "failed"
     # the good cases are those of the undisturbed run
