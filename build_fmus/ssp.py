@@ -24,7 +24,6 @@ needs (components, connectors, sources, parameter names, connection kinds and ty
 from __future__ import annotations
 
 import io
-import math
 import re
 import zipfile
 from pathlib import Path

@@ -8,7 +8,7 @@ import pytest
 from masfdi.build_fmus.ssp import export_ssp
 from masfdi.cli import main
 from masfdi.cosim import cosimulate, parse_assignment
-from masfdi.errors import InputError, NetworkError
+from masfdi.errors import InputError
 
 THRESHOLDS = {1: 0.0221, 2: 0.0200, 3: 0.0223, 4: 0.0104}  # calibrated by masfdi run (README)
 
