@@ -2,7 +2,7 @@
 actuator saturation, against the exact-model case, side by side.
 
     python benchmarks/model_error.py [--seeds 5] [--scenarios actuator,sensor] [--rows exact,ss,2,10,30,sat120,sat90]
-                                     [--workers 2] [--json rows.json]
+                                     [--workers 2] [--json rows.json] [--stop SECONDS]
 
 The paper network; the observers are always designed for the spec's matrices (the design model).
 What runs as each agent's plant differs per row:
@@ -91,9 +91,12 @@ def sat_plant(a: dict, fmu: str, limit: float) -> dict:
             "start": start, "sensor": {"f": ["fs[1]", "fs[2]"], "start": {f"Dd[{i + 1}]": float(Dd[i, 0]) for i in range(2)}}}
 
 
-def row_spec(row: str, folder: Path, fmus: dict[str, Path]) -> Path:
+def row_spec(row: str, folder: Path, fmus: dict[str, Path], stop: float | None = None) -> Path:
     data = spec_to_dict(default_spec())
     data.pop("name")
+    if stop is not None:   # a shorter run keeps the faults that start in it (the smoke mode of the tests)
+        data["simulation"]["stop_time"] = stop
+        data["faults"] = [f for f in data["faults"] if f["start"] < stop]
     for a in data["agents"]:
         # StateSpace ignores x0 (tests/reference_fmus/README.md): every row starts at rest, so they compare alike
         a["x0"] = [0.0] * len(a["x0"])
@@ -134,6 +137,8 @@ def main() -> None:
     p.add_argument("--rows", default=",".join(ROWS))
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--json", help="write the rows as JSON")
+    p.add_argument("--stop", type=float, help="shorten every run to this many seconds (keeps the faults that start "
+                   "before it; default: the paper's 80 s)")
     args = p.parse_args()
     rows = [r for r in args.rows.split(",") if r]
     unknown = [r for r in rows if r not in ROWS]
@@ -150,10 +155,10 @@ def main() -> None:
                                                framework=ROOT / "tests/reference_fmus")}
         for scenario in args.scenarios.split(","):
             # One design per scenario: the design model is the same in every row, only the plants differ.
-            base = design_network(load_spec(row_spec("exact", tmp, fmus)).for_scenario(scenario))
+            base = design_network(load_spec(row_spec("exact", tmp, fmus, args.stop)).for_scenario(scenario))
             for row in rows:
                 started = time.monotonic()
-                spec = load_spec(row_spec(row, tmp, fmus))
+                spec = load_spec(row_spec(row, tmp, fmus, args.stop))
                 design = replace(base, spec=spec.for_scenario(scenario))
                 out = tmp / f"{scenario}_{row}"
                 res = run_campaign(spec, out, scenario=scenario, seeds=args.seeds, amplitudes=(1.0,), engine="fmpy",
