@@ -491,8 +491,9 @@ def test_inconsistent_step_size_gives_error(built_network, open_slave):
     expect_error(o2, lambda: o2.fmu.doStep(0.0, 0.01), "window")
     o3 = open_slave(net / "agent1_observer.fmu", name="confirm").init(confirm_time=0.015)
     expect_error(o3, lambda: o3.fmu.doStep(0.0, 0.01), "confirm_time")
-    o4 = open_slave(net / "agent1_observer.fmu", name="budget").init(max_mismatched_blocks=-1)
-    expect_error(o4, lambda: o4.fmu.doStep(0.0, 0.01), "max_mismatched_blocks must be >= 0")
+    o4 = initialising(open_slave(net / "agent1_observer.fmu", name="budget"))   # below its declared min="0"
+    expect_refused_call(o4, lambda: o4.set({"max_mismatched_blocks": -1}), "logStatusError",
+                        "max_mismatched_blocks = -1 refused: below its minimum 0")
 
 
 def test_calls_out_of_order_give_error(built_network, open_slave):
