@@ -480,7 +480,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             ex.close()
 
     summary = {"format": CAMPAIGN_FORMAT, "spec": design.spec.name, "scenario": scenario, "engine": engine,
-               "spec_warnings": purpose_warnings(design.spec),
+               "spec_warnings": purpose_warnings(design.spec, one_run=False),
                **({"backend": backend} if backend != "pythonfmu" else {}),
                "seeds": seeds, "amplitude_factors": [a if math.isfinite(a) else repr(a) for a in amplitudes],
                "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,

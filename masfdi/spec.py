@@ -525,27 +525,28 @@ def _check_meaningful(spec: Spec) -> None:
                                                    f"{sim.stop_time:g} s): its outputs would be rounding noise")
 
 
-def purpose_warnings(spec: Spec) -> list[str]:
-    """What is legal in ``spec`` but defeats the purpose of a run: said in the summary and the report."""
+def purpose_warnings(spec: Spec, *, one_run: bool = True) -> list[str]:
+    """What is legal in ``spec`` but defeats the purpose: said in the summary and the report, each line
+    starting with the spec's field. ``one_run``: every fault in one run (``masfdi run``); a campaign runs
+    each fault in a case of its own, so faults cannot overlap there."""
     ev = spec.evaluation
     lines = []
     stop_time = spec.simulation.stop_time
     for k, f in enumerate(spec.faults):
         if ev.confirm_time >= f.stop - f.start:
-            lines.append(f"{spec.source}: evaluation.confirm_time: {ev.confirm_time:g} s is not shorter than "
-                         f"faults[{k}] (agent {f.agent}, {f.stop - f.start:g} s long): a decision must persist "
-                         "that long, so no agent can name this fault while it lasts")
+            lines.append(f"evaluation.confirm_time: {ev.confirm_time:g} s is not shorter than faults[{k}] "
+                         f"(agent {f.agent}, {f.stop - f.start:g} s long): a decision must persist that long, "
+                         "so no agent can name this fault while it lasts")
         if f.stop > stop_time:
-            lines.append(f"{spec.source}: faults[{k}].stop: {f.stop:g} s is after simulation.stop_time "
-                         f"({stop_time:g} s): the run ends while the fault lasts, so it is judged on "
-                         f"[{f.start:g}, {stop_time:g}) s only")
-        for j in range(k):
+            lines.append(f"faults[{k}].stop: {f.stop:g} s is after simulation.stop_time ({stop_time:g} s): the "
+                         f"run ends while the fault lasts, so it is judged on [{f.start:g}, {stop_time:g}) s only")
+        for j in range(k if one_run else 0):
             g = spec.faults[j]
             lo, hi = max(f.start, g.start), min(f.stop, g.stop, stop_time)
             if lo < hi:
-                lines.append(f"{spec.source}: faults[{k}]: overlaps faults[{j}] on [{lo:g}, {hi:g}) s (agents "
-                             f"{g.agent} and {f.agent}): Algorithm 1 isolates one fault at a time, so there a "
-                             "decision for either agent counts as naming another agent in the other's episode")
+                lines.append(f"faults[{k}]: overlaps faults[{j}] on [{lo:g}, {hi:g}) s (agents {g.agent} and "
+                             f"{f.agent}): Algorithm 1 isolates one fault at a time, so there a decision for "
+                             "either agent counts as naming another agent in the other's episode")
     return lines
 
 

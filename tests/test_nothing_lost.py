@@ -240,4 +240,7 @@ def test_overlapping_faults_and_a_fault_past_the_run_are_warned(tmp_path):
     assert "faults[1]: overlaps faults[0] on [30, 35) s" in line
     spec = load_spec(spec_with(tmp_path, "stop = 70.0", "stop = 95.0", "b.toml")).for_scenario("actuator")
     (line,) = purpose_warnings(spec)
-    assert "faults[2].stop: 95 s is after simulation.stop_time (80 s)" in line and "[60, 80) s only" in line
+    assert line.startswith("faults[2].stop: 95 s is after simulation.stop_time (80 s)") and "[60, 80) s only" in line
+    # a campaign runs each fault in a case of its own: they cannot overlap there
+    spec = load_spec(spec_with(tmp_path, "stop = 20.0", "stop = 35.0", "c.toml")).for_scenario("actuator")
+    assert purpose_warnings(spec, one_run=False) == []
