@@ -17,7 +17,7 @@ A case is (network, fault, agent within two hops of the faulty agent).
 *Isolated*: the agent names the faulty agent at some time in the fault
 interval (isolation delay finite) and for >= 90 % of the rest of the interval.
 *In range*: the fault's amplitude lies inside the certified isolation range
-(masfdi.structure.isolation_range, with that design's calibrated thresholds:
+(masfdi.isolation_range.isolation_range, with that design's calibrated thresholds:
 above a_detect, below a_leak and below a_leak_pulse, the pulse transient's
 leak limit) of every agent whose pattern the case's agent reads (itself and its
 neighbours) and that sees the fault in its residual; a row also counts the
@@ -57,7 +57,7 @@ from masfdi.design import AgentDesign, Design, design_network  # noqa: E402
 from masfdi.runtime import Confirmation, decide, predicted_pattern, steps_per  # noqa: E402
 from masfdi.simulate import simulate  # noqa: E402
 from masfdi.spec import SpecError  # noqa: E402
-from masfdi.structure import network_ranges  # noqa: E402
+from masfdi.isolation_range import network_ranges  # noqa: E402
 from masfdi.thresholds import clopper_pearson  # noqa: E402
 
 from networks import random_fault_spec  # noqa: E402

@@ -1,6 +1,6 @@
 """Decision-level isolation range: the fault amplitudes for which one agent's decision names the faulty agent.
 
-The certified isolation range of :mod:`masfdi.structure` certifies a *pattern*: agent i's own residual
+The certified isolation range of :mod:`masfdi.isolation_range` certifies a *pattern*: agent i's own residual
 blocks. Algorithm 1 at agent i (:func:`masfdi.runtime.decide`) reads more than that: the patterns of i
 and of every neighbour. Under the paper's exact rule one wrong block in any of them removes every
 hypothesis, so the decision is certified only where all of those patterns are: the intersection of
@@ -32,9 +32,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import norms
+from .files import json_number
+from .isolation_range import LOCAL_SECONDS, ZERO_GAIN, network_ranges, windowed_rms
 from .relative import RelativeModel
 from .runtime import decide, mismatches, predicted_pattern, zoh
-from .structure import LOCAL_SECONDS, ZERO_GAIN, _windowed_rms, network_ranges
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,7 @@ class PatternOnsets:
 def _pulse_block_peaks(model: RelativeModel, L: np.ndarray, member: int, v: np.ndarray, *, duration: float,
                        step: float, window: float) -> np.ndarray:
     """Per block: the largest windowed RMS over the pulse of the noise-free response to a unit pulse v of
-    ``member``, off-signature blocks only (0 on the signature). :func:`masfdi.structure.pulse_leak` is the
+    ``member``, off-signature blocks only (0 on the signature). :func:`masfdi.isolation_range.pulse_leak` is the
     largest of these; the nearest rule needs them one by one."""
     col = model.members.index(member)
     cols = model.fault_slice(member)
@@ -93,7 +94,7 @@ def _pulse_block_peaks(model: RelativeModel, L: np.ndarray, member: int, v: np.n
     for k in range(steps):
         sq[k] = np.square(Cc @ e + Dc)
         e = Phi @ e + Gam[:, 0]
-    channel = _windowed_rms(sq, w, 0).max(axis=0)
+    channel = windowed_rms(sq, w, 0).max(axis=0)
     scale = float(np.abs(cl.C @ np.linalg.solve(-cl.A, cl.Bf[:, cols] @ v)).max()) + float(np.abs(Dc).max())
     channel = np.where(channel <= ZERO_GAIN * max(scale, 1e-300), 0.0, channel)
     peaks[off] = channel.reshape(-1, model.ny).max(axis=1)
@@ -104,7 +105,7 @@ def pattern_onsets(model: RelativeModel, L: np.ndarray, threshold: float, fault_
                    direction: np.ndarray, pulse: tuple[float, float, float] | None = None) -> PatternOnsets:
     """:class:`PatternOnsets` of agent ``model.agent``'s pattern for faults a·v of ``fault_agent``.
 
-    ``direction`` v has max |entry| = 1 (as for :func:`masfdi.structure.isolation_range`);
+    ``direction`` v has max |entry| = 1 (as for :func:`masfdi.isolation_range.isolation_range`);
     ``pulse`` = (duration, step, window) adds the transient onsets. A fault that does not enter
     z_i (``fault_agent`` not a member) never lights a block: every onset is inf.
     """
@@ -114,7 +115,7 @@ def pattern_onsets(model: RelativeModel, L: np.ndarray, threshold: float, fault_
     if fault_agent in model.members:
         v = np.asarray(direction, dtype=float)
         g = np.abs(norms.dc_gain(model, L)[:, model.fault_slice(fault_agent)] @ v)
-        g = np.where(g <= ZERO_GAIN * max(float(g.max()), 1e-300), 0.0, g)  # as structure._range_at
+        g = np.where(g <= ZERO_GAIN * max(float(g.max()), 1e-300), 0.0, g)  # as isolation_range._range_at
         per_block = g.reshape(blocks, model.ny).max(axis=1)
         steady = np.where(per_block > 0, threshold / np.where(per_block > 0, per_block, 1.0), math.inf)
         if pulse is not None:
@@ -257,16 +258,12 @@ def _fmt_intervals(intervals) -> str:
     return " u ".join(f"[{lo:.3g}, {'inf' if math.isinf(hi) else f'{hi:.3g}'})" for lo, hi in intervals)
 
 
-def _num(x: float):
-    return float(x) if math.isfinite(x) else None
-
-
 def ranges_to_json(ranges: list[DecisionRange]) -> list[dict]:
     """report.json entries (inf -> null)."""
     return [{"fault_agent": r.fault_agent, "agent": r.agent, "amplitude": r.amplitude, "rule": r.rule,
              "max_mismatched_blocks": r.budget, "readers": list(r.readers),
-             "intervals": [[_num(lo), _num(hi)] for lo, hi in r.intervals],
-             "steady_intervals": [[_num(lo), _num(hi)] for lo, hi in r.steady_intervals],
+             "intervals": [[json_number(lo), json_number(hi)] for lo, hi in r.intervals],
+             "steady_intervals": [[json_number(lo), json_number(hi)] for lo, hi in r.steady_intervals],
              "in_range": bool(r.in_range), "decision": r.decision,
              "wrong_blocks": {str(k): [[int(b), why] for b, why in v] for k, v in r.wrong.items()},
              "tolerance_blocks": r.tolerance, "runner_up": list(r.runner_up) if r.runner_up else None,
@@ -301,7 +298,7 @@ DECISION_STATEMENT = ("for a constant fault a·v of the listed direction v, the 
 def decision_warnings(ranges: list[DecisionRange], pattern_ranges, nearest: list[DecisionRange] | None = None
                       ) -> list[str]:
     """One line per (fault, agent) whose listed amplitude is inside the agent's own pattern range
-    (``pattern_ranges``: :class:`masfdi.structure.IsolationRange` list) but outside its decision range,
+    (``pattern_ranges``: :class:`masfdi.isolation_range.IsolationRange` list) but outside its decision range,
     naming the patterns that break it. ``nearest``: the same ranges under the nearest rule, to say whether
     it would name the fault (given when the exact rule is in use; the nearest names every fault the exact
     names)."""
@@ -324,7 +321,7 @@ def decision_warnings(ranges: list[DecisionRange], pattern_ranges, nearest: list
 
 def decision_report(design, thresholds: dict[int, float], pattern_ranges=None) -> dict:
     """The ``decision_ranges`` object for report.json: the rule, what is certified, the ranges, the warnings.
-    ``pattern_ranges``: :func:`masfdi.structure.network_ranges` of the same thresholds, if at hand."""
+    ``pattern_ranges``: :func:`masfdi.isolation_range.network_ranges` of the same thresholds, if at hand."""
     ev = design.spec.evaluation
     if pattern_ranges is None:
         pattern_ranges = network_ranges(design, thresholds)

@@ -42,7 +42,7 @@ obtained). The start depends on ``design.isolation``:
   of the ratio. A structured gain can have a lower objective than L0 (the
   structure costs noise attenuation); its off-signature transfers are zero;
 * ``auto`` (default): per agent the structured, the dc-ratio and the L0 gain,
-  the one :func:`masfdi.structure.choose_auto` picks by their isolation ranges
+  the one :func:`masfdi.auto_choice.choose_auto` picks by their isolation ranges
   for the listed faults at each one's predicted threshold (how far inside its
   range each listed fault lies, summed over the faults); the isolation
   certificate records the candidates' numbers and the reason.
@@ -58,14 +58,14 @@ import numpy as np
 from scipy.linalg import solve_continuous_are, solve_continuous_lyapunov
 
 from . import norms
+from .auto_choice import AUTO_ORDER, AutoChoice, choose_auto, listed_faults, score_candidate
 from .errors import CertificationError
 from .norms import Certificate
 from .relative import RelativeModel, relative_model, undetectable_modes
 from .errors import DesignFileError, SpecError
-from .files import read_json, write_json
+from .files import json_number, read_json, write_json
 from .spec import Spec, parse_spec, spec_to_dict
-from .structure import (AUTO_ORDER, AutoChoice, IsolationCertificate, certify_isolation, choose_auto,
-                        choose_start, isolation_from_dict, isolation_summary, listed_faults, score_candidate)
+from .structure import IsolationCertificate, certify_isolation, choose_start, isolation_from_dict, isolation_summary
 
 DESIGN_FORMAT = "masfdi-design/1"
 
@@ -479,24 +479,17 @@ def theorem1_literal(model: RelativeModel, *, noise_weight: float = 1.0, beta1: 
 
 # --------------------------------------------------------------------------- output
 
-def _num(x: float | None) -> float | None:
-    """JSON has no inf/NaN: an infinite signature margin (no off-signature entry) is written as null."""
-    if x is None or not math.isfinite(x):
-        return None
-    return float(x)
-
-
 def certificate_summary(cert: Certificate) -> dict:
     """The certificate keys of the ``design --json`` object (inf margin -> null)."""
-    return {"stable": bool(cert.stable), "spectral_abscissa": _num(cert.spectral_abscissa),
-            "h2_norm": _num(cert.h2_norm), "hminus_index": _num(cert.hminus_index),
+    return {"stable": bool(cert.stable), "spectral_abscissa": json_number(cert.spectral_abscissa),
+            "h2_norm": json_number(cert.h2_norm), "hminus_index": json_number(cert.hminus_index),
             "hminus_band": [float(b) for b in cert.hminus_band],
-            "objective": _num(cert.objective), "signature_margin": _num(cert.signature_margin)}
+            "objective": json_number(cert.objective), "signature_margin": json_number(cert.signature_margin)}
 
 
 def _certificate_record(cert: Certificate) -> dict:
     """What the design file stores: the summary plus the LMI value of the H- index."""
-    return {**certificate_summary(cert), "hminus_lmi": _num(cert.hminus_lmi)}
+    return {**certificate_summary(cert), "hminus_lmi": json_number(cert.hminus_lmi)}
 
 
 def _certificates(design: Design, a: AgentDesign) -> tuple[Certificate, Certificate]:

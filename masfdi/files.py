@@ -5,6 +5,7 @@ from __future__ import annotations
 import glob
 import io
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -55,6 +56,12 @@ def write_json(path: str | Path, data) -> Path:
 def json_bytes(data) -> bytes:
     """``data`` as JSON with sorted keys: the same data gives the same bytes (hashed into GUIDs)."""
     return (json.dumps(data, indent=1, sort_keys=True) + "\n").encode("utf-8")
+
+
+def json_number(x: float | None) -> float | None:
+    """``x`` as a JSON value: None where it is None, infinite or NaN (which JSON cannot hold, so
+    :func:`write_json` refuses them); an infinite limit or margin is written as null."""
+    return float(x) if x is not None and math.isfinite(x) else None
 
 
 def zip_bytes(members: list[tuple[str, bytes]]) -> bytes:

@@ -28,7 +28,7 @@ import numpy as np
 from .errors import SpecError
 
 SCENARIOS = ("actuator", "sensor", "as-given")
-ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.structure
+ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.structure, masfdi.auto_choice
 FAULT_KINDS = ("actuator", "sensor")
 DECISION_RULES = ("exact", "nearest")  # see masfdi.runtime.decide
 EMBEDDED_NAME = "<embedded paper example>"
@@ -182,7 +182,7 @@ class DesignWeights:
     omega_bar: float = 1.0
     noise_weight: float = 1.0
     isolation: str = "auto"  # how the design keeps faults out of off-signature blocks (masfdi.structure);
-    #                                "auto" chooses per agent among structured, dc-ratio and L0
+    #                                "auto" chooses per agent among structured, dc-ratio and L0 (masfdi.auto_choice)
     headroom: float = 2.0          # amplitudes of interest = headroom x the listed faults' amplitudes
     open_loop_rate: float = math.log(100.0) / 5.0  # 1/s; default ln(100)/t_skip: own state may run open loop
 

@@ -43,12 +43,12 @@ from .engines import check_engine, cosimulate
 from .errors import InputError, ReportError, SpecError
 from .files import OutputFolders, atomic_write, check_not_input, check_output_folder, read_json, write_json
 from .isolation import ISOLATION_RULE, Evaluation, evaluate
+from .isolation_range import range_report
 from .network import record_size_problem, recorded_outputs, run_parameters
 from .plants.check import plant_check
 from .plants.mapping import resolve_plants
 from .plots import FIGURES, FORMATS, plot_all
 from .report_html import PAGE, write_run_page
-from .structure import range_report
 from .spec import MAX_SEEDS, SCENARIOS, Spec, load_spec, purpose_warnings
 
 ENGINES = ("fmpy", "libcosim")   # the engines that write results.csv (masfdi.engines has them all)
@@ -398,8 +398,8 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
 def external_plant_report(design: Design, plants: dict, checks: dict, maxima: dict[int, np.ndarray]) -> dict:
     """The report's account of plant FMUs of the user's: which agents, the plant check's figures, and per
     agent the fault-free sup of J measured (calibration runs, on the real plants) against the design
-    model's prediction of it (:func:`masfdi.structure.noise_sup`, the same number of runs and length)."""
-    from .structure import noise_sup
+    model's prediction of it (:func:`masfdi.auto_choice.noise_sup`, the same number of runs and length)."""
+    from .auto_choice import noise_sup
     spec = design.spec
     ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
     compared = {}
@@ -418,7 +418,7 @@ def external_plant_report(design: Design, plants: dict, checks: dict, maxima: di
             "plant_check": {str(i): c.to_json() for i, c in sorted(checks.items())},
             "fault_free_J_vs_design_model": {
                 "what": "sup of J over the fault-free calibration runs (t >= t_skip): measured on the network as run, "
-                        "and predicted from the design model alone (masfdi.structure.noise_sup, the same runs and length, "
+                        "and predicted from the design model alone (masfdi.auto_choice.noise_sup, the same runs and length, "
                         "its own noise draws); the ratio shows how much model error the thresholds absorb",
                 "agents": compared}}
 

@@ -13,9 +13,11 @@ from masfdi.design import design_network, design_summary, load_design, save_desi
 from masfdi.spec import default_spec
 from scipy.signal import cont2discrete, dlsim
 
+from masfdi.auto_choice import CandidateScore, choose_auto, margin_utility, noise_sup
 from masfdi.isolation import run_maxima
+from masfdi.isolation_range import pulse_leak
 from masfdi.simulate import simulate
-from masfdi.structure import CandidateScore, choose_auto, margin_utility, noise_level, noise_sup, pulse_leak
+from masfdi.structure import noise_level
 
 
 def _independent_margins(model, L, faults, threshold, margin, step, window):

@@ -4,8 +4,8 @@ isolation range.
 * ``decide`` under both rules on synthetic patterns (one partial neighbour, two, a tie), and against a direct
   reading of each rule's definition on every pattern one agent of the paper network can see;
 * the spec's ``decision_rule`` / ``max_mismatched_blocks`` and their errors (one line through the CLI, exit 2);
-* the decision range under the exact rule is the intersection of the pattern ranges (masfdi.structure) of the
-  agent and the neighbours it reads; block by block it agrees with structure's a_detect, a_leak, a_leak_pulse;
+* the decision range under the exact rule is the intersection of the pattern ranges (masfdi.isolation_range) of
+  the agent and the neighbours it reads; block by block it agrees with their a_detect, a_leak, a_leak_pulse;
 * the decision range of both rules against a brute-force amplitude sweep: noise-free simulations (the numpy
   reference) of a 3x3 grid of agents of order 1-4 with one weak agent, read at the end of each pulse.
 """
@@ -26,7 +26,7 @@ from masfdi.decision_range import (decision_report, network_decision_ranges, net
                                    _pulse_block_peaks)
 from masfdi.runtime import decide, mismatches, predicted_pattern
 from masfdi.spec import Fault, SpecError, load_spec, parse_spec, spec_to_dict
-from masfdi.structure import network_ranges, pulse_leak
+from masfdi.isolation_range import network_ranges, pulse_leak
 from test_spec import GOOD, write
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -382,7 +382,7 @@ def test_the_summary_prints_both_ranges_and_the_warning(grid, capsys):
 
     from masfdi.summary import print_ranges
     from masfdi.design import Design
-    from masfdi.structure import range_report
+    from masfdi.isolation_range import range_report
     designs, th = grid
     design = designs["structured"]
     f = design.spec.faults[0]

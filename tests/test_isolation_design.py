@@ -1,4 +1,5 @@
-"""Isolation-aware design (masfdi.structure): structure, certificate, isolation range, spec fields, generator."""
+"""Isolation-aware design: structure and certificate (masfdi.structure), isolation range (masfdi.isolation_range),
+spec fields, generator."""
 from __future__ import annotations
 
 import json
@@ -14,8 +15,8 @@ from masfdi import norms
 from masfdi.design import AgentDesign, Design, design_network, design_summary, load_design, save_design
 from masfdi.runtime import zoh
 from masfdi.spec import SpecError, default_spec, parse_spec, spec_to_dict
-from masfdi.structure import (choose_start, gain_mask, isolation_range, network_ranges, range_warnings,
-                              ranges_to_json)
+from masfdi.isolation_range import isolation_range, network_ranges, range_report, range_warnings, ranges_to_json
+from masfdi.structure import choose_start, gain_mask
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from networks import random_fault_spec, random_spec  # noqa: E402
@@ -128,7 +129,6 @@ def test_network_ranges_json_and_warnings(structured_design):
     json.dumps(js, allow_nan=False)
     assert all(e["a_leak"] is None for e in js)  # structured: nothing leaks at any amplitude
     assert range_warnings(ranges) == []
-    from masfdi.structure import range_report
     rep = range_report(d, th)
     assert rep["ranges"] == js and rep["warnings"] == [] and "steady state" in rep["certifies"]
     # A threshold far above the fault's effect: the listed amplitude is below a_detect.

@@ -23,7 +23,7 @@ from masfdi.report_html import (CAMPAIGN_FIGURES, RUN_FIGURES, agent_verdict, pa
                                 write_run_page)
 from masfdi.results import Results
 from masfdi.decision_range import decision_report
-from masfdi.structure import range_report
+from masfdi.isolation_range import range_report
 from masfdi.workflow import report_dict
 
 H = 0.01
