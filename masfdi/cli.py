@@ -301,7 +301,7 @@ def cmd_conformance_export(args) -> int:
 
 
 def cmd_conformance_check(args) -> int:
-    from .conformance import check_result
+    from .conformance_check import check_result
     report = check_result(args.result, args.reference, rtol=args.rtol, atol=args.atol)
     print(f"{report.result} against {report.reference} "
           f"(pass: |result - reference| <= {report.atol:g} + {report.rtol:g} * |reference|)")

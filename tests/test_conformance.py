@@ -10,7 +10,8 @@ from fmpy.util import read_ref_opt_file
 
 from masfdi import __version__
 from masfdi.cli import main
-from masfdi.conformance import DEFAULT_ATOL, DEFAULT_RTOL, MAX_FILE_BYTES, check_result, export_kit
+from masfdi.conformance import MAX_FILE_BYTES, export_kit
+from masfdi.conformance_check import DEFAULT_ATOL, DEFAULT_RTOL, check_result
 from masfdi.errors import ConformanceError
 from masfdi.orchestrator.libcosim_engine import run_libcosim, write_csv
 
