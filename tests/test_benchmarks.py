@@ -13,7 +13,7 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 SMOKE = {
     "batch_throughput.py": ["--runs", "4", "--stop", "6", "--reference-runs", "1", "--c-runs", "2"],
     "campaign_memory.py": ["--seeds", "1", "--amplitudes", "1", "--workers", "1"],
-    "campaign_throughput.py": ["--cases", "2", "--batch-cases", "6", "--stop", "9"],
+    "campaign_throughput.py": ["--cases", "2", "--batch-cases", "6", "--stop", "9", "--engines", "batch,fmpy"],
     "cosim_scale.py": ["--sizes", "4", "--stop", "0.5", "--workers", "1", "--repeat", "1"],
     "cosim_throughput.py": ["--repeat", "1", "--stop", "0.5"],
     "design_scaling.py": ["--sizes", "4", "--central-max-states", "0"],
