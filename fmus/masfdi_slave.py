@@ -15,13 +15,16 @@ kinds, resource loading and error handling. A Python exception in a pythonfmu 0.
 fmi2Fatal and, worse, the wrapper then releases the slave objects twice (``handle_py_exception`` and
 the destructor both run ``cleanPyObject``), which corrupts the host interpreter. So every failure is
 logged with status fmi2Error (category ``logStatusError``) and the call returns as a failure: doStep
-gives fmi2Discard (the strongest status a pythonfmu slave can return without raising), get/set with a
-bad value reference or type return fmi2OK with the reason logged, and the instance stays in error
+gives fmi2Discard (the strongest status a pythonfmu slave can return without raising), a refused set
+(a bad value reference or type, a fixed parameter after initialisation, a parameter that is NaN or
+infinite) is logged at that call, naming the variable and the value, and returns False, which masfdi's
+build of the wrapper turns into fmi2Error from that call (pythonfmu's own answers fmi2OK); a get with
+a bad value reference or type returns fmi2OK with the reason logged. The instance stays in error
 (every later doStep is refused) until fmi2Reset.
 
 What the builder reads from an instance: ``modelName``, ``guid``, ``description``,
 ``default_experiment``, ``fmi_options`` (capability flags for the XML), ``units`` (variable name ->
-unit, added to the XML) and pythonfmu's ``vars`` / ``to_xml()``.
+unit, added to the XML), ``minimum`` (variable name -> its declared min, added to the XML) and pythonfmu's ``vars`` / ``to_xml()``.
 """
 import json
 import math
@@ -41,10 +44,12 @@ class MasfdiSlave(Fmi2Slave):
         super().__init__(**kwargs)
         self._phase = "instantiated"
         self._error = None  # the first failure; None while healthy
+        self._refused = False  # whether the set being served was refused
         self._t0 = 0.0
         self._h = None      # the step size, once the first doStep has fixed it
         self._k = 0         # steps done
         self.units = {}
+        self.minimum = {}  # variable name -> the min its model description declares
         self._input_at = {}    # value reference -> (array, index): where a set writes the input
         self._output_at = {}   # value reference -> (type, current, index): what a get reads
         self._read_plans = {}  # (type, value references) of a get -> its runs, () for pythonfmu's path
@@ -69,11 +74,19 @@ class MasfdiSlave(Fmi2Slave):
         return data
 
     # ------------------------------------------------------------------ variables
-    def _parameter(self, cls, name, description, getter, setter, unit=None, tunable=False):
-        """A parameter; a fixed one refuses (and logs) a new value once the instance runs."""
+    def _parameter(self, cls, name, description, getter, setter, unit=None, tunable=False, minimum=None):
+        """A parameter; a fixed one refuses (and logs) a new value once the instance runs. ``minimum`` is
+        declared in the model description (``min``) and refused at the set, as a NaN or infinite Real is:
+        no model can use them, and a host learns it from the call that was wrong, not from a later doStep."""
         def guarded(v):
             if self._phase == "running" and not tunable:
                 self._fail(f"fixed parameter {name} set after initialisation")
+                return
+            if cls is Real and not math.isfinite(v):
+                self._fail(f"{name} = {v!r} refused: not a finite number")
+                return
+            if minimum is not None and v < minimum:
+                self._fail(f"{name} = {v!r} refused: below its minimum {minimum}")
                 return
             setter(v)
         self.register_variable(cls(name, causality=Fmi2Causality.parameter,
@@ -81,6 +94,8 @@ class MasfdiSlave(Fmi2Slave):
                                    description=description, getter=getter, setter=guarded))
         if unit:
             self.units[name] = unit
+        if minimum is not None:
+            self.minimum[name] = minimum
 
     def _inputs(self, name, store, description, discrete=False, buffer=None):
         """Real inputs ``name[1..len(store)]`` read into ``store`` (a list or array, indexed in place);
@@ -173,6 +188,7 @@ class MasfdiSlave(Fmi2Slave):
 
     # ------------------------------------------------------------------ errors
     def _fail(self, message):
+        self._refused = True
         if self._error is None:
             self._error = message
         self.log(f"{self.instance_name}: {message}", Fmi2Status.error, "logStatusError")
@@ -198,17 +214,38 @@ class MasfdiSlave(Fmi2Slave):
     def get_string(self, vrs):
         return self._guard("fmi2GetString", super().get_string, vrs, fallback="")
 
+    # A set returns False when it was refused (and logged why): masfdi's build of pythonfmu's wrapper
+    # (build_fmus/export_library.py) then returns fmi2Error from that call; pythonfmu's own ignores it.
     def set_real(self, vrs, values):
+        self._refused = False
         self._guard("fmi2SetReal", self._batched_set, vrs, values, super().set_real)
+        return not self._refused
 
     def set_integer(self, vrs, values):
+        self._refused = False
         self._guard("fmi2SetInteger", super().set_integer, vrs, values)
+        return not self._refused
 
     def set_boolean(self, vrs, values):
+        self._refused = False
         self._guard("fmi2SetBoolean", super().set_boolean, vrs, values)
+        return not self._refused
 
     def set_string(self, vrs, values):
+        self._refused = False
         self._guard("fmi2SetString", super().set_string, vrs, values)
+        return not self._refused
+
+    # canGetAndSetFMUstate is false: pythonfmu's copy of the variables is no state of these models. masfdi's
+    # wrapper answers fmi2Error without calling these; under pythonfmu's own they say so in the log.
+    def _get_fmu_state(self):
+        self.log(f"{self.instance_name}: fmi2GetFMUstate is not supported by this FMU (canGetAndSetFMUstate "
+                 "is false): the state it returns restores nothing", Fmi2Status.error, "logStatusError")
+        return {}
+
+    def _set_fmu_state(self, state):
+        self.log(f"{self.instance_name}: fmi2SetFMUstate is not supported by this FMU (canGetAndSetFMUstate "
+                 "is false): nothing was restored", Fmi2Status.error, "logStatusError")
 
     # ------------------------------------------------------------------ the call sequence
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):

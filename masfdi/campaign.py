@@ -31,13 +31,14 @@ import numpy as np
 from .calibration import calibrate
 from .design import Design, design_network, require_scenario
 from .engines import check_engine, cosimulate
-from .errors import CampaignError, CosimError, interruption, shown, signal_of
-from .executor import Executor, local_folder
+from .errors import CampaignError, CosimError, NetworkError, interruption, shown, signal_of
+from .executor import Executor, check_scheduler, local_folder
 from .isolation import ISOLATION_RULE, agent_episode, in_reach, output_rows
 from .thresholds import clopper_pearson as exact_interval
 from .files import OutputFolders, check_output_folder, write_json
 from .report_html import PAGE, write_campaign_page
-from .network import component_name, element, run_parameters, signal_key
+from .network import component_name, element, grid_problem, run_parameters, signal_key
+from .runtime import first_step
 from .spec import MAX_MAGNITUDE, SCENARIOS, Fault, Spec, purpose_warnings, spec_to_dict
 
 ENGINES = ("batch", "fmpy", "numpy", "libcosim")
@@ -89,7 +90,10 @@ def case_stop_time(spec: Spec, case: Case) -> float:
     if case.fault_index is None:
         return spec.simulation.stop_time
     f = spec.faults[case.fault_index]
-    return min(spec.simulation.stop_time, f.stop + spec.evaluation.tail)
+    end, h = f.stop + spec.evaluation.tail, spec.simulation.step
+    if grid_problem(end, h):  # every engine runs whole steps: the first one at or after the fault's end + tail
+        end = first_step(end, h) * h
+    return min(spec.simulation.stop_time, end)
 
 
 # ---------------------------------------------------------------------------- per-case metrics
@@ -143,6 +147,12 @@ def run_case(job: dict) -> dict:
         res = cosimulate(job["engine"], parameters=job["parameters"], stop_time=job["stop_time"],
                          record=job["record"], **where)
     except CosimError as exc:
+        return {"status": "failed", "reason": str(exc)}
+    except NetworkError as exc:
+        if exc.source != "parameters":
+            raise
+        # this case's own FMU parameters, refused before they reach an FMU (a NaN amplitude factor, which
+        # the Python API lets through on purpose): a failure of this case, as the FMU's refusal would be
         return {"status": "failed", "reason": str(exc)}
     res.raise_if_interrupted()  # a signal in the in-process loop: not a result
     alarms, named = {}, {}
@@ -364,6 +374,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         raise CampaignError("--seeds", "seeds", f"need at least one seed, got {seeds}")
     if workers is not None and workers < 1:
         raise CampaignError("--workers", "workers", f"need at least one worker, got {workers}")
+    check_scheduler(scheduler)
     amplitudes = check_amplitudes(amplitudes, finite=False)
     say = log or (lambda _m: None)
     out = check_output_folder(out_dir, "--out")
@@ -479,7 +490,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             ex.close()
 
     summary = {"format": CAMPAIGN_FORMAT, "spec": design.spec.name, "scenario": scenario, "engine": engine,
-               "spec_warnings": purpose_warnings(design.spec),
+               "spec_warnings": purpose_warnings(design.spec, one_run=False),
                **({"backend": backend} if backend != "pythonfmu" else {}),
                "seeds": seeds, "amplitude_factors": [a if math.isfinite(a) else repr(a) for a in amplitudes],
                "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import re
 import shutil
 import tempfile
 import zipfile
+import zlib
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -58,6 +60,12 @@ def json_bytes(data) -> bytes:
     return (json.dumps(data, indent=1, sort_keys=True) + "\n").encode("utf-8")
 
 
+def json_number(x: float | None) -> float | None:
+    """``x`` as a JSON value: None where it is None, infinite or NaN (which JSON cannot hold, so
+    :func:`write_json` refuses them); an infinite limit or margin is written as null."""
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
 def zip_bytes(members: list[tuple[str, bytes]]) -> bytes:
     """A zip archive of ``(name, content)`` in the given order, with fixed dates and permissions,
     so equal content gives equal bytes."""
@@ -70,6 +78,20 @@ def zip_bytes(members: list[tuple[str, bytes]]) -> bytes:
             info.create_system = 3
             zf.writestr(info, blob, compresslevel=6)
     return buf.getvalue()
+
+
+def zip_damage(path: str | Path) -> str | None:
+    """Why the zip archive at ``path`` cannot be read whole (a truncated or damaged file: no
+    directory, a member whose data is cut short or fails its CRC), or None. Every member is read,
+    so a damaged one is found here and not halfway through the work that needs it."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        return f"is a damaged or truncated zip archive ({exc.strerror if isinstance(exc, OSError) and exc.strerror else exc})"
+    if bad is not None:
+        return f"is a damaged zip archive (member {bad} fails its CRC check)"
+    return None
 
 
 def process_alive(pid_text: str) -> bool:

@@ -28,9 +28,10 @@ import numpy as np
 
 from .errors import SpecError, shown
 from .files import read_text
+from .network import grid_problem
 
 SCENARIOS = ("actuator", "sensor", "as-given")
-ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.structure
+ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.structure, masfdi.auto_choice
 FAULT_KINDS = ("actuator", "sensor")
 DECISION_RULES = ("exact", "nearest")  # see masfdi.runtime.decide
 EMBEDDED_NAME = "<embedded paper example>"
@@ -184,7 +185,7 @@ class DesignWeights:
     omega_bar: float = 1.0
     noise_weight: float = 1.0
     isolation: str = "auto"  # how the design keeps faults out of off-signature blocks (masfdi.structure);
-    #                                "auto" chooses per agent among structured, dc-ratio and L0
+    #                                "auto" chooses per agent among structured, dc-ratio and L0 (masfdi.auto_choice)
     headroom: float = 2.0          # amplitudes of interest = headroom x the listed faults' amplitudes
     open_loop_rate: float = math.log(100.0) / 5.0  # 1/s; default ln(100)/t_skip: own state may run open loop
 
@@ -435,7 +436,9 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
                      seed=sim_r.integer("seed", 1))
     if sim.stop_time < sim.step:
         raise sim_r.error("stop_time", f"must be at least one step ({sim.step:g} s)")
-    _whole_steps(sim_r, "stop_time", sim.stop_time, sim.step)   # otherwise every engine stops at a step before it
+    off_grid = grid_problem(sim.stop_time, sim.step)
+    if off_grid:  # every engine runs whole steps: 12.005 s in steps of 0.01 s would silently end at 12 s
+        raise sim_r.error("stop_time", off_grid)
 
     dist_r = _Reader(source, data.get("disturbance", {}), "disturbance", {"power", "correlation_time"})
     dist = Disturbance(power=dist_r.number("power", 0.001, nonnegative=True),
@@ -536,27 +539,28 @@ def _check_meaningful(spec: Spec) -> None:
                                                    f"{sim.stop_time:g} s): its outputs would be rounding noise")
 
 
-def purpose_warnings(spec: Spec) -> list[str]:
-    """What is legal in ``spec`` but defeats the purpose of a run: said in the summary and the report."""
+def purpose_warnings(spec: Spec, *, one_run: bool = True) -> list[str]:
+    """What is legal in ``spec`` but defeats the purpose: said in the summary and the report, each line
+    starting with the spec's field. ``one_run``: every fault in one run (``masfdi run``); a campaign runs
+    each fault in a case of its own, so faults cannot overlap there."""
     ev = spec.evaluation
     lines = []
     stop_time = spec.simulation.stop_time
     for k, f in enumerate(spec.faults):
         if ev.confirm_time >= f.stop - f.start:
-            lines.append(f"{spec.source}: evaluation.confirm_time: {ev.confirm_time:g} s is not shorter than "
-                         f"faults[{k}] (agent {f.agent}, {f.stop - f.start:g} s long): a decision must persist "
-                         "that long, so no agent can name this fault while it lasts")
+            lines.append(f"evaluation.confirm_time: {ev.confirm_time:g} s is not shorter than faults[{k}] "
+                         f"(agent {f.agent}, {f.stop - f.start:g} s long): a decision must persist that long, "
+                         "so no agent can name this fault while it lasts")
         if f.stop > stop_time:
-            lines.append(f"{spec.source}: faults[{k}].stop: {f.stop:g} s is after simulation.stop_time "
-                         f"({stop_time:g} s): the run ends while the fault lasts, so it is judged on "
-                         f"[{f.start:g}, {stop_time:g}) s only")
-        for j in range(k):
+            lines.append(f"faults[{k}].stop: {f.stop:g} s is after simulation.stop_time ({stop_time:g} s): the "
+                         f"run ends while the fault lasts, so it is judged on [{f.start:g}, {stop_time:g}) s only")
+        for j in range(k if one_run else 0):
             g = spec.faults[j]
             lo, hi = max(f.start, g.start), min(f.stop, g.stop, stop_time)
             if lo < hi:
-                lines.append(f"{spec.source}: faults[{k}]: overlaps faults[{j}] on [{lo:g}, {hi:g}) s (agents "
-                             f"{g.agent} and {f.agent}): Algorithm 1 isolates one fault at a time, so there a "
-                             "decision for either agent counts as naming another agent in the other's episode")
+                lines.append(f"faults[{k}]: overlaps faults[{j}] on [{lo:g}, {hi:g}) s (agents {g.agent} and "
+                             f"{f.agent}): Algorithm 1 isolates one fault at a time, so there a decision for "
+                             "either agent counts as naming another agent in the other's episode")
     return lines
 
 

@@ -35,18 +35,18 @@ import shutil
 import signal
 import threading
 import zipfile
+import zlib
 from collections import deque
 from contextlib import contextmanager
 from ctypes import POINTER, byref, c_bool, c_double, c_float, c_int, c_int8, c_int16, c_int32, c_int64, c_uint, \
     c_uint8, c_uint16, c_uint32, c_uint64
 from math import prod
 from dataclasses import dataclass
-from xml.etree import ElementTree as ET
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from fmpy import extract, read_model_description, sharedLibraryExtension
+from fmpy import extract, sharedLibraryExtension
 from fmpy import platform as fmpy_platform
 from fmpy.fmi1 import FMICallException, calloc, free, printLogMessage
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
@@ -54,8 +54,10 @@ from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFr
 from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
+from ..build_fmus.interface import loadable_problem, read_description
+from ..build_fmus.values import setting
 from ..errors import STOP_SIGNALS, CosimError, NetworkError
-from ..network import NETWORK_FILE, read_network, record_size_problem
+from ..network import NETWORK_FILE, grid_problem, read_network, record_size_problem, run_steps
 from ..results import Results
 from .fmi import FMI3_PLATFORM, DescriptionError, describe, parse_value
 from .unpack import unpack_dir, unpacked_size
@@ -82,6 +84,7 @@ class _Instance:
         self.name = name
         self.messages = log.register(name)
         self.variables = {v.name: _Var(v.name, v.valueReference, v.type, v.causality) for v in md.modelVariables}
+        self.described = {v.name: v for v in md.modelVariables}
         # Outputs grouped by type; the record columns follow this order.
         self.outputs = [v for t in _TYPES for v in self.variables.values()
                         if v.causality == "output" and v.type == t]
@@ -166,14 +169,12 @@ class _Instance:
         v = self.variables.get(var)
         if v is None:
             raise NetworkError("parameters", f"{self.name}.{var}", "no such variable")
-        if v.type == "Real":
-            self.fmu.setReal([v.vr], [float(value)])
-        elif v.type == "Integer":
-            self.fmu.setInteger([v.vr], [int(value)])
-        elif v.type == "Boolean":
-            self.fmu.setBoolean([v.vr], [bool(value)])
-        else:
-            raise NetworkError("parameters", f"{self.name}.{var}", f"has type {v.type}, which cannot be set")
+        try:  # the one parser of set values: never a value ctypes would wrap or int() truncate
+            value = setting(self.described[var], value)
+        except ValueError as exc:
+            raise NetworkError("parameters", f"{self.name}.{var}", str(exc)) from None
+        setter = {"Real": self.fmu.setReal, "Boolean": self.fmu.setBoolean}.get(v.type, self.fmu.setInteger)
+        setter([v.vr], [value])
 
 
 # FMI 3.0 type -> (ctypes element type, numpy dtype, fmpy setter) for the types the master moves.
@@ -211,6 +212,7 @@ class _Instance3:
         self.name = name
         self.messages = log.register(name)
         self.description = description
+        self.described = {v.name: v for v in md.modelVariables}
         self.sizes = description.sizes(parameters)
         self.variables: dict[str, _Element] = {}
         self._start: dict[int, np.ndarray] = {}
@@ -282,6 +284,10 @@ class _Instance3:
                 problem = "is one element of an FMI 3.0 array: give the whole array (a list)"
             raise NetworkError("parameters", f"{self.name}.{var}", problem)
         size = prod(self.description.shape(v, self.sizes)) if v.is_array else 1
+        try:
+            value = setting(self.described[var], value)
+        except ValueError as exc:
+            raise NetworkError("parameters", f"{self.name}.{var}", str(exc)) from None
         values = np.asarray(value, dtype=_FMI3_TYPES[v.type][1]).ravel()
         if values.size != size:
             raise NetworkError("parameters", f"{self.name}.{var}", f"needs {size} value(s), got {values.size}")
@@ -524,13 +530,14 @@ class _Recorder:
 def _load(name: str, fmu_path: Path, workdir: Path):
     """Unpack one FMU and read its model description; an FMU that cannot be read is the input's problem,
     named by the component it is for."""
+    md = read_description(fmu_path, name, validate=True)
+    problem = loadable_problem(fmu_path, md)
+    if problem:
+        raise NetworkError(fmu_path, name, problem)
     try:
-        unzipdir = extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform)
-        return unzipdir, read_model_description(str(fmu_path))
-    except (OSError, zipfile.BadZipFile, ET.ParseError, KeyError) as exc:
+        return extract(str(fmu_path), unzipdir=str(workdir / fmu_path.stem), include=_this_platform), md
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise NetworkError(fmu_path, name, f"is not a readable FMU ({exc})") from None
-    except Exception as exc:  # fmpy's model description checks raise plain Exception with its own words
-        raise NetworkError(fmu_path, name, f"is not a usable FMU: {exc}") from None
 
 
 def _create(name: str, unzipdir: str, md, fmu_path: Path, log: "_LogRouter", libraries: "_Libraries",
@@ -585,12 +592,12 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
     h = float(network["step"] if step is None else step)
     stop = float(network["stop_time"] if stop_time is None else stop_time)
     if not (math.isfinite(h) and h > 0):
-        raise NetworkError("run_network", "step", f"must be a positive number of seconds, got {h}")
-    if not math.isfinite(stop):
-        raise NetworkError("run_network", "stop_time", f"must be finite, got {stop}")
-    steps = int(round(stop / h))
-    if steps < 1:
-        raise NetworkError("run_network", "stop_time", f"{stop:g} s is shorter than one step ({h:g} s)")
+        raise NetworkError(network_dir / NETWORK_FILE if step is None else "run_network", "step",
+                           f"must be a positive number of seconds, got {h}")
+    off_grid = grid_problem(stop, h)
+    if off_grid:  # never a run that silently ends elsewhere than asked
+        raise NetworkError(network_dir / NETWORK_FILE if stop_time is None else "run_network", "stop_time", off_grid)
+    steps = run_steps(stop, h)
     if record_every < 1:
         raise NetworkError("run_network", "record_every", f"must be >= 1, got {record_every}")
     params: dict[str, dict] = {name: dict(values) for name, values in network.get("parameters", {}).items()}

@@ -88,7 +88,7 @@ CASES = [
     ("build --thresholds-from ''", ["build", "--out", "o", "--thresholds-from", ""], {}, "--thresholds-from: is empty"),
     ("design ''", ["design", ""], {}, "an argument: is empty"),
     ("stop_time between steps", ["design", "s.toml"], {"s.toml": _spec(stop_time="80.005")},
-     "s.toml: simulation.stop_time: must be a whole multiple of simulation.step (0.01 s), got 80.005 s"),
+     "s.toml: simulation.stop_time: 80.005 s is not a whole number of steps of 0.01 s"),
 ]
 
 
