@@ -100,10 +100,6 @@ class MasfdiPlant(MasfdiSlave):
         if not np.all(np.isfinite(x0)):
             raise ValueError("initial state x0 is NaN or infinite")
         if self.internal_noise:
-            if not (math.isfinite(self.noise_power) and self.noise_power >= 0):
-                raise ValueError(f"noise_power must be finite and >= 0, got {self.noise_power!r}")
-            if not (math.isfinite(self.noise_correlation_time) and self.noise_correlation_time > 0):
-                raise ValueError(f"noise_correlation_time must be finite and > 0, got {self.noise_correlation_time!r}")
             self._noise = masfdi_runtime.BandLimitedNoise(self.noise_power, self.noise_correlation_time,
                                                           self.noise_seed, self.agent, self.nd)
         self._noise_steps = None

@@ -89,10 +89,6 @@ class MasfdiStimulus(MasfdiSlave):
         if not all(math.isfinite(v) for v in values):
             raise ValueError("a parameter is NaN or infinite")
         if self.nd:
-            if not (math.isfinite(self.noise_power) and self.noise_power >= 0):
-                raise ValueError(f"noise_power must be finite and >= 0, got {self.noise_power!r}")
-            if not (math.isfinite(self.noise_correlation_time) and self.noise_correlation_time > 0):
-                raise ValueError(f"noise_correlation_time must be finite and > 0, got {self.noise_correlation_time!r}")
             self._noise = masfdi_runtime.BandLimitedNoise(self.noise_power, self.noise_correlation_time,
                                                           self.noise_seed, self.agent, self.nd)
         self._base = self._t0

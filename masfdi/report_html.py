@@ -225,6 +225,18 @@ def _verdict_box(verdicts: list[dict]) -> str:
 
 # ---------------------------------------------------------------------------- one scenario
 
+def model_text(model: dict | None, none: str) -> str:
+    """A threshold rule's fitted model (report.json's ``threshold_calibration[i].model``) in a few words."""
+    model = model or {}
+    if model.get("distribution") == "gumbel_r":
+        return f"Gumbel loc {model['loc']:.3g} scale {model['scale']:.2g}"
+    if model.get("distribution") == "genextreme":
+        return f"GEV shape {model['shape']:.2f} loc {model['loc']:.3g}"
+    if model:
+        return f"order statistic {model['order']} of {model['runs']}"
+    return none
+
+
 def _thresholds(report: dict) -> str:
     sc = report["scenario"]
     cal, target = report["calibration"], report.get("false_alarm_target")
@@ -239,15 +251,7 @@ def _thresholds(report: dict) -> str:
                 f"distribution-free order-statistic bound would need {target['runs_needed_order_statistic']} runs.")
     rows = []
     for i, c in report["threshold_calibration"].items():
-        model = c["model"] or {}
-        if model.get("distribution") == "gumbel_r":
-            desc = f"Gumbel loc {model['loc']:.3g} scale {model['scale']:.2g}"
-        elif model.get("distribution") == "genextreme":
-            desc = f"GEV shape {model['shape']:.2f} loc {model['loc']:.3g}"
-        elif model:
-            desc = f"order statistic {model['order']} of {model['runs']}"
-        else:
-            desc = "–"
+        desc = model_text(c["model"], "–")
         pred = (f"{num(c['predicted_per_run'], 2)} [{num(c['predicted_interval_per_run'][0], 2)}, "
                 f"{num(c['predicted_interval_per_run'][1], 2)}]") if c["predicted_interval_per_run"] else "–"
         lo, hi = c["measured_interval_per_run"] or (None, None)

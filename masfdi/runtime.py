@@ -81,6 +81,10 @@ class BandLimitedNoise:
     on (seed, agent), never on the step size."""
 
     def __init__(self, power, correlation_time, seed, agent, size):
+        if not (math.isfinite(power) and power >= 0):
+            raise ValueError(f"noise_power must be finite and >= 0, got {power!r}")
+        if not (math.isfinite(correlation_time) and correlation_time > 0):
+            raise ValueError(f"noise_correlation_time must be finite and > 0, got {correlation_time!r}")
         self.scale = float(np.sqrt(power / correlation_time))
         self.correlation_time = float(correlation_time)
         self.size = int(size)

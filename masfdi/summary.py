@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .report_html import model_text
+
 
 def fmt(x) -> str:
     if x is None:
@@ -39,15 +41,7 @@ def print_thresholds(report: dict) -> None:
     print(f"  {'agent':>5} {'J_th':>9} {'model':<28} {'predicted per run [interval]':<30} "
           f"measured on {n_val} validation runs [Clopper-Pearson]")
     for i, c in report["threshold_calibration"].items():
-        model = c["model"] or {}
-        if model.get("distribution") == "gumbel_r":
-            desc = f"Gumbel loc {model['loc']:.3g} scale {model['scale']:.2g}"
-        elif model.get("distribution") == "genextreme":
-            desc = f"GEV shape {model['shape']:.2f} loc {model['loc']:.3g}"
-        elif model:
-            desc = f"order statistic {model['order']} of {model['runs']}"
-        else:
-            desc = "-"
+        desc = model_text(c["model"], "-")
         pred = (f"{_rate(c['predicted_per_run'])} [{_rate(c['predicted_interval_per_run'][0])}, "
                 f"{_rate(c['predicted_interval_per_run'][1])}]") if c["predicted_interval_per_run"] else "-"
         meas = (f"{c['validation_runs_with_alarm']} of {c['validation_runs']} "
