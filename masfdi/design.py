@@ -49,7 +49,10 @@ obtained). The start depends on ``design.isolation``:
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -383,9 +386,42 @@ def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS, executor
     if spec.scenario is None:
         raise SpecError(spec.source, "scenario", "no scenario applied; apply one first: spec.for_scenario(...)")
     check_run_size(spec)   # the certificates simulate the run's length: one too long to run is refused here
+    cached = _cache_file(spec, max_iterations)
+    if cached is not None and cached.is_file():
+        try:
+            return Design(spec, load_design(cached, spec.scenario).agents)
+        except DesignFileError:
+            pass   # unreadable (another version's, or damaged): design again and replace it
     jobs = [(spec, k, max_iterations) for k in range(len(spec.ids))]
     agents = executor.map(_design_agent, jobs, name="design") if executor is not None else map(_design_agent, jobs)
-    return Design(spec, tuple(agents))
+    design = Design(spec, tuple(agents))
+    if cached is not None:
+        try:
+            save_design(design, cached)
+        except OSError:
+            pass   # a cache that cannot be written only costs the next design its time
+    return design
+
+
+CACHE_VARIABLE = "MASFDI_DESIGN_CACHE"
+
+
+def _cache_file(spec: Spec, max_iterations: int) -> Path | None:
+    """Where ``$MASFDI_DESIGN_CACHE`` keeps the design of ``spec``, or None without that variable.
+
+    The design is a deterministic function of the spec and of this code, so the key is the spec as its
+    design file holds it, the iteration limit and the bytes of masfdi's own modules: a change to any of
+    them designs again. A cached design is loaded like a design file (re-certified, then given the
+    caller's spec, so messages still name the user's file)."""
+    folder = os.environ.get(CACHE_VARIABLE)
+    if not folder:
+        return None
+    package = Path(__file__).resolve().parent
+    key = hashlib.sha256(json.dumps({"spec": spec_to_dict(spec), "scenario": spec.scenario,
+                                     "max_iterations": max_iterations}, sort_keys=True, default=repr).encode())
+    for module in sorted(package.rglob("*.py")):
+        key.update(module.read_bytes())
+    return Path(folder) / f"design_{key.hexdigest()[:24]}.json"
 
 
 def _design_agent(job: tuple[Spec, int, int]) -> AgentDesign:

@@ -15,6 +15,19 @@ import pytest
 _EXIT_STATUS = {}
 
 
+def pytest_configure(config):
+    """Designs are cached for the session and its subprocesses (masfdi.design: $MASFDI_DESIGN_CACHE, keyed
+    by the spec and masfdi's own code), in pytest's cache folder: a CLI test that designs the paper
+    network again loads it in half a second instead of designing for ten. The design itself is tested
+    where it is computed (the first time for each spec). Set MASFDI_DESIGN_CACHE="" to design every time."""
+    import os
+    import tempfile
+    if "MASFDI_DESIGN_CACHE" not in os.environ:
+        base = config.cache.mkdir("masfdi-designs") if getattr(config, "cache", None) is not None \
+            else Path(tempfile.mkdtemp(prefix="masfdi-designs-"))
+        os.environ["MASFDI_DESIGN_CACHE"] = str(base)
+
+
 def pytest_sessionfinish(session, exitstatus):
     _EXIT_STATUS["code"] = int(exitstatus)
 

@@ -73,3 +73,28 @@ def test_a_saved_design_loads_back_equal(paper_design, saved, tmp_path):
     assert back.spec.scenario == "actuator"
     for a, b in zip(back.agents, original.agents):
         assert np.array_equal(a.L, b.L) and np.array_equal(a.L0, b.L0) and a.model.members == b.model.members
+
+
+def test_the_design_cache_gives_the_design_byte_for_byte(tmp_path, monkeypatch):
+    """$MASFDI_DESIGN_CACHE (the test suite sets it): a cached design is the fresh one, byte for byte in its
+    file and in its summary, carries the caller's spec (its messages name the user's file); another spec
+    misses; a damaged entry is designed again and replaced."""
+    import json
+    from dataclasses import replace
+    from masfdi.design import CACHE_VARIABLE, design_network, design_summary, save_design
+    from masfdi.spec import default_spec
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "cache"))
+    spec = replace(default_spec(), source="mine.toml").for_scenario("sensor")
+    fresh = design_network(spec)
+    (entry,) = (tmp_path / "cache").iterdir()
+    cached = design_network(spec)
+    assert cached.spec is spec and cached.spec.source == "mine.toml"
+    assert save_design(cached, tmp_path / "a.json").read_bytes() == save_design(fresh, tmp_path / "b.json").read_bytes()
+    assert json.dumps(design_summary(cached)) == json.dumps(design_summary(fresh))
+    other = replace(spec, design=replace(spec.design, noise_weight=2.0))
+    assert not np.array_equal(design_network(other).agents[0].L0, fresh.agents[0].L0)
+    assert len(list((tmp_path / "cache").iterdir())) == 2
+    entry.write_text("{ damaged")
+    again = design_network(spec)
+    assert save_design(again, tmp_path / "c.json").read_bytes() == (tmp_path / "b.json").read_bytes()
+    assert json.loads(entry.read_text())["format"]
