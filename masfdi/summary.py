@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .report_html import model_text
+from .report_html import agent_verdict, model_text
 
 
 def fmt(x) -> str:
@@ -140,6 +140,27 @@ def print_plants(report: dict) -> None:
     print(f"  the isolation ranges below are certified for {report['isolation_ranges']['certified_for']}")
 
 
+def _episode_rows(ep: dict, *, full: bool) -> None:
+    """An episode's table, one line per agent: its pattern beside the expected signature, the shares of
+    the fault interval it named the faulty agent, nobody or another agent, the delays and the verdict
+    (``full``: the wide headings of ``--verbose``)."""
+    wp, wd = (36, 14) if full else (20, 9)
+    pattern, expected, detected, isolated, verdict = (
+        ("pattern (blocks in neighbour order)", "expected signature", "detected after", "isolated after", "isolated")
+        if full else ("pattern", "expected", "detected", "isolated", "verdict"))
+    print(f"  {'agent':>5}  {pattern:<{wp}} {expected:<20} {'named f':>7} {'nobody':>6} {'other':>6} "
+          f"{detected:>{wd}} {isolated:>{wd}}  {verdict}")
+    for i, blocks in ep["patterns"].items():
+        got = " ".join("".join(map(str, b)) for b in blocks)
+        want = " ".join("".join(map(str, b)) for b in ep["paper_patterns"][i])
+        det, iso = ep["detection_delay"][i], ep["isolation_delay"][i]
+        print(f"  {i:>5}  {got:<{wp}} {want:<20} {_pct(ep['named_faulty_share'][i]):>7} "
+              f"{_pct(ep['named_nobody_share'][i]):>6} {_pct(ep['named_other_share'][i]):>6} "
+              f"{(f'{det:.2f} s' if det is not None else 'never'):>{wd}} "
+              f"{(f'{iso:.2f} s' if iso is not None else 'never'):>{wd}}  "
+              f"{_VERDICT[ep['verdict'][i]] if full else agent_verdict(ep, i)}")
+
+
 def print_summary(report: dict) -> None:
     print(f"\n== scenario {report['scenario']} (engine {report['engine']}) ==")
     print_thresholds(report)
@@ -148,17 +169,7 @@ def print_summary(report: dict) -> None:
     for ep in report["episodes"]:
         print(f"\nfault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s; "
               f"shares of the fault interval")
-        print(f"  {'agent':>5}  {'pattern (blocks in neighbour order)':<36} {'expected signature':<20} "
-              f"{'named f':>7} {'nobody':>6} {'other':>6} {'detected after':>14} {'isolated after':>14}  isolated")
-        for i, pattern in ep["patterns"].items():
-            got = " ".join("".join(map(str, b)) for b in pattern)
-            want = " ".join("".join(map(str, b)) for b in ep["paper_patterns"][i])
-            det, iso = ep["detection_delay"][i], ep["isolation_delay"][i]
-            print(f"  {i:>5}  {got:<36} {want:<20} {_pct(ep['named_faulty_share'][i]):>7} "
-                  f"{_pct(ep['named_nobody_share'][i]):>6} {_pct(ep['named_other_share'][i]):>6} "
-                  f"{(f'{det:.2f} s' if det is not None else 'never'):>14} "
-                  f"{(f'{iso:.2f} s' if iso is not None else 'never'):>14}  "
-                  f"{_VERDICT[ep['verdict'][i]]}")
+        _episode_rows(ep, full=True)
         for d in ep["differences_from_paper"]:
             print(f"  unlike the paper, r_{d['agent']}{d['neighbor']} channel {d['channel']} "
                   f"{'fired' if d['observed'] else 'stayed silent'}: {d['reason']}")
@@ -191,7 +202,7 @@ def print_brief(report: dict, page: Path) -> None:
     """The console form of a scenario's result: the verdict and where its page is first, then the
     thresholds in one line and one table per episode. The calibration details, the isolation ranges
     and the per-channel explanations are in report.html (and ``masfdi run --verbose`` prints them)."""
-    from .report_html import agent_verdict, false_alarm_line, isolation_line, verdict
+    from .report_html import false_alarm_line, isolation_line, verdict
     v = verdict(report)
     print(f"\n== scenario {report['scenario']} (engine {report['engine']}): {isolation_line(v)} ==")
     print(f"report: {page}")
@@ -214,16 +225,7 @@ def print_brief(report: dict, page: Path) -> None:
             + "; the isolation ranges are certified for the design model")
     for ep in report["episodes"]:
         print(f"fault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s")
-        print(f"  {'agent':>5}  {'pattern':<20} {'expected':<20} {'named f':>7} {'nobody':>6} {'other':>6} "
-              f"{'detected':>9} {'isolated':>9}  verdict")
-        for i, pattern in ep["patterns"].items():
-            got = " ".join("".join(map(str, b)) for b in pattern)
-            want = " ".join("".join(map(str, b)) for b in ep["paper_patterns"][i])
-            det, iso = ep["detection_delay"][i], ep["isolation_delay"][i]
-            print(f"  {i:>5}  {got:<20} {want:<20} {_pct(ep['named_faulty_share'][i]):>7} "
-                  f"{_pct(ep['named_nobody_share'][i]):>6} {_pct(ep['named_other_share'][i]):>6} "
-                  f"{(f'{det:.2f} s' if det is not None else 'never'):>9} "
-                  f"{(f'{iso:.2f} s' if iso is not None else 'never'):>9}  {agent_verdict(ep, i)}")
+        _episode_rows(ep, full=False)
         n = len(ep["differences_from_paper"])
         if n:
             print(f"  {n} channel{'' if n == 1 else 's'} unlike the expected signature: why, in the report")
