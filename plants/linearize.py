@@ -31,7 +31,7 @@ from fmpy import extract
 from ..errors import LinearizeError, shown
 from ..files import scratch_folder
 from ..orchestrator.fmi import Description, DescriptionError, describe, parse_value
-from ..orchestrator.master import _LogRouter
+from ..orchestrator.instances import LogRouter
 from ..spec import dumps_toml
 
 GROUPS = ("u", "f", "d")
@@ -296,7 +296,7 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
     state_names = [e for s, _ in desc.states for e in desc.elements(desc.variables[s], sizes)]
     deriv_names = [e for _, dv in desc.states for e in desc.elements(desc.variables[dv], sizes)]
     w_names = list(dict.fromkeys(mapping["u"] + mapping["f"] + mapping["d"]))
-    log = _LogRouter.get()
+    log = LogRouter.get()
     messages = log.register("linearize")
     tmp = scratch_folder("linearize")
     model = None

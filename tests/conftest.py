@@ -44,6 +44,14 @@ def pytest_unconfigure(config):
         os._exit(_EXIT_STATUS["code"])
 
 
+@pytest.fixture
+def no_design_cache(monkeypatch):
+    """For the tests of the design itself (what it computes, that it is deterministic, how it fails):
+    every ``design_network`` in the test designs, none loads a cached design."""
+    from masfdi.design import CACHE_VARIABLE
+    monkeypatch.setenv(CACHE_VARIABLE, "")
+
+
 @pytest.fixture(scope="session")
 def paper_design():
     from masfdi.design import design_network

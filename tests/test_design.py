@@ -13,6 +13,8 @@ from masfdi import norms
 from masfdi.relative import relative_model
 from masfdi.spec import SpecError, default_spec
 
+pytestmark = pytest.mark.usefixtures("no_design_cache")
+
 
 @pytest.fixture(scope="module")
 def designs(structured_design):

@@ -11,7 +11,8 @@ import pytest
 from masfdi.simulate import simulate
 from masfdi.network import run_parameters
 from masfdi.errors import CosimError, NetworkError
-from masfdi.orchestrator.master import _Libraries, run_network
+from masfdi.orchestrator.instances import Libraries
+from masfdi.orchestrator.master import run_network
 from masfdi.orchestrator.unpack import unpack_dir
 
 
@@ -65,7 +66,7 @@ def test_fmus_with_the_same_binary_share_one_loaded_library(tmp_path):
         lib.write_bytes(content)
         return str(tmp_path / name), str(lib.resolve())
 
-    libraries = _Libraries()
+    libraries = Libraries()
     (a, lib_a), (b, _), (c, lib_c) = unpacked("a", b"same"), unpacked("b", b"same"), unpacked("c", b"other")
     assert [libraries.path(d, n) for d, n in ((a, "a"), (b, "b"), (c, "c"))] == [lib_a, lib_a, lib_c]
     first, second = {"fmi2DoStep": "first"}, {"fmi2DoStep": "second"}

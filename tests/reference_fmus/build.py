@@ -86,7 +86,7 @@ def build_fmu(model_dir: Path, fmi_version: int, out: Path, patches: tuple[str, 
         shutil.copy(xml, Path(tmp) / "fmu" / "modelDescription.xml")
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        partial = out.with_suffix(".part")
+        partial = out.with_name(f".{out.name}.{os.getpid()}.part")  # two test processes may build the same FMU
         with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as zf:
             for f in sorted((Path(tmp) / "fmu").rglob("*")):
                 if f.is_file():
