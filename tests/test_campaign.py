@@ -20,22 +20,9 @@ from masfdi.campaign import aggregate, case_metrics, clopper_pearson, make_cases
 from masfdi.isolation import isolated
 from masfdi.executor import Executor
 from masfdi.spec import load_spec
+from paper_specs import short_toml
 
-PAPER_TOML = Path(__file__).resolve().parents[1] / "masfdi" / "data" / "paper.toml"
 THRESHOLDS = {1: 0.012, 2: 0.0058, 3: 0.0059, 4: 0.0067}   # inputs, near the calibrated ones of the short spec
-
-
-def short_toml(path: Path) -> Path:
-    """The paper's network with 10 s runs: every fault on [6, 8) s, a 2 s tail."""
-    text = PAPER_TOML.read_text()
-    for old, new in (("stop_time = 80.0", "stop_time = 10.0"), ("tail = 5.0 ", "tail = 2.0 "),
-                     ("start = 10.0\nstop = 20.0", "start = 6.0\nstop = 8.0"),
-                     ("start = 30.0\nstop = 40.0", "start = 6.0\nstop = 8.0"),
-                     ("start = 60.0\nstop = 70.0", "start = 6.0\nstop = 8.0")):
-        assert old in text
-        text = text.replace(old, new)
-    path.write_text(text)
-    return path
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,8 @@ from masfdi import batch
 from masfdi.campaign import CampaignError, run_campaign
 from masfdi.spec import load_spec
 
-from test_campaign import THRESHOLDS, _without_engine, short_toml
+from paper_specs import short_toml
+from test_campaign import THRESHOLDS, _without_engine
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,7 @@ from pathlib import Path
 
 import pytest
 
-PAPER_TOML = Path(__file__).resolve().parents[1] / "masfdi" / "data" / "paper.toml"
-PAPER = PAPER_TOML.read_text()
+from paper_specs import PAPER, short_paper
 
 
 def _spec(**change) -> str:
@@ -26,13 +25,7 @@ def _spec(**change) -> str:
     return text
 
 
-SHORT = PAPER
-for _old, _new in (("stop_time = 80.0", "stop_time = 10.0"), ("tail = 5.0 ", "tail = 2.0 "),
-                   ("start = 10.0\nstop = 20.0", "start = 6.0\nstop = 8.0"),
-                   ("start = 30.0\nstop = 40.0", "start = 6.0\nstop = 8.0"),
-                   ("start = 60.0\nstop = 70.0", "start = 6.0\nstop = 8.0")):
-    assert _old in SHORT
-    SHORT = SHORT.replace(_old, _new)
+SHORT = short_paper()
 
 TIME_DECREASES = "time,a\n0,1\n0.1,2\n0.05,3\n"
 REFERENCE = {"ref/m_ref.csv": "time,a\n0,1\n0.1,2\n0.2,3\n",

@@ -200,14 +200,19 @@ def test_ctrl_c_stops_between_steps_and_keeps_the_results(built_network, tmp_pat
         if t >= 1.0:
             os.kill(os.getpid(), signal.SIGINT)
 
-    before = signal.getsignal(signal.SIGINT)  # SIG_IGN when the suite runs in the background
-    path = tmp_path / "cut.csv"
-    res = run_network(built_network("actuator"), stop_time=5.0, csv_path=path, progress=press_ctrl_c)
+    # A suite started in the background has SIGINT ignored, which the master leaves ignored (as nohup's
+    # SIGHUP): Python's own handler here, as in an interactive session.
+    outside = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        path = tmp_path / "cut.csv"
+        res = run_network(built_network("actuator"), stop_time=5.0, csv_path=path, progress=press_ctrl_c)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    finally:
+        signal.signal(signal.SIGINT, outside)
     assert not res.complete and "interrupted" in res.error
     assert 1.0 <= res.time[-1] < 1.2
     times = [float(line.split(",")[0]) for line in path.read_text().splitlines()[1:]]
     assert times == res.time.tolist()  # every recorded row once, none lost
-    assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
 
 
 def test_an_fmus_own_words_reach_the_error_of_the_instance_that_failed(built_network):

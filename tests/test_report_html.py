@@ -25,6 +25,7 @@ from masfdi.results import Results
 from masfdi.decision_range import decision_report
 from masfdi.isolation_range import range_report
 from masfdi.workflow import report_dict
+from paper_specs import short_toml
 
 H = 0.01
 
@@ -260,15 +261,7 @@ def test_masfdi_run_writes_the_pages_and_prints_the_chosen_form(hand, tmp_path, 
 
 def _short_spec(path: Path):
     from masfdi.spec import load_spec
-    text = (Path(__file__).resolve().parents[1] / "masfdi" / "data" / "paper.toml").read_text()
-    for old, new in (("stop_time = 80.0", "stop_time = 10.0"), ("tail = 5.0 ", "tail = 2.0 "),
-                     ("start = 10.0\nstop = 20.0", "start = 6.0\nstop = 8.0"),
-                     ("start = 30.0\nstop = 40.0", "start = 6.0\nstop = 8.0"),
-                     ("start = 60.0\nstop = 70.0", "start = 6.0\nstop = 8.0")):
-        assert old in text
-        text = text.replace(old, new)
-    path.write_text(text)
-    return load_spec(path)
+    return load_spec(short_toml(path))
 
 
 def test_a_campaign_page_holds_the_numbers_of_campaign_json(tmp_path, paper_design):

@@ -14,21 +14,14 @@ from pathlib import Path
 import pytest
 
 from masfdi.files import remove_dead, scratch_folder
+from paper_specs import short_toml
 
-PAPER_TOML = Path(__file__).resolve().parents[1] / "masfdi" / "data" / "paper.toml"
 
-
-def _short_spec(path: Path) -> Path:
-    """The paper's network with 10 s runs and every fault on [6, 8) s."""
-    text = PAPER_TOML.read_text()
-    for old, new in (("stop_time = 80.0", "stop_time = 10.0"), ("tail = 5.0 ", "tail = 2.0 "),
-                     ("start = 10.0\nstop = 20.0", "start = 6.0\nstop = 8.0"),
-                     ("start = 30.0\nstop = 40.0", "start = 6.0\nstop = 8.0"),
-                     ("start = 60.0\nstop = 70.0", "start = 6.0\nstop = 8.0")):
-        assert old in text
-        text = text.replace(old, new)
-    path.write_text(text)
-    return path
+def _default_signals() -> None:
+    """In the child: the signals as a terminal session has them. A suite started in the background has SIGINT
+    ignored, one started with nohup SIGHUP, and masfdi leaves an ignored signal ignored."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_DFL)
 
 
 def _start(args, tmp_path: Path) -> tuple[subprocess.Popen, Path]:
@@ -36,8 +29,7 @@ def _start(args, tmp_path: Path) -> tuple[subprocess.Popen, Path]:
     scratch.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "masfdi", *args], cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "TMPDIR": str(scratch)},
-                            # a suite started in the background has SIGINT ignored; the child needs Python's own
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=_default_signals)
     return proc, scratch
 
 
@@ -140,7 +132,7 @@ def test_sighup_in_the_calibration_stops_like_sigterm_and_leaves_no_worker_scrat
 
 def test_sigterm_in_a_campaign_exits_143_not_130(tmp_path):
     """The campaign re-raised every interruption as a plain KeyboardInterrupt: SIGTERM exited 130."""
-    spec = _short_spec(tmp_path / "short.toml")
+    spec = short_toml(tmp_path / "short.toml")
     proc, scratch = _start(["campaign", str(spec), "--engine", "numpy", "--workers", "1", "--seeds", "3",
                             "--amplitudes", "1", "--no-plots", "--out", "c"], tmp_path)
     _wait_for(lambda: len(list((tmp_path / "c" / "cases").glob("*.json"))) >= 1, proc, "finished case")
