@@ -82,9 +82,9 @@ def test_the_design_cache_gives_the_design_byte_for_byte(tmp_path, monkeypatch):
     import json
     from dataclasses import replace
     from masfdi.design import CACHE_VARIABLE, design_network, design_summary, save_design
-    from masfdi.spec import default_spec
+    from test_one_path import small_spec   # three agents of order 1 and 2: three designs in seconds
     monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "cache"))
-    spec = replace(default_spec(), source="mine.toml").for_scenario("sensor")
+    spec = replace(small_spec(False), source="mine.toml").for_scenario("sensor")
     fresh = design_network(spec)
     (entry,) = (tmp_path / "cache").iterdir()
     cached = design_network(spec)
@@ -92,7 +92,7 @@ def test_the_design_cache_gives_the_design_byte_for_byte(tmp_path, monkeypatch):
     assert save_design(cached, tmp_path / "a.json").read_bytes() == save_design(fresh, tmp_path / "b.json").read_bytes()
     assert json.dumps(design_summary(cached)) == json.dumps(design_summary(fresh))
     other = replace(spec, design=replace(spec.design, noise_weight=2.0))
-    assert not np.array_equal(design_network(other).agents[0].L0, fresh.agents[0].L0)
+    assert save_design(design_network(other), tmp_path / "o.json").read_bytes() != (tmp_path / "b.json").read_bytes()
     assert len(list((tmp_path / "cache").iterdir())) == 2
     entry.write_text("{ damaged")
     again = design_network(spec)

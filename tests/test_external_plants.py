@@ -62,12 +62,23 @@ def statespace_network(folder: Path, fmu: Path, agents=(1, 2, 3, 4), **kw) -> Pa
     return write_spec(folder, data)
 
 
-def one_agent(folder: Path, fmu: Path, plant: dict, agent: int = 1, **changes) -> Path:
-    """The paper network with agent ``agent``'s plant table ``plant`` (fmu relative to the spec)."""
+def short_paper() -> dict:
+    """The paper's network with 20 s runs, each scenario's three faults on [8, 10), [11, 13) and [14, 16) s:
+    for the tests of a pipeline on a plant FMU whose assertions need no 80 s runs."""
+    data = json.loads(json.dumps(PAPER))
+    data["simulation"]["stop_time"] = 20.0
+    data["evaluation"]["tail"] = 2.0
+    for k, f in enumerate(data["faults"]):
+        f["start"], f["stop"] = (8.0, 10.0) if k % 3 == 0 else (11.0, 13.0) if k % 3 == 1 else (14.0, 16.0)
+    return data
+
+
+def one_agent(folder: Path, fmu: Path, plant: dict, agent: int = 1, *, base: dict = PAPER, **changes) -> Path:
+    """The paper network (or ``base``) with agent ``agent``'s plant table ``plant`` (fmu relative to the spec)."""
     folder.mkdir(parents=True, exist_ok=True)
     name = fmu.stem.split("-")[0] + ".fmu"   # the cached build's name without its content hash
     shutil.copy(fmu, folder / name)
-    data = json.loads(json.dumps(PAPER))
+    data = json.loads(json.dumps(base))
     for a in data["agents"]:
         if a["id"] == agent:
             a.update(changes)
@@ -458,7 +469,8 @@ def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_f
     prediction does not: the fault-free sup of J exceeds margin x the prediction, yet no validation run
     alarms."""
     from masfdi.workflow import run_scenario
-    path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 0.08, tolerance=5.0))
+    path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 0.08, tolerance=5.0),
+                     base=short_paper())
     r = run_scenario(load_spec(path), "actuator", tmp_path / "out", seeds=3, plots=False)
     c = r["plant_check"]["1"]
     assert c["verdict"] == "warn" and c["refused"] == []
@@ -479,7 +491,8 @@ def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_f
 def test_campaign_runs_on_the_plant_fmu_and_resumes(plant_fmu, tmp_path):
     from masfdi.campaign import run_campaign
     from masfdi.errors import CampaignError
-    path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 1e300, tolerance=0.1))
+    path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 1e300, tolerance=0.1),
+                     base=short_paper())
     spec = load_spec(path)
     result = run_campaign(spec, tmp_path / "camp", scenario="actuator", seeds=1, amplitudes=(1.0,), workers=1,
                           plots=False)

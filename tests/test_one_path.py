@@ -62,7 +62,7 @@ def test_run_campaign_and_conformance_set_the_same_thresholds(target, tmp_path):
 def test_the_calibration_validates_on_its_own_maxima(paper_design):
     """False alarms are counted from the maxima of the validation runs: a run has one at J_th exactly when
     its maximum is above J_th."""
-    cal = calibrate(paper_design("actuator"), 3, engine="numpy", validate=True, workers=1)
+    cal = calibrate(paper_design("actuator"), 3, engine="batch", validate=True, workers=1)
     assert len(cal.seeds) == len(cal.validation_seeds) == 3 and not set(cal.seeds) & set(cal.validation_seeds)
     for i, c in cal.choices.items():
         assert c.threshold == pytest.approx(1.2 * cal.maxima[i].max())
