@@ -13,10 +13,9 @@ from masfdi.design import design_network, design_summary, load_design, save_desi
 from masfdi.spec import default_spec
 from scipy.signal import cont2discrete, dlsim
 
+from masfdi.calibration import calibrate
 from masfdi.auto_choice import CandidateScore, choose_auto, margin_utility, noise_sup
-from masfdi.isolation import run_maxima
 from masfdi.isolation_range import pulse_leak
-from masfdi.simulate import simulate
 from masfdi.structure import noise_level
 
 
@@ -96,8 +95,8 @@ def test_noise_sup_predicts_the_calibration():
     d = design_network(default_spec().for_scenario("actuator"), max_iterations=0)
     spec = d.spec
     ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
-    runs = [simulate(d, seed=s, faults=False) for s in (101, 102, 103, 104)]
-    calibrated = {i: v.max() for i, v in run_maxima(runs, [a.model for a in d.agents], ev.t_skip, sim.step).items()}
+    cal = calibrate(d, 4, engine="batch", workers=1)   # the batched engine: the reference's maxima, at once
+    calibrated = {i: v.max() for i, v in cal.maxima.items()}
     for a in d.agents:
         kw = dict(step=sim.step, window=ev.window, t_skip=ev.t_skip, run_length=sim.stop_time - ev.t_skip,
                   power=dist.power, correlation_time=dist.correlation_time)
