@@ -298,8 +298,11 @@ def _fingerprint(design: Design, engine: str, thresholds: dict[int, float], back
 
 
 def parse_amplitudes(text: str, source: str = "--amplitudes") -> tuple[float, ...]:
+    items = [v.strip() for v in text.split(",")]
+    if not all(items):   # "1,,2" or a trailing comma: a typo that would drop a factor unnoticed
+        raise CampaignError(source, "amplitudes", f"{text!r} has an empty item; separate the factors by single commas")
     try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
+        values = tuple(float(v) for v in items)
     except ValueError:
         raise CampaignError(source, "amplitudes", f"expected comma-separated numbers, got {text!r}") from None
     return check_amplitudes(values, source)
@@ -417,6 +420,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         network_dir = (Path(build_network(design, out / "fmus", backend=backend, plants=plants)) if fmus
                        else out / "fmus").resolve()
         ex = executor or Executor(workers=workers, scheduler=scheduler)
+        if ex.scheduler is not None:
+            ex.client   # a scheduler that does not answer refuses the campaign before any run, the folder as it was
     except BaseException as exc:
         folder.__exit__(type(exc), exc, exc.__traceback__)
         raise

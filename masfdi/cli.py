@@ -288,9 +288,19 @@ def cmd_cosim(args) -> int:
 
 # ---------------------------------------------------------------------------- conformance
 
+def _items(text: str, option: str) -> list[str]:
+    """The items of a comma-separated option value; an empty one ("1,,2", a trailing comma) is a typo that
+    would otherwise drop an item unnoticed."""
+    items = [v.strip() for v in text.split(",")]
+    if not all(items):
+        raise InputError(option, text, "has an empty item; separate the items by single commas")
+    return items
+
+
 def _agent_list(text: str) -> list[int]:
+    items = _items(text, "--agents")
     try:
-        return [int(a) for a in text.split(",") if a.strip()]
+        return [int(a) for a in items]
     except ValueError:
         raise InputError("--agents", text, "must be agent ids separated by commas, e.g. 1,4") from None
 
@@ -396,8 +406,8 @@ def _finite(value) -> bool:
     return not isinstance(value, float) or math.isfinite(value)
 
 
-def _list(text):
-    return None if text is None else [v.strip() for v in text.split(",") if v.strip()]
+def _list(text, option: str):
+    return None if text is None else _items(text, option)
 
 
 def cmd_linearize(args) -> int:
@@ -406,7 +416,8 @@ def cmd_linearize(args) -> int:
     target = check_output_file(args.out, "--out", _inputs(args)) if args.out is not None else None
     source = Path(args.source)
     start = _assignments(args.set, "--set")
-    mapping = {"u": _list(args.u), "f": _list(args.f) or [], "d": _list(args.d) or [], "y": _list(args.y)}
+    mapping = {"u": _list(args.u, "--u"), "f": _list(args.f, "--f") or [], "d": _list(args.d, "--d") or [],
+               "y": _list(args.y, "--y")}
     if source.suffix.lower() == ".toml":
         spec = _spec(source)
         if args.agent is None:
@@ -527,9 +538,10 @@ def _count(lo: int, hi: int):
 
 
 def _formats(text: str) -> tuple[str, ...]:
-    chosen = tuple(dict.fromkeys(f.strip().lower() for f in text.split(",") if f.strip()))
+    items = [f.strip().lower() for f in text.split(",")]
+    chosen = tuple(dict.fromkeys(items))
     unknown = [f for f in chosen if f not in FORMATS]
-    if unknown or not chosen:
+    if unknown or not all(items):
         raise argparse.ArgumentTypeError(f"expected a comma-separated list of {', '.join(FORMATS)}, got {text!r}")
     return chosen
 

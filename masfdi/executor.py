@@ -43,6 +43,7 @@ from typing import Any, Callable, Iterable, Sequence
 from .files import scratch_folder
 
 Progress = Callable[[int, int], None]
+CONNECT_TIMEOUT = 30.0  # s a remote scheduler has to answer (Dask's own default is 30 s too)
 
 
 def check_scheduler(address: str | None, option: str = "--scheduler") -> str | None:
@@ -117,7 +118,13 @@ class Executor:
         if self._client is None:
             from distributed import Client, LocalCluster
             if self.scheduler is not None:
-                self._client = Client(self.scheduler, timeout="30s")
+                try:
+                    self._client = Client(self.scheduler, timeout=f"{CONNECT_TIMEOUT}s")
+                except OSError as exc:   # Dask's "Timed out trying to connect", a refused connection
+                    from .errors import InputError
+                    raise InputError("--scheduler", self.scheduler,
+                                     f"no Dask scheduler answered within {CONNECT_TIMEOUT:g} s ({exc}); start one "
+                                     "there (dask scheduler) or give the address of one that runs") from None
             else:
                 # The workers' temporary files (unpacked FMUs) go into one folder of this process's,
                 # removed at close: a worker killed mid-run (Ctrl-C, SIGTERM, SIGHUP, a crash) leaves nothing,

@@ -230,6 +230,27 @@ def test_a_campaign_through_a_scheduler_equals_the_local_one(tmp_path, short, se
     assert _without_engine(r.summary) == _without_engine(serial_fmpy.summary)
 
 
+def test_a_scheduler_that_does_not_answer_refuses_the_campaign_before_any_run(tmp_path, short, monkeypatch):
+    """It was exit 1 with Dask's own words after the design, the build and "calibrating ...": now the
+    option, the address and what to do, before any run, and the folder as it was."""
+    import socket
+    from masfdi import executor
+    from masfdi.errors import InputError
+    monkeypatch.setattr(executor, "CONNECT_TIMEOUT", 2.0)
+    with socket.socket() as s:   # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    spec, design = short
+    (tmp_path / "keep.txt").write_text("mine")
+    said = []
+    with pytest.raises(InputError) as err:
+        run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0,), engine="fmpy", scheduler=address, design=design,
+                     plots=False, log=said.append)
+    assert (err.value.source, err.value.field) == ("--scheduler", address)
+    assert "no Dask scheduler answered within 2 s" in err.value.problem and "\n" not in str(err.value)
+    assert said == [] and sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+
+
 def test_killing_a_worker_mid_campaign_changes_nothing(tmp_path, short, serial_fmpy, dask2):
     spec, design = short
     before = dask2.worker_pids()
