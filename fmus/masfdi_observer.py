@@ -81,8 +81,9 @@ class MasfdiObserver(MasfdiSlave):
         self._rms = None
         self._confirmation = None
 
+        # J >= 0, so a negative J_th would flag every step: refused, as no one could mean it
         self._parameter(Real, "J_th", "threshold of the residual evaluation J (flag = J > J_th), the same for every component",
-                        lambda: self.J_th, lambda v: setattr(self, "J_th", float(v)), tunable=True)
+                        lambda: self.J_th, lambda v: setattr(self, "J_th", float(v)), tunable=True, minimum=0.0)
         self._parameter(Real, "window", "length L of the RMS window of eq. (17a) (a whole number of steps)",
                         lambda: self.window, lambda v: setattr(self, "window", float(v)), unit="s")
         self._parameter(Real, "t_skip", "initial transient: flags and decision are held at 0 while t < t_skip",

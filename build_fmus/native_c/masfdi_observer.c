@@ -145,6 +145,7 @@ fmi2Status model_do_step(Instance *inst, double t, double h) {
             return masfdi_fail(inst, "input %s is %s (NaN or infinite)", VAR_NAME[VR_INPUTS[i]],
                                masfdi_repr(v[VR_INPUTS[i]], b1, sizeof b1));
     if (!isfinite(J_th)) return masfdi_fail(inst, "J_th must be finite, got %s", masfdi_repr(J_th, b1, sizeof b1));
+    if (J_th < 0) return masfdi_fail(inst, "J_th = %s refused: below its minimum 0", masfdi_repr(J_th, b1, sizeof b1));
 
     for (i = 0; i < NZ; i++) z[i] = v[VR_Y_OWN[i % NY]] - v[VR_Y_NB[i]];
     for (i = 0; i < NZ; i++) {
