@@ -87,7 +87,7 @@ class MasfdiObserver(MasfdiSlave):
         self._parameter(Real, "window", "length L of the RMS window of eq. (17a) (a whole number of steps)",
                         lambda: self.window, lambda v: setattr(self, "window", float(v)), unit="s")
         self._parameter(Real, "t_skip", "initial transient: flags and decision are held at 0 while t < t_skip",
-                        lambda: self.t_skip, lambda v: setattr(self, "t_skip", float(v)), unit="s")
+                        lambda: self.t_skip, lambda v: setattr(self, "t_skip", float(v)), unit="s", minimum=0.0)
         self._parameter(Real, "confirm_time", "a new isolation decision is announced once it has persisted this long "
                         "(a whole number of steps)",
                         lambda: self.confirm_time, lambda v: setattr(self, "confirm_time", float(v)), unit="s")

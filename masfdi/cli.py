@@ -268,8 +268,10 @@ def cmd_cosim(args) -> int:
     parameters: dict[str, dict] = {}
     for text in args.set or []:
         instance, variable, value = parse_assignment(text)
+        if variable in parameters.get(instance, {}):   # which one was meant? not the last by accident
+            raise InputError("--set", text, f"sets {instance}.{variable} a second time; give each variable once")
         parameters.setdefault(instance, {})[variable] = value
-    record = [r.strip() for r in args.record.split(",") if r.strip()] if args.record else None
+    record = _items(args.record, "--record") if args.record else None
     bar = _progress_bar()
     run = cosimulate(args.source, args.out, stop_time=args.stop, step=args.step, parameters=parameters or None,
                      record=record, engine=args.engine, progress=(lambda t, stop: bar("co-simulation", t / stop))
@@ -396,6 +398,8 @@ def _assignments(items, option: str) -> dict:
             raise InputError(option, text, f"the value {raw.strip()!r} is not a number, true/false or a list") from None
         if not _finite(value):   # nan, inf, or a number beyond the doubles (1e400)
             raise InputError(option, text, f"the value {raw.strip()!r} is not finite")
+        if name.strip() in out:
+            raise InputError(option, text, f"sets {name.strip()} a second time; give each variable once")
         out[name.strip()] = value
     return out
 

@@ -151,6 +151,8 @@ def test_a_truncated_or_damaged_archive_is_refused_in_one_line(network_with_thre
     ("agent1_observer.bogus=1", ["--set: agent1_observer.bogus: no such variable in agent1_observer", "J_th"]),
     ("agent1_observer.decision=1", ["--set: agent1_observer.decision: is an output"]),
     ("agent1_plant.noise_seed=-1", ["--set: agent1_plant.noise_seed: -1 is below its declared min = 0"]),
+    ("agent1_observer.J_th=-1", ["--set: agent1_observer.J_th: -1 is below its declared min = 0"]),   # ran, exit 0
+    ("agent1_observer.t_skip=-3", ["--set: agent1_observer.t_skip: -3 is below its declared min = 0"]),
     ("agent1_observer.window=1e9", ["--set: agent1_observer.window: 1e+09 s is longer than the run"]),
     ("agent1_observer.confirm_time=0.123", ["--set: agent1_observer.confirm_time: confirm_time (0.123 s) is not "
                                             "a whole multiple of the step size (0.01 s)"]),
@@ -158,6 +160,16 @@ def test_a_truncated_or_damaged_archive_is_refused_in_one_line(network_with_thre
 def test_a_set_value_is_typed_by_its_variable(network_with_thresholds, capsys, earlier_run, assignment, words):
     _refused(["cosim", str(network_with_thresholds), "--set", assignment, "--out", str(earlier_run)], earlier_run,
              capsys, words)
+
+
+@pytest.mark.parametrize("options, words", [
+    # the second --set of a variable silently won; "a,,b" dropped an item
+    (["--set", "agent1_observer.J_th=0.1", "--set", "agent1_observer.J_th=0.2"],
+     ["--set: agent1_observer.J_th=0.2: sets agent1_observer.J_th a second time"]),
+    (["--record", "agent1_observer.J[1],,agent1_observer.decision"], ["--record: ", "has an empty item"]),
+])
+def test_an_option_given_ambiguously_is_refused(network_with_thresholds, capsys, earlier_run, options, words):
+    _refused(["cosim", str(network_with_thresholds), *options, "--out", str(earlier_run)], earlier_run, capsys, words)
 
 
 def test_a_set_value_of_the_right_type_reaches_the_fmu(network_with_thresholds, tmp_path, capsys):

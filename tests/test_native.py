@@ -364,6 +364,11 @@ def test_refusals_are_fmi2_error_with_a_reason(open_native):
     o.fmu.enterInitializationMode()
     o.set({"max_mismatched_blocks": -1})
     expect_fmi2_error(o, o.fmu.exitInitializationMode, "max_mismatched_blocks must be >= 0")
+    o = open_native("agent2_observer", "t_skip")
+    o.fmu.setupExperiment(startTime=0.0)
+    o.fmu.enterInitializationMode()
+    o.set({"t_skip": -3.0})
+    expect_fmi2_error(o, o.fmu.exitInitializationMode, "t_skip = -3 refused: below its minimum 0")
     o = open_native("agent2_observer", "negative").init()   # J >= 0: a negative J_th would flag every step
     o.set({"J_th": -1.0})
     expect_fmi2_error(o, lambda: o.fmu.doStep(0.0, 0.01), "J_th = -1 refused: below its minimum 0")

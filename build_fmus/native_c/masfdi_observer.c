@@ -97,6 +97,8 @@ fmi2Status model_exit_initialization(Instance *inst) {
         return masfdi_fail(inst, "a parameter (window, t_skip, confirm_time, xhat0) or the start time is NaN or infinite");
     if (!(v[VR_window[0]] > 0))
         return masfdi_fail(inst, "window must be > 0, got %s", masfdi_repr(v[VR_window[0]], b, sizeof b));
+    if (v[VR_t_skip[0]] < 0)
+        return masfdi_fail(inst, "t_skip = %s refused: below its minimum 0", masfdi_repr(v[VR_t_skip[0]], b, sizeof b));
     if (v[VR_max_mismatched_blocks[0]] < 0)
         return masfdi_fail(inst, "max_mismatched_blocks must be >= 0, got %.0f", v[VR_max_mismatched_blocks[0]]);
     for (k = 0; k < NX; k++) v[VR_xhat[k]] = v[VR_xhat0[k]];
