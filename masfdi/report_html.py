@@ -181,6 +181,8 @@ def verdict(report: dict) -> dict:
 def isolation_line(v: dict) -> str:
     """``isolated: 12 of 12 (agent, episode) pairs in reach`` / ``NOT isolated: ...``, and the out-of-reach pairs."""
     p = v["pairs"]
+    if p["in_reach"] == 0 and p["out_of_reach"] == 0:   # "isolated: 0 of 0" would read like a verdict
+        return "no fault to isolate: the scenario lists none (false alarms only)"
     if v["all_isolated"]:
         line = f"isolated: {p['isolated']} of {p['in_reach']} (agent, episode) pairs in reach"
     else:

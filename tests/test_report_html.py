@@ -323,3 +323,13 @@ def test_spec_warnings_lead_the_verdict_the_page_and_the_summary(hand, tmp_path,
     assert report["spec_warnings"][0] in page.text
     print_brief(report, tmp_path / "report.html")
     assert f"WARNING: {report['spec_warnings'][0]}" in capsys.readouterr().out
+
+
+def test_a_scenario_without_faults_is_not_reported_as_isolated():
+    """A spec with no faults printed "isolated: 0 of 0 (agent, episode) pairs in reach", which reads like a verdict."""
+    from masfdi.report_html import isolation_line
+    none = {"all_isolated": True, "not_isolated": [], "pairs": {"isolated": 0, "in_reach": 0, "out_of_reach": 0,
+                                                               "out_of_reach_named_someone": 0}}
+    assert isolation_line(none) == "no fault to isolate: the scenario lists none (false alarms only)"
+    some = {**none, "pairs": {**none["pairs"], "isolated": 3, "in_reach": 3}}
+    assert isolation_line(some) == "isolated: 3 of 3 (agent, episode) pairs in reach"
