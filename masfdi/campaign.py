@@ -297,14 +297,14 @@ def _fingerprint(design: Design, engine: str, thresholds: dict[int, float], back
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 
-def parse_amplitudes(text: str, source: str = "--amplitudes") -> tuple[float, ...]:
-    items = [v.strip() for v in text.split(",")]
-    if not all(items):   # "1,,2" or a trailing comma: a typo that would drop a factor unnoticed
-        raise CampaignError(source, "amplitudes", f"{text!r} has an empty item; separate the factors by single commas")
+def parse_amplitudes(items: list[str], source: str = "--amplitudes") -> tuple[float, ...]:
+    """The amplitude factors of the items of a comma-separated option (split, empty items refused, by the
+    command line), checked by :func:`check_amplitudes`."""
     try:
         values = tuple(float(v) for v in items)
     except ValueError:
-        raise CampaignError(source, "amplitudes", f"expected comma-separated numbers, got {text!r}") from None
+        raise CampaignError(source, "amplitudes", f"expected comma-separated numbers, got {','.join(items)!r}") \
+            from None
     return check_amplitudes(values, source)
 
 

@@ -471,7 +471,7 @@ def cmd_linearize(args) -> int:
 
 def cmd_campaign(args) -> int:
     from .campaign import format_tables, parse_amplitudes, run_campaign
-    amplitudes = parse_amplitudes(args.amplitudes)
+    amplitudes = parse_amplitudes(_items(args.amplitudes, "--amplitudes"))
     design = _design_for(args) if args.design else None
     spec = design.spec if design is not None else _spec(args.spec)
     scenario = design.spec.scenario if design is not None else args.scenario

@@ -24,7 +24,7 @@ from . import contract
 from .contract import ROLES, element  # noqa: F401 - the contract's names, re-exported
 from .errors import NetworkError, SpecError, shown
 from .files import read_json
-from .runtime import GRID_TOLERANCE, steps_per, window_samples
+from .runtime import steps_per, window_samples
 
 NETWORK_FORMAT = "masfdi-network/1"
 NETWORK_FILE = "network.json"
@@ -206,10 +206,12 @@ def grid_problem(stop: float, h: float) -> str | None:
         return f"the step must be a positive number of seconds, got {h!r}"
     if not math.isfinite(stop):
         return f"must be finite, got {stop!r}"
-    ratio = stop / h
-    k = round(ratio)
-    if k >= 1 and abs(ratio - k) <= GRID_TOLERANCE * max(1.0, ratio):
+    try:
+        steps_per(stop, h, "stop_time")
         return None
+    except ValueError:
+        pass
+    ratio = stop / h
     if ratio < 1:
         return f"{stop:g} s is shorter than one step ({h:g} s)"
     low = math.floor(ratio)
@@ -280,7 +282,7 @@ def check_run_size(spec) -> None:
     step steps of every output, :func:`record_size_problem`), before any work: ``run`` checks it, and so
     does every design, whose certificates simulate the same run length."""
     sim = spec.simulation
-    problem = record_size_problem(int(round(sim.stop_time / sim.step)), recorded_outputs(spec))
+    problem = record_size_problem(run_steps(sim.stop_time, sim.step), recorded_outputs(spec))
     if problem:
         raise SpecError(spec.source, "simulation.stop_time", f"{problem}; shorten the run or raise simulation.step")
 

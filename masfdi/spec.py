@@ -29,6 +29,7 @@ import numpy as np
 from .errors import SpecError, shown
 from .files import read_text
 from .network import grid_problem
+from .runtime import steps_per
 
 SCENARIOS = ("actuator", "sensor", "as-given")
 ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.structure, masfdi.auto_choice
@@ -290,10 +291,13 @@ _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
 
 
 def _whole_steps(reader: "_Reader", key: str, seconds: float, step: float) -> None:
-    """``seconds`` is one or more whole steps (to rounding), or ``reader.error`` names ``key``."""
-    ratio = seconds / step
-    if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
-        raise reader.error(key, f"must be a whole multiple of simulation.step ({step:g} s), got {seconds:g} s")
+    """``seconds`` is one or more whole steps (the FMUs' rule, masfdi.runtime.steps_per), or
+    ``reader.error`` names ``key``."""
+    try:
+        steps_per(seconds, step, key)
+    except ValueError:
+        raise reader.error(key, f"must be a whole multiple of simulation.step ({step:g} s), got {seconds:g} s") \
+            from None
 
 
 class _Reader:

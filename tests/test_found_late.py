@@ -84,7 +84,7 @@ CASES = [
      "s.toml: simulation.stop_time: 80.005 s is not a whole number of steps of 0.01 s"),
     # an empty item of a comma-separated option was dropped: "1,,2" ran the campaign of 1 and 2, exit 0
     ("campaign --amplitudes 1,,2", ["campaign", "--amplitudes", "1,,2", "--out", "c"], {},
-     "--amplitudes: amplitudes: '1,,2' has an empty item"),
+     "--amplitudes: 1,,2: has an empty item"),
     ("conformance export --agents 1,4,", ["conformance", "export", "--agents", "1,4,", "--out", "kit"], {},
      "--agents: 1,4,: has an empty item"),
     ("linearize --y y1,,y2", ["linearize", "x.fmu", "--y", "y1,,y2"], {}, "--y: y1,,y2: has an empty item"),
