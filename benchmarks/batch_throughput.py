@@ -6,8 +6,8 @@ All rows: the paper network (actuator scenario), fault-free runs of ``--stop`` s
 fixed thresholds (so the flags are evaluated), one core (BLAS limited to one thread, set before
 numpy is imported), measured in this one run, wall and CPU time of this process:
 
-* numpy reference: ``masfdi.simulate.simulate``, one run after the other (it records every signal);
-* batch: ``masfdi.batch.Network.run`` on R runs at once (also R = 100 and 500), what campaigns and
+* numpy reference: ``masfdi.engines.reference.simulate``, one run after the other (it records every signal);
+* batch: ``masfdi.engines.batch.Network.run`` on R runs at once (also R = 100 and 500), what campaigns and
   calibrations use; its per-run maxima of J are the reference's to 1e-12 (checked here on the
   reference runs);
 * C: a program generated here from the same discretised matrices and compiled with the system C
@@ -37,12 +37,12 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from masfdi.batch import Network, Run  # noqa: E402
-from masfdi.design import design_network  # noqa: E402
-from masfdi.isolation import run_maxima  # noqa: E402
+from masfdi.engines.batch import Network, Run  # noqa: E402
+from masfdi.design.synthesis import design_network  # noqa: E402
+from masfdi.evaluation.isolation import run_maxima  # noqa: E402
 from masfdi.runtime import first_step, steps_per, window_samples, zoh  # noqa: E402
-from masfdi.simulate import simulate  # noqa: E402
-from masfdi.spec import default_spec  # noqa: E402
+from masfdi.engines.reference import simulate  # noqa: E402
+from masfdi.model.spec import default_spec  # noqa: E402
 
 THRESHOLDS = {1: 0.0147, 2: 0.0084, 3: 0.0092, 4: 0.0094}   # the paper run's (README), fixed inputs
 RNG_C = Path(__file__).resolve().parents[1] / "build_fmus" / "native_c"
@@ -166,7 +166,7 @@ def main() -> None:
         refs.append(res)
         w, c = w + dw, c + dc
     n_ref = args.reference_runs
-    rows.append(("numpy reference (masfdi.simulate, per run)", n_ref, w, c))
+    rows.append(("numpy reference (masfdi.engines.reference, per run)", n_ref, w, c))
     print(f"reference: {w / n_ref:.2f} s per run", file=sys.stderr, flush=True)
 
     # batch

@@ -7,9 +7,9 @@ The cases are campaign cases of the paper network (actuator scenario, fault f1 a
 amplitude factors 1 and 2 and fault-free runs, ``--stop`` simulated seconds each,
 thresholds fixed so nothing is calibrated). Engines:
 
-* batch: ``masfdi.campaign_batch.run_chunk`` on the cases' chunks (``--batch-cases`` of them, so
-  that there is something to batch; chunks of ``masfdi.batch.CHUNK``);
-* numpy: ``masfdi.campaign.run_case`` with the per-run numpy reference;
+* batch: ``masfdi.campaign.batched.run_chunk`` on the cases' chunks (``--batch-cases`` of them, so
+  that there is something to batch; chunks of ``masfdi.engines.batch.CHUNK``);
+* numpy: ``masfdi.campaign.runner.run_case`` with the per-run numpy reference;
 * fmpy: ``run_case`` through the fmpy master on pythonfmu FMUs; fmpy-native: on native FMUs.
 
 Each on three executors:
@@ -38,11 +38,12 @@ from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from masfdi.build_fmus.builder import build_network  # noqa: E402
-from masfdi.campaign import Case, case_job, case_seed, run_case  # noqa: E402
-from masfdi.campaign_batch import case_chunks, chunk_job, run_chunk  # noqa: E402
-from masfdi.design import design_network  # noqa: E402
+from masfdi.campaign.cases import Case, case_seed  # noqa: E402
+from masfdi.campaign.runner import case_job, run_case  # noqa: E402
+from masfdi.campaign.batched import case_chunks, chunk_job, run_chunk  # noqa: E402
+from masfdi.design.synthesis import design_network  # noqa: E402
 from masfdi.executor import Executor  # noqa: E402
-from masfdi.spec import default_spec  # noqa: E402
+from masfdi.model.spec import default_spec  # noqa: E402
 
 THRESHOLDS = {1: 0.0147, 2: 0.0084, 3: 0.0092, 4: 0.0094}   # the paper run's (README), fixed inputs
 

@@ -33,11 +33,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from networks import random_spec  # noqa: E402
 
 from masfdi.build_fmus.builder import build_network  # noqa: E402
-from masfdi.design import design_network, load_design, save_design  # noqa: E402
+from masfdi.design.synthesis import design_network, load_design, save_design  # noqa: E402
 from masfdi.executor import Executor  # noqa: E402
 from masfdi.network import NETWORK_FILE  # noqa: E402
 from masfdi.orchestrator.master import run_network  # noqa: E402
-from masfdi.simulate import simulate  # noqa: E402
+from masfdi.engines.reference import simulate  # noqa: E402
 
 
 def cosimulate(net: Path, stop: float, h: float) -> dict:

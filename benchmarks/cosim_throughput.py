@@ -7,7 +7,7 @@ seed, thresholds set, every output recorded each step):
 
 * numpy floor: the per-step arithmetic of every plant and observer in one
   Python loop, nothing recorded; what any Python implementation has to pay;
-* numpy reference: ``masfdi.simulate.simulate``, which also records every
+* numpy reference: ``masfdi.engines.reference.simulate``, which also records every
   signal and makes the isolation decisions;
 * fmpy master: the FMUs through ``masfdi.orchestrator.master.run_network``;
 * libcosim: the same FMUs through libcosim (if libcosimpy is installed);
@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from masfdi.design import design_network
+from masfdi.design.synthesis import design_network
 from masfdi.runtime import BandLimitedNoise, WindowedRMS, steps_per, zoh
-from masfdi.simulate import simulate
-from masfdi.spec import default_spec
+from masfdi.engines.reference import simulate
+from masfdi.model.spec import default_spec
 from masfdi.network import run_parameters
 
 
@@ -169,7 +169,7 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory(prefix="masfdi_bench_") as tmp:
         network_dir = build_network(design, Path(tmp) / "fmus")
         rows.append(("numpy floor (arithmetic only)", best_of(args.repeat, lambda: numpy_floor(design, args.stop, seed))))
-        rows.append(("numpy reference (masfdi.simulate)",
+        rows.append(("numpy reference (masfdi.engines.reference)",
                      best_of(args.repeat, lambda: simulate(design, thresholds=thresholds, seed=seed,
                                                             stop_time=args.stop))))
         rows.append(("FMUs, fmpy master (Jacobi)",

@@ -24,9 +24,9 @@ from scipy.linalg import block_diag, solve_continuous_are
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from masfdi.design import design_network, noise_covariance  # noqa: E402
-from masfdi.relative import RelativeModel  # noqa: E402
-from masfdi.spec import Spec, default_spec  # noqa: E402
+from masfdi.design.synthesis import design_network, noise_covariance  # noqa: E402
+from masfdi.model.relative import RelativeModel  # noqa: E402
+from masfdi.model.spec import Spec, default_spec  # noqa: E402
 
 from networks import random_spec  # noqa: E402  (benchmarks/networks.py, shared with isolation_quality.py)
 

@@ -6,13 +6,13 @@
 For each paper scenario: K fault-free calibration runs and N held-out
 fault-free validation runs (other noise seeds), each ``--stop-time`` seconds
 long, so ``stop-time - t_skip`` seconds count, their maxima by
-``masfdi.calibration.fault_free_maxima`` on the batched engine ``masfdi.batch``
+``masfdi.evaluation.calibration.fault_free_maxima`` on the batched engine ``masfdi.engines.batch``
 (``--engine batch``, the default; equal to the per-run numpy reference to
-1e-12, tested) or on the per-run numpy reference ``masfdi.simulate.simulate``
+1e-12, tested) or on the per-run numpy reference ``masfdi.engines.reference.simulate``
 (``--engine numpy``, equal to the FMU co-simulation, tested). For every target
 of ``--rates`` (false alarms per agent per ``--period`` seconds, at
 ``--confidence``) the thresholds come from
-``masfdi.calibration.choose_thresholds`` by the GEV, Gumbel and order-statistic
+``masfdi.evaluation.calibration.choose_thresholds`` by the GEV, Gumbel and order-statistic
 rules on the K runs (the order statistic only where K is enough for the
 target); the margin rule (1.2 on the first 5 runs, `masfdi run`'s default
 without a target) states no rate and is measured once. A validation run has
@@ -46,15 +46,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from masfdi import thresholds as th  # noqa: E402
-from masfdi.calibration import choose_thresholds, fault_free_maxima, per_run_target  # noqa: E402
-from masfdi.design import design_network  # noqa: E402
+from masfdi.evaluation import thresholds as th  # noqa: E402
+from masfdi.evaluation.calibration import choose_thresholds, fault_free_maxima, per_run_target  # noqa: E402
+from masfdi.design.synthesis import design_network  # noqa: E402
 from masfdi.executor import Executor  # noqa: E402
-from masfdi.spec import default_spec  # noqa: E402
+from masfdi.model.spec import default_spec  # noqa: E402
 
 
 def maxima_over(design, seeds, stop_time, engine, executor) -> dict[int, np.ndarray]:
-    """masfdi.calibration's own fault-free maxima of runs of ``stop_time`` seconds."""
+    """masfdi.evaluation.calibration's own fault-free maxima of runs of ``stop_time`` seconds."""
     spec = design.spec
     short = replace(design, spec=replace(spec, simulation=replace(spec.simulation, stop_time=stop_time)))
     return fault_free_maxima(short, seeds, engine=engine, executor=executor)

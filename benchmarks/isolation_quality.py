@@ -6,7 +6,7 @@
 Networks from benchmarks/networks.py (N = 6..12 agents, seeds 0..networks-1,
 3 faults on distinct agents, amplitudes log-uniform in [0.02, 1]), each in the
 actuator and the sensor scenario, co-simulated with the numpy reference
-(masfdi.simulate; the FMU path is proven equal to it). Per design the same
+(masfdi.engines.reference; the FMU path is proven equal to it). Per design the same
 rule sets the thresholds: J_th,i = threshold_margin (1.2) x sup of J_i over
 ``--cal-seeds`` fault-free runs after t_skip; the false-alarm rate is measured
 on as many other fault-free seeds (share of (run, agent) pairs with any
@@ -17,7 +17,7 @@ A case is (network, fault, agent within two hops of the faulty agent).
 *Isolated*: the agent names the faulty agent at some time in the fault
 interval (isolation delay finite) and for >= 90 % of the rest of the interval.
 *In range*: the fault's amplitude lies inside the certified isolation range
-(masfdi.isolation_range.isolation_range, with that design's calibrated thresholds:
+(masfdi.design.isolation_range.isolation_range, with that design's calibrated thresholds:
 above a_detect, below a_leak and below a_leak_pulse, the pulse transient's
 leak limit) of every agent whose pattern the case's agent reads (itself and its
 neighbours) and that sees the fault in its residual; a row also counts the
@@ -51,14 +51,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from masfdi.calibration import choose_thresholds, fault_free_maxima  # noqa: E402
-from masfdi.decision_range import network_decision_ranges  # noqa: E402
-from masfdi.design import AgentDesign, Design, design_network  # noqa: E402
+from masfdi.evaluation.calibration import choose_thresholds, fault_free_maxima  # noqa: E402
+from masfdi.design.decision_range import network_decision_ranges  # noqa: E402
+from masfdi.design.synthesis import AgentDesign, Design, design_network  # noqa: E402
 from masfdi.runtime import Confirmation, decide, predicted_pattern, steps_per  # noqa: E402
-from masfdi.simulate import simulate  # noqa: E402
-from masfdi.spec import SpecError  # noqa: E402
-from masfdi.isolation_range import network_ranges  # noqa: E402
-from masfdi.thresholds import clopper_pearson  # noqa: E402
+from masfdi.engines.reference import simulate  # noqa: E402
+from masfdi.model.spec import SpecError  # noqa: E402
+from masfdi.design.isolation_range import network_ranges  # noqa: E402
+from masfdi.evaluation.thresholds import clopper_pearson  # noqa: E402
 
 from networks import random_fault_spec  # noqa: E402
 
@@ -116,7 +116,7 @@ def rule_functions(budget: int, extra: tuple[int, ...]) -> dict:
 
 def replay_decisions(d: Design, res, rule) -> dict[int, np.ndarray]:
     """Every agent's decision over the run ``res`` under ``rule`` (patterns -> agent), from the recorded
-    flags. As in masfdi.simulate, the decision recorded at row n is made from the agent's own flags
+    flags. As in masfdi.engines.reference, the decision recorded at row n is made from the agent's own flags
     recorded at row n and its neighbours' flags recorded at row n - 1, then confirmed."""
     spec = d.spec
     confirm = steps_per(spec.evaluation.confirm_time, spec.simulation.step, "confirm_time")

@@ -26,7 +26,7 @@ listed amplitude x ``--seeds`` seeds (isolated: share of (case, agent) pairs iso
 report's rule), each with its 95 % Clopper-Pearson interval. The plant check runs first (its tolerance
 raised to accept every row; its largest relative mismatch over the agents is a column), and the last
 column is the largest ratio over the agents of the measured fault-free sup of J to the design model's
-prediction of it (masfdi.auto_choice.noise_sup). Prints one markdown table per scenario.
+prediction of it (masfdi.design.auto_choice.noise_sup). Prints one markdown table per scenario.
 """
 from __future__ import annotations
 
@@ -45,10 +45,10 @@ sys.path.insert(0, str(ROOT / "tests" / "reference_fmus"))
 
 import build as refbuild  # noqa: E402  (tests/reference_fmus/build.py)
 
-from masfdi.campaign import run_campaign  # noqa: E402
-from masfdi.design import design_network  # noqa: E402
-from masfdi.spec import default_spec, dumps_toml, load_spec, spec_to_dict  # noqa: E402
-from masfdi.auto_choice import noise_sup  # noqa: E402
+from masfdi.campaign.runner import run_campaign  # noqa: E402
+from masfdi.design.synthesis import design_network  # noqa: E402
+from masfdi.model.spec import default_spec, dumps_toml, load_spec, spec_to_dict  # noqa: E402
+from masfdi.design.auto_choice import noise_sup  # noqa: E402
 
 ROWS = {"exact": "exact model (masfdi's plant FMUs)", "ss": "Reference StateSpace, exact matrices",
         "2": "StateSpace, 2 % parameter error", "10": "StateSpace, 10 % parameter error",

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from masfdi.spec import Spec, parse_spec
+from masfdi.model.spec import Spec, parse_spec
 
 
 def random_graph(n_agents: int, rng: np.random.Generator, max_degree: int = 4) -> list[list[int]]:

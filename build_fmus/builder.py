@@ -45,15 +45,14 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import pythonfmu
 
-from ..errors import BuildError, ContractError, shown
-from ..files import json_bytes, remove_dead, zip_bytes
-from ..contract import RESOURCE_FORMAT, member
-from ..network import (FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, contract_problems,
-                       dumps_network, element)
-from ..network import observers_only as observers_only_network
-from ..relative import relative_model
+from masfdi.errors import BuildError, ContractError, shown
+from masfdi.files import json_bytes, remove_dead, zip_bytes
+from masfdi.contract import RESOURCE_FORMAT, member
+from masfdi.network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, contract_problems, dumps_network, element
+from masfdi.network import observers_only as observers_only_network
+from masfdi.model.relative import relative_model
 
-from . import export_library, native
+from masfdi.build_fmus import export_library, native
 
 # The slave scripts are package data of masfdi.fmus, found through the package (never by a path
 # relative to this file, and never by importing a top-level ``fmus`` that a user's folder could shadow).

@@ -35,13 +35,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
-from ..errors import BuildError, NetworkError
-from ..files import atomic_write, scratch, zip_bytes
-from ..network import NETWORK_FILE, NO_THRESHOLD, read_network
-from ..network import observers_only as network_observers_only
-from .interface import observer_agent, read_descriptions, system_interface
-from .ssp import _format_value, _variables, known_parameters, merge_parameters
-from .values import setting
+from masfdi.errors import BuildError, NetworkError
+from masfdi.files import atomic_write, scratch, zip_bytes
+from masfdi.network import NETWORK_FILE, NO_THRESHOLD, read_network
+from masfdi.network import observers_only as network_observers_only
+from masfdi.build_fmus.interface import observer_agent, read_descriptions, system_interface
+from masfdi.build_fmus.ssp import _format_value, _variables, known_parameters, merge_parameters
+from masfdi.build_fmus.values import setting
 
 TOOL = "fmu_manipulation_toolbox"
 

@@ -35,7 +35,8 @@ import sysconfig
 import warnings
 from pathlib import Path
 
-from ..files import scratch
+from masfdi.errors import ExportLibraryError
+from masfdi.files import scratch
 
 SOURCE_DIR = Path(__file__).resolve().parent / "pythonfmu_export"
 LIBRARY_NAME = "libpythonfmu-export.so"
@@ -174,10 +175,6 @@ PATCHES = (
      "        \"(its model description says canGetAndSetFMUstate=false)\");\n"
      "    return fmi2Error;\n"),
 )
-
-
-class ExportLibraryError(RuntimeError):
-    """The patched export library cannot be compiled here."""
 
 
 def _cache_root() -> Path:

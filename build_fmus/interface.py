@@ -29,7 +29,7 @@ from xml.etree import ElementTree as ET
 
 import numpy as np
 
-from ..errors import NetworkError
+from masfdi.errors import NetworkError
 
 _OBSERVER = re.compile(r"^agent(\d+)_observer$")
 _SIGNAL = re.compile(r"^(y|u)(\d+)\[(\d+)\]$")
@@ -217,7 +217,7 @@ def read_interface(network_dir, net: dict | None = None) -> list[Port]:
     is given), reading the observers' model descriptions."""
     from pathlib import Path
 
-    from ..network import read_network
+    from masfdi.network import read_network
 
     network_dir = Path(network_dir)
     net = read_network(network_dir) if net is None else net

@@ -36,9 +36,9 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import pythonfmu
 
-from .. import runtime as _runtime
-from ..errors import BuildError, shown
-from ..files import ZIP_DATE, json_bytes
+from masfdi import runtime as _runtime
+from masfdi.errors import BuildError, shown
+from masfdi.files import ZIP_DATE, json_bytes
 
 C_DIR = Path(__file__).resolve().parent / "native_c"
 HEADERS = ("masfdi_fmu.h", "fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")

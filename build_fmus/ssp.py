@@ -29,12 +29,12 @@ import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
-from ..errors import NetworkError, SSPError
-from ..files import atomic_write, zip_bytes, zip_damage
-from ..network import NETWORK_FILE, NETWORK_FORMAT, dumps_network, read_network
-from ..network import observers_only as network_observers_only
-from .interface import read_description, system_interface
-from .values import coerce, setting
+from masfdi.errors import NetworkError, SSPError
+from masfdi.files import atomic_write, zip_bytes, zip_damage
+from masfdi.network import NETWORK_FILE, NETWORK_FORMAT, dumps_network, read_network
+from masfdi.network import observers_only as network_observers_only
+from masfdi.build_fmus.interface import read_description, system_interface
+from masfdi.build_fmus.values import coerce, setting
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",

@@ -12,14 +12,13 @@ import sys
 import time
 from pathlib import Path
 
-from . import __version__
-from .errors import (STOP_SIGNALS, CosimError, InputError, MasfdiError, Terminated, interruption, signal_name,
-                     signal_of)
-from .files import check_output_file, check_output_folder, scratch
-from .network import NO_THRESHOLD
-from .plots import FORMATS
-from .spec import MAX_SEEDS, SCENARIOS, load_spec
-from .summary import fmt, print_brief, print_summary
+from masfdi import __version__
+from masfdi.errors import STOP_SIGNALS, CosimError, InputError, MasfdiError, Terminated, interruption, signal_name, signal_of
+from masfdi.files import check_output_file, check_output_folder, scratch
+from masfdi.network import NO_THRESHOLD
+from masfdi.report.plots import FORMATS
+from masfdi.model.spec import MAX_SEEDS, SCENARIOS, load_spec
+from masfdi.report.summary import fmt, print_brief, print_summary
 
 PAPER_SCENARIOS = ("actuator", "sensor")
 
@@ -27,7 +26,7 @@ PAPER_SCENARIOS = ("actuator", "sensor")
 def _spec(path):
     if path is None:
         return load_spec(None)
-    from .plants import load_spec as load_with_plants   # can take matrices from a plant FMU (linearize = true)
+    from masfdi.plants import load_spec as load_with_plants   # can take matrices from a plant FMU (linearize = true)
     return load_with_plants(path)
 
 
@@ -77,7 +76,7 @@ def default_design_file(spec, scenario: str) -> str:
 
 
 def cmd_design(args) -> int:
-    from .design import design_network, design_summary, save_design
+    from masfdi.design.synthesis import design_network, design_summary, save_design
     spec = _spec(args.spec).for_scenario(args.scenario)
     save = args.save if args.save is not None else default_design_file(spec, args.scenario)
     target = check_output_file(save, "--save", _inputs(args))
@@ -113,7 +112,7 @@ def cmd_design(args) -> int:
 def _design_source(args):
     """(the saved design of --design or None, its spec or the spec to design): read and checked, so that the
     other inputs can be checked against the spec before designing, which takes seconds."""
-    from .design import load_design
+    from masfdi.design.synthesis import load_design
     if getattr(args, "design", None):
         if args.spec is not None:
             raise InputError(args.spec, "SPEC", f"given with --design {args.design}, whose file holds the spec it "
@@ -124,13 +123,13 @@ def _design_source(args):
 
 
 def _design_for(args):
-    from .design import design_network
+    from masfdi.design.synthesis import design_network
     design, spec = _design_source(args)
     return design or design_network(spec)
 
 
 def _thresholds(args, spec) -> dict[int, float] | None:
-    from .workflow import thresholds_from_report
+    from masfdi.jobs.workflow import thresholds_from_report
     if not args.thresholds_from:
         return None
     return thresholds_from_report(args.thresholds_from, spec.scenario, spec.ids)
@@ -143,16 +142,16 @@ def _no_threshold_warning(what: str) -> None:
 
 def _plants(spec, *, backend: str, ssp: bool = False) -> dict:
     """The resolved plant FMUs of the user's of a spec, checked against the backend and export."""
-    from .plants.mapping import resolve_plants
-    from .workflow import check_engines
+    from masfdi.plants.mapping import resolve_plants
+    from masfdi.jobs.workflow import check_engines
     plants = resolve_plants(spec)
     check_engines(spec, plants, engine="fmpy", backend=backend, ssp=ssp)
     return plants
 
 
 def cmd_build(args) -> int:
-    from .build_fmus.builder import build_network
-    from .design import design_network
+    from masfdi.build_fmus.builder import build_network
+    from masfdi.design.synthesis import design_network
     check_output_folder(args.out, "--out", _inputs(args), ("network.json",))
     design, spec = _design_source(args)   # the report and the plant FMUs checked before designing
     thresholds = _thresholds(args, spec)
@@ -173,8 +172,8 @@ def cmd_build(args) -> int:
 
 
 def _print_interface(network_dir, observers_only: bool = False) -> None:
-    from .build_fmus.interface import read_interface
-    from .network import observers_only as observers_of, read_network
+    from masfdi.build_fmus.interface import read_interface
+    from masfdi.network import observers_only as observers_of, read_network
     ports = read_interface(network_dir, observers_of(read_network(network_dir)) if observers_only else None)
     for kind, what in (("input", "inputs (from the plant side)"), ("output", "outputs")):
         names = [p.name for p in ports if p.kind == kind]
@@ -184,9 +183,9 @@ def _print_interface(network_dir, observers_only: bool = False) -> None:
 
 
 def cmd_ssp(args) -> int:
-    from .build_fmus.builder import build_network
-    from .design import design_network
-    from .build_fmus.ssp import export_ssp
+    from masfdi.build_fmus.builder import build_network
+    from masfdi.design.synthesis import design_network
+    from masfdi.build_fmus.ssp import export_ssp
     check_output_file(args.out, "--out", _inputs(args))
     if args.thresholds_from and args.no_thresholds:
         raise InputError("--no-thresholds", "(option)", f"contradicts --thresholds-from {args.thresholds_from}: "
@@ -211,8 +210,8 @@ def cmd_ssp(args) -> int:
 
 
 def cmd_fmu(args) -> int:
-    from .build_fmus.container import export_fmu
-    from .build_fmus.ssp import network_from_ssp
+    from masfdi.build_fmus.container import export_fmu
+    from masfdi.build_fmus.ssp import network_from_ssp
     check_output_file(args.out, "--out", _inputs(args))
     source = Path(args.network)
     with scratch("fmu") as tmp:
@@ -232,8 +231,8 @@ def cmd_fmu(args) -> int:
 # ---------------------------------------------------------------------------- run
 
 def cmd_run(args) -> int:
-    from .report_html import PAGE
-    from .workflow import run_scenarios
+    from masfdi.report.html import PAGE
+    from masfdi.jobs.workflow import run_scenarios
     spec = _spec(args.spec)
     scenarios = PAPER_SCENARIOS if args.scenario == "all" else (args.scenario,)
     out = Path(args.out)
@@ -251,7 +250,7 @@ def cmd_run(args) -> int:
                             plots=False if args.no_plots else args.format,
                             log=lambda msg: print(msg, file=sys.stderr), progress=_progress_bar(), on_report=show)
     if len(reports) > 1:
-        from .report_html import isolation_line, verdict
+        from masfdi.report.html import isolation_line, verdict
         print("\n" + "; ".join(f"{r['scenario']}: {isolation_line(verdict(r))}" for r in reports))
     print(f"\nreport: {out / PAGE} (every scenario: verdict, thresholds, isolation ranges, episodes, figures)")
     no_ssp = [r["network_ssp"] for r in reports if r.get("network_ssp", "written") != "written"]
@@ -264,7 +263,7 @@ def cmd_run(args) -> int:
 # ---------------------------------------------------------------------------- cosim
 
 def cmd_cosim(args) -> int:
-    from .cosim import cosimulate, parse_assignment
+    from masfdi.jobs.cosim import cosimulate, parse_assignment
     parameters: dict[str, dict] = {}
     for text in args.set or []:
         instance, variable, value = parse_assignment(text)
@@ -308,8 +307,8 @@ def _agent_list(text: str) -> list[int]:
 
 
 def cmd_conformance_export(args) -> int:
-    from .conformance import check_export, export_kit
-    from .design import design_network
+    from masfdi.conformance.kit import check_export, export_kit
+    from masfdi.design.synthesis import design_network
     agents = _agent_list(args.agents) if args.agents else None
     design, spec = _design_source(args)   # the agents, stop time and folder checked before designing
     check_export(spec, args.out, agents=agents, stop_time=args.stop_time, seeds=args.seeds)
@@ -331,7 +330,7 @@ def cmd_conformance_export(args) -> int:
 
 
 def cmd_conformance_check(args) -> int:
-    from .conformance_check import check_result
+    from masfdi.conformance.check import check_result
     report = check_result(args.result, args.reference, rtol=args.rtol, atol=args.atol)
     print(f"{report.result} against {report.reference} "
           f"(pass: |result - reference| <= {report.atol:g} + {report.rtol:g} * |reference|)")
@@ -415,8 +414,8 @@ def _list(text, option: str):
 
 
 def cmd_linearize(args) -> int:
-    from .files import atomic_write
-    from .plants.linearize import linearize
+    from masfdi.files import atomic_write
+    from masfdi.plants.linearize import linearize
     target = check_output_file(args.out, "--out", _inputs(args)) if args.out is not None else None
     source = Path(args.source)
     start = _assignments(args.set, "--set")
@@ -432,7 +431,7 @@ def cmd_linearize(args) -> int:
             raise InputError("--agent", str(args.agent), f"no agent {args.agent} in {source}") from None
         if agent.plant is None:
             raise InputError(source, f"agent {args.agent}", "has no [agents.plant] table naming a plant FMU")
-        from .plants.linearize import operating_inputs
+        from masfdi.plants.linearize import operating_inputs
         plant = agent.plant.for_scenario(args.scenario)
         fmu = plant.fmu
         start = {**plant.start_values, **start}
@@ -470,13 +469,14 @@ def cmd_linearize(args) -> int:
 # ---------------------------------------------------------------------------- campaign
 
 def cmd_campaign(args) -> int:
-    from .campaign import format_tables, parse_amplitudes, run_campaign
+    from masfdi.campaign.runner import parse_amplitudes, run_campaign
+    from masfdi.campaign.stats import format_tables
     amplitudes = parse_amplitudes(_items(args.amplitudes, "--amplitudes"))
     design = _design_for(args) if args.design else None
     spec = design.spec if design is not None else _spec(args.spec)
     scenario = design.spec.scenario if design is not None else args.scenario
     if args.thresholds_from:
-        from .workflow import thresholds_from_report
+        from masfdi.jobs.workflow import thresholds_from_report
         thresholds = thresholds_from_report(args.thresholds_from, scenario, spec.ids)
     else:
         thresholds = None

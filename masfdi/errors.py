@@ -131,6 +131,15 @@ class PlantCheckError(SpecError):
         return err
 
 
+class DescriptionError(MasfdiError, ValueError):
+    """An FMU's model description cannot be read; the text says why (callers put it into their own
+    message: file, field, problem)."""
+
+
+class ExportLibraryError(MasfdiError, RuntimeError):
+    """pythonfmu's export library, with masfdi's patches, cannot be compiled on this machine."""
+
+
 class DesignError(MasfdiError):
     """The design could not be computed."""
 
@@ -202,4 +211,4 @@ def signal_name(signum: int) -> str:
 
 __all__ = ["Terminated", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
            "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "CampaignError", "ConformanceError",
-           "ContractError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]
+           "ContractError", "DescriptionError", "ExportLibraryError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

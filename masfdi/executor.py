@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-from .files import scratch_folder
+from masfdi.files import scratch_folder
 
 Progress = Callable[[int, int], None]
 CONNECT_TIMEOUT = 30.0  # s a remote scheduler has to answer (Dask's own default is 30 s too)
@@ -53,7 +53,7 @@ def check_scheduler(address: str | None, option: str = "--scheduler") -> str | N
         return None
     from distributed.comm.addressing import get_address_host_port
 
-    from .errors import InputError
+    from masfdi.errors import InputError
     try:
         host, port = get_address_host_port(str(address))
     except ValueError as exc:
@@ -121,7 +121,7 @@ class Executor:
                 try:
                     self._client = Client(self.scheduler, timeout=f"{CONNECT_TIMEOUT}s")
                 except OSError as exc:   # Dask's "Timed out trying to connect", a refused connection
-                    from .errors import InputError
+                    from masfdi.errors import InputError
                     raise InputError("--scheduler", self.scheduler,
                                      f"no Dask scheduler answered within {CONNECT_TIMEOUT:g} s ({exc}); start one "
                                      "there (dask scheduler) or give the address of one that runs") from None
@@ -133,7 +133,7 @@ class Executor:
                 import dask
                 # Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536, which also fixes glibc's mmap
                 # threshold at 128 KiB: every array above it is mapped and unmapped at each allocation.
-                # Measured on a chunk of batched runs (masfdi.batch): +40 % CPU, all in the kernel.
+                # Measured on a chunk of batched runs (masfdi.engines.batch): +40 % CPU, all in the kernel.
                 unset_trim = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
                 # The scheduler's and the workers' own folders (dask-scratch-space, lock files) in it too.
                 settings = {**unset_trim, "temporary-directory": self._scratch}
@@ -243,7 +243,7 @@ class FolderPayload:
 
     @classmethod
     def of(cls, path: str | Path) -> "FolderPayload":
-        from .files import zip_bytes
+        from masfdi.files import zip_bytes
         root = Path(path)
         data = zip_bytes([(f.relative_to(root).as_posix(), f.read_bytes())
                           for f in sorted(root.rglob("*")) if f.is_file()])

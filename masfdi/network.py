@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import contract
-from .contract import ROLES, element  # noqa: F401 - the contract's names, re-exported
-from .errors import NetworkError, SpecError, shown
-from .files import read_json
-from .runtime import steps_per, window_samples
+from masfdi import contract
+from masfdi.contract import ROLES, element  # noqa: F401 - the contract's names, re-exported
+from masfdi.errors import NetworkError, SpecError, shown
+from masfdi.files import read_json
+from masfdi.runtime import steps_per, window_samples
 
 NETWORK_FORMAT = "masfdi-network/1"
 NETWORK_FILE = "network.json"

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import interruption
-from .network import element, signal_key
+from masfdi.errors import interruption
+from masfdi.network import element, signal_key
 
 
 @dataclass

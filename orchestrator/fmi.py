@@ -18,14 +18,12 @@ from fmpy import platform as FMI2_PLATFORM
 from fmpy import platform_tuple as FMI3_PLATFORM
 from fmpy import read_model_description
 
+from masfdi.errors import DescriptionError
+
 # FMI type -> masfdi's kind of value: "float", "int", "bool" or "other" (strings, binaries, clocks)
 KINDS = {"Real": "float", "Float64": "float", "Float32": "float", "Integer": "int", "Enumeration": "int",
          **{f"{s}Int{b}": "int" for s in ("", "U") for b in (8, 16, 32, 64)}, "Boolean": "bool"}
 _ELEMENT = re.compile(r"^(.+)\[(\d+(?:,\d+)*)\]$")
-
-
-class DescriptionError(ValueError):
-    """The FMU cannot be read; the text says why (callers put it into their own file: field: problem)."""
 
 
 @dataclass(frozen=True)

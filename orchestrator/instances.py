@@ -28,10 +28,10 @@ from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFr
 from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
-from ..build_fmus.interface import loadable_problem, read_description
-from ..build_fmus.values import setting
-from ..errors import CosimError, NetworkError
-from .fmi import FMI3_PLATFORM, DescriptionError, describe, parse_value
+from masfdi.build_fmus.interface import loadable_problem, read_description
+from masfdi.build_fmus.values import setting
+from masfdi.errors import CosimError, NetworkError
+from masfdi.orchestrator.fmi import FMI3_PLATFORM, DescriptionError, describe, parse_value
 
 STATUS = ("ok", "warning", "discard", "error", "fatal", "pending")
 

@@ -27,11 +27,11 @@ from typing import Callable, Iterable
 import numpy as np
 
 # The SSP exporter is the reader's reference: the same value expansion and typing both ways.
-from ..build_fmus.ssp import NS, SSD_NAME, _format_value, check_ssp, export_ssp, known_parameters, merge_parameters
-from ..errors import LibcosimError, NetworkError, SSPError, shown
-from ..files import scratch
-from ..network import read_network
-from ..results import Results
+from masfdi.build_fmus.ssp import NS, SSD_NAME, _format_value, check_ssp, export_ssp, known_parameters, merge_parameters
+from masfdi.errors import LibcosimError, NetworkError, SSPError, shown
+from masfdi.files import scratch
+from masfdi.network import read_network
+from masfdi.results import Results
 
 _NS = 1_000_000_000
 

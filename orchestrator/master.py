@@ -40,11 +40,11 @@ from typing import Callable
 import numpy as np
 from fmpy.fmi1 import FMICallException
 
-from ..errors import STOP_SIGNALS, CosimError, NetworkError
-from ..network import NETWORK_FILE, grid_problem, read_network, record_size_problem, run_steps
-from ..results import Results
-from .instances import STATUS, Instance2, Libraries, LogRouter, Var, create, load, this_platform
-from .unpack import unpack_dir, unpacked_size
+from masfdi.errors import STOP_SIGNALS, CosimError, NetworkError
+from masfdi.network import NETWORK_FILE, grid_problem, read_network, record_size_problem, run_steps
+from masfdi.results import Results
+from masfdi.orchestrator.instances import STATUS, Instance2, Libraries, LogRouter, Var, create, load, this_platform
+from masfdi.orchestrator.unpack import unpack_dir, unpacked_size
 
 _CSV_CHUNK = 500  # rows kept in memory before they are appended to the CSV file
 

@@ -16,7 +16,7 @@ import zipfile
 from pathlib import Path
 from typing import Callable, Iterable
 
-from ..files import remove_dead, scratch_folder
+from masfdi.files import remove_dead, scratch_folder
 
 MEMORY_DIR = Path("/dev/shm")
 KIND = "run"   # the folders are masfdi_run_<pid>_... (masfdi.files.scratch_folder)

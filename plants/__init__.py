@@ -11,8 +11,8 @@ from __future__ import annotations
 
 
 def load_spec(path):
-    """:func:`masfdi.spec.load_spec` that can also take an agent's matrices from its plant FMU
+    """:func:`masfdi.model.spec.load_spec` that can also take an agent's matrices from its plant FMU
     (``[agents.plant] linearize = true``)."""
-    from ..spec import load_spec as read
-    from .linearize import spec_linearizer
+    from masfdi.model.spec import load_spec as read
+    from masfdi.plants.linearize import spec_linearizer
     return read(path, linearizer=spec_linearizer)

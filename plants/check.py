@@ -28,10 +28,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import CosimError, PlantCheckError
-from ..orchestrator.master import drive_fmu
-from ..runtime import zoh
-from ..spec import Agent, Spec
+from masfdi.errors import CosimError, PlantCheckError
+from masfdi.orchestrator.master import drive_fmu
+from masfdi.runtime import zoh
+from masfdi.model.spec import Agent, Spec
 
 NO_REACTION = 1e-3     # |Δy_FMU| below this share of |Δy_model|: the FMU does not react
 MODEL_SILENT = 1e-9    # |Δy_model| below this share of the output's scale: the model says no reaction

@@ -28,11 +28,11 @@ from pathlib import Path
 import numpy as np
 from fmpy import extract
 
-from ..errors import LinearizeError, shown
-from ..files import scratch_folder
-from ..orchestrator.fmi import Description, DescriptionError, describe, parse_value
-from ..orchestrator.instances import LogRouter
-from ..spec import dumps_toml
+from masfdi.errors import LinearizeError, shown
+from masfdi.files import scratch_folder
+from masfdi.orchestrator.fmi import Description, DescriptionError, describe, parse_value
+from masfdi.orchestrator.instances import LogRouter
+from masfdi.model.spec import dumps_toml
 
 GROUPS = ("u", "f", "d")
 EPS = 1e-6
@@ -404,7 +404,7 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
 
 def operating_inputs(plant, u) -> dict[str, float]:
     """The FMU inputs of an agent's operating point: f and d at 0, the u channels at ``u`` (None: their
-    start values), for a plant table of a spec (:class:`masfdi.spec.PlantFMU`)."""
+    start values), for a plant table of a spec (:class:`masfdi.model.spec.PlantFMU`)."""
     desc = describe(plant.fmu)
     sizes = desc.sizes(plant.start_values)
     u_elements = _elements(desc, plant.u, "input", sizes, "u")
@@ -417,11 +417,11 @@ def operating_inputs(plant, u) -> dict[str, float]:
 
 def spec_linearizer(source: str, plant, x0, u) -> dict:
     """The matrices of an agent whose plant table says ``linearize = true``, for
-    :func:`masfdi.spec.parse_spec`: at the states ``x0`` (default: the FMU's after initialisation) and the
+    :func:`masfdi.model.spec.parse_spec`: at the states ``x0`` (default: the FMU's after initialisation) and the
     control inputs ``u`` on the u channels (default: their start values), f and d at their start values;
     the plant's general start values (the scenario tables' are not used: the matrices are the
     as-given ones, which the scenario presets then change like any spec's)."""
-    from ..errors import SpecError
+    from masfdi.errors import SpecError
     where = f"{plant.where}.linearize"
     try:
         desc = describe(plant.fmu)

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import SpecError
-from ..orchestrator.fmi import Description, DescriptionError, describe
-from ..spec import Agent, Spec
+from masfdi.errors import SpecError
+from masfdi.orchestrator.fmi import Description, DescriptionError, describe
+from masfdi.model.spec import Agent, Spec
 
 GROUPS = ("u", "f", "d")
 SETTABLE = ("parameter", "structuralParameter", "input")

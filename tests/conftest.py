@@ -16,7 +16,7 @@ _EXIT_STATUS = {}
 
 
 def pytest_configure(config):
-    """Designs are cached for the session and its subprocesses (masfdi.design: $MASFDI_DESIGN_CACHE, keyed
+    """Designs are cached for the session and its subprocesses (masfdi.design.synthesis: $MASFDI_DESIGN_CACHE, keyed
     by the spec and masfdi's own code), in pytest's cache folder: a CLI test that designs the paper
     network again loads it in half a second instead of designing for ten. The design itself is tested
     where it is computed (the first time for each spec). Set MASFDI_DESIGN_CACHE="" to design every time."""
@@ -48,14 +48,14 @@ def pytest_unconfigure(config):
 def no_design_cache(monkeypatch):
     """For the tests of the design itself (what it computes, that it is deterministic, how it fails):
     every ``design_network`` in the test designs, none loads a cached design."""
-    from masfdi.design import CACHE_VARIABLE
+    from masfdi.design.synthesis import CACHE_VARIABLE
     monkeypatch.setenv(CACHE_VARIABLE, "")
 
 
 @pytest.fixture(scope="session")
 def paper_design():
-    from masfdi.design import design_network
-    from masfdi.spec import default_spec
+    from masfdi.design.synthesis import design_network
+    from masfdi.model.spec import default_spec
 
     cache = {}
 
@@ -89,8 +89,8 @@ def structured_design():
     tests of that mode; the default ``auto`` mixes it with dc-ratio and L0 gains."""
     from dataclasses import replace
 
-    from masfdi.design import design_network
-    from masfdi.spec import default_spec
+    from masfdi.design.synthesis import design_network
+    from masfdi.model.spec import default_spec
 
     cache = {}
 

@@ -8,19 +8,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from masfdi import norms
-from masfdi.design import design_network, design_summary, load_design, save_design
-from masfdi.spec import default_spec
+from masfdi.design import norms
+from masfdi.design.synthesis import design_network, design_summary, load_design, save_design
+from masfdi.model.spec import default_spec
 from scipy.signal import cont2discrete, dlsim
 
-from masfdi.calibration import calibrate
-from masfdi.auto_choice import CandidateScore, choose_auto, margin_utility, noise_sup
-from masfdi.isolation_range import pulse_leak
-from masfdi.structure import noise_level
+from masfdi.evaluation.calibration import calibrate
+from masfdi.design.auto_choice import CandidateScore, choose_auto, margin_utility, noise_sup
+from masfdi.design.isolation_range import pulse_leak
+from masfdi.design.structure import noise_level
 
 
 def _independent_margins(model, L, faults, threshold, margin, step, window):
-    """q per listed fault of (i, N_i): the DC detection side from a direct DC gain (no masfdi.norms), the
+    """q per listed fault of (i, N_i): the DC detection side from a direct DC gain (no masfdi.design.norms), the
     leak side from a pulse response simulated with scipy.signal (no masfdi.runtime)."""
     A = model.A - L @ model.C
     Bf = model.Bf - L @ model.Df

@@ -1,4 +1,4 @@
-"""The batched engine (masfdi.batch) against the per-run numpy reference (masfdi.simulate), run by run."""
+"""The batched engine (masfdi.engines.batch) against the per-run numpy reference (masfdi.engines.reference), run by run."""
 from __future__ import annotations
 
 import itertools
@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from masfdi.batch import Network, Run, _Confirm, _Window, simulate_batch, squared_threshold
-from masfdi.campaign import case_metrics
-from masfdi.design import AgentDesign, Design, h2_gain
-from masfdi.isolation import in_reach, run_maxima
-from masfdi.relative import relative_model
+from masfdi.engines.batch import Network, Run, _Confirm, _Window, simulate_batch, squared_threshold
+from masfdi.campaign.cases import case_metrics
+from masfdi.design.synthesis import AgentDesign, Design, h2_gain
+from masfdi.evaluation.isolation import in_reach, run_maxima
+from masfdi.model.relative import relative_model
 from masfdi.runtime import BandLimitedNoise, Confirmation, decide
-from masfdi.simulate import simulate
+from masfdi.engines.reference import simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from networks import random_fault_spec  # noqa: E402
@@ -214,8 +214,9 @@ def test_results_depend_on_the_runs_only_through_the_chunk(paper_design):
 
 
 def test_a_nan_amplitude_fails_the_run_as_the_campaign_reports_it(paper_design):
-    from masfdi.campaign import Case, case_job, case_seed, run_case
-    from masfdi.campaign_batch import chunk_job, run_chunk
+    from masfdi.campaign.cases import Case, case_seed
+    from masfdi.campaign.runner import case_job, run_case
+    from masfdi.campaign.batched import chunk_job, run_chunk
     design = paper_design("actuator")
     cases = [Case("nan", 0, float("nan"), 1, case_seed(design.spec, 0, 1)), Case("free", None, None, 1, 77)]
     batch = run_chunk(chunk_job(design, cases, None))
@@ -237,7 +238,7 @@ def test_bad_runs_are_refused(paper_design):
 @pytest.mark.parametrize("groups", [0, 16])
 def test_pulses_one_by_one_and_by_timing_equal_the_reference(paper_design, monkeypatch, groups):
     # GROUPS = 0: every pulse's response gathered on its own; 16: one product per shared timing.
-    from masfdi import batch
+    from masfdi.engines import batch
     monkeypatch.setattr(batch, "GROUPS", groups)
     design = paper_design("sensor")
     f = design.spec.faults
@@ -248,9 +249,9 @@ def test_pulses_one_by_one_and_by_timing_equal_the_reference(paper_design, monke
 
 
 def test_a_network_whose_patterns_exceed_the_code_is_refused_in_one_line(tmp_path):
-    from masfdi.batch import unsupported
-    from masfdi.campaign import CampaignError, run_campaign
-    from masfdi.spec import parse_spec
+    from masfdi.engines.batch import unsupported
+    from masfdi.campaign.runner import CampaignError, run_campaign
+    from masfdi.model.spec import parse_spec
     ids = range(1, 10)   # the complete graph on 9 agents: each reads 8 own and 8 x 8 neighbour blocks
     agents = [{"id": i, "neighbors": [j for j in ids if j != i], "A": [[-1.0 - 0.1 * i]], "B": [[1.0]], "C": [[1.0]],
                "Bf": [[1.0]], "Bd": [[0.3]], "Df": [[0.0]], "Dd": [[0.1]]} for i in ids]
@@ -283,10 +284,10 @@ def test_the_nearest_rule_equals_the_reference(paper_design):
 
 
 def test_the_batched_engine_refuses_a_network_with_plant_fmus(plant_fmu, tmp_path):
-    from masfdi.batch import unsupported
-    from masfdi.design import design_network
+    from masfdi.engines.batch import unsupported
+    from masfdi.design.synthesis import design_network
     from masfdi.errors import SpecError
-    from masfdi.spec import load_spec
+    from masfdi.model.spec import load_spec
     from test_external_plants import statespace_network
     path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(3,))
     design = design_network(load_spec(path).for_scenario("actuator"))

@@ -16,10 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from masfdi.campaign import aggregate, case_metrics, clopper_pearson, make_cases, run_campaign
-from masfdi.isolation import isolated
+from masfdi.campaign.cases import case_metrics, make_cases
+from masfdi.campaign.runner import run_campaign
+from masfdi.campaign.stats import aggregate, clopper_pearson
+from masfdi.evaluation.isolation import isolated
 from masfdi.executor import Executor
-from masfdi.spec import load_spec
+from masfdi.model.spec import load_spec
 from paper_specs import short_toml
 
 THRESHOLDS = {1: 0.012, 2: 0.0058, 3: 0.0059, 4: 0.0067}   # inputs, near the calibrated ones of the short spec
@@ -55,7 +57,7 @@ def _without_engine(summary: dict) -> dict:
 # ---------------------------------------------------------------------------- metrics by hand
 
 def test_case_metrics_and_isolated_verdict_by_hand():
-    from masfdi.spec import Fault
+    from masfdi.model.spec import Fault
     t = np.round(np.arange(0, 1000) * 0.01, 10)            # 0 .. 9.99 s
     fault = Fault(agent=2, kind="actuator", amplitude=(1.0,), start=5.0, stop=7.0)
     alarms = {1: (t >= 5.20) & (t < 7.5), 2: np.zeros_like(t, dtype=bool)}
@@ -181,8 +183,8 @@ def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path, short, se
 # ---------------------------------------------------------------------------- Dask
 
 def test_dask_executor_keeps_job_order_and_designs_as_serial(dask2, paper_design):
-    from masfdi.design import design_network
-    from masfdi.spec import default_spec
+    from masfdi.design.synthesis import design_network
+    from masfdi.model.spec import default_spec
     assert dask2.map(abs, [-3, 2, -1]) == [3, 2, 1]
     with Executor(scheduler=dask2.client.scheduler.address) as remote:   # --scheduler ADDRESS
         assert remote.map(abs, [-5, 4]) == [5, 4] and set(remote.worker_pids()) == set(dask2.worker_pids())
@@ -314,7 +316,7 @@ def _gone(pids, timeout=20.0) -> bool:
 
 
 def test_ctrl_c_keeps_finished_cases_and_a_killed_campaign_resumes_identically(tmp_path, short):
-    from masfdi.design import save_design
+    from masfdi.design.synthesis import save_design
     spec, design = short
     design_file = save_design(design, tmp_path / "design.json")
     args = ["campaign", "--design", str(design_file), "--engine", "numpy", "--seeds", "3", "--amplitudes", "1",
@@ -356,7 +358,7 @@ def test_a_campaign_folder_of_other_settings_is_refused(tmp_path, short, serial_
     other = {i: 2 * v for i, v in THRESHOLDS.items()}
     import shutil
     shutil.copytree(serial_fmpy.out_dir / "cases", tmp_path / "cases")
-    from masfdi.campaign import CampaignError
+    from masfdi.campaign.runner import CampaignError
     with pytest.raises(CampaignError, match="other settings"):
         run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0,), engine="fmpy", workers=1, thresholds=other,
                      design=design, plots=False)

@@ -1,4 +1,4 @@
-"""Campaigns on the batched engine (masfdi.campaign_batch) and on native FMUs, against the fmpy campaign."""
+"""Campaigns on the batched engine (masfdi.campaign.batched) and on native FMUs, against the fmpy campaign."""
 from __future__ import annotations
 
 import zipfile
@@ -6,9 +6,9 @@ from dataclasses import replace
 
 import pytest
 
-from masfdi import batch
-from masfdi.campaign import CampaignError, run_campaign
-from masfdi.spec import load_spec
+from masfdi.engines import batch
+from masfdi.campaign.runner import CampaignError, run_campaign
+from masfdi.model.spec import load_spec
 
 from paper_specs import short_toml
 from test_campaign import THRESHOLDS, _without_engine
@@ -88,7 +88,7 @@ def test_backend_without_fmus_is_refused(tmp_path, short):
 
 
 def test_run_calibrates_on_the_batched_engine_as_on_the_fmus(tmp_path, short):
-    from masfdi.workflow import run_scenario
+    from masfdi.jobs.workflow import run_scenario
     spec, _ = short
     b = run_scenario(spec, "actuator", tmp_path / "b", seeds=3, calibration_engine="batch", plots=False)
     f = run_scenario(spec, "actuator", tmp_path / "f", seeds=3, plots=False)

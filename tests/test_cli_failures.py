@@ -88,7 +88,7 @@ def test_cli_misuse_is_one_line_exit_2_and_writes_nothing(tmp_path, monkeypatch,
 
 def test_run_refuses_a_bad_second_scenario_before_running_the_first(tmp_path, monkeypatch, capsys):
     spec = tmp_path / "net.toml"
-    from masfdi.spec import default_spec, spec_to_dict
+    from masfdi.model.spec import default_spec, spec_to_dict
     data = spec_to_dict(default_spec())
     sensor = next(f for f in data["faults"] if f["kind"] == "sensor")
     sensor["amplitude"] = [0.1, 0.2, 0.3]   # agents have two outputs: wrong for the sensor preset only

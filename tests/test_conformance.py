@@ -10,8 +10,8 @@ from fmpy.util import read_ref_opt_file
 
 from masfdi import __version__
 from masfdi.cli import main
-from masfdi.conformance import MAX_FILE_BYTES, export_kit
-from masfdi.conformance_check import DEFAULT_ATOL, DEFAULT_RTOL, check_result
+from masfdi.conformance.kit import MAX_FILE_BYTES, export_kit
+from masfdi.conformance.check import DEFAULT_ATOL, DEFAULT_RTOL, check_result
 from masfdi.errors import ConformanceError
 from masfdi.orchestrator.libcosim_engine import run_libcosim, write_csv
 
@@ -253,9 +253,9 @@ stop = 20.0
 
 
 def test_cli_export_of_a_spec_calibrates_thresholds_that_the_fmus_carry(tmp_path, capsys):
-    from masfdi.design import design_network
-    from masfdi.simulate import simulate
-    from masfdi.spec import load_spec
+    from masfdi.design.synthesis import design_network
+    from masfdi.engines.reference import simulate
+    from masfdi.model.spec import load_spec
 
     spec_file = tmp_path / "pair.toml"
     spec_file.write_text(PAIR)
@@ -354,7 +354,7 @@ def test_cli_refuses_a_bad_agent_list_before_designing(tmp_path, capsys):
 
 
 def test_no_kit_from_a_co_simulation_that_differs_from_the_reference():
-    from masfdi.conformance import _prove_equal
+    from masfdi.conformance.kit import _prove_equal
     from masfdi.errors import MasfdiError
     from masfdi.results import Results
 

@@ -7,7 +7,7 @@ import pytest
 
 from masfdi.build_fmus.ssp import export_ssp
 from masfdi.cli import main
-from masfdi.cosim import cosimulate, parse_assignment
+from masfdi.jobs.cosim import cosimulate, parse_assignment
 from masfdi.errors import InputError
 
 THRESHOLDS = {1: 0.0221, 2: 0.0200, 3: 0.0223, 4: 0.0104}  # calibrated by masfdi run (README)
@@ -210,7 +210,7 @@ def test_a_spec_stop_time_off_the_grid_names_the_nearest(tmp_path, capsys, earli
              ["spec.toml: simulation.stop_time: 80.005 s is not a whole number of steps of 0.01 s; the nearest that are: "
               "80 s and 80.01 s"])
     spec.write_text(text.replace("stop_time = 80.0", "stop_time = 80.01"), encoding="utf-8")
-    from masfdi.spec import load_spec
+    from masfdi.model.spec import load_spec
     assert load_spec(spec).simulation.stop_time == 80.01   # on the grid: taken
 
 

@@ -4,7 +4,7 @@ isolation range.
 * ``decide`` under both rules on synthetic patterns (one partial neighbour, two, a tie), and against a direct
   reading of each rule's definition on every pattern one agent of the paper network can see;
 * the spec's ``decision_rule`` / ``max_mismatched_blocks`` and their errors (one line through the CLI, exit 2);
-* the decision range under the exact rule is the intersection of the pattern ranges (masfdi.isolation_range) of
+* the decision range under the exact rule is the intersection of the pattern ranges (masfdi.design.isolation_range) of
   the agent and the neighbours it reads; block by block it agrees with their a_detect, a_leak, a_leak_pulse;
 * the decision range of both rules against a brute-force amplitude sweep: noise-free simulations (the numpy
   reference) of a 3x3 grid of agents of order 1-4 with one weak agent, read at the end of each pulse.
@@ -22,11 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from masfdi.decision_range import (decision_report, network_decision_ranges, network_onsets, pattern_onsets,
-                                   _pulse_block_peaks)
+from masfdi.design.decision_range import decision_report, network_decision_ranges, network_onsets, pattern_onsets, _pulse_block_peaks
 from masfdi.runtime import decide, mismatches, predicted_pattern
-from masfdi.spec import Fault, SpecError, load_spec, parse_spec, spec_to_dict
-from masfdi.isolation_range import network_ranges, pulse_leak
+from masfdi.model.spec import Fault, SpecError, load_spec, parse_spec, spec_to_dict
+from masfdi.design.isolation_range import network_ranges, pulse_leak
 from test_spec import GOOD, write
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -200,8 +199,8 @@ def test_exact_decision_range_is_the_intersection_of_the_pattern_ranges(paper_de
 
 
 def test_unique_is_in_reach(grid):
-    """A decision range is non-empty only where masfdi.isolation.in_reach says Algorithm 1 can name the fault."""
-    from masfdi.isolation import in_reach
+    """A decision range is non-empty only where masfdi.evaluation.isolation.in_reach says Algorithm 1 can name the fault."""
+    from masfdi.evaluation.isolation import in_reach
     designs, th = grid
     design = designs["structured"]
     models = {a.model.agent: a.model for a in design.agents}
@@ -278,7 +277,7 @@ PULSE, GAP = 14.0, 8.0
 def grid():
     """3x3 grid, agents of order 1-4, actuator faults, no noise, step 0.05 s; the structured gain
     (zero leak: the lower ends are exercised) and L0 (leaking: the upper ends too)."""
-    from masfdi.design import AgentDesign, Design, design_network
+    from masfdi.design.synthesis import AgentDesign, Design, design_network
     spec = grid_fault_spec(3, 3, 0, {WEAK: 0.4}, extra={"simulation": {"step": 0.05},
                                                        "disturbance": {"power": 0.0},
                                                        "design": {"isolation": "structured"}})
@@ -293,8 +292,8 @@ def grid():
 def _sweep(design, th, amplitudes, budget):
     """Noise-free run with one pulse per amplitude; per amplitude, every agent's decision and flag pattern
     at the pulse's last step."""
-    from masfdi.design import Design
-    from masfdi.simulate import simulate
+    from masfdi.design.synthesis import Design
+    from masfdi.engines.reference import simulate
     spec = design.spec
     faults = tuple(Fault(WEAK, "actuator", (float(a),), 10.0 + k * (PULSE + GAP), 10.0 + k * (PULSE + GAP) + PULSE)
                    for k, a in enumerate(amplitudes))
@@ -354,7 +353,7 @@ def test_decision_range_against_a_brute_force_amplitude_sweep(grid, gain):
 
 
 def test_the_weak_agent_silences_the_centre_and_the_warning_names_it(grid):
-    from masfdi.design import Design
+    from masfdi.design.synthesis import Design
     designs, th = grid
     design = designs["structured"]
     exact, near = (next(r for r in network_decision_ranges(design, th, (b,))[b] if r.agent == 5) for b in (0, 1))
@@ -380,9 +379,9 @@ def test_the_weak_agent_silences_the_centre_and_the_warning_names_it(grid):
 def test_the_summary_prints_both_ranges_and_the_warning(grid, capsys):
     import json
 
-    from masfdi.summary import print_ranges
-    from masfdi.design import Design
-    from masfdi.isolation_range import range_report
+    from masfdi.report.summary import print_ranges
+    from masfdi.design.synthesis import Design
+    from masfdi.design.isolation_range import range_report
     designs, th = grid
     design = designs["structured"]
     f = design.spec.faults[0]
@@ -405,12 +404,12 @@ def test_the_summary_prints_both_ranges_and_the_warning(grid, capsys):
 
 
 def test_the_batched_engine_decides_by_the_spec_rule(paper_design):
-    """masfdi.batch (the campaigns' engine) decides under the spec's rule, as the reference does; with agent
+    """masfdi.engines.batch (the campaigns' engine) decides under the spec's rule, as the reference does; with agent
     4's threshold so high that it misses agent 1's fault, the nearest rule names agent 1 where the exact
     rule names nobody."""
-    from masfdi.batch import Run
-    from masfdi.design import Design
-    from masfdi.simulate import simulate
+    from masfdi.engines.batch import Run
+    from masfdi.design.synthesis import Design
+    from masfdi.engines.reference import simulate
     from test_batch import _compare
     exact = paper_design("actuator")
     near = Design(replace(exact.spec, evaluation=replace(exact.spec.evaluation, decision_rule="nearest")),
@@ -428,8 +427,8 @@ def test_the_page_and_the_console_show_the_decision_ranges(paper_design, tmp_pat
     """report.html has a table of the decision ranges and lists their warnings; the console's brief summary
     (masfdi run without --verbose) prints the warnings too."""
     from html_check import close, read_page
-    from masfdi.summary import print_brief
-    from masfdi.report_html import verdict, write_run_page
+    from masfdi.report.summary import print_brief
+    from masfdi.report.html import verdict, write_run_page
     from test_report_html import _hand_report
     design = paper_design("actuator")
     report = _hand_report(design)

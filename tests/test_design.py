@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.linalg import block_diag
 
-from masfdi import design as D
-from masfdi import norms
-from masfdi.relative import relative_model
-from masfdi.spec import SpecError, default_spec
+from masfdi.design import synthesis as D
+from masfdi.design import norms
+from masfdi.model.relative import relative_model
+from masfdi.model.spec import SpecError, default_spec
 
 pytestmark = pytest.mark.usefixtures("no_design_cache")
 
@@ -117,7 +117,7 @@ def test_dc_ratio_design_never_worse_than_baseline(dc_ratio_designs, scenario):
 def test_structured_design_never_worse_than_its_start(designs, scenario):
     # The structure costs objective against the unstructured L0 (sensor scenario); the
     # iteration never loses against the structured gain it starts from.
-    from masfdi.structure import choose_start
+    from masfdi.design.structure import choose_start
     d = designs[scenario]
     w, dist = d.spec.design, d.spec.disturbance
     for a in d.agents:

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from masfdi.design import load_design, save_design
+from masfdi.design.synthesis import load_design, save_design
 from masfdi.errors import DesignFileError
 
 
@@ -81,7 +81,7 @@ def test_the_design_cache_gives_the_design_byte_for_byte(tmp_path, monkeypatch):
     misses; a damaged entry is designed again and replaced."""
     import json
     from dataclasses import replace
-    from masfdi.design import CACHE_VARIABLE, design_network, design_summary, save_design
+    from masfdi.design.synthesis import CACHE_VARIABLE, design_network, design_summary, save_design
     from test_one_path import small_spec   # three agents of order 1 and 2: three designs in seconds
     monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "cache"))
     spec = replace(small_spec(False), source="mine.toml").for_scenario("sensor")

@@ -11,9 +11,9 @@ import sys
 
 import numpy as np
 
-from masfdi.spec import default_spec
+from masfdi.model.spec import default_spec
 from test_report_html import check_run_page
-from masfdi.workflow import read_report, run_scenario
+from masfdi.jobs.workflow import read_report, run_scenario
 
 
 def check_acceptance(report: dict):
@@ -87,7 +87,7 @@ def test_actuator_scenario_through_the_cli(tmp_path):
 
 
 def test_same_spec_and_seed_give_bit_identical_results(tmp_path):
-    from masfdi.design import design_network
+    from masfdi.design.synthesis import design_network
     from masfdi.build_fmus.builder import build_network
     from masfdi.network import run_parameters
     from masfdi.orchestrator.master import run_network

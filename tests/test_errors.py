@@ -1,36 +1,56 @@
 """One error hierarchy: what the CLI maps to which exit code, and errors that cross process boundaries."""
+import json
+import os
 import pickle
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
 from masfdi import errors
 from masfdi.cli import main
+from package_layout import module_names, package_tree
 
 
-def _package_modules():
-    """Every module of the installed package, fmus/, build_fmus/ and orchestrator/ included."""
-    import importlib
-    import pkgutil
+_WALK = """
+import importlib, json, sys
+found = {}
+for name in sys.argv[1:]:
+    module = importlib.import_module(name)
+    for attr, obj in vars(module).items():
+        if isinstance(obj, type) and issubclass(obj, BaseException) and obj.__module__ == name:
+            found[f"{name}.{attr}"] = obj.__name__
+print(json.dumps(found))
+"""
 
-    import masfdi
-    for info in pkgutil.walk_packages(masfdi.__path__, "masfdi."):
-        if info.name.startswith("masfdi.fmus.masfdi_") or info.name == "masfdi.__main__":  # run, not imported
-            continue
-        yield importlib.import_module(info.name)
+
+def exception_classes(tree: Path) -> dict[str, str]:
+    """Every exception class defined in a module of the package laid out in ``tree`` (the installed
+    layout, mapped folders included), imported in a fresh interpreter that sees that tree alone."""
+    names = [n for n in module_names(tree) if not n.startswith("masfdi.fmus.masfdi_")  # run inside FMUs
+             and n != "masfdi.__main__"]
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    done = subprocess.run([sys.executable, "-c", _WALK, *names], cwd=tree, env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.splitlines()[-1])
 
 
-def test_every_exception_class_of_the_package_lives_in_errors():
-    """Found by walking every module: an exception class defined anywhere but errors.py is one the CLI's
-    error mapping and the one hierarchy do not know."""
-    found = {}
-    for module in _package_modules():
-        for name, obj in vars(module).items():
-            if isinstance(obj, type) and issubclass(obj, BaseException) and obj.__module__ == module.__name__:
-                found[f"{module.__name__}.{name}"] = obj
+def test_every_exception_class_of_the_package_lives_in_errors(tmp_path):
+    """Found by walking every module, the mapped folders' too: an exception class defined anywhere but
+    errors.py is one the CLI's error mapping and the one hierarchy do not know."""
+    found = exception_classes(package_tree(tmp_path))
     assert found, "no exception class found at all: the walk is broken"
     outside = sorted(name for name in found if not name.startswith("masfdi.errors."))
     assert outside == []
-    assert sorted(cls.__name__ for cls in found.values()) == sorted(errors.__all__)
+    assert sorted(found.values()) == sorted(errors.__all__)
+
+
+def test_the_walk_finds_a_stray_class_in_a_mapped_folder(tmp_path):
+    tree = package_tree(tmp_path)
+    (tree / "masfdi/orchestrator/stray.py").write_text("class StrayError(RuntimeError):\n    pass\n")
+    assert "masfdi.orchestrator.stray.StrayError" in exception_classes(tree)
 
 
 def test_every_error_is_a_masfdi_error_and_input_errors_are_value_errors():
@@ -38,6 +58,7 @@ def test_every_error_is_a_masfdi_error_and_input_errors_are_value_errors():
         if name != "Terminated":  # SIGTERM: an interruption like Ctrl-C, not a failure
             assert issubclass(getattr(errors, name), errors.MasfdiError), name
     assert issubclass(errors.Terminated, KeyboardInterrupt)
+    assert issubclass(errors.DescriptionError, ValueError) and issubclass(errors.ExportLibraryError, RuntimeError)
     for cls in (errors.SpecError, errors.DesignFileError, errors.ReportError, errors.BuildError,
                 errors.NetworkError, errors.SSPError):
         assert issubclass(cls, errors.InputError) and issubclass(cls, ValueError)

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from masfdi.errors import LinearizeError, PlantCheckError, SpecError
-from masfdi.spec import default_spec, dumps_toml, load_spec, parse_spec, spec_to_dict
+from masfdi.model.spec import default_spec, dumps_toml, load_spec, parse_spec, spec_to_dict
 
 PAPER = spec_to_dict(default_spec())
 
@@ -369,7 +369,7 @@ def test_masfdi_plant_fmu_taken_as_a_foreign_fmu_gives_the_same_run_bit_for_bit(
     """The generated plant FMU of agent 1, mapped as a user's FMU (internal noise off, d from the stimulus):
     the observers' J, flags and decisions equal those of the generated network exactly."""
     from masfdi.build_fmus.builder import build_network
-    from masfdi.design import design_network
+    from masfdi.design.synthesis import design_network
     from masfdi.orchestrator.master import run_network
     from masfdi.plants.mapping import resolve_plants
     from masfdi.network import run_parameters
@@ -399,7 +399,7 @@ def test_fmi2_plant_fmu_runs_in_libcosim_as_in_fmpy(plant_fmu, paper_design, tmp
     """SatPlant (FMI 2.0, C) as agent 2's plant: the same network through libcosim and the fmpy master."""
     pytest.importorskip("libcosimpy")
     from masfdi.build_fmus.builder import build_network
-    from masfdi.design import design_network
+    from masfdi.design.synthesis import design_network
     from masfdi.orchestrator.libcosim_engine import run_network_libcosim
     from masfdi.orchestrator.master import run_network
     from masfdi.plants.mapping import resolve_plants
@@ -468,7 +468,7 @@ def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_f
     calibrated on the real plant, the thresholds cover the residuals it causes, which the design model's
     prediction does not: the fault-free sup of J exceeds margin x the prediction, yet no validation run
     alarms."""
-    from masfdi.workflow import run_scenario
+    from masfdi.jobs.workflow import run_scenario
     path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 0.08, tolerance=5.0),
                      base=short_paper())
     r = run_scenario(load_spec(path), "actuator", tmp_path / "out", seeds=3, plots=False)
@@ -489,7 +489,7 @@ def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_f
 
 
 def test_campaign_runs_on_the_plant_fmu_and_resumes(plant_fmu, tmp_path):
-    from masfdi.campaign import run_campaign
+    from masfdi.campaign.runner import run_campaign
     from masfdi.errors import CampaignError
     path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 1e300, tolerance=0.1),
                      base=short_paper())
@@ -548,8 +548,8 @@ def test_spec_option_linearize_takes_the_matrices_from_the_fmu(plant_fmu, tmp_pa
 
 
 def test_numpy_reference_refuses_a_network_with_plant_fmus(plant_fmu, tmp_path):
-    from masfdi.design import design_network
-    from masfdi.simulate import simulate
+    from masfdi.design.synthesis import design_network
+    from masfdi.engines.reference import simulate
     path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(3,))
     design = design_network(load_spec(path).for_scenario("actuator"))
     with pytest.raises(SpecError) as err:

@@ -119,14 +119,14 @@ def test_conformance_export_refused_for_its_stop_time_creates_no_kit_folder(tmp_
 
 def test_a_spec_with_a_byte_order_mark_is_read_as_without(tmp_path):
     """The issue's example: "Invalid statement (line 1, col 1)" for a spec an editor saved with a UTF-8 BOM."""
-    from masfdi.spec import load_spec
+    from masfdi.model.spec import load_spec
     (tmp_path / "bom.toml").write_bytes(b"\xef\xbb\xbf" + SHORT.encode())
     (tmp_path / "plain.toml").write_text(SHORT)
     done = _masfdi(["design", "bom.toml", "--save", "d.json"], tmp_path)
     assert done.returncode == 0 and done.stderr == "", done.stderr
     assert "design saved to d.json" in done.stdout
-    from masfdi.design import load_design
-    from masfdi.spec import spec_to_dict
+    from masfdi.design.synthesis import load_design
+    from masfdi.model.spec import spec_to_dict
     assert spec_to_dict(load_design(tmp_path / "d.json").spec) == \
         spec_to_dict(load_spec(tmp_path / "plain.toml").for_scenario("actuator"))
 
@@ -184,16 +184,16 @@ BEFORE_DESIGN = [  # tried: each was refused only after the design (13 s; 26 s f
 
 @pytest.mark.parametrize("label, argv, words", BEFORE_DESIGN, ids=[c[0] for c in BEFORE_DESIGN])
 def test_inputs_are_checked_before_the_design(tmp_path, monkeypatch, capsys, label, argv, words):
-    import masfdi.campaign   # noqa: F401 - modules that bind design_network at import: bound to the real one
-    import masfdi.conformance  # noqa: F401
-    import masfdi.design
-    import masfdi.workflow  # noqa: F401
+    import masfdi.campaign.runner   # noqa: F401 - modules that bind design_network at import: bound to the real one
+    import masfdi.conformance.kit  # noqa: F401
+    import masfdi.design.synthesis
+    import masfdi.jobs.workflow  # noqa: F401
     from masfdi.cli import main
 
     def no_design(*args, **kwargs):
         raise AssertionError("designed before the inputs were checked")
 
-    monkeypatch.setattr(masfdi.design, "design_network", no_design)
+    monkeypatch.setattr(masfdi.design.synthesis, "design_network", no_design)
     monkeypatch.chdir(tmp_path)
     (tmp_path / "r.json").write_text(json.dumps([{"scenario": "actuator", "thresholds": {"1": 0.1}}]))
     before = _tree(tmp_path)

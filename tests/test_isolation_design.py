@@ -1,4 +1,4 @@
-"""Isolation-aware design: structure and certificate (masfdi.structure), isolation range (masfdi.isolation_range),
+"""Isolation-aware design: structure and certificate (masfdi.design.structure), isolation range (masfdi.design.isolation_range),
 spec fields, generator."""
 from __future__ import annotations
 
@@ -11,19 +11,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from masfdi import norms
-from masfdi.design import AgentDesign, Design, design_network, design_summary, load_design, save_design
+from masfdi.design import norms
+from masfdi.design.synthesis import AgentDesign, Design, design_network, design_summary, load_design, save_design
 from masfdi.runtime import zoh
-from masfdi.spec import SpecError, default_spec, parse_spec, spec_to_dict
-from masfdi.isolation_range import isolation_range, network_ranges, range_report, range_warnings, ranges_to_json
-from masfdi.structure import choose_start, gain_mask
+from masfdi.model.spec import SpecError, default_spec, parse_spec, spec_to_dict
+from masfdi.design.isolation_range import isolation_range, network_ranges, range_report, range_warnings, ranges_to_json
+from masfdi.design.structure import choose_start, gain_mask
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from networks import random_fault_spec, random_spec  # noqa: E402
 
 
 def _independent_transfers(model, L, omegas):
-    """T_rf(jω) by a direct solve per frequency (no masfdi.norms)."""
+    """T_rf(jω) by a direct solve per frequency (no masfdi.design.norms)."""
     A, B = model.A - L @ model.C, model.Bf - L @ model.Df
     return [model.Df + model.C @ np.linalg.solve(1j * w * np.eye(model.n) - A, B) for w in omegas]
 
@@ -65,8 +65,8 @@ def test_dc_ratio_design_leaks_and_the_certificate_says_so(paper_design):
 def test_slow_own_state_gets_a_bounded_correction():
     # Agent 7 of this network decays at 0.53 1/s < ln(100)/t_skip = 0.92 1/s: its own rows are corrected.
     spec = random_fault_spec(8, 3).for_scenario("sensor")
-    from masfdi.design import h2_gain
-    from masfdi.relative import relative_model
+    from masfdi.design.synthesis import h2_gain
+    from masfdi.model.relative import relative_model
     m = relative_model(spec, 7)
     w = spec.design
     start = choose_start(m, h2_gain(m), spec.faults, mode="structured", headroom=w.headroom,

@@ -146,7 +146,7 @@ def _signal_class(key: str) -> str | None:
 @pytest.fixture(scope="module", params=["actuator", "sensor"])
 def paper_runs(request, tmp_path_factory):
     from masfdi.orchestrator import master
-    from masfdi.spec import default_spec
+    from masfdi.model.spec import default_spec
 
     scenario = request.param
     spec = default_spec().for_scenario(scenario)
@@ -167,9 +167,9 @@ def paper_runs(request, tmp_path_factory):
 def _run_parameters(design, spec, stop: float) -> dict:
     """Same seed and thresholds for both engines. Thresholds make the flags and decisions
     non-trivial: the largest J of a fault-free run of the numpy reference (another seed)."""
-    from masfdi.isolation import run_maxima
+    from masfdi.evaluation.isolation import run_maxima
     from masfdi.network import run_parameters
-    from masfdi.simulate import simulate
+    from masfdi.engines.reference import simulate
     seed = spec.simulation.seed
     ref = simulate(design, faults=False, seed=1000 * seed + 1, stop_time=stop)
     sups = run_maxima([ref], [a.model for a in design.agents], spec.evaluation.t_skip, spec.simulation.step)

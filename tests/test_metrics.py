@@ -3,14 +3,13 @@ and the printed summary. Results objects are built by hand; no simulation."""
 import numpy as np
 import pytest
 
-from masfdi import thresholds as th
-from masfdi.summary import print_summary
-from masfdi.calibration import Calibration, choose_thresholds
-from masfdi.isolation import (_explain, agent_episode, evaluate, in_reach, isolated, observer, output_rows,
-                              run_maxima, share_after_isolation)
-from masfdi.spec import Fault
+from masfdi.evaluation import thresholds as th
+from masfdi.report.summary import print_summary
+from masfdi.evaluation.calibration import Calibration, choose_thresholds
+from masfdi.evaluation.isolation import _explain, agent_episode, evaluate, in_reach, isolated, observer, output_rows, run_maxima, share_after_isolation
+from masfdi.model.spec import Fault
 from masfdi.results import Results
-from masfdi.workflow import report_dict
+from masfdi.jobs.workflow import report_dict
 
 H = 0.01
 
@@ -90,8 +89,8 @@ def test_the_window_rows_follow_the_step_grid_of_the_fmus():
 def test_in_reach_on_a_chain():
     """On a chain 1-2-3-4-5-6, Algorithm 1 at agent i reads the patterns of i and its neighbours:
     a fault of agent 1 is in reach of agents 1, 2, 3 only (agent 3 reads agent 2's pattern)."""
-    from masfdi.spec import parse_spec
-    from masfdi.relative import relative_model
+    from masfdi.model.spec import parse_spec
+    from masfdi.model.relative import relative_model
     agents = [{"id": i, "neighbors": [j for j in (i - 1, i + 1) if 1 <= j <= 6], "A": [[-1.0]], "B": [[1.0]],
                "C": [[1.0]], "u": [1.0], "Bf": [[1.0]], "Bd": [[0.1]], "Df": [[0.0]],
                "Dd": [[0.0]], "x0": [0.0]} for i in range(1, 7)]

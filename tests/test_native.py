@@ -55,8 +55,8 @@ def native_network(tmp_path_factory, paper_design):
 
 def generated_design():
     """Three heterogeneous agents (orders 1, 2, 3) on a triangle; agent 2 faulty on [8, 16) s."""
-    from masfdi.design import design_network
-    from masfdi.spec import parse_spec
+    from masfdi.design.synthesis import design_network
+    from masfdi.model.spec import parse_spec
     rng = np.random.default_rng(4)
 
     def agent(i, n, neighbors):
@@ -147,7 +147,7 @@ def test_native_network_equals_pythonfmu_network(built_network, native_network, 
 
 
 def test_generated_network_native_equals_pythonfmu(generated):
-    from masfdi.simulate import simulate
+    from masfdi.engines.reference import simulate
     design, py_dir, native_dir = generated
     # thresholds: 1.5 x the fault-free sup of J after the transient (numpy reference)
     ref = simulate(design, seed=7, stop_time=8.0)
@@ -163,7 +163,7 @@ def _rule_everywhere_equal(py_dir, native_dir, design, thresholds, stop, seed, f
     """Under the nearest rule, set through the observers' parameter max_mismatched_blocks in the same run
     parameters for every engine: pythonfmu, native and the numpy reference decide alike, and the rule
     matters here (it names ``faulty`` where the exact one names nobody)."""
-    from masfdi.engines import cosimulate
+    from masfdi.engines.registry import cosimulate
     from masfdi.network import run_parameters
     extra = {f"agent{i}_observer": {"max_mismatched_blocks": 1} for i in design.spec.ids}
     a, _ = compare(py_dir, native_dir, design, thresholds, stop, seed, extra)
@@ -191,7 +191,7 @@ def test_nearest_rule_is_the_same_in_every_backend_paper(built_network, native_n
 
 
 def test_nearest_rule_is_the_same_in_every_backend_generated(generated):
-    from masfdi.simulate import simulate
+    from masfdi.engines.reference import simulate
     design, py_dir, native_dir = generated
     ref = simulate(design, seed=7, stop_time=8.0)
     after = ref.time >= 5.0
@@ -445,7 +445,7 @@ def test_libcosim_runs_the_native_network_as_fmpy_does(native_network, paper_des
 def test_cli_builds_native_fmus_and_an_ssp_of_them(generated, tmp_path, monkeypatch):
     from masfdi.build_fmus.ssp import check_ssp
     from masfdi.cli import main
-    from masfdi.design import save_design
+    from masfdi.design.synthesis import save_design
     design = generated[0]
     save_design(design, tmp_path / "d.json")
     monkeypatch.chdir(tmp_path)

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from masfdi import norms
-from masfdi.design import h2_gain
-from masfdi.relative import RelativeModel, relative_model
-from masfdi.spec import default_spec
+from masfdi.design import norms
+from masfdi.design.synthesis import h2_gain
+from masfdi.model.relative import RelativeModel, relative_model
+from masfdi.model.spec import default_spec
 
 
 def _scalar_model(a=-1.0, b=1.0, c=1.0, df=0.0):

@@ -80,7 +80,7 @@ def test_a_refusal_found_during_the_run_restores_every_folder(tmp_path, monkeypa
     out = tmp_path / "out"
     earlier_run(out)
     before = snapshot(out)
-    from masfdi import workflow
+    from masfdi.jobs import workflow
 
     def refuse(design, *a, **k):
         assert (out / "actuator" / "fmus").is_dir()   # the run had started writing
@@ -95,7 +95,7 @@ def test_a_refusal_found_during_the_run_restores_every_folder(tmp_path, monkeypa
 
 
 def test_a_run_into_a_new_folder_that_is_refused_leaves_no_folder(tmp_path, monkeypatch):
-    from masfdi import workflow
+    from masfdi.jobs import workflow
     monkeypatch.setattr(workflow, "calibrate", lambda *a, **k: (_ for _ in ()).throw(
         SpecError("spec.toml", "seeds", "refused late")))
     out = tmp_path / "new" / "deeper"
@@ -223,7 +223,7 @@ def test_two_connections_into_one_input_are_refused(tmp_path):
 def test_a_confirm_time_no_fault_outlasts_is_warned(tmp_path):
     """Legal (a detection-only study) but no fault can be isolated: warned per fault it outlasts (the report
     and the summary carry these lines: tests/test_report_html.py)."""
-    from masfdi.spec import load_spec, purpose_warnings
+    from masfdi.model.spec import load_spec, purpose_warnings
     assert purpose_warnings(load_spec(None).for_scenario("actuator")) == purpose_warnings(load_spec(None).for_scenario("sensor")) == []
     spec = load_spec(spec_with(tmp_path, "confirm_time = 0.2", "confirm_time = 10.0")).for_scenario("actuator")
     lines = purpose_warnings(spec)
@@ -234,7 +234,7 @@ def test_a_confirm_time_no_fault_outlasts_is_warned(tmp_path):
 
 
 def test_overlapping_faults_and_a_fault_past_the_run_are_warned(tmp_path):
-    from masfdi.spec import load_spec, purpose_warnings
+    from masfdi.model.spec import load_spec, purpose_warnings
     spec = load_spec(spec_with(tmp_path, "stop = 20.0", "stop = 35.0")).for_scenario("actuator")
     (line,) = purpose_warnings(spec)
     assert "faults[1]: overlaps faults[0] on [30, 35) s" in line

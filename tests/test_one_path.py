@@ -1,20 +1,20 @@
 """One evaluation path: ``run``, ``campaign`` and the conformance kit calibrate with the same function
-(masfdi.calibration), so on the same spec and seeds they set the same thresholds, with the margin rule
+(masfdi.evaluation.calibration), so on the same spec and seeds they set the same thresholds, with the margin rule
 and with a false-alarm target (the order-statistic rule) alike; and the engines of the registry agree."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from masfdi.calibration import calibrate
-from masfdi.campaign import run_campaign
-from masfdi.conformance import export_kit
-from masfdi.design import design_network
-from masfdi.engines import check_engine, cosimulate, numpy_arguments
+from masfdi.evaluation.calibration import calibrate
+from masfdi.campaign.runner import run_campaign
+from masfdi.conformance.kit import export_kit
+from masfdi.design.synthesis import design_network
+from masfdi.engines.registry import check_engine, cosimulate, numpy_arguments
 from masfdi.errors import InputError
 from masfdi.network import run_parameters
-from masfdi.spec import parse_spec
-from masfdi.workflow import run_scenario
+from masfdi.model.spec import parse_spec
+from masfdi.jobs.workflow import run_scenario
 
 SEEDS = 4   # enough for the order-statistic rule at the target below (3 runs)
 

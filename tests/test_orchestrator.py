@@ -8,7 +8,7 @@ import tempfile
 import numpy as np
 import pytest
 
-from masfdi.simulate import simulate
+from masfdi.engines.reference import simulate
 from masfdi.network import run_parameters
 from masfdi.errors import CosimError, NetworkError
 from masfdi.orchestrator.instances import Libraries

@@ -14,17 +14,16 @@ import numpy as np
 import pytest
 
 from html_check import close, decode_png, delay, embedded_pngs, read_page, share
-from masfdi import thresholds as th
-from masfdi.calibration import Calibration
+from masfdi.evaluation import thresholds as th
+from masfdi.evaluation.calibration import Calibration
 from masfdi.cli import main
-from masfdi.summary import print_brief, print_summary
-from masfdi.isolation import evaluate, observer, run_maxima
-from masfdi.report_html import (CAMPAIGN_FIGURES, RUN_FIGURES, agent_verdict, pairs, write_campaign_page,
-                                write_run_page)
+from masfdi.report.summary import print_brief, print_summary
+from masfdi.evaluation.isolation import evaluate, observer, run_maxima
+from masfdi.report.html import CAMPAIGN_FIGURES, RUN_FIGURES, agent_verdict, pairs, write_campaign_page, write_run_page
 from masfdi.results import Results
-from masfdi.decision_range import decision_report
-from masfdi.isolation_range import range_report
-from masfdi.workflow import report_dict
+from masfdi.design.decision_range import decision_report
+from masfdi.design.isolation_range import range_report
+from masfdi.jobs.workflow import report_dict
 from paper_specs import short_toml
 
 H = 0.01
@@ -237,7 +236,7 @@ def test_the_console_summary_starts_with_the_verdict_and_the_page(hand, capsys):
 def test_masfdi_run_writes_the_pages_and_prints_the_chosen_form(hand, tmp_path, monkeypatch, capsys, verbose):
     """``masfdi run`` around its scenarios (the designs and scenario runs replaced by the hand report, the
     sensor one a relabelled copy): the top-level report.html covers both, the console form follows --verbose."""
-    import masfdi.workflow as wf
+    import masfdi.jobs.workflow as wf
     figures = {}
 
     def fake_run(design, out_dir, **kwargs):
@@ -260,12 +259,12 @@ def test_masfdi_run_writes_the_pages_and_prints_the_chosen_form(hand, tmp_path, 
 
 
 def _short_spec(path: Path):
-    from masfdi.spec import load_spec
+    from masfdi.model.spec import load_spec
     return load_spec(short_toml(path))
 
 
 def test_a_campaign_page_holds_the_numbers_of_campaign_json(tmp_path, paper_design):
-    from masfdi.campaign import run_campaign
+    from masfdi.campaign.runner import run_campaign
     spec = _short_spec(tmp_path / "short.toml")
     design = replace(paper_design("actuator"), spec=spec.for_scenario("actuator"))
     r = run_campaign(spec, tmp_path / "camp", seeds=1, amplitudes=(0.25, 1.0), engine="numpy", workers=1,
@@ -314,9 +313,9 @@ def test_a_campaign_page_holds_the_numbers_of_campaign_json(tmp_path, paper_desi
 
 
 def test_spec_warnings_lead_the_verdict_the_page_and_the_summary(hand, tmp_path, capsys):
-    """What is legal but defeats the purpose (masfdi.spec.purpose_warnings) is in the verdict's warnings,
+    """What is legal but defeats the purpose (masfdi.model.spec.purpose_warnings) is in the verdict's warnings,
     on the page and in the console's brief summary."""
-    from masfdi.report_html import verdict
+    from masfdi.report.html import verdict
     report = dict(hand, spec_warnings=["spec.toml: evaluation.confirm_time: no agent can name this fault"])
     assert verdict(report)["warnings"][0] == report["spec_warnings"][0]
     page = read_page(write_run_page(tmp_path / "report.html", [report], [None], spec_name="paper"))
@@ -327,7 +326,7 @@ def test_spec_warnings_lead_the_verdict_the_page_and_the_summary(hand, tmp_path,
 
 def test_a_scenario_without_faults_is_not_reported_as_isolated():
     """A spec with no faults printed "isolated: 0 of 0 (agent, episode) pairs in reach", which reads like a verdict."""
-    from masfdi.report_html import isolation_line
+    from masfdi.report.html import isolation_line
     none = {"all_isolated": True, "not_isolated": [], "pairs": {"isolated": 0, "in_reach": 0, "out_of_reach": 0,
                                                                "out_of_reach_named_someone": 0}}
     assert isolation_line(none) == "no fault to isolate: the scenario lists none (false alarms only)"

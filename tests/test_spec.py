@@ -6,7 +6,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from masfdi.spec import SpecError, default_spec, load_spec, parse_spec, spec_to_dict
+from masfdi.model.spec import SpecError, default_spec, load_spec, parse_spec, spec_to_dict
 
 GOOD = textwrap.dedent("""
     name = "pair"

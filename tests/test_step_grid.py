@@ -15,7 +15,7 @@ from masfdi.build_fmus.builder import build_network
 from masfdi.network import run_parameters
 from masfdi.orchestrator.master import run_network
 from masfdi.runtime import first_step, window_samples
-from masfdi.simulate import simulate
+from masfdi.engines.reference import simulate
 from native_support import need_compiler
 
 H = 0.01

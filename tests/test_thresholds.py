@@ -1,11 +1,11 @@
-"""Thresholds for a stated false-alarm rate (masfdi.thresholds): the extreme-value fit, the threshold for a
+"""Thresholds for a stated false-alarm rate (masfdi.evaluation.thresholds): the extreme-value fit, the threshold for a
 requested rate, the runs needed, the binomial interval, and the [evaluation] fields of a spec."""
 import numpy as np
 import pytest
 from scipy import stats
 
-from masfdi import thresholds as th
-from masfdi.spec import SpecError, load_spec, parse_spec, spec_to_dict
+from masfdi.evaluation import thresholds as th
+from masfdi.model.spec import SpecError, load_spec, parse_spec, spec_to_dict
 
 from test_spec import GOOD, write
 
@@ -158,8 +158,8 @@ def test_bad_target_is_one_line_naming_the_field(tmp_path, label, text, message)
 
 
 def test_run_needs_enough_calibration_seeds_for_the_rule(tmp_path):
-    from masfdi.calibration import runs_required
-    from masfdi.workflow import run_scenario
+    from masfdi.evaluation.calibration import runs_required
+    from masfdi.jobs.workflow import run_scenario
     spec = load_spec(write(tmp_path, GOOD + '[evaluation]\nthreshold_rule = "order-statistic"\n'
                                             "false_alarm_rate = 0.05\nfalse_alarm_confidence = 0.9\n"))
     run_len = spec.simulation.stop_time - spec.evaluation.t_skip

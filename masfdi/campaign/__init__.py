@@ -1,0 +1,1 @@
+"""Campaigns: many runs over seeds, amplitudes and agents on an executor, with statistics, resume and figures."""

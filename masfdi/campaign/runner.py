@@ -1,0 +1,341 @@
+"""Campaigns: the detector's statistics over many co-simulations.
+
+Cases are every fault of the scenario x every amplitude factor (relative to the
+spec's amplitude) x K noise seeds, plus K fault-free runs. In a fault case only
+that fault is on (the other pulses have amplitude 0) and the run stops at the
+fault's end plus the tail; a fault-free case runs the spec's whole stop time.
+Thresholds are calibrated once by masfdi.evaluation.calibration, on the seeds and by the
+rule ``masfdi run`` uses (so a campaign measures the thresholds ``run`` would
+set), or read from a report. Each case is scored by masfdi.evaluation.isolation's
+episode metrics, the report's own. Each case's noise seed derives from the case itself (the spec's seed,
+the fault and the seed index; the same for every amplitude of a fault, so the
+amplitude curves compare like with like), never from the scheduling order.
+
+Every finished case is written at once to ``DIR/cases/<case>.json``; a campaign
+restarted with the same arguments reads those back and runs only the others,
+so an interrupted campaign finishes with the same ``campaign.json`` as an
+uninterrupted one. The cases run through :class:`masfdi.executor.Executor`, one job per case, or, on the
+batched engine (the default), one job per chunk of cases (masfdi.campaign.batched).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from masfdi.evaluation.calibration import calibrate
+from masfdi.design.synthesis import Design, design_network, require_scenario
+from masfdi.engines.registry import check_engine, cosimulate
+from masfdi.errors import CampaignError, CosimError, NetworkError, interruption, shown, signal_of
+from masfdi.executor import Executor, check_scheduler, local_folder
+from masfdi.evaluation.isolation import in_reach
+from masfdi.files import OutputFolders, check_output_folder, write_json
+from masfdi.report.html import PAGE, write_campaign_page
+from masfdi.network import component_name, element, signal_key
+from masfdi.campaign.cases import Case, case_metrics, case_parameters, case_stop_time, make_cases, scaled_fault
+from masfdi.campaign.stats import aggregate
+from masfdi.model.spec import MAX_MAGNITUDE, SCENARIOS, Spec, purpose_warnings, spec_to_dict
+
+ENGINES = ("batch", "fmpy", "numpy", "libcosim")
+CAMPAIGN_FORMAT = "masfdi-campaign/2"
+
+
+# ---------------------------------------------------------------------------- the job a worker runs
+
+def run_case(job: dict) -> dict:
+    """One case, in a worker: co-simulate and return its small summary (never the signals).
+
+    A failed co-simulation is a result too: ``{"status": "failed", "reason": ...}``.
+    """
+    models = job["models"]   # agent -> (nz,)
+    where = {"design": job["design"]} if job["engine"] == "numpy" else {"network_dir": local_folder(job["network_dir"])}
+    try:
+        res = cosimulate(job["engine"], parameters=job["parameters"], stop_time=job["stop_time"],
+                         record=job["record"], **where)
+    except CosimError as exc:
+        return {"status": "failed", "reason": str(exc)}
+    except NetworkError as exc:
+        if exc.source != "parameters":
+            raise
+        # this case's own FMU parameters, refused before they reach an FMU (a NaN amplitude factor, which
+        # the Python API lets through on purpose): a failure of this case, as the FMU's refusal would be
+        return {"status": "failed", "reason": str(exc)}
+    res.raise_if_interrupted()  # a signal in the in-process loop: not a result
+    alarms, named = {}, {}
+    for i, nz in models.items():
+        observer = component_name(i, "observer")
+        J = res.block(observer, "J", nz)
+        bad = ~np.isfinite(J).all(axis=1)
+        if bad.any():
+            return {"status": "failed",
+                    "reason": f"{observer}: J is not finite from t = {float(res.time[bad][0]):.6g} s"}
+        alarms[i] = (res.block(observer, "flag", nz) > 0.5).any(axis=1)
+        named[i] = res.signals[signal_key(observer, "decision")]
+    return {"status": "ok", "agents": case_metrics(res.time, job["step"], alarms, named, job["fault"], job["t_skip"],
+                                                   job["tail"], job["reach"])}
+
+
+# ---------------------------------------------------------------------------- the campaign
+
+@dataclass
+class CampaignResult:
+    summary: dict                   # what campaign.json holds
+    cases: list[Case]
+    results: dict[str, dict]        # case id -> its summary
+    out_dir: Path
+    files: list[Path] = field(default_factory=list)
+
+
+def _plant_fmus(design: Design) -> dict[str, str]:
+    """The content of every plant FMU of the user's (a rebuilt FMU at the same path is another campaign)."""
+    return {str(a.id): hashlib.sha256(Path(a.plant.fmu).read_bytes()).hexdigest() for a in design.spec.agents
+            if a.plant is not None}
+
+
+def _fingerprint(design: Design, engine: str, thresholds: dict[int, float], backend: str = "pythonfmu") -> str:
+    key = {"format": CAMPAIGN_FORMAT, "spec": spec_to_dict(design.spec), "scenario": design.spec.scenario, "engine": engine,
+           "backend": backend, "thresholds": {str(i): repr(v) for i, v in thresholds.items()}}
+    if design.spec.external:
+        key["plant_fmus"] = _plant_fmus(design)
+    return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
+
+
+def parse_amplitudes(items: list[str], source: str = "--amplitudes") -> tuple[float, ...]:
+    """The amplitude factors of the items of a comma-separated option (split, empty items refused, by the
+    command line), checked by :func:`check_amplitudes`."""
+    try:
+        values = tuple(float(v) for v in items)
+    except ValueError:
+        raise CampaignError(source, "amplitudes", f"expected comma-separated numbers, got {','.join(items)!r}") \
+            from None
+    return check_amplitudes(values, source)
+
+
+def check_amplitudes(values, source: str = "run_campaign", *, finite: bool = True) -> tuple[float, ...]:
+    """Amplitude factors: at least one, none twice, and (``finite``) each finite and > 0.
+
+    The Python API passes ``finite=False``: a NaN factor is a way to make cases fail (tests use it).
+    """
+    values = tuple(float(v) for v in values)
+    if not values:
+        raise CampaignError(source, "amplitudes", "need at least one amplitude factor")
+    bad = [v for v in values if not (math.isfinite(v) and v > 0)]
+    if finite and bad:
+        raise CampaignError(source, "amplitudes", f"factors must be finite and > 0, got {shown(bad[0])}")
+    if len({repr(v) for v in values}) != len(values):
+        raise CampaignError(source, "amplitudes", "a factor is listed twice")
+    return values
+
+
+def case_job(design: Design, network, engine: str, case: Case, thresholds) -> dict:
+    """What a worker needs to run ``case`` (:func:`run_case`): small, picklable, no signals.
+    ``network``: the FMU folder, or its :meth:`Executor.folder` handle (unused by the numpy engine)."""
+    spec = design.spec
+    fault = None if case.fault_index is None else spec.faults[case.fault_index]
+    models = {a.model.agent: a.model for a in design.agents}
+    job = {"engine": engine, "network_dir": network, "noise_seed": case.noise_seed,
+           "stop_time": case_stop_time(spec, case), "step": spec.simulation.step,
+           "t_skip": spec.evaluation.t_skip, "tail": spec.evaluation.tail,
+           "models": {i: m.nz for i, m in models.items()},
+           "fault": None if fault is None else scaled_fault(fault, case.factor, spec.agent(fault.agent).nf),
+           "reach": None if fault is None else {i: in_reach(models, i, fault.agent) for i in models},
+           "parameters": case_parameters(design, case, thresholds),
+           # Only what the metrics read: J, flags and decisions (the master then skips the other outputs).
+           "record": [(component_name(i, "observer"), element(v, c + 1))
+                      for i, m in models.items() for v in ("J", "flag") for c in range(m.nz)] +
+                     [(component_name(i, "observer"), "decision") for i in models],
+           "design": design if engine == "numpy" else None}
+    return job
+
+
+def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator", seeds: int = 5,
+                 amplitudes=(0.5, 1.0, 2.0), engine: str | None = None, backend: str = "pythonfmu",
+                 workers: int | None = None,
+                 scheduler: str | None = None, thresholds: dict[int, float] | None = None,
+                 thresholds_source: str | None = None, design: Design | None = None, plots: bool = True,
+                 progress: Callable[[int, int, int], None] | None = None,
+                 log: Callable[[str], None] | None = None, executor: Executor | None = None) -> CampaignResult:
+    """Run (or resume) a campaign in ``out_dir`` and write campaign.json, its plots and report.html.
+
+    ``engine``: batch (many runs at once in process, :mod:`masfdi.campaign.batched`; the default unless
+    agents run on plant FMUs of the user's, then fmpy), numpy (the per-run
+    reference), or an FMU engine (fmpy, libcosim) on FMUs of ``backend`` (pythonfmu or native).
+    ``thresholds``: use these instead of calibrating (``thresholds_source`` says where from).
+    ``design``: a design of ``spec`` for ``scenario`` already at hand (skips designing).
+    ``progress(done, total, failed)`` after every case. Ctrl-C raises KeyboardInterrupt
+    with the finished cases kept in ``out_dir/cases``.
+    """
+    if scenario not in SCENARIOS:
+        raise CampaignError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
+    if engine is None:  # the batched engine where it can run the network: it simulates the spec's matrices
+        engine = "fmpy" if (design.spec if design is not None else spec).external else "batch"
+    fmus = check_engine(engine, allowed=ENGINES).needs_fmus
+    from masfdi.build_fmus.builder import BACKENDS
+    if backend not in BACKENDS:
+        raise CampaignError("--backend", "backend", f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    if backend != "pythonfmu" and not fmus:
+        raise CampaignError("--backend", "backend", f"the {engine} engine builds no FMUs; --backend {backend} "
+                            "needs an FMU engine (fmpy or libcosim)")
+    if seeds < 1:
+        raise CampaignError("--seeds", "seeds", f"need at least one seed, got {seeds}")
+    if workers is not None and workers < 1:
+        raise CampaignError("--workers", "workers", f"need at least one worker, got {workers}")
+    check_scheduler(scheduler)
+    amplitudes = check_amplitudes(amplitudes, finite=False)
+    say = log or (lambda _m: None)
+    out = check_output_folder(out_dir, "--out")
+    from masfdi.jobs.workflow import check_engines, check_plants
+    from masfdi.plants.mapping import resolve_plants
+    scenario_spec = design.spec if design is not None else spec.for_scenario(scenario)
+    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine)
+    largest = max((abs(a) for f in scenario_spec.faults for a in f.amplitude), default=0.0)
+    too_big = [a for a in amplitudes if math.isfinite(a) and largest * a > MAX_MAGNITUDE]
+    if too_big:
+        raise CampaignError("--amplitudes", "amplitudes", f"factor {too_big[0]:g} makes a fault of amplitude "
+                            f"{largest * too_big[0]:.3g} (the spec's largest is {largest:g}); fault amplitudes must be "
+                            f"at most {MAX_MAGNITUDE:g} (larger values overflow the residual evaluation)")
+    plants, checks = check_plants(scenario_spec, say)  # a plant its design model does not describe: refused here
+    design = design_network(spec.for_scenario(scenario)) if design is None \
+        else require_scenario(design, scenario, spec.source)
+    if not design.spec.faults:
+        raise CampaignError(design.spec.source, "faults", f"scenario {scenario!r} has no faults to run")
+    if engine == "batch":
+        from masfdi.engines.batch import unsupported
+        why = unsupported(design)
+        if why:
+            raise CampaignError("--engine", "engine", f"batch: {why}; use --engine numpy or fmpy")
+    if thresholds is not None:
+        missing = [i for i in design.spec.ids if i not in thresholds]
+        if missing:
+            raise CampaignError(thresholds_source or "thresholds", "thresholds", f"no threshold for agent {missing[0]}")
+    from masfdi.build_fmus.builder import build_network
+    cases = make_cases(design.spec, seeds, amplitudes)
+    case_dir = out / "cases"
+    cal_file = out / "calibration.json"
+    cal = _previous_calibration(cal_file) if thresholds is None else None
+    # Until the finished cases are known to belong to this campaign, a refusal leaves the folder as it was.
+    folder = OutputFolders([(out, ("fmus",) + (("calibration.json",) if thresholds is None else ()))])
+    results: dict[str, dict] = {}
+    folder.__enter__()
+    own_executor = executor is None
+    try:
+        # Absolute: workers (of a remote cluster too) need not share this process's working directory.
+        network_dir = (Path(build_network(design, out / "fmus", backend=backend, plants=plants)) if fmus
+                       else out / "fmus").resolve()
+        ex = executor or Executor(workers=workers, scheduler=scheduler)
+        if ex.scheduler is not None:
+            ex.client   # a scheduler that does not answer refuses the campaign before any run, the folder as it was
+    except BaseException as exc:
+        folder.__exit__(type(exc), exc, exc.__traceback__)
+        raise
+    try:
+        network = ex.folder(network_dir) if fmus else str(network_dir)
+        if thresholds is None:
+            if cal is not None:
+                if cal.get("engine") != engine or cal.get("calibration_seeds") != seeds \
+                        or cal.get("spec") != _spec_key(design) or "described" not in cal \
+                        or cal.get("backend", "pythonfmu") != backend:
+                    cal = None
+            if cal is None:
+                say(f"calibrating the thresholds on {seeds} fault-free runs")
+                c = calibrate(design, seeds, engine=engine, network_dir=network_dir, executor=ex)
+                cal = {"engine": engine, **({"backend": backend} if backend != "pythonfmu" else {}),
+                       "calibration_seeds": seeds, "spec": _spec_key(design),
+                       "seeds": c.seeds, "described": c.describe(design.spec),
+                       "thresholds": {str(i): v for i, v in c.thresholds.items()}}
+            write_json(cal_file, cal)   # the previous one, when it still holds, is aside until the cases check
+            thresholds = {int(i): float(v) for i, v in cal["thresholds"].items()}
+            thresholds_source = cal["described"]
+        fp = _fingerprint(design, engine, thresholds, backend)
+        for c in cases:
+            path = case_dir / f"{c.id}.json"
+            if path.exists():
+                rec = json.loads(path.read_text())
+                if rec.get("fingerprint") != fp:
+                    raise CampaignError(out, "cases", f"{path.name} belongs to a campaign with other settings "
+                                        "(spec, scenario, engine or thresholds); use another --out")
+                results[c.id] = rec["result"]
+        folder.commit()
+        case_dir.mkdir(parents=True, exist_ok=True)
+        todo = [c for c in cases if c.id not in results]
+        say(f"{len(cases)} cases: {len(cases) - len(todo)} already in {case_dir}, {len(todo)} to run")
+        failed = [sum(r["status"] != "ok" for r in results.values())]
+
+        def keep(c: Case, result: dict) -> None:
+            results[c.id] = result
+            failed[0] += result["status"] != "ok"
+            write_json(case_dir / f"{c.id}.json", {"case": c.id, "fingerprint": fp, "noise_seed": c.noise_seed,
+                                                  "result": result})
+
+        done0 = len(cases) - len(todo)
+        if engine == "batch":
+            from masfdi.campaign.batched import case_chunks, chunk_job, run_chunk
+            missing = {c.id for c in todo}
+            parts = [part for part in case_chunks(cases) if any(c.id in missing for c in part)]
+
+            def keep_chunk(n: int, chunk_results: list) -> None:
+                for c, result in zip(parts[n], chunk_results):
+                    if c.id in missing:   # the others are on disk already, with the same result
+                        keep(c, result)
+                if progress:
+                    progress(len(results), len(cases), failed[0])
+
+            ex.map(run_chunk, [chunk_job(design, part, thresholds) for part in parts], name="chunk",
+                   on_result=keep_chunk)
+        else:
+            ex.map(run_case, [case_job(design, network, engine, c, thresholds) for c in todo], name="case",
+                   on_result=lambda n, result: keep(todo[n], result),
+                   progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
+    except KeyboardInterrupt as exc:
+        folder.__exit__(type(exc), exc, exc.__traceback__)
+        raise interruption(signal_of(exc), f"{len(results)} of {len(cases)} cases are in {case_dir}; "
+                           "run the same command again to finish") from None
+    except BaseException as exc:
+        folder.__exit__(type(exc), exc, exc.__traceback__)   # a refusal puts the previous FMUs back
+        raise
+    finally:
+        if own_executor:
+            ex.close()
+
+    summary = {"format": CAMPAIGN_FORMAT, "spec": design.spec.name, "scenario": scenario, "engine": engine,
+               "spec_warnings": purpose_warnings(design.spec, one_run=False),
+               **({"backend": backend} if backend != "pythonfmu" else {}),
+               "seeds": seeds, "amplitude_factors": [a if math.isfinite(a) else repr(a) for a in amplitudes],
+               "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,
+               "t_skip": design.spec.evaluation.t_skip, "tail": design.spec.evaluation.tail,
+               **aggregate(design, cases, results)}
+    if plants:
+        summary["external_plants"] = {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0"} for i, p in sorted(plants.items())}
+        summary["plant_check"] = {str(i): c.to_json() for i, c in sorted(checks.items())}
+    files = [write_json(out / "campaign.json", summary)]
+    if plots:
+        from masfdi.campaign.plots import plot_campaign
+        files += plot_campaign(summary, out)
+    # Without plots, figures left in the folder by an earlier campaign are not this one's: none on the page.
+    files.append(write_campaign_page(out / PAGE, summary, out if plots else None))
+    return CampaignResult(summary, cases, results, out, files)
+
+
+def _previous_calibration(path: Path) -> dict | None:
+    """calibration.json of an earlier run of the campaign, or None (none, or unreadable: calibrate again)."""
+    try:
+        cal = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return cal if isinstance(cal, dict) and isinstance(cal.get("thresholds"), dict) else None
+
+
+def _spec_key(design: Design) -> str:
+    key = spec_to_dict(design.spec)
+    if design.spec.external:
+        key["plant_fmus"] = _plant_fmus(design)
+    return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
+
+
+
+__all__ = ["CampaignResult", "run_campaign", "case_job", "run_case", "parse_amplitudes", "check_amplitudes", "ENGINES"]

@@ -1,0 +1,1 @@
+"""The engines a run of a network goes through (fmpy, libcosim, the numpy reference, the batched engine), in one registry."""

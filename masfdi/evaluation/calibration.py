@@ -1,0 +1,164 @@
+"""Threshold calibration: the one function ``run``, ``campaign``, the conformance kit and the benchmarks
+calibrate with, so that the same spec and seeds give the same thresholds whichever of them asks.
+
+Fault-free runs that differ only in the noise seed: seeds ``1000*seed + 1 .. 1000*seed + K`` calibrate
+and, when asked, seeds ``1000*seed + K + 1 .. 1000*seed + 2K`` validate. Each run is made with the flags
+off (J_th = NO_THRESHOLD) and gives, per agent, the largest J in the steps in which a flag can be raised
+(masfdi.evaluation.isolation.armed_maxima): a flag is exactly J > J_th there, so a validation run has a false alarm
+at J_th iff its maximum exceeds J_th, and the thresholds themselves come from the calibration maxima by
+the spec's rule (masfdi.evaluation.thresholds: margin x the largest by default; with a false-alarm target, a rule
+that meets it). Only these maxima cross between processes.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from masfdi.evaluation import thresholds as th
+from masfdi.engines.registry import check_engine, cosimulate
+from masfdi.errors import SpecError
+from masfdi.executor import Executor, local_folder, run_jobs
+from masfdi.evaluation.isolation import armed_maxima
+from masfdi.network import component_name, element, run_parameters
+from masfdi.model.spec import Spec
+
+
+def calibration_seeds(spec: Spec, k: int) -> tuple[list[int], list[int]]:
+    base = 1000 * spec.simulation.seed
+    return [base + n for n in range(1, k + 1)], [base + n for n in range(k + 1, 2 * k + 1)]
+
+
+def run_length(spec: Spec) -> float:
+    """Seconds of a run in which false alarms count: stop_time - t_skip."""
+    return spec.simulation.stop_time - spec.evaluation.t_skip
+
+
+def per_run_target(spec: Spec) -> float | None:
+    ev = spec.evaluation
+    if ev.false_alarm_rate is None:
+        return None
+    return th.per_run_rate(ev.false_alarm_rate, run_length(spec), ev.period(spec.simulation.stop_time))
+
+
+def runs_required(spec: Spec) -> int:
+    """Calibration runs the spec's threshold rule needs (1 for the margin rule)."""
+    p_run = per_run_target(spec)
+    if p_run is None:
+        return 1
+    return th.runs_required(spec.evaluation.threshold_rule, p_run, spec.evaluation.false_alarm_confidence)
+
+
+def check_seeds(spec: Spec, seeds: int, option: str = "seeds") -> None:
+    """A calibration on ``seeds`` runs can give the spec's thresholds: otherwise one line that says how many."""
+    required = runs_required(spec)
+    if seeds < required:
+        ev = spec.evaluation
+        raise SpecError(spec.source, "evaluation.false_alarm_rate",
+                        f"threshold_rule {ev.threshold_rule!r} needs at least {required} calibration runs for "
+                        f"{ev.false_alarm_rate:g} per {ev.period(spec.simulation.stop_time):g} s at confidence "
+                        f"{ev.false_alarm_confidence:g}; got {seeds} (use --{option} {required})")
+
+
+def choose_thresholds(spec: Spec, maxima: dict[int, np.ndarray]) -> dict[int, th.Choice]:
+    """Each agent's J_th from its per-run maxima, by the spec's rule (masfdi.evaluation.thresholds)."""
+    ev = spec.evaluation
+    return {i: th.choose(m, ev.threshold_rule, margin=ev.threshold_margin, p_run=per_run_target(spec),
+                         confidence=ev.false_alarm_confidence) for i, m in maxima.items()}
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The thresholds of one design and the fault-free runs they come from."""
+
+    engine: str
+    seeds: list[int]
+    validation_seeds: list[int]
+    maxima: dict[int, np.ndarray]             # agent -> armed maximum of J per calibration run
+    validation_maxima: dict[int, np.ndarray]  # agent -> the same per validation run (empty arrays: none)
+    choices: dict[int, th.Choice]             # agent -> threshold and what it promises
+
+    @property
+    def thresholds(self) -> dict[int, float]:
+        return {i: c.threshold for i, c in self.choices.items()}
+
+    @property
+    def false_alarm_runs(self) -> dict[int, int]:
+        """Per agent: validation runs with a false alarm at the chosen threshold."""
+        return {i: int(np.count_nonzero(self.validation_maxima[i] > c.threshold)) for i, c in self.choices.items()}
+
+    @property
+    def false_alarm_rate(self) -> float:
+        """Share of (validation run, agent) pairs with a false alarm."""
+        n = len(self.validation_seeds) * len(self.choices)
+        return sum(self.false_alarm_runs.values()) / n if n else 0.0
+
+    def describe(self, spec: Spec) -> str:
+        ev = spec.evaluation
+        rule = (f"rule 'margin', {ev.threshold_margin:g} x sup of J" if ev.threshold_rule == "margin"
+                else f"rule {ev.threshold_rule!r} for {ev.false_alarm_rate:g} false alarms per "
+                     f"{ev.period(spec.simulation.stop_time):g} s")
+        return (f"calibrated ({self.engine}): {rule} over the fault-free seeds {self.seeds[0]}..{self.seeds[-1]} "
+                f"after t_skip")
+
+
+def _maxima_job(job: dict) -> dict[int, float]:
+    """One fault-free run in a worker; returns only its armed maxima per agent."""
+    engine, t_skip, h, models = job["engine"], job["t_skip"], job["step"], job["models"]
+    if engine == "numpy":
+        res = cosimulate(engine, design=job["design"], parameters=job["parameters"], record=job["record"])
+    else:
+        res = cosimulate(engine, network_dir=local_folder(job["network"]), parameters=job["parameters"],
+                         record=job["record"])
+    res.raise_if_interrupted()   # a signal in the in-process loop: half a run has no maximum
+    return armed_maxima(res, models, t_skip, h)
+
+
+def fault_free_maxima(design, seeds: list[int], *, engine: str = "fmpy", network_dir: str | Path | None = None,
+                      executor: Executor | None = None, workers: int | None = None,
+                      progress: Callable[[int, int], None] | None = None) -> dict[int, np.ndarray]:
+    """Per agent, the armed maximum of J of each fault-free run (flags off), one run per seed, in seed order."""
+    spec = design.spec
+    check_engine(engine)
+    if engine == "batch":  # many runs at once, in chunks: masfdi.engines.batch
+        from masfdi.engines.batch import fault_free_maxima as batch_maxima
+        return batch_maxima(design, seeds, executor=executor, workers=workers, progress=progress)
+    models = [a.model for a in design.agents]
+    record = [(component_name(m.agent, "observer"), element("J", c + 1)) for m in models for c in range(m.nz)]
+    base = {"engine": engine, "t_skip": spec.evaluation.t_skip, "step": spec.simulation.step, "models": models,
+            "record": record}
+    if engine == "numpy":
+        base["design"] = design
+    else:
+        # A remote scheduler's workers get the FMUs sent; local ones read the folder.
+        base["network"] = executor.folder(network_dir) if executor is not None else str(network_dir)
+    jobs = [{**base, "parameters": run_parameters(design, seed=s, thresholds=None, faults=False)} for s in seeds]
+    if not jobs:
+        return {m.agent: np.zeros(0) for m in models}
+    done = run_jobs(_maxima_job, jobs, executor=executor, workers=workers or min(len(jobs), os.cpu_count() or 1),
+                    progress=progress, name="calibration")
+    return {m.agent: np.array([r[m.agent] for r in done]) for m in models}
+
+
+def calibrate(design, seeds: int, *, engine: str = "fmpy", network_dir: str | Path | None = None,
+              validate: bool = False, executor: Executor | None = None, workers: int | None = None,
+              progress: Callable[[int, int], None] | None = None) -> Calibration:
+    """The thresholds of ``design`` from ``seeds`` fault-free runs (and, if ``validate``, their false-alarm
+    count on ``seeds`` more), by the spec's threshold rule, through ``engine`` (numpy: no FMUs needed)."""
+    spec = design.spec
+    check_seeds(spec, seeds)
+    cal, val = calibration_seeds(spec, seeds)
+    if not validate:
+        val = []
+    maxima = fault_free_maxima(design, cal + val, engine=engine, network_dir=network_dir, executor=executor,
+                               workers=workers, progress=progress)
+    first = {i: m[:seeds] for i, m in maxima.items()}
+    return Calibration(engine, cal, val, first, {i: m[seeds:] for i, m in maxima.items()},
+                       choose_thresholds(spec, first))
+
+
+__all__ = ["Calibration", "calibrate", "calibration_seeds", "check_seeds", "choose_thresholds",
+           "fault_free_maxima", "per_run_target", "run_length", "runs_required"]

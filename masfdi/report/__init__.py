@@ -1,0 +1,1 @@
+"""The report of a run or a campaign: report.html, the console summaries and the figures."""
