@@ -7,6 +7,22 @@ site_dir: site
 theme:
   name: mkdocs
   navigation_depth: 3
+hooks:
+  - tools/docs_hooks.py   # the package's installed layout, for the API reference
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          options:
+            docstring_style: numpy
+            show_root_heading: true
+            show_root_full_path: true
+            show_source: false
+            show_signature_annotations: true
+            separate_signature: true
+            heading_level: 3
 markdown_extensions:
   - toc:
       permalink: true
@@ -29,6 +45,7 @@ nav:
       - Commands: commands.md
       - Outputs: outputs.md
       - Python API: python-api.md
+      - API reference: api.md
       - Campaigns: campaigns.md
       - The batched engine: batch.md
   - Your network:

@@ -134,12 +134,16 @@ def replay_decisions(d: Design, res, rule) -> dict[int, np.ndarray]:
         for j, _ in readers:
             lit[1:] |= blocks[j][:-1].any(axis=1)
         conf, named = Confirmation(confirm), np.zeros(rows, dtype=int)
+        seen: dict[bytes, int] = {}  # a rule is a function of the patterns: each distinct set decided once
         for n in range(1, rows):
             cand = 0
             if lit[n]:
-                pats = {m.agent: (m.members, blocks[m.agent][n])}
-                pats.update({j: (ms, blocks[j][n - 1]) for j, ms in readers})
-                cand = rule(pats)
+                key = blocks[m.agent][n].tobytes() + b"".join(blocks[j][n - 1].tobytes() for j, _ in readers)
+                if key not in seen:
+                    pats = {m.agent: (m.members, blocks[m.agent][n])}
+                    pats.update({j: (ms, blocks[j][n - 1]) for j, ms in readers})
+                    seen[key] = rule(pats)
+                cand = seen[key]
             named[n] = conf.update(cand)
         out[m.agent] = named
     return out

@@ -50,9 +50,11 @@ from masfdi.files import json_bytes, remove_dead, zip_bytes
 from masfdi.contract import RESOURCE_FORMAT, member
 from masfdi.network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, contract_problems, dumps_network, element
 from masfdi.network import observers_only as observers_only_network
+from masfdi.model.decision_rules import DECISION_RULES, DEFAULT as DEFAULT_DECISION_RULE
 from masfdi.model.relative import relative_model
 
-from masfdi.build_fmus import export_library, native
+from masfdi.build_fmus import export_library
+from masfdi.build_fmus.backends import BACKENDS, DEFAULT, check_backend
 
 # The slave scripts are package data of masfdi.fmus, found through the package (never by a path
 # relative to this file, and never by importing a top-level ``fmus`` that a user's folder could shadow).
@@ -392,7 +394,11 @@ def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
     return out
 
 
-BACKENDS = ("pythonfmu", "native")
+def write_pythonfmu(kit, components: dict, out: Path, staging: Path, *, step: float, fmi: int, prepared,
+                    model_description) -> None:
+    """The pythonfmu backend (masfdi.build_fmus.backends): one pythonfmu FMU per component."""
+    for name, (role, data) in components.items():
+        _write_fmu(kit, role, data, out / f"{name}.fmu", staging / name)
 
 
 def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
@@ -400,33 +406,71 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
                   plants: Mapping | None = None) -> Path:
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
 
-    ``thresholds`` maps agent id -> J_th (baked in as the observers' default and listed in network.json).
-    ``backend``: ``"pythonfmu"`` (Python slaves) or ``"native"`` (generated C compiled with the system C
-    compiler, see build_fmus/native.py); both give the same variables and, bit for bit, the same noise.
-    ``fmi``: 2, or 3 for FMI 3.0 co-simulation FMUs with array variables (native backend only; the same
-    model and C code behind another interface layer, build_fmus/native_c/masfdi_fmi3.c).
-    ``observers_only``: the observer FMUs only, and a network.json without stimuli and plants, whose
-    observers get each agent's y and u from the plant side (the system's inputs, build_fmus/interface.py).
-    ``plants``: the resolved mappings of the agents whose plant is an FMU of the user's
-    (:func:`masfdi.plants.mapping.resolve_plants`).
-    Same inputs give byte-identical files. Returns ``out_dir``. Raises :class:`BuildError` on a bad design,
-    bad thresholds or an unusable output directory; nothing is left half-written.
+    The files are written into a staging folder beside ``out_dir`` and moved into place only once every
+    FMU is written and the network passes its contract check, so nothing is left half-written; the FMUs
+    of a previous, larger network in ``out_dir`` are removed. Same inputs give byte-identical files.
+
+    Parameters
+    ----------
+    design : Design
+        A design of ``design_network`` or ``load_design`` (its spec has a scenario applied).
+    out_dir : str or Path
+        The network folder; it is created if missing.
+    thresholds : mapping of int to float, optional
+        Agent id -> J_th, baked in as the observers' default and listed in network.json; each must be
+        finite and > 0. An agent left out (all of them with None) gets the no-threshold value
+        ``NO_THRESHOLD`` (1e30): its observer raises no flag until a run sets ``J_th``.
+    backend : str, optional
+        ``"pythonfmu"`` (default: Python slaves) or ``"native"`` (generated C compiled with the system C
+        compiler, see build_fmus/native.py); both give the same variables and, bit for bit, the same
+        noise.
+    observers_only : bool, optional
+        The observer FMUs only, and a network.json without stimuli and plants, whose observers get each
+        agent's y and u from the plant side (the system's inputs, build_fmus/interface.py).
+    fmi : int, optional
+        2 (default), or 3 for FMI 3.0 co-simulation FMUs with array variables (native backend only; the
+        same model and C code behind another interface layer, build_fmus/native_c/masfdi_fmi3.c).
+    plants : mapping, optional
+        The resolved mappings of the agents whose plant is an FMU of the user's
+        (``masfdi.plants.mapping.resolve_plants``); required when the spec has such agents.
+
+    Returns
+    -------
+    Path
+        ``out_dir``.
+
+    Raises
+    ------
+    BuildError
+        A bad design (not a ``Design``, no scenario applied, agents or gains that do not match the spec),
+        bad thresholds, an unknown FMI version or backend, a backend that cannot build this network (FMI
+        3.0 from pythonfmu; plant FMUs of the user's, or a decision rule without a C implementation, on
+        native; no C compiler for native), a missing plant mapping, or an unusable output directory.
+    ContractError
+        The FMUs written break the network contract: a bug of masfdi's, not of the input; nothing is
+        written then.
+
+    Examples
+    --------
+    >>> design = masfdi.design_network(masfdi.load_spec(None).for_scenario("actuator"))
+    >>> net = masfdi.build_network(design, "out/fmus", thresholds={1: 0.0221, 2: 0.0200, 3: 0.0223, 4: 0.0104})
+    >>> sorted(f.name for f in net.glob("agent1_*.fmu"))
+    ['agent1_observer.fmu', 'agent1_plant.fmu', 'agent1_stimulus.fmu']
+    >>> native = masfdi.build_network(design, "out/native", backend="native", fmi=3)
     """
-    if backend not in BACKENDS:
-        raise BuildError("backend", repr(backend), f"unknown backend; expected one of {', '.join(BACKENDS)}")
-    if fmi not in native.FMI_VERSIONS or isinstance(fmi, bool):
-        raise BuildError("fmi", repr(fmi), f"unknown FMI version; expected one of {', '.join(map(str, native.FMI_VERSIONS))}")
-    if fmi == 3 and backend != "native":
-        raise BuildError("fmi", "3", "FMI 3.0 FMUs come from the native backend only (pythonfmu 0.7 writes FMI 2.0); "
-                         "give --backend native")
-    compiler = None
-    if backend == "native":
-        external = getattr(getattr(design, "spec", None), "external", ())
-        if external:
-            raise BuildError("backend", "native", f"agents {list(external)} run on plant FMUs of the user's, whose "
-                             "stimulus makes their disturbance: the native stimulus has no noise generator yet; "
-                             "build with --backend pythonfmu")
-        compiler = native.find_compiler()
+    versions = sorted({v for b in BACKENDS.values() for v in b.fmi_versions})
+    if fmi not in versions or isinstance(fmi, bool):
+        raise BuildError("fmi", repr(fmi), f"unknown FMI version; expected one of {', '.join(map(str, versions))}")
+    chosen = check_backend(backend, fmi=fmi)
+    external = getattr(getattr(design, "spec", None), "external", ())
+    if external and chosen.no_user_plants:
+        raise BuildError("backend", backend, f"agents {list(external)} run on plant FMUs of the user's, "
+                         f"{chosen.no_user_plants}; build with --backend {DEFAULT}")
+    rule = getattr(getattr(getattr(design, "spec", None), "evaluation", None), "decision_rule", DEFAULT_DECISION_RULE)
+    if chosen.decides_in_c and not DECISION_RULES[rule].c_twin:
+        raise BuildError("backend", backend, f"the {rule} decision rule has no C implementation; "
+                         f"build with --backend {DEFAULT}")
+    prepared = chosen.function("prepare")() if chosen.prepare else None
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise BuildError(out, "(folder)", "exists and is not a directory")
@@ -447,12 +491,8 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     try:
         kit = _Kit()
         staging = tmp / ".staging"
-        if compiler is None:
-            for name, (role, data) in components.items():
-                _write_fmu(kit, role, data, tmp / f"{name}.fmu", staging / name)
-        else:
-            native.write_native_fmus(kit, components, tmp, staging, float(design.spec.simulation.step), compiler,
-                                     _model_description, fmi)
+        chosen.function("write")(kit, components, tmp, staging, step=float(design.spec.simulation.step), fmi=fmi,
+                                 prepared=prepared, model_description=_model_description)
         shutil.rmtree(staging)
         problems = contract_problems(network, {name: _declared(tmp / f"{name}.fmu")
                                                for name, (_, data) in components.items() if "external" not in data})

@@ -84,11 +84,45 @@ def threshold_problem(net: dict, where: str) -> str | None:
 
 def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_thresholds: bool = False,
                parameters: dict | None = None) -> Path:
-    """Write ``out_file``: one FMI 2.0 co-simulation FMU of the network in ``network_dir`` (full, or its
-    observers only), with the system interface of build_fmus/interface.py as its inputs and outputs and
-    network.json's parameters bound (``parameters``, as :func:`masfdi.build_fmus.ssp.export_ssp`'s, override
-    them). Refuses a network whose observers have no threshold unless
-    ``allow_no_thresholds``. Raises :class:`BuildError` / :class:`NetworkError`; nothing is written then."""
+    """Write ``out_file``: one FMI 2.0 co-simulation FMU of the network in ``network_dir``.
+
+    The FMU is an FMU container of FMU Manipulation Toolbox (``pip install 'masfdi[fmu]'``) that
+    holds the network's FMUs and steps them under Jacobi coupling, as masfdi's master does. Its
+    inputs and outputs are the system interface of build_fmus/interface.py (each observer's
+    decision, J and flags; an observers-only network's y and u inputs), and network.json's
+    parameters are bound as the embedded FMUs' start values. The same network gives the same bytes;
+    a refused export writes nothing.
+
+    Parameters
+    ----------
+    network_dir : str or Path
+        A network folder of ``build_network`` (network.json and its FMI 2.0 FMUs).
+    out_file : str or Path
+        The FMU to write.
+    observers_only : bool, optional
+        Pack the observers only (full network by default); the plant side's y and u become the
+        FMU's inputs.
+    allow_no_thresholds : bool, optional
+        Accept a network whose observers have no threshold in network.json (refused by default,
+        since that one FMU would never alarm).
+    parameters : dict, optional
+        Overrides of network.json's parameters, as ``masfdi.build_fmus.ssp.export_ssp``'s:
+        ``{instance: {variable: value}}`` or ``{"instance.variable": value}``.
+
+    Returns
+    -------
+    Path
+        ``out_file``.
+
+    Raises
+    ------
+    BuildError
+        FMU Manipulation Toolbox is not installed, or it refused the network.
+    NetworkError
+        ``network_dir`` holds no usable network.json; a parameter names no component, or a variable
+        its FMU does not have or a value it does not take; an observer has no threshold (unless
+        ``allow_no_thresholds``); a component is an FMI 3.0 FMU.
+    """
     FMUContainer, FMUContainerError = _tool()
     network_dir, out_file = Path(network_dir), Path(out_file)
     net = read_network(network_dir)

@@ -431,3 +431,9 @@ def write_native_fmus(kit, components: dict, out_dir: Path, staging: Path, step:
                 info.external_attr = (0o755 if arcname.endswith(".so") else 0o644) << 16
                 info.create_system = 3
                 zf.writestr(info, blob, compresslevel=6)
+
+
+def write_network(kit, components: dict, out: Path, staging: Path, *, step: float, fmi: int, prepared,
+                  model_description) -> None:
+    """The native backend (masfdi.build_fmus.backends): ``prepared`` is :func:`find_compiler`'s compiler."""
+    write_native_fmus(kit, components, out, staging, step, prepared, model_description, fmi)

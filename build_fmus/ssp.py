@@ -248,19 +248,51 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
                observers_only: bool = False) -> Path:
     """Write ``out_file`` (an SSP 1.0 archive) for the network in ``network_dir``.
 
-    ``parameters`` ({instance: {variable: value}} or {"instance.variable": value}) override
-    ``network.json`` "parameters"; list values are expanded onto FMI structured names.
-    ``stop`` and ``step`` default to ``network.json`` "stop_time" and "step".
-    ``worker_threads`` goes into the OSP annotation (``numWorkerThreads``, an OSP extension
-    that other tools ignore): pythonfmu FMUs serialise on the host's GIL, so more worker
-    threads cannot step them in parallel (libcosim's default is one per core); None
-    leaves it out.
-    ``observers_only``: only the observers (their FMUs and the connections between them); the system's
-    inputs are what the plant side gives them (each agent's y and u).
-    The system's own connectors are those of :func:`masfdi.build_fmus.interface.system_interface`
-    (each observer's decision, J and flags; the plant-side inputs of an observers-only network), each
-    connected to its components.
-    Raises :class:`SSPError` naming the file, the element and the problem.
+    The archive holds the system structure (SystemStructure.ssd: components, connections, parameter
+    bindings, the run's start and stop time, and the step in the OSP annotation) and the network's
+    FMUs, so other FMI tools run the same network. The system's own connectors are those of
+    ``masfdi.build_fmus.interface.system_interface`` (each observer's decision, J and flags; the
+    plant-side inputs of an observers-only network), each connected to its components. Only FMI 2.0
+    FMUs are taken. The file is written atomically: a refused export writes nothing.
+
+    Parameters
+    ----------
+    network_dir : Path
+        A network folder of ``build_network`` (network.json and its FMUs).
+    out_file : Path
+        The archive to write (``.ssp``); its folder is created if missing.
+    parameters : dict, optional
+        ``{instance: {variable: value}}`` or ``{"instance.variable": value}``, overriding
+        ``network.json`` "parameters"; list values are expanded onto FMI structured names.
+    start : float, optional
+        Start time of the run in s (default 0).
+    stop : float, optional
+        Stop time in s, > ``start``; default ``network.json`` "stop_time".
+    step : float, optional
+        Communication step in s, > 0; default ``network.json`` "step".
+    worker_threads : int or None, optional
+        Goes into the OSP annotation (``numWorkerThreads``, an OSP extension that other tools
+        ignore), >= 1; default 1: pythonfmu FMUs serialise on the host's GIL, so more worker threads
+        cannot step them in parallel (libcosim's default is one per core). None leaves it out.
+    observers_only : bool, optional
+        Only the observers (their FMUs and the connections between them); the system's inputs are
+        what the plant side gives them (each agent's y and u).
+
+    Returns
+    -------
+    Path
+        ``out_file``.
+
+    Raises
+    ------
+    SSPError
+        Naming the file, the element and the problem: a bad ``step``, ``stop`` or
+        ``worker_threads``; parameters for components an observers-only archive leaves out, or that
+        the FMUs do not declare or cannot bind; an FMU that cannot be read, or of FMI 3.0; two
+        different FMUs with one file name; connections or a system interface that do not fit the
+        FMUs.
+    NetworkError
+        ``network_dir`` holds no network.json, or one inconsistent with its FMUs.
     """
 
     network_dir, out_file = Path(network_dir), Path(out_file)

@@ -14,6 +14,8 @@ from pathlib import Path
 
 from masfdi import __version__
 from masfdi.errors import STOP_SIGNALS, CosimError, InputError, MasfdiError, Terminated, interruption, signal_name, signal_of
+from masfdi.build_fmus.backends import BACKENDS, DEFAULT as DEFAULT_BACKEND
+from masfdi.engines.registry import ENGINES, fmu_engines
 from masfdi.files import check_output_file, check_output_folder, scratch
 from masfdi.network import NO_THRESHOLD
 from masfdi.report.plots import FORMATS
@@ -563,13 +565,16 @@ def build_parser() -> argparse.ArgumentParser:
                        help="network spec (TOML); default: the paper's example embedded in the package")
 
     def backend_arg(q):
-        q.add_argument("--backend", choices=("pythonfmu", "native"), default="pythonfmu",
-                       help="FMU implementation: pythonfmu (Python slaves, the default) or native "
-                            "(generated C compiled with the system C compiler)")
+        q.add_argument("--backend", choices=tuple(BACKENDS), default=DEFAULT_BACKEND,
+                       help="FMU implementation (default: %(default)s): " + "; ".join(
+                           f"{b.name}: {b.description}" + (f", {b.speed}" if b.speed else "") for b in BACKENDS.values()))
 
     def fmi_arg(q):
-        q.add_argument("--fmi", type=int, choices=(2, 3), default=2,
-                       help="FMI version of the FMUs: 2, or 3 (co-simulation with array variables; native backend only)")
+        versions = {v: [b.name for b in BACKENDS.values() if v in b.fmi_versions]
+                    for v in sorted({v for b in BACKENDS.values() for v in b.fmi_versions})}
+        q.add_argument("--fmi", type=int, choices=tuple(versions), default=2,
+                       help="FMI version of the FMUs (3: co-simulation with array variables); " + "; ".join(
+                           f"{v}: the {' or '.join(names)} backend" for v, names in versions.items()))
 
     def observers_arg(q):
         q.add_argument("--observers-only", action="store_true",
@@ -606,7 +611,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "results.csv and status.json")
     q.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=5,
                    help="calibration seeds, and as many validation seeds")
-    q.add_argument("--engine", choices=("fmpy", "libcosim"), default="fmpy", help="co-simulation engine")
+    q.add_argument("--engine", choices=fmu_engines(), default="fmpy", help="co-simulation engine")
     backend_arg(q)
     q.add_argument("--calibration-engine", choices=("fmus", "batch"), default="fmus",
                    help="the fault-free calibration and validation runs: through the FMUs (--engine), or the "
@@ -649,7 +654,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--set", action="append", metavar="INSTANCE.VAR=VALUE",
                    help="set a parameter before initialisation (repeatable), e.g. agent1_observer.J_th=0.05")
     q.add_argument("--record", metavar="VARS", help="comma-separated instance.variable outputs to record (default: all)")
-    q.add_argument("--engine", choices=("fmpy", "libcosim"), default="fmpy", help="co-simulation engine")
+    q.add_argument("--engine", choices=fmu_engines(), default="fmpy", help="co-simulation engine")
     q.add_argument("--out", required=True, help="output folder: results.csv, decisions.json, status.json")
     q.set_defaults(func=cmd_cosim, scenario=None, scenario_default=None)
 
@@ -689,7 +694,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "fault-free runs; also the calibration seeds (default: 5)")
     q.add_argument("--amplitudes", default="0.5,1,2", help="fault amplitude factors relative to the spec's "
                    "(default: 0.5,1,2)")
-    q.add_argument("--engine", choices=("batch", "fmpy", "libcosim", "numpy"), default=None,
+    q.add_argument("--engine", choices=tuple(ENGINES), default=None,
                    help="batch: many runs at once in process, the spec's matrices (the default for a spec without "
                         "plant FMUs); fmpy or libcosim: the FMUs (of --backend; fmpy is the default where agents run "
                         "on plant FMUs of the user's); numpy: the per-run in-process reference")

@@ -27,14 +27,45 @@ def shown(value) -> str:
 
 
 class MasfdiError(Exception):
-    """Root of the errors masfdi raises."""
+    """Root of the errors masfdi raises.
+
+    ``except MasfdiError`` catches anything masfdi raises on purpose: ``InputError`` (a problem the
+    user can fix in a file or an argument), ``DesignError`` (the design could not be computed or
+    certified), ``CosimError`` (a co-simulation failed: which instance, when, with which status) and
+    ``ContractError`` (FMUs masfdi wrote break the network contract, a bug of masfdi's). An
+    interruption by a signal (``KeyboardInterrupt``, ``Terminated``) is no MasfdiError: it is no
+    failure of masfdi's.
+    """
 
 
 class InputError(MasfdiError, ValueError):
     """A problem with a file or an argument: which source, which field, what.
 
-    ``problems`` holds every one-line message (``source: field: problem``);
-    ``source``, ``field`` and ``problem`` are those of the first.
+    It is also a ``ValueError``. ``str()`` is what the command line prints, one line per problem;
+    validators that collect several problems (like fmpy's) carry them all in ``problems``. Its
+    subclasses name the kind of input: ``SpecError``, ``DesignFileError``, ``ReportError``,
+    ``BuildError``, ``NetworkError``, ``SSPError``, ``CampaignError``, ``LinearizeError`` and
+    others.
+
+    Parameters
+    ----------
+    source : str or Path
+        The file or the argument (e.g. ``--engine``) the problem is in.
+    field : str
+        The field within it (e.g. ``simulation.step``; ``(file)`` for the file as a whole).
+    problem : str
+        What is wrong, in the user's terms.
+
+    Attributes
+    ----------
+    problems : list of str
+        Every one-line message, ``source: field: problem``.
+    source : str
+        The source of the first problem.
+    field : str
+        The field of the first problem.
+    problem : str
+        The first problem.
     """
 
     def __init__(self, source, field: str, problem: str):

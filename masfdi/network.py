@@ -92,10 +92,37 @@ def contract_problems(network: dict, variables: dict[str, dict[str, tuple[str, s
 
 def run_parameters(design, *, seed: int, thresholds: dict[int, float] | None, faults: bool = True,
                    fault_amplitudes: dict[int, np.ndarray] | None = None) -> dict[str, dict[str, float]]:
-    """FMU parameters of one run of ``design``'s network: every plant's noise seed, every observer's
-    J_th (NO_THRESHOLD where ``thresholds`` is None), and the fault pulses: as built (``faults``), all
-    off (not ``faults``), or ``fault_amplitudes`` (index into spec.faults -> amplitude vector; the
-    faults not listed are off). Every engine takes these, the numpy reference included."""
+    """FMU parameters of one run of ``design``'s network, for any engine.
+
+    They are every plant's noise seed (on the stimulus, for a plant FMU of the user's with a
+    disturbance input), every observer's J_th, and the fault pulses. Every engine takes these, the
+    numpy reference included, so one run is described the same way whichever engine makes it.
+
+    Parameters
+    ----------
+    design : Design
+        The design whose network runs.
+    seed : int
+        The noise seed of every plant.
+    thresholds : dict of int to float or None
+        Agent id -> J_th, one for every agent; None sets NO_THRESHOLD (1e30) everywhere, so no flag is
+        raised (the fault-free calibration runs).
+    faults : bool, optional
+        True (default): the fault pulses as built (the spec's amplitudes); False: all off.
+    fault_amplitudes : dict of int to ndarray, optional
+        Index into ``spec.faults`` -> amplitude vector; the faults not listed are off. Ignored when
+        ``faults`` is False.
+
+    Returns
+    -------
+    dict
+        ``{instance: {variable: value}}``, e.g. ``{"agent1_observer": {"J_th": 0.0221}, ...}``.
+
+    Raises
+    ------
+    KeyError
+        ``thresholds`` has no entry for an agent of the network.
+    """
     spec = design.spec
     if not faults:
         fault_amplitudes = {}

@@ -249,13 +249,60 @@ class _Model:
 def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None = None,
               inputs: dict[str, float] | None = None, states=None, time: float = 0.0, eps: float = EPS,
               finite_differences: bool = False) -> Linearization:
-    """The agent's matrices from the model-exchange FMU ``fmu`` (see the module docstring).
+    """The agent's matrices from the model-exchange FMU ``fmu`` (FMI 2.0 or 3.0) at an operating point.
 
-    ``u``, ``f``, ``d``: FMU inputs per channel group (names as in a spec's ``[agents.plant]``; ``u``
-    default: every real input); ``y``: FMU outputs (default: every real output); ``start``: values set
-    before initialisation; ``inputs``: input values at the operating point (default: start values);
-    ``states``: the state vector at the operating point (default: after initialisation);
-    ``finite_differences``: even where the FMU provides directional derivatives.
+    With the FMU's states x, its inputs w on masfdi's channels (u, f, d) and the outputs taken as y,
+    model exchange gives x' = F(x, w) and y = G(x, w); the result is A = dF/dx, B = dF/du,
+    B_f = dF/df, B_d = dF/dd, C = dG/dx, D_f = dG/df, D_d = dG/dd at the operating point. Central
+    finite differences with the step ``eps * max(1, |v|)`` per variable are always taken; where the
+    FMU provides directional derivatives they are used instead if the two agree to 1e-5 (relative),
+    and the method says why not otherwise. masfdi's agent model has no feedthrough of u into y, so
+    dG/du ≠ 0 is refused; offsets of the operating point (F ≠ A x + B w, G ≠ C x + D w) are stated,
+    not hidden. The module masfdi.plants.linearize says more.
+
+    Parameters
+    ----------
+    fmu : str or Path
+        The FMU file; it needs a model-exchange interface, continuous states and a binary for this
+        platform.
+    u : list of str, optional
+        FMU inputs of the control channels u, names as in a spec's ``[agents.plant]`` (default:
+        every real input).
+    f : list of str, optional
+        FMU inputs of the fault channels f (default: none).
+    d : list of str, optional
+        FMU inputs of the disturbance channels d (default: none).
+    y : list of str, optional
+        FMU outputs taken as y (default: every real output).
+    start : dict, optional
+        Values set before initialisation, by variable name.
+    inputs : dict of str to float, optional
+        Input values at the operating point (default: their start values).
+    states : array_like, optional
+        The state vector at the operating point (default: the states after initialisation).
+    time : float, optional
+        Time of the operating point in s (default 0).
+    eps : float, optional
+        Relative finite-difference step, between 0 and 1 (default 1e-6).
+    finite_differences : bool, optional
+        Use finite differences even where the FMU provides directional derivatives.
+
+    Returns
+    -------
+    Linearization
+        The matrices (``matrices``: A, B, C, Bf, Bd, Df, Dd), the mapping of FMU elements to u, f, d
+        and y, the operating point (``x``, ``inputs``, ``time``), the offsets, the method used and
+        notes (e.g. a channel group with no input, written as zeros); ``toml()`` gives them as a
+        spec's ``[[agents]]`` table.
+
+    Raises
+    ------
+    LinearizeError
+        A bad ``eps``, ``time`` or ``states``; an FMU that cannot be read, has no model exchange, no
+        binary for this platform or no continuous states; an unknown ``start`` or ``inputs``
+        variable, or a mapping that names no such input or output (or an output twice); an FMU that
+        cannot be instantiated or fails while evaluated; derivatives that are not finite; outputs
+        that depend directly on u.
     """
     start = dict(start or {})
     if not (math.isfinite(eps) and 0 < eps < 1):

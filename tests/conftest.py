@@ -12,6 +12,9 @@ from pathlib import Path
 
 import pytest
 
+# tools/package_layout.py: the installed package's layout (the layering and error-walk tests)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+
 _EXIT_STATUS = {}
 
 

@@ -37,10 +37,11 @@ def short(tmp_path_factory, paper_design):
 
 @pytest.fixture(scope="module")
 def serial_fmpy(tmp_path_factory, short):
-    """The undisturbed reference: fmpy engine, in-process loop."""
+    """The undisturbed reference: fmpy engine, in-process loop, native FMUs (the same runs as pythonfmu's, bit
+    for bit: tests/test_native.py; the pythonfmu campaign path runs in tests/test_external_plants.py)."""
     spec, design = short
     out = tmp_path_factory.mktemp("serial_fmpy")
-    return run_campaign(spec, out, seeds=1, amplitudes=(1.0, 2.0), engine="fmpy", workers=1,
+    return run_campaign(spec, out, seeds=1, amplitudes=(1.0, 2.0), engine="fmpy", backend="native", workers=1,
                         thresholds=THRESHOLDS, thresholds_source="test", design=design, plots=False)
 
 
@@ -51,7 +52,8 @@ def dask2():
 
 
 def _without_engine(summary: dict) -> dict:
-    return {k: v for k, v in summary.items() if k != "engine"}
+    """What two engines (or backends) must agree on: everything but their names."""
+    return {k: v for k, v in summary.items() if k not in ("engine", "backend")}
 
 
 # ---------------------------------------------------------------------------- metrics by hand
@@ -166,7 +168,7 @@ def test_numpy_and_fmpy_engines_give_identical_campaigns(tmp_path, short, serial
 
 def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path, short, serial_fmpy):
     spec, design = short
-    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, math.nan), engine="fmpy", workers=1,
+    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, math.nan), engine="fmpy", backend="native", workers=1,
                      thresholds=THRESHOLDS, thresholds_source="test", design=design, plots=False)
     assert r.summary["cases"]["failed"] == 3 and r.summary["cases"]["ok"] == 4
     reasons = {f["case"]: f["reason"] for f in r.summary["failed_cases"]}
@@ -226,7 +228,7 @@ def test_a_remote_scheduler_gets_the_fmus_sent(dask2, tmp_path):
 
 def test_a_campaign_through_a_scheduler_equals_the_local_one(tmp_path, short, serial_fmpy, dask2):
     spec, design = short
-    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="fmpy",
+    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="fmpy", backend="native",
                      scheduler=dask2.client.scheduler.address, thresholds=THRESHOLDS, thresholds_source="test",
                      design=design, plots=False)
     assert _without_engine(r.summary) == _without_engine(serial_fmpy.summary)
@@ -246,7 +248,7 @@ def test_a_scheduler_that_does_not_answer_refuses_the_campaign_before_any_run(tm
     (tmp_path / "keep.txt").write_text("mine")
     said = []
     with pytest.raises(InputError) as err:
-        run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0,), engine="fmpy", scheduler=address, design=design,
+        run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0,), engine="fmpy", backend="native", scheduler=address, design=design,
                      plots=False, log=said.append)
     assert (err.value.source, err.value.field) == ("--scheduler", address)
     assert "no Dask scheduler answered within 2 s" in err.value.problem and "\n" not in str(err.value)
@@ -265,7 +267,7 @@ def test_killing_a_worker_mid_campaign_changes_nothing(tmp_path, short, serial_f
             os.kill(victim, signal.SIGKILL)
             killed.append(victim)
 
-    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="fmpy", executor=dask2,
+    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="fmpy", backend="native", executor=dask2,
                      thresholds=THRESHOLDS, thresholds_source="test", design=design, plots=False, progress=progress)
     assert killed
     deadline = time.monotonic() + 30
@@ -360,7 +362,7 @@ def test_a_campaign_folder_of_other_settings_is_refused(tmp_path, short, serial_
     shutil.copytree(serial_fmpy.out_dir / "cases", tmp_path / "cases")
     from masfdi.campaign.runner import CampaignError
     with pytest.raises(CampaignError, match="other settings"):
-        run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0,), engine="fmpy", workers=1, thresholds=other,
+        run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0,), engine="fmpy", backend="native", workers=1, thresholds=other,
                      design=design, plots=False)
 
 
@@ -380,7 +382,7 @@ def test_recording_a_subset_gives_the_same_signals(built_network):
 
 def test_the_libcosim_engine_gives_the_same_campaign(tmp_path, short, serial_fmpy):
     spec, design = short
-    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="libcosim", workers=1,
+    r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="libcosim", backend="native", workers=1,
                      thresholds=THRESHOLDS, thresholds_source="test", design=design, plots=False)
     assert r.summary["cases"]["ok"] == 7 and r.summary["engine"] == "libcosim"
     assert _without_engine(r.summary) == _without_engine(serial_fmpy.summary)

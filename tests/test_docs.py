@@ -59,7 +59,8 @@ def test_readme_links_lead_to_files_and_anchors_that_exist(site):
 
 def test_a_broken_anchor_fails_the_strict_build(tmp_path):
     shutil.copytree(ROOT / "docs", tmp_path / "docs")
-    shutil.copy(ROOT / "mkdocs.yml", tmp_path / "mkdocs.yml")
+    (tmp_path / "mkdocs.yml").write_text((ROOT / "mkdocs.yml").read_text(encoding="utf-8").replace(
+        "tools/docs_hooks.py", str(ROOT / "tools" / "docs_hooks.py")), encoding="utf-8")
     with open(tmp_path / "docs" / "index.md", "a", encoding="utf-8") as fh:
         fh.write("\nSee [nothing](results.md#no-such-section).\n")
     proc = _mkdocs_build(tmp_path / "mkdocs.yml", tmp_path / "site")

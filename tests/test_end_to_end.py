@@ -49,7 +49,7 @@ def check_acceptance(report: dict):
 
 
 def test_sensor_scenario_through_the_api(tmp_path):
-    report = run_scenario(default_spec(), "sensor", tmp_path, seeds=2)
+    report = run_scenario(default_spec(), "sensor", tmp_path, seeds=2, backend="native")  # the CLI test below: pythonfmu
     check_acceptance(report)
     assert report == read_report(tmp_path / "report.json")
     header = (tmp_path / "results.csv").read_text().splitlines()[0].split(",")

@@ -35,3 +35,72 @@ def test_replay_refuses_the_combined_results_file(tmp_path):
     assert proc.returncode == 1 and "not 'time'" in proc.stderr and "Traceback" not in proc.stderr
     proc = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True)
     assert proc.returncode == 0 and "results.csv of one scenario" in proc.stdout
+
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def test_design_and_cosimulate_names_the_faulty_agents():
+    """The API walk-through of examples/design_and_cosimulate.py: the designed gains' certified norms, then one
+    in-process run in which the observers name agent 1 during f1 and agent 4 during f4."""
+    import os
+    import re
+    import subprocess
+    proc = subprocess.run([sys.executable, str(EXAMPLES / "design_and_cosimulate.py"), "--stop", "45"],
+                          capture_output=True, text=True, timeout=600, env=dict(os.environ), check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout
+    norms = re.findall(r"^  agent (\d+): H2 norm ([\d.]+), H- index ([\d.]+)$", out, re.MULTILINE)
+    assert [int(a) for a, _, _ in norms] == [1, 2, 3, 4], out
+    assert all(float(h2) > 0 and float(hm) > 0 for _, h2, hm in norms), out
+    assert "one run, noise seed 1, 45 s:" in out, out
+    # {fault label: {observer: the agents it named during the fault}}
+    named: dict[str, dict[int, set[int]]] = {}
+    fault = None
+    for line in out.splitlines():
+        head = re.match(r"^  (f\d+) on \[[\d.]+, [\d.]+\) s:$", line)
+        if head:
+            fault = head[1]
+            named[fault] = {}
+            continue
+        row = re.match(r"^    agent (\d+)'s observer names (.+)$", line)
+        if row:
+            assert fault is not None, out
+            names = set() if row[2] == "nobody" else {int(n) for n in re.findall(r"agent (\d+)", row[2])}
+            named[fault][int(row[1])] = names
+    assert list(named) == ["f1", "f4"], out   # the third fault, at [60, 70) s, starts after the stop
+    for label, faulty in (("f1", 1), ("f4", 4)):
+        assert set(named[label]) == {1, 2, 3, 4}, out
+        assert any(faulty in names for names in named[label].values()), f"nobody named agent {faulty}:\n{out}"
+
+
+def _submodule_imports(source: str, filename: str = "<example>") -> list[str]:
+    """Where ``source`` reaches past ``import masfdi``: ``import masfdi.x``, ``from masfdi.x import ...``, or
+    ``from masfdi import x`` of a name that is no public API name (a module, or something private)."""
+    import ast
+
+    import masfdi
+    found = []
+    for node in ast.walk(ast.parse(source, filename)):
+        if isinstance(node, ast.Import):
+            found += [f"{filename}:{node.lineno}: import {a.name}" for a in node.names if a.name.startswith("masfdi.")]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            if node.module.startswith("masfdi."):
+                found.append(f"{filename}:{node.lineno}: from {node.module} import ...")
+            elif node.module == "masfdi":
+                found += [f"{filename}:{node.lineno}: from masfdi import {a.name}" for a in node.names
+                          if a.name not in masfdi.__all__]
+    return found
+
+
+def test_examples_use_the_public_api_only():
+    """docs/api.md promises that the scripts in examples/ use nothing but ``import masfdi``."""
+    scripts = sorted(EXAMPLES.glob("*.py"))
+    assert EXAMPLES / "design_and_cosimulate.py" in scripts
+    problems = [p for script in scripts for p in _submodule_imports(script.read_text(encoding="utf-8"), script.name)]
+    assert not problems, "examples import masfdi's modules rather than `import masfdi`:\n" + "\n".join(problems)
+    # the check catches each way around the public API (so a pass means something)
+    for bad in ("import masfdi.network", "from masfdi.network import run_parameters",
+                "from masfdi import workflow", "import os, masfdi.jobs.workflow as wf"):
+        assert _submodule_imports(bad), bad
+    assert not _submodule_imports("import masfdi\nfrom masfdi import load_spec\nimport masfdix")

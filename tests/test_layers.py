@@ -2,7 +2,6 @@
 (the mapped folders included), and that the check can fail."""
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,8 +14,8 @@ LINT = Path(sys.executable).with_name("lint-imports")
 
 
 def _lint(tree: Path) -> subprocess.CompletedProcess:
-    if not LINT.exists():
-        pytest.skip("import-linter is not installed (pip install -e '.[test]')")
+    # a test dependency, not an optional tool: without it the layering would go unchecked
+    assert LINT.exists(), "import-linter is not installed: pip install -e '.[test]'"
     # import-linter puts its working folder first on sys.path: the tree, not the repository's masfdi/
     return subprocess.run([str(LINT), str(ROOT / "pyproject.toml")], cwd=tree, capture_output=True, text=True,
                           timeout=120)

@@ -131,7 +131,7 @@ def test_fmi3_builds_are_byte_identical(paper_design, networks, tmp_path):
 def test_fmi3_needs_the_native_backend_and_is_refused_where_tools_lack_it(networks, tmp_path, capsys):
     assert main(["build", "--fmi", "3", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["masfdi: error: fmi: 3: FMI 3.0 FMUs come from the native backend only (pythonfmu 0.7 writes "
+    assert err == ["masfdi: error: fmi: 3: FMI 3.0 FMUs come from the native backend only (pythonfmu writes "
                    "FMI 2.0); give --backend native"]
     assert not (tmp_path / "x").exists()
     assert main(["fmu", str(networks[3]), "--out", str(tmp_path / "n.fmu")]) == 2

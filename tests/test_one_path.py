@@ -10,7 +10,8 @@ from masfdi.evaluation.calibration import calibrate
 from masfdi.campaign.runner import run_campaign
 from masfdi.conformance.kit import export_kit
 from masfdi.design.synthesis import design_network
-from masfdi.engines.registry import check_engine, cosimulate, numpy_arguments
+from masfdi.engines.reference import numpy_arguments
+from masfdi.engines.registry import check_engine, cosimulate
 from masfdi.errors import InputError
 from masfdi.network import run_parameters
 from masfdi.model.spec import parse_spec
@@ -42,11 +43,11 @@ def small_spec(target: bool):
 @pytest.mark.parametrize("target", [False, True], ids=["margin", "false-alarm-target"])
 def test_run_campaign_and_conformance_set_the_same_thresholds(target, tmp_path):
     spec = small_spec(target)
-    report = run_scenario(spec, "actuator", tmp_path / "run", seeds=SEEDS, plots=False)
+    report = run_scenario(spec, "actuator", tmp_path / "run", seeds=SEEDS, plots=False, backend="native")
     ran = {int(i): v for i, v in report["thresholds"].items()}
     design = design_network(spec.for_scenario("actuator"))
     campaign = run_campaign(spec, tmp_path / "campaign", scenario="actuator", seeds=SEEDS, amplitudes=(1.0,),
-                            engine="fmpy", workers=1, design=design, plots=False)
+                            engine="fmpy", backend="native", workers=1, design=design, plots=False)
     assert {int(i): v for i, v in campaign.summary["thresholds"].items()} == ran   # same FMUs: bit for bit
     numpy_campaign = run_campaign(spec, tmp_path / "campaign_np", scenario="actuator", seeds=SEEDS,
                                   amplitudes=(1.0,), engine="numpy", workers=1, design=design, plots=False)

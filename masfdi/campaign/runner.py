@@ -30,7 +30,7 @@ import numpy as np
 
 from masfdi.evaluation.calibration import calibrate
 from masfdi.design.synthesis import Design, design_network, require_scenario
-from masfdi.engines.registry import check_engine, cosimulate
+from masfdi.engines.registry import ENGINES, check_engine, cosimulate
 from masfdi.errors import CampaignError, CosimError, NetworkError, interruption, shown, signal_of
 from masfdi.executor import Executor, check_scheduler, local_folder
 from masfdi.evaluation.isolation import in_reach
@@ -41,7 +41,6 @@ from masfdi.campaign.cases import Case, case_metrics, case_parameters, case_stop
 from masfdi.campaign.stats import aggregate
 from masfdi.model.spec import MAX_MAGNITUDE, SCENARIOS, Spec, purpose_warnings, spec_to_dict
 
-ENGINES = ("batch", "fmpy", "numpy", "libcosim")
 CAMPAIGN_FORMAT = "masfdi-campaign/2"
 
 
@@ -53,7 +52,7 @@ def run_case(job: dict) -> dict:
     A failed co-simulation is a result too: ``{"status": "failed", "reason": ...}``.
     """
     models = job["models"]   # agent -> (nz,)
-    where = {"design": job["design"]} if job["engine"] == "numpy" else {"network_dir": local_folder(job["network_dir"])}
+    where = {"design": job["design"]} if not ENGINES[job["engine"]].needs_fmus else {"network_dir": local_folder(job["network_dir"])}
     try:
         res = cosimulate(job["engine"], parameters=job["parameters"], stop_time=job["stop_time"],
                          record=job["record"], **where)
@@ -149,7 +148,7 @@ def case_job(design: Design, network, engine: str, case: Case, thresholds) -> di
            "record": [(component_name(i, "observer"), element(v, c + 1))
                       for i, m in models.items() for v in ("J", "flag") for c in range(m.nz)] +
                      [(component_name(i, "observer"), "decision") for i in models],
-           "design": design if engine == "numpy" else None}
+           "design": None if ENGINES[engine].needs_fmus else design}
     return job
 
 
@@ -162,23 +161,90 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                  log: Callable[[str], None] | None = None, executor: Executor | None = None) -> CampaignResult:
     """Run (or resume) a campaign in ``out_dir`` and write campaign.json, its plots and report.html.
 
-    ``engine``: batch (many runs at once in process, :mod:`masfdi.campaign.batched`; the default unless
-    agents run on plant FMUs of the user's, then fmpy), numpy (the per-run
-    reference), or an FMU engine (fmpy, libcosim) on FMUs of ``backend`` (pythonfmu or native).
-    ``thresholds``: use these instead of calibrating (``thresholds_source`` says where from).
-    ``design``: a design of ``spec`` for ``scenario`` already at hand (skips designing).
-    ``progress(done, total, failed)`` after every case. Ctrl-C raises KeyboardInterrupt
-    with the finished cases kept in ``out_dir/cases``.
+    The cases are every fault of the scenario x every amplitude factor x ``seeds`` noise seeds, plus
+    ``seeds`` fault-free runs; in a fault case only that fault is on. The thresholds are calibrated
+    once, on the seeds and by the rule ``masfdi run`` uses, unless given. Every finished case is
+    written at once to ``out_dir/cases/<case>.json``: a campaign restarted with the same arguments
+    reads those back and runs only the others, so an interrupted campaign finishes with the same
+    campaign.json as an uninterrupted one. A refusal found before the cases are known to belong to
+    this campaign leaves the folder as it was.
+
+    Parameters
+    ----------
+    spec : Spec
+        The network (``load_spec``).
+    out_dir : str or Path
+        The campaign folder; created if missing, resumed if it holds this campaign's cases.
+    scenario : str, optional
+        ``"actuator"`` (default), ``"sensor"`` or ``"as-given"``.
+    seeds : int, optional
+        Noise seeds per fault and amplitude, and fault-free runs (default 5), >= 1; also the number
+        of calibration runs.
+    amplitudes : sequence of float, optional
+        Amplitude factors relative to the spec's fault amplitudes (default 0.5, 1, 2): at least one,
+        none twice.
+    engine : str, optional
+        ``"batch"`` (many runs at once in process, masfdi.campaign.batched; the default unless
+        agents run on plant FMUs of the user's, then ``"fmpy"``), ``"numpy"`` (the per-run
+        reference), or an FMU engine (``"fmpy"``, ``"libcosim"``) on FMUs of ``backend``.
+    backend : str, optional
+        ``"pythonfmu"`` (default) or ``"native"``; another than the default needs an FMU engine.
+    workers : int, optional
+        Local worker processes, >= 1 (default: one per core).
+    scheduler : str, optional
+        Address of a Dask scheduler (``tcp://host:8786``) whose workers run the cases.
+    thresholds : dict of int to float, optional
+        Use these instead of calibrating, one for every agent.
+    thresholds_source : str, optional
+        Says where ``thresholds`` come from, in campaign.json and in messages.
+    design : Design, optional
+        A design of ``spec`` for ``scenario`` already at hand (skips designing).
+    plots : bool, optional
+        Write the campaign's figures (default True).
+    progress : callable, optional
+        ``progress(done, total, failed)`` after every case.
+    log : callable, optional
+        ``log(line)`` for what the campaign says as it goes.
+    executor : masfdi.executor.Executor, optional
+        Runs the cases; None makes one from ``workers`` and ``scheduler`` and closes it afterwards.
+
+    Returns
+    -------
+    CampaignResult
+        ``summary`` (what campaign.json holds), ``cases``, ``results`` (case id -> its summary),
+        ``out_dir`` and ``files`` (campaign.json, the figures and report.html).
+
+    Raises
+    ------
+    CampaignError
+        An unknown scenario or backend; a backend other than the default without an FMU engine;
+        fewer than one seed or worker; bad amplitude factors, or ones that make a fault too large; a
+        scenario without faults; a network the batch engine cannot run; a threshold missing for an
+        agent; finished cases in ``out_dir`` of a campaign with other settings.
+    InputError
+        An unknown engine, or one whose Python package is not installed; a scheduler address that
+        is not one, or does not answer; an output folder that cannot be used.
+    SpecError
+        An engine or backend that cannot run the plant FMUs of the user's, or a design that cannot
+        be computed.
+    PlantCheckError
+        A plant FMU of the user's that its agent's linear model does not describe.
+    DesignFileError
+        ``design`` is not for ``scenario``.
+    KeyboardInterrupt
+        Ctrl-C (or SIGTERM, SIGHUP): the finished cases are kept in ``out_dir/cases``; the same call
+        again finishes the campaign.
     """
     if scenario not in SCENARIOS:
         raise CampaignError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
     if engine is None:  # the batched engine where it can run the network: it simulates the spec's matrices
         engine = "fmpy" if (design.spec if design is not None else spec).external else "batch"
-    fmus = check_engine(engine, allowed=ENGINES).needs_fmus
-    from masfdi.build_fmus.builder import BACKENDS
+    chosen = check_engine(engine)
+    fmus = chosen.needs_fmus
+    from masfdi.build_fmus.backends import BACKENDS, DEFAULT
     if backend not in BACKENDS:
         raise CampaignError("--backend", "backend", f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
-    if backend != "pythonfmu" and not fmus:
+    if backend != DEFAULT and not fmus:
         raise CampaignError("--backend", "backend", f"the {engine} engine builds no FMUs; --backend {backend} "
                             "needs an FMU engine (fmpy or libcosim)")
     if seeds < 1:
@@ -204,7 +270,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         else require_scenario(design, scenario, spec.source)
     if not design.spec.faults:
         raise CampaignError(design.spec.source, "faults", f"scenario {scenario!r} has no faults to run")
-    if engine == "batch":
+    if chosen.batches:
         from masfdi.engines.batch import unsupported
         why = unsupported(design)
         if why:
@@ -239,12 +305,12 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             if cal is not None:
                 if cal.get("engine") != engine or cal.get("calibration_seeds") != seeds \
                         or cal.get("spec") != _spec_key(design) or "described" not in cal \
-                        or cal.get("backend", "pythonfmu") != backend:
+                        or cal.get("backend", DEFAULT) != backend:
                     cal = None
             if cal is None:
                 say(f"calibrating the thresholds on {seeds} fault-free runs")
                 c = calibrate(design, seeds, engine=engine, network_dir=network_dir, executor=ex)
-                cal = {"engine": engine, **({"backend": backend} if backend != "pythonfmu" else {}),
+                cal = {"engine": engine, **({"backend": backend} if backend != DEFAULT else {}),
                        "calibration_seeds": seeds, "spec": _spec_key(design),
                        "seeds": c.seeds, "described": c.describe(design.spec),
                        "thresholds": {str(i): v for i, v in c.thresholds.items()}}
@@ -273,7 +339,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
                                                   "result": result})
 
         done0 = len(cases) - len(todo)
-        if engine == "batch":
+        if chosen.batches:
             from masfdi.campaign.batched import case_chunks, chunk_job, run_chunk
             missing = {c.id for c in todo}
             parts = [part for part in case_chunks(cases) if any(c.id in missing for c in part)]
@@ -304,7 +370,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
 
     summary = {"format": CAMPAIGN_FORMAT, "spec": design.spec.name, "scenario": scenario, "engine": engine,
                "spec_warnings": purpose_warnings(design.spec, one_run=False),
-               **({"backend": backend} if backend != "pythonfmu" else {}),
+               **({"backend": backend} if backend != DEFAULT else {}),
                "seeds": seeds, "amplitude_factors": [a if math.isfinite(a) else repr(a) for a in amplitudes],
                "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,
                "t_skip": design.spec.evaluation.t_skip, "tail": design.spec.evaluation.tail,
@@ -338,4 +404,4 @@ def _spec_key(design: Design) -> str:
 
 
 
-__all__ = ["CampaignResult", "run_campaign", "case_job", "run_case", "parse_amplitudes", "check_amplitudes", "ENGINES"]
+__all__ = ["CampaignResult", "run_campaign", "case_job", "run_case", "parse_amplitudes", "check_amplitudes"]

@@ -33,6 +33,7 @@ import numpy as np
 
 from masfdi.design import norms
 from masfdi.files import json_number
+from masfdi.model.decision_rules import rule_of_budget
 from masfdi.design.isolation_range import LOCAL_SECONDS, ZERO_GAIN, network_ranges, windowed_rms
 from masfdi.model.relative import RelativeModel
 from masfdi.runtime import decide, mismatches, predicted_pattern, zoh
@@ -155,7 +156,7 @@ class DecisionRange:
 
     @property
     def rule(self) -> str:
-        return "exact" if self.budget == 0 else "nearest"
+        return rule_of_budget(self.budget)
 
     @property
     def in_range(self) -> bool:

@@ -378,10 +378,48 @@ def _auto_agent(spec: Spec, m: RelativeModel, L0: np.ndarray, baseline: Certific
 
 
 def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS, executor=None) -> Design:
-    """L0 and the certified H2/H- gain of every agent; bad input raises :class:`SpecError`.
+    """L0 and the certified H2/H- gain of every agent of a spec with its scenario applied.
 
-    The agents' designs are independent: with an ``executor`` (masfdi.executor.Executor) they
-    run through it, otherwise one after the other here; the result is the same, in agent order.
+    Per agent: its relative model, the H2 (Kalman) gain L0 of the filter Riccati equation, then the
+    designed gain L by the spec's ``design.isolation`` mode, both certified (stability, H2 norm, H-
+    index, signature margin) independently of the solver that produced them. The agents' designs are
+    independent: with an ``executor`` they run through it, otherwise one after the other here; the
+    result is the same, in agent order. With ``$MASFDI_DESIGN_CACHE`` set to a folder, a design of the
+    same spec, iteration limit and masfdi code is loaded from there (re-checked like a design file)
+    instead of being computed again, and a new one is saved there; a cache file that cannot be read or
+    written only costs the time of designing.
+
+    Parameters
+    ----------
+    spec : Spec
+        The network, with a scenario applied (``spec.for_scenario(...)``).
+    max_iterations : int, optional
+        Synthesis steps per agent (default 8, ``MAX_ITERATIONS``).
+    executor : masfdi.executor.Executor, optional
+        Runs the agents' designs (e.g. in worker processes); None designs them here, in turn.
+
+    Returns
+    -------
+    Design
+        The spec and one ``AgentDesign`` per agent, in agent order: the relative model, L, L0, the
+        certificates of both and the isolation certificate of L.
+
+    Raises
+    ------
+    SpecError
+        Bad input, named by field: no scenario applied; a run too long to record on this machine
+        (``simulation.stop_time``); an agent whose relative model is not detectable, whose filter
+        Riccati equation has no stabilising solution or whose L0 is not stabilising; a norm or index
+        the solver could not certify; a numerical failure in the design.
+
+    Examples
+    --------
+    >>> spec = masfdi.load_spec(None).for_scenario("actuator")
+    >>> design = masfdi.design_network(spec)
+    >>> [a.model.agent for a in design.agents]
+    [1, 2, 3, 4]
+    >>> design.agent(1).L.shape == design.agent(1).L0.shape
+    True
     """
     if spec.scenario is None:
         raise SpecError(spec.source, "scenario", "no scenario applied; apply one first: spec.for_scenario(...)")
@@ -546,14 +584,29 @@ def _isolation(design: Design, a: AgentDesign) -> IsolationCertificate:
 
 
 def design_summary(design: Design) -> dict:
-    """The JSON object of ``masfdi design --json``.
+    """The JSON object of ``masfdi design --json``: each agent's certified figures and gain.
 
-    ``signature_margin`` is null when it is infinite (the structure matrix has no
-    off-signature entry, e.g. an agent with one neighbour); every other number
-    is finite. ``isolation`` holds the recomputed off-signature transfers of
-    the gain (:func:`masfdi.design.structure.isolation_summary`). ``hminus_index`` is the grid value (the GKYP LMI value is in the
-    design file). ``baseline`` has the keys of the agent entry except ``gain`` (its
-    ``isolation`` is L0's, mode ``L0``).
+    An agent entry holds ``agent``, ``neighbors``, the certificate of its gain (``stable``,
+    ``spectral_abscissa``, ``h2_norm``, ``hminus_index``, ``hminus_band``, ``objective``,
+    ``signature_margin``), the gain itself (``gain``, a list of rows), ``isolation`` and
+    ``baseline``. ``signature_margin`` is null when it is infinite (the structure matrix has no
+    off-signature entry, e.g. an agent with one neighbour); every other number is finite.
+    ``isolation`` holds the recomputed off-signature transfers of the gain
+    (``masfdi.design.structure.isolation_summary``). ``hminus_index`` is the grid value (the GKYP
+    LMI value is in the design file). ``baseline`` has the keys of the agent entry except ``gain``,
+    for L0 (its ``isolation`` is L0's, mode ``L0``). An agent whose certificates are not stored in
+    the design is certified here.
+
+    Parameters
+    ----------
+    design : Design
+        A design of ``design_network`` or ``load_design``.
+
+    Returns
+    -------
+    dict
+        ``{"scenario": str, "agents": [one entry per agent, in agent order]}``, ready for
+        ``json.dumps``.
     """
     agents = []
     for a in design.agents:
@@ -580,7 +633,30 @@ def design_to_dict(design: Design) -> dict:
 
 
 def save_design(design: Design, path: str | Path) -> Path:
-    """Write the design atomically: a reader never sees a half-written file."""
+    """Write the design to a JSON file that ``load_design`` reads back.
+
+    The file holds the format tag ``masfdi-design/1``, the scenario, the spec (TOML-shaped JSON),
+    and per agent the gain, L0, both certificates (with the GKYP LMI value of the H- index) and the
+    isolation certificate. It is written atomically, through a temporary file in the same folder:
+    a reader never sees a half-written file.
+
+    Parameters
+    ----------
+    design : Design
+        The design to save.
+    path : str or Path
+        The file to write; its folder is created if missing, an existing file is replaced.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    OSError
+        The folder cannot be created or the file cannot be written.
+    """
     return write_json(path, design_to_dict(design))
 
 
@@ -615,12 +691,33 @@ def require_scenario(design: "Design", scenario: str, source) -> "Design":
 
 
 def load_design(path: str | Path, scenario: str | None = None) -> Design:
-    """A design saved by :func:`save_design`, checked before it is trusted.
+    """A design saved by ``save_design``, checked before it is trusted.
 
     The spec inside it is validated like a spec file, the file must hold one gain and one L0 per
     agent of that spec, and each gain is re-certified for what a wrong number would break
     silently: the observer A - L C̄ must be stable (the file's own certificate is reported, not
     believed).
+
+    Parameters
+    ----------
+    path : str or Path
+        A design file of ``save_design`` (or ``masfdi design --save``).
+    scenario : str, optional
+        The scenario the design must be for; None takes the file's.
+
+    Returns
+    -------
+    Design
+        The design, its spec with the file's scenario applied.
+
+    Raises
+    ------
+    DesignFileError
+        Naming the file and the field: the file is missing, unreadable or not JSON; its format is
+        not ``masfdi-design/1``; ``scenario``, ``spec`` or ``agents`` is missing; the spec inside is
+        invalid; the agents differ from the spec's; a gain or L0 has the wrong shape, NaN or infinite
+        entries, or makes the observer unstable; a certificate or isolation entry is malformed; or
+        the design is not for ``scenario``.
     """
     path = Path(path)
     data = read_json(path, DesignFileError, "design file")

@@ -9,11 +9,14 @@ Signals are named like the co-simulation's records, ``agent1_observer.J[2]``.
 """
 from __future__ import annotations
 
+import dataclasses
+import re
+
 import numpy as np
 
 from masfdi.design.synthesis import Design
-from masfdi.errors import SpecError
-from masfdi.network import NO_THRESHOLD
+from masfdi.errors import InputError, SpecError, shown
+from masfdi.network import NO_THRESHOLD, component_name
 from masfdi.results import Results
 from masfdi.runtime import BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, first_step, steps_per, window_samples, zoh
 
@@ -24,13 +27,47 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
              max_mismatched_blocks: dict[int, int] | None = None) -> Results:
     """Simulate the whole network with exact discretisation at the spec's step.
 
-    The faults of the spec act as specified (``faults``), not at all (not ``faults``), or with
-    ``fault_amplitudes`` (index into spec.faults -> amplitude vector; faults not listed are off), as
-    masfdi.network.run_parameters sets them in the FMUs. ``max_mismatched_blocks``: agent -> the
-    decision rule's block budget, as the observer FMUs' parameter of that name (default: the spec's
-    rule for every agent). It simulates the spec's matrices: a network with plant FMUs of the user's
+    This is the in-process numpy reference of the co-simulated network: it follows the FMUs'
+    conventions under Jacobi coupling (in step k every component advances with the values on the
+    connections at t_k), so it checks the FMU engines' results and is the floor of the co-simulation
+    benchmark. It simulates the spec's matrices: a network with plant FMUs of the user's
     (``[agents.plant]``) is refused, since their plants are not those matrices (run it through the
-    fmpy master)."""
+    fmpy master).
+
+    Parameters
+    ----------
+    design : Design
+        The design whose network runs.
+    thresholds : dict of int to float, optional
+        Agent id -> J_th; an agent not listed (every agent by default) gets NO_THRESHOLD and raises
+        no flag.
+    seed : int, optional
+        The noise seed (default: the spec's ``simulation.seed``).
+    stop_time : float, optional
+        Stop time in s (default: the spec's ``simulation.stop_time``).
+    faults : bool, optional
+        True (default): the faults of the spec act as specified; False: not at all.
+    fault_amplitudes : dict of int to ndarray, optional
+        Index into ``spec.faults`` -> amplitude vector; faults not listed are off. This is how
+        ``masfdi.network.run_parameters`` sets them in the FMUs.
+    max_mismatched_blocks : dict of int to int, optional
+        Agent -> the decision rule's block budget, as the observer FMUs' parameter of that name
+        (default: the spec's rule for every agent).
+
+    Returns
+    -------
+    Results
+        Every signal at every step from 0 to ``stop_time``, named like the co-simulation's records
+        (``agent1_observer.J[2]``): the stimuli's u and f, the plants' y and x, the observers'
+        xhat, r, J, flag and decision.
+
+    Raises
+    ------
+    SpecError
+        The network has plant FMUs of the user's.
+    ValueError
+        ``evaluation.window`` is shorter than one step.
+    """
     spec = design.spec
     if spec.external:
         first = next(a for a in spec.agents if a.plant is not None)
@@ -139,3 +176,68 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
             o["xhat"] = o["Phi"] @ o["xhat"] + o["Gam"] @ np.concatenate([uN, z])
         y = y_next
     return Results(time, {name: np.asarray(v) for name, v in rec.items()})
+
+
+def run(*, design: Design, network_dir=None, parameters=None, stop_time=None, step=None, record=None, csv_path=None,
+        progress=None) -> Results:
+    """The numpy engine's one run (masfdi.engines.registry): the FMU parameters read back as
+    :func:`simulate`'s arguments, the record kept to what was asked."""
+    if csv_path is not None:
+        raise InputError("--engine", "numpy", "the numpy reference records no results.csv; use fmpy or libcosim")
+    if step is not None and step != design.spec.simulation.step:
+        raise InputError("--step", repr(step), "the numpy reference runs at the spec's step only")
+    res = simulate(design, stop_time=stop_time, **numpy_arguments(design, parameters or {}))
+    if progress is not None:
+        progress(res.time[-1], res.time[-1])
+    if record is not None:
+        keep = {f"{i}.{v}" for i, v in record}
+        res = dataclasses.replace(res, signals={k: v for k, v in res.signals.items() if k in keep})
+    return res
+
+
+_AMPLITUDE = re.compile(r"^fault_amplitude\[(\d+),(\d+)\]$")
+
+
+def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
+    """masfdi.network.run_parameters read back as the numpy reference's arguments (seed, thresholds,
+    fault_amplitudes, the observers' max_mismatched_blocks); a parameter it cannot honour is an
+    InputError, never silently dropped."""
+    spec = design.spec
+    seeds, thresholds, amplitudes, budgets = set(), {}, None, {}
+    own = {a.id: [n for n, f in enumerate(spec.faults) if f.agent == a.id] for a in spec.agents}
+    known = {component_name(a.id, role): (a, role) for a in spec.agents for role in ("plant", "observer", "stimulus")}
+    for instance, values in parameters.items():
+        if instance not in known:
+            raise InputError("parameters", instance, "no component of that name in the network")
+        agent, role = known[instance]
+        for variable, value in values.items():
+            match = _AMPLITUDE.match(variable)
+            if role == "plant" and variable == "noise_seed":
+                seeds.add(int(value))
+            elif role == "observer" and variable == "J_th":
+                if value < NO_THRESHOLD:
+                    thresholds[agent.id] = float(value)
+            elif role == "observer" and variable == "max_mismatched_blocks":
+                if isinstance(value, bool) or int(value) != value or value < 0:
+                    raise InputError("parameters", f"{instance}.{variable}", f"must be an integer >= 0, got {shown(value)}")
+                budgets[agent.id] = int(value)
+            elif role == "stimulus" and match and int(match[1]) <= len(own[agent.id]) \
+                    and int(match[2]) <= agent.nf:
+                if amplitudes is None:
+                    amplitudes = {n: fault.vector(spec.agent(fault.agent).nf).copy()
+                                  for n, fault in enumerate(spec.faults)}
+                amplitudes[own[agent.id][int(match[1]) - 1]][int(match[2]) - 1] = float(value)
+            else:
+                raise InputError("parameters", f"{instance}.{variable}",
+                                 "the numpy reference cannot set this; run the FMUs (engine fmpy or libcosim)")
+    if len(seeds) > 1:
+        raise InputError("parameters", "noise_seed", f"the numpy reference draws every agent's noise from one seed, "
+                                                     f"got {sorted(seeds)}")
+    out: dict = {"thresholds": thresholds}
+    if budgets:
+        out["max_mismatched_blocks"] = budgets
+    if seeds:
+        out["seed"] = seeds.pop()
+    if amplitudes is not None:
+        out["fault_amplitudes"] = {n: np.asarray(v) for n, v in amplitudes.items()}
+    return out

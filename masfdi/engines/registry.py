@@ -1,50 +1,98 @@
 """The engines one run of a network can go through, in one registry: ``run``, ``campaign``, ``cosim``,
-the calibration and the conformance kit all dispatch here.
+the calibration, the conformance kit and the command line's choices all read it.
 
 A run is described the same way for every engine: the FMU parameters of masfdi.network.run_parameters
 (noise seeds, thresholds, fault amplitudes), a stop time and the outputs to record. The FMU engines set
 those parameters in the FMUs; the numpy reference, which runs the spec's network without FMUs, reads
 them back into its own arguments and refuses any it does not know.
+
+A new engine is one module with a runner and one entry in :data:`ENGINES` (or :func:`register`); the
+runner is named by ``"module:function"`` and imported only when a run needs it, so listing the engines
+(``masfdi --help``) loads none of them.
 """
 from __future__ import annotations
 
-import dataclasses
+import importlib
 import importlib.util
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
-from masfdi.errors import InputError, shown
-from masfdi.network import NO_THRESHOLD, component_name
+from masfdi.errors import InputError
 from masfdi.results import Results
 
 
 @dataclass(frozen=True)
 class Engine:
+    """An engine and what it can run.
+
+    ``runner``: ``"module:function"`` (or the function itself) of one run, called with the keywords of
+    :func:`cosimulate` and returning :class:`~masfdi.results.Results`; None for an engine that runs
+    only many runs at once (``batches``). ``needs_fmus``: it runs a built network's FMUs (else the
+    design's spec network, in process), and so writes results.csv. ``via_ssp``: it reads the network
+    as an SSP archive, so a network the SSP export refuses it refuses too. ``module``/``install``: a
+    Python package it needs that masfdi does not install by default, and how to get it."""
+
     name: str
-    needs_fmus: bool            # runs a built network (else: the design's spec network, in process)
     description: str
-    module: str | None = None   # a Python package it needs that masfdi does not install by default
-    install: str | None = None  # how to get it
+    needs_fmus: bool
+    runner: str | Callable[..., Results] | None
+    batches: bool = False
+    via_ssp: bool = False
+    module: str | None = None
+    install: str | None = None
+
+    @property
+    def one_run(self) -> bool:
+        return self.runner is not None
+
+    def run(self, **keywords) -> Results:
+        runner = self.runner
+        if isinstance(runner, str):
+            module, _, function = runner.partition(":")
+            runner = getattr(importlib.import_module(module), function)
+        return runner(**keywords)
 
 
-ENGINES = {
-    "fmpy": Engine("fmpy", True, "masfdi's co-simulation master on fmpy (orchestrator/master.py)"),
-    "libcosim": Engine("libcosim", True, "libcosim of the Open Simulation Platform, through libcosimpy",
-                       "libcosimpy", "pip install 'masfdi[libcosim]'"),
-    "numpy": Engine("numpy", False, "the in-process numpy reference of the spec's network (masfdi/engines/reference.py)"),
-    "batch": Engine("batch", False, "the batched engine: many runs of the spec's network at once, in process "
-                                    "(masfdi/engines/batch.py); campaigns and calibrations, not one run"),
-}
+ENGINES: dict[str, Engine] = {}
+
+
+def register(engine: Engine) -> Engine:
+    """Add ``engine`` to the registry (replacing one of the same name); returns it."""
+    ENGINES[engine.name] = engine
+    return engine
+
+
+for _engine in (
+    Engine("fmpy", "masfdi's co-simulation master on fmpy (masfdi.orchestrator.master)", needs_fmus=True,
+           runner="masfdi.engines.fmpy_master:run"),
+    Engine("libcosim", "libcosim of the Open Simulation Platform, through libcosimpy", needs_fmus=True,
+           runner="masfdi.engines.libcosim:run", via_ssp=True, module="libcosimpy",
+           install="pip install 'masfdi[libcosim]'"),
+    Engine("numpy", "the in-process numpy reference of the spec's network (masfdi.engines.reference)",
+           needs_fmus=False, runner="masfdi.engines.reference:run"),
+    Engine("batch", "the batched engine: many runs of the spec's network at once, in process "
+                    "(masfdi.engines.batch); campaigns and calibrations, not one run", needs_fmus=False,
+           runner=None, batches=True),
+):
+    register(_engine)
+
+
+def names(*, needs_fmus: bool | None = None, one_run: bool | None = None) -> tuple[str, ...]:
+    """The registered engines with the given capabilities, in registration order."""
+    return tuple(name for name, e in ENGINES.items()
+                 if (needs_fmus is None or e.needs_fmus == needs_fmus) and (one_run is None or e.one_run == one_run))
+
+
+def fmu_engines() -> tuple[str, ...]:
+    """The engines that run a built network's FMUs one run at a time: ``run``'s and ``cosim``'s."""
+    return names(needs_fmus=True, one_run=True)
 
 
 def check_engine(name: str, *, allowed: tuple[str, ...] | None = None, option: str = "--engine") -> Engine:
     """The engine called ``name``, if it is one of ``allowed`` (default: all) and can run here."""
     allowed = tuple(ENGINES) if allowed is None else allowed
-    if name not in allowed:
+    if name not in allowed or name not in ENGINES:
         raise InputError(option, str(name), f"unknown engine; expected one of {', '.join(allowed)}")
     engine = ENGINES[name]
     if engine.module is not None and importlib.util.find_spec(engine.module) is None:
@@ -56,85 +104,74 @@ def cosimulate(engine: str, *, network_dir: str | Path | None = None, design=Non
                parameters: dict[str, dict] | None = None, stop_time: float | None = None, step: float | None = None,
                record: list[tuple[str, str]] | None = None, csv_path: str | Path | None = None,
                progress: Callable[[float, float], None] | None = None) -> Results:
-    """One run through ``engine``: of the FMUs in ``network_dir`` (fmpy, libcosim) or of ``design``'s
-    network in process (numpy). ``progress(t, stop)`` is called as the run goes, by every engine."""
+    """One run through ``engine``: of the FMUs in ``network_dir`` or of ``design``'s network in process.
+
+    An engine that needs FMUs (fmpy, libcosim) runs a built network folder; the numpy reference runs
+    the design's spec network without FMUs, reading ``parameters`` back into its own arguments and
+    refusing any it does not know. A run is described the same way for every engine: the FMU
+    parameters of ``run_parameters``, a stop time and the outputs to record. A run stopped by a
+    signal returns what was recorded until then, with ``complete`` False
+    (``Results.raise_if_interrupted`` raises it).
+
+    Parameters
+    ----------
+    engine : str
+        A registered engine that makes one run: ``"fmpy"``, ``"libcosim"`` (needs libcosimpy) or
+        ``"numpy"``.
+    network_dir : str or Path, optional
+        The network folder of ``build_network``; required by an engine that needs FMUs.
+    design : Design, optional
+        The design whose network runs; required by an engine that runs it in process (numpy).
+    parameters : dict, optional
+        ``{instance: {variable: value}}``, as ``run_parameters`` gives them (noise seeds,
+        thresholds, fault amplitudes), over the network's own.
+    stop_time : float, optional
+        Stop time in s (default: the network's, i.e. the spec's ``simulation.stop_time``).
+    step : float, optional
+        Communication step in s (default: the network's); the numpy reference runs at the spec's
+        step only.
+    record : list, optional
+        The outputs to record, as ``(instance, variable)`` pairs or ``"instance.variable"`` strings;
+        None records every output.
+    csv_path : str or Path, optional
+        A results.csv to write as the run goes (engines that run FMUs only).
+    progress : callable, optional
+        ``progress(t, stop)``, called as the run goes, by every engine.
+
+    Returns
+    -------
+    Results
+        ``time`` and ``signals["instance.variable"]`` of the run.
+
+    Raises
+    ------
+    InputError
+        An unknown engine, one whose Python package is not installed, or one that runs only many
+        runs at once (batch); for numpy, a ``csv_path``, another ``step``, or a parameter it cannot
+        set (or several noise seeds).
+    SpecError
+        numpy, on a network with plant FMUs of the user's (it simulates the spec's matrices).
+    ValueError
+        No ``network_dir`` for an engine that needs FMUs, or no ``design`` for one that does not.
+    NetworkError
+        The network folder is missing, or inconsistent with its FMUs.
+    CosimError
+        An FMU returned an error status: names the instance, the time and the status, and carries
+        the results recorded until then.
+    """
+    chosen = check_engine(engine)
     if record is not None:
         record = [tuple(r.split(".", 1)) if isinstance(r, str) else tuple(r) for r in record]
-    if ENGINES[engine].needs_fmus:
-        if network_dir is None:
-            raise ValueError(f"the {engine} engine runs a built network: give network_dir")
-        if engine == "fmpy":
-            from masfdi.orchestrator.master import run_network
-            return run_network(network_dir, stop_time=stop_time, step=step, parameters=parameters, record=record,
-                               csv_path=csv_path, progress=progress)
-        from masfdi.orchestrator.libcosim_engine import run_network_libcosim
-        return run_network_libcosim(network_dir, stop_time=stop_time, step=step, parameters=parameters,
-                                    record=record, csv_path=csv_path, progress=progress)
-    if engine == "batch":
-        raise InputError("--engine", engine, "the batched engine runs many runs at once (campaigns, calibrations); "
-                         "for one run use numpy, fmpy or libcosim")
-    if design is None:
-        raise ValueError("the numpy engine runs the design's network: give design")
-    if csv_path is not None:
-        raise InputError("--engine", engine, "the numpy reference records no results.csv; use fmpy or libcosim")
-    if step is not None and step != design.spec.simulation.step:
-        raise InputError("--step", repr(step), "the numpy reference runs at the spec's step only")
-    from masfdi.engines.reference import simulate
-    res = simulate(design, stop_time=stop_time, **numpy_arguments(design, parameters or {}))
-    if progress is not None:
-        progress(res.time[-1], res.time[-1])
-    if record is not None:
-        keep = {f"{i}.{v}" for i, v in record}
-        res = dataclasses.replace(res, signals={k: v for k, v in res.signals.items() if k in keep})
-    return res
+    if not chosen.one_run:
+        one = ", ".join(fmu_engines() + names(needs_fmus=False, one_run=True))
+        raise InputError("--engine", engine, f"the {engine} engine runs many runs at once (campaigns, calibrations); "
+                         f"for one run use {one}")
+    if chosen.needs_fmus and network_dir is None:
+        raise ValueError(f"the {engine} engine runs a built network: give network_dir")
+    if not chosen.needs_fmus and design is None:
+        raise ValueError(f"the {engine} engine runs the design's network: give design")
+    return chosen.run(network_dir=network_dir, design=design, parameters=parameters, stop_time=stop_time, step=step,
+                      record=record, csv_path=csv_path, progress=progress)
 
 
-_AMPLITUDE = re.compile(r"^fault_amplitude\[(\d+),(\d+)\]$")
-
-
-def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
-    """masfdi.network.run_parameters read back as the numpy reference's arguments (seed, thresholds,
-    fault_amplitudes, the observers' max_mismatched_blocks); a parameter it cannot honour is an
-    InputError, never silently dropped."""
-    spec = design.spec
-    seeds, thresholds, amplitudes, budgets = set(), {}, None, {}
-    own = {a.id: [n for n, f in enumerate(spec.faults) if f.agent == a.id] for a in spec.agents}
-    known = {component_name(a.id, role): (a, role) for a in spec.agents for role in ("plant", "observer", "stimulus")}
-    for instance, values in parameters.items():
-        if instance not in known:
-            raise InputError("parameters", instance, "no component of that name in the network")
-        agent, role = known[instance]
-        for variable, value in values.items():
-            match = _AMPLITUDE.match(variable)
-            if role == "plant" and variable == "noise_seed":
-                seeds.add(int(value))
-            elif role == "observer" and variable == "J_th":
-                if value < NO_THRESHOLD:
-                    thresholds[agent.id] = float(value)
-            elif role == "observer" and variable == "max_mismatched_blocks":
-                if isinstance(value, bool) or int(value) != value or value < 0:
-                    raise InputError("parameters", f"{instance}.{variable}", f"must be an integer >= 0, got {shown(value)}")
-                budgets[agent.id] = int(value)
-            elif role == "stimulus" and match and int(match[1]) <= len(own[agent.id]) \
-                    and int(match[2]) <= agent.nf:
-                if amplitudes is None:
-                    amplitudes = {n: fault.vector(spec.agent(fault.agent).nf).copy()
-                                  for n, fault in enumerate(spec.faults)}
-                amplitudes[own[agent.id][int(match[1]) - 1]][int(match[2]) - 1] = float(value)
-            else:
-                raise InputError("parameters", f"{instance}.{variable}",
-                                 "the numpy reference cannot set this; run the FMUs (engine fmpy or libcosim)")
-    if len(seeds) > 1:
-        raise InputError("parameters", "noise_seed", f"the numpy reference draws every agent's noise from one seed, "
-                                                     f"got {sorted(seeds)}")
-    out: dict = {"thresholds": thresholds}
-    if budgets:
-        out["max_mismatched_blocks"] = budgets
-    if seeds:
-        out["seed"] = seeds.pop()
-    if amplitudes is not None:
-        out["fault_amplitudes"] = {n: np.asarray(v) for n, v in amplitudes.items()}
-    return out
-
-
-__all__ = ["ENGINES", "Engine", "check_engine", "cosimulate", "numpy_arguments"]
+__all__ = ["ENGINES", "Engine", "register", "names", "fmu_engines", "check_engine", "cosimulate"]

@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from masfdi.evaluation import thresholds as th
-from masfdi.engines.registry import check_engine, cosimulate
+from masfdi.engines.registry import ENGINES, check_engine, cosimulate
 from masfdi.errors import SpecError
 from masfdi.executor import Executor, local_folder, run_jobs
 from masfdi.evaluation.isolation import armed_maxima
@@ -108,7 +108,7 @@ class Calibration:
 def _maxima_job(job: dict) -> dict[int, float]:
     """One fault-free run in a worker; returns only its armed maxima per agent."""
     engine, t_skip, h, models = job["engine"], job["t_skip"], job["step"], job["models"]
-    if engine == "numpy":
+    if not ENGINES[engine].needs_fmus:
         res = cosimulate(engine, design=job["design"], parameters=job["parameters"], record=job["record"])
     else:
         res = cosimulate(engine, network_dir=local_folder(job["network"]), parameters=job["parameters"],
@@ -122,15 +122,14 @@ def fault_free_maxima(design, seeds: list[int], *, engine: str = "fmpy", network
                       progress: Callable[[int, int], None] | None = None) -> dict[int, np.ndarray]:
     """Per agent, the armed maximum of J of each fault-free run (flags off), one run per seed, in seed order."""
     spec = design.spec
-    check_engine(engine)
-    if engine == "batch":  # many runs at once, in chunks: masfdi.engines.batch
+    if check_engine(engine).batches:  # many runs at once, in chunks: masfdi.engines.batch
         from masfdi.engines.batch import fault_free_maxima as batch_maxima
         return batch_maxima(design, seeds, executor=executor, workers=workers, progress=progress)
     models = [a.model for a in design.agents]
     record = [(component_name(m.agent, "observer"), element("J", c + 1)) for m in models for c in range(m.nz)]
     base = {"engine": engine, "t_skip": spec.evaluation.t_skip, "step": spec.simulation.step, "models": models,
             "record": record}
-    if engine == "numpy":
+    if not ENGINES[engine].needs_fmus:
         base["design"] = design
     else:
         # A remote scheduler's workers get the FMUs sent; local ones read the folder.
@@ -146,8 +145,55 @@ def fault_free_maxima(design, seeds: list[int], *, engine: str = "fmpy", network
 def calibrate(design, seeds: int, *, engine: str = "fmpy", network_dir: str | Path | None = None,
               validate: bool = False, executor: Executor | None = None, workers: int | None = None,
               progress: Callable[[int, int], None] | None = None) -> Calibration:
-    """The thresholds of ``design`` from ``seeds`` fault-free runs (and, if ``validate``, their false-alarm
-    count on ``seeds`` more), by the spec's threshold rule, through ``engine`` (numpy: no FMUs needed)."""
+    """The thresholds of ``design`` from ``seeds`` fault-free runs, by the spec's threshold rule.
+
+    The runs differ only in the noise seed: ``1000*simulation.seed + 1 .. + seeds`` calibrate and, if
+    ``validate``, the next ``seeds`` count the false alarms at the thresholds chosen. Each run has
+    the flags off and gives, per agent, the largest J in the steps in which a flag can be raised
+    (after ``t_skip``). By default J_th = ``evaluation.threshold_margin`` times the largest of those
+    maxima; with a false-alarm target, a rule that meets it. ``run``, ``campaign``, the conformance
+    kit and the benchmarks all calibrate here, so the same spec and seeds give the same thresholds
+    whichever asks.
+
+    Parameters
+    ----------
+    design : Design
+        The design to calibrate.
+    seeds : int
+        Calibration runs K; the spec's threshold rule may need more (``runs_required``).
+    engine : str, optional
+        The engine of the runs: ``"fmpy"`` (default) or ``"libcosim"`` on the FMUs in
+        ``network_dir``, ``"numpy"`` (no FMUs needed) or ``"batch"`` (many runs at once, in process).
+    network_dir : str or Path, optional
+        The built network, for an engine that runs FMUs.
+    validate : bool, optional
+        Also make ``seeds`` validation runs (default False).
+    executor : masfdi.executor.Executor, optional
+        Runs the runs (e.g. on a Dask cluster); None makes a local one for this call.
+    workers : int, optional
+        Local worker processes when no ``executor`` is given (default: one per run, at most one per
+        core); 1 makes the runs in this process.
+    progress : callable, optional
+        ``progress(done, total)`` after each run (or chunk of runs).
+
+    Returns
+    -------
+    Calibration
+        The engine, the calibration and validation seeds, the per-run maxima of J of both, and per
+        agent the chosen threshold and what it promises; ``thresholds`` is ``{agent: J_th}``,
+        ``false_alarm_runs`` and ``false_alarm_rate`` count the validation runs above them.
+
+    Raises
+    ------
+    SpecError
+        ``seeds`` is fewer than the spec's threshold rule needs for its false-alarm target.
+    InputError
+        An unknown engine, or one whose Python package is not installed.
+    ValueError
+        No ``network_dir`` for an engine that runs FMUs.
+    CosimError
+        A run failed.
+    """
     spec = design.spec
     check_seeds(spec, seeds)
     cal, val = calibration_seeds(spec, seeds)

@@ -238,10 +238,39 @@ def evaluate(results, spec: Spec, models: list[RelativeModel], gains: dict[int, 
              thresholds: dict[int, float]) -> Evaluation:
     """Fault patterns, per-agent isolation metrics and delays of every fault episode of ``spec`` in one run.
 
-    Patterns are read over [start, stop + tail); what each agent named, the
-    delays and the verdict over the fault interval [start, stop). ``gains`` are
-    the observer gains by agent, used to explain channels whose flag differs
-    from the paper's pattern.
+    Patterns are read over [start, stop + tail); what each agent named, the delays and the verdict
+    over the fault interval [start, stop). Every flag and decision is the observers' own, as
+    recorded; nothing is recomputed from J. Outside every episode and its tail (after ``t_skip``),
+    the time with any flag raised and the time naming anyone are counted per agent as false alarms
+    and wrong naming.
+
+    Parameters
+    ----------
+    results : Results
+        One run, with every observer's ``J``, ``flag`` and ``decision`` recorded.
+    spec : Spec
+        The spec of the run, its scenario applied: its faults are the episodes.
+    models : list of RelativeModel
+        The agents' relative models (``[a.model for a in design.agents]``).
+    gains : dict of int to ndarray
+        The observer gains by agent, used to explain channels whose flag differs from the paper's
+        pattern.
+    thresholds : dict of int to float
+        The J_th of each agent in the run, against which those explanations compare the peak of J
+        and the fault's steady-state effect.
+
+    Returns
+    -------
+    Evaluation
+        ``episodes`` (per fault: the flag pattern and the expected signature per agent, what each
+        agent named and when, its verdict, and the channels unlike the paper's with why),
+        ``false_alarm_time`` and ``wrong_naming_time`` (s per agent outside the episodes);
+        ``not_isolated()`` lists the (episode, agent) pairs that could isolate and did not.
+
+    Raises
+    ------
+    KeyError
+        ``results`` lacks an observer's ``J``, ``flag`` or ``decision`` signal.
     """
     t = results.time
     h = spec.simulation.step

@@ -20,11 +20,10 @@ from masfdi.build_fmus.values import coerce, setting
 from masfdi.errors import InputError
 from masfdi.files import check_output_folder, scratch, write_json
 from masfdi.network import NETWORK_FILE, grid_problem, read_network, record_size_problem, run_steps, step_problems
-from masfdi.engines.registry import check_engine, cosimulate as run_engine
+from masfdi.engines.registry import check_engine, cosimulate as run_engine, fmu_engines
 from masfdi.results import Results
 from masfdi.jobs.workflow import run_folder
 
-ENGINES = ("fmpy", "libcosim")  # the engines that run FMUs (masfdi.engines.registry)
 
 
 @dataclass
@@ -86,13 +85,65 @@ def cosimulate(source: str | Path, out_dir: str | Path, *, stop_time: float | No
                options: dict[str, str] | None = None) -> CosimRun:
     """Co-simulate ``source`` and write ``out_dir/results.csv``, ``decisions.json`` and ``status.json``.
 
-    ``parameters`` values may be the text a user typed (``"0.05"``): each is typed by its variable's
-    declaration. Every input is checked (the FMUs' model descriptions, the step grid, the values, the
-    record) before anything is written: a refused run leaves ``out_dir`` as it was. ``options`` names the
-    arguments in the caller's terms (``{"stop_time": "--stop", ...}``) for the messages."""
+    This is ``masfdi cosim``: the network runs as it was built, with its own connections and
+    parameter bindings; no design, no calibration. An SSP archive is unpacked into a network folder
+    with its bindings first, so both engines run it the same way. Every input is checked (the FMUs'
+    model descriptions, the step grid, the values, the record) before anything is written: a refused
+    run leaves ``out_dir`` as it was. ``status.json`` says "running", then "complete",
+    "interrupted" or "failed".
+
+    Parameters
+    ----------
+    source : str or Path
+        A network folder (``masfdi build``, or a run's ``<scenario>/fmus``) or an SSP archive.
+    out_dir : str or Path
+        The folder to write into; created if missing.
+    stop_time : float, optional
+        Stop time in s, on the step grid (default: the network's).
+    step : float, optional
+        Communication step in s (default: the network's).
+    parameters : dict, optional
+        ``{instance: {variable: value}}`` over the network's bindings. Values may be the text a user
+        typed (``"0.05"``): each is typed by its variable's declaration.
+    record : list of str, optional
+        The outputs to record, ``"instance.variable"``; None records every output.
+    engine : str, optional
+        An engine that runs FMUs: ``"fmpy"`` (default) or ``"libcosim"``.
+    progress : callable, optional
+        ``progress(t, stop)``, called as the run goes.
+    out_option : str, optional
+        What ``out_dir`` is called in messages (default ``"out_dir"``; the command line's ``--out``).
+    options : dict of str to str, optional
+        Names the arguments in the caller's terms (``{"stop_time": "--stop", ...}``) for the
+        messages; the defaults are the argument names.
+
+    Returns
+    -------
+    CosimRun
+        ``results`` (the recorded signals), ``decisions`` (per observer, the intervals
+        ``[start, stop)`` in which it named an agent, as in decisions.json), ``source`` and
+        ``engine``.
+
+    Raises
+    ------
+    InputError
+        Naming the argument or file: an unknown engine or one that runs no FMUs; a source that is
+        neither a network folder nor an SSP archive, or an archive that cannot be unpacked
+        (``SSPError``); an output folder that cannot be used; an FMU
+        this process cannot load; an observers-only network (its plant-side inputs would read 0);
+        a step or stop time off the grid, or one a masfdi FMU would refuse; a parameter or record
+        entry the FMUs do not have, or a value out of its declaration; a record too large for memory.
+    NetworkError
+        The network folder's network.json is missing or inconsistent with its FMUs.
+    CosimError
+        An FMU returned an error status during the run (``status.json`` says "failed").
+    KeyboardInterrupt
+        The run was interrupted; the results so far are in results.csv and ``status.json`` says
+        "interrupted".
+    """
     source = Path(source)
     words = {**_OPTIONS, **(options or {})}
-    check_engine(engine, allowed=ENGINES)
+    check_engine(engine, allowed=fmu_engines())
     kind = _kind(source)
     out_dir = check_output_folder(out_dir, out_option)
     with scratch("cosim") as tmp:

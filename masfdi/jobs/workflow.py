@@ -39,7 +39,7 @@ from masfdi.design.synthesis import Design, design_network, save_design
 from masfdi.evaluation import thresholds as th
 from masfdi.evaluation.calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
 from masfdi.design.decision_range import decision_report
-from masfdi.engines.registry import check_engine, cosimulate
+from masfdi.engines.registry import ENGINES, check_engine, cosimulate, fmu_engines
 from masfdi.errors import InputError, ReportError, SpecError, shown, signal_name, signal_of
 from masfdi.files import OutputFolders, atomic_write, check_not_input, check_output_folder, read_json, write_json
 from masfdi.evaluation.isolation import ISOLATION_RULE, Evaluation, evaluate
@@ -51,7 +51,6 @@ from masfdi.report.plots import FIGURES, FORMATS, plot_all
 from masfdi.report.html import PAGE, write_run_page
 from masfdi.model.spec import MAX_SEEDS, SCENARIOS, Spec, load_spec, purpose_warnings
 
-ENGINES = ("fmpy", "libcosim")   # the engines that write results.csv (masfdi.engines.registry has them all)
 
 
 def _rate_entry(spec: Spec, choice: th.Choice, fa_runs: int, n_val: int) -> dict:
@@ -173,18 +172,19 @@ def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pyth
     if not plants:
         return
     where = f"{plants[min(plants)].where}.fmu"
-    if engine in ("numpy", "batch"):
+    if not ENGINES[engine].needs_fmus:
         raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs, which the {engine} engine "
-                        "cannot run (it simulates the spec's matrices): use --engine fmpy or libcosim")
-    if engine == "libcosim" or ssp:
-        problem = ssp_problem(plants, "the libcosim engine" if engine == "libcosim" else "the SSP export")
+                        "cannot run (it simulates the spec's matrices): use --engine "
+                        + " or ".join(fmu_engines()))
+    if ENGINES[engine].via_ssp or ssp:
+        problem = ssp_problem(plants, f"the {engine} engine" if ENGINES[engine].via_ssp else "the SSP export")
         if problem:
             raise SpecError(spec.source, problem[0], problem[1] + ": use --engine fmpy"
                             + (" (masfdi run then writes no network.ssp)" if ssp else ""))
-    if backend == "native":
-        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs of the user's, whose "
-                        "stimulus makes their disturbance: the native stimulus has no noise generator yet; "
-                        "use --backend pythonfmu")
+    from masfdi.build_fmus.backends import BACKENDS, DEFAULT
+    if backend in BACKENDS and BACKENDS[backend].no_user_plants:
+        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs of the user's, "
+                        f"{BACKENDS[backend].no_user_plants}; use --backend {DEFAULT}")
 
 
 def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, engine: str,
@@ -194,7 +194,7 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
     the records need and the output folder."""
     if scenario not in SCENARIOS:
         raise SpecError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-    check_engine(engine, allowed=ENGINES)
+    check_engine(engine, allowed=fmu_engines())
     if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
         raise SpecError(spec.source, "seeds", f"need between 1 and {MAX_SEEDS} calibration seeds, got {shown(seeds)}")
     check_seeds(spec, seeds)
@@ -249,10 +249,74 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
                  progress: Callable[[str, float], None] | None = None) -> dict:
     """Design, build, calibrate, run the fault scenario and write report.json, report.html, results.csv and plots.
 
-    ``calibration_engine``: the fault-free calibration and validation runs through the FMUs (``engine``), or
-    through the batched engine (masfdi.engines.batch: the same maxima to rounding, thousands of runs in seconds,
-    which the false-alarm targets' rules need). :func:`run_scenarios` for one scenario, whose report
-    goes in ``out_dir`` itself.
+    This is what ``masfdi run`` does for one scenario: ``run_scenarios`` for one scenario, whose report
+    goes in ``out_dir`` itself. The design goes to design.json, the FMUs to ``out_dir/fmus``; K
+    fault-free runs calibrate the thresholds and K more validate them; the FMUs are built again with
+    those thresholds and the fault run (noise seed ``simulation.seed``) is evaluated from the
+    observers' own flags and decisions. network.ssp holds the same run for other FMI tools (unless
+    plant FMUs of the user's cannot go into an SSP archive). Everything that can be checked is checked
+    before the folder is touched, and ``status.json`` says whether the run completed.
+
+    Parameters
+    ----------
+    spec : Spec
+        The network (``load_spec``); the scenario is applied here.
+    scenario : str
+        ``"actuator"``, ``"sensor"`` or ``"as-given"``.
+    out_dir : str or Path
+        The folder of the scenario's outputs; created if missing.
+    seeds : int, optional
+        Calibration runs K (default 5); as many validation runs follow.
+    engine : str, optional
+        The FMU engine of the runs: ``"fmpy"`` (default) or ``"libcosim"``.
+    backend : str, optional
+        The FMUs' backend: ``"pythonfmu"`` (default) or ``"native"``.
+    calibration_engine : str, optional
+        ``"fmus"`` (default): the fault-free calibration and validation runs through the FMUs
+        (``engine``); ``"batch"``: through the batched engine (masfdi.engines.batch: the same maxima to
+        rounding, thousands of runs in seconds, which the false-alarm targets' rules need).
+    plots : bool or tuple of str, optional
+        True (default): the figures as PNG; a tuple of formats (``"png"``, ``"pdf"``, ``"svg"``); False:
+        none.
+    log : callable, optional
+        ``log(line)`` for what the run says as it goes (and the plant check's warnings).
+    progress : callable, optional
+        ``progress(stage, fraction)`` as the calibration and the fault run go.
+
+    Returns
+    -------
+    dict
+        The report, as written to report.json: ``thresholds``, the calibration, per fault
+        ``episodes`` (patterns, verdicts, delays), ``all_isolated``, ``not_isolated``, the certified
+        isolation and decision ranges.
+
+    Raises
+    ------
+    SpecError
+        An unknown scenario or calibration engine, a number of seeds out of range or too few for the
+        threshold rule, a run too long to record, a design that cannot be computed, or an engine or
+        backend that cannot run the plant FMUs of the user's.
+    PlantCheckError
+        A plant FMU of the user's that its agent's linear model does not describe.
+    BuildError
+        The FMUs cannot be built (an unknown backend, no C compiler for native).
+    InputError
+        An unknown engine, or an output folder that cannot be used.
+    CosimError
+        A run failed; ``status.json`` says "failed".
+    KeyboardInterrupt
+        The run was interrupted; the results so far are in results.csv and ``status.json`` says
+        "interrupted".
+
+    Examples
+    --------
+    >>> spec = masfdi.load_spec(None)
+    >>> report = masfdi.run_scenario(spec, "actuator", "out/actuator", seeds=5)
+    >>> report["all_isolated"]                 # every agent in reach isolated every fault
+    True
+    >>> report["episodes"][0]["verdict"]["1"]  # f1, agent 1: isolated, not isolated or out of reach
+    'isolated'
+    >>> fast = masfdi.run_scenario(spec, "sensor", "out/sensor", calibration_engine="batch", plots=False)
     """
     return run_scenarios(spec, (scenario,), out_dir, seeds=seeds, engine=engine, backend=backend,
                          calibration_engine=calibration_engine, plots=plots, log=log, progress=progress,
@@ -265,14 +329,66 @@ def run_scenarios(spec: Spec, scenarios: tuple[str, ...], out_dir: str | Path, *
                   progress: Callable[[str, float], None] | None = None,
                   on_report: Callable[[dict, Path], None] | None = None,
                   folders: dict[str, Path] | None = None) -> list[dict]:
-    """``masfdi run``: every scenario in ``out_dir/<scenario>`` (or ``folders``), and, for more than one
-    folder, report.json, report.html and results.csv of all of them in ``out_dir``.
+    """``masfdi run``: every scenario in a folder of its own, and their combined report.
+
+    Each scenario goes in ``out_dir/<scenario>`` (or ``folders``), and, for more than one folder,
+    report.json, report.html and results.csv of all of them in ``out_dir``. Each scenario runs as
+    ``run_scenario`` describes.
 
     Everything that can be checked is checked before any folder is touched: the run's settings
-    (:func:`check_run`), the plant FMUs of the user's against their design models (:func:`check_plants`),
-    the designs themselves. The folders are then one transaction (:class:`masfdi.files.OutputFolders`): a
+    (``check_run``), the plant FMUs of the user's against their design models (``check_plants``),
+    the designs themselves. The folders are then one transaction (``masfdi.files.OutputFolders``): a
     refusal found later still leaves every folder exactly as it was; ``status.json`` says whether each
-    run completed (:func:`run_folder`). ``on_report(report, folder)`` after each scenario.
+    run completed (``run_folder``).
+
+    Parameters
+    ----------
+    spec : Spec
+        The network (``load_spec``); each scenario is applied here.
+    scenarios : tuple of str
+        The scenarios to run, in order: ``"actuator"``, ``"sensor"``, ``"as-given"``.
+    out_dir : str or Path
+        The top folder; created if missing.
+    seeds : int, optional
+        Calibration runs K per scenario (default 5); as many validation runs follow.
+    engine : str, optional
+        The FMU engine of the runs: ``"fmpy"`` (default) or ``"libcosim"``.
+    backend : str, optional
+        The FMUs' backend: ``"pythonfmu"`` (default) or ``"native"``.
+    calibration_engine : str, optional
+        ``"fmus"`` (default) or ``"batch"``, as for ``run_scenario``.
+    plots : bool or tuple of str, optional
+        True (default): the figures as PNG; a tuple of formats; False: none.
+    log : callable, optional
+        ``log(line)`` for what the run says as it goes.
+    progress : callable, optional
+        ``progress(stage, fraction)`` as each scenario's calibration and fault run go.
+    on_report : callable, optional
+        ``on_report(report, folder)`` after each scenario.
+    folders : dict of str to Path, optional
+        Scenario -> its folder (default ``out_dir/<scenario>``).
+
+    Returns
+    -------
+    list of dict
+        The scenarios' reports, in the order of ``scenarios``; the combined report.json of
+        ``out_dir`` is this list.
+
+    Raises
+    ------
+    SpecError
+        As for ``run_scenario``, for any of the scenarios: the checks of every scenario come before
+        any of them runs.
+    PlantCheckError
+        A plant FMU of the user's that its agent's linear model does not describe, in any scenario.
+    BuildError
+        The FMUs of a scenario cannot be built (an unknown backend, no C compiler for native).
+    InputError
+        An unknown engine, or an output folder that cannot be used (or is one of the run's inputs).
+    CosimError
+        A run failed; its folder's ``status.json`` says "failed".
+    KeyboardInterrupt
+        The run was interrupted; ``status.json`` says "interrupted".
     """
     out = check_output_folder(out_dir, "--out")
     folders = folders or {sc: out / sc for sc in scenarios}
@@ -477,7 +593,28 @@ def thresholds_from_report(path: str | Path, scenario: str, ids) -> dict[int, fl
 
 
 def read_report(path: str | Path) -> dict | list:
-    """A report.json written by ``run_scenario`` (or ``masfdi run``)."""
+    """A report.json written by ``run_scenario`` (or ``masfdi run``).
+
+    The file is read as it is, without checks: ``masfdi.jobs.workflow.thresholds_from_report`` is the
+    checked way to take thresholds from one.
+
+    Parameters
+    ----------
+    path : str or Path
+        The report.json of a scenario folder, or the combined one of ``masfdi run``.
+
+    Returns
+    -------
+    dict or list of dict
+        One scenario's report, or the list of them of a run of several scenarios.
+
+    Raises
+    ------
+    OSError
+        The file cannot be read.
+    json.JSONDecodeError
+        The file is not JSON.
+    """
     return json.loads(Path(path).read_text(encoding="utf-8"))
 
 

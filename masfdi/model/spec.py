@@ -28,6 +28,7 @@ import numpy as np
 
 from masfdi.errors import SpecError, shown
 from masfdi.files import read_text
+from masfdi.model.decision_rules import DECISION_RULES, DEFAULT as DEFAULT_DECISION_RULE
 from masfdi.network import grid_problem
 from masfdi.runtime import steps_per
 
@@ -35,7 +36,6 @@ SCENARIOS = ("actuator", "sensor", "as-given")
 THRESHOLD_RULES = ("margin", "order-statistic", "gumbel", "gev")  # masfdi.evaluation.thresholds computes them
 ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.design.structure, masfdi.design.auto_choice
 FAULT_KINDS = ("actuator", "sensor")
-DECISION_RULES = ("exact", "nearest")  # see masfdi.runtime.decide
 EMBEDDED_NAME = "<embedded paper example>"
 
 
@@ -173,7 +173,7 @@ class Evaluation:
     @property
     def block_budget(self) -> int:
         """Blocks the named hypothesis may mismatch: 0 under the exact rule."""
-        return 0 if self.decision_rule == "exact" else self.max_mismatched_blocks
+        return DECISION_RULES[self.decision_rule].budget(self.max_mismatched_blocks)
 
     def period(self, stop_time: float) -> float:
         """The target's period in seconds."""
@@ -255,13 +255,58 @@ def _apply_preset(a: Agent, scenario: str) -> Agent:
 # --------------------------------------------------------------------------- reading
 
 def default_spec() -> Spec:
-    """The paper's example network (Section IV), shipped inside the package."""
+    """The paper's example network (Section IV), shipped inside the package.
+
+    The network is the package's data/paper.toml, validated like any spec file. Messages name its
+    source ``<embedded paper example>``, since there is no file of the user's to name.
+
+    Returns
+    -------
+    Spec
+        The validated spec, with no scenario applied yet (``scenario`` is None until
+        ``spec.for_scenario(...)``).
+    """
     text = resources.files("masfdi").joinpath("data/paper.toml").read_text(encoding="utf-8")
     return parse_spec(tomllib.loads(text), EMBEDDED_NAME)
 
 
 def load_spec(path: str | Path | None, *, linearizer=None) -> Spec:
-    """Read and validate a spec file; ``None`` gives the embedded default. ``linearizer``: see :func:`parse_spec`."""
+    """Read and validate a network spec file (TOML).
+
+    ``None`` gives the embedded default, the paper's example network (``default_spec``). The file is
+    read as UTF-8, with or without a byte-order mark, and checked field by field; the first problem
+    found is raised, naming the file and the field.
+
+    Parameters
+    ----------
+    path : str or Path or None
+        The spec file, or None for the embedded paper example.
+    linearizer : callable, optional
+        ``linearizer(source, plant, x0, u)``: the matrices of an agent whose plant table says
+        ``linearize = true``, as for ``parse_spec``; ``masfdi.plants.load_spec`` passes the one that
+        runs the FMU. Without it such a spec is refused. Not used when ``path`` is None.
+
+    Returns
+    -------
+    Spec
+        The validated spec, with no scenario applied yet (``scenario`` is None until
+        ``spec.for_scenario(...)``).
+
+    Raises
+    ------
+    SpecError
+        The file is missing, a folder, unreadable, UTF-16 or not UTF-8 text; it is not valid TOML (a
+        JSON design or report file given in its place is named as such); a field is missing, unknown
+        or invalid; or an agent's plant says ``linearize = true`` and no ``linearizer`` is given.
+        It is an ``InputError``: ``str()`` is the line ``file: field: problem``.
+
+    Examples
+    --------
+    >>> spec = masfdi.load_spec(None)          # the paper's example network
+    >>> [f.agent for f in spec.for_scenario("actuator").faults]
+    [1, 4, 3]
+    >>> own = masfdi.load_spec("net.toml")     # a network of your own
+    """
     if path is None:
         return default_spec()
     path = Path(path)
@@ -408,14 +453,15 @@ def _false_alarm_target(r: _Reader) -> dict:
 
 
 def _decision_rule(r: _Reader) -> dict:
-    rule = r.raw("decision_rule") if r.has("decision_rule") else "exact"
+    rule = r.raw("decision_rule") if r.has("decision_rule") else DEFAULT_DECISION_RULE
     if not isinstance(rule, str) or rule not in DECISION_RULES:
         raise r.error("decision_rule", f"unknown rule {rule!r}; expected one of {', '.join(DECISION_RULES)}")
     out = {"decision_rule": rule}
     if r.has("max_mismatched_blocks"):
-        if rule == "exact":
-            raise r.error("max_mismatched_blocks", "only meaningful with decision_rule 'nearest' "
-                                                   "(the exact rule allows no mismatched block)")
+        if not DECISION_RULES[rule].takes_budget:
+            takers = " or ".join(repr(n) for n, d in DECISION_RULES.items() if d.takes_budget)
+            raise r.error("max_mismatched_blocks", f"only meaningful with decision_rule {takers} "
+                                                   f"(the {rule} rule sets its own block budget)")
         budget = r.integer("max_mismatched_blocks")
         if budget < 0:
             raise r.error("max_mismatched_blocks", f"must be >= 0, got {budget}")
@@ -733,7 +779,7 @@ def _parse_fault(source: str, table, k: int, ids: set[int], stop_time: float) ->
 def _evaluation_dict(ev: Evaluation) -> dict:
     """The [evaluation] fields a file would state: those of the other rule are left out."""
     out = {k: v for k, v in vars(ev).items() if v is not None}
-    if ev.decision_rule == "exact":  # the default: left out, so specs from before the option keep their keys
+    if ev.decision_rule == DEFAULT_DECISION_RULE:  # the default: left out, so specs from before the option keep their keys
         out.pop("decision_rule")
         out.pop("max_mismatched_blocks")
     if ev.threshold_rule == "margin":

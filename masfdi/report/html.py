@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 
 from masfdi.files import atomic_write
+from masfdi.model.decision_rules import rule_label
 
 PAGE = "report.html"
 
@@ -321,7 +322,7 @@ def _decision_ranges(report: dict) -> str:
     if not d:
         return ""
     sc = report["scenario"]
-    rule = d["rule"] + (f", max_mismatched_blocks = {d['max_mismatched_blocks']}" if d["rule"] != "exact" else "")
+    rule = rule_label(d["rule"], d["max_mismatched_blocks"])
     rows = [[_cell(f"f{esc(r['fault_agent'])}", "l"), _cell(num(r["amplitude"])), _cell(esc(r["agent"])),
              _cell(esc(_intervals(r["intervals"])), "l"),
              _cell(esc("nobody" if r["decision"] == 0 else f"agent {r['decision']}"), "l"),
@@ -329,7 +330,7 @@ def _decision_ranges(report: dict) -> str:
              _cell("–" if r["tolerance_blocks"] is None else esc(r["tolerance_blocks"]))]
             for r in d["ranges"]]
     warn = "".join(f'<li class="warn">WARNING: {esc(w)}</li>' for w in d["warnings"])
-    return (f'<h3 id="decisions-{esc(sc)}-h">Certified decision ranges ({esc(rule)} rule)</h3>'
+    return (f'<h3 id="decisions-{esc(sc)}-h">Certified decision ranges ({esc(rule)})</h3>'
             f"<p>Per fault and agent, the amplitudes for which the agent's decision, which reads its neighbours' "
             f"patterns too, names the faulty agent: {esc(d['certifies'].rstrip('.'))}. "
             f"Tolerance: how many more blocks may be wrong before the decision changes.</p>"
@@ -463,7 +464,37 @@ def run_page(reports: list[dict], figures: list[dict[str, Path]], *, spec_name: 
 
 def write_run_page(path: str | Path, reports: list[dict], figure_dirs: list[Path | None], *,
                    spec_name: str = "") -> Path:
-    """Write :func:`run_page` atomically, the figures read from ``figure_dirs`` (one per report; None: none)."""
+    """Write ``run_page`` atomically, the figures read from ``figure_dirs`` (one per report; None: none).
+
+    The page is one self-contained HTML file: the verdict first, then per scenario the numbers of its
+    report and its figures, embedded as base64 PNG (the ``<figure>.png`` files found in its folder).
+    The page is a function of the reports and the figure files alone, so it can be redrawn from a
+    finished run's folder (its report.json and the PNG files next to it). It is written through a
+    temporary file, so a reader never sees half a page.
+
+    Parameters
+    ----------
+    path : str or Path
+        The page to write (``report.html``).
+    reports : list of dict
+        The reports, as in report.json (``run_scenario``'s return values).
+    figure_dirs : list of Path or None
+        Per report, the folder of its PNG figures; None: no figures for that report.
+    spec_name : str, optional
+        The spec's name, shown in the page's subtitle.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    ValueError
+        ``figure_dirs`` does not have one entry per report.
+    OSError
+        The file cannot be written.
+    """
     figures = [png_figures(d, RUN_FIGURES) for d in figure_dirs]
     return atomic_write(path, run_page(reports, figures, spec_name=spec_name))
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from masfdi.model.decision_rules import rule_label
 from masfdi.report.html import agent_verdict, model_text
 
 
@@ -86,8 +87,7 @@ def print_ranges(ranges: dict | None, decisions: dict | None = None) -> None:
     print(f"certified isolation ranges of the fault amplitude: pattern [a_detect, min(a_leak, a_leak_pulse)) "
           f"({ranges['certifies']})")
     if decisions:
-        rule = f"{decisions['rule']} rule" + (f", max_mismatched_blocks = {decisions['max_mismatched_blocks']}"
-                                              if decisions["rule"] != "exact" else "")
+        rule = rule_label(decisions["rule"], decisions["max_mismatched_blocks"])
         print(f"  and decision ({rule}: {decisions['certifies']}):")
     patterns: dict = {}
     for r in ranges["ranges"]:
