@@ -11,8 +11,8 @@ What masfdi decides and the tool does not:
 
 * the wiring is network.json's (not the tool's SSP reader, which ignores parameter bindings and the
   step annotation), the interface is :func:`masfdi.build_fmus.interface.system_interface` (each
-  observer's decision, J and flags; an observers-only network's y and u inputs), nothing else is
-  exposed;
+  observer's decision, J and flags; the plants' disturbance inputs; an observers-only network's y and u
+  inputs), nothing else is exposed;
 * the parameters of network.json (thresholds, windows, noise seeds...) are bound as the container's
   start values of the embedded FMUs, written with ``repr`` (exact);
 * the runtime's parallel mode, without threads: every FMU's inputs set from the values held at t_k,
@@ -58,10 +58,12 @@ def _tool():
 
 @contextmanager
 def _quiet():
-    """The tool logs a warning per unexposed output (hundreds); masfdi reports what it exposes itself."""
+    """The tool logs a warning per unexposed output (hundreds); masfdi reports what it exposes itself.
+    Its errors still show: every input of every FMU is fed or exposed (build_fmus/interface.py), so one
+    would be news."""
     log = logging.getLogger(TOOL)
     level, propagate = log.level, log.propagate
-    log.setLevel(logging.ERROR + 1)
+    log.setLevel(logging.ERROR)
     try:
         yield
     finally:
@@ -123,7 +125,7 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
                 problems.append(f"{where}: parameters: '{inst}.{name}' {exc}")
     if problems:
         raise NetworkError.collected(problems)
-    observers = any(p.kind == "input" for p in ports)
+    observers = any(p.kind == "input" and any(observer_agent({"name": c}) is not None for c, _ in p.ends) for p in ports)
     identifier = re.sub(r"[^A-Za-z0-9_]", "_", f"masfdi_{net.get('scenario', 'network')}"
                         f"{'_observers' if observers else ''}")
     with scratch("container") as tmp, _quiet():

@@ -10,7 +10,11 @@ neighbour j_b, channel k, 1-based):
 
 Inputs: every observer input that no component of the network feeds, which is what the plant
 side gives an observers-only network: ``agent{j}.y[k]`` and ``agent{j}.u[k]``, each feeding the
-``y{j}[k]`` / ``u{j}[k]`` inputs of every observer that reads agent j. A full network has none.
+``y{j}[k]`` / ``u{j}[k]`` inputs of every observer that reads agent j. And every input of a masfdi
+plant that nothing feeds: its disturbance ``agent{i}.d[k]``, which the plant reads only while its
+``internal_noise`` is false (by default it makes its own noise). Exposed rather than left dangling, so
+that an importer (FMU Manipulation Toolbox reports every unconnected input as an error) sees every
+input of every component either connected or offered, with what it does in the description.
 
 No network-level summary (e.g. "agents currently named") is offered: an SSP connection carries a
 value and computes nothing, so a summary would need one more FMU, and under Jacobi coupling it would
@@ -32,6 +36,7 @@ import numpy as np
 from masfdi.errors import NetworkError
 
 _OBSERVER = re.compile(r"^agent(\d+)_observer$")
+_PLANT = re.compile(r"^agent(\d+)_plant$")
 _SIGNAL = re.compile(r"^(y|u)(\d+)\[(\d+)\]$")
 _FLAGS = re.compile(r"^flags(\d+)\[(\d+)\]$")
 _CHANNEL = re.compile(r"^(J|flag)\[(\d+)\]$")
@@ -45,6 +50,7 @@ class Port:
     kind: str
     type: str
     ends: tuple[tuple[str, str], ...]
+    description: str = ""
 
 
 def observer_agent(component: dict) -> int | None:
@@ -52,6 +58,16 @@ def observer_agent(component: dict) -> int | None:
     if "role" in component:
         return int(component["agent"]) if component["role"] == "observer" else None
     match = _OBSERVER.match(component["name"])  # a network unpacked from an SSP has names only
+    return int(match.group(1)) if match else None
+
+
+def plant_agent(component: dict) -> int | None:
+    """The agent of a masfdi plant component of network.json (not a plant FMU of the user's), else None."""
+    if component.get("external"):
+        return None
+    if "role" in component:
+        return int(component["agent"]) if component["role"] == "plant" else None
+    match = _PLANT.match(component["name"])
     return int(match.group(1)) if match else None
 
 
@@ -64,7 +80,16 @@ def system_interface(net: dict, descriptions: dict, where: str = "network.json")
     input_types: dict[str, str] = {}
     outputs: list[Port] = []
     problems = []
+    disturbances: list[Port] = []
     for comp in net["components"]:
+        plant = plant_agent(comp) if comp["name"] in descriptions else None
+        if plant is not None:
+            for v in _scalars(descriptions[comp["name"]]):
+                if v.causality == "input" and (comp["name"], v.name) not in fed:
+                    disturbances.append(Port(
+                        f"agent{plant}.{v.name}", "input", v.type, ((comp["name"], v.name),),
+                        f"{comp['name']}.{v.name}: read only while its internal_noise is false (by default the "
+                        "plant makes its own noise and this input is left at its start value)"))
         agent = observer_agent(comp)
         if agent is None:
             continue
@@ -112,7 +137,7 @@ def system_interface(net: dict, descriptions: dict, where: str = "network.json")
     if problems:
         raise NetworkError.collected(problems)
     ins = [Port(n, "input", input_types[n], tuple(ends)) for n, ends in sorted(inputs.items(), key=_input_order)]
-    return ins + outputs
+    return ins + disturbances + outputs
 
 
 @dataclass(frozen=True)
@@ -222,5 +247,5 @@ def read_interface(network_dir, net: dict | None = None) -> list[Port]:
     network_dir = Path(network_dir)
     net = read_network(network_dir) if net is None else net
     descriptions = read_descriptions(network_dir, net, {c["name"] for c in net["components"]
-                                                        if observer_agent(c) is not None})
+                                                        if observer_agent(c) is not None or plant_agent(c) is not None})
     return system_interface(net, descriptions, str(network_dir / "network.json"))

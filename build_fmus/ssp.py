@@ -12,6 +12,22 @@
 * ``ssd:DefaultExperiment`` (startTime, stopTime) with the Open Simulation Platform
   annotation ``osp:FixedStepAlgorithm baseStepSize``.
 
+Two forms (docs/fmi-tools.md has what each engine did with each):
+
+* the default, a closed system: components, their wiring and bindings, no connector of the system
+  itself. Ecos 0.7.2 stops at the first connection without ``startElement``/``endElement`` ("No
+  element named: ..."), and libcosim 0.0.6 wants both on every connection, so the form every engine
+  runs as it is has none;
+* ``interface=True`` (always for ``observers_only``): the system's connectors of
+  build_fmus/interface.py, each connected to its component by a connection without
+  ``startElement``/``endElement`` (SSP 1.0's way of naming the system's own connector), for an importer
+  that embeds the archive as a subsystem, and for FMU Manipulation Toolbox's SSP reader, which makes
+  its container's ports from exactly those connections.
+
+Every component's parameters are in a parameter set of the same name, :data:`PARAMETER_SET`: Ecos
+applies the bindings only of the set it is told to (``--parameterSet masfdi``) and collects the sets
+by name across components, so one name per component would let it apply one component's only.
+
 The namespace prefixes are exactly ``ssd:``, ``ssc:``, ``ssv:`` and ``osp:``, because
 libcosim's parser matches the prefixed tag names literally. The bytes are deterministic
 (fixed zip timestamps and permissions, fixed member order) and the file is written
@@ -46,6 +62,11 @@ OSP_ANNOTATION_TYPE = "com.opensimulationplatform"
 FMU_MIME = "application/x-fmu-sharedlibrary"
 PARAMETER_SET_MIME = "application/x-ssp-parameter-set"
 SSD_NAME = "SystemStructure.ssd"
+PARAMETER_SET = "masfdi"
+# What the two forms need from the engines masfdi was measured with (docs/fmi-tools.md).
+INTERFACE_NOTE = ("the system's connectors are wired by connections without startElement/endElement, which "
+                  "Ecos 0.7.2 refuses ('No element named') and libcosim 0.0.6 cannot parse (masfdi's libcosim "
+                  "engine drops them first); for those engines use the default archive (no --interface)")
 
 _TYPES = ("Real", "Integer", "Boolean", "String", "Enumeration")
 
@@ -133,7 +154,9 @@ def _variables(md) -> dict:
 # --------------------------------------------------------------------------- export
 
 def _build_ssd(net: dict, mds: dict, params: dict, start: float, stop: float | None, step: float | None,
-               name: str, worker_threads: int | None = None, ports=()) -> bytes:
+               name: str, worker_threads: int | None = None, ports=(), unfed: dict | None = None) -> bytes:
+    """``unfed``: (component, input) -> why nothing feeds it, written as the connector's description."""
+    unfed = unfed or {}
     for p, uri in NS.items():
         ET.register_namespace(p, uri)
     root = ET.Element(_q("ssd", "SystemStructureDescription"),
@@ -143,7 +166,10 @@ def _build_ssd(net: dict, mds: dict, params: dict, start: float, stop: float | N
         # The system's own connectors (build_fmus/interface.py): what an importer embedding it sees.
         sys_conns = ET.SubElement(system, _q("ssd", "Connectors"))
         for port in ports:
-            c = ET.SubElement(sys_conns, _q("ssd", "Connector"), {"name": port.name, "kind": port.kind})
+            attrs = {"name": port.name, "kind": port.kind}
+            if port.description:
+                attrs["description"] = port.description
+            c = ET.SubElement(sys_conns, _q("ssd", "Connector"), attrs)
             ET.SubElement(c, _q("ssc", port.type))
     elements = ET.SubElement(system, _q("ssd", "Elements"))
     kinds = {}
@@ -156,14 +182,17 @@ def _build_ssd(net: dict, mds: dict, params: dict, start: float, stop: float | N
         conns = ET.SubElement(el, _q("ssd", "Connectors"))
         for vname, (caus, vtype, _var) in variables.items():
             if caus in ("input", "output") or (caus == "parameter" and vname in bound):
-                c = ET.SubElement(conns, _q("ssd", "Connector"), {"name": vname, "kind": caus})
+                attrs = {"name": vname, "kind": caus}
+                if (inst, vname) in unfed:
+                    attrs["description"] = unfed[(inst, vname)]
+                c = ET.SubElement(conns, _q("ssd", "Connector"), attrs)
                 ET.SubElement(c, _q("ssc", vtype))
                 kinds[(inst, vname)] = (caus, vtype)
         if bound:
             pbs = ET.SubElement(el, _q("ssd", "ParameterBindings"))
             pb = ET.SubElement(pbs, _q("ssd", "ParameterBinding"), {"type": PARAMETER_SET_MIME})
             pv = ET.SubElement(pb, _q("ssd", "ParameterValues"))
-            ps = ET.SubElement(pv, _q("ssv", "ParameterSet"), {"version": "1.0", "name": f"{inst}_parameters"})
+            ps = ET.SubElement(pv, _q("ssv", "ParameterSet"), {"version": "1.0", "name": PARAMETER_SET})
             plist = ET.SubElement(ps, _q("ssv", "Parameters"))
             for vname, value in bound.items():  # already validated and in FMU order
                 vtype = variables[vname][1]
@@ -245,7 +274,7 @@ def _check_export(net: dict, mds: dict, params: dict, where: str) -> dict:
 
 def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = None, start: float = 0.0,
                stop: float | None = None, step: float | None = None, worker_threads: int | None = 1,
-               observers_only: bool = False) -> Path:
+               observers_only: bool = False, interface: bool | None = None) -> Path:
     """Write ``out_file`` (an SSP 1.0 archive) for the network in ``network_dir``.
 
     ``parameters`` ({instance: {variable: value}} or {"instance.variable": value}) override
@@ -257,9 +286,12 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
     leaves it out.
     ``observers_only``: only the observers (their FMUs and the connections between them); the system's
     inputs are what the plant side gives them (each agent's y and u).
-    The system's own connectors are those of :func:`masfdi.build_fmus.interface.system_interface`
-    (each observer's decision, J and flags; the plant-side inputs of an observers-only network), each
-    connected to its components.
+    ``interface`` (default: only for ``observers_only``, whose inputs are its reason to exist): the
+    system's own connectors, those of :func:`masfdi.build_fmus.interface.system_interface` (each
+    observer's decision, J and flags; the plants' disturbance inputs; the plant-side inputs of an
+    observers-only network), each connected to its components. Without it the archive is a closed
+    system, the form Ecos and libcosim run as it is (module docstring); an input nothing feeds then
+    says so in its connector's description.
     Raises :class:`SSPError` naming the file, the element and the problem.
     """
 
@@ -297,11 +329,19 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
         ports = system_interface(net, mds, where)
     except NetworkError as exc:
         raise SSPError.collected(exc.problems) from None
+    if interface is None:
+        interface = observers_only
+    elif observers_only and not interface:
+        raise SSPError.collected([f"{where}: interface: an observers-only archive is its interface (its inputs "
+                                  "are the plant side's signals); it cannot be written without it"])
+    unfed = {end: port.description for port in ports if port.kind == "input" and port.description
+             for end in port.ends}
     name = re.sub(r"[^A-Za-z0-9_]", "_", f"masfdi_{net.get('scenario', 'network')}")
     if worker_threads is not None and int(worker_threads) < 1:
         raise SSPError.collected([f"{where}: worker_threads: must be >= 1, got {worker_threads}"])
     ssd = _build_ssd(net, mds, params, float(start), None if stop is None else float(stop),
-                     None if step is None else float(step), name, worker_threads, ports)
+                     None if step is None else float(step), name, worker_threads,
+                     ports if interface else (), {} if interface else unfed)
     members = [(SSD_NAME, ssd)] + [(arc, blobs[arc][1]) for arc in sorted(blobs)]
     atomic_write(out_file, zip_bytes(members))
     return out_file

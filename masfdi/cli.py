@@ -175,7 +175,7 @@ def _print_interface(network_dir, observers_only: bool = False) -> None:
     from masfdi.build_fmus.interface import read_interface
     from masfdi.network import observers_only as observers_of, read_network
     ports = read_interface(network_dir, observers_of(read_network(network_dir)) if observers_only else None)
-    for kind, what in (("input", "inputs (from the plant side)"), ("output", "outputs")):
+    for kind, what in (("input", "inputs"), ("output", "outputs")):
         names = [p.name for p in ports if p.kind == kind]
         if names:
             shown = ", ".join(names[:4]) + (f", ... ({len(names)} in all)" if len(names) > 4 else "")
@@ -200,10 +200,17 @@ def cmd_ssp(args) -> int:
     with scratch("ssp") as tmp:
         network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend,
                                     observers_only=args.observers_only, plants=plants)
-        path = export_ssp(Path(network_dir), Path(args.out))
+        interface = args.interface or args.observers_only
+        from masfdi.build_fmus.ssp import INTERFACE_NOTE
+        path = export_ssp(Path(network_dir), Path(args.out), interface=interface)
         print(f"wrote {path}" + (" (observers only)" if args.observers_only else "")
               + (f" with the thresholds of {args.thresholds_from}" if thresholds else ""))
-        _print_interface(network_dir)
+        if interface:
+            _print_interface(network_dir)
+            print(f"  note: {INTERFACE_NOTE}")
+        else:
+            print("  a closed system (no connectors of its own; Ecos, libcosim and masfdi run it as it is): "
+                  "--interface writes the system interface for an importer that embeds it")
     if thresholds is None:
         _no_threshold_warning("the archive has")
     return 0
@@ -629,6 +636,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--thresholds-from", metavar="REPORT", help="bind the thresholds calibrated in a report.json")
     q.add_argument("--no-thresholds", action="store_true",
                    help="export without thresholds (the observers never alarm)")
+    q.add_argument("--interface", action="store_true",
+                   help="give the system its own connectors (decisions, J, flags, the plants' disturbances), for "
+                        "an importer that embeds the archive; Ecos 0.7.2 and libcosim 0.0.6 cannot read that form "
+                        "(always on with --observers-only)")
     backend_arg(q)
     observers_arg(q)
     q.set_defaults(func=cmd_ssp)

@@ -59,7 +59,7 @@ def _observer_columns(network: Path) -> dict[str, tuple[str, str]]:
 
 @pytest.mark.parametrize("observers_only", [False, True])
 def test_ssp_is_valid_and_every_system_connector_is_connected(network, tmp_path, observers_only):
-    ssp = export_ssp(network, tmp_path / "n.ssp", observers_only=observers_only)
+    ssp = export_ssp(network, tmp_path / "n.ssp", observers_only=observers_only, interface=True)
     assert check_ssp(ssp) == []
     system = _system(ssp)  # fmpy's SSP 1.0 schema validation raises on any violation
     kinds = _system_connectors(ssp)
@@ -80,6 +80,8 @@ def test_ssp_is_valid_and_every_system_connector_is_connected(network, tmp_path,
         for i in observers:
             expected.update({f"agent{i}.y[1]": ("input", "Real"), f"agent{i}.y[2]": ("input", "Real"),
                              f"agent{i}.u[1]": ("input", "Real")})
+    else:  # the plants' disturbances, which no component feeds (read only while internal_noise is false)
+        expected.update({f"agent{i}.d[1]": ("input", "Real") for i in observers})
     assert kinds == expected
     # Each system output is fed by exactly the observer output it names; each input feeds every
     # observer input of that agent's signal.
@@ -106,6 +108,8 @@ def test_ssp_is_valid_and_every_system_connector_is_connected(network, tmp_path,
                 block = members[1:].index(int(j[len("neighbor"):]))
                 k = int(what.split("[")[1][:-1])
                 assert var == f"{what.split('[')[0]}[{block * 2 + k}]"
+        elif name.endswith(".d[1]"):
+            assert src == {(f"{name.split('.')[0]}_plant", "d[1]")}
         else:
             agent, signal = name.split(".")
             j = agent[len("agent"):]
@@ -124,7 +128,7 @@ def _inputs(fmu: Path) -> list[str]:
 
 
 def test_check_ssp_finds_a_dangling_or_miswired_system_connector(network, tmp_path):
-    ssp = export_ssp(network, tmp_path / "n.ssp")
+    ssp = export_ssp(network, tmp_path / "n.ssp", interface=True)
     text = zipfile.ZipFile(ssp).read(SSD_NAME).decode()
 
     def rewrite(name, new_text):
@@ -150,7 +154,7 @@ def test_check_ssp_finds_a_dangling_or_miswired_system_connector(network, tmp_pa
 def test_libcosim_runs_the_ssp_with_its_interface(network, run, tmp_path):
     from masfdi.orchestrator.libcosim_engine import run_libcosim
 
-    ssp = export_ssp(network, tmp_path / "n.ssp")
+    ssp = export_ssp(network, tmp_path / "n.ssp", interface=True)  # the engine drops what libcosim cannot parse
     record = [("agent4_observer", "decision"), ("agent1_observer", "J[1]"), ("agent3_observer", "flag[2]")]
     out = run_libcosim(ssp, step=0.01, stop=STOP, record=record)
     for comp, var in record:
@@ -366,7 +370,8 @@ def test_one_fmu_equals_the_cosimulation_step_for_step(backend, network, run, na
     assert validate_fmu(str(fmu)) == []
     result, md = _simulate_one_fmu(fmu, STOP)
     assert md.fmiVersion == "2.0" and md.coSimulation is not None
-    assert not [v for v in md.modelVariables if v.causality == "input"]
+    # the only inputs: the plants' disturbances, which the plants ignore while they make their own noise
+    assert [v.name for v in md.modelVariables if v.causality == "input"] == [f"agent{i}.d[1]" for i in (1, 2, 3, 4)]
     _assert_equal_to_the_run(result, md, net, reference)
     # the same network gives the same bytes
     assert export_fmu(net, tmp_path / "again.fmu").read_bytes() == fmu.read_bytes()
@@ -424,3 +429,32 @@ def test_fmu_export_without_thresholds_is_refused(paper_design, tmp_path, capsys
     assert _nothing_written(tmp_path / "n.fmu")
     assert main(["fmu", str(bare), "--out", str(tmp_path / "n.fmu"), "--no-thresholds"]) == 0
     assert (tmp_path / "n.fmu").is_file()
+
+
+@pytest.mark.parametrize("observers_only", [False, True])
+def test_every_input_of_every_fmu_is_fed_or_exposed_and_the_tool_reports_none(network, tmp_path, observers_only):
+    """FMU Manipulation Toolbox logs an error for each input of an embedded FMU that is neither linked nor
+    exposed (it did for the plants' disturbance d); masfdi fmu lets the tool's errors through."""
+    import logging
+
+    from masfdi.build_fmus.container import export_fmu
+    from masfdi.build_fmus.interface import read_descriptions, system_interface
+    from masfdi.network import observers_only as observers_of, read_network
+
+    net = read_network(network)
+    net = observers_of(net) if observers_only else net
+    descriptions = read_descriptions(network, net)
+    fed = {tuple(c["to"]) for c in net["connections"]}
+    exposed = {end for p in system_interface(net, descriptions) if p.kind == "input" for end in p.ends}
+    inputs = {(name, v.name) for name, md in descriptions.items() for v in md.modelVariables if v.causality == "input"}
+    assert inputs and inputs <= fed | exposed and not fed & exposed
+
+    errors = []
+    handler = logging.Handler(logging.ERROR)
+    handler.emit = errors.append
+    logging.getLogger("fmu_manipulation_toolbox").addHandler(handler)
+    try:
+        export_fmu(network, tmp_path / "n.fmu", observers_only=observers_only)
+    finally:
+        logging.getLogger("fmu_manipulation_toolbox").removeHandler(handler)
+    assert [r.getMessage() for r in errors] == []

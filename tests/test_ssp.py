@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from masfdi.build_fmus.ssp import SSD_NAME, check_ssp, export_ssp  # noqa: E402
+from masfdi.build_fmus.ssp import PARAMETER_SET, SSD_NAME, check_ssp, export_ssp  # noqa: E402
 from masfdi.errors import NetworkError, SSPError  # noqa: E402
 
 # Module and class names are unique in the whole project: FMUs run in the host's
@@ -297,16 +297,52 @@ def test_paper_network_exports_valid_ssp(tmp_path, built_network):
 
     for scenario in ("actuator", "sensor"):
         net_dir = built_network(scenario)
+        net = json.loads((net_dir / "network.json").read_text())
+        # the default: a closed system, exactly the network's wires (what Ecos and libcosim read)
         ssp = export_ssp(net_dir, tmp_path / f"{scenario}.ssp")
         assert check_ssp(ssp) == []
-        net = json.loads((net_dir / "network.json").read_text())
         ssd = read_ssd(str(ssp))
         assert [c.name for c in ssd.system.elements] == [c["name"] for c in net["components"]]
-        # the network's wires first, then those to the system's own connectors (tests/test_embedding.py)
         wires = [(c.startElement, c.startConnector, c.endElement, c.endConnector) for c in ssd.system.connections]
+        assert wires == [(*c["from"], *c["to"]) for c in net["connections"]]
+        assert not ssd.system.connectors
+        # with the interface: the network's wires first, then those to the system's own connectors
+        # (tests/test_embedding.py)
+        embedded = export_ssp(net_dir, tmp_path / f"{scenario}-interface.ssp", interface=True)
+        assert check_ssp(embedded) == []
+        wires = [(c.startElement, c.startConnector, c.endElement, c.endConnector)
+                 for c in read_ssd(str(embedded)).system.connections]
         assert wires[:len(net["connections"])] == [(*c["from"], *c["to"]) for c in net["connections"]]
         assert len(wires) > len(net["connections"]) and all(None in (a, b) for a, _, b, _ in wires[len(net["connections"]):])
         bound = {c.name: {p.name for b in c.parameterBindings for ps in b.parameterValues for p in ps.parameters}
                  for c in ssd.system.elements}
         for inst, values in net.get("parameters", {}).items():
             assert set(values) <= bound[inst], inst
+        # Ecos applies the bindings of the one set it is told to, by name: every component's set has the same one
+        assert {ps.name for c in ssd.system.elements for b in c.parameterBindings for ps in b.parameterValues} \
+            == {PARAMETER_SET}
+
+
+def test_an_input_nothing_feeds_says_why_in_either_form(tmp_path, built_network):
+    """The plants' disturbance d: described on its component connector in the closed archive, a system input
+    (so FMU Manipulation Toolbox's reader finds every input fed) in the one with the interface."""
+    from lxml import etree
+
+    net_dir = built_network("actuator")
+    ssd_ns = "{http://ssp-standard.org/SSP1/SystemStructureDescription}"
+    for interface in (False, True):
+        ssp = export_ssp(net_dir, tmp_path / f"{interface}.ssp", interface=interface)
+        with zipfile.ZipFile(ssp) as zf:
+            root = etree.fromstring(zf.read(SSD_NAME))
+        system = root.find(f"{ssd_ns}System")
+        plant_d = system.find(f"{ssd_ns}Elements/{ssd_ns}Component[@name='agent3_plant']/{ssd_ns}Connectors/"
+                              f"{ssd_ns}Connector[@name='d[1]']")
+        boundary = {c.get("name"): c for c in system.iterfind(f"{ssd_ns}Connectors/{ssd_ns}Connector")}
+        fed = {(c.get("endElement"), c.get("endConnector")) for c in system.iterfind(f"{ssd_ns}Connections/{ssd_ns}Connection")}
+        if interface:
+            assert "description" not in plant_d.attrib
+            assert "internal_noise" in boundary["agent3.d[1]"].get("description")
+            assert ("agent3_plant", "d[1]") in fed
+        else:
+            assert not boundary and ("agent3_plant", "d[1]") not in fed
+            assert "left at its start value" in plant_d.get("description")
