@@ -37,6 +37,7 @@ import numpy as np
 import pythonfmu
 
 from masfdi import runtime as _runtime
+from masfdi.contract import split_episode
 from masfdi.errors import BuildError, shown
 from masfdi.files import ZIP_DATE, json_bytes
 
@@ -125,7 +126,8 @@ def _groups(variables) -> dict[str, list[int]]:
         match = _GROUP.match(v["name"])
         if not match:
             raise BuildError("native backend", "variables", f"variable name {v['name']!r} is not of the form name[i]")
-        groups.setdefault(match.group(1), []).append(v["vr"])
+        vector, e = split_episode(match.group(1))
+        groups.setdefault(vector if e is not None else match.group(1), []).append(v["vr"])
     return groups
 
 

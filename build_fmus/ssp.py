@@ -45,6 +45,7 @@ import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from masfdi.contract import renamed
 from masfdi.errors import NetworkError, SSPError
 from masfdi.files import atomic_write, zip_bytes, zip_damage
 from masfdi.network import NETWORK_FILE, NETWORK_FORMAT, dumps_network, read_network
@@ -89,8 +90,8 @@ def _format_value(vtype: str, value) -> str:
 
 
 def _flatten(name: str, value, variables: dict) -> dict:
-    """Expand a list value onto FMI structured names: x0=[a, b] -> x0[1], x0[2];
-    fault_amplitude=[[a], [b]] -> fault_amplitude[1,1], fault_amplitude[2,1]."""
+    """Expand a list value onto FMI structured names: x0=[a, b] -> x0[1], x0[2]; a matrix onto
+    m[1,1], m[2,1] ... (no masfdi FMU declares one; a user's FMU may)."""
     if not isinstance(value, (list, tuple)):
         return {name: value}
     try:
@@ -105,7 +106,7 @@ def _flatten(name: str, value, variables: dict) -> dict:
     for idx in np.ndindex(arr.shape):
         out[f"{name}[{','.join(str(i + 1) for i in idx)}]"] = arr[idx]
     if not all(k in variables for k in out) and arr.ndim == 1:
-        # a vector stored against 2-D names with one column, e.g. fault_amplitude[e,1]
+        # a vector stored against 2-D names with one column, e.g. m[e,1]
         alt = {f"{name}[{i + 1},1]": arr[i] for i in range(arr.shape[0])}
         if all(k in variables for k in alt):
             return alt
@@ -123,7 +124,8 @@ def known_parameters(where: str, inst: str, values: dict, variables: dict, probl
         if name in variables:
             known[name] = value
         else:
-            problems.append(f"{where}: parameters: '{inst}' has no variable '{name}'")
+            new = renamed(name)
+            problems.append(f"{where}: parameters: '{inst}' has no variable '{name}'" + (f" (it is {new} now)" if new else ""))
     return known
 
 

@@ -60,7 +60,8 @@ class MasfdiStimulus(MasfdiSlave):
             self._stored_parameter(masfdi_contract.element("fault_stop", e + 1), self.fault_stop, e,
                                    f"end of fault episode {e + 1} (excluded)", "s")
             for k in range(self.nf):
-                self._stored_parameter(masfdi_contract.element("fault_amplitude", e + 1, k + 1), self.fault_amplitude[e], k,
+                self._stored_parameter(masfdi_contract.element(masfdi_contract.episode("fault_amplitude", e + 1), k + 1),
+                                       self.fault_amplitude[e], k,
                                        f"amplitude of fault channel {k + 1} during episode {e + 1}")
         if noise:
             self._parameter(Real, "noise_power", "noise power (PSD height); sample variance = power / correlation time",

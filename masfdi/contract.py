@@ -19,8 +19,43 @@ def component(agent, role):
 
 
 def element(variable, *index):
-    """The FMI structured name of a vector (or matrix) element, 1-based: ``y[2]``, ``fault_amplitude[1,3]``."""
+    """The FMI structured name of a vector element, 1-based: ``y[2]``. masfdi's FMUs declare vectors only:
+    a comma in a name (FMI's ``a[1,3]``) splits the CSV header of tools that do not quote it (Ecos 0.7.2)."""
     return f"{variable}[{','.join(str(int(k)) for k in index)}]"
+
+
+# Vectors declared once per fault episode e (1-based): ``fault_amplitude_2[k]``, channel k of episode 2.
+EPISODE_VECTORS = ("fault_amplitude",)
+
+
+def episode(variable, e):
+    """The vector of one fault episode: ``fault_amplitude_2``."""
+    return f"{variable}_{int(e)}"
+
+
+def split_episode(stem):
+    """``(vector, episode)`` of an episode's vector (``fault_amplitude_2`` -> ``("fault_amplitude", 2)``), else
+    ``(stem, None)``."""
+    head, _, tail = stem.rpartition("_")
+    if head in EPISODE_VECTORS and tail.isdigit():
+        return head, int(tail)
+    return stem, None
+
+
+def renamed(name):
+    """The name that replaced an old one (``fault_amplitude[e,k]`` -> ``fault_amplitude_e[k]``), else None."""
+    for vector in EPISODE_VECTORS:
+        if name.startswith(vector + "[") and name.endswith("]"):
+            index = name[len(vector) + 1:-1].split(",")
+            if len(index) == 2 and all(k.strip().isdigit() for k in index):
+                return element(episode(vector, int(index[0])), int(index[1]))
+    return None
+
+
+def unknown_variable(name):
+    """What to say of a variable an FMU does not have: its new name, where it was renamed."""
+    new = renamed(name)
+    return "no such variable" + (f" (renamed: {new})" if new else "")
 
 
 def member(variable, agent):
@@ -37,6 +72,8 @@ def split_member(name):
     """``(vector, agent)`` of an observer's per-member input (``flags2[1]`` -> ``("flags", 2)``), else
     ``(vector, None)``."""
     stem = name.split("[", 1)[0]
+    if split_episode(stem)[1] is not None:
+        return stem, None
     digits = len(stem) - len(stem.rstrip("0123456789"))
     if digits and stem[:-digits] in MEMBER_INPUTS:
         return stem[:-digits], int(stem[-digits:])
@@ -44,7 +81,11 @@ def split_member(name):
 
 
 def base_name(name):
-    """The vector a variable belongs to, with a member's id replaced by ``{j}``: ``y2[1]`` -> ``y{j}``."""
+    """The vector a variable belongs to, with a member's id replaced by ``{j}`` (``y2[1]`` -> ``y{j}``) and an
+    episode's by ``{e}`` (``fault_amplitude_2[1]`` -> ``fault_amplitude_{e}``)."""
+    vector, e = split_episode(name.split("[", 1)[0])
+    if e is not None:
+        return vector + "_{e}"
     vector, agent = split_member(name)
     return vector if agent is None else vector + "{j}"
 
@@ -58,7 +99,7 @@ VARIABLES = {
         # for a plant FMU of the user's: the disturbance it gets, and the sum of channels each of its inputs gets
         "d": ("output", "Real"), "plant_input": ("output", "Real"),
         "u_amplitude": ("parameter", "Real"), "fault_start": ("parameter", "Real"),
-        "fault_stop": ("parameter", "Real"), "fault_amplitude": ("parameter", "Real"),
+        "fault_stop": ("parameter", "Real"), "fault_amplitude_{e}": ("parameter", "Real"),
         "noise_power": ("parameter", "Real"), "noise_correlation_time": ("parameter", "Real"),
         "noise_seed": ("parameter", "Integer"),
     },

@@ -56,7 +56,9 @@ def contract_problems(network: dict, variables: dict[str, dict[str, tuple[str, s
         for name, (causality, kind) in declared.items():
             want = allowed.get(contract.base_name(name))
             if want is None:
-                problems.append(f"{instance}: {name}: not a variable of the {roles.get(instance)} contract")
+                new = contract.renamed(name)
+                problems.append(f"{instance}: {name}: not a variable of the {roles.get(instance)} contract"
+                                + (f" (it is {new} now: rebuild the FMUs)" if new else ""))
             elif want != (causality, kind):
                 problems.append(f"{instance}: {name}: is {causality} {kind}, the contract says {want[0]} {want[1]}")
     fed = set()
@@ -110,7 +112,8 @@ def run_parameters(design, *, seed: int, thresholds: dict[int, float] | None, fa
         own = [n for n, f in enumerate(spec.faults) if f.agent == a.id] if fault_amplitudes is not None else []
         for e, n in enumerate(own):
             vector = fault_amplitudes.get(n, np.zeros(a.nf))
-            stim.update({element("fault_amplitude", e + 1, k + 1): float(vector[k]) for k in range(a.nf)})
+            stim.update({element(contract.episode("fault_amplitude", e + 1), k + 1): float(vector[k])
+                         for k in range(a.nf)})
         if stim:
             params[component_name(a.id, "stimulus")] = stim
     return params

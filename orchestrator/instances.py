@@ -31,6 +31,7 @@ from fmpy.logging import addLoggerProxy
 from masfdi.build_fmus.interface import loadable_problem, read_description
 from masfdi.build_fmus.values import setting
 from masfdi.errors import CosimError, NetworkError
+from masfdi.contract import unknown_variable
 from masfdi.orchestrator.fmi import FMI3_PLATFORM, DescriptionError, describe, parse_value
 
 STATUS = ("ok", "warning", "discard", "error", "fatal", "pending")
@@ -138,7 +139,7 @@ class Instance2:
     def set_parameter(self, var: str, value) -> None:
         v = self.variables.get(var)
         if v is None:
-            raise NetworkError("parameters", f"{self.name}.{var}", "no such variable")
+            raise NetworkError("parameters", f"{self.name}.{var}", unknown_variable(var))
         try:  # the one parser of set values: never a value ctypes would wrap or int() truncate
             value = setting(self.described[var], value)
         except ValueError as exc:
@@ -249,7 +250,7 @@ class Instance3:
     def set_parameter(self, var: str, value) -> None:
         v = self.description.variables.get(var)
         if v is None or v.type not in _FMI3_TYPES:
-            problem = "no such variable" if v is None else f"has type {v.type}, which cannot be set"
+            problem = unknown_variable(var) if v is None else f"has type {v.type}, which cannot be set"
             if v is None and var in self.variables:
                 problem = "is one element of an FMI 3.0 array: give the whole array (a list)"
             raise NetworkError("parameters", f"{self.name}.{var}", problem)

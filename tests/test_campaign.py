@@ -171,7 +171,7 @@ def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path, short, se
     assert r.summary["cases"]["failed"] == 3 and r.summary["cases"]["ok"] == 4
     reasons = {f["case"]: f["reason"] for f in r.summary["failed_cases"]}
     assert set(reasons) == {c.id for c in r.cases if c.factor is not None and math.isnan(c.factor)}
-    assert all(re.search(r"agent\d+_stimulus\.fault_amplitude\[\d+,\d+\]: is a Real: nan is not a finite number", why)
+    assert all(re.search(r"agent\d+_stimulus\.fault_amplitude_\d+\[\d+\]: is a Real: nan is not a finite number", why)
                for why in reasons.values()), reasons
     on_disk = json.loads((tmp_path / "cases" / f"{next(iter(reasons))}.json").read_text())
     assert on_disk["result"]["status"] == "failed"

@@ -149,6 +149,9 @@ def test_a_truncated_or_damaged_archive_is_refused_in_one_line(network_with_thre
     ("agent1_observer.J_th=high", ["--set: agent1_observer.J_th: is a Real: high is not a number"]),
     ("agent1_plant.internal_noise=maybe", ["--set: agent1_plant.internal_noise: is a Boolean: maybe is not true"]),
     ("agent1_observer.bogus=1", ["--set: agent1_observer.bogus: no such variable in agent1_observer", "J_th"]),
+    # the name before fault amplitudes became one vector per episode (a comma split other tools' CSV headers)
+    ("agent1_stimulus.fault_amplitude[1,1]=2", ["--set: agent1_stimulus.fault_amplitude[1,1]: no such variable in "
+                                                 "agent1_stimulus: it is fault_amplitude_1[1] now"]),
     ("agent1_observer.decision=1", ["--set: agent1_observer.decision: is an output"]),
     ("agent1_plant.noise_seed=-1", ["--set: agent1_plant.noise_seed: -1 is below its declared min = 0"]),
     ("agent1_observer.J_th=-1", ["--set: agent1_observer.J_th: -1 is below its declared min = 0"]),   # ran, exit 0
@@ -170,6 +173,30 @@ def test_a_set_value_is_typed_by_its_variable(network_with_thresholds, capsys, e
 ])
 def test_an_option_given_ambiguously_is_refused(network_with_thresholds, capsys, earlier_run, options, words):
     _refused(["cosim", str(network_with_thresholds), *options, "--out", str(earlier_run)], earlier_run, capsys, words)
+
+
+def test_a_stored_network_with_the_old_fault_amplitude_name_is_refused_naming_the_new(
+        network_with_thresholds, tmp_path, capsys, earlier_run):
+    import shutil
+
+    stored = tmp_path / "net"
+    shutil.copytree(network_with_thresholds, stored)
+    net = json.loads((stored / "network.json").read_text())
+    net["parameters"]["agent1_stimulus"] = {"fault_amplitude[1,1]": 0.0}
+    (stored / "network.json").write_text(json.dumps(net))
+    _refused(["cosim", str(stored), "--out", str(earlier_run)], earlier_run, capsys,
+             [f"{stored / 'network.json'}: parameters.agent1_stimulus.fault_amplitude[1,1]: no such variable in "
+              "agent1_stimulus: it is fault_amplitude_1[1] now"])
+    # the numpy reference, which reads the same parameters
+    from masfdi.engines.registry import numpy_arguments
+    from masfdi.errors import InputError
+
+    class Design:  # numpy_arguments reads the spec only
+        from masfdi.model.spec import default_spec
+        spec = default_spec().for_scenario("actuator")
+    with pytest.raises(InputError, match=r"fault_amplitude\[1,1\]: no such variable \(renamed: fault_amplitude_1\[1\]\)"):
+        numpy_arguments(Design, {"agent1_stimulus": {"fault_amplitude[1,1]": 1.0}})
+    assert numpy_arguments(Design, {"agent1_stimulus": {"fault_amplitude_1[1]": 2.5}})["fault_amplitudes"][0][0] == 2.5
 
 
 def test_a_set_value_of_the_right_type_reaches_the_fmu(network_with_thresholds, tmp_path, capsys):

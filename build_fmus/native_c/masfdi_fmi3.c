@@ -1,6 +1,6 @@
 /* The FMI 3.0 Co-Simulation interface of a native masfdi FMU, on the same model (masfdi_<role>.c)
  * and helpers (masfdi_instance.c) as the FMI 2.0 layer. Vectors and matrices are array variables
- * (y, u, xhat, r, J, flag, x0, fault_amplitude ...): model.h maps each FMI 3.0 value reference to
+ * (y, u, xhat, r, J, flag, x0, fault_amplitude_1 ...): model.h maps each FMI 3.0 value reference to
  * the model's scalars (V3_OFFSET, V3_SCALARS, row-major). No event mode, no configuration mode,
  * no FMU state: those calls are refused. Every refusal is fmi3Error with the reason on the
  * logger; the instance then stays failed until fmi3Reset. */

@@ -17,6 +17,7 @@ from typing import Callable
 
 import numpy as np
 
+from masfdi.contract import renamed, unknown_variable
 from masfdi.errors import InputError, shown
 from masfdi.network import NO_THRESHOLD, component_name
 from masfdi.results import Results
@@ -89,7 +90,7 @@ def cosimulate(engine: str, *, network_dir: str | Path | None = None, design=Non
     return res
 
 
-_AMPLITUDE = re.compile(r"^fault_amplitude\[(\d+),(\d+)\]$")
+_AMPLITUDE = re.compile(r"^fault_amplitude_(\d+)\[(\d+)\]$")  # contract.episode, contract.element
 
 
 def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
@@ -121,6 +122,8 @@ def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
                     amplitudes = {n: fault.vector(spec.agent(fault.agent).nf).copy()
                                   for n, fault in enumerate(spec.faults)}
                 amplitudes[own[agent.id][int(match[1]) - 1]][int(match[2]) - 1] = float(value)
+            elif renamed(variable):
+                raise InputError("parameters", f"{instance}.{variable}", unknown_variable(variable))
             else:
                 raise InputError("parameters", f"{instance}.{variable}",
                                  "the numpy reference cannot set this; run the FMUs (engine fmpy or libcosim)")

@@ -14,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 
+from masfdi.contract import renamed
 from masfdi.build_fmus.interface import loadable_problem, observer_agent, read_descriptions, system_interface
 from masfdi.build_fmus.ssp import network_from_ssp
 from masfdi.build_fmus.values import coerce, setting
@@ -166,6 +167,9 @@ def check_parameters(net: dict, descriptions: dict, parameters: dict[str, dict] 
                 declared = {v.name: v for v in descriptions[inst].modelVariables}
                 if var not in declared:
                     names = [v.name for v in descriptions[inst].modelVariables if v.causality == "parameter"]
+                    new = renamed(var)
+                    if new:
+                        raise InputError(label, field, f"no such variable in {inst}: it is {new} now")
                     raise InputError(label, field, f"no such variable in {inst} (its parameters: {_some(names)})")
                 if isinstance(value, (list, tuple)):
                     typed = value  # an FMI 3.0 array: the master checks it against its sizes
