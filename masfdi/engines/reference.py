@@ -14,6 +14,7 @@ import re
 
 import numpy as np
 
+from masfdi.contract import renamed, unknown_variable
 from masfdi.design.synthesis import Design
 from masfdi.errors import InputError, SpecError, shown
 from masfdi.network import NO_THRESHOLD, component_name
@@ -195,7 +196,7 @@ def run(*, design: Design, network_dir=None, parameters=None, stop_time=None, st
     return res
 
 
-_AMPLITUDE = re.compile(r"^fault_amplitude\[(\d+),(\d+)\]$")
+_AMPLITUDE = re.compile(r"^fault_amplitude_(\d+)\[(\d+)\]$")  # contract.episode, contract.element
 
 
 def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
@@ -227,6 +228,8 @@ def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
                     amplitudes = {n: fault.vector(spec.agent(fault.agent).nf).copy()
                                   for n, fault in enumerate(spec.faults)}
                 amplitudes[own[agent.id][int(match[1]) - 1]][int(match[2]) - 1] = float(value)
+            elif renamed(variable):
+                raise InputError("parameters", f"{instance}.{variable}", unknown_variable(variable))
             else:
                 raise InputError("parameters", f"{instance}.{variable}",
                                  "the numpy reference cannot set this; run the FMUs (engine fmpy or libcosim)")
