@@ -31,6 +31,30 @@ def pytest_configure(config):
         os.environ["MASFDI_DESIGN_CACHE"] = str(base)
 
 
+# Seconds each module's tests took (pytest --durations=0 of the whole suite, on 2 cores, 2026-12-24):
+# only an ordering hint, so a stale or missing entry costs time, never a result.
+MODULE_SECONDS = {
+    "test_external_plants.py": 393, "test_campaign.py": 208, "test_end_to_end.py": 154, "test_benchmarks.py": 142,
+    "test_batch.py": 120, "test_one_path.py": 95, "test_embedding.py": 84, "test_decisions.py": 82,
+    "test_native.py": 79, "test_campaign_batch.py": 75, "test_signals.py": 67, "test_conformance.py": 44,
+    "test_found_late.py": 43, "test_design.py": 43, "test_install.py": 36, "test_cosim.py": 32,
+    "test_examples.py": 30, "test_libcosim.py": 26, "test_nothing_lost.py": 26, "test_registries.py": 25,
+    "test_thresholds.py": 24, "test_fmus.py": 24, "test_cli.py": 19, "test_report_html.py": 18,
+    "test_isolation_design.py": 18, "test_orchestrator.py": 18, "test_auto_isolation.py": 17,
+    "test_native_fmi3.py": 17, "test_docs.py": 14, "test_ecos.py": 12, "test_step_grid.py": 11,
+}
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The longest modules first, each module's tests kept together and in their order (so its module
+    fixtures are made once): pytest-xdist deals the list out in order and an idle process takes tests
+    over from the end of a busy one's, so the long tests start at once and the suite ends on short ones."""
+    order = {}
+    for item in items:
+        order.setdefault(item.path.name, len(order))
+    items.sort(key=lambda item: (-MODULE_SECONDS.get(item.path.name, 0), order[item.path.name]))
+
+
 def pytest_sessionfinish(session, exitstatus):
     _EXIT_STATUS["code"] = int(exitstatus)
 

@@ -90,6 +90,7 @@ def test_choose_auto_rule_on_scores():
     assert "1 of 1 listed faults in range, q = [2]" in c.reason
 
 
+@pytest.mark.slow
 def test_noise_sup_predicts_the_calibration():
     """The local simulation of one neighbourhood against the calibration of the whole network."""
     d = design_network(default_spec().for_scenario("actuator"), max_iterations=0)
@@ -126,6 +127,7 @@ def test_pulse_leak_is_zero_by_structure_and_at_least_the_dc_leak():
             assert pulse_leak(m, a.L0, member, v, **{**kw, "duration": 60.0}) >= 0.999 * off_dc
 
 
+@pytest.mark.slow
 def test_auto_picks_l0_for_small_faults_and_the_structured_gain_for_large_ones():
     spec = default_spec().for_scenario("actuator")
     chosen = {}
@@ -157,6 +159,7 @@ def test_auto_picks_l0_for_small_faults_and_the_structured_gain_for_large_ones()
     assert "L0" not in chosen[10.0] and chosen[10.0].count("structured") >= 3
 
 
+@pytest.mark.slow
 def test_auto_choice_is_in_json_and_design_file(tmp_path):
     d = _auto(default_spec().for_scenario("actuator"))
     js = design_summary(d)["agents"][0]["isolation"]

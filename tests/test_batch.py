@@ -92,6 +92,7 @@ def _scaled(fault, factor, start=None, stop=None):
                    start=fault.start if start is None else start, stop=fault.stop if stop is None else stop)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["actuator", "sensor"])
 def test_paper_network_equals_the_reference(paper_design, scenario):
     design = paper_design(scenario)
@@ -108,6 +109,7 @@ def test_paper_network_equals_the_reference(paper_design, scenario):
     assert seen["flags"] > 100 and {1, 4} <= seen["named"]  # the comparison saw flags and decisions
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["actuator", "sensor"])
 def test_generated_network_equals_the_reference(scenario):
     design = _generated(scenario)
@@ -120,6 +122,7 @@ def test_generated_network_equals_the_reference(scenario):
     assert seen["flags"] > 100 and len(seen["named"]) >= 2  # some agent named besides nobody
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("block", [30, 7, 250])
 def test_other_block_lengths_equal_the_reference(paper_design, block):
     # 30: blocks and windows misaligned (the general window path); 7: blocks inside one noise sample
@@ -142,6 +145,7 @@ def test_noise_drawn_in_blocks_is_the_sample_stream():
         np.testing.assert_array_equal(blocks.take(5), [one.sample(n).copy() for n in range(3000, 3005)])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["paper", "generated"])
 def test_decisions_are_algorithm_1_on_the_flags(paper_design, which):
     # Each agent's own fired blocks at step t and its neighbours' at t - 1, coded and decided by the
@@ -213,6 +217,7 @@ def test_results_depend_on_the_runs_only_through_the_chunk(paper_design):
         assert np.abs(c.trace[i]["J"] - a.trace[i]["J"][2:4]).max() <= TOL
 
 
+@pytest.mark.slow
 def test_a_nan_amplitude_fails_the_run_as_the_campaign_reports_it(paper_design):
     from masfdi.campaign.cases import Case, case_seed
     from masfdi.campaign.runner import case_job, run_case
@@ -235,6 +240,7 @@ def test_bad_runs_are_refused(paper_design):
         simulate_batch(design, [Run(1, (replace(design.spec.faults[0], agent=9),))])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("groups", [0, 16])
 def test_pulses_one_by_one_and_by_timing_equal_the_reference(paper_design, monkeypatch, groups):
     # GROUPS = 0: every pulse's response gathered on its own; 16: one product per shared timing.
@@ -268,6 +274,7 @@ def test_a_network_whose_patterns_exceed_the_code_is_refused_in_one_line(tmp_pat
         Network(design)
 
 
+@pytest.mark.slow
 def test_the_nearest_rule_equals_the_reference(paper_design):
     # evaluation.decision_rule = "nearest": decide's block budget reaches the batched decisions too.
     design = paper_design("sensor")
@@ -283,6 +290,7 @@ def test_the_nearest_rule_equals_the_reference(paper_design):
     assert all(np.array_equal(budget.decisions(n, i), exact.decisions(n, i)) for n in range(2) for i in near.maxima)
 
 
+@pytest.mark.slow
 def test_the_batched_engine_refuses_a_network_with_plant_fmus(plant_fmu, tmp_path):
     from masfdi.engines.batch import unsupported
     from masfdi.design.synthesis import design_network

@@ -32,6 +32,7 @@ def test_every_benchmark_script_has_a_smoke_mode():
     assert scripts - LIBRARIES == set(SMOKE), "a benchmark without a smoke run here (or one that is gone)"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", sorted(SMOKE))
 def test_benchmark_runs_and_prints_a_table(script, tmp_path):
     env = {**os.environ, "PYTHONHASHSEED": "0"}

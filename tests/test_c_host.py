@@ -62,6 +62,7 @@ def read_csv(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     return data[:, 0], {name: data[:, k + 1] for k, name in enumerate(rows[0][1:])}
 
 
+@pytest.mark.slow
 def test_c_host_gives_the_fmpy_masters_J_and_exits_0(host, built_network, paper_design, tmp_path):
     net = built_network("actuator")
     params = run_parameters(paper_design("actuator"), seed=7, thresholds={1: 0.1, 2: 0.11, 3: 0.11, 4: 0.075})

@@ -154,6 +154,7 @@ def test_aggregate_rates_and_confusion_on_a_synthetic_campaign(paper_design):
 
 # ---------------------------------------------------------------------------- engines and failures
 
+@pytest.mark.slow
 def test_numpy_and_fmpy_engines_give_identical_campaigns(tmp_path, short, serial_fmpy):
     spec, design = short
     r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="numpy", workers=1,
@@ -166,6 +167,7 @@ def test_numpy_and_fmpy_engines_give_identical_campaigns(tmp_path, short, serial
     assert all(p.exists() and p.stat().st_size > 0 for p in r.files)
 
 
+@pytest.mark.slow
 def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path, short, serial_fmpy):
     spec, design = short
     r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, math.nan), engine="fmpy", backend="native", workers=1,
@@ -184,6 +186,7 @@ def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path, short, se
 
 # ---------------------------------------------------------------------------- Dask
 
+@pytest.mark.slow
 def test_dask_executor_keeps_job_order_and_designs_as_serial(dask2, paper_design):
     from masfdi.design.synthesis import design_network
     from masfdi.model.spec import default_spec
@@ -207,6 +210,7 @@ def _read_tree(handle) -> dict:
                                          for f in sorted(root.rglob("*")) if f.is_file()}}
 
 
+@pytest.mark.slow
 def test_a_remote_scheduler_gets_the_fmus_sent(dask2, tmp_path):
     """Workers of --scheduler need not see this machine's files: the folder is shipped, unpacked once."""
     from masfdi.executor import FolderPayload
@@ -226,6 +230,7 @@ def test_a_remote_scheduler_gets_the_fmus_sent(dask2, tmp_path):
     assert FolderPayload.of(src) == payload   # deterministic: equal content, equal digest
 
 
+@pytest.mark.slow
 def test_a_campaign_through_a_scheduler_equals_the_local_one(tmp_path, short, serial_fmpy, dask2):
     spec, design = short
     r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="fmpy", backend="native",
@@ -234,6 +239,7 @@ def test_a_campaign_through_a_scheduler_equals_the_local_one(tmp_path, short, se
     assert _without_engine(r.summary) == _without_engine(serial_fmpy.summary)
 
 
+@pytest.mark.slow
 def test_a_scheduler_that_does_not_answer_refuses_the_campaign_before_any_run(tmp_path, short, monkeypatch):
     """It was exit 1 with Dask's own words after the design, the build and "calibrating ...": now the
     option, the address and what to do, before any run, and the folder as it was."""
@@ -255,6 +261,7 @@ def test_a_scheduler_that_does_not_answer_refuses_the_campaign_before_any_run(tm
     assert said == [] and sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
 
 
+@pytest.mark.slow
 def test_killing_a_worker_mid_campaign_changes_nothing(tmp_path, short, serial_fmpy, dask2):
     spec, design = short
     before = dask2.worker_pids()
@@ -317,6 +324,7 @@ def _gone(pids, timeout=20.0) -> bool:
     return False
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_finished_cases_and_a_killed_campaign_resumes_identically(tmp_path, short):
     from masfdi.design.synthesis import save_design
     spec, design = short
@@ -380,6 +388,7 @@ def test_recording_a_subset_gives_the_same_signals(built_network):
         run_network(net, stop_time=0.1, record=[("agent1_observer", "nope")])
 
 
+@pytest.mark.slow
 def test_the_libcosim_engine_gives_the_same_campaign(tmp_path, short, serial_fmpy):
     spec, design = short
     r = run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0, 2.0), engine="libcosim", backend="native", workers=1,

@@ -27,6 +27,7 @@ def fmpy_campaign(tmp_path_factory, short):
                         workers=1, thresholds=THRESHOLDS, thresholds_source="test", design=design, plots=False)
 
 
+@pytest.mark.slow
 def test_batch_engine_gives_the_fmpy_campaign(tmp_path, short, fmpy_campaign, monkeypatch):
     spec, design = short
     monkeypatch.setattr(batch, "CHUNK", 3)  # several chunks per fault: the chunking must not show
@@ -38,6 +39,7 @@ def test_batch_engine_gives_the_fmpy_campaign(tmp_path, short, fmpy_campaign, mo
     assert r.summary["isolated"]["overall"]["count"] > 0 and r.summary["false_alarm"]["overall"]["of"] == 8
 
 
+@pytest.mark.slow
 def test_batch_calibration_is_the_numpy_calibration(tmp_path, short):
     spec, design = short
     kw = dict(seeds=3, amplitudes=(1.0,), workers=1, design=design, plots=False)
@@ -67,6 +69,7 @@ def test_a_resumed_batch_campaign_is_identical(tmp_path, short, monkeypatch):
     assert (tmp_path / "campaign.json").read_bytes() == whole and again.results == first.results
 
 
+@pytest.mark.slow
 def test_native_fmus_give_the_same_campaign(tmp_path, short, fmpy_campaign):
     spec, design = short
     r = run_campaign(spec, tmp_path, seeds=2, amplitudes=(0.5, 1.0), engine="fmpy", backend="native", workers=1,
@@ -87,6 +90,7 @@ def test_backend_without_fmus_is_refused(tmp_path, short):
     assert not any(tmp_path.iterdir())  # refused before anything was written
 
 
+@pytest.mark.slow
 def test_run_calibrates_on_the_batched_engine_as_on_the_fmus(tmp_path, short):
     from masfdi.jobs.workflow import run_scenario
     spec, _ = short

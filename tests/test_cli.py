@@ -3,6 +3,7 @@ import json
 import subprocess
 import sys
 import zipfile
+import pytest
 
 
 def masfdi(*args, cwd):
@@ -32,6 +33,7 @@ def test_design_json_has_the_documented_keys(tmp_path):
     assert (tmp_path / "d.json").is_file()
 
 
+@pytest.mark.slow
 def test_build_from_a_saved_design_and_export_ssp(tmp_path):
     assert masfdi("design", "--save", "d.json", cwd=tmp_path).returncode == 0
     proc = masfdi("build", "--design", "d.json", "--out", "fmus", cwd=tmp_path)
@@ -46,6 +48,7 @@ def test_build_from_a_saved_design_and_export_ssp(tmp_path):
     assert 'name="J_th"' in ssd and "0.125" in ssd
 
 
+@pytest.mark.slow
 def test_bad_inputs_are_one_line_and_exit_2(tmp_path):
     (tmp_path / "broken.json").write_text("{")
     for args, words in [(("build", "--design", "nope.json", "--out", "x"), "nope.json: (file): no such file"),
@@ -58,6 +61,7 @@ def test_bad_inputs_are_one_line_and_exit_2(tmp_path):
     assert not (tmp_path / "x").exists() and not (tmp_path / "x.ssp").exists()
 
 
+@pytest.mark.slow
 def test_debug_shows_the_traceback_and_version_prints(tmp_path):
     proc = masfdi("--debug", "design", "missing.toml", cwd=tmp_path)
     assert proc.returncode != 0 and "Traceback" in proc.stderr and "SpecError" in proc.stderr

@@ -123,6 +123,7 @@ def test_libcosim_engine_without_libcosimpy_says_what_to_install(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_sigterm_stops_a_run_cleanly_and_the_folder_says_so(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "masfdi", "run", "--scenario", "actuator", "--seeds", "1",
                              "--no-plots", "--out", "o"], cwd=tmp_path, stdout=subprocess.PIPE,

@@ -54,6 +54,7 @@ def _replay(kit, name, inputs=None):
                         step_size=opt["StepSize"], output_interval=opt["StepSize"], input=inputs, output=outputs)
 
 
+@pytest.mark.slow
 def test_the_tree_passes_fmpys_cross_check_validation_for_every_model(kit):
     names = [f"agent{i}_{role}" for i in (1, 2, 3, 4) for role in ROLES]
     assert sorted(m.name for m in kit.models) == sorted(names)
@@ -106,6 +107,7 @@ def test_stored_defaults_are_the_references_and_every_observer_alarms(kit):
         assert f"J_th = {th!r}" in (d / "ReadMe.txt").read_text()
 
 
+@pytest.mark.slow
 def test_simulate_fmu_with_each_in_csv_reproduces_each_ref_csv(kit, tmp_path):
     for m in kit.models:
         out = _write(tmp_path / f"{m.name}_out.csv", _replay(kit, m.name))
@@ -128,6 +130,7 @@ def test_an_input_shifted_by_one_step_fails_and_names_the_variables(kit, tmp_pat
     assert report.band_problem is None  # the Cross-Check rules' epsilon band lets it through
 
 
+@pytest.mark.slow
 def test_libcosims_run_of_the_ssp_passes_the_check_and_a_shifted_column_fails(kit, tmp_path, capsys):
     nd = kit.network_dir
     assert {p.name for p in nd.iterdir()} == {"network.ssp", "results.csv", "network_ref.opt", "ReadMe.txt",
@@ -252,6 +255,7 @@ stop = 20.0
 """
 
 
+@pytest.mark.slow
 def test_cli_export_of_a_spec_calibrates_thresholds_that_the_fmus_carry(tmp_path, capsys):
     from masfdi.design.synthesis import design_network
     from masfdi.engines.reference import simulate
@@ -323,6 +327,7 @@ def _gauss_seidel(kit, design, stop):
     return rows
 
 
+@pytest.mark.slow
 def test_a_gauss_seidel_master_fails_the_network_check_where_the_readme_says(kit, paper_design, tmp_path):
     rows = _gauss_seidel(kit, paper_design("actuator"), kit.stop_time)
     report = check_result(_write(tmp_path / "gs.csv", rows), kit.network_dir)
@@ -338,6 +343,7 @@ def test_a_gauss_seidel_master_fails_the_network_check_where_the_readme_says(kit
     assert report.band_problem is None
 
 
+@pytest.mark.slow
 def test_the_same_design_gives_a_byte_identical_kit(kit, paper_design, tmp_path):
     again = export_kit(paper_design("actuator"), tmp_path, agents=[4], thresholds=THRESHOLDS)
     files = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())

@@ -18,6 +18,7 @@ def network_with_thresholds(built_network):
     return built_network("actuator", THRESHOLDS)
 
 
+@pytest.mark.slow
 def test_a_network_folder_with_thresholds_isolates_as_built(network_with_thresholds, tmp_path):
     run = cosimulate(network_with_thresholds, tmp_path / "o", stop_time=25.0, parameters={})
     assert json.loads((tmp_path / "o" / "status.json").read_text()) == {"state": "complete"}
@@ -30,6 +31,7 @@ def test_a_network_folder_with_thresholds_isolates_as_built(network_with_thresho
     assert header[0] == "time" and len(header) == 112
 
 
+@pytest.mark.slow
 def test_an_archive_runs_the_same_in_both_engines_and_set_overrides_a_binding(network_with_thresholds, tmp_path):
     ssp = export_ssp(network_with_thresholds, tmp_path / "net.ssp", parameters={"agent1_plant": {"noise_seed": 3}})
     record = ["agent1_observer.J[1]", "agent4_observer.decision"]
@@ -199,6 +201,7 @@ def test_a_stored_network_with_the_old_fault_amplitude_name_is_refused_naming_th
     assert numpy_arguments(Design, {"agent1_stimulus": {"fault_amplitude_1[1]": 2.5}})["fault_amplitudes"][0][0] == 2.5
 
 
+@pytest.mark.slow
 def test_a_set_value_of_the_right_type_reaches_the_fmu(network_with_thresholds, tmp_path, capsys):
     """The same text typed by the variable: 3 and 3.0 are the same Integer seed, 4 another."""
     def j(tag, seed):

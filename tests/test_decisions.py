@@ -164,6 +164,7 @@ def test_bad_rules_name_the_field(tmp_path, text, message):
         load_spec(write(tmp_path, GOOD + "[evaluation]\n" + text))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("text,field", [('decision_rule = "closest"\n', "evaluation.decision_rule"),
                                         ('decision_rule = "nearest"\nmax_mismatched_blocks = -2\n',
                                          "evaluation.max_mismatched_blocks")])
@@ -323,6 +324,7 @@ def _amplitudes(onsets):
     return amps + [2.0 * points[-1]]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("gain", ["structured", "L0"])
 def test_decision_range_against_a_brute_force_amplitude_sweep(grid, gain):
     designs, th = grid
@@ -403,6 +405,7 @@ def test_the_summary_prints_both_ranges_and_the_warning(grid, capsys):
         assert len(warned) == (rule == "exact")
 
 
+@pytest.mark.slow
 def test_the_batched_engine_decides_by_the_spec_rule(paper_design):
     """masfdi.engines.batch (the campaigns' engine) decides under the spec's rule, as the reference does; with agent
     4's threshold so high that it misses agent 1's fault, the nearest rule names agent 1 where the exact

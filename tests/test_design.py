@@ -96,6 +96,7 @@ def test_noise_weight_only_where_singular():
 
 # --------------------------------------------------------------------------- design
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["actuator", "sensor"])
 def test_dc_ratio_design_never_worse_than_baseline(dc_ratio_designs, scenario):
     d = dc_ratio_designs[scenario]
@@ -146,6 +147,7 @@ def test_signature_kept(dc_ratio_designs, scenario):
             assert c.signature_margin >= D.SIGNATURE_KEEP * b.signature_margin * (1 - 1e-12)
 
 
+@pytest.mark.slow
 def test_design_is_deterministic(paper_design):
     again = D.design_network(default_spec().for_scenario("sensor"))   # the default (auto) design, twice
     for a, b in zip(paper_design("sensor").agents, again.agents):
@@ -153,6 +155,7 @@ def test_design_is_deterministic(paper_design):
         assert a.certificate == b.certificate
 
 
+@pytest.mark.slow
 def test_objective_weights_move_the_design():
     spec = default_spec().for_scenario("actuator")
     spec = replace(spec, design=replace(spec.design, beta1=1.0, beta2=0.0))

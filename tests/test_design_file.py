@@ -75,6 +75,7 @@ def test_a_saved_design_loads_back_equal(paper_design, saved, tmp_path):
         assert np.array_equal(a.L, b.L) and np.array_equal(a.L0, b.L0) and a.model.members == b.model.members
 
 
+@pytest.mark.slow
 def test_the_design_cache_gives_the_design_byte_for_byte(tmp_path, monkeypatch):
     """$MASFDI_DESIGN_CACHE (the test suite sets it): a cached design is the fresh one, byte for byte in its
     file and in its summary, carries the caller's spec (its messages name the user's file); another spec

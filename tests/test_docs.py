@@ -33,6 +33,7 @@ def _ids(html_file: Path) -> set[str]:
     return set(re.findall(r'\bid="([^"]+)"', html_file.read_text(encoding="utf-8")))
 
 
+@pytest.mark.slow
 def test_the_guide_builds_strictly_and_every_docs_page_is_in_it(site):
     pages = sorted(p.relative_to(ROOT / "docs").with_suffix("") for p in (ROOT / "docs").glob("*.md"))
     for page in pages:
@@ -57,6 +58,7 @@ def test_readme_links_lead_to_files_and_anchors_that_exist(site):
             assert anchor in _ids(html), f"README links to {link}: no such anchor in {path.name}"
 
 
+@pytest.mark.slow
 def test_a_broken_anchor_fails_the_strict_build(tmp_path):
     shutil.copytree(ROOT / "docs", tmp_path / "docs")
     (tmp_path / "mkdocs.yml").write_text((ROOT / "mkdocs.yml").read_text(encoding="utf-8").replace(

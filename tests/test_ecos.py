@@ -25,6 +25,7 @@ STOP, STEP = 4.0, 0.01
 STEPS = round(STOP / STEP)
 THRESHOLDS = {1: 0.05, 2: 0.05, 3: 0.05, 4: 0.05}
 AGENTS = (1, 2, 3, 4)
+pytestmark = pytest.mark.slow   # an engine run in a subprocess per test
 
 
 def _ecos_lib() -> Path:

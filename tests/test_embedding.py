@@ -151,6 +151,7 @@ def test_check_ssp_finds_a_dangling_or_miswired_system_connector(network, tmp_pa
         f"{wrong}: {SSD_NAME}: ssd:System connector 'agent4.decision': connected to nothing"]
 
 
+@pytest.mark.slow
 def test_libcosim_runs_the_ssp_with_its_interface(network, run, tmp_path):
     from masfdi.orchestrator.libcosim_engine import run_libcosim
 
@@ -236,6 +237,7 @@ def _get(fmu, var):
     return fmu.getBoolean([var.valueReference])[0]
 
 
+@pytest.mark.slow
 def test_observers_only_ssp_replayed_with_the_recorded_plant_signals_gives_the_run(network, run, tmp_path):
     ssp = export_ssp(network, tmp_path / "obs.ssp", observers_only=True)
     assert check_ssp(ssp) == []
@@ -358,6 +360,7 @@ def native_network(paper_design, tmp_path_factory):
                          thresholds=THRESHOLDS, backend="native")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["pythonfmu", "native"])
 def test_one_fmu_equals_the_cosimulation_step_for_step(backend, network, run, native_network, tmp_path):
     from fmpy.validation import validate_fmu
@@ -377,6 +380,7 @@ def test_one_fmu_equals_the_cosimulation_step_for_step(backend, network, run, na
     assert export_fmu(net, tmp_path / "again.fmu").read_bytes() == fmu.read_bytes()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["pythonfmu", "native"])
 def test_observers_only_one_fmu_driven_with_the_recorded_plant_signals(backend, network, run, native_network,
                                                                        tmp_path):
@@ -401,6 +405,7 @@ def test_observers_only_one_fmu_driven_with_the_recorded_plant_signals(backend, 
     _assert_equal_to_the_run(result, md, net, reference)
 
 
+@pytest.mark.slow
 def test_one_fmu_binds_network_parameters(network, run, tmp_path):
     """A threshold changed in network.json reaches the observer inside the FMU (start values, exact)."""
     from masfdi.build_fmus.container import export_fmu
@@ -416,6 +421,7 @@ def test_one_fmu_binds_network_parameters(network, run, tmp_path):
     assert np.array_equal(result["agent1.neighbor2.J[1]"], run.signals["agent1_observer.J[1]"])
 
 
+@pytest.mark.slow
 def test_fmu_export_without_thresholds_is_refused(paper_design, tmp_path, capsys):
     from masfdi.build_fmus.builder import build_network
 

@@ -14,6 +14,7 @@ import numpy as np
 from masfdi.model.spec import default_spec
 from test_report_html import check_run_page
 from masfdi.jobs.workflow import read_report, run_scenario
+import pytest
 
 
 def check_acceptance(report: dict):
@@ -48,6 +49,7 @@ def check_acceptance(report: dict):
     assert all(r["in_range"] and r["decision"] == r["fault_agent"] for r in decisions["ranges"])
 
 
+@pytest.mark.slow
 def test_sensor_scenario_through_the_api(tmp_path):
     report = run_scenario(default_spec(), "sensor", tmp_path, seeds=2, backend="native")  # the CLI test below: pythonfmu
     check_acceptance(report)
@@ -62,10 +64,14 @@ def test_sensor_scenario_through_the_api(tmp_path):
                                                                       "estimation_errors", "topology")}])
 
 
+@pytest.mark.slow
 def test_actuator_scenario_through_the_cli(tmp_path):
     out = tmp_path / "out"
+    # the fault run through the pythonfmu FMUs, as `masfdi run` does; the calibration on the batched engine
+    # (the same maxima to rounding: tests/test_campaign_batch.py), through the FMUs in test_one_path.py
     proc = subprocess.run([sys.executable, "-m", "masfdi", "run", "--scenario", "actuator", "--seeds", "2",
-                           "--out", str(out), "--no-plots"], capture_output=True, text=True, timeout=600)
+                           "--calibration-engine", "batch", "--out", str(out), "--no-plots"],
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     report = json.loads((out / "actuator" / "report.json").read_text())
     check_acceptance(report)
@@ -86,6 +92,7 @@ def test_actuator_scenario_through_the_cli(tmp_path):
         {int(i): v for i, v in report["thresholds"].items()}
 
 
+@pytest.mark.slow
 def test_same_spec_and_seed_give_bit_identical_results(tmp_path):
     from masfdi.design.synthesis import design_network
     from masfdi.build_fmus.builder import build_network

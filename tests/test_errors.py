@@ -37,6 +37,7 @@ def exception_classes(tree: Path) -> dict[str, str]:
     return json.loads(done.stdout.splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_every_exception_class_of_the_package_lives_in_errors(tmp_path):
     """Found by walking every module, the mapped folders' too: an exception class defined anywhere but
     errors.py is one the CLI's error mapping and the one hierarchy do not know."""
@@ -47,6 +48,7 @@ def test_every_exception_class_of_the_package_lives_in_errors(tmp_path):
     assert sorted(found.values()) == sorted(errors.__all__)
 
 
+@pytest.mark.slow
 def test_the_walk_finds_a_stray_class_in_a_mapped_folder(tmp_path):
     tree = package_tree(tmp_path)
     (tree / "masfdi/orchestrator/stray.py").write_text("class StrayError(RuntimeError):\n    pass\n")

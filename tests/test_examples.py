@@ -10,8 +10,10 @@ from masfdi.orchestrator.master import run_network
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 from replay_observer import replay  # noqa: E402
+import pytest
 
 
+@pytest.mark.slow
 def test_replaying_recorded_measurements_reproduces_the_observer(built_network, paper_design, tmp_path):
     design = paper_design("actuator")
     net = built_network("actuator")
@@ -40,6 +42,7 @@ def test_replay_refuses_the_combined_results_file(tmp_path):
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
+@pytest.mark.slow
 def test_design_and_cosimulate_names_the_faulty_agents():
     """The API walk-through of examples/design_and_cosimulate.py: the designed gains' certified norms, then one
     in-process run in which the observers name agent 1 during f1 and agent 4 during f4."""

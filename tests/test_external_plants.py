@@ -181,6 +181,7 @@ def test_wrong_type_missing_file_other_platform_and_model_exchange_only(plant_fm
                                "matrices with masfdi linearize"]
 
 
+@pytest.mark.slow
 def test_cli_says_mapping_problems_in_one_line_each_exit_2_nothing_written(plant_fmu, tmp_path):
     plant = {k: v for k, v in statespace_agent(PAPER["agents"][0], "x")["plant"].items() if k != "fmu"}
     path = one_agent(tmp_path, plant_fmu("StateSpace"), {**plant, "u": ["nope"]})
@@ -191,6 +192,7 @@ def test_cli_says_mapping_problems_in_one_line_each_exit_2_nothing_written(plant
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_engines_and_backends_that_cannot_take_the_plant_say_so_before_any_work(plant_fmu, tmp_path):
     path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(2,))
     for args, text in (
@@ -365,6 +367,7 @@ def test_linearize_cli_writes_the_toml_the_spec_reads(plant_fmu, tmp_path):
 
 # ---------------------------------------------------------------------------- runs on foreign plants
 
+@pytest.mark.slow
 def test_masfdi_plant_fmu_taken_as_a_foreign_fmu_gives_the_same_run_bit_for_bit(paper_design, built_network, tmp_path):
     """The generated plant FMU of agent 1, mapped as a user's FMU (internal noise off, d from the stimulus):
     the observers' J, flags and decisions equal those of the generated network exactly."""
@@ -395,6 +398,7 @@ def test_masfdi_plant_fmu_taken_as_a_foreign_fmu_gives_the_same_run_bit_for_bit(
     np.testing.assert_array_equal(b.signals["agent1_stimulus.plant_input[1]"], a.signals["agent1_stimulus.u[1]"])
 
 
+@pytest.mark.slow
 def test_fmi2_plant_fmu_runs_in_libcosim_as_in_fmpy(plant_fmu, paper_design, tmp_path):
     """SatPlant (FMI 2.0, C) as agent 2's plant: the same network through libcosim and the fmpy master."""
     pytest.importorskip("libcosimpy")
@@ -426,6 +430,7 @@ def test_fmi2_plant_fmu_runs_in_libcosim_as_in_fmpy(plant_fmu, paper_design, tmp
     assert np.ptp(f.signals["agent2_plant.y[2]"]) > 0   # the plant moves: the noise reaches it through d
 
 
+@pytest.mark.slow
 def test_paper_network_on_reference_statespace_plants_isolates_every_fault_in_both_scenarios(plant_fmu, tmp_path):
     path = statespace_network(tmp_path, plant_fmu("StateSpace"))
     out = tmp_path / "out"
@@ -462,6 +467,7 @@ def sat_plant(a: dict, u_max: float, tolerance: float) -> dict:
     return {"u": "u", "d": "d", "y": ["y[1]", "y[2]"], "start": start, "tolerance": tolerance}
 
 
+@pytest.mark.slow
 def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_fmu, tmp_path):
     """Agent 1's actuator saturates at 0.08 while its control input is 0.1: a static error the linear design
     model does not have. The plant check measures it (a warning, with the tolerance raised to accept it);
@@ -488,6 +494,7 @@ def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_f
     assert sorted(r["external_plants"]) == ["1"]
 
 
+@pytest.mark.slow
 def test_campaign_runs_on_the_plant_fmu_and_resumes(plant_fmu, tmp_path):
     from masfdi.campaign.runner import run_campaign
     from masfdi.errors import CampaignError
@@ -547,6 +554,7 @@ def test_spec_option_linearize_takes_the_matrices_from_the_fmu(plant_fmu, tmp_pa
         load_with_plants(write_spec(tmp_path, data, "both.toml"))
 
 
+@pytest.mark.slow
 def test_numpy_reference_refuses_a_network_with_plant_fmus(plant_fmu, tmp_path):
     from masfdi.design.synthesis import design_network
     from masfdi.engines.reference import simulate
@@ -559,6 +567,7 @@ def test_numpy_reference_refuses_a_network_with_plant_fmus(plant_fmu, tmp_path):
                               "(or libcosim)")
 
 
+@pytest.mark.slow
 def test_cli_plant_check_refusal_exits_2_before_any_work(plant_fmu, tmp_path):
     path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(1,), zero_x0=False)
     done = masfdi("run", path, "--out", tmp_path / "out")

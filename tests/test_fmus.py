@@ -142,6 +142,7 @@ def windowed_rms(rs: np.ndarray, W: int) -> np.ndarray:
 
 # --------------------------------------------------------------------------- validation and default runs
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_every_fmu_validates(built_network, scenario):
     fmus = sorted(built_network(scenario).glob("*.fmu"))
@@ -162,6 +163,7 @@ def test_every_variable_is_described_and_times_have_units(built_network):
         assert md.unitDefinitions or not any(v.unit for v in md.modelVariables)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_every_fmu_runs_its_default_experiment(built_network, scenario):
     for f in sorted(built_network(scenario).glob("*.fmu")):

@@ -91,6 +91,7 @@ CASES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("label, argv, files, words", CASES, ids=[c[0] for c in CASES])
 def test_a_wrong_input_is_one_line_exit_2_and_leaves_the_folder_as_it_was(tmp_path, label, argv, files, words):
     _write(tmp_path, files)
@@ -103,6 +104,7 @@ def test_a_wrong_input_is_one_line_exit_2_and_leaves_the_folder_as_it_was(tmp_pa
     assert _tree(tmp_path) == before
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("out", ["kit", "new/deeper/kit"])
 def test_conformance_export_refused_for_its_stop_time_creates_no_kit_folder(tmp_path, out):
     """The issue's example (a stop time before any flag) left an empty kit folder; a nested one left them all."""
@@ -117,6 +119,7 @@ def test_conformance_export_refused_for_its_stop_time_creates_no_kit_folder(tmp_
     assert _tree(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_a_spec_with_a_byte_order_mark_is_read_as_without(tmp_path):
     """The issue's example: "Invalid statement (line 1, col 1)" for a spec an editor saved with a UTF-8 BOM."""
     from masfdi.model.spec import load_spec
@@ -131,6 +134,7 @@ def test_a_spec_with_a_byte_order_mark_is_read_as_without(tmp_path):
         spec_to_dict(load_spec(tmp_path / "plain.toml").for_scenario("actuator"))
 
 
+@pytest.mark.slow
 def test_a_result_csv_with_a_byte_order_mark_is_checked_as_without(tmp_path):
     _write(tmp_path, REFERENCE)
     (tmp_path / "r.csv").write_bytes(b"\xef\xbb\xbf" + REFERENCE["ref/m_ref.csv"].encode())
@@ -158,6 +162,7 @@ LINEARIZE = [  # tried: each was a traceback (exit 1) or a meaningless model (ex
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("label, extra, words", LINEARIZE, ids=[c[0] for c in LINEARIZE])
 def test_linearize_refuses_an_operating_point_or_step_that_means_nothing(tmp_path, plant_fmu, label, extra, words):
     fmu = plant_fmu("VanDerPol2")
@@ -203,6 +208,7 @@ def test_inputs_are_checked_before_the_design(tmp_path, monkeypatch, capsys, lab
     assert _tree(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_a_local_cluster_says_nothing_when_port_8787_is_taken():
     """Tried: a campaign beside another Dask cluster printed "UserWarning: Port 8787 is already in use" (the
     scheduler's HTTP routes, served even without a dashboard) among its lines."""

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import zipfile
 from pathlib import Path
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("pyproject.toml", "README.md", "masfdi", "fmus", "build_fmus", "orchestrator", "plants")
@@ -30,6 +31,7 @@ def _wheel(tmp_path: Path) -> Path:
     return next((tmp_path / "dist").glob("masfdi-*.whl"))
 
 
+@pytest.mark.slow
 def test_wheel_installs_one_top_level_package(tmp_path):
     with zipfile.ZipFile(_wheel(tmp_path)) as zf:
         tops = {name.split("/")[0] for name in zf.namelist() if not name.split("/")[0].endswith(".dist-info")}
@@ -41,6 +43,7 @@ def test_wheel_installs_one_top_level_package(tmp_path):
         assert member in names
 
 
+@pytest.mark.slow
 def test_build_in_fresh_venv_ignores_users_folders(tmp_path):
     wheel = _wheel(tmp_path)
     venv = tmp_path / "venv"

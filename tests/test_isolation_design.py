@@ -28,6 +28,7 @@ def _independent_transfers(model, L, omegas):
     return [model.Df + model.C @ np.linalg.solve(1j * w * np.eye(model.n) - A, B) for w in omegas]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["actuator", "sensor"])
 def test_structured_design_has_zero_off_signature_transfers(structured_design, scenario):
     design = structured_design(scenario)
@@ -49,6 +50,7 @@ def test_structured_design_has_zero_off_signature_transfers(structured_design, s
         assert a.isolation.max_off_dc < 1e-9 and a.isolation.max_off_band < 1e-9
 
 
+@pytest.mark.slow
 def test_dc_ratio_design_leaks_and_the_certificate_says_so(paper_design):
     spec = paper_design("actuator").spec
     d = design_network(replace(spec, design=replace(spec.design, isolation="dc-ratio")), max_iterations=1)

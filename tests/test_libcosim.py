@@ -188,6 +188,7 @@ def _aligned(paper_runs):
     return i_lc, i_or
 
 
+@pytest.mark.slow
 def test_libcosim_matches_orchestrator_jacobi(paper_runs):
     lc, orch = paper_runs["lc"], paper_runs["orch"]
     i_lc, i_or = _aligned(paper_runs)

@@ -137,6 +137,7 @@ int main(int argc, char **argv) {
 
 # --------------------------------------------------------------------------- equivalence
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["actuator", "sensor"])
 def test_native_network_equals_pythonfmu_network(built_network, native_network, paper_design, scenario):
     design = paper_design(scenario)
@@ -146,6 +147,7 @@ def test_native_network_equals_pythonfmu_network(built_network, native_network, 
     assert decisions == {1}, decisions  # f1 on [10, 20) was isolated: the comparison covers decisions
 
 
+@pytest.mark.slow
 def test_generated_network_native_equals_pythonfmu(generated):
     from masfdi.engines.reference import simulate
     design, py_dir, native_dir = generated
@@ -182,6 +184,7 @@ def _rule_everywhere_equal(py_dir, native_dir, design, thresholds, stop, seed, f
     assert gained > 0
 
 
+@pytest.mark.slow
 def test_nearest_rule_is_the_same_in_every_backend_paper(built_network, native_network, paper_design):
     # Agent 4's threshold so high that it misses agent 1's fault (0.25 on [10, 20) s): agents 1 and 4, which
     # read agent 4's pattern, name nobody under the exact rule and agent 1 under the nearest one.
@@ -190,6 +193,7 @@ def test_nearest_rule_is_the_same_in_every_backend_paper(built_network, native_n
                            thresholds, STOP, seed=3, faulty=1)
 
 
+@pytest.mark.slow
 def test_nearest_rule_is_the_same_in_every_backend_generated(generated):
     from masfdi.engines.reference import simulate
     design, py_dir, native_dir = generated
@@ -298,6 +302,7 @@ int main(int argc, char **argv) {
     assert float(proc.stdout) == ref["y[1]"][-1]
 
 
+@pytest.mark.slow
 def test_native_build_is_byte_identical(generated, tmp_path):
     design, _, first = generated
     again = build_network(design, tmp_path / "again", backend="native")
@@ -442,6 +447,7 @@ def test_libcosim_runs_the_native_network_as_fmpy_does(native_network, paper_des
     assert np.max(a.signals["agent1_observer.decision"]) == 1
 
 
+@pytest.mark.slow
 def test_cli_builds_native_fmus_and_an_ssp_of_them(generated, tmp_path, monkeypatch):
     from masfdi.build_fmus.ssp import check_ssp
     from masfdi.cli import main

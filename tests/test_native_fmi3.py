@@ -25,6 +25,7 @@ def networks(paper_design, tmp_path_factory):
             for fmi in (2, 3)}
 
 
+@pytest.mark.slow
 def test_fmi3_fmus_validate_and_have_array_variables(networks):
     from fmpy import read_model_description
     from fmpy.validation import validate_fmu
@@ -119,6 +120,7 @@ def test_fmi3_refusals_are_errors(networks, tmp_path):
     slave.freeInstance()
 
 
+@pytest.mark.slow
 def test_fmi3_builds_are_byte_identical(paper_design, networks, tmp_path):
     from masfdi.build_fmus.builder import build_network
 

@@ -40,6 +40,7 @@ def _h2_by_impulse(model, L, horizon=40.0, h=2e-3):
     return math.sqrt(h / 3.0 * weights @ vals)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["actuator", "sensor"])
 def test_h2_matches_impulse_response_integral(scenario):
     for m, L0 in _models(scenario):

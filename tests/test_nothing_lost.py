@@ -122,6 +122,7 @@ def test_output_folders_drop_the_previous_outputs_on_failure_and_keep_other_file
     assert not list(folder.glob(f"{OutputFolders.PREFIX}*"))
 
 
+@pytest.mark.slow
 def test_design_save_onto_its_own_spec_is_refused(tmp_path):
     """The issue's example: `design spec.toml --save spec.toml` replaced the spec with design JSON."""
     spec = tmp_path / "spec.toml"
@@ -138,6 +139,7 @@ def test_design_save_onto_its_own_spec_is_refused(tmp_path):
     assert snapshot(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_ssp_outputs_onto_their_inputs_are_refused(tmp_path):
     """`ssp --design d.json --out d.json` replaced the design with a zip; the same with
     --thresholds-from report.json --out report.json, and with the spec."""
@@ -173,6 +175,7 @@ def spec_with(tmp_path: Path, old: str, new: str, name: str = "spec.toml") -> Pa
     ("threshold_margin = 1.2", "threshold_margin = 0.999", ("evaluation.threshold_margin", "at least 1")),
     ("power = 0.001", "power = 1e300", ("disturbance.power", "overflow")),
 ])
+@pytest.mark.slow
 def test_specs_that_cannot_be_meant_are_refused_before_any_work(tmp_path, old, new, words):
     spec = spec_with(tmp_path, old, new)
     r = masfdi("run", spec, "--out", tmp_path / "out", cwd=tmp_path)
@@ -180,6 +183,7 @@ def test_specs_that_cannot_be_meant_are_refused_before_any_work(tmp_path, old, n
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_contradictory_options_are_refused(tmp_path):
     design = tmp_path / "d.json"
     assert masfdi("design", "--save", design, "--scenario", "sensor", cwd=tmp_path).returncode == 0
@@ -197,6 +201,7 @@ def test_contradictory_options_are_refused(tmp_path):
     assert snapshot(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_campaign_amplitudes_that_overflow_are_refused_before_any_work(tmp_path):
     for amplitudes in ("1e300", "1,1e13"):
         r = masfdi("campaign", "--amplitudes", amplitudes, "--out", tmp_path / "camp", "--workers", 1, cwd=tmp_path)
@@ -204,6 +209,7 @@ def test_campaign_amplitudes_that_overflow_are_refused_before_any_work(tmp_path)
         assert not (tmp_path / "camp").exists()
 
 
+@pytest.mark.slow
 def test_two_connections_into_one_input_are_refused(tmp_path):
     import json
     net = tmp_path / "net"

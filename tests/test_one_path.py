@@ -40,6 +40,7 @@ def small_spec(target: bool):
     return parse_spec(data, "small.toml")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target", [False, True], ids=["margin", "false-alarm-target"])
 def test_run_campaign_and_conformance_set_the_same_thresholds(target, tmp_path):
     spec = small_spec(target)

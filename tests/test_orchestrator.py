@@ -16,6 +16,7 @@ from masfdi.orchestrator.master import run_network
 from masfdi.orchestrator.unpack import unpack_dir
 
 
+@pytest.mark.slow
 def test_master_equals_numpy_reference_of_the_same_sampled_network(built_network, paper_design):
     """Jacobi coupling of the FMUs is the exact sampled-data system the reference computes."""
     design = paper_design("sensor")
@@ -44,6 +45,7 @@ def test_csv_has_one_column_per_output_and_round_trips(built_network, tmp_path):
     assert [float(r[col]) for r in rows[1:]] == res.signals["agent2_plant.y[1]"].tolist()  # repr is exact
 
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_the_order_of_components_or_connections(built_network, tmp_path):
     net = tmp_path / "net"
     shutil.copytree(built_network("actuator"), net)
@@ -137,6 +139,7 @@ def test_fmu_failure_names_instance_time_status_and_keeps_results(built_network,
     assert len(path.read_text().splitlines()) == len(e.results.time) + 1  # ... in memory and on disk
 
 
+@pytest.mark.slow
 def test_bad_network_inputs(built_network, tmp_path):
     with pytest.raises(NetworkError, match="network.json: \\(file\\): no such file"):
         run_network(tmp_path)

@@ -47,6 +47,7 @@ def test_a_registered_engine_is_offered_and_runs_cosim(toy_fmu_engine, built_net
     assert (tmp_path / "o" / "results.csv").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_a_registered_in_process_engine_calibrates(monkeypatch, paper_design):
     runs = []
 

@@ -263,6 +263,7 @@ def _short_spec(path: Path):
     return load_spec(short_toml(path))
 
 
+@pytest.mark.slow
 def test_a_campaign_page_holds_the_numbers_of_campaign_json(tmp_path, paper_design):
     from masfdi.campaign.runner import run_campaign
     spec = _short_spec(tmp_path / "short.toml")

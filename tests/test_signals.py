@@ -99,6 +99,7 @@ def _gone(pids, timeout=30.0) -> bool:
     return False
 
 
+@pytest.mark.slow
 def test_sigterm_in_the_fault_run_exits_143_as_in_calibration(tmp_path):
     """The issue's example: SIGTERM while the fault run steps (the master turns it into a flag) exited 130."""
     proc, scratch = _start(["run", "--scenario", "actuator", "--seeds", "1", "--calibration-engine", "batch",
@@ -115,6 +116,7 @@ def test_sigterm_in_the_fault_run_exits_143_as_in_calibration(tmp_path):
     assert list(scratch.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_sighup_in_the_calibration_stops_like_sigterm_and_leaves_no_worker_scratch(tmp_path):
     """SIGHUP killed the process outright: status.json stayed at "running" and the workers' scratch stayed."""
     proc, scratch = _start(["run", "--scenario", "actuator", "--seeds", "2", "--no-plots", "--out", "o"], tmp_path)
@@ -130,6 +132,7 @@ def test_sighup_in_the_calibration_stops_like_sigterm_and_leaves_no_worker_scrat
     assert list(scratch.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_sigterm_in_a_campaign_exits_143_not_130(tmp_path):
     """The campaign re-raised every interruption as a plain KeyboardInterrupt: SIGTERM exited 130."""
     spec = short_toml(tmp_path / "short.toml")
@@ -145,6 +148,7 @@ def test_sigterm_in_a_campaign_exits_143_not_130(tmp_path):
     assert list(scratch.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_the_scratch_of_a_sigkilled_run_is_removed_by_the_next_command(tmp_path):
     proc, scratch = _start(["run", "--scenario", "actuator", "--seeds", "2", "--no-plots", "--out", "o"], tmp_path)
     _wait_for(lambda: _workers_busy(scratch), proc, "calibration run on a worker")

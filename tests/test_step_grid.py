@@ -48,6 +48,7 @@ def off_grid(paper_design):
     return replace(design, spec=spec)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["pythonfmu", "native"])
 def test_reference_and_fmus_agree_off_the_grid(off_grid, backend, tmp_path):
     if backend == "native":

@@ -50,6 +50,7 @@ def test_threshold_for_a_requested_rate_against_a_direct_quantile():
     assert th.fitted_threshold(maxima, p, 0.9, draws=200).threshold == choice.threshold
 
 
+@pytest.mark.slow
 def test_gumbel_bound_holds_in_the_stated_share_of_calibration_sets():
     # On true Gumbel maxima the rule's bound is exact (a location-scale pivot), up to the bootstrap's Monte
     # Carlo error: P(true p <= target) over calibration sets is the confidence, and the true p lies in the
@@ -206,6 +207,7 @@ def test_count_distribution_of_rates_near_the_smallest_double():
     assert pmf.sum() == pytest.approx(1.0) and np.abs(pmf - expect).max() < 1e-15
 
 
+@pytest.mark.slow
 def test_order_statistic_count_distribution_against_a_monte_carlo_of_the_whole_procedure():
     # K maxima from a known continuous distribution, J_th by the order-statistic rule, then n validation
     # runs: over calibration sets the count of validation runs above J_th is Beta-binomial exactly.
