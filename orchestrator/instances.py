@@ -13,7 +13,7 @@ import hashlib
 import zipfile
 import zlib
 from collections import deque
-from ctypes import POINTER, byref, c_bool, c_double, c_float, c_int, c_int8, c_int16, c_int32, c_int64, c_uint, \
+from ctypes import CDLL, POINTER, byref, c_bool, c_double, c_float, c_int, c_int8, c_int16, c_int32, c_int64, c_uint, \
     c_uint8, c_uint16, c_uint32, c_uint64
 from dataclasses import dataclass
 from math import prod
@@ -105,9 +105,7 @@ class Instance2:
 
     def read(self, out_vector: np.ndarray) -> None:
         for name, fn, _vrs, vr_ptr, n, buf, buf_ptr, offset in self.reads:
-            status = fn(self.c, vr_ptr, n, buf_ptr)
-            if status > 1:
-                raise FMICallException(name, status)
+            checked(name, fn(self.c, vr_ptr, n, buf_ptr))
             if buf.dtype != np.float64:
                 out_vector[offset:offset + n] = buf
 
@@ -132,9 +130,7 @@ class Instance2:
                 np.take(out_vector, src, out=buf)
             else:
                 buf[:] = np.rint(out_vector[src])
-            status = fn(self.c, vr_ptr, n, buf_ptr)
-            if status > 1:
-                raise FMICallException(name, status)
+            checked(name, fn(self.c, vr_ptr, n, buf_ptr))
 
     def set_parameter(self, var: str, value) -> None:
         v = self.variables.get(var)
@@ -292,9 +288,7 @@ class Instance3:
 
     def read(self, out_vector: np.ndarray) -> None:
         for name, fn, _vrs, vr_ptr, nvr, buf, buf_ptr, total, picks, offset in self.reads:
-            status = fn(self.c, vr_ptr, nvr, buf_ptr, total)
-            if status > 1:
-                raise FMICallException(name, status)
+            checked(name, fn(self.c, vr_ptr, nvr, buf_ptr, total))
             out_vector[offset:offset + picks.size] = buf[picks]
 
     def wire(self, ports: list[Element], sources: list[int]) -> None:
@@ -313,9 +307,7 @@ class Instance3:
                 buf[picks] = out_vector[src]
             else:
                 buf[picks] = np.rint(out_vector[src])
-            status = fn(self.c, vr_ptr, nvr, buf_ptr, total)
-            if status > 1:
-                raise FMICallException(name, status)
+            checked(name, fn(self.c, vr_ptr, nvr, buf_ptr, total))
 
 
 def _instance(name: str, unzipdir: str, md, fmu_path: Path, log: "LogRouter", libraries: "Libraries",
@@ -362,6 +354,25 @@ class Libraries:
     def functions(self, path: str, loaded: dict) -> dict:
         """The FMI functions of the library at ``path``: those of its first instance."""
         return self._functions.setdefault(path, loaded)
+
+
+def checked(function: str, status: int) -> int:
+    """The one FMI status check: fmi2Error/fmi3Error and worse (> 1) raise fmpy's FMICallException, which
+    the master turns into a CosimError naming the instance, the time and what the FMU logged."""
+    if status > 1:
+        raise FMICallException(function, status)
+    return status
+
+
+def loads(library: str, fmu_path: Path, name: str) -> None:
+    """Refuse, as the input's problem, an FMU whose binary for this platform is missing or does not load
+    (built for another platform, cut short), before fmpy loads it: fmpy says so only in a bare Exception."""
+    if not Path(library).is_file():
+        raise NetworkError(fmu_path, name, f"cannot be loaded: it has no binary for this platform ({library})")
+    try:
+        CDLL(library)
+    except OSError as exc:
+        raise NetworkError(fmu_path, name, f"cannot be loaded: {exc}") from None
 
 
 def this_platform(name: str) -> bool:
@@ -441,13 +452,16 @@ def load(name: str, fmu_path: Path, workdir: Path):
 
 def create(name: str, unzipdir: str, md, fmu_path: Path, log: "LogRouter", libraries: "Libraries",
             parameters: dict):
-    """:func:`_instance`, with fmpy's bare Exceptions told apart: a binary that is missing or does not load
-    (an FMU for another platform) is the input's problem; an fmi2Instantiate without an instance the FMU's."""
+    """:func:`_instance`, where a binary that is missing or does not load is the input's problem
+    (:func:`loads`), and anything else fmpy raises while instantiating (a bare Exception: an
+    fmi2Instantiate without an instance, a required function missing) the FMU's failure."""
+    if md.coSimulation is not None:
+        platform = fmpy_platform if md.fmiVersion.startswith("2") else FMI3_PLATFORM
+        loads(str(Path(unzipdir).resolve() / "binaries" / platform / f"{md.coSimulation.modelIdentifier}"
+                                                                     f"{sharedLibraryExtension}"), fmu_path, name)
     try:
         return _instance(name, unzipdir, md, fmu_path, log, libraries, parameters)
     except (NetworkError, FMICallException):
         raise
-    except Exception as exc:
-        if "shared library" in str(exc):
-            raise NetworkError(fmu_path, name, f"cannot be loaded: {exc}") from None
+    except Exception as exc:  # fmpy's bare Exception: no narrower class exists to catch
         raise CosimError(name, 0.0, "instantiate", f"failure ({exc})", list(log.by_instance.get(name, ()))) from exc

@@ -229,3 +229,17 @@ def test_an_fmus_own_words_reach_the_error_of_the_instance_that_failed(built_net
     assert any("agent1_plant" in m and "whole multiple" in m.lower() for m in e.messages), e.messages
     assert "it said:" in str(e)
 
+
+
+def test_a_binary_that_is_missing_or_does_not_load_is_the_inputs_problem(tmp_path):
+    """Told apart by loading it, before fmpy, whose bare Exception says so only in its words."""
+    from masfdi.errors import NetworkError
+    from masfdi.orchestrator.instances import loads
+    fmu = tmp_path / "agent1_plant.fmu"
+    with pytest.raises(NetworkError, match=r"agent1_plant: cannot be loaded: it has no binary for this platform"):
+        loads(str(tmp_path / "missing.so"), fmu, "agent1_plant")
+    garbage = tmp_path / "garbage.so"
+    garbage.write_bytes(b"\x7fELF not really" * 64)
+    with pytest.raises(NetworkError) as info:
+        loads(str(garbage), fmu, "agent1_plant")
+    assert str(info.value).startswith(f"{fmu}: agent1_plant: cannot be loaded: ") and "\n" not in str(info.value)
