@@ -395,6 +395,18 @@ def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
 BACKENDS = ("pythonfmu", "native")
 
 
+def replaced_files(out_dir, ids) -> tuple[str, ...]:
+    """The names in ``out_dir`` that a build of agents ``ids`` replaces or removes: network.json, every
+    agent's FMUs, and the FMUs of a previous, larger network (:func:`build_network` removes those)."""
+    out = Path(out_dir)
+    names = [NETWORK_FILE] + [f"{component_name(i, role)}.fmu" for i in ids for role in ROLES]
+    try:
+        names += sorted(p.name for p in out.iterdir() if FMU_NAME.match(p.name))
+    except OSError:   # no folder yet: nothing in it to replace
+        pass
+    return tuple(dict.fromkeys(names))
+
+
 def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = None,
                   backend: str = "pythonfmu", observers_only: bool = False, fmi: int = 2,
                   plants: Mapping | None = None) -> Path:

@@ -99,9 +99,6 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
     unknown = sorted(set(net["parameters"]) - {c["name"] for c in net["components"]})
     if unknown:
         raise NetworkError.collected([f"{where}: parameters: no component named '{name}'" for name in unknown])
-    problem = None if allow_no_thresholds else threshold_problem(net, where)
-    if problem:
-        raise NetworkError.collected([problem])
     descriptions = read_descriptions(network_dir, net)
     newer = [f"{network_dir / c['fmu']}: (FMU): {c['name']} is an FMI {descriptions[c['name']].fmiVersion} FMU; "
              "masfdi fmu packs FMI 2.0 FMUs only (build the network with --fmi 2)"
@@ -123,6 +120,9 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
                 problems.append(f"{where}: parameters: '{inst}.{name}' {exc}")
     if problems:
         raise NetworkError.collected(problems)
+    problem = None if allow_no_thresholds else threshold_problem(net, where)   # on values checked above
+    if problem:
+        raise NetworkError.collected([problem])
     observers = any(p.kind == "input" for p in ports)
     identifier = re.sub(r"[^A-Za-z0-9_]", "_", f"masfdi_{net.get('scenario', 'network')}"
                         f"{'_observers' if observers else ''}")

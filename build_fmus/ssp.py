@@ -96,6 +96,9 @@ def known_parameters(where: str, inst: str, values: dict, variables: dict, probl
     the names ``variables`` has and reporting the others into ``problems``."""
     flat = {}
     for name, value in values.items():
+        if isinstance(value, (list, tuple)) and name in variables:   # else J_th[1], J_th[2]: "no variable"
+            problems.append(f"{where}: parameters: '{inst}.{name}' is a scalar: give one value, not a list")
+            continue
         flat.update(_flatten(name, value, variables))
     known = {}
     for name, value in flat.items():

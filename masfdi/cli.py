@@ -14,7 +14,7 @@ from pathlib import Path
 
 from masfdi import __version__
 from masfdi.errors import STOP_SIGNALS, CosimError, InputError, MasfdiError, Terminated, interruption, signal_name, signal_of
-from masfdi.files import check_output_file, check_output_folder, scratch
+from masfdi.files import check_not_input, check_output_file, check_output_folder, scratch
 from masfdi.network import NO_THRESHOLD
 from masfdi.report.plots import FORMATS
 from masfdi.model.spec import MAX_SEEDS, SCENARIOS, load_spec
@@ -62,11 +62,19 @@ def _progress_bar(stream=sys.stderr):
 
 # ---------------------------------------------------------------------------- design
 
-def _inputs(args) -> dict:
-    """The files a command reads, by the user's name for them: an output must not be one of them."""
+def _inputs(args, spec=None) -> dict:
+    """The files a command reads, by the user's name for them: an output must not be one of them. With
+    ``spec``, its plant FMUs too; a network folder's network.json and FMUs too (an output inside the folder
+    may be new, but never one of those)."""
+    from masfdi.model.spec import plant_files
+    from masfdi.network import network_files
     named = {"the spec": "spec", "--design": "design", "--thresholds-from": "thresholds_from",
              "the network": "network", "the source": "source"}
-    return {what: getattr(args, attr) for what, attr in named.items() if getattr(args, attr, None)}
+    found = {what: getattr(args, attr) for what, attr in named.items() if getattr(args, attr, None)}
+    network = getattr(args, "network", None)
+    if network and Path(network).is_dir():
+        found.update(network_files(network))
+    return {**found, **(plant_files(spec) if spec is not None else {})}
 
 
 def default_design_file(spec, scenario: str) -> str:
@@ -150,10 +158,11 @@ def _plants(spec, *, backend: str, ssp: bool = False) -> dict:
 
 
 def cmd_build(args) -> int:
-    from masfdi.build_fmus.builder import build_network
+    from masfdi.build_fmus.builder import build_network, replaced_files
     from masfdi.design.synthesis import design_network
     check_output_folder(args.out, "--out", _inputs(args), ("network.json",))
     design, spec = _design_source(args)   # the report and the plant FMUs checked before designing
+    check_not_input(args.out, "--out", _inputs(args, spec), replaced_files(args.out, spec.ids))
     thresholds = _thresholds(args, spec)
     plants = _plants(spec, backend=args.backend)
     design = design or design_network(spec)
@@ -194,6 +203,7 @@ def cmd_ssp(args) -> int:
         raise InputError("--thresholds-from", "(missing)", "an archive without thresholds never alarms; give "
                          "--thresholds-from REPORT, or --no-thresholds to export it anyway")
     design, spec = _design_source(args)   # the report and the plant FMUs checked before designing
+    check_output_file(args.out, "--out", _inputs(args, spec))
     thresholds = _thresholds(args, spec)
     plants = _plants(spec, backend=args.backend, ssp=True)
     design = design or design_network(spec)
@@ -434,6 +444,8 @@ def cmd_linearize(args) -> int:
         from masfdi.plants.linearize import operating_inputs
         plant = agent.plant.for_scenario(args.scenario)
         fmu = plant.fmu
+        if target is not None:
+            check_output_file(args.out, "--out", _inputs(args, spec))
         start = {**plant.start_values, **start}
         mapping = {"u": list(plant.u), "f": list(plant.f or []), "d": list(plant.d or []), "y": list(plant.y)}
         operating = operating_inputs(plant, agent.u)   # the spec's operating point: u as given, no f, no d

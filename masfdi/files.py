@@ -2,6 +2,7 @@
 for the same content."""
 from __future__ import annotations
 
+import errno
 import io
 import json
 import math
@@ -160,10 +161,59 @@ def nearest_existing(path: Path) -> Path:
 
 
 def _given(path: str | Path, option: str, what: str) -> Path:
-    """``path`` as a Path; an empty one (``--out ""``), which Path would read as the current folder, refused."""
+    """``path`` as a Path; an empty one (``--out ""``), which Path would read as the current folder, refused,
+    and so is one that no file can ever be written at (:func:`path_problem`)."""
     if not str(path).strip():
         raise InputError(repr(str(path)), option, f"is empty; give a {what} name")
+    problem = path_problem(path)
+    if problem:
+        raise InputError(path, option, f"{problem}; choose another output")
     return Path(path)
+
+
+LINK_LOOP = "leads into a symbolic link loop (following its links comes back to one of them)"
+
+
+def path_problem(path: str | Path) -> str | None:
+    """Why ``path`` can name no file at all, or None: a NUL byte in it (no system call takes one), or a
+    symbolic link loop on the way to it (Path.resolve raises RuntimeError on one, os.stat ELOOP)."""
+    if "\0" in str(path):
+        return "holds a NUL byte, which no file name can"
+    try:
+        os.stat(path)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return LINK_LOOP
+    return None
+
+
+def user_path(text: str, base: Path) -> Path:
+    """The absolute path a user wrote in a file (``~`` and ``~user`` expanded, relative to ``base``).
+    Raises ValueError saying why the text can name no file: ``~nosuchuser``, a NUL byte, a link loop."""
+    if "\0" in text:
+        raise ValueError("holds a NUL byte, which no file name can")
+    try:
+        path = Path(text).expanduser()
+    except RuntimeError:   # ~user of no user (or no home folder): Path says "Could not determine home directory"
+        raise ValueError(f"starts with {text.split('/', 1)[0]}, which names no user's home folder on this "
+                         "machine") from None
+    path = path if path.is_absolute() else base / path
+    problem = path_problem(path)
+    if problem:
+        raise ValueError(problem)
+    try:
+        return path.resolve()
+    except (RuntimeError, OSError) as exc:   # a loop found while resolving (a race with the check above)
+        raise ValueError(f"cannot be resolved: {exc}") from None
+
+
+def _resolved(path: Path) -> Path:
+    """``path.resolve()``, or where it stands (absolute) when it cannot be resolved (a link loop): such a
+    path is never the same file as another."""
+    try:
+        return path.resolve()
+    except (RuntimeError, OSError, ValueError):
+        return path.absolute()
 
 
 def check_output_folder(path: str | Path, option: str, inputs: dict | None = None,
@@ -240,8 +290,8 @@ def same_path(a: str | Path, b: str | Path) -> bool:
     a, b = Path(a), Path(b)
     try:
         return os.path.samefile(a, b)
-    except OSError:  # one of them does not exist (yet): compare where they would be
-        return a.resolve() == b.resolve()
+    except (OSError, ValueError):  # one of them does not exist (yet): compare where they would be
+        return _resolved(a) == _resolved(b)
 
 
 def check_not_input(path: str | Path, option: str, inputs: dict[str, str | Path | None],
@@ -250,12 +300,15 @@ def check_not_input(path: str | Path, option: str, inputs: dict[str, str | Path 
     folder) one of the ``outputs`` it replaces in it, or anything inside those. ``inputs`` maps the user's
     name for each input (an option or field) to its path; None entries are ignored."""
     path = Path(path)
+    problem = path_problem(path)
+    if problem:   # checked here too: run checks its scenario folders (out/actuator) with this alone
+        raise InputError(path, option, f"{problem}; choose another output")
     targets = [path] + [path / name for name in outputs]
     for what, given in inputs.items():
         if given is None:
             continue
         for target in targets:
-            inside = Path(given).resolve().is_relative_to(target.resolve()) and target != path
+            inside = _resolved(Path(given)).is_relative_to(_resolved(target)) and target != path
             if same_path(given, target) or inside:
                 where = "is" if target == path else f"would replace {target}, which holds"
                 raise InputError(path, option, f"{where} {what} ({given}), an input of this command; "

@@ -158,11 +158,12 @@ def read_network(network_dir: str | Path) -> dict:
         connections = []
     fed: dict[tuple, int] = {}   # input -> the connection that feeds it: an input takes one value per step
     for k, c in enumerate(connections):
-        try:
-            (a, av), (b, bv) = c["from"], c["to"]
-        except (TypeError, KeyError, ValueError):
-            problem(f"connections[{k}]", "expected {'from': [instance, variable], 'to': [instance, variable]}")
+        ends = (c.get("from"), c.get("to")) if isinstance(c, dict) else (None, None)
+        if not all(isinstance(e, list) and len(e) == 2 and all(isinstance(x, str) for x in e) for e in ends):
+            problem(f"connections[{k}]", "expected {'from': [instance, variable], 'to': [instance, variable]} "
+                                         "(names as strings)")
             continue
+        (a, av), (b, bv) = ends
         for inst in (a, b):
             if inst not in names:
                 problem(f"connections[{k}]", f"{a}.{av} -> {b}.{bv}: no component named {inst!r}")
@@ -179,9 +180,39 @@ def read_network(network_dir: str | Path) -> dict:
                 problem("parameters", f"no component named {inst!r}")
             elif not isinstance(values, dict):
                 problem(f"parameters.{inst}", "must be an object {variable: value}")
+            else:
+                for var, value in values.items():
+                    if not _parameter_value(value):
+                        problem(f"parameters.{inst}.{var}", "must be a number, true/false, a string or a list "
+                                                            f"of numbers (an array), found {shown(value)}")
     if problems:
         raise NetworkError.collected(problems)
     return net
+
+
+def _parameter_value(value) -> bool:
+    """Whether ``value`` can be a parameter binding at all (its variable's type is checked where the FMU's
+    model description is read): a scalar, or a non-empty (nested) list of numbers and booleans."""
+    if isinstance(value, list):
+        return bool(value) and all(isinstance(v, (bool, int, float, list)) and _parameter_value(v) for v in value)
+    return isinstance(value, (bool, int, float, str))
+
+
+def network_files(network_dir: str | Path) -> dict[str, Path]:
+    """The files a command on the network folder ``network_dir`` reads, by the user's name for each
+    (network.json and every component's FMU): an output must not replace one of them. Read leniently,
+    without a refusal: a damaged network.json is :func:`read_network`'s to refuse, in its own words."""
+    network_dir = Path(network_dir)
+    files = {f"the network's {NETWORK_FILE}": network_dir / NETWORK_FILE}
+    try:
+        net = json.loads((network_dir / NETWORK_FILE).read_text(encoding="utf-8-sig"))
+    except (OSError, ValueError):
+        return files
+    comps = net.get("components") if isinstance(net, dict) else None
+    for c in comps if isinstance(comps, list) else []:
+        if isinstance(c, dict) and isinstance(c.get("fmu"), str) and "\0" not in c["fmu"]:
+            files[f"the network's FMU {c['fmu']}"] = network_dir / c["fmu"]
+    return files
 
 
 def dumps_network(network: dict) -> str:

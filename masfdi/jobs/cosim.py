@@ -17,7 +17,7 @@ import numpy as np
 from masfdi.build_fmus.interface import loadable_problem, observer_agent, read_descriptions, system_interface
 from masfdi.build_fmus.ssp import network_from_ssp
 from masfdi.build_fmus.values import coerce, setting
-from masfdi.errors import InputError
+from masfdi.errors import InputError, shown
 from masfdi.files import check_output_folder, scratch, write_json
 from masfdi.network import NETWORK_FILE, grid_problem, read_network, record_size_problem, run_steps, step_problems
 from masfdi.engines.registry import check_engine, cosimulate as run_engine
@@ -167,6 +167,9 @@ def check_parameters(net: dict, descriptions: dict, parameters: dict[str, dict] 
                 if var not in declared:
                     names = [v.name for v in descriptions[inst].modelVariables if v.causality == "parameter"]
                     raise InputError(label, field, f"no such variable in {inst} (its parameters: {_some(names)})")
+                if isinstance(value, (list, tuple)) and not getattr(declared[var], "dimensions", None):
+                    raise InputError(label, field, f"is a scalar {declared[var].type}: give one value, not the "
+                                     f"list {shown(value)}")
                 if isinstance(value, (list, tuple)):
                     typed = value  # an FMI 3.0 array: the master checks it against its sizes
                 else:

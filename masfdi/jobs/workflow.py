@@ -49,7 +49,7 @@ from masfdi.plants.check import plant_check
 from masfdi.plants.mapping import resolve_plants
 from masfdi.report.plots import FIGURES, FORMATS, plot_all
 from masfdi.report.html import PAGE, write_run_page
-from masfdi.model.spec import MAX_SEEDS, SCENARIOS, Spec, load_spec, purpose_warnings
+from masfdi.model.spec import MAX_SEEDS, SCENARIOS, Spec, load_spec, plant_files, purpose_warnings
 
 ENGINES = ("fmpy", "libcosim")   # the engines that write results.csv (masfdi.engines.registry has them all)
 
@@ -284,8 +284,7 @@ def run_scenarios(spec: Spec, scenarios: tuple[str, ...], out_dir: str | Path, *
     checked = {sc: check_plants(spec.for_scenario(sc), log) for sc in scenarios}
     inputs = {"the spec": spec.source if Path(str(spec.source)).is_file() else None}
     for sc in scenarios:
-        for i, p in checked[sc][0].items():
-            inputs[f"agent {i}'s plant FMU"] = p.path
+        inputs.update(plant_files(spec.for_scenario(sc)))
     for sc in scenarios:
         check_not_input(folders[sc], "--out", inputs, RUN_OUTPUTS)
     top = len(folders) > 1 or out not in folders.values()

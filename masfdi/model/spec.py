@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from masfdi.errors import SpecError, shown
-from masfdi.files import read_text
+from masfdi.files import read_text, user_path
 from masfdi.network import grid_problem
 from masfdi.runtime import steps_per
 
@@ -253,6 +253,13 @@ def _apply_preset(a: Agent, scenario: str) -> Agent:
 
 
 # --------------------------------------------------------------------------- reading
+
+def plant_files(spec: Spec) -> dict[str, str]:
+    """The plant FMUs of the user's that a command on ``spec`` reads, by the user's name for each: an
+    output of the command must not be one of them (masfdi.files.check_not_input)."""
+    return {f"agent {a.id}'s plant FMU": a.plant.fmu for a in spec.agents
+            if a.plant is not None}
+
 
 def default_spec() -> Spec:
     """The paper's example network (Section IV), shipped inside the package."""
@@ -651,8 +658,10 @@ def _parse_plant(source: str, table, where: str) -> PlantFMU:
     if not isinstance(fmu, str) or not fmu.strip():
         raise r.error("fmu", "must be the path of an FMU file (relative to the spec)")
     base = Path(source).parent if source != EMBEDDED_NAME else Path.cwd()
-    path = Path(fmu).expanduser()
-    path = path if path.is_absolute() else (base / path)
+    try:
+        path = user_path(fmu, base)
+    except ValueError as exc:
+        raise r.error("fmu", f"{fmu!r} {exc}") from None
     tolerance = r.number("tolerance", PLANT_CHECK_TOLERANCE, positive=True)
     warn = r.number("warn", PLANT_CHECK_WARN, positive=True)
     if warn > tolerance:
@@ -666,7 +675,7 @@ def _parse_plant(source: str, table, where: str) -> PlantFMU:
     linearize = r.raw("linearize") if r.has("linearize") else False
     if not isinstance(linearize, bool):
         raise r.error("linearize", f"must be true or false, got {linearize!r}")
-    return PlantFMU(fmu=str(path.resolve()), where=where, u=_names(r, "u"), y=_names(r, "y"),
+    return PlantFMU(fmu=str(path), where=where, u=_names(r, "u"), y=_names(r, "y"),
                     f=_names(r, "f") if r.has("f") else None, d=_names(r, "d") if r.has("d") else None,
                     start=_start_table(r, "start") if r.has("start") else (), scenarios=tuple(scenarios),
                     tolerance=tolerance, warn=warn, linearize=linearize)

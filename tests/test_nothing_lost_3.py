@@ -1,0 +1,183 @@
+"""Nothing lost, round three (issue 33): inputs that outputs destroyed, answers that were silently wrong,
+and tracebacks for user mistakes. Each case goes through the command line (``masfdi.cli.main``): exit 2,
+one line ``masfdi: error: file: field: problem``, no traceback, and the folders byte-identical after a
+refusal (every entry's type, mode, bytes and link target)."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from masfdi import cli
+from masfdi.model.spec import default_spec, dumps_toml, spec_to_dict
+
+PAPER = spec_to_dict(default_spec())
+
+
+def tree(root: Path) -> dict:
+    """Every entry under ``root``: a link's target, a file's mode and bytes, a folder's mode."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        st = p.lstat()
+        if p.is_symlink():
+            out[str(p.relative_to(root))] = ("link", os.readlink(p))
+        else:
+            out[str(p.relative_to(root))] = (st.st_mode, p.read_bytes() if p.is_file() else None)
+    return out
+
+
+def refused(capsys, argv: list, *words) -> str:
+    """``masfdi argv`` exits 2 with one line holding ``words``; returns the line."""
+    code = cli.main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if not line.startswith("masfdi: warning")]
+    assert code == 2, err
+    assert "Traceback" not in err
+    assert len(lines) == 1 and lines[0].startswith("masfdi: error: "), err
+    for w in words:
+        assert w in lines[0], lines[0]
+    return lines[0]
+
+
+def spec_with_plant(folder: Path, fmu: str, agent: int = 1, name: str = "p.toml", **plant) -> Path:
+    """The paper's spec whose agent ``agent`` runs on the masfdi plant FMU at ``fmu`` (relative to the spec):
+    a plant FMU of the user's that maps onto the agent's model one to one."""
+    data = json.loads(json.dumps(PAPER))
+    data.pop("name", None)
+    for a in data["agents"]:
+        if a["id"] == agent:
+            a["plant"] = {"fmu": fmu, "u": ["u[1]"], "f": ["f[1]"], "d": ["d[1]"],
+                          "y": [f"y[{k + 1}]" for k in range(len(a["C"]))], "start": {"internal_noise": False},
+                          **plant}
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / name).write_text(dumps_toml(data), encoding="utf-8")
+    return folder / name
+
+
+@pytest.fixture
+def network(built_network, tmp_path) -> Path:
+    """A copy of the built paper network (actuator scenario), the tests' to change."""
+    return Path(shutil.copytree(built_network("actuator"), tmp_path / "net"))
+
+
+def loop(folder: Path, name: str = "loop") -> Path:
+    """A symbolic link that leads back to itself through another."""
+    os.symlink(folder / f"{name}.b", folder / name)
+    os.symlink(folder / name, folder / f"{name}.b")
+    return folder / name
+
+
+# --------------------------------------------------------------------------- tracebacks for user mistakes
+
+@pytest.mark.parametrize("fmu, words", [
+    ("loop", ("symbolic link loop",)),
+    ("loop/plant.fmu", ("symbolic link loop",)),
+    ("~nosuchuser-masfdi/plant.fmu", ("~nosuchuser-masfdi, which names no user's home folder",)),
+    ("plant\0.fmu", ("NUL byte",)),
+])
+def test_a_plant_path_that_names_no_file_is_refused_in_one_line(tmp_path, capsys, fmu, words):
+    loop(tmp_path)
+    spec = spec_with_plant(tmp_path, fmu)
+    before = tree(tmp_path)
+    refused(capsys, ["build", spec, "--out", tmp_path / "out"], f"{spec}: agents[0].plant.fmu: ", *words)
+    assert tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "--out", "{loop}", "--seeds", "1"],
+    ["build", "--out", "{loop}"],
+    ["build", "--out", "{loop}/sub"],
+    ["design", "{spec}", "--save", "{loop}"],
+    ["design", "--save", "{loop}"],
+    ["fmu", "{net}", "--no-thresholds", "--out", "{loop}"],
+])
+def test_an_output_path_that_is_a_link_loop_is_refused_and_left_alone(tmp_path, capsys, network, argv):
+    """It was a RuntimeError from Path.resolve (with an input to compare), or the loop was replaced by
+    the output (design --save without one)."""
+    link = loop(tmp_path)
+    spec = tmp_path / "spec.toml"
+    spec.write_text(dumps_toml({k: v for k, v in PAPER.items() if k != "name"}))
+    before = tree(tmp_path)
+    argv = [a.format(loop=link, spec=spec, net=network) for a in argv]
+    option = argv[argv.index("--save") if "--save" in argv else argv.index("--out")]
+    refused(capsys, argv, f"{option}: leads into a symbolic link loop")
+    assert tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("command", [["cosim", "{net}", "--stop", "1", "--out", "{out}"],
+                                     ["fmu", "{net}", "--out", "{out}.fmu"],
+                                     ["fmu", "{net}", "--no-thresholds", "--out", "{out}.fmu"]])
+@pytest.mark.parametrize("damage, words", [
+    (lambda n: n["connections"][0].__setitem__("from", [["agent1_stimulus"], "u[1]"]),
+     ("network.json: connections[0]: expected {'from': [instance, variable]",)),
+    (lambda n: n["connections"][3].__setitem__("to", "agent1_plant.u[1]"),
+     ("network.json: connections[3]: expected",)),
+    (lambda n: n["parameters"]["agent1_observer"].__setitem__("J_th", [0.1, 0.2]),
+     ("network.json: parameters", "agent1_observer.J_th", "scalar")),
+    (lambda n: n["parameters"]["agent1_observer"].__setitem__("J_th", {"value": 0.1}),
+     ("network.json: parameters.agent1_observer.J_th: must be a number",)),
+])
+def test_a_damaged_network_json_is_refused_in_one_line(tmp_path, capsys, network, command, damage, words):
+    net = json.loads((network / "network.json").read_text())
+    net["parameters"]["agent1_observer"]["J_th"] = 0.05   # a threshold, so that fmu reads it
+    damage(net)
+    (network / "network.json").write_text(json.dumps(net))
+    before = tree(tmp_path)
+    refused(capsys, [a.format(net=network, out=tmp_path / "out") for a in command], *words)
+    assert tree(tmp_path) == before
+
+
+# --------------------------------------------------------------------------- inputs destroyed
+
+@pytest.mark.parametrize("target", ["agent1_plant.fmu", "network.json", "agent4_observer.fmu"])
+def test_fmu_out_onto_a_file_of_its_network_is_refused(tmp_path, capsys, network, target):
+    """The packed FMU replaced the network's plant FMU (exit 0), or its network.json (then exit 2)."""
+    before = tree(tmp_path)
+    refused(capsys, ["fmu", network, "--no-thresholds", "--out", network / target],
+            f"{network / target}: --out: is the network's", "an input of this command")
+    assert tree(tmp_path) == before
+
+
+def test_fmu_out_inside_its_network_folder_is_allowed_when_it_is_new(tmp_path, capsys, network):
+    assert cli.main(["fmu", str(network), "--no-thresholds", "--out", str(network / "packed.fmu")]) == 0
+    assert zipfile.is_zipfile(network / "packed.fmu")
+
+
+def test_ssp_and_build_outputs_onto_a_plant_fmu_of_the_spec_are_refused(tmp_path, capsys, built_network):
+    """ssp --out replaced the user's plant FMU by the archive; build --out into the plant's folder replaced
+    spec/plants/agent2_plant.fmu, agent 1's plant, by agent 2's (run refused the same case already)."""
+    spec_dir = tmp_path / "spec"
+    (spec_dir / "plants").mkdir(parents=True)
+    shutil.copy(built_network("actuator") / "agent1_plant.fmu", spec_dir / "plants" / "agent2_plant.fmu")
+    spec = spec_with_plant(spec_dir, "plants/agent2_plant.fmu")
+    plant = spec_dir / "plants" / "agent2_plant.fmu"
+    before = tree(tmp_path)
+    refused(capsys, ["ssp", spec, "--no-thresholds", "--out", plant],
+            f"{plant}: --out: is agent 1's plant FMU", "an input of this command")
+    assert tree(tmp_path) == before
+    refused(capsys, ["build", spec, "--out", spec_dir / "plants"],
+            f"{spec_dir / 'plants'}: --out: would replace {plant}, which holds agent 1's plant FMU")
+    assert tree(tmp_path) == before
+    # a leftover FMU of a larger network that build would remove is an output as well
+    spec7 = spec_with_plant(spec_dir, "plants/agent7_plant.fmu", name="p7.toml")
+    shutil.copy(plant, spec_dir / "plants" / "agent7_plant.fmu")
+    before = tree(tmp_path)
+    refused(capsys, ["build", spec7, "--out", spec_dir / "plants"], "agent7_plant.fmu, which holds agent 1's plant FMU")
+    assert tree(tmp_path) == before
+
+
+def test_linearize_out_onto_the_plant_fmu_of_its_spec_is_refused(tmp_path, capsys, built_network):
+    """linearize SPEC --agent 4 --out <the agent's plant FMU> replaced the FMU by TOML."""
+    spec_dir = tmp_path / "spec"
+    (spec_dir / "plants").mkdir(parents=True)
+    fmu = spec_dir / "plants" / "plant4.fmu"
+    shutil.copy(built_network("actuator") / "agent4_plant.fmu", fmu)
+    spec = spec_with_plant(spec_dir, "plants/plant4.fmu", agent=4)
+    before = tree(tmp_path)
+    refused(capsys, ["linearize", spec, "--agent", "4", "--out", fmu],
+            f"{fmu}: --out: is agent 4's plant FMU", "an input of this command")
+    assert tree(tmp_path) == before
