@@ -207,9 +207,37 @@ def read_descriptions(network_dir, net: dict, components=None) -> dict:
     ``network_dir`` by :func:`read_description`."""
     from pathlib import Path
 
+    from masfdi.network import NETWORK_FILE, unfed_inputs
+
     network_dir = Path(network_dir)
-    return {c["name"]: read_description(network_dir / c["fmu"], c["name"]) for c in net["components"]
-            if components is None or c["name"] in components}
+    found = {c["name"]: read_description(network_dir / c["fmu"], c["name"]) for c in net["components"]
+             if components is None or c["name"] in components}
+    if components is None:
+        # An input of a masfdi FMU that nothing feeds would run on its start value: a silently wrong network.
+        unfed = unfed_inputs(net, {name: declared_elements(md) for name, md in found.items()})
+        if unfed:
+            raise NetworkError.collected([f"{network_dir / NETWORK_FILE}: connections: no connection feeds "
+                                          f"{inst}.{var}, an input of a masfdi FMU (it would keep its start value)"
+                                          for inst, var in unfed])
+    return found
+
+
+def declared_elements(md) -> dict[str, tuple[str, str]]:
+    """variable -> (causality, type) of an fmpy model description, an FMI 3.0 array by element (``y[1]``, ...,
+    as connections name them) where its sizes are fixed or given by a structural parameter's start."""
+    start = {v.valueReference: v.start for v in md.modelVariables}
+    out = {}
+    for v in md.modelVariables:
+        dims = getattr(v, "dimensions", None) or []
+        try:
+            sizes = [int(d.start if d.start is not None else start[d.valueReference]) for d in dims]
+        except (KeyError, TypeError, ValueError):
+            continue   # a size this description does not say: not one of masfdi's FMUs
+        if not sizes:
+            out[v.name] = (v.causality, v.type)
+        for index in np.ndindex(*sizes) if sizes else ():
+            out[f"{v.name}[{','.join(str(k + 1) for k in index)}]"] = (v.causality, v.type)
+    return out
 
 
 def read_interface(network_dir, net: dict | None = None) -> list[Port]:

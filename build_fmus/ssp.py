@@ -388,8 +388,7 @@ def check_ssp(path) -> list[str]:
             if not src:
                 problems.append(f"{label}: no source attribute")
                 continue
-            member = src[len("file:"):] if src.startswith("file:") else src
-            member = member[2:] if member.startswith("./") else member
+            member = _member(src)
             if member not in names:
                 problems.append(f"{label}: source '{src}' not found in the archive")
                 continue
@@ -476,6 +475,22 @@ def check_ssp(path) -> list[str]:
     return problems
 
 
+def _member(source: str) -> str:
+    """The archive member a component's ``source`` names (``file:./resources/x.fmu`` -> ``resources/x.fmu``)."""
+    member = source[len("file:"):] if source.startswith("file:") else source
+    return member[2:] if member.startswith("./") else member
+
+
+def _unique(name: str, taken: set[str]) -> str:
+    """``name``, or ``stem_2.fmu``, ``stem_3.fmu``, ... when a file of that name is taken already."""
+    stem, suffix = Path(name).stem, Path(name).suffix
+    k, candidate = 1, name
+    while candidate in taken:
+        k += 1
+        candidate = f"{stem}_{k}{suffix}"
+    return candidate
+
+
 def _parse_value(vtype: str, text: str):
     if vtype == "Real":
         return float(text)
@@ -502,11 +517,15 @@ def network_from_ssp(ssp_path, folder, *, step: float | None = None, stop_time: 
     with zipfile.ZipFile(ssp_path) as zf:
         root = ET.fromstring(zf.read(SSD_NAME))
         components, parameters = [], {}
+        files: dict[str, str] = {}   # archive member -> its file in ``folder``
         for comp in root.iterfind(f"{_q('ssd', 'System')}/{_q('ssd', 'Elements')}/{_q('ssd', 'Component')}"):
-            name, source = comp.get("name"), comp.get("source")
-            target = folder / Path(source).name
-            target.write_bytes(zf.read(source))
-            components.append({"name": name, "fmu": target.name})
+            name, member = comp.get("name"), _member(comp.get("source"))
+            if member not in files:
+                # resources/a/plant.fmu and resources/b/plant.fmu are two FMUs: one file each, never one
+                # unpacked over the other
+                files[member] = _unique(Path(member).name, {NETWORK_FILE, *files.values()})
+                (folder / files[member]).write_bytes(zf.read(member))
+            components.append({"name": name, "fmu": files[member]})
             for p in comp.iter(_q("ssv", "Parameter")):
                 typed = next(iter(p), None)
                 if typed is not None:

@@ -74,20 +74,41 @@ def contract_problems(network: dict, variables: dict[str, dict[str, tuple[str, s
             problems.append(f"connection {src}.{out} -> {dst}.{inp}: {dst} has no input {inp}")
         elif a is not None and a[1] != b[1]:
             problems.append(f"connection {src}.{out} -> {dst}.{inp}: joins {a[1]} to {b[1]}")
-    # An observer input whose source is in the network and feeds nothing would silently keep its start
-    # value; one whose source is not (an observers-only network) is the system's input.
-    present = set(roles)
-    source = {"y{j}": "plant", "u{j}": "stimulus", "flags{j}": "observer"}
+    problems += [f"{instance}: {name}: an input no connection feeds" for instance, name in unfed_inputs(network, variables)]
+    return problems
+
+
+def unfed_inputs(network: dict, variables: dict[str, dict[str, tuple[str, str]]]) -> list[tuple[str, str]]:
+    """(instance, input) of every input of a masfdi component (not a user's FMU) that no connection of
+    ``network`` feeds although what feeds it is in the network: it would silently keep its start value
+    (a plant without its u, an observer without a neighbour's y). One whose source is not in the network
+    (an observers-only network) is the system's input; a plant's d is read only when its internal_noise
+    is false (network.json's parameters say so)."""
+    comps = [c for c in network["components"] if isinstance(c, dict)]
+    roles = {c["name"]: c.get("role", _role_of(c["name"])) for c in comps}
+    theirs = {c["name"] for c in comps if c.get("external")}
+    fed = {(c["to"][0], c["to"][1]) for c in network["connections"]}
+    source = {"y": "plant", "u": "stimulus", "flags": "observer"}
+    out = []
     for instance, declared in variables.items():
-        if roles.get(instance) != "observer":
+        role = roles.get(instance)
+        if instance in theirs or role not in ("plant", "observer"):
             continue
+        own = re.match(r"^agent(\d+)_", instance)
+        noise = network.get("parameters", {}).get(instance, {}).get("internal_noise", True)
         for name, (causality, _) in declared.items():
             if causality != "input" or (instance, name) in fed:
                 continue
             vector, agent = contract.split_member(name)
-            if agent is not None and component_name(agent, source[vector + "{j}"]) in present:
-                problems.append(f"{instance}: {name}: an input no connection feeds")
-    return problems
+            if role == "observer":
+                feeder = component_name(agent, source[vector]) if agent is not None and vector in source else None
+            elif vector == "d" and noise is not False:
+                feeder = None
+            else:
+                feeder = component_name(int(own.group(1)), "stimulus") if own else None
+            if feeder in roles:
+                out.append((instance, name))
+    return out
 
 
 def run_parameters(design, *, seed: int, thresholds: dict[int, float] | None, faults: bool = True,

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from masfdi.build_fmus.values import coerce, settable_problem
 from masfdi.errors import SpecError
 from masfdi.orchestrator.fmi import Description, DescriptionError, describe
 from masfdi.model.spec import Agent, Spec
@@ -73,10 +74,15 @@ def _check_start(desc: Description, where: str, start: dict, problem) -> None:
             problem(field_, "is one element of an FMI 3.0 array: give the whole array (a list)"
                     if "[" in name and base is not None and base.is_array else f"no variable {name!r} in {desc.path.name}")
             continue
-        settable = var.causality in SETTABLE or (var.causality in ("local", "output") and var.initial in ("exact", "approx")
-                                                 and var.variability != "constant")
-        if not settable or var.variability == "constant":
-            problem(field_, f"cannot be set: it is a {var.variability or ''} {var.causality}".replace("  ", " "))
+        # The one rule of what can be set (build_fmus/values.py, which cosim and the master apply to the
+        # network this start value goes into): an output is the FMU's to compute, whatever its initial says.
+        refused = settable_problem(var.causality, var.variability)
+        if refused is None and var.causality == "local" and var.initial not in ("exact", "approx"):
+            refused = "is a calculated local of the FMU, which cannot be set"
+        if refused is None and var.causality not in (*SETTABLE, "local"):
+            refused = f"is a {var.causality}, which cannot be set"
+        if refused:
+            problem(field_, refused)
             continue
         if var.kind == "other":
             problem(field_, f"has type {var.type}, which masfdi cannot set")
@@ -102,6 +108,13 @@ def _check_start(desc: Description, where: str, start: dict, problem) -> None:
             problem(field_, f"is of type {var.type}: give numbers")
         elif var.causality == "structuralParameter" and any(v < 0 for v in flat):
             problem(field_, "a structural parameter (a size) must be >= 0")
+        elif var.kind == "int":
+            for v in flat:   # the range of its type (a 32-bit Integer, a UInt8, ...): else wrapped on its way in
+                try:
+                    coerce(var.type, v)
+                except ValueError as exc:
+                    problem(field_, str(exc))
+                    break
 
 
 def _map_group(desc: Description, where: str, key: str, refs, count: int, causality: str, sizes, problem):

@@ -181,3 +181,103 @@ def test_linearize_out_onto_the_plant_fmu_of_its_spec_is_refused(tmp_path, capsy
     refused(capsys, ["linearize", spec, "--agent", "4", "--out", fmu],
             f"{fmu}: --out: is agent 4's plant FMU", "an input of this command")
     assert tree(tmp_path) == before
+
+
+# --------------------------------------------------------------------------- silently wrong
+
+def _same_names(ssp: Path, out: Path) -> Path:
+    """``ssp`` with agent 1's and agent 2's plant and observer FMUs moved to resources/a/ and resources/b/
+    under the same file names (plant.fmu, observer.fmu): a valid archive of the same network."""
+    moved = {"resources/agent1_plant.fmu": "resources/a/plant.fmu", "resources/agent2_plant.fmu": "resources/b/plant.fmu",
+             "resources/agent1_observer.fmu": "resources/a/observer.fmu",
+             "resources/agent2_observer.fmu": "resources/b/observer.fmu"}
+    with zipfile.ZipFile(ssp) as zin, zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as zout:
+        for name in zin.namelist():
+            blob = zin.read(name)
+            if name == "SystemStructure.ssd":
+                text = blob.decode()
+                for a, b in moved.items():
+                    assert f'source="{a}"' in text
+                    text = text.replace(f'source="{a}"', f'source="{b}"')
+                blob = text.encode()
+            zout.writestr(moved.get(name, name), blob)
+    return out
+
+
+def test_an_ssp_with_two_fmus_of_one_file_name_runs_and_packs_both(tmp_path, capsys, built_network):
+    """Both were unpacked to one file: cosim ran agent 2's plant as agent 1's too (78 of 111 columns
+    different, exit 0), and fmu packed that wrong network."""
+    from masfdi.build_fmus.ssp import export_ssp
+    ssp = export_ssp(built_network("actuator"), tmp_path / "n.ssp")
+    same = _same_names(ssp, tmp_path / "same.ssp")
+    for source, out in ((ssp, "c1"), (same, "c2")):
+        assert cli.main(["cosim", str(source), "--stop", "2", "--out", str(tmp_path / out)]) == 0
+    first, second = ((tmp_path / c / "results.csv").read_text() for c in ("c1", "c2"))
+    assert first.count("\n") == 202 and second == first
+    for source, out in ((ssp, "one.fmu"), (same, "two.fmu")):
+        assert cli.main(["fmu", str(source), "--no-thresholds", "--out", str(tmp_path / out)]) == 0
+    assert (tmp_path / "one.fmu").read_bytes() == (tmp_path / "two.fmu").read_bytes()
+
+
+@pytest.mark.parametrize("command", ["build", "run"])
+@pytest.mark.parametrize("budget", [2 ** 31, 2 ** 40, -2 ** 31 - 1])
+def test_an_integer_beyond_the_fmus_32_bits_is_refused_at_the_spec(tmp_path, capsys, command, budget):
+    """max_mismatched_blocks = 2^40: build wrote observer FMUs that fail fmpy's validation (not an xs:int);
+    2^31: run refused it only after the design and the build, naming an FMU."""
+    data = json.loads(json.dumps(PAPER))
+    data.pop("name", None)
+    data["evaluation"].update(decision_rule="nearest", max_mismatched_blocks=budget)
+    spec = tmp_path / "spec.toml"
+    spec.write_text(dumps_toml(data))
+    refused(capsys, [command, spec, "--out", tmp_path / "out"],
+            f"{spec}: evaluation.max_mismatched_blocks: ", "32-bit FMI Integer", str(budget))
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("command", ["build", "run"])
+def test_a_start_value_for_an_output_of_the_plant_fmu_is_refused_at_the_spec(tmp_path, capsys, built_network,
+                                                                          command):
+    """[agents.plant.start] "y[1]" = 1.0: build wrote a network that cosim refuses; run refused it without
+    the file and the field."""
+    shutil.copy(built_network("actuator") / "agent1_plant.fmu", tmp_path / "plant.fmu")
+    spec = spec_with_plant(tmp_path, "plant.fmu", start={"internal_noise": False, "y[1]": 1.0})
+    before = tree(tmp_path)
+    refused(capsys, [command, spec, "--out", tmp_path / "out"],
+            f"{spec}: agents[0].plant.start.y[1]: is an output, which the FMU computes")
+    assert tree(tmp_path) == before
+
+
+def test_a_design_file_whose_gain_is_not_the_certified_one_is_refused(tmp_path, capsys, paper_design):
+    """Agent 1's gain scaled by 1e6 (and by 1.001): build --design took it with its stale certificate."""
+    from masfdi.design.synthesis import design_to_dict
+    saved = design_to_dict(paper_design("actuator"))
+    (tmp_path / "good.json").write_text(json.dumps(saved))
+    for factor, name in ((1e6, "scaled.json"), (1.001, "nudged.json")):
+        data = json.loads(json.dumps(saved))
+        data["agents"][0]["gain"] = [[factor * x for x in row] for row in data["agents"][0]["gain"]]
+        (tmp_path / name).write_text(json.dumps(data))
+        refused(capsys, ["build", "--design", tmp_path / name, "--out", tmp_path / "out"],
+                f"{tmp_path / name}: agents[0].gain: is not the gain its certificate certifies")
+        assert not (tmp_path / "out").exists()
+    # the file as saved loads: the check refuses the edit, not rounding
+    from masfdi.design.synthesis import load_design
+    assert load_design(tmp_path / "good.json").agent(1).L.tolist() == saved["agents"][0]["gain"]
+
+
+@pytest.mark.parametrize("command", [["cosim", "{net}", "--stop", "1", "--out", "{out}"],
+                                     ["fmu", "{net}", "--no-thresholds", "--out", "{out}.fmu"]])
+@pytest.mark.parametrize("dropped, words", [
+    ((["agent1_stimulus", "u[1]"], ["agent1_plant", "u[1]"]), "agent1_plant.u[1]"),
+    ((["agent3_plant", "y[2]"], ["agent1_observer", "y3[2]"]), "agent1_observer.y3[2]"),
+])
+def test_a_network_json_that_leaves_an_input_unconnected_is_refused(tmp_path, capsys, network, command, dropped,
+                                                                  words):
+    """Without the stimulus -> plant u[1] connection the network ran (exit 0) on u = 0."""
+    net = json.loads((network / "network.json").read_text())
+    kept = [c for c in net["connections"] if (c["from"], c["to"]) != dropped]
+    assert len(kept) == len(net["connections"]) - 1
+    (network / "network.json").write_text(json.dumps({**net, "connections": kept}))
+    before = tree(tmp_path)
+    refused(capsys, [a.format(net=network, out=tmp_path / "out") for a in command],
+            f"{network / 'network.json'}: connections: no connection feeds {words}")
+    assert tree(tmp_path) == before

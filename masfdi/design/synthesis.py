@@ -607,6 +607,25 @@ def _gain(path, field: str, value, shape: tuple[int, int]) -> np.ndarray:
     return L
 
 
+# How far a recomputed spectral abscissa may be from the one a design file records: the file holds the
+# gain and its certificate as exact doubles, so only another LAPACK's rounding separates them.
+ABSCISSA_RTOL = 1e-6
+
+
+def _check_certified(path, where: str, key: str, name: str, model: RelativeModel, gain: np.ndarray,
+                     certificate: Certificate | None) -> None:
+    """Refuse a gain that is not the one its certificate was made for (a gain edited, or scaled, after the
+    design): the certificate's numbers would be reported for another observer. The spectral abscissa of
+    A - L C̄ is recomputed (cheap); the file's other figures stand or fall with it."""
+    if certificate is None:
+        return
+    recorded = certificate.spectral_abscissa
+    actual = norms.spectral_abscissa(model, gain)
+    if not math.isclose(actual, recorded, rel_tol=ABSCISSA_RTOL, abs_tol=1e-12):
+        raise DesignFileError(path, f"{where}.{key}", f"is not the gain its {name} certifies: its spectral abscissa "
+                              f"is {actual:.6g}, the {name} says {recorded:.6g}; design again (masfdi design --save)")
+
+
 def require_scenario(design: "Design", scenario: str, source) -> "Design":
     """``design`` if it is for ``scenario``; else the one line that says it is not."""
     if design.spec.scenario != scenario:
@@ -659,6 +678,8 @@ def load_design(path: str | Path, scenario: str | None = None) -> Design:
             base = _certificate_from_dict(entry["baseline"]) if "baseline" in entry else None
         except (KeyError, TypeError, ValueError) as exc:
             raise DesignFileError(path, f"agents[{k}].certificate", f"is malformed: {exc}") from None
+        for key, gain, certificate, name in (("gain", L, cert, "certificate"), ("L0", L0, base, "baseline")):
+            _check_certified(path, f"agents[{k}]", key, name, m, gain, certificate)
         try:
             iso = isolation_from_dict(entry["isolation"], m) if "isolation" in entry else None
         except (KeyError, TypeError, ValueError, IndexError) as exc:

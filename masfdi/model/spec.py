@@ -308,6 +308,9 @@ def _whole_steps(reader: "_Reader", key: str, seconds: float, step: float) -> No
             from None
 
 
+INT32 = (-2 ** 31, 2 ** 31 - 1)
+
+
 class _Reader:
     """Typed access to one TOML table, with errors that name the field."""
 
@@ -356,6 +359,10 @@ class _Reader:
         value = self.raw(key)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(key, f"must be an integer, got {shown(value)}")
+        if not INT32[0] <= value <= INT32[1]:
+            # every integer of a spec reaches an FMU as an FMI Integer (xs:int): a larger one would be written
+            # into a model description no validator accepts, or refused by the FMU after the design and build
+            raise self.error(key, f"must fit a 32-bit FMI Integer ({INT32[0]}..{INT32[1]}), got {value}")
         return value
 
     def matrix(self, key: str, rows: int | None = None, cols: int | None = None) -> np.ndarray:
