@@ -281,3 +281,50 @@ def test_a_network_json_that_leaves_an_input_unconnected_is_refused(tmp_path, ca
     refused(capsys, [a.format(net=network, out=tmp_path / "out") for a in command],
             f"{network / 'network.json'}: connections: no connection feeds {words}")
     assert tree(tmp_path) == before
+
+
+# --------------------------------------------------------------------------- the regression: conformance export
+
+@pytest.fixture
+def no_design(monkeypatch):
+    """Any design fails the test: a refusal must come before any work."""
+    from masfdi.design import synthesis
+
+    def design_network(*a, **k):
+        raise AssertionError("designed before the refusal")
+    monkeypatch.setattr(synthesis, "design_network", design_network)
+
+
+@pytest.mark.parametrize("stop, words", [
+    ("1e7", ("--stop-time: 1e+07: 1000000000 steps x 111 outputs need", "GiB to record")),
+    ("2000", ("--stop-time: 2000: agent1_plant_ref.csv would hold 200001 rows", "over the Cross-Check limit of 1 MB")),
+])
+def test_conformance_export_refuses_a_kit_too_long_before_any_work(tmp_path, capsys, no_design, stop, words):
+    """--stop-time 1e7 grew by 250 MB/s until killed; 2000 was refused after 119 s of work."""
+    refused(capsys, ["conformance", "export", "--agents", "1", "--stop-time", stop, "--out", tmp_path / "kit"], *words)
+    assert not list(tmp_path.iterdir())
+
+
+def test_conformance_export_measures_the_references_before_building(tmp_path, monkeypatch, paper_design):
+    """A stop time whose references exceed the limits, though not the bound said before designing: refused
+    once the numpy reference is there, before the FMUs are built and co-simulated (which took minutes)."""
+    from masfdi.conformance import kit
+    from masfdi.errors import ConformanceError
+
+    monkeypatch.setattr(kit, "build_network", lambda *a, **k: (_ for _ in ()).throw(AssertionError("built")))
+    with pytest.raises(ConformanceError) as err:
+        kit.export_kit(paper_design("actuator"), tmp_path / "kit", agents=[1], stop_time=60.0,
+                       thresholds={1: 0.02, 2: 0.02, 3: 0.02, 4: 0.01})
+    assert str(err.value).startswith(f"{tmp_path / 'kit'}/ssp/masfdi/") and "results.csv: size: " in str(err.value)
+    assert "over the Cross-Check limit of 1 MB (shorten --stop-time)" in str(err.value)
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_csv_size_is_the_length_of_the_csv_text():
+    import numpy as np
+
+    from masfdi.conformance.kit import _csv_size, _csv_text
+    rng = np.random.default_rng(3)
+    columns = [np.arange(7) * 0.01, rng.standard_normal(7), np.zeros(7), np.array([0, 1, 1, 4, 0, 12, 3])]
+    header = ["time", "a.y[1]", "a.f[1]", "a.decision"]
+    assert _csv_size(header, columns, {"a.decision"}) == len(_csv_text(header, columns, {"a.decision"}))

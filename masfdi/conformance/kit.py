@@ -42,7 +42,7 @@ from masfdi.errors import ConformanceError, InputError, MasfdiError, shown
 from masfdi.files import atomic_write, check_output_folder, nearest_existing, scratch_folder
 from masfdi.evaluation.calibration import Calibration, calibrate
 from masfdi.conformance.check import DEFAULT_ATOL, DEFAULT_RTOL
-from masfdi.network import component_name, read_network, run_parameters
+from masfdi.network import component_name, read_network, record_size_problem, recorded_outputs, run_parameters, run_steps
 from masfdi.orchestrator.master import run_network
 from masfdi.engines.reference import simulate
 from masfdi.model.spec import MAX_SEEDS, Spec
@@ -213,8 +213,34 @@ def check_export(spec: Spec, out_dir, *, agents=None, stop_time: float | None = 
         raise ConformanceError.collected(exc.problems) from None
     chosen = _parse_agents(agents, list(spec.ids))
     stop = _stop_time(spec, stop_time)
+    _check_size(spec, chosen, stop)
     _check_seeds(seeds)
     return chosen, stop
+
+
+# The fewest bytes a value takes in a reference CSV: "0.0" (repr of a float) and its separator.
+_LEAST_CELL = 4
+
+
+def _check_size(spec: Spec, chosen: list[int], stop: float) -> None:
+    """Refuse, before any work, a stop time whose runs cannot be recorded (the rule of ``masfdi run``,
+    masfdi.network.record_size_problem: a run to 1e7 s grew by 250 MB/s until it was killed) or whose
+    references cannot fit the Cross-Check limit (found after minutes of work before): every chosen
+    agent's plant _ref.csv holds a row per step of time, y and x, each value at least ``_LEAST_CELL``
+    bytes, so this bound never refuses a kit that would fit."""
+    h = spec.simulation.step
+    steps = run_steps(stop, h)
+    problem = record_size_problem(steps, recorded_outputs(spec))
+    if problem:
+        raise ConformanceError("--stop-time", f"{stop:g}", f"{problem}; shorten --stop-time")
+    agent = max((spec.agent(i) for i in chosen), key=lambda a: a.ny + a.n)
+    row = _LEAST_CELL * (1 + agent.ny + agent.n)
+    least = (steps + 1) * row
+    if least > MAX_FILE_BYTES:
+        longest = (MAX_FILE_BYTES // row - 1) * h
+        raise ConformanceError("--stop-time", f"{stop:g}", f"{component_name(agent.id, 'plant')}_ref.csv would hold "
+                               f"{steps + 1} rows of {agent.ny + agent.n} outputs, at least {least / 1e6:.3g} MB, over "
+                               f"the Cross-Check limit of {MAX_FILE_BYTES / 1e6:g} MB; give at most {longest:g} s")
 
 
 def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None = None, seeds: int = 5,
@@ -256,6 +282,10 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
                 raise ConformanceError("--stop-time", f"{stop:g}", f"{name} raises no flag by {stop:g} s with "
                                        f"J_th = {thresholds[i]:.6g}: a conformance reference must show it "
                                        "alarm; stop later (after a fault it sees) or lower its threshold")
+        # The reference's CSVs measured before the FMUs are built and run (minutes, for a long kit).
+        too_big = _oversized_references(design, ref, chosen, thresholds, out)
+        if too_big:
+            raise ConformanceError.collected(too_big)
         # The FMUs carry the reference's parameters as defaults: J_th, noise seed, faults.
         net_dir = build_network(design, staging / "build", thresholds=thresholds)
         net = read_network(net_dir)
@@ -306,13 +336,10 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
         atomic_write(nd / "LICENSE.txt", MIT_LICENSE)
         shutil.rmtree(staging / "build")
 
-        too_big = [f"{p}: size: {p.stat().st_size / 1e6:.2f} MB, over the Cross-Check limit of "
-                   f"{(MAX_FMU_BYTES if p.suffix in ('.fmu', '.ssp') else MAX_FILE_BYTES) / 1e6:g} MB"
-                   for p in sorted(staging.rglob("*")) if p.is_file()
-                   and p.stat().st_size > (MAX_FMU_BYTES if p.suffix in ('.fmu', '.ssp') else MAX_FILE_BYTES)]
-        if too_big:
-            raise ConformanceError.collected([line.replace(str(staging), str(out)) + " (shorten --stop-time)"
-                                              for line in too_big])
+        too_big = [_oversized(out / p.relative_to(staging), p.stat().st_size) for p in sorted(staging.rglob("*"))
+                   if p.is_file()]
+        if any(too_big):
+            raise ConformanceError.collected([line for line in too_big if line])
         out.mkdir(parents=True, exist_ok=True)
         for rel in (version_dir, net_rel):  # replace a previous export of this version
             target = out / rel
@@ -323,6 +350,43 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return ExportSummary(out, spec.scenario, __version__, h, stop, thresholds, source, models, out / net_rel, deviation)
+
+
+def _oversized(path: Path, size: int) -> str | None:
+    """The line that says the file ``path`` of ``size`` bytes breaks the Cross-Check limit, or None."""
+    limit = MAX_FMU_BYTES if path.suffix in (".fmu", ".ssp") else MAX_FILE_BYTES
+    if size <= limit:
+        return None
+    return (f"{path}: size: {size / 1e6:.2f} MB, over the Cross-Check limit of {limit / 1e6:g} MB "
+            "(shorten --stop-time)")
+
+
+def _csv_size(header: list[str], columns: list[np.ndarray], integer: set[str] = frozenset()) -> int:
+    """The length of :func:`_csv_text` of the same arguments, without the text."""
+    size = len(",".join(f'"{h}"' for h in header)) + 1 + len(columns[0]) * len(columns)  # separators, newlines
+    for name, col in zip(header, columns):
+        size += sum(len(str(int(v))) for v in col) if name in integer else sum(len(repr(float(v))) for v in col)
+    return size
+
+
+def _oversized_references(design: Design, ref, chosen: list[int], thresholds: dict[int, float], out: Path) -> list[str]:
+    """What the kit's CSVs made from the reference ``ref`` would break of the size limits: every chosen
+    model's _ref.csv and the network's results.csv, whose columns hold every connected output, so it is
+    larger than any model's _in.csv (those are the same signals, as co-simulated)."""
+    from masfdi.build_fmus.builder import component_data, network_description
+
+    net = network_description(design, component_data(design, thresholds), thresholds)
+    connected = list(dict.fromkeys(f"{c['from'][0]}.{c['from'][1]}" for c in net["connections"]))
+    integer = {key for key in ref.signals if key.endswith(".decision")}
+    files = {Path("ssp", TOOL, __version__, NETWORK_MODEL, "results.csv"): connected}
+    for i in chosen:
+        for role in ("stimulus", "plant", "observer"):
+            name = component_name(i, role)
+            outputs = _reference_outputs(role, [k.split(".", 1)[1] for k in ref.signals if k.startswith(f"{name}.")])
+            files[Path(*FMI_DIR, TOOL, __version__, name, f"{name}_ref.csv")] = [f"{name}.{o}" for o in outputs]
+    lines = [_oversized(out / rel, _csv_size(["time"] + keys, [ref.time] + [ref.signals[k] for k in keys], integer))
+             for rel, keys in files.items()]
+    return [line for line in lines if line]
 
 
 def _source_values(cosim, sources: dict, name: str, var) -> np.ndarray:
