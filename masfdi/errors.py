@@ -26,6 +26,12 @@ def shown(value) -> str:
     return repr(value) if isinstance(value, str) else str(value)
 
 
+def one_line(text: str) -> str:
+    """``text`` as it can stand in one line of a message: a newline or another control character a file's
+    key or value holds (a TOML key "\\r") is written as its escape, never as a line break."""
+    return text if text.isprintable() else repr(text)[1:-1]
+
+
 class MasfdiError(Exception):
     """Root of the errors masfdi raises."""
 
@@ -38,13 +44,14 @@ class InputError(MasfdiError, ValueError):
     """
 
     def __init__(self, source, field: str, problem: str):
-        self.source, self.field, self.problem = str(source), field, problem
-        self.problems = [f"{self.source}: {field}: {problem}"]
+        self.source, self.field, self.problem = one_line(str(source)), one_line(str(field)), one_line(str(problem))
+        self.problems = [f"{self.source}: {self.field or repr(self.field)}: {self.problem}"]
         super().__init__(self.problems[0])
 
     @classmethod
     def collected(cls, problems: list[str]):
         """One error for several ``source: field: problem`` lines found by a validator."""
+        problems = [one_line(str(p)) for p in problems]   # a line holds what a file held: never a line break
         first = problems[0].split(": ", 2)
         source, field, problem = (first + ["", ""])[:3]
         err = cls(source, field, problem)

@@ -173,6 +173,14 @@ def read_network(network_dir: str | Path) -> dict:
         names.add(c["name"])
         if not (network_dir / c["fmu"]).is_file():
             problem(f"components[{k}]", f"FMU file {c['fmu']!r} of {c['name']!r} not found in {network_dir}")
+        if "role" in c and c["role"] not in ROLES:
+            problem(f"components[{k}].role", f"expected one of {', '.join(ROLES)}, found {shown(c['role'])}")
+        agent = c.get("agent")
+        if ("role" in c or "agent" in c) and (isinstance(agent, bool) or not isinstance(agent, int) or agent < 1):
+            # the agent says which observer reads whom (build_fmus/interface.py): a component with a role needs one
+            problem(f"components[{k}].agent", f"must be the agent's id (a whole number >= 1), found {shown(agent)}")
+        if not isinstance(c.get("external", False), bool):
+            problem(f"components[{k}].external", f"must be true or false, found {shown(c['external'])}")
     connections = net.get("connections")
     if not isinstance(connections, list):
         problem("connections", "missing (a list of {'from': [instance, variable], 'to': [instance, variable]})")
@@ -325,7 +333,8 @@ def record_size_problem(steps: int, columns: int) -> str | None:
         return None
     if need <= memory / 4:
         return None
-    return (f"{steps} steps x {columns} outputs need {need / 2**30:.3g} GiB to record, more than a quarter of "
+    count = steps if steps < 10 ** 15 else f"{steps:.3g}"   # a stop time of 1e300 s: not 300 digits
+    return (f"{count} steps x {columns} outputs need {need / 2**30:.3g} GiB to record, more than a quarter of "
             f"this machine's memory ({memory / 2**30:.3g} GiB)")
 
 

@@ -113,7 +113,7 @@ def cosimulate(source: str | Path, out_dir: str | Path, *, stop_time: float | No
         h, stop = _check_time(net, step, stop_time, where, words)
         values = check_parameters(net, descriptions, parameters, where, words["parameters"])
         _check_step(net, values, parameters, h, stop, step, where, words)
-        _check_record(record, descriptions, run_steps(stop, h), stop_time, words)
+        _check_record(record, descriptions, run_steps(stop, h), stop_time, words, where)
         with run_folder(out_dir, ("results.csv", "decisions.json")):
             results, decisions = _cosimulate(network_dir, out_dir, stop, h, values["given"], record, engine,
                                              progress)
@@ -211,7 +211,7 @@ def _check_step(net, values, parameters, h, stop, step, where, words) -> None:
         raise InputError(where, "step", f"{field}: {text}")
 
 
-def _check_record(record, descriptions, steps, stop_time, words) -> None:
+def _check_record(record, descriptions, steps, stop_time, words, where) -> None:
     """Every ``instance.variable`` to record is an output of an FMI 2.0 component (the master checks an
     FMI 3.0 one's array elements itself), and the record fits in memory."""
     option = words["record"]
@@ -232,7 +232,7 @@ def _check_record(record, descriptions, steps, stop_time, words) -> None:
         columns = len(set(record))
     problem = record_size_problem(steps, columns)
     if problem:
-        raise InputError(words["stop_time"] if stop_time is not None else "(the network's stop time)",
+        raise InputError(words["stop_time"] if stop_time is not None else where,
                          f"{stop_time:.12g}" if stop_time is not None else "stop_time",
                          f"{problem}; record fewer outputs ({option}) or run shorter")
 

@@ -324,6 +324,8 @@ class _Reader:
                             f"unknown field; expected one of {', '.join(sorted(allowed))}")
 
     def name(self, key: str) -> str:
+        if not (key and key.isprintable() and key.strip() == key):   # an empty, blank or control-character key
+            key = repr(key)
         return f"{self.where}.{key}" if self.where else key
 
     def error(self, key: str, problem: str) -> SpecError:
