@@ -76,20 +76,41 @@ def contract_problems(network: dict, variables: dict[str, dict[str, tuple[str, s
             problems.append(f"connection {src}.{out} -> {dst}.{inp}: {dst} has no input {inp}")
         elif a is not None and a[1] != b[1]:
             problems.append(f"connection {src}.{out} -> {dst}.{inp}: joins {a[1]} to {b[1]}")
-    # An observer input whose source is in the network and feeds nothing would silently keep its start
-    # value; one whose source is not (an observers-only network) is the system's input.
-    present = set(roles)
-    source = {"y{j}": "plant", "u{j}": "stimulus", "flags{j}": "observer"}
+    problems += [f"{instance}: {name}: an input no connection feeds" for instance, name in unfed_inputs(network, variables)]
+    return problems
+
+
+def unfed_inputs(network: dict, variables: dict[str, dict[str, tuple[str, str]]]) -> list[tuple[str, str]]:
+    """(instance, input) of every input of a masfdi component (not a user's FMU) that no connection of
+    ``network`` feeds although what feeds it is in the network: it would silently keep its start value
+    (a plant without its u, an observer without a neighbour's y). One whose source is not in the network
+    (an observers-only network) is the system's input; a plant's d is read only when its internal_noise
+    is false (network.json's parameters say so)."""
+    comps = [c for c in network["components"] if isinstance(c, dict)]
+    roles = {c["name"]: c.get("role", _role_of(c["name"])) for c in comps}
+    theirs = {c["name"] for c in comps if c.get("external")}
+    fed = {(c["to"][0], c["to"][1]) for c in network["connections"]}
+    source = {"y": "plant", "u": "stimulus", "flags": "observer"}
+    out = []
     for instance, declared in variables.items():
-        if roles.get(instance) != "observer":
+        role = roles.get(instance)
+        if instance in theirs or role not in ("plant", "observer"):
             continue
+        own = re.match(r"^agent(\d+)_", instance)
+        noise = network.get("parameters", {}).get(instance, {}).get("internal_noise", True)
         for name, (causality, _) in declared.items():
             if causality != "input" or (instance, name) in fed:
                 continue
             vector, agent = contract.split_member(name)
-            if agent is not None and component_name(agent, source[vector + "{j}"]) in present:
-                problems.append(f"{instance}: {name}: an input no connection feeds")
-    return problems
+            if role == "observer":
+                feeder = component_name(agent, source[vector]) if agent is not None and vector in source else None
+            elif vector == "d" and noise is not False:
+                feeder = None
+            else:
+                feeder = component_name(int(own.group(1)), "stimulus") if own else None
+            if feeder in roles:
+                out.append((instance, name))
+    return out
 
 
 def run_parameters(design, *, seed: int, thresholds: dict[int, float] | None, faults: bool = True,
@@ -182,17 +203,26 @@ def read_network(network_dir: str | Path) -> dict:
         names.add(c["name"])
         if not (network_dir / c["fmu"]).is_file():
             problem(f"components[{k}]", f"FMU file {c['fmu']!r} of {c['name']!r} not found in {network_dir}")
+        if "role" in c and c["role"] not in ROLES:
+            problem(f"components[{k}].role", f"expected one of {', '.join(ROLES)}, found {shown(c['role'])}")
+        agent = c.get("agent")
+        if ("role" in c or "agent" in c) and (isinstance(agent, bool) or not isinstance(agent, int) or agent < 1):
+            # the agent says which observer reads whom (build_fmus/interface.py): a component with a role needs one
+            problem(f"components[{k}].agent", f"must be the agent's id (a whole number >= 1), found {shown(agent)}")
+        if not isinstance(c.get("external", False), bool):
+            problem(f"components[{k}].external", f"must be true or false, found {shown(c['external'])}")
     connections = net.get("connections")
     if not isinstance(connections, list):
         problem("connections", "missing (a list of {'from': [instance, variable], 'to': [instance, variable]})")
         connections = []
     fed: dict[tuple, int] = {}   # input -> the connection that feeds it: an input takes one value per step
     for k, c in enumerate(connections):
-        try:
-            (a, av), (b, bv) = c["from"], c["to"]
-        except (TypeError, KeyError, ValueError):
-            problem(f"connections[{k}]", "expected {'from': [instance, variable], 'to': [instance, variable]}")
+        ends = (c.get("from"), c.get("to")) if isinstance(c, dict) else (None, None)
+        if not all(isinstance(e, list) and len(e) == 2 and all(isinstance(x, str) for x in e) for e in ends):
+            problem(f"connections[{k}]", "expected {'from': [instance, variable], 'to': [instance, variable]} "
+                                         "(names as strings)")
             continue
+        (a, av), (b, bv) = ends
         for inst in (a, b):
             if inst not in names:
                 problem(f"connections[{k}]", f"{a}.{av} -> {b}.{bv}: no component named {inst!r}")
@@ -209,9 +239,39 @@ def read_network(network_dir: str | Path) -> dict:
                 problem("parameters", f"no component named {inst!r}")
             elif not isinstance(values, dict):
                 problem(f"parameters.{inst}", "must be an object {variable: value}")
+            else:
+                for var, value in values.items():
+                    if not _parameter_value(value):
+                        problem(f"parameters.{inst}.{var}", "must be a number, true/false, a string or a list "
+                                                            f"of numbers (an array), found {shown(value)}")
     if problems:
         raise NetworkError.collected(problems)
     return net
+
+
+def _parameter_value(value) -> bool:
+    """Whether ``value`` can be a parameter binding at all (its variable's type is checked where the FMU's
+    model description is read): a scalar, or a non-empty (nested) list of numbers and booleans."""
+    if isinstance(value, list):
+        return bool(value) and all(isinstance(v, (bool, int, float, list)) and _parameter_value(v) for v in value)
+    return isinstance(value, (bool, int, float, str))
+
+
+def network_files(network_dir: str | Path) -> dict[str, Path]:
+    """The files a command on the network folder ``network_dir`` reads, by the user's name for each
+    (network.json and every component's FMU): an output must not replace one of them. Read leniently,
+    without a refusal: a damaged network.json is :func:`read_network`'s to refuse, in its own words."""
+    network_dir = Path(network_dir)
+    files = {f"the network's {NETWORK_FILE}": network_dir / NETWORK_FILE}
+    try:
+        net = json.loads((network_dir / NETWORK_FILE).read_text(encoding="utf-8-sig"))
+    except (OSError, ValueError):
+        return files
+    comps = net.get("components") if isinstance(net, dict) else None
+    for c in comps if isinstance(comps, list) else []:
+        if isinstance(c, dict) and isinstance(c.get("fmu"), str) and "\0" not in c["fmu"]:
+            files[f"the network's FMU {c['fmu']}"] = network_dir / c["fmu"]
+    return files
 
 
 def dumps_network(network: dict) -> str:
@@ -303,7 +363,8 @@ def record_size_problem(steps: int, columns: int) -> str | None:
         return None
     if need <= memory / 4:
         return None
-    return (f"{steps} steps x {columns} outputs need {need / 2**30:.3g} GiB to record, more than a quarter of "
+    count = steps if steps < 10 ** 15 else f"{steps:.3g}"   # a stop time of 1e300 s: not 300 digits
+    return (f"{count} steps x {columns} outputs need {need / 2**30:.3g} GiB to record, more than a quarter of "
             f"this machine's memory ({memory / 2**30:.3g} GiB)")
 
 

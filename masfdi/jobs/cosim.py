@@ -18,7 +18,7 @@ from masfdi.contract import renamed
 from masfdi.build_fmus.interface import loadable_problem, observer_agent, read_descriptions, system_interface
 from masfdi.build_fmus.ssp import network_from_ssp
 from masfdi.build_fmus.values import coerce, setting
-from masfdi.errors import InputError
+from masfdi.errors import InputError, shown
 from masfdi.files import check_output_folder, scratch, write_json
 from masfdi.network import NETWORK_FILE, grid_problem, read_network, record_size_problem, run_steps, step_problems
 from masfdi.engines.registry import check_engine, cosimulate as run_engine, fmu_engines
@@ -165,7 +165,7 @@ def cosimulate(source: str | Path, out_dir: str | Path, *, stop_time: float | No
         h, stop = _check_time(net, step, stop_time, where, words)
         values = check_parameters(net, descriptions, parameters, where, words["parameters"])
         _check_step(net, values, parameters, h, stop, step, where, words)
-        _check_record(record, descriptions, run_steps(stop, h), stop_time, words)
+        _check_record(record, descriptions, run_steps(stop, h), stop_time, words, where)
         with run_folder(out_dir, ("results.csv", "decisions.json")):
             results, decisions = _cosimulate(network_dir, out_dir, stop, h, values["given"], record, engine,
                                              progress)
@@ -222,6 +222,9 @@ def check_parameters(net: dict, descriptions: dict, parameters: dict[str, dict] 
                     if new:
                         raise InputError(label, field, f"no such variable in {inst}: it is {new} now")
                     raise InputError(label, field, f"no such variable in {inst} (its parameters: {_some(names)})")
+                if isinstance(value, (list, tuple)) and not getattr(declared[var], "dimensions", None):
+                    raise InputError(label, field, f"is a scalar {declared[var].type}: give one value, not the "
+                                     f"list {shown(value)}")
                 if isinstance(value, (list, tuple)):
                     typed = value  # an FMI 3.0 array: the master checks it against its sizes
                 else:
@@ -263,7 +266,7 @@ def _check_step(net, values, parameters, h, stop, step, where, words) -> None:
         raise InputError(where, "step", f"{field}: {text}")
 
 
-def _check_record(record, descriptions, steps, stop_time, words) -> None:
+def _check_record(record, descriptions, steps, stop_time, words, where) -> None:
     """Every ``instance.variable`` to record is an output of an FMI 2.0 component (the master checks an
     FMI 3.0 one's array elements itself), and the record fits in memory."""
     option = words["record"]
@@ -284,7 +287,7 @@ def _check_record(record, descriptions, steps, stop_time, words) -> None:
         columns = len(set(record))
     problem = record_size_problem(steps, columns)
     if problem:
-        raise InputError(words["stop_time"] if stop_time is not None else "(the network's stop time)",
+        raise InputError(words["stop_time"] if stop_time is not None else where,
                          f"{stop_time:.12g}" if stop_time is not None else "stop_time",
                          f"{problem}; record fewer outputs ({option}) or run shorter")
 
