@@ -166,7 +166,7 @@ def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
         driven = drive_fmu(plant.path, fmu_runs, plant.outputs, step=h, parameters=plant.start,
                            name=f"agent{agent.id}_plant")
     except CosimError as exc:
-        raise PlantCheckError(spec.source, plant.where, f"plant check: the FMU failed: {exc}") from None
+        raise PlantCheckError(spec.source, plant.where, f"{_named(spec)}: the FMU failed: {exc}") from None
     fmu_y = [r[1:] for r in driven]
     ym0, yf0 = model_runs[0], fmu_y[0]
     dm = [m - ym0 for m in model_runs[1:]]
@@ -199,11 +199,17 @@ def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
     return check
 
 
+def _named(spec: Spec) -> str:
+    # A plant is configured per scenario (its start values, its f mapping): a refusal must say which one.
+    return f"plant check (scenario {spec.scenario})"
+
+
 def plant_check(spec: Spec, plants: dict) -> dict[int, AgentCheck]:
     """Every external plant's check; raises :class:`PlantCheckError` listing every refused pair
-    (``file: agents[k].plant: plant check: agent i: ...``)."""
+    (``file: agents[k].plant: plant check (scenario s): agent i: ...``)."""
     checks = {i: check_agent(spec, spec.agent(i), plants[i]) for i in sorted(plants)}
-    lines = [f"{spec.source}: {c.where}: plant check: agent {i}: {why}" for i, c in checks.items() for why in c.refused]
+    lines = [f"{spec.source}: {c.where}: {_named(spec)}: agent {i}: {why}" for i, c in checks.items()
+             for why in c.refused]
     if lines:
         raise PlantCheckError.collected(lines, checks)
     return checks

@@ -462,34 +462,34 @@ def operating_inputs(plant, u) -> dict[str, float]:
     return inputs
 
 
-def spec_linearizer(source: str, plant, x0, u) -> dict:
+def spec_linearizer(source: str, plant, x0, u, scenario: str | None = None) -> dict:
     """The matrices of an agent whose plant table says ``linearize = true``, for
     :func:`masfdi.model.spec.parse_spec`: at the states ``x0`` (default: the FMU's after initialisation) and the
-    control inputs ``u`` on the u channels (default: their start values), f and d at their start values;
-    the plant's general start values (the scenario tables' are not used: the matrices are the
-    as-given ones, which the scenario presets then change like any spec's)."""
+    control inputs ``u`` on the u channels (default: their start values), f and d at 0, with the plant's
+    start values and mapping: the general ones, or (``scenario``) those of that scenario's table, which
+    ``plant`` then has applied (``PlantFMU.for_scenario``)."""
     from masfdi.errors import SpecError
-    where = f"{plant.where}.linearize"
+    where = f"{plant.where}.linearize" if scenario is None else f"{plant.where}.{scenario}"
+    what = f"cannot linearize {Path(plant.fmu).name}" + (f" with scenario {scenario}'s start values" if scenario else "")
     try:
         desc = describe(plant.fmu)
         sizes = desc.sizes(plant.start_values)
         u_elements = _elements(desc, plant.u, "input", sizes, "u")
     except (DescriptionError, LinearizeError, KeyError) as exc:
-        raise SpecError(source, where, f"cannot linearize {Path(plant.fmu).name}: {exc}") from None
+        raise SpecError(source, where, f"{what}: {exc}") from None
     if u is not None and len(u) != len(u_elements):
-        raise SpecError(source, where.replace(".plant.linearize", ".u"),
+        raise SpecError(source, f"{plant.where.removesuffix('.plant')}.u",
                         f"has {len(u)} entries but the plant maps {len(u_elements)} u channels")
     try:
         inputs = operating_inputs(plant, u)
-    except LinearizeError as exc:
-        raise SpecError(source, where, f"cannot linearize {Path(plant.fmu).name}: {exc}") from None
-    try:
         lin = linearize(plant.fmu, u=plant.u, f=plant.f or (), d=plant.d or (), y=plant.y, start=plant.start_values,
                         inputs=inputs, states=None if x0 is None else list(x0))
     except LinearizeError as exc:
-        raise SpecError(source, where, f"cannot linearize {Path(plant.fmu).name}: {exc.problem}") from None
+        raise SpecError(source, where, f"{what}: {exc.field}: {exc.problem}" if exc.field != "(FMU)"
+                        else f"{what}: {exc.problem}") from None
     offsets = "; ".join(f"{k} offset {v.tolist()}" for k, v in lin.offsets.items() if v.size and abs(v).max() > 0)
-    note = (f"linearized at t = 0, states {', '.join(lin.states)} = {lin.x.tolist()}, inputs "
+    under = f" with scenario {scenario}'s start values" if scenario else ""
+    note = (f"linearized at t = 0{under}, states {', '.join(lin.states)} = {lin.x.tolist()}, inputs "
             f"{', '.join(f'{k} = {v:g}' for k, v in lin.inputs.items()) or 'none'}; {lin.method}"
             + (f"; constant terms masfdi's model does not have: {offsets}" if offsets else ""))
     return {**{k: v.tolist() for k, v in lin.matrices.items()}, "x0": lin.x.tolist(),

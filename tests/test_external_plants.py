@@ -242,7 +242,7 @@ def test_plant_check_refuses_an_fmu_that_ignores_a_mapped_input(plant_fmu, tmp_p
     with pytest.raises(PlantCheckError) as err:
         _check(path)
     assert err.value.problems == [
-        f"{path}: agents[0].plant: plant check: agent 1: d[1] (FMU input u[3]) -> y[{o}] (FMU output y[{o}]): the FMU "
+        f"{path}: agents[0].plant: plant check (scenario actuator): agent 1: d[1] (FMU input u[3]) -> y[{o}] (FMU output y[{o}]): the FMU "
         f"does not react (response 0, the model's {err.value.checks[1].pairs[4 + o - 1].model_response:.3g}): an input "
         "the FMU ignores, or a mapping to the wrong variable" for o in (1, 2)]
     assert err.value.checks[1].pairs[4].fmu_response == 0.0
@@ -267,7 +267,7 @@ def test_plant_check_refuses_the_statespace_that_ignores_x0(plant_fmu, tmp_path)
     path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(1,), zero_x0=False)
     with pytest.raises(PlantCheckError) as err:
         _check(path)
-    assert err.value.problems[0] == (f"{path}: agents[0].plant: plant check: agent 1: operating point: y[1] differs by "
+    assert err.value.problems[0] == (f"{path}: agents[0].plant: plant check (scenario actuator): agent 1: operating point: y[1] differs by "
                                      f"{err.value.checks[1].operating_point['mismatch']['y[1]']:.3g} (relative; "
                                      "tolerance 0.1)")
 
@@ -277,7 +277,7 @@ def test_plant_check_says_when_the_fmu_refuses_its_structural_parameters(plant_f
     with pytest.raises(PlantCheckError) as err:
         _check(path)
     assert len(err.value.problems) == 1
-    assert err.value.problems[0].startswith(f"{path}: agents[0].plant: plant check: the FMU failed: agent1_plant: "
+    assert err.value.problems[0].startswith(f"{path}: agents[0].plant: plant check (scenario actuator): the FMU failed: agent1_plant: "
                                             "fmi3SetUInt64 at t = 0 s returned error; it said: ")
     assert err.value.problems[0].endswith("Expected nValues >= 2 but was 1.")
 
@@ -547,6 +547,61 @@ def test_spec_option_linearize_takes_the_matrices_from_the_fmu(plant_fmu, tmp_pa
         load_with_plants(write_spec(tmp_path, data, "both.toml"))
 
 
+def test_spec_option_linearize_takes_each_scenario_from_its_own_start_values(plant_fmu, tmp_path):
+    """The docs' set-up: D's d column only in the sensor table. The sensor scenario's model is the FMU as that
+    table configures it (D_d the paper's), so its plant check passes; the actuator's keeps the preset's D_d = 0."""
+    from masfdi.plants import load_spec as load_with_plants
+    shutil.copy(plant_fmu("StateSpace"), tmp_path / "StateSpace.fmu")
+    data = json.loads(json.dumps(PAPER))
+    a = data["agents"][3]
+    want = {k: np.array(a[k]) for k in ("A", "B", "C", "Bd", "Dd")}
+    a.update(statespace_agent(a, "StateSpace.fmu"))
+    for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd"):
+        a.pop(k)
+    a["plant"]["linearize"] = True
+    path = write_spec(tmp_path, data)
+    spec = load_with_plants(path)
+    sensor = spec.for_scenario("sensor")
+    np.testing.assert_allclose(sensor.agent(4).Dd, want["Dd"], atol=1e-6)
+    np.testing.assert_array_equal(sensor.agent(4).Df, np.eye(2))
+    np.testing.assert_array_equal(spec.for_scenario("actuator").agent(4).Dd, np.zeros((2, 1)))
+    for key in ("A", "B", "C", "Bd"):
+        np.testing.assert_allclose(getattr(sensor.agent(4), key), want[key], atol=1e-6, err_msg=key)
+    assert "with scenario sensor's start values" in sensor.agent(4).plant.linearized
+    assert "with scenario" not in spec.for_scenario("actuator").agent(4).plant.linearized
+    for scenario in ("actuator", "sensor"):
+        assert _check_with_plants(path, scenario)[4].verdict == "ok"
+    # a scenario table that changes the plant's size is refused, naming it
+    data["agents"][3]["plant"]["sensor"]["start"]["n"] = 2
+    with pytest.raises(SpecError) as err:
+        load_with_plants(write_spec(tmp_path, data, "sizes.toml"))
+    assert str(err.value).startswith(f"{tmp_path / 'sizes.toml'}: agents[3].plant.sensor")
+
+
+def _check_with_plants(path, scenario):
+    from masfdi.plants import load_spec as load_with_plants
+    from masfdi.plants.check import plant_check
+    from masfdi.plants.mapping import resolve_plants
+    spec = load_with_plants(path).for_scenario(scenario)
+    return plant_check(spec, resolve_plants(spec))
+
+
+def test_plant_check_refusals_name_the_scenario(plant_fmu, tmp_path):
+    data = json.loads(json.dumps(PAPER))
+    a = statespace_agent(data["agents"][0], "plants/StateSpace.fmu")
+    a["plant"]["sensor"]["start"]["D"] = np.hstack([np.zeros((2, 2)), np.eye(2)]).tolist()   # no d feedthrough
+    data["agents"][0] = a
+    (tmp_path / "plants").mkdir()
+    shutil.copy(plant_fmu("StateSpace"), tmp_path / "plants" / "StateSpace.fmu")
+    path = write_spec(tmp_path, data)
+    assert _check(path, "actuator")[1].verdict == "ok"
+    with pytest.raises(PlantCheckError) as err:
+        _check(path, "sensor")
+    assert err.value.problems and all(
+        line.startswith(f"{path}: agents[0].plant: plant check (scenario sensor): agent 1: d[1] (FMU input u[2]) -> ")
+        for line in err.value.problems)
+
+
 def test_numpy_reference_refuses_a_network_with_plant_fmus(plant_fmu, tmp_path):
     from masfdi.design.synthesis import design_network
     from masfdi.engines.reference import simulate
@@ -564,7 +619,7 @@ def test_cli_plant_check_refusal_exits_2_before_any_work(plant_fmu, tmp_path):
     done = masfdi("run", path, "--out", tmp_path / "out")
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
-    assert lines and all(line.startswith(f"masfdi: error: {path}: agents[0].plant: plant check: agent 1: ")
+    assert lines and all(line.startswith(f"masfdi: error: {path}: agents[0].plant: plant check (scenario actuator): agent 1: ")
                          for line in lines)
     assert any("operating point: y[1] differs by" in line for line in lines)
     assert not (tmp_path / "out").exists()

@@ -449,7 +449,7 @@ def check_plants(scenario_spec: Spec, log: Callable[[str], None] | None = None) 
     for i, c in checks.items():
         for line in c.warnings:
             (log or (lambda _msg: None))(f"masfdi: warning: {scenario_spec.source}: {c.where}: plant check "
-                                         f"({scenario_spec.scenario}): agent {i}: {line}")
+                                         f"(scenario {scenario_spec.scenario}): agent {i}: {line}")
     return plants, checks
 
 

@@ -57,7 +57,10 @@ class PlantFMU:
     entries that replace the general ones (:meth:`for_scenario` applies them). ``tolerance`` and
     ``warn``: the plant check's relative mismatch that refuses the plant and the one that warns.
     ``linearize``: the agent's A, B, C, B_f, B_d, D_f, D_d are not in the spec but taken from the FMU's
-    model exchange interface when the spec is read (at x0, or the FMU's initial states, and u).
+    model exchange interface when the spec is read (at x0, or the FMU's initial states, and u), once
+    with the general start values and once per scenario table with that scenario's
+    (``scenario_models``: scenario -> its matrices, x0, u and how they were taken), because a scenario's
+    start values configure another plant.
     """
 
     fmu: str
@@ -72,6 +75,7 @@ class PlantFMU:
     warn: float = PLANT_CHECK_WARN
     linearize: bool = False                     # the agent's matrices come from the FMU (masfdi.plants.linearize)
     linearized: str | None = None               # how they were taken: the operating point and the method
+    scenario_models: tuple[tuple[str, dict], ...] = ()   # linearize: per scenario table, {A, ..., Dd, x0, u, note}
     resolved: bool = False                      # for_scenario applied
 
     @property
@@ -86,7 +90,13 @@ class PlantFMU:
                 start.update(dict(sstart))
         if f is None and scenario == "actuator":
             f = self.u
-        return replace(self, f=f, start=tuple(start.items()), scenarios=(), resolved=True)
+        linearized = dict(self.scenario_models).get(scenario, {}).get("note", self.linearized)
+        return replace(self, f=f, start=tuple(start.items()), scenarios=(), scenario_models=(), linearized=linearized,
+                       resolved=True)
+
+    def scenario_model(self, scenario: str) -> dict | None:
+        """The matrices linearized with ``scenario``'s start values and mapping (None: the general ones hold)."""
+        return dict(self.scenario_models).get(scenario)
 
 
 @dataclass(frozen=True)
@@ -225,7 +235,7 @@ class Spec:
         """The network with the fault matrices of a preset and the faults of that kind."""
         if scenario not in SCENARIOS:
             raise SpecError(self.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-        agents = tuple(_apply_preset(a, scenario) for a in self.agents)
+        agents = tuple(_apply_preset(_scenario_model(a, scenario), scenario) for a in self.agents)
         agents = tuple(replace(a, plant=a.plant.for_scenario(scenario)) if a.plant is not None else a for a in agents)
         if scenario == "as-given":
             # The printed matrices carry every kind of fault at once: a fault listed for both
@@ -242,6 +252,15 @@ class Spec:
                                 f"has {len(f.amplitude)} entries but agent {f.agent} has "
                                 f"{spec.agent(f.agent).nf} fault channels in scenario {scenario!r}")
         return spec
+
+
+def _scenario_model(a: Agent, scenario: str) -> Agent:
+    """The agent with the matrices its plant FMU gave under ``scenario``'s start values (linearize = true);
+    the preset then changes them like any spec's."""
+    model = a.plant.scenario_model(scenario) if a.plant is not None else None
+    if model is None:
+        return a
+    return replace(a, **{k: np.array(model[k], dtype=float) for k in (*_MATRICES, "x0", "u")})
 
 
 def _apply_preset(a: Agent, scenario: str) -> Agent:
@@ -577,16 +596,22 @@ def _check_meaningful(spec: Spec) -> None:
         if max(abs(a) for a in f.amplitude) > MAX_MAGNITUDE:
             raise SpecError(src, f"faults[{k}].amplitude", f"must be at most {MAX_MAGNITUDE:g} in magnitude "
                                                            "(larger values overflow the residual evaluation)")
-    for k, a in enumerate(spec.agents):
-        for key in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u"):
-            if np.abs(getattr(a, key)).max(initial=0.0) > MAX_MAGNITUDE:
-                raise SpecError(src, f"agents[{k}].{key}", f"entries must be at most {MAX_MAGNITUDE:g} in magnitude "
-                                                           "(larger values overflow the residual evaluation)")
-        growth = float(np.max(np.linalg.eigvals(a.A).real)) * sim.stop_time
-        if growth > math.log(MAX_GROWTH):
-            raise SpecError(src, f"agents[{k}].A", f"agent {a.id}'s plant is unstable and grows by "
-                                                   f"e^{growth:.3g} over the run (simulation.stop_time = "
-                                                   f"{sim.stop_time:g} s): its outputs would be rounding noise")
+    for k, general in enumerate(spec.agents):
+        # A scenario's linearized matrices replace the general ones in its runs: they are held to the same rules.
+        variants = [(general, f"agents[{k}].{{}}", "")] + [
+            (_scenario_model(general, sc), f"agents[{k}].plant.{sc}.start", f" (the matrices linearized with "
+                                                                            f"scenario {sc}'s start values)")
+            for sc, _model in (general.plant.scenario_models if general.plant is not None else ())]
+        for a, where, which in variants:
+            for key in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u"):
+                if np.abs(getattr(a, key)).max(initial=0.0) > MAX_MAGNITUDE:
+                    raise SpecError(src, where.format(key), f"entries must be at most {MAX_MAGNITUDE:g} in magnitude "
+                                    f"(larger values overflow the residual evaluation){which}")
+            growth = float(np.max(np.linalg.eigvals(a.A).real)) * sim.stop_time
+            if growth > math.log(MAX_GROWTH):
+                raise SpecError(src, where.format("A"), f"agent {a.id}'s plant is unstable and grows by "
+                                f"e^{growth:.3g} over the run (simulation.stop_time = {sim.stop_time:g} s): its outputs "
+                                f"would be rounding noise{which}")
 
 
 def purpose_warnings(spec: Spec, *, one_run: bool = True) -> list[str]:
@@ -644,7 +669,8 @@ def _parse_agent(source: str, table, k: int, linearizer=None) -> Agent:
         lin = linearizer(source, plant, x0, u)   # {A, ..., Dd, x0, u, note}: raises SpecError naming the field
         r = _Reader(source, {**table, **{key: lin[key] for key in (*_MATRICES, "x0", "u")}}, f"agents[{k}]",
                     _AGENT_KEYS)
-        plant = replace(plant, linearized=lin["note"])
+        plant = replace(plant, linearized=lin["note"],
+                        scenario_models=_scenario_models(source, plant, lin, x0, u, linearizer))
     A = r.matrix("A")
     if A.shape[0] != A.shape[1]:
         raise r.error("A", f"must be square, found {A.shape[0]}x{A.shape[1]}")
@@ -659,6 +685,26 @@ def _parse_agent(source: str, table, k: int, linearizer=None) -> Agent:
     x0 = r.vector("x0", n) if r.has("x0") else np.zeros(n)
     u = r.vector("u", B.shape[1]) if r.has("u") else np.zeros(B.shape[1])
     return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant)
+
+
+def _scenario_models(source: str, plant: PlantFMU, general: dict, x0, u, linearizer) -> tuple[tuple[str, dict], ...]:
+    """Per scenario table of a ``linearize = true`` plant, the matrices under that scenario's start values and
+    fault mapping: the FMU the scenario runs is configured by them, so the general matrices need not describe it."""
+    out = []
+    for scenario, _f, _start in plant.scenarios:
+        lin = linearizer(source, plant.for_scenario(scenario), x0, u, scenario=scenario)
+        sizes = {key: np.shape(lin[key]) for key in ("A", "B", "C", "Bd")}
+        want = {key: np.shape(general[key]) for key in sizes}
+        if sizes != want:
+            def said(shapes):
+                return (f"{shapes['A'][0]} states, {shapes['B'][1]} u, {shapes['C'][0]} outputs and "
+                        f"{shapes['Bd'][1]} d channels")
+            raise SpecError(source, f"{plant.where}.{scenario}.start",
+                            f"the FMU linearized with these start values has {said(sizes)}, with the general "
+                            f"[agents.plant.start] {said(want)}: a scenario may change the plant's coefficients, "
+                            "not its sizes")
+        out.append((scenario, lin))
+    return tuple(out)
 
 
 def _names(r: _Reader, key: str) -> tuple[str, ...]:
