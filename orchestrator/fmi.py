@@ -128,6 +128,19 @@ def _platforms(path: Path) -> tuple[str, ...]:
     return tuple(sorted(found))
 
 
+def _fmi3_directional_derivatives(path: Path) -> bool:
+    """``providesDirectionalDerivatives`` of an FMI 3.0 FMU's model exchange interface, read from its
+    modelDescription.xml: fmpy (0.3.32) reads only FMI 2.0's singular attribute and reports False for 3.0."""
+    import xml.etree.ElementTree as ET
+    try:
+        with zipfile.ZipFile(path) as zf:
+            root = ET.fromstring(zf.read("modelDescription.xml"))
+    except (OSError, KeyError, zipfile.BadZipFile, ET.ParseError):
+        return False
+    me = root.find("ModelExchange")
+    return me is not None and me.get("providesDirectionalDerivatives", "false").strip() == "true"
+
+
 def describe(path: str | Path) -> Description:
     """The model description of the FMU at ``path``."""
     path = Path(path)
@@ -156,7 +169,9 @@ def describe(path: str | Path) -> Description:
     return Description(path=path, fmi=major, guid=md.guid, model_name=md.modelName,
                        cs=md.coSimulation.modelIdentifier if md.coSimulation else None,
                        me=me.modelIdentifier if me else None, platforms=_platforms(path), variables=variables,
-                       states=states, directional_derivatives=bool(me and me.providesDirectionalDerivative),
+                       states=states,
+                       directional_derivatives=(_fmi3_directional_derivatives(path) if major == 3 and me else
+                                                bool(me and me.providesDirectionalDerivative)),
                        model=md)
 
 

@@ -304,12 +304,17 @@ def test_linearize_statespace_model_exchange_returns_its_matrices(plant_fmu):
     assert table["plant"]["start"]["m"] == 4 and table["plant"]["f"] == ["u[3]", "u[4]"]
 
 
-def test_linearize_fmi2_van_der_pol_at_a_point_against_its_jacobian(plant_fmu):
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_linearize_van_der_pol_at_a_point_against_its_jacobian(plant_fmu, fmi):
     """The FMU's directional derivatives of its outputs (its states) with respect to its states are 0 where
-    they should be 1: masfdi does not use them, says so, and finite differences give the true Jacobian."""
+    they should be 1: masfdi does not use them, says so, and finite differences give the true Jacobian.
+    FMI 3.0 too: its providesDirectionalDerivatives (plural) is read from the model description."""
+    from masfdi.orchestrator.fmi import describe
     from masfdi.plants.linearize import linearize
+    assert describe(plant_fmu(f"VanDerPol{fmi}")).directional_derivatives
+    assert not describe(plant_fmu("StateSpace")).directional_derivatives
     mu, x = 1.5, (0.5, -0.8)
-    lin = linearize(plant_fmu("VanDerPol2"), start={"mu": mu}, states=list(x))
+    lin = linearize(plant_fmu(f"VanDerPol{fmi}"), start={"mu": mu}, states=list(x))
     J = np.array([[0.0, 1.0], [-2 * mu * x[0] * x[1] - 1, mu * (1 - x[0] ** 2)]])
     np.testing.assert_allclose(lin.matrices["A"], J, atol=1e-6)
     np.testing.assert_allclose(lin.matrices["C"], np.eye(2), atol=1e-6)
