@@ -36,6 +36,8 @@ class Variable:
     start: tuple[str, ...]                     # the start value's tokens (an FMI 3.0 array has several)
     dims: tuple[tuple[int | None, int | None], ...] = ()  # per dimension: (fixed size, structural parameter vr)
     initial: str | None = None
+    min: str | None = None                     # the declared range, as written (None: not declared)
+    max: str | None = None
 
     @property
     def kind(self) -> str:
@@ -128,17 +130,26 @@ def _platforms(path: Path) -> tuple[str, ...]:
     return tuple(sorted(found))
 
 
-def _fmi3_directional_derivatives(path: Path) -> bool:
-    """``providesDirectionalDerivatives`` of an FMI 3.0 FMU's model exchange interface, read from its
-    modelDescription.xml: fmpy (0.3.32) reads only FMI 2.0's singular attribute and reports False for 3.0."""
+def _read_xml(path: Path, major: int) -> tuple[bool, dict[str, tuple[str | None, str | None]]]:
+    """What fmpy (0.3.32) does not read, from the modelDescription.xml itself: FMI 3.0's
+    ``providesDirectionalDerivatives`` (fmpy reads only FMI 2.0's singular attribute, so it reports False for
+    every FMI 3.0 FMU) and each variable's declared ``min`` and ``max`` (fmpy has neither for FMI 3.0)."""
     import xml.etree.ElementTree as ET
     try:
         with zipfile.ZipFile(path) as zf:
             root = ET.fromstring(zf.read("modelDescription.xml"))
     except (OSError, KeyError, zipfile.BadZipFile, ET.ParseError):
-        return False
+        return False, {}
     me = root.find("ModelExchange")
-    return me is not None and me.get("providesDirectionalDerivatives", "false").strip() == "true"
+    directional = me is not None and me.get(
+        "providesDirectionalDerivatives" if major == 3 else "providesDirectionalDerivative", "false").strip() == "true"
+    ranges = {}
+    for v in root.find("ModelVariables") if root.find("ModelVariables") is not None else ():
+        # FMI 3.0: the attributes are on the variable; FMI 2.0: on its type element (<Real min=...>)
+        typed = v if major == 3 else next(iter(v), None)
+        if typed is not None and (typed.get("min") is not None or typed.get("max") is not None):
+            ranges[v.get("name")] = (typed.get("min"), typed.get("max"))
+    return directional, ranges
 
 
 def describe(path: str | Path) -> Description:
@@ -155,6 +166,7 @@ def describe(path: str | Path) -> Description:
     major = int(str(md.fmiVersion).split(".")[0])
     if major not in (2, 3):
         raise DescriptionError(f"is an FMI {md.fmiVersion} FMU; masfdi takes FMI 2.0 and 3.0")
+    directional, ranges = _read_xml(path, major)
     variables = {}
     for v in md.modelVariables:
         start = tuple(str(v.start).split()) if v.start is not None and v.type not in ("String",) else \
@@ -162,17 +174,35 @@ def describe(path: str | Path) -> Description:
         dims = tuple((int(d.start) if d.start is not None else None,
                       int(d.valueReference) if d.valueReference is not None else None) for d in v.dimensions)
         variables[v.name] = Variable(v.name, int(v.valueReference), v.type, v.causality, v.variability, start, dims,
-                                     v.initial)
+                                     v.initial, *ranges.get(v.name, (None, None)))
     states = [(u.variable.derivative.name, u.variable.name) for u in md.derivatives
               if getattr(u.variable, "derivative", None) is not None]
     me = md.modelExchange
     return Description(path=path, fmi=major, guid=md.guid, model_name=md.modelName,
                        cs=md.coSimulation.modelIdentifier if md.coSimulation else None,
                        me=me.modelIdentifier if me else None, platforms=_platforms(path), variables=variables,
-                       states=states,
-                       directional_derivatives=(_fmi3_directional_derivatives(path) if major == 3 and me else
-                                                bool(me and me.providesDirectionalDerivative)),
+                       states=states, directional_derivatives=bool(me) and directional,
                        model=md)
+
+
+def range_problem(var: Variable, value) -> str | None:
+    """Why ``value`` (a number or a nested list) is outside ``var``'s declared min/max, or None: an FMU given
+    a value out of its range may refuse it with a bare error status, or take it and misbehave."""
+    if var.kind not in ("float", "int") or (var.min is None and var.max is None):
+        return None
+    import numpy as np
+    try:
+        lo = parse_value(var, var.min) if var.min is not None else None
+        hi = parse_value(var, var.max) if var.max is not None else None
+        values = np.asarray(value, dtype=float).ravel()
+    except (TypeError, ValueError):
+        return None   # an unreadable range or value: said by the checks of the value's type
+    bad = [v for v in values if (lo is not None and v < lo) or (hi is not None and v > hi)]
+    if not bad:
+        return None
+    shown_ = f"{bad[0]:g} is" if len(values) == 1 else f"has {bad[0]:g}, which is"
+    span = f"[{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}]"
+    return f"{shown_} outside the range {var.name} declares, {span}"
 
 
 def parse_value(var: Variable, token: str):

@@ -30,8 +30,8 @@ from fmpy import extract
 
 from masfdi.errors import LinearizeError, shown
 from masfdi.files import scratch_folder
-from masfdi.orchestrator.fmi import Description, DescriptionError, describe, parse_value
-from masfdi.orchestrator.instances import LogRouter
+from masfdi.orchestrator.fmi import Description, DescriptionError, describe, parse_value, range_problem
+from masfdi.orchestrator.instances import STATUS, LogRouter
 from masfdi.model.spec import dumps_toml
 
 GROUPS = ("u", "f", "d")
@@ -104,7 +104,7 @@ def _elements(desc: Description, refs, causality: str, sizes, where: str) -> lis
 class _Model:
     """A model-exchange instance in continuous-time mode, evaluated at given states and inputs."""
 
-    def __init__(self, desc: Description, unzipdir: str, start: dict, time: float, log):
+    def __init__(self, desc: Description, unzipdir: str, start: dict, time: float, log, messages):
         self.desc, self.time = desc, time
         self.sizes = desc.sizes(start)
         md = desc.model
@@ -123,9 +123,8 @@ class _Model:
         else:
             from fmpy.fmi3 import FMU3Model
             self.fmu = FMU3Model(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=desc.me, instanceName="linearize")
-            messages = log.register("linearize")
             self.fmu.instantiate(loggingOn=True, logMessage=lambda env, status, cat, msg: messages.append(
-                f"[{status}] {msg.decode('utf-8', 'replace')}"))
+                f"[{STATUS[status] if 0 <= status < len(STATUS) else status}] {msg.decode('utf-8', 'replace')}"))
             structural = {k: v for k, v in start.items() if k in desc.structural()}
             if structural:
                 self.fmu.enterConfigurationMode()
@@ -300,17 +299,62 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
     LinearizeError
         A bad ``eps``, ``time`` or ``states``; an FMU that cannot be read, has no model exchange, no
         binary for this platform or no continuous states; an unknown ``start`` or ``inputs``
-        variable, or a mapping that names no such input or output (or an output twice); an FMU that
-        cannot be instantiated or fails while evaluated; derivatives that are not finite; outputs
+        variable, or a value outside the min/max its variable declares; a mapping that names no
+        such input or output (or an output twice); an FMU that cannot be instantiated or fails
+        while evaluated (quoting the last error it logged); derivatives that are not finite; outputs
         that depend directly on u.
     """
     start = dict(start or {})
+    _check_arguments(eps, time, states)
+    desc = _open(fmu)
+    _check_start(desc, start)
+    sizes = desc.sizes(start)
+    mapping = _mapping(desc, u, f, d, y, sizes)
+    names = _Names(desc, sizes, mapping)
+    log = LogRouter.get()
+    messages = log.register("linearize")
+    tmp = scratch_folder("linearize")
+    model = None
+    try:
+        unzipdir = extract(str(desc.path), unzipdir=str(tmp / "fmu"))
+        try:
+            model = _Model(desc, unzipdir, start, time, log, messages)
+        except Exception as exc:  # noqa: BLE001 - fmpy raises plain exceptions for failed calls
+            raise LinearizeError(desc.path, "(FMU)", f"cannot be instantiated and initialised ({exc})"
+                                 f"{_said(messages)}") from None
+        x0, w0 = _operating_point(model, desc, names, states, inputs)
+        F0, G0 = model.evaluate(x0, w0, mapping["y"])
+        J = _finite_differences(model, names, x0, w0, eps)
+        model.evaluate(x0, w0, mapping["y"])
+        J, method, step = _prefer_directional(model, desc, names, J, eps, finite_differences)
+    except LinearizeError:
+        raise
+    except Exception as exc:  # noqa: BLE001
+        raise LinearizeError(desc.path, "(FMU)", f"failed while evaluating the model ({exc}){_said(messages)}") from None
+    finally:
+        if model is not None:
+            try:
+                model.free()
+            except Exception:  # noqa: BLE001 - nothing more to learn from a failing free
+                pass
+        log.release(["linearize"])
+        shutil.rmtree(tmp, ignore_errors=True)
+    matrices, Du, offsets, notes = _assemble(desc, names, J, x0, w0, F0, G0)
+    return Linearization(desc.path, desc.fmi, mapping, names.states, time, x0, w0, matrices, Du, offsets, method, step,
+                         notes)
+
+
+def _check_arguments(eps: float, time: float, states) -> None:
     if not (math.isfinite(eps) and 0 < eps < 1):
         raise LinearizeError("--eps", shown(eps), "must be a relative step between 0 and 1, e.g. 1e-6")
     if not math.isfinite(time):
         raise LinearizeError("--time", shown(time), "must be a finite number of seconds")
     if states is not None and not np.all(np.isfinite(np.asarray(states, dtype=float))):
         raise LinearizeError("--states", ",".join(map(shown, states)), "must be finite numbers")
+
+
+def _open(fmu) -> Description:
+    """The FMU's description, refused unless it has something to differentiate that runs here."""
     try:
         desc = describe(fmu)
     except DescriptionError as exc:
@@ -325,10 +369,21 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
     if not desc.states:
         raise LinearizeError(desc.path, "(FMU)", f"{desc.path.name} exposes no continuous states: give the agent's "
                              "matrices by hand (the plant check compares them with the FMU)")
+    return desc
+
+
+def _check_start(desc: Description, start: dict) -> None:
     unknown = sorted(set(start) - set(desc.variables))
     if unknown:
         raise LinearizeError(desc.path, f"start.{unknown[0]}", f"no variable {unknown[0]!r} in {desc.path.name}")
-    sizes = desc.sizes(start)
+    for name, value in start.items():
+        problem = range_problem(desc.variables[name], value)
+        if problem:
+            raise LinearizeError(desc.path, f"start.{name}", problem)
+
+
+def _mapping(desc: Description, u, f, d, y, sizes) -> dict[str, list[str]]:
+    """The FMU elements of each channel group; u and y default to every real input and output."""
     if u is None:
         u = [v.name for v in desc.variables.values() if v.causality == "input" and v.kind == "float"]
     if y is None:
@@ -340,92 +395,110 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
     twice = sorted({e for e in mapping["y"] if mapping["y"].count(e) > 1})
     if twice:
         raise LinearizeError(desc.path, "y", f"{twice[0]} is taken twice: each output of the FMU is one entry of y")
-    state_names = [e for s, _ in desc.states for e in desc.elements(desc.variables[s], sizes)]
-    deriv_names = [e for _, dv in desc.states for e in desc.elements(desc.variables[dv], sizes)]
-    w_names = list(dict.fromkeys(mapping["u"] + mapping["f"] + mapping["d"]))
-    log = LogRouter.get()
-    messages = log.register("linearize")
-    tmp = scratch_folder("linearize")
-    model = None
-    try:
-        unzipdir = extract(str(desc.path), unzipdir=str(tmp / "fmu"))
-        try:
-            model = _Model(desc, unzipdir, start, time, log)
-        except Exception as exc:  # noqa: BLE001 - fmpy raises plain exceptions for failed calls
-            said = f"; it said: {messages[-1]}" if messages else ""
-            raise LinearizeError(desc.path, "(FMU)", f"cannot be instantiated and initialised ({exc}){said}") from None
-        x0 = model.states() if states is None else np.asarray(states, dtype=float)
-        if x0.shape != (model.nx,):
-            raise LinearizeError(desc.path, "states", f"the FMU has {model.nx} states ({', '.join(state_names)}), "
-                                 f"got {x0.size} values")
-        w0 = {}
-        for name in w_names:
-            (var, k), = desc.resolve(name, sizes)
-            w0[name] = float(model._array(var)[0 if k is None else k])
-        for name, value in (inputs or {}).items():
-            if name not in w0:
-                raise LinearizeError(desc.path, f"inputs.{name}", "is not one of the mapped FMU inputs "
-                                     f"({', '.join(w_names)})")
-            w0[name] = float(value)
-        F0, G0 = model.evaluate(x0, w0, mapping["y"])
-        n, nw = model.nx, len(w_names)
-        J = np.zeros((n + len(mapping["y"]), n + nw))
-        base = np.concatenate([x0, [w0[k] for k in w_names]])
-        for j in range(n + nw):
-            delta = eps * max(1.0, abs(base[j]))
-            cols = []
-            for sign in (1.0, -1.0):
-                v = base.copy()
-                v[j] += sign * delta
-                Fv, Gv = model.evaluate(v[:n], dict(zip(w_names, v[n:])), mapping["y"])
-                cols.append(np.concatenate([Fv, Gv]))
-            with np.errstate(all="ignore"):   # a model undefined there: refused below, by name
-                J[:, j] = (cols[0] - cols[1]) / (2 * delta)
-        model.evaluate(x0, w0, mapping["y"])
-        method = f"central finite differences, step {eps:g} x max(1, |value|) per variable"
-        step = eps
-        if not desc.directional_derivatives:
-            method += " (the FMU provides no directional derivatives)"
-        elif not finite_differences:
-            # The FMU's own derivatives, trusted only where finite differences confirm them.
-            Jd = model.directional(deriv_names + mapping["y"], state_names + w_names)
-            gap = np.abs(Jd - J) / np.maximum(1.0, np.abs(J))
-            rows, cols_ = deriv_names + mapping["y"], state_names + w_names
-            r, c = np.unravel_index(int(np.argmax(gap)), gap.shape)
-            if gap[r, c] <= DIRECTIONAL_AGREEMENT:
-                J, step = Jd, None
-                method = (f"the FMU's directional derivatives (central finite differences agree to "
-                          f"{gap[r, c]:.1e}, relative)")
-            else:
-                method += (f"; the FMU's directional derivatives disagree with them (d {rows[r]} / d {cols_[c]}: "
-                           f"{Jd[r, c]:.6g} against {J[r, c]:.6g}), so they were not used")
-    except LinearizeError:
-        raise
-    except Exception as exc:  # noqa: BLE001
-        said = f"; it said: {messages[-1]}" if messages else ""
-        raise LinearizeError(desc.path, "(FMU)", f"failed while evaluating the model ({exc}){said}") from None
-    finally:
-        if model is not None:
-            try:
-                model.free()
-            except Exception:  # noqa: BLE001 - nothing more to learn from a failing free
-                pass
-        log.release(["linearize"])
-        shutil.rmtree(tmp, ignore_errors=True)
+    return mapping
 
+
+class _Names:
+    """The rows and columns of the Jacobian: the state derivatives and y by the states and the inputs w
+    (the distinct FMU inputs of u, f and d, in that order)."""
+
+    def __init__(self, desc: Description, sizes, mapping):
+        self.states = [e for s, _ in desc.states for e in desc.elements(desc.variables[s], sizes)]
+        self.derivatives = [e for _, dv in desc.states for e in desc.elements(desc.variables[dv], sizes)]
+        self.w = list(dict.fromkeys(mapping["u"] + mapping["f"] + mapping["d"]))
+        self.y = mapping["y"]
+        self.mapping = mapping
+
+    @property
+    def rows(self) -> list[str]:
+        return self.derivatives + self.y
+
+    @property
+    def cols(self) -> list[str]:
+        return self.states + self.w
+
+
+def _said(messages) -> str:
+    """The FMU's last logged error (else its last message), as ``masfdi run`` quotes it."""
+    errors = [m for m in messages if m.startswith(("[error]", "[fatal]"))]
+    last = errors[-1] if errors else (messages[-1] if messages else None)
+    return f"; it said: {last}" if last else ""
+
+
+def _operating_point(model: "_Model", desc: Description, names: _Names, states, inputs) -> tuple[np.ndarray, dict]:
+    x0 = model.states() if states is None else np.asarray(states, dtype=float)
+    if x0.shape != (model.nx,):
+        raise LinearizeError(desc.path, "states", f"the FMU has {model.nx} states ({', '.join(names.states)}), "
+                             f"got {x0.size} values")
+    w0 = {}
+    for name in names.w:
+        (var, k), = desc.resolve(name, model.sizes)
+        w0[name] = float(model._array(var)[0 if k is None else k])
+    for name, value in (inputs or {}).items():
+        if name not in w0:
+            raise LinearizeError(desc.path, f"inputs.{name}", "is not one of the mapped FMU inputs "
+                                 f"({', '.join(names.w)})")
+        problem = range_problem(desc.resolve(name, model.sizes)[0][0], value)
+        if problem:
+            raise LinearizeError(desc.path, f"inputs.{name}", problem)
+        w0[name] = float(value)
+    return x0, w0
+
+
+def _finite_differences(model: "_Model", names: _Names, x0: np.ndarray, w0: dict, eps: float) -> np.ndarray:
+    """Central differences of (F, G) in every state and input, each with its own step ``eps * max(1, |v|)``."""
+    n, nw = model.nx, len(names.w)
+    J = np.zeros((n + len(names.y), n + nw))
+    base = np.concatenate([x0, [w0[k] for k in names.w]])
+    for j in range(n + nw):
+        delta = eps * max(1.0, abs(base[j]))
+        cols = []
+        for sign in (1.0, -1.0):
+            v = base.copy()
+            v[j] += sign * delta
+            Fv, Gv = model.evaluate(v[:n], dict(zip(names.w, v[n:])), names.y)
+            cols.append(np.concatenate([Fv, Gv]))
+        with np.errstate(all="ignore"):   # a model undefined there: refused in _assemble, by name
+            J[:, j] = (cols[0] - cols[1]) / (2 * delta)
+    return J
+
+
+def _prefer_directional(model: "_Model", desc: Description, names: _Names, J: np.ndarray, eps: float,
+                        finite_differences: bool) -> tuple[np.ndarray, str, float | None]:
+    """The FMU's own derivatives where it provides them, trusted only where finite differences confirm them:
+    (the Jacobian, the method as said, the step used or None)."""
+    method = f"central finite differences, step {eps:g} x max(1, |value|) per variable"
+    if not desc.directional_derivatives:
+        return J, method + " (the FMU provides no directional derivatives)", eps
+    if finite_differences:
+        return J, method, eps
+    Jd = model.directional(names.rows, names.cols)
+    gap = np.abs(Jd - J) / np.maximum(1.0, np.abs(J))
+    r, c = np.unravel_index(int(np.argmax(gap)), gap.shape)
+    if gap[r, c] <= DIRECTIONAL_AGREEMENT:
+        return Jd, f"the FMU's directional derivatives (central finite differences agree to {gap[r, c]:.1e}, relative)", None
+    return J, method + (f"; the FMU's directional derivatives disagree with them (d {names.rows[r]} / d {names.cols[c]}: "
+                        f"{Jd[r, c]:.6g} against {J[r, c]:.6g}), so they were not used"), eps
+
+
+def _assemble(desc: Description, names: _Names, J: np.ndarray, x0: np.ndarray, w0: dict, F0: np.ndarray,
+              G0: np.ndarray):
+    """The agent's matrices from the Jacobian, with what masfdi's model cannot hold refused (no finite
+    derivatives, feedthrough of u) or stated (a constant term, a group with no input)."""
+    mapping = names.mapping
     if not np.all(np.isfinite(J)):
-        rows, cols_ = deriv_names + mapping["y"], state_names + w_names
         r, c = np.argwhere(~np.isfinite(J))[0]
-        raise LinearizeError(desc.path, "(FMU)", f"its derivatives at the operating point are not finite (d {rows[r]} / "
-                             f"d {cols_[c]} = {shown(J[r, c])}): linearize at an operating point where the model is "
-                             "defined (--states, --input, --set)")
-    col = {name: n + k for k, name in enumerate(w_names)}
+        raise LinearizeError(desc.path, "(FMU)", f"its derivatives at the operating point are not finite (d "
+                             f"{names.rows[r]} / d {names.cols[c]} = {shown(J[r, c])}): linearize at an operating point "
+                             "where the model is defined (--states, --input, --set)")
+    n = len(names.states)
+    col = {name: n + k for k, name in enumerate(names.w)}
 
     def cols(group, rows):
         idx = [col[name] for name in mapping[group]]
         return J[rows][:, idx] if idx else np.zeros((len(range(*rows.indices(J.shape[0]))), 1))
 
-    fx, gy = slice(0, n), slice(n, n + len(mapping["y"]))
+    fx, gy = slice(0, n), slice(n, n + len(names.y))
     m = {"A": J[fx][:, :n], "B": cols("u", fx), "C": J[gy][:, :n], "Bf": cols("f", fx), "Bd": cols("d", fx),
          "Df": cols("f", gy), "Dd": cols("d", gy)}
     Du = cols("u", gy)
@@ -441,12 +514,12 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
         raise LinearizeError(desc.path, "y", "the outputs depend directly on u (dG/du = "
                              f"{np.array2string(Du, precision=4)}): masfdi's agent model y = C x + D_f f + D_d d has no "
                              "feedthrough of u; take other outputs, or give the matrices by hand")
-    W = np.array([w0[k] for k in w_names])
+    W = np.array([w0[k] for k in names.w])
     Jw = J[:, n:]
     offsets = {"x'": F0 - (m["A"] @ x0 + Jw[fx] @ W), "y": G0 - (m["C"] @ x0 + Jw[gy] @ W)}
-    for key, off in offsets.items():
-        off[np.abs(off) <= SIMPLE * max(1.0, float(np.max(np.abs(np.concatenate([F0, G0]))))) ] = 0.0
-    return Linearization(desc.path, desc.fmi, mapping, state_names, time, x0, w0, m, Du, offsets, method, step, notes)
+    for off in offsets.values():
+        off[np.abs(off) <= SIMPLE * max(1.0, float(np.max(np.abs(np.concatenate([F0, G0])))))] = 0.0
+    return m, Du, offsets, notes
 
 
 def operating_inputs(plant, u) -> dict[str, float]:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from masfdi.errors import SpecError
-from masfdi.orchestrator.fmi import Description, DescriptionError, describe
+from masfdi.orchestrator.fmi import Description, DescriptionError, describe, range_problem
 from masfdi.model.spec import Agent, Spec
 
 GROUPS = ("u", "f", "d")
@@ -102,6 +102,8 @@ def _check_start(desc: Description, where: str, start: dict, problem) -> None:
             problem(field_, f"is of type {var.type}: give numbers")
         elif var.causality == "structuralParameter" and any(v < 0 for v in flat):
             problem(field_, "a structural parameter (a size) must be >= 0")
+        elif range_problem(var, flat):
+            problem(field_, range_problem(var, flat) + f" in {desc.path.name}")
 
 
 def _map_group(desc: Description, where: str, key: str, refs, count: int, causality: str, sizes, problem):

@@ -353,6 +353,24 @@ def test_linearize_refuses_cs_only_and_feedthrough_in_one_line(plant_fmu, tmp_pa
                                                                     "B": [[1.0]], "C": [[1.0]], "D": [[0.5]]})
 
 
+def test_linearize_quotes_the_fmu_and_refuses_values_outside_their_declared_range(plant_fmu, tmp_path):
+    from masfdi.plants.linearize import linearize
+    with pytest.raises(LinearizeError) as err:   # upstream StateSpace refuses every structural parameter
+        linearize(plant_fmu("StateSpace-upstream"), start={"m": 2})
+    assert str(err.value).endswith("cannot be instantiated and initialised (fmi3SetUInt64 failed with status 3 "
+                                   "(error).); it said: [error] Expected nValues >= 2 but was 1.")
+    ss = plant_fmu("StateSpace")
+    done = masfdi("linearize", ss, "--set", "m=9")   # m declares max = 5
+    assert done.returncode == 2
+    assert done.stderr.splitlines() == [f"masfdi: error: {ss}: start.m: 9 is outside the range m declares, [0, 5]"]
+    base = statespace_agent(PAPER["agents"][0], "StateSpace.fmu")["plant"]
+    plant = {k: v for k, v in base.items() if k != "fmu"}
+    plant["start"] = {**plant["start"], "r": 7}
+    path = one_agent(tmp_path, ss, plant)
+    assert f"{path}: agents[0].plant.start.r: 7 is outside the range r declares, [0, 5] in StateSpace.fmu" in \
+        _problems(path)
+
+
 def test_linearize_cli_writes_the_toml_the_spec_reads(plant_fmu, tmp_path):
     path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(4,))
     done = masfdi("linearize", path, "--agent", "4", "--scenario", "sensor", "--out", tmp_path / "agent4.toml")
