@@ -467,6 +467,8 @@ def cmd_linearize(args) -> int:
     print(f"linearized {Path(fmu).name} (FMI {lin.fmi}.0): {lin.matrices['A'].shape[0]} states, "
           f"{len(lin.mapping['u'])} u, {len(lin.mapping['f'])} f, {len(lin.mapping['d'])} d, "
           f"{len(lin.mapping['y'])} y; {lin.method}" + (f"; wrote {target}" if target else ""), file=sys.stderr)
+    if lin.no_input:
+        print(f"masfdi: warning: {fmu}: u: {lin.no_input}", file=sys.stderr)
     for key, off in lin.offsets.items():
         if off.size and abs(off).max() > 0:
             print(f"masfdi: warning: the operating point has a constant term in {key} ({off.tolist()}), which masfdi's "

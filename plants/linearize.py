@@ -55,6 +55,7 @@ class Linearization:
     method: str
     eps: float | None
     notes: list[str] = field(default_factory=list)
+    real_inputs: int = 0                   # the FMU's real inputs, mapped or not
 
     def toml(self, start: dict | None = None) -> str:
         """The agent's matrices as a spec's ``[[agents]]`` table (id and neighbours left to the user), with a
@@ -69,6 +70,8 @@ class Linearization:
             if off.size and np.max(np.abs(off)) > 0:
                 head.append(f"# constant term at this point (not in masfdi's model): {key} offset {fmt(off)}")
         head += [f"# note: {n}" for n in self.notes]
+        if self.no_input:
+            head.append(f"# {self.no_input}")
         if self.eps is not None:
             head.append("# values rounded to 10 significant digits")
         head.append("# add id and neighbors, and paste this table into the spec")
@@ -76,14 +79,26 @@ class Linearization:
             return np.vectorize(lambda v: float(f"{v:.10g}"))(m).tolist() if self.eps is not None else m.tolist()
         agent = {k: rounded(self.matrices[k]) for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd")}
         agent["x0"] = self.x.tolist()
-        plant = {"fmu": str(self.fmu), **({"u": self.mapping["u"]} if self.mapping["u"] else {}), "y": self.mapping["y"]}
-        for g in ("f", "d"):
-            if self.mapping[g]:
-                plant[g] = self.mapping[g]
-        if start:
-            plant["start"] = dict(start)
-        agent["plant"] = plant
+        if not self.no_input:
+            plant = {"fmu": str(self.fmu), "u": self.mapping["u"], "y": self.mapping["y"]}
+            for g in ("f", "d"):
+                if self.mapping[g]:
+                    plant[g] = self.mapping[g]
+            if start:
+                plant["start"] = dict(start)
+            agent["plant"] = plant
         return "\n".join(head) + "\n" + dumps_toml({"agents": [agent]})
+
+    @property
+    def no_input(self) -> str | None:
+        """Why the table has no ``[agents.plant]``, or None: a plant FMU is driven through its u inputs, so one
+        without any would be refused by every command that runs it (``agents[k].plant.u: missing``)."""
+        if self.mapping["u"]:
+            return None
+        why = "has no real input" if not self.real_inputs else "has no input mapped to u"
+        return (f"{self.fmu.name} {why}, so it cannot stand for an agent's plant (masfdi drives "
+                "each control channel into an FMU input): the table has no [agents.plant], B = 0, and masfdi builds "
+                "this agent's plant from the matrices")
 
 
 def _elements(desc: Description, refs, causality: str, sizes, where: str) -> list[str]:
@@ -340,8 +355,9 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
         log.release(["linearize"])
         shutil.rmtree(tmp, ignore_errors=True)
     matrices, Du, offsets, notes = _assemble(desc, names, J, x0, w0, F0, G0)
+    real_inputs = sum(v.causality == "input" and v.kind == "float" for v in desc.variables.values())
     return Linearization(desc.path, desc.fmi, mapping, names.states, time, x0, w0, matrices, Du, offsets, method, step,
-                         notes)
+                         notes, real_inputs)
 
 
 def _check_arguments(eps: float, time: float, states) -> None:
@@ -502,9 +518,7 @@ def _assemble(desc: Description, names: _Names, J: np.ndarray, x0: np.ndarray, w
     m = {"A": J[fx][:, :n], "B": cols("u", fx), "C": J[gy][:, :n], "Bf": cols("f", fx), "Bd": cols("d", fx),
          "Df": cols("f", gy), "Dd": cols("d", gy)}
     Du = cols("u", gy)
-    notes = []
-    if not mapping["u"]:
-        notes.append("no FMU input mapped to u: B is written as zeros")
+    notes = []   # no u: said by Linearization.no_input
     for g in ("f", "d"):
         if not mapping[g]:
             notes.append(f"no FMU input mapped to {g}: B_{g} and D_{g} are written as zeros"

@@ -386,6 +386,24 @@ def test_linearize_cli_writes_the_toml_the_spec_reads(plant_fmu, tmp_path):
                                                                  f"{plant_fmu('StateSpace').name}")
 
 
+def test_linearize_says_when_the_fmu_has_no_input_and_writes_a_table_the_spec_takes(plant_fmu, tmp_path):
+    """Van der Pol has no input: no plant table (one without u is refused by every command that runs it),
+    said in one warning line; the agent table with the matrices reads as a spec's agent."""
+    vdp = plant_fmu("VanDerPol2")
+    done = masfdi("linearize", vdp, "--out", tmp_path / "vdp.toml")
+    assert done.returncode == 0, done.stderr
+    warnings = [line for line in done.stderr.splitlines() if line.startswith("masfdi: warning:")]
+    assert warnings == [f"masfdi: warning: {vdp}: u: {vdp.name} has no real input, so it cannot stand for an agent's "
+                        "plant (masfdi drives each control channel into an FMU input): the table has no "
+                        "[agents.plant], B = 0, and masfdi builds this agent's plant from the matrices"]
+    table = tomllib.loads((tmp_path / "vdp.toml").read_text())["agents"][0]
+    assert "plant" not in table and table["B"] == [[0.0], [0.0]]
+    data = json.loads(json.dumps(PAPER))
+    data["agents"][0] = {**table, "id": 1, "neighbors": data["agents"][0]["neighbors"], "x0": [0.0, 0.0]}
+    spec = load_spec(write_spec(tmp_path, data))
+    np.testing.assert_allclose(spec.agent(1).A, [[0.0, 1.0], [-1.0, -3.0]], atol=1e-6)
+
+
 # ---------------------------------------------------------------------------- runs on foreign plants
 
 def test_masfdi_plant_fmu_taken_as_a_foreign_fmu_gives_the_same_run_bit_for_bit(paper_design, built_network, tmp_path):
