@@ -379,3 +379,43 @@ def drive_fmu(fmu_path: str | Path, runs: list[dict[str, np.ndarray]], outputs: 
                 pass
         log.release([name])
         shutil.rmtree(workdir, ignore_errors=True)
+
+
+def initial_values(fmu_path: str | Path, names: list[str], *, parameters: dict | None = None,
+                   name: str = "plant") -> dict[str, list[float]]:
+    """The values of the variables ``names`` (whole variables: an FMI 3.0 array in row-major order) of the
+    FMU right after initialisation with ``parameters``: what it made of the start values it was given.
+    Raises CosimError (named ``name``) like :func:`drive_fmu`."""
+    fmu_path = Path(fmu_path)
+    workdir = unpack_dir(unpacked_size({fmu_path}, this_platform))
+    log = LogRouter.get()
+    current = None
+    try:
+        unzipdir, md = load(name, fmu_path, workdir)
+        current = create(name, unzipdir, md, fmu_path, log, Libraries(), dict(parameters or {}))
+        current.initialise(dict(parameters or {}), 1.0)
+        out = {}
+        for var in names:
+            if isinstance(current, Instance2):
+                v = current.variables[var]
+                getter = {"Real": current.fmu.getReal, "Boolean": current.fmu.getBoolean}.get(v.type,
+                                                                                                current.fmu.getInteger)
+                out[var] = [float(x) for x in getter([v.vr])]
+            else:
+                v = current.description.variables[var]
+                size = int(np.prod(current.description.shape(v, current.sizes))) if v.is_array else 1
+                getter = getattr(current.fmu, f"get{'Int64' if v.type == 'Enumeration' else v.type}")
+                out[var] = [float(x) for x in getter([v.vr], size)] if size else []
+        current.fmu.terminate()
+        return out
+    except FMICallException as exc:
+        status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
+        raise CosimError(name, 0.0, exc.function, status, list(log.by_instance.get(name, ()))) from None
+    finally:
+        if current is not None:
+            try:
+                current.free()
+            except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly
+                pass
+        log.release([name])
+        shutil.rmtree(workdir, ignore_errors=True)

@@ -20,6 +20,10 @@ output), it is ``|Δy_FMU|`` over that scale. The operating-point row compares t
 themselves, over the same scale. A pair is refused above the plant's ``tolerance``, and also when
 the model reacts and the FMU does not (|Δy_FMU| < 1e-3 |Δy_model|): an ignored input, or a mapping
 to the wrong variable; it warns above ``warn``.
+
+Before that, the FMU is initialised once with its start values and its states (where its model
+description names them) are read back (:func:`start_findings`): a start value it ignores (the Reference
+StateSpace's x0) is a warning naming the variable, and goes with the refusal where the check refuses.
 """
 from __future__ import annotations
 
@@ -29,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from masfdi.errors import CosimError, PlantCheckError
-from masfdi.orchestrator.master import drive_fmu
+from masfdi.orchestrator.master import drive_fmu, initial_values
 from masfdi.runtime import zoh
 from masfdi.model.spec import Agent, Spec
 
@@ -66,6 +70,7 @@ class AgentCheck:
     operating_point: dict
     pairs: list[Pair] = field(default_factory=list)
     unchecked: list[str] = field(default_factory=list)
+    start_findings: list[str] = field(default_factory=list)   # start values the FMU ignored or overrode
 
     @property
     def largest_mismatch(self) -> float:
@@ -82,7 +87,7 @@ class AgentCheck:
     def warnings(self) -> list[str]:
         out = [f"operating point: {o} differs by {m:.3g} (relative; above {self.warn:g})"
                for o, m in self.operating_point["mismatch"].items() if self.warn < m <= self.tolerance]
-        return out + [p.reason for p in self.pairs if p.verdict == "warn"]
+        return self.start_findings + out + [p.reason for p in self.pairs if p.verdict == "warn"]
 
     @property
     def verdict(self) -> str:
@@ -92,6 +97,7 @@ class AgentCheck:
         return {"fmu": self.fmu, "fmi": f"{self.fmi}.0", "horizon": self.horizon, "step": self.step,
                 "tolerance": self.tolerance, "warn": self.warn, "operating_point": self.operating_point,
                 "pairs": [vars(p) for p in self.pairs], "unchecked": self.unchecked,
+                "start_findings": self.start_findings,
                 "largest_mismatch": self.largest_mismatch, "verdict": self.verdict,
                 "refused": self.refused, "warnings": self.warnings}
 
@@ -167,6 +173,7 @@ def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
                            name=f"agent{agent.id}_plant")
     except CosimError as exc:
         raise PlantCheckError(spec.source, plant.where, f"{_named(spec)}: the FMU failed: {exc}") from None
+    findings = start_findings(spec, agent, plant)
     fmu_y = [r[1:] for r in driven]
     ym0, yf0 = model_runs[0], fmu_y[0]
     dm = [m - ym0 for m in model_runs[1:]]
@@ -175,7 +182,8 @@ def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
     scale = np.where(scale > 0, scale, 1.0)
     op = {f"y[{o + 1}]": float(np.linalg.norm(yf0[:, o] - ym0[:, o]) / scale[o]) for o in range(agent.ny)}
     check = AgentCheck(agent.id, str(plant.path), plant.fmi, plant.where, N * h, h, plant.tolerance, plant.warn,
-                       {"x0": agent.x0.tolist(), "u": agent.u.tolist(), "mismatch": op}, unchecked=unchecked)
+                       {"x0": agent.x0.tolist(), "u": agent.u.tolist(), "mismatch": op}, unchecked=unchecked,
+                       start_findings=findings)
     for (label, g, k), m, f in zip(cases[1:], dm, df):
         fmu_input = plant.channels[g][k]
         for o in range(agent.ny):
@@ -199,6 +207,50 @@ def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
     return check
 
 
+def _vector(values) -> str:
+    return "[" + ", ".join(f"{v:.6g}" for v in values) + "]"
+
+
+def start_findings(spec: Spec, agent: Agent, plant) -> list[str]:
+    """The start values the FMU does not keep, from its states (those its model description names) read back
+    after initialisation: a state given a start value that holds another one, and a start value equal to
+    the agent's x0 while the states are elsewhere (the Reference StateSpace keeps its x0 parameter but
+    starts every run at x = 0). Said plainly, because the operating-point row only shows the consequence,
+    and only where it exceeds the tolerance. Parameters are not read back: a getter may be wrong where the
+    model is right (StateSpace's B comes back transposed)."""
+    desc = plant.description
+    states = [s for s, _ in desc.states if desc.variables[s].kind == "float"]
+    if not states:
+        return []
+    try:
+        got = initial_values(plant.path, states, parameters=plant.start, name=f"agent{agent.id}_plant")
+    except CosimError as exc:
+        raise PlantCheckError(spec.source, plant.where, f"{_named(spec)}: the FMU failed: {exc}") from None
+    given = {name: np.asarray(value, dtype=float).ravel() for name, value in plant.start.items()
+             if desc.variables[name].kind in ("float", "int")}
+    out = []
+    for name in states:
+        want, back = given.get(name), np.asarray(got[name])
+        if want is not None and (back.shape != want.shape or not np.allclose(back, want, rtol=1e-6, atol=1e-12)):
+            out.append(f"start.{name} = {_vector(want)} is ignored: the FMU's state {name} is {_vector(back)} after "
+                       "initialisation")
+    x = np.concatenate([np.asarray(got[s], dtype=float) for s in states])
+    x0 = agent.x0.astype(float)
+    if x.shape == x0.shape and not np.allclose(x, x0, rtol=1e-6, atol=1e-12):
+        state_names = ", ".join(states)
+        meant = [name for name, want in given.items() if name not in states and want.shape == x0.shape
+                 and np.allclose(want, x0)]
+        for name in meant:
+            out.append(f"start.{name} = {_vector(x0)} is ignored: the FMU's states ({state_names}) are {_vector(x)} "
+                       "after initialisation, not these values, so it does not start where the design model does "
+                       f"(x0 = {_vector(x0)})")
+        if not meant and not any(s in given for s in states):
+            out.append(f"the FMU's states ({state_names}) are {_vector(x)} after initialisation, the design model's x0 "
+                       f"is {_vector(x0)}: if they are the same states, give the FMU its initial state in "
+                       "[agents.plant.start]")
+    return out
+
+
 def _named(spec: Spec) -> str:
     # A plant is configured per scenario (its start values, its f mapping): a refusal must say which one.
     return f"plant check (scenario {spec.scenario})"
@@ -208,8 +260,9 @@ def plant_check(spec: Spec, plants: dict) -> dict[int, AgentCheck]:
     """Every external plant's check; raises :class:`PlantCheckError` listing every refused pair
     (``file: agents[k].plant: plant check (scenario s): agent i: ...``)."""
     checks = {i: check_agent(spec, spec.agent(i), plants[i]) for i in sorted(plants)}
-    lines = [f"{spec.source}: {c.where}: {_named(spec)}: agent {i}: {why}" for i, c in checks.items()
-             for why in c.refused]
+    # A refused agent's start findings go with its refusal: they say why its operating point is off.
+    lines = [f"{spec.source}: {c.where}: {_named(spec)}: agent {i}: {why}" for i, c in checks.items() if c.refused
+             for why in c.start_findings + c.refused]
     if lines:
         raise PlantCheckError.collected(lines, checks)
     return checks

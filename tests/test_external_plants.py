@@ -263,13 +263,38 @@ def test_plant_check_refuses_a_mapping_to_the_wrong_output(plant_fmu, tmp_path):
     assert "u[1] (FMU input u[1]) -> y[1] (FMU output y[2]): relative mismatch 0.997" in pairs[0]
 
 
-def test_plant_check_refuses_the_statespace_that_ignores_x0(plant_fmu, tmp_path):
+def test_plant_check_refuses_a_plant_started_elsewhere_than_x0_and_says_where_it_starts(plant_fmu, tmp_path):
+    """The paper's x0 = (0.4, 0.4), the FMU given no initial state: the operating-point row refuses it, after a
+    line saying where the FMU's states are after initialisation."""
     path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(1,), zero_x0=False)
     with pytest.raises(PlantCheckError) as err:
         _check(path)
-    assert err.value.problems[0] == (f"{path}: agents[0].plant: plant check (scenario actuator): agent 1: operating point: y[1] differs by "
-                                     f"{err.value.checks[1].operating_point['mismatch']['y[1]']:.3g} (relative; "
-                                     "tolerance 0.1)")
+    head = f"{path}: agents[0].plant: plant check (scenario actuator): agent 1: "
+    assert err.value.problems[:2] == [
+        f"{head}the FMU's states (x) are [0, 0] after initialisation, the design model's x0 is [0.4, 0.4]: if they are "
+        "the same states, give the FMU its initial state in [agents.plant.start]",
+        f"{head}operating point: y[1] differs by {err.value.checks[1].operating_point['mismatch']['y[1]']:.3g} "
+        "(relative; tolerance 0.1)"]
+
+
+@pytest.mark.parametrize("x0, verdict", [(0.4, "refused"), (1e-4, "warn")])
+def test_plant_check_says_that_statespace_ignores_its_x0_even_where_the_operating_point_passes(plant_fmu, tmp_path,
+                                                                                                x0, verdict):
+    """start.x0 set to the agent's x0: StateSpace keeps the parameter and starts at x = 0. At x0 = 1e-4 the
+    operating-point row is below even the warning level; the read-back still names x0."""
+    plant = {k: v for k, v in statespace_agent(PAPER["agents"][0], "x")["plant"].items() if k != "fmu"}
+    plant["start"]["x0"] = [x0, x0]
+    path = one_agent(tmp_path, plant_fmu("StateSpace"), plant, x0=[x0, x0])
+    said = (f"start.x0 = [{x0:g}, {x0:g}] is ignored: the FMU's states (x) are [0, 0] after initialisation, not these "
+            f"values, so it does not start where the design model does (x0 = [{x0:g}, {x0:g}])")
+    if verdict == "refused":
+        with pytest.raises(PlantCheckError) as err:
+            _check(path)
+        assert err.value.problems[0] == f"{path}: agents[0].plant: plant check (scenario actuator): agent 1: {said}"
+        return
+    check = _check(path)[1]
+    assert max(check.operating_point["mismatch"].values()) < check.warn
+    assert check.verdict == "warn" and check.warnings == [said] and check.to_json()["start_findings"] == [said]
 
 
 def test_plant_check_says_when_the_fmu_refuses_its_structural_parameters(plant_fmu, tmp_path):
