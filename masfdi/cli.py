@@ -144,10 +144,12 @@ def _no_threshold_warning(what: str) -> None:
 
 def _plants(spec, *, backend: str, ssp: bool = False) -> dict:
     """The resolved plant FMUs of the user's of a spec, checked against the backend and export."""
-    from masfdi.plants.mapping import resolve_plants
+    from masfdi.plants.mapping import resolve_plants, unmapped_disturbance
     from masfdi.jobs.workflow import check_engines
     plants = resolve_plants(spec)
     check_engines(spec, plants, engine="fmpy", backend=backend, ssp=ssp)
+    for line in unmapped_disturbance(spec):
+        print(line, file=sys.stderr)
     return plants
 
 

@@ -197,3 +197,17 @@ def resolve_plants(spec: Spec) -> dict[int, PlantMap]:
     if problems:
         raise SpecError.collected(problems)
     return out
+
+
+def unmapped_disturbance(spec: Spec) -> list[str]:
+    """One warning line per agent whose plant FMU gets no disturbance mapping while its model has d
+    channels: masfdi's noise then never reaches that plant, which the console must say, since the
+    calibration, the seeds and the plant check all silently change meaning for it."""
+    lines = []
+    for agent in spec.agents:
+        p = agent.plant
+        if p is not None and p.d is None and agent.nd and (np.any(agent.Bd) or np.any(agent.Dd)):
+            lines.append(f"masfdi: warning: {spec.source}: {p.where}.d: not mapped: agent {agent.id}'s plant FMU gets "
+                         "none of masfdi's disturbance, so its noise (if it makes its own) does not change with the "
+                         "seeds, and the plant check does not check d")
+    return lines

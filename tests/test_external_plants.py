@@ -689,3 +689,16 @@ def test_cli_plant_check_refusal_exits_2_before_any_work(plant_fmu, tmp_path):
                          for line in lines)
     assert any("operating point: y[1] differs by" in line for line in lines)
     assert not (tmp_path / "out").exists()
+
+
+def test_an_unmapped_disturbance_is_one_warning_line_on_the_console(plant_fmu, tmp_path):
+    """No d mapped: one line for the whole run (both scenarios), before the plant check, which here then
+    refuses the plant (its unfed input u[2] keeps StateSpace's start value 2), so nothing long runs."""
+    plant = {k: v for k, v in statespace_agent(PAPER["agents"][0], "x")["plant"].items() if k not in ("fmu", "d")}
+    path = one_agent(tmp_path, plant_fmu("StateSpace"), plant, x0=[0.0, 0.0])
+    done = masfdi("run", path, "--out", tmp_path / "out")
+    assert done.returncode == 2
+    warned = [line for line in done.stderr.splitlines() if "plant.d" in line]
+    assert warned == [f"masfdi: warning: {path}: agents[0].plant.d: not mapped: agent 1's plant FMU gets none of "
+                      "masfdi's disturbance, so its noise (if it makes its own) does not change with the seeds, and "
+                      "the plant check does not check d"]

@@ -265,6 +265,9 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         raise CampaignError("--amplitudes", "amplitudes", f"factor {too_big[0]:g} makes a fault of amplitude "
                             f"{largest * too_big[0]:.3g} (the spec's largest is {largest:g}); fault amplitudes must be "
                             f"at most {MAX_MAGNITUDE:g} (larger values overflow the residual evaluation)")
+    from masfdi.plants.mapping import unmapped_disturbance
+    for line in unmapped_disturbance(scenario_spec):
+        say(line)
     plants, checks = check_plants(scenario_spec, say)  # a plant its design model does not describe: refused here
     design = design_network(spec.for_scenario(scenario)) if design is None \
         else require_scenario(design, scenario, spec.source)

@@ -46,7 +46,7 @@ from masfdi.evaluation.isolation import ISOLATION_RULE, Evaluation, evaluate
 from masfdi.design.isolation_range import range_report
 from masfdi.network import check_run_size, run_parameters
 from masfdi.plants.check import plant_check
-from masfdi.plants.mapping import resolve_plants
+from masfdi.plants.mapping import resolve_plants, unmapped_disturbance
 from masfdi.report.plots import FIGURES, FORMATS, plot_all
 from masfdi.report.html import PAGE, write_run_page
 from masfdi.model.spec import MAX_SEEDS, SCENARIOS, Spec, load_spec, purpose_warnings
@@ -397,6 +397,8 @@ def run_scenarios(spec: Spec, scenarios: tuple[str, ...], out_dir: str | Path, *
                         f"expected one of {', '.join(CALIBRATION_ENGINES)}")
     for sc in scenarios:  # every scenario that will run is checked before any of them starts
         check_run(spec, sc, folders[sc], seeds=seeds, engine=engine, backend=backend, out_option="--out")
+    for line in unmapped_disturbance(spec):   # once, not per scenario: d is mapped in the general table only
+        (log or (lambda _msg: None))(line)
     checked = {sc: check_plants(spec.for_scenario(sc), log) for sc in scenarios}
     inputs = {"the spec": spec.source if Path(str(spec.source)).is_file() else None}
     for sc in scenarios:
