@@ -152,10 +152,12 @@ def _no_threshold_warning(what: str) -> None:
 
 def _plants(spec, *, backend: str, ssp: bool = False) -> dict:
     """The resolved plant FMUs of the user's of a spec, checked against the backend and export."""
-    from masfdi.plants.mapping import resolve_plants
+    from masfdi.plants.mapping import resolve_plants, unmapped_disturbance
     from masfdi.jobs.workflow import check_engines
     plants = resolve_plants(spec)
     check_engines(spec, plants, engine="fmpy", backend=backend, ssp=ssp)
+    for line in unmapped_disturbance(spec):
+        print(line, file=sys.stderr)
     return plants
 
 
@@ -479,6 +481,8 @@ def cmd_linearize(args) -> int:
     print(f"linearized {Path(fmu).name} (FMI {lin.fmi}.0): {lin.matrices['A'].shape[0]} states, "
           f"{len(lin.mapping['u'])} u, {len(lin.mapping['f'])} f, {len(lin.mapping['d'])} d, "
           f"{len(lin.mapping['y'])} y; {lin.method}" + (f"; wrote {target}" if target else ""), file=sys.stderr)
+    if lin.no_input:
+        print(f"masfdi: warning: {fmu}: u: {lin.no_input}", file=sys.stderr)
     for key, off in lin.offsets.items():
         if off.size and abs(off).max() > 0:
             print(f"masfdi: warning: the operating point has a constant term in {key} ({off.tolist()}), which masfdi's "

@@ -17,7 +17,7 @@ import numpy as np
 
 from masfdi.build_fmus.values import coerce, settable_problem
 from masfdi.errors import SpecError
-from masfdi.orchestrator.fmi import Description, DescriptionError, describe
+from masfdi.orchestrator.fmi import Description, DescriptionError, describe, range_problem
 from masfdi.model.spec import Agent, Spec
 
 GROUPS = ("u", "f", "d")
@@ -115,6 +115,11 @@ def _check_start(desc: Description, where: str, start: dict, problem) -> None:
                 except ValueError as exc:
                     problem(field_, str(exc))
                     break
+            else:   # within its type: then within the range it declares
+                if range_problem(var, flat):
+                    problem(field_, range_problem(var, flat) + f" in {desc.path.name}")
+        elif range_problem(var, flat):
+            problem(field_, range_problem(var, flat) + f" in {desc.path.name}")
 
 
 def _map_group(desc: Description, where: str, key: str, refs, count: int, causality: str, sizes, problem):
@@ -208,3 +213,17 @@ def resolve_plants(spec: Spec) -> dict[int, PlantMap]:
     if problems:
         raise SpecError.collected(problems)
     return out
+
+
+def unmapped_disturbance(spec: Spec) -> list[str]:
+    """One warning line per agent whose plant FMU gets no disturbance mapping while its model has d
+    channels: masfdi's noise then never reaches that plant, which the console must say, since the
+    calibration, the seeds and the plant check all silently change meaning for it."""
+    lines = []
+    for agent in spec.agents:
+        p = agent.plant
+        if p is not None and p.d is None and agent.nd and (np.any(agent.Bd) or np.any(agent.Dd)):
+            lines.append(f"masfdi: warning: {spec.source}: {p.where}.d: not mapped: agent {agent.id}'s plant FMU gets "
+                         "none of masfdi's disturbance, so its noise (if it makes its own) does not change with the "
+                         "seeds, and the plant check does not check d")
+    return lines

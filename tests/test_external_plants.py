@@ -244,7 +244,7 @@ def test_plant_check_refuses_an_fmu_that_ignores_a_mapped_input(plant_fmu, tmp_p
     with pytest.raises(PlantCheckError) as err:
         _check(path)
     assert err.value.problems == [
-        f"{path}: agents[0].plant: plant check: agent 1: d[1] (FMU input u[3]) -> y[{o}] (FMU output y[{o}]): the FMU "
+        f"{path}: agents[0].plant: plant check (scenario actuator): agent 1: d[1] (FMU input u[3]) -> y[{o}] (FMU output y[{o}]): the FMU "
         f"does not react (response 0, the model's {err.value.checks[1].pairs[4 + o - 1].model_response:.3g}): an input "
         "the FMU ignores, or a mapping to the wrong variable" for o in (1, 2)]
     assert err.value.checks[1].pairs[4].fmu_response == 0.0
@@ -265,13 +265,38 @@ def test_plant_check_refuses_a_mapping_to_the_wrong_output(plant_fmu, tmp_path):
     assert "u[1] (FMU input u[1]) -> y[1] (FMU output y[2]): relative mismatch 0.997" in pairs[0]
 
 
-def test_plant_check_refuses_the_statespace_that_ignores_x0(plant_fmu, tmp_path):
+def test_plant_check_refuses_a_plant_started_elsewhere_than_x0_and_says_where_it_starts(plant_fmu, tmp_path):
+    """The paper's x0 = (0.4, 0.4), the FMU given no initial state: the operating-point row refuses it, after a
+    line saying where the FMU's states are after initialisation."""
     path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(1,), zero_x0=False)
     with pytest.raises(PlantCheckError) as err:
         _check(path)
-    assert err.value.problems[0] == (f"{path}: agents[0].plant: plant check: agent 1: operating point: y[1] differs by "
-                                     f"{err.value.checks[1].operating_point['mismatch']['y[1]']:.3g} (relative; "
-                                     "tolerance 0.1)")
+    head = f"{path}: agents[0].plant: plant check (scenario actuator): agent 1: "
+    assert err.value.problems[:2] == [
+        f"{head}the FMU's states (x) are [0, 0] after initialisation, the design model's x0 is [0.4, 0.4]: if they are "
+        "the same states, give the FMU its initial state in [agents.plant.start]",
+        f"{head}operating point: y[1] differs by {err.value.checks[1].operating_point['mismatch']['y[1]']:.3g} "
+        "(relative; tolerance 0.1)"]
+
+
+@pytest.mark.parametrize("x0, verdict", [(0.4, "refused"), (1e-4, "warn")])
+def test_plant_check_says_that_statespace_ignores_its_x0_even_where_the_operating_point_passes(plant_fmu, tmp_path,
+                                                                                                x0, verdict):
+    """start.x0 set to the agent's x0: StateSpace keeps the parameter and starts at x = 0. At x0 = 1e-4 the
+    operating-point row is below even the warning level; the read-back still names x0."""
+    plant = {k: v for k, v in statespace_agent(PAPER["agents"][0], "x")["plant"].items() if k != "fmu"}
+    plant["start"]["x0"] = [x0, x0]
+    path = one_agent(tmp_path, plant_fmu("StateSpace"), plant, x0=[x0, x0])
+    said = (f"start.x0 = [{x0:g}, {x0:g}] is ignored: the FMU's states (x) are [0, 0] after initialisation, not these "
+            f"values, so it does not start where the design model does (x0 = [{x0:g}, {x0:g}])")
+    if verdict == "refused":
+        with pytest.raises(PlantCheckError) as err:
+            _check(path)
+        assert err.value.problems[0] == f"{path}: agents[0].plant: plant check (scenario actuator): agent 1: {said}"
+        return
+    check = _check(path)[1]
+    assert max(check.operating_point["mismatch"].values()) < check.warn
+    assert check.verdict == "warn" and check.warnings == [said] and check.to_json()["start_findings"] == [said]
 
 
 def test_plant_check_says_when_the_fmu_refuses_its_structural_parameters(plant_fmu, tmp_path):
@@ -279,7 +304,7 @@ def test_plant_check_says_when_the_fmu_refuses_its_structural_parameters(plant_f
     with pytest.raises(PlantCheckError) as err:
         _check(path)
     assert len(err.value.problems) == 1
-    assert err.value.problems[0].startswith(f"{path}: agents[0].plant: plant check: the FMU failed: agent1_plant: "
+    assert err.value.problems[0].startswith(f"{path}: agents[0].plant: plant check (scenario actuator): the FMU failed: agent1_plant: "
                                             "fmi3SetUInt64 at t = 0 s returned error; it said: ")
     assert err.value.problems[0].endswith("Expected nValues >= 2 but was 1.")
 
@@ -306,12 +331,17 @@ def test_linearize_statespace_model_exchange_returns_its_matrices(plant_fmu):
     assert table["plant"]["start"]["m"] == 4 and table["plant"]["f"] == ["u[3]", "u[4]"]
 
 
-def test_linearize_fmi2_van_der_pol_at_a_point_against_its_jacobian(plant_fmu):
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_linearize_van_der_pol_at_a_point_against_its_jacobian(plant_fmu, fmi):
     """The FMU's directional derivatives of its outputs (its states) with respect to its states are 0 where
-    they should be 1: masfdi does not use them, says so, and finite differences give the true Jacobian."""
+    they should be 1: masfdi does not use them, says so, and finite differences give the true Jacobian.
+    FMI 3.0 too: its providesDirectionalDerivatives (plural) is read from the model description."""
+    from masfdi.orchestrator.fmi import describe
     from masfdi.plants.linearize import linearize
+    assert describe(plant_fmu(f"VanDerPol{fmi}")).directional_derivatives
+    assert not describe(plant_fmu("StateSpace")).directional_derivatives
     mu, x = 1.5, (0.5, -0.8)
-    lin = linearize(plant_fmu("VanDerPol2"), start={"mu": mu}, states=list(x))
+    lin = linearize(plant_fmu(f"VanDerPol{fmi}"), start={"mu": mu}, states=list(x))
     J = np.array([[0.0, 1.0], [-2 * mu * x[0] * x[1] - 1, mu * (1 - x[0] ** 2)]])
     np.testing.assert_allclose(lin.matrices["A"], J, atol=1e-6)
     np.testing.assert_allclose(lin.matrices["C"], np.eye(2), atol=1e-6)
@@ -350,6 +380,24 @@ def test_linearize_refuses_cs_only_and_feedthrough_in_one_line(plant_fmu, tmp_pa
                                                                     "B": [[1.0]], "C": [[1.0]], "D": [[0.5]]})
 
 
+def test_linearize_quotes_the_fmu_and_refuses_values_outside_their_declared_range(plant_fmu, tmp_path):
+    from masfdi.plants.linearize import linearize
+    with pytest.raises(LinearizeError) as err:   # upstream StateSpace refuses every structural parameter
+        linearize(plant_fmu("StateSpace-upstream"), start={"m": 2})
+    assert str(err.value).endswith("cannot be instantiated and initialised (fmi3SetUInt64 failed with status 3 "
+                                   "(error).); it said: [error] Expected nValues >= 2 but was 1.")
+    ss = plant_fmu("StateSpace")
+    done = masfdi("linearize", ss, "--set", "m=9")   # m declares max = 5
+    assert done.returncode == 2
+    assert done.stderr.splitlines() == [f"masfdi: error: {ss}: start.m: 9 is outside the range m declares, [0, 5]"]
+    base = statespace_agent(PAPER["agents"][0], "StateSpace.fmu")["plant"]
+    plant = {k: v for k, v in base.items() if k != "fmu"}
+    plant["start"] = {**plant["start"], "r": 7}
+    path = one_agent(tmp_path, ss, plant)
+    assert f"{path}: agents[0].plant.start.r: 7 is outside the range r declares, [0, 5] in StateSpace.fmu" in \
+        _problems(path)
+
+
 def test_linearize_cli_writes_the_toml_the_spec_reads(plant_fmu, tmp_path):
     path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(4,))
     done = masfdi("linearize", path, "--agent", "4", "--scenario", "sensor", "--out", tmp_path / "agent4.toml")
@@ -363,6 +411,24 @@ def test_linearize_cli_writes_the_toml_the_spec_reads(plant_fmu, tmp_path):
     done = masfdi("linearize", plant_fmu("StateSpace"), "--set", "nope=1")
     assert done.returncode == 2 and done.stderr.strip().endswith("start.nope: no variable 'nope' in "
                                                                  f"{plant_fmu('StateSpace').name}")
+
+
+def test_linearize_says_when_the_fmu_has_no_input_and_writes_a_table_the_spec_takes(plant_fmu, tmp_path):
+    """Van der Pol has no input: no plant table (one without u is refused by every command that runs it),
+    said in one warning line; the agent table with the matrices reads as a spec's agent."""
+    vdp = plant_fmu("VanDerPol2")
+    done = masfdi("linearize", vdp, "--out", tmp_path / "vdp.toml")
+    assert done.returncode == 0, done.stderr
+    warnings = [line for line in done.stderr.splitlines() if line.startswith("masfdi: warning:")]
+    assert warnings == [f"masfdi: warning: {vdp}: u: {vdp.name} has no real input, so it cannot stand for an agent's "
+                        "plant (masfdi drives each control channel into an FMU input): the table has no "
+                        "[agents.plant], B = 0, and masfdi builds this agent's plant from the matrices"]
+    table = tomllib.loads((tmp_path / "vdp.toml").read_text())["agents"][0]
+    assert "plant" not in table and table["B"] == [[0.0], [0.0]]
+    data = json.loads(json.dumps(PAPER))
+    data["agents"][0] = {**table, "id": 1, "neighbors": data["agents"][0]["neighbors"], "x0": [0.0, 0.0]}
+    spec = load_spec(write_spec(tmp_path, data))
+    np.testing.assert_allclose(spec.agent(1).A, [[0.0, 1.0], [-1.0, -3.0]], atol=1e-6)
 
 
 # ---------------------------------------------------------------------------- runs on foreign plants
@@ -554,6 +620,61 @@ def test_spec_option_linearize_takes_the_matrices_from_the_fmu(plant_fmu, tmp_pa
         load_with_plants(write_spec(tmp_path, data, "both.toml"))
 
 
+def test_spec_option_linearize_takes_each_scenario_from_its_own_start_values(plant_fmu, tmp_path):
+    """The docs' set-up: D's d column only in the sensor table. The sensor scenario's model is the FMU as that
+    table configures it (D_d the paper's), so its plant check passes; the actuator's keeps the preset's D_d = 0."""
+    from masfdi.plants import load_spec as load_with_plants
+    shutil.copy(plant_fmu("StateSpace"), tmp_path / "StateSpace.fmu")
+    data = json.loads(json.dumps(PAPER))
+    a = data["agents"][3]
+    want = {k: np.array(a[k]) for k in ("A", "B", "C", "Bd", "Dd")}
+    a.update(statespace_agent(a, "StateSpace.fmu"))
+    for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd"):
+        a.pop(k)
+    a["plant"]["linearize"] = True
+    path = write_spec(tmp_path, data)
+    spec = load_with_plants(path)
+    sensor = spec.for_scenario("sensor")
+    np.testing.assert_allclose(sensor.agent(4).Dd, want["Dd"], atol=1e-6)
+    np.testing.assert_array_equal(sensor.agent(4).Df, np.eye(2))
+    np.testing.assert_array_equal(spec.for_scenario("actuator").agent(4).Dd, np.zeros((2, 1)))
+    for key in ("A", "B", "C", "Bd"):
+        np.testing.assert_allclose(getattr(sensor.agent(4), key), want[key], atol=1e-6, err_msg=key)
+    assert "with scenario sensor's start values" in sensor.agent(4).plant.linearized
+    assert "with scenario" not in spec.for_scenario("actuator").agent(4).plant.linearized
+    for scenario in ("actuator", "sensor"):
+        assert _check_with_plants(path, scenario)[4].verdict == "ok"
+    # a scenario table that changes the plant's size is refused, naming it
+    data["agents"][3]["plant"]["sensor"]["start"]["n"] = 2
+    with pytest.raises(SpecError) as err:
+        load_with_plants(write_spec(tmp_path, data, "sizes.toml"))
+    assert str(err.value).startswith(f"{tmp_path / 'sizes.toml'}: agents[3].plant.sensor")
+
+
+def _check_with_plants(path, scenario):
+    from masfdi.plants import load_spec as load_with_plants
+    from masfdi.plants.check import plant_check
+    from masfdi.plants.mapping import resolve_plants
+    spec = load_with_plants(path).for_scenario(scenario)
+    return plant_check(spec, resolve_plants(spec))
+
+
+def test_plant_check_refusals_name_the_scenario(plant_fmu, tmp_path):
+    data = json.loads(json.dumps(PAPER))
+    a = statespace_agent(data["agents"][0], "plants/StateSpace.fmu")
+    a["plant"]["sensor"]["start"]["D"] = np.hstack([np.zeros((2, 2)), np.eye(2)]).tolist()   # no d feedthrough
+    data["agents"][0] = a
+    (tmp_path / "plants").mkdir()
+    shutil.copy(plant_fmu("StateSpace"), tmp_path / "plants" / "StateSpace.fmu")
+    path = write_spec(tmp_path, data)
+    assert _check(path, "actuator")[1].verdict == "ok"
+    with pytest.raises(PlantCheckError) as err:
+        _check(path, "sensor")
+    assert err.value.problems and all(
+        line.startswith(f"{path}: agents[0].plant: plant check (scenario sensor): agent 1: d[1] (FMU input u[2]) -> ")
+        for line in err.value.problems)
+
+
 @pytest.mark.slow
 def test_numpy_reference_refuses_a_network_with_plant_fmus(plant_fmu, tmp_path):
     from masfdi.design.synthesis import design_network
@@ -573,7 +694,20 @@ def test_cli_plant_check_refusal_exits_2_before_any_work(plant_fmu, tmp_path):
     done = masfdi("run", path, "--out", tmp_path / "out")
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
-    assert lines and all(line.startswith(f"masfdi: error: {path}: agents[0].plant: plant check: agent 1: ")
+    assert lines and all(line.startswith(f"masfdi: error: {path}: agents[0].plant: plant check (scenario actuator): agent 1: ")
                          for line in lines)
     assert any("operating point: y[1] differs by" in line for line in lines)
     assert not (tmp_path / "out").exists()
+
+
+def test_an_unmapped_disturbance_is_one_warning_line_on_the_console(plant_fmu, tmp_path):
+    """No d mapped: one line for the whole run (both scenarios), before the plant check, which here then
+    refuses the plant (its unfed input u[2] keeps StateSpace's start value 2), so nothing long runs."""
+    plant = {k: v for k, v in statespace_agent(PAPER["agents"][0], "x")["plant"].items() if k not in ("fmu", "d")}
+    path = one_agent(tmp_path, plant_fmu("StateSpace"), plant, x0=[0.0, 0.0])
+    done = masfdi("run", path, "--out", tmp_path / "out")
+    assert done.returncode == 2
+    warned = [line for line in done.stderr.splitlines() if "plant.d" in line]
+    assert warned == [f"masfdi: warning: {path}: agents[0].plant.d: not mapped: agent 1's plant FMU gets none of "
+                      "masfdi's disturbance, so its noise (if it makes its own) does not change with the seeds, and "
+                      "the plant check does not check d"]
