@@ -125,7 +125,7 @@ def test_fmu_failure_names_instance_time_status_and_keeps_results(built_network,
     shutil.copytree(built_network("actuator"), net)
     FmuBuilder.build_FMU(script, dest=net / "failing.fmu")
     spec = json.loads((net / "network.json").read_text())
-    spec["components"].append({"name": "watchdog", "fmu": "failing.fmu", "role": "test", "agent": 0})
+    spec["components"].append({"name": "watchdog", "fmu": "failing.fmu"})   # a component of no agent
     (net / "network.json").write_text(json.dumps(spec))
     path = tmp_path / "partial.csv"
     with pytest.raises(CosimError) as err:
