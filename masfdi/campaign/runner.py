@@ -39,7 +39,7 @@ from masfdi.report.html import PAGE, write_campaign_page
 from masfdi.network import component_name, element, signal_key
 from masfdi.campaign.cases import Case, case_metrics, case_parameters, case_stop_time, make_cases, scaled_fault
 from masfdi.campaign.stats import aggregate
-from masfdi.model.spec import MAX_MAGNITUDE, SCENARIOS, Spec, purpose_warnings, spec_to_dict
+from masfdi.model.spec import MAX_MAGNITUDE, Spec, purpose_warnings, spec_to_dict
 
 CAMPAIGN_FORMAT = "masfdi-campaign/2"
 
@@ -235,23 +235,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         Ctrl-C (or SIGTERM, SIGHUP): the finished cases are kept in ``out_dir/cases``; the same call
         again finishes the campaign.
     """
-    if scenario not in SCENARIOS:
-        raise CampaignError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-    if engine is None:  # the batched engine where it can run the network: it simulates the spec's matrices
-        engine = "fmpy" if (design.spec if design is not None else spec).external else "batch"
-    chosen = check_engine(engine)
-    fmus = chosen.needs_fmus
-    from masfdi.build_fmus.backends import BACKENDS, DEFAULT
-    if backend not in BACKENDS:
-        raise CampaignError("--backend", "backend", f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
-    if backend != DEFAULT and not fmus:
-        raise CampaignError("--backend", "backend", f"the {engine} engine builds no FMUs; --backend {backend} "
-                            "needs an FMU engine (fmpy or libcosim)")
-    if seeds < 1:
-        raise CampaignError("--seeds", "seeds", f"need at least one seed, got {seeds}")
-    if workers is not None and workers < 1:
-        raise CampaignError("--workers", "workers", f"need at least one worker, got {workers}")
-    check_scheduler(scheduler)
+    engine, chosen = _check_settings(spec, scenario, engine, backend, seeds, workers, scheduler, design)
     amplitudes = check_amplitudes(amplitudes, finite=False)
     say = log or (lambda _m: None)
     out = check_output_folder(out_dir, "--out")
@@ -259,13 +243,84 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     from masfdi.plants.mapping import resolve_plants
     scenario_spec = design.spec if design is not None else spec.for_scenario(scenario)
     check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine)
+    _check_fault_sizes(scenario_spec, amplitudes)
+    plants, checks = check_plants(scenario_spec, say)  # a plant its design model does not describe: refused here
+    design = _campaign_design(spec, scenario, design, chosen, thresholds, thresholds_source)
+    cases = make_cases(design.spec, seeds, amplitudes)
+    case_dir = out / "cases"
+    cal_file = out / "calibration.json"
+    cal = _previous_calibration(cal_file) if thresholds is None else None
+    # Until the finished cases are known to belong to this campaign, a refusal leaves the folder as it was.
+    folder = OutputFolders([(out, ("fmus",) + (("calibration.json",) if thresholds is None else ()))])
+    results: dict[str, dict] = {}
+    ex = None
+    try:
+        with folder:   # a refusal puts the previous FMUs back
+            network_dir, ex = _network_and_executor(design, out, chosen.needs_fmus, backend, plants, executor,
+                                                    workers, scheduler)
+            try:
+                network = ex.folder(network_dir) if chosen.needs_fmus else str(network_dir)
+                if thresholds is None:
+                    thresholds, thresholds_source = _calibrated_thresholds(
+                        design, engine, backend, seeds, cal, cal_file, network_dir, ex, say)
+                fp = _fingerprint(design, engine, thresholds, backend)
+                _read_finished_cases(cases, case_dir, fp, out, results)
+                folder.commit()
+                case_dir.mkdir(parents=True, exist_ok=True)
+                _run_cases(ex, design, network, engine, chosen.batches, cases, thresholds, fp, case_dir, results,
+                           progress, say)
+            except KeyboardInterrupt as exc:
+                raise interruption(signal_of(exc), f"{len(results)} of {len(cases)} cases are in {case_dir}; "
+                                   "run the same command again to finish") from None
+    finally:
+        if executor is None and ex is not None:
+            ex.close()
+
+    summary = _summary(design, scenario, engine, backend, seeds, amplitudes, thresholds, thresholds_source,
+                       cases, results, plants, checks)
+    files = [write_json(out / "campaign.json", summary)]
+    if plots:
+        from masfdi.campaign.plots import plot_campaign
+        files += plot_campaign(summary, out)
+    # Without plots, figures left in the folder by an earlier campaign are not this one's: none on the page.
+    files.append(write_campaign_page(out / PAGE, summary, out if plots else None))
+    return CampaignResult(summary, cases, results, out, files)
+
+
+def _check_settings(spec: Spec, scenario: str, engine: str | None, backend: str, seeds: int, workers: int | None,
+                    scheduler: str | None, design: Design | None):
+    """The campaign's own settings, before any file is read: (the engine, defaulted, and its registry entry)."""
+    from masfdi.jobs.workflow import check_scenario
+    check_scenario(spec, scenario, CampaignError)
+    if engine is None:  # the batched engine where it can run the network: it simulates the spec's matrices
+        engine = "fmpy" if (design.spec if design is not None else spec).external else "batch"
+    chosen = check_engine(engine)
+    from masfdi.build_fmus.backends import BACKENDS, DEFAULT
+    if backend not in BACKENDS:
+        raise CampaignError("--backend", "backend", f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    if backend != DEFAULT and not chosen.needs_fmus:
+        raise CampaignError("--backend", "backend", f"the {engine} engine builds no FMUs; --backend {backend} "
+                            "needs an FMU engine (fmpy or libcosim)")
+    if seeds < 1:
+        raise CampaignError("--seeds", "seeds", f"need at least one seed, got {seeds}")
+    if workers is not None and workers < 1:
+        raise CampaignError("--workers", "workers", f"need at least one worker, got {workers}")
+    check_scheduler(scheduler)
+    return engine, chosen
+
+
+def _check_fault_sizes(scenario_spec: Spec, amplitudes: tuple[float, ...]) -> None:
     largest = max((abs(a) for f in scenario_spec.faults for a in f.amplitude), default=0.0)
     too_big = [a for a in amplitudes if math.isfinite(a) and largest * a > MAX_MAGNITUDE]
     if too_big:
         raise CampaignError("--amplitudes", "amplitudes", f"factor {too_big[0]:g} makes a fault of amplitude "
                             f"{largest * too_big[0]:.3g} (the spec's largest is {largest:g}); fault amplitudes must be "
                             f"at most {MAX_MAGNITUDE:g} (larger values overflow the residual evaluation)")
-    plants, checks = check_plants(scenario_spec, say)  # a plant its design model does not describe: refused here
+
+
+def _campaign_design(spec: Spec, scenario: str, design: Design | None, chosen, thresholds: dict[int, float] | None,
+                     thresholds_source: str | None) -> Design:
+    """The design the cases run (``design``, checked, or a new one), refused where the campaign cannot run it."""
     design = design_network(spec.for_scenario(scenario)) if design is None \
         else require_scenario(design, scenario, spec.source)
     if not design.spec.faults:
@@ -279,95 +334,93 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
         missing = [i for i in design.spec.ids if i not in thresholds]
         if missing:
             raise CampaignError(thresholds_source or "thresholds", "thresholds", f"no threshold for agent {missing[0]}")
+    return design
+
+
+def _network_and_executor(design: Design, out: Path, fmus: bool, backend: str, plants: dict,
+                          executor: Executor | None, workers: int | None, scheduler: str | None):
+    """(the FMU folder, built if the engine runs FMUs, and the executor that runs the cases)."""
     from masfdi.build_fmus.builder import build_network
-    cases = make_cases(design.spec, seeds, amplitudes)
-    case_dir = out / "cases"
-    cal_file = out / "calibration.json"
-    cal = _previous_calibration(cal_file) if thresholds is None else None
-    # Until the finished cases are known to belong to this campaign, a refusal leaves the folder as it was.
-    folder = OutputFolders([(out, ("fmus",) + (("calibration.json",) if thresholds is None else ()))])
-    results: dict[str, dict] = {}
-    folder.__enter__()
-    own_executor = executor is None
-    try:
-        # Absolute: workers (of a remote cluster too) need not share this process's working directory.
-        network_dir = (Path(build_network(design, out / "fmus", backend=backend, plants=plants)) if fmus
-                       else out / "fmus").resolve()
-        ex = executor or Executor(workers=workers, scheduler=scheduler)
-        if ex.scheduler is not None:
-            ex.client   # a scheduler that does not answer refuses the campaign before any run, the folder as it was
-    except BaseException as exc:
-        folder.__exit__(type(exc), exc, exc.__traceback__)
-        raise
-    try:
-        network = ex.folder(network_dir) if fmus else str(network_dir)
-        if thresholds is None:
-            if cal is not None:
-                if cal.get("engine") != engine or cal.get("calibration_seeds") != seeds \
-                        or cal.get("spec") != _spec_key(design) or "described" not in cal \
-                        or cal.get("backend", DEFAULT) != backend:
-                    cal = None
-            if cal is None:
-                say(f"calibrating the thresholds on {seeds} fault-free runs")
-                c = calibrate(design, seeds, engine=engine, network_dir=network_dir, executor=ex)
-                cal = {"engine": engine, **({"backend": backend} if backend != DEFAULT else {}),
-                       "calibration_seeds": seeds, "spec": _spec_key(design),
-                       "seeds": c.seeds, "described": c.describe(design.spec),
-                       "thresholds": {str(i): v for i, v in c.thresholds.items()}}
-            write_json(cal_file, cal)   # the previous one, when it still holds, is aside until the cases check
-            thresholds = {int(i): float(v) for i, v in cal["thresholds"].items()}
-            thresholds_source = cal["described"]
-        fp = _fingerprint(design, engine, thresholds, backend)
-        for c in cases:
-            path = case_dir / f"{c.id}.json"
-            if path.exists():
-                rec = json.loads(path.read_text())
-                if rec.get("fingerprint") != fp:
-                    raise CampaignError(out, "cases", f"{path.name} belongs to a campaign with other settings "
-                                        "(spec, scenario, engine or thresholds); use another --out")
-                results[c.id] = rec["result"]
-        folder.commit()
-        case_dir.mkdir(parents=True, exist_ok=True)
-        todo = [c for c in cases if c.id not in results]
-        say(f"{len(cases)} cases: {len(cases) - len(todo)} already in {case_dir}, {len(todo)} to run")
-        failed = [sum(r["status"] != "ok" for r in results.values())]
+    # Absolute: workers (of a remote cluster too) need not share this process's working directory.
+    network_dir = (Path(build_network(design, out / "fmus", backend=backend, plants=plants)) if fmus
+                   else out / "fmus").resolve()
+    ex = executor or Executor(workers=workers, scheduler=scheduler)
+    if ex.scheduler is not None:
+        ex.client   # a scheduler that does not answer refuses the campaign before any run, the folder as it was
+    return network_dir, ex
 
-        def keep(c: Case, result: dict) -> None:
-            results[c.id] = result
-            failed[0] += result["status"] != "ok"
-            write_json(case_dir / f"{c.id}.json", {"case": c.id, "fingerprint": fp, "noise_seed": c.noise_seed,
-                                                  "result": result})
 
-        done0 = len(cases) - len(todo)
-        if chosen.batches:
-            from masfdi.campaign.batched import case_chunks, chunk_job, run_chunk
-            missing = {c.id for c in todo}
-            parts = [part for part in case_chunks(cases) if any(c.id in missing for c in part)]
+def _calibrated_thresholds(design: Design, engine: str, backend: str, seeds: int, cal: dict | None, cal_file: Path,
+                           network_dir: Path, ex: Executor, say: Callable[[str], None]) -> tuple[dict[int, float], str]:
+    """(the thresholds, what calibrated them): ``cal``, the previous calibration.json, where it was made with
+    these settings, else a new calibration; written to ``cal_file`` either way."""
+    from masfdi.build_fmus.backends import DEFAULT
+    if cal is not None:
+        if cal.get("engine") != engine or cal.get("calibration_seeds") != seeds \
+                or cal.get("spec") != _spec_key(design) or "described" not in cal \
+                or cal.get("backend", DEFAULT) != backend:
+            cal = None
+    if cal is None:
+        say(f"calibrating the thresholds on {seeds} fault-free runs")
+        c = calibrate(design, seeds, engine=engine, network_dir=network_dir, executor=ex)
+        cal = {"engine": engine, **({"backend": backend} if backend != DEFAULT else {}),
+               "calibration_seeds": seeds, "spec": _spec_key(design),
+               "seeds": c.seeds, "described": c.describe(design.spec),
+               "thresholds": {str(i): v for i, v in c.thresholds.items()}}
+    write_json(cal_file, cal)   # the previous one, when it still holds, is aside until the cases check
+    return {int(i): float(v) for i, v in cal["thresholds"].items()}, cal["described"]
 
-            def keep_chunk(n: int, chunk_results: list) -> None:
-                for c, result in zip(parts[n], chunk_results):
-                    if c.id in missing:   # the others are on disk already, with the same result
-                        keep(c, result)
-                if progress:
-                    progress(len(results), len(cases), failed[0])
 
-            ex.map(run_chunk, [chunk_job(design, part, thresholds) for part in parts], name="chunk",
-                   on_result=keep_chunk)
-        else:
-            ex.map(run_case, [case_job(design, network, engine, c, thresholds) for c in todo], name="case",
-                   on_result=lambda n, result: keep(todo[n], result),
-                   progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
-    except KeyboardInterrupt as exc:
-        folder.__exit__(type(exc), exc, exc.__traceback__)
-        raise interruption(signal_of(exc), f"{len(results)} of {len(cases)} cases are in {case_dir}; "
-                           "run the same command again to finish") from None
-    except BaseException as exc:
-        folder.__exit__(type(exc), exc, exc.__traceback__)   # a refusal puts the previous FMUs back
-        raise
-    finally:
-        if own_executor:
-            ex.close()
+def _read_finished_cases(cases: list[Case], case_dir: Path, fp: str, out: Path, results: dict[str, dict]) -> None:
+    """Into ``results``, the cases an earlier run of this campaign finished; those of another campaign are refused."""
+    for c in cases:
+        path = case_dir / f"{c.id}.json"
+        if path.exists():
+            rec = json.loads(path.read_text())
+            if rec.get("fingerprint") != fp:
+                raise CampaignError(out, "cases", f"{path.name} belongs to a campaign with other settings "
+                                    "(spec, scenario, engine or thresholds); use another --out")
+            results[c.id] = rec["result"]
 
+
+def _run_cases(ex: Executor, design: Design, network, engine: str, batches: bool, cases: list[Case], thresholds,
+               fp: str, case_dir: Path, results: dict[str, dict], progress, say: Callable[[str], None]) -> None:
+    """Run the cases not in ``results`` yet, each written to ``case_dir`` (and put in ``results``) as it ends."""
+    todo = [c for c in cases if c.id not in results]
+    say(f"{len(cases)} cases: {len(cases) - len(todo)} already in {case_dir}, {len(todo)} to run")
+    failed = [sum(r["status"] != "ok" for r in results.values())]
+
+    def keep(c: Case, result: dict) -> None:
+        results[c.id] = result
+        failed[0] += result["status"] != "ok"
+        write_json(case_dir / f"{c.id}.json", {"case": c.id, "fingerprint": fp, "noise_seed": c.noise_seed,
+                                              "result": result})
+
+    done0 = len(cases) - len(todo)
+    if batches:
+        from masfdi.campaign.batched import case_chunks, chunk_job, run_chunk
+        missing = {c.id for c in todo}
+        parts = [part for part in case_chunks(cases) if any(c.id in missing for c in part)]
+
+        def keep_chunk(n: int, chunk_results: list) -> None:
+            for c, result in zip(parts[n], chunk_results):
+                if c.id in missing:   # the others are on disk already, with the same result
+                    keep(c, result)
+            if progress:
+                progress(len(results), len(cases), failed[0])
+
+        ex.map(run_chunk, [chunk_job(design, part, thresholds) for part in parts], name="chunk",
+               on_result=keep_chunk)
+    else:
+        ex.map(run_case, [case_job(design, network, engine, c, thresholds) for c in todo], name="case",
+               on_result=lambda n, result: keep(todo[n], result),
+               progress=(lambda d, _t: progress(done0 + d, len(cases), failed[0])) if progress else None)
+
+
+def _summary(design: Design, scenario: str, engine: str, backend: str, seeds: int, amplitudes, thresholds,
+             thresholds_source, cases: list[Case], results: dict[str, dict], plants: dict, checks: dict) -> dict:
+    """What campaign.json holds."""
+    from masfdi.build_fmus.backends import DEFAULT
     summary = {"format": CAMPAIGN_FORMAT, "spec": design.spec.name, "scenario": scenario, "engine": engine,
                "spec_warnings": purpose_warnings(design.spec, one_run=False),
                **({"backend": backend} if backend != DEFAULT else {}),
@@ -378,13 +431,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     if plants:
         summary["external_plants"] = {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0"} for i, p in sorted(plants.items())}
         summary["plant_check"] = {str(i): c.to_json() for i, c in sorted(checks.items())}
-    files = [write_json(out / "campaign.json", summary)]
-    if plots:
-        from masfdi.campaign.plots import plot_campaign
-        files += plot_campaign(summary, out)
-    # Without plots, figures left in the folder by an earlier campaign are not this one's: none on the page.
-    files.append(write_campaign_page(out / PAGE, summary, out if plots else None))
-    return CampaignResult(summary, cases, results, out, files)
+    return summary
 
 
 def _previous_calibration(path: Path) -> dict | None:

@@ -187,13 +187,18 @@ def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pyth
                         f"{BACKENDS[backend].no_user_plants}; use --backend {DEFAULT}")
 
 
+def check_scenario(spec: Spec, scenario: str, error: type[InputError] = SpecError) -> None:
+    """``scenario`` is one of the presets; ``error``: the refusal's class (a campaign's is CampaignError)."""
+    if scenario not in SCENARIOS:
+        raise error(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
+
+
 def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, engine: str,
               out_option: str = "out_dir", backend: str = "pythonfmu") -> Spec:
     """Everything about a run that can be checked before any work: the scenario applied to the spec,
     the plant FMUs' mappings and the engine and backend against them, the number of seeds, the memory
     the records need and the output folder."""
-    if scenario not in SCENARIOS:
-        raise SpecError(spec.source, "scenario", f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
+    check_scenario(spec, scenario)
     check_engine(engine, allowed=fmu_engines())
     if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
         raise SpecError(spec.source, "seeds", f"need between 1 and {MAX_SEEDS} calibration seeds, got {shown(seeds)}")
