@@ -366,14 +366,12 @@ def cmd_conformance_check(args) -> int:
     return 1
 
 
-def _conformance_parser(sub, spec_arg, scenario_arg) -> None:
-    q = sub.add_parser("conformance", help="FMUs with reference results in the FMI Cross-Check layout, "
-                       "and a check of an importer's result against them")
+def _conformance_arguments(q) -> None:
     csub = q.add_subparsers(dest="conformance_command", required=True)
     e = csub.add_parser("export", help="write the kit: fmus/2.0/cs/linux64/masfdi/<version>/<model>/ and "
                         "ssp/masfdi/<version>/network/")
-    spec_arg(e)
-    scenario_arg(e)
+    _spec_arg(e)
+    _scenario_arg(e)
     e.add_argument("--design", help="use a saved design file instead of designing")
     e.add_argument("--agents", help="agents whose stimulus, plant and observer to export, e.g. 1,4 (default: all)")
     e.add_argument("--stop-time", type=float, default=None,
@@ -559,67 +557,67 @@ def _formats(text: str) -> tuple[str, ...]:
     return chosen
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="masfdi", description="H2/H- distributed fault detection and isolation "
-                                "for heterogeneous multi-agent systems, as FMI 2.0 co-simulation components. "
-                                "Without a SPEC, every command uses the paper's example.")
-    p.add_argument("--version", action="version", version=f"masfdi {__version__}")
-    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+def _spec_arg(q):
+    q.add_argument("spec", nargs="?", default=None,
+                   help="network spec (TOML); default: the paper's example embedded in the package")
 
-    def spec_arg(q):
-        q.add_argument("spec", nargs="?", default=None,
-                       help="network spec (TOML); default: the paper's example embedded in the package")
 
-    def backend_arg(q):
-        q.add_argument("--backend", choices=tuple(BACKENDS), default=DEFAULT_BACKEND,
-                       help="FMU implementation (default: %(default)s): " + "; ".join(
-                           f"{b.name}: {b.description}" + (f", {b.speed}" if b.speed else "") for b in BACKENDS.values()))
+def _backend_arg(q):
+    q.add_argument("--backend", choices=tuple(BACKENDS), default=DEFAULT_BACKEND,
+                   help="FMU implementation (default: %(default)s): " + "; ".join(
+                       f"{b.name}: {b.description}" + (f", {b.speed}" if b.speed else "") for b in BACKENDS.values()))
 
-    def fmi_arg(q):
-        versions = {v: [b.name for b in BACKENDS.values() if v in b.fmi_versions]
-                    for v in sorted({v for b in BACKENDS.values() for v in b.fmi_versions})}
-        q.add_argument("--fmi", type=int, choices=tuple(versions), default=2,
-                       help="FMI version of the FMUs (3: co-simulation with array variables); " + "; ".join(
-                           f"{v}: the {' or '.join(names)} backend" for v, names in versions.items()))
 
-    def observers_arg(q):
-        q.add_argument("--observers-only", action="store_true",
-                       help="the observers only: each agent's y and u are the system's inputs, for your own plants")
+def _fmi_arg(q):
+    versions = {v: [b.name for b in BACKENDS.values() if v in b.fmi_versions]
+                for v in sorted({v for b in BACKENDS.values() for v in b.fmi_versions})}
+    q.add_argument("--fmi", type=int, choices=tuple(versions), default=2,
+                   help="FMI version of the FMUs (3: co-simulation with array variables); " + "; ".join(
+                       f"{v}: the {' or '.join(names)} backend" for v, names in versions.items()))
 
-    def scenario_arg(q, choices=SCENARIOS, default="actuator"):
-        q.add_argument("--scenario", choices=choices, default=None,
-                       help=f"fault preset (default: {default})")
-        q.set_defaults(scenario_default=default)
 
-    q = sub.add_parser("design", help="design the observer gains and print their certified norms")
-    spec_arg(q)
-    scenario_arg(q)
+def _observers_arg(q):
+    q.add_argument("--observers-only", action="store_true",
+                   help="the observers only: each agent's y and u are the system's inputs, for your own plants")
+
+
+def _scenario_arg(q, choices=SCENARIOS, default="actuator"):
+    # --scenario defaults to None so that main() can tell a scenario given from the command's default
+    q.add_argument("--scenario", choices=choices, default=None,
+                   help=f"fault preset (default: {default})")
+    q.set_defaults(scenario_default=default)
+
+
+def _design_arguments(q):
+    _spec_arg(q)
+    _scenario_arg(q)
     q.add_argument("--json", action="store_true", help="print the design as JSON")
     q.add_argument("--save", help="design file to write (default: design_<spec name>_<scenario>.json)")
     q.set_defaults(func=cmd_design)
 
-    q = sub.add_parser("build", help="write one plant, stimulus and observer FMU per agent")
-    spec_arg(q)
-    scenario_arg(q)
+
+def _build_arguments(q):
+    _spec_arg(q)
+    _scenario_arg(q)
     q.add_argument("--design", help="use a saved design file instead of designing")
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--thresholds-from", metavar="REPORT",
                    help="bake in the thresholds calibrated in a report.json (without: the observers never alarm)")
-    backend_arg(q)
-    fmi_arg(q)
-    observers_arg(q)
+    _backend_arg(q)
+    _fmi_arg(q)
+    _observers_arg(q)
     q.set_defaults(func=cmd_build)
 
-    q = sub.add_parser("run", help="calibrate thresholds, co-simulate the faults, detect and isolate them")
-    spec_arg(q)
-    scenario_arg(q, SCENARIOS + ("all",), "all")
+
+def _run_arguments(q):
+    _spec_arg(q)
+    _scenario_arg(q, SCENARIOS + ("all",), "all")
     q.add_argument("--out", default="masfdi-out", help="output folder: <scenario>/ per scenario, report.json, "
                    "results.csv and status.json")
     q.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=5,
                    help="calibration seeds, and as many validation seeds")
     q.add_argument("--engine", choices=fmu_engines(), default="fmpy", help="co-simulation engine")
-    backend_arg(q)
+    _backend_arg(q)
     q.add_argument("--calibration-engine", choices=("fmus", "batch"), default="fmus",
                    help="the fault-free calibration and validation runs: through the FMUs (--engine), or the "
                         "batched engine (the same maxima to rounding; thousands of runs in seconds, as the "
@@ -633,9 +631,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "which report.html has)")
     q.set_defaults(func=cmd_run)
 
-    q = sub.add_parser("ssp", help="export the network as an SSP 1.0 archive")
-    spec_arg(q)
-    scenario_arg(q)
+
+def _ssp_arguments(q):
+    _spec_arg(q)
+    _scenario_arg(q)
     q.add_argument("--design", help="use a saved design file instead of designing")
     q.add_argument("--out", required=True, help="the .ssp file to write")
     q.add_argument("--thresholds-from", metavar="REPORT", help="bind the thresholds calibrated in a report.json")
@@ -645,20 +644,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="give the system its own connectors (decisions, J, flags, the plants' disturbances), for "
                         "an importer that embeds the archive; Ecos 0.7.2 and libcosim 0.0.6 cannot read that form "
                         "(always on with --observers-only)")
-    backend_arg(q)
-    observers_arg(q)
+    _backend_arg(q)
+    _observers_arg(q)
     q.set_defaults(func=cmd_ssp)
 
-    q = sub.add_parser("fmu", help="pack a built network (or an SSP archive) into one FMI 2.0 co-simulation FMU "
-                       "whose inputs and outputs are the network's system interface")
+
+def _fmu_arguments(q):
     q.add_argument("network", help="a network folder (masfdi build --thresholds-from REPORT) or an .ssp archive")
     q.add_argument("--out", required=True, help="the .fmu file to write")
-    observers_arg(q)
+    _observers_arg(q)
     q.add_argument("--no-thresholds", action="store_true",
                    help="pack a network without thresholds anyway (its observers never alarm)")
     q.set_defaults(func=cmd_fmu, scenario=None, scenario_default=None)
 
-    q = sub.add_parser("cosim", help="co-simulate a built network or an SSP archive as it is (no design, no calibration)")
+
+def _cosim_arguments(q):
     q.add_argument("source", help="a network folder (with network.json) or an .ssp archive")
     q.add_argument("--stop", type=float, help="stop time in s (default: the network's or archive's)")
     q.add_argument("--step", type=float, help="communication step in s (default: the network's or archive's)")
@@ -669,10 +669,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, help="output folder: results.csv, decisions.json, status.json")
     q.set_defaults(func=cmd_cosim, scenario=None, scenario_default=None)
 
-    _conformance_parser(sub, spec_arg, scenario_arg)
 
-    q = sub.add_parser("linearize", help="the agent's A, B, C, Bf, Bd, Df, Dd from a model-exchange FMU at an "
-                       "operating point, as a spec's [[agents]] table")
+def _linearize_arguments(q):
     q.add_argument("source", help="the FMU (FMI 2.0 or 3.0 with model exchange), or a spec whose --agent names one "
                    "in its [agents.plant] table (its mapping and start values are used, and the operating point's inputs are "
                    "the agent's: u as given, f and d at 0)")
@@ -697,10 +695,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", help="the TOML file to write (default: print it)")
     q.set_defaults(func=cmd_linearize, scenario_default="as-given")
 
-    q = sub.add_parser("campaign", help="statistics over many runs: false alarms, missed detections, delays, "
-                       "isolation confusion (on Dask)")
-    spec_arg(q)
-    scenario_arg(q)
+
+def _campaign_arguments(q):
+    _spec_arg(q)
+    _scenario_arg(q)
     q.add_argument("--seeds", type=_count(1, MAX_SEEDS), default=5, help="noise seeds per fault and amplitude, and "
                    "fault-free runs; also the calibration seeds (default: 5)")
     q.add_argument("--amplitudes", default="0.5,1,2", help="fault amplitude factors relative to the spec's "
@@ -709,7 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="batch: many runs at once in process, the spec's matrices (the default for a spec without "
                         "plant FMUs); fmpy or libcosim: the FMUs (of --backend; fmpy is the default where agents run "
                         "on plant FMUs of the user's); numpy: the per-run in-process reference")
-    backend_arg(q)
+    _backend_arg(q)
     q.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (tcp://host:8786); "
                    "default: a local cluster of worker processes")
     q.add_argument("--workers", type=_count(1, 1024), default=None, help="local worker processes (default: one per core; "
@@ -720,6 +718,35 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     q.add_argument("--out", required=True, help="output folder (a campaign restarted on it resumes)")
     q.set_defaults(func=cmd_campaign)
+
+
+# The sub-commands in the order --help lists them: (name, help, the function that adds their arguments).
+_SUBCOMMANDS = (
+    ("design", "design the observer gains and print their certified norms", _design_arguments),
+    ("build", "write one plant, stimulus and observer FMU per agent", _build_arguments),
+    ("run", "calibrate thresholds, co-simulate the faults, detect and isolate them", _run_arguments),
+    ("ssp", "export the network as an SSP 1.0 archive", _ssp_arguments),
+    ("fmu", "pack a built network (or an SSP archive) into one FMI 2.0 co-simulation FMU "
+            "whose inputs and outputs are the network's system interface", _fmu_arguments),
+    ("cosim", "co-simulate a built network or an SSP archive as it is (no design, no calibration)", _cosim_arguments),
+    ("conformance", "FMUs with reference results in the FMI Cross-Check layout, "
+                    "and a check of an importer's result against them", _conformance_arguments),
+    ("linearize", "the agent's A, B, C, Bf, Bd, Df, Dd from a model-exchange FMU at an "
+                  "operating point, as a spec's [[agents]] table", _linearize_arguments),
+    ("campaign", "statistics over many runs: false alarms, missed detections, delays, "
+                 "isolation confusion (on Dask)", _campaign_arguments),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="masfdi", description="H2/H- distributed fault detection and isolation "
+                                "for heterogeneous multi-agent systems, as FMI 2.0 co-simulation components. "
+                                "Without a SPEC, every command uses the paper's example.")
+    p.add_argument("--version", action="version", version=f"masfdi {__version__}")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, help_text, add_arguments in _SUBCOMMANDS:
+        add_arguments(sub.add_parser(name, help=help_text))
     return p
 
 
