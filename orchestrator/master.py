@@ -178,6 +178,19 @@ def run_network(network_dir: str | Path, *, stop_time: float | None = None, step
                     interrupt)
 
 
+class _Calls:
+    """What a failure names: the instance called last, or the component whose instance is being created, and
+    the time."""
+
+    def __init__(self):
+        self.instance: Instance2 | None = None
+        self.pending: str | None = None
+        self.t = 0.0
+
+    def name(self) -> str:
+        return self.instance.name if self.instance is not None else (self.pending or "?")
+
+
 def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: dict, record_every: int,
          record, csv_path, progress, interrupt: dict) -> Results:
     workdir = unpack_dir(unpacked_size({network_dir / c["fmu"] for c in network["components"]}, this_platform))
@@ -185,77 +198,142 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
     libraries = Libraries()
     instances: list[Instance2] = []
     recorder: _Recorder | None = None
-    current: Instance2 | None = None
-    pending: str | None = None  # a component whose instance is being created
-    t = 0.0
+    calls = _Calls()
     try:
-        descriptions = {}
-        for comp in network["components"]:
-            fmu_path = network_dir / comp["fmu"]
-            if fmu_path not in descriptions:
-                descriptions[fmu_path] = load(comp["name"], fmu_path, workdir)
-            unzipdir, md = descriptions[fmu_path]
-            current, pending = None, comp["name"]
-            current = create(pending, unzipdir, md, fmu_path, log, libraries, params.get(pending, {}))
-            instances.append(current)
-        pending = None
+        _instantiate(network, network_dir, workdir, log, libraries, params, instances, calls)
         by_name = {inst.name: inst for inst in instances}
-        where = network_dir / NETWORK_FILE
         unknown = sorted(set(params) - set(by_name))
         if unknown:
             raise NetworkError("parameters", unknown[0], "no component of that name in the network")
-
-        if record is not None:
-            wanted = {(str(i), str(v)) for i, v in record}
-            for i, v in sorted(wanted):
-                if i not in by_name:
-                    raise NetworkError("run_network", "record", f"no component named {i!r}")
-                if v not in {o.name for o in by_name[i].outputs}:
-                    raise NetworkError("run_network", "record", f"{i} has no output {v!r}")
-            connected = {tuple(c["from"]) for c in network["connections"]}
-            for inst in instances:
-                inst.outputs = [o for o in inst.outputs if (inst.name, o.name) in wanted | connected]
-        names = [f"{inst.name}.{v.name}" for inst in instances for v in inst.outputs]
-        out_vector = np.zeros(len(names))
-        offset = 0
-        column = {}
+        wanted = None if record is None else _keep_recorded_outputs(network, instances, by_name, record)
+        names, out_vector, column = _bind_outputs(instances)
+        _wire(network, network_dir / NETWORK_FILE, instances, by_name, column)
         for inst in instances:
-            for k, v in enumerate(inst.outputs):  # bind() lays the outputs out in this order
-                column[(inst.name, v.name)] = offset + k
-            offset = inst.bind(out_vector, offset)
-
-        wiring: dict[str, tuple[list[Var], list[int]]] = {inst.name: ([], []) for inst in instances}
-        for c in network["connections"]:
-            (src, out), (dst, inp) = c["from"], c["to"]
-            if src not in by_name or dst not in by_name:
-                raise NetworkError(where, "connections", f"{src}.{out} -> {dst}.{inp} names an unknown component")
-            if (src, out) not in column:
-                raise NetworkError(where, "connections", f"{src} has no output {out!r}")
-            if inp not in by_name[dst].inputs:
-                raise NetworkError(where, "connections", f"{dst} has no input {inp!r}")
-            wiring[dst][0].append(by_name[dst].inputs[inp])
-            wiring[dst][1].append(column[(src, out)])
-        for inst in instances:
-            inst.wire(*wiring[inst.name])
-
-        for inst in instances:
-            current = inst
+            calls.instance = inst
             inst.initialise(params.get(inst.name, {}), stop)
+        recorder, record_row = _make_recorder(names, wanted, out_vector, steps, record_every, csv_path)
+        _step_network(instances, out_vector, record_row, steps, h, stop, record_every, progress, interrupt, calls)
+        for inst in instances:
+            calls.instance = inst
+            inst.fmu.terminate()
+        recorder.close()
+        return recorder.results(complete=True)
+    except KeyboardInterrupt:
+        if recorder is None:
+            raise
+        recorder.close()
+        return recorder.results(complete=False, error=f"interrupted at t = {calls.t:.6g} s",
+                                stopped_by=interrupt["signum"] or signal.SIGINT)
+    except FMICallException as exc:
+        partial = None
+        if recorder is not None:
+            recorder.close()
+            partial = recorder.results(complete=False, error=str(exc))
+        status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
+        name = calls.name()
+        raise CosimError(name, calls.t, exc.function, status, list(log.by_instance.get(name, ())), partial) from None
+    finally:
+        if recorder is not None:
+            recorder.close()
+        for inst in instances:
+            # fmi2FreeInstance, but no dlclose of the FMU's library: unloading pythonfmu's
+            # export library inside a Python host corrupts the heap now and then
+            # (PythonFMU#228, FMPy#147 suggests the same workaround).
+            try:
+                inst.free()
+            except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly; the run is over anyway
+                pass
+        log.release(inst.name for inst in instances)
+        shutil.rmtree(workdir, ignore_errors=True)
 
-        pick = None if record is None else np.array([k for k, n in enumerate(names) if tuple(n.split(".", 1)) in wanted],
-                                                    dtype=np.intp)
-        kept = names if pick is None else [names[k] for k in pick]
-        problem = record_size_problem(steps // record_every, len(kept))
-        if problem:
-            raise NetworkError("run_network", "stop_time", problem)
-        recorder = _Recorder(kept, steps // record_every + 2, Path(csv_path) if csv_path else None)
-        row = out_vector if pick is None else np.empty(len(pick))
 
-        def record_row(t):
-            if pick is not None:
-                np.take(out_vector, pick, out=row)
-            recorder.add(t, row)
+def _instantiate(network, network_dir: Path, workdir, log, libraries: Libraries, params: dict,
+                 instances: list[Instance2], calls: _Calls) -> None:
+    """Every component's instance, appended to ``instances`` as soon as it exists, so that a failure frees
+    the ones made before it."""
+    descriptions = {}
+    for comp in network["components"]:
+        fmu_path = network_dir / comp["fmu"]
+        if fmu_path not in descriptions:
+            descriptions[fmu_path] = load(comp["name"], fmu_path, workdir)
+        unzipdir, md = descriptions[fmu_path]
+        calls.instance, calls.pending = None, comp["name"]
+        calls.instance = create(calls.pending, unzipdir, md, fmu_path, log, libraries, params.get(calls.pending, {}))
+        instances.append(calls.instance)
+    calls.pending = None
 
+
+def _keep_recorded_outputs(network, instances: list[Instance2], by_name: dict, record) -> set[tuple[str, str]]:
+    """The (instance, output) pairs asked for, checked; every instance keeps only those and its connected
+    outputs (the others are never read)."""
+    wanted = {(str(i), str(v)) for i, v in record}
+    for i, v in sorted(wanted):
+        if i not in by_name:
+            raise NetworkError("run_network", "record", f"no component named {i!r}")
+        if v not in {o.name for o in by_name[i].outputs}:
+            raise NetworkError("run_network", "record", f"{i} has no output {v!r}")
+    connected = {tuple(c["from"]) for c in network["connections"]}
+    for inst in instances:
+        inst.outputs = [o for o in inst.outputs if (inst.name, o.name) in wanted | connected]
+    return wanted
+
+
+def _bind_outputs(instances: list[Instance2]) -> tuple[list[str], np.ndarray, dict[tuple[str, str], int]]:
+    """(every output's ``instance.variable`` name, the vector the FMUs write them into, (instance, output) ->
+    its index there)."""
+    names = [f"{inst.name}.{v.name}" for inst in instances for v in inst.outputs]
+    out_vector = np.zeros(len(names))
+    offset = 0
+    column = {}
+    for inst in instances:
+        for k, v in enumerate(inst.outputs):  # bind() lays the outputs out in this order
+            column[(inst.name, v.name)] = offset + k
+        offset = inst.bind(out_vector, offset)
+    return names, out_vector, column
+
+
+def _wire(network, where: Path, instances: list[Instance2], by_name: dict, column: dict) -> None:
+    """Each instance's inputs to the outputs of network.json's connections, checked."""
+    wiring: dict[str, tuple[list[Var], list[int]]] = {inst.name: ([], []) for inst in instances}
+    for c in network["connections"]:
+        (src, out), (dst, inp) = c["from"], c["to"]
+        if src not in by_name or dst not in by_name:
+            raise NetworkError(where, "connections", f"{src}.{out} -> {dst}.{inp} names an unknown component")
+        if (src, out) not in column:
+            raise NetworkError(where, "connections", f"{src} has no output {out!r}")
+        if inp not in by_name[dst].inputs:
+            raise NetworkError(where, "connections", f"{dst} has no input {inp!r}")
+        wiring[dst][0].append(by_name[dst].inputs[inp])
+        wiring[dst][1].append(column[(src, out)])
+    for inst in instances:
+        inst.wire(*wiring[inst.name])
+
+
+def _make_recorder(names: list[str], wanted, out_vector: np.ndarray, steps: int, record_every: int, csv_path):
+    """(the recorder of the outputs in ``wanted``, all if None, and ``record_row(t)``, which adds their
+    values now in ``out_vector``)."""
+    pick = None if wanted is None else np.array([k for k, n in enumerate(names) if tuple(n.split(".", 1)) in wanted],
+                                                dtype=np.intp)
+    kept = names if pick is None else [names[k] for k in pick]
+    problem = record_size_problem(steps // record_every, len(kept))
+    if problem:
+        raise NetworkError("run_network", "stop_time", problem)
+    recorder = _Recorder(kept, steps // record_every + 2, Path(csv_path) if csv_path else None)
+    row = out_vector if pick is None else np.empty(len(pick))
+
+    def record_row(t):
+        if pick is not None:
+            np.take(out_vector, pick, out=row)
+        recorder.add(t, row)
+    return recorder, record_row
+
+
+def _step_network(instances: list[Instance2], out_vector: np.ndarray, record_row, steps: int, h: float, stop: float,
+                  record_every: int, progress, interrupt: dict, calls: _Calls) -> None:
+    """The run from t = 0 to ``steps * h``, recorded; ``calls`` says where it stopped if it did."""
+    # Locals in the loop, handed to ``calls`` once on the way out: an attribute set per FMU and step would cost.
+    current, t = calls.instance, calls.t
+    try:
         held = out_vector.copy()  # the outputs at t_k, which every FMU's inputs of step k come from
         for inst in instances:
             current = inst
@@ -282,38 +360,8 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
                 record_row((k + 1) * h)
             if progress is not None and (k + 1) % report_every == 0:
                 progress((k + 1) * h, stop)
-        for inst in instances:
-            current = inst
-            inst.fmu.terminate()
-        recorder.close()
-        return recorder.results(complete=True)
-    except KeyboardInterrupt:
-        if recorder is None:
-            raise
-        recorder.close()
-        return recorder.results(complete=False, error=f"interrupted at t = {t:.6g} s",
-                                stopped_by=interrupt["signum"] or signal.SIGINT)
-    except FMICallException as exc:
-        partial = None
-        if recorder is not None:
-            recorder.close()
-            partial = recorder.results(complete=False, error=str(exc))
-        status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
-        name = current.name if current is not None else (pending or "?")
-        raise CosimError(name, t, exc.function, status, list(log.by_instance.get(name, ())), partial) from None
     finally:
-        if recorder is not None:
-            recorder.close()
-        for inst in instances:
-            # fmi2FreeInstance, but no dlclose of the FMU's library: unloading pythonfmu's
-            # export library inside a Python host corrupts the heap now and then
-            # (PythonFMU#228, FMPy#147 suggests the same workaround).
-            try:
-                inst.free()
-            except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly; the run is over anyway
-                pass
-        log.release(inst.name for inst in instances)
-        shutil.rmtree(workdir, ignore_errors=True)
+        calls.instance, calls.t = current, t
 
 
 def drive_fmu(fmu_path: str | Path, runs: list[dict[str, np.ndarray]], outputs: list[str], *, step: float,
