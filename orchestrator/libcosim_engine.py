@@ -206,15 +206,7 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
     Returns {"time": (n+1,), "instance.variable": (n+1,)...}: Real as float64, Integer
     as int64.
     """
-    try:  # an optional dependency: without it, this engine says what to install
-        from libcosimpy.CosimEnums import CosimVariableCausality, CosimVariableType
-        from libcosimpy.CosimExecution import CosimExecution
-        from libcosimpy.CosimObserver import CosimObserver
-    except ModuleNotFoundError as exc:
-        if exc.name and exc.name.split(".")[0] == "libcosimpy":
-            raise LibcosimError("libcosimpy is not installed: pip install 'masfdi[libcosim]'") from None
-        raise
-
+    causality, variable_type, execution, observer = _libcosimpy()
     ssp_path = Path(ssp_path)
     where = label or str(ssp_path)
     if not ssp_path.exists():
@@ -223,6 +215,34 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
         problems = check_ssp(ssp_path)
         if problems:
             raise SSPError.collected(problems)
+    step_ns, start_ns, nsteps = _step_grid(step, stop, start)
+    _set_log_level(log_level)
+    root = _ssd_root(ssp_path)
+    ex = _load(execution, ssp_path, root, step_ns, where)
+    slaves = _slave_variables(ex, variable_type, causality)
+    record = _checked_record(record, slaves, root, where)
+    if parameters:
+        _apply_parameters(ex, slaves, parameters, where)
+    series = _observe(ex, observer, variable_type, slaves, record, nsteps, where)
+    _run_steps(ex, nsteps, step, stop, start, progress, where)
+    return _read_series(series, slaves, record, nsteps, step, start, step_ns, start_ns, where)
+
+
+def _libcosimpy():
+    """(CosimVariableCausality, CosimVariableType, CosimExecution, CosimObserver)."""
+    try:  # an optional dependency: without it, this engine says what to install
+        from libcosimpy.CosimEnums import CosimVariableCausality, CosimVariableType
+        from libcosimpy.CosimExecution import CosimExecution
+        from libcosimpy.CosimObserver import CosimObserver
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.split(".")[0] == "libcosimpy":
+            raise LibcosimError("libcosimpy is not installed: pip install 'masfdi[libcosim]'") from None
+        raise
+    return CosimVariableCausality, CosimVariableType, CosimExecution, CosimObserver
+
+
+def _step_grid(step: float, stop: float, start: float) -> tuple[int, int, int]:
+    """(the step and the start in ns, the number of steps), checked."""
     step_ns = _to_ns(step, "step")
     start_ns = _to_ns(start, "start")
     if step_ns <= 0:
@@ -232,34 +252,44 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
     if nsteps < 1 or abs(n_float - nsteps) > 1e-9 * max(1.0, n_float):
         raise NetworkError("libcosim", "stop_time", f"stop - start = {float(stop) - float(start):g} s is not a positive "
                                                     f"whole number of steps of {step:g} s")
-
     if start_ns != 0:
         raise NetworkError("libcosim", "start", "a start time other than 0 is not supported by libcosim's "
                                                 "CosimExecution.from_ssp_file (it always starts at 0)")
-    _set_log_level(log_level)
-    root = _ssd_root(ssp_path)
+    return step_ns, start_ns, nsteps
+
+
+def _load(execution, ssp_path: Path, root, step_ns: int, where: str):
+    """The archive as a CosimExecution, at ``step_ns``."""
     with scratch("libcosim") as tmp:
         loadable = _without_boundary(ssp_path, root, Path(tmp))
         try:
             if _annotated_step_ns(root) == step_ns:
                 # use the archive's own algorithm annotation (it may set numWorkerThreads)
-                ex = CosimExecution.from_ssp_file(str(loadable))
+                ex = execution.from_ssp_file(str(loadable))
             else:
-                ex = CosimExecution.from_ssp_file(str(loadable), step_ns)
+                ex = execution.from_ssp_file(str(loadable), step_ns)
         except AssertionError:
             raise LibcosimError(f"libcosim cannot load {where}: {_last_error()}") from None
     if not getattr(ex, "_CosimExecution__ptr", True):  # under python -O the wrapper's assert is gone
         raise LibcosimError(f"libcosim cannot load {where}: {_last_error()}")
+    return ex
 
-    type_names = {CosimVariableType.REAL.value: "Real", CosimVariableType.INTEGER.value: "Integer",
-                  CosimVariableType.BOOLEAN.value: "Boolean", CosimVariableType.STRING.value: "String"}
+
+def _slave_variables(ex, variable_type, causality) -> dict[str, tuple[int, dict]]:
+    """Instance name -> (its slave index, variable name -> (reference, type name, causality name))."""
+    type_names = {variable_type.REAL.value: "Real", variable_type.INTEGER.value: "Integer",
+                  variable_type.BOOLEAN.value: "Boolean", variable_type.STRING.value: "String"}
     slaves: dict[str, tuple[int, dict]] = {}
     for info in ex.slave_infos():
         variables = {}
         for v in ex.slave_variables(info.index):
-            variables[v.name.decode()] = (v.reference, type_names[v.type], CosimVariableCausality(v.causality).name)
+            variables[v.name.decode()] = (v.reference, type_names[v.type], causality(v.causality).name)
         slaves[info.name.decode()] = (info.index, variables)
+    return slaves
 
+
+def _checked_record(record, slaves: dict, root, where: str) -> list[tuple[str, str]]:
+    """The (instance, variable) pairs to record (None: every Real and Integer output), each one libcosim can."""
     if record is None:  # every output, in the system description's component order
         order = _component_order(root)
         names = sorted(slaves, key=lambda n: (order.index(n) if n in order else len(order), n))
@@ -277,20 +307,25 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
                             "time-series observer records only Real and Integer variables")
     if problems:
         raise LibcosimError("\n".join(problems))
+    return record
 
-    if parameters:
-        _apply_parameters(ex, slaves, parameters, where)
 
-    series = CosimObserver.create_time_series(nsteps + 1)
+def _observe(ex, observer, variable_type, slaves: dict, record: list, nsteps: int, where: str):
+    """A time-series observer of ``record``, added to ``ex``."""
+    series = observer.create_time_series(nsteps + 1)
     if not ex.add_observer(series):
         raise LibcosimError(f"{where}: cannot add a time-series observer: {_last_error()}")
     for inst, name in record:
         index, variables = slaves[inst]
         ref, vtype, _ = variables[name]
-        vt = CosimVariableType.REAL if vtype == "Real" else CosimVariableType.INTEGER
+        vt = variable_type.REAL if vtype == "Real" else variable_type.INTEGER
         if not series.start_time_series(index, ref, vt):
             raise LibcosimError(f"{where}: cannot observe {inst}.{name}: {_last_error()}")
+    return series
 
+
+def _run_steps(ex, nsteps: int, step: float, stop: float, start: float, progress, where: str) -> None:
+    # Without progress to report, one call: libcosim runs every step without coming back to Python.
     chunk = nsteps if progress is None else max(1, nsteps // 100)
     done = 0
     while done < nsteps:
@@ -303,6 +338,10 @@ def run_libcosim(ssp_path, *, step: float, stop: float, record: Iterable[tuple[s
         if progress is not None:
             progress(float(start) + done * float(step), float(stop))
 
+
+def _read_series(series, slaves: dict, record: list, nsteps: int, step: float, start: float, step_ns: int,
+                 start_ns: int, where: str) -> dict[str, np.ndarray]:
+    """{"time": ..., "instance.variable": ...}: every recorded variable at every step, checked to be that."""
     out: dict[str, np.ndarray] = {"time": float(start) + np.arange(nsteps + 1) * float(step)}
     for inst, name in record:
         index, variables = slaves[inst]
