@@ -441,37 +441,41 @@ class Network:
         runs = tuple(runs)
         if not runs:
             raise ValueError("need at least one run")
-        spec, h, T, q, lay = self.design.spec, self.h, self.T, self.q, self.layout
-        R = len(runs)
+        self._check_fault_agents(runs)
+        spec, h, T, W = self.design.spec, self.h, self.T, self.window
+        stops = np.array([int(round((spec.simulation.stop_time if r.stop_time is None else r.stop_time) / h))
+                          for r in runs])
+        steps = int(stops.max())
+        noise = _NoiseBuffer(self.agents, spec.disturbance, runs, self.q)
+        pulses, f0 = self._fault_pulses(runs)
+        G = self.fault_responses(-(-steps // T) * T) if pulses else {}   # every block adds all of its T steps
+        g = self._initial_inputs(len(runs), f0, noise.buf)
+        maxS, bad, events, rec = self._step_blocks(g, noise, pulses, G, stops, trace)
+        # sqrt(max S / W) is the max of sqrt(S / W): both operations are monotone. NaN: no step counted.
+        maxima = {i: np.where(v == -np.inf, np.nan, np.sqrt(np.where(v == -np.inf, 0.0, v) / W))
+                  for i, v in maxS.items()}
+        trace_out = None
+        if trace:
+            trace_out = {i: {"J": t["J"][:steps + 1].transpose(2, 0, 1), "flag": t["flag"][:steps + 1].transpose(2, 0, 1),
+                             "decision": t["decision"][:steps + 1].T} for i, t in rec.items()}
+        obs = self.observers
+        return BatchResult(runs, h, stops, {i: obs[i]["model"].nz for i in obs}, maxima,
+                           {i: {key: _collect(v, len(runs)) for key, v in e.items()} for i, e in events.items()},
+                           {i: v for i, v in bad.items()}, trace_out)
+
+    def _check_fault_agents(self, runs: tuple[Run, ...]) -> None:
         ids = {a.id for a in self.agents}
         for r in runs:
             for f in r.faults:
                 if f.agent not in ids:
                     raise ValueError(f"a fault of run seed {r.seed} names agent {f.agent}, not in the network")
-        stops = np.array([int(round((spec.simulation.stop_time if r.stop_time is None else r.stop_time) / h))
-                          for r in runs])
-        steps = int(stops.max())
-        blocks = -(-steps // T)
-        same_length = bool((stops == steps).all())
 
-        # Noise: each run's own generators (the FMUs'), many samples per call into a buffer per agent.
-        dist = spec.disturbance
-        noise = {a.id: [BandLimitedNoise(dist.power, dist.correlation_time, r.seed, a.id, a.nd) for r in runs]
-                 for a in self.agents}
-        span = max(q, (NOISE_BYTES // (8 * R * max(a.nd for a in self.agents))) // q * q)
-        buf = {}
-        first = {"at": 0}
-
-        def fill(sample: int):  # buf[a]: (span samples, nd, R)
-            first["at"] = sample
-            for a in self.agents:
-                buf[a.id] = np.stack([gen.take(span) for gen in noise[a.id]], axis=2)
-
-        fill(0)
-
-        # Fault pulses: step of start and stop; f at t = 0 enters y_0 (the reference's initial output).
+    def _fault_pulses(self, runs: tuple[Run, ...]) -> tuple[dict[int, "_Pulses"], dict[int, np.ndarray]]:
+        """(agent -> its pulses in the batch, agent -> f at t = 0 per run): a pulse's start and stop step; f at
+        t = 0 enters y_0 (the reference's initial output)."""
+        spec, h = self.design.spec, self.h
         pulses = {}  # agent -> (run index, k1, k2, vector) arrays
-        f0 = {a.id: np.zeros((a.nf, R)) for a in self.agents}
+        f0 = {a.id: np.zeros((a.nf, len(runs))) for a in self.agents}
         for r, run in enumerate(runs):
             for f in run.faults:
                 a = spec.agent(f.agent)
@@ -482,27 +486,43 @@ class Network:
                 pulses.setdefault(a.id, []).append((r, k1, k2, v))
                 if k1 == 0:
                     f0[a.id][:, r] = f0[a.id][:, r] + v
-        pulses = {a: _Pulses(ps) for a, ps in pulses.items()}
-        G = self.fault_responses(blocks * T) if pulses else {}
+        return {a: _Pulses(ps) for a, ps in pulses.items()}, f0
 
+    def _initial_inputs(self, R: int, f0: dict[int, np.ndarray], noise: dict[int, np.ndarray]) -> np.ndarray:
+        """The per-run input of the first block without fault columns: the states x0, y_0 and the constant 1."""
+        lay = self.layout
         g = np.zeros((lay.size, R))
         g[lay.one] = 1.0
         for a in self.agents:
             x0 = np.repeat(a.x0[:, None], R, axis=1)
             g[lay.x[a.id]] = x0
-            g[lay.y[a.id]] = a.C @ x0 + a.Df @ f0[a.id] + a.Dd @ buf[a.id][0]
-        g = g[self._no_f]  # the per-run input without fault columns
+            g[lay.y[a.id]] = a.C @ x0 + a.Df @ f0[a.id] + a.Dd @ noise[a.id][0]
+        return g[self._no_f]
+
+    def _input_columns(self):
+        """Rows of the per-run input without fault columns: each observer's, each plant's, and per agent its x, y
+        and d."""
+        lay = self.layout
         col = np.full(lay.size, -1)
         col[self._no_f] = np.arange(self._no_f.size)
-        cols = {i: col[o["ncols"]] for i, o in self.observers.items()}
-        pcols = {j: col[p["ncols"]] for j, p in self.plants.items()}
-        xcol = {a.id: col[lay.x[a.id]] for a in self.agents}
-        ycol = {a.id: col[lay.y[a.id]] for a in self.agents}
-        dcol = {a.id: col[lay.d[a.id]] for a in self.agents}
+        return ({i: col[o["ncols"]] for i, o in self.observers.items()},
+                {j: col[p["ncols"]] for j, p in self.plants.items()},
+                {a.id: col[lay.x[a.id]] for a in self.agents},
+                {a.id: col[lay.y[a.id]] for a in self.agents},
+                {a.id: col[lay.d[a.id]] for a in self.agents})
 
+    def _step_blocks(self, g: np.ndarray, noise: "_NoiseBuffer", pulses: dict, G: dict, stops: np.ndarray,
+                     trace: bool):
+        """Step the batch block by block: (per observer the largest S counted, the first non-finite step, the
+        alarm and decision changes, and with ``trace`` J, flags and decisions at every step)."""
+        T, q, R, W = self.T, self.q, stops.size, self.window
+        steps = int(stops.max())
+        blocks = -(-steps // T)
+        same_length = bool((stops == steps).all())
+        cols, pcols, xcol, ycol, dcol = self._input_columns()
         obs = self.observers
         xhat = {i: np.zeros((o["model"].n, R)) for i, o in obs.items()}
-        windows = {i: _Window(R, self.window, o["model"].nz) for i, o in obs.items()}
+        windows = {i: _Window(R, W, o["model"].nz) for i, o in obs.items()}
         confirm = {i: _Confirm(R, self.confirm) for i in obs}
         deciders = self.deciders
         fired_last = {i: np.zeros((len(o["model"].neighbors), R), bool) for i, o in obs.items()}
@@ -511,22 +531,14 @@ class Network:
         maxS = {i: np.full(R, -np.inf) for i in obs}
         bad = {i: np.full(R, -1) for i in obs}
         events = {i: {"alarm": [], "decision": []} for i in obs}
-        rec = None
-        if trace:
-            rec = {i: {"J": np.zeros((blocks * T + 1, o["model"].nz, R)),
-                       "flag": np.zeros((blocks * T + 1, o["model"].nz, R), bool),
-                       "decision": np.zeros((blocks * T + 1, R), np.int64)} for i, o in obs.items()}
-        W = self.window
+        rec = self._trace_buffers(blocks * T + 1, R) if trace else None
         zero_c = np.zeros((T, R), np.int64)
         for b in range(blocks):
             k0 = b * T
             k = k0 + np.arange(T)
-            s0 = k0 // self.per_sample
-            if s0 + q > first["at"] + span:
-                fill(first["at"] + span)
-            o0 = s0 - first["at"]
+            o0 = noise.offset(k0 // self.per_sample)
             for a in self.agents:
-                g[dcol[a.id]] = buf[a.id][o0:o0 + q].reshape(-1, R)
+                g[dcol[a.id]] = noise.buf[a.id][o0:o0 + q].reshape(-1, R)
             flag_on = k >= self.armed_from   # the steps whose flags count; the maxima are over them too
             counted = flag_on.copy()
             if same_length:
@@ -578,17 +590,35 @@ class Network:
             for j, v in new.items():
                 n = self.plants[j]["agent"].n
                 g[xcol[j]], g[ycol[j]] = v[:n], v[n:]
+        return maxS, bad, events, rec
 
-        # sqrt(max S / W) is the max of sqrt(S / W): both operations are monotone. NaN: no step counted.
-        maxima = {i: np.where(v == -np.inf, np.nan, np.sqrt(np.where(v == -np.inf, 0.0, v) / W))
-                  for i, v in maxS.items()}
-        trace_out = None
-        if trace:
-            trace_out = {i: {"J": t["J"][:steps + 1].transpose(2, 0, 1), "flag": t["flag"][:steps + 1].transpose(2, 0, 1),
-                             "decision": t["decision"][:steps + 1].T} for i, t in rec.items()}
-        return BatchResult(runs, h, stops, {i: obs[i]["model"].nz for i in obs}, maxima,
-                           {i: {key: _collect(v, R) for key, v in e.items()} for i, e in events.items()},
-                           {i: v for i, v in bad.items()}, trace_out)
+    def _trace_buffers(self, rows: int, R: int) -> dict[int, dict[str, np.ndarray]]:
+        return {i: {"J": np.zeros((rows, o["model"].nz, R)), "flag": np.zeros((rows, o["model"].nz, R), bool),
+                    "decision": np.zeros((rows, R), np.int64)} for i, o in self.observers.items()}
+
+
+class _NoiseBuffer:
+    """Each run's own noise generators (the FMUs'), drawn many samples per call into a buffer per agent:
+    ``buf[agent]`` (span samples, nd, R), from sample ``first`` on."""
+
+    def __init__(self, agents, disturbance, runs: tuple[Run, ...], q: int):
+        self.agents, self.q = agents, q
+        self.generators = {a.id: [BandLimitedNoise(disturbance.power, disturbance.correlation_time, r.seed, a.id, a.nd)
+                                  for r in runs] for a in agents}
+        self.span = max(q, (NOISE_BYTES // (8 * len(runs) * max(a.nd for a in agents))) // q * q)
+        self.buf: dict[int, np.ndarray] = {}
+        self._fill(0)
+
+    def _fill(self, sample: int) -> None:
+        self.first = sample
+        for a in self.agents:
+            self.buf[a.id] = np.stack([gen.take(self.span) for gen in self.generators[a.id]], axis=2)
+
+    def offset(self, sample: int) -> int:
+        """Where the q samples from ``sample`` on are in ``buf`` (drawing the next span first if they are past it)."""
+        if sample + self.q > self.first + self.span:
+            self._fill(self.first + self.span)
+        return sample - self.first
 
 
 class _Pulses:
