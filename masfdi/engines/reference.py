@@ -90,66 +90,20 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
     budget.update(max_mismatched_blocks or {})
     ids = spec.ids
     time = np.arange(steps + 1) * h
-
-    plants, observers = {}, {}
-    for a in spec.agents:
-        Phi, Gam = zoh(a.A, np.hstack([a.B, a.Bf, a.Bd]), h)
-        plants[a.id] = dict(agent=a, Phi=Phi, Gam=Gam, x=a.x0.copy(),
-                            noise=BandLimitedNoise(spec.disturbance.power, spec.disturbance.correlation_time,
-                                                   seed, a.id, a.nd))
-    for ad in design.agents:
-        m = ad.model
-        Phi, Gam = zoh(m.A - ad.L @ m.C, np.hstack([m.Bu, ad.L]), h)
-        observers[m.agent] = dict(model=m, Phi=Phi, Gam=Gam, xhat=np.zeros(m.n),
-                                  rms=WindowedRMS(window, m.nz), flag=np.zeros(m.nz),
-                                  confirmation=Confirmation(confirm),
-                                  J_th=thresholds.get(m.agent, NO_THRESHOLD))
-
-    # Each agent's input and its own fault pulses, looked up once: per step the cost stays linear in N.
-    if not faults:
-        fault_amplitudes = {}
-    vectors = {n: (fl.vector(spec.agent(fl.agent).nf) if fault_amplitudes is None
-                   else np.asarray(fault_amplitudes.get(n, np.zeros(spec.agent(fl.agent).nf)), dtype=float))
-               for n, fl in enumerate(spec.faults)}
-    pulses = {a.id: (a, [(first_step(fl.start, h), first_step(fl.stop, h), vectors[n])
-                         for n, fl in enumerate(spec.faults) if fl.agent == a.id])
-              for a in spec.agents}
-
-    def inputs(i, k):
-        a, own = pulses[i]
-        f = np.zeros(a.nf)
-        for on, off, vector in own:
-            if on <= k < off:
-                f = f + vector
-        return a.u.copy(), f
-
+    plants = _plants(spec, h, seed)
+    observers = _observers(design, h, window, confirm, thresholds)
+    pulses = _fault_pulses(spec, h, faults, fault_amplitudes)
     y = {}
     for i, p in plants.items():
         a = p["agent"]
-        _, f0 = inputs(i, 0)
+        _, f0 = _inputs(pulses[i], 0)
         y[i] = a.C @ p["x"] + a.Df @ f0 + a.Dd @ p["noise"].sample(0)
 
     rec: dict[str, list] = {}
-
-    def record(name, values):
-        for k, v in enumerate(np.atleast_1d(values), start=1):
-            rec.setdefault(f"{name}[{k}]", []).append(float(v))
-
     out = {i: dict(r=np.zeros(o["model"].nz), J=np.zeros(o["model"].nz), decision=0) for i, o in observers.items()}
     for k in range(steps + 1):
-        now = {i: inputs(i, k) for i in ids}  # (u, f) at t_k, read by the record and the step alike
-        for i in ids:
-            u, f = now[i]
-            record(f"agent{i}_stimulus.u", u)
-            record(f"agent{i}_stimulus.f", f)
-            record(f"agent{i}_plant.y", y[i])
-            record(f"agent{i}_plant.x", plants[i]["x"])
-            o = observers[i]
-            record(f"agent{i}_observer.xhat", o["xhat"])
-            record(f"agent{i}_observer.r", out[i]["r"])
-            record(f"agent{i}_observer.J", out[i]["J"])
-            record(f"agent{i}_observer.flag", o["flag"])
-            rec.setdefault(f"agent{i}_observer.decision", []).append(out[i]["decision"])
+        now = {i: _inputs(pulses[i], k) for i in ids}  # (u, f) at t_k, read by the record and the step alike
+        _record_step(rec, ids, now, y, plants, observers, out)
         if k == steps:
             break
         # Jacobi: everything below reads the values at t_k only.
@@ -177,6 +131,74 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
             o["xhat"] = o["Phi"] @ o["xhat"] + o["Gam"] @ np.concatenate([uN, z])
         y = y_next
     return Results(time, {name: np.asarray(v) for name, v in rec.items()})
+
+
+def _plants(spec, h: float, seed: int) -> dict[int, dict]:
+    """Agent -> its plant: the discretised matrices, the state x0 and the noise generator."""
+    plants = {}
+    for a in spec.agents:
+        Phi, Gam = zoh(a.A, np.hstack([a.B, a.Bf, a.Bd]), h)
+        plants[a.id] = dict(agent=a, Phi=Phi, Gam=Gam, x=a.x0.copy(),
+                            noise=BandLimitedNoise(spec.disturbance.power, spec.disturbance.correlation_time,
+                                                   seed, a.id, a.nd))
+    return plants
+
+
+def _observers(design: Design, h: float, window: int, confirm: int, thresholds: dict[int, float]) -> dict[int, dict]:
+    """Agent -> its observer: the discretised matrices, the state, the residual evaluator, flags and decision."""
+    observers = {}
+    for ad in design.agents:
+        m = ad.model
+        Phi, Gam = zoh(m.A - ad.L @ m.C, np.hstack([m.Bu, ad.L]), h)
+        observers[m.agent] = dict(model=m, Phi=Phi, Gam=Gam, xhat=np.zeros(m.n),
+                                  rms=WindowedRMS(window, m.nz), flag=np.zeros(m.nz),
+                                  confirmation=Confirmation(confirm),
+                                  J_th=thresholds.get(m.agent, NO_THRESHOLD))
+    return observers
+
+
+def _fault_pulses(spec, h: float, faults: bool, fault_amplitudes: dict[int, np.ndarray] | None) -> dict:
+    """Agent -> (the agent, its own pulses as (first step, first step after, vector)): each agent's input
+    looked up once, so that per step the cost stays linear in N."""
+    if not faults:
+        fault_amplitudes = {}
+    vectors = {n: (fl.vector(spec.agent(fl.agent).nf) if fault_amplitudes is None
+                   else np.asarray(fault_amplitudes.get(n, np.zeros(spec.agent(fl.agent).nf)), dtype=float))
+               for n, fl in enumerate(spec.faults)}
+    return {a.id: (a, [(first_step(fl.start, h), first_step(fl.stop, h), vectors[n])
+                       for n, fl in enumerate(spec.faults) if fl.agent == a.id])
+            for a in spec.agents}
+
+
+def _inputs(agent_pulses, k: int):
+    """(u, f) of an agent at step k, from its entry of :func:`_fault_pulses`."""
+    a, own = agent_pulses
+    f = np.zeros(a.nf)
+    for on, off, vector in own:
+        if on <= k < off:
+            f = f + vector
+    return a.u.copy(), f
+
+
+def _record_step(rec: dict[str, list], ids, now: dict, y: dict, plants: dict, observers: dict, out: dict) -> None:
+    """Every signal at t_k appended to ``rec``, named like the co-simulation's records."""
+    for i in ids:
+        u, f = now[i]
+        _record(rec, f"agent{i}_stimulus.u", u)
+        _record(rec, f"agent{i}_stimulus.f", f)
+        _record(rec, f"agent{i}_plant.y", y[i])
+        _record(rec, f"agent{i}_plant.x", plants[i]["x"])
+        o = observers[i]
+        _record(rec, f"agent{i}_observer.xhat", o["xhat"])
+        _record(rec, f"agent{i}_observer.r", out[i]["r"])
+        _record(rec, f"agent{i}_observer.J", out[i]["J"])
+        _record(rec, f"agent{i}_observer.flag", o["flag"])
+        rec.setdefault(f"agent{i}_observer.decision", []).append(out[i]["decision"])
+
+
+def _record(rec: dict[str, list], name: str, values) -> None:
+    for k, v in enumerate(np.atleast_1d(values), start=1):
+        rec.setdefault(f"{name}[{k}]", []).append(float(v))
 
 
 def run(*, design: Design, network_dir=None, parameters=None, stop_time=None, step=None, record=None, csv_path=None,
