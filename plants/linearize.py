@@ -19,6 +19,7 @@ must then be given by hand (the plant check compares them with the FMU).
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 import shutil
 from dataclasses import dataclass, field
@@ -116,11 +117,26 @@ def _elements(desc: Description, refs, causality: str, sizes, where: str) -> lis
     return out
 
 
+def _fmu_calls(method):
+    """The FMU's failure, said as the input's: fmpy raises plain exceptions (or FMICallException) from a
+    failed FMI call, so only the methods that call the FMU are wrapped, never masfdi's own numerics."""
+    @functools.wraps(method)
+    def calling(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except LinearizeError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - fmpy's failed calls have no narrower class
+            raise LinearizeError(self.desc.path, "(FMU)", f"failed while evaluating the model ({exc})"
+                                 f"{_said(self.messages)}") from None
+    return calling
+
+
 class _Model:
     """A model-exchange instance in continuous-time mode, evaluated at given states and inputs."""
 
     def __init__(self, desc: Description, unzipdir: str, start: dict, time: float, log, messages):
-        self.desc, self.time = desc, time
+        self.desc, self.time, self.messages = desc, time, messages
         self.sizes = desc.sizes(start)
         md = desc.model
         if desc.fmi == 2:
@@ -172,6 +188,7 @@ class _Model:
             setter = getattr(self.fmu, f"set{'Int64' if var.type == 'Enumeration' else var.type}")
         setter([var.vr], values)
 
+    @_fmu_calls
     def states(self) -> np.ndarray:
         x = (ctypes.c_double * self.nx)()
         self.fmu.getContinuousStates(x, self.nx)
@@ -190,6 +207,7 @@ class _Model:
             self._values[var.vr] = buf
         return self._values[var.vr]
 
+    @_fmu_calls
     def set_inputs(self, values: dict[str, float]) -> None:
         touched = {}
         for name, value in values.items():
@@ -203,6 +221,7 @@ class _Model:
             else:
                 getattr(self.fmu, f"set{var.type}")([var.vr], buf.tolist())
 
+    @_fmu_calls
     def evaluate(self, x: np.ndarray, inputs: dict[str, float], outputs: list[str]) -> tuple[np.ndarray, np.ndarray]:
         xs = (ctypes.c_double * self.nx)(*x)
         self.fmu.setContinuousStates(xs, self.nx)
@@ -214,6 +233,7 @@ class _Model:
             self.fmu.getContinuousStateDerivatives(dx, self.nx)
         return np.array(dx[:]), self.read(outputs)
 
+    @_fmu_calls
     def read(self, names: list[str]) -> np.ndarray:
         out = []
         for name in names:
@@ -225,6 +245,7 @@ class _Model:
                 out.append(getattr(self.fmu, f"get{var.type}")([var.vr], size)[0 if k is None else k])
         return np.array(out)
 
+    @_fmu_calls
     def directional(self, unknowns: list[str], knowns: list[str]) -> np.ndarray:
         """d(unknowns)/d(knowns) from the FMU's directional derivatives (element names, scalars or arrays)."""
         def layout(names):
@@ -342,10 +363,6 @@ def linearize(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None
         J = _finite_differences(model, names, x0, w0, eps)
         model.evaluate(x0, w0, mapping["y"])
         J, method, step = _prefer_directional(model, desc, names, J, eps, finite_differences)
-    except LinearizeError:
-        raise
-    except Exception as exc:  # noqa: BLE001
-        raise LinearizeError(desc.path, "(FMU)", f"failed while evaluating the model ({exc}){_said(messages)}") from None
     finally:
         if model is not None:
             try:

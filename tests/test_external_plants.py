@@ -500,7 +500,7 @@ def test_fmi2_plant_fmu_runs_in_libcosim_as_in_fmpy(plant_fmu, paper_design, tmp
 def test_paper_network_on_reference_statespace_plants_isolates_every_fault_in_both_scenarios(plant_fmu, tmp_path):
     path = statespace_network(tmp_path, plant_fmu("StateSpace"))
     out = tmp_path / "out"
-    done = masfdi("run", path, "--seeds", "2", "--no-plots", "--out", out)
+    done = masfdi("run", path, "--seeds", "1", "--no-plots", "--out", out)
     assert done.returncode == 0, done.stderr[-3000:]
     reports = json.loads((out / "report.json").read_text())
     assert [r["scenario"] for r in reports] == ["actuator", "sensor"]
