@@ -43,7 +43,7 @@ from fmpy.fmi1 import FMICallException
 from masfdi.errors import STOP_SIGNALS, CosimError, NetworkError
 from masfdi.network import NETWORK_FILE, grid_problem, read_network, record_size_problem, run_steps
 from masfdi.results import Results
-from masfdi.orchestrator.instances import STATUS, Instance2, Libraries, LogRouter, Var, create, load, this_platform
+from masfdi.orchestrator.instances import STATUS, Instance2, Libraries, LogRouter, Var, checked, create, load, this_platform
 from masfdi.orchestrator.unpack import unpack_dir, unpacked_size
 
 _CSV_CHUNK = 500  # rows kept in memory before they are appended to the CSV file
@@ -352,9 +352,7 @@ def _step_network(instances: list[Instance2], out_vector: np.ndarray, record_row
             for inst in instances:
                 current = inst
                 inst.write(held)
-                status = inst.do_step(inst.c, t, h, 1)
-                if status > 1:
-                    raise FMICallException("fmi2DoStep", status)
+                checked("fmi2DoStep", inst.do_step(inst.c, t, h, 1))
                 inst.read(out_vector)
             if (k + 1) % record_every == 0 or k + 1 == steps:
                 record_row((k + 1) * h)
@@ -406,9 +404,7 @@ def drive_fmu(fmu_path: str | Path, runs: list[dict[str, np.ndarray]], outputs: 
                 if table is not None:
                     source[:] = table[k]
                     current.write(source)
-                status = current.do_step(current.c, k * h, h, 1)
-                if status > 1:
-                    raise FMICallException(f"fmi{md.fmiVersion[0]}DoStep", status)
+                checked(f"fmi{md.fmiVersion[0]}DoStep", current.do_step(current.c, k * h, h, 1))
                 current.read(values)
                 rows[k + 1] = values
             current.fmu.terminate()
