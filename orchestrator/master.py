@@ -229,9 +229,7 @@ def _run(network, network_dir: Path, h: float, stop: float, steps: int, params: 
         if recorder is not None:
             recorder.close()
             partial = recorder.results(complete=False, error=str(exc))
-        status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
-        name = calls.name()
-        raise CosimError(name, calls.t, exc.function, status, list(log.by_instance.get(name, ())), partial) from None
+        raise _call_failed(exc, calls.name(), calls.t, log, partial) from None
     finally:
         if recorder is not None:
             recorder.close()
@@ -413,16 +411,9 @@ def drive_fmu(fmu_path: str | Path, runs: list[dict[str, np.ndarray]], outputs: 
             out.append(rows)
         return out
     except FMICallException as exc:
-        status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
-        raise CosimError(name, k * h, exc.function, status, list(log.by_instance.get(name, ()))) from None
+        raise _call_failed(exc, name, k * h, log) from None
     finally:
-        if current is not None:
-            try:
-                current.free()
-            except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly
-                pass
-        log.release([name])
-        shutil.rmtree(workdir, ignore_errors=True)
+        _release_alone(current, log, name, workdir)
 
 
 def initial_values(fmu_path: str | Path, names: list[str], *, parameters: dict | None = None,
@@ -453,13 +444,24 @@ def initial_values(fmu_path: str | Path, names: list[str], *, parameters: dict |
         current.fmu.terminate()
         return out
     except FMICallException as exc:
-        status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
-        raise CosimError(name, 0.0, exc.function, status, list(log.by_instance.get(name, ()))) from None
+        raise _call_failed(exc, name, 0.0, log) from None
     finally:
-        if current is not None:
-            try:
-                current.free()
-            except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly
-                pass
-        log.release([name])
-        shutil.rmtree(workdir, ignore_errors=True)
+        _release_alone(current, log, name, workdir)
+
+
+def _call_failed(exc: FMICallException, name: str, time: float, log: LogRouter, partial=None) -> CosimError:
+    """A failed FMI call as the CosimError that names the instance, the time and what the FMU logged."""
+    status = STATUS[exc.status] if 0 <= exc.status < 6 else str(exc.status)
+    return CosimError(name, time, exc.function, status, list(log.by_instance.get(name, ())), partial)
+
+
+def _release_alone(instance, log: LogRouter, name: str, workdir: Path) -> None:
+    """What an FMU run on its own (``drive_fmu``, ``initial_values``) leaves: its instance, its log record and
+    its unpacked copy."""
+    if instance is not None:
+        try:
+            instance.free()
+        except Exception:  # noqa: BLE001 - a failed FMU may not free cleanly
+            pass
+    log.release([name])
+    shutil.rmtree(workdir, ignore_errors=True)
