@@ -62,6 +62,12 @@ register(Backend(
     no_user_plants="whose stimulus makes their disturbance: the native stimulus has no noise generator yet"))
 
 
+def fmi_versions() -> dict[int, list[str]]:
+    """Every FMI version some backend writes -> the backends that write it, in version order."""
+    versions = sorted({v for b in BACKENDS.values() for v in b.fmi_versions})
+    return {v: [b.name for b in BACKENDS.values() if v in b.fmi_versions] for v in versions}
+
+
 def check_backend(name: str, *, option: str = "backend", fmi: int = 2) -> Backend:
     """The backend called ``name``, if registered and able to write FMI ``fmi`` FMUs."""
     if name not in BACKENDS:
@@ -75,4 +81,4 @@ def check_backend(name: str, *, option: str = "backend", fmi: int = 2) -> Backen
     return backend
 
 
-__all__ = ["Backend", "BACKENDS", "DEFAULT", "register", "check_backend"]
+__all__ = ["Backend", "BACKENDS", "DEFAULT", "register", "fmi_versions", "check_backend"]

@@ -54,7 +54,7 @@ from masfdi.model.decision_rules import DECISION_RULES, DEFAULT as DEFAULT_DECIS
 from masfdi.model.relative import relative_model
 
 from masfdi.build_fmus import export_library
-from masfdi.build_fmus.backends import BACKENDS, DEFAULT, check_backend
+from masfdi.build_fmus.backends import DEFAULT, check_backend, fmi_versions
 
 # The slave scripts are package data of masfdi.fmus, found through the package (never by a path
 # relative to this file, and never by importing a top-level ``fmus`` that a user's folder could shadow).
@@ -470,7 +470,7 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     ['agent1_observer.fmu', 'agent1_plant.fmu', 'agent1_stimulus.fmu']
     >>> native = masfdi.build_network(design, "out/native", backend="native", fmi=3)
     """
-    versions = sorted({v for b in BACKENDS.values() for v in b.fmi_versions})
+    versions = list(fmi_versions())
     if fmi not in versions or isinstance(fmi, bool):
         raise BuildError("fmi", repr(fmi), f"unknown FMI version; expected one of {', '.join(map(str, versions))}")
     chosen = check_backend(backend, fmi=fmi)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from masfdi import __version__
 from masfdi.errors import STOP_SIGNALS, CosimError, InputError, MasfdiError, Terminated, interruption, signal_name, signal_of
-from masfdi.build_fmus.backends import BACKENDS, DEFAULT as DEFAULT_BACKEND
+from masfdi.build_fmus.backends import BACKENDS, DEFAULT as DEFAULT_BACKEND, fmi_versions
 from masfdi.engines.registry import ENGINES, fmu_engines
 from masfdi.files import check_not_input, check_output_file, check_output_folder, scratch
 from masfdi.network import NO_THRESHOLD
@@ -585,8 +585,7 @@ def _backend_arg(q):
 
 
 def _fmi_arg(q):
-    versions = {v: [b.name for b in BACKENDS.values() if v in b.fmi_versions]
-                for v in sorted({v for b in BACKENDS.values() for v in b.fmi_versions})}
+    versions = fmi_versions()
     q.add_argument("--fmi", type=int, choices=tuple(versions), default=2,
                    help="FMI version of the FMUs (3: co-simulation with array variables); " + "; ".join(
                        f"{v}: the {' or '.join(names)} backend" for v, names in versions.items()))
