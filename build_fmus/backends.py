@@ -20,8 +20,7 @@ class Backend:
 
     ``write(kit, components, out, staging, *, step, fmi, prepared, model_description)`` writes one FMU
     per component into ``out``; ``prepare()``, if given, runs before anything is written (a missing
-    tool is refused then) and its value is passed as ``prepared``. ``no_user_plants``: why it cannot
-    build a network with plant FMUs of the user's, said of those plants (None: it can). ``decides_in_c``: its observers
+    tool is refused then) and its value is passed as ``prepared``. ``decides_in_c``: its observers
     decide in C, so only the decision rules with a C twin build. ``speed``: what a user choosing a
     backend for a host should know."""
 
@@ -30,7 +29,6 @@ class Backend:
     fmi_versions: tuple[int, ...]
     write: str | Callable
     prepare: str | Callable | None = None
-    no_user_plants: str | None = None
     decides_in_c: bool = False
     speed: str = ""
 
@@ -58,8 +56,7 @@ register(Backend(
 register(Backend(
     "native", "the same models as generated C, compiled with the system C compiler (FMI 2.0 or 3.0, no Python)",
     fmi_versions=(2, 3), write="masfdi.build_fmus.native:write_network",
-    prepare="masfdi.build_fmus.native:find_compiler", decides_in_c=True,
-    no_user_plants="whose stimulus makes their disturbance: the native stimulus has no noise generator yet"))
+    prepare="masfdi.build_fmus.native:find_compiler", decides_in_c=True))
 
 
 def fmi_versions() -> dict[int, list[str]]:

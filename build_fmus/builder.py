@@ -344,9 +344,6 @@ def _model_description(instance) -> bytes:
 
 
 def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> None:
-    if "external" in data:  # the user's FMU, as it is
-        shutil.copyfile(data["external"], dest)
-        return
     script, _, resource_name = SCRIPTS[role]
     data = dict(data, guid=_guid(kit, role, data))
     payload = json_bytes(data)
@@ -474,10 +471,6 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     if fmi not in versions or isinstance(fmi, bool):
         raise BuildError("fmi", repr(fmi), f"unknown FMI version; expected one of {', '.join(map(str, versions))}")
     chosen = check_backend(backend, fmi=fmi)
-    external = getattr(getattr(design, "spec", None), "external", ())
-    if external and chosen.no_user_plants:
-        raise BuildError("backend", backend, f"agents {list(external)} run on plant FMUs of the user's, "
-                         f"{chosen.no_user_plants}; build with --backend {DEFAULT}")
     rule = getattr(getattr(getattr(design, "spec", None), "evaluation", None), "decision_rule", DEFAULT_DECISION_RULE)
     if chosen.decides_in_c and not DECISION_RULES[rule].c_twin:
         raise BuildError("backend", backend, f"the {rule} decision rule has no C implementation; "
@@ -503,11 +496,13 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     try:
         kit = _Kit()
         staging = tmp / ".staging"
-        chosen.function("write")(kit, components, tmp, staging, step=float(design.spec.simulation.step), fmi=fmi,
+        ours = {name: rc for name, rc in components.items() if "external" not in rc[1]}
+        for name in components.keys() - ours.keys():  # the user's FMU, as it is, whatever the backend
+            shutil.copyfile(components[name][1]["external"], tmp / f"{name}.fmu")
+        chosen.function("write")(kit, ours, tmp, staging, step=float(design.spec.simulation.step), fmi=fmi,
                                  prepared=prepared, model_description=_model_description)
         shutil.rmtree(staging)
-        problems = contract_problems(network, {name: _declared(tmp / f"{name}.fmu")
-                                               for name, (_, data) in components.items() if "external" not in data})
+        problems = contract_problems(network, {name: _declared(tmp / f"{name}.fmu") for name in ours})
         if problems:  # a bug of masfdi's, not of the input: say so and write nothing
             raise ContractError.collected(problems)
         (tmp / NETWORK_FILE).write_text(dumps_network(network), encoding="utf-8")

@@ -47,7 +47,7 @@ HEADERS = ("masfdi_fmu.h", "fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesP
 HEADERS3 = ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")
 FMI_VERSIONS = (2, 3)
 BINARIES = {2: "binaries/linux64", 3: "binaries/x86_64-linux"}
-# Only the plant draws noise: numpy's generator and its tables (and their licence) go into plants only.
+# numpy's generator and its tables (and their licence) go only into the FMUs that draw noise (draws_noise).
 NOISE_FILES = ("masfdi_rng.h", "ziggurat_constants.h", "LICENSE-numpy-random.md")
 # -ffile-prefix-map and no -g: nothing of the build directory ends up in the binary.
 # Only the fmi2* functions are exported (FMI2_Export) and bound inside the library (-Bsymbolic), so two
@@ -66,15 +66,22 @@ def find_compiler() -> str:
                            "install one (e.g. apt-get install gcc) or build with --backend pythonfmu")
 
 
-def sources(role: str, fmi: int = 2) -> list[str]:
-    """The C files of a role's FMU, in compile order."""
-    return [f"masfdi_fmi{fmi}.c", "masfdi_instance.c", *(["masfdi_rng.c"] if role == "plant" else []),
-            f"masfdi_{role}.c"]
+def draws_noise(role: str, data: dict) -> bool:
+    """Whether the FMU draws numpy's noise: every plant (its internal noise), and the stimulus of an agent
+    whose plant is the user's FMU (it makes that plant's disturbance)."""
+    return role == "plant" or (role == "stimulus" and "noise" in data)
 
 
-def _files(role: str, fmi: int = 2) -> tuple[str, ...]:
+def sources(role: str, fmi: int = 2, noise: bool | None = None) -> list[str]:
+    """The C files of a role's FMU, in compile order (``noise``: :func:`draws_noise`, by default a plant's)."""
+    noise = role == "plant" if noise is None else noise
+    return [f"masfdi_fmi{fmi}.c", "masfdi_instance.c", *(["masfdi_rng.c"] if noise else []), f"masfdi_{role}.c"]
+
+
+def _files(role: str, fmi: int = 2, noise: bool | None = None) -> tuple[str, ...]:
     """Every file copied from native_c/ into the FMU's sources/."""
-    return (*sources(role, fmi), *HEADERS, *(HEADERS3 if fmi == 3 else ()), *(NOISE_FILES if role == "plant" else ()))
+    noise = role == "plant" if noise is None else noise
+    return (*sources(role, fmi, noise), *HEADERS, *(HEADERS3 if fmi == 3 else ()), *(NOISE_FILES if noise else ()))
 
 
 # --------------------------------------------------------------------------- model.h
@@ -143,7 +150,14 @@ def _plant_constants(data, step, groups) -> str:
 
 
 def _stimulus_constants(data, step, groups) -> str:
-    return f"#define NU {int(data['nu'])}\n#define NF {int(data['nf'])}\n#define NE {len(data['episodes'])}\n"
+    feeds = [[groups[g][int(k)] for g, k in p["channels"]] for p in data.get("plant_inputs", [])]
+    first = np.cumsum([0] + [len(f) for f in feeds])
+    noise = data.get("noise")
+    return (f"#define NU {int(data['nu'])}\n#define NF {int(data['nf'])}\n#define NE {len(data['episodes'])}\n"
+            f"#define STIMULUS_NOISE {int(bool(noise))}\n#define ND {int(noise['nd']) if noise else 0}\n"
+            f"#define NPLANT_INPUTS {len(feeds)}\n"
+            + _array("int", "PLANT_INPUT_FIRST", map(str, first))
+            + _array("unsigned", "PLANT_INPUT_VR", (str(vr) for f in feeds for vr in f)))
 
 
 def _observer_constants(data, step, groups) -> str:
@@ -183,7 +197,8 @@ def _observer_constants(data, step, groups) -> str:
 
 # Variable groups the C of each role uses: declared (possibly empty) even when the FMU has none.
 ROLE_GROUPS = {
-    "stimulus": ("u_amplitude", "fault_start", "fault_stop", "fault_amplitude", "u", "f"),
+    "stimulus": ("u_amplitude", "fault_start", "fault_stop", "fault_amplitude", "noise_power", "noise_correlation_time",
+                 "noise_seed", "u", "f", "d", "plant_input"),
     "plant": ("x0", "internal_noise", "noise_power", "noise_correlation_time", "noise_seed", "u", "f", "d", "y", "x"),
     "observer": ("J_th", "window", "t_skip", "confirm_time", "max_mismatched_blocks", "xhat0", "xhat", "r", "J",
                  "flag", "decision"),
@@ -251,27 +266,27 @@ def model_header(role: str, data: dict, step: float, variables: list[dict], guid
 
 # --------------------------------------------------------------------------- the FMU
 
-def _guid(role: str, data_bytes: bytes, step: float, fmi: int = 2) -> str:
+def _guid(role: str, data_bytes: bytes, step: float, fmi: int = 2, noise: bool | None = None) -> str:
     h = hashlib.sha256(b"masfdi-native/1" if fmi == 2 else b"masfdi-native-fmi3/1")
-    for name in _files(role, fmi):
+    for name in _files(role, fmi, noise):
         h.update(hashlib.sha256((C_DIR / name).read_bytes()).digest())
     h.update(hashlib.sha256(data_bytes).digest())
     h.update(repr(float(step)).encode())
     return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=5)) + "}"
 
 
-def _build_description(model_identifier: str, role: str, fmi: int = 2) -> bytes:
+def _build_description(model_identifier: str, role: str, fmi: int = 2, noise: bool | None = None) -> bytes:
     root = ET.Element("fmiBuildDescription", fmiVersion="3.0")
     config = ET.SubElement(root, "BuildConfiguration", modelIdentifier=model_identifier)
     files = ET.SubElement(config, "SourceFileSet", language="C99")
-    for name in sources(role, fmi):
+    for name in sources(role, fmi, noise):
         ET.SubElement(files, "SourceFile", name=name)
     ET.SubElement(config, "Library", name="m")
     ET.indent(root, space="  ")
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n"
 
 
-def _native_description(xml: bytes, role: str, guid: str) -> bytes:
+def _native_description(xml: bytes, role: str, guid: str, noise: bool | None = None) -> bytes:
     root = ET.fromstring(xml)
     root.set("guid", guid)
     root.set("generationTool", GENERATION_TOOL)
@@ -288,7 +303,7 @@ def _native_description(xml: bytes, role: str, guid: str) -> bytes:
         "providesDirectionalDerivative": "false",
     })
     files = ET.SubElement(cs, "SourceFiles")
-    for name in sources(role):
+    for name in sources(role, 2, noise):
         ET.SubElement(files, "File", name=name)
     root.insert(list(root).index(old), cs)
     root.remove(old)
@@ -362,9 +377,10 @@ def fmi3_description(xml2: bytes, variables: list[dict]) -> bytes:
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True) + b"\n"
 
 
-def _compile_command(role: str, model_identifier: str, compiler: str, fmi: int = 2) -> list[str]:
+def _compile_command(role: str, model_identifier: str, compiler: str, fmi: int = 2,
+                     noise: bool | None = None) -> list[str]:
     flags = [f.format(soname=f"{model_identifier}.so") for f in CFLAGS]
-    return [compiler, *flags, "-I.", "-o", f"{model_identifier}.so", *sources(role, fmi), "-lm"]
+    return [compiler, *flags, "-I.", "-o", f"{model_identifier}.so", *sources(role, fmi, noise), "-lm"]
 
 
 def _compile_all(jobs: list[dict], compiler: str) -> list[bytes]:
@@ -378,7 +394,7 @@ def _compile_all(jobs: list[dict], compiler: str) -> list[bytes]:
             while pending and len(running) < width:
                 job = pending.pop(0)
                 running.append((job, subprocess.Popen(
-                    _compile_command(job["role"], job["id"], compiler, job["fmi"]), cwd=job["src"], env=env,
+                    _compile_command(job["role"], job["id"], compiler, job["fmi"], job["noise"]), cwd=job["src"], env=env,
                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)))
             job, proc = running.pop(0)
             _, err = proc.communicate()
@@ -396,22 +412,24 @@ def _compile_all(jobs: list[dict], compiler: str) -> list[bytes]:
 def _prepare(kit, role: str, data: dict, staging: Path, step: float, describe, fmi: int = 2) -> dict:
     """Model description and sources of one FMU, written under ``staging/sources``."""
     resource_name = kit.resource_names[role]
-    guid = _guid(role, json_bytes(data), step, fmi)
+    noise = draws_noise(role, data)
+    guid = _guid(role, json_bytes(data), step, fmi, noise)
     data = dict(data, guid=guid)
     staging.mkdir(parents=True, exist_ok=True)
     (staging / resource_name).write_bytes(json_bytes(data))
     instance = kit.slave_class(role)(instance_name="masfdi-builder", resources=str(staging))
-    files = {name: (C_DIR / name).read_bytes() for name in _files(role, fmi)}
+    files = {name: (C_DIR / name).read_bytes() for name in _files(role, fmi, noise)}
     variables = _variables(instance)
     files["model.h"] = model_header(role, data, step, variables, guid, fmi).encode()
     src = staging / "sources"
     src.mkdir(exist_ok=True)
     for name, blob in files.items():
         (src / name).write_bytes(blob)
-    xml = _native_description(describe(instance), role, guid)
+    xml = _native_description(describe(instance), role, guid, noise)
     if fmi == 3:
         xml = fmi3_description(xml, variables)
-    return {"role": role, "id": instance.modelName, "src": src, "files": files, "description": xml, "fmi": fmi}
+    return {"role": role, "id": instance.modelName, "src": src, "files": files, "description": xml, "fmi": fmi,
+            "noise": noise}
 
 
 def write_native_fmus(kit, components: dict, out_dir: Path, staging: Path, step: float, compiler: str,
@@ -424,7 +442,7 @@ def write_native_fmus(kit, components: dict, out_dir: Path, staging: Path, step:
     binaries = _compile_all([job for _, job in jobs], compiler)
     for (name, job), binary in zip(jobs, binaries):
         members = [("modelDescription.xml", job["description"]), (f"{BINARIES[fmi]}/{job['id']}.so", binary),
-                   ("sources/buildDescription.xml", _build_description(job["id"], job["role"], fmi))]
+                   ("sources/buildDescription.xml", _build_description(job["id"], job["role"], fmi, job["noise"]))]
         members += [(f"sources/{file}", blob) for file, blob in job["files"].items()]
         with zipfile.ZipFile(out_dir / f"{name}.fmu", "w") as zf:
             for arcname, blob in sorted(members):

@@ -193,14 +193,11 @@ def test_cli_says_mapping_problems_in_one_line_each_exit_2_nothing_written(plant
 
 
 @pytest.mark.slow
-def test_engines_and_backends_that_cannot_take_the_plant_say_so_before_any_work(plant_fmu, tmp_path):
+def test_engines_and_exports_that_cannot_take_the_plant_say_so_before_any_work(plant_fmu, tmp_path):
     path = statespace_network(tmp_path, plant_fmu("StateSpace"), agents=(2,))
     for args, text in (
             (("run", path, "--engine", "libcosim"), "agents[1].plant.fmu: agent 2's plant is an FMI 3.0 FMU; the libcosim "
                                                     "engine takes FMI 2.0 FMUs only: use --engine fmpy"),
-            (("run", path, "--backend", "native"), "agents[1].plant.fmu: agents [2] run on plant FMUs of the user's, whose "
-                                                   "stimulus makes their disturbance: the native stimulus has no noise "
-                                                   "generator yet; use --backend pythonfmu"),
             (("campaign", path, "--engine", "numpy"), "agents[1].plant.fmu: agents [2] run on plant FMUs, which the numpy "
                                                       "engine cannot run (it simulates the spec's matrices): "
                                                       "use --engine fmpy or libcosim"),
@@ -500,7 +497,9 @@ def test_fmi2_plant_fmu_runs_in_libcosim_as_in_fmpy(plant_fmu, paper_design, tmp
 def test_paper_network_on_reference_statespace_plants_isolates_every_fault_in_both_scenarios(plant_fmu, tmp_path):
     path = statespace_network(tmp_path, plant_fmu("StateSpace"))
     out = tmp_path / "out"
-    done = masfdi("run", path, "--seeds", "1", "--no-plots", "--out", out)
+    # native stimuli and observers beside the user's plants (their disturbance drawn in C, as in
+    # test_native.py's bit-for-bit comparison): the main job as a user runs it, in a quarter of the time
+    done = masfdi("run", path, "--seeds", "1", "--no-plots", "--backend", "native", "--out", out)
     assert done.returncode == 0, done.stderr[-3000:]
     reports = json.loads((out / "report.json").read_text())
     assert [r["scenario"] for r in reports] == ["actuator", "sensor"]
@@ -543,7 +542,7 @@ def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_f
     from masfdi.jobs.workflow import run_scenario
     path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 0.08, tolerance=5.0),
                      base=short_paper())
-    r = run_scenario(load_spec(path), "actuator", tmp_path / "out", seeds=3, plots=False)
+    r = run_scenario(load_spec(path), "actuator", tmp_path / "out", seeds=3, plots=False, backend="native")
     c = r["plant_check"]["1"]
     assert c["verdict"] == "warn" and c["refused"] == []
     assert c["operating_point"]["mismatch"]["y[1]"] > c["warn"]          # the static error of the saturation
@@ -568,7 +567,7 @@ def test_campaign_runs_on_the_plant_fmu_and_resumes(plant_fmu, tmp_path):
                      base=short_paper())
     spec = load_spec(path)
     result = run_campaign(spec, tmp_path / "camp", scenario="actuator", seeds=1, amplitudes=(1.0,), workers=1,
-                          plots=False)
+                          plots=False, backend="native")
     s = result.summary
     assert sorted(s["external_plants"]) == ["1"] and s["plant_check"]["1"]["verdict"] == "ok"
     assert all(r["status"] == "ok" for r in result.results.values())
@@ -577,14 +576,14 @@ def test_campaign_runs_on_the_plant_fmu_and_resumes(plant_fmu, tmp_path):
     case = json.loads(next((tmp_path / "camp" / "cases").glob("nofault_s1.json")).read_text())
     assert case["result"]["status"] == "ok"
     again = run_campaign(spec, tmp_path / "camp", scenario="actuator", seeds=1, amplitudes=(1.0,), workers=1,
-                         plots=False)
+                         plots=False, backend="native")
     assert again.summary == s
     # another FMU at the same path (here: the same one with a file more) is another campaign
     with zipfile.ZipFile(tmp_path / "SatPlant.fmu", "a") as zf:
         zf.writestr("documentation/note.txt", "rebuilt")
     with pytest.raises(CampaignError, match="belongs to a campaign with other settings"):
         run_campaign(load_spec(path), tmp_path / "camp", scenario="actuator", seeds=1, amplitudes=(1.0,), workers=1,
-                     plots=False)
+                     plots=False, backend="native")
 
 
 def test_spec_option_linearize_takes_the_matrices_from_the_fmu(plant_fmu, tmp_path):

@@ -148,6 +148,35 @@ def test_native_network_equals_pythonfmu_network(built_network, native_network, 
 
 
 @pytest.mark.slow
+def test_native_stimulus_makes_a_user_plants_disturbance_as_pythonfmu_does(built_network, tmp_path):
+    """Agent 1's plant is an FMU of the user's (masfdi's own plant FMU, internal noise off), so its stimulus
+    draws the disturbance and feeds the plant's inputs: the native stimulus gives pythonfmu's d and
+    plant_input bit for bit (numpy's stream), the rest of the network agrees as everywhere else."""
+    from test_external_plants import one_agent
+
+    from masfdi.design.synthesis import design_network
+    from masfdi.model.spec import load_spec
+    from masfdi.plants.mapping import resolve_plants
+    path = one_agent(tmp_path, built_network("actuator") / "agent1_plant.fmu",
+                     {"u": ["u[1]"], "f": ["f[1]"], "d": ["d[1]"], "y": ["y[1]", "y[2]"],
+                      "start": {"internal_noise": False}})
+    spec = load_spec(path).for_scenario("actuator")
+    design, plants = design_network(spec), resolve_plants(spec)
+    py = build_network(design, tmp_path / "py", plants=plants)
+    nat = build_network(design, tmp_path / "native", plants=plants, backend="native")
+    with zipfile.ZipFile(nat / "agent1_stimulus.fmu") as zf:
+        assert "sources/masfdi_rng.c" in zf.namelist()
+    with zipfile.ZipFile(nat / "agent2_stimulus.fmu") as zf:   # a stimulus that draws nothing carries no generator
+        assert "sources/masfdi_rng.c" not in zf.namelist()
+    a, b = compare(py, nat, design, PAPER_THRESHOLDS["actuator"], 12.0, seed=5)
+    for name in ("agent1_stimulus.d[1]", "agent1_stimulus.plant_input[1]", "agent1_stimulus.plant_input[2]"):
+        assert np.array_equal(a.signals[name], b.signals[name]), name
+    d = np.asarray(b.signals["agent1_stimulus.d[1]"])
+    assert np.unique(d).size > 100   # a new sample every correlation time, not a constant
+    np.testing.assert_array_equal(b.signals["agent1_stimulus.plant_input[1]"], b.signals["agent1_stimulus.u[1]"])
+
+
+@pytest.mark.slow
 def test_generated_network_native_equals_pythonfmu(generated):
     from masfdi.engines.reference import simulate
     design, py_dir, native_dir = generated

@@ -1,10 +1,19 @@
 /* Stimulus of one agent (as fmus/masfdi_stimulus.py): u = u_amplitude from t = 0, f = the sum
  * of the amplitudes of the fault episodes active at t (from the first step at or after start to
  * the first at or after stop, excluded; masfdi_first_step).
+ * For a plant FMU of the user's (STIMULUS_NOISE), also the disturbance d: sample
+ * floor((t - t0) / t_c) of numpy's Generator(PCG64(SeedSequence([noise_seed, agent]))).standard_normal(ND),
+ * scaled by sqrt(power / t_c), the masfdi plant's noise bit for bit; and plant_input[m], the sum of
+ * the u, f and d outputs mapped to the plant's input m (PLANT_INPUT_VR from PLANT_INPUT_FIRST[m] on).
  * Outputs after doStep(t, h) are the values at t + h; time is base + k h from a step counter
  * while the step size stays the same (any step size is accepted). */
 #include <math.h>
+#include <stdio.h>
+#include <string.h>
 #include "masfdi_fmu.h"
+#if STIMULUS_NOISE
+#include "masfdi_rng.h"
+#endif
 
 #define TIME_EPS 1e-9
 
@@ -12,7 +21,51 @@ struct Model {
     double base, h;
     int have_h;
     long k;
+#if STIMULUS_NOISE
+    masfdi_pcg64 rng;
+    double scale, tc, noise[ND];
+    long noise_index;
+    int noise_ready;  /* from exitInitializationMode on: before it, d keeps its start value */
+#endif
 };
+
+#if STIMULUS_NOISE
+static void disturbance(Instance *inst, double t) {
+    Model *m = inst->model;
+    long n = (long)floor((t - inst->t0) / m->tc + TIME_EPS), i;
+    if (n < 0) n = 0;
+    while (m->noise_index < n) {
+        for (i = 0; i < ND; i++) m->noise[i] = m->scale * masfdi_standard_normal(&m->rng);
+        m->noise_index += 1;
+    }
+    for (i = 0; i < ND; i++) inst->v[VR_d[i]] = m->noise[i];
+}
+
+/* A fresh noise stream from the parameters; an error message, or NULL. */
+static const char *start_noise(Instance *inst, char *msg, int size) {
+    Model *m = inst->model;
+    double *v = inst->v, power = v[VR_noise_power[0]], tc = v[VR_noise_correlation_time[0]];
+    double seed = v[VR_noise_seed[0]];
+    uint32_t words[4];
+    char b[32];
+    int n;
+    if (!(isfinite(power) && power >= 0))
+        return snprintf(msg, size, "noise_power must be finite and >= 0, got %s", masfdi_repr(power, b, sizeof b)), msg;
+    if (!(isfinite(tc) && tc > 0))
+        return snprintf(msg, size, "noise_correlation_time must be finite and > 0, got %s",
+                        masfdi_repr(tc, b, sizeof b)), msg;
+    if (seed < 0) return snprintf(msg, size, "noise_seed must be >= 0, got %.0f", seed), msg;
+    n = masfdi_int_words((uint64_t)seed, words);
+    n += masfdi_int_words((uint64_t)AGENT, words + n);
+    masfdi_pcg64_seed(&m->rng, words, n);
+    m->scale = sqrt(power / tc);
+    m->tc = tc;
+    m->noise_index = -1;
+    memset(m->noise, 0, sizeof m->noise);
+    m->noise_ready = 1;
+    return NULL;
+}
+#endif
 
 
 /* The outputs at t = base + k h: an edge at t0 is passed from step masfdi_first_step(t0 - base, h) on
@@ -30,6 +83,14 @@ static void evaluate(Instance *inst) {
             for (k = 0; k < NF; k++) f[k] += v[VR_fault_amplitude[e * NF + k]];
     }
     for (k = 0; k < NF; k++) v[VR_f[k]] = f[k];
+#if STIMULUS_NOISE
+    if (m->noise_ready) disturbance(inst, m->have_h ? m->base + m->k * m->h : m->base);
+#endif
+    for (k = 0; k < NPLANT_INPUTS; k++) {
+        double sum = 0.0;
+        for (e = PLANT_INPUT_FIRST[k]; e < PLANT_INPUT_FIRST[k + 1]; e++) sum += v[PLANT_INPUT_VR[e]];
+        v[VR_plant_input[k]] = sum;
+    }
 }
 
 int model_create(Instance *inst) {
@@ -55,6 +116,13 @@ fmi2Status model_exit_initialization(Instance *inst) {
             if (!isfinite(inst->v[VR_fault_amplitude[e * NF + k]])) goto bad;
     }
     if (!isfinite(inst->t0)) goto bad;
+#if STIMULUS_NOISE
+    {
+        char msg[160];
+        const char *problem = start_noise(inst, msg, sizeof msg);
+        if (problem) return masfdi_fail(inst, "%s", problem);
+    }
+#endif
     m->base = inst->t0;
     m->have_h = 0;
     m->k = 0;

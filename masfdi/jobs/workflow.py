@@ -167,8 +167,8 @@ def ssp_problem(plants: dict, what: str = "the SSP export") -> tuple[str, str] |
     return None
 
 
-def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pythonfmu", ssp: bool = False) -> None:
-    """One line before any work where an engine, a backend or an export cannot take a plant FMU of the user's."""
+def check_engines(spec: Spec, plants: dict, *, engine: str, ssp: bool = False) -> None:
+    """One line before any work where an engine or an export cannot take a plant FMU of the user's."""
     if not plants:
         return
     where = f"{plants[min(plants)].where}.fmu"
@@ -181,10 +181,6 @@ def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pyth
         if problem:
             raise SpecError(spec.source, problem[0], problem[1] + ": use --engine fmpy"
                             + (" (masfdi run then writes no network.ssp)" if ssp else ""))
-    from masfdi.build_fmus.backends import BACKENDS, DEFAULT
-    if backend in BACKENDS and BACKENDS[backend].no_user_plants:
-        raise SpecError(spec.source, where, f"agents {sorted(plants)} run on plant FMUs of the user's, "
-                        f"{BACKENDS[backend].no_user_plants}; use --backend {DEFAULT}")
 
 
 def check_scenario(spec: Spec, scenario: str, error: type[InputError] = SpecError) -> None:
@@ -194,9 +190,9 @@ def check_scenario(spec: Spec, scenario: str, error: type[InputError] = SpecErro
 
 
 def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, engine: str,
-              out_option: str = "out_dir", backend: str = "pythonfmu") -> Spec:
+              out_option: str = "out_dir") -> Spec:
     """Everything about a run that can be checked before any work: the scenario applied to the spec,
-    the plant FMUs' mappings and the engine and backend against them, the number of seeds, the memory
+    the plant FMUs' mappings and the engine against them, the number of seeds, the memory
     the records need and the output folder."""
     check_scenario(spec, scenario)
     check_engine(engine, allowed=fmu_engines())
@@ -204,7 +200,7 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
         raise SpecError(spec.source, "seeds", f"need between 1 and {MAX_SEEDS} calibration seeds, got {shown(seeds)}")
     check_seeds(spec, seeds)
     scenario_spec = spec.for_scenario(scenario)
-    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine, backend=backend)
+    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine)
     check_run_size(scenario_spec)
     check_output_folder(out_dir, out_option)
     return scenario_spec
@@ -299,8 +295,8 @@ def run_scenario(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int =
     ------
     SpecError
         An unknown scenario or calibration engine, a number of seeds out of range or too few for the
-        threshold rule, a run too long to record, a design that cannot be computed, or an engine or
-        backend that cannot run the plant FMUs of the user's.
+        threshold rule, a run too long to record, a design that cannot be computed, or an engine that
+        cannot run the plant FMUs of the user's.
     PlantCheckError
         A plant FMU of the user's that its agent's linear model does not describe.
     BuildError
@@ -401,7 +397,7 @@ def run_scenarios(spec: Spec, scenarios: tuple[str, ...], out_dir: str | Path, *
         raise SpecError(spec.source, "calibration_engine", f"unknown calibration engine {calibration_engine!r}; "
                         f"expected one of {', '.join(CALIBRATION_ENGINES)}")
     for sc in scenarios:  # every scenario that will run is checked before any of them starts
-        check_run(spec, sc, folders[sc], seeds=seeds, engine=engine, backend=backend, out_option="--out")
+        check_run(spec, sc, folders[sc], seeds=seeds, engine=engine, out_option="--out")
     for line in unmapped_disturbance(spec):   # once, not per scenario: d is mapped in the general table only
         (log or (lambda _msg: None))(line)
     checked = {sc: check_plants(spec.for_scenario(sc), log) for sc in scenarios}
