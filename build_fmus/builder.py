@@ -46,7 +46,7 @@ import numpy as np
 import pythonfmu
 
 from masfdi.errors import BuildError, ContractError, shown
-from masfdi.files import json_bytes, remove_dead, zip_bytes
+from masfdi.files import json_bytes, remove_dead, replace_entries, zip_bytes
 from masfdi.contract import RESOURCE_FORMAT, member
 from masfdi.network import FMU_NAME, NETWORK_FILE, NETWORK_FORMAT, NO_THRESHOLD, ROLES, component_name, contract_problems, dumps_network, element
 from masfdi.network import observers_only as observers_only_network
@@ -419,8 +419,9 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
     """Write ``agent{i}_{stimulus,plant,observer}.fmu`` and ``network.json`` for ``design`` into ``out_dir``.
 
     The files are written into a staging folder beside ``out_dir`` and moved into place only once every
-    FMU is written and the network passes its contract check, so nothing is left half-written; the FMUs
-    of a previous, larger network in ``out_dir`` are removed. Same inputs give byte-identical files.
+    FMU is written and the network passes its contract check, all of them or none (an error or a signal
+    leaves the previous build as it was, never a mix of two); the FMUs of a previous, larger network in
+    ``out_dir`` are removed. Same inputs give byte-identical files.
 
     Parameters
     ----------
@@ -516,14 +517,11 @@ def build_network(design, out_dir, *, thresholds: Mapping[int, float] | None = N
             os.umask(umask)
             os.chmod(tmp, 0o777 & ~umask)
             os.rename(tmp, out)
-        else:
+        else:   # all or nothing: a failed move puts the previous build back, never half of each
             new = {f"{name}.fmu" for name in components}
-            for f in sorted(tmp.iterdir()):
-                os.replace(f, out / f.name)
-            for old in out.iterdir():  # FMUs of a previous, larger network
-                if FMU_NAME.match(old.name) and old.name not in new:
-                    old.unlink()
-            tmp.rmdir()
+            stale = tuple(old.name for old in out.iterdir()   # FMUs of a previous, larger network
+                          if FMU_NAME.match(old.name) and old.name not in new)
+            replace_entries(tmp, out, remove=stale)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -9,7 +9,9 @@ import math
 import os
 import re
 import shutil
+import signal
 import tempfile
+import threading
 import zipfile
 import zlib
 from contextlib import contextmanager
@@ -313,6 +315,69 @@ def check_not_input(path: str | Path, option: str, inputs: dict[str, str | Path 
                 where = "is" if target == path else f"would replace {target}, which holds"
                 raise InputError(path, option, f"{where} {what} ({given}), an input of this command; "
                                  "choose another output")
+
+
+@contextmanager
+def signals_held():
+    """The stop signals (SIGINT, SIGTERM, SIGHUP) held back while the block runs and handled after it, as
+    they would have been: a few renames that must all happen or none are never cut in half by Ctrl-C or
+    a kill. Held by handlers that note the signal (a signal mask would not do: the process's other
+    threads, numpy's among them, would take the signal); only the main thread has handlers to swap."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {}
+    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        handler = signal.getsignal(signum)
+        if handler not in (signal.SIG_IGN, None):
+            previous[signum] = handler
+            signal.signal(signum, lambda got, frame: caught.append(got))
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if caught:
+            handler = previous[caught[0]]
+            if callable(handler):
+                handler(caught[0], None)
+            else:   # SIG_DFL: the signal's own end of the process
+                signal.raise_signal(caught[0])
+
+
+def replace_entries(staged: str | Path, folder: str | Path, remove: tuple[str, ...] = ()) -> None:
+    """Move every entry of ``staged`` (a folder on the same file system) into ``folder``, replacing the
+    entries of the same names, and remove the entries ``remove`` of ``folder``: all of it or nothing.
+
+    The old entries are first moved into a hidden folder beside them; if any move fails they are put
+    back, so ``folder`` is as it was and ``staged`` holds what it held. Signals wait until the moves are
+    done (:func:`signals_held`); then ``staged``, left empty, is removed.
+    """
+    staged, folder = Path(staged), Path(folder)
+    remove_dead(folder)
+    aside = Path(tempfile.mkdtemp(prefix=f".masfdi_aside_{os.getpid()}_", dir=folder))
+    names = sorted({p.name for p in staged.iterdir()} | set(remove))
+    moved_aside: list[str] = []
+    moved_in: list[str] = []
+    with signals_held():
+        try:
+            for name in names:
+                if (folder / name).exists() or (folder / name).is_symlink():
+                    os.rename(folder / name, aside / name)
+                    moved_aside.append(name)
+                if (staged / name).exists() or (staged / name).is_symlink():
+                    os.rename(staged / name, folder / name)
+                    moved_in.append(name)
+        except BaseException:
+            for name in reversed(moved_in):
+                os.rename(folder / name, staged / name)
+            for name in reversed(moved_aside):
+                os.rename(aside / name, folder / name)
+            aside.rmdir()
+            raise
+        shutil.rmtree(aside, ignore_errors=True)   # inside: a signal after the moves leaves no aside folder
+        staged.rmdir()
 
 
 class OutputFolders:

@@ -371,3 +371,18 @@ def test_no_kit_from_a_co_simulation_that_differs_from_the_reference():
         _prove_equal(Results(t, {"a.y[1]": np.array([0.0, 1.0, 2.0 + 2e-10])}), ref)
     with pytest.raises(MasfdiError, match=r"the numpy reference does not compute a\.x\[1\]"):
         _prove_equal(Results(t, {"a.y[1]": ref.signals["a.y[1]"], "a.x[1]": t}), ref)
+
+
+def test_the_sizes_measured_before_designing_are_the_kits(kit, paper_design):
+    """check_export refuses an oversized kit before designing from the plants alone: the sizes it measures
+    are those of the files the export writes, and the plants' signals those of the full reference."""
+    from masfdi.conformance.kit import design_free_sizes
+    from masfdi.engines.reference import plant_signals, simulate
+    spec = paper_design("actuator").spec
+    sizes = design_free_sizes(spec, [m.agent for m in kit.models if m.role == "plant"], kit.stop_time)
+    assert len(sizes) == 1 + 2 * len(spec.ids)
+    assert {rel: (kit.root / rel).stat().st_size for rel in sizes} == sizes
+    plants = plant_signals(spec, stop_time=1.0)
+    full = simulate(paper_design("actuator"), stop_time=1.0)
+    assert np.array_equal(plants.time, full.time)
+    assert all(np.array_equal(v, full.signals[k]) for k, v in plants.signals.items()) and len(plants.signals) > 20

@@ -298,9 +298,13 @@ def no_design(monkeypatch):
 @pytest.mark.parametrize("stop, words", [
     ("1e7", ("--stop-time: 1e+07: 1000000000 steps x 111 outputs need", "GiB to record")),
     ("2000", ("--stop-time: 2000: agent1_plant_ref.csv would hold 200001 rows", "over the Cross-Check limit of 1 MB")),
+    ("400", ("--stop-time: 400: ", "network/results.csv would hold 40001 rows of 33 values, at least 5.28 MB",
+             "give at most 75.74 s")),
+    ("60", ("/ssp/masfdi/", "/network/results.csv: size: 1.61 MB, over the Cross-Check limit of 1 MB",)),
 ])
 def test_conformance_export_refuses_a_kit_too_long_before_any_work(tmp_path, capsys, no_design, stop, words):
-    """--stop-time 1e7 grew by 250 MB/s until killed; 2000 was refused after 119 s of work."""
+    """--stop-time 1e7 grew by 250 MB/s until killed; 2000 was refused after 119 s of work, 60 after the
+    design, the calibration and the reference (its results.csv is measured from the plants alone now)."""
     refused(capsys, ["conformance", "export", "--agents", "1", "--stop-time", stop, "--out", tmp_path / "kit"], *words)
     assert not list(tmp_path.iterdir())
 

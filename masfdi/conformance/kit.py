@@ -39,12 +39,12 @@ from masfdi.build_fmus.builder import build_network
 from masfdi.build_fmus.ssp import export_ssp
 from masfdi.design.synthesis import Design
 from masfdi.errors import ConformanceError, InputError, MasfdiError, shown
-from masfdi.files import atomic_write, check_output_folder, nearest_existing, scratch_folder
+from masfdi.files import atomic_write, check_output_folder, nearest_existing, scratch_folder, signals_held
 from masfdi.evaluation.calibration import Calibration, calibrate
 from masfdi.conformance.check import DEFAULT_ATOL, DEFAULT_RTOL
 from masfdi.network import component_name, read_network, record_size_problem, recorded_outputs, run_parameters, run_steps
 from masfdi.orchestrator.master import run_network
-from masfdi.engines.reference import simulate
+from masfdi.engines.reference import plant_signals, simulate
 from masfdi.model.spec import MAX_SEEDS, Spec
 
 TOOL = "masfdi"
@@ -215,7 +215,53 @@ def check_export(spec: Spec, out_dir, *, agents=None, stop_time: float | None = 
     stop = _stop_time(spec, stop_time)
     _check_size(spec, chosen, stop)
     _check_seeds(seeds)
+    _check_results_size(spec, stop, Path(out_dir))
+    too_big = [_oversized(Path(out_dir) / rel, size) for rel, size in design_free_sizes(spec, chosen, stop).items()]
+    if any(too_big):
+        raise ConformanceError.collected([line for line in too_big if line][:1])   # the largest first: one line
     return chosen, stop
+
+
+_RESULTS = Path("ssp", TOOL, __version__, NETWORK_MODEL, "results.csv")
+
+
+def _read_flags(spec: Spec) -> list[str]:
+    """The observers' flags that other observers read: columns of the network's results.csv."""
+    from masfdi.model.relative import relative_model
+    read = dict.fromkeys(j for i in spec.ids for j in relative_model(spec, i).neighbors)
+    return [f"{component_name(j, 'observer')}.flag[{k}]" for j in read for k in range(1, relative_model(spec, j).nz + 1)]
+
+
+def _check_results_size(spec: Spec, stop: float, out: Path) -> None:
+    """Refuse a stop time whose results.csv is too large even at the fewest bytes per value: sure at once,
+    where measuring it (:func:`design_free_sizes`) would take seconds."""
+    width = 1 + len(_read_flags(spec)) + sum(a.nu + a.nf + a.ny for a in spec.agents)
+    rows = run_steps(stop, spec.simulation.step) + 1
+    least = rows * _LEAST_CELL * width
+    if least > MAX_FILE_BYTES:
+        longest = (MAX_FILE_BYTES // (_LEAST_CELL * width) - 1) * spec.simulation.step
+        raise ConformanceError("--stop-time", f"{stop:g}", f"{out / _RESULTS} would hold {rows} rows of {width} "
+                               f"values, at least {least / 1e6:.3g} MB, over the Cross-Check limit of "
+                               f"{MAX_FILE_BYTES / 1e6:g} MB; give at most {longest:g} s")
+
+
+def design_free_sizes(spec: Spec, chosen: list[int], stop: float) -> dict[Path, int]:
+    """The exact sizes of the kit's CSVs that no design changes, by path in the kit: the network's
+    results.csv (every stimulus's u and f, every plant's y, the flags of every observer another one
+    reads, each 0.0 or 1.0) and the chosen agents' stimulus and plant _ref.csv, from the plants alone
+    (masfdi.engines.reference.plant_signals, a second where a kit takes a minute)."""
+    plants = plant_signals(spec, stop_time=stop)
+    flag = np.zeros(len(plants.time))   # 0.0 and 1.0 print alike: 3 characters
+    columns = {**plants.signals, **{name: flag for name in _read_flags(spec)}}
+    connected = [n for n in columns if ".x[" not in n]
+    sizes = {_RESULTS: _csv_size(["time"] + connected, [plants.time] + [columns[k] for k in connected])}
+    for i in chosen:
+        for role in ("stimulus", "plant"):
+            name = component_name(i, role)
+            keys = [n for n in plants.signals if n.startswith(f"{name}.")]
+            sizes[Path(*FMI_DIR, TOOL, __version__, name, f"{name}_ref.csv")] = _csv_size(   # headed by y[1], not agent1_plant.y[1]
+                ["time"] + [k.split(".", 1)[1] for k in keys], [plants.time] + [columns[k] for k in keys])
+    return sizes
 
 
 # The fewest bytes a value takes in a reference CSV: "0.0" (repr of a float) and its separator.
@@ -340,16 +386,44 @@ def export_kit(design: Design, out_dir, *, agents=None, stop_time: float | None 
                    if p.is_file()]
         if any(too_big):
             raise ConformanceError.collected([line for line in too_big if line])
-        out.mkdir(parents=True, exist_ok=True)
-        for rel in (version_dir, net_rel):  # replace a previous export of this version
-            target = out / rel
-            if target.exists():
-                shutil.rmtree(target)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(staging / rel, target)
+        replace_kit(staging, out, (version_dir, net_rel))
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return ExportSummary(out, spec.scenario, __version__, h, stop, thresholds, source, models, out / net_rel, deviation)
+
+
+def replace_kit(staging: Path, out: Path, folders: tuple[Path, ...]) -> None:
+    """The kit's ``folders`` (relative paths) moved from ``staging`` into ``out``, each replacing a previous
+    export of this version: all of them or none (an error or a signal leaves the previous kit as it was)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for rel in folders:
+        (out / rel).parent.mkdir(parents=True, exist_ok=True)
+    with signals_held():
+        replaced = []
+        try:
+            for rel in folders:
+                replaced.append((rel, _swap_in(staging / rel, out / rel, staging / f"previous-{len(replaced)}")))
+        except BaseException:
+            for rel, old in reversed(replaced):
+                os.rename(out / rel, staging / rel)
+                if old is not None:
+                    os.rename(old, out / rel)
+            raise
+
+
+def _swap_in(new: Path, target: Path, aside: Path) -> Path | None:
+    """``new`` moved to ``target``; the folder that stood there moved to ``aside`` (returned), or None."""
+    old = None
+    if target.exists():
+        os.rename(target, aside)
+        old = aside
+    try:
+        os.rename(new, target)
+    except BaseException:
+        if old is not None:
+            os.rename(old, target)
+        raise
+    return old
 
 
 def _oversized(path: Path, size: int) -> str | None:

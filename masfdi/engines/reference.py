@@ -93,11 +93,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
     plants = _plants(spec, h, seed)
     observers = _observers(design, h, window, confirm, thresholds)
     pulses = _fault_pulses(spec, h, faults, fault_amplitudes)
-    y = {}
-    for i, p in plants.items():
-        a = p["agent"]
-        _, f0 = _inputs(pulses[i], 0)
-        y[i] = a.C @ p["x"] + a.Df @ f0 + a.Dd @ p["noise"].sample(0)
+    y = _first_outputs(plants, pulses)
 
     rec: dict[str, list] = {}
     out = {i: dict(r=np.zeros(o["model"].nz), J=np.zeros(o["model"].nz), decision=0) for i, o in observers.items()}
@@ -110,11 +106,7 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
         flags_now = {i: observers[i]["flag"].copy() for i in ids}
         y_next = {}
         for i in ids:
-            p, a = plants[i], plants[i]["agent"]
-            u, f = now[i]
-            d = p["noise"].sample(k // per_sample)
-            p["x"] = p["Phi"] @ p["x"] + p["Gam"] @ np.concatenate([u, f, d])
-            y_next[i] = a.C @ p["x"] + a.Df @ f + a.Dd @ d
+            y_next[i] = _plant_step(plants[i], *now[i], k // per_sample)
         for i in ids:
             o = observers[i]
             m = o["model"]
@@ -131,6 +123,48 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
             o["xhat"] = o["Phi"] @ o["xhat"] + o["Gam"] @ np.concatenate([uN, z])
         y = y_next
     return Results(time, {name: np.asarray(v) for name, v in rec.items()})
+
+
+def plant_signals(spec, *, seed: int | None = None, stop_time: float | None = None) -> Results:
+    """The stimuli's u and f and the plants' y and x of :func:`simulate`, the same values bit for bit,
+    without a design: the plants do not depend on the observers, so what they record can be measured
+    before designing (the conformance kit's sizes, masfdi.conformance.kit.check_export)."""
+    h = spec.simulation.step
+    stop = spec.simulation.stop_time if stop_time is None else stop_time
+    steps = int(round(stop / h))
+    per_sample = steps_per(spec.disturbance.correlation_time, h, "disturbance.correlation_time")
+    plants = _plants(spec, h, spec.simulation.seed if seed is None else seed)
+    pulses = _fault_pulses(spec, h, True, None)
+    y = _first_outputs(plants, pulses)
+    rec: dict[str, list] = {}
+    for k in range(steps + 1):
+        for i, p in plants.items():
+            u, f = _inputs(pulses[i], k)
+            _record(rec, f"agent{i}_stimulus.u", u)
+            _record(rec, f"agent{i}_stimulus.f", f)
+            _record(rec, f"agent{i}_plant.y", y[i])
+            _record(rec, f"agent{i}_plant.x", p["x"])
+            if k < steps:
+                y[i] = _plant_step(p, u, f, k // per_sample)
+    return Results(np.arange(steps + 1) * h, {name: np.asarray(v) for name, v in rec.items()})
+
+
+def _first_outputs(plants: dict, pulses: dict) -> dict[int, np.ndarray]:
+    """Agent -> the plant's y at t_0."""
+    y = {}
+    for i, p in plants.items():
+        a = p["agent"]
+        _, f0 = _inputs(pulses[i], 0)
+        y[i] = a.C @ p["x"] + a.Df @ f0 + a.Dd @ p["noise"].sample(0)
+    return y
+
+
+def _plant_step(p: dict, u: np.ndarray, f: np.ndarray, sample: int) -> np.ndarray:
+    """One step of plant ``p`` (of :func:`_plants`) with u, f and noise sample ``sample`` held; its y after it."""
+    a = p["agent"]
+    d = p["noise"].sample(sample)
+    p["x"] = p["Phi"] @ p["x"] + p["Gam"] @ np.concatenate([u, f, d])
+    return a.C @ p["x"] + a.Df @ f + a.Dd @ d
 
 
 def _plants(spec, h: float, seed: int) -> dict[int, dict]:
