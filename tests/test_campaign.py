@@ -252,13 +252,16 @@ def test_a_scheduler_that_does_not_answer_refuses_the_campaign_before_any_run(tm
         address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
     spec, design = short
     (tmp_path / "keep.txt").write_text("mine")
-    said = []
+    said, closed = [], []
+    close = executor.Executor.close
+    monkeypatch.setattr(executor.Executor, "close", lambda self: (closed.append(self.scheduler), close(self)))
     with pytest.raises(InputError) as err:
         run_campaign(spec, tmp_path, seeds=1, amplitudes=(1.0,), engine="fmpy", backend="native", scheduler=address, design=design,
                      plots=False, log=said.append)
     assert (err.value.source, err.value.field) == ("--scheduler", address)
     assert "no Dask scheduler answered within 2 s" in err.value.problem and "\n" not in str(err.value)
     assert said == [] and sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+    assert closed == [address]   # the executor the campaign made was closed (it was left open)
 
 
 @pytest.mark.slow

@@ -242,7 +242,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     from masfdi.jobs.workflow import check_engines, check_plants
     from masfdi.plants.mapping import resolve_plants
     scenario_spec = design.spec if design is not None else spec.for_scenario(scenario)
-    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine)
+    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine, backend=backend)
     _check_fault_sizes(scenario_spec, amplitudes)
     from masfdi.plants.mapping import unmapped_disturbance
     for line in unmapped_disturbance(scenario_spec):
@@ -344,12 +344,17 @@ def _network_and_executor(design: Design, out: Path, fmus: bool, backend: str, p
                           executor: Executor | None, workers: int | None, scheduler: str | None):
     """(the FMU folder, built if the engine runs FMUs, and the executor that runs the cases)."""
     from masfdi.build_fmus.builder import build_network
-    # Absolute: workers (of a remote cluster too) need not share this process's working directory.
-    network_dir = (Path(build_network(design, out / "fmus", backend=backend, plants=plants)) if fmus
-                   else out / "fmus").resolve()
     ex = executor or Executor(workers=workers, scheduler=scheduler)
-    if ex.scheduler is not None:
-        ex.client   # a scheduler that does not answer refuses the campaign before any run, the folder as it was
+    try:
+        if ex.scheduler is not None:
+            ex.client   # a scheduler that does not answer refuses the campaign before the build, the folder as it was
+        # Absolute: workers (of a remote cluster too) need not share this process's working directory.
+        network_dir = (Path(build_network(design, out / "fmus", backend=backend, plants=plants)) if fmus
+                       else out / "fmus").resolve()
+    except BaseException:
+        if executor is None:   # made here: the caller never gets it to close
+            ex.close()
+        raise
     return network_dir, ex
 
 
