@@ -6,6 +6,7 @@ FMU2Slave, independent of masfdi's own master: what an SSP importer does with th
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import zipfile
 from pathlib import Path
@@ -416,6 +417,31 @@ def test_one_fmu_binds_network_parameters(network, run, tmp_path):
     net["parameters"]["agent4_observer"]["J_th"] = 1e6  # agent 4 never alarms
     (changed / "network.json").write_text(json.dumps(net))
     result, _ = _simulate_one_fmu(export_fmu(changed, tmp_path / "n.fmu"), STOP)
+    assert np.any(run.signals["agent4_observer.flag[1]"] != 0)
+    assert not np.any([result[n] for n in result.dtype.names if n.startswith("agent4.") and ".flag[" in n])
+    assert np.array_equal(result["agent1.neighbor2.J[1]"], run.signals["agent1_observer.J[1]"])
+
+
+@pytest.mark.slow
+def test_one_fmu_of_an_archive_applies_its_edited_binding(network, run, tmp_path, capsys):
+    """A J_th edited in the archive's SystemStructure.ssd is the one FMU's (issue 31: a container built
+    from an archive must not lose it): `masfdi fmu ARCHIVE.ssp`, agent 4's threshold raised to 1e6 there."""
+    ssp = export_ssp(network, tmp_path / "net.ssp")
+    edited = tmp_path / "edited.ssp"
+    with zipfile.ZipFile(ssp) as zin, zipfile.ZipFile(edited, "w", zipfile.ZIP_DEFLATED) as zout:
+        for name in zin.namelist():
+            blob = zin.read(name)
+            if name == SSD_NAME:
+                text = blob.decode()
+                at = text.index('name="J_th"', text.index('name="agent4_observer"'))
+                value = re.compile(r'value="([^"]*)"').search(text, at)
+                assert float(value.group(1)) == THRESHOLDS[4]
+                blob = (text[:value.start(1)] + "1000000.0" + text[value.end(1):]).encode()
+            zout.writestr(name, blob)
+    before = edited.read_bytes()
+    assert main(["fmu", str(edited), "--out", str(tmp_path / "n.fmu")]) == 0, capsys.readouterr().err
+    assert edited.read_bytes() == before
+    result, _ = _simulate_one_fmu(tmp_path / "n.fmu", STOP)
     assert np.any(run.signals["agent4_observer.flag[1]"] != 0)
     assert not np.any([result[n] for n in result.dtype.names if n.startswith("agent4.") and ".flag[" in n])
     assert np.array_equal(result["agent1.neighbor2.J[1]"], run.signals["agent1_observer.J[1]"])
