@@ -55,6 +55,23 @@ _HANDLERS = ("        return fmi2OK;\n"
              "        return fmi2Error;\n"
              "    }\n")
 
+def _refused(label: str, function: str) -> tuple[str, str, str]:
+    """The patch that makes ``function`` answer fmi2Error when the slave's method returns False
+    (see _REFUSED in :data:`PATCHES`); ``label``: the call's name in pythonfmu's error text."""
+    upstream = (f"                handle_py_exception(\"[{label}] PyObject_CallMethod\", gilState);\n"
+                "            }\n"
+                "            Py_DECREF(f);\n"
+                "            clearLogBuffer();\n")
+    return ("pythonfmu/PySlaveInstance.cpp", upstream,
+            upstream.replace("            Py_DECREF(f);\n",
+                             "            const bool refused = f == Py_False;  // masfdi patch: see _REFUSED\n"
+                             "            Py_DECREF(f);\n")
+            + "            if (refused) {\n"
+              "                PyGILState_Release(gilState);\n"
+              f"                throw std::runtime_error(\"{function} refused\");\n"
+              "            }\n")
+
+
 # (file, exact upstream text, replacement): each must match exactly once.
 PATCHES = (
     ("pythonfmu/PySlaveInstance.cpp",
@@ -69,66 +86,15 @@ PATCHES = (
      "// it, from _dl_fini, and its `pyState = nullptr` decremented the use count inside that freed\n"
      "// block, corrupting the heap (\"free(): corrupted unsorted chunks\" at exit, PythonFMU#228).\n"),
 ) + (
-    # _REFUSED_SET: pythonfmu ignores what a slave's set_real/... returns and answers fmi2OK unless it
-    # raises, and a raised exception is fmi2Fatal and corrupts the host (fmus/masfdi_slave.py). A masfdi
-    # slave returns False from a set it refused (having logged why, naming the variable and the value):
-    # the patched wrapper forwards that message and returns fmi2Error from that very call.
-    ("pythonfmu/PySlaveInstance.cpp",
-     "                handle_py_exception(\"[setReal] PyObject_CallMethod\", gilState);\n"
-     "            }\n"
-     "            Py_DECREF(f);\n"
-     "            clearLogBuffer();\n",
-     "                handle_py_exception(\"[setReal] PyObject_CallMethod\", gilState);\n"
-     "            }\n"
-     "            const bool refused = f == Py_False;  // masfdi patch: see _REFUSED_SET\n"
-     "            Py_DECREF(f);\n"
-     "            clearLogBuffer();\n"
-     "            if (refused) {\n"
-     "                PyGILState_Release(gilState);\n"
-     "                throw std::runtime_error(\"fmi2SetReal refused\");\n"
-     "            }\n"),
-    ("pythonfmu/PySlaveInstance.cpp",
-     "                handle_py_exception(\"[setInteger] PyObject_CallMethod\", gilState);\n"
-     "            }\n"
-     "            Py_DECREF(f);\n"
-     "            clearLogBuffer();\n",
-     "                handle_py_exception(\"[setInteger] PyObject_CallMethod\", gilState);\n"
-     "            }\n"
-     "            const bool refused = f == Py_False;  // masfdi patch: see _REFUSED_SET\n"
-     "            Py_DECREF(f);\n"
-     "            clearLogBuffer();\n"
-     "            if (refused) {\n"
-     "                PyGILState_Release(gilState);\n"
-     "                throw std::runtime_error(\"fmi2SetInteger refused\");\n"
-     "            }\n"),
-    ("pythonfmu/PySlaveInstance.cpp",
-     "                handle_py_exception(\"[setBoolean] PyObject_CallMethod\", gilState);\n"
-     "            }\n"
-     "            Py_DECREF(f);\n"
-     "            clearLogBuffer();\n",
-     "                handle_py_exception(\"[setBoolean] PyObject_CallMethod\", gilState);\n"
-     "            }\n"
-     "            const bool refused = f == Py_False;  // masfdi patch: see _REFUSED_SET\n"
-     "            Py_DECREF(f);\n"
-     "            clearLogBuffer();\n"
-     "            if (refused) {\n"
-     "                PyGILState_Release(gilState);\n"
-     "                throw std::runtime_error(\"fmi2SetBoolean refused\");\n"
-     "            }\n"),
-    ("pythonfmu/PySlaveInstance.cpp",
-     "                handle_py_exception(\"[setString] PyObject_CallMethod\", gilState);\n"
-     "            }\n"
-     "            Py_DECREF(f);\n"
-     "            clearLogBuffer();\n",
-     "                handle_py_exception(\"[setString] PyObject_CallMethod\", gilState);\n"
-     "            }\n"
-     "            const bool refused = f == Py_False;  // masfdi patch: see _REFUSED_SET\n"
-     "            Py_DECREF(f);\n"
-     "            clearLogBuffer();\n"
-     "            if (refused) {\n"
-     "                PyGILState_Release(gilState);\n"
-     "                throw std::runtime_error(\"fmi2SetString refused\");\n"
-     "            }\n"),
+    # _REFUSED: pythonfmu ignores what a slave's set_real/..., enter_initialization_mode,
+    # exit_initialization_mode and terminate return and answers fmi2OK unless it raises, and a raised
+    # exception is fmi2Fatal and corrupts the host (fmus/masfdi_slave.py). A masfdi slave returns False
+    # from a call it refused (having logged why: a set naming the variable and the value, a call out of
+    # the FMI sequence): the patched wrapper forwards that message and returns fmi2Error from that call.
+    *(_refused(label, function) for label, function in (
+        ("setReal", "fmi2SetReal"), ("setInteger", "fmi2SetInteger"), ("setBoolean", "fmi2SetBoolean"),
+        ("setString", "fmi2SetString"), ("enterInitializationMode", "fmi2EnterInitializationMode"),
+        ("exitInitializationMode", "fmi2ExitInitializationMode"), ("terminate", "fmi2Terminate"))),
     # _NO_STATE: pythonfmu's state functions answer fmi2OK with a copy of the Python variables although
     # every masfdi FMU declares canGetAndSetFMUstate=false (and could not restore its model state from
     # them): a host must get fmi2Error, as from the native FMUs (native_c/masfdi_fmi2.c).

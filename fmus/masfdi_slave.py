@@ -18,7 +18,8 @@ logged with status fmi2Error (category ``logStatusError``) and the call returns 
 gives fmi2Discard (the strongest status a pythonfmu slave can return without raising), a refused set
 (a bad value reference or type, a fixed parameter after initialisation, a parameter that is NaN or
 infinite) is logged at that call, naming the variable and the value, and returns False, which masfdi's
-build of the wrapper turns into fmi2Error from that call (pythonfmu's own answers fmi2OK); a get with
+build of the wrapper turns into fmi2Error from that call (pythonfmu's own answers fmi2OK), and so does a
+call out of the FMI sequence (a second enterInitializationMode, terminate before initialisation); a get with
 a bad value reference or type returns fmi2OK with the reason logged. The instance stays in error
 (every later doStep is refused) until fmi2Reset.
 
@@ -251,16 +252,16 @@ class MasfdiSlave(Fmi2Slave):
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self._t0 = float(start_time)
 
+    # A call out of the FMI sequence returns False (logged why): masfdi's build of the wrapper answers
+    # fmi2Error from it, as the native FMUs do; pythonfmu's own answers fmi2OK whatever these return.
     def enter_initialization_mode(self):
         if self._phase != "instantiated":
-            self._fail("enterInitializationMode called twice (reset the instance first)")
-            return
+            return self._fail("enterInitializationMode called twice (reset the instance first)")
         self._phase = "initializing"
 
     def exit_initialization_mode(self):
         if self._phase != "initializing":
-            self._fail("exitInitializationMode called without enterInitializationMode")
-            return
+            return self._fail("exitInitializationMode called without enterInitializationMode")
         self._phase = "running"
         try:
             if not math.isfinite(self._t0):
@@ -273,6 +274,9 @@ class MasfdiSlave(Fmi2Slave):
             self._fail(f"internal error in exitInitializationMode: {exc!r}")
 
     def terminate(self):
+        if self._phase in ("instantiated", "initializing"):
+            return self._fail("terminate called before exitInitializationMode (FMI 2.0 allows it once the "
+                              "instance is initialised)")
         self._phase = "terminated"
 
     def do_step(self, current_time, step_size):

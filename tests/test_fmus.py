@@ -582,3 +582,22 @@ def test_bad_value_reference_or_type_is_an_error_not_a_fatal(built_network, open
     o = open_slave(net / "agent1_observer.fmu").init()
     o.fmu.getBoolean([o.vr["decision"]])
     expect_error(o, lambda: o.fmu.doStep(0.0, 0.01), "fmi2GetBoolean")
+
+
+def test_calls_out_of_the_fmi_sequence_are_fmi2_error_with_the_logged_reason(built_network, open_slave):
+    """Found: a second enterInitializationMode, or terminate before initialisation, answered fmi2OK while
+    logging an error (masfdi's build of pythonfmu's wrapper now forwards the slave's refusal)."""
+    net = built_network("actuator")
+    for call, words in (("enterInitializationMode", "enterInitializationMode called twice"),
+                        ("terminate", "terminate called before exitInitializationMode")):
+        p = open_slave(net / "agent1_plant.fmu", call)
+        p.fmu.setupExperiment(startTime=0.0)
+        if call == "enterInitializationMode":
+            p.fmu.enterInitializationMode()
+        with pytest.raises(FMICallException) as info:
+            getattr(p.fmu, call)()
+        assert info.value.status == ERROR and any(words in m for m in p.errors()), p.errors()
+    p = open_slave(net / "agent1_plant.fmu", "in order").init()   # the sequence in order stays fmi2OK
+    p.fmu.doStep(0.0, 0.01)
+    p.fmu.terminate()
+    assert p.errors() == []

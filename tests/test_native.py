@@ -508,3 +508,22 @@ def test_fmus_simulated_by_fmpy_after_a_run_log_safely(native_network):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "refused:" in proc.stdout and "built for the communication step 0.01 s" in proc.stdout, proc.stdout
+
+
+def test_calls_out_of_the_fmi_sequence_are_fmi2_error(open_native):
+    """Found: terminate before initialisation answered fmi2OK."""
+    s = open_native("agent1_stimulus", "twice")
+    s.fmu.setupExperiment(startTime=0.0)
+    s.fmu.enterInitializationMode()
+    expect_fmi2_error(s, s.fmu.enterInitializationMode, "enterInitializationMode called twice")
+    s = open_native("agent1_stimulus", "early")
+    s.fmu.setupExperiment(startTime=0.0)
+    expect_fmi2_error(s, s.fmu.terminate, "terminate called before exitInitializationMode")
+    o = open_native("agent2_observer", "initialising")
+    o.fmu.setupExperiment(startTime=0.0)
+    o.fmu.enterInitializationMode()
+    expect_fmi2_error(o, o.fmu.terminate, "terminate called before exitInitializationMode")
+    p = open_native("agent1_plant", "in order").init()
+    p.fmu.doStep(0.0, 0.01)
+    p.fmu.terminate()
+    assert p.errors() == []

@@ -103,6 +103,13 @@ def test_fmi3_refusals_are_errors(networks, tmp_path):
                       modelIdentifier=md.coSimulation.modelIdentifier, instanceName="x")
     slave.instantiate()
     with pytest.raises(FMICallException):
+        slave.terminate()  # before initialisation
+    slave.reset()
+    slave.enterInitializationMode(startTime=0.0)
+    with pytest.raises(FMICallException):
+        slave.enterInitializationMode(startTime=0.0)  # a second time
+    slave.reset()
+    with pytest.raises(FMICallException):
         slave.setFloat64([vr["J"]], [0.0])  # an output
     slave.reset()
     with pytest.raises(FMICallException):

@@ -107,6 +107,9 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
 
 fmi2Status fmi2Terminate(fmi2Component c) {
     Instance *inst = c;
+    if (inst->phase == PHASE_INSTANTIATED || inst->phase == PHASE_INITIALIZING)
+        return masfdi_fail(inst, "terminate called before exitInitializationMode (FMI 2.0 allows it once the "
+                                 "instance is initialised)");
     inst->phase = PHASE_TERMINATED;
     return inst->failed ? fmi2Error : fmi2OK;
 }

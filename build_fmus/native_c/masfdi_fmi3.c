@@ -149,6 +149,9 @@ fmi3Status fmi3EnterStepMode(fmi3Instance instance) {
 
 fmi3Status fmi3Terminate(fmi3Instance instance) {
     Instance *inst = instance;
+    if (inst->phase == PHASE_INSTANTIATED || inst->phase == PHASE_INITIALIZING)
+        return (fmi3Status)masfdi_fail(inst, "terminate called before exitInitializationMode (FMI 3.0 allows it "
+                                             "once the instance is initialised)");
     inst->phase = PHASE_TERMINATED;
     return inst->failed ? fmi3Error : fmi3OK;
 }
