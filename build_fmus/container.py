@@ -84,6 +84,13 @@ def threshold_problem(net: dict, where: str) -> str | None:
             "build the network with --thresholds-from REPORT (a report.json of masfdi run)")
 
 
+# Measured with fmpy's simulate_fmu on masfdi's containers: the runtime's one message at error status
+# on every instantiation, while every call returns fmi2OK and the results equal the master's.
+CONTAINER_NOTE = ("when instantiated, the container's runtime (FMU Manipulation Toolbox 2.0) logs "
+                  "'Solver configure....' at status fmi2Error; it is a progress message, not an error: every "
+                  "call returns fmi2OK")
+
+
 def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_thresholds: bool = False,
                parameters: dict | None = None) -> Path:
     """Write ``out_file``: one FMI 2.0 co-simulation FMU of the network in ``network_dir``.

@@ -359,11 +359,15 @@ def export_ssp(network_dir: Path, out_file: Path, *, parameters: dict | None = N
         if arc in blobs and blobs[arc][0] != fmu.resolve():
             raise SSPError.collected([f"{where}: components: two different FMUs share the file name '{fmu.name}'"])
         blobs[arc] = (fmu.resolve(), fmu.read_bytes())
-    newer = [f"{network_dir / c['fmu']}: (FMU): {c['name']} is an FMI {mds[c['name']].fmiVersion} FMU; the SSP export "
-             "and the libcosim engine (which runs the export) take FMI 2.0 FMUs only: run it with the fmpy engine"
-             for c in net["components"] if not str(mds[c["name"]].fmiVersion).startswith("2")]
-    if newer:
-        raise SSPError.collected(newer)
+    newer = [c for c in net["components"] if not str(mds[c["name"]].fmiVersion).startswith("2")]
+    if newer:   # one line for the network: the reason is the same for each of its FMUs
+        first = newer[0]
+        raise SSPError.collected([
+            f"{network_dir / first['fmu']}: (FMU): {first['name']} is an FMI {mds[first['name']].fmiVersion} FMU "
+            f"({len(newer)} of the network's {len(net['components'])} are); the SSP export and the libcosim engine "
+            "(which runs the export) take FMI 2.0 FMUs only: SSP 1.0 connects scalars, not FMI 3.0 arrays, and no "
+            "engine measured runs such an archive (Ecos 0.7.2 loads it but reads and passes every array as 0.0; "
+            "libcosim and FMU Manipulation Toolbox take FMI 2.0 only): run it with the fmpy engine"])
     params = _check_export(net, mds, merge_parameters(net.get("parameters"), parameters), where)
     try:
         ports = system_interface(net, mds, where)

@@ -231,7 +231,7 @@ def cmd_ssp(args) -> int:
 
 
 def cmd_fmu(args) -> int:
-    from masfdi.build_fmus.container import export_fmu
+    from masfdi.build_fmus.container import CONTAINER_NOTE, export_fmu
     from masfdi.build_fmus.ssp import network_from_ssp
     check_output_file(args.out, "--out", _inputs(args))
     source = Path(args.network)
@@ -244,6 +244,7 @@ def cmd_fmu(args) -> int:
         print(f"wrote {path}: one FMI 2.0 co-simulation FMU of {source}"
               + (" (observers only)" if args.observers_only else ""))
         _print_interface(network_dir, observers_only=args.observers_only)
+        print(f"  note: {CONTAINER_NOTE}")
     if args.no_thresholds:
         _no_threshold_warning("the FMU may have")
     return 0

@@ -441,7 +441,16 @@ def test_one_fmu_of_an_archive_applies_its_edited_binding(network, run, tmp_path
     before = edited.read_bytes()
     assert main(["fmu", str(edited), "--out", str(tmp_path / "n.fmu")]) == 0, capsys.readouterr().err
     assert edited.read_bytes() == before
-    result, _ = _simulate_one_fmu(tmp_path / "n.fmu", STOP)
+    from fmpy import read_model_description, simulate_fmu
+
+    from masfdi.build_fmus.container import CONTAINER_NOTE
+    assert f"  note: {CONTAINER_NOTE}" in capsys.readouterr().out.splitlines()
+    messages = []
+    outputs = [v.name for v in read_model_description(str(tmp_path / "n.fmu")).modelVariables if v.causality == "output"]
+    result = simulate_fmu(str(tmp_path / "n.fmu"), step_size=0.01, output_interval=0.01, stop_time=STOP, output=outputs,
+                          logger=lambda env, name, status, category, text: messages.append((status, text)))
+    # what the note says: the runtime's one message at error status, and no call failed (simulate_fmu raises then)
+    assert [text for status, text in messages if status >= 3] == [b"Solver configure...."]
     assert np.any(run.signals["agent4_observer.flag[1]"] != 0)
     assert not np.any([result[n] for n in result.dtype.names if n.startswith("agent4.") and ".flag[" in n])
     assert np.array_equal(result["agent1.neighbor2.J[1]"], run.signals["agent1_observer.J[1]"])

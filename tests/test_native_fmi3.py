@@ -148,3 +148,11 @@ def test_fmi3_needs_the_native_backend_and_is_refused_where_tools_lack_it(networ
     assert err == [f"masfdi: error: {networks[3] / 'agent1_stimulus.fmu'}: (FMU): agent1_stimulus is an FMI 3.0 "
                    "FMU; masfdi fmu packs FMI 2.0 FMUs only (build the network with --fmi 2)"]
     assert not (tmp_path / "n.fmu").exists()
+    # no archive route: one line for the network (it was one per FMU, 12), saying why
+    for argv in (["cosim", str(networks[3]), "--engine", "libcosim", "--stop", "1", "--out", str(tmp_path / "c")],):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"masfdi: error: {networks[3] / 'agent1_stimulus.fmu'}: (FMU): "
+                                                   "agent1_stimulus is an FMI 3.0 FMU (12 of the network's 12 are)")
+        assert "SSP 1.0 connects scalars, not FMI 3.0 arrays" in err[0] and err[0].endswith("with the fmpy engine")
+    assert not (tmp_path / "c").exists()
