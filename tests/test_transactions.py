@@ -134,6 +134,25 @@ def test_fmu_failing_or_stopped_in_the_middle_leaves_the_previous_fmu(tmp_path, 
 
 
 @pytest.mark.slow
+def test_ssp_failing_in_the_middle_leaves_the_previous_archive(tmp_path, capsys, monkeypatch, paper_design):
+    from masfdi.design.synthesis import save_design
+    design = save_design(paper_design("actuator"), tmp_path / "d.json")
+    target = tmp_path / "network.ssp"
+    target.write_bytes(b"an archive of an earlier export")
+    before = digest(tmp_path)
+    real = os.replace
+
+    def replace_failing(src, dst, *a, **k):
+        if Path(dst) == target:
+            raise OSError(28, "No space left on device (injected)")
+        return real(src, dst, *a, **k)
+    monkeypatch.setattr(os, "replace", replace_failing)
+    argv = ["ssp", "--design", design, "--no-thresholds", "--observers-only", "--out", target]
+    assert "No space left on device (injected)" in failed(capsys, argv)
+    assert digest(tmp_path) == before
+
+
+@pytest.mark.slow
 def test_linearize_failing_in_the_middle_leaves_the_previous_toml(tmp_path, capsys, monkeypatch, plant_fmu):
     fmu = plant_fmu("VanDerPol2")
     target = tmp_path / "plant.toml"
