@@ -356,11 +356,11 @@ def replace_entries(staged: str | Path, folder: str | Path, remove: tuple[str, .
     """
     staged, folder = Path(staged), Path(folder)
     remove_dead(folder)
-    aside = Path(tempfile.mkdtemp(prefix=f".masfdi_aside_{os.getpid()}_", dir=folder))
     names = sorted({p.name for p in staged.iterdir()} | set(remove))
     moved_aside: list[str] = []
     moved_in: list[str] = []
     with signals_held():
+        aside = Path(tempfile.mkdtemp(prefix=f".masfdi_aside_{os.getpid()}_", dir=folder))
         try:
             for name in names:
                 if (folder / name).exists() or (folder / name).is_symlink():
