@@ -1,4 +1,4 @@
-"""Command line: ``masfdi design | build | run | ssp | fmu | cosim | campaign | conformance | linearize``. Parsing and printing only;
+"""Command line: ``masfdi design | build | run | ssp | fmu | cosim | campaign | conformance | linearize | identify``. Parsing and printing only;
 the work is done by the library functions each branch imports. The imports are per
 branch (as fmpy's CLI does) so that ``--help`` and argument errors answer at once
 instead of after loading cvxpy, fmpy and pythonfmu."""
@@ -489,6 +489,64 @@ def cmd_linearize(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- identify
+
+def cmd_identify(args) -> int:
+    from masfdi.files import atomic_write
+    from masfdi.plants.identify import identify
+    target = check_output_file(args.out, "--out", _inputs(args)) if args.out is not None else None
+    source = Path(args.source)
+    start = _assignments(args.set, "--set")
+    mapping = {"u": _list(args.u, "--u"), "f": _list(args.f, "--f") or [], "d": _list(args.d, "--d") or [],
+               "y": _list(args.y, "--y")}
+    step = args.step
+    if source.suffix.lower() == ".toml":
+        spec = _spec(source)
+        if args.agent is None:
+            raise InputError("--agent", "(missing)", f"{source} is a spec: say which agent's plant FMU to identify")
+        try:
+            agent = spec.agent(args.agent)
+        except KeyError:
+            raise InputError("--agent", str(args.agent), f"no agent {args.agent} in {source}") from None
+        if agent.plant is None:
+            raise InputError(source, f"agent {args.agent}", "has no [agents.plant] table naming a plant FMU")
+        from masfdi.plants.linearize import operating_inputs
+        plant = agent.plant.for_scenario(args.scenario)
+        fmu = plant.fmu
+        if target is not None:
+            check_output_file(args.out, "--out", _inputs(args, spec))
+        start = {**plant.start_values, **start}
+        mapping = {"u": list(plant.u), "f": list(plant.f or []), "d": list(plant.d or []), "y": list(plant.y)}
+        operating = operating_inputs(plant, agent.u)   # the spec's operating point: u as given, no f, no d
+        step = spec.simulation.step if step is None else step
+    else:
+        fmu = source
+        operating = {}
+    amplitude, amplitudes = 1.0, _assignments([a for a in args.amplitude or [] if "=" in a], "--amplitude")
+    for text in (a for a in args.amplitude or [] if "=" not in a):
+        try:
+            amplitude = float(text)
+        except ValueError:
+            raise InputError("--amplitude", text, "expected a number, or NAME=VALUE per FMU input") from None
+    inputs = {**operating, **{k: float(v) for k, v in _assignments(args.input, "--input").items()}}
+    idn = identify(fmu, u=mapping["u"], f=mapping["f"], d=mapping["d"], y=mapping["y"], start=start, inputs=inputs,
+                   step=0.01 if step is None else step, duration=args.duration, amplitude=amplitude,
+                   amplitudes=amplitudes, order=args.order,
+                   max_order=args.max_order, hold=args.hold, seed=args.seed)
+    text = idn.toml(start)
+    if target is None:
+        sys.stdout.write(text)
+    else:
+        atomic_write(target, text)
+    print(f"identified {Path(fmu).name} (FMI {idn.fmi}.0, co-simulation): order {idn.order}, "
+          f"{len(idn.mapping['u'])} u, {len(idn.mapping['f'])} f, {len(idn.mapping['d'])} d, "
+          f"{len(idn.mapping['y'])} y; {idn.method}; {idn.summary()}" + (f"; wrote {target}" if target else ""),
+          file=sys.stderr)
+    for note in idn.notes:
+        print(f"masfdi: note: {note}", file=sys.stderr)
+    return 0
+
+
 # ---------------------------------------------------------------------------- campaign
 
 def cmd_campaign(args) -> int:
@@ -711,6 +769,36 @@ def _linearize_arguments(q):
     q.set_defaults(func=cmd_linearize, scenario_default="as-given")
 
 
+def _identify_arguments(q):
+    q.add_argument("source", help="the FMU (FMI 2.0 or 3.0 with co-simulation), or a spec whose --agent names one "
+                   "in its [agents.plant] table (its mapping and start values are used, the operating point's inputs are "
+                   "the agent's: u as given, f and d at 0, and the step is the spec's)")
+    q.add_argument("--agent", type=int, help="with a spec: the agent whose plant FMU to identify")
+    q.add_argument("--scenario", choices=SCENARIOS, default="as-given",
+                   help="with a spec: the scenario whose fault mapping and start values to use (default: as-given)")
+    q.add_argument("--u", metavar="NAMES", help="FMU inputs of the control channels, comma-separated "
+                   "(default: every real input)")
+    q.add_argument("--f", metavar="NAMES", help="FMU inputs of the fault channels (default: none)")
+    q.add_argument("--d", metavar="NAMES", help="FMU inputs of the disturbance channels (default: none)")
+    q.add_argument("--y", metavar="NAMES", help="FMU outputs taken as y (default: every real output)")
+    q.add_argument("--set", action="append", metavar="NAME=VALUE", help="a start value or parameter, set before "
+                   "initialisation (repeatable; structural parameters of FMI 3.0 too), e.g. m=2 or 'A=[[-1, 0], [0, -2]]'")
+    q.add_argument("--input", action="append", metavar="NAME=VALUE", help="an input's value at the operating point "
+                   "(repeatable; default: its start value)")
+    q.add_argument("--step", type=float, default=None, help="the communication step in s (default: the spec's, "
+                   "else 0.01): the model holds for inputs held over steps of this size")
+    q.add_argument("--duration", type=float, default=10.0, help="seconds of each experiment (default: 10)")
+    q.add_argument("--amplitude", action="append", metavar="A|NAME=A", help="the test signals' amplitude, for every "
+                   "input or per FMU input (repeatable; default: 1)")
+    q.add_argument("--order", type=int, default=None, help="the model order (default: from the singular values)")
+    q.add_argument("--max-order", type=int, default=10, help="the largest order considered (default: 10)")
+    q.add_argument("--hold", type=int, default=None, help="steps each value of the ±1 test sequence is held "
+                   "(default: a 200th of the experiment, at least 1)")
+    q.add_argument("--seed", type=int, default=0, help="seed of the ±1 test sequences (default: 0)")
+    q.add_argument("--out", help="the TOML file to write (default: print it)")
+    q.set_defaults(func=cmd_identify, scenario_default="as-given")
+
+
 def _campaign_arguments(q):
     _spec_arg(q)
     _scenario_arg(q)
@@ -748,6 +836,8 @@ _SUBCOMMANDS = (
                     "and a check of an importer's result against them", _conformance_arguments),
     ("linearize", "the agent's A, B, C, Bf, Bd, Df, Dd from a model-exchange FMU at an "
                   "operating point, as a spec's [[agents]] table", _linearize_arguments),
+    ("identify", "the agent's A, B, C, Bf, Bd, Df, Dd from experiments on a co-simulation FMU (subspace "
+                 "identification), as a spec's [[agents]] table", _identify_arguments),
     ("campaign", "statistics over many runs: false alarms, missed detections, delays, "
                  "isolation confusion (on Dask)", _campaign_arguments),
 )

@@ -50,7 +50,7 @@ class InputError(MasfdiError, ValueError):
     It is also a ``ValueError``. ``str()`` is what the command line prints, one line per problem;
     validators that collect several problems (like fmpy's) carry them all in ``problems``. Its
     subclasses name the kind of input: ``SpecError``, ``DesignFileError``, ``ReportError``,
-    ``BuildError``, ``NetworkError``, ``SSPError``, ``CampaignError``, ``LinearizeError`` and
+    ``BuildError``, ``NetworkError``, ``SSPError``, ``CampaignError``, ``LinearizeError``, ``IdentifyError`` and
     others.
 
     Parameters
@@ -155,6 +155,11 @@ class LinearizeError(InputError):
     """An FMU that cannot be linearized as asked (no model exchange, no states, a bad mapping, a failure)."""
 
 
+class IdentifyError(InputError):
+    """An FMU whose model cannot be identified as asked (no co-simulation, no input, a bad mapping or
+    setting, a failed experiment, data that fix no model)."""
+
+
 class PlantCheckError(SpecError):
     """A plant FMU that its agent's linear model does not describe (the plant check refused it).
 
@@ -248,5 +253,5 @@ def signal_name(signum: int) -> str:
 
 
 __all__ = ["Terminated", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
-           "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "CampaignError", "ConformanceError",
+           "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "IdentifyError", "CampaignError", "ConformanceError",
            "ContractError", "DescriptionError", "ExportLibraryError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]

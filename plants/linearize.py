@@ -394,8 +394,9 @@ def _open(fmu) -> Description:
         raise LinearizeError(fmu, "(FMU)", str(exc)) from None
     if desc.me is None:
         raise LinearizeError(desc.path, "(FMU)", f"{desc.path.name} has no model-exchange interface (co-simulation only): "
-                             "it exposes no states to differentiate; give the agent's matrices by hand (A, B, C, Bf, Bd, "
-                             "Df, Dd in the spec) and let the plant check compare them with the FMU")
+                             "it exposes no states to differentiate; take a model from experiments on it with masfdi identify, "
+                             "or give the agent's matrices by hand (A, B, C, Bf, Bd, Df, Dd in the spec) and let the "
+                             "plant check compare them with the FMU")
     if not desc.runs_here:
         raise LinearizeError(desc.path, "(FMU)", f"no binary for this platform ({desc.platform}); it has: "
                              f"{', '.join(desc.platforms) or 'none'}")

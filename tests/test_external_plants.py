@@ -373,8 +373,9 @@ def test_linearize_refuses_cs_only_and_feedthrough_in_one_line(plant_fmu, tmp_pa
     with pytest.raises(LinearizeError) as err:
         linearize(cs_only)
     assert str(err.value) == (f"{cs_only}: (FMU): CSOnly.fmu has no model-exchange interface (co-simulation only): it "
-                              "exposes no states to differentiate; give the agent's matrices by hand (A, B, C, Bf, Bd, "
-                              "Df, Dd in the spec) and let the plant check compare them with the FMU")
+                              "exposes no states to differentiate; take a model from experiments on it with masfdi identify, "
+                              "or give the agent's matrices by hand (A, B, C, Bf, Bd, Df, Dd in the spec) and let the "
+                              "plant check compare them with the FMU")
     with pytest.raises(LinearizeError, match=r"y: the outputs depend directly on u"):
         linearize(plant_fmu("StateSpace"), u=["u"], y=["y"], start={"m": 1, "n": 1, "r": 1, "A": [[-1.0]],
                                                                     "B": [[1.0]], "C": [[1.0]], "D": [[0.5]]})

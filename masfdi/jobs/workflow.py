@@ -532,8 +532,11 @@ def external_plant_report(design: Design, plants: dict, checks: dict, maxima: di
         compared[str(i)] = {"predicted_sup_J": predicted, "measured_sup_J": measured,
                             "ratio": measured / predicted if predicted > 0 else None,
                             "neighbourhood_on_plant_fmus": sorted(set(ad.model.members) & set(plants))}
+    # an identified model's held-out error goes along: the measured model error a bound on it can start from
     return {"external_plants": {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0",
-                                         "design_model": spec.agent(i).plant.linearized or "the spec's matrices"}
+                                         "design_model": spec.agent(i).plant.linearized or "the spec's matrices",
+                                         **({"identification": spec.agent(i).plant.identification}
+                                            if spec.agent(i).plant.identification else {})}
                                 for i, p in sorted(plants.items())},
             "plant_check": {str(i): c.to_json() for i, c in sorted(checks.items())},
             "fault_free_J_vs_design_model": {

@@ -60,7 +60,8 @@ class PlantFMU:
     model exchange interface when the spec is read (at x0, or the FMU's initial states, and u), once
     with the general start values and once per scenario table with that scenario's
     (``scenario_models``: scenario -> its matrices, x0, u and how they were taken), because a scenario's
-    start values configure another plant.
+    start values configure another plant. ``identify``: the same, from experiments on the FMU's
+    co-simulation interface (masfdi.plants.identify), x0 included (in the identified model's state basis).
     """
 
     fmu: str
@@ -74,6 +75,8 @@ class PlantFMU:
     tolerance: float = PLANT_CHECK_TOLERANCE
     warn: float = PLANT_CHECK_WARN
     linearize: bool = False                     # the agent's matrices come from the FMU (masfdi.plants.linearize)
+    identify: bool = False                      # ... from experiments on it (masfdi.plants.identify)
+    identification: dict | None = None          # identify: order, held-out error per pair (Identification.to_json)
     linearized: str | None = None               # how they were taken: the operating point and the method
     scenario_models: tuple[tuple[str, dict], ...] = ()   # linearize: per scenario table, {A, ..., Dd, x0, u, note}
     resolved: bool = False                      # for_scenario applied
@@ -90,9 +93,10 @@ class PlantFMU:
                 start.update(dict(sstart))
         if f is None and scenario == "actuator":
             f = self.u
-        linearized = dict(self.scenario_models).get(scenario, {}).get("note", self.linearized)
-        return replace(self, f=f, start=tuple(start.items()), scenarios=(), scenario_models=(), linearized=linearized,
-                       resolved=True)
+        model = dict(self.scenario_models).get(scenario, {})
+        return replace(self, f=f, start=tuple(start.items()), scenarios=(), scenario_models=(),
+                       linearized=model.get("note", self.linearized),
+                       identification=model.get("identification", self.identification), resolved=True)
 
     def scenario_model(self, scenario: str) -> dict | None:
         """The matrices linearized with ``scenario``'s start values and mapping (None: the general ones hold)."""
@@ -358,7 +362,7 @@ def _not_toml(text: str, exc: Exception) -> str:
 
 _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
 _AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant"}
-_PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", *SCENARIOS}
+_PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", "identify", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
 
 
@@ -508,7 +512,8 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
     """Validate the parsed TOML ``data`` of a spec read from ``source``.
 
     ``linearizer(source, plant, x0, u)``: the matrices of an agent whose plant table says
-    ``linearize = true`` (:func:`masfdi.plants.load_spec` gives the one that runs the FMU); without it such
+    ``linearize = true`` or ``identify = true`` (:func:`masfdi.plants.load_spec` gives the one that runs the
+    FMU; for ``identify`` it is also given the spec's ``simulation`` and ``disturbance``); without it such
     a spec is refused."""
     top = _Reader(source, data, "", _TOP_LEVEL)
     name = top.table.get("name", Path(source).stem)
@@ -565,7 +570,9 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
     raw_agents = top.raw("agents")
     if not isinstance(raw_agents, list) or not raw_agents:
         raise top.error("agents", "must be a non-empty array of tables ([[agents]])")
-    agents = tuple(_parse_agent(source, a, k, linearizer) for k, a in enumerate(raw_agents))
+    # identify = true runs the FMU at the spec's step, with test signals of the spec's noise size
+    context = {"simulation": sim, "disturbance": dist}
+    agents = tuple(_parse_agent(source, a, k, linearizer, context) for k, a in enumerate(raw_agents))
     _check_graph(source, agents)
 
     raw_faults = data.get("faults", [])
@@ -658,7 +665,7 @@ def purpose_warnings(spec: Spec, *, one_run: bool = True) -> list[str]:
 _MATRICES = ("A", "B", "C", "Bf", "Bd", "Df", "Dd")
 
 
-def _parse_agent(source: str, table, k: int, linearizer=None) -> Agent:
+def _parse_agent(source: str, table, k: int, linearizer=None, context=None) -> Agent:
     r = _Reader(source, table, f"agents[{k}]", _AGENT_KEYS)
     agent_id = r.integer("id")
     if agent_id < 1:
@@ -673,20 +680,26 @@ def _parse_agent(source: str, table, k: int, linearizer=None) -> Agent:
     if agent_id in nbrs:
         raise r.error("neighbors", f"agent {agent_id} lists itself (self-loop)")
     plant = _parse_plant(source, r.raw("plant"), f"agents[{k}].plant") if r.has("plant") else None
-    if plant is not None and plant.linearize:
+    if plant is not None and (plant.linearize or plant.identify):
+        how = "identify" if plant.identify else "linearize"
         given = [key for key in _MATRICES if r.has(key)]
         if given:
-            raise r.error(given[0], "given, but plant.linearize = true takes the matrices from the FMU: give one or the other")
+            raise r.error(given[0], f"given, but plant.{how} = true takes the matrices from the FMU: give one or the other")
+        if plant.identify and r.has("x0"):
+            raise r.error("x0", "given, but plant.identify = true fits x0 to the FMU's own run, in the identified "
+                                "model's state basis (not the FMU's states): leave it out, and set the FMU's initial "
+                                "state in [agents.plant.start]")
         if linearizer is None:
-            raise SpecError(source, f"{plant.where}.linearize", "needs the FMU: read the spec with "
-                                                                "masfdi.plants.load_spec (the command line does)")
+            raise SpecError(source, f"{plant.where}.{how}", "needs the FMU: read the spec with "
+                                                            "masfdi.plants.load_spec (the command line does)")
         x0, u = (r.vector(key, len(table[key]) if isinstance(table[key], list) else 0) if r.has(key) else None
                  for key in ("x0", "u"))
-        lin = linearizer(source, plant, x0, u)   # {A, ..., Dd, x0, u, note}: raises SpecError naming the field
+        extra = dict(context or {}) if plant.identify else {}
+        lin = linearizer(source, plant, x0, u, **extra)   # {A, ..., Dd, x0, u, note}: raises SpecError naming the field
         r = _Reader(source, {**table, **{key: lin[key] for key in (*_MATRICES, "x0", "u")}}, f"agents[{k}]",
                     _AGENT_KEYS)
-        plant = replace(plant, linearized=lin["note"],
-                        scenario_models=_scenario_models(source, plant, lin, x0, u, linearizer))
+        plant = replace(plant, linearized=lin["note"], identification=lin.get("identification"),
+                        scenario_models=_scenario_models(source, plant, lin, x0, u, linearizer, extra))
     A = r.matrix("A")
     if A.shape[0] != A.shape[1]:
         raise r.error("A", f"must be square, found {A.shape[0]}x{A.shape[1]}")
@@ -703,12 +716,13 @@ def _parse_agent(source: str, table, k: int, linearizer=None) -> Agent:
     return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant)
 
 
-def _scenario_models(source: str, plant: PlantFMU, general: dict, x0, u, linearizer) -> tuple[tuple[str, dict], ...]:
+def _scenario_models(source: str, plant: PlantFMU, general: dict, x0, u, linearizer,
+                     extra: dict) -> tuple[tuple[str, dict], ...]:
     """Per scenario table of a ``linearize = true`` plant, the matrices under that scenario's start values and
     fault mapping: the FMU the scenario runs is configured by them, so the general matrices need not describe it."""
     out = []
     for scenario, _f, _start in plant.scenarios:
-        lin = linearizer(source, plant.for_scenario(scenario), x0, u, scenario=scenario)
+        lin = linearizer(source, plant.for_scenario(scenario), x0, u, scenario=scenario, **extra)
         sizes = {key: np.shape(lin[key]) for key in ("A", "B", "C", "Bd")}
         want = {key: np.shape(general[key]) for key in sizes}
         if sizes != want:
@@ -716,7 +730,8 @@ def _scenario_models(source: str, plant: PlantFMU, general: dict, x0, u, lineari
                 return (f"{shapes['A'][0]} states, {shapes['B'][1]} u, {shapes['C'][0]} outputs and "
                         f"{shapes['Bd'][1]} d channels")
             raise SpecError(source, f"{plant.where}.{scenario}.start",
-                            f"the FMU linearized with these start values has {said(sizes)}, with the general "
+                            f"the FMU {'identified' if plant.identify else 'linearized'} with these start values "
+                            f"has {said(sizes)}, with the general "
                             f"[agents.plant.start] {said(want)}: a scenario may change the plant's coefficients, "
                             "not its sizes")
         out.append((scenario, lin))
@@ -773,13 +788,17 @@ def _parse_plant(source: str, table, where: str) -> PlantFMU:
             sr = _Reader(source, r.raw(scenario), r.name(scenario), {"f", "start"})
             scenarios.append((scenario, _names(sr, "f") if sr.has("f") else None,
                               _start_table(sr, "start") if sr.has("start") else ()))
-    linearize = r.raw("linearize") if r.has("linearize") else False
-    if not isinstance(linearize, bool):
-        raise r.error("linearize", f"must be true or false, got {linearize!r}")
+    linearize, identify = (r.raw(key) if r.has(key) else False for key in ("linearize", "identify"))
+    for key, value in (("linearize", linearize), ("identify", identify)):
+        if not isinstance(value, bool):
+            raise r.error(key, f"must be true or false, got {value!r}")
+    if linearize and identify:
+        raise r.error("identify", "true, and so is linearize: the matrices come from one of them (linearize: model "
+                                  "exchange at an operating point; identify: experiments on the co-simulation)")
     return PlantFMU(fmu=str(path), where=where, u=_names(r, "u"), y=_names(r, "y"),
                     f=_names(r, "f") if r.has("f") else None, d=_names(r, "d") if r.has("d") else None,
                     start=_start_table(r, "start") if r.has("start") else (), scenarios=tuple(scenarios),
-                    tolerance=tolerance, warn=warn, linearize=linearize)
+                    tolerance=tolerance, warn=warn, linearize=linearize, identify=identify)
 
 
 def plant_to_dict(p: PlantFMU) -> dict:
