@@ -48,6 +48,7 @@ MAX_ORDER = 10
 MIN_STEPS_PER_BLOCK = 10  # an experiment has at least this many steps per block row of the Hankel matrices
 SILENT = 1e-9            # a response below this share of the output's scale counts as none
 FEEDTHROUGH = 1e-2       # a u feedthrough above this share of the response is refused
+HELD_OUT_WARN = 1e-2     # a held-out error above this is said (the plant check's default warn)
 SEED = 0x6964
 
 
@@ -235,22 +236,28 @@ def identify(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None 
         raise IdentifyError(desc.path, "y", f"no output ({', '.join(mapping['y'])}) reacts to any mapped input "
                             f"({', '.join(names)}): the experiments fix no model; map the outputs the inputs drive")
     block = max_order + 1
-    Ad, Bd, Cp, Dp, sv, n, how = _subspace(W_id, Z_id, np.array([amps[k] for k in names]),
+    Ad, Bd, Cp, Dp, sv, n, how, suggested = _subspace(W_id, Z_id, np.array([amps[k] for k in names]),
                                            np.where(scale_y > 1e-12 * out_scale, scale_y, 1.0), block, order, max_order)
     A, B, C, D = _continuous(desc, Ad, Bd, Cp, Dp, step)
     T, Tinv = _balancing(A, B, C)
     A, B, C, Ad, Bd, Cp = T @ A @ Tinv, T @ B, C @ Tinv, T @ Ad @ Tinv, T @ Bd, Cp @ Tinv
     notes = []
-    if how.startswith("no clear gap"):
+    if n > suggested and how.startswith("given; the largest gap"):
+        notes.append(f"order {n} given where the singular values' gap says {suggested}: the states beyond those "
+                     "are fitted to what the data do not fix (their modes mean nothing)")
+    if "no clear gap" in how:
         notes.append(f"the singular values show no clear gap (order {n} taken at the largest ratio): the FMU may be "
                      "nonlinear or of higher order than --max-order; read the held-out errors")
     col = {k: j for j, k in enumerate(names)}
     Du = D[:, [col[e] for e in mapping["u"]]]
-    response = max(float(np.max(np.abs(Cp @ Bd))), float(np.max(np.abs(Dp))), 1e-300)
+    # the scale of a feedthrough: the largest output response per unit of a u input in its experiment
+    response = max([float(np.max(np.abs(Z_id[col[e]]))) / amps[e] for e in mapping["u"]] + [1e-300])
     if np.max(np.abs(Du)) > FEEDTHROUGH * response:
-        raise IdentifyError(desc.path, "y", f"the outputs depend directly on u (identified feedthrough "
-                            f"{np.array2string(Du, precision=4)}): masfdi's agent model y = C x + D_f f + D_d d has no "
-                            "feedthrough of u; take other outputs")
+        shown_du = "[" + ", ".join("[" + ", ".join(f"{v:.4g}" for v in row) + "]" for row in Du) + "]"
+        raise IdentifyError(desc.path, "y", f"the outputs depend directly on u (identified feedthrough {shown_du}, "
+                            f"largest output response {response:.4g}): masfdi's agent model y = C x + D_f f + D_d d "
+                            "has no feedthrough of u; take other outputs (or, for a nonlinear FMU, a smaller amplitude: "
+                            "a nonlinear response fitted with a linear model can show as feedthrough)")
     if np.max(np.abs(Du)) > SILENT * response:
         notes.append(f"identified feedthrough of u into y, largest {np.max(np.abs(Du)):.2g} "
                      f"({np.max(np.abs(Du)) / response:.1e} of the response), dropped: masfdi's model has none")
@@ -262,6 +269,10 @@ def identify(fmu: str | Path, *, u=None, f=(), d=(), y=None, start: dict | None 
     x0, op_error = _initial_state(Ad, Bd, Cp, Dp_used, z[0], np.array([w0[k] for k in names]), norms)
     pairs = _held_out(Ad, Bd, Cp, Dp_used, W_out, Z_out, names, mapping, scale_y)
     matrices = _channels(A, B, C, D, mapping, col, l)
+    worst = max(pairs, key=lambda p: p.error)
+    if worst.error > HELD_OUT_WARN:
+        notes.append(f"on held-out data the model misses the FMU's response by up to {worst.error:.2g} (relative; "
+                     f"{worst.input} -> {worst.output}): the FMU is not linear at this amplitude, or not of this order")
     return Identification(desc.path, desc.fmi, mapping, float(step), N, hold, amps, w0, n, sv, how, matrices, x0,
                           pairs, {f"y[{o + 1}]": float(op_error[o]) for o in range(l)}, notes)
 
@@ -368,21 +379,22 @@ def _subspace(W: list[np.ndarray], Z: list[np.ndarray], u_scale, y_scale, i: int
     a, b = i * m, i * m + i * (m + l)
     U, sv, _ = np.linalg.svd(R[b:, a:b])
     sv = sv[:max(1, min(len(sv), i * l))]
-    if order is None:
-        top = min(max_order, len(sv) - 1) if len(sv) > 1 else 1
-        floor = np.finfo(float).eps * sv[0]
-        ratios = [sv[k - 1] / max(sv[k], floor) for k in range(1, top + 1)] if len(sv) > 1 else [np.inf]
-        n = int(np.argmax(ratios)) + 1
-        gap = ratios[n - 1]
-        how = (f"largest gap of the singular values, x{gap:.2g} after the {n}{_th(n)}" if gap >= 10 else
-               f"no clear gap: the largest ratio x{gap:.2g}, after the {n}{_th(n)}")
-    else:
-        n, how = order, "given"
+    top = min(max_order, len(sv) - 1) if len(sv) > 1 else 1
+    floor = np.finfo(float).eps * sv[0]
+    ratios = [sv[k - 1] / max(sv[k], floor) for k in range(1, top + 1)] if len(sv) > 1 else [np.inf]
+    n = int(np.argmax(ratios)) + 1
+    gap = ratios[n - 1]
+    how = (f"largest gap of the singular values, x{gap:.2g} after the {n}{_th(n)}" if gap >= 10 else
+           f"no clear gap: the largest ratio x{gap:.2g}, after the {n}{_th(n)}")
+    suggested = n
+    if order is not None:
+        how = "given" + (f"; the {how}" if order != n else "")
+        n = order
     G = np.diag(np.tile(y_scale, i)) @ U[:, :n]           # the extended observability matrix, in the data's units
     C = G[:l]
     A = np.linalg.lstsq(G[:-l], G[l:], rcond=None)[0]
     B, D = _input_matrices(A, C, W, Z)
-    return A, B, C, D, sv, n, how
+    return A, B, C, D, sv, n, how, suggested
 
 
 def _balancing(A, B, C):

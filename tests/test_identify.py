@@ -116,6 +116,13 @@ def test_identify_an_fmi2_fmu_and_its_feedthrough_of_d(plant_fmu, tmp_path):
     again = identify(fmu, u=["u"], d=["d"], f=["fs[1]", "fs[2]"], y=["y[1]", "y[2]"], start=start, duration=1.0,
                      max_order=4)
     assert again.toml() == idn.toml()   # same FMU, settings and seed: the same model, bit for bit
+    # saturating at 0.5 while u = 0.2 moves by 0.4: no linear model fits, and the held-out error says so
+    clipped = identify(fmu, u=["u"], d=["d"], y=["y[1]", "y[2]"], start={**start, "u_max": 0.5}, inputs={"u": 0.2},
+                       amplitude=0.4, duration=1.0, max_order=4)
+    worst = max(p.error for p in clipped.pairs if p.input == "u[1]")
+    assert worst > 0.1 and clipped.largest_error == worst
+    assert any(n.startswith(f"on held-out data the model misses the FMU's response by up to {worst:.2g}")
+               for n in clipped.notes)
 
 
 def one_line(err) -> str:
@@ -158,7 +165,7 @@ def test_identify_refuses_what_fixes_no_model_in_one_line(plant_fmu, statespace_
         identify(statespace_cs, u=["u"], y=["y"], start={"m": 1, "n": 1, "r": 1, "A": [[-1.0]], "B": [[1.0]],
                                                          "C": [[1.0]], "D": [[0.5]]}, duration=0.6, max_order=2)
     assert one_line(err).startswith(f"{statespace_cs}: y: the outputs depend directly on u (identified feedthrough "
-                                    "[[0.5]])")
+                                    "[[0.5]], largest output response 0.6409)")
     # an FMU that fails: the published StateSpace refuses its structural parameters, and says so
     upstream = without(plant_fmu("StateSpace-upstream"), tmp_path / "Upstream.fmu")
     with pytest.raises(IdentifyError) as err:
