@@ -280,3 +280,5 @@ def test_run_on_an_identified_plant_passes_the_plant_check_and_isolates(statespa
     assert identified["order"] == 3 and len(identified["held_out"]) == 2 * (1 + 1 + 2)   # (u, d, f1, f2) x (y1, y2)
     assert 0 < identified["largest_error"] < 1e-6
     assert "== scenario sensor (engine fmpy): isolated: 8 of 8 (agent, episode) pairs" in done.stdout
+    assert (f"agent 4 StateSpaceCS.fmu (FMI 3.0), design model identified (order 3, held-out error up to "
+            f"{identified['largest_error']:.2g}), plant check ok") in done.stdout

@@ -115,6 +115,13 @@ def print_ranges(ranges: dict | None, decisions: dict | None = None) -> None:
         print(f"  WARNING: {line}")
 
 
+def _identified(plant: dict) -> str:
+    """How an identified design model fits its FMU on held-out data, for the summary line ('' otherwise)."""
+    found = plant.get("identification")
+    return (f"design model identified (order {found['order']}, held-out error up to {found['largest_error']:.2g}), "
+            if found else "")
+
+
 def print_plants(report: dict) -> None:
     """Agents on plant FMUs of the user's: the plant check's figures, and fault-free J against the design model."""
     plants = report.get("external_plants")
@@ -219,8 +226,8 @@ def print_brief(report: dict, page: Path) -> None:
         checks = report["plant_check"]
         ratios = [c["ratio"] for c in report["fault_free_J_vs_design_model"]["agents"].values() if c["ratio"]]
         print("plant FMUs of the user's: " + "; ".join(
-            f"agent {i} {Path(p['fmu']).name} (FMI {p['fmi']}), plant check {checks[i]['verdict']}, largest mismatch "
-            f"{checks[i]['largest_mismatch']:.2g}" for i, p in report["external_plants"].items())
+            f"agent {i} {Path(p['fmu']).name} (FMI {p['fmi']}), {_identified(p)}plant check {checks[i]['verdict']}, "
+            f"largest mismatch {checks[i]['largest_mismatch']:.2g}" for i, p in report["external_plants"].items())
             + (f"; fault-free sup J up to {max(ratios):.2f}x the design model's prediction" if ratios else "")
             + "; the isolation ranges are certified for the design model")
     for ep in report["episodes"]:
