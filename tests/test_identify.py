@@ -12,6 +12,7 @@ import json
 import shutil
 import subprocess
 import sys
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -188,7 +189,7 @@ def test_identify_cli_writes_the_toml_the_spec_reads(statespace_cs, tmp_path):
     text = out.read_text()
     assert "# held-out relative error per (input, output) pair" in text and "u[1] (u[1]) -> y[1] (y[1])" in text
     data = json.loads(json.dumps(PAPER))
-    table = __import__("tomllib").loads(text)["agents"][0]
+    table = tomllib.loads(text)["agents"][0]
     data["agents"] = [a if a["id"] != 4 else {**table, "id": 4, "neighbors": a["neighbors"], "u": a["u"]}
                       for a in data["agents"]]
     spec = parse_spec(data, str(tmp_path / "net.toml"))
@@ -235,7 +236,7 @@ def test_spec_option_identify_takes_each_scenario_from_experiments_on_the_fmu(st
     np.testing.assert_allclose(sensor.Dd.ravel(), np.array(AGENT4["Dd"]).ravel(), atol=1e-8)
     np.testing.assert_array_equal(sensor.Df, np.eye(2))
     assert sensor.plant.linearized.startswith("identified with scenario sensor's start values")
-    data = __import__("tomllib").loads(path.read_text())
+    data = tomllib.loads(path.read_text())
     data["agents"][3]["x0"] = [0.0, 0.0, 0.0]
     with pytest.raises(SpecError, match=r"agents\[3\]\.x0: given, but plant.identify = true fits x0 to the FMU's own"):
         load_with_plants(_write(tmp_path / "x0.toml", data))
