@@ -608,6 +608,9 @@ def test_spec_option_linearize_takes_the_matrices_from_the_fmu(plant_fmu, tmp_pa
     assert agent.u.tolist() == [1.0]                          # the spec's control input
     assert agent.plant.linearized.startswith("linearized at t = 0, states x[1], x[2], x[3], x[4] = [0.0, 0.0, 0.0, "
                                              "0.0], inputs u[1] = 1, u[2] = 0; central finite differences")
+    # the summary and the report name where the design model came from (not "the spec's matrices")
+    from masfdi.jobs.workflow import design_models
+    assert design_models(spec, {3: None}) == "linearized from the FMU"
     # the design file keeps the matrices: it reads back without the FMU's help
     back = parse_spec(spec_to_dict(spec), spec.source)
     np.testing.assert_array_equal(back.agent(3).A, agent.A)

@@ -502,13 +502,22 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
         who = (f"agent {min(plants)} ran on a plant FMU" if len(plants) == 1 else
                "agents " + ", ".join(map(str, sorted(plants))) + " ran on plant FMUs")
         report["isolation_ranges"]["certified_for"] = (
-            f"the design model (the spec's matrices); {who}, which the plant check compared with it (plant_check), "
-            "not on that model")
+            f"the design model ({design_models(design.spec, plants)}); {who}, which the plant check compared with it "
+            "(plant_check), not on that model")
     write_json(out_dir / "report.json", report)
     if plots:
         plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))
     write_run_page(out_dir / PAGE, [report], [out_dir], spec_name=design.spec.name)
     return report
+
+
+def design_models(spec: Spec, plants: dict) -> str:
+    """Where the design model of the agents on plant FMUs came from, in words: the spec's matrices, or the
+    matrices masfdi linearized or identified from the FMUs."""
+    ways = sorted({"identified from the FMU" if spec.agent(i).plant.identification else
+                   "linearized from the FMU" if spec.agent(i).plant.linearized else "the spec's matrices"
+                   for i in plants})
+    return " / ".join(ways)
 
 
 def external_plant_report(design: Design, plants: dict, checks: dict, maxima: dict[int, np.ndarray]) -> dict:

@@ -127,13 +127,13 @@ def print_plants(report: dict) -> None:
     plants = report.get("external_plants")
     if not plants:
         return
-    print("plant FMUs of the user's (the design model is the spec's matrices; the plant check drove both "
-          "with the same inputs and compares the responses):")
+    print("plant FMUs of the user's (the plant check drove each FMU and its design model with the same inputs "
+          "and compares the responses):")
     for i, p in plants.items():
         c = report["plant_check"][i]
         pairs = ", ".join(f"{q['input']}->{q['output']} {q['mismatch']:.2g}" for q in c["pairs"])
         op = ", ".join(f"{o} {m:.2g}" for o, m in c["operating_point"]["mismatch"].items())
-        print(f"  agent {i}: {Path(p['fmu']).name} (FMI {p['fmi']}), relative mismatch over {c['horizon']:g} s: "
+        print(f"  agent {i}: {Path(p['fmu']).name} (FMI {p['fmi']}), design model: {p['design_model']}; relative mismatch over {c['horizon']:g} s: "
               f"largest {c['largest_mismatch']:.3g} ({c['verdict']}; warn above {c['warn']:g}, refused above "
               f"{c['tolerance']:g}); operating point {op}; {pairs}")
         for line in c["warnings"]:
