@@ -66,6 +66,9 @@ SCRIPTS = {
     "observer": ("masfdi_observer.py", "MasfdiObserver", "observer.json"),
 }
 assert tuple(SCRIPTS) == ROLES
+# Kinds that no spec network has, only a system masfdi augments (masfdi/jobs/augment.py).
+AUGMENT_SCRIPTS = {"injector": ("masfdi_injector.py", "MasfdiInjector", "injector.json")}
+_ALL_SCRIPTS = {**SCRIPTS, **AUGMENT_SCRIPTS}
 # Modules every FMU carries beside its script: resource name -> source.
 SUPPORT = {"masfdi_runtime.py": resources.files("masfdi").joinpath("runtime.py"),
            "masfdi_contract.py": resources.files("masfdi").joinpath("contract.py"),
@@ -262,7 +265,7 @@ class _Kit:
 
     def __init__(self):
         self.support = {name: path.read_bytes() for name, path in SUPPORT.items()}
-        self.scripts = {role: FMU_SCRIPTS.joinpath(script).read_bytes() for role, (script, _, _) in SCRIPTS.items()}
+        self.scripts = {role: FMU_SCRIPTS.joinpath(script).read_bytes() for role, (script, _, _) in _ALL_SCRIPTS.items()}
         self.pythonfmu = sorted((f"resources/pythonfmu/{p.name}", p.read_bytes()) for p in PYTHONFMU_DIR.glob("*.py"))
         binaries = PYTHONFMU_DIR / "resources" / "binaries"
         self.binaries = sorted((p.relative_to(binaries).parent.as_posix(), p.suffix, p.read_bytes())
@@ -271,13 +274,13 @@ class _Kit:
         if fixed is not None:
             self.binaries = [(platform, suffix, fixed if (platform, suffix) == ("linux64", ".so") else blob)
                              for platform, suffix, blob in self.binaries]
-        self.resource_names = {role: resource for role, (_, _, resource) in SCRIPTS.items()}
+        self.resource_names = {role: resource for role, (_, _, resource) in _ALL_SCRIPTS.items()}
         self._classes = {}
 
     def slave_class(self, role):
         """The slave class of ``role``, loaded under a private module name with this build's runtime."""
         if role not in self._classes:
-            script, cls_name, _ = SCRIPTS[role]
+            script, cls_name, _ = _ALL_SCRIPTS[role]
             # The script imports its support modules by name: load this build's copies under
             # those names for the moment of the import, then put back whatever was there.
             saved = {name[:-3]: sys.modules.get(name[:-3]) for name in SUPPORT}
@@ -347,7 +350,7 @@ def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> N
     if "external" in data:  # the user's FMU, as it is
         shutil.copyfile(data["external"], dest)
         return
-    script, _, resource_name = SCRIPTS[role]
+    script, _, resource_name = _ALL_SCRIPTS[role]
     data = dict(data, guid=_guid(kit, role, data))
     payload = json_bytes(data)
     staging.mkdir(parents=True, exist_ok=True)
@@ -392,6 +395,26 @@ def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
         for index in np.ndindex(*dims):
             out[element(sv.get("name"), *(k + 1 for k in index))] = (causality, kind)
     return out
+
+
+def write_injector(agent: int, nu: int, episodes: list[dict], dest: Path, *, step: float, stop_time: float,
+                   noise: dict) -> Path:
+    """The fault-injection FMU of ``agent`` (fmus/masfdi_injector.py): ``nu`` control inputs, the actuator
+    fault ``episodes`` ({"start", "stop", "amplitude": [nu values]}) and the disturbance ``noise``
+    ({"power", "correlation_time", "seed"}) as its parameters' start values."""
+    data = {"format": RESOURCE_FORMAT, "agent": int(agent), "nu": int(nu),
+            "noise": {"power": float(noise["power"]), "correlation_time": float(noise["correlation_time"]),
+                      "seed": int(noise["seed"])},
+            "experiment": {"start_time": 0.0, "stop_time": float(stop_time), "step": float(step)},
+            "episodes": [{"start": float(e["start"]), "stop": float(e["stop"]),
+                          "amplitude": [float(v) for v in e["amplitude"]]} for e in episodes]}
+    with tempfile.TemporaryDirectory(prefix="masfdi_injector_") as staging:
+        _write_fmu(_Kit(), "injector", data, Path(dest), Path(staging))
+    problems = contract_problems({"components": [{"name": f"agent{agent}_injector", "role": "injector"}],
+                                  "connections": []}, {f"agent{agent}_injector": _declared(Path(dest))})
+    if problems:
+        raise ContractError(problems)
+    return Path(dest)
 
 
 def write_pythonfmu(kit, components: dict, out: Path, staging: Path, *, step: float, fmi: int, prepared,

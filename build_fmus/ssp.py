@@ -156,6 +156,37 @@ def _variables(md) -> dict:
     return {v.name: (v.causality, v.type, v.variability) for v in md.modelVariables}
 
 
+# FMI 3.0 types by the SSP 1.0 connector type that carries them
+_SSP_TYPES = {"Float64": "Real", "Float32": "Real", "Int8": "Integer", "UInt8": "Integer", "Int16": "Integer",
+              "UInt16": "Integer", "Int32": "Integer", "UInt32": "Integer", "Int64": "Integer", "UInt64": "Integer"}
+_ELEMENT = re.compile(r"^(.+)\[(\d+(?:,\d+)*)\]$")
+
+
+class _Connectable:
+    """name -> (causality, SSP type, variability) of an FMU as an SSP names its variables: FMI 2.0's as they
+    are; an FMI 3.0 array by its elements (``y[1]``, ``A[1,2]``: 1-based, row-major, as the master and
+    network.json name them; SSP 1.0 has no arrays), its type as the SSP type that carries it."""
+
+    def __init__(self, md):
+        self.fmi3 = str(md.fmiVersion).startswith("3")
+        self.plain = {v.name: (v.causality, _SSP_TYPES.get(v.type, v.type), v.variability) for v in md.modelVariables}
+        self.arrays = {v.name: len(v.dimensions) for v in md.modelVariables if self.fmi3 and getattr(v, "dimensions", None)}
+
+    def get(self, name: str):
+        if name in self.plain and name not in self.arrays:
+            return self.plain[name]
+        hit = _ELEMENT.match(name)
+        if hit and self.arrays.get(hit.group(1)) == hit.group(2).count(",") + 1:
+            return self.plain[hit.group(1)]
+        return None
+
+    def __contains__(self, name: str) -> bool:
+        return self.get(name) is not None
+
+    def __getitem__(self, name: str):
+        return self.get(name)
+
+
 # --------------------------------------------------------------------------- export
 
 def _build_ssd(net: dict, mds: dict, params: dict, start: float, stop: float | None, step: float | None,
@@ -474,13 +505,14 @@ def check_ssp(path) -> list[str]:
             except Exception as exc:
                 problems.append(f"{label}: source '{src}': cannot read modelDescription.xml: {exc}")
                 continue
-            variables = _variables(md)
+            variables = _Connectable(md)
             for cn, (kind, vtype) in cons.items():
                 if cn not in variables:
                     problems.append(f"{label}: ssd:Connector '{cn}': no such variable in {src}")
                 elif vtype and variables[cn][1] != vtype:
                     problems.append(f"{label}: ssd:Connector '{cn}': typed {vtype}, the FMU says {variables[cn][1]}")
-                elif kind and kind != variables[cn][0] and kind in ("input", "output", "parameter"):
+                elif kind and kind != variables[cn][0] and kind in ("input", "output", "parameter") \
+                        and not (kind == "parameter" and variables[cn][0] == "structuralParameter"):
                     problems.append(f"{label}: ssd:Connector '{cn}': kind '{kind}', the FMU says '{variables[cn][0]}'")
             for par in comp.iterfind(f"{ssd}ParameterBindings/{ssd}ParameterBinding/{ssd}ParameterValues/"
                                      f"{{{NS['ssv']}}}ParameterSet/{{{NS['ssv']}}}Parameters/{{{NS['ssv']}}}Parameter"):
@@ -578,6 +610,34 @@ def _parse_value(vtype: str, text: str):
     return text
 
 
+def _whole_arrays(where, component: str, values: dict, variables: _Connectable) -> dict:
+    """An FMI 3.0 FMU's array parameters bound element by element (``A[1,2]``) as the whole arrays the
+    master sets (nested lists, row-major); every element of the array must be bound."""
+    if not variables.fmi3:
+        return values
+    out, arrays = {}, {}
+    for name, value in values.items():
+        hit = _ELEMENT.match(name)
+        if hit and hit.group(1) in variables.arrays:
+            arrays.setdefault(hit.group(1), {})[tuple(int(k) - 1 for k in hit.group(2).split(","))] = value
+        else:
+            out[name] = value
+    for base, elements in arrays.items():
+        import numpy as np
+
+        shape = tuple(max(index[d] for index in elements) + 1 for d in range(variables.arrays[base]))
+        if len(elements) != int(np.prod(shape)):
+            missing = next(i for i in np.ndindex(shape) if i not in elements)
+            raise SSPError(where, f"{component}.{base}", f"binds {len(elements)} of the {int(np.prod(shape))} elements "
+                           f"of the FMI 3.0 array {base} (shape {'x'.join(map(str, shape))}); "
+                           f"{base}[{','.join(str(k + 1) for k in missing)}] is not bound: bind all of them")
+        full = np.empty(shape, dtype=object)
+        for index, value in elements.items():
+            full[index] = value
+        out[base] = full.tolist()
+    return out
+
+
 def network_from_ssp(ssp_path, folder, *, step: float | None = None, stop_time: float | None = None) -> Path:
     """Unpack an SSP archive into ``folder`` as a network the fmpy master runs: its FMUs and a
     ``network.json`` with the archive's components, connections, inline parameter bindings and
@@ -608,6 +668,11 @@ def network_from_ssp(ssp_path, folder, *, step: float | None = None, stop_time: 
                 if typed is not None:
                     vtype = typed.tag.rsplit("}", 1)[-1]
                     parameters.setdefault(name, {})[p.get("name")] = _parse_value(vtype, typed.get("value"))
+            if name in parameters:
+                from fmpy import read_model_description
+
+                md = read_model_description(io.BytesIO(zf.read(member)), validate=False)
+                parameters[name] = _whole_arrays(ssp_path, name, parameters[name], _Connectable(md))
     # Connections to the system's own connectors are the boundary, not wires between components.
     connections = [{"from": [c.get("startElement"), c.get("startConnector")],
                     "to": [c.get("endElement"), c.get("endConnector")]}

@@ -249,6 +249,29 @@ def cmd_fmu(args) -> int:
     return 0
 
 
+def cmd_augment(args) -> int:
+    from masfdi.jobs.augment import AUGMENT_OUTPUTS, augment
+
+    ssp = Path(args.system)
+    config = Path(args.config) if args.config else ssp.with_suffix(".toml")
+    check_output_folder(args.out, "--out", {"SYSTEM": ssp, "--config": config}, AUGMENT_OUTPUTS)
+    if args.seeds < 1:
+        raise InputError("--seeds", "(option)", f"must be at least 1, got {args.seeds}")
+    report = augment(ssp, Path(args.out), config=config, injectors=args.injectors, backend=args.backend,
+                     seeds=args.seeds, interface=not args.no_interface)
+    iso = report["isolated"]
+    print(f"isolated: {iso['count']} of {iso['of']} (fault, agent) pairs in reach; "
+          "thresholds " + ", ".join(f"J_th,{i} = {v:.4g}" for i, v in report["thresholds"].items()))
+    for ep in report["episodes"]:
+        missed = [i for i, ok in ep["isolated"].items() if ep["in_reach"][i] and not ok]
+        print(f"  fault of agent {ep['fault_agent']} on [{ep['start']:g}, {ep['stop']:g}) s: "
+              + (f"NOT isolated by agent(s) {', '.join(missed)}" if missed else "isolated by every agent in reach"))
+    for name, what in report["engines"].items():
+        print(f"  {name}: {what}")
+    print(f"wrote {args.out}: " + ", ".join(report["files"]) + ", report.json, report.html")
+    return 0
+
+
 # ---------------------------------------------------------------------------- run
 
 def cmd_run(args) -> int:
@@ -685,6 +708,20 @@ def _cosim_arguments(q):
     q.set_defaults(func=cmd_cosim, scenario=None, scenario_default=None)
 
 
+def _augment_arguments(q):
+    q.add_argument("system", help="the SSP archive of your system (plant FMUs, controllers, wiring)")
+    q.add_argument("--config", help="the TOML naming the agents' plant components, the neighbour graph and the "
+                   "faults (default: SYSTEM with the suffix .toml)")
+    q.add_argument("--out", required=True, help="output folder: system.ssp, observers.fmu, report.json, report.html")
+    q.add_argument("--injectors", action="store_true",
+                   help="keep the fault-injection components in system.ssp (they carry the listed faults)")
+    q.add_argument("--no-interface", action="store_true",
+                   help="no system connectors in system.ssp (Ecos 0.7.2 refuses the connections to them)")
+    q.add_argument("--seeds", type=int, default=3, help="fault-free calibration runs with the disturbance (default 3)")
+    q.add_argument("--backend", choices=sorted(BACKENDS), default="pythonfmu", help="the observers' FMU backend")
+    q.set_defaults(func=cmd_augment, scenario=None, scenario_default=None)
+
+
 def _linearize_arguments(q):
     q.add_argument("source", help="the FMU (FMI 2.0 or 3.0 with model exchange), or a spec whose --agent names one "
                    "in its [agents.plant] table (its mapping and start values are used, and the operating point's inputs are "
@@ -746,6 +783,8 @@ _SUBCOMMANDS = (
     ("cosim", "co-simulate a built network or an SSP archive as it is (no design, no calibration)", _cosim_arguments),
     ("conformance", "FMUs with reference results in the FMI Cross-Check layout, "
                     "and a check of an importer's result against them", _conformance_arguments),
+    ("augment", "your system's SSP archive in, the same system with FDI out: observers designed, "
+                "calibrated and wired in, faults run and isolated", _augment_arguments),
     ("linearize", "the agent's A, B, C, Bf, Bd, Df, Dd from a model-exchange FMU at an "
                   "operating point, as a spec's [[agents]] table", _linearize_arguments),
     ("campaign", "statistics over many runs: false alarms, missed detections, delays, "

@@ -118,4 +118,12 @@ VARIABLES = {
         "confirm_time": ("parameter", "Real"), "max_mismatched_blocks": ("parameter", "Integer"),
         "xhat0": ("parameter", "Real"),
     },
+    # masfdi augment's fault injection on the wire from a user's controller to an agent's plant
+    "injector": {
+        "u_in": ("input", "Real"), "u_out": ("output", "Real"), "u_pass": ("output", "Real"),
+        "fault_start": ("parameter", "Real"), "fault_stop": ("parameter", "Real"),
+        "fault_amplitude_{e}": ("parameter", "Real"),
+        "noise_power": ("parameter", "Real"), "noise_correlation_time": ("parameter", "Real"),
+        "noise_seed": ("parameter", "Integer"),
+    },
 }

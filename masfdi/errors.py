@@ -129,6 +129,10 @@ class ConformanceError(InputError):
     """A conformance kit that cannot be exported as asked, or a result or reference that cannot be compared."""
 
 
+class AugmentError(InputError):
+    """A user's system (SSP archive) or the TOML beside it that masfdi augment cannot take."""
+
+
 class CampaignError(InputError):
     """Campaign arguments, or a campaign folder, that cannot be used."""
 

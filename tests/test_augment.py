@@ -1,0 +1,154 @@
+"""masfdi augment on a user's system made only of third-party FMUs (tests/user_system.py: the paper
+network's plants as Modelica Reference StateSpace FMUs, each in a loop with a StateSpace controller,
+wired in an SSP written by hand): the faults isolated, checked from the per-step decisions of the
+augmented archive run as it is; the user's components, bindings and wiring unchanged in it; and what
+the engines that are not masfdi's do with it."""
+from __future__ import annotations
+
+import ctypes
+import sys
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import pytest
+
+import user_system
+from masfdi.build_fmus.ssp import NS, SSD_NAME, check_ssp, network_from_ssp
+from masfdi.cli import main
+from masfdi.orchestrator.master import run_network
+
+STEP = 0.01
+FAULTS = ((1, 3.0, 6.0), (4, 7.0, 10.0), (3, 11.0, 14.0))   # tests/user_system.py AUGMENT_TOML
+AGENTS = (1, 2, 3, 4)
+
+
+@pytest.fixture(scope="module")
+def system(plant_fmu, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("system")
+    ssp = user_system.write_system(plant_fmu("StateSpace"), folder / "plants.ssp")
+    (folder / "plants.toml").write_text(user_system.AUGMENT_TOML, encoding="utf-8")
+    return ssp
+
+
+@pytest.fixture(scope="module")
+def augmented(system, tmp_path_factory):
+    from masfdi.jobs.augment import augment
+
+    out = tmp_path_factory.mktemp("augmented")
+    report = augment(system, out, injectors=True, seeds=1, log=lambda line: None)
+    return out, report
+
+
+@pytest.fixture(scope="module")
+def archive_run(augmented, tmp_path_factory):
+    """The augmented archive as it is, in masfdi's master: its own bindings and default experiment."""
+    out, _ = augmented
+    return run_network(network_from_ssp(out / "system.ssp", tmp_path_factory.mktemp("replay")))
+
+
+def _ssd(path: Path) -> ET.Element:
+    with zipfile.ZipFile(path) as zf:
+        return ET.fromstring(zf.read(SSD_NAME))
+
+
+def _tree(el: ET.Element):
+    """An element as its tag, attributes, text and children: what it says, not how it is indented."""
+    return el.tag, sorted(el.attrib.items()), (el.text or "").strip(), [_tree(c) for c in el]
+
+
+def _q(tag: str) -> str:
+    return f"{{{NS['ssd']}}}{tag}"
+
+
+@pytest.mark.slow
+def test_every_fault_is_isolated_in_the_per_step_decisions_of_the_augmented_archive(augmented, archive_run):
+    out, report = augmented
+    assert check_ssp(out / "system.ssp") == []
+    t = archive_run.time
+    named = {i: archive_run.signals[f"agent{i}_observer.decision"] for i in AGENTS}
+    # the archive as delivered decides as the fault run of augment did, step for step
+    for i in AGENTS:
+        assert np.array_equal(named[i], report["results"].signals[f"agent{i}_observer.decision"]), i
+    for faulty, start, stop in FAULTS:
+        during = (t >= start - 1e-9) & (t < stop - 1e-9)
+        for i in AGENTS:
+            hit = np.flatnonzero(named[i][during] == faulty)
+            assert hit.size, (faulty, i)
+            first = hit[0]
+            # from its first naming on, the agent names the faulty agent in >= 90 % of the steps to the end
+            assert np.mean(named[i][during][first:] == faulty) >= 0.9, (faulty, i)
+            assert first * STEP < 1.5, (faulty, i, first * STEP)
+    # before the first fault (after the transient) and long after the last, nobody is named
+    quiet = ((t >= 2.0) & (t < FAULTS[0][1])) | (t >= FAULTS[-1][2] + 0.6)
+    for i in AGENTS:
+        assert not np.any(named[i][quiet]), i
+    assert report["isolated"] == {"count": 12, "of": 12}
+
+
+@pytest.mark.slow
+def test_the_users_components_bindings_and_wiring_come_back_unchanged(system, augmented):
+    out, _ = augmented
+    before, after = _ssd(system), _ssd(out / "system.ssp")
+    elements = {c.get("name"): c for c in after.iter(_q("Component"))}
+    for comp in before.iter(_q("Component")):
+        kept = elements[comp.get("name")]
+        assert _tree(kept) == _tree(comp), comp.get("name")
+    assert set(elements) == {c.get("name") for c in before.iter(_q("Component"))} | \
+        {f"agent{i}_{role}" for i in AGENTS for role in ("observer", "injector")}
+    with zipfile.ZipFile(system) as a, zipfile.ZipFile(out / "system.ssp") as b:
+        assert a.read("resources/StateSpace.fmu") == b.read("resources/StateSpace.fmu")
+
+    def wires(root):
+        return {tuple(c.get(k) for k in ("startElement", "startConnector", "endElement", "endConnector"))
+                for c in root.iter(_q("Connection"))}
+    # every wire of the user's but the controller -> plant ones, on which the injectors now sit
+    cut = {(f"controller{i}", "y[1]", f"plant{i}", "u[1]") for i in AGENTS}
+    assert wires(before) - wires(after) == cut
+    for i in AGENTS:
+        assert (f"controller{i}", "y[1]", f"agent{i}_injector", "u_in[1]") in wires(after)
+        assert (f"agent{i}_injector", "u_out[1]", f"plant{i}", "u[1]") in wires(after)
+    assert _tree(before.find(_q("DefaultExperiment"))) == _tree(after.find(_q("DefaultExperiment")))
+    # a system connector for every decision, J and flag, each fed once
+    system_connectors = {c.get("name") for c in after.find(_q("System")).find(_q("Connectors"))}
+    assert {f"agent{i}.decision" for i in AGENTS} <= system_connectors
+    assert "agent2.neighbor3.J[1]" in system_connectors and "agent4.neighbor1.flag[2]" in system_connectors
+
+
+@pytest.mark.slow
+def test_ecos_refuses_the_fmi3_system_and_the_report_says_why(augmented, tmp_path):
+    out, report = augmented
+    assert "No such real property" in report["engines"]["other engines"]
+    tbb = Path(sys.prefix) / "lib" / "libtbb.so.12"
+    if not tbb.is_file():
+        pytest.skip(f"Ecos needs tbb ({tbb} missing)")
+    ctypes.CDLL(str(tbb), mode=ctypes.RTLD_GLOBAL)
+    ecospy = pytest.importorskip("ecospy")
+    # without the system connectors (Ecos 0.7.2 refuses connections to them, docs/fmi-tools.md)
+    root = _ssd(out / "system.ssp")
+    system_el = root.find(_q("System"))
+    system_el.remove(system_el.find(_q("Connectors")))
+    wires = system_el.find(_q("Connections"))
+    for c in list(wires):
+        if c.get("endElement") is None:
+            wires.remove(c)
+    closed = tmp_path / "closed.ssp"
+    with zipfile.ZipFile(out / "system.ssp") as src, zipfile.ZipFile(closed, "w") as dst:
+        for name in src.namelist():
+            dst.writestr(name, ET.tostring(root) if name == SSD_NAME else src.read(name))
+    with pytest.raises(Exception, match=r"No such real property: plant\d::(y|u)\[1\]"):
+        ecospy.EcosSimulation(step_size=STEP, ssp_path=str(closed))
+
+
+def test_a_wrong_component_or_a_sensor_fault_is_one_line_each_and_nothing_is_written(system, tmp_path, capsys):
+    config = tmp_path / "bad.toml"
+    config.write_text(user_system.AUGMENT_TOML.replace('component = "plant2"', 'component = "plant9"')
+                      + '\n[[faults]]\nagent = 2\nkind = "sensor"\namplitude = 1.0\nstart = 3.0\nstop = 4.0\n',
+                      encoding="utf-8")
+    assert main(["augment", str(system), "--config", str(config), "--out", str(tmp_path / "out")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 2
+    assert lines[0].startswith(f"masfdi: error: {config}: agents[1].component: 'plant9' is no component of plants.ssp")
+    assert f"{config}: faults[3].kind: 'sensor': masfdi augment injects actuator faults only" in lines[1]
+    assert not (tmp_path / "out").exists()
