@@ -52,6 +52,7 @@ nav:
       - The network spec: spec.md
       - Bring your own plant FMU: own-plants.md
       - Embedding the FDI network in your system: embedding.md
+      - From your system to FDI: from-your-system.md
   - How it works:
       - The method: method.md
       - Thresholds, detection and isolation: detection.md
