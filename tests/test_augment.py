@@ -85,6 +85,10 @@ def test_every_fault_is_isolated_in_the_per_step_decisions_of_the_augmented_arch
     for i in AGENTS:
         assert not np.any(named[i][quiet]), i
     assert report["isolated"] == {"count": 12, "of": 12}
+    # the plant check drove each plant FMU against its linearised model: the Reference FMU's forward Euler
+    for i in AGENTS:
+        check = report["agents"][str(i)]["plant_check"]
+        assert check["verdict"] == "ok" and 0 < check["largest_mismatch"] < 0.01, (i, check["largest_mismatch"])
 
 
 @pytest.mark.slow
@@ -151,4 +155,24 @@ def test_a_wrong_component_or_a_sensor_fault_is_one_line_each_and_nothing_is_wri
     assert len(lines) == 2
     assert lines[0].startswith(f"masfdi: error: {config}: agents[1].component: 'plant9' is no component of plants.ssp")
     assert f"{config}: faults[3].kind: 'sensor': masfdi augment injects actuator faults only" in lines[1]
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_co_simulation_only_plant_is_refused_in_one_line_naming_the_agent(plant_fmu, tmp_path, capsys):
+    """The Reference StateSpace with its model description's ModelExchange element removed."""
+    import re
+
+    with zipfile.ZipFile(plant_fmu("StateSpace")) as src, zipfile.ZipFile(tmp_path / "cs.fmu", "w") as dst:
+        for name in src.namelist():
+            data = src.read(name)
+            if name == "modelDescription.xml":
+                data = re.sub(rb"<ModelExchange.*?(/>|</ModelExchange>)", b"", data, flags=re.S)
+            dst.writestr(name, data)
+    ssp = user_system.write_system(tmp_path / "cs.fmu", tmp_path / "cs.ssp")
+    (tmp_path / "cs.toml").write_text(user_system.AUGMENT_TOML, encoding="utf-8")
+    assert main(["augment", str(ssp), "--out", str(tmp_path / "out")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [f"masfdi: error: {tmp_path / 'cs.toml'}: agents[0].component: plant1: StateSpace.fmu has no "
+                     "model-exchange interface (co-simulation only): it exposes no states to differentiate; masfdi "
+                     "augment takes each agent's model from its plant's model exchange interface"]
     assert not (tmp_path / "out").exists()

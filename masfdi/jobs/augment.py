@@ -23,7 +23,8 @@ are the spec's sections (docs/spec.md).
 
 What it does, in order: unpack the archive (masfdi.build_fmus.ssp.network_from_ssp: components,
 connections, parameter bindings); each agent's model by linearising its plant FMU with its bindings
-(masfdi.plants.linearize, model exchange); the design (masfdi.design); the observers, thresholds
+(masfdi.plants.linearize, model exchange) and the plant check of that FMU against it
+(masfdi.plants.check); the design (masfdi.design); the observers, thresholds
 baked in, and one fault-injection FMU per agent (fmus/masfdi_injector.py) on the wire from whatever
 feeds the plant's control input (the user's controller) to the plant; calibration of the thresholds
 on the user's whole system fault-free, controllers in the loop and bindings applied, run twice (as
@@ -55,7 +56,7 @@ from xml.etree import ElementTree as ET
 
 import numpy as np
 
-from masfdi.errors import AugmentError, shown
+from masfdi.errors import AugmentError, InputError, shown
 from masfdi.files import atomic_write, read_text, scratch_folder, write_json, zip_bytes
 from masfdi.network import NETWORK_FILE, NETWORK_FORMAT, dumps_network, signal_key
 from masfdi.build_fmus.builder import build_network, write_injector
@@ -66,6 +67,7 @@ from masfdi.evaluation import thresholds as th
 from masfdi.evaluation.isolation import ISOLATION_RULE, armed_maxima, evaluate
 from masfdi.orchestrator.master import run_network
 from masfdi.plants.linearize import linearize
+from masfdi.jobs.workflow import check_plants
 
 AUGMENT_OUTPUTS = ("system.ssp", "observers.fmu", "report.json", "report.html")
 CONFIG_KEYS = {"simulation", "evaluation", "design", "disturbance", "agents", "faults", "name"}
@@ -179,12 +181,21 @@ def _spec(config: dict, path: Path, wiring: dict, network: dict, folder: Path, l
     """The masfdi spec of the system: each agent's matrices linearised from its plant FMU (with the
     archive's bindings), its neighbours, the faults (actuator), the sections of the TOML."""
     models = {}
-    for i, w in wiring.items():
+    for k, (i, w) in enumerate(wiring.items()):
         comp = next(c for c in network["components"] if c["name"] == w["component"])
-        lin = linearize(folder / comp["fmu"], u=w["u"], y=w["y"], start=network["parameters"].get(w["component"], {}))
+        try:
+            lin = linearize(folder / comp["fmu"], u=w["u"], y=w["y"], start=network["parameters"].get(w["component"], {}))
+        except InputError as exc:   # said of the agent's component, and without linearize's advice for a spec
+            raise AugmentError.collected([f"{path}: agents[{k}].component: {w['component']}: "
+                                          f"{line.split(': ', 2)[-1].split('; give the agent')[0]}"
+                                          + ("; masfdi augment takes each agent's model from its plant's model "
+                                             "exchange interface" if "model-exchange" in line else "")
+                                          for line in exc.problems]) from None
         models[i] = lin
         log(f"agent {i}: {w['component']} linearised ({lin.method}): {lin.matrices['A'].shape[0]} states, "
             f"u = {', '.join(w['u'])}, y = {', '.join(w['y'])}")
+    comp_fmu = {i: next(c["fmu"] for c in network["components"] if c["name"] == w["component"])
+                for i, w in wiring.items()}
     data = {k: v for k, v in config.items() if k in ("name", "evaluation", "design", "disturbance")}
     data.setdefault("name", path.stem)
     data["simulation"] = {"step": network["step"], "stop_time": network["stop_time"], "seed": 1,
@@ -199,7 +210,10 @@ def _spec(config: dict, path: Path, wiring: dict, network: dict, folder: Path, l
                        # the design's noise model: by default, noise enters as the control input does
                        "Bd": a.get("Bd", m["B"].tolist()), "Df": np.zeros((ny, nu)).tolist(),
                        "Dd": a.get("Dd", np.zeros((ny, np.array(a.get("Bd", m["B"])).shape[1])).tolist()),
-                       "x0": models[i].x.tolist(), "u": [0.0] * nu})
+                       "x0": models[i].x.tolist(), "u": [0.0] * nu,
+                       # the plant check drives this FMU, with the archive's bindings, against the model
+                       "plant": {"fmu": str((folder / comp_fmu[i]).resolve()), "u": wiring[i]["u"],
+                                 "y": wiring[i]["y"], "start": network["parameters"].get(wiring[i]["component"], {})}})
     data["agents"] = agents
     data["faults"] = [{"agent": f["agent"], "kind": "actuator", "amplitude": f["amplitude"], "start": f["start"],
                        "stop": f["stop"]} for f in config.get("faults", [])]
@@ -362,6 +376,10 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
         if clash:
             raise AugmentError(ssp, "ssd:Component", f"{', '.join(clash)}: names masfdi gives its own components")
         spec, models = _spec(cfg, config_path, wiring, system, sys_dir, log)
+        plants, checks = check_plants(spec, log)
+        for i, c in checks.items():
+            log(f"agent {i}: plant check {c.verdict}: largest relative mismatch {c.largest_mismatch:.3g} "
+                f"(tolerance {c.tolerance:g})")
         design = design_network(spec)
         dms = [a.model for a in design.agents]
         gains = {a.model.agent: a.L for a in design.agents}
@@ -369,7 +387,8 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
         user_files = {c["fmu"]: sys_dir / c["fmu"] for c in system["components"]}
 
         def observers(thresholds):
-            folder = build_network(design, work / "observers", backend=backend, observers_only=True, thresholds=thresholds)
+            folder = build_network(design, work / "observers", backend=backend, observers_only=True, thresholds=thresholds,
+                                   plants=plants)
             net = json.loads((folder / NETWORK_FILE).read_text(encoding="utf-8"))
             return net, {c["fmu"]: folder / c["fmu"] for c in net["components"]}
 
@@ -408,6 +427,8 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
         evaluation = evaluate(res, spec, dms, gains, thresholds)
 
         report = _report(spec, design, wiring, models, maxima, thresholds, evaluation, res, ssp, injectors, runs)
+        for i, c in checks.items():
+            report["agents"][str(i)]["plant_check"] = c.to_json()
         out_dir.mkdir(parents=True, exist_ok=True)
         delivered = _network(system, wiring, design, obs_net, injectors)
         added = [{"name": c["name"], "fmu": c["fmu"], "connectors": _connectors_of(files[c["fmu"]])}
