@@ -176,3 +176,61 @@ def test_a_co_simulation_only_plant_is_refused_in_one_line_naming_the_agent(plan
                      "model-exchange interface (co-simulation only): it exposes no states to differentiate; masfdi "
                      "augment takes each agent's model from its plant's model exchange interface"]
     assert not (tmp_path / "out").exists()
+
+
+# ---------------------------------------------------------------------------- an FMI 2.0 system in Ecos and libcosim
+
+@pytest.fixture(scope="module")
+def fmi2_augmented(plant_fmu, tmp_path_factory):
+    """The same loops from the FMI 2.0 SatPlant test plant (tests/user_system.py), augmented without the
+    system connectors (Ecos 0.7.2 refuses the connections to them) and with the injectors."""
+    from masfdi.jobs.augment import augment
+
+    folder = tmp_path_factory.mktemp("fmi2")
+    ssp = user_system.write_fmi2_system(plant_fmu("SatPlant"), folder / "plants.ssp")
+    (folder / "plants.toml").write_text(user_system.AUGMENT_TOML, encoding="utf-8")
+    report = augment(ssp, folder / "out", injectors=True, seeds=1, interface=False, log=lambda line: None)
+    archive = folder / "out" / "system.ssp"
+    master = run_network(network_from_ssp(archive, tmp_path_factory.mktemp("fmi2-replay")))
+    return archive, report, master
+
+
+@pytest.mark.slow
+def test_ecos_runs_the_augmented_fmi2_archive_with_the_masters_decisions(fmi2_augmented):
+    archive, report, master = fmi2_augmented
+    assert report["isolated"] == {"count": 12, "of": 12}
+    tbb = Path(sys.prefix) / "lib" / "libtbb.so.12"
+    if not tbb.is_file():
+        pytest.skip(f"Ecos needs tbb ({tbb} missing)")
+    ctypes.CDLL(str(tbb), mode=ctypes.RTLD_GLOBAL)
+    ecospy = pytest.importorskip("ecospy")
+    steps = len(master.time) - 1
+    sim = ecospy.EcosSimulation(step_size=STEP, ssp_path=str(archive))
+    try:
+        assert sim.init(parameter_set="user")   # the user's bindings are in their set "user"
+        assert sim.get_real("plant1::A[1,1]") == -5.0
+        got = {i: np.empty(steps + 1) for i in AGENTS}
+        for k in range(steps + 1):
+            if k:
+                sim.step()
+            for i in AGENTS:
+                got[i][k] = sim.get_integer(f"agent{i}_observer::decision")
+    finally:
+        sim.terminate()
+    for i in AGENTS:
+        named = master.signals[f"agent{i}_observer.decision"]
+        assert set(np.unique(named)) == {0, 1, 3, 4}, i
+        assert np.array_equal(got[i], named), i
+
+
+@pytest.mark.slow
+def test_libcosim_runs_the_augmented_fmi2_archive_with_the_masters_decisions(fmi2_augmented, tmp_path):
+    pytest.importorskip("libcosimpy")
+    from masfdi.engines.registry import cosimulate
+
+    archive, _, master = fmi2_augmented
+    folder = network_from_ssp(archive, tmp_path / "network")
+    record = [(f"agent{i}_observer", "decision") for i in AGENTS]
+    run = cosimulate("libcosim", network_dir=folder, record=record)
+    for key in (f"{a}.{v}" for a, v in record):
+        assert np.array_equal(run.signals[key], master.signals[key]), key

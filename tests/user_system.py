@@ -137,3 +137,53 @@ amplitude = 0.5
 start = 11.0
 stop = 14.0
 """
+
+
+# ---------------------------------------------------------------------------- an FMI 2.0 system
+# The same loops from the SatPlant test plant (tests/plant_models/SatPlant: FMI 2.0, scalar variables, written
+# on the Reference FMUs' framework; not made by masfdi's builder), for the engines that take FMI 2.0 only.
+# Plant: the agent's A, B, C in the top-left of SatPlant's 4 states (its states' start values are not bound:
+# masfdi's SSP export, which the libcosim engine runs, binds parameters and inputs only). Controller:
+# a SatPlant with B = C = 0 whose y[1] = Dd[1] d = -k y_i[1] (its d input is the plant's y[1]).
+FEEDBACK = 0.3
+
+
+def satplant_bindings(i: int) -> list[tuple[str, str, object]]:
+    p = PAPER_PLANTS[i]
+    n = len(p["A"])
+    A = [[p["A"][r][c] if r < n and c < n else (-1.0 if r == c else 0.0) for c in range(4)] for r in range(4)]
+    return (_matrix("A", A) + [(f"B[{r + 1}]", "Real", p["B"][r][0] if r < n else 0.0) for r in range(4)]
+            + _matrix("C", [[row[c] if c < n else 0.0 for c in range(4)] for row in p["C"]]))
+
+
+def satcontroller_bindings(i: int) -> list[tuple[str, str, object]]:
+    return [("Dd[1]", "Real", -FEEDBACK), ("Dd[2]", "Real", 0.0)]
+
+
+def _sat_component(name: str, connectors, bindings) -> str:
+    return _component(name, connectors, bindings).replace("resources/StateSpace.fmu", "resources/SatPlant.fmu")
+
+
+def fmi2_system_ssd(agents=(1, 2, 3, 4), stop: float = 15.0, step: float = 0.01) -> str:
+    parts = [HEAD, '  <ssd:System name="plants">\n    <ssd:Elements>']
+    for i in agents:
+        parts.append(_sat_component(f"plant{i}", [("u", "input"), ("y[1]", "output"), ("y[2]", "output")],
+                                    satplant_bindings(i)))
+        parts.append(_sat_component(f"controller{i}", [("d", "input"), ("y[1]", "output")], satcontroller_bindings(i)))
+    parts.append("    </ssd:Elements>\n    <ssd:Connections>")
+    for i in agents:
+        parts.append(f'      <ssd:Connection startElement="controller{i}" startConnector="y[1]" endElement="plant{i}" endConnector="u"/>')
+        parts.append(f'      <ssd:Connection startElement="plant{i}" startConnector="y[1]" endElement="controller{i}" endConnector="d"/>')
+    parts.append("    </ssd:Connections>\n  </ssd:System>")
+    parts.append(f'  <ssd:DefaultExperiment startTime="0.0" stopTime="{stop!r}"><ssd:Annotations>'
+                 '<ssc:Annotation type="com.opensimulationplatform"><osp:Algorithm>'
+                 f'<osp:FixedStepAlgorithm baseStepSize="{step!r}"/></osp:Algorithm></ssc:Annotation>'
+                 "</ssd:Annotations></ssd:DefaultExperiment>\n</ssd:SystemStructureDescription>\n")
+    return "\n".join(parts)
+
+
+def write_fmi2_system(satplant_fmu: Path, out: Path, **kw) -> Path:
+    with zipfile.ZipFile(out, "w") as zf:
+        zf.writestr("SystemStructure.ssd", fmi2_system_ssd(**kw))
+        zf.write(satplant_fmu, "resources/SatPlant.fmu")
+    return out

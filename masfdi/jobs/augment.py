@@ -79,6 +79,10 @@ ENGINE_NOTES = {
              "variable as one scalar, so no element of one can be connected), and libcosim 0.0.6 and FMU "
              "Manipulation Toolbox 2.0 take FMI 2.0 FMUs only: a system with FMI 3.0 components runs in masfdi's "
              "master (masfdi cosim system.ssp)"),
+    "fmi2": {"ecos": "runs system.ssp written with --no-interface (Ecos 0.7.2 refuses a connection to a system "
+                     "connector: 'No element named'); tell it the parameter set of your bindings, masfdi's "
+                     "components have none (their values are their start values)",
+             "libcosim": "runs system.ssp (masfdi cosim system.ssp --engine libcosim)"},
 }
 
 
@@ -518,8 +522,7 @@ def _report(spec, design, wiring, models, maxima, thresholds, evaluation, res, s
                       "the observers' y by a step)"),
         "injectors_in_archive": injectors,
         "engines": {"masfdi": "runs system.ssp (masfdi cosim system.ssp)",
-                    **({"other engines": ENGINE_NOTES["fmi3"]}
-                       if fmi3 else {})},
+                    **({"other engines": ENGINE_NOTES["fmi3"]} if fmi3 else ENGINE_NOTES["fmi2"])},
     }
 
 
