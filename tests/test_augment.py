@@ -92,6 +92,19 @@ def test_every_fault_is_isolated_in_the_per_step_decisions_of_the_augmented_arch
 
 
 @pytest.mark.slow
+def test_report_html_says_what_report_json_says(augmented):
+    from html_check import Page
+
+    out, report = augmented
+    page = Page((out / "report.html").read_text(encoding="utf-8"))
+    assert page.problems == []
+    assert "isolated: 12 of 12 (fault, agent) pairs in reach" in page.text
+    rows = page.table("faults")
+    assert [(r["agent"], r["verdict"]) for r in rows] == [(i, v) for ep in report["episodes"] for i, v in ep["verdict"].items()]
+    assert [r["J_th"] for r in page.table("agents")] == [f"{report['thresholds'][str(i)]:.4g}" for i in AGENTS]
+
+
+@pytest.mark.slow
 def test_the_users_components_bindings_and_wiring_come_back_unchanged(system, augmented):
     out, _ = augmented
     before, after = _ssd(system), _ssd(out / "system.ssp")

@@ -545,9 +545,9 @@ def _html(path: Path, report: dict) -> Path:
 <html lang="en"><head><meta charset="utf-8"><title>masfdi augment: {esc(report['system'])}</title></head>
 <body><h1>masfdi augment: {esc(report['system'])}</h1>
 <p><b>isolated: {iso['count']} of {iso['of']} (fault, agent) pairs in reach</b>; {esc(report['isolation_rule'])}</p>
-<h2>Agents</h2><table><tr><th>agent</th><th>plant</th><th>u</th><th>y</th><th>neighbours</th><th>J_th</th></tr>{agents}</table>
+<h2>Agents</h2><table id="agents"><tr><th>agent</th><th>plant</th><th>u</th><th>y</th><th>neighbours</th><th>J_th</th></tr>{agents}</table>
 <p>{esc(report['calibration']['threshold_rule'])}.</p>
-<h2>Faults</h2><table><tr><th>fault</th><th>agent</th><th>verdict</th><th>isolated after</th></tr>{''.join(rows)}</table>
+<h2>Faults</h2><table id="faults"><tr><th>fault</th><th>agent</th><th>verdict</th><th>isolated after</th></tr>{''.join(rows)}</table>
 <h2>Fault injection</h2><p>{esc(report['injection'])}.</p>
 <h2>Engines</h2><ul>{engines}</ul>
 </body></html>
