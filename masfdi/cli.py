@@ -250,7 +250,7 @@ def cmd_fmu(args) -> int:
 
 
 def cmd_augment(args) -> int:
-    from masfdi.jobs.augment import AUGMENT_OUTPUTS, augment
+    from masfdi.jobs.augment import AUGMENT_OUTPUTS, augment, quiet_line
 
     ssp = Path(args.system)
     config = Path(args.config) if args.config else ssp.with_suffix(".toml")
@@ -266,6 +266,7 @@ def cmd_augment(args) -> int:
         missed = [i for i, ok in ep["isolated"].items() if ep["in_reach"][i] and not ok]
         print(f"  fault of agent {ep['fault_agent']} on [{ep['start']:g}, {ep['stop']:g}) s: "
               + (f"NOT isolated by agent(s) {', '.join(missed)}" if missed else "isolated by every agent in reach"))
+    print(f"  outside the faults (after t_skip, each fault's tail of {report['tail']:g} s excluded): {quiet_line(report)}")
     for name, what in report["engines"].items():
         print(f"  {name}: {what}")
     print(f"wrote {args.out}: " + ", ".join(report["files"]) + ", report.json, report.html")

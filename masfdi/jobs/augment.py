@@ -276,7 +276,7 @@ def calibration_seeds(seed: int, count: int) -> list[int]:
     return [seed + 1 + k for k in range(count)]
 
 
-def _zero_faults(spec, ids, seed: int) -> dict:
+def _calibration_parameters(spec, ids, seed: int) -> dict:
     out = {}
     for i in ids:
         episodes = [f for f in spec.faults if f.agent == i]
@@ -415,7 +415,7 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
             net = _network(system, wiring, design, obs_net, form)
             folder = _write_network(work / f"calibration-{seed}", net,
                                     {**user_files, **obs_files, **(injector_files if form else {})})
-            res = run_network(folder, record=record, parameters=_zero_faults(spec, wiring, seed) if form else None)
+            res = run_network(folder, record=record, parameters=_calibration_parameters(spec, wiring, seed) if form else None)
             for i, v in armed_maxima(res, dms, t_skip, h).items():
                 maxima.setdefault(i, []).append(v)
         maxima = {i: np.array(v) for i, v in maxima.items()}
@@ -430,16 +430,17 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
         res = run_network(folder, record=record)
         evaluation = evaluate(res, spec, dms, gains, thresholds)
 
-        report = _report(spec, design, wiring, models, maxima, thresholds, evaluation, res, ssp, injectors, runs)
-        for i, c in checks.items():
-            report["agents"][str(i)]["plant_check"] = c.to_json()
+        report = _report(spec, wiring, models, maxima, thresholds, evaluation, ssp, injectors, runs)
+        sources = {c.get("name"): c.get("source") for c in _ssd(ssp).iter(_q("ssd", "Component"))}
+        for i, c in checks.items():   # the FMU as the archive names it, not masfdi's unpacked copy
+            report["agents"][str(i)]["plant_check"] = dict(c.to_json(), fmu=f"{ssp.name}: {sources[wiring[i]['component']]}")
         out_dir.mkdir(parents=True, exist_ok=True)
         delivered = _network(system, wiring, design, obs_net, injectors)
         added = [{"name": c["name"], "fmu": c["fmu"], "connectors": _connectors_of(files[c["fmu"]])}
                  for files in ({**obs_files, **injector_files},)
                  for c in delivered["components"] if not c.get("external")]
         outputs = [(f"agent{a.model.agent}.{label}", vtype, f"agent{a.model.agent}_observer", var)
-                   for a in design.agents for label, vtype, var in _decision_ports(a.model, design)]
+                   for a in design.agents for label, vtype, var in _decision_ports(a.model)]
         _augmented_ssp(ssp, out_dir / "system.ssp", added, delivered["connections"],
                        {**obs_files, **injector_files}, outputs if interface else [])
         report["files"] = {"system.ssp": "the user's archive with the observers"
@@ -454,7 +455,7 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
         shutil.rmtree(work, ignore_errors=True)
 
 
-def _decision_ports(model, design):
+def _decision_ports(model):
     """(connector label, type, observer variable) of one observer's outputs at the system's boundary, named
     as build_fmus/interface.py names them."""
     out = [("decision", "Integer", "decision")]
@@ -477,8 +478,7 @@ def _observers_fmu(network_dir: Path, out: Path, log) -> bool:
     return True
 
 
-def _report(spec, design, wiring, models, maxima, thresholds, evaluation, res, ssp: Path, injectors: bool,
-            runs: list) -> dict:
+def _report(spec, wiring, models, maxima, thresholds, evaluation, ssp: Path, injectors: bool, runs: list) -> dict:
     fmi3 = any(m.fmi == 3 for m in models.values())
     episodes = []
     for ep in evaluation.episodes:
@@ -496,7 +496,7 @@ def _report(spec, design, wiring, models, maxima, thresholds, evaluation, res, s
     done = sum(1 for ep in episodes for i, ok in ep["isolated"].items() if ep["in_reach"][i] and ok)
     return {
         "format": "masfdi-augment/1", "system": ssp.name, "step": spec.simulation.step,
-        "stop_time": spec.simulation.stop_time,
+        "stop_time": spec.simulation.stop_time, "t_skip": spec.evaluation.t_skip, "tail": spec.evaluation.tail,
         "agents": {str(i): {"plant": w["component"], "u": w["u"], "y": w["y"],
                             "u_from": [list(s) for s in w["sources"]],
                             "model": {"method": models[i].method, "fmi": models[i].fmi,
@@ -526,6 +526,13 @@ def _report(spec, design, wiring, models, maxima, thresholds, evaluation, res, s
     }
 
 
+def quiet_line(report: dict) -> str:
+    """What the observers did outside the faults, per agent: the time with a flag up and the time naming anyone."""
+    out = report["outside_episodes"]
+    return "; ".join(f"agent {i}: a flag up {out['false_alarm_time'][i]:g} s, naming someone {out['wrong_naming_time'][i]:g} s"
+                     for i in out["false_alarm_time"])
+
+
 def _html(path: Path, report: dict) -> Path:
     from masfdi.report.html import esc, num
 
@@ -548,6 +555,7 @@ def _html(path: Path, report: dict) -> Path:
 <h2>Agents</h2><table id="agents"><tr><th>agent</th><th>plant</th><th>u</th><th>y</th><th>neighbours</th><th>J_th</th></tr>{agents}</table>
 <p>{esc(report['calibration']['threshold_rule'])}.</p>
 <h2>Faults</h2><table id="faults"><tr><th>fault</th><th>agent</th><th>verdict</th><th>isolated after</th></tr>{''.join(rows)}</table>
+<p>Outside the faults (after t_skip, each fault's tail of {report['tail']:g} s excluded): {esc(quiet_line(report))}.</p>
 <h2>Fault injection</h2><p>{esc(report['injection'])}.</p>
 <h2>Engines</h2><ul>{engines}</ul>
 </body></html>
