@@ -247,3 +247,16 @@ def test_libcosim_runs_the_augmented_fmi2_archive_with_the_masters_decisions(fmi
     run = cosimulate("libcosim", network_dir=folder, record=record)
     for key in (f"{a}.{v}" for a, v in record):
         assert np.array_equal(run.signals[key], master.signals[key]), key
+
+
+def test_an_fmi3_array_bound_in_part_is_one_line_naming_the_element_left_out(plant_fmu, tmp_path, capsys):
+    ssp = tmp_path / "part.ssp"
+    ssd = user_system.system_ssd().replace('<ssv:Parameter name="A[1,2]"><ssv:Real value="0.05"/></ssv:Parameter>', "", 1)
+    with zipfile.ZipFile(ssp, "w") as zf:
+        zf.writestr(SSD_NAME, ssd)
+        zf.write(plant_fmu("StateSpace"), "resources/StateSpace.fmu")
+    (tmp_path / "part.toml").write_text(user_system.AUGMENT_TOML, encoding="utf-8")
+    assert main(["augment", str(ssp), "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"masfdi: error: {ssp}: plant1.A: binds 3 of the 4 elements of the FMI 3.0 array A (shape 2x2); "
+        "A[1,2] is not bound: bind all of them"]
