@@ -179,6 +179,10 @@ def component_data(design, thresholds: Mapping[int, float] | None = None,
             "noise_correlation_time": float(spec.disturbance.correlation_time),
             "noise_seed": int(spec.simulation.seed)})
     for i in spec.ids:
+        c = spec.agent(i).controller
+        if c is not None:   # the user's controller in the agent's loop, as it is
+            out[f"agent{i}_controller"] = ("controller", {"agent": i, "external": c.fmu, "start": dict(c.start)})
+    for i in spec.ids:
         ad = design.agent(i)
         m = ad.model
         out[component_name(i, "observer")] = ("observer", {
@@ -216,7 +220,18 @@ def network_description(design, components: dict[str, tuple[str, dict]],
             continue
         for name, size in (("u", a.nu), ("f", a.nf)):
             for k in range(1, size + 1):
-                connect(component_name(i, "stimulus"), element(name, k), component_name(i, "plant"), element(name, k))
+                if name == "u" and a.controller is not None:
+                    connect(f"agent{i}_controller", a.controller.u[k - 1], component_name(i, "plant"), element(name, k))
+                else:
+                    connect(component_name(i, "stimulus"), element(name, k), component_name(i, "plant"), element(name, k))
+        if a.controller is not None:
+            for name, channel in a.controller.inputs:
+                connect(component_name(i, "plant"), plant_output(i, channel - 1), f"agent{i}_controller", name)
+
+    def control_input(j, k):  # what drives control channel k of agent j: its controller, or its stimulus
+        c = spec.agent(j).controller
+        return (f"agent{j}_controller", c.u[k - 1]) if c is not None else (component_name(j, "stimulus"), element("u", k))
+
     for i in spec.ids:
         m = design.agent(i).model
         observer = component_name(i, "observer")
@@ -225,13 +240,13 @@ def network_description(design, components: dict[str, tuple[str, dict]],
                 connect(component_name(j, "plant"), plant_output(j, k), observer, element(member("y", j), k + 1))
         for j in m.members:
             for k in range(1, spec.agent(j).nu + 1):
-                connect(component_name(j, "stimulus"), element("u", k), observer, element(member("u", j), k))
+                connect(*control_input(j, k), observer, element(member("u", j), k))
         for j in m.neighbors:
             for k in range(1, design.agent(j).model.nz + 1):
                 connect(component_name(j, "observer"), element("flag", k), observer, element(member("flags", j), k))
     params = {}
     for name, (role, data) in components.items():
-        if role == "plant" and "external" in data:
+        if role in ("plant", "controller") and "external" in data:
             if data["start"]:
                 params[name] = dict(data["start"])
         elif role == "stimulus" and "noise" in data:
@@ -251,7 +266,9 @@ def network_description(design, components: dict[str, tuple[str, dict]],
     return {
         "format": NETWORK_FORMAT, "scenario": spec.scenario, "step": float(spec.simulation.step),
         "stop_time": float(spec.simulation.stop_time),
-        "components": [{"name": name, "fmu": f"{name}.fmu", "role": role, "agent": data["agent"],
+        # a controller has no role of the contract: the network names it, nothing reads it by its role
+        "components": [{"name": name, "fmu": f"{name}.fmu",
+                        **({"role": role, "agent": data["agent"]} if role != "controller" else {}),
                         **({"external": True, "source": data["external"]} if "external" in data else {})}
                        for name, (role, data) in components.items()],
         "connections": conns, "parameters": params,

@@ -30,7 +30,7 @@ NETWORK_FORMAT = "masfdi-network/1"
 NETWORK_FILE = "network.json"
 # An observer's J_th when none has been calibrated: J never exceeds it, so the observer never alarms.
 NO_THRESHOLD = 1.0e30
-FMU_NAME = re.compile(r"^agent(\d+)_(stimulus|plant|observer)\.fmu$")
+FMU_NAME = re.compile(r"^agent(\d+)_(stimulus|plant|observer|controller)\.fmu$")  # controller: the user's, copied in
 
 
 component_name = contract.component

@@ -227,3 +227,86 @@ def unmapped_disturbance(spec: Spec) -> list[str]:
                          "none of masfdi's disturbance, so its noise (if it makes its own) does not change with the "
                          "seeds, and the plant check does not check d")
     return lines
+
+
+@dataclass
+class ControllerMap:
+    """An agent's controller FMU of the user's, resolved: what the builder and the exports need."""
+
+    agent: int
+    path: Path
+    description: Description
+    inputs: list[tuple[str, int]]   # (FMU input element, the agent's output channel it reads, 0-based)
+    outputs: list[str]              # the FMU output element of each control channel
+    start: dict[str, object]
+    where: str
+
+    @property
+    def fmi(self) -> int:
+        return self.description.fmi
+
+
+def resolve_controller(spec: Spec, agent: Agent, problems: list[str]) -> ControllerMap | None:
+    """The agent's ``[agents.controller]`` against its FMU; problems are appended (``file: field: problem``)."""
+    c = agent.controller
+    where = c.where
+    before = len(problems)
+
+    def problem(field_, text):
+        problems.append(f"{spec.source}: {field_}: {text}")
+
+    try:
+        desc = describe(c.fmu)
+    except DescriptionError as exc:
+        problem(f"{where}.fmu", f"{c.fmu}: {exc}")
+        return None
+    if desc.cs is None:
+        problem(f"{where}.fmu", f"{desc.path.name} is a model-exchange-only FMU (FMI {desc.fmi}.0); masfdi co-simulates "
+                                "controllers: export it with a co-simulation interface")
+    if not desc.runs_here:
+        found = ", ".join(desc.platforms) or "none"
+        problem(f"{where}.fmu", f"{desc.path.name} has no binary for this platform ({desc.platform}); it has: {found}")
+    start = dict(c.start)
+    _check_start(desc, where, start, problem)
+    sizes = desc.sizes(start)
+    def one(field_, name, causality):
+        """The FMU variable ``name`` as one real element of ``causality``; None (and a problem) otherwise.
+        The network wires the names as written, so a whole array stands for nothing here."""
+        try:
+            elements = _elements(desc, name, sizes)
+        except KeyError as exc:
+            problem(field_, f"{exc.args[0]} in {desc.path.name}")
+            return None
+        var = desc.resolve(name, sizes)[0][0]
+        if var.causality != causality:
+            problem(field_, f"{name!r} is a{'n' if var.causality[0] in 'aeiou' else ''} {var.causality} of "
+                            f"{desc.path.name}, not an {causality}")
+        elif var.kind != "float":
+            problem(field_, f"{name!r} has type {var.type}; masfdi exchanges real values")
+        elif elements != [name]:
+            problem(field_, f"{name!r} is an array of {len(elements)} in {desc.path.name}: name one element "
+                            f"({elements[0]}, ...)")
+        else:
+            return name
+        return None
+
+    inputs = [(name, channel - 1) for name, channel in c.inputs
+              if one(f"{where}.inputs.{name}", name, "input") is not None]
+    outputs = [name for k, name in enumerate(c.u) if one(f"{where}.u[{k}]", name, "output") is not None]
+    if len(problems) > before:
+        return None
+    return ControllerMap(agent.id, desc.path, desc, inputs, outputs, start, where)
+
+
+def resolve_controllers(spec: Spec) -> dict[int, ControllerMap]:
+    """Every controller FMU of ``spec`` resolved; one SpecError with every problem."""
+    problems: list[str] = []
+    out = {}
+    for agent in spec.agents:
+        if agent.controller is not None:
+            m = resolve_controller(spec, agent, problems)
+            if m is not None:
+                out[agent.id] = m
+    if problems:
+        raise SpecError.collected(problems)
+    return out

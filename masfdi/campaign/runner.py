@@ -101,6 +101,9 @@ def _fingerprint(design: Design, engine: str, thresholds: dict[int, float], back
            "backend": backend, "thresholds": {str(i): repr(v) for i, v in thresholds.items()}}
     if design.spec.external:
         key["plant_fmus"] = _plant_fmus(design)
+    if design.spec.controlled:
+        key["controller_fmus"] = {str(a.id): hashlib.sha256(Path(a.controller.fmu).read_bytes()).hexdigest()
+                                  for a in design.spec.agents if a.controller is not None}
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 
@@ -242,7 +245,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     from masfdi.jobs.workflow import check_engines, check_plants
     from masfdi.plants.mapping import resolve_plants
     scenario_spec = design.spec if design is not None else spec.for_scenario(scenario)
-    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine)
+    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine, backend=backend)
     _check_fault_sizes(scenario_spec, amplitudes)
     from masfdi.plants.mapping import unmapped_disturbance
     for line in unmapped_disturbance(scenario_spec):
@@ -296,7 +299,8 @@ def _check_settings(spec: Spec, scenario: str, engine: str | None, backend: str,
     from masfdi.jobs.workflow import check_scenario
     check_scenario(spec, scenario, CampaignError)
     if engine is None:  # the batched engine where it can run the network: it simulates the spec's matrices
-        engine = "fmpy" if (design.spec if design is not None else spec).external else "batch"
+        own = design.spec if design is not None else spec
+        engine = "fmpy" if own.external or own.controlled else "batch"
     chosen = check_engine(engine)
     from masfdi.build_fmus.backends import BACKENDS, DEFAULT
     if backend not in BACKENDS:
@@ -450,6 +454,9 @@ def _spec_key(design: Design) -> str:
     key = spec_to_dict(design.spec)
     if design.spec.external:
         key["plant_fmus"] = _plant_fmus(design)
+    if design.spec.controlled:
+        key["controller_fmus"] = {str(a.id): hashlib.sha256(Path(a.controller.fmu).read_bytes()).hexdigest()
+                                  for a in design.spec.agents if a.controller is not None}
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 

@@ -46,7 +46,7 @@ from masfdi.evaluation.isolation import ISOLATION_RULE, Evaluation, evaluate
 from masfdi.design.isolation_range import range_report
 from masfdi.network import check_run_size, run_parameters
 from masfdi.plants.check import plant_check
-from masfdi.plants.mapping import resolve_plants, unmapped_disturbance
+from masfdi.plants.mapping import resolve_controllers, resolve_plants, unmapped_disturbance
 from masfdi.report.plots import FIGURES, FORMATS, plot_all
 from masfdi.report.html import PAGE, write_run_page
 from masfdi.model.spec import MAX_SEEDS, SCENARIOS, Spec, load_spec, plant_files, purpose_warnings
@@ -153,12 +153,15 @@ def report_dict(design: Design, calibration: Calibration, evaluation: Evaluation
     }
 
 
-def ssp_problem(plants: dict, what: str = "the SSP export") -> tuple[str, str] | None:
-    """(field, problem) where an SSP archive (and libcosim, which runs one) cannot hold the plant FMUs of
-    the user's: FMI 3.0 FMUs, or start values of variables SSP parameter bindings cannot set. None: it can."""
-    for i, p in sorted(plants.items()):
+def ssp_problem(plants: dict, what: str = "the SSP export", controllers: dict | None = None) -> tuple[str, str] | None:
+    """(field, problem) where an SSP archive (and libcosim, which runs one) cannot hold the plant (or
+    controller) FMUs of the user's: FMI 3.0 FMUs, or start values of variables SSP parameter bindings
+    cannot set. None: it can."""
+    theirs = [(i, "plant", p) for i, p in sorted(plants.items())]
+    theirs += [(i, "controller", c) for i, c in sorted((controllers or {}).items())]
+    for i, kind, p in theirs:
         if p.fmi != 2:
-            return (f"{p.where}.fmu", f"agent {i}'s plant is an FMI {p.fmi}.0 FMU; {what} takes FMI 2.0 FMUs only")
+            return (f"{p.where}.fmu", f"agent {i}'s {kind} is an FMI {p.fmi}.0 FMU; {what} takes FMI 2.0 FMUs only")
         for name in p.start:
             var = p.description.variables[name]
             if var.causality not in ("parameter", "input"):
@@ -168,7 +171,26 @@ def ssp_problem(plants: dict, what: str = "the SSP export") -> tuple[str, str] |
 
 
 def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pythonfmu", ssp: bool = False) -> None:
-    """One line before any work where an engine, a backend or an export cannot take a plant FMU of the user's."""
+    """One line before any work where an engine, a backend or an export cannot take a plant (or controller)
+    FMU of the user's."""
+    looped = list(spec.controlled)
+    if looped:
+        where = f"{spec.agent(looped[0]).controller.where}.fmu"
+        from masfdi.build_fmus.backends import DEFAULT
+        if not ENGINES[engine].needs_fmus:
+            raise SpecError(spec.source, where, f"agents {looped} have a controller FMU in the loop, which the "
+                            f"{engine} engine cannot run (it simulates the spec's matrices): use --engine "
+                            + " or ".join(fmu_engines()))
+        if backend != DEFAULT:
+            raise SpecError(spec.source, where, f"agents {looped} have a controller FMU in the loop, which only the "
+                            f"{DEFAULT} backend puts into a network yet; use --backend {DEFAULT}")
+        controllers = resolve_controllers(spec)
+        if ENGINES[engine].via_ssp or ssp:
+            problem = ssp_problem({}, f"the {engine} engine" if ENGINES[engine].via_ssp else "the SSP export",
+                                  controllers)
+            if problem:
+                raise SpecError(spec.source, problem[0], problem[1] + ": use --engine fmpy"
+                                + (" (masfdi run then writes no network.ssp)" if ssp else ""))
     if not plants:
         return
     where = f"{plants[min(plants)].where}.fmu"
@@ -416,6 +438,11 @@ def run_scenarios(spec: Spec, scenarios: tuple[str, ...], out_dir: str | Path, *
     designs = {}
     for sc in scenarios:
         plants = checked[sc][0]
+        looped = list(spec.controlled)
+        if looped and calibration_engine != "fmus":
+            raise SpecError(spec.source, f"{spec.agent(looped[0]).controller.where}.fmu",
+                            f"agents {looped} have a controller FMU in the loop, which the batched engine cannot "
+                            "run (it simulates the spec's matrices): calibrate on the FMUs")
         if plants and calibration_engine != "fmus":
             raise SpecError(spec.source, "calibration_engine", f"agents {sorted(plants)} run on plant FMUs, which "
                             "the batched engine cannot run (it simulates the spec's matrices): calibrate on the FMUs")
@@ -468,7 +495,9 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
     save_design(design, out_dir / "design.json")
     network_dir = Path(build_network(design, out_dir / "fmus", backend=backend, plants=plants))
     say(f"[{scenario}] designed and built {len(design.agents)} observers in {network_dir}"
-        + (f"; agents {sorted(plants)} on plant FMUs of the user's" if plants else ""))
+        + (f"; agents {sorted(plants)} on plant FMUs of the user's" if plants else "")
+        + (f"; agents {list(design.spec.controlled)} with controller FMUs of the user's in the loop"
+           if design.spec.controlled else ""))
 
     if progress:
         progress(f"{scenario}: calibration", 0.0)
@@ -489,7 +518,8 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
     # interrupted: what was recorded is in results.csv; no report from half a run
     results.raise_if_interrupted(f"the results so far are in {out_dir / 'results.csv'}")
     evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
-    no_ssp = ssp_problem(plants)
+    controllers = resolve_controllers(design.spec)
+    no_ssp = ssp_problem(plants, controllers=controllers)
     if no_ssp is None:
         export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
     report = report_dict(design, calibration, evaluation)
@@ -508,6 +538,10 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
         report["isolation_ranges"]["certified_for"] = (
             f"the design model (the spec's matrices); {who}, which the plant check compared with it (plant_check), "
             "not on that model")
+    if controllers:
+        report["controllers"] = {str(i): {"fmu": str(c.path), "fmi": f"{c.fmi}.0", "inputs": {n: k + 1 for n, k in c.inputs},
+                                          "u": c.outputs} for i, c in sorted(controllers.items())}
+        report["network_ssp"] = "written" if no_ssp is None else f"not written: {no_ssp[0]}: {no_ssp[1]}"
     write_json(out_dir / "report.json", report)
     if plots:
         plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))

@@ -100,6 +100,20 @@ class PlantFMU:
 
 
 @dataclass(frozen=True)
+class ControllerFMU:
+    """An agent's controller as an FMU of the user's, in the loop: ``inputs`` pairs each controller input
+    with the agent's output channel it reads (1-based), ``u`` names per control channel the controller
+    output that drives it (the plant's u and the observers' u both come from it, so the observers get the
+    u the plant really receives); ``start``: values set before initialisation."""
+
+    fmu: str
+    where: str
+    inputs: tuple[tuple[str, int], ...]
+    u: tuple[str, ...]
+    start: tuple[tuple[str, object], ...] = ()
+
+
+@dataclass(frozen=True)
 class Agent:
     """One agent: x' = A x + B u + Bf f + Bd d,  y = C x + Df f + Dd d."""
 
@@ -115,6 +129,7 @@ class Agent:
     x0: np.ndarray
     u: np.ndarray  # step amplitude of each control input
     plant: PlantFMU | None = None  # the user's plant FMU; None: masfdi builds the plant from the matrices
+    controller: ControllerFMU | None = None  # the user's controller FMU; None: u is the step amplitude u
 
     @property
     def n(self) -> int:
@@ -231,6 +246,11 @@ class Spec:
         """The agents whose plant is an FMU of the user's."""
         return tuple(a.id for a in self.agents if a.plant is not None)
 
+    @property
+    def controlled(self) -> tuple[int, ...]:
+        """The agents whose control input comes from a controller FMU of the user's."""
+        return tuple(a.id for a in self.agents if a.controller is not None)
+
     def for_scenario(self, scenario: str) -> "Spec":
         """The network with the fault matrices of a preset and the faults of that kind."""
         if scenario not in SCENARIOS:
@@ -274,10 +294,10 @@ def _apply_preset(a: Agent, scenario: str) -> Agent:
 # --------------------------------------------------------------------------- reading
 
 def plant_files(spec: Spec) -> dict[str, str]:
-    """The plant FMUs of the user's that a command on ``spec`` reads, by the user's name for each: an
+    """The plant and controller FMUs of the user's that a command on ``spec`` reads, by the user's name for each: an
     output of the command must not be one of them (masfdi.files.check_not_input)."""
-    return {f"agent {a.id}'s plant FMU": a.plant.fmu for a in spec.agents
-            if a.plant is not None}
+    return {**{f"agent {a.id}'s plant FMU": a.plant.fmu for a in spec.agents if a.plant is not None},
+            **{f"agent {a.id}'s controller FMU": a.controller.fmu for a in spec.agents if a.controller is not None}}
 
 
 def default_spec() -> Spec:
@@ -357,7 +377,8 @@ def _not_toml(text: str, exc: Exception) -> str:
 
 
 _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
-_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant"}
+_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant", "controller"}
+_CONTROLLER_KEYS = {"fmu", "inputs", "u", "start"}
 _PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
 
@@ -700,7 +721,41 @@ def _parse_agent(source: str, table, k: int, linearizer=None) -> Agent:
     Dd = r.matrix("Dd", rows=ny, cols=Bd.shape[1])
     x0 = r.vector("x0", n) if r.has("x0") else np.zeros(n)
     u = r.vector("u", B.shape[1]) if r.has("u") else np.zeros(B.shape[1])
-    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant)
+    controller = None
+    if r.has("controller"):
+        if plant is not None:
+            raise r.error("controller", "a controller in the loop of a plant FMU of the user's is not supported "
+                                        "yet (masfdi augment takes such a system from its SSP archive)")
+        controller = _parse_controller(source, r.raw("controller"), f"agents[{k}].controller", ny, B.shape[1])
+    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant, controller)
+
+
+def _parse_controller(source: str, table, where: str, ny: int, nu: int) -> ControllerFMU:
+    r = _Reader(source, table, where, _CONTROLLER_KEYS)
+    fmu = r.raw("fmu")
+    if not isinstance(fmu, str) or not fmu.strip():
+        raise r.error("fmu", "must be the path of an FMU file (relative to the spec)")
+    base = Path(source).parent if source != EMBEDDED_NAME else Path.cwd()
+    try:
+        path = user_path(fmu, base)
+    except ValueError as exc:
+        raise r.error("fmu", f"{fmu!r} {exc}") from None
+    inputs = r.raw("inputs")
+    if not isinstance(inputs, dict) or not inputs:
+        raise r.error("inputs", "must be a table of controller input = the agent's output channel it reads (1-based)")
+    for name, channel in inputs.items():
+        if isinstance(channel, bool) or not isinstance(channel, int) or not 1 <= channel <= ny:
+            raise SpecError(source, f"{where}.inputs.{name}", f"must be an output channel of the agent, 1 to {ny}, "
+                                                              f"got {shown(channel)}")
+    u = _names(r, "u")
+    if len(u) != nu:
+        raise r.error("u", f"names {len(u)} controller output(s) but the agent has {nu} control channel(s)")
+    return ControllerFMU(fmu=str(path), where=where, inputs=tuple(inputs.items()), u=u,
+                         start=_start_table(r, "start") if r.has("start") else ())
+
+
+def controller_to_dict(c: ControllerFMU) -> dict:
+    return {"fmu": c.fmu, "inputs": dict(c.inputs), "u": list(c.u), **({"start": dict(c.start)} if c.start else {})}
 
 
 def _scenario_models(source: str, plant: PlantFMU, general: dict, x0, u, linearizer) -> tuple[tuple[str, dict], ...]:
@@ -863,7 +918,8 @@ def spec_to_dict(spec: Spec) -> dict:
         "design": vars(spec.design).copy(),
         "agents": [{"id": a.id, "neighbors": list(a.neighbors),
                     **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")},
-                    **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {})}
+                    **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {}),
+                    **({"controller": controller_to_dict(a.controller)} if a.controller is not None else {})}
                    for a in spec.agents],
         "faults": [{"agent": f.agent, "kind": f.kind, "amplitude": list(f.amplitude),
                     "start": f.start, "stop": f.stop} for f in spec.faults],
