@@ -438,6 +438,9 @@ def _summary(design: Design, scenario: str, engine: str, backend: str, seeds: in
     if plants:
         summary["external_plants"] = {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0"} for i, p in sorted(plants.items())}
         summary["plant_check"] = {str(i): c.to_json() for i, c in sorted(checks.items())}
+    if design.spec.controlled:
+        summary["controllers"] = {str(a.id): {"fmu": a.controller.fmu} for a in design.spec.agents
+                                  if a.controller is not None}
     return summary
 
 

@@ -207,6 +207,11 @@ def check_export(spec: Spec, out_dir, *, agents=None, stop_time: float | None = 
         first = next(a for a in spec.agents if a.plant is not None)
         raise ConformanceError(spec.source, first.plant.where, f"agents {list(spec.external)} run on plant FMUs of "
                                "the user's; the kit's references come from the numpy reference of masfdi's own plants")
+    if spec.controlled:
+        first = next(a for a in spec.agents if a.controller is not None)
+        raise ConformanceError(spec.source, first.controller.where, f"agents {list(spec.controlled)} have a controller "
+                               "FMU of the user's in the loop; the kit's references come from the numpy reference, "
+                               "which runs the spec's step inputs")
     try:
         check_output_folder(out_dir, "--out")
     except InputError as exc:

@@ -89,6 +89,9 @@ def unsupported(design: Design) -> str | None:
     if design.spec.external:
         return (f"agents {list(design.spec.external)} run on plant FMUs, which the batched engine cannot run "
                 "(it simulates the spec's matrices)")
+    if design.spec.controlled:
+        return (f"agents {list(design.spec.controlled)} have a controller FMU in the loop, which the batched engine "
+                "cannot run (it simulates the spec's matrices)")
     models = {ad.model.agent: ad.model for ad in design.agents}
     for i in models:
         try:
@@ -323,9 +326,10 @@ class Network:
     def __init__(self, design: Design, thresholds: dict[int, float] | None = None, *, block: int | None = None,
                  max_mismatched_blocks: dict[int, int] | None = None):
         spec = design.spec
-        if spec.external:
-            first = next(a for a in spec.agents if a.plant is not None)
-            raise SpecError(spec.source, f"{first.plant.where}.fmu", unsupported(design) + ": co-simulate them "
+        if spec.external or spec.controlled:
+            first = next(a for a in spec.agents if a.plant is not None or a.controller is not None)
+            where = first.plant.where if first.plant is not None else first.controller.where
+            raise SpecError(spec.source, f"{where}.fmu", unsupported(design) + ": co-simulate them "
                             "with the fmpy master (or libcosim)")
         self.design = design
         self.h = h = spec.simulation.step

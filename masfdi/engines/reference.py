@@ -75,6 +75,11 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
         raise SpecError(spec.source, f"{first.plant.where}.fmu", f"agents {list(spec.external)} run on plant FMUs, "
                         "which the numpy reference cannot run (it simulates the spec's matrices): co-simulate them "
                         "with the fmpy master (or libcosim)")
+    if spec.controlled:
+        first = next(a for a in spec.agents if a.controller is not None)
+        raise SpecError(spec.source, f"{first.controller.where}.fmu", f"agents {list(spec.controlled)} have a "
+                        "controller FMU in the loop, which the numpy reference cannot run (it simulates the spec's "
+                        "matrices): co-simulate them with the fmpy master (or libcosim)")
     h = spec.simulation.step
     stop = spec.simulation.stop_time if stop_time is None else stop_time
     seed = spec.simulation.seed if seed is None else seed
