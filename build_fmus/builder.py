@@ -21,6 +21,10 @@ An agent whose plant is an FMU of the user's (``[agents.plant]``) gets that FMU,
 its stimulus then also makes the disturbance (outputs ``d[k]``, the plant's noise generator and
 conventions) and feeds each mapped FMU input the sum of the channels mapped to it (``plant_input[m]``).
 The resolved mappings come in as ``plants`` (:func:`masfdi.plants.mapping.resolve_plants`).
+An agent with a controller FMU of the user's (``[agents.controller]``, checked by
+:func:`masfdi.plants.mapping.resolve_controllers`) gets it, copied byte for byte, as ``agent{i}_controller.fmu``
+(external, no role): the plant's outputs feed its inputs, and its outputs feed the plant's u and every
+observer's u of that agent in place of the stimulus's u.
 
 The whole set is first written into a temporary directory beside ``out_dir`` and moved in only when every
 file is complete, so an error never leaves a half-written network behind.
