@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import html_check
+
 from masfdi.model.spec import default_spec, dumps_toml, load_spec, spec_to_dict
 from masfdi.runtime import zoh
 
@@ -170,6 +172,11 @@ def test_fmi2_controllers_go_into_network_ssp_which_decides_as_the_run_did(plant
     report = json.loads((out / "report.json").read_text())
     assert report["all_isolated"], report["not_isolated"]
     assert report["network_ssp"] == "written" and report["controllers"]["4"]["fmi"] == "2.0"
+    assert "controller FMUs of the user's in the loop (their u to the plants and the observers): agent 1 " \
+           "SatPlant.fmu (FMI 2.0)" in done.stdout
+    table = html_check.read_page(out / "report.html").tables["controllers-actuator"]
+    assert table[0] == ["agent", "FMU", "inputs (agent's outputs)", "u", "FMI"]
+    assert table[1:] == [[str(i), "SatPlant.fmu", "d ← y[1]", "y[1]", "2.0"] for i in AGENTS]
     assert check_ssp(out / "network.ssp") == []
     replay = run_network(network_from_ssp(out / "network.ssp", tmp_path / "replay"))
     rec = read_csv(out / "results.csv")

@@ -365,6 +365,19 @@ def _plants(report: dict) -> str:
                                       "fault-free sup of J measured", "predicted"], rows, left=2))
 
 
+def _controllers(report: dict) -> str:
+    controllers = report.get("controllers")
+    if not controllers:
+        return ""
+    sc = report["scenario"]
+    rows = [[_cell(esc(i), "l"), _cell(esc(Path(c["fmu"]).name), "l"),
+             _cell(esc(", ".join(f"{name} ← y[{k}]" for name, k in c["inputs"].items())), "l"),
+             _cell(esc(", ".join(c["u"])), "l"), _cell(esc(c["fmi"]))] for i, c in controllers.items()]
+    return (f'<h3 id="controllers-{esc(sc)}-h">Controller FMUs</h3><p>These agents\' control inputs came from '
+            "controller FMUs of the user's in the loop; the plants and the observers got the same u.</p>"
+            + _table(f"controllers-{sc}", ["agent", "FMU", "inputs (agent's outputs)", "u", "FMI"], rows, left=4))
+
+
 _VERDICT_CLASS = {"isolated": "yes", "not isolated": "no", "out of reach": "far"}
 
 
@@ -435,7 +448,7 @@ def _scenario(report: dict, figures: dict[str, Path]) -> str:
     return (f'<h2 id="scenario-{esc(sc)}">Scenario {esc(sc)} <span class="sub">(engine {esc(report["engine"])}, '
             f"fault run seed {esc(report['calibration']['fault_run_seed'])})</span></h2>"
             f"<p><b>{esc(isolation_line(v))}</b>; {esc(false_alarm_line(v))}.</p>"
-            + _thresholds(report) + _plants(report) + _ranges(report) + _decision_ranges(report) + _episodes(report)
+            + _thresholds(report) + _plants(report) + _controllers(report) + _ranges(report) + _decision_ranges(report) + _episodes(report)
             + f'<h3 id="figures-{esc(sc)}-h">Figures</h3>'
             + _figures(figures, RUN_FIGURES, "No PNG figures in this run's folder (run without --no-plots, "
                                              "with png among --format, to draw them).", sc))

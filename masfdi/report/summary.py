@@ -161,10 +161,17 @@ def _episode_rows(ep: dict, *, full: bool) -> None:
               f"{_VERDICT[ep['verdict'][i]] if full else agent_verdict(ep, i)}")
 
 
+def print_controllers(report: dict) -> None:
+    if report.get("controllers"):
+        print("controller FMUs of the user's in the loop (their u to the plants and the observers): " + "; ".join(
+            f"agent {i} {Path(c['fmu']).name} (FMI {c['fmi']})" for i, c in report["controllers"].items()))
+
+
 def print_summary(report: dict) -> None:
     print(f"\n== scenario {report['scenario']} (engine {report['engine']}) ==")
     print_thresholds(report)
     print_plants(report)
+    print_controllers(report)
     print_ranges(report.get("isolation_ranges"), report.get("decision_ranges"))
     for ep in report["episodes"]:
         print(f"\nfault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s; "
@@ -223,6 +230,7 @@ def print_brief(report: dict, page: Path) -> None:
             f"{checks[i]['largest_mismatch']:.2g}" for i, p in report["external_plants"].items())
             + (f"; fault-free sup J up to {max(ratios):.2f}x the design model's prediction" if ratios else "")
             + "; the isolation ranges are certified for the design model")
+    print_controllers(report)
     for ep in report["episodes"]:
         print(f"fault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s")
         _episode_rows(ep, full=False)
