@@ -21,6 +21,10 @@ An agent whose plant is an FMU of the user's (``[agents.plant]``) gets that FMU,
 its stimulus then also makes the disturbance (outputs ``d[k]``, the plant's noise generator and
 conventions) and feeds each mapped FMU input the sum of the channels mapped to it (``plant_input[m]``).
 The resolved mappings come in as ``plants`` (:func:`masfdi.plants.mapping.resolve_plants`).
+An agent with a controller FMU of the user's (``[agents.controller]``, checked by
+:func:`masfdi.plants.mapping.resolve_controllers`) gets it, copied byte for byte, as ``agent{i}_controller.fmu``
+(external, no role): the plant's outputs feed its inputs, and its outputs feed the plant's u and every
+observer's u of that agent in place of the stimulus's u.
 
 The whole set is first written into a temporary directory beside ``out_dir`` and moved in only when every
 file is complete, so an error never leaves a half-written network behind.
@@ -66,6 +70,9 @@ SCRIPTS = {
     "observer": ("masfdi_observer.py", "MasfdiObserver", "observer.json"),
 }
 assert tuple(SCRIPTS) == ROLES
+# Kinds that no spec network has, only a system masfdi augments (masfdi/jobs/augment.py).
+AUGMENT_SCRIPTS = {"injector": ("masfdi_injector.py", "MasfdiInjector", "injector.json")}
+_ALL_SCRIPTS = {**SCRIPTS, **AUGMENT_SCRIPTS}
 # Modules every FMU carries beside its script: resource name -> source.
 SUPPORT = {"masfdi_runtime.py": resources.files("masfdi").joinpath("runtime.py"),
            "masfdi_contract.py": resources.files("masfdi").joinpath("contract.py"),
@@ -176,6 +183,10 @@ def component_data(design, thresholds: Mapping[int, float] | None = None,
             "noise_correlation_time": float(spec.disturbance.correlation_time),
             "noise_seed": int(spec.simulation.seed)})
     for i in spec.ids:
+        c = spec.agent(i).controller
+        if c is not None:   # the user's controller in the agent's loop, as it is
+            out[f"agent{i}_controller"] = ("controller", {"agent": i, "external": c.fmu, "start": dict(c.start)})
+    for i in spec.ids:
         ad = design.agent(i)
         m = ad.model
         out[component_name(i, "observer")] = ("observer", {
@@ -213,7 +224,18 @@ def network_description(design, components: dict[str, tuple[str, dict]],
             continue
         for name, size in (("u", a.nu), ("f", a.nf)):
             for k in range(1, size + 1):
-                connect(component_name(i, "stimulus"), element(name, k), component_name(i, "plant"), element(name, k))
+                if name == "u" and a.controller is not None:
+                    connect(f"agent{i}_controller", a.controller.u[k - 1], component_name(i, "plant"), element(name, k))
+                else:
+                    connect(component_name(i, "stimulus"), element(name, k), component_name(i, "plant"), element(name, k))
+        if a.controller is not None:
+            for name, channel in a.controller.inputs:
+                connect(component_name(i, "plant"), plant_output(i, channel - 1), f"agent{i}_controller", name)
+
+    def control_input(j, k):  # what drives control channel k of agent j: its controller, or its stimulus
+        c = spec.agent(j).controller
+        return (f"agent{j}_controller", c.u[k - 1]) if c is not None else (component_name(j, "stimulus"), element("u", k))
+
     for i in spec.ids:
         m = design.agent(i).model
         observer = component_name(i, "observer")
@@ -222,13 +244,13 @@ def network_description(design, components: dict[str, tuple[str, dict]],
                 connect(component_name(j, "plant"), plant_output(j, k), observer, element(member("y", j), k + 1))
         for j in m.members:
             for k in range(1, spec.agent(j).nu + 1):
-                connect(component_name(j, "stimulus"), element("u", k), observer, element(member("u", j), k))
+                connect(*control_input(j, k), observer, element(member("u", j), k))
         for j in m.neighbors:
             for k in range(1, design.agent(j).model.nz + 1):
                 connect(component_name(j, "observer"), element("flag", k), observer, element(member("flags", j), k))
     params = {}
     for name, (role, data) in components.items():
-        if role == "plant" and "external" in data:
+        if role in ("plant", "controller") and "external" in data:
             if data["start"]:
                 params[name] = dict(data["start"])
         elif role == "stimulus" and "noise" in data:
@@ -248,7 +270,9 @@ def network_description(design, components: dict[str, tuple[str, dict]],
     return {
         "format": NETWORK_FORMAT, "scenario": spec.scenario, "step": float(spec.simulation.step),
         "stop_time": float(spec.simulation.stop_time),
-        "components": [{"name": name, "fmu": f"{name}.fmu", "role": role, "agent": data["agent"],
+        # a controller has no role of the contract: the network names it, nothing reads it by its role
+        "components": [{"name": name, "fmu": f"{name}.fmu",
+                        **({"role": role, "agent": data["agent"]} if role != "controller" else {}),
                         **({"external": True, "source": data["external"]} if "external" in data else {})}
                        for name, (role, data) in components.items()],
         "connections": conns, "parameters": params,
@@ -262,7 +286,7 @@ class _Kit:
 
     def __init__(self):
         self.support = {name: path.read_bytes() for name, path in SUPPORT.items()}
-        self.scripts = {role: FMU_SCRIPTS.joinpath(script).read_bytes() for role, (script, _, _) in SCRIPTS.items()}
+        self.scripts = {role: FMU_SCRIPTS.joinpath(script).read_bytes() for role, (script, _, _) in _ALL_SCRIPTS.items()}
         self.pythonfmu = sorted((f"resources/pythonfmu/{p.name}", p.read_bytes()) for p in PYTHONFMU_DIR.glob("*.py"))
         binaries = PYTHONFMU_DIR / "resources" / "binaries"
         self.binaries = sorted((p.relative_to(binaries).parent.as_posix(), p.suffix, p.read_bytes())
@@ -271,13 +295,13 @@ class _Kit:
         if fixed is not None:
             self.binaries = [(platform, suffix, fixed if (platform, suffix) == ("linux64", ".so") else blob)
                              for platform, suffix, blob in self.binaries]
-        self.resource_names = {role: resource for role, (_, _, resource) in SCRIPTS.items()}
+        self.resource_names = {role: resource for role, (_, _, resource) in _ALL_SCRIPTS.items()}
         self._classes = {}
 
     def slave_class(self, role):
         """The slave class of ``role``, loaded under a private module name with this build's runtime."""
         if role not in self._classes:
-            script, cls_name, _ = SCRIPTS[role]
+            script, cls_name, _ = _ALL_SCRIPTS[role]
             # The script imports its support modules by name: load this build's copies under
             # those names for the moment of the import, then put back whatever was there.
             saved = {name[:-3]: sys.modules.get(name[:-3]) for name in SUPPORT}
@@ -344,7 +368,7 @@ def _model_description(instance) -> bytes:
 
 
 def _write_fmu(kit: _Kit, role: str, data: dict, dest: Path, staging: Path) -> None:
-    script, _, resource_name = SCRIPTS[role]
+    script, _, resource_name = _ALL_SCRIPTS[role]
     data = dict(data, guid=_guid(kit, role, data))
     payload = json_bytes(data)
     staging.mkdir(parents=True, exist_ok=True)
@@ -389,6 +413,26 @@ def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
         for index in np.ndindex(*dims):
             out[element(sv.get("name"), *(k + 1 for k in index))] = (causality, kind)
     return out
+
+
+def write_injector(agent: int, nu: int, episodes: list[dict], dest: Path, *, step: float, stop_time: float,
+                   noise: dict) -> Path:
+    """The fault-injection FMU of ``agent`` (fmus/masfdi_injector.py): ``nu`` control inputs, the actuator
+    fault ``episodes`` ({"start", "stop", "amplitude": [nu values]}) and the disturbance ``noise``
+    ({"power", "correlation_time", "seed"}) as its parameters' start values."""
+    data = {"format": RESOURCE_FORMAT, "agent": int(agent), "nu": int(nu),
+            "noise": {"power": float(noise["power"]), "correlation_time": float(noise["correlation_time"]),
+                      "seed": int(noise["seed"])},
+            "experiment": {"start_time": 0.0, "stop_time": float(stop_time), "step": float(step)},
+            "episodes": [{"start": float(e["start"]), "stop": float(e["stop"]),
+                          "amplitude": [float(v) for v in e["amplitude"]]} for e in episodes]}
+    with tempfile.TemporaryDirectory(prefix="masfdi_injector_") as staging:
+        _write_fmu(_Kit(), "injector", data, Path(dest), Path(staging))
+    problems = contract_problems({"components": [{"name": f"agent{agent}_injector", "role": "injector"}],
+                                  "connections": []}, {f"agent{agent}_injector": _declared(Path(dest))})
+    if problems:
+        raise ContractError(problems)
+    return Path(dest)
 
 
 def write_pythonfmu(kit, components: dict, out: Path, staging: Path, *, step: float, fmi: int, prepared,

@@ -150,12 +150,12 @@ def _no_threshold_warning(what: str) -> None:
           "give --thresholds-from REPORT (a report.json of masfdi run) to detect faults", file=sys.stderr)
 
 
-def _plants(spec, *, ssp: bool = False) -> dict:
+def _plants(spec, *, backend: str, ssp: bool = False) -> dict:
     """The resolved plant FMUs of the user's of a spec, checked against the export."""
     from masfdi.plants.mapping import resolve_plants, unmapped_disturbance
     from masfdi.jobs.workflow import check_engines
     plants = resolve_plants(spec)
-    check_engines(spec, plants, engine="fmpy", ssp=ssp)
+    check_engines(spec, plants, engine="fmpy", backend=backend, ssp=ssp)
     for line in unmapped_disturbance(spec):
         print(line, file=sys.stderr)
     return plants
@@ -168,7 +168,7 @@ def cmd_build(args) -> int:
     design, spec = _design_source(args)   # the report and the plant FMUs checked before designing
     check_not_input(args.out, "--out", _inputs(args, spec), replaced_files(args.out, spec.ids))
     thresholds = _thresholds(args, spec)
-    plants = _plants(spec)
+    plants = _plants(spec, backend=args.backend)
     design = design or design_network(spec)
     out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend,
                         observers_only=args.observers_only, fmi=args.fmi, plants=plants)
@@ -209,7 +209,7 @@ def cmd_ssp(args) -> int:
     design, spec = _design_source(args)   # the report and the plant FMUs checked before designing
     check_output_file(args.out, "--out", _inputs(args, spec))
     thresholds = _thresholds(args, spec)
-    plants = _plants(spec, ssp=True)
+    plants = _plants(spec, backend=args.backend, ssp=True)
     design = design or design_network(spec)
     with scratch("ssp") as tmp:
         network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend,
@@ -247,6 +247,30 @@ def cmd_fmu(args) -> int:
         print(f"  note: {CONTAINER_NOTE}")
     if args.no_thresholds:
         _no_threshold_warning("the FMU may have")
+    return 0
+
+
+def cmd_augment(args) -> int:
+    from masfdi.jobs.augment import AUGMENT_OUTPUTS, augment, quiet_line
+
+    ssp = Path(args.system)
+    config = Path(args.config) if args.config else ssp.with_suffix(".toml")
+    check_output_folder(args.out, "--out", {"SYSTEM": ssp, "--config": config}, AUGMENT_OUTPUTS)
+    if args.seeds < 1:
+        raise InputError("--seeds", "(option)", f"must be at least 1, got {args.seeds}")
+    report = augment(ssp, Path(args.out), config=config, injectors=args.injectors, backend=args.backend,
+                     seeds=args.seeds, interface=not args.no_interface)
+    iso = report["isolated"]
+    print(f"isolated: {iso['count']} of {iso['of']} (fault, agent) pairs in reach; "
+          "thresholds " + ", ".join(f"J_th,{i} = {v:.4g}" for i, v in report["thresholds"].items()))
+    for ep in report["episodes"]:
+        missed = [i for i, ok in ep["isolated"].items() if ep["in_reach"][i] and not ok]
+        print(f"  fault of agent {ep['fault_agent']} on [{ep['start']:g}, {ep['stop']:g}) s: "
+              + (f"NOT isolated by agent(s) {', '.join(missed)}" if missed else "isolated by every agent in reach"))
+    print(f"  outside the faults (after t_skip, each fault's tail of {report['tail']:g} s excluded): {quiet_line(report)}")
+    for name, what in report["engines"].items():
+        print(f"  {name}: {what}")
+    print(f"wrote {args.out}: " + ", ".join(report["files"]) + ", report.json, report.html")
     return 0
 
 
@@ -744,6 +768,20 @@ def _cosim_arguments(q):
     q.set_defaults(func=cmd_cosim, scenario=None, scenario_default=None)
 
 
+def _augment_arguments(q):
+    q.add_argument("system", help="the SSP archive of your system (plant FMUs, controllers, wiring)")
+    q.add_argument("--config", help="the TOML naming the agents' plant components, the neighbour graph and the "
+                   "faults (default: SYSTEM with the suffix .toml)")
+    q.add_argument("--out", required=True, help="output folder: system.ssp, observers.fmu, report.json, report.html")
+    q.add_argument("--injectors", action="store_true",
+                   help="keep the fault-injection components in system.ssp (they carry the listed faults)")
+    q.add_argument("--no-interface", action="store_true",
+                   help="no system connectors in system.ssp (Ecos 0.7.2 refuses the connections to them)")
+    q.add_argument("--seeds", type=int, default=3, help="fault-free calibration runs with the disturbance (default 3)")
+    q.add_argument("--backend", choices=sorted(BACKENDS), default="pythonfmu", help="the observers' FMU backend")
+    q.set_defaults(func=cmd_augment, scenario=None, scenario_default=None)
+
+
 def _linearize_arguments(q):
     q.add_argument("source", help="the FMU (FMI 2.0 or 3.0 with model exchange), or a spec whose --agent names one "
                    "in its [agents.plant] table (its mapping and start values are used, and the operating point's inputs are "
@@ -835,6 +873,8 @@ _SUBCOMMANDS = (
     ("cosim", "co-simulate a built network or an SSP archive as it is (no design, no calibration)", _cosim_arguments),
     ("conformance", "FMUs with reference results in the FMI Cross-Check layout, "
                     "and a check of an importer's result against them", _conformance_arguments),
+    ("augment", "your system's SSP archive in, the same system with FDI out: observers designed, "
+                "calibrated and wired in, faults run and isolated", _augment_arguments),
     ("linearize", "the agent's A, B, C, Bf, Bd, Df, Dd from a model-exchange FMU at an "
                   "operating point, as a spec's [[agents]] table", _linearize_arguments),
     ("identify", "the agent's A, B, C, Bf, Bd, Df, Dd from experiments on a co-simulation FMU (subspace "

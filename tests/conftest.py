@@ -44,6 +44,7 @@ MODULE_SECONDS = {
     "test_native_fmi3.py": 17, "test_transactions.py": 25, "test_docs.py": 14, "test_ecos.py": 12,
     "test_step_grid.py": 11,
     "test_identify.py": 130,   # measured 2026-12-24 at a load average of 20 (its masfdi run: 101 s)
+    "test_augment.py": 108, "test_controllers.py": 166,
 }
 
 
