@@ -23,6 +23,7 @@ element replaced (no execution tool needed, ``<SourceFiles>``) and its own GUID.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import re
@@ -383,8 +384,65 @@ def _compile_command(role: str, model_identifier: str, compiler: str, fmi: int =
     return [compiler, *flags, "-I.", "-o", f"{model_identifier}.so", *sources(role, fmi, noise), "-lm"]
 
 
+# A folder of compiled binaries keyed by what went into them (compiler, flags, every source byte): a
+# rebuild of the same FMU (a run's fault network after its calibration network, the test suite's many
+# builds of one design) takes its binary from there instead of from the compiler. The builds are
+# reproducible (fixed locale, relative paths, no build id), so a cached binary is the byte-identical one
+# the compiler would give. Unset or empty: every build compiles.
+CACHE_VARIABLE = "MASFDI_NATIVE_CACHE"
+
+
+@functools.lru_cache(maxsize=None)
+def _compiler_identity(compiler: str) -> bytes:
+    """What names the compiler in a cache key: its resolved path and its version banner."""
+    path = shutil.which(compiler) or compiler
+    try:
+        banner = subprocess.run([path, "--version"], capture_output=True, timeout=60).stdout
+    except (OSError, subprocess.SubprocessError):
+        banner = b""
+    return os.path.realpath(path).encode() + b"\0" + banner
+
+
+def _cache_key(job: dict, compiler: str) -> str:
+    digest = hashlib.sha256(_compiler_identity(compiler))
+    for part in _compile_command(job["role"], job["id"], compiler, job["fmi"], job["noise"]):
+        digest.update(b"\0" + part.encode())
+    for name in sorted(job["files"]):
+        digest.update(b"\0" + name.encode() + b"\0" + hashlib.sha256(job["files"][name]).digest())
+    return digest.hexdigest()
+
+
 def _compile_all(jobs: list[dict], compiler: str) -> list[bytes]:
+    """The binaries of every job's sources in job order: from the compile cache where it holds them, the
+    others compiled (at most one compiler per CPU at a time) and put into it."""
+    folder = os.environ.get(CACHE_VARIABLE)
+    if not folder:
+        return _compile(jobs, compiler)
+    cache = Path(folder)
+    keys = [_cache_key(job, compiler) for job in jobs]
+    binaries = {}
+    for key in keys:
+        try:
+            binaries[key] = (cache / f"{key}.so").read_bytes()
+        except OSError:
+            pass
+    missing = {key: job for key, job in zip(keys, jobs) if key not in binaries}
+    for key, blob in zip(missing, _compile(list(missing.values()), compiler)):
+        binaries[key] = blob
+        try:   # written beside and renamed: a reader never sees half a binary
+            cache.mkdir(parents=True, exist_ok=True)
+            part = cache / f".{key}.{os.getpid()}.part"
+            part.write_bytes(blob)
+            os.replace(part, cache / f"{key}.so")
+        except OSError:   # a cache that cannot be written only costs the next build its compile
+            pass
+    return [binaries[key] for key in keys]
+
+
+def _compile(jobs: list[dict], compiler: str) -> list[bytes]:
     """Compile every job's sources (at most one compiler per CPU at a time); the binaries in job order."""
+    if not jobs:
+        return []
     # A fixed locale and relative paths: the same sources give the same binary.
     env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "315532800"}
     width = max(1, min(len(jobs), os.cpu_count() or 1))

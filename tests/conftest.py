@@ -7,8 +7,15 @@ treat the directory as read-only, copy it if a test must change it).
 """
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
+
+# One BLAS thread per test process, set before anything imports numpy (and inherited by the CLI
+# subprocesses and Dask workers the tests start): pytest-xdist already runs one process per core, and
+# OpenBLAS's own threads on top of them spin against each other (a QR of the identification took 2.8 s
+# instead of 28 ms on the loaded 2-core machine).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import pytest
 
@@ -23,12 +30,18 @@ def pytest_configure(config):
     by the spec and masfdi's own code), in pytest's cache folder: a CLI test that designs the paper
     network again loads it in half a second instead of designing for ten. The design itself is tested
     where it is computed (the first time for each spec). Set MASFDI_DESIGN_CACHE="" to design every time."""
-    import os
     import tempfile
     if "MASFDI_DESIGN_CACHE" not in os.environ:
         base = config.cache.mkdir("masfdi-designs") if getattr(config, "cache", None) is not None \
             else Path(tempfile.mkdtemp(prefix="masfdi-designs-"))
         os.environ["MASFDI_DESIGN_CACHE"] = str(base)
+    # the same for the native backend's compiled binaries (masfdi.build_fmus.native.CACHE_VARIABLE): the
+    # suite builds the same FMUs many times, 5 s of compiler per network; tests/test_native.py checks
+    # that a cached binary is the compiled one byte for byte
+    if "MASFDI_NATIVE_CACHE" not in os.environ:
+        base = config.cache.mkdir("masfdi-native") if getattr(config, "cache", None) is not None \
+            else Path(tempfile.mkdtemp(prefix="masfdi-native-"))
+        os.environ["MASFDI_NATIVE_CACHE"] = str(base)
 
 
 # Seconds each module's tests took (pytest --durations=0 of the whole suite, on 2 cores, 2026-12-24):
@@ -67,7 +80,6 @@ def pytest_unconfigure(config):
     """Leave without native teardown once pytest has reported (see masfdi.cli.console_main):
     pythonfmu's export library can abort the process in its static destructors at exit,
     which would turn a green run red after the summary."""
-    import os
     if "code" in _EXIT_STATUS:
         sys.stdout.flush()
         sys.stderr.flush()

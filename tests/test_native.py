@@ -14,6 +14,7 @@ import io
 import subprocess
 import sys
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
@@ -332,11 +333,25 @@ int main(int argc, char **argv) {
 
 
 @pytest.mark.slow
-def test_native_build_is_byte_identical(generated, tmp_path):
+def test_native_build_is_byte_identical_compiled_or_from_the_compile_cache(generated, tmp_path, monkeypatch):
     design, _, first = generated
-    again = build_network(design, tmp_path / "again", backend="native")
+    compiled = []
+    real = native._compile
+    monkeypatch.setattr(native, "_compile", lambda jobs, compiler: compiled.append(len(jobs)) or real(jobs, compiler))
+    monkeypatch.setenv(native.CACHE_VARIABLE, "")
+    again = build_network(design, tmp_path / "again", backend="native")          # no cache: every FMU compiled
+    monkeypatch.setenv(native.CACHE_VARIABLE, str(tmp_path / "cache"))
+    build_network(design, tmp_path / "filling", backend="native")                 # an empty cache: compiled, kept
+    cached = build_network(design, tmp_path / "cached", backend="native")         # all from the cache
+    assert compiled == [len(design.agents) * 3] * 2 + [0]
+    assert len(list((tmp_path / "cache").glob("*.so"))) == len(design.agents) * 3
     for f in sorted(first.iterdir()):
         assert (again / f.name).read_bytes() == f.read_bytes(), f.name
+        assert (cached / f.name).read_bytes() == f.read_bytes(), f.name
+    # another source byte is another binary: a changed design does not take the old one
+    changed = replace(design.agents[0], L=design.agents[0].L * 1.5)
+    build_network(replace(design, agents=(changed, *design.agents[1:])), tmp_path / "other", backend="native")
+    assert compiled[-1] == 1
 
 
 def test_no_compiler_is_one_build_error(generated, tmp_path, monkeypatch):
