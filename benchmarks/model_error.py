@@ -49,6 +49,7 @@ from masfdi.campaign.runner import run_campaign  # noqa: E402
 from masfdi.design.synthesis import design_network  # noqa: E402
 from masfdi.model.spec import default_spec, dumps_toml, load_spec, spec_to_dict  # noqa: E402
 from masfdi.design.auto_choice import noise_sup  # noqa: E402
+from masfdi.design.uncertainty import uncertainty_report  # noqa: E402
 
 ROWS = {"exact": "exact model (masfdi's plant FMUs)", "ss": "Reference StateSpace, exact matrices",
         "2": "StateSpace, 2 % parameter error", "10": "StateSpace, 10 % parameter error",
@@ -125,6 +126,32 @@ def ratio_to_prediction(design, campaign_dir: Path, seeds: int) -> float:
     return out
 
 
+ROW_ERROR = {"exact": 0.0, "ss": 0.0, "2": 0.02, "10": 0.10, "30": 0.30}   # the relative bound each row plans for
+
+
+def prediction(design, error: float, measured: dict) -> dict:
+    """The prediction before any run (masfdi.design.uncertainty) of which (fault, agent) pairs are isolated with
+    every agent's ``[agents.uncertainty] relative = error``, worst case and typical, against the ``measured``
+    per-fault shares: the agreement counts (case, agent) pairs, a pair agreeing when the measured outcome of
+    that case is the predicted one."""
+    spec = replace(design.spec, agents=tuple(replace(a, uncertainty=error) for a in design.spec.agents))
+    out = {"error": error}
+    rep = uncertainty_report(replace(design, spec=spec))
+    label = {a: f"f{n + 1}" for n, a in enumerate(f.agent for f in spec.faults)}
+    for kind in ("worst", "typical"):
+        agree = of = predicted = 0
+        for p in rep["pairs"]:
+            share = measured.get(label[p["fault_agent"]], {}).get(str(p["agent"]))
+            if share is None:   # out of reach of Algorithm 1: not a pair of the isolated share
+                continue
+            inside = p[kind]["in_range"]
+            hit = share["count"] if inside else share["of"] - share["count"]
+            agree, of, predicted = agree + hit, of + share["of"], predicted + inside * share["of"]
+        out[kind] = {"predicted_isolated": predicted / of if of else None, "agreement": agree / of if of else None,
+                     "pairs": of, "floor": {i: a[kind]["threshold_floor"] for i, a in rep["agents"].items()}}
+    return out
+
+
 def _ci(rate: dict) -> str:
     lo, hi = rate["ci95"]
     return f"{100 * rate['rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] ({rate['count']}/{rate['of']})"
@@ -173,6 +200,8 @@ def main() -> None:
                                                        for f, d in s["isolated"]["per_fault"].items()},
                                 "sup_J_over_prediction": ratio_to_prediction(design, out, args.seeds),
                                 "failed_cases": s["cases"]["failed"], "seconds": time.monotonic() - started})
+                if row in ROW_ERROR:
+                    results[-1]["prediction"] = prediction(design, ROW_ERROR[row], s["isolated"]["per_fault"])
                 print(f"{scenario} {row}: {time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
     for scenario in args.scenarios.split(","):
         mine = [r for r in results if r["scenario"] == scenario]
@@ -187,6 +216,19 @@ def main() -> None:
             pc = "-" if r["plant_check_largest_mismatch"] is None else f"{r['plant_check_largest_mismatch']:.3g}"
             print(f"| {r['label']} | {pc} | {ratio:.2f} | {r['sup_J_over_prediction']:.2f} | {_ci(r['false_alarm'])} | "
                   f"{_ci(r['isolated'])} |")
+        predicted = [r for r in mine if "prediction" in r]
+        if predicted:
+            print(f"\n{scenario} scenario: predicted before any run from [agents.uncertainty] relative = the row's "
+                  "error (masfdi.design.uncertainty), against the measured isolated share; agreement over (case, agent) "
+                  "pairs\n")
+            print("| plants | relative bound | isolated, measured | predicted: worst case | agreement | "
+                  "predicted: typical | agreement |")
+            print("|---|---|---|---|---|---|---|")
+            for r in predicted:
+                p = r["prediction"]
+                cells = [f"{100 * p[k]['predicted_isolated']:.1f} % | {100 * p[k]['agreement']:.1f} %"
+                         for k in ("worst", "typical")]
+                print(f"| {r['label']} | {p['error']:g} | {100 * r['isolated']['rate']:.1f} % | {cells[0]} | {cells[1]} |")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
 

@@ -115,6 +115,8 @@ class Agent:
     x0: np.ndarray
     u: np.ndarray  # step amplitude of each control input
     plant: PlantFMU | None = None  # the user's plant FMU; None: masfdi builds the plant from the matrices
+    uncertainty: float | None = None  # [agents.uncertainty] relative: bound on the relative error of each
+    #                                   entry of A, B, C, Bf that the design plans for (masfdi.design.uncertainty)
 
     @property
     def n(self) -> int:
@@ -357,7 +359,7 @@ def _not_toml(text: str, exc: Exception) -> str:
 
 
 _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
-_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant"}
+_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant", "uncertainty"}
 _PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
 
@@ -700,7 +702,17 @@ def _parse_agent(source: str, table, k: int, linearizer=None) -> Agent:
     Dd = r.matrix("Dd", rows=ny, cols=Bd.shape[1])
     x0 = r.vector("x0", n) if r.has("x0") else np.zeros(n)
     u = r.vector("u", B.shape[1]) if r.has("u") else np.zeros(B.shape[1])
-    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant)
+    uncertainty = _parse_uncertainty(source, r.raw("uncertainty"), r.name("uncertainty")) if r.has("uncertainty") else None
+    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant, uncertainty)
+
+
+def _parse_uncertainty(source: str, table, where: str) -> float:
+    r = _Reader(source, table, where, {"relative"})
+    rel = r.number("relative", nonnegative=True)
+    if rel >= 1.0:
+        # at 100 % an entry may vanish or change sign: the bound no longer describes one plant's neighbourhood
+        raise r.error("relative", f"must be < 1 (a relative bound on each matrix entry), got {rel:g}")
+    return rel
 
 
 def _scenario_models(source: str, plant: PlantFMU, general: dict, x0, u, linearizer) -> tuple[tuple[str, dict], ...]:
@@ -863,7 +875,8 @@ def spec_to_dict(spec: Spec) -> dict:
         "design": vars(spec.design).copy(),
         "agents": [{"id": a.id, "neighbors": list(a.neighbors),
                     **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")},
-                    **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {})}
+                    **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {}),
+                    **({"uncertainty": {"relative": a.uncertainty}} if a.uncertainty is not None else {})}
                    for a in spec.agents],
         "faults": [{"agent": f.agent, "kind": f.kind, "amplitude": list(f.amplitude),
                     "start": f.start, "stop": f.stop} for f in spec.faults],

@@ -341,6 +341,33 @@ def _decision_ranges(report: dict) -> str:
                "<p>No listed amplitude lies inside an agent's pattern range and outside its decision range.</p>"))
 
 
+def _model_error(report: dict) -> str:
+    """The prediction under [agents.uncertainty] (masfdi.design.uncertainty); absent without an uncertainty."""
+    m = report.get("model_error")
+    if not m:
+        return ""
+    sc = report["scenario"]
+    agents = [[_cell(esc(i), "l"), _cell(esc(", ".join(f"{j}: {e:g}" for j, e in a["relative"].items())), "l"),
+               _cell(num(a["worst"]["largest_offset"], 3)), _cell(num(a["noise_sup"], 3)),
+               _cell(num(a["worst"]["threshold_floor"], 3)), _cell(num(a["typical"]["threshold_floor"], 3)),
+               _cell(num(a.get("calibrated_threshold"), 3))] for i, a in m["agents"].items()]
+    pairs = [[_cell(f"f{esc(p['fault_agent'])}", "l"), _cell(num(p["amplitude"])), _cell(esc(p["agent"])),
+              *(c for k in ("worst", "typical") for c in (
+                  _cell(esc(_intervals(p[k]["intervals"])), "l"),
+                  _cell("yes" if p[k]["in_range"] else "NO", "yes" if p[k]["in_range"] else "no")))]
+             for p in m["pairs"]]
+    warn = "".join(f'<li class="warn">WARNING: {esc(w)}</li>' for w in m["warnings"])
+    return (f'<h3 id="model-error-{esc(sc)}-h">Model error planned for</h3>'
+            f"<p>{esc(m['certifies'].rstrip('.'))}. Typical: {esc(m['typical'].rstrip('.'))}.</p>"
+            + _table(f"model-error-{sc}", ["agent", "relative bound of (i, N_i)", "largest offset (worst case)",
+                                           "noise sup", "threshold floor: worst case", "typical",
+                                           "calibrated threshold"], agents, left=2)
+            + _table(f"model-error-pairs-{sc}", ["fault", "listed amplitude", "agent",
+                                                 "isolated for every plant for", "listed inside",
+                                                 "isolated for a typical plant for", "listed inside"], pairs)
+            + (f"<ul>{warn}</ul>" if warn else "<p>Every listed fault stays isolated for every plant of the set.</p>"))
+
+
 def _plants(report: dict) -> str:
     plants = report.get("external_plants")
     sc = report["scenario"]
@@ -435,7 +462,8 @@ def _scenario(report: dict, figures: dict[str, Path]) -> str:
     return (f'<h2 id="scenario-{esc(sc)}">Scenario {esc(sc)} <span class="sub">(engine {esc(report["engine"])}, '
             f"fault run seed {esc(report['calibration']['fault_run_seed'])})</span></h2>"
             f"<p><b>{esc(isolation_line(v))}</b>; {esc(false_alarm_line(v))}.</p>"
-            + _thresholds(report) + _plants(report) + _ranges(report) + _decision_ranges(report) + _episodes(report)
+            + _thresholds(report) + _plants(report) + _ranges(report) + _decision_ranges(report) + _model_error(report)
+            + _episodes(report)
             + f'<h3 id="figures-{esc(sc)}-h">Figures</h3>'
             + _figures(figures, RUN_FIGURES, "No PNG figures in this run's folder (run without --no-plots, "
                                              "with png among --format, to draw them).", sc))

@@ -198,6 +198,23 @@ def print_summary(report: dict) -> None:
 _VERDICT = {"isolated": "yes", "not isolated": "NO", "out of reach": "out of reach"}
 
 
+def print_model_error(m: dict) -> None:
+    """The prediction under [agents.uncertainty]: per agent the threshold floor against the calibrated threshold,
+    and how many (fault, agent) decisions stay certified, worst case and typical."""
+    agents = m["agents"]
+    print("model error planned for ([agents.uncertainty]): threshold floor worst case / typical / calibrated: " + ", ".join(
+        f"agent {i} {fmt(a['worst']['threshold_floor'])} / {fmt(a['typical']['threshold_floor'])}"
+        + (f" / {fmt(a['calibrated_threshold'])}" if "calibrated_threshold" in a else "") for i, a in agents.items()))
+    n = len(m["pairs"])
+    worst = sum(p["worst"]["in_range"] for p in m["pairs"])
+    typical = sum(p["typical"]["in_range"] for p in m["pairs"])
+    print(f"  decisions certified under it: {worst} of {n} (fault, agent) pairs for every plant of the set, "
+          f"{typical} of {n} for a typical plant; smallest amplitude isolated for every plant: " + ", ".join(
+              f"f{p['fault_agent']}@{p['agent']} "
+              + ("none" if p["worst"]["smallest_isolated"] is None else fmt(p["worst"]["smallest_isolated"]))
+              + f" (listed {p['amplitude']:g})" for p in m["pairs"]))
+
+
 def print_brief(report: dict, page: Path) -> None:
     """The console form of a scenario's result: the verdict and where its page is first, then the
     thresholds in one line and one table per episode. The calibration details, the isolation ranges
@@ -223,6 +240,8 @@ def print_brief(report: dict, page: Path) -> None:
             f"{checks[i]['largest_mismatch']:.2g}" for i, p in report["external_plants"].items())
             + (f"; fault-free sup J up to {max(ratios):.2f}x the design model's prediction" if ratios else "")
             + "; the isolation ranges are certified for the design model")
+    if report.get("model_error"):
+        print_model_error(report["model_error"])
     for ep in report["episodes"]:
         print(f"fault of agent {ep['fault_agent']} ({ep['kind']}) on [{ep['start']:g}, {ep['stop']:g}) s")
         _episode_rows(ep, full=False)

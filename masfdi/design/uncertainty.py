@@ -1,0 +1,262 @@
+"""Model error planned for: what a relative bound on the plants' matrix entries costs each agent, before any run.
+
+An agent's ``[agents.uncertainty] relative = ε`` says that every entry of its plant's A, B, C and B_f may be
+off by up to ε of its value (|ΔA_kl| <= ε |A_kl|, ...; B_d, D_f, D_d exact). The observers are designed for
+the nominal matrices, so at the operating point (constant u) the plants settle elsewhere than the design
+model says, and every residual keeps an offset. At steady state, with z the relative outputs,
+
+    r_ss = T_rz(0) Δz,   T_rz(0) = I + C̄ (A - L C̄)⁻¹ L,   Δz_b = Δy_i - Δy_(j_b),
+
+so the offset of each residual channel is a sum over the members (i, N_i) of a linear functional gᵀ Δy_j
+of member j's steady-state output error, and each member's error depends on its own entries only.
+:func:`output_error_bound` bounds |gᵀ Δy_j| over the whole box of entries (not a linearisation: the
+first-order term exactly, the rest by a componentwise bound on the remainder), so the offset bound holds
+for every plant in the set; :func:`agent_offsets` sums them per channel.
+
+From the offsets: the **threshold floor** J_u (the margin times the largest fault-free J the set allows, the
+offset and the design model's noise sup :func:`masfdi.design.auto_choice.noise_sup` added in quadrature, as a
+zero-mean noise and a constant add in an RMS), and, per listed fault, the block onsets that hold for every
+plant in the set (:func:`uncertain_onsets`): an on-signature channel fires for sure once a (g - e) > J_u + off,
+an off-signature one stays quiet for sure while a (g + e) < J_u - off (g: the nominal fault gain, e: its
+bound under the model error, off: the channel's offset bound). The decision range of Algorithm 1 over those
+onsets (:func:`masfdi.design.decision_range.decision_range`) gives the smallest amplitude still detected and
+isolated under the uncertainty, at the floor.
+
+``typical = True`` replaces each worst case by its RMS over independent random signs of the entries' errors
+(first order: sqrt of the sum of the squared coefficients): what one plant drawn from the set costs, rather
+than the worst plant.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from masfdi.design.auto_choice import noise_sup
+from masfdi.design.decision_range import PatternOnsets, _pulse_block_peaks, decision_range
+from masfdi.design.isolation_range import ZERO_GAIN
+from masfdi.files import json_number
+from masfdi.runtime import predicted_pattern
+
+
+def output_error_bound(A, B, C, D, u, g, eps: float, *, typical: bool = False) -> float:
+    """Bound on |gᵀ (y_p - y)| over every plant with |ΔA| <= ε|A|, |ΔB| <= ε|B|, |ΔC| <= ε|C| entrywise,
+    where y = (D - C A⁻¹ B) u is the steady state of the nominal plant and y_p that of the perturbed one
+    (D exact). inf when ε is so large that A + ΔA may be singular (the bound's ρ >= 1).
+
+    With x0 = -A⁻¹ B u and w = A⁻ᵀ Cᵀ g, the first-order part is
+    -wᵀ ΔB u - wᵀ ΔA x0 + gᵀ ΔC x0, linear in the entries' errors, whose largest value over the box is the
+    sum of the coefficients' magnitudes times ε. The state error Δx solves (A + ΔA) Δx = -ΔB u - ΔA x0,
+    so Δx = Δx1 - A⁻¹ ΔA Δx with Δx1 the first-order part. Entrywise, with K = ε |A⁻¹| |A| of spectral
+    radius < 1, |Δx| <= (I - K)⁻¹ |Δx1| (the componentwise bound of Bauer and Skeel, far sharper than
+    norms when A is badly scaled), and the rest, -wᵀ ΔA Δx + gᵀ ΔC Δx, is at most
+    ε (|A|ᵀ|w| + |C|ᵀ|g|)ᵀ |Δx|.
+    """
+    A, B, C = (np.asarray(m, dtype=float) for m in (A, B, C))
+    u, g = np.asarray(u, dtype=float), np.asarray(g, dtype=float)
+    if eps == 0.0 or not np.any(g):
+        return 0.0
+    Ainv = np.linalg.inv(A)
+    x0 = -Ainv @ (B @ u)
+    w = Ainv.T @ (C.T @ g)
+    coef = np.concatenate([(np.outer(w, x0) * A).ravel(), (np.outer(w, u) * B).ravel(),
+                           (np.outer(g, x0) * C).ravel()])
+    if typical:
+        return float(eps * np.linalg.norm(coef))
+    first = float(eps * np.abs(coef).sum())
+    absA = np.abs(A)
+    K = eps * np.abs(Ainv) @ absA   # |A⁻¹ ΔA| <= K entrywise
+    if float(np.abs(np.linalg.eigvals(K)).max()) >= 1.0:
+        return math.inf
+    dx1 = eps * np.abs(Ainv) @ (np.abs(B) @ np.abs(u) + absA @ np.abs(x0))   # |Δx1| <= dx1 entrywise
+    dx = np.linalg.solve(np.eye(len(dx1)) - K, dx1)                           # |Δx| <= dx entrywise
+    rest = eps * float((absA.T @ np.abs(w) + np.abs(C).T @ np.abs(g)) @ dx)
+    return first + rest
+
+
+def steady_output(A, B, C, D, u) -> np.ndarray:
+    """y = (D - C A⁻¹ B) u: the steady-state output of x' = A x + B u, y = C x + D u."""
+    return (np.asarray(D) - np.asarray(C) @ np.linalg.solve(np.asarray(A), np.asarray(B))) @ np.asarray(u)
+
+
+def residual_map(model, L: np.ndarray) -> dict[int, np.ndarray]:
+    """Per member j of (i, N_i): the matrix that takes j's steady-state output error to r_i's offset,
+    T_rz(0) S_j (nz x ny), entries below :data:`ZERO_GAIN` of the largest set to 0 (a structured gain's
+    exact zeros stay zeros)."""
+    AL = model.A - L @ model.C
+    T = np.eye(model.nz) + model.C @ np.linalg.solve(AL, L)
+    ny = model.ny
+    out = {}
+    for k, j in enumerate(model.members):
+        S = np.zeros((model.nz, ny))
+        for b, nb in enumerate(model.neighbors):
+            if k == 0:
+                S[b * ny:(b + 1) * ny] = np.eye(ny)
+            elif nb == j:
+                S[b * ny:(b + 1) * ny] = -np.eye(ny)
+        M = T @ S
+        out[j] = np.where(np.abs(M) <= ZERO_GAIN * max(float(np.abs(T).max()), 1e-300), 0.0, M)
+    return out
+
+
+def agent_offsets(spec, model, L: np.ndarray, *, typical: bool = False) -> np.ndarray:
+    """Per residual channel of agent ``model.agent``: the bound on its fault-free steady-state offset at the
+    operating point over every plant of the members' uncertainty sets (0 where no member is uncertain)."""
+    off = np.zeros(model.nz)
+    for j, M in residual_map(model, L).items():
+        a = spec.agent(j)
+        eps = a.uncertainty or 0.0
+        if eps == 0.0:
+            continue
+        D = np.zeros((a.ny, a.nu))
+        parts = np.array([output_error_bound(a.A, a.B, a.C, D, a.u, M[c], eps, typical=typical)
+                          for c in range(model.nz)])
+        off = np.sqrt(off ** 2 + parts ** 2) if typical else off + parts
+    return off
+
+
+def fault_gain_error(spec, model, L: np.ndarray, member: int, v: np.ndarray, *, typical: bool = False) -> np.ndarray:
+    """Per residual channel: the bound on how far the steady-state residual of a unit fault v of ``member``
+    moves from the design model's under ``member``'s uncertainty (its B_f, A, C uncertain; D_f exact)."""
+    a = spec.agent(member)
+    eps = a.uncertainty or 0.0
+    if eps == 0.0:
+        return np.zeros(model.nz)
+    M = residual_map(model, L)[member]
+    return np.array([output_error_bound(a.A, a.Bf, a.C, a.Df, v, M[c], eps, typical=typical)
+                     for c in range(model.nz)])
+
+
+@dataclass(frozen=True)
+class AgentBound:
+    """Agent i under its neighbourhood's uncertainty: the per-channel offset bound, the design model's noise
+    sup, and the threshold floor (margin x sqrt(max offset² + noise sup²))."""
+
+    agent: int
+    offsets: np.ndarray
+    noise_sup: float
+    floor: float
+
+    @property
+    def worst_offset(self) -> float:
+        return float(self.offsets.max()) if self.offsets.size else 0.0
+
+
+def agent_bound(design, ad, *, typical: bool = False, runs: int = 4) -> AgentBound:
+    """:class:`AgentBound` of one agent design ``ad`` of ``design``."""
+    spec = design.spec
+    ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
+    offsets = agent_offsets(spec, ad.model, ad.L, typical=typical)
+    noise = noise_sup(ad.model, ad.L, step=sim.step, window=ev.window, t_skip=ev.t_skip,
+                      run_length=sim.stop_time - ev.t_skip, power=dist.power,
+                      correlation_time=dist.correlation_time, runs=runs)
+    margin = ev.threshold_margin if ev.threshold_rule == "margin" else 1.0
+    floor = margin * math.sqrt(float(offsets.max()) ** 2 + noise ** 2)
+    return AgentBound(ad.model.agent, offsets, noise, floor)
+
+
+def uncertain_onsets(spec, ad, bound: AgentBound, fault, *, typical: bool = False) -> PatternOnsets:
+    """The block onsets of agent ``ad``'s pattern for the listed ``fault`` that hold for every plant of the
+    uncertainty sets, at the threshold floor (module docstring); the transient onsets scale the design
+    model's pulse peaks by the same widening as the steady-state gains."""
+    model, L = ad.model, ad.L
+    blocks, ny = len(model.neighbors), model.ny
+    signature = predicted_pattern(model.members, fault.agent)
+    steady, transient = np.full(blocks, math.inf), np.full(blocks, math.inf)
+    if fault.agent not in model.members:
+        return PatternOnsets(model.agent, model.members, signature, steady, transient)
+    vec = fault.vector(spec.agent(fault.agent).nf)
+    v = vec / float(np.max(np.abs(vec)))
+    cl_gain = residual_map(model, L)[fault.agent] @ (steady_output(*_member(spec, fault.agent), v))
+    g = np.abs(cl_gain)
+    g = np.where(g <= ZERO_GAIN * max(float(g.max()), 1e-300), 0.0, g)
+    e = fault_gain_error(spec, model, L, fault.agent, v, typical=typical)
+    J, off = bound.floor, bound.offsets
+    peaks = _pulse_block_peaks(model, L, fault.agent, v, duration=fault.stop - fault.start,
+                               step=spec.simulation.step, window=spec.evaluation.window)
+    for b in range(blocks):
+        rows = slice(b * ny, (b + 1) * ny)
+        gb, eb, ob = g[rows], e[rows], off[rows]
+        if signature[b]:
+            low = gb - eb
+            steady[b] = min((float((J + o) / x) for x, o in zip(low, ob) if x > 0), default=math.inf)
+        else:
+            high = gb + eb
+            steady[b] = min((float(max(J - o, 0.0) / x) for x, o in zip(high, ob) if x > 0), default=math.inf)
+            if peaks[b] > 0:
+                widen = max((float((x + y) / x) for x, y in zip(gb, eb) if x > 0), default=1.0)
+                transient[b] = float(max(J - ob.max(), 0.0) / (peaks[b] * widen))
+    return PatternOnsets(model.agent, model.members, signature, steady, transient)
+
+
+def _member(spec, j: int):
+    a = spec.agent(j)
+    return a.A, a.Bf, a.C, a.Df
+
+
+TYPICAL = ("the same quantities for one plant drawn from the set, each entry's error of independent random sign: "
+           "every worst case replaced by its RMS over the signs (first order)")
+
+
+def planned(spec) -> bool:
+    """Whether any agent of ``spec`` gives an uncertainty."""
+    return any(a.uncertainty for a in spec.agents)
+
+
+STATEMENT = ("per agent, over every plant whose A, B, C, B_f entries are within the agents' relative bounds "
+             "([agents.uncertainty] relative): the largest steady-state fault-free residual offset at the operating "
+             "point (a bound, not a linearisation), the threshold floor margin x sqrt(offset^2 + noise sup^2) (the "
+             "noise sup of the design model), and per listed fault the amplitudes for which the agent's decision "
+             "names the faulty agent for every such plant at that floor (steady state; the pulse's transient "
+             "scaled from the design model)")
+
+
+def uncertainty_report(design) -> dict:
+    """The ``model_error`` object of report.json: per agent the offset bound and the threshold floor, per
+    (fault, agent) the decision range under the uncertainty and the smallest amplitude it isolates; each worst
+    case (for every plant of the set) and typical (one plant drawn with independent random signs)."""
+    spec = design.spec
+    by_id = {ad.model.agent: ad for ad in design.agents}
+    budget = spec.evaluation.block_budget
+    kinds = {"worst": False, "typical": True}
+    bounds = {k: {i: agent_bound(design, ad, typical=t) for i, ad in by_id.items()} for k, t in kinds.items()}
+    pairs, warnings = [], []
+    for f in spec.faults:
+        amp = float(np.max(np.abs(f.vector(spec.agent(f.agent).nf))))
+        if amp == 0.0:
+            continue
+        onsets = {k: {i: uncertain_onsets(spec, ad, bounds[k][i], f, typical=t) for i, ad in by_id.items()}
+                  for k, t in kinds.items()}
+        for i in spec.ids:
+            readers = (i, *spec.agent(i).neighbors)
+            if not any(f.agent in onsets["worst"][k].members for k in readers):
+                continue
+            entry = {"fault_agent": f.agent, "agent": i, "amplitude": amp}
+            for kind in kinds:
+                r = decision_range([onsets[kind][k] for k in readers], f.agent, amp, budget)
+                entry[kind] = {"intervals": [[json_number(lo), json_number(hi)] for lo, hi in r.intervals],
+                               "smallest_isolated": json_number(r.intervals[0][0] if r.intervals else math.inf),
+                               "in_range": bool(r.in_range)}
+            pairs.append(entry)
+            if not entry["worst"]["in_range"]:
+                r = entry["worst"]
+                warnings.append(f"fault of agent {f.agent} (amplitude {amp:g}): agent {i}'s decision is not certified "
+                                f"under the model error: it names agent {f.agent} for every plant of the set only for "
+                                f"amplitudes in {_fmt(r['intervals'])}"
+                                + ("" if entry["typical"]["in_range"] else
+                                   "; not even for a typical plant of the set"))
+    return {"certifies": STATEMENT, "typical": TYPICAL, "rule": spec.evaluation.decision_rule,
+            "agents": {str(i): {"relative": {str(j): spec.agent(j).uncertainty or 0.0 for j in by_id[i].model.members},
+                                "noise_sup": bounds["worst"][i].noise_sup,
+                                **{kind: {"largest_offset": bounds[kind][i].worst_offset,
+                                          "offsets": [float(x) for x in bounds[kind][i].offsets],
+                                          "threshold_floor": bounds[kind][i].floor} for kind in kinds}}
+                       for i in by_id},
+            "pairs": pairs, "warnings": warnings}
+
+
+def _fmt(intervals) -> str:
+    if not intervals:
+        return "no amplitude"
+    return " u ".join(f"[{lo:.3g}, {'inf' if math.isinf(hi) else f'{hi:.3g}'})" for lo, hi in intervals)
