@@ -2,7 +2,7 @@
 actuator saturation, against the exact-model case, side by side.
 
     python benchmarks/model_error.py [--seeds 5] [--scenarios actuator,sensor] [--rows exact,ss,2,10,30,sat120,sat90]
-                                     [--workers 2] [--json rows.json] [--stop SECONDS]
+                                     [--workers 2] [--json rows.json] [--stop SECONDS] [--robust]
 
 The paper network; the observers are always designed for the spec's matrices (the design model).
 What runs as each agent's plant differs per row:
@@ -35,6 +35,7 @@ import json
 import sys
 import tempfile
 import time
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
@@ -152,6 +153,18 @@ def prediction(design, error: float, measured: dict) -> dict:
     return out
 
 
+def robust_design(folder: Path, fmus: dict, stop: float | None, scenario: str, error: float):
+    """The multi-model robust design (masfdi.design.robust) of the paper network with every agent's
+    [agents.uncertainty] relative = ``error``: its model set is drawn from its own seeds, not from the rows' plants."""
+    data = tomllib.loads(row_spec("exact", folder, fmus, stop).read_text(encoding="utf-8"))
+    data["design"]["isolation"] = "robust"
+    for a in data["agents"]:
+        a["uncertainty"] = {"relative": error}
+    path = folder / f"robust_{error:g}.toml"
+    path.write_text(dumps_toml(data), encoding="utf-8")
+    return design_network(load_spec(path).for_scenario(scenario))
+
+
 def _ci(rate: dict) -> str:
     lo, hi = rate["ci95"]
     return f"{100 * rate['rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] ({rate['count']}/{rate['of']})"
@@ -164,6 +177,9 @@ def main() -> None:
     p.add_argument("--rows", default=",".join(ROWS))
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--json", help="write the rows as JSON")
+    p.add_argument("--robust", action="store_true",
+                   help="add, per parameter-error row, the same plants run against the multi-model robust design "
+                        "(design.isolation = robust for [agents.uncertainty] relative = the row's error)")
     p.add_argument("--stop", type=float, help="shorten every run to this many seconds (keeps the faults that start "
                    "before it; default: the paper's 80 s)")
     args = p.parse_args()
@@ -183,16 +199,21 @@ def main() -> None:
         for scenario in args.scenarios.split(","):
             # One design per scenario: the design model is the same in every row, only the plants differ.
             base = design_network(load_spec(row_spec("exact", tmp, fmus, args.stop)).for_scenario(scenario))
-            for row in rows:
+            runs = [(row, None) for row in rows]
+            if args.robust:
+                runs += [(row, robust_design(tmp, fmus, args.stop, scenario, ROW_ERROR[row]))
+                         for row in rows if ROW_ERROR.get(row)]
+            for row, robust in runs:
                 started = time.monotonic()
                 spec = load_spec(row_spec(row, tmp, fmus, args.stop))
-                design = replace(base, spec=spec.for_scenario(scenario))
-                out = tmp / f"{scenario}_{row}"
+                design = replace(base if robust is None else robust, spec=spec.for_scenario(scenario))
+                out = tmp / f"{scenario}_{row}{'' if robust is None else '_robust'}"
                 res = run_campaign(spec, out, scenario=scenario, seeds=args.seeds, amplitudes=(1.0,), engine="fmpy",
                                    workers=args.workers, plots=False, design=design)
                 s = res.summary
                 largest = max((c["largest_mismatch"] for c in s.get("plant_check", {}).values()), default=0.0)
-                results.append({"scenario": scenario, "row": row, "label": ROWS[row],
+                results.append({"scenario": scenario, "row": row if robust is None else f"{row}-robust",
+                                "label": ROWS[row] if robust is None else f"{ROWS[row]}, robust design",
                                 "plant_check_largest_mismatch": largest if s.get("plant_check") else None,
                                 "thresholds": s["thresholds"], "false_alarm": s["false_alarm"]["overall"],
                                 "isolated": s["isolated"]["overall"],

@@ -37,7 +37,7 @@ MODULE_SECONDS = {
     "test_external_plants.py": 393, "test_campaign.py": 208, "test_end_to_end.py": 154, "test_benchmarks.py": 142,
     "test_batch.py": 120, "test_one_path.py": 95, "test_embedding.py": 84, "test_decisions.py": 82,
     "test_native.py": 79, "test_campaign_batch.py": 75, "test_signals.py": 67, "test_conformance.py": 44,
-    "test_found_late.py": 43, "test_design.py": 43, "test_uncertainty.py": 12, "test_install.py": 36, "test_cosim.py": 32,
+    "test_found_late.py": 43, "test_design.py": 43, "test_uncertainty.py": 16, "test_install.py": 36, "test_cosim.py": 32,
     "test_examples.py": 30, "test_libcosim.py": 26, "test_nothing_lost.py": 26, "test_registries.py": 25,
     "test_thresholds.py": 24, "test_fmus.py": 24, "test_cli.py": 19, "test_report_html.py": 18,
     "test_isolation_design.py": 18, "test_orchestrator.py": 18, "test_auto_isolation.py": 17,

@@ -176,7 +176,7 @@ def test_spec_isolation_fields_are_validated():
     assert parse(isolation="threshold", headroom=3.0).design.headroom == 3.0
     assert parse(isolation="auto").design.isolation == "auto"
     with pytest.raises(SpecError, match=r"^net\.toml: design\.isolation: must be one of structured, threshold, "
-                                         r"dc-ratio, auto, got 'exact'$"):
+                                         r"dc-ratio, auto, robust, got 'exact'$"):
         parse(isolation="exact")
     with pytest.raises(SpecError, match=r"^net\.toml: design\.headroom: must be >= 1 .*got 0\.5$"):
         parse(headroom=0.5)

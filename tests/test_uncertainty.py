@@ -151,3 +151,76 @@ def test_report_without_error_is_the_design_models_and_grows_with_it(paper_desig
         assert ((p["worst"]["smallest_isolated"] or np.inf) >= (p["typical"]["smallest_isolated"] or np.inf)
                 >= z["worst"]["smallest_isolated"])
     assert len(rep["warnings"]) == sum(not p["worst"]["in_range"] for p in rep["pairs"])
+
+
+@pytest.mark.slow
+def test_robust_gain_worst_case_recomputed_model_by_model():
+    """The multi-model robust gain of agent 4 (members 4, 1; both 10 % uncertain) from its H2 gain: the worst
+    margins it reports are recomputed here for each sampled model from that model's own closed-loop steady state
+    (plants' x = -A⁻¹ B u, the observer's x̂ from its steady-state equation, the fault through the model's B_f, C),
+    the threshold that model's offset sets, and the minimum over the models; the robust gain keeps half the start's
+    decay rate and scores at least the start's worst case."""
+    from masfdi.design.robust import _score, robust_gain, sample_plants
+    from masfdi.design.auto_choice import listed_faults
+    from masfdi.design.structure import noise_level
+    spec = _with(default_spec().for_scenario("actuator"), a1=0.1, a4=0.1)
+    model = relative_model(spec, 4)
+    L0 = h2_gain(model)
+    r = robust_gain(spec, model, L0)
+    assert r.score >= r.start_score
+    slow = lambda L: np.linalg.eigvals(model.A - L @ model.C).real.max()   # noqa: E731
+    assert slow(r.L) < 0.5 * slow(L0)
+    assert np.array_equal(r.L == 0, L0 == 0)   # the start's zeros stay zeros
+    samples = {j: sample_plants(spec.agent(j)) for j in model.members}
+    listed = listed_faults(model, spec.faults)
+    ev = spec.evaluation
+    for L, reported in ((L0, r.start_margins), (r.L, r.margins)):
+        worst = np.full(len(listed), np.inf)
+        noise = _noise_used(model, L, L0, spec)
+        for k in range(len(samples[4])):
+            plants = {j: dict(zip("ABC", samples[j][k][:3])) for j in model.members}
+            off = _loop_offset(model, L, spec, plants)
+            for n, (member, v, amp, _) in enumerate(listed):
+                A, _, C, Bf = samples[member][k]
+                yf = C @ np.linalg.solve(A, -Bf @ (amp * v))
+                shifted = off + _fault_residual(model, L, member, yf)
+                blocks = np.abs(shifted).reshape(len(model.neighbors), model.ny).max(axis=1)
+                sig = model.signature()[:, model.members.index(member)]
+                J = ev.threshold_margin * np.sqrt(np.abs(off).max() ** 2 + noise ** 2)
+                q = blocks[sig].min() / J
+                if not sig.all():
+                    q = min(q, J / blocks[~sig].max())
+                worst[n] = min(worst[n], q)
+        assert np.allclose(worst, reported, rtol=1e-6)
+    assert _score(r.margins, spec.design.headroom) == pytest.approx(r.score)
+    assert noise_level(model, r.L, spec.disturbance.power, spec.disturbance.correlation_time) > 0
+
+
+def _fault_residual(model, L, member, yf):
+    """The steady-state residual of member's steady-state output change yf, through the observer's own equation."""
+    z = np.concatenate([(yf if member == model.agent else 0 * yf) - (yf if j == member else 0 * yf)
+                        for j in model.neighbors])
+    xh = np.linalg.solve(model.A - L @ model.C, -(L @ z))
+    return z - model.C @ xh
+
+
+def _noise_used(model, L, L0, spec):
+    """The noise term of the robust objective: noise_sup at the start gain, scaled by the stationary RMS ratio."""
+    from masfdi.design.auto_choice import noise_sup
+    from masfdi.design.structure import noise_level
+    ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
+    sup = noise_sup(model, L0, step=sim.step, window=ev.window, t_skip=ev.t_skip, run_length=sim.stop_time - ev.t_skip,
+                    power=dist.power, correlation_time=dist.correlation_time)
+    if L is L0:
+        return sup
+    return sup * noise_level(model, L, dist.power, dist.correlation_time) / noise_level(model, L0, dist.power,
+                                                                                         dist.correlation_time)
+
+
+def test_robust_needs_an_uncertainty():
+    data = spec_to_dict(default_spec())
+    data["design"]["isolation"] = "robust"
+    with pytest.raises(SpecError, match="design.isolation: robust designs for a set of plant models, and no agent"):
+        parse_spec(data, "net.toml")
+    data["agents"][0]["uncertainty"] = {"relative": 0.05}
+    assert parse_spec(data, "net.toml").design.isolation == "robust"

@@ -377,6 +377,24 @@ def _auto_agent(spec: Spec, m: RelativeModel, L0: np.ndarray, baseline: Certific
     return L, cert, certify_isolation(m, L, w.omega_bar, gain_mode, leak, noise, choice)
 
 
+def _robust_agent(spec: Spec, m: RelativeModel, L0: np.ndarray, baseline: Certificate, max_iterations: int,
+                  kw: dict):
+    """design.isolation = "robust": the auto gain moved to the worst case over the uncertainty set's sampled models
+    (:mod:`masfdi.design.robust`); delivered only with its certificate, else the auto gain is."""
+    from masfdi.design.robust import robust_gain
+    L, cert, iso = _auto_agent(spec, m, L0, baseline, max_iterations, kw)
+    r = robust_gain(spec, m, L)
+    if r.L is L:
+        return L, cert, iso
+    try:
+        rcert = norms.certify(m, r.L, **kw)
+    except CertificationError:
+        return L, cert, iso
+    if not rcert.stable:
+        return L, cert, iso
+    return r.L, rcert, certify_isolation(m, r.L, spec.design.omega_bar, "robust", None, None, iso.choice)
+
+
 def design_network(spec: Spec, *, max_iterations: int = MAX_ITERATIONS, executor=None) -> Design:
     """L0 and the certified H2/H- gain of every agent of a spec with its scenario applied.
 
@@ -487,6 +505,8 @@ def _design_agent(job: tuple[Spec, int, int]) -> AgentDesign:
             raise SpecError(spec.source, field, f"agent {i}: the Riccati gain L0 is not stabilising")
         if w.isolation == "auto":
             L, cert, iso = _auto_agent(spec, m, L0, baseline, max_iterations, kw)
+        elif w.isolation == "robust":
+            L, cert, iso = _robust_agent(spec, m, L0, baseline, max_iterations, kw)
         else:
             L, cert, start = _mode_gain(spec, m, L0, baseline, w.isolation, max_iterations, kw)
             iso = certify_isolation(m, L, w.omega_bar, "dc-ratio" if start is None else start.mode,

@@ -259,4 +259,4 @@ def uncertainty_report(design) -> dict:
 def _fmt(intervals) -> str:
     if not intervals:
         return "no amplitude"
-    return " u ".join(f"[{lo:.3g}, {'inf' if math.isinf(hi) else f'{hi:.3g}'})" for lo, hi in intervals)
+    return " u ".join(f"[{lo:.3g}, {'inf' if hi is None or math.isinf(hi) else f'{hi:.3g}'})" for lo, hi in intervals)

@@ -34,7 +34,8 @@ from masfdi.runtime import steps_per
 
 SCENARIOS = ("actuator", "sensor", "as-given")
 THRESHOLD_RULES = ("margin", "order-statistic", "gumbel", "gev")  # masfdi.evaluation.thresholds computes them
-ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.design.structure, masfdi.design.auto_choice
+ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto", "robust")  # see masfdi.design.structure,
+#                                                    masfdi.design.auto_choice, masfdi.design.robust
 FAULT_KINDS = ("actuator", "sensor")
 EMBEDDED_NAME = "<embedded paper example>"
 
@@ -569,6 +570,9 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
         raise top.error("agents", "must be a non-empty array of tables ([[agents]])")
     agents = tuple(_parse_agent(source, a, k, linearizer) for k, a in enumerate(raw_agents))
     _check_graph(source, agents)
+    if isolation == "robust" and not any(a.uncertainty for a in agents):
+        raise des_r.error("isolation", "robust designs for a set of plant models, and no agent gives one: "
+                                       "add [agents.uncertainty] relative = ... to the agents whose plants may differ")
 
     raw_faults = data.get("faults", [])
     if not isinstance(raw_faults, list):
