@@ -51,6 +51,7 @@ nav:
   - Your network:
       - The network spec: spec.md
       - Bring your own plant FMU: own-plants.md
+      - Model error: model-error.md
       - Embedding the FDI network in your system: embedding.md
   - How it works:
       - The method: method.md

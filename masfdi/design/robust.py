@@ -175,7 +175,7 @@ def robust_report(design) -> dict:
                         run_length=spec.simulation.stop_time - ev.t_skip, power=spec.disturbance.power,
                         correlation_time=spec.disturbance.correlation_time)
         q = worst_margins(m, ad.L, models, sup, margin)
-        out[str(m.agent)] = {"models": models.dz.shape[1],
+        out[str(m.agent)] = {"models": models.dz.shape[1], "mode": ad.isolation.mode if ad.isolation else None,
                              "offset_per_model": [float(x) for x in np.abs(T @ models.dz).max(axis=0)],
                              "worst_margins": [float(x) if math.isfinite(x) else None for x in q]}
     return out

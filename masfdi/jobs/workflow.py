@@ -44,6 +44,7 @@ from masfdi.errors import InputError, ReportError, SpecError, shown, signal_name
 from masfdi.files import OutputFolders, atomic_write, check_not_input, check_output_folder, read_json, write_json
 from masfdi.evaluation.isolation import ISOLATION_RULE, Evaluation, evaluate
 from masfdi.design.isolation_range import range_report
+from masfdi.design.robust import robust_report
 from masfdi.design.uncertainty import planned, uncertainty_report
 from masfdi.network import check_run_size, run_parameters
 from masfdi.plants.check import plant_check
@@ -505,6 +506,8 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
         report["model_error"] = uncertainty_report(design)
         for i, a in report["model_error"]["agents"].items():
             a["calibrated_threshold"] = thresholds[int(i)]
+        if design.spec.design.isolation == "robust":   # the design's own model set, judged again from its gains
+            report["model_error"]["robust_design"] = robust_report(design)
     if plants:
         report.update(external_plant_report(design, plants, checks, calibration.maxima))
         report["network_ssp"] = "written" if no_ssp is None else f"not written: {no_ssp[0]}: {no_ssp[1]}"
