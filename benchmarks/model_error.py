@@ -128,6 +128,8 @@ def ratio_to_prediction(design, campaign_dir: Path, seeds: int) -> float:
 
 
 ROW_ERROR = {"exact": 0.0, "ss": 0.0, "2": 0.02, "10": 0.10, "30": 0.30}   # the relative bound each row plans for
+# --robust: the relative bound the robust design of each row plans for (a limit at 0.9 |u| is a 10 % actuator error)
+ROBUST_ERROR = {"2": 0.02, "10": 0.10, "30": 0.30, "sat120": 0.10, "sat90": 0.10}
 
 
 def prediction(design, error: float, measured: dict) -> dict:
@@ -178,8 +180,9 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--json", help="write the rows as JSON")
     p.add_argument("--robust", action="store_true",
-                   help="add, per parameter-error row, the same plants run against the multi-model robust design "
-                        "(design.isolation = robust for [agents.uncertainty] relative = the row's error)")
+                   help="add, per parameter-error and saturation row, the same plants run against the multi-model "
+                        "robust design (design.isolation = robust for [agents.uncertainty] relative = the row's error; "
+                        "0.1 for the saturation rows)")
     p.add_argument("--stop", type=float, help="shorten every run to this many seconds (keeps the faults that start "
                    "before it; default: the paper's 80 s)")
     args = p.parse_args()
@@ -201,8 +204,8 @@ def main() -> None:
             base = design_network(load_spec(row_spec("exact", tmp, fmus, args.stop)).for_scenario(scenario))
             runs = [(row, None) for row in rows]
             if args.robust:
-                runs += [(row, robust_design(tmp, fmus, args.stop, scenario, ROW_ERROR[row]))
-                         for row in rows if ROW_ERROR.get(row)]
+                runs += [(row, robust_design(tmp, fmus, args.stop, scenario, ROBUST_ERROR[row]))
+                         for row in rows if row in ROBUST_ERROR]
             for row, robust in runs:
                 started = time.monotonic()
                 spec = load_spec(row_spec(row, tmp, fmus, args.stop))
