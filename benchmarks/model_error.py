@@ -26,7 +26,11 @@ listed amplitude x ``--seeds`` seeds (isolated: share of (case, agent) pairs iso
 report's rule), each with its 95 % Clopper-Pearson interval. The plant check runs first (its tolerance
 raised to accept every row; its largest relative mismatch over the agents is a column), and the last
 column is the largest ratio over the agents of the measured fault-free sup of J to the design model's
-prediction of it (masfdi.design.auto_choice.noise_sup). Prints one markdown table per scenario.
+prediction of it (masfdi.design.auto_choice.noise_sup). Prints one markdown table per scenario, then for the
+rows with a planned error (ROW_ERROR) the prediction before any run of which (case, agent) pairs are isolated
+(masfdi.design.uncertainty, worst case and typical) and its agreement with the measured outcome. ``--robust``
+adds a row per parameter-error and saturation row: the same plants against design.isolation = "robust"
+(docs/model-error.md).
 """
 from __future__ import annotations
 
@@ -127,7 +131,8 @@ def ratio_to_prediction(design, campaign_dir: Path, seeds: int) -> float:
     return out
 
 
-ROW_ERROR = {"exact": 0.0, "ss": 0.0, "2": 0.02, "10": 0.10, "30": 0.30}   # the relative bound each row plans for
+# the relative bound each row plans for; sat90 clips the operating point to 0.9 u, a static 10 % actuator error
+ROW_ERROR = {"exact": 0.0, "ss": 0.0, "2": 0.02, "10": 0.10, "30": 0.30, "sat90": 0.10}
 # --robust: the relative bound the robust design of each row plans for (a limit at 0.9 |u| is a 10 % actuator error)
 ROBUST_ERROR = {"2": 0.02, "10": 0.10, "30": 0.30, "sat120": 0.10, "sat90": 0.10}
 
