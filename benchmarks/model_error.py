@@ -2,7 +2,7 @@
 actuator saturation, against the exact-model case, side by side.
 
     python benchmarks/model_error.py [--seeds 5] [--scenarios actuator,sensor] [--rows exact,ss,2,10,30,sat120,sat90]
-                                     [--workers 2] [--json rows.json] [--stop SECONDS]
+                                     [--workers 2] [--json rows.json] [--stop SECONDS] [--robust]
 
 The paper network; the observers are always designed for the spec's matrices (the design model).
 What runs as each agent's plant differs per row:
@@ -26,7 +26,11 @@ listed amplitude x ``--seeds`` seeds (isolated: share of (case, agent) pairs iso
 report's rule), each with its 95 % Clopper-Pearson interval. The plant check runs first (its tolerance
 raised to accept every row; its largest relative mismatch over the agents is a column), and the last
 column is the largest ratio over the agents of the measured fault-free sup of J to the design model's
-prediction of it (masfdi.design.auto_choice.noise_sup). Prints one markdown table per scenario.
+prediction of it (masfdi.design.auto_choice.noise_sup). Prints one markdown table per scenario, then for the
+rows with a planned error (ROW_ERROR) the prediction before any run of which (case, agent) pairs are isolated
+(masfdi.design.uncertainty, worst case and typical) and its agreement with the measured outcome. ``--robust``
+adds a row per parameter-error and saturation row: the same plants against design.isolation = "robust"
+(docs/model-error.md).
 """
 from __future__ import annotations
 
@@ -35,6 +39,7 @@ import json
 import sys
 import tempfile
 import time
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
@@ -49,6 +54,7 @@ from masfdi.campaign.runner import run_campaign  # noqa: E402
 from masfdi.design.synthesis import design_network  # noqa: E402
 from masfdi.model.spec import default_spec, dumps_toml, load_spec, spec_to_dict  # noqa: E402
 from masfdi.design.auto_choice import noise_sup  # noqa: E402
+from masfdi.design.uncertainty import uncertainty_report  # noqa: E402
 
 ROWS = {"exact": "exact model (masfdi's plant FMUs)", "ss": "Reference StateSpace, exact matrices",
         "2": "StateSpace, 2 % parameter error", "10": "StateSpace, 10 % parameter error",
@@ -125,6 +131,47 @@ def ratio_to_prediction(design, campaign_dir: Path, seeds: int) -> float:
     return out
 
 
+# the relative bound each row plans for; sat90 clips the operating point to 0.9 u, a static 10 % actuator error
+ROW_ERROR = {"exact": 0.0, "ss": 0.0, "2": 0.02, "10": 0.10, "30": 0.30, "sat90": 0.10}
+# --robust: the relative bound the robust design of each row plans for (a limit at 0.9 |u| is a 10 % actuator error)
+ROBUST_ERROR = {"2": 0.02, "10": 0.10, "30": 0.30, "sat120": 0.10, "sat90": 0.10}
+
+
+def prediction(design, error: float, measured: dict) -> dict:
+    """The prediction before any run (masfdi.design.uncertainty) of which (fault, agent) pairs are isolated with
+    every agent's ``[agents.uncertainty] relative = error``, worst case and typical, against the ``measured``
+    per-fault shares: the agreement counts (case, agent) pairs, a pair agreeing when the measured outcome of
+    that case is the predicted one."""
+    spec = replace(design.spec, agents=tuple(replace(a, uncertainty=error) for a in design.spec.agents))
+    out = {"error": error}
+    rep = uncertainty_report(replace(design, spec=spec))
+    label = {a: f"f{n + 1}" for n, a in enumerate(f.agent for f in spec.faults)}
+    for kind in ("worst", "typical"):
+        agree = of = predicted = 0
+        for p in rep["pairs"]:
+            share = measured.get(label[p["fault_agent"]], {}).get(str(p["agent"]))
+            if share is None:   # out of reach of Algorithm 1: not a pair of the isolated share
+                continue
+            inside = p[kind]["in_range"]
+            hit = share["count"] if inside else share["of"] - share["count"]
+            agree, of, predicted = agree + hit, of + share["of"], predicted + inside * share["of"]
+        out[kind] = {"predicted_isolated": predicted / of if of else None, "agreement": agree / of if of else None,
+                     "pairs": of, "floor": {i: a[kind]["threshold_floor"] for i, a in rep["agents"].items()}}
+    return out
+
+
+def robust_design(folder: Path, fmus: dict, stop: float | None, scenario: str, error: float):
+    """The multi-model robust design (masfdi.design.robust) of the paper network with every agent's
+    [agents.uncertainty] relative = ``error``: its model set is drawn from its own seeds, not from the rows' plants."""
+    data = tomllib.loads(row_spec("exact", folder, fmus, stop).read_text(encoding="utf-8"))
+    data["design"]["isolation"] = "robust"
+    for a in data["agents"]:
+        a["uncertainty"] = {"relative": error}
+    path = folder / f"robust_{error:g}.toml"
+    path.write_text(dumps_toml(data), encoding="utf-8")
+    return design_network(load_spec(path).for_scenario(scenario))
+
+
 def _ci(rate: dict) -> str:
     lo, hi = rate["ci95"]
     return f"{100 * rate['rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] ({rate['count']}/{rate['of']})"
@@ -137,6 +184,10 @@ def main() -> None:
     p.add_argument("--rows", default=",".join(ROWS))
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--json", help="write the rows as JSON")
+    p.add_argument("--robust", action="store_true",
+                   help="add, per parameter-error and saturation row, the same plants run against the multi-model "
+                        "robust design (design.isolation = robust for [agents.uncertainty] relative = the row's error; "
+                        "0.1 for the saturation rows)")
     p.add_argument("--stop", type=float, help="shorten every run to this many seconds (keeps the faults that start "
                    "before it; default: the paper's 80 s)")
     args = p.parse_args()
@@ -156,16 +207,21 @@ def main() -> None:
         for scenario in args.scenarios.split(","):
             # One design per scenario: the design model is the same in every row, only the plants differ.
             base = design_network(load_spec(row_spec("exact", tmp, fmus, args.stop)).for_scenario(scenario))
-            for row in rows:
+            runs = [(row, None) for row in rows]
+            if args.robust:
+                runs += [(row, robust_design(tmp, fmus, args.stop, scenario, ROBUST_ERROR[row]))
+                         for row in rows if row in ROBUST_ERROR]
+            for row, robust in runs:
                 started = time.monotonic()
                 spec = load_spec(row_spec(row, tmp, fmus, args.stop))
-                design = replace(base, spec=spec.for_scenario(scenario))
-                out = tmp / f"{scenario}_{row}"
+                design = replace(base if robust is None else robust, spec=spec.for_scenario(scenario))
+                out = tmp / f"{scenario}_{row}{'' if robust is None else '_robust'}"
                 res = run_campaign(spec, out, scenario=scenario, seeds=args.seeds, amplitudes=(1.0,), engine="fmpy",
                                    workers=args.workers, plots=False, design=design)
                 s = res.summary
                 largest = max((c["largest_mismatch"] for c in s.get("plant_check", {}).values()), default=0.0)
-                results.append({"scenario": scenario, "row": row, "label": ROWS[row],
+                results.append({"scenario": scenario, "row": row if robust is None else f"{row}-robust",
+                                "label": ROWS[row] if robust is None else f"{ROWS[row]}, robust design",
                                 "plant_check_largest_mismatch": largest if s.get("plant_check") else None,
                                 "thresholds": s["thresholds"], "false_alarm": s["false_alarm"]["overall"],
                                 "isolated": s["isolated"]["overall"],
@@ -173,6 +229,8 @@ def main() -> None:
                                                        for f, d in s["isolated"]["per_fault"].items()},
                                 "sup_J_over_prediction": ratio_to_prediction(design, out, args.seeds),
                                 "failed_cases": s["cases"]["failed"], "seconds": time.monotonic() - started})
+                if row in ROW_ERROR:
+                    results[-1]["prediction"] = prediction(design, ROW_ERROR[row], s["isolated"]["per_fault"])
                 print(f"{scenario} {row}: {time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
     for scenario in args.scenarios.split(","):
         mine = [r for r in results if r["scenario"] == scenario]
@@ -187,6 +245,19 @@ def main() -> None:
             pc = "-" if r["plant_check_largest_mismatch"] is None else f"{r['plant_check_largest_mismatch']:.3g}"
             print(f"| {r['label']} | {pc} | {ratio:.2f} | {r['sup_J_over_prediction']:.2f} | {_ci(r['false_alarm'])} | "
                   f"{_ci(r['isolated'])} |")
+        predicted = [r for r in mine if "prediction" in r]
+        if predicted:
+            print(f"\n{scenario} scenario: predicted before any run from [agents.uncertainty] relative = the row's "
+                  "error (masfdi.design.uncertainty), against the measured isolated share; agreement over (case, agent) "
+                  "pairs\n")
+            print("| plants | relative bound | isolated, measured | predicted: worst case | agreement | "
+                  "predicted: typical | agreement |")
+            print("|---|---|---|---|---|---|---|")
+            for r in predicted:
+                p = r["prediction"]
+                cells = [f"{100 * p[k]['predicted_isolated']:.1f} % | {100 * p[k]['agreement']:.1f} %"
+                         for k in ("worst", "typical")]
+                print(f"| {r['label']} | {p['error']:g} | {100 * r['isolated']['rate']:.1f} % | {cells[0]} | {cells[1]} |")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
 

@@ -34,7 +34,8 @@ from masfdi.runtime import steps_per
 
 SCENARIOS = ("actuator", "sensor", "as-given")
 THRESHOLD_RULES = ("margin", "order-statistic", "gumbel", "gev")  # masfdi.evaluation.thresholds computes them
-ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto")  # see masfdi.design.structure, masfdi.design.auto_choice
+ISOLATION_MODES = ("structured", "threshold", "dc-ratio", "auto", "robust")  # see masfdi.design.structure,
+#                                                    masfdi.design.auto_choice, masfdi.design.robust
 FAULT_KINDS = ("actuator", "sensor")
 EMBEDDED_NAME = "<embedded paper example>"
 
@@ -134,6 +135,8 @@ class Agent:
     u: np.ndarray  # step amplitude of each control input
     plant: PlantFMU | None = None  # the user's plant FMU; None: masfdi builds the plant from the matrices
     controller: ControllerFMU | None = None  # the user's controller FMU; None: u is the step amplitude u
+    uncertainty: float | None = None  # [agents.uncertainty] relative: bound on the relative error of each
+    #                                   entry of A, B, C, Bf that the design plans for (masfdi.design.uncertainty)
 
     @property
     def n(self) -> int:
@@ -381,7 +384,8 @@ def _not_toml(text: str, exc: Exception) -> str:
 
 
 _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
-_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant", "controller"}
+_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant", "controller",
+               "uncertainty"}
 _CONTROLLER_KEYS = {"fmu", "inputs", "u", "start"}
 _PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", "identify", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
@@ -595,6 +599,9 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
     context = {"simulation": sim, "disturbance": dist}
     agents = tuple(_parse_agent(source, a, k, linearizer, context) for k, a in enumerate(raw_agents))
     _check_graph(source, agents)
+    if isolation == "robust" and not any(a.uncertainty for a in agents):
+        raise des_r.error("isolation", "robust designs for a set of plant models, and no agent gives one: "
+                                       "add [agents.uncertainty] relative = ... to the agents whose plants may differ")
 
     raw_faults = data.get("faults", [])
     if not isinstance(raw_faults, list):
@@ -740,7 +747,17 @@ def _parse_agent(source: str, table, k: int, linearizer=None, context=None) -> A
             raise r.error("controller", "a controller in the loop of a plant FMU of the user's is not supported "
                                         "yet (masfdi augment takes such a system from its SSP archive)")
         controller = _parse_controller(source, r.raw("controller"), f"agents[{k}].controller", ny, B.shape[1])
-    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant, controller)
+    uncertainty = _parse_uncertainty(source, r.raw("uncertainty"), r.name("uncertainty")) if r.has("uncertainty") else None
+    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant, controller, uncertainty)
+
+
+def _parse_uncertainty(source: str, table, where: str) -> float:
+    r = _Reader(source, table, where, {"relative"})
+    rel = r.number("relative", nonnegative=True)
+    if rel >= 1.0:
+        # at 100 % an entry may vanish or change sign: the bound no longer describes one plant's neighbourhood
+        raise r.error("relative", f"must be < 1 (a relative bound on each matrix entry), got {rel:g}")
+    return rel
 
 
 def _parse_controller(source: str, table, where: str, ny: int, nu: int) -> ControllerFMU:
@@ -938,7 +955,8 @@ def spec_to_dict(spec: Spec) -> dict:
         "agents": [{"id": a.id, "neighbors": list(a.neighbors),
                     **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")},
                     **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {}),
-                    **({"controller": controller_to_dict(a.controller)} if a.controller is not None else {})}
+                    **({"controller": controller_to_dict(a.controller)} if a.controller is not None else {}),
+                    **({"uncertainty": {"relative": a.uncertainty}} if a.uncertainty is not None else {})}
                    for a in spec.agents],
         "faults": [{"agent": f.agent, "kind": f.kind, "amplitude": list(f.amplitude),
                     "start": f.start, "stop": f.stop} for f in spec.faults],
