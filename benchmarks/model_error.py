@@ -3,6 +3,8 @@ actuator saturation, against the exact-model case, side by side.
 
     python benchmarks/model_error.py [--seeds 5] [--scenarios actuator,sensor] [--rows exact,ss,2,10,30,sat120,sat90]
                                      [--workers 2] [--json rows.json] [--stop SECONDS]
+                                     [--absorb none,offset,adaptive,both] [--operating constant,step]
+                                     [--step-level 1.5] [--step-time 50]
 
 The paper network; the observers are always designed for the spec's matrices (the design model).
 What runs as each agent's plant differs per row:
@@ -27,6 +29,15 @@ report's rule), each with its 95 % Clopper-Pearson interval. The plant check run
 raised to accept every row; its largest relative mismatch over the agents is a column), and the last
 column is the largest ratio over the agents of the measured fault-free sup of J to the design model's
 prediction of it (masfdi.design.auto_choice.noise_sup). Prints one markdown table per scenario.
+
+Residuals that absorb model error (masfdi.evaluation.absorb), each row once per ``--absorb`` method:
+``none`` (the thresholds above), ``offset`` (``[evaluation] residual_offset = "affine"``: the offset model
+calibrated on the row's plants and removed in the observers), ``adaptive`` (``adaptive_threshold = true``)
+and ``both``; and once per ``--operating`` input: ``constant`` (the paper's) or ``step`` (every agent's u
+steps to ``--step-level`` x u at ``--step-time`` s, between the faults; the fault-free validation runs
+step too, so the false-alarm column says whether a fault-free step alarms). Those two are the last
+columns; with an absorbing method the thresholds column compares the base J_th (without the adaptive
+part) and the sup-J column is left out (its J is the raw residual's).
 """
 from __future__ import annotations
 
@@ -91,9 +102,15 @@ def sat_plant(a: dict, fmu: str, limit: float) -> dict:
             "start": start, "sensor": {"f": ["fs[1]", "fs[2]"], "start": {f"Dd[{i + 1}]": float(Dd[i, 0]) for i in range(2)}}}
 
 
-def row_spec(row: str, folder: Path, fmus: dict[str, Path], stop: float | None = None) -> Path:
+ABSORB = {"none": {}, "offset": {"residual_offset": "affine"}, "adaptive": {"adaptive_threshold": True},
+          "both": {"residual_offset": "affine", "adaptive_threshold": True}}
+
+
+def row_spec(row: str, folder: Path, fmus: dict[str, Path], stop: float | None = None, absorb: str = "none",
+             step: tuple[float, float] | None = None) -> Path:
     data = spec_to_dict(default_spec())
     data.pop("name")
+    data["evaluation"].update(ABSORB[absorb])
     if stop is not None:   # a shorter run keeps the faults that start in it (the smoke mode of the tests)
         data["simulation"]["stop_time"] = stop
         data["faults"] = [f for f in data["faults"] if f["start"] < stop]
@@ -104,7 +121,9 @@ def row_spec(row: str, folder: Path, fmus: dict[str, Path], stop: float | None =
             a["plant"] = statespace_plant(a, str(fmus["StateSpace"]), 0.0 if row == "ss" else float(row) / 100, a["id"])
         elif row.startswith("sat"):
             a["plant"] = sat_plant(a, str(fmus["SatPlant"]), float(row[3:]) / 100)
-    path = folder / f"{row}.toml"
+        if step is not None:
+            a["u_step"] = {"time": step[1], "u": [step[0] * v for v in a["u"]]}
+    path = folder / f"{row}_{absorb}_{'step' if step else 'constant'}.toml"
     path.write_text(dumps_toml(data), encoding="utf-8")
     return path
 
@@ -139,7 +158,15 @@ def main() -> None:
     p.add_argument("--json", help="write the rows as JSON")
     p.add_argument("--stop", type=float, help="shorten every run to this many seconds (keeps the faults that start "
                    "before it; default: the paper's 80 s)")
+    p.add_argument("--absorb", default="none", help=f"residual methods, comma-separated, of {', '.join(ABSORB)}")
+    p.add_argument("--operating", default="constant", help="operating inputs, comma-separated: constant, step")
+    p.add_argument("--step-level", type=float, default=1.5, help="the step's u as a multiple of the spec's u")
+    p.add_argument("--step-time", type=float, default=50.0, help="the step's time in s")
     args = p.parse_args()
+    methods = [m for m in args.absorb.split(",") if m]
+    operating = [o for o in args.operating.split(",") if o]
+    if [m for m in methods if m not in ABSORB] or [o for o in operating if o not in ("constant", "step")]:
+        p.error(f"--absorb takes {', '.join(ABSORB)}; --operating takes constant, step")
     rows = [r for r in args.rows.split(",") if r]
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
@@ -156,11 +183,12 @@ def main() -> None:
         for scenario in args.scenarios.split(","):
             # One design per scenario: the design model is the same in every row, only the plants differ.
             base = design_network(load_spec(row_spec("exact", tmp, fmus, args.stop)).for_scenario(scenario))
-            for row in rows:
+            for row, method, op in ((r, m, o) for r in rows for o in operating for m in methods):
                 started = time.monotonic()
-                spec = load_spec(row_spec(row, tmp, fmus, args.stop))
+                step = (args.step_level, args.step_time) if op == "step" else None
+                spec = load_spec(row_spec(row, tmp, fmus, args.stop, method, step))
                 design = replace(base, spec=spec.for_scenario(scenario))
-                out = tmp / f"{scenario}_{row}"
+                out = tmp / f"{scenario}_{row}_{method}_{op}"
                 res = run_campaign(spec, out, scenario=scenario, seeds=args.seeds, amplitudes=(1.0,), engine="fmpy",
                                    workers=args.workers, plots=False, design=design)
                 s = res.summary
@@ -171,22 +199,30 @@ def main() -> None:
                                 "isolated": s["isolated"]["overall"],
                                 "isolated_per_fault": {f: {i: v for i, v in d.items() if not i.startswith("mean")}
                                                        for f, d in s["isolated"]["per_fault"].items()},
-                                "sup_J_over_prediction": ratio_to_prediction(design, out, args.seeds),
-                                "failed_cases": s["cases"]["failed"], "seconds": time.monotonic() - started})
-                print(f"{scenario} {row}: {time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
+                                "sup_J_over_prediction": (ratio_to_prediction(design, out, args.seeds)
+                                                          if method == "none" else None),
+                                "failed_cases": s["cases"]["failed"], "seconds": time.monotonic() - started,
+                                "absorb": method, "operating": op, "threshold_slopes": s.get("threshold_slopes")})
+                print(f"{scenario} {row} {method} {op}: {time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
+                if args.json:   # after every row: a long run stopped early keeps what it measured
+                    Path(args.json).write_text(json.dumps(results, indent=1))
     for scenario in args.scenarios.split(","):
         mine = [r for r in results if r["scenario"] == scenario]
-        exact = next((r for r in mine if r["row"] == "exact"), None)
+        exact = next((r for r in mine if r["row"] == "exact" and r["absorb"] == "none"), None) or \
+            next((r for r in mine if r["row"] == "exact"), None)
         print(f"\n{scenario} scenario, {args.seeds} seeds (calibration, fault-free validation, and per fault)\n")
         print("| plants | plant check: largest mismatch | J_th / exact-model J_th (mean) | fault-free sup J / "
-              "prediction (largest) | false-alarm rate [95 % CI] | isolated [95 % CI] |")
-        print("|---|---|---|---|---|---|")
+              "prediction (largest) | false-alarm rate [95 % CI] | isolated [95 % CI] | residual method | "
+              "operating input |")
+        print("|---|---|---|---|---|---|---|---|")
         for r in mine:
             ratio = (np.mean([r["thresholds"][i] / exact["thresholds"][i] for i in r["thresholds"]])
                      if exact else float("nan"))
             pc = "-" if r["plant_check_largest_mismatch"] is None else f"{r['plant_check_largest_mismatch']:.3g}"
-            print(f"| {r['label']} | {pc} | {ratio:.2f} | {r['sup_J_over_prediction']:.2f} | {_ci(r['false_alarm'])} | "
-                  f"{_ci(r['isolated'])} |")
+            sup = "-" if r["sup_J_over_prediction"] is None else f"{r['sup_J_over_prediction']:.2f}"
+            op = r["operating"] if r["operating"] == "constant" else f"step to {args.step_level:g} x u at {args.step_time:g} s"
+            print(f"| {r['label']} | {pc} | {ratio:.2f} | {sup} | {_ci(r['false_alarm'])} | "
+                  f"{_ci(r['isolated'])} | {r['absorb']} | {op} |")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
 

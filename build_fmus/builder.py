@@ -154,6 +154,8 @@ def component_data(design, thresholds: Mapping[int, float] | None = None,
                     for f in spec.faults if f.agent == i]
         stimulus = {"format": RESOURCE_FORMAT, "agent": i, "experiment": exp, "nu": a.nu, "nf": a.nf,
                     "u_amplitude": _matrix(a.u), "episodes": episodes}
+        if a.u_step is not None:
+            stimulus["u_step"] = {"time": float(a.u_step[0]), "amplitude": _matrix(a.u_step[1])}
         if i in plants:
             stimulus["plant_inputs"] = [{"name": name, "channels": [[g, k] for g, k in feed]}
                                         for name, feed in zip(plants[i].inputs, plants[i].feeds)]
@@ -186,7 +188,9 @@ def component_data(design, thresholds: Mapping[int, float] | None = None,
             "J_th": th.get(i, NO_THRESHOLD), "no_threshold": NO_THRESHOLD, "window": float(spec.evaluation.window),
             "t_skip": float(spec.evaluation.t_skip),
             "confirm_time": float(getattr(spec.evaluation, "confirm_time", spec.simulation.step)),
-            "max_mismatched_blocks": int(spec.evaluation.block_budget), "xhat0": [0.0] * m.n})
+            "max_mismatched_blocks": int(spec.evaluation.block_budget), "xhat0": [0.0] * m.n,
+            **({"offset_gain": _matrix(np.ravel(design.offsets[i]))} if i in design.offsets else {}),
+            **({"threshold_slope": float(design.slopes[i])} if design.slopes.get(i) else {})})
     return out
 
 

@@ -149,6 +149,7 @@ def _stimulus_constants(data, step, groups) -> str:
 def _observer_constants(data, step, groups) -> str:
     A, Bu, C, L = (np.array(data[k], dtype=float) for k in ("A", "Bu", "C", "L"))
     Phi, Gamma = _runtime.zoh(A - L @ C, np.hstack([Bu, L]), step)
+    off_Phi, off_Gamma = _runtime.zoh(A, Bu, step)
     members = [int(j) for j in data["members"]]
     own, neighbors = members[0], members[1:]
     nb_members = [[int(m) for m in data["neighbor_members"][str(j)]] for j in neighbors]
@@ -174,7 +175,9 @@ def _observer_constants(data, step, groups) -> str:
             + _array("unsigned", "VR_U_ALL", map(str, u_all))
             + _array("unsigned", "VR_FLAGS", map(str, flags))
             + _array("unsigned", "VR_INPUTS", map(str, inputs))
-            + _matrix("OBS_PHI", Phi) + _matrix("OBS_GAMMA", Gamma) + _matrix("OBS_C", C))
+            + _matrix("OBS_PHI", Phi) + _matrix("OBS_GAMMA", Gamma) + _matrix("OBS_C", C)
+            # the offset model's x_m (masfdi.runtime.Absorber): the design model driven by the members' u alone
+            + _matrix("OFF_PHI", off_Phi) + _matrix("OFF_GAMMA", off_Gamma.reshape(A.shape[0], -1)))
     if len(y_nb) != nz:
         raise BuildError("native backend", f"agent {own}", f"the observer has {len(y_nb)} neighbour outputs "
                                f"for {nz} residuals")
@@ -183,10 +186,11 @@ def _observer_constants(data, step, groups) -> str:
 
 # Variable groups the C of each role uses: declared (possibly empty) even when the FMU has none.
 ROLE_GROUPS = {
-    "stimulus": ("u_amplitude", "fault_start", "fault_stop", "fault_amplitude", "u", "f"),
+    "stimulus": ("u_amplitude", "u_step_time", "u_step_amplitude", "fault_start", "fault_stop", "fault_amplitude", "u",
+                 "f"),
     "plant": ("x0", "internal_noise", "noise_power", "noise_correlation_time", "noise_seed", "u", "f", "d", "y", "x"),
     "observer": ("J_th", "window", "t_skip", "confirm_time", "max_mismatched_blocks", "xhat0", "xhat", "r", "J",
-                 "flag", "decision"),
+                 "flag", "decision", "offset_gain", "threshold_slope"),
 }
 ROLE_CONSTANTS = {"stimulus": _stimulus_constants, "plant": _plant_constants, "observer": _observer_constants}
 

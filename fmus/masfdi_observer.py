@@ -56,6 +56,9 @@ class MasfdiObserver(MasfdiSlave):
         self.confirm_time = float(data["confirm_time"])
         self.max_mismatched_blocks = int(data["max_mismatched_blocks"])
         self.xhat0 = [float(v) for v in data["xhat0"]]
+        self._A, self._Bu = A, Bu
+        self.offset_gain = [float(v) for v in data.get("offset_gain", [0.0] * (self.nz * (self.n + self.nu + 1)))]
+        self.threshold_slope = float(data.get("threshold_slope", 0.0))
 
         # all inputs live in one flat buffer [y of the members | u of the members | flags of the neighbours];
         # y_in[j], u_in[j], flags_in[j] are views into it (one finiteness check per step)
@@ -80,6 +83,7 @@ class MasfdiObserver(MasfdiSlave):
         self._Phi = self._Gamma = None
         self._rms = None
         self._confirmation = None
+        self._absorber = None
 
         # J >= 0, so a negative J_th would flag every step: refused, as no one could mean it
         self._parameter(Real, "J_th", "threshold of the residual evaluation J (flag = J > J_th), the same for every component",
@@ -96,6 +100,15 @@ class MasfdiObserver(MasfdiSlave):
                         "blocks (0: every pattern exactly, the paper's Algorithm 1)",
                         lambda: self.max_mismatched_blocks,
                         lambda v: setattr(self, "max_mismatched_blocks", int(v)), minimum=0)
+        self._parameter(Real, "threshold_slope", "adaptive threshold: the flag is J > J_th + threshold_slope x (windowed "
+                        "RMS of the members' stacked control inputs) (0: J_th alone)",
+                        lambda: self.threshold_slope, lambda v: setattr(self, "threshold_slope", float(v)), minimum=0.0)
+        width = self.n + self.nu + 1
+        for k in range(len(self.offset_gain)):
+            self._parameter(Real, masfdi_contract.element("offset_gain", k + 1),
+                            f"offset model of the fault-free residual: entry ({k // width + 1}, {k % width + 1}) of K in "
+                            "r_off = K [x_m; u; 1], subtracted from the residual (x_m: the design model driven by u)",
+                            lambda k=k: self.offset_gain[k], lambda v, k=k: self.offset_gain.__setitem__(k, float(v)))
         for k in range(self.n):
             self._parameter(Real, masfdi_contract.element("xhat0", k + 1), f"initial estimate of the relative-model state {k + 1}",
                             lambda k=k: self.xhat0[k], lambda v, k=k: self.xhat0.__setitem__(k, float(v)))
@@ -136,9 +149,10 @@ class MasfdiObserver(MasfdiSlave):
         return (self._y_all[0] - self._y_all[1:]).ravel()
 
     def _initialise(self):
-        values = [self.window, self.t_skip, self.confirm_time] + list(self.xhat0)
+        values = [self.window, self.t_skip, self.confirm_time, self.threshold_slope] + list(self.xhat0) + self.offset_gain
         if not all(math.isfinite(v) for v in values):
-            raise ValueError("a parameter (window, t_skip, confirm_time, xhat0) is NaN or infinite")
+            raise ValueError("a parameter (window, t_skip, confirm_time, threshold_slope, xhat0, offset_gain) is NaN "
+                             "or infinite")
         if not self.window > 0:
             raise ValueError(f"window must be > 0, got {self.window!r}")
         if self.max_mismatched_blocks < 0:
@@ -160,6 +174,10 @@ class MasfdiObserver(MasfdiSlave):
         self._confirmation = masfdi_runtime.Confirmation(confirm)
         self._Phi, self._Gamma = masfdi_runtime.zoh(self._Aobs, self._Bobs, h)
         self._rms = masfdi_runtime.WindowedRMS(samples, self.nz)
+        self._absorber = None
+        if self.threshold_slope > 0 or any(self.offset_gain):
+            self._absorber = masfdi_runtime.Absorber(self._A, self._Bu, self.offset_gain, self.threshold_slope,
+                                                     samples, h)
         self._armed_from = masfdi_runtime.first_step(self.t_skip - self._t0, h)
         return None
 
@@ -170,9 +188,14 @@ class MasfdiObserver(MasfdiSlave):
         z = self.z()
         u = self._u_all
         r = z - self.C @ self.xhat
+        J_th = self.J_th
+        if self._absorber is not None:
+            if self._absorber.offsets:
+                r = r - self._absorber.offset(u)
+            J_th = self._absorber.threshold(J_th, u) if self._absorber.slope > 0 else J_th
         J = self._rms.push(r)
         armed = self._k >= self._armed_from
-        flag = (J > self.J_th).astype(float) if armed else np.zeros(self.nz)
+        flag = (J > J_th).astype(float) if armed else np.zeros(self.nz)
         if (flag > 0.5).any() or (self._flags_all > 0.5).any():
             patterns = {self.agent: (self.members, masfdi_runtime.block_pattern(flag, self.ny))}
             for j in self.neighbors:

@@ -35,6 +35,9 @@ class MasfdiStimulus(MasfdiSlave):
         self.description = f"Control inputs and fault pulses of agent {self.agent} (masfdi)"
         self.nu, self.nf = int(data["nu"]), int(data["nf"])
         self.u_amplitude = [float(v) for v in data["u_amplitude"]]
+        step = data.get("u_step") or {"time": -1.0, "amplitude": self.u_amplitude}
+        self.u_step_time = float(step["time"])
+        self.u_step_amplitude = [float(v) for v in step["amplitude"]]
         episodes = data["episodes"]
         self.fault_start = [float(e["start"]) for e in episodes]
         self.fault_stop = [float(e["stop"]) for e in episodes]
@@ -55,6 +58,11 @@ class MasfdiStimulus(MasfdiSlave):
         for k in range(self.nu):
             self._stored_parameter(masfdi_contract.element("u_amplitude", k + 1), self.u_amplitude, k,
                                    f"step amplitude of control input {k + 1}")
+        self._parameter(Real, "u_step_time", "time of the operating input's step to u_step_amplitude (<= 0: no step)",
+                        lambda: self.u_step_time, lambda v: setattr(self, "u_step_time", float(v)), "s")
+        for k in range(self.nu):
+            self._stored_parameter(masfdi_contract.element("u_step_amplitude", k + 1), self.u_step_amplitude, k,
+                                   f"control input {k + 1} from u_step_time on")
         for e in range(len(episodes)):
             self._stored_parameter(masfdi_contract.element("fault_start", e + 1), self.fault_start, e, f"start of fault episode {e + 1}", "s")
             self._stored_parameter(masfdi_contract.element("fault_stop", e + 1), self.fault_stop, e,
@@ -86,7 +94,7 @@ class MasfdiStimulus(MasfdiSlave):
         self._parameter(Real, name, description, lambda: store[k], lambda v: store.__setitem__(k, float(v)), unit)
 
     def _initialise(self):
-        values = self.u_amplitude + self.fault_start + self.fault_stop + [v for a in self.fault_amplitude for v in a]
+        values = self.u_amplitude + [self.u_step_time] + self.u_step_amplitude + self.fault_start + self.fault_stop + [v for a in self.fault_amplitude for v in a]
         if not all(math.isfinite(v) for v in values):
             raise ValueError("a parameter is NaN or infinite")
         if self.nd:
@@ -112,8 +120,8 @@ class MasfdiStimulus(MasfdiSlave):
         """The outputs at t = base + k h: an edge at t0 is passed from step first_step(t0 - base, h) on
         (before the first step, whose size is not known yet, with h = 1 s: only at or before base)."""
         h, k = (self._h, self._k) if self._h is not None else (1.0, 0)
-        for n in range(self.nu):
-            self.u[n] = self.u_amplitude[n] if k >= masfdi_runtime.first_step(-self._base, h) else 0.0
+        self.u[:] = masfdi_runtime.operating_input(k, h, self._base, self.u_amplitude, self.u_step_time,
+                                                   self.u_step_amplitude)
         f = [0.0] * self.nf
         for start, stop, amp in zip(self.fault_start, self.fault_stop, self.fault_amplitude):
             if masfdi_runtime.first_step(start - self._base, h) <= k < masfdi_runtime.first_step(stop - self._base, h):

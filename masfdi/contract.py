@@ -99,6 +99,8 @@ VARIABLES = {
         # for a plant FMU of the user's: the disturbance it gets, and the sum of channels each of its inputs gets
         "d": ("output", "Real"), "plant_input": ("output", "Real"),
         "u_amplitude": ("parameter", "Real"), "fault_start": ("parameter", "Real"),
+        # the operating input's one step (u_step_time <= 0: none): u = u_step_amplitude from u_step_time on
+        "u_step_time": ("parameter", "Real"), "u_step_amplitude": ("parameter", "Real"),
         "fault_stop": ("parameter", "Real"), "fault_amplitude_{e}": ("parameter", "Real"),
         "noise_power": ("parameter", "Real"), "noise_correlation_time": ("parameter", "Real"),
         "noise_seed": ("parameter", "Integer"),
@@ -117,5 +119,7 @@ VARIABLES = {
         "J_th": ("parameter", "Real"), "window": ("parameter", "Real"), "t_skip": ("parameter", "Real"),
         "confirm_time": ("parameter", "Real"), "max_mismatched_blocks": ("parameter", "Integer"),
         "xhat0": ("parameter", "Real"),
+        # what model error leaves in the fault-free residual: its offset model, removed, and an adaptive threshold
+        "offset_gain": ("parameter", "Real"), "threshold_slope": ("parameter", "Real"),
     },
 }

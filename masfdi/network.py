@@ -156,7 +156,16 @@ def run_parameters(design, *, seed: int, thresholds: dict[int, float] | None, fa
             params[component_name(a.id, "plant")] = {"noise_seed": int(seed)}
         elif a.plant.d is not None:  # the stimulus makes the disturbance of a plant FMU of the user's
             stim["noise_seed"] = int(seed)
-        params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None else thresholds[a.id]}
+        obs = params[component_name(a.id, "observer")] = {"J_th": NO_THRESHOLD if thresholds is None
+                                                          else thresholds[a.id]}
+        K = getattr(design, "offsets", {}).get(a.id)
+        if K is not None:
+            obs.update({element("offset_gain", k + 1): float(v) for k, v in enumerate(np.ravel(K))})
+        if getattr(design, "slopes", {}).get(a.id):
+            obs["threshold_slope"] = float(design.slopes[a.id])
+        if a.u_step is not None:
+            stim["u_step_time"] = float(a.u_step[0])
+            stim.update({element("u_step_amplitude", k + 1): float(v) for k, v in enumerate(a.u_step[1])})
         own = [n for n, f in enumerate(spec.faults) if f.agent == a.id] if fault_amplitudes is not None else []
         for e, n in enumerate(own):
             vector = fault_amplitudes.get(n, np.zeros(a.nf))

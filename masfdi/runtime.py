@@ -204,3 +204,46 @@ class Confirmation:
         if self._count >= self.steps:
             self.value, self._count = candidate, 0
         return self.value
+
+
+def operating_input(k, h, base, u, step_time, u_step):
+    """The control input at step k (t = base + k h) of a stimulus that holds ``u`` from t = 0 and, when
+    ``step_time`` > 0, ``u_step`` from ``step_time`` on: the one rule of the stimuli and of the offset fit."""
+    if k < first_step(-base, h):
+        return [0.0] * len(u)
+    if step_time > 0 and k >= first_step(step_time - base, h):
+        return list(u_step)
+    return list(u)
+
+
+class Absorber:
+    """What an observer removes of and allows for the fault-free residual that model error leaves.
+
+    Offset model: r_off,k = K [x_m,k; u_k; 1], where x_m is the design model's relative state driven by
+    the members' control inputs alone (x_m+ = Phi_m x_m + Gamma_m u, exact ZOH, from x_m = 0): a
+    function of the operating input only, so no fault can be absorbed into it. Adaptive threshold
+    (Ding's): J_th,k = J_th + slope * q_k, q_k the windowed RMS of |u_k| (the members' inputs stacked)
+    over the residual's own window. ``K`` is nz x (n + nu + 1), row-major; zero K and slope leave the
+    residual and the threshold as they are.
+    """
+
+    def __init__(self, A, Bu, K, slope, samples, h):
+        A, Bu = np.asarray(A, dtype=float), np.asarray(Bu, dtype=float)
+        n, nu = A.shape[0], Bu.shape[1]
+        self.K = np.asarray(K, dtype=float).reshape(-1, n + nu + 1)
+        self.slope = float(slope)
+        self.offsets = bool(np.any(self.K != 0.0))
+        self._Phi, self._Gamma = zoh(A, Bu, h)
+        self._x = np.zeros(n)
+        self._rms = WindowedRMS(samples, 1)
+
+    def offset(self, u):
+        """r_off at this step (from the state before it); advances x_m with u held over the step."""
+        r = self.K @ np.concatenate([self._x, u, [1.0]])
+        self._x = self._Phi @ self._x + self._Gamma @ u
+        return r
+
+    def threshold(self, J_th, u):
+        """J_th + slope * (windowed RMS of |u|) at this step."""
+        q = float(self._rms.push(np.array([math.sqrt(float(np.dot(u, u)))]))[0])
+        return J_th + self.slope * q

@@ -42,6 +42,7 @@ MODULE_SECONDS = {
     "test_thresholds.py": 24, "test_fmus.py": 24, "test_cli.py": 19, "test_report_html.py": 18,
     "test_isolation_design.py": 18, "test_orchestrator.py": 18, "test_auto_isolation.py": 17,
     "test_native_fmi3.py": 17, "test_docs.py": 14, "test_ecos.py": 12, "test_step_grid.py": 11,
+    "test_absorb.py": 60,
 }
 
 

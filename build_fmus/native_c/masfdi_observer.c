@@ -5,15 +5,21 @@
  * from the own flags and the neighbours' flags{j} (the nearest single-fault hypothesis within
  * max_mismatched_blocks blocks; 0 is the paper's exact rule), held until a new one has persisted
  * confirm_time; xhat+ = Phi xhat + Gamma [u; z], the exact ZOH of
- * xhat' = (A - L C) xhat + B_u u + L z for the step STEP (baked into model.h). */
+ * xhat' = (A - L C) xhat + B_u u + L z for the step STEP (baked into model.h).
+ * Where offset_gain is not all zero, r -= K [x_m; u; 1] with x_m+ = OFF_PHI x_m + OFF_GAMMA u from 0; where
+ * threshold_slope > 0, the flag is J > J_th + slope * (windowed RMS of |u|): masfdi.runtime.Absorber. */
 #include <math.h>
 #include <string.h>
 #include "masfdi_fmu.h"
 
+#define NOFF (NX + NUALL + 1) /* columns of the offset model's K */
+
 struct Model {
     double *squares; /* W x NZ ring of r^2 */
+    double *u_squares; /* W ring of |u|^2 (the adaptive threshold) */
+    double xm[NX];   /* the offset model's state */
     long window_samples, next, confirm_steps, count, k;
-    int have_h, value, candidate;
+    int have_h, value, candidate, offsets, adaptive;
 };
 
 static int fired(const double *flags, int block) {
@@ -82,6 +88,7 @@ int model_create(Instance *inst) {
 void model_destroy(Instance *inst) {
     if (!inst->model) return;
     masfdi_free(inst, inst->model->squares);
+    masfdi_free(inst, inst->model->u_squares);
     masfdi_free(inst, inst->model);
     inst->model = NULL;
 }
@@ -93,8 +100,14 @@ fmi2Status model_exit_initialization(Instance *inst) {
     int k, ok = isfinite(v[VR_window[0]]) && isfinite(v[VR_t_skip[0]]) && isfinite(v[VR_confirm_time[0]]) &&
                 isfinite(inst->t0);
     for (k = 0; k < NX; k++) ok = ok && isfinite(v[VR_xhat0[k]]);
+    for (k = 0; k < NZ * NOFF; k++) ok = ok && isfinite(v[VR_offset_gain[k]]);
+    ok = ok && isfinite(v[VR_threshold_slope[0]]);
     if (!ok)
-        return masfdi_fail(inst, "a parameter (window, t_skip, confirm_time, xhat0) or the start time is NaN or infinite");
+        return masfdi_fail(inst, "a parameter (window, t_skip, confirm_time, threshold_slope, xhat0, offset_gain) or "
+                           "the start time is NaN or infinite");
+    if (v[VR_threshold_slope[0]] < 0)
+        return masfdi_fail(inst, "threshold_slope = %s refused: below its minimum 0",
+                           masfdi_repr(v[VR_threshold_slope[0]], b, sizeof b));
     if (!(v[VR_window[0]] > 0))
         return masfdi_fail(inst, "window must be > 0, got %s", masfdi_repr(v[VR_window[0]], b, sizeof b));
     if (v[VR_t_skip[0]] < 0)
@@ -131,6 +144,13 @@ fmi2Status model_do_step(Instance *inst, double t, double h) {
         if (!m->squares) return masfdi_fail(inst, "out of memory for a window of %ld samples", samples);
         m->window_samples = samples;
         m->next = 0;
+        m->offsets = 0;
+        for (i = 0; i < NZ * NOFF; i++) m->offsets |= v[VR_offset_gain[i]] != 0.0;
+        m->adaptive = v[VR_threshold_slope[0]] > 0;
+        for (i = 0; i < NX; i++) m->xm[i] = 0.0;
+        masfdi_free(inst, m->u_squares);
+        m->u_squares = masfdi_calloc(inst, (size_t)samples, sizeof(double));
+        if (!m->u_squares) return masfdi_fail(inst, "out of memory for a window of %ld samples", samples);
         m->value = m->candidate = 0;
         m->count = 0;
         m->have_h = 1;
@@ -155,6 +175,33 @@ fmi2Status model_do_step(Instance *inst, double t, double h) {
         for (j = 0; j < NX; j++) cx += OBS_C[i][j] * v[VR_xhat[j]];
         r[i] = z[i] - cx;
     }
+    for (i = 0; i < NUALL; i++) w[i] = v[VR_U_ALL[i]];
+    if (m->offsets) {
+        double xn[NX];
+        for (i = 0; i < NZ; i++) {
+            double s = 0.0;
+            for (j = 0; j < NX; j++) s += v[VR_offset_gain[i * NOFF + j]] * m->xm[j];
+            for (j = 0; j < NUALL; j++) s += v[VR_offset_gain[i * NOFF + NX + j]] * w[j];
+            s += v[VR_offset_gain[i * NOFF + NX + NUALL]];
+            r[i] = r[i] - s;
+        }
+        for (i = 0; i < NX; i++) {
+            double px = 0.0, gu = 0.0;
+            for (j = 0; j < NX; j++) px += OFF_PHI[i][j] * m->xm[j];
+            for (j = 0; j < NUALL; j++) gu += OFF_GAMMA[i][j] * w[j];
+            xn[i] = px + gu;
+        }
+        for (i = 0; i < NX; i++) m->xm[i] = xn[i];
+    }
+    if (m->adaptive) {
+        double n2 = 0.0, s = 0.0, norm;
+        long q;
+        for (j = 0; j < NUALL; j++) n2 += w[j] * w[j];
+        norm = sqrt(n2);
+        m->u_squares[m->next] = norm * norm;
+        for (q = 0; q < m->window_samples; q++) s += m->u_squares[q];
+        J_th = J_th + v[VR_threshold_slope[0]] * sqrt(s / (double)m->window_samples);
+    }
     for (i = 0; i < NZ; i++) m->squares[m->next * NZ + i] = r[i] * r[i];
     m->next = (m->next + 1) % m->window_samples;
     for (i = 0; i < NZ; i++) {
@@ -176,7 +223,6 @@ fmi2Status model_do_step(Instance *inst, double t, double h) {
     }
     candidate = any ? decide(flag, nb, (long)v[VR_max_mismatched_blocks[0]]) : 0;
     v[VR_decision[0]] = (double)confirm(m, candidate);
-    for (i = 0; i < NUALL; i++) w[i] = v[VR_U_ALL[i]];
     for (i = 0; i < NZ; i++) w[NUALL + i] = z[i];
     for (i = 0; i < NX; i++) {
         double px = 0.0, gw = 0.0;

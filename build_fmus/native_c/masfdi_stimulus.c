@@ -1,4 +1,5 @@
-/* Stimulus of one agent (as fmus/masfdi_stimulus.py): u = u_amplitude from t = 0, f = the sum
+/* Stimulus of one agent (as fmus/masfdi_stimulus.py): u = u_amplitude from t = 0 (u_step_amplitude
+ * from u_step_time on, where u_step_time > 0: masfdi.runtime.operating_input), f = the sum
  * of the amplitudes of the fault episodes active at t (from the first step at or after start to
  * the first at or after stop, excluded; masfdi_first_step).
  * Outputs after doStep(t, h) are the values at t + h; time is base + k h from a step counter
@@ -21,8 +22,9 @@ static void evaluate(Instance *inst) {
     Model *m = inst->model;
     double *v = inst->v, f[NF > 0 ? NF : 1], h = m->have_h ? m->h : 1.0;
     long step = m->have_h ? m->k : 0;
-    int k, e;
-    for (k = 0; k < NU; k++) v[VR_u[k]] = step >= masfdi_first_step(-m->base, h) ? v[VR_u_amplitude[k]] : 0.0;
+    int k, e, on = step >= masfdi_first_step(-m->base, h),
+        stepped = v[VR_u_step_time[0]] > 0 && step >= masfdi_first_step(v[VR_u_step_time[0]] - m->base, h);
+    for (k = 0; k < NU; k++) v[VR_u[k]] = on ? (stepped ? v[VR_u_step_amplitude[k]] : v[VR_u_amplitude[k]]) : 0.0;
     for (k = 0; k < NF; k++) f[k] = 0.0;
     for (e = 0; e < NE; e++) {
         if (masfdi_first_step(v[VR_fault_start[e]] - m->base, h) <= step &&
@@ -48,7 +50,8 @@ fmi2Status model_exit_initialization(Instance *inst) {
     Model *m = inst->model;
     int k, e;
     for (k = 0; k < NU; k++)
-        if (!isfinite(inst->v[VR_u_amplitude[k]])) goto bad;
+        if (!isfinite(inst->v[VR_u_amplitude[k]]) || !isfinite(inst->v[VR_u_step_amplitude[k]])) goto bad;
+    if (!isfinite(inst->v[VR_u_step_time[0]])) goto bad;
     for (e = 0; e < NE; e++) {
         if (!isfinite(inst->v[VR_fault_start[e]]) || !isfinite(inst->v[VR_fault_stop[e]])) goto bad;
         for (k = 0; k < NF; k++)

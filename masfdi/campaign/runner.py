@@ -22,7 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -99,6 +99,9 @@ def _plant_fmus(design: Design) -> dict[str, str]:
 def _fingerprint(design: Design, engine: str, thresholds: dict[int, float], backend: str = "pythonfmu") -> str:
     key = {"format": CAMPAIGN_FORMAT, "spec": spec_to_dict(design.spec), "scenario": design.spec.scenario, "engine": engine,
            "backend": backend, "thresholds": {str(i): repr(v) for i, v in thresholds.items()}}
+    if design.offsets or design.slopes:
+        key["offsets"] = {str(i): np.ravel(K).tolist() for i, K in design.offsets.items()}
+        key["slopes"] = {str(i): repr(v) for i, v in design.slopes.items()}
     if design.spec.external:
         key["plant_fmus"] = _plant_fmus(design)
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
@@ -264,8 +267,9 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
             try:
                 network = ex.folder(network_dir) if chosen.needs_fmus else str(network_dir)
                 if thresholds is None:
-                    thresholds, thresholds_source = _calibrated_thresholds(
+                    thresholds, thresholds_source, absorbed = _calibrated_thresholds(
                         design, engine, backend, seeds, cal, cal_file, network_dir, ex, say)
+                    design = replace(design, **absorbed)   # the offset models and slopes, where calibrated
                 fp = _fingerprint(design, engine, thresholds, backend)
                 _read_finished_cases(cases, case_dir, fp, out, results)
                 folder.commit()
@@ -354,9 +358,10 @@ def _network_and_executor(design: Design, out: Path, fmus: bool, backend: str, p
 
 
 def _calibrated_thresholds(design: Design, engine: str, backend: str, seeds: int, cal: dict | None, cal_file: Path,
-                           network_dir: Path, ex: Executor, say: Callable[[str], None]) -> tuple[dict[int, float], str]:
-    """(the thresholds, what calibrated them): ``cal``, the previous calibration.json, where it was made with
-    these settings, else a new calibration; written to ``cal_file`` either way."""
+                           network_dir: Path, ex: Executor, say: Callable[[str], None]) -> tuple[dict[int, float], str, dict]:
+    """(the thresholds, what calibrated them, the Design fields of an absorbing calibration: offsets and
+    slopes): ``cal``, the previous calibration.json, where it was made with these settings, else a new
+    calibration; written to ``cal_file`` either way."""
     from masfdi.build_fmus.backends import DEFAULT
     if cal is not None:
         if cal.get("engine") != engine or cal.get("calibration_seeds") != seeds \
@@ -369,9 +374,13 @@ def _calibrated_thresholds(design: Design, engine: str, backend: str, seeds: int
         cal = {"engine": engine, **({"backend": backend} if backend != DEFAULT else {}),
                "calibration_seeds": seeds, "spec": _spec_key(design),
                "seeds": c.seeds, "described": c.describe(design.spec),
-               "thresholds": {str(i): v for i, v in c.thresholds.items()}}
+               "thresholds": {str(i): v for i, v in c.thresholds.items()},
+               **({"offsets": {str(i): K.tolist() for i, K in c.offsets.items()}} if c.offsets else {}),
+               **({"slopes": {str(i): v for i, v in c.slopes.items()}} if c.slopes else {})}
     write_json(cal_file, cal)   # the previous one, when it still holds, is aside until the cases check
-    return {int(i): float(v) for i, v in cal["thresholds"].items()}, cal["described"]
+    absorbed = {"offsets": {int(i): np.array(K) for i, K in cal.get("offsets", {}).items()},
+                "slopes": {int(i): float(v) for i, v in cal.get("slopes", {}).items()}}
+    return {int(i): float(v) for i, v in cal["thresholds"].items()}, cal["described"], absorbed
 
 
 def _read_finished_cases(cases: list[Case], case_dir: Path, fp: str, out: Path, results: dict[str, dict]) -> None:
@@ -431,6 +440,10 @@ def _summary(design: Design, scenario: str, engine: str, backend: str, seeds: in
                "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,
                "t_skip": design.spec.evaluation.t_skip, "tail": design.spec.evaluation.tail,
                **aggregate(design, cases, results)}
+    if design.offsets:   # calibrated on the plants (masfdi.evaluation.absorb): what the observers remove
+        summary["residual_offset"] = {str(i): np.ravel(K).tolist() for i, K in sorted(design.offsets.items())}
+    if design.spec.evaluation.adaptive_threshold:   # a flag is J > J_th + slope x windowed RMS of |u|
+        summary["threshold_slopes"] = {str(i): design.slopes.get(i, 0.0) for i in design.spec.ids}
     if plants:
         summary["external_plants"] = {str(i): {"fmu": str(p.path), "fmi": f"{p.fmi}.0"} for i, p in sorted(plants.items())}
         summary["plant_check"] = {str(i): c.to_json() for i, c in sorted(checks.items())}

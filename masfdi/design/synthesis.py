@@ -53,7 +53,7 @@ import hashlib
 import json
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cvxpy as cp
@@ -93,6 +93,10 @@ class AgentDesign:
 class Design:
     spec: Spec  # with the scenario applied
     agents: tuple[AgentDesign, ...]
+    # calibrated on the plants, not designed (masfdi.evaluation.absorb): agent -> the offset model's K
+    # (nz x (n + nu + 1), in r_off = K [x_m; u; 1]) and agent -> the adaptive threshold's slope
+    offsets: dict = field(default_factory=dict)
+    slopes: dict = field(default_factory=dict)
 
     def agent(self, agent_id: int) -> AgentDesign:
         return next(a for a in self.agents if a.model.agent == agent_id)

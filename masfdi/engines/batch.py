@@ -89,6 +89,13 @@ def unsupported(design: Design) -> str | None:
     if design.spec.external:
         return (f"agents {list(design.spec.external)} run on plant FMUs, which the batched engine cannot run "
                 "(it simulates the spec's matrices)")
+    ev = design.spec.evaluation
+    if design.offsets or design.slopes or ev.residual_offset != "none" or ev.adaptive_threshold:
+        return ("the batched engine has no offset model of the residual and no adaptive threshold "
+                "(evaluation.residual_offset, evaluation.adaptive_threshold)")
+    stepped = [a.id for a in design.spec.agents if a.u_step is not None]
+    if stepped:
+        return f"agents {stepped} have an operating-input step (u_step), which the batched engine does not take"
     models = {ad.model.agent: ad.model for ad in design.agents}
     for i in models:
         try:

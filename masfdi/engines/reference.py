@@ -17,9 +17,9 @@ import numpy as np
 from masfdi.contract import renamed, unknown_variable
 from masfdi.design.synthesis import Design
 from masfdi.errors import InputError, SpecError, shown
-from masfdi.network import NO_THRESHOLD, component_name
+from masfdi.network import NO_THRESHOLD, component_name, run_parameters
 from masfdi.results import Results
-from masfdi.runtime import BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, first_step, steps_per, window_samples, zoh
+from masfdi.runtime import Absorber, BandLimitedNoise, Confirmation, WindowedRMS, operating_input, block_pattern, decide, first_step, steps_per, window_samples, zoh
 
 
 def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed: int | None = None,
@@ -96,13 +96,13 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
     y = {}
     for i, p in plants.items():
         a = p["agent"]
-        _, f0 = _inputs(pulses[i], 0)
+        _, f0 = _inputs(pulses[i], 0, h)
         y[i] = a.C @ p["x"] + a.Df @ f0 + a.Dd @ p["noise"].sample(0)
 
     rec: dict[str, list] = {}
     out = {i: dict(r=np.zeros(o["model"].nz), J=np.zeros(o["model"].nz), decision=0) for i, o in observers.items()}
     for k in range(steps + 1):
-        now = {i: _inputs(pulses[i], k) for i in ids}  # (u, f) at t_k, read by the record and the step alike
+        now = {i: _inputs(pulses[i], k, h) for i in ids}  # (u, f) at t_k, read by the record and the step alike
         _record_step(rec, ids, now, y, plants, observers, out)
         if k == steps:
             break
@@ -120,14 +120,19 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
             m = o["model"]
             z = np.concatenate([y[i] - y[j] for j in m.neighbors])
             r = z - m.C @ o["xhat"]
+            uN = np.concatenate([now[j][0] for j in m.members])
+            J_th, absorber = o["J_th"], o["absorber"]
+            if absorber is not None:   # the same operations in the same order as the observer FMU's
+                if absorber.offsets:
+                    r = r - absorber.offset(uN)
+                J_th = absorber.threshold(J_th, uN) if absorber.slope > 0 else J_th
             J = o["rms"].push(r)
-            flag = (J > o["J_th"]).astype(float) if k >= armed_from else np.zeros(m.nz)
+            flag = (J > J_th).astype(float) if k >= armed_from else np.zeros(m.nz)
             patterns = {i: (m.members, block_pattern(flag, m.ny))}
             for j in m.neighbors:
                 patterns[j] = (observers[j]["model"].members, block_pattern(flags_now[j], m.ny))
             out[i] = dict(r=r, J=J, decision=o["confirmation"].update(decide(patterns, budget[i])))
             o["flag"] = flag
-            uN = np.concatenate([now[j][0] for j in m.members])
             o["xhat"] = o["Phi"] @ o["xhat"] + o["Gam"] @ np.concatenate([uN, z])
         y = y_next
     return Results(time, {name: np.asarray(v) for name, v in rec.items()})
@@ -150,7 +155,10 @@ def _observers(design: Design, h: float, window: int, confirm: int, thresholds: 
     for ad in design.agents:
         m = ad.model
         Phi, Gam = zoh(m.A - ad.L @ m.C, np.hstack([m.Bu, ad.L]), h)
-        observers[m.agent] = dict(model=m, Phi=Phi, Gam=Gam, xhat=np.zeros(m.n),
+        K = design.offsets.get(m.agent, np.zeros((m.nz, m.n + sum(m.input_sizes) + 1)))
+        slope = design.slopes.get(m.agent, 0.0)
+        absorber = Absorber(m.A, m.Bu, K, slope, window, h) if slope > 0 or np.any(K) else None
+        observers[m.agent] = dict(model=m, Phi=Phi, Gam=Gam, xhat=np.zeros(m.n), absorber=absorber,
                                   rms=WindowedRMS(window, m.nz), flag=np.zeros(m.nz),
                                   confirmation=Confirmation(confirm),
                                   J_th=thresholds.get(m.agent, NO_THRESHOLD))
@@ -170,14 +178,16 @@ def _fault_pulses(spec, h: float, faults: bool, fault_amplitudes: dict[int, np.n
             for a in spec.agents}
 
 
-def _inputs(agent_pulses, k: int):
+def _inputs(agent_pulses, k: int, h: float):
     """(u, f) of an agent at step k, from its entry of :func:`_fault_pulses`."""
     a, own = agent_pulses
     f = np.zeros(a.nf)
     for on, off, vector in own:
         if on <= k < off:
             f = f + vector
-    return a.u.copy(), f
+    if a.u_step is None:
+        return a.u.copy(), f
+    return np.array(operating_input(k, h, 0.0, a.u, a.u_step[0], a.u_step[1])), f
 
 
 def _record_step(rec: dict[str, list], ids, now: dict, y: dict, plants: dict, observers: dict, out: dict) -> None:
@@ -218,6 +228,9 @@ def run(*, design: Design, network_dir=None, parameters=None, stop_time=None, st
     return res
 
 
+# set by run_parameters from the design and the spec, which the reference reads directly
+_FROM_DESIGN = {"observer": ("offset_gain", "threshold_slope"), "stimulus": ("u_step_time", "u_step_amplitude")}
+_DEFAULTS = {"offset_gain": 0.0, "threshold_slope": 0.0, "u_step_time": -1.0}
 _AMPLITUDE = re.compile(r"^fault_amplitude_(\d+)\[(\d+)\]$")  # contract.episode, contract.element
 
 
@@ -250,6 +263,11 @@ def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
                     amplitudes = {n: fault.vector(spec.agent(fault.agent).nf).copy()
                                   for n, fault in enumerate(spec.faults)}
                 amplitudes[own[agent.id][int(match[1]) - 1]][int(match[2]) - 1] = float(value)
+            elif variable in _FROM_DESIGN.get(role, ()) or variable.split("[")[0] in _FROM_DESIGN.get(role, ()):
+                expected = run_parameters(design, seed=0, thresholds=None, faults=False).get(instance, {})
+                if expected.get(variable, _DEFAULTS.get(variable.split("[")[0])) != value:
+                    raise InputError("parameters", f"{instance}.{variable}", f"the numpy reference takes it from the "
+                                     f"design and the spec ({shown(expected.get(variable))}), got {shown(value)}")
             elif renamed(variable):
                 raise InputError("parameters", f"{instance}.{variable}", unknown_variable(variable))
             else:

@@ -12,13 +12,13 @@ that meets it). Only these maxima cross between processes.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from masfdi.evaluation import thresholds as th
+from masfdi.evaluation import absorb, thresholds as th
 from masfdi.engines.registry import ENGINES, check_engine, cosimulate
 from masfdi.errors import SpecError
 from masfdi.executor import Executor, local_folder, run_jobs
@@ -80,10 +80,15 @@ class Calibration:
     maxima: dict[int, np.ndarray]             # agent -> armed maximum of J per calibration run
     validation_maxima: dict[int, np.ndarray]  # agent -> the same per validation run (empty arrays: none)
     choices: dict[int, th.Choice]             # agent -> threshold and what it promises
+    # residual_offset / adaptive_threshold (masfdi.evaluation.absorb): the maxima and choices are then of
+    # J with the offset removed, over its envelope where the threshold adapts (the choice is its factor)
+    offsets: dict = field(default_factory=dict)   # agent -> K of r_off = K [x_m; u; 1]
+    base_thresholds: dict = field(default_factory=dict)   # agent -> J_th where it adapts (J_th + slope q)
+    slopes: dict = field(default_factory=dict)    # agent -> slope of the adaptive threshold
 
     @property
     def thresholds(self) -> dict[int, float]:
-        return {i: c.threshold for i, c in self.choices.items()}
+        return {i: self.base_thresholds.get(i, c.threshold) for i, c in self.choices.items()}
 
     @property
     def false_alarm_runs(self) -> dict[int, int]:
@@ -105,28 +110,42 @@ class Calibration:
                 f"after t_skip")
 
 
-def _maxima_job(job: dict) -> dict[int, float]:
-    """One fault-free run in a worker; returns only its armed maxima per agent."""
-    engine, t_skip, h, models = job["engine"], job["t_skip"], job["step"], job["models"]
+def _run(job: dict):
+    engine = job["engine"]
     if not ENGINES[engine].needs_fmus:
         res = cosimulate(engine, design=job["design"], parameters=job["parameters"], record=job["record"])
     else:
         res = cosimulate(engine, network_dir=local_folder(job["network"]), parameters=job["parameters"],
                          record=job["record"])
     res.raise_if_interrupted()   # a signal in the in-process loop: half a run has no maximum
-    return armed_maxima(res, models, t_skip, h)
+    return res
+
+
+def _maxima_job(job: dict) -> dict[int, float]:
+    """One fault-free run in a worker; returns only its armed maxima per agent."""
+    return armed_maxima(_run(job), job["models"], job["t_skip"], job["step"])
+
+
+def _residuals_job(job: dict) -> dict[int, np.ndarray]:
+    """One fault-free run in a worker; returns its residuals per agent (masfdi.evaluation.absorb)."""
+    return absorb.residuals(_run(job), job["models"], job["step"])
 
 
 def fault_free_maxima(design, seeds: list[int], *, engine: str = "fmpy", network_dir: str | Path | None = None,
                       executor: Executor | None = None, workers: int | None = None,
-                      progress: Callable[[int, int], None] | None = None) -> dict[int, np.ndarray]:
-    """Per agent, the armed maximum of J of each fault-free run (flags off), one run per seed, in seed order."""
+                      progress: Callable[[int, int], None] | None = None, residuals: bool = False):
+    """Per agent, the armed maximum of J of each fault-free run (flags off), one run per seed, in seed order;
+    with ``residuals``, per run the residuals per agent instead (a list of dicts)."""
     spec = design.spec
+    if residuals and check_engine(engine).batches:
+        raise SpecError(spec.source, "evaluation.residual_offset", f"the {engine} engine records no residuals to "
+                        "calibrate an offset model or adaptive threshold on; calibrate with fmpy, libcosim or numpy")
     if check_engine(engine).batches:  # many runs at once, in chunks: masfdi.engines.batch
         from masfdi.engines.batch import fault_free_maxima as batch_maxima
         return batch_maxima(design, seeds, executor=executor, workers=workers, progress=progress)
     models = [a.model for a in design.agents]
-    record = [(component_name(m.agent, "observer"), element("J", c + 1)) for m in models for c in range(m.nz)]
+    record = [(component_name(m.agent, "observer"), element("r" if residuals else "J", c + 1))
+              for m in models for c in range(m.nz)]
     base = {"engine": engine, "t_skip": spec.evaluation.t_skip, "step": spec.simulation.step, "models": models,
             "record": record}
     if not ENGINES[engine].needs_fmus:
@@ -135,6 +154,9 @@ def fault_free_maxima(design, seeds: list[int], *, engine: str = "fmpy", network
         # A remote scheduler's workers get the FMUs sent; local ones read the folder.
         base["network"] = executor.folder(network_dir) if executor is not None else str(network_dir)
     jobs = [{**base, "parameters": run_parameters(design, seed=s, thresholds=None, faults=False)} for s in seeds]
+    if residuals:
+        return run_jobs(_residuals_job, jobs, executor=executor, workers=workers or min(len(jobs), os.cpu_count() or 1),
+                        progress=progress, name="calibration") if jobs else []
     if not jobs:
         return {m.agent: np.zeros(0) for m in models}
     done = run_jobs(_maxima_job, jobs, executor=executor, workers=workers or min(len(jobs), os.cpu_count() or 1),
@@ -199,11 +221,30 @@ def calibrate(design, seeds: int, *, engine: str = "fmpy", network_dir: str | Pa
     cal, val = calibration_seeds(spec, seeds)
     if not validate:
         val = []
+    if absorb.absorbing(spec):
+        return _calibrate_absorbing(design, cal, val, engine=engine, network_dir=network_dir, executor=executor,
+                                    workers=workers, progress=progress)
     maxima = fault_free_maxima(design, cal + val, engine=engine, network_dir=network_dir, executor=executor,
                                workers=workers, progress=progress)
     first = {i: m[:seeds] for i, m in maxima.items()}
     return Calibration(engine, cal, val, first, {i: m[seeds:] for i, m in maxima.items()},
                        choose_thresholds(spec, first))
+
+
+def _calibrate_absorbing(design, cal: list[int], val: list[int], **run) -> Calibration:
+    """The calibration runs step the operating input (absorb.calibration_design) and give the offset model and
+    the envelope; the thresholds come from them, and the validation runs are of the spec's own schedule."""
+    spec = design.spec
+    stepped = absorb.calibration_design(design)
+    runs = fault_free_maxima(stepped, cal, residuals=True, **run)
+    fitted = absorb.Fitted(stepped, runs)
+    first = fitted.maxima(stepped, runs)
+    validation = fitted.maxima(design, fault_free_maxima(design, val, residuals=True, **run)) if val else \
+        {i: np.zeros(0) for i in first}
+    choices = choose_thresholds(spec, first)
+    J_th, slopes = fitted.thresholds({i: c.threshold for i, c in choices.items()})
+    return Calibration(run["engine"], cal, val, first, validation, choices, offsets=fitted.offsets,
+                       base_thresholds=J_th if spec.evaluation.adaptive_threshold else {}, slopes={i: s for i, s in slopes.items() if s > 0})
 
 
 __all__ = ["Calibration", "calibrate", "calibration_seeds", "check_seeds", "choose_thresholds",

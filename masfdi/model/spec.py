@@ -115,6 +115,7 @@ class Agent:
     x0: np.ndarray
     u: np.ndarray  # step amplitude of each control input
     plant: PlantFMU | None = None  # the user's plant FMU; None: masfdi builds the plant from the matrices
+    u_step: tuple[float, np.ndarray] | None = None  # (time, u): the operating input steps to u at that time
 
     @property
     def n(self) -> int:
@@ -179,6 +180,9 @@ class Evaluation:
     false_alarm_confidence: float = 0.95     # the target holds with this confidence
     decision_rule: str = "exact"   # Algorithm 1 as printed, or "nearest" (masfdi.runtime.decide)
     max_mismatched_blocks: int = 1  # "nearest": the named hypothesis may miss this many blocks
+    residual_offset: str = "none"   # "affine": an offset model of the fault-free residual, calibrated and removed
+    adaptive_threshold: bool = False  # J_th grows with the windowed RMS of the operating input (calibrated)
+    calibration_level: float = 0.5  # those calibrations: the operating input steps to this x u mid-run
 
     @property
     def block_budget(self) -> int:
@@ -357,7 +361,8 @@ def _not_toml(text: str, exc: Exception) -> str:
 
 
 _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
-_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant"}
+_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "u_step", "plant"}
+RESIDUAL_OFFSETS = ("none", "affine")
 _PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
 
@@ -504,6 +509,32 @@ def _decision_rule(r: _Reader) -> dict:
     return out
 
 
+def _absorption(r: _Reader) -> dict:
+    out = {}
+    if r.has("residual_offset"):
+        kind = r.raw("residual_offset")
+        if not isinstance(kind, str) or kind not in RESIDUAL_OFFSETS:
+            raise r.error("residual_offset", f"unknown offset model {shown(kind)}; expected one of "
+                                             f"{', '.join(RESIDUAL_OFFSETS)}")
+        out["residual_offset"] = kind
+    if r.has("adaptive_threshold"):
+        if not isinstance(r.raw("adaptive_threshold"), bool):
+            raise r.error("adaptive_threshold", f"must be true or false, got {shown(r.raw('adaptive_threshold'))}")
+        out["adaptive_threshold"] = r.raw("adaptive_threshold")
+    if r.has("calibration_level"):
+        if out.get("residual_offset", "none") == "none" and not out.get("adaptive_threshold"):
+            raise r.error("calibration_level", "only meaningful with residual_offset = 'affine' or "
+                                               "adaptive_threshold = true")
+        level = r.number("calibration_level", positive=True)
+        if level == 1.0:
+            raise r.error("calibration_level", "must differ from 1 (the second operating point of the calibration)")
+        out["calibration_level"] = level
+    if out.get("adaptive_threshold") and r.has("threshold_rule") and r.raw("threshold_rule") != "margin":
+        raise r.error("adaptive_threshold", "takes threshold_rule 'margin' only (its slope is fitted to the "
+                                            "calibration runs' envelope)")
+    return out
+
+
 def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
     """Validate the parsed TOML ``data`` of a spec read from ``source``.
 
@@ -533,13 +564,13 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
     ev_r = _Reader(source, data.get("evaluation", {}), "evaluation",
                    {"window", "t_skip", "confirm_time", "tail", "threshold_margin", "threshold_rule",
                     "false_alarm_rate", "false_alarm_period", "false_alarm_confidence", "decision_rule",
-                    "max_mismatched_blocks"})
+                    "max_mismatched_blocks", "residual_offset", "adaptive_threshold", "calibration_level"})
     ev = Evaluation(window=ev_r.number("window", 1.0, positive=True),
                     t_skip=ev_r.number("t_skip", 5.0, nonnegative=True),
                     confirm_time=ev_r.number("confirm_time", 0.2, positive=True),
                     tail=ev_r.number("tail", 5.0, nonnegative=True),
                     threshold_margin=ev_r.number("threshold_margin", 1.2, positive=True),
-                    **_false_alarm_target(ev_r), **_decision_rule(ev_r))
+                    **_false_alarm_target(ev_r), **_decision_rule(ev_r), **_absorption(ev_r))
     for key in ("window", "confirm_time"):
         _whole_steps(ev_r, key, getattr(ev, key), sim.step)
     if ev.t_skip >= sim.stop_time:
@@ -700,7 +731,11 @@ def _parse_agent(source: str, table, k: int, linearizer=None) -> Agent:
     Dd = r.matrix("Dd", rows=ny, cols=Bd.shape[1])
     x0 = r.vector("x0", n) if r.has("x0") else np.zeros(n)
     u = r.vector("u", B.shape[1]) if r.has("u") else np.zeros(B.shape[1])
-    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant)
+    u_step = None
+    if r.has("u_step"):
+        st = _Reader(source, r.raw("u_step"), r.name("u_step"), {"time", "u"})
+        u_step = (st.number("time", positive=True), st.vector("u", B.shape[1]))
+    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant, u_step)
 
 
 def _scenario_models(source: str, plant: PlantFMU, general: dict, x0, u, linearizer) -> tuple[tuple[str, dict], ...]:
@@ -846,6 +881,9 @@ def _evaluation_dict(ev: Evaluation) -> dict:
     if ev.decision_rule == DEFAULT_DECISION_RULE:  # the default: left out, so specs from before the option keep their keys
         out.pop("decision_rule")
         out.pop("max_mismatched_blocks")
+    for key in ("residual_offset", "adaptive_threshold", "calibration_level"):   # opt-in: left out when off
+        if out[key] == getattr(Evaluation, key):
+            out.pop(key)
     if ev.threshold_rule == "margin":
         out.pop("false_alarm_confidence")
     else:
@@ -863,7 +901,8 @@ def spec_to_dict(spec: Spec) -> dict:
         "design": vars(spec.design).copy(),
         "agents": [{"id": a.id, "neighbors": list(a.neighbors),
                     **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")},
-                    **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {})}
+                    **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {}),
+                    **({"u_step": {"time": a.u_step[0], "u": a.u_step[1].tolist()}} if a.u_step is not None else {})}
                    for a in spec.agents],
         "faults": [{"agent": f.agent, "kind": f.kind, "amplitude": list(f.amplitude),
                     "start": f.start, "stop": f.stop} for f in spec.faults],

@@ -1,0 +1,186 @@
+"""Residuals that absorb model error (masfdi.evaluation.absorb, issue 29 items 2(a) and 2(c)).
+
+* the offset model fitted on one perturbed-plant run predicts the fault-free residual of another run of a
+  different schedule (noise-free, so what is left is the model's error alone);
+* a fault-free operating-point step on perturbed plants does not alarm with the calibrated offset model and
+  adaptive threshold, whose thresholds are far below the plain calibration's;
+* the pythonfmu observer, the native C observer and the numpy reference give the same residuals, J, flags
+  and decisions with an offset model, an adaptive threshold and a u step set;
+* the spec's options are refused in one line when bad; the batched engine refuses them in one line.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from masfdi.engines.registry import cosimulate
+from masfdi.errors import SpecError
+from masfdi.evaluation import absorb
+from masfdi.evaluation.calibration import calibrate
+from masfdi.model.spec import default_spec, parse_spec, spec_to_dict
+from masfdi.network import component_name, run_parameters
+
+STOP = 12.0
+
+
+def perturbed(spec, error=0.1, seed=3):
+    """Every agent's A, B, C with each entry off by +-error (seeded), A kept stable."""
+    rng = np.random.default_rng(seed)
+    agents = []
+    for a in spec.agents:
+        while True:
+            A = a.A * (1 + error * rng.choice([-1.0, 1.0], a.A.shape))
+            if np.linalg.eigvals(A).real.max() < 0:
+                break
+        agents.append(replace(a, A=A, B=a.B * (1 + error * rng.choice([-1.0, 1.0], a.B.shape)),
+                              C=a.C * (1 + error * rng.choice([-1.0, 1.0], a.C.shape))))
+    return replace(spec, agents=tuple(agents))
+
+
+def with_spec(design, evaluation=None, stop=STOP, power=None, u_step=None):
+    spec = design.spec
+    spec = replace(spec, simulation=replace(spec.simulation, stop_time=stop),
+                   evaluation=replace(spec.evaluation, **(evaluation or {})),
+                   faults=tuple(f for f in spec.faults if f.start < stop))
+    if power is not None:
+        spec = replace(spec, disturbance=replace(spec.disturbance, power=power))
+    if u_step is not None:
+        spec = replace(spec, agents=tuple(replace(a, u_step=(u_step[0], u_step[1] * a.u)) for a in spec.agents))
+    return replace(design, spec=spec)
+
+
+def residual_runs(design, seeds):
+    models = [a.model for a in design.agents]
+    out = []
+    for s in seeds:
+        res = cosimulate("numpy", design=design, record=absorb.record(models),
+                         parameters=run_parameters(design, seed=s, thresholds=None, faults=False))
+        out.append(absorb.residuals(res, models, design.spec.simulation.step))
+    return out
+
+
+@pytest.mark.slow
+def test_offset_model_predicts_the_fault_free_residual_of_a_perturbed_plant(paper_design):
+    """Fitted on a stepped run, the offset model predicts the residual of a run stepped elsewhere to 10 % of
+    its deterministic part: the residual's own measured maximum against the prediction's error."""
+    design = with_spec(paper_design("actuator"), {"residual_offset": "affine"}, power=0.0)
+    plant = replace(design, spec=perturbed(design.spec))
+    stepped = absorb.calibration_design(plant)
+    fitted = absorb.Fitted(stepped, residual_runs(stepped, [1]))
+    other = with_spec(plant, {"residual_offset": "affine"}, power=0.0, u_step=(7.3, 1.4))   # elsewhere, upwards
+    r = residual_runs(other, [2])[0]
+    h, k0 = other.spec.simulation.step, fitted.armed_from
+    for ad in other.agents:
+        m = ad.model
+        phi = absorb.regressors(m, absorb.inputs(other.spec, m, len(r[m.agent])), h)
+        measured = r[m.agent][k0:]
+        predicted = phi[k0:] @ fitted.offsets[m.agent].T
+        scale = np.abs(measured).max()
+        assert scale > 1e-3   # model error leaves a residual to predict
+        assert np.abs(measured - predicted).max() <= 0.1 * scale, m.agent
+
+
+@pytest.mark.slow
+def test_a_fault_free_operating_point_step_does_not_alarm(paper_design):
+    """Perturbed plants (10 %), offset model and adaptive threshold calibrated on 2 runs: a fault-free run whose
+    operating input steps to 1.4 u raises no flag after t_skip, at thresholds below the plain calibration's."""
+    both = {"residual_offset": "affine", "adaptive_threshold": True}
+    design = with_spec(paper_design("actuator"), both, stop=14.0)
+    plant = replace(design, spec=perturbed(design.spec))
+    cal = calibrate(plant, 2, engine="numpy", workers=1)
+    plain = calibrate(with_spec(plant, stop=14.0), 2, engine="numpy", workers=1)
+    assert all(cal.thresholds[i] < 0.5 * plain.thresholds[i] for i in plant.spec.ids)
+    run = with_spec(replace(plant, offsets=cal.offsets, slopes=cal.slopes), both, stop=14.0, u_step=(9.0, 1.4))
+    res = cosimulate("numpy", design=run, parameters=run_parameters(run, seed=77, thresholds=cal.thresholds,
+                                                                     faults=False))
+    armed = res.time > run.spec.evaluation.t_skip + run.spec.simulation.step
+    for i in run.spec.ids:
+        m = run.agent(i).model
+        assert not res.block(component_name(i, "observer"), "flag", m.nz)[armed].any(), i
+
+
+@pytest.mark.slow
+def test_pythonfmu_native_and_numpy_agree_with_offsets_slopes_and_a_step(tmp_path, paper_design):
+    from native_support import need_compiler
+    from masfdi.build_fmus.builder import build_network
+    need_compiler()
+    design = with_spec(paper_design("actuator"), stop=3.0, u_step=(1.5, 2.0))
+    rng = np.random.default_rng(5)
+    offsets = {ad.model.agent: 0.01 * rng.standard_normal((ad.model.nz, ad.model.n + sum(ad.model.input_sizes) + 1))
+               for ad in design.agents}
+    design = replace(design, offsets=offsets, slopes={1: 0.004, 3: 0.002},
+                     spec=replace(design.spec, evaluation=replace(design.spec.evaluation, t_skip=1.0)))
+    thresholds = {1: 0.01, 2: 0.012, 3: 0.011, 4: 0.009}
+    params = run_parameters(design, seed=4, thresholds=thresholds)
+    runs = {"numpy": cosimulate("numpy", design=design, parameters=params)}
+    for backend in ("pythonfmu", "native"):
+        runs[backend] = cosimulate("fmpy", network_dir=build_network(design, tmp_path / backend, backend=backend),
+                                   parameters=params)
+    ref = runs["numpy"]
+    flags = 0
+    for i in design.spec.ids:
+        m = design.agent(i).model
+        for name, size in (("r", m.nz), ("J", m.nz), ("flag", m.nz), ("decision", None)):
+            want = ref.block(component_name(i, "observer"), name, size) if size else \
+                ref.signals[f"{component_name(i, 'observer')}.decision"]
+            for backend in ("pythonfmu", "native"):
+                got = runs[backend].block(component_name(i, "observer"), name, size) if size else \
+                    runs[backend].signals[f"{component_name(i, 'observer')}.decision"]
+                np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * max(1.0, np.abs(want).max()),
+                                           err_msg=f"{backend} agent {i} {name}")
+        flags += int(ref.block(component_name(i, "observer"), "flag", m.nz).sum())
+    assert flags > 0   # the comparison saw flags raised, so the thresholds' adaptive part was exercised
+    u = ref.block(component_name(1, "stimulus"), "u", 1)[:, 0]
+    assert set(np.round(u, 12)) >= {0.1, 0.2}   # the step happened
+
+
+def _paper(**evaluation):
+    data = spec_to_dict(default_spec())
+    data["evaluation"].update(evaluation)
+    if "threshold_rule" in evaluation:
+        data["evaluation"].pop("threshold_margin")
+    return data
+
+
+@pytest.mark.parametrize("evaluation, field, problem", [
+    ({"residual_offset": "quadratic"}, "evaluation.residual_offset", "unknown offset model"),
+    ({"adaptive_threshold": 1}, "evaluation.adaptive_threshold", "must be true or false"),
+    ({"calibration_level": 0.5}, "evaluation.calibration_level", "only meaningful with"),
+    ({"residual_offset": "affine", "calibration_level": 1.0}, "evaluation.calibration_level", "must differ from 1"),
+    ({"adaptive_threshold": True, "threshold_rule": "gev", "false_alarm_rate": 0.01}, "evaluation.adaptive_threshold",
+     "takes threshold_rule 'margin' only"),
+])
+def test_bad_options_are_refused_in_one_line(evaluation, field, problem):
+    with pytest.raises(SpecError) as err:
+        parse_spec(_paper(**evaluation), "net.toml")
+    text = str(err.value)
+    assert "\n" not in text and text.startswith(f"net.toml: {field}: ") and problem in text
+
+
+def test_bad_u_step_is_refused_and_a_good_one_round_trips():
+    data = _paper()
+    data["agents"][0]["u_step"] = {"time": -2.0, "u": [0.2]}
+    with pytest.raises(SpecError, match=r"^net.toml: agents\[0\].u_step.time: must be > 0"):
+        parse_spec(data, "net.toml")
+    data["agents"][0]["u_step"] = {"time": 40.0, "u": [0.2, 0.1]}
+    with pytest.raises(SpecError, match=r"^net.toml: agents\[0\].u_step.u: expected 1 entries"):
+        parse_spec(data, "net.toml")
+    data["agents"][0]["u_step"] = {"time": 40.0, "u": [0.2]}
+    data["evaluation"].update(residual_offset="affine", adaptive_threshold=True, calibration_level=0.7)
+    spec = parse_spec(data, "net.toml")
+    again = spec_to_dict(spec)
+    assert again["agents"][0]["u_step"] == {"time": 40.0, "u": [0.2]}
+    assert spec_to_dict(parse_spec(again, "net.toml")) == again
+    # the paper network states none of the options: its spec dump is what it was
+    assert not {"residual_offset", "adaptive_threshold", "calibration_level"} & set(spec_to_dict(default_spec())["evaluation"])
+    assert "u_step" not in spec_to_dict(default_spec())["agents"][0]
+
+
+def test_the_batched_engine_refuses_in_one_line(paper_design):
+    from masfdi.engines.batch import unsupported
+    design = with_spec(paper_design("actuator"), {"residual_offset": "affine"})
+    assert "no offset model" in unsupported(design)
+    assert "u_step" in unsupported(with_spec(paper_design("actuator"), u_step=(5.0, 2.0)))
+    assert unsupported(paper_design("actuator")) is None
