@@ -12,6 +12,9 @@ Algorithm 1 (masfdi_runtime.decide, naming the nearest single-fault hypothesis w
 masfdi_runtime.Confirmation until a new decision has persisted for ``confirm_time``; then
 ``x̂_{k+1} = Φ x̂_k + Γ [u_k; z_k]``, the exact ZOH of ``x̂' = (A - L C̄) x̂ + B_u u + L z``.
 Outputs after the step: ``xhat = x̂_{k+1}``; ``r, J, flag, decision`` at ``t_k``.
+With ``offset_gain`` (K) not all zero, ``r_k`` has the offset model ``K [x_m; u_k; 1]`` removed, and with
+``threshold_slope`` > 0 the flag compares J with ``J_th + slope q_k``, q the windowed RMS of ``|u|``
+(masfdi_runtime.Absorber: what masfdi.evaluation.absorb calibrates on the plants).
 Errors return fmi2Discard with an fmi2Error message on the FMI logger (see masfdi_plant.py).
 """
 import math

@@ -19,8 +19,8 @@ SMOKE = {
     "design_scaling.py": ["--sizes", "4", "--central-max-states", "0"],
     "false_alarm_calibration.py": ["--calibration", "2", "--validation", "2", "--stop-time", "6", "--workers", "1",
                                    "--rules", "margin", "--scenarios", "actuator"],
-    "model_error.py": ["--seeds", "1", "--scenarios", "actuator", "--rows", "exact,2", "--workers", "1",
-                       "--stop", "26"],
+    "model_error.py": ["--seeds", "1", "--scenarios", "actuator", "--rows", "2", "--workers", "1",
+                       "--stop", "26", "--absorb", "none,both", "--operating", "step", "--step-time", "22"],
     "isolation_quality.py": ["--networks", "1", "--designs", "L0", "--cal-seeds", "1", "--cal-stop", "6",
                              "--workers", "1", "--rules"],
 }

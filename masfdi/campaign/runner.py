@@ -28,6 +28,7 @@ from typing import Callable
 
 import numpy as np
 
+from masfdi.evaluation import absorb
 from masfdi.evaluation.calibration import calibrate
 from masfdi.design.synthesis import Design, design_network, require_scenario
 from masfdi.engines.registry import ENGINES, check_engine, cosimulate
@@ -300,7 +301,9 @@ def _check_settings(spec: Spec, scenario: str, engine: str | None, backend: str,
     from masfdi.jobs.workflow import check_scenario
     check_scenario(spec, scenario, CampaignError)
     if engine is None:  # the batched engine where it can run the network: it simulates the spec's matrices
-        engine = "fmpy" if (design.spec if design is not None else spec).external else "batch"
+        chosen_spec = design.spec if design is not None else spec
+        # the batched engine simulates the spec's matrices with fixed thresholds: no plant FMU, nothing absorbed
+        engine = "fmpy" if chosen_spec.external or absorb.absorbing(chosen_spec) else "batch"
     chosen = check_engine(engine)
     from masfdi.build_fmus.backends import BACKENDS, DEFAULT
     if backend not in BACKENDS:
@@ -337,6 +340,9 @@ def _campaign_design(spec: Spec, scenario: str, design: Design | None, chosen, t
         why = unsupported(design)
         if why:
             raise CampaignError("--engine", "engine", f"batch: {why}; use --engine numpy or fmpy")
+    if thresholds is not None and absorb.absorbing(design.spec):
+        raise CampaignError(thresholds_source or "thresholds", "thresholds", "given thresholds have no offset model "
+                            "or slope: evaluation.residual_offset / adaptive_threshold calibrate on the plants")
     if thresholds is not None:
         missing = [i for i in design.spec.ids if i not in thresholds]
         if missing:

@@ -127,34 +127,45 @@ class Fitted:
         ev, h = spec.evaluation, spec.simulation.step
         self.samples = window_samples(ev.window, h)
         self.armed_from = first_step(ev.t_skip, h)
-        self.offsets, self.envelopes = {}, {}
+        self.offsets, self.envelopes, self.held_out = {}, {}, {}
         for ad in design.agents:
             m = ad.model
             steps = len(runs[0][m.agent])
             u = inputs(spec, m, steps)
             phi = regressors(m, u, h)
-            K = (fit_offset([phi] * len(runs), [r[m.agent] for r in runs], self.armed_from)
-                 if ev.residual_offset == "affine" else None)
-            if K is not None:
-                self.offsets[m.agent] = K
+            rs = [r[m.agent] for r in runs]
+            if ev.residual_offset == "affine":
+                self.offsets[m.agent] = fit_offset([phi] * len(runs), rs, self.armed_from)
+                # a fit absorbs some of its own runs' noise: each calibration run is judged by the fit on the
+                # others (when there are others), so its maximum is one an unseen run can reach
+                self.held_out[m.agent] = ([fit_offset([phi] * (len(runs) - 1), rs[:j] + rs[j + 1:], self.armed_from)
+                                           for j in range(len(runs))] if len(runs) > 1
+                                          else [self.offsets[m.agent]])
             if ev.adaptive_threshold:
                 q = input_rms(u, self.samples)[self.armed_from:]
-                Js = [evaluation(r[m.agent], phi, K, self.samples)[self.armed_from:].max(axis=1) for r in runs]
+                Js = [evaluation(r, phi, self._K(m.agent, j, True), self.samples)[self.armed_from:].max(axis=1)
+                      for j, r in enumerate(rs)]
                 self.envelopes[m.agent] = envelope(Js, [q] * len(runs))
 
-    def maxima(self, design, runs: list[dict[int, np.ndarray]]) -> dict[int, np.ndarray]:
+    def _K(self, agent: int, run: int, held_out: bool):
+        if agent not in self.offsets:
+            return None
+        return self.held_out[agent][run] if held_out else self.offsets[agent]
+
+    def maxima(self, design, runs: list[dict[int, np.ndarray]], held_out: bool = False) -> dict[int, np.ndarray]:
         """Per agent, per run (of ``design``'s schedule): the armed maximum of J with the offset removed, over
-        the envelope where the threshold adapts."""
+        the envelope where the threshold adapts; ``held_out``: the runs are the calibration's own, each judged
+        by the offset model fitted on the others."""
         spec = design.spec
         h = spec.simulation.step
         out = {}
         for ad in design.agents:
             m = ad.model
             values = []
-            for r in runs:
+            for j, r in enumerate(runs):
                 u = inputs(spec, m, len(r[m.agent]))
                 phi = regressors(m, u, h)
-                J = evaluation(r[m.agent], phi, self.offsets.get(m.agent), self.samples)[self.armed_from:].max(axis=1)
+                J = evaluation(r[m.agent], phi, self._K(m.agent, j, held_out), self.samples)[self.armed_from:].max(axis=1)
                 if m.agent in self.envelopes:
                     J0, beta = self.envelopes[m.agent]
                     J = J / (J0 + beta * input_rms(u, self.samples)[self.armed_from:])
@@ -173,3 +184,30 @@ class Fitted:
             else:
                 J_th[i] = c
         return J_th, slopes
+
+
+def operating_thresholds(design, thresholds: dict[int, float]) -> dict[int, float]:
+    """The thresholds the observers apply at the spec's operating input (J_th + slope |u|, the windowed RMS of a
+    constant u being |u|): what the isolation ranges and the explanations of a run compare with."""
+    spec = design.spec
+    out = dict(thresholds)
+    for i, slope in design.slopes.items():
+        u = np.concatenate([spec.agent(j).u for j in design.agent(i).model.members])
+        out[i] = thresholds[i] + slope * float(np.linalg.norm(u))
+    return out
+
+
+def absorbed_report(design, calibration) -> dict:
+    """report.json's entries of an absorbing calibration: the offset models, the slopes, the calibration runs'
+    schedule; none without one."""
+    ev = design.spec.evaluation
+    if not absorbing(design.spec):
+        return {}
+    return {"absorb": {
+        "residual_offset": ev.residual_offset, "adaptive_threshold": ev.adaptive_threshold,
+        "calibration_level": ev.calibration_level,
+        "offset_gain": {str(i): np.asarray(K).tolist() for i, K in sorted(design.offsets.items())},
+        "threshold_slope": {str(i): float(design.slopes.get(i, 0.0)) for i in design.spec.ids},
+        "thresholds_at_operating_input": operating_thresholds(design, calibration.thresholds),
+        "note": "thresholds are J_th; a flag is raised when J of the residual with r_off = K [x_m; u; 1] removed "
+                "exceeds J_th + threshold_slope x the windowed RMS of |u|"}}

@@ -238,7 +238,7 @@ def _calibrate_absorbing(design, cal: list[int], val: list[int], **run) -> Calib
     stepped = absorb.calibration_design(design)
     runs = fault_free_maxima(stepped, cal, residuals=True, **run)
     fitted = absorb.Fitted(stepped, runs)
-    first = fitted.maxima(stepped, runs)
+    first = fitted.maxima(stepped, runs, held_out=True)
     validation = fitted.maxima(design, fault_free_maxima(design, val, residuals=True, **run)) if val else \
         {i: np.zeros(0) for i in first}
     choices = choose_thresholds(spec, first)

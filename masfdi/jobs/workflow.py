@@ -28,6 +28,7 @@ import io
 import json
 import math
 from contextlib import contextmanager, nullcontext
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
@@ -37,6 +38,7 @@ from masfdi.build_fmus.builder import build_network
 from masfdi.build_fmus.ssp import export_ssp
 from masfdi.design.synthesis import Design, design_network, save_design
 from masfdi.evaluation import thresholds as th
+from masfdi.evaluation.absorb import absorbed_report, operating_thresholds
 from masfdi.evaluation.calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
 from masfdi.design.decision_range import decision_report
 from masfdi.engines.registry import ENGINES, check_engine, cosimulate, fmu_engines
@@ -132,7 +134,7 @@ def report_dict(design: Design, calibration: Calibration, evaluation: Evaluation
     return {
         "scenario": spec.scenario,
         "engine": calibration.engine,
-        "thresholds": {str(i): choices[i].threshold for i in spec.ids},
+        "thresholds": {str(i): calibration.thresholds[i] for i in spec.ids},
         "false_alarm_rate": calibration.false_alarm_rate,
         "false_alarm_runs": {str(i): n for i, n in fa_per_agent.items()},
         "false_alarm_target": target,
@@ -478,6 +480,9 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
                             if progress else None)
     models = [a.model for a in design.agents]
     thresholds = calibration.thresholds
+    # what an absorbing calibration fitted on the plants goes into the observers with the thresholds
+    design = replace(design, offsets=calibration.offsets, slopes=calibration.slopes)
+    at_operation = operating_thresholds(design, thresholds)
 
     # The folder's FMUs carry the calibrated thresholds, so they detect faults as they are.
     build_network(design, network_dir, thresholds=thresholds, backend=backend, plants=plants)
@@ -488,7 +493,7 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
                          progress=(lambda t, stop: progress(f"{scenario}: fault run", t / stop)) if progress else None)
     # interrupted: what was recorded is in results.csv; no report from half a run
     results.raise_if_interrupted(f"the results so far are in {out_dir / 'results.csv'}")
-    evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, thresholds)
+    evaluation = evaluate(results, design.spec, models, {a.model.agent: a.L for a in design.agents}, at_operation)
     no_ssp = ssp_problem(plants)
     if no_ssp is None:
         export_ssp(network_dir, out_dir / "network.ssp", parameters=params)  # the same run, for other FMI tools
@@ -497,7 +502,8 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
     report["engine"] = engine  # of the fault run; the calibration's may be the batched engine
     report["calibration"]["engine"] = calibration.engine
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
-    report["isolation_ranges"] = range_report(design, thresholds)
+    report["isolation_ranges"] = range_report(design, at_operation)
+    report.update(absorbed_report(design, calibration))
     # ... and the amplitudes for which each agent's decision, reading its neighbours' patterns too, names it.
     report["decision_ranges"] = decision_report(design, thresholds)
     if plants:
