@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -65,11 +66,12 @@ def residual_runs(design, seeds):
 def test_offset_model_predicts_the_fault_free_residual_of_a_perturbed_plant(paper_design):
     """Fitted on a stepped run, the offset model predicts the residual of a run stepped elsewhere to 10 % of
     its deterministic part: the residual's own measured maximum against the prediction's error."""
-    design = with_spec(paper_design("actuator"), {"residual_offset": "affine"}, power=0.0)
+    # 24 s: each agent's calibration step has 3 s to settle before the next one's
+    design = with_spec(paper_design("actuator"), {"residual_offset": "affine"}, stop=24.0, power=0.0)
     plant = replace(design, spec=perturbed(design.spec))
     stepped = absorb.calibration_design(plant)
     fitted = absorb.Fitted(stepped, residual_runs(stepped, [1]))
-    other = with_spec(plant, {"residual_offset": "affine"}, power=0.0, u_step=(7.3, 1.4))   # elsewhere, upwards
+    other = with_spec(plant, {"residual_offset": "affine"}, stop=24.0, power=0.0, u_step=(9.3, 1.4))  # elsewhere, up
     r = residual_runs(other, [2])[0]
     h, k0 = other.spec.simulation.step, fitted.armed_from
     for ad in other.agents:
@@ -90,7 +92,8 @@ def test_a_fault_free_operating_point_step_does_not_alarm(paper_design):
     design = with_spec(paper_design("actuator"), both, stop=14.0)
     plant = replace(design, spec=perturbed(design.spec))
     cal = calibrate(plant, 2, engine="numpy", workers=1)
-    plain = calibrate(with_spec(plant, stop=14.0), 2, engine="numpy", workers=1)
+    plain = calibrate(with_spec(plant, {"residual_offset": "none", "adaptive_threshold": False}, stop=14.0), 2,
+                      engine="numpy", workers=1)
     assert all(cal.thresholds[i] < 0.5 * plain.thresholds[i] for i in plant.spec.ids)
     run = with_spec(replace(plant, offsets=cal.offsets, slopes=cal.slopes), both, stop=14.0, u_step=(9.0, 1.4))
     res = cosimulate("numpy", design=run, parameters=run_parameters(run, seed=77, thresholds=cal.thresholds,
@@ -184,3 +187,65 @@ def test_the_batched_engine_refuses_in_one_line(paper_design):
     assert "no offset model" in unsupported(design)
     assert "u_step" in unsupported(with_spec(paper_design("actuator"), u_step=(5.0, 2.0)))
     assert unsupported(paper_design("actuator")) is None
+
+
+@pytest.mark.slow
+def test_masfdi_run_on_perturbed_plant_fmus_reports_the_absorbing_calibration_and_isolates(plant_fmu, tmp_path,
+                                                                                           paper_design):
+    """Every agent's plant the Reference StateSpace with its matrices 10 % off and every operating input stepping
+    to 1.5 u at 11.5 s (between two faults): the plain calibration's thresholds cover the model error and lose
+    faults; with the offset model and the adaptive threshold the run isolates every fault, no fault-free
+    validation run (stepping too) alarms, and report.json says what was fitted."""
+    from test_external_plants import short_paper, statespace_agent, write_spec
+    from masfdi.jobs.workflow import run_scenario
+    from masfdi.model.spec import load_spec
+
+    (tmp_path / "plants").mkdir()
+    fmu = tmp_path / "plants" / "StateSpace.fmu"
+    fmu.write_bytes(plant_fmu("StateSpace").read_bytes())
+    data = short_paper()
+    # faults 5 s apart: thresholds near the exact model's see the tail of one fault's residual for seconds
+    data["simulation"]["stop_time"] = 28.0
+    for k, f in enumerate(data["faults"]):
+        f["start"], f["stop"] = (float(7 * (k % 3 + 1)), float(7 * (k % 3 + 1) + 2))
+    for a in data["agents"]:
+        rng = np.random.default_rng([a["id"], 100])
+        a.update(statespace_agent(a, "plants/StateSpace.fmu"))
+        start = a["plant"]["start"]
+        off = lambda M: np.array(M) * (1 + 0.1 * rng.choice([-1.0, 1.0], np.shape(M)))  # noqa: E731
+        while True:
+            A = off(start["A"])
+            if np.linalg.eigvals(A).real.max() < 0:
+                break
+        start.update(A=A.tolist(), B=off(start["B"]).tolist(), C=off(start["C"]).tolist())
+        a["plant"]["tolerance"] = a["plant"]["warn"] = 100.0   # the model error is the point
+        a["u_step"] = {"time": 11.5, "u": [1.5 * v for v in a["u"]]}
+    plain = run_scenario(load_spec(write_spec(tmp_path, data, "plain.toml")), "actuator", tmp_path / "plain",
+                         seeds=3, plots=False)
+    data["evaluation"].update(residual_offset="affine")
+    r = run_scenario(load_spec(write_spec(tmp_path, data, "absorb.toml")), "actuator", tmp_path / "absorb",
+                     seeds=3, plots=False)
+    assert not plain["all_isolated"] and "absorb" not in plain
+    assert r["all_isolated"], r["not_isolated"]
+    assert r["false_alarm_runs"] == {"1": 0, "2": 0, "3": 0, "4": 0}
+    entry = json.loads((tmp_path / "absorb" / "report.json").read_text())["absorb"]
+    assert entry["residual_offset"] == "affine" and entry["adaptive_threshold"] is False
+    for i in ("1", "2", "3", "4"):
+        m = paper_design("actuator").agent(int(i)).model
+        K = np.array(entry["offset_gain"][i])
+        assert K.shape == (m.nz, m.n + sum(m.input_sizes) + 1) and np.abs(K).max() > 0
+        assert entry["thresholds_at_operating_input"][i] >= r["thresholds"][i]
+        assert r["thresholds"][i] < plain["thresholds"][i]
+
+
+def test_a_campaign_refuses_given_thresholds_with_an_absorbing_spec(tmp_path, paper_design):
+    """Thresholds from elsewhere come with no offset model or slope: refused in one line before any work."""
+    from masfdi.campaign.runner import run_campaign
+    from masfdi.errors import CampaignError
+    design = with_spec(paper_design("actuator"), {"residual_offset": "affine"})
+    with pytest.raises(CampaignError) as err:
+        run_campaign(design.spec, tmp_path / "c", seeds=1, engine="numpy", design=design,
+                     thresholds={i: 0.05 for i in design.spec.ids}, thresholds_source="th.json")
+    text = str(err.value)
+    assert "\n" not in text and text.startswith("th.json: thresholds: given thresholds have no offset model")
+    assert not (tmp_path / "c").exists() or not any((tmp_path / "c").iterdir())

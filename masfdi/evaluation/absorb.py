@@ -210,4 +210,6 @@ def absorbed_report(design, calibration) -> dict:
         "threshold_slope": {str(i): float(design.slopes.get(i, 0.0)) for i in design.spec.ids},
         "thresholds_at_operating_input": operating_thresholds(design, calibration.thresholds),
         "note": "thresholds are J_th; a flag is raised when J of the residual with r_off = K [x_m; u; 1] removed "
-                "exceeds J_th + threshold_slope x the windowed RMS of |u|"}}
+                "exceeds J_th + threshold_slope x the windowed RMS of |u|; calibration.sup_J and run_maxima are of "
+                "that J (each calibration run's with the offset model fitted on the other runs), over the envelope "
+                "J0 + beta q where the threshold adapts"}}

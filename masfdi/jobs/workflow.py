@@ -38,7 +38,7 @@ from masfdi.build_fmus.builder import build_network
 from masfdi.build_fmus.ssp import export_ssp
 from masfdi.design.synthesis import Design, design_network, save_design
 from masfdi.evaluation import thresholds as th
-from masfdi.evaluation.absorb import absorbed_report, operating_thresholds
+from masfdi.evaluation.absorb import absorbed_report, absorbing, operating_thresholds
 from masfdi.evaluation.calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
 from masfdi.design.decision_range import decision_report
 from masfdi.engines.registry import ENGINES, check_engine, cosimulate, fmu_engines
@@ -545,7 +545,10 @@ def external_plant_report(design: Design, plants: dict, checks: dict, maxima: di
             "fault_free_J_vs_design_model": {
                 "what": "sup of J over the fault-free calibration runs (t >= t_skip): measured on the network as run, "
                         "and predicted from the design model alone (masfdi.design.auto_choice.noise_sup, the same runs and length, "
-                        "its own noise draws); the ratio shows how much model error the thresholds absorb",
+                        "its own noise draws); the ratio shows how much model error the thresholds absorb"
+                        + ("; with evaluation.residual_offset / adaptive_threshold the measured J is that of the "
+                           "residual with the offset model removed, over the envelope J0 + beta q where the "
+                           "threshold adapts (see absorb)" if absorbing(spec) else ""),
                 "agents": compared}}
 
 
