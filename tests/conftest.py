@@ -58,6 +58,7 @@ MODULE_SECONDS = {
     "test_step_grid.py": 11,
     "test_identify.py": 130,   # measured 2026-12-24 at a load average of 20 (its masfdi run: 101 s)
     "test_augment.py": 108, "test_controllers.py": 166,
+    "test_absorb.py": 60,
 }
 
 

@@ -137,6 +137,7 @@ class Agent:
     controller: ControllerFMU | None = None  # the user's controller FMU; None: u is the step amplitude u
     uncertainty: float | None = None  # [agents.uncertainty] relative: bound on the relative error of each
     #                                   entry of A, B, C, Bf that the design plans for (masfdi.design.uncertainty)
+    u_step: tuple[float, np.ndarray] | None = None  # (time, u): the operating input steps to u at that time
 
     @property
     def n(self) -> int:
@@ -201,6 +202,9 @@ class Evaluation:
     false_alarm_confidence: float = 0.95     # the target holds with this confidence
     decision_rule: str = "exact"   # Algorithm 1 as printed, or "nearest" (masfdi.runtime.decide)
     max_mismatched_blocks: int = 1  # "nearest": the named hypothesis may miss this many blocks
+    residual_offset: str = "none"   # "affine": an offset model of the fault-free residual, calibrated and removed
+    adaptive_threshold: bool = False  # J_th grows with the windowed RMS of the operating input (calibrated)
+    calibration_level: float = 0.5  # those calibrations: the operating input steps to this x u mid-run
 
     @property
     def block_budget(self) -> int:
@@ -384,9 +388,10 @@ def _not_toml(text: str, exc: Exception) -> str:
 
 
 _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agents", "faults"}
-_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "plant", "controller",
+_AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "u_step", "plant", "controller",
                "uncertainty"}
 _CONTROLLER_KEYS = {"fmu", "inputs", "u", "start"}
+RESIDUAL_OFFSETS = ("none", "affine")
 _PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", "identify", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
 
@@ -533,6 +538,32 @@ def _decision_rule(r: _Reader) -> dict:
     return out
 
 
+def _absorption(r: _Reader) -> dict:
+    out = {}
+    if r.has("residual_offset"):
+        kind = r.raw("residual_offset")
+        if not isinstance(kind, str) or kind not in RESIDUAL_OFFSETS:
+            raise r.error("residual_offset", f"unknown offset model {shown(kind)}; expected one of "
+                                             f"{', '.join(RESIDUAL_OFFSETS)}")
+        out["residual_offset"] = kind
+    if r.has("adaptive_threshold"):
+        if not isinstance(r.raw("adaptive_threshold"), bool):
+            raise r.error("adaptive_threshold", f"must be true or false, got {shown(r.raw('adaptive_threshold'))}")
+        out["adaptive_threshold"] = r.raw("adaptive_threshold")
+    if r.has("calibration_level"):
+        if out.get("residual_offset", "none") == "none" and not out.get("adaptive_threshold"):
+            raise r.error("calibration_level", "only meaningful with residual_offset = 'affine' or "
+                                               "adaptive_threshold = true")
+        level = r.number("calibration_level", positive=True)
+        if level == 1.0:
+            raise r.error("calibration_level", "must differ from 1 (the second operating point of the calibration)")
+        out["calibration_level"] = level
+    if out.get("adaptive_threshold") and r.has("threshold_rule") and r.raw("threshold_rule") != "margin":
+        raise r.error("adaptive_threshold", "takes threshold_rule 'margin' only (its slope is fitted to the "
+                                            "calibration runs' envelope)")
+    return out
+
+
 def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
     """Validate the parsed TOML ``data`` of a spec read from ``source``.
 
@@ -563,13 +594,13 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
     ev_r = _Reader(source, data.get("evaluation", {}), "evaluation",
                    {"window", "t_skip", "confirm_time", "tail", "threshold_margin", "threshold_rule",
                     "false_alarm_rate", "false_alarm_period", "false_alarm_confidence", "decision_rule",
-                    "max_mismatched_blocks"})
+                    "max_mismatched_blocks", "residual_offset", "adaptive_threshold", "calibration_level"})
     ev = Evaluation(window=ev_r.number("window", 1.0, positive=True),
                     t_skip=ev_r.number("t_skip", 5.0, nonnegative=True),
                     confirm_time=ev_r.number("confirm_time", 0.2, positive=True),
                     tail=ev_r.number("tail", 5.0, nonnegative=True),
                     threshold_margin=ev_r.number("threshold_margin", 1.2, positive=True),
-                    **_false_alarm_target(ev_r), **_decision_rule(ev_r))
+                    **_false_alarm_target(ev_r), **_decision_rule(ev_r), **_absorption(ev_r))
     for key in ("window", "confirm_time"):
         _whole_steps(ev_r, key, getattr(ev, key), sim.step)
     if ev.t_skip >= sim.stop_time:
@@ -748,7 +779,14 @@ def _parse_agent(source: str, table, k: int, linearizer=None, context=None) -> A
                                         "yet (masfdi augment takes such a system from its SSP archive)")
         controller = _parse_controller(source, r.raw("controller"), f"agents[{k}].controller", ny, B.shape[1])
     uncertainty = _parse_uncertainty(source, r.raw("uncertainty"), r.name("uncertainty")) if r.has("uncertainty") else None
-    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant, controller, uncertainty)
+    u_step = None
+    if r.has("u_step"):
+        st = _Reader(source, r.raw("u_step"), r.name("u_step"), {"time", "u"})
+        u_step = (st.number("time", positive=True), st.vector("u", B.shape[1]))
+    if u_step is not None and controller is not None:
+        raise r.error("u_step", "the agent's u comes from its controller FMU ([agents.controller]): step the "
+                                "controller's reference instead")
+    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant, controller, uncertainty, u_step)
 
 
 def _parse_uncertainty(source: str, table, where: str) -> float:
@@ -937,6 +975,9 @@ def _evaluation_dict(ev: Evaluation) -> dict:
     if ev.decision_rule == DEFAULT_DECISION_RULE:  # the default: left out, so specs from before the option keep their keys
         out.pop("decision_rule")
         out.pop("max_mismatched_blocks")
+    for key in ("residual_offset", "adaptive_threshold", "calibration_level"):   # opt-in: left out when off
+        if out[key] == getattr(Evaluation, key):
+            out.pop(key)
     if ev.threshold_rule == "margin":
         out.pop("false_alarm_confidence")
     else:
@@ -956,7 +997,8 @@ def spec_to_dict(spec: Spec) -> dict:
                     **{k: getattr(a, k).tolist() for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u")},
                     **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {}),
                     **({"controller": controller_to_dict(a.controller)} if a.controller is not None else {}),
-                    **({"uncertainty": {"relative": a.uncertainty}} if a.uncertainty is not None else {})}
+                    **({"uncertainty": {"relative": a.uncertainty}} if a.uncertainty is not None else {}),
+                    **({"u_step": {"time": a.u_step[0], "u": a.u_step[1].tolist()}} if a.u_step is not None else {})}
                    for a in spec.agents],
         "faults": [{"agent": f.agent, "kind": f.kind, "amplitude": list(f.amplitude),
                     "start": f.start, "stop": f.stop} for f in spec.faults],
