@@ -251,6 +251,20 @@ def test_a_controller_on_a_plant_fmu_and_the_numpy_reference_are_refused(plant_f
     with pytest.raises(SpecError, match=r"agents\[0\].controller.fmu: agents \[1, 2, 3, 4\] have a controller FMU in "
                                         "the loop, which the numpy engine cannot run"):
         check_engines(spec, {}, engine="numpy")
+    # what steps the stimuli's u (an operating-point step, the absorbing calibration) has nothing to step here
+    data = tomllib.loads(path.read_text())
+    data["evaluation"]["residual_offset"] = "affine"
+    absorbing = tmp_path / "absorbing.toml"
+    absorbing.write_text(dumps_toml(data), encoding="utf-8")
+    with pytest.raises(SpecError, match=r"evaluation.residual_offset: agents \[1, 2, 3, 4\] have a controller FMU in "
+                                        "the loop, whose u the absorbing calibration cannot step"):
+        check_engines(load_spec(absorbing).for_scenario("actuator"), {}, engine="fmpy")
+    data["evaluation"]["residual_offset"] = "none"
+    data["agents"][1]["u_step"] = {"time": 5.0, "u": [0.2]}
+    stepped = tmp_path / "stepped.toml"
+    stepped.write_text(dumps_toml(data), encoding="utf-8")
+    with pytest.raises(SpecError, match=r"agents\[1\].u_step: the agent's u comes from its controller FMU"):
+        load_spec(stepped)
     text = path.read_text().replace("[agents.controller]", '[agents.plant]\nfmu = "StateSpace.fmu"\nu = "u[1]"\n'
                                     'y = "y"\n\n[agents.controller]', 1)
     path.write_text(text)
