@@ -54,7 +54,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from masfdi.evaluation.calibration import choose_thresholds, fault_free_maxima  # noqa: E402
 from masfdi.design.decision_range import network_decision_ranges  # noqa: E402
 from masfdi.design.synthesis import AgentDesign, Design, design_network  # noqa: E402
-from masfdi.runtime import Confirmation, decide, predicted_pattern, steps_per  # noqa: E402
+from masfdi.runtime import Confirmation, block_margins, decide, explain, predicted_pattern, steps_per  # noqa: E402
 from masfdi.engines.reference import simulate  # noqa: E402
 from masfdi.model.spec import SpecError  # noqa: E402
 from masfdi.design.isolation_range import network_ranges  # noqa: E402
@@ -89,10 +89,10 @@ def two_hop(spec, j: int) -> list[int]:
     return sorted(near)
 
 
-RULES = ("exact", "nearest")
+RULES = ("exact", "nearest", "explain")
 
 
-def decide_by_pattern(patterns, budget: int) -> int:
+def decide_by_pattern(patterns, budget: int, margins=None) -> int:
     """An experiment, not a masfdi rule: the nearest hypothesis counted in whole patterns (an agent whose
     pattern differs from the prediction in any number of blocks costs 1), if unique and <= ``budget``."""
     if not any(np.any(f) for _, f in patterns.values()):
@@ -104,20 +104,39 @@ def decide_by_pattern(patterns, budget: int) -> int:
     return hyps[off.index(best)] if off.count(best) == 1 and best <= budget else 0
 
 
+def capped_explain(patterns, margins, cap: int) -> int:
+    """An experiment, not a masfdi rule: the explaining rule's choice, kept only if it costs at most ``cap``
+    (2 per lit block, 1 per silent one)."""
+    named = explain(patterns, 0, margins)
+    if not named:
+        return 0
+    cost = 0
+    for m, f in patterns.values():
+        p, f = predicted_pattern(m, named), np.asarray(f, bool)
+        cost += 2 * int(np.sum(f & ~p)) + int(np.sum(p & ~f))
+    return named if cost <= cap else 0
+
+
 def rule_functions(budget: int, extra: tuple[int, ...]) -> dict:
-    """name -> (decide(patterns), blocks it may mismatch or None): the exact and the nearest rule, the nearest
-    with the ``extra`` budgets (sensitivity), and the whole-pattern experiment."""
-    rules = {"exact": (lambda p: decide(p, 0), 0), "nearest": (lambda p: decide(p, budget), budget)}
+    """name -> (decide(patterns, margins), blocks it may mismatch or None): the exact, the nearest and the
+    explaining rule, the nearest with the ``extra`` budgets (sensitivity), and the whole-pattern experiment."""
+    rules = {"exact": (lambda p, m: decide(p, 0), 0), "nearest": (lambda p, m: decide(p, budget), budget),
+             "explain": (lambda p, m: explain(p, 0, m), None)}
     for b in extra:
-        rules[f"nearest, {b} blocks"] = (lambda p, b=b: decide(p, b), b)
-    rules["nearest, 1 pattern (experiment)"] = (lambda p: decide_by_pattern(p, 1), None)
+        rules[f"nearest, {b} blocks"] = (lambda p, m, b=b: decide(p, b), b)
+    rules["nearest, 1 pattern (experiment)"] = (lambda p, m: decide_by_pattern(p, 1), None)
+    for cost in (3, 100):  # how dear a lit block should be (100: explain every fired block unless none can)
+        rules[f"explain, lit block costs {cost} (experiment)"] = (lambda p, m, c=cost: explain(p, 0, m, c), None)
+    for cap in (3, 4):  # the explaining rule naming only a hypothesis that costs at most this much
+        rules[f"explain, cost <= {cap} (experiment)"] = (lambda p, m, c=cap: capped_explain(p, m, c), None)
     return rules
 
 
-def replay_decisions(d: Design, res, rule) -> dict[int, np.ndarray]:
-    """Every agent's decision over the run ``res`` under ``rule`` (patterns -> agent), from the recorded
-    flags. As in masfdi.engines.reference, the decision recorded at row n is made from the agent's own flags
-    recorded at row n and its neighbours' flags recorded at row n - 1, then confirmed."""
+def replay_decisions(d: Design, res, rule, thresholds) -> dict[int, np.ndarray]:
+    """Every agent's decision over the run ``res`` under ``rule`` ((patterns, margins) -> agent), from the
+    recorded flags and J. As in masfdi.engines.reference, the decision recorded at row n is made from the
+    agent's own flags and J recorded at row n and its neighbours' flags recorded at row n - 1, then confirmed.
+    The margins are read only where the rule without them names nobody (they only break its ties)."""
     spec = d.spec
     confirm = steps_per(spec.evaluation.confirm_time, spec.simulation.step, "confirm_time")
     rows = res.time.size
@@ -133,6 +152,8 @@ def replay_decisions(d: Design, res, rule) -> dict[int, np.ndarray]:
         lit = blocks[m.agent].any(axis=1)
         for j, _ in readers:
             lit[1:] |= blocks[j][:-1].any(axis=1)
+        J = np.column_stack([res.signals[f"agent{m.agent}_observer.J[{c + 1}]"] for c in range(m.nz)])
+        J_th = thresholds.get(m.agent, np.inf)
         conf, named = Confirmation(confirm), np.zeros(rows, dtype=int)
         seen: dict[bytes, int] = {}  # a rule is a function of the patterns: each distinct set decided once
         for n in range(1, rows):
@@ -142,8 +163,10 @@ def replay_decisions(d: Design, res, rule) -> dict[int, np.ndarray]:
                 if key not in seen:
                     pats = {m.agent: (m.members, blocks[m.agent][n])}
                     pats.update({j: (ms, blocks[j][n - 1]) for j, ms in readers})
-                    seen[key] = rule(pats)
-                cand = seen[key]
+                    seen[key] = (rule(pats, None), pats)
+                cand, pats = seen[key]
+                if not cand:
+                    cand = rule(pats, {m.agent: block_margins(J[n], J_th, m.ny)})
             named[n] = conf.update(cand)
         out[m.agent] = named
     return out
@@ -179,12 +202,12 @@ def evaluate_design(d: Design, cal_seeds, val_seeds, cal_stop: float, budget: in
         r = simulate(d, seed=s, stop_time=cal_stop, faults=False, thresholds=thresholds)
         keep = r.time >= ev.t_skip
         for rule, (fn, _) in rules.items():
-            named = replay_decisions(d, r, fn)
+            named = replay_decisions(d, r, fn, thresholds)
             val_named[rule] += sum(bool((v[keep] != 0).any()) for v in named.values())
     fa = alarms / (len(val_seeds) * len(models))
     res = simulate(d, thresholds=thresholds)
     t, h = res.time, spec.simulation.step
-    replayed = {rule: replay_decisions(d, res, fn) for rule, (fn, _) in rules.items()}
+    replayed = {rule: replay_decisions(d, res, fn, thresholds) for rule, (fn, _) in rules.items()}
     for i, v in replayed["exact"].items():  # the replay decides as the observers do
         if not np.array_equal(v, res.signals[f"agent{i}_observer.decision"].astype(int)):
             raise AssertionError(f"replayed decisions of agent {i} differ from the simulated ones")
@@ -192,7 +215,7 @@ def evaluate_design(d: Design, cal_seeds, val_seeds, cal_stop: float, budget: in
     naming = {rule: {i: float(np.count_nonzero(v[quiet] != 0) * h) for i, v in named.items()}
               for rule, named in replayed.items()}
     ranges = {(r.fault_agent, r.agent): r for r in network_ranges(d, thresholds)}
-    budgets = tuple(sorted({b for _, b in rules.values() if b is not None}))
+    budgets = tuple(sorted({b for _, b in rules.values() if b is not None}, key=str))
     dranges = network_decision_ranges(d, thresholds, budgets)
     drange = {rule: {(r.fault_agent, r.agent): r for r in dranges[b]} if b is not None else {}
               for rule, (_, b) in rules.items()}
@@ -350,8 +373,8 @@ def rule_stats(rows: list[dict], name: str) -> dict[str, dict[str, str]]:
         named_s = sum(v for r in res for v in r["naming"][rule].values())
         agents_quiet = sum(r["quiet_seconds"] * len(r["naming"][rule]) for r in res)
         val_named, pairs = sum(r["val_named"][rule] for r in res), sum(r["pairs"] for r in res)
-        both = [(c["rules"]["exact"]["delay"], c["rules"]["nearest"]["delay"]) for c in cases
-                if c["rules"]["exact"]["isolated"] and c["rules"]["nearest"]["isolated"]]
+        both = [(c["rules"]["exact"]["delay"], c["rules"][rule]["delay"]) for c in cases
+                if c["rules"]["exact"]["isolated"] and c["rules"][rule]["isolated"]]
         out[rule] = {
             "cases isolated": count(x["isolated"] for x in rc),
             "weak-neighbour cases isolated (one reader outside its pattern range, not the agent, others inside)":
@@ -368,19 +391,18 @@ def rule_stats(rows: list[dict], name: str) -> dict[str, dict[str, str]]:
             "false-alarm naming in the fault run (agent time outside faults)":
                 f"{fmt(named_s / agents_quiet if agents_quiet else None, pct=True)} ({named_s:.1f} s)",
             "validation runs: (run, agent) pairs naming anyone": f"{val_named} of {pairs}",
-            "median isolation delay, cases both rules isolate": fmt(_median([d[RULES.index(rule)] for d in both]),
-                                                                   unit=" s") + f" ({len(both)} cases)",
+            "median isolation delay, cases this rule and exact isolate": fmt(_median([d[1] for d in both]),
+                                                                            unit=" s") + f" ({len(both)} cases)",
         }
-    ex, ne = ([c["rules"][r] for c in cases] for r in RULES)
-    rise = float(np.mean([b["other"] - a["other"] for a, b in zip(ex, ne)])) if cases else 0.0
-    out["nearest"]["paired: isolated by exact, not by nearest"] = str(sum(a["isolated"] and not b["isolated"]
-                                                                          for a, b in zip(ex, ne)))
-    out["nearest"]["paired: isolated by nearest, not by exact"] = str(sum(b["isolated"] and not a["isolated"]
-                                                                          for a, b in zip(ex, ne)))
-    out["nearest"]["paired: named-another-agent share minus exact's"] = f"{100 * rise:+.2f} pp"
-    for key in ("paired: isolated by exact, not by nearest", "paired: isolated by nearest, not by exact",
-                "paired: named-another-agent share minus exact's"):
-        out["exact"][key] = ""
+    ex = [c["rules"]["exact"] for c in cases]
+    for rule in RULES[1:]:
+        ne = [c["rules"][rule] for c in cases]
+        rise = float(np.mean([b["other"] - a["other"] for a, b in zip(ex, ne)])) if cases else 0.0
+        out[rule]["paired: isolated by exact, not by this rule"] = str(sum(a["isolated"] and not b["isolated"]
+                                                                         for a, b in zip(ex, ne)))
+        out[rule]["paired: isolated by this rule, not by exact"] = str(sum(b["isolated"] and not a["isolated"]
+                                                                         for a, b in zip(ex, ne)))
+        out[rule]["paired: named-another-agent share minus exact's"] = f"{100 * rise:+.2f} pp"
     return out
 
 
@@ -395,30 +417,37 @@ def rule_table(rows: list[dict], name: str) -> str:
     return "\n".join(lines)
 
 
-def rule_verdict(rows: list[dict], name: str, budget: int) -> str:
-    """The issue's targets on the nearest rule, and every weak-neighbour case it leaves unisolated, with the
-    reason its decision range gives."""
+def rule_verdict(rows: list[dict], name: str, budget: int, rule: str = "nearest") -> str:
+    """The issue's targets on ``rule`` (the nearest or the explaining one), and every weak-neighbour case it
+    leaves unisolated, with the reason the decision range gives (the nearest rule's, for the explaining rule
+    the patterns' blocks off the signature and their margins)."""
     lines = []
     weak, rise = [], []
     for r in rows:
         for c in r["results"][name]["cases"]:
-            rise.append(c["rules"]["nearest"]["other"] - c["rules"]["exact"]["other"])
+            rise.append(c["rules"][rule]["other"] - c["rules"]["exact"]["other"])
             if weak_neighbour(c):
                 weak.append((r, c))
-    got = [c["rules"]["nearest"]["isolated"] for _, c in weak]
+    got = [c["rules"][rule]["isolated"] for _, c in weak]
     share = float(np.mean(got)) if got else None
     up = float(np.mean(rise)) if rise else 0.0
-    lines.append(f"target: >= {100 * TARGET_ISOLATED:.0f} % of the weak-neighbour cases isolated with the nearest rule "
-                 f"(max_mismatched_blocks = {budget}): "
+    label = f"the nearest rule (max_mismatched_blocks = {budget})" if rule == "nearest" else f"the {rule} rule"
+    lines.append(f"target: >= {100 * TARGET_ISOLATED:.0f} % of the weak-neighbour cases isolated with {label}: "
                  + (f"{100 * share:.1f} % ({sum(got)} of {len(got)}): {'met' if share >= TARGET_ISOLATED else 'NOT met'}"
                     if got else "no such case"))
-    lines.append(f"target: named-another-agent share rises by <= {100 * TARGET_OTHER_RISE:.1f} pp over all cases: "
+    lines.append(f"target: named-another-agent share rises by <= {100 * TARGET_OTHER_RISE:.1f} pp over all cases "
+                 f"({label}): "
                  f"{100 * up:+.2f} pp ({len(rise)} cases): {'met' if up <= TARGET_OTHER_RISE else 'NOT met'}")
     for r, c in weak:
-        x = c["rules"]["nearest"]
+        x = c["rules"][rule]
         if x["isolated"]:
             continue
-        if x["certified"]:
+        if rule != "nearest":
+            x = {**c["rules"]["nearest"], **{k: x[k] for k in ("share", "other")}}
+            why = (f"named faulty {100 * x['share']:.0f} %, another agent {100 * x['other']:.0f} %; the patterns "
+                   f"it reads are {x['wrong']} blocks off the signature at steady state (steady-state decision "
+                   f"of the nearest rule {x['steady']}, runner-up {x['runner_up']})")
+        elif x["certified"]:
             why = (f"inside its nearest-rule decision range (noise-free steady state) yet not isolated: "
                    f"depth {c['depth']:.2g}, named faulty {100 * x['share']:.0f} %, another agent {100 * x['other']:.0f} %")
         elif x["wrong"] is not None and x["wrong"] > budget:
@@ -504,7 +533,8 @@ def main(argv=None) -> None:
         for name in names:
             print(f"\ndecision rules on the {LABELS[name]} design (paired, the same runs)\n")
             print(rule_table(rows, name))
-            print(f"\n{rule_verdict(rows, name, args.budget)}")
+            for rule in RULES[1:]:
+                print(f"\n{rule_verdict(rows, name, args.budget, rule)}")
             print(f"\nsensitivity (both scenarios, paired against the exact rule)\n\n{sensitivity_table(rows, name)}")
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 

@@ -186,7 +186,8 @@ def component_data(design, thresholds: Mapping[int, float] | None = None,
             "J_th": th.get(i, NO_THRESHOLD), "no_threshold": NO_THRESHOLD, "window": float(spec.evaluation.window),
             "t_skip": float(spec.evaluation.t_skip),
             "confirm_time": float(getattr(spec.evaluation, "confirm_time", spec.simulation.step)),
-            "max_mismatched_blocks": int(spec.evaluation.block_budget), "xhat0": [0.0] * m.n})
+            "max_mismatched_blocks": int(spec.evaluation.block_budget),
+            "decision_rule": DECISION_RULES[spec.evaluation.decision_rule].code, "xhat0": [0.0] * m.n})
     return out
 
 
@@ -241,7 +242,7 @@ def network_description(design, components: dict[str, tuple[str, dict]],
                             "noise_seed": data["noise_seed"]}
         elif role == "observer":
             p = {"window": data["window"], "t_skip": data["t_skip"], "confirm_time": data["confirm_time"],
-                 "max_mismatched_blocks": data["max_mismatched_blocks"]}
+                 "max_mismatched_blocks": data["max_mismatched_blocks"], "decision_rule": data["decision_rule"]}
             if data["agent"] in th:
                 p = {"J_th": th[data["agent"]], **p}
             params[name] = p

@@ -185,8 +185,8 @@ def _observer_constants(data, step, groups) -> str:
 ROLE_GROUPS = {
     "stimulus": ("u_amplitude", "fault_start", "fault_stop", "fault_amplitude", "u", "f"),
     "plant": ("x0", "internal_noise", "noise_power", "noise_correlation_time", "noise_seed", "u", "f", "d", "y", "x"),
-    "observer": ("J_th", "window", "t_skip", "confirm_time", "max_mismatched_blocks", "xhat0", "xhat", "r", "J",
-                 "flag", "decision"),
+    "observer": ("J_th", "window", "t_skip", "confirm_time", "max_mismatched_blocks", "decision_rule", "xhat0",
+                 "xhat", "r", "J", "flag", "decision"),
 }
 ROLE_CONSTANTS = {"stimulus": _stimulus_constants, "plant": _plant_constants, "observer": _observer_constants}
 

@@ -6,9 +6,10 @@ gain L, and the members of every neighbour for the isolation decision); numerics
 The input stage forms the relative measurements ``z[b*ny + k + 1] = y{i}[k+1] - y{j_b}[k+1]``.
 In ``doStep(t_k, h)`` with the inputs held at ``t_k``: ``r_k = z_k - C̄ x̂_k``; windowed RMS ``J_k``
 (``W = round(window/h)`` samples); ``flag_k = J_k > J_th`` (0 before ``t_skip``); ``decision_k`` from
-Algorithm 1 (masfdi_runtime.decide, naming the nearest single-fault hypothesis within
-``max_mismatched_blocks`` blocks; 0 is the paper's exact rule) with the own flags and the neighbours'
-``flags{j}`` inputs, held by
+Algorithm 1 (the function of masfdi_runtime.RULE_FUNCTIONS that ``decision_rule`` selects: 0
+masfdi_runtime.decide, naming the nearest single-fault hypothesis within ``max_mismatched_blocks``
+blocks, 0 blocks being the paper's exact rule; 1 masfdi_runtime.explain, which also reads the own blocks'
+margins log(J/J_th)) with the own flags and the neighbours' ``flags{j}`` inputs, held by
 masfdi_runtime.Confirmation until a new decision has persisted for ``confirm_time``; then
 ``x̂_{k+1} = Φ x̂_k + Γ [u_k; z_k]``, the exact ZOH of ``x̂' = (A - L C̄) x̂ + B_u u + L z``.
 Outputs after the step: ``xhat = x̂_{k+1}``; ``r, J, flag, decision`` at ``t_k``.
@@ -55,6 +56,7 @@ class MasfdiObserver(MasfdiSlave):
         self.t_skip = float(data["t_skip"])
         self.confirm_time = float(data["confirm_time"])
         self.max_mismatched_blocks = int(data["max_mismatched_blocks"])
+        self.decision_rule = int(data["decision_rule"])
         self.xhat0 = [float(v) for v in data["xhat0"]]
 
         # all inputs live in one flat buffer [y of the members | u of the members | flags of the neighbours];
@@ -96,6 +98,10 @@ class MasfdiObserver(MasfdiSlave):
                         "blocks (0: every pattern exactly, the paper's Algorithm 1)",
                         lambda: self.max_mismatched_blocks,
                         lambda v: setattr(self, "max_mismatched_blocks", int(v)), minimum=0)
+        self._parameter(Integer, "decision_rule", "isolation rule's function: 0 the nearest hypothesis within "
+                        "max_mismatched_blocks blocks, 1 the hypothesis that explains the fired blocks best (a "
+                        "fired block it does not predict costs two silent ones, ties to the own blocks' log(J/J_th))",
+                        lambda: self.decision_rule, lambda v: setattr(self, "decision_rule", int(v)), minimum=0)
         for k in range(self.n):
             self._parameter(Real, masfdi_contract.element("xhat0", k + 1), f"initial estimate of the relative-model state {k + 1}",
                             lambda k=k: self.xhat0[k], lambda v, k=k: self.xhat0.__setitem__(k, float(v)))
@@ -143,6 +149,7 @@ class MasfdiObserver(MasfdiSlave):
             raise ValueError(f"window must be > 0, got {self.window!r}")
         if self.max_mismatched_blocks < 0:
             raise ValueError(f"max_mismatched_blocks must be >= 0, got {self.max_mismatched_blocks}")
+        self._decide = masfdi_runtime.rule_function(self.decision_rule)
         self.xhat = np.array(self.xhat0, dtype=float)
         self.r, self.J, self.flag, self.decision = np.zeros(self.nz), np.zeros(self.nz), np.zeros(self.nz), 0
         if self.J_th >= self._no_threshold and self._phase == "running":
@@ -177,7 +184,8 @@ class MasfdiObserver(MasfdiSlave):
             patterns = {self.agent: (self.members, masfdi_runtime.block_pattern(flag, self.ny))}
             for j in self.neighbors:
                 patterns[j] = (self.neighbor_members[j], masfdi_runtime.block_pattern(self.flags_in[j], self.ny))
-            candidate = int(masfdi_runtime.decide(patterns, self.max_mismatched_blocks))
+            margins = {self.agent: masfdi_runtime.block_margins(J, self.J_th, self.ny)} if self.decision_rule else None
+            candidate = int(self._decide(patterns, self.max_mismatched_blocks, margins))
         else:
             candidate = 0  # what decide() returns when no block has fired, without building the patterns
         decision = int(self._confirmation.update(candidate))

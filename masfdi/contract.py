@@ -116,6 +116,6 @@ VARIABLES = {
         "decision": ("output", "Integer"),
         "J_th": ("parameter", "Real"), "window": ("parameter", "Real"), "t_skip": ("parameter", "Real"),
         "confirm_time": ("parameter", "Real"), "max_mismatched_blocks": ("parameter", "Integer"),
-        "xhat0": ("parameter", "Real"),
+        "decision_rule": ("parameter", "Integer"), "xhat0": ("parameter", "Real"),
     },
 }

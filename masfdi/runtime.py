@@ -154,7 +154,7 @@ def mismatches(patterns):
     return candidates, counts
 
 
-def decide(patterns, max_mismatched_blocks=0):
+def decide(patterns, max_mismatched_blocks=0, margins=None):
     """Algorithm 1, distributed: the agent named faulty from the patterns one agent sees.
 
     ``patterns`` maps the agents whose fault pattern this agent has (itself and
@@ -177,6 +177,76 @@ def decide(patterns, max_mismatched_blocks=0):
     if best > max_mismatched_blocks or np.count_nonzero(counts == best) != 1:
         return 0
     return int(candidates[int(np.argmin(counts))])
+
+
+MARGIN_LIMIT = 1e12  # a block's J/J_th is clamped to [1/limit, limit]: log stays finite for J = 0 or J_th = 0
+
+
+def block_margins(J, J_th, ny):
+    """Per block of an agent's own pattern: log of its largest J over J_th (> 0 iff the block is over its
+    threshold), the evidence :func:`explain` breaks ties by. ``math.log`` (the C library's log) and one
+    division per block, in the order the native observer (masfdi_observer.c) does them."""
+    out = []
+    for block in np.asarray(J, dtype=float).reshape(-1, ny):
+        peak = float(block.max())
+        ratio = peak / J_th if J_th > 0 else (MARGIN_LIMIT if peak > 0 else 1.0)
+        out.append(math.log(min(max(ratio, 1.0 / MARGIN_LIMIT), MARGIN_LIMIT)))
+    return out
+
+
+LIT_COST = 2  # explain: a fired block the hypothesis does not predict costs this many silent ones
+
+
+def explain(patterns, max_mismatched_blocks=0, margins=None, lit_cost=LIT_COST):
+    """The explaining rule: a silent block does not exonerate a hypothesis, an unexplained fired one does.
+
+    Per single-fault hypothesis k (as in :func:`decide`): lit = fired blocks k does not predict,
+    missing = blocks k predicts that stayed silent; cost = lit_cost * lit + missing. The cheapest
+    hypothesis that predicts at least one fired block is named; among equally cheap ones, the one the
+    evidence favours: ``margins`` (agent -> :func:`block_margins` of its pattern; the observers have their
+    own only, the neighbours send their blocks' states) summed, + where k predicts the block, - where it
+    does not. A tie in evidence too names nobody, as does nothing fired. ``max_mismatched_blocks`` is
+    not read.
+    """
+    if not any(np.any(fired) for _, fired in patterns.values()):
+        return 0
+    candidates = sorted({k for members, _ in patterns.values() for k in members})
+    best, named, evidence, tied = None, 0, 0.0, False
+    for k in candidates:
+        lit = missing = explained = 0
+        for members, fired in patterns.values():
+            for b, on in enumerate(np.asarray(fired, dtype=bool)):
+                predicted = k == members[0] or k == members[b + 1]
+                lit += bool(on and not predicted)
+                missing += bool(predicted and not on)
+                explained += bool(on and predicted)
+        if not explained:
+            continue
+        cost = lit_cost * lit + missing
+        if best is not None and cost > best:
+            continue
+        e = 0.0
+        for agent, blocks in (margins or {}).items():
+            members = patterns[agent][0]
+            for b, m in enumerate(blocks):
+                e += m if (k == members[0] or k == members[b + 1]) else -m
+        if best is None or cost < best or e > evidence:
+            best, named, evidence, tied = cost, k, e, False
+        elif e == evidence:
+            tied = True
+    return 0 if tied else int(named)
+
+
+# The observers' Integer parameter decision_rule is an index into this tuple (masfdi.model.decision_rules
+# names each registered rule's function): every rule is called as f(patterns, max_mismatched_blocks, margins).
+RULE_FUNCTIONS = ("decide", "explain")
+
+
+def rule_function(code):
+    """The decision function the observers' ``decision_rule`` parameter selects; ValueError if none."""
+    if not 0 <= int(code) < len(RULE_FUNCTIONS):
+        raise ValueError(f"decision_rule must be one of 0..{len(RULE_FUNCTIONS) - 1}, got {code}")
+    return globals()[RULE_FUNCTIONS[int(code)]]
 
 
 class Confirmation:

@@ -299,7 +299,10 @@ def _sweep(design, th, amplitudes, budget):
     faults = tuple(Fault(WEAK, "actuator", (float(a),), 10.0 + k * (PULSE + GAP), 10.0 + k * (PULSE + GAP) + PULSE)
                    for k, a in enumerate(amplitudes))
     ev = spec.evaluation
-    ev = replace(ev, decision_rule="nearest", max_mismatched_blocks=budget) if budget else ev
+    if isinstance(budget, str):  # a rule by name
+        ev = replace(ev, decision_rule=budget)
+    elif budget:
+        ev = replace(ev, decision_rule="nearest", max_mismatched_blocks=budget)
     run = Design(replace(spec, faults=faults, evaluation=ev,
                          simulation=replace(spec.simulation, stop_time=faults[-1].stop + 1.0)), design.agents)
     res = simulate(run, thresholds=th)
@@ -352,6 +355,31 @@ def test_decision_range_against_a_brute_force_amplitude_sweep(grid, gain):
         assert shown > 0
     # the sweep tells the rules apart: some agent names the fault under the nearest rule only
     assert any(n[i] == WEAK and e[i] != WEAK for e, n in zip(named[0], named[1]) for i in e)
+
+
+@pytest.mark.slow
+def test_explaining_rule_range_against_a_brute_force_amplitude_sweep(grid):
+    # The decision range under the explaining rule (breakpoints: the blocks' onsets and where two hypotheses'
+    # evidence, affine in log a, cross) against noise-free simulations that decide with the rule itself.
+    from masfdi.design.decision_range import _evidence_points
+    designs, th = grid
+    design = designs["structured"]
+    onsets = network_onsets(design, th, design.spec.faults[0])
+    ranges = network_decision_ranges(design, th, ("explain", 0))
+    points = sorted({float(x) for o in onsets.values() for x in o.steady if math.isfinite(x)}
+                    | {p for r in ranges["explain"] for p in _evidence_points(onsets[r.agent], False)
+                       if p < 1e3})
+    amps = [0.5 * points[0]] + [math.sqrt(a * b) for a, b in zip(points, points[1:]) if b > 1.04 * a]
+    amps.append(2.0 * points[-1])
+    sweep = _sweep(design, th, amps, "explain")
+    gained = 0
+    for a, (decisions, _) in zip(amps, sweep):
+        for r, e in zip(ranges["explain"], ranges[0]):
+            certified = any(lo < a < hi for lo, hi in r.steady_intervals)
+            assert (decisions[r.agent] == WEAK) == certified, (a, r.agent, r.steady_intervals)
+            gained += certified and not any(lo < a < hi for lo, hi in e.steady_intervals)
+    assert gained > 0  # the sweep passes where the explaining rule names the fault and the exact one does not
+    assert all(r.rule == "explain" and r.tolerance is None for r in ranges["explain"])
 
 
 def test_the_weak_agent_silences_the_centre_and_the_warning_names_it(grid):

@@ -496,6 +496,8 @@ def test_inconsistent_step_size_gives_error(built_network, open_slave):
     o4 = initialising(open_slave(net / "agent1_observer.fmu", name="budget"))   # below its declared min="0"
     expect_refused_call(o4, lambda: o4.set({"max_mismatched_blocks": -1}), "logStatusError",
                         "max_mismatched_blocks = -1 refused: below its minimum 0")
+    o6 = open_slave(net / "agent1_observer.fmu", name="rule").init(decision_rule=2)  # no such decision function
+    expect_error(o6, lambda: o6.fmu.doStep(0.0, 0.01), "decision_rule must be one of 0..1, got 2")
     o5 = open_slave(net / "agent1_observer.fmu", name="negative").init()   # J >= 0: every step would flag
     expect_refused_call(o5, lambda: o5.set({"J_th": -1.0}), "logStatusError", "J_th = -1.0 refused: below its minimum 0")
 

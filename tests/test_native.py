@@ -206,6 +206,35 @@ def test_nearest_rule_is_the_same_in_every_backend_generated(generated):
     _rule_everywhere_equal(py_dir, native_dir, design, thresholds, 20.0, seed=7, faulty=2)
 
 
+@pytest.mark.slow
+def test_explaining_rule_is_the_same_in_every_backend_paper(built_network, native_network, paper_design):
+    # Agent 1's threshold so high that its own pattern stays dark for its fault (0.25 on [10, 20) s): the
+    # agents that read it name nobody under the exact rule; under the explaining rule (the observers'
+    # decision_rule = 1, set as a run parameter) pythonfmu, native C, the numpy reference and the batch engine
+    # decide alike, and some agent names agent 1.
+    from masfdi.engines.batch import Run, simulate_batch
+    from masfdi.engines.registry import cosimulate
+    from masfdi.network import run_parameters
+    design = paper_design("actuator")
+    thresholds = {**PAPER_THRESHOLDS["actuator"], 1: 0.05}
+    extra = {f"agent{i}_observer": {"decision_rule": 1} for i in design.spec.ids}
+    stop = 22.0
+    a, _ = compare(built_network("actuator"), native_network("actuator"), design, thresholds, stop, 3, extra)
+    params = run_parameters(design, seed=3, thresholds=thresholds)
+    for name, values in extra.items():
+        params[name] = {**params[name], **values}
+    ref = cosimulate("numpy", design=design, parameters=params, stop_time=stop)
+    batch = simulate_batch(design, [Run(3, design.spec.faults, stop)], thresholds=thresholds, trace=True,
+                           decision_rule={i: 1 for i in design.spec.ids})
+    named = 0
+    for i in design.spec.ids:
+        name = f"agent{i}_observer.decision"
+        assert np.array_equal(a.signals[name], ref.signals[name]), name
+        assert np.array_equal(batch.decisions(0, i), np.asarray(ref.signals[name]).astype(int)), name
+        named += int(np.count_nonzero(ref.signals[name] == 1))
+    assert named > 0
+
+
 # --------------------------------------------------------------------------- the FMU as a file
 
 def _description(fmu: Path) -> ET.Element:
@@ -369,6 +398,11 @@ def test_refusals_are_fmi2_error_with_a_reason(open_native):
     o.fmu.enterInitializationMode()
     o.set({"max_mismatched_blocks": -1})
     expect_fmi2_error(o, o.fmu.exitInitializationMode, "max_mismatched_blocks must be >= 0")
+    o = open_native("agent2_observer", "rule")
+    o.fmu.setupExperiment(startTime=0.0)
+    o.fmu.enterInitializationMode()
+    o.set({"decision_rule": 2})
+    expect_fmi2_error(o, o.fmu.exitInitializationMode, "decision_rule must be one of 0..1, got 2")
     o = open_native("agent2_observer", "t_skip")
     o.fmu.setupExperiment(startTime=0.0)
     o.fmu.enterInitializationMode()

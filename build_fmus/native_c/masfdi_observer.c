@@ -2,8 +2,9 @@
  * fmus/masfdi_observer.py). In doStep(t_k, h) with the inputs held at t_k:
  * z = (y_i - y_j) stacked over the neighbours; r = z - C xhat; J = windowed RMS of r over
  * W = round(window / h) samples; flag = J > J_th (0 before t_skip); decision = Algorithm 1
- * from the own flags and the neighbours' flags{j} (the nearest single-fault hypothesis within
- * max_mismatched_blocks blocks; 0 is the paper's exact rule), held until a new one has persisted
+ * from the own flags and the neighbours' flags{j} (decision_rule 0: the nearest single-fault hypothesis
+ * within max_mismatched_blocks blocks, 0 blocks being the paper's exact rule; 1: the hypothesis that
+ * explains the fired blocks best, ties to the own blocks' log(J/J_th)), held until a new one has persisted
  * confirm_time; xhat+ = Phi xhat + Gamma [u; z], the exact ZOH of
  * xhat' = (A - L C) xhat + B_u u + L z for the step STEP (baked into model.h). */
 #include <math.h>
@@ -51,6 +52,69 @@ static int decide(const double *own_flags, const double *nb_flags, long budget) 
         }
     }
     return best <= budget && !ties ? result : 0;
+}
+
+#define MARGIN_LIMIT 1e12
+#define LIT_COST 2
+
+/* masfdi.runtime.block_margins of the own pattern, the same operations in the same order */
+static void block_margins(const double *J, double J_th, double *margin) {
+    int b, c;
+    for (b = 0; b < NMEMBERS - 1; b++) {
+        double peak = J[b * NY], ratio;
+        for (c = 1; c < NY; c++)
+            if (J[b * NY + c] > peak) peak = J[b * NY + c];
+        ratio = J_th > 0 ? peak / J_th : (peak > 0 ? MARGIN_LIMIT : 1.0);
+        if (ratio < 1.0 / MARGIN_LIMIT) ratio = 1.0 / MARGIN_LIMIT;
+        if (ratio > MARGIN_LIMIT) ratio = MARGIN_LIMIT;
+        margin[b] = log(ratio);
+    }
+}
+
+/* masfdi.runtime.explain: the cheapest hypothesis (LIT_COST per fired block it does not predict, 1 per
+ * predicted block that stayed silent) among those that predict a fired block; equally cheap ones are
+ * told apart by the evidence, the own margins summed with + where the hypothesis predicts the block and
+ * - where not; a tie in evidence too (or nothing fired) names nobody. */
+static int explain(const double *own_flags, const double *nb_flags, const double *margin) {
+    int own_fired[NMEMBERS], nb_fired[NFLAGS / NY > 0 ? NFLAGS / NY : 1];
+    int any = 0, b, p, q, named = 0, tied = 0;
+    long best = -1;
+    double evidence = 0.0;
+    for (b = 0; b < NMEMBERS - 1; b++) any |= own_fired[b] = fired(own_flags, b);
+    for (b = 0; b < NFLAGS / NY; b++) any |= nb_fired[b] = fired(nb_flags, b);
+    if (!any) return 0;
+    for (q = 0; q < NCANDIDATES; q++) {
+        int k = CANDIDATES[q];
+        long lit = 0, missing = 0, explained = 0, cost;
+        double e = 0.0;
+        for (b = 0; b < NMEMBERS - 1; b++) {
+            int predicted = k == MEMBERS[0] || k == MEMBERS[b + 1];
+            lit += own_fired[b] && !predicted;
+            missing += predicted && !own_fired[b];
+            explained += own_fired[b] && predicted;
+        }
+        for (p = 0; p < NMEMBERS - 1; p++)
+            for (b = 0; b < NB_NMEMBERS[p] - 1; b++) {
+                int predicted = k == NB_MEMBERS[p][0] || k == NB_MEMBERS[p][b + 1], on = nb_fired[NB_BLOCK0[p] + b];
+                lit += on && !predicted;
+                missing += predicted && !on;
+                explained += on && predicted;
+            }
+        if (!explained) continue;
+        cost = LIT_COST * lit + missing;
+        if (best >= 0 && cost > best) continue;
+        for (b = 0; b < NMEMBERS - 1; b++)
+            e += (k == MEMBERS[0] || k == MEMBERS[b + 1]) ? margin[b] : -margin[b];
+        if (best < 0 || cost < best || e > evidence) {
+            best = cost;
+            named = k;
+            evidence = e;
+            tied = 0;
+        } else if (e == evidence) {
+            tied = 1;
+        }
+    }
+    return tied ? 0 : named;
 }
 
 /* masfdi.runtime.Confirmation.update */
@@ -101,6 +165,8 @@ fmi2Status model_exit_initialization(Instance *inst) {
         return masfdi_fail(inst, "t_skip = %s refused: below its minimum 0", masfdi_repr(v[VR_t_skip[0]], b, sizeof b));
     if (v[VR_max_mismatched_blocks[0]] < 0)
         return masfdi_fail(inst, "max_mismatched_blocks must be >= 0, got %.0f", v[VR_max_mismatched_blocks[0]]);
+    if (v[VR_decision_rule[0]] < 0 || v[VR_decision_rule[0]] > 1)
+        return masfdi_fail(inst, "decision_rule must be one of 0..1, got %.0f", v[VR_decision_rule[0]]);
     for (k = 0; k < NX; k++) v[VR_xhat[k]] = v[VR_xhat0[k]];
     for (k = 0; k < NZ; k++) v[VR_r[k]] = v[VR_J[k]] = v[VR_flag[k]] = 0.0;
     v[VR_decision[0]] = 0.0;
@@ -174,7 +240,15 @@ fmi2Status model_do_step(Instance *inst, double t, double h) {
         nb[i] = v[VR_FLAGS[i]];
         any |= nb[i] > 0.5;
     }
-    candidate = any ? decide(flag, nb, (long)v[VR_max_mismatched_blocks[0]]) : 0;
+    if (!any) {
+        candidate = 0;
+    } else if (v[VR_decision_rule[0]] == 1) {
+        double margin[NMEMBERS];
+        block_margins(J, J_th, margin);
+        candidate = explain(flag, nb, margin);
+    } else {
+        candidate = decide(flag, nb, (long)v[VR_max_mismatched_blocks[0]]);
+    }
     v[VR_decision[0]] = (double)confirm(m, candidate);
     for (i = 0; i < NUALL; i++) w[i] = v[VR_U_ALL[i]];
     for (i = 0; i < NZ; i++) w[NUALL + i] = z[i];

@@ -17,6 +17,12 @@ gives the exact set of amplitudes for which the decision names the faulty agent.
 that set is one interval, the intersection of the pattern ranges; under the nearest rule
 (``max_mismatched_blocks`` >= 1) it can be wider, and is in general a union of intervals.
 
+A rule that breaks ties by the evidence (the explaining rule, :func:`masfdi.runtime.explain`) also reads
+the own blocks' margins log(J/J_th), here log(a / onset) at steady state (a block lit by the transient
+only: log(a / its transient onset)). Each hypothesis's evidence is then affine in log a, so two of them
+can swap only where their lines cross: those crossings (and the margins' clamps) are breakpoints too, and
+evaluating the rule once per piece is again exact.
+
 *Tolerance* at the listed amplitude: how many more blocks, chosen adversarially, may flip before the
 decision changes. With d_f blocks off the named hypothesis f and d_g off another one g, flipping the
 blocks where the observation agrees with f but not g closes their gap by 2 per block, so the decision
@@ -33,10 +39,10 @@ import numpy as np
 
 from masfdi.design import norms
 from masfdi.files import json_number
-from masfdi.model.decision_rules import rule_of_budget
+from masfdi.model.decision_rules import DECISION_RULES, rule_of_budget
 from masfdi.design.isolation_range import LOCAL_SECONDS, ZERO_GAIN, network_ranges, windowed_rms
 from masfdi.model.relative import RelativeModel
-from masfdi.runtime import decide, mismatches, predicted_pattern, zoh
+from masfdi.runtime import MARGIN_LIMIT, mismatches, predicted_pattern, zoh
 
 
 @dataclass(frozen=True)
@@ -71,6 +77,17 @@ class PatternOnsets:
 
     def breakpoints(self) -> set[float]:
         return {float(x) for x in np.concatenate([self.steady, self.transient]) if math.isfinite(x)}
+
+    def onset(self, transient: bool = True) -> np.ndarray:
+        """Per block, the amplitude at which its J (noise-free: the steady-state J, or for a quiet block the
+        pulse's transient peak where that is larger) reaches J_th; J/J_th = a / onset (inf: J = 0)."""
+        return np.minimum(self.steady, np.where(self.signature, math.inf, self.transient)) if transient \
+            else self.steady
+
+    def margins(self, a: float, transient: bool = True) -> list[float]:
+        """:func:`masfdi.runtime.block_margins` of this pattern at amplitude ``a``, noise-free."""
+        ratio = [a / o if math.isfinite(o) else 0.0 for o in self.onset(transient)]
+        return [math.log(min(max(q, 1.0 / MARGIN_LIMIT), MARGIN_LIMIT)) for q in ratio]
 
 
 def _pulse_block_peaks(model: RelativeModel, L: np.ndarray, member: int, v: np.ndarray, *, duration: float,
@@ -153,25 +170,54 @@ class DecisionRange:
     tolerance: int | None
     runner_up: tuple[int, int] | None
     unique: bool
+    rule: str = ""  # the registered rule's name ("": the budgeted rule the budget stands for)
 
-    @property
-    def rule(self) -> str:
-        return rule_of_budget(self.budget)
+    def __post_init__(self):
+        if not self.rule:
+            object.__setattr__(self, "rule", rule_of_budget(self.budget))
 
     @property
     def in_range(self) -> bool:
         return any(lo < self.amplitude < hi for lo, hi in self.intervals)
 
 
-def _intervals(onsets: list[PatternOnsets], fault_agent: int, budget: int, transient: bool
+def _decide(rule, onsets: list[PatternOnsets], a: float, budget: int, transient: bool = True) -> int:
+    """The rule's decision at amplitude ``a``, noise-free, from the patterns (and the own margins) then."""
+    own = onsets[0]
+    margins = {own.agent: own.margins(a, transient)} if rule.reads_margins else None
+    return rule.decide({o.agent: (o.members, o.fired(a, transient)) for o in onsets}, budget, margins)
+
+
+def _evidence_points(own: PatternOnsets, transient: bool) -> set[float]:
+    """Where the evidence of two hypotheses can swap order (module docstring): per pair of hypotheses that
+    differ on a block with a finite onset, the amplitude where their affine-in-log(a) evidences meet; and
+    where a margin reaches its clamp."""
+    onset = own.onset(transient)
+    finite = np.isfinite(onset)
+    points = {float(x) for o in onset[finite] for x in (o * MARGIN_LIMIT, o / MARGIN_LIMIT)}
+    logs = np.log(onset[finite])
+    signs = [np.where([k == own.members[0] or k == own.members[b + 1] for b in range(len(onset))], 1.0, -1.0)[finite]
+             for k in (*own.members, None)]  # None: any agent outside the pattern (predicts none of it)
+    for x in range(len(signs)):
+        for y in range(x + 1, len(signs)):
+            d = signs[x] - signs[y]
+            if d.sum() != 0:
+                points.add(float(np.exp(float(d @ logs) / float(d.sum()))))
+    return {p for p in points if 0.0 < p < math.inf}
+
+
+def _intervals(onsets: list[PatternOnsets], fault_agent: int, budget: int, transient: bool, rule=None
                ) -> tuple[tuple[float, float], ...]:
-    """The open amplitude intervals on which ``decide`` names ``fault_agent``: the patterns are constant
-    between two consecutive breakpoints and equal, at a breakpoint, to those just below it."""
-    points = sorted({0.0, *(p for o in onsets for p in o.breakpoints())}) + [math.inf]
+    """The open amplitude intervals on which the rule names ``fault_agent``: the patterns (and the evidence's
+    order) are constant between two consecutive breakpoints and equal, at a breakpoint, to those just below
+    it."""
+    rule = rule or DECISION_RULES[rule_of_budget(budget)]
+    extra = _evidence_points(onsets[0], transient) if rule.reads_margins else set()
+    points = sorted({0.0, *(p for o in onsets for p in o.breakpoints()), *extra}) + [math.inf]
     out: list[list[float]] = []
     for lo, hi in zip(points[:-1], points[1:]):
         a = 2.0 * lo if math.isinf(hi) else (0.5 * hi if lo == 0.0 else math.sqrt(lo * hi))
-        named = decide({o.agent: (o.members, o.fired(a, transient)) for o in onsets}, budget)
+        named = _decide(rule, onsets, a, budget, transient)
         if named != fault_agent:
             continue
         if out and out[-1][1] == lo:
@@ -189,15 +235,18 @@ def _tolerance(candidates: np.ndarray, counts: np.ndarray, named: int, budget: i
     return min([budget - d_f + 1, fired, *gaps]) - 1
 
 
-def decision_range(onsets: list[PatternOnsets], fault_agent: int, amplitude: float, budget: int) -> DecisionRange:
+def decision_range(onsets: list[PatternOnsets], fault_agent: int, amplitude: float, budget: int,
+                   rule: str | None = None) -> DecisionRange:
     """:class:`DecisionRange` of the agent ``onsets[0].agent``, from the onsets of every pattern its decision
-    reads (its own first, then its neighbours')."""
+    reads (its own first, then its neighbours'), under the registered ``rule`` (default: the budgeted rule
+    ``budget`` stands for). The tolerance is computed for the budgeted rules only (None under others)."""
     agent = onsets[0].agent
+    chosen = DECISION_RULES[rule or rule_of_budget(budget)]
     patterns = {o.agent: (o.members, o.signature) for o in onsets}
     candidates, counts = mismatches(patterns)
     unique = int(np.count_nonzero(counts == 0)) == 1 and fault_agent in candidates
     at = {o.agent: (o.members, o.fired(amplitude)) for o in onsets}
-    named = decide(at, budget)
+    named = _decide(chosen, onsets, amplitude, budget)
     candidates, counts = mismatches(at)
     wrong = {}
     for o in onsets:
@@ -213,12 +262,12 @@ def decision_range(onsets: list[PatternOnsets], fault_agent: int, amplitude: flo
         runner_up = (int(candidates[k]), int(counts[k]))
     return DecisionRange(
         fault_agent, agent, float(amplitude), int(budget), tuple(o.agent for o in onsets),
-        _intervals(onsets, fault_agent, budget, True) if unique else (),
-        _intervals(onsets, fault_agent, budget, False) if unique else (),
+        _intervals(onsets, fault_agent, budget, True, chosen) if unique else (),
+        _intervals(onsets, fault_agent, budget, False, chosen) if unique else (),
         int(named), wrong,
         _tolerance(candidates, counts, named, budget, sum(int(np.count_nonzero(f)) for _, f in at.values()))
-        if named == fault_agent else None,
-        runner_up, bool(unique))
+        if named == fault_agent and chosen.function == "decide" else None,
+        runner_up, bool(unique), chosen.name)
 
 
 def network_onsets(design, thresholds: dict[int, float], fault) -> dict[int, PatternOnsets]:
@@ -232,14 +281,15 @@ def network_onsets(design, thresholds: dict[int, float], fault) -> dict[int, Pat
             for ad in design.agents}
 
 
-def network_decision_ranges(design, thresholds: dict[int, float], budgets: tuple[int, ...] | None = None
-                            ) -> dict[int, list[DecisionRange]]:
-    """Per budget (default: the spec's rule only), one :class:`DecisionRange` per listed fault of
-    ``design.spec`` and agent whose decision reads a pattern that sees it (the faulty agent, its
-    neighbours and theirs)."""
+def network_decision_ranges(design, thresholds: dict[int, float], budgets: tuple[int | str, ...] | None = None
+                            ) -> dict[int | str, list[DecisionRange]]:
+    """Per budget of the budgeted rules (0: exact, else nearest) or name of another registered rule (default:
+    the spec's rule only, keyed by its budget if it is a budgeted rule, else by its name), one
+    :class:`DecisionRange` per listed fault of ``design.spec`` and agent whose decision reads a pattern
+    that sees it (the faulty agent, its neighbours and theirs)."""
     spec = design.spec
-    budgets = (spec.evaluation.block_budget,) if budgets is None else budgets
-    out: dict[int, list[DecisionRange]] = {b: [] for b in budgets}
+    budgets = (_spec_key(spec.evaluation),) if budgets is None else budgets
+    out: dict[int | str, list[DecisionRange]] = {b: [] for b in budgets}
     for f in spec.faults:
         amp = float(np.max(np.abs(f.vector(spec.agent(f.agent).nf))))
         if amp == 0.0:
@@ -249,8 +299,14 @@ def network_decision_ranges(design, thresholds: dict[int, float], budgets: tuple
             readers = (i, *spec.agent(i).neighbors)
             if any(f.agent in onsets[k].members for k in readers):
                 for b in budgets:
-                    out[b].append(decision_range([onsets[k] for k in readers], f.agent, amp, b))
+                    rule, budget = (b, DECISION_RULES[b].budget(0)) if isinstance(b, str) else (None, b)
+                    out[b].append(decision_range([onsets[k] for k in readers], f.agent, amp, budget, rule))
     return out
+
+
+def _spec_key(ev):
+    """The key of the spec's rule in :func:`network_decision_ranges`: its budget for the budgeted rules."""
+    return ev.block_budget if DECISION_RULES[ev.decision_rule].function == "decide" else ev.decision_rule
 
 
 def _fmt_intervals(intervals) -> str:
@@ -326,12 +382,12 @@ def decision_report(design, thresholds: dict[int, float], pattern_ranges=None) -
     ev = design.spec.evaluation
     if pattern_ranges is None:
         pattern_ranges = network_ranges(design, thresholds)
-    budget = ev.block_budget
-    budgets = (budget,) if budget else (0, 1)  # under the exact rule the warnings say what the nearest would do
+    budget, key = ev.block_budget, _spec_key(ev)
+    budgets = (0, 1) if key == 0 else (key,)  # under the exact rule the warnings say what the nearest would do
     ranges = network_decision_ranges(design, thresholds, budgets)
     return {"rule": ev.decision_rule, "max_mismatched_blocks": budget, "certifies": DECISION_STATEMENT,
-            "ranges": ranges_to_json(ranges[budget]),
-            "warnings": decision_warnings(ranges[budget], pattern_ranges, ranges.get(1) if not budget else None)}
+            "ranges": ranges_to_json(ranges[key]),
+            "warnings": decision_warnings(ranges[key], pattern_ranges, ranges.get(1) if key == 0 else None)}
 
 
 __all__ = ["PatternOnsets", "DecisionRange", "pattern_onsets", "decision_range", "network_onsets",

@@ -38,7 +38,9 @@ import numpy as np
 
 from masfdi.design.synthesis import Design
 from masfdi.errors import SpecError
-from masfdi.runtime import BandLimitedNoise, decide, first_step, steps_per, window_samples, zoh
+from masfdi.model.decision_rules import DECISION_RULES
+from masfdi.runtime import BandLimitedNoise, RULE_FUNCTIONS, block_margins, first_step, rule_function, steps_per, \
+    window_samples, zoh
 from masfdi.model.spec import Fault
 
 BLOCK = 100          # steps per lifted block (rounded to a multiple or divisor of the noise's hold)
@@ -162,8 +164,11 @@ def _lift_plant(a, Phi, Gam, T: int, q: int, per_sample: int):
 
 
 class Decider:
-    """Algorithm 1 of observer i for arrays of flag patterns: :func:`masfdi.runtime.decide` itself, once per
-    distinct pattern (a run's patterns repeat: few distinct ones occur), looked up for the rest.
+    """Algorithm 1 of observer i for arrays of flag patterns: the rule's function of :mod:`masfdi.runtime`
+    itself (``rule``: its index in RULE_FUNCTIONS), once per distinct pattern (a run's patterns repeat: few
+    distinct ones occur), looked up for the rest. A rule that reads the own blocks' margins (the explaining
+    rule) reads them only where the pattern alone leaves a tie (its decision without margins is nobody
+    although a block fired), step by step there, from the same J as the trace records.
 
     A pattern is coded as an integer whose bits are i's own fired blocks, then each neighbour's
     (``layout``: [(agent, blocks)]), at most 62 bits.
@@ -171,10 +176,12 @@ class Decider:
 
     BITS = 62
 
-    def __init__(self, models: dict, i: int, budget: int = 0):
+    def __init__(self, models: dict, i: int, budget: int = 0, rule: int = 0):
         m = models[i]
         self.models = models
         self.budget = int(budget)  # decide's max_mismatched_blocks: 0 is the paper's exact rule
+        self.rule = rule_function(rule)
+        self.reads_margins = RULE_FUNCTIONS[rule] != "decide"
         self.layout = [(i, len(m.neighbors))] + [(j, len(models[j].neighbors)) for j in m.neighbors]
         self.bits = sum(nb for _, nb in self.layout)
         if self.bits > self.BITS:
@@ -205,8 +212,9 @@ class Decider:
                 bit += 1
         return codes
 
-    def __call__(self, codes: np.ndarray) -> np.ndarray:
-        """The agent decide names for each code (0 for code 0: nothing fired)."""
+    def __call__(self, codes: np.ndarray, J=None, J_th: float = math.inf) -> np.ndarray:
+        """The agent the rule names for each code (0 for code 0: nothing fired); ``J`` (T, nz, R) at the same
+        steps as ``codes`` (T, R): the own windowed RMS, read by a rule that breaks ties by the margins."""
         out = np.zeros(codes.shape, dtype=np.int64)
         where = np.flatnonzero(codes)
         if not where.size:
@@ -215,11 +223,27 @@ class Decider:
         new = np.setdiff1d(np.unique(c), self.keys)
         if new.size:
             keys = np.concatenate([self.keys, new])
-            values = np.concatenate([self.values, [decide(self.patterns(int(v)), self.budget) for v in new]])
+            values = np.concatenate([self.values, [self.rule(self.patterns(int(v)), self.budget, None) for v in new]])
             order = np.argsort(keys)
             self.keys, self.values = keys[order], values[order].astype(np.int64)
         out.ravel()[where] = self.values[np.searchsorted(self.keys, c)]
+        if self.reads_margins and J is not None:
+            i, ny = self.layout[0][0], self.models[self.layout[0][0]].ny
+            for t, r in np.argwhere((out == 0) & (codes != 0)):
+                margins = {i: block_margins(J[t, :, r], J_th, ny)}
+                out[t, r] = self.rule(self.patterns(int(codes[t, r])), self.budget, margins)
         return out
+
+
+class _Lazy:
+    """J = sqrt(S / W) at one (step, run) when read (as the trace records it): the margins are needed at ties
+    only."""
+
+    def __init__(self, S: np.ndarray, W: int):
+        self.S, self.W = S, W
+
+    def __getitem__(self, index):
+        return np.sqrt(self.S[index] / self.W)
 
 
 class _Confirm:
@@ -314,14 +338,15 @@ class Network:
     """A design's network prepared for batches: the lifted block matrices, thresholds and decision tables.
 
     ``thresholds`` maps agent -> J_th (missing agents never flag, as in the reference).
-    ``max_mismatched_blocks``: agent -> the decision rule's block budget (default: the spec's rule, as in
+    ``max_mismatched_blocks``: agent -> the decision rule's block budget, ``decision_rule``: agent -> its
+    function's index in masfdi.runtime.RULE_FUNCTIONS (default: the spec's rule, as in
     :func:`masfdi.engines.reference.simulate`). ``block``: steps per block (default :data:`BLOCK`, rounded to the
     noise hold). A network with plant FMUs of the user's is refused (SpecError): its plants are not the
     spec's matrices.
     """
 
     def __init__(self, design: Design, thresholds: dict[int, float] | None = None, *, block: int | None = None,
-                 max_mismatched_blocks: dict[int, int] | None = None):
+                 max_mismatched_blocks: dict[int, int] | None = None, decision_rule: dict[int, int] | None = None):
         spec = design.spec
         if spec.external:
             first = next(a for a in spec.agents if a.plant is not None)
@@ -387,7 +412,9 @@ class Network:
             self.observers[m.agent] = {"model": m, "cols": cols, "fmap": O}
         budget = {i: spec.evaluation.block_budget for i in spec.ids}
         budget.update(max_mismatched_blocks or {})
-        self.deciders = {i: Decider(self.models, i, budget[i]) for i in self.observers}
+        code = {i: DECISION_RULES[spec.evaluation.decision_rule].code for i in spec.ids}
+        code.update(decision_rule or {})
+        self.deciders = {i: Decider(self.models, i, budget[i], code[i]) for i in self.observers}
 
         # Runs without fault columns: drop them from the maps (the faults enter by superposition).
         fcols = np.concatenate([lay.f[a.id] for a in spec.agents])
@@ -546,7 +573,7 @@ class Network:
             else:
                 counted = counted[:, None] & (k[:, None] < stops[None, :])
 
-            fired, alarms = {}, {}
+            fired, alarms, sums = {}, {}, {}
             for i, o in obs.items():
                 m = o["model"]
                 out = o["map"] @ np.concatenate([xhat[i], g[cols[i]]], axis=0)
@@ -555,7 +582,7 @@ class Network:
                 for a in m.members:
                     if a in pulses:
                         pulses[a].add(r, G[(i, a)], k)
-                S = windows[i].push(np.square(r, out=r))
+                S = sums[i] = windows[i].push(np.square(r, out=r))
                 Smax = S.max(axis=1)                                 # (T, R)
                 if same_length:
                     if counted.any():
@@ -577,7 +604,8 @@ class Network:
                 c = zero_c
                 dec = deciders[i]
                 if fired[i].any() or any(fired_last[j].any() or fired[j].any() for j, _ in dec.layout[1:]):
-                    c = dec(dec.codes(fired, fired_last))
+                    c = dec(dec.codes(fired, fired_last), _Lazy(sums[i], W) if dec.reads_margins else None,
+                            self.J_th[i])
                 d = confirm[i].update(c)
                 _changes(events[i]["alarm"], alarm_last[i], alarms[i], k0 + 1)
                 _changes(events[i]["decision"], decision_last[i], d, k0 + 1)
@@ -736,9 +764,11 @@ class BatchResult:
 
 
 def simulate_batch(design: Design, runs, *, thresholds: dict[int, float] | None = None, trace: bool = False,
-                   block: int | None = None, max_mismatched_blocks: dict[int, int] | None = None) -> BatchResult:
+                   block: int | None = None, max_mismatched_blocks: dict[int, int] | None = None,
+                   decision_rule: dict[int, int] | None = None) -> BatchResult:
     """:class:`Network` (design, thresholds, ...) run on ``runs``."""
-    return Network(design, thresholds, block=block, max_mismatched_blocks=max_mismatched_blocks).run(runs, trace=trace)
+    return Network(design, thresholds, block=block, max_mismatched_blocks=max_mismatched_blocks,
+                   decision_rule=decision_rule).run(runs, trace=trace)
 
 
 CHUNK = 500  # runs per batch where many are run: ~50 MB of arrays for the paper network

@@ -19,13 +19,16 @@ from masfdi.design.synthesis import Design
 from masfdi.errors import InputError, SpecError, shown
 from masfdi.network import NO_THRESHOLD, component_name
 from masfdi.results import Results
-from masfdi.runtime import BandLimitedNoise, Confirmation, WindowedRMS, block_pattern, decide, first_step, steps_per, window_samples, zoh
+from masfdi.model.decision_rules import DECISION_RULES
+from masfdi.runtime import (BandLimitedNoise, Confirmation, WindowedRMS, block_margins, block_pattern, first_step,
+                            rule_function, steps_per, window_samples, zoh)
 
 
 def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed: int | None = None,
              stop_time: float | None = None, faults: bool = True,
              fault_amplitudes: dict[int, np.ndarray] | None = None,
-             max_mismatched_blocks: dict[int, int] | None = None) -> Results:
+             max_mismatched_blocks: dict[int, int] | None = None,
+             decision_rule: dict[int, int] | None = None) -> Results:
     """Simulate the whole network with exact discretisation at the spec's step.
 
     This is the in-process numpy reference of the co-simulated network: it follows the FMUs'
@@ -54,6 +57,9 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
     max_mismatched_blocks : dict of int to int, optional
         Agent -> the decision rule's block budget, as the observer FMUs' parameter of that name
         (default: the spec's rule for every agent).
+    decision_rule : dict of int to int, optional
+        Agent -> the decision function (an index into masfdi.runtime.RULE_FUNCTIONS), as the observer
+        FMUs' parameter of that name (default: the spec's rule's for every agent).
 
     Returns
     -------
@@ -88,6 +94,9 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
     thresholds = thresholds or {}
     budget = {i: spec.evaluation.block_budget for i in spec.ids}
     budget.update(max_mismatched_blocks or {})
+    code = {i: DECISION_RULES[spec.evaluation.decision_rule].code for i in spec.ids}
+    code.update(decision_rule or {})
+    rule = {i: rule_function(c) for i, c in code.items()}
     ids = spec.ids
     time = np.arange(steps + 1) * h
     plants = _plants(spec, h, seed)
@@ -125,7 +134,8 @@ def simulate(design: Design, *, thresholds: dict[int, float] | None = None, seed
             patterns = {i: (m.members, block_pattern(flag, m.ny))}
             for j in m.neighbors:
                 patterns[j] = (observers[j]["model"].members, block_pattern(flags_now[j], m.ny))
-            out[i] = dict(r=r, J=J, decision=o["confirmation"].update(decide(patterns, budget[i])))
+            margins = {i: block_margins(J, o["J_th"], m.ny)} if code[i] else None  # decide (0) reads none
+            out[i] = dict(r=r, J=J, decision=o["confirmation"].update(rule[i](patterns, budget[i], margins)))
             o["flag"] = flag
             uN = np.concatenate([now[j][0] for j in m.members])
             o["xhat"] = o["Phi"] @ o["xhat"] + o["Gam"] @ np.concatenate([uN, z])
@@ -223,10 +233,10 @@ _AMPLITUDE = re.compile(r"^fault_amplitude_(\d+)\[(\d+)\]$")  # contract.episode
 
 def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
     """masfdi.network.run_parameters read back as the numpy reference's arguments (seed, thresholds,
-    fault_amplitudes, the observers' max_mismatched_blocks); a parameter it cannot honour is an
+    fault_amplitudes, the observers' max_mismatched_blocks and decision_rule); a parameter it cannot honour is an
     InputError, never silently dropped."""
     spec = design.spec
-    seeds, thresholds, amplitudes, budgets = set(), {}, None, {}
+    seeds, thresholds, amplitudes, budgets, rules = set(), {}, None, {}, {}
     own = {a.id: [n for n, f in enumerate(spec.faults) if f.agent == a.id] for a in spec.agents}
     known = {component_name(a.id, role): (a, role) for a in spec.agents for role in ("plant", "observer", "stimulus")}
     for instance, values in parameters.items():
@@ -244,6 +254,12 @@ def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
                 if isinstance(value, bool) or int(value) != value or value < 0:
                     raise InputError("parameters", f"{instance}.{variable}", f"must be an integer >= 0, got {shown(value)}")
                 budgets[agent.id] = int(value)
+            elif role == "observer" and variable == "decision_rule":
+                try:
+                    rule_function(value if not isinstance(value, bool) and int(value) == value else -1)
+                except ValueError as exc:
+                    raise InputError("parameters", f"{instance}.{variable}", str(exc)) from None
+                rules[agent.id] = int(value)
             elif role == "stimulus" and match and int(match[1]) <= len(own[agent.id]) \
                     and int(match[2]) <= agent.nf:
                 if amplitudes is None:
@@ -261,6 +277,8 @@ def numpy_arguments(design, parameters: dict[str, dict]) -> dict:
     out: dict = {"thresholds": thresholds}
     if budgets:
         out["max_mismatched_blocks"] = budgets
+    if rules:
+        out["decision_rule"] = rules
     if seeds:
         out["seed"] = seeds.pop()
     if amplitudes is not None:

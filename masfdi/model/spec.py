@@ -177,7 +177,7 @@ class Evaluation:
     false_alarm_rate: float | None = None    # target P(an agent raises any false alarm in false_alarm_period)
     false_alarm_period: float | None = None  # s; None: one run (simulation.stop_time - t_skip)
     false_alarm_confidence: float = 0.95     # the target holds with this confidence
-    decision_rule: str = "exact"   # Algorithm 1 as printed, or "nearest" (masfdi.runtime.decide)
+    decision_rule: str = "exact"   # Algorithm 1 as printed, "nearest" or "explain" (masfdi.model.decision_rules)
     max_mismatched_blocks: int = 1  # "nearest": the named hypothesis may miss this many blocks
 
     @property
@@ -845,6 +845,8 @@ def _evaluation_dict(ev: Evaluation) -> dict:
     out = {k: v for k, v in vars(ev).items() if v is not None}
     if ev.decision_rule == DEFAULT_DECISION_RULE:  # the default: left out, so specs from before the option keep their keys
         out.pop("decision_rule")
+        out.pop("max_mismatched_blocks")
+    elif not DECISION_RULES[ev.decision_rule].takes_budget:  # a rule that sets its own budget: not a file's key
         out.pop("max_mismatched_blocks")
     if ev.threshold_rule == "margin":
         out.pop("false_alarm_confidence")
