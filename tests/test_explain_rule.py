@@ -168,3 +168,20 @@ def test_the_reference_and_the_batch_engine_decide_alike(paper_design):
         assert np.array_equal(batch.decisions(0, i), d), i
         gained += int(np.count_nonzero((d == 1) & (exact.signals[f"agent{i}_observer.decision"] != 1)))
     assert gained > 0  # the rule matters on this run: it names agent 1 where the exact rule does not
+
+
+def test_the_reports_name_it(paper_design, capsys):
+    from masfdi.design.decision_range import decision_report
+    from masfdi.report.html import _decision_ranges
+    from masfdi.report.summary import print_ranges
+    design = paper_design("actuator")
+    design = replace(design, spec=replace(design.spec, evaluation=replace(design.spec.evaluation,
+                                                                          decision_rule="explain")))
+    d = decision_report(design, {1: 0.05, 2: 0.0084, 3: 0.0092, 4: 0.0094})
+    assert d["rule"] == "explain" and {r["rule"] for r in d["ranges"]} == {"explain"}
+    print_ranges({"certifies": "c", "ranges": [], "warnings": []}, d)
+    head = capsys.readouterr().out.splitlines()[1]
+    # the label comes from the registry: no budget is shown for a rule that takes none
+    assert head.startswith("  and decision (explain rule:") and "max_mismatched_blocks" not in head
+    assert "Certified decision ranges (explain rule)" in _decision_ranges({"scenario": "actuator",
+                                                                           "decision_ranges": d})
