@@ -26,15 +26,16 @@ cases at least 1.5x inside (amplitude >= 1.5 a_detect and <= a_leak / 1.5),
 since J adds the noise to the steady-state effect that the range compares.
 Prints a markdown table (rows = metrics, columns = designs).
 
-``--rules`` compares the decision rules (masfdi.runtime.decide; ``--budget`` blocks for the
-nearest rule) on the same runs: flags do not depend on the rule, so each rule's decisions are replayed
-from the recorded flags, as the observers make them (checked against the recorded decisions of the
-spec's exact rule). Paired per case: isolated share, named-another-agent share (of the fault interval,
+``--rules`` compares the decision rules (exact and nearest: masfdi.runtime.decide, ``--budget`` blocks for
+the nearest rule; explain: masfdi.runtime.explain) on the same runs: flags do not depend on the rule, so
+each rule's decisions are replayed from the recorded flags, as the observers make them (checked against the
+recorded decisions of the spec's exact rule). Paired per case: isolated share, named-another-agent share (of the fault interval,
 mean over the cases), delays; false-alarm naming outside the faults (fault run after t_skip outside every
 [start, stop + tail), and the fault-free validation runs). The target cases: the agents whose readers
 include exactly one agent outside its pattern range, other than themselves (a weak neighbour), and at
-least one inside; a line lists each such case the nearest rule leaves unisolated, with what its decision
-range says.
+least one inside; a line lists each such case the nearest or the explaining rule leaves unisolated, with what
+the nearest rule's decision range says, and, where a rule's named-another-agent share rises by more than the
+target, the cases that make up the rise, largest first.
 """
 from __future__ import annotations
 
@@ -243,8 +244,10 @@ def evaluate_design(d: Design, cal_seeds, val_seeds, cal_stop: float, budget: in
                 v = replayed[rule][i][span]
                 r_delay, r_share, r_isolated = isolation_verdict(v, j, h)
                 dr = drange[rule].get((j, i))
+                wrong_named = v[(v != 0) & (v != j)]
                 per_rule[rule] = dict(isolated=r_isolated, share=r_share, delay=r_delay,
                                    other=float(np.mean((v != 0) & (v != j))), certified=bool(dr and dr.in_range),
+                                   other_agent=int(np.bincount(wrong_named).argmax()) if wrong_named.size else None,
                                    wrong=sum(len(w) for w in dr.wrong.values()) if dr else None,
                                    steady=dr.decision if dr else None,
                                    runner_up=list(dr.runner_up) if dr and dr.runner_up else None)
@@ -438,6 +441,21 @@ def rule_verdict(rows: list[dict], name: str, budget: int, rule: str = "nearest"
     lines.append(f"target: named-another-agent share rises by <= {100 * TARGET_OTHER_RISE:.1f} pp over all cases "
                  f"({label}): "
                  f"{100 * up:+.2f} pp ({len(rise)} cases): {'met' if up <= TARGET_OTHER_RISE else 'NOT met'}")
+    if up > TARGET_OTHER_RISE:  # the cases that make up the rise, largest first, until the rest is within target
+        rises = sorted(((c["rules"][rule]["other"] - c["rules"]["exact"]["other"], r, c) for r in rows
+                        for c in r["results"][name]["cases"]), key=lambda x: -x[0])
+        left = sum(x[0] for x in rises)
+        for d, r, c in rises:
+            if left / len(rises) <= TARGET_OTHER_RISE or d <= 0:
+                break
+            left -= d
+            x, who = c["rules"][rule], c["rules"][rule].get("other_agent")
+            lines.append(f"  names another agent: seed {r['seed']} N={r['n']} {r['scenario']}, fault of agent "
+                         f"{c['fault']} (amplitude {c['amplitude']:.3g}) at agent {c['agent']}: "
+                         f"{100 * x['other']:.0f} % of the interval (exact rule "
+                         f"{100 * c['rules']['exact']['other']:.0f} %)" + (f", mostly agent {who}" if who else "")
+                         + f", readers outside their pattern range {c['outside'] or 'none'}; without it and the "
+                         f"cases above: {100 * left / len(rises):+.2f} pp")
     for r, c in weak:
         x = c["rules"][rule]
         if x["isolated"]:
@@ -497,7 +515,7 @@ def main(argv=None) -> None:
     p.add_argument("--also-budgets", default="2,3",
                    help="further budgets of the nearest rule, for the sensitivity table (default 2,3)")
     p.add_argument("--rules", action="store_true",
-                   help="also compare the exact and the nearest decision rule on every design (paired)")
+                   help="also compare the exact, the nearest and the explaining decision rule on every design (paired)")
     p.add_argument("--json", type=Path, help="write every case of every design to this file")
     p.add_argument("--from-json", type=Path, help="tabulate a --json file of an earlier run (no simulation)")
     args = p.parse_args(argv)
