@@ -119,10 +119,11 @@ def capped_explain(patterns, margins, cap: int) -> int:
 
 
 def rule_functions(budget: int, extra: tuple[int, ...]) -> dict:
-    """name -> (decide(patterns, margins), blocks it may mismatch or None): the exact, the nearest and the
+    """name -> (decide(patterns, margins), its key in network_decision_ranges (a block budget, a registered
+    rule's name) or None where the benchmark computes no decision range): the exact, the nearest and the
     explaining rule, the nearest with the ``extra`` budgets (sensitivity), and the whole-pattern experiment."""
     rules = {"exact": (lambda p, m: decide(p, 0), 0), "nearest": (lambda p, m: decide(p, budget), budget),
-             "explain": (lambda p, m: explain(p, 0, m), None)}
+             "explain": (lambda p, m: explain(p, 0, m), "explain")}
     for b in extra:
         rules[f"nearest, {b} blocks"] = (lambda p, m, b=b: decide(p, b), b)
     rules["nearest, 1 pattern (experiment)"] = (lambda p, m: decide_by_pattern(p, 1), None)
@@ -461,10 +462,12 @@ def rule_verdict(rows: list[dict], name: str, budget: int, rule: str = "nearest"
         if x["isolated"]:
             continue
         if rule != "nearest":
+            own = x.get("steady")
             x = {**c["rules"]["nearest"], **{k: x[k] for k in ("share", "other")}}
             why = (f"named faulty {100 * x['share']:.0f} %, another agent {100 * x['other']:.0f} %; the patterns "
                    f"it reads are {x['wrong']} blocks off the signature at steady state (steady-state decision "
-                   f"of the nearest rule {x['steady']}, runner-up {x['runner_up']})")
+                   f"of the nearest rule {x['steady']}, runner-up {x['runner_up']}"
+                   + (f"; of the {rule} rule {own})" if own is not None else ")"))
         elif x["certified"]:
             why = (f"inside its nearest-rule decision range (noise-free steady state) yet not isolated: "
                    f"depth {c['depth']:.2g}, named faulty {100 * x['share']:.0f} %, another agent {100 * x['other']:.0f} %")
