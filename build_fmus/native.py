@@ -204,8 +204,8 @@ ROLE_GROUPS = {
     "stimulus": ("u_amplitude", "u_step_time", "u_step_amplitude", "fault_start", "fault_stop", "fault_amplitude",
                  "noise_power", "noise_correlation_time", "noise_seed", "u", "f", "d", "plant_input"),
     "plant": ("x0", "internal_noise", "noise_power", "noise_correlation_time", "noise_seed", "u", "f", "d", "y", "x"),
-    "observer": ("J_th", "window", "t_skip", "confirm_time", "max_mismatched_blocks", "xhat0", "xhat", "r", "J",
-                 "flag", "decision", "offset_gain", "threshold_slope"),
+    "observer": ("J_th", "window", "t_skip", "confirm_time", "max_mismatched_blocks", "decision_rule", "xhat0",
+                 "xhat", "r", "J", "flag", "decision", "offset_gain", "threshold_slope"),
 }
 ROLE_CONSTANTS = {"stimulus": _stimulus_constants, "plant": _plant_constants, "observer": _observer_constants}
 

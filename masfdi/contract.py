@@ -118,7 +118,7 @@ VARIABLES = {
         "decision": ("output", "Integer"),
         "J_th": ("parameter", "Real"), "window": ("parameter", "Real"), "t_skip": ("parameter", "Real"),
         "confirm_time": ("parameter", "Real"), "max_mismatched_blocks": ("parameter", "Integer"),
-        "xhat0": ("parameter", "Real"),
+        "decision_rule": ("parameter", "Integer"), "xhat0": ("parameter", "Real"),
         # what model error leaves in the fault-free residual: its offset model, removed, and an adaptive threshold
         "offset_gain": ("parameter", "Real"), "threshold_slope": ("parameter", "Real"),
     },
