@@ -257,5 +257,5 @@ def signal_name(signum: int) -> str:
 
 
 __all__ = ["Terminated", "MasfdiError", "InputError", "SpecError", "DesignFileError", "ReportError", "BuildError",
-           "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "IdentifyError", "CampaignError", "ConformanceError",
-           "ContractError", "DescriptionError", "ExportLibraryError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]
+           "NetworkError", "SSPError", "PlantCheckError", "LinearizeError", "IdentifyError", "CampaignError",
+           "ConformanceError", "AugmentError", "ContractError", "DescriptionError", "ExportLibraryError", "DesignError", "CertificationError", "CosimError", "LibcosimError"]
