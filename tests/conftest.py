@@ -44,21 +44,16 @@ def pytest_configure(config):
         os.environ["MASFDI_NATIVE_CACHE"] = str(base)
 
 
-# Seconds each module's tests took (pytest --durations=0 of the whole suite, on 2 cores, 2026-12-24):
+# Seconds each module's tests took (summed per test, the whole suite on 2 cores with warm caches, 2026-12-24):
 # only an ordering hint, so a stale or missing entry costs time, never a result.
 MODULE_SECONDS = {
-    "test_external_plants.py": 393, "test_campaign.py": 208, "test_end_to_end.py": 154, "test_benchmarks.py": 142,
-    "test_batch.py": 120, "test_one_path.py": 95, "test_embedding.py": 84, "test_decisions.py": 82,
-    "test_native.py": 79, "test_campaign_batch.py": 75, "test_signals.py": 67, "test_conformance.py": 44,
-    "test_found_late.py": 43, "test_design.py": 43, "test_uncertainty.py": 16, "test_install.py": 36, "test_cosim.py": 32,
-    "test_examples.py": 30, "test_libcosim.py": 26, "test_nothing_lost.py": 26, "test_registries.py": 25,
-    "test_thresholds.py": 24, "test_fmus.py": 24, "test_cli.py": 19, "test_report_html.py": 18,
-    "test_isolation_design.py": 18, "test_orchestrator.py": 18, "test_auto_isolation.py": 17,
-    "test_native_fmi3.py": 17, "test_transactions.py": 25, "test_docs.py": 14, "test_ecos.py": 12,
-    "test_step_grid.py": 11,
-    "test_identify.py": 130,   # measured 2026-12-24 at a load average of 20 (its masfdi run: 101 s)
-    "test_augment.py": 108, "test_controllers.py": 166,
-    "test_absorb.py": 60,
+    "test_external_plants.py": 74, "test_benchmarks.py": 67, "test_controllers.py": 60, "test_absorb.py": 49,
+    "test_campaign.py": 43, "test_batch.py": 39, "test_campaign_batch.py": 34, "test_native.py": 32,
+    "test_one_path.py": 30, "test_embedding.py": 24, "test_found_late.py": 23, "test_decisions.py": 22,
+    "test_signals.py": 21, "test_end_to_end.py": 20, "test_augment.py": 20, "test_nothing_lost.py": 18,
+    "test_identify.py": 15, "test_design.py": 14, "test_conformance.py": 12, "test_libcosim.py": 11,
+    "test_install.py": 11, "test_auto_isolation.py": 11, "test_fmus.py": 11, "test_thresholds.py": 11,
+    "test_cli.py": 10, "test_cosim.py": 8,
 }
 
 

@@ -204,6 +204,7 @@ def _same_names(ssp: Path, out: Path) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_an_ssp_with_two_fmus_of_one_file_name_runs_and_packs_both(tmp_path, capsys, built_network):
     """Both were unpacked to one file: cosim ran agent 2's plant as agent 1's too (78 of 111 columns
     different, exit 0), and fmu packed that wrong network."""
