@@ -10,6 +10,7 @@ import os
 import re
 import shutil
 import signal
+import stat
 import tempfile
 import threading
 import zipfile
@@ -257,6 +258,13 @@ def read_text(path: str | Path, error: type[InputError], missing_hint: str = "",
     first. A missing, unreadable or not UTF-8 file raises ``error`` naming it (``missing_hint``: what to do
     when it does not exist; ``what``: what the file should have been)."""
     path = Path(path)
+    try:   # a named pipe or a device would block the read, or never end: refused before it is opened
+        mode = path.stat().st_mode
+    except OSError:
+        mode = None   # the read below says why
+    if mode is not None and not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+        kind = "a named pipe" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "a device"
+        raise error(path, "(file)", f"is {kind}, not a file")
     try:
         blob = path.read_bytes()
     except FileNotFoundError:

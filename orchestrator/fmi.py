@@ -155,6 +155,10 @@ def _read_xml(path: Path, major: int) -> tuple[bool, dict[str, tuple[str | None,
 def describe(path: str | Path) -> Description:
     """The model description of the FMU at ``path``."""
     path = Path(path)
+    if path.is_dir():
+        raise DescriptionError("is a folder, not an FMU file")
+    if path.exists() and not path.is_file():   # a named pipe or a device: reading it would block
+        raise DescriptionError("is not a regular file (a named pipe or a device), not an FMU file")
     if not path.is_file():
         raise DescriptionError("no such file")
     if not zipfile.is_zipfile(path):

@@ -78,9 +78,11 @@ def loop(folder: Path, name: str = "loop") -> Path:
     ("loop/plant.fmu", ("symbolic link loop",)),
     ("~nosuchuser-masfdi/plant.fmu", ("~nosuchuser-masfdi, which names no user's home folder",)),
     ("plant\0.fmu", ("NUL byte",)),
+    ("folder.fmu", ("is a folder, not an FMU file",)),
 ])
 def test_a_plant_path_that_names_no_file_is_refused_in_one_line(tmp_path, capsys, fmu, words):
     loop(tmp_path)
+    (tmp_path / "folder.fmu").mkdir()
     spec = spec_with_plant(tmp_path, fmu)
     before = tree(tmp_path)
     refused(capsys, ["build", spec, "--out", tmp_path / "out"], f"{spec}: agents[0].plant.fmu: ", *words)
@@ -333,3 +335,30 @@ def test_the_csv_size_is_the_length_of_the_csv_text():
     columns = [np.arange(7) * 0.01, rng.standard_normal(7), np.zeros(7), np.array([0, 1, 1, 4, 0, 12, 3])]
     header = ["time", "a.y[1]", "a.f[1]", "a.decision"]
     assert _csv_size(header, columns, {"a.decision"}) == len(_csv_text(header, columns, {"a.decision"}))
+
+
+@pytest.mark.parametrize("argv", [["run", "{fifo}", "--out", "{out}"], ["design", "{fifo}"],
+                                  ["build", "--design", "{fifo}", "--out", "{out}"]],
+                         ids=["run", "design", "build-design"])
+def test_a_named_pipe_given_as_an_input_file_is_refused_without_reading_it(tmp_path, capsys, argv):
+    """Reading a FIFO blocks until a writer comes (for ever, here): the readers look at what the path is
+    first. A regression would hang, so an alarm fails the test instead."""
+    import signal
+    fifo = tmp_path / "spec.toml"
+    os.mkfifo(fifo)
+    previous = signal.signal(signal.SIGALRM, lambda *_: pytest.fail("the command blocked on the named pipe"))
+    signal.alarm(20)
+    try:
+        line = refused(capsys, [a.format(fifo=fifo, out=tmp_path / "out") for a in argv])
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    assert line == f"masfdi: error: {fifo}: (file): is a named pipe, not a file"
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_folder_or_a_named_pipe_given_to_linearize_is_named_as_what_it_is(tmp_path, capsys):
+    os.mkfifo(tmp_path / "pipe.fmu")
+    assert refused(capsys, ["linearize", tmp_path]) == f"masfdi: error: {tmp_path}: (FMU): is a folder, not an FMU file"
+    assert refused(capsys, ["linearize", tmp_path / "pipe.fmu"]) == (
+        f"masfdi: error: {tmp_path / 'pipe.fmu'}: (FMU): is not a regular file (a named pipe or a device), not an FMU file")
