@@ -411,7 +411,10 @@ def _check_start(desc: Description, start: dict) -> None:
     if unknown:
         raise LinearizeError(desc.path, f"start.{unknown[0]}", f"no variable {unknown[0]!r} in {desc.path.name}")
     for name, value in start.items():
-        problem = range_problem(desc.variables[name], value)
+        var = desc.variables[name]
+        if isinstance(value, list) and not var.is_array:   # else the FMU's own set call says "(invalid index)"
+            raise LinearizeError(desc.path, f"start.{name}", f"is a scalar {var.type}, got a list of {len(value)}")
+        problem = range_problem(var, value)
         if problem:
             raise LinearizeError(desc.path, f"start.{name}", problem)
 

@@ -156,6 +156,7 @@ LINEARIZE = [  # tried: each was a traceback (exit 1) or a meaningless model (ex
     ("--time nan", ["--time", "nan"], "--time: nan: must be a finite number of seconds"),
     ("--states nan", ["--states", "nan,1"], "--states: nan,1.0: must be finite numbers"),
     ("--set beyond the doubles", ["--set", "mu=1e400"], "--set: mu=1e400: the value '1e400' is not finite"),
+    ("--set a list on a scalar", ["--set", "mu=[1, 2]"], "start.mu: is a scalar Real, got a list of 2"),
     ("y twice", ["--y", "x0,x0"], "y: x0 is taken twice"),
     ("model not finite there", ["--states", "1e300,1e300"],
      "(FMU): its derivatives at the operating point are not finite (d der(x1) / d x0 = nan)"),
