@@ -214,8 +214,9 @@ def test_undetectable_model_is_a_spec_error():
     spec = _undetectable_spec().for_scenario("sensor")
     with pytest.raises(SpecError) as exc:
         D.design_network(spec)
-    assert exc.value.field == "agents[0]"  # agent 1 sees agent 4 first
-    assert "not detectable" in exc.value.problem and "0.5" in exc.value.problem
+    assert exc.value.field == "agents[3].A"  # agent 4's own mode, though agent 1's observer reads it first
+    assert exc.value.problem.startswith("agent 4 has an unstable mode its outputs C do not see (0.5+0j), so the "
+                                        "relative model of agent 1 is not detectable")
     assert "\n" not in str(exc.value)
 
 

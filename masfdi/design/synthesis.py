@@ -64,7 +64,7 @@ from masfdi.design import norms
 from masfdi.design.auto_choice import AUTO_ORDER, AutoChoice, choose_auto, listed_faults, score_candidate
 from masfdi.errors import CertificationError
 from masfdi.design.norms import Certificate
-from masfdi.model.relative import RelativeModel, relative_model, undetectable_modes
+from masfdi.model.relative import RelativeModel, relative_model, undetectable_agents, undetectable_modes
 from masfdi.errors import DesignFileError, SpecError
 from masfdi.files import json_number, read_json, write_json
 from masfdi.network import check_run_size
@@ -495,6 +495,14 @@ def _design_agent(job: tuple[Spec, int, int]) -> AgentDesign:
     bad = undetectable_modes(m)
     if bad:
         modes = ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" for z in bad)
+        # blame the agent whose own matrices hold the unseen mode, not the first observer to read it
+        culprits = undetectable_agents(spec, m.members)
+        if culprits:
+            j = min(culprits)
+            own = ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" for z in culprits[j])
+            raise SpecError(spec.source, f"agents[{spec.ids.index(j)}].A", f"agent {j} has an unstable mode its "
+                            f"outputs C do not see ({own}), so the relative model of agent {i} is not detectable "
+                            f"(modes not seen by z_{i}: {modes})")
         raise SpecError(spec.source, field, f"relative model of agent {i} is not detectable "
                                             f"(modes not seen by z_{i}: {modes})")
     try:

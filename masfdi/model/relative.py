@@ -116,12 +116,28 @@ def relative_model(spec: Spec, agent_id: int) -> RelativeModel:
 
 def undetectable_modes(model: RelativeModel, tol: float = 1e-9) -> list[complex]:
     """Eigenvalues of A with Re >= 0 that C cannot see (PBH test); empty when detectable."""
+    return _unseen(model.A, model.C, tol)
+
+
+def _unseen(A: np.ndarray, C: np.ndarray, tol: float) -> list[complex]:
     bad = []
-    for lam in np.linalg.eigvals(model.A):
+    for lam in np.linalg.eigvals(A):
         if lam.real < -tol:
             continue
-        pencil = np.vstack([model.A - lam * np.eye(model.n), model.C])
+        pencil = np.vstack([A - lam * np.eye(A.shape[0]), C])
         s = np.linalg.svd(pencil, compute_uv=False)
         if s[-1] <= tol * max(1.0, s[0]):
             bad.append(complex(lam))
     return bad
+
+
+def undetectable_agents(spec, member_ids, tol: float = 1e-9) -> dict[int, list[complex]]:
+    """The members whose own pair (A_j, C_j) has an unstable mode its outputs do not see: where a relative
+    model's undetectable mode comes from, when one agent alone explains it."""
+    out = {}
+    for j in member_ids:
+        a = spec.agent(j)
+        bad = _unseen(a.A, a.C, tol)
+        if bad:
+            out[j] = bad
+    return out
