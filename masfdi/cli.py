@@ -150,12 +150,12 @@ def _no_threshold_warning(what: str) -> None:
           "give --thresholds-from REPORT (a report.json of masfdi run) to detect faults", file=sys.stderr)
 
 
-def _plants(spec, *, backend: str, ssp: bool = False) -> dict:
+def _plants(spec, *, ssp: bool = False) -> dict:
     """The resolved plant FMUs of the user's of a spec, checked against the export."""
     from masfdi.plants.mapping import resolve_plants, unmapped_disturbance
     from masfdi.jobs.workflow import check_engines
     plants = resolve_plants(spec)
-    check_engines(spec, plants, engine="fmpy", backend=backend, ssp=ssp)
+    check_engines(spec, plants, engine="fmpy", ssp=ssp)
     for line in unmapped_disturbance(spec):
         print(line, file=sys.stderr)
     return plants
@@ -168,7 +168,7 @@ def cmd_build(args) -> int:
     design, spec = _design_source(args)   # the report and the plant FMUs checked before designing
     check_not_input(args.out, "--out", _inputs(args, spec), replaced_files(args.out, spec.ids))
     thresholds = _thresholds(args, spec)
-    plants = _plants(spec, backend=args.backend)
+    plants = _plants(spec)
     design = design or design_network(spec)
     out = build_network(design, Path(args.out), thresholds=thresholds, backend=args.backend,
                         observers_only=args.observers_only, fmi=args.fmi, plants=plants)
@@ -209,7 +209,7 @@ def cmd_ssp(args) -> int:
     design, spec = _design_source(args)   # the report and the plant FMUs checked before designing
     check_output_file(args.out, "--out", _inputs(args, spec))
     thresholds = _thresholds(args, spec)
-    plants = _plants(spec, backend=args.backend, ssp=True)
+    plants = _plants(spec, ssp=True)
     design = design or design_network(spec)
     with scratch("ssp") as tmp:
         network_dir = build_network(design, Path(tmp) / "fmus", thresholds=thresholds, backend=args.backend,

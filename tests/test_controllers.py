@@ -159,6 +159,32 @@ def test_the_observers_get_the_u_the_controllers_give_the_plants(closed_run, pla
         assert np.max(np.abs(got - stimulus)) > 1e-3 * scale, i
 
 
+@pytest.mark.slow
+def test_native_fmus_run_the_closed_loop_as_the_pythonfmu_ones(closed_run, tmp_path):
+    """The same design and thresholds built with --backend native beside the same controller FMUs: every
+    recorded signal equal to the pythonfmu network's to rounding, every decision identical."""
+    from masfdi.build_fmus.builder import build_network
+    from masfdi.design.synthesis import load_design
+    from masfdi.network import run_parameters
+    from masfdi.orchestrator.master import run_network
+    out, report, _ = closed_run
+    design = load_design(out / "design.json", "actuator")
+    thresholds = {int(i): v for i, v in report["thresholds"].items()}
+    native = build_network(design, tmp_path / "native", thresholds=thresholds, backend="native")
+    for i in AGENTS:   # the user's controller goes in as it is, whatever the backend
+        assert (native / f"agent{i}_controller.fmu").read_bytes() == (out / "fmus" / f"agent{i}_controller.fmu").read_bytes()
+    params = run_parameters(design, seed=5, thresholds=thresholds)
+    py = run_network(out / "fmus", stop_time=FAULTS[1][2], parameters=params)
+    nat = run_network(native, stop_time=FAULTS[1][2], parameters=params)
+    assert sorted(py.signals) == sorted(nat.signals)
+    for k, v in py.signals.items():
+        if k.endswith(("decision", "flag")) or ".flag[" in k:
+            np.testing.assert_array_equal(nat.signals[k], v, err_msg=k)
+        else:
+            np.testing.assert_allclose(nat.signals[k], v, rtol=0, atol=1e-12 * max(1.0, np.max(np.abs(v))), err_msg=k)
+    assert any(np.any(py.signals[f"agent{i}_observer.decision"] == 1) for i in AGENTS)   # a fault was named
+
+
 # ---------------------------------------------------------------------------- FMI 2.0 controllers: network.ssp, a campaign
 
 @pytest.mark.slow
@@ -226,8 +252,6 @@ def test_the_controller_table_round_trips(plant_fmu, tmp_path):
     ({1: {"start": {"K": 1.0}}}, (), "agents[0].controller.start.K: no variable 'K' in StateSpace.fmu"),
     ({}, ("--calibration-engine", "batch"), "agents[0].controller.fmu: agents [1, 2, 3, 4] have a controller FMU "
                                             "in the loop, which the batched engine cannot run"),
-    ({}, ("--backend", "native"), "agents[0].controller.fmu: agents [1, 2, 3, 4] have a controller FMU in the loop, "
-                                  "which only the pythonfmu backend"),
     ({}, ("--engine", "libcosim"), "agents[0].controller.fmu: agent 1's controller is an FMI 3.0 FMU; the libcosim "
                                    "engine takes FMI 2.0 FMUs only"),
 ])

@@ -249,7 +249,7 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     from masfdi.jobs.workflow import check_engines, check_plants
     from masfdi.plants.mapping import resolve_plants
     scenario_spec = design.spec if design is not None else spec.for_scenario(scenario)
-    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine, backend=backend)
+    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine)
     _check_fault_sizes(scenario_spec, amplitudes)
     from masfdi.plants.mapping import unmapped_disturbance
     for line in unmapped_disturbance(scenario_spec):

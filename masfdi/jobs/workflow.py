@@ -174,20 +174,16 @@ def ssp_problem(plants: dict, what: str = "the SSP export", controllers: dict | 
     return None
 
 
-def check_engines(spec: Spec, plants: dict, *, engine: str, backend: str = "pythonfmu", ssp: bool = False) -> None:
-    """One line before any work where an engine, a backend or an export cannot take a plant (or controller)
-    FMU of the user's."""
+def check_engines(spec: Spec, plants: dict, *, engine: str, ssp: bool = False) -> None:
+    """One line before any work where an engine or an export cannot take a plant (or controller) FMU of
+    the user's."""
     looped = list(spec.controlled)
     if looped:
         where = f"{spec.agent(looped[0]).controller.where}.fmu"
-        from masfdi.build_fmus.backends import DEFAULT
         if not ENGINES[engine].needs_fmus:
             raise SpecError(spec.source, where, f"agents {looped} have a controller FMU in the loop, which the "
                             f"{engine} engine cannot run (it simulates the spec's matrices): use --engine "
                             + " or ".join(fmu_engines()))
-        if backend != DEFAULT:
-            raise SpecError(spec.source, where, f"agents {looped} have a controller FMU in the loop, which only the "
-                            f"{DEFAULT} backend puts into a network yet; use --backend {DEFAULT}")
         if absorbing(spec):   # the absorbing calibration steps the stimuli's u, which a controlled plant never reads
             raise SpecError(spec.source, "evaluation.residual_offset" if spec.evaluation.residual_offset != "none"
                             else "evaluation.adaptive_threshold", f"agents {looped} have a controller FMU in the loop, "
@@ -220,7 +216,7 @@ def check_scenario(spec: Spec, scenario: str, error: type[InputError] = SpecErro
 
 
 def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, engine: str,
-              backend: str = "pythonfmu", out_option: str = "out_dir") -> Spec:
+              out_option: str = "out_dir") -> Spec:
     """Everything about a run that can be checked before any work: the scenario applied to the spec,
     the plant FMUs' mappings and the engine against them, the number of seeds, the memory
     the records need and the output folder."""
@@ -230,7 +226,7 @@ def check_run(spec: Spec, scenario: str, out_dir: str | Path, *, seeds: int, eng
         raise SpecError(spec.source, "seeds", f"need between 1 and {MAX_SEEDS} calibration seeds, got {shown(seeds)}")
     check_seeds(spec, seeds)
     scenario_spec = spec.for_scenario(scenario)
-    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine, backend=backend)
+    check_engines(scenario_spec, resolve_plants(scenario_spec), engine=engine)
     check_run_size(scenario_spec)
     check_output_folder(out_dir, out_option)
     return scenario_spec
@@ -427,7 +423,7 @@ def run_scenarios(spec: Spec, scenarios: tuple[str, ...], out_dir: str | Path, *
         raise SpecError(spec.source, "calibration_engine", f"unknown calibration engine {calibration_engine!r}; "
                         f"expected one of {', '.join(CALIBRATION_ENGINES)}")
     for sc in scenarios:  # every scenario that will run is checked before any of them starts
-        check_run(spec, sc, folders[sc], seeds=seeds, engine=engine, backend=backend, out_option="--out")
+        check_run(spec, sc, folders[sc], seeds=seeds, engine=engine, out_option="--out")
     for line in unmapped_disturbance(spec):   # once, not per scenario: d is mapped in the general table only
         (log or (lambda _msg: None))(line)
     checked = {sc: check_plants(spec.for_scenario(sc), log) for sc in scenarios}
