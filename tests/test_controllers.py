@@ -216,8 +216,10 @@ def test_a_campaign_runs_with_the_controllers_in_the_loop_and_knows_their_fmu(pl
     from masfdi.campaign.runner import run_campaign
     from masfdi.errors import CampaignError
     path = closed_loop(tmp_path, plant_fmu("SatPlant"), satplant_controller)
+    # native stimuli, plants and observers beside the user's controllers: the campaign path, in a fraction
+    # of pythonfmu's time (test_native_fmus_run_the_closed_loop_as_the_pythonfmu_ones: the same results)
     result = run_campaign(load_spec(path), tmp_path / "camp", scenario="actuator", seeds=1, amplitudes=(1.0,),
-                          workers=1, plots=False)
+                          workers=1, plots=False, backend="native")
     assert result.summary["engine"] == "fmpy"   # the default where controllers run: an FMU engine
     assert sorted(result.summary["controllers"]) == ["1", "2", "3", "4"]
     assert len(result.results) == 4 and all(r["status"] == "ok" for r in result.results.values())
@@ -227,7 +229,7 @@ def test_a_campaign_runs_with_the_controllers_in_the_loop_and_knows_their_fmu(pl
         zf.writestr("documentation/note.txt", "rebuilt")
     with pytest.raises(CampaignError, match="belongs to a campaign with other settings"):
         run_campaign(load_spec(path), tmp_path / "camp", scenario="actuator", seeds=1, amplitudes=(1.0,), workers=1,
-                     plots=False)
+                     plots=False, backend="native")
 
 
 # ---------------------------------------------------------------------------- refusals
