@@ -220,11 +220,13 @@ def test_masfdi_run_on_perturbed_plant_fmus_reports_the_absorbing_calibration_an
         start.update(A=A.tolist(), B=off(start["B"]).tolist(), C=off(start["C"]).tolist())
         a["plant"]["tolerance"] = a["plant"]["warn"] = 100.0   # the model error is the point
         a["u_step"] = {"time": 11.5, "u": [1.5 * v for v in a["u"]]}
+    # native stimuli and observers beside the plant FMUs (the offset model and the step in C, the same as
+    # pythonfmu's: test_pythonfmu_native_and_numpy_agree_with_offsets_slopes_and_a_step): a third of the time
     plain = run_scenario(load_spec(write_spec(tmp_path, data, "plain.toml")), "actuator", tmp_path / "plain",
-                         seeds=3, plots=False)
+                         seeds=3, plots=False, backend="native")
     data["evaluation"].update(residual_offset="affine")
     r = run_scenario(load_spec(write_spec(tmp_path, data, "absorb.toml")), "actuator", tmp_path / "absorb",
-                     seeds=3, plots=False)
+                     seeds=3, plots=False, backend="native")
     assert not plain["all_isolated"] and "absorb" not in plain
     assert r["all_isolated"], r["not_isolated"]
     assert r["false_alarm_runs"] == {"1": 0, "2": 0, "3": 0, "4": 0}

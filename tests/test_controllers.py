@@ -192,7 +192,8 @@ def test_fmi2_controllers_go_into_network_ssp_which_decides_as_the_run_did(plant
     from masfdi.build_fmus.ssp import check_ssp, network_from_ssp
     from masfdi.orchestrator.master import run_network
     path = closed_loop(tmp_path, plant_fmu("SatPlant"), satplant_controller)
-    done = masfdi("run", path, "--scenario", "actuator", "--seeds", "1", "--no-plots", "--out", tmp_path / "out")
+    done = masfdi("run", path, "--scenario", "actuator", "--seeds", "1", "--no-plots", "--backend", "native",
+                  "--out", tmp_path / "out")
     assert done.returncode == 0, done.stderr[-3000:]
     out = tmp_path / "out" / "actuator"
     report = json.loads((out / "report.json").read_text())
