@@ -457,35 +457,39 @@ def _list(text, option: str):
     return None if text is None else _items(text, option)
 
 
-def cmd_linearize(args) -> int:
-    from masfdi.files import atomic_write
-    from masfdi.plants.linearize import linearize
-    target = check_output_file(args.out, "--out", _inputs(args)) if args.out is not None else None
+def _plant_source(args, target, verb: str):
+    """What linearize and identify work on: the FMU given, or the plant FMU of ``--agent`` in the spec given,
+    with the spec's start values, mapping and operating point (the command line's on top). Returns
+    (fmu, start, mapping, operating inputs, the spec or None)."""
     source = Path(args.source)
     start = _assignments(args.set, "--set")
     mapping = {"u": _list(args.u, "--u"), "f": _list(args.f, "--f") or [], "d": _list(args.d, "--d") or [],
                "y": _list(args.y, "--y")}
-    if source.suffix.lower() == ".toml":
-        spec = _spec(source)
-        if args.agent is None:
-            raise InputError("--agent", "(missing)", f"{source} is a spec: say which agent's plant FMU to linearize")
-        try:
-            agent = spec.agent(args.agent)
-        except KeyError:
-            raise InputError("--agent", str(args.agent), f"no agent {args.agent} in {source}") from None
-        if agent.plant is None:
-            raise InputError(source, f"agent {args.agent}", "has no [agents.plant] table naming a plant FMU")
-        from masfdi.plants.linearize import operating_inputs
-        plant = agent.plant.for_scenario(args.scenario)
-        fmu = plant.fmu
-        if target is not None:
-            check_output_file(args.out, "--out", _inputs(args, spec))
-        start = {**plant.start_values, **start}
-        mapping = {"u": list(plant.u), "f": list(plant.f or []), "d": list(plant.d or []), "y": list(plant.y)}
-        operating = operating_inputs(plant, agent.u)   # the spec's operating point: u as given, no f, no d
-    else:
-        fmu = source
-        operating = {}
+    if source.suffix.lower() != ".toml":
+        return source, start, mapping, {}, None
+    spec = _spec(source)
+    if args.agent is None:
+        raise InputError("--agent", "(missing)", f"{source} is a spec: say which agent's plant FMU to {verb}")
+    try:
+        agent = spec.agent(args.agent)
+    except KeyError:
+        raise InputError("--agent", str(args.agent), f"no agent {args.agent} in {source}") from None
+    if agent.plant is None:
+        raise InputError(source, f"agent {args.agent}", "has no [agents.plant] table naming a plant FMU")
+    from masfdi.plants.linearize import operating_inputs
+    plant = agent.plant.for_scenario(args.scenario)
+    if target is not None:
+        check_output_file(args.out, "--out", _inputs(args, spec))
+    mapping = {"u": list(plant.u), "f": list(plant.f or []), "d": list(plant.d or []), "y": list(plant.y)}
+    operating = operating_inputs(plant, agent.u)   # the spec's operating point: u as given, no f, no d
+    return plant.fmu, {**plant.start_values, **start}, mapping, operating, spec
+
+
+def cmd_linearize(args) -> int:
+    from masfdi.files import atomic_write
+    from masfdi.plants.linearize import linearize
+    target = check_output_file(args.out, "--out", _inputs(args)) if args.out is not None else None
+    fmu, start, mapping, operating, _ = _plant_source(args, target, "linearize")
     states = None
     if args.states:
         try:
@@ -520,33 +524,8 @@ def cmd_identify(args) -> int:
     from masfdi.files import atomic_write
     from masfdi.plants.identify import identify
     target = check_output_file(args.out, "--out", _inputs(args)) if args.out is not None else None
-    source = Path(args.source)
-    start = _assignments(args.set, "--set")
-    mapping = {"u": _list(args.u, "--u"), "f": _list(args.f, "--f") or [], "d": _list(args.d, "--d") or [],
-               "y": _list(args.y, "--y")}
-    step = args.step
-    if source.suffix.lower() == ".toml":
-        spec = _spec(source)
-        if args.agent is None:
-            raise InputError("--agent", "(missing)", f"{source} is a spec: say which agent's plant FMU to identify")
-        try:
-            agent = spec.agent(args.agent)
-        except KeyError:
-            raise InputError("--agent", str(args.agent), f"no agent {args.agent} in {source}") from None
-        if agent.plant is None:
-            raise InputError(source, f"agent {args.agent}", "has no [agents.plant] table naming a plant FMU")
-        from masfdi.plants.linearize import operating_inputs
-        plant = agent.plant.for_scenario(args.scenario)
-        fmu = plant.fmu
-        if target is not None:
-            check_output_file(args.out, "--out", _inputs(args, spec))
-        start = {**plant.start_values, **start}
-        mapping = {"u": list(plant.u), "f": list(plant.f or []), "d": list(plant.d or []), "y": list(plant.y)}
-        operating = operating_inputs(plant, agent.u)   # the spec's operating point: u as given, no f, no d
-        step = spec.simulation.step if step is None else step
-    else:
-        fmu = source
-        operating = {}
+    fmu, start, mapping, operating, spec = _plant_source(args, target, "identify")
+    step = args.step if spec is None or args.step is not None else spec.simulation.step
     amplitude, amplitudes = 1.0, _assignments([a for a in args.amplitude or [] if "=" in a], "--amplitude")
     for text in (a for a in args.amplitude or [] if "=" not in a):
         try:

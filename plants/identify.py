@@ -41,7 +41,7 @@ from masfdi.errors import CosimError, IdentifyError, LinearizeError, NetworkErro
 from masfdi.model.spec import dumps_toml
 from masfdi.orchestrator.fmi import Description, DescriptionError, describe, parse_value, range_problem
 from masfdi.orchestrator.master import drive_fmu
-from masfdi.plants.linearize import _check_start, _mapping
+from masfdi.plants.linearize import _check_start, _mapping, plant_table
 
 DURATION = 10.0          # s of each experiment, by default
 MAX_ORDER = 10
@@ -125,13 +125,7 @@ class Identification:
             return np.vectorize(lambda v: float(f"{v:.10g}"))(np.atleast_1d(m)).tolist()
         agent = {k: rounded(self.matrices[k]) for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd")}
         agent["x0"] = rounded(self.x0)
-        plant = {"fmu": str(self.fmu), "u": self.mapping["u"], "y": self.mapping["y"]}
-        for g in ("f", "d"):
-            if self.mapping[g]:
-                plant[g] = self.mapping[g]
-        if start:
-            plant["start"] = dict(start)
-        agent["plant"] = plant
+        agent["plant"] = plant_table(self.fmu, self.mapping, start)
         return "\n".join(head) + "\n" + dumps_toml({"agents": [agent]})
 
 

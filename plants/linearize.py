@@ -81,13 +81,7 @@ class Linearization:
         agent = {k: rounded(self.matrices[k]) for k in ("A", "B", "C", "Bf", "Bd", "Df", "Dd")}
         agent["x0"] = self.x.tolist()
         if not self.no_input:
-            plant = {"fmu": str(self.fmu), "u": self.mapping["u"], "y": self.mapping["y"]}
-            for g in ("f", "d"):
-                if self.mapping[g]:
-                    plant[g] = self.mapping[g]
-            if start:
-                plant["start"] = dict(start)
-            agent["plant"] = plant
+            agent["plant"] = plant_table(self.fmu, self.mapping, start)
         return "\n".join(head) + "\n" + dumps_toml({"agents": [agent]})
 
     @property
@@ -404,6 +398,18 @@ def _open(fmu) -> Description:
         raise LinearizeError(desc.path, "(FMU)", f"{desc.path.name} exposes no continuous states: give the agent's "
                              "matrices by hand (the plant check compares them with the FMU)")
     return desc
+
+
+def plant_table(fmu, mapping: dict[str, list[str]], start: dict | None) -> dict:
+    """The ``[agents.plant]`` table of a model taken from ``fmu`` (linearized or identified): its file, the
+    mapping of its u, f, d and y, and the start values it was taken with."""
+    plant = {"fmu": str(fmu), "u": mapping["u"], "y": mapping["y"]}
+    for g in ("f", "d"):
+        if mapping[g]:
+            plant[g] = mapping[g]
+    if start:
+        plant["start"] = dict(start)
+    return plant
 
 
 def _check_start(desc: Description, start: dict) -> None:

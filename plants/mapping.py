@@ -150,6 +150,23 @@ def _map_group(desc: Description, where: str, key: str, refs, count: int, causal
     return names if ok else None
 
 
+def _co_simulated(path, field_: str, problem, advice: str) -> Description | None:
+    """The description of an FMU of the user's that masfdi co-simulates; ``problem(field_, ...)`` for one it cannot
+    read (then None), without a co-simulation interface (``advice``: what masfdi co-simulates it as, and what to
+    do) or without a binary for this platform."""
+    try:
+        desc = describe(path)
+    except DescriptionError as exc:
+        problem(field_, f"{path}: {exc}")
+        return None
+    if desc.cs is None:
+        problem(field_, f"{desc.path.name} is a model-exchange-only FMU (FMI {desc.fmi}.0); masfdi co-simulates {advice}")
+    if not desc.runs_here:
+        found = ", ".join(desc.platforms) or "none"
+        problem(field_, f"{desc.path.name} has no binary for this platform ({desc.platform}); it has: {found}")
+    return desc
+
+
 def resolve_agent(spec: Spec, agent: Agent, problems: list[str]) -> PlantMap | None:
     """The agent's plant mapping resolved against its FMU; problems are appended (``file: field: problem``)."""
     p = agent.plant
@@ -159,18 +176,10 @@ def resolve_agent(spec: Spec, agent: Agent, problems: list[str]) -> PlantMap | N
     def problem(field_, text):
         problems.append(f"{spec.source}: {field_}: {text}")
 
-    try:
-        desc = describe(p.fmu)
-    except DescriptionError as exc:
-        problem(f"{where}.fmu", f"{p.fmu}: {exc}")
+    desc = _co_simulated(p.fmu, f"{where}.fmu", problem, "plants: export it with a co-simulation interface, or "
+                                                              "take its matrices with masfdi linearize")
+    if desc is None:
         return None
-    if desc.cs is None:
-        problem(f"{where}.fmu", f"{desc.path.name} is a model-exchange-only FMU (FMI {desc.fmi}.0); masfdi co-simulates "
-                                "plants: export it with a co-simulation interface, or take its matrices with "
-                                "masfdi linearize")
-    if not desc.runs_here:
-        found = ", ".join(desc.platforms) or "none"
-        problem(f"{where}.fmu", f"{desc.path.name} has no binary for this platform ({desc.platform}); it has: {found}")
     start = p.start_values
     _check_start(desc, where, start, problem)
     sizes = desc.sizes(start)
@@ -255,17 +264,9 @@ def resolve_controller(spec: Spec, agent: Agent, problems: list[str]) -> Control
     def problem(field_, text):
         problems.append(f"{spec.source}: {field_}: {text}")
 
-    try:
-        desc = describe(c.fmu)
-    except DescriptionError as exc:
-        problem(f"{where}.fmu", f"{c.fmu}: {exc}")
+    desc = _co_simulated(c.fmu, f"{where}.fmu", problem, "controllers: export it with a co-simulation interface")
+    if desc is None:
         return None
-    if desc.cs is None:
-        problem(f"{where}.fmu", f"{desc.path.name} is a model-exchange-only FMU (FMI {desc.fmi}.0); masfdi co-simulates "
-                                "controllers: export it with a co-simulation interface")
-    if not desc.runs_here:
-        found = ", ".join(desc.platforms) or "none"
-        problem(f"{where}.fmu", f"{desc.path.name} has no binary for this platform ({desc.platform}); it has: {found}")
     start = dict(c.start)
     _check_start(desc, where, start, problem)
     sizes = desc.sizes(start)

@@ -798,16 +798,21 @@ def _parse_uncertainty(source: str, table, where: str) -> float:
     return rel
 
 
-def _parse_controller(source: str, table, where: str, ny: int, nu: int) -> ControllerFMU:
-    r = _Reader(source, table, where, _CONTROLLER_KEYS)
+def _fmu_path(r: _Reader, source: str) -> Path:
+    """The table's ``fmu``: a path relative to the spec (to the working folder for the embedded one)."""
     fmu = r.raw("fmu")
     if not isinstance(fmu, str) or not fmu.strip():
         raise r.error("fmu", "must be the path of an FMU file (relative to the spec)")
     base = Path(source).parent if source != EMBEDDED_NAME else Path.cwd()
     try:
-        path = user_path(fmu, base)
+        return user_path(fmu, base)
     except ValueError as exc:
         raise r.error("fmu", f"{fmu!r} {exc}") from None
+
+
+def _parse_controller(source: str, table, where: str, ny: int, nu: int) -> ControllerFMU:
+    r = _Reader(source, table, where, _CONTROLLER_KEYS)
+    path = _fmu_path(r, source)
     inputs = r.raw("inputs")
     if not isinstance(inputs, dict) or not inputs:
         raise r.error("inputs", "must be a table of controller input = the agent's output channel it reads (1-based)")
@@ -880,14 +885,7 @@ def _numbers(value) -> bool:
 
 def _parse_plant(source: str, table, where: str) -> PlantFMU:
     r = _Reader(source, table, where, _PLANT_KEYS)
-    fmu = r.raw("fmu")
-    if not isinstance(fmu, str) or not fmu.strip():
-        raise r.error("fmu", "must be the path of an FMU file (relative to the spec)")
-    base = Path(source).parent if source != EMBEDDED_NAME else Path.cwd()
-    try:
-        path = user_path(fmu, base)
-    except ValueError as exc:
-        raise r.error("fmu", f"{fmu!r} {exc}") from None
+    path = _fmu_path(r, source)
     tolerance = r.number("tolerance", PLANT_CHECK_TOLERANCE, positive=True)
     warn = r.number("warn", PLANT_CHECK_WARN, positive=True)
     if warn > tolerance:
