@@ -133,6 +133,17 @@ def test_fmu_failing_or_stopped_in_the_middle_leaves_the_previous_fmu(tmp_path, 
     assert digest(tmp_path) == before
 
 
+def fail_replacing(monkeypatch, target: Path, errno: int, message: str) -> None:
+    """The final rename onto ``target`` fails as a full disk or a permission would; every other rename works."""
+    real = os.replace
+
+    def replace_failing(src, dst, *a, **k):
+        if Path(dst) == target:
+            raise OSError(errno, message)
+        return real(src, dst, *a, **k)
+    monkeypatch.setattr(os, "replace", replace_failing)
+
+
 @pytest.mark.slow
 def test_ssp_failing_in_the_middle_leaves_the_previous_archive(tmp_path, capsys, monkeypatch, paper_design):
     from masfdi.design.synthesis import save_design
@@ -140,13 +151,7 @@ def test_ssp_failing_in_the_middle_leaves_the_previous_archive(tmp_path, capsys,
     target = tmp_path / "network.ssp"
     target.write_bytes(b"an archive of an earlier export")
     before = digest(tmp_path)
-    real = os.replace
-
-    def replace_failing(src, dst, *a, **k):
-        if Path(dst) == target:
-            raise OSError(28, "No space left on device (injected)")
-        return real(src, dst, *a, **k)
-    monkeypatch.setattr(os, "replace", replace_failing)
+    fail_replacing(monkeypatch, target, 28, "No space left on device (injected)")
     argv = ["ssp", "--design", design, "--no-thresholds", "--observers-only", "--out", target]
     assert "No space left on device (injected)" in failed(capsys, argv)
     assert digest(tmp_path) == before
@@ -158,13 +163,7 @@ def test_linearize_failing_in_the_middle_leaves_the_previous_toml(tmp_path, caps
     target = tmp_path / "plant.toml"
     target.write_text("# an earlier linearization\n")
     before = digest(tmp_path)
-    real = os.replace
-
-    def replace_failing(src, dst, *a, **k):
-        if Path(dst) == target:
-            raise OSError(13, "Permission denied (injected)")
-        return real(src, dst, *a, **k)
-    monkeypatch.setattr(os, "replace", replace_failing)
+    fail_replacing(monkeypatch, target, 13, "Permission denied (injected)")
     assert "Permission denied (injected)" in failed(capsys, ["linearize", fmu, "--out", target])
     assert digest(tmp_path) == before
 

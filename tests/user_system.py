@@ -74,11 +74,16 @@ def system_ssd(agents=(1, 2, 3, 4), stop: float = 15.0, step: float = 0.01) -> s
             parts.append(f'      <ssd:Connection startElement="plant{i}" startConnector="y[{k}]" '
                          f'endElement="controller{i}" endConnector="u[{k}]"/>')
     parts.append("    </ssd:Connections>\n  </ssd:System>")
-    parts.append(f'  <ssd:DefaultExperiment startTime="0.0" stopTime="{stop!r}"><ssd:Annotations>'
-                 '<ssc:Annotation type="com.opensimulationplatform"><osp:Algorithm>'
-                 f'<osp:FixedStepAlgorithm baseStepSize="{step!r}"/></osp:Algorithm></ssc:Annotation>'
-                 "</ssd:Annotations></ssd:DefaultExperiment>\n</ssd:SystemStructureDescription>\n")
+    parts.append(_experiment(stop, step))
     return "\n".join(parts)
+
+
+def _experiment(stop: float, step: float) -> str:
+    """The archive's default experiment (its fixed step as libcosim and Ecos read it) and its end."""
+    return (f'  <ssd:DefaultExperiment startTime="0.0" stopTime="{stop!r}"><ssd:Annotations>'
+            '<ssc:Annotation type="com.opensimulationplatform"><osp:Algorithm>'
+            f'<osp:FixedStepAlgorithm baseStepSize="{step!r}"/></osp:Algorithm></ssc:Annotation>'
+            "</ssd:Annotations></ssd:DefaultExperiment>\n</ssd:SystemStructureDescription>\n")
 
 
 def write_system(statespace_fmu: Path, out: Path, **kw) -> Path:
@@ -175,10 +180,7 @@ def fmi2_system_ssd(agents=(1, 2, 3, 4), stop: float = 15.0, step: float = 0.01)
         parts.append(f'      <ssd:Connection startElement="controller{i}" startConnector="y[1]" endElement="plant{i}" endConnector="u"/>')
         parts.append(f'      <ssd:Connection startElement="plant{i}" startConnector="y[1]" endElement="controller{i}" endConnector="d"/>')
     parts.append("    </ssd:Connections>\n  </ssd:System>")
-    parts.append(f'  <ssd:DefaultExperiment startTime="0.0" stopTime="{stop!r}"><ssd:Annotations>'
-                 '<ssc:Annotation type="com.opensimulationplatform"><osp:Algorithm>'
-                 f'<osp:FixedStepAlgorithm baseStepSize="{step!r}"/></osp:Algorithm></ssc:Annotation>'
-                 "</ssd:Annotations></ssd:DefaultExperiment>\n</ssd:SystemStructureDescription>\n")
+    parts.append(_experiment(stop, step))
     return "\n".join(parts)
 
 
