@@ -106,10 +106,12 @@ def test_a_fault_free_operating_point_step_does_not_alarm(paper_design):
 
 @pytest.mark.slow
 def test_pythonfmu_native_and_numpy_agree_with_offsets_slopes_and_a_step(tmp_path, paper_design):
+    """Under the explain rule, whose tie-break reads each block's margin over its threshold: the margins must
+    take the adaptive part of the threshold in every backend (the pythonfmu and numpy observers once did not)."""
     from native_support import need_compiler
     from masfdi.build_fmus.builder import build_network
     need_compiler()
-    design = with_spec(paper_design("actuator"), stop=3.0, u_step=(1.5, 2.0))
+    design = with_spec(paper_design("actuator"), evaluation={"decision_rule": "explain"}, stop=3.0, u_step=(1.5, 2.0))
     rng = np.random.default_rng(5)
     offsets = {ad.model.agent: 0.01 * rng.standard_normal((ad.model.nz, ad.model.n + sum(ad.model.input_sizes) + 1))
                for ad in design.agents}
@@ -135,6 +137,7 @@ def test_pythonfmu_native_and_numpy_agree_with_offsets_slopes_and_a_step(tmp_pat
                                            err_msg=f"{backend} agent {i} {name}")
         flags += int(ref.block(component_name(i, "observer"), "flag", m.nz).sum())
     assert flags > 0   # the comparison saw flags raised, so the thresholds' adaptive part was exercised
+    assert any(ref.signals[f"{component_name(i, 'observer')}.decision"].any() for i in design.spec.ids)
     u = ref.block(component_name(1, "stimulus"), "u", 1)[:, 0]
     assert set(np.round(u, 12)) >= {0.1, 0.2}   # the step happened
 
