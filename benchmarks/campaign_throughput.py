@@ -19,8 +19,9 @@ Each on three executors:
 * Dask, 2 workers: a LocalCluster of two worker processes (the default on this machine).
 
 BLAS runs one thread per process (as in Dask's workers), so a worker is one core.
-The Dask overhead per case is (Dask 1 worker - plain loop) / cases; the cluster's
-start-up is timed apart and not counted in the rates. Also a no-op task's round trip.
+The Dask overhead per case is (Dask 1 worker - plain loop) / cases. Each cluster is started once and
+runs every engine in turn; its start-up is timed apart (the same figure on each engine's row) and not
+counted in the rates. Also a no-op task's round trip.
 Every executor's results are checked equal to the plain loop's.
 """
 from __future__ import annotations
@@ -61,39 +62,48 @@ def _cases(spec, count: int) -> list[Case]:
     return out
 
 
-def _measure(label: str, fn, jobs, cases: int, first) -> list[tuple]:
-    rows, reference = [], None
-    for where, workers in (("plain loop (in process)", 1), ("Dask, 1 worker", "dask1"), ("Dask, 2 workers", 2)):
-        cluster = None
+EXECUTORS = (("plain loop (in process)", 1), ("Dask, 1 worker", "dask1"), ("Dask, 2 workers", 2))
+
+
+def _executor(workers):
+    """(the executor, its cluster to close or None)."""
+    if workers == "dask1":
+        from distributed import LocalCluster
+        cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                               memory_limit=0)
+        return Executor(scheduler=cluster.scheduler_address), cluster
+    return Executor(workers=workers), None
+
+
+def _measure(engines: list[tuple]) -> list[tuple]:
+    """Every engine's jobs on each executor: one cluster per executor for all engines (a cluster's start-up
+    is the executor's, not the engine's), every engine's results checked against its plain loop."""
+    rows, reference = [], {}
+    for where, workers in EXECUTORS:
         t0 = time.perf_counter()
-        if workers == "dask1":
-            from distributed import LocalCluster
-            cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
-                                   memory_limit=0)
-            ex = Executor(scheduler=cluster.scheduler_address)
-        else:
-            ex = Executor(workers=workers)
+        ex, cluster = _executor(workers)
         ex.client
         startup = time.perf_counter() - t0
-        ex.map(fn, [first])   # warm the workers (imports, first FMU load)
-        t = time.perf_counter()
-        out = ex.map(fn, jobs)
-        wall = time.perf_counter() - t
         noop = None
         if not ex.serial:
             ex.map(_noop, range(50))
             t = time.perf_counter()
             ex.map(_noop, range(200))
             noop = (time.perf_counter() - t) / 200
+        for label, fn, jobs, cases, first in engines:
+            ex.map(fn, [first])   # warm the workers (imports, first FMU load)
+            t = time.perf_counter()
+            out = ex.map(fn, jobs)
+            wall = time.perf_counter() - t
+            reference.setdefault(label, out)
+            assert out == reference[label], f"{label}, {where}: results differ from the plain loop"
+            rows.append((label, where, startup, wall, cases, cases / wall, noop))
+            print(f"{label}, {where}: {wall:.1f} s", file=sys.stderr, flush=True)
         ex.close()
         if cluster is not None:
             cluster.close()
-        if reference is None:
-            reference = out
-        assert out == reference, f"{label}, {where}: results differ from the plain loop"
-        rows.append((label, where, startup, wall, cases, cases / wall, noop))
-        print(f"{label}, {where}: {wall:.1f} s", file=sys.stderr, flush=True)
-    return rows
+    order = [e[0] for e in engines]
+    return sorted(rows, key=lambda r: order.index(r[0]))   # stable: the executors' order within an engine
 
 
 def main() -> None:
@@ -110,15 +120,15 @@ def main() -> None:
     spec = replace(spec, faults=(f1,), simulation=replace(spec.simulation, stop_time=args.stop),
                    evaluation=replace(spec.evaluation, tail=min(2.0, args.stop - 8.0)))
     design = design_network(spec)
-    rows = []
+    measured = []
     with tempfile.TemporaryDirectory(prefix="masfdi_tp_") as tmp:
         for engine in engines:
             if engine == "batch":
                 cases = _cases(spec, args.batch_cases)
                 jobs = [chunk_job(design, part, THRESHOLDS) for part in case_chunks(cases)]
                 first = chunk_job(design, cases[:1], THRESHOLDS)
-                rows += _measure(f"batch (chunks of <= {max(len(j['runs']) for j in jobs)})", run_chunk, jobs,
-                                 len(cases), first)
+                measured.append((f"batch (chunks of <= {max(len(j['runs']) for j in jobs)})", run_chunk, jobs,
+                                 len(cases), first))
                 continue
             backend = "native" if engine == "fmpy-native" else "pythonfmu"
             net = None if engine == "numpy" else build_network(design, Path(tmp) / backend, backend=backend)
@@ -126,7 +136,8 @@ def main() -> None:
             kind = "numpy" if engine == "numpy" else "fmpy"
             jobs = [case_job(design, net, kind, c, THRESHOLDS) for c in cases]
             label = {"numpy": "numpy reference", "fmpy": "fmpy, pythonfmu FMUs", "fmpy-native": "fmpy, native FMUs"}
-            rows += _measure(label[engine], run_case, jobs, len(cases), jobs[0])
+            measured.append((label[engine], run_case, jobs, len(cases), jobs[0]))
+        rows = _measure(measured)
     load1 = os.getloadavg()
     print(f"\ncases of {args.stop:g} s simulated (1/3 fault-free, 2/3 fault f1 at factors 1 and 2), paper network; "
           f"results identical on all three executors per engine; load average {load0[0]:.1f} at the start, "
