@@ -67,3 +67,21 @@ def test_a_broken_anchor_fails_the_strict_build(tmp_path):
         fh.write("\nSee [nothing](results.md#no-such-section).\n")
     proc = _mkdocs_build(tmp_path / "mkdocs.yml", tmp_path / "site")
     assert proc.returncode != 0 and "no-such-section" in proc.stdout + proc.stderr
+
+
+def test_no_tracked_text_file_holds_a_merge_conflict():
+    """A merge left conflict markers in docs/architecture.md once; mkdocs renders them without a warning."""
+    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True)
+    if files.returncode != 0:
+        pytest.skip("not a git checkout")
+    marker = re.compile(r"^(<{7} |={7}$|>{7} )", re.M)
+    hits = []
+    for name in files.stdout.split():
+        path = ROOT / name
+        if path.suffix in {".md", ".py", ".toml", ".c", ".h", ".txt", ".yml", ".cfg", ".ssd", ".xml", ""} and path.is_file():
+            try:
+                text = path.read_text(encoding="utf-8")
+            except (UnicodeDecodeError, OSError):
+                continue
+            hits += [f"{name}:{text.count(chr(10), 0, m.start()) + 1}" for m in marker.finditer(text)]
+    assert not hits, f"merge conflict markers at {', '.join(hits)}"
