@@ -48,6 +48,22 @@ def archive_run(augmented, tmp_path_factory):
     return run_network(network_from_ssp(out / "system.ssp", tmp_path_factory.mktemp("replay")))
 
 
+def assert_isolated(t, named: dict, faults, within: float = 1.5):
+    """Every fault named by every agent within ``within`` s of its start and in >= 90 % of the steps from
+    then to its end; nobody named before the first fault (after the transient) or long after the last."""
+    for faulty, start, stop in faults:
+        during = (t >= start - 1e-9) & (t < stop - 1e-9)
+        for i, decisions in named.items():
+            hit = np.flatnonzero(decisions[during] == faulty)
+            assert hit.size, (faulty, i)
+            first = hit[0]
+            assert np.mean(decisions[during][first:] == faulty) >= 0.9, (faulty, i)
+            assert first * STEP < within, (faulty, i, first * STEP)
+    quiet = ((t >= 2.0) & (t < faults[0][1])) | (t >= faults[-1][2] + 0.6)
+    for i, decisions in named.items():
+        assert not np.any(decisions[quiet]), i
+
+
 def _ssd(path: Path) -> ET.Element:
     with zipfile.ZipFile(path) as zf:
         return ET.fromstring(zf.read(SSD_NAME))
@@ -71,19 +87,7 @@ def test_every_fault_is_isolated_in_the_per_step_decisions_of_the_augmented_arch
     # the archive as delivered decides as the fault run of augment did, step for step
     for i in AGENTS:
         assert np.array_equal(named[i], report["results"].signals[f"agent{i}_observer.decision"]), i
-    for faulty, start, stop in FAULTS:
-        during = (t >= start - 1e-9) & (t < stop - 1e-9)
-        for i in AGENTS:
-            hit = np.flatnonzero(named[i][during] == faulty)
-            assert hit.size, (faulty, i)
-            first = hit[0]
-            # from its first naming on, the agent names the faulty agent in >= 90 % of the steps to the end
-            assert np.mean(named[i][during][first:] == faulty) >= 0.9, (faulty, i)
-            assert first * STEP < 1.5, (faulty, i, first * STEP)
-    # before the first fault (after the transient) and long after the last, nobody is named
-    quiet = ((t >= 2.0) & (t < FAULTS[0][1])) | (t >= FAULTS[-1][2] + 0.6)
-    for i in AGENTS:
-        assert not np.any(named[i][quiet]), i
+    assert_isolated(t, named, FAULTS)
     assert report["isolated"] == {"count": 12, "of": 12}
     # the plant check drove each plant FMU against its linearised model: the Reference FMU's forward Euler
     for i in AGENTS:
@@ -171,23 +175,70 @@ def test_a_wrong_component_or_a_sensor_fault_is_one_line_each_and_nothing_is_wri
     assert not (tmp_path / "out").exists()
 
 
-def test_a_co_simulation_only_plant_is_refused_in_one_line_naming_the_agent(plant_fmu, tmp_path, capsys):
-    """The Reference StateSpace with its model description's ModelExchange element removed."""
-    import re
+# ---------------------------------------------------------------------------- co-simulation-only plants
 
-    with zipfile.ZipFile(plant_fmu("StateSpace")) as src, zipfile.ZipFile(tmp_path / "cs.fmu", "w") as dst:
-        for name in src.namelist():
-            data = src.read(name)
-            if name == "modelDescription.xml":
-                data = re.sub(rb"<ModelExchange.*?(/>|</ModelExchange>)", b"", data, flags=re.S)
-            dst.writestr(name, data)
-    ssp = user_system.write_system(tmp_path / "cs.fmu", tmp_path / "cs.ssp")
-    (tmp_path / "cs.toml").write_text(user_system.AUGMENT_TOML, encoding="utf-8")
+CS_STOP = 7.0
+CS_FAULTS = FAULTS[:1]
+
+
+@pytest.fixture(scope="module")
+def cs_augmented(plant_fmu, tmp_path_factory):
+    """The same system with every StateSpace co-simulation only (its ModelExchange element removed), 7 s and
+    the first fault: augment identifies each plant from experiments on it."""
+    from test_identify import without
+    from masfdi.jobs.augment import augment
+
+    folder = tmp_path_factory.mktemp("cs")
+    ssp = user_system.write_system(without(plant_fmu("StateSpace"), folder / "StateSpaceCS.fmu"), folder / "cs.ssp",
+                                   stop=CS_STOP)
+    (folder / "cs.toml").write_text(user_system.AUGMENT_TOML.split("\n[[faults]]")[0] + "\n[[faults]]"
+                                    + user_system.AUGMENT_TOML.split("\n[[faults]]")[1], encoding="utf-8")
+    lines = []
+    report = augment(ssp, folder / "out", injectors=True, seeds=1, backend="native", log=lines.append)
+    return ssp, folder / "out", report, lines
+
+
+@pytest.mark.slow
+def test_co_simulation_only_plants_are_identified_and_their_faults_isolated(cs_augmented):
+    ssp, out, report, lines = cs_augmented
+    res = report["results"]
+    assert_isolated(res.time, {i: res.signals[f"agent{i}_observer.decision"] for i in AGENTS}, CS_FAULTS)
+    assert report["isolated"] == {"count": 4, "of": 4}
+    states = {}   # the order of a minimal realisation of the user's (A, B, C): the rank of O K
+    for i, p in user_system.PAPER_PLANTS.items():
+        A, B, C = (np.array(p[k]) for k in "ABC")
+        powers = [np.linalg.matrix_power(A, k) for k in range(len(A))]
+        states[i] = np.linalg.matrix_rank(np.vstack([C @ P for P in powers]) @ np.hstack([P @ B for P in powers]))
+    for i in AGENTS:
+        model = report["agents"][str(i)]["model"]
+        idn = model["identification"]
+        assert model["taken_by"] == "identify" and idn["order"] == states[i], (i, idn["order"])
+        assert 0 < idn["largest_error"] < 1e-6, (i, idn["largest_error"])
+        assert f"order {states[i]} (largest gap of the singular values" in model["method"]
+        said = next(line for line in lines if line.startswith(f"agent {i}: plant{i} identified (FMI 3.0"))
+        assert f"order {states[i]}," in said and "held-out relative error u[1]->y[1]" in said
+        check = report["agents"][str(i)]["plant_check"]
+        assert check["verdict"] == "ok" and check["largest_mismatch"] < 1e-6, (i, check["largest_mismatch"])
+    # the user's archive comes back with every member and component as it was
+    with zipfile.ZipFile(ssp) as a, zipfile.ZipFile(out / "system.ssp") as b:
+        assert all(a.read(n) == b.read(n) for n in a.namelist() if n != SSD_NAME)
+    elements = {c.get("name"): c for c in _ssd(out / "system.ssp").iter(_q("Component"))}
+    for comp in _ssd(ssp).iter(_q("Component")):
+        assert _tree(elements[comp.get("name")]) == _tree(comp), comp.get("name")
+
+
+def test_a_co_simulation_only_plant_told_to_linearize_is_one_line_naming_the_agent(plant_fmu, tmp_path, capsys):
+    from test_identify import without
+
+    ssp = user_system.write_system(without(plant_fmu("StateSpace"), tmp_path / "cs.fmu"), tmp_path / "cs.ssp")
+    (tmp_path / "cs.toml").write_text(user_system.AUGMENT_TOML.replace('component = "plant1"',
+                                                                       'component = "plant1"\nmodel = "linearize"'),
+                                      encoding="utf-8")
     assert main(["augment", str(ssp), "--out", str(tmp_path / "out")]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines == [f"masfdi: error: {tmp_path / 'cs.toml'}: agents[0].component: plant1: StateSpace.fmu has no "
-                     "model-exchange interface (co-simulation only): it exposes no states to differentiate; masfdi "
-                     "augment takes each agent's model from its plant's model exchange interface"]
+                     "model-exchange interface (co-simulation only): it exposes no states to differentiate; give "
+                     'model = "identify" (or leave model out) to take it from experiments on the FMU']
     assert not (tmp_path / "out").exists()
 
 

@@ -10,6 +10,7 @@ agents' plants and the neighbour graph, and lists the actuator faults to run::
     neighbors = [2, 3, 4]
     # u = ["u[1]"]            # its control inputs; default: its inputs that a connection feeds
     # y = ["y[1]", "y[2]"]    # its measured outputs; default: its output connectors, in the SSP's order
+    # model = "identify"      # or "linearize"; default: linearize where the FMU has model exchange, else identify
 
     [[faults]]                # actuator faults: added to the control input on its way to the plant
     agent = 1
@@ -22,9 +23,11 @@ agents' plants and the neighbour graph, and lists the actuator faults to run::
 are the spec's sections (docs/spec.md).
 
 What it does, in order: unpack the archive (masfdi.build_fmus.ssp.network_from_ssp: components,
-connections, parameter bindings); each agent's model by linearising its plant FMU with its bindings
-(masfdi.plants.linearize, model exchange) and the plant check of that FMU against it
-(masfdi.plants.check); the design (masfdi.design); the observers, thresholds
+connections, parameter bindings); each agent's model from its plant FMU with its bindings as start
+values: linearised (masfdi.plants.linearize) where the FMU has model exchange, else identified by
+experiments on its co-simulation interface at the system's step (masfdi.plants.identify: the order
+and the held-out error said on the console and in report.json); the plant check of that FMU against
+it (masfdi.plants.check); the design (masfdi.design); the observers, thresholds
 baked in, and one fault-injection FMU per agent (fmus/masfdi_injector.py) on the wire from whatever
 feeds the plant's control input (the user's controller) to the plant; calibration of the thresholds
 on the user's whole system fault-free, controllers in the loop and bindings applied, run twice (as
@@ -42,7 +45,7 @@ one FMU, as ``masfdi fmu --observers-only`` makes it, when FMU Manipulation Tool
 
 Not done (said in the report and refused in one line where it applies): sensor faults (an injector on
 a plant output adds a step of delay between the plant and the observers under Jacobi coupling, so
-the observers would compare y(t_k) with their estimate at t_(k+1)); plant FMUs without model exchange.
+the observers would compare y(t_k) with their estimate at t_(k+1)).
 """
 from __future__ import annotations
 
@@ -51,6 +54,7 @@ import re
 import shutil
 import tomllib
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 from xml.etree import ElementTree as ET
@@ -72,7 +76,8 @@ from masfdi.jobs.workflow import check_plants
 
 AUGMENT_OUTPUTS = ("system.ssp", "observers.fmu", "report.json", "report.html")
 CONFIG_KEYS = {"simulation", "evaluation", "design", "disturbance", "agents", "faults", "name"}
-AGENT_KEYS = {"id", "component", "neighbors", "u", "y", "Bd", "Dd"}
+AGENT_KEYS = {"id", "component", "neighbors", "u", "y", "Bd", "Dd", "model"}
+MODELS = ("linearize", "identify")
 FAULT_KEYS = {"agent", "amplitude", "start", "stop", "kind"}
 # What the engines that are not masfdi's do with an FMI 3.0 array (measured with ecospy 0.7.2, libcosimpy 0.0.6)
 ENGINE_NOTES = {
@@ -131,6 +136,10 @@ def read_config(path: Path, ssp: Path) -> dict:
         elif comp in seen:
             problems.append(f"{where}.component: {shown(comp)} is the plant of another agent already")
         seen.add(comp)
+        if "model" in a and a["model"] not in MODELS:
+            problems.append(f"{where}.model: {shown(a['model'])}: expected \"linearize\" (the plant's model exchange "
+                            "interface) or \"identify\" (experiments on its co-simulation interface); default: "
+                            "linearize where the FMU has model exchange, else identify")
         for key in ("u", "y"):
             if key in a and not (isinstance(a[key], list) and a[key] and all(isinstance(v, str) for v in a[key])):
                 problems.append(f"{where}.{key}: must be a non-empty list of connector names")
@@ -182,23 +191,64 @@ def _wiring(config: dict, path: Path, ssp: Path, network: dict) -> dict[int, dic
 
 # --------------------------------------------------------------------------- the model and the design
 
+@dataclass
+class AgentModel:
+    """An agent's matrices as augment took them from its plant FMU, by either route."""
+    matrices: dict
+    x0: np.ndarray
+    method: str
+    fmi: int
+    taken: str                       # "linearize" or "identify"
+    identification: dict | None = None
+
+
+def _model(fmu: Path, w: dict, start: dict, how: str | None, step: float, stop_time: float, where: str, log,
+           agent: int) -> AgentModel:
+    """Agent ``agent``'s model from its plant FMU: linearised where the FMU has model exchange (or ``how`` says
+    so), else identified from experiments on it at the system's step."""
+    from masfdi.orchestrator.fmi import DescriptionError, describe
+    from masfdi.plants.identify import DURATION, identify
+
+    if how is None:
+        try:
+            how = "identify" if describe(fmu).me is None else "linearize"
+        except DescriptionError:
+            how = "linearize"   # linearize says what is wrong with the FMU, in one line
+    try:
+        if how == "linearize":
+            lin = linearize(fmu, u=w["u"], y=w["y"], start=start)
+            log(f"agent {agent}: {w['component']} linearised ({lin.method}): {lin.matrices['A'].shape[0]} states, "
+                f"u = {', '.join(w['u'])}, y = {', '.join(w['y'])}")
+            return AgentModel(lin.matrices, lin.x, lin.method, lin.fmi, how)
+        duration = min(DURATION, stop_time)
+        idn = identify(fmu, u=w["u"], y=w["y"], start=start, step=step, duration=duration)
+    except InputError as exc:   # said of the agent's component, and without the advice meant for a spec
+        raise AugmentError.collected([f"{where}: {w['component']}: "
+                                      f"{re.split('; (?:give the agent|take a model|take its matrices)', line.split(': ', 2)[-1])[0]}"
+                                      + ('; give model = "identify" (or leave model out) to take it from experiments '
+                                         'on the FMU' if "model-exchange" in line else "")
+                                      + ('; give model = "linearize" (or leave model out) to take it from its model '
+                                         'exchange interface' if "co-simulation interface" in line else "")
+                                      + (f" (experiments of {duration:g} s, the shorter of {DURATION:g} s and the "
+                                         f"system's stop time, at its step)" if exc.source.startswith("--") else "")
+                                      for line in exc.problems]) from None
+    log(f"agent {agent}: {w['component']} identified (FMI {idn.fmi}.0, co-simulation): order {idn.order}, "
+        f"u = {', '.join(w['u'])}, y = {', '.join(w['y'])}; {idn.method}; {idn.summary()}")
+    for note in idn.notes:
+        log(f"agent {agent}: note: {note}")
+    return AgentModel(idn.matrices, idn.x0, idn.method, idn.fmi, how, idn.to_json())
+
+
 def _spec(config: dict, path: Path, wiring: dict, network: dict, folder: Path, log) -> tuple:
-    """The masfdi spec of the system: each agent's matrices linearised from its plant FMU (with the
-    archive's bindings), its neighbours, the faults (actuator), the sections of the TOML."""
+    """The masfdi spec of the system: each agent's matrices from its plant FMU (with the archive's bindings:
+    linearised, or identified from experiments on a co-simulation-only FMU), its neighbours, the faults,
+    the sections of the TOML."""
     models = {}
     for k, (i, w) in enumerate(wiring.items()):
         comp = next(c for c in network["components"] if c["name"] == w["component"])
-        try:
-            lin = linearize(folder / comp["fmu"], u=w["u"], y=w["y"], start=network["parameters"].get(w["component"], {}))
-        except InputError as exc:   # said of the agent's component, and without linearize's advice for a spec
-            raise AugmentError.collected([f"{path}: agents[{k}].component: {w['component']}: "
-                                          f"{re.split('; (?:give the agent|take a model)', line.split(': ', 2)[-1])[0]}"
-                                          + ("; masfdi augment takes each agent's model from its plant's model "
-                                             "exchange interface" if "model-exchange" in line else "")
-                                          for line in exc.problems]) from None
-        models[i] = lin
-        log(f"agent {i}: {w['component']} linearised ({lin.method}): {lin.matrices['A'].shape[0]} states, "
-            f"u = {', '.join(w['u'])}, y = {', '.join(w['y'])}")
+        models[i] = _model(folder / comp["fmu"], w, network["parameters"].get(w["component"], {}),
+                           config["agents"][k].get("model"), network["step"], network["stop_time"],
+                           f"{path}: agents[{k}].component", log, i)
     comp_fmu = {i: next(c["fmu"] for c in network["components"] if c["name"] == w["component"])
                 for i, w in wiring.items()}
     data = {k: v for k, v in config.items() if k in ("name", "evaluation", "design", "disturbance")}
@@ -215,7 +265,7 @@ def _spec(config: dict, path: Path, wiring: dict, network: dict, folder: Path, l
                        # the design's noise model: by default, noise enters as the control input does
                        "Bd": a.get("Bd", m["B"].tolist()), "Df": np.zeros((ny, nu)).tolist(),
                        "Dd": a.get("Dd", np.zeros((ny, np.array(a.get("Bd", m["B"])).shape[1])).tolist()),
-                       "x0": models[i].x.tolist(), "u": [0.0] * nu,
+                       "x0": models[i].x0.tolist(), "u": [0.0] * nu,
                        # the plant check drives this FMU, with the archive's bindings, against the model
                        "plant": {"fmu": str((folder / comp_fmu[i]).resolve()), "u": wiring[i]["u"],
                                  "y": wiring[i]["y"], "start": network["parameters"].get(wiring[i]["component"], {})}})
@@ -500,8 +550,10 @@ def _report(spec, wiring, models, maxima, thresholds, evaluation, ssp: Path, inj
         "stop_time": spec.simulation.stop_time, "t_skip": spec.evaluation.t_skip, "tail": spec.evaluation.tail,
         "agents": {str(i): {"plant": w["component"], "u": w["u"], "y": w["y"],
                             "u_from": [list(s) for s in w["sources"]],
-                            "model": {"method": models[i].method, "fmi": models[i].fmi,
-                                      **{k: models[i].matrices[k].tolist() for k in ("A", "B", "C")}},
+                            "model": {"taken_by": models[i].taken, "method": models[i].method, "fmi": models[i].fmi,
+                                      **{k: models[i].matrices[k].tolist() for k in ("A", "B", "C")},
+                                      **({"identification": models[i].identification}
+                                         if models[i].identification is not None else {})},
                             "neighbors": list(spec.agent(i).neighbors)} for i, w in wiring.items()},
         "thresholds": {str(i): v for i, v in thresholds.items()},
         "calibration": {"runs": ["the system as delivered" if s is None else
@@ -534,6 +586,13 @@ def quiet_line(report: dict) -> str:
                      for i in out["false_alarm_time"])
 
 
+def _model_cell(model: dict) -> str:
+    idn = model.get("identification")
+    if idn is None:
+        return "linearised"
+    return f"identified: order {idn['order']}, held-out relative error up to {idn['largest_error']:.2g}"
+
+
 def _html(path: Path, report: dict) -> Path:
     from masfdi.report.html import esc, num
 
@@ -545,7 +604,8 @@ def _html(path: Path, report: dict) -> Path:
                         f"<td>{esc(v)}</td><td>{'–' if delay is None else num(delay, 3) + ' s'}</td></tr>")
     agents = "".join(f"<tr><td>{esc(i)}</td><td>{esc(a['plant'])}</td><td>{esc(', '.join(a['u']))} from "
                      f"{esc(', '.join('.'.join(s) for s in a['u_from']))}</td><td>{esc(', '.join(a['y']))}</td>"
-                     f"<td>{esc(a['neighbors'])}</td><td>{num(report['thresholds'][i])}</td></tr>"
+                     f"<td>{esc(a['neighbors'])}</td><td>{esc(_model_cell(a['model']))}</td>"
+                     f"<td>{num(report['thresholds'][i])}</td></tr>"
                      for i, a in report["agents"].items())
     iso = report["isolated"]
     engines = "".join(f"<li><b>{esc(k)}</b>: {esc(v)}</li>" for k, v in report["engines"].items())
@@ -553,7 +613,7 @@ def _html(path: Path, report: dict) -> Path:
 <html lang="en"><head><meta charset="utf-8"><title>masfdi augment: {esc(report['system'])}</title></head>
 <body><h1>masfdi augment: {esc(report['system'])}</h1>
 <p><b>isolated: {iso['count']} of {iso['of']} (fault, agent) pairs in reach</b>; {esc(report['isolation_rule'])}</p>
-<h2>Agents</h2><table id="agents"><tr><th>agent</th><th>plant</th><th>u</th><th>y</th><th>neighbours</th><th>J_th</th></tr>{agents}</table>
+<h2>Agents</h2><table id="agents"><tr><th>agent</th><th>plant</th><th>u</th><th>y</th><th>neighbours</th><th>model</th><th>J_th</th></tr>{agents}</table>
 <p>{esc(report['calibration']['threshold_rule'])}.</p>
 <h2>Faults</h2><table id="faults"><tr><th>fault</th><th>agent</th><th>verdict</th><th>isolated after</th></tr>{''.join(rows)}</table>
 <p>Outside the faults (after t_skip, each fault's tail of {report['tail']:g} s excluded): {esc(quiet_line(report))}.</p>
