@@ -421,11 +421,13 @@ def _declared(fmu: Path) -> dict[str, tuple[str, str]]:
 
 
 def write_injector(agent: int, nu: int, episodes: list[dict], dest: Path, *, step: float, stop_time: float,
-                   noise: dict) -> Path:
-    """The fault-injection FMU of ``agent`` (fmus/masfdi_injector.py): ``nu`` control inputs, the actuator
-    fault ``episodes`` ({"start", "stop", "amplitude": [nu values]}) and the disturbance ``noise``
-    ({"power", "correlation_time", "seed"}) as its parameters' start values."""
-    data = {"format": RESOURCE_FORMAT, "agent": int(agent), "nu": int(nu),
+                   noise: dict, outputs: int = 0) -> Path:
+    """The fault-injection FMU of ``agent`` (fmus/masfdi_injector.py): ``nu`` channels, the fault
+    ``episodes`` ({"start", "stop", "amplitude": [nu values]}) and the disturbance ``noise``
+    ({"power", "correlation_time", "seed"}) as its parameters' start values. ``outputs`` > 0: a sensor
+    injector, whose first ``outputs`` channels are the plant's measured outputs and the rest its
+    control inputs."""
+    data = {"format": RESOURCE_FORMAT, "agent": int(agent), "nu": int(nu), **({"outputs": int(outputs)} if outputs else {}),
             "noise": {"power": float(noise["power"]), "correlation_time": float(noise["correlation_time"]),
                       "seed": int(noise["seed"])},
             "experiment": {"start_time": 0.0, "stop_time": float(stop_time), "step": float(step)},

@@ -7,6 +7,12 @@ Inputs ``u_in[k]`` (what the controller sends), outputs ``u_out[k] = u_in[k] + f
 plant (its outputs after ``doStep(t_k, h)`` are the inputs held over the step plus the pulses at
 t_{k+1}); ``u_pass`` has that step too, so the observers see the u the plant was sent, minus the fault.
 
+As a sensor injector (``masfdi augment`` with sensor faults; data ``"outputs": ny``) the same component
+sits on the agent's plant outputs and control inputs at once: ``u_in`` is ``[y; u]`` (y from the plant,
+u as the plant receives it), ``u_out`` is ``[y + f_s; u]`` one communication step later, to the user's
+components that read y (where the agent has sensor faults) and to the observers. The observers then
+see every (u, y) pair of a step together, one step late, so their estimate stays exact.
+
 Data: ``resources/injector.json``; parameters ``fault_start[e]``, ``fault_stop[e]``,
 ``fault_amplitude_e[k]`` as the stimulus FMU's (one vector per episode), and ``noise_power``,
 ``noise_correlation_time``, ``noise_seed``: a band-limited disturbance added to ``u_out`` only (the
@@ -32,8 +38,14 @@ class MasfdiInjector(MasfdiSlave):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         data = self.data
-        self.description = f"Actuator fault injection of agent {self.agent} (masfdi)"
         self.nu = int(data["nu"])
+        ny = int(data.get("outputs", 0))
+        self.description = (f"Actuator fault injection of agent {self.agent} (masfdi)" if not ny else
+                            f"Sensor fault injection of agent {self.agent}: its {ny} measured outputs plus the "
+                            f"sensor faults and its {self.nu - ny} control inputs, one communication step later (masfdi)")
+
+        def channel(k):
+            return (f"measured output {k + 1}" if k < ny else f"control input {k - ny + 1}") + f" of agent {self.agent}"
         episodes = data["episodes"]
         self.fault_start = [float(e["start"]) for e in episodes]
         self.fault_stop = [float(e["stop"]) for e in episodes]
@@ -53,7 +65,7 @@ class MasfdiInjector(MasfdiSlave):
                                    f"end of fault episode {e + 1} (excluded)", "s")
             for k in range(self.nu):
                 self._stored_parameter(masfdi_contract.element(masfdi_contract.episode("fault_amplitude", e + 1), k + 1),
-                                       self.fault_amplitude[e], k, f"fault added to control input {k + 1} during episode {e + 1}")
+                                       self.fault_amplitude[e], k, f"fault added to {channel(k)} during episode {e + 1}")
         self._parameter(Real, "noise_power", "power of the disturbance added to u_out (variance = power / correlation time)",
                         lambda: self.noise_power, lambda v: setattr(self, "noise_power", float(v)), minimum=0)
         self._parameter(Real, "noise_correlation_time", "disturbance correlation time: one sample is held for it",
@@ -61,9 +73,18 @@ class MasfdiInjector(MasfdiSlave):
                         lambda v: setattr(self, "noise_correlation_time", float(v)), unit="s")
         self._parameter(Integer, "noise_seed", "base seed of the disturbance generator (the agent id is the second key)",
                         lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)), minimum=0)
-        self._inputs("u_in", self.u_in, lambda k: f"control input {k + 1} of agent {self.agent}, as the controller sends it")
-        self._outputs(Real, "u_out", self.nu, lambda: self.u_out, lambda k: f"control input {k + 1} plus the fault, to the plant")
-        self._outputs(Real, "u_pass", self.nu, lambda: self.u_pass, lambda k: f"control input {k + 1} without the fault, to the observers")
+        if not ny:
+            self._inputs("u_in", self.u_in, lambda k: f"control input {k + 1} of agent {self.agent}, as the controller sends it")
+            self._outputs(Real, "u_out", self.nu, lambda: self.u_out, lambda k: f"control input {k + 1} plus the fault, to the plant")
+            self._outputs(Real, "u_pass", self.nu, lambda: self.u_pass, lambda k: f"control input {k + 1} without the fault, to the observers")
+        else:
+            self._inputs("u_in", self.u_in, lambda k: f"{channel(k)}, as the plant gives it" if k < ny else
+                         f"{channel(k)}, as the plant receives it")
+            self._outputs(Real, "u_out", self.nu, lambda: self.u_out, lambda k: f"{channel(k)} plus the sensor fault, one "
+                          "step later, to its readers and the observers" if k < ny else f"{channel(k)}, one step later, "
+                          "to the observers")
+            self._outputs(Real, "u_pass", self.nu, lambda: self.u_pass, lambda k: f"{channel(k)} without the fault, one "
+                          "step later")
 
     def _stored_parameter(self, name, store, k, description, unit=None):
         self._parameter(Real, name, description, lambda: store[k], lambda v: store.__setitem__(k, float(v)), unit)

@@ -265,9 +265,12 @@ def cmd_augment(args) -> int:
           "thresholds " + ", ".join(f"J_th,{i} = {v:.4g}" for i, v in report["thresholds"].items()))
     for ep in report["episodes"]:
         missed = [i for i, ok in ep["isolated"].items() if ep["in_reach"][i] and not ok]
-        print(f"  fault of agent {ep['fault_agent']} on [{ep['start']:g}, {ep['stop']:g}) s: "
+        print(f"  {'sensor fault' if ep['kind'] == 'sensor' else 'fault'} of agent {ep['fault_agent']} on "
+              f"[{ep['start']:g}, {ep['stop']:g}) s: "
               + (f"NOT isolated by agent(s) {', '.join(missed)}" if missed else "isolated by every agent in reach"))
     print(f"  outside the faults (after t_skip, each fault's tail of {report['tail']:g} s excluded): {quiet_line(report)}")
+    if any(ep["kind"] == "sensor" for ep in report["episodes"]):
+        print(f"  injection: {report['injection']}")
     for name, what in report["engines"].items():
         print(f"  {name}: {what}")
     print(f"wrote {args.out}: " + ", ".join(report["files"]) + ", report.json, report.html")

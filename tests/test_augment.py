@@ -162,17 +162,121 @@ def test_ecos_refuses_the_fmi3_system_and_the_report_says_why(augmented, tmp_pat
         ecospy.EcosSimulation(step_size=STEP, ssp_path=str(closed))
 
 
-def test_a_wrong_component_or_a_sensor_fault_is_one_line_each_and_nothing_is_written(system, tmp_path, capsys):
+def test_a_wrong_component_or_fault_kind_is_one_line_each_and_nothing_is_written(system, tmp_path, capsys):
     config = tmp_path / "bad.toml"
     config.write_text(user_system.AUGMENT_TOML.replace('component = "plant2"', 'component = "plant9"')
-                      + '\n[[faults]]\nagent = 2\nkind = "sensor"\namplitude = 1.0\nstart = 3.0\nstop = 4.0\n',
+                      + '\n[[faults]]\nagent = 2\nkind = "bias"\namplitude = 1.0\nstart = 3.0\nstop = 4.0\n',
                       encoding="utf-8")
     assert main(["augment", str(system), "--config", str(config), "--out", str(tmp_path / "out")]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 2
     assert lines[0].startswith(f"masfdi: error: {config}: agents[1].component: 'plant9' is no component of plants.ssp")
-    assert f"{config}: faults[3].kind: 'sensor': masfdi augment injects actuator faults only" in lines[1]
+    assert lines[1] == (f"masfdi: error: {config}: faults[3].kind: 'bias': expected \"actuator\" (added to the control input on "
+                        "its way to the plant) or \"sensor\" (added to the measured output on its way to the "
+                        "controller and the observers)")
     assert not (tmp_path / "out").exists()
+
+
+# ---------------------------------------------------------------------------- sensor faults
+
+SENSOR_STOP = 11.0
+SENSOR_FAULTS = ((1, 3.0, 6.0), (4, 7.0, 10.0))   # agent 1 actuator, agent 4 sensor
+SENSOR_TOML = user_system.AUGMENT_TOML.split("\n[[faults]]")[0] + """
+[[faults]]
+agent = 1
+amplitude = -0.5
+start = 3.0
+stop = 6.0
+
+[[faults]]
+agent = 4
+kind = "sensor"
+amplitude = 0.3
+start = 7.0
+stop = 10.0
+"""
+
+
+@pytest.fixture(scope="module")
+def sensor_augmented(plant_fmu, tmp_path_factory):
+    """The system, 11 s, with an actuator fault of agent 1 and a sensor fault of agent 4 (both y channels)."""
+    from masfdi.jobs.augment import augment
+
+    folder = tmp_path_factory.mktemp("sensor")
+    ssp = user_system.write_system(plant_fmu("StateSpace"), folder / "s.ssp", stop=SENSOR_STOP)
+    (folder / "s.toml").write_text(SENSOR_TOML, encoding="utf-8")
+    report = augment(ssp, folder / "out", injectors=True, seeds=1, backend="native", log=lambda line: None)
+    return ssp, folder / "out", report
+
+
+@pytest.mark.slow
+def test_a_sensor_fault_is_injected_on_the_plant_output_and_isolated(sensor_augmented):
+    ssp, out, report = sensor_augmented
+    res = report["results"]
+    assert_isolated(res.time, {i: res.signals[f"agent{i}_observer.decision"] for i in AGENTS}, SENSOR_FAULTS)
+    assert report["isolated"] == {"count": 8, "of": 8}
+    assert [ep["kind"] for ep in report["episodes"]] == ["actuator", "sensor"]
+    assert "decisions 10 ms late" in report["injection"] and "agent 4: one communication step" in report["injection"]
+
+    def wires(root):
+        return {tuple(c.get(k) for k in ("startElement", "startConnector", "endElement", "endConnector"))
+                for c in root.iter(_q("Connection"))}
+    before, after = wires(_ssd(ssp)), wires(_ssd(out / "system.ssp"))
+    # agent 4's controller reads its y through the sensor injector, the others' controllers as before
+    cut = {(f"controller{i}", "y[1]", f"plant{i}", "u[1]") for i in AGENTS} | \
+          {("plant4", f"y[{k}]", "controller4", f"u[{k}]") for k in (1, 2)}
+    assert before - after == cut
+    for k in (1, 2):
+        assert {("plant4", f"y[{k}]", "agent4_sensor", f"u_in[{k}]"),
+                ("agent4_sensor", f"u_out[{k}]", "controller4", f"u[{k}]")} <= after
+    # every observer reads every member's y and u from that member's sensor injector, one step late together
+    for i in AGENTS:
+        assert ("agent1_injector", "u_pass[1]", "agent1_sensor", "u_in[3]") in after
+        observed = [w for w in after if w[2] == f"agent{i}_observer" and w[3][0] in "uy"]
+        assert observed and all(w[0].endswith("_sensor") and w[1].startswith("u_out[") for w in observed), i
+    elements = {c.get("name"): c for c in _ssd(out / "system.ssp").iter(_q("Component"))}
+    for comp in _ssd(ssp).iter(_q("Component")):
+        assert _tree(elements[comp.get("name")]) == _tree(comp), comp.get("name")
+
+
+@pytest.mark.slow
+def test_the_observers_behind_the_sensor_injectors_are_exact_and_one_step_late(sensor_augmented, tmp_path):
+    """The written archive, 4 s, the sensor fault at zero (the actuator fault and the disturbance kept), every
+    user component reading y from the plant: its observers as written (y and u through the sensor injectors)
+    against the same observers reading y and u on time."""
+    import copy
+    import json
+
+    from masfdi.network import NETWORK_FILE, dumps_network
+
+    _, out, _ = sensor_augmented
+    folder = network_from_ssp(out / "system.ssp", tmp_path / "n")
+    late = json.loads((folder / NETWORK_FILE).read_text(encoding="utf-8"))
+    feeds = {tuple(c["to"]): c["from"] for c in late["connections"]}
+
+    def on_time(c):
+        return feeds[(c["from"][0], c["from"][1].replace("u_out", "u_in"))]
+    for c in late["connections"]:
+        if c["from"][0].endswith("_sensor") and not c["to"][0].endswith("_observer"):
+            c["from"] = on_time(c)
+    direct = copy.deepcopy(late)
+    for c in direct["connections"]:
+        if c["from"][0].endswith("_sensor"):
+            c["from"] = on_time(c)
+    zero = {"agent4_sensor": {f"fault_amplitude_1[{k}]": 0.0 for k in (1, 2, 3)}}
+    runs = []
+    for net in (direct, late):
+        (folder / NETWORK_FILE).write_text(dumps_network(net), encoding="utf-8")
+        runs.append(run_network(folder, stop_time=4.0, parameters=zero))
+    a, b = runs
+    t = a.time[:-1]
+    for i in AGENTS:
+        for key in (k for k in a.signals if k.startswith(f"agent{i}_observer.J[")):
+            ja, jb = a.signals[key][:-1], b.signals[key][1:]
+            assert np.max(np.abs(jb - ja)[t >= 0.5]) <= 1e-12 * np.max(np.abs(ja)), key
+        decided = f"agent{i}_observer.decision"
+        assert np.array_equal(b.signals[decided][1:][t >= 2.0], a.signals[decided][:-1][t >= 2.0]), i
+        assert np.any(a.signals[decided][:-1][t >= 3.0] == 1), i   # the actuator fault is in the window
 
 
 # ---------------------------------------------------------------------------- co-simulation-only plants

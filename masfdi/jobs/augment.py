@@ -2,7 +2,7 @@
 controllers and wiring) in, the same system with masfdi's fault detection and isolation out.
 
 A short TOML beside the archive (``SYSTEM.toml``, or ``--config``) names the components that are the
-agents' plants and the neighbour graph, and lists the actuator faults to run::
+agents' plants and the neighbour graph, and lists the faults to run::
 
     [[agents]]
     id = 1
@@ -17,6 +17,13 @@ agents' plants and the neighbour graph, and lists the actuator faults to run::
     amplitude = -0.25
     start = 3.0
     stop = 5.0
+
+    [[faults]]                # sensor faults: added to the measured outputs on their way to their readers
+    agent = 2
+    kind = "sensor"
+    amplitude = 0.3           # every output, or one value per output
+    start = 6.0
+    stop = 8.0
 
 ``[simulation]`` (step, stop_time: default the archive's DefaultExperiment), ``[evaluation]``,
 ``[design]`` and ``[disturbance]`` (the design's noise model; no noise is added to the user's system)
@@ -37,15 +44,20 @@ evaluation (masfdi.evaluation.isolation) from the observers' per-step decisions.
 fed the u the plant really receives (the injector's ``u_pass``: the controller's output, with the
 injector's step, without the fault).
 
+Sensor faults: with any listed, every agent also gets a sensor injector (the same FMU, its channels
+``[y; u]``) that passes the plant's y plus the sensor fault, and the u the plant receives, on one
+communication step later. The user's components that read y read it through it where the agent has
+sensor faults (one step added in that loop), and every observer reads every member's y and u through
+them: both one step late together, so the observer's update with (u_(k-1), y_(k-1)) at t_k is exact
+and its estimate and decisions are one step (h) late. The spec's fault channels: the sensor preset
+(B_f = 0, D_f = I) with sensor faults only, [B, 0] and [0, I] with both kinds. The plant check runs
+on the actuator form (the user's plant takes u only).
+
 What it writes: ``system.ssp`` (the user's archive, every member and every element of its
 SystemStructure.ssd kept, with the observer FMUs (and, with ``--injectors``, the injectors) added and
 wired, and a system connector for every decision, J and flag), ``observers.fmu`` (the observers as
 one FMU, as ``masfdi fmu --observers-only`` makes it, when FMU Manipulation Toolbox is installed),
 ``report.json`` and ``report.html``.
-
-Not done (said in the report and refused in one line where it applies): sensor faults (an injector on
-a plant output adds a step of delay between the plant and the observers under Jacobi coupling, so
-the observers would compare y(t_k) with their estimate at t_(k+1)).
 """
 from __future__ import annotations
 
@@ -79,6 +91,7 @@ CONFIG_KEYS = {"simulation", "evaluation", "design", "disturbance", "agents", "f
 AGENT_KEYS = {"id", "component", "neighbors", "u", "y", "Bd", "Dd", "model"}
 MODELS = ("linearize", "identify")
 FAULT_KEYS = {"agent", "amplitude", "start", "stop", "kind"}
+FAULT_KINDS = ("actuator", "sensor")
 # What the engines that are not masfdi's do with an FMI 3.0 array (measured with ecospy 0.7.2, libcosimpy 0.0.6)
 ENGINE_NOTES = {
     "fmi3": ("Ecos 0.7.2 refuses the archive ('No such real property: <component>::y[1]': it addresses an FMI 3.0 array "
@@ -147,11 +160,10 @@ def read_config(path: Path, ssp: Path) -> dict:
         where = f"{path}: faults[{k}]"
         problems += [f"{where}.{key}: unknown key (expected one of {', '.join(sorted(FAULT_KEYS))})"
                      for key in f if key not in FAULT_KEYS]
-        if f.get("kind", "actuator") != "actuator":
-            problems.append(f"{where}.kind: {shown(f.get('kind'))}: masfdi augment injects actuator faults only (a "
-                            "component on a plant output adds a communication step between the plant and the "
-                            "observers under Jacobi coupling, so they would compare y(t_k) with their estimate "
-                            "of t_(k+1))")
+        if f.get("kind", "actuator") not in FAULT_KINDS:
+            problems.append(f"{where}.kind: {shown(f.get('kind'))}: expected \"actuator\" (added to the control "
+                            "input on its way to the plant) or \"sensor\" (added to the measured output on its way "
+                            "to the controller and the observers)")
     if problems:
         raise AugmentError.collected(problems)
     return data
@@ -270,26 +282,84 @@ def _spec(config: dict, path: Path, wiring: dict, network: dict, folder: Path, l
                        "plant": {"fmu": str((folder / comp_fmu[i]).resolve()), "u": wiring[i]["u"],
                                  "y": wiring[i]["y"], "start": network["parameters"].get(wiring[i]["component"], {})}})
     data["agents"] = agents
-    data["faults"] = [{"agent": f["agent"], "kind": "actuator", "amplitude": f["amplitude"], "start": f["start"],
-                       "stop": f["stop"]} for f in config.get("faults", [])]
-    spec = parse_spec(data, str(path)).for_scenario("actuator")
-    return spec, models
+    faults = config.get("faults", [])
+    kinds = {f.get("kind", "actuator") for f in faults}
+    scenario = "sensor" if kinds == {"sensor"} else "as-given" if len(kinds) > 1 else "actuator"
+
+    def spec_of(scenario, kept):
+        data["faults"] = [{"agent": f["agent"], "kind": f.get("kind", "actuator"), "amplitude": f["amplitude"],
+                           "start": f["start"], "stop": f["stop"]} for f in faults if f.get("kind", "actuator") in kept]
+        return parse_spec(data, str(path)).for_scenario(scenario)
+
+    # the plant check drives the user's plant through u alone: the actuator form of the spec says it
+    checked = spec_of("actuator", ("actuator",))
+    if scenario == "actuator":
+        return checked, checked, models
+    if scenario == "sensor":
+        return spec_of("sensor", ("sensor",)), checked, models
+    # both kinds: fault channels [u; y], the actuator faults entering as u does, the sensor faults on y
+    for a in agents:
+        n, nu, ny = len(a["A"]), len(a["B"][0]), len(a["C"])
+        a["Bf"] = np.hstack([np.array(a["B"]), np.zeros((n, ny))]).tolist()
+        a["Df"] = np.hstack([np.zeros((ny, nu)), np.eye(ny)]).tolist()
+    sizes = {a["id"]: (len(a["B"][0]), len(a["C"])) for a in agents}
+    widened = []
+    for k, f in enumerate(faults):
+        nu, ny = sizes.get(f["agent"], (1, 1))
+        kind = f.get("kind", "actuator")
+        amp = list(f["amplitude"]) if isinstance(f["amplitude"], list) else [f["amplitude"]] * (nu if kind == "actuator" else ny)
+        if len(amp) != (nu if kind == "actuator" else ny):
+            raise AugmentError(path, f"faults[{k}].amplitude", f"has {len(amp)} entries but agent {f['agent']} has "
+                               f"{nu if kind == 'actuator' else ny} {'control inputs' if kind == 'actuator' else 'outputs'}")
+        widened.append(dict(f, amplitude=amp + [0.0] * ny if kind == "actuator" else [0.0] * nu + amp))
+    faults = widened
+    return spec_of("as-given", FAULT_KINDS), checked, models
+
+
+def _pulses(spec, i: int, kind: str) -> list[dict]:
+    """The fault episodes of agent ``i`` of ``kind`` as its injector takes them: the amplitude on the
+    injector's channels (actuator: u; sensor: y, then u at zero)."""
+    a = spec.agent(i)
+    out = []
+    for f in spec.faults:
+        if f.agent == i and f.kind == kind:
+            v = f.vector(a.nf)
+            if spec.scenario == "as-given":   # fault channels [u; y]
+                v = v[:a.nu] if kind == "actuator" else v[a.nu:]
+            out.append({"start": f.start, "stop": f.stop,
+                        "amplitude": v.tolist() + ([0.0] * a.nu if kind == "sensor" else [])})
+    return out
 
 
 # --------------------------------------------------------------------------- the augmented network
 
-def _network(system: dict, wiring: dict, design, observers: dict, injectors: bool) -> dict:
-    """The user's network with the observers (and the injectors) added and wired."""
+def _network(system: dict, wiring: dict, design, observers: dict, injectors: bool,
+             sensors: dict[int, bool] | None = None) -> dict:
+    """The user's network with the observers (and the injectors) added and wired. ``sensors`` (with the
+    injectors): per agent, whether it has sensor faults; every agent then gets a sensor injector through
+    which the observers read its y and u one step late, and the user's readers of its y read them through
+    it where the agent has sensor faults."""
     components = [dict(c, external=True) for c in system["components"]] + list(observers["components"])
     connections = [c for c in system["connections"]]
     members = {a.model.agent: a.model for a in design.agents}
+    sensors = sensors if injectors else None
     if injectors:
         cut = {(w["component"], name) for w in wiring.values() for name in w["u"]}
         connections = [c for c in connections if tuple(c["to"]) not in cut]
+    rerouted = {}
+    if sensors is not None:
+        faulty_y = {(w["component"], name): (i, k) for i, w in wiring.items() if sensors[i] for k, name in enumerate(w["y"])}
+        for c in connections:
+            if tuple(c["from"]) in faulty_y:
+                rerouted.setdefault(faulty_y[tuple(c["from"])][0], []).append((faulty_y[tuple(c["from"])][1], c["to"]))
+        connections = [c for c in connections if tuple(c["from"]) not in faulty_y]
     for i, w in wiring.items():
         readers = [j for j, m in members.items() if i in m.members]
+        ny, sen = len(w["y"]), f"agent{i}_sensor"
         if injectors:
             components.append({"name": f"agent{i}_injector", "fmu": f"agent{i}_injector.fmu"})
+        if sensors is not None:
+            components.append({"name": sen, "fmu": f"{sen}.fmu"})
         for k, (name, source) in enumerate(zip(w["u"], w["sources"])):
             u_for_observers = list(source)
             if injectors:
@@ -297,11 +367,20 @@ def _network(system: dict, wiring: dict, design, observers: dict, injectors: boo
                 connections.append({"from": list(source), "to": [inj, f"u_in[{k + 1}]"]})
                 connections.append({"from": [inj, f"u_out[{k + 1}]"], "to": [w["component"], name]})
                 u_for_observers = [inj, f"u_pass[{k + 1}]"]
+            if sensors is not None:
+                connections.append({"from": u_for_observers, "to": [sen, f"u_in[{ny + k + 1}]"]})
+                u_for_observers = [sen, f"u_out[{ny + k + 1}]"]
             for j in readers:
                 connections.append({"from": u_for_observers, "to": [f"agent{j}_observer", f"u{i}[{k + 1}]"]})
         for k, name in enumerate(w["y"]):
+            y_for_observers = [w["component"], name]
+            if sensors is not None:
+                connections.append({"from": [w["component"], name], "to": [sen, f"u_in[{k + 1}]"]})
+                y_for_observers = [sen, f"u_out[{k + 1}]"]
             for j in readers:
-                connections.append({"from": [w["component"], name], "to": [f"agent{j}_observer", f"y{i}[{k + 1}]"]})
+                connections.append({"from": y_for_observers, "to": [f"agent{j}_observer", f"y{i}[{k + 1}]"]})
+        for k, to in rerouted.get(i, []):
+            connections.append({"from": [sen, f"u_out[{k + 1}]"], "to": to})
     connections += observers["connections"]
     return {"format": NETWORK_FORMAT, "scenario": "actuator", "step": system["step"], "stop_time": system["stop_time"],
             "components": components, "connections": connections,
@@ -327,13 +406,16 @@ def calibration_seeds(seed: int, count: int) -> list[int]:
     return [seed + 1 + k for k in range(count)]
 
 
-def _calibration_parameters(spec, ids, seed: int) -> dict:
+def _calibration_parameters(spec, ids, seed: int, sensors: bool = False) -> dict:
     out = {}
     for i in ids:
-        episodes = [f for f in spec.faults if f.agent == i]
+        episodes = _pulses(spec, i, "actuator")
         nu = spec.agent(i).nu
         out[f"agent{i}_injector"] = {"noise_seed": int(seed), **{f"fault_amplitude_{e + 1}[{k + 1}]": 0.0
                                                                 for e in range(len(episodes)) for k in range(nu)}}
+        if sensors:
+            out[f"agent{i}_sensor"] = {f"fault_amplitude_{e + 1}[{k + 1}]": 0.0
+                                       for e, ep in enumerate(_pulses(spec, i, "sensor")) for k in range(len(ep["amplitude"]))}
     return out
 
 
@@ -427,11 +509,11 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
             system["stop_time"] = float(cfg["simulation"].get("stop_time", system["stop_time"]))
         wiring = _wiring(cfg, config_path, ssp, system)
         taken = {c["name"] for c in system["components"]}
-        clash = sorted(taken & {f"agent{i}_{r}" for i in wiring for r in ("observer", "injector")})
+        clash = sorted(taken & {f"agent{i}_{r}" for i in wiring for r in ("observer", "injector", "sensor")})
         if clash:
             raise AugmentError(ssp, "ssd:Component", f"{', '.join(clash)}: names masfdi gives its own components")
-        spec, models = _spec(cfg, config_path, wiring, system, sys_dir, log)
-        plants, checks = check_plants(spec, log)
+        spec, checked, models = _spec(cfg, config_path, wiring, system, sys_dir, log)
+        plants, checks = check_plants(checked, log)
         for i, c in checks.items():
             log(f"agent {i}: plant check {c.verdict}: largest relative mismatch {c.largest_mismatch:.3g} "
                 f"(tolerance {c.tolerance:g})")
@@ -448,13 +530,20 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
             return net, {c["fmu"]: folder / c["fmu"] for c in net["components"]}
 
         injector_files = {}
+        # with sensor faults, per agent: does it have any (its y readers then read through its sensor injector)
+        sensors = {i: bool(_pulses(spec, i, "sensor")) for i in wiring} if any(f.kind == "sensor" for f in spec.faults) else None
         for i in wiring:
-            episodes = [{"start": f.start, "stop": f.stop, "amplitude": f.vector(spec.agent(i).nu).ravel().tolist()}
-                        for f in spec.faults if f.agent == i]
             injector_files[f"agent{i}_injector.fmu"] = write_injector(
-                i, spec.agent(i).nu, episodes, work / f"agent{i}_injector.fmu", step=h, stop_time=spec.simulation.stop_time,
+                i, spec.agent(i).nu, _pulses(spec, i, "actuator"), work / f"agent{i}_injector.fmu", step=h,
+                stop_time=spec.simulation.stop_time,
                 noise={"power": spec.disturbance.power, "correlation_time": spec.disturbance.correlation_time,
                        "seed": spec.simulation.seed})
+            if sensors is not None:   # no disturbance of its own: the design's noise enters as u does
+                a = spec.agent(i)
+                injector_files[f"agent{i}_sensor.fmu"] = write_injector(
+                    i, a.ny + a.nu, _pulses(spec, i, "sensor"), work / f"agent{i}_sensor.fmu", step=h,
+                    stop_time=spec.simulation.stop_time, outputs=a.ny,
+                    noise={"power": 0.0, "correlation_time": spec.disturbance.correlation_time, "seed": 0})
 
         # calibration: the system as delivered, then with the injectors in place at zero fault, one run per seed
         obs_net, obs_files = observers(None)
@@ -463,10 +552,11 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
         runs = [None] + calibration_seeds(spec.simulation.seed, seeds)
         for seed in runs:
             form = seed is not None
-            net = _network(system, wiring, design, obs_net, form)
+            net = _network(system, wiring, design, obs_net, form, sensors)
             folder = _write_network(work / f"calibration-{seed}", net,
                                     {**user_files, **obs_files, **(injector_files if form else {})})
-            res = run_network(folder, record=record, parameters=_calibration_parameters(spec, wiring, seed) if form else None)
+            res = run_network(folder, record=record, parameters=_calibration_parameters(spec, wiring, seed, sensors is not None)
+                              if form else None)
             for i, v in armed_maxima(res, dms, t_skip, h).items():
                 maxima.setdefault(i, []).append(v)
         maxima = {i: np.array(v) for i, v in maxima.items()}
@@ -476,17 +566,17 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
 
         # the fault run, thresholds baked into the observers
         obs_net, obs_files = observers(thresholds)
-        net = _network(system, wiring, design, obs_net, True)
+        net = _network(system, wiring, design, obs_net, True, sensors)
         folder = _write_network(work / "faults", net, {**user_files, **obs_files, **injector_files})
         res = run_network(folder, record=record)
         evaluation = evaluate(res, spec, dms, gains, thresholds)
 
-        report = _report(spec, wiring, models, maxima, thresholds, evaluation, ssp, injectors, runs)
+        report = _report(spec, wiring, models, maxima, thresholds, evaluation, ssp, injectors, runs, sensors)
         sources = {c.get("name"): c.get("source") for c in _ssd(ssp).iter(_q("ssd", "Component"))}
         for i, c in checks.items():   # the FMU as the archive names it, not masfdi's unpacked copy
             report["agents"][str(i)]["plant_check"] = dict(c.to_json(), fmu=f"{ssp.name}: {sources[wiring[i]['component']]}")
         out_dir.mkdir(parents=True, exist_ok=True)
-        delivered = _network(system, wiring, design, obs_net, injectors)
+        delivered = _network(system, wiring, design, obs_net, injectors, sensors)
         added = [{"name": c["name"], "fmu": c["fmu"], "connectors": _connectors_of(files[c["fmu"]])}
                  for files in ({**obs_files, **injector_files},)
                  for c in delivered["components"] if not c.get("external")]
@@ -529,7 +619,24 @@ def _observers_fmu(network_dir: Path, out: Path, log) -> bool:
     return True
 
 
-def _report(spec, wiring, models, maxima, thresholds, evaluation, ssp: Path, injectors: bool, runs: list) -> dict:
+def _injection(spec, sensors: dict | None) -> str:
+    actuator = ("actuator faults through one injector per agent between the component that feeds its control input "
+                "and the plant; the injector adds one communication step there (Jacobi coupling)")
+    if sensors is None:
+        return actuator + ("; sensor faults are not injected (none listed; an injector on a plant output adds a "
+                           "communication step between the plant and its readers)")
+    h = spec.simulation.step
+    faulty = [i for i, v in sensors.items() if v]
+    return (actuator + f"; sensor faults through one sensor injector per agent on the plant's outputs, to the "
+            f"components that read them (agent{'s' if len(faulty) > 1 else ''} {', '.join(map(str, faulty))}: one communication step, {h * 1e3:g} ms, "
+            f"added between the plant and the controller) and to the observers; the observers read every agent's "
+            f"y and u through these, one step late together, so their estimate is exact and their decisions "
+            f"{h * 1e3:g} ms late (a sensor fault reaches them at its start, on the injector's clock; an actuator "
+            f"fault one step later than without sensor injectors); calibrated with the sensor injectors in place")
+
+
+def _report(spec, wiring, models, maxima, thresholds, evaluation, ssp: Path, injectors: bool, runs: list,
+            sensors: dict | None = None) -> dict:
     fmi3 = any(m.fmi == 3 for m in models.values())
     episodes = []
     for ep in evaluation.episodes:
@@ -569,10 +676,7 @@ def _report(spec, wiring, models, maxima, thresholds, evaluation, ssp: Path, inj
         "episodes": episodes,
         "outside_episodes": {"false_alarm_time": {str(i): v for i, v in evaluation.false_alarm_time.items()},
                              "wrong_naming_time": {str(i): v for i, v in evaluation.wrong_naming_time.items()}},
-        "injection": ("actuator faults through one injector per agent between the component that feeds its "
-                      "control input and the plant; the injector adds one communication step there (Jacobi "
-                      "coupling); sensor faults are not injected (an injector on a plant output would delay "
-                      "the observers' y by a step)"),
+        "injection": _injection(spec, sensors),
         "injectors_in_archive": injectors,
         "engines": {"masfdi": "runs system.ssp (masfdi cosim system.ssp)",
                     **({"other engines": ENGINE_NOTES["fmi3"]} if fmi3 else ENGINE_NOTES["fmi2"])},
