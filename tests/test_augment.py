@@ -279,6 +279,16 @@ def test_the_observers_behind_the_sensor_injectors_are_exact_and_one_step_late(s
         assert np.any(a.signals[decided][:-1][t >= 3.0] == 1), i   # the actuator fault is in the window
 
 
+def test_a_sensor_amplitude_per_output_of_the_wrong_length_is_one_line_before_any_work(system, tmp_path, capsys):
+    config = tmp_path / "bad.toml"
+    config.write_text(SENSOR_TOML.replace("amplitude = 0.3", "amplitude = [0.3, 0.1, 0.2]"), encoding="utf-8")
+    assert main(["augment", str(system), "--config", str(config), "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"masfdi: error: {config}: faults[1].amplitude: has 3 entries but agent 4 has 2 measured outputs (or give "
+        "one number for all)"]
+    assert not (tmp_path / "out").exists()
+
+
 # ---------------------------------------------------------------------------- co-simulation-only plants
 
 CS_STOP = 7.0

@@ -201,6 +201,26 @@ def _wiring(config: dict, path: Path, ssp: Path, network: dict) -> dict[int, dic
     return out
 
 
+def _check_faults(config: dict, path: Path, wiring: dict) -> None:
+    """Each fault names an agent, and an amplitude list has one entry per control input (actuator) or
+    measured output (sensor) of it: before any work."""
+    problems = []
+    for k, f in enumerate(config.get("faults", [])):
+        where = f"{path}: faults[{k}]"
+        if f.get("agent") not in wiring:
+            problems.append(f"{where}.agent: {shown(f.get('agent'))} is no agent of {path.name} "
+                            f"(it has: {', '.join(map(str, wiring))})")
+            continue
+        sensor = f.get("kind", "actuator") == "sensor"
+        want = len(wiring[f["agent"]]["y" if sensor else "u"])
+        amp = f.get("amplitude")
+        if isinstance(amp, list) and len(amp) != want:
+            problems.append(f"{where}.amplitude: has {len(amp)} entries but agent {f['agent']} has {want} "
+                            + ("measured outputs" if sensor else "control inputs") + " (or give one number for all)")
+    if problems:
+        raise AugmentError.collected(problems)
+
+
 # --------------------------------------------------------------------------- the model and the design
 
 @dataclass
@@ -304,13 +324,10 @@ def _spec(config: dict, path: Path, wiring: dict, network: dict, folder: Path, l
         a["Df"] = np.hstack([np.zeros((ny, nu)), np.eye(ny)]).tolist()
     sizes = {a["id"]: (len(a["B"][0]), len(a["C"])) for a in agents}
     widened = []
-    for k, f in enumerate(faults):
-        nu, ny = sizes.get(f["agent"], (1, 1))
+    for f in faults:   # their lengths checked by _check_faults
+        nu, ny = sizes[f["agent"]]
         kind = f.get("kind", "actuator")
         amp = list(f["amplitude"]) if isinstance(f["amplitude"], list) else [f["amplitude"]] * (nu if kind == "actuator" else ny)
-        if len(amp) != (nu if kind == "actuator" else ny):
-            raise AugmentError(path, f"faults[{k}].amplitude", f"has {len(amp)} entries but agent {f['agent']} has "
-                               f"{nu if kind == 'actuator' else ny} {'control inputs' if kind == 'actuator' else 'outputs'}")
         widened.append(dict(f, amplitude=amp + [0.0] * ny if kind == "actuator" else [0.0] * nu + amp))
     faults = widened
     return spec_of("as-given", FAULT_KINDS), checked, models
@@ -508,6 +525,7 @@ def augment(ssp, out_dir, *, config=None, injectors: bool = False, backend: str 
             system["step"] = float(cfg["simulation"].get("step", system["step"]))
             system["stop_time"] = float(cfg["simulation"].get("stop_time", system["stop_time"]))
         wiring = _wiring(cfg, config_path, ssp, system)
+        _check_faults(cfg, config_path, wiring)
         taken = {c["name"] for c in system["components"]}
         clash = sorted(taken & {f"agent{i}_{r}" for i in wiring for r in ("observer", "injector", "sensor")})
         if clash:
