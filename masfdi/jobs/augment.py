@@ -722,7 +722,8 @@ def _html(path: Path, report: dict) -> Path:
     for ep in report["episodes"]:
         for i, v in ep["verdict"].items():
             delay = ep["isolation_delay"][i]
-            rows.append(f"<tr><td>agent {ep['fault_agent']} on [{ep['start']:g}, {ep['stop']:g}) s</td><td>{esc(i)}</td>"
+            rows.append(f"<tr><td>{'sensor fault of ' if ep['kind'] == 'sensor' else ''}agent {ep['fault_agent']} on "
+                        f"[{ep['start']:g}, {ep['stop']:g}) s</td><td>{esc(i)}</td>"
                         f"<td>{esc(v)}</td><td>{'–' if delay is None else num(delay, 3) + ' s'}</td></tr>")
     agents = "".join(f"<tr><td>{esc(i)}</td><td>{esc(a['plant'])}</td><td>{esc(', '.join(a['u']))} from "
                      f"{esc(', '.join('.'.join(s) for s in a['u_from']))}</td><td>{esc(', '.join(a['y']))}</td>"
