@@ -356,6 +356,21 @@ def test_a_co_simulation_only_plant_told_to_linearize_is_one_line_naming_the_age
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("lines, problem", [
+    ('order = 0', 'agents[0].order: 0: must be a whole number >= 1'),
+    ('order = 2\nmodel = "linearize"', 'agents[0].order: only meaningful with model = "identify"'),
+    ('order = 2', 'agents[0].order: only meaningful for a model identified from experiments; plant1 is linearised'),
+])
+def test_a_bad_identification_order_is_one_line(plant_fmu, tmp_path, capsys, lines, problem):
+    ssp = user_system.write_system(plant_fmu("StateSpace"), tmp_path / "s.ssp")
+    (tmp_path / "s.toml").write_text(user_system.AUGMENT_TOML.replace('component = "plant1"',
+                                                                      f'component = "plant1"\n{lines}'), encoding="utf-8")
+    assert main(["augment", str(ssp), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{tmp_path / 's.toml'}: {problem}" in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
 # ---------------------------------------------------------------------------- an FMI 2.0 system in Ecos and libcosim
 
 @pytest.fixture(scope="module")

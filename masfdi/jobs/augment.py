@@ -11,6 +11,7 @@ agents' plants and the neighbour graph, and lists the faults to run::
     # u = ["u[1]"]            # its control inputs; default: its inputs that a connection feeds
     # y = ["y[1]", "y[2]"]    # its measured outputs; default: its output connectors, in the SSP's order
     # model = "identify"      # or "linearize"; default: linearize where the FMU has model exchange, else identify
+    # order = 2               # identify only: the model's number of states (default: from the singular values)
 
     [[faults]]                # actuator faults: added to the control input on its way to the plant
     agent = 1
@@ -88,7 +89,7 @@ from masfdi.jobs.workflow import check_plants
 
 AUGMENT_OUTPUTS = ("system.ssp", "observers.fmu", "report.json", "report.html")
 CONFIG_KEYS = {"simulation", "evaluation", "design", "disturbance", "agents", "faults", "name"}
-AGENT_KEYS = {"id", "component", "neighbors", "u", "y", "Bd", "Dd", "model"}
+AGENT_KEYS = {"id", "component", "neighbors", "u", "y", "Bd", "Dd", "model", "order"}
 MODELS = ("linearize", "identify")
 FAULT_KEYS = {"agent", "amplitude", "start", "stop", "kind"}
 FAULT_KINDS = ("actuator", "sensor")
@@ -153,6 +154,13 @@ def read_config(path: Path, ssp: Path) -> dict:
             problems.append(f"{where}.model: {shown(a['model'])}: expected \"linearize\" (the plant's model exchange "
                             "interface) or \"identify\" (experiments on its co-simulation interface); default: "
                             "linearize where the FMU has model exchange, else identify")
+        if "order" in a:
+            if not (isinstance(a["order"], int) and not isinstance(a["order"], bool) and a["order"] >= 1):
+                problems.append(f"{where}.order: {shown(a['order'])}: must be a whole number >= 1 (the identified "
+                                "model's number of states)")
+            elif a.get("model") == "linearize":
+                problems.append(f"{where}.order: only meaningful with model = \"identify\" (a linearised model has "
+                                "the FMU's states)")
         for key in ("u", "y"):
             if key in a and not (isinstance(a[key], list) and a[key] and all(isinstance(v, str) for v in a[key])):
                 problems.append(f"{where}.{key}: must be a non-empty list of connector names")
@@ -235,9 +243,10 @@ class AgentModel:
 
 
 def _model(fmu: Path, w: dict, start: dict, how: str | None, step: float, stop_time: float, where: str, log,
-           agent: int) -> AgentModel:
+           agent: int, order: int | None = None) -> AgentModel:
     """Agent ``agent``'s model from its plant FMU: linearised where the FMU has model exchange (or ``how`` says
-    so), else identified from experiments on it at the system's step."""
+    so), else identified from experiments on it at the system's step, of the ``order`` given or the one the
+    singular values show."""
     from masfdi.orchestrator.fmi import DescriptionError, describe
     from masfdi.plants.identify import DURATION, identify
 
@@ -246,6 +255,10 @@ def _model(fmu: Path, w: dict, start: dict, how: str | None, step: float, stop_t
             how = "identify" if describe(fmu).me is None else "linearize"
         except DescriptionError:
             how = "linearize"   # linearize says what is wrong with the FMU, in one line
+    if how == "linearize" and order is not None:
+        raise AugmentError.collected([f"{where.rsplit('.', 1)[0]}.order: only meaningful for a model identified from "
+                                      f"experiments; {w['component']} is linearised (it has model exchange: give "
+                                      "model = \"identify\" to identify it anyway)"])
     try:
         if how == "linearize":
             lin = linearize(fmu, u=w["u"], y=w["y"], start=start)
@@ -253,7 +266,7 @@ def _model(fmu: Path, w: dict, start: dict, how: str | None, step: float, stop_t
                 f"u = {', '.join(w['u'])}, y = {', '.join(w['y'])}")
             return AgentModel(lin.matrices, lin.x, lin.method, lin.fmi, how)
         duration = min(DURATION, stop_time)
-        idn = identify(fmu, u=w["u"], y=w["y"], start=start, step=step, duration=duration)
+        idn = identify(fmu, u=w["u"], y=w["y"], start=start, step=step, duration=duration, order=order)
     except InputError as exc:   # said of the agent's component, and without the advice meant for a spec
         raise AugmentError.collected([f"{where}: {w['component']}: "
                                       f"{re.split('; (?:give the agent|take a model|take its matrices)', line.split(': ', 2)[-1])[0]}"
@@ -280,7 +293,7 @@ def _spec(config: dict, path: Path, wiring: dict, network: dict, folder: Path, l
         comp = next(c for c in network["components"] if c["name"] == w["component"])
         models[i] = _model(folder / comp["fmu"], w, network["parameters"].get(w["component"], {}),
                            config["agents"][k].get("model"), network["step"], network["stop_time"],
-                           f"{path}: agents[{k}].component", log, i)
+                           f"{path}: agents[{k}].component", log, i, config["agents"][k].get("order"))
     comp_fmu = {i: next(c["fmu"] for c in network["components"] if c["name"] == w["component"])
                 for i, w in wiring.items()}
     data = {k: v for k, v in config.items() if k in ("name", "evaluation", "design", "disturbance")}
