@@ -356,6 +356,53 @@ def test_a_co_simulation_only_plant_told_to_linearize_is_one_line_naming_the_age
     assert not (tmp_path / "out").exists()
 
 
+def _given_toml(faults: int, extra: dict | None = None) -> str:
+    """AUGMENT_TOML with the first ``faults`` faults and every agent's A, B, C (the paper's, the plants' own basis)."""
+    head, *blocks = user_system.AUGMENT_TOML.split("\n[[faults]]")
+    for i, p in user_system.PAPER_PLANTS.items():
+        table = {**{k: p[k] for k in "ABC"}, **(extra or {}).get(i, {})}
+        lines = "".join(f'\n{k} = {f"{v!r}".replace(chr(39), chr(34))}' for k, v in table.items())
+        head = head.replace(f'component = "plant{i}"', f'component = "plant{i}"{lines}')
+    return head + "".join("\n[[faults]]" + b for b in blocks[:faults])
+
+
+@pytest.mark.slow
+def test_matrices_given_by_hand_carry_a_co_simulation_only_system(plant_fmu, tmp_path):
+    """The co-simulation-only system whose identified models lose agent 4's fault (docs/from-your-system.md):
+    with the plants' matrices given in their own basis, both faults of its first 11 s are isolated."""
+    from test_identify import without
+    from masfdi.jobs.augment import augment
+
+    ssp = user_system.write_system(without(plant_fmu("StateSpace"), tmp_path / "StateSpaceCS.fmu"), tmp_path / "cs.ssp",
+                                   stop=11.0)
+    (tmp_path / "cs.toml").write_text(_given_toml(2), encoding="utf-8")
+    lines = []
+    report = augment(ssp, tmp_path / "out", seeds=1, backend="native", log=lines.append)
+    res = report["results"]
+    assert_isolated(res.time, {i: res.signals[f"agent{i}_observer.decision"] for i in AGENTS}, FAULTS[:2])
+    for i in AGENTS:
+        model = report["agents"][str(i)]["model"]
+        assert model["taken_by"] == "given" and np.array_equal(model["A"], user_system.PAPER_PLANTS[i]["A"]), i
+        assert report["agents"][str(i)]["plant_check"]["verdict"] == "ok", i
+        assert any(line.startswith(f"agent {i}: plant{i}: model given by hand, {len(model['A'])} states")
+                   for line in lines), i
+
+
+@pytest.mark.parametrize("extra, problem", [
+    ({1: {"B": [[1.0, 0.0], [0.0, 1.0]]}}, "agents[0].B: is 2 x 2: must be 2 x 1"),
+    ({2: {"x0": [0.0]}}, "agents[1].x0: must be a list of 2 numbers"),
+    ({3: {"C": [[1.0, 2.0], [3.0]]}}, "agents[2].C: must be a matrix"),
+    ({4: {"model": "identify"}}, "agents[3].model: the agent's A, B, C are its model"),
+])
+def test_a_bad_matrix_given_by_hand_is_one_line(plant_fmu, tmp_path, capsys, extra, problem):
+    ssp = user_system.write_system(plant_fmu("StateSpace"), tmp_path / "s.ssp")
+    (tmp_path / "s.toml").write_text(_given_toml(3, extra), encoding="utf-8")
+    assert main(["augment", str(ssp), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{tmp_path / 's.toml'}: {problem}" in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("lines, problem", [
     ('order = 0', 'agents[0].order: 0: must be a whole number >= 1'),
     ('order = 2\nmodel = "linearize"', 'agents[0].order: only meaningful with model = "identify"'),

@@ -12,6 +12,9 @@ agents' plants and the neighbour graph, and lists the faults to run::
     # y = ["y[1]", "y[2]"]    # its measured outputs; default: its output connectors, in the SSP's order
     # model = "identify"      # or "linearize"; default: linearize where the FMU has model exchange, else identify
     # order = 2               # identify only: the model's number of states (default: from the singular values)
+    # A = [[-5.0, 0.05], [0.0, -13.0]]   # or the model by hand (A, B, C, optionally x0), in the plant's own basis
+    # B = [[1.0], [0.0]]
+    # C = [[3.0, 0.0], [0.01, 0.1]]
 
     [[faults]]                # actuator faults: added to the control input on its way to the plant
     agent = 1
@@ -89,8 +92,9 @@ from masfdi.jobs.workflow import check_plants
 
 AUGMENT_OUTPUTS = ("system.ssp", "observers.fmu", "report.json", "report.html")
 CONFIG_KEYS = {"simulation", "evaluation", "design", "disturbance", "agents", "faults", "name"}
-AGENT_KEYS = {"id", "component", "neighbors", "u", "y", "Bd", "Dd", "model", "order"}
+AGENT_KEYS = {"id", "component", "neighbors", "u", "y", "Bd", "Dd", "model", "order", "A", "B", "C", "x0"}
 MODELS = ("linearize", "identify")
+GIVEN = ("A", "B", "C")   # an agent's model given by hand, in its plant's own state basis
 FAULT_KEYS = {"agent", "amplitude", "start", "stop", "kind"}
 FAULT_KINDS = ("actuator", "sensor")
 # What the engines that are not masfdi's do with an FMI 3.0 array (measured with ecospy 0.7.2, libcosimpy 0.0.6)
@@ -116,6 +120,17 @@ def _q(prefix: str, tag: str) -> str:
 
 
 # --------------------------------------------------------------------------- the TOML beside the archive
+
+def _matrix(value) -> np.ndarray | None:
+    """``value`` as a 2-D float array if it is a non-empty list of equally long rows of numbers, else None."""
+    if not (isinstance(value, list) and value and all(isinstance(r, list) and r for r in value)):
+        return None
+    if len({len(r) for r in value}) != 1 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                    for r in value for v in r):
+        return None
+    out = np.array(value, dtype=float)
+    return out if np.isfinite(out).all() else None
+
 
 def read_config(path: Path, ssp: Path) -> dict:
     """The augment TOML, checked: the agents' components exist in ``ssp``; one ``file: field: problem``
@@ -154,6 +169,20 @@ def read_config(path: Path, ssp: Path) -> dict:
             problems.append(f"{where}.model: {shown(a['model'])}: expected \"linearize\" (the plant's model exchange "
                             "interface) or \"identify\" (experiments on its co-simulation interface); default: "
                             "linearize where the FMU has model exchange, else identify")
+        given = [key for key in GIVEN if key in a]
+        if given:
+            if len(given) < len(GIVEN):
+                problems.append(f"{where}.{next(k for k in GIVEN if k not in a)}: missing: a model given by hand "
+                                "takes A, B and C together")
+            if "model" in a or "order" in a:
+                problems.append(f"{where}.{'model' if 'model' in a else 'order'}: the agent's A, B, C are its model; "
+                                "leave model and order out, or leave out the matrices")
+            for key in given:
+                if _matrix(a[key]) is None:
+                    problems.append(f"{where}.{key}: must be a matrix: a list of rows of numbers, every row as long")
+        elif "x0" in a:
+            problems.append(f"{where}.x0: only meaningful with A, B, C given by hand (a linearised or identified "
+                            "model takes its own)")
         if "order" in a:
             if not (isinstance(a["order"], int) and not isinstance(a["order"], bool) and a["order"] >= 1):
                 problems.append(f"{where}.order: {shown(a['order'])}: must be a whole number >= 1 (the identified "
@@ -233,13 +262,43 @@ def _check_faults(config: dict, path: Path, wiring: dict) -> None:
 
 @dataclass
 class AgentModel:
-    """An agent's matrices as augment took them from its plant FMU, by either route."""
+    """An agent's matrices as augment took them: from its plant FMU (linearised or identified) or from the TOML."""
     matrices: dict
     x0: np.ndarray
     method: str
     fmi: int
-    taken: str                       # "linearize" or "identify"
+    taken: str                       # "linearize", "identify" or "given"
     identification: dict | None = None
+
+
+def _given(fmu: Path, w: dict, table: dict, where: str, log, agent: int) -> AgentModel:
+    """Agent ``agent``'s model as the augment TOML gives it (A, B, C, optionally x0), its sizes checked against
+    the plant's wiring."""
+    from masfdi.orchestrator.fmi import DescriptionError, describe
+
+    A, B, C = (_matrix(table[k]) for k in GIVEN)
+    n, nu, ny = A.shape[0], len(w["u"]), len(w["y"])
+    x0 = np.array(table.get("x0", [0.0] * n), dtype=float) if isinstance(table.get("x0", []), list) else None
+    problems = []
+    if A.shape != (n, n):
+        problems.append(f"{where}.A: is {A.shape[0]} x {A.shape[1]}: must be square")
+    if B.shape != (n, nu):
+        problems.append(f"{where}.B: is {B.shape[0]} x {B.shape[1]}: must be {n} x {nu} (A's states x the plant's "
+                        f"control inputs {', '.join(w['u'])})")
+    if C.shape != (ny, n):
+        problems.append(f"{where}.C: is {C.shape[0]} x {C.shape[1]}: must be {ny} x {n} (the plant's measured "
+                        f"outputs {', '.join(w['y'])} x A's states)")
+    if x0 is None or x0.shape != (n,) or not np.isfinite(x0).all():
+        problems.append(f"{where}.x0: must be a list of {n} numbers (the plant's state at the start, in the basis of A)")
+    if problems:
+        raise AugmentError.collected(problems)
+    try:
+        fmi = describe(fmu).fmi
+    except DescriptionError as exc:
+        raise AugmentError.collected([f"{where}.component: {w['component']}: {exc}"]) from None
+    log(f"agent {agent}: {w['component']}: model given by hand, {n} states, u = {', '.join(w['u'])}, "
+        f"y = {', '.join(w['y'])}")
+    return AgentModel({"A": A, "B": B, "C": C}, x0, "given in the augment TOML", fmi, "given")
 
 
 def _model(fmu: Path, w: dict, start: dict, how: str | None, step: float, stop_time: float, where: str, log,
@@ -291,9 +350,13 @@ def _spec(config: dict, path: Path, wiring: dict, network: dict, folder: Path, l
     models = {}
     for k, (i, w) in enumerate(wiring.items()):
         comp = next(c for c in network["components"] if c["name"] == w["component"])
+        table = config["agents"][k]
+        if "A" in table:
+            models[i] = _given(folder / comp["fmu"], w, table, f"{path}: agents[{k}]", log, i)
+            continue
         models[i] = _model(folder / comp["fmu"], w, network["parameters"].get(w["component"], {}),
-                           config["agents"][k].get("model"), network["step"], network["stop_time"],
-                           f"{path}: agents[{k}].component", log, i, config["agents"][k].get("order"))
+                           table.get("model"), network["step"], network["stop_time"],
+                           f"{path}: agents[{k}].component", log, i, table.get("order"))
     comp_fmu = {i: next(c["fmu"] for c in network["components"] if c["name"] == w["component"])
                 for i, w in wiring.items()}
     data = {k: v for k, v in config.items() if k in ("name", "evaluation", "design", "disturbance")}
