@@ -834,7 +834,7 @@ def _campaign_arguments(q):
     _backend_arg(q)
     q.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (tcp://host:8786); "
                    "default: a local cluster of worker processes")
-    q.add_argument("--workers", type=_count(1, 1024), default=None, help="local worker processes (default: one per core; "
+    q.add_argument("--workers", type=_count(1, 1024), default=None, help="local worker processes (default: $MASFDI_WORKERS, else one per core; "
                    "1: no Dask, a plain loop in this process)")
     q.add_argument("--design", help="use a saved design file instead of designing")
     q.add_argument("--thresholds-from", metavar="REPORT", help="take the thresholds of a report.json "

@@ -44,6 +44,20 @@ from masfdi.files import scratch_folder
 
 Progress = Callable[[int, int], None]
 CONNECT_TIMEOUT = 30.0  # s a remote scheduler has to answer (Dask's own default is 30 s too)
+WORKERS_VARIABLE = "MASFDI_WORKERS"  # the default number of local workers, where none is asked for
+
+
+def default_workers() -> int:
+    """Local workers where the caller names none: ``$MASFDI_WORKERS`` if set (a whole number >= 1; 1 keeps
+    every map in this process, no Dask), else one per core."""
+    value = os.environ.get(WORKERS_VARIABLE, "").strip()
+    if not value:
+        return os.cpu_count() or 1
+    if not value.isdigit() or int(value) < 1:
+        from masfdi.errors import InputError
+        raise InputError("environment", WORKERS_VARIABLE, f"{value!r}: must be a whole number >= 1 "
+                         "(the default number of local worker processes)")
+    return int(value)
 
 
 def check_scheduler(address: str | None, option: str = "--scheduler") -> str | None:
@@ -87,7 +101,8 @@ class Executor:
 
     workers
         1: a plain loop in this process. N > 1: a LocalCluster of N worker processes.
-        None: as many as this machine has cores (a remote scheduler decides for itself).
+        None: ``$MASFDI_WORKERS``, else as many as this machine has cores (a remote scheduler decides for
+        itself). However many are asked for, a cluster is not started for a single job: it runs here.
     scheduler
         Address of an existing Dask scheduler (``tcp://host:8786``); ``workers`` is then
         ignored. Its workers need not share this machine's files: a folder the jobs read
@@ -98,7 +113,7 @@ class Executor:
         if workers is not None and workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.scheduler = check_scheduler(scheduler)
-        self.workers = workers if workers is not None else (os.cpu_count() or 1)
+        self.workers = workers if workers is not None else default_workers()
         self._client = None
         self._cluster = None
         self._scratch = None
@@ -214,7 +229,8 @@ class Executor:
             if progress is not None:
                 progress(done, total)
 
-        if self.serial:
+        # one job on a cluster not yet started: the seconds of starting it would be all the cluster adds
+        if self.serial or (len(jobs) == 1 and self.scheduler is None and self._client is None):
             for n, job in enumerate(jobs):
                 received(n, fn(job), n + 1)
             return out

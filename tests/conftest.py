@@ -38,6 +38,10 @@ def pytest_configure(config):
     # the same for the native backend's compiled binaries (masfdi.build_fmus.native.CACHE_VARIABLE): the
     # suite builds the same FMUs many times, 5 s of compiler per network; tests/test_native.py checks
     # that a cached binary is the compiled one byte for byte
+    # every map in the test process itself unless a test asks for workers: the suite already runs one test
+    # process per core, so a LocalCluster per calibration (4 s to start and close) only adds time; the tests
+    # of the executors and of the signals name their workers
+    os.environ.setdefault("MASFDI_WORKERS", "1")
     if "MASFDI_NATIVE_CACHE" not in os.environ:
         base = config.cache.mkdir("masfdi-native") if getattr(config, "cache", None) is not None \
             else Path(tempfile.mkdtemp(prefix="masfdi-native-"))

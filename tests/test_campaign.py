@@ -187,6 +187,22 @@ def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path, short, se
 # ---------------------------------------------------------------------------- Dask
 
 @pytest.mark.slow
+def test_the_default_workers_come_from_masfdi_workers_and_one_job_starts_no_cluster(monkeypatch, capsys, tmp_path):
+    monkeypatch.setenv("MASFDI_WORKERS", "3")
+    assert Executor().workers == 3 and Executor(workers=2).workers == 2
+    monkeypatch.delenv("MASFDI_WORKERS")
+    assert Executor().workers == (os.cpu_count() or 1)
+    with Executor(workers=2) as ex:
+        assert ex.map(abs, [-4]) == [4] and ex._client is None   # ran here: no LocalCluster for one job
+    from masfdi.cli import main
+    monkeypatch.setenv("MASFDI_WORKERS", "two")
+    assert main(["campaign", "--seeds", "1", "--out", str(tmp_path / "never")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["masfdi: error: environment: MASFDI_WORKERS: 'two': must be a whole number >= 1 (the default "
+                   "number of local worker processes)"]
+    assert not (tmp_path / "never").exists()
+
+
 def test_dask_executor_keeps_job_order_and_designs_as_serial(dask2, paper_design):
     from masfdi.design.synthesis import design_network
     from masfdi.model.spec import default_spec
