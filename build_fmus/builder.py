@@ -24,7 +24,9 @@ The resolved mappings come in as ``plants`` (:func:`masfdi.plants.mapping.resolv
 An agent with a controller FMU of the user's (``[agents.controller]``, checked by
 :func:`masfdi.plants.mapping.resolve_controllers`) gets it, copied byte for byte, as ``agent{i}_controller.fmu``
 (external, no role): the plant's outputs feed its inputs, and its outputs feed the plant's u and every
-observer's u of that agent in place of the stimulus's u.
+observer's u of that agent in place of the stimulus's u. Where the plant is an FMU of the user's too, the
+controller feeds the stimulus's ``u_in`` instead, the stimulus sums it with f and d into ``plant_input`` and
+its ``u`` (what the plant receives, one step later) feeds the observers.
 
 The whole set is first written into a temporary directory beside ``out_dir`` and moved in only when every
 file is complete, so an error never leaves a half-written network behind.
@@ -164,6 +166,8 @@ def component_data(design, thresholds: Mapping[int, float] | None = None,
         if a.u_step is not None:
             stimulus["u_step"] = {"time": float(a.u_step[0]), "amplitude": _matrix(a.u_step[1])}
         if i in plants:
+            if a.controller is not None:   # the controller's u reaches the plant FMU summed with f and d
+                stimulus["u_input"] = True
             stimulus["plant_inputs"] = [{"name": name, "channels": [[g, k] for g, k in feed]}
                                         for name, feed in zip(plants[i].inputs, plants[i].feeds)]
             if "d" in plants[i].channels:
@@ -224,22 +228,31 @@ def network_description(design, components: dict[str, tuple[str, dict]],
         a = spec.agent(i)
         plant = components[component_name(i, "plant")][1]
         if "external" in plant:
+            # one connection per FMU input: the stimulus sums the u (the controller's, relayed), f and d mapped to it
+            if a.controller is not None:
+                for k in range(1, a.nu + 1):
+                    connect(f"agent{i}_controller", a.controller.u[k - 1], component_name(i, "stimulus"),
+                            element("u_in", k))
             for m, name in enumerate(plant["inputs"]):
                 connect(component_name(i, "stimulus"), element("plant_input", m + 1), component_name(i, "plant"), name)
-            continue
-        for name, size in (("u", a.nu), ("f", a.nf)):
-            for k in range(1, size + 1):
-                if name == "u" and a.controller is not None:
-                    connect(f"agent{i}_controller", a.controller.u[k - 1], component_name(i, "plant"), element(name, k))
-                else:
-                    connect(component_name(i, "stimulus"), element(name, k), component_name(i, "plant"), element(name, k))
+        else:
+            for name, size in (("u", a.nu), ("f", a.nf)):
+                for k in range(1, size + 1):
+                    if name == "u" and a.controller is not None:
+                        connect(f"agent{i}_controller", a.controller.u[k - 1], component_name(i, "plant"), element(name, k))
+                    else:
+                        connect(component_name(i, "stimulus"), element(name, k), component_name(i, "plant"), element(name, k))
         if a.controller is not None:
             for name, channel in a.controller.inputs:
                 connect(component_name(i, "plant"), plant_output(i, channel - 1), f"agent{i}_controller", name)
 
-    def control_input(j, k):  # what drives control channel k of agent j: its controller, or its stimulus
+    def control_input(j, k):
+        """What the plant of agent j receives on control channel k: its controller's output, or the stimulus's
+        u (the step; for a plant FMU of the user's under a controller, the controller's u as the stimulus relays it)."""
         c = spec.agent(j).controller
-        return (f"agent{j}_controller", c.u[k - 1]) if c is not None else (component_name(j, "stimulus"), element("u", k))
+        if c is not None and "external" not in components[component_name(j, "plant")][1]:
+            return f"agent{j}_controller", c.u[k - 1]
+        return component_name(j, "stimulus"), element("u", k)
 
     for i in spec.ids:
         m = design.agent(i).model

@@ -156,6 +156,7 @@ def _stimulus_constants(data, step, groups) -> str:
     noise = data.get("noise")
     return (f"#define NU {int(data['nu'])}\n#define NF {int(data['nf'])}\n#define NE {len(data['episodes'])}\n"
             f"#define STIMULUS_NOISE {int(bool(noise))}\n#define ND {int(noise['nd']) if noise else 0}\n"
+            f"#define STIMULUS_U_INPUT {int(bool(data.get('u_input')))}\n"
             f"#define NPLANT_INPUTS {len(feeds)}\n"
             + _array("int", "PLANT_INPUT_FIRST", map(str, first))
             + _array("unsigned", "PLANT_INPUT_VR", (str(vr) for f in feeds for vr in f)))
@@ -202,7 +203,7 @@ def _observer_constants(data, step, groups) -> str:
 # Variable groups the C of each role uses: declared (possibly empty) even when the FMU has none.
 ROLE_GROUPS = {
     "stimulus": ("u_amplitude", "u_step_time", "u_step_amplitude", "fault_start", "fault_stop", "fault_amplitude",
-                 "noise_power", "noise_correlation_time", "noise_seed", "u", "f", "d", "plant_input"),
+                 "noise_power", "noise_correlation_time", "noise_seed", "u_in", "u", "f", "d", "plant_input"),
     "plant": ("x0", "internal_noise", "noise_power", "noise_correlation_time", "noise_seed", "u", "f", "d", "y", "x"),
     "observer": ("J_th", "window", "t_skip", "confirm_time", "max_mismatched_blocks", "decision_rule", "xhat0",
                  "xhat", "r", "J", "flag", "decision", "offset_gain", "threshold_slope"),

@@ -7,6 +7,13 @@ sample ``n`` of ``Generator(PCG64(SeedSequence([noise_seed, agent])))`` held on 
 the output at time t is sample floor((t - t0) / t_c), so a plant stepping [t_k, t_k + h) with the
 value at t_k sees the sample a masfdi plant draws for step k.
 
+For an agent whose user's plant FMU is driven by a user's controller FMU (``u_input`` in the data), u is
+not a step but the controller's output: inputs ``u_in[k]``, and after ``doStep(t_k, h)`` the output u
+is the ``u_in`` held over that step (0 before the first step, whatever an engine set during
+initialisation), so ``plant_input`` carries it with the faults and the disturbance at t_k + h, and the
+observers, which read ``u``, get the u the plant receives (one communication step after the controller,
+as ``masfdi augment``'s injector).
+
 Data: ``resources/stimulus.json`` (written by masfdi.build_fmus.builder). Numerics: the noise of
 ``masfdi_runtime``.
 Outputs after ``doStep(t, h)`` are the values at ``t + h``; at initialisation the values at the start time.
@@ -34,6 +41,9 @@ class MasfdiStimulus(MasfdiSlave):
         data = self.data
         self.description = f"Control inputs and fault pulses of agent {self.agent} (masfdi)"
         self.nu, self.nf = int(data["nu"]), int(data["nf"])
+        self.u_input = bool(data.get("u_input"))
+        self.u_in = [0.0] * self.nu
+        self.u_held = [0.0] * self.nu
         self.u_amplitude = [float(v) for v in data["u_amplitude"]]
         step = data.get("u_step") or {"time": -1.0, "amplitude": self.u_amplitude}
         self.u_step_time = float(step["time"])
@@ -55,14 +65,15 @@ class MasfdiStimulus(MasfdiSlave):
         self.plant_inputs = [[(g, int(k)) for g, k in p["channels"]] for p in data.get("plant_inputs", [])]
         self.plant_input = [0.0] * len(self.plant_inputs)
 
-        for k in range(self.nu):
-            self._stored_parameter(masfdi_contract.element("u_amplitude", k + 1), self.u_amplitude, k,
-                                   f"step amplitude of control input {k + 1}")
-        self._parameter(Real, "u_step_time", "time of the operating input's step to u_step_amplitude (<= 0: no step)",
-                        lambda: self.u_step_time, lambda v: setattr(self, "u_step_time", float(v)), "s")
-        for k in range(self.nu):
-            self._stored_parameter(masfdi_contract.element("u_step_amplitude", k + 1), self.u_step_amplitude, k,
-                                   f"control input {k + 1} from u_step_time on")
+        if not self.u_input:
+            for k in range(self.nu):
+                self._stored_parameter(masfdi_contract.element("u_amplitude", k + 1), self.u_amplitude, k,
+                                       f"step amplitude of control input {k + 1}")
+            self._parameter(Real, "u_step_time", "time of the operating input's step to u_step_amplitude (<= 0: no step)",
+                            lambda: self.u_step_time, lambda v: setattr(self, "u_step_time", float(v)), "s")
+            for k in range(self.nu):
+                self._stored_parameter(masfdi_contract.element("u_step_amplitude", k + 1), self.u_step_amplitude, k,
+                                       f"control input {k + 1} from u_step_time on")
         for e in range(len(episodes)):
             self._stored_parameter(masfdi_contract.element("fault_start", e + 1), self.fault_start, e, f"start of fault episode {e + 1}", "s")
             self._stored_parameter(masfdi_contract.element("fault_stop", e + 1), self.fault_stop, e,
@@ -79,7 +90,11 @@ class MasfdiStimulus(MasfdiSlave):
                             lambda v: setattr(self, "noise_correlation_time", float(v)), unit="s")
             self._parameter(Integer, "noise_seed", "base seed of the noise generator (the agent id is the second key)",
                             lambda: self.noise_seed, lambda v: setattr(self, "noise_seed", int(v)), minimum=0)
-        self._outputs(Real, "u", self.nu, lambda: self.u, lambda k: f"control input {k + 1} of agent {self.agent}")
+        if self.u_input:
+            self._inputs("u_in", self.u_in, lambda k: f"control input {k + 1} of agent {self.agent}, as its controller sends it")
+        self._outputs(Real, "u", self.nu, lambda: self.u,
+                      (lambda k: f"control input {k + 1} of agent {self.agent}, as its plant receives it") if self.u_input
+                      else (lambda k: f"control input {k + 1} of agent {self.agent}"))
         self._outputs(Real, "f", self.nf, lambda: self.f, lambda k: f"fault signal {k + 1} of agent {self.agent}")
         if noise:
             self._outputs(Real, "d", self.nd, lambda: self.d, lambda k: f"disturbance {k + 1} of agent {self.agent}")
@@ -101,6 +116,7 @@ class MasfdiStimulus(MasfdiSlave):
             self._noise = masfdi_runtime.BandLimitedNoise(self.noise_power, self.noise_correlation_time,
                                                           self.noise_seed, self.agent, self.nd)
         self._base = self._t0
+        self.u_held[:] = [0.0] * self.nu
         self._evaluate()
 
     def _step(self, current_time, step_size):
@@ -112,6 +128,10 @@ class MasfdiStimulus(MasfdiSlave):
         if self._h is None or abs(step_size - self._h) > masfdi_runtime.GRID_TOLERANCE * self._h:
             # a new (or the first) step size: a new time base t = base + k h
             self._base, self._h, self._k = expected, float(step_size), 0
+        if self.u_input:
+            if not all(math.isfinite(v) for v in self.u_in):
+                return "an input u_in is NaN or infinite"
+            self.u_held[:] = self.u_in
         self._k += 1
         self._evaluate()
         return None
@@ -120,8 +140,11 @@ class MasfdiStimulus(MasfdiSlave):
         """The outputs at t = base + k h: an edge at t0 is passed from step first_step(t0 - base, h) on
         (before the first step, whose size is not known yet, with h = 1 s: only at or before base)."""
         h, k = (self._h, self._k) if self._h is not None else (1.0, 0)
-        self.u[:] = masfdi_runtime.operating_input(k, h, self._base, self.u_amplitude, self.u_step_time,
-                                                   self.u_step_amplitude)
+        if self.u_input:
+            self.u[:] = self.u_held
+        else:
+            self.u[:] = masfdi_runtime.operating_input(k, h, self._base, self.u_amplitude, self.u_step_time,
+                                                       self.u_step_amplitude)
         f = [0.0] * self.nf
         for start, stop, amp in zip(self.fault_start, self.fault_stop, self.fault_amplitude):
             if masfdi_runtime.first_step(start - self._base, h) <= k < masfdi_runtime.first_step(stop - self._base, h):

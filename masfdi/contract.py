@@ -98,6 +98,8 @@ VARIABLES = {
         "u": ("output", "Real"), "f": ("output", "Real"),
         # for a plant FMU of the user's: the disturbance it gets, and the sum of channels each of its inputs gets
         "d": ("output", "Real"), "plant_input": ("output", "Real"),
+        # ... and under a controller FMU of the user's, its u, which the stimulus relays as u into plant_input
+        "u_in": ("input", "Real"),
         "u_amplitude": ("parameter", "Real"), "fault_start": ("parameter", "Real"),
         # the operating input's one step (u_step_time <= 0: none): u = u_step_amplitude from u_step_time on
         "u_step_time": ("parameter", "Real"), "u_step_amplitude": ("parameter", "Real"),

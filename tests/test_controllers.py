@@ -43,9 +43,26 @@ def satplant_controller(i: int) -> dict:
     return {"fmu": "SatPlant.fmu", "inputs": {"d": 1}, "u": "y[1]", "start": {"Dd[1]": -GAINS[0], "Dd[2]": 0.0}}
 
 
-def closed_loop(folder: Path, fmu: Path, controller=statespace_controller, changes: dict | None = None) -> Path:
+def satplant_plant(a: dict) -> dict:
+    """Agent ``a`` of the paper with its plant the FMI 2.0 SatPlant (4 states: the agent's A, B, B_d, C in
+    the top-left, the rest decoupled at -1), u and d its inputs u and d, x0 = 0 (SatPlant's states start
+    there: a start value of a state is an FMI 2.0 local, which an SSP archive cannot bind)."""
+    a = json.loads(json.dumps(a))
+    n = len(a["A"])
+    start = {f"A[{r + 1},{c + 1}]": a["A"][r][c] for r in range(n) for c in range(n)}
+    start.update({f"B[{r + 1}]": a["B"][r][0] for r in range(n)})
+    start.update({f"Bd[{r + 1}]": a["Bd"][r][0] for r in range(n)})
+    start.update({f"C[{k + 1},{c + 1}]": a["C"][k][c] for k in range(2) for c in range(n)})
+    a["x0"] = [0.0] * n
+    a["plant"] = {"fmu": "SatPlant.fmu", "u": "u", "d": "d", "y": ["y[1]", "y[2]"], "start": start}
+    return a
+
+
+def closed_loop(folder: Path, fmu: Path, controller=statespace_controller, changes: dict | None = None,
+                plant=None) -> Path:
     """The paper network, 30 s runs, its actuator faults on FAULTS, every agent under ``controller``
-    (``changes``: agent id -> entries of its controller table replaced)."""
+    (``changes``: agent id -> entries of its controller table replaced); ``plant`` (agent table -> agent
+    table): each agent's plant an FMU too, the same file as the controller's."""
     folder.mkdir(parents=True, exist_ok=True)
     shutil.copy(fmu, folder / controller(1)["fmu"])
     data = json.loads(json.dumps(spec_to_dict(default_spec())))
@@ -55,6 +72,8 @@ def closed_loop(folder: Path, fmu: Path, controller=statespace_controller, chang
     times = {f[0]: f[1:] for f in FAULTS}
     for f in data["faults"]:
         f["start"], f["stop"] = times[f["agent"]]
+    if plant is not None:
+        data["agents"] = [plant(a) for a in data["agents"]]
     for a in data["agents"]:
         a["controller"] = controller(a["id"])
         a["controller"].update((changes or {}).get(a["id"], {}))
@@ -233,6 +252,136 @@ def test_a_campaign_runs_with_the_controllers_in_the_loop_and_knows_their_fmu(pl
                      plots=False, backend="native")
 
 
+# ---------------------------------------------------------------------------- a controller on a plant FMU of the user's
+
+def statespace_plant(a: dict) -> dict:
+    from test_external_plants import statespace_agent
+    return statespace_agent(a, "StateSpace.fmu")
+
+
+@pytest.fixture(scope="module")
+def fmu_loop_run(plant_fmu, tmp_path_factory):
+    """Every agent's plant the Reference StateSpace ([agents.plant]) under a StateSpace controller: native
+    stimuli and observers beside the user's FMUs, one calibration seed."""
+    from masfdi.jobs.workflow import run_scenario
+    folder = tmp_path_factory.mktemp("fmu-loop")
+    spec = load_spec(closed_loop(folder, plant_fmu("StateSpace"), plant=statespace_plant))
+    report = run_scenario(spec, "actuator", folder / "out", seeds=1, plots=False, backend="native",
+                          log=lambda line: None)
+    return folder / "out", report
+
+
+@pytest.mark.slow
+def test_a_controller_on_a_plant_fmu_calibrates_and_isolates_every_fault_in_the_per_step_decisions(fmu_loop_run):
+    out, report = fmu_loop_run
+    rec = read_csv(out / "results.csv")
+    t = rec["time"]
+    for i in AGENTS:
+        u = rec[f"agent{i}_controller.y[1]"]
+        y = [rec[f"agent{i}_plant.y[{k}]"] for k in (1, 2)]
+        law = -GAINS[0] * y[0] - GAINS[1] * y[1] + REFERENCE[i]
+        assert np.max(np.abs(u[1:] - law[:-1])) < 1e-12, i   # the loop is closed through the user's plant FMU
+        assert np.ptp(u[t > 1.0]) > 1e-3, i
+    named = {i: rec[f"agent{i}_observer.decision"] for i in AGENTS}
+    for faulty, start, stop in FAULTS:
+        during = (t >= start - 1e-9) & (t < stop - 1e-9)
+        for i in AGENTS:
+            hit = np.flatnonzero(named[i][during] == faulty)
+            assert hit.size and hit[0] * STEP < 1.5, (faulty, i)
+            assert np.mean(named[i][during][hit[0]:] == faulty) >= 0.9, (faulty, i)
+    assert report["all_isolated"] and report["pairs"]["isolated"] == report["pairs"]["in_reach"] == 12
+    assert sorted(report["external_plants"]) == sorted(report["controllers"]) == ["1", "2", "3", "4"]
+    assert all(c["verdict"] == "ok" for c in report["plant_check"].values())   # open loop, as for any plant FMU
+    assert report["network_ssp"].startswith("not written: agents[0].plant.fmu: agent 1's plant is an FMI 3.0 FMU")
+
+
+@pytest.mark.slow
+def test_the_observers_get_the_u_the_plant_fmu_receives(fmu_loop_run):
+    from masfdi.design.synthesis import load_design
+    out, _ = fmu_loop_run
+    design = load_design(out / "design.json", "actuator")
+    net = json.loads((out / "fmus" / "network.json").read_text())
+    feeds = {tuple(c["to"]): tuple(c["from"]) for c in net["connections"]}
+    rec = read_csv(out / "results.csv")
+    for i in AGENTS:
+        stimulus = f"agent{i}_stimulus"
+        # the controller's u reaches the plant FMU's u[1] through the stimulus, which adds the fault there ...
+        assert feeds[(stimulus, "u_in[1]")] == (f"agent{i}_controller", "y[1]")
+        assert feeds[(f"agent{i}_plant", "u[1]")] == (stimulus, "plant_input[1]")
+        assert feeds[(f"agent{i}_controller", "u[1]")] == (f"agent{i}_plant", "y[1]")
+        for j in design.agent(i).model.members:   # ... and the observers read the u it relays
+            assert feeds[(f"agent{i}_observer", f"u{j}[1]")] == (f"agent{j}_stimulus", "u[1]"), (i, j)
+        u, f = rec[f"{stimulus}.u[1]"], rec[f"{stimulus}.f[1]"]
+        assert np.array_equal(rec[f"{stimulus}.plant_input[1]"], u + f), i   # what the plant gets: u + the fault
+        assert np.array_equal(u[1:], rec[f"agent{i}_controller.y[1]"][:-1]) and u[0] == 0.0, i   # one step later
+        assert np.any(f != 0.0) == (i in {fault[0] for fault in FAULTS}), i
+    # the observers' recorded estimates are their law fed with that u, not with the controllers' own output
+    for i in AGENTS:
+        m = design.agent(i).model   # the native observers' matrices are compiled in: take them from the design
+        obs = {"A": m.A, "Bu": m.Bu, "C": m.C, "L": design.agent(i).L, "members": list(m.members), "ny": m.ny}
+        got = np.column_stack([rec[f"agent{i}_observer.xhat[{k + 1}]"] for k in range(len(obs["A"]))])
+        relayed = replay_xhat(rec, obs, lambda j: rec[f"agent{j}_stimulus.u[1]"])
+        undelayed = replay_xhat(rec, obs, lambda j: rec[f"agent{j}_controller.y[1]"])
+        scale = np.max(np.abs(got))
+        assert np.max(np.abs(got - relayed)) < 1e-9 * scale, i
+        assert np.max(np.abs(got - undelayed)) > 1e-6 * scale, i
+
+
+@pytest.mark.slow
+def test_a_campaign_on_the_fmu_loop_is_another_when_the_plant_or_the_controller_fmu_changes(fmu_loop_run):
+    from masfdi.campaign.runner import _fingerprint
+    from masfdi.design.synthesis import load_design
+    out, report = fmu_loop_run
+    design = load_design(out / "design.json", "actuator")
+    thresholds = {int(i): v for i, v in report["thresholds"].items()}
+    fmu = Path(design.spec.agent(1).plant.fmu)
+    assert fmu == Path(design.spec.agent(1).controller.fmu)   # one file for both: either change counts
+    before = _fingerprint(design, "fmpy", thresholds, "native")
+    original = fmu.read_bytes()
+    try:
+        with zipfile.ZipFile(fmu, "a") as zf:
+            zf.writestr("documentation/note.txt", "rebuilt")
+        assert _fingerprint(design, "fmpy", thresholds, "native") != before
+    finally:
+        fmu.write_bytes(original)
+    assert _fingerprint(design, "fmpy", thresholds, "native") == before
+
+
+@pytest.mark.slow
+def test_fmi2_plant_and_controller_fmus_go_into_an_ssp_archive_that_isolates_in_master_and_libcosim(
+        fmu_loop_run, plant_fmu, tmp_path, capsys):
+    """The same loops from the FMI 2.0 SatPlant (plant and controller), exported by masfdi ssp with the
+    thresholds calibrated on the StateSpace loops (the same design model: the plant FMUs differ by their
+    integration error only), run from the archive as it is."""
+    from masfdi.build_fmus.ssp import check_ssp, network_from_ssp
+    from masfdi.cli import main
+    from masfdi.orchestrator.master import run_network
+    out, _ = fmu_loop_run
+    path = closed_loop(tmp_path, plant_fmu("SatPlant"), satplant_controller, plant=satplant_plant)
+    archive = tmp_path / "network.ssp"
+    assert main(["ssp", str(path), "--scenario", "actuator", "--thresholds-from", str(out / "report.json"),
+                 "--backend", "native", "--out", str(archive)]) == 0, capsys.readouterr().err
+    assert check_ssp(archive) == []
+    with zipfile.ZipFile(archive) as zf:
+        assert zf.read("resources/agent2_plant.fmu") == zf.read("resources/agent2_controller.fmu") \
+            == plant_fmu("SatPlant").read_bytes()
+    network = network_from_ssp(archive, tmp_path / "network")
+    master = run_network(network)
+    t = master.time
+    for faulty, start, stop in FAULTS:
+        during = (t >= start - 1e-9) & (t < stop - 1e-9)
+        for i in AGENTS:
+            named = master.signals[f"agent{i}_observer.decision"][during]
+            hit = np.flatnonzero(named == faulty)
+            assert hit.size and np.mean(named[hit[0]:] == faulty) >= 0.9, (faulty, i)
+    pytest.importorskip("libcosimpy")
+    from masfdi.engines.registry import cosimulate
+    record = [(f"agent{i}_observer", "decision") for i in AGENTS] + [(f"agent{i}_stimulus", "u[1]") for i in AGENTS]
+    run = cosimulate("libcosim", network_dir=network, record=record)
+    for key in (f"{a}.{v}" for a, v in record):
+        assert np.array_equal(run.signals[key], master.signals[key]), key
+
+
 # ---------------------------------------------------------------------------- refusals
 
 def test_the_controller_table_round_trips(plant_fmu, tmp_path):
@@ -270,7 +419,7 @@ def test_what_cannot_run_is_one_line_naming_the_field_and_nothing_is_written(pla
 
 
 @pytest.mark.slow
-def test_a_controller_on_a_plant_fmu_and_the_numpy_reference_are_refused(plant_fmu, tmp_path):
+def test_the_numpy_reference_absorbing_and_a_stepped_u_are_refused_with_controllers(plant_fmu, tmp_path):
     from masfdi.errors import SpecError
     from masfdi.jobs.workflow import check_engines
     path = closed_loop(tmp_path, plant_fmu("StateSpace"))
@@ -292,8 +441,3 @@ def test_a_controller_on_a_plant_fmu_and_the_numpy_reference_are_refused(plant_f
     stepped.write_text(dumps_toml(data), encoding="utf-8")
     with pytest.raises(SpecError, match=r"agents\[1\].u_step: the agent's u comes from its controller FMU"):
         load_spec(stepped)
-    text = path.read_text().replace("[agents.controller]", '[agents.plant]\nfmu = "StateSpace.fmu"\nu = "u[1]"\n'
-                                    'y = "y"\n\n[agents.controller]', 1)
-    path.write_text(text)
-    with pytest.raises(SpecError, match=r"agents\[0\].controller: a controller in the loop of a plant FMU"):
-        load_spec(path)

@@ -6,6 +6,8 @@
  * floor((t - t0) / t_c) of numpy's Generator(PCG64(SeedSequence([noise_seed, agent]))).standard_normal(ND),
  * scaled by sqrt(power / t_c), the masfdi plant's noise bit for bit; and plant_input[m], the sum of
  * the u, f and d outputs mapped to the plant's input m (PLANT_INPUT_VR from PLANT_INPUT_FIRST[m] on).
+ * With STIMULUS_U_INPUT (the plant FMU's u comes from the user's controller), u is not a step but the
+ * inputs u_in held over the last step (0 before the first step), as the pythonfmu stimulus.
  * Outputs after doStep(t, h) are the values at t + h; time is base + k h from a step counter
  * while the step size stays the same (any step size is accepted). */
 #include <math.h>
@@ -22,6 +24,7 @@ struct Model {
     double base, h;
     int have_h;
     long k;
+    double u_held[NU > 0 ? NU : 1];
 #if STIMULUS_NOISE
     masfdi_pcg64 rng;
     double scale, tc, noise[ND];
@@ -75,9 +78,14 @@ static void evaluate(Instance *inst) {
     Model *m = inst->model;
     double *v = inst->v, f[NF > 0 ? NF : 1], h = m->have_h ? m->h : 1.0;
     long step = m->have_h ? m->k : 0;
-    int k, e, on = step >= masfdi_first_step(-m->base, h),
+    int k, e;
+#if STIMULUS_U_INPUT
+    for (k = 0; k < NU; k++) v[VR_u[k]] = m->u_held[k];
+#else
+    int on = step >= masfdi_first_step(-m->base, h),
         stepped = v[VR_u_step_time[0]] > 0 && step >= masfdi_first_step(v[VR_u_step_time[0]] - m->base, h);
     for (k = 0; k < NU; k++) v[VR_u[k]] = on ? (stepped ? v[VR_u_step_amplitude[k]] : v[VR_u_amplitude[k]]) : 0.0;
+#endif
     for (k = 0; k < NF; k++) f[k] = 0.0;
     for (e = 0; e < NE; e++) {
         if (masfdi_first_step(v[VR_fault_start[e]] - m->base, h) <= step &&
@@ -110,9 +118,11 @@ void model_destroy(Instance *inst) {
 fmi2Status model_exit_initialization(Instance *inst) {
     Model *m = inst->model;
     int k, e;
+#if !STIMULUS_U_INPUT
     for (k = 0; k < NU; k++)
         if (!isfinite(inst->v[VR_u_amplitude[k]]) || !isfinite(inst->v[VR_u_step_amplitude[k]])) goto bad;
     if (!isfinite(inst->v[VR_u_step_time[0]])) goto bad;
+#endif
     for (e = 0; e < NE; e++) {
         if (!isfinite(inst->v[VR_fault_start[e]]) || !isfinite(inst->v[VR_fault_stop[e]])) goto bad;
         for (k = 0; k < NF; k++)
@@ -129,6 +139,7 @@ fmi2Status model_exit_initialization(Instance *inst) {
     m->base = inst->t0;
     m->have_h = 0;
     m->k = 0;
+    for (k = 0; k < NU; k++) m->u_held[k] = 0.0;
     evaluate(inst);
     return fmi2OK;
 bad:
@@ -150,6 +161,14 @@ fmi2Status model_do_step(Instance *inst, double t, double h) {
         m->have_h = 1;
         m->k = 0;
     }
+#if STIMULUS_U_INPUT
+    {
+        int k;
+        for (k = 0; k < NU; k++)
+            if (!isfinite(inst->v[VR_u_in[k]])) return masfdi_fail(inst, "an input u_in is NaN or infinite");
+        for (k = 0; k < NU; k++) m->u_held[k] = inst->v[VR_u_in[k]];
+    }
+#endif
     m->k += 1;
     evaluate(inst);
     return fmi2OK;

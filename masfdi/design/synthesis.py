@@ -471,13 +471,18 @@ def _cache_file(spec: Spec, max_iterations: int) -> Path | None:
 
     The design is a deterministic function of the spec and of this code, so the key is the spec as its
     design file holds it, the iteration limit and the bytes of masfdi's own modules: a change to any of
-    them designs again. A cached design is loaded like a design file (re-certified, then given the
-    caller's spec, so messages still name the user's file)."""
+    them designs again. The agents' plant and controller FMU tables are left out: the design reads the
+    matrices only (a linearised or identified plant's are in the spec by then), and those tables name
+    files by their absolute path, which would make a spec in a new folder design again. A cached design
+    is loaded like a design file (re-certified, then given the caller's spec, so messages still name the
+    user's file)."""
     folder = os.environ.get(CACHE_VARIABLE)
     if not folder:
         return None
     package = Path(__file__).resolve().parents[1]
-    key = hashlib.sha256(json.dumps({"spec": spec_to_dict(spec), "scenario": spec.scenario,
+    data = spec_to_dict(spec)
+    data["agents"] = [{k: v for k, v in a.items() if k not in ("plant", "controller")} for a in data["agents"]]
+    key = hashlib.sha256(json.dumps({"spec": data, "scenario": spec.scenario,
                                      "max_iterations": max_iterations}, sort_keys=True, default=repr).encode())
     for module in sorted(package.rglob("*.py")):
         key.update(module.read_bytes())

@@ -774,9 +774,6 @@ def _parse_agent(source: str, table, k: int, linearizer=None, context=None) -> A
     u = r.vector("u", B.shape[1]) if r.has("u") else np.zeros(B.shape[1])
     controller = None
     if r.has("controller"):
-        if plant is not None:
-            raise r.error("controller", "a controller in the loop of a plant FMU of the user's is not supported "
-                                        "yet (masfdi augment takes such a system from its SSP archive)")
         controller = _parse_controller(source, r.raw("controller"), f"agents[{k}].controller", ny, B.shape[1])
     uncertainty = _parse_uncertainty(source, r.raw("uncertainty"), r.name("uncertainty")) if r.has("uncertainty") else None
     u_step = None
