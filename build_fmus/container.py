@@ -56,27 +56,41 @@ def _tool():
     return FMUContainer, FMUContainerError
 
 
+def _not_unfed_input(record: logging.LogRecord) -> bool:
+    """False for the tool's "Input '...' is not connected": by then every input of masfdi's FMUs is known to be
+    fed or exposed (read_descriptions refuses the network otherwise), so the input is one of the user's
+    components (an augmented system's) that their own system leaves at its start value, as every engine does."""
+    return not (record.getMessage().startswith("Input '") and record.getMessage().endswith("' is not connected"))
+
+
 @contextmanager
 def _quiet():
     """The tool logs a warning per unexposed output (hundreds); masfdi reports what it exposes itself.
-    Its errors still show: every input of every FMU is fed or exposed (build_fmus/interface.py), so one
-    would be news."""
+    Its other errors still show, since one would be news."""
     log = logging.getLogger(TOOL)
     level, propagate = log.level, log.propagate
     log.setLevel(logging.ERROR)
+    log.addFilter(_not_unfed_input)
     try:
         yield
     finally:
+        log.removeFilter(_not_unfed_input)
         log.setLevel(level)
         log.propagate = propagate
 
 
-def threshold_problem(net: dict, where: str) -> str | None:
-    """The one line saying which observers of ``net`` have no calibrated threshold in network.json, or None."""
+def threshold_problem(net: dict, where: str, descriptions: dict | None = None) -> str | None:
+    """The one line saying which observers of ``net`` have no calibrated threshold, or None: the J_th of
+    network.json, else the observer FMU's own start value (``descriptions``: component -> model
+    description), which is where ``masfdi augment`` puts the calibrated ones."""
     missing = []
     for comp in net["components"]:
+        if observer_agent(comp) is None:
+            continue
         th = net.get("parameters", {}).get(comp["name"], {}).get("J_th")
-        if observer_agent(comp) is not None and (th is None or float(th) >= NO_THRESHOLD):
+        if th is None and descriptions is not None:
+            th = next((v.start for v in descriptions[comp["name"]].modelVariables if v.name == "J_th"), None)
+        if th is None or float(th) >= NO_THRESHOLD:
             missing.append(comp["name"])
     if not missing:
         return None
@@ -92,7 +106,7 @@ CONTAINER_NOTE = ("when instantiated, the container's runtime (FMU Manipulation 
 
 
 def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_thresholds: bool = False,
-               parameters: dict | None = None) -> Path:
+               parameters: dict | None = None, source: str | Path | None = None) -> Path:
     """Write ``out_file``: one FMI 2.0 co-simulation FMU of the network in ``network_dir``.
 
     The FMU is an FMU container of FMU Manipulation Toolbox (``pip install 'masfdi[fmu]'``) that
@@ -117,6 +131,9 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
     parameters : dict, optional
         Overrides of network.json's parameters, as ``masfdi.build_fmus.ssp.export_ssp``'s:
         ``{instance: {variable: value}}`` or ``{"instance.variable": value}``.
+    source : str or Path, optional
+        The file the messages name (default ``network_dir/network.json``): the SSP archive a
+        network was unpacked from, since the unpacked folder is gone when the user reads them.
 
     Returns
     -------
@@ -135,7 +152,7 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
     FMUContainer, FMUContainerError = _tool()
     network_dir, out_file = Path(network_dir), Path(out_file)
     net = read_network(network_dir)
-    where = str(network_dir / NETWORK_FILE)
+    where = str(source or network_dir / NETWORK_FILE)
     if observers_only:
         net = network_observers_only(net)
     net = {**net, "parameters": merge_parameters(net.get("parameters"), parameters)}
@@ -143,8 +160,12 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
     if unknown:
         raise NetworkError.collected([f"{where}: parameters: no component named '{name}'" for name in unknown])
     descriptions = read_descriptions(network_dir, net)
-    newer = [f"{network_dir / c['fmu']}: (FMU): {c['name']} is an FMI {descriptions[c['name']].fmiVersion} FMU; "
-             "masfdi fmu packs FMI 2.0 FMUs only (build the network with --fmi 2)"
+    # FMU Manipulation Toolbox 2.0 links whole variables: an FMI 3.0 array's element is no port of it ("Cannot
+    # link y[1] -> u[1]: Port 'plant1.fmu/y[1]' does not exist"), and masfdi's wiring is by element
+    hint = "build the network with --fmi 2" if source is None else \
+        "FMU Manipulation Toolbox 2.0 links whole variables, not the elements of an FMI 3.0 array"
+    newer = [f"{source or network_dir / c['fmu']}: (FMU): {c['name']} is an FMI {descriptions[c['name']].fmiVersion} "
+             f"FMU; masfdi fmu packs FMI 2.0 FMUs only ({hint})"
              for c in net["components"] if not str(descriptions[c["name"]].fmiVersion).startswith("2")]
     if newer:
         raise NetworkError.collected(newer[:1])
@@ -163,7 +184,7 @@ def export_fmu(network_dir, out_file, *, observers_only: bool = False, allow_no_
                 problems.append(f"{where}: parameters: '{inst}.{name}' {exc}")
     if problems:
         raise NetworkError.collected(problems)
-    problem = None if allow_no_thresholds else threshold_problem(net, where)   # on values checked above
+    problem = None if allow_no_thresholds else threshold_problem(net, where, descriptions)   # values checked above
     if problem:
         raise NetworkError.collected([problem])
     observers = any(p.kind == "input" and any(observer_agent({"name": c}) is not None for c, _ in p.ends) for p in ports)

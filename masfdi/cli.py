@@ -240,7 +240,7 @@ def cmd_fmu(args) -> int:
         if source.is_file():
             network_dir = network_from_ssp(source, Path(tmp) / "network")
         path = export_fmu(network_dir, Path(args.out), observers_only=args.observers_only,
-                          allow_no_thresholds=args.no_thresholds)
+                          allow_no_thresholds=args.no_thresholds, source=source if source.is_file() else None)
         print(f"wrote {path}: one FMI 2.0 co-simulation FMU of {source}"
               + (" (observers only)" if args.observers_only else ""))
         _print_interface(network_dir, observers_only=args.observers_only)

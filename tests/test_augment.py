@@ -134,6 +134,18 @@ def test_the_users_components_bindings_and_wiring_come_back_unchanged(system, au
 
 
 @pytest.mark.slow
+def test_masfdi_fmu_refuses_the_fmi3_system_in_one_line_naming_the_archive(augmented, tmp_path, capsys):
+    pytest.importorskip("fmu_manipulation_toolbox")
+    out, report = augmented
+    assert main(["fmu", str(out / "system.ssp"), "--out", str(tmp_path / "system.fmu")]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"masfdi: error: {out / 'system.ssp'}: (FMU): plant1 is an FMI 3.0 FMU; masfdi fmu packs FMI 2.0 FMUs only "
+        "(FMU Manipulation Toolbox 2.0 links whole variables, not the elements of an FMI 3.0 array)"]
+    assert not (tmp_path / "system.fmu").exists()
+    assert "Cannot link y[1] -> u[1]" in report["engines"]["other engines"]
+
+
+@pytest.mark.slow
 def test_ecos_refuses_the_fmi3_system_and_the_report_says_why(augmented, tmp_path):
     out, report = augmented
     assert "No such real property" in report["engines"]["other engines"]
@@ -247,6 +259,32 @@ def test_libcosim_runs_the_augmented_fmi2_archive_with_the_masters_decisions(fmi
     run = cosimulate("libcosim", network_dir=folder, record=record)
     for key in (f"{a}.{v}" for a, v in record):
         assert np.array_equal(run.signals[key], master.signals[key]), key
+
+
+@pytest.mark.slow
+def test_fmu_container_of_the_augmented_fmi2_archive_decides_as_the_master(fmi2_augmented, tmp_path, capsys):
+    """masfdi fmu packs the whole augmented system (the user's plants and controllers with their bindings,
+    the injectors, the observers) into one FMU Container; fmpy runs it with the master's decisions and J."""
+    pytest.importorskip("fmu_manipulation_toolbox")
+    import fmpy
+    from masfdi.build_fmus.interface import read_interface
+
+    archive, _, master = fmi2_augmented
+    fmu = tmp_path / "system.fmu"
+    # the observers' calibrated thresholds are their start values in the archive: no --thresholds-from to give
+    assert main(["fmu", str(archive), "--out", str(fmu)]) == 0
+    # the user's inputs that their own system leaves unconnected (SatPlant's fs, the controllers' u) are not errors
+    assert "is not connected" not in capsys.readouterr().err
+    ports = [p for p in read_interface(network_from_ssp(archive, tmp_path / "network")) if p.kind == "output"]
+    assert {p.type for p in ports} == {"Integer", "Real"}
+    steps = len(master.time) - 1
+    got = fmpy.simulate_fmu(str(fmu), start_time=0.0, stop_time=steps * STEP, step_size=STEP, output_interval=STEP,
+                            output=[p.name for p in ports], logger=lambda *args: None)
+    assert np.array_equal(got["time"], master.time)
+    for p in ports:
+        (component, variable), = p.ends
+        assert np.array_equal(got[p.name], master.signals[f"{component}.{variable}"]), p.name
+    assert set(np.unique(got["agent1.decision"])) == {0, 1, 3, 4}
 
 
 def test_an_fmi3_array_bound_in_part_is_one_line_naming_the_element_left_out(plant_fmu, tmp_path, capsys):

@@ -77,13 +77,16 @@ FAULT_KEYS = {"agent", "amplitude", "start", "stop", "kind"}
 # What the engines that are not masfdi's do with an FMI 3.0 array (measured with ecospy 0.7.2, libcosimpy 0.0.6)
 ENGINE_NOTES = {
     "fmi3": ("Ecos 0.7.2 refuses the archive ('No such real property: <component>::y[1]': it addresses an FMI 3.0 array "
-             "variable as one scalar, so no element of one can be connected), and libcosim 0.0.6 and FMU "
-             "Manipulation Toolbox 2.0 take FMI 2.0 FMUs only: a system with FMI 3.0 components runs in masfdi's "
-             "master (masfdi cosim system.ssp)"),
+             "variable as one scalar, so no element of one can be connected), libcosim 0.0.6 takes FMI 2.0 FMUs only, "
+             "and FMU Manipulation Toolbox 2.0 links whole variables ('Cannot link y[1] -> u[1]: Port "
+             "'plant1.fmu/y[1]' does not exist'), so masfdi fmu refuses the archive: a system with FMI 3.0 "
+             "components runs in masfdi's master (masfdi cosim system.ssp)"),
     "fmi2": {"ecos": "runs system.ssp written with --no-interface (Ecos 0.7.2 refuses a connection to a system "
                      "connector: 'No element named'); tell it the parameter set of your bindings, masfdi's "
                      "components have none (their values are their start values)",
-             "libcosim": "runs system.ssp (masfdi cosim system.ssp --engine libcosim)"},
+             "libcosim": "runs system.ssp (masfdi cosim system.ssp --engine libcosim)",
+             "FMU Manipulation Toolbox": "masfdi fmu system.ssp packs the whole system into one FMI 2.0 FMU (an FMU "
+                                         "Container of FMU Manipulation Toolbox 2.0) with the master's decisions"},
 }
 
 
