@@ -34,7 +34,7 @@ class MasfdiStimulus(MasfdiSlave):
     """Control inputs and fault pulses of one agent."""
 
     role = "stimulus"
-    constant_step = False  # pure functions of time: any step, as long as the steps follow each other
+    constant_step = False  # functions of time (and of u_in, held): any step, as long as the steps follow each other
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)

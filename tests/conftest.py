@@ -47,10 +47,10 @@ def pytest_configure(config):
 # Seconds each module's tests took (summed per test, the whole suite on 2 cores with warm caches, 2026-12-24):
 # only an ordering hint, so a stale or missing entry costs time, never a result.
 MODULE_SECONDS = {
-    "test_external_plants.py": 74, "test_benchmarks.py": 67, "test_controllers.py": 60, "test_absorb.py": 49,
+    "test_external_plants.py": 74, "test_benchmarks.py": 67, "test_controllers.py": 71, "test_absorb.py": 49,
     "test_campaign.py": 43, "test_batch.py": 39, "test_campaign_batch.py": 34, "test_native.py": 32,
     "test_one_path.py": 30, "test_embedding.py": 24, "test_found_late.py": 23, "test_decisions.py": 22,
-    "test_signals.py": 21, "test_end_to_end.py": 20, "test_augment.py": 20, "test_nothing_lost.py": 18,
+    "test_signals.py": 21, "test_end_to_end.py": 20, "test_augment.py": 23, "test_nothing_lost.py": 18,
     "test_identify.py": 15, "test_design.py": 14, "test_conformance.py": 12, "test_libcosim.py": 11,
     "test_install.py": 11, "test_auto_isolation.py": 11, "test_fmus.py": 11, "test_thresholds.py": 11,
     "test_cli.py": 10, "test_cosim.py": 8,
