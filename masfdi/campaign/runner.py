@@ -97,6 +97,12 @@ def _plant_fmus(design: Design) -> dict[str, str]:
             if a.plant is not None}
 
 
+def _controller_fmus(design: Design) -> dict[str, str]:
+    """The content of every controller FMU of the user's, likewise."""
+    return {str(a.id): hashlib.sha256(Path(a.controller.fmu).read_bytes()).hexdigest() for a in design.spec.agents
+            if a.controller is not None}
+
+
 def _fingerprint(design: Design, engine: str, thresholds: dict[int, float], backend: str = "pythonfmu") -> str:
     key = {"format": CAMPAIGN_FORMAT, "spec": spec_to_dict(design.spec), "scenario": design.spec.scenario, "engine": engine,
            "backend": backend, "thresholds": {str(i): repr(v) for i, v in thresholds.items()}}
@@ -106,8 +112,7 @@ def _fingerprint(design: Design, engine: str, thresholds: dict[int, float], back
     if design.spec.external:
         key["plant_fmus"] = _plant_fmus(design)
     if design.spec.controlled:
-        key["controller_fmus"] = {str(a.id): hashlib.sha256(Path(a.controller.fmu).read_bytes()).hexdigest()
-                                  for a in design.spec.agents if a.controller is not None}
+        key["controller_fmus"] = _controller_fmus(design)
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 
@@ -482,8 +487,7 @@ def _spec_key(design: Design) -> str:
     if design.spec.external:
         key["plant_fmus"] = _plant_fmus(design)
     if design.spec.controlled:
-        key["controller_fmus"] = {str(a.id): hashlib.sha256(Path(a.controller.fmu).read_bytes()).hexdigest()
-                                  for a in design.spec.agents if a.controller is not None}
+        key["controller_fmus"] = _controller_fmus(design)
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 
