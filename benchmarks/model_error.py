@@ -30,7 +30,9 @@ raised to accept every row; its largest relative mismatch over the agents is a c
 column is the largest ratio over the agents of the measured fault-free sup of J to the design model's
 prediction of it (masfdi.design.auto_choice.noise_sup). Prints one markdown table per scenario, then for the
 rows with a planned error (ROW_ERROR) the prediction before any run of which (case, agent) pairs are isolated
-(masfdi.design.uncertainty, worst case and typical) and its agreement with the measured outcome. ``--robust``
+(masfdi.design.uncertainty: worst case and typical over the row's relative bound, and from the plant check's
+measurements of the row's plants, ``[agents.uncertainty] from = "plant check"``, which every row on plant FMUs
+sets) and its agreement with the measured outcome. ``--robust``
 adds a row per parameter-error and saturation row: the same plants against design.isolation = "robust"
 (docs/model-error.md).
 
@@ -65,7 +67,8 @@ from masfdi.campaign.runner import run_campaign  # noqa: E402
 from masfdi.design.synthesis import design_network  # noqa: E402
 from masfdi.model.spec import default_spec, dumps_toml, load_spec, spec_to_dict  # noqa: E402
 from masfdi.design.auto_choice import noise_sup  # noqa: E402
-from masfdi.design.uncertainty import uncertainty_report  # noqa: E402
+from masfdi.design.uncertainty import measured_report, uncertainty_report  # noqa: E402
+from masfdi.jobs.workflow import measured_plants  # noqa: E402
 
 ROWS = {"exact": "exact model (masfdi's plant FMUs)", "ss": "Reference StateSpace, exact matrices",
         "2": "StateSpace, 2 % parameter error", "10": "StateSpace, 10 % parameter error",
@@ -127,6 +130,8 @@ def row_spec(row: str, folder: Path, fmus: dict[str, Path], stop: float | None =
             a["plant"] = statespace_plant(a, str(fmus["StateSpace"]), 0.0 if row == "ss" else float(row) / 100, a["id"])
         elif row.startswith("sat"):
             a["plant"] = sat_plant(a, str(fmus["SatPlant"]), float(row[3:]) / 100)
+        if "plant" in a:   # the plant check measures what the prediction from the measured plants takes
+            a["uncertainty"] = {"from": "plant check"}
         if step is not None:
             a["u_step"] = {"time": step[1], "u": [step[0] * v for v in a["u"]]}
     path = folder / f"{row}_{absorb}_{'step' if step else 'constant'}.toml"
@@ -177,6 +182,24 @@ def prediction(design, error: float, measured: dict) -> dict:
         out[kind] = {"predicted_isolated": predicted / of if of else None, "agreement": agree / of if of else None,
                      "pairs": of, "floor": {i: a[kind]["threshold_floor"] for i, a in rep["agents"].items()}}
     return out
+
+
+def measured_prediction(design, plant_check: dict, measured: dict) -> dict:
+    """The prediction from the plant check's measurements (masfdi.design.uncertainty.measured_report; no plant
+    FMU: the design model) against the ``measured`` per-fault shares, counted as :func:`prediction` does."""
+    rep = measured_report(design, measured_plants(plant_check))
+    label = {a: f"f{n + 1}" for n, a in enumerate(f.agent for f in design.spec.faults)}
+    agree = of = predicted = 0
+    for p in rep["pairs"]:
+        share = measured.get(label[p["fault_agent"]], {}).get(str(p["agent"]))
+        if share is None:
+            continue
+        inside = p["measured"]["in_range"]
+        hit = share["count"] if inside else share["of"] - share["count"]
+        agree, of, predicted = agree + hit, of + share["of"], predicted + inside * share["of"]
+    return {"predicted_isolated": predicted / of if of else None, "agreement": agree / of if of else None,
+            "pairs": of, "floor": {i: a["measured"]["threshold_floor"] for i, a in rep["agents"].items()},
+            "per_pair": {f"f{p['fault_agent']}@{p['agent']}": p["measured"]["in_range"] for p in rep["pairs"]}}
 
 
 def robust_design(folder: Path, fmus: dict, stop: float | None, scenario: str, error: float):
@@ -262,6 +285,8 @@ def main() -> None:
                                 "absorb": method, "operating": op, "threshold_slopes": s.get("threshold_slopes")})
                 if row in ROW_ERROR and method == "none" and op == "constant":
                     results[-1]["prediction"] = prediction(design, ROW_ERROR[row], s["isolated"]["per_fault"])
+                    results[-1]["prediction"]["plant_check"] = measured_prediction(
+                        design, s.get("plant_check", {}), s["isolated"]["per_fault"])
                 print(f"{scenario} {row}{'' if robust is None else ' robust'} {method} {op}: "
                       f"{time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
                 if args.json:   # after every row: a long run stopped early keeps what it measured
@@ -289,13 +314,13 @@ def main() -> None:
                   "error (masfdi.design.uncertainty), against the measured isolated share; agreement over (case, agent) "
                   "pairs\n")
             print("| plants | relative bound | isolated, measured | predicted: worst case | agreement | "
-                  "predicted: typical | agreement |")
-            print("|---|---|---|---|---|---|---|")
+                  "predicted: typical | agreement | predicted: plant check | agreement |")
+            print("|---|---|---|---|---|---|---|---|---|")
             for r in predicted:
                 p = r["prediction"]
-                cells = [f"{100 * p[k]['predicted_isolated']:.1f} % | {100 * p[k]['agreement']:.1f} %"
-                         for k in ("worst", "typical")]
-                print(f"| {r['label']} | {p['error']:g} | {100 * r['isolated']['rate']:.1f} % | {cells[0]} | {cells[1]} |")
+                cells = [f"{100 * q['predicted_isolated']:.1f} % | {100 * q['agreement']:.1f} %"
+                         for q in (p["worst"], p["typical"], p["plant_check"])]
+                print(f"| {r['label']} | {p['error']:g} | {100 * r['isolated']['rate']:.1f} % | {' | '.join(cells)} |")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
 

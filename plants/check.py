@@ -21,6 +21,11 @@ themselves, over the same scale. A pair is refused above the plant's ``tolerance
 the model reacts and the FMU does not (|Δy_FMU| < 1e-3 |Δy_model|): an ignored input, or a mapping
 to the wrong variable; it warns above ``warn``.
 
+With ``[agents.uncertainty] from = "plant check"`` the check also measures what the prediction of the model
+error needs (:func:`steady_state`): the FMU's steady-state output mismatch at the operating point, and per
+listed fault of the agent one more run, the operating point plus that fault held at its listed amplitude and
+sign over the horizon (a nonlinear plant, e.g. a clipped actuator, answers the fault as it will in the run).
+
 Before that, the FMU is initialised once with its start values and its states (where its model
 description names them) are read back (:func:`start_findings`): a start value it ignores (the Reference
 StateSpace's x0) is a warning naming the variable, and goes with the refusal where the check refuses.
@@ -71,6 +76,7 @@ class AgentCheck:
     pairs: list[Pair] = field(default_factory=list)
     unchecked: list[str] = field(default_factory=list)
     start_findings: list[str] = field(default_factory=list)   # start values the FMU ignored or overrode
+    steady: dict | None = None   # [agents.uncertainty] from = "plant check": :func:`steady_state`
 
     @property
     def largest_mismatch(self) -> float:
@@ -99,7 +105,8 @@ class AgentCheck:
                 "pairs": [vars(p) for p in self.pairs], "unchecked": self.unchecked,
                 "start_findings": self.start_findings,
                 "largest_mismatch": self.largest_mismatch, "verdict": self.verdict,
-                "refused": self.refused, "warnings": self.warnings}
+                "refused": self.refused, "warnings": self.warnings,
+                **({"steady_state": self.steady} if self.steady is not None else {})}
 
 
 def horizon(spec: Spec, agent: Agent) -> float:
@@ -155,13 +162,17 @@ def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
     for g in ("u", "f", "d"):
         if g in plant.channels:
             cases += [(f"{g}[{k + 1}]", g, k) for k in range(sizes[g])]
+    listed = [(n, f) for n, f in enumerate(spec.faults) if f.agent == agent.id] if agent.uncertainty_from else []
+    cases += [(f"fault {n}", "fault", n) for n, _ in listed]
     unchecked = [f"{g}: no FMU input mapped" + (" (the FMU makes its own disturbance)" if g == "d" else "")
                  for g in ("f", "d") if g not in plant.channels and sizes[g]]
 
     model_runs, fmu_runs = [], []
     for label, g, k in cases:
         inputs = {key: value.copy() for key, value in base.items()}
-        if g is not None:
+        if g == "fault":
+            inputs["f"] += spec.faults[k].vector(agent.nf)
+        elif g is not None:
             inputs[g][:, k] += amps[g][k] * _signal(N, per, [agent.id, "ufd".index(g), k, 0x706C6E74])
         model_runs.append(_model(agent, h, inputs))
         fmu_in = {}
@@ -175,6 +186,10 @@ def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
         raise PlantCheckError(spec.source, plant.where, f"{_named(spec)}: the FMU failed: {exc}") from None
     findings = start_findings(spec, agent, plant)
     fmu_y = [r[1:] for r in driven]
+    steady = None
+    if listed:
+        steady = steady_state(listed, model_runs[0], fmu_y[0], model_runs[-len(listed):], fmu_y[-len(listed):], N * h)
+        model_runs, fmu_y, cases = model_runs[:-len(listed)], fmu_y[:-len(listed)], cases[:-len(listed)]
     ym0, yf0 = model_runs[0], fmu_y[0]
     dm = [m - ym0 for m in model_runs[1:]]
     df = [f - yf0 for f in fmu_y[1:]]
@@ -183,7 +198,7 @@ def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
     op = {f"y[{o + 1}]": float(np.linalg.norm(yf0[:, o] - ym0[:, o]) / scale[o]) for o in range(agent.ny)}
     check = AgentCheck(agent.id, str(plant.path), plant.fmi, plant.where, N * h, h, plant.tolerance, plant.warn,
                        {"x0": agent.x0.tolist(), "u": agent.u.tolist(), "mismatch": op}, unchecked=unchecked,
-                       start_findings=findings)
+                       start_findings=findings, steady=steady)
     for (label, g, k), m, f in zip(cases[1:], dm, df):
         fmu_input = plant.channels[g][k]
         for o in range(agent.ny):
@@ -205,6 +220,25 @@ def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
             check.pairs.append(Pair(label, fmu_input, float(amps[g][k]), f"y[{o + 1}]", plant.outputs[o], nm, nf,
                                     float(mismatch), verdict, reason))
     return check
+
+
+SETTLED_SAMPLES = 10   # the steady state: the mean of the horizon's last samples (10 time constants in)
+
+
+def steady_state(listed, model_op, fmu_op, model_faults, fmu_faults, horizon: float) -> dict:
+    """What the prediction of the model error (masfdi.design.uncertainty.measured_report) takes from the check:
+    ``output_offset``, y_FMU - y_model at the operating point, and per listed fault (by its index in the
+    scenario's faults) the FMU's and the model's ``response``, the fault run minus the operating-point run,
+    all at the end of the horizon."""
+    end = slice(-SETTLED_SAMPLES, None)
+
+    def last(y):
+        return y[end].mean(axis=0)
+    return {"at": horizon, "output_offset": (last(fmu_op) - last(model_op)).tolist(),
+            "faults": [{"fault": n, "amplitude": list(f.amplitude),
+                        "response": (last(fy) - last(fmu_op)).tolist(),
+                        "model_response": (last(my) - last(model_op)).tolist()}
+                       for (n, f), my, fy in zip(listed, model_faults, fmu_faults)]}
 
 
 def _vector(values) -> str:

@@ -22,6 +22,11 @@ bound under the model error, off: the channel's offset bound). The decision rang
 onsets (:func:`masfdi.design.decision_range.decision_range`) gives the smallest amplitude still detected and
 isolated under the uncertainty, at the floor.
 
+``[agents.uncertainty] from = "plant check"`` replaces the box by one measured plant (:func:`measured_report`):
+the plant check's steady-state output mismatch of each member at the operating point, taken through the
+same maps T_rz(0) S_j, gives agent i's offset exactly (with its sign), and the FMU's measured response to
+each listed fault gives the fault's residual; the floor and the onsets follow as above, with signed offsets.
+
 ``typical = True`` replaces each worst case by its RMS over independent random signs of the entries' errors
 (first order: sqrt of the sum of the squared coefficients): what one plant drawn from the set costs, rather
 than the worst plant.
@@ -200,8 +205,13 @@ TYPICAL = ("the same quantities for one plant drawn from the set, each entry's e
 
 
 def planned(spec) -> bool:
-    """Whether any agent of ``spec`` gives an uncertainty."""
-    return any(a.uncertainty for a in spec.agents)
+    """Whether any agent of ``spec`` gives an uncertainty (a relative bound or a measured one)."""
+    return any(a.uncertainty for a in spec.agents) or measured_source(spec)
+
+
+def measured_source(spec) -> bool:
+    """Whether the agents' model error is the one the plant check measures (``from = "plant check"``)."""
+    return any(a.uncertainty_from for a in spec.agents)
 
 
 STATEMENT = ("per agent, over every plant whose A, B, C, B_f entries are within the agents' relative bounds "
@@ -246,7 +256,7 @@ def uncertainty_report(design) -> dict:
                                 f"amplitudes in {_fmt(r['intervals'])}"
                                 + ("" if entry["typical"]["in_range"] else
                                    "; not even for a typical plant of the set"))
-    return {"certifies": STATEMENT, "typical": TYPICAL, "rule": spec.evaluation.decision_rule,
+    return {"source": "relative bound", "certifies": STATEMENT, "typical": TYPICAL, "rule": spec.evaluation.decision_rule,
             "agents": {str(i): {"relative": {str(j): spec.agent(j).uncertainty or 0.0 for j in by_id[i].model.members},
                                 "noise_sup": bounds["worst"][i].noise_sup,
                                 **{kind: {"largest_offset": bounds[kind][i].worst_offset,
@@ -260,3 +270,120 @@ def _fmt(intervals) -> str:
     if not intervals:
         return "no amplitude"
     return " u ".join(f"[{lo:.3g}, {'inf' if hi is None or math.isinf(hi) else f'{hi:.3g}'})" for lo, hi in intervals)
+
+
+@dataclass(frozen=True)
+class MeasuredPlant:
+    """One member's plant as measured against its design model at the operating point, at steady state:
+    ``offset`` = y_plant - y_model (ny), and per listed fault (its index in the scenario's faults) the
+    plant's ``responses`` to that fault at its listed amplitude and sign (the fault run minus the
+    operating-point run, ny)."""
+
+    offset: np.ndarray
+    responses: dict[int, np.ndarray]
+
+
+MEASURED = ("per agent, for the plants as the plant check measured them against their design models at the "
+            "operating point ([agents.uncertainty] from = \"plant check\"): the steady-state fault-free residual offset, "
+            "the design's steady-state maps applied to the measured output mismatches of the neighbourhood (exact for a "
+            "linear observer, with its sign); the threshold floor margin x sqrt(offset^2 + noise sup^2) (the noise sup of "
+            "the design model); and per listed fault the amplitudes for which the agent's decision names the faulty "
+            "agent, from the plant's measured response to that fault at its listed amplitude, scaled linearly to "
+            "other amplitudes (a nonlinear plant is forecast at the listed amplitude only; steady state, the pulse's "
+            "transient scaled from the design model)")
+
+
+def measured_offsets(spec, model, L: np.ndarray, measured: dict[int, MeasuredPlant]) -> np.ndarray:
+    """Agent ``model.agent``'s steady-state fault-free residual at the operating point, per channel, signed: the
+    members' measured output mismatches through T_rz(0) S_j (a member without a measurement is its model)."""
+    off = np.zeros(model.nz)
+    for j, M in residual_map(model, L).items():
+        if j in measured:
+            off = off + M @ measured[j].offset
+    return off
+
+
+def measured_bound(design, ad, measured: dict[int, MeasuredPlant], *, runs: int = 4) -> AgentBound:
+    """:class:`AgentBound` of agent design ``ad`` on the measured plants; ``offsets`` keep their signs."""
+    spec = design.spec
+    ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
+    offsets = measured_offsets(spec, ad.model, ad.L, measured)
+    noise = noise_sup(ad.model, ad.L, step=sim.step, window=ev.window, t_skip=ev.t_skip,
+                      run_length=sim.stop_time - ev.t_skip, power=dist.power,
+                      correlation_time=dist.correlation_time, runs=runs)
+    margin = ev.threshold_margin if ev.threshold_rule == "margin" else 1.0
+    floor = margin * math.sqrt(float(np.abs(offsets).max()) ** 2 + noise ** 2)
+    return AgentBound(ad.model.agent, offsets, noise, floor)
+
+
+def measured_onsets(spec, ad, bound: AgentBound, index: int, measured: dict[int, MeasuredPlant]) -> PatternOnsets:
+    """The block onsets of agent ``ad``'s pattern for the listed fault ``spec.faults[index]`` on the measured
+    plants, at the floor. Along the fault's direction the residual is off + a g (g: the measured response per
+    unit amplitude through T_rz(0)); as the floor exceeds every |off_c|, channel c fires exactly for
+    a > (J - sign(g_c) off_c) / |g_c|, and a block at the least of its channels' onsets."""
+    fault = spec.faults[index]
+    model, L = ad.model, ad.L
+    blocks, ny = len(model.neighbors), model.ny
+    signature = predicted_pattern(model.members, fault.agent)
+    steady, transient = np.full(blocks, math.inf), np.full(blocks, math.inf)
+    if fault.agent not in model.members:
+        return PatternOnsets(model.agent, model.members, signature, steady, transient)
+    vec = fault.vector(spec.agent(fault.agent).nf)
+    amp = float(np.max(np.abs(vec)))
+    v = vec / amp
+    nominal = steady_output(*_member(spec, fault.agent), v)
+    plant = fault.agent in measured and index in measured[fault.agent].responses
+    response = measured[fault.agent].responses[index] / amp if plant else nominal
+    g = residual_map(model, L)[fault.agent] @ response
+    g = np.where(np.abs(g) <= ZERO_GAIN * max(float(np.abs(g).max()), 1e-300), 0.0, g)
+    # the pulse's leak into quiet blocks, scaled from the design model by the size of the plant's answer
+    scale = float(np.linalg.norm(response) / np.linalg.norm(nominal)) if np.any(nominal) else 1.0
+    J, off = bound.floor, bound.offsets
+    peaks = _pulse_block_peaks(model, L, fault.agent, v, duration=fault.stop - fault.start,
+                               step=spec.simulation.step, window=spec.evaluation.window)
+    for b in range(blocks):
+        rows = slice(b * ny, (b + 1) * ny)
+        steady[b] = min((float(max(J - np.sign(x) * o, 0.0) / abs(x)) for x, o in zip(g[rows], off[rows]) if x != 0),
+                        default=math.inf)
+        if not signature[b] and peaks[b] > 0 and scale > 0:
+            transient[b] = float(max(J - np.abs(off[rows]).max(), 0.0) / (peaks[b] * scale))
+    return PatternOnsets(model.agent, model.members, signature, steady, transient)
+
+
+def measured_report(design, measured: dict[int, MeasuredPlant]) -> dict:
+    """The ``model_error`` object of report.json for ``from = "plant check"``: per agent the offset on the measured
+    plants and the threshold floor, per (fault, agent) the decision range and the smallest amplitude it isolates,
+    under ``measured``."""
+    spec = design.spec
+    by_id = {ad.model.agent: ad for ad in design.agents}
+    budget = spec.evaluation.block_budget
+    bounds = {i: measured_bound(design, ad, measured) for i, ad in by_id.items()}
+    pairs, warnings = [], []
+    for n, f in enumerate(spec.faults):
+        amp = float(np.max(np.abs(f.vector(spec.agent(f.agent).nf))))
+        if amp == 0.0:
+            continue
+        onsets = {i: measured_onsets(spec, ad, bounds[i], n, measured) for i, ad in by_id.items()}
+        for i in spec.ids:
+            readers = (i, *spec.agent(i).neighbors)
+            if not any(f.agent in onsets[k].members for k in readers):
+                continue
+            r = decision_range([onsets[k] for k in readers], f.agent, amp, budget)
+            entry = {"fault_agent": f.agent, "agent": i, "amplitude": amp,
+                     "measured_response": f.agent in measured and n in measured[f.agent].responses,
+                     "measured": {"intervals": [[json_number(lo), json_number(hi)] for lo, hi in r.intervals],
+                                  "smallest_isolated": json_number(r.intervals[0][0] if r.intervals else math.inf),
+                                  "in_range": bool(r.in_range)}}
+            pairs.append(entry)
+            if not r.in_range:
+                warnings.append(f"fault of agent {f.agent} (amplitude {amp:g}): agent {i}'s decision is predicted not "
+                                f"to name agent {f.agent} on the measured plants; it does for amplitudes in "
+                                f"{_fmt(entry['measured']['intervals'])}")
+    return {"source": "plant check", "certifies": MEASURED, "rule": spec.evaluation.decision_rule,
+            "agents": {str(i): {"measured_members": sorted(set(by_id[i].model.members) & set(measured)),
+                                "noise_sup": bounds[i].noise_sup,
+                                "measured": {"largest_offset": float(np.abs(bounds[i].offsets).max()),
+                                             "offsets": [float(x) for x in bounds[i].offsets],
+                                             "threshold_floor": bounds[i].floor}}
+                       for i in by_id},
+            "pairs": pairs, "warnings": warnings}

@@ -47,7 +47,7 @@ from masfdi.files import OutputFolders, atomic_write, check_not_input, check_out
 from masfdi.evaluation.isolation import ISOLATION_RULE, Evaluation, evaluate
 from masfdi.design.isolation_range import range_report
 from masfdi.design.robust import robust_report
-from masfdi.design.uncertainty import planned, uncertainty_report
+from masfdi.design.uncertainty import MeasuredPlant, measured_report, measured_source, planned, uncertainty_report
 from masfdi.network import check_run_size, run_parameters
 from masfdi.plants.check import plant_check
 from masfdi.plants.mapping import resolve_controllers, resolve_plants, unmapped_disturbance
@@ -535,7 +535,8 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
     # ... and the amplitudes for which each agent's decision, reading its neighbours' patterns too, names it.
     report["decision_ranges"] = decision_report(design, thresholds)
     if planned(design.spec):   # [agents.uncertainty]: what the model error planned for costs, beside what was measured
-        report["model_error"] = uncertainty_report(design)
+        report["model_error"] = (measured_report(design, measured_plants({str(i): c.to_json() for i, c in checks.items()}))
+                                 if measured_source(design.spec) else uncertainty_report(design))
         for i, a in report["model_error"]["agents"].items():
             a["calibrated_threshold"] = thresholds[int(i)]
         if design.spec.design.isolation == "robust":   # the design's own model set, judged again from its gains
@@ -557,6 +558,18 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
         plot_all(design, results, thresholds, out_dir, formats=("png",) if plots is True else tuple(plots))
     write_run_page(out_dir / PAGE, [report], [out_dir], spec_name=design.spec.name)
     return report
+
+
+def measured_plants(plant_check: dict[str, dict]) -> dict[int, MeasuredPlant]:
+    """The plant check's steady-state measurements (report.json's or campaign.json's ``plant_check``, the
+    agents checked with ``[agents.uncertainty] from = "plant check"``) as the design layer takes them."""
+    out = {}
+    for i, c in plant_check.items():
+        st = c.get("steady_state")
+        if st is not None:
+            out[int(i)] = MeasuredPlant(np.array(st["output_offset"]),
+                                        {f["fault"]: np.array(f["response"]) for f in st["faults"]})
+    return out
 
 
 def design_models(spec: Spec, plants: dict) -> str:

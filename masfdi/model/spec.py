@@ -138,6 +138,8 @@ class Agent:
     uncertainty: float | None = None  # [agents.uncertainty] relative: bound on the relative error of each
     #                                   entry of A, B, C, Bf that the design plans for (masfdi.design.uncertainty)
     u_step: tuple[float, np.ndarray] | None = None  # (time, u): the operating input steps to u at that time
+    uncertainty_from: str | None = None  # [agents.uncertainty] from = "plant check": the model error is the one the
+    #                                      plant check measures on the agent's plant FMU (masfdi.design.uncertainty)
 
     @property
     def n(self) -> int:
@@ -630,6 +632,11 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
     context = {"simulation": sim, "disturbance": dist}
     agents = tuple(_parse_agent(source, a, k, linearizer, context) for k, a in enumerate(raw_agents))
     _check_graph(source, agents)
+    measured = [k for k, a in enumerate(agents) if a.uncertainty_from is not None]
+    if measured and any(a.uncertainty is not None for a in agents):
+        # the two predictions differ in kind (a bound over a box, one measured plant): one report cannot mix them
+        raise SpecError(source, f"agents[{measured[0]}].uncertainty.from", "some agents give a relative bound and "
+                        "others a measured model error: give every agent's [agents.uncertainty] the same kind")
     if isolation == "robust" and not any(a.uncertainty for a in agents):
         raise des_r.error("isolation", "robust designs for a set of plant models, and no agent gives one: "
                                        "add [agents.uncertainty] relative = ... to the agents whose plants may differ")
@@ -778,7 +785,8 @@ def _parse_agent(source: str, table, k: int, linearizer=None, context=None) -> A
             raise r.error("controller", "a controller in the loop of a plant FMU of the user's is not supported "
                                         "yet (masfdi augment takes such a system from its SSP archive)")
         controller = _parse_controller(source, r.raw("controller"), f"agents[{k}].controller", ny, B.shape[1])
-    uncertainty = _parse_uncertainty(source, r.raw("uncertainty"), r.name("uncertainty")) if r.has("uncertainty") else None
+    uncertainty, uncertainty_from = (_parse_uncertainty(source, r.raw("uncertainty"), r.name("uncertainty"), plant)
+                                     if r.has("uncertainty") else (None, None))
     u_step = None
     if r.has("u_step"):
         st = _Reader(source, r.raw("u_step"), r.name("u_step"), {"time", "u"})
@@ -786,16 +794,35 @@ def _parse_agent(source: str, table, k: int, linearizer=None, context=None) -> A
     if u_step is not None and controller is not None:
         raise r.error("u_step", "the agent's u comes from its controller FMU ([agents.controller]): step the "
                                 "controller's reference instead")
-    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant, controller, uncertainty, u_step)
+    return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant, controller, uncertainty, u_step,
+                 uncertainty_from)
 
 
-def _parse_uncertainty(source: str, table, where: str) -> float:
-    r = _Reader(source, table, where, {"relative"})
+UNCERTAINTY_SOURCES = ("plant check",)
+
+
+def _parse_uncertainty(source: str, table, where: str, plant) -> tuple[float | None, str | None]:
+    """(relative, from): a relative bound on the entries, or the source of a measured model error."""
+    r = _Reader(source, table, where, {"relative", "from"})
+    if r.has("from"):
+        if r.has("relative"):
+            raise r.error("relative", "given with from: the model error is either a relative bound or measured, "
+                                      "give one of them")
+        got = r.raw("from")
+        if got not in UNCERTAINTY_SOURCES:
+            raise r.error("from", f"must be one of {', '.join(map(repr, UNCERTAINTY_SOURCES))}, got {shown(got)}")
+        if plant is None:
+            raise r.error("from", "the plant check measures the model error on the agent's plant FMU, and the agent "
+                                  "has none ([agents.plant]); give relative = ... instead")
+        return None, got
+    if not r.has("relative"):
+        raise r.error("relative", "missing: give relative = (a bound on each matrix entry's relative error) or "
+                                  "from = \"plant check\"")
     rel = r.number("relative", nonnegative=True)
     if rel >= 1.0:
         # at 100 % an entry may vanish or change sign: the bound no longer describes one plant's neighbourhood
         raise r.error("relative", f"must be < 1 (a relative bound on each matrix entry), got {rel:g}")
-    return rel
+    return rel, None
 
 
 def _fmu_path(r: _Reader, source: str) -> Path:
@@ -998,6 +1025,7 @@ def spec_to_dict(spec: Spec) -> dict:
                     **({"plant": plant_to_dict(a.plant)} if a.plant is not None else {}),
                     **({"controller": controller_to_dict(a.controller)} if a.controller is not None else {}),
                     **({"uncertainty": {"relative": a.uncertainty}} if a.uncertainty is not None else {}),
+                    **({"uncertainty": {"from": a.uncertainty_from}} if a.uncertainty_from is not None else {}),
                     **({"u_step": {"time": a.u_step[0], "u": a.u_step[1].tolist()}} if a.u_step is not None else {})}
                    for a in spec.agents],
         "faults": [{"agent": f.agent, "kind": f.kind, "amplitude": list(f.amplitude),

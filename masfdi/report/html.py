@@ -347,6 +347,8 @@ def _model_error(report: dict) -> str:
     if not m:
         return ""
     sc = report["scenario"]
+    if m.get("source") == "plant check":
+        return _measured_error(m, sc)
     agents = [[_cell(esc(i), "l"), _cell(esc(", ".join(f"{j}: {e:g}" for j, e in a["relative"].items())), "l"),
                _cell(num(a["worst"]["largest_offset"], 3)), _cell(num(a["noise_sup"], 3)),
                _cell(num(a["worst"]["threshold_floor"], 3)), _cell(num(a["typical"]["threshold_floor"], 3)),
@@ -366,6 +368,27 @@ def _model_error(report: dict) -> str:
                                                  "isolated for every plant for", "listed inside",
                                                  "isolated for a typical plant for", "listed inside"], pairs)
             + (f"<ul>{warn}</ul>" if warn else "<p>Every listed fault stays isolated for every plant of the set.</p>"))
+
+
+def _measured_error(m: dict, sc: str) -> str:
+    """The prediction from the plant check's measured model error ([agents.uncertainty] from = "plant check")."""
+    agents = [[_cell(esc(i), "l"), _cell(esc(", ".join(map(str, a["measured_members"])) or "none"), "l"),
+               _cell(num(a["measured"]["largest_offset"], 3)), _cell(num(a["noise_sup"], 3)),
+               _cell(num(a["measured"]["threshold_floor"], 3)), _cell(num(a.get("calibrated_threshold"), 3))]
+              for i, a in m["agents"].items()]
+    pairs = [[_cell(f"f{esc(p['fault_agent'])}", "l"), _cell(num(p["amplitude"])), _cell(esc(p["agent"])),
+              _cell("measured" if p["measured_response"] else "design model", "l"),
+              _cell(esc(_intervals(p["measured"]["intervals"])), "l"),
+              _cell("yes" if p["measured"]["in_range"] else "NO", "yes" if p["measured"]["in_range"] else "no")]
+             for p in m["pairs"]]
+    warn = "".join(f'<li class="warn">WARNING: {esc(w)}</li>' for w in m["warnings"])
+    return (f'<h3 id="model-error-{esc(sc)}-h">Model error measured by the plant check</h3>'
+            f"<p>{esc(m['certifies'].rstrip('.'))}.</p>"
+            + _table(f"model-error-{sc}", ["agent", "members measured", "largest offset", "noise sup",
+                                           "threshold floor", "calibrated threshold"], agents, left=2)
+            + _table(f"model-error-pairs-{sc}", ["fault", "listed amplitude", "agent", "fault response",
+                                                 "isolated for", "listed inside"], pairs)
+            + (f"<ul>{warn}</ul>" if warn else "<p>Every listed fault is predicted isolated on the measured plants.</p>"))
 
 
 def _plants(report: dict) -> str:

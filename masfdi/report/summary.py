@@ -216,6 +216,9 @@ def print_model_error(m: dict) -> None:
     """The prediction under [agents.uncertainty]: per agent the threshold floor against the calibrated threshold,
     and how many (fault, agent) decisions stay certified, worst case and typical."""
     agents = m["agents"]
+    if m.get("source") == "plant check":
+        print_measured_error(m)
+        return
     print("model error planned for ([agents.uncertainty]): threshold floor worst case / typical / calibrated: " + ", ".join(
         f"agent {i} {fmt(a['worst']['threshold_floor'])} / {fmt(a['typical']['threshold_floor'])}"
         + (f" / {fmt(a['calibrated_threshold'])}" if "calibrated_threshold" in a else "") for i, a in agents.items()))
@@ -226,6 +229,24 @@ def print_model_error(m: dict) -> None:
           f"{typical} of {n} for a typical plant; smallest amplitude isolated for every plant: " + ", ".join(
               f"f{p['fault_agent']}@{p['agent']} "
               + ("none" if p["worst"]["smallest_isolated"] is None else fmt(p["worst"]["smallest_isolated"]))
+              + f" (listed {p['amplitude']:g})" for p in m["pairs"]))
+
+
+def print_measured_error(m: dict) -> None:
+    """The prediction from the plant check's measured model error: per agent the offset and the threshold floor
+    against the calibrated threshold, and which (fault, agent) decisions are predicted to isolate."""
+    agents = m["agents"]
+    print('model error measured by the plant check ([agents.uncertainty] from = "plant check"): offset / threshold '
+          "floor predicted / calibrated: " + ", ".join(
+              f"agent {i} {fmt(a['measured']['largest_offset'])} / {fmt(a['measured']['threshold_floor'])}"
+              + (f" / {fmt(a['calibrated_threshold'])}" if "calibrated_threshold" in a else "")
+              for i, a in agents.items()))
+    n = len(m["pairs"])
+    kept = sum(p["measured"]["in_range"] for p in m["pairs"])
+    print(f"  predicted isolated on the measured plants: {kept} of {n} (fault, agent) pairs; smallest amplitude "
+          "isolated: " + ", ".join(
+              f"f{p['fault_agent']}@{p['agent']} "
+              + ("none" if p["measured"]["smallest_isolated"] is None else fmt(p["measured"]["smallest_isolated"]))
               + f" (listed {p['amplitude']:g})" for p in m["pairs"]))
 
 
