@@ -184,10 +184,10 @@ def prediction(design, error: float, measured: dict) -> dict:
     return out
 
 
-def measured_prediction(design, plant_check: dict, measured: dict) -> dict:
+def measured_prediction(design, plant_check: dict, measured: dict, seeds: int) -> dict:
     """The prediction from the plant check's measurements (masfdi.design.uncertainty.measured_report; no plant
     FMU: the design model) against the ``measured`` per-fault shares, counted as :func:`prediction` does."""
-    rep = measured_report(design, measured_plants(plant_check))
+    rep = measured_report(design, measured_plants(plant_check), runs=seeds)
     label = {a: f"f{n + 1}" for n, a in enumerate(f.agent for f in design.spec.faults)}
     agree = of = predicted = 0
     for p in rep["pairs"]:
@@ -286,7 +286,7 @@ def main() -> None:
                 if row in ROW_ERROR and method == "none" and op == "constant":
                     results[-1]["prediction"] = prediction(design, ROW_ERROR[row], s["isolated"]["per_fault"])
                     results[-1]["prediction"]["plant_check"] = measured_prediction(
-                        design, s.get("plant_check", {}), s["isolated"]["per_fault"])
+                        design, s.get("plant_check", {}), s["isolated"]["per_fault"], args.seeds)
                 print(f"{scenario} {row}{'' if robust is None else ' robust'} {method} {op}: "
                       f"{time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
                 if args.json:   # after every row: a long run stopped early keeps what it measured

@@ -25,7 +25,8 @@ LOCAL_RUNS = 4  # fault-free runs of the neighbourhood behind one threshold pred
 
 
 def noise_sup(model: RelativeModel, L: np.ndarray, *, step: float, window: float, t_skip: float,
-              run_length: float, power: float, correlation_time: float, runs: int = LOCAL_RUNS) -> float:
+              run_length: float, power: float, correlation_time: float, runs: int = LOCAL_RUNS,
+              offset: np.ndarray | None = None) -> float:
     """Prediction of the sup that agent i's threshold calibration takes (the threshold is a margin times
     it): the sup, over ``runs`` fault-free runs of ``run_length`` seconds after t_skip, of the largest
     windowed RMS of any residual component, as ``masfdi.evaluation.isolation.calibrate`` takes it from the
@@ -41,6 +42,10 @@ def noise_sup(model: RelativeModel, L: np.ndarray, *, step: float, window: float
     the agent id, so the prediction is deterministic. Runs longer than :data:`LOCAL_SECONDS` after
     t_skip are simulated for that long only (the sup over a longer run is then slightly underestimated;
     it bounds the design's time and memory).
+
+    ``offset`` (nz): a constant added to every residual channel, the steady-state fault-free offset of a plant
+    off its design model: the windowed RMS of offset plus noise is not sqrt(offset² + noise sup²), since the
+    window's mean of a slow noise adds to the offset linearly.
     """
     h = step
     per = max(int(round(correlation_time / h)), 1)
@@ -59,7 +64,7 @@ def noise_sup(model: RelativeModel, L: np.ndarray, *, step: float, window: float
     for k in range(steps):
         d = noise[k // per]
         z = C @ x + Dd @ d
-        sq[k] = np.square(z - C @ xh)
+        sq[k] = np.square(z - C @ xh if offset is None else z - C @ xh + offset[:, None])
         x = Phi @ x + Gam @ d
         xh = PhiL @ xh + GamL @ z
     J = windowed_rms(sq, w, skip)

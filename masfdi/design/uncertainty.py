@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from masfdi.design.auto_choice import noise_sup
+from masfdi.design.auto_choice import LOCAL_RUNS, noise_sup
 from masfdi.design.decision_range import PatternOnsets, _pulse_block_peaks, decision_range
 from masfdi.design.isolation_range import ZERO_GAIN
 from masfdi.files import json_number
@@ -286,8 +286,8 @@ class MeasuredPlant:
 MEASURED = ("per agent, for the plants as the plant check measured them against their design models at the "
             "operating point ([agents.uncertainty] from = \"plant check\"): the steady-state fault-free residual offset, "
             "the design's steady-state maps applied to the measured output mismatches of the neighbourhood (exact for a "
-            "linear observer, with its sign); the threshold floor margin x sqrt(offset^2 + noise sup^2) (the noise sup of "
-            "the design model); and per listed fault the amplitudes for which the agent's decision names the faulty "
+            "linear observer, with its sign); the threshold floor, margin x the sup of J over fault-free runs of the "
+            "design model's noise with that offset added (simulated); and per listed fault the amplitudes for which the agent's decision names the faulty "
             "agent, from the plant's measured response to that fault at its listed amplitude, scaled linearly to "
             "other amplitudes (a nonlinear plant is forecast at the listed amplitude only; steady state, the pulse's "
             "transient scaled from the design model)")
@@ -303,16 +303,17 @@ def measured_offsets(spec, model, L: np.ndarray, measured: dict[int, MeasuredPla
     return off
 
 
-def measured_bound(design, ad, measured: dict[int, MeasuredPlant], *, runs: int = 4) -> AgentBound:
+def measured_bound(design, ad, measured: dict[int, MeasuredPlant], *, runs: int = LOCAL_RUNS) -> AgentBound:
     """:class:`AgentBound` of agent design ``ad`` on the measured plants; ``offsets`` keep their signs."""
     spec = design.spec
     ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
     offsets = measured_offsets(spec, ad.model, ad.L, measured)
-    noise = noise_sup(ad.model, ad.L, step=sim.step, window=ev.window, t_skip=ev.t_skip,
-                      run_length=sim.stop_time - ev.t_skip, power=dist.power,
-                      correlation_time=dist.correlation_time, runs=runs)
+    kw = dict(step=sim.step, window=ev.window, t_skip=ev.t_skip, run_length=sim.stop_time - ev.t_skip,
+              power=dist.power, correlation_time=dist.correlation_time, runs=runs)
+    noise = noise_sup(ad.model, ad.L, **kw)
     margin = ev.threshold_margin if ev.threshold_rule == "margin" else 1.0
-    floor = margin * math.sqrt(float(np.abs(offsets).max()) ** 2 + noise ** 2)
+    # the offset is known with its sign here, so the calibration's sup of J is simulated with it, not bounded
+    floor = margin * (noise_sup(ad.model, ad.L, offset=offsets, **kw) if np.any(offsets) else noise)
     return AgentBound(ad.model.agent, offsets, noise, floor)
 
 
@@ -350,14 +351,14 @@ def measured_onsets(spec, ad, bound: AgentBound, index: int, measured: dict[int,
     return PatternOnsets(model.agent, model.members, signature, steady, transient)
 
 
-def measured_report(design, measured: dict[int, MeasuredPlant]) -> dict:
+def measured_report(design, measured: dict[int, MeasuredPlant], *, runs: int = LOCAL_RUNS) -> dict:
     """The ``model_error`` object of report.json for ``from = "plant check"``: per agent the offset on the measured
     plants and the threshold floor, per (fault, agent) the decision range and the smallest amplitude it isolates,
-    under ``measured``."""
+    under ``measured``; ``runs``: the fault-free runs the calibration takes its sup over."""
     spec = design.spec
     by_id = {ad.model.agent: ad for ad in design.agents}
     budget = spec.evaluation.block_budget
-    bounds = {i: measured_bound(design, ad, measured) for i, ad in by_id.items()}
+    bounds = {i: measured_bound(design, ad, measured, runs=runs) for i, ad in by_id.items()}
     pairs, warnings = [], []
     for n, f in enumerate(spec.faults):
         amp = float(np.max(np.abs(f.vector(spec.agent(f.agent).nf))))

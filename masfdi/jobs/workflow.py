@@ -535,7 +535,8 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
     # ... and the amplitudes for which each agent's decision, reading its neighbours' patterns too, names it.
     report["decision_ranges"] = decision_report(design, thresholds)
     if planned(design.spec):   # [agents.uncertainty]: what the model error planned for costs, beside what was measured
-        report["model_error"] = (measured_report(design, measured_plants({str(i): c.to_json() for i, c in checks.items()}))
+        report["model_error"] = (measured_report(design, measured_plants({str(i): c.to_json() for i, c in checks.items()}),
+                                                 runs=len(calibration.seeds))
                                  if measured_source(design.spec) else uncertainty_report(design))
         for i, a in report["model_error"]["agents"].items():
             a["calibrated_threshold"] = thresholds[int(i)]
