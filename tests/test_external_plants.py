@@ -539,10 +539,11 @@ def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_f
     model does not have. The plant check measures it (a warning, with the tolerance raised to accept it);
     calibrated on the real plant, the thresholds cover the residuals it causes, which the design model's
     prediction does not: the fault-free sup of J exceeds margin x the prediction, yet no validation run
-    alarms."""
+    alarms. With from = "plant check" the report's model_error predicts agent 1's threshold from the check's
+    measured mismatch, before the calibration."""
     from masfdi.jobs.workflow import run_scenario
     path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 0.08, tolerance=5.0),
-                     base=short_paper())
+                     base=short_paper(), uncertainty={"from": "plant check"})
     r = run_scenario(load_spec(path), "actuator", tmp_path / "out", seeds=3, plots=False, backend="native")
     c = r["plant_check"]["1"]
     assert c["verdict"] == "warn" and c["refused"] == []
@@ -558,6 +559,10 @@ def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_f
     assert r["false_alarm_runs"] == {"1": 0, "2": 0, "3": 0, "4": 0}
     assert r["network_ssp"].startswith("not written: agents[0].plant.start.x[1]: is a local of the FMU")
     assert sorted(r["external_plants"]) == ["1"]
+    m = r["model_error"]
+    assert m["source"] == "plant check" and m["agents"]["4"]["measured_members"] == [1]
+    assert m["agents"]["1"]["measured"]["threshold_floor"] == pytest.approx(r["thresholds"]["1"], rel=0.15)
+    assert m["agents"]["1"]["measured"]["threshold_floor"] > 1.5 * margin * compared["1"]["predicted_sup_J"]
 
 
 @pytest.mark.slow

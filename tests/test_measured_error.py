@@ -1,0 +1,123 @@
+"""Model error measured by the plant check ([agents.uncertainty] from = "plant check"): the spec field, the
+check's steady-state measurements against a saturating plant worked out by hand, and the prediction from
+measurements against a simulated perturbed plant (calibrated and run on it)."""
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from masfdi.campaign.runner import run_campaign
+from masfdi.design.uncertainty import MeasuredPlant, measured_offsets, measured_report, steady_output
+from masfdi.model.spec import SpecError, default_spec, dumps_toml, load_spec, parse_spec, spec_to_dict
+from masfdi.report.html import _model_error
+from masfdi.report.summary import print_model_error
+
+from test_external_plants import PAPER, one_agent, sat_plant
+from test_uncertainty import _loop_offset
+
+
+def test_spec_field_round_trips_and_bad_values_are_one_line(plant_fmu, tmp_path):
+    path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 0.08, tolerance=5.0),
+                     uncertainty={"from": "plant check"})
+    spec = load_spec(path)
+    assert [a.uncertainty_from for a in spec.agents] == ["plant check", None, None, None]
+    assert spec.agents[0].uncertainty is None
+    assert spec_to_dict(spec)["agents"][0]["uncertainty"] == {"from": "plant check"}
+    data = tomllib.loads(path.read_text())
+    for value, agent, message in [
+            ({"from": "bench"}, 0, "agents\\[0\\].uncertainty.from: must be one of 'plant check', got 'bench'"),
+            ({"from": "plant check", "relative": 0.1}, 0, "agents\\[0\\].uncertainty.relative: given with from"),
+            ({"from": "plant check"}, 1, "agents\\[1\\].uncertainty.from: .* the agent has none"),
+            ({}, 0, "agents\\[0\\].uncertainty.relative: missing: give relative = .* or from")]:
+        trial = json.loads(json.dumps(data))
+        trial["agents"][agent]["uncertainty"] = value
+        with pytest.raises(SpecError, match=message):
+            parse_spec(trial, str(path))
+    trial = json.loads(json.dumps(data))
+    trial["agents"][2]["uncertainty"] = {"relative": 0.1}
+    with pytest.raises(SpecError, match="agents\\[0\\].uncertainty.from: some agents give a relative bound"):
+        parse_spec(trial, str(path))
+
+
+def test_plant_check_measures_the_saturated_operating_point_and_the_clipped_fault(plant_fmu, tmp_path):
+    """Agent 1 (u = 0.1) on SatPlant clipping at 0.08; its listed actuator fault is -0.25. At steady state the
+    plant's output is G u_clipped with G = -C A⁻¹ B, so the measured offset is G (0.08 - 0.1) and the fault's
+    response G (-0.08 - 0.08) (the fault drives u to -0.15, clipped at -0.08), not the model's G (-0.25)."""
+    from masfdi.plants.check import plant_check
+    from masfdi.plants.mapping import resolve_plants
+    path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 0.08, tolerance=5.0),
+                     uncertainty={"from": "plant check"})
+    spec = load_spec(path).for_scenario("actuator")
+    checks = plant_check(spec, resolve_plants(spec))
+    a = spec.agent(1)
+    G = -a.C @ np.linalg.solve(a.A, a.B[:, 0])
+    st = checks[1].to_json()["steady_state"]
+    assert np.allclose(st["output_offset"], G * (0.08 - 0.1), rtol=1e-3, atol=1e-6)
+    (fault,) = st["faults"]
+    assert spec.faults[fault["fault"]].agent == 1 and fault["amplitude"] == [-0.25]
+    assert np.allclose(fault["response"], G * (-0.16), rtol=1e-3, atol=1e-6)
+    assert np.allclose(fault["model_response"], G * (-0.25), rtol=1e-3, atol=1e-6)
+    assert len(checks[1].pairs) == 3 * 2   # the per-channel comparison is the check's as before
+
+
+@pytest.fixture(scope="module")
+def perturbed(paper_design):
+    """The paper network (actuator) on plants with every entry of A, B, C off by ±10 % (seeded signs, B_f = B),
+    and what the plant check would measure on them: each plant's steady-state output mismatch at the operating
+    point and its steady-state response to each of its listed faults; and the prediction from those."""
+    design = paper_design("actuator")
+    spec = design.spec
+    rng = np.random.default_rng(7)
+    agents, measured = [], {}
+    for a in spec.agents:
+        def draw(m):
+            return m * (1 + 0.1 * rng.choice([-1.0, 1.0], size=m.shape))
+        A, B, C = draw(a.A), draw(a.B), draw(a.C)
+        while np.linalg.eigvals(A).real.max() >= 0:
+            A = draw(a.A)
+        b = replace(a, A=A, B=B, C=C, Bf=B)
+        agents.append(b)
+        D = np.zeros((a.ny, a.nu))
+        measured[a.id] = MeasuredPlant(steady_output(A, B, C, D, a.u) - steady_output(a.A, a.B, a.C, D, a.u),
+                                       {n: steady_output(A, B, C, a.Df, f.vector(a.nf))
+                                        for n, f in enumerate(spec.faults) if f.agent == a.id})
+    return design, replace(spec, agents=tuple(agents)), measured, measured_report(design, measured, runs=3)
+
+
+def test_measured_prediction_agrees_with_the_perturbed_plants_run(perturbed, tmp_path):
+    """The offsets equal the closed loop's own steady state on those plants; calibrated and run on them (batched
+    engine, 3 seeds), the thresholds are the predicted floors to within 15 % and every (fault, agent) pair is
+    isolated in all seeds or in none, as predicted."""
+    design, plants, measured, rep = perturbed
+    for ad in design.agents:
+        loop = _loop_offset(ad.model, ad.L, design.spec, {j: {k: getattr(plants.agent(j), k) for k in "ABC"}
+                                                          for j in ad.model.members})
+        assert np.allclose(measured_offsets(design.spec, ad.model, ad.L, measured), loop, rtol=1e-9, atol=1e-12)
+    res = run_campaign(plants, tmp_path / "c", scenario="actuator", seeds=3, amplitudes=(1.0,), engine="batch",
+                       plots=False, design=replace(design, spec=plants), workers=1)
+    s = res.summary
+    for i, a in rep["agents"].items():
+        assert a["measured"]["threshold_floor"] == pytest.approx(s["thresholds"][i], rel=0.15)
+    label = {f.agent: f"f{n + 1}" for n, f in enumerate(design.spec.faults)}
+    outcome = {(p["fault_agent"], p["agent"]): p["measured"]["in_range"] for p in rep["pairs"]}
+    assert 0 < sum(outcome.values()) < len(outcome)   # the perturbation loses some pairs and keeps others
+    for (f, i), predicted in outcome.items():
+        share = s["isolated"]["per_fault"][label[f]][str(i)]
+        assert share["count"] == (share["of"] if predicted else 0), (f, i)
+
+
+def test_measured_prediction_in_the_summary_and_the_page(perturbed, capsys):
+    rep = json.loads(json.dumps(perturbed[3]))
+    rep["agents"]["1"]["calibrated_threshold"] = 0.1
+    print_model_error(rep)
+    out = capsys.readouterr().out
+    kept = sum(p["measured"]["in_range"] for p in rep["pairs"])
+    assert f"predicted isolated on the measured plants: {kept} of {len(rep['pairs'])}" in out
+    assert 'from = "plant check"' in out and "agent 1 " in out
+    page = _model_error({"scenario": "actuator", "model_error": rep})
+    assert "Model error measured by the plant check" in page and page.count("<tr>") == 1 + 4 + 1 + len(rep["pairs"])
+    assert len(rep["warnings"]) == len(rep["pairs"]) - kept
