@@ -187,9 +187,10 @@ def check_agent(spec: Spec, agent: Agent, plant) -> AgentCheck:
     findings = start_findings(spec, agent, plant)
     fmu_y = [r[1:] for r in driven]
     steady = None
-    if listed:
-        steady = steady_state(listed, model_runs[0], fmu_y[0], model_runs[-len(listed):], fmu_y[-len(listed):], N * h)
-        model_runs, fmu_y, cases = model_runs[:-len(listed)], fmu_y[:-len(listed)], cases[:-len(listed)]
+    if agent.uncertainty_from:   # an agent without listed faults still has its offset, which its neighbours see
+        first = len(cases) - len(listed)
+        steady = steady_state(listed, model_runs[0], fmu_y[0], model_runs[first:], fmu_y[first:], N * h)
+        model_runs, fmu_y, cases = model_runs[:first], fmu_y[:first], cases[:first]
     ym0, yf0 = model_runs[0], fmu_y[0]
     dm = [m - ym0 for m in model_runs[1:]]
     df = [f - yf0 for f in fmu_y[1:]]
