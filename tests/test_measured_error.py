@@ -16,7 +16,7 @@ from masfdi.model.spec import SpecError, default_spec, dumps_toml, load_spec, pa
 from masfdi.report.html import _model_error
 from masfdi.report.summary import print_model_error
 
-from test_external_plants import PAPER, one_agent, sat_plant
+from test_external_plants import PAPER, one_agent, sat_plant, statespace_agent, write_spec
 from test_uncertainty import _loop_offset
 
 
@@ -121,3 +121,23 @@ def test_measured_prediction_in_the_summary_and_the_page(perturbed, capsys):
     page = _model_error({"scenario": "actuator", "model_error": rep})
     assert "Model error measured by the plant check" in page and page.count("<tr>") == 1 + 4 + 1 + len(rep["pairs"])
     assert len(rep["warnings"]) == len(rep["pairs"]) - kept
+
+
+def test_an_agent_without_listed_faults_still_measures_its_offset(plant_fmu, tmp_path):
+    """Agent 2 has no listed fault, but its neighbours' residuals see its mismatch: on StateSpace with B off
+    by +10 % its offset is 0.1 x the model's steady output, and no fault run is added."""
+    from masfdi.plants.check import plant_check
+    from masfdi.plants.mapping import resolve_plants
+    import shutil
+    shutil.copy(plant_fmu("StateSpace"), tmp_path / "StateSpace.fmu")
+    data = json.loads(json.dumps(PAPER))
+    a = statespace_agent(data["agents"][1], "StateSpace.fmu")
+    a["plant"]["start"]["B"] = (np.array(a["plant"]["start"]["B"]) * [1.1, 1.0]).tolist()
+    a["plant"]["tolerance"] = a["plant"]["warn"] = 1.0
+    a["uncertainty"] = {"from": "plant check"}
+    data["agents"][1] = a
+    spec = load_spec(write_spec(tmp_path, data)).for_scenario("actuator")
+    st = plant_check(spec, resolve_plants(spec))[2].steady
+    b = spec.agent(2)
+    assert st["faults"] == []
+    assert np.allclose(st["output_offset"], 0.1 * steady_output(b.A, b.B, b.C, np.zeros((2, 1)), b.u), rtol=1e-2)
