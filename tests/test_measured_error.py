@@ -30,16 +30,17 @@ def test_spec_field_round_trips_and_bad_values_are_one_line(plant_fmu, tmp_path)
     data = tomllib.loads(path.read_text())
     for value, agent, message in [
             ({"from": "bench"}, 0, "agents\\[0\\].uncertainty.from: must be one of 'plant check', got 'bench'"),
-            ({"from": "plant check", "relative": 0.1}, 0, "agents\\[0\\].uncertainty.relative: given with from"),
+            ({"from": "plant check", "relative": 0.1}, 0, "agents\\[0\\].uncertainty.from: given with relative"),
             ({"from": "plant check"}, 1, "agents\\[1\\].uncertainty.from: .* the agent has none"),
-            ({}, 0, "agents\\[0\\].uncertainty.relative: missing: give relative = .* or from")]:
+            ({}, 0, "agents\\[0\\].uncertainty.relative: missing: give relative = .* from = .* or models")]:
         trial = json.loads(json.dumps(data))
         trial["agents"][agent]["uncertainty"] = value
         with pytest.raises(SpecError, match=message):
             parse_spec(trial, str(path))
     trial = json.loads(json.dumps(data))
     trial["agents"][2]["uncertainty"] = {"relative": 0.1}
-    with pytest.raises(SpecError, match="agents\\[0\\].uncertainty.from: some agents give a relative bound"):
+    with pytest.raises(SpecError, match="agents\\[2\\].uncertainty.relative: agents\\[0\\] gives from and this agent "
+                                        "relative"):
         parse_spec(trial, str(path))
 
 
@@ -141,3 +142,65 @@ def test_an_agent_without_listed_faults_still_measures_its_offset(plant_fmu, tmp
     b = spec.agent(2)
     assert st["faults"] == []
     assert np.allclose(st["output_offset"], 0.1 * steady_output(b.A, b.B, b.C, np.zeros((2, 1)), b.u), rtol=1e-2)
+
+
+# ---------------------------------------------------------------------------- a set of models
+
+def _with_models(spec, models: dict[int, list[dict]]):
+    return replace(spec, agents=tuple(replace(a, uncertainty_models=tuple(models.get(a.id, ()))) for a in spec.agents))
+
+
+def test_model_set_of_the_true_plants_predicts_as_their_measurement(perturbed):
+    """Given each perturbed plant as its agent's only model, the model set's prediction is the measured one (one
+    combination: the same offsets, floors and ranges); with the design model added as a second model per agent
+    the floors do not fall, and a pair isolated for every combination is isolated for each all-one-model
+    network."""
+    from masfdi.design.uncertainty import model_set_report
+    design, plants, _, rep = perturbed
+    true = {a.id: [{k: getattr(a, k) for k in ("A", "B", "C", "Bf")}] for a in plants.agents}
+    one = model_set_report(replace(design, spec=_with_models(design.spec, true)), runs=3)
+    assert one["source"] == "model set"
+    for i, a in one["agents"].items():
+        assert np.allclose(a["model_set"]["offsets"], rep["agents"][i]["measured"]["offsets"], rtol=1e-9, atol=1e-12)
+        assert a["model_set"]["threshold_floor"] == pytest.approx(rep["agents"][i]["measured"]["threshold_floor"], rel=1e-12)
+    for p, q in zip(one["pairs"], rep["pairs"]):
+        assert p["model_set"]["in_range"] == q["measured"]["in_range"]
+        ends = [[np.inf if x is None else x for x in r["intervals"] for x in x] for r in (p["model_set"], q["measured"])]
+        assert np.allclose(*ends, rtol=1e-9)
+    nominal = {a.id: {k: getattr(a, k) for k in ("A", "B", "C", "Bf")} for a in design.spec.agents}
+    both = model_set_report(replace(design, spec=_with_models(design.spec, {i: [*true[i], nominal[i]] for i in true})),
+                            runs=3)
+    exact = model_set_report(replace(design, spec=_with_models(design.spec, {i: [nominal[i]] for i in true})), runs=3)
+    for i, a in both["agents"].items():
+        assert a["model_set"]["threshold_floor"] >= max(one["agents"][i]["model_set"]["threshold_floor"],
+                                                        exact["agents"][i]["model_set"]["threshold_floor"]) - 1e-12
+    for b, p, q in zip(both["pairs"], one["pairs"], exact["pairs"]):
+        assert not b["model_set"]["in_range"] or (p["model_set"]["in_range"] and q["model_set"]["in_range"])
+    assert all(q["model_set"]["in_range"] for q in exact["pairs"])   # the design model: every listed fault
+    assert len(both["warnings"]) == sum(not p["model_set"]["in_range"] for p in both["pairs"])
+
+
+def test_model_set_in_the_spec_round_trips_and_bad_tables_are_one_line():
+    data = spec_to_dict(default_spec())
+    A2 = [[-2.2, 0.0], [0.0, -10.0]]
+    data["agents"][1]["uncertainty"] = {"models": [{"A": A2}, {"B": [[0.9], [0.1]], "C": [[1.0, 0.0], [0.0, 0.12]]}]}
+    spec = parse_spec(tomllib.loads(dumps_toml(data)), "net.toml")
+    models = spec.agent(2).uncertainty_models
+    assert len(models) == 2 and models[0]["A"].tolist() == A2 and models[0]["B"].tolist() == spec.agent(2).B.tolist()
+    assert spec_to_dict(spec)["agents"][1]["uncertainty"]["models"][1]["C"] == [[1.0, 0.0], [0.0, 0.12]]
+    for value, agent, message in [
+            ({"models": [{"A": [[-1.0, 0.0]]}]}, 1, "agents\\[1\\].uncertainty.models\\[0\\].A: expected shape 2x2"),
+            ({"models": [{"A": [[0.5, 0.0], [0.0, -1.0]]}]}, 1, "agents\\[1\\].uncertainty.models\\[0\\].A: is not stable"),
+            ({"models": [{}]}, 1, "agents\\[1\\].uncertainty.models\\[0\\].A: missing: give at least one"),
+            ({"models": [{"D": [[1.0]]}]}, 1, "agents\\[1\\].uncertainty.models\\[0\\].D: unknown field"),
+            ({"models": []}, 1, "agents\\[1\\].uncertainty.models: must be a non-empty array of tables"),
+            ({"models": [{"A": A2}], "relative": 0.1}, 1, "agents\\[1\\].uncertainty.models: given with relative")]:
+        trial = json.loads(json.dumps(data))
+        trial["agents"][agent]["uncertainty"] = value
+        with pytest.raises(SpecError, match=message):
+            parse_spec(trial, "net.toml")
+    trial = json.loads(json.dumps(data))
+    trial["agents"][3]["uncertainty"] = {"relative": 0.1}
+    with pytest.raises(SpecError, match="agents\\[3\\].uncertainty.relative: agents\\[1\\] gives models and this agent "
+                                        "relative"):
+        parse_spec(trial, "net.toml")

@@ -206,12 +206,17 @@ TYPICAL = ("the same quantities for one plant drawn from the set, each entry's e
 
 def planned(spec) -> bool:
     """Whether any agent of ``spec`` gives an uncertainty (a relative bound or a measured one)."""
-    return any(a.uncertainty for a in spec.agents) or measured_source(spec)
+    return any(a.uncertainty for a in spec.agents) or measured_source(spec) or model_set_source(spec)
 
 
 def measured_source(spec) -> bool:
     """Whether the agents' model error is the one the plant check measures (``from = "plant check"``)."""
     return any(a.uncertainty_from for a in spec.agents)
+
+
+def model_set_source(spec) -> bool:
+    """Whether the agents give their model error as a set of models (``models = [...]``)."""
+    return any(a.uncertainty_models for a in spec.agents)
 
 
 STATEMENT = ("per agent, over every plant whose A, B, C, B_f entries are within the agents' relative bounds "
@@ -388,3 +393,135 @@ def measured_report(design, measured: dict[int, MeasuredPlant], *, runs: int = L
                                              "threshold_floor": bounds[i].floor}}
                        for i in by_id},
             "pairs": pairs, "warnings": warnings}
+
+
+MODEL_SET = ("per agent, for every combination of the members' models ([agents.uncertainty] models; an agent without "
+             "them is its design model): the largest steady-state fault-free residual offset at the operating point, "
+             "channel by channel (exact: each member's model enters a channel through its own term, so the worst "
+             "combination is the sum of each member's worst); the threshold floor, margin x the sup of J over "
+             "fault-free runs of the design model's noise with those offsets added (simulated); and per listed fault "
+             "the amplitudes for which the agent's decision names the faulty agent for every combination at that "
+             "floor (steady state; each block's onset the worst over the combinations, channel by channel; the "
+             "pulse's transient scaled from the design model)")
+
+
+def model_set_plants(spec) -> dict[int, list[MeasuredPlant]]:
+    """Per agent with ``models``: each model as a :class:`MeasuredPlant`, its steady-state output at the operating
+    point minus the design model's, and its steady-state response to each of the agent's listed faults."""
+    out = {}
+    for a in spec.agents:
+        if not a.uncertainty_models:
+            continue
+        D = np.zeros((a.ny, a.nu))
+        nominal = steady_output(a.A, a.B, a.C, D, a.u)
+        out[a.id] = [MeasuredPlant(steady_output(m["A"], m["B"], m["C"], D, a.u) - nominal,
+                                   {n: steady_output(m["A"], m["Bf"], m["C"], a.Df, f.vector(a.nf))
+                                    for n, f in enumerate(spec.faults) if f.agent == a.id})
+                     for m in a.uncertainty_models]
+    return out
+
+
+def _terms(model, L, sets: dict[int, list[MeasuredPlant]]) -> dict[int, np.ndarray]:
+    """Per member with models: its models' offset terms T_rz(0) S_j Δy_j,k, one row per model (k, nz)."""
+    return {j: np.array([M @ p.offset for p in sets[j]]) for j, M in residual_map(model, L).items() if j in sets}
+
+
+def model_set_report(design, *, runs: int = LOCAL_RUNS) -> dict:
+    """The ``model_error`` object of report.json for ``models = [...]``: per agent the worst offset over every
+    combination of the members' models and the threshold floor; per (fault, agent) the decision range for every
+    combination and the smallest amplitude it isolates."""
+    spec = design.spec
+    ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
+    sets = model_set_plants(spec)
+    by_id = {ad.model.agent: ad for ad in design.agents}
+    budget = ev.block_budget
+    margin = ev.threshold_margin if ev.threshold_rule == "margin" else 1.0
+    kw = dict(step=sim.step, window=ev.window, t_skip=ev.t_skip, run_length=sim.stop_time - ev.t_skip,
+              power=dist.power, correlation_time=dist.correlation_time, runs=runs)
+    terms, bounds = {}, {}
+    for i, ad in by_id.items():
+        terms[i] = _terms(ad.model, ad.L, sets)
+        high = sum((t.max(axis=0) for t in terms[i].values()), np.zeros(ad.model.nz))
+        low = sum((t.min(axis=0) for t in terms[i].values()), np.zeros(ad.model.nz))
+        worst = np.where(high >= -low, high, low)   # per channel the combination farthest from 0, with its sign
+        noise = noise_sup(ad.model, ad.L, **kw)
+        floor = margin * (noise_sup(ad.model, ad.L, offset=worst, **kw) if np.any(worst) else noise)
+        bounds[i] = AgentBound(i, worst, noise, floor)
+    pairs, warnings = [], []
+    for n, f in enumerate(spec.faults):
+        amp = float(np.max(np.abs(f.vector(spec.agent(f.agent).nf))))
+        if amp == 0.0:
+            continue
+        onsets = {i: _set_onsets(spec, ad, bounds[i].floor, terms[i], n, sets) for i, ad in by_id.items()}
+        for i in spec.ids:
+            readers = (i, *spec.agent(i).neighbors)
+            if not any(f.agent in onsets[k].members for k in readers):
+                continue
+            r = decision_range([onsets[k] for k in readers], f.agent, amp, budget)
+            entry = {"fault_agent": f.agent, "agent": i, "amplitude": amp,
+                     "model_set": {"intervals": [[json_number(lo), json_number(hi)] for lo, hi in r.intervals],
+                                   "smallest_isolated": json_number(r.intervals[0][0] if r.intervals else math.inf),
+                                   "in_range": bool(r.in_range)}}
+            pairs.append(entry)
+            if not r.in_range:
+                warnings.append(f"fault of agent {f.agent} (amplitude {amp:g}): agent {i}'s decision does not name "
+                                f"agent {f.agent} for every combination of the models; it does for amplitudes in "
+                                f"{_fmt(entry['model_set']['intervals'])}")
+    return {"source": "model set", "certifies": MODEL_SET, "rule": ev.decision_rule,
+            "agents": {str(i): {"models": {str(j): len(sets[j]) for j in by_id[i].model.members if j in sets},
+                                "noise_sup": bounds[i].noise_sup,
+                                "model_set": {"largest_offset": float(np.abs(bounds[i].offsets).max()),
+                                              "offsets": [float(x) for x in bounds[i].offsets],
+                                              "threshold_floor": bounds[i].floor}}
+                       for i in by_id},
+            "pairs": pairs, "warnings": warnings}
+
+
+def _set_onsets(spec, ad, J: float, terms: dict[int, np.ndarray], index: int,
+                sets: dict[int, list[MeasuredPlant]]) -> PatternOnsets:
+    """Agent ``ad``'s block onsets for ``spec.faults[index]`` that hold for every combination of the models, at the
+    floor J: per model of the faulty member (its fault gain g and its own offset term), channel c's onset
+    (J - sign(g_c) off_c) / |g_c| taken at the other members' worst off_c; an on-signature block fires for sure
+    above the largest over the faulty member's models of its least channel onset (per channel, the worst: a bound),
+    an off-signature block stays quiet below the least."""
+    fault = spec.faults[index]
+    model, L = ad.model, ad.L
+    blocks, ny = len(model.neighbors), model.ny
+    signature = predicted_pattern(model.members, fault.agent)
+    steady, transient = np.full(blocks, math.inf), np.full(blocks, math.inf)
+    if fault.agent not in model.members:
+        return PatternOnsets(model.agent, model.members, signature, steady, transient)
+    vec = fault.vector(spec.agent(fault.agent).nf)
+    amp = float(np.max(np.abs(vec)))
+    v = vec / amp
+    nominal = steady_output(*_member(spec, fault.agent), v)
+    M = residual_map(model, L)[fault.agent]
+    own = terms.get(fault.agent)
+    rest = {j: t for j, t in terms.items() if j != fault.agent}
+    high = sum((t.max(axis=0) for t in rest.values()), np.zeros(model.nz))
+    low = sum((t.min(axis=0) for t in rest.values()), np.zeros(model.nz))
+    cases = ([(p.responses[index] / amp, own[k]) for k, p in enumerate(sets[fault.agent])]
+             if fault.agent in sets else [(nominal, np.zeros(model.nz))])
+    on = np.zeros(blocks)
+    quiet = np.full(blocks, math.inf)
+    peaks = _pulse_block_peaks(model, L, fault.agent, v, duration=fault.stop - fault.start,
+                               step=spec.simulation.step, window=spec.evaluation.window)
+    for response, mine in cases:
+        g = M @ response
+        g = np.where(np.abs(g) <= ZERO_GAIN * max(float(np.abs(g).max()), 1e-300), 0.0, g)
+        scale = float(np.linalg.norm(response) / np.linalg.norm(nominal)) if np.any(nominal) else 1.0
+        largest = np.maximum(mine + high, -(mine + low))   # per channel the largest |offset| over the others
+        for b in range(blocks):
+            rows = slice(b * ny, (b + 1) * ny)
+            gb, hb, lb, ob = g[rows], high[rows], low[rows], mine[rows]
+            # channel c fires once a |g_c| > J - sign(g_c) (own + others); the others' sum ranges over [low, high]
+            late = [max(J - np.sign(x) * o - (lo if x > 0 else -hi), 0.0) / abs(x)
+                    for x, o, hi, lo in zip(gb, ob, hb, lb) if x != 0]
+            early = [max(J - np.sign(x) * o - (hi if x > 0 else -lo), 0.0) / abs(x)
+                     for x, o, hi, lo in zip(gb, ob, hb, lb) if x != 0]
+            on[b] = max(on[b], min(late, default=math.inf))
+            quiet[b] = min(quiet[b], min(early, default=math.inf))
+            if not signature[b] and peaks[b] > 0 and scale > 0:
+                transient[b] = min(transient[b], float(max(J - largest[rows].max(), 0.0) / (peaks[b] * scale)))
+    steady = np.where(signature, on, quiet)
+    return PatternOnsets(model.agent, model.members, signature, steady, transient)

@@ -47,7 +47,8 @@ from masfdi.files import OutputFolders, atomic_write, check_not_input, check_out
 from masfdi.evaluation.isolation import ISOLATION_RULE, Evaluation, evaluate
 from masfdi.design.isolation_range import range_report
 from masfdi.design.robust import robust_report
-from masfdi.design.uncertainty import MeasuredPlant, measured_report, measured_source, planned, uncertainty_report
+from masfdi.design.uncertainty import (MeasuredPlant, measured_report, measured_source, model_set_report, model_set_source,
+                                      planned, uncertainty_report)
 from masfdi.network import check_run_size, run_parameters
 from masfdi.plants.check import plant_check
 from masfdi.plants.mapping import resolve_controllers, resolve_plants, unmapped_disturbance
@@ -535,9 +536,11 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
     # ... and the amplitudes for which each agent's decision, reading its neighbours' patterns too, names it.
     report["decision_ranges"] = decision_report(design, thresholds)
     if planned(design.spec):   # [agents.uncertainty]: what the model error planned for costs, beside what was measured
-        report["model_error"] = (measured_report(design, measured_plants({str(i): c.to_json() for i, c in checks.items()}),
-                                                 runs=len(calibration.seeds))
-                                 if measured_source(design.spec) else uncertainty_report(design))
+        runs = len(calibration.seeds)
+        report["model_error"] = (
+            measured_report(design, measured_plants({str(i): c.to_json() for i, c in checks.items()}), runs=runs)
+            if measured_source(design.spec) else model_set_report(design, runs=runs) if model_set_source(design.spec)
+            else uncertainty_report(design))
         for i, a in report["model_error"]["agents"].items():
             a["calibrated_threshold"] = thresholds[int(i)]
         if design.spec.design.isolation == "robust":   # the design's own model set, judged again from its gains

@@ -140,6 +140,8 @@ class Agent:
     u_step: tuple[float, np.ndarray] | None = None  # (time, u): the operating input steps to u at that time
     uncertainty_from: str | None = None  # [agents.uncertainty] from = "plant check": the model error is the one the
     #                                      plant check measures on the agent's plant FMU (masfdi.design.uncertainty)
+    uncertainty_models: tuple[dict[str, np.ndarray], ...] = ()  # [agents.uncertainty] models: the plant is one of
+    #                                      these (A, B, C, Bf each; a matrix not given is the design model's)
 
     @property
     def n(self) -> int:
@@ -632,11 +634,18 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
     context = {"simulation": sim, "disturbance": dist}
     agents = tuple(_parse_agent(source, a, k, linearizer, context) for k, a in enumerate(raw_agents))
     _check_graph(source, agents)
-    measured = [k for k, a in enumerate(agents) if a.uncertainty_from is not None]
-    if measured and any(a.uncertainty is not None for a in agents):
-        # the two predictions differ in kind (a bound over a box, one measured plant): one report cannot mix them
-        raise SpecError(source, f"agents[{measured[0]}].uncertainty.from", "some agents give a relative bound and "
-                        "others a measured model error: give every agent's [agents.uncertainty] the same kind")
+    kinds = {}
+    for k, a in enumerate(agents):
+        kind = ("relative" if a.uncertainty is not None else "from" if a.uncertainty_from is not None else
+                "models" if a.uncertainty_models else None)
+        if kind is not None:
+            kinds.setdefault(kind, k)
+    if len(kinds) > 1:
+        # the predictions differ in kind (a bound over a box, one measured plant, a set of models): one report
+        # cannot mix them
+        (first, _), (other, k) = sorted(kinds.items(), key=lambda kv: kv[1])[:2]
+        raise SpecError(source, f"agents[{k}].uncertainty.{other}", f"agents[{kinds[first]}] gives {first} and this "
+                        f"agent {other}: give every agent's [agents.uncertainty] the same kind")
     if isolation == "robust" and not any(a.uncertainty for a in agents):
         raise des_r.error("isolation", "robust designs for a set of plant models, and no agent gives one: "
                                        "add [agents.uncertainty] relative = ... to the agents whose plants may differ")
@@ -785,8 +794,9 @@ def _parse_agent(source: str, table, k: int, linearizer=None, context=None) -> A
             raise r.error("controller", "a controller in the loop of a plant FMU of the user's is not supported "
                                         "yet (masfdi augment takes such a system from its SSP archive)")
         controller = _parse_controller(source, r.raw("controller"), f"agents[{k}].controller", ny, B.shape[1])
-    uncertainty, uncertainty_from = (_parse_uncertainty(source, r.raw("uncertainty"), r.name("uncertainty"), plant)
-                                     if r.has("uncertainty") else (None, None))
+    uncertainty, uncertainty_from, models = (
+        _parse_uncertainty(source, r.raw("uncertainty"), r.name("uncertainty"), plant, {"A": A, "B": B, "C": C, "Bf": Bf})
+        if r.has("uncertainty") else (None, None, ()))
     u_step = None
     if r.has("u_step"):
         st = _Reader(source, r.raw("u_step"), r.name("u_step"), {"time", "u"})
@@ -795,34 +805,59 @@ def _parse_agent(source: str, table, k: int, linearizer=None, context=None) -> A
         raise r.error("u_step", "the agent's u comes from its controller FMU ([agents.controller]): step the "
                                 "controller's reference instead")
     return Agent(agent_id, tuple(nbrs), A, B, C, Bf, Bd, Df, Dd, x0, u, plant, controller, uncertainty, u_step,
-                 uncertainty_from)
+                 uncertainty_from, models)
 
 
 UNCERTAINTY_SOURCES = ("plant check",)
 
 
-def _parse_uncertainty(source: str, table, where: str, plant) -> tuple[float | None, str | None]:
-    """(relative, from): a relative bound on the entries, or the source of a measured model error."""
-    r = _Reader(source, table, where, {"relative", "from"})
+def _parse_uncertainty(source: str, table, where: str, plant, nominal: dict[str, np.ndarray]):
+    """(relative, from, models): a relative bound on the entries, the source of a measured model error, or a set
+    of models the plant is one of."""
+    r = _Reader(source, table, where, {"relative", "from", "models"})
+    given = [k for k in ("relative", "from", "models") if r.has(k)]
+    if len(given) > 1:
+        raise r.error(given[1], f"given with {given[0]}: the model error is a relative bound, measured (from) or a "
+                                "set of models: give one of them")
+    if r.has("models"):
+        return None, None, _parse_models(source, r, nominal)
     if r.has("from"):
-        if r.has("relative"):
-            raise r.error("relative", "given with from: the model error is either a relative bound or measured, "
-                                      "give one of them")
         got = r.raw("from")
         if got not in UNCERTAINTY_SOURCES:
             raise r.error("from", f"must be one of {', '.join(map(repr, UNCERTAINTY_SOURCES))}, got {shown(got)}")
         if plant is None:
             raise r.error("from", "the plant check measures the model error on the agent's plant FMU, and the agent "
                                   "has none ([agents.plant]); give relative = ... instead")
-        return None, got
+        return None, got, ()
     if not r.has("relative"):
-        raise r.error("relative", "missing: give relative = (a bound on each matrix entry's relative error) or "
-                                  "from = \"plant check\"")
+        raise r.error("relative", "missing: give relative = (a bound on each matrix entry's relative error), "
+                                  "from = \"plant check\" or models = [...]")
     rel = r.number("relative", nonnegative=True)
     if rel >= 1.0:
         # at 100 % an entry may vanish or change sign: the bound no longer describes one plant's neighbourhood
         raise r.error("relative", f"must be < 1 (a relative bound on each matrix entry), got {rel:g}")
-    return rel, None
+    return rel, None, ()
+
+
+MODEL_MATRICES = ("A", "B", "C", "Bf")
+
+
+def _parse_models(source: str, r: _Reader, nominal: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], ...]:
+    tables = r.raw("models")
+    if not isinstance(tables, list) or not tables or not all(isinstance(t, dict) for t in tables):
+        raise r.error("models", "must be a non-empty array of tables, each with some of A, B, C, Bf")
+    out = []
+    for k, table in enumerate(tables):
+        m = _Reader(source, table, f"{r.name('models')}[{k}]", set(MODEL_MATRICES))
+        if not table:
+            raise m.error("A", "missing: give at least one of A, B, C, Bf (the others are the design model's)")
+        model = {key: (m.matrix(key, *nominal[key].shape) if m.has(key) else nominal[key]) for key in MODEL_MATRICES}
+        if np.linalg.eigvals(model["A"]).real.max() >= 0:
+            # the prediction is at the model's steady state, which an unstable model does not reach
+            raise m.error("A", "is not stable (an eigenvalue with real part >= 0): the prediction is at the "
+                               "model's steady state")
+        out.append(model)
+    return tuple(out)
 
 
 def _fmu_path(r: _Reader, source: str) -> Path:
@@ -1026,6 +1061,8 @@ def spec_to_dict(spec: Spec) -> dict:
                     **({"controller": controller_to_dict(a.controller)} if a.controller is not None else {}),
                     **({"uncertainty": {"relative": a.uncertainty}} if a.uncertainty is not None else {}),
                     **({"uncertainty": {"from": a.uncertainty_from}} if a.uncertainty_from is not None else {}),
+                    **({"uncertainty": {"models": [{k: v.tolist() for k, v in m.items()} for m in a.uncertainty_models]}}
+                       if a.uncertainty_models else {}),
                     **({"u_step": {"time": a.u_step[0], "u": a.u_step[1].tolist()}} if a.u_step is not None else {})}
                    for a in spec.agents],
         "faults": [{"agent": f.agent, "kind": f.kind, "amplitude": list(f.amplitude),

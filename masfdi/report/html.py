@@ -347,7 +347,7 @@ def _model_error(report: dict) -> str:
     if not m:
         return ""
     sc = report["scenario"]
-    if m.get("source") == "plant check":
+    if m.get("source") in ("plant check", "model set"):
         return _measured_error(m, sc)
     agents = [[_cell(esc(i), "l"), _cell(esc(", ".join(f"{j}: {e:g}" for j, e in a["relative"].items())), "l"),
                _cell(num(a["worst"]["largest_offset"], 3)), _cell(num(a["noise_sup"], 3)),
@@ -371,24 +371,33 @@ def _model_error(report: dict) -> str:
 
 
 def _measured_error(m: dict, sc: str) -> str:
-    """The prediction from the plant check's measured model error ([agents.uncertainty] from = "plant check")."""
-    agents = [[_cell(esc(i), "l"), _cell(esc(", ".join(map(str, a["measured_members"])) or "none"), "l"),
-               _cell(num(a["measured"]["largest_offset"], 3)), _cell(num(a["noise_sup"], 3)),
-               _cell(num(a["measured"]["threshold_floor"], 3)), _cell(num(a.get("calibrated_threshold"), 3))]
-              for i, a in m["agents"].items()]
+    """The prediction from the plant check's measured model error ([agents.uncertainty] from = "plant check") or
+    from a set of models ([agents.uncertainty] models)."""
+    measured = m["source"] == "plant check"
+    key = "measured" if measured else "model_set"
+    members = [", ".join(map(str, a["measured_members"])) if measured else
+               ", ".join(f"{j}: {k}" for j, k in a["models"].items()) for a in m["agents"].values()]
+    agents = [[_cell(esc(i), "l"), _cell(esc(who or "none"), "l"),
+               _cell(num(a[key]["largest_offset"], 3)), _cell(num(a["noise_sup"], 3)),
+               _cell(num(a[key]["threshold_floor"], 3)), _cell(num(a.get("calibrated_threshold"), 3))]
+              for (i, a), who in zip(m["agents"].items(), members)]
     pairs = [[_cell(f"f{esc(p['fault_agent'])}", "l"), _cell(num(p["amplitude"])), _cell(esc(p["agent"])),
-              _cell("measured" if p["measured_response"] else "design model", "l"),
-              _cell(esc(_intervals(p["measured"]["intervals"])), "l"),
-              _cell("yes" if p["measured"]["in_range"] else "NO", "yes" if p["measured"]["in_range"] else "no")]
+              *([_cell("measured" if p["measured_response"] else "design model", "l")] if measured else []),
+              _cell(esc(_intervals(p[key]["intervals"])), "l"),
+              _cell("yes" if p[key]["in_range"] else "NO", "yes" if p[key]["in_range"] else "no")]
              for p in m["pairs"]]
     warn = "".join(f'<li class="warn">WARNING: {esc(w)}</li>' for w in m["warnings"])
-    return (f'<h3 id="model-error-{esc(sc)}-h">Model error measured by the plant check</h3>'
+    title = "Model error measured by the plant check" if measured else "Model error over the models given"
+    return (f'<h3 id="model-error-{esc(sc)}-h">{title}</h3>'
             f"<p>{esc(m['certifies'].rstrip('.'))}.</p>"
-            + _table(f"model-error-{sc}", ["agent", "members measured", "largest offset", "noise sup",
-                                           "threshold floor", "calibrated threshold"], agents, left=2)
-            + _table(f"model-error-pairs-{sc}", ["fault", "listed amplitude", "agent", "fault response",
+            + _table(f"model-error-{sc}", ["agent", "members measured" if measured else "models per member",
+                                           "largest offset", "noise sup", "threshold floor", "calibrated threshold"],
+                     agents, left=2)
+            + _table(f"model-error-pairs-{sc}", ["fault", "listed amplitude", "agent",
+                                                 *(["fault response"] if measured else []),
                                                  "isolated for", "listed inside"], pairs)
-            + (f"<ul>{warn}</ul>" if warn else "<p>Every listed fault is predicted isolated on the measured plants.</p>"))
+            + (f"<ul>{warn}</ul>" if warn else
+               f"<p>Every listed fault is predicted isolated {'on the measured plants' if measured else 'for every combination of the models'}.</p>"))
 
 
 def _plants(report: dict) -> str:

@@ -216,7 +216,7 @@ def print_model_error(m: dict) -> None:
     """The prediction under [agents.uncertainty]: per agent the threshold floor against the calibrated threshold,
     and how many (fault, agent) decisions stay certified, worst case and typical."""
     agents = m["agents"]
-    if m.get("source") == "plant check":
+    if m.get("source") in ("plant check", "model set"):
         print_measured_error(m)
         return
     print("model error planned for ([agents.uncertainty]): threshold floor worst case / typical / calibrated: " + ", ".join(
@@ -233,20 +233,23 @@ def print_model_error(m: dict) -> None:
 
 
 def print_measured_error(m: dict) -> None:
-    """The prediction from the plant check's measured model error: per agent the offset and the threshold floor
-    against the calibrated threshold, and which (fault, agent) decisions are predicted to isolate."""
+    """The prediction from the plant check's measured model error or from a set of models: per agent the offset
+    and the threshold floor against the calibrated threshold, and which (fault, agent) decisions isolate."""
     agents = m["agents"]
-    print('model error measured by the plant check ([agents.uncertainty] from = "plant check"): offset / threshold '
-          "floor predicted / calibrated: " + ", ".join(
-              f"agent {i} {fmt(a['measured']['largest_offset'])} / {fmt(a['measured']['threshold_floor'])}"
+    measured = m["source"] == "plant check"
+    key = "measured" if measured else "model_set"
+    print(('model error measured by the plant check ([agents.uncertainty] from = "plant check")' if measured else
+           "model error over the models given ([agents.uncertainty] models, the worst combination)")
+          + ": offset / threshold floor predicted / calibrated: " + ", ".join(
+              f"agent {i} {fmt(a[key]['largest_offset'])} / {fmt(a[key]['threshold_floor'])}"
               + (f" / {fmt(a['calibrated_threshold'])}" if "calibrated_threshold" in a else "")
               for i, a in agents.items()))
     n = len(m["pairs"])
-    kept = sum(p["measured"]["in_range"] for p in m["pairs"])
-    print(f"  predicted isolated on the measured plants: {kept} of {n} (fault, agent) pairs; smallest amplitude "
-          "isolated: " + ", ".join(
+    kept = sum(p[key]["in_range"] for p in m["pairs"])
+    print(f"  predicted isolated {'on the measured plants' if measured else 'for every combination of the models'}: "
+          f"{kept} of {n} (fault, agent) pairs; smallest amplitude isolated: " + ", ".join(
               f"f{p['fault_agent']}@{p['agent']} "
-              + ("none" if p["measured"]["smallest_isolated"] is None else fmt(p["measured"]["smallest_isolated"]))
+              + ("none" if p[key]["smallest_isolated"] is None else fmt(p[key]["smallest_isolated"]))
               + f" (listed {p['amplitude']:g})" for p in m["pairs"]))
 
 
