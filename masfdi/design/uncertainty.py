@@ -26,6 +26,8 @@ isolated under the uncertainty, at the floor.
 the plant check's steady-state output mismatch of each member at the operating point, taken through the
 same maps T_rz(0) S_j, gives agent i's offset exactly (with its sign), and the FMU's measured response to
 each listed fault gives the fault's residual; the floor and the onsets follow as above, with signed offsets.
+``models = [...]`` gives a finite set of plants per agent (:func:`model_set_report`): the same quantities for
+every combination of the members' models, each member's model entering each channel through its own term.
 
 ``typical = True`` replaces each worst case by its RMS over independent random signs of the entries' errors
 (first order: sqrt of the sum of the squared coefficients): what one plant drawn from the set costs, rather
@@ -205,7 +207,7 @@ TYPICAL = ("the same quantities for one plant drawn from the set, each entry's e
 
 
 def planned(spec) -> bool:
-    """Whether any agent of ``spec`` gives an uncertainty (a relative bound or a measured one)."""
+    """Whether any agent of ``spec`` gives an uncertainty (a relative bound, a measured one or a set of models)."""
     return any(a.uncertainty for a in spec.agents) or measured_source(spec) or model_set_source(spec)
 
 
@@ -261,7 +263,8 @@ def uncertainty_report(design) -> dict:
                                 f"amplitudes in {_fmt(r['intervals'])}"
                                 + ("" if entry["typical"]["in_range"] else
                                    "; not even for a typical plant of the set"))
-    return {"source": "relative bound", "certifies": STATEMENT, "typical": TYPICAL, "rule": spec.evaluation.decision_rule,
+    return {"source": "relative bound", "certifies": STATEMENT, "typical": TYPICAL,
+            "rule": spec.evaluation.decision_rule,
             "agents": {str(i): {"relative": {str(j): spec.agent(j).uncertainty or 0.0 for j in by_id[i].model.members},
                                 "noise_sup": bounds["worst"][i].noise_sup,
                                 **{kind: {"largest_offset": bounds[kind][i].worst_offset,
@@ -289,13 +292,77 @@ class MeasuredPlant:
 
 
 MEASURED = ("per agent, for the plants as the plant check measured them against their design models at the "
-            "operating point ([agents.uncertainty] from = \"plant check\"): the steady-state fault-free residual offset, "
-            "the design's steady-state maps applied to the measured output mismatches of the neighbourhood (exact for a "
-            "linear observer, with its sign); the threshold floor, margin x the sup of J over fault-free runs of the "
-            "design model's noise with that offset added (simulated); and per listed fault the amplitudes for which the agent's decision names the faulty "
-            "agent, from the plant's measured response to that fault at its listed amplitude, scaled linearly to "
-            "other amplitudes (a nonlinear plant is forecast at the listed amplitude only; steady state, the pulse's "
-            "transient scaled from the design model)")
+            "operating point ([agents.uncertainty] from = \"plant check\"): the steady-state fault-free residual "
+            "offset, the design's steady-state maps applied to the measured output mismatches of the neighbourhood "
+            "(exact for a linear observer, with its sign); the threshold floor, margin x the sup of J over fault-free "
+            "runs of the design model's noise with that offset added (simulated); and per listed fault the amplitudes "
+            "for which the agent's decision names the faulty agent, from the plant's measured response to that fault "
+            "at its listed amplitude, scaled linearly to other amplitudes (a nonlinear plant is forecast at the "
+            "listed amplitude only; steady state, the pulse's transient scaled from the design model)")
+
+MODEL_SET = ("per agent, for every combination of the members' models ([agents.uncertainty] models; an agent without "
+             "them is its design model): the largest steady-state fault-free residual offset at the operating point, "
+             "channel by channel (exact: each member's model enters a channel through its own term, so the worst "
+             "combination is the sum of each member's worst); the threshold floor, margin x the sup of J over "
+             "fault-free runs of the design model's noise with those offsets added (simulated); and per listed fault "
+             "the amplitudes for which the agent's decision names the faulty agent for every combination at that "
+             "floor (steady state; each block's onset the worst over the combinations, channel by channel; the "
+             "pulse's transient scaled from the design model)")
+
+
+def _floor(design, ad, offsets: np.ndarray, runs: int) -> AgentBound:
+    """:class:`AgentBound` of agent design ``ad`` whose fault-free residual keeps the signed ``offsets``: the
+    offset is known with its sign, so the calibration's sup of J is simulated with it, not bounded."""
+    ev, sim, dist = design.spec.evaluation, design.spec.simulation, design.spec.disturbance
+    kw = dict(step=sim.step, window=ev.window, t_skip=ev.t_skip, run_length=sim.stop_time - ev.t_skip,
+              power=dist.power, correlation_time=dist.correlation_time, runs=runs)
+    noise = noise_sup(ad.model, ad.L, **kw)
+    margin = ev.threshold_margin if ev.threshold_rule == "margin" else 1.0
+    floor = margin * (noise_sup(ad.model, ad.L, offset=offsets, **kw) if np.any(offsets) else noise)
+    return AgentBound(ad.model.agent, offsets, noise, floor)
+
+
+def _fault_direction(spec, fault):
+    """(amplitude, unit direction v, the design model's steady-state output response to v) of a listed fault."""
+    vec = fault.vector(spec.agent(fault.agent).nf)
+    amp = float(np.max(np.abs(vec)))
+    v = vec / amp
+    return amp, v, steady_output(*_member(spec, fault.agent), v)
+
+
+def _fault_gain(M: np.ndarray, response: np.ndarray) -> np.ndarray:
+    g = M @ response
+    return np.where(np.abs(g) <= ZERO_GAIN * max(float(np.abs(g).max()), 1e-300), 0.0, g)
+
+
+def _predicted_pairs(design, key: str, bounds: dict[int, AgentBound], onsets_of, warned: str):
+    """Per listed fault and agent reading it, the decision range over ``onsets_of(index, fault)`` (agent ->
+    :class:`PatternOnsets`) under ``key``, and a warning (``warned``: how the prediction is qualified) for each
+    listed amplitude outside it."""
+    spec = design.spec
+    pairs, warnings = [], []
+    for n, f in enumerate(spec.faults):
+        amp = float(np.max(np.abs(f.vector(spec.agent(f.agent).nf))))
+        if amp == 0.0:
+            continue
+        onsets = onsets_of(n, f)
+        for i in spec.ids:
+            readers = (i, *spec.agent(i).neighbors)
+            if not any(f.agent in onsets[k].members for k in readers):
+                continue
+            r = decision_range([onsets[k] for k in readers], f.agent, amp, spec.evaluation.block_budget)
+            intervals = [[json_number(lo), json_number(hi)] for lo, hi in r.intervals]
+            pairs.append({"fault_agent": f.agent, "agent": i, "amplitude": amp, "index": n,
+                          key: {"intervals": intervals,
+                                "smallest_isolated": json_number(r.intervals[0][0] if r.intervals else math.inf),
+                                "in_range": bool(r.in_range)}})
+            if not r.in_range:
+                warnings.append(f"fault of agent {f.agent} (amplitude {amp:g}): agent {i}'s decision does not name "
+                                f"agent {f.agent} {warned}; it does for amplitudes in {_fmt(intervals)}")
+    agents = {str(i): {"noise_sup": b.noise_sup,
+                       key: {"largest_offset": float(np.abs(b.offsets).max()), "offsets": [float(x) for x in b.offsets],
+                             "threshold_floor": b.floor}} for i, b in bounds.items()}
+    return agents, pairs, warnings
 
 
 def measured_offsets(spec, model, L: np.ndarray, measured: dict[int, MeasuredPlant]) -> np.ndarray:
@@ -306,20 +373,6 @@ def measured_offsets(spec, model, L: np.ndarray, measured: dict[int, MeasuredPla
         if j in measured:
             off = off + M @ measured[j].offset
     return off
-
-
-def measured_bound(design, ad, measured: dict[int, MeasuredPlant], *, runs: int = LOCAL_RUNS) -> AgentBound:
-    """:class:`AgentBound` of agent design ``ad`` on the measured plants; ``offsets`` keep their signs."""
-    spec = design.spec
-    ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
-    offsets = measured_offsets(spec, ad.model, ad.L, measured)
-    kw = dict(step=sim.step, window=ev.window, t_skip=ev.t_skip, run_length=sim.stop_time - ev.t_skip,
-              power=dist.power, correlation_time=dist.correlation_time, runs=runs)
-    noise = noise_sup(ad.model, ad.L, **kw)
-    margin = ev.threshold_margin if ev.threshold_rule == "margin" else 1.0
-    # the offset is known with its sign here, so the calibration's sup of J is simulated with it, not bounded
-    floor = margin * (noise_sup(ad.model, ad.L, offset=offsets, **kw) if np.any(offsets) else noise)
-    return AgentBound(ad.model.agent, offsets, noise, floor)
 
 
 def measured_onsets(spec, ad, bound: AgentBound, index: int, measured: dict[int, MeasuredPlant]) -> PatternOnsets:
@@ -334,14 +387,10 @@ def measured_onsets(spec, ad, bound: AgentBound, index: int, measured: dict[int,
     steady, transient = np.full(blocks, math.inf), np.full(blocks, math.inf)
     if fault.agent not in model.members:
         return PatternOnsets(model.agent, model.members, signature, steady, transient)
-    vec = fault.vector(spec.agent(fault.agent).nf)
-    amp = float(np.max(np.abs(vec)))
-    v = vec / amp
-    nominal = steady_output(*_member(spec, fault.agent), v)
+    amp, v, nominal = _fault_direction(spec, fault)
     plant = fault.agent in measured and index in measured[fault.agent].responses
     response = measured[fault.agent].responses[index] / amp if plant else nominal
-    g = residual_map(model, L)[fault.agent] @ response
-    g = np.where(np.abs(g) <= ZERO_GAIN * max(float(np.abs(g).max()), 1e-300), 0.0, g)
+    g = _fault_gain(residual_map(model, L)[fault.agent], response)
     # the pulse's leak into quiet blocks, scaled from the design model by the size of the plant's answer
     scale = float(np.linalg.norm(response) / np.linalg.norm(nominal)) if np.any(nominal) else 1.0
     J, off = bound.floor, bound.offsets
@@ -362,47 +411,18 @@ def measured_report(design, measured: dict[int, MeasuredPlant], *, runs: int = L
     under ``measured``; ``runs``: the fault-free runs the calibration takes its sup over."""
     spec = design.spec
     by_id = {ad.model.agent: ad for ad in design.agents}
-    budget = spec.evaluation.block_budget
-    bounds = {i: measured_bound(design, ad, measured, runs=runs) for i, ad in by_id.items()}
-    pairs, warnings = [], []
-    for n, f in enumerate(spec.faults):
-        amp = float(np.max(np.abs(f.vector(spec.agent(f.agent).nf))))
-        if amp == 0.0:
-            continue
-        onsets = {i: measured_onsets(spec, ad, bounds[i], n, measured) for i, ad in by_id.items()}
-        for i in spec.ids:
-            readers = (i, *spec.agent(i).neighbors)
-            if not any(f.agent in onsets[k].members for k in readers):
-                continue
-            r = decision_range([onsets[k] for k in readers], f.agent, amp, budget)
-            entry = {"fault_agent": f.agent, "agent": i, "amplitude": amp,
-                     "measured_response": f.agent in measured and n in measured[f.agent].responses,
-                     "measured": {"intervals": [[json_number(lo), json_number(hi)] for lo, hi in r.intervals],
-                                  "smallest_isolated": json_number(r.intervals[0][0] if r.intervals else math.inf),
-                                  "in_range": bool(r.in_range)}}
-            pairs.append(entry)
-            if not r.in_range:
-                warnings.append(f"fault of agent {f.agent} (amplitude {amp:g}): agent {i}'s decision is predicted not "
-                                f"to name agent {f.agent} on the measured plants; it does for amplitudes in "
-                                f"{_fmt(entry['measured']['intervals'])}")
+    bounds = {i: _floor(design, ad, measured_offsets(spec, ad.model, ad.L, measured), runs) for i, ad in by_id.items()}
+    agents, pairs, warnings = _predicted_pairs(
+        design, "measured", bounds,
+        lambda n, _f: {i: measured_onsets(spec, ad, bounds[i], n, measured) for i, ad in by_id.items()},
+        "on the measured plants")
+    for p in pairs:
+        n = p.pop("index")
+        p["measured_response"] = p["fault_agent"] in measured and n in measured[p["fault_agent"]].responses
+    for i, a in agents.items():
+        a["measured_members"] = sorted(set(by_id[int(i)].model.members) & set(measured))
     return {"source": "plant check", "certifies": MEASURED, "rule": spec.evaluation.decision_rule,
-            "agents": {str(i): {"measured_members": sorted(set(by_id[i].model.members) & set(measured)),
-                                "noise_sup": bounds[i].noise_sup,
-                                "measured": {"largest_offset": float(np.abs(bounds[i].offsets).max()),
-                                             "offsets": [float(x) for x in bounds[i].offsets],
-                                             "threshold_floor": bounds[i].floor}}
-                       for i in by_id},
-            "pairs": pairs, "warnings": warnings}
-
-
-MODEL_SET = ("per agent, for every combination of the members' models ([agents.uncertainty] models; an agent without "
-             "them is its design model): the largest steady-state fault-free residual offset at the operating point, "
-             "channel by channel (exact: each member's model enters a channel through its own term, so the worst "
-             "combination is the sum of each member's worst); the threshold floor, margin x the sup of J over "
-             "fault-free runs of the design model's noise with those offsets added (simulated); and per listed fault "
-             "the amplitudes for which the agent's decision names the faulty agent for every combination at that "
-             "floor (steady state; each block's onset the worst over the combinations, channel by channel; the "
-             "pulse's transient scaled from the design model)")
+            "agents": agents, "pairs": pairs, "warnings": warnings}
 
 
 def model_set_plants(spec) -> dict[int, list[MeasuredPlant]]:
@@ -426,64 +446,46 @@ def _terms(model, L, sets: dict[int, list[MeasuredPlant]]) -> dict[int, np.ndarr
     return {j: np.array([M @ p.offset for p in sets[j]]) for j, M in residual_map(model, L).items() if j in sets}
 
 
+def _range(terms: dict[int, np.ndarray], nz: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per channel the least and the largest sum of the members' terms over every combination of their models:
+    each member picks its own, so the ends are the sums of each member's ends."""
+    return (sum((t.min(axis=0) for t in terms.values()), np.zeros(nz)),
+            sum((t.max(axis=0) for t in terms.values()), np.zeros(nz)))
+
+
 def model_set_report(design, *, runs: int = LOCAL_RUNS) -> dict:
     """The ``model_error`` object of report.json for ``models = [...]``: per agent the worst offset over every
     combination of the members' models and the threshold floor; per (fault, agent) the decision range for every
     combination and the smallest amplitude it isolates."""
     spec = design.spec
-    ev, sim, dist = spec.evaluation, spec.simulation, spec.disturbance
     sets = model_set_plants(spec)
     by_id = {ad.model.agent: ad for ad in design.agents}
-    budget = ev.block_budget
-    margin = ev.threshold_margin if ev.threshold_rule == "margin" else 1.0
-    kw = dict(step=sim.step, window=ev.window, t_skip=ev.t_skip, run_length=sim.stop_time - ev.t_skip,
-              power=dist.power, correlation_time=dist.correlation_time, runs=runs)
-    terms, bounds = {}, {}
+    terms = {i: _terms(ad.model, ad.L, sets) for i, ad in by_id.items()}
+    bounds = {}
     for i, ad in by_id.items():
-        terms[i] = _terms(ad.model, ad.L, sets)
-        high = sum((t.max(axis=0) for t in terms[i].values()), np.zeros(ad.model.nz))
-        low = sum((t.min(axis=0) for t in terms[i].values()), np.zeros(ad.model.nz))
-        worst = np.where(high >= -low, high, low)   # per channel the combination farthest from 0, with its sign
-        noise = noise_sup(ad.model, ad.L, **kw)
-        floor = margin * (noise_sup(ad.model, ad.L, offset=worst, **kw) if np.any(worst) else noise)
-        bounds[i] = AgentBound(i, worst, noise, floor)
-    pairs, warnings = [], []
-    for n, f in enumerate(spec.faults):
-        amp = float(np.max(np.abs(f.vector(spec.agent(f.agent).nf))))
-        if amp == 0.0:
-            continue
-        onsets = {i: _set_onsets(spec, ad, bounds[i].floor, terms[i], n, sets) for i, ad in by_id.items()}
-        for i in spec.ids:
-            readers = (i, *spec.agent(i).neighbors)
-            if not any(f.agent in onsets[k].members for k in readers):
-                continue
-            r = decision_range([onsets[k] for k in readers], f.agent, amp, budget)
-            entry = {"fault_agent": f.agent, "agent": i, "amplitude": amp,
-                     "model_set": {"intervals": [[json_number(lo), json_number(hi)] for lo, hi in r.intervals],
-                                   "smallest_isolated": json_number(r.intervals[0][0] if r.intervals else math.inf),
-                                   "in_range": bool(r.in_range)}}
-            pairs.append(entry)
-            if not r.in_range:
-                warnings.append(f"fault of agent {f.agent} (amplitude {amp:g}): agent {i}'s decision does not name "
-                                f"agent {f.agent} for every combination of the models; it does for amplitudes in "
-                                f"{_fmt(entry['model_set']['intervals'])}")
-    return {"source": "model set", "certifies": MODEL_SET, "rule": ev.decision_rule,
-            "agents": {str(i): {"models": {str(j): len(sets[j]) for j in by_id[i].model.members if j in sets},
-                                "noise_sup": bounds[i].noise_sup,
-                                "model_set": {"largest_offset": float(np.abs(bounds[i].offsets).max()),
-                                              "offsets": [float(x) for x in bounds[i].offsets],
-                                              "threshold_floor": bounds[i].floor}}
-                       for i in by_id},
-            "pairs": pairs, "warnings": warnings}
+        low, high = _range(terms[i], ad.model.nz)
+        # per channel the end farthest from 0, with its sign: each channel's J depends on its own offset only
+        bounds[i] = _floor(design, ad, np.where(high >= -low, high, low), runs)
+    agents, pairs, warnings = _predicted_pairs(
+        design, "model_set", bounds,
+        lambda n, _f: {i: _set_onsets(spec, ad, bounds[i].floor, terms[i], n, sets) for i, ad in by_id.items()},
+        "for every combination of the models")
+    for p in pairs:
+        del p["index"]
+    for i, a in agents.items():
+        a["models"] = {str(j): len(sets[j]) for j in by_id[int(i)].model.members if j in sets}
+    return {"source": "model set", "certifies": MODEL_SET, "rule": spec.evaluation.decision_rule,
+            "agents": agents, "pairs": pairs, "warnings": warnings}
 
 
 def _set_onsets(spec, ad, J: float, terms: dict[int, np.ndarray], index: int,
                 sets: dict[int, list[MeasuredPlant]]) -> PatternOnsets:
     """Agent ``ad``'s block onsets for ``spec.faults[index]`` that hold for every combination of the models, at the
-    floor J: per model of the faulty member (its fault gain g and its own offset term), channel c's onset
-    (J - sign(g_c) off_c) / |g_c| taken at the other members' worst off_c; an on-signature block fires for sure
-    above the largest over the faulty member's models of its least channel onset (per channel, the worst: a bound),
-    an off-signature block stays quiet below the least."""
+    floor J: per model of the faulty member (its fault gain g and its own offset term o), channel c fires for every
+    combination of the others once a |g_c| > J - sign(g_c) o_c - (the others' least sum in the sign of g_c), and
+    stays quiet below the same with their largest; an on-signature block fires for sure above the largest over the
+    faulty member's models of its least channel onset (each channel taken at its own worst: a bound), an
+    off-signature block stays quiet below the least."""
     fault = spec.faults[index]
     model, L = ad.model, ad.L
     blocks, ny = len(model.neighbors), model.ny
@@ -491,37 +493,26 @@ def _set_onsets(spec, ad, J: float, terms: dict[int, np.ndarray], index: int,
     steady, transient = np.full(blocks, math.inf), np.full(blocks, math.inf)
     if fault.agent not in model.members:
         return PatternOnsets(model.agent, model.members, signature, steady, transient)
-    vec = fault.vector(spec.agent(fault.agent).nf)
-    amp = float(np.max(np.abs(vec)))
-    v = vec / amp
-    nominal = steady_output(*_member(spec, fault.agent), v)
+    amp, v, nominal = _fault_direction(spec, fault)
     M = residual_map(model, L)[fault.agent]
-    own = terms.get(fault.agent)
-    rest = {j: t for j, t in terms.items() if j != fault.agent}
-    high = sum((t.max(axis=0) for t in rest.values()), np.zeros(model.nz))
-    low = sum((t.min(axis=0) for t in rest.values()), np.zeros(model.nz))
-    cases = ([(p.responses[index] / amp, own[k]) for k, p in enumerate(sets[fault.agent])]
+    low, high = _range({j: t for j, t in terms.items() if j != fault.agent}, model.nz)
+    cases = ([(p.responses[index] / amp, terms[fault.agent][k]) for k, p in enumerate(sets[fault.agent])]
              if fault.agent in sets else [(nominal, np.zeros(model.nz))])
-    on = np.zeros(blocks)
-    quiet = np.full(blocks, math.inf)
+    on, quiet = np.zeros(blocks), np.full(blocks, math.inf)
     peaks = _pulse_block_peaks(model, L, fault.agent, v, duration=fault.stop - fault.start,
                                step=spec.simulation.step, window=spec.evaluation.window)
     for response, mine in cases:
-        g = M @ response
-        g = np.where(np.abs(g) <= ZERO_GAIN * max(float(np.abs(g).max()), 1e-300), 0.0, g)
+        g = _fault_gain(M, response)
         scale = float(np.linalg.norm(response) / np.linalg.norm(nominal)) if np.any(nominal) else 1.0
         largest = np.maximum(mine + high, -(mine + low))   # per channel the largest |offset| over the others
         for b in range(blocks):
             rows = slice(b * ny, (b + 1) * ny)
-            gb, hb, lb, ob = g[rows], high[rows], low[rows], mine[rows]
-            # channel c fires once a |g_c| > J - sign(g_c) (own + others); the others' sum ranges over [low, high]
             late = [max(J - np.sign(x) * o - (lo if x > 0 else -hi), 0.0) / abs(x)
-                    for x, o, hi, lo in zip(gb, ob, hb, lb) if x != 0]
+                    for x, o, hi, lo in zip(g[rows], mine[rows], high[rows], low[rows]) if x != 0]
             early = [max(J - np.sign(x) * o - (hi if x > 0 else -lo), 0.0) / abs(x)
-                     for x, o, hi, lo in zip(gb, ob, hb, lb) if x != 0]
+                     for x, o, hi, lo in zip(g[rows], mine[rows], high[rows], low[rows]) if x != 0]
             on[b] = max(on[b], min(late, default=math.inf))
             quiet[b] = min(quiet[b], min(early, default=math.inf))
             if not signature[b] and peaks[b] > 0 and scale > 0:
                 transient[b] = min(transient[b], float(max(J - largest[rows].max(), 0.0) / (peaks[b] * scale)))
-    steady = np.where(signature, on, quiet)
-    return PatternOnsets(model.agent, model.members, signature, steady, transient)
+    return PatternOnsets(model.agent, model.members, signature, np.where(signature, on, quiet), transient)
