@@ -1,6 +1,7 @@
-"""Model error measured by the plant check ([agents.uncertainty] from = "plant check"): the spec field, the
-check's steady-state measurements against a saturating plant worked out by hand, and the prediction from
-measurements against a simulated perturbed plant (calibrated and run on it)."""
+"""Model error measured by the plant check ([agents.uncertainty] from = "plant check") and given as a set of models
+([agents.uncertainty] models): the spec fields, the check's steady-state measurements against a saturating plant
+worked out by hand, the prediction from measurements against a simulated perturbed network (calibrated and run
+on it), and the model set's prediction against the measured one."""
 from __future__ import annotations
 
 import json

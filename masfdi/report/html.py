@@ -388,6 +388,7 @@ def _measured_error(m: dict, sc: str) -> str:
              for p in m["pairs"]]
     warn = "".join(f'<li class="warn">WARNING: {esc(w)}</li>' for w in m["warnings"])
     title = "Model error measured by the plant check" if measured else "Model error over the models given"
+    where = "on the measured plants" if measured else "for every combination of the models"
     return (f'<h3 id="model-error-{esc(sc)}-h">{title}</h3>'
             f"<p>{esc(m['certifies'].rstrip('.'))}.</p>"
             + _table(f"model-error-{sc}", ["agent", "members measured" if measured else "models per member",
@@ -397,7 +398,7 @@ def _measured_error(m: dict, sc: str) -> str:
                                                  *(["fault response"] if measured else []),
                                                  "isolated for", "listed inside"], pairs)
             + (f"<ul>{warn}</ul>" if warn else
-               f"<p>Every listed fault is predicted isolated {'on the measured plants' if measured else 'for every combination of the models'}.</p>"))
+               f"<p>Every listed fault is predicted isolated {where}.</p>"))
 
 
 def _plants(report: dict) -> str:
