@@ -254,3 +254,20 @@ def test_a_campaign_refuses_given_thresholds_with_an_absorbing_spec(tmp_path, pa
     text = str(err.value)
     assert "\n" not in text and text.startswith("th.json: thresholds: given thresholds have no offset model")
     assert not (tmp_path / "c").exists() or not any((tmp_path / "c").iterdir())
+
+
+def test_the_summary_points_to_the_offset_model_where_model_error_costs_isolation():
+    from masfdi.report.summary import model_error_hint
+    base = {"external_plants": {"1": {}, "2": {}}, "not_isolated": [{"agent": 1}, {"agent": 2}],
+            "fault_free_J_vs_design_model": {"agents": {"1": {"ratio": 8.2}, "2": {"ratio": 1.1}}}}
+    hint = model_error_hint(base)
+    assert hint.startswith("model error: agent 1's fault-free J is 8.2x the design model's") and \
+        "2 (agent, episode) pairs are not isolated" in hint and 'residual_offset = "affine"' in hint
+    assert model_error_hint({**base, "absorb": {"residual_offset": "affine"}}) is None   # already absorbing
+    assert model_error_hint({**base, "not_isolated": []}) is None                          # nothing to remedy
+    assert model_error_hint({**base, "controllers": {"1": {}}}) is None                    # it refuses controllers
+    two = {**base, "fault_free_J_vs_design_model": {"agents": {"1": {"ratio": 8.2}, "2": {"ratio": 2.04}}}}
+    assert model_error_hint(two).startswith("model error: agents 1, 2's fault-free J is 2.0-8.2x")
+    low = {**base, "fault_free_J_vs_design_model": {"agents": {"1": {"ratio": 1.9}, "2": {"ratio": None}}}}
+    assert model_error_hint(low) is None   # the thresholds do not mostly cover model error: another cause
+    assert model_error_hint({k: v for k, v in base.items() if k != "external_plants"}) is None

@@ -543,6 +543,10 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
             else uncertainty_report(design))
         for i, a in report["model_error"]["agents"].items():
             a["calibrated_threshold"] = thresholds[int(i)]
+        if absorbing(design.spec):   # the prediction is of thresholds that cover the offset, not of an absorbed one
+            report["model_error"]["predicts"] = ("the plain calibration (thresholds that cover the model error's "
+                                                 "residual); this run absorbs it (evaluation.residual_offset / "
+                                                 "adaptive_threshold), so its thresholds are not comparable")
         if design.spec.design.isolation == "robust":   # the design's own model set, judged again from its gains
             report["model_error"]["robust_design"] = robust_report(design)
     if plants:

@@ -347,8 +347,12 @@ def _model_error(report: dict) -> str:
     if not m:
         return ""
     sc = report["scenario"]
-    if m.get("source") in ("plant check", "model set"):
-        return _measured_error(m, sc)
+    note = f"<p>The prediction is of {esc(m['predicts'])}.</p>" if m.get("predicts") else ""
+    return (_measured_error(m, sc) if m.get("source") in ("plant check", "model set") else _box_error(m, sc)) + note
+
+
+def _box_error(m: dict, sc: str) -> str:
+    """The relative box's prediction ([agents.uncertainty] relative): worst case and typical."""
     agents = [[_cell(esc(i), "l"), _cell(esc(", ".join(f"{j}: {e:g}" for j, e in a["relative"].items())), "l"),
                _cell(num(a["worst"]["largest_offset"], 3)), _cell(num(a["noise_sup"], 3)),
                _cell(num(a["worst"]["threshold_floor"], 3)), _cell(num(a["typical"]["threshold_floor"], 3)),

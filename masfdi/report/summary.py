@@ -214,11 +214,18 @@ _VERDICT = {"isolated": "yes", "not isolated": "NO", "out of reach": "out of rea
 
 def print_model_error(m: dict) -> None:
     """The prediction under [agents.uncertainty]: per agent the threshold floor against the calibrated threshold,
-    and how many (fault, agent) decisions stay certified, worst case and typical."""
-    agents = m["agents"]
+    and how many (fault, agent) decisions stay certified (the box: worst case and typical)."""
     if m.get("source") in ("plant check", "model set"):
         print_measured_error(m)
-        return
+    else:
+        print_box_error(m)
+    if m.get("predicts"):
+        print(f"  the prediction is of {m['predicts']}")
+
+
+def print_box_error(m: dict) -> None:
+    """The relative box's prediction: worst case and typical."""
+    agents = m["agents"]
     print("model error planned for ([agents.uncertainty]): threshold floor worst case / typical / calibrated: " + ", ".join(
         f"agent {i} {fmt(a['worst']['threshold_floor'])} / {fmt(a['typical']['threshold_floor'])}"
         + (f" / {fmt(a['calibrated_threshold'])}" if "calibrated_threshold" in a else "") for i, a in agents.items()))
@@ -253,6 +260,29 @@ def print_measured_error(m: dict) -> None:
               + f" (listed {p['amplitude']:g})" for p in m["pairs"]))
 
 
+MODEL_ERROR_RATIO = 2.0   # fault-free sup J over the design model's prediction from which the thresholds mostly cover model error
+
+
+def model_error_hint(report: dict) -> str | None:
+    """The remedy measured best on plant FMUs (docs/model-error.md "Which remedy"), where this run shows what it
+    would remedy: pairs not isolated, thresholds raised by model error (fault-free J well above the design
+    model's prediction) and the residual not yet absorbed. None otherwise."""
+    if not report.get("external_plants") or not report.get("not_isolated") or report.get("absorb") \
+            or report.get("controllers"):
+        return None
+    ratios = {i: c["ratio"] for i, c in report["fault_free_J_vs_design_model"]["agents"].items() if c["ratio"]}
+    high = sorted((i for i, r in ratios.items() if r > MODEL_ERROR_RATIO), key=int)
+    if not high:
+        return None
+    lo, hi = (f"{f(ratios[i] for i in high):.1f}" for f in (min, max))
+    return (f"model error: agent{'s' if len(high) > 1 else ''} {', '.join(high)}'s fault-free J is "
+            f"{lo if lo == hi else f'{lo}-{hi}'}x the design model's, so the "
+            f"thresholds cover it and {len(report['not_isolated'])} (agent, episode) pair"
+            f"{'s are' if len(report['not_isolated']) > 1 else ' is'} not isolated; [evaluation] residual_offset = "
+            "\"affine\" learns that residual on the plants and removes it (measured: every pair isolated again at 2, "
+            "10 and 30 % parameter error; docs/model-error.md)")
+
+
 def print_brief(report: dict, page: Path) -> None:
     """The console form of a scenario's result: the verdict and where its page is first, then the
     thresholds in one line and one table per episode. The calibration details, the isolation ranges
@@ -278,6 +308,9 @@ def print_brief(report: dict, page: Path) -> None:
             f"largest mismatch {checks[i]['largest_mismatch']:.2g}" for i, p in report["external_plants"].items())
             + (f"; fault-free sup J up to {max(ratios):.2f}x the design model's prediction" if ratios else "")
             + "; the isolation ranges are certified for the design model")
+        hint = model_error_hint(report)
+        if hint:
+            print(f"  {hint}")
     print_controllers(report)
     if report.get("model_error"):
         print_model_error(report["model_error"])
