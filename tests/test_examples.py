@@ -107,3 +107,18 @@ def test_examples_use_the_public_api_only():
                 "from masfdi import workflow", "import os, masfdi.jobs.workflow as wf"):
         assert _submodule_imports(bad), bad
     assert not _submodule_imports("import masfdi\nfrom masfdi import load_spec\nimport masfdix")
+
+
+def test_the_reference_system_example_writes_the_archive_augment_reads(tmp_path, capsys):
+    from native_support import need_compiler
+    from masfdi.build_fmus.ssp import check_ssp
+    from masfdi.jobs.augment import read_config
+    need_compiler()
+    from reference_system import main
+    assert main([str(tmp_path / "sys")]) == 0
+    ssp = tmp_path / "sys" / "plants.ssp"
+    assert f"next: masfdi augment {ssp} --out" in capsys.readouterr().out
+    check_ssp(ssp)   # raises, naming the element, on an archive that is not well formed
+    config = read_config(ssp.with_suffix(".toml"), ssp)
+    assert [a["component"] for a in config["agents"]] == ["plant1", "plant2", "plant3", "plant4"]
+    assert main([]) == 2 and "masfdi augment DIR/plants.ssp" in capsys.readouterr().out
