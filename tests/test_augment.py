@@ -106,6 +106,8 @@ def test_report_html_says_what_report_json_says(augmented):
     rows = page.table("faults")
     assert [(r["agent"], r["verdict"]) for r in rows] == [(i, v) for ep in report["episodes"] for i, v in ep["verdict"].items()]
     assert [r["J_th"] for r in page.table("agents")] == [f"{report['thresholds'][str(i)]:.4g}" for i in AGENTS]
+    assert [r["plant check"] for r in page.table("agents")] == [
+        f"ok, largest mismatch {report['agents'][str(i)]['plant_check']['largest_mismatch']:.2g}" for i in AGENTS]
 
 
 @pytest.mark.slow
@@ -398,6 +400,9 @@ def test_matrices_given_by_hand_carry_a_co_simulation_only_system(plant_fmu, tmp
         assert report["agents"][str(i)]["plant_check"]["verdict"] == "ok", i
         assert any(line.startswith(f"agent {i}: plant{i}: model given by hand, {len(model['A'])} states")
                    for line in lines), i
+    from html_check import Page
+    page = Page((tmp_path / "out" / "report.html").read_text(encoding="utf-8"))
+    assert [r["model"] for r in page.table("agents")] == ["given by hand"] * 4
 
 
 @pytest.mark.parametrize("extra, problem", [

@@ -789,9 +789,19 @@ def quiet_line(report: dict) -> str:
 
 def _model_cell(model: dict) -> str:
     idn = model.get("identification")
+    if model.get("taken_by") == "given":
+        return "given by hand"
     if idn is None:
         return "linearised"
     return f"identified: order {idn['order']}, held-out relative error up to {idn['largest_error']:.2g}"
+
+
+def _check_cell(check: dict | None) -> str:
+    """The plant check's verdict and largest relative mismatch (FMU against the agent's model)."""
+    from masfdi.report.html import esc
+    if not check:
+        return "–"
+    return esc(f"{check['verdict']}, largest mismatch {check['largest_mismatch']:.2g}")
 
 
 def _html(path: Path, report: dict) -> Path:
@@ -807,7 +817,7 @@ def _html(path: Path, report: dict) -> Path:
     agents = "".join(f"<tr><td>{esc(i)}</td><td>{esc(a['plant'])}</td><td>{esc(', '.join(a['u']))} from "
                      f"{esc(', '.join('.'.join(s) for s in a['u_from']))}</td><td>{esc(', '.join(a['y']))}</td>"
                      f"<td>{esc(a['neighbors'])}</td><td>{esc(_model_cell(a['model']))}</td>"
-                     f"<td>{num(report['thresholds'][i])}</td></tr>"
+                     f"<td>{_check_cell(a.get('plant_check'))}</td><td>{num(report['thresholds'][i])}</td></tr>"
                      for i, a in report["agents"].items())
     iso = report["isolated"]
     engines = "".join(f"<li><b>{esc(k)}</b>: {esc(v)}</li>" for k, v in report["engines"].items())
@@ -815,7 +825,7 @@ def _html(path: Path, report: dict) -> Path:
 <html lang="en"><head><meta charset="utf-8"><title>masfdi augment: {esc(report['system'])}</title></head>
 <body><h1>masfdi augment: {esc(report['system'])}</h1>
 <p><b>isolated: {iso['count']} of {iso['of']} (fault, agent) pairs in reach</b>; {esc(report['isolation_rule'])}</p>
-<h2>Agents</h2><table id="agents"><tr><th>agent</th><th>plant</th><th>u</th><th>y</th><th>neighbours</th><th>model</th><th>J_th</th></tr>{agents}</table>
+<h2>Agents</h2><table id="agents"><tr><th>agent</th><th>plant</th><th>u</th><th>y</th><th>neighbours</th><th>model</th><th>plant check</th><th>J_th</th></tr>{agents}</table>
 <p>{esc(report['calibration']['threshold_rule'])}.</p>
 <h2>Faults</h2><table id="faults"><tr><th>fault</th><th>agent</th><th>verdict</th><th>isolated after</th></tr>{''.join(rows)}</table>
 <p>Outside the faults (after t_skip, each fault's tail of {report['tail']:g} s excluded): {esc(quiet_line(report))}.</p>
