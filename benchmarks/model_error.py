@@ -111,7 +111,9 @@ def sat_plant(a: dict, fmu: str, limit: float) -> dict:
             "start": start, "sensor": {"f": ["fs[1]", "fs[2]"], "start": {f"Dd[{i + 1}]": float(Dd[i, 0]) for i in range(2)}}}
 
 
-ABSORB = {"none": {}, "offset": {"residual_offset": "affine"}, "adaptive": {"adaptive_threshold": True},
+# "none" is stated: the default "auto" would remove an offset model on these plant FMUs
+ABSORB = {"none": {"residual_offset": "none"}, "offset": {"residual_offset": "affine"},
+          "adaptive": {"residual_offset": "none", "adaptive_threshold": True},
           "both": {"residual_offset": "affine", "adaptive_threshold": True}}
 
 

@@ -184,6 +184,39 @@ def test_bad_u_step_is_refused_and_a_good_one_round_trips():
     assert "u_step" not in spec_to_dict(default_spec())["agents"][0]
 
 
+def test_auto_is_the_offset_model_on_plant_fmus_and_none_with_controllers_or_masfdi_plants():
+    """residual_offset = "auto" (the default): affine on a plant FMU of the user's; none with controllers in the
+    loop, with the reason report.json and the console give; none on the paper network, which reports nothing
+    new. Stated values keep their meaning, and the spec writer keeps "auto" (not what it resolved to)."""
+    from test_controllers import statespace_controller
+    from test_external_plants import PAPER, statespace_agent
+    data = json.loads(json.dumps(PAPER))
+    data["agents"][0] = statespace_agent(data["agents"][0], "StateSpace.fmu")
+    spec = parse_spec(data, "net.toml")
+    assert spec.evaluation.residual_offset == "auto" and spec.offset_model == "affine" and absorb.absorbing(spec)
+    assert absorb.offset_resolution(spec) == {"offset_model": {"setting": "auto", "resolved": "affine"}}
+    assert absorb.offset_note(spec) is None
+    assert "residual_offset" not in spec_to_dict(spec)["evaluation"]   # written back as it was given: "auto"
+    assert parse_spec(spec_to_dict(spec), "net.toml").offset_model == "affine"
+    for stated in ("none", "affine"):
+        given = parse_spec({**data, "evaluation": {**data["evaluation"], "residual_offset": stated}}, "net.toml")
+        assert given.offset_model == stated and absorb.offset_resolution(given) == {}
+        assert spec_to_dict(given)["evaluation"]["residual_offset"] == stated
+    looped = json.loads(json.dumps(data))
+    looped["agents"][0]["controller"] = statespace_controller(1)
+    spec = parse_spec(looped, "net.toml")
+    assert spec.offset_model == "none" and not absorb.absorbing(spec)
+    why = "controllers in the loop (agents [1])"
+    assert absorb.offset_resolution(spec) == {"offset_model": {"setting": "auto", "resolved": "none", "reason": why}}
+    assert absorb.offset_note(spec).startswith(f"masfdi: note: net.toml: evaluation.residual_offset: 'auto' is "
+                                               f"'none' here ({why}), so the thresholds cover")
+    paper = default_spec()
+    assert paper.offset_model == "none" and absorb.offset_resolution(paper) == {} and absorb.offset_note(paper) is None
+    with pytest.raises(SpecError, match=r"^net.toml: evaluation.calibration_level: only meaningful .* 'auto' is "
+                                        r"'none' here \(controllers in the loop \(agents \[1\]\)\)$"):
+        parse_spec({**looped, "evaluation": {**looped["evaluation"], "calibration_level": 0.7}}, "net.toml")
+
+
 def test_the_batched_engine_refuses_in_one_line(paper_design):
     from masfdi.engines.batch import unsupported
     design = with_spec(paper_design("actuator"), {"residual_offset": "affine"})
@@ -197,7 +230,7 @@ def test_masfdi_run_on_perturbed_plant_fmus_reports_the_absorbing_calibration_an
                                                                                            paper_design):
     """Every agent's plant the Reference StateSpace with its matrices 10 % off and every operating input stepping
     to 1.5 u at 11.5 s (between two faults): the plain calibration's thresholds cover the model error and lose
-    faults; with the offset model and the adaptive threshold the run isolates every fault, no fault-free
+    faults; with the offset model ("auto", the default) the run isolates every fault, no fault-free
     validation run (stepping too) alarms, and report.json says what was fitted."""
     from test_external_plants import short_paper, statespace_agent, write_spec
     from masfdi.jobs.workflow import run_scenario
@@ -225,15 +258,18 @@ def test_masfdi_run_on_perturbed_plant_fmus_reports_the_absorbing_calibration_an
         a["u_step"] = {"time": 11.5, "u": [1.5 * v for v in a["u"]]}
     # native stimuli and observers beside the plant FMUs (the offset model and the step in C, the same as
     # pythonfmu's: test_pythonfmu_native_and_numpy_agree_with_offsets_slopes_and_a_step): a third of the time
+    data["evaluation"]["residual_offset"] = "none"   # stated: the default "auto" is the offset model on plant FMUs
     plain = run_scenario(load_spec(write_spec(tmp_path, data, "plain.toml")), "actuator", tmp_path / "plain",
                          seeds=3, plots=False, backend="native")
-    data["evaluation"].update(residual_offset="affine")
+    del data["evaluation"]["residual_offset"]   # "auto": the offset model, as report.json says
     r = run_scenario(load_spec(write_spec(tmp_path, data, "absorb.toml")), "actuator", tmp_path / "absorb",
                      seeds=3, plots=False, backend="native")
     assert not plain["all_isolated"] and "absorb" not in plain
     assert r["all_isolated"], r["not_isolated"]
     assert r["false_alarm_runs"] == {"1": 0, "2": 0, "3": 0, "4": 0}
-    entry = json.loads((tmp_path / "absorb" / "report.json").read_text())["absorb"]
+    written = json.loads((tmp_path / "absorb" / "report.json").read_text())
+    assert written["offset_model"] == {"setting": "auto", "resolved": "affine"} and "offset_model" not in plain
+    entry = written["absorb"]
     assert entry["residual_offset"] == "affine" and entry["adaptive_threshold"] is False
     for i in ("1", "2", "3", "4"):
         m = paper_design("actuator").agent(int(i)).model
@@ -271,3 +307,19 @@ def test_the_summary_points_to_the_offset_model_where_model_error_costs_isolatio
     low = {**base, "fault_free_J_vs_design_model": {"agents": {"1": {"ratio": 1.9}, "2": {"ratio": None}}}}
     assert model_error_hint(low) is None   # the thresholds do not mostly cover model error: another cause
     assert model_error_hint({k: v for k, v in base.items() if k != "external_plants"}) is None
+
+
+def test_thresholds_from_a_run_that_absorbed_are_refused_in_one_line(tmp_path):
+    """Its J_th are of the residual with the offset model removed; a network built from them alone would lack it."""
+    from masfdi.errors import ReportError
+    from masfdi.jobs.workflow import thresholds_from_report
+    report = {"scenario": "actuator", "thresholds": {"1": 0.02, "2": 0.02},
+              "absorb": {"residual_offset": "affine", "offset_gain": {"1": [[0.1]], "2": [[0.2]]}}}
+    path = tmp_path / "report.json"
+    path.write_text(json.dumps([report]), encoding="utf-8")
+    with pytest.raises(ReportError) as err:
+        thresholds_from_report(path, "actuator", (1, 2))
+    text = str(err.value)
+    assert "\n" not in text and text.startswith(f"{path}: [0].absorb: the run calibrated an offset model")
+    path.write_text(json.dumps([{k: v for k, v in report.items() if k != "absorb"}]), encoding="utf-8")
+    assert thresholds_from_report(path, "actuator", (1, 2)) == {1: 0.02, 2: 0.02}

@@ -266,14 +266,15 @@ def fmu_loop_run(plant_fmu, tmp_path_factory):
     from masfdi.jobs.workflow import run_scenario
     folder = tmp_path_factory.mktemp("fmu-loop")
     spec = load_spec(closed_loop(folder, plant_fmu("StateSpace"), plant=statespace_plant))
+    lines = []
     report = run_scenario(spec, "actuator", folder / "out", seeds=1, plots=False, backend="native",
-                          log=lambda line: None)
-    return folder / "out", report
+                          log=lines.append)
+    return folder / "out", report, lines
 
 
 @pytest.mark.slow
 def test_a_controller_on_a_plant_fmu_calibrates_and_isolates_every_fault_in_the_per_step_decisions(fmu_loop_run):
-    out, report = fmu_loop_run
+    out, report, lines = fmu_loop_run
     rec = read_csv(out / "results.csv")
     t = rec["time"]
     for i in AGENTS:
@@ -293,12 +294,18 @@ def test_a_controller_on_a_plant_fmu_calibrates_and_isolates_every_fault_in_the_
     assert sorted(report["external_plants"]) == sorted(report["controllers"]) == ["1", "2", "3", "4"]
     assert all(c["verdict"] == "ok" for c in report["plant_check"].values())   # open loop, as for any plant FMU
     assert report["network_ssp"].startswith("not written: agents[0].plant.fmu: agent 1's plant is an FMI 3.0 FMU")
+    # "auto" on plant FMUs: not the offset model, whose calibration cannot step a controller's u; said once
+    why = "controllers in the loop (agents [1, 2, 3, 4])"
+    assert report["offset_model"] == {"setting": "auto", "resolved": "none", "reason": why} and "absorb" not in report
+    assert [line for line in lines if "residual_offset" in line] == [
+        f"masfdi: note: {out.parent / 'net.toml'}: evaluation.residual_offset: 'auto' is 'none' here ({why}), so "
+        "the thresholds cover the plants' model error instead of removing it"]
 
 
 @pytest.mark.slow
 def test_the_observers_get_the_u_the_plant_fmu_receives(fmu_loop_run):
     from masfdi.design.synthesis import load_design
-    out, _ = fmu_loop_run
+    out, _, _ = fmu_loop_run
     design = load_design(out / "design.json", "actuator")
     net = json.loads((out / "fmus" / "network.json").read_text())
     feeds = {tuple(c["to"]): tuple(c["from"]) for c in net["connections"]}
@@ -331,7 +338,7 @@ def test_the_observers_get_the_u_the_plant_fmu_receives(fmu_loop_run):
 def test_a_campaign_on_the_fmu_loop_is_another_when_the_plant_or_the_controller_fmu_changes(fmu_loop_run):
     from masfdi.campaign.runner import _fingerprint
     from masfdi.design.synthesis import load_design
-    out, report = fmu_loop_run
+    out, report, _ = fmu_loop_run
     design = load_design(out / "design.json", "actuator")
     thresholds = {int(i): v for i, v in report["thresholds"].items()}
     fmu = Path(design.spec.agent(1).plant.fmu)
@@ -356,7 +363,7 @@ def test_fmi2_plant_and_controller_fmus_go_into_an_ssp_archive_that_isolates_in_
     from masfdi.build_fmus.ssp import check_ssp, network_from_ssp
     from masfdi.cli import main
     from masfdi.orchestrator.master import run_network
-    out, _ = fmu_loop_run
+    out, _, _ = fmu_loop_run
     path = closed_loop(tmp_path, plant_fmu("SatPlant"), satplant_controller, plant=satplant_plant)
     archive = tmp_path / "network.ssp"
     assert main(["ssp", str(path), "--scenario", "actuator", "--thresholds-from", str(out / "report.json"),

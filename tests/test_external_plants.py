@@ -73,6 +73,13 @@ def short_paper() -> dict:
     return data
 
 
+def plain(data: dict) -> dict:
+    """``data`` with residual_offset = "none" stated: on a plant FMU the default "auto" is the offset model, and
+    a test that compares with masfdi's own plants (where "auto" is "none") or reads the thresholds that cover the
+    model error needs the plain calibration."""
+    return {**data, "evaluation": {**data["evaluation"], "residual_offset": "none"}}
+
+
 def one_agent(folder: Path, fmu: Path, plant: dict, agent: int = 1, *, base: dict = PAPER, **changes) -> Path:
     """The paper network (or ``base``) with agent ``agent``'s plant table ``plant`` (fmu relative to the spec)."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -441,8 +448,10 @@ def test_masfdi_plant_fmu_taken_as_a_foreign_fmu_gives_the_same_run_bit_for_bit(
     from masfdi.plants.mapping import resolve_plants
     from masfdi.network import run_parameters
     own = built_network("actuator")
+    # the plain calibration stated, as on masfdi's own plants: the two networks' observers are the same
     path = one_agent(tmp_path, own / "agent1_plant.fmu", {"u": ["u[1]"], "f": ["f[1]"], "d": ["d[1]"],
-                                                          "y": ["y[1]", "y[2]"], "start": {"internal_noise": False}})
+                                                          "y": ["y[1]", "y[2]"], "start": {"internal_noise": False}},
+                     base=plain(PAPER))
     spec = load_spec(path).for_scenario("actuator")
     design = paper_design("actuator")
     ext = design_network(spec)
@@ -506,6 +515,7 @@ def test_paper_network_on_reference_statespace_plants_isolates_every_fault_in_bo
     assert [r["scenario"] for r in reports] == ["actuator", "sensor"]
     for r in reports:
         assert r["all_isolated"], r["not_isolated"]
+        assert r["offset_model"] == {"setting": "auto", "resolved": "affine"} and r["absorb"]["offset_gain"]
         assert sorted(r["external_plants"]) == ["1", "2", "3", "4"]
         assert all(c["verdict"] == "ok" for c in r["plant_check"].values())
         assert r["isolation_ranges"]["certified_for"].startswith("the design model (the spec's matrices); agents 1, 2, "
@@ -542,8 +552,9 @@ def test_saturating_plant_shows_its_mismatch_and_the_thresholds_cover_it(plant_f
     alarms. With from = "plant check" the report's model_error predicts agent 1's threshold from the check's
     measured mismatch, before the calibration."""
     from masfdi.jobs.workflow import run_scenario
+    # the plain calibration stated: the test is of the thresholds that cover the mismatch, and of its prediction
     path = one_agent(tmp_path, plant_fmu("SatPlant"), sat_plant(PAPER["agents"][0], 0.08, tolerance=5.0),
-                     base=short_paper(), uncertainty={"from": "plant check"})
+                     base=plain(short_paper()), uncertainty={"from": "plant check"})
     r = run_scenario(load_spec(path), "actuator", tmp_path / "out", seeds=3, plots=False, backend="native")
     c = r["plant_check"]["1"]
     assert c["verdict"] == "warn" and c["refused"] == []
@@ -576,6 +587,9 @@ def test_campaign_runs_on_the_plant_fmu_and_resumes(plant_fmu, tmp_path):
                           plots=False, backend="native")
     s = result.summary
     assert sorted(s["external_plants"]) == ["1"] and s["plant_check"]["1"]["verdict"] == "ok"
+    # "auto" as in masfdi run: the offset model, calibrated on the plant FMU and removed in every case
+    assert s["offset_model"] == {"setting": "auto", "resolved": "affine"} and sorted(s["residual_offset"]) == [
+        "1", "2", "3", "4"]
     assert all(r["status"] == "ok" for r in result.results.values())
     assert len(result.results) == 4
     # a case's agent-1 plant is the FMU: its stimulus carries the case's noise seed

@@ -153,14 +153,15 @@ def test_native_stimulus_makes_a_user_plants_disturbance_as_pythonfmu_does(built
     """Agent 1's plant is an FMU of the user's (masfdi's own plant FMU, internal noise off), so its stimulus
     draws the disturbance and feeds the plant's inputs: the native stimulus gives pythonfmu's d and
     plant_input bit for bit (numpy's stream), the rest of the network agrees as everywhere else."""
-    from test_external_plants import one_agent
+    from test_external_plants import PAPER, one_agent, plain
 
     from masfdi.design.synthesis import design_network
     from masfdi.model.spec import load_spec
     from masfdi.plants.mapping import resolve_plants
+    # the plain calibration stated, as on masfdi's own plants: the comparison is of the paper's observers
     path = one_agent(tmp_path, built_network("actuator") / "agent1_plant.fmu",
                      {"u": ["u[1]"], "f": ["f[1]"], "d": ["d[1]"], "y": ["y[1]", "y[2]"],
-                      "start": {"internal_noise": False}})
+                      "start": {"internal_noise": False}}, base=plain(PAPER))
     spec = load_spec(path).for_scenario("actuator")
     design, plants = design_network(spec), resolve_plants(spec)
     py = build_network(design, tmp_path / "py", plants=plants)

@@ -259,6 +259,8 @@ def run_campaign(spec: Spec, out_dir: str | Path, *, scenario: str = "actuator",
     from masfdi.plants.mapping import unmapped_disturbance
     for line in unmapped_disturbance(scenario_spec):
         say(line)
+    if absorb.offset_note(scenario_spec):
+        say(absorb.offset_note(scenario_spec))
     plants, checks = check_plants(scenario_spec, say)  # a plant its design model does not describe: refused here
     design = _campaign_design(spec, scenario, design, chosen, thresholds, thresholds_source)
     cases = make_cases(design.spec, seeds, amplitudes)
@@ -351,7 +353,9 @@ def _campaign_design(spec: Spec, scenario: str, design: Design | None, chosen, t
             raise CampaignError("--engine", "engine", f"batch: {why}; use --engine numpy or fmpy")
     if thresholds is not None and absorb.absorbing(design.spec):
         raise CampaignError(thresholds_source or "thresholds", "thresholds", "given thresholds have no offset model "
-                            "or slope: evaluation.residual_offset / adaptive_threshold calibrate on the plants")
+                            "or slope: evaluation.residual_offset / adaptive_threshold calibrate on the plants"
+                            + ("; residual_offset = 'auto' is 'affine' on these plant FMUs: state 'none' to run "
+                               "with given thresholds" if design.spec.evaluation.residual_offset == "auto" else ""))
     if thresholds is not None:
         missing = [i for i in design.spec.ids if i not in thresholds]
         if missing:
@@ -459,7 +463,7 @@ def _summary(design: Design, scenario: str, engine: str, backend: str, seeds: in
                "seeds": seeds, "amplitude_factors": [a if math.isfinite(a) else repr(a) for a in amplitudes],
                "thresholds": {str(i): thresholds[i] for i in design.spec.ids}, "thresholds_from": thresholds_source,
                "t_skip": design.spec.evaluation.t_skip, "tail": design.spec.evaluation.tail,
-               **aggregate(design, cases, results)}
+               **aggregate(design, cases, results), **absorb.offset_resolution(design.spec)}
     if design.offsets:   # calibrated on the plants (masfdi.evaluation.absorb): what the observers remove
         summary["residual_offset"] = {str(i): np.ravel(K).tolist() for i, K in sorted(design.offsets.items())}
     if design.spec.evaluation.adaptive_threshold:   # a flag is J > J_th + slope x windowed RMS of |u|
@@ -486,6 +490,8 @@ def _spec_key(design: Design) -> str:
     key = spec_to_dict(design.spec)
     if design.spec.external:
         key["plant_fmus"] = _plant_fmus(design)
+        # "auto" resolved: a calibration.json from before the offset model was its default is not this one's
+        key["offset_model"] = design.spec.offset_model
     if design.spec.controlled:
         key["controller_fmus"] = _controller_fmus(design)
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=repr).encode()).hexdigest()[:16]

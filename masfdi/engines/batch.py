@@ -95,7 +95,7 @@ def unsupported(design: Design) -> str | None:
         return (f"agents {list(design.spec.controlled)} have a controller FMU in the loop, which the batched engine "
                 "cannot run (it simulates the spec's matrices)")
     ev = design.spec.evaluation
-    if design.offsets or design.slopes or ev.residual_offset != "none" or ev.adaptive_threshold:
+    if design.offsets or design.slopes or design.spec.offset_model != "none" or ev.adaptive_threshold:
         return ("the batched engine has no offset model of the residual and no adaptive threshold "
                 "(evaluation.residual_offset, evaluation.adaptive_threshold)")
     stepped = [a.id for a in design.spec.agents if a.u_step is not None]

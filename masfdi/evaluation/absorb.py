@@ -1,6 +1,7 @@
 """Residuals that absorb model error: the offset model of the fault-free residual and the adaptive
 threshold, both calibrated on the plants as they are (``[evaluation] residual_offset = "affine"``,
-``adaptive_threshold = true``).
+``adaptive_threshold = true``). ``residual_offset = "auto"``, the default, is "affine" on plant FMUs of the
+user's where nothing refuses it (:attr:`masfdi.model.spec.Spec.offset_model`).
 
 On a plant that is not the design model, most of an observer's fault-free residual is deterministic: a
 linear response to the operating input. The calibration runs step every agent's operating input to
@@ -30,8 +31,27 @@ from masfdi.runtime import WindowedRMS, first_step, operating_input, window_samp
 
 def absorbing(spec) -> bool:
     """The spec asks for an offset model or an adaptive threshold."""
-    ev = spec.evaluation
-    return ev.residual_offset != "none" or ev.adaptive_threshold
+    return spec.offset_model != "none" or spec.evaluation.adaptive_threshold
+
+
+def offset_resolution(spec) -> dict:
+    """report.json's entry of ``residual_offset = "auto"`` on plant FMUs of the user's: what it resolved to
+    and, where "none", why; nothing otherwise (the paper network's report is unchanged)."""
+    if spec.evaluation.residual_offset != "auto" or not spec.external:
+        return {}
+    entry = {"setting": "auto", "resolved": spec.offset_model}
+    if spec.offset_auto_reason:
+        entry["reason"] = spec.offset_auto_reason
+    return {"offset_model": entry}
+
+
+def offset_note(spec) -> str | None:
+    """The console's line where "auto" is "none" on plant FMUs of the user's (None elsewhere)."""
+    why = spec.offset_auto_reason
+    if why is None:
+        return None
+    return (f"masfdi: note: {spec.source}: evaluation.residual_offset: 'auto' is 'none' here ({why}), so the "
+            "thresholds cover the plants' model error instead of removing it")
 
 
 def calibration_design(design):
@@ -134,7 +154,7 @@ class Fitted:
             u = inputs(spec, m, steps)
             phi = regressors(m, u, h)
             rs = [r[m.agent] for r in runs]
-            if ev.residual_offset == "affine":
+            if spec.offset_model == "affine":
                 self.offsets[m.agent] = fit_offset([phi] * len(runs), rs, self.armed_from)
                 # a fit absorbs some of its own runs' noise: each calibration run is judged by the fit on the
                 # others (when there are others), so its maximum is one an unseen run can reach
@@ -204,7 +224,7 @@ def absorbed_report(design, calibration) -> dict:
     if not absorbing(design.spec):
         return {}
     return {"absorb": {
-        "residual_offset": ev.residual_offset, "adaptive_threshold": ev.adaptive_threshold,
+        "residual_offset": design.spec.offset_model, "adaptive_threshold": ev.adaptive_threshold,
         "calibration_level": ev.calibration_level,
         "offset_gain": {str(i): np.asarray(K).tolist() for i, K in sorted(design.offsets.items())},
         "threshold_slope": {str(i): float(design.slopes.get(i, 0.0)) for i in design.spec.ids},

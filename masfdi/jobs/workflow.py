@@ -38,7 +38,7 @@ from masfdi.build_fmus.builder import build_network
 from masfdi.build_fmus.ssp import export_ssp
 from masfdi.design.synthesis import Design, design_network, save_design
 from masfdi.evaluation import thresholds as th
-from masfdi.evaluation.absorb import absorbed_report, absorbing, operating_thresholds
+from masfdi.evaluation.absorb import absorbed_report, absorbing, offset_note, offset_resolution, operating_thresholds
 from masfdi.evaluation.calibration import Calibration, calibrate, check_seeds, per_run_target, run_length
 from masfdi.design.decision_range import decision_report
 from masfdi.engines.registry import ENGINES, check_engine, cosimulate, fmu_engines
@@ -186,7 +186,7 @@ def check_engines(spec: Spec, plants: dict, *, engine: str, ssp: bool = False) -
                             f"{engine} engine cannot run (it simulates the spec's matrices): use --engine "
                             + " or ".join(fmu_engines()))
         if absorbing(spec):   # the absorbing calibration steps the stimuli's u, which a controlled plant never reads
-            raise SpecError(spec.source, "evaluation.residual_offset" if spec.evaluation.residual_offset != "none"
+            raise SpecError(spec.source, "evaluation.residual_offset" if spec.offset_model != "none"
                             else "evaluation.adaptive_threshold", f"agents {looped} have a controller FMU in the loop, "
                             "whose u the absorbing calibration cannot step; not supported yet with controllers")
         controllers = resolve_controllers(spec)
@@ -427,6 +427,8 @@ def run_scenarios(spec: Spec, scenarios: tuple[str, ...], out_dir: str | Path, *
         check_run(spec, sc, folders[sc], seeds=seeds, engine=engine, out_option="--out")
     for line in unmapped_disturbance(spec):   # once, not per scenario: d is mapped in the general table only
         (log or (lambda _msg: None))(line)
+    if offset_note(spec):   # once: the scenarios change the faults, not what refuses the offset model
+        (log or (lambda _msg: None))(offset_note(spec))
     checked = {sc: check_plants(spec.for_scenario(sc), log) for sc in scenarios}
     inputs = {"the spec": spec.source if Path(str(spec.source)).is_file() else None}
     for sc in scenarios:
@@ -533,6 +535,7 @@ def _run_scenario(design: Design, out_dir: Path, *, seeds: int, engine: str, bac
     # What the design certifies at these thresholds: the amplitudes each fault is isolated for.
     report["isolation_ranges"] = range_report(design, at_operation)
     report.update(absorbed_report(design, calibration))
+    report.update(offset_resolution(design.spec))
     # ... and the amplitudes for which each agent's decision, reading its neighbours' patterns too, names it.
     report["decision_ranges"] = decision_report(design, thresholds)
     if planned(design.spec):   # [agents.uncertainty]: what the model error planned for costs, beside what was measured
@@ -657,6 +660,10 @@ def thresholds_from_report(path: str | Path, scenario: str, ids) -> dict[int, fl
         if report.get("scenario") != scenario:
             continue
         field = f"{where}.thresholds" if where else "thresholds"
+        if report.get("absorb"):   # J_th of the residual with K [x_m; u; 1] removed: without K, false alarms
+            raise ReportError(path, f"{where}.absorb" if where else "absorb", "the run calibrated an offset model "
+                              "or adaptive threshold on the plants, which --thresholds-from does not carry: use the "
+                              "run's own FMUs and network.ssp, or run it with residual_offset = 'none'")
         table = report.get("thresholds")
         if not isinstance(table, dict):
             raise ReportError(path, field, "missing, or not an object {agent: J_th}")

@@ -206,7 +206,8 @@ class Evaluation:
     false_alarm_confidence: float = 0.95     # the target holds with this confidence
     decision_rule: str = "exact"   # Algorithm 1 as printed, "nearest" or "explain" (masfdi.model.decision_rules)
     max_mismatched_blocks: int = 1  # "nearest": the named hypothesis may miss this many blocks
-    residual_offset: str = "none"   # "affine": an offset model of the fault-free residual, calibrated and removed
+    residual_offset: str = "auto"   # "affine": an offset model of the fault-free residual, calibrated and removed;
+    #                                   "auto": affine where it runs on plant FMUs of the user's (Spec.offset_model)
     adaptive_threshold: bool = False  # J_th grows with the windowed RMS of the operating input (calibrated)
     calibration_level: float = 0.5  # those calibrations: the operating input steps to this x u mid-run
 
@@ -265,6 +266,26 @@ class Spec:
     def controlled(self) -> tuple[int, ...]:
         """The agents whose control input comes from a controller FMU of the user's."""
         return tuple(a.id for a in self.agents if a.controller is not None)
+
+    @property
+    def offset_auto_reason(self) -> str | None:
+        """Why ``residual_offset = "auto"`` is "none" on a spec with plant FMUs of the user's (None: it is not)."""
+        if self.evaluation.residual_offset != "auto" or not self.external:
+            return None
+        if self.controlled:   # the calibration steps the stimuli's u, which a controlled plant never reads
+            return f"controllers in the loop (agents {list(self.controlled)})"
+        return None
+
+    @property
+    def offset_model(self) -> str:
+        """The offset model the run removes: "affine" or "none". "auto" is "affine" where the offset model
+        was measured best and runs (plant FMUs of the user's, no controller FMU in the loop); the paper
+        network on masfdi's own plants keeps the paper's observer. Engines that cannot run plant FMUs
+        refuse such a spec anyway, so the engine does not enter."""
+        kind = self.evaluation.residual_offset
+        if kind != "auto":
+            return kind
+        return "affine" if self.external and self.offset_auto_reason is None else "none"
 
     def for_scenario(self, scenario: str) -> "Spec":
         """The network with the fault matrices of a preset and the faults of that kind."""
@@ -395,7 +416,7 @@ _TOP_LEVEL = {"name", "simulation", "disturbance", "evaluation", "design", "agen
 _AGENT_KEYS = {"id", "neighbors", "A", "B", "C", "Bf", "Bd", "Df", "Dd", "x0", "u", "u_step", "plant", "controller",
                "uncertainty"}
 _CONTROLLER_KEYS = {"fmu", "inputs", "u", "start"}
-RESIDUAL_OFFSETS = ("none", "affine")
+RESIDUAL_OFFSETS = ("auto", "none", "affine")
 _PLANT_KEYS = {"fmu", "u", "f", "d", "y", "start", "tolerance", "warn", "linearize", "identify", *SCENARIOS}
 _FAULT_KEYS = {"agent", "kind", "amplitude", "start", "stop"}
 
@@ -555,7 +576,7 @@ def _absorption(r: _Reader) -> dict:
             raise r.error("adaptive_threshold", f"must be true or false, got {shown(r.raw('adaptive_threshold'))}")
         out["adaptive_threshold"] = r.raw("adaptive_threshold")
     if r.has("calibration_level"):
-        if out.get("residual_offset", "none") == "none" and not out.get("adaptive_threshold"):
+        if out.get("residual_offset") == "none" and not out.get("adaptive_threshold"):
             raise r.error("calibration_level", "only meaningful with residual_offset = 'affine' or "
                                                "adaptive_threshold = true")
         level = r.number("calibration_level", positive=True)
@@ -657,6 +678,10 @@ def parse_spec(data: dict, source: str, *, linearizer=None) -> Spec:
     faults = tuple(_parse_fault(source, f, k, ids, sim.stop_time) for k, f in enumerate(raw_faults))
     spec = Spec(name=name, source=source, agents=agents, faults=faults, simulation=sim,
                 disturbance=dist, evaluation=ev, design=des)
+    if ev_r.has("calibration_level") and spec.offset_model == "none" and not ev.adaptive_threshold:
+        why = spec.offset_auto_reason or "no agent runs on a plant FMU of the user's"
+        raise ev_r.error("calibration_level", f"only meaningful with an offset model or adaptive_threshold = true; "
+                                              f"residual_offset = 'auto' is 'none' here ({why})")
     _check_meaningful(spec)
     return spec
 

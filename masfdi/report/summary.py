@@ -266,7 +266,9 @@ MODEL_ERROR_RATIO = 2.0   # fault-free sup J over the design model's prediction 
 def model_error_hint(report: dict) -> str | None:
     """The remedy measured best on plant FMUs (docs/model-error.md "Which remedy"), where this run shows what it
     would remedy: pairs not isolated, thresholds raised by model error (fault-free J well above the design
-    model's prediction) and the residual not yet absorbed. None otherwise."""
+    model's prediction) and the residual not yet absorbed: on plant FMUs "auto" absorbs it unless controllers are
+    in the loop, where the offset model cannot run, so this is a spec that states residual_offset = "none".
+    None otherwise."""
     if not report.get("external_plants") or not report.get("not_isolated") or report.get("absorb") \
             or report.get("controllers"):
         return None
@@ -279,8 +281,8 @@ def model_error_hint(report: dict) -> str | None:
             f"{lo if lo == hi else f'{lo}-{hi}'}x the design model's, so the "
             f"thresholds cover it and {len(report['not_isolated'])} (agent, episode) pair"
             f"{'s are' if len(report['not_isolated']) > 1 else ' is'} not isolated; [evaluation] residual_offset = "
-            "\"affine\" learns that residual on the plants and removes it (measured: every pair isolated again at 2, "
-            "10 and 30 % parameter error; docs/model-error.md)")
+            "\"affine\" (or \"auto\", the default) learns that residual on the plants and removes it (measured: every "
+            "pair isolated again at 2, 10 and 30 % parameter error; docs/model-error.md)")
 
 
 def print_brief(report: dict, page: Path) -> None:
