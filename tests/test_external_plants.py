@@ -525,6 +525,7 @@ def test_paper_network_on_reference_statespace_plants_isolates_every_fault_in_bo
                 assert [int(any(b)) for b in pattern] == [int(any(b)) for b in ep["paper_patterns"][i]], (ep, i)
         compared = r["fault_free_J_vs_design_model"]["agents"]
         assert all(0.5 < c["ratio"] < 2.0 for c in compared.values())
+    assert (out / "report.html").read_text(encoding="utf-8").count('"auto" resolved to the offset model') == 2
     assert not (out / "actuator" / "network.ssp").exists()   # FMI 3.0 plants: no SSP archive
     assert "plant FMUs of the user's" in done.stdout and "StateSpace.fmu (FMI 3.0)" in done.stdout
     for scenario in ("actuator", "sensor"):

@@ -278,7 +278,19 @@ def _thresholds(report: dict) -> str:
     table = _table(f"thresholds-{sc}", [head[k] for k in keep], [[row[k] for k in keep] for row in rows])
     return (f'<h3 id="thresholds-{esc(sc)}-h">Thresholds</h3><p>{esc(rule)} The false-alarm count is measured on '
             f"{n_val} other fault-free runs (seeds {esc(_seed_span(cal['validation_seeds']))}); its interval is "
-            f"Clopper–Pearson at the target's confidence (0.95 without a target).</p>{table}")
+            f"Clopper–Pearson at the target's confidence (0.95 without a target).</p>{_offset_model(report)}{table}")
+
+
+def _offset_model(report: dict) -> str:
+    """What ``residual_offset = "auto"`` resolved to on plant FMUs of the user's (report.json ``offset_model``)."""
+    entry = report.get("offset_model")
+    if not entry:
+        return ""
+    if entry["resolved"] == "none":
+        return (f'<p>Residual offset: "auto" resolved to the plain residual (no offset model): '
+                f"{esc(entry.get('reason', ''))}.</p>")
+    return ('<p>Residual offset: "auto" resolved to the offset model (residual_offset = "affine"): the model '
+            "error's fault-free residual, learned on the plant FMUs, is removed in the observers before J.</p>")
 
 
 def _seed_span(seeds: list[int]) -> str:
