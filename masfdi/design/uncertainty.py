@@ -168,20 +168,15 @@ def uncertain_onsets(spec, ad, bound: AgentBound, fault, *, typical: bool = Fals
     uncertainty sets, at the threshold floor (module docstring); the transient onsets scale the design
     model's pulse peaks by the same widening as the steady-state gains."""
     model, L = ad.model, ad.L
+    frame = _fault_frame(spec, ad, fault)
+    if frame is None:
+        return _unseen(model, fault)
     blocks, ny = len(model.neighbors), model.ny
-    signature = predicted_pattern(model.members, fault.agent)
+    signature, peaks = frame.signature, frame.peaks
     steady, transient = np.full(blocks, math.inf), np.full(blocks, math.inf)
-    if fault.agent not in model.members:
-        return PatternOnsets(model.agent, model.members, signature, steady, transient)
-    vec = fault.vector(spec.agent(fault.agent).nf)
-    v = vec / float(np.max(np.abs(vec)))
-    cl_gain = residual_map(model, L)[fault.agent] @ (steady_output(*_member(spec, fault.agent), v))
-    g = np.abs(cl_gain)
-    g = np.where(g <= ZERO_GAIN * max(float(g.max()), 1e-300), 0.0, g)
-    e = fault_gain_error(spec, model, L, fault.agent, v, typical=typical)
+    g = np.abs(_fault_gain(residual_map(model, L)[fault.agent], frame.nominal))
+    e = fault_gain_error(spec, model, L, fault.agent, frame.v, typical=typical)
     J, off = bound.floor, bound.offsets
-    peaks = _pulse_block_peaks(model, L, fault.agent, v, duration=fault.stop - fault.start,
-                               step=spec.simulation.step, window=spec.evaluation.window)
     for b in range(blocks):
         rows = slice(b * ny, (b + 1) * ny)
         gb, eb, ob = g[rows], e[rows], off[rows]
@@ -330,6 +325,34 @@ def _fault_direction(spec, fault):
     return amp, v, steady_output(*_member(spec, fault.agent), v)
 
 
+@dataclass(frozen=True)
+class _FaultFrame:
+    """What the block onsets of one agent's pattern for one listed fault start from, whatever the source."""
+    signature: np.ndarray   # the blocks the fault lights (predicted_pattern)
+    amp: float              # the fault's largest entry: the listed amplitude
+    v: np.ndarray           # its direction, the vector over amp
+    nominal: np.ndarray     # the design model's steady-state output response to v
+    peaks: np.ndarray       # the design model's pulse peak per block (decision_range._pulse_block_peaks)
+
+
+def _fault_frame(spec, ad, fault) -> _FaultFrame | None:
+    """Agent ``ad``'s frame for the listed ``fault``; None where the faulty agent is not in its neighbourhood."""
+    model = ad.model
+    if fault.agent not in model.members:
+        return None
+    amp, v, nominal = _fault_direction(spec, fault)
+    peaks = _pulse_block_peaks(model, ad.L, fault.agent, v, duration=fault.stop - fault.start,
+                               step=spec.simulation.step, window=spec.evaluation.window)
+    return _FaultFrame(predicted_pattern(model.members, fault.agent), amp, v, nominal, peaks)
+
+
+def _unseen(model, fault) -> PatternOnsets:
+    """The onsets of a fault outside ``model``'s neighbourhood: no block ever fires."""
+    blocks = len(model.neighbors)
+    return PatternOnsets(model.agent, model.members, predicted_pattern(model.members, fault.agent),
+                         np.full(blocks, math.inf), np.full(blocks, math.inf))
+
+
 def _fault_gain(M: np.ndarray, response: np.ndarray) -> np.ndarray:
     g = M @ response
     return np.where(np.abs(g) <= ZERO_GAIN * max(float(np.abs(g).max()), 1e-300), 0.0, g)
@@ -382,20 +405,18 @@ def measured_onsets(spec, ad, bound: AgentBound, index: int, measured: dict[int,
     a > (J - sign(g_c) off_c) / |g_c|, and a block at the least of its channels' onsets."""
     fault = spec.faults[index]
     model, L = ad.model, ad.L
+    frame = _fault_frame(spec, ad, fault)
+    if frame is None:
+        return _unseen(model, fault)
     blocks, ny = len(model.neighbors), model.ny
-    signature = predicted_pattern(model.members, fault.agent)
+    signature, peaks, nominal = frame.signature, frame.peaks, frame.nominal
     steady, transient = np.full(blocks, math.inf), np.full(blocks, math.inf)
-    if fault.agent not in model.members:
-        return PatternOnsets(model.agent, model.members, signature, steady, transient)
-    amp, v, nominal = _fault_direction(spec, fault)
     plant = fault.agent in measured and index in measured[fault.agent].responses
-    response = measured[fault.agent].responses[index] / amp if plant else nominal
+    response = measured[fault.agent].responses[index] / frame.amp if plant else nominal
     g = _fault_gain(residual_map(model, L)[fault.agent], response)
     # the pulse's leak into quiet blocks, scaled from the design model by the size of the plant's answer
     scale = float(np.linalg.norm(response) / np.linalg.norm(nominal)) if np.any(nominal) else 1.0
     J, off = bound.floor, bound.offsets
-    peaks = _pulse_block_peaks(model, L, fault.agent, v, duration=fault.stop - fault.start,
-                               step=spec.simulation.step, window=spec.evaluation.window)
     for b in range(blocks):
         rows = slice(b * ny, (b + 1) * ny)
         steady[b] = min((float(max(J - np.sign(x) * o, 0.0) / abs(x)) for x, o in zip(g[rows], off[rows]) if x != 0),
@@ -488,19 +509,17 @@ def _set_onsets(spec, ad, J: float, terms: dict[int, np.ndarray], index: int,
     off-signature block stays quiet below the least."""
     fault = spec.faults[index]
     model, L = ad.model, ad.L
+    frame = _fault_frame(spec, ad, fault)
+    if frame is None:
+        return _unseen(model, fault)
     blocks, ny = len(model.neighbors), model.ny
-    signature = predicted_pattern(model.members, fault.agent)
-    steady, transient = np.full(blocks, math.inf), np.full(blocks, math.inf)
-    if fault.agent not in model.members:
-        return PatternOnsets(model.agent, model.members, signature, steady, transient)
-    amp, v, nominal = _fault_direction(spec, fault)
+    signature, peaks, nominal = frame.signature, frame.peaks, frame.nominal
+    transient = np.full(blocks, math.inf)
     M = residual_map(model, L)[fault.agent]
     low, high = _range({j: t for j, t in terms.items() if j != fault.agent}, model.nz)
-    cases = ([(p.responses[index] / amp, terms[fault.agent][k]) for k, p in enumerate(sets[fault.agent])]
+    cases = ([(p.responses[index] / frame.amp, terms[fault.agent][k]) for k, p in enumerate(sets[fault.agent])]
              if fault.agent in sets else [(nominal, np.zeros(model.nz))])
     on, quiet = np.zeros(blocks), np.full(blocks, math.inf)
-    peaks = _pulse_block_peaks(model, L, fault.agent, v, duration=fault.stop - fault.start,
-                               step=spec.simulation.step, window=spec.evaluation.window)
     for response, mine in cases:
         g = _fault_gain(M, response)
         scale = float(np.linalg.norm(response) / np.linalg.norm(nominal)) if np.any(nominal) else 1.0
