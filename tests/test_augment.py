@@ -195,20 +195,14 @@ def test_a_wrong_component_or_fault_kind_is_one_line_each_and_nothing_is_written
 
 SENSOR_STOP = 11.0
 SENSOR_FAULTS = ((1, 3.0, 6.0), (4, 7.0, 10.0))   # agent 1 actuator, agent 4 sensor
-SENSOR_TOML = user_system.AUGMENT_TOML.split("\n[[faults]]")[0] + """
-[[faults]]
-agent = 1
-amplitude = -0.5
-start = 3.0
-stop = 6.0
-
+SENSOR_TOML = user_system.augment_toml(1, """
 [[faults]]
 agent = 4
 kind = "sensor"
 amplitude = 0.3
 start = 7.0
 stop = 10.0
-"""
+""")
 
 
 @pytest.fixture(scope="module")
@@ -319,8 +313,7 @@ def cs_augmented(plant_fmu, tmp_path_factory):
     folder = tmp_path_factory.mktemp("cs")
     ssp = user_system.write_system(without(plant_fmu("StateSpace"), folder / "StateSpaceCS.fmu"), folder / "cs.ssp",
                                    stop=CS_STOP)
-    (folder / "cs.toml").write_text(user_system.AUGMENT_TOML.split("\n[[faults]]")[0] + "\n[[faults]]"
-                                    + user_system.AUGMENT_TOML.split("\n[[faults]]")[1], encoding="utf-8")
+    (folder / "cs.toml").write_text(user_system.augment_toml(len(CS_FAULTS)), encoding="utf-8")
     lines = []
     report = augment(ssp, folder / "out", injectors=True, seeds=1, backend="native", log=lines.append)
     return ssp, folder / "out", report, lines
@@ -372,12 +365,12 @@ def test_a_co_simulation_only_plant_told_to_linearize_is_one_line_naming_the_age
 
 def _given_toml(faults: int, extra: dict | None = None) -> str:
     """AUGMENT_TOML with the first ``faults`` faults and every agent's A, B, C (the paper's, the plants' own basis)."""
-    head, *blocks = user_system.AUGMENT_TOML.split("\n[[faults]]")
+    text = user_system.augment_toml(faults)
     for i, p in user_system.PAPER_PLANTS.items():
         table = {**{k: p[k] for k in "ABC"}, **(extra or {}).get(i, {})}
         lines = "".join(f'\n{k} = {f"{v!r}".replace(chr(39), chr(34))}' for k, v in table.items())
-        head = head.replace(f'component = "plant{i}"', f'component = "plant{i}"{lines}')
-    return head + "".join("\n[[faults]]" + b for b in blocks[:faults])
+        text = text.replace(f'component = "plant{i}"', f'component = "plant{i}"{lines}')
+    return text
 
 
 @pytest.mark.slow

@@ -114,28 +114,30 @@ def replay_xhat(rec: dict, obs: dict, u_of) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- calibrated and isolated in the loop
 
-@pytest.fixture(scope="module")
-def closed_run(plant_fmu, tmp_path_factory):
+def _closed_loop_run(folder: Path, spec_path: Path, **options):
+    """The actuator scenario of a closed-loop spec, one calibration seed: (its folder, report, console lines)."""
     from masfdi.jobs.workflow import run_scenario
-    folder = tmp_path_factory.mktemp("closed")
-    spec = load_spec(closed_loop(folder, plant_fmu("StateSpace")))
     lines = []
-    report = run_scenario(spec, "actuator", folder / "out", seeds=1, plots=False, log=lines.append)
+    report = run_scenario(load_spec(spec_path), "actuator", folder / "out", seeds=1, plots=False, log=lines.append,
+                          **options)
     return folder / "out", report, lines
 
 
-@pytest.mark.slow
-def test_a_closed_loop_spec_calibrates_and_isolates_every_fault_in_the_per_step_decisions(closed_run):
-    out, report, lines = closed_run
-    rec = read_csv(out / "results.csv")
+def _assert_the_control_law_closes_the_loop(rec):
+    """Each controller's output is its law of the plant's outputs one Jacobi step earlier, and it moves."""
     t = rec["time"]
-    # the loop is closed: the controller's output moves with the plant's outputs, the stimulus's u never does
     for i in AGENTS:
         u = rec[f"agent{i}_controller.y[1]"]
-        assert np.ptp(u[t > 1.0]) > 1e-3 and np.ptp(rec[f"agent{i}_stimulus.u[1]"]) == 0.0, i
         y = [rec[f"agent{i}_plant.y[{k}]"] for k in (1, 2)]
         law = -GAINS[0] * y[0] - GAINS[1] * y[1] + REFERENCE[i]
         assert np.max(np.abs(u[1:] - law[:-1])) < 1e-12, i   # y of t_k is u of t_(k+1): one Jacobi step
+        assert np.ptp(u[t > 1.0]) > 1e-3, i
+
+
+def _assert_every_fault_isolated(rec, *, nobody_else: bool = False):
+    """Every listed fault named by every agent within 1.5 s and in >= 90 % of the steps from then to its end
+    (with ``nobody_else``: once named, no other agent named during it)."""
+    t = rec["time"]
     named = {i: rec[f"agent{i}_observer.decision"] for i in AGENTS}
     for faulty, start, stop in FAULTS:
         during = (t >= start - 1e-9) & (t < stop - 1e-9)
@@ -143,8 +145,25 @@ def test_a_closed_loop_spec_calibrates_and_isolates_every_fault_in_the_per_step_
             hit = np.flatnonzero(named[i][during] == faulty)
             assert hit.size and hit[0] * STEP < 1.5, (faulty, i)
             assert np.mean(named[i][during][hit[0]:] == faulty) >= 0.9, (faulty, i)
-            after = named[i][during][hit[0]:]
-            assert not np.any((after != faulty) & (after != 0)), (faulty, i)   # once named, nobody else
+            if nobody_else:
+                after = named[i][during][hit[0]:]
+                assert not np.any((after != faulty) & (after != 0)), (faulty, i)
+
+
+@pytest.fixture(scope="module")
+def closed_run(plant_fmu, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("closed")
+    return _closed_loop_run(folder, closed_loop(folder, plant_fmu("StateSpace")))
+
+
+@pytest.mark.slow
+def test_a_closed_loop_spec_calibrates_and_isolates_every_fault_in_the_per_step_decisions(closed_run):
+    out, report, lines = closed_run
+    rec = read_csv(out / "results.csv")
+    # the loop is closed: the controller's output moves with the plant's outputs, the stimulus's u never does
+    _assert_the_control_law_closes_the_loop(rec)
+    assert all(np.ptp(rec[f"agent{i}_stimulus.u[1]"]) == 0.0 for i in AGENTS)
+    _assert_every_fault_isolated(rec, nobody_else=True)
     assert report["all_isolated"] and report["pairs"]["isolated"] == report["pairs"]["in_reach"] == 12
     assert sorted(report["controllers"]) == ["1", "2", "3", "4"]
     assert report["controllers"]["1"]["fmi"] == "3.0" and report["controllers"]["1"]["u"] == ["y[1]"]
@@ -263,33 +282,17 @@ def statespace_plant(a: dict) -> dict:
 def fmu_loop_run(plant_fmu, tmp_path_factory):
     """Every agent's plant the Reference StateSpace ([agents.plant]) under a StateSpace controller: native
     stimuli and observers beside the user's FMUs, one calibration seed."""
-    from masfdi.jobs.workflow import run_scenario
     folder = tmp_path_factory.mktemp("fmu-loop")
-    spec = load_spec(closed_loop(folder, plant_fmu("StateSpace"), plant=statespace_plant))
-    lines = []
-    report = run_scenario(spec, "actuator", folder / "out", seeds=1, plots=False, backend="native",
-                          log=lines.append)
-    return folder / "out", report, lines
+    return _closed_loop_run(folder, closed_loop(folder, plant_fmu("StateSpace"), plant=statespace_plant),
+                            backend="native")
 
 
 @pytest.mark.slow
 def test_a_controller_on_a_plant_fmu_calibrates_and_isolates_every_fault_in_the_per_step_decisions(fmu_loop_run):
     out, report, lines = fmu_loop_run
     rec = read_csv(out / "results.csv")
-    t = rec["time"]
-    for i in AGENTS:
-        u = rec[f"agent{i}_controller.y[1]"]
-        y = [rec[f"agent{i}_plant.y[{k}]"] for k in (1, 2)]
-        law = -GAINS[0] * y[0] - GAINS[1] * y[1] + REFERENCE[i]
-        assert np.max(np.abs(u[1:] - law[:-1])) < 1e-12, i   # the loop is closed through the user's plant FMU
-        assert np.ptp(u[t > 1.0]) > 1e-3, i
-    named = {i: rec[f"agent{i}_observer.decision"] for i in AGENTS}
-    for faulty, start, stop in FAULTS:
-        during = (t >= start - 1e-9) & (t < stop - 1e-9)
-        for i in AGENTS:
-            hit = np.flatnonzero(named[i][during] == faulty)
-            assert hit.size and hit[0] * STEP < 1.5, (faulty, i)
-            assert np.mean(named[i][during][hit[0]:] == faulty) >= 0.9, (faulty, i)
+    _assert_the_control_law_closes_the_loop(rec)   # through the user's plant FMU
+    _assert_every_fault_isolated(rec)
     assert report["all_isolated"] and report["pairs"]["isolated"] == report["pairs"]["in_reach"] == 12
     assert sorted(report["external_plants"]) == sorted(report["controllers"]) == ["1", "2", "3", "4"]
     assert all(c["verdict"] == "ok" for c in report["plant_check"].values())   # open loop, as for any plant FMU

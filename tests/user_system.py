@@ -144,6 +144,11 @@ stop = 14.0
 """
 
 
+def augment_toml(faults: int = 3, extra: str = "") -> str:
+    """AUGMENT_TOML with its first ``faults`` faults only, and ``extra`` (more [[faults]] tables) after them."""
+    head, *blocks = AUGMENT_TOML.split("\n[[faults]]")
+    return head + "".join("\n[[faults]]" + b for b in blocks[:faults]) + extra
+
 # ---------------------------------------------------------------------------- an FMI 2.0 system
 # The same loops from the SatPlant test plant (tests/plant_models/SatPlant: FMI 2.0, scalar variables, written
 # on the Reference FMUs' framework; not made by masfdi's builder), for the engines that take FMI 2.0 only.
