@@ -401,7 +401,7 @@ def test_matrices_given_by_hand_carry_a_co_simulation_only_system(plant_fmu, tmp
 @pytest.mark.parametrize("extra, problem", [
     ({1: {"B": [[1.0, 0.0], [0.0, 1.0]]}}, "agents[0].B: is 2 x 2: must be 2 x 1"),
     ({2: {"x0": [0.0]}}, "agents[1].x0: must be a list of 2 numbers"),
-    ({3: {"C": [[1.0, 2.0], [3.0]]}}, "agents[2].C: must be a matrix"),
+    ({3: {"C": [[1.0, 2.0], [3.0]]}}, "agents[2].C: rows have different or zero lengths [1, 2]"),
     ({4: {"model": "identify"}}, "agents[3].model: the agent's A, B, C are its model"),
 ])
 def test_a_bad_matrix_given_by_hand_is_one_line(plant_fmu, tmp_path, capsys, extra, problem):

@@ -77,12 +77,12 @@ from xml.etree import ElementTree as ET
 
 import numpy as np
 
-from masfdi.errors import AugmentError, InputError, shown
+from masfdi.errors import AugmentError, InputError, SpecError, shown
 from masfdi.files import atomic_write, read_text, scratch_folder, write_json, zip_bytes
 from masfdi.network import NETWORK_FILE, NETWORK_FORMAT, dumps_network, signal_key
 from masfdi.build_fmus.builder import build_network, write_injector
 from masfdi.build_fmus.ssp import NS, SSD_NAME, check_ssp, network_from_ssp
-from masfdi.model.spec import parse_spec
+from masfdi.model.spec import _Reader, parse_spec
 from masfdi.design.synthesis import design_network
 from masfdi.evaluation import thresholds as th
 from masfdi.evaluation.isolation import ISOLATION_RULE, armed_maxima, evaluate
@@ -123,16 +123,6 @@ def _q(prefix: str, tag: str) -> str:
 
 
 # --------------------------------------------------------------------------- the TOML beside the archive
-
-def _matrix(value) -> np.ndarray | None:
-    """``value`` as a 2-D float array if it is a non-empty list of equally long rows of numbers, else None."""
-    if not (isinstance(value, list) and value and all(isinstance(r, list) and r for r in value)):
-        return None
-    if len({len(r) for r in value}) != 1 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                    for r in value for v in r):
-        return None
-    out = np.array(value, dtype=float)
-    return out if np.isfinite(out).all() else None
 
 
 def read_config(path: Path, ssp: Path) -> dict:
@@ -180,9 +170,12 @@ def read_config(path: Path, ssp: Path) -> dict:
             if "model" in a or "order" in a:
                 problems.append(f"{where}.{'model' if 'model' in a else 'order'}: the agent's A, B, C are its model; "
                                 "leave model and order out, or leave out the matrices")
+            reader = _Reader(str(path), a, f"agents[{k}]", set(a))   # the spec's own matrix check, its words
             for key in given:
-                if _matrix(a[key]) is None:
-                    problems.append(f"{where}.{key}: must be a matrix: a list of rows of numbers, every row as long")
+                try:
+                    reader.matrix(key)
+                except SpecError as exc:
+                    problems += exc.problems
         elif "x0" in a:
             problems.append(f"{where}.x0: only meaningful with A, B, C given by hand (a linearised or identified "
                             "model takes its own)")
@@ -279,7 +272,7 @@ def _given(fmu: Path, w: dict, table: dict, where: str, log, agent: int) -> Agen
     the plant's wiring."""
     from masfdi.orchestrator.fmi import DescriptionError, describe
 
-    A, B, C = (_matrix(table[k]) for k in GIVEN)
+    A, B, C = (np.array(table[k], dtype=float) for k in GIVEN)   # read_config checked them as matrices
     n, nu, ny = A.shape[0], len(w["u"]), len(w["y"])
     x0 = np.array(table.get("x0", [0.0] * n), dtype=float) if isinstance(table.get("x0", []), list) else None
     problems = []
